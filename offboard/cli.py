@@ -1,0 +1,80 @@
+"""The ``offboard`` command: a thin dispatcher over the subcommand modules.
+
+Each subcommand lives in ``offboard/commands/<name>.py`` and provides
+``register(subparsers) -> argparse.ArgumentParser``; the parser's ``func`` default
+is called with the parsed arguments and returns the process exit code. Modules are
+imported only when their subcommand runs, so ``offboard check`` does not pay for
+matplotlib or MAVSDK.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+
+from offboard import __version__
+
+#: subcommand name -> (module, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "sim": ("offboard.commands.sim", "in-process simulation (chapter 5 rigid body)"),
+    "fly": ("offboard.commands.fly", "fly a flight file against PX4 or the mock FCU"),
+    "check": ("offboard.commands.check", "validate a flight file without flying"),
+    "export": ("offboard.commands.export", "export a flight log to CSV"),
+    "plot": ("offboard.commands.plot", "plot a flight log as PNG figures"),
+    "tune": ("offboard.commands.tune", "mixed-sensitivity H-infinity tuning of the gains"),
+    "params": ("offboard.commands.params", "push / pull PX4 parameters over MAVLink"),
+}
+
+
+class CommandError(Exception):
+    """A user-facing error: printed as one line, exit code 2, no traceback."""
+
+
+def _available() -> dict[str, str]:
+    out = {}
+    for name, (mod, _) in SUBCOMMANDS.items():
+        if importlib.util.find_spec(mod) is not None:
+            out[name] = mod
+    return out
+
+
+def build_parser(argv_command: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="offboard",
+        description="ANT-X offboard: the thesis's hierarchical / geodesic attitude law on a companion computer.",
+    )
+    parser.add_argument("--version", action="version", version=f"offboard {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    available = _available()
+    for name, (mod, help_) in SUBCOMMANDS.items():
+        if name not in available:
+            continue
+        if argv_command is None or argv_command == name:
+            importlib.import_module(mod).register(sub)
+        else:
+            sub.add_parser(name, help=help_)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command)
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except CommandError as exc:
+        print(f"offboard {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"offboard {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,229 @@
+"""Rotation-group helpers on SO(3) used by every control law.
+
+Conventions (see ``DESIGN.md``): a rotation matrix ``R`` maps body (FRD)
+coordinates to world (NED) coordinates, its columns are the body axes
+``[b1, b2, b3]`` resolved in the world frame (thesis section 2.2.1).
+Quaternions are ``(w, x, y, z)``, scalar first, as MAVLink sends them, and
+describe the same body-to-world rotation. Angles are in rad.
+
+All functions are pure: they take and return ``numpy`` arrays (or floats)
+and keep no state. Rotations are integrated with the exponential map, never
+by adding matrices (thesis Appendix A.1).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = [
+    "hat",
+    "vee",
+    "skew",
+    "expm_so3",
+    "logm_so3",
+    "integrate_body",
+    "integrate_world",
+    "quat_to_rot",
+    "rot_to_quat",
+    "rot_to_euler",
+    "euler_to_rot",
+    "rot_z",
+    "attitude_error_index",
+    "rotation_angle",
+    "is_rotation",
+]
+
+_I3 = np.eye(3)
+
+
+def hat(w: np.ndarray) -> np.ndarray:
+    """Skew-symmetric matrix ``S(w)`` with ``S(w) v = w x v`` (Eq. (2.4)).
+
+    Parameters
+    ----------
+    w : array_like, shape (3,)
+
+    Returns
+    -------
+    ndarray, shape (3, 3), an element of so(3).
+    """
+    x, y, z = float(w[0]), float(w[1]), float(w[2])
+    return np.array(((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0)))
+
+
+def vee(S: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`hat`, ``S^-1``: the vector of a skew-symmetric matrix.
+
+    Only the lower-triangular entries are read, so ``vee(skew(A))`` is the
+    vector of the skew-symmetric part of any square ``A``.
+    """
+    return np.array((S[2, 1], S[0, 2], S[1, 0]), dtype=float)
+
+
+def skew(A: np.ndarray) -> np.ndarray:
+    """Skew-symmetric part ``skew(A) = (A - A^T) / 2`` (Eq. (3.21))."""
+    return 0.5 * (A - A.T)
+
+
+def vee_skew(A: np.ndarray) -> np.ndarray:
+    """``S^-1(skew(A))`` without forming the skew matrix (hot-path helper)."""
+    return 0.5 * np.array((A[2, 1] - A[1, 2], A[0, 2] - A[2, 0], A[1, 0] - A[0, 1]))
+
+
+def expm_so3(w: np.ndarray) -> np.ndarray:
+    """Exponential map ``exp(S(w))`` by Rodrigues' formula (Eq. (2.2), (3.2)).
+
+    Parameters
+    ----------
+    w : array_like, shape (3,)
+        Rotation vector, rad: axis ``w/|w|`` times angle ``|w|``.
+
+    Returns
+    -------
+    ndarray, shape (3, 3), orthonormal with determinant 1 to rounding.
+    """
+    x, y, z = float(w[0]), float(w[1]), float(w[2])
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-12:
+        # Taylor series to second order keeps the error at O(th^3) ~ 1e-18.
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+    # R = I + a S + b S^2, written out (S^2 = w w^T - th2 I).
+    return np.array(
+        (
+            (1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y),
+            (b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x),
+            (b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)),
+        )
+    )
+
+
+def logm_so3(R: np.ndarray) -> np.ndarray:
+    """Logarithm map: the rotation vector ``w`` with ``expm_so3(w) = R``.
+
+    The angle is in ``[0, pi]``; at exactly ``pi`` the axis sign is arbitrary.
+    """
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    c = min(1.0, max(-1.0, c))
+    th = math.acos(c)
+    v = np.array((R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]))
+    if th < 1e-6:
+        return 0.5 * v
+    if math.pi - th < 1e-6 or np.linalg.norm(v) < 1e-9:
+        # Near a half turn: axis from the symmetric part, R = 2 n n^T - I.
+        B = 0.5 * (R + _I3)
+        i = int(np.argmax(np.diag(B)))
+        n = B[:, i] / math.sqrt(max(B[i, i], 1e-300))
+        n /= np.linalg.norm(n)
+        if v @ n < 0.0:
+            n = -n
+        return th * n
+    return th / (2.0 * math.sin(th)) * v
+
+
+def integrate_body(R: np.ndarray, w: np.ndarray, dt: float) -> np.ndarray:
+    """One exact step of ``R' = R S(w)`` (Eq. (2.3a), (2.37a)) for constant body rate ``w`` (rad/s) over ``dt`` (s)."""
+    return R @ expm_so3(np.asarray(w) * dt)
+
+
+def integrate_world(R: np.ndarray, w: np.ndarray, dt: float) -> np.ndarray:
+    """One exact step of ``R' = S(w) R`` (Eq. (4.1a)) for constant world rate ``w`` (rad/s) over ``dt`` (s)."""
+    return expm_so3(np.asarray(w) * dt) @ R
+
+
+def quat_to_rot(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a unit quaternion ``q = (w, x, y, z)`` (Eq. (A.3)).
+
+    The quaternion is normalized first, so a slightly denormalized input from
+    a MAVLink message still gives an element of SO(3).
+    """
+    w, x, y, z = (float(v) for v in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array(
+        (
+            (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+        )
+    )
+
+
+def rot_to_quat(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``(w, x, y, z)`` with ``w >= 0`` of a rotation matrix (Shepperd's method)."""
+    t = R[0, 0] + R[1, 1] + R[2, 2]
+    if t > 0.0:
+        s = 2.0 * math.sqrt(1.0 + t)
+        q = (0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s)
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = ((R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s)
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = ((R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = ((R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s)
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return -q if q[0] < 0.0 else q
+
+
+def rot_to_euler(R: np.ndarray) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (rad) of ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (PX4's Tait-Bryan ZYX convention)."""
+    pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
+    roll = math.atan2(R[2, 1], R[2, 2])
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    return roll, pitch, yaw
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    """Rotation by ``yaw`` (rad) about the world z axis (down in NED)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array(((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0)))
+
+
+def euler_to_rot(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """``Rz(yaw) Ry(pitch) Rx(roll)``, angles in rad (inverse of :func:`rot_to_euler`)."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return np.array(
+        (
+            (cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
+            (sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
+            (-sp, cp * sr, cp * cr),
+        )
+    )
+
+
+def attitude_error_index(R_e: np.ndarray) -> float:
+    """Attitude error index ``||R_e||_SO(3) = ||R_e - I||_F / 4`` (Eq. (5.3)).
+
+    Taken on the error ``R_e = R_d^T R``. Since ``||R - I||_F^2 = 4 (1 - cos th)`` for a
+    rotation of angle ``th``, the index is ``sqrt(1 - cos th) / 2`` and spans
+    ``[0, 1/sqrt(2)] ~ [0, 0.707]``, not ``[0, 1]`` as printed (DESIGN.md, known misprints).
+    """
+    return 0.25 * float(np.linalg.norm(R_e - _I3))
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """Angle (rad, in ``[0, pi]``) of the rotation ``R``."""
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    return math.acos(min(1.0, max(-1.0, c)))
+
+
+def is_rotation(R: np.ndarray, tol: float = 1e-9) -> bool:
+    """True when ``R^T R = I`` (Eq. (2.1)) and ``det R = 1`` to ``tol``."""
+    R = np.asarray(R, dtype=float)
+    return (
+        R.shape == (3, 3)
+        and float(np.max(np.abs(R.T @ R - _I3))) <= tol
+        and abs(float(np.linalg.det(R)) - 1.0) <= tol
+    )
