@@ -93,7 +93,10 @@ def expm_so3(w: np.ndarray) -> np.ndarray:
     else:
         th = math.sqrt(th2)
         a = math.sin(th) / th
-        b = (1.0 - math.cos(th)) / th2
+        # (1 - cos th) / th^2 written without the cancellation of 1 - cos at small th:
+        # the rounding error would otherwise repeat every step at constant rate.
+        h = math.sin(0.5 * th) / (0.5 * th)
+        b = 0.5 * h * h
     # R = I + a S + b S^2, written out (S^2 = w w^T - th2 I).
     return np.array(
         (
