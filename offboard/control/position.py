@@ -1,0 +1,253 @@
+"""Position controller and desired attitude from a desired force (thesis section 2.2.2).
+
+The translational model used for control is (2.19) without drag and disturbance, NED::
+
+    m v' = m g e3 + f_d                                                (2.16)-(2.19)
+
+The controller commands an acceleration ``a`` (PID on the position error, the reference
+simulation of DESIGN.md), asks for the force ``f_d = m (a - g e3)``, limits its tilt and
+size, and the attitude layer aligns the thrust with it: ``T_c = |f_d|``,
+``R_d e3 = b_d3 = -f_d / |f_d|`` (2.17). The desired attitude around ``b_d3`` is completed
+from a yaw either by Lee's rule (what the thesis flew) or by PX4's ``bodyzToAttitude``.
+
+World NED (z down), body FRD; m, m/s, m/s^2, N, rad.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["PositionController", "desired_attitude_lee", "desired_attitude_px4"]
+
+_G = 9.80665
+
+
+def _vec3(x, name: str) -> list[float]:
+    a = np.asarray(x, dtype=float)
+    if a.ndim == 0:
+        return [float(a)] * 3
+    if a.shape != (3,):
+        raise ValueError(f"{name} must be a scalar or have shape (3,); got {a.shape}")
+    return a.tolist()
+
+
+class PositionController:
+    """PID position controller producing the desired force ``f_d`` (Eqs. (2.16)-(2.19)).
+
+    Per step (``e_p = p_d - p``, ``e_v = v_d - v``, world NED)::
+
+        a   = a_d + kp e_p + kd e_v + a_i                 a_i = ki int(e_p) dt, clamped
+        f   = m (a - g e3)                                so that m v' = m g e3 + f  ->  v' = a
+        f_d = f with tilt <= tilt_max and |f_d| <= thrust_max, vertical priority
+
+    The integral term is kept as the acceleration ``a_i`` (m/s^2) it contributes and is
+    clamped per axis to ``+-i_limit`` (anti-windup). Forward Euler: step ``k`` uses
+    ``a_i,k``, then ``a_i,k+1 = clamp(a_i,k + ki e_p,k dt)``.
+
+    Limits, in this order, both keeping the vertical component and cutting the horizontal:
+    the upward component ``-f_z`` is clamped to ``[thrust_min, thrust_max]``; the horizontal
+    magnitude to ``min(-f_z tan(tilt_max), sqrt(thrust_max^2 - f_z^2))``, its direction kept.
+
+    Parameters
+    ----------
+    mass : float
+        Vehicle mass, kg (ANT-X 0.31).
+    kp, kd, ki : float or array_like, shape (3,)
+        Gains, 1/s^2, 1/s, 1/s^3 (DESIGN.md's reference simulation: 4, 4, 0.8).
+    tilt_max : float
+        Largest angle between the thrust and the vertical, rad (default 45 deg).
+    thrust_max : float, optional
+        Largest collective thrust, N. Default ``0.9 * 4 * 1.7`` N = 0.9 of the ANT-X's
+        available thrust at saturation 1; use :meth:`for_airframe` for other airframes.
+    g : float
+        Gravity, m/s^2.
+    i_limit : float or array_like, shape (3,)
+        Clamp of the integral acceleration, m/s^2 (default 3, about 0.3 g).
+    thrust_min : float, optional
+        Smallest collective thrust, N (default ``0.1 m g``), so that ``f_d`` always points up.
+    """
+
+    def __init__(
+        self,
+        mass: float,
+        kp=4.0,
+        kd=4.0,
+        ki=0.8,
+        tilt_max: float = math.radians(45.0),
+        thrust_max: float | None = None,
+        g: float = _G,
+        i_limit=3.0,
+        thrust_min: float | None = None,
+    ):
+        if mass <= 0.0:
+            raise ValueError("mass must be positive")
+        if not 0.0 < tilt_max < math.pi / 2.0:
+            raise ValueError("tilt_max must be in (0, pi/2)")
+        self.mass = float(mass)
+        self.g = float(g)
+        self.kp = _vec3(kp, "kp")
+        self.kd = _vec3(kd, "kd")
+        self.ki = _vec3(ki, "ki")
+        self.i_limit = _vec3(i_limit, "i_limit")
+        self.tilt_max = float(tilt_max)
+        self._tan_tilt = math.tan(self.tilt_max)
+        self.thrust_max = 0.9 * 4.0 * 1.7 if thrust_max is None else float(thrust_max)
+        self.thrust_min = 0.1 * self.mass * self.g if thrust_min is None else float(thrust_min)
+        if not 0.0 <= self.thrust_min < self.thrust_max:
+            raise ValueError("need 0 <= thrust_min < thrust_max")
+        self.reset()
+
+    @classmethod
+    def for_airframe(cls, mass: float, T_max: float, saturation: float = 1.0,
+                     margin: float = 0.9, **kwargs) -> "PositionController":
+        """Controller whose thrust limit is ``margin * 4 * T_max * saturation`` (N)."""
+        return cls(mass, thrust_max=margin * 4.0 * T_max * saturation, **kwargs)
+
+    def reset(self, integral=None) -> None:
+        """Zero the integral acceleration (or set it, m/s^2).
+
+        ``tilt_limited`` / ``thrust_limited`` tell whether the last :meth:`update` cut the
+        force by the tilt limit, or by the thrust limit after the tilt limit.
+        """
+        self._ai = [0.0, 0.0, 0.0] if integral is None else _vec3(integral, "integral")
+        self.tilt_limited = False
+        self.thrust_limited = False
+
+    @property
+    def integral(self) -> np.ndarray:
+        """Integral acceleration ``a_i`` (m/s^2, NED)."""
+        return np.array(self._ai)
+
+    def update(self, p, v, p_d, v_d, a_d, dt: float) -> np.ndarray:
+        """Desired force for one step (Eqs. (2.16)-(2.19)).
+
+        Parameters
+        ----------
+        p, v : array_like, shape (3,)
+            Position (m) and velocity (m/s), NED.
+        p_d, v_d, a_d : array_like, shape (3,)
+            Desired position, velocity, acceleration (feedforward), NED.
+        dt : float
+            Step, s (integrates the position error).
+
+        Returns
+        -------
+        ndarray, shape (3,)
+            ``f_d``, N, world NED (points up, ``f_d[2] < 0``); ``T_c = |f_d|``.
+        """
+        m, g = self.mass, self.g
+        a = [0.0, 0.0, 0.0]
+        ai = self._ai
+        for i in range(3):
+            ep = float(p_d[i]) - float(p[i])
+            ev = float(v_d[i]) - float(v[i])
+            a[i] = float(a_d[i]) + self.kp[i] * ep + self.kd[i] * ev + ai[i]
+            lim = self.i_limit[i]
+            ai[i] = min(max(ai[i] + self.ki[i] * ep * dt, -lim), lim)
+        fx, fy = m * a[0], m * a[1]
+        up = -m * (a[2] - g)  # upward component of f, N
+        tmax = self.thrust_max
+        up_c = min(max(up, self.thrust_min), tmax)
+        h = math.hypot(fx, fy)
+        h_tilt = up_c * self._tan_tilt
+        h_thrust = math.sqrt(max(tmax * tmax - up_c * up_c, 0.0))
+        h_max = min(h_tilt, h_thrust)
+        self.tilt_limited = h > h_tilt
+        self.thrust_limited = up > tmax or min(h, h_tilt) > h_thrust
+        if h > h_max:
+            s = h_max / h
+            fx, fy = fx * s, fy * s
+        return np.array((fx, fy, -up_c))
+
+
+def _unit_b3(f_d) -> tuple[tuple[float, float, float], float]:
+    """``b_d3 = -f_d / |f_d|`` (2.17) and ``T_c = |f_d|``; level (``e3``) for a zero force."""
+    fx, fy, fz = float(f_d[0]), float(f_d[1]), float(f_d[2])
+    n = math.sqrt(fx * fx + fy * fy + fz * fz)
+    if n < 1e-12:
+        return (0.0, 0.0, 1.0), 0.0
+    return (-fx / n, -fy / n, -fz / n), n
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _normalize(a):
+    n = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+    return (a[0] / n, a[1] / n, a[2] / n), n
+
+
+def _columns(b1, b2, b3) -> np.ndarray:
+    return np.array(((b1[0], b2[0], b3[0]), (b1[1], b2[1], b3[1]), (b1[2], b2[2], b3[2])))
+
+
+def desired_attitude_lee(f_d, yaw_d: float):
+    """Desired attitude from the desired force by Lee's rule (Eq. (2.17)); what the thesis flew.
+
+    ``b3d = -f_d/|f_d|`` (2.17), ``b1c = (cos yaw_d, sin yaw_d, 0)``,
+    ``b2d = b3d x b1c / |b3d x b1c|``, ``b1d = b2d x b3d``, ``R_d = [b1d b2d b3d]``:
+    ``b1d`` is ``b1c`` projected on the plane normal to ``b3d``, so the heading of ``b1d``
+    differs from ``yaw_d`` by second order in the tilt. Where ``b3d`` is parallel to
+    ``b1c`` (90 deg pitch) the rule is undefined and PX4's construction is used.
+
+    Parameters
+    ----------
+    f_d : array_like, shape (3,)
+        Desired force, N, world NED. A zero force gives a level attitude and ``T_c = 0``.
+    yaw_d : float
+        Desired yaw, rad.
+
+    Returns
+    -------
+    R_d : ndarray, shape (3, 3)
+        Desired attitude (body FRD to NED), ``R_d e3 = b3d``.
+    T_c : float
+        Collective thrust ``|f_d|``, N.
+    """
+    b3, T_c = _unit_b3(f_d)
+    b1c = (math.cos(yaw_d), math.sin(yaw_d), 0.0)
+    b2 = _cross(b3, b1c)
+    n2 = math.sqrt(b2[0] * b2[0] + b2[1] * b2[1] + b2[2] * b2[2])
+    if n2 < 1e-9:
+        return desired_attitude_px4(f_d, yaw_d)
+    b2 = (b2[0] / n2, b2[1] / n2, b2[2] / n2)
+    b1 = _cross(b2, b3)
+    return _columns(b1, b2, b3), T_c
+
+
+def desired_attitude_px4(f_d, yaw_d: float):
+    """Desired attitude from the desired force as PX4's ``bodyzToAttitude`` (Eq. (2.17) for b3).
+
+    ``src/modules/mc_pos_control/PositionControl/ControlMath.cpp``: ``body_z = -thr_sp``
+    normalized (here ``b3d = -f_d/|f_d|``), ``y_C = (-sin yaw_d, cos yaw_d, 0)``,
+    ``body_x = y_C x body_z`` (negated when ``body_z`` points up, i.e. inverted; set to
+    ``(0, 0, 1)`` when ``body_z`` is horizontal), normalized, ``body_y = body_z x body_x``.
+    ``body_x`` is normal to ``y_C``, so the Euler (ZYX) yaw of ``R_d`` is exactly ``yaw_d``
+    for any tilt below 90 deg.
+
+    Parameters
+    ----------
+    f_d : array_like, shape (3,)
+        Desired force, N, world NED.
+    yaw_d : float
+        Desired yaw, rad.
+
+    Returns
+    -------
+    R_d : ndarray, shape (3, 3)
+    T_c : float
+        ``|f_d|``, N.
+    """
+    b3, T_c = _unit_b3(f_d)
+    y_c = (-math.sin(yaw_d), math.cos(yaw_d), 0.0)
+    b1 = _cross(y_c, b3)
+    if b3[2] < 0.0:
+        b1 = (-b1[0], -b1[1], -b1[2])
+    if abs(b3[2]) < 1e-6:
+        b1 = (0.0, 0.0, 1.0)
+    b1, _ = _normalize(b1)
+    b2 = _cross(b3, b1)
+    return _columns(b1, b2, b3), T_c
