@@ -1,0 +1,73 @@
+"""``offboard export``: a flight log (run folder) to CSV.
+
+::
+
+    offboard export RUN [--csv] [--out FILE] [--metrics]
+
+Reads ``RUN/timeseries.csv`` (also one cut off by a crash: a truncated last line is dropped,
+``summary.json`` may be missing) and writes a CSV with the DESIGN.md columns first
+(``t, x, y, z, ..., motor4, mode``) and the extra columns after; the CSV's path is the last
+line printed. ``--metrics`` also prints the indices of chapter 6 (Eq. (6.2), (6.6), (6.7),
+rotor saturation) recomputed from the log, as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from offboard.cli import CommandError
+
+__all__ = ["register", "run"]
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add the ``export`` subcommand to the ``offboard`` parser (see :mod:`offboard.cli`)."""
+    p = subparsers.add_parser(
+        "export",
+        help="export a flight log to CSV",
+        description="Export a run folder logs/<flight>-<UTC time>/ (also a crashed one) to CSV: the "
+        "DESIGN.md columns first, extras after. The CSV's path is printed as the last line.",
+    )
+    p.add_argument("run", help="run folder, e.g. logs/yaw135-20260101T120000Z")
+    p.add_argument("--csv", action="store_true", help="CSV output (the only format; the default)")
+    p.add_argument("--out", metavar="FILE", help="output file (default RUN/<run name>.csv)")
+    p.add_argument("--metrics", action="store_true",
+                   help="also print the chapter 6 indices recomputed from the log (JSON)")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Export ``args.run``; return 0 (errors raise CommandError)."""
+    from offboard.flight.export import RunError, export_csv, read_run
+
+    try:
+        r = read_run(args.run, load_config=args.metrics)
+    except RunError as exc:
+        raise CommandError(str(exc)) from None
+    if r.truncated or r.dropped:
+        print(f"offboard export: note: {r.dropped} incomplete line(s) dropped"
+              + (" (the log ends mid-line: the writer stopped while writing)" if r.truncated else ""),
+              file=sys.stderr)
+    if r.summary is None:
+        print("offboard export: note: no summary.json (the flight did not end normally)", file=sys.stderr)
+    if args.metrics:
+        from offboard.flight.metrics import summarize
+
+        if r.config_error:
+            print(f"offboard export: note: flight.toml refused ({r.config_error}); "
+                  "yaw steps taken from the yaw_sp column", file=sys.stderr)
+        sat = None
+        if r.config is not None and r.meta is not None and not r.meta.get("mock", True):
+            af = r.meta.get("airframe")
+            sat = af.get("rotors", {}).get("saturation") if isinstance(af, dict) else None
+        print(json.dumps(summarize(r.columns, r.config, saturation=sat), indent=2))
+    try:
+        path = export_csv(r, args.out)
+    except OSError as exc:
+        raise CommandError(f"cannot write {args.out or 'the CSV'}: {exc}") from None
+    print(f"{r.rows} rows, {len(r.header)} columns")
+    print(path)
+    return 0

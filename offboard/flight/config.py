@@ -1,0 +1,1510 @@
+"""Flight files (TOML): the key table, parsing, validation and the file as flown.
+
+A flight file describes one experiment of chapter 6: the airframe, the MAVLink link, the
+control law and its gains, the trajectory, the safety envelope and the mock FCU's settings.
+Every key is documented once, in :data:`KEYS` (type, default, unit, meaning); the same table
+drives the validation, ``offboard fly --help`` / ``offboard check`` (:func:`keys_text`) and
+``docs/flight_schema.md`` (:func:`keys_markdown`).
+
+:func:`load_flight` reads a file, applies the command-line overrides
+(:data:`OVERRIDES`: ``--law``, ``--feedforward``, ``--transport``, ``--saturation``,
+``--gains``, ``--url``, ``--seed``, ``--speed``, ``--lockstep``) *before* validating, and
+returns a frozen :class:`FlightConfig`. A refused file raises :class:`FlightFileError`, whose
+``str`` is one line, ``"FILE: KEY: REASON"``: a missing key, a wrong type, a value out of
+range, an unknown key (a typo is never ignored), an unknown law, a ``K_r`` violating
+Proposition 2.2 strictly, both or neither of ``K_r`` / ``K_bar``, a missing or malformed gains
+file, an airframe that cannot be loaded, a bad link URL.
+:meth:`FlightConfig.to_toml` writes the file as flown (every key resolved, overrides and gains
+file applied), which :func:`load_flight` reads back to the same configuration.
+
+Units are SI; angles are rad inside, degrees only in keys ending ``_deg`` (DESIGN.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = [
+    "REQUIRED",
+    "Key",
+    "KEYS",
+    "SECTIONS",
+    "OVERRIDES",
+    "LAWS",
+    "FlightFileError",
+    "LinkUrl",
+    "parse_url",
+    "FlightSection",
+    "LinkConfig",
+    "CommandFilterConfig",
+    "HierarchicalConfig",
+    "GeodesicConfig",
+    "InnerConfig",
+    "PositionConfig",
+    "ControlConfig",
+    "StepConfig",
+    "CircleConfig",
+    "TrajectoryConfig",
+    "SafetyConfig",
+    "MockConfig",
+    "FlightConfig",
+    "load_flight",
+    "flight_from_dict",
+    "load_gains",
+    "add_override_arguments",
+    "overrides_from_args",
+    "keys_text",
+    "keys_markdown",
+    "to_toml",
+]
+
+
+# ----------------------------------------------------------------------------- key table
+class _Required:
+    """Sentinel default of a required key."""
+
+    def __repr__(self) -> str:
+        return "REQUIRED"
+
+
+REQUIRED = _Required()
+
+
+@dataclass(frozen=True)
+class Key:
+    """One key of a flight file.
+
+    Attributes
+    ----------
+    name : str
+        Dotted path, e.g. ``"control.command_filter.omega_n"``; ``"trajectory.steps[].t"`` for a
+        key of each ``[[trajectory.steps]]`` table.
+    type : str
+        ``"string"``, ``"float"``, ``"integer"``, ``"boolean"``, ``"float[3]"``, ``"integer[3]"``
+        or ``"float[3] | float[3][3]"`` (a diagonal or a full matrix).
+    default : object
+        The default value; :data:`REQUIRED` for a required key; ``None`` for an optional key
+        without a default (its meaning is in :attr:`default_text`).
+    unit : str
+        SI unit (``""`` when dimensionless).
+    help : str
+        Meaning, one or two sentences.
+    choices : tuple of str
+        Allowed values of a string key (empty: any).
+    lo, hi : float or None
+        Range of a number (each element of a vector); ``lo_open`` / ``hi_open`` exclude the bound.
+    default_text : str
+        How the default is shown when it is not a plain value (e.g. ``"= control.rate_hz"``).
+    """
+
+    name: str
+    type: str
+    default: Any
+    unit: str
+    help: str
+    choices: tuple[str, ...] = ()
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    default_text: str = ""
+
+    @property
+    def required(self) -> bool:
+        return self.default is REQUIRED
+
+    def default_str(self) -> str:
+        """The default as shown in the docs (TOML syntax)."""
+        if self.default_text:
+            return self.default_text
+        if self.default is REQUIRED:
+            return "required"
+        if self.default is None:
+            return "(none)"
+        return _toml_value(self.default)
+
+    def range_str(self) -> str:
+        """The allowed values, e.g. ``"(0, 1]"`` or ``"hierarchical | geodesic"``."""
+        if self.choices:
+            return " | ".join(f'"{c}"' for c in self.choices)
+        if self.lo is None and self.hi is None:
+            return ""
+        lo = "-inf" if self.lo is None else f"{self.lo:g}"
+        hi = "inf" if self.hi is None else f"{self.hi:g}"
+        left = "(" if (self.lo_open or self.lo is None) else "["
+        right = ")" if (self.hi_open or self.hi is None) else "]"
+        return f"{left}{lo}, {hi}{right}"
+
+
+# Table 6.2 (inner-loop 2-DOF PID, H-inf tuned with the Table 6.1 weights); "T_f" is the
+# derivative filter coefficient N of Kd s / (s/N + 1) (DESIGN.md).
+_TABLE_6_2 = {
+    "Kp": (0.046, 0.046, 0.077),
+    "Ki": (0.038, 0.024, 0.32),
+    "Kd": (1e-3, 1e-3, 1.5e-3),
+    "N": (108.76, 104.67, 99.82),
+}
+
+LAWS = ("hierarchical", "geodesic")
+
+#: Every key of a flight file, in file order.
+KEYS: tuple[Key, ...] = (
+    # [flight]
+    Key("flight.name", "string", REQUIRED, "",
+        "Name of the flight; prefix of the log folder logs/<name>-<UTC time>/ "
+        "(letters, digits, '-', '_', '.')."),
+    Key("flight.description", "string", "", "", "Free text, copied to the log."),
+    Key("flight.airframe", "string", "antx", "",
+        "Packaged airframe name (offboard/vehicles/airframes/<name>.toml) or path to an airframe "
+        "TOML; relative paths are taken from the flight file's folder, then from the current "
+        "folder. Gives mass and T_max (thrust scaling) and the mock's plant."),
+    Key("flight.duration", "float", REQUIRED, "s",
+        "Length of the experiment, counted from the moment the vehicle has settled at the start "
+        "point.", lo=0.0, lo_open=True, hi=3600.0),
+    Key("flight.settle_time", "float", 2.0, "s",
+        "Time spent hovering at the start point before the experiment begins.", lo=0.0, hi=600.0),
+    # [link]
+    Key("link.url", "string", "udpin://0.0.0.0:14540", "",
+        "MAVLink connection: udpin://HOST:PORT (listen), udpout://HOST:PORT (send to), "
+        "tcpin://HOST:PORT, tcpout://HOST:PORT or serial:///dev/DEVICE:BAUD. PX4 SITL's "
+        "offboard link is udpin://0.0.0.0:14540."),
+    Key("link.transport", "string", "pymavlink", "", "MAVLink library used for the link.",
+        choices=("pymavlink", "mavsdk")),
+    Key("link.target_system", "integer", 1, "", "MAVLink system id of the vehicle.", lo=1, hi=255),
+    Key("link.source_system", "integer", 245, "",
+        "Our MAVLink system id (component 191, MAV_COMP_ID_ONBOARD_COMPUTER).", lo=1, hi=255),
+    Key("link.telemetry_hz", "float", None, "Hz",
+        "Rate asked for ATTITUDE_QUATERNION, ODOMETRY and LOCAL_POSITION_NED.",
+        lo=0.0, lo_open=True, hi=1000.0, default_text="same as control.rate_hz"),
+    # [control]
+    Key("control.rate_hz", "float", 250.0, "Hz", "Control-loop rate (one setpoint per step).",
+        lo=1.0, hi=1000.0),
+    Key("control.setpoint_mode", "string", "body_rate", "",
+        "body_rate: w_v + collective thrust in SET_ATTITUDE_TARGET (PX4's rate PID closes the "
+        "inner loop); torque: the inner 2-DOF PID (2.36) runs here and sends normalized torque "
+        "in SET_ACTUATOR_CONTROL_TARGET (PX4 <= 1.13 and the ANT-X firmware only; removed in "
+        "PX4 1.14).", choices=("body_rate", "torque")),
+    Key("control.law", "string", REQUIRED, "",
+        "Outer-loop law: hierarchical (2.23) with gamma_R of Prop. 2.2, or geodesic (4.20)-(4.24). "
+        "Overridden by --law.", choices=LAWS),
+    Key("control.feedforward", "boolean", True, "",
+        "Use the command filter's w_d, dw_d in (2.23); false sets w_d = dw_d = 0. Overridden by "
+        "--feedforward / --no-feedforward."),
+    Key("control.attitude_rule", "string", "lee", "",
+        "How R_d is built from (b_d3, yaw_d): lee (b2 = b3 x b1c / |.|, as the thesis flew) or "
+        "px4 (PX4's bodyzToAttitude).", choices=("lee", "px4")),
+    Key("control.gains", "string", None, "",
+        "Gains file written by `offboard tune` (tables [roll] [pitch] [yaw] with Kp Ki Kd N K_bar "
+        "K_r). Its values replace control.inner.Kp/Ki/Kd/N and control.hierarchical.K_r. "
+        "Relative paths as flight.airframe. Overridden by --gains (relative to the current folder)."),
+    Key("control.command_filter.omega_n", "float", REQUIRED, "rad/s",
+        "Natural frequency of the geometric command filter (2.37).", lo=0.0, lo_open=True, hi=1000.0),
+    Key("control.command_filter.xi", "float", 1.0, "", "Damping ratio of the command filter (2.37).",
+        lo=0.0, lo_open=True, hi=10.0),
+    Key("control.hierarchical.K_r", "float[3] | float[3][3]", None, "1/s",
+        "gamma_R = -vee(skew(K_r R_e)) (Prop. 2.2), diagonal or symmetric matrix; tr(K_r) I - K_r "
+        "must be positive definite (equal eigenvalues only warn). Exactly one of K_r, K_bar, "
+        "unless a gains file is given. Table 6.4: [3, 3, 17].", default_text="(one of K_r, K_bar)"),
+    Key("control.hierarchical.K_bar", "float[3]", None, "1/s",
+        "Linearized gain K_bar = (tr(K_r) I - K_r)/2 (3.28); converted with K_r = tr(K_bar) I - "
+        "2 K_bar. Table 6.3: [10, 10, 3].", lo=0.0, lo_open=True, default_text="(one of K_r, K_bar)"),
+    Key("control.geodesic.k2", "float", 5.0, "1/s", "Reduced-attitude gain of (4.20); (6.4): 5.",
+        lo=0.0, lo_open=True),
+    Key("control.geodesic.k_max", "float", 3.0, "1/s", "k(Psi) at Psi = 0 in (4.21); (6.4): 3.",
+        lo=0.0, lo_open=True),
+    Key("control.geodesic.k_min", "float", 0.01, "1/s", "k(Psi) at Psi = 1 in (4.21); (6.4): 0.01; "
+        "at most k_max.", lo=0.0),
+    Key("control.geodesic.n", "integer", 4, "",
+        "Exponent of (4.21), not printed in the thesis; 4 matches Figure 5.5 (DESIGN.md).", lo=1, hi=16),
+    Key("control.geodesic.feedforward_mask", "integer[3]", (1, 1, 0), "",
+        "Per body axis, 1 keeps the feedforward R_e^T w_d in w_v, 0 drops it; section 6.2.4 "
+        "keeps it on the first two axes only.", lo=0, hi=1),
+    Key("control.inner.Kp", "float[3]", _TABLE_6_2["Kp"], "1/(rad/s)",
+        "Rate PID proportional gain (2.36), normalized torque per rad/s (Table 6.2). Torque "
+        "mode; also what `offboard params push` sets (MC_*RATE_P).", lo=0.0),
+    Key("control.inner.Ki", "float[3]", _TABLE_6_2["Ki"], "1/rad",
+        "Rate PID integral gain (Table 6.2; MC_*RATE_I).", lo=0.0),
+    Key("control.inner.Kd", "float[3]", _TABLE_6_2["Kd"], "s/rad",
+        "Rate PID derivative gain on the measured rate (Table 6.2; MC_*RATE_D).", lo=0.0),
+    Key("control.inner.N", "float[3]", _TABLE_6_2["N"], "rad/s",
+        "Derivative filter coefficient of Kd s/(s/N + 1) (Table 6.2's 'T_f').", lo=0.0, lo_open=True),
+    Key("control.inner.i_limit", "float", 0.3, "",
+        "Clamp of the rate integrator, normalized torque (MC_*R_INT_LIM).", lo=0.0, lo_open=True, hi=1.0),
+    Key("control.inner.anti_windup", "string", "antx", "",
+        "antx: integrator clamped at +-i_limit only (the thesis's inner loop); px4: PX4's "
+        "(reduced at large errors, frozen when saturated).", choices=("antx", "px4")),
+    Key("control.position.kp", "float[3]", (4.0, 4.0, 4.0), "1/s^2",
+        "Position gain of a = kp e + kd e' + ki int e (2.16).", lo=0.0),
+    Key("control.position.kd", "float[3]", (4.0, 4.0, 4.0), "1/s", "Velocity gain.", lo=0.0),
+    Key("control.position.ki", "float[3]", (0.8, 0.8, 0.8), "1/s^3", "Integral gain.", lo=0.0),
+    Key("control.position.i_limit", "float", 2.0, "m s", "Clamp of each position-error integral.",
+        lo=0.0),
+    Key("control.position.tilt_max_deg", "float", 45.0, "deg", "Largest tilt of the thrust vector.",
+        lo=0.0, lo_open=True, hi=90.0, hi_open=True),
+    Key("control.position.thrust_max", "float", 0.9, "",
+        "Largest collective thrust, fraction of 4 T_max x saturation (vertical axis has priority).",
+        lo=0.0, lo_open=True, hi=1.0),
+    Key("control.position.yaw_mode", "string", "step", "",
+        "step: the trajectory's yaw_d goes to R_d as it is (ideal steps, as (6.5)).",
+        choices=("step",)),
+    # [trajectory]
+    Key("trajectory.kind", "string", REQUIRED, "",
+        "hover (hold the start point), steps (position / yaw steps, (6.5), (6.10)-(6.11)) or "
+        "circle (constant-rate circle, section 6.2.3).", choices=("hover", "steps", "circle")),
+    Key("trajectory.start", "float[3]", None, "m",
+        "NED start point: take-off target and the experiment's initial setpoint. Required for "
+        "hover and steps; for a circle it defaults to (and must be) the circle's first point.",
+        default_text="(required; circle: its first point)"),
+    Key("trajectory.start_yaw_deg", "float", 0.0, "deg", "Yaw setpoint at the start point.",
+        lo=-360.0, hi=360.0),
+    Key("trajectory.takeoff_speed", "float", 1.0, "m/s",
+        "Speed of the take-off ramp (vertical climb, then the horizontal leg).", lo=0.0, lo_open=True,
+        hi=5.0),
+    Key("trajectory.smoothing", "float", 0.0, "s",
+        "steps: time constant tau of a critically damped 2nd-order prefilter 1/(tau s + 1)^2 on "
+        "the position steps (analytic v_d, a_d); 0 = ideal steps as (6.5).", lo=0.0, hi=10.0),
+    Key("trajectory.yaw_smoothing", "float", 0.0, "s",
+        "steps: the same prefilter on the yaw steps; 0 = ideal steps as (6.5).", lo=0.0, hi=10.0),
+    Key("trajectory.steps[].t", "float", REQUIRED, "s",
+        "Time of the step after the experiment start (strictly increasing, < flight.duration).",
+        lo=0.0),
+    Key("trajectory.steps[].position", "float[3]", None, "m",
+        "NED setpoint from t on.", default_text="(previous setpoint)"),
+    Key("trajectory.steps[].yaw_deg", "float", None, "deg",
+        "Yaw setpoint from t on (absolute, not wrapped: 135 turns +135 deg).", lo=-720.0, hi=720.0,
+        default_text="(previous yaw)"),
+    Key("trajectory.circle.center", "float[3]", REQUIRED, "m",
+        "NED centre of the horizontal circle; its z is the altitude (-1.5 in section 6.2.3)."),
+    Key("trajectory.circle.radius", "float", REQUIRED, "m", "Radius (not printed in the thesis).",
+        lo=0.0, lo_open=True, hi=10.0),
+    Key("trajectory.circle.omega", "float", REQUIRED, "rad/s",
+        "Angular rate Omega (1.5, 2.0, 2.5 in the thesis); the sign sets the direction "
+        "(positive: x towards y, clockwise seen from above in NED).", lo=-20.0, hi=20.0),
+    Key("trajectory.circle.yaw_deg", "float", 0.0, "deg", "Constant yaw setpoint on the circle.",
+        lo=-360.0, hi=360.0),
+    Key("trajectory.circle.phase_deg", "float", 0.0, "deg",
+        "Angle of the first point from the centre, from north (x) towards east (y).",
+        lo=-360.0, hi=360.0),
+    Key("trajectory.circle.spinup", "float", 0.0, "s",
+        "The angular rate ramps from 0 to omega over this time (quintic smoothstep); 0 starts "
+        "at full rate. Tracking metrics are taken after the spin-up.", lo=0.0, hi=60.0),
+    # [safety]
+    Key("safety.max_tilt_deg", "float", 70.0, "deg", "Abort when the tilt exceeds this.",
+        lo=0.0, lo_open=True, hi=180.0),
+    Key("safety.max_rate_deg_s", "float", 900.0, "deg/s", "Abort when |w| exceeds this.",
+        lo=0.0, lo_open=True),
+    Key("safety.telemetry_timeout", "float", 0.25, "s",
+        "Abort when the newest attitude or position sample is older than this.", lo=0.0,
+        lo_open=True, hi=10.0),
+    Key("safety.geofence_min", "float[3]", (-6.0, -6.0, -4.0), "m",
+        "NED lower corner of the allowed box (every setpoint must be inside)."),
+    Key("safety.geofence_max", "float[3]", (6.0, 6.0, 0.5), "m", "NED upper corner of the allowed box."),
+    Key("safety.on_breach", "string", "land", "",
+        "What to do on an envelope breach or stale telemetry: land (AUTO.LAND) or hold "
+        "(AUTO.LOITER).", choices=("land", "hold")),
+    Key("safety.on_interrupt", "string", "land", "", "What to do on Ctrl-C / SIGTERM.",
+        choices=("land", "hold")),
+    # [mock]
+    Key("mock.saturation", "float", 1.0, "",
+        "Usable fraction of T_max per rotor in the mock (0.7 in section 6.3.3). Overridden by "
+        "--saturation.", lo=0.0, lo_open=True, hi=1.0),
+    Key("mock.integrator", "string", "antx", "",
+        "The mock's rate-controller integrator: antx (clamp only, the ANT-X firmware) or px4.",
+        choices=("antx", "px4")),
+    Key("mock.seed", "integer", 1, "", "Seed of the mock's noise and disturbances. Overridden by --seed.",
+        lo=0),
+    Key("mock.noise", "boolean", False, "", "Add the airframe's sensor noise in the mock."),
+    Key("mock.speed", "float", 1.0, "",
+        "Simulated seconds per wall-clock second of the mock. Overridden by --speed.",
+        lo=0.0, lo_open=True, hi=100.0),
+    Key("mock.lockstep", "boolean", False, "",
+        "The mock advances only when a setpoint arrives (deterministic). Overridden by --lockstep."),
+)
+
+_KEY_BY_NAME: dict[str, Key] = {k.name: k for k in KEYS}
+
+#: Tables a flight file may contain (``trajectory.steps[]`` is an array of tables).
+SECTIONS: tuple[str, ...] = (
+    "flight", "link", "control", "control.command_filter", "control.hierarchical",
+    "control.geodesic", "control.inner", "control.position", "trajectory", "trajectory.steps[]",
+    "trajectory.circle", "safety", "mock",
+)
+
+#: Command-line overrides: override name -> dotted key.
+OVERRIDES: dict[str, str] = {
+    "law": "control.law",
+    "feedforward": "control.feedforward",
+    "transport": "link.transport",
+    "saturation": "mock.saturation",
+    "gains": "control.gains",
+    "url": "link.url",
+    "seed": "mock.seed",
+    "speed": "mock.speed",
+    "lockstep": "mock.lockstep",
+}
+
+_PACKAGED_AIRFRAMES = ("antx",)
+
+
+def add_override_arguments(parser) -> None:
+    """Add the override options of :data:`OVERRIDES` to an ``argparse`` parser.
+
+    ``--law``, ``--feedforward/--no-feedforward``, ``--transport``, ``--saturation``,
+    ``--gains``, ``--url``, ``--seed``, ``--speed``, ``--lockstep/--no-lockstep``; every default
+    is None (keep the file's value). Choices are not enforced here: :func:`load_flight` refuses
+    a bad value with the usual one-line error.
+    """
+    import argparse
+
+    g = parser.add_argument_group("overrides (applied to the flight file before validation)")
+    g.add_argument("--law", metavar="LAW", help="control.law: " + " | ".join(LAWS))
+    g.add_argument("--feedforward", action=argparse.BooleanOptionalAction, default=None,
+                   help="control.feedforward")
+    g.add_argument("--transport", metavar="NAME", help="link.transport: pymavlink | mavsdk")
+    g.add_argument("--saturation", type=float, metavar="FRAC", help="mock.saturation, in (0, 1]")
+    g.add_argument("--gains", metavar="FILE", help="control.gains: a gains file from `offboard tune`")
+    g.add_argument("--url", metavar="URL", help="link.url, e.g. udpin://0.0.0.0:14540")
+    g.add_argument("--seed", type=int, metavar="N", help="mock.seed")
+    g.add_argument("--speed", type=float, metavar="X", help="mock.speed (simulated s per wall s)")
+    g.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None,
+                   help="mock.lockstep")
+
+
+def overrides_from_args(args) -> dict[str, Any]:
+    """The overrides given on the command line (options left at None are omitted)."""
+    return {name: getattr(args, name) for name in OVERRIDES if getattr(args, name, None) is not None}
+
+
+# ----------------------------------------------------------------------------- errors
+class FlightFileError(ValueError):
+    """A refused flight file; ``str`` is one line ``"FILE: KEY: REASON"``.
+
+    Attributes
+    ----------
+    path : str
+        The flight file.
+    key : str
+        Dotted key (``"control.hierarchical.K_r"``, ``"trajectory.steps[1].t"``), ``"file"``
+        for the file as a whole, ``"--law"`` ... for a bad override.
+    reason : str
+    """
+
+    def __init__(self, path: str | Path, key: str, reason: str):
+        self.path, self.key, self.reason = str(path), key, reason
+        super().__init__(f"{self.path}: {key}: {reason}")
+
+
+# ----------------------------------------------------------------------------- URL
+@dataclass(frozen=True)
+class LinkUrl:
+    """A parsed MAVLink URL (MAVSDK syntax).
+
+    Attributes
+    ----------
+    scheme : str
+        ``"udpin"``, ``"udpout"``, ``"tcpin"``, ``"tcpout"`` or ``"serial"``.
+    host : str
+        Address (network schemes), ``""`` for serial.
+    port : int
+        UDP/TCP port, 0 for serial.
+    device : str
+        Serial device path, ``""`` for network schemes.
+    baud : int
+        Serial baud rate, 0 for network schemes.
+    """
+
+    scheme: str
+    host: str = ""
+    port: int = 0
+    device: str = ""
+    baud: int = 0
+
+    def pymavlink(self) -> str:
+        """The same link in pymavlink's ``mavutil.mavlink_connection`` syntax."""
+        if self.scheme == "serial":
+            return self.device
+        return f"{self.scheme}:{self.host}:{self.port}"
+
+
+_NET_RE = re.compile(r"^(udpin|udpout|tcpin|tcpout)://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]+):([0-9]+)$")
+_SERIAL_RE = re.compile(r"^serial://(/[^:\s]+):([0-9]+)$")
+_BAUDS = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 921600,
+          1000000, 1500000, 2000000, 3000000)
+
+
+def parse_url(url: str) -> LinkUrl:
+    """Parse a MAVLink URL: ``udpin://HOST:PORT``, ``udpout://HOST:PORT``, ``tcpin://``,
+    ``tcpout://`` or ``serial:///dev/DEVICE:BAUD``.
+
+    Raises
+    ------
+    ValueError
+        With the reason (unknown scheme, missing host or port, port outside 1..65535, baud
+        rate not a standard one).
+    """
+    if not isinstance(url, str):
+        raise ValueError(f"expected a string, got {type(url).__name__}")
+    m = _NET_RE.match(url)
+    if m:
+        port = int(m.group(3))
+        if not 1 <= port <= 65535:
+            raise ValueError(f"port {port} outside 1..65535 in {url!r}")
+        return LinkUrl(m.group(1), host=m.group(2).strip("[]"), port=port)
+    m = _SERIAL_RE.match(url)
+    if m:
+        baud = int(m.group(2))
+        if baud not in _BAUDS:
+            raise ValueError(f"baud rate {baud} is not a standard one in {url!r}")
+        return LinkUrl("serial", device=m.group(1), baud=baud)
+    scheme = url.split("://", 1)[0] if "://" in url else ""
+    if scheme in ("udpin", "udpout", "tcpin", "tcpout"):
+        raise ValueError(f"bad URL {url!r}: expected {scheme}://HOST:PORT")
+    if scheme == "serial":
+        raise ValueError(f"bad URL {url!r}: expected serial:///dev/DEVICE:BAUD")
+    raise ValueError(
+        f"bad URL {url!r}: expected udpin://HOST:PORT, udpout://HOST:PORT, tcpin://HOST:PORT, "
+        "tcpout://HOST:PORT or serial:///dev/DEVICE:BAUD")
+
+
+# ----------------------------------------------------------------------------- dataclasses
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class FlightSection:
+    """``[flight]``; ``airframe`` is the name or the resolved absolute path."""
+
+    name: str
+    description: str
+    airframe: str
+    duration: float
+    settle_time: float
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """``[link]``."""
+
+    url: str
+    transport: str
+    target_system: int
+    source_system: int
+    telemetry_hz: float
+
+    @property
+    def parsed(self) -> LinkUrl:
+        return parse_url(self.url)
+
+
+@dataclass(frozen=True)
+class CommandFilterConfig:
+    """``[control.command_filter]`` of Eq. (2.37): ``omega_n`` rad/s, ``xi``."""
+
+    omega_n: float
+    xi: float
+
+
+@dataclass(frozen=True)
+class HierarchicalConfig:
+    """``[control.hierarchical]`` (Prop. 2.2, (3.28)).
+
+    Attributes
+    ----------
+    K_r : tuple
+        3 floats (diagonal) or 3 rows of 3 (symmetric matrix), 1/s; always set after validation.
+    K_bar : tuple or None
+        The linearized gain ``(tr(K_r) I - K_r)/2`` as 3 floats when ``K_r`` is diagonal, else
+        the 3x3 matrix, 1/s.
+    source : str
+        Where ``K_r`` came from: ``"K_r"``, ``"K_bar"`` or ``"gains file"``.
+    """
+
+    K_r: tuple
+    K_bar: tuple
+    source: str = field(default="K_r", compare=False)
+
+    @property
+    def K_r_matrix(self) -> np.ndarray:
+        K = np.asarray(self.K_r, dtype=float)
+        return np.diag(K) if K.shape == (3,) else K
+
+
+@dataclass(frozen=True)
+class GeodesicConfig:
+    """``[control.geodesic]`` of Eqs. (4.20)-(4.21), (6.4)."""
+
+    k2: float
+    k_max: float
+    k_min: float
+    n: int
+    feedforward_mask: tuple[int, int, int]
+
+
+@dataclass(frozen=True)
+class InnerConfig:
+    """``[control.inner]``: the rate PID (2.36) per axis (roll, pitch, yaw)."""
+
+    Kp: Vec3
+    Ki: Vec3
+    Kd: Vec3
+    N: Vec3
+    i_limit: float
+    anti_windup: str
+
+
+@dataclass(frozen=True)
+class PositionConfig:
+    """``[control.position]``: the position controller (2.16)-(2.17)."""
+
+    kp: Vec3
+    kd: Vec3
+    ki: Vec3
+    i_limit: float
+    tilt_max_deg: float
+    thrust_max: float
+    yaw_mode: str
+
+    @property
+    def tilt_max(self) -> float:
+        """``tilt_max_deg`` in rad."""
+        return math.radians(self.tilt_max_deg)
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """``[control]`` and its sub-tables."""
+
+    rate_hz: float
+    setpoint_mode: str
+    law: str
+    feedforward: bool
+    attitude_rule: str
+    gains: str | None = field(compare=False)
+    command_filter: CommandFilterConfig
+    hierarchical: HierarchicalConfig | None
+    geodesic: GeodesicConfig
+    inner: InnerConfig
+    position: PositionConfig
+
+    @property
+    def dt(self) -> float:
+        """Control period ``1 / rate_hz``, s."""
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class StepConfig:
+    """One ``[[trajectory.steps]]``, resolved: from ``t`` (s) the setpoint is ``position`` (NED m)
+    with yaw ``yaw_deg`` (an absent key keeps the previous value)."""
+
+    t: float
+    position: Vec3
+    yaw_deg: float
+
+
+@dataclass(frozen=True)
+class CircleConfig:
+    """``[trajectory.circle]``."""
+
+    center: Vec3
+    radius: float
+    omega: float
+    yaw_deg: float = 0.0
+    phase_deg: float = 0.0
+    spinup: float = 0.0
+
+    def first_point(self) -> Vec3:
+        """The circle's point at ``t = 0``: ``center + radius (cos phase, sin phase, 0)``."""
+        ph = math.radians(self.phase_deg)
+        c = self.center
+        return (c[0] + self.radius * math.cos(ph), c[1] + self.radius * math.sin(ph), c[2])
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    """``[trajectory]``."""
+
+    kind: str
+    start: Vec3
+    start_yaw_deg: float
+    takeoff_speed: float
+    smoothing: float
+    yaw_smoothing: float
+    steps: tuple[StepConfig, ...] = ()
+    circle: CircleConfig | None = None
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """``[safety]``."""
+
+    max_tilt_deg: float
+    max_rate_deg_s: float
+    telemetry_timeout: float
+    geofence_min: Vec3
+    geofence_max: Vec3
+    on_breach: str
+    on_interrupt: str
+
+    @property
+    def max_tilt(self) -> float:
+        return math.radians(self.max_tilt_deg)
+
+    @property
+    def max_rate(self) -> float:
+        return math.radians(self.max_rate_deg_s)
+
+
+@dataclass(frozen=True)
+class MockConfig:
+    """``[mock]`` (used only with ``--mock``)."""
+
+    saturation: float
+    integrator: str
+    seed: int
+    noise: bool
+    speed: float
+    lockstep: bool
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    """A validated flight file.
+
+    Attributes
+    ----------
+    path : str
+        The flight file read (not compared: two files giving the same flight are equal).
+    flight, link, control, trajectory, safety, mock
+        The sections.
+    overrides : dict
+        The overrides applied, dotted key -> value (as given on the command line).
+    warnings : tuple of str
+        One line each, ``"FILE: KEY: warning"`` (e.g. Prop. 2.2's distinct eigenvalues).
+    gains_path : str or None
+        Absolute path of the gains file applied, if any.
+    airframe : Airframe
+        The loaded airframe (``offboard.vehicles.airframe.Airframe``); not compared.
+    """
+
+    path: str = field(compare=False)
+    flight: FlightSection
+    link: LinkConfig
+    control: ControlConfig
+    trajectory: TrajectoryConfig
+    safety: SafetyConfig
+    mock: MockConfig
+    overrides: dict = field(default_factory=dict, compare=False)
+    warnings: tuple[str, ...] = field(default=(), compare=False)
+    gains_path: str | None = field(default=None, compare=False)
+    airframe: Any = field(default=None, compare=False, repr=False)
+
+    @property
+    def name(self) -> str:
+        return self.flight.name
+
+    def to_dict(self) -> dict:
+        """Every key with its resolved value, nested as the file (TOML-serializable).
+
+        ``control.gains`` is dropped once its values are inlined (``K_r`` and the inner
+        gains), so the result does not depend on the gains file still existing.
+        """
+        f, ln, c, tr, s, m = self.flight, self.link, self.control, self.trajectory, self.safety, self.mock
+        control: dict[str, Any] = {
+            "rate_hz": c.rate_hz, "setpoint_mode": c.setpoint_mode, "law": c.law,
+            "feedforward": c.feedforward, "attitude_rule": c.attitude_rule,
+            "command_filter": {"omega_n": c.command_filter.omega_n, "xi": c.command_filter.xi},
+        }
+        if c.hierarchical is not None:
+            control["hierarchical"] = {"K_r": _plain(c.hierarchical.K_r)}
+        control["geodesic"] = {
+            "k2": c.geodesic.k2, "k_max": c.geodesic.k_max, "k_min": c.geodesic.k_min,
+            "n": c.geodesic.n, "feedforward_mask": list(c.geodesic.feedforward_mask)}
+        control["inner"] = {
+            "Kp": list(c.inner.Kp), "Ki": list(c.inner.Ki), "Kd": list(c.inner.Kd),
+            "N": list(c.inner.N), "i_limit": c.inner.i_limit, "anti_windup": c.inner.anti_windup}
+        p = c.position
+        control["position"] = {
+            "kp": list(p.kp), "kd": list(p.kd), "ki": list(p.ki), "i_limit": p.i_limit,
+            "tilt_max_deg": p.tilt_max_deg, "thrust_max": p.thrust_max, "yaw_mode": p.yaw_mode}
+        traj: dict[str, Any] = {
+            "kind": tr.kind, "start": list(tr.start), "start_yaw_deg": tr.start_yaw_deg,
+            "takeoff_speed": tr.takeoff_speed, "smoothing": tr.smoothing,
+            "yaw_smoothing": tr.yaw_smoothing,
+        }
+        if tr.steps:
+            traj["steps"] = [{"t": st.t, "position": list(st.position), "yaw_deg": st.yaw_deg}
+                             for st in tr.steps]
+        if tr.circle is not None:
+            ci = tr.circle
+            traj["circle"] = {"center": list(ci.center), "radius": ci.radius, "omega": ci.omega,
+                              "yaw_deg": ci.yaw_deg, "phase_deg": ci.phase_deg, "spinup": ci.spinup}
+        return {
+            "flight": {"name": f.name, "description": f.description, "airframe": f.airframe,
+                       "duration": f.duration, "settle_time": f.settle_time},
+            "link": {"url": ln.url, "transport": ln.transport, "target_system": ln.target_system,
+                     "source_system": ln.source_system, "telemetry_hz": ln.telemetry_hz},
+            "control": control,
+            "trajectory": traj,
+            "safety": {"max_tilt_deg": s.max_tilt_deg, "max_rate_deg_s": s.max_rate_deg_s,
+                       "telemetry_timeout": s.telemetry_timeout,
+                       "geofence_min": list(s.geofence_min), "geofence_max": list(s.geofence_max),
+                       "on_breach": s.on_breach, "on_interrupt": s.on_interrupt},
+            "mock": {"saturation": m.saturation, "integrator": m.integrator, "seed": m.seed,
+                     "noise": m.noise, "speed": m.speed, "lockstep": m.lockstep},
+        }
+
+    def to_toml(self) -> str:
+        """The file as flown: every key resolved, overrides and the gains file applied.
+
+        :func:`load_flight` of the text gives an equal :class:`FlightConfig` (with an empty
+        ``overrides``).
+        """
+        head = [f"# Flight file as flown, written by offboard from {self.path}."]
+        if self.overrides:
+            head.append("# Overrides applied: " + ", ".join(
+                f"{k} = {_toml_value(v)}" for k, v in self.overrides.items()))
+        if self.gains_path:
+            head.append(f"# Gains file applied (values inlined below): {self.gains_path}")
+        return "\n".join(head) + "\n\n" + to_toml(self.to_dict())
+
+    def summary(self) -> str:
+        """A few lines: law, gains, rates, trajectory (what ``offboard check`` prints)."""
+        c, tr = self.control, self.trajectory
+        lines = [f"flight      {self.flight.name}: {self.flight.description}".rstrip(": ")]
+        af = self.airframe
+        af_txt = self.flight.airframe
+        if af is not None:
+            af_txt += f" ({af.name}, m = {af.mass:g} kg, T_max = {af.T_max:g} N)"
+        lines.append(f"airframe    {af_txt}")
+        lines.append(f"link        {self.link.url} via {self.link.transport}, "
+                     f"system {self.link.target_system}, ours {self.link.source_system}")
+        lines.append(f"rates       control {c.rate_hz:g} Hz ({c.setpoint_mode}), telemetry "
+                     f"{self.link.telemetry_hz:g} Hz")
+        ff = "on" if c.feedforward else "off"
+        lines.append(f"law         {c.law}, feedforward {ff}, R_d by {c.attitude_rule}, "
+                     f"command filter omega_n = {c.command_filter.omega_n:g} rad/s, "
+                     f"xi = {c.command_filter.xi:g}")
+        if c.hierarchical is not None:
+            h = c.hierarchical
+            lines.append(f"hierarchical K_r = {_fmt(h.K_r)} (K_bar = {_fmt(h.K_bar)}) 1/s, "
+                         f"from {h.source}")
+        g = c.geodesic
+        lines.append(f"geodesic    k2 = {g.k2:g}, k_max = {g.k_max:g}, k_min = {g.k_min:g}, "
+                     f"n = {g.n}, feedforward mask {list(g.feedforward_mask)}")
+        i = c.inner
+        lines.append(f"inner PID   Kp {_fmt(i.Kp)} Ki {_fmt(i.Ki)} Kd {_fmt(i.Kd)} N {_fmt(i.N)}, "
+                     f"i_limit {i.i_limit:g} ({i.anti_windup})"
+                     + (f", from {self.gains_path}" if self.gains_path else ""))
+        p = c.position
+        lines.append(f"position    kp {_fmt(p.kp)} kd {_fmt(p.kd)} ki {_fmt(p.ki)}, tilt <= "
+                     f"{p.tilt_max_deg:g} deg, thrust <= {p.thrust_max:g}")
+        lines.append(f"trajectory  {tr.kind} from {_fmt(tr.start)} m, yaw {tr.start_yaw_deg:g} deg; "
+                     f"take-off at {tr.takeoff_speed:g} m/s, settle {self.flight.settle_time:g} s, "
+                     f"experiment {self.flight.duration:g} s")
+        for st in tr.steps:
+            lines.append(f"  step      t = {st.t:g} s -> {_fmt(st.position)} m, yaw {st.yaw_deg:g} deg")
+        if tr.kind == "steps" and (tr.smoothing or tr.yaw_smoothing):
+            lines.append(f"  smoothing position tau {tr.smoothing:g} s, yaw tau {tr.yaw_smoothing:g} s")
+        if tr.circle is not None:
+            ci = tr.circle
+            lines.append(f"  circle    centre {_fmt(ci.center)} m, radius {ci.radius:g} m, omega "
+                         f"{ci.omega:g} rad/s, yaw {ci.yaw_deg:g} deg, spin-up {ci.spinup:g} s")
+        m = self.mock
+        lines.append(f"mock        saturation {m.saturation:g}, integrator {m.integrator}, seed {m.seed}, "
+                     f"noise {'on' if m.noise else 'off'}, speed {m.speed:g}, "
+                     f"lockstep {'on' if m.lockstep else 'off'}")
+        if self.overrides:
+            lines.append("overrides   " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in self.overrides.items()))
+        return "\n".join(lines)
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    a = np.asarray(v, dtype=float)
+    return np.array2string(a, separator=", ", formatter={"float_kind": lambda x: f"{x:g}"}).replace("\n", "")
+
+
+def _plain(v):
+    """Nested tuples -> nested lists of floats (for TOML)."""
+    if isinstance(v, (tuple, list)):
+        return [_plain(x) for x in v]
+    return float(v)
+
+
+# ----------------------------------------------------------------------------- TOML writing
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, np.generic):
+        return _toml_value(v.item())
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _toml_key(k: str) -> str:
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
+
+
+def to_toml(data: Mapping[str, Any]) -> str:
+    """Serialize a nested dict (tables, arrays of tables, scalars, arrays) as TOML.
+
+    Enough for flight files and gains files; ``tomllib.loads(to_toml(d)) == d`` for such data.
+    """
+    out: list[str] = []
+
+    def emit(table: Mapping[str, Any], prefix: str) -> None:
+        scalars = [(k, v) for k, v in table.items()
+                   if not isinstance(v, Mapping) and not _is_table_array(v)]
+        subtables = [(k, v) for k, v in table.items() if isinstance(v, Mapping)]
+        arrays = [(k, v) for k, v in table.items() if _is_table_array(v)]
+        for k, v in scalars:
+            out.append(f"{_toml_key(k)} = {_toml_value(v)}")
+        for k, v in subtables:
+            name = f"{prefix}{_toml_key(k)}"
+            if out:
+                out.append("")
+            out.append(f"[{name}]")
+            emit(v, name + ".")
+        for k, v in arrays:
+            name = f"{prefix}{_toml_key(k)}"
+            for item in v:
+                out.append("")
+                out.append(f"[[{name}]]")
+                emit(item, name + ".")
+
+    emit(data, "")
+    return "\n".join(out) + "\n"
+
+
+def _is_table_array(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, Mapping) for x in v)
+
+
+# ----------------------------------------------------------------------------- docs
+def keys_text(width: int = 100) -> str:
+    """The key table as plain text (for ``--help`` epilogs): one block per key."""
+    import textwrap
+
+    lines = ["Flight file keys (TOML; SI units, degrees only in keys ending _deg):", ""]
+    section = None
+    for k in KEYS:
+        sec, leaf = k.name.rsplit(".", 1)
+        if sec != section:
+            section = sec
+            lines.append(f"[[{sec[:-2]}]]" if sec.endswith("[]") else f"[{sec}]")
+        head = f"  {leaf} ({k.type}"
+        head += f", {k.unit})" if k.unit else ")"
+        head += "  REQUIRED" if k.required else f"  default: {k.default_str()}"
+        rng = k.range_str()
+        if rng:
+            head += f"; allowed: {rng}"
+        lines.append(head)
+        lines.extend(textwrap.wrap(k.help, width=width, initial_indent="      ",
+                                   subsequent_indent="      "))
+    return "\n".join(lines)
+
+
+def keys_markdown() -> str:
+    """The key table as a markdown table (for ``docs/flight_schema.md``)."""
+    rows = ["| key | type | default | unit | allowed | meaning |", "|---|---|---|---|---|---|"]
+    for k in KEYS:
+        shown = k.default_text or ("**required**" if k.required else f"`{k.default_str()}`")
+        cells = [f"`{k.name}`", k.type, shown,
+                 k.unit, k.range_str(), k.help]
+        rows.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+    return "\n".join(rows)
+
+
+# ----------------------------------------------------------------------------- reading
+class _Reader:
+    """Typed access to the raw dict with errors naming the file and the key."""
+
+    def __init__(self, path: str, origin: dict[str, str]):
+        self.path = path
+        self.origin = origin  # dotted key -> " (from --law)" etc.
+
+    def err(self, key: str, reason: str) -> FlightFileError:
+        return FlightFileError(self.path, key, reason + self.origin.get(_generic(key), ""))
+
+    # -- leaf conversion by the key's declared type
+    def value(self, table: Mapping[str, Any], leaf: str, key_name: str, shown: str | None = None):
+        """Read ``table[leaf]`` per ``KEYS[key_name]``: type, range, choices; default if absent."""
+        spec = _KEY_BY_NAME[key_name]
+        shown = shown or key_name
+        if leaf not in table:
+            if spec.required:
+                raise self.err(shown, "missing required key")
+            return spec.default
+        raw = table[leaf]
+        v = self._convert(spec, raw, shown)
+        self._check_range(spec, v, shown)
+        return v
+
+    def _convert(self, spec: Key, raw: Any, shown: str):
+        t = spec.type
+        if t == "string":
+            if not isinstance(raw, str):
+                raise self.err(shown, f"expected a string, got {_describe(raw)}")
+            if spec.choices and raw not in spec.choices:
+                what = shown.rsplit(".", 1)[-1]
+                sugg = difflib.get_close_matches(raw, spec.choices, n=1)
+                hint = f"; did you mean {sugg[0]!r}?" if sugg else ""
+                raise self.err(shown, f"unknown {what} {raw!r} (expected one of: "
+                                      f"{', '.join(spec.choices)}){hint}")
+            return raw
+        if t == "boolean":
+            if not isinstance(raw, bool):
+                raise self.err(shown, f"expected true or false, got {_describe(raw)}")
+            return raw
+        if t == "float":
+            return self._number(raw, shown, integer=False)
+        if t == "integer":
+            return self._number(raw, shown, integer=True)
+        if t in ("float[3]", "integer[3]"):
+            return self._vector(raw, shown, integer=(t == "integer[3]"))
+        if t == "float[3] | float[3][3]":
+            if isinstance(raw, list) and raw and all(isinstance(r, list) for r in raw):
+                if len(raw) != 3:
+                    raise self.err(shown, f"expected 3 numbers or a 3x3 matrix, got {len(raw)} rows")
+                return tuple(self._vector(r, f"{shown}[{i}]", integer=False) for i, r in enumerate(raw))
+            return self._vector(raw, shown, integer=False)
+        raise AssertionError(t)  # pragma: no cover - the table only uses the types above
+
+    def _number(self, raw: Any, shown: str, integer: bool):
+        if isinstance(raw, bool) or not isinstance(raw, (int, float)):
+            want = "an integer" if integer else "a number"
+            raise self.err(shown, f"expected {want}, got {_describe(raw)}")
+        if not math.isfinite(raw):
+            raise self.err(shown, f"must be finite, got {raw!r}")
+        if integer:
+            if float(raw) != int(raw):
+                raise self.err(shown, f"expected an integer, got {raw!r}")
+            return int(raw)
+        return float(raw)
+
+    def _vector(self, raw: Any, shown: str, integer: bool):
+        if not isinstance(raw, list) or len(raw) != 3:
+            n = f"{len(raw)} values" if isinstance(raw, list) else _describe(raw)
+            raise self.err(shown, f"expected a list of 3 {'integers' if integer else 'numbers'}, got {n}")
+        return tuple(self._number(x, f"{shown}[{i}]", integer) for i, x in enumerate(raw))
+
+    def _check_range(self, spec: Key, v: Any, shown: str) -> None:
+        if spec.lo is None and spec.hi is None:
+            return
+        if isinstance(v, tuple):
+            flat = [x for row in v for x in (row if isinstance(row, tuple) else (row,))]
+        else:
+            flat = [v]
+        for x in flat:
+            bad = ((spec.lo is not None and (x < spec.lo or (spec.lo_open and x == spec.lo)))
+                   or (spec.hi is not None and (x > spec.hi or (spec.hi_open and x == spec.hi))))
+            if bad:
+                unit = f" {spec.unit}" if spec.unit else ""
+                raise self.err(shown, f"value {x:g}{unit} out of range {spec.range_str()}")
+
+
+def _generic(key: str) -> str:
+    return re.sub(r"\[\d+\]", "[]", key)
+
+
+def _describe(v: Any) -> str:
+    if isinstance(v, bool):
+        return f"boolean {str(v).lower()}"
+    if isinstance(v, str):
+        return f"string {v!r}"
+    if isinstance(v, (int, float)):
+        return f"{type(v).__name__} {v!r}"
+    if isinstance(v, list):
+        return "a list"
+    if isinstance(v, dict):
+        return "a table"
+    return type(v).__name__
+
+
+def _check_unknown(data: Mapping[str, Any], path: str) -> None:
+    """Refuse every key and table that is not in :data:`KEYS` / :data:`SECTIONS`."""
+
+    def walk(table: Mapping[str, Any], prefix: str, shown_prefix: str) -> None:
+        for k, v in table.items():
+            name = f"{prefix}{k}"
+            shown = f"{shown_prefix}{k}"
+            if name in SECTIONS:
+                if not isinstance(v, Mapping):
+                    raise FlightFileError(path, shown, f"expected a table [{name}], got {_describe(v)}")
+                walk(v, name + ".", shown + ".")
+            elif f"{name}[]" in SECTIONS:
+                if not isinstance(v, list) or not all(isinstance(x, Mapping) for x in v):
+                    raise FlightFileError(path, shown, f"expected an array of tables [[{name}]], "
+                                                       f"got {_describe(v)}")
+                for i, item in enumerate(v):
+                    walk(item, f"{name}[].", f"{shown}[{i}].")
+            elif name in _KEY_BY_NAME:
+                if isinstance(v, Mapping):
+                    raise FlightFileError(path, shown, f"expected a value, got a table")
+            else:
+                options = [n[len(prefix):].split(".")[0] for n in list(_KEY_BY_NAME) + list(SECTIONS)
+                           if n.startswith(prefix)]
+                options = sorted({o.replace("[]", "") for o in options})
+                sugg = difflib.get_close_matches(k, options, n=1, cutoff=0.6)
+                hint = f" (did you mean {sugg[0]!r}?)" if sugg else ""
+                where = f"[{prefix[:-1].replace('[]', '')}]" if prefix else "the top level"
+                raise FlightFileError(path, shown, f"unknown key in {where}{hint}")
+
+    walk(data, "", "")
+
+
+def _table(data: Mapping[str, Any], name: str) -> Mapping[str, Any]:
+    t = data
+    for part in name.split("."):
+        t = t.get(part, {}) if isinstance(t, Mapping) else {}
+    return t
+
+
+def _set_dotted(data: dict, dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    t = data
+    for part in parts[:-1]:
+        nxt = t.get(part)
+        if not isinstance(nxt, dict):
+            nxt = {}
+            t[part] = nxt
+        t = nxt
+    t[parts[-1]] = value
+
+
+def _resolve_file(value: str, base_dir: Path | None) -> Path | None:
+    """A relative path from the flight file's folder, then from the current folder."""
+    p = Path(value).expanduser()
+    if p.is_absolute():
+        return p if p.is_file() else None
+    for base in ([base_dir] if base_dir is not None else []) + [Path.cwd()]:
+        q = (base / p)
+        if q.is_file():
+            return q.resolve()
+    return None
+
+
+# ----------------------------------------------------------------------------- gains file
+def load_gains(path: str | Path) -> dict[str, Any]:
+    """Read a gains file written by ``offboard tune``.
+
+    The file is read and validated by :func:`offboard.tuning.gains.read_gains` (the one reader
+    of the format: tables ``[roll]``, ``[pitch]``, ``[yaw]``, each with ``Kp``, ``Ki``, ``Kd``,
+    ``N`` (rate PID (2.36)), ``K_bar`` and ``K_r`` (outer loop, Tables 6.3-6.4); other keys and
+    tables are tuning metadata). Here ``K_r`` is also checked against ``K_bar``.
+
+    Returns
+    -------
+    dict
+        ``Kp, Ki, Kd, N, K_r``: 3-tuples over (roll, pitch, yaw).
+
+    Raises
+    ------
+    FlightFileError
+        Naming the gains file and the key: missing file, TOML syntax, missing table or key,
+        wrong type or value, ``K_r`` not equal to ``tr(K_bar) I - 2 K_bar`` (section 3.2.2).
+    """
+    from offboard.tuning.gains import GainsError, read_gains
+
+    src = str(path)
+    try:
+        doc = read_gains(path)
+    except GainsError as exc:
+        key = "file" if exc.key == "<file>" else exc.key
+        raise FlightFileError(src, key, f"gains file refused: {exc.reason}") from None
+    axes = ("roll", "pitch", "yaw")
+    out: dict[str, Any] = {k: tuple(float(doc[a][k]) for a in axes) for k in ("Kp", "Ki", "Kd", "N")}
+    K_r = tuple(float(doc[a]["K_r"]) for a in axes)
+    K_bar = tuple(float(doc[a]["K_bar"]) for a in axes)
+    from_bar = tuple(float(x) for x in _kbar_to_kr(K_bar))
+    if not np.allclose(K_r, from_bar, rtol=1e-6, atol=1e-9):
+        raise FlightFileError(src, "K_r", f"K_r {list(K_r)} disagrees with K_bar {list(K_bar)} "
+                                          f"(which gives K_r = tr(K_bar) - 2 K_bar = {list(from_bar)})")
+    out["K_r"] = K_r
+    return out
+
+
+def _kbar_to_kr(K_bar):
+    from offboard.control.outer_loop import kbar_to_kr
+
+    return kbar_to_kr(np.asarray(K_bar, dtype=float))
+
+
+def _kr_to_kbar(K_r):
+    from offboard.control.outer_loop import kr_to_kbar
+
+    return kr_to_kbar(np.asarray(K_r, dtype=float))
+
+
+def _as_tuple(a) -> tuple:
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 1:
+        return tuple(float(x) for x in a)
+    return tuple(tuple(float(x) for x in row) for row in a)
+
+
+# ----------------------------------------------------------------------------- loading
+def load_flight(path: str | Path, overrides: Mapping[str, Any] | None = None, *,
+                load_airframe: bool = True) -> FlightConfig:
+    """Read, override and validate a flight file.
+
+    Parameters
+    ----------
+    path : path
+        The TOML flight file.
+    overrides : mapping, optional
+        Command-line overrides by name (:data:`OVERRIDES`: ``law``, ``feedforward``,
+        ``transport``, ``saturation``, ``gains``, ``url``, ``seed``, ``speed``, ``lockstep``)
+        or by dotted key; ``None`` values are ignored (an option not given). Applied before
+        validation, so an override is checked like the file's own value. A relative
+        ``gains`` override is taken from the current folder.
+    load_airframe : bool
+        Load and validate the airframe (``offboard.vehicles.airframe.load_airframe``); False
+        only checks that the file exists (faster, for documentation tools).
+
+    Returns
+    -------
+    FlightConfig
+
+    Raises
+    ------
+    FlightFileError
+        ``"FILE: KEY: REASON"`` for every refused file (see the module docstring).
+    """
+    src = str(path)
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise FlightFileError(src, "file", "flight file not found") from None
+    except IsADirectoryError:
+        raise FlightFileError(src, "file", "is a directory, not a flight file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise FlightFileError(src, "file", f"not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise FlightFileError(src, "file", f"cannot read: {exc}") from None
+    return flight_from_dict(data, source=src, base_dir=Path(path).resolve().parent,
+                            overrides=overrides, load_airframe=load_airframe)
+
+
+def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: str | Path | None = None,
+                     overrides: Mapping[str, Any] | None = None, *,
+                     load_airframe: bool = True) -> FlightConfig:
+    """Validate a flight description already parsed from TOML (see :func:`load_flight`)."""
+    data = _deepcopy(data)
+    base = Path(base_dir) if base_dir is not None else None
+    origin: dict[str, str] = {}
+    applied: dict[str, Any] = {}
+    for name, value in (overrides or {}).items():
+        if value is None:
+            continue
+        dotted = OVERRIDES.get(name, name)
+        if dotted not in _KEY_BY_NAME or "[]" in dotted:
+            raise FlightFileError(source, f"--{name}", "unknown override (expected one of: "
+                                  + ", ".join(OVERRIDES) + ")")
+        if dotted == "control.gains" and isinstance(value, (str, Path)):
+            value = str(Path(value).expanduser().resolve())
+        elif isinstance(value, Path):
+            value = str(value)
+        _set_dotted(data, dotted, value)
+        applied[dotted] = value
+        flag = next((k for k, v in OVERRIDES.items() if v == dotted), dotted)
+        origin[dotted] = f" (from --{flag.replace('_', '-')})"
+    _check_unknown(data, source)
+    r = _Reader(source, origin)
+    warnings: list[str] = []
+
+    # [flight]
+    t = _table(data, "flight")
+    name = r.value(t, "name", "flight.name")
+    if not re.fullmatch(r"[A-Za-z0-9_.\-]+", name):
+        raise r.err("flight.name", f"{name!r} is not a folder name (use letters, digits, '-', '_', '.')")
+    airframe_value = r.value(t, "airframe", "flight.airframe")
+    flight = FlightSection(
+        name=name,
+        description=r.value(t, "description", "flight.description"),
+        airframe=airframe_value,
+        duration=r.value(t, "duration", "flight.duration"),
+        settle_time=r.value(t, "settle_time", "flight.settle_time"),
+    )
+
+    # [control]
+    t = _table(data, "control")
+    rate_hz = r.value(t, "rate_hz", "control.rate_hz")
+    law = r.value(t, "law", "control.law")
+    gains_value = r.value(t, "gains", "control.gains")
+    cf = _table(data, "control.command_filter")
+    command_filter = CommandFilterConfig(
+        omega_n=r.value(cf, "omega_n", "control.command_filter.omega_n"),
+        xi=r.value(cf, "xi", "control.command_filter.xi"),
+    )
+    gains = None
+    gains_path = None
+    if gains_value is not None:
+        gp = _resolve_file(gains_value, base)
+        if gp is None:
+            raise r.err("control.gains", f"gains file {gains_value!r} not found"
+                        + (f" (looked in {base} and {Path.cwd()})" if not Path(gains_value).is_absolute() else ""))
+        gains_path = str(gp)
+        gains = load_gains(gp)
+
+    # inner loop
+    it = _table(data, "control.inner")
+    inner_vals = {k: r.value(it, k, f"control.inner.{k}") for k in ("Kp", "Ki", "Kd", "N")}
+    if gains is not None:
+        overridden = [k for k in ("Kp", "Ki", "Kd", "N") if k in it]
+        if overridden:
+            warnings.append(f"{source}: control.inner: {', '.join(overridden)} replaced by the gains "
+                            f"file {gains_path}")
+        inner_vals = {k: gains[k] for k in ("Kp", "Ki", "Kd", "N")}
+    inner = InnerConfig(
+        **inner_vals,
+        i_limit=r.value(it, "i_limit", "control.inner.i_limit"),
+        anti_windup=r.value(it, "anti_windup", "control.inner.anti_windup"),
+    )
+
+    # hierarchical
+    ht = _table(data, "control.hierarchical")
+    K_r = r.value(ht, "K_r", "control.hierarchical.K_r")
+    K_bar = r.value(ht, "K_bar", "control.hierarchical.K_bar")
+    hierarchical = None
+    key_kr = "control.hierarchical.K_r"
+    if K_r is not None and K_bar is not None:
+        raise r.err("control.hierarchical", "give either K_r or K_bar, not both")
+    if gains is not None:
+        if K_r is not None or K_bar is not None:
+            warnings.append(f"{source}: control.hierarchical: "
+                            f"{'K_r' if K_r is not None else 'K_bar'} replaced by the gains file {gains_path}")
+        K_r, K_bar, src_kr = gains["K_r"], None, "gains file"
+        key_kr = "control.gains"
+    elif K_r is not None:
+        src_kr = "K_r"
+    elif K_bar is not None:
+        src_kr = "K_bar"
+        K_r = _as_tuple(_kbar_to_kr(K_bar))
+        key_kr = "control.hierarchical.K_bar"
+    else:
+        src_kr = ""
+    if K_r is None:
+        if law == "hierarchical":
+            raise r.err("control.hierarchical", "missing K_r or K_bar (exactly one is required for "
+                                                "the hierarchical law)")
+    else:
+        from offboard.control.outer_loop import check_prop22
+
+        chk = check_prop22(np.asarray(K_r, dtype=float))
+        if chk.errors:
+            raise r.err(key_kr, f"violates Proposition 2.2: {'; '.join(chk.errors)}"
+                        + (f" (K_r = {_fmt(K_r)})" if key_kr != "control.hierarchical.K_r" else ""))
+        if law == "hierarchical":  # (a geodesic flight does not use K_r: no noise)
+            for w in chk.warnings:
+                warnings.append(f"{source}: {key_kr}: warning: {w}")
+        hierarchical = HierarchicalConfig(K_r=tuple(K_r), K_bar=_as_tuple(_kr_to_kbar(K_r)), source=src_kr)
+
+    gt = _table(data, "control.geodesic")
+    geodesic = GeodesicConfig(**{k: r.value(gt, k, f"control.geodesic.{k}")
+                                 for k in ("k2", "k_max", "k_min", "n", "feedforward_mask")})
+    if geodesic.k_min > geodesic.k_max:
+        raise r.err("control.geodesic.k_min", f"{geodesic.k_min:g} exceeds k_max = {geodesic.k_max:g} "
+                                              "(k(Psi) of (4.21) must decrease with the angle)")
+
+    pt = _table(data, "control.position")
+    position = PositionConfig(**{k: r.value(pt, k, f"control.position.{k}")
+                                 for k in ("kp", "kd", "ki", "i_limit", "tilt_max_deg", "thrust_max",
+                                           "yaw_mode")})
+    control = ControlConfig(
+        rate_hz=rate_hz,
+        setpoint_mode=r.value(t, "setpoint_mode", "control.setpoint_mode"),
+        law=law,
+        feedforward=r.value(t, "feedforward", "control.feedforward"),
+        attitude_rule=r.value(t, "attitude_rule", "control.attitude_rule"),
+        gains=gains_path,
+        command_filter=command_filter,
+        hierarchical=hierarchical,
+        geodesic=geodesic,
+        inner=inner,
+        position=position,
+    )
+
+    # [link]
+    t = _table(data, "link")
+    url = r.value(t, "url", "link.url")
+    try:
+        parse_url(url)
+    except ValueError as exc:
+        raise r.err("link.url", str(exc)) from None
+    telemetry_hz = r.value(t, "telemetry_hz", "link.telemetry_hz")
+    link = LinkConfig(
+        url=url,
+        transport=r.value(t, "transport", "link.transport"),
+        target_system=r.value(t, "target_system", "link.target_system"),
+        source_system=r.value(t, "source_system", "link.source_system"),
+        telemetry_hz=float(rate_hz if telemetry_hz is None else telemetry_hz),
+    )
+    if link.target_system == link.source_system:
+        raise r.err("link.source_system", f"equals link.target_system ({link.target_system}); our "
+                                          "system id must differ from the vehicle's")
+
+    # [safety]
+    t = _table(data, "safety")
+    safety = SafetyConfig(**{k: r.value(t, k, f"safety.{k}")
+                             for k in ("max_tilt_deg", "max_rate_deg_s", "telemetry_timeout",
+                                       "geofence_min", "geofence_max", "on_breach", "on_interrupt")})
+    for i, axis in enumerate("xyz"):
+        if not safety.geofence_min[i] < safety.geofence_max[i]:
+            raise r.err("safety.geofence_max", f"{axis}: max {safety.geofence_max[i]:g} m is not above "
+                                               f"min {safety.geofence_min[i]:g} m")
+    if safety.max_tilt_deg <= position.tilt_max_deg:
+        raise r.err("safety.max_tilt_deg", f"{safety.max_tilt_deg:g} deg does not exceed "
+                                           f"control.position.tilt_max_deg = {position.tilt_max_deg:g} deg "
+                                           "(the controller's own tilt would abort the flight)")
+    if safety.telemetry_timeout < 2.0 / link.telemetry_hz:
+        raise r.err("safety.telemetry_timeout", f"{safety.telemetry_timeout:g} s is shorter than two "
+                                                f"telemetry periods at {link.telemetry_hz:g} Hz")
+
+    # [trajectory]
+    trajectory = _trajectory(data, r, flight, safety)
+
+    # [mock]
+    t = _table(data, "mock")
+    mock = MockConfig(**{k: r.value(t, k, f"mock.{k}")
+                         for k in ("saturation", "integrator", "seed", "noise", "speed", "lockstep")})
+
+    # airframe
+    airframe = None
+    if airframe_value in _PACKAGED_AIRFRAMES:
+        af_path = None
+    else:
+        af_path = _resolve_file(airframe_value, base)
+        if af_path is None:
+            raise r.err("flight.airframe", f"airframe {airframe_value!r} not found (a packaged name: "
+                        f"{', '.join(_PACKAGED_AIRFRAMES)}, or a path to an airframe TOML)")
+        flight = dataclasses.replace(flight, airframe=str(af_path))
+    if load_airframe:
+        from offboard.vehicles.airframe import AirframeError
+        from offboard.vehicles.airframe import load_airframe as _load_airframe
+
+        try:
+            airframe = _load_airframe(af_path)
+        except AirframeError as exc:
+            raise r.err("flight.airframe", f"airframe refused: {exc}") from None
+
+    return FlightConfig(
+        path=source, flight=flight, link=link, control=control, trajectory=trajectory,
+        safety=safety, mock=mock, overrides=applied, warnings=tuple(warnings),
+        gains_path=gains_path, airframe=airframe,
+    )
+
+
+def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
+                safety: SafetyConfig) -> TrajectoryConfig:
+    t = _table(data, "trajectory")
+    kind = r.value(t, "kind", "trajectory.kind")
+    start = r.value(t, "start", "trajectory.start")
+    start_yaw = r.value(t, "start_yaw_deg", "trajectory.start_yaw_deg")
+    steps_raw = t.get("steps", [])
+    circle = None
+    if kind == "circle":
+        ct = _table(data, "trajectory.circle")
+        if "circle" not in t:
+            raise r.err("trajectory.circle", "missing table [trajectory.circle] (kind = \"circle\")")
+        circle = CircleConfig(**{k: r.value(ct, k, f"trajectory.circle.{k}")
+                                 for k in ("center", "radius", "omega", "yaw_deg", "phase_deg", "spinup")})
+        if circle.omega == 0.0:
+            raise r.err("trajectory.circle.omega", "must not be 0 (use kind = \"hover\")")
+        first = circle.first_point()
+        if start is None:
+            start = first
+        elif math.dist(start, first) > 0.01:
+            raise r.err("trajectory.start", f"{_fmt(start)} is not the circle's first point "
+                                            f"{_fmt(first)} (centre + radius (cos phase, sin phase, 0))")
+        if "start_yaw_deg" not in t:
+            start_yaw = circle.yaw_deg
+        if circle.spinup >= flight.duration:
+            raise r.err("trajectory.circle.spinup", f"{circle.spinup:g} s is not shorter than "
+                                                    f"flight.duration = {flight.duration:g} s")
+        if steps_raw:
+            raise r.err("trajectory.steps", "steps are only used with kind = \"steps\"")
+    else:
+        if "circle" in t:
+            raise r.err("trajectory.circle", f"[trajectory.circle] is only used with kind = \"circle\" "
+                                             f"(kind = {kind!r})")
+        if start is None:
+            raise r.err("trajectory.start", "missing required key")
+    steps: list[StepConfig] = []
+    if kind == "steps":
+        if not steps_raw:
+            raise r.err("trajectory.steps", "kind = \"steps\" needs at least one [[trajectory.steps]]")
+        pos, yaw, t_prev = start, start_yaw, -math.inf
+        for i, st in enumerate(steps_raw):
+            pre = f"trajectory.steps[{i}]"
+            ts = r.value(st, "t", "trajectory.steps[].t", shown=f"{pre}.t")
+            if ts <= t_prev:
+                raise r.err(f"{pre}.t", f"{ts:g} s is not after the previous step ({t_prev:g} s)")
+            if ts >= flight.duration:
+                raise r.err(f"{pre}.t", f"{ts:g} s is not before the end of the experiment "
+                                        f"(flight.duration = {flight.duration:g} s)")
+            p = r.value(st, "position", "trajectory.steps[].position", shown=f"{pre}.position")
+            y = r.value(st, "yaw_deg", "trajectory.steps[].yaw_deg", shown=f"{pre}.yaw_deg")
+            if p is None and y is None:
+                raise r.err(pre, "a step needs position and/or yaw_deg")
+            pos = pos if p is None else p
+            yaw = yaw if y is None else y
+            steps.append(StepConfig(t=ts, position=tuple(pos), yaw_deg=yaw))
+            t_prev = ts
+    elif steps_raw:
+        raise r.err("trajectory.steps", f"steps are only used with kind = \"steps\" (kind = {kind!r})")
+    traj = TrajectoryConfig(
+        kind=kind, start=tuple(start), start_yaw_deg=start_yaw,
+        takeoff_speed=r.value(t, "takeoff_speed", "trajectory.takeoff_speed"),
+        smoothing=r.value(t, "smoothing", "trajectory.smoothing"),
+        yaw_smoothing=r.value(t, "yaw_smoothing", "trajectory.yaw_smoothing"),
+        steps=tuple(steps), circle=circle,
+    )
+    # every setpoint inside the geofence and above the ground (NED: z < 0)
+    points: list[tuple[str, Vec3]] = [("trajectory.start", traj.start)]
+    points += [(f"trajectory.steps[{i}].position", st.position) for i, st in enumerate(steps)]
+    if circle is not None:
+        c = circle.center
+        for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            points.append(("trajectory.circle", (c[0] + sx * circle.radius, c[1] + sy * circle.radius, c[2])))
+    for key, p in points:
+        for i, axis in enumerate("xyz"):
+            if not safety.geofence_min[i] <= p[i] <= safety.geofence_max[i]:
+                raise r.err(key, f"{axis} = {p[i]:g} m is outside the geofence "
+                                 f"[{safety.geofence_min[i]:g}, {safety.geofence_max[i]:g}] m")
+        if p[2] > -0.1:
+            raise r.err(key, f"z = {p[2]:g} m is not above the ground (NED: z < -0.1 m is at least "
+                             "10 cm up)")
+    return traj
+
+
+def _deepcopy(v):
+    if isinstance(v, Mapping):
+        return {k: _deepcopy(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_deepcopy(x) for x in v]
+    return v

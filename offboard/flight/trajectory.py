@@ -1,0 +1,375 @@
+"""Setpoint generators for the flights of chapter 6 (pure: no I/O, no clock).
+
+Each generator is a callable ``gen(t) -> Setpoint`` of the time ``t`` (s) since the start of
+its phase (the experiment, or the take-off), giving the desired NED position ``p_d`` (m),
+velocity ``v_d`` (m/s), acceleration ``a_d`` (m/s^2), yaw ``yaw_d`` (rad, not wrapped) and yaw
+rate ``yaw_rate_d`` (rad/s), all consistent: ``v_d = dp_d/dt``, ``a_d = dv_d/dt`` and
+``yaw_rate_d = d yaw_d / dt`` wherever the signals are differentiable.
+
+- :class:`Hover`: a constant point.
+- :class:`Steps`: ideal steps of position and yaw at given times, Eq. (6.5) and (6.10)-(6.11)
+  (``y_d = 4 step(t - 1)`` ...; ``v_d = a_d = 0``), or, with a time constant ``tau > 0``, the
+  same steps through the critically damped prefilter ``1 / (tau s + 1)^2`` (analytic, exact:
+  ``p = p0 + sum_k D_k (1 - (1 + s_k/tau) e^(-s_k/tau))``, ``s_k = t - t_k``), which makes
+  ``p_d`` and ``v_d`` continuous (largest speed ``|D| / (e tau)`` at ``s = tau``).
+- :class:`Circle`: the horizontal circle of section 6.2.3 at angular rate ``Omega``, with the
+  analytic ``v_d = r phi' t_hat`` and ``a_d = r phi'' t_hat - r phi'^2 n_hat``; an optional
+  spin-up ramps ``phi'`` from 0 to ``Omega`` with a quintic smoothstep.
+- :class:`TakeoffRamp`: from the vehicle's position on the ground to the start point, a
+  vertical climb then a horizontal leg, at constant speed (used by the runner's TAKEOFF state).
+
+The returned vectors are NumPy arrays; generators that return a constant point return the
+same read-only arrays at every call (no allocation in the control loop).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+__all__ = [
+    "Setpoint",
+    "Hover",
+    "Steps",
+    "Circle",
+    "TakeoffRamp",
+    "prefilter_step",
+    "smoothstep5",
+    "make_trajectory",
+    "make_takeoff",
+]
+
+
+class Setpoint(NamedTuple):
+    """Desired state at one instant (world NED).
+
+    Attributes
+    ----------
+    p_d : ndarray, shape (3,)
+        Position, m.
+    v_d : ndarray, shape (3,)
+        Velocity, m/s.
+    a_d : ndarray, shape (3,)
+        Acceleration, m/s^2 (feedforward of the position controller).
+    yaw_d : float
+        Yaw, rad (not wrapped: a 135 deg step from 0 is +2.356).
+    yaw_rate_d : float
+        Yaw rate, rad/s.
+    """
+
+    p_d: np.ndarray
+    v_d: np.ndarray
+    a_d: np.ndarray
+    yaw_d: float
+    yaw_rate_d: float
+
+
+def _frozen(v) -> np.ndarray:
+    a = np.array(v, dtype=float)
+    a.flags.writeable = False
+    return a
+
+
+_ZERO = _frozen((0.0, 0.0, 0.0))
+
+
+def _constant(p, yaw: float) -> Setpoint:
+    return Setpoint(_frozen(p), _ZERO, _ZERO, float(yaw), 0.0)
+
+
+def prefilter_step(s: float, tau: float) -> tuple[float, float, float]:
+    """Unit-step response of ``1 / (tau s + 1)^2`` and its first two derivatives.
+
+    Parameters
+    ----------
+    s : float
+        Time since the step, s (``s < 0``: before the step).
+    tau : float
+        Time constant, s; ``tau <= 0`` gives the ideal step (value 1 from ``s = 0`` on).
+
+    Returns
+    -------
+    (h, h', h'') : floats
+        ``h = 1 - (1 + s/tau) e^(-s/tau)``, ``h' = s/tau^2 e^(-s/tau)``,
+        ``h'' = (1 - s/tau)/tau^2 e^(-s/tau)`` (1/s, 1/s^2) for ``s >= 0``; zeros before.
+    """
+    if s < 0.0:
+        return 0.0, 0.0, 0.0
+    if tau <= 0.0:
+        return 1.0, 0.0, 0.0
+    u = s / tau
+    if u > 700.0:
+        return 1.0, 0.0, 0.0
+    e = math.exp(-u)
+    return 1.0 - (1.0 + u) * e, u * e / tau, (1.0 - u) * e / (tau * tau)
+
+
+def smoothstep5(u: float) -> tuple[float, float, float]:
+    """Quintic smoothstep ``sigma(u) = 10 u^3 - 15 u^4 + 6 u^5`` on [0, 1] (clamped outside).
+
+    Returns
+    -------
+    (sigma, sigma', integral) : floats
+        The value, its derivative ``30 u^2 - 60 u^3 + 30 u^4`` and ``int_0^u sigma =
+        2.5 u^4 - 3 u^5 + u^6`` (0.5 at ``u = 1``; ``0.5 + (u - 1)`` beyond).
+    """
+    if u <= 0.0:
+        return 0.0, 0.0, 0.0
+    if u >= 1.0:
+        return 1.0, 0.0, 0.5 + (u - 1.0)
+    u2 = u * u
+    u3 = u2 * u
+    return (u3 * (10.0 - 15.0 * u + 6.0 * u2),
+            30.0 * u2 * (1.0 - 2.0 * u + u2),
+            u2 * u2 * (2.5 - 3.0 * u + u2))
+
+
+class Hover:
+    """Hold ``position`` (NED m) at ``yaw`` (rad)."""
+
+    def __init__(self, position: Sequence[float], yaw: float = 0.0) -> None:
+        self._sp = _constant(position, yaw)
+
+    def __call__(self, t: float) -> Setpoint:
+        return self._sp
+
+
+class Steps:
+    """Position / yaw steps at given times, Eq. (6.5) and (6.10)-(6.11).
+
+    Parameters
+    ----------
+    start : (3,) float
+        Setpoint before the first step, NED m.
+    start_yaw : float
+        Yaw before the first step, rad.
+    steps : sequence of (t, position, yaw)
+        At ``t`` (s, strictly increasing) the setpoint becomes ``position`` (NED m) and ``yaw``
+        (rad); the step is taken at ``t`` itself (``step(0) = 1``).
+    tau : float
+        Position prefilter time constant, s: 0 for ideal steps (``v_d = a_d = 0``), else the
+        steps pass through ``1/(tau s + 1)^2`` (:func:`prefilter_step`).
+    yaw_tau : float
+        The same for the yaw.
+    """
+
+    def __init__(self, start: Sequence[float], start_yaw: float,
+                 steps: Sequence[tuple[float, Sequence[float], float]],
+                 tau: float = 0.0, yaw_tau: float = 0.0) -> None:
+        times = [float(s[0]) for s in steps]
+        if any(b <= a for a, b in zip(times, times[1:])):
+            raise ValueError(f"step times must be strictly increasing, got {times}")
+        if tau < 0.0 or yaw_tau < 0.0:
+            raise ValueError("tau and yaw_tau must be >= 0")
+        self.times = times
+        self.tau = float(tau)
+        self.yaw_tau = float(yaw_tau)
+        pos = [tuple(float(x) for x in start)] + [tuple(float(x) for x in s[1]) for s in steps]
+        yaw = [float(start_yaw)] + [float(s[2]) for s in steps]
+        self._pos, self._yaw = pos, yaw
+        # per-step increments for the (linear) prefilter
+        self._dp = [tuple(b - a for a, b in zip(pos[k], pos[k + 1])) for k in range(len(steps))]
+        self._dyaw = [yaw[k + 1] - yaw[k] for k in range(len(steps))]
+        # ideal steps: one constant setpoint per segment
+        self._segments = [_constant(p, y) for p, y in zip(pos, yaw)]
+
+    def __call__(self, t: float) -> Setpoint:
+        k = bisect.bisect_right(self.times, t)  # number of steps taken at t
+        if self.tau <= 0.0 and self.yaw_tau <= 0.0:
+            return self._segments[k]
+        seg = self._segments[k]
+        if self.tau > 0.0:
+            p0 = self._pos[0]
+            px, py, pz = p0
+            vx = vy = vz = ax = ay = az = 0.0
+            for j in range(k):
+                h, dh, ddh = prefilter_step(t - self.times[j], self.tau)
+                dx, dy, dz = self._dp[j]
+                px += dx * h
+                py += dy * h
+                pz += dz * h
+                vx += dx * dh
+                vy += dy * dh
+                vz += dz * dh
+                ax += dx * ddh
+                ay += dy * ddh
+                az += dz * ddh
+            p_d = np.array((px, py, pz))
+            v_d = np.array((vx, vy, vz))
+            a_d = np.array((ax, ay, az))
+        else:
+            p_d, v_d, a_d = seg.p_d, _ZERO, _ZERO
+        if self.yaw_tau > 0.0:
+            yaw = self._yaw[0]
+            rate = 0.0
+            for j in range(k):
+                h, dh, _ = prefilter_step(t - self.times[j], self.yaw_tau)
+                yaw += self._dyaw[j] * h
+                rate += self._dyaw[j] * dh
+        else:
+            yaw, rate = seg.yaw_d, 0.0
+        return Setpoint(p_d, v_d, a_d, yaw, rate)
+
+
+class Circle:
+    """Horizontal circle of section 6.2.3 at angular rate ``omega``.
+
+    ``p_d = c + r (cos phi, sin phi, 0)`` with ``phi(t) = phase + omega * T_s * I(t/T_s)``
+    during a spin-up of length ``T_s`` (``phi' = omega sigma(t/T_s)``, :func:`smoothstep5`) and
+    ``phi = phase + omega (t - T_s/2)`` after it (``phi = phase + omega t`` without spin-up).
+
+    Parameters
+    ----------
+    center : (3,) float
+        NED centre, m (its z is the altitude).
+    radius : float
+        m.
+    omega : float
+        rad/s; positive goes from north (x) towards east (y).
+    yaw : float
+        Constant yaw setpoint, rad.
+    phase : float
+        Angle of the first point, rad.
+    spinup : float
+        Spin-up time ``T_s``, s (0: full rate from ``t = 0``).
+
+    Notes
+    -----
+    ``v_d = r phi' (-sin phi, cos phi, 0)`` and
+    ``a_d = r phi'' (-sin phi, cos phi, 0) - r phi'^2 (cos phi, sin phi, 0)``: on the steady
+    circle ``|v_d| = r |omega|`` and ``|a_d| = r omega^2`` towards the centre. Before
+    ``t = 0`` the first point is held.
+    """
+
+    def __init__(self, center: Sequence[float], radius: float, omega: float, yaw: float = 0.0,
+                 phase: float = 0.0, spinup: float = 0.0) -> None:
+        if radius <= 0.0:
+            raise ValueError(f"radius must be > 0, got {radius}")
+        if spinup < 0.0:
+            raise ValueError(f"spinup must be >= 0, got {spinup}")
+        self.cx, self.cy, self.cz = (float(x) for x in center)
+        self.radius = float(radius)
+        self.omega = float(omega)
+        self.yaw = float(yaw)
+        self.phase = float(phase)
+        self.spinup = float(spinup)
+
+    def angle(self, t: float) -> tuple[float, float, float]:
+        """``(phi, phi', phi'')`` at ``t`` (rad, rad/s, rad/s^2)."""
+        if t < 0.0:
+            return self.phase, 0.0, 0.0
+        T = self.spinup
+        if T <= 0.0:
+            return self.phase + self.omega * t, self.omega, 0.0
+        sig, dsig, integ = smoothstep5(t / T)
+        return self.phase + self.omega * T * integ, self.omega * sig, self.omega * dsig / T
+
+    def __call__(self, t: float) -> Setpoint:
+        phi, dphi, ddphi = self.angle(t)
+        c, s = math.cos(phi), math.sin(phi)
+        r = self.radius
+        rd2 = r * dphi * dphi
+        return Setpoint(
+            np.array((self.cx + r * c, self.cy + r * s, self.cz)),
+            np.array((-r * dphi * s, r * dphi * c, 0.0)),
+            np.array((-r * ddphi * s - rd2 * c, r * ddphi * c - rd2 * s, 0.0)),
+            self.yaw,
+            0.0,
+        )
+
+
+def _wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class TakeoffRamp:
+    """From ``p0`` (the vehicle on the ground) to ``target``: climb vertically to the target's
+    altitude, then fly the horizontal leg, each at constant ``speed``.
+
+    Parameters
+    ----------
+    p0 : (3,) float
+        Initial position, NED m.
+    target : (3,) float
+        The start point of the experiment, NED m.
+    speed : float
+        m/s, > 0.
+    yaw0 : float
+        Vehicle yaw at ``p0``, rad.
+    yaw_target : float, optional
+        Yaw at the start point, rad (default ``yaw0``); the yaw turns the short way at a
+        constant rate over the whole ramp.
+
+    Attributes
+    ----------
+    duration : float
+        Time to reach ``target``, s; the target is held afterwards.
+    """
+
+    def __init__(self, p0: Sequence[float], target: Sequence[float], speed: float,
+                 yaw0: float = 0.0, yaw_target: float | None = None) -> None:
+        if not speed > 0.0:
+            raise ValueError(f"speed must be > 0, got {speed}")
+        self.p0 = tuple(float(x) for x in p0)
+        self.target = tuple(float(x) for x in target)
+        self.speed = float(speed)
+        self.corner = (self.p0[0], self.p0[1], self.target[2])
+        self.t_climb = abs(self.target[2] - self.p0[2]) / self.speed
+        self.t_leg = math.hypot(self.target[0] - self.p0[0], self.target[1] - self.p0[1]) / self.speed
+        self.duration = self.t_climb + self.t_leg
+        self.yaw0 = float(yaw0)
+        tgt = self.yaw0 if yaw_target is None else float(yaw_target)
+        # End exactly on the target yaw (as the experiment's yaw_d will start); begin on the
+        # representative of yaw0 (mod 2 pi) that makes the turn the short way.
+        self.yaw_target = tgt
+        self._dyaw = _wrap_pi(tgt - self.yaw0)
+        self._yaw_start = tgt - self._dyaw
+        self._yaw_rate = self._dyaw / self.duration if self.duration > 0.0 else 0.0
+        self._end = _constant(self.target, tgt)
+
+    def __call__(self, t: float) -> Setpoint:
+        if t >= self.duration:
+            return self._end
+        t = max(t, 0.0)
+        yaw = self._yaw_start + self._yaw_rate * t
+        v = self.speed
+        if t < self.t_climb:
+            sgn = 1.0 if self.target[2] >= self.p0[2] else -1.0
+            p = (self.p0[0], self.p0[1], self.p0[2] + sgn * v * t)
+            vel = (0.0, 0.0, sgn * v)
+        else:
+            s = (t - self.t_climb) / self.t_leg
+            dx = self.target[0] - self.p0[0]
+            dy = self.target[1] - self.p0[1]
+            p = (self.p0[0] + s * dx, self.p0[1] + s * dy, self.target[2])
+            vel = (dx / self.t_leg, dy / self.t_leg, 0.0)
+        return Setpoint(np.array(p), np.array(vel), _ZERO, yaw, self._yaw_rate)
+
+
+def make_trajectory(cfg) -> Hover | Steps | Circle:
+    """The experiment's generator from a :class:`~offboard.flight.config.TrajectoryConfig`.
+
+    Degrees of the file become rad here.
+    """
+    start_yaw = math.radians(cfg.start_yaw_deg)
+    if cfg.kind == "hover":
+        return Hover(cfg.start, start_yaw)
+    if cfg.kind == "steps":
+        return Steps(cfg.start, start_yaw,
+                     [(s.t, s.position, math.radians(s.yaw_deg)) for s in cfg.steps],
+                     tau=cfg.smoothing, yaw_tau=cfg.yaw_smoothing)
+    if cfg.kind == "circle":
+        c = cfg.circle
+        return Circle(c.center, c.radius, c.omega, yaw=math.radians(c.yaw_deg),
+                      phase=math.radians(c.phase_deg), spinup=c.spinup)
+    raise ValueError(f"unknown trajectory kind {cfg.kind!r}")
+
+
+def make_takeoff(cfg, p0: Sequence[float], yaw0: float) -> TakeoffRamp:
+    """The take-off ramp from ``p0`` (NED m, yaw ``yaw0`` rad) to the trajectory's start point at
+    ``cfg.takeoff_speed``, turning to ``cfg.start_yaw_deg``."""
+    return TakeoffRamp(p0, cfg.start, cfg.takeoff_speed, yaw0=yaw0,
+                       yaw_target=math.radians(cfg.start_yaw_deg))
