@@ -1,0 +1,211 @@
+"""Stability margins, bandwidths and a plant-uncertainty grid for tuned rate loops.
+
+* :func:`loop_margins`: gain, phase and delay margins of the loop transfer
+  ``L = G (C1 + C2)`` broken at the plant input (``control.stability_margins``).
+* :func:`bandwidth`: the sensitivity bandwidth ``w_B`` (first frequency where ``|S|`` reaches
+  ``1/sqrt 2`` from below) used for Proposition 3.3's separation check, and the complementary
+  bandwidth ``w_BT`` (last frequency where ``|T| >= 1/sqrt 2``).
+* :func:`robustness_grid`: worst ``J``, ``J_R`` and margins when the identified plant's gain and
+  poles vary within bounds (``G(s) = k b / (s + p a)`` for the first-order default; in general
+  ``A -> p A``, ``C -> k C``), the rotor lag and delay held nominal.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import control
+import numpy as np
+from scipy.optimize import brentq
+
+from offboard.tuning.loops import PIDGains, design_plant, inner_loop
+from offboard.tuning.synthesis import AxisProblem, evaluate
+
+__all__ = ["loop_margins", "bandwidth", "perturbed_plant", "robustness_grid", "format_robustness"]
+
+_INV_SQRT2 = 1.0 / math.sqrt(2.0)
+
+
+def loop_margins(L) -> dict:
+    """Gain, phase and delay margins of the loop ``1 + L`` (negative feedback).
+
+    From ``control.stability_margins(L, returnall=True)``: every phase crossover (where
+    ``angle L = -180 deg``) and gain crossover (``|L| = 1``). A phase crossover at ``w = 0``
+    (python-control reports one for loops with an integrator) is not a margin and is dropped.
+    The delay margin is ``min_i pm_i / w_gc,i`` over the gain crossovers (pm in rad, taken in
+    ``[0, 2 pi)``): the smallest added delay that puts a closed-loop pole on the imaginary axis.
+
+    Parameters
+    ----------
+    L : control.LTI
+        Loop transfer (SISO).
+
+    Returns
+    -------
+    dict
+        ``gain_margin`` (absolute, ``inf`` if no phase crossover), ``gain_margin_db``,
+        ``w_pc`` (rad/s, nan if none), ``phase_margin_deg``, ``w_gc`` (rad/s),
+        ``delay_margin`` (s), ``stability_margin`` (``min |1 + L|``).
+    """
+    gm, pm, sm, wpc, wgc, wms = control.stability_margins(L, returnall=True)
+    gm, pm, wpc, wgc = (np.atleast_1d(np.asarray(v, dtype=float)) for v in (gm, pm, wpc, wgc))
+    keep = wpc > 1e-9
+    gm, wpc = gm[keep], wpc[keep]
+    if gm.size:
+        k = int(np.argmin(np.abs(np.log(gm))))
+        g, w_pc = float(gm[k]), float(wpc[k])
+    else:
+        g, w_pc = math.inf, math.nan
+    if pm.size:
+        k = int(np.argmin(pm))
+        p, w_gc = float(pm[k]), float(wgc[k])
+        dms = [math.radians(v % 360.0) / w for v, w in zip(pm, wgc) if w > 0.0]
+        dm = float(min(dms)) if dms else math.inf
+    else:
+        p, w_gc, dm = math.inf, math.nan, math.inf
+    sm = np.atleast_1d(np.asarray(sm, dtype=float))
+    return {
+        "gain_margin": g,
+        "gain_margin_db": 20.0 * math.log10(g) if math.isfinite(g) else math.inf,
+        "w_pc": w_pc,
+        "phase_margin_deg": p,
+        "w_gc": w_gc,
+        "delay_margin": dm,
+        "stability_margin": float(sm.min()) if sm.size else math.nan,
+    }
+
+
+def bandwidth(S, w_min: float = 1e-4, w_max: float = 1e5, n: int = 2000) -> dict:
+    """Sensitivity and complementary-sensitivity bandwidths of a loop (Prop. 3.3 check).
+
+    ``w_B``: the lowest frequency at which ``|S(jw)|`` crosses ``1/sqrt 2`` from below (the
+    loop tracks better than -3 dB up to it; the thesis reads Table 6.1's FREQ as this
+    "sensitivity bandwidth"). ``w_BT``: the highest frequency at which ``|T| = |1 - S|``
+    crosses ``1/sqrt 2`` from above. Both located on a log grid and refined with ``brentq``.
+
+    Parameters
+    ----------
+    S : control.LTI
+        Sensitivity (SISO).
+
+    Returns
+    -------
+    dict
+        ``w_B``, ``w_BT`` (rad/s; nan when there is no crossing).
+    """
+    w = np.logspace(math.log10(w_min), math.log10(w_max), n)
+
+    def mS(x):
+        return float(np.abs(np.asarray(S(1j * x)).ravel()[0])) - _INV_SQRT2
+
+    def mT(x):
+        return float(np.abs(1.0 - np.asarray(S(1j * x)).ravel()[0])) - _INV_SQRT2
+
+    s_vals = np.abs(np.asarray(S(1j * w)).ravel())
+    t_vals = np.abs(1.0 - np.asarray(S(1j * w)).ravel())
+    out = {}
+    idx = np.nonzero((s_vals[:-1] < _INV_SQRT2) & (s_vals[1:] >= _INV_SQRT2))[0]
+    out["w_B"] = float(brentq(mS, w[idx[0]], w[idx[0] + 1])) if idx.size else math.nan
+    idx = np.nonzero((t_vals[:-1] >= _INV_SQRT2) & (t_vals[1:] < _INV_SQRT2))[0]
+    out["w_BT"] = float(brentq(mT, w[idx[-1]], w[idx[-1] + 1])) if idx.size else math.nan
+    return out
+
+
+def perturbed_plant(plant, gain: float = 1.0, pole: float = 1.0) -> control.StateSpace:
+    """Identified plant with its gain scaled by ``gain`` and its poles by ``pole``.
+
+    ``A -> pole A``, ``C -> gain C`` (``B``, ``D`` unchanged): for the default
+    ``b / (s + a)`` this is ``gain b / (s + pole a)``.
+
+    Parameters
+    ----------
+    plant : control.LTI
+    gain, pole : float
+        Positive factors.
+    """
+    if not (gain > 0.0 and pole > 0.0):
+        raise ValueError("gain and pole factors must be > 0")
+    P = control.ss(plant)
+    return control.ss(pole * np.asarray(P.A), P.B, gain * np.asarray(P.C), P.D)
+
+
+def robustness_grid(plant, gains: PIDGains, W_S, W_R, rotor_tau: float, delay: float, pade_order: int,
+                    gain_range=(0.7, 1.3), pole_range=(0.5, 2.0), points: int = 5) -> dict:
+    """``J``, ``J_R`` and margins over a grid of plant gain and pole factors.
+
+    For each ``(k, p)`` on a ``points x points`` grid (log-spaced, both ends and 1 included)
+    the design plant is rebuilt from :func:`perturbed_plant` with the nominal rotor lag and
+    delay, the loop closed with the given gains, and the costs (3.77) and margins computed.
+
+    Parameters
+    ----------
+    plant : control.LTI
+        Identified plant (before rotor lag and delay).
+    gains : PIDGains
+    W_S, W_R : control.TransferFunction (W_R may be None)
+    rotor_tau, delay : float
+        s.
+    pade_order : int
+    gain_range, pole_range : (float, float)
+        Factor bounds, > 0.
+    points : int
+        Grid points per factor (>= 2).
+
+    Returns
+    -------
+    dict
+        ``rows`` (one dict per grid point: gain, pole, stable, J, J_R, margins) and the worst
+        case: ``J_worst`` (+ its ``gain``/``pole``), ``J_R_worst``, ``gm_db_min``,
+        ``pm_deg_min``, ``dm_min``, ``all_stable``; ``J_nominal``.
+    """
+    def axis_grid(lo, hi):
+        g = set(np.geomspace(lo, hi, max(int(points), 2)).tolist())
+        if lo <= 1.0 <= hi:
+            g.add(1.0)
+        return sorted(g)
+
+    rows = []
+    for k, p in itertools.product(axis_grid(*gain_range), axis_grid(*pole_range)):
+        Pd = design_plant(perturbed_plant(plant, k, p), rotor_tau, delay, pade_order)
+        loop = inner_loop(Pd, gains)
+        stable = loop.is_stable()
+        row = {"gain": k, "pole": p, "stable": stable}
+        if stable:
+            prob = AxisProblem(name="grid", plant=Pd, W_S=W_S, W_R=W_R,
+                               bounds={g: (v, v) for g, v in zip(("Kp", "Ki", "Kd", "N"), gains.as_tuple())})
+            c = evaluate(prob, gains)
+            row.update(J=c["J_S"], J_R=c["J_R"])
+            row.update(loop_margins(loop.L))
+        else:
+            row.update(J=math.inf, J_R=math.inf, gain_margin_db=-math.inf, phase_margin_deg=-math.inf,
+                       delay_margin=0.0)
+        rows.append(row)
+    worst = max(rows, key=lambda r: r["J"])
+    nominal = [r for r in rows if r["gain"] == 1.0 and r["pole"] == 1.0]
+    jr = [r["J_R"] for r in rows if not math.isnan(r["J_R"])]
+    return {
+        "rows": rows,
+        "J_nominal": nominal[0]["J"] if nominal else math.nan,
+        "J_worst": worst["J"], "J_worst_gain": worst["gain"], "J_worst_pole": worst["pole"],
+        "J_R_worst": max(jr) if jr else math.nan,
+        "gm_db_min": min(r["gain_margin_db"] for r in rows),
+        "pm_deg_min": min(r["phase_margin_deg"] for r in rows),
+        "dm_min": min(r["delay_margin"] for r in rows),
+        "all_stable": all(r["stable"] for r in rows),
+    }
+
+
+def format_robustness(results: dict, gain_range, pole_range) -> str:
+    """A printable table of :func:`robustness_grid` results, one row per axis."""
+    head = (f"plant gain x [{gain_range[0]:g}, {gain_range[1]:g}], poles x [{pole_range[0]:g}, {pole_range[1]:g}]"
+            " (rotor lag and delay nominal)")
+    cols = ("axis", "J nom", "J worst", "at (k, p)", "J_R worst", "GM min dB", "PM min deg", "DM min ms", "stable")
+    lines = [head, "  ".join(f"{c:>10}" for c in cols)]
+    for axis, r in results.items():
+        lines.append("  ".join([
+            f"{axis:>10}", f"{r['J_nominal']:10.4f}", f"{r['J_worst']:10.4f}",
+            f"{'(%.3g, %.3g)' % (r['J_worst_gain'], r['J_worst_pole']):>10}",
+            f"{r['J_R_worst']:10.4f}", f"{r['gm_db_min']:10.2f}", f"{r['pm_deg_min']:10.2f}",
+            f"{1e3 * r['dm_min']:10.2f}", f"{'all' if r['all_stable'] else 'NO':>10}"]))
+    return "\n".join(lines)

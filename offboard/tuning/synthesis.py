@@ -1,0 +1,566 @@
+"""Structured mixed-sensitivity H-infinity synthesis of the rate-PID gains (thesis section 3.2).
+
+Per axis, with ``rho`` the free gains among ``(Kp, Ki, Kd, N)`` of the 2-DOF PID (2.36)::
+
+    minimize   J(rho)   = || W_S^-1 S(rho) ||_inf          (3.77a), (3.78), (3.101)
+    subject to J_R(rho) = || W_R^-1 R(rho) ||_inf <= 1     (3.77b), (3.79)   (when W_R is given)
+               the inner loop is stable                     (closed-loop poles, Re < -margin)
+               lo <= rho <= hi                              (bounds from the tuning file)
+
+``S`` is ``w_v -> w_e`` and ``R`` is ``w_v -> torque`` (:mod:`offboard.tuning.loops`).
+This is a nonsmooth minimax (MATLAB's ``systune`` solves it with a nonsmooth bundle method).
+Here it is solved as a semi-infinite program in its epigraph form: on a dense log grid of
+frequencies ``w_k``::
+
+    minimize t   s.t.   t - |W_S^-1 S(j w_k)| >= 0,   1 - |W_R^-1 R(j w_k)| >= 0   for all k
+
+over ``(log rho, t)`` with SLSQP (scipy), exact gradients of every ``|.|`` from the closed
+form of ``S`` and ``R``, multi-start from seeded log-uniform points, and an exchange step: after
+each solve the true peaks are located by a local refinement between grid points and added to the
+grid, until the grid maxima agree with the refined ones. Gains are optimized in logarithms, so
+they stay positive and the problem is well scaled.
+
+``objective="stacked"`` minimizes instead ``|| [W_S^-1 S; W_R^-1 R] ||_inf`` (the classic
+mixed-sensitivity cost), the problem python-control's ``hinfsyn`` solves over all controllers;
+:func:`full_order_bound` gives that lower bound.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import control
+import numpy as np
+from scipy.optimize import minimize, minimize_scalar
+
+from offboard.tuning.loops import PIDGains, closed_loop_matrix, frequency_responses
+
+__all__ = [
+    "GAIN_NAMES",
+    "AxisProblem",
+    "StartResult",
+    "AxisResult",
+    "Evaluator",
+    "tune_axis",
+    "evaluate",
+    "peak",
+    "full_order_bound",
+    "inverse",
+]
+
+GAIN_NAMES = ("Kp", "Ki", "Kd", "N")
+#: constraint tolerance on J_R (relative), for accepting a start as feasible
+FEAS_TOL = 1e-4
+
+
+@dataclass(frozen=True)
+class AxisProblem:
+    """One axis of the synthesis problem.
+
+    Attributes
+    ----------
+    name : str
+        Axis name (``"roll"``, ``"pitch"``, ``"yaw"``).
+    plant : control.StateSpace
+        Design plant, normalized torque -> rate (strictly proper), see ``loops.design_plant``.
+    W_S : control.TransferFunction
+        Bound on ``|S|`` (makeweight, Table 6.1).
+    W_R : control.TransferFunction or None
+        Bound on ``|R|`` (normalized torque per rad/s); ``None``: no control-effort constraint.
+    bounds : dict
+        ``name -> (lo, hi)`` for each of ``Kp, Ki, Kd, N``; ``lo == hi`` fixes the gain.
+        Free gains need ``0 < lo < hi``.
+    grid : tuple
+        ``(w_min, w_max, points_per_decade)``, rad/s.
+    stability_margin : float
+        Required decay rate, 1/s: every closed-loop pole has ``Re < -stability_margin``.
+    objective : str
+        ``"minimax"`` ((3.78)-(3.79)) or ``"stacked"``.
+    """
+
+    name: str
+    plant: control.StateSpace
+    W_S: control.TransferFunction
+    W_R: control.TransferFunction | None
+    bounds: dict
+    grid: tuple = (1e-4, 1e4, 40)
+    stability_margin: float = 1e-3
+    objective: str = "minimax"
+
+    def __post_init__(self) -> None:
+        if self.objective not in ("minimax", "stacked"):
+            raise ValueError(f"objective must be 'minimax' or 'stacked', got {self.objective!r}")
+        if self.objective == "stacked" and self.W_R is None:
+            raise ValueError("the stacked objective needs W_R")
+        for g in GAIN_NAMES:
+            if g not in self.bounds:
+                raise ValueError(f"missing bounds for {g}")
+            lo, hi = self.bounds[g]
+            if not (math.isfinite(lo) and math.isfinite(hi)) or hi < lo or lo < 0.0:
+                raise ValueError(f"bounds of {g} must be finite with 0 <= lo <= hi, got {(lo, hi)}")
+            if hi > lo and lo <= 0.0:
+                raise ValueError(f"a free gain needs lo > 0 (log scale), {g} has lo = {lo}")
+        if float(np.asarray(self.plant.D).ravel()[0]) != 0.0:
+            raise ValueError("the design plant must be strictly proper (D = 0)")
+
+    @property
+    def free(self) -> tuple[str, ...]:
+        """Names of the free gains."""
+        return tuple(g for g in GAIN_NAMES if self.bounds[g][1] > self.bounds[g][0])
+
+
+@dataclass(frozen=True)
+class StartResult:
+    """Outcome of one start of the multi-start optimization."""
+
+    x0: tuple
+    gains: PIDGains
+    J: float
+    J_R: float
+    feasible: bool
+    iterations: int
+    message: str
+
+
+@dataclass(frozen=True)
+class AxisResult:
+    """Tuned gains of one axis and their costs.
+
+    Attributes
+    ----------
+    name : str
+    gains : PIDGains
+        The best feasible start.
+    J : float
+        ``||W_S^-1 S||_inf`` (refined peak), or the stacked norm for ``objective="stacked"``.
+    J_S : float
+        ``||W_S^-1 S||_inf`` in both cases.
+    J_R : float
+        ``||W_R^-1 R||_inf`` (nan without ``W_R``).
+    w_peak : float
+        Frequency of the ``J`` peak, rad/s.
+    feasible : bool
+        Stable and ``J_R <= 1`` (within FEAS_TOL).
+    starts : list of StartResult
+    seconds : float
+        Wall time of the axis.
+    evaluations : int
+        Frequency-response evaluations used.
+    """
+
+    name: str
+    gains: PIDGains
+    J: float
+    J_S: float
+    J_R: float
+    w_peak: float
+    feasible: bool
+    starts: list = field(default_factory=list)
+    seconds: float = 0.0
+    evaluations: int = 0
+
+
+def peak(fun, w_grid: np.ndarray, values: np.ndarray | None = None) -> tuple[float, float]:
+    """Peak of ``|f(jw)|`` over frequency: grid maximum, then a local refinement.
+
+    The grid maximum brackets the peak between its neighbours; a bounded scalar search in
+    ``log w`` refines it (the H-infinity norm is the supremum over frequency, section 3.2.1).
+
+    Parameters
+    ----------
+    fun : callable
+        ``fun(w) -> |f(jw)|`` for an array of frequencies (rad/s).
+    w_grid : ndarray
+        Increasing frequencies, rad/s.
+    values : ndarray, optional
+        ``fun(w_grid)`` if already known.
+
+    Returns
+    -------
+    (value, w_peak) : float, float
+    """
+    v = fun(w_grid) if values is None else values
+    k = int(np.argmax(v))
+    best, wbest = float(v[k]), float(w_grid[k])
+    lo = math.log(w_grid[max(k - 1, 0)])
+    hi = math.log(w_grid[min(k + 1, len(w_grid) - 1)])
+    if hi > lo:
+        r = minimize_scalar(lambda lw: -float(fun(np.array([math.exp(lw)]))[0]),
+                            bounds=(lo, hi), method="bounded", options={"xatol": 1e-7})
+        if -r.fun > best:
+            best, wbest = float(-r.fun), float(math.exp(r.x))
+    return best, wbest
+
+
+class Evaluator:
+    """Fast frequency-domain costs of one axis on a grid, with exact gradients (Eq. (3.77)).
+
+    The plant, weights and ``s = j w`` are evaluated once; the costs at given gains are then a
+    few vectorized complex operations (:func:`offboard.tuning.loops.frequency_responses`).
+
+    Parameters
+    ----------
+    problem : AxisProblem
+    w : ndarray, optional
+        Frequencies (rad/s); default the problem's grid.
+    """
+
+    def __init__(self, problem: AxisProblem, w: np.ndarray | None = None):
+        self.problem = problem
+        P = problem.plant
+        self._A = np.asarray(P.A, dtype=float)
+        self._B = np.asarray(P.B, dtype=float)
+        self._C = np.asarray(P.C, dtype=float)
+        if w is None:
+            w_min, w_max, ppd = problem.grid
+            n = int(math.ceil(ppd * math.log10(w_max / w_min))) + 1
+            w = np.logspace(math.log10(w_min), math.log10(w_max), n)
+        self.count = 0
+        self.set_grid(np.asarray(w, dtype=float))
+
+    def set_grid(self, w: np.ndarray) -> None:
+        """Replace the frequency grid (rad/s)."""
+        p = self.problem
+        self.w = np.unique(w)
+        self.s = 1j * self.w
+        self.P = _freqresp(p.plant, self.s)
+        self.WSinv = 1.0 / _freqresp(p.W_S, self.s)
+        self.WRinv = None if p.W_R is None else 1.0 / _freqresp(p.W_R, self.s)
+
+    # -- single evaluation (any frequencies) --------------------------------------------
+    def responses(self, gains, w: np.ndarray | None = None):
+        """``(W_S^-1 S, W_R^-1 R or None)`` at ``w`` (default the grid), complex arrays."""
+        if w is None:
+            s, P, WSi, WRi = self.s, self.P, self.WSinv, self.WRinv
+        else:
+            s = 1j * np.asarray(w, dtype=float)
+            p = self.problem
+            P = _freqresp(p.plant, s)
+            WSi = 1.0 / _freqresp(p.W_S, s)
+            WRi = None if p.W_R is None else 1.0 / _freqresp(p.W_R, s)
+        self.count += 1
+        S, R = frequency_responses(P, s, tuple(float(g) for g in gains))
+        return WSi * S, (None if WRi is None else WRi * R)
+
+    def spectral_abscissa(self, gains) -> float:
+        """Largest real part of the closed-loop poles, 1/s (stability iff < 0)."""
+        M = closed_loop_matrix(self._A, self._B, self._C, gains)
+        return float(np.max(np.linalg.eigvals(M).real))
+
+    def costs(self, gains, refine: bool = True) -> dict:
+        """``J_S``, ``J_R``, the objective ``J`` and their peak frequencies (refined peaks)."""
+        fS, fR = self.responses(gains)
+        out = {}
+
+        def mag_S(w):
+            return np.abs(self.responses(gains, w)[0])
+
+        def mag_R(w):
+            return np.abs(self.responses(gains, w)[1])
+
+        aS = np.abs(fS)
+        out["J_S"], out["w_S"] = peak(mag_S, self.w, aS) if refine else (float(aS.max()), float(self.w[aS.argmax()]))
+        if fR is not None:
+            aR = np.abs(fR)
+            out["J_R"], out["w_R"] = peak(mag_R, self.w, aR) if refine else (float(aR.max()), float(self.w[aR.argmax()]))
+        else:
+            out["J_R"], out["w_R"] = math.nan, math.nan
+        if self.problem.objective == "stacked":
+            def mag_st(w):
+                a, b = self.responses(gains, w)
+                return np.sqrt(np.abs(a) ** 2 + np.abs(b) ** 2)
+            st = np.sqrt(aS ** 2 + np.abs(fR) ** 2)
+            out["J"], out["w_peak"] = peak(mag_st, self.w, st) if refine else (float(st.max()), float(self.w[st.argmax()]))
+        else:
+            out["J"], out["w_peak"] = out["J_S"], out["w_S"]
+        return out
+
+    # -- values and exact gradients on the grid, in log gains ---------------------------
+    def grid_terms(self, gains, free_idx):
+        """``|W_S^-1 S|``, ``|W_R^-1 R|`` on the grid and their gradients w.r.t. ``log`` gains.
+
+        With ``A = 1 + P C2``, ``D = A + P C1`` (so ``S = A/D``, ``R = C1/D``)::
+
+            dS = P (P C1 dC2 - A dC1) / D^2,   dR = (dC1 D - C1 P (dC1 + dC2)) / D^2
+
+        ``dC1/dKp = 1``, ``dC1/dKi = 1/s``, ``dC2/dKd = N s/(s+N)``, ``dC2/dN = Kd s^2/(s+N)^2``;
+        ``d/dlog g = g d/dg``, and ``d|f| = Re(conj(f) df) / |f|``.
+        """
+        Kp, Ki, Kd, N = (float(g) for g in gains)
+        s, P = self.s, self.P
+        self.count += 1
+        C1 = Kp + Ki / s
+        sN = s + N
+        C2 = Kd * N * s / sN
+        Anum = 1.0 + P * C2
+        D = Anum + P * C1
+        D2 = D * D
+        S = Anum / D
+        R = C1 / D
+        dC1 = (np.ones_like(s), 1.0 / s, np.zeros_like(s), np.zeros_like(s))
+        dC2 = (np.zeros_like(s), np.zeros_like(s), N * s / sN, Kd * s * s / (sN * sN))
+        g = (Kp, Ki, Kd, N)
+        fS = self.WSinv * S
+        aS = np.abs(fS)
+        gS = np.empty((len(free_idx), len(s)))
+        fR = aR = gR = None
+        if self.WRinv is not None:
+            fR = self.WRinv * R
+            aR = np.abs(fR)
+            gR = np.empty_like(gS)
+        for row, i in enumerate(free_idx):
+            dS = P * (P * C1 * dC2[i] - Anum * dC1[i]) / D2 * g[i]
+            gS[row] = np.real(np.conj(fS) * (self.WSinv * dS)) / aS
+            if fR is not None:
+                dR = (dC1[i] * D - C1 * P * (dC1[i] + dC2[i])) / D2 * g[i]
+                gR[row] = np.real(np.conj(fR) * (self.WRinv * dR)) / aR
+        return aS, gS, aR, gR
+
+
+def inverse(W) -> control.TransferFunction:
+    """``W^-1`` of a biproper SISO weight (numerator and denominator swapped)."""
+    W = control.tf(W)
+    num, den = np.asarray(W.num[0][0], float), np.asarray(W.den[0][0], float)
+    if len(np.trim_zeros(num, "f")) != len(np.trim_zeros(den, "f")):
+        raise ValueError("a weight must be biproper to be inverted")
+    return control.tf(den, num)
+
+
+def _freqresp(sys, s: np.ndarray) -> np.ndarray:
+    """SISO frequency response at complex points ``s`` (python-control evaluation)."""
+    return np.asarray(sys(s), dtype=complex).reshape(-1)
+
+
+def _full_gains(problem: AxisProblem, x: np.ndarray) -> list[float]:
+    out, k = [], 0
+    for g in GAIN_NAMES:
+        lo, hi = problem.bounds[g]
+        if hi > lo:
+            out.append(math.exp(x[k]))
+            k += 1
+        else:
+            out.append(float(lo))
+    return out
+
+
+def _solve(problem: AxisProblem, ev: Evaluator, x0: np.ndarray, maxiter: int):
+    free_idx = [GAIN_NAMES.index(g) for g in problem.free]
+    nf = len(free_idx)
+    lb = np.array([math.log(problem.bounds[g][0]) for g in problem.free])
+    ub = np.array([math.log(problem.bounds[g][1]) for g in problem.free])
+    stacked = problem.objective == "stacked"
+    margin = problem.stability_margin
+    cache: dict = {}
+
+    def terms(x):
+        key = x.tobytes()
+        if cache.get("key") != key:
+            cache["key"] = key
+            cache["val"] = ev.grid_terms(_full_gains(problem, x), free_idx)
+        return cache["val"]
+
+    def cons(z):
+        x, t = z[:nf], z[nf]
+        aS, _, aR, _ = terms(x)
+        parts = []
+        if stacked:
+            parts.append(t - np.sqrt(aS * aS + aR * aR))
+        else:
+            parts.append(t - aS)
+            if aR is not None:
+                parts.append(1.0 - aR)
+        parts.append(np.array([-ev.spectral_abscissa(_full_gains(problem, x)) - margin]))
+        return np.concatenate(parts)
+
+    def cons_jac(z):
+        x = z[:nf]
+        aS, gS, aR, gR = terms(x)
+        blocks = []
+        if stacked:
+            st = np.sqrt(aS * aS + aR * aR)
+            g = (aS * gS + aR * gR) / st
+            blocks.append(np.hstack([-g.T, np.ones((len(aS), 1))]))
+        else:
+            blocks.append(np.hstack([-gS.T, np.ones((len(aS), 1))]))
+            if aR is not None:
+                blocks.append(np.hstack([-gR.T, np.zeros((len(aR), 1))]))
+        # spectral abscissa: forward differences (nonsmooth where poles coalesce)
+        h = 1e-6
+        a0 = ev.spectral_abscissa(_full_gains(problem, x))
+        row = np.zeros(nf + 1)
+        for i in range(nf):
+            xp = x.copy()
+            xp[i] += h
+            row[i] = -(ev.spectral_abscissa(_full_gains(problem, xp)) - a0) / h
+        blocks.append(row[None, :])
+        return np.vstack(blocks)
+
+    aS, _, aR, _ = terms(x0)
+    t0 = float(np.max(np.sqrt(aS * aS + aR * aR)) if stacked else np.max(aS))
+    z0 = np.concatenate([x0, [t0]])
+    bounds = [(lb[i], ub[i]) for i in range(nf)] + [(0.0, None)]
+    r = minimize(lambda z: z[nf], z0, jac=lambda z: np.eye(nf + 1)[nf], method="SLSQP",
+                 bounds=bounds, constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
+                 options={"maxiter": maxiter, "ftol": 1e-10})
+    x = np.clip(r.x[:nf], lb, ub)
+    return x, r
+
+
+def _draw_start(problem: AxisProblem, ev: Evaluator, rng: np.random.Generator, tries: int = 200) -> np.ndarray:
+    """A seeded log-uniform start inside the bounds that gives a stable loop."""
+    lb = np.array([math.log(problem.bounds[g][0]) for g in problem.free])
+    ub = np.array([math.log(problem.bounds[g][1]) for g in problem.free])
+    x = lb
+    for _ in range(tries):
+        x = rng.uniform(lb, ub)
+        if ev.spectral_abscissa(_full_gains(problem, x)) < -problem.stability_margin:
+            return x
+    raise RuntimeError(f"{problem.name}: no stabilizing start found in {tries} draws inside the gain bounds")
+
+
+def tune_axis(problem: AxisProblem, starts: int = 10, seed: int = 0, maxiter: int = 200,
+              exchange_rounds: int = 4) -> AxisResult:
+    """Tune one axis: multi-start epigraph SLSQP of (3.78)-(3.79) on a refined frequency grid.
+
+    Parameters
+    ----------
+    problem : AxisProblem
+    starts : int
+        Number of seeded random starts (log-uniform inside the bounds, stabilizing).
+    seed : int
+        Seed of ``numpy.random.default_rng``.
+    maxiter : int
+        SLSQP iterations per solve.
+    exchange_rounds : int
+        Grid-refinement rounds per start: the refined peak frequencies are added to the grid
+        and the problem re-solved from the last point, until the grid maxima are within 1e-6
+        (relative) of the refined ones.
+
+    Returns
+    -------
+    AxisResult
+        The best feasible start (lowest ``J``), or the least infeasible one with
+        ``feasible=False``.
+    """
+    t_start = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    ev = Evaluator(problem)
+    base_grid = ev.w.copy()
+    results: list[StartResult] = []
+    if not problem.free:
+        x_list = [np.zeros(0)]
+    else:
+        x_list = [_draw_start(problem, ev, rng) for _ in range(starts)]
+    for x0 in x_list:
+        ev.set_grid(base_grid)
+        x, r = (x0, None) if not problem.free else _solve(problem, ev, x0, maxiter)
+        nit, msg = (0, "no free gains") if r is None else (int(r.nit), str(r.message))
+        for _ in range(exchange_rounds if problem.free else 0):
+            gains = _full_gains(problem, x)
+            c = ev.costs(gains, refine=True)
+            cg = ev.costs(gains, refine=False)
+            new = [c[k] for k in ("w_S", "w_R", "w_peak")
+                   if math.isfinite(c[k])]
+            gap = max(c["J"] - cg["J"], (c["J_R"] - cg["J_R"]) if math.isfinite(c["J_R"]) else 0.0)
+            if gap <= 1e-6 * max(1.0, c["J"]):
+                break
+            ev.set_grid(np.concatenate([ev.w, np.array(new)]))
+            x, r = _solve(problem, ev, x, maxiter)
+            nit += int(r.nit)
+            msg = str(r.message)
+        gains = _full_gains(problem, x)
+        c = ev.costs(gains, refine=True)
+        stable = ev.spectral_abscissa(gains) < 0.0
+        feasible = stable and (not math.isfinite(c["J_R"]) or problem.objective == "stacked"
+                               or c["J_R"] <= 1.0 + FEAS_TOL)
+        results.append(StartResult(x0=tuple(float(v) for v in np.exp(x0)), gains=PIDGains(*gains),
+                                   J=c["J"], J_R=c["J_R"], feasible=feasible, iterations=nit,
+                                   message=msg))
+    ev.set_grid(base_grid)
+    feas = [r for r in results if r.feasible]
+    if feas:
+        best = min(feas, key=lambda r: r.J)
+    else:
+        best = min(results, key=lambda r: (r.J_R if math.isfinite(r.J_R) else 0.0, r.J))
+    c = ev.costs(best.gains.as_tuple(), refine=True)
+    return AxisResult(name=problem.name, gains=best.gains, J=c["J"], J_S=c["J_S"], J_R=c["J_R"],
+                      w_peak=c["w_peak"], feasible=best.feasible, starts=results,
+                      seconds=time.perf_counter() - t_start, evaluations=ev.count)
+
+
+def evaluate(problem: AxisProblem, gains: PIDGains) -> dict:
+    """Costs of given gains on a problem: ``J``, ``J_S``, ``J_R`` (refined peaks) and stability.
+
+    Returns
+    -------
+    dict
+        ``J, J_S, J_R, w_peak, w_S, w_R`` and ``spectral_abscissa`` (1/s).
+    """
+    ev = Evaluator(problem)
+    out = ev.costs(gains.as_tuple(), refine=True)
+    out["spectral_abscissa"] = ev.spectral_abscissa(gains.as_tuple())
+    return out
+
+
+def full_order_bound(plant, W_S, W_R=None, eps_effort: float = 1e-6) -> dict:
+    """Full-order H-infinity optimum of the stacked problem ``||[W_S^-1 S; W_R^-1 R]||_inf``.
+
+    The lower bound no controller can beat for the same weighted problem, computed with
+    python-control's ``hinfsyn`` (slycot SB10AD). The PID's freedom is 2-DOF (it sees the
+    setpoint ``w_v`` and the rate ``w``), and from the single input ``w_v`` every internally
+    stabilizing 2-DOF controller of a *stable* plant gives ``R = Q`` stable with
+    ``S = 1 - G Q`` (``w = G u``), and every stable ``Q`` is reached (e.g. by ``u = Q w_v``).
+    So the optimum over all 2-DOF controllers is the model-matching problem::
+
+        min over stable Q of || [W_S^-1 (1 - G Q); W_R^-1 Q] ||_inf
+
+    solved by ``hinfsyn`` on the generalized plant with inputs ``[w_v, u]``, outputs
+    ``z1 = W_S^-1 (w_v - G u)``, ``z2 = W_R^-1 u`` and the measurement ``y = w_v``, which
+    satisfies the rank conditions without regularization. Without ``W_R`` a tiny effort weight
+    ``eps_effort`` makes ``D12`` full rank, and the bound is that of ``||W_S^-1 S||_inf`` alone
+    (``-> 1 / |W_S(j inf)|`` for a minimum-phase plant).
+
+    The returned ``gamma_achieved`` is the stacked norm that the returned controller really
+    achieves, evaluated on a dense grid (it checks the Riccati-based ``gamma``). The Table 6.1
+    weights ask ``|S(0)| <= 1e-4``, finer than the controller formulas resolve, so ``Q`` is first
+    rescaled by the ``~1e-4`` that makes ``G(0) Q(0) = 1``.
+
+    Parameters
+    ----------
+    plant : control.LTI
+        Stable design plant.
+    W_S, W_R : control.TransferFunction
+    eps_effort : float
+
+    Returns
+    -------
+    dict
+        ``gamma`` (hinfsyn's optimum), ``gamma_achieved`` and ``Q`` (the controller ``w_v -> u``).
+    """
+    G = control.ss(plant)
+    if np.any(np.linalg.eigvals(np.asarray(G.A, float)).real >= 0.0):
+        raise ValueError("the full-order bound assumes a stable plant")
+    G = control.ss(G.A, G.B, G.C, G.D, inputs="u", outputs="y")
+    WSi = control.ss(inverse(W_S), inputs="e", outputs="z1")
+    WR_inv = control.tf([eps_effort], [1.0]) if W_R is None else inverse(W_R)
+    WRi = control.ss(WR_inv, inputs="u", outputs="z2")
+    err = control.summing_junction(inputs=["r", "-y"], output="e")
+    rm = control.ss([], [], [], [[1.0]], inputs="r", outputs="rm")
+    Pg = control.interconnect([G, WSi, WRi, err, rm], inplist=["r", "u"], outlist=["z1", "z2", "rm"])
+    Pg = control.ss(Pg.A, Pg.B, Pg.C, Pg.D)
+    Q, CL, gam, rcond = control.hinfsyn(Pg, 1, 1)
+    # The weight asks |1 - G Q| ~ 1e-4 |W_S(0)| at DC, below what the Riccati-based formulas
+    # deliver; rescale Q so that G(0) Q(0) = 1 exactly (a relative change of ~1e-4).
+    g0q0 = complex(np.asarray(plant(0j)).ravel()[0] * np.asarray(Q(0j)).ravel()[0])
+    if abs(g0q0.imag) < 1e-9 and abs(g0q0.real - 1.0) < 1e-2:
+        Q = control.ss(Q.A, Q.B, np.asarray(Q.C) / g0q0.real, np.asarray(Q.D) / g0q0.real)
+    w = np.logspace(-6, 6, 6001)
+    s = 1j * w
+    Qjw = np.asarray(Q(s), dtype=complex).reshape(-1)
+    Gjw = np.asarray(plant(s), dtype=complex).reshape(-1)
+    z1 = (1.0 - Gjw * Qjw) / np.asarray(W_S(s), dtype=complex).reshape(-1)
+    z2 = Qjw * np.asarray(WR_inv(s), dtype=complex).reshape(-1)
+    achieved = float(np.max(np.sqrt(np.abs(z1) ** 2 + np.abs(z2) ** 2)))
+    return {"gamma": float(gam), "gamma_achieved": achieved, "Q": Q}
