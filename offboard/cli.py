@@ -25,6 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "plot": ("offboard.commands.plot", "plot a flight log as PNG figures"),
     "tune": ("offboard.commands.tune", "mixed-sensitivity H-infinity tuning of the gains"),
     "params": ("offboard.commands.params", "push / pull PX4 parameters over MAVLink"),
+    "relay": ("offboard.commands.relay", "fault-injecting UDP relay between a vehicle and a MAVLink client"),
 }
 
 

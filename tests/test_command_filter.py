@@ -284,3 +284,55 @@ def test_invalid_arguments():
     R_f, w_f = f.state
     np.testing.assert_array_equal(R_f, R0)
     np.testing.assert_array_equal(w_f, w)
+
+
+def test_outputs_are_the_state_and_dw_f_is_2_37b_at_it():
+    """After each update: ``state`` is the returned (R_f, w_f), R_f is a rotation, and dw_f is
+    (2.37b) evaluated with the matrices, -wn^2 S^-1(skew(R_d^T R_f)) - 2 xi wn w_f; also
+    across a step command (substeps) and at a half-turn jump."""
+    wn, xi = 30.0, 0.8
+    f = GeometricCommandFilter(wn, xi)
+    rng = np.random.default_rng(5)
+    R_d = R0
+    worst = 0.0
+    for k in range(600):
+        if k == 200:
+            R_d = R_d @ expm_so3(np.radians(120.0) * _unit([0.3, 0.1, 1.0]))  # substeps
+        elif k == 400:
+            R_d = R_d @ expm_so3((math.pi - 1e-3) * _unit([1.0, -0.4, 0.2]))  # near a half turn
+        else:
+            R_d = R_d @ expm_so3(rng.normal(size=3) * 0.01)
+        R_f, w_f, dw_f = f.update(R_d, 0.004)
+        S_R, S_w = f.state
+        np.testing.assert_array_equal(S_R, R_f)
+        np.testing.assert_array_equal(S_w, w_f)
+        assert is_rotation(R_f, tol=1e-12)
+        R_e = R_d.T @ R_f
+        ref = -wn * wn * vee(0.5 * (R_e - R_e.T)) - 2.0 * xi * wn * w_f
+        # error in units of the attitude term: wn^2 times a rotation-vector error (rad)
+        worst = max(worst, float(np.max(np.abs(dw_f - ref))) / (wn * wn))
+    assert worst < 1e-14, worst  # measured 1.4e-15
+
+
+def test_returned_arrays_do_not_alias_the_filter_and_lists_are_accepted():
+    """Writing into the returned arrays does not change the filter; a nested-list R_d gives
+    the same numbers as the ndarray."""
+    a, b = GeometricCommandFilter(30.0), GeometricCommandFilter(30.0)
+    rng = np.random.default_rng(6)
+    R_d = R0
+    for k in range(50):
+        R_d = R_d @ expm_so3(rng.normal(size=3) * 0.02)
+        out_a = a.update(R_d, 0.004)
+        out_b = b.update(R_d.tolist(), 0.004)
+        for x, y, shape in zip(out_a, out_b, ((3, 3), (3,), (3,))):
+            assert type(y) is np.ndarray and y.shape == shape and y.flags.writeable
+            np.testing.assert_array_equal(x, y)
+        R_f, w_f, dw_f = out_a
+        keep_w, keep_dw = w_f.copy(), dw_f.copy()
+        R_f[:] = np.nan  # must touch neither the other outputs nor the state
+        np.testing.assert_array_equal(w_f, keep_w)
+        np.testing.assert_array_equal(dw_f, keep_dw)
+        w_f[:] = np.nan
+        dw_f[:] = np.nan
+    np.testing.assert_array_equal(a.state[0], b.state[0])
+    np.testing.assert_array_equal(a.state[1], b.state[1])

@@ -378,3 +378,70 @@ def test_geodesic_rejects_bad_parameters():
         GeodesicOuterLoop(1.0, 1.0, 0.01, feedforward_mask=(1.0, 1.0))
     with pytest.raises(ValueError):
         GeodesicOuterLoop(1.0, 1.0, 0.01, n=0.5)
+
+
+def _matrix_form(law, R, w, R_d, w_d, dw_d):
+    """(gamma, gamma_dot, w_v, dw_v) of (2.23) with gamma from Prop. 2.2 / (2.25) or from
+    (4.20) / corrected (4.23), all written with numpy matrices."""
+    R_e = R_d.T @ R
+    q = R_e.T @ w_d
+    u = w - q
+    sk = lambda A: 0.5 * (A - A.T)  # noqa: E731
+    if isinstance(law, HierarchicalOuterLoop):
+        g = -vee(sk(law.K_r @ R_e))
+        g_dot = -vee(sk(law.K_r @ R_e @ hat(u)))
+        mask = np.ones(3)
+    else:
+        a, P, Q, R_e, Rd_, k, k_dot = _geodesic_matrix_terms(law, R, w, R_d, w_d)
+        if not law.variable_k:
+            k, k_dot = law.k_max, 0.0
+        g = vee(law.k2 * (R_e.T @ P - P @ R_e) + k * Q @ (R_e.T - R_e) @ Q)
+        g_dot = vee(law.k2 * (Rd_.T @ P - P @ Rd_) + k * Q @ (Rd_.T - Rd_) @ Q
+                    + k_dot * Q @ (R_e.T - R_e) @ Q)
+        mask = law.feedforward_mask
+    return g, g_dot, g + mask * q, g_dot + mask * (-hat(u) @ q + R_e.T @ dw_d)
+
+
+@pytest.mark.parametrize("name", list(LAWS))
+def test_every_law_and_fast_path_matches_the_matrix_form(name):
+    """The hot paths (diagonal K_r, axis e3) and the general ones against the matrix forms of
+    Prop. 2.2 / (2.25) and (4.20) / corrected (4.23), with (2.23), over random states."""
+    law = LAWS[name]
+    rng = np.random.default_rng(41)
+    worst = 0.0
+    for _ in range(200):
+        R, R_d = expm_so3(rng.normal(size=3) * 1.5), expm_so3(rng.normal(size=3) * 1.5)
+        w, w_d, dw_d = rng.normal(size=(3, 3)) * 2.0
+        o = law(R, w, R_d, w_d, dw_d)
+        ref = _matrix_form(law, R, w, R_d, w_d, dw_d)
+        for got, want in zip((o.gamma, o.gamma_dot, o.w_v, o.dw_v), ref):
+            worst = max(worst, float(np.max(np.abs(got - want))))
+        np.testing.assert_allclose(o.R_e, R_d.T @ R, atol=1e-15)
+    assert worst < 1e-12, worst
+
+
+@pytest.mark.parametrize("name", list(LAWS))
+def test_sequence_inputs_and_independent_output_arrays(name):
+    """Nested lists / tuples (the flight loop's quaternion rows and state tuples) give the
+    same numbers as ndarrays; every field is its own writable array, fresh on each call."""
+    law = LAWS[name]
+    rng = np.random.default_rng(42)
+    R, R_d = expm_so3(rng.normal(size=3)), expm_so3(rng.normal(size=3))
+    w, w_d, dw_d = rng.normal(size=(3, 3))
+    o = law(R, w, R_d, w_d, dw_d)
+    o_seq = law(R.tolist(), tuple(w), tuple(map(tuple, R_d)), list(w_d), tuple(dw_d))
+    shapes = {"w_v": (3,), "dw_v": (3,), "R_e": (3, 3), "gamma": (3,), "gamma_dot": (3,)}
+    for f, shape in shapes.items():
+        a, b = getattr(o, f), getattr(o_seq, f)
+        assert type(b) is np.ndarray and b.shape == shape and b.dtype == np.float64
+        assert b.flags.writeable
+        np.testing.assert_array_equal(a, b)
+    # writing into one field leaves the others and the next call untouched
+    before = {f: getattr(o, f).copy() for f in shapes}
+    o.w_v[:] = np.nan
+    o.R_e[:] = np.nan
+    for f in ("dw_v", "gamma", "gamma_dot"):
+        np.testing.assert_array_equal(getattr(o, f), before[f])
+    o2 = law(R, w, R_d, w_d, dw_d)
+    for f in shapes:
+        np.testing.assert_array_equal(getattr(o2, f), before[f])

@@ -158,3 +158,40 @@ def test_for_airframe_thrust_limit():
     pc = PositionController.for_airframe(M, T_max=1.7, saturation=0.7)
     assert pc.thrust_max == pytest.approx(0.9 * 4 * 1.7 * 0.7)
     assert PositionController(M).thrust_max == pytest.approx(0.9 * 4 * 1.7)
+
+
+def test_sequence_inputs_give_the_ndarray_result_and_clamps_are_exact():
+    """Tuples / lists (the flight loop's state and setpoints) give bit-identical forces and
+    flags to ndarrays; the integral saturates at exactly +-i_limit and the vertical at
+    exactly thrust_min / thrust_max (the clamps of (2.16)-(2.19))."""
+    rng = np.random.default_rng(9)
+    lim = (0.5, 1.0, 2.0)
+    a, b = PositionController(M, i_limit=lim), PositionController(M, i_limit=lim)
+    for k in range(3000):
+        p, v, p_d, v_d, a_d = rng.normal(size=(5, 3)) * (5.0 if k % 4 == 0 else 1.0)
+        f_a = a.update(p, v, p_d, v_d, a_d, 0.01)
+        f_b = b.update(tuple(p), list(v), tuple(p_d), list(v_d), tuple(a_d), 0.01)
+        assert type(f_b) is np.ndarray and f_b.shape == (3,)
+        np.testing.assert_array_equal(f_a, f_b)
+        np.testing.assert_array_equal(a.integral, b.integral)
+        assert (a.tilt_limited, a.thrust_limited) == (b.tilt_limited, b.thrust_limited)
+        assert np.all(np.abs(a.integral) <= lim)
+    pc = PositionController(M, i_limit=lim)
+    for _ in range(2000):
+        pc.update(Z, Z, (3.0, -3.0, 3.0), Z, Z, 0.01)
+    assert pc.integral.tolist() == [0.5, -1.0, 2.0]
+    pc = PositionController(M, thrust_max=5.0)
+    assert pc.update(Z, Z, Z, Z, (0.0, 0.0, -100.0), 0.004)[2] == -5.0  # thrust_max
+    assert pc.update(Z, Z, Z, Z, (0.0, 0.0, 100.0), 0.004)[2] == -pc.thrust_min  # free fall
+
+
+def test_desired_attitude_from_a_list_force_and_a_zero_force():
+    f = [0.3, -0.4, -2.9]
+    for build in (desired_attitude_lee, desired_attitude_px4):
+        R_l, T_l = build(f, 0.4)
+        R_a, T_a = build(np.array(f), 0.4)
+        np.testing.assert_array_equal(R_l, R_a)
+        assert T_l == T_a and type(T_l) is float
+        R_0, T_0 = build((0.0, 0.0, 0.0), 0.4)  # zero force: level, zero thrust
+        assert T_0 == 0.0 and np.allclose(R_0 @ E3, E3, atol=0.0)
+        assert R_0.shape == (3, 3) and is_rotation(R_0, tol=1e-15)

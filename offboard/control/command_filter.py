@@ -49,6 +49,13 @@ Properties (tests/test_command_filter.py):
 - against the continuous (2.37) the error is second order in ``dt``, also at large errors
   (a 64 deg lag) and for step commands (compared with the continuous filter driven by the
   same first-order-hold ramp).
+
+Hot path: :meth:`GeometricCommandFilter.update` runs every control step. It is written in
+plain float arithmetic (no small numpy calls): ``R_d`` is read with ``tolist()`` and the state
+is kept as Python floats; the logarithm of the sample-to-sample rotation and both remainder
+evaluations of the ETD2 step are written out inline, the step's ``sin``/``cos`` of ``|eps|``
+serve both ``expm(S(eps))`` and the next step's remainders, ``R_f`` and ``dw_f`` are formed
+once per sample (not per substep), and the three outputs are views of one (5, 3) array.
 """
 
 from __future__ import annotations
@@ -62,12 +69,22 @@ from .so3 import logm_so3
 __all__ = ["GeometricCommandFilter"]
 
 
+_ndarray = np.ndarray
+_fromiter = np.fromiter
+_PI2 = math.pi * math.pi
+#: ``(sin(th)/th, (1 - cos th)/th^2, 1/th^2 - (1 + cos th)/(2 th sin th))`` at ``th = 0``
+#: (the series of :meth:`GeometricCommandFilter._advance` at ``th^2 = 0``)
+_RC0 = (1.0, 0.5, 1.0 / 12.0)
+
+
 def _rows(R) -> list[list[float]]:
-    """3x3 matrix as nested Python floats (fast path for ndarray input)."""
-    try:
-        return R.tolist()
-    except AttributeError:
-        return [[float(v) for v in row] for row in R]
+    """A 3x3 matrix that is not exactly an ``ndarray`` (nested sequences) as Python floats.
+
+    The hot path reads an ``ndarray`` with ``R.tolist()`` and calls this for anything else.
+    """
+    if isinstance(R, _ndarray):  # a subclass
+        return np.asarray(R, dtype=float).tolist()
+    return [[float(v) for v in row] for row in R]
 
 
 def _vec(w) -> list[float]:
@@ -75,120 +92,6 @@ def _vec(w) -> list[float]:
         return w.tolist()
     except AttributeError:
         return [float(v) for v in w]
-
-
-def _log_rotvec(m00, m01, m02, m10, m11, m12, m20, m21, m22) -> tuple[float, float, float]:
-    """Rotation vector (rad) of the rotation ``M``, accurate for small angles.
-
-    Uses ``theta = atan2(sin, cos)`` (``acos`` loses half the digits near 0) and falls back
-    to :func:`so3.logm_so3` near a half turn, where the skew part no longer gives the axis.
-    """
-    vx = m21 - m12
-    vy = m02 - m20
-    vz = m10 - m01
-    c = 0.5 * (m00 + m11 + m22 - 1.0)  # cos(theta)
-    if c < -0.9:
-        M = np.array(((m00, m01, m02), (m10, m11, m12), (m20, m21, m22)))
-        return tuple(logm_so3(M).tolist())
-    s = 0.5 * math.sqrt(vx * vx + vy * vy + vz * vz)  # sin(theta)
-    th = math.atan2(s, c)
-    f = 0.5 + th * th / 12.0 if th < 1e-5 else 0.5 * th / s
-    return (f * vx, f * vy, f * vz)
-
-
-_PI2 = math.pi * math.pi
-
-
-def _remainder(ex, ey, ez, wx, wy, wz, ux, uy, uz, wn2):
-    """Nonlinear remainders of (2.37)-(2.38) in log coordinates ``eps = log(R_d^T R_f)``.
-
-    With ``R_d' = R_d S(u)`` the exact error dynamics are
-    ``eps' = J_r^-1(eps) (w - expm(-S(eps)) u)`` and
-    ``w' = -wn^2 sin(th)/th eps - 2 xi wn w`` (``th = |eps|``). Returns
-    ``(eps' - (w - u), w' - (-wn^2 eps - 2 xi wn w))``, i.e. what the linear model
-    ``eps' = w - u, w' = -wn^2 eps - 2 xi wn w`` leaves out: the first is of order
-    ``|eps| |w|``, ``|eps| |u|`` (zero when ``eps``, ``w`` and ``u`` are parallel), the second of
-    order ``|eps|^3``.
-    """
-    th2 = ex * ex + ey * ey + ez * ez
-    if th2 < 1e-4:
-        s = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0)  # sin(th)/th
-        cb = 0.5 - th2 / 24.0  # (1 - cos th)/th^2
-        cj = (1.0 + th2 / 60.0) / 12.0  # 1/th^2 - (1 + cos th)/(2 th sin th)
-    else:
-        th = math.sqrt(th2)
-        sn, cs = math.sin(th), math.cos(th)
-        s = sn / th
-        cb = (1.0 - cs) / th2
-        cj = 1.0 / th2 - (1.0 + cs) / (2.0 * th * sn) if abs(sn) > 1e-12 else 1.0 / th2
-    # expm(-S(eps)) u = u - s eps x u + cb eps x (eps x u)
-    px = ey * uz - ez * uy
-    py = ez * ux - ex * uz
-    pz = ex * uy - ey * ux
-    qx = ey * pz - ez * py
-    qy = ez * px - ex * pz
-    qz = ex * py - ey * px
-    # v = w - expm(-S(eps)) u
-    vx = wx - ux + s * px - cb * qx
-    vy = wy - uy + s * py - cb * qy
-    vz = wz - uz + s * pz - cb * qz
-    # J_r^-1(eps) v = v + 1/2 eps x v + cj eps x (eps x v)
-    px = ey * vz - ez * vy
-    py = ez * vx - ex * vz
-    pz = ex * vy - ey * vx
-    qx = ey * pz - ez * py
-    qy = ez * px - ex * pz
-    qz = ex * py - ey * px
-    f = wn2 * (1.0 - s)
-    return (
-        vx + 0.5 * px + cj * qx - (wx - ux),
-        vy + 0.5 * py + cj * qy - (wy - uy),
-        vz + 0.5 * pz + cj * qz - (wz - uz),
-        f * ex,
-        f * ey,
-        f * ez,
-    )
-
-
-def _mul_expm(R, x: float, y: float, z: float):
-    """``R expm(S((x, y, z)))`` for nested-float ``R`` (Rodrigues, Eq. (2.2)).
-
-    Returns the product (nested lists) and ``sin(th)/th``.
-    """
-    th2 = x * x + y * y + z * z
-    if th2 < 1e-12:
-        a = 1.0 - th2 / 6.0
-        b = 0.5 - th2 / 24.0
-    else:
-        th = math.sqrt(th2)
-        a = math.sin(th) / th
-        b = (1.0 - math.cos(th)) / th2
-    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
-    ax, ay, az = a * x, a * y, a * z
-    E00 = 1.0 - b * (y * y + z * z)
-    E11 = 1.0 - b * (x * x + z * z)
-    E22 = 1.0 - b * (x * x + y * y)
-    E01, E10 = bxy - az, bxy + az
-    E02, E20 = bxz + ay, bxz - ay
-    E12, E21 = byz - ax, byz + ax
-    (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = R
-    return [
-        [
-            d00 * E00 + d01 * E10 + d02 * E20,
-            d00 * E01 + d01 * E11 + d02 * E21,
-            d00 * E02 + d01 * E12 + d02 * E22,
-        ],
-        [
-            d10 * E00 + d11 * E10 + d12 * E20,
-            d10 * E01 + d11 * E11 + d12 * E21,
-            d10 * E02 + d11 * E12 + d12 * E22,
-        ],
-        [
-            d20 * E00 + d21 * E10 + d22 * E20,
-            d20 * E01 + d21 * E11 + d22 * E21,
-            d20 * E02 + d21 * E12 + d22 * E22,
-        ],
-    ], a
 
 
 class GeometricCommandFilter:
@@ -209,7 +112,8 @@ class GeometricCommandFilter:
     ``update`` returns the filtered attitude ``R_f = R_d^f``, the body-frame rate
     ``w_f = w_d^f`` (rad/s) and its derivative ``dw_f`` (rad/s^2). Per DESIGN.md the outer
     loop should take ``R_e`` from the *unfiltered* ``R_d`` and use only ``w_f`` and ``dw_f``
-    from this filter as the feedforward ``w_d``, ``dw_d``.
+    from this filter as the feedforward ``w_d``, ``dw_d``. The three arrays are new on every
+    call (views of one (5, 3) array); writing into them does not affect the filter.
 
     The first ``update`` after construction (without ``reset``) initializes the filter on the
     given ``R_d`` with zero rate, so there is no start-up transient. See the module docstring
@@ -234,24 +138,24 @@ class GeometricCommandFilter:
         self.max_substep_angle = max_substep_angle
         self._sub2 = max_substep_angle * max_substep_angle
         self._coefs: dict[float, tuple[float, ...]] = {}  # step -> transition coefficients
-        self._R = None  # R_f, nested floats
-        self._Rd = None  # last R_d, nested floats
+        self._out = None  # outputs (R_f row-major, w_f, dw_f): 15 floats
+        self._Rd = None  # last R_d sample, rows of floats
         self._eps = (0.0, 0.0, 0.0)  # log(R_d^T R_f), rad, at the current state
-        self._w = (0.0, 0.0, 0.0)
-        self._dw = (0.0, 0.0, 0.0)
+        self._rc = _RC0  # remainder coefficients (s, cb, cj) of the current eps
+        self._w = (0.0, 0.0, 0.0)  # w_f, rad/s
 
     # ------------------------------------------------------------------ state
     @property
     def initialized(self) -> bool:
         """True once ``reset`` or a first ``update`` has set the state."""
-        return self._R is not None
+        return self._out is not None
 
     @property
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """Current ``(R_f, w_f)`` (copies); raises if the filter is not initialized."""
-        if self._R is None:
+        if self._out is None:
             raise RuntimeError("filter not initialized: call reset() or update() first")
-        return np.array(self._R), np.array(self._w)
+        return np.array(self._out[:9]).reshape(3, 3), np.array(self._w)
 
     def reset(self, R_d: np.ndarray, w: np.ndarray | None = None) -> None:
         """Set ``R_f := R_d`` and ``w_f := w`` (rad/s, body) or zero.
@@ -259,19 +163,25 @@ class GeometricCommandFilter:
         ``R_d`` is also taken as the previous desired-attitude sample for the first-order
         hold of the next ``update``.
         """
-        R = [[float(v) for v in row] for row in _rows(R_d)]
+        R = R_d.tolist() if type(R_d) is _ndarray else _rows(R_d)
+        R = [[float(v) for v in row] for row in R]
         if len(R) != 3 or any(len(row) != 3 for row in R):
             raise ValueError("R_d must be 3x3")
         w = (0.0, 0.0, 0.0) if w is None else tuple(float(v) for v in _vec(w))
         if len(w) != 3:
             raise ValueError("w must have 3 components")
-        self._R = R
         self._Rd = R
         self._eps = (0.0, 0.0, 0.0)
+        self._rc = _RC0
         self._w = w
         # (2.37b) at the reset state: the error is zero, only the damping term remains.
         c = self._2xwn
-        self._dw = (-c * w[0], -c * w[1], -c * w[2])
+        self._out = (*R[0], *R[1], *R[2], *w, -c * w[0], -c * w[1], -c * w[2])
+
+    def _outputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(R_f, w_f, dw_f)``: views of one (5, 3) array made from ``self._out``."""
+        out = _fromiter(self._out, float, 15).reshape(5, 3)
+        return out[0:3], out[3], out[4]
 
     # ------------------------------------------------------------ discretization
     def _transition(self, dt: float) -> tuple[float, ...]:
@@ -363,45 +273,109 @@ class GeometricCommandFilter:
         dw_f : ndarray, shape (3,)
             Its derivative from (2.37b) at the new state, rad/s^2.
         """
-        if self._R is None:
+        if self._out is None:
             self.reset(R_d)
-            return np.array(self._R), np.array(self._w), np.array(self._dw)
+            return self._outputs()
         if not dt > 0.0:
             raise ValueError(f"dt must be positive, got {dt}")
-        Rd = _rows(R_d)
-        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = A = self._Rd
+        # hot path, plain float math (see the module docstring)
+        Rd = R_d.tolist() if type(R_d) is _ndarray else _rows(R_d)
         (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = Rd
-        # delta = log(R_d,k^T R_d,k+1): desired rotation over the step (first-order hold)
-        dx, dy, dz = _log_rotvec(
-            a00 * d00 + a10 * d10 + a20 * d20,
-            a00 * d01 + a10 * d11 + a20 * d21,
-            a00 * d02 + a10 * d12 + a20 * d22,
-            a01 * d00 + a11 * d10 + a21 * d20,
-            a01 * d01 + a11 * d11 + a21 * d21,
-            a01 * d02 + a11 * d12 + a21 * d22,
-            a02 * d00 + a12 * d10 + a22 * d20,
-            a02 * d01 + a12 * d11 + a22 * d21,
-            a02 * d02 + a12 * d12 + a22 * d22,
-        )
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = self._Rd
+        # delta = log(M), M = R_d,k^T R_d,k+1: desired rotation over the step (first-order
+        # hold). theta = atan2(sin, cos) (acos loses half the digits near 0); near a half
+        # turn the skew part no longer gives the axis and so3.logm_so3 is used.
+        m00 = a00 * d00 + a10 * d10 + a20 * d20
+        m01 = a00 * d01 + a10 * d11 + a20 * d21
+        m02 = a00 * d02 + a10 * d12 + a20 * d22
+        m10 = a01 * d00 + a11 * d10 + a21 * d20
+        m11 = a01 * d01 + a11 * d11 + a21 * d21
+        m12 = a01 * d02 + a11 * d12 + a21 * d22
+        m20 = a02 * d00 + a12 * d10 + a22 * d20
+        m21 = a02 * d01 + a12 * d11 + a22 * d21
+        m22 = a02 * d02 + a12 * d12 + a22 * d22
+        c = 0.5 * (m00 + m11 + m22 - 1.0)  # cos(theta)
+        if c < -0.9:
+            M = np.array(((m00, m01, m02), (m10, m11, m12), (m20, m21, m22)))
+            dx, dy, dz = logm_so3(M).tolist()
+        else:
+            vx, vy, vz = m21 - m12, m02 - m20, m10 - m01
+            s = 0.5 * math.sqrt(vx * vx + vy * vy + vz * vz)  # sin(theta)
+            th = math.atan2(s, c)
+            f = 0.5 + th * th / 12.0 if th < 1e-5 else 0.5 * th / s
+            dx, dy, dz = f * vx, f * vy, f * vz
+        # desired body rate of the ramp R_d(t) = R_d,k expm(S(u) (t - t_k))
         v = 1.0 / dt
-        u = (dx * v, dy * v, dz * v)
+        ux, uy, uz = dx * v, dy * v, dz * v
         ang2 = dx * dx + dy * dy + dz * dz
         if ang2 <= self._sub2:
-            self._advance(Rd, u, dt)
+            a, b = self._advance(ux, uy, uz, dt)
         else:
-            # a jump of R_d: integrate the first-order-hold ramp in substeps of at most
-            # max_substep_angle, along the geodesic R_d,k expm(S(delta) j/m)
+            # a jump of R_d: integrate the same ramp in m substeps of at most
+            # max_substep_angle (the error dynamics involve the ramp only through u)
             m = int(math.ceil(math.sqrt(ang2) / self.max_substep_angle))
             h = dt / m
-            for j in range(1, m):
-                f = j / m
-                self._advance(_mul_expm(A, f * dx, f * dy, f * dz)[0], u, h)
-            self._advance(Rd, u, h)
+            for _ in range(m):
+                a, b = self._advance(ux, uy, uz, h)
         self._Rd = Rd
-        return np.array(self._R), np.array(self._w), np.array(self._dw)
+        # R_f = R_d,k+1 expm(S(eps)), expm(S(eps)) = I + a S(eps) + b S(eps)^2 (Eq. (2.2))
+        x, y, z = self._eps
+        xx, yy, zz = x * x, y * y, z * z
+        bx_ = b * x
+        bxy, bxz, byz = bx_ * y, bx_ * z, b * y * z
+        ax, ay, az = a * x, a * y, a * z
+        E00 = 1.0 - b * (yy + zz)
+        E11 = 1.0 - b * (xx + zz)
+        E22 = 1.0 - b * (xx + yy)
+        E01, E10 = bxy - az, bxy + az
+        E02, E20 = bxz + ay, bxz - ay
+        E12, E21 = byz - ax, byz + ax
+        wx, wy, wz = self._w
+        # (2.37b) at the new state: S^-1(skew(expm(S(eps)))) = sin(th)/th eps = a eps
+        c, g = self._2xwn, -self._wn2 * a
+        vals = self._out = (
+            d00 * E00 + d01 * E10 + d02 * E20,  # R_f, row-major
+            d00 * E01 + d01 * E11 + d02 * E21,
+            d00 * E02 + d01 * E12 + d02 * E22,
+            d10 * E00 + d11 * E10 + d12 * E20,
+            d10 * E01 + d11 * E11 + d12 * E21,
+            d10 * E02 + d11 * E12 + d12 * E22,
+            d20 * E00 + d21 * E10 + d22 * E20,
+            d20 * E01 + d21 * E11 + d22 * E21,
+            d20 * E02 + d21 * E12 + d22 * E22,
+            wx, wy, wz,  # w_f
+            g * x - c * wx, g * y - c * wy, g * z - c * wz,  # dw_f
+        )
+        out = _fromiter(vals, float, 15).reshape(5, 3)  # as _outputs
+        return out[0:3], out[3], out[4]
 
-    def _advance(self, Rd, u, h: float) -> None:
-        """One ETD2 step of length ``h`` ending on ``Rd`` (nested floats), desired rate ``u``."""
+    def _advance(self, ux: float, uy: float, uz: float, h: float) -> tuple[float, float]:
+        """One ETD2 step of length ``h`` of ``(eps, w_f)`` for the desired rate ``u`` (rad/s).
+
+        Nonlinear remainders of (2.37)-(2.38) in log coordinates ``eps = log(R_d^T R_f)``:
+        with ``R_d' = R_d S(u)`` the exact error dynamics are
+        ``eps' = J_r^-1(eps) (w - expm(-S(eps)) u)`` and
+        ``w' = -wn^2 sin(th)/th eps - 2 xi wn w`` (``th = |eps|``). The remainders
+        ``N(eps, w) = (eps' - (w - u), w' - (-wn^2 eps - 2 xi wn w))`` are what the linear model
+        ``eps' = w - u, w' = -wn^2 eps - 2 xi wn w`` leaves out: the first is of order
+        ``|eps| |w|``, ``|eps| |u|`` (zero when ``eps``, ``w`` and ``u`` are parallel), the
+        second of order ``|eps|^3``. They are evaluated twice per step, at the start
+        (``E, W``) and at the predictor (``F, V``), written out inline (hot path) with::
+
+            expm(-S(eps)) u = u - s eps x u + cb eps x (eps x u)
+            J_r^-1(eps) v   = v + 1/2 eps x v + cj eps x (eps x v)
+            s = sin(th)/th, cb = (1 - cos th)/th^2, cj = 1/th^2 - (1 + cos th)/(2 th sin th)
+
+        (series below ``th^2 = 1e-4``). ``s``, ``cb``, ``cj`` at the start of a step are those
+        computed at the end of the previous one (``self._rc``), together with the Rodrigues
+        coefficients of ``expm(S(eps))`` (Eq. (2.2)), which share ``th``.
+
+        Returns
+        -------
+        a, b : float
+            ``sin(th)/th`` and ``(1 - cos th)/th^2`` of the new ``eps``, for
+            ``R_f = R_d expm(S(eps))``.
+        """
         coef = self._coefs.get(h)
         if coef is None:
             if len(self._coefs) > 8:
@@ -409,21 +383,74 @@ class GeometricCommandFilter:
             coef = self._coefs[h] = self._transition(float(h))
         p11, p12, p21, p22, g1, g2, n1, n2, l1, l2, m1, m2 = coef
         wn2 = self._wn2
-        ux, uy, uz = u
         # state: eps = log(R_d^T R_f) (rad) and w_f, at the start of the step
         ex, ey, ez = self._eps
         wx, wy, wz = self._w
-        Ex, Ey, Ez, Wx, Wy, Wz = _remainder(ex, ey, ez, wx, wy, wz, ux, uy, uz, wn2)
+        # --- remainders at the start of the step: (E, W) = N(eps, w)
+        s, cb, cj = self._rc
+        px = ey * uz - ez * uy  # eps x u
+        py = ez * ux - ex * uz
+        pz = ex * uy - ey * ux
+        qx = ey * pz - ez * py  # eps x (eps x u)
+        qy = ez * px - ex * pz
+        qz = ex * py - ey * px
+        rx, ry, rz = wx - ux, wy - uy, wz - uz  # w - u
+        vx = rx + s * px - cb * qx  # v = w - expm(-S(eps)) u
+        vy = ry + s * py - cb * qy
+        vz = rz + s * pz - cb * qz
+        px = ey * vz - ez * vy  # eps x v
+        py = ez * vx - ex * vz
+        pz = ex * vy - ey * vx
+        qx = ey * pz - ez * py  # eps x (eps x v)
+        qy = ez * px - ex * pz
+        qz = ex * py - ey * px
+        Ex = vx + 0.5 * px + cj * qx - rx  # J_r^-1(eps) v - (w - u)
+        Ey = vy + 0.5 * py + cj * qy - ry
+        Ez = vz + 0.5 * pz + cj * qz - rz
+        f = wn2 * (1.0 - s)
+        Wx, Wy, Wz = f * ex, f * ey, f * ez
         # predictor: exact linear step with u and the remainders held (ETD1)
-        bx = p11 * ex + p12 * wx + g1 * (ux - Ex) + n1 * Wx
-        by = p11 * ey + p12 * wy + g1 * (uy - Ey) + n1 * Wy
-        bz = p11 * ez + p12 * wz + g1 * (uz - Ez) + n1 * Wz
-        cx = p21 * ex + p22 * wx + g2 * (ux - Ex) + n2 * Wx
-        cy = p21 * ey + p22 * wy + g2 * (uy - Ey) + n2 * Wy
-        cz = p21 * ez + p22 * wz + g2 * (uz - Ez) + n2 * Wz
-        # corrector: remainders varying linearly over the step (ETD2)
-        Fx, Fy, Fz, Vx, Vy, Vz = _remainder(bx, by, bz, cx, cy, cz, ux, uy, uz, wn2)
-        Fx, Fy, Fz, Vx, Vy, Vz = Fx - Ex, Fy - Ey, Fz - Ez, Vx - Wx, Vy - Wy, Vz - Wz
+        ix, iy, iz = ux - Ex, uy - Ey, uz - Ez  # input of the eps' equation, held
+        bx = p11 * ex + p12 * wx + g1 * ix + n1 * Wx
+        by = p11 * ey + p12 * wy + g1 * iy + n1 * Wy
+        bz = p11 * ez + p12 * wz + g1 * iz + n1 * Wz
+        cx = p21 * ex + p22 * wx + g2 * ix + n2 * Wx
+        cy = p21 * ey + p22 * wy + g2 * iy + n2 * Wy
+        cz = p21 * ez + p22 * wz + g2 * iz + n2 * Wz
+        # --- remainders at the predictor: (F, V) = N(b, c), same formulas
+        th2 = bx * bx + by * by + bz * bz
+        if th2 < 1e-4:
+            s = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0)  # sin(th)/th
+            cb = 0.5 - th2 / 24.0  # (1 - cos th)/th^2
+            cj = (1.0 + th2 / 60.0) / 12.0  # 1/th^2 - (1 + cos th)/(2 th sin th)
+        else:
+            th = math.sqrt(th2)
+            sn, cs = math.sin(th), math.cos(th)
+            s = sn / th
+            cb = (1.0 - cs) / th2
+            cj = 1.0 / th2 - (1.0 + cs) / (2.0 * th * sn) if abs(sn) > 1e-12 else 1.0 / th2
+        px = by * uz - bz * uy
+        py = bz * ux - bx * uz
+        pz = bx * uy - by * ux
+        qx = by * pz - bz * py
+        qy = bz * px - bx * pz
+        qz = bx * py - by * px
+        rx, ry, rz = cx - ux, cy - uy, cz - uz
+        vx = rx + s * px - cb * qx
+        vy = ry + s * py - cb * qy
+        vz = rz + s * pz - cb * qz
+        px = by * vz - bz * vy
+        py = bz * vx - bx * vz
+        pz = bx * vy - by * vx
+        qx = by * pz - bz * py
+        qy = bz * px - bx * pz
+        qz = bx * py - by * px
+        f = wn2 * (1.0 - s)
+        # corrector: remainders varying linearly over the step (ETD2), increments F - E, V - W
+        Fx = vx + 0.5 * px + cj * qx - rx - Ex
+        Fy = vy + 0.5 * py + cj * qy - ry - Ey
+        Fz = vz + 0.5 * pz + cj * qz - rz - Ez
+        Vx, Vy, Vz = f * bx - Wx, f * by - Wy, f * bz - Wz
         x = bx + l1 * Fx + m1 * Vx
         y = by + l1 * Fy + m1 * Vy
         z = bz + l1 * Fz + m1 * Vz
@@ -435,10 +462,27 @@ class GeometricCommandFilter:
         if th2 > _PI2:
             k = 1.0 - 2.0 * math.pi / math.sqrt(th2)
             x, y, z = k * x, k * y, k * z
-        # R_f = R_d expm(S(eps))
-        self._R, a = _mul_expm(Rd, x, y, z)
+            th2 = x * x + y * y + z * z
+        # th = |eps|: remainder coefficients of the next step and Rodrigues' a, b (a = s and
+        # b = cb where both are the closed forms; Rodrigues' series is used below 1e-12)
+        if th2 < 1e-4:
+            s = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0)
+            cb = 0.5 - th2 / 24.0
+            cj = (1.0 + th2 / 60.0) / 12.0
+            if th2 < 1e-12:
+                a = 1.0 - th2 / 6.0
+                b = 0.5 - th2 / 24.0
+            else:
+                th = math.sqrt(th2)
+                a = math.sin(th) / th
+                b = (1.0 - math.cos(th)) / th2
+        else:
+            th = math.sqrt(th2)
+            sn, cs = math.sin(th), math.cos(th)
+            a = s = sn / th
+            b = cb = (1.0 - cs) / th2
+            cj = 1.0 / th2 - (1.0 + cs) / (2.0 * th * sn) if abs(sn) > 1e-12 else 1.0 / th2
+        self._rc = (s, cb, cj)
         self._eps = (x, y, z)
         self._w = (wx, wy, wz)
-        # (2.37b) at the new state: S^-1(skew(expm(S(eps)))) = sin(th)/th eps = a eps
-        c = self._2xwn
-        self._dw = (-wn2 * a * x - c * wx, -wn2 * a * y - c * wy, -wn2 * a * z - c * wz)
+        return a, b

@@ -24,7 +24,9 @@ with ``gamma_R - w_e = w - R_e^T w_d``; (4.23) is printed with ``k`` and ``k'`` 
 misprints); the corrected forms are used.
 
 Hot path: both ``__call__`` are written in plain float arithmetic (no small numpy calls);
-they read the inputs with ``tolist()`` and build the five output arrays once.
+they read ``ndarray`` inputs with ``tolist()`` and build the five output arrays as views of one
+(7, 3) array made by a single ``np.fromiter`` (rows ``w_v``, ``dw_v``, ``R_e`` (3 rows),
+``gamma``, ``gamma_dot``).
 """
 
 from __future__ import annotations
@@ -55,6 +57,9 @@ __all__ = [
 class OuterLoopOutput(NamedTuple):
     """Outer-loop output, all in body-frame components.
 
+    The loops return new arrays on every call: the five fields are views of the rows of one
+    (7, 3) array (writable, disjoint).
+
     Attributes
     ----------
     w_v : ndarray, shape (3,)
@@ -76,18 +81,27 @@ class OuterLoopOutput(NamedTuple):
     gamma_dot: np.ndarray
 
 
+_ndarray = np.ndarray
+_fromiter = np.fromiter
+_tuple_new = tuple.__new__  # builds an OuterLoopOutput without its Python-level __new__
+
+
 def _rows(R) -> list[list[float]]:
-    try:
-        return R.tolist()
-    except AttributeError:
-        return [[float(v) for v in row] for row in R]
+    """A 3x3 matrix that is not exactly an ``ndarray`` (nested sequences) as Python floats.
+
+    The hot path reads an ``ndarray`` with ``R.tolist()`` and calls this for anything else.
+    """
+    if isinstance(R, _ndarray):  # a subclass
+        return np.asarray(R, dtype=float).tolist()
+    (a, b, c), (d, e, f), (g, h, i) = R
+    return [[float(a), float(b), float(c)], [float(d), float(e), float(f)],
+            [float(g), float(h), float(i)]]
 
 
 def _vec(w) -> list[float]:
-    try:
-        return w.tolist()
-    except AttributeError:
-        return [float(v) for v in w]
+    """A 3-vector that is not exactly an ``ndarray`` as Python floats (see :func:`_rows`)."""
+    x, y, z = w
+    return [float(x), float(y), float(z)]
 
 
 # --------------------------------------------------------------------------- gains
@@ -276,6 +290,9 @@ class HierarchicalOuterLoop:
         self.K_bar = kr_to_kbar(K)
         self.check = chk
         self._K = tuple(float(v) for v in K.ravel())
+        # hot path: a diagonal K_r (Table 6.4) skips the zero products of R_e^T K_r
+        diagonal = not np.any(K - np.diag(np.diag(K)))
+        self._K_diag = tuple(float(v) for v in np.diag(K)) if diagonal else None
 
     def __call__(self, R, w, R_d, w_d, dw_d) -> OuterLoopOutput:
         """Evaluate (2.21a), (2.23a), (2.30), (2.23b).
@@ -296,11 +313,14 @@ class HierarchicalOuterLoop:
         -------
         OuterLoopOutput
         """
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _rows(R)
-        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = _rows(R_d)
-        wx, wy, wz = _vec(w)
-        ax, ay, az = _vec(w_d)
-        bx, by, bz = _vec(dw_d)
+        # ndarray inputs read with tolist() (hot path), other sequences with float()
+        Rr = R.tolist() if type(R) is _ndarray else _rows(R)
+        Rdr = R_d.tolist() if type(R_d) is _ndarray else _rows(R_d)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = Rr
+        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = Rdr
+        wx, wy, wz = w.tolist() if type(w) is _ndarray else _vec(w)
+        ax, ay, az = w_d.tolist() if type(w_d) is _ndarray else _vec(w_d)
+        bx, by, bz = dw_d.tolist() if type(dw_d) is _ndarray else _vec(dw_d)
         # R_e = R_d^T R (2.21a)
         e00 = d00 * r00 + d10 * r10 + d20 * r20
         e01 = d00 * r01 + d10 * r11 + d20 * r21
@@ -311,17 +331,24 @@ class HierarchicalOuterLoop:
         e20 = d02 * r00 + d12 * r10 + d22 * r20
         e21 = d02 * r01 + d12 * r11 + d22 * r21
         e22 = d02 * r02 + d12 * r12 + d22 * r22
-        k00, k01, k02, k10, k11, k12, k20, k21, k22 = self._K
         # A = R_e^T K_r = (K_r R_e)^T for symmetric K_r
-        A00 = e00 * k00 + e10 * k10 + e20 * k20
-        A01 = e00 * k01 + e10 * k11 + e20 * k21
-        A02 = e00 * k02 + e10 * k12 + e20 * k22
-        A10 = e01 * k00 + e11 * k10 + e21 * k20
-        A11 = e01 * k01 + e11 * k11 + e21 * k21
-        A12 = e01 * k02 + e11 * k12 + e21 * k22
-        A20 = e02 * k00 + e12 * k10 + e22 * k20
-        A21 = e02 * k01 + e12 * k11 + e22 * k21
-        A22 = e02 * k02 + e12 * k12 + e22 * k22
+        if self._K_diag is not None:
+            # diagonal K_r: A_ij = (R_e)_ji k_j, the general form without its zero products
+            k0, k1, k2 = self._K_diag
+            A00, A01, A02 = e00 * k0, e10 * k1, e20 * k2
+            A10, A11, A12 = e01 * k0, e11 * k1, e21 * k2
+            A20, A21, A22 = e02 * k0, e12 * k1, e22 * k2
+        else:
+            k00, k01, k02, k10, k11, k12, k20, k21, k22 = self._K
+            A00 = e00 * k00 + e10 * k10 + e20 * k20
+            A01 = e00 * k01 + e10 * k11 + e20 * k21
+            A02 = e00 * k02 + e10 * k12 + e20 * k22
+            A10 = e01 * k00 + e11 * k10 + e21 * k20
+            A11 = e01 * k01 + e11 * k11 + e21 * k21
+            A12 = e01 * k02 + e11 * k12 + e21 * k22
+            A20 = e02 * k00 + e12 * k10 + e22 * k20
+            A21 = e02 * k01 + e12 * k11 + e22 * k21
+            A22 = e02 * k02 + e12 * k12 + e22 * k22
         # gamma_R = -S^-1(skew(K_r R_e)) = S^-1(skew(A))  (Prop. 2.2)
         gx = 0.5 * (A21 - A12)
         gy = 0.5 * (A02 - A20)
@@ -340,13 +367,15 @@ class HierarchicalOuterLoop:
         dvx = hx - (uy * qz - uz * qy) + (e00 * bx + e10 * by + e20 * bz)
         dvy = hy - (uz * qx - ux * qz) + (e01 * bx + e11 * by + e21 * bz)
         dvz = hz - (ux * qy - uy * qx) + (e02 * bx + e12 * by + e22 * bz)
-        return OuterLoopOutput(
-            np.array((gx + qx, gy + qy, gz + qz)),
-            np.array((dvx, dvy, dvz)),
-            np.array(((e00, e01, e02), (e10, e11, e12), (e20, e21, e22))),
-            np.array((gx, gy, gz)),
-            np.array((hx, hy, hz)),
-        )
+        # one (7, 3) array; the fields are views of its rows (module docstring)
+        A = _fromiter((
+            gx + qx, gy + qy, gz + qz,  # w_v
+            dvx, dvy, dvz,  # dw_v
+            e00, e01, e02, e10, e11, e12, e20, e21, e22,  # R_e
+            gx, gy, gz,  # gamma
+            hx, hy, hz,  # gamma_dot
+        ), float, 21).reshape(7, 3)
+        return _tuple_new(OuterLoopOutput, (A[0], A[1], A[2:5], A[5], A[6]))
 
 
 # ---------------------------------------------------------------------- geodesic
@@ -462,8 +491,11 @@ class GeodesicOuterLoop:
         self.Q = np.eye(3) - self.P
         self.feedforward_mask = m
         self._a = tuple(a.tolist())
+        # hot path: a = e3 (a multirotor's thrust axis) skips the zero products of the general form
+        self._e3 = self._a == (0.0, 0.0, 1.0)
         self._m = tuple(m.tolist())
         self._n_int = int(n) if n == int(n) else n
+        self._n1 = self._n_int - 1
 
     def k(self, psi):
         """``k(Psi)`` (4.21) of this loop (``k_max`` in constant-k mode)."""
@@ -493,11 +525,14 @@ class GeodesicOuterLoop:
         -------
         OuterLoopOutput
         """
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _rows(R)
-        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = _rows(R_d)
-        wx, wy, wz = _vec(w)
-        fx, fy, fz = _vec(w_d)
-        bx, by, bz = _vec(dw_d)
+        # ndarray inputs read with tolist() (hot path), other sequences with float()
+        Rr = R.tolist() if type(R) is _ndarray else _rows(R)
+        Rdr = R_d.tolist() if type(R_d) is _ndarray else _rows(R_d)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = Rr
+        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = Rdr
+        wx, wy, wz = w.tolist() if type(w) is _ndarray else _vec(w)
+        fx, fy, fz = w_d.tolist() if type(w_d) is _ndarray else _vec(w_d)
+        bx, by, bz = dw_d.tolist() if type(dw_d) is _ndarray else _vec(dw_d)
         # R_e = R_d^T R (2.21a)
         e00 = d00 * r00 + d10 * r10 + d20 * r20
         e01 = d00 * r01 + d10 * r11 + d20 * r21
@@ -508,15 +543,24 @@ class GeodesicOuterLoop:
         e20 = d02 * r00 + d12 * r10 + d22 * r20
         e21 = d02 * r01 + d12 * r11 + d22 * r21
         e22 = d02 * r02 + d12 * r12 + d22 * r22
+        # Where a = e3 (self._e3) the formulas are those of the general a with a = (0, 0, 1)
+        # substituted, i.e. without their zero products: the same numbers (up to the sign
+        # of zero results) in fewer operations.
+        e3 = self._e3
         ax, ay, az = self._a
         # c = R_e^T a ; cos(theta) = a^T R_e a = a . c (4.22b); Psi (4.22a)
-        cx = e00 * ax + e10 * ay + e20 * az
-        cy = e01 * ax + e11 * ay + e21 * az
-        cz = e02 * ax + e12 * ay + e22 * az
-        psi = 0.5 * (1.0 - (ax * cx + ay * cy + az * cz))
-        psi = 0.0 if psi < 0.0 else (1.0 if psi > 1.0 else psi)
         # a . S^-1(skew(R_e)) (the full-attitude term, Q S(v) Q = (a . v) S(a))
-        av = 0.5 * (ax * (e21 - e12) + ay * (e02 - e20) + az * (e10 - e01))
+        if e3:
+            cx, cy, cz = e20, e21, e22
+            psi = 0.5 * (1.0 - cz)
+            av = 0.5 * (e10 - e01)
+        else:
+            cx = e00 * ax + e10 * ay + e20 * az
+            cy = e01 * ax + e11 * ay + e21 * az
+            cz = e02 * ax + e12 * ay + e22 * az
+            psi = 0.5 * (1.0 - (ax * cx + ay * cy + az * cz))
+            av = 0.5 * (ax * (e21 - e12) + ay * (e02 - e20) + az * (e10 - e01))
+        psi = 0.0 if psi < 0.0 else (1.0 if psi > 1.0 else psi)
         # q = R_e^T w_d, u = w - R_e^T w_d, R_e' = R_e S(u) (A.7)
         qx = e00 * fx + e10 * fy + e20 * fz
         qy = e01 * fx + e11 * fy + e21 * fz
@@ -528,14 +572,17 @@ class GeodesicOuterLoop:
         pz = cx * uy - cy * ux
         # a . S^-1(skew(R_e S(u))) = a . (tr(R_e) u - R_e^T u) / 2
         tr = e00 + e11 + e22
-        av_dot = 0.5 * (
-            tr * (ax * ux + ay * uy + az * uz)
-            - (
-                (e00 * ax + e01 * ay + e02 * az) * ux  # a . R_e^T u = (R_e a) . u
-                + (e10 * ax + e11 * ay + e12 * az) * uy
-                + (e20 * ax + e21 * ay + e22 * az) * uz
+        if e3:
+            av_dot = 0.5 * (tr * uz - (e02 * ux + e12 * uy + e22 * uz))
+        else:
+            av_dot = 0.5 * (
+                tr * (ax * ux + ay * uy + az * uz)
+                - (
+                    (e00 * ax + e01 * ay + e02 * az) * ux  # a . R_e^T u = (R_e a) . u
+                    + (e10 * ax + e11 * ay + e12 * az) * uy
+                    + (e20 * ax + e21 * ay + e22 * az) * uz
+                )
             )
-        )
         k2 = self.k2
         if self.variable_k:
             n = self._n_int
@@ -543,30 +590,37 @@ class GeodesicOuterLoop:
             om = 1.0 - psi
             k = kmax * om**n + kmin * psi**n
             # Psi' = -1/2 a^T R_e' a = -1/2 a . c' (4.24b corrected); k' (4.24a)
-            psi_dot = -0.5 * (ax * px + ay * py + az * pz)
-            k_dot = n * (kmin * psi ** (n - 1) - kmax * om ** (n - 1)) * psi_dot
+            psi_dot = -0.5 * pz if e3 else -0.5 * (ax * px + ay * py + az * pz)
+            n1 = self._n1  # n - 1
+            k_dot = n * (kmin * psi**n1 - kmax * om**n1) * psi_dot
         else:
             k = self.k_max
             k_dot = 0.0
         # gamma = k2 a x c - 2 k (a . v) a (4.20)
-        s = -2.0 * k * av
-        gx = k2 * (ay * cz - az * cy) + s * ax
-        gy = k2 * (az * cx - ax * cz) + s * ay
-        gz = k2 * (ax * cy - ay * cx) + s * az
         # gamma' = k2 a x c' - 2 k (a . v') a - 2 k' (a . v) a (4.23 corrected)
-        s = -2.0 * (k * av_dot + k_dot * av)
-        hx = k2 * (ay * pz - az * py) + s * ax
-        hy = k2 * (az * px - ax * pz) + s * ay
-        hz = k2 * (ax * py - ay * px) + s * az
+        s = -2.0 * k * av
+        t = -2.0 * (k * av_dot + k_dot * av)
+        if e3:
+            gx, gy, gz = -k2 * cy, k2 * cx, s
+            hx, hy, hz = -k2 * py, k2 * px, t
+        else:
+            gx = k2 * (ay * cz - az * cy) + s * ax
+            gy = k2 * (az * cx - ax * cz) + s * ay
+            gz = k2 * (ax * cy - ay * cx) + s * az
+            hx = k2 * (ay * pz - az * py) + t * ax
+            hy = k2 * (az * px - ax * pz) + t * ay
+            hz = k2 * (ax * py - ay * px) + t * az
         # feedforward (2.23a)-(2.23b), masked per body axis
         mx, my, mz = self._m
         dx = -(uy * qz - uz * qy) + (e00 * bx + e10 * by + e20 * bz)
         dy = -(uz * qx - ux * qz) + (e01 * bx + e11 * by + e21 * bz)
         dz = -(ux * qy - uy * qx) + (e02 * bx + e12 * by + e22 * bz)
-        return OuterLoopOutput(
-            np.array((gx + mx * qx, gy + my * qy, gz + mz * qz)),
-            np.array((hx + mx * dx, hy + my * dy, hz + mz * dz)),
-            np.array(((e00, e01, e02), (e10, e11, e12), (e20, e21, e22))),
-            np.array((gx, gy, gz)),
-            np.array((hx, hy, hz)),
-        )
+        # one (7, 3) array; the fields are views of its rows (module docstring)
+        A = _fromiter((
+            gx + mx * qx, gy + my * qy, gz + mz * qz,  # w_v
+            hx + mx * dx, hy + my * dy, hz + mz * dz,  # dw_v
+            e00, e01, e02, e10, e11, e12, e20, e21, e22,  # R_e
+            gx, gy, gz,  # gamma
+            hx, hy, hz,  # gamma_dot
+        ), float, 21).reshape(7, 3)
+        return _tuple_new(OuterLoopOutput, (A[0], A[1], A[2:5], A[5], A[6]))

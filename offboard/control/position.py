@@ -11,6 +11,11 @@ size, and the attitude layer aligns the thrust with it: ``T_c = |f_d|``,
 from a yaw either by Lee's rule (what the thesis flew) or by PX4's ``bodyzToAttitude``.
 
 World NED (z down), body FRD; m, m/s, m/s^2, N, rad.
+
+Hot path: :meth:`PositionController.update`, :func:`desired_attitude_lee` and
+:func:`desired_attitude_px4` run every control step; they are written in plain float
+arithmetic (the three axes unrolled, inputs read with ``tolist()``, clamps as conditional
+expressions that reproduce ``min``/``max`` exactly) and build one array each, at the end.
 """
 
 from __future__ import annotations
@@ -22,6 +27,14 @@ import numpy as np
 __all__ = ["PositionController", "desired_attitude_lee", "desired_attitude_px4"]
 
 _G = 9.80665
+_ndarray = np.ndarray
+_array = np.array
+_fromiter = np.fromiter
+
+
+def _floats3(x) -> list[float]:
+    """A 3-vector that is not an ``ndarray`` as three Python floats (hot-path reader)."""
+    return [float(x[0]), float(x[1]), float(x[2])]
 
 
 def _vec3(x, name: str) -> list[float]:
@@ -137,51 +150,65 @@ class PositionController:
         ndarray, shape (3,)
             ``f_d``, N, world NED (points up, ``f_d[2] < 0``); ``T_c = |f_d|``.
         """
-        m, g = self.mass, self.g
-        a = [0.0, 0.0, 0.0]
-        ai = self._ai
-        for i in range(3):
-            ep = float(p_d[i]) - float(p[i])
-            ev = float(v_d[i]) - float(v[i])
-            a[i] = float(a_d[i]) + self.kp[i] * ep + self.kd[i] * ev + ai[i]
-            lim = self.i_limit[i]
-            ai[i] = min(max(ai[i] + self.ki[i] * ep * dt, -lim), lim)
-        fx, fy = m * a[0], m * a[1]
-        up = -m * (a[2] - g)  # upward component of f, N
-        tmax = self.thrust_max
-        up_c = min(max(up, self.thrust_min), tmax)
+        # Hot path, plain float math (see the module docstring): ndarray inputs are read with
+        # tolist(), other sequences with float(); the three axes are unrolled.
+        px, py, pz = p.tolist() if type(p) is _ndarray else _floats3(p)
+        vx, vy, vz = v.tolist() if type(v) is _ndarray else _floats3(v)
+        pdx, pdy, pdz = p_d.tolist() if type(p_d) is _ndarray else _floats3(p_d)
+        vdx, vdy, vdz = v_d.tolist() if type(v_d) is _ndarray else _floats3(v_d)
+        adx, ady, adz = a_d.tolist() if type(a_d) is _ndarray else _floats3(a_d)
+        kpx, kpy, kpz = self.kp
+        kdx, kdy, kdz = self.kd
+        kix, kiy, kiz = self.ki
+        lx, ly, lz = self.i_limit
+        aix, aiy, aiz = self._ai
+        # e_p = p_d - p, e_v = v_d - v; a = a_d + kp e_p + kd e_v + a_i
+        epx, epy, epz = pdx - px, pdy - py, pdz - pz
+        ax = adx + kpx * epx + kdx * (vdx - vx) + aix
+        ay = ady + kpy * epy + kdy * (vdy - vy) + aiy
+        az = adz + kpz * epz + kdz * (vdz - vz) + aiz
+        # a_i,k+1 = clamp(a_i,k + ki e_p dt, +-i_limit); "t = c if t < c else t" is max(t, c)
+        # and "t = c if t > c else t" is min(t, c), including NaN and signed zeros
+        t = aix + kix * epx * dt
+        t = -lx if t < -lx else t
+        aix = lx if t > lx else t
+        t = aiy + kiy * epy * dt
+        t = -ly if t < -ly else t
+        aiy = ly if t > ly else t
+        t = aiz + kiz * epz * dt
+        t = -lz if t < -lz else t
+        aiz = lz if t > lz else t
+        self._ai = [aix, aiy, aiz]
+        # f = m (a - g e3) (2.19); tilt and thrust limits with vertical priority
+        m = self.mass
+        fx, fy = m * ax, m * ay
+        up = -m * (az - self.g)  # upward component of f, N
+        tmin, tmax = self.thrust_min, self.thrust_max
+        up_c = tmin if up < tmin else up
+        up_c = tmax if up_c > tmax else up_c
         h = math.hypot(fx, fy)
         h_tilt = up_c * self._tan_tilt
-        h_thrust = math.sqrt(max(tmax * tmax - up_c * up_c, 0.0))
-        h_max = min(h_tilt, h_thrust)
+        d = tmax * tmax - up_c * up_c
+        h_thrust = math.sqrt(0.0 if d < 0.0 else d)
+        h_max = h_thrust if h_thrust < h_tilt else h_tilt
         self.tilt_limited = h > h_tilt
-        self.thrust_limited = up > tmax or min(h, h_tilt) > h_thrust
+        self.thrust_limited = up > tmax or (h_tilt if h_tilt < h else h) > h_thrust
         if h > h_max:
             s = h_max / h
             fx, fy = fx * s, fy * s
-        return np.array((fx, fy, -up_c))
+        return _array((fx, fy, -up_c))
 
 
-def _unit_b3(f_d) -> tuple[tuple[float, float, float], float]:
-    """``b_d3 = -f_d / |f_d|`` (2.17) and ``T_c = |f_d|``; level (``e3``) for a zero force."""
-    fx, fy, fz = float(f_d[0]), float(f_d[1]), float(f_d[2])
+def _unit_b3(f_d) -> tuple[float, float, float, float]:
+    """``b_d3 = -f_d / |f_d|`` (2.17) and ``T_c = |f_d|``; level (``e3``) for a zero force.
+
+    Returns ``(b3x, b3y, b3z, T_c)`` as Python floats.
+    """
+    fx, fy, fz = f_d.tolist() if type(f_d) is _ndarray else _floats3(f_d)
     n = math.sqrt(fx * fx + fy * fy + fz * fz)
     if n < 1e-12:
-        return (0.0, 0.0, 1.0), 0.0
-    return (-fx / n, -fy / n, -fz / n), n
-
-
-def _cross(a, b):
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
-def _normalize(a):
-    n = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
-    return (a[0] / n, a[1] / n, a[2] / n), n
-
-
-def _columns(b1, b2, b3) -> np.ndarray:
-    return np.array(((b1[0], b2[0], b3[0]), (b1[1], b2[1], b3[1]), (b1[2], b2[2], b3[2])))
+        return 0.0, 0.0, 1.0, 0.0
+    return -fx / n, -fy / n, -fz / n, n
 
 
 def desired_attitude_lee(f_d, yaw_d: float):
@@ -207,15 +234,31 @@ def desired_attitude_lee(f_d, yaw_d: float):
     T_c : float
         Collective thrust ``|f_d|``, N.
     """
-    b3, T_c = _unit_b3(f_d)
-    b1c = (math.cos(yaw_d), math.sin(yaw_d), 0.0)
-    b2 = _cross(b3, b1c)
-    n2 = math.sqrt(b2[0] * b2[0] + b2[1] * b2[1] + b2[2] * b2[2])
+    # Hot path, plain float math. The cross products are written out, with b1c_z = 0 kept
+    # in them so that signed zeros are those of the vector formula.
+    # b3d = -f_d / |f_d| (2.17), T_c = |f_d|; level for a zero force (_unit_b3, inline)
+    fx, fy, fz = f_d.tolist() if type(f_d) is _ndarray else _floats3(f_d)
+    T_c = math.sqrt(fx * fx + fy * fy + fz * fz)
+    if T_c < 1e-12:
+        b3x, b3y, b3z, T_c = 0.0, 0.0, 1.0, 0.0
+    else:
+        b3x, b3y, b3z = -fx / T_c, -fy / T_c, -fz / T_c
+    cx, cy, cz = math.cos(yaw_d), math.sin(yaw_d), 0.0  # b1c
+    # b2d = b3d x b1c / |b3d x b1c|
+    b2x = b3y * cz - b3z * cy
+    b2y = b3z * cx - b3x * cz
+    b2z = b3x * cy - b3y * cx
+    n2 = math.sqrt(b2x * b2x + b2y * b2y + b2z * b2z)
     if n2 < 1e-9:
         return desired_attitude_px4(f_d, yaw_d)
-    b2 = (b2[0] / n2, b2[1] / n2, b2[2] / n2)
-    b1 = _cross(b2, b3)
-    return _columns(b1, b2, b3), T_c
+    b2x, b2y, b2z = b2x / n2, b2y / n2, b2z / n2
+    # b1d = b2d x b3d
+    b1x = b2y * b3z - b2z * b3y
+    b1y = b2z * b3x - b2x * b3z
+    b1z = b2x * b3y - b2y * b3x
+    # R_d = [b1d b2d b3d] (columns), one array built from the row-major entries
+    R_d = _fromiter((b1x, b2x, b3x, b1y, b2y, b3y, b1z, b2z, b3z), float, 9).reshape(3, 3)
+    return R_d, T_c
 
 
 def desired_attitude_px4(f_d, yaw_d: float):
@@ -241,13 +284,22 @@ def desired_attitude_px4(f_d, yaw_d: float):
     T_c : float
         ``|f_d|``, N.
     """
-    b3, T_c = _unit_b3(f_d)
-    y_c = (-math.sin(yaw_d), math.cos(yaw_d), 0.0)
-    b1 = _cross(y_c, b3)
-    if b3[2] < 0.0:
-        b1 = (-b1[0], -b1[1], -b1[2])
-    if abs(b3[2]) < 1e-6:
-        b1 = (0.0, 0.0, 1.0)
-    b1, _ = _normalize(b1)
-    b2 = _cross(b3, b1)
-    return _columns(b1, b2, b3), T_c
+    # hot path, plain float math (as desired_attitude_lee)
+    b3x, b3y, b3z, T_c = _unit_b3(f_d)
+    yx, yy, yz = -math.sin(yaw_d), math.cos(yaw_d), 0.0  # y_C
+    # body_x = y_C x body_z, flipped when inverted, e3 when body_z is horizontal
+    b1x = yy * b3z - yz * b3y
+    b1y = yz * b3x - yx * b3z
+    b1z = yx * b3y - yy * b3x
+    if b3z < 0.0:
+        b1x, b1y, b1z = -b1x, -b1y, -b1z
+    if abs(b3z) < 1e-6:
+        b1x, b1y, b1z = 0.0, 0.0, 1.0
+    n = math.sqrt(b1x * b1x + b1y * b1y + b1z * b1z)
+    b1x, b1y, b1z = b1x / n, b1y / n, b1z / n
+    # body_y = body_z x body_x
+    b2x = b3y * b1z - b3z * b1y
+    b2y = b3z * b1x - b3x * b1z
+    b2z = b3x * b1y - b3y * b1x
+    R_d = _fromiter((b1x, b2x, b3x, b1y, b2y, b3y, b1z, b2z, b3z), float, 9).reshape(3, 3)
+    return R_d, T_c
