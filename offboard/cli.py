@@ -78,4 +78,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run as ``python -m offboard.cli`` this file is ``__main__``: dispatch through the
+    # importable module so that ``CommandError`` raised by subcommands is the class caught.
+    from offboard.cli import main as _main
+
+    sys.exit(_main())
