@@ -26,6 +26,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "tune": ("offboard.commands.tune", "mixed-sensitivity H-infinity tuning of the gains"),
     "params": ("offboard.commands.params", "push / pull PX4 parameters over MAVLink"),
     "relay": ("offboard.commands.relay", "fault-injecting UDP relay between a vehicle and a MAVLink client"),
+    "compare": ("offboard.commands.compare", "fly flights with several laws / settings on the mock, side by side"),
+    "report": ("offboard.commands.report", "regenerate docs/results.md (chapters 5 and 6 against the thesis)"),
 }
 
 
