@@ -1,0 +1,242 @@
+"""Latency of the flight client, from state received to setpoint sent, and its CPU share.
+
+On loopback against the mock FCU (``python -m mock_fcu``, real time) a hover flight is flown by
+the real :class:`~offboard.flight.runner.FlightRunner` with the whole control law (trajectory,
+position controller, Lee's R_d, command filter, hierarchical outer loop, Table 6.4 / 6.2 gains,
+one log row per step), at 250 Hz and at 1 kHz, with each transport:
+
+- ``pymavlink``: direct MAVLink in the asyncio loop (``loop.add_reader``);
+- ``mavsdk``: MAVSDK v4, the step runs in MAVSDK's callback thread;
+- ``mavsdk-loop``: MAVSDK v4, the newest sample handed to the asyncio loop.
+
+Two latencies per control step of the experiment phase:
+
+- ``internal``: from the client's own log, ``state_age_ms + step_us``: for pymavlink, from the
+  moment the socket was found readable to the setpoint's ``sendto``; for MAVSDK, from the entry
+  of the MAVSDK callback (MAVSDK's own receive and dispatch come before it and are not seen);
+- ``external``: measured outside the client by a UDP relay process between the mock and the
+  client (same ``CLOCK_MONOTONIC``): from the relay's forwarding of an ATTITUDE_QUATERNION to
+  its receipt of the setpoint that answers it (matched by ``time_boot_ms`` for pymavlink, as
+  the first new setpoint after the state for MAVSDK, which stamps its own clock). It includes
+  two loopback deliveries and the relay's wake-up, so it is an upper bound of "state
+  received -> setpoint sent" and the same yardstick for both transports.
+
+CPU share: the client process's CPU time (all threads) over wall time during the experiment.
+Targets: p99 < 0.5 ms and < 5 % of a core at 250 Hz on the fastest transport.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import multiprocessing as mp
+import select
+import socket
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+DESCRIPTION = "state -> setpoint latency (p50/p99) and client CPU share, mock on loopback, 250 Hz and 1 kHz, both transports"
+
+#: experiment length per rate, s
+DURATION = {250: 8.0, 1000: 5.0}
+VARIANTS = ("pymavlink", "mavsdk", "mavsdk-loop")
+TARGET_P99_MS = 0.5
+TARGET_CPU = 0.05
+
+
+def _config(rate: float, duration: float):
+    from offboard.flight.config import flight_from_dict
+
+    return flight_from_dict({
+        "flight": {"name": f"bench{int(rate)}", "duration": duration, "settle_time": 0.5},
+        "control": {"rate_hz": rate, "law": "hierarchical", "command_filter": {"omega_n": 30.0},
+                    "hierarchical": {"K_r": [3.0, 3.0, 17.0]}},
+        "link": {"telemetry_hz": rate},
+        "trajectory": {"kind": "hover", "start": [0.0, 0.0, -1.0]},
+        "safety": {},
+        "mock": {},
+    })
+
+
+# ------------------------------------------------------------------------------- relay
+def _relay(mock_side_port: int, client_port: int, conn) -> None:
+    """Forward mock <-> client; record (time, datagram) both ways until told to stop."""
+    m = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    m.bind(("127.0.0.1", mock_side_port))
+    c = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    c.bind(("127.0.0.1", 0))
+    m.setblocking(False)
+    c.setblocking(False)
+    client = ("127.0.0.1", client_port)
+    mock_addr = None
+    down: list = []  # (t after forwarding to the client, bytes)
+    up: list = []  # (t received from the client, bytes)
+    conn.send("ready")
+    socks = [m, c, conn]
+    pc = time.perf_counter
+    while True:
+        r, _, _ = select.select(socks, [], [], 0.5)
+        for s in r:
+            if s is conn:
+                conn.recv()
+                conn.send((down, up))
+                return
+            while True:
+                try:
+                    data, addr = s.recvfrom(65536)
+                except BlockingIOError:
+                    break
+                if s is m:
+                    mock_addr = addr
+                    try:
+                        c.sendto(data, client)
+                    except OSError:
+                        pass
+                    down.append((pc(), data))
+                else:
+                    t = pc()
+                    if mock_addr is not None:
+                        m.sendto(data, mock_addr)
+                    up.append((t, data))
+
+
+def _external_latencies(down, up, stamped: bool) -> np.ndarray:
+    """Seconds from each ATTITUDE_QUATERNION forwarded to the setpoint that answers it."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    pd = mavlink2.MAVLink(None)
+    pu = mavlink2.MAVLink(None)
+    states = []  # (t, time_boot_ms)
+    for t, data in down:
+        for msg in pd.parse_buffer(data) or []:
+            if msg.get_type() == "ATTITUDE_QUATERNION":
+                states.append((t, msg.time_boot_ms))
+    sps = []  # (t, time_boot_ms, values)
+    for t, data in up:
+        for msg in pu.parse_buffer(data) or []:
+            if msg.get_type() == "SET_ATTITUDE_TARGET":
+                sps.append((t, msg.time_boot_ms, (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate,
+                                                  msg.thrust)))
+    if not states or not sps:
+        return np.array([])
+    out = []
+    if stamped:
+        first = {}
+        for t, ms, _ in sps:
+            first.setdefault(ms, t)
+        for t, ms in states:
+            if ms in first and first[ms] >= t:
+                out.append(first[ms] - t)
+        return np.array(out)
+    # unstamped (MAVSDK): the first setpoint after the state, before the next state, that is not a
+    # repeat of the previous one (MAVSDK's own resends repeat the last values)
+    ts = np.array([s[0] for s in sps])
+    vals = [s[2] for s in sps]
+    for k in range(len(states) - 1):
+        t0, t1 = states[k][0], states[k + 1][0]
+        i = int(np.searchsorted(ts, t0))
+        while i < len(ts) and ts[i] < t1:
+            if i == 0 or vals[i] != vals[i - 1]:
+                out.append(ts[i] - t0)
+                break
+            i += 1
+    return np.array(out)
+
+
+# ------------------------------------------------------------------------------- one run
+def _fly_once(variant: str, rate: float, duration: float) -> dict:
+    from offboard.commands.fly import MockFCU, free_udp_port
+    from offboard.flight.export import read_run
+    from offboard.flight.runner import FlightRunner, Phase
+    from offboard.flight.transport import make_transport
+
+    cfg = _config(rate, duration)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-fly-"))
+    relay_port = free_udp_port()
+    client_port = free_udp_port()
+    mock = MockFCU(cfg, relay_port, tmp)
+    ctx = mp.get_context("fork")
+    parent, child = ctx.Pipe()
+    relay = ctx.Process(target=_relay, args=(relay_port, client_port, child), daemon=True)
+    relay.start()
+    parent.recv()
+    marks: dict = {}
+
+    class Runner(FlightRunner):
+        def _set_phase(self, phase, message=""):
+            if phase in (Phase.EXPERIMENT, Phase.LAND) and phase not in marks:
+                marks[phase] = (time.process_time(), time.perf_counter())
+            super()._set_phase(phase, message)
+
+    try:
+        mock.start()
+        name = "mavsdk" if variant.startswith("mavsdk") else "pymavlink"
+        opts = {"callback_thread": variant == "mavsdk"} if name == "mavsdk" else {}
+        tr = make_transport(name, f"udpin://127.0.0.1:{client_port}", **opts)
+        runner = Runner(cfg, tr, tmp / "logs", mock=True, status_file=None, handle_signals=False)
+        res = asyncio.run(runner.run())
+    finally:
+        mock.stop()
+        parent.send("stop")
+        down, up = parent.recv()
+        relay.join(5)
+    run = read_run(res.run_dir, load_config=False)
+    c = run.columns
+    exp = np.asarray(c["phase"]).astype(str) == "EXPERIMENT"
+    internal = (c["state_age_ms"][exp] + c["step_us"][exp] * 1e-3)  # ms
+    step_us = c["step_us"][exp]
+    t0, t1 = marks[Phase.EXPERIMENT][1], marks[Phase.LAND][1]
+    down = [(t, d) for t, d in down if t0 <= t <= t1]
+    up = [(t, d) for t, d in up if t0 <= t <= t1 + 0.05]
+    external = _external_latencies(down, up, stamped=(name == "pymavlink")) * 1e3  # ms
+    cpu = (marks[Phase.LAND][0] - marks[Phase.EXPERIMENT][0]) / (t1 - t0)
+    vt = c["t"][exp]
+    out = {
+        "status": res.status,
+        "steps": int(exp.sum()),
+        "achieved_rate_hz": float((len(vt) - 1) / (vt[-1] - vt[0])) if len(vt) > 1 else math.nan,
+        "internal_ms": _stats(internal),
+        "external_ms": _stats(external),
+        "step_compute_us": _stats(step_us),
+        "cpu_share": float(cpu),
+        "overwritten_samples": int(tr.stats.overwritten),
+    }
+    return out
+
+
+def _stats(x) -> dict:
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {"n": 0}
+    return {"n": int(x.size), "p50": float(np.percentile(x, 50)), "p90": float(np.percentile(x, 90)),
+            "p99": float(np.percentile(x, 99)), "max": float(x.max()), "mean": float(x.mean())}
+
+
+def run(rates=(250, 1000), variants=VARIANTS) -> dict:
+    """Fly every (transport, rate) once; see the module docstring. JSON-serializable dict."""
+    result: dict = {"description": DESCRIPTION, "target_p99_ms_at_250hz": TARGET_P99_MS,
+                    "target_cpu_share_at_250hz": TARGET_CPU, "runs": {}}
+    for rate in rates:
+        for v in variants:
+            result["runs"][f"{v}@{int(rate)}Hz"] = _fly_once(v, float(rate), DURATION.get(int(rate), 5.0))
+    best = None
+    for v in variants:
+        r = result["runs"].get(f"{v}@250Hz")
+        if r and r["external_ms"].get("n"):
+            if best is None or r["external_ms"]["p99"] < result["runs"][best]["external_ms"]["p99"]:
+                best = f"{v}@250Hz"
+    if best is not None:
+        r = result["runs"][best]
+        result["fastest_at_250hz"] = best
+        result["meets_targets_at_250hz"] = bool(r["internal_ms"]["p99"] < TARGET_P99_MS and r["cpu_share"] < TARGET_CPU)
+    return result
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import json
+
+    print(json.dumps(run(), indent=1))

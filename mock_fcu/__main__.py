@@ -1,0 +1,185 @@
+"""``mock-fcu`` / ``python -m mock_fcu``: the mock PX4 flight controller on UDP."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+
+__all__ = ["main", "build_parser", "config_from_args"]
+
+_DESCRIPTION = """\
+A SITL-style PX4 stand-in: the ANT-X (or any airframe file) simulated with PX4's rate
+controller, commander, land detector and Hold/Land/Takeoff controllers, speaking MAVLink 2
+over UDP as PX4 SITL does. The offboard-API link binds --api-local-port (PX4: 14580) and
+sends to 127.0.0.1:--api-port (14540, where MAVSDK listens with udpin://0.0.0.0:14540); the
+GCS link binds --gcs-local-port (18570) and sends to --gcs-port (14550, QGroundControl,
+MAVProxy). Each link replies to whoever last talked to it.
+
+Offboard setpoints: SET_ATTITUDE_TARGET (body rates rad/s FRD + thrust 0..1, or attitude
+quaternion + thrust), SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT, and
+SET_ACTUATOR_CONTROL_TARGET group 0 (normalized roll/pitch/yaw torque -1..1, thrust 0..1)
+for torque mode: PX4 accepted it up to v1.13 (and the ANT-X firmware); PX4 v1.14 removed
+it, so a real PX4 >= 1.14 will ignore it.
+
+Testing hooks: parameter SIM_FAIL_ARM (1 gyro, 2 accel, 3 mag, 4 battery) makes the
+preflight check fail, so arming is refused (COMMAND_ACK TEMPORARILY_REJECTED, PX4's result)
+with a STATUSTEXT saying why; SIM_GPS_FAIL=1 (or MAV_CMD_INJECT_FAILURE with
+SYS_FAILURE_EN=1) drops the GPS, so Hold cannot run and the offboard-loss failsafe lands.
+Any parameter can be set at start with --param NAME=VALUE.
+"""
+
+_EPILOG = """\
+Time: every MAVLink time field and stream schedule is the simulation clock. By default the
+simulation runs in real time; --speed K runs K times faster (the client must keep up: its
+setpoint stream and timeouts are then K times faster in simulated time). --lockstep, while
+the vehicle is in OFFBOARD, advances the simulation by one ATTITUDE_QUATERNION period only
+after the client answered the last ATTITUDE_QUATERNION with a setpoint (or after
+--lockstep-timeout wall seconds); it assumes a client that answers every state message
+(a pymavlink or in-process controller loop). MAVSDK, which resends its last setpoint at
+20 Hz wall time, works but runs at the timeout pace. Outside OFFBOARD --lockstep runs in
+real time (times --speed), so connecting and arming work with any client.
+"""
+
+
+def _param_assignment(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    try:
+        return name.strip().upper(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name}: not a number: {value!r}") from None
+
+
+def _port(text: str) -> int:
+    v = int(text)
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"port out of range: {v}")
+    return v
+
+
+def _home(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError("expected LAT,LON,ALT")
+    return tuple(float(p) for p in parts)  # type: ignore[return-value]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mock-fcu", description=_DESCRIPTION, epilog=_EPILOG,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_argument_group("links (UDP, MAVLink 2)")
+    g.add_argument("--api-port", type=_port, default=14540,
+                   help="remote port of the offboard-API link (default 14540, MAVSDK's)")
+    g.add_argument("--gcs-port", type=_port, default=14550,
+                   help="remote port of the GCS link (default 14550, QGroundControl's)")
+    g.add_argument("--api-local-port", type=_port, default=14580,
+                   help="local port the API link binds (default 14580 as PX4 SITL; 0: ephemeral)")
+    g.add_argument("--gcs-local-port", type=_port, default=18570,
+                   help="local port the GCS link binds (default 18570 as PX4 SITL; 0: ephemeral)")
+    g.add_argument("--remote-host", default="127.0.0.1",
+                   help="host both links send to until a client talks to them (default 127.0.0.1)")
+    g.add_argument("--bind", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1; 0.0.0.0 accepts remote clients, as PX4 SITL)")
+    g.add_argument("--sysid", type=int, default=1, help="MAVLink system id (MAV_SYS_ID, default 1)")
+    g.add_argument("--ready-file", metavar="PATH",
+                   help="write the bound and remote ports as JSON to PATH once listening")
+    v = p.add_argument_group("vehicle")
+    v.add_argument("--airframe", metavar="FILE",
+                   help="airframe TOML (default: the packaged ANT-X, offboard/vehicles/airframes/antx.toml)")
+    v.add_argument("--saturation", type=float, metavar="FRAC",
+                   help="usable fraction of the rotor's largest thrust, (0, 1] (SIM_SAT; "
+                        "default the airframe's; the thesis flew 0.7 and 1.0)")
+    v.add_argument("--integrator", choices=("px4", "antx"),
+                   help="rate-controller integrator (SIM_RATE_INT): PX4 anti-windup or the "
+                        "ANT-X clamp only (default the airframe's; ANT-X: antx)")
+    v.add_argument("--noise", dest="noise", action="store_true", default=False,
+                   help="seeded Gaussian sensor noise on the telemetry (SIM_NOISE=1)")
+    v.add_argument("--no-noise", dest="noise", action="store_false", help="no noise (default)")
+    v.add_argument("--seed", type=int, help="seed of the noise and wind gusts (reproducible runs)")
+    v.add_argument("--param", type=_param_assignment, action="append", default=[],
+                   metavar="NAME=VALUE", help="set a parameter at start (repeatable), "
+                                              "e.g. --param COM_OBL_RC_ACT=4 --param SIM_WIND_N=2")
+    v.add_argument("--home", type=_home, default=(47.397742, 8.545594, 488.0), metavar="LAT,LON,ALT",
+                   help="geodetic origin / boot home (default PX4 SITL's: 47.397742,8.545594,488.0)")
+    t = p.add_argument_group("time")
+    t.add_argument("--speed", type=float, default=1.0, metavar="K",
+                   help="simulated seconds per wall second (default 1); see below")
+    t.add_argument("--lockstep", action="store_true",
+                   help="in OFFBOARD, advance only when the client answered the last state; see below")
+    t.add_argument("--lockstep-timeout", type=float, default=0.02, metavar="S",
+                   help="wall seconds a lockstep barrier waits for the answer (default 0.02)")
+    t.add_argument("--duration", type=float, metavar="S",
+                   help="stop after S simulated seconds (for tests and benchmarks)")
+    t.add_argument("--physics-rate", type=float, default=1000.0, metavar="HZ",
+                   help="physics and rate-controller rate (default 1000)")
+    t.add_argument("--control-rate", type=float, default=250.0, metavar="HZ",
+                   help="commander, land detector, attitude and position loops (default 250)")
+    t.add_argument("--batch", type=int, default=4, metavar="N",
+                   help="real time: physics steps computed per wake-up (default 4)")
+    t.add_argument("--slack", type=int, default=2, metavar="N",
+                   help="real time: physics steps the simulation stays ahead of the wall clock to "
+                        "absorb scheduling delays (default 2; it leads by SLACK..SLACK+BATCH steps)")
+    t.add_argument("--stats-file", metavar="PATH",
+                   help="write run statistics (steps, missed deadlines, CPU time) as JSON at exit")
+    p.add_argument("--log-level", default="WARNING",
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="log level (default WARNING)")
+    return p
+
+
+def config_from_args(args: argparse.Namespace):
+    """The :class:`mock_fcu.server.Config` of parsed arguments."""
+    from .server import Config
+
+    if args.speed <= 0:
+        raise SystemExit("mock-fcu: --speed must be > 0")
+    if args.saturation is not None and not 0.0 < args.saturation <= 1.0:
+        raise SystemExit("mock-fcu: --saturation must be in (0, 1]")
+    if args.physics_rate <= 0 or args.control_rate <= 0 or args.control_rate > args.physics_rate:
+        raise SystemExit("mock-fcu: need 0 < --control-rate <= --physics-rate")
+    return Config(
+        api_port=args.api_port, gcs_port=args.gcs_port, api_local_port=args.api_local_port,
+        gcs_local_port=args.gcs_local_port, remote_host=args.remote_host, bind=args.bind,
+        airframe=args.airframe, saturation=args.saturation, integrator=args.integrator,
+        sysid=args.sysid, seed=args.seed, noise=args.noise, speed=args.speed,
+        lockstep=args.lockstep, lockstep_timeout=args.lockstep_timeout, duration=args.duration,
+        physics_rate=args.physics_rate, control_rate=args.control_rate,
+        ready_file=args.ready_file, stats_file=args.stats_file, params=dict(args.param),
+        home=args.home, batch=max(args.batch, 1), slack=max(args.slack, 0))
+
+
+def main(argv=None) -> int:
+    """Entry point of ``mock-fcu``; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=getattr(logging, args.log_level),
+                        format="%(asctime)s mock-fcu %(levelname)s %(message)s")
+    cfg = config_from_args(args)
+    from offboard.vehicles.airframe import AirframeError
+
+    from .params import ParamError
+    from .server import MockFCU
+
+    try:
+        fcu = MockFCU(cfg)
+    except (AirframeError, ParamError) as exc:
+        print(f"mock-fcu: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"mock-fcu: cannot open the links: {exc}", file=sys.stderr)
+        return 2
+
+    def _stop(signum, frame):
+        fcu.stop()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    try:
+        return fcu.run()
+    finally:
+        fcu.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,364 @@
+"""The mock FCU's parameters: PX4 names, PX4 types, PX4's MAVLink encoding.
+
+PX4 keeps every parameter as a 32-bit float (``MAV_PARAM_TYPE_REAL32`` = 9) or a 32-bit
+integer (``MAV_PARAM_TYPE_INT32`` = 6). Over MAVLink both travel in the float field
+``param_value`` of ``PARAM_VALUE`` / ``PARAM_SET``; PX4 copies an integer's four bytes into
+that field unchanged ("bytewise" encoding, ``MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE``),
+and on ``PARAM_SET`` it reinterprets the four bytes by the parameter's own type, whatever
+``param_type`` the client wrote (``src/modules/mavlink/mavlink_parameters.cpp``). A client
+that sends ``4.0`` for an INT32 parameter therefore sets 1082130432, as on PX4; use
+:func:`encode_value` to send integers.
+
+Parameter list (sorted by name, as PX4's ``param_for_used_index`` walks them):
+
+* rate controller (``src/modules/mc_rate_control``, Eq. (2.36)): ``MC_ROLLRATE_P/I/D/FF/K``,
+  ``MC_PITCHRATE_*``, ``MC_YAWRATE_*``, ``MC_RR_INT_LIM``, ``MC_PR_INT_LIM``, ``MC_YR_INT_LIM``,
+  ``IMU_DGYRO_CUTOFF`` (names of PX4 v1.14 and later). Defaults: the airframe file's
+  ``[params]``, else PX4's defaults.
+* attitude controller (``mc_att_control``): ``MC_ROLL_P``, ``MC_PITCH_P``, ``MC_YAW_P``,
+  ``MC_YAW_WEIGHT``, ``MC_ROLLRATE_MAX``, ``MC_PITCHRATE_MAX``, ``MC_YAWRATE_MAX`` (deg/s).
+* Hold / Land / Takeoff (``mc_pos_control``, navigator): ``MPC_XY_P``, ``MPC_Z_P``,
+  ``MPC_XY_VEL_P_ACC``, ``MPC_XY_VEL_I_ACC``, ``MPC_Z_VEL_P_ACC``, ``MPC_Z_VEL_I_ACC``,
+  ``MPC_TILTMAX_AIR`` (deg), ``MPC_THR_MIN``, ``MPC_THR_MAX``, ``MPC_THR_HOVER``,
+  ``MPC_LAND_SPEED``, ``MPC_LAND_ALT1``, ``MPC_LAND_ALT2``, ``MPC_Z_V_AUTO_DN``,
+  ``MPC_TKO_SPEED``, ``MPC_XY_CRUISE``, ``MPC_ACC_HOR``, ``MPC_ACC_UP_MAX``,
+  ``MPC_ACC_DOWN_MAX``, ``MIS_TAKEOFF_ALT``.
+* commander: ``COM_OF_LOSS_T`` (s), ``COM_OBL_RC_ACT`` (0 Position, 1 Altitude,
+  2 Stabilized, 3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm, as PX4's
+  ``offboard_loss_failsafe_mode``), ``COM_DISARM_LAND`` (s), ``COM_DISARM_PRFLT`` (s).
+* land detector (``land_detector``): ``LNDMC_Z_VEL_MAX``, ``LNDMC_XY_VEL_MAX``,
+  ``LNDMC_ROT_MAX`` (deg/s), ``LNDMC_LOW_T_THR``.
+* system: ``MAV_SYS_ID``, ``MAV_TYPE``, ``SYS_FAILURE_EN`` (enables
+  ``MAV_CMD_INJECT_FAILURE``, as PX4).
+* the mock's own ``SIM_*``: ``SIM_SAT`` (usable fraction of T_max, the thesis's 0.7 / 1.0),
+  ``SIM_RATE_INT`` (rate-controller integrator: 0 = PX4 anti-windup, 1 = ANT-X clamp),
+  ``SIM_NOISE`` (telemetry noise on/off), ``SIM_WIND_N/E/D`` (m/s), ``SIM_FORCE_N/E/D``
+  (external force, N, world NED), ``SIM_FAIL_ARM`` (injected preflight failure:
+  0 none, 1 gyro, 2 accelerometer, 3 magnetometer, 4 battery), ``SIM_GPS_FAIL`` (1: GPS lost,
+  global position invalid; Hold and Return then cannot run).
+
+Everything here is pure: no I/O, no MAVLink objects.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import zlib
+from dataclasses import dataclass
+from typing import Callable, Iterable, Mapping
+
+from offboard.control.inner_loop import PX4_RATE_DEFAULTS
+
+__all__ = [
+    "MAV_PARAM_TYPE_REAL32",
+    "MAV_PARAM_TYPE_INT32",
+    "MAV_PARAM_TYPE_UINT32",
+    "ParamDef",
+    "ParamStore",
+    "ParamError",
+    "encode_value",
+    "decode_value",
+    "default_param_defs",
+    "RATE_PARAM_NAMES",
+    "OBL_ACTIONS",
+    "FAIL_ARM_REASONS",
+]
+
+MAV_PARAM_TYPE_UINT32 = 5
+MAV_PARAM_TYPE_INT32 = 6
+MAV_PARAM_TYPE_REAL32 = 9
+
+#: COM_OBL_RC_ACT values (PX4 ``Failsafe::offboard_loss_failsafe_mode``).
+OBL_ACTIONS = {0: "Position", 1: "Altitude", 2: "Stabilized", 3: "Return", 4: "Land",
+               5: "Hold", 6: "Terminate", 7: "Disarm"}
+
+#: SIM_FAIL_ARM values -> (SYS_STATUS component that turns unhealthy, PX4-style message).
+FAIL_ARM_REASONS = {
+    1: ("gyro", "Preflight Fail: Gyro Sensor 0 missing"),
+    2: ("accel", "Preflight Fail: Accel Sensor 0 missing"),
+    3: ("mag", "Preflight Fail: Compass Sensor 0 missing"),
+    4: ("battery", "Preflight Fail: Low battery"),
+}
+
+#: The PX4 rate-controller parameter names (those :meth:`RatePID.from_px4_params` reads).
+RATE_PARAM_NAMES = tuple(PX4_RATE_DEFAULTS)
+
+
+class ParamError(KeyError):
+    """An unknown parameter name or a value that cannot be stored."""
+
+
+def _f32(x: float) -> float:
+    """``x`` rounded to IEEE single precision, as PX4 stores a REAL32 parameter."""
+    return struct.unpack("<f", struct.pack("<f", float(x)))[0]
+
+
+def encode_value(value: float | int, mav_type: int) -> float:
+    """The ``param_value`` float field PX4 sends for ``value`` of type ``mav_type``.
+
+    REAL32: the value itself (single precision). INT32 / UINT32: the integer's four bytes
+    reinterpreted as a float ("bytewise" encoding, PX4's ``PARAM_ENCODE_BYTEWISE``).
+    """
+    if mav_type == MAV_PARAM_TYPE_REAL32:
+        return _f32(value)
+    fmt = "<i" if mav_type == MAV_PARAM_TYPE_INT32 else "<I"
+    return struct.unpack("<f", struct.pack(fmt, int(value)))[0]
+
+
+def decode_value(field: float, mav_type: int) -> float | int:
+    """Inverse of :func:`encode_value`: the value a ``param_value`` field carries."""
+    if mav_type == MAV_PARAM_TYPE_REAL32:
+        return _f32(field)
+    fmt = "<i" if mav_type == MAV_PARAM_TYPE_INT32 else "<I"
+    return struct.unpack(fmt, struct.pack("<f", float(field)))[0]
+
+
+@dataclass(frozen=True)
+class ParamDef:
+    """One parameter: PX4 name (<= 16 characters), default, type and meaning.
+
+    Attributes
+    ----------
+    name : str
+    default : float or int
+    mav_type : int
+        ``MAV_PARAM_TYPE_REAL32`` or ``MAV_PARAM_TYPE_INT32``.
+    description : str
+        Meaning and unit.
+    """
+
+    name: str
+    default: float | int
+    mav_type: int
+    description: str
+
+    def __post_init__(self) -> None:
+        if not (0 < len(self.name) <= 16):
+            raise ValueError(f"PX4 parameter names are 1-16 characters: {self.name!r}")
+        if self.mav_type not in (MAV_PARAM_TYPE_REAL32, MAV_PARAM_TYPE_INT32):
+            raise ValueError(f"{self.name}: unsupported type {self.mav_type}")
+
+
+def _F(name: str, default: float, description: str) -> ParamDef:
+    return ParamDef(name, _f32(default), MAV_PARAM_TYPE_REAL32, description)
+
+
+def _I(name: str, default: int, description: str) -> ParamDef:
+    return ParamDef(name, int(default), MAV_PARAM_TYPE_INT32, description)
+
+
+_RATE_DESCRIPTIONS = {
+    "P": "proportional gain, normalized torque per rad/s",
+    "I": "integral gain, normalized torque per rad",
+    "D": "derivative gain (on the measured rate), normalized torque per rad/s^2",
+    "FF": "feedforward gain, normalized torque per rad/s of setpoint",
+    "K": "controller gain multiplying P, I and D",
+}
+
+
+def default_param_defs(airframe=None, *, saturation: float | None = None,
+                       integrator: str | None = None, noise: bool = False,
+                       sysid: int = 1) -> list[ParamDef]:
+    """All parameters of the mock with their defaults.
+
+    Parameters
+    ----------
+    airframe : offboard.vehicles.Airframe, optional
+        Supplies the rate-controller gains (its ``params``, PX4 names), the saturation,
+        the integrator mode and the hover thrust (``MPC_THR_HOVER``).
+    saturation : float, optional
+        ``SIM_SAT`` default (overrides the airframe's).
+    integrator : {"px4", "antx"}, optional
+        ``SIM_RATE_INT`` default (overrides the airframe's; the ANT-X airframe says "antx").
+    noise : bool
+        ``SIM_NOISE`` default.
+    sysid : int
+        ``MAV_SYS_ID`` default.
+
+    Returns
+    -------
+    list of ParamDef, sorted by name.
+    """
+    af_params: Mapping[str, float] = getattr(airframe, "params", {}) or {}
+    rate = {n: float(af_params.get(n, d)) for n, d in PX4_RATE_DEFAULTS.items()}
+    sat = saturation if saturation is not None else float(getattr(airframe, "saturation", 1.0))
+    integ = integrator if integrator is not None else str(getattr(airframe, "integrator", "px4"))
+    hover = float(getattr(airframe, "hover_thrust_norm", 0.5))
+    defs: list[ParamDef] = []
+    for axis, lim in (("ROLL", "MC_RR_INT_LIM"), ("PITCH", "MC_PR_INT_LIM"), ("YAW", "MC_YR_INT_LIM")):
+        for s in ("P", "I", "D", "FF", "K"):
+            n = f"MC_{axis}RATE_{s}"
+            defs.append(_F(n, rate[n], f"{axis.lower()} rate {_RATE_DESCRIPTIONS[s]}"))
+        defs.append(_F(lim, rate[lim], f"{axis.lower()} rate integrator limit, normalized torque"))
+    defs += [
+        _F("IMU_DGYRO_CUTOFF", rate["IMU_DGYRO_CUTOFF"],
+           "cutoff of the D-term (angular acceleration) low-pass filter, Hz (0: none)"),
+        _F("MC_ROLL_P", 6.5, "roll attitude P gain, rad/s per rad"),
+        _F("MC_PITCH_P", 6.5, "pitch attitude P gain, rad/s per rad"),
+        _F("MC_YAW_P", 2.8, "yaw attitude P gain, rad/s per rad"),
+        _F("MC_YAW_WEIGHT", 0.4, "yaw weight of the attitude error (0..1)"),
+        _F("MC_ROLLRATE_MAX", 220.0, "largest roll rate setpoint of the attitude loop, deg/s"),
+        _F("MC_PITCHRATE_MAX", 220.0, "largest pitch rate setpoint of the attitude loop, deg/s"),
+        _F("MC_YAWRATE_MAX", 200.0, "largest yaw rate setpoint of the attitude loop, deg/s"),
+        _F("MPC_XY_P", 0.95, "horizontal position P gain, 1/s"),
+        _F("MPC_Z_P", 1.0, "vertical position P gain, 1/s"),
+        _F("MPC_XY_VEL_P_ACC", 1.8, "horizontal velocity P gain, m/s^2 per m/s"),
+        _F("MPC_XY_VEL_I_ACC", 0.4, "horizontal velocity I gain, m/s^2 per m"),
+        _F("MPC_Z_VEL_P_ACC", 4.0, "vertical velocity P gain, m/s^2 per m/s"),
+        _F("MPC_Z_VEL_I_ACC", 2.0, "vertical velocity I gain, m/s^2 per m"),
+        _F("MPC_TILTMAX_AIR", 45.0, "largest tilt in Hold / Land / Takeoff, deg"),
+        _F("MPC_THR_MIN", 0.12, "smallest collective thrust in the automatic modes, 0..1"),
+        _F("MPC_THR_MAX", 1.0, "largest collective thrust in the automatic modes, 0..1"),
+        _F("MPC_THR_HOVER", hover, "hover thrust (virtual centred throttle stick), 0..1"),
+        _F("MPC_LAND_SPEED", 0.7, "descent speed below MPC_LAND_ALT2, m/s"),
+        _F("MPC_LAND_ALT1", 10.0, "altitude above which Land descends at MPC_Z_V_AUTO_DN, m"),
+        _F("MPC_LAND_ALT2", 5.0, "altitude below which Land descends at MPC_LAND_SPEED, m"),
+        _F("MPC_Z_V_AUTO_DN", 1.5, "automatic descent speed, m/s"),
+        _F("MPC_TKO_SPEED", 1.5, "takeoff climb speed, m/s"),
+        _F("MPC_XY_CRUISE", 5.0, "horizontal speed limit of the automatic modes, m/s"),
+        _F("MPC_ACC_HOR", 3.0, "horizontal acceleration limit of the automatic modes, m/s^2"),
+        _F("MPC_ACC_UP_MAX", 4.0, "upward acceleration limit, m/s^2"),
+        _F("MPC_ACC_DOWN_MAX", 3.0, "downward acceleration limit, m/s^2"),
+        _F("MIS_TAKEOFF_ALT", 2.5, "takeoff altitude above home, m"),
+        _F("COM_OF_LOSS_T", 1.0, "offboard setpoint timeout, s"),
+        _I("COM_OBL_RC_ACT", 0, "offboard loss action: 0 Position, 1 Altitude, 2 Stabilized, "
+                                "3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm"),
+        _F("COM_DISARM_LAND", 2.0, "auto-disarm delay after landing, s (<= 0: off)"),
+        _F("COM_DISARM_PRFLT", 10.0, "auto-disarm delay after arming without takeoff, s (<= 0: off)"),
+        _F("LNDMC_Z_VEL_MAX", 0.25, "land detector: largest vertical speed on the ground, m/s"),
+        _F("LNDMC_XY_VEL_MAX", 1.5, "land detector: largest horizontal speed on the ground, m/s"),
+        _F("LNDMC_ROT_MAX", 20.0, "land detector: largest body rate on the ground, deg/s"),
+        _F("LNDMC_LOW_T_THR", 0.3, "land detector: low-thrust threshold, fraction of hover above MPC_THR_MIN"),
+        _I("MAV_SYS_ID", sysid, "MAVLink system id"),
+        _I("MAV_TYPE", 2, "MAVLink vehicle type (2: quadrotor)"),
+        _I("SYS_FAILURE_EN", 0, "enable MAV_CMD_INJECT_FAILURE (1)"),
+        _F("SIM_SAT", sat, "mock: usable fraction of the rotor's largest thrust, (0, 1]"),
+        _I("SIM_RATE_INT", 1 if integ == "antx" else 0,
+           "mock: rate integrator, 0 PX4 anti-windup, 1 ANT-X clamp only"),
+        _I("SIM_NOISE", 1 if noise else 0, "mock: telemetry sensor noise off (0) / on (1)"),
+        _F("SIM_WIND_N", 0.0, "mock: wind velocity north, m/s"),
+        _F("SIM_WIND_E", 0.0, "mock: wind velocity east, m/s"),
+        _F("SIM_WIND_D", 0.0, "mock: wind velocity down, m/s"),
+        _F("SIM_FORCE_N", 0.0, "mock: external force north, N"),
+        _F("SIM_FORCE_E", 0.0, "mock: external force east, N"),
+        _F("SIM_FORCE_D", 0.0, "mock: external force down, N"),
+        _I("SIM_FAIL_ARM", 0, "mock: injected preflight failure, 0 none, 1 gyro, 2 accel, "
+                              "3 mag, 4 battery"),
+        _I("SIM_GPS_FAIL", 0, "mock: 1 = GPS lost (global position invalid)"),
+    ]
+    return sorted(defs, key=lambda d: d.name)
+
+
+class ParamStore:
+    """Parameter values by PX4 name, in PX4's index order (sorted by name).
+
+    Parameters
+    ----------
+    defs : iterable of ParamDef
+    overrides : mapping, optional
+        Initial values replacing the defaults (same checks as :meth:`set`).
+
+    Notes
+    -----
+    Values are stored as PX4 stores them: REAL32 rounded to single precision, INT32 as
+    Python ints. :meth:`subscribe` registers ``callback(name, value)`` run after each
+    change (the mock uses it to rebuild the rate controller when a gain changes).
+    """
+
+    def __init__(self, defs: Iterable[ParamDef], overrides: Mapping[str, float] | None = None):
+        self._defs = {d.name: d for d in sorted(defs, key=lambda d: d.name)}
+        self._names = list(self._defs)
+        self._index = {n: i for i, n in enumerate(self._names)}
+        self._values: dict[str, float | int] = {n: d.default for n, d in self._defs.items()}
+        self._callbacks: list[Callable[[str, float | int], None]] = []
+        for n, v in (overrides or {}).items():
+            self.set(n, v)
+
+    # -- read --------------------------------------------------------------------------
+    def __contains__(self, name: str) -> bool:
+        return name in self._defs
+
+    def __getitem__(self, name: str) -> float | int:
+        try:
+            return self._values[name]
+        except KeyError:
+            raise ParamError(name) from None
+
+    def __len__(self) -> int:
+        return len(self._names)
+
+    @property
+    def names(self) -> list[str]:
+        """Names in index order."""
+        return list(self._names)
+
+    def index(self, name: str) -> int:
+        """PX4 ``param_index`` of ``name``."""
+        return self._index[name]
+
+    def name_at(self, index: int) -> str:
+        """Name of the parameter at ``index`` (IndexError outside ``[0, len)``)."""
+        if not 0 <= index < len(self._names):
+            raise IndexError(index)
+        return self._names[index]
+
+    def definition(self, name: str) -> ParamDef:
+        return self._defs[name]
+
+    def mav_type(self, name: str) -> int:
+        return self._defs[name].mav_type
+
+    def encoded(self, name: str) -> tuple[float, int]:
+        """``(param_value field, param_type)`` for ``PARAM_VALUE``, PX4's encoding."""
+        d = self._defs[name]
+        return encode_value(self._values[name], d.mav_type), d.mav_type
+
+    def as_dict(self) -> dict[str, float | int]:
+        return dict(self._values)
+
+    def hash(self) -> int:
+        """CRC32 over names and value bytes (the value of PX4's ``_HASH_CHECK``)."""
+        crc = 0
+        for n in self._names:
+            v, t = self.encoded(n)
+            crc = zlib.crc32(n.encode() + struct.pack("<f", v), crc)
+        return crc & 0xFFFFFFFF
+
+    # -- write -------------------------------------------------------------------------
+    def subscribe(self, callback: Callable[[str, float | int], None]) -> None:
+        """Call ``callback(name, value)`` after every change."""
+        self._callbacks.append(callback)
+
+    def set(self, name: str, value: float | int) -> bool:
+        """Set a value (already decoded). Returns True if it changed.
+
+        Raises
+        ------
+        ParamError
+            Unknown name, or a non-finite REAL32 value.
+        """
+        d = self._defs.get(name)
+        if d is None:
+            raise ParamError(name)
+        if d.mav_type == MAV_PARAM_TYPE_REAL32:
+            v: float | int = _f32(value)
+            if not math.isfinite(v):
+                raise ParamError(f"{name}: non-finite value {value!r}")
+        else:
+            v = int(value)
+            if not -(2 ** 31) <= v < 2 ** 31:
+                raise ParamError(f"{name}: {value!r} outside int32")
+        if self._values[name] == v:
+            return False
+        self._values[name] = v
+        for cb in self._callbacks:
+            cb(name, v)
+        return True
+
+    def set_encoded(self, name: str, field: float) -> bool:
+        """Set from a ``PARAM_SET`` field, decoded by the parameter's own type (as PX4)."""
+        d = self._defs.get(name)
+        if d is None:
+            raise ParamError(name)
+        return self.set(name, decode_value(field, d.mav_type))

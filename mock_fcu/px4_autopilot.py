@@ -1,0 +1,961 @@
+"""What PX4 runs onboard, wired to the one physics model: the mock FCU's simulation core.
+
+No I/O here: :class:`SimulatedPX4` is stepped by :mod:`mock_fcu.server` (or by a test) and
+answers with plain numbers. Per physics step (default 1 kHz):
+
+1. PX4's multicopter rate controller, :class:`RateController` (a wrapper of
+   ``offboard.control.inner_loop.RatePID``, Eq. (2.36), built from the ``MC_*RATE_*``
+   parameters, integrator "px4" or "antx" by ``SIM_RATE_INT``) turns the rate setpoint into a
+   normalized torque, with the saturation flags of the previous allocation fed back for the
+   "px4" anti-windup, as ``MulticopterRateControl`` does with ``control_allocator_status``;
+2. ``XAllocation`` (the Multirotor's own) turns (thrust, torque) into four rotor thrusts
+   clipped at ``SIM_SAT x T_max``; what the clipped rotors give is what the plant gets;
+3. ``offboard.vehicles.Multirotor.step`` integrates the vehicle.
+
+In OFFBOARD body-rate mode the last setpoint is held between messages, as PX4 does. In
+torque mode (``SET_ACTUATOR_CONTROL_TARGET`` group 0, PX4 <= 1.13 only; PX4 1.14 removed it)
+the normalized torque bypasses the rate controller. Disarmed, the rotors get zero thrust.
+
+Every ``control_div`` physics steps (250 Hz by default) a control cycle runs PX4's outer
+layers: the commander (:class:`mock_fcu.vehicle_fsm.Commander`), the land detector
+(:class:`LandDetector`, after ``MulticopterLandDetector``), and, in the modes PX4 flies
+itself (Hold, Land, Takeoff, Position, Altitude, Descend, Stabilized, ...), a position
+controller (``offboard.control.position.PositionController`` with PX4's cascaded gains folded
+into one PID, :func:`px4_position_gains`), PX4's thrust-to-attitude rule
+(``desired_attitude_px4``) and PX4's attitude P law (:func:`px4_attitude_control`).
+
+The controllers read the true state (the mock's estimator is perfect); sensor noise, when
+enabled, is applied to the telemetry only (``Multirotor.measurement``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from offboard.control import so3
+from offboard.control.allocation import saturation_flags
+from offboard.control.inner_loop import RatePID
+from offboard.control.position import PositionController, desired_attitude_px4
+from offboard.vehicles.airframe import AXES, Airframe
+from offboard.vehicles.multirotor import Multirotor
+
+from .params import RATE_PARAM_NAMES, ParamStore
+from .vehicle_fsm import Commander, MavResult, NavState
+
+__all__ = [
+    "px4_attitude_control",
+    "px4_position_gains",
+    "RateController",
+    "LandDetector",
+    "GeoReference",
+    "Snapshot",
+    "SimulatedPX4",
+    "LANDED_ON_GROUND",
+    "LANDED_TAKEOFF",
+    "LANDED_IN_AIR",
+    "LANDED_LANDING",
+]
+
+# MAV_LANDED_STATE
+LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
+
+_ZERO4 = (0.0, 0.0, 0.0, 0.0)
+# Modes flown by the position controller (its integrator carries over between them).
+_POSITION_MODES = frozenset((NavState.AUTO_LOITER, NavState.AUTO_TAKEOFF, NavState.AUTO_LAND,
+                             NavState.POSCTL, NavState.ALTCTL, NavState.DESCEND))
+
+
+# ----------------------------------------------------------------------------------------
+# quaternion helpers (plain floats, Hamilton convention, (w, x, y, z), body -> world)
+# ----------------------------------------------------------------------------------------
+def _qmul(a, b):
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw)
+
+
+def _qinv(q):
+    return (q[0], -q[1], -q[2], -q[3])
+
+
+def _qnormalize(q):
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+
+
+def _dcm_z(q):
+    """Third column of the rotation matrix of ``q``: the body z axis in the world frame."""
+    w, x, y, z = q
+    return (2.0 * (x * z + w * y), 2.0 * (y * z - w * x), w * w - x * x - y * y + z * z)
+
+
+def _q_from_two_vectors(src, dst):
+    """PX4 ``Quaternion(src, dst)``: the shortest rotation taking ``src`` to ``dst``."""
+    cr = (src[1] * dst[2] - src[2] * dst[1], src[2] * dst[0] - src[0] * dst[2],
+          src[0] * dst[1] - src[1] * dst[0])
+    dt = src[0] * dst[0] + src[1] * dst[1] + src[2] * dst[2]
+    if math.sqrt(cr[0] ** 2 + cr[1] ** 2 + cr[2] ** 2) < 1e-5 and dt < 0.0:
+        a = (abs(src[0]), abs(src[1]), abs(src[2]))
+        if a[0] < a[1]:
+            axis = (1.0, 0.0, 0.0) if a[0] < a[2] else (0.0, 0.0, 1.0)
+        else:
+            axis = (0.0, 1.0, 0.0) if a[1] < a[2] else (0.0, 0.0, 1.0)
+        cr = (src[1] * axis[2] - src[2] * axis[1], src[2] * axis[0] - src[0] * axis[2],
+              src[0] * axis[1] - src[1] * axis[0])
+        w = 0.0
+    else:
+        w = dt + math.sqrt((src[0] ** 2 + src[1] ** 2 + src[2] ** 2)
+                           * (dst[0] ** 2 + dst[1] ** 2 + dst[2] ** 2))
+    return _qnormalize((w, cr[0], cr[1], cr[2]))
+
+
+def px4_attitude_control(q, q_d, yawspeed_ff: float, gains, yaw_weight: float, rate_max):
+    """Body-rate setpoint of PX4's attitude P law (``src/modules/mc_att_control/AttitudeControl``).
+
+    The thrust axis is corrected first and yaw only with the weight ``MC_YAW_WEIGHT``: with
+    ``e_z = R e3``, ``e_z,d = R_d e3``, ``q_red = Quat(e_z, e_z,d) q`` (reduced attitude),
+    ``q_mix = q_red^-1 q_d`` (canonical), ``q_d' = q_red (cos(w acos q_mix,0), 0, 0,
+    sin(w asin q_mix,3))``; then the error ``q_e = q^-1 q_d'``, ``e = 2 Im(canonical q_e)``
+    (the sine of half the angle times the axis, times two) and
+    ``w_sp = K e + R^T e3 * yawspeed_ff``, each axis clamped to ``+-rate_max``. PX4 divides
+    the yaw gain by the yaw weight to keep the yaw loop gain (``setProportionalGain``).
+
+    Parameters
+    ----------
+    q, q_d : sequence of 4 float
+        Attitude and desired attitude, (w, x, y, z), body FRD -> world NED.
+    yawspeed_ff : float
+        Yaw-rate feedforward about the world z axis, rad/s (NaN: none).
+    gains : sequence of 3 float
+        ``MC_ROLL_P``, ``MC_PITCH_P``, ``MC_YAW_P``, rad/s per rad.
+    yaw_weight : float
+        ``MC_YAW_WEIGHT``, 0..1.
+    rate_max : sequence of 3 float
+        Rate limits, rad/s.
+
+    Returns
+    -------
+    tuple of 3 float, rad/s, body FRD.
+    """
+    yw = min(max(float(yaw_weight), 0.0), 1.0)
+    kp = (float(gains[0]), float(gains[1]), float(gains[2]) / yw if yw > 1e-4 else float(gains[2]))
+    q = _qnormalize(tuple(float(x) for x in q))
+    qd = _qnormalize(tuple(float(x) for x in q_d))
+    e_z = _dcm_z(q)
+    e_z_d = _dcm_z(qd)
+    q_red = _q_from_two_vectors(e_z, e_z_d)
+    if abs(q_red[1]) > 1.0 - 1e-5 or abs(q_red[2]) > 1.0 - 1e-5:
+        q_red = qd  # vehicle and thrust point in opposite directions
+    else:
+        q_red = _qmul(q_red, q)
+    q_mix = _qmul(_qinv(q_red), qd)
+    if q_mix[0] < 0.0:
+        q_mix = (-q_mix[0], -q_mix[1], -q_mix[2], -q_mix[3])
+    m0 = min(max(q_mix[0], -1.0), 1.0)
+    m3 = min(max(q_mix[3], -1.0), 1.0)
+    qd = _qmul(q_red, (math.cos(yw * math.acos(m0)), 0.0, 0.0, math.sin(yw * math.asin(m3))))
+    qe = _qmul(_qinv(q), qd)
+    if qe[0] < 0.0:
+        qe = (-qe[0], -qe[1], -qe[2], -qe[3])
+    out = [2.0 * qe[1] * kp[0], 2.0 * qe[2] * kp[1], 2.0 * qe[3] * kp[2]]
+    if math.isfinite(yawspeed_ff) and yawspeed_ff != 0.0:
+        zb = _dcm_z(_qinv(q))  # R^T e3: world z in body axes
+        out = [out[i] + zb[i] * yawspeed_ff for i in range(3)]
+    return tuple(min(max(out[i], -rate_max[i]), rate_max[i]) for i in range(3))
+
+
+def px4_position_gains(params) -> tuple[list[float], list[float], list[float]]:
+    """PID gains ``(kp, kd, ki)`` per axis (NED) equal to PX4's position -> velocity cascade.
+
+    PX4 (``PositionControl``): ``v_sp = P_pos (p_d - p) + v_d`` and
+    ``a = P_vel (v_sp - v) + I_vel int(v_sp - v) + a_d``. With ``v_d = p_d'`` this is
+    ``a = a_d + (P_vel P_pos + I_vel) e_p + P_vel e_v + I_vel P_pos int(e_p)`` exactly, i.e. the
+    PID of ``PositionController`` with ``kp = P_vel P_pos + I_vel``, ``kd = P_vel``,
+    ``ki = I_vel P_pos`` (``MPC_XY_P``, ``MPC_XY_VEL_P_ACC``, ``MPC_XY_VEL_I_ACC`` horizontally,
+    the ``MPC_Z_*`` vertically). PX4's velocity and acceleration limits are not modelled.
+    """
+    xp, xv, xi = float(params["MPC_XY_P"]), float(params["MPC_XY_VEL_P_ACC"]), float(params["MPC_XY_VEL_I_ACC"])
+    zp, zv, zi = float(params["MPC_Z_P"]), float(params["MPC_Z_VEL_P_ACC"]), float(params["MPC_Z_VEL_I_ACC"])
+    kp = [xv * xp + xi, xv * xp + xi, zv * zp + zi]
+    kd = [xv, xv, zv]
+    ki = [xi * xp, xi * xp, zi * zp]
+    return kp, kd, ki
+
+
+# ----------------------------------------------------------------------------------------
+# rate controller
+# ----------------------------------------------------------------------------------------
+class RateController:
+    """PX4's ``mc_rate_control`` around :class:`RatePID` (Eq. (2.36)).
+
+    Built from the PX4 parameters (:meth:`RatePID.from_px4_params`, PX4's own derivative
+    discretization) and ``SIM_RATE_INT`` (0: PX4 anti-windup, 1: the ANT-X clamp). A change of
+    any of these parameters rebuilds the controller at once, keeping the integrator (as PX4's
+    ``parameters_updated``). The allocator's saturation flags of the previous step feed the
+    "px4" anti-windup; the integrator is held while landed and reset while disarmed.
+
+    Parameters
+    ----------
+    params : ParamStore or mapping
+    dt : float
+        Control period, s (the physics step).
+    """
+
+    def __init__(self, params, dt: float):
+        self.params = params
+        self.dt = float(dt)
+        self._sat_pos = (False, False, False)
+        self._sat_neg = (False, False, False)
+        self.pid = self._build()
+
+    def _build(self) -> RatePID:
+        p = {n: float(self.params[n]) for n in RATE_PARAM_NAMES}
+        mode = "antx" if int(self.params["SIM_RATE_INT"]) == 1 else "px4"
+        return RatePID.from_px4_params(p, self.dt, anti_windup=mode, derivative="px4")
+
+    @property
+    def anti_windup(self) -> str:
+        return self.pid.anti_windup
+
+    def rebuild(self) -> None:
+        """Apply changed parameters, keeping the integrator state."""
+        integ = self.pid.integral
+        self.pid = self._build()
+        self.pid.reset(integral=integ)
+
+    def reset(self) -> None:
+        self.pid.reset()
+        self._sat_pos = self._sat_neg = (False, False, False)
+
+    def set_saturation(self, pos, neg) -> None:
+        """Allocator saturation per axis (``control_allocator_status``) for the next update."""
+        self._sat_pos, self._sat_neg = pos, neg
+
+    def update(self, w_sp, w, landed: bool):
+        """Normalized torque (3,) for the rate setpoint ``w_sp`` and measured rate ``w`` (rad/s)."""
+        return self.pid.update(w_sp, w, self._sat_pos, self._sat_neg, landed)
+
+
+# ----------------------------------------------------------------------------------------
+# land detector
+# ----------------------------------------------------------------------------------------
+class _Hysteresis:
+    """PX4 ``systemlib::Hysteresis`` with a delay only from false to true."""
+
+    def __init__(self, delay: float, state: bool = True):
+        self.delay = delay
+        self.state = state
+        self._since = None
+
+    def update(self, cond: bool, t: float) -> bool:
+        if not cond:
+            self.state = False
+            self._since = None
+        elif not self.state:
+            if self._since is None:
+                self._since = t
+            if t - self._since >= self.delay:
+                self.state = True
+        return self.state
+
+    def force(self, state: bool) -> None:
+        self.state = state
+        self._since = None
+
+
+class LandDetector:
+    """PX4's multicopter land detector (``src/modules/land_detector/MulticopterLandDetector``).
+
+    Conditions, evaluated every control cycle, each then held by PX4's hysteresis (true
+    only after the condition held for the delay, false at once):
+
+    * ground contact (0.35 s): ``(low thrust or commanded descent) and no vertical movement
+      and no horizontal movement``; low thrust ``T <= MPC_THR_MIN + (MPC_THR_HOVER -
+      MPC_THR_MIN) LNDMC_LOW_T_THR``; commanded descent = the position controller asks for
+      at least ``0.9 MPC_LAND_SPEED`` down; vertical movement ``|v_z| > min(0.45
+      MPC_LAND_SPEED, LNDMC_Z_VEL_MAX)``; horizontal movement ``|v_xy| > LNDMC_XY_VEL_MAX``;
+    * maybe landed (0.25 s): ground contact and minimal thrust
+      (``T <= MPC_THR_MIN + 0.1 (MPC_THR_HOVER - MPC_THR_MIN)``) and ``|w| <= LNDMC_ROT_MAX``;
+    * landed (0.3 s): maybe landed.
+
+    Disarmed, all three are true. ``T`` is the commanded collective thrust (0..1).
+    """
+
+    GROUND_CONTACT_DELAY = 0.35
+    MAYBE_LANDED_DELAY = 0.25
+    LANDED_DELAY = 0.30
+
+    def __init__(self, params):
+        self.params = params
+        self._gc = _Hysteresis(self.GROUND_CONTACT_DELAY)
+        self._maybe = _Hysteresis(self.MAYBE_LANDED_DELAY)
+        self._landed = _Hysteresis(self.LANDED_DELAY)
+
+    @property
+    def ground_contact(self) -> bool:
+        return self._gc.state
+
+    @property
+    def maybe_landed(self) -> bool:
+        return self._maybe.state
+
+    @property
+    def landed(self) -> bool:
+        return self._landed.state
+
+    def update(self, t: float, armed: bool, v, w, thrust: float, in_descend: bool):
+        """One detector cycle; returns ``(ground_contact, maybe_landed, landed)``.
+
+        Parameters
+        ----------
+        t : float
+            Time, s.
+        armed : bool
+        v : sequence of 3 float
+            Velocity, m/s, NED.
+        w : sequence of 3 float
+            Body rate, rad/s.
+        thrust : float
+            Commanded collective thrust, 0..1.
+        in_descend : bool
+            The position controller commands a descent of at least 0.9 MPC_LAND_SPEED.
+        """
+        if not armed:
+            for h in (self._gc, self._maybe, self._landed):
+                h.force(True)
+            return True, True, True
+        P = self.params
+        thr_min, hover = float(P["MPC_THR_MIN"]), float(P["MPC_THR_HOVER"])
+        land_speed = 0.9 * max(float(P["MPC_LAND_SPEED"]), 0.1)
+        low = thr_min + (hover - thr_min) * float(P["LNDMC_LOW_T_THR"])
+        minimal = thr_min + (hover - thr_min) * 0.1
+        vmax_z = min(0.5 * land_speed, float(P["LNDMC_Z_VEL_MAX"]))
+        vert = abs(float(v[2])) > vmax_z
+        horiz = math.hypot(float(v[0]), float(v[1])) > float(P["LNDMC_XY_VEL_MAX"])
+        gc = (thrust <= low or in_descend) and not vert and not horiz
+        gc = self._gc.update(gc, t)
+        rot = math.sqrt(float(w[0]) ** 2 + float(w[1]) ** 2 + float(w[2]) ** 2) \
+            > math.radians(float(P["LNDMC_ROT_MAX"]))
+        maybe = self._maybe.update(gc and thrust <= minimal and not rot, t)
+        landed = self._landed.update(maybe, t)
+        return gc, maybe, landed
+
+
+# ----------------------------------------------------------------------------------------
+# geodetic reference
+# ----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class GeoReference:
+    """Local NED <-> WGS-84 about an origin (PX4 ``map_projection``, azimuthal equidistant).
+
+    Attributes
+    ----------
+    lat, lon : float
+        Origin, deg (default PX4 SITL's home, Zurich: 47.397742, 8.545594).
+    alt : float
+        Origin altitude AMSL, m (default 488.0).
+    """
+
+    lat: float = 47.397742
+    lon: float = 8.545594
+    alt: float = 488.0
+
+    R_EARTH = 6371000.0
+
+    def to_global(self, x: float, y: float, z: float) -> tuple[float, float, float]:
+        """(lat deg, lon deg, alt AMSL m) of the local NED point (x north, y east, z down, m)."""
+        lat0, lon0 = math.radians(self.lat), math.radians(self.lon)
+        xr, yr = x / self.R_EARTH, y / self.R_EARTH
+        c = math.hypot(xr, yr)
+        if c < 1e-15:
+            return self.lat, self.lon, self.alt - z
+        sc, cc = math.sin(c), math.cos(c)
+        lat = math.asin(cc * math.sin(lat0) + xr * sc * math.cos(lat0) / c)
+        lon = lon0 + math.atan2(yr * sc, c * math.cos(lat0) * cc - xr * math.sin(lat0) * sc)
+        return math.degrees(lat), math.degrees(lon), self.alt - z
+
+    def to_local(self, lat: float, lon: float, alt: float) -> tuple[float, float, float]:
+        """Inverse of :meth:`to_global`."""
+        lat0, lon0 = math.radians(self.lat), math.radians(self.lon)
+        la, lo = math.radians(lat), math.radians(lon)
+        cos_c = math.sin(lat0) * math.sin(la) + math.cos(lat0) * math.cos(la) * math.cos(lo - lon0)
+        cos_c = min(max(cos_c, -1.0), 1.0)
+        c = math.acos(cos_c)
+        k = 1.0 if abs(c) < 1e-15 else c / math.sin(c)
+        x = k * (math.cos(lat0) * math.sin(la) - math.sin(lat0) * math.cos(la) * math.cos(lo - lon0))
+        y = k * math.cos(la) * math.sin(lo - lon0)
+        return x * self.R_EARTH, y * self.R_EARTH, self.alt - alt
+
+
+# ----------------------------------------------------------------------------------------
+# the simulated autopilot
+# ----------------------------------------------------------------------------------------
+@dataclass
+class Snapshot:
+    """What telemetry reports at one instant (SI units, NED / FRD), as plain floats.
+
+    ``q`` (w, x, y, z), ``w``, ``p``, ``v``, ``accel`` (specific force, body) are the
+    measurement (noisy when ``SIM_NOISE`` = 1); ``R`` (rows) and ``euler`` (roll, pitch, yaw)
+    follow from ``q``. ``rotor_cmd`` are the rotor thrust commands sent to the "ESCs" (after
+    clipping), N; ``rotor_frac`` the same as a fraction of ``T_max``.
+    """
+
+    t: float
+    q: tuple
+    w: tuple
+    p: tuple
+    v: tuple
+    accel: tuple
+    R: tuple
+    euler: tuple
+    rotor_cmd: tuple
+    rotor_frac: tuple
+    thrust_sp: float
+    rate_sp: tuple
+    q_sp: tuple
+    armed: bool
+    nav_state: NavState
+    landed_state: int
+    wind: tuple = (0.0, 0.0, 0.0)
+
+
+class _Reference:
+    """Position reference of the automatic modes (PX4's trajectory generator, simplified).
+
+    The reference ``p`` approaches ``target`` with the velocity ``sqrt(2 a d)`` (the speed from
+    which it can still stop in the remaining distance ``d``), capped by the speed limits, and
+    its velocity ``v`` changes by at most ``a dt`` per step (acceleration limits, per axis
+    group: horizontal, vertical). ``v`` and the acceleration ``acc`` are fed forward to the
+    position controller. With ``descend`` finite (Land, Descend) the vertical reference moves
+    down at that speed instead.
+    """
+
+    def __init__(self):
+        self.p = [0.0, 0.0, 0.0]
+        self.v = [0.0, 0.0, 0.0]
+        self.acc = [0.0, 0.0, 0.0]
+        self.target = [0.0, 0.0, 0.0]
+        self.v_xy = 1.0
+        self.v_up = 1.0
+        self.v_down = 1.0
+        self.a_xy = 3.0
+        self.a_z = 3.0
+        self.descend = math.nan
+
+    def reset(self, p, v=None, target=None):
+        """Start at ``p`` with velocity ``v`` (default 0) toward ``target`` (default: stop)."""
+        self.p = [float(p[0]), float(p[1]), float(p[2])]
+        self.v = [0.0, 0.0, 0.0] if v is None else [float(v[0]), float(v[1]), float(v[2])]
+        self.acc = [0.0, 0.0, 0.0]
+        if target is None:
+            # where it comes to rest braking at the acceleration limits
+            vx, vy, vz = self.v
+            sxy = math.hypot(vx, vy) / (2.0 * self.a_xy)
+            target = (self.p[0] + vx * sxy, self.p[1] + vy * sxy, self.p[2] + vz * abs(vz) / (2.0 * self.a_z))
+        self.target = [float(x) for x in target]
+        self.descend = math.nan
+
+    def update(self, dt: float):
+        p, v, tgt = self.p, self.v, self.target
+        # horizontal: desired velocity toward the target, then acceleration-limited
+        dx, dy = tgt[0] - p[0], tgt[1] - p[1]
+        d = math.hypot(dx, dy)
+        if d > 1e-9:
+            s = min(self.v_xy, math.sqrt(2.0 * self.a_xy * d)) / d
+            wx, wy = dx * s, dy * s
+        else:
+            wx = wy = 0.0
+        ex, ey = wx - v[0], wy - v[1]
+        e = math.hypot(ex, ey)
+        lim = self.a_xy * dt
+        if e > lim:
+            ex, ey = ex * lim / e, ey * lim / e
+        # vertical
+        if math.isfinite(self.descend):
+            wz = self.descend
+        else:
+            dz = tgt[2] - p[2]
+            vmax = self.v_down if dz > 0.0 else self.v_up
+            wz = math.copysign(min(vmax, math.sqrt(2.0 * self.a_z * abs(dz))), dz)
+        ez = min(max(wz - v[2], -self.a_z * dt), self.a_z * dt)
+        self.acc = [ex / dt, ey / dt, ez / dt]
+        self.v = [v[0] + ex, v[1] + ey, v[2] + ez]
+        self.p = [p[0] + self.v[0] * dt, p[1] + self.v[1] * dt, p[2] + self.v[2] * dt]
+        if not math.isfinite(self.descend):
+            for i in range(3):  # settle exactly on the target (no limit cycle of the sqrt law)
+                if abs(self.target[i] - self.p[i]) < 1e-4 and abs(self.v[i]) < self.a_z * dt:
+                    self.p[i], self.v[i], self.acc[i] = self.target[i], 0.0, 0.0
+
+    def reached(self) -> bool:
+        return all(abs(a - b) < 1e-3 for a, b in zip(self.p, self.target)) and \
+            all(abs(x) < 1e-3 for x in self.v)
+
+
+def _body_rate_reader(mr: Multirotor, airframe: Airframe):
+    """A cheap function returning the true body rate (rad/s) of ``mr``, read every physics step.
+
+    ``Multirotor.state`` copies the whole state (about 18 us); the rate controller needs only
+    ``w``. Use ``Multirotor.body_rate`` if the physics model offers it; otherwise, for plants
+    without direct feedthrough (``D = 0``, as identified rate plants are), the plant output
+    ``w_axis = C_axis x_axis`` from the public ``plant_states`` (the states of the airframe's own
+    state-space plants, Eq. (2.6)); otherwise ``state.w``.
+    """
+    if hasattr(type(mr), "body_rate"):
+        return lambda: mr.body_rate
+    Cs = [np.asarray(airframe.plants[a].C, dtype=float).ravel() for a in AXES]
+    Ds = [float(np.asarray(airframe.plants[a].D, dtype=float).ravel()[0]) for a in AXES]
+    if any(d != 0.0 for d in Ds):
+        return lambda: mr.state.w
+    if all(c.size == 1 for c in Cs):
+        c0, c1, c2 = (float(c[0]) for c in Cs)
+
+        def scalar():
+            x = mr.plant_states
+            return (c0 * float(x[0][0]), c1 * float(x[1][0]), c2 * float(x[2][0]))
+        return scalar
+
+    def general():
+        x = mr.plant_states
+        return (float(Cs[0] @ x[0]), float(Cs[1] @ x[1]), float(Cs[2] @ x[2]))
+    return general
+
+
+class SimulatedPX4:
+    """The simulated vehicle and autopilot: physics + PX4's controllers + commander.
+
+    Parameters
+    ----------
+    airframe : Airframe
+    params : ParamStore
+        Read live; changes of the rate gains, ``SIM_*`` and ``MPC_*`` take effect at once.
+    seed : int, optional
+        Seeds the sensor noise and the wind gusts.
+    dt : float
+        Physics step, s (default 1 ms).
+    control_div : int
+        Physics steps per control cycle (commander, land detector, attitude and position
+        loops); default 4 (250 Hz).
+    geo : GeoReference
+        Geodetic origin of the local frame (the EKF origin, also the boot home).
+
+    Notes
+    -----
+    Drive it with :meth:`step` (one physics step) or :meth:`run` (until a time); feed
+    commands with :meth:`command` / :meth:`set_mode` and offboard setpoints with
+    :meth:`offboard_body_rate`, :meth:`offboard_attitude`, :meth:`offboard_actuator`,
+    :meth:`offboard_position`; read :meth:`snapshot`.
+    """
+
+    def __init__(self, airframe: Airframe, params: ParamStore, seed: int | None = None,
+                 dt: float = 0.001, control_div: int = 4, geo: GeoReference | None = None):
+        self.airframe = airframe
+        self.params = params
+        self.dt = float(dt)
+        self.control_div = int(control_div)
+        self.dt_control = self.dt * self.control_div
+        self.geo = geo or GeoReference()
+        self.mr = Multirotor(airframe, seed=seed, noise=bool(int(params["SIM_NOISE"])),
+                             dt_physics=self.dt)
+        self.mr.set_saturation(float(params["SIM_SAT"]))
+        self._alloc = self.mr.allocation
+        self._T_max = float(airframe.T_max)
+        self._rates = _body_rate_reader(self.mr, airframe)
+        self.commander = Commander(params, t=0.0)
+        self.rate = RateController(params, self.dt)
+        self.land = LandDetector(params)
+        self._build_position()
+        self._ref = _Reference()
+        self._set_speeds()
+        self.home = (0.0, 0.0, 0.0)
+        self.home_yaw = 0.0
+        self._k = 0
+        # control outputs held between control cycles
+        self._rate_sp = (0.0, 0.0, 0.0)
+        self._thrust_sp = 0.0
+        self._q_sp = (1.0, 0.0, 0.0, 0.0)
+        self._torque_direct: tuple | None = None
+        self._motors_off = True
+        self._landed_any = True
+        self._in_descend = False
+        self._T_cmd = _ZERO4
+        # offboard setpoint (applied only while in OFFBOARD, as PX4)
+        self._ob_kind = None
+        self._ob_rates = (0.0, 0.0, 0.0)
+        self._ob_thrust = 0.0
+        self._ob_q = None
+        self._ob_yawrate = math.nan
+        self._ob_controls = None
+        self._ob_pos = None
+        self._yaw_hold = 0.0
+        self._takeoff_target = None
+        self.steps = 0
+        self._apply_env()
+        params.subscribe(self._on_param)
+        self._handle_events()
+
+    # ------------------------------------------------------------------ parameters
+    def _build_position(self) -> None:
+        P, af = self.params, self.airframe
+        kp, kd, ki = px4_position_gains(P)
+        tmax = min(float(P["MPC_THR_MAX"]), float(P["SIM_SAT"])) * 4.0 * self._T_max
+        tmin = float(P["MPC_THR_MIN"]) * 4.0 * self._T_max
+        tilt = math.radians(min(max(float(P["MPC_TILTMAX_AIR"]), 1.0), 89.0))
+        self.pos_ctl = PositionController(af.mass, kp=kp, kd=kd, ki=ki, tilt_max=tilt,
+                                          thrust_max=tmax, g=af.g,
+                                          thrust_min=min(tmin, 0.99 * tmax))
+
+    def _set_speeds(self) -> None:
+        P, ref = self.params, self._ref
+        ref.v_xy = float(P["MPC_XY_CRUISE"])
+        ref.v_up = float(P["MPC_TKO_SPEED"])
+        ref.v_down = float(P["MPC_Z_V_AUTO_DN"])
+        ref.a_xy = max(float(P["MPC_ACC_HOR"]), 0.1)
+        ref.a_z = max(min(float(P["MPC_ACC_UP_MAX"]), float(P["MPC_ACC_DOWN_MAX"])), 0.1)
+
+    def _apply_env(self) -> None:
+        P = self.params
+        self.mr.set_wind(mean=(float(P["SIM_WIND_N"]), float(P["SIM_WIND_E"]), float(P["SIM_WIND_D"])))
+        self.mr.set_external_force((float(P["SIM_FORCE_N"]), float(P["SIM_FORCE_E"]), float(P["SIM_FORCE_D"])))
+
+    def _on_param(self, name: str, value) -> None:
+        if name in RATE_PARAM_NAMES or name == "SIM_RATE_INT":
+            self.rate.rebuild()
+        elif name == "SIM_SAT":
+            self.mr.set_saturation(min(max(float(value), 1e-3), 1.0))
+            self._alloc = self.mr.allocation
+            self._build_position()
+        elif name.startswith("MPC_"):
+            self._build_position()
+            self._set_speeds()
+        elif name == "SIM_NOISE":
+            self.mr.noise = bool(int(value))
+        elif name.startswith("SIM_WIND_") or name.startswith("SIM_FORCE_"):
+            self._apply_env()
+
+    # ------------------------------------------------------------------ time
+    @property
+    def t(self) -> float:
+        """Simulation time, s."""
+        return self._k * self.dt
+
+    @property
+    def time_boot_ms(self) -> int:
+        return int(self._k * self.dt * 1000.0 + 1e-6) & 0xFFFFFFFF
+
+    @property
+    def time_usec(self) -> int:
+        return int(round(self._k * self.dt * 1e6))
+
+    @property
+    def nav_state(self) -> NavState:
+        return self.commander.nav_state
+
+    @property
+    def armed(self) -> bool:
+        return self.commander.armed
+
+    @property
+    def in_offboard(self) -> bool:
+        return self.commander.nav_state == NavState.OFFBOARD
+
+    # ------------------------------------------------------------------ commands
+    def command(self, command: int, params: tuple) -> MavResult:
+        """A COMMAND_LONG / COMMAND_INT for the commander (see :meth:`Commander.command`)."""
+        r = self.commander.command(self.t, command, params)
+        self._handle_events()
+        return r
+
+    def set_mode(self, base_mode: int, main_mode: int, sub_mode: int) -> MavResult:
+        r = self.commander.set_mode(self.t, base_mode, main_mode, sub_mode)
+        self._handle_events()
+        return r
+
+    # ------------------------------------------------------------------ offboard setpoints
+    def _offboard(self, kind: str) -> bool:
+        self.commander.offboard_setpoint(self.t, kind)
+        self._handle_events()
+        if self.commander.nav_state == NavState.OFFBOARD:
+            self._ob_kind = kind
+            return True
+        return False
+
+    def offboard_body_rate(self, rates, thrust: float | None) -> None:
+        """SET_ATTITUDE_TARGET in body-rate mode: rates rad/s FRD (None axis: 0), thrust 0..1."""
+        if self._offboard("body_rate"):
+            self._ob_rates = tuple(0.0 if r is None or not math.isfinite(r) else float(r) for r in rates)
+            if thrust is not None and math.isfinite(thrust):
+                self._ob_thrust = min(max(float(thrust), 0.0), 1.0)
+            self._apply_offboard_now()
+
+    def offboard_attitude(self, q, thrust: float | None, yaw_rate: float = math.nan) -> None:
+        """SET_ATTITUDE_TARGET in attitude mode: q (w, x, y, z), thrust 0..1, yaw rate ff rad/s."""
+        if self._offboard("attitude"):
+            self._ob_q = _qnormalize(tuple(float(x) for x in q))
+            self._ob_yawrate = float(yaw_rate)
+            if thrust is not None and math.isfinite(thrust):
+                self._ob_thrust = min(max(float(thrust), 0.0), 1.0)
+
+    def offboard_actuator(self, controls) -> None:
+        """SET_ACTUATOR_CONTROL_TARGET group 0: controls[0..2] torque -1..1, controls[3] thrust 0..1."""
+        if self._offboard("actuator"):
+            c = [float(x) if math.isfinite(float(x)) else 0.0 for x in controls[:4]]
+            self._ob_controls = (min(max(c[0], -1.0), 1.0), min(max(c[1], -1.0), 1.0),
+                                 min(max(c[2], -1.0), 1.0), min(max(c[3], 0.0), 1.0))
+            self._apply_offboard_now()
+
+    def offboard_position(self, p=None, v=None, a=None, yaw=math.nan, yaw_rate=math.nan) -> None:
+        """SET_POSITION_TARGET_*: position / velocity / acceleration (NED, None: ignored), yaw."""
+        kind = "position" if p is not None else ("velocity" if v is not None else "acceleration")
+        if self._offboard(kind):
+            st = self.mr.state
+            if self._ob_pos is None:
+                self._ref.reset(st.p)
+            if p is not None:
+                self._ref.p = [float(x) for x in p]
+            self._ob_pos = (p, v, a, float(yaw), float(yaw_rate))
+
+    def _apply_offboard_now(self) -> None:
+        """Body-rate and actuator setpoints act at the next physics step (the rate loop rate)."""
+        if self._ob_kind == "body_rate" and self.commander.armed:
+            self._rate_sp = self._ob_rates
+            self._thrust_sp = self._ob_thrust
+            self._torque_direct = None
+        elif self._ob_kind == "actuator" and self.commander.armed and self._ob_controls is not None:
+            self._torque_direct = self._ob_controls[:3]
+            self._thrust_sp = self._ob_controls[3]
+
+    # ------------------------------------------------------------------ events
+    def _handle_events(self) -> None:
+        for ev in self.commander.pop_events():
+            if ev.kind == "armed":
+                st = self.mr.state
+                self.home = tuple(float(x) for x in st.p)
+                self.home_yaw = so3.rot_to_euler(st.R)[2]
+                self.rate.reset()
+                self.pos_ctl.reset()
+                self._enter_mode(self.commander.nav_state)
+            elif ev.kind == "disarmed":
+                self.rate.reset()
+                self._enter_mode(self.commander.nav_state)
+            elif ev.kind == "mode":
+                self._enter_mode(ev.data[1], ev.data[0])
+            elif ev.kind == "home":
+                if ev.data is None:
+                    self.home = tuple(float(x) for x in self.mr.state.p)
+                else:
+                    self.home = self.geo.to_local(*ev.data)
+            elif ev.kind == "takeoff":
+                alt = ev.data
+                if math.isfinite(alt):
+                    self._takeoff_target = self.geo.alt - alt  # NED z of the AMSL altitude
+                else:
+                    self._takeoff_target = self.home[2] - float(self.params["MIS_TAKEOFF_ALT"])
+                if self.commander.nav_state == NavState.AUTO_TAKEOFF:
+                    self._enter_mode(NavState.AUTO_TAKEOFF)
+
+    def _enter_mode(self, nav: NavState, old: NavState | None = None) -> None:
+        """Set the controllers up for a new navigation state (PX4 flight-task activation).
+
+        The position reference restarts from the current position and velocity and, in
+        Hold / Position, stops where braking at the acceleration limits ends (PX4's Hold
+        brakes); after Takeoff, Hold keeps the takeoff target. The position controller's
+        integrator is kept between position-controlled modes and reset when position control
+        starts (from OFFBOARD rates, the manual modes, disarmed), as PX4 re-initializes it.
+        """
+        st = self.mr.state
+        self._yaw_hold = so3.rot_to_euler(st.R)[2]
+        if nav == NavState.OFFBOARD:
+            self._ob_kind = None  # hold the previous outputs until the first setpoint in OFFBOARD
+            self._ob_pos = None
+            return
+        self._torque_direct = None
+        if old is None or old not in _POSITION_MODES:
+            self.pos_ctl.reset()
+        if old == NavState.AUTO_TAKEOFF and nav == NavState.AUTO_LOITER:
+            return  # continue to the takeoff target
+        self._ref.reset(st.p, st.v)
+        if nav == NavState.AUTO_TAKEOFF:
+            if self._takeoff_target is None:
+                self._takeoff_target = self.home[2] - float(self.params["MIS_TAKEOFF_ALT"])
+            self._ref.target = [float(st.p[0]), float(st.p[1]), min(self._takeoff_target, float(st.p[2]))]
+
+    # ------------------------------------------------------------------ control cycle
+    def _land_speed(self, z: float) -> float:
+        P = self.params
+        alt = self.home[2] - z
+        a1, a2 = float(P["MPC_LAND_ALT1"]), float(P["MPC_LAND_ALT2"])
+        vl, vd = float(P["MPC_LAND_SPEED"]), float(P["MPC_Z_V_AUTO_DN"])
+        if alt <= a2 or a1 <= a2:
+            return vl
+        if alt >= a1:
+            return vd
+        return vl + (vd - vl) * (alt - a2) / (a1 - a2)
+
+    def _control_cycle(self) -> None:
+        t = self.t
+        st = self.mr.state
+        cmd = self.commander
+        # land detector on the last commanded thrust, then the commander
+        gc, maybe, landed = self.land.update(t, cmd.armed, st.v, st.w, self._thrust_sp, self._in_descend)
+        cmd.update(t, landed, maybe)
+        self._handle_events()
+        if cmd.nav_state == NavState.AUTO_TAKEOFF and cmd.armed and self._ref.reached() \
+                and abs(st.p[2] - self._ref.target[2]) < 0.8:  # NAV_MC_ALT_RAD
+            cmd.takeoff_complete(t)
+            self._handle_events()
+        self._landed_any = maybe or landed
+        nav = cmd.nav_state
+        self._motors_off = (not cmd.armed) or nav == NavState.TERMINATION
+        self._in_descend = False
+        if self._motors_off:
+            self._rate_sp, self._thrust_sp, self._torque_direct = (0.0, 0.0, 0.0), 0.0, None
+            return
+        if nav == NavState.OFFBOARD:
+            self._offboard_cycle(st)
+            return
+        self._auto_cycle(nav, st, landed, maybe)
+
+    def _offboard_cycle(self, st) -> None:
+        kind = self._ob_kind
+        if kind is None or kind in ("body_rate", "actuator"):
+            return  # held setpoint (or the previous mode's outputs until the first one)
+        q = so3.rot_to_quat(st.R)
+        P = self.params
+        if kind == "attitude":
+            q_d, thrust, yr = self._ob_q, self._ob_thrust, self._ob_yawrate
+        else:
+            p_sp, v_sp, a_sp, yaw, yaw_rate = self._ob_pos
+            ref = self._ref
+            v_ff = [0.0, 0.0, 0.0] if v_sp is None else [float(x) for x in v_sp]
+            if p_sp is None:
+                ref.p = [ref.p[i] + v_ff[i] * self.dt_control for i in range(3)]
+            a_ff = [0.0, 0.0, 0.0] if a_sp is None else [float(x) for x in a_sp]
+            if math.isfinite(yaw):
+                self._yaw_hold = yaw
+            elif math.isfinite(yaw_rate):
+                self._yaw_hold += yaw_rate * self.dt_control
+            if p_sp is None and v_sp is None:
+                f = self.pos_ctl.mass * (np.array(a_ff) - np.array((0.0, 0.0, self.pos_ctl.g)))
+            else:
+                f = self.pos_ctl.update(st.p, st.v, ref.p, v_ff, a_ff, self.dt_control)
+            R_d, T_c = desired_attitude_px4(f, self._yaw_hold)
+            q_d, thrust, yr = tuple(so3.rot_to_quat(R_d)), T_c / (4.0 * self._T_max), math.nan
+        self._q_sp = q_d
+        self._rate_sp = self._attitude(q, q_d, yr)
+        self._thrust_sp = thrust
+        self._torque_direct = None
+
+    def _attitude(self, q, q_d, yawspeed=math.nan):
+        P = self.params
+        gains = (float(P["MC_ROLL_P"]), float(P["MC_PITCH_P"]), float(P["MC_YAW_P"]))
+        rmax = (math.radians(float(P["MC_ROLLRATE_MAX"])), math.radians(float(P["MC_PITCHRATE_MAX"])),
+                math.radians(float(P["MC_YAWRATE_MAX"])))
+        return px4_attitude_control(q, q_d, yawspeed, gains, float(P["MC_YAW_WEIGHT"]), rmax)
+
+    def _auto_cycle(self, nav: NavState, st, landed: bool, maybe: bool) -> None:
+        """Hold / Land / Takeoff / Position / Altitude / Descend / Stabilized / Manual / Acro."""
+        self._torque_direct = None
+        q = so3.rot_to_quat(st.R)
+        dtc = self.dt_control
+        if nav in (NavState.MANUAL, NavState.STAB, NavState.ACRO):
+            # virtual sticks at rest with the throttle stick down (PX4 arms only so)
+            self._thrust_sp = 0.0
+            if nav == NavState.ACRO:
+                self._rate_sp = (0.0, 0.0, 0.0)
+            else:
+                self._q_sp = tuple(so3.rot_to_quat(so3.rot_z(self._yaw_hold)))
+                self._rate_sp = self._attitude(q, self._q_sp)
+            return
+        ref = self._ref
+        want_takeoff = nav == NavState.AUTO_TAKEOFF
+        if (landed or maybe) and not want_takeoff:
+            # PX4 idles on the ground (and sets zero thrust when maybe_landed)
+            ref.reset(st.p)
+            self.pos_ctl.reset()
+            self._rate_sp, self._thrust_sp = (0.0, 0.0, 0.0), 0.0
+            self._q_sp = tuple(q)
+            return
+        if nav in (NavState.AUTO_LAND, NavState.DESCEND):
+            ref.descend = self._land_speed(st.p[2])
+            ref.target[2] = ref.p[2]
+            self._in_descend = ref.descend >= 0.9 * max(float(self.params["MPC_LAND_SPEED"]), 0.1)
+        else:
+            ref.descend = math.nan
+        ref.update(dtc)
+        p_d, v_d, a_d = list(ref.p), list(ref.v), list(ref.acc)
+        if nav in (NavState.ALTCTL, NavState.DESCEND):
+            # no horizontal position control: level, horizontal force only from the z loop
+            p_d[0], p_d[1] = float(st.p[0]), float(st.p[1])
+            v_d[0], v_d[1] = float(st.v[0]), float(st.v[1])
+            a_d[0] = a_d[1] = 0.0
+        f = self.pos_ctl.update(st.p, st.v, p_d, v_d, a_d, dtc)
+        R_d, T_c = desired_attitude_px4(f, self._yaw_hold)
+        self._q_sp = tuple(so3.rot_to_quat(R_d))
+        self._rate_sp = self._attitude(q, self._q_sp)
+        self._thrust_sp = T_c / (4.0 * self._T_max)
+
+    # ------------------------------------------------------------------ physics step
+    def step(self) -> None:
+        """One physics step: (control cycle every ``control_div``), rate PID, allocation, plant."""
+        if self._k % self.control_div == 0:
+            self._control_cycle()
+        self._k += 1
+        self.steps += 1
+        if self._motors_off:
+            self._T_cmd = _ZERO4
+            self.mr.step(_ZERO4)
+            return
+        tau = self._torque_direct
+        if tau is None:
+            tau = self.rate.update(self._rate_sp, self._rates(), self._landed_any)
+        T, _, tau_real = self._alloc.allocate_normalized(self._thrust_sp, tau)
+        if self.rate.pid.anti_windup == "px4":
+            pos, neg = saturation_flags(tau, tau_real)
+            self.rate.set_saturation(pos, neg)
+        self._T_cmd = T
+        self.mr.step(T)
+
+    def run(self, t_end: float) -> None:
+        """Step until the simulation time reaches ``t_end`` (s)."""
+        n = int(round((t_end - self.t) / self.dt))
+        for _ in range(max(n, 0)):
+            self.step()
+
+    # ------------------------------------------------------------------ outputs
+    def landed_state(self) -> int:
+        """MAV_LANDED_STATE as PX4's EXTENDED_SYS_STATE stream derives it."""
+        if self.land.landed:
+            return LANDED_ON_GROUND
+        nav = self.commander.nav_state
+        if nav == NavState.AUTO_TAKEOFF:
+            return LANDED_TAKEOFF
+        if nav in (NavState.AUTO_LAND, NavState.DESCEND):
+            return LANDED_LANDING
+        return LANDED_IN_AIR
+
+    def snapshot(self) -> Snapshot:
+        """Telemetry at the current instant (measurement noise when ``SIM_NOISE`` = 1)."""
+        m = self.mr.measurement()
+        q = tuple(m.q.tolist())
+        w, x, y, z = q
+        R = ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+             (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+             (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+        euler = (math.atan2(R[2][1], R[2][2]), math.asin(max(-1.0, min(1.0, -R[2][0]))),
+                 math.atan2(R[1][0], R[0][0]))  # so3.rot_to_euler, ZYX
+        T = tuple(float(v) for v in self._T_cmd)
+        inv = 1.0 / self._T_max
+        return Snapshot(
+            t=self.t, q=q, w=tuple(m.w.tolist()), p=tuple(m.p.tolist()), v=tuple(m.v.tolist()),
+            accel=tuple(m.accel.tolist()), R=R, euler=euler, rotor_cmd=T,
+            rotor_frac=(T[0] * inv, T[1] * inv, T[2] * inv, T[3] * inv),
+            thrust_sp=float(self._thrust_sp), rate_sp=tuple(float(v) for v in self._rate_sp),
+            q_sp=tuple(self._q_sp), armed=self.commander.armed,
+            nav_state=self.commander.nav_state, landed_state=self.landed_state(),
+            wind=tuple(self.mr.wind.tolist()))

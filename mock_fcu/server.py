@@ -1,0 +1,1056 @@
+"""The mock FCU's I/O: two MAVLink 2 UDP links the way PX4 SITL has them, and the clock.
+
+Links (PX4 SITL ``px4-rc.mavlink``): the *offboard API* link binds local port 14580 and
+sends to 127.0.0.1:14540 (MAVSDK's ``udpin://0.0.0.0:14540``) with PX4's "onboard" default
+stream rates; the *GCS* link binds 18570 and sends to 127.0.0.1:14550 with PX4's "normal"
+rates. Each link answers whoever last sent it a datagram. One plain non-blocking UDP socket
+and one pymavlink encoder / decoder per link, in one ``select`` loop; no threads.
+
+Clock: every time field (``time_boot_ms``, ``time_usec``) and every stream schedule is the
+*simulation* clock. Modes:
+
+* real time (default): the simulation is kept a little ahead of the wall clock, never
+  behind it: the loop wakes when the lead has dropped to ``slack`` physics steps and computes
+  ``batch`` more (default 2 and 4: a lead of 2-6 ms at 1 kHz), ending a batch early right
+  after an ATTITUDE_QUATERNION so that the setpoint answering it applies from the next step.
+  The slack absorbs scheduling delays; a step finished more than one physics period after
+  the wall clock reached its end time counts as a missed deadline; a late loop catches up in
+  bursts of at most ``max_burst`` steps (then drops the backlog). ``batch`` 1 and ``slack``
+  0 keep the lead below one step (more wake-ups, more CPU);
+* ``speed`` K: the same with K simulated seconds per wall second;
+* ``lockstep``: while the vehicle is in OFFBOARD, the simulation stops after each
+  ATTITUDE_QUATERNION sent on the API link (ATTITUDE if that stream is off) until a setpoint
+  answers it (a SET_ATTITUDE_TARGET / SET_ACTUATOR_CONTROL_TARGET / SET_POSITION_TARGET_*
+  received after it was sent, or one whose ``time_boot_ms`` equals the message's), or until
+  ``lockstep_timeout`` wall seconds; outside OFFBOARD it runs in real time (times ``speed``),
+  so connecting and arming work with any client. With a seed and a client that answers every
+  state, a lockstep run is deterministic.
+
+The MAVLink behaviour (which command gets which COMMAND_ACK, parameters, streams) follows
+PX4; see :mod:`mock_fcu` and DESIGN.md, "Mock FCU".
+"""
+
+from __future__ import annotations
+
+import errno
+import gc
+import json
+import logging
+import math
+import os
+import select
+import socket
+import struct
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from offboard.vehicles.airframe import Airframe, load_airframe
+
+from .params import ParamError, ParamStore, default_param_defs, MAV_PARAM_TYPE_UINT32
+from .px4_autopilot import GeoReference, SimulatedPX4
+from .vehicle_fsm import MavResult
+
+__all__ = ["Config", "Link", "MockFCU", "STREAMS", "PX4_VERSION"]
+
+log = logging.getLogger("mock_fcu")
+
+#: PX4 version the mock reports: v1.14.0, official (major << 24 | minor << 16 | patch << 8 | 255).
+PX4_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | 255
+
+# MAV_CMD numbers handled by the MAVLink layer (PX4 MavlinkReceiver::handle_message_command_both)
+CMD_REQUEST_MESSAGE = 512
+CMD_SET_MESSAGE_INTERVAL = 511
+CMD_GET_MESSAGE_INTERVAL = 510
+CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+CMD_REQUEST_PROTOCOL_VERSION = 519
+CMD_GET_HOME_POSITION = 410
+CMD_REQUEST_FLIGHT_INFORMATION = 528
+CMD_REQUEST_STORAGE_INFORMATION = 525
+CMD_INJECT_FAILURE = 420
+CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
+
+MSG_PROTOCOL_VERSION = 300
+_PROTOCOL_VERSION_CRC = 217
+
+# Capabilities PX4 advertises (Mavlink::send_autopilot_capabilities), without FTP (not served).
+CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | 1024  # MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET (now RESERVED3)
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
+
+# MAV_SYS_STATUS_SENSOR bits (SYS_STATUS.hpp: fillOutComponent per health component)
+S_GYRO, S_ACCEL, S_MAG, S_BARO, S_GPS = 1, 2, 4, 8, 32
+S_ATT_STAB, S_XY_POS, S_MOTORS, S_RC = 1 << 11, 1 << 14, 1 << 15, 1 << 16
+S_AHRS, S_LOGGING, S_BATTERY, S_PREARM = 1 << 21, 1 << 24, 1 << 25, 1 << 28
+_COMPONENTS = {"gyro": S_GYRO, "accel": S_ACCEL, "mag": S_MAG, "baro": S_BARO, "gps": S_GPS,
+               "attitude": S_ATT_STAB | S_AHRS, "local_position": S_XY_POS, "battery": S_BATTERY,
+               "logging": S_LOGGING}
+_FAIL_ARM_COMPONENT = {1: "gyro", 2: "accel", 3: "mag", 4: "battery"}
+# Every component PX4 reports on (present or not).
+_ALL_COMPONENTS = (S_GYRO | S_ACCEL | S_MAG | S_BARO | S_GPS | S_ATT_STAB | S_XY_POS
+                   | S_MOTORS | S_RC | S_AHRS | S_LOGGING | S_BATTERY | 16)  # 16: diff pressure
+
+
+@dataclass(frozen=True)
+class StreamSpec:
+    """A message PX4 streams: name and default rate (Hz) in the onboard / normal link modes."""
+
+    name: str
+    onboard: float
+    normal: float
+
+
+#: Streams by message id, with PX4's defaults (Mavlink::configure_streams_to_default);
+#: GPS_RAW_INT "unlimited" = every GPS sample (10 Hz). ACTUATOR_OUTPUT_STATUS at 10 Hz on the
+#: API link is the mock's addition (PX4 streams it only on request).
+STREAMS: dict[int, StreamSpec] = {
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: StreamSpec("ATTITUDE", 100.0, 15.0),
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: StreamSpec("ATTITUDE_QUATERNION", 50.0, 0.0),
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: StreamSpec("LOCAL_POSITION_NED", 30.0, 1.0),
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: StreamSpec("GLOBAL_POSITION_INT", 50.0, 5.0),
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: StreamSpec("GPS_RAW_INT", 10.0, 1.0),
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: StreamSpec("SYS_STATUS", 5.0, 1.0),
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: StreamSpec("EXTENDED_SYS_STATE", 5.0, 1.0),
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: StreamSpec("HOME_POSITION", 0.5, 0.5),
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: StreamSpec("BATTERY_STATUS", 0.5, 0.5),
+    mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: StreamSpec("HIGHRES_IMU", 50.0, 0.0),
+    mavlink.MAVLINK_MSG_ID_ODOMETRY: StreamSpec("ODOMETRY", 30.0, 0.0),
+    mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: StreamSpec("SERVO_OUTPUT_RAW_0", 10.0, 1.0),
+    mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: StreamSpec("ACTUATOR_OUTPUT_STATUS", 10.0, 0.0),
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: StreamSpec("ATTITUDE_TARGET", 10.0, 2.0),
+    mavlink.MAVLINK_MSG_ID_VFR_HUD: StreamSpec("VFR_HUD", 10.0, 4.0),
+    mavlink.MAVLINK_MSG_ID_ALTITUDE: StreamSpec("ALTITUDE", 10.0, 1.0),
+    mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: StreamSpec("GPS_GLOBAL_ORIGIN", 1.0, 0.1),
+    mavlink.MAVLINK_MSG_ID_PING: StreamSpec("PING", 1.0, 0.1),
+    mavlink.MAVLINK_MSG_ID_TIMESYNC: StreamSpec("TIMESYNC", 10.0, 0.0),
+    mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: StreamSpec("SYSTEM_TIME", 1.0, 0.0),
+}
+_HEARTBEAT_ID = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+_THRUST_BODY_SET = 32  # ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET (newer than pymavlink 2.4.x)
+# Messages built without the state snapshot.
+_NO_SNAPSHOT = frozenset((mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+                          mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mavlink.MAVLINK_MSG_ID_PING,
+                          mavlink.MAVLINK_MSG_ID_TIMESYNC, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
+                          mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
+_SETPOINT_IDS = frozenset((mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
+                           mavlink.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET,
+                           mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
+                           mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT))
+# Earth magnetic field at PX4 SITL's home (Zurich), gauss, NED (WMM, rounded).
+_MAG_NED = (0.216, 0.013, 0.424)
+
+
+@dataclass
+class Config:
+    """Everything the mock is started with (the command line of ``mock-fcu``)."""
+
+    api_port: int = 14540
+    gcs_port: int = 14550
+    api_local_port: int = 14580
+    gcs_local_port: int = 18570
+    remote_host: str = "127.0.0.1"
+    bind: str = "127.0.0.1"
+    airframe: str | None = None
+    saturation: float | None = None
+    integrator: str | None = None
+    sysid: int = 1
+    seed: int | None = None
+    noise: bool = False
+    speed: float = 1.0
+    lockstep: bool = False
+    lockstep_timeout: float = 0.02
+    duration: float | None = None
+    physics_rate: float = 1000.0
+    control_rate: float = 250.0
+    ready_file: str | None = None
+    stats_file: str | None = None
+    params: dict = field(default_factory=dict)
+    home: tuple = (47.397742, 8.545594, 488.0)
+    max_burst: int = 50
+    batch: int = 4
+    slack: int = 2
+
+
+class Link:
+    """One MAVLink 2 link over a non-blocking UDP socket.
+
+    Parameters
+    ----------
+    name : str
+        ``"api"`` or ``"gcs"``.
+    mode : {"onboard", "normal"}
+        Which PX4 default stream rates it starts with.
+    bind, local_port : str, int
+        Address and port to bind (0: ephemeral).
+    remote : (str, int)
+        Where to send until a client talks to the link; then the last sender.
+    sysid : int
+    """
+
+    def __init__(self, name: str, mode: str, bind: str, local_port: int, remote, sysid: int):
+        self.name = name
+        self.mode = mode
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setblocking(False)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.sock.bind((bind, local_port))
+        self.local_port = self.sock.getsockname()[1]
+        self.remote = (remote[0], int(remote[1]))
+        self.client: tuple | None = None
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.parser = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.parser.robust_parsing = True
+        self.intervals: dict[int, float] = {}
+        self.next_due: dict[int, float] = {}
+        self.next_k: dict[int, int] = {}
+        self.next_any = 0.0
+        for mid in STREAMS:
+            self.set_default(mid, 0.0)
+        self.set_interval(_HEARTBEAT_ID, 1.0, 0.0)
+        self.sent = 0
+        self.received = 0
+
+    def default_interval(self, mid: int) -> float:
+        spec = STREAMS[mid]
+        hz = spec.onboard if self.mode == "onboard" else spec.normal
+        return 1.0 / hz if hz > 0.0 else 0.0
+
+    def set_default(self, mid: int, t: float) -> None:
+        self.set_interval(mid, self.default_interval(mid), t)
+
+    def set_interval(self, mid: int, interval: float, t: float) -> None:
+        """Stream ``mid`` every ``interval`` s (0: off), on the grid ``k * interval`` of the
+        simulation clock from the first grid point at or after ``t``: the instants a message
+        is sent do not depend on when the rate was set (lockstep runs are reproducible)."""
+        self.intervals[mid] = interval
+        if interval > 0.0:
+            k = math.ceil(t / interval - 1e-9)
+            self.next_k[mid] = k
+            self.next_due[mid] = k * interval
+            self.next_any = min(self.next_any, k * interval)
+        else:
+            self.next_due.pop(mid, None)
+            self.next_k.pop(mid, None)
+
+    def advance(self, mid: int, t: float) -> None:
+        """Schedule the next ``mid`` after one was due at ``t``: the next grid point after ``t``."""
+        interval = self.intervals[mid]
+        k = self.next_k[mid] + 1
+        if k * interval <= t:
+            k = math.floor(t / interval + 1e-9) + 1
+        self.next_k[mid] = k
+        self.next_due[mid] = k * interval
+
+    def refresh_next(self) -> None:
+        self.next_any = min(self.next_due.values()) if self.next_due else math.inf
+
+    def send(self, msg) -> None:
+        self.send_bytes(msg.pack(self.mav))
+
+    def send_bytes(self, buf: bytes) -> None:
+        try:
+            self.sock.sendto(buf, self.remote)
+            self.sent += 1
+        except OSError as exc:  # EAGAIN (buffer full), unreachable network: drop, as UDP does
+            log.debug("%s: send failed: %s", self.name, exc)
+
+    def receive(self):
+        """All datagrams waiting, as decoded messages ``[(msg, addr)]``."""
+        out = []
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except ConnectionRefusedError:
+                continue  # an ICMP error reported on the socket: not a datagram
+            except OSError as exc:
+                log.debug("%s: recv failed: %s", self.name, exc)
+                return out
+            self.remote = addr
+            self.client = addr
+            try:
+                msgs = self.parser.parse_buffer(data)
+            except Exception as exc:  # pymavlink raises MAVError on malformed input
+                log.debug("%s: bad datagram from %s: %s", self.name, addr, exc)
+                continue
+            for m in msgs or ():
+                if m.get_type() != "BAD_DATA":
+                    self.received += 1
+                    out.append((m, addr))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class MockFCU:
+    """The mock flight controller: :class:`SimulatedPX4` behind two PX4-like MAVLink links.
+
+    Parameters
+    ----------
+    config : Config
+    airframe : Airframe, optional
+        Overrides ``config.airframe`` (a path).
+    """
+
+    def __init__(self, config: Config, airframe: Airframe | None = None):
+        self.cfg = config
+        self.airframe = airframe if airframe is not None else load_airframe(config.airframe)
+        defs = default_param_defs(self.airframe, saturation=config.saturation,
+                                  integrator=config.integrator, noise=config.noise,
+                                  sysid=config.sysid)
+        self.params = ParamStore(defs, config.params)
+        self.sysid = int(self.params["MAV_SYS_ID"])
+        dt = 1.0 / float(config.physics_rate)
+        div = max(1, int(round(config.physics_rate / config.control_rate)))
+        self.sim = SimulatedPX4(self.airframe, self.params, seed=config.seed, dt=dt,
+                                control_div=div, geo=GeoReference(*config.home))
+        self.dt = self.sim.dt
+        self.links = [
+            Link("api", "onboard", config.bind, config.api_local_port,
+                 (config.remote_host, config.api_port), self.sysid),
+            Link("gcs", "normal", config.bind, config.gcs_local_port,
+                 (config.remote_host, config.gcs_port), self.sysid),
+        ]
+        self.api = self.links[0]
+        self._socks = [l.sock for l in self.links]
+        self._link_of = {l.sock: l for l in self.links}
+        self._stop = False
+        self._snap = None
+        self._snap_k = -1
+        self._ping_seq = 0
+        self._statustext_id = 0
+        # lockstep
+        self._ls_active = False
+        self._barrier = False
+        self._barrier_ms = -1
+        self._barrier_wall = 0.0
+        self._att_sent = False
+        # statistics
+        self.stats = {"steps": 0, "deadlines_missed": 0, "catchup_resets": 0,
+                      "lockstep_timeouts": 0, "lockstep_barriers": 0}
+        self._load = 0.0
+        self._late_hist = [0] * 41
+        self._bat_used = 0.0
+        self._bat_t = 0.0
+        self._handlers = {
+            "HEARTBEAT": self._on_heartbeat,
+            "COMMAND_LONG": self._on_command_long,
+            "COMMAND_INT": self._on_command_int,
+            "SET_MODE": self._on_set_mode,
+            "SET_ATTITUDE_TARGET": self._on_set_attitude_target,
+            "SET_ACTUATOR_CONTROL_TARGET": self._on_set_actuator_control_target,
+            "SET_POSITION_TARGET_LOCAL_NED": self._on_set_position_target_local,
+            "SET_POSITION_TARGET_GLOBAL_INT": self._on_set_position_target_global,
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read,
+            "PARAM_SET": self._on_param_set,
+            "MISSION_REQUEST_LIST": self._on_mission_request_list,
+            "MISSION_CLEAR_ALL": self._on_mission_clear_all,
+            "MISSION_COUNT": self._on_mission_count,
+            "MISSION_REQUEST_INT": self._on_mission_request,
+            "MISSION_REQUEST": self._on_mission_request,
+            "TIMESYNC": self._on_timesync,
+            "PING": self._on_ping,
+        }
+        self._builders = {
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._msg_heartbeat,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: self._msg_attitude,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._msg_attitude_quaternion,
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._msg_local_position_ned,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._msg_global_position_int,
+            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: self._msg_gps_raw_int,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._msg_sys_status,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._msg_extended_sys_state,
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._msg_home_position,
+            mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: self._msg_battery_status,
+            mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: self._msg_highres_imu,
+            mavlink.MAVLINK_MSG_ID_ODOMETRY: self._msg_odometry,
+            mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self._msg_servo_output_raw,
+            mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: self._msg_actuator_output_status,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: self._msg_attitude_target,
+            mavlink.MAVLINK_MSG_ID_VFR_HUD: self._msg_vfr_hud,
+            mavlink.MAVLINK_MSG_ID_ALTITUDE: self._msg_altitude,
+            mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self._msg_gps_global_origin,
+            mavlink.MAVLINK_MSG_ID_PING: self._msg_ping,
+            mavlink.MAVLINK_MSG_ID_TIMESYNC: self._msg_timesync,
+            mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: self._msg_system_time,
+            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._msg_autopilot_version,
+        }
+
+    # ================================================================== lifecycle
+    @property
+    def ports(self) -> dict:
+        """Bound and remote ports (what ``--ready-file`` writes)."""
+        return {"api_local_port": self.api.local_port, "gcs_local_port": self.links[1].local_port,
+                "api_port": self.api.remote[1], "gcs_port": self.links[1].remote[1],
+                "sysid": self.sysid, "pid": os.getpid()}
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return (safe from a signal handler)."""
+        self._stop = True
+
+    def close(self) -> None:
+        for l in self.links:
+            l.close()
+
+    def _write_ready(self) -> None:
+        path = self.cfg.ready_file
+        if not path:
+            return
+        tmp = f"{path}.tmp{os.getpid()}"
+        with open(tmp, "w") as fh:
+            json.dump(self.ports, fh)
+        os.replace(tmp, path)
+
+    def _write_stats(self, wall: float, cpu: float) -> None:
+        s = dict(self.stats)
+        h, n = self._late_hist, sum(self._late_hist)
+        p99 = next((0.25 * (i + 1) for i in range(41) if sum(h[:i + 1]) >= 0.99 * n), math.nan) if n else math.nan
+        s.update(lateness_p99_ms=p99, lateness_hist_quarter_ms=h,
+                 sim_time=self.sim.t, wall_time=wall, cpu_time=cpu,
+                 cpu_fraction=cpu / wall if wall > 0 else math.nan,
+                 deadline_miss_fraction=s["deadlines_missed"] / s["steps"] if s["steps"] else 0.0,
+                 realtime_factor=self.sim.t / wall if wall > 0 else math.nan,
+                 messages_sent=sum(l.sent for l in self.links),
+                 messages_received=sum(l.received for l in self.links))
+        log.info("stats: %s", json.dumps(s))
+        if self.cfg.stats_file:
+            Path(self.cfg.stats_file).write_text(json.dumps(s, indent=1))
+
+    # ================================================================== main loop
+    def run(self) -> int:
+        """Serve until :meth:`stop` or ``duration`` simulated seconds; returns the exit code."""
+        cfg = self.cfg
+        speed = float(cfg.speed)
+        dt = self.dt
+        self._write_ready()
+        log.info("mock FCU sysid %d: API link %d -> %s:%d, GCS link %d -> %s:%d%s",
+                 self.sysid, self.api.local_port, *self.api.remote, self.links[1].local_port,
+                 *self.links[1].remote, " (lockstep)" if cfg.lockstep else "")
+        gc.collect()
+        gc.freeze()
+        wall0 = time.perf_counter()
+        cpu0 = time.process_time()
+        anchor_wall, anchor_sim = wall0, self.sim.t
+        step = self._step
+        socks = self._socks
+        late_tol = dt / speed
+        slack_t = max(int(cfg.slack), 0) * dt
+        lead_hi = (max(int(cfg.batch), 1) + max(int(cfg.slack), 0)) * dt
+        max_lag = max(cfg.max_burst * dt, 0.1)
+        load_t0, load_busy0 = wall0, 0.0
+        busy = 0.0
+        ready = socks
+        hist = self._late_hist
+        try:
+            while not self._stop:
+                if cfg.duration is not None and self.sim.t >= cfg.duration - 1e-9:
+                    break
+                t_iter = time.perf_counter()
+                if ready:
+                    self._receive(ready)
+                ls = cfg.lockstep and self.sim.in_offboard
+                if ls != self._ls_active:
+                    self._ls_active = ls
+                    self._barrier = False
+                    anchor_wall, anchor_sim = time.perf_counter(), self.sim.t
+                if ls:
+                    if self._barrier:
+                        waited = time.perf_counter() - self._barrier_wall
+                        if waited < cfg.lockstep_timeout:
+                            busy += time.perf_counter() - t_iter
+                            ready = select.select(socks, [], [], cfg.lockstep_timeout - waited)[0]
+                            continue
+                        self.stats["lockstep_timeouts"] += 1
+                        self._barrier = False
+                    n = 0
+                    while not self._barrier and n < 1000 and self.sim.in_offboard:
+                        step()
+                        n += 1
+                        if cfg.duration is not None and self.sim.t >= cfg.duration - 1e-9:
+                            break
+                    busy += time.perf_counter() - t_iter
+                    ready = socks  # the answer may be waiting already
+                    continue
+                now = time.perf_counter()
+                target = anchor_sim + (now - anchor_wall) * speed  # the wall clock, in sim time
+                if self.sim.t - target <= slack_t + 1e-12:
+                    # the lead has dropped to the slack: compute the next batch
+                    n = 0
+                    while self.sim.t < target + lead_hi - 0.5 * dt and n < cfg.max_burst:
+                        due = anchor_wall + (self.sim.t + dt - anchor_sim) / speed
+                        step()
+                        n += 1
+                        late = time.perf_counter() - due
+                        if late > late_tol:
+                            self.stats["deadlines_missed"] += 1
+                        b = int(late * 4000.0)  # 0.25 ms bins
+                        hist[b if 0 <= b < 40 else (0 if b < 0 else 40)] += 1
+                        if cfg.lockstep and self.sim.in_offboard:
+                            break
+                        if self._att_sent and self.sim.t >= target + slack_t + dt - 1e-12:
+                            break  # end the batch with the state the client answers
+                now = time.perf_counter()
+                if anchor_sim + (now - anchor_wall) * speed - self.sim.t > max_lag:
+                    # too far behind: drop the backlog rather than run in ever longer bursts
+                    self.stats["catchup_resets"] += 1
+                    anchor_wall, anchor_sim = now, self.sim.t
+                busy += now - t_iter
+                if now - load_t0 >= 1.0:
+                    self._load = (busy - load_busy0) / (now - load_t0)
+                    load_t0, load_busy0 = now, busy
+                wait = anchor_wall + (self.sim.t - slack_t - anchor_sim) / speed - now
+                ready = select.select(socks, [], [], wait if wait > 0.0 else 0.0)[0]
+        finally:
+            wall = time.perf_counter() - wall0
+            cpu = time.process_time() - cpu0
+            gc.unfreeze()
+            self._write_stats(wall, cpu)
+        return 0
+
+    def _step(self) -> None:
+        """One physics step and the telemetry due at its end time."""
+        self._att_sent = False
+        self.sim.step()
+        self.stats["steps"] += 1
+        self._emit()
+        if self.sim.commander.has_statustexts:
+            self._flush_texts()
+
+    # ================================================================== telemetry
+    def _snapshot(self):
+        k = self.sim.steps
+        if self._snap_k != k:
+            self._snap = self.sim.snapshot()
+            self._snap_k = k
+        return self._snap
+
+    def _emit(self) -> None:
+        t = self.sim.t + 1e-9
+        for link in self.links:
+            if t < link.next_any:
+                continue
+            nd = link.next_due
+            for mid in list(nd):
+                due = nd[mid]
+                if t < due:
+                    continue
+                msg = self._builders[mid](None if mid in _NO_SNAPSHOT else self._snapshot())
+                if msg is not None:
+                    link.send(msg)
+                    if link is self.api and mid == self._barrier_id():
+                        self._att_sent = True
+                    if link is self.api and self._ls_active and mid == self._barrier_id():
+                        self._barrier = True
+                        self._barrier_ms = self.sim.time_boot_ms
+                        self._barrier_wall = time.perf_counter()
+                        self.stats["lockstep_barriers"] += 1
+                link.advance(mid, t)
+            link.refresh_next()
+
+    def _barrier_id(self) -> int:
+        iv = self.api.intervals
+        if iv.get(mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 0.0) > 0.0:
+            return mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+        return mavlink.MAVLINK_MSG_ID_ATTITUDE
+
+    def _send_all(self, msg) -> None:
+        for l in self.links:
+            l.send(msg)
+
+    def _flush_texts(self) -> None:
+        for sev, text in self.sim.commander.pop_statustexts():
+            self.statustext(int(sev), text)
+
+    def statustext(self, severity: int, text: str) -> None:
+        """STATUSTEXT on every link (chunked above 50 characters, as MAVLink 2 allows)."""
+        log.info("STATUSTEXT %d: %s", severity, text)
+        data = text.encode("utf-8", "replace")
+        if len(data) <= 50:
+            self._send_all(self.api.mav.statustext_encode(severity, data))
+            return
+        self._statustext_id = (self._statustext_id % 0xFFFF) + 1
+        for seq, i in enumerate(range(0, len(data), 50)):
+            self._send_all(self.api.mav.statustext_encode(severity, data[i:i + 50],
+                                                          self._statustext_id, seq))
+
+    # --- message builders (snapshot -> MAVLink message, or None when not available) ---
+    def _msg_heartbeat(self, s):
+        base, custom, status = self.sim.commander.heartbeat()
+        return self.api.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                             base, custom, status)
+
+    def _msg_attitude(self, s):
+        r, p, y = s.euler
+        w = s.w
+        return self.api.mav.attitude_encode(self.sim.time_boot_ms, r, p, y, w[0], w[1], w[2])
+
+    def _msg_attitude_quaternion(self, s):
+        q, w = s.q, s.w
+        return self.api.mav.attitude_quaternion_encode(
+            self.sim.time_boot_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2])
+
+    def _msg_local_position_ned(self, s):
+        p, v = s.p, s.v
+        return self.api.mav.local_position_ned_encode(
+            self.sim.time_boot_ms, p[0], p[1], p[2], v[0], v[1], v[2])
+
+    def _gps_ok(self) -> bool:
+        return int(self.params["SIM_GPS_FAIL"]) == 0
+
+    def _heading_cdeg(self, s) -> int:
+        return int(round(math.degrees(s.euler[2]) * 100.0)) % 36000
+
+    def _msg_global_position_int(self, s):
+        if not self._gps_ok():
+            return None
+        p, v = s.p, s.v
+        lat, lon, alt = self.sim.geo.to_global(float(p[0]), float(p[1]), float(p[2]))
+        rel = self.sim.home[2] - float(p[2])
+        return self.api.mav.global_position_int_encode(
+            self.sim.time_boot_ms, int(round(lat * 1e7)), int(round(lon * 1e7)),
+            int(round(alt * 1000.0)), int(round(rel * 1000.0)),
+            int(round(v[0] * 100.0)), int(round(v[1] * 100.0)), int(round(v[2] * 100.0)),
+            self._heading_cdeg(s))
+
+    def _msg_gps_raw_int(self, s):
+        if not self._gps_ok():
+            return self.api.mav.gps_raw_int_encode(self.sim.time_usec, mavlink.GPS_FIX_TYPE_NO_GPS,
+                                                   0, 0, 0, 65535, 65535, 65535, 65535, 0)
+        p, v = s.p, s.v
+        lat, lon, alt = self.sim.geo.to_global(float(p[0]), float(p[1]), float(p[2]))
+        gs = math.hypot(float(v[0]), float(v[1]))
+        cog = int(round(math.degrees(math.atan2(float(v[1]), float(v[0]))) * 100.0)) % 36000 if gs > 0.1 else 0
+        return self.api.mav.gps_raw_int_encode(
+            self.sim.time_usec, mavlink.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)),
+            int(round(lon * 1e7)), int(round(alt * 1000.0)), 70, 100, int(round(gs * 100.0)),
+            cog, 10, int(round(alt * 1000.0)), 500, 800, 300, 0, 0)
+
+    def sys_status_bits(self) -> tuple[int, int, int]:
+        """(present, enabled, health) as PX4's SYS_STATUS stream builds them (healthy SITL)."""
+        present = (S_GYRO | S_ACCEL | S_MAG | S_BARO | S_GPS | S_ATT_STAB | S_AHRS | S_XY_POS
+                   | S_BATTERY | S_LOGGING)
+        bad = 0
+        fail = int(self.params["SIM_FAIL_ARM"])
+        if fail in _FAIL_ARM_COMPONENT:
+            bad |= _COMPONENTS[_FAIL_ARM_COMPONENT[fail]]
+        if not self._gps_ok():
+            bad |= S_GPS
+        health = _ALL_COMPONENTS & ~bad
+        enabled = present | bad
+        cmd = self.sim.commander
+        if not cmd.arming_failures(self.sim.t):
+            health |= S_PREARM
+        return present, enabled, health
+
+    def _battery(self, s):
+        """A simple battery: 4S LiPo, 1 % per minute armed, never below 50 % (PX4 SITL's
+        SIM_BAT_MIN_PCT); cell voltage linear 3.6-4.2 V in the charge; current 0.4 A idle plus
+        10 A at full thrust. Returns (remaining 0..1, cell voltage V, current A)."""
+        if self.sim.commander.armed:
+            self._bat_used += (self.sim.t - self._bat_t) / 6000.0
+        self._bat_t = self.sim.t
+        remaining = max(0.5, 1.0 - self._bat_used)
+        cell = 3.6 + 0.6 * remaining
+        current = 0.4 + 10.0 * sum(s.rotor_frac) / 4.0 if s.armed else 0.4
+        return remaining, cell, current
+
+    def _msg_sys_status(self, s):
+        present, enabled, health = self.sys_status_bits()
+        remaining, cell, current = self._battery(s)
+        return self.api.mav.sys_status_encode(
+            present, enabled, health, int(min(self._load, 1.0) * 1000), int(cell * 4 * 1000),
+            int(current * 100), int(math.ceil(remaining * 100)), 0, 0, 0, 0, 0, 0)
+
+    def _msg_extended_sys_state(self, s):
+        return self.api.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_MC, s.landed_state)
+
+    def _msg_home_position(self, s):
+        hx, hy, hz = self.sim.home
+        lat, lon, alt = self.sim.geo.to_global(hx, hy, hz)
+        return self.api.mav.home_position_encode(
+            int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0)),
+            hx, hy, hz, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.sim.time_usec)
+
+    def _msg_battery_status(self, s):
+        remaining, cell, current = self._battery(s)
+        mv = int(cell * 1000)
+        return self.api.mav.battery_status_encode(
+            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767,
+            [mv] * 4 + [65535] * 6, int(current * 100), int(self._bat_used * 5000.0), -1,
+            int(math.ceil(remaining * 100)), 0, mavlink.MAV_BATTERY_CHARGE_STATE_OK)
+
+    def _msg_highres_imu(self, s):
+        a, w, R = s.accel, s.w, s.R
+        mag = [R[0][i] * _MAG_NED[0] + R[1][i] * _MAG_NED[1] + R[2][i] * _MAG_NED[2] for i in range(3)]
+        alt = self.sim.geo.alt - float(s.p[2])
+        press = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
+        return self.api.mav.highres_imu_encode(
+            self.sim.time_usec, float(a[0]), float(a[1]), float(a[2]),
+            float(w[0]), float(w[1]), float(w[2]), mag[0], mag[1], mag[2],
+            press, 0.0, alt, 15.0 - 0.0065 * alt, 0x1BFF)
+
+    def _msg_odometry(self, s):
+        p, v, R, q, w = s.p, s.v, s.R, s.q, s.w
+        vb = [R[0][i] * v[0] + R[1][i] * v[1] + R[2][i] * v[2] for i in range(3)]
+        ns = self.airframe.noise
+        pv = max(ns.position, 1e-3) ** 2
+        av = max(ns.attitude, 1e-3) ** 2
+        vv = max(ns.velocity, 1e-3) ** 2
+        wv = max(ns.gyro, 1e-3) ** 2
+        pose = [0.0] * 21
+        vel = [0.0] * 21
+        for i, j in enumerate((0, 6, 11, 15, 18, 20)):
+            pose[j] = pv if i < 3 else av
+            vel[j] = vv if i < 3 else wv
+        return self.api.mav.odometry_encode(
+            self.sim.time_usec, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
+            float(p[0]), float(p[1]), float(p[2]), [float(x) for x in q],
+            float(vb[0]), float(vb[1]), float(vb[2]), float(w[0]), float(w[1]), float(w[2]),
+            pose, vel, 0, 0, 0)
+
+    def _msg_servo_output_raw(self, s):
+        pwm = [int(round(1000 + 1000 * min(max(f, 0.0), 1.0))) if s.armed else 1000
+               for f in s.rotor_frac]
+        return self.api.mav.servo_output_raw_encode(self.sim.time_usec & 0xFFFFFFFF, 0,
+                                                    *pwm, 0, 0, 0, 0)
+
+    def _msg_actuator_output_status(self, s):
+        return self.api.mav.actuator_output_status_encode(
+            self.sim.time_usec, 4, [float(f) for f in s.rotor_frac] + [0.0] * 28)
+
+    def _msg_attitude_target(self, s):
+        rate_only = self.sim.in_offboard and self.sim.commander.offboard_kind in ("body_rate", "actuator")
+        return self.api.mav.attitude_target_encode(
+            self.sim.time_boot_ms, mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE if rate_only else 0,
+            [float(x) for x in s.q_sp], *s.rate_sp, s.thrust_sp)
+
+    def _msg_vfr_hud(self, s):
+        v, wind = s.v, s.wind
+        air = math.sqrt(sum((float(v[i]) - float(wind[i])) ** 2 for i in range(3)))
+        alt = self.sim.geo.alt - float(s.p[2])
+        return self.api.mav.vfr_hud_encode(air, math.hypot(float(v[0]), float(v[1])),
+                                           self._heading_cdeg(s) // 100,
+                                           int(round(min(max(s.thrust_sp, 0.0), 1.0) * 100)),
+                                           alt, -float(v[2]))
+
+    def _msg_altitude(self, s):
+        z = float(s.p[2])
+        amsl = self.sim.geo.alt - z
+        return self.api.mav.altitude_encode(self.sim.time_usec, amsl, amsl, -z,
+                                            self.sim.home[2] - z, math.nan, math.nan)
+
+    def _msg_gps_global_origin(self, s):
+        g = self.sim.geo
+        return self.api.mav.gps_global_origin_encode(int(round(g.lat * 1e7)), int(round(g.lon * 1e7)),
+                                                     int(round(g.alt * 1000.0)), self.sim.time_usec)
+
+    def _msg_ping(self, s):
+        self._ping_seq = (self._ping_seq + 1) & 0xFFFFFFFF
+        return self.api.mav.ping_encode(self.sim.time_usec, self._ping_seq, 0, 0)
+
+    def _msg_timesync(self, s):
+        return self.api.mav.timesync_encode(0, self.sim.time_usec * 1000)
+
+    def _msg_system_time(self, s):
+        return self.api.mav.system_time_encode(int(time.time() * 1e6), self.sim.time_boot_ms)
+
+    def _msg_autopilot_version(self, s):
+        custom = list(b"mockfcu\0")
+        return self.api.mav.autopilot_version_encode(
+            CAPABILITIES, PX4_VERSION, PX4_VERSION, 0, 0, custom, custom, [0] * 8, 0, 0,
+            0x4D4F434B00000000 + self.sysid, [0] * 18)
+
+    def _protocol_version_bytes(self, link: Link) -> bytes:
+        """PROTOCOL_VERSION (id 300), packed by hand: pymavlink 2.4.x has no definition of it."""
+        payload = struct.pack("<HHH8s8s", 200, 100, 200, b"\0" * 8, b"\0" * 8).rstrip(b"\0")
+        mav = link.mav
+        hdr = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, mav.seq, mav.srcSystem,
+                          mav.srcComponent, MSG_PROTOCOL_VERSION & 0xFFFF, MSG_PROTOCOL_VERSION >> 16)
+        mav.seq = (mav.seq + 1) % 256
+        from pymavlink.generator.mavcrc import x25crc
+        crc = x25crc(hdr[1:] + payload)
+        crc.accumulate(struct.pack("B", _PROTOCOL_VERSION_CRC))
+        return hdr + payload + struct.pack("<H", crc.crc)
+
+    # ================================================================== receive
+    def _receive(self, ready=None) -> None:
+        """Handle every datagram waiting on the links in ``ready`` (default: all)."""
+        for link in (self.links if ready is None else [self._link_of[s] for s in ready]):
+            for msg, addr in link.receive():
+                h = self._handlers.get(msg.get_type())
+                if h is not None:
+                    try:
+                        h(link, msg)
+                    except Exception:  # a malformed message must not stop the vehicle
+                        log.exception("handling %s from %s", msg.get_type(), addr)
+                if msg.get_msgId() in _SETPOINT_IDS and self._barrier:
+                    self._barrier = False
+        if self.sim.commander.has_statustexts:
+            self._flush_texts()
+
+    def _for_us(self, target_system: int, target_component: int, allow_broadcast: bool = True) -> bool:
+        if allow_broadcast:
+            return target_system in (0, self.sysid) and target_component in (0, 1)
+        return target_system == self.sysid and target_component in (0, 1)
+
+    def _on_heartbeat(self, link, msg) -> None:
+        pass
+
+    # --- commands ---
+    def _ack(self, link: Link, msg, command: int, result: int) -> None:
+        link.send(link.mav.command_ack_encode(command, int(result), 0, 0,
+                                              msg.get_srcSystem(), msg.get_srcComponent()))
+
+    def _on_command_long(self, link, msg) -> None:
+        p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        self._command(link, msg, msg.command, msg.target_system, msg.target_component, p)
+
+    def _on_command_int(self, link, msg) -> None:
+        if msg.x == 2147483647 and msg.y == 2147483647:
+            x = y = math.nan
+        else:
+            x, y = msg.x / 1e7, msg.y / 1e7
+        p = (msg.param1, msg.param2, msg.param3, msg.param4, x, y, msg.z)
+        self._command(link, msg, msg.command, msg.target_system, msg.target_component, p)
+
+    def _command(self, link, msg, command, target_system, target_component, p) -> None:
+        # PX4: capabilities / protocol version accept any component; everything else must be
+        # addressed to this system and to component 1 or 0; others are ignored (no ack).
+        if command in (CMD_REQUEST_AUTOPILOT_CAPABILITIES, CMD_REQUEST_PROTOCOL_VERSION):
+            if target_system not in (0, self.sysid):
+                return
+        elif not (target_system == self.sysid and target_component in (0, 1)):
+            return
+        result = self._dispatch(link, msg, command, p)
+        self._flush_texts()  # the reason (if any) before the answer
+        if result is not None:
+            self._ack(link, msg, command, result)
+
+    def _dispatch(self, link, msg, command, p):
+        t = self.sim.t
+        if command == CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            link.send(self._msg_autopilot_version(None))
+            return MavResult.ACCEPTED
+        if command == CMD_REQUEST_PROTOCOL_VERSION:
+            link.send_bytes(self._protocol_version_bytes(link))
+            return MavResult.ACCEPTED
+        if command == CMD_GET_HOME_POSITION:
+            link.send(self._msg_home_position(self._snapshot()))
+            return MavResult.ACCEPTED
+        if command in (CMD_REQUEST_FLIGHT_INFORMATION, CMD_REQUEST_STORAGE_INFORMATION):
+            return MavResult.DENIED
+        if command == CMD_SET_MESSAGE_INTERVAL:
+            mid = int(p[0] + 0.5) if math.isfinite(p[0]) else -1
+            extra = [x for x in (p[2], p[3], p[6]) if math.isfinite(x) and int(x + 0.5) != 0]
+            if mid == _HEARTBEAT_ID or mid not in STREAMS or extra:
+                return MavResult.FAILED
+            iv = p[1]
+            if iv < -1e-5:
+                link.set_interval(mid, 0.0, t)
+            elif iv > 1e-5:
+                link.set_interval(mid, iv * 1e-6, t)
+            else:
+                link.set_default(mid, t)
+            return MavResult.ACCEPTED
+        if command == CMD_GET_MESSAGE_INTERVAL:
+            mid = int(p[0] + 0.5) if math.isfinite(p[0]) else -1
+            iv = link.intervals.get(mid, 0.0)
+            link.send(link.mav.message_interval_encode(mid, int(round(iv * 1e6))))
+            return MavResult.ACCEPTED
+        if command == CMD_REQUEST_MESSAGE:
+            mid = int(round(p[0])) if math.isfinite(p[0]) else -1
+            if mid == MSG_PROTOCOL_VERSION:
+                link.send_bytes(self._protocol_version_bytes(link))
+                return MavResult.ACCEPTED
+            b = self._builders.get(mid)
+            if b is None:
+                return MavResult.DENIED
+            m = b(self._snapshot())
+            if m is None:
+                return MavResult.DENIED
+            link.send(m)
+            return MavResult.ACCEPTED
+        if command == CMD_INJECT_FAILURE:
+            if int(self.params["SYS_FAILURE_EN"]) != 1:
+                return MavResult.DENIED
+            unit, ftype = int(p[0]), int(p[1])
+            if unit != mavlink.FAILURE_UNIT_SENSOR_GPS or ftype not in (mavlink.FAILURE_TYPE_OK,
+                                                                        mavlink.FAILURE_TYPE_OFF):
+                return MavResult.UNSUPPORTED
+            self.params.set("SIM_GPS_FAIL", 1 if ftype == mavlink.FAILURE_TYPE_OFF else 0)
+            self._send_param_value_all("SIM_GPS_FAIL")
+            return MavResult.ACCEPTED
+        if command == CMD_PREFLIGHT_REBOOT_SHUTDOWN:
+            return MavResult.ACCEPTED if p[0] == 0 else MavResult.DENIED
+        return self.sim.command(command, p)
+
+    def _on_set_mode(self, link, msg) -> None:
+        if msg.target_system != self.sysid:
+            return
+        cm = int(msg.custom_mode)
+        r = self.sim.set_mode(msg.base_mode, (cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
+        self._flush_texts()
+        self._ack(link, msg, mavlink.MAV_CMD_DO_SET_MODE, r)
+
+    # --- setpoints ---
+    def _on_set_attitude_target(self, link, msg) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        mask = int(msg.type_mask)
+        attitude = not (mask & mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)
+        rates = not (mask & mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE) and \
+            not (mask & mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE)
+        if mask & mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE:
+            thrust = None
+        elif mask & _THRUST_BODY_SET:
+            tb = getattr(msg, "thrust_body", None) or (0.0, 0.0, -msg.thrust)
+            thrust = -float(tb[2])
+        else:
+            thrust = float(msg.thrust)
+        yaw_ignored = bool(mask & mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+        if attitude:
+            self.sim.offboard_attitude(msg.q, thrust, math.nan if yaw_ignored else float(msg.body_yaw_rate))
+        elif rates:
+            self.sim.offboard_body_rate((msg.body_roll_rate, msg.body_pitch_rate,
+                                         None if yaw_ignored else msg.body_yaw_rate), thrust)
+
+    def _on_set_actuator_control_target(self, link, msg) -> None:
+        if not self._for_us(msg.target_system, msg.target_component) or msg.group_mlx != 0:
+            return
+        if not all(math.isfinite(c) for c in msg.controls):
+            return
+        self.sim.offboard_actuator(msg.controls)
+
+    def _position_target(self, msg, p, v, a, frame) -> None:
+        mask = int(msg.type_mask)
+        pos = None if mask & 0b111 == 0b111 else p
+        vel = None if mask & 0b111000 == 0b111000 else v
+        acc = None if mask & 0b111000000 == 0b111000000 else a
+        yaw = math.nan if mask & 1024 else float(msg.yaw)
+        yaw_rate = math.nan if mask & 2048 else float(msg.yaw_rate)
+        if frame == mavlink.MAV_FRAME_BODY_NED and vel is not None:
+            c, s = math.cos(self._snapshot().euler[2]), math.sin(self._snapshot().euler[2])
+            vel = (c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2])
+        if pos is None and vel is None and acc is None:
+            return
+        self.sim.offboard_position(pos, vel, acc, yaw, yaw_rate)
+
+    def _on_set_position_target_local(self, link, msg) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        if msg.coordinate_frame not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_NED):
+            return
+        self._position_target(msg, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz),
+                              (msg.afx, msg.afy, msg.afz), msg.coordinate_frame)
+
+    def _on_set_position_target_global(self, link, msg) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        g = self.sim.geo
+        if msg.coordinate_frame == mavlink.MAV_FRAME_GLOBAL_INT:
+            alt = msg.alt
+        elif msg.coordinate_frame == mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT:
+            alt = g.alt - self.sim.home[2] + msg.alt
+        else:
+            return
+        p = g.to_local(msg.lat_int / 1e7, msg.lon_int / 1e7, alt)
+        self._position_target(msg, p, (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz),
+                              mavlink.MAV_FRAME_LOCAL_NED)
+
+    # --- parameters ---
+    def _param_value(self, link: Link, name: str):
+        value, ptype = self.params.encoded(name)
+        return link.mav.param_value_encode(name.encode(), value, ptype, len(self.params),
+                                           self.params.index(name))
+
+    def _send_param_value_all(self, name: str) -> None:
+        for l in self.links:
+            l.send(self._param_value(l, name))
+
+    def _on_param_request_list(self, link, msg) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        for name in self.params.names:
+            link.send(self._param_value(link, name))
+
+    def _on_param_request_read(self, link, msg) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        if msg.param_index >= 0:
+            try:
+                name = self.params.name_at(msg.param_index)
+            except IndexError:
+                self.statustext(mavlink.MAV_SEVERITY_INFO, f"[pm] unknown param ID: {msg.param_index}")
+                return
+        else:
+            name = msg.param_id
+            if name == "_HASH_CHECK":
+                h = self.params.hash()
+                field = struct.unpack("<f", struct.pack("<I", h))[0]
+                link.send(link.mav.param_value_encode(b"_HASH_CHECK", field, MAV_PARAM_TYPE_UINT32,
+                                                      len(self.params), 65535))
+                return
+            if name not in self.params:
+                self.statustext(mavlink.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")
+                return
+        link.send(self._param_value(link, name))
+
+    def _on_param_set(self, link, msg) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        name = msg.param_id
+        if name not in self.params:
+            self.statustext(mavlink.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")
+            return
+        try:
+            self.params.set_encoded(name, msg.param_value)
+        except ParamError as exc:
+            self.statustext(mavlink.MAV_SEVERITY_ERROR, f"[pm] {exc}")
+        self._send_param_value_all(name)
+
+    # --- missions (none), time sync, ping ---
+    def _on_mission_request_list(self, link, msg) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        mt = getattr(msg, "mission_type", 0)
+        link.send(link.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0, mt))
+
+    def _on_mission_clear_all(self, link, msg) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
+                                              mavlink.MAV_MISSION_ACCEPTED, getattr(msg, "mission_type", 0)))
+
+    def _on_mission_count(self, link, msg) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        result = mavlink.MAV_MISSION_ACCEPTED if msg.count == 0 else mavlink.MAV_MISSION_UNSUPPORTED
+        link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), result,
+                                              getattr(msg, "mission_type", 0)))
+
+    def _on_mission_request(self, link, msg) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
+                                              mavlink.MAV_MISSION_INVALID_SEQUENCE,
+                                              getattr(msg, "mission_type", 0)))
+
+    def _on_timesync(self, link, msg) -> None:
+        if msg.tc1 == 0:
+            link.send(link.mav.timesync_encode(self.sim.time_usec * 1000, msg.ts1))
+
+    def _on_ping(self, link, msg) -> None:
+        if msg.target_system == 0 and msg.target_component == 0:
+            link.send(link.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(),
+                                           msg.get_srcComponent()))

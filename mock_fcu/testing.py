@@ -1,0 +1,112 @@
+"""Start the mock FCU as a separate process on free ports (tests, benchmarks, ``--mock``).
+
+    with running_mock("--speed", "2") as mock:
+        conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{mock.api_port}")
+        ...
+
+The mock is started with ``--ready-file`` and the context waits until it is listening; on
+exit (also on an exception) the process is terminated, then killed if it does not stop.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["free_udp_port", "MockProcess", "running_mock", "start_mock"]
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that nothing is bound to right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class MockProcess:
+    """A running mock: the process, its ports (from the ready file) and its stats file."""
+
+    proc: subprocess.Popen
+    api_port: int
+    gcs_port: int
+    api_local_port: int
+    gcs_local_port: int
+    stats_file: Path
+    workdir: Path
+
+    def stats(self) -> dict:
+        """The statistics the mock wrote at exit (after :meth:`stop`)."""
+        return json.loads(self.stats_file.read_text())
+
+    def stop(self, timeout: float = 5.0) -> int:
+        """SIGTERM, wait, SIGKILL if needed; returns the exit code."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout)
+        return self.proc.returncode
+
+    def wait(self, timeout: float) -> int:
+        """Wait for a mock started with ``--duration`` to finish by itself."""
+        return self.proc.wait(timeout)
+
+
+def start_mock(*args: str, api_port: int | None = None, gcs_port: int | None = None,
+               ready_timeout: float = 20.0, log_level: str = "WARNING",
+               stderr=None) -> MockProcess:
+    """Start ``python -m mock_fcu`` with free ports and wait until it listens.
+
+    Parameters
+    ----------
+    *args : str
+        Extra command-line arguments (``--speed``, ``--param``, ...).
+    api_port, gcs_port : int, optional
+        Remote ports the links send to (default: free ports).
+    ready_timeout : float
+        Seconds to wait for the ready file.
+    """
+    work = Path(tempfile.mkdtemp(prefix="mockfcu-"))
+    ready = work / "ready.json"
+    stats = work / "stats.json"
+    api_port = api_port or free_udp_port()
+    gcs_port = gcs_port or free_udp_port()
+    cmd = [sys.executable, "-m", "mock_fcu", "--api-port", str(api_port), "--gcs-port", str(gcs_port),
+           "--api-local-port", "0", "--gcs-local-port", "0", "--ready-file", str(ready),
+           "--stats-file", str(stats), "--log-level", log_level, *args]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL,
+                            stderr=stderr if stderr is not None else subprocess.DEVNULL,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    deadline = time.monotonic() + ready_timeout
+    while not ready.exists():
+        if proc.poll() is not None:
+            raise RuntimeError(f"mock-fcu exited with {proc.returncode} before listening: {' '.join(cmd)}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            proc.wait()
+            raise TimeoutError("mock-fcu did not become ready")
+        time.sleep(0.02)
+    ports = json.loads(ready.read_text())
+    return MockProcess(proc, api_port, gcs_port, ports["api_local_port"], ports["gcs_local_port"],
+                       stats, work)
+
+
+@contextlib.contextmanager
+def running_mock(*args: str, **kwargs):
+    """Context manager around :func:`start_mock` that always stops the process."""
+    mock = start_mock(*args, **kwargs)
+    try:
+        yield mock
+    finally:
+        mock.stop()

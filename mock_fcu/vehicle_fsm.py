@@ -1,0 +1,582 @@
+"""PX4's commander, reduced to what MAVLink clients observe: modes, arming, failsafes.
+
+A pure state machine (no sockets, no clock: every call takes the simulation time ``t`` in
+seconds), after PX4 ``src/modules/commander`` (v1.14 and later):
+
+* **User intention and navigation state.** A mode command changes the *user-intended*
+  mode (``UserModeIntention::change``); the *navigation state* the vehicle flies (and the
+  HEARTBEAT reports) is the intention unless a failsafe overrides it
+  (``Failsafe::checkModeFallback`` and the fall-through of
+  ``FailsafeBase::getSelectedAction``: Position -> Altitude -> Stabilized -> Hold ->
+  Return -> Land -> Descend -> Termination, taking the first mode that can run). The
+  override ends when its condition ends (PX4's default ``WhenConditionClears``): a vehicle
+  that lost its offboard stream returns to OFFBOARD when setpoints come back, as PX4 does.
+* **Mode changes** (``MAV_CMD_DO_SET_MODE``, ``SET_MODE``, ``NAV_TAKEOFF``, ``NAV_LAND``):
+  accepted (``MAV_RESULT_ACCEPTED``) when the mode can run or the vehicle is disarmed;
+  otherwise ``TEMPORARILY_REJECTED``. OFFBOARD is refused without a setpoint stream newer
+  than ``COM_OF_LOSS_T`` even while disarmed (DESIGN.md; PX4 accepts it disarmed and then
+  flies the fallback). Unknown custom main modes are ACCEPTED without effect, unknown AUTO
+  sub-modes are refused, as PX4 does. Modes the mock does not fly (Mission: no mission;
+  Return, Follow, Precision land) are refused like modes that cannot run.
+* **Arming** (``MAV_CMD_COMPONENT_ARM_DISARM``): the preflight checks always run for a
+  command that came over MAVLink, even with the 21196 force code (PX4 ``arm(reason,
+  cmd.from_external || !forced)``); a failure answers ``TEMPORARILY_REJECTED`` (PX4's result
+  for ``TRANSITION_DENIED``) with a critical STATUSTEXT saying why. A preflight failure can
+  be injected with the parameter ``SIM_FAIL_ARM``. Disarming needs ``landed`` or
+  ``maybe_landed`` unless forced (21196): "Disarming denied: not landed".
+* **Offboard loss**: in OFFBOARD, no setpoint for more than ``COM_OF_LOSS_T`` -> the action
+  ``COM_OBL_RC_ACT`` (0 Position, 1 Altitude, 2 Stabilized, 3 Return, 4 Land, 5 Hold,
+  6 Terminate, 7 Disarm), through the fall-through above (Return cannot run in the mock, so
+  it lands; Hold cannot run without GPS, so it lands). The mock has virtual RC sticks held
+  centred, so Position / Altitude / Stabilized fly as with a pilot who lets go.
+* **Auto-disarm**: ``COM_DISARM_LAND`` s after landing once the vehicle has taken off;
+  ``COM_DISARM_PRFLT`` s after arming if it never took off (``Commander::checkForAutoDisarm``).
+* **HEARTBEAT fields**: ``base_mode`` = CUSTOM_MODE_ENABLED, SAFETY_ARMED when armed, and the
+  flags PX4 derives from ``vehicle_control_mode`` (MANUAL_INPUT, STABILIZE, GUIDED, AUTO);
+  ``custom_mode = main << 16 | sub << 24``; ``system_status`` STANDBY / ACTIVE / CRITICAL
+  (armed in a failsafe) / FLIGHT_TERMINATION (``streams/HEARTBEAT.hpp``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Mapping
+
+__all__ = [
+    "NavState",
+    "MavResult",
+    "Severity",
+    "MODE_NAMES",
+    "PX4_CUSTOM_MODE",
+    "Event",
+    "Commander",
+    "custom_mode_of",
+    "nav_state_of_custom_mode",
+]
+
+
+class NavState(IntEnum):
+    """PX4 ``vehicle_status.nav_state`` values of the modes the mock knows."""
+
+    MANUAL = 0
+    ALTCTL = 1
+    POSCTL = 2
+    AUTO_MISSION = 3
+    AUTO_LOITER = 4
+    AUTO_RTL = 5
+    ACRO = 10
+    DESCEND = 12
+    TERMINATION = 13
+    OFFBOARD = 14
+    STAB = 15
+    AUTO_FOLLOW_TARGET = 19
+    AUTO_PRECLAND = 20
+    AUTO_TAKEOFF = 17
+    AUTO_LAND = 18
+
+
+class MavResult(IntEnum):
+    """MAV_RESULT."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+
+
+class Severity(IntEnum):
+    """MAV_SEVERITY of a STATUSTEXT."""
+
+    EMERGENCY = 0
+    ALERT = 1
+    CRITICAL = 2
+    ERROR = 3
+    WARNING = 4
+    NOTICE = 5
+    INFO = 6
+
+
+#: Mode names as PX4 prints them.
+MODE_NAMES = {
+    NavState.MANUAL: "Manual", NavState.ALTCTL: "Altitude", NavState.POSCTL: "Position",
+    NavState.AUTO_MISSION: "Mission", NavState.AUTO_LOITER: "Hold", NavState.AUTO_RTL: "Return",
+    NavState.ACRO: "Acro", NavState.DESCEND: "Descend", NavState.TERMINATION: "Termination",
+    NavState.OFFBOARD: "Offboard", NavState.STAB: "Stabilized",
+    NavState.AUTO_FOLLOW_TARGET: "Follow Target", NavState.AUTO_PRECLAND: "Precision Land",
+    NavState.AUTO_TAKEOFF: "Takeoff", NavState.AUTO_LAND: "Land",
+}
+
+# PX4 custom main modes and AUTO sub-modes (px4_custom_mode.h).
+MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = 1, 2, 3, 4, 5, 6, 7
+SUB_READY, SUB_TAKEOFF, SUB_LOITER, SUB_MISSION, SUB_RTL, SUB_LAND = 1, 2, 3, 4, 5, 6
+SUB_FOLLOW_TARGET, SUB_PRECLAND = 8, 9
+
+#: nav_state -> (custom main mode, custom sub mode), PX4 ``get_px4_custom_mode``.
+PX4_CUSTOM_MODE = {
+    NavState.MANUAL: (MAIN_MANUAL, 0), NavState.ALTCTL: (MAIN_ALTCTL, 0),
+    NavState.POSCTL: (MAIN_POSCTL, 0), NavState.AUTO_MISSION: (MAIN_AUTO, SUB_MISSION),
+    NavState.AUTO_LOITER: (MAIN_AUTO, SUB_LOITER), NavState.AUTO_RTL: (MAIN_AUTO, SUB_RTL),
+    NavState.ACRO: (MAIN_ACRO, 0), NavState.DESCEND: (MAIN_AUTO, SUB_LAND),
+    NavState.TERMINATION: (MAIN_MANUAL, 0), NavState.OFFBOARD: (MAIN_OFFBOARD, 0),
+    NavState.STAB: (MAIN_STABILIZED, 0), NavState.AUTO_FOLLOW_TARGET: (MAIN_AUTO, SUB_FOLLOW_TARGET),
+    NavState.AUTO_PRECLAND: (MAIN_AUTO, SUB_PRECLAND), NavState.AUTO_TAKEOFF: (MAIN_AUTO, SUB_TAKEOFF),
+    NavState.AUTO_LAND: (MAIN_AUTO, SUB_LAND),
+}
+
+_AUTO_SUB = {SUB_LOITER: NavState.AUTO_LOITER, SUB_MISSION: NavState.AUTO_MISSION,
+             SUB_RTL: NavState.AUTO_RTL, SUB_TAKEOFF: NavState.AUTO_TAKEOFF,
+             SUB_LAND: NavState.AUTO_LAND, SUB_FOLLOW_TARGET: NavState.AUTO_FOLLOW_TARGET,
+             SUB_PRECLAND: NavState.AUTO_PRECLAND}
+_MAIN = {MAIN_MANUAL: NavState.MANUAL, MAIN_ALTCTL: NavState.ALTCTL, MAIN_POSCTL: NavState.POSCTL,
+         MAIN_ACRO: NavState.ACRO, MAIN_STABILIZED: NavState.STAB, MAIN_OFFBOARD: NavState.OFFBOARD}
+
+# MAV_MODE_FLAG
+FLAG_CUSTOM = 1
+FLAG_GUIDED = 8
+FLAG_STABILIZE = 16
+FLAG_MANUAL_INPUT = 64
+FLAG_AUTO = 4
+FLAG_ARMED = 128
+
+# MAV_STATE
+STATE_STANDBY, STATE_ACTIVE, STATE_CRITICAL, STATE_TERMINATION = 3, 4, 5, 8
+
+# MAV_CMD numbers handled here
+CMD_NAV_RETURN_TO_LAUNCH = 20
+CMD_NAV_LAND = 21
+CMD_NAV_TAKEOFF = 22
+CMD_DO_SET_MODE = 176
+CMD_DO_SET_HOME = 179
+CMD_DO_FLIGHTTERMINATION = 185
+CMD_DO_REPOSITION = 192
+CMD_MISSION_START = 300
+CMD_COMPONENT_ARM_DISARM = 400
+
+FORCE_MAGIC = 21196
+
+# Modes the mock flies; the others are refused as "cannot run".
+_NOT_FLOWN = {NavState.AUTO_MISSION, NavState.AUTO_RTL, NavState.AUTO_FOLLOW_TARGET,
+              NavState.AUTO_PRECLAND}
+_PREVENTS_ARMING = {NavState.AUTO_LAND, NavState.DESCEND, NavState.TERMINATION,
+                    NavState.AUTO_RTL, NavState.AUTO_FOLLOW_TARGET, NavState.AUTO_PRECLAND}
+# Failsafe fall-through order (FailsafeBase::getSelectedAction).
+_CHAIN = (NavState.POSCTL, NavState.ALTCTL, NavState.STAB, NavState.AUTO_LOITER,
+          NavState.AUTO_RTL, NavState.AUTO_LAND, NavState.DESCEND, NavState.TERMINATION)
+# COM_OBL_RC_ACT -> the mode its action selects (7 Disarm handled apart).
+_OBL_MODE = {0: NavState.POSCTL, 1: NavState.ALTCTL, 2: NavState.STAB, 3: NavState.AUTO_RTL,
+             4: NavState.AUTO_LAND, 5: NavState.AUTO_LOITER, 6: NavState.TERMINATION}
+_FAIL_ARM_TEXT = {1: "Preflight Fail: Gyro Sensor 0 missing",
+                  2: "Preflight Fail: Accel Sensor 0 missing",
+                  3: "Preflight Fail: Compass Sensor 0 missing",
+                  4: "Preflight Fail: Low battery"}
+
+
+def _lround(x: float) -> int:
+    """C ``lroundf``: halves away from zero (Python's round() goes to even)."""
+    return int(math.copysign(math.floor(abs(x) + 0.5), x))
+
+
+def custom_mode_of(nav: NavState) -> int:
+    """HEARTBEAT ``custom_mode`` of a navigation state: ``main << 16 | sub << 24``."""
+    main, sub = PX4_CUSTOM_MODE[nav]
+    return (main << 16) | (sub << 24)
+
+
+def nav_state_of_custom_mode(custom_mode: int) -> NavState | None:
+    """Inverse of :func:`custom_mode_of` (None for an unknown pair); DESCEND reads as LAND."""
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    if main == MAIN_AUTO:
+        return _AUTO_SUB.get(sub)
+    return _MAIN.get(main)
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something the rest of the mock must act on.
+
+    Attributes
+    ----------
+    kind : str
+        ``"armed"``, ``"disarmed"``, ``"mode"`` (navigation state changed), ``"home"``
+        (set home: ``data`` is None for the current position or ``(lat, lon, alt)``),
+        ``"takeoff"`` (``data``: requested altitude AMSL in m, or NaN for MIS_TAKEOFF_ALT).
+    t : float
+        Simulation time, s.
+    data : object
+        ``"mode"``: ``(old NavState, new NavState)``; ``"disarmed"``: the reason string.
+    """
+
+    kind: str
+    t: float
+    data: object = None
+
+
+class Commander:
+    """Mode / arming / failsafe state machine of the mock (after PX4's commander).
+
+    Parameters
+    ----------
+    params : mapping
+        Parameter values by PX4 name (a :class:`mock_fcu.params.ParamStore` or a dict),
+        read at every call: ``COM_OF_LOSS_T``, ``COM_OBL_RC_ACT``, ``COM_DISARM_LAND``,
+        ``COM_DISARM_PRFLT``, ``SIM_FAIL_ARM``, ``SIM_GPS_FAIL``.
+    t : float
+        Start time, s.
+    initial_mode : NavState
+        Boot mode. PX4 without RC boots into Hold (``Commander::manualControlLossModeSwitch``).
+
+    Notes
+    -----
+    Feed it with :meth:`offboard_setpoint` for every offboard setpoint, :meth:`command` /
+    :meth:`set_mode` for commands, :meth:`takeoff_complete` when the takeoff reached its
+    altitude, and :meth:`update` every control cycle with the land detector's output. Read
+    :attr:`nav_state`, :attr:`armed`, :meth:`heartbeat`, and drain :meth:`pop_events` and
+    :meth:`pop_statustexts`.
+    """
+
+    def __init__(self, params: Mapping[str, float], t: float = 0.0,
+                 initial_mode: NavState = NavState.AUTO_LOITER):
+        self.params = params
+        self.armed = False
+        self.user_intended = NavState(initial_mode)
+        self._after_disarm = NavState(initial_mode)
+        self.nav_state = NavState(initial_mode)
+        self.failsafe = False
+        self.failsafe_cause = ""
+        self.landed = True
+        self.maybe_landed = True
+        self.have_taken_off = False
+        self.armed_time = math.nan
+        self._landed_since = t
+        self._last_setpoint_t = -math.inf
+        self.offboard_kind = "body_rate"
+        self._events: list[Event] = []
+        self._texts: list[tuple[int, str]] = []
+        self._t = t
+        self._resolve(t, announce=False)
+
+    # ------------------------------------------------------------------ inputs
+    def offboard_setpoint(self, t: float, kind: str = "body_rate") -> None:
+        """An offboard setpoint arrived (``"body_rate"``, ``"attitude"`` or ``"actuator"``).
+
+        PX4 refreshes its offboard signal on every SET_ATTITUDE_TARGET /
+        SET_POSITION_TARGET_* (and, <= 1.13, SET_ACTUATOR_CONTROL_TARGET), in any mode.
+        """
+        self._last_setpoint_t = t
+        self.offboard_kind = kind
+        if self.user_intended == NavState.OFFBOARD and self.nav_state != NavState.OFFBOARD:
+            self._resolve(t)
+
+    def offboard_signal_ok(self, t: float) -> bool:
+        """True while the last offboard setpoint is at most ``COM_OF_LOSS_T`` old."""
+        return (t - self._last_setpoint_t) <= float(self.params["COM_OF_LOSS_T"])
+
+    @property
+    def last_setpoint_time(self) -> float:
+        """Time of the last offboard setpoint, s (-inf: none yet)."""
+        return self._last_setpoint_t
+
+    # ------------------------------------------------------------------ mode logic
+    def _gps_ok(self) -> bool:
+        return int(self.params["SIM_GPS_FAIL"]) == 0
+
+    def can_run(self, nav: NavState, t: float) -> bool:
+        """PX4 ``FailsafeBase::modeCanRun`` with the mock's sensors (local position always valid)."""
+        if nav in _NOT_FLOWN:
+            return False
+        if nav == NavState.OFFBOARD:
+            return self.offboard_signal_ok(t)
+        if nav == NavState.AUTO_LOITER:
+            return self._gps_ok()  # multicopter Hold needs global position
+        return True
+
+    def _fallback(self, t: float) -> tuple[NavState, str, bool]:
+        """``(nav_state, cause, disarm)`` for the current intention (checkModeFallback)."""
+        intended = self.user_intended
+        start: NavState | None = None
+        cause = ""
+        if intended == NavState.OFFBOARD and not self.offboard_signal_ok(t):
+            act = int(self.params["COM_OBL_RC_ACT"])
+            cause = "No offboard signal"
+            if act == 7:
+                return intended, cause, True
+            start = _OBL_MODE.get(act, NavState.POSCTL)
+        elif not self.can_run(intended, t):
+            start = NavState.AUTO_RTL  # "last, check can_run for intended mode"
+            cause = f"{MODE_NAMES[intended]} mode not available"
+        if start is None:
+            return intended, "", False
+        for nav in _CHAIN[_CHAIN.index(start):]:
+            if nav == NavState.TERMINATION or self.can_run(nav, t):
+                return nav, cause, False
+        return NavState.TERMINATION, cause, False  # pragma: no cover - TERMINATION always runs
+
+    def _resolve(self, t: float, announce: bool = True) -> None:
+        old = self.nav_state
+        if old == NavState.TERMINATION:
+            return  # PX4 never leaves termination
+        nav, cause, disarm = self._fallback(t)
+        was_failsafe = self.failsafe
+        self.failsafe = bool(cause)
+        self.failsafe_cause = cause
+        if disarm and self.armed:
+            if announce:
+                self._texts.append((Severity.CRITICAL, f"Failsafe activated: {cause}, disarming"))
+            self._do_disarm(t, "failsafe")
+            return
+        self.nav_state = nav
+        if announce and self.failsafe and (not was_failsafe or nav != old):
+            self._texts.append((Severity.CRITICAL,
+                                f"Failsafe activated: {cause}, switching to {MODE_NAMES[nav]}"))
+        elif announce and was_failsafe and not self.failsafe:
+            self._texts.append((Severity.INFO, "Failsafe cleared"))
+        if nav != old:
+            self._events.append(Event("mode", t, (old, nav)))
+            if announce:
+                self._texts.append((Severity.INFO, f"Mode: {MODE_NAMES[nav]}"))
+
+    def _change(self, t: float, nav: NavState) -> bool:
+        """UserModeIntention::change: True if the intention changed."""
+        if self.nav_state == NavState.TERMINATION:
+            return False
+        if nav in _NOT_FLOWN:
+            return False
+        if nav == NavState.OFFBOARD and not self.offboard_signal_ok(t):
+            return False
+        if self.armed and not self.can_run(nav, t):
+            return False
+        self.user_intended = nav
+        if nav not in _PREVENTS_ARMING or nav == NavState.TERMINATION:
+            self._after_disarm = nav
+        self._resolve(t)
+        return True
+
+    def _reject(self, nav: NavState) -> MavResult:
+        self._texts.append((Severity.CRITICAL,
+                            f"Switching to {MODE_NAMES[nav]} is currently not possible"))
+        return MavResult.TEMPORARILY_REJECTED
+
+    def set_mode(self, t: float, base_mode: int, main_mode: int, sub_mode: int) -> MavResult:
+        """``MAV_CMD_DO_SET_MODE`` (param1 base_mode, param2 main, param3 sub) / ``SET_MODE``."""
+        base_mode, main_mode, sub_mode = int(base_mode), int(main_mode), int(sub_mode)
+        desired: NavState | None = None
+        if base_mode & FLAG_CUSTOM:
+            if main_mode == MAIN_AUTO:
+                if sub_mode == 0:
+                    desired = NavState.AUTO_MISSION
+                elif sub_mode in _AUTO_SUB:
+                    desired = _AUTO_SUB[sub_mode]
+                else:
+                    self._texts.append((Severity.CRITICAL, "Unsupported auto mode"))
+                    return MavResult.TEMPORARILY_REJECTED
+            else:
+                desired = _MAIN.get(main_mode)
+        elif base_mode & FLAG_AUTO:
+            desired = NavState.AUTO_MISSION
+        elif base_mode & FLAG_MANUAL_INPUT:
+            if base_mode & FLAG_GUIDED:
+                desired = NavState.POSCTL
+            elif base_mode & FLAG_STABILIZE:
+                desired = NavState.STAB
+            else:
+                desired = NavState.MANUAL
+        if desired is None:
+            return MavResult.ACCEPTED  # PX4: TRANSITION_NOT_CHANGED
+        return MavResult.ACCEPTED if self._change(t, desired) else self._reject(desired)
+
+    def takeoff(self, t: float, altitude_amsl: float = math.nan) -> MavResult:
+        """``MAV_CMD_NAV_TAKEOFF`` (param7: altitude AMSL, NaN: ``MIS_TAKEOFF_ALT``)."""
+        if self._change(t, NavState.AUTO_TAKEOFF):
+            self._events.append(Event("takeoff", t, float(altitude_amsl)))
+            return MavResult.ACCEPTED
+        return self._reject(NavState.AUTO_TAKEOFF)
+
+    def land(self, t: float) -> MavResult:
+        """``MAV_CMD_NAV_LAND``: land at the current position."""
+        if self._change(t, NavState.AUTO_LAND):
+            self._texts.append((Severity.INFO, "Landing at current position"))
+            return MavResult.ACCEPTED
+        return self._reject(NavState.AUTO_LAND)
+
+    def takeoff_complete(self, t: float) -> None:
+        """Takeoff altitude reached: the navigator continues in Hold (AUTO_LOITER)."""
+        if self.user_intended == NavState.AUTO_TAKEOFF:
+            self.user_intended = NavState.AUTO_LOITER
+            self._after_disarm = NavState.AUTO_LOITER
+            self._resolve(t)
+
+    # ------------------------------------------------------------------ arming
+    def arming_failures(self, t: float) -> list[str]:
+        """Reasons arming would be refused now (empty: armable). Used for SYS_STATUS too."""
+        out = []
+        fail = int(self.params["SIM_FAIL_ARM"])
+        if fail:
+            out.append(_FAIL_ARM_TEXT.get(fail, f"Preflight Fail: injected failure {fail}"))
+        nav = self.nav_state
+        if nav in _PREVENTS_ARMING:
+            out.append(f"Arming denied: not possible in {MODE_NAMES[nav]} mode")
+        elif not self.can_run(nav, t):
+            out.append(f"Arming denied: {MODE_NAMES[nav]} mode not available")
+        return out
+
+    def arm(self, t: float, forced: bool = False, external: bool = True) -> MavResult:
+        """Arm. Checks run when ``external or not forced`` (PX4: always for MAVLink commands)."""
+        if self.armed:
+            return MavResult.ACCEPTED
+        if external or not forced:
+            reasons = self.arming_failures(t)
+            if reasons:
+                for r in reasons:
+                    self._texts.append((Severity.CRITICAL, r))
+                return MavResult.TEMPORARILY_REJECTED
+        self.armed = True
+        self.armed_time = t
+        self.have_taken_off = False
+        self._texts.append((Severity.INFO, "Armed by external command" if external
+                            else "Armed by internal command"))
+        self._events.append(Event("armed", t))
+        self._resolve(t)
+        return MavResult.ACCEPTED
+
+    def disarm(self, t: float, forced: bool = False, reason: str = "external command") -> MavResult:
+        """Disarm; refused in the air unless ``forced`` (21196)."""
+        if not self.armed:
+            return MavResult.ACCEPTED
+        if not forced and not (self.landed or self.maybe_landed):
+            self._texts.append((Severity.CRITICAL, "Disarming denied: not landed"))
+            return MavResult.TEMPORARILY_REJECTED
+        self._do_disarm(t, reason)
+        return MavResult.ACCEPTED
+
+    def _do_disarm(self, t: float, reason: str) -> None:
+        self.armed = False
+        self.armed_time = math.nan
+        self.have_taken_off = False
+        self.user_intended = self._after_disarm
+        self._texts.append((Severity.INFO, f"Disarmed by {reason}"))
+        self._events.append(Event("disarmed", t, reason))
+        self._resolve(t)
+
+    # ------------------------------------------------------------------ commands
+    def command(self, t: float, command: int, params: tuple) -> MavResult:
+        """A COMMAND_LONG / COMMAND_INT the commander handles; ``params`` = (p1, ..., p7).
+
+        Unknown commands answer ``UNSUPPORTED`` (never silence).
+        """
+        p = tuple(float(x) for x in params) + (math.nan,) * (7 - len(params))
+        if command == CMD_COMPONENT_ARM_DISARM:
+            action = _lround(p[0]) if math.isfinite(p[0]) else -1
+            forced = math.isfinite(p[1]) and _lround(p[1]) == FORCE_MAGIC
+            if action == 1:
+                return self.arm(t, forced)
+            if action == 0:
+                return self.disarm(t, forced)
+            self._texts.append((Severity.CRITICAL, f"Unsupported ARM_DISARM param: {p[0]:.3f}"))
+            return MavResult.UNSUPPORTED
+        if command == CMD_DO_SET_MODE:
+            vals = [int(x) if math.isfinite(x) else 0 for x in p[:3]]
+            return self.set_mode(t, *vals)
+        if command == CMD_NAV_TAKEOFF:
+            return self.takeoff(t, p[6])
+        if command == CMD_NAV_LAND:
+            return self.land(t)
+        if command == CMD_NAV_RETURN_TO_LAUNCH:
+            return self._reject(NavState.AUTO_RTL)
+        if command == CMD_MISSION_START:
+            self._texts.append((Severity.CRITICAL, "Mission start denied! No valid mission"))
+            return MavResult.DENIED
+        if command == CMD_DO_FLIGHTTERMINATION:
+            if p[0] > 0.5 and self.armed:
+                return MavResult.ACCEPTED if self._change(t, NavState.TERMINATION) \
+                    else MavResult.TEMPORARILY_REJECTED
+            return MavResult.DENIED
+        if command == CMD_DO_SET_HOME:
+            if p[0] > 0.5:
+                self._events.append(Event("home", t, None))
+                return MavResult.ACCEPTED
+            if all(math.isfinite(x) for x in (p[4], p[5], p[6])):
+                self._events.append(Event("home", t, (p[4], p[5], p[6])))
+                return MavResult.ACCEPTED
+            return MavResult.DENIED
+        return MavResult.UNSUPPORTED
+
+    # ------------------------------------------------------------------ periodic
+    def update(self, t: float, landed: bool, maybe_landed: bool) -> None:
+        """One commander cycle: failsafes, takeoff detection, auto-disarm.
+
+        Parameters
+        ----------
+        t : float
+            Simulation time, s.
+        landed, maybe_landed : bool
+            The land detector's states (PX4 ``vehicle_land_detected``).
+        """
+        if self.landed and not landed:
+            self._landed_since = math.inf
+        elif landed and not self.landed:
+            self._landed_since = t
+        self.landed = bool(landed)
+        self.maybe_landed = bool(maybe_landed)
+        if self.armed and not landed:
+            self.have_taken_off = True
+        self._resolve(t)
+        if not self.armed:
+            return
+        if self.have_taken_off:
+            delay = float(self.params["COM_DISARM_LAND"])
+            if delay > 0.0 and self.landed and t - self._landed_since >= delay:
+                self._do_disarm(t, "landing")
+        else:
+            delay = float(self.params["COM_DISARM_PRFLT"])
+            if delay > 0.0 and t - self.armed_time >= delay:
+                self._do_disarm(t, "auto preflight disarming")
+
+    # ------------------------------------------------------------------ outputs
+    def base_mode(self) -> int:
+        """HEARTBEAT ``base_mode`` (flags from PX4's ``vehicle_control_mode``)."""
+        nav = self.nav_state
+        flags = FLAG_CUSTOM
+        if self.armed:
+            flags |= FLAG_ARMED
+        if nav in (NavState.MANUAL, NavState.STAB, NavState.ALTCTL, NavState.POSCTL):
+            flags |= FLAG_MANUAL_INPUT | FLAG_STABILIZE
+        elif nav == NavState.ACRO:
+            flags |= FLAG_MANUAL_INPUT
+        elif nav in (NavState.AUTO_LOITER, NavState.AUTO_TAKEOFF, NavState.AUTO_LAND,
+                     NavState.AUTO_MISSION, NavState.AUTO_RTL, NavState.DESCEND):
+            flags |= FLAG_AUTO | FLAG_STABILIZE | FLAG_GUIDED
+        elif nav == NavState.OFFBOARD and self.offboard_kind == "attitude":
+            flags |= FLAG_STABILIZE
+        return flags
+
+    def custom_mode(self) -> int:
+        return custom_mode_of(self.nav_state)
+
+    def system_status(self) -> int:
+        """MAV_STATE: STANDBY disarmed, ACTIVE armed, CRITICAL armed in failsafe."""
+        if self.nav_state == NavState.TERMINATION:
+            return STATE_TERMINATION
+        if not self.armed:
+            return STATE_STANDBY
+        return STATE_CRITICAL if self.failsafe else STATE_ACTIVE
+
+    def heartbeat(self) -> tuple[int, int, int]:
+        """``(base_mode, custom_mode, system_status)``."""
+        return self.base_mode(), self.custom_mode(), self.system_status()
+
+    def pop_events(self) -> list[Event]:
+        ev, self._events = self._events, []
+        return ev
+
+    @property
+    def has_statustexts(self) -> bool:
+        """True when :meth:`pop_statustexts` has something."""
+        return bool(self._texts)
+
+    def pop_statustexts(self) -> list[tuple[int, str]]:
+        """``[(MAV_SEVERITY, text)]`` queued since the last call."""
+        tx, self._texts = self._texts, []
+        return tx

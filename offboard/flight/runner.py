@@ -1,0 +1,806 @@
+"""The flight state machine: connect, check, stream, arm, OFFBOARD, fly the experiment, land.
+
+::
+
+    CONNECT -> PREFLIGHT -> PRESTREAM -> ARM -> OFFBOARD -> TAKEOFF -> SETTLE -> EXPERIMENT
+            -> LAND -> DISARMED                 (+ ABORT_HOLD / ABORT_LAND from any armed state)
+
+- CONNECT: the link's first HEARTBEAT; none in time is the one-line error
+  ``"no heartbeat from URL within N s"``.
+- PREFLIGHT: SET_MESSAGE_INTERVAL for the transport's state messages (ATTITUDE_QUATERNION and
+  LOCAL_POSITION_NED) at ``link.telemetry_hz`` and for SYS_STATUS, EXTENDED_SYS_STATE,
+  ACTUATOR_OUTPUT_STATUS; then
+  the vehicle must send a fresh HEARTBEAT, a SYS_STATUS with every enabled sensor healthy and
+  states at (at least 80 % of) the rate asked for, counted in vehicle time.
+- PRESTREAM: setpoints (zero rates, zero thrust) at the control rate for at least 0.5 s before
+  OFFBOARD is asked for, as PX4 requires (idle setpoints actually flow from PREFLIGHT on: a
+  lockstep simulator advances on them, and PX4 ignores them outside OFFBOARD).
+- ARM, OFFBOARD: COMMAND_LONG with ack and retries; then the HEARTBEAT must confirm.
+- TAKEOFF: the same law (:class:`~offboard.flight.controller.FlightController`) tracks a ramp
+  (``trajectory.takeoff_speed``) from where the vehicle stands to the start point; SETTLE
+  holds the start point for ``flight.settle_time``; EXPERIMENT flies the trajectory for
+  ``flight.duration``; LAND brakes a vehicle still in motion (2 m/s^2: a circle ends at speed),
+  then descends in OFFBOARD at the take-off speed (or, with ``landing="command"``, commands
+  AUTO.LAND) until the vehicle is on the ground, then idles the rotors and disarms.
+
+The control loop is event driven: the transport calls :meth:`FlightRunner._on_state` once per
+fresh state sample (newest only), which runs one controller step, sends the setpoint and
+appends one row to the log, all before it returns. All flight phases are timed in vehicle
+time (the samples' clock), so ``--speed`` and ``--lockstep`` change nothing but the wall time.
+
+Safety (never silence: every transition and every failed command is in ``events.log`` and on
+stderr):
+
+- stale telemetry (no state for ``safety.telemetry_timeout`` s of wall time), envelope (tilt,
+  body rate, geofence box, which also bounds the altitude), a vehicle that stops sending
+  HEARTBEATs: the setpoint stream stops and Hold or Land is commanded (``safety.on_breach``);
+- Ctrl-C / SIGTERM: Hold or Land (``safety.on_interrupt``); a second one ends at once;
+- a vehicle that leaves OFFBOARD by itself (a failsafe, a pilot): the runner stops streaming and
+  does not fight it;
+- a mode command that is not acknowledged is retried every 0.5 s, and said so, until it is
+  (or a second Ctrl-C);
+- the log is closed and complete up to that moment whatever happens (``summary.json`` records
+  the status).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+import math
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+from offboard.flight.controller import FlightController, quat_to_rows, rows_to_euler
+from offboard.flight.log import COLUMNS, FlightLog
+from offboard.flight.trajectory import Setpoint, make_takeoff
+from offboard.flight.transport.base import CommandRejected, LinkError, LinkTimeout, Mode, Transport
+
+__all__ = ["Phase", "RunResult", "FlightRunner", "FLYING", "run_flight", "MAV_LANDED_STATE_ON_GROUND"]
+
+_NAN = math.nan
+MAV_LANDED_STATE_ON_GROUND = 1
+_BRAKE = 2.0  # m/s^2, deceleration of LAND when the experiment ends in motion
+
+
+class Phase(str, enum.Enum):
+    """Runner states (the ``phase`` column of the log)."""
+
+    CONNECT = "CONNECT"
+    PREFLIGHT = "PREFLIGHT"
+    PRESTREAM = "PRESTREAM"
+    ARM = "ARM"
+    OFFBOARD = "OFFBOARD"
+    TAKEOFF = "TAKEOFF"
+    SETTLE = "SETTLE"
+    EXPERIMENT = "EXPERIMENT"
+    LAND = "LAND"
+    LANDED = "LANDED"
+    DISARMED = "DISARMED"
+    ABORT_HOLD = "ABORT_HOLD"
+    ABORT_LAND = "ABORT_LAND"
+    FAILED = "FAILED"
+
+
+#: the order of the values :meth:`FlightRunner._row` builds (= ``offboard.flight.log.COLUMNS``)
+_ROW_COLUMNS = (
+    "t", "x", "y", "z", "vx", "vy", "vz", "x_d", "y_d", "z_d", "qw", "qx", "qy", "qz",
+    "roll", "pitch", "yaw", "roll_d", "pitch_d", "yaw_d", "p", "q", "r", "p_d", "q_d", "r_d",
+    "thrust", "motor1", "motor2", "motor3", "motor4", "mode",
+    "phase", "yaw_sp", "att_err", "thrust_N", "tau_x", "tau_y", "tau_z", "state_age_ms", "step_us",
+)
+
+#: phases in which the controller flies the vehicle
+FLYING = frozenset({Phase.TAKEOFF, Phase.SETTLE, Phase.EXPERIMENT, Phase.LAND})
+#: phases in which idle setpoints (zero rates and thrust) are streamed
+_IDLE = frozenset({Phase.PREFLIGHT, Phase.PRESTREAM, Phase.ARM, Phase.OFFBOARD, Phase.LANDED})
+_ABORT = frozenset({Phase.ABORT_HOLD, Phase.ABORT_LAND})
+
+
+@dataclass
+class RunResult:
+    """How a flight ended.
+
+    Attributes
+    ----------
+    status : str
+        ``"completed"``, ``"aborted: REASON"`` or ``"error: REASON"``.
+    exit_code : int
+        0 completed, 1 aborted (the vehicle was told to hold or land), 2 error before flying.
+    summary : dict
+        What ``summary.json`` holds (empty without a log).
+    run_dir : Path or None
+        The log folder (None when the flight ended before the log was opened).
+    events : list of (float, str, str)
+        ``(t, state, message)`` as in ``events.log``.
+    """
+
+    status: str
+    exit_code: int
+    summary: dict = field(default_factory=dict)
+    run_dir: Path | None = None
+    events: list = field(default_factory=list)
+
+
+class _Abort(Exception):
+    def __init__(self, reason: str, action: str | None = None):
+        super().__init__(reason)
+        self.reason = reason
+        self.action = action
+
+
+class _Fail(Exception):
+    """An error before the vehicle flies (nothing to command): exit code 2."""
+
+
+class FlightRunner:
+    """Flies one :class:`~offboard.flight.config.FlightConfig` over a :class:`Transport`.
+
+    Parameters
+    ----------
+    config : FlightConfig
+    transport : Transport
+        Not yet connected.
+    log_root : path
+        Parent of the run folder (``logs``).
+    mock : bool
+        Flown against the mock FCU (recorded in the log; the thrust limit then refers to
+        ``mock.saturation``).
+    meta : dict, optional
+        Extra entries for ``meta.json``.
+    connect_timeout : float
+        s to wait for the first HEARTBEAT.
+    status_file : text stream or None
+        Where the live status line (~2 Hz) and the transitions go (stderr; None: silent).
+    landing : {"offboard", "command"}
+        Descend in OFFBOARD with the flight's law, or command AUTO.LAND.
+    handle_signals : bool
+        Install SIGINT / SIGTERM handlers on the loop while flying.
+    latency_probe : list, optional
+        If given, ``perf_counter`` seconds from "state readable" to "setpoint sent" are appended
+        for each step (benchmarks).
+    """
+
+    def __init__(self, config, transport: Transport, log_root: str | Path = "logs", *, mock: bool = False,
+                 meta: dict | None = None, connect_timeout: float = 10.0, status_file: TextIO | None = sys.stderr,
+                 landing: str = "offboard", handle_signals: bool = True, latency_probe: list | None = None):
+        if landing not in ("offboard", "command"):
+            raise ValueError("landing must be 'offboard' or 'command'")
+        self.config = config
+        self.transport = transport
+        self.log_root = Path(log_root)
+        self.mock = bool(mock)
+        self.meta = dict(meta or {})
+        self.connect_timeout = float(connect_timeout)
+        self.status_file = status_file
+        self.landing = landing
+        self.handle_signals = bool(handle_signals)
+        self.latency_probe = latency_probe
+        sat = config.mock.saturation if mock else None
+        self.controller = FlightController(config, saturation=sat)
+        self.rate_hz = float(config.control.rate_hz)
+        self.telemetry_hz = float(config.link.telemetry_hz)
+        self.torque_mode = config.control.setpoint_mode == "torque"
+        s = config.safety
+        self._max_tilt_cos = math.cos(s.max_tilt)
+        self._max_rate2 = s.max_rate ** 2
+        self._fence_lo = tuple(float(v) for v in s.geofence_min)
+        self._fence_hi = tuple(float(v) for v in s.geofence_max)
+        self.log: FlightLog | None = None
+        self.events: list = []
+        self._lock = threading.RLock()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._loop_thread = None
+        self._wake: asyncio.Event | None = None
+        self._phase = Phase.CONNECT
+        self._t0: float | None = None  # vehicle time of the first state (log t = 0)
+        self._t_last: float | None = None
+        self._t = 0.0  # newest log time
+        self._phase_t0 = 0.0  # vehicle time the current phase began
+        self._exp_t0 = 0.0
+        self._ramp = None
+        self._hold_sp: Setpoint | None = None
+        self._land_from = None
+        self._land_z_end = 0.0
+        self._z_ground = 0.0
+        self._landed_since: float | None = None
+        self._pending_abort: _Abort | None = None
+        self._interrupts = 0
+        self._offboard_confirmed = False
+        self._last_rx = time.perf_counter()
+        self._steps = 0
+        self._cmd = None
+        self._last_state = None
+        self._last_err = _NAN
+        self._takeoff_deadline = math.inf
+        self._confirm_deadline = math.inf
+        if tuple(COLUMNS) != _ROW_COLUMNS:
+            raise RuntimeError("offboard.flight.log.COLUMNS changed: update FlightRunner._row")
+        self._idle_torque = (0.0, 0.0, 0.0)
+        self._idle_rates = (0.0, 0.0, 0.0)
+
+    # ============================================================ events / status
+    def _event(self, state: str, message: str = "") -> None:
+        t = self._t
+        self.events.append((t, state, message))
+        if self.log is not None:
+            self.log.event(state, message, t=t)
+        if self.status_file is not None:
+            self._clear_status()
+            print(f"[{t:8.3f}] {state:<11} {message}".rstrip(), file=self.status_file, flush=True)
+
+    def _set_phase(self, phase: Phase, message: str = "") -> None:
+        """Enter ``phase`` (call with the lock held or from the only thread running)."""
+        with self._lock:
+            self._phase = phase
+            self._phase_t0 = self._t_last if self._t_last is not None else 0.0
+        self._event(phase.value, message)
+        self._notify()
+
+    def _notify(self) -> None:
+        loop, wake = self._loop, self._wake
+        if loop is None or wake is None:
+            return
+        if threading.get_ident() == self._loop_thread:
+            wake.set()
+        else:
+            loop.call_soon_threadsafe(wake.set)
+
+    _status_len = 0
+
+    def _clear_status(self) -> None:
+        f = self.status_file
+        if f is not None and self._status_len and _isatty(f):
+            f.write("\r" + " " * self._status_len + "\r")
+            self._status_len = 0
+
+    def _status_line(self) -> None:
+        f = self.status_file
+        if f is None:
+            return
+        s = self._last_state
+        st = self.transport.status
+        if s is None:
+            line = f"{self._phase.value:<10} waiting for telemetry  mode {st.mode}"
+        else:
+            _, _, yaw = rows_to_euler(quat_to_rows(s.q))
+            err = self._last_err
+            line = (f"{self._phase.value:<10} t {self._t:7.2f} s  p ({s.p[0]:+6.2f} {s.p[1]:+6.2f} {s.p[2]:+6.2f}) m"
+                    f"  err {err * 100:6.1f} cm  yaw {math.degrees(yaw):+7.1f} deg  {st.mode}"
+                    f" {'armed' if st.armed else 'disarmed'}  steps {self._steps}")
+        if _isatty(f):
+            f.write("\r" + line.ljust(self._status_len))
+            f.flush()
+            self._status_len = len(line)
+        else:
+            print(line, file=f, flush=True)
+
+    # ============================================================ control loop
+    def _on_state(self, s) -> None:
+        """One control step for a fresh state sample (transport callback; must not block)."""
+        t_start = time.perf_counter()
+        with self._lock:
+            if self._t0 is None:
+                self._t0 = s.t
+                self._t_last = s.t
+            dt = s.t - self._t_last
+            self._t_last = s.t
+            self._t = t = s.t - self._t0
+            self._last_state = s
+            self._last_rx = s.t_rx
+            phase = self._phase
+            cmd = None
+            tr = self.transport
+            if phase in FLYING:
+                breach = self._envelope(s)
+                if breach is not None:
+                    self._begin_abort(breach, self.config.safety.on_breach)
+                    phase = self._phase
+                else:
+                    cmd = self._fly(s, phase, dt)
+                    phase = self._phase
+            if cmd is not None:
+                if self.torque_mode:
+                    tr.send_torque_setpoint(cmd.torque_norm, cmd.thrust_norm, s.stamp_ms)
+                else:
+                    tr.send_rate_setpoint(cmd.w_v, cmd.thrust_norm, s.stamp_ms)
+                self._steps += 1
+            elif phase in _IDLE:
+                if self.torque_mode:
+                    tr.send_torque_setpoint(self._idle_torque, 0.0, s.stamp_ms)
+                else:
+                    tr.send_rate_setpoint(self._idle_rates, 0.0, s.stamp_ms)
+            t_sent = time.perf_counter()
+            if self.latency_probe is not None and (cmd is not None or phase in _IDLE):
+                self.latency_probe.append(t_sent - s.t_rx)
+            if self.log is not None:
+                self.log.append_values(self._row(s, t, cmd, phase, t_start, t_sent))
+
+    def _row(self, s, t, cmd, phase, t_start, t_sent) -> tuple:
+        p, v, q, w = s.p, s.v, s.q, s.w
+        roll, pitch, yaw = rows_to_euler(quat_to_rows(q))
+        st = self.transport.status
+        m = st.motors
+        m1, m2, m3, m4 = (m if m is not None else (_NAN, _NAN, _NAN, _NAN))
+        age = (t_start - s.t_rx) * 1e3
+        us = (t_sent - t_start) * 1e6
+        if cmd is None:
+            return (t, p[0], p[1], p[2], v[0], v[1], v[2], _NAN, _NAN, _NAN, q[0], q[1], q[2], q[3],
+                    roll, pitch, yaw, _NAN, _NAN, _NAN, w[0], w[1], w[2],
+                    _NAN, _NAN, _NAN, 0.0 if phase in _IDLE else _NAN, m1, m2, m3, m4, st.mode, phase.value,
+                    _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, age, us)
+        pd, wv, ed = cmd.p_d, cmd.w_v, cmd.euler_d
+        tq = cmd.torque_norm
+        tx, ty, tz = (tq[0], tq[1], tq[2]) if tq is not None else (_NAN, _NAN, _NAN)
+        return (t, p[0], p[1], p[2], v[0], v[1], v[2], pd[0], pd[1], pd[2], q[0], q[1], q[2], q[3],
+                roll, pitch, yaw, ed[0], ed[1], ed[2], w[0], w[1], w[2],
+                wv[0], wv[1], wv[2], cmd.thrust_norm, m1, m2, m3, m4, st.mode, phase.value,
+                cmd.yaw_sp, cmd.att_err, cmd.T_c, tx, ty, tz, age, us)
+
+    def _envelope(self, s) -> str | None:
+        """The first envelope violation of a state, or None (tilt, rate, geofence box)."""
+        p, q, w = s.p, s.q, s.w
+        qw, qx, qy, qz = q
+        n2 = qw * qw + qx * qx + qy * qy + qz * qz
+        r22 = 1.0 - 2.0 * (qx * qx + qy * qy) / (n2 or 1.0)  # b3 . e3 = cos(tilt)
+        if r22 < self._max_tilt_cos:
+            return (f"tilt {math.degrees(math.acos(max(-1.0, min(1.0, r22)))):.1f} deg exceeds "
+                    f"safety.max_tilt_deg = {self.config.safety.max_tilt_deg:g}")
+        w2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+        if w2 > self._max_rate2:
+            return (f"body rate {math.degrees(math.sqrt(w2)):.0f} deg/s exceeds "
+                    f"safety.max_rate_deg_s = {self.config.safety.max_rate_deg_s:g}")
+        lo, hi = self._fence_lo, self._fence_hi
+        for i, axis in enumerate("xyz"):
+            if not lo[i] <= p[i] <= hi[i]:
+                return (f"{axis} = {p[i]:.2f} m outside the geofence [{lo[i]:g}, {hi[i]:g}] m")
+        return None
+
+    def _fly(self, s, phase: Phase, dt: float):
+        """Setpoint of the phase, phase transitions (vehicle time), one controller step."""
+        ctrl = self.controller
+        tp = s.t - self._phase_t0
+        if phase is Phase.TAKEOFF:
+            sp = self._ramp(tp)
+            d = math.dist(s.p, self._ramp.target)
+            if tp >= self._ramp.duration and (d < 0.15 or tp >= self._takeoff_deadline):
+                if d >= 0.15:
+                    self._event("WARNING", f"start point not reached after {tp:.1f} s (still {d:.2f} m away)")
+                self._set_phase(Phase.SETTLE, f"at the start point ({d * 100:.1f} cm), hovering "
+                                              f"{self.config.flight.settle_time:g} s")
+                self._hold_sp = ctrl.trajectory(0.0)
+                sp = self._hold_sp
+        elif phase is Phase.SETTLE:
+            sp = self._hold_sp
+            if tp >= self.config.flight.settle_time:
+                self._set_phase(Phase.EXPERIMENT, f"{self.config.trajectory.kind}, "
+                                                  f"{self.config.flight.duration:g} s")
+                self._exp_t0 = s.t
+                sp = ctrl.trajectory(0.0)
+        elif phase is Phase.EXPERIMENT:
+            te = s.t - self._exp_t0
+            if te >= self.config.flight.duration:
+                last = ctrl.trajectory(self.config.flight.duration)
+                self._start_landing(s, last)
+                if self._phase is not Phase.LAND:
+                    return None
+                sp = self._land_setpoint(0.0)
+            else:
+                sp = ctrl.trajectory(te)
+        elif phase is Phase.LAND:
+            if self._land_from is None:
+                return None  # AUTO.LAND flies it
+            sp = self._land_setpoint(tp)
+            if self._touched_down(s):
+                self._set_phase(Phase.LANDED, "on the ground: rotors to idle, disarming")
+                return None
+        else:
+            return None
+        cmd = ctrl.step(s, 0.0, dt, setpoint=sp)
+        pd = cmd.p_d
+        self._last_err = math.sqrt((s.p[0] - pd[0]) ** 2 + (s.p[1] - pd[1]) ** 2 + (s.p[2] - pd[2]) ** 2)
+        self._cmd = cmd
+        return cmd
+
+    # ----------------------------------------------------------------- landing
+    def _start_landing(self, s, last: Setpoint) -> None:
+        if self.landing == "command":
+            self._land_from = None
+            self._set_phase(Phase.LAND, "setpoints stopped, commanding AUTO.LAND")
+            return
+        speed = min(self.config.trajectory.takeoff_speed, 1.0)
+        z_end = self._z_ground + 0.3  # 30 cm below the ground: the controller presses it down gently
+        p0 = tuple(float(x) for x in last.p_d)
+        v0 = tuple(float(x) for x in last.v_d)
+        v = math.sqrt(v0[0] ** 2 + v0[1] ** 2 + v0[2] ** 2)
+        # a trajectory that ends in motion (a circle) is first braked to rest at _BRAKE m/s^2
+        t_b = v / _BRAKE if v > 0.05 else 0.0
+        a = tuple(-_BRAKE * x / v for x in v0) if t_b > 0.0 else (0.0, 0.0, 0.0)
+        p_stop = tuple(p0[i] + v0[i] * t_b + 0.5 * a[i] * t_b * t_b for i in range(3))
+        self._land_from = (p0, v0, a, t_b, p_stop, float(last.yaw_d), speed, z_end)
+        self._landed_since = None
+        self._set_phase(Phase.LAND, (f"braking from {v:.1f} m/s for {t_b:.1f} s, then " if t_b else "")
+                        + f"descending in OFFBOARD at {speed:g} m/s")
+
+    def _land_setpoint(self, tp: float) -> Setpoint:
+        p0, v0, a, t_b, p_stop, yaw, speed, z_end = self._land_from
+        tp = max(tp, 0.0)
+        if tp < t_b:
+            p = tuple(p0[i] + v0[i] * tp + 0.5 * a[i] * tp * tp for i in range(3))
+            v = tuple(v0[i] + a[i] * tp for i in range(3))
+            return Setpoint(p, v, a, yaw, 0.0)
+        x, y, z0 = p_stop
+        z = z0 + speed * (tp - t_b)
+        vz = speed
+        if z >= z_end:
+            z, vz = z_end, 0.0
+        return Setpoint((x, y, z), (0.0, 0.0, vz), (0.0, 0.0, 0.0), yaw, 0.0)
+
+    def _touched_down(self, s) -> bool:
+        st = self.transport.status
+        now = time.monotonic()
+        on_ground = st.landed_state == MAV_LANDED_STATE_ON_GROUND and now - st.extended_time < 1.0
+        v2 = s.v[0] ** 2 + s.v[1] ** 2 + s.v[2] ** 2
+        near = s.p[2] > self._z_ground - 0.08 and v2 < 0.15 ** 2
+        if on_ground or near:
+            if self._landed_since is None:
+                self._landed_since = s.t
+            return on_ground or s.t - self._landed_since >= 0.5
+        self._landed_since = None
+        return False
+
+    # ----------------------------------------------------------------- aborts
+    def _begin_abort(self, reason: str, action: str) -> None:
+        """Stop the setpoints at once and schedule the Hold / Land command (any thread, lock held)."""
+        if self._phase in _ABORT or self._phase in (Phase.DISARMED, Phase.FAILED):
+            return
+        armed_phase = self._phase in FLYING or self._phase in (Phase.OFFBOARD, Phase.LANDED) or \
+            self.transport.status.armed
+        if not armed_phase:
+            self._pending_abort = _Abort(reason, None)
+            self._set_phase(Phase.FAILED, reason)
+            return
+        phase = Phase.ABORT_LAND if action == "land" else Phase.ABORT_HOLD
+        self._pending_abort = _Abort(reason, action)
+        self.transport.stop_setpoints()
+        self._set_phase(phase, f"{reason}: setpoints stopped, commanding {'LAND' if action == 'land' else 'HOLD'}")
+
+    def _interrupt(self, signame: str) -> None:
+        self._interrupts += 1
+        if self._interrupts > 1:
+            self._event("INTERRUPT", f"second {signame}: ending now")
+            self._notify()
+            return
+        with self._lock:
+            self._begin_abort(f"{signame} received", self.config.safety.on_interrupt)
+
+    async def _command_mode(self, mode: Mode, why: str) -> bool:
+        """Command a mode until acknowledged (retry every 0.5 s, each failure said); True if accepted."""
+        tries = 0
+        while True:
+            tries += 1
+            try:
+                await self.transport.set_mode(mode)
+                self._event("COMMAND", f"{mode.name} accepted ({why})" + (f" after {tries} tries" if tries > 1 else ""))
+                return True
+            except (LinkTimeout, CommandRejected, LinkError) as exc:
+                self._event("COMMAND", f"{mode.name} not accepted (try {tries}): {exc}; retrying")
+            if self._interrupts > 1:
+                return False
+            await asyncio.sleep(0.5)
+            if self._interrupts > 1:
+                return False
+
+    # ============================================================ asyncio side
+    async def _wait(self, cond, timeout: float | None = None, what: str = "") -> bool:
+        """Wait until ``cond()`` (re-checked on every state / phase change and every 50 ms)."""
+        t_end = None if timeout is None else time.monotonic() + timeout
+        while not cond():
+            self._check_abort()
+            if t_end is not None and time.monotonic() >= t_end:
+                return False
+            self._wake.clear()
+            try:
+                await asyncio.wait_for(self._wake.wait(), 0.05)
+            except asyncio.TimeoutError:
+                pass
+        self._check_abort()
+        return True
+
+    def _check_abort(self) -> None:
+        a = self._pending_abort
+        if a is not None:
+            raise a
+
+    async def _watchdog(self) -> None:
+        """Stale telemetry, lost heartbeat, vehicle leaving OFFBOARD; the status line (2 Hz)."""
+        next_status = time.monotonic()
+        timeout = float(self.config.safety.telemetry_timeout)
+        tr = self.transport
+        while True:
+            await asyncio.sleep(0.02)
+            now = time.monotonic()
+            phase = self._phase
+            active = phase in FLYING or phase in (Phase.ARM, Phase.OFFBOARD, Phase.PRESTREAM, Phase.LANDED)
+            if active:
+                age = time.perf_counter() - self._last_rx
+                reason = None
+                if age > timeout:
+                    reason = f"stale telemetry: no state for {age:.2f} s (safety.telemetry_timeout = {timeout:g} s)"
+                elif tr.heartbeat_age > 3.0:
+                    reason = f"no HEARTBEAT from the vehicle for {tr.heartbeat_age:.1f} s"
+                elif phase in FLYING and not self._offboard_confirmed:
+                    if tr.status.mode == "OFFBOARD" and tr.status.armed:
+                        self._offboard_confirmed = True
+                        self._event("CONFIRMED", "the heartbeat says armed, OFFBOARD")
+                    elif now > self._confirm_deadline:
+                        reason = (f"OFFBOARD and arming accepted, but the heartbeat says {tr.status.mode}, "
+                                  f"{'armed' if tr.status.armed else 'disarmed'}")
+                elif (phase in FLYING and tr.status.mode != "OFFBOARD"
+                      and not (phase is Phase.LAND and self._land_from is None)):
+                    with self._lock:
+                        if self._phase in FLYING:
+                            self._pending_abort = _Abort(f"the vehicle left OFFBOARD (now {tr.status.mode})", "none")
+                            tr.stop_setpoints()
+                            self._set_phase(Phase.ABORT_HOLD if tr.status.mode == "HOLD" else Phase.ABORT_LAND,
+                                            f"the vehicle left OFFBOARD by itself (now {tr.status.mode}): "
+                                            "setpoints stopped, not fighting it")
+                    continue
+                if reason is not None:
+                    with self._lock:
+                        self._begin_abort(reason, self.config.safety.on_breach)
+            if self.status_file is not None and now >= next_status:
+                self._status_line()
+                next_status = now + (0.5 if _isatty(self.status_file) else 2.0)
+
+    def _open_log(self) -> None:
+        tr = self.transport
+        meta = {"link_info": tr.describe(), **self.meta}
+        self.log = FlightLog(self.config, self.log_root, link=tr.url, transport=tr.name, mock=self.mock, meta=meta)
+        for t, state, msg in self.events:
+            self.log.event(state, msg, t=t)
+
+    async def run(self) -> RunResult:
+        """Fly the flight; never raises for a flight problem (see :class:`RunResult`)."""
+        self._loop = asyncio.get_running_loop()
+        self._loop_thread = threading.get_ident()
+        self._wake = asyncio.Event()
+        installed = []
+        if self.handle_signals:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                try:
+                    self._loop.add_signal_handler(sig, self._interrupt, sig.name)
+                    installed.append(sig)
+                except (NotImplementedError, RuntimeError, ValueError):
+                    pass
+        watchdog = None
+        status = "completed"
+        code = 0
+        try:
+            try:
+                await self._connect()
+                self._open_log()
+                watchdog = asyncio.ensure_future(self._watchdog())
+                await self._preflight()
+                await self._prestream()
+                await self._arm()
+                await self._offboard()
+                await self._flight()
+                await self._disarm()
+            except _Abort as a:
+                status, code = await self._handle_abort(a)
+            except _Fail as exc:
+                status, code = f"error: {exc}", 2
+                with self._lock:
+                    if self._phase is not Phase.FAILED:
+                        self._phase = Phase.FAILED
+                self._event("FAILED", str(exc))
+            except (LinkError, CommandRejected) as exc:
+                # a link problem while flying: same as an abort
+                if self._phase in FLYING or self.transport.status.armed:
+                    with self._lock:
+                        self._begin_abort(str(exc), self.config.safety.on_breach)
+                    a = self._pending_abort or _Abort(str(exc), self.config.safety.on_breach)
+                    status, code = await self._handle_abort(a)
+                else:
+                    status, code = f"error: {exc}", 2
+                    self._event("FAILED", str(exc))
+        finally:
+            if watchdog is not None:
+                watchdog.cancel()
+            self.transport.on_state(None)
+            for sig in installed:
+                try:
+                    self._loop.remove_signal_handler(sig)
+                except Exception:
+                    pass
+            self._clear_status()
+            summary: dict = {}
+            run_dir = None
+            if self.log is not None:
+                with self._lock:
+                    summary = self.log.close(status=status)
+                run_dir = self.log.path
+            try:
+                await self.transport.close()
+            except Exception:
+                pass
+        return RunResult(status, code, summary, run_dir, list(self.events))
+
+    async def _handle_abort(self, a: _Abort) -> tuple[str, int]:
+        """Command Hold / Land until acknowledged, then follow the vehicle down (Land)."""
+        if a.action in ("land", "hold"):
+            mode = Mode.LAND if a.action == "land" else Mode.HOLD
+            ok = await self._command_mode(mode, a.reason)
+            if ok:
+                tr = self.transport
+                t_end = time.monotonic() + 3.0
+                while time.monotonic() < t_end and tr.status.mode != mode.name:
+                    await asyncio.sleep(0.05)
+                self._event("ABORTED", f"vehicle in {tr.status.mode}" if tr.status.mode == mode.name
+                            else f"{mode.name} accepted, the heartbeat still says {tr.status.mode}")
+                if mode is Mode.LAND and self._interrupts <= 1:
+                    # follow the landing (log rows go on) until disarmed, at most 60 s
+                    t_end = time.monotonic() + 60.0
+                    while time.monotonic() < t_end and tr.status.armed and self._interrupts <= 1:
+                        await asyncio.sleep(0.1)
+                    if not tr.status.armed:
+                        self._event("DISARMED", "the vehicle landed and disarmed")
+        elif a.action == "none":
+            pass
+        return f"aborted: {a.reason}", 1
+
+    # ----------------------------------------------------------------- phases
+    async def _connect(self) -> None:
+        tr = self.transport
+        self._event(Phase.CONNECT.value, f"{tr.name} link {tr.url}, waiting for a HEARTBEAT "
+                                         f"(up to {self.connect_timeout:g} s)")
+        try:
+            await tr.connect(self.connect_timeout)
+        except LinkError as exc:
+            raise _Fail(str(exc)) from None
+        st = tr.status
+        self._event("CONNECTED", f"system {tr.target_system}, mode {st.mode}, "
+                                 f"{'armed' if st.armed else 'disarmed'}")
+        tr.on_state(self._on_state)
+
+    async def _preflight(self) -> None:
+        self._set_phase(Phase.PREFLIGHT, f"asking for telemetry at {self.telemetry_hz:g} Hz")
+        tr = self.transport
+        hz = self.telemetry_hz
+        streams = {name: 0.0 for name in tr.unused_streams}
+        streams.update({name: hz for name in tr.state_streams})
+        # motor outputs for the log (rotor saturation): 100 Hz is 10 ms of resolution
+        streams.update({"SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 10.0, "ACTUATOR_OUTPUT_STATUS": min(hz, 100.0)})
+        try:
+            accepted = await tr.request_streams(streams)
+        except LinkError as exc:
+            raise _Fail(f"stream setup: {exc}") from None
+        refused = [n for n, ok in accepted.items() if not ok]
+        if refused:
+            self._event("WARNING", f"the vehicle refused SET_MESSAGE_INTERVAL for {', '.join(refused)}")
+        # states at the rate asked for, counted in vehicle time
+        n0 = tr.stats.states
+        ok = await self._wait(lambda: tr.stats.states - n0 >= 2, 3.0)
+        if not ok:
+            raise _Fail(f"no state telemetry (ODOMETRY / ATTITUDE_QUATERNION) from {tr.url} within 3 s")
+        s0 = tr.latest_state()
+        n0 = tr.stats.states
+        need_t = max(0.5, 20.0 / hz)
+        ok = await self._wait(lambda: tr.latest_state().t - s0.t >= need_t, 5.0)
+        s1 = tr.latest_state()
+        span = s1.t - s0.t
+        rate = (tr.stats.states - n0) / span if span > 0 else 0.0
+        if not ok or rate < 0.8 * hz:
+            raise _Fail(f"state telemetry at {rate:.0f} Hz (vehicle time), {hz:g} Hz asked for")
+        ok = await self._wait(lambda: tr.heartbeat_age < 1.5 and math.isfinite(tr.status.sys_status_time), 3.0)
+        if not ok:
+            raise _Fail("no SYS_STATUS from the vehicle within 3 s" if math.isfinite(tr.status.heartbeat_time)
+                        else "no fresh HEARTBEAT")
+        if not tr.status.health_ok:
+            raise _Fail(f"vehicle not healthy: SYS_STATUS sensors enabled but unhealthy 0x{tr.status.unhealthy_bits():x}")
+        self._event("PREFLIGHT_OK", f"telemetry {rate:.0f} Hz, sensors healthy, mode {tr.status.mode}, "
+                                    f"landed_state {tr.status.landed_state}")
+
+    async def _prestream(self) -> None:
+        self._set_phase(Phase.PRESTREAM, f"idle setpoints at {self.rate_hz:g} Hz before OFFBOARD")
+        t0 = self._t
+        n0 = self.transport.stats.tx_setpoints
+        ok = await self._wait(lambda: self._t - t0 >= 0.5 and self.transport.stats.tx_setpoints - n0 >= 0.5 * self.rate_hz
+                              * 0.8, 5.0)
+        if not ok:
+            raise _Fail("could not stream setpoints for 0.5 s")
+
+    async def _arm(self) -> None:
+        tr = self.transport
+        if tr.status.armed:
+            self._set_phase(Phase.ARM, "already armed")
+            return
+        self._set_phase(Phase.ARM, "arming")
+        try:
+            await tr.arm()
+        except (CommandRejected, LinkError) as exc:
+            texts = [t for _, sev, t in tr.status.statustext[-3:] if sev <= 4]
+            raise _Fail(f"{exc}" + (f" ({'; '.join(texts)})" if texts else "")) from None
+        self._event("ARMED", "arm accepted")
+
+    async def _offboard(self) -> None:
+        tr = self.transport
+        self._set_phase(Phase.OFFBOARD, "switching to OFFBOARD")
+        try:
+            await tr.set_mode(Mode.OFFBOARD)
+        except (CommandRejected, LinkError) as exc:
+            await self._safe_disarm()
+            raise _Fail(f"{exc}") from None
+        # PX4 acknowledges a mode it has entered; the next HEARTBEATs (1 Hz) must confirm it
+        # (the watchdog aborts otherwise), but the take-off need not wait for them.
+        self._confirm_deadline = time.monotonic() + 2.5
+        s = tr.latest_state()
+        _, _, yaw = rows_to_euler(quat_to_rows(s.q))
+        with self._lock:
+            self.controller.reset()
+            self.controller.landed = False
+            on_ground = tr.status.landed_state == MAV_LANDED_STATE_ON_GROUND or s.p[2] > -0.2
+            # where LAND will put it back (NED z of the ground); 0 if it took off in the air
+            self._z_ground = float(s.p[2]) if on_ground else 0.0
+            self._ramp = make_takeoff(self.config.trajectory, s.p, yaw)
+            self._takeoff_deadline = self._ramp.duration + 10.0
+            self._set_phase(Phase.TAKEOFF, f"to {tuple(round(v, 3) for v in self._ramp.target)} at "
+                                           f"{self.config.trajectory.takeoff_speed:g} m/s "
+                                           f"({self._ramp.duration:.1f} s)")
+
+    async def _safe_disarm(self) -> None:
+        try:
+            await self.transport.disarm()
+        except Exception as exc:
+            self._event("COMMAND", f"disarm failed: {exc}")
+
+    async def _flight(self) -> None:
+        tr = self.transport
+        await self._wait(lambda: self._phase is Phase.LANDED or (self._phase is Phase.LAND and self._land_from is None))
+        if self._phase is Phase.LAND:  # landing = "command"
+            await self._command_mode(Mode.LAND, "end of the experiment")
+            if not await self._wait(lambda: not tr.status.armed, 120.0):
+                raise _Abort("AUTO.LAND did not end disarmed within 120 s", "land")
+
+    async def _disarm(self) -> None:
+        tr = self.transport
+        if not tr.status.armed:
+            self._set_phase(Phase.DISARMED, "landed and disarmed by the vehicle")
+            return
+        # idle setpoints flow in LANDED; wait for the vehicle's land detector (PX4 refuses to
+        # disarm in the air), then disarm
+        t0 = self._t
+        await self._wait(lambda: self._t - t0 >= 0.3 and (
+            tr.status.landed_state == MAV_LANDED_STATE_ON_GROUND or self._t - t0 >= 5.0), 15.0)
+        for attempt in range(20):
+            try:
+                await tr.disarm()
+                break
+            except CommandRejected as exc:
+                self._event("COMMAND", f"disarm refused (try {attempt + 1}): {exc}; retrying")
+            except LinkError as exc:
+                self._event("COMMAND", f"disarm not acknowledged (try {attempt + 1}): {exc}; retrying")
+            await asyncio.sleep(0.5)
+            self._check_abort()
+        else:
+            raise _Abort("the vehicle refused to disarm on the ground", "land")
+        await self._wait(lambda: not tr.status.armed, 2.0)
+        self._set_phase(Phase.DISARMED, "flight complete")
+
+
+def _isatty(f) -> bool:
+    try:
+        return f.isatty()
+    except Exception:
+        return False
+
+
+def run_flight(config, transport: Transport, **kwargs) -> RunResult:
+    """``asyncio.run(FlightRunner(config, transport, **kwargs).run())``."""
+    return asyncio.run(FlightRunner(config, transport, **kwargs).run())

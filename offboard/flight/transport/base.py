@@ -1,0 +1,351 @@
+"""The small link interface the flight runner talks to (no I/O in this module).
+
+A transport connects to one PX4-like vehicle (PX4 SITL, a real PX4 over UDP or serial, or the
+mock FCU) and offers exactly what an offboard attitude-rate client needs:
+
+- ``connect`` / ``wait_heartbeat``: open the link; a vehicle that sends no HEARTBEAT within the
+  timeout is a :class:`LinkTimeout` whose message is ``"no heartbeat from URL within N s"``.
+- ``request_streams``: SET_MESSAGE_INTERVAL per message name (Hz, 0 stops a stream).
+- ``on_state(callback)`` / ``latest_state()``: the newest :class:`StateSample` only. There is no
+  queue: a sample that arrives while an older one is still unprocessed replaces it (counted in
+  :attr:`LinkStats.overwritten`), so a slow client never falls behind.
+- ``send_rate_setpoint(w_v, thrust, stamp_ms)``: SET_ATTITUDE_TARGET with body rates (rad/s,
+  FRD) and collective thrust 0..1, stamped with the ``time_boot_ms`` of the state it answers.
+- ``send_torque_setpoint(torque, thrust, stamp_ms)``: SET_ACTUATOR_CONTROL_TARGET, group 0
+  (torque -1..1, thrust 0..1). PX4 removed this message in v1.14 (torque offboard now needs
+  uXRCE-DDS); PX4 <= 1.13, the ANT-X firmware and the mock FCU accept it.
+- ``arm`` / ``disarm`` / ``set_mode(OFFBOARD | HOLD | LAND)``: COMMAND_LONG with an ack wait and
+  retries; a refusal or a missing ack is a :class:`CommandRejected` / :class:`LinkTimeout`.
+- ``status``: the newest HEARTBEAT / SYS_STATUS / EXTENDED_SYS_STATE / motor outputs.
+
+Units: SI (m, m/s, rad, rad/s), NED world, FRD body, quaternion ``(w, x, y, z)`` body->world.
+"""
+
+from __future__ import annotations
+
+import abc
+import asyncio
+import enum
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+__all__ = [
+    "Mode",
+    "StateSample",
+    "VehicleStatus",
+    "LinkStats",
+    "LinkError",
+    "LinkTimeout",
+    "CommandRejected",
+    "Transport",
+    "px4_custom_mode",
+    "px4_mode_name",
+    "parse_url",
+    "DEFAULT_STREAMS",
+    "MAV_RESULT_NAMES",
+]
+
+
+class Mode(enum.Enum):
+    """PX4 flight modes a flight commands (``custom_mode = main << 16 | sub << 24``)."""
+
+    OFFBOARD = (6, 0)
+    HOLD = (4, 3)  # AUTO_LOITER
+    LAND = (4, 6)  # AUTO_LAND
+
+    @property
+    def main(self) -> int:
+        return self.value[0]
+
+    @property
+    def sub(self) -> int:
+        return self.value[1]
+
+    @property
+    def custom_mode(self) -> int:
+        return px4_custom_mode(self.main, self.sub)
+
+
+_PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED", 8: "RATTITUDE"}
+_PX4_AUTO = {1: "READY", 2: "TAKEOFF", 3: "HOLD", 4: "MISSION", 5: "RTL", 6: "LAND", 8: "FOLLOW"}
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    """PX4 ``custom_mode`` of a (main, sub) mode pair, as in the HEARTBEAT (DESIGN.md)."""
+    return (int(main) << 16) | (int(sub) << 24)
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    """Readable name of a PX4 ``custom_mode``: ``OFFBOARD``, ``HOLD``, ``LAND``, ``POSCTL``, ...
+
+    AUTO sub-modes are named by the sub-mode alone (AUTO_LOITER is ``HOLD``, as PX4's UI and
+    MAVSDK name it); unknown values are ``MODE_0x........``.
+    """
+    main = (int(custom_mode) >> 16) & 0xFF
+    sub = (int(custom_mode) >> 24) & 0xFF
+    if main == 4:
+        name = _PX4_AUTO.get(sub)
+        if name:
+            return name
+    elif main in _PX4_MAIN:
+        return _PX4_MAIN[main]
+    return f"MODE_0x{int(custom_mode):08x}"
+
+
+MAV_RESULT_NAMES = {
+    0: "ACCEPTED",
+    1: "TEMPORARILY_REJECTED",
+    2: "DENIED",
+    3: "UNSUPPORTED",
+    4: "FAILED",
+    5: "IN_PROGRESS",
+    6: "CANCELLED",
+}
+
+#: messages a flight needs, with their rate as a multiple of the telemetry rate (1.0) or in Hz (>1).
+DEFAULT_STREAMS: dict[str, float] = {
+    "ODOMETRY": 1.0,
+    "ATTITUDE_QUATERNION": 1.0,
+    "LOCAL_POSITION_NED": 1.0,
+    "SYS_STATUS": 2.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "ACTUATOR_OUTPUT_STATUS": 50.0,
+}
+
+
+@dataclass(slots=True)
+class StateSample:
+    """One vehicle state, the newest the link has.
+
+    Attributes
+    ----------
+    stamp_ms : int
+        ``time_boot_ms`` of the vehicle sample (echoed in the setpoint that answers it).
+    t : float
+        Vehicle time, s (from ``time_usec`` when the message has it, else ``time_boot_ms``).
+    p, v : tuple of 3 floats
+        Position (m) and velocity (m/s), world NED.
+    q : tuple of 4 floats
+        Attitude quaternion ``(w, x, y, z)``, body FRD -> world NED.
+    w : tuple of 3 floats
+        Body angular rate (rad/s), FRD.
+    t_rx : float
+        ``time.perf_counter()`` (s) at which the link found the datagram readable.
+    seq : int
+        Count of samples the link has produced (gaps = samples replaced before being used).
+    source : str
+        Name of the message that completed the sample (``ODOMETRY`` or ``ATTITUDE_QUATERNION``).
+    """
+
+    stamp_ms: int
+    t: float
+    p: tuple
+    v: tuple
+    q: tuple
+    w: tuple
+    t_rx: float = 0.0
+    seq: int = 0
+    source: str = ""
+
+
+@dataclass(slots=True)
+class VehicleStatus:
+    """Newest link-level status of the vehicle (times are ``time.monotonic()`` s)."""
+
+    heartbeat_time: float = -math.inf
+    heartbeats: int = 0
+    armed: bool = False
+    custom_mode: int = 0
+    mode: str = "UNKNOWN"
+    system_status: int = 0
+    sys_status_time: float = -math.inf
+    sensors_present: int = 0
+    sensors_enabled: int = 0
+    sensors_health: int = 0
+    landed_state: int = 0  # MAV_LANDED_STATE: 0 undefined, 1 on ground, 2 in air, 3 takeoff, 4 landing
+    extended_time: float = -math.inf
+    motors: tuple | None = None  # rotor outputs as reported (ACTUATOR_OUTPUT_STATUS), 0..1
+    motors_time: float = -math.inf
+    motors_source: str = ""
+    statustext: list = field(default_factory=list)  # (monotonic time, severity, text), newest last
+
+    @property
+    def health_ok(self) -> bool:
+        """All enabled sensors healthy (SYS_STATUS ``onboard_control_sensors_*``)."""
+        if not math.isfinite(self.sys_status_time):
+            return False
+        return (self.sensors_enabled & ~self.sensors_health) == 0
+
+    def unhealthy_bits(self) -> int:
+        return self.sensors_enabled & ~self.sensors_health
+
+
+@dataclass(slots=True)
+class LinkStats:
+    """Counters of a link (for the live status line and meta.json)."""
+
+    rx_messages: int = 0
+    rx_bytes: int = 0
+    rx_bad: int = 0
+    rx_skipped: int = 0  # datagrams of messages the link does not use, not decoded
+    states: int = 0
+    overwritten: int = 0  # samples replaced by a newer one before the client used them
+    tx_setpoints: int = 0
+    tx_commands: int = 0
+    command_retries: int = 0
+
+
+class LinkError(Exception):
+    """A link-level failure the user can act on (one line)."""
+
+
+class LinkTimeout(LinkError):
+    """No heartbeat, no telemetry or no command ack in time."""
+
+
+class CommandRejected(LinkError):
+    """The vehicle answered a command with a result other than ACCEPTED."""
+
+    def __init__(self, command: str, result: int, text: str = ""):
+        name = MAV_RESULT_NAMES.get(int(result), str(result))
+        super().__init__(f"{command} rejected by the vehicle: {name}" + (f" ({text})" if text else ""))
+        self.command = command
+        self.result = int(result)
+
+
+def parse_url(url: str) -> tuple[str, str, int | None]:
+    """Split a link URL into ``(scheme, host_or_device, port_or_baud)``.
+
+    Accepted: ``udpin://HOST:PORT`` (listen), ``udpout://HOST:PORT`` (send to),
+    ``udp://HOST:PORT`` (MAVSDK's old spelling of udpin), ``tcpin://HOST:PORT`` (accept one
+    connection), ``tcpout://HOST:PORT`` (connect), ``serial:///dev/ttyS1:921600``.
+
+    Raises
+    ------
+    ValueError
+        With a one-line reason, for anything else.
+    """
+    if "://" not in url:
+        raise ValueError(f"bad link URL {url!r}: expected udpin://HOST:PORT, udpout://HOST:PORT or serial:///dev/DEV:BAUD")
+    scheme, rest = url.split("://", 1)
+    scheme = scheme.lower()
+    if scheme == "udp":
+        scheme = "udpin"
+    if scheme in ("udpin", "udpout", "tcpin", "tcpout"):
+        host, sep, port = rest.rpartition(":")
+        if not sep or not port.isdigit() or not (0 <= int(port) <= 65535):
+            raise ValueError(f"bad link URL {url!r}: expected {scheme}://HOST:PORT")
+        return scheme, host or "0.0.0.0", int(port)
+    if scheme == "serial":
+        dev, sep, baud = rest.rpartition(":")
+        if not sep or not baud.isdigit():
+            return scheme, rest, 57600
+        return scheme, dev, int(baud)
+    raise ValueError(f"bad link URL {url!r}: unknown scheme {scheme!r} (udpin, udpout, tcpin, tcpout, serial)")
+
+
+class Transport(abc.ABC):
+    """Interface of a vehicle link (see the module docstring).
+
+    Parameters
+    ----------
+    url : str
+        Link URL, see :func:`parse_url`.
+    target_system : int
+        MAVLink system id of the vehicle.
+    source_system, source_component : int
+        Our ids (onboard computer: component 191, MAV_COMP_ID_ONBOARD_COMPUTER).
+    """
+
+    #: short name, as in the flight file's ``link.transport``
+    name: str = ""
+    #: the messages that make a state sample, asked for at the telemetry rate
+    state_streams: tuple = ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED")
+    #: streams PX4 sends on an onboard link by default that the link does not use: switched off
+    #: in preflight (fewer wake-ups and datagrams for the control loop)
+    unused_streams: tuple = ()
+
+    def __init__(self, url: str, target_system: int = 1, source_system: int = 245, source_component: int = 191):
+        self.url = url
+        self.target_system = int(target_system)
+        self.target_component = 1
+        self.source_system = int(source_system)
+        self.source_component = int(source_component)
+        self.status = VehicleStatus()
+        self.stats = LinkStats()
+        self._state: StateSample | None = None
+        self._on_state: Callable[[StateSample], None] | None = None
+
+    # ----------------------------------------------------------------- lifecycle
+    @abc.abstractmethod
+    async def connect(self, timeout: float) -> None:
+        """Open the link and wait for the first vehicle HEARTBEAT (:class:`LinkTimeout`)."""
+
+    async def wait_heartbeat(self, timeout: float) -> None:
+        """Wait until a HEARTBEAT newer than the call arrives (:class:`LinkTimeout`)."""
+        t0 = time.monotonic()
+        n0 = self.status.heartbeats
+        while self.status.heartbeats == n0:
+            if time.monotonic() - t0 > timeout:
+                raise LinkTimeout(f"no heartbeat from {self.url} within {timeout:g} s")
+            await asyncio.sleep(0.02)
+
+    @abc.abstractmethod
+    async def close(self) -> None:
+        """Release the link (idempotent)."""
+
+    # ----------------------------------------------------------------- telemetry
+    @abc.abstractmethod
+    async def request_streams(self, rates_hz: dict[str, float]) -> dict[str, bool]:
+        """Ask for each message (by MAVLink name) at its rate in Hz; returns name -> accepted."""
+
+    def on_state(self, callback: Callable[[StateSample], None] | None) -> None:
+        """Call ``callback(sample)`` once for each fresh state, newest only.
+
+        The callback runs synchronously where the sample is decoded (the asyncio loop for the
+        pymavlink link; MAVSDK's callback thread or the loop for the MAVSDK link, see there). It
+        must not block.
+        """
+        self._on_state = callback
+
+    def latest_state(self) -> StateSample | None:
+        """The newest state sample, or None before the first one."""
+        return self._state
+
+    # ----------------------------------------------------------------- setpoints
+    @abc.abstractmethod
+    def send_rate_setpoint(self, w_v: Sequence[float], thrust: float, stamp_ms: int) -> None:
+        """SET_ATTITUDE_TARGET: body rates ``w_v`` (rad/s, FRD), collective thrust 0..1."""
+
+    def stop_setpoints(self) -> None:
+        """The client stops streaming (an abort): make sure nothing keeps resending (default: nothing to do)."""
+
+    @abc.abstractmethod
+    def send_torque_setpoint(self, torque: Sequence[float], thrust: float, stamp_ms: int) -> None:
+        """SET_ACTUATOR_CONTROL_TARGET group 0: normalized torque -1..1 (roll, pitch, yaw), thrust 0..1."""
+
+    # ----------------------------------------------------------------- commands
+    @abc.abstractmethod
+    async def arm(self, force: bool = False) -> None:
+        """MAV_CMD_COMPONENT_ARM_DISARM 1 (force: param2 21196)."""
+
+    @abc.abstractmethod
+    async def disarm(self, force: bool = False) -> None:
+        """MAV_CMD_COMPONENT_ARM_DISARM 0 (force: param2 21196, also in the air)."""
+
+    @abc.abstractmethod
+    async def set_mode(self, mode: Mode) -> None:
+        """MAV_CMD_DO_SET_MODE to a PX4 mode (:class:`Mode`)."""
+
+    # ----------------------------------------------------------------- helpers
+    @property
+    def heartbeat_age(self) -> float:
+        """Seconds since the last vehicle HEARTBEAT (inf before the first)."""
+        return time.monotonic() - self.status.heartbeat_time
+
+    def describe(self) -> dict:
+        """Link facts for meta.json."""
+        return {"transport": self.name, "url": self.url, "target_system": self.target_system,
+                "source_system": self.source_system, "source_component": self.source_component}

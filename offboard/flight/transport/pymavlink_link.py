@@ -1,0 +1,583 @@
+"""Direct MAVLink link with pymavlink's MAVLink objects, read in the asyncio loop (lowest latency).
+
+The socket (UDP) or the serial port is non-blocking and registered with ``loop.add_reader``: when
+it becomes readable the callback drains every datagram, decodes each message with pymavlink's
+MAVLink 2 parser (``pymavlink.dialects.v20.common``), keeps only the newest sample of each message
+and, if a fresh state completed, calls the client's ``on_state`` callback once, synchronously, in
+the same callback. So the path from "socket readable" to "setpoint sent" has no queue, no task
+switch and no thread hop.
+
+What the link does for the client (PX4 / MAVSDK conventions, DESIGN.md):
+
+- HEARTBEAT at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER (component 191 by default);
+- SET_MESSAGE_INTERVAL (MAV_CMD_SET_MESSAGE_INTERVAL, 511) for the streams it needs;
+- COMMAND_LONG with an ack wait and retries, 0.5 s x 3 tries as MAVSDK (``confirmation``
+  counts the retries; an IN_PROGRESS ack extends the wait without resending);
+- each SET_ATTITUDE_TARGET / SET_ACTUATOR_CONTROL_TARGET carries the ``time_boot_ms`` of the
+  state it was computed from (that is how a lockstep simulator knows the client has answered);
+- optional MAVLink 2 signing (:meth:`PymavlinkLink.setup_signing`, as pymavlink's mavutil);
+  PX4 only gained signing in 2026, the mock FCU may ignore it.
+
+State samples: each ATTITUDE_QUATERNION (attitude and body rates, the fast part of the state)
+triggers one sample, with the position and velocity of the newest LOCAL_POSITION_NED or
+ODOMETRY (whichever is newer). This is also the message a lockstep simulator waits on (the
+mock FCU stops after each ATTITUDE_QUATERNION until a setpoint answers it). A vehicle that
+streams no ATTITUDE_QUATERNION (none for 0.2 s) is served from ODOMETRY alone, which carries the
+whole state. A sample whose vehicle time is not newer than the last one is not a fresh state
+(one control step per sample). :meth:`PymavlinkLink.request_streams` sends the
+SET_MESSAGE_INTERVAL commands of all streams back to back, so that a vehicle that starts each
+schedule when the command arrives (PX4, the mock) sends the position in the same tick as the
+attitude.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import math
+import os
+import socket
+import time
+from typing import Sequence
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from .base import (
+    CommandRejected,
+    LinkError,
+    LinkTimeout,
+    Mode,
+    StateSample,
+    Transport,
+    parse_url,
+    px4_mode_name,
+)
+
+__all__ = ["PymavlinkLink", "COMMAND_TIMEOUT", "COMMAND_RETRIES"]
+
+#: ack wait per try (s) and number of tries, as MAVSDK's MavlinkCommandSender
+COMMAND_TIMEOUT = 0.5
+COMMAND_RETRIES = 3
+
+_MAV_TYPE_ONBOARD_CONTROLLER = 18
+_MAV_AUTOPILOT_INVALID = 8
+_MAV_STATE_ACTIVE = 4
+_MAV_MODE_FLAG_SAFETY_ARMED = 128
+_MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+_MAV_CMD_DO_SET_MODE = 176
+_MAV_CMD_COMPONENT_ARM_DISARM = 400
+_MAV_CMD_SET_MESSAGE_INTERVAL = 511
+_MAV_RESULT_ACCEPTED = 0
+_MAV_RESULT_IN_PROGRESS = 5
+_FORCE_MAGIC = 21196.0
+_ATTITUDE_IGNORE = 128  # SET_ATTITUDE_TARGET type_mask: use the body rates and the thrust
+_Q_UNUSED = (1.0, 0.0, 0.0, 0.0)
+#: ODOMETRY child frames whose velocity is already in world (local) axes; any other is body
+_WORLD_VELOCITY_FRAMES = (1, 20)  # MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD
+
+
+def _msg_id(name: str) -> int:
+    try:
+        return int(getattr(mavlink2, f"MAVLINK_MSG_ID_{name.upper()}"))
+    except AttributeError:
+        raise LinkError(f"unknown MAVLink message {name!r}") from None
+
+
+class PymavlinkLink(Transport):
+    """MAVLink over UDP or serial with pymavlink, in the asyncio loop (see the module docstring).
+
+    Parameters
+    ----------
+    url : str
+        ``udpin://HOST:PORT`` (listen; the peer is whoever the vehicle's packets come from),
+        ``udpout://HOST:PORT`` (send to; binds an ephemeral port), ``tcpin://HOST:PORT`` (accept
+        one connection), ``tcpout://HOST:PORT`` (connect), ``serial:///dev/DEV:BAUD``.
+    target_system : int
+        Vehicle system id (the vehicle's autopilot is component 1).
+    source_system, source_component : int
+        Our MAVLink ids.
+    """
+
+    name = "pymavlink"
+    state_streams = ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED")
+    unused_streams = ("ATTITUDE", "HIGHRES_IMU", "GLOBAL_POSITION_INT", "ODOMETRY", "VFR_HUD", "ALTITUDE",
+                      "ATTITUDE_TARGET", "TIMESYNC", "GPS_RAW_INT")
+
+    def __init__(self, url: str, target_system: int = 1, source_system: int = 245, source_component: int = 191):
+        super().__init__(url, target_system, source_system, source_component)
+        self.scheme, self.host, self.port = parse_url(url)
+        self.mav = mavlink2.MAVLink(None, srcSystem=self.source_system, srcComponent=self.source_component)
+        self.mav.robust_parsing = True
+        self._sock: socket.socket | None = None
+        self._serial = None
+        self._stream = None  # connected TCP socket
+        self._fd: int | None = None
+        self._peer = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._hb_handle: asyncio.TimerHandle | None = None
+        self._acks: dict[int, collections.deque] = {}  # command id -> FIFO of futures
+        self._closed = False
+        # newest position / velocity: (vehicle time s, p, v), from LOCAL_POSITION_NED or ODOMETRY
+        self._pv = None
+        self._att_rx = -math.inf  # perf_counter of the last ATTITUDE_QUATERNION
+        self._last_t = -math.inf
+        self._seq = 0
+        self._handlers = {
+            mavlink2.MAVLINK_MSG_ID_ODOMETRY: self._on_odometry,
+            mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._on_attitude,
+            mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._on_local_position,
+            mavlink2.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
+            mavlink2.MAVLINK_MSG_ID_COMMAND_ACK: self._on_command_ack,
+            mavlink2.MAVLINK_MSG_ID_SYS_STATUS: self._on_sys_status,
+            mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._on_extended_sys_state,
+            mavlink2.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: self._on_actuator_output_status,
+            mavlink2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self._on_servo_output_raw,
+            mavlink2.MAVLINK_MSG_ID_STATUSTEXT: self._on_statustext,
+        }
+        self._fresh: StateSample | None = None
+
+    # ================================================================= lifecycle
+    async def connect(self, timeout: float) -> None:
+        """Open the socket / port, start the 1 Hz heartbeat, wait for the vehicle's HEARTBEAT.
+
+        Raises
+        ------
+        LinkTimeout
+            ``"no heartbeat from URL within N s"``.
+        LinkError
+            The port cannot be bound / opened.
+        """
+        self._loop = asyncio.get_running_loop()
+        try:
+            if self.scheme == "udpin":
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                s.bind((self.host, self.port))
+                self._peer = None
+            elif self.scheme == "udpout":
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                s.bind(("0.0.0.0", 0))
+                self._peer = (socket.gethostbyname(self.host), self.port)
+            elif self.scheme in ("tcpin", "tcpout"):
+                s = None
+                self._stream = await self._tcp(timeout)
+                self._fd = self._stream.fileno()
+            else:
+                s = None
+                try:
+                    import serial  # pyserial
+                except ImportError:
+                    raise LinkError("serial links need pyserial (pip install pyserial)") from None
+                self._serial = serial.Serial(self.host, self.port, timeout=0, write_timeout=0)
+                self._fd = self._serial.fileno()
+        except OSError as exc:
+            raise LinkError(f"cannot open {self.url}: {exc.strerror or exc}") from None
+        if s is not None:
+            s.setblocking(False)
+            self._sock = s
+            self._fd = s.fileno()
+        self._loop.add_reader(self._fd, self._readable)
+        self._heartbeat_tick()
+        await self.wait_heartbeat(timeout)
+
+    async def _tcp(self, timeout: float) -> socket.socket:
+        """A connected non-blocking TCP socket: connect (tcpout) or accept one client (tcpin)."""
+        loop = self._loop
+        if self.scheme == "tcpout":
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.setblocking(False)
+            try:
+                await asyncio.wait_for(loop.sock_connect(s, (self.host, self.port)), timeout)
+            except asyncio.TimeoutError:
+                s.close()
+                raise LinkTimeout(f"no heartbeat from {self.url} within {timeout:g} s (no TCP connection)") from None
+            except OSError:
+                s.close()
+                raise
+        else:
+            ls = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            ls.bind((self.host, self.port))
+            ls.listen(1)
+            ls.setblocking(False)
+            try:
+                s, _ = await asyncio.wait_for(loop.sock_accept(ls), timeout)
+            except asyncio.TimeoutError:
+                raise LinkTimeout(f"no heartbeat from {self.url} within {timeout:g} s (nobody connected)") from None
+            finally:
+                ls.close()
+            s.setblocking(False)
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return s
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._hb_handle is not None:
+            self._hb_handle.cancel()
+        if self._loop is not None and self._fd is not None:
+            try:
+                self._loop.remove_reader(self._fd)
+            except (ValueError, OSError):
+                pass
+        for q in self._acks.values():
+            for fut in q:
+                if not fut.done():
+                    fut.cancel()
+        if self._sock is not None:
+            self._sock.close()
+        if self._serial is not None:
+            self._serial.close()
+        if self._stream is not None:
+            self._stream.close()
+
+    @property
+    def local_port(self) -> int | None:
+        """Port the UDP socket is bound to (None for serial)."""
+        return self._sock.getsockname()[1] if self._sock is not None else None
+
+    def setup_signing(self, secret_key: bytes, sign_outgoing: bool = True, allow_unsigned_callback=None,
+                      initial_timestamp: int | None = None, link_id: int = 0) -> None:
+        """Enable MAVLink 2 signing (as ``mavutil.mavfile.setup_signing``).
+
+        Parameters
+        ----------
+        secret_key : bytes
+            32-byte shared key.
+        sign_outgoing : bool
+            Sign what we send.
+        allow_unsigned_callback : callable(mav, msgId) -> bool, optional
+            Accept some unsigned incoming messages.
+        initial_timestamp : int, optional
+            In 10 us units since 2015-01-01; default now.
+        link_id : int
+            Signing link id.
+        """
+        if len(secret_key) != 32:
+            raise ValueError("a MAVLink 2 signing key has 32 bytes")
+        sig = self.mav.signing
+        sig.secret_key = bytes(secret_key)
+        sig.sign_outgoing = bool(sign_outgoing)
+        sig.allow_unsigned_callback = allow_unsigned_callback
+        sig.link_id = int(link_id)
+        if initial_timestamp is None:
+            epoch_offset = 1420070400
+            initial_timestamp = int((max(time.time(), epoch_offset) - epoch_offset) * 100 * 1000)
+        sig.timestamp = int(initial_timestamp)
+
+    # ================================================================= output
+    def _write(self, buf: bytes) -> None:
+        if self._sock is not None:
+            peer = self._peer
+            if peer is None:
+                return  # udpin: nobody to talk to until the vehicle's first packet
+            try:
+                self._sock.sendto(buf, peer)
+            except (BlockingIOError, ConnectionRefusedError, OSError):
+                # a full buffer or an ICMP port-unreachable from a vanished peer: the
+                # next setpoint / retry goes out again; the runner watches the heartbeat.
+                pass
+        elif self._stream is not None:
+            try:
+                self._stream.send(buf)
+            except (BlockingIOError, OSError):
+                pass
+        elif self._serial is not None:
+            try:
+                os.write(self._fd, buf)
+            except (BlockingIOError, OSError):
+                pass
+
+    def send_message(self, msg) -> None:
+        """Pack (and sign if enabled) one pymavlink message and send it to the vehicle."""
+        self._write(msg.pack(self.mav))
+
+    def _heartbeat_tick(self) -> None:
+        if self._closed:
+            return
+        self.send_message(self.mav.heartbeat_encode(
+            _MAV_TYPE_ONBOARD_CONTROLLER, _MAV_AUTOPILOT_INVALID, 0, 0, _MAV_STATE_ACTIVE))
+        self._hb_handle = self._loop.call_later(1.0, self._heartbeat_tick)
+
+    def send_rate_setpoint(self, w_v: Sequence[float], thrust: float, stamp_ms: int) -> None:
+        """SET_ATTITUDE_TARGET, type_mask ATTITUDE_IGNORE (128): body rates rad/s FRD, thrust 0..1.
+
+        ``stamp_ms`` is the ``time_boot_ms`` of the state the setpoint answers. Non-finite
+        values are sent as zero rates / zero thrust (never NaN to the vehicle).
+        """
+        p, q, r = float(w_v[0]), float(w_v[1]), float(w_v[2])
+        th = float(thrust)
+        if not (math.isfinite(p) and math.isfinite(q) and math.isfinite(r)):
+            p = q = r = 0.0
+        th = 0.0 if not math.isfinite(th) else (0.0 if th < 0.0 else (1.0 if th > 1.0 else th))
+        msg = self.mav.set_attitude_target_encode(
+            int(stamp_ms) & 0xFFFFFFFF, self.target_system, self.target_component, _ATTITUDE_IGNORE,
+            _Q_UNUSED, p, q, r, th)
+        self._write(msg.pack(self.mav))
+        self.stats.tx_setpoints += 1
+
+    def send_torque_setpoint(self, torque: Sequence[float], thrust: float, stamp_ms: int) -> None:
+        """SET_ACTUATOR_CONTROL_TARGET group 0: (roll, pitch, yaw) -1..1, thrust 0..1.
+
+        ``time_usec`` = ``stamp_ms * 1000`` of the state it answers. PX4 >= 1.14 ignores this
+        message (torque offboard needs uXRCE-DDS there); PX4 <= 1.13, the ANT-X firmware and
+        the mock accept it.
+        """
+        c = [0.0] * 8
+        for i in range(3):
+            v = float(torque[i])
+            c[i] = 0.0 if not math.isfinite(v) else (-1.0 if v < -1.0 else (1.0 if v > 1.0 else v))
+        th = float(thrust)
+        c[3] = 0.0 if not math.isfinite(th) else (0.0 if th < 0.0 else (1.0 if th > 1.0 else th))
+        msg = self.mav.set_actuator_control_target_encode(
+            int(stamp_ms) * 1000, 0, self.target_system, self.target_component, c)
+        self._write(msg.pack(self.mav))
+        self.stats.tx_setpoints += 1
+
+    # ================================================================= commands
+    async def command_long(self, command: int, params: Sequence[float] = (), name: str = "",
+                           timeout: float = COMMAND_TIMEOUT, retries: int = COMMAND_RETRIES) -> int:
+        """Send COMMAND_LONG and wait for its COMMAND_ACK; resend on silence.
+
+        Returns the MAV_RESULT (ACCEPTED = 0). An IN_PROGRESS ack is not final: the wait goes on
+        (without resending) for another ``timeout``.
+
+        Raises
+        ------
+        LinkTimeout
+            No final ack after ``retries`` tries of ``timeout`` s.
+        """
+        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        name = name or f"command {command}"
+        queue = self._acks.setdefault(command, collections.deque())
+        fut = self._loop.create_future()
+        queue.append(fut)  # acks of one command id are matched in order (the vehicle answers in order)
+        try:
+            for attempt in range(retries):
+                if attempt:
+                    self.stats.command_retries += 1
+                self.send_message(self.mav.command_long_encode(
+                    self.target_system, self.target_component, command, attempt, *p))
+                self.stats.tx_commands += 1
+                while True:
+                    try:
+                        ack = await asyncio.wait_for(asyncio.shield(fut), timeout)
+                    except asyncio.TimeoutError:
+                        break
+                    if ack.result == _MAV_RESULT_IN_PROGRESS:
+                        if fut in queue:
+                            queue.remove(fut)
+                        fut = self._loop.create_future()
+                        queue.appendleft(fut)
+                        continue
+                    return int(ack.result)
+            raise LinkTimeout(f"{name}: no COMMAND_ACK from {self.url} after {retries} tries of {timeout:g} s")
+        finally:
+            if fut in queue:
+                queue.remove(fut)
+
+    async def _command_ok(self, command: int, params: Sequence[float], name: str) -> None:
+        result = await self.command_long(command, params, name)
+        if result != _MAV_RESULT_ACCEPTED:
+            raise CommandRejected(name, result)
+
+    async def arm(self, force: bool = False) -> None:
+        await self._command_ok(_MAV_CMD_COMPONENT_ARM_DISARM, (1.0, _FORCE_MAGIC if force else 0.0), "arm")
+
+    async def disarm(self, force: bool = False) -> None:
+        await self._command_ok(_MAV_CMD_COMPONENT_ARM_DISARM, (0.0, _FORCE_MAGIC if force else 0.0), "disarm")
+
+    async def set_mode(self, mode: Mode) -> None:
+        base = _MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (_MAV_MODE_FLAG_SAFETY_ARMED if self.status.armed else 0)
+        await self._command_ok(_MAV_CMD_DO_SET_MODE, (base, mode.main, mode.sub), f"set mode {mode.name}")
+
+    async def set_message_interval(self, name: str, rate_hz: float) -> bool:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for one message: ``rate_hz`` > 0, or 0 to stop it (-1 us)."""
+        interval = -1.0 if rate_hz <= 0 else 1e6 / float(rate_hz)
+        result = await self.command_long(_MAV_CMD_SET_MESSAGE_INTERVAL, (_msg_id(name), interval),
+                                         f"SET_MESSAGE_INTERVAL {name}")
+        return result == _MAV_RESULT_ACCEPTED
+
+    async def request_streams(self, rates_hz: dict[str, float]) -> dict[str, bool]:
+        """SET_MESSAGE_INTERVAL for all streams at once (sent back to back, acks matched in order)."""
+        names = list(rates_hz)
+        results = await asyncio.gather(*(self.set_message_interval(n, rates_hz[n]) for n in names),
+                                       return_exceptions=True)
+        out = {}
+        for n, r in zip(names, results):
+            if isinstance(r, BaseException) and not isinstance(r, LinkError):
+                raise r
+            out[n] = r is True
+        return out
+
+    # ================================================================= input
+    def _readable(self) -> None:
+        """Reader callback: drain the socket, decode, then one state callback for the newest sample."""
+        t_rx = time.perf_counter()
+        mav = self.mav
+        handlers = self._handlers
+        stats = self.stats
+        tsys = self.target_system
+        while True:
+            try:
+                if self._sock is not None:
+                    data, addr = self._sock.recvfrom(65536)
+                elif self._stream is not None:
+                    data = self._stream.recv(65536)
+                    addr = None
+                    if not data:  # the vehicle closed the connection: stale telemetry follows
+                        self._loop.remove_reader(self._fd)
+                        break
+                else:
+                    data = os.read(self._fd, 4096)
+                    addr = None
+                    if not data:
+                        break
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                # e.g. ECONNREFUSED after an ICMP unreachable: nothing to read now.
+                break
+            stats.rx_bytes += len(data)
+            # A datagram holding exactly one message we do not use is not decoded at all (PX4
+            # and the mock send one message per datagram; decoding is most of the link's cost).
+            n = len(data)
+            if n > 8 and self._sock is not None:
+                b0 = data[0]
+                if b0 == 0xFD and n == 12 + data[1] + (13 if data[2] & 1 else 0):
+                    if (data[7] | data[8] << 8 | data[9] << 16) not in handlers or data[5] != tsys:
+                        stats.rx_skipped += 1
+                        continue
+                elif b0 == 0xFE and n == 8 + data[1]:
+                    if data[5] not in handlers or data[3] != tsys:
+                        stats.rx_skipped += 1
+                        continue
+            try:
+                msgs = mav.parse_buffer(data)
+            except Exception:  # a corrupt datagram must not end the flight
+                stats.rx_bad += 1
+                continue
+            if not msgs:
+                continue
+            for m in msgs:
+                stats.rx_messages += 1
+                if m.get_srcSystem() != self.target_system:
+                    continue
+                h = handlers.get(m.get_msgId())
+                if h is not None:
+                    h(m, t_rx)
+                if addr is not None and self.scheme == "udpin" and m.get_srcComponent() == 1:
+                    self._peer = addr
+        s = self._fresh
+        if s is not None:
+            self._fresh = None
+            cb = self._on_state
+            if cb is not None:
+                cb(s)
+
+    def _publish(self, t: float, stamp_ms: int, p, v, q, w, t_rx: float, source: str) -> None:
+        if t <= self._last_t:
+            return  # not a fresh state (same or older vehicle time)
+        self._last_t = t
+        self._seq += 1
+        s = StateSample(stamp_ms, t, p, v, q, w, t_rx, self._seq, source)
+        if self._fresh is not None:
+            self.stats.overwritten += 1
+        self._fresh = s
+        self._state = s
+        self.stats.states += 1
+
+    def _on_odometry(self, m, t_rx: float) -> None:
+        qw, qx, qy, qz = m.q
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz) or 1.0
+        qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
+        vx, vy, vz = m.vx, m.vy, m.vz
+        if m.child_frame_id not in _WORLD_VELOCITY_FRAMES:
+            # body (FRD) velocity -> world NED: v = R v_b
+            vx, vy, vz = (
+                (1 - 2 * (qy * qy + qz * qz)) * vx + 2 * (qx * qy - qw * qz) * vy + 2 * (qx * qz + qw * qy) * vz,
+                2 * (qx * qy + qw * qz) * vx + (1 - 2 * (qx * qx + qz * qz)) * vy + 2 * (qy * qz - qw * qx) * vz,
+                2 * (qx * qz - qw * qy) * vx + 2 * (qy * qz + qw * qx) * vy + (1 - 2 * (qx * qx + qy * qy)) * vz,
+            )
+        t_us = m.time_usec
+        t = t_us * 1e-6
+        p, v = (m.x, m.y, m.z), (vx, vy, vz)
+        pv = self._pv
+        if pv is None or t >= pv[0]:
+            self._pv = (t, p, v)
+        if t_rx - self._att_rx > 0.2:  # no attitude stream: ODOMETRY alone is the state
+            self._publish(t, t_us // 1000, p, v, (qw, qx, qy, qz),
+                          (m.rollspeed, m.pitchspeed, m.yawspeed), t_rx, "ODOMETRY")
+
+    def _on_attitude(self, m, t_rx: float) -> None:
+        self._att_rx = t_rx
+        pv = self._pv
+        if pv is None:
+            return  # no position yet: not a complete state
+        self._publish(m.time_boot_ms * 1e-3, m.time_boot_ms, pv[1], pv[2], (m.q1, m.q2, m.q3, m.q4),
+                      (m.rollspeed, m.pitchspeed, m.yawspeed), t_rx, "ATTITUDE_QUATERNION")
+
+    def _on_local_position(self, m, t_rx: float) -> None:
+        t = m.time_boot_ms * 1e-3
+        pv = self._pv
+        if pv is None or t >= pv[0] - 5e-4:
+            self._pv = (t, (m.x, m.y, m.z), (m.vx, m.vy, m.vz))
+
+    def _on_heartbeat(self, m, t_rx: float) -> None:
+        if m.get_srcComponent() != self.target_component:
+            return
+        st = self.status
+        st.heartbeat_time = time.monotonic()
+        st.heartbeats += 1
+        st.armed = bool(m.base_mode & _MAV_MODE_FLAG_SAFETY_ARMED)
+        st.custom_mode = int(m.custom_mode)
+        st.mode = px4_mode_name(m.custom_mode)
+        st.system_status = int(m.system_status)
+
+    def _on_command_ack(self, m, t_rx: float) -> None:
+        if m.target_system not in (0, self.source_system):
+            return
+        q = self._acks.get(m.command)
+        while q:
+            fut = q[0]
+            if fut.done():
+                q.popleft()
+                continue
+            fut.set_result(m)
+            if m.result != _MAV_RESULT_IN_PROGRESS:
+                q.popleft()
+            break
+
+    def _on_sys_status(self, m, t_rx: float) -> None:
+        st = self.status
+        st.sys_status_time = time.monotonic()
+        st.sensors_present = int(m.onboard_control_sensors_present)
+        st.sensors_enabled = int(m.onboard_control_sensors_enabled)
+        st.sensors_health = int(m.onboard_control_sensors_health)
+
+    def _on_extended_sys_state(self, m, t_rx: float) -> None:
+        self.status.landed_state = int(m.landed_state)
+        self.status.extended_time = time.monotonic()
+
+    def _on_actuator_output_status(self, m, t_rx: float) -> None:
+        a = m.actuator
+        st = self.status
+        st.motors = (a[0], a[1], a[2], a[3])
+        st.motors_time = time.monotonic()
+        st.motors_source = "ACTUATOR_OUTPUT_STATUS"
+
+    def _on_servo_output_raw(self, m, t_rx: float) -> None:
+        st = self.status
+        if st.motors_source == "ACTUATOR_OUTPUT_STATUS":
+            return  # the normalized outputs win over PWM
+        pwm = (m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw)
+        st.motors = tuple(max(0.0, min(1.0, (x - 1000) / 1000.0)) for x in pwm)
+        st.motors_time = time.monotonic()
+        st.motors_source = "SERVO_OUTPUT_RAW"
+
+    def _on_statustext(self, m, t_rx: float) -> None:
+        text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
+        lst = self.status.statustext
+        lst.append((time.monotonic(), int(m.severity), text.rstrip("\x00")))
+        del lst[:-20]

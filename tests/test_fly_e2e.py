@@ -1,0 +1,646 @@
+"""``offboard fly`` end to end, and the two transports it flies with.
+
+Part 1 (fast): each transport against a scripted MAVLink peer on loopback UDP (a few lines of
+pymavlink playing the vehicle): newest sample only, the state's stamp in every setpoint, the
+1 Hz heartbeat, COMMAND_LONG retries, signing, units.
+
+Part 2 (``slow``): the real CLI (``offboard fly ... --mock``) against the real mock
+FCU (``python -m mock_fcu``) over UDP, with EACH transport where it matters; ``--lockstep``
+keeps each flight to a few wall seconds.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from offboard.flight.transport import LinkTimeout, Mode, make_transport
+from offboard.flight.transport.base import CommandRejected, px4_custom_mode, px4_mode_name
+
+REPO = Path(__file__).resolve().parents[1]
+TRANSPORTS = ["pymavlink", "mavsdk"]
+#: the ``offboard`` console script, wherever the project is installed (``python -m offboard.cli``
+#: would load the CLI module twice, as ``__main__`` and as ``offboard.cli``)
+OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+
+
+# ==================================================================================== part 1
+class Peer:
+    """A scripted vehicle: system 1 component 1 on a loopback UDP socket, in the test's loop."""
+
+    def __init__(self, client_port: int, *, ack_after: int = 1, ack_result: int = 0, key: bytes | None = None):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.client = ("127.0.0.1", client_port)
+        self.mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.rx = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        if key is not None:
+            self.rx.signing.secret_key = key
+            self.rx.signing.allow_unsigned_callback = None
+        self.received: list = []  # (perf_counter, message)
+        self.ack_after = ack_after
+        self.ack_result = ack_result
+        self.commands: dict[int, int] = {}
+        self.custom_mode = px4_custom_mode(4, 3)
+        self.armed = False
+        self.loop = asyncio.get_running_loop()
+        self.loop.add_reader(self.sock.fileno(), self._readable)
+
+    def send(self, msg) -> None:
+        self.sock.sendto(msg.pack(self.mav), self.client)
+
+    def send_many(self, msgs) -> None:
+        for m in msgs:
+            self.send(m)
+
+    def heartbeat(self):
+        base = 1 | (128 if self.armed else 0)
+        return self.mav.heartbeat_encode(2, 12, base, self.custom_mode, 4 if self.armed else 3)
+
+    def odometry(self, t_us: int, p=(0.0, 0.0, -1.0), v_body=(0.0, 0.0, 0.0), q=(1.0, 0.0, 0.0, 0.0), w=(0.0, 0.0, 0.0)):
+        nan = [math.nan] * 21
+        return self.mav.odometry_encode(t_us, 1, 12, *p, list(q), *v_body, *w, nan, nan, 0, 0, 100)
+
+    def _readable(self) -> None:
+        while True:
+            try:
+                data, _ = self.sock.recvfrom(4096)
+            except BlockingIOError:
+                return
+            for m in self.rx.parse_buffer(data) or []:
+                self.received.append((time.perf_counter(), m))
+                if m.get_type() == "COMMAND_LONG":
+                    n = self.commands.get(m.command, 0) + 1
+                    self.commands[m.command] = n
+                    if n >= self.ack_after:
+                        self.send(self.mav.command_ack_encode(m.command, self.ack_result, 0, 0,
+                                                              m.get_srcSystem(), m.get_srcComponent()))
+                        if self.ack_result == 0 and m.command == 176:
+                            self.custom_mode = px4_custom_mode(int(m.param2), int(m.param3))
+
+    def of_type(self, name: str) -> list:
+        return [m for _, m in self.received if m.get_type() == name]
+
+    def close(self) -> None:
+        self.loop.remove_reader(self.sock.fileno())
+        self.sock.close()
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def connected(transport_name: str, **peer_kw):
+    port = free_port()
+    link = make_transport(transport_name, f"udpin://127.0.0.1:{port}")
+    peer = Peer(port, **peer_kw)
+
+    async def beat():
+        while True:
+            peer.send(peer.heartbeat())
+            await asyncio.sleep(0.05)
+
+    task = asyncio.ensure_future(beat())
+    await link.connect(5.0)
+    return link, peer, task
+
+
+async def shutdown(link, peer, task) -> None:
+    task.cancel()
+    await link.close()
+    peer.close()
+
+
+def test_px4_mode_names():
+    assert px4_mode_name(Mode.OFFBOARD.custom_mode) == "OFFBOARD"
+    assert Mode.OFFBOARD.custom_mode == 0x00060000
+    assert Mode.HOLD.custom_mode == 0x03040000 and px4_mode_name(0x03040000) == "HOLD"
+    assert Mode.LAND.custom_mode == 0x06040000 and px4_mode_name(0x06040000) == "LAND"
+    assert px4_mode_name(px4_custom_mode(3)) == "POSCTL"
+
+
+async def test_pymavlink_newest_sample_only_and_stamp_echo():
+    link, peer, task = await connected("pymavlink")
+    got = []
+
+    def on_state(s):
+        got.append(s)
+        link.send_rate_setpoint((0.1, -0.2, 0.3), 0.45, s.stamp_ms)
+
+    link.on_state(on_state)
+    # a burst of 50 states: the link must not queue them
+    peer.send_many(peer.odometry(1_000_000 + 4000 * k, p=(0.0, 0.0, -1.0 - 0.001 * k)) for k in range(50))
+    await asyncio.sleep(0.3)
+    assert 1 <= len(got) < 50
+    assert got[-1].stamp_ms == (1_000_000 + 4000 * 49) // 1000
+    assert got[-1].p[2] == pytest.approx(-1.049, abs=1e-6)
+    assert link.stats.states == 50 and link.stats.overwritten == 50 - len(got)
+    # an older or repeated sample is not a fresh state
+    peer.send(peer.odometry(1_000_000))
+    await asyncio.sleep(0.1)
+    assert len(got) == len(set(s.stamp_ms for s in got))
+    sats = peer.of_type("SET_ATTITUDE_TARGET")
+    assert [m.time_boot_ms for m in sats] == [s.stamp_ms for s in got]
+    m = sats[-1]
+    assert m.type_mask == 128 and (m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate) == pytest.approx((0.1, -0.2, 0.3))
+    assert m.thrust == pytest.approx(0.45) and m.target_system == 1
+    await shutdown(link, peer, task)
+
+
+async def test_pymavlink_body_velocity_rotated_to_ned():
+    link, peer, task = await connected("pymavlink")
+    yaw = math.radians(90.0)
+    q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+    peer.send(peer.odometry(2_000_000, v_body=(1.0, 0.0, 0.5), q=q))  # forward = east
+    await asyncio.sleep(0.1)
+    s = link.latest_state()
+    assert s.v == pytest.approx((0.0, 1.0, 0.5), abs=1e-6)
+    await shutdown(link, peer, task)
+
+
+async def test_pymavlink_heartbeat_at_1hz():
+    link, peer, task = await connected("pymavlink")
+    t0 = time.perf_counter()
+    await asyncio.sleep(2.2)
+    hbs = [(t, m) for t, m in peer.received if m.get_type() == "HEARTBEAT" and t >= t0]
+    assert len(hbs) in (2, 3)
+    assert all(m.type == 18 and m.get_srcComponent() == 191 and m.get_srcSystem() == 245 for _, m in hbs)
+    dts = np.diff([t for t, _ in hbs])
+    assert np.all(np.abs(dts - 1.0) < 0.1)
+    await shutdown(link, peer, task)
+
+
+async def test_pymavlink_command_retries_as_mavsdk():
+    link, peer, task = await connected("pymavlink", ack_after=3)
+    t0 = time.perf_counter()
+    await link.set_mode(Mode.OFFBOARD)
+    dt = time.perf_counter() - t0
+    cmds = [m for m in peer.of_type("COMMAND_LONG") if m.command == 176]
+    assert [m.confirmation for m in cmds] == [0, 1, 2]
+    assert (cmds[-1].param2, cmds[-1].param3) == (6, 0)
+    assert 0.95 < dt < 1.3  # two silent tries of 0.5 s
+    await shutdown(link, peer, task)
+
+
+async def test_pymavlink_no_ack_is_a_clear_timeout_and_rejection_is_reported():
+    link, peer, task = await connected("pymavlink", ack_after=99)
+    t0 = time.perf_counter()
+    with pytest.raises(LinkTimeout, match=r"no COMMAND_ACK .* after 3 tries of 0.5 s"):
+        await link.arm()
+    assert 1.45 < time.perf_counter() - t0 < 1.8
+    peer.ack_after, peer.ack_result = 1, 1
+    with pytest.raises(CommandRejected, match="TEMPORARILY_REJECTED"):
+        await link.set_mode(Mode.LAND)
+    await shutdown(link, peer, task)
+
+
+async def test_pymavlink_signing_hook():
+    key = bytes(range(32))
+    link, peer, task = await connected("pymavlink", key=key)
+    link.setup_signing(key)
+    link.send_rate_setpoint((0.0, 0.0, 0.0), 0.2, 1234)
+    await asyncio.sleep(0.1)
+    sat = peer.of_type("SET_ATTITUDE_TARGET")[-1]
+    assert sat._signed and sat.time_boot_ms == 1234  # verified with the shared key by the peer's parser
+    assert peer.rx.signing.goodsig_count >= 1 and peer.rx.signing.badsig_count == 0
+    await shutdown(link, peer, task)
+
+
+async def test_mavsdk_units_newest_only_and_loop_handover():
+    link, peer, task = await connected("mavsdk", ack_after=1)
+    got = []
+    link.callback_thread = False  # hand samples to the asyncio loop
+    loop_thread = None
+
+    def on_state(s):
+        nonlocal loop_thread
+        import threading
+
+        loop_thread = threading.get_ident()
+        got.append(s)
+
+    link.on_state(on_state)
+    await asyncio.sleep(0.2)
+    peer.send_many(peer.odometry(3_000_000 + 4000 * k) for k in range(200))
+    await asyncio.sleep(0.5)
+    import threading
+
+    assert loop_thread == threading.get_ident()  # ran in the loop, not on MAVSDK's thread
+    assert 1 <= len(got) <= 200 and got[-1].stamp_ms == (3_000_000 + 4000 * 199) // 1000
+    # MAVSDK v4 itself drops user callbacks beyond its queue ("a subscriber is not keeping up");
+    # of the states it delivers, every one not used is counted as overwritten
+    assert 50 <= link.stats.states <= 200 and link.stats.overwritten == link.stats.states - len(got)
+    # AttitudeRate is deg/s in MAVSDK: the vehicle must receive rad/s again
+    link.send_rate_setpoint((0.5, -1.0, 2.0), 0.6, 0)
+    await asyncio.sleep(0.2)
+    sat = peer.of_type("SET_ATTITUDE_TARGET")[-1]
+    assert (sat.body_roll_rate, sat.body_pitch_rate, sat.body_yaw_rate) == pytest.approx((0.5, -1.0, 2.0), rel=1e-6)
+    assert sat.thrust == pytest.approx(0.6) and sat.type_mask & 128
+    await shutdown(link, peer, task)
+
+
+@pytest.mark.parametrize("name", TRANSPORTS)
+async def test_no_heartbeat_is_one_clear_error(name):
+    port = free_port()
+    link = make_transport(name, f"udpin://127.0.0.1:{port}")
+    t0 = time.perf_counter()
+    with pytest.raises(LinkTimeout) as exc:
+        await link.connect(0.5)
+    assert str(exc.value) == f"no heartbeat from udpin://127.0.0.1:{port} within 0.5 s"
+    assert time.perf_counter() - t0 < 2.0
+    await link.close()
+
+
+# ==================================================================================== part 2
+def flight_file(tmp_path: Path, name: str, body: str) -> Path:
+    """A flight file from the keys that matter (every other key takes its default)."""
+    path = tmp_path / f"{name}.toml"
+    path.write_text(f'[flight]\nname = "{name}"\n' + body, encoding="utf-8")
+    return path
+
+
+_LAW = """
+[control]
+law = "hierarchical"
+[control.command_filter]
+omega_n = 30.0
+[control.hierarchical]
+K_r = [3.0, 3.1, 17.0]
+"""
+
+
+def fly_cli(flight, logs: Path, *args, timeout: float = 90.0):
+    """Run ``offboard fly`` as a user would; returns (returncode, stdout lines, stderr, run dir)."""
+    cmd = [*OFFBOARD, "fly", str(flight), "--logs", str(logs), *args]
+    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+    out = p.stdout.strip().splitlines()
+    run_dir = Path(out[-1]) if out and Path(out[-1]).is_dir() else None
+    return p.returncode, out, p.stderr, run_dir
+
+
+def fly_cli_together(runs, timeout: float = 120.0):
+    """Several ``offboard fly`` side by side (each its own mock, ports and run folder)."""
+    procs = []
+    for flight, logs, args in runs:
+        cmd = [*OFFBOARD, "fly", str(flight), "--logs", str(logs), *args]
+        procs.append(subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    results = []
+    try:
+        for p in procs:
+            out, err = p.communicate(timeout=timeout)
+            lines = out.strip().splitlines()
+            run_dir = Path(lines[-1]) if lines and Path(lines[-1]).is_dir() else None
+            results.append((p.returncode, lines, err, run_dir))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    return results
+
+
+def load_run(run_dir: Path):
+    from offboard.flight.export import read_run
+
+    run = read_run(run_dir, load_config=False)
+    summary = json.loads((run_dir / "summary.json").read_text()) if (run_dir / "summary.json").exists() else None
+    events = (run_dir / "events.log").read_text()
+    return run, summary, events
+
+
+def phase_rows(run, phase: str) -> np.ndarray:
+    return np.asarray(run.columns["phase"]).astype(str) == phase
+
+
+def wrap_deg(a):
+    return (np.asarray(a) + 180.0) % 360.0 - 180.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_reaches_every_commanded_position(tmp_path, transport):
+    flight = flight_file(tmp_path, "reach", """duration = 13.5
+settle_time = 1.0
+""" + _LAW + """
+[trajectory]
+kind = "steps"
+start = [0.0, 0.0, -1.0]
+[[trajectory.steps]]
+t = 0.5
+position = [0.5, 0.0, -1.3]
+yaw_deg = 60.0
+[[trajectory.steps]]
+t = 7.0
+position = [0.0, 0.5, -1.0]
+yaw_deg = -30.0
+""")
+    rc, out, err, run_dir = fly_cli(flight, tmp_path / "logs", "--mock", "--lockstep", "--speed", "3",
+                                    "--transport", transport)
+    assert rc == 0, err
+    run, summary, events = load_run(run_dir)
+    assert summary["status"] == "completed"
+    order = [e for e in ("CONNECT", "PREFLIGHT", "PRESTREAM", "ARM", "OFFBOARD", "TAKEOFF", "SETTLE",
+                         "EXPERIMENT", "LAND", "LANDED", "DISARMED", "CLOSED") if f" {e} " in events]
+    assert order == ["CONNECT", "PREFLIGHT", "PRESTREAM", "ARM", "OFFBOARD", "TAKEOFF", "SETTLE",
+                     "EXPERIMENT", "LAND", "LANDED", "DISARMED", "CLOSED"]
+    c = run.columns
+    exp = phase_rows(run, "EXPERIMENT")
+    t = c["t"][exp] - c["t"][exp][0]
+    for t_end, target, yaw in ((6.9, (0.5, 0.0, -1.3), 60.0), (13.4, (0.0, 0.5, -1.0), -30.0)):
+        i = int(np.searchsorted(t, t_end))
+        p = np.array([c["x"][exp][i], c["y"][exp][i], c["z"][exp][i]])
+        err_p = np.linalg.norm(p - np.array(target))
+        err_yaw = abs(wrap_deg(np.degrees(c["yaw"][exp][i]) - yaw))
+        assert err_p < 0.1 and err_yaw < 3.0, (t_end, err_p, err_yaw)
+    # one row per control step at 250 Hz, the vehicle's mode and the setpoints logged
+    assert np.diff(c["t"][exp]).mean() == pytest.approx(0.004, rel=0.02)
+    assert set(np.asarray(c["mode"])[exp]) == {"OFFBOARD"}
+    assert np.all(np.isfinite(c["p_d"][exp])) and np.all(np.isfinite(c["motor1"][exp]))
+    # the CSV export and the last line
+    csv = run_dir / f"{run_dir.name}.csv"
+    assert any(line.strip() == f"csv                {csv}" for line in out)
+    header = csv.read_text().splitlines()[0].split(",")
+    from offboard.flight.log import DESIGN_COLUMNS
+
+    assert header[: len(DESIGN_COLUMNS)] == list(DESIGN_COLUMNS)
+    assert out[-1] == str(run_dir)
+    assert any("position error" in line for line in out)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_torque_mode_flies(tmp_path, transport):
+    """SET_ACTUATOR_CONTROL_TARGET at 250 Hz with the inner PID (2.36) on our side (PX4 <= 1.13 only)."""
+    flight = flight_file(tmp_path, "torque", """duration = 6.0
+settle_time = 0.5
+""" + _LAW.replace('law = "hierarchical"', 'law = "geodesic"\nsetpoint_mode = "torque"') + """
+[trajectory]
+kind = "steps"
+start = [0.0, 0.0, -1.0]
+[[trajectory.steps]]
+t = 0.5
+position = [0.3, 0.0, -1.2]
+yaw_deg = 45.0
+""")
+    rc, out, err, run_dir = fly_cli(flight, tmp_path / "logs", "--mock", "--lockstep", "--speed", "3",
+                                    "--transport", transport)
+    assert rc == 0, err
+    run, summary, _ = load_run(run_dir)
+    c = run.columns
+    exp = phase_rows(run, "EXPERIMENT")
+    tau = np.column_stack([c["tau_x"][exp], c["tau_y"][exp], c["tau_z"][exp]])
+    assert np.all(np.isfinite(tau)) and np.abs(tau).max() <= 1.0 and np.abs(tau).max() > 0.05
+    assert np.diff(c["t"][exp]).mean() == pytest.approx(0.004, rel=0.02)  # one answer per state
+    p_end = np.array([c["x"][exp][-1], c["y"][exp][-1], c["z"][exp][-1]])
+    assert np.linalg.norm(p_end - np.array([0.3, 0.0, -1.2])) < 0.1
+    assert abs(wrap_deg(np.degrees(c["yaw"][exp][-1]) - 45.0)) < 3.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("flight,transport", [("yaw120", "pymavlink"), ("yaw135", "mavsdk")])
+def test_geodesic_yaw_overshoot_below_hierarchical(tmp_path, flight, transport):
+    """Table 6.7 (120 deg) and section 6.3.3 (135 deg): the geodesic law overshoots less."""
+    laws = ("hierarchical", "geodesic")
+    # both laws side by side: two mocks, two clients, two run folders
+    runs = fly_cli_together([(REPO / "flights" / f"{flight}.toml", tmp_path / "logs",
+                              ("--mock", "--lockstep", "--speed", "3", "--law", law, "--transport", transport))
+                             for law in laws])
+    res = {}
+    for law, (rc, out, err, run_dir) in zip(laws, runs):
+        assert rc == 0, err
+        _, summary, _ = load_run(run_dir)
+        assert summary["flight"]["law"] == law
+        res[law] = summary
+    assert runs[0][3] != runs[1][3]
+    hier, geo = res["hierarchical"]["yaw_overshoot_pct"], res["geodesic"]["yaw_overshoot_pct"]
+    # measured (lockstep, seed 1): yaw120 28.0 / 6.8 %, yaw135 23.0 / 4.0 %
+    # (DESIGN.md reference 27.5 / 8.5 and 23.0 / 6.1 %; thesis 32.6 / 5.6 %)
+    assert hier > 15.0 and geo < 10.0 and geo < hier / 2.0, (hier, geo)
+
+
+@pytest.mark.slow
+def test_feedforward_lowers_the_circle_tracking_error(tmp_path):
+    """Tables 6.5-6.6 at 2.5 rad/s: measured RMS 6.4 cm with, 21.5 cm without feedforward."""
+    rms = {}
+    names = ("circle_2p5", "circle_2p5_noff")
+    runs = fly_cli_together([(REPO / "flights" / f"{n}.toml", tmp_path / "logs",
+                              ("--mock", "--lockstep", "--speed", "3")) for n in names])
+    for name, (rc, out, err, run_dir) in zip(names, runs):
+        assert rc == 0, err
+        _, summary, _ = load_run(run_dir)
+        rms[name] = summary["pos_err_rms_cm"]
+    assert rms["circle_2p5"] < 0.6 * rms["circle_2p5_noff"], rms
+
+
+def start_mock(tmp_path: Path, api_port: int, *extra: str) -> subprocess.Popen:
+    ready = tmp_path / "ready.json"
+    p = subprocess.Popen([sys.executable, "-m", "mock_fcu", "--api-port", str(api_port), "--api-local-port", "0",
+                          "--gcs-local-port", "0", "--gcs-port", str(free_port()), "--ready-file", str(ready), *extra],
+                         cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    t_end = time.monotonic() + 20
+    while not ready.exists():
+        assert p.poll() is None and time.monotonic() < t_end, "mock did not start"
+        time.sleep(0.02)
+    return p
+
+
+def wait_for(pred, timeout: float, what: str):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def run_folder(logs: Path):
+    dirs = [d for d in logs.glob("*") if (d / "events.log").exists()] if logs.exists() else []
+    return dirs[0] if dirs else None
+
+
+_HOVER = """duration = 30.0
+settle_time = 0.5
+""" + _LAW + """
+[trajectory]
+kind = "hover"
+start = [0.0, 0.0, -1.0]
+"""
+
+
+@pytest.mark.slow
+def test_killed_client_mock_fails_safe_and_log_is_readable(tmp_path):
+    port = free_port()
+    # offboard loss -> Land (COM_OBL_RC_ACT = 4; PX4's default 0 is Position, which the mock flies
+    # as a pilot with centred sticks)
+    mock = start_mock(tmp_path, port, "--speed", "2", "--param", "COM_OBL_RC_ACT=4")
+    client = None
+    try:
+        flight = flight_file(tmp_path, "kill", _HOVER)
+        logs = tmp_path / "logs"
+        client = subprocess.Popen([*OFFBOARD, "fly", str(flight), "--logs", str(logs),
+                                   "--url", f"udpin://127.0.0.1:{port}"], cwd=REPO,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        run_dir = wait_for(lambda: (d := run_folder(logs)) and " EXPERIMENT " in (d / "events.log").read_text() and d,
+                           40, "the experiment")
+        time.sleep(0.3)
+        client.send_signal(signal.SIGKILL)
+        client.wait(5)
+        t_kill = time.monotonic()
+        # listen where the client was: the mock keeps sending its telemetry there
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", port))
+        s.settimeout(0.2)
+        mav = mavlink2.MAVLink(None)
+        modes = []
+        while time.monotonic() - t_kill < 5.0:
+            try:
+                data = s.recv(65536)
+            except socket.timeout:
+                continue
+            for m in mav.parse_buffer(data) or []:
+                if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                    modes.append((time.monotonic() - t_kill, px4_mode_name(m.custom_mode)))
+            if modes and modes[-1][1] in ("HOLD", "LAND"):
+                break
+        s.close()
+        assert modes and modes[-1][1] == "LAND", modes
+        # COM_OF_LOSS_T = 1 s of simulated time (0.5 s wall at --speed 2): not at once, and soon
+        switched = next(t for t, m in modes if m == "LAND")
+        assert 0.2 < switched < 3.0, modes
+        # the log is readable up to the kill
+        run, summary, events = load_run(run_dir)
+        assert summary is None  # killed: no summary, but the rows are there
+        exp = phase_rows(run, "EXPERIMENT")
+        assert exp.sum() > 100
+        assert np.asarray(run.columns["mode"])[exp][-1] == "OFFBOARD"
+        from offboard.flight.export import export_csv
+
+        assert export_csv(run_dir).stat().st_size > 1000
+    finally:
+        if client is not None and client.poll() is None:
+            client.kill()
+        mock.kill()
+        mock.wait(5)
+
+
+@pytest.mark.slow
+def test_stale_telemetry_ends_in_land(tmp_path):
+    flight = flight_file(tmp_path, "stale", _HOVER)
+    logs = tmp_path / "logs"
+    client = subprocess.Popen([*OFFBOARD, "fly", str(flight), "--logs", str(logs), "--mock", "--speed", "2"],
+                              cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    mock_pid = None
+    try:
+        run_dir = wait_for(lambda: (d := run_folder(logs)) and " EXPERIMENT " in (d / "events.log").read_text() and d,
+                           40, "the experiment")
+        mock_pid = json.loads((run_dir / "meta.json").read_text())["mock_fcu"]["pid"]
+        time.sleep(0.3)
+        os.kill(mock_pid, signal.SIGSTOP)  # the vehicle goes silent, longer than one command's 3 x 0.5 s
+        time.sleep(3.0)
+        os.kill(mock_pid, signal.SIGCONT)
+        out, err = client.communicate(timeout=60)
+    finally:
+        if client.poll() is None:
+            client.kill()
+        if mock_pid is not None:
+            try:
+                os.kill(mock_pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+    assert client.returncode == 1, err
+    run, summary, events = load_run(run_dir)
+    assert summary["status"].startswith("aborted: stale telemetry")
+    assert " ABORT_LAND stale telemetry" in events
+    assert "LAND not accepted (try 1)" in events  # the silent vehicle: retried, and said so
+    assert "LAND accepted" in events
+    modes = np.asarray(run.columns["mode"])
+    assert modes[-1] == "LAND" or "landed and disarmed" in events
+    assert out.strip().splitlines()[-1] == str(run_dir)
+
+
+@pytest.mark.slow
+def test_geofence_breach_ends_in_hold(tmp_path):
+    """MAVSDK: its own 20 Hz resending must stop with ours (Offboard.stop), then HOLD."""
+    flight = flight_file(tmp_path, "fence", """duration = 8.0
+settle_time = 0.5
+""" + _LAW + """
+[trajectory]
+kind = "steps"
+start = [0.0, 0.0, -1.0]
+[[trajectory.steps]]
+t = 0.5
+position = [0.0, 1.0, -1.0]
+[safety]
+geofence_min = [-1.0, -1.0, -2.0]
+geofence_max = [1.0, 1.005, 0.5]
+on_breach = "hold"
+""")
+    rc, out, err, run_dir = fly_cli(flight, tmp_path / "logs", "--mock", "--lockstep", "--speed", "3",
+                                    "--transport", "mavsdk")
+    assert rc == 1, err
+    run, summary, events = load_run(run_dir)
+    assert summary["status"].startswith("aborted: y = 1.0")
+    assert "outside the geofence [-1, 1.005] m" in summary["status"]
+    assert " ABORT_HOLD " in events and "HOLD accepted" in events
+    c = run.columns
+    ab = phase_rows(run, "ABORT_HOLD")
+    assert ab.any() and np.asarray(c["mode"])[ab][-1] == "HOLD"
+    # no setpoint after the breach
+    assert np.all(np.isnan(c["p_d"][ab]))
+    i = np.argmax(ab)
+    assert c["y"][i - 1] <= 1.005 < c["y"][i]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_ctrl_c_commands_land(tmp_path, transport):
+    flight = flight_file(tmp_path, "ctrlc", _HOVER)
+    logs = tmp_path / "logs"
+    client = subprocess.Popen([*OFFBOARD, "fly", str(flight), "--logs", str(logs), "--mock", "--speed", "2",
+                               "--transport", transport], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True)
+    try:
+        run_dir = wait_for(lambda: (d := run_folder(logs)) and " EXPERIMENT " in (d / "events.log").read_text() and d,
+                           40, "the experiment")
+        client.send_signal(signal.SIGINT)
+        out, err = client.communicate(timeout=60)
+    finally:
+        if client.poll() is None:
+            client.kill()
+    assert client.returncode == 1, err
+    run, summary, events = load_run(run_dir)
+    assert summary["status"] == "aborted: SIGINT received"  # on_interrupt = "land" (default)
+    assert " ABORT_LAND SIGINT received" in events and "LAND accepted" in events
+    assert "landed and disarmed" in events
+    c = run.columns
+    ab = phase_rows(run, "ABORT_LAND")
+    assert np.all(np.isnan(c["p_d"][ab]))  # no setpoint after the interrupt
+    assert c["z"][ab][-1] > -0.05  # on the ground
+    assert out.strip().splitlines()[-1] == str(run_dir)
+
+
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_unreachable_url_is_one_clear_error(tmp_path, transport):
+    flight = flight_file(tmp_path, "nobody", _HOVER)
+    port = free_port()
+    rc, out, err, run_dir = fly_cli(flight, tmp_path / "logs", "--url", f"udpin://127.0.0.1:{port}",
+                                    "--connect-timeout", "1", "--transport", transport, timeout=30)
+    assert rc == 2
+    assert out == []
+    assert err.strip().splitlines()[-1] == f"offboard fly: error: no heartbeat from udpin://127.0.0.1:{port} within 1 s"
+    assert not (tmp_path / "logs").exists() or not any((tmp_path / "logs").iterdir())

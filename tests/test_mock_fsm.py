@@ -1,0 +1,470 @@
+"""The mock FCU's pure parts without sockets: commander state machine (modes, arming,
+failsafes, auto-disarm), PX4 encodings, parameters, land detector, attitude law, geodesy."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import control
+import numpy as np
+import pytest
+
+from mock_fcu.params import (MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParamError, ParamStore,
+                             decode_value, default_param_defs, encode_value)
+from mock_fcu.px4_autopilot import (GeoReference, LandDetector, px4_attitude_control,
+                                    px4_position_gains)
+from mock_fcu.vehicle_fsm import (Commander, MavResult, NavState, custom_mode_of,
+                                  nav_state_of_custom_mode)
+from offboard.control import so3
+from offboard.vehicles.airframe import load_airframe
+
+ARM, SET_MODE, TAKEOFF, LAND, TERMINATE, RTL, MISSION_START = 400, 176, 22, 21, 185, 20, 300
+NAN7 = (math.nan,) * 7
+
+
+@pytest.fixture(scope="module")
+def antx():
+    return load_airframe()
+
+
+@pytest.fixture
+def params(antx):
+    return ParamStore(default_param_defs(antx))
+
+
+def texts(cmd: Commander) -> list[str]:
+    return [t for _, t in cmd.pop_statustexts()]
+
+
+def offboard_armed_in_air(params, t_sp=10.0) -> Commander:
+    """A commander flying in OFFBOARD with setpoints up to ``t_sp``."""
+    c = Commander(params)
+    c.update(0.0, True, True)
+    c.offboard_setpoint(0.5, "body_rate")
+    assert c.set_mode(0.5, 1, 6, 0) == MavResult.ACCEPTED
+    assert c.arm(0.6) == MavResult.ACCEPTED
+    t = 0.6
+    while t < t_sp - 1e-9:
+        t = round(t + 0.05, 6)
+        c.offboard_setpoint(t, "body_rate")
+        c.update(t, False, False)
+    assert c.nav_state == NavState.OFFBOARD and c.armed and c.have_taken_off
+    c.pop_statustexts()
+    c.pop_events()
+    return c
+
+
+# ---------------------------------------------------------------- encodings (DESIGN.md)
+
+def test_custom_mode_encoding_matches_px4():
+    assert custom_mode_of(NavState.OFFBOARD) == 0x00060000
+    assert custom_mode_of(NavState.AUTO_LOITER) == 0x03040000
+    assert custom_mode_of(NavState.AUTO_LAND) == 0x06040000
+    assert custom_mode_of(NavState.AUTO_TAKEOFF) == 0x02040000
+    assert custom_mode_of(NavState.POSCTL) == 3 << 16
+    assert custom_mode_of(NavState.MANUAL) == 1 << 16
+    for nav in NavState:
+        back = nav_state_of_custom_mode(custom_mode_of(nav))
+        expected = NavState.AUTO_LAND if nav == NavState.DESCEND else (
+            NavState.MANUAL if nav == NavState.TERMINATION else nav)
+        assert back == expected
+
+
+def test_boot_heartbeat_is_px4_hold_standby(params):
+    c = Commander(params)
+    base, custom, status = c.heartbeat()
+    assert c.nav_state == NavState.AUTO_LOITER and not c.armed
+    assert base == 1 | 4 | 8 | 16  # CUSTOM | AUTO | GUIDED | STABILIZE (auto mode flags)
+    assert custom == 0x03040000 and status == 3  # MAV_STATE_STANDBY
+
+
+@pytest.mark.parametrize("mode,flags", [
+    ((1, 1, 0), 1 | 64 | 16),   # MANUAL: manual input + stabilize (multicopter)
+    ((1, 7, 0), 1 | 64 | 16),   # STABILIZED
+    ((1, 2, 0), 1 | 64 | 16),   # ALTCTL
+    ((1, 3, 0), 1 | 64 | 16),   # POSCTL
+    ((1, 5, 0), 1 | 64),        # ACRO: rates only
+    ((1, 4, 3), 1 | 4 | 8 | 16),  # HOLD
+    ((1, 4, 6), 1 | 4 | 8 | 16),  # LAND
+])
+def test_base_mode_flags_per_mode_and_armed_bit(params, mode, flags):
+    c = Commander(params)
+    assert c.set_mode(0.0, *mode) == MavResult.ACCEPTED
+    assert c.base_mode() == flags
+    if mode[1] != 4 or mode[2] != 6:  # arming is impossible in LAND
+        assert c.arm(0.1) == MavResult.ACCEPTED
+        assert c.base_mode() == flags | 128
+        assert c.system_status() == 4  # ACTIVE
+
+
+def test_offboard_base_mode_depends_on_setpoint_kind(params):
+    c = Commander(params)
+    c.offboard_setpoint(0.0, "body_rate")
+    assert c.set_mode(0.0, 1, 6, 0) == MavResult.ACCEPTED
+    assert c.heartbeat()[:2] == (1, 0x00060000)  # body rates: only rates enabled -> no flag
+    c.offboard_setpoint(0.1, "attitude")
+    assert c.base_mode() == 1 | 16
+
+
+# ---------------------------------------------------------------- offboard entry
+
+@pytest.mark.parametrize("loss_t", [0.5, 1.0, 2.0])
+def test_offboard_needs_a_setpoint_newer_than_com_of_loss_t(params, loss_t):
+    params.set("COM_OF_LOSS_T", loss_t)
+    c = Commander(params)
+    assert c.set_mode(5.0, 1, 6, 0) == MavResult.TEMPORARILY_REJECTED
+    assert any("Offboard" in t for t in texts(c))
+    c.offboard_setpoint(5.0, "body_rate")
+    assert c.set_mode(5.0 + loss_t + 0.001, 1, 6, 0) == MavResult.TEMPORARILY_REJECTED  # stale
+    assert c.nav_state == NavState.AUTO_LOITER
+    assert c.set_mode(5.0 + loss_t - 0.001, 1, 6, 0) == MavResult.ACCEPTED  # fresh
+    assert c.nav_state == NavState.OFFBOARD
+
+
+def test_offboard_rejected_when_armed_without_stream_accepted_with(params):
+    c = Commander(params)
+    assert c.arm(0.0) == MavResult.ACCEPTED
+    assert c.set_mode(1.0, 1, 6, 0) == MavResult.TEMPORARILY_REJECTED
+    c.offboard_setpoint(1.0)
+    assert c.set_mode(1.2, 1, 6, 0) == MavResult.ACCEPTED
+
+
+# ---------------------------------------------------------------- arming
+
+@pytest.mark.parametrize("fail,word", [(1, "Gyro"), (2, "Accel"), (3, "Compass"), (4, "battery")])
+def test_arming_refused_by_injected_preflight_failure(params, fail, word):
+    params.set("SIM_FAIL_ARM", fail)
+    c = Commander(params)
+    assert c.arm(0.0) == MavResult.TEMPORARILY_REJECTED
+    msgs = texts(c)
+    assert any(m.startswith("Preflight Fail") and word in m for m in msgs)
+    assert not c.armed
+    # PX4 runs the checks for MAVLink commands even with the 21196 force code
+    assert c.command(0.1, ARM, (1, 21196)) == MavResult.TEMPORARILY_REJECTED
+    params.set("SIM_FAIL_ARM", 0)
+    assert c.command(0.2, ARM, (1, 0)) == MavResult.ACCEPTED
+    assert "Armed by external command" in texts(c)
+
+
+def test_arming_refused_in_land_and_without_gps_in_hold(params):
+    c = Commander(params)
+    assert c.land(0.0) == MavResult.ACCEPTED
+    assert c.arm(0.1) == MavResult.TEMPORARILY_REJECTED
+    assert any("Land" in t for t in texts(c))
+    params.set("SIM_GPS_FAIL", 1)
+    c2 = Commander(params)
+    # Hold cannot run without global position: the boot Hold falls through to Land
+    assert c2.nav_state == NavState.AUTO_LAND
+    assert c2.arm(0.0) == MavResult.TEMPORARILY_REJECTED
+
+
+def test_disarm_in_air_needs_force(params):
+    c = offboard_armed_in_air(params)
+    assert c.command(10.0, ARM, (0, 0)) == MavResult.TEMPORARILY_REJECTED
+    assert "Disarming denied: not landed" in texts(c)
+    assert c.command(10.0, ARM, (0, 21196)) == MavResult.ACCEPTED
+    assert not c.armed
+
+
+def test_arm_disarm_are_idempotent_and_bad_param_unsupported(params):
+    c = Commander(params)
+    assert c.command(0.0, ARM, (0,)) == MavResult.ACCEPTED  # already disarmed
+    assert c.command(0.0, ARM, (0.5,)) == MavResult.ACCEPTED  # lroundf(0.5) = 1: arms
+    assert c.armed
+    assert c.command(0.0, ARM, (1,)) == MavResult.ACCEPTED  # already armed
+    assert c.command(0.0, ARM, (2.5,)) == MavResult.UNSUPPORTED
+    assert any("Unsupported ARM_DISARM param" in t for t in texts(c))
+
+
+def test_unknown_commands_are_unsupported_never_silent(params):
+    c = Commander(params)
+    for cmd in (31000, 183, 200, 3000):
+        assert c.command(0.0, cmd, (0,) * 7) == MavResult.UNSUPPORTED
+    assert c.command(0.0, MISSION_START, (0,) * 7) == MavResult.DENIED
+    assert c.command(0.0, RTL, (0,) * 7) == MavResult.TEMPORARILY_REJECTED
+
+
+# ---------------------------------------------------------------- mode commands
+
+def test_set_mode_details_as_px4(params):
+    c = Commander(params)
+    assert c.set_mode(0.0, 1, 8, 0) == MavResult.ACCEPTED  # unknown main mode: no change
+    assert c.nav_state == NavState.AUTO_LOITER
+    assert c.set_mode(0.0, 1, 4, 1) == MavResult.TEMPORARILY_REJECTED  # AUTO READY: unsupported
+    assert "Unsupported auto mode" in texts(c)
+    assert c.set_mode(0.0, 1, 4, 4) == MavResult.TEMPORARILY_REJECTED  # Mission: none loaded
+    assert c.set_mode(0.0, 64 | 16, 0, 0) == MavResult.ACCEPTED  # base mode only
+    assert c.nav_state == NavState.STAB
+    assert c.set_mode(0.0, 64 | 8, 0, 0) == MavResult.ACCEPTED
+    assert c.nav_state == NavState.POSCTL
+    assert c.command(0.0, SET_MODE, (1, 4, 3)) == MavResult.ACCEPTED
+    assert c.nav_state == NavState.AUTO_LOITER
+
+
+def test_takeoff_then_hold_and_land_then_previous_mode_after_disarm(params):
+    c = Commander(params)
+    assert c.arm(0.0) == MavResult.ACCEPTED
+    assert c.command(0.1, TAKEOFF, NAN7) == MavResult.ACCEPTED
+    ev = c.pop_events()
+    assert any(e.kind == "takeoff" and math.isnan(e.data) for e in ev)
+    assert any(e.kind == "mode" and e.data == (NavState.AUTO_LOITER, NavState.AUTO_TAKEOFF) for e in ev)
+    c.update(0.5, False, False)
+    c.takeoff_complete(3.0)
+    assert c.nav_state == NavState.AUTO_LOITER and c.user_intended == NavState.AUTO_LOITER
+    assert c.command(5.0, LAND, NAN7) == MavResult.ACCEPTED
+    assert c.nav_state == NavState.AUTO_LAND
+    c.update(8.0, True, True)
+    c.update(8.0 + params["COM_DISARM_LAND"] + 0.01, True, True)
+    assert not c.armed
+    assert c.nav_state == NavState.AUTO_LOITER  # Land prevents arming: back to the mode before
+
+
+# ---------------------------------------------------------------- failsafes
+
+@pytest.mark.parametrize("act,nav", [
+    (0, NavState.POSCTL), (1, NavState.ALTCTL), (2, NavState.STAB),
+    (3, NavState.AUTO_LAND),  # Return cannot run in the mock -> falls through to Land
+    (4, NavState.AUTO_LAND), (5, NavState.AUTO_LOITER), (6, NavState.TERMINATION),
+])
+def test_offboard_loss_action_com_obl_rc_act(params, act, nav):
+    params.set("COM_OBL_RC_ACT", act)
+    c = offboard_armed_in_air(params, t_sp=10.0)
+    loss = params["COM_OF_LOSS_T"]
+    c.update(10.0 + loss - 0.002, False, False)
+    assert c.nav_state == NavState.OFFBOARD and not c.failsafe
+    c.update(10.0 + loss + 0.002, False, False)
+    assert c.nav_state == nav and c.failsafe
+    assert c.system_status() == (8 if nav == NavState.TERMINATION else 5)  # CRITICAL
+    assert any(t.startswith("Failsafe activated: No offboard signal") for t in texts(c))
+    assert c.user_intended == NavState.OFFBOARD  # PX4 keeps the intention
+
+
+def test_offboard_loss_disarm_action(params):
+    params.set("COM_OBL_RC_ACT", 7)
+    c = offboard_armed_in_air(params, t_sp=10.0)
+    c.update(11.01, False, False)
+    assert not c.armed
+    assert "Disarmed by failsafe" in texts(c)
+
+
+def test_offboard_loss_lands_when_hold_cannot_run(params):
+    params.set("COM_OBL_RC_ACT", 5)
+    c = offboard_armed_in_air(params, t_sp=10.0)
+    params.set("SIM_GPS_FAIL", 1)
+    c.update(11.01, False, False)
+    assert c.nav_state == NavState.AUTO_LAND and c.failsafe
+
+
+def test_offboard_resumes_when_setpoints_return_and_user_can_take_over(params):
+    params.set("COM_OBL_RC_ACT", 5)
+    c = offboard_armed_in_air(params, t_sp=10.0)
+    c.update(11.1, False, False)
+    assert c.nav_state == NavState.AUTO_LOITER
+    c.offboard_setpoint(12.0)
+    assert c.nav_state == NavState.OFFBOARD and not c.failsafe
+    assert "Failsafe cleared" in texts(c)
+    c.update(13.5, False, False)
+    assert c.nav_state == NavState.AUTO_LOITER
+    assert c.set_mode(13.6, 1, 3, 0) == MavResult.ACCEPTED  # pilot takes over: Position
+    assert c.nav_state == NavState.POSCTL and not c.failsafe
+
+
+def test_termination_is_final(params):
+    c = offboard_armed_in_air(params)
+    assert c.command(10.0, TERMINATE, (1,)) == MavResult.ACCEPTED
+    assert c.nav_state == NavState.TERMINATION and c.system_status() == 8
+    assert c.set_mode(10.1, 1, 4, 3) == MavResult.TEMPORARILY_REJECTED
+    assert c.nav_state == NavState.TERMINATION
+    assert Commander(params).command(0.0, TERMINATE, (1,)) == MavResult.DENIED  # disarmed
+
+
+# ---------------------------------------------------------------- auto-disarm
+
+@pytest.mark.parametrize("delay", [1.0, 2.0, 3.5])
+def test_auto_disarm_after_landing_com_disarm_land(params, delay):
+    params.set("COM_DISARM_LAND", delay)
+    c = offboard_armed_in_air(params, t_sp=10.0)
+    c.set_mode(10.0, 1, 4, 3)  # Hold, so no failsafe interferes
+    c.update(20.0, True, True)  # touchdown at 20 s
+    c.update(20.0 + delay - 0.004, True, True)
+    assert c.armed
+    c.update(20.0 + delay + 0.004, True, True)
+    assert not c.armed and "Disarmed by landing" in texts(c)
+
+
+def test_landing_disarm_timer_restarts_after_a_bounce(params):
+    c = offboard_armed_in_air(params)
+    c.set_mode(10.0, 1, 4, 3)
+    c.update(20.0, True, True)
+    c.update(21.5, False, False)  # lifted again
+    c.update(21.6, True, True)
+    c.update(23.5, True, True)
+    assert c.armed  # only 1.9 s landed
+    c.update(23.61, True, True)
+    assert not c.armed
+
+
+@pytest.mark.parametrize("delay", [0.0, 5.0, 10.0])
+def test_preflight_auto_disarm_com_disarm_prflt(params, delay):
+    params.set("COM_DISARM_PRFLT", delay)
+    c = Commander(params)
+    c.arm(1.0)
+    t = 1.0
+    while t < 30.0:
+        t += 0.1
+        c.update(t, True, True)
+        if not c.armed:
+            break
+    if delay <= 0.0:
+        assert c.armed
+    else:
+        assert not c.armed and abs(t - (1.0 + delay)) < 0.11
+        assert "Disarmed by auto preflight disarming" in texts(c)
+
+
+# ---------------------------------------------------------------- parameters
+
+def test_param_encoding_is_px4_bytewise():
+    for v in (0, 1, 4, -7, 2 ** 31 - 1, -(2 ** 31)):
+        f = encode_value(v, MAV_PARAM_TYPE_INT32)
+        assert struct.pack("<f", f) == struct.pack("<i", v)
+        assert decode_value(f, MAV_PARAM_TYPE_INT32) == v
+    assert decode_value(4.0, MAV_PARAM_TYPE_INT32) == 0x40800000  # a float sent for an int
+    assert encode_value(0.1, MAV_PARAM_TYPE_REAL32) == struct.unpack("<f", struct.pack("<f", 0.1))[0]
+
+
+def test_param_store_defaults_order_and_set(antx):
+    P = ParamStore(default_param_defs(antx))
+    assert P.names == sorted(P.names) and len(set(P.names)) == len(P)
+    assert P["MC_ROLLRATE_P"] == pytest.approx(antx.params["MC_ROLLRATE_P"], rel=1e-6)
+    assert P["SIM_RATE_INT"] == 1  # the ANT-X airframe's integrator is the clamp
+    assert P.mav_type("COM_OBL_RC_ACT") == MAV_PARAM_TYPE_INT32
+    assert P.mav_type("COM_OF_LOSS_T") == MAV_PARAM_TYPE_REAL32
+    seen = []
+    P.subscribe(lambda n, v: seen.append((n, v)))
+    h = P.hash()
+    assert P.set_encoded("COM_OBL_RC_ACT", encode_value(4, MAV_PARAM_TYPE_INT32))
+    assert P["COM_OBL_RC_ACT"] == 4 and seen == [("COM_OBL_RC_ACT", 4)] and P.hash() != h
+    assert not P.set("COM_OBL_RC_ACT", 4)  # unchanged: no callback
+    with pytest.raises(ParamError):
+        P.set("NOT_A_PARAM", 1)
+    with pytest.raises(ParamError):
+        P.set("MC_ROLLRATE_P", math.nan)
+    assert P.name_at(P.index("MPC_LAND_SPEED")) == "MPC_LAND_SPEED"
+
+
+# ---------------------------------------------------------------- land detector
+
+def _detector(params):
+    d = LandDetector(params)
+    d.update(0.0, False, (0, 0, 0), (0, 0, 0), 0.0, False)
+    return d
+
+
+def test_land_detector_hysteresis_chain(params):
+    d = _detector(params)
+    t, dt = 0.0, 0.004
+    # flying: thrust at hover, climbing -> nothing
+    for _ in range(100):
+        t += dt
+        assert d.update(t, True, (0, 0, -1.0), (0, 0, 0), 0.45, False) == (False, False, False)
+    # touchdown with minimal thrust at t0: ground contact after 0.35 s, maybe after +0.25, landed +0.3
+    t0 = t + dt
+    states = []
+    for k in range(300):
+        t = t0 + k * dt
+        states.append((t - t0, *d.update(t, True, (0, 0, 0), (0, 0, 0), 0.10, False)))
+    first = [next(s[0] for s in states if s[i]) for i in (1, 2, 3)]
+    assert first[0] == pytest.approx(0.35, abs=dt + 1e-9)
+    assert first[1] == pytest.approx(0.60, abs=2 * dt + 1e-9)
+    assert first[2] == pytest.approx(0.90, abs=3 * dt + 1e-9)
+    # any vertical movement ends it at once
+    assert d.update(t + dt, True, (0, 0, -0.5), (0, 0, 0), 0.10, False) == (False, False, False)
+
+
+def test_land_detector_thresholds(params):
+    hover, tmin = params["MPC_THR_HOVER"], params["MPC_THR_MIN"]
+    low = tmin + (hover - tmin) * params["LNDMC_LOW_T_THR"]
+    d = _detector(params)
+    for k in range(500):  # thrust just above the low threshold, no commanded descent
+        gc, _, _ = d.update(k * 0.004, True, (0, 0, 0), (0, 0, 0), low + 0.01, False)
+    assert not gc
+    for k in range(500, 1000):  # commanded descent and no vertical movement: ground contact
+        gc, maybe, _ = d.update(k * 0.004, True, (0, 0, 0), (0, 0, 0), low + 0.01, True)
+    assert gc and not maybe  # but not maybe-landed while the thrust is above minimal
+    d2 = _detector(params)
+    for k in range(500):  # rotating faster than LNDMC_ROT_MAX: not maybe-landed
+        _, maybe, _ = d2.update(k * 0.004, True, (0, 0, 0), (0, 0, math.radians(25)), 0.0, False)
+    assert not maybe
+    assert d2.update(3.0, False, (0, 0, -3), (1, 1, 1), 1.0, False) == (True, True, True)  # disarmed
+
+
+# ---------------------------------------------------------------- PX4 attitude P law
+
+GAINS = (6.5, 6.5, 2.8)
+RMAX = tuple(math.radians(x) for x in (220.0, 220.0, 200.0))
+
+
+def test_attitude_law_axis_errors_closed_form():
+    q = (1.0, 0.0, 0.0, 0.0)
+    for th in (0.05, 0.3, 1.0):
+        qd = tuple(so3.rot_to_quat(so3.euler_to_rot(th, 0.0, 0.0)))
+        r = px4_attitude_control(q, qd, math.nan, GAINS, 0.4, (100.0,) * 3)
+        assert r[0] == pytest.approx(2.0 * math.sin(th / 2) * GAINS[0], rel=1e-9)
+        assert abs(r[1]) < 1e-12 and abs(r[2]) < 1e-12
+    for psi, w in ((0.2, 0.4), (1.5, 0.4), (0.7, 1.0)):
+        qd = tuple(so3.rot_to_quat(so3.rot_z(psi)))
+        r = px4_attitude_control(q, qd, math.nan, GAINS, w, (100.0,) * 3)
+        # yaw corrected with weight w, gain divided by w (AttitudeControl::setProportionalGain)
+        assert r[2] == pytest.approx(2.0 * math.sin(w * psi / 2) * GAINS[2] / w, rel=1e-9)
+    assert px4_attitude_control(q, q, math.nan, GAINS, 0.4, RMAX) == (0.0, 0.0, 0.0)
+    r = px4_attitude_control(q, q, 0.8, GAINS, 0.4, RMAX)  # yaw-rate feedforward, level
+    assert r == pytest.approx((0.0, 0.0, 0.8))
+    qd = tuple(so3.rot_to_quat(so3.euler_to_rot(1.5, 0.0, 0.0)))
+    assert px4_attitude_control(q, qd, math.nan, GAINS, 0.4, RMAX)[0] == pytest.approx(RMAX[0])
+
+
+def test_attitude_law_converges_from_random_attitudes():
+    rng = np.random.default_rng(3)
+    dt = 0.004
+    for _ in range(5):
+        R = so3.expm_so3(rng.normal(size=3) * 0.9)
+        Rd = so3.expm_so3(rng.normal(size=3) * 0.9)
+        qd = tuple(so3.rot_to_quat(Rd))
+        angles = []
+        for _ in range(1000):
+            w = px4_attitude_control(tuple(so3.rot_to_quat(R)), qd, math.nan, GAINS, 0.4, RMAX)
+            R = so3.integrate_body(R, np.array(w), dt)  # perfect rate tracking
+            angles.append(so3.rotation_angle(Rd.T @ R))
+        assert angles[-1] < 1e-3
+        assert all(b <= a + 1e-9 for a, b in zip(angles, angles[1:]))  # monotone decrease
+
+
+# ---------------------------------------------------------------- position gains
+
+def test_position_gains_equal_px4_cascade_poles(params):
+    """Folded PID on a double integrator has the poles of PX4's position->velocity cascade."""
+    kp, kd, ki = px4_position_gains(params)
+    s = control.tf("s")
+    for axis, (P, Pv, Iv) in enumerate(((params["MPC_XY_P"], params["MPC_XY_VEL_P_ACC"], params["MPC_XY_VEL_I_ACC"]),
+                                        (params["MPC_Z_P"], params["MPC_Z_VEL_P_ACC"], params["MPC_Z_VEL_I_ACC"]))):
+        vel_loop = control.feedback((Pv + Iv / s) * (1 / s), 1)           # v_sp -> v
+        cascade = control.feedback(P * vel_loop * (1 / s), 1)             # p_sp -> p
+        i = 0 if axis == 0 else 2
+        pid = control.feedback((kp[i] + ki[i] / s + kd[i] * s) / s ** 2, 1)
+        p1 = np.sort_complex(control.poles(control.minreal(cascade, verbose=False)))
+        p2 = np.sort_complex(control.poles(control.minreal(pid, verbose=False)))
+        assert np.allclose(p1, p2, atol=1e-9)
+
+
+# ---------------------------------------------------------------- geodesy
+
+def test_geo_reference_round_trip_and_scale():
+    g = GeoReference()
+    for x, y, z in ((0, 0, 0), (100.0, -250.0, -30.0), (5000.0, 8000.0, 12.0)):
+        lat, lon, alt = g.to_global(x, y, z)
+        assert g.to_local(lat, lon, alt) == pytest.approx((x, y, z), abs=1e-6)
+    lat, _, alt = g.to_global(1000.0, 0.0, -10.0)
+    assert (lat - g.lat) * math.pi / 180 * g.R_EARTH == pytest.approx(1000.0, rel=1e-6)
+    assert alt == pytest.approx(g.alt + 10.0)
