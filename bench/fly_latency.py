@@ -23,6 +23,13 @@ Two latencies per control step of the experiment phase:
 
 CPU share: the client process's CPU time (all threads) over wall time during the experiment.
 Targets: p99 < 0.5 ms and < 5 % of a core at 250 Hz on the fastest transport.
+
+Also reported: ``achieved_rate_hz`` (control steps per vehicle second) and
+``overwritten_samples``: the links keep only the newest sample, so when states arrive faster
+than the client wakes up (a loaded machine at 1 kHz) the older ones are skipped and counted;
+``mock``: the mock's own CPU share and missed physics deadlines. The client, the mock and the
+relay share the machine (on the project's 2-core VM with other work running, the p99 values
+are dominated by scheduling; run it on an idle machine for the figures of record).
 """
 
 from __future__ import annotations
@@ -157,7 +164,8 @@ def _fly_once(variant: str, rate: float, duration: float) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="bench-fly-"))
     relay_port = free_udp_port()
     client_port = free_udp_port()
-    mock = MockFCU(cfg, relay_port, tmp)
+    stats_file = tmp / "mock_stats.json"
+    mock = MockFCU(cfg, relay_port, tmp, extra_args=["--stats-file", str(stats_file)])
     ctx = mp.get_context("fork")
     parent, child = ctx.Pipe()
     relay = ctx.Process(target=_relay, args=(relay_port, client_port, child), daemon=True)
@@ -194,8 +202,18 @@ def _fly_once(variant: str, rate: float, duration: float) -> dict:
     external = _external_latencies(down, up, stamped=(name == "pymavlink")) * 1e3  # ms
     cpu = (marks[Phase.LAND][0] - marks[Phase.EXPERIMENT][0]) / (t1 - t0)
     vt = c["t"][exp]
+    try:
+        import json
+
+        ms = json.loads(stats_file.read_text())
+        mock_info = {"cpu_share": ms.get("cpu_fraction"), "realtime_factor": ms.get("realtime_factor"),
+                     "deadline_miss_fraction": ms.get("deadline_miss_fraction"),
+                     "catchup_resets": ms.get("catchup_resets")}
+    except (OSError, ValueError):
+        mock_info = {}
     out = {
         "status": res.status,
+        "mock": mock_info,
         "steps": int(exp.sum()),
         "achieved_rate_hz": float((len(vt) - 1) / (vt[-1] - vt[0])) if len(vt) > 1 else math.nan,
         "internal_ms": _stats(internal),

@@ -31,15 +31,20 @@ Any parameter can be set at start with --param NAME=VALUE.
 """
 
 _EPILOG = """\
-Time: every MAVLink time field and stream schedule is the simulation clock. By default the
-simulation runs in real time; --speed K runs K times faster (the client must keep up: its
-setpoint stream and timeouts are then K times faster in simulated time). --lockstep, while
-the vehicle is in OFFBOARD, advances the simulation by one ATTITUDE_QUATERNION period only
-after the client answered the last ATTITUDE_QUATERNION with a setpoint (or after
---lockstep-timeout wall seconds); it assumes a client that answers every state message
-(a pymavlink or in-process controller loop). MAVSDK, which resends its last setpoint at
-20 Hz wall time, works but runs at the timeout pace. Outside OFFBOARD --lockstep runs in
-real time (times --speed), so connecting and arming work with any client.
+Time: every MAVLink time field and stream schedule is the simulation clock.
+  real time (default): the simulation stays 2-6 ms ahead of the wall clock (--slack,
+    --batch), so that scheduling delays of the host do not make it late.
+  --speed K: K simulated seconds per wall second. The client must keep up: a setpoint
+    stream of N Hz wall time is N/K Hz in simulated time (COM_OF_LOSS_T counts simulated
+    time), and its wall-clock timeouts last K times longer in simulated time.
+  --lockstep: while the vehicle is in OFFBOARD, the simulation advances by one
+    ATTITUDE_QUATERNION period only after the client answered the last
+    ATTITUDE_QUATERNION with a setpoint (or after --lockstep-timeout wall seconds). It
+    assumes a client that answers every state message (a pymavlink or in-process control
+    loop); MAVSDK, which resends its last setpoint at 20 Hz wall time, works but runs at the
+    timeout pace. Outside OFFBOARD it runs in real time (times --speed), so connecting and
+    arming work with any client. With a client answering every state the OFFBOARD part of
+    a run is reproducible.
 """
 
 
@@ -81,8 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="local port the GCS link binds (default 18570 as PX4 SITL; 0: ephemeral)")
     g.add_argument("--remote-host", default="127.0.0.1",
                    help="host both links send to until a client talks to them (default 127.0.0.1)")
-    g.add_argument("--bind", default="127.0.0.1",
-                   help="address to bind (default 127.0.0.1; 0.0.0.0 accepts remote clients, as PX4 SITL)")
+    g.add_argument("--bind", "--listen", dest="bind", default="127.0.0.1", metavar="ADDR",
+                   help="address both links bind (default 127.0.0.1; 0.0.0.0 accepts remote "
+                        "clients, as PX4 SITL does)")
     g.add_argument("--sysid", type=int, default=1, help="MAVLink system id (MAV_SYS_ID, default 1)")
     g.add_argument("--ready-file", metavar="PATH",
                    help="write the bound and remote ports as JSON to PATH once listening")
@@ -122,6 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--slack", type=int, default=2, metavar="N",
                    help="real time: physics steps the simulation stays ahead of the wall clock to "
                         "absorb scheduling delays (default 2; it leads by SLACK..SLACK+BATCH steps)")
+    t.add_argument("--bundle", choices=("auto", "on", "off"), default="auto",
+                   help="several MAVLink frames per UDP datagram, as PX4 sends them: 'auto' "
+                        "(default) in --lockstep only (fewer system calls), one frame per "
+                        "datagram otherwise")
     t.add_argument("--stats-file", metavar="PATH",
                    help="write run statistics (steps, missed deadlines, CPU time) as JSON at exit")
     p.add_argument("--log-level", default="WARNING",
@@ -147,7 +157,7 @@ def config_from_args(args: argparse.Namespace):
         lockstep=args.lockstep, lockstep_timeout=args.lockstep_timeout, duration=args.duration,
         physics_rate=args.physics_rate, control_rate=args.control_rate,
         ready_file=args.ready_file, stats_file=args.stats_file, params=dict(args.param),
-        home=args.home, batch=max(args.batch, 1), slack=max(args.slack, 0))
+        home=args.home, batch=max(args.batch, 1), slack=max(args.slack, 0), bundle=args.bundle)
 
 
 def main(argv=None) -> int:

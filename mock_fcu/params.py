@@ -88,6 +88,9 @@ RATE_PARAM_NAMES = tuple(PX4_RATE_DEFAULTS)
 class ParamError(KeyError):
     """An unknown parameter name or a value that cannot be stored."""
 
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
 
 def _f32(x: float) -> float:
     """``x`` rounded to IEEE single precision, as PX4 stores a REAL32 parameter."""
@@ -283,7 +286,7 @@ class ParamStore:
         try:
             return self._values[name]
         except KeyError:
-            raise ParamError(name) from None
+            raise ParamError(f"unknown parameter {name!r}") from None
 
     def __len__(self) -> int:
         return len(self._names)
@@ -340,7 +343,7 @@ class ParamStore:
         """
         d = self._defs.get(name)
         if d is None:
-            raise ParamError(name)
+            raise ParamError(f"unknown parameter {name!r}")
         if d.mav_type == MAV_PARAM_TYPE_REAL32:
             v: float | int = _f32(value)
             if not math.isfinite(v):
@@ -360,5 +363,5 @@ class ParamStore:
         """Set from a ``PARAM_SET`` field, decoded by the parameter's own type (as PX4)."""
         d = self._defs.get(name)
         if d is None:
-            raise ParamError(name)
+            raise ParamError(f"unknown parameter {name!r}")
         return self.set(name, decode_value(field, d.mav_type))

@@ -31,7 +31,7 @@ enabled, is applied to the telemetry only (``Multirotor.measurement``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -742,6 +742,7 @@ class SimulatedPX4:
                 self._enter_mode(self.commander.nav_state)
             elif ev.kind == "disarmed":
                 self.rate.reset()
+                self._takeoff_target = None
                 self._enter_mode(self.commander.nav_state)
             elif ev.kind == "mode":
                 self._enter_mode(ev.data[1], ev.data[0])
@@ -758,6 +759,8 @@ class SimulatedPX4:
                     self._takeoff_target = self.home[2] - float(self.params["MIS_TAKEOFF_ALT"])
                 if self.commander.nav_state == NavState.AUTO_TAKEOFF:
                     self._enter_mode(NavState.AUTO_TAKEOFF)
+            elif ev.kind == "reposition":
+                self._reposition(*ev.data)
 
     def _enter_mode(self, nav: NavState, old: NavState | None = None) -> None:
         """Set the controllers up for a new navigation state (PX4 flight-task activation).
@@ -770,6 +773,7 @@ class SimulatedPX4:
         """
         st = self.mr.state
         self._yaw_hold = so3.rot_to_euler(st.R)[2]
+        self._set_speeds()
         if nav == NavState.OFFBOARD:
             self._ob_kind = None  # hold the previous outputs until the first setpoint in OFFBOARD
             self._ob_pos = None
@@ -784,6 +788,19 @@ class SimulatedPX4:
             if self._takeoff_target is None:
                 self._takeoff_target = self.home[2] - float(self.params["MIS_TAKEOFF_ALT"])
             self._ref.target = [float(st.p[0]), float(st.p[1]), min(self._takeoff_target, float(st.p[2]))]
+
+    def _reposition(self, lat: float, lon: float, alt: float, yaw_deg: float, speed: float) -> None:
+        """Hold at a new position (MAV_CMD_DO_REPOSITION): NaN coordinates keep the current ones."""
+        ref = self._ref
+        x, y, z = ref.target
+        if math.isfinite(lat) and math.isfinite(lon):
+            x, y, _ = self.geo.to_local(lat, lon, self.geo.alt)
+        if math.isfinite(alt):
+            z = self.geo.alt - alt
+        ref.target = [x, y, z]
+        ref.v_xy = speed if math.isfinite(speed) and speed > 0.0 else float(self.params["MPC_XY_CRUISE"])
+        if math.isfinite(yaw_deg):
+            self._yaw_hold = math.radians(yaw_deg)
 
     # ------------------------------------------------------------------ control cycle
     def _land_speed(self, z: float) -> float:
@@ -826,7 +843,6 @@ class SimulatedPX4:
         if kind is None or kind in ("body_rate", "actuator"):
             return  # held setpoint (or the previous mode's outputs until the first one)
         q = so3.rot_to_quat(st.R)
-        P = self.params
         if kind == "attitude":
             q_d, thrust, yr = self._ob_q, self._ob_thrust, self._ob_yawrate
         else:

@@ -23,8 +23,15 @@ Clock: every time field (``time_boot_ms``, ``time_usec``) and every stream sched
   answers it (a SET_ATTITUDE_TARGET / SET_ACTUATOR_CONTROL_TARGET / SET_POSITION_TARGET_*
   received after it was sent, or one whose ``time_boot_ms`` equals the message's), or until
   ``lockstep_timeout`` wall seconds; outside OFFBOARD it runs in real time (times ``speed``),
-  so connecting and arming work with any client. With a seed and a client that answers every
-  state, a lockstep run is deterministic.
+  so connecting and arming work with any client. Streams are scheduled on the grid
+  ``k * interval`` of the simulation clock, so with a client that answers every state the
+  OFFBOARD part of a lockstep run is reproducible bit for bit (noise and gusts come from the
+  Multirotor's seeded generators, which also advance before OFFBOARD: with them on, two runs
+  agree only if they spent the same number of steps before OFFBOARD).
+
+Datagrams: one MAVLink frame per datagram in real time; in lockstep the frames of one
+simulation batch go out as one datagram (PX4's UDP transport bundles frames too), which
+halves the system calls; ``--bundle`` overrides.
 
 The MAVLink behaviour (which command gets which COMMAND_ACK, parameters, streams) follows
 PX4; see :mod:`mock_fcu` and DESIGN.md, "Mock FCU".
@@ -32,7 +39,6 @@ PX4; see :mod:`mock_fcu` and DESIGN.md, "Mock FCU".
 
 from __future__ import annotations
 
-import errno
 import gc
 import json
 import logging
@@ -56,6 +62,10 @@ from .vehicle_fsm import MavResult
 __all__ = ["Config", "Link", "MockFCU", "STREAMS", "PX4_VERSION"]
 
 log = logging.getLogger("mock_fcu")
+
+#: Largest datagram the links send, bytes: frames are bundled up to this (Ethernet MTU minus
+#: IP and UDP headers), as PX4 bundles them up to its network buffer.
+MAX_DATAGRAM = 1472
 
 #: PX4 version the mock reports: v1.14.0, official (major << 24 | minor << 16 | patch << 8 | 255).
 PX4_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | 255
@@ -178,6 +188,10 @@ class Config:
     max_burst: int = 50
     batch: int = 4
     slack: int = 2
+    #: frames per datagram: "auto" bundles them in lockstep (fewer system calls; PX4 bundles
+    #: too) and sends one frame per datagram otherwise (what relays and loss tests that count
+    #: datagrams expect); "on" / "off" force it
+    bundle: str = "auto"
 
 
 class Link:
@@ -218,6 +232,10 @@ class Link:
         self.set_interval(_HEARTBEAT_ID, 1.0, 0.0)
         self.sent = 0
         self.received = 0
+        self.datagrams = 0
+        self._out = bytearray()
+        #: several frames per datagram (PX4's UDP transport does so); see Config.bundle
+        self.bundle = False
 
     def default_interval(self, mid: int) -> float:
         spec = STREAMS[mid]
@@ -254,14 +272,37 @@ class Link:
         self.next_any = min(self.next_due.values()) if self.next_due else math.inf
 
     def send(self, msg) -> None:
+        """Queue a message; :meth:`flush` sends the queue as one datagram."""
         self.send_bytes(msg.pack(self.mav))
 
-    def send_bytes(self, buf: bytes) -> None:
-        try:
-            self.sock.sendto(buf, self.remote)
+    def send_bytes(self, frame: bytes) -> None:
+        """Send one packed MAVLink frame: at once (one frame per datagram), or, when
+        :attr:`bundle` is on, queued until :meth:`flush` or until the datagram would exceed
+        the MTU."""
+        if not self.bundle:
+            try:
+                self.sock.sendto(frame, self.remote)
+                self.datagrams += 1
+            except OSError as exc:  # EAGAIN (buffer full), unreachable network: drop, as UDP does
+                log.debug("%s: send failed: %s", self.name, exc)
             self.sent += 1
+            return
+        if len(self._out) + len(frame) > MAX_DATAGRAM:
+            self.flush()
+        self._out += frame
+        self.sent += 1
+
+    def flush(self) -> None:
+        """Send the queued frames as one UDP datagram, as PX4's UDP transport does
+        (``Mavlink::send_finish``): several MAVLink frames per datagram, below the MTU."""
+        if not self._out:
+            return
+        try:
+            self.sock.sendto(self._out, self.remote)
+            self.datagrams += 1
         except OSError as exc:  # EAGAIN (buffer full), unreachable network: drop, as UDP does
             log.debug("%s: send failed: %s", self.name, exc)
+        self._out = bytearray()
 
     def receive(self):
         """All datagrams waiting, as decoded messages ``[(msg, addr)]``."""
@@ -321,6 +362,9 @@ class MockFCU:
             Link("gcs", "normal", config.bind, config.gcs_local_port,
                  (config.remote_host, config.gcs_port), self.sysid),
         ]
+        bundle = config.bundle == "on" or (config.bundle == "auto" and config.lockstep)
+        for link in self.links:
+            link.bundle = bundle
         self.api = self.links[0]
         self._socks = [l.sock for l in self.links]
         self._link_of = {l.sock: l for l in self.links}
@@ -422,6 +466,7 @@ class MockFCU:
                  deadline_miss_fraction=s["deadlines_missed"] / s["steps"] if s["steps"] else 0.0,
                  realtime_factor=self.sim.t / wall if wall > 0 else math.nan,
                  messages_sent=sum(l.sent for l in self.links),
+                 datagrams_sent=sum(l.datagrams for l in self.links),
                  messages_received=sum(l.received for l in self.links))
         log.info("stats: %s", json.dumps(s))
         if self.cfg.stats_file:
@@ -431,31 +476,20 @@ class MockFCU:
     def run(self) -> int:
         """Serve until :meth:`stop` or ``duration`` simulated seconds; returns the exit code."""
         cfg = self.cfg
-        speed = float(cfg.speed)
-        dt = self.dt
         self._write_ready()
         log.info("mock FCU sysid %d: API link %d -> %s:%d, GCS link %d -> %s:%d%s",
                  self.sysid, self.api.local_port, *self.api.remote, self.links[1].local_port,
                  *self.links[1].remote, " (lockstep)" if cfg.lockstep else "")
         gc.collect()
-        gc.freeze()
+        gc.freeze()  # the long-lived objects: fewer, shorter collections in the loop
         wall0 = time.perf_counter()
         cpu0 = time.process_time()
-        anchor_wall, anchor_sim = wall0, self.sim.t
-        step = self._step
-        socks = self._socks
-        late_tol = dt / speed
-        slack_t = max(int(cfg.slack), 0) * dt
-        lead_hi = (max(int(cfg.batch), 1) + max(int(cfg.slack), 0)) * dt
-        max_lag = max(cfg.max_burst * dt, 0.1)
-        load_t0, load_busy0 = wall0, 0.0
-        busy = 0.0
-        ready = socks
-        hist = self._late_hist
+        self._anchor = (wall0, self.sim.t)
+        self._busy = 0.0
+        self._load_mark = (wall0, 0.0)
+        ready = self._socks
         try:
-            while not self._stop:
-                if cfg.duration is not None and self.sim.t >= cfg.duration - 1e-9:
-                    break
+            while not self._stop and not self._done():
                 t_iter = time.perf_counter()
                 if ready:
                     self._receive(ready)
@@ -463,60 +497,83 @@ class MockFCU:
                 if ls != self._ls_active:
                     self._ls_active = ls
                     self._barrier = False
-                    anchor_wall, anchor_sim = time.perf_counter(), self.sim.t
-                if ls:
-                    if self._barrier:
-                        waited = time.perf_counter() - self._barrier_wall
-                        if waited < cfg.lockstep_timeout:
-                            busy += time.perf_counter() - t_iter
-                            ready = select.select(socks, [], [], cfg.lockstep_timeout - waited)[0]
-                            continue
-                        self.stats["lockstep_timeouts"] += 1
-                        self._barrier = False
-                    n = 0
-                    while not self._barrier and n < 1000 and self.sim.in_offboard:
-                        step()
-                        n += 1
-                        if cfg.duration is not None and self.sim.t >= cfg.duration - 1e-9:
-                            break
-                    busy += time.perf_counter() - t_iter
-                    ready = socks  # the answer may be waiting already
-                    continue
-                now = time.perf_counter()
-                target = anchor_sim + (now - anchor_wall) * speed  # the wall clock, in sim time
-                if self.sim.t - target <= slack_t + 1e-12:
-                    # the lead has dropped to the slack: compute the next batch
-                    n = 0
-                    while self.sim.t < target + lead_hi - 0.5 * dt and n < cfg.max_burst:
-                        due = anchor_wall + (self.sim.t + dt - anchor_sim) / speed
-                        step()
-                        n += 1
-                        late = time.perf_counter() - due
-                        if late > late_tol:
-                            self.stats["deadlines_missed"] += 1
-                        b = int(late * 4000.0)  # 0.25 ms bins
-                        hist[b if 0 <= b < 40 else (0 if b < 0 else 40)] += 1
-                        if cfg.lockstep and self.sim.in_offboard:
-                            break
-                        if self._att_sent and self.sim.t >= target + slack_t + dt - 1e-12:
-                            break  # end the batch with the state the client answers
-                now = time.perf_counter()
-                if anchor_sim + (now - anchor_wall) * speed - self.sim.t > max_lag:
-                    # too far behind: drop the backlog rather than run in ever longer bursts
-                    self.stats["catchup_resets"] += 1
-                    anchor_wall, anchor_sim = now, self.sim.t
-                busy += now - t_iter
-                if now - load_t0 >= 1.0:
-                    self._load = (busy - load_busy0) / (now - load_t0)
-                    load_t0, load_busy0 = now, busy
-                wait = anchor_wall + (self.sim.t - slack_t - anchor_sim) / speed - now
-                ready = select.select(socks, [], [], wait if wait > 0.0 else 0.0)[0]
+                    self._anchor = (time.perf_counter(), self.sim.t)
+                ready = self._lockstep_iteration(t_iter) if ls else self._realtime_iteration(t_iter)
         finally:
+            for link in self.links:
+                link.flush()
             wall = time.perf_counter() - wall0
             cpu = time.process_time() - cpu0
             gc.unfreeze()
             self._write_stats(wall, cpu)
         return 0
+
+    def _done(self) -> bool:
+        d = self.cfg.duration
+        return d is not None and self.sim.t >= d - 1e-9
+
+    def _lockstep_iteration(self, t_iter: float):
+        """Wait at the barrier for the answer (or the timeout), else step up to the next
+        attitude message; returns the sockets ready to read."""
+        cfg = self.cfg
+        if self._barrier:
+            waited = time.perf_counter() - self._barrier_wall
+            if waited < cfg.lockstep_timeout:
+                self._busy += time.perf_counter() - t_iter
+                return self._wait(cfg.lockstep_timeout - waited)
+            self.stats["lockstep_timeouts"] += 1
+            self._barrier = False
+        n = 0
+        while not self._barrier and n < 1000 and self.sim.in_offboard and not self._done():
+            self._step()
+            n += 1
+        self._busy += time.perf_counter() - t_iter
+        return self._wait(0.0)  # send the state, see what is already there
+
+    def _realtime_iteration(self, t_iter: float):
+        """Compute the next batch when the lead over the wall clock has dropped to the slack,
+        count late steps, then sleep until the lead drops to the slack again."""
+        cfg = self.cfg
+        dt = self.dt
+        speed = float(cfg.speed)
+        slack_t = max(int(cfg.slack), 0) * dt
+        lead_hi = (max(int(cfg.batch), 1) + max(int(cfg.slack), 0)) * dt
+        anchor_wall, anchor_sim = self._anchor
+        now = time.perf_counter()
+        target = anchor_sim + (now - anchor_wall) * speed  # the wall clock, in sim time
+        if self.sim.t - target <= slack_t + 1e-12:
+            hist = self._late_hist
+            n = 0
+            while self.sim.t < target + lead_hi - 0.5 * dt and n < cfg.max_burst:
+                due = anchor_wall + (self.sim.t + dt - anchor_sim) / speed
+                self._step()
+                n += 1
+                late = time.perf_counter() - due
+                if late > dt / speed:
+                    self.stats["deadlines_missed"] += 1
+                b = int(late * 4000.0)  # 0.25 ms bins
+                hist[b if 0 <= b < 40 else (0 if b < 0 else 40)] += 1
+                if cfg.lockstep and self.sim.in_offboard:
+                    break
+                if self._att_sent and self.sim.t >= target + slack_t + dt - 1e-12:
+                    break  # end the batch with the state the client answers
+        now = time.perf_counter()
+        if anchor_sim + (now - anchor_wall) * speed - self.sim.t > max(cfg.max_burst * dt, 0.1):
+            # too far behind: drop the backlog rather than run in ever longer bursts
+            self.stats["catchup_resets"] += 1
+            anchor_wall, anchor_sim = self._anchor = (now, self.sim.t)
+        self._busy += now - t_iter
+        t0, busy0 = self._load_mark
+        if now - t0 >= 1.0:
+            self._load = (self._busy - busy0) / (now - t0)
+            self._load_mark = (now, self._busy)
+        return self._wait(anchor_wall + (self.sim.t - slack_t - anchor_sim) / speed - now)
+
+    def _wait(self, timeout: float):
+        """Send what is queued, then wait up to ``timeout`` s for datagrams; the ready sockets."""
+        for link in self.links:
+            link.flush()
+        return select.select(self._socks, [], [], timeout if timeout > 0.0 else 0.0)[0]
 
     def _step(self) -> None:
         """One physics step and the telemetry due at its end time."""
@@ -701,23 +758,23 @@ class MockFCU:
             press, 0.0, alt, 15.0 - 0.0065 * alt, 0x1BFF)
 
     def _msg_odometry(self, s):
-        p, v, R, q, w = s.p, s.v, s.R, s.q, s.w
-        vb = [R[0][i] * v[0] + R[1][i] * v[1] + R[2][i] * v[2] for i in range(3)]
+        """PX4's ODOMETRY of the EKF output: pose in MAV_FRAME_LOCAL_NED, velocity in
+        MAV_FRAME_LOCAL_NED (EKF2 publishes VELOCITY_FRAME_NED), covariances NaN except the
+        variances (the noise levels squared), estimator type AUTOPILOT."""
+        p, v, q, w = s.p, s.v, s.q, s.w
         ns = self.airframe.noise
-        pv = max(ns.position, 1e-3) ** 2
-        av = max(ns.attitude, 1e-3) ** 2
-        vv = max(ns.velocity, 1e-3) ** 2
-        wv = max(ns.gyro, 1e-3) ** 2
-        pose = [0.0] * 21
-        vel = [0.0] * 21
-        for i, j in enumerate((0, 6, 11, 15, 18, 20)):
-            pose[j] = pv if i < 3 else av
-            vel[j] = vv if i < 3 else wv
+        nan = math.nan
+        pose = [nan] * 21
+        vel = [nan] * 21
+        for j in (0, 6, 11):
+            pose[j] = ns.position ** 2
+            vel[j] = ns.velocity ** 2
+        for j in (15, 18, 20):
+            pose[j] = ns.attitude ** 2
         return self.api.mav.odometry_encode(
-            self.sim.time_usec, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
-            float(p[0]), float(p[1]), float(p[2]), [float(x) for x in q],
-            float(vb[0]), float(vb[1]), float(vb[2]), float(w[0]), float(w[1]), float(w[2]),
-            pose, vel, 0, 0, 0)
+            self.sim.time_usec, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
+            p[0], p[1], p[2], list(q), v[0], v[1], v[2], w[0], w[1], w[2],
+            pose, vel, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 0)
 
     def _msg_servo_output_raw(self, s):
         pwm = [int(round(1000 + 1000 * min(max(f, 0.0), 1.0))) if s.armed else 1000

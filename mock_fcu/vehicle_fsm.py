@@ -11,7 +11,8 @@ seconds), after PX4 ``src/modules/commander`` (v1.14 and later):
   Return -> Land -> Descend -> Termination, taking the first mode that can run). The
   override ends when its condition ends (PX4's default ``WhenConditionClears``): a vehicle
   that lost its offboard stream returns to OFFBOARD when setpoints come back, as PX4 does.
-* **Mode changes** (``MAV_CMD_DO_SET_MODE``, ``SET_MODE``, ``NAV_TAKEOFF``, ``NAV_LAND``):
+* **Mode changes** (``MAV_CMD_DO_SET_MODE``, ``SET_MODE``, ``NAV_TAKEOFF``, ``NAV_LAND``,
+  ``DO_REPOSITION`` with the mode-switch flag: Hold at the given position):
   accepted (``MAV_RESULT_ACCEPTED``) when the mode can run or the vehicle is disarmed;
   otherwise ``TEMPORARILY_REJECTED``. OFFBOARD is refused without a setpoint stream newer
   than ``COM_OF_LOSS_T`` even while disarmed (DESIGN.md; PX4 accepts it disarmed and then
@@ -27,8 +28,11 @@ seconds), after PX4 ``src/modules/commander`` (v1.14 and later):
 * **Offboard loss**: in OFFBOARD, no setpoint for more than ``COM_OF_LOSS_T`` -> the action
   ``COM_OBL_RC_ACT`` (0 Position, 1 Altitude, 2 Stabilized, 3 Return, 4 Land, 5 Hold,
   6 Terminate, 7 Disarm), through the fall-through above (Return cannot run in the mock, so
-  it lands; Hold cannot run without GPS, so it lands). The mock has virtual RC sticks held
-  centred, so Position / Altitude / Stabilized fly as with a pilot who lets go.
+  it lands; Hold cannot run without GPS, so it lands). The mock has no RC: it flies the
+  manual modes as if sticks were connected and left alone, with the throttle stick where PX4
+  lets one arm: centred in Position and Altitude (they hold position / altitude, idle on
+  the ground), down in Manual, Stabilized and Acro (level / zero rates, zero thrust: in
+  the air the vehicle falls, so a Stabilized offboard-loss action is not a safe choice).
 * **Auto-disarm**: ``COM_DISARM_LAND`` s after landing once the vehicle has taken off;
   ``COM_DISARM_PRFLT`` s after arming if it never took off (``Commander::checkForAutoDisarm``).
 * **HEARTBEAT fields**: ``base_mode`` = CUSTOM_MODE_ENABLED, SAFETY_ARMED when armed, and the
@@ -202,7 +206,9 @@ class Event:
     kind : str
         ``"armed"``, ``"disarmed"``, ``"mode"`` (navigation state changed), ``"home"``
         (set home: ``data`` is None for the current position or ``(lat, lon, alt)``),
-        ``"takeoff"`` (``data``: requested altitude AMSL in m, or NaN for MIS_TAKEOFF_ALT).
+        ``"takeoff"`` (``data``: requested altitude AMSL in m, or NaN for MIS_TAKEOFF_ALT),
+        ``"reposition"`` (``data``: (lat deg, lon deg, alt AMSL m, yaw deg, speed m/s), NaN
+        where unchanged; MAV_CMD_DO_REPOSITION).
     t : float
         Simulation time, s.
     data : object
@@ -255,12 +261,12 @@ class Commander:
         self.offboard_kind = "body_rate"
         self._events: list[Event] = []
         self._texts: list[tuple[int, str]] = []
-        self._t = t
         self._resolve(t, announce=False)
 
     # ------------------------------------------------------------------ inputs
     def offboard_setpoint(self, t: float, kind: str = "body_rate") -> None:
-        """An offboard setpoint arrived (``"body_rate"``, ``"attitude"`` or ``"actuator"``).
+        """An offboard setpoint arrived (``"body_rate"``, ``"attitude"``, ``"actuator"``,
+        ``"position"``, ``"velocity"`` or ``"acceleration"``).
 
         PX4 refreshes its offboard signal on every SET_ATTITUDE_TARGET /
         SET_POSITION_TARGET_* (and, <= 1.13, SET_ACTUATOR_CONTROL_TARGET), in any mode.
@@ -483,6 +489,14 @@ class Commander:
             return self.takeoff(t, p[6])
         if command == CMD_NAV_LAND:
             return self.land(t)
+        if command == CMD_DO_REPOSITION:
+            flags = int(p[1]) if math.isfinite(p[1]) else 0
+            if not flags & 1 or flags & ~1:
+                return MavResult.UNSUPPORTED  # PX4: only "switch to Hold" is supported
+            if not self._change(t, NavState.AUTO_LOITER):
+                return self._reject(NavState.AUTO_LOITER)
+            self._events.append(Event("reposition", t, (p[4], p[5], p[6], p[3], p[0])))
+            return MavResult.ACCEPTED
         if command == CMD_NAV_RETURN_TO_LAUNCH:
             return self._reject(NavState.AUTO_RTL)
         if command == CMD_MISSION_START:
@@ -548,8 +562,9 @@ class Commander:
         elif nav in (NavState.AUTO_LOITER, NavState.AUTO_TAKEOFF, NavState.AUTO_LAND,
                      NavState.AUTO_MISSION, NavState.AUTO_RTL, NavState.DESCEND):
             flags |= FLAG_AUTO | FLAG_STABILIZE | FLAG_GUIDED
-        elif nav == NavState.OFFBOARD and self.offboard_kind == "attitude":
-            flags |= FLAG_STABILIZE
+        elif nav == NavState.OFFBOARD and self.offboard_kind in ("attitude", "position", "velocity",
+                                                                  "acceleration"):
+            flags |= FLAG_STABILIZE  # PX4: attitude control enabled (not for rates / actuators)
         return flags
 
     def custom_mode(self) -> int:

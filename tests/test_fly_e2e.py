@@ -162,6 +162,144 @@ async def test_pymavlink_newest_sample_only_and_stamp_echo():
     await shutdown(link, peer, task)
 
 
+@pytest.mark.parametrize("name", TRANSPORTS)
+async def test_sample_takes_the_position_of_its_own_tick(name):
+    """ATTITUDE_QUATERNION then LOCAL_POSITION_NED of one tick, in separate datagrams: one sample
+    with both; a slower position stream is used as it is once an attitude was overtaken."""
+    link, peer, task = await connected(name)
+    got = []
+    link.on_state(got.append)
+
+    def aq(ms, yaw_rate):
+        return peer.mav.attitude_quaternion_encode(ms, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, yaw_rate, [0.0] * 4)
+
+    def lpos(ms, z):
+        return peer.mav.local_position_ned_encode(ms, 0.0, 0.0, z, 0.0, 0.0, 0.1 * z)
+
+    peer.send(lpos(996, -1.0))
+    await asyncio.sleep(0.05)
+    for k in range(1, 6):  # each tick: attitude, a pause, then its position
+        ms = 996 + 4 * k
+        peer.send(aq(ms, 0.01 * k))
+        await asyncio.sleep(0.03)
+        peer.send(lpos(ms, -1.0 - k))
+        await asyncio.sleep(0.03)
+    assert [s.stamp_ms for s in got] == [1000, 1004, 1008, 1012, 1016]
+    assert [s.p[2] for s in got] == pytest.approx([-2.0, -3.0, -4.0, -5.0, -6.0])
+    assert [s.w[2] for s in got] == pytest.approx([0.01 * k for k in range(1, 6)])
+    # position at a third of the rate: the first attitude waits, is overtaken, then none waits
+    got.clear()
+    for k in range(6, 15):
+        ms = 996 + 4 * k
+        peer.send(aq(ms, 0.0))
+        await asyncio.sleep(0.02)
+        if k % 3 == 0:
+            peer.send(lpos(ms, -7.0))
+            await asyncio.sleep(0.02)
+    assert [s.stamp_ms for s in got][-6:] == [996 + 4 * k for k in range(9, 15)]
+    await shutdown(link, peer, task)
+
+
+def test_fast_codec_is_bit_exact_with_pymavlink():
+    """The hot-path encoder / decoder produce and accept exactly pymavlink's MAVLink 2 frames."""
+    from pymavlink.dialects.v20 import common as m2
+
+    from offboard.flight.transport.pymavlink_link import FastCodec
+
+    a = m2.MAVLink(None, srcSystem=245, srcComponent=191)
+    b = m2.MAVLink(None, srcSystem=245, srcComponent=191)
+    codec = FastCodec(b)
+    rng = np.random.default_rng(3)
+    for k in range(200):
+        w = rng.normal(size=3).tolist() if k % 7 else [0.0, 0.0, 0.0]
+        th = float(rng.uniform()) if k % 5 else 0.0
+        ref = a.set_attitude_target_encode(1000 + k, 1, 1, 128, [1.0, 0.0, 0.0, 0.0], *w, th).pack(a)
+        a.seq = (a.seq + 1) % 256  # what MAVLink.send does after pack
+        assert codec.encode(m2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, 1000 + k, 1.0, 0.0, 0.0, 0.0, *w, th, 1, 1, 128) == ref
+        c = rng.uniform(-1, 1, 8).tolist()
+        ref = a.set_actuator_control_target_encode(5000 + k, 0, 1, 1, c).pack(a)
+        a.seq = (a.seq + 1) % 256
+        assert codec.encode(m2.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET, 5000 + k, *c, 0, 1, 1) == ref
+    v = m2.MAVLink(None, srcSystem=1, srcComponent=1)
+    for k in range(200):
+        q = rng.normal(size=4)
+        q = (q / np.linalg.norm(q)).tolist()
+        w = rng.normal(size=3).tolist() if k % 3 else [0.0, 0.0, 0.0]
+        frame = v.attitude_quaternion_encode(k, *q, *w, [0.0] * 4).pack(v)
+        ref = m2.MAVLink(None).parse_buffer(frame)[0]
+        vals = codec.decode(frame)
+        assert vals[:8] == (ref.time_boot_ms, ref.q1, ref.q2, ref.q3, ref.q4, ref.rollspeed, ref.pitchspeed, ref.yawspeed)
+        frame = v.local_position_ned_encode(k, *rng.normal(size=6).tolist()).pack(v)
+        ref = m2.MAVLink(None).parse_buffer(frame)[0]
+        assert codec.decode(frame) == (ref.time_boot_ms, ref.x, ref.y, ref.z, ref.vx, ref.vy, ref.vz)
+    bad = bytearray(frame)
+    bad[12] ^= 0x40  # a flipped bit: the CRC rejects it
+    assert codec.decode(bytes(bad)) is None
+
+
+@pytest.mark.parametrize("kind", ["serial", "tcpin"])
+async def test_pymavlink_stream_links(kind):
+    """The same link over a serial port (a pseudo-terminal) and over TCP: a state in, a setpoint out."""
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    rx = mavlink2.MAVLink(None)
+    loop = asyncio.get_running_loop()
+    if kind == "serial":
+        import tty
+
+        master, slave = os.openpty()
+        tty.setraw(slave)  # no echo, no line discipline: a serial line
+        os.set_blocking(master, False)
+        url = f"serial://{os.ttyname(slave)}:921600"
+        write = lambda b: os.write(master, b)  # noqa: E731
+
+        def read():
+            try:
+                return os.read(master, 4096)
+            except BlockingIOError:
+                return b""
+    else:
+        port = free_port()
+        url = f"tcpin://127.0.0.1:{port}"
+    link = make_transport("pymavlink", url)
+    connect = asyncio.ensure_future(link.connect(3.0))
+    if kind == "tcpin":
+        await asyncio.sleep(0.1)
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        write = writer.write
+
+        def read():
+            return b""
+    got = []
+    link.on_state(lambda st: (got.append(st), link.send_rate_setpoint((0.1, 0.2, 0.3), 0.5, st.stamp_ms)))
+    for k in range(10):
+        # one heartbeat split over two writes: a byte stream, not datagrams
+        hb = mav.heartbeat_encode(2, 12, 1, 0, 3).pack(mav)
+        write(hb[:5])
+        await asyncio.sleep(0.005)
+        write(hb[5:])
+        await asyncio.sleep(0.02)
+        if connect.done():
+            break
+    await connect
+    write(mav.local_position_ned_encode(2000, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0).pack(mav)
+          + mav.attitude_quaternion_encode(2000, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0.0] * 4).pack(mav))
+    data = b""
+    for _ in range(20):
+        await asyncio.sleep(0.02)
+        data += read() if kind == "serial" else b""
+    if kind == "tcpin":
+        data = await asyncio.wait_for(reader.read(4096), 1.0)
+    assert len(got) == 1 and got[0].p == pytest.approx((1.0, 2.0, -3.0)) and got[0].stamp_ms == 2000
+    sats = [m for m in rx.parse_buffer(data) or [] if m.get_type() == "SET_ATTITUDE_TARGET"]
+    assert sats and sats[0].time_boot_ms == 2000 and sats[0].thrust == pytest.approx(0.5)
+    await link.close()
+    if kind == "serial":
+        os.close(master)
+        os.close(slave)
+    else:
+        writer.close()
+
+
 async def test_pymavlink_body_velocity_rotated_to_ned():
     link, peer, task = await connected("pymavlink")
     yaw = math.radians(90.0)
@@ -236,15 +374,19 @@ async def test_mavsdk_units_newest_only_and_loop_handover():
 
     link.on_state(on_state)
     await asyncio.sleep(0.2)
-    peer.send_many(peer.odometry(3_000_000 + 4000 * k) for k in range(200))
-    await asyncio.sleep(0.5)
+    # 40 states while the loop is busy (blocked): MAVSDK's thread delivers them, the hand-over
+    # keeps only the newest, the loop runs one step for it
+    for k in range(40):
+        peer.send(peer.odometry(3_000_000 + 4000 * k))
+        time.sleep(0.002)
+    time.sleep(0.05)
+    await asyncio.sleep(0.2)
     import threading
 
     assert loop_thread == threading.get_ident()  # ran in the loop, not on MAVSDK's thread
-    assert 1 <= len(got) <= 200 and got[-1].stamp_ms == (3_000_000 + 4000 * 199) // 1000
-    # MAVSDK v4 itself drops user callbacks beyond its queue ("a subscriber is not keeping up");
-    # of the states it delivers, every one not used is counted as overwritten
-    assert 50 <= link.stats.states <= 200 and link.stats.overwritten == link.stats.states - len(got)
+    assert link.stats.states == 40
+    assert len(got) == 1 and got[0].stamp_ms == (3_000_000 + 4000 * 39) // 1000
+    assert link.stats.overwritten == 39
     # AttitudeRate is deg/s in MAVSDK: the vehicle must receive rad/s again
     link.send_rate_setpoint((0.5, -1.0, 2.0), 0.6, 0)
     await asyncio.sleep(0.2)
@@ -282,6 +424,19 @@ omega_n = 30.0
 [control.hierarchical]
 K_r = [3.0, 3.1, 17.0]
 """
+
+
+def shipped(tmp_path: Path, name: str) -> Path:
+    """A copy of ``flights/<name>.toml`` whose stale-telemetry timeout is 1 s instead of 0.25 s.
+
+    Flights run side by side in lockstep on a shared 2-core machine: a client starved of the CPU
+    for a quarter of a second would (rightly) abort; nothing else of the file changes.
+    """
+    text = (REPO / "flights" / f"{name}.toml").read_text(encoding="utf-8")
+    assert "telemetry_timeout = 0.25" in text
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text.replace("telemetry_timeout = 0.25", "telemetry_timeout = 1.0"), encoding="utf-8")
+    return path
 
 
 def fly_cli(flight, logs: Path, *args, timeout: float = 90.0):
@@ -347,6 +502,8 @@ yaw_deg = 60.0
 t = 7.0
 position = [0.0, 0.5, -1.0]
 yaw_deg = -30.0
+[safety]
+telemetry_timeout = 1.0  # lockstep on a shared machine (see shipped())
 """)
     rc, out, err, run_dir = fly_cli(flight, tmp_path / "logs", "--mock", "--lockstep", "--speed", "3",
                                     "--transport", transport)
@@ -395,6 +552,8 @@ start = [0.0, 0.0, -1.0]
 t = 0.5
 position = [0.3, 0.0, -1.2]
 yaw_deg = 45.0
+[safety]
+telemetry_timeout = 1.0  # lockstep on a shared machine (see shipped())
 """)
     rc, out, err, run_dir = fly_cli(flight, tmp_path / "logs", "--mock", "--lockstep", "--speed", "3",
                                     "--transport", transport)
@@ -416,7 +575,7 @@ def test_geodesic_yaw_overshoot_below_hierarchical(tmp_path, flight, transport):
     """Table 6.7 (120 deg) and section 6.3.3 (135 deg): the geodesic law overshoots less."""
     laws = ("hierarchical", "geodesic")
     # both laws side by side: two mocks, two clients, two run folders
-    runs = fly_cli_together([(REPO / "flights" / f"{flight}.toml", tmp_path / "logs",
+    runs = fly_cli_together([(shipped(tmp_path, flight), tmp_path / "logs",
                               ("--mock", "--lockstep", "--speed", "3", "--law", law, "--transport", transport))
                              for law in laws])
     res = {}
@@ -437,7 +596,7 @@ def test_feedforward_lowers_the_circle_tracking_error(tmp_path):
     """Tables 6.5-6.6 at 2.5 rad/s: measured RMS 6.4 cm with, 21.5 cm without feedforward."""
     rms = {}
     names = ("circle_2p5", "circle_2p5_noff")
-    runs = fly_cli_together([(REPO / "flights" / f"{n}.toml", tmp_path / "logs",
+    runs = fly_cli_together([(shipped(tmp_path, n), tmp_path / "logs",
                               ("--mock", "--lockstep", "--speed", "3")) for n in names])
     for name, (rc, out, err, run_dir) in zip(names, runs):
         assert rc == 0, err
@@ -589,6 +748,7 @@ position = [0.0, 1.0, -1.0]
 geofence_min = [-1.0, -1.0, -2.0]
 geofence_max = [1.0, 1.005, 0.5]
 on_breach = "hold"
+telemetry_timeout = 1.0  # lockstep on a shared machine (see shipped())
 """)
     rc, out, err, run_dir = fly_cli(flight, tmp_path / "logs", "--mock", "--lockstep", "--speed", "3",
                                     "--transport", "mavsdk")

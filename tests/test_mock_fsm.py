@@ -12,8 +12,8 @@ import pytest
 
 from mock_fcu.params import (MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParamError, ParamStore,
                              decode_value, default_param_defs, encode_value)
-from mock_fcu.px4_autopilot import (GeoReference, LandDetector, px4_attitude_control,
-                                    px4_position_gains)
+from mock_fcu.px4_autopilot import (GeoReference, LandDetector, SimulatedPX4,
+                                    px4_attitude_control, px4_position_gains)
 from mock_fcu.vehicle_fsm import (Commander, MavResult, NavState, custom_mode_of,
                                   nav_state_of_custom_mode)
 from offboard.control import so3
@@ -468,3 +468,79 @@ def test_geo_reference_round_trip_and_scale():
     lat, _, alt = g.to_global(1000.0, 0.0, -10.0)
     assert (lat - g.lat) * math.pi / 180 * g.R_EARTH == pytest.approx(1000.0, rel=1e-6)
     assert alt == pytest.approx(g.alt + 10.0)
+
+
+# ---------------------------------------------------------------- PX4's own flight modes, in-process
+
+def _sim(antx, **params):
+    P = ParamStore(default_param_defs(antx), params)
+    sim = SimulatedPX4(antx, P, seed=1)
+    sim.run(0.2)
+    return sim, P
+
+
+def _fly(sim, seconds):
+    """Run and record (t, z, vz, nav) every control cycle."""
+    out = []
+    for _ in range(int(round(seconds / sim.dt_control))):
+        sim.run(sim.t + sim.dt_control)
+        st = sim.mr.state
+        out.append((sim.t, float(st.p[2]), float(st.v[2]), sim.nav_state, sim.armed, st.p.copy()))
+    return out
+
+
+def test_takeoff_climbs_at_mpc_tko_speed_to_mis_takeoff_alt_then_holds(antx):
+    sim, P = _sim(antx)
+    assert sim.command(ARM, (1,)) == MavResult.ACCEPTED
+    assert sim.command(TAKEOFF, NAN7) == MavResult.ACCEPTED
+    rec = _fly(sim, 8.0)
+    vz = [r[2] for r in rec if r[3] == NavState.AUTO_TAKEOFF]
+    assert -min(vz) == pytest.approx(P["MPC_TKO_SPEED"], rel=0.1)  # climb speed
+    hold = [r for r in rec if r[3] == NavState.AUTO_LOITER]
+    assert hold and hold[0][0] < 4.0  # takeoff done -> Hold
+    assert rec[-1][1] == pytest.approx(-P["MIS_TAKEOFF_ALT"], abs=0.03)
+    assert max(-r[1] for r in rec) < P["MIS_TAKEOFF_ALT"] + 0.1  # little overshoot
+    assert sim.landed_state() == 2  # IN_AIR
+
+
+def test_land_descends_at_mpc_land_speed_and_disarms_after_com_disarm_land(antx):
+    sim, P = _sim(antx, MIS_TAKEOFF_ALT=4.0)
+    sim.command(ARM, (1,))
+    sim.command(TAKEOFF, NAN7)
+    _fly(sim, 9.0)
+    assert sim.command(LAND, NAN7) == MavResult.ACCEPTED
+    rec = _fly(sim, 12.0)
+    below_alt2 = [r[2] for r in rec if -3.0 < r[1] < -1.0]  # below MPC_LAND_ALT2 = 5 m
+    assert np.mean(below_alt2) == pytest.approx(P["MPC_LAND_SPEED"], rel=0.05)
+    touch = next(r[0] for r in rec if r[1] > -0.001)
+    off = next(r[0] for r in rec if not r[4])
+    # detector: ground contact 0.35 s + maybe landed 0.25 s + landed 0.3 s, then COM_DISARM_LAND
+    assert P["COM_DISARM_LAND"] + 0.9 <= off - touch <= P["COM_DISARM_LAND"] + 1.6
+    assert sim.nav_state == NavState.AUTO_LOITER  # Land prevents arming: back to Hold
+
+
+def test_reposition_flies_to_the_given_position_and_holds(antx):
+    sim, P = _sim(antx)
+    sim.command(ARM, (1,))
+    sim.command(TAKEOFF, NAN7)
+    _fly(sim, 6.0)
+    lat, lon, alt = sim.geo.to_global(8.0, -6.0, -4.0)
+    assert sim.command(192, (2.0, 1, 0, math.nan, lat, lon, alt)) == MavResult.ACCEPTED
+    rec = _fly(sim, 12.0)
+    assert np.allclose(rec[-1][5], (8.0, -6.0, -4.0), atol=0.1)  # PX4's slow integrator tail
+    xy = np.array([r[5][:2] for r in rec])
+    speeds = np.linalg.norm(np.diff(xy, axis=0), axis=1) / sim.dt_control
+    assert max(speeds) == pytest.approx(2.0, rel=0.15)  # the requested ground speed (2 m/s)
+    assert sim.command(192, (2.0, 0, 0, math.nan, lat, lon, alt)) == MavResult.UNSUPPORTED
+
+
+def test_rate_gain_change_rebuilds_the_controller_keeping_the_integrator(antx):
+    sim, P = _sim(antx)
+    sim.rate.pid.reset(integral=(0.05, -0.02, 0.01))
+    P.set("MC_ROLLRATE_P", 0.2)
+    assert sim.rate.pid.Kp[0] == pytest.approx(0.2) and sim.rate.anti_windup == "antx"
+    assert np.allclose(sim.rate.pid.integral, (0.05, -0.02, 0.01))
+    P.set("SIM_RATE_INT", 0)
+    assert sim.rate.anti_windup == "px4"
+    P.set("SIM_SAT", 0.7)
+    assert sim.mr.saturation == pytest.approx(0.7) and sim._alloc.T_upper == pytest.approx(0.7 * antx.T_max)

@@ -8,7 +8,6 @@ altitude with a small P loop on its own telemetry, and offboard.stop() puts it i
 from __future__ import annotations
 
 import asyncio
-import math
 import time
 
 import pytest
@@ -106,17 +105,25 @@ async def test_mavsdk_discovers_arms_takes_off_holds_offboard_altitude_and_stops
                     return AttitudeRate(-4.0 * e.roll_deg, -4.0 * e.pitch_deg, 0.0,
                                         min(max(thrust, 0.0), 1.0))
 
+                async def stream():  # the client's loop at 50 Hz (MAVSDK adds its 20 Hz resend)
+                    while True:
+                        await ob.set_attitude_rate(setpoint())
+                        await asyncio.sleep(0.02)
+
                 await ob.set_attitude_rate(setpoint())
-                await ob.start()
-                await mode.wait(lambda m: m == FlightMode.OFFBOARD, 5.0)
-                assert await ob.is_active()
-                worst = 0.0
-                end = time.monotonic() + 5.0
-                while time.monotonic() < end:
-                    await ob.set_attitude_rate(setpoint())
-                    worst = max(worst, abs(pv.value.position.down_m - z_ref))
-                    await asyncio.sleep(0.02)
-                assert mode.value == FlightMode.OFFBOARD and armed.value
+                loop_task = asyncio.ensure_future(stream())
+                try:
+                    await ob.start()
+                    await mode.wait(lambda m: m == FlightMode.OFFBOARD, 5.0)  # 1 Hz heartbeat
+                    assert await ob.is_active()
+                    worst = 0.0
+                    end = time.monotonic() + 5.0
+                    while time.monotonic() < end:
+                        worst = max(worst, abs(pv.value.position.down_m - z_ref))
+                        await asyncio.sleep(0.02)
+                    assert mode.value == FlightMode.OFFBOARD and armed.value
+                finally:
+                    loop_task.cancel()
                 print(f"MAVSDK offboard hover: worst altitude error {worst:.4f} m over 5 s")
                 assert worst < 0.1
                 await ob.stop()

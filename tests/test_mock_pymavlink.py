@@ -25,7 +25,11 @@ AF = load_airframe()
 HOVER = AF.hover_thrust_norm
 AQ_ID, ATT_ID, LPN_ID = 31, 30, 32
 HOLD, LAND, OFFBOARD = 0x03040000, 0x06040000, 0x00060000
-FLIGHT_ARGS = ("--lockstep", "--lockstep-timeout", "0.01", "--speed", "3", "--seed", "1")
+# Flights whose client answers every state: a barrier that never times out, even on a busy
+# machine, so the responses are exactly those of the lockstep simulation.
+STRICT_ARGS = ("--lockstep", "--lockstep-timeout", "2", "--speed", "3", "--seed", "1")
+# Flights with a silent phase (offboard loss): a short barrier timeout keeps it quick.
+FLIGHT_ARGS = ("--lockstep", "--lockstep-timeout", "0.004", "--speed", "3", "--seed", "1")
 
 
 class Client:
@@ -144,6 +148,7 @@ class Flight:
         self.log: list[tuple] = []
         self.landed_states: list[int] = []
         self.entry = 0
+        self.hb = None  # the last HEARTBEAT seen while flying
 
     def hover_law(self):
         r, p, y = euler(self.q)
@@ -177,6 +182,8 @@ class Flight:
                     return True
             elif ty == "LOCAL_POSITION_NED":
                 self.p, self.v = [m.x, m.y, m.z], [m.vx, m.vy, m.vz]
+            elif ty == "HEARTBEAT" and m.get_srcComponent() == 1:
+                self.hb = m
             elif ty == "EXTENDED_SYS_STATE":
                 if not self.landed_states or self.landed_states[-1] != m.landed_state:
                     self.landed_states.append(m.landed_state)
@@ -335,20 +342,75 @@ def test_stream_rates_follow_set_message_interval(idle):
 
     for hz in (20.0, 100.0, 250.0):
         assert c.command(511, AQ_ID, 1e6 / hz) == 0
-        sim, wall = rate(AQ_ID, 1.0)
+        sim, wall = rate(AQ_ID, 0.8)
         assert sim == pytest.approx(hz, rel=0.2) and wall == pytest.approx(hz, rel=0.2)
     assert c.command(511, AQ_ID, -1) == 0  # disabled
     c.drain(0.1)
-    assert rate(AQ_ID, 0.5)[1] == 0.0
+    assert rate(AQ_ID, 0.4)[1] == 0.0
     assert c.command(511, AQ_ID, 0) == 0  # default: 50 Hz (PX4 onboard)
-    assert rate(AQ_ID, 1.0)[0] == pytest.approx(50.0, rel=0.2)
-    assert rate(ATT_ID, 1.0)[0] == pytest.approx(100.0, rel=0.2)  # untouched default
+    assert rate(AQ_ID, 0.8)[0] == pytest.approx(50.0, rel=0.2)
+    assert rate(ATT_ID, 0.8)[0] == pytest.approx(100.0, rel=0.2)  # untouched default
+
+
+def test_ping_timesync_answered_and_seeded_telemetry_noise(idle):
+    _, c = idle
+    c.conn.mav.ping_send(123456, 77, 0, 0)  # a ping request: answered to the sender
+    m = c.wait(["PING"], lambda m: m.seq == 77)
+    assert (m.time_usec, m.target_system, m.target_component) == (123456, 255, 190)
+    c.conn.mav.timesync_send(0, 987654321)
+    m = c.wait(["TIMESYNC"], lambda m: m.ts1 == 987654321)
+    hb_ms = c.wait(["ATTITUDE"]).time_boot_ms
+    assert abs(m.tc1 / 1e6 - hb_ms) < 1000  # the simulation clock, ns
+    # noise on the telemetry only: at rest the gyro reads N(0, airframe noise.gyro)
+    assert c.command(511, AQ_ID, 4000) == 0
+    c.param_set("SIM_NOISE", 1, 6)
+    w = np.array([c.wait(["ATTITUDE_QUATERNION"]).rollspeed for _ in range(400)])
+    c.param_set("SIM_NOISE", 0, 6)
+    assert c.command(511, AQ_ID, 0) == 0
+    print(f"gyro noise std {w.std():.5f} rad/s (airframe: {AF.noise.gyro})")
+    assert w.std() == pytest.approx(AF.noise.gyro, rel=0.25) and abs(w.mean()) < 3 * AF.noise.gyro / 10
+    c.drain(0.1)
+    quiet = [c.wait(["ATTITUDE_QUATERNION"]).rollspeed for _ in range(20)]
+    assert quiet == [0.0] * 20  # the truth at rest
+
+
+def test_protocol_version_frame_is_valid_mavlink2(tmp_path):
+    """PROTOCOL_VERSION (id 300) is packed by hand: check its frame and CRC against the
+    MAVLink definition (CRC_EXTRA computed by pymavlink's generator from the XML)."""
+    import struct
+
+    from pymavlink.generator import mavcrc, mavparse
+
+    from mock_fcu.server import Config, MockFCU
+    xml = tmp_path / "pv.xml"
+    xml.write_text("""<?xml version="1.0"?><mavlink><version>3</version><messages>
+      <message id="300" name="PROTOCOL_VERSION"><description>x</description>
+        <field type="uint16_t" name="version">v</field>
+        <field type="uint16_t" name="min_version">v</field>
+        <field type="uint16_t" name="max_version">v</field>
+        <field type="uint8_t[8]" name="spec_version_hash">v</field>
+        <field type="uint8_t[8]" name="library_version_hash">v</field>
+      </message></messages></mavlink>""")
+    crc_extra = mavparse.MAVXML(str(xml), wire_protocol_version=mavparse.PROTOCOL_2_0).message[0].crc_extra
+    fcu = MockFCU(Config(api_local_port=0, gcs_local_port=0))
+    try:
+        frame = fcu._protocol_version_bytes(fcu.api)
+    finally:
+        fcu.close()
+    magic, length, incompat, compat, seq, sysid, compid, mid_lo, mid_hi = struct.unpack("<BBBBBBBHB", frame[:10])
+    assert (magic, incompat, compat, sysid, compid) == (0xFD, 0, 0, 1, 1)
+    assert mid_lo | (mid_hi << 16) == 300 and len(frame) == 10 + length + 2
+    crc = mavcrc.x25crc(frame[1:10 + length])
+    crc.accumulate(bytes([crc_extra]))
+    assert struct.unpack("<H", frame[-2:])[0] == crc.crc
+    payload = frame[10:10 + length] + b"\0" * (22 - length)  # MAVLink 2 trims trailing zeros
+    assert struct.unpack("<HHH", payload[:6]) == (200, 100, 200)
 
 
 # ----------------------------------------------------------------------------------------
 # flights (lockstep)
 # ----------------------------------------------------------------------------------------
-@pytest.mark.parametrize("mock_and_client", [FLIGHT_ARGS], indirect=True)
+@pytest.mark.parametrize("mock_and_client", [STRICT_ARGS], indirect=True)
 def test_rate_gain_param_set_changes_body_rate_step_response(mock_and_client):
     """OFFBOARD body-rate mode: a roll-rate step before and after PARAM_SET MC_ROLLRATE_P x3,
     each against the closed loop of the airframe plant with PX4's PID at those gains."""
@@ -380,10 +442,12 @@ def test_rate_gain_param_set_changes_body_rate_step_response(mock_and_client):
     rise = [float(t[np.argmax(m >= 0.63 * 0.5)]) for m, t in ((m1, t1), (m2, t2))]
     assert rise[1] < 0.7 * rise[0]
     iae = [float(np.sum(np.abs(0.5 - m))) for m in (m1, m2)]
+    print(f"rate step: rms vs model {results[0][1]:.4f} / {results[1][1]:.4f} rad/s, 63 % rise "
+          f"{rise[0]:.3f} -> {rise[1]:.3f} s, IAE {iae[0]:.2f} -> {iae[1]:.2f} (Kp x3)")
     assert iae[1] < 0.7 * iae[0]
 
 
-@pytest.mark.parametrize("mock_and_client", [FLIGHT_ARGS], indirect=True)
+@pytest.mark.parametrize("mock_and_client", [STRICT_ARGS], indirect=True)
 def test_torque_mode_plant_step_matches_transfer_function(mock_and_client):
     """SET_ACTUATOR_CONTROL_TARGET bypasses the rate loop: each axis' rate step response is the
     airframe's G(s) times the rotor lag, to 1 % of the response, in the commanded sense."""
@@ -404,7 +468,9 @@ def test_torque_mode_plant_step_matches_transfer_function(mock_and_client):
         y = u[i] * np.asarray(y).ravel()
         meas = samples[:, 1 + i] - samples[0, 1 + i]
         assert np.sign(meas[-1]) == np.sign(u[i])
-        assert float(np.max(np.abs(meas - y))) < 0.01 * abs(y[-1]), axis
+        err = float(np.max(np.abs(meas - y))) / abs(y[-1])
+        print(f"torque mode {axis}: max error {err:.2e} of the response")
+        assert err < 0.01, axis
     f.run(1.5, Flight.hover_law)  # recovers under rate control
     assert abs(euler(f.q)[0]) < 0.05
     # attitude mode (quaternion + thrust): PX4's attitude P law takes the vehicle there
@@ -418,8 +484,9 @@ def test_torque_mode_plant_step_matches_transfer_function(mock_and_client):
         return "attitude", q_d, HOVER / math.cos(roll_d) + 0.25 * (fl.p[2] - fl.z_ref) + 0.3 * fl.v[2]
     f.send = (lambda sp, t_ms, send=f.send: c.conn.mav.set_attitude_target_send(
         t_ms, ts, 1, 0b0000111, sp[1], 0, 0, 0, sp[2]) if sp[0] == "attitude" else send(sp, t_ms))
+    f.hb = None
     f.run(1.5, attitude_law)
-    hb = c.heartbeat()
+    hb = f.hb  # (a client waiting without answering would stall the lockstep)
     assert hb.custom_mode == OFFBOARD and hb.base_mode & 16  # STABILIZE: attitude offboard
     assert abs(rolls[-1] - roll_d) < 0.01 and max(rolls) < 1.2 * roll_d
     t_63 = next(i for i, r in enumerate(rolls) if r >= 0.63 * roll_d) * 0.004
@@ -450,7 +517,9 @@ def test_offboard_loss_failsafe_holds_position(mock_and_client):
     n0 = len(f.log)
     f.run(3.0)
     pos = np.array([row[4:7] for row in f.log[n0:]])
-    assert float(np.max(np.linalg.norm(pos - p0, axis=1))) < 0.3
+    drift = float(np.max(np.linalg.norm(pos - p0, axis=1)))
+    print(f"offboard loss -> Hold after {delay:.3f} s; max distance in Hold {drift:.4f} m")
+    assert drift < 0.3
 
 
 @pytest.mark.parametrize("mock_and_client", [FLIGHT_ARGS + ("--param", "COM_OBL_RC_ACT=4")],
@@ -474,6 +543,8 @@ def test_offboard_loss_lands_and_disarms_landed_state_sequence(mock_and_client):
     assert seq[0] == on and seq[-1] == on
     assert seq.index(air) < seq.index(landing) < len(seq) - 1
     # descent at MPC_LAND_SPEED (0.7 m/s): 2 m in about 2.9 s, then detection and COM_DISARM_LAND
+    print(f"offboard loss -> Land after {fs - t_last:.3f} s; disarmed {t_disarm - fs:.2f} s later; "
+          f"landed states {seq}")
     assert 2.0 / 0.7 < t_disarm - fs < 2.0 / 0.7 + 2.0 + 2.0
     hb = c.heartbeat()
     assert not hb.base_mode & 128
@@ -483,12 +554,15 @@ def _deterministic_flight():
     port = free_udp_port()
     client = Client(port)
     try:
-        with running_mock(*FLIGHT_ARGS, api_port=port):
+        # a barrier that never times out on a busy machine: every state is answered
+        with running_mock(*STRICT_ARGS, api_port=port) as mock:
             client.connect()
             f = Flight(client)
             f.take_off(1.0)
             f.run(0.5, lambda fl: ("rates", (0.3, -0.2, 0.1), HOVER))
-            return np.array(f.log[f.entry:])
+            log = np.array(f.log[f.entry:])
+        assert mock.stats()["lockstep_timeouts"] == 0
+        return log
     finally:
         client.close()
 
@@ -496,7 +570,10 @@ def _deterministic_flight():
 def test_lockstep_runs_are_deterministic():
     """Same seed, same client law: the OFFBOARD part of two lockstep runs is bit-identical
     (times relative to the OFFBOARD entry; the streams run on the simulation clock's grid)."""
-    a, b = _deterministic_flight(), _deterministic_flight()
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as pool:  # two independent mocks at once
+        a, b = (f.result() for f in [pool.submit(_deterministic_flight) for _ in range(2)])
     n = min(len(a), len(b))
     assert n > 500
     a[:, 0] -= a[0, 0]

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import signal
 import socket
@@ -88,13 +87,16 @@ class MockFCU:
         Where the mock sends the offboard API link (our ``udpin`` port).
     workdir : path
         Holds the ready file and the mock's output (``mock.log``).
+    extra_args : sequence of str
+        More options for ``python -m mock_fcu`` (e.g. ``--stats-file PATH``).
 
     The child runs in its own session, so a Ctrl-C in the terminal reaches the client only (which
     then commands Hold / Land through the still running mock).
     """
 
-    def __init__(self, config, api_port: int, workdir: str | Path):
+    def __init__(self, config, api_port: int, workdir: str | Path, extra_args=()):
         self.config = config
+        self.extra_args = list(extra_args)
         self.api_port = int(api_port)
         #: where the mock's GCS link sends (a free port nobody listens on: the flight has no GCS;
         #: PX4 SITL's 14550 would mix two flights side by side on one QGroundControl)
@@ -125,7 +127,7 @@ class MockFCU:
             argv.append("--lockstep")
         if m.noise:
             argv.append("--noise")
-        return argv
+        return argv + self.extra_args
 
     def start(self, timeout: float = 20.0) -> dict:
         """Start the mock and wait for its ready file; returns its content (the bound ports).
@@ -273,6 +275,10 @@ def run(args: argparse.Namespace) -> int:
 
     if result.run_dir is None:
         # nothing flew and nothing was logged: one line
+        if result.status.startswith("aborted: "):
+            print(f"offboard fly: interrupted ({result.status.removeprefix('aborted: ')}) before the flight",
+                  file=sys.stderr)
+            return 130
         raise CommandError(result.status.removeprefix("error: "))
     from offboard.flight.export import export_csv
 

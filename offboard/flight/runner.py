@@ -18,7 +18,8 @@
 - ARM, OFFBOARD: COMMAND_LONG with ack and retries; then the HEARTBEAT must confirm.
 - TAKEOFF: the same law (:class:`~offboard.flight.controller.FlightController`) tracks a ramp
   (``trajectory.takeoff_speed``) from where the vehicle stands to the start point; SETTLE
-  holds the start point for ``flight.settle_time``; EXPERIMENT flies the trajectory for
+  holds the start point for ``flight.settle_time`` and until the vehicle is within 5 cm of it
+  and slower than 0.1 m/s (at most 10 s more); EXPERIMENT flies the trajectory for
   ``flight.duration``; LAND brakes a vehicle still in motion (2 m/s^2: a circle ends at speed),
   then descends in OFFBOARD at the take-off speed (or, with ``landing="command"``, commands
   AUTO.LAND) until the vehicle is on the ground, then idles the rotors and disarms.
@@ -54,7 +55,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TextIO
 
 from offboard.flight.controller import FlightController, quat_to_rows, rows_to_euler
 from offboard.flight.log import COLUMNS, FlightLog
@@ -66,6 +67,8 @@ __all__ = ["Phase", "RunResult", "FlightRunner", "FLYING", "run_flight", "MAV_LA
 _NAN = math.nan
 MAV_LANDED_STATE_ON_GROUND = 1
 _BRAKE = 2.0  # m/s^2, deceleration of LAND when the experiment ends in motion
+_SETTLED_M = 0.05  # m: SETTLE ends (after flight.settle_time) within this of the start point ...
+_SETTLED_MS = 0.1  # m/s: ... and slower than this
 
 
 class Phase(str, enum.Enum):
@@ -192,10 +195,13 @@ class FlightRunner:
         self._fence_lo = tuple(float(v) for v in s.geofence_min)
         self._fence_hi = tuple(float(v) for v in s.geofence_max)
         self.log: FlightLog | None = None
+        self._logging = False
         self.events: list = []
         self._lock = threading.RLock()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread = None
+        self._main_task = None
+        self._interrupted_connect = None
         self._wake: asyncio.Event | None = None
         self._phase = Phase.CONNECT
         self._t0: float | None = None  # vehicle time of the first state (log t = 0)
@@ -318,7 +324,7 @@ class FlightRunner:
             t_sent = time.perf_counter()
             if self.latency_probe is not None and (cmd is not None or phase in _IDLE):
                 self.latency_probe.append(t_sent - s.t_rx)
-            if self.log is not None:
+            if self._logging:
                 self.log.append_values(self._row(s, t, cmd, phase, t_start, t_sent))
 
     def _row(self, s, t, cmd, phase, t_start, t_sent) -> tuple:
@@ -377,9 +383,22 @@ class FlightRunner:
                 sp = self._hold_sp
         elif phase is Phase.SETTLE:
             sp = self._hold_sp
-            if tp >= self.config.flight.settle_time:
+            settle = self.config.flight.settle_time
+            if tp >= settle:
+                # settled: within 5 cm of the start point and slower than 0.1 m/s (the experiment
+                # starts from rest, as the thesis's); at most 10 s more, then go on and say so
+                d = math.dist(s.p, sp.p_d)
+                speed = math.sqrt(s.v[0] ** 2 + s.v[1] ** 2 + s.v[2] ** 2)
+                if not (d < _SETTLED_M and speed < _SETTLED_MS):
+                    if tp < settle + 10.0:
+                        sp = self._hold_sp
+                        cmd = ctrl.step(s, 0.0, dt, setpoint=sp)
+                        self._last_err = d
+                        return cmd
+                    self._event("WARNING", f"not settled after {tp:.1f} s ({d * 100:.1f} cm, {speed:.2f} m/s)")
                 self._set_phase(Phase.EXPERIMENT, f"{self.config.trajectory.kind}, "
-                                                  f"{self.config.flight.duration:g} s")
+                                                  f"{self.config.flight.duration:g} s, starting "
+                                                  f"{d * 100:.1f} cm from the start point")
                 self._exp_t0 = s.t
                 sp = ctrl.trajectory(0.0)
         elif phase is Phase.EXPERIMENT:
@@ -387,8 +406,8 @@ class FlightRunner:
             if te >= self.config.flight.duration:
                 last = ctrl.trajectory(self.config.flight.duration)
                 self._start_landing(s, last)
-                if self._phase is not Phase.LAND:
-                    return None
+                if self._land_from is None:
+                    return None  # landing = "command": AUTO.LAND flies it
                 sp = self._land_setpoint(0.0)
             else:
                 sp = ctrl.trajectory(te)
@@ -467,14 +486,27 @@ class FlightRunner:
             return
         phase = Phase.ABORT_LAND if action == "land" else Phase.ABORT_HOLD
         self._pending_abort = _Abort(reason, action)
-        self.transport.stop_setpoints()
+        self._stop_setpoints()
         self._set_phase(phase, f"{reason}: setpoints stopped, commanding {'LAND' if action == 'land' else 'HOLD'}")
+
+    def _stop_setpoints(self) -> None:
+        """``transport.stop_setpoints()`` in an executor thread: never under our lock, never in a
+        MAVSDK callback (a MAVSDK call there could wait for the thread it runs on)."""
+        loop, tr = self._loop, self.transport
+        if loop is None:
+            tr.stop_setpoints()
+            return
+        loop.call_soon_threadsafe(lambda: loop.run_in_executor(None, tr.stop_setpoints))
 
     def _interrupt(self, signame: str) -> None:
         self._interrupts += 1
         if self._interrupts > 1:
             self._event("INTERRUPT", f"second {signame}: ending now")
             self._notify()
+            return
+        if self._phase is Phase.CONNECT and self._main_task is not None:
+            self._interrupted_connect = f"{signame} received"
+            self._main_task.cancel()  # nothing flies yet: stop waiting for the heartbeat
             return
         with self._lock:
             self._begin_abort(f"{signame} received", self.config.safety.on_interrupt)
@@ -546,7 +578,7 @@ class FlightRunner:
                     with self._lock:
                         if self._phase in FLYING:
                             self._pending_abort = _Abort(f"the vehicle left OFFBOARD (now {tr.status.mode})", "none")
-                            tr.stop_setpoints()
+                            self._stop_setpoints()
                             self._set_phase(Phase.ABORT_HOLD if tr.status.mode == "HOLD" else Phase.ABORT_LAND,
                                             f"the vehicle left OFFBOARD by itself (now {tr.status.mode}): "
                                             "setpoints stopped, not fighting it")
@@ -562,6 +594,7 @@ class FlightRunner:
         tr = self.transport
         meta = {"link_info": tr.describe(), **self.meta}
         self.log = FlightLog(self.config, self.log_root, link=tr.url, transport=tr.name, mock=self.mock, meta=meta)
+        self._logging = True
         for t, state, msg in self.events:
             self.log.event(state, msg, t=t)
 
@@ -569,6 +602,7 @@ class FlightRunner:
         """Fly the flight; never raises for a flight problem (see :class:`RunResult`)."""
         self._loop = asyncio.get_running_loop()
         self._loop_thread = threading.get_ident()
+        self._main_task = asyncio.current_task()
         self._wake = asyncio.Event()
         installed = []
         if self.handle_signals:
@@ -592,6 +626,11 @@ class FlightRunner:
                 await self._offboard()
                 await self._flight()
                 await self._disarm()
+            except asyncio.CancelledError:
+                if self._interrupted_connect is None:
+                    raise
+                status, code = f"aborted: {self._interrupted_connect}", 1
+                self._event("FAILED", f"{self._interrupted_connect} while connecting")
             except _Abort as a:
                 status, code = await self._handle_abort(a)
             except _Fail as exc:
@@ -624,6 +663,7 @@ class FlightRunner:
             run_dir = None
             if self.log is not None:
                 with self._lock:
+                    self._logging = False  # a late callback (MAVSDK's thread) must not write
                     summary = self.log.close(status=status)
                 run_dir = self.log.path
             try:
@@ -645,15 +685,36 @@ class FlightRunner:
                 self._event("ABORTED", f"vehicle in {tr.status.mode}" if tr.status.mode == mode.name
                             else f"{mode.name} accepted, the heartbeat still says {tr.status.mode}")
                 if mode is Mode.LAND and self._interrupts <= 1:
-                    # follow the landing (log rows go on) until disarmed, at most 60 s
-                    t_end = time.monotonic() + 60.0
-                    while time.monotonic() < t_end and tr.status.armed and self._interrupts <= 1:
-                        await asyncio.sleep(0.1)
-                    if not tr.status.armed:
-                        self._event("DISARMED", "the vehicle landed and disarmed")
+                    await self._follow_landing()
         elif a.action == "none":
             pass
         return f"aborted: {a.reason}", 1
+
+    async def _follow_landing(self) -> None:
+        """After AUTO.LAND: log on until the vehicle disarms (at most 60 s), or until it has
+        rested on the ground for 5 s of vehicle time still armed (then say so and stop)."""
+        tr = self.transport
+        t_end = time.monotonic() + 60.0
+        rest_since = None
+        while time.monotonic() < t_end and tr.status.armed and self._interrupts <= 1:
+            await asyncio.sleep(0.1)
+            s = self._last_state
+            if s is None:
+                continue
+            still = (abs(s.p[2] - self._z_ground) < 0.1 and max(abs(x) for x in s.v) < 0.05
+                     and max(abs(x) for x in s.w) < 0.05)
+            if not still:
+                rest_since = None
+            elif rest_since is None:
+                rest_since = s.t
+            elif s.t - rest_since >= 5.0:
+                self._event("WARNING", "on the ground for 5 s but still armed: the vehicle did not disarm by "
+                                       "itself (PX4: COM_DISARM_LAND); disarm it")
+                return
+        if not tr.status.armed:
+            self._event("DISARMED", "the vehicle landed and disarmed")
+        elif time.monotonic() >= t_end:
+            self._event("WARNING", "still armed 60 s after LAND was accepted")
 
     # ----------------------------------------------------------------- phases
     async def _connect(self) -> None:

@@ -277,6 +277,13 @@ class Transport(abc.ABC):
         self.stats = LinkStats()
         self._state: StateSample | None = None
         self._on_state: Callable[[StateSample], None] | None = None
+        # assembling samples (see _state_attitude / _state_position)
+        self._pv = None  # (vehicle time s, p, v) newest position / velocity
+        self._pending_att = None  # an attitude waiting for the position of its own tick
+        self._wait_position = True
+        self._att_rx = -math.inf  # perf_counter of the last attitude message
+        self._att_t = None
+        self._att_period = 0.004
 
     # ----------------------------------------------------------------- lifecycle
     @abc.abstractmethod
@@ -338,6 +345,49 @@ class Transport(abc.ABC):
     @abc.abstractmethod
     async def set_mode(self, mode: Mode) -> None:
         """MAV_CMD_DO_SET_MODE to a PX4 mode (:class:`Mode`)."""
+
+    # ----------------------------------------------------------------- state samples
+    def _publish(self, t: float, stamp_ms: int, p, v, q, w, t_rx: float, source: str) -> None:
+        """Deliver one complete sample (link specific: the newest-only hand-over)."""
+        raise NotImplementedError
+
+    def _state_attitude(self, t: float, stamp_ms: int, q, w, t_rx: float) -> None:
+        """An attitude sample (ATTITUDE_QUATERNION): publish it with the position of the same tick.
+
+        A vehicle sends the attitude and the position of one tick back to back, the attitude
+        first (PX4's stream order, the mock's). If the newest position is from this tick (within
+        half an attitude period) the sample is complete now; otherwise it waits for the position
+        that follows (:meth:`_state_position`). If a waiting attitude is overtaken by the next
+        one, the position stream is slower or out of phase: from then on the newest position is
+        used as it is.
+        """
+        self._att_rx = t_rx
+        if self._att_t is not None and 0.0 < t - self._att_t < 0.1:
+            self._att_period += 0.1 * (t - self._att_t - self._att_period)
+        self._att_t = t
+        pv = self._pv
+        if pv is None:
+            return  # no position yet: not a complete state
+        if pv[0] >= t - max(5e-4, 0.5 * self._att_period) or not self._wait_position:
+            self._pending_att = None
+            self._publish(t, stamp_ms, pv[1], pv[2], q, w, t_rx, "ATTITUDE_QUATERNION")
+        elif self._pending_att is not None:
+            self._wait_position = False
+            self._pending_att = None
+            self._publish(t, stamp_ms, pv[1], pv[2], q, w, t_rx, "ATTITUDE_QUATERNION")
+        else:
+            self._pending_att = (t, stamp_ms, q, w, t_rx)
+
+    def _state_position(self, t: float, p, v) -> None:
+        """A position / velocity sample (LOCAL_POSITION_NED or ODOMETRY), NED; completes a waiting attitude."""
+        pv = self._pv
+        if pv is not None and t < pv[0] - 5e-4:
+            return  # older than what we have
+        self._pv = (t, p, v)
+        pa = self._pending_att
+        if pa is not None and t >= pa[0] - max(5e-4, 0.5 * self._att_period):
+            self._pending_att = None
+            self._publish(pa[0], pa[1], p, v, pa[2], pa[3], pa[4], "ATTITUDE_QUATERNION")
 
     # ----------------------------------------------------------------- helpers
     @property

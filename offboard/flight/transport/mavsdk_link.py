@@ -25,10 +25,10 @@ Facts of the binding this module is built around (read in ``site-packages/mavsdk
   failsafe never sees the loss;
 - MAVSDK v4 has no message signing.
 
-State samples, as the pymavlink link: one per ATTITUDE_QUATERNION (received whole through
-``MavlinkDirect``, as JSON: the telemetry plugin splits it into two callbacks), with the
-position and velocity of the newest LOCAL_POSITION_NED (``position_velocity_ned``) or ODOMETRY;
-ODOMETRY alone when no ATTITUDE_QUATERNION arrives. The stream intervals of the state messages
+State samples, as the pymavlink link: one per ATTITUDE_QUATERNION, with the position and
+velocity of the LOCAL_POSITION_NED of the same tick (both received whole through
+``MavlinkDirect``, as JSON: the telemetry plugin splits the attitude into two callbacks and
+drops the position's time); ODOMETRY alone when no ATTITUDE_QUATERNION arrives. The stream intervals of the state messages
 are requested back to back (``MavlinkDirect.send_command_async``) so that they share a phase.
 
 Where the state callback runs (``callback_thread``): ``True`` (default) calls the client's
@@ -41,6 +41,7 @@ the pending one).
 from __future__ import annotations
 
 import asyncio
+import atexit
 import ctypes
 import json
 import math
@@ -136,8 +137,6 @@ class MavsdkLink(Transport):
         self._pending_lock = threading.Lock()
         self._pending: StateSample | None = None
         self._hb_event = None
-        self._pv = None  # (perf_counter, p, v) newest position / velocity
-        self._att_rx = -math.inf
         self._keep = []  # ctypes callbacks that must stay alive
         self._AttitudeRate = None
         self._ActuatorControl = None
@@ -168,6 +167,7 @@ class MavsdkLink(Transport):
         cfg.component_id = self.source_component
         self._mavsdk = Mavsdk(cfg)
         cfg.destroy()
+        atexit.register(self._release)  # runs before the binding's own exit hook (LIFO)
         result = await loop.run_in_executor(None, self._mavsdk.add_any_connection, self.url)
         if int(result) != 0:
             raise LinkError(f"cannot open {self.url}: MAVSDK {getattr(result, 'name', result)}")
@@ -216,11 +216,6 @@ class MavsdkLink(Transport):
         self._odom_destroy = lib.mavsdk_telemetry_odometry_destroy
         self._keep.append(cb)
 
-        cb3 = tm.PositionVelocityNedCallback(self._c_position_velocity_ned)
-        h3 = lib.mavsdk_telemetry_subscribe_position_velocity_ned(tel._require_handle(), cb3, None)
-        tel._subscriptions[h3] = (cb3, lib.mavsdk_telemetry_unsubscribe_position_velocity_ned)
-        self._keep.append(cb3)
-
         cb2 = tm.ActuatorOutputStatusCallback(self._c_actuator_output_status)
         h2 = lib.mavsdk_telemetry_subscribe_actuator_output_status(tel._require_handle(), cb2, None)
         tel._subscriptions[h2] = (cb2, lib.mavsdk_telemetry_unsubscribe_actuator_output_status)
@@ -230,20 +225,41 @@ class MavsdkLink(Transport):
         tel.subscribe_landed_state(self._on_landed_state)
         d = self._direct
         d.subscribe_message("ATTITUDE_QUATERNION", self._on_attitude_quaternion)
+        d.subscribe_message("LOCAL_POSITION_NED", self._on_local_position_ned)
         d.subscribe_message("HEARTBEAT", self._on_heartbeat)
         d.subscribe_message("SYS_STATUS", self._on_sys_status)
         d.subscribe_message("STATUSTEXT", self._on_statustext)
 
-    async def close(self) -> None:
-        if self._closed:
-            return
+    def _release(self) -> None:
+        """Destroy plugins, system, then the Mavsdk instance, in that order (idempotent).
+
+        The binding aborts the process if a Mavsdk instance is destroyed (also at exit) while a
+        System or a plugin it handed out is still referenced.
+        """
         self._closed = True
         self._on_state = None  # no callback into plugins that are being destroyed
+        for name in ("_telemetry", "_offboard", "_action", "_direct"):
+            plugin = getattr(self, name)
+            setattr(self, name, None)
+            if plugin is not None:
+                plugin.destroy()
+        system, self._system = self._system, None
+        if system is not None:
+            system.destroy()
         m, self._mavsdk = self._mavsdk, None
         if m is not None:
-            # destroy() unsubscribes (waiting for a running callback): not on the loop thread's
-            # critical path, and never from a MAVSDK callback.
-            await asyncio.get_running_loop().run_in_executor(None, m.destroy)
+            m.destroy()
+        try:
+            atexit.unregister(self._release)
+        except Exception:
+            pass
+
+    async def close(self) -> None:
+        if self._mavsdk is None and self._closed:
+            return
+        # destroy() unsubscribes (waiting for a running callback): not on the loop thread, and
+        # never from a MAVSDK callback.
+        await asyncio.get_running_loop().run_in_executor(None, self._release)
 
     # ================================================================= callbacks (MAVSDK thread)
     def _on_attitude_quaternion(self, msg, _ud) -> None:
@@ -251,22 +267,19 @@ class MavsdkLink(Transport):
             t_rx = time.perf_counter()
             if msg.system_id != self.target_system or msg.component_id != 1:
                 return
-            self._att_rx = t_rx
-            pv = self._pv
-            if pv is None:
-                return
             f = json.loads(msg.fields_json)
             ms = int(f["time_boot_ms"])
-            self._publish(ms * 1e-3, ms, pv[1], pv[2], (f["q1"], f["q2"], f["q3"], f["q4"]),
-                          (f["rollspeed"], f["pitchspeed"], f["yawspeed"]), t_rx, "ATTITUDE_QUATERNION")
+            self._state_attitude(ms * 1e-3, ms, (f["q1"], f["q2"], f["q3"], f["q4"]),
+                                 (f["rollspeed"], f["pitchspeed"], f["yawspeed"]), t_rx)
         except Exception as exc:
             self._callback_error(exc)
 
-    def _c_position_velocity_ned(self, c, _ud) -> None:
+    def _on_local_position_ned(self, msg, _ud) -> None:
         try:
-            p, v = c.position, c.velocity
-            self._pv = (time.perf_counter(), (p.north_m, p.east_m, p.down_m),
-                        (v.north_m_s, v.east_m_s, v.down_m_s))
+            if msg.system_id != self.target_system or msg.component_id != 1:
+                return
+            f = json.loads(msg.fields_json)
+            self._state_position(int(f["time_boot_ms"]) * 1e-3, (f["x"], f["y"], f["z"]), (f["vx"], f["vy"], f["vz"]))
         except Exception as exc:
             self._callback_error(exc)
 
@@ -313,7 +326,7 @@ class MavsdkLink(Transport):
             p = (pb.x_m, pb.y_m, pb.z_m)
             w = (wb.roll_rad_s, wb.pitch_rad_s, wb.yaw_rad_s)
             self._odom_destroy(ctypes.byref(c))
-            self._pv = (t_rx, p, (vx, vy, vz))
+            self._state_position(t_us * 1e-6, p, (vx, vy, vz))
             if t_rx - self._att_rx > 0.2:  # no attitude stream: ODOMETRY alone is the state
                 self._publish(t_us * 1e-6, t_us // 1000, p, (vx, vy, vz), (qw, qx, qy, qz), w, t_rx, "ODOMETRY")
         except Exception as exc:  # an exception must not vanish in the binding's print()

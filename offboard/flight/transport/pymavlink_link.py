@@ -37,10 +37,16 @@ import collections
 import math
 import os
 import socket
+import struct
 import time
 from typing import Sequence
 
 from pymavlink.dialects.v20 import common as mavlink2
+
+try:  # pymavlink's own CRC accelerator (CRC-16/MCRF4XX, the MAVLink checksum)
+    from fastcrc.crc16 import mcrf4xx as _crc
+except ImportError:  # pragma: no cover - then every message goes through pymavlink's parser
+    _crc = None
 
 from .base import (
     CommandRejected,
@@ -53,7 +59,7 @@ from .base import (
     px4_mode_name,
 )
 
-__all__ = ["PymavlinkLink", "COMMAND_TIMEOUT", "COMMAND_RETRIES"]
+__all__ = ["PymavlinkLink", "COMMAND_TIMEOUT", "COMMAND_RETRIES", "FastCodec"]
 
 #: ack wait per try (s) and number of tries, as MAVSDK's MavlinkCommandSender
 COMMAND_TIMEOUT = 0.5
@@ -74,6 +80,70 @@ _ATTITUDE_IGNORE = 128  # SET_ATTITUDE_TARGET type_mask: use the body rates and 
 _Q_UNUSED = (1.0, 0.0, 0.0, 0.0)
 #: ODOMETRY child frames whose velocity is already in world (local) axes; any other is body
 _WORLD_VELOCITY_FRAMES = (1, 20)  # MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD
+
+
+class FastCodec:
+    """MAVLink 2 frames of the control loop's own messages, without pymavlink's general machinery.
+
+    pymavlink's byte-by-byte parser costs about 10 us per message and its packer 5 us, most of
+    the link's CPU at 250 Hz. For the messages of every control step (ATTITUDE_QUATERNION,
+    LOCAL_POSITION_NED, ACTUATOR_OUTPUT_STATUS in; SET_ATTITUDE_TARGET,
+    SET_ACTUATOR_CONTROL_TARGET out) this does the same with one ``struct`` call and the same
+    CRC (CRC-16/MCRF4XX over header, payload and the message's CRC_EXTRA, with ``fastcrc`` as
+    pymavlink uses it): the payload layout, length and CRC_EXTRA are taken from pymavlink's
+    generated message classes, trailing zeros are truncated (MAVLink 2) and restored, so the
+    bytes are the ones pymavlink would produce and accept (tests compare both). Signed frames,
+    MAVLink 1, several messages per datagram and a bad CRC go to pymavlink's parser.
+    """
+
+    IN = (mavlink2.MAVLink_attitude_quaternion_message, mavlink2.MAVLink_local_position_ned_message,
+          mavlink2.MAVLink_actuator_output_status_message)
+    OUT = (mavlink2.MAVLink_set_attitude_target_message, mavlink2.MAVLink_set_actuator_control_target_message)
+
+    def __init__(self, mav) -> None:
+        self.mav = mav
+        self.available = _crc is not None
+        #: msg id -> (struct, wire size, CRC_EXTRA byte)
+        self.decoders = {c.id: (c.unpacker, c.unpacker.size, bytes((c.crc_extra,))) for c in self.IN}
+        self._enc = {c.id: (c.unpacker, bytes((c.crc_extra,))) for c in self.OUT}
+        self._hdr = struct.Struct("<BBBBBBBHB")
+
+    def decode(self, data: bytes):
+        """The field values (pymavlink's ``ordered_fieldnames`` order, arrays flat) of one unsigned
+        MAVLink 2 frame of a message in :attr:`IN`, or None if the frame is not one / its CRC fails."""
+        plen = data[1]
+        dec = self.decoders.get(data[7] | data[8] << 8 | data[9] << 16)
+        if dec is None or len(data) != 12 + plen or data[2] & 1:
+            return None
+        st, size, extra = dec
+        end = 10 + plen
+        if _crc(extra, _crc(data[1:end])) != (data[end] | data[end + 1] << 8):
+            return None
+        payload = data[10:end]
+        if plen < size:
+            payload += bytes(size - plen)
+        elif plen > size:
+            payload = payload[:size]
+        return st.unpack(payload)
+
+    def encode(self, msg_id: int, *values) -> bytes:
+        """One unsigned MAVLink 2 frame of a message in :attr:`OUT` from its values in wire order."""
+        st, extra = self._enc[msg_id]
+        payload = st.pack(*values).rstrip(b"\0") or b"\0"
+        mav = self.mav
+        seq = mav.seq
+        mav.seq = (seq + 1) & 0xFF
+        hdr = self._hdr.pack(0xFD, len(payload), 0, 0, seq, mav.srcSystem, mav.srcComponent,
+                             msg_id & 0xFFFF, msg_id >> 16)
+        crc = _crc(extra, _crc(payload, _crc(hdr[1:])))
+        return hdr + payload + bytes((crc & 0xFF, crc >> 8))
+
+
+_ID_AQ = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+_ID_LPOS = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_ID_AOS = mavlink2.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS
+_ID_SAT = mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
+_ID_SACT = mavlink2.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET
 
 
 def _msg_id(name: str) -> int:
@@ -117,9 +187,6 @@ class PymavlinkLink(Transport):
         self._hb_handle: asyncio.TimerHandle | None = None
         self._acks: dict[int, collections.deque] = {}  # command id -> FIFO of futures
         self._closed = False
-        # newest position / velocity: (vehicle time s, p, v), from LOCAL_POSITION_NED or ODOMETRY
-        self._pv = None
-        self._att_rx = -math.inf  # perf_counter of the last ATTITUDE_QUATERNION
         self._last_t = -math.inf
         self._seq = 0
         self._handlers = {
@@ -135,6 +202,9 @@ class PymavlinkLink(Transport):
             mavlink2.MAVLINK_MSG_ID_STATUSTEXT: self._on_statustext,
         }
         self._fresh: StateSample | None = None
+        self.codec = FastCodec(self.mav)
+        self._fast_in = {_ID_AQ: self._fast_attitude, _ID_LPOS: self._fast_local_position,
+                         _ID_AOS: self._fast_actuator_output_status}
 
     # ================================================================= lifecycle
     async def connect(self, timeout: float) -> None:
@@ -289,9 +359,16 @@ class PymavlinkLink(Transport):
             except (BlockingIOError, OSError):
                 pass
 
+    def _pack(self, msg) -> bytes:
+        """pymavlink's pack (and signature) with the sequence number advanced, as ``MAVLink.send`` does."""
+        mav = self.mav
+        buf = msg.pack(mav)
+        mav.seq = (mav.seq + 1) & 0xFF
+        return buf
+
     def send_message(self, msg) -> None:
         """Pack (and sign if enabled) one pymavlink message and send it to the vehicle."""
-        self._write(msg.pack(self.mav))
+        self._write(self._pack(msg))
 
     def _heartbeat_tick(self) -> None:
         if self._closed:
@@ -311,10 +388,14 @@ class PymavlinkLink(Transport):
         if not (math.isfinite(p) and math.isfinite(q) and math.isfinite(r)):
             p = q = r = 0.0
         th = 0.0 if not math.isfinite(th) else (0.0 if th < 0.0 else (1.0 if th > 1.0 else th))
-        msg = self.mav.set_attitude_target_encode(
-            int(stamp_ms) & 0xFFFFFFFF, self.target_system, self.target_component, _ATTITUDE_IGNORE,
-            _Q_UNUSED, p, q, r, th)
-        self._write(msg.pack(self.mav))
+        if self.codec.available and self.mav.signing.secret_key is None:
+            self._write(self.codec.encode(_ID_SAT, int(stamp_ms) & 0xFFFFFFFF, 1.0, 0.0, 0.0, 0.0, p, q, r, th,
+                                          self.target_system, self.target_component, _ATTITUDE_IGNORE))
+        else:
+            msg = self.mav.set_attitude_target_encode(
+                int(stamp_ms) & 0xFFFFFFFF, self.target_system, self.target_component, _ATTITUDE_IGNORE,
+                _Q_UNUSED, p, q, r, th)
+            self._write(self._pack(msg))
         self.stats.tx_setpoints += 1
 
     def send_torque_setpoint(self, torque: Sequence[float], thrust: float, stamp_ms: int) -> None:
@@ -330,9 +411,13 @@ class PymavlinkLink(Transport):
             c[i] = 0.0 if not math.isfinite(v) else (-1.0 if v < -1.0 else (1.0 if v > 1.0 else v))
         th = float(thrust)
         c[3] = 0.0 if not math.isfinite(th) else (0.0 if th < 0.0 else (1.0 if th > 1.0 else th))
-        msg = self.mav.set_actuator_control_target_encode(
-            int(stamp_ms) * 1000, 0, self.target_system, self.target_component, c)
-        self._write(msg.pack(self.mav))
+        if self.codec.available and self.mav.signing.secret_key is None:
+            self._write(self.codec.encode(_ID_SACT, int(stamp_ms) * 1000, *c, 0, self.target_system,
+                                          self.target_component))
+        else:
+            msg = self.mav.set_actuator_control_target_encode(
+                int(stamp_ms) * 1000, 0, self.target_system, self.target_component, c)
+            self._write(self._pack(msg))
         self.stats.tx_setpoints += 1
 
     # ================================================================= commands
@@ -419,6 +504,8 @@ class PymavlinkLink(Transport):
         handlers = self._handlers
         stats = self.stats
         tsys = self.target_system
+        fast = self._fast_in if (self.codec.available and self.mav.signing.secret_key is None) else None
+        decode = self.codec.decode
         while True:
             try:
                 if self._sock is not None:
@@ -446,9 +533,20 @@ class PymavlinkLink(Transport):
             if n > 8 and self._sock is not None:
                 b0 = data[0]
                 if b0 == 0xFD and n == 12 + data[1] + (13 if data[2] & 1 else 0):
-                    if (data[7] | data[8] << 8 | data[9] << 16) not in handlers or data[5] != tsys:
+                    mid = data[7] | data[8] << 8 | data[9] << 16
+                    if mid not in handlers or data[5] != tsys:
                         stats.rx_skipped += 1
                         continue
+                    if fast is not None and data[6] == 1:
+                        h = fast.get(mid)
+                        if h is not None:
+                            vals = decode(data)
+                            if vals is not None:
+                                stats.rx_messages += 1
+                                h(vals, t_rx)
+                                if addr is not None and self.scheme == "udpin":
+                                    self._peer = addr
+                                continue
                 elif b0 == 0xFE and n == 8 + data[1]:
                     if data[5] not in handlers or data[3] != tsys:
                         stats.rx_skipped += 1
@@ -503,26 +601,31 @@ class PymavlinkLink(Transport):
         t_us = m.time_usec
         t = t_us * 1e-6
         p, v = (m.x, m.y, m.z), (vx, vy, vz)
-        pv = self._pv
-        if pv is None or t >= pv[0]:
-            self._pv = (t, p, v)
+        self._state_position(t, p, v)
         if t_rx - self._att_rx > 0.2:  # no attitude stream: ODOMETRY alone is the state
             self._publish(t, t_us // 1000, p, v, (qw, qx, qy, qz),
                           (m.rollspeed, m.pitchspeed, m.yawspeed), t_rx, "ODOMETRY")
 
     def _on_attitude(self, m, t_rx: float) -> None:
-        self._att_rx = t_rx
-        pv = self._pv
-        if pv is None:
-            return  # no position yet: not a complete state
-        self._publish(m.time_boot_ms * 1e-3, m.time_boot_ms, pv[1], pv[2], (m.q1, m.q2, m.q3, m.q4),
-                      (m.rollspeed, m.pitchspeed, m.yawspeed), t_rx, "ATTITUDE_QUATERNION")
+        self._state_attitude(m.time_boot_ms * 1e-3, m.time_boot_ms, (m.q1, m.q2, m.q3, m.q4),
+                             (m.rollspeed, m.pitchspeed, m.yawspeed), t_rx)
+
+    def _fast_attitude(self, v, t_rx: float) -> None:
+        """ATTITUDE_QUATERNION from :meth:`FastCodec.decode` (time_boot_ms, q1..q4, rates, offset)."""
+        ms = v[0]
+        self._state_attitude(ms * 1e-3, ms, (v[1], v[2], v[3], v[4]), (v[5], v[6], v[7]), t_rx)
+
+    def _fast_local_position(self, v, t_rx: float) -> None:
+        self._state_position(v[0] * 1e-3, (v[1], v[2], v[3]), (v[4], v[5], v[6]))
+
+    def _fast_actuator_output_status(self, v, t_rx: float) -> None:
+        st = self.status
+        st.motors = (v[2], v[3], v[4], v[5])
+        st.motors_time = time.monotonic()
+        st.motors_source = "ACTUATOR_OUTPUT_STATUS"
 
     def _on_local_position(self, m, t_rx: float) -> None:
-        t = m.time_boot_ms * 1e-3
-        pv = self._pv
-        if pv is None or t >= pv[0] - 5e-4:
-            self._pv = (t, (m.x, m.y, m.z), (m.vx, m.vy, m.vz))
+        self._state_position(m.time_boot_ms * 1e-3, (m.x, m.y, m.z), (m.vx, m.vy, m.vz))
 
     def _on_heartbeat(self, m, t_rx: float) -> None:
         if m.get_srcComponent() != self.target_component:
