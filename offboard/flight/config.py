@@ -254,6 +254,8 @@ KEYS: tuple[Key, ...] = (
     Key("control.position.thrust_max", "float", 0.9, "",
         "Largest collective thrust, fraction of 4 T_max x saturation (vertical axis has priority).",
         lo=0.0, lo_open=True, hi=1.0),
+    Key("control.position.drag_compensation", "boolean", True, "",
+        "Feed the airframe's drag (2.19) forward: f_d += R C_p R^T v + c_a |v| v, with the measured R, v."),
     Key("control.position.yaw_mode", "string", "step", "",
         "step: the trajectory's yaw_d goes to R_d as it is (ideal steps, as (6.5)).",
         choices=("step",)),
@@ -573,6 +575,7 @@ class PositionConfig:
     tilt_max_deg: float
     thrust_max: float
     yaw_mode: str
+    drag_compensation: bool = True
 
     @property
     def tilt_max(self) -> float:
@@ -736,7 +739,8 @@ class FlightConfig:
         p = c.position
         control["position"] = {
             "kp": list(p.kp), "kd": list(p.kd), "ki": list(p.ki), "i_limit": p.i_limit,
-            "tilt_max_deg": p.tilt_max_deg, "thrust_max": p.thrust_max, "yaw_mode": p.yaw_mode}
+            "tilt_max_deg": p.tilt_max_deg, "thrust_max": p.thrust_max, "yaw_mode": p.yaw_mode,
+            "drag_compensation": p.drag_compensation}
         traj: dict[str, Any] = {
             "kind": tr.kind, "start": list(tr.start), "start_yaw_deg": tr.start_yaw_deg,
             "takeoff_speed": tr.takeoff_speed, "smoothing": tr.smoothing,
@@ -1334,7 +1338,7 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     pt = _table(data, "control.position")
     position = PositionConfig(**{k: r.value(pt, k, f"control.position.{k}")
                                  for k in ("kp", "kd", "ki", "i_limit", "tilt_max_deg", "thrust_max",
-                                           "yaw_mode")})
+                                           "yaw_mode", "drag_compensation")})
     control = ControlConfig(
         rate_hz=rate_hz,
         setpoint_mode=r.value(t, "setpoint_mode", "control.setpoint_mode"),
