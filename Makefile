@@ -1,5 +1,5 @@
 # Two commands on a fresh machine:
-#   make demo   set up .venv and fly the main job
+#   make demo   set up .venv and fly the main job (flights/yaw135.toml on the mock FCU, both laws)
 #   make test   set up .venv and run the whole test suite
 PY      ?= python3
 VENV    ?= .venv
@@ -16,8 +16,10 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# The main job: the 135 deg yaw experiment of section 6.3.3 on the mock FCU, once with each law.
 demo: $(STAMP)
-	$(BIN)/offboard sim flights/rigidbody_spinup.toml --out logs/chapter5
+	$(BIN)/offboard fly flights/yaw135.toml --mock
+	$(BIN)/offboard fly flights/yaw135.toml --mock --law geodesic
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
