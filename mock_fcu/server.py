@@ -272,8 +272,14 @@ class Link:
         self.next_any = min(self.next_due.values()) if self.next_due else math.inf
 
     def send(self, msg) -> None:
-        """Queue a message; :meth:`flush` sends the queue as one datagram."""
-        self.send_bytes(msg.pack(self.mav))
+        """Queue a message; :meth:`flush` sends the queue as one datagram.
+
+        ``pack`` does not advance the MAVLink sequence number (``MAVLink.send`` would);
+        clients estimate link loss from its gaps, so it is advanced here.
+        """
+        frame = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.send_bytes(frame)
 
     def send_bytes(self, frame: bytes) -> None:
         """Send one packed MAVLink frame: at once (one frame per datagram), or, when
