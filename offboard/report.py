@@ -629,7 +629,7 @@ def _sec_summary(ctx: _Ctx, antx: list[Check], px4: list[Check]) -> list[str]:
     out = ["## The thesis's comparisons, checked in direction", "",
            "Each row: the two numbers of this report (A, B) and whether A < B, as the thesis found; the margin "
            "is (B - A) / max(\\|A\\|, \\|B\\|), beside the largest run-to-run difference of the same metric "
-           "measured by flying some runs twice ([Repeatability](#repeatability)). "
+           "measured by flying some runs more than once ([Repeatability](#repeatability)). "
            "Runs with the ANT-X integrator (the shipped flights):", ""]
     prim = [c for c in antx if c.d.primary]
     out.append(_checks_table(ctx, "checks", prim) if prim else "(no runs)")
@@ -884,9 +884,19 @@ def _sec_steps(ctx: _Ctx, figs, md_dir, mech: list[str]) -> list[str]:
             gap += " and " + gaps(120, "yaw120", h120, g120)
             lower = h120 < THESIS_T67[("hierarchical", 120)]
             gap += (f"; the hierarchical overshoot at 120 deg is {'below' if lower else 'above'} the thesis's "
-                    f"({h120:.1f} against {THESIS_T67[('hierarchical', 120)]:.2f} %), as the reference simulation's "
-                    f"({REFERENCE_SIM[('yaw120', 'hierarchical')][0]:.1f} %) with the same default plant")
+                    f"({h120:.1f} against {THESIS_T67[('hierarchical', 120)]:.2f} %; the reference simulation, with "
+                    f"the same default plant, has {REFERENCE_SIM[('yaw120', 'hierarchical')][0]:.1f} %)")
         txt.append(gap + ".")
+    dx = [abs(ctx.value(f"{n}_{_SHORT[law]}", _X) - REFERENCE_SIM[(n, law)][1]) for n in ("yaw30", "yaw120")
+          for law in LAWS if ctx.value(f"{n}_{_SHORT[law]}", _X) is not None]
+    if dx:
+        t = (f"max \\|x\\| is within {max(dx):.1f} cm of the reference simulation (same plant and position PID) "
+             "in every cell")
+        x30 = [ctx.value(f"yaw30_{_SHORT[law]}", _X) for law in LAWS]
+        if None not in x30 and all(x < THESIS_T68[(law, 30)] for x, law in zip(x30, LAWS)):
+            t += ("; the thesis's 30 deg values are larger for both laws (14.9 / 14.4 cm), so that difference "
+                  "belongs to its plant and position loop rather than to either attitude law")
+        txt.append(t + ".")
     txt.append("The overshoot is not an attitude-loop property alone: the hierarchical law feeds the command "
                "filter's yaw rate forward (2.23a), a short large pulse at the step, which the ANT-X rate "
                "integrator (clamp only) integrates into a yaw-torque bias that outlives the pulse; the geodesic "
@@ -957,7 +967,14 @@ def _sec_633(ctx: _Ctx, figs, md_dir) -> list[str]:
                    "(3.4 / 11.2 cm). DESIGN.md notes that this x result reverses if R_e is taken from the filtered "
                    "R_d^f instead of the unfiltered R_d (the controller uses the unfiltered one).")
     if None not in (sh, sg):
-        txt.append(f"Saturation lasts {sh:.3f} s (hierarchical) and {sg:.3f} s (geodesic) at 90 deg / 70 %.")
+        txt.append(f"Saturation lasts {sh:.3f} s (hierarchical) and {sg:.3f} s (geodesic) at 90 deg / 70 % "
+                   "(the yaw step's share: [rotor saturation at 70 %](#rotor-saturation-at-70-)).")
+    s1h, s1g = ctx.value("yaw135_hier", _SAT), ctx.value("yaw135_geo", _SAT)
+    n1h, n1g = ctx.value("yaw135_hier", "max_rotors_saturated"), ctx.value("yaw135_geo", "max_rotors_saturated")
+    if None not in (s1h, s1g, n1h, n1g):
+        txt.append(f"At 135 deg / 100 % the thesis's geodesic flight did not saturate and the hierarchical one did; here "
+                   f"the geodesic law saturates for {s1g:.3f} s with at most {n1g} rotor(s) at once, the hierarchical "
+                   f"for {s1h:.3f} s with up to {n1h}.")
     out += [" ".join(txt), ""]
     out += _figs(figs, "yaw90_sat70", md_dir) + _figs(figs, "yaw135", md_dir)
     return out
@@ -1035,7 +1052,11 @@ def _sec_investigations(ctx: _Ctx, antx: list[Check], mech_table: list[str]) -> 
     out += ["### Directions that do not hold", ""]
     und = {c.d.id for c in _undecided(ctx, failed)}
     for c in failed:
-        note = " The margin is within twice the run-to-run spread of the metric." if c.d.id in und else ""
+        if abs(c.b.value - c.a.value) <= c.resolution:
+            note = (f" The two are equal within the resolution of the metric ({c.resolution:g}"
+                    + (" s, one 250 Hz control period" if c.d.a[2] == _SAT else "") + ").")
+        else:
+            note = " The margin is within twice the run-to-run spread of the metric." if c.d.id in und else ""
         out += [f"**{c.d.id}** ({c.d.claim}): A = {c.a.text}, B = {c.b.text}.{note}", ""]
         inv = c.d.investigate
         if inv and inv.startswith("noyaw:"):
@@ -1137,7 +1158,7 @@ def _sec_repeat(ctx: _Ctx) -> list[str]:
                 "the client has answered, but the part before OFFBOARD (connect, arm, the first setpoints) runs in "
                 "real time: the lockstep sequence starts at a different phase of the telemetry stream from run to "
                 "run (the take-off starts a control step or more apart), and the difference, a fraction of a "
-                "millimetre at the experiment start, grows in the flights that excite the integrator clamp. The "
+                "millimetre at the experiment start, grows more in some flights than in others. The "
                 "report runs the mock with a lockstep timeout of "
                 f"{cmp.LOCKSTEP_TIMEOUT:g} s (with the mock's default 0.02 s a loaded machine also lets the mock "
                 "run ahead of the client, which then aborts on stale telemetry).", ""]

@@ -45,7 +45,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--integrator", metavar="I1,I2",
                    help="mock rate-controller integrator: antx (clamp only) and/or px4 (PX4 anti-windup)")
     p.add_argument("--gains", metavar="F1,F2",
-                   help="gains files from `offboard tune`; 'none' keeps the flight file's gains")
+                   help="gains files from `offboard tune`; 'none' keeps the flight file's gains (in body-rate "
+                   "mode only K_r reaches the flight: the mock's rate controller keeps the airframe's MC_* gains)")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="edit a flight-file key for every run (repeatable), e.g. --set flight.duration=4 "
                    "--set trajectory.steps[0].yaw_deg=0")

@@ -124,7 +124,18 @@ class MockFCU:
         # the flight's safety.on_breach (COM_OBL_RC_ACT 4 Land, 5 Hold; PX4's default is Position)
         argv += ["--param", f"COM_OBL_RC_ACT={4 if c.safety.on_breach == 'land' else 5}"]
         if m.lockstep:
-            argv.append("--lockstep")
+            # 0.25 s: long enough that a loaded machine never times a barrier out (the default
+            # 0.02 s did, making runs differ), short enough that a dead client is noticed.
+            argv += ["--lockstep", "--lockstep-timeout", "0.25"]
+        # A gains file from `offboard tune` holds PX4 rate-controller parameters: in body-rate
+        # mode PX4's rate loop is the inner loop, so the mock starts with them (on a real vehicle
+        # they are pushed with `offboard params push GAINS.toml`).
+        gains = getattr(c, "gains_path", None)
+        if gains:
+            from offboard.tuning.gains import read_gains
+
+            for name, value in sorted(read_gains(gains).get("px4", {}).items()):
+                argv += ["--param", f"{name}={value!r}"]
         if m.noise:
             argv.append("--noise")
         return argv + self.extra_args

@@ -8,7 +8,7 @@ drives the validation, ``offboard fly --help`` / ``offboard check`` (:func:`keys
 
 :func:`load_flight` reads a file, applies the command-line overrides
 (:data:`OVERRIDES`: ``--law``, ``--feedforward``, ``--transport``, ``--saturation``,
-``--gains``, ``--url``, ``--seed``, ``--speed``, ``--lockstep``) *before* validating, and
+``--gains``, ``--url``, ``--seed``, ``--speed``, ``--lockstep``, ``--integrator``) *before* validating, and
 returns a frozen :class:`FlightConfig`. A refused file raises :class:`FlightFileError`, whose
 ``str`` is one line, ``"FILE: KEY: REASON"``: a missing key, a wrong type, a value out of
 range, an unknown key (a typo is never ignored), an unknown law, a ``K_r`` violating
@@ -353,6 +353,7 @@ OVERRIDES: dict[str, str] = {
     "seed": "mock.seed",
     "speed": "mock.speed",
     "lockstep": "mock.lockstep",
+    "integrator": "mock.integrator",
 }
 
 _PACKAGED_AIRFRAMES = ("antx",)
@@ -380,6 +381,8 @@ def add_override_arguments(parser) -> None:
     g.add_argument("--speed", type=float, metavar="X", help="mock.speed (simulated s per wall s)")
     g.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None,
                    help="mock.lockstep")
+    g.add_argument("--integrator", metavar="MODE",
+                   help="mock.integrator: antx (the ANT-X clamp) | px4 (PX4's anti-windup)")
 
 
 def overrides_from_args(args) -> dict[str, Any]:
