@@ -6,7 +6,7 @@ VENV    ?= .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench report clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -26,6 +26,10 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
+
+# Regenerates docs/results.md and docs/figures/results/ (about 4 minutes on 2 cores).
+report: $(STAMP)
+	$(BIN)/offboard report
 
 clean:
 	rm -rf $(VENV) build *.egg-info
