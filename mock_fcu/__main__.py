@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 
@@ -90,6 +91,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="address both links bind (default 127.0.0.1; 0.0.0.0 accepts remote "
                         "clients, as PX4 SITL does)")
     g.add_argument("--sysid", type=int, default=1, help="MAVLink system id (MAV_SYS_ID, default 1)")
+    g.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing key file (64 hex characters, or a passphrase hashed "
+                        "with SHA-256 as MAVProxy does): sign everything sent and, as PX4 with a "
+                        "key, drop unsigned, wrongly signed and replayed messages (except "
+                        "RADIO_STATUS, ADSB_VEHICLE, COLLISION); see docs/reliability.md")
     g.add_argument("--ready-file", metavar="PATH",
                    help="write the bound and remote ports as JSON to PATH once listening")
     v = p.add_argument_group("vehicle")
@@ -134,6 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "datagram otherwise")
     t.add_argument("--stats-file", metavar="PATH",
                    help="write run statistics (steps, missed deadlines, CPU time) as JSON at exit")
+    p.add_argument("--profile", metavar="PATH", default=os.environ.get("MOCK_FCU_PROFILE") or None,
+                   help="profile the run with cProfile and write the stats to PATH at exit "
+                        "(pstats format; also set by the environment variable MOCK_FCU_PROFILE)")
     p.add_argument("--log-level", default="WARNING",
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="log level (default WARNING)")
     return p
@@ -157,7 +166,8 @@ def config_from_args(args: argparse.Namespace):
         lockstep=args.lockstep, lockstep_timeout=args.lockstep_timeout, duration=args.duration,
         physics_rate=args.physics_rate, control_rate=args.control_rate,
         ready_file=args.ready_file, stats_file=args.stats_file, params=dict(args.param),
-        home=args.home, batch=max(args.batch, 1), slack=max(args.slack, 0), bundle=args.bundle)
+        home=args.home, batch=max(args.batch, 1), slack=max(args.slack, 0), bundle=args.bundle,
+        signing_key=args.signing_key)
 
 
 def main(argv=None) -> int:
@@ -168,12 +178,14 @@ def main(argv=None) -> int:
     cfg = config_from_args(args)
     from offboard.vehicles.airframe import AirframeError
 
+    from offboard.signing import KeyFileError
+
     from .params import ParamError
     from .server import MockFCU
 
     try:
         fcu = MockFCU(cfg)
-    except (AirframeError, ParamError) as exc:
+    except (AirframeError, ParamError, KeyFileError) as exc:
         print(f"mock-fcu: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:
@@ -185,9 +197,18 @@ def main(argv=None) -> int:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
+    profiler = None
+    if args.profile:
+        import cProfile
+
+        profiler = cProfile.Profile()
+        profiler.enable()
     try:
         return fcu.run()
     finally:
+        if profiler is not None:
+            profiler.disable()
+            profiler.dump_stats(args.profile)
         fcu.close()
 
 

@@ -3,7 +3,9 @@
 Links (PX4 SITL ``px4-rc.mavlink``): the *offboard API* link binds local port 14580 and
 sends to 127.0.0.1:14540 (MAVSDK's ``udpin://0.0.0.0:14540``) with PX4's "onboard" default
 stream rates; the *GCS* link binds 18570 and sends to 127.0.0.1:14550 with PX4's "normal"
-rates. Each link answers whoever last sent it a datagram. One plain non-blocking UDP socket
+rates. Each link answers whoever last sent it an accepted message (decodable and, with
+``--signing-key``, correctly signed: garbage cannot divert the telemetry; see
+docs/reliability.md for the input hardening and the drop counters). One plain non-blocking UDP socket
 and one pymavlink encoder / decoder per link, in one ``select`` loop; no threads.
 
 Clock: every time field (``time_boot_ms``, ``time_usec``) and every stream schedule is the
@@ -57,6 +59,7 @@ from offboard.vehicles.airframe import Airframe, load_airframe
 
 from .params import ParamError, ParamStore, default_param_defs, MAV_PARAM_TYPE_UINT32
 from .px4_autopilot import GeoReference, SimulatedPX4
+from .signing import SigningPolicy
 from .vehicle_fsm import MavResult
 
 __all__ = ["Config", "Link", "MockFCU", "STREAMS", "PX4_VERSION"]
@@ -66,6 +69,10 @@ log = logging.getLogger("mock_fcu")
 #: Largest datagram the links send, bytes: frames are bundled up to this (Ethernet MTU minus
 #: IP and UDP headers), as PX4 bundles them up to its network buffer.
 MAX_DATAGRAM = 1472
+
+#: Longest datagram read, bytes: PX4's MavlinkReceiver reads UDP into a 1600-byte buffer;
+#: longer ones (which no MAVLink sender produces: a frame has at most 280 bytes) are dropped.
+MAX_RX_DATAGRAM = 1600
 
 #: PX4 version the mock reports: v1.14.0, official (major << 24 | minor << 16 | patch << 8 | 255).
 PX4_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | 255
@@ -159,6 +166,33 @@ _SETPOINT_IDS = frozenset((mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
 _MAG_NED = (0.216, 0.013, 0.424)
 
 
+class _BytewiseParamValue(mavlink.MAVLink_param_value_message):
+    """PARAM_VALUE whose ``param_value`` field is 4 given bytes, copied as PX4 copies them.
+
+    pymavlink packs the field from a Python float, which quiets an int32 whose bit pattern
+    is a signalling NaN; here the payload gets the raw bytes (pymavlink still adds the
+    header, CRC and, when enabled, the signature).
+    """
+
+    def __init__(self, raw: bytes, param_id: bytes, param_type: int, param_count: int, param_index: int):
+        super().__init__(param_id, struct.unpack("<f", raw)[0], param_type, param_count, param_index)
+        self._raw_value = bytes(raw)
+
+    def pack(self, mav, force_mavlink1: bool = False) -> bytes:
+        payload = self._raw_value + self.unpacker.pack(0.0, self.param_count, self.param_index,
+                                                       self._param_id_raw, self.param_type)[4:]
+        return self._pack(mav, self.crc_extra, payload, force_mavlink1=force_mavlink1)
+
+
+def _param_value_bytes(msg) -> bytes:
+    """The 4 bytes of ``param_value`` (payload offset 0) of a received PARAM_SET, as sent."""
+    buf = bytes(msg.get_msgbuf())
+    start = 10 if buf[:1] == b"\xfd" else 6  # MAVLink 2 / MAVLink 1 header
+    n = buf[1] if len(buf) > 1 else 0
+    raw = buf[start:start + min(n, 4)]
+    return raw + b"\0" * (4 - len(raw))  # MAVLink 2 strips trailing zero bytes of a payload
+
+
 @dataclass
 class Config:
     """Everything the mock is started with (the command line of ``mock-fcu``)."""
@@ -192,6 +226,9 @@ class Config:
     #: too) and sends one frame per datagram otherwise (what relays and loss tests that count
     #: datagrams expect); "on" / "off" force it
     bundle: str = "auto"
+    #: MAVLink 2 signing key file (offboard.signing.KEY_FILE_FORMAT): sign everything sent,
+    #: refuse unsigned / wrongly signed / replayed messages as PX4 does (mock_fcu.signing)
+    signing_key: str | None = None
 
 
 class Link:
@@ -206,7 +243,8 @@ class Link:
     bind, local_port : str, int
         Address and port to bind (0: ephemeral).
     remote : (str, int)
-        Where to send until a client talks to the link; then the last sender.
+        Where to send until a client talks to the link; then the sender of the last accepted
+        message (set by :meth:`MockFCU._receive`).
     sysid : int
     """
 
@@ -234,6 +272,9 @@ class Link:
         self.received = 0
         self.datagrams = 0
         self._out = bytearray()
+        #: incoming data dropped, by reason: oversized datagrams, undecodable frames / bytes
+        #: (one per BAD_DATA chunk pymavlink reports), frames cut short by the datagram's end
+        self.drops = {"oversized": 0, "bad_data": 0, "truncated": 0}
         #: several frames per datagram (PX4's UDP transport does so); see Config.bundle
         self.bundle = False
 
@@ -323,17 +364,31 @@ class Link:
             except OSError as exc:
                 log.debug("%s: recv failed: %s", self.name, exc)
                 return out
-            self.remote = addr
-            self.client = addr
+            # The reply address moves to the sender only once a message of the datagram is
+            # accepted (MockFCU._receive): garbage or refused frames cannot divert the telemetry.
+            if len(data) > MAX_RX_DATAGRAM:  # PX4 reads at most 1600 bytes of a datagram
+                self.drops["oversized"] += 1
+                continue
+            # each datagram is parsed on its own: a truncated frame must not swallow the
+            # beginning of the next datagram
+            p = self.parser
+            p.buf = bytearray()
+            p.buf_index = 0
+            p.expected_length = 8  # HEADER_LEN_V1 + 2, pymavlink's initial value
             try:
-                msgs = self.parser.parse_buffer(data)
+                msgs = p.parse_buffer(data)
             except Exception as exc:  # pymavlink raises MAVError on malformed input
                 log.debug("%s: bad datagram from %s: %s", self.name, addr, exc)
+                self.drops["bad_data"] += 1
                 continue
             for m in msgs or ():
                 if m.get_type() != "BAD_DATA":
                     self.received += 1
                     out.append((m, addr))
+                else:
+                    self.drops["bad_data"] += 1
+            if p.buf_len() > 0:  # a frame cut short at the end of the datagram: discarded
+                self.drops["truncated"] += 1
 
     def close(self) -> None:
         self.sock.close()
@@ -372,6 +427,13 @@ class MockFCU:
         for link in self.links:
             link.bundle = bundle
         self.api = self.links[0]
+        #: MAVLink 2 signing (None: off): PX4's policy, and our encoders sign (mock_fcu.signing)
+        self.signing = SigningPolicy.from_file(config.signing_key) if config.signing_key else None
+        if self.signing is not None:
+            for i, link in enumerate(self.links):
+                self.signing.setup_encoder(link.mav, link_id=i)
+        #: accepted-frame messages not acted on, by reason (the links count undecodable input)
+        self.rx_drops = {"signing": 0, "wrong_target": 0, "handler_error": 0, "non_finite": 0}
         self._socks = [l.sock for l in self.links]
         self._link_of = {l.sock: l for l in self.links}
         self._stop = False
@@ -445,6 +507,14 @@ class MockFCU:
                 "api_port": self.api.remote[1], "gcs_port": self.links[1].remote[1],
                 "sysid": self.sysid, "pid": os.getpid()}
 
+    def rx_drop_counts(self) -> dict:
+        """Incoming data dropped so far, by reason: the links' (``oversized``, ``bad_data``,
+        ``truncated``) summed, and the dispatcher's (``signing``, ``wrong_target``, ``handler_error``,
+        ``non_finite``)."""
+        out = {k: sum(l.drops[k] for l in self.links) for k in self.links[0].drops}
+        out.update(self.rx_drops)
+        return out
+
     def stop(self) -> None:
         """Ask :meth:`run` to return (safe from a signal handler)."""
         self._stop = True
@@ -473,7 +543,9 @@ class MockFCU:
                  realtime_factor=self.sim.t / wall if wall > 0 else math.nan,
                  messages_sent=sum(l.sent for l in self.links),
                  datagrams_sent=sum(l.datagrams for l in self.links),
-                 messages_received=sum(l.received for l in self.links))
+                 messages_received=sum(l.received for l in self.links),
+                 rx_drops=self.rx_drop_counts(),
+                 signing=dict(self.signing.counts) if self.signing is not None else None)
         log.info("stats: %s", json.dumps(s))
         if self.cfg.stats_file:
             Path(self.cfg.stats_file).write_text(json.dumps(s, indent=1))
@@ -530,11 +602,35 @@ class MockFCU:
             self.stats["lockstep_timeouts"] += 1
             self._barrier = False
         n = 0
-        while not self._barrier and n < 1000 and self.sim.in_offboard and not self._done():
+        sim = self.sim
+        while not self._barrier and n < 1000 and sim.in_offboard and not self._done():
+            # the steps that end before the next telemetry instant emit nothing: one call
+            quiet = self._quiet_steps(1000 - n)
+            if quiet > 0:
+                done = sim.step_many(quiet)
+                self.stats["steps"] += done
+                n += done
+                if sim.commander.has_statustexts:
+                    self._flush_texts()
+                continue
             self._step()
             n += 1
         self._busy += time.perf_counter() - t_iter
-        return self._wait(0.0)  # send the state, see what is already there
+        # send the state and wait for the answer; select returns as soon as it is there
+        return self._wait(cfg.lockstep_timeout if self._barrier else 0.0)
+
+    def _quiet_steps(self, limit: int) -> int:
+        """Physics steps (<= ``limit``) that surely end before any stream is due and before
+        ``duration``: the step ending just before a due time is left to :meth:`_step`."""
+        sim = self.sim
+        t = sim.t
+        nxt = min(link.next_any for link in self.links)
+        if self.cfg.duration is not None:
+            nxt = min(nxt, self.cfg.duration)
+        if nxt == math.inf:
+            return limit
+        # floor of the steps left (4 ms / 1 ms is 3.9999...: the 1e-6 keeps it 4), minus the last
+        return max(0, min(limit, int((nxt - t) / sim.dt + 1e-6) - 1))
 
     def _realtime_iteration(self, t_iter: float):
         """Compute the next batch when the lead over the wall clock has dropped to the slack,
@@ -849,15 +945,30 @@ class MockFCU:
     # ================================================================== receive
     def _receive(self, ready=None) -> None:
         """Handle every datagram waiting on the links in ``ready`` (default: all)."""
+        signing = self.signing
+        drops = self.rx_drops
         for link in (self.links if ready is None else [self._link_of[s] for s in ready]):
             for msg, addr in link.receive():
+                mid = msg.get_msgId()
+                if signing is not None and not signing.accept(mid, msg.get_msgbuf()):
+                    drops["signing"] += 1
+                    continue
+                # PX4 answers whoever talks to it: the reply address follows the last sender
+                # of an accepted message (with signing on: of a correctly signed one)
+                link.remote = link.client = addr
                 h = self._handlers.get(msg.get_type())
-                if h is not None:
-                    try:
-                        h(link, msg)
-                    except Exception:  # a malformed message must not stop the vehicle
-                        log.exception("handling %s from %s", msg.get_type(), addr)
-                if msg.get_msgId() in _SETPOINT_IDS and self._barrier:
+                if h is None:
+                    continue
+                ts = getattr(msg, "target_system", 0)
+                if ts != 0 and ts != self.sysid:  # addressed to another system: not ours to act on
+                    drops["wrong_target"] += 1
+                    continue
+                try:
+                    h(link, msg)
+                except Exception:  # a malformed message must not stop the vehicle
+                    drops["handler_error"] += 1
+                    log.debug("handling %s from %s", msg.get_type(), addr, exc_info=True)
+                if mid in _SETPOINT_IDS and self._barrier:
                     self._barrier = False
         if self.sim.commander.has_statustexts:
             self._flush_texts()
@@ -982,6 +1093,12 @@ class MockFCU:
         else:
             thrust = float(msg.thrust)
         yaw_ignored = bool(mask & mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+        used = ((thrust,) if thrust is not None else ()) + (tuple(msg.q) if attitude else ()) + \
+            ((msg.body_roll_rate, msg.body_pitch_rate) if rates and not attitude else ()) + \
+            ((msg.body_yaw_rate,) if not yaw_ignored else ())
+        if not all(math.isfinite(x) for x in used):
+            self.rx_drops["non_finite"] += 1  # a NaN / inf setpoint is dropped, not flown
+            return
         if attitude:
             self.sim.offboard_attitude(msg.q, thrust, math.nan if yaw_ignored else float(msg.body_yaw_rate))
         elif rates:
@@ -1033,9 +1150,8 @@ class MockFCU:
 
     # --- parameters ---
     def _param_value(self, link: Link, name: str):
-        value, ptype = self.params.encoded(name)
-        return link.mav.param_value_encode(name.encode(), value, ptype, len(self.params),
-                                           self.params.index(name))
+        raw, ptype = self.params.encoded_bytes(name)
+        return _BytewiseParamValue(raw, name.encode(), ptype, len(self.params), self.params.index(name))
 
     def _send_param_value_all(self, name: str) -> None:
         for l in self.links:
@@ -1060,9 +1176,8 @@ class MockFCU:
             name = msg.param_id
             if name == "_HASH_CHECK":
                 h = self.params.hash()
-                field = struct.unpack("<f", struct.pack("<I", h))[0]
-                link.send(link.mav.param_value_encode(b"_HASH_CHECK", field, MAV_PARAM_TYPE_UINT32,
-                                                      len(self.params), 65535))
+                link.send(_BytewiseParamValue(struct.pack("<I", h), b"_HASH_CHECK", MAV_PARAM_TYPE_UINT32,
+                                              len(self.params), 65535))
                 return
             if name not in self.params:
                 self.statustext(mavlink.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")
@@ -1077,7 +1192,7 @@ class MockFCU:
             self.statustext(mavlink.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")
             return
         try:
-            self.params.set_encoded(name, msg.param_value)
+            self.params.set_bytes(name, _param_value_bytes(msg))
         except ParamError as exc:
             self.statustext(mavlink.MAV_SEVERITY_ERROR, f"[pm] {exc}")
         self._send_param_value_all(name)

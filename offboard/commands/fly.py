@@ -138,6 +138,8 @@ class MockFCU:
                 argv += ["--param", f"{name}={value!r}"]
         if m.noise:
             argv.append("--noise")
+        if c.link.signing_key:
+            argv += ["--signing-key", c.link.signing_key]
         return argv + self.extra_args
 
     def start(self, timeout: float = 20.0) -> dict:
@@ -265,6 +267,11 @@ def run(args: argparse.Namespace) -> int:
             transport = make_transport(cfg.link.transport, url, cfg.link.target_system, cfg.link.source_system)
         except LinkError as exc:
             raise CommandError(str(exc)) from None
+        if cfg.link.signing_key:
+            # MAVLink 2 signing (pymavlink only: load_flight refuses a key with MAVSDK v4).
+            from offboard.signing import load_key
+
+            transport.setup_signing(load_key(cfg.link.signing_key))
         runner = FlightRunner(cfg, transport, args.logs, mock=bool(args.mock), meta=meta,
                               connect_timeout=args.connect_timeout, landing=args.landing)
         result = asyncio.run(runner.run())

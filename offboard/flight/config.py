@@ -183,6 +183,11 @@ KEYS: tuple[Key, ...] = (
     Key("link.target_system", "integer", 1, "", "MAVLink system id of the vehicle.", lo=1, hi=255),
     Key("link.source_system", "integer", 245, "",
         "Our MAVLink system id (component 191, MAV_COMP_ID_ONBOARD_COMPUTER).", lo=1, hi=255),
+    Key("link.signing_key", "string", None, "",
+        "MAVLink 2 signing key file: 64 hex characters (the 32-byte secret) or a passphrase "
+        "(its SHA-256 is the key, as MAVProxy). Signs what we send; unsigned or wrongly signed "
+        "telemetry is dropped; with --mock the mock gets the same key. pymavlink transport only "
+        "(MAVSDK v4 cannot sign). Relative paths as flight.airframe. See docs/reliability.md."),
     Key("link.telemetry_hz", "float", None, "Hz",
         "Rate asked for ATTITUDE_QUATERNION, ODOMETRY and LOCAL_POSITION_NED.",
         lo=0.0, lo_open=True, hi=1000.0, default_text="same as control.rate_hz"),
@@ -505,6 +510,8 @@ class LinkConfig:
     target_system: int
     source_system: int
     telemetry_hz: float
+    #: resolved absolute path of the signing key file, or None (no signing)
+    signing_key: str | None = None
 
     @property
     def parsed(self) -> LinkUrl:
@@ -760,7 +767,8 @@ class FlightConfig:
             "flight": {"name": f.name, "description": f.description, "airframe": f.airframe,
                        "duration": f.duration, "settle_time": f.settle_time},
             "link": {"url": ln.url, "transport": ln.transport, "target_system": ln.target_system,
-                     "source_system": ln.source_system, "telemetry_hz": ln.telemetry_hz},
+                     "source_system": ln.source_system, "telemetry_hz": ln.telemetry_hz,
+                     **({"signing_key": ln.signing_key} if ln.signing_key is not None else {})},
             "control": control,
             "trajectory": traj,
             "safety": {"max_tilt_deg": s.max_tilt_deg, "max_rate_deg_s": s.max_rate_deg_s,
@@ -1371,6 +1379,21 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
         source_system=r.value(t, "source_system", "link.source_system"),
         telemetry_hz=float(rate_hz if telemetry_hz is None else telemetry_hz),
     )
+    key_value = r.value(t, "signing_key", "link.signing_key")
+    if key_value is not None:
+        from offboard.signing import KeyFileError, load_key
+
+        key_path = _resolve_file(key_value, base)
+        if key_path is None:
+            raise r.err("link.signing_key", f"key file {key_value!r} not found")
+        try:
+            load_key(key_path)
+        except KeyFileError as exc:
+            raise r.err("link.signing_key", str(exc)) from None
+        if link.transport != "pymavlink":
+            raise r.err("link.signing_key", "MAVSDK v4 cannot sign MAVLink 2 messages; use "
+                                            'link.transport = "pymavlink"')
+        link = dataclasses.replace(link, signing_key=str(key_path))
     if link.target_system == link.source_system:
         raise r.err("link.source_system", f"equals link.target_system ({link.target_system}); our "
                                           "system id must differ from the vehicle's")

@@ -190,6 +190,7 @@ class LinkStats:
     rx_bytes: int = 0
     rx_bad: int = 0
     rx_skipped: int = 0  # datagrams of messages the link does not use, not decoded
+    rx_foreign: int = 0  # from another address / system / component than the vehicle's: dropped
     states: int = 0
     overwritten: int = 0  # samples replaced by a newer one before the client used them
     tx_setpoints: int = 0

@@ -15,8 +15,13 @@ What the link does for the client (PX4 / MAVSDK conventions, DESIGN.md):
   counts the retries; an IN_PROGRESS ack extends the wait without resending);
 - each SET_ATTITUDE_TARGET / SET_ACTUATOR_CONTROL_TARGET carries the ``time_boot_ms`` of the
   state it was computed from (that is how a lockstep simulator knows the client has answered);
-- optional MAVLink 2 signing (:meth:`PymavlinkLink.setup_signing`, as pymavlink's mavutil);
-  PX4 only gained signing in 2026, the mock FCU may ignore it.
+- optional MAVLink 2 signing (:meth:`PymavlinkLink.setup_signing`, as pymavlink's mavutil):
+  everything sent is signed, and incoming frames that are unsigned, wrongly signed or replayed
+  are dropped (:class:`offboard.signing.SignatureVerifier`); PX4 gained signing in 2026, the
+  mock FCU signs and verifies with ``--signing-key`` (docs/reliability.md);
+- hostile input: a datagram from another address than the vehicle's, a message from another
+  system or component, a frame that does not decode and a state with NaN / inf are dropped and
+  counted (``stats.rx_foreign``, ``stats.rx_bad``); each datagram is parsed on its own.
 
 State samples: each ATTITUDE_QUATERNION (attitude and body rates, the fast part of the state)
 triggers one sample, with the position and velocity of the newest LOCAL_POSITION_NED or
@@ -47,6 +52,8 @@ try:  # pymavlink's own CRC accelerator (CRC-16/MCRF4XX, the MAVLink checksum)
     from fastcrc.crc16 import mcrf4xx as _crc
 except ImportError:  # pragma: no cover - then every message goes through pymavlink's parser
     _crc = None
+
+from offboard.signing import SignatureVerifier, Verdict
 
 from .base import (
     CommandRejected,
@@ -144,6 +151,11 @@ _ID_LPOS = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 _ID_AOS = mavlink2.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS
 _ID_SAT = mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
 _ID_SACT = mavlink2.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET
+_ID_STATUSTEXT = mavlink2.MAVLINK_MSG_ID_STATUSTEXT
+#: udpin: datagrams from an address other than the vehicle's are dropped (counted in
+#: ``stats.rx_foreign``); the vehicle may move to a new address only after this many seconds
+#: of silence from the old one (a rebooted vehicle), s
+PEER_HOLD = 2.0
 
 
 def _msg_id(name: str) -> int:
@@ -183,6 +195,10 @@ class PymavlinkLink(Transport):
         self._stream = None  # connected TCP socket
         self._fd: int | None = None
         self._peer = None
+        self._peer_rx = -math.inf  # perf_counter time of the last message from the vehicle's address
+        self._parser = self.mav  # decoder (a separate key-less one once signing is on)
+        self._verifier: SignatureVerifier | None = None
+        self._allow_unsigned = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._hb_handle: asyncio.TimerHandle | None = None
         self._acks: dict[int, collections.deque] = {}  # command id -> FIFO of futures
@@ -335,6 +351,14 @@ class PymavlinkLink(Transport):
             epoch_offset = 1420070400
             initial_timestamp = int((max(time.time(), epoch_offset) - epoch_offset) * 100 * 1000)
         sig.timestamp = int(initial_timestamp)
+        # Incoming frames are verified by offboard.signing (signature first, then the replay
+        # check), not by pymavlink's decoder, which records a stream's timestamp before checking
+        # the signature (a forged frame could then block the vehicle's stream): the parser gets
+        # no key, and the encoder (self.mav) keeps it for signing.
+        self._parser = mavlink2.MAVLink(None, srcSystem=self.source_system, srcComponent=self.source_component)
+        self._parser.robust_parsing = True
+        self._verifier = SignatureVerifier(sig.secret_key, timestamp=sig.timestamp)
+        self._allow_unsigned = allow_unsigned_callback
 
     # ================================================================= output
     def _write(self, buf: bytes) -> None:
@@ -500,7 +524,8 @@ class PymavlinkLink(Transport):
     def _readable(self) -> None:
         """Reader callback: drain the socket, decode, then one state callback for the newest sample."""
         t_rx = time.perf_counter()
-        mav = self.mav
+        mav = self._parser
+        verifier = self._verifier
         handlers = self._handlers
         stats = self.stats
         tsys = self.target_system
@@ -527,6 +552,10 @@ class PymavlinkLink(Transport):
                 # e.g. ECONNREFUSED after an ICMP unreachable: nothing to read now.
                 break
             stats.rx_bytes += len(data)
+            if addr is not None and addr != self._peer and self._peer is not None \
+                    and (self.scheme != "udpin" or t_rx - self._peer_rx < PEER_HOLD):
+                stats.rx_foreign += 1  # not from the vehicle's address: cannot change the flight
+                continue
             # A datagram holding exactly one message we do not use is not decoded at all (PX4
             # and the mock send one message per datagram; decoding is most of the link's cost).
             n = len(data)
@@ -546,27 +575,51 @@ class PymavlinkLink(Transport):
                                 h(vals, t_rx)
                                 if addr is not None and self.scheme == "udpin":
                                     self._peer = addr
+                                    self._peer_rx = t_rx
                                 continue
                 elif b0 == 0xFE and n == 8 + data[1]:
                     if data[5] not in handlers or data[3] != tsys:
                         stats.rx_skipped += 1
                         continue
+            if self._sock is not None:  # a datagram is parsed on its own (no half frame carried over)
+                mav.buf = bytearray()
+                mav.buf_index = 0
+                mav.expected_length = 8  # HEADER_LEN_V1 + 2, pymavlink's initial value
             try:
                 msgs = mav.parse_buffer(data)
             except Exception:  # a corrupt datagram must not end the flight
                 stats.rx_bad += 1
                 continue
+            if self._sock is not None and mav.buf_len() > 0:
+                stats.rx_bad += 1  # a frame cut short by the end of the datagram
             if not msgs:
                 continue
             for m in msgs:
-                stats.rx_messages += 1
-                if m.get_srcSystem() != self.target_system:
+                mid = m.get_msgId()
+                if mid < 0:  # BAD_DATA: bad CRC, bad signature, truncated, unknown id
+                    stats.rx_bad += 1
                     continue
-                h = handlers.get(m.get_msgId())
+                if verifier is not None:
+                    v = verifier.check(m.get_msgbuf())
+                    if v != Verdict.OK and not (v == Verdict.UNSIGNED and self._allow_unsigned is not None
+                                                and self._allow_unsigned(mav, mid)):
+                        stats.rx_bad += 1  # unsigned, wrongly signed or replayed
+                        continue
+                stats.rx_messages += 1
+                if m.get_srcSystem() != tsys or (m.get_srcComponent() != self.target_component
+                                                 and mid != _ID_STATUSTEXT):
+                    stats.rx_foreign += 1  # another system / component: cannot change the flight
+                    continue
+                h = handlers.get(mid)
                 if h is not None:
-                    h(m, t_rx)
-                if addr is not None and self.scheme == "udpin" and m.get_srcComponent() == 1:
+                    try:
+                        h(m, t_rx)
+                    except Exception:  # a message that decodes but makes no sense is dropped
+                        stats.rx_bad += 1
+                        continue
+                if addr is not None and self.scheme == "udpin":
                     self._peer = addr
+                    self._peer_rx = t_rx
         s = self._fresh
         if s is not None:
             self._fresh = None
@@ -575,6 +628,11 @@ class PymavlinkLink(Transport):
                 cb(s)
 
     def _publish(self, t: float, stamp_ms: int, p, v, q, w, t_rx: float, source: str) -> None:
+        # one sum catches NaN and inf in any field (x - x is NaN for both): such a sample is dropped
+        total = t + p[0] + p[1] + p[2] + v[0] + v[1] + v[2] + q[0] + q[1] + q[2] + q[3] + w[0] + w[1] + w[2]
+        if total - total != 0.0:
+            self.stats.rx_bad += 1
+            return
         if t <= self._last_t:
             return  # not a fresh state (same or older vehicle time)
         self._last_t = t

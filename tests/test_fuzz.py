@@ -1,0 +1,306 @@
+"""Hostile input: 100,000 random and mutated MAVLink frames at the mock's and at the client's port.
+
+Both must keep running and answering, count what they dropped, and let nothing of it change
+the flight. The frames (seeded): random bytes, well-formed frames of every message id with
+random payloads and ids (valid CRC), the same with bits flipped / cut short / lengthened /
+a bogus signature block, several frames per datagram, and datagrams above 1600 bytes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import random
+import select
+import socket
+import struct
+import time
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.generator.mavcrc import x25crc
+
+N_FRAMES = 100_000
+_IDS = sorted(mavlink2.mavlink_map)
+
+
+def frame(rng: random.Random, sysid: int | None = None, compid: int | None = None, mid: int | None = None,
+          payload: bytes | None = None) -> bytes:
+    """One well-formed MAVLink 2 frame (right CRC) of message ``mid`` with a random payload."""
+    mid = rng.choice(_IDS) if mid is None else mid
+    cls = mavlink2.mavlink_map[mid]
+    if payload is None:
+        payload = rng.randbytes(rng.randint(1, cls.unpacker.size))
+    sysid = rng.randint(0, 255) if sysid is None else sysid
+    compid = rng.randint(0, 255) if compid is None else compid
+    hdr = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, rng.randint(0, 255), sysid, compid,
+                      mid & 0xFFFF, mid >> 16)
+    crc = x25crc(hdr[1:] + payload)
+    crc.accumulate(bytes((cls.crc_extra,)))
+    return hdr + payload + struct.pack("<H", crc.crc)
+
+
+def mutate(rng: random.Random, f: bytes) -> bytes:
+    """A damaged copy: bit flips, cut short, extended, a bogus signature, a bad length byte."""
+    b = bytearray(f)
+    kind = rng.randrange(5)
+    if kind == 0:
+        for _ in range(rng.randint(1, 4)):
+            i = rng.randrange(len(b))
+            b[i] ^= 1 << rng.randrange(8)
+    elif kind == 1:
+        b = b[:rng.randrange(1, len(b))]
+    elif kind == 2:
+        b += rng.randbytes(rng.randint(1, 40))
+    elif kind == 3:
+        b[2] |= 1  # flagged signed, with 13 random bytes as the "signature"
+        b += rng.randbytes(13)
+    else:
+        b[1] = rng.randint(0, 255)
+    return bytes(b)
+
+
+def hostile_datagrams(rng: random.Random, n: int, *, sysid=None, compid=None, oversized=True) -> list[bytes]:
+    """``n`` datagrams: 20 % random bytes, 30 % well-formed, 40 % damaged, 5 % several frames,
+    5 % longer than 1600 bytes (when ``oversized``)."""
+    out = []
+    for _ in range(n):
+        u = rng.random()
+        if u < 0.20:
+            d = rng.randbytes(rng.randint(0, 300))
+            if d and rng.random() < 0.5:
+                d = bytes((0xFD,)) + d[1:]
+        elif u < 0.50:
+            d = frame(rng, sysid, compid)
+        elif u < 0.90:
+            d = mutate(rng, frame(rng, sysid, compid))
+        elif u < 0.95 or not oversized:
+            d = b"".join(mutate(rng, frame(rng, sysid, compid)) if rng.random() < 0.5 else frame(rng, sysid, compid)
+                         for _ in range(rng.randint(2, 6)))
+        else:
+            d = rng.randbytes(rng.randint(1601, 8000))
+        out.append(d)
+    return out
+
+
+def reference_count(datagrams: list[bytes]) -> tuple[int, int, int]:
+    """(messages, datagrams with no message, oversized) as a fresh pymavlink parser per
+    datagram sees them (pymavlink is the reference decoder)."""
+    mav = mavlink2.MAVLink(None)
+    mav.robust_parsing = True
+    good = empty = big = 0
+    for d in datagrams:
+        if len(d) > 1600:
+            big += 1
+            continue
+        mav.buf, mav.buf_index, mav.expected_length = bytearray(), 0, 8
+        try:
+            msgs = [m for m in (mav.parse_buffer(d) or []) if m.get_type() != "BAD_DATA"]
+        except Exception:
+            msgs = []
+        good += len(msgs)
+        empty += not msgs
+    return good, empty, big
+
+
+# ============================================================================ the mock FCU
+def _recv_all(sock, rx, into: list) -> None:
+    while True:
+        try:
+            data, _ = sock.recvfrom(65535)
+        except BlockingIOError:
+            return
+        for m in rx.parse_buffer(data) or []:
+            if m.get_type() != "BAD_DATA":
+                into.append(m)
+
+
+def _ask_param(sock, mav, rx, to, name: bytes, timeout: float = 2.0):
+    """PARAM_REQUEST_READ; the PARAM_VALUE answer (or None). Everything received is drained."""
+    sock.sendto(mav.param_request_read_encode(1, 1, name, -1).pack(mav), to)
+    end = time.monotonic() + timeout
+    got: list = []
+    while time.monotonic() < end:
+        select.select([sock], [], [], 0.05)
+        _recv_all(sock, rx, got)
+        for m in got:
+            if m.get_type() == "PARAM_VALUE" and m.param_id == name.decode():
+                return m
+    return None
+
+
+@pytest.mark.slow
+def test_mock_survives_100k_hostile_frames_and_counts_them():
+    from mock_fcu.testing import running_mock
+
+    rng = random.Random(20261213)
+    grams = hostile_datagrams(rng, N_FRAMES)
+    good, empty, big = reference_count(grams)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    sock.bind(("127.0.0.1", 0))
+    sock.setblocking(False)
+    mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    rx = mavlink2.MAVLink(None)
+    rx.robust_parsing = True
+    pings = 0
+    try:
+        with running_mock(api_port=sock.getsockname()[1]) as mock:
+            api = ("127.0.0.1", mock.api_local_port)
+            assert _ask_param(sock, mav, rx, api, b"MAV_SYS_ID") is not None
+            pings += 1
+            t0 = time.perf_counter()
+            for k in range(0, len(grams), 400):
+                for d in grams[k:k + 400]:
+                    sock.sendto(d, api)
+                # flow control: the answer comes after every datagram before it was handled,
+                # so the mock's socket buffer never overflows (the counts below are exact)
+                pv = _ask_param(sock, mav, rx, api, b"MAV_SYS_ID")
+                pings += 1
+                assert pv is not None, f"no answer after {k + 400} datagrams"
+            t_fuzz = time.perf_counter() - t0
+            assert mock.proc.poll() is None
+            # still the same vehicle, still streaming
+            pv = _ask_param(sock, mav, rx, api, b"MAV_SYS_ID")
+            pings += 1
+            assert struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == 1  # PX4's int32 bytewise
+            got: list = []
+            end = time.monotonic() + 1.5
+            while time.monotonic() < end:
+                select.select([sock], [], [], 0.05)
+                _recv_all(sock, rx, got)
+            hb = [m for m in got if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1]
+            att = [m for m in got if m.get_type() == "ATTITUDE_QUATERNION"]
+            assert len(hb) >= 1 and len(att) >= 50  # 1 Hz heartbeat, 50 Hz attitude
+            code = mock.stop()
+        stats = mock.stats()
+    finally:
+        sock.close()
+    assert code == 0
+    drops = stats["rx_drops"]
+    print(f"\n{N_FRAMES} datagrams in {t_fuzz:.2f} s: reference {good} messages, {empty} empty, {big} "
+          f"oversized; mock received {stats['messages_received']}, drops {drops}")
+    assert drops["oversized"] == big
+    # every message pymavlink finds was received (nothing lost in the socket), nothing else
+    assert stats["messages_received"] == good + pings
+    # every datagram without a message was counted as dropped at least once
+    assert drops["bad_data"] + drops["truncated"] >= empty
+    assert drops["wrong_target"] > 1000  # random target ids
+    assert stats["deadlines_missed"] / stats["steps"] < 0.5
+
+
+# ============================================================================ the client
+@pytest.mark.slow
+async def test_client_transport_survives_100k_hostile_frames_and_counts_them():
+    from offboard.flight.transport.pymavlink_link import PymavlinkLink
+
+    rng = random.Random(7)
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    hostile = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    hostile.bind(("127.0.0.1", 0))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    link = PymavlinkLink(f"udpin://127.0.0.1:{port}")
+    vmav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    to = ("127.0.0.1", port)
+
+    def hb():
+        vehicle.sendto(vmav.heartbeat_encode(2, 12, 1, 4 << 16, 3).pack(vmav), to)
+
+    states = []
+    link.on_state(states.append)
+
+    async def beat():
+        while True:
+            hb()
+            await asyncio.sleep(0.05)
+
+    task = asyncio.ensure_future(beat())
+    try:
+        await link.connect(5.0)
+        task.cancel()
+        # a state before the fuzz: one sample
+        vehicle.sendto(vmav.local_position_ned_encode(1000, 0.1, 0.2, -1.0, 0, 0, 0).pack(vmav), to)
+        vehicle.sendto(vmav.attitude_quaternion_encode(1000, 1.0, 0, 0, 0, 0, 0, 0, [0] * 4).pack(vmav), to)
+        await asyncio.sleep(0.05)
+        assert len(states) == 1
+        st0 = link.stats
+        base = (st0.rx_bad, st0.rx_foreign, st0.rx_skipped, st0.states, link.status.heartbeats)
+        # half from another address (anything, even well-formed vehicle frames), half from the
+        # vehicle's own address (link noise: damaged frames, other systems' frames, NaN states)
+        n_half = N_FRAMES // 2
+        from_hostile = hostile_datagrams(rng, n_half // 2, sysid=1, compid=1) + hostile_datagrams(rng, n_half // 2)
+        noise = []
+        while len(noise) < n_half:
+            u = rng.random()
+            if u < 0.45:
+                noise.append(mutate(rng, frame(rng, 1, 1)))
+            elif u < 0.65:
+                noise.append(rng.randbytes(rng.randint(0, 300)))
+            elif u < 0.9:
+                noise.append(frame(rng, rng.randint(2, 255), rng.randint(0, 255)))  # other systems
+            elif u < 0.95:
+                noise.append(frame(rng, 1, rng.choice((0, 2, 100, 191, 250))))  # other components of system 1
+            else:
+                nan = math.nan
+                noise.append(vmav.attitude_quaternion_encode(2000 + len(noise), nan, 0, 0, 0, nan, 0, 0,
+                                                             [0] * 4).pack(vmav))
+        noise = [d for d in noise if not _is_valid_vehicle_frame(d)]
+        t0 = time.perf_counter()
+        for k in range(0, max(len(from_hostile), len(noise)), 50):
+            for d in from_hostile[k:k + 50]:
+                hostile.sendto(d, to)
+            for d in noise[k:k + 50]:
+                vehicle.sendto(d, to)
+            await asyncio.sleep(0)  # let the reader drain (same loop)
+        await asyncio.sleep(0.1)
+        t_fuzz = time.perf_counter() - t0
+        st = link.stats
+        n_bad, n_foreign, n_skipped = st.rx_bad - base[0], st.rx_foreign - base[1], st.rx_skipped - base[2]
+        print(f"\nclient: {len(from_hostile)} hostile + {len(noise)} noise datagrams in {t_fuzz:.2f} s: "
+              f"rx_bad {n_bad}, rx_foreign {n_foreign}, rx_skipped {n_skipped}")
+        # nothing of it changed the flight: no state, no heartbeat, same mode
+        assert st.states == base[3] and len(states) == 1
+        assert link.status.heartbeats == base[4] and link.status.mode == px4_mode()
+        assert n_foreign >= len(from_hostile)  # every datagram from another address
+        assert n_bad + n_foreign + n_skipped >= len(from_hostile) + len(noise)
+        assert n_bad > 0.4 * len(noise)
+        # and it still works: a heartbeat and a new state are decoded
+        hb()
+        vehicle.sendto(vmav.local_position_ned_encode(3000, 0.5, 0.6, -1.5, 0, 0, 0).pack(vmav), to)
+        vehicle.sendto(vmav.attitude_quaternion_encode(3000, 1.0, 0, 0, 0, 0.1, 0, 0, [0] * 4).pack(vmav), to)
+        await asyncio.sleep(0.05)
+        assert link.status.heartbeats == base[4] + 1
+        assert len(states) == 2 and states[-1].stamp_ms == 3000
+        assert states[-1].p == pytest.approx((0.5, 0.6, -1.5)) and states[-1].w[0] == pytest.approx(0.1)
+    finally:
+        task.cancel()
+        await link.close()
+        vehicle.close()
+        hostile.close()
+
+
+def px4_mode() -> str:
+    from offboard.flight.transport.base import px4_mode_name
+
+    return px4_mode_name(4 << 16)
+
+
+def _is_valid_vehicle_frame(d: bytes) -> bool:
+    """True if pymavlink finds a message of system 1 component 1 (other than the NaN states we
+    send on purpose) in a datagram: such a "noise" datagram would be genuine vehicle data."""
+    mav = mavlink2.MAVLink(None)
+    mav.robust_parsing = True
+    try:
+        msgs = mav.parse_buffer(d) or []
+    except Exception:
+        return False
+    for m in msgs:
+        if m.get_type() == "BAD_DATA" or m.get_srcSystem() != 1 or m.get_srcComponent() != 1:
+            continue
+        if m.get_type() == "ATTITUDE_QUATERNION" and not math.isfinite(m.q1):
+            continue
+        return True
+    return False

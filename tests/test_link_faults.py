@@ -1,0 +1,121 @@
+"""The yaw-step flight of section 6.2.4 over a bad link (offboard.netem.Relay between the
+mock FCU and ``offboard fly``), against the same flight over a clean relay.
+
+Faults (both directions): 10 % loss, 20 ms +- 10 ms delay (uniform), 1 % duplicates. The
+flight must complete with a position error (Eq. (6.2), RMS over the experiment) within twice
+the clean run's, or else the client must have failed safe as the flight file says
+(``safety.on_breach`` / stale telemetry -> Land). The 2 s cut and the mock's offboard-loss
+failsafe are tested in tests/test_netem.py
+(``test_mock_behind_the_relay_10_percent_loss_then_a_cut_triggers_the_offboard_failsafe``).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mock_fcu.testing import free_udp_port, start_mock
+from offboard.netem import Faults, Relay
+
+REPO = Path(__file__).resolve().parents[1]
+OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+#: the issue's faults (both directions). "fifo": the delay varies but the order is kept (a radio / serial link,
+#: netem with a rate limit); "reorder": each datagram delayed independently, so datagrams
+#: 4 ms apart (250 Hz) overtake each other
+BAD_LINKS = {
+    "fifo": Faults(drop=0.10, delay=0.020, jitter=0.010, duplicate=0.01, keep_order=True),
+    "reorder": Faults(drop=0.10, delay=0.020, jitter=0.010, duplicate=0.01),
+}
+
+
+def yaw30(tmp_path: Path, name: str) -> Path:
+    """flights/yaw30.toml with the stale-telemetry timeout at 1 s instead of 0.25 s (two flights
+    side by side on a shared 2-core machine: a client starved of the CPU for 0.25 s would rightly
+    abort; 10 % loss alone makes a 0.25 s gap at 250 Hz telemetry a (0.1)^62 event)."""
+    text = (REPO / "flights" / "yaw30.toml").read_text(encoding="utf-8")
+    assert "telemetry_timeout = 0.25" in text
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text.replace("telemetry_timeout = 0.25", "telemetry_timeout = 1.0")
+                    .replace('name = "yaw30"', f'name = "{name}"'), encoding="utf-8")
+    return path
+
+
+def mock_args() -> list[str]:
+    """What ``offboard fly --mock`` gives the mock for yaw30 (offboard/commands/fly.py)."""
+    from offboard.vehicles.airframe import default_airframe_path
+
+    return ["--speed", "1.0", "--saturation", "1.0", "--seed", "1", "--airframe", str(default_airframe_path()),
+            "--integrator", "antx", "--param", "COM_OBL_RC_ACT=4"]
+
+
+def events_of(run_dir: Path) -> list[str]:
+    """The event kinds of a run's events.log, in order."""
+    return [ln.split()[2] for ln in (run_dir / "events.log").read_text().splitlines() if len(ln.split()) > 2]
+
+
+@pytest.mark.slow
+def test_yaw_step_over_loss_delay_and_duplicates_within_twice_the_clean_error(tmp_path):
+    runs = {}
+    for name, faults in (("clean", Faults()), *BAD_LINKS.items()):
+        port = free_udp_port()
+        relay = Relay(client=("127.0.0.1", port), faults=faults, seed=11)
+        relay.start_thread()
+        mock = start_mock(*mock_args(), api_port=relay.vehicle_side_port)
+        logs = tmp_path / f"logs_{name}"
+        cmd = [*OFFBOARD, "fly", str(yaw30(tmp_path, f"yaw30_{name}")), "--logs", str(logs),
+               "--url", f"udpin://127.0.0.1:{port}"]
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        runs[name] = (relay, mock, proc, logs)
+    results = {}
+    try:
+        for name, (relay, mock, proc, logs) in runs.items():
+            out, err = proc.communicate(timeout=120)
+            lines = out.strip().splitlines()
+            run_dir = Path(lines[-1]) if lines and Path(lines[-1]).is_dir() else None
+            results[name] = (proc.returncode, run_dir, err, relay.stats)
+    finally:
+        for name, (relay, mock, proc, logs) in runs.items():
+            if proc.poll() is None:
+                proc.kill()
+            mock.stop()
+            relay.close()
+    rc_c, dir_c, err_c, _ = results["clean"]
+    assert rc_c == 0 and dir_c is not None, err_c
+    clean = json.loads((dir_c / "summary.json").read_text())
+    print(f"\nclean: position error RMS {clean['pos_err_rms_cm']:.2f} cm, yaw overshoot "
+          f"{clean['yaw_overshoot_pct']:.1f} %")
+    for name in BAD_LINKS:
+        rc_b, dir_b, err_b, st = results[name]
+        assert dir_b is not None, err_b
+        print(f"{name}: exit {rc_b}; relay down {st.down.dropped}/{st.down.received} dropped "
+              f"({st.down.dropped / st.down.received:.3f}), {st.down.duplicated} duplicated, "
+              f"{st.down.reordered} reordered; up {st.up.dropped}/{st.up.received} "
+              f"({st.up.dropped / st.up.received:.3f}), {st.up.duplicated} duplicated")
+        # the faults were really applied, at their rates (binomial 4 sigma)
+        for n, k in ((st.down.received, st.down.dropped), (st.up.received, st.up.dropped)):
+            assert n > 100 and abs(k / n - 0.10) < 4 * np.sqrt(0.09 / n)
+        assert st.down.duplicated > 0
+        ev = events_of(dir_b)
+        if rc_b == 0:
+            bad = json.loads((dir_b / "summary.json").read_text())
+            print(f"  flown: position error RMS {bad['pos_err_rms_cm']:.2f} cm "
+                  f"({bad['pos_err_rms_cm'] / clean['pos_err_rms_cm']:.2f} x clean), yaw overshoot "
+                  f"{bad['yaw_overshoot_pct']:.1f} %")
+            assert ev[-2:] == ["DISARMED", "CLOSED"]
+            assert bad["pos_err_rms_cm"] <= 2.0 * clean["pos_err_rms_cm"]
+        else:
+            # failed safe by the rules: refused before arming (telemetry below 0.8 x the asked
+            # rate), or aborted in flight (safety.max_tilt_deg, stale telemetry, geofence) and
+            # landed and disarmed as safety.on_breach = "land" says
+            summary = json.loads((dir_b / "summary.json").read_text())
+            print(f"  failed safe: {summary['status']}; events {' '.join(ev)}")
+            if "ARMED" in ev:
+                assert summary["status"].startswith("aborted: ") and "ABORTED" in ev
+                assert ev[-2:] == ["DISARMED", "CLOSED"]
+            else:
+                assert summary["status"].startswith("error: state telemetry at ") and "FAILED" in ev
