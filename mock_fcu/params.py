@@ -59,6 +59,8 @@ __all__ = [
     "ParamError",
     "encode_value",
     "decode_value",
+    "encode_bytes",
+    "decode_bytes",
     "default_param_defs",
     "RATE_PARAM_NAMES",
     "OBL_ACTIONS",
@@ -115,6 +117,28 @@ def decode_value(field: float, mav_type: int) -> float | int:
         return _f32(field)
     fmt = "<i" if mav_type == MAV_PARAM_TYPE_INT32 else "<I"
     return struct.unpack(fmt, struct.pack("<f", float(field)))[0]
+
+
+def encode_bytes(value: float | int, mav_type: int) -> bytes:
+    """The four little-endian bytes PX4 puts in ``param_value`` for ``value`` of ``mav_type``.
+
+    REAL32: the single-precision float; INT32 / UINT32: the integer itself. Unlike
+    :func:`encode_value` this never goes through a Python float, so every int32 survives,
+    also those whose bit pattern is a signalling NaN as a float (-8388607..-4194305 and
+    2139095041..2143289343), which a float round trip quiets (sets bit 22).
+    """
+    if mav_type == MAV_PARAM_TYPE_REAL32:
+        return struct.pack("<f", float(value))
+    return struct.pack("<i" if mav_type == MAV_PARAM_TYPE_INT32 else "<I", int(value))
+
+
+def decode_bytes(raw: bytes, mav_type: int) -> float | int:
+    """Inverse of :func:`encode_bytes`: the value the 4 bytes of ``param_value`` carry."""
+    if len(raw) != 4:
+        raise ValueError(f"param_value is 4 bytes, got {len(raw)}")
+    if mav_type == MAV_PARAM_TYPE_REAL32:
+        return struct.unpack("<f", raw)[0]
+    return struct.unpack("<i" if mav_type == MAV_PARAM_TYPE_INT32 else "<I", raw)[0]
 
 
 @dataclass(frozen=True)
@@ -317,6 +341,11 @@ class ParamStore:
         d = self._defs[name]
         return encode_value(self._values[name], d.mav_type), d.mav_type
 
+    def encoded_bytes(self, name: str) -> tuple[bytes, int]:
+        """``(param_value bytes, param_type)`` for ``PARAM_VALUE``: the 4 bytes PX4 copies."""
+        d = self._defs[name]
+        return encode_bytes(self._values[name], d.mav_type), d.mav_type
+
     def as_dict(self) -> dict[str, float | int]:
         return dict(self._values)
 
@@ -324,8 +353,8 @@ class ParamStore:
         """CRC32 over names and value bytes (the value of PX4's ``_HASH_CHECK``)."""
         crc = 0
         for n in self._names:
-            v, t = self.encoded(n)
-            crc = zlib.crc32(n.encode() + struct.pack("<f", v), crc)
+            raw, _ = self.encoded_bytes(n)
+            crc = zlib.crc32(n.encode() + raw, crc)
         return crc & 0xFFFFFFFF
 
     # -- write -------------------------------------------------------------------------
@@ -365,3 +394,11 @@ class ParamStore:
         if d is None:
             raise ParamError(f"unknown parameter {name!r}")
         return self.set(name, decode_value(field, d.mav_type))
+
+    def set_bytes(self, name: str, raw: bytes) -> bool:
+        """Set from the 4 raw bytes of a ``PARAM_SET`` ``param_value``, read by the
+        parameter's own type whatever ``param_type`` says (PX4 copies the bytes)."""
+        d = self._defs.get(name)
+        if d is None:
+            raise ParamError(f"unknown parameter {name!r}")
+        return self.set(name, decode_bytes(bytes(raw), d.mav_type))

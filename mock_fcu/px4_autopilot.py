@@ -270,26 +270,36 @@ class _Hysteresis:
 
 
 class LandDetector:
-    """PX4's multicopter land detector (``src/modules/land_detector/MulticopterLandDetector``).
+    """PX4's multicopter land detector (``src/modules/land_detector/MulticopterLandDetector``, v1.14).
 
     Conditions, evaluated every control cycle, each then held by PX4's hysteresis (true
     only after the condition held for the delay, false at once):
 
-    * ground contact (0.35 s): ``(low thrust or commanded descent) and no vertical movement
-      and no horizontal movement``; low thrust ``T <= MPC_THR_MIN + (MPC_THR_HOVER -
-      MPC_THR_MIN) LNDMC_LOW_T_THR``; commanded descent = the position controller asks for
-      at least ``0.9 MPC_LAND_SPEED`` down; vertical movement ``|v_z| > min(0.45
-      MPC_LAND_SPEED, LNDMC_Z_VEL_MAX)``; horizontal movement ``|v_xy| > LNDMC_XY_VEL_MAX``;
+    * ground contact (0.35 s): ``low thrust and no vertical movement and no horizontal
+      movement``, where low thrust is ``T <= MPC_THR_MIN + (MPC_THR_HOVER - MPC_THR_MIN)
+      LNDMC_LOW_T_THR``; in the modes with climb-rate control (``climb_rate``: the position
+      controlled modes and OFFBOARD position / velocity / acceleration) it also needs a
+      commanded descent (``in_descend``: trajectory setpoint ``v_z >= 1.1 LNDMC_Z_VEL_MAX``)
+      until maybe-landed; vertical movement ``|v_z| > LNDMC_Z_VEL_MAX`` (2.5 times that once
+      maybe-landed), horizontal movement ``|v_xy| > LNDMC_XY_VEL_MAX``;
     * maybe landed (0.25 s): ground contact and minimal thrust
-      (``T <= MPC_THR_MIN + 0.1 (MPC_THR_HOVER - MPC_THR_MIN)``) and ``|w| <= LNDMC_ROT_MAX``;
+      (``T <= MPC_THR_MIN + 0.1 (MPC_THR_HOVER - MPC_THR_MIN)``) and a roll / pitch rate
+      ``|(p, q)| <= LNDMC_ROT_MAX`` (2.5 times that once maybe-landed; yaw is not
+      considered);
     * landed (0.3 s): maybe landed.
 
-    Disarmed, all three are true. ``T`` is the commanded collective thrust (0..1).
+    Disarmed, all three are true. ``T`` is the commanded collective thrust (0..1). While
+    ground contact holds, PX4's position controller commands the minimum thrust level (see
+    ``SimulatedPX4``), which is what lets the chain reach maybe-landed.
     """
 
     GROUND_CONTACT_DELAY = 0.35
     MAYBE_LANDED_DELAY = 0.25
     LANDED_DELAY = 0.30
+    #: PX4 ``DESCENT_TRAJECTORY_VZ_THRESHOLD`` ratio: commanded descent >= 1.1 LNDMC_Z_VEL_MAX
+    DESCENT_RATIO = 1.1
+    #: PX4 widens the vertical-speed and rotation thresholds by this once maybe-landed
+    WIDEN_MAYBE = 2.5
 
     def __init__(self, params):
         self.params = params
@@ -309,7 +319,12 @@ class LandDetector:
     def landed(self) -> bool:
         return self._landed.state
 
-    def update(self, t: float, armed: bool, v, w, thrust: float, in_descend: bool):
+    def descent_commanded(self, vz_sp: float) -> bool:
+        """PX4 ``_in_descend``: the trajectory setpoint descends at >= 1.1 LNDMC_Z_VEL_MAX (m/s)."""
+        return math.isfinite(vz_sp) and vz_sp >= self.DESCENT_RATIO * float(self.params["LNDMC_Z_VEL_MAX"])
+
+    def update(self, t: float, armed: bool, v, w, thrust: float, in_descend: bool,
+               climb_rate: bool = True):
         """One detector cycle; returns ``(ground_contact, maybe_landed, landed)``.
 
         Parameters
@@ -320,11 +335,13 @@ class LandDetector:
         v : sequence of 3 float
             Velocity, m/s, NED.
         w : sequence of 3 float
-            Body rate, rad/s.
+            Body rate, rad/s, FRD.
         thrust : float
             Commanded collective thrust, 0..1.
         in_descend : bool
-            The position controller commands a descent of at least 0.9 MPC_LAND_SPEED.
+            A descent is commanded (:meth:`descent_commanded` of the trajectory setpoint).
+        climb_rate : bool
+            PX4 ``flag_control_climb_rate_enabled``: then ground contact needs ``in_descend``.
         """
         if not armed:
             for h in (self._gc, self._maybe, self._landed):
@@ -332,16 +349,17 @@ class LandDetector:
             return True, True, True
         P = self.params
         thr_min, hover = float(P["MPC_THR_MIN"]), float(P["MPC_THR_HOVER"])
-        land_speed = 0.9 * max(float(P["MPC_LAND_SPEED"]), 0.1)
         low = thr_min + (hover - thr_min) * float(P["LNDMC_LOW_T_THR"])
         minimal = thr_min + (hover - thr_min) * 0.1
-        vmax_z = min(0.5 * land_speed, float(P["LNDMC_Z_VEL_MAX"]))
-        vert = abs(float(v[2])) > vmax_z
+        was_maybe = self._maybe.state
+        widen = self.WIDEN_MAYBE if was_maybe else 1.0
+        vert = abs(float(v[2])) > float(P["LNDMC_Z_VEL_MAX"]) * widen
         horiz = math.hypot(float(v[0]), float(v[1])) > float(P["LNDMC_XY_VEL_MAX"])
-        gc = (thrust <= low or in_descend) and not vert and not horiz
-        gc = self._gc.update(gc, t)
-        rot = math.sqrt(float(w[0]) ** 2 + float(w[1]) ** 2 + float(w[2]) ** 2) \
-            > math.radians(float(P["LNDMC_ROT_MAX"]))
+        gc = thrust <= low
+        if climb_rate and not was_maybe and not self._landed.state:
+            gc = gc and bool(in_descend)
+        gc = self._gc.update(gc and not vert and not horiz, t)
+        rot = math.hypot(float(w[0]), float(w[1])) > math.radians(float(P["LNDMC_ROT_MAX"])) * widen
         maybe = self._maybe.update(gc and thrust <= minimal and not rot, t)
         landed = self._landed.update(maybe, t)
         return gc, maybe, landed
@@ -816,14 +834,15 @@ class SimulatedPX4:
 
     def _control_cycle(self) -> None:
         t = self.t
-        st = self.mr.state
+        mr = self.mr
         cmd = self.commander
         # land detector on the last commanded thrust, then the commander
-        gc, maybe, landed = self.land.update(t, cmd.armed, st.v, st.w, self._thrust_sp, self._in_descend)
+        gc, maybe, landed = self.land.update(t, cmd.armed, mr.velocity, mr.body_rate, self._thrust_sp,
+                                             self._in_descend, self._climb_rate_control())
         cmd.update(t, landed, maybe)
         self._handle_events()
         if cmd.nav_state == NavState.AUTO_TAKEOFF and cmd.armed and self._ref.reached() \
-                and abs(st.p[2] - self._ref.target[2]) < 0.8:  # NAV_MC_ALT_RAD
+                and abs(mr.position[2] - self._ref.target[2]) < 0.8:  # NAV_MC_ALT_RAD
             cmd.takeoff_complete(t)
             self._handle_events()
         self._landed_any = maybe or landed
@@ -834,9 +853,18 @@ class SimulatedPX4:
             self._rate_sp, self._thrust_sp, self._torque_direct = (0.0, 0.0, 0.0), 0.0, None
             return
         if nav == NavState.OFFBOARD:
-            self._offboard_cycle(st)
+            if self._ob_kind is None or self._ob_kind in ("body_rate", "actuator"):
+                return  # held setpoint (or the previous mode's outputs until the first one)
+            self._offboard_cycle(mr.state)
             return
-        self._auto_cycle(nav, st, landed, maybe)
+        self._auto_cycle(nav, mr.state, landed, maybe, gc)
+
+    def _climb_rate_control(self) -> bool:
+        """PX4 ``vehicle_control_mode.flag_control_climb_rate_enabled`` of the current mode."""
+        nav = self.commander.nav_state
+        if nav in _POSITION_MODES:
+            return True
+        return nav == NavState.OFFBOARD and self._ob_kind in ("position", "velocity", "acceleration")
 
     def _offboard_cycle(self, st) -> None:
         kind = self._ob_kind
@@ -874,8 +902,18 @@ class SimulatedPX4:
                 math.radians(float(P["MC_YAWRATE_MAX"])))
         return px4_attitude_control(q, q_d, yawspeed, gains, float(P["MC_YAW_WEIGHT"]), rmax)
 
-    def _auto_cycle(self, nav: NavState, st, landed: bool, maybe: bool) -> None:
-        """Hold / Land / Takeoff / Position / Altitude / Descend / Stabilized / Manual / Acro."""
+    def _auto_cycle(self, nav: NavState, st, landed: bool, maybe: bool, ground_contact: bool = False) -> None:
+        """Hold / Land / Takeoff / Position / Altitude / Descend / Stabilized / Manual / Acro.
+
+        On the ground the position controller does what PX4's ``MulticopterPositionControl``
+        does: landed or maybe-landed, idle (zero thrust, references reset); with ground
+        contact after a flight ("flying_but_ground_contact"), no corrections: the setpoint
+        becomes an acceleration of 100 m/s^2 down with none horizontally, i.e. level at the
+        current yaw and the minimum thrust ``MPC_THR_MIN``, integrators reset. That low,
+        level thrust is what lets the land detector reach maybe-landed and landed even when
+        the vehicle touched down off its land setpoint or still yawing. The flight task keeps
+        commanding the descent meanwhile (the land detector's ``in_descend``).
+        """
         self._torque_direct = None
         q = so3.rot_to_quat(st.R)
         dtc = self.dt_control
@@ -900,10 +938,21 @@ class SimulatedPX4:
         if nav in (NavState.AUTO_LAND, NavState.DESCEND):
             ref.descend = self._land_speed(st.p[2])
             ref.target[2] = ref.p[2]
-            self._in_descend = ref.descend >= 0.9 * max(float(self.params["MPC_LAND_SPEED"]), 0.1)
         else:
             ref.descend = math.nan
+        if ground_contact and not want_takeoff:
+            # PX4 flying_but_ground_contact: level at the current yaw, MPC_THR_MIN, no integrators;
+            # the vertical reference stays at the vehicle (PX4's Land flies z by velocity only)
+            ref.p[2] = float(st.p[2])
+            self._in_descend = self.land.descent_commanded(ref.v[2])
+            self.pos_ctl.reset()
+            yaw = math.atan2(2.0 * (q[0] * q[3] + q[1] * q[2]), 1.0 - 2.0 * (q[2] * q[2] + q[3] * q[3]))
+            self._q_sp = (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
+            self._rate_sp = self._attitude(q, self._q_sp)
+            self._thrust_sp = float(self.params["MPC_THR_MIN"])
+            return
         ref.update(dtc)
+        self._in_descend = self.land.descent_commanded(ref.v[2])
         p_d, v_d, a_d = list(ref.p), list(ref.v), list(ref.acc)
         if nav in (NavState.ALTCTL, NavState.DESCEND):
             # no horizontal position control: level, horizontal force only from the z loop
@@ -925,7 +974,7 @@ class SimulatedPX4:
         self.steps += 1
         if self._motors_off:
             self._T_cmd = _ZERO4
-            self.mr.step(_ZERO4)
+            self.mr.step_rotors(0.0, 0.0, 0.0, 0.0)
             return
         tau = self._torque_direct
         if tau is None:
@@ -934,8 +983,25 @@ class SimulatedPX4:
         if self.rate.pid.anti_windup == "px4":
             pos, neg = saturation_flags(tau, tau_real)
             self.rate.set_saturation(pos, neg)
+        T = T.tolist()
         self._T_cmd = T
-        self.mr.step(T)
+        self.mr.step_rotors(T[0], T[1], T[2], T[3])
+
+    def step_many(self, n: int) -> int:
+        """Up to ``n`` physics steps in one call (for stretches without telemetry).
+
+        Stops early after a step that changed the navigation state or queued a STATUSTEXT,
+        so that the caller can react at the same step as with :meth:`step`. Returns the
+        number of steps done (at least 1 when ``n >= 1``).
+        """
+        cmd = self.commander
+        nav = cmd.nav_state
+        step = self.step
+        for i in range(n):
+            step()
+            if cmd.nav_state is not nav or cmd.has_statustexts:
+                return i + 1
+        return n
 
     def run(self, t_end: float) -> None:
         """Step until the simulation time reaches ``t_end`` (s)."""
@@ -957,8 +1023,7 @@ class SimulatedPX4:
 
     def snapshot(self) -> Snapshot:
         """Telemetry at the current instant (measurement noise when ``SIM_NOISE`` = 1)."""
-        m = self.mr.measurement()
-        q = tuple(m.q.tolist())
+        t_m, q, w_m, p_m, v_m, acc = self.mr.measurement_floats()
         w, x, y, z = q
         R = ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
              (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
@@ -968,8 +1033,7 @@ class SimulatedPX4:
         T = tuple(float(v) for v in self._T_cmd)
         inv = 1.0 / self._T_max
         return Snapshot(
-            t=self.t, q=q, w=tuple(m.w.tolist()), p=tuple(m.p.tolist()), v=tuple(m.v.tolist()),
-            accel=tuple(m.accel.tolist()), R=R, euler=euler, rotor_cmd=T,
+            t=self.t, q=q, w=w_m, p=p_m, v=v_m, accel=acc, R=R, euler=euler, rotor_cmd=T,
             rotor_frac=(T[0] * inv, T[1] * inv, T[2] * inv, T[3] * inv),
             thrust_sp=float(self._thrust_sp), rate_sp=tuple(float(v) for v in self._rate_sp),
             q_sp=tuple(self._q_sp), armed=self.commander.armed,

@@ -374,29 +374,52 @@ def test_land_detector_hysteresis_chain(params):
     states = []
     for k in range(300):
         t = t0 + k * dt
-        states.append((t - t0, *d.update(t, True, (0, 0, 0), (0, 0, 0), 0.10, False)))
+        states.append((t - t0, *d.update(t, True, (0, 0, 0), (0, 0, 0), 0.10, True)))
     first = [next(s[0] for s in states if s[i]) for i in (1, 2, 3)]
     assert first[0] == pytest.approx(0.35, abs=dt + 1e-9)
     assert first[1] == pytest.approx(0.60, abs=2 * dt + 1e-9)
     assert first[2] == pytest.approx(0.90, abs=3 * dt + 1e-9)
-    # any vertical movement ends it at once
-    assert d.update(t + dt, True, (0, 0, -0.5), (0, 0, 0), 0.10, False) == (False, False, False)
+    # vertical movement above 2.5 LNDMC_Z_VEL_MAX (the widened threshold once landed) ends it at once
+    assert d.update(t + dt, True, (0, 0, -0.7), (0, 0, 0), 0.10, False) == (False, False, False)
 
 
 def test_land_detector_thresholds(params):
+    """PX4 v1.14: with climb-rate control, ground contact = low thrust AND commanded descent
+    (>= 1.1 LNDMC_Z_VEL_MAX); without it (rates, attitude), low thrust alone; roll / pitch
+    rate (not yaw) above LNDMC_ROT_MAX blocks maybe-landed."""
     hover, tmin = params["MPC_THR_HOVER"], params["MPC_THR_MIN"]
     low = tmin + (hover - tmin) * params["LNDMC_LOW_T_THR"]
-    d = _detector(params)
-    for k in range(500):  # thrust just above the low threshold, no commanded descent
-        gc, _, _ = d.update(k * 0.004, True, (0, 0, 0), (0, 0, 0), low + 0.01, False)
-    assert not gc
-    for k in range(500, 1000):  # commanded descent and no vertical movement: ground contact
-        gc, maybe, _ = d.update(k * 0.004, True, (0, 0, 0), (0, 0, 0), low + 0.01, True)
-    assert gc and not maybe  # but not maybe-landed while the thrust is above minimal
+
+    def flying():
+        d = _detector(params)  # disarmed: all states true, as PX4 starts
+        assert d.update(0.004, True, (0, 0, -1.0), (0, 0, 0), hover, False) == (False, False, False)
+        return d
+
+    def run(thrust, descend, climb_rate=True, w=(0, 0, 0), n=500):
+        d = flying()
+        for k in range(n):
+            out = d.update(0.008 + k * 0.004, True, (0, 0, 0), w, thrust, descend, climb_rate)
+        return out
+
+    assert not run(low - 0.01, False)[0]  # low thrust, no commanded descent
+    assert not run(low + 0.01, True)[0]  # commanded descent, thrust above the low threshold
+    gc, maybe, _ = run(low - 0.01, True)
+    assert gc and not maybe  # ground contact, but not maybe-landed above minimal thrust
+    assert run(low - 0.01, False, climb_rate=False)[0]  # rate / attitude modes: thrust only
+    assert run(0.0, True, w=(0, 0, math.radians(25)))[1]  # yaw rate is not considered
+    assert not run(0.0, True, w=(math.radians(15), math.radians(15), 0))[1]  # 21 deg/s roll+pitch
+    d = LandDetector(params)
+    vz = params["LNDMC_Z_VEL_MAX"]
+    assert d.descent_commanded(1.1 * vz + 1e-6) and not d.descent_commanded(1.1 * vz - 1e-6)
+    assert not d.descent_commanded(math.nan)
+    # once maybe-landed, vertical speed and rotation thresholds widen by 2.5
+    d = flying()
+    for k in range(300):
+        d.update(0.008 + k * 0.004, True, (0, 0, 0), (0, 0, 0), 0.0, True)
+    assert d.maybe_landed
+    assert d.update(1.204, True, (0, 0, 2.0 * vz), (math.radians(40), 0, 0), 0.0, False)[1]
+    assert not d.update(1.208, True, (0, 0, 2.6 * vz), (0, 0, 0), 0.0, False)[0]
     d2 = _detector(params)
-    for k in range(500):  # rotating faster than LNDMC_ROT_MAX: not maybe-landed
-        _, maybe, _ = d2.update(k * 0.004, True, (0, 0, 0), (0, 0, math.radians(25)), 0.0, False)
-    assert not maybe
     assert d2.update(3.0, False, (0, 0, -3), (1, 1, 1), 1.0, False) == (True, True, True)  # disarmed
 
 
@@ -544,3 +567,72 @@ def test_rate_gain_change_rebuilds_the_controller_keeping_the_integrator(antx):
     assert sim.rate.anti_windup == "px4"
     P.set("SIM_SAT", 0.7)
     assert sim.mr.saturation == pytest.approx(0.7) and sim._alloc.T_upper == pytest.approx(0.7 * antx.T_max)
+
+
+def _takeoff_low(antx, alt):
+    sim, P = _sim(antx, MIS_TAKEOFF_ALT=alt)
+    sim.command(ARM, (1,))
+    sim.command(TAKEOFF, NAN7)
+    _fly(sim, 4.0)
+    return sim, P
+
+
+def _land_and_watch(sim, seconds=15.0):
+    """LAND now; per control cycle (t, touched down, ground contact, maybe, thrust sp, armed)."""
+    assert sim.command(LAND, NAN7) == MavResult.ACCEPTED
+    rec = []
+    for _ in range(int(round(seconds / sim.dt_control))):
+        sim.run(sim.t + sim.dt_control)
+        rec.append((sim.t, sim.mr.landed, sim.land.ground_contact, sim.land.maybe_landed,
+                    sim._thrust_sp, sim.armed, sim.mr.state.p.copy()))
+        if not sim.armed:
+            break
+    return rec
+
+
+@pytest.mark.parametrize("case", ["sideways_1mps", "yaw_spin"])
+def test_land_with_residual_motion_at_touchdown_disarms(antx, case):
+    """Touchdown off the land setpoint (moving 1 m/s sideways at LAND) or still yawing: PX4's
+    position controller levels the vehicle at MPC_THR_MIN on ground contact, so the detector
+    reaches landed and the commander disarms COM_DISARM_LAND later (it never did before)."""
+    if case == "sideways_1mps":
+        sim, P = _takeoff_low(antx, 1.0)
+        lat, lon, alt = sim.geo.to_global(0.0, 20.0, -1.0)
+        sim.command(192, (1.0, 1, 0, math.nan, lat, lon, alt))  # reposition at 1 m/s east
+        _fly(sim, 3.0)
+        assert math.hypot(*sim.mr.state.v[:2]) == pytest.approx(1.0, abs=0.05)
+    else:
+        sim, P = _takeoff_low(antx, 0.3)
+        hover = antx.hover_thrust_norm
+        sim.offboard_body_rate((0.0, 0.0, 6.0), hover)
+        assert sim.set_mode(1, 6, 0) == MavResult.ACCEPTED
+        for _ in range(125):  # 0.5 s of a 6 rad/s yaw-rate step in OFFBOARD
+            sim.offboard_body_rate((0.0, 0.0, 6.0), hover)
+            sim.run(sim.t + sim.dt_control)
+        assert sim.mr.state.w[2] > 5.0
+    rec = _land_and_watch(sim)
+    touch = next(r[0] for r in rec if r[1])
+    off = next((r[0] for r in rec if not r[5]), math.inf)
+    delay = P["COM_DISARM_LAND"]
+    # thrust has to fall to the low threshold, then 0.35 + 0.25 + 0.3 s of hysteresis
+    assert delay + 0.9 <= off - touch <= delay + 2.5
+    gc_only = [r[4] for r in rec if r[2] and not r[3]]
+    assert gc_only and all(x == pytest.approx(P["MPC_THR_MIN"]) for x in gc_only)
+    assert sim.landed_state() == 1  # ON_GROUND
+    p_touch = next(r[6] for r in rec if r[1])
+    assert np.allclose(rec[-1][6], p_touch, atol=1e-9)  # rests where it touched down
+
+
+@pytest.mark.parametrize("value", [-5000000, -8388607, -4194305, 2139095041, 2143289343])
+def test_int32_params_are_stored_and_encoded_bytewise(antx, value):
+    """Signalling-NaN bit patterns: a float round trip flips bit 22, the byte path does not."""
+    P = ParamStore(default_param_defs(antx))
+    raw = struct.pack("<i", value)
+    assert P.set_bytes("MAV_TYPE", raw) and P["MAV_TYPE"] == value
+    assert P.encoded_bytes("MAV_TYPE") == (raw, MAV_PARAM_TYPE_INT32)
+    via_float = struct.unpack("<i", struct.pack("<f", struct.unpack("<f", raw)[0]))[0]
+    assert via_float == value | (1 << 22)  # what the float path did (bit 22 set)
+    # REAL32 parameters read the same bytes as a float, whatever param_type the client sent
+    assert P.set_bytes("SIM_SAT", struct.pack("<f", 0.7)) and P["SIM_SAT"] == pytest.approx(0.7)
+    with pytest.raises(ParamError):
+        P.set_bytes("SIM_SAT", raw)  # a NaN pattern is not a valid REAL32 value

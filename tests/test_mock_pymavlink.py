@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 import time
 
 import control
@@ -263,6 +264,37 @@ def test_parameter_list_count_names_types(idle):
     assert decode_value(m.param_value, 6) == 5
     m = c.param_set("COM_OBL_RC_ACT", 0, mavutil.mavlink.MAV_PARAM_TYPE_INT32)
     assert decode_value(m.param_value, 6) == 0
+
+
+def _raw_param_set(c: Client, name: str, raw: bytes, ptype: int) -> None:
+    """PARAM_SET whose param_value bytes are ``raw`` exactly (pymavlink would pack a float)."""
+    from pymavlink.generator.mavcrc import x25crc
+    msg = c.conn.mav.param_set_encode(c.conn.target_system, 1, name.encode(), 1.0, ptype)
+    buf = bytearray(msg.pack(c.conn.mav))
+    assert buf[0] == 0xFD and not buf[2] & 1  # MAVLink 2, unsigned
+    n = buf[1]
+    buf[10:14] = raw
+    crc = x25crc(bytes(buf[1:10 + n]))
+    crc.accumulate(bytes([msg.crc_extra]))
+    buf[10 + n:12 + n] = struct.pack("<H", crc.crc)
+    c.conn.write(bytes(buf))
+
+
+@pytest.mark.parametrize("value", [-5000000, -8388607, -4194305, 2139095041, 2143289343, -1, 7])
+def test_int32_param_bytes_survive_both_directions(idle, value):
+    """PX4 copies an INT32's 4 bytes: signalling-NaN bit patterns must not be quieted (a float
+    round trip would set bit 22, e.g. -5000000 -> -805696)."""
+    _, c = idle
+    raw = struct.pack("<i", value)
+    _raw_param_set(c, "SYS_FAILURE_EN", raw, mavutil.mavlink.MAV_PARAM_TYPE_INT32)
+    m = c.wait(["PARAM_VALUE"], lambda m: m.param_id == "SYS_FAILURE_EN")
+    assert bytes(m.get_msgbuf())[10:14] == raw
+    c.conn.mav.param_request_read_send(c.conn.target_system, 1, b"SYS_FAILURE_EN", -1)
+    m = c.wait(["PARAM_VALUE"], lambda m: m.param_id == "SYS_FAILURE_EN")
+    assert struct.unpack("<i", bytes(m.get_msgbuf())[10:14])[0] == value
+    _raw_param_set(c, "SYS_FAILURE_EN", struct.pack("<i", 0), mavutil.mavlink.MAV_PARAM_TYPE_INT32)
+    m = c.wait(["PARAM_VALUE"], lambda m: m.param_id == "SYS_FAILURE_EN")
+    assert bytes(m.get_msgbuf())[10:14] == b"\0\0\0\0"
 
 
 def test_unknown_command_unsupported_and_autopilot_version(idle):
@@ -579,3 +611,41 @@ def test_lockstep_runs_are_deterministic():
     a[:, 0] -= a[0, 0]
     b[:, 0] -= b[0, 0]
     assert np.array_equal(a[:n], b[:n])
+
+
+def test_lockstep_streams_keep_their_grid_between_barriers():
+    """Lockstep steps the physics in batches between telemetry instants: no message may be
+    skipped or shifted. ATTITUDE (100 Hz, not a multiple of the 4 ms barrier period) and
+    HIGHRES_IMU at 7 ms must come exactly on their grids, ATTITUDE_QUATERNION every 4 ms."""
+    port = free_udp_port()
+    client = Client(port)
+    try:
+        with running_mock(*STRICT_ARGS, api_port=port) as mock:
+            client.connect()
+            f = Flight(client)
+            f.take_off(1.0)
+            assert client.command(511, 105, 7000) == 0  # HIGHRES_IMU every 7 ms
+            seen = {"ATTITUDE_QUATERNION": [], "ATTITUDE": [], "HIGHRES_IMU": []}
+            t0 = f.t
+            while f.t < t0 + 1.0:
+                m = client.recv(None, timeout=5.0)
+                assert m is not None
+                ty = m.get_type()
+                if ty == "ATTITUDE_QUATERNION":
+                    f.t = m.time_boot_ms / 1000.0
+                    f.send(f.hover_law(), m.time_boot_ms)
+                    seen[ty].append(m.time_boot_ms * 1000)
+                elif ty == "ATTITUDE":
+                    seen[ty].append(m.time_boot_ms * 1000)
+                elif ty == "HIGHRES_IMU":
+                    seen[ty].append(m.time_usec)
+                elif ty == "LOCAL_POSITION_NED":
+                    f.p, f.v = [m.x, m.y, m.z], [m.vx, m.vy, m.vz]
+        assert mock.stats()["lockstep_timeouts"] == 0
+    finally:
+        client.close()
+    for ty, period_us in (("ATTITUDE_QUATERNION", 4000), ("ATTITUDE", 10000), ("HIGHRES_IMU", 7000)):
+        ts = np.array(seen[ty][1:])  # the first may predate the interval change
+        assert len(ts) >= 1e6 / period_us * 0.9, ty
+        assert np.all(np.diff(ts) == period_us), ty
+        assert np.all(ts % period_us == 0), ty

@@ -339,3 +339,54 @@ def test_step_dt_is_repeated_physics_steps(antx):
         a.step(u, dt=0.0035)
     with pytest.raises(ValueError, match="not finite"):
         a.step([0.7, math.nan, 0.7, 0.7])
+
+
+def test_body_rate_is_state_w_for_first_and_higher_order_plants(antx):
+    """``body_rate`` = ``state.w`` (plain floats) along a torque step, for the ANT-X first-order
+    plants and for a second-order state-space plant (the matrix path), and ~100x cheaper."""
+    import timeit
+
+    second = dataclasses.replace(antx, plants={**antx.plants,
+                                               "roll": control.ss(control.tf([900.0], [1.0, 40.0, 300.0]))})
+    for af in (antx, second):
+        mr = airborne(af)
+        for _ in range(200):
+            mr.step_normalized(0.45, (0.2, -0.1, 0.3))
+            br = mr.body_rate
+            assert isinstance(br, tuple) and all(type(x) is float for x in br)
+            assert br == tuple(mr.state.w.tolist())
+        assert abs(br[0]) > 0.1 and abs(br[2]) > 0.1  # really rotating
+    n = 2000
+    t_br = timeit.timeit(lambda: mr.body_rate, number=n) / n
+    t_st = timeit.timeit(lambda: mr.state.w, number=n) / n
+    assert t_br < 0.1 * t_st
+
+
+@pytest.mark.parametrize("noise", [False, True])
+def test_float_readers_equal_the_ndarray_outputs(antx, noise):
+    """``measurement_floats`` / ``position`` / ``velocity`` / ``step_rotors`` against
+    ``measurement`` / ``state`` / ``step`` on two identically seeded vehicles."""
+    a, b = Multirotor(antx, seed=3, noise=noise), Multirotor(antx, seed=3, noise=noise)
+    for mr in (a, b):
+        mr.reset(p=(0.0, 0.0, -50.0), v=(1.0, -0.5, 0.2))
+    u = (0.9, 0.7, 0.75, 0.8)
+    for _ in range(300):
+        a.step(u)
+        b.step_rotors(*u)
+    sa, sb = a.state, b.state
+    for f in ("p", "v", "R", "w"):
+        np.testing.assert_array_equal(getattr(sa, f), getattr(sb, f))
+    assert b.position == tuple(sb.p.tolist()) and b.velocity == tuple(sb.v.tolist())
+    m = a.measurement()
+    t, q, w, p, v, acc = b.measurement_floats()
+    assert t == m.t
+    np.testing.assert_allclose(q, m.q, atol=1e-15)
+    np.testing.assert_allclose(acc, m.accel, atol=1e-12)
+    for got, want in ((w, m.w), (p, m.p), (v, m.v)):
+        np.testing.assert_array_equal(got, want)
+    if not noise:  # the specific force of a vehicle in free flight: R^T (a - g e3)
+        a_w = np.array(sb.a) - np.array((0.0, 0.0, G0))
+        np.testing.assert_allclose(acc, sb.R.T @ a_w, atol=1e-12)
+    # outside [0, saturation T_max] or NaN: step()'s clipping and checks
+    with pytest.raises(ValueError, match="not finite"):
+        b.step_rotors(0.5, math.nan, 0.5, 0.5)

@@ -13,7 +13,7 @@ Model of one physics step of length ``h`` (default 1 ms), inputs held over the s
    FRD), zero-order-hold exact (precomputed ``Ad, Bd``), with an optional input delay of an
    integer number of steps; its exact integral over the step gives the rotation vector;
 4. attitude ``R' = R S(w)`` (Eq. (2.5a)) on SO(3) by the exponential map
-   (:func:`offboard.control.so3.integrate_body`, Appendix A.1);
+   (Rodrigues in plain floats, as :func:`offboard.control.so3.integrate_body`, Appendix A.1);
 5. translation, Eq. (2.15): ``m v' = m g e3 - T_c R e3 - R C_p R^T v_r - c_a |v_r| v_r + f_e``,
    ``v_r = v - v_wind`` (NED), by Heun's method (explicit trapezoidal RK2) for ``v`` and the
    trapezoidal rule for ``p``: exact for constant acceleration (free fall), second order
@@ -155,7 +155,9 @@ class Multirotor:
     Starts landed at the origin, level, heading north; :meth:`reset` places it elsewhere.
     ``airframe.delay`` is rounded to the nearest whole number of physics steps
     (``delay_steps``) and delays the normalized torque entering the plant (not the thrust).
-    Cost of one physics step with the default first-order plants: about 9 us (CPython 3.11).
+    Cost of one physics step with the default first-order plants: about 6-8 us (CPython 3.11;
+    :meth:`step_rotors`, the attitude in plain floats); :attr:`body_rate`, :attr:`position`,
+    :attr:`velocity` and :meth:`measurement_floats` read the state without ndarrays.
     """
 
     def __init__(self, airframe: Airframe | None = None, seed: int | None = None, noise: bool = False,
@@ -362,6 +364,31 @@ class Multirotor:
         for _ in range(self._nsteps(dt)):
             self._substep(u0, u1, u2, u3)
 
+    def step_rotors(self, u0: float, u1: float, u2: float, u3: float) -> None:
+        """One physics step with four rotor thrust commands (N, PX4 quad-X order) as floats.
+
+        The hot-path form of :meth:`step` for one step: commands already inside
+        ``[0, saturation T_max]`` go straight to the integrator; anything else (outside the
+        range, NaN) takes :meth:`step`'s clipping and checks.
+        """
+        hi = self._T_hi
+        if 0.0 <= u0 <= hi and 0.0 <= u1 <= hi and 0.0 <= u2 <= hi and 0.0 <= u3 <= hi:
+            self._substep(u0, u1, u2, u3)
+        else:
+            self.step((u0, u1, u2, u3))
+
+    @property
+    def position(self) -> tuple[float, float, float]:
+        """True position, m, NED, as plain floats (``state.p`` without the copy)."""
+        p = self._p
+        return (p[0], p[1], p[2])
+
+    @property
+    def velocity(self) -> tuple[float, float, float]:
+        """True velocity, m/s, NED, as plain floats (``state.v`` without the copy)."""
+        v = self._v
+        return (v[0], v[1], v[2])
+
     def step_normalized(self, thrust_norm: float, torque_norm, dt: float | None = None) -> None:
         """Advance with a normalized collective thrust (0..1 of ``4 T_max``) and torque (per axis, -1..1).
 
@@ -446,16 +473,16 @@ class Multirotor:
 
         # 4. attitude on SO(3), exponential map of the mean rate over the step.
         if rot[0] or rot[1] or rot[2]:
-            inv_h = 1.0 / h
-            R = so3.integrate_body(self._R, (rot[0] * inv_h, rot[1] * inv_h, rot[2] * inv_h), h)
+            R1 = _mul_expm(R0, rot[0], rot[1], rot[2])
             self._nrot += 1
             if self._nrot >= _REPROJECT_EVERY:
                 # Rounding of exp(S(.)) repeats coherently at a constant rate (~3e-17 per step
                 # with the 1 - cos form): one Newton step of the polar decomposition removes it.
-                R = 1.5 * R - 0.5 * (R @ R.T @ R)
+                R = np.array(R1)
+                R1 = (1.5 * R - 0.5 * (R @ R.T @ R)).tolist()
                 self._nrot = 0
-            self._R = R
-            R1 = self._Rl = R.tolist()
+            self._Rl = R1
+            self._R = None  # the ndarray is built on demand (_R_array)
         else:
             R1 = R0
 
@@ -483,7 +510,7 @@ class Multirotor:
         self._a = [0.0, 0.0, 0.0]
         self._w = [0.0, 0.0, 0.0]
         self._dw = [0.0, 0.0, 0.0]
-        self._R = _level(self._R)
+        self._R = _level(self._R_array())
         self._Rl = self._R.tolist()
         if self._scalar:
             self._xs = [0.0, 0.0, 0.0]
@@ -491,6 +518,12 @@ class Multirotor:
             self._plant_vec = np.zeros_like(self._plant_vec)
 
     # ---- outputs ------------------------------------------------------------------------
+    def _R_array(self) -> np.ndarray:
+        """The attitude as an ndarray (the hot path keeps it as nested lists, ``_Rl``)."""
+        if self._R is None:
+            self._R = np.array(self._Rl)
+        return self._R
+
     @property
     def t(self) -> float:
         """Simulation time, s."""
@@ -507,6 +540,16 @@ class Multirotor:
         return self._t - self._t_touch if self._landed else 0.0
 
     @property
+    def body_rate(self) -> tuple[float, float, float]:
+        """True body rate ``w`` (plant output, Eq. (2.6)), rad/s, FRD, as plain floats.
+
+        The same value as ``state.w`` without copying the whole state into ndarrays (about
+        0.1 us against several us): what a rate controller reads every physics step.
+        """
+        w = self._w
+        return (w[0], w[1], w[2])
+
+    @property
     def plant_states(self) -> list[np.ndarray]:
         """Internal states of the three axis plants (roll, pitch, yaw)."""
         if self._scalar:
@@ -519,7 +562,7 @@ class Multirotor:
         T = np.array(self._T)
         mixed = self._mix_matrix @ T
         return VehicleState(
-            t=self._t, p=np.array(self._p), v=np.array(self._v), R=self._R.copy(),
+            t=self._t, p=np.array(self._p), v=np.array(self._v), R=self._R_array().copy(),
             w=np.array(self._w), dw=np.array(self._dw), T_rotors=T, T_c=float(mixed[0]),
             tau=mixed[1:].copy(), landed=self._landed, landed_time=self.landed_time, a=np.array(self._a))
 
@@ -529,7 +572,7 @@ class Multirotor:
         The attitude noise is a small body-frame rotation ``R exp(S(n))``, ``n ~ N(0, s^2 I)``.
         The accelerometer gives the specific force ``R^T (a - g e3)`` in FRD.
         """
-        R = self._R
+        R = self._R_array()
         w = np.array(self._w)
         p = np.array(self._p)
         v = np.array(self._v)
@@ -545,6 +588,51 @@ class Multirotor:
             v = v + ns.velocity * z[9:12]
             acc = acc + ns.accel * z[12:15]
         return Measurement(t=self._t, q=so3.rot_to_quat(R), w=w, p=p, v=v, accel=acc)
+
+    def measurement_floats(self) -> tuple:
+        """:meth:`measurement` as plain floats: ``(t, q, w, p, v, accel)``, tuples of 4 / 3.
+
+        The same values (and, with noise, the same draws of the generator) without the
+        ndarrays when ``noise`` is off: what a telemetry loop reads every message.
+        """
+        if self.noise:
+            m = self.measurement()
+            return (m.t, tuple(m.q.tolist()), _tuple3(m.w), _tuple3(m.p), _tuple3(m.v), _tuple3(m.accel))
+        R = self._Rl
+        ax, ay, az = self._a
+        az -= self._g
+        acc = tuple(R[0][i] * ax + R[1][i] * ay + R[2][i] * az for i in range(3))
+        q = tuple(so3.rot_to_quat(self._R_array()).tolist())
+        w, p, v = self._w, self._p, self._v
+        return (self._t, q, (w[0], w[1], w[2]), (p[0], p[1], p[2]), (v[0], v[1], v[2]), acc)
+
+
+def _tuple3(a) -> tuple[float, float, float]:
+    return (float(a[0]), float(a[1]), float(a[2]))
+
+
+def _mul_expm(R, x: float, y: float, z: float) -> list:
+    """``R exp(S(phi))`` for the rotation vector ``phi = (x, y, z)`` (rad), in plain floats.
+
+    The exponential map by Rodrigues' formula (Eq. (2.2), Appendix A.1) with the same
+    coefficients as :func:`offboard.control.so3.expm_so3` (``(1 - cos th) / th^2`` written
+    as ``(sin(th/2) / (th/2))^2 / 2``, free of cancellation), times ``R`` (rows, nested
+    lists): the body-frame step ``R' = R S(w)`` of Eq. (2.5a) without ndarray overhead.
+    """
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-12:
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        hh = math.sin(0.5 * th) / (0.5 * th)
+        b = 0.5 * hh * hh
+    e00, e01, e02 = 1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y
+    e10, e11, e12 = b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x
+    e20, e21, e22 = b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)
+    return [[r0 * e00 + r1 * e10 + r2 * e20, r0 * e01 + r1 * e11 + r2 * e21, r0 * e02 + r1 * e12 + r2 * e22]
+            for r0, r1, r2 in R]
 
 
 def _level(R: np.ndarray) -> np.ndarray:
