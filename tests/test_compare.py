@@ -121,7 +121,13 @@ def test_prepare_carries_integrator_and_edits_in_a_copy(tmp_path):
     assert task.flight_file == tmp_path / "flights" / "k1.toml"
     flown = load_flight(task.flight_file)
     orig = load_flight(REPO / "flights/yaw120.toml")
-    assert flown.mock.integrator == "px4" and orig.mock.integrator == "antx"
+    assert orig.mock.integrator == "antx"
+    if cmp.fly_supports("integrator"):
+        # `offboard fly --integrator` exists: the setting travels on the command line
+        assert flown.mock.integrator == "antx"
+        assert task.argv[task.argv.index("--integrator") + 1] == "px4"
+    else:
+        assert flown.mock.integrator == "px4"
     assert flown.flight.duration == 3.0 and flown.trajectory.steps[0].yaw_deg == 45.0
     # nothing else changed (the law is an override on the command line, not in the copy)
     a, b = flown.to_dict(), orig.to_dict()
