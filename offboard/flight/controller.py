@@ -47,10 +47,13 @@ from offboard.control.inner_loop import RatePID
 from offboard.control.outer_loop import GeodesicOuterLoop, HierarchicalOuterLoop, Prop22Warning
 from offboard.control.position import PositionController, desired_attitude_lee, desired_attitude_px4
 
-__all__ = ["Command", "FlightController", "quat_to_rows", "rows_to_euler"]
+__all__ = ["Command", "FlightController", "quat_to_rows", "rows_to_euler", "quat_to_euler"]
 
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False
+_ndarray = np.ndarray
+_tuple_new = tuple.__new__  # builds a Command without its Python-level __new__ (hot path)
+_sqrt, _asin, _atan2 = math.sqrt, math.asin, math.atan2
 
 
 class Command(NamedTuple):
@@ -126,9 +129,26 @@ def quat_to_rows(q: Sequence[float]) -> list[list[float]]:
 
 def rows_to_euler(R) -> tuple[float, float, float]:
     """Roll, pitch, yaw (rad) of ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (PX4's ZYX), nested lists or array."""
+    if type(R) is _ndarray:  # Python floats: indexing an array makes numpy scalars (slow)
+        R = R.tolist()
     r20 = R[2][0]
-    pitch = math.asin(-1.0 if r20 > 1.0 else (1.0 if r20 < -1.0 else -r20))
-    return math.atan2(R[2][1], R[2][2]), pitch, math.atan2(R[1][0], R[0][0])
+    pitch = _asin(-1.0 if r20 > 1.0 else (1.0 if r20 < -1.0 else -r20))
+    return _atan2(R[2][1], R[2][2]), pitch, _atan2(R[1][0], R[0][0])
+
+
+def quat_to_euler(q: Sequence[float]) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (rad, PX4's ZYX) of a quaternion ``(w, x, y, z)``: Eq. (A.3), then the angles.
+
+    The same floating-point operations as ``rows_to_euler(quat_to_rows(q))`` (hence the same
+    bits), computing only the five matrix entries the angles need.
+    """
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    n = _sqrt(w * w + x * x + y * y + z * z) or 1.0
+    w, x, y, z = w / n, x / n, y / n, z / n
+    r20 = 2 * (x * z - w * y)
+    pitch = _asin(-1.0 if r20 > 1.0 else (1.0 if r20 < -1.0 else -r20))
+    return (_atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), pitch,
+            _atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z)))
 
 
 class FlightController:
@@ -276,7 +296,7 @@ class FlightController:
         out = self.outer(R, state.w, R_d, w_d, dw_d)
         wv = out.w_v
         m = self.max_rate
-        a, b, c = float(wv[0]), float(wv[1]), float(wv[2])
+        a, b, c = wv.tolist()
         clamped = False
         if a > m or a < -m or b > m or b < -m or c > m or c < -m:
             clamped = True
@@ -293,19 +313,26 @@ class FlightController:
                 rep = self._alloc.allocate_report(T_c, self._last_torque * self._alloc.torque_unit)
                 sat_pos, sat_neg = rep.saturation_pos, rep.saturation_neg
             u = self.inner.update(wv, state.w, sat_pos, sat_neg, landed=self.landed)
-            torque = np.clip(u, -1.0, 1.0)
+            x, y, z = u.tolist() if type(u) is _ndarray else (float(u[0]), float(u[1]), float(u[2]))
+            # np.clip(u, -1, 1) in plain floats (NaN kept, as np.clip does)
+            torque = np.array((-1.0 if x < -1.0 else (1.0 if x > 1.0 else x),
+                               -1.0 if y < -1.0 else (1.0 if y > 1.0 else y),
+                               -1.0 if z < -1.0 else (1.0 if z > 1.0 else z)))
             self._last_torque = torque
         Re = out.R_e
-        tr = float(Re[0, 0] + Re[1, 1] + Re[2, 2])
-        att_err = 0.25 * math.sqrt(max(6.0 - 2.0 * tr, 0.0))
-        return Command(wv, th, torque, R_d, R_f, w_d, dw_d, out.dw_v, out.gamma, Re, att_err, f_d, T_c,
-                       rows_to_euler(R_d), p_d, v_d, float(sp.yaw_d), clamped)
+        # index (5.3) from the trace, ||R_e - I||_F^2 = 6 - 2 tr(R_e); item() reads Python floats
+        x = 6.0 - 2.0 * (Re.item(0) + Re.item(4) + Re.item(8))
+        att_err = 0.25 * _sqrt(0.0 if 0.0 > x else x)  # = max(x, 0.0), NaN kept
+        return _tuple_new(Command, (wv, th, torque, R_d, R_f, w_d, dw_d, out.dw_v, out.gamma, Re, att_err, f_d,
+                                    T_c, rows_to_euler(R_d), p_d, v_d, float(sp.yaw_d), clamped))
 
     _last_torque = None
 
     def _drag_feedforward(self, R, v, a_d) -> tuple[float, float, float]:
         """``a_d + (R C_p R^T v + c_a |v| v) / m``: the drag of (2.12), (2.14) in (2.19), m/s^2 NED."""
         vx, vy, vz = float(v[0]), float(v[1]), float(v[2])
+        # an ndarray (the trajectories' a_d) read at once: indexing it makes numpy scalars
+        ax, ay, az = a_d.tolist() if type(a_d) is _ndarray else (float(a_d[0]), float(a_d[1]), float(a_d[2]))
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
         cx, cy, cz = self._Cp
         bx = cx * (r00 * vx + r10 * vy + r20 * vz)  # C_p R^T v, body
@@ -314,7 +341,7 @@ class FlightController:
         k = self._ca * math.sqrt(vx * vx + vy * vy + vz * vz)
         im = self._inv_m
         return (
-            float(a_d[0]) + im * (r00 * bx + r01 * by + r02 * bz + k * vx),
-            float(a_d[1]) + im * (r10 * bx + r11 * by + r12 * bz + k * vy),
-            float(a_d[2]) + im * (r20 * bx + r21 * by + r22 * bz + k * vz),
+            ax + im * (r00 * bx + r01 * by + r02 * bz + k * vx),
+            ay + im * (r10 * bx + r11 * by + r12 * bz + k * vy),
+            az + im * (r20 * bx + r21 * by + r22 * bz + k * vz),
         )

@@ -57,7 +57,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
-from offboard.flight.controller import FlightController, quat_to_rows, rows_to_euler
+import numpy as np
+
+from offboard.flight.controller import FlightController, quat_to_euler
 from offboard.flight.log import COLUMNS, FlightLog
 from offboard.flight.trajectory import Setpoint, make_takeoff
 from offboard.flight.transport.base import CommandRejected, LinkError, LinkTimeout, Mode, Transport
@@ -65,6 +67,9 @@ from offboard.flight.transport.base import CommandRejected, LinkError, LinkTimeo
 __all__ = ["Phase", "RunResult", "FlightRunner", "FLYING", "run_flight", "MAV_LANDED_STATE_ON_GROUND"]
 
 _NAN = math.nan
+_NAN3 = (_NAN, _NAN, _NAN)
+_NAN4 = (_NAN, _NAN, _NAN, _NAN)
+_ndarray = np.ndarray
 MAV_LANDED_STATE_ON_GROUND = 1
 _BRAKE = 2.0  # m/s^2, deceleration of LAND when the experiment ends in motion
 _SETTLED_M = 0.05  # m: SETTLE ends (after flight.settle_time) within this of the start point ...
@@ -88,6 +93,10 @@ class Phase(str, enum.Enum):
     ABORT_HOLD = "ABORT_HOLD"
     ABORT_LAND = "ABORT_LAND"
     FAILED = "FAILED"
+
+    # Enum's own __hash__ is Python code (hash of the name); ``phase in FLYING`` runs a few
+    # times per control step. Name and value are the same string, so this is the same hash.
+    __hash__ = str.__hash__
 
 
 #: the order of the values :meth:`FlightRunner._row` builds (= ``offboard.flight.log.COLUMNS``)
@@ -274,7 +283,7 @@ class FlightRunner:
         if s is None:
             line = f"{self._phase.value:<10} waiting for telemetry  mode {st.mode}"
         else:
-            _, _, yaw = rows_to_euler(quat_to_rows(s.q))
+            _, _, yaw = quat_to_euler(s.q)
             err = self._last_err
             line = (f"{self._phase.value:<10} t {self._t:7.2f} s  p ({s.p[0]:+6.2f} {s.p[1]:+6.2f} {s.p[2]:+6.2f}) m"
                     f"  err {err * 100:6.1f} cm  yaw {math.degrees(yaw):+7.1f} deg  {st.mode}"
@@ -328,24 +337,26 @@ class FlightRunner:
                 self.log.append_values(self._row(s, t, cmd, phase, t_start, t_sent))
 
     def _row(self, s, t, cmd, phase, t_start, t_sent) -> tuple:
+        """The log row of a step, in ``COLUMNS`` order (floats; arrays read with ``tolist``)."""
         p, v, q, w = s.p, s.v, s.q, s.w
-        roll, pitch, yaw = rows_to_euler(quat_to_rows(q))
+        roll, pitch, yaw = quat_to_euler(q)
         st = self.transport.status
         m = st.motors
-        m1, m2, m3, m4 = (m if m is not None else (_NAN, _NAN, _NAN, _NAN))
+        m1, m2, m3, m4 = (m if m is not None else _NAN4)
         age = (t_start - s.t_rx) * 1e3
         us = (t_sent - t_start) * 1e6
         if cmd is None:
             return (t, p[0], p[1], p[2], v[0], v[1], v[2], _NAN, _NAN, _NAN, q[0], q[1], q[2], q[3],
                     roll, pitch, yaw, _NAN, _NAN, _NAN, w[0], w[1], w[2],
-                    _NAN, _NAN, _NAN, 0.0 if phase in _IDLE else _NAN, m1, m2, m3, m4, st.mode, phase.value,
+                    _NAN, _NAN, _NAN, 0.0 if phase in _IDLE else _NAN, m1, m2, m3, m4, st.mode, phase._value_,
                     _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, age, us)
-        pd, wv, ed = cmd.p_d, cmd.w_v, cmd.euler_d
-        tq = cmd.torque_norm
-        tx, ty, tz = (tq[0], tq[1], tq[2]) if tq is not None else (_NAN, _NAN, _NAN)
-        return (t, p[0], p[1], p[2], v[0], v[1], v[2], pd[0], pd[1], pd[2], q[0], q[1], q[2], q[3],
+        pd, wv, ed, tq = cmd.p_d, cmd.w_v, cmd.euler_d, cmd.torque_norm
+        pdx, pdy, pdz = pd.tolist() if type(pd) is _ndarray else pd
+        wx, wy, wz = wv.tolist() if type(wv) is _ndarray else wv
+        tx, ty, tz = _NAN3 if tq is None else (tq.tolist() if type(tq) is _ndarray else tq)
+        return (t, p[0], p[1], p[2], v[0], v[1], v[2], pdx, pdy, pdz, q[0], q[1], q[2], q[3],
                 roll, pitch, yaw, ed[0], ed[1], ed[2], w[0], w[1], w[2],
-                wv[0], wv[1], wv[2], cmd.thrust_norm, m1, m2, m3, m4, st.mode, phase.value,
+                wx, wy, wz, cmd.thrust_norm, m1, m2, m3, m4, st.mode, phase._value_,
                 cmd.yaw_sp, cmd.att_err, cmd.T_c, tx, ty, tz, age, us)
 
     def _envelope(self, s) -> str | None:
@@ -362,6 +373,8 @@ class FlightRunner:
             return (f"body rate {math.degrees(math.sqrt(w2)):.0f} deg/s exceeds "
                     f"safety.max_rate_deg_s = {self.config.safety.max_rate_deg_s:g}")
         lo, hi = self._fence_lo, self._fence_hi
+        if lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]:
+            return None
         for i, axis in enumerate("xyz"):
             if not lo[i] <= p[i] <= hi[i]:
                 return (f"{axis} = {p[i]:.2f} m outside the geofence [{lo[i]:g}, {hi[i]:g}] m")
@@ -421,8 +434,10 @@ class FlightRunner:
         else:
             return None
         cmd = ctrl.step(s, 0.0, dt, setpoint=sp)
-        pd = cmd.p_d
-        self._last_err = math.sqrt((s.p[0] - pd[0]) ** 2 + (s.p[1] - pd[1]) ** 2 + (s.p[2] - pd[2]) ** 2)
+        pd, p = cmd.p_d, s.p
+        x, y, z = pd.tolist() if type(pd) is _ndarray else pd  # Python floats (numpy scalars are slow)
+        x, y, z = p[0] - x, p[1] - y, p[2] - z
+        self._last_err = math.sqrt(x * x + y * y + z * z)  # status line only
         self._cmd = cmd
         return cmd
 
@@ -802,7 +817,7 @@ class FlightRunner:
         # (the watchdog aborts otherwise), but the take-off need not wait for them.
         self._confirm_deadline = time.monotonic() + 2.5
         s = tr.latest_state()
-        _, _, yaw = rows_to_euler(quat_to_rows(s.q))
+        _, _, yaw = quat_to_euler(s.q)
         with self._lock:
             self.controller.reset()
             self.controller.landed = False
