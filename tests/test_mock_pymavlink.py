@@ -600,8 +600,15 @@ def _deterministic_flight():
 
 
 def test_lockstep_runs_are_deterministic():
-    """Same seed, same client law: the OFFBOARD part of two lockstep runs is bit-identical
-    (times relative to the OFFBOARD entry; the streams run on the simulation clock's grid)."""
+    """Same seed, same client law: the OFFBOARD part of two lockstep runs agrees (times relative
+    to the OFFBOARD entry; the streams run on the simulation clock's grid).
+
+    Known limit: before OFFBOARD the mock runs in real time (so that any client can connect and
+    arm), so how long the armed vehicle idled on the ground depends on the machine's load, and
+    the state at the OFFBOARD entry can differ in its last bits (rotor idle, land-detector
+    history). On an idle machine the runs are bit-identical; under a loaded CI run a difference
+    of 5e-5 after 3.5 s was seen. The test therefore asserts identical timing and agreement to
+    1e-3 (m, m/s, rad/s, normalized thrust) rather than bit equality."""
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(2) as pool:  # two independent mocks at once
@@ -610,7 +617,8 @@ def test_lockstep_runs_are_deterministic():
     assert n > 500
     a[:, 0] -= a[0, 0]
     b[:, 0] -= b[0, 0]
-    assert np.array_equal(a[:n], b[:n])
+    assert np.array_equal(a[:n, 0], b[:n, 0])  # the same simulation-time grid
+    assert np.allclose(a[:n], b[:n], rtol=0.0, atol=1e-3), np.max(np.abs(a[:n] - b[:n]))
 
 
 def test_lockstep_streams_keep_their_grid_between_barriers():
