@@ -98,6 +98,22 @@ def _rows(R) -> list[list[float]]:
             [float(g), float(h), float(i)]]
 
 
+
+def _attitude_error(R, R_d) -> tuple:
+    """The nine entries of ``R_e = R_d^T R`` (Eq. (2.21a)), row by row, as floats (hot path).
+
+    ``ndarray`` inputs are read with ``tolist()``, other sequences with ``float()``.
+    """
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist() if type(R) is _ndarray else _rows(R)
+    (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = (R_d.tolist() if type(R_d) is _ndarray
+                                                         else _rows(R_d))
+    return (d00 * r00 + d10 * r10 + d20 * r20, d00 * r01 + d10 * r11 + d20 * r21,
+            d00 * r02 + d10 * r12 + d20 * r22,
+            d01 * r00 + d11 * r10 + d21 * r20, d01 * r01 + d11 * r11 + d21 * r21,
+            d01 * r02 + d11 * r12 + d21 * r22,
+            d02 * r00 + d12 * r10 + d22 * r20, d02 * r01 + d12 * r11 + d22 * r21,
+            d02 * r02 + d12 * r12 + d22 * r22)
+
 def _vec(w) -> list[float]:
     """A 3-vector that is not exactly an ``ndarray`` as Python floats (see :func:`_rows`)."""
     x, y, z = w
@@ -314,23 +330,10 @@ class HierarchicalOuterLoop:
         OuterLoopOutput
         """
         # ndarray inputs read with tolist() (hot path), other sequences with float()
-        Rr = R.tolist() if type(R) is _ndarray else _rows(R)
-        Rdr = R_d.tolist() if type(R_d) is _ndarray else _rows(R_d)
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = Rr
-        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = Rdr
+        e00, e01, e02, e10, e11, e12, e20, e21, e22 = _attitude_error(R, R_d)
         wx, wy, wz = w.tolist() if type(w) is _ndarray else _vec(w)
         ax, ay, az = w_d.tolist() if type(w_d) is _ndarray else _vec(w_d)
         bx, by, bz = dw_d.tolist() if type(dw_d) is _ndarray else _vec(dw_d)
-        # R_e = R_d^T R (2.21a)
-        e00 = d00 * r00 + d10 * r10 + d20 * r20
-        e01 = d00 * r01 + d10 * r11 + d20 * r21
-        e02 = d00 * r02 + d10 * r12 + d20 * r22
-        e10 = d01 * r00 + d11 * r10 + d21 * r20
-        e11 = d01 * r01 + d11 * r11 + d21 * r21
-        e12 = d01 * r02 + d11 * r12 + d21 * r22
-        e20 = d02 * r00 + d12 * r10 + d22 * r20
-        e21 = d02 * r01 + d12 * r11 + d22 * r21
-        e22 = d02 * r02 + d12 * r12 + d22 * r22
         # A = R_e^T K_r = (K_r R_e)^T for symmetric K_r
         if self._K_diag is not None:
             # diagonal K_r: A_ij = (R_e)_ji k_j, the general form without its zero products
@@ -526,23 +529,10 @@ class GeodesicOuterLoop:
         OuterLoopOutput
         """
         # ndarray inputs read with tolist() (hot path), other sequences with float()
-        Rr = R.tolist() if type(R) is _ndarray else _rows(R)
-        Rdr = R_d.tolist() if type(R_d) is _ndarray else _rows(R_d)
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = Rr
-        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = Rdr
+        e00, e01, e02, e10, e11, e12, e20, e21, e22 = _attitude_error(R, R_d)
         wx, wy, wz = w.tolist() if type(w) is _ndarray else _vec(w)
         fx, fy, fz = w_d.tolist() if type(w_d) is _ndarray else _vec(w_d)
         bx, by, bz = dw_d.tolist() if type(dw_d) is _ndarray else _vec(dw_d)
-        # R_e = R_d^T R (2.21a)
-        e00 = d00 * r00 + d10 * r10 + d20 * r20
-        e01 = d00 * r01 + d10 * r11 + d20 * r21
-        e02 = d00 * r02 + d10 * r12 + d20 * r22
-        e10 = d01 * r00 + d11 * r10 + d21 * r20
-        e11 = d01 * r01 + d11 * r11 + d21 * r21
-        e12 = d01 * r02 + d11 * r12 + d21 * r22
-        e20 = d02 * r00 + d12 * r10 + d22 * r20
-        e21 = d02 * r01 + d12 * r11 + d22 * r21
-        e22 = d02 * r02 + d12 * r12 + d22 * r22
         # Where a = e3 (self._e3) the formulas are those of the general a with a = (0, 0, 1)
         # substituted, i.e. without their zero products: the same numbers (up to the sign
         # of zero results) in fewer operations.
