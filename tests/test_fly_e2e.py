@@ -15,6 +15,7 @@ import asyncio
 import json
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -658,22 +659,28 @@ def test_killed_client_mock_fails_safe_and_log_is_readable(tmp_path):
                            40, "the experiment")
         time.sleep(0.3)
         client.send_signal(signal.SIGKILL)
-        client.wait(5)
         t_kill = time.monotonic()
+        client.wait(5)
         # listen where the client was: the mock keeps sending its telemetry there
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.bind(("127.0.0.1", port))
         s.settimeout(0.2)
         mav = mavlink2.MAVLink(None)
         modes = []
+        vehicle_t_at_kill = None
         while time.monotonic() - t_kill < 5.0:
             try:
                 data = s.recv(65536)
             except socket.timeout:
                 continue
+            t_recv = time.monotonic()
             for m in mav.parse_buffer(data) or []:
                 if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
-                    modes.append((time.monotonic() - t_kill, px4_mode_name(m.custom_mode)))
+                    modes.append((t_recv - t_kill, px4_mode_name(m.custom_mode)))
+                if m.get_type() == "ATTITUDE_QUATERNION" and vehicle_t_at_kill is None:
+                    # the vehicle's clock at the kill: this sample's time less what ran since
+                    # (the mock runs at --speed 2); an overestimate by the socket's latency
+                    vehicle_t_at_kill = m.time_boot_ms * 1e-3 - 2.0 * (t_recv - t_kill)
             if modes and modes[-1][1] in ("HOLD", "LAND"):
                 break
         s.close()
@@ -687,9 +694,20 @@ def test_killed_client_mock_fails_safe_and_log_is_readable(tmp_path):
         exp = phase_rows(run, "EXPERIMENT")
         assert exp.sum() > 100
         assert np.asarray(run.columns["mode"])[exp][-1] == "OFFBOARD"
-        from offboard.flight.export import export_csv
+        from offboard.flight.export import export_csv, read_timeseries
 
-        assert export_csv(run_dir).stat().st_size > 1000
+        csv_path = export_csv(run_dir)
+        assert csv_path.stat().st_size > 1000
+        # the CSV holds every step up to at most 0.2 s (of the client's wall time) before the kill
+        clock = re.search(r"CLOCK\s+flight time 0 = vehicle time ([0-9.]+) s", events)
+        assert clock, events
+        _, cols, _ = read_timeseries(csv_path)
+        t_rows = np.asarray(cols["t"], dtype=float)
+        gaps = np.diff(t_rows)
+        assert np.all(gaps > 0) and gaps.max() < 0.1, gaps.max()  # one row per step, no hole
+        lost_wall = (vehicle_t_at_kill - float(clock.group(1)) - t_rows[-1]) / 2.0
+        print(f"SIGKILL: the CSV ends {lost_wall * 1e3:.0f} ms (client wall time) before the kill")
+        assert lost_wall <= 0.2, lost_wall
     finally:
         if client is not None and client.poll() is None:
             client.kill()

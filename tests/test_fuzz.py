@@ -233,21 +233,23 @@ async def test_client_transport_survives_100k_hostile_frames_and_counts_them():
         n_half = N_FRAMES // 2
         from_hostile = hostile_datagrams(rng, n_half // 2, sysid=1, compid=1) + hostile_datagrams(rng, n_half // 2)
         noise = []
-        while len(noise) < n_half:
+        while len(noise) < n_half:  # exactly n_half hostile datagrams: valid vehicle frames are redrawn
             u = rng.random()
             if u < 0.45:
-                noise.append(mutate(rng, frame(rng, 1, 1)))
+                d = mutate(rng, frame(rng, 1, 1))
             elif u < 0.65:
-                noise.append(rng.randbytes(rng.randint(0, 300)))
+                d = rng.randbytes(rng.randint(0, 300))
             elif u < 0.9:
-                noise.append(frame(rng, rng.randint(2, 255), rng.randint(0, 255)))  # other systems
+                d = frame(rng, rng.randint(2, 255), rng.randint(0, 255))  # other systems
             elif u < 0.95:
-                noise.append(frame(rng, 1, rng.choice((0, 2, 100, 191, 250))))  # other components of system 1
+                d = frame(rng, 1, rng.choice((0, 2, 100, 191, 250)))  # other components of system 1
             else:
                 nan = math.nan
-                noise.append(vmav.attitude_quaternion_encode(2000 + len(noise), nan, 0, 0, 0, nan, 0, 0,
-                                                             [0] * 4).pack(vmav))
-        noise = [d for d in noise if not _is_valid_vehicle_frame(d)]
+                d = vmav.attitude_quaternion_encode(2000 + len(noise), nan, 0, 0, 0, nan, 0, 0,
+                                                    [0] * 4).pack(vmav)
+            if not _is_valid_vehicle_frame(d):
+                noise.append(d)
+        assert len(from_hostile) + len(noise) == N_FRAMES
         t0 = time.perf_counter()
         for k in range(0, max(len(from_hostile), len(noise)), 50):
             for d in from_hostile[k:k + 50]:

@@ -303,6 +303,9 @@ class FlightRunner:
             if self._t0 is None:
                 self._t0 = s.t
                 self._t_last = s.t
+                # the log's flight time t = vehicle time - this (lets a reader line the log up
+                # with the vehicle's own clock, e.g. after a crash of this process)
+                self._event("CLOCK", f"flight time 0 = vehicle time {s.t:.3f} s")
             dt = s.t - self._t_last
             self._t_last = s.t
             self._t = t = s.t - self._t0
