@@ -433,7 +433,10 @@ class MockFCU:
             for i, link in enumerate(self.links):
                 self.signing.setup_encoder(link.mav, link_id=i)
         #: accepted-frame messages not acted on, by reason (the links count undecodable input)
-        self.rx_drops = {"signing": 0, "wrong_target": 0, "handler_error": 0, "non_finite": 0}
+        self.rx_drops = {"signing": 0, "wrong_target": 0, "handler_error": 0, "non_finite": 0,
+                         "not_flying_client": 0}
+        #: (sysid, compid) of the client whose command switched to OFFBOARD (None: nobody yet)
+        self._offboard_owner: tuple[int, int] | None = None
         self._socks = [l.sock for l in self.links]
         self._link_of = {l.sock: l for l in self.links}
         self._stop = False
@@ -953,6 +956,15 @@ class MockFCU:
                 if signing is not None and not signing.accept(mid, msg.get_msgbuf()):
                     drops["signing"] += 1
                     continue
+                src = (msg.get_srcSystem(), msg.get_srcComponent())
+                if (signing is None and mid in _SETPOINT_IDS and self.sim.in_offboard
+                        and self._offboard_owner not in (None, src)):
+                    # without signing, in OFFBOARD only the client that switched to it flies the
+                    # vehicle: another sender's setpoints are dropped (commands, e.g. a GCS's
+                    # LAND, still act, as in PX4). With signing the key is the authority.
+                    # (dropped before it can move the reply address below)
+                    drops["not_flying_client"] += 1
+                    continue
                 # PX4 answers whoever talks to it: the reply address follows the last sender
                 # of an accepted message (with signing on: of a correctly signed one)
                 link.remote = link.client = addr
@@ -963,11 +975,14 @@ class MockFCU:
                 if ts != 0 and ts != self.sysid:  # addressed to another system: not ours to act on
                     drops["wrong_target"] += 1
                     continue
+                was_offboard = self.sim.in_offboard
                 try:
                     h(link, msg)
                 except Exception:  # a malformed message must not stop the vehicle
                     drops["handler_error"] += 1
                     log.debug("handling %s from %s", msg.get_type(), addr, exc_info=True)
+                if not was_offboard and self.sim.in_offboard and mid not in _SETPOINT_IDS:
+                    self._offboard_owner = src  # the sender of the accepted switch to OFFBOARD
                 if mid in _SETPOINT_IDS and self._barrier:
                     self._barrier = False
         if self.sim.commander.has_statustexts:

@@ -308,6 +308,50 @@ def test_mock_with_a_key_refuses_unsigned_wrong_and_replayed_and_obeys_signed(tm
         sig["stale_stream"]
 
 
+
+def test_without_signing_only_the_flying_client_flies_offboard():
+    """No key: in OFFBOARD the setpoints of a second sender (another system id) are dropped and
+    counted; only the client whose command switched to OFFBOARD flies the vehicle."""
+    from mock_fcu.testing import running_mock
+
+    a = Udp(None)                       # the flying client (sysid 255)
+    g = Udp(None)                       # watches the GCS link
+    b = Udp(None, sysid=254, compid=1)  # a second sender
+    for e in (a, g, b):
+        e.rx.signing.secret_key = None  # the mock sends unsigned frames here
+    try:
+        with running_mock("--param", "COM_DISARM_PRFLT=0", api_port=a.port, gcs_port=g.port) as mock:
+            api = ("127.0.0.1", mock.api_local_port)
+            g.pump(1.2)
+            a.send(arm_msg(a.mav, 1.0), api)
+            t_sp = time.monotonic()
+            mode_sent = False
+            sent_b = 0
+            while time.monotonic() - t_sp < 2.5:
+                a.send(rate_sp(a.mav, 0.25, 0.0), api)
+                if mode_sent:  # the second sender starts once the client is in OFFBOARD
+                    b.send(rate_sp(b.mav, 0.9, 1.0), api)
+                    sent_b += 1
+                if not mode_sent and time.monotonic() - t_sp > 0.5:
+                    a.send(a.mav.command_long_encode(1, 1, mavlink2.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0),
+                           api)
+                    mode_sent = True
+                a.pump(0.015)
+                g.pump(0.005)
+            at = [m for t, m in a.msgs if m.get_type() == "ATTITUDE_TARGET" and t > t_sp + 1.0]
+            assert len(at) >= 10
+            assert all(m.thrust == pytest.approx(0.25, abs=1e-6) and m.body_yaw_rate == 0.0 for m in at)
+            hb_mode = [m.custom_mode for t, m in g.msgs if m.get_type() == "HEARTBEAT" and t > t_sp + 1.0]
+            assert hb_mode and set(hb_mode) == {6 << 16}  # OFFBOARD throughout
+        stats = mock.stats()
+    finally:
+        for e in (a, g, b):
+            e.close()
+    dropped = stats["rx_drops"]["not_flying_client"]
+    print(f"second sender: {sent_b} setpoints sent in OFFBOARD, {dropped} dropped")
+    assert sent_b > 50 and dropped >= 0.8 * sent_b
+
+
 # ============================================================================ the client
 async def test_client_drops_unsigned_forged_and_replayed_telemetry():
     import asyncio
