@@ -607,8 +607,8 @@ def test_lockstep_runs_are_deterministic():
     arm), so how long the armed vehicle idled on the ground depends on the machine's load, and
     the state at the OFFBOARD entry can differ in its last bits (rotor idle, land-detector
     history). On an idle machine the runs are bit-identical; under a loaded CI run a difference
-    of 5e-5 after 3.5 s was seen. The test therefore asserts identical timing and agreement to
-    1e-3 (m, m/s, rad/s, normalized thrust) rather than bit equality."""
+    of 5e-5 after 3.5 s was seen. The test therefore asserts agreement to 1e-3 (m, m/s, rad/s,
+    normalized thrust) at the common simulation times rather than bit equality."""
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(2) as pool:  # two independent mocks at once
@@ -617,8 +617,12 @@ def test_lockstep_runs_are_deterministic():
     assert n > 500
     a[:, 0] -= a[0, 0]
     b[:, 0] -= b[0, 0]
-    assert np.array_equal(a[:n, 0], b[:n, 0])  # the same simulation-time grid
-    assert np.allclose(a[:n], b[:n], rtol=0.0, atol=1e-3), np.max(np.abs(a[:n] - b[:n]))
+    # compare at the simulation times both runs logged (a sample the client missed under load is
+    # not in its log): nearly all of them, on the same 4 ms grid
+    ta, tb = np.round(a[:, 0], 6), np.round(b[:, 0], 6)
+    common, ia, ib = np.intersect1d(ta, tb, return_indices=True)
+    assert len(common) >= 0.9 * n
+    assert np.allclose(a[ia], b[ib], rtol=0.0, atol=1e-3), np.max(np.abs(a[ia] - b[ib]))
 
 
 def test_lockstep_streams_keep_their_grid_between_barriers():

@@ -694,12 +694,21 @@ class FlightRunner:
         """Command Hold / Land until acknowledged, then follow the vehicle down (Land)."""
         if a.action in ("land", "hold"):
             mode = Mode.LAND if a.action == "land" else Mode.HOLD
-            ok = await self._command_mode(mode, a.reason)
-            if ok:
-                tr = self.transport
+            tr = self.transport
+            for attempt in range(3):
+                # an accepted mode can still be overridden (MAVSDK's Offboard.stop ends by asking
+                # for Hold): command again until the heartbeat shows it, a few times
+                ok = await self._command_mode(mode, a.reason)
+                if not ok:
+                    break
                 t_end = time.monotonic() + 3.0
                 while time.monotonic() < t_end and tr.status.mode != mode.name:
                     await asyncio.sleep(0.05)
+                if tr.status.mode == mode.name or self._interrupts > 1:
+                    break
+                self._event("COMMAND", f"{mode.name} accepted but the heartbeat says {tr.status.mode}; "
+                                       "commanding again")
+            if ok:
                 self._event("ABORTED", f"vehicle in {tr.status.mode}" if tr.status.mode == mode.name
                             else f"{mode.name} accepted, the heartbeat still says {tr.status.mode}")
                 if mode is Mode.LAND and self._interrupts <= 1:

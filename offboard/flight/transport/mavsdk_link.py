@@ -128,6 +128,8 @@ class MavsdkLink(Transport):
         self._system = None
         self._telemetry = None
         self._offboard = None
+        #: set when MAVSDK's Offboard.stop (which ends by asking for Hold) has completed
+        self._stop_done: threading.Event | None = None
         self._action = None
         self._direct = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -416,10 +418,12 @@ class MavsdkLink(Transport):
         safe on MAVSDK's callback thread.
         """
         if self._offboard is not None:
+            done = threading.Event()
+            self._stop_done = done
             try:
-                self._offboard.stop_async(lambda result, ud: None)
+                self._offboard.stop_async(lambda result, ud: done.set())
             except Exception:
-                pass
+                done.set()
 
     def send_torque_setpoint(self, torque: Sequence[float], thrust: float, stamp_ms: int) -> None:
         """SET_ACTUATOR_CONTROL_TARGET group 0 = (roll, pitch, yaw, thrust) (PX4 <= 1.13 / ANT-X / mock).
@@ -476,6 +480,11 @@ class MavsdkLink(Transport):
     async def set_mode(self, mode: Mode) -> None:
         """OFFBOARD: ``Offboard.start`` (a setpoint must have been sent); HOLD: ``Action.hold``; LAND: ``Action.land``."""
         fn = {Mode.OFFBOARD: self._offboard.start, Mode.HOLD: self._action.hold, Mode.LAND: self._action.land}[mode]
+        done = self._stop_done
+        if done is not None and not done.is_set():
+            # Offboard.stop asks for Hold when it completes: let it finish first, or its Hold would
+            # override the mode commanded here (seen: Ctrl-C -> LAND accepted, then HOLD)
+            await asyncio.get_running_loop().run_in_executor(None, done.wait, 3.0)
         await self._blocking(fn, f"set mode {mode.name}")
 
     async def _command_long(self, command: int, params: Sequence[float], name: str) -> int:
