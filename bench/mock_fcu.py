@@ -1,8 +1,10 @@
 """The mock FCU's cost: CPU share and missed physics deadlines in real time, speed in lockstep.
 
-A pymavlink client in a separate process (its CPU is not counted) sets ATTITUDE_QUATERNION
-to the rate under test, arms in OFFBOARD and flies a hover, answering every
-ATTITUDE_QUATERNION with a SET_ATTITUDE_TARGET (body rates, thrust from an altitude loop).
+A lean MAVLink client in a separate process (its CPU is reported, not counted in the mock's)
+sets ATTITUDE_QUATERNION to the rate under test, arms in OFFBOARD and flies a hover, answering
+every ATTITUDE_QUATERNION with a SET_ATTITUDE_TARGET (body rates, thrust from an altitude loop):
+pymavlink for commands, the shared fast codec (:mod:`offboard.mavlink_codec`, what
+``offboard fly``'s pymavlink transport uses) for the state and the setpoints.
 
 - real time (250 Hz telemetry): the mock's CPU time (user + system, from /proc) over wall
   time during the hover, and the fraction of physics steps (1 kHz) finished more than one
@@ -33,68 +35,105 @@ TARGET_LOCKSTEP = 20.0
 
 
 def _client(port: int, aq_hz: float, phase: float, lockstep: bool, q) -> None:
-    """Fly a hover answering every ATTITUDE_QUATERNION; report phase start/end on ``q``."""
-    os.environ["MAVLINK20"] = "1"
-    from pymavlink import mavutil
+    """Fly a hover answering every ATTITUDE_QUATERNION; report phase start/end on ``q``.
 
+    A lean MAVLink client: one UDP socket, pymavlink for the commands and the acks, and
+    :class:`offboard.mavlink_codec.FrameCodec` for the state and the setpoints (the fast
+    path of ``offboard fly``'s pymavlink transport), so that the lockstep figure measures
+    the mock rather than the client's parser.
+    """
+    os.environ["MAVLINK20"] = "1"
+    import select
+    import socket
+
+    from pymavlink.dialects.v20 import common as m2
+
+    from offboard.mavlink_codec import FrameCodec
     from offboard.vehicles.airframe import load_airframe
 
     hover = load_airframe().hover_thrust_norm
-    c = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255,
-                                   source_component=190, dialect="common")
-    c.wait_heartbeat(timeout=20)
-    ts = c.target_system
-    state = {"z": 0.0, "vz": 0.0, "q": (1.0, 0.0, 0.0, 0.0)}
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", port))
+    mav = m2.MAVLink(None, srcSystem=255, srcComponent=190)
+    mav.robust_parsing = True
+    codec = FrameCodec(mav, decode=(m2.MAVLink_attitude_quaternion_message,
+                                    m2.MAVLink_local_position_ned_message),
+                       encode=(m2.MAVLink_set_attitude_target_message,))
+    ID_AQ, ID_LPOS = m2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, m2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    ID_SAT = m2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
+    peer = None
+    ts = 1
+    state = {"z": 0.0, "vz": 0.0}
+
+    def messages(timeout):
+        """Decoded pymavlink messages of the next datagram (slow path, for the commands)."""
+        nonlocal peer
+        if not select.select([sock], [], [], timeout)[0]:
+            return []
+        data, peer = sock.recvfrom(65536)
+        mav.buf, mav.buf_index, mav.expected_length = bytearray(), 0, 8
+        return [m for m in (mav.parse_buffer(data) or []) if m.get_type() != "BAD_DATA"]
+
+    def send(msg):
+        sock.sendto(msg.pack(mav), peer)
+        mav.seq = (mav.seq + 1) & 0xFF
+
+    end = time.monotonic() + 30
+    while not any(m.get_type() == "HEARTBEAT" for m in messages(0.5)):
+        if time.monotonic() > end:
+            raise TimeoutError("no heartbeat")
 
     def command(cmd, *p):
         p = list(p) + [0.0] * (7 - len(p))
-        c.mav.command_long_send(ts, 1, cmd, 0, *p)
+        send(mav.command_long_encode(ts, 1, cmd, 0, *p))
         end = time.monotonic() + 5
         while time.monotonic() < end:
-            m = c.recv_match(blocking=True, timeout=0.5)
-            if m is not None and m.get_type() == "COMMAND_ACK" and m.command == cmd:
-                return m.result
+            for m in messages(0.5):
+                if m.get_type() == "COMMAND_ACK" and m.command == cmd:
+                    return m.result
         raise TimeoutError(cmd)
-
-    def answer(m, z_ref):
-        w, x, y, zq = m.q1, m.q2, m.q3, m.q4
-        roll = math.atan2(2 * (w * x + y * zq), 1 - 2 * (x * x + y * y))
-        pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - x * zq))))
-        thrust = hover + 0.25 * (state["z"] - z_ref) + 0.3 * state["vz"]
-        c.mav.set_attitude_target_send(m.time_boot_ms, ts, 1, 128, [1, 0, 0, 0],
-                                       -4.0 * roll, -4.0 * pitch, 0.0, thrust)
 
     assert command(511, 31, 1e6 / aq_hz) == 0
     assert command(511, 32, 20000) == 0
-    c.mav.set_attitude_target_send(0, ts, 1, 128, [1, 0, 0, 0], 0, 0, 0, 0.0)
+    send(mav.set_attitude_target_encode(0, ts, 1, 128, [1, 0, 0, 0], 0, 0, 0, 0.0))
     assert command(176, 1, 6, 0) == 0
     assert command(400, 1) == 0
 
     def fly(until):
+        """Answer every ATTITUDE_QUATERNION until ``until(time_boot_ms)``; (last stamp, answers)."""
         n = 0
+        recv, sendto, frames, encode = sock.recvfrom, sock.sendto, codec.decode_frames, codec.encode
         while True:
-            m = c.recv_match(blocking=True, timeout=5)
-            if m is None:
+            if not select.select([sock], [], [], 5.0)[0]:
                 raise TimeoutError("mock silent")
-            ty = m.get_type()
-            if ty == "LOCAL_POSITION_NED":
-                state["z"], state["vz"] = m.z, m.vz
-            elif ty == "ATTITUDE_QUATERNION":
-                answer(m, -1.0)
-                n += 1
-                if until(m):
-                    return m, n
+            data = recv(65536)[0]
+            fr = frames(data)
+            if fr is None:
+                continue
+            for mid, _, _, v in fr:
+                if mid == ID_LPOS:
+                    state["z"], state["vz"] = v[3], v[6]
+                elif mid == ID_AQ:
+                    t_ms, w, x, y, zq = v[0], v[1], v[2], v[3], v[4]
+                    roll = math.atan2(2 * (w * x + y * zq), 1 - 2 * (x * x + y * y))
+                    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - x * zq))))
+                    thrust = hover + 0.25 * (state["z"] + 1.0) + 0.3 * state["vz"]
+                    sendto(encode(ID_SAT, t_ms, 1.0, 0.0, 0.0, 0.0, -4.0 * roll, -4.0 * pitch, 0.0,
+                                  thrust, ts, 1, 128), peer)
+                    n += 1
+                    if until(t_ms):
+                        return t_ms, n
 
-    m0, _ = fly(lambda m: m.time_boot_ms > 3000)  # climb to 1 m and settle
+    t0, _ = fly(lambda t: t > 3000)  # climb to 1 m and settle
     w0 = time.monotonic()
-    q.put(("start", w0, m0.time_boot_ms))
+    q.put(("start", w0, t0))
     if lockstep:
-        m1, n = fly(lambda m: m.time_boot_ms >= m0.time_boot_ms + phase * 1000)
+        t1, n = fly(lambda t: t >= t0 + phase * 1000)
     else:
-        m1, n = fly(lambda m: time.monotonic() - w0 >= phase)
+        t1, n = fly(lambda t: time.monotonic() - w0 >= phase)
     w1 = time.monotonic()
-    q.put(("end", w1, m1.time_boot_ms, n, state["z"]))
-    c.close()
+    q.put(("end", w1, t1, n, state["z"]))
+    sock.close()
 
 
 def _proc_cpu(pid: int) -> float:

@@ -38,14 +38,15 @@ Time: every MAVLink time field and stream schedule is the simulation clock.
   --speed K: K simulated seconds per wall second. The client must keep up: a setpoint
     stream of N Hz wall time is N/K Hz in simulated time (COM_OF_LOSS_T counts simulated
     time), and its wall-clock timeouts last K times longer in simulated time.
-  --lockstep: while the vehicle is in OFFBOARD, the simulation advances by one
-    ATTITUDE_QUATERNION period only after the client answered the last
-    ATTITUDE_QUATERNION with a setpoint (or after --lockstep-timeout wall seconds). It
-    assumes a client that answers every state message (a pymavlink or in-process control
-    loop); MAVSDK, which resends its last setpoint at 20 Hz wall time, works but runs at the
-    timeout pace. Outside OFFBOARD it runs in real time (times --speed), so connecting and
-    arming work with any client. With a client answering every state the OFFBOARD part of
-    a run is reproducible.
+  --lockstep: from the client's first setpoint (and always in OFFBOARD), the simulation
+    advances by one ATTITUDE_QUATERNION period only after the client answered the last
+    ATTITUDE_QUATERNION with a setpoint (or after --lockstep-timeout wall seconds; it polls
+    for --lockstep-spin seconds before sleeping). It assumes a client that answers every
+    state message (a pymavlink or in-process control loop, such as offboard fly); MAVSDK,
+    which resends its last setpoint at 20 Hz wall time, works but runs at the timeout pace.
+    Before the first setpoint it runs in real time (times --speed), so connecting and
+    setting parameters work with any client. With a client answering every state, a run is
+    reproducible from its first setpoint on (arming and OFFBOARD included).
 """
 
 
@@ -120,9 +121,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--speed", type=float, default=1.0, metavar="K",
                    help="simulated seconds per wall second (default 1); see below")
     t.add_argument("--lockstep", action="store_true",
-                   help="in OFFBOARD, advance only when the client answered the last state; see below")
+                   help="once setpoints stream, advance only when the client answered the last state; see below")
     t.add_argument("--lockstep-timeout", type=float, default=0.02, metavar="S",
                    help="wall seconds a lockstep barrier waits for the answer (default 0.02)")
+    t.add_argument("--lockstep-spin", type=float, default=0.0005, metavar="S",
+                   help="wall seconds a lockstep barrier polls for the answer before it sleeps "
+                        "(default 0.0005; 0 sleeps at once)")
     t.add_argument("--duration", type=float, metavar="S",
                    help="stop after S simulated seconds (for tests and benchmarks)")
     t.add_argument("--physics-rate", type=float, default=1000.0, metavar="HZ",
@@ -163,7 +167,8 @@ def config_from_args(args: argparse.Namespace):
         gcs_local_port=args.gcs_local_port, remote_host=args.remote_host, bind=args.bind,
         airframe=args.airframe, saturation=args.saturation, integrator=args.integrator,
         sysid=args.sysid, seed=args.seed, noise=args.noise, speed=args.speed,
-        lockstep=args.lockstep, lockstep_timeout=args.lockstep_timeout, duration=args.duration,
+        lockstep=args.lockstep, lockstep_timeout=args.lockstep_timeout,
+        lockstep_spin=max(args.lockstep_spin, 0.0), duration=args.duration,
         physics_rate=args.physics_rate, control_rate=args.control_rate,
         ready_file=args.ready_file, stats_file=args.stats_file, params=dict(args.param),
         home=args.home, batch=max(args.batch, 1), slack=max(args.slack, 0), bundle=args.bundle,

@@ -414,33 +414,45 @@ class GeoReference:
 # ----------------------------------------------------------------------------------------
 # the simulated autopilot
 # ----------------------------------------------------------------------------------------
-@dataclass
 class Snapshot:
     """What telemetry reports at one instant (SI units, NED / FRD), as plain floats.
 
     ``q`` (w, x, y, z), ``w``, ``p``, ``v``, ``accel`` (specific force, body) are the
     measurement (noisy when ``SIM_NOISE`` = 1); ``R`` (rows) and ``euler`` (roll, pitch, yaw)
-    follow from ``q``. ``rotor_cmd`` are the rotor thrust commands sent to the "ESCs" (after
-    clipping), N; ``rotor_frac`` the same as a fraction of ``T_max``.
+    follow from ``q`` (computed on first use: most messages do not need them).
+    ``rotor_cmd`` are the rotor thrust commands sent to the "ESCs" (after clipping), N;
+    ``rotor_frac`` the same as a fraction of ``T_max``.
     """
 
-    t: float
-    q: tuple
-    w: tuple
-    p: tuple
-    v: tuple
-    accel: tuple
-    R: tuple
-    euler: tuple
-    rotor_cmd: tuple
-    rotor_frac: tuple
-    thrust_sp: float
-    rate_sp: tuple
-    q_sp: tuple
-    armed: bool
-    nav_state: NavState
-    landed_state: int
-    wind: tuple = (0.0, 0.0, 0.0)
+    __slots__ = ("t", "q", "w", "p", "v", "accel", "rotor_cmd", "rotor_frac", "thrust_sp", "rate_sp",
+                 "q_sp", "armed", "nav_state", "landed_state", "wind", "_R", "_euler")
+
+    def __init__(self, t: float, q: tuple, w: tuple, p: tuple, v: tuple, accel: tuple,
+                 rotor_cmd: tuple, rotor_frac: tuple, thrust_sp: float, rate_sp: tuple, q_sp: tuple,
+                 armed: bool, nav_state: NavState, landed_state: int, wind: tuple = (0.0, 0.0, 0.0)):
+        self.t, self.q, self.w, self.p, self.v, self.accel = t, q, w, p, v, accel
+        self.rotor_cmd, self.rotor_frac, self.thrust_sp, self.rate_sp = rotor_cmd, rotor_frac, thrust_sp, rate_sp
+        self.q_sp, self.armed, self.nav_state, self.landed_state, self.wind = q_sp, armed, nav_state, landed_state, wind
+        self._R = self._euler = None
+
+    @property
+    def R(self) -> tuple:
+        """Rotation body -> NED of ``q``, rows of plain floats (Eq. (2.1))."""
+        if self._R is None:
+            w, x, y, z = self.q
+            self._R = ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+                       (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+                       (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+        return self._R
+
+    @property
+    def euler(self) -> tuple:
+        """Roll, pitch, yaw of ``R``, rad (PX4's ZYX convention, as ``so3.rot_to_euler``)."""
+        if self._euler is None:
+            R = self.R
+            self._euler = (math.atan2(R[2][1], R[2][2]), math.asin(max(-1.0, min(1.0, -R[2][0]))),
+                           math.atan2(R[1][0], R[0][0]))
+        return self._euler
 
 
 class _Reference:
@@ -977,13 +989,17 @@ class SimulatedPX4:
             self.mr.step_rotors(0.0, 0.0, 0.0, 0.0)
             return
         tau = self._torque_direct
+        rate = self.rate
         if tau is None:
-            tau = self.rate.update(self._rate_sp, self._rates(), self._landed_any)
-        T, _, tau_real = self._alloc.allocate_normalized(self._thrust_sp, tau)
-        if self.rate.pid.anti_windup == "px4":
+            sp = self._rate_sp
+            w = self._rates()
+            tau = rate.pid.update_floats(float(sp[0]), float(sp[1]), float(sp[2]), w[0], w[1], w[2],
+                                         rate._sat_pos, rate._sat_neg, self._landed_any)
+        T, _, tau_real = self._alloc.allocate_normalized_floats(float(self._thrust_sp), float(tau[0]),
+                                                                float(tau[1]), float(tau[2]))
+        if rate.pid.anti_windup == "px4":
             pos, neg = saturation_flags(tau, tau_real)
-            self.rate.set_saturation(pos, neg)
-        T = T.tolist()
+            rate.set_saturation(pos, neg)
         self._T_cmd = T
         self.mr.step_rotors(T[0], T[1], T[2], T[3])
 
@@ -1024,18 +1040,12 @@ class SimulatedPX4:
     def snapshot(self) -> Snapshot:
         """Telemetry at the current instant (measurement noise when ``SIM_NOISE`` = 1)."""
         t_m, q, w_m, p_m, v_m, acc = self.mr.measurement_floats()
-        w, x, y, z = q
-        R = ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
-             (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
-             (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
-        euler = (math.atan2(R[2][1], R[2][2]), math.asin(max(-1.0, min(1.0, -R[2][0]))),
-                 math.atan2(R[1][0], R[0][0]))  # so3.rot_to_euler, ZYX
-        T = tuple(float(v) for v in self._T_cmd)
+        T = tuple(self._T_cmd)
         inv = 1.0 / self._T_max
+        rs = self._rate_sp
+        cmd = self.commander
         return Snapshot(
-            t=self.t, q=q, w=w_m, p=p_m, v=v_m, accel=acc, R=R, euler=euler, rotor_cmd=T,
-            rotor_frac=(T[0] * inv, T[1] * inv, T[2] * inv, T[3] * inv),
-            thrust_sp=float(self._thrust_sp), rate_sp=tuple(float(v) for v in self._rate_sp),
-            q_sp=tuple(self._q_sp), armed=self.commander.armed,
-            nav_state=self.commander.nav_state, landed_state=self.landed_state(),
-            wind=tuple(self.mr.wind.tolist()))
+            self.t, q, w_m, p_m, v_m, acc, T, (T[0] * inv, T[1] * inv, T[2] * inv, T[3] * inv),
+            float(self._thrust_sp), (float(rs[0]), float(rs[1]), float(rs[2])), tuple(self._q_sp),
+            cmd.armed, cmd.nav_state, self.landed_state(),
+            tuple(self.mr.wind.tolist()))

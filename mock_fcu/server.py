@@ -20,16 +20,22 @@ Clock: every time field (``time_boot_ms``, ``time_usec``) and every stream sched
   bursts of at most ``max_burst`` steps (then drops the backlog). ``batch`` 1 and ``slack``
   0 keep the lead below one step (more wake-ups, more CPU);
 * ``speed`` K: the same with K simulated seconds per wall second;
-* ``lockstep``: while the vehicle is in OFFBOARD, the simulation stops after each
-  ATTITUDE_QUATERNION sent on the API link (ATTITUDE if that stream is off) until a setpoint
-  answers it (a SET_ATTITUDE_TARGET / SET_ACTUATOR_CONTROL_TARGET / SET_POSITION_TARGET_*
-  received after it was sent, or one whose ``time_boot_ms`` equals the message's), or until
-  ``lockstep_timeout`` wall seconds; outside OFFBOARD it runs in real time (times ``speed``),
-  so connecting and arming work with any client. Streams are scheduled on the grid
-  ``k * interval`` of the simulation clock, so with a client that answers every state the
-  OFFBOARD part of a lockstep run is reproducible bit for bit (noise and gusts come from the
-  Multirotor's seeded generators, which also advance before OFFBOARD: with them on, two runs
-  agree only if they spent the same number of steps before OFFBOARD).
+* ``lockstep``: from the client's first setpoint (and always in OFFBOARD) the simulation
+  stops after each ATTITUDE_QUATERNION sent on the API link (ATTITUDE if that stream is off)
+  until a setpoint answers it (a SET_ATTITUDE_TARGET / SET_ACTUATOR_CONTROL_TARGET /
+  SET_POSITION_TARGET_* received after it was sent), or until ``lockstep_timeout`` wall
+  seconds. The barrier first polls for the answer for ``lockstep_spin`` wall seconds
+  (yielding the core between polls), then sleeps: a sleeping process's wake-up costs tens of
+  microseconds on a VM, a third of a step. Before the first setpoint, and outside OFFBOARD
+  after a barrier timed out, it runs in real time (times ``speed``), so connecting, setting
+  parameters and arming work with any client. Messages are handled only at the barriers (the
+  physics of one telemetry period runs without reading), so the arming and the switch to
+  OFFBOARD of a client that pre-streams setpoints (PX4 requires it) take effect at a telemetry
+  instant, and with a client that answers every state the run is reproducible bit for bit
+  from its first setpoint: streams are scheduled on the grid ``k * interval`` of the
+  simulation clock, and noise and gusts come from the Multirotor's seeded generators. (A
+  command the client sends after its setpoint in the same turn can still land one period
+  later on a loaded machine: send commands before the setpoint to be exact.)
 
 Datagrams: one MAVLink frame per datagram in real time; in lockstep the frames of one
 simulation batch go out as one datagram (PX4's UDP transport bundles frames too), which
@@ -41,6 +47,7 @@ PX4; see :mod:`mock_fcu` and DESIGN.md, "Mock FCU".
 
 from __future__ import annotations
 
+import collections
 import gc
 import json
 import logging
@@ -55,6 +62,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from offboard.mavlink_codec import FrameCodec
 from offboard.vehicles.airframe import Airframe, load_airframe
 
 from .params import ParamError, ParamStore, default_param_defs, MAV_PARAM_TYPE_UINT32
@@ -152,7 +160,17 @@ STREAMS: dict[int, StreamSpec] = {
     mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: StreamSpec("SYSTEM_TIME", 1.0, 0.0),
 }
 _HEARTBEAT_ID = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+#: Streams whose builders return ``(msg_id, fields)`` for :class:`FrameCodec` (the frequent ones)
+#: and the setpoints read without pymavlink's parser (unsigned links only; see Link.receive).
+_FAST_OUT = (mavlink.MAVLink_attitude_message, mavlink.MAVLink_attitude_quaternion_message,
+             mavlink.MAVLink_local_position_ned_message, mavlink.MAVLink_global_position_int_message,
+             mavlink.MAVLink_highres_imu_message, mavlink.MAVLink_odometry_message)
+_FAST_IN = (mavlink.MAVLink_set_attitude_target_message, mavlink.MAVLink_set_actuator_control_target_message)
 _THRUST_BODY_SET = 32  # ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET (newer than pymavlink 2.4.x)
+_ID_ATT, _ID_AQ = mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+_ID_LPOS, _ID_GPI = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+_ID_HRIMU, _ID_ODOM = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_ODOMETRY
+_ZERO4 = (0.0, 0.0, 0.0, 0.0)
 # Messages built without the state snapshot.
 _NO_SNAPSHOT = frozenset((mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_HOME_POSITION,
                           mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mavlink.MAVLINK_MSG_ID_PING,
@@ -212,6 +230,8 @@ class Config:
     speed: float = 1.0
     lockstep: bool = False
     lockstep_timeout: float = 0.02
+    #: wall seconds a lockstep barrier polls for the answer before it sleeps (0: sleep at once)
+    lockstep_spin: float = 0.0005
     duration: float | None = None
     physics_rate: float = 1000.0
     control_rate: float = 250.0
@@ -261,6 +281,15 @@ class Link:
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.parser = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.parser.robust_parsing = True
+        #: struct-based frames of the frequent messages (same bytes as pymavlink's)
+        self.codec = FrameCodec(self.mav, decode=_FAST_IN, encode=_FAST_OUT)
+        #: read setpoint-only datagrams with the codec (off with signing: every frame is verified)
+        self.fast_rx = self.codec.available
+        # per message: fieldnames -> (wire position, array length); wire position -> offset
+        self._fast_cls = {c.id: (c, tuple((c.orders[i], c.array_lengths[c.orders[i]])
+                                          for i in range(len(c.fieldnames))),
+                                 tuple(sum(max(n, 1) for n in c.array_lengths[:j]) for j in range(len(c.orders))))
+                          for c in _FAST_IN}
         self.intervals: dict[int, float] = {}
         self.next_due: dict[int, float] = {}
         self.next_k: dict[int, int] = {}
@@ -272,6 +301,8 @@ class Link:
         self.received = 0
         self.datagrams = 0
         self._out = bytearray()
+        #: messages read from the socket but not handled yet (see MockFCU._receive)
+        self.pending: collections.deque = collections.deque()
         #: incoming data dropped, by reason: oversized datagrams, undecodable frames / bytes
         #: (one per BAD_DATA chunk pymavlink reports), frames cut short by the datagram's end
         self.drops = {"oversized": 0, "bad_data": 0, "truncated": 0}
@@ -313,11 +344,18 @@ class Link:
         self.next_any = min(self.next_due.values()) if self.next_due else math.inf
 
     def send(self, msg) -> None:
-        """Queue a message; :meth:`flush` sends the queue as one datagram.
+        """Queue a message (a pymavlink message, or ``(msg_id, fields)`` of a message in
+        ``_FAST_OUT`` with the fields in ``<name>_encode`` order); :meth:`flush` sends the queue
+        as one datagram.
 
         ``pack`` does not advance the MAVLink sequence number (``MAVLink.send`` would);
-        clients estimate link loss from its gaps, so it is advanced here.
+        clients estimate link loss from its gaps, so it is advanced here (the codec does it).
         """
+        if type(msg) is tuple:
+            if self.codec.available and self.mav.signing.secret_key is None:
+                self.send_bytes(self.codec.encode_fields(msg[0], *msg[1]))
+                return
+            msg = mavlink.mavlink_map[msg[0]](*msg[1])
         frame = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.send_bytes(frame)
@@ -351,24 +389,48 @@ class Link:
             log.debug("%s: send failed: %s", self.name, exc)
         self._out = bytearray()
 
+    def messages(self):
+        """The messages waiting, ``(msg, addr)``, in arrival order: first those left in
+        :attr:`pending`, then each datagram's as it is read. Messages read but not taken
+        when the caller stops iterating stay in :attr:`pending` for the next call, and
+        datagrams not read yet stay in the socket."""
+        pending = self.pending
+        while True:
+            while pending:
+                yield pending.popleft()
+            got = self._read_datagram()
+            if not got:
+                return
+            pending.extend(got)
+
     def receive(self):
-        """All datagrams waiting, as decoded messages ``[(msg, addr)]``."""
+        """All messages waiting, ``[(msg, addr)]`` (:meth:`messages` to the end)."""
+        return list(self.messages())
+
+    def _read_datagram(self):
+        """The messages of the next datagram, ``[(msg, addr)]`` (empty if it held none that
+        decodes), or None when nothing is waiting."""
         out = []
         while True:
             try:
                 data, addr = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
-                return out
+                return None
             except ConnectionRefusedError:
                 continue  # an ICMP error reported on the socket: not a datagram
             except OSError as exc:
                 log.debug("%s: recv failed: %s", self.name, exc)
-                return out
+                return None
             # The reply address moves to the sender only once a message of the datagram is
             # accepted (MockFCU._receive): garbage or refused frames cannot divert the telemetry.
             if len(data) > MAX_RX_DATAGRAM:  # PX4 reads at most 1600 bytes of a datagram
                 self.drops["oversized"] += 1
                 continue
+            if self.fast_rx:
+                msgs = self._fast_decode(data)
+                if msgs is not None:
+                    self.received += len(msgs)
+                    return [(m, addr) for m in msgs]
             # each datagram is parsed on its own: a truncated frame must not swallow the
             # beginning of the next datagram
             p = self.parser
@@ -389,6 +451,29 @@ class Link:
                     self.drops["bad_data"] += 1
             if p.buf_len() > 0:  # a frame cut short at the end of the datagram: discarded
                 self.drops["truncated"] += 1
+            return out
+
+    def _fast_decode(self, data: bytes):
+        """The setpoints of a datagram holding only unsigned MAVLink 2 setpoint frames, as
+        pymavlink message objects (what ``parse_buffer`` would return), or None (anything
+        else: pymavlink parses it and counts what is wrong)."""
+        frames = self.codec.decode_frames(data)
+        if not frames:
+            return None
+        out = []
+        seq0 = 0
+        for mid, sysid, compid, vals in frames:
+            if vals is None:
+                return None
+            cls, plan, starts = self._fast_cls[mid]
+            args = []
+            for j, n in plan:
+                k = starts[j]
+                args.append(list(vals[k:k + n]) if n else vals[k])
+            m = cls(*args)
+            m._header = mavlink.MAVLink_header(mid, 0, 0, 0, seq0, sysid, compid)
+            out.append(m)
+        return out
 
     def close(self) -> None:
         self.sock.close()
@@ -432,6 +517,7 @@ class MockFCU:
         if self.signing is not None:
             for i, link in enumerate(self.links):
                 self.signing.setup_encoder(link.mav, link_id=i)
+                link.fast_rx = False  # every frame goes through the verifier
         #: accepted-frame messages not acted on, by reason (the links count undecodable input)
         self.rx_drops = {"signing": 0, "wrong_target": 0, "handler_error": 0, "non_finite": 0,
                          "not_flying_client": 0}
@@ -446,6 +532,7 @@ class MockFCU:
         self._statustext_id = 0
         # lockstep
         self._ls_active = False
+        self._answering = False  # a setpoint came since the last barrier timeout outside OFFBOARD
         self._barrier = False
         self._barrier_ms = -1
         self._barrier_wall = 0.0
@@ -572,9 +659,9 @@ class MockFCU:
         try:
             while not self._stop and not self._done():
                 t_iter = time.perf_counter()
-                if ready:
+                if ready or self._pending():
                     self._receive(ready)
-                ls = cfg.lockstep and self.sim.in_offboard
+                ls = self._lockstep_on()
                 if ls != self._ls_active:
                     self._ls_active = ls
                     self._barrier = False
@@ -604,9 +691,13 @@ class MockFCU:
                 return self._wait(cfg.lockstep_timeout - waited)
             self.stats["lockstep_timeouts"] += 1
             self._barrier = False
+            log.info("lockstep: no answer to the state of t = %d ms within %g s (%s)", self._barrier_ms,
+                     cfg.lockstep_timeout, self.sim.commander.nav_state.name)
+            if not self.sim.in_offboard:
+                self._answering = False  # not answered: real time until the next setpoint
         n = 0
         sim = self.sim
-        while not self._barrier and n < 1000 and sim.in_offboard and not self._done():
+        while not self._barrier and n < 1000 and self._lockstep_on() and not self._done():
             # the steps that end before the next telemetry instant emit nothing: one call
             quiet = self._quiet_steps(1000 - n)
             if quiet > 0:
@@ -621,6 +712,11 @@ class MockFCU:
         self._busy += time.perf_counter() - t_iter
         # send the state and wait for the answer; select returns as soon as it is there
         return self._wait(cfg.lockstep_timeout if self._barrier else 0.0)
+
+    def _lockstep_on(self) -> bool:
+        """Lockstep applies now: ``--lockstep``, and in OFFBOARD or while the client answers
+        the states with setpoints (from its first setpoint until a barrier times out)."""
+        return self.cfg.lockstep and (self._answering or self.sim.in_offboard)
 
     def _quiet_steps(self, limit: int) -> int:
         """Physics steps (<= ``limit``) that surely end before any stream is due and before
@@ -658,7 +754,7 @@ class MockFCU:
                     self.stats["deadlines_missed"] += 1
                 b = int(late * 4000.0)  # 0.25 ms bins
                 hist[b if 0 <= b < 40 else (0 if b < 0 else 40)] += 1
-                if cfg.lockstep and self.sim.in_offboard:
+                if self._lockstep_on():
                     break
                 if self._att_sent and self.sim.t >= target + slack_t + dt - 1e-12:
                     break  # end the batch with the state the client answers
@@ -674,10 +770,29 @@ class MockFCU:
             self._load_mark = (now, self._busy)
         return self._wait(anchor_wall + (self.sim.t - slack_t - anchor_sim) / speed - now)
 
+    def _pending(self) -> bool:
+        """Messages read but not handled yet (the client's next turn, see :meth:`_receive`)."""
+        links = self.links
+        return bool(links[0].pending or links[1].pending)
+
     def _wait(self, timeout: float):
-        """Send what is queued, then wait up to ``timeout`` s for datagrams; the ready sockets."""
+        """Send what is queued, then wait up to ``timeout`` s for datagrams; the ready sockets
+        (at once if messages are pending)."""
         for link in self.links:
             link.flush()
+        if self._pending():
+            timeout = 0.0
+        spin = self.cfg.lockstep_spin
+        if self._barrier and spin > 0.0 and timeout > 0.0:
+            # poll for the answer before sleeping: saves the wake-up of a sleeping process
+            # (tens of us on a VM) per step; each poll yields the core to anyone waiting for it
+            end = time.perf_counter() + min(spin, timeout)
+            socks = self._socks
+            while True:
+                r = select.select(socks, [], [], 0.0)[0]
+                if r or time.perf_counter() > end:
+                    return r
+                os.sched_yield()
         return select.select(self._socks, [], [], timeout if timeout > 0.0 else 0.0)[0]
 
     def _step(self) -> None:
@@ -699,24 +814,26 @@ class MockFCU:
 
     def _emit(self) -> None:
         t = self.sim.t + 1e-9
+        api = self.api
+        builders = self._builders
+        barrier_id = None
         for link in self.links:
             if t < link.next_any:
                 continue
-            nd = link.next_due
-            for mid in list(nd):
-                due = nd[mid]
-                if t < due:
-                    continue
-                msg = self._builders[mid](None if mid in _NO_SNAPSHOT else self._snapshot())
+            for mid in [mid for mid, due in link.next_due.items() if due <= t]:
+                msg = builders[mid](None if mid in _NO_SNAPSHOT else self._snapshot())
                 if msg is not None:
                     link.send(msg)
-                    if link is self.api and mid == self._barrier_id():
-                        self._att_sent = True
-                    if link is self.api and self._ls_active and mid == self._barrier_id():
-                        self._barrier = True
-                        self._barrier_ms = self.sim.time_boot_ms
-                        self._barrier_wall = time.perf_counter()
-                        self.stats["lockstep_barriers"] += 1
+                    if link is api:
+                        if barrier_id is None:
+                            barrier_id = self._barrier_id()
+                        if mid == barrier_id:
+                            self._att_sent = True
+                            if self._ls_active:
+                                self._barrier = True
+                                self._barrier_ms = self.sim.time_boot_ms
+                                self._barrier_wall = time.perf_counter()
+                                self.stats["lockstep_barriers"] += 1
                 link.advance(mid, t)
             link.refresh_next()
 
@@ -755,17 +872,15 @@ class MockFCU:
     def _msg_attitude(self, s):
         r, p, y = s.euler
         w = s.w
-        return self.api.mav.attitude_encode(self.sim.time_boot_ms, r, p, y, w[0], w[1], w[2])
+        return (_ID_ATT, (self.sim.time_boot_ms, r, p, y, w[0], w[1], w[2]))
 
     def _msg_attitude_quaternion(self, s):
         q, w = s.q, s.w
-        return self.api.mav.attitude_quaternion_encode(
-            self.sim.time_boot_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2])
+        return (_ID_AQ, (self.sim.time_boot_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], _ZERO4))
 
     def _msg_local_position_ned(self, s):
         p, v = s.p, s.v
-        return self.api.mav.local_position_ned_encode(
-            self.sim.time_boot_ms, p[0], p[1], p[2], v[0], v[1], v[2])
+        return (_ID_LPOS, (self.sim.time_boot_ms, p[0], p[1], p[2], v[0], v[1], v[2]))
 
     def _gps_ok(self) -> bool:
         return int(self.params["SIM_GPS_FAIL"]) == 0
@@ -779,11 +894,11 @@ class MockFCU:
         p, v = s.p, s.v
         lat, lon, alt = self.sim.geo.to_global(float(p[0]), float(p[1]), float(p[2]))
         rel = self.sim.home[2] - float(p[2])
-        return self.api.mav.global_position_int_encode(
+        return (_ID_GPI, (
             self.sim.time_boot_ms, int(round(lat * 1e7)), int(round(lon * 1e7)),
             int(round(alt * 1000.0)), int(round(rel * 1000.0)),
             int(round(v[0] * 100.0)), int(round(v[1] * 100.0)), int(round(v[2] * 100.0)),
-            self._heading_cdeg(s))
+            self._heading_cdeg(s)))
 
     def _msg_gps_raw_int(self, s):
         if not self._gps_ok():
@@ -857,10 +972,10 @@ class MockFCU:
         mag = [R[0][i] * _MAG_NED[0] + R[1][i] * _MAG_NED[1] + R[2][i] * _MAG_NED[2] for i in range(3)]
         alt = self.sim.geo.alt - float(s.p[2])
         press = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
-        return self.api.mav.highres_imu_encode(
+        return (_ID_HRIMU, (
             self.sim.time_usec, float(a[0]), float(a[1]), float(a[2]),
             float(w[0]), float(w[1]), float(w[2]), mag[0], mag[1], mag[2],
-            press, 0.0, alt, 15.0 - 0.0065 * alt, 0x1BFF)
+            press, 0.0, alt, 15.0 - 0.0065 * alt, 0x1BFF, 0))
 
     def _msg_odometry(self, s):
         """PX4's ODOMETRY of the EKF output: pose in MAV_FRAME_LOCAL_NED, velocity in
@@ -876,10 +991,10 @@ class MockFCU:
             vel[j] = ns.velocity ** 2
         for j in (15, 18, 20):
             pose[j] = ns.attitude ** 2
-        return self.api.mav.odometry_encode(
+        return (_ID_ODOM, (
             self.sim.time_usec, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
-            p[0], p[1], p[2], list(q), v[0], v[1], v[2], w[0], w[1], w[2],
-            pose, vel, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 0)
+            p[0], p[1], p[2], q, v[0], v[1], v[2], w[0], w[1], w[2],
+            pose, vel, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 0))
 
     def _msg_servo_output_raw(self, s):
         pwm = [int(round(1000 + 1000 * min(max(f, 0.0), 1.0))) if s.armed else 1000
@@ -950,8 +1065,12 @@ class MockFCU:
         """Handle every datagram waiting on the links in ``ready`` (default: all)."""
         signing = self.signing
         drops = self.rx_drops
-        for link in (self.links if ready is None else [self._link_of[s] for s in ready]):
-            for msg, addr in link.receive():
+        if ready is None:
+            links = self.links
+        else:
+            links = [link for link in self.links if link.pending or link.sock in ready]
+        for link in links:
+            for msg, addr in link.messages():
                 mid = msg.get_msgId()
                 if signing is not None and not signing.accept(mid, msg.get_msgbuf()):
                     drops["signing"] += 1
@@ -983,10 +1102,25 @@ class MockFCU:
                     log.debug("handling %s from %s", msg.get_type(), addr, exc_info=True)
                 if not was_offboard and self.sim.in_offboard and mid not in _SETPOINT_IDS:
                     self._offboard_owner = src  # the sender of the accepted switch to OFFBOARD
-                if mid in _SETPOINT_IDS and self._barrier:
+                if mid in _SETPOINT_IDS and not self._stale_answer(msg):
                     self._barrier = False
+                    self._answering = True
+                    if self._ls_active:
+                        # the answer ends the client's turn: what it sent after the setpoint is
+                        # handled at the next barrier, whenever it arrives (deterministic)
+                        break
         if self.sim.commander.has_statustexts:
             self._flush_texts()
+
+    def _stale_answer(self, msg) -> bool:
+        """A setpoint stamped with the time of a state older than the one the barrier waits
+        for (a client working through a backlog of states): it applies, but does not release
+        the barrier. Setpoints with any other stamp (0, the client's own clock) release it."""
+        if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET:
+            stamp = msg.time_usec // 1000
+        else:
+            stamp = msg.time_boot_ms
+        return self._barrier and self._barrier_ms - 2000 <= stamp < self._barrier_ms
 
     def _for_us(self, target_system: int, target_component: int, allow_broadcast: bool = True) -> bool:
         if allow_broadcast:

@@ -192,16 +192,39 @@ class Flight:
                 on_text(self, m.text)
         return False
 
+    def command(self, cmd: int, *params, law=None, timeout: float = 5.0) -> int:
+        """COMMAND_LONG while flying: the states that come before the ack are answered with
+        ``law`` (default hover), so that a lockstep barrier never waits for this client."""
+        c = self.c
+        p = list(params) + [0.0] * (7 - len(params))
+        c.conn.mav.command_long_send(c.conn.target_system, c.conn.target_component, cmd, 0, *p)
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            m = c.recv(None, timeout=1.0)
+            if m is None:
+                continue
+            ty = m.get_type()
+            if ty == "COMMAND_ACK" and m.command == cmd:
+                return m.result
+            if ty == "ATTITUDE_QUATERNION":
+                self.t = m.time_boot_ms / 1000.0
+                self.q = (m.q1, m.q2, m.q3, m.q4)
+                self.send((law or Flight.hover_law)(self), m.time_boot_ms)
+            elif ty == "LOCAL_POSITION_NED":
+                self.p, self.v = [m.x, m.y, m.z], [m.vx, m.vy, m.vz]
+        raise TimeoutError(f"no COMMAND_ACK for {cmd}")
+
     def take_off(self, altitude: float = 2.0):
         """Offboard on the ground, arm, climb at 1 m/s, hover 1 s."""
         c = self.c
         assert c.command(511, AQ_ID, 4000) == 0
         assert c.command(511, LPN_ID, 4000) == 0
         assert c.command(511, 245, 20000) == 0  # EXTENDED_SYS_STATE at 50 Hz
-        self.run(0.3, lambda f: ("rates", (0.0, 0.0, 0.0), 0.0))
-        assert c.command(400, 1) == 0  # armed in Hold, idle on the ground
-        self.run(0.1, lambda f: ("rates", (0.0, 0.0, 0.0), 0.0))
-        assert c.command(176, 1, 6, 0) == 0  # lockstep from here
+        idle = lambda f: ("rates", (0.0, 0.0, 0.0), 0.0)  # noqa: E731
+        self.run(0.3, idle)  # lockstep from the first setpoint
+        assert self.command(400, 1, law=idle) == 0  # armed in Hold, idle on the ground
+        self.run(0.1, idle)
+        assert self.command(176, 1, 6, 0, law=idle) == 0
         self.entry = len(self.log)
         start = self.t
 
@@ -600,29 +623,19 @@ def _deterministic_flight():
 
 
 def test_lockstep_runs_are_deterministic():
-    """Same seed, same client law: the OFFBOARD part of two lockstep runs agrees (times relative
-    to the OFFBOARD entry; the streams run on the simulation clock's grid).
-
-    Known limit: before OFFBOARD the mock runs in real time (so that any client can connect and
-    arm), so how long the armed vehicle idled on the ground depends on the machine's load, and
-    the state at the OFFBOARD entry can differ in its last bits (rotor idle, land-detector
-    history). On an idle machine the runs are bit-identical; under a loaded CI run a difference
-    of 5e-5 after 3.5 s was seen. The test therefore asserts agreement to 1e-3 (m, m/s, rad/s,
-    normalized thrust) at the common simulation times rather than bit equality."""
+    """Same seed, same client law, two mocks at once on a busy machine: the lockstep runs are
+    identical bit for bit from the first setpoint on, arming and the switch to OFFBOARD
+    included (they take effect at barriers; the client sends its commands after its setpoint,
+    which ends its turn, so they apply at the next barrier whenever they arrive; answers to
+    older states do not release a barrier)."""
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(2) as pool:  # two independent mocks at once
         a, b = (f.result() for f in [pool.submit(_deterministic_flight) for _ in range(2)])
-    n = min(len(a), len(b))
-    assert n > 500
-    a[:, 0] -= a[0, 0]
-    b[:, 0] -= b[0, 0]
-    # compare at the simulation times both runs logged (a sample the client missed under load is
-    # not in its log): nearly all of them, on the same 4 ms grid
-    ta, tb = np.round(a[:, 0], 6), np.round(b[:, 0], 6)
-    common, ia, ib = np.intersect1d(ta, tb, return_indices=True)
-    assert len(common) >= 0.9 * n
-    assert np.allclose(a[ia], b[ib], rtol=0.0, atol=1e-3), np.max(np.abs(a[ia] - b[ib]))
+    assert len(a) > 500
+    assert a[0, 0] == b[0, 0]  # OFFBOARD entered at the same simulation time
+    assert a.shape == b.shape
+    assert np.array_equal(a, b), np.max(np.abs(a - b))
 
 
 def test_lockstep_streams_keep_their_grid_between_barriers():
@@ -636,7 +649,7 @@ def test_lockstep_streams_keep_their_grid_between_barriers():
             client.connect()
             f = Flight(client)
             f.take_off(1.0)
-            assert client.command(511, 105, 7000) == 0  # HIGHRES_IMU every 7 ms
+            assert f.command(511, 105, 7000) == 0  # HIGHRES_IMU every 7 ms
             seen = {"ATTITUDE_QUATERNION": [], "ATTITUDE": [], "HIGHRES_IMU": []}
             t0 = f.t
             while f.t < t0 + 1.0:

@@ -102,3 +102,24 @@ def test_attitude_error_index_spans_0_to_0707():
         assert math.isclose(so3.rotation_angle(R), th, abs_tol=1e-7)
     # R(0) of (5.2), a half turn about x, gives the maximum 1/sqrt(2).
     assert math.isclose(so3.attitude_error_index(np.diag((1.0, -1.0, -1.0))), 1 / math.sqrt(2))
+
+
+def test_rot_to_quat_rows_matches_rot_to_quat_on_every_branch():
+    """The plain-float form agrees with the ndarray form to rounding, in all four Shepperd
+    branches (trace > 0, and each diagonal element largest), with w >= 0."""
+    rng = np.random.default_rng(7)
+    worst = 0.0
+    branches = set()
+    for k in range(4000):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = rng.uniform(0.0, math.pi) if k % 4 else math.pi - 1e-3 * rng.uniform()
+        R = so3.expm_so3(angle * axis)
+        t = np.trace(R)
+        branches.add(0 if t > 0 else 1 + int(np.argmax(np.diag(R))))
+        a = so3.rot_to_quat(R)
+        b = np.array(so3.rot_to_quat_rows(R.tolist()))
+        assert b[0] >= 0.0 and abs(np.linalg.norm(b) - 1.0) < 1e-15
+        worst = max(worst, float(np.max(np.abs(a - b))))
+    assert branches == {0, 1, 2, 3}
+    assert worst < 1e-15

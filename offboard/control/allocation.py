@@ -236,11 +236,18 @@ class XAllocation:
         torque_norm_real : ndarray, shape (3,)
             Delivered torque, normalized.
         """
+        T, Tc, tr = self.allocate_normalized_floats(float(thrust_norm), float(torque_norm[0]),
+                                                    float(torque_norm[1]), float(torque_norm[2]))
+        return np.array(T), Tc, np.array(tr)
+
+    def allocate_normalized_floats(self, thrust_norm: float, n0: float, n1: float, n2: float):
+        """:meth:`allocate_normalized` on plain floats: ``(rotor thrusts N as a list,
+        delivered collective, delivered torque as a tuple)``, normalized; the per-step form."""
         un = self._unit
-        tau = (float(torque_norm[0]) * un[0], float(torque_norm[1]) * un[1],
-               float(torque_norm[2]) * un[2])
-        T, Tc, tr = self.allocate(float(thrust_norm) * 4.0 * self.T_max, tau)
-        return T, Tc / (4.0 * self.T_max), tr / self.torque_unit
+        t = self._rotors(thrust_norm * 4.0 * self.T_max, (n0 * un[0], n1 * un[1], n2 * un[2]))
+        B = self._B
+        r = [B[j][0] * t[0] + B[j][1] * t[1] + B[j][2] * t[2] + B[j][3] * t[3] for j in range(4)]
+        return t, r[0] / (4.0 * self.T_max), (r[1] / un[0], r[2] / un[1], r[3] / un[2])
 
     def allocate_report(self, T_c, tau) -> AllocationResult:
         """:meth:`allocate` plus which rotors saturated and PX4's per-axis saturation flags.

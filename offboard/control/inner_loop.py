@@ -497,13 +497,21 @@ class RatePID:
         -------
         ndarray, shape (3,), normalized torque (not clipped; the allocator clips).
         """
-        w0, w1, w2 = float(w[0]), float(w[1]), float(w[2])
-        ws = (float(w_sp[0]), float(w_sp[1]), float(w_sp[2]))
+        return np.array(self.update_floats(float(w_sp[0]), float(w_sp[1]), float(w_sp[2]),
+                                           float(w[0]), float(w[1]), float(w[2]),
+                                           saturation_pos, saturation_neg, landed))
+
+    def update_floats(self, s0: float, s1: float, s2: float, w0: float, w1: float, w2: float,
+                      saturation_pos=None, saturation_neg=None, landed: bool = False) -> tuple:
+        """:meth:`update` on plain floats (setpoint ``s0..s2``, measured ``w0..w2``, rad/s),
+        returning the normalized torque as a tuple: the per-step form for a 1 kHz loop."""
+        ws = (s0, s1, s2)
         wm = (w0, w1, w2)
         wp = self._w_prev if self._w_prev is not None else wm
         p, ig, d, ff, c1, c2 = self._p, self._i, self._d, self._ff, self._c1, self._c2
         dwf, integ, lim = self._dwf, self._int, self._lim
         dt = self.dt
+        px4 = self._px4
         out = [0.0, 0.0, 0.0]
         for i in range(3):
             e = ws[i] - wm[i]
@@ -512,7 +520,7 @@ class RatePID:
             out[i] = p[i] * e + integ[i] - d[i] * y + ff[i] * ws[i]
             if landed:
                 continue
-            if self._px4:
+            if px4:
                 if saturation_pos is not None and saturation_pos[i]:
                     e = min(e, 0.0)
                 if saturation_neg is not None and saturation_neg[i]:
@@ -525,8 +533,8 @@ class RatePID:
             else:
                 v = integ[i] + ig[i] * e * dt
                 integ[i] = min(max(v, -lim[i]), lim[i])
-        self._w_prev = list(wm)
-        return np.array(out)
+        self._w_prev = wm
+        return (out[0], out[1], out[2])
 
     # -- PX4 parameters ------------------------------------------------------------------
 

@@ -158,6 +158,31 @@ def quat_to_rot(q: np.ndarray) -> np.ndarray:
     )
 
 
+def rot_to_quat_rows(R) -> tuple[float, float, float, float]:
+    """:func:`rot_to_quat` of a rotation given as rows of plain floats (nested sequences),
+    as a tuple: the per-step form (no ndarray). Same method, same branches; the norm is taken
+    with ``math.sqrt``, so results can differ from :func:`rot_to_quat` in the last bit."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    t = r00 + r11 + r22
+    if t > 0.0:
+        s = 2.0 * math.sqrt(1.0 + t)
+        q = (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s)
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        q = ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s)
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        q = ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
+    w, x, y, z = q
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        n = -n
+    return (w / n, x / n, y / n, z / n)
+
+
 def rot_to_quat(R: np.ndarray) -> np.ndarray:
     """Unit quaternion ``(w, x, y, z)`` with ``w >= 0`` of a rotation matrix (Shepperd's method)."""
     t = R[0, 0] + R[1, 1] + R[2, 2]

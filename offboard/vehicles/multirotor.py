@@ -602,7 +602,7 @@ class Multirotor:
         ax, ay, az = self._a
         az -= self._g
         acc = tuple(R[0][i] * ax + R[1][i] * ay + R[2][i] * az for i in range(3))
-        q = tuple(so3.rot_to_quat(self._R_array()).tolist())
+        q = so3.rot_to_quat_rows(R)
         w, p, v = self._w, self._p, self._v
         return (self._t, q, (w[0], w[1], w[2]), (p[0], p[1], p[2]), (v[0], v[1], v[2]), acc)
 
