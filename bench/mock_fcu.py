@@ -12,6 +12,10 @@ pymavlink for commands, the shared fast codec (:mod:`offboard.mavlink_codec`, wh
   Targets: CPU < 15 % of one core, missed < 1 %.
 - ``--lockstep`` (250 Hz and PX4's default 50 Hz telemetry): simulated seconds per wall
   second while the client is in the loop. Target: >= 20x.
+- for reference, ``offboard fly flights/yaw30.toml --mock --lockstep`` as a user runs it:
+  simulated seconds (its log's rows at 250 Hz) per wall second of the whole process, start-up
+  and landing included (the control law, logging and asyncio make its client heavier than
+  the lean one above).
 
 The machine's load average is reported with each result: on a shared machine the missed
 deadlines are mostly other processes holding both cores.
@@ -184,10 +188,35 @@ def _fly(aq_hz: float, lockstep: bool) -> dict:
     }
 
 
+def _offboard_fly_lockstep(flight: str = "flights/yaw30.toml") -> dict:
+    """``offboard fly FLIGHT --mock --lockstep``, the whole product (start-up, the control law,
+    logging, landing): simulated seconds flown (rows at 250 Hz) per wall second of the process."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    with tempfile.TemporaryDirectory(prefix="bench-fly-") as logs:
+        w0 = time.monotonic()
+        out = subprocess.run([sys.executable, "-m", "offboard", "fly", flight, "--mock", "--lockstep",
+                              "--logs", logs], cwd=root, capture_output=True, text=True, timeout=600)
+        wall = time.monotonic() - w0
+        if out.returncode != 0:
+            raise RuntimeError(f"offboard fly failed: {out.stderr[-2000:]}")
+        run_dir = Path(out.stdout.strip().splitlines()[-1])
+        summary = json.loads((run_dir / "summary.json").read_text())
+    sim = summary["rows"] / 250.0
+    return {"flight": flight, "status": summary["status"], "sim_s": sim, "process_wall_s": wall,
+            "sim_s_per_wall_s": sim / wall}
+
+
 def run() -> dict:
     rt = _fly(250.0, lockstep=False)
     ls250 = _fly(250.0, lockstep=True)
     ls50 = _fly(50.0, lockstep=True)
+    fly = _offboard_fly_lockstep()
     return {
         "realtime_250hz_cpu_fraction": rt["mock_cpu_fraction"],
         "realtime_250hz_deadline_miss_fraction": rt["deadline_miss_fraction_run"],
@@ -198,13 +227,15 @@ def run() -> dict:
         "lockstep_50hz_sim_s_per_wall_s": ls50["realtime_factor"],
         "lockstep_250hz_timeouts": ls250["lockstep_timeouts_run"],
         "lockstep_loadavg_1min": 0.5 * (ls250["loadavg_1min"] + ls50["loadavg_1min"]),
+        "offboard_fly_lockstep_sim_s_per_wall_s": fly["sim_s_per_wall_s"],
         "target_cpu_fraction": TARGET_CPU,
         "target_deadline_miss_fraction": TARGET_MISSED,
         "target_lockstep_factor": TARGET_LOCKSTEP,
         "meets_cpu": rt["mock_cpu_fraction"] < TARGET_CPU,
         "meets_deadlines": rt["deadline_miss_fraction_run"] < TARGET_MISSED,
         "meets_lockstep": ls250["realtime_factor"] >= TARGET_LOCKSTEP,
-        "details": {"realtime_250hz": rt, "lockstep_250hz": ls250, "lockstep_50hz": ls50},
+        "details": {"realtime_250hz": rt, "lockstep_250hz": ls250, "lockstep_50hz": ls50,
+                    "offboard_fly_lockstep": fly},
     }
 
 

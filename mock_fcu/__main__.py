@@ -127,6 +127,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lockstep-spin", type=float, default=0.0005, metavar="S",
                    help="wall seconds a lockstep barrier polls for the answer before it sleeps "
                         "(default 0.0005; 0 sleeps at once)")
+    t.add_argument("--parent-pid", type=int, metavar="PID",
+                   help="exit --orphan-grace seconds after process PID stops being this process's "
+                        "parent (offboard fly --mock passes its own: a killed client leaves no mock "
+                        "running, after the vehicle flew its failsafe)")
+    t.add_argument("--orphan-grace", type=float, default=30.0, metavar="S",
+                   help="wall seconds an orphaned mock keeps running (default 30: the offboard-loss "
+                        "failsafe lands the vehicle in that time)")
     t.add_argument("--duration", type=float, metavar="S",
                    help="stop after S simulated seconds (for tests and benchmarks)")
     t.add_argument("--physics-rate", type=float, default=1000.0, metavar="HZ",
@@ -168,7 +175,8 @@ def config_from_args(args: argparse.Namespace):
         airframe=args.airframe, saturation=args.saturation, integrator=args.integrator,
         sysid=args.sysid, seed=args.seed, noise=args.noise, speed=args.speed,
         lockstep=args.lockstep, lockstep_timeout=args.lockstep_timeout,
-        lockstep_spin=max(args.lockstep_spin, 0.0), duration=args.duration,
+        lockstep_spin=max(args.lockstep_spin, 0.0), parent_pid=args.parent_pid,
+        orphan_grace=max(args.orphan_grace, 0.0), duration=args.duration,
         physics_rate=args.physics_rate, control_rate=args.control_rate,
         ready_file=args.ready_file, stats_file=args.stats_file, params=dict(args.param),
         home=args.home, batch=max(args.batch, 1), slack=max(args.slack, 0), bundle=args.bundle,

@@ -260,7 +260,7 @@ class _Hysteresis:
         elif not self.state:
             if self._since is None:
                 self._since = t
-            if t - self._since >= self.delay:
+            if t - self._since >= self.delay - 1e-9:  # times are on the step grid: exact
                 self.state = True
         return self.state
 

@@ -230,6 +230,10 @@ class Config:
     speed: float = 1.0
     lockstep: bool = False
     lockstep_timeout: float = 0.02
+    #: exit ``orphan_grace`` wall seconds after this process is no longer our parent (None:
+    #: never); ``offboard fly --mock`` passes its pid, so a killed client leaves no mock behind
+    parent_pid: int | None = None
+    orphan_grace: float = 30.0
     #: wall seconds a lockstep barrier polls for the answer before it sleeps (0: sleep at once)
     lockstep_spin: float = 0.0005
     duration: float | None = None
@@ -657,8 +661,19 @@ class MockFCU:
         self._load_mark = (wall0, 0.0)
         ready = self._socks
         try:
+            parent = cfg.parent_pid
+            next_check = wall0
+            orphaned = None
             while not self._stop and not self._done():
                 t_iter = time.perf_counter()
+                if parent is not None and t_iter >= next_check:
+                    next_check = t_iter + 0.5
+                    if orphaned is None and os.getppid() != parent:
+                        orphaned = t_iter
+                        log.warning("parent process %d is gone: the vehicle flies its failsafe, the "
+                                    "mock exits in %g s", parent, cfg.orphan_grace)
+                    if orphaned is not None and t_iter - orphaned >= cfg.orphan_grace:
+                        break
                 if ready or self._pending():
                     self._receive(ready)
                 ls = self._lockstep_on()

@@ -278,7 +278,9 @@ class Commander:
 
     def offboard_signal_ok(self, t: float) -> bool:
         """True while the last offboard setpoint is at most ``COM_OF_LOSS_T`` old."""
-        return (t - self._last_setpoint_t) <= float(self.params["COM_OF_LOSS_T"])
+        # (+1e-9: times are on the physics step grid, so the comparison does not depend on
+        # the rounding of two absolute times)
+        return (t - self._last_setpoint_t) <= float(self.params["COM_OF_LOSS_T"]) + 1e-9
 
     @property
     def last_setpoint_time(self) -> float:
@@ -541,11 +543,11 @@ class Commander:
             return
         if self.have_taken_off:
             delay = float(self.params["COM_DISARM_LAND"])
-            if delay > 0.0 and self.landed and t - self._landed_since >= delay:
+            if delay > 0.0 and self.landed and t - self._landed_since >= delay - 1e-9:
                 self._do_disarm(t, "landing")
         else:
             delay = float(self.params["COM_DISARM_PRFLT"])
-            if delay > 0.0 and t - self.armed_time >= delay:
+            if delay > 0.0 and t - self.armed_time >= delay - 1e-9:
                 self._do_disarm(t, "auto preflight disarming")
 
     # ------------------------------------------------------------------ outputs

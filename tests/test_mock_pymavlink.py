@@ -674,3 +674,41 @@ def test_lockstep_streams_keep_their_grid_between_barriers():
         assert len(ts) >= 1e6 / period_us * 0.9, ty
         assert np.all(np.diff(ts) == period_us), ty
         assert np.all(ts % period_us == 0), ty
+
+
+def test_orphaned_mock_exits_after_its_grace_time(tmp_path):
+    """``--parent-pid``: a mock whose parent died (a SIGKILLed ``offboard fly --mock``) keeps
+    flying for ``--orphan-grace`` wall seconds, then exits by itself."""
+    import subprocess
+    import sys
+
+    pidfile = tmp_path / "mock.pid"
+    starter = (
+        "import os, subprocess, sys\n"
+        "p = subprocess.Popen([sys.executable, '-m', 'mock_fcu', '--api-port', '0', '--gcs-port', '0',\n"
+        "    '--api-local-port', '0', '--gcs-local-port', '0', '--parent-pid', str(os.getpid()),\n"
+        "    '--orphan-grace', '1.0', '--log-level', 'ERROR'], start_new_session=True)\n"
+        f"open({str(pidfile)!r}, 'w').write(str(p.pid))\n"
+        "import time; time.sleep(1.5)\n"  # the mock runs with its parent alive, then the parent ends
+    )
+    subprocess.run([sys.executable, "-c", starter], check=True, timeout=30)
+    pid = int(pidfile.read_text())
+    t0 = time.monotonic()
+    alive_after_parent = True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        alive_after_parent = False
+    assert alive_after_parent  # it did not die with its parent
+    while time.monotonic() - t0 < 15.0:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(pid, 9)
+        raise AssertionError("orphaned mock still running 15 s after its parent exited")
+    gone = time.monotonic() - t0
+    print(f"orphaned mock exited {gone:.2f} s after its parent (grace 1.0 s)")
+    assert 0.5 <= gone <= 10.0

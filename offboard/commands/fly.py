@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import signal
 import socket
@@ -140,6 +141,8 @@ class MockFCU:
             argv.append("--noise")
         if c.link.signing_key:
             argv += ["--signing-key", c.link.signing_key]
+        # the mock exits (after flying its failsafe) if this process dies without stopping it
+        argv += ["--parent-pid", str(os.getpid())]
         return argv + self.extra_args
 
     def start(self, timeout: float = 20.0) -> dict:

@@ -240,7 +240,9 @@ def summarize(columns: Mapping[str, Any], config=None, saturation: float | None 
         return _jsonable(out)
     t = t_all[mask]
     t0 = float(t[0])
-    te = t - t0
+    # to the nanosecond: the same samples give the same times whatever the clock's offset
+    # (a difference of two absolute times carries rounding that depends on them)
+    te = np.round(t - t0, 9)
     out["experiment"] = {"t_start": t0, "duration": float(te[-1]), "rows": int(mask.sum())}
 
     def c(name: str) -> np.ndarray:
