@@ -1151,17 +1151,19 @@ def _sec_repeat(ctx: _Ctx) -> list[str]:
            "Flights flown more than once in the same batch (other flights running beside them):", "",
            ctx.table("repeat", ["run"] + [t for _, t, _ in cmp.METRICS], rows), ""]
     sp = _spreads(ctx)
-    if sp:
-        worst = ", ".join(f"{t} {sp[m] * 100:.2g} %" for m, t, _ in cmp.METRICS if m in sp)
-        out += [f"Largest relative spread per metric: {worst} (a lower bound: a few repeats; differences below "
-                "the resolution of the checks count as none). With `--lockstep` the mock steps only when "
-                "the client has answered, but the part before OFFBOARD (connect, arm, the first setpoints) runs in "
-                "real time: the lockstep sequence starts at a different phase of the telemetry stream from run to "
-                "run (the take-off starts a control step or more apart), and the difference, a fraction of a "
-                "millimetre at the experiment start, grows more in some flights than in others. The "
-                "report runs the mock with a lockstep timeout of "
-                f"{cmp.LOCKSTEP_TIMEOUT:g} s (with the mock's default 0.02 s a loaded machine also lets the mock "
-                "run ahead of the client, which then aborts on stale telemetry).", ""]
+    same = "With `--lockstep` the mock steps only when the client has answered the last state, from the " \
+           "client's first setpoint on (arming and the switch to OFFBOARD take effect at those barriers, and " \
+           "what the client sends after its setpoint counts for the next period), and `offboard fly` computes " \
+           "its times from the integer vehicle clock, so a flight's run does not depend on the machine's " \
+           "load. The report runs the mock with a lockstep timeout of " \
+           f"{cmp.LOCKSTEP_TIMEOUT:g} s, so that a loaded machine never lets the mock run ahead of the client."
+    if sp and any(v > 0.0 for v in sp.values()):
+        worst = ", ".join(f"{t} {sp[m] * 100:.2g} %" for m, t, _ in cmp.METRICS if sp.get(m, 0.0) > 0.0)
+        out += [f"Largest relative spread per metric: {worst} (differences below the resolution of the "
+                "checks count as none). " + same + " A spread means a barrier timed out in one of the runs "
+                "(`mock_stats.json` in the run folder counts them).", ""]
+    elif sp:
+        out += ["The repeated runs agree in every metric (spread 0). " + same, ""]
     return out
 
 

@@ -87,9 +87,11 @@ class MockFCU:
     api_port : int
         Where the mock sends the offboard API link (our ``udpin`` port).
     workdir : path
-        Holds the ready file and the mock's output (``mock.log``).
+        Holds the ready file, the mock's output (``mock.log``) and its statistics
+        (``mock_stats.json``: CPU, lockstep barriers and timeouts, dropped input), both copied
+        into the run's folder at the end.
     extra_args : sequence of str
-        More options for ``python -m mock_fcu`` (e.g. ``--stats-file PATH``).
+        More options for ``python -m mock_fcu`` (e.g. ``--lockstep-spin S``).
 
     The child runs in its own session, so a Ctrl-C in the terminal reaches the client only (which
     then commands Hold / Land through the still running mock).
@@ -105,6 +107,7 @@ class MockFCU:
         self.workdir = Path(workdir)
         self.ready_file = self.workdir / "mock_ready.json"
         self.log_path = self.workdir / "mock.log"
+        self.stats_path = self.workdir / "mock_stats.json"
         self.proc: subprocess.Popen | None = None
         self.ready: dict = {}
         self.argv: list[str] = []
@@ -118,7 +121,8 @@ class MockFCU:
         af = c.flight.airframe
         af_path = str(default_airframe_path()) if af == "antx" else af
         argv = [sys.executable, "-m", "mock_fcu", "--api-port", str(self.api_port), "--api-local-port", "0",
-                "--gcs-local-port", "0", "--gcs-port", str(self.gcs_port), "--ready-file", str(self.ready_file), "--speed", repr(float(m.speed)),
+                "--gcs-local-port", "0", "--gcs-port", str(self.gcs_port), "--ready-file", str(self.ready_file),
+                "--stats-file", str(self.stats_path), "--speed", repr(float(m.speed)),
                 "--saturation", repr(float(m.saturation)), "--seed", str(int(m.seed)),
                 "--airframe", af_path, "--integrator", m.integrator]
         # what the vehicle does by itself when our setpoints stop (a killed client): the same as
@@ -284,10 +288,11 @@ def run(args: argparse.Namespace) -> int:
             code = mock.stop()
             run_dir = result.run_dir if result is not None else None
             if run_dir is not None:
-                try:
-                    shutil.copy(mock.log_path, Path(run_dir) / "mock.log")
-                except OSError:
-                    pass
+                for src in (mock.log_path, mock.stats_path):  # stats: CPU, lockstep timeouts, drops
+                    try:
+                        shutil.copy(src, Path(run_dir) / src.name)
+                    except OSError:
+                        pass
             if code not in (None, 0, -signal.SIGTERM) and run_dir is not None:
                 print(f"offboard fly: the mock FCU exited with code {code}: {mock.tail()}", file=sys.stderr)
         if tmp is not None:
