@@ -22,7 +22,9 @@ Two latencies per control step of the experiment phase:
   received -> setpoint sent" and the same yardstick for both transports.
 
 CPU share: the client process's CPU time (all threads) over wall time during the experiment.
-Targets: p99 < 0.5 ms and < 5 % of a core at 250 Hz on the fastest transport.
+Targets: p99 < 0.5 ms and < 5 % of a core at 250 Hz on the fastest transport. Each run also
+records the machine's load average before and after it (``loadavg_1min``): on a shared VM the
+CPU share of the same client varies by about +-0.4 points between runs.
 
 Also reported: ``achieved_rate_hz`` (control steps per vehicle second) and
 ``overwritten_samples``: the links keep only the newest sample, so when states arrive faster
@@ -37,7 +39,9 @@ from __future__ import annotations
 import asyncio
 import math
 import multiprocessing as mp
+import os
 import select
+import shutil
 import socket
 import tempfile
 import time
@@ -172,6 +176,7 @@ def _fly_once(variant: str, rate: float, duration: float) -> dict:
     relay.start()
     parent.recv()
     marks: dict = {}
+    load0 = os.getloadavg()[0]
 
     class Runner(FlightRunner):
         def _set_phase(self, phase, message=""):
@@ -211,6 +216,7 @@ def _fly_once(variant: str, rate: float, duration: float) -> dict:
                      "catchup_resets": ms.get("catchup_resets")}
     except (OSError, ValueError):
         mock_info = {}
+    shutil.rmtree(tmp, ignore_errors=True)  # the flight's log folder and the mock's files
     out = {
         "status": res.status,
         "mock": mock_info,
@@ -221,6 +227,8 @@ def _fly_once(variant: str, rate: float, duration: float) -> dict:
         "step_compute_us": _stats(step_us),
         "cpu_share": float(cpu),
         "overwritten_samples": int(tr.stats.overwritten),
+        # the machine's 1-min load average before and after the run (other work shares it)
+        "loadavg_1min": [load0, os.getloadavg()[0]],
     }
     return out
 

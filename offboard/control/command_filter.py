@@ -56,6 +56,8 @@ is kept as Python floats; the logarithm of the sample-to-sample rotation and bot
 evaluations of the ETD2 step are written out inline, the step's ``sin``/``cos`` of ``|eps|``
 serve both ``expm(S(eps))`` and the next step's remainders, ``R_f`` and ``dw_f`` are formed
 once per sample (not per substep), and the three outputs are views of one (5, 3) array.
+:meth:`GeometricCommandFilter.update_floats` is the same step on Python floats (no array in
+or out), for a caller that chains the stages itself.
 """
 
 from __future__ import annotations
@@ -139,7 +141,7 @@ class GeometricCommandFilter:
         self._sub2 = max_substep_angle * max_substep_angle
         self._coefs: dict[float, tuple[float, ...]] = {}  # step -> transition coefficients
         self._out = None  # outputs (R_f row-major, w_f, dw_f): 15 floats
-        self._Rd = None  # last R_d sample, rows of floats
+        self._Rd = None  # last R_d sample, 9 floats row by row
         self._eps = (0.0, 0.0, 0.0)  # log(R_d^T R_f), rad, at the current state
         self._rc = _RC0  # remainder coefficients (s, cb, cj) of the current eps
         self._w = (0.0, 0.0, 0.0)  # w_f, rad/s
@@ -170,7 +172,7 @@ class GeometricCommandFilter:
         w = (0.0, 0.0, 0.0) if w is None else tuple(float(v) for v in _vec(w))
         if len(w) != 3:
             raise ValueError("w must have 3 components")
-        self._Rd = R
+        self._Rd = (*R[0], *R[1], *R[2])
         self._eps = (0.0, 0.0, 0.0)
         self._rc = _RC0
         self._w = w
@@ -276,12 +278,35 @@ class GeometricCommandFilter:
         if self._out is None:
             self.reset(R_d)
             return self._outputs()
+        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = R_d.tolist() if type(R_d) is _ndarray else _rows(R_d)
+        vals = self.update_floats((d00, d01, d02, d10, d11, d12, d20, d21, d22), dt)
+        out = _fromiter(vals, float, 15).reshape(5, 3)  # as _outputs
+        return out[0:3], out[3], out[4]
+
+    def update_floats(self, R_d, dt: float) -> tuple[float, ...]:
+        """:meth:`update` on Python floats: the same step, the same numbers, no array.
+
+        Parameters
+        ----------
+        R_d : sequence of 9 floats
+            Desired attitude at the end of the step, row by row.
+        dt : float
+            Step, s (> 0). Ignored on the initializing first call.
+
+        Returns
+        -------
+        tuple of 15 floats
+            ``R_f`` row by row (9), ``w_f`` (3, rad/s) and ``dw_f`` (3, rad/s^2).
+        """
+        if self._out is None:
+            d00, d01, d02, d10, d11, d12, d20, d21, d22 = R_d
+            self.reset([[d00, d01, d02], [d10, d11, d12], [d20, d21, d22]])
+            return self._out
         if not dt > 0.0:
             raise ValueError(f"dt must be positive, got {dt}")
         # hot path, plain float math (see the module docstring)
-        Rd = R_d.tolist() if type(R_d) is _ndarray else _rows(R_d)
-        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = Rd
-        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = self._Rd
+        d00, d01, d02, d10, d11, d12, d20, d21, d22 = R_d
+        a00, a01, a02, a10, a11, a12, a20, a21, a22 = self._Rd
         # delta = log(M), M = R_d,k^T R_d,k+1: desired rotation over the step (first-order
         # hold). theta = atan2(sin, cos) (acos loses half the digits near 0); near a half
         # turn the skew part no longer gives the axis and so3.logm_so3 is used.
@@ -317,7 +342,7 @@ class GeometricCommandFilter:
             h = dt / m
             for _ in range(m):
                 a, b = self._advance(ux, uy, uz, h)
-        self._Rd = Rd
+        self._Rd = (d00, d01, d02, d10, d11, d12, d20, d21, d22)
         # R_f = R_d,k+1 expm(S(eps)), expm(S(eps)) = I + a S(eps) + b S(eps)^2 (Eq. (2.2))
         x, y, z = self._eps
         xx, yy, zz = x * x, y * y, z * z
@@ -346,8 +371,7 @@ class GeometricCommandFilter:
             wx, wy, wz,  # w_f
             g * x - c * wx, g * y - c * wy, g * z - c * wz,  # dw_f
         )
-        out = _fromiter(vals, float, 15).reshape(5, 3)  # as _outputs
-        return out[0:3], out[3], out[4]
+        return vals
 
     def _advance(self, ux: float, uy: float, uz: float, h: float) -> tuple[float, float]:
         """One ETD2 step of length ``h`` of ``(eps, w_f)`` for the desired rate ``u`` (rad/s).

@@ -23,10 +23,12 @@ with ``gamma_R - w_e = w - R_e^T w_d``; (4.23) is printed with ``k`` and ``k'`` 
 ``theta'`` nor the right sign and factor: ``Psi' = -1/2 a^T R_e' a`` (DESIGN.md, known
 misprints); the corrected forms are used.
 
-Hot path: both ``__call__`` are written in plain float arithmetic (no small numpy calls);
-they read ``ndarray`` inputs with ``tolist()`` and build the five output arrays as views of one
-(7, 3) array made by a single ``np.fromiter`` (rows ``w_v``, ``dw_v``, ``R_e`` (3 rows),
-``gamma``, ``gamma_dot``).
+Hot path: both loops are written in plain float arithmetic (no small numpy calls) in their
+``evaluate``, which takes and returns Python floats only (for a caller that chains the stages
+itself, :class:`offboard.flight.controller.FlightController`); ``__call__`` reads ``ndarray``
+inputs with ``tolist()`` and builds the five output arrays as views of one (7, 3) array made
+by a single ``np.fromiter`` (rows ``w_v``, ``dw_v``, ``R_e`` (3 rows), ``gamma``,
+``gamma_dot``).
 """
 
 from __future__ import annotations
@@ -99,14 +101,23 @@ def _rows(R) -> list[list[float]]:
 
 
 
+def _flat(R) -> tuple:
+    """A 3x3 matrix (``ndarray`` or nested sequences) as 9 Python floats, row by row."""
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist() if type(R) is _ndarray else _rows(R)
+    return (a, b, c, d, e, f, g, h, i)
+
+
+def _floats3(w) -> list:
+    return w.tolist() if type(w) is _ndarray else _vec(w)
+
+
 def _attitude_error(R, R_d) -> tuple:
     """The nine entries of ``R_e = R_d^T R`` (Eq. (2.21a)), row by row, as floats (hot path).
 
-    ``ndarray`` inputs are read with ``tolist()``, other sequences with ``float()``.
+    ``R`` and ``R_d`` are 9 Python floats each, row by row.
     """
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist() if type(R) is _ndarray else _rows(R)
-    (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = (R_d.tolist() if type(R_d) is _ndarray
-                                                         else _rows(R_d))
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    d00, d01, d02, d10, d11, d12, d20, d21, d22 = R_d
     return (d00 * r00 + d10 * r10 + d20 * r20, d00 * r01 + d10 * r11 + d20 * r21,
             d00 * r02 + d10 * r12 + d20 * r22,
             d01 * r00 + d11 * r10 + d21 * r20, d01 * r01 + d11 * r11 + d21 * r21,
@@ -330,10 +341,30 @@ class HierarchicalOuterLoop:
         OuterLoopOutput
         """
         # ndarray inputs read with tolist() (hot path), other sequences with float()
+        A = _fromiter(self.evaluate(_flat(R), _floats3(w), _flat(R_d), _floats3(w_d), _floats3(dw_d)),
+                      float, 21).reshape(7, 3)
+        return _tuple_new(OuterLoopOutput, (A[0], A[1], A[2:5], A[5], A[6]))
+
+    def evaluate(self, R, w, R_d, w_d, dw_d) -> tuple:
+        """:meth:`__call__` on Python floats: the same law, the same numbers, no array.
+
+        Parameters
+        ----------
+        R, R_d : sequence of 9 floats
+            Attitude and desired attitude, row by row.
+        w, w_d, dw_d : sequence of 3 floats
+            Measured and desired body rate (rad/s), derivative of the desired rate (rad/s^2).
+
+        Returns
+        -------
+        tuple of 21 floats
+            ``w_v`` (3), ``dw_v`` (3), ``R_e`` row by row (9), ``gamma`` (3), ``gamma_dot`` (3):
+            the rows of :meth:`__call__`'s (7, 3) array.
+        """
         e00, e01, e02, e10, e11, e12, e20, e21, e22 = _attitude_error(R, R_d)
-        wx, wy, wz = w.tolist() if type(w) is _ndarray else _vec(w)
-        ax, ay, az = w_d.tolist() if type(w_d) is _ndarray else _vec(w_d)
-        bx, by, bz = dw_d.tolist() if type(dw_d) is _ndarray else _vec(dw_d)
+        wx, wy, wz = w
+        ax, ay, az = w_d
+        bx, by, bz = dw_d
         # A = R_e^T K_r = (K_r R_e)^T for symmetric K_r
         if self._K_diag is not None:
             # diagonal K_r: A_ij = (R_e)_ji k_j, the general form without its zero products
@@ -370,15 +401,13 @@ class HierarchicalOuterLoop:
         dvx = hx - (uy * qz - uz * qy) + (e00 * bx + e10 * by + e20 * bz)
         dvy = hy - (uz * qx - ux * qz) + (e01 * bx + e11 * by + e21 * bz)
         dvz = hz - (ux * qy - uy * qx) + (e02 * bx + e12 * by + e22 * bz)
-        # one (7, 3) array; the fields are views of its rows (module docstring)
-        A = _fromiter((
+        return (
             gx + qx, gy + qy, gz + qz,  # w_v
             dvx, dvy, dvz,  # dw_v
             e00, e01, e02, e10, e11, e12, e20, e21, e22,  # R_e
             gx, gy, gz,  # gamma
             hx, hy, hz,  # gamma_dot
-        ), float, 21).reshape(7, 3)
-        return _tuple_new(OuterLoopOutput, (A[0], A[1], A[2:5], A[5], A[6]))
+        )
 
 
 # ---------------------------------------------------------------------- geodesic
@@ -529,10 +558,30 @@ class GeodesicOuterLoop:
         OuterLoopOutput
         """
         # ndarray inputs read with tolist() (hot path), other sequences with float()
+        A = _fromiter(self.evaluate(_flat(R), _floats3(w), _flat(R_d), _floats3(w_d), _floats3(dw_d)),
+                      float, 21).reshape(7, 3)
+        return _tuple_new(OuterLoopOutput, (A[0], A[1], A[2:5], A[5], A[6]))
+
+    def evaluate(self, R, w, R_d, w_d, dw_d) -> tuple:
+        """:meth:`__call__` on Python floats: the same law, the same numbers, no array.
+
+        Parameters
+        ----------
+        R, R_d : sequence of 9 floats
+            Attitude and desired attitude, row by row.
+        w, w_d, dw_d : sequence of 3 floats
+            Measured and desired body rate (rad/s), derivative of the desired rate (rad/s^2).
+
+        Returns
+        -------
+        tuple of 21 floats
+            ``w_v``, ``dw_v``, ``R_e`` row by row, ``gamma``, ``gamma_dot`` (the rows of
+            :meth:`__call__`'s (7, 3) array).
+        """
         e00, e01, e02, e10, e11, e12, e20, e21, e22 = _attitude_error(R, R_d)
-        wx, wy, wz = w.tolist() if type(w) is _ndarray else _vec(w)
-        fx, fy, fz = w_d.tolist() if type(w_d) is _ndarray else _vec(w_d)
-        bx, by, bz = dw_d.tolist() if type(dw_d) is _ndarray else _vec(dw_d)
+        wx, wy, wz = w
+        fx, fy, fz = w_d
+        bx, by, bz = dw_d
         # Where a = e3 (self._e3) the formulas are those of the general a with a = (0, 0, 1)
         # substituted, i.e. without their zero products: the same numbers (up to the sign
         # of zero results) in fewer operations.
@@ -605,12 +654,10 @@ class GeodesicOuterLoop:
         dx = -(uy * qz - uz * qy) + (e00 * bx + e10 * by + e20 * bz)
         dy = -(uz * qx - ux * qz) + (e01 * bx + e11 * by + e21 * bz)
         dz = -(ux * qy - uy * qx) + (e02 * bx + e12 * by + e22 * bz)
-        # one (7, 3) array; the fields are views of its rows (module docstring)
-        A = _fromiter((
+        return (
             gx + mx * qx, gy + my * qy, gz + mz * qz,  # w_v
             hx + mx * dx, hy + my * dy, hz + mz * dz,  # dw_v
             e00, e01, e02, e10, e11, e12, e20, e21, e22,  # R_e
             gx, gy, gz,  # gamma
             hx, hy, hz,  # gamma_dot
-        ), float, 21).reshape(7, 3)
-        return _tuple_new(OuterLoopOutput, (A[0], A[1], A[2:5], A[5], A[6]))
+        )

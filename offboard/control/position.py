@@ -16,6 +16,9 @@ Hot path: :meth:`PositionController.update`, :func:`desired_attitude_lee` and
 :func:`desired_attitude_px4` run every control step; they are written in plain float
 arithmetic (the three axes unrolled, inputs read with ``tolist()``, clamps as conditional
 expressions that reproduce ``min``/``max`` exactly) and build one array each, at the end.
+Their float cores :meth:`PositionController.update_floats`, :func:`attitude_lee_floats` and
+:func:`attitude_px4_floats` take and return Python floats only (no array at all), for a caller
+that chains the stages itself (:class:`offboard.flight.controller.FlightController`).
 """
 
 from __future__ import annotations
@@ -24,7 +27,8 @@ import math
 
 import numpy as np
 
-__all__ = ["PositionController", "desired_attitude_lee", "desired_attitude_px4"]
+__all__ = ["PositionController", "desired_attitude_lee", "desired_attitude_px4", "attitude_lee_floats",
+           "attitude_px4_floats"]
 
 _G = 9.80665
 _ndarray = np.ndarray
@@ -151,12 +155,34 @@ class PositionController:
             ``f_d``, N, world NED (points up, ``f_d[2] < 0``); ``T_c = |f_d|``.
         """
         # Hot path, plain float math (see the module docstring): ndarray inputs are read with
-        # tolist(), other sequences with float(); the three axes are unrolled.
-        px, py, pz = p.tolist() if type(p) is _ndarray else _floats3(p)
-        vx, vy, vz = v.tolist() if type(v) is _ndarray else _floats3(v)
-        pdx, pdy, pdz = p_d.tolist() if type(p_d) is _ndarray else _floats3(p_d)
-        vdx, vdy, vdz = v_d.tolist() if type(v_d) is _ndarray else _floats3(v_d)
-        adx, ady, adz = a_d.tolist() if type(a_d) is _ndarray else _floats3(a_d)
+        # tolist(), other sequences with float().
+        return _array(self.update_floats(
+            p.tolist() if type(p) is _ndarray else _floats3(p), v.tolist() if type(v) is _ndarray else _floats3(v),
+            p_d.tolist() if type(p_d) is _ndarray else _floats3(p_d),
+            v_d.tolist() if type(v_d) is _ndarray else _floats3(v_d),
+            a_d.tolist() if type(a_d) is _ndarray else _floats3(a_d), dt))
+
+    def update_floats(self, p, v, p_d, v_d, a_d, dt: float) -> tuple[float, float, float]:
+        """:meth:`update` on Python floats: the same law, the same numbers, no array.
+
+        Parameters
+        ----------
+        p, v, p_d, v_d, a_d : sequence of 3 floats
+            As in :meth:`update`, each already three Python floats (m, m/s, m/s^2, NED).
+        dt : float
+            Step, s.
+
+        Returns
+        -------
+        tuple of 3 floats
+            ``f_d``, N, world NED (Eqs. (2.16)-(2.19)).
+        """
+        # the three axes unrolled (hot path)
+        px, py, pz = p
+        vx, vy, vz = v
+        pdx, pdy, pdz = p_d
+        vdx, vdy, vdz = v_d
+        adx, ady, adz = a_d
         kpx, kpy, kpz = self.kp
         kdx, kdy, kdz = self.kd
         kix, kiy, kiz = self.ki
@@ -196,19 +222,7 @@ class PositionController:
         if h > h_max:
             s = h_max / h
             fx, fy = fx * s, fy * s
-        return _array((fx, fy, -up_c))
-
-
-def _unit_b3(f_d) -> tuple[float, float, float, float]:
-    """``b_d3 = -f_d / |f_d|`` (2.17) and ``T_c = |f_d|``; level (``e3``) for a zero force.
-
-    Returns ``(b3x, b3y, b3z, T_c)`` as Python floats.
-    """
-    fx, fy, fz = f_d.tolist() if type(f_d) is _ndarray else _floats3(f_d)
-    n = math.sqrt(fx * fx + fy * fy + fz * fz)
-    if n < 1e-12:
-        return 0.0, 0.0, 1.0, 0.0
-    return -fx / n, -fy / n, -fz / n, n
+        return (fx, fy, -up_c)
 
 
 def desired_attitude_lee(f_d, yaw_d: float):
@@ -234,10 +248,31 @@ def desired_attitude_lee(f_d, yaw_d: float):
     T_c : float
         Collective thrust ``|f_d|``, N.
     """
+    fx, fy, fz = f_d.tolist() if type(f_d) is _ndarray else _floats3(f_d)
+    R_d, T_c = attitude_lee_floats(fx, fy, fz, yaw_d)
+    return _fromiter(R_d, float, 9).reshape(3, 3), T_c
+
+
+def attitude_lee_floats(fx: float, fy: float, fz: float, yaw_d: float) -> tuple[tuple, float]:
+    """:func:`desired_attitude_lee` on Python floats (Eq. (2.17), Lee's rule), no array.
+
+    Parameters
+    ----------
+    fx, fy, fz : float
+        Desired force, N, world NED.
+    yaw_d : float
+        Desired yaw, rad.
+
+    Returns
+    -------
+    R_d : tuple of 9 floats
+        The desired attitude, row by row.
+    T_c : float
+        ``|f_d|``, N.
+    """
     # Hot path, plain float math. The cross products are written out, with b1c_z = 0 kept
     # in them so that signed zeros are those of the vector formula.
-    # b3d = -f_d / |f_d| (2.17), T_c = |f_d|; level for a zero force (_unit_b3, inline)
-    fx, fy, fz = f_d.tolist() if type(f_d) is _ndarray else _floats3(f_d)
+    # b3d = -f_d / |f_d| (2.17), T_c = |f_d|; level for a zero force
     T_c = math.sqrt(fx * fx + fy * fy + fz * fz)
     if T_c < 1e-12:
         b3x, b3y, b3z, T_c = 0.0, 0.0, 1.0, 0.0
@@ -250,15 +285,14 @@ def desired_attitude_lee(f_d, yaw_d: float):
     b2z = b3x * cy - b3y * cx
     n2 = math.sqrt(b2x * b2x + b2y * b2y + b2z * b2z)
     if n2 < 1e-9:
-        return desired_attitude_px4(f_d, yaw_d)
+        return attitude_px4_floats(fx, fy, fz, yaw_d)
     b2x, b2y, b2z = b2x / n2, b2y / n2, b2z / n2
     # b1d = b2d x b3d
     b1x = b2y * b3z - b2z * b3y
     b1y = b2z * b3x - b2x * b3z
     b1z = b2x * b3y - b2y * b3x
-    # R_d = [b1d b2d b3d] (columns), one array built from the row-major entries
-    R_d = _fromiter((b1x, b2x, b3x, b1y, b2y, b3y, b1z, b2z, b3z), float, 9).reshape(3, 3)
-    return R_d, T_c
+    # R_d = [b1d b2d b3d] (columns), row by row
+    return (b1x, b2x, b3x, b1y, b2y, b3y, b1z, b2z, b3z), T_c
 
 
 def desired_attitude_px4(f_d, yaw_d: float):
@@ -284,8 +318,21 @@ def desired_attitude_px4(f_d, yaw_d: float):
     T_c : float
         ``|f_d|``, N.
     """
-    # hot path, plain float math (as desired_attitude_lee)
-    b3x, b3y, b3z, T_c = _unit_b3(f_d)
+    fx, fy, fz = f_d.tolist() if type(f_d) is _ndarray else _floats3(f_d)
+    R_d, T_c = attitude_px4_floats(fx, fy, fz, yaw_d)
+    return _fromiter(R_d, float, 9).reshape(3, 3), T_c
+
+
+def attitude_px4_floats(fx: float, fy: float, fz: float, yaw_d: float) -> tuple[tuple, float]:
+    """:func:`desired_attitude_px4` on Python floats (Eq. (2.17) for b3, PX4's
+    ``bodyzToAttitude``), no array: ``(R_d row by row as 9 floats, T_c)``."""
+    # hot path, plain float math (as attitude_lee_floats); b3d = -f_d / |f_d| (2.17), level
+    # for a zero force
+    n = math.sqrt(fx * fx + fy * fy + fz * fz)
+    if n < 1e-12:
+        b3x, b3y, b3z, T_c = 0.0, 0.0, 1.0, 0.0
+    else:
+        b3x, b3y, b3z, T_c = -fx / n, -fy / n, -fz / n, n
     yx, yy, yz = -math.sin(yaw_d), math.cos(yaw_d), 0.0  # y_C
     # body_x = y_C x body_z, flipped when inverted, e3 when body_z is horizontal
     b1x = yy * b3z - yz * b3y
@@ -301,5 +348,4 @@ def desired_attitude_px4(f_d, yaw_d: float):
     b2x = b3y * b1z - b3z * b1y
     b2y = b3z * b1x - b3x * b1z
     b2z = b3x * b1y - b3y * b1x
-    R_d = _fromiter((b1x, b2x, b3x, b1y, b2y, b3y, b1z, b2z, b3z), float, 9).reshape(3, 3)
-    return R_d, T_c
+    return (b1x, b2x, b3x, b1y, b2y, b3y, b1z, b2z, b3z), T_c

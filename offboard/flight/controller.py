@@ -38,31 +38,82 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import NamedTuple, Sequence
+from typing import Sequence
 
 import numpy as np
 
 from offboard.control.command_filter import GeometricCommandFilter
 from offboard.control.inner_loop import RatePID
 from offboard.control.outer_loop import GeodesicOuterLoop, HierarchicalOuterLoop, Prop22Warning
-from offboard.control.position import PositionController, desired_attitude_lee, desired_attitude_px4
+from offboard.control.position import PositionController, attitude_lee_floats, attitude_px4_floats
 
 __all__ = ["Command", "FlightController", "quat_to_rows", "rows_to_euler", "quat_to_euler"]
 
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False
+_ZEROS = (0.0, 0.0, 0.0)
 _ndarray = np.ndarray
-_tuple_new = tuple.__new__  # builds a Command without its Python-level __new__ (hot path)
+_array = np.array
+_fromiter = np.fromiter
 _sqrt, _asin, _atan2 = math.sqrt, math.asin, math.atan2
 
 
-class Command(NamedTuple):
+def _floats3(x):
+    """A 3-vector as Python floats: an ndarray read with ``tolist()``, a tuple as it is."""
+    t = type(x)
+    if t is tuple:
+        return x
+    if t is _ndarray:
+        return x.tolist()
+    return (float(x[0]), float(x[1]), float(x[2]))
+
+
+class _Array:
+    """A :class:`Command` field kept as Python floats and made an ``ndarray`` when first read."""
+
+    def __init__(self, build) -> None:
+        self.build = build
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.cache = "_c" + name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        try:
+            return getattr(obj, self.cache)
+        except AttributeError:
+            value = self.build(obj)
+            setattr(obj, self.cache, value)
+            return value
+
+
+def _filter_rows(c):
+    F = c._F  # R_f (9), w_f, dw_f, as the command filter's own outputs: views of one (5, 3) array
+    if F is None:
+        return None
+    A = _fromiter(F, float, 15).reshape(5, 3)
+    return A[0:3], A[3], A[4]
+
+
+def _outer_rows(c):
+    A = _fromiter(c._O, float, 21).reshape(7, 3)  # as OuterLoopOutput: w_v, dw_v, R_e, gamma, gamma_dot
+    return A[1], A[2:5], A[5]
+
+
+class Command:
     """Output of one control step and everything the flight log needs from it.
+
+    The control step computes in Python floats; the array fields are made from them when first
+    read (and then kept), so a step whose command is only sent and logged builds none of them.
+    :attr:`w_v_floats` is the setpoint as sent. Fields are attributes (not a tuple).
 
     Attributes
     ----------
     w_v : ndarray, shape (3,)
         Body-rate setpoint (2.23a), rad/s FRD, clamped to the envelope.
+    w_v_floats : tuple of 3 floats
+        The same, as Python floats.
     thrust_norm : float
         Collective thrust ``T_c / (4 T_max)``, clamped to [0, 1].
     torque_norm : ndarray or None, shape (3,)
@@ -87,32 +138,71 @@ class Command(NamedTuple):
         ``|f_d|``, N (before the normalization clamp).
     euler_d : tuple of 3 floats
         Roll, pitch, yaw (rad) of the unfiltered ``R_d``.
-    p_d, v_d : ndarray, shape (3,)
-        Position (m) and velocity (m/s) setpoint, NED.
+    p_d, v_d : ndarray (or sequence), shape (3,)
+        Position (m) and velocity (m/s) setpoint, NED, as the setpoint gave them.
     yaw_sp : float
         The setpoint's yaw ``yaw_d``, rad (not wrapped).
     rate_clamped : bool
         ``w_v`` was clamped to the envelope.
     """
 
-    w_v: np.ndarray
-    thrust_norm: float
-    torque_norm: np.ndarray | None
-    R_d: np.ndarray
-    R_f: np.ndarray
-    w_d: np.ndarray
-    dw_d: np.ndarray
-    dw_v: np.ndarray
-    gamma: np.ndarray
-    R_e: np.ndarray
-    att_err: float
-    f_d: np.ndarray
-    T_c: float
-    euler_d: tuple
-    p_d: np.ndarray
-    v_d: np.ndarray
-    yaw_sp: float
-    rate_clamped: bool
+    __slots__ = ("w_v_floats", "thrust_norm", "torque_norm", "att_err", "T_c", "euler_d", "p_d", "v_d", "yaw_sp",
+                 "rate_clamped", "_f", "_rd", "_F", "_O",
+                 "_cw_v", "_cR_d", "_cf_d", "_c_filt", "_c_outer")  # the _Array caches
+
+    def __init__(self, w_v, thrust_norm, torque_norm, att_err, T_c, euler_d, p_d, v_d, yaw_sp, rate_clamped,
+                 f_d, R_d, filtered, outer) -> None:
+        self.w_v_floats = w_v
+        self.thrust_norm = thrust_norm
+        self.torque_norm = torque_norm
+        self.att_err = att_err
+        self.T_c = T_c
+        self.euler_d = euler_d
+        self.p_d = p_d
+        self.v_d = v_d
+        self.yaw_sp = yaw_sp
+        self.rate_clamped = rate_clamped
+        self._f = f_d  # 3 floats
+        self._rd = R_d  # 9 floats, row by row
+        self._F = filtered  # the filter's 15 floats, or None (no feedforward)
+        self._O = outer  # the outer loop's 21 floats
+
+    w_v = _Array(lambda c: _array(c.w_v_floats))
+    f_d = _Array(lambda c: _array(c._f))
+    R_d = _Array(lambda c: _fromiter(c._rd, float, 9).reshape(3, 3))
+    _filt = _Array(_filter_rows)
+    _outer = _Array(_outer_rows)
+
+    @property
+    def R_f(self) -> np.ndarray:
+        f = self._filt
+        return self.R_d if f is None else f[0]
+
+    @property
+    def w_d(self) -> np.ndarray:
+        f = self._filt
+        return _ZERO3 if f is None else f[1]
+
+    @property
+    def dw_d(self) -> np.ndarray:
+        f = self._filt
+        return _ZERO3 if f is None else f[2]
+
+    @property
+    def dw_v(self) -> np.ndarray:
+        return self._outer[0]
+
+    @property
+    def R_e(self) -> np.ndarray:
+        return self._outer[1]
+
+    @property
+    def gamma(self) -> np.ndarray:
+        return self._outer[2]
+
+    def __repr__(self) -> str:
+        return (f"Command(w_v={self.w_v_floats}, thrust_norm={self.thrust_norm!r}, att_err={self.att_err!r}, "
+                f"T_c={self.T_c!r}, rate_clamped={self.rate_clamped})")
 
 
 def quat_to_rows(q: Sequence[float]) -> list[list[float]]:
@@ -149,6 +239,16 @@ def quat_to_euler(q: Sequence[float]) -> tuple[float, float, float]:
     pitch = _asin(-1.0 if r20 > 1.0 else (1.0 if r20 < -1.0 else -r20))
     return (_atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), pitch,
             _atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z)))
+
+
+def _quat_flat(q) -> tuple:
+    """:func:`quat_to_rows` as 9 floats, row by row (the same operations, hence the same bits)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    n = _sqrt(w * w + x * x + y * y + z * z) or 1.0
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
 
 
 class FlightController:
@@ -206,7 +306,7 @@ class FlightController:
         self._Cp = tuple(float(x) for x in af.C_p)
         self._ca = float(af.c_a)
         self.attitude_rule = c.attitude_rule
-        self._desired = desired_attitude_lee if c.attitude_rule == "lee" else desired_attitude_px4
+        self._desired = attitude_lee_floats if c.attitude_rule == "lee" else attitude_px4_floats
         self.filter = GeometricCommandFilter(c.command_filter.omega_n, c.command_filter.xi)
         self.feedforward = bool(c.feedforward)
         self.law = c.law
@@ -282,28 +382,34 @@ class FlightController:
         elif dt > 10.0 * dtn:
             dt = 10.0 * dtn
         sp = self.trajectory(t) if setpoint is None else setpoint
+        # Hot path, Python floats only: each stage's float core (the same law as its array
+        # interface); the Command makes arrays only of what is read.
         p_d, v_d = sp.p_d, sp.v_d
-        R = quat_to_rows(state.q)
-        a_d = sp.a_d
+        R = _quat_flat(state.q)
+        v = _floats3(state.v)
+        w = _floats3(state.w)
+        a_d = _floats3(sp.a_d)
         if self.drag_compensation:
-            a_d = self._drag_feedforward(R, state.v, a_d)
-        f_d = self.position.update(state.p, state.v, p_d, v_d, a_d, dt)
-        R_d, T_c = self._desired(f_d, sp.yaw_d)
+            a_d = self._drag_feedforward(R, v, a_d)
+        f_d = self.position.update_floats(_floats3(state.p), v, _floats3(p_d), _floats3(v_d), a_d, dt)
+        yaw_d = float(sp.yaw_d)
+        R_d, T_c = self._desired(f_d[0], f_d[1], f_d[2], yaw_d)
         if self.feedforward:
-            R_f, w_d, dw_d = self.filter.update(R_d, dt)
+            F = self.filter.update_floats(R_d, dt)
+            w_d, dw_d = F[9:12], F[12:15]
         else:
-            R_f, w_d, dw_d = R_d, _ZERO3, _ZERO3
-        out = self.outer(R, state.w, R_d, w_d, dw_d)
-        wv = out.w_v
+            F = None
+            w_d = dw_d = _ZEROS
+        O = self.outer.evaluate(R, w, R_d, w_d, dw_d)
+        a, b, c = wv = O[0:3]
         m = self.max_rate
-        a, b, c = wv.tolist()
         clamped = False
         if a > m or a < -m or b > m or b < -m or c > m or c < -m:
             clamped = True
             a = m if a > m else (-m if a < -m else a)
             b = m if b > m else (-m if b < -m else b)
             c = m if c > m else (-m if c < -m else c)
-            wv = np.array((a, b, c))
+            wv = (a, b, c)
         th = T_c * self._inv_4tmax
         th = 0.0 if th < 0.0 else (1.0 if th > 1.0 else th)
         torque = None
@@ -312,28 +418,32 @@ class FlightController:
             if self._alloc is not None and self._last_torque is not None:
                 rep = self._alloc.allocate_report(T_c, self._last_torque * self._alloc.torque_unit)
                 sat_pos, sat_neg = rep.saturation_pos, rep.saturation_neg
-            u = self.inner.update(wv, state.w, sat_pos, sat_neg, landed=self.landed)
+            u = self.inner.update(wv, w, sat_pos, sat_neg, landed=self.landed)
             x, y, z = u.tolist() if type(u) is _ndarray else (float(u[0]), float(u[1]), float(u[2]))
             # np.clip(u, -1, 1) in plain floats (NaN kept, as np.clip does)
-            torque = np.array((-1.0 if x < -1.0 else (1.0 if x > 1.0 else x),
-                               -1.0 if y < -1.0 else (1.0 if y > 1.0 else y),
-                               -1.0 if z < -1.0 else (1.0 if z > 1.0 else z)))
+            torque = _array((-1.0 if x < -1.0 else (1.0 if x > 1.0 else x),
+                             -1.0 if y < -1.0 else (1.0 if y > 1.0 else y),
+                             -1.0 if z < -1.0 else (1.0 if z > 1.0 else z)))
             self._last_torque = torque
-        Re = out.R_e
-        # index (5.3) from the trace, ||R_e - I||_F^2 = 6 - 2 tr(R_e); item() reads Python floats
-        x = 6.0 - 2.0 * (Re.item(0) + Re.item(4) + Re.item(8))
+        # index (5.3) from the trace, ||R_e - I||_F^2 = 6 - 2 tr(R_e) (R_e = O[6:15])
+        x = 6.0 - 2.0 * (O[6] + O[10] + O[14])
         att_err = 0.25 * _sqrt(0.0 if 0.0 > x else x)  # = max(x, 0.0), NaN kept
-        return _tuple_new(Command, (wv, th, torque, R_d, R_f, w_d, dw_d, out.dw_v, out.gamma, Re, att_err, f_d,
-                                    T_c, rows_to_euler(R_d), p_d, v_d, float(sp.yaw_d), clamped))
+        # roll, pitch, yaw of R_d (rows_to_euler on the row-major entries)
+        r20 = R_d[6]
+        euler_d = (_atan2(R_d[7], R_d[8]), _asin(-1.0 if r20 > 1.0 else (1.0 if r20 < -1.0 else -r20)),
+                   _atan2(R_d[3], R_d[0]))
+        return Command(wv, th, torque, att_err, T_c, euler_d, p_d, v_d, yaw_d, clamped, f_d, R_d, F, O)
 
     _last_torque = None
 
     def _drag_feedforward(self, R, v, a_d) -> tuple[float, float, float]:
-        """``a_d + (R C_p R^T v + c_a |v| v) / m``: the drag of (2.12), (2.14) in (2.19), m/s^2 NED."""
-        vx, vy, vz = float(v[0]), float(v[1]), float(v[2])
-        # an ndarray (the trajectories' a_d) read at once: indexing it makes numpy scalars
-        ax, ay, az = a_d.tolist() if type(a_d) is _ndarray else (float(a_d[0]), float(a_d[1]), float(a_d[2]))
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+        """``a_d + (R C_p R^T v + c_a |v| v) / m``: the drag of (2.12), (2.14) in (2.19), m/s^2 NED.
+
+        ``R`` is 9 floats row by row, ``v`` and ``a_d`` 3 floats each.
+        """
+        vx, vy, vz = v
+        ax, ay, az = a_d
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
         cx, cy, cz = self._Cp
         bx = cx * (r00 * vx + r10 * vy + r20 * vz)  # C_p R^T v, body
         by = cy * (r01 * vx + r11 * vy + r21 * vz)

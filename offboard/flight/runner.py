@@ -74,6 +74,25 @@ MAV_LANDED_STATE_ON_GROUND = 1
 _BRAKE = 2.0  # m/s^2, deceleration of LAND when the experiment ends in motion
 _SETTLED_M = 0.05  # m: SETTLE ends (after flight.settle_time) within this of the start point ...
 _SETTLED_MS = 0.1  # m/s: ... and slower than this
+#: watchdog period, s: the watchdog runs at the latest _TICK after its previous run and, when a
+#: state arrives in the loop's thread, already in the callback of the first state after
+#: _TICK_EARLY (in that wake-up of the process, instead of waking it on a timer of its own: on a
+#: VM a wake-up costs more CPU than the check)
+_TICK = 0.02
+_TICK_EARLY = 0.014
+#: while states run the watchdog, its timer stays up to this far ahead (re-armed when it comes
+#: within _TICK), s; never more than safety.telemetry_timeout: when the states stop, the timer
+#: takes over before they are stale, and the watchdog finds them stale within _TICK, as always
+_TICK_HOLD = 0.08
+#: FlightRunner._wait re-checks its condition from the watchdog every _POLL_EARLY s (and wakes
+#: only when it holds), and by a timer of its own every _POLL s (the watchdog not running)
+_POLL = 0.5
+_POLL_EARLY = 0.03
+
+
+def _resolve(fut) -> None:
+    if not fut.done():
+        fut.set_result(None)
 
 
 class Phase(str, enum.Enum):
@@ -229,15 +248,22 @@ class FlightRunner:
         self._offboard_confirmed = False
         self._last_rx = time.perf_counter()
         self._steps = 0
-        self._cmd = None
+        self._cmd = None  # the newest command and the position it was computed at (status line)
+        self._cmd_p = None
         self._last_state = None
-        self._last_err = _NAN
         self._takeoff_deadline = math.inf
         self._confirm_deadline = math.inf
         if tuple(COLUMNS) != _ROW_COLUMNS:
             raise RuntimeError("offboard.flight.log.COLUMNS changed: update FlightRunner._row")
         self._idle_torque = (0.0, 0.0, 0.0)
         self._idle_rates = (0.0, 0.0, 0.0)
+        self._tick_fut = None  # the watchdog task waits on this future (see _TICK) ...
+        self._tick_handle = None  # ... resolved by this timer
+        self._tick_hold = max(_TICK, min(_TICK_HOLD, float(s.telemetry_timeout)))
+        self._tick_due = math.inf  # perf_counter time from which a state runs the watchdog instead
+        self._next_status = 0.0  # monotonic time of the next status line
+        self._waiting: list = []  # (cond, t_end) of each _wait in progress
+        self._poll_due = math.inf  # perf_counter time from which the watchdog re-checks them
 
     # ============================================================ events / status
     def _event(self, state: str, message: str = "") -> None:
@@ -284,7 +310,8 @@ class FlightRunner:
             line = f"{self._phase.value:<10} waiting for telemetry  mode {st.mode}"
         else:
             _, _, yaw = quat_to_euler(s.q)
-            err = self._last_err
+            cmd = self._cmd
+            err = _NAN if cmd is None else math.dist(self._cmd_p, tuple(float(x) for x in cmd.p_d))
             line = (f"{self._phase.value:<10} t {self._t:7.2f} s  p ({s.p[0]:+6.2f} {s.p[1]:+6.2f} {s.p[2]:+6.2f}) m"
                     f"  err {err * 100:6.1f} cm  yaw {math.degrees(yaw):+7.1f} deg  {st.mode}"
                     f" {'armed' if st.armed else 'disarmed'}  steps {self._steps}")
@@ -326,7 +353,7 @@ class FlightRunner:
                 if self.torque_mode:
                     tr.send_torque_setpoint(cmd.torque_norm, cmd.thrust_norm, s.stamp_ms)
                 else:
-                    tr.send_rate_setpoint(cmd.w_v, cmd.thrust_norm, s.stamp_ms)
+                    tr.send_rate_setpoint(cmd.w_v_floats, cmd.thrust_norm, s.stamp_ms)
                 self._steps += 1
             elif phase in _IDLE:
                 if self.torque_mode:
@@ -338,6 +365,29 @@ class FlightRunner:
                 self.latency_probe.append(t_sent - s.t_rx)
             if self._logging:
                 self.log.append_values(self._row(s, t, cmd, phase, t_start, t_sent))
+        if t_start >= self._tick_due:
+            self._early_tick()
+
+    def _early_tick(self) -> None:
+        """Run the watchdog now, in this wake-up of the loop, and restart its period (see
+        ``_TICK``); only in the loop's thread (MAVSDK's callback thread leaves it to the timer)."""
+        self._tick_due = math.inf
+        if threading.get_ident() != self._loop_thread:
+            return
+        fut = self._tick_fut
+        if fut is None or fut.done():
+            return
+        try:
+            self._watch()
+        except Exception as exc:  # ends the watchdog task, as the same error in its own run would
+            fut.set_exception(exc)
+            return
+        self._tick_due = time.perf_counter() + _TICK_EARLY
+        loop = self._loop
+        h = self._tick_handle
+        if h.when() - loop.time() < _TICK:
+            h.cancel()
+            self._tick_handle = loop.call_later(self._tick_hold, _resolve, fut)
 
     def _row(self, s, t, cmd, phase, t_start, t_sent) -> tuple:
         """The log row of a step, in ``COLUMNS`` order (floats; arrays read with ``tolist``)."""
@@ -353,9 +403,9 @@ class FlightRunner:
                     roll, pitch, yaw, _NAN, _NAN, _NAN, w[0], w[1], w[2],
                     _NAN, _NAN, _NAN, 0.0 if phase in _IDLE else _NAN, m1, m2, m3, m4, st.mode, phase._value_,
                     _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, age, us)
-        pd, wv, ed, tq = cmd.p_d, cmd.w_v, cmd.euler_d, cmd.torque_norm
+        pd, ed, tq = cmd.p_d, cmd.euler_d, cmd.torque_norm
         pdx, pdy, pdz = pd.tolist() if type(pd) is _ndarray else pd
-        wx, wy, wz = wv.tolist() if type(wv) is _ndarray else wv
+        wx, wy, wz = cmd.w_v_floats
         tx, ty, tz = _NAN3 if tq is None else (tq.tolist() if type(tq) is _ndarray else tq)
         return (t, p[0], p[1], p[2], v[0], v[1], v[2], pdx, pdy, pdz, q[0], q[1], q[2], q[3],
                 roll, pitch, yaw, ed[0], ed[1], ed[2], w[0], w[1], w[2],
@@ -409,7 +459,7 @@ class FlightRunner:
                     if tp < settle + 10.0:
                         sp = self._hold_sp
                         cmd = ctrl.step(s, 0.0, dt, setpoint=sp)
-                        self._last_err = d
+                        self._cmd, self._cmd_p = cmd, s.p
                         return cmd
                     self._event("WARNING", f"not settled after {tp:.1f} s ({d * 100:.1f} cm, {speed:.2f} m/s)")
                 self._set_phase(Phase.EXPERIMENT, f"{self.config.trajectory.kind}, "
@@ -437,11 +487,7 @@ class FlightRunner:
         else:
             return None
         cmd = ctrl.step(s, 0.0, dt, setpoint=sp)
-        pd, p = cmd.p_d, s.p
-        x, y, z = pd.tolist() if type(pd) is _ndarray else pd  # Python floats (numpy scalars are slow)
-        x, y, z = p[0] - x, p[1] - y, p[2] - z
-        self._last_err = math.sqrt(x * x + y * y + z * z)  # status line only
-        self._cmd = cmd
+        self._cmd, self._cmd_p = cmd, s.p
         return cmd
 
     # ----------------------------------------------------------------- landing
@@ -548,19 +594,50 @@ class FlightRunner:
 
     # ============================================================ asyncio side
     async def _wait(self, cond, timeout: float | None = None, what: str = "") -> bool:
-        """Wait until ``cond()`` (re-checked on every state / phase change and every 50 ms)."""
+        """Wait until ``cond()`` (re-checked on every phase change and every 30-50 ms).
+
+        The periodic re-check is the watchdog's (:meth:`_watch`, every ``_POLL_EARLY`` s), which
+        wakes this task only when ``cond()`` holds, the timeout has passed or an abort is
+        pending; a timer of its own (``_POLL``) re-checks should the watchdog not run.
+        """
         t_end = None if timeout is None else time.monotonic() + timeout
+        loop, wake = self._loop, self._wake
         while not cond():
             self._check_abort()
             if t_end is not None and time.monotonic() >= t_end:
                 return False
-            self._wake.clear()
+            wake.clear()
+            entry = (cond, t_end)
+            self._waiting.append(entry)
+            self._poll_due = min(self._poll_due, time.perf_counter() + _POLL_EARLY)
+            h = loop.call_later(_POLL, wake.set)
             try:
-                await asyncio.wait_for(self._wake.wait(), 0.05)
-            except asyncio.TimeoutError:
-                pass
+                await wake.wait()
+            finally:
+                h.cancel()
+                self._waiting.remove(entry)
         self._check_abort()
         return True
+
+    def _poll_waits(self) -> None:
+        """The watchdog's re-check of the conditions :meth:`_wait` waits on."""
+        ready = self._pending_abort is not None
+        now = time.monotonic()
+        for cond, t_end in self._waiting:
+            if ready:
+                break
+            try:
+                ready = (t_end is not None and now >= t_end) or bool(cond())
+            except Exception:
+                ready = True  # the waiting task evaluates it again and raises there
+        if ready:
+            self._wake.set()
+        self._poll_due = time.perf_counter() + _POLL_EARLY if self._waiting else math.inf
+
+    def _arm_tick(self) -> None:
+        """Start the watchdog's period: its timer in ``_TICK`` s, a state from ``_TICK_EARLY`` s."""
+        self._tick_handle = self._loop.call_later(_TICK, _resolve, self._tick_fut)
+        self._tick_due = time.perf_counter() + _TICK_EARLY
 
     def _check_abort(self) -> None:
         a = self._pending_abort
@@ -568,45 +645,63 @@ class FlightRunner:
             raise a
 
     async def _watchdog(self) -> None:
-        """Stale telemetry, lost heartbeat, vehicle leaving OFFBOARD; the status line (2 Hz)."""
-        next_status = time.monotonic()
-        timeout = float(self.config.safety.telemetry_timeout)
-        tr = self.transport
+        """Stale telemetry, lost heartbeat, vehicle leaving OFFBOARD; the status line (2 Hz).
+
+        Runs :meth:`_watch` every ``_TICK`` s: from its own timer, or, while states arrive in
+        the loop's thread, from the state callback (:meth:`_early_tick`).
+        """
+        loop = self._loop
+        self._next_status = time.monotonic()
         while True:
-            await asyncio.sleep(0.02)
-            now = time.monotonic()
-            phase = self._phase
-            active = phase in FLYING or phase in (Phase.ARM, Phase.OFFBOARD, Phase.PRESTREAM, Phase.LANDED)
-            if active:
-                age = time.perf_counter() - self._last_rx
-                reason = None
-                if age > timeout:
-                    reason = f"stale telemetry: no state for {age:.2f} s (safety.telemetry_timeout = {timeout:g} s)"
-                elif tr.heartbeat_age > 3.0:
-                    reason = f"no HEARTBEAT from the vehicle for {tr.heartbeat_age:.1f} s"
-                elif phase in FLYING and not self._offboard_confirmed:
-                    if tr.status.mode == "OFFBOARD" and tr.status.armed:
-                        self._offboard_confirmed = True
-                        self._event("CONFIRMED", "the heartbeat says armed, OFFBOARD")
-                    elif now > self._confirm_deadline:
-                        reason = (f"OFFBOARD and arming accepted, but the heartbeat says {tr.status.mode}, "
-                                  f"{'armed' if tr.status.armed else 'disarmed'}")
-                elif (phase in FLYING and tr.status.mode != "OFFBOARD"
-                      and not (phase is Phase.LAND and self._land_from is None)):
-                    with self._lock:
-                        if self._phase in FLYING:
-                            self._pending_abort = _Abort(f"the vehicle left OFFBOARD (now {tr.status.mode})", "none")
-                            self._stop_setpoints()
-                            self._set_phase(Phase.ABORT_HOLD if tr.status.mode == "HOLD" else Phase.ABORT_LAND,
-                                            f"the vehicle left OFFBOARD by itself (now {tr.status.mode}): "
-                                            "setpoints stopped, not fighting it")
-                    continue
-                if reason is not None:
-                    with self._lock:
-                        self._begin_abort(reason, self.config.safety.on_breach)
-            if self.status_file is not None and now >= next_status:
-                self._status_line()
-                next_status = now + (0.5 if _isatty(self.status_file) else 2.0)
+            fut = self._tick_fut = loop.create_future()
+            self._arm_tick()
+            try:
+                await fut
+            finally:
+                self._tick_fut = None
+                self._tick_due = math.inf
+                self._tick_handle.cancel()
+            self._watch()
+
+    def _watch(self) -> None:
+        """One run of the watchdog (see :meth:`_watchdog`)."""
+        if time.perf_counter() >= self._poll_due:
+            self._poll_waits()
+        tr = self.transport
+        now = time.monotonic()
+        phase = self._phase
+        active = phase in FLYING or phase in (Phase.ARM, Phase.OFFBOARD, Phase.PRESTREAM, Phase.LANDED)
+        if active:
+            timeout = float(self.config.safety.telemetry_timeout)
+            age = time.perf_counter() - self._last_rx
+            reason = None
+            if age > timeout:
+                reason = f"stale telemetry: no state for {age:.2f} s (safety.telemetry_timeout = {timeout:g} s)"
+            elif tr.heartbeat_age > 3.0:
+                reason = f"no HEARTBEAT from the vehicle for {tr.heartbeat_age:.1f} s"
+            elif phase in FLYING and not self._offboard_confirmed:
+                if tr.status.mode == "OFFBOARD" and tr.status.armed:
+                    self._offboard_confirmed = True
+                    self._event("CONFIRMED", "the heartbeat says armed, OFFBOARD")
+                elif now > self._confirm_deadline:
+                    reason = (f"OFFBOARD and arming accepted, but the heartbeat says {tr.status.mode}, "
+                              f"{'armed' if tr.status.armed else 'disarmed'}")
+            elif (phase in FLYING and tr.status.mode != "OFFBOARD"
+                  and not (phase is Phase.LAND and self._land_from is None)):
+                with self._lock:
+                    if self._phase in FLYING:
+                        self._pending_abort = _Abort(f"the vehicle left OFFBOARD (now {tr.status.mode})", "none")
+                        self._stop_setpoints()
+                        self._set_phase(Phase.ABORT_HOLD if tr.status.mode == "HOLD" else Phase.ABORT_LAND,
+                                        f"the vehicle left OFFBOARD by itself (now {tr.status.mode}): "
+                                        "setpoints stopped, not fighting it")
+                return
+            if reason is not None:
+                with self._lock:
+                    self._begin_abort(reason, self.config.safety.on_breach)
+        if self.status_file is not None and now >= self._next_status:
+            self._status_line()
+            self._next_status = now + (0.5 if _isatty(self.status_file) else 2.0)
 
     def _open_log(self) -> None:
         tr = self.transport

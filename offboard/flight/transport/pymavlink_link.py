@@ -42,17 +42,12 @@ import collections
 import math
 import os
 import socket
-import struct
 import time
 from typing import Sequence
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-try:  # pymavlink's own CRC accelerator (CRC-16/MCRF4XX, the MAVLink checksum)
-    from fastcrc.crc16 import mcrf4xx as _crc
-except ImportError:  # pragma: no cover - then every message goes through pymavlink's parser
-    _crc = None
-
+from offboard.mavlink_codec import FrameCodec
 from offboard.signing import SignatureVerifier, Verdict
 
 from .base import (
@@ -89,18 +84,15 @@ _Q_UNUSED = (1.0, 0.0, 0.0, 0.0)
 _WORLD_VELOCITY_FRAMES = (1, 20)  # MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD
 
 
-class FastCodec:
-    """MAVLink 2 frames of the control loop's own messages, without pymavlink's general machinery.
+class FastCodec(FrameCodec):
+    """:class:`offboard.mavlink_codec.FrameCodec` for the control loop's own messages.
 
     pymavlink's byte-by-byte parser costs about 10 us per message and its packer 5 us, most of
-    the link's CPU at 250 Hz. For the messages of every control step (ATTITUDE_QUATERNION,
-    LOCAL_POSITION_NED, ACTUATOR_OUTPUT_STATUS in; SET_ATTITUDE_TARGET,
-    SET_ACTUATOR_CONTROL_TARGET out) this does the same with one ``struct`` call and the same
-    CRC (CRC-16/MCRF4XX over header, payload and the message's CRC_EXTRA, with ``fastcrc`` as
-    pymavlink uses it): the payload layout, length and CRC_EXTRA are taken from pymavlink's
-    generated message classes, trailing zeros are truncated (MAVLink 2) and restored, so the
-    bytes are the ones pymavlink would produce and accept (tests compare both). Signed frames,
-    MAVLink 1, several messages per datagram and a bad CRC go to pymavlink's parser.
+    the link's CPU at 250 Hz. ATTITUDE_QUATERNION, LOCAL_POSITION_NED and ACTUATOR_OUTPUT_STATUS
+    are read, SET_ATTITUDE_TARGET and SET_ACTUATOR_CONTROL_TARGET written with one ``struct``
+    call each, byte for byte as pymavlink would (tests compare both), also inside a datagram of
+    several frames (:meth:`FrameCodec.decode_frames`, see :meth:`PymavlinkLink._read_datagrams`).
+    Signed frames, MAVLink 1 and a bad CRC go to pymavlink's parser.
     """
 
     IN = (mavlink2.MAVLink_attitude_quaternion_message, mavlink2.MAVLink_local_position_ned_message,
@@ -108,42 +100,7 @@ class FastCodec:
     OUT = (mavlink2.MAVLink_set_attitude_target_message, mavlink2.MAVLink_set_actuator_control_target_message)
 
     def __init__(self, mav) -> None:
-        self.mav = mav
-        self.available = _crc is not None
-        #: msg id -> (struct, wire size, CRC_EXTRA byte)
-        self.decoders = {c.id: (c.unpacker, c.unpacker.size, bytes((c.crc_extra,))) for c in self.IN}
-        self._enc = {c.id: (c.unpacker, bytes((c.crc_extra,))) for c in self.OUT}
-        self._hdr = struct.Struct("<BBBBBBBHB")
-
-    def decode(self, data: bytes):
-        """The field values (pymavlink's ``ordered_fieldnames`` order, arrays flat) of one unsigned
-        MAVLink 2 frame of a message in :attr:`IN`, or None if the frame is not one / its CRC fails."""
-        plen = data[1]
-        dec = self.decoders.get(data[7] | data[8] << 8 | data[9] << 16)
-        if dec is None or len(data) != 12 + plen or data[2] & 1:
-            return None
-        st, size, extra = dec
-        end = 10 + plen
-        if _crc(extra, _crc(data[1:end])) != (data[end] | data[end + 1] << 8):
-            return None
-        payload = data[10:end]
-        if plen < size:
-            payload += bytes(size - plen)
-        elif plen > size:
-            payload = payload[:size]
-        return st.unpack(payload)
-
-    def encode(self, msg_id: int, *values) -> bytes:
-        """One unsigned MAVLink 2 frame of a message in :attr:`OUT` from its values in wire order."""
-        st, extra = self._enc[msg_id]
-        payload = st.pack(*values).rstrip(b"\0") or b"\0"
-        mav = self.mav
-        seq = mav.seq
-        mav.seq = (seq + 1) & 0xFF
-        hdr = self._hdr.pack(0xFD, len(payload), 0, 0, seq, mav.srcSystem, mav.srcComponent,
-                             msg_id & 0xFFFF, msg_id >> 16)
-        crc = _crc(extra, _crc(payload, _crc(hdr[1:])))
-        return hdr + payload + bytes((crc & 0xFF, crc >> 8))
+        super().__init__(mav, decode=self.IN, encode=self.OUT)
 
 
 _ID_AQ = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
@@ -524,108 +481,176 @@ class PymavlinkLink(Transport):
     def _readable(self) -> None:
         """Reader callback: drain the socket, decode, then one state callback for the newest sample."""
         t_rx = time.perf_counter()
-        mav = self._parser
-        verifier = self._verifier
-        handlers = self._handlers
-        stats = self.stats
-        tsys = self.target_system
-        fast = self._fast_in if (self.codec.available and self.mav.signing.secret_key is None) else None
-        decode = self.codec.decode
-        while True:
-            try:
-                if self._sock is not None:
-                    data, addr = self._sock.recvfrom(65536)
-                elif self._stream is not None:
-                    data = self._stream.recv(65536)
-                    addr = None
-                    if not data:  # the vehicle closed the connection: stale telemetry follows
-                        self._loop.remove_reader(self._fd)
-                        break
-                else:
-                    data = os.read(self._fd, 4096)
-                    addr = None
-                    if not data:
-                        break
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                # e.g. ECONNREFUSED after an ICMP unreachable: nothing to read now.
-                break
-            stats.rx_bytes += len(data)
-            if addr is not None and addr != self._peer and self._peer is not None \
-                    and (self.scheme != "udpin" or t_rx - self._peer_rx < PEER_HOLD):
-                stats.rx_foreign += 1  # not from the vehicle's address: cannot change the flight
-                continue
-            # A datagram holding exactly one message we do not use is not decoded at all (PX4
-            # and the mock send one message per datagram; decoding is most of the link's cost).
-            n = len(data)
-            if n > 8 and self._sock is not None:
-                b0 = data[0]
-                if b0 == 0xFD and n == 12 + data[1] + (13 if data[2] & 1 else 0):
-                    mid = data[7] | data[8] << 8 | data[9] << 16
-                    if mid not in handlers or data[5] != tsys:
-                        stats.rx_skipped += 1
-                        continue
-                    if fast is not None and data[6] == 1:
-                        h = fast.get(mid)
-                        if h is not None:
-                            vals = decode(data)
-                            if vals is not None:
-                                stats.rx_messages += 1
-                                h(vals, t_rx)
-                                if addr is not None and self.scheme == "udpin":
-                                    self._peer = addr
-                                    self._peer_rx = t_rx
-                                continue
-                elif b0 == 0xFE and n == 8 + data[1]:
-                    if data[5] not in handlers or data[3] != tsys:
-                        stats.rx_skipped += 1
-                        continue
-            if self._sock is not None:  # a datagram is parsed on its own (no half frame carried over)
-                mav.buf = bytearray()
-                mav.buf_index = 0
-                mav.expected_length = 8  # HEADER_LEN_V1 + 2, pymavlink's initial value
-            try:
-                msgs = mav.parse_buffer(data)
-            except Exception:  # a corrupt datagram must not end the flight
-                stats.rx_bad += 1
-                continue
-            if self._sock is not None and mav.buf_len() > 0:
-                stats.rx_bad += 1  # a frame cut short by the end of the datagram
-            if not msgs:
-                continue
-            for m in msgs:
-                mid = m.get_msgId()
-                if mid < 0:  # BAD_DATA: bad CRC, bad signature, truncated, unknown id
-                    stats.rx_bad += 1
-                    continue
-                if verifier is not None:
-                    v = verifier.check(m.get_msgbuf())
-                    if v != Verdict.OK and not (v == Verdict.UNSIGNED and self._allow_unsigned is not None
-                                                and self._allow_unsigned(mav, mid)):
-                        stats.rx_bad += 1  # unsigned, wrongly signed or replayed
-                        continue
-                stats.rx_messages += 1
-                if m.get_srcSystem() != tsys or (m.get_srcComponent() != self.target_component
-                                                 and mid != _ID_STATUSTEXT):
-                    stats.rx_foreign += 1  # another system / component: cannot change the flight
-                    continue
-                h = handlers.get(mid)
-                if h is not None:
-                    try:
-                        h(m, t_rx)
-                    except Exception:  # a message that decodes but makes no sense is dropped
-                        stats.rx_bad += 1
-                        continue
-                if addr is not None and self.scheme == "udpin":
-                    self._peer = addr
-                    self._peer_rx = t_rx
+        if self._sock is not None:
+            self._read_datagrams(self._sock, t_rx)
+        else:
+            self._read_stream(t_rx)
         s = self._fresh
         if s is not None:
             self._fresh = None
             cb = self._on_state
             if cb is not None:
                 cb(s)
+
+    def _read_datagrams(self, sock: socket.socket, t_rx: float) -> None:
+        """Every datagram waiting on the UDP socket, each parsed on its own.
+
+        Unsigned MAVLink 2 datagrams take the fast path (:class:`FastCodec`): a single frame or
+        several frames back to back (the mock in lockstep, PX4's UDP transport). In such a
+        datagram a frame of a message the link does not use, or of another system, is skipped
+        (``stats.rx_skipped``) without being decoded, one of the state messages of the vehicle
+        (system ``target_system``, component 1) is read by the codec, and any other frame
+        (HEARTBEAT, COMMAND_ACK, ...) goes alone through pymavlink's parser. Anything else (a
+        signed frame, MAVLink 1, bytes that are not whole frames, a bad CRC of a state frame,
+        and every datagram once signing is on) is parsed whole by pymavlink.
+        """
+        stats = self.stats
+        handlers = self._handlers
+        tsys = self.target_system
+        fast = self._fast_in if (self.codec.available and self.mav.signing.secret_key is None) else None
+        decode = self.codec.decode
+        udpin = self.scheme == "udpin"
+        recvfrom = sock.recvfrom
+        while True:
+            try:
+                data, addr = recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                # e.g. ECONNREFUSED after an ICMP unreachable: nothing to read now.
+                break
+            n = len(data)
+            stats.rx_bytes += n
+            peer = self._peer
+            if addr != peer and peer is not None and (not udpin or t_rx - self._peer_rx < PEER_HOLD):
+                stats.rx_foreign += 1  # not from the vehicle's address: cannot change the flight
+                continue
+            # A datagram holding exactly one message we do not use is not decoded at all (PX4
+            # and the mock send one message per datagram; decoding is most of the link's cost).
+            if n > 8:
+                b0 = data[0]
+                if b0 == 0xFD:
+                    if n == 12 + data[1] + (13 if data[2] & 1 else 0):
+                        mid = data[7] | data[8] << 8 | data[9] << 16
+                        if mid not in handlers or data[5] != tsys:
+                            stats.rx_skipped += 1
+                            continue
+                        if fast is not None and data[6] == 1:
+                            h = fast.get(mid)
+                            if h is not None:
+                                vals = decode(data)
+                                if vals is not None:
+                                    stats.rx_messages += 1
+                                    h(vals, t_rx)
+                                    if udpin:
+                                        self._peer = addr
+                                        self._peer_rx = t_rx
+                                    continue
+                    elif fast is not None and self._read_frames(data, addr, t_rx):
+                        continue
+                elif b0 == 0xFE and n == 8 + data[1]:
+                    if data[5] not in handlers or data[3] != tsys:
+                        stats.rx_skipped += 1
+                        continue
+            self._parse(data, addr, t_rx)
+
+    def _read_frames(self, data: bytes, addr, t_rx: float) -> bool:
+        """A datagram of several unsigned MAVLink 2 frames (see :meth:`_read_datagrams`);
+        False (nothing done) if it is not one that ``FrameCodec.decode_frames`` reads."""
+        frames = self.codec.decode_frames(data)
+        if frames is None:
+            return False
+        stats = self.stats
+        handlers = self._handlers
+        fast = self._fast_in
+        tsys = self.target_system
+        accepted = False
+        i = 0
+        for mid, sysid, compid, vals in frames:
+            start = i
+            i += 12 + data[i + 1]
+            if mid not in handlers or sysid != tsys:
+                stats.rx_skipped += 1
+            elif vals is not None and compid == 1:
+                stats.rx_messages += 1
+                fast[mid](vals, t_rx)
+                accepted = True
+            else:  # a message the link needs that the codec does not read, or another component's
+                self._parse(data[start:i], addr, t_rx)
+        if accepted and self.scheme == "udpin":
+            self._peer = addr
+            self._peer_rx = t_rx
+        return True
+
+    def _read_stream(self, t_rx: float) -> None:
+        """Everything waiting on the TCP socket or the serial port (a byte stream: a frame may
+        continue in the next read)."""
+        while True:
+            try:
+                if self._stream is not None:
+                    data = self._stream.recv(65536)
+                    if not data:  # the vehicle closed the connection: stale telemetry follows
+                        self._loop.remove_reader(self._fd)
+                        break
+                else:
+                    data = os.read(self._fd, 4096)
+                    if not data:
+                        break
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            self.stats.rx_bytes += len(data)
+            self._parse(data, None, t_rx)
+
+    def _parse(self, data: bytes, addr, t_rx: float) -> None:
+        """pymavlink's parser over ``data`` (a whole datagram, a frame of one, or a piece of a
+        byte stream), then signature, origin and handler of each message."""
+        stats = self.stats
+        mav = self._parser
+        datagram = self._sock is not None
+        if datagram:  # a datagram is parsed on its own (no half frame carried over)
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            mav.expected_length = 8  # HEADER_LEN_V1 + 2, pymavlink's initial value
+        try:
+            msgs = mav.parse_buffer(data)
+        except Exception:  # a corrupt datagram must not end the flight
+            stats.rx_bad += 1
+            return
+        if datagram and mav.buf_len() > 0:
+            stats.rx_bad += 1  # a frame cut short by the end of the datagram
+        if not msgs:
+            return
+        verifier = self._verifier
+        handlers = self._handlers
+        tsys = self.target_system
+        for m in msgs:
+            mid = m.get_msgId()
+            if mid < 0:  # BAD_DATA: bad CRC, bad signature, truncated, unknown id
+                stats.rx_bad += 1
+                continue
+            if verifier is not None:
+                v = verifier.check(m.get_msgbuf())
+                if v != Verdict.OK and not (v == Verdict.UNSIGNED and self._allow_unsigned is not None
+                                            and self._allow_unsigned(mav, mid)):
+                    stats.rx_bad += 1  # unsigned, wrongly signed or replayed
+                    continue
+            stats.rx_messages += 1
+            if m.get_srcSystem() != tsys or (m.get_srcComponent() != self.target_component
+                                             and mid != _ID_STATUSTEXT):
+                stats.rx_foreign += 1  # another system / component: cannot change the flight
+                continue
+            h = handlers.get(mid)
+            if h is not None:
+                try:
+                    h(m, t_rx)
+                except Exception:  # a message that decodes but makes no sense is dropped
+                    stats.rx_bad += 1
+                    continue
+            if addr is not None and self.scheme == "udpin":
+                self._peer = addr
+                self._peer_rx = t_rx
 
     def _publish(self, t: float, stamp_ms: int, p, v, q, w, t_rx: float, source: str) -> None:
         # one sum catches NaN and inf in any field (x - x is NaN for both): such a sample is dropped
