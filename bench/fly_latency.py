@@ -36,7 +36,6 @@ are dominated by scheduling; run it on an idle machine for the figures of record
 
 from __future__ import annotations
 
-import asyncio
 import math
 import multiprocessing as mp
 import os
@@ -161,7 +160,7 @@ def _external_latencies(down, up, stamped: bool) -> np.ndarray:
 def _fly_once(variant: str, rate: float, duration: float) -> dict:
     from offboard.commands.fly import MockFCU, free_udp_port
     from offboard.flight.export import read_run
-    from offboard.flight.runner import FlightRunner, Phase
+    from offboard.flight.runner import FlightRunner, Phase, run_event_loop
     from offboard.flight.transport import make_transport
 
     cfg = _config(rate, duration)
@@ -190,7 +189,7 @@ def _fly_once(variant: str, rate: float, duration: float) -> dict:
         opts = {"callback_thread": variant == "mavsdk"} if name == "mavsdk" else {}
         tr = make_transport(name, f"udpin://127.0.0.1:{client_port}", **opts)
         runner = Runner(cfg, tr, tmp / "logs", mock=True, status_file=None, handle_signals=False)
-        res = asyncio.run(runner.run())
+        res = run_event_loop(runner.run())  # what offboard fly runs it in
     finally:
         mock.stop()
         parent.send("stop")

@@ -822,3 +822,47 @@ def test_unreachable_url_is_one_clear_error(tmp_path, transport):
     assert out == []
     assert err.strip().splitlines()[-1] == f"offboard fly: error: no heartbeat from udpin://127.0.0.1:{port} within 1 s"
     assert not (tmp_path / "logs").exists() or not any((tmp_path / "logs").iterdir())
+
+
+_STEP_SHORT = """duration = 3.0
+settle_time = 0.5
+""" + _LAW + """
+[trajectory]
+kind = "steps"
+start = [0.0, 0.0, -1.0]
+[[trajectory.steps]]
+t = 0.5
+position = [0.5, 0.0, -1.2]
+yaw_deg = 60.0
+"""
+
+
+def test_lockstep_flights_side_by_side_are_identical(tmp_path):
+    """Two ``offboard fly --mock --lockstep`` of the same file at once, each starting at a
+    different vehicle time (their start-up runs in real time): the experiment's rows are equal
+    bit for bit (every column but the wall-clock ones and the 1 Hz heartbeat mode), and so
+    are the summaries' metrics; no lockstep barrier timed out."""
+    import csv
+
+    flight = flight_file(tmp_path, "det", _STEP_SHORT)
+    res = fly_cli_together([(flight, tmp_path / f"logs{i}", ["--mock", "--lockstep"]) for i in range(2)])
+    runs = []
+    for code, lines, err, run_dir in res:
+        assert code == 0, err[-2000:]
+        stats = json.loads((run_dir / "mock_stats.json").read_text())
+        assert stats["lockstep_timeouts"] == 0
+        rows = list(csv.reader(open(run_dir / "timeseries.csv", encoding="utf-8")))
+        head, body = rows[0], rows[1:]
+        ip = head.index("phase")
+        exp = [r for r in body if r[ip] == "EXPERIMENT"]
+        keep = [j for j, h in enumerate(head) if h not in ("t", "mode", "state_age_ms", "step_us")]
+        runs.append(([[r[j] for j in keep] for r in exp], float(exp[0][head.index("t")]),
+                     json.loads((run_dir / "summary.json").read_text())))
+    (a, ta, sa), (b, tb, sb) = runs
+    assert len(a) == len(b) > 600
+    assert a == b  # as logged (%.9g): identical
+    for k in ("yaw_overshoot_pct", "max_abs_x_cm", "pos_err_mean_cm", "pos_err_rms_cm",
+              "rotor_saturation_time_s", "max_rotor_thrust_pct"):
+        assert sa[k] == sb[k], k
+    print(f"lockstep: experiment starts at flight time {ta:.3f} / {tb:.3f} s; {len(a)} rows identical; "
+          f"yaw overshoot {sa['yaw_overshoot_pct']:.4f} %")

@@ -236,10 +236,9 @@ def format_summary(summary: dict, config, transport: str, status: str) -> list[s
 # --------------------------------------------------------------------------------- run
 def run(args: argparse.Namespace) -> int:
     """Fly ``args.flight``; returns the exit code (see the module docstring)."""
-    import asyncio
 
     from offboard.flight.config import FlightFileError, load_flight, overrides_from_args
-    from offboard.flight.runner import FlightRunner
+    from offboard.flight.runner import FlightRunner, run_event_loop
     from offboard.flight.transport import LinkError, make_transport
 
     overrides = overrides_from_args(args)
@@ -281,7 +280,7 @@ def run(args: argparse.Namespace) -> int:
             transport.setup_signing(load_key(cfg.link.signing_key))
         runner = FlightRunner(cfg, transport, args.logs, mock=bool(args.mock), meta=meta,
                               connect_timeout=args.connect_timeout, landing=args.landing)
-        result = asyncio.run(runner.run())
+        result = run_event_loop(runner.run())
         signal.signal(signal.SIGTERM, on_term)
     finally:
         if mock is not None:

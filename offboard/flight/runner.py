@@ -64,7 +64,8 @@ from offboard.flight.log import COLUMNS, FlightLog
 from offboard.flight.trajectory import Setpoint, make_takeoff
 from offboard.flight.transport.base import CommandRejected, LinkError, LinkTimeout, Mode, Transport
 
-__all__ = ["Phase", "RunResult", "FlightRunner", "FLYING", "run_flight", "MAV_LANDED_STATE_ON_GROUND"]
+__all__ = ["Phase", "RunResult", "FlightRunner", "FLYING", "run_flight", "run_event_loop",
+           "MAV_LANDED_STATE_ON_GROUND"]
 
 _NAN = math.nan
 _NAN3 = (_NAN, _NAN, _NAN)
@@ -333,9 +334,13 @@ class FlightRunner:
                 # the log's flight time t = vehicle time - this (lets a reader line the log up
                 # with the vehicle's own clock, e.g. after a crash of this process)
                 self._event("CLOCK", f"flight time 0 = vehicle time {s.t:.3f} s")
-            dt = s.t - self._t_last
+            # Differences of vehicle times, to the nanosecond: the difference of two absolute
+            # times carries a rounding error that depends on them, so without this a flight's
+            # numbers would depend on when (in vehicle time) it started (lockstep runs would
+            # not repeat bit for bit).
+            dt = round(s.t - self._t_last, 9)
             self._t_last = s.t
-            self._t = t = s.t - self._t0
+            self._t = t = round(s.t - self._t0, 9)
             self._last_state = s
             self._last_rx = s.t_rx
             phase = self._phase
@@ -436,7 +441,7 @@ class FlightRunner:
     def _fly(self, s, phase: Phase, dt: float):
         """Setpoint of the phase, phase transitions (vehicle time), one controller step."""
         ctrl = self.controller
-        tp = s.t - self._phase_t0
+        tp = round(s.t - self._phase_t0, 9)
         if phase is Phase.TAKEOFF:
             sp = self._ramp(tp)
             d = math.dist(s.p, self._ramp.target)
@@ -468,7 +473,7 @@ class FlightRunner:
                 self._exp_t0 = s.t
                 sp = ctrl.trajectory(0.0)
         elif phase is Phase.EXPERIMENT:
-            te = s.t - self._exp_t0
+            te = round(s.t - self._exp_t0, 9)
             if te >= self.config.flight.duration:
                 last = ctrl.trajectory(self.config.flight.duration)
                 self._start_landing(s, last)
@@ -858,8 +863,11 @@ class FlightRunner:
         hz = self.telemetry_hz
         streams = {name: 0.0 for name in tr.unused_streams}
         streams.update({name: hz for name in tr.state_streams})
-        # motor outputs for the log (rotor saturation): 100 Hz is 10 ms of resolution
-        streams.update({"SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 10.0, "ACTUATOR_OUTPUT_STATUS": min(hz, 100.0)})
+        # motor outputs for the log (rotor saturation time, the thrust figures): with the state
+        # up to 250 Hz, so that every row has the outputs of its own instant (at 100 Hz a row's
+        # motors were 0-8 ms old, and which rows saw a saturated rotor depended on the phase
+        # of the two streams, i.e. on when the flight started)
+        streams.update({"SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 10.0, "ACTUATOR_OUTPUT_STATUS": min(hz, 250.0)})
         try:
             accepted = await tr.request_streams(streams)
         except LinkError as exc:
@@ -984,6 +992,22 @@ def _isatty(f) -> bool:
         return False
 
 
+def run_event_loop(coro):
+    """Run a coroutine to completion in a new event loop: uvloop's where it is installed.
+
+    The flight's loop wakes up at every state (250-1000 Hz): on this VM a wake-up of asyncio's
+    own selector loop costs 30-50 us of CPU, uvloop's (libuv) less; measured with
+    ``bench fly_latency``, pymavlink at 250 Hz, 6 alternating runs each: median 4.8 % of a
+    core with asyncio's loop, 4.2 % with uvloop, the same p99 latency. Without uvloop (it
+    has no Windows build) the standard loop runs the same code.
+    """
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(coro)
+    return uvloop.run(coro)
+
+
 def run_flight(config, transport: Transport, **kwargs) -> RunResult:
-    """``asyncio.run(FlightRunner(config, transport, **kwargs).run())``."""
-    return asyncio.run(FlightRunner(config, transport, **kwargs).run())
+    """``FlightRunner(config, transport, **kwargs).run()`` in :func:`run_event_loop`."""
+    return run_event_loop(FlightRunner(config, transport, **kwargs).run())
