@@ -71,7 +71,22 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 # --------------------------------------------------------------------------------- mock
 def free_udp_port(host: str = "127.0.0.1") -> int:
-    """A UDP port free on ``host`` right now (bound then released)."""
+    """A UDP port free on ``host`` right now (bound then released).
+
+    Drawn at random from 20000-59999 rather than asked of the kernel (port 0): two flights
+    started at the same moment would often be given the same just-released port (seen: the
+    second client's bind failed with "Address already in use")."""
+    import random
+
+    rng = random.SystemRandom()
+    for _ in range(200):
+        port = rng.randrange(20000, 60000)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return port
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind((host, 0))
         return s.getsockname()[1]
