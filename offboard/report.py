@@ -1160,12 +1160,12 @@ def _sec_repeat(ctx: _Ctx) -> list[str]:
     if sp and any(v > 0.0 for v in sp.values()):
         worst = ", ".join(f"{t} {sp[m] * 100:.2g} %" for m, t, _ in cmp.METRICS if sp.get(m, 0.0) > 0.0)
         out += [f"Largest relative spread per metric: {worst} (differences below the resolution of the "
-                "checks count as none). " + same + " The repeats come out in one of two versions: the "
-                "client's asyncio tasks send the arm and OFFBOARD commands a few loop iterations after the "
-                "state that triggers them, and when the next state comes first the command acts one 4 ms "
-                "period later; the vehicle then idles armed one period longer, and the flight carries that "
-                "difference (a barrier that timed out would be another cause: `mock_stats.json` in the run "
-                "folder counts them).", ""]
+                "checks count as none). " + same + " The repeats come out in one of a few discrete "
+                "versions, each bit-identical to the others of its kind: something in the start-up still "
+                "depends on the order in which the client's event loop sees a state and the events around "
+                "it (not isolated yet: making the armed idle before OFFBOARD independent of the acks' timing "
+                "did not remove it). A barrier that timed out would be another cause (`mock_stats.json` in "
+                "the run folder counts them).", ""]
     elif sp:
         out += ["The repeated runs agree in every metric (spread 0). " + same, ""]
     return out

@@ -843,10 +843,10 @@ def test_lockstep_flights_side_by_side_repeat(tmp_path):
 
     The mock steps only on answers from the first setpoint on, commands act at its barriers,
     vehicle times are differenced to the ns and the motor outputs come with every state, and
-    such pairs are often identical bit for bit. Not always: the client's asyncio tasks send
-    the arm / OFFBOARD commands a few loop iterations after the state that triggers them, the
-    next state can come first, and the vehicle then idles armed one 4 ms period longer (seen:
-    x 1.4 mm, body rates 0.05 rad/s apart in the experiment). Asserted: the rows agree to 5 mm, 0.05 m/s, 0.02 in
+    such pairs are often identical bit for bit. Not always: a pair can come out in two
+    discrete versions (seen: x 1.4 mm, body rates 0.05 rad/s apart in the experiment); the
+    start-up still depends on the order in which the client's event loop sees a state and
+    the events around it (not isolated; README, Known limits). Asserted: the rows agree to 5 mm, 0.05 m/s, 0.02 in
     the quaternion, 0.2 rad/s, 0.05 in thrust and motors; the summaries' metrics to 3 % (or
     0.1 in their unit)."""
     import csv
