@@ -407,10 +407,6 @@ class Link:
                 return
             pending.extend(got)
 
-    def receive(self):
-        """All messages waiting, ``[(msg, addr)]`` (:meth:`messages` to the end)."""
-        return list(self.messages())
-
     def _read_datagram(self):
         """The messages of the next datagram, ``[(msg, addr)]`` (empty if it held none that
         decodes), or None when nothing is waiting."""
