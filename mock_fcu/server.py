@@ -33,9 +33,13 @@ Clock: every time field (``time_boot_ms``, ``time_usec``) and every stream sched
   OFFBOARD of a client that pre-streams setpoints (PX4 requires it) take effect at a telemetry
   instant, and with a client that answers every state the run is reproducible bit for bit
   from its first setpoint: streams are scheduled on the grid ``k * interval`` of the
-  simulation clock, and noise and gusts come from the Multirotor's seeded generators. (A
-  command the client sends after its setpoint in the same turn can still land one period
-  later on a loaded machine: send commands before the setpoint to be exact.)
+  simulation clock, and noise and gusts come from the Multirotor's seeded generators. The
+  client's turn ends with its answer: a command sent before the setpoint acts at this
+  barrier, one sent after it at the next, whenever it arrives (the order of the client's own
+  sends decides, not timing). The replies to a turn (COMMAND_ACK, PARAM_VALUE, STATUSTEXT)
+  are held and go out with the next state, as PX4's mavlink module sends them in its next
+  cycle in lockstep SITL: the client sees an ack together with the first state after it
+  took effect, never alone before it.
 
 Datagrams: one MAVLink frame per datagram in real time; in lockstep the frames of one
 simulation batch go out as one datagram (PX4's UDP transport bundles frames too), which
@@ -699,7 +703,12 @@ class MockFCU:
             waited = time.perf_counter() - self._barrier_wall
             if waited < cfg.lockstep_timeout:
                 self._busy += time.perf_counter() - t_iter
-                return self._wait(cfg.lockstep_timeout - waited)
+                # the replies to what the client sent in its turn (COMMAND_ACK, PARAM_VALUE, ...)
+                # go out with the next state, as PX4's mavlink module sends them in its next
+                # cycle in lockstep SITL: the client then always sees an ack together with the
+                # state of the instant it took effect, never alone before it (which would let
+                # the order of the two in the client, and so the run, depend on timing)
+                return self._wait(cfg.lockstep_timeout - waited, hold_api=True)
             self.stats["lockstep_timeouts"] += 1
             self._barrier = False
             log.info("lockstep: no answer to the state of t = %d ms within %g s (%s)", self._barrier_ms,
@@ -786,11 +795,13 @@ class MockFCU:
         links = self.links
         return bool(links[0].pending or links[1].pending)
 
-    def _wait(self, timeout: float):
-        """Send what is queued, then wait up to ``timeout`` s for datagrams; the ready sockets
-        (at once if messages are pending)."""
+    def _wait(self, timeout: float, hold_api: bool = False):
+        """Send what is queued (on the API link only if not ``hold_api``), then wait up to
+        ``timeout`` s for datagrams; the ready sockets (at once if messages are pending)."""
+        api = self.api
         for link in self.links:
-            link.flush()
+            if not (hold_api and link is api):
+                link.flush()
         if self._pending():
             timeout = 0.0
         spin = self.cfg.lockstep_spin

@@ -1152,20 +1152,19 @@ def _sec_repeat(ctx: _Ctx) -> list[str]:
            ctx.table("repeat", ["run"] + [t for _, t, _ in cmp.METRICS], rows), ""]
     sp = _spreads(ctx)
     same = "With `--lockstep` the mock steps only when the client has answered the last state, from the " \
-           "client's first setpoint on (arming and the switch to OFFBOARD take effect at those barriers, and " \
-           "what the client sends after its setpoint counts for the next period), and `offboard fly` computes " \
-           "its times from the integer vehicle clock, so a flight's run does not depend on the machine's " \
-           "load. The report runs the mock with a lockstep timeout of " \
-           f"{cmp.LOCKSTEP_TIMEOUT:g} s, so that a loaded machine never lets the mock run ahead of the client."
+           "client's first setpoint on (arming and the switch to OFFBOARD take effect at those barriers, what " \
+           "the client sends after its setpoint counts for the next period, and the acks come with the next " \
+           "state); `offboard fly` reacts to a state before it sends that state's setpoint, pairs each attitude " \
+           "with the position of its own tick and computes its times from the integer vehicle clock, so a " \
+           "flight's run does not depend on the machine's load. The report runs the mock with a lockstep " \
+           f"timeout of {cmp.LOCKSTEP_TIMEOUT:g} s, so that a loaded machine never lets the mock run ahead of " \
+           "the client."
     if sp and any(v > 0.0 for v in sp.values()):
         worst = ", ".join(f"{t} {sp[m] * 100:.2g} %" for m, t, _ in cmp.METRICS if sp.get(m, 0.0) > 0.0)
         out += [f"Largest relative spread per metric: {worst} (differences below the resolution of the "
-                "checks count as none). " + same + " The repeats come out in one of a few discrete "
-                "versions, each bit-identical to the others of its kind: something in the start-up still "
-                "depends on the order in which the client's event loop sees a state and the events around "
-                "it (not isolated yet: making the armed idle before OFFBOARD independent of the acks' timing "
-                "did not remove it). A barrier that timed out would be another cause (`mock_stats.json` in "
-                "the run folder counts them).", ""]
+                "checks count as none). " + same + " These repeats differ nevertheless, which they should "
+                "not: a barrier that timed out is one cause (`mock_stats.json` in the run folder counts "
+                "them); the e2e test `test_lockstep_flights_side_by_side_repeat` checks the rest.", ""]
     elif sp:
         out += ["The repeated runs agree in every metric (spread 0). " + same, ""]
     return out

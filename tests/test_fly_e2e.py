@@ -839,16 +839,17 @@ yaw_deg = 60.0
 
 def test_lockstep_flights_side_by_side_repeat(tmp_path):
     """Two ``offboard fly --mock --lockstep`` of the same file at once, each starting at a
-    different vehicle time (their start-up runs in real time until the first setpoint).
+    different vehicle time (their start-up runs in real time until the first setpoint), are
+    identical bit for bit from the ARM row to the last LAND row: every logged number but the
+    wall-clock columns and the heartbeat's mode.
 
-    The mock steps only on answers from the first setpoint on, commands act at its barriers,
-    vehicle times are differenced to the ns and the motor outputs come with every state, and
-    such pairs are often identical bit for bit. Not always: a pair can come out in two
-    discrete versions (seen: x 1.4 mm, body rates 0.05 rad/s apart in the experiment); the
-    start-up still depends on the order in which the client's event loop sees a state and
-    the events around it (not isolated; README, Known limits). Asserted: the rows agree to 5 mm, 0.05 m/s, 0.02 in
-    the quaternion, 0.2 rad/s, 0.05 in thrust and motors; the summaries' metrics to 3 % (or
-    0.1 in their unit)."""
+    What makes it so: the mock steps only on answers and holds its replies for the next state;
+    the client reacts to a state (a condition of the sequence that holds, an ack that came
+    with it) before it sends the setpoint, waits for the position of the attitude's own tick
+    by a rule that looks at the last two ticks only, and takes vehicle-time differences to the
+    ns. The ``mode`` column comes from the 1 Hz HEARTBEAT, whose phase depends on the vehicle
+    time the flight started at, and so do the rows after LAND (the disarm waits for the 10 Hz
+    landed state)."""
     import csv
 
     flight = flight_file(tmp_path, "det", _STEP_SHORT)
@@ -856,25 +857,23 @@ def test_lockstep_flights_side_by_side_repeat(tmp_path):
     runs = []
     for code, lines, err, run_dir in res:
         assert code == 0, err[-2000:]
-        assert (run_dir / "mock_stats.json").exists()  # the mock's statistics are kept with the run
+        stats = json.loads((run_dir / "mock_stats.json").read_text())  # kept with the run
         rows = list(csv.reader(open(run_dir / "timeseries.csv", encoding="utf-8")))
         head, body = rows[0], rows[1:]
         ip = head.index("phase")
-        exp = [r for r in body if r[ip] == "EXPERIMENT"]
-        cols = {h: np.array([float(r[j]) for r in exp]) for j, h in enumerate(head)
-                if h in ("x", "y", "z", "vx", "vy", "vz", "qw", "qx", "qy", "qz", "p", "q", "r",
-                         "thrust", "motor1", "motor2", "motor3", "motor4")}
-        runs.append((cols, exp, head, json.loads((run_dir / "summary.json").read_text())))
-    (a, ra, head, sa), (b, rb, _, sb) = runs
-    assert len(ra) == len(rb) > 600
-    worst = {k: float(np.max(np.abs(a[k] - b[k]))) for k in a}
-    tol = {"x": 5e-3, "y": 5e-3, "z": 5e-3, "vx": 0.05, "vy": 0.05, "vz": 0.05, "p": 0.2, "q": 0.2,
-           "r": 0.2, "thrust": 0.05, "motor1": 0.05, "motor2": 0.05, "motor3": 0.05, "motor4": 0.05}
-    for k, v in worst.items():
-        assert v <= tol.get(k, 0.02), (k, v)
+        first = next(k for k, r in enumerate(body) if r[ip] == "ARM")
+        last = max(k for k, r in enumerate(body) if r[ip] == "LAND")
+        keep = [j for j, h in enumerate(head) if h not in ("t", "mode", "state_age_ms", "step_us")]
+        flown = [[r[j] for j in keep] for r in body[first:last + 1]]
+        exp = sum(1 for r in body if r[ip] == "EXPERIMENT")
+        runs.append((flown, exp, json.loads((run_dir / "summary.json").read_text()), stats))
+    (a, na, sa, ma), (b, nb, sb, mb) = runs
+    assert na == nb > 600
+    assert len(a) == len(b)
+    diff = [(k, x, y) for k, (x, y) in enumerate(zip(a, b)) if x != y]
+    assert not diff, f"{len(diff)} of {len(a)} rows differ, the first: {diff[0]}"
     for k in ("yaw_overshoot_pct", "max_abs_x_cm", "pos_err_mean_cm", "pos_err_rms_cm"):
-        assert abs(sa[k] - sb[k]) <= max(0.03 * max(abs(sa[k]), abs(sb[k])), 0.1), k
-    identical = all(v == 0.0 for v in worst.values())
-    print(f"lockstep side by side: {len(ra)} experiment rows, bit-identical {identical}; largest "
-          f"difference x {worst['x'] * 1e3:.3f} mm; yaw overshoot {sa['yaw_overshoot_pct']:.4f} / "
-          f"{sb['yaw_overshoot_pct']:.4f} %")
+        assert sa[k] == sb[k], k
+    print(f"lockstep side by side: {len(a)} rows ARM..LAND bit-identical; {na} experiment rows; "
+          f"yaw overshoot {sa['yaw_overshoot_pct']:.6f} %; lockstep barriers timed out "
+          f"{ma['lockstep_timeouts']} / {mb['lockstep_timeouts']}")

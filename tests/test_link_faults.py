@@ -119,3 +119,42 @@ def test_yaw_step_over_loss_delay_and_duplicates_within_twice_the_clean_error(tm
                 assert ev[-2:] == ["DISARMED", "CLOSED"]
             else:
                 assert summary["status"].startswith("error: state telemetry at ") and "FAILED" in ev
+
+
+@pytest.mark.slow
+def test_slow_lockstep_flight_is_not_taken_for_a_lost_heartbeat(tmp_path):
+    """A lockstep mock behind a relay that delays each datagram by 8 ms runs at about a fifth
+    of real time: its 1 Hz HEARTBEAT comes every 3-5 s of wall clock while its states flow.
+    The flight must go through (the heartbeat checks count vehicle time too) and repeat the
+    clean lockstep flight bit for bit, the relay's delay making no difference to what is flown."""
+    path = tmp_path / "slow.toml"
+    text = (REPO / "flights" / "yaw30.toml").read_text(encoding="utf-8")
+    for a, b in (("duration = 10.0", "duration = 2.0"), ("settle_time = 2.0", "settle_time = 0.5"),
+                 ('name = "yaw30"', 'name = "slow"')):
+        assert a in text
+        text = text.replace(a, b)
+    path.write_text(text, encoding="utf-8")
+    results = {}
+    for name, faults in (("delayed", Faults(delay=0.008, keep_order=True)), ("clean", Faults())):
+        port = free_udp_port()
+        relay = Relay(client=("127.0.0.1", port), faults=faults, seed=1)
+        relay.start_thread()
+        mock = start_mock(*mock_args(), "--lockstep", "--lockstep-timeout", "1.0", api_port=relay.vehicle_side_port)
+        try:
+            proc = subprocess.run([*OFFBOARD, "fly", str(path), "--logs", str(tmp_path / name),
+                                   "--url", f"udpin://127.0.0.1:{port}"], cwd=REPO, capture_output=True,
+                                  text=True, timeout=300)
+        finally:
+            mock.stop()
+            relay.close()
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        run_dir = Path(proc.stdout.strip().splitlines()[-1])
+        stats = mock.stats()
+        results[name] = (run_dir, stats)
+    run_dir, stats = results["delayed"]
+    print(f"\ndelayed: {stats['realtime_factor']:.2f} x real time, {stats['lockstep_timeouts']} barrier timeouts")
+    assert stats["realtime_factor"] < 0.4  # the heartbeat came less often than every 2.5 s of wall clock
+    assert "no HEARTBEAT" not in (run_dir / "events.log").read_text()
+    summaries = [json.loads((results[n][0] / "summary.json").read_text()) for n in ("delayed", "clean")]
+    for k in ("yaw_overshoot_pct", "max_abs_x_cm", "pos_err_rms_cm"):
+        assert summaries[0][k] == summaries[1][k], k

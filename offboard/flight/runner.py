@@ -254,6 +254,8 @@ class FlightRunner:
         self._last_state = None
         self._takeoff_deadline = math.inf
         self._confirm_deadline = math.inf
+        self._confirm_deadline_t = math.inf
+        self._hb_seen = (0, None)  # (transport.status.heartbeats, vehicle time s of the state then)
         if tuple(COLUMNS) != _ROW_COLUMNS:
             raise RuntimeError("offboard.flight.log.COLUMNS changed: update FlightRunner._row")
         self._idle_torque = (0.0, 0.0, 0.0)
@@ -264,6 +266,7 @@ class FlightRunner:
         self._tick_due = math.inf  # perf_counter time from which a state runs the watchdog instead
         self._next_status = 0.0  # monotonic time of the next status line
         self._waiting: list = []  # (cond, t_end) of each _wait in progress
+        self._acks_seen = 0  # transport.stats.rx_acks at the last state
         self._poll_due = math.inf  # perf_counter time from which the watchdog re-checks them
 
     # ============================================================ events / status
@@ -354,17 +357,41 @@ class FlightRunner:
                 else:
                     cmd = self._fly(s, phase, dt)
                     phase = self._phase
+            # The flight sequence (the asyncio task: arm, OFFBOARD, disarm) reacts to this state
+            # before its setpoint goes out: a condition it waits for that holds now, or a
+            # COMMAND_ACK that came with this state, wakes it, and the setpoint is sent after
+            # its step (call_soon: after the task's wake-up). Its command then reaches the
+            # vehicle ahead of the setpoint, in the same turn of a lockstep simulator, and a
+            # lockstep run repeats bit for bit; otherwise whether the command went out before
+            # or after the setpoint depended on timing. Costs the task's step (tens of us)
+            # of latency on the few states where the sequence moves on.
+            defer = False
+            if threading.get_ident() == self._loop_thread:
+                acks = tr.stats.rx_acks
+                if acks != self._acks_seen:
+                    self._acks_seen = acks
+                    defer = True
+                if self._waiting and self._waits_hold():
+                    self._wake.set()
+                    defer = True
             if cmd is not None:
                 if self.torque_mode:
-                    tr.send_torque_setpoint(cmd.torque_norm, cmd.thrust_norm, s.stamp_ms)
+                    args = (tr.send_torque_setpoint, cmd.torque_norm, cmd.thrust_norm, s.stamp_ms)
                 else:
-                    tr.send_rate_setpoint(cmd.w_v_floats, cmd.thrust_norm, s.stamp_ms)
+                    args = (tr.send_rate_setpoint, cmd.w_v_floats, cmd.thrust_norm, s.stamp_ms)
                 self._steps += 1
             elif phase in _IDLE:
                 if self.torque_mode:
-                    tr.send_torque_setpoint(self._idle_torque, 0.0, s.stamp_ms)
+                    args = (tr.send_torque_setpoint, self._idle_torque, 0.0, s.stamp_ms)
                 else:
-                    tr.send_rate_setpoint(self._idle_rates, 0.0, s.stamp_ms)
+                    args = (tr.send_rate_setpoint, self._idle_rates, 0.0, s.stamp_ms)
+            else:
+                args = None
+            if args is not None:
+                if defer:
+                    self._loop.call_soon(*args)
+                else:
+                    args[0](*args[1:])
             t_sent = time.perf_counter()
             if self.latency_probe is not None and (cmd is not None or phase in _IDLE):
                 self.latency_probe.append(t_sent - s.t_rx)
@@ -599,11 +626,14 @@ class FlightRunner:
 
     # ============================================================ asyncio side
     async def _wait(self, cond, timeout: float | None = None, what: str = "") -> bool:
-        """Wait until ``cond()`` (re-checked on every phase change and every 30-50 ms).
+        """Wait until ``cond()`` (re-checked at every state, every phase change and every 30-50 ms).
 
-        The periodic re-check is the watchdog's (:meth:`_watch`, every ``_POLL_EARLY`` s), which
-        wakes this task only when ``cond()`` holds, the timeout has passed or an abort is
-        pending; a timer of its own (``_POLL``) re-checks should the watchdog not run.
+        The state callback checks it at every state (in the loop's thread) and, when it holds,
+        wakes this task before the state's setpoint goes out (:meth:`_on_state`): what the
+        task sends next reaches the vehicle ahead of that setpoint. The periodic re-check is
+        the watchdog's (:meth:`_watch`, every ``_POLL_EARLY`` s: the wall-clock conditions and
+        timeouts), which wakes this task only when ``cond()`` holds, the timeout has passed or
+        an abort is pending; a timer of its own (``_POLL``) re-checks should neither run.
         """
         t_end = None if timeout is None else time.monotonic() + timeout
         loop, wake = self._loop, self._wake
@@ -623,6 +653,29 @@ class FlightRunner:
                 self._waiting.remove(entry)
         self._check_abort()
         return True
+
+    def _heartbeat_vehicle_age(self) -> float:
+        """Vehicle time (s, from the states) since the last HEARTBEAT was first seen; inf
+        before any state or heartbeat."""
+        n = self.transport.status.heartbeats
+        s = self._last_state
+        if s is None:
+            return math.inf
+        seen_n, seen_t = self._hb_seen
+        if n != seen_n or seen_t is None:
+            self._hb_seen = (n, s.t)
+            return 0.0 if n else math.inf
+        return s.t - seen_t
+
+    def _waits_hold(self) -> bool:
+        """Whether the condition of a :meth:`_wait` in progress holds (at a state)."""
+        for cond, _ in self._waiting:
+            try:
+                if cond():
+                    return True
+            except Exception:
+                return True  # the waiting task evaluates it again and raises there
+        return False
 
     def _poll_waits(self) -> None:
         """The watchdog's re-check of the conditions :meth:`_wait` waits on."""
@@ -676,19 +729,23 @@ class FlightRunner:
         now = time.monotonic()
         phase = self._phase
         active = phase in FLYING or phase in (Phase.ARM, Phase.OFFBOARD, Phase.PRESTREAM, Phase.LANDED)
+        hb_vehicle_age = self._heartbeat_vehicle_age()  # every run: it notes when a new one came
         if active:
             timeout = float(self.config.safety.telemetry_timeout)
             age = time.perf_counter() - self._last_rx
             reason = None
             if age > timeout:
                 reason = f"stale telemetry: no state for {age:.2f} s (safety.telemetry_timeout = {timeout:g} s)"
-            elif tr.heartbeat_age > 3.0:
+            elif tr.heartbeat_age > 3.0 and hb_vehicle_age > 3.0:
+                # 3 s of wall clock and of vehicle time: a lockstep simulator slowed down by a
+                # loaded machine sends its 1 Hz heartbeat less often than every 3 wall seconds
+                # while its states flow (on a vehicle the two clocks run together)
                 reason = f"no HEARTBEAT from the vehicle for {tr.heartbeat_age:.1f} s"
             elif phase in FLYING and not self._offboard_confirmed:
                 if tr.status.mode == "OFFBOARD" and tr.status.armed:
                     self._offboard_confirmed = True
                     self._event("CONFIRMED", "the heartbeat says armed, OFFBOARD")
-                elif now > self._confirm_deadline:
+                elif now > self._confirm_deadline and self._t > self._confirm_deadline_t:
                     reason = (f"OFFBOARD and arming accepted, but the heartbeat says {tr.status.mode}, "
                               f"{'armed' if tr.status.armed else 'disarmed'}")
             elif (phase in FLYING and tr.status.mode != "OFFBOARD"
@@ -889,7 +946,10 @@ class FlightRunner:
         rate = (tr.stats.states - n0) / span if span > 0 else 0.0
         if not ok or rate < 0.8 * hz:
             raise _Fail(f"state telemetry at {rate:.0f} Hz (vehicle time), {hz:g} Hz asked for")
-        ok = await self._wait(lambda: tr.heartbeat_age < 1.5 and math.isfinite(tr.status.sys_status_time), 3.0)
+        # a fresh heartbeat: within 1.5 s of wall clock or of vehicle time (a lockstep simulator
+        # slower than real time sends its 1 Hz heartbeat less often in wall-clock terms)
+        ok = await self._wait(lambda: (tr.heartbeat_age < 1.5 or self._heartbeat_vehicle_age() < 1.5)
+                              and math.isfinite(tr.status.sys_status_time), 3.0)
         if not ok:
             raise _Fail("no SYS_STATUS from the vehicle within 3 s" if math.isfinite(tr.status.heartbeat_time)
                         else "no fresh HEARTBEAT")
@@ -930,7 +990,8 @@ class FlightRunner:
             raise _Fail(f"{exc}") from None
         # PX4 acknowledges a mode it has entered; the next HEARTBEATs (1 Hz) must confirm it
         # (the watchdog aborts otherwise), but the take-off need not wait for them.
-        self._confirm_deadline = time.monotonic() + 2.5
+        self._confirm_deadline = time.monotonic() + 2.5  # wall clock and vehicle time (see _watch)
+        self._confirm_deadline_t = self._t + 2.5
         s = tr.latest_state()
         _, _, yaw = quat_to_euler(s.q)
         with self._lock:

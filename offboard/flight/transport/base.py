@@ -196,6 +196,7 @@ class LinkStats:
     tx_setpoints: int = 0
     tx_commands: int = 0
     command_retries: int = 0
+    rx_acks: int = 0  # COMMAND_ACKs that answered a command waiting for one
 
 
 class LinkError(Exception):
@@ -280,11 +281,11 @@ class Transport(abc.ABC):
         self._on_state: Callable[[StateSample], None] | None = None
         # assembling samples (see _state_attitude / _state_position)
         self._pv = None  # (vehicle time s, p, v) newest position / velocity
+        self._pv_prev_t = None  # vehicle time of the position sample before it
         self._pending_att = None  # an attitude waiting for the position of its own tick
-        self._wait_position = True
         self._att_rx = -math.inf  # perf_counter of the last attitude message
-        self._att_t = None
-        self._att_period = 0.004
+        self._att_t = None  # vehicle time of the last attitude, s
+        self._att_tol = 0.002  # s: a position this close to an attitude is of its tick
 
     # ----------------------------------------------------------------- lifecycle
     @abc.abstractmethod
@@ -355,38 +356,57 @@ class Transport(abc.ABC):
     def _state_attitude(self, t: float, stamp_ms: int, q, w, t_rx: float) -> None:
         """An attitude sample (ATTITUDE_QUATERNION): publish it with the position of the same tick.
 
-        A vehicle sends the attitude and the position of one tick back to back, the attitude
-        first (PX4's stream order, the mock's). If the newest position is from this tick (within
-        half an attitude period) the sample is complete now; otherwise it waits for the position
-        that follows (:meth:`_state_position`). If a waiting attitude is overtaken by the next
-        one, the position stream is slower or out of phase: from then on the newest position is
-        used as it is.
+        A vehicle sends the attitude and the position of one tick back to back (PX4, the mock;
+        in either order). If the newest position is from this tick (within half an attitude
+        period) the sample is complete now. If it is not, but the position stream has been
+        running in step with the attitude (its last two samples one attitude period apart, the
+        newest from the previous attitude's tick; or nothing is known yet), the sample waits for
+        the position that follows (:meth:`_state_position`); otherwise (a slower or out-of-phase
+        position stream) it goes out at once with the newest position. A waiting attitude
+        overtaken by the next one goes out then, with the newest position.
+
+        The decision looks at the last two ticks only, never at a longer history: the same
+        messages give the same samples however the link started (a lockstep run repeats bit for
+        bit; a flag that, once an attitude had been overtaken while the streams were being set
+        up, stopped all waiting made runs differ by one tick of position).
         """
         self._att_rx = t_rx
-        if self._att_t is not None and 0.0 < t - self._att_t < 0.1:
-            self._att_period += 0.1 * (t - self._att_t - self._att_period)
+        t_prev = self._att_t
         self._att_t = t
+        pa = self._pending_att
+        if pa is not None:  # overtaken: the position of its tick did not come
+            self._pending_att = None
+            pv = self._pv
+            self._publish(pa[0], pa[1], pv[1], pv[2], pa[2], pa[3], pa[4], "ATTITUDE_QUATERNION")
         pv = self._pv
         if pv is None:
             return  # no position yet: not a complete state
-        if pv[0] >= t - max(5e-4, 0.5 * self._att_period) or not self._wait_position:
-            self._pending_att = None
+        period = t - t_prev if t_prev is not None and 0.0 < t - t_prev < 0.1 else 0.004
+        tol = max(5e-4, 0.5 * period)
+        self._att_tol = tol
+        tp = pv[0]
+        if tp >= t - tol:
             self._publish(t, stamp_ms, pv[1], pv[2], q, w, t_rx, "ATTITUDE_QUATERNION")
-        elif self._pending_att is not None:
-            self._wait_position = False
-            self._pending_att = None
-            self._publish(t, stamp_ms, pv[1], pv[2], q, w, t_rx, "ATTITUDE_QUATERNION")
-        else:
+            return
+        tpp = self._pv_prev_t
+        in_step = t_prev is None or tpp is None or (
+            abs(tp - t_prev) <= tol and abs((tp - tpp) - period) <= tol)
+        if in_step:
             self._pending_att = (t, stamp_ms, q, w, t_rx)
+        else:
+            self._publish(t, stamp_ms, pv[1], pv[2], q, w, t_rx, "ATTITUDE_QUATERNION")
 
     def _state_position(self, t: float, p, v) -> None:
         """A position / velocity sample (LOCAL_POSITION_NED or ODOMETRY), NED; completes a waiting attitude."""
         pv = self._pv
-        if pv is not None and t < pv[0] - 5e-4:
-            return  # older than what we have
+        if pv is not None:
+            if t < pv[0] - 5e-4:
+                return  # older than what we have
+            if t > pv[0] + 5e-4:
+                self._pv_prev_t = pv[0]
         self._pv = (t, p, v)
         pa = self._pending_att
-        if pa is not None and t >= pa[0] - max(5e-4, 0.5 * self._att_period):
+        if pa is not None and t >= pa[0] - self._att_tol:
             self._pending_att = None
             self._publish(pa[0], pa[1], p, v, pa[2], pa[3], pa[4], "ATTITUDE_QUATERNION")
 

@@ -115,6 +115,26 @@ _ID_STATUSTEXT = mavlink2.MAVLINK_MSG_ID_STATUSTEXT
 PEER_HOLD = 2.0
 
 
+class _AckTimeout(Exception):
+    """No COMMAND_ACK within one try's timeout (internal to ``command_long``)."""
+
+
+def _expire(fut) -> None:
+    if not fut.done():
+        fut.set_exception(_AckTimeout())
+
+
+def _renew(queue, fut, loop):
+    """A new future in place of an expired one in an ack queue (the same place: acks of one
+    command id are matched in order)."""
+    new = loop.create_future()
+    try:
+        queue[queue.index(fut)] = new
+    except ValueError:
+        queue.appendleft(new)
+    return new
+
+
 def _msg_id(name: str) -> int:
     try:
         return int(getattr(mavlink2, f"MAVLINK_MSG_ID_{name.upper()}"))
@@ -416,8 +436,9 @@ class PymavlinkLink(Transport):
         """
         p = [float(v) for v in params] + [0.0] * (7 - len(params))
         name = name or f"command {command}"
+        loop = self._loop
         queue = self._acks.setdefault(command, collections.deque())
-        fut = self._loop.create_future()
+        fut = loop.create_future()
         queue.append(fut)  # acks of one command id are matched in order (the vehicle answers in order)
         try:
             for attempt in range(retries):
@@ -427,14 +448,23 @@ class PymavlinkLink(Transport):
                     self.target_system, self.target_component, command, attempt, *p))
                 self.stats.tx_commands += 1
                 while True:
+                    # the ack wakes this task directly (one hop of the event loop; asyncio's
+                    # wait_for + shield took three or four): what the caller sends in reaction
+                    # then goes out before the setpoint of the state the ack came with, which
+                    # the runner defers for it (lockstep runs depend on that order)
+                    expiry = loop.call_later(timeout, _expire, fut)
                     try:
-                        ack = await asyncio.wait_for(asyncio.shield(fut), timeout)
-                    except asyncio.TimeoutError:
+                        ack = await fut
+                    except _AckTimeout:
+                        fut = _renew(queue, fut, loop)  # a late ack of this try answers the next
                         break
+                    finally:
+                        expiry.cancel()
                     if ack.result == _MAV_RESULT_IN_PROGRESS:
+                        # not final: wait on (without resending); the next ack is this command's
                         if fut in queue:
                             queue.remove(fut)
-                        fut = self._loop.create_future()
+                        fut = loop.create_future()
                         queue.appendleft(fut)
                         continue
                     return int(ack.result)
@@ -731,6 +761,7 @@ class PymavlinkLink(Transport):
                 q.popleft()
                 continue
             fut.set_result(m)
+            self.stats.rx_acks += 1
             if m.result != _MAV_RESULT_IN_PROGRESS:
                 q.popleft()
             break
