@@ -14,7 +14,10 @@ The orchestration behind ``offboard compare`` (and the runs of ``offboard report
    started with ``--lockstep-timeout`` :data:`LOCKSTEP_TIMEOUT` (``fly`` has no option for it
    and the mock's default, 0.02 s of wall time, is exceeded on a loaded machine: the mock then
    runs ahead of the client, which aborts on stale telemetry). :func:`fly_main` adds the option
-   only when ``fly``'s own mock command line lacks it;
+   only when ``fly``'s own mock command line lacks it. With the pymavlink transport (the
+   shipped flights') a lockstep run repeats bit for bit, whatever else the machine runs
+   (README, Known limits); with ``link.transport = "mavsdk"`` it does not (MAVSDK calls back
+   on its own thread and resends setpoints on its own timer);
 3. :func:`run_tasks` runs the commands as subprocesses, up to ``jobs`` at a time, with a
    progress display on stderr (one line per finished run and, on a terminal, a live counter);
 4. :func:`collect` reads each run folder (the last line ``fly`` prints) and its
