@@ -166,7 +166,8 @@ async def test_pymavlink_newest_sample_only_and_stamp_echo():
 @pytest.mark.parametrize("name", TRANSPORTS)
 async def test_sample_takes_the_position_of_its_own_tick(name):
     """ATTITUDE_QUATERNION then LOCAL_POSITION_NED of one tick, in separate datagrams: one sample
-    with both; a slower position stream is used as it is once an attitude was overtaken."""
+    with both; a slower position stream is used as it is once an attitude was overtaken; back
+    at one position per attitude, samples pair with their own tick again."""
     link, peer, task = await connected(name)
     got = []
     link.on_state(got.append)
@@ -198,6 +199,19 @@ async def test_sample_takes_the_position_of_its_own_tick(name):
             peer.send(lpos(ms, -7.0))
             await asyncio.sleep(0.02)
     assert [s.stamp_ms for s in got][-6:] == [996 + 4 * k for k in range(9, 15)]
+    # back to one position per attitude: after two ticks in step, each sample has its own
+    # tick's position again (the decision looks at the last two ticks only; a flag that stopped
+    # all waiting once an attitude had been overtaken, e.g. while the streams were being set
+    # up, made the whole flight use positions one tick old)
+    got.clear()
+    for k in range(15, 22):
+        ms = 996 + 4 * k
+        peer.send(aq(ms, 0.0))
+        await asyncio.sleep(0.02)
+        peer.send(lpos(ms, -float(k)))
+        await asyncio.sleep(0.02)
+    own = {s.stamp_ms: s.p[2] for s in got}
+    assert [own[996 + 4 * k] for k in range(17, 22)] == pytest.approx([-float(k) for k in range(17, 22)])
     await shutdown(link, peer, task)
 
 
