@@ -280,8 +280,42 @@ def check_prop22(K_r, *, rtol: float = 1e-9, distinct_rtol: float = 1e-6) -> Pro
 
 
 # ------------------------------------------------------------------ hierarchical
-class HierarchicalOuterLoop:
+class _OuterLoop:
+    """What the outer loops share: the law on arrays (:meth:`__call__`) is the subclass's
+    :meth:`evaluate` on Python floats, read back into an :class:`OuterLoopOutput`."""
+
+    def evaluate(self, R, w, R_d, w_d, dw_d) -> tuple:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __call__(self, R, w, R_d, w_d, dw_d) -> OuterLoopOutput:
+        """Evaluate the law (the equations of the class docstring).
+
+        Parameters
+        ----------
+        R : ndarray, shape (3, 3)
+            Attitude (body -> world).
+        w : ndarray, shape (3,)
+            Measured body rate, rad/s.
+        R_d : ndarray, shape (3, 3)
+            Desired attitude (unfiltered, DESIGN.md).
+        w_d, dw_d : ndarray, shape (3,)
+            Desired body rate (rad/s) and its derivative (rad/s^2), e.g. from the command
+            filter; zeros for "no feedforward".
+
+        Returns
+        -------
+        OuterLoopOutput
+        """
+        # ndarray inputs read with tolist() (hot path), other sequences with float()
+        A = _fromiter(self.evaluate(_flat(R), _floats3(w), _flat(R_d), _floats3(w_d), _floats3(dw_d)),
+                      float, 21).reshape(7, 3)
+        return _tuple_new(OuterLoopOutput, (A[0], A[1], A[2:5], A[5], A[6]))
+
+
+class HierarchicalOuterLoop(_OuterLoop):
     """Hierarchical outer loop, Eq. (2.23) with ``gamma_R`` of Proposition 2.2 and (2.30).
+
+    Called as ``loop(R, w, R_d, w_d, dw_d)``: (2.21a), (2.23a), (2.30), (2.23b).
 
     ``gamma_R(R_e) = -S^-1(skew(K_r R_e))`` and its analytic derivative (2.30)::
 
@@ -320,30 +354,6 @@ class HierarchicalOuterLoop:
         # hot path: a diagonal K_r (Table 6.4) skips the zero products of R_e^T K_r
         diagonal = not np.any(K - np.diag(np.diag(K)))
         self._K_diag = tuple(float(v) for v in np.diag(K)) if diagonal else None
-
-    def __call__(self, R, w, R_d, w_d, dw_d) -> OuterLoopOutput:
-        """Evaluate (2.21a), (2.23a), (2.30), (2.23b).
-
-        Parameters
-        ----------
-        R : ndarray, shape (3, 3)
-            Attitude (body -> world).
-        w : ndarray, shape (3,)
-            Measured body rate, rad/s.
-        R_d : ndarray, shape (3, 3)
-            Desired attitude (unfiltered, DESIGN.md).
-        w_d, dw_d : ndarray, shape (3,)
-            Desired body rate (rad/s) and its derivative (rad/s^2), e.g. from the command
-            filter; zeros for "no feedforward".
-
-        Returns
-        -------
-        OuterLoopOutput
-        """
-        # ndarray inputs read with tolist() (hot path), other sequences with float()
-        A = _fromiter(self.evaluate(_flat(R), _floats3(w), _flat(R_d), _floats3(w_d), _floats3(dw_d)),
-                      float, 21).reshape(7, 3)
-        return _tuple_new(OuterLoopOutput, (A[0], A[1], A[2:5], A[5], A[6]))
 
     def evaluate(self, R, w, R_d, w_d, dw_d) -> tuple:
         """:meth:`__call__` on Python floats: the same law, the same numbers, no array.
@@ -447,8 +457,10 @@ def geodesic_gain_slope(psi, k_max: float, k_min: float, n: float = 4):
     return n * (k_min * psi ** (n - 1) - k_max * (1.0 - psi) ** (n - 1))
 
 
-class GeodesicOuterLoop:
+class GeodesicOuterLoop(_OuterLoop):
     """Geodesic outer loop, Eqs. (4.20)-(4.24) inside the hierarchical loop (2.23).
+
+    Called as ``loop(R, w, R_d, w_d, dw_d)``: (2.21a), (4.20)-(4.24) and (2.23).
 
     ::
 
@@ -538,29 +550,6 @@ class GeodesicOuterLoop:
     def k_of_angle(self, theta):
         """``k`` against the reduced-attitude angle ``theta`` (rad), as in Figure 5.5."""
         return self.k(geodesic_psi(theta))
-
-    def __call__(self, R, w, R_d, w_d, dw_d) -> OuterLoopOutput:
-        """Evaluate (2.21a), (4.20)-(4.24) and (2.23).
-
-        Parameters
-        ----------
-        R : ndarray, shape (3, 3)
-            Attitude (body -> world).
-        w : ndarray, shape (3,)
-            Measured body rate, rad/s.
-        R_d : ndarray, shape (3, 3)
-            Desired attitude (unfiltered, DESIGN.md).
-        w_d, dw_d : ndarray, shape (3,)
-            Desired body rate (rad/s) and derivative (rad/s^2); zeros for "no feedforward".
-
-        Returns
-        -------
-        OuterLoopOutput
-        """
-        # ndarray inputs read with tolist() (hot path), other sequences with float()
-        A = _fromiter(self.evaluate(_flat(R), _floats3(w), _flat(R_d), _floats3(w_d), _floats3(dw_d)),
-                      float, 21).reshape(7, 3)
-        return _tuple_new(OuterLoopOutput, (A[0], A[1], A[2:5], A[5], A[6]))
 
     def evaluate(self, R, w, R_d, w_d, dw_d) -> tuple:
         """:meth:`__call__` on Python floats: the same law, the same numbers, no array.
