@@ -638,85 +638,77 @@ def test_lockstep_runs_are_deterministic():
     assert np.array_equal(a, b), np.max(np.abs(a - b))
 
 
-def test_lockstep_replies_come_with_the_next_state():
+@pytest.mark.parametrize("mock_and_client", [STRICT_ARGS], indirect=True)
+def test_lockstep_replies_come_with_the_next_state(mock_and_client):
     """In lockstep the mock holds its replies to a turn and sends them in the datagram of the
     next state (PX4's mavlink module sends them in its next cycle in lockstep SITL): the client
     never sees an ack alone, before the first state after its command took effect. Whether it
     read an ack alone or with that state had decided the order of its own next sends."""
     from pymavlink.dialects.v20 import common as m2
 
-    port = free_udp_port()
-    client = Client(port)
-    try:
-        with running_mock(*STRICT_ARGS, api_port=port) as mock:
-            client.connect()
-            f = Flight(client)
-            f.run(0.2, lambda fl: ("rates", (0.0, 0.0, 0.0), 0.0))  # lockstep from the first setpoint
-            sock = client.conn.port
-            parser = m2.MAVLink(None)
+    mock, client = mock_and_client
+    f = Flight(client)
+    f.run(0.2, lambda fl: ("rates", (0.0, 0.0, 0.0), 0.0))  # lockstep from the first setpoint
+    sock = client.conn.port
+    parser = m2.MAVLink(None)
 
-            def datagram(timeout):
-                sock.settimeout(timeout)
-                try:
-                    data = sock.recv(65536)
-                except (TimeoutError, OSError):
-                    return None
-                return parser.parse_buffer(data) or []
+    def datagram(timeout):
+        sock.settimeout(timeout)
+        try:
+            data = sock.recv(65536)
+        except (TimeoutError, OSError):
+            return None
+        return parser.parse_buffer(data) or []
 
-            state = None
-            while state is None:  # the mock now waits at the barrier of this state
-                msgs = datagram(5.0)
-                assert msgs is not None
-                state = next((m for m in msgs if m.get_type() == "ATTITUDE_QUATERNION"), None)
-            # a command in this turn: its ack is held while the barrier waits for the setpoint
-            client.conn.mav.command_long_send(client.conn.target_system, 1, 511, 0, 147, 1e6, 0, 0, 0, 0, 0)
-            assert datagram(0.3) is None  # nothing goes out at the barrier (it waits up to 2 s)
-            f.send(("rates", (0.0, 0.0, 0.0), 0.0), state.time_boot_ms)
-            msgs = datagram(5.0)
-            types = [m.get_type() for m in msgs]
-            assert "COMMAND_ACK" in types and "ATTITUDE_QUATERNION" in types, types
-            ack = next(m for m in msgs if m.get_type() == "COMMAND_ACK")
-            nxt = next(m for m in msgs if m.get_type() == "ATTITUDE_QUATERNION")
-            assert (ack.command, ack.result) == (511, 0)
-            period_ms = round((f.log[-1][0] - f.log[-2][0]) * 1000)  # the default 50 Hz here
-            assert nxt.time_boot_ms == state.time_boot_ms + period_ms  # the very next state
-            assert types.index("COMMAND_ACK") < types.index("ATTITUDE_QUATERNION")
-        assert mock.stats()["lockstep_timeouts"] == 0
-    finally:
-        client.close()
+    state = None
+    while state is None:  # the mock now waits at the barrier of this state
+        msgs = datagram(5.0)
+        assert msgs is not None
+        state = next((m for m in msgs if m.get_type() == "ATTITUDE_QUATERNION"), None)
+    # a command in this turn: its ack is held while the barrier waits for the setpoint
+    client.conn.mav.command_long_send(client.conn.target_system, 1, 511, 0, 147, 1e6, 0, 0, 0, 0, 0)
+    assert datagram(0.3) is None  # nothing goes out at the barrier (it waits up to 2 s)
+    f.send(("rates", (0.0, 0.0, 0.0), 0.0), state.time_boot_ms)
+    msgs = datagram(5.0)
+    types = [m.get_type() for m in msgs]
+    assert "COMMAND_ACK" in types and "ATTITUDE_QUATERNION" in types, types
+    ack = next(m for m in msgs if m.get_type() == "COMMAND_ACK")
+    nxt = next(m for m in msgs if m.get_type() == "ATTITUDE_QUATERNION")
+    assert (ack.command, ack.result) == (511, 0)
+    period_ms = round((f.log[-1][0] - f.log[-2][0]) * 1000)  # the default 50 Hz here
+    assert nxt.time_boot_ms == state.time_boot_ms + period_ms  # the very next state
+    assert types.index("COMMAND_ACK") < types.index("ATTITUDE_QUATERNION")
+    mock.stop()
+    assert mock.stats()["lockstep_timeouts"] == 0
 
 
-def test_lockstep_streams_keep_their_grid_between_barriers():
+@pytest.mark.parametrize("mock_and_client", [STRICT_ARGS], indirect=True)
+def test_lockstep_streams_keep_their_grid_between_barriers(mock_and_client):
     """Lockstep steps the physics in batches between telemetry instants: no message may be
     skipped or shifted. ATTITUDE (100 Hz, not a multiple of the 4 ms barrier period) and
     HIGHRES_IMU at 7 ms must come exactly on their grids, ATTITUDE_QUATERNION every 4 ms."""
-    port = free_udp_port()
-    client = Client(port)
-    try:
-        with running_mock(*STRICT_ARGS, api_port=port) as mock:
-            client.connect()
-            f = Flight(client)
-            f.take_off(1.0)
-            assert f.command(511, 105, 7000) == 0  # HIGHRES_IMU every 7 ms
-            seen = {"ATTITUDE_QUATERNION": [], "ATTITUDE": [], "HIGHRES_IMU": []}
-            t0 = f.t
-            while f.t < t0 + 1.0:
-                m = client.recv(None, timeout=5.0)
-                assert m is not None
-                ty = m.get_type()
-                if ty == "ATTITUDE_QUATERNION":
-                    f.t = m.time_boot_ms / 1000.0
-                    f.send(f.hover_law(), m.time_boot_ms)
-                    seen[ty].append(m.time_boot_ms * 1000)
-                elif ty == "ATTITUDE":
-                    seen[ty].append(m.time_boot_ms * 1000)
-                elif ty == "HIGHRES_IMU":
-                    seen[ty].append(m.time_usec)
-                elif ty == "LOCAL_POSITION_NED":
-                    f.p, f.v = [m.x, m.y, m.z], [m.vx, m.vy, m.vz]
-        assert mock.stats()["lockstep_timeouts"] == 0
-    finally:
-        client.close()
+    mock, client = mock_and_client
+    f = Flight(client)
+    f.take_off(1.0)
+    assert f.command(511, 105, 7000) == 0  # HIGHRES_IMU every 7 ms
+    seen = {"ATTITUDE_QUATERNION": [], "ATTITUDE": [], "HIGHRES_IMU": []}
+    t0 = f.t
+    while f.t < t0 + 1.0:
+        m = client.recv(None, timeout=5.0)
+        assert m is not None
+        ty = m.get_type()
+        if ty == "ATTITUDE_QUATERNION":
+            f.t = m.time_boot_ms / 1000.0
+            f.send(f.hover_law(), m.time_boot_ms)
+            seen[ty].append(m.time_boot_ms * 1000)
+        elif ty == "ATTITUDE":
+            seen[ty].append(m.time_boot_ms * 1000)
+        elif ty == "HIGHRES_IMU":
+            seen[ty].append(m.time_usec)
+        elif ty == "LOCAL_POSITION_NED":
+            f.p, f.v = [m.x, m.y, m.z], [m.vx, m.vy, m.vz]
+    mock.stop()
+    assert mock.stats()["lockstep_timeouts"] == 0
     for ty, period_us in (("ATTITUDE_QUATERNION", 4000), ("ATTITUDE", 10000), ("HIGHRES_IMU", 7000)):
         ts = np.array(seen[ty][1:])  # the first may predate the interval change
         assert len(ts) >= 1e6 / period_us * 0.9, ty
