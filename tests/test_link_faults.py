@@ -158,3 +158,33 @@ def test_slow_lockstep_flight_is_not_taken_for_a_lost_heartbeat(tmp_path):
     summaries = [json.loads((results[n][0] / "summary.json").read_text()) for n in ("delayed", "clean")]
     for k in ("yaw_overshoot_pct", "max_abs_x_cm", "pos_err_rms_cm"):
         assert summaries[0][k] == summaries[1][k], k
+
+
+@pytest.mark.slow
+def test_aborted_flight_that_the_vehicle_does_not_disarm_is_disarmed_by_the_client(tmp_path):
+    """A body rate beyond safety.max_rate_deg_s (the yaw step's) ends in Land; the vehicle's auto-disarm is off (COM_DISARM_LAND 0), so
+    after resting on the ground for 8 s of vehicle time still armed, the client disarms it
+    (not forced) and the log says so: WARNING, then DISARMED."""
+    path = tmp_path / "rate.toml"
+    text = (REPO / "flights" / "yaw30.toml").read_text(encoding="utf-8")
+    for a, b in (("max_rate_deg_s = 900.0", "max_rate_deg_s = 60.0"),
+                 ("settle_time = 2.0", "settle_time = 0.5"), ('name = "yaw30"', 'name = "rate"')):
+        assert a in text
+        text = text.replace(a, b)
+    path.write_text(text, encoding="utf-8")
+    port = free_udp_port()
+    mock = start_mock(*mock_args(), "--param", "COM_DISARM_LAND=0", api_port=port)
+    try:
+        proc = subprocess.run([*OFFBOARD, "fly", str(path), "--logs", str(tmp_path / "logs"),
+                               "--url", f"udpin://127.0.0.1:{port}"], cwd=REPO, capture_output=True,
+                              text=True, timeout=120)
+    finally:
+        mock.stop()
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    run_dir = Path(proc.stdout.strip().splitlines()[-1])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"].startswith("aborted: body rate ") and "max_rate_deg_s = 60" in summary["status"]
+    ev = events_of(run_dir)
+    assert ev[-4:] == ["ABORTED", "WARNING", "DISARMED", "CLOSED"], ev
+    log = (run_dir / "events.log").read_text()
+    assert "on the ground for 8 s but still armed" in log and "disarmed on our command" in log

@@ -89,6 +89,11 @@ _TICK_HOLD = 0.08
 #: only when it holds), and by a timer of its own every _POLL s (the watchdog not running)
 _POLL = 0.5
 _POLL_EARLY = 0.03
+#: s of vehicle time at rest on the ground, still armed, after which a Land that ended an
+#: aborted flight disarms the vehicle itself: PX4's land detector (0.35 + 0.25 + 0.3 s), its
+#: COM_DISARM_LAND (2 s) and the 1 Hz HEARTBEAT that tells us (up to 1 s, more if one is lost;
+#: 5 s was too short on a link losing 10 %) all fit in it
+_REST_S = 8.0
 
 
 def _resolve(fut) -> None:
@@ -876,10 +881,12 @@ class FlightRunner:
 
     async def _follow_landing(self) -> None:
         """After AUTO.LAND: log on until the vehicle disarms (at most 60 s), or until it has
-        rested on the ground for 5 s of vehicle time still armed (then say so and stop)."""
+        rested on the ground for ``_REST_S`` of vehicle time still armed; then disarm it
+        (not forced: PX4 refuses that in the air) and say so."""
         tr = self.transport
         t_end = time.monotonic() + 60.0
         rest_since = None
+        commanded = False
         while time.monotonic() < t_end and tr.status.armed and self._interrupts <= 1:
             await asyncio.sleep(0.1)
             s = self._last_state
@@ -891,12 +898,18 @@ class FlightRunner:
                 rest_since = None
             elif rest_since is None:
                 rest_since = s.t
-            elif s.t - rest_since >= 5.0:
-                self._event("WARNING", "on the ground for 5 s but still armed: the vehicle did not disarm by "
-                                       "itself (PX4: COM_DISARM_LAND); disarm it")
-                return
+            elif s.t - rest_since >= _REST_S:
+                self._event("WARNING", f"on the ground for {_REST_S:g} s but still armed: the vehicle did not "
+                                       "disarm by itself (PX4: COM_DISARM_LAND); disarming it")
+                await self._safe_disarm()
+                commanded = True
+                t_dis = time.monotonic() + 3.0  # the heartbeat that says disarmed
+                while tr.status.armed and time.monotonic() < t_dis:
+                    await asyncio.sleep(0.05)
+                break
         if not tr.status.armed:
-            self._event("DISARMED", "the vehicle landed and disarmed")
+            self._event("DISARMED", "landed; disarmed on our command" if commanded
+                        else "the vehicle landed and disarmed")
         elif time.monotonic() >= t_end:
             self._event("WARNING", "still armed 60 s after LAND was accepted")
 
