@@ -671,7 +671,9 @@ def test_killed_client_mock_fails_safe_and_log_is_readable(tmp_path):
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         run_dir = wait_for(lambda: (d := run_folder(logs)) and " EXPERIMENT " in (d / "events.log").read_text() and d,
                            40, "the experiment")
-        time.sleep(0.3)
+        # 1 s wall = 2 s of vehicle time = 500 steps at 250 Hz when the mock keeps up; a CI run with
+        # 0.3 s here logged only 58 experiment rows (a loaded machine slows the --speed 2 mock)
+        time.sleep(1.0)
         client.send_signal(signal.SIGKILL)
         t_kill = time.monotonic()
         client.wait(5)
