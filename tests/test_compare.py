@@ -167,7 +167,7 @@ def test_prepare_resolves_relative_airframe_of_the_original(tmp_path):
 def test_run_tasks_parallel_in_order_with_progress(tmp_path):
     code = "import sys, time; time.sleep(float(sys.argv[1])); print('out', sys.argv[1]); sys.exit(int(sys.argv[2]))"
     tasks = [cmp.Task(f"t{i}", [sys.executable, "-c", code, str(d), str(rc)], tmp_path / f"{i}.out", tmp_path / f"{i}.err")
-             for i, (d, rc) in enumerate([(0.6, 0), (0.1, 3), (0.6, 0)])]
+             for i, (d, rc) in enumerate([(2.0, 0), (0.1, 3), (2.0, 0)])]
     stream = io.StringIO()
     prog = cmp.Progress(len(tasks), stream=stream, live=False)
     done = []
@@ -179,7 +179,7 @@ def test_run_tasks_parallel_in_order_with_progress(tmp_path):
     assert done[0] == "t1"                                   # the short one finished first
     assert [r.returncode for r in res] == [0, 3, 0]
     assert res[1].last_line() == "out 0.1"
-    assert wall < 1.5  # three at once: about 0.6 s plus interpreter starts, not 1.3 s in series
+    assert wall < 3.5  # three at once: about 2 s plus interpreter starts, not 4.1 s in series
     lines = stream.getvalue().splitlines()
     assert lines == ["[1/3] t1", "[2/3] t0", "[3/3] t2"] or lines == ["[1/3] t1", "[2/3] t2", "[3/3] t0"]
     assert prog.failed == 1

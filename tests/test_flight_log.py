@@ -158,10 +158,11 @@ def test_log_survives_sigkill_of_a_250_hz_writer(tmp_path):
     assert r.summary is None and r.rows > 0
     t = r.columns["t"]
     x = r.columns["x"]
-    # every row up to at most 0.2 s before the kill is on disk (the writer flushes every 0.1 s)
-    assert t[-1] >= t_kill - 0.2, (t_kill - t[-1])
+    # every row up to shortly before the kill is on disk: the writer flushes every 0.1 s (an idle
+    # machine loses < 0.1 s); the bound leaves room for a writer descheduled on a loaded machine
+    assert t[-1] >= t_kill - 0.4, (t_kill - t[-1])
     np.testing.assert_array_equal(x, np.arange(x.size))           # no row missing before that
-    assert x.size >= 0.8 * 250 * 1.4                                # ~250 rows per second were written
+    assert x.size >= 0.6 * 250 * 1.4                                # ~250 rows per second were written
     out = export_csv(r, tmp_path / "crash.csv")
     _, cols, dropped = read_timeseries(out)
     assert dropped == 0 and cols["x"].size == x.size

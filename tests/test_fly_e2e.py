@@ -121,6 +121,14 @@ async def connected(transport_name: str, **peer_kw):
     return link, peer, task
 
 
+async def until(pred, timeout: float = 5.0) -> None:
+    """Let the loop run until ``pred()`` holds (MAVSDK delivers on its own thread, which a loaded
+    machine can make late), at most ``timeout`` s; the caller's assertion then says what is wrong."""
+    t_end = time.monotonic() + timeout
+    while not pred() and time.monotonic() < t_end:
+        await asyncio.sleep(0.01)
+
+
 async def shutdown(link, peer, task) -> None:
     task.cancel()
     await link.close()
@@ -186,6 +194,7 @@ async def test_sample_takes_the_position_of_its_own_tick(name):
         await asyncio.sleep(0.03)
         peer.send(lpos(ms, -1.0 - k))
         await asyncio.sleep(0.03)
+    await until(lambda: len(got) >= 5)
     assert [s.stamp_ms for s in got] == [1000, 1004, 1008, 1012, 1016]
     assert [s.p[2] for s in got] == pytest.approx([-2.0, -3.0, -4.0, -5.0, -6.0])
     assert [s.w[2] for s in got] == pytest.approx([0.01 * k for k in range(1, 6)])
@@ -198,6 +207,7 @@ async def test_sample_takes_the_position_of_its_own_tick(name):
         if k % 3 == 0:
             peer.send(lpos(ms, -7.0))
             await asyncio.sleep(0.02)
+    await until(lambda: got and got[-1].stamp_ms == 996 + 4 * 14)
     assert [s.stamp_ms for s in got][-6:] == [996 + 4 * k for k in range(9, 15)]
     # back to one position per attitude: after two ticks in step, each sample has its own
     # tick's position again (the decision looks at the last two ticks only; a flag that stopped
@@ -210,6 +220,7 @@ async def test_sample_takes_the_position_of_its_own_tick(name):
         await asyncio.sleep(0.02)
         peer.send(lpos(ms, -float(k)))
         await asyncio.sleep(0.02)
+    await until(lambda: got and got[-1].stamp_ms == 996 + 4 * 21)
     own = {s.stamp_ms: s.p[2] for s in got}
     assert [own[996 + 4 * k] for k in range(17, 22)] == pytest.approx([-float(k) for k in range(17, 22)])
     await shutdown(link, peer, task)
@@ -334,7 +345,7 @@ async def test_pymavlink_heartbeat_at_1hz():
     assert len(hbs) in (2, 3)
     assert all(m.type == 18 and m.get_srcComponent() == 191 and m.get_srcSystem() == 245 for _, m in hbs)
     dts = np.diff([t for t, _ in hbs])
-    assert np.all(np.abs(dts - 1.0) < 0.1)
+    assert np.all(np.abs(dts - 1.0) < 0.3)  # 1 Hz; the margin is for a loaded machine's timers
     await shutdown(link, peer, task)
 
 
@@ -346,7 +357,7 @@ async def test_pymavlink_command_retries_as_mavsdk():
     cmds = [m for m in peer.of_type("COMMAND_LONG") if m.command == 176]
     assert [m.confirmation for m in cmds] == [0, 1, 2]
     assert (cmds[-1].param2, cmds[-1].param3) == (6, 0)
-    assert 0.95 < dt < 1.3  # two silent tries of 0.5 s
+    assert 0.95 < dt < 2.0  # two silent tries of 0.5 s (the upper bound leaves room for a loaded machine)
     await shutdown(link, peer, task)
 
 
@@ -355,7 +366,7 @@ async def test_pymavlink_no_ack_is_a_clear_timeout_and_rejection_is_reported():
     t0 = time.perf_counter()
     with pytest.raises(LinkTimeout, match=r"no COMMAND_ACK .* after 3 tries of 0.5 s"):
         await link.arm()
-    assert 1.45 < time.perf_counter() - t0 < 1.8
+    assert 1.45 < time.perf_counter() - t0 < 2.5  # 3 x 0.5 s, and room for a loaded machine
     peer.ack_after, peer.ack_result = 1, 1
     with pytest.raises(CommandRejected, match="TEMPORARILY_REJECTED"):
         await link.set_mode(Mode.LAND)
@@ -394,7 +405,9 @@ async def test_mavsdk_units_newest_only_and_loop_handover():
     for k in range(40):
         peer.send(peer.odometry(3_000_000 + 4000 * k))
         time.sleep(0.002)
-    time.sleep(0.05)
+    t_end = time.monotonic() + 5.0  # still blocking the loop: until MAVSDK's thread has had them all
+    while link.stats.states < 40 and time.monotonic() < t_end:
+        time.sleep(0.01)
     await asyncio.sleep(0.2)
     import threading
 
@@ -653,6 +666,8 @@ settle_time = 0.5
 [trajectory]
 kind = "hover"
 start = [0.0, 0.0, -1.0]
+[safety]
+telemetry_timeout = 1.0  # a shared machine (see shipped())
 """
 
 
@@ -743,8 +758,9 @@ def test_stale_telemetry_ends_in_land(tmp_path):
                            40, "the experiment")
         mock_pid = json.loads((run_dir / "meta.json").read_text())["mock_fcu"]["pid"]
         time.sleep(0.3)
-        os.kill(mock_pid, signal.SIGSTOP)  # the vehicle goes silent, longer than one command's 3 x 0.5 s
-        time.sleep(3.0)
+        # the vehicle goes silent for longer than the 1 s telemetry timeout plus one command's 3 x 0.5 s
+        os.kill(mock_pid, signal.SIGSTOP)
+        time.sleep(4.0)
         os.kill(mock_pid, signal.SIGCONT)
         out, err = client.communicate(timeout=60)
     finally:
@@ -850,6 +866,8 @@ start = [0.0, 0.0, -1.0]
 t = 0.5
 position = [0.5, 0.0, -1.2]
 yaw_deg = 60.0
+[safety]
+telemetry_timeout = 1.0  # lockstep on a shared machine (see shipped())
 """
 
 

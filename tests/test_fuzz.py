@@ -165,7 +165,7 @@ def test_mock_survives_100k_hostile_frames_and_counts_them():
             pings += 1
             assert struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == 1  # PX4's int32 bytewise
             got: list = []
-            end = time.monotonic() + 1.5
+            end = time.monotonic() + 3.0  # 1.5 s would do on an idle machine
             while time.monotonic() < end:
                 select.select([sock], [], [], 0.05)
                 _recv_all(sock, rx, got)

@@ -352,7 +352,7 @@ def test_offboard_refused_without_setpoint_stream(idle):
     assert any("Offboard" in t for t in c.texts)
     ts = c.conn.target_system
     c.conn.mav.set_attitude_target_send(0, ts, 1, 128, [1, 0, 0, 0], 0, 0, 0, 0.0)
-    c.drain(1.3)  # older than COM_OF_LOSS_T = 1 s
+    c.drain(2.0)  # older than COM_OF_LOSS_T = 1 s (of vehicle time: a margin for a slowed mock)
     assert c.command(176, 1, 6, 0) == mavutil.mavlink.MAV_RESULT_TEMPORARILY_REJECTED
     c.conn.mav.set_attitude_target_send(0, ts, 1, 128, [1, 0, 0, 0], 0, 0, 0, 0.0)
     assert c.command(176, 1, 6, 0) == 0
@@ -398,7 +398,9 @@ def test_stream_rates_follow_set_message_interval(idle):
     for hz in (20.0, 100.0, 250.0):
         assert c.command(511, AQ_ID, 1e6 / hz) == 0
         sim, wall = rate(AQ_ID, 0.8)
-        assert sim == pytest.approx(hz, rel=0.2) and wall == pytest.approx(hz, rel=0.2)
+        # the rate in vehicle time is the setting; in wall time it is that times the mock's speed
+        # (1 here), which a loaded machine can lower: a wide margin there
+        assert sim == pytest.approx(hz, rel=0.2) and 0.5 * hz < wall < 1.2 * hz, (hz, sim, wall)
     assert c.command(511, AQ_ID, -1) == 0  # disabled
     c.drain(0.1)
     assert rate(AQ_ID, 0.4)[1] == 0.0

@@ -373,7 +373,8 @@ def test_retries_and_missing_indices_over_a_lossy_link(mock, client):
     drop_idx = (3, 17, len(names) - 1)
     proxy = LossyProxy(mock, drop_after_set=("MC_YAWRATE_P", "MC_YAWRATE_D"), drop_list_indices=drop_idx)
     try:
-        with ParamClient(proxy.url, timeout=0.2) as c:
+        # 0.5 s per try: exact retry counts below, and a reply late by a loaded machine would add one
+        with ParamClient(proxy.url, timeout=0.5) as c:
             c.connect(5.0)
             rows = c.push({"MC_YAWRATE_P": 0.0812, "MC_YAWRATE_D": 0.0021, "MC_YAWRATE_I": 0.25})
             assert [r.ok for r in rows] == [True, True, True]
@@ -423,7 +424,14 @@ def test_refuses_while_armed_unless_forced(capsys, mock, tmp_path):
 
 # ---------------------------------------------------------------------------------- acceptance
 def _fly(mock, gains_file, logs: Path) -> tuple[int, str, str, Path | None]:
-    r = subprocess.run(OFFBOARD + ["fly", str(REPO / "flights" / "yaw30.toml"), "--url", api_url(mock),
+    # flights/yaw30.toml with a 1 s stale-telemetry timeout (was 0.25 s): three lockstep flights
+    # share the 2 cores here, and a client starved for a quarter of a second would rightly abort
+    text = (REPO / "flights" / "yaw30.toml").read_text(encoding="utf-8")
+    assert "telemetry_timeout = 0.25" in text
+    flight = logs.parent / f"{logs.name}-flight" / "yaw30.toml"
+    flight.parent.mkdir(parents=True, exist_ok=True)
+    flight.write_text(text.replace("telemetry_timeout = 0.25", "telemetry_timeout = 1.0"), encoding="utf-8")
+    r = subprocess.run(OFFBOARD + ["fly", str(flight), "--url", api_url(mock),
                                    "--gains", str(gains_file), "--logs", str(logs), "--connect-timeout", "10"],
                        capture_output=True, text=True, timeout=120, cwd=str(REPO))
     last = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else ""

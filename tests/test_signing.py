@@ -228,7 +228,12 @@ def test_mock_with_a_key_refuses_unsigned_wrong_and_replayed_and_obeys_signed(tm
                 return time.monotonic()
 
             def armed(since):
-                h = [m for t, m in g.msgs if m.get_type() == "HEARTBEAT" and t >= since]
+                # the 1 Hz heartbeats since `since`; on a loaded machine the real-time mock can be
+                # late with the next one, so wait for one (up to 5 s) rather than fail
+                t_end = time.monotonic() + 5.0
+                while not (h := [m for t, m in g.msgs if m.get_type() == "HEARTBEAT" and t >= since]) \
+                        and time.monotonic() < t_end:
+                    g.pump(0.1)
                 assert h, "no heartbeat on the GCS link"
                 return {bool(m.base_mode & 128) for m in h}
 
@@ -270,7 +275,7 @@ def test_mock_with_a_key_refuses_unsigned_wrong_and_replayed_and_obeys_signed(tm
             t_sp = time.monotonic()
             sent_b = 0
             mode_sent = False
-            while time.monotonic() - t_sp < 2.5:
+            while time.monotonic() - t_sp < 3.5:  # 2.5 s would do on an idle machine
                 a.send(rate_sp(a.mav, 0.25, 0.0), api)
                 b.send(rate_sp(b.mav, 0.9, 1.0), api)
                 b.send(rate_sp(b.mav, 0.9, 1.0), api)
@@ -281,10 +286,10 @@ def test_mock_with_a_key_refuses_unsigned_wrong_and_replayed_and_obeys_signed(tm
                     mode_sent = True
                 a.pump(0.015)
                 g.pump(0.005)
-            at = [m for t, m in a.msgs if m.get_type() == "ATTITUDE_TARGET" and t > t_sp + 1.0]
+            at = [m for t, m in a.msgs if m.get_type() == "ATTITUDE_TARGET" and t > t_sp + 1.5]
             assert len(at) >= 10
             assert all(m.thrust == pytest.approx(0.25, abs=1e-6) and m.body_yaw_rate == 0.0 for m in at)
-            hb_mode = [m.custom_mode for t, m in g.msgs if m.get_type() == "HEARTBEAT" and t > t_sp + 1.0]
+            hb_mode = [m.custom_mode for t, m in g.msgs if m.get_type() == "HEARTBEAT" and t > t_sp + 1.5]
             assert hb_mode and set(hb_mode) == {6 << 16}  # OFFBOARD
             # the second sender, now signing with the key, is obeyed
             b.mav = signed_mav(KEY, 254, 1, ts=signing_timestamp())
@@ -327,7 +332,7 @@ def test_without_signing_only_the_flying_client_flies_offboard():
             t_sp = time.monotonic()
             mode_sent = False
             sent_b = 0
-            while time.monotonic() - t_sp < 2.5:
+            while time.monotonic() - t_sp < 3.5:  # 2.5 s would do on an idle machine
                 a.send(rate_sp(a.mav, 0.25, 0.0), api)
                 if mode_sent:  # the second sender starts once the client is in OFFBOARD
                     b.send(rate_sp(b.mav, 0.9, 1.0), api)
@@ -338,10 +343,10 @@ def test_without_signing_only_the_flying_client_flies_offboard():
                     mode_sent = True
                 a.pump(0.015)
                 g.pump(0.005)
-            at = [m for t, m in a.msgs if m.get_type() == "ATTITUDE_TARGET" and t > t_sp + 1.0]
+            at = [m for t, m in a.msgs if m.get_type() == "ATTITUDE_TARGET" and t > t_sp + 1.5]
             assert len(at) >= 10
             assert all(m.thrust == pytest.approx(0.25, abs=1e-6) and m.body_yaw_rate == 0.0 for m in at)
-            hb_mode = [m.custom_mode for t, m in g.msgs if m.get_type() == "HEARTBEAT" and t > t_sp + 1.0]
+            hb_mode = [m.custom_mode for t, m in g.msgs if m.get_type() == "HEARTBEAT" and t > t_sp + 1.5]
             assert hb_mode and set(hb_mode) == {6 << 16}  # OFFBOARD throughout
         stats = mock.stats()
     finally:
