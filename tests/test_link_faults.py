@@ -12,12 +12,16 @@ failsafe are tested in tests/test_netem.py
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from pymavlink.dialects.v20 import common as mavlink2
 
 from mock_fcu.testing import free_udp_port, start_mock
 from offboard.netem import Faults, Relay
@@ -118,7 +122,12 @@ def test_yaw_step_over_loss_delay_and_duplicates_within_twice_the_clean_error(tm
                 assert summary["status"].startswith("aborted: ") and "ABORTED" in ev
                 assert ev[-2:] == ["DISARMED", "CLOSED"]
             else:
-                assert summary["status"].startswith("error: state telemetry at ") and "FAILED" in ev
+                # refused before flying: the telemetry rate, or an arm command whose ACKs the link
+                # lost 3 times (then disarmed in case it went through)
+                st_ = summary["status"]
+                assert "FAILED" in ev and (st_.startswith("error: state telemetry at ") or (
+                    st_.startswith("error: arm: no COMMAND_ACK") and "disarming in case the vehicle armed"
+                    in (dir_b / "events.log").read_text())), st_
 
 
 @pytest.mark.slow
@@ -188,3 +197,96 @@ def test_aborted_flight_that_the_vehicle_does_not_disarm_is_disarmed_by_the_clie
     assert ev[-4:] == ["ABORTED", "WARNING", "DISARMED", "CLOSED"], ev
     log = (run_dir / "events.log").read_text()
     assert "on the ground for 8 s but still armed" in log and "disarmed on our command" in log
+
+
+class ArmAckEater:
+    """A UDP proxy on the API link (mock <-> client) that loses every COMMAND_ACK of an arm
+    command (MAV_CMD_COMPONENT_ARM_DISARM with param1 = 1) and passes all else: the arm goes
+    through, the client never hears so. Records the vehicle's HEARTBEAT armed flags."""
+
+    def __init__(self, client_port: int):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.1)
+        self.port = self.sock.getsockname()[1]
+        self.client = ("127.0.0.1", client_port)
+        self.vehicle = None
+        self.up, self.down = mavlink2.MAVLink(None), mavlink2.MAVLink(None)
+        self.arming = False
+        self.eaten = 0
+        self.armed: list[bool] = []  # the vehicle's HEARTBEAT armed flag, in order
+        self.texts: list[str] = []   # its STATUSTEXTs
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except socket.timeout:
+                continue
+            if addr == self.client:
+                for m in self.up.parse_buffer(data) or []:
+                    if m.get_type() == "COMMAND_LONG" and m.command == 400:
+                        self.arming = m.param1 == 1.0
+                if self.vehicle is not None:
+                    self.sock.sendto(data, self.vehicle)
+                continue
+            self.vehicle = addr
+            drop = False
+            for m in self.down.parse_buffer(data) or []:
+                if m.get_type() == "COMMAND_ACK" and m.command == 400 and self.arming:
+                    drop = True
+                elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                    self.armed.append(bool(m.base_mode & 128))
+                elif m.get_type() == "STATUSTEXT":
+                    self.texts.append(m.text)
+            if drop:
+                self.eaten += 1
+            else:
+                self.sock.sendto(data, self.client)
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(2)
+        self.sock.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("transport", ["pymavlink", "mavsdk"])
+def test_arm_whose_acks_are_lost_is_undone(tmp_path, transport):
+    """The arm command reaches the vehicle but its ACKs are lost (3 tries of 0.5 s): the client
+    cannot know whether the vehicle armed, so it disarms it before it gives up with a clear
+    error; nothing is flown and the vehicle ends disarmed well before PX4's own preflight
+    auto-disarm (COM_DISARM_PRFLT, 10 s)."""
+    import time
+
+    port = free_udp_port()
+    proxy = ArmAckEater(port)
+    mock = start_mock(*mock_args(), api_port=proxy.port)
+    try:
+        proc = subprocess.run([*OFFBOARD, "fly", str(yaw30(tmp_path, "noack")), "--logs", str(tmp_path / "logs"),
+                               "--url", f"udpin://127.0.0.1:{port}", "--transport", transport], cwd=REPO,
+                              capture_output=True, text=True, timeout=120)
+        t_exit = time.monotonic()
+        n_exit = len(proxy.armed)
+        while len(proxy.armed) < n_exit + 2 and time.monotonic() - t_exit < 5.0:  # two more heartbeats
+            time.sleep(0.05)
+    finally:
+        proxy.close()
+        mock.stop()
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    assert proc.stderr.strip().splitlines()[-1].startswith("offboard fly: error: arm: no COMMAND_ACK"), proc.stderr
+    run_dir = Path(proc.stdout.strip().splitlines()[-1])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"].startswith("error: arm: no COMMAND_ACK") and "3 tries" in summary["status"]
+    ev = events_of(run_dir)
+    assert "ARMED" not in ev and ev[-2:] == ["FAILED", "CLOSED"], ev
+    assert "disarming in case the vehicle armed" in (run_dir / "events.log").read_text()
+    assert proxy.eaten >= 3  # one ACK per try
+    # the vehicle did arm (the command went through), and was disarmed by the client: the last
+    # heartbeats (within 5 s of the client's exit; PX4's own auto-disarm would take 10 s) say so
+    assert True in proxy.armed, proxy.armed
+    assert proxy.armed[n_exit:] and not any(proxy.armed[n_exit:]), proxy.armed
+    assert any(t.startswith("Disarmed by external command") for t in proxy.texts), proxy.texts

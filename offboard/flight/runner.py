@@ -990,6 +990,12 @@ class FlightRunner:
             await tr.arm()
         except (CommandRejected, LinkError) as exc:
             texts = [t for _, sev, t in tr.status.statustext[-3:] if sev <= 4]
+            if isinstance(exc, LinkError):
+                # no ACK in 3 tries: the command may have gone through and only the ACKs been
+                # lost (a lossy link), so the vehicle may be armed; disarm it (PX4 acknowledges
+                # a disarm of a disarmed vehicle too) before giving up
+                self._event("COMMAND", "arm not acknowledged: disarming in case the vehicle armed")
+                await self._safe_disarm()
             raise _Fail(f"{exc}" + (f" ({'; '.join(texts)})" if texts else "")) from None
         self._event("ARMED", "arm accepted")
 
