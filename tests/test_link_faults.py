@@ -118,7 +118,11 @@ def test_yaw_step_over_loss_delay_and_duplicates_within_twice_the_clean_error(tm
             # landed and disarmed as safety.on_breach = "land" says
             summary = json.loads((dir_b / "summary.json").read_text())
             print(f"  failed safe: {summary['status']}; events {' '.join(ev)}")
-            if "ARMED" in ev:
+            if "ARMED" in ev and "no COMMAND_ACK" in summary["status"]:
+                # the OFFBOARD switch's ACKs lost 3 times (~0.7 % at 10 % loss each way): the
+                # client disarms on the ground and stops
+                assert summary["status"].startswith("error: ") and ev[-2:] == ["FAILED", "CLOSED"]
+            elif "ARMED" in ev:
                 assert summary["status"].startswith("aborted: ") and "ABORTED" in ev
                 assert ev[-2:] == ["DISARMED", "CLOSED"]
             else:
