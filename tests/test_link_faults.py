@@ -96,13 +96,16 @@ def test_yaw_step_over_loss_delay_and_duplicates_within_twice_the_clean_error(tm
     for name in BAD_LINKS:
         rc_b, dir_b, err_b, st = results[name]
         assert dir_b is not None, err_b
-        print(f"{name}: exit {rc_b}; relay down {st.down.dropped}/{st.down.received} dropped "
+        status = json.loads((dir_b / "summary.json").read_text())["status"]
+        print(f"{name}: exit {rc_b} ({status}); relay down {st.down.dropped}/{st.down.received} dropped "
               f"({st.down.dropped / st.down.received:.3f}), {st.down.duplicated} duplicated, "
               f"{st.down.reordered} reordered; up {st.up.dropped}/{st.up.received} "
               f"({st.up.dropped / st.up.received:.3f}), {st.up.duplicated} duplicated")
-        # the faults were really applied, at their rates (binomial 4 sigma)
+        # the faults were really applied, at their rates (binomial 4 sigma). A flight refused
+        # before arming sends little upstream (heartbeats, commands: 70 datagrams in one run on a
+        # heavily loaded machine), hence the low floor on the count
         for n, k in ((st.down.received, st.down.dropped), (st.up.received, st.up.dropped)):
-            assert n > 100 and abs(k / n - 0.10) < 4 * np.sqrt(0.09 / n)
+            assert n > 30 and abs(k / n - 0.10) < 4 * np.sqrt(0.09 / n), (n, k)
         assert st.down.duplicated > 0
         ev = events_of(dir_b)
         if rc_b == 0:
