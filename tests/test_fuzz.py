@@ -250,12 +250,23 @@ async def test_client_transport_survives_100k_hostile_frames_and_counts_them():
             if not _is_valid_vehicle_frame(d):
                 noise.append(d)
         assert len(from_hostile) + len(noise) == N_FRAMES
+        # the vehicle keeps talking, as a real one streams: a SYS_STATUS now and every 500
+        # datagrams. The link lets a vehicle move to a new address after PEER_HOLD = 2 s of
+        # silence from its own (a rebooted vehicle); on a loaded machine, building the datagrams
+        # above took more than 2 s in one run, and the hostile sender's well-formed vehicle frames
+        # then got the link by that rule (with the flight long aborted on stale telemetry), not
+        # by a fault. Signing (tests/test_signing.py) is what refuses such frames in any case.
+        sys_status = vmav.sys_status_encode(0, 0, 0, 0, 16000, 0, 100, 0, 0, 0, 0, 0, 0).pack(vmav)
+        vehicle.sendto(sys_status, to)
+        await asyncio.sleep(0.01)
         t0 = time.perf_counter()
         for k in range(0, max(len(from_hostile), len(noise)), 50):
             for d in from_hostile[k:k + 50]:
                 hostile.sendto(d, to)
             for d in noise[k:k + 50]:
                 vehicle.sendto(d, to)
+            if k % 250 == 0:
+                vehicle.sendto(sys_status, to)
             await asyncio.sleep(0)  # let the reader drain (same loop)
         await asyncio.sleep(0.1)
         t_fuzz = time.perf_counter() - t0
