@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from _shared import shipped_flight
 from offboard.flight.transport import LinkTimeout, Mode, make_transport
 from offboard.flight.transport.base import CommandRejected, px4_custom_mode, px4_mode_name
 
@@ -454,19 +455,6 @@ K_r = [3.0, 3.1, 17.0]
 """
 
 
-def shipped(tmp_path: Path, name: str) -> Path:
-    """A copy of ``flights/<name>.toml`` whose stale-telemetry timeout is 1 s instead of 0.25 s.
-
-    Flights run side by side in lockstep on a shared 2-core machine: a client starved of the CPU
-    for a quarter of a second would (rightly) abort; nothing else of the file changes.
-    """
-    text = (REPO / "flights" / f"{name}.toml").read_text(encoding="utf-8")
-    assert "telemetry_timeout = 0.25" in text
-    path = tmp_path / f"{name}.toml"
-    path.write_text(text.replace("telemetry_timeout = 0.25", "telemetry_timeout = 1.0"), encoding="utf-8")
-    return path
-
-
 def fly_cli(flight, logs: Path, *args, timeout: float = 90.0):
     """Run ``offboard fly`` as a user would; returns (returncode, stdout lines, stderr, run dir)."""
     cmd = [*OFFBOARD, "fly", str(flight), "--logs", str(logs), *args]
@@ -531,7 +519,7 @@ t = 7.0
 position = [0.0, 0.5, -1.0]
 yaw_deg = -30.0
 [safety]
-telemetry_timeout = 1.0  # lockstep on a shared machine (see shipped())
+telemetry_timeout = 1.0  # lockstep on a shared machine (see _shared.shipped_flight)
 """)
     rc, out, err, run_dir = fly_cli(flight, tmp_path / "logs", "--mock", "--lockstep", "--speed", "3",
                                     "--transport", transport)
@@ -581,7 +569,7 @@ t = 0.5
 position = [0.3, 0.0, -1.2]
 yaw_deg = 45.0
 [safety]
-telemetry_timeout = 1.0  # lockstep on a shared machine (see shipped())
+telemetry_timeout = 1.0  # lockstep on a shared machine (see _shared.shipped_flight)
 """)
     rc, out, err, run_dir = fly_cli(flight, tmp_path / "logs", "--mock", "--lockstep", "--speed", "3",
                                     "--transport", transport)
@@ -603,7 +591,7 @@ def test_geodesic_yaw_overshoot_below_hierarchical(tmp_path, flight, transport):
     """Table 6.7 (120 deg) and section 6.3.3 (135 deg): the geodesic law overshoots less."""
     laws = ("hierarchical", "geodesic")
     # both laws side by side: two mocks, two clients, two run folders
-    runs = fly_cli_together([(shipped(tmp_path, flight), tmp_path / "logs",
+    runs = fly_cli_together([(shipped_flight(flight, tmp_path), tmp_path / "logs",
                               ("--mock", "--lockstep", "--speed", "3", "--law", law, "--transport", transport))
                              for law in laws])
     res = {}
@@ -624,7 +612,7 @@ def test_feedforward_lowers_the_circle_tracking_error(tmp_path):
     """Tables 6.5-6.6 at 2.5 rad/s: measured RMS 6.4 cm with, 21.5 cm without feedforward."""
     rms = {}
     names = ("circle_2p5", "circle_2p5_noff")
-    runs = fly_cli_together([(shipped(tmp_path, n), tmp_path / "logs",
+    runs = fly_cli_together([(shipped_flight(n, tmp_path), tmp_path / "logs",
                               ("--mock", "--lockstep", "--speed", "3")) for n in names])
     for name, (rc, out, err, run_dir) in zip(names, runs):
         assert rc == 0, err
@@ -667,7 +655,7 @@ settle_time = 0.5
 kind = "hover"
 start = [0.0, 0.0, -1.0]
 [safety]
-telemetry_timeout = 1.0  # a shared machine (see shipped())
+telemetry_timeout = 1.0  # a shared machine (see _shared.shipped_flight)
 """
 
 
@@ -798,7 +786,7 @@ position = [0.0, 1.0, -1.0]
 geofence_min = [-1.0, -1.0, -2.0]
 geofence_max = [1.0, 1.005, 0.5]
 on_breach = "hold"
-telemetry_timeout = 1.0  # lockstep on a shared machine (see shipped())
+telemetry_timeout = 1.0  # lockstep on a shared machine (see _shared.shipped_flight)
 """)
     rc, out, err, run_dir = fly_cli(flight, tmp_path / "logs", "--mock", "--lockstep", "--speed", "3",
                                     "--transport", "mavsdk")
@@ -867,7 +855,7 @@ t = 0.5
 position = [0.5, 0.0, -1.2]
 yaw_deg = 60.0
 [safety]
-telemetry_timeout = 1.0  # lockstep on a shared machine (see shipped())
+telemetry_timeout = 1.0  # lockstep on a shared machine (see _shared.shipped_flight)
 """
 
 

@@ -23,6 +23,7 @@ import pytest
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from _shared import shipped_flight
 from mock_fcu.testing import free_udp_port, start_mock
 from offboard.netem import Faults, Relay
 
@@ -35,18 +36,6 @@ BAD_LINKS = {
     "fifo": Faults(drop=0.10, delay=0.020, jitter=0.010, duplicate=0.01, keep_order=True),
     "reorder": Faults(drop=0.10, delay=0.020, jitter=0.010, duplicate=0.01),
 }
-
-
-def yaw30(tmp_path: Path, name: str) -> Path:
-    """flights/yaw30.toml with the stale-telemetry timeout at 1 s instead of 0.25 s (two flights
-    side by side on a shared 2-core machine: a client starved of the CPU for 0.25 s would rightly
-    abort; 10 % loss alone makes a 0.25 s gap at 250 Hz telemetry a (0.1)^62 event)."""
-    text = (REPO / "flights" / "yaw30.toml").read_text(encoding="utf-8")
-    assert "telemetry_timeout = 0.25" in text
-    path = tmp_path / f"{name}.toml"
-    path.write_text(text.replace("telemetry_timeout = 0.25", "telemetry_timeout = 1.0")
-                    .replace('name = "yaw30"', f'name = "{name}"'), encoding="utf-8")
-    return path
 
 
 def mock_args() -> list[str]:
@@ -71,7 +60,10 @@ def test_yaw_step_over_loss_delay_and_duplicates_within_twice_the_clean_error(tm
         relay.start_thread()
         mock = start_mock(*mock_args(), api_port=relay.vehicle_side_port)
         logs = tmp_path / f"logs_{name}"
-        cmd = [*OFFBOARD, "fly", str(yaw30(tmp_path, f"yaw30_{name}")), "--logs", str(logs),
+        # flights/yaw30.toml with a 1 s stale-telemetry timeout: three flights side by side (10 %
+        # loss alone makes a 0.25 s gap at 250 Hz telemetry a (0.1)^62 event)
+        flight = shipped_flight("yaw30", tmp_path, f"yaw30_{name}")
+        cmd = [*OFFBOARD, "fly", str(flight), "--logs", str(logs),
                "--url", f"udpin://127.0.0.1:{port}"]
         proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         runs[name] = (relay, mock, proc, logs)
@@ -273,7 +265,7 @@ def test_arm_whose_acks_are_lost_is_undone(tmp_path, transport):
     proxy = ArmAckEater(port)
     mock = start_mock(*mock_args(), api_port=proxy.port)
     try:
-        proc = subprocess.run([*OFFBOARD, "fly", str(yaw30(tmp_path, "noack")), "--logs", str(tmp_path / "logs"),
+        proc = subprocess.run([*OFFBOARD, "fly", str(shipped_flight("yaw30", tmp_path, "noack")), "--logs", str(tmp_path / "logs"),
                                "--url", f"udpin://127.0.0.1:{port}", "--transport", transport], cwd=REPO,
                               capture_output=True, text=True, timeout=120)
         t_exit = time.monotonic()

@@ -30,6 +30,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from _shared import shipped_flight
 from mock_fcu.testing import free_udp_port, start_mock
 from offboard.cli import main as offboard_main
 from offboard.params import (
@@ -424,13 +425,7 @@ def test_refuses_while_armed_unless_forced(capsys, mock, tmp_path):
 
 # ---------------------------------------------------------------------------------- acceptance
 def _fly(mock, gains_file, logs: Path) -> tuple[int, str, str, Path | None]:
-    # flights/yaw30.toml with a 1 s stale-telemetry timeout (was 0.25 s): three lockstep flights
-    # share the 2 cores here, and a client starved for a quarter of a second would rightly abort
-    text = (REPO / "flights" / "yaw30.toml").read_text(encoding="utf-8")
-    assert "telemetry_timeout = 0.25" in text
-    flight = logs.parent / f"{logs.name}-flight" / "yaw30.toml"
-    flight.parent.mkdir(parents=True, exist_ok=True)
-    flight.write_text(text.replace("telemetry_timeout = 0.25", "telemetry_timeout = 1.0"), encoding="utf-8")
+    flight = shipped_flight("yaw30", logs.parent / f"{logs.name}-flight")  # three lockstep flights at once
     r = subprocess.run(OFFBOARD + ["fly", str(flight), "--url", api_url(mock),
                                    "--gains", str(gains_file), "--logs", str(logs), "--connect-timeout", "10"],
                        capture_output=True, text=True, timeout=120, cwd=str(REPO))
