@@ -196,7 +196,7 @@ class LinkStats:
     tx_setpoints: int = 0
     tx_commands: int = 0
     command_retries: int = 0
-    rx_acks: int = 0  # COMMAND_ACKs that answered a command waiting for one
+    rx_acks: int = 0  # COMMAND_ACKs that answered a command waiting for one (pymavlink only: MAVSDK matches its own)
 
 
 class LinkError(Exception):
