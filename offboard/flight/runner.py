@@ -11,7 +11,13 @@
   LOCAL_POSITION_NED) at ``link.telemetry_hz`` and for SYS_STATUS, EXTENDED_SYS_STATE,
   ACTUATOR_OUTPUT_STATUS; then
   the vehicle must send a fresh HEARTBEAT, a SYS_STATUS with every enabled sensor healthy and
-  states at (at least 80 % of) the rate asked for, counted in vehicle time.
+  states at (at least 80 % of) the rate asked for, counted in vehicle time. A link that
+  carries fewer states (loss, datagrams overtaken by later ones, a PX4 that does not deliver
+  the rate: 193 Hz seen for 250 Hz asked) is asked once more, then flown at the rate it
+  carries, down to :func:`state_rate_floor` (50 Hz, or a fifth of ``control.rate_hz`` if that
+  is more), with a WARNING in ``events.log`` and ``state_rate_hz_asked`` /
+  ``state_rate_hz_flown`` in ``summary.json``: the client answers each state, so the control
+  rate follows.
 - PRESTREAM: setpoints (zero rates, zero thrust) at the control rate for at least 0.5 s before
   OFFBOARD is asked for, as PX4 requires (idle setpoints actually flow from PREFLIGHT on: a
   lockstep simulator advances on them, and PX4 ignores them outside OFFBOARD).
@@ -30,29 +36,51 @@ appends one row to the log, all before it returns. All flight phases are timed i
 time (the samples' clock), so ``--speed`` and ``--lockstep`` change nothing but the wall time.
 
 Safety (never silence: every transition and every failed command is in ``events.log`` and on
-stderr):
+stderr). While the vehicle flies, the watchdog checks one envelope of what the vehicle
+reports: armed state, mode, landed state and the freshness of telemetry and heartbeat:
 
 - stale telemetry (no state for ``safety.telemetry_timeout`` s of wall time), envelope (tilt,
   body rate, geofence box, which also bounds the altitude), a vehicle that stops sending
   HEARTBEATs: the setpoint stream stops and Hold or Land is commanded (``safety.on_breach``);
-- Ctrl-C / SIGTERM: Hold or Land (``safety.on_interrupt``); a second one ends at once;
+- a control step that raises or gives a non-finite command: the same, at once, with the
+  exception as the reason (``"control step failed: ZeroDivisionError: ... at t = ..."``) and
+  its traceback in ``events.log``;
+- a vehicle that disarms in the air (a forced disarm from a ground station, a kill switch):
+  the setpoints stop, nothing is commanded (a disarmed vehicle cannot fly), the reason names
+  who disarmed it when the vehicle said so (STATUSTEXT);
+- a vehicle that reports it is on the ground (EXTENDED_SYS_STATE) for 1 s while it should
+  hover or fly the experiment: Hold or Land (``safety.on_breach``);
+- Ctrl-C / SIGTERM: Hold or Land (``safety.on_interrupt``) and follow the vehicle down; a
+  signal while the client is already ending the flight (an abort in progress, a second
+  signal) ends it now. Every signal is an ``INTERRUPT`` event;
 - a vehicle that leaves OFFBOARD by itself (a failsafe, a pilot): the runner stops streaming and
   does not fight it;
-- a mode command that is not acknowledged is retried every 0.5 s, and said so, until it is
-  (or a second Ctrl-C);
+- a mode command that is not acknowledged is retried every 0.5 s, and said so, at most
+  ``_MODE_TRIES`` times, and given up once the vehicle has sent no HEARTBEAT for
+  :data:`VEHICLE_LOST_S` (``"vehicle lost: no heartbeat for 10.3 s"``);
 - the log is closed and complete up to that moment whatever happens (``summary.json`` records
-  the status).
+  the status); a log that cannot be written (a full disk) costs one WARNING line and the
+  rows, never the flight (``log_lost_rows`` in the summary, exit code 3 for a flight that
+  completed with an incomplete log).
+
+Real time: the vehicle's clock (the states' ``time_boot_ms``) is compared with the wall clock
+over 2 s windows; a flight expected to run at ``speed`` x real time (1 for a vehicle, ``--speed``
+of the mock, not in lockstep) whose vehicle clock runs more than 10 % slower is warned about
+live (``REALTIME`` event) and recorded in ``summary.json`` (``realtime``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import enum
+import json
 import math
+import os
 import signal
 import sys
 import threading
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
@@ -65,7 +93,7 @@ from offboard.flight.trajectory import Setpoint, make_takeoff
 from offboard.flight.transport.base import CommandRejected, LinkError, LinkTimeout, Mode, Transport
 
 __all__ = ["Phase", "RunResult", "FlightRunner", "FLYING", "run_flight", "run_event_loop",
-           "MAV_LANDED_STATE_ON_GROUND"]
+           "MAV_LANDED_STATE_ON_GROUND", "VEHICLE_LOST_S", "state_rate_floor", "update_summary"]
 
 _NAN = math.nan
 _NAN3 = (_NAN, _NAN, _NAN)
@@ -94,6 +122,66 @@ _POLL_EARLY = 0.03
 #: COM_DISARM_LAND (2 s) and the 1 Hz HEARTBEAT that tells us (up to 1 s, more if one is lost;
 #: 5 s was too short on a link losing 10 %) all fit in it
 _REST_S = 8.0
+#: s of wall clock without a HEARTBEAT after which a vehicle the client is commanding (an
+#: abort's Hold / Land, following it down) is lost: the client stops trying and ends the
+#: flight. Longer than a vehicle paused for a few seconds (a stopped simulator, a link cut of
+#: PX4's COM_OF_LOSS_T order), shorter than an operator's patience
+VEHICLE_LOST_S = 10.0
+#: tries of an abort's mode command (each 3 x 0.5 s for the ack, then 0.5 s): about 20 s
+_MODE_TRIES = 10
+#: the lowest state rate a flight is flown at when the link carries less than asked, Hz
+#: (PX4's default ATTITUDE_QUATERNION rate on an onboard link is 50 Hz; see state_rate_floor)
+_RATE_FLOOR_HZ = 50.0
+#: real-time check: window (s of wall clock) and the fraction of the expected speed below
+#: which a window is slow
+_RT_WINDOW = 2.0
+_RT_SLOW = 0.9
+#: s the vehicle must report ON_GROUND in SETTLE / EXPERIMENT before it counts
+_GROUND_S = 1.0
+
+
+def state_rate_floor(asked_hz: float, control_hz: float) -> float:
+    """The lowest state rate (Hz) a flight asked for at ``asked_hz`` is flown at.
+
+    50 Hz (PX4's default attitude rate on an onboard link, at which the law still samples
+    the command filter's 30 rad/s bandwidth 10 times per radian), and at least a fifth of
+    ``control.rate_hz``: :meth:`FlightController.step` clamps a step's dt to 10 control
+    periods, so the floor keeps a margin of two. Never above 80 % of the rate asked for.
+    """
+    return min(0.8 * float(asked_hz), max(_RATE_FLOOR_HZ, float(control_hz) / 5.0))
+
+
+def update_summary(run_dir, extra: dict) -> bool:
+    """Merge ``extra`` into ``run_dir/summary.json`` (written anew, then renamed over the old
+    one); False if it cannot be (no summary, a full disk). NaN / inf become null."""
+    path = Path(run_dir) / "summary.json"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(data, dict):
+            return False
+        data.update(extra)
+        tmp = path.with_name("summary.json.tmp")
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(_finite_json(data), fh, indent=2, default=str, allow_nan=False)
+            fh.write("\n")
+        os.replace(tmp, path)
+        return True
+    except (OSError, ValueError):
+        try:
+            (Path(run_dir) / "summary.json.tmp").unlink()
+        except OSError:
+            pass
+        return False
+
+
+def _finite_json(v):
+    if isinstance(v, dict):
+        return {k: _finite_json(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite_json(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
 
 
 def _resolve(fut) -> None:
@@ -117,6 +205,7 @@ class Phase(str, enum.Enum):
     DISARMED = "DISARMED"
     ABORT_HOLD = "ABORT_HOLD"
     ABORT_LAND = "ABORT_LAND"
+    ABORT = "ABORT"  # aborted, nothing to command (the vehicle disarmed in flight)
     FAILED = "FAILED"
 
     # Enum's own __hash__ is Python code (hash of the name); ``phase in FLYING`` runs a few
@@ -136,7 +225,7 @@ _ROW_COLUMNS = (
 FLYING = frozenset({Phase.TAKEOFF, Phase.SETTLE, Phase.EXPERIMENT, Phase.LAND})
 #: phases in which idle setpoints (zero rates and thrust) are streamed
 _IDLE = frozenset({Phase.PREFLIGHT, Phase.PRESTREAM, Phase.ARM, Phase.OFFBOARD, Phase.LANDED})
-_ABORT = frozenset({Phase.ABORT_HOLD, Phase.ABORT_LAND})
+_ABORT = frozenset({Phase.ABORT_HOLD, Phase.ABORT_LAND, Phase.ABORT})
 
 
 @dataclass
@@ -148,7 +237,9 @@ class RunResult:
     status : str
         ``"completed"``, ``"aborted: REASON"`` or ``"error: REASON"``.
     exit_code : int
-        0 completed, 1 aborted (the vehicle was told to hold or land), 2 error before flying.
+        0 completed, 1 aborted (the vehicle was told to hold or land, disarmed in flight, was
+        lost), 2 error before flying, 3 completed but the log is incomplete (it could not be
+        written, e.g. a full disk: ``log_lost_rows`` in the summary).
     summary : dict
         What ``summary.json`` holds (empty without a log).
     run_dir : Path or None
@@ -201,11 +292,15 @@ class FlightRunner:
     latency_probe : list, optional
         If given, ``perf_counter`` seconds from "state readable" to "setpoint sent" are appended
         for each step (benchmarks).
+    realtime_speed : float or None
+        How fast the vehicle's clock should run against the wall clock (1 for a real vehicle,
+        ``--speed`` of a mock in real time); None (lockstep, unknown): measured, not warned about.
     """
 
     def __init__(self, config, transport: Transport, log_root: str | Path = "logs", *, mock: bool = False,
                  meta: dict | None = None, connect_timeout: float = 10.0, status_file: TextIO | None = sys.stderr,
-                 landing: str = "offboard", handle_signals: bool = True, latency_probe: list | None = None):
+                 landing: str = "offboard", handle_signals: bool = True, latency_probe: list | None = None,
+                 realtime_speed: float | None = None):
         if landing not in ("offboard", "command"):
             raise ValueError("landing must be 'offboard' or 'command'")
         self.config = config
@@ -218,6 +313,7 @@ class FlightRunner:
         self.landing = landing
         self.handle_signals = bool(handle_signals)
         self.latency_probe = latency_probe
+        self.realtime_speed = None if realtime_speed is None else float(realtime_speed)
         sat = config.mock.saturation if mock else None
         self.controller = FlightController(config, saturation=sat)
         self.rate_hz = float(config.control.rate_hz)
@@ -273,16 +369,64 @@ class FlightRunner:
         self._waiting: list = []  # (cond, t_end) of each _wait in progress
         self._acks_seen = 0  # transport.stats.rx_acks at the last state
         self._poll_due = math.inf  # perf_counter time from which the watchdog re-checks them
+        self._ending = False  # the flight is being ended (an abort handled): a signal ends it now
+        self._end_now = False  # end at once: stop commanding and following
+        self._end_evt: asyncio.Event | None = None
+        self._lost: str | None = None  # "vehicle lost: ..." once given up on
+        self._log_error: str | None = None  # the first log write error (this side)
+        self._log_failures = 0  # log writes that raised (rows and events)
+        self._ground_since = None  # (monotonic, vehicle t) ON_GROUND was first seen while flying
+        self.state_hz_flown: float | None = None  # the state rate measured in preflight, Hz
+        self._rt_ref = None  # (t_rx perf_counter, vehicle t) of the current real-time window
+        self._rt_first = None  # the same at the first state
+        self._rt_min = math.inf  # slowest window, x real time
+        self._rt_windows = 0
+        self._rt_slow = 0
+        self._rt_warned = -math.inf  # monotonic time of the last REALTIME warning
 
     # ============================================================ events / status
-    def _event(self, state: str, message: str = "") -> None:
+    def _event(self, state: str, message: str = "", quiet: bool = False) -> None:
+        """Record an event (``events.log``) and print it (``quiet``: the log only)."""
         t = self._t
         self.events.append((t, state, message))
         if self.log is not None:
-            self.log.event(state, message, t=t)
-        if self.status_file is not None:
+            try:
+                self.log.event(state, message, t=t)
+            except OSError as exc:  # a full disk must not end the flight (issue 12)
+                self._log_failed(exc)
+        if self.status_file is not None and not quiet:
             self._clear_status()
             print(f"[{t:8.3f}] {state:<11} {message}".rstrip(), file=self.status_file, flush=True)
+
+    def _log_failed(self, exc: BaseException) -> None:
+        """A log write raised: count it; the first one is one WARNING line, the flight goes on.
+
+        (:class:`FlightLog` itself is made not to raise on a full disk and counts what it
+        lost; this is the runner's own guard.)"""
+        self._log_failures += 1
+        if self._log_error is not None:
+            return
+        err = getattr(exc, "strerror", None) or str(exc)
+        self._log_error = f"{type(exc).__name__}: {err}"
+        msg = (f"the log cannot be written ({err}): the flight goes on, rows and events from "
+               f"t = {self._t:.3f} s may be lost (summary: log_lost_rows)")
+        self.events.append((self._t, "WARNING", msg))
+        if self.status_file is not None:
+            self._clear_status()
+            print(f"[{self._t:8.3f}] {'WARNING':<11} {msg}", file=self.status_file, flush=True)
+
+    def _control_failed(self, exc: BaseException | None, what: str) -> None:
+        """The control step raised or gave a non-finite command: abort at once (lock held).
+
+        The traceback goes to ``events.log`` only (one ``TRACEBACK`` line per line), never as
+        a stream of tracebacks on stderr."""
+        phase = self._phase
+        reason = f"control step failed: {what} at t = {self._t:.3f} s ({phase.value})"
+        if exc is not None:
+            for block in traceback.format_exception(exc):
+                for line in block.rstrip("\n").splitlines():
+                    self._event("TRACEBACK", line, quiet=True)
+        self._begin_abort(reason, self.config.safety.on_breach)
 
     def _set_phase(self, phase: Phase, message: str = "") -> None:
         """Enter ``phase`` (call with the lock held or from the only thread running)."""
@@ -360,7 +504,22 @@ class FlightRunner:
                     self._begin_abort(breach, self.config.safety.on_breach)
                     phase = self._phase
                 else:
-                    cmd = self._fly(s, phase, dt)
+                    try:
+                        cmd = self._fly(s, phase, dt)
+                    except Exception as exc:  # never swallowed: the flight ends with it (issue 12)
+                        cmd = None
+                        self._control_failed(exc, f"{type(exc).__name__}: {exc}")
+                    else:
+                        if cmd is not None:
+                            # one sum catches NaN and inf anywhere in the command (x - x is NaN)
+                            w = cmd.w_v_floats
+                            x = cmd.thrust_norm + w[0] + w[1] + w[2]
+                            if self.torque_mode and cmd.torque_norm is not None:
+                                x += float(np.sum(cmd.torque_norm))
+                            if x - x != 0.0:
+                                self._control_failed(None, f"non-finite command (thrust {cmd.thrust_norm!r}, "
+                                                           f"rates {tuple(w)!r})")
+                                cmd = None
                     phase = self._phase
             # The flight sequence (the asyncio task: arm, OFFBOARD, disarm) reacts to this state
             # before its setpoint goes out: a condition it waits for that holds now, or a
@@ -401,7 +560,10 @@ class FlightRunner:
             if self.latency_probe is not None and (cmd is not None or phase in _IDLE):
                 self.latency_probe.append(t_sent - s.t_rx)
             if self._logging:
-                self.log.append_values(self._row(s, t, cmd, phase, t_start, t_sent))
+                try:
+                    self.log.append_values(self._row(s, t, cmd, phase, t_start, t_sent))
+                except OSError as exc:  # a full disk: the setpoint is out, the flight goes on
+                    self._log_failed(exc)
         if t_start >= self._tick_due:
             self._early_tick()
 
@@ -585,9 +747,12 @@ class FlightRunner:
             self._pending_abort = _Abort(reason, None)
             self._set_phase(Phase.FAILED, reason)
             return
-        phase = Phase.ABORT_LAND if action == "land" else Phase.ABORT_HOLD
         self._pending_abort = _Abort(reason, action)
         self._stop_setpoints()
+        if action == "none":
+            self._set_phase(Phase.ABORT, f"{reason}: setpoints stopped, nothing to command")
+            return
+        phase = Phase.ABORT_LAND if action == "land" else Phase.ABORT_HOLD
         self._set_phase(phase, f"{reason}: setpoints stopped, commanding {'LAND' if action == 'land' else 'HOLD'}")
 
     def _stop_setpoints(self) -> None:
@@ -600,11 +765,23 @@ class FlightRunner:
         loop.call_soon_threadsafe(lambda: loop.run_in_executor(None, tr.stop_setpoints))
 
     def _interrupt(self, signame: str) -> None:
+        """SIGINT / SIGTERM (in the loop): always an ``INTERRUPT`` event, always acted on.
+
+        The first one while flying ends the flight as ``safety.on_interrupt`` says (Hold /
+        Land, then follow the vehicle down); one while the flight is already being ended (an
+        abort in progress: commanding Hold / Land, following the vehicle down), or a second
+        one, ends it now: no more commands or waits, the log is closed, the exit code says
+        how the flight ended."""
         self._interrupts += 1
-        if self._interrupts > 1:
-            self._event("INTERRUPT", f"second {signame}: ending now")
+        if self._interrupts > 1 or self._ending or self._phase in _ABORT:
+            self._end_now = True
+            self._event("INTERRUPT", f"{'second ' if self._interrupts > 1 else ''}{signame}: ending now"
+                        + (" (the flight was already ending)" if self._interrupts == 1 else ""))
+            if self._end_evt is not None:
+                self._end_evt.set()
             self._notify()
             return
+        self._event("INTERRUPT", f"{signame} received in {self._phase.value}")
         if self._phase is Phase.CONNECT and self._main_task is not None:
             self._interrupted_connect = f"{signame} received"
             self._main_task.cancel()  # nothing flies yet: stop waiting for the heartbeat
@@ -612,8 +789,30 @@ class FlightRunner:
         with self._lock:
             self._begin_abort(f"{signame} received", self.config.safety.on_interrupt)
 
+    async def _nap(self, seconds: float) -> None:
+        """``asyncio.sleep`` that a signal ending the flight cuts short."""
+        evt = self._end_evt
+        if evt is None:
+            await asyncio.sleep(seconds)
+            return
+        try:
+            await asyncio.wait_for(evt.wait(), seconds)
+        except asyncio.TimeoutError:
+            pass
+
+    def _vehicle_lost(self) -> str | None:
+        """``"vehicle lost: no heartbeat for X s"`` once none came for :data:`VEHICLE_LOST_S`."""
+        age = self.transport.heartbeat_age
+        if age > VEHICLE_LOST_S:
+            return f"vehicle lost: no heartbeat for {age:.1f} s"
+        return None
+
     async def _command_mode(self, mode: Mode, why: str) -> bool:
-        """Command a mode until acknowledged (retry every 0.5 s, each failure said); True if accepted."""
+        """Command a mode until acknowledged (retry every 0.5 s, each failure said); True if accepted.
+
+        Bounded: at most ``_MODE_TRIES`` tries, none once the vehicle is lost (no HEARTBEAT
+        for :data:`VEHICLE_LOST_S`, then :attr:`_lost` says so), none after a signal that
+        ends the flight."""
         tries = 0
         while True:
             tries += 1
@@ -622,11 +821,22 @@ class FlightRunner:
                 self._event("COMMAND", f"{mode.name} accepted ({why})" + (f" after {tries} tries" if tries > 1 else ""))
                 return True
             except (LinkTimeout, CommandRejected, LinkError) as exc:
-                self._event("COMMAND", f"{mode.name} not accepted (try {tries}): {exc}; retrying")
-            if self._interrupts > 1:
+                last = tries >= _MODE_TRIES
+                self._event("COMMAND", f"{mode.name} not accepted (try {tries}): {exc}"
+                            + ("" if last else "; retrying"))
+            if self._end_now:
                 return False
-            await asyncio.sleep(0.5)
-            if self._interrupts > 1:
+            lost = self._vehicle_lost()
+            if lost is not None:
+                self._lost = lost
+                self._event("LOST", f"{lost}: giving up commanding {mode.name} after {tries} tries")
+                return False
+            if tries >= _MODE_TRIES:
+                self._lost = f"{mode.name} not accepted in {tries} tries"
+                self._event("COMMAND", f"giving up commanding {mode.name} after {tries} tries")
+                return False
+            await self._nap(0.5)
+            if self._end_now:
                 return False
 
     # ============================================================ asyncio side
@@ -753,30 +963,121 @@ class FlightRunner:
                 elif now > self._confirm_deadline and self._t > self._confirm_deadline_t:
                     reason = (f"OFFBOARD and arming accepted, but the heartbeat says {tr.status.mode}, "
                               f"{'armed' if tr.status.armed else 'disarmed'}")
-            elif (phase in FLYING and tr.status.mode != "OFFBOARD"
-                  and not (phase is Phase.LAND and self._land_from is None)):
-                with self._lock:
-                    if self._phase in FLYING:
-                        self._pending_abort = _Abort(f"the vehicle left OFFBOARD (now {tr.status.mode})", "none")
-                        self._stop_setpoints()
-                        self._set_phase(Phase.ABORT_HOLD if tr.status.mode == "HOLD" else Phase.ABORT_LAND,
-                                        f"the vehicle left OFFBOARD by itself (now {tr.status.mode}): "
-                                        "setpoints stopped, not fighting it")
-                return
+            elif phase in FLYING and not (phase is Phase.LAND and self._land_from is None):
+                st = tr.status
+                if not st.armed and not self._touching_down():
+                    # disarmed in the air (a forced disarm, a kill switch): nothing to command
+                    by = self._disarm_text()
+                    with self._lock:
+                        if self._phase in FLYING:
+                            self._begin_abort("the vehicle disarmed in flight" + (f" ({by})" if by else ""), "none")
+                    return
+                if st.mode != "OFFBOARD":
+                    with self._lock:
+                        if self._phase in FLYING:
+                            self._pending_abort = _Abort(f"the vehicle left OFFBOARD (now {st.mode})", "none")
+                            self._stop_setpoints()
+                            self._set_phase(Phase.ABORT_HOLD if st.mode == "HOLD" else Phase.ABORT_LAND,
+                                            f"the vehicle left OFFBOARD by itself (now {st.mode}): "
+                                            "setpoints stopped, not fighting it")
+                    return
+                reason = self._ground_check(phase, st, now)
             if reason is not None:
                 with self._lock:
                     self._begin_abort(reason, self.config.safety.on_breach)
+        if phase not in _ABORT and self._last_state is not None:
+            self._realtime_check(now, active)
         if self.status_file is not None and now >= self._next_status:
             self._status_line()
             self._next_status = now + (0.5 if _isatty(self.status_file) else 2.0)
 
+    def _touching_down(self) -> bool:
+        """In LAND (our descent), within 15 cm of the ground: a vehicle that disarms now has
+        landed (PX4's auto-disarm), which :meth:`_touched_down` and :meth:`_disarm` handle."""
+        s = self._last_state
+        return self._phase is Phase.LAND and s is not None and s.p[2] > self._z_ground - 0.15
+
+    def _disarm_text(self) -> str:
+        """The vehicle's newest STATUSTEXT about a disarm (``"Disarmed by external command"``),
+        if one came in the last 5 s, else ``""``."""
+        now = time.monotonic()
+        for t, _, text in reversed(self.transport.status.statustext):
+            if now - t > 5.0:
+                break
+            if "disarm" in text.lower():
+                return text
+        return ""
+
+    def _ground_check(self, phase: Phase, st, now: float) -> str | None:
+        """A vehicle that reports ON_GROUND (fresh EXTENDED_SYS_STATE) for ``_GROUND_S`` of
+        wall clock and vehicle time while it should hover or fly the experiment."""
+        s = self._last_state
+        if (phase in (Phase.SETTLE, Phase.EXPERIMENT) and st.landed_state == MAV_LANDED_STATE_ON_GROUND
+                and now - st.extended_time < 1.0 and s is not None):
+            if self._ground_since is None:
+                self._ground_since = (now, s.t)
+                return None
+            w0, t0 = self._ground_since
+            if now - w0 >= _GROUND_S and s.t - t0 >= _GROUND_S:
+                by = self._disarm_text()
+                return (f"the vehicle reports it is on the ground (EXTENDED_SYS_STATE ON_GROUND for "
+                        f"{now - w0:.1f} s) in {phase.value}, at z = {s.p[2]:.2f} m"
+                        + (f" ({by})" if by else ""))
+            return None
+        self._ground_since = None
+        return None
+
+    def _realtime_check(self, now: float, active: bool) -> None:
+        """Vehicle time against wall time, per ``_RT_WINDOW`` (see the module docstring)."""
+        s = self._last_state
+        ref = self._rt_ref
+        if ref is None:
+            self._rt_ref = self._rt_first = (s.t_rx, s.t)
+            return
+        dw = s.t_rx - ref[0]
+        if dw < _RT_WINDOW:
+            return
+        speed = (s.t - ref[1]) / dw
+        self._rt_ref = (s.t_rx, s.t)
+        if time.perf_counter() - s.t_rx > 0.5:
+            return  # no states now: stale telemetry is the watchdog's business, not real time
+        self._rt_windows += 1
+        self._rt_min = min(self._rt_min, speed)
+        exp = self.realtime_speed
+        if exp is not None and speed < _RT_SLOW * exp:
+            self._rt_slow += 1
+            if active and now - self._rt_warned >= 10.0:
+                self._rt_warned = now
+                self._event("REALTIME", f"the vehicle's clock ran at {speed:.2f} x real time over the last "
+                                        f"{dw:.1f} s, {exp:g} x expected: the vehicle (simulator) is not keeping "
+                                        "up; the flight is not what a real-time one would be")
+
+    def realtime_summary(self) -> dict:
+        """What ``summary.json`` records about real time (see the module docstring)."""
+        out: dict = {"speed_expected": self.realtime_speed, "windows_s": _RT_WINDOW,
+                     "windows": self._rt_windows, "slow_windows": self._rt_slow,
+                     "speed_min": self._rt_min if self._rt_windows else None}
+        s, f = self._last_state, self._rt_first
+        if s is not None and f is not None and s.t_rx > f[0]:
+            out["speed_mean"] = (s.t - f[1]) / (s.t_rx - f[0])
+        out["degraded"] = bool(self.realtime_speed is not None and self._rt_slow > 0)
+        return out
+
     def _open_log(self) -> None:
         tr = self.transport
         meta = {"link_info": tr.describe(), **self.meta}
-        self.log = FlightLog(self.config, self.log_root, link=tr.url, transport=tr.name, mock=self.mock, meta=meta)
+        try:
+            self.log = FlightLog(self.config, self.log_root, link=tr.url, transport=tr.name, mock=self.mock,
+                                 meta=meta)
+        except Exception as exc:  # a full disk, a read-only folder: one line, nothing flown
+            err = getattr(exc, "strerror", None) or str(exc)
+            raise _Fail(f"cannot write the flight log under {self.log_root}: {err}") from None
         self._logging = True
         for t, state, msg in self.events:
-            self.log.event(state, msg, t=t)
+            try:
+                self.log.event(state, msg, t=t)
+            except OSError as exc:
+                self._log_failed(exc)
 
     async def run(self) -> RunResult:
         """Fly the flight; never raises for a flight problem (see :class:`RunResult`)."""
@@ -784,6 +1085,7 @@ class FlightRunner:
         self._loop_thread = threading.get_ident()
         self._main_task = asyncio.current_task()
         self._wake = asyncio.Event()
+        self._end_evt = asyncio.Event()
         installed = []
         if self.handle_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -821,14 +1123,12 @@ class FlightRunner:
                 self._event("FAILED", str(exc))
             except (LinkError, CommandRejected) as exc:
                 # a link problem while flying: same as an abort
-                if self._phase in FLYING or self.transport.status.armed:
-                    with self._lock:
-                        self._begin_abort(str(exc), self.config.safety.on_breach)
-                    a = self._pending_abort or _Abort(str(exc), self.config.safety.on_breach)
-                    status, code = await self._handle_abort(a)
-                else:
-                    status, code = f"error: {exc}", 2
-                    self._event("FAILED", str(exc))
+                status, code = await self._abort_on_error(str(exc))
+            except Exception as exc:  # a bug must still end the flight safely, with a summary
+                for block in traceback.format_exception(exc):
+                    for line in block.rstrip("\n").splitlines():
+                        self._event("TRACEBACK", line, quiet=True)
+                status, code = await self._abort_on_error(f"internal error: {type(exc).__name__}: {exc}")
         finally:
             if watchdog is not None:
                 watchdog.cancel()
@@ -844,16 +1144,69 @@ class FlightRunner:
             if self.log is not None:
                 with self._lock:
                     self._logging = False  # a late callback (MAVSDK's thread) must not write
-                    summary = self.log.close(status=status)
+                    try:
+                        summary = dict(self.log.close(status=status) or {})
+                    except Exception as exc:  # the flight's outcome must not be lost with the log
+                        self._log_failed(exc)
+                        summary = {}
                 run_dir = self.log.path
+                summary, code = self._finish_summary(summary, status, code)
             try:
                 await self.transport.close()
             except Exception:
                 pass
         return RunResult(status, code, summary, run_dir, list(self.events))
 
+    async def _abort_on_error(self, reason: str) -> tuple[str, int]:
+        """An error while flying ends as an abort (``safety.on_breach``); before, as an error."""
+        if self._phase in FLYING or self._phase in _ABORT or self.transport.status.armed:
+            with self._lock:
+                self._begin_abort(reason, self.config.safety.on_breach)
+            a = self._pending_abort or _Abort(reason, self.config.safety.on_breach)
+            return await self._handle_abort(a)
+        self._event("FAILED", reason)
+        return f"error: {reason}", 2
+
+    def _finish_summary(self, summary: dict, status: str, code: int) -> tuple[dict, int]:
+        """Add the runner's own facts to the summary (and ``summary.json``): the state rate,
+        real time, what of the log was lost; a completed flight with an incomplete log exits 3."""
+        log = self.log
+        extra: dict = {"state_rate_hz_asked": self.telemetry_hz, "state_rate_hz_flown": self.state_hz_flown,
+                       "realtime": self.realtime_summary()}
+        lost_rows = summary.get("log_lost_rows", getattr(log, "lost_rows", None))
+        lost_events = summary.get("log_lost_events", getattr(log, "lost_events", None))
+        error = summary.get("log_write_error", getattr(log, "write_error", None)) or self._log_error
+        if lost_rows is None and self._log_failures:
+            lost_rows = self._log_failures  # a lower bound: this side counts failed writes only
+        extra["log_lost_rows"] = int(lost_rows or 0)
+        extra["log_lost_events"] = int(lost_events or 0)
+        extra["log_write_error"] = error
+        if self._lost is not None:
+            extra["vehicle_lost"] = self._lost
+        incomplete = bool(extra["log_lost_rows"] or extra["log_lost_events"] or error)
+        if incomplete:
+            extra["log_complete"] = False
+            if code == 0:
+                code = 3
+        summary.update(extra)
+        if log is not None and "status" in summary:  # summary.json was written: add to it
+            update_summary(log.path, extra)
+        return summary, code
+
     async def _handle_abort(self, a: _Abort) -> tuple[str, int]:
-        """Command Hold / Land until acknowledged, then follow the vehicle down (Land)."""
+        """Command Hold / Land until acknowledged, then follow the vehicle down (Land); all
+        bounded (see :meth:`_command_mode`, :meth:`_follow_landing`). Never raises."""
+        self._ending = True
+        try:
+            return await self._handle_abort_steps(a)
+        except Exception as exc:
+            for block in traceback.format_exception(exc):
+                for line in block.rstrip("\n").splitlines():
+                    self._event("TRACEBACK", line, quiet=True)
+            self._event("FAILED", f"while ending the flight: {type(exc).__name__}: {exc}")
+            return f"aborted: {a.reason}; then {type(exc).__name__}: {exc}", 1
+
+    async def _handle_abort_steps(self, a: _Abort) -> tuple[str, int]:
         if a.action in ("land", "hold"):
             mode = Mode.LAND if a.action == "land" else Mode.HOLD
             tr = self.transport
@@ -864,20 +1217,23 @@ class FlightRunner:
                 if not ok:
                     break
                 t_end = time.monotonic() + 3.0
-                while time.monotonic() < t_end and tr.status.mode != mode.name:
-                    await asyncio.sleep(0.05)
-                if tr.status.mode == mode.name or self._interrupts > 1:
+                while time.monotonic() < t_end and tr.status.mode != mode.name and not self._end_now:
+                    await self._nap(0.05)
+                if tr.status.mode == mode.name or self._end_now:
                     break
                 self._event("COMMAND", f"{mode.name} accepted but the heartbeat says {tr.status.mode}; "
                                        "commanding again")
             if ok:
                 self._event("ABORTED", f"vehicle in {tr.status.mode}" if tr.status.mode == mode.name
                             else f"{mode.name} accepted, the heartbeat still says {tr.status.mode}")
-                if mode is Mode.LAND and self._interrupts <= 1:
+                if mode is Mode.LAND and not self._end_now:
                     await self._follow_landing()
         elif a.action == "none":
             pass
-        return f"aborted: {a.reason}", 1
+        status = f"aborted: {a.reason}"
+        if self._lost is not None:
+            status += f"; {self._lost}"
+        return status, 1
 
     async def _follow_landing(self) -> None:
         """After AUTO.LAND: log on until the vehicle disarms (at most 60 s), or until it has
@@ -887,8 +1243,13 @@ class FlightRunner:
         t_end = time.monotonic() + 60.0
         rest_since = None
         commanded = False
-        while time.monotonic() < t_end and tr.status.armed and self._interrupts <= 1:
-            await asyncio.sleep(0.1)
+        while time.monotonic() < t_end and tr.status.armed and not self._end_now:
+            await self._nap(0.1)
+            lost = self._vehicle_lost()
+            if lost is not None:
+                self._lost = lost
+                self._event("LOST", f"{lost}: no longer following the landing")
+                return
             s = self._last_state
             if s is None:
                 continue
@@ -904,8 +1265,8 @@ class FlightRunner:
                 await self._safe_disarm()
                 commanded = True
                 t_dis = time.monotonic() + 3.0  # the heartbeat that says disarmed
-                while tr.status.armed and time.monotonic() < t_dis:
-                    await asyncio.sleep(0.05)
+                while tr.status.armed and time.monotonic() < t_dis and not self._end_now:
+                    await self._nap(0.05)
                 break
         if not tr.status.armed:
             self._event("DISARMED", "landed; disarmed on our command" if commanded
@@ -950,15 +1311,28 @@ class FlightRunner:
         ok = await self._wait(lambda: tr.stats.states - n0 >= 2, 3.0)
         if not ok:
             raise _Fail(f"no state telemetry (ODOMETRY / ATTITUDE_QUATERNION) from {tr.url} within 3 s")
-        s0 = tr.latest_state()
-        n0 = tr.stats.states
-        need_t = max(0.5, 20.0 / hz)
-        ok = await self._wait(lambda: tr.latest_state().t - s0.t >= need_t, 5.0)
-        s1 = tr.latest_state()
-        span = s1.t - s0.t
-        rate = (tr.stats.states - n0) / span if span > 0 else 0.0
-        if not ok or rate < 0.8 * hz:
-            raise _Fail(f"state telemetry at {rate:.0f} Hz (vehicle time), {hz:g} Hz asked for")
+        ok, rate = await self._measure_state_rate(hz)
+        if ok and rate < 0.8 * hz:
+            # a request may have been lost for good, or the link carries less: ask again once
+            self._event("PREFLIGHT", f"state telemetry at {rate:.0f} Hz (vehicle time), {hz:g} Hz asked for: "
+                                     "asking again")
+            try:
+                await tr.request_streams({name: hz for name in tr.state_streams})
+            except LinkError:
+                pass
+            ok, rate = await self._measure_state_rate(hz)
+        floor = state_rate_floor(hz, self.rate_hz)
+        if not ok or rate < floor:
+            raise _Fail(f"state telemetry at {rate:.0f} Hz (vehicle time), {hz:g} Hz asked for "
+                        f"(flown down to {floor:g} Hz)")
+        self.state_hz_flown = round(rate, 1)
+        if rate < 0.8 * hz:
+            st = tr.stats
+            self._event("WARNING", f"the link carries states at {rate:.0f} Hz (vehicle time), not the {hz:g} Hz "
+                                   f"asked for: flying at {rate:.0f} Hz (the control rate follows the states; floor "
+                                   f"{floor:g} Hz). Link so far: {st.states} states, {st.overwritten} replaced "
+                                   f"before use, {st.rx_bad} bad frames (lost or overtaken datagrams, or a vehicle "
+                                   "that does not deliver the rate)")
         # a fresh heartbeat: within 1.5 s of wall clock or of vehicle time (a lockstep simulator
         # slower than real time sends its 1 Hz heartbeat less often in wall-clock terms)
         ok = await self._wait(lambda: (tr.heartbeat_age < 1.5 or self._heartbeat_vehicle_age() < 1.5)
@@ -971,11 +1345,24 @@ class FlightRunner:
         self._event("PREFLIGHT_OK", f"telemetry {rate:.0f} Hz, sensors healthy, mode {tr.status.mode}, "
                                     f"landed_state {tr.status.landed_state}")
 
+    async def _measure_state_rate(self, hz: float) -> tuple[bool, float]:
+        """(enough states came, their rate in vehicle time, Hz) over ``max(0.5, 20 / hz)`` s."""
+        tr = self.transport
+        s0 = tr.latest_state()
+        n0 = tr.stats.states
+        need_t = max(0.5, 20.0 / hz)
+        ok = await self._wait(lambda: tr.latest_state().t - s0.t >= need_t, 5.0)
+        s1 = tr.latest_state()
+        span = s1.t - s0.t
+        rate = (tr.stats.states - n0) / span if span > 0 else 0.0
+        return ok, rate
+
     async def _prestream(self) -> None:
-        self._set_phase(Phase.PRESTREAM, f"idle setpoints at {self.rate_hz:g} Hz before OFFBOARD")
+        hz = min(self.rate_hz, self.state_hz_flown or self.rate_hz)
+        self._set_phase(Phase.PRESTREAM, f"idle setpoints at {hz:g} Hz before OFFBOARD")
         t0 = self._t
         n0 = self.transport.stats.tx_setpoints
-        ok = await self._wait(lambda: self._t - t0 >= 0.5 and self.transport.stats.tx_setpoints - n0 >= 0.5 * self.rate_hz
+        ok = await self._wait(lambda: self._t - t0 >= 0.5 and self.transport.stats.tx_setpoints - n0 >= 0.5 * hz
                               * 0.8, 5.0)
         if not ok:
             raise _Fail("could not stream setpoints for 0.5 s")

@@ -30,9 +30,9 @@ mock FCU stops after each ATTITUDE_QUATERNION until a setpoint answers it). A ve
 streams no ATTITUDE_QUATERNION (none for 0.2 s) is served from ODOMETRY alone, which carries the
 whole state. A sample whose vehicle time is not newer than the last one is not a fresh state
 (one control step per sample). :meth:`PymavlinkLink.request_streams` sends the
-SET_MESSAGE_INTERVAL commands of all streams back to back, so that a vehicle that starts each
-schedule when the command arrives (PX4, the mock) sends the position in the same tick as the
-attitude.
+SET_MESSAGE_INTERVAL commands of the two state streams back to back, so that a vehicle that
+starts each schedule when the command arrives (PX4) sends the position in the same tick as the
+attitude, and matches each ack to its own request (one request or group in flight at a time).
 """
 
 from __future__ import annotations
@@ -61,11 +61,15 @@ from .base import (
     px4_mode_name,
 )
 
-__all__ = ["PymavlinkLink", "COMMAND_TIMEOUT", "COMMAND_RETRIES", "FastCodec"]
+__all__ = ["PymavlinkLink", "COMMAND_TIMEOUT", "COMMAND_RETRIES", "STREAM_RETRIES", "FastCodec"]
 
 #: ack wait per try (s) and number of tries, as MAVSDK's MavlinkCommandSender
 COMMAND_TIMEOUT = 0.5
 COMMAND_RETRIES = 3
+#: tries of each stream set-up request (SET_MESSAGE_INTERVAL): more than a command's, the
+#: flight needs every one and a retry costs only time before arming (30 % uplink loss loses
+#: 3 tries of one request in 2.7 % of the requests, 5 tries in 0.24 %)
+STREAM_RETRIES = 5
 
 _MAV_TYPE_ONBOARD_CONTROLLER = 18
 _MAV_AUTOPILOT_INVALID = 8
@@ -488,24 +492,69 @@ class PymavlinkLink(Transport):
         base = _MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (_MAV_MODE_FLAG_SAFETY_ARMED if self.status.armed else 0)
         await self._command_ok(_MAV_CMD_DO_SET_MODE, (base, mode.main, mode.sub), f"set mode {mode.name}")
 
-    async def set_message_interval(self, name: str, rate_hz: float) -> bool:
+    async def set_message_interval(self, name: str, rate_hz: float, retries: int = COMMAND_RETRIES) -> bool:
         """MAV_CMD_SET_MESSAGE_INTERVAL for one message: ``rate_hz`` > 0, or 0 to stop it (-1 us)."""
         interval = -1.0 if rate_hz <= 0 else 1e6 / float(rate_hz)
         result = await self.command_long(_MAV_CMD_SET_MESSAGE_INTERVAL, (_msg_id(name), interval),
-                                         f"SET_MESSAGE_INTERVAL {name}")
+                                         f"SET_MESSAGE_INTERVAL {name}", retries=retries)
         return result == _MAV_RESULT_ACCEPTED
 
     async def request_streams(self, rates_hz: dict[str, float]) -> dict[str, bool]:
-        """SET_MESSAGE_INTERVAL for all streams at once (sent back to back, acks matched in order)."""
+        """SET_MESSAGE_INTERVAL for each stream, each ack matched to its own request.
+
+        MAVLink's COMMAND_ACK names the command but not its parameters, so the acks of several
+        SET_MESSAGE_INTERVAL in flight at once cannot be told apart: matched first in, first out,
+        a lost request took the ack of the next one as its own (30 % uplink loss: the state
+        stream stayed at its default rate, issue 12). So one request (or one group) of this
+        command is in flight at a time: the state streams (:attr:`state_streams`) go as one
+        group, back to back, so that a vehicle that starts each schedule when the command
+        arrives (PX4) sends the position in the same tick as the attitude; the group's acks
+        are taken in order only when all of them came (PX4 answers each command, in order),
+        otherwise the whole group is sent again (up to ``COMMAND_RETRIES`` times). The other
+        streams follow one at a time, each waiting for its own ack.
+        """
+        group = {n: hz for n, hz in rates_hz.items() if n in self.state_streams}
+        out: dict[str, bool] = {}
+        if group:
+            out.update(await self._set_intervals_group(group))
+        for n, hz in rates_hz.items():
+            if n in group:
+                continue
+            try:
+                out[n] = await self.set_message_interval(n, hz, retries=STREAM_RETRIES)
+            except LinkError:
+                out[n] = False
+        return {n: out[n] for n in rates_hz}
+
+    async def _set_intervals_group(self, rates_hz: dict[str, float], timeout: float = COMMAND_TIMEOUT,
+                                   retries: int = STREAM_RETRIES) -> dict[str, bool]:
+        """SET_MESSAGE_INTERVAL for a few messages sent back to back (one phase); the group is
+        resent whole until an ack came for each request (see :meth:`request_streams`)."""
         names = list(rates_hz)
-        results = await asyncio.gather(*(self.set_message_interval(n, rates_hz[n]) for n in names),
-                                       return_exceptions=True)
-        out = {}
-        for n, r in zip(names, results):
-            if isinstance(r, BaseException) and not isinstance(r, LinkError):
-                raise r
-            out[n] = r is True
-        return out
+        params = [(_msg_id(n), -1.0 if rates_hz[n] <= 0 else 1e6 / float(rates_hz[n])) for n in names]
+        loop = self._loop
+        queue = self._acks.setdefault(_MAV_CMD_SET_MESSAGE_INTERVAL, collections.deque())
+        for attempt in range(retries):
+            if attempt:
+                self.stats.command_retries += 1
+            futs = [loop.create_future() for _ in names]
+            queue.extend(futs)
+            try:
+                for mid, interval in params:
+                    self.send_message(self.mav.command_long_encode(
+                        self.target_system, self.target_component, _MAV_CMD_SET_MESSAGE_INTERVAL, attempt,
+                        float(mid), float(interval), 0.0, 0.0, 0.0, 0.0, 0.0))
+                    self.stats.tx_commands += 1
+                done, _ = await asyncio.wait(futs, timeout=timeout)
+            finally:
+                for f in futs:
+                    if f in queue:
+                        queue.remove(f)
+                    if not f.done():
+                        f.cancel()
+            if len(done) == len(futs):
+                return {n: int(f.result().result) == _MAV_RESULT_ACCEPTED for n, f in zip(names, futs)}
+        return {n: False for n in names}
 
     # ================================================================= input
     def _readable(self) -> None:

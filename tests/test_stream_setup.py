@@ -1,0 +1,72 @@
+"""Stream set-up (SET_MESSAGE_INTERVAL) over a lossy uplink, and flights over links that carry
+fewer states than asked for (issue 12, point 10).
+
+The SET_MESSAGE_INTERVAL commands all have one command id and MAVLink's COMMAND_ACK carries
+no parameter, so an ack cannot say which message it is for. Matched first-in-first-out, a
+lost request took the ack of the next one as its own: with 30 % loss on the uplink the state
+stream stayed at its default rate and preflight refused with a misleading "state telemetry
+at 50 Hz". The pymavlink link now has one request of a kind in flight at a time (the two
+state streams go as one group, back to back, retried as a group until each has its ack).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from _shared import shipped_flight
+from mock_fcu.testing import free_udp_port, start_mock
+from offboard.flight.transport import make_transport
+from offboard.netem import Faults, Relay
+
+REPO = Path(__file__).resolve().parents[1]
+OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+
+#: what the flight runner asks for in preflight at 250 Hz (FlightRunner._preflight)
+_STREAMS = {**{n: 0.0 for n in ("ATTITUDE", "HIGHRES_IMU", "GLOBAL_POSITION_INT", "ODOMETRY", "VFR_HUD",
+                                 "ALTITUDE", "ATTITUDE_TARGET", "TIMESYNC", "GPS_RAW_INT")},
+            "ATTITUDE_QUATERNION": 250.0, "LOCAL_POSITION_NED": 250.0,
+            "SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 10.0, "ACTUATOR_OUTPUT_STATUS": 250.0}
+
+
+async def _setup_over_lossy_uplink(seed: int):
+    port = free_udp_port()
+    relay = Relay(client=("127.0.0.1", port), up=Faults(drop=0.3), down=Faults(), seed=seed)
+    relay.start_thread()
+    mock = start_mock(api_port=relay.vehicle_side_port)
+    link = make_transport("pymavlink", f"udpin://127.0.0.1:{port}")
+    try:
+        await link.connect(10.0)
+        accepted = await link.request_streams(dict(_STREAMS))
+        # the rate the vehicle now sends, in vehicle time, over 1 s of it
+        await asyncio.sleep(0.3)
+        s0, n0 = link.latest_state(), link.stats.states
+        while link.latest_state().t - s0.t < 1.0:
+            await asyncio.sleep(0.05)
+        s1, n1 = link.latest_state(), link.stats.states
+        rate = (n1 - n0) / (s1.t - s0.t)
+        return accepted, rate, relay.stats.up, link.stats.command_retries
+    finally:
+        await link.close()
+        mock.stop()
+        relay.close()
+
+
+@pytest.mark.parametrize("seed", range(5))
+async def test_stream_setup_over_a_lossy_uplink_matches_each_ack_to_its_request(seed):
+    accepted, rate, up, retries = await _setup_over_lossy_uplink(seed)
+    print(f"seed {seed}: uplink {up.dropped}/{up.received} dropped, {retries} retries, "
+          f"states at {rate:.1f} Hz, refused: {[n for n, ok in accepted.items() if not ok]}")
+    assert up.dropped > 0
+    # every request the flight needs answered as accepted (the mock accepts them all; each
+    # request has 5 tries: all 5 of one lost is a 0.3^5 = 0.24 % event) ...
+    need = ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "SYS_STATUS", "EXTENDED_SYS_STATE", "ACTUATOR_OUTPUT_STATUS")
+    assert all(accepted[n] for n in need), accepted
+    assert sum(accepted.values()) >= len(accepted) - 1, accepted
+    # ... and really in force: the state at the rate asked for (the mock's default is 50 Hz)
+    assert rate > 0.9 * 250.0, rate
