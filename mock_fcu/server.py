@@ -3,9 +3,12 @@
 Links (PX4 SITL ``px4-rc.mavlink``): the *offboard API* link binds local port 14580 and
 sends to 127.0.0.1:14540 (MAVSDK's ``udpin://0.0.0.0:14540``) with PX4's "onboard" default
 stream rates; the *GCS* link binds 18570 and sends to 127.0.0.1:14550 with PX4's "normal"
-rates. Each link answers whoever last sent it an accepted message (decodable and, with
-``--signing-key``, correctly signed: garbage cannot divert the telemetry; see
-docs/reliability.md for the input hardening and the drop counters). One plain non-blocking UDP socket
+rates. Each link latches its partner as PX4 does: the sender of the first accepted message
+(decodable, a known id with its CRC right and, with ``--signing-key``, correctly signed)
+gets the replies and the streams for good; messages from other addresses are handled but
+never answered there, so garbage, unknown ids, other senders' valid frames and (with signing)
+unsigned frames cannot divert the telemetry (:meth:`Link.latch`; docs/reliability.md for the
+input hardening and the drop counters). One plain non-blocking UDP socket
 and one pymavlink encoder / decoder per link, in one ``select`` loop; no threads.
 
 Clock: every time field (``time_boot_ms``, ``time_usec``) and every stream schedule is the
@@ -271,8 +274,8 @@ class Link:
     bind, local_port : str, int
         Address and port to bind (0: ephemeral).
     remote : (str, int)
-        Where to send until a client talks to the link; then the sender of the last accepted
-        message (set by :meth:`MockFCU._receive`).
+        Where to send until a client talks to the link; then the latched partner
+        (:meth:`latch`, called by :meth:`MockFCU._receive`).
     sysid : int
     """
 
@@ -285,7 +288,11 @@ class Link:
         self.sock.bind((bind, local_port))
         self.local_port = self.sock.getsockname()[1]
         self.remote = (remote[0], int(remote[1]))
+        #: the latched partner address (None until the first accepted message): see :meth:`latch`
         self.client: tuple | None = None
+        #: accepted messages from an address other than the latched partner (handled, not
+        #: answered: the telemetry stays with the partner)
+        self.other_senders = 0
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.parser = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.parser.robust_parsing = True
@@ -313,9 +320,34 @@ class Link:
         self.pending: collections.deque = collections.deque()
         #: incoming data dropped, by reason: oversized datagrams, undecodable frames / bytes
         #: (one per BAD_DATA chunk pymavlink reports), frames cut short by the datagram's end
-        self.drops = {"oversized": 0, "bad_data": 0, "truncated": 0}
+        self.drops = {"oversized": 0, "bad_data": 0, "truncated": 0, "unknown_id": 0}
         #: several frames per datagram (PX4's UDP transport does so); see Config.bundle
         self.bundle = False
+
+    def latch(self, addr, move: bool = False) -> bool:
+        """Take ``addr`` as the link's partner if it has none yet (or ``move``); True if
+        ``addr`` is it (now).
+
+        PX4 (``MavlinkReceiver::run``, UDP): the link sends to ``127.0.0.1:<remote port>``
+        (``-o``) until the partner is known; the source address of the first datagram
+        received then becomes the partner (``_src_addr``, ``_src_addr_initialized``) for the
+        life of the process, and nothing ever moves it: messages from other addresses are
+        still handled, the replies and the streams go to the partner. The mock latches the
+        same way, but only on an *accepted* message (decodable, of a known id with its CRC
+        right, and correctly signed with ``--signing-key``): garbage, unknown ids and
+        unsigned frames cannot claim the link either (PX4 latches on any first datagram).
+        With signing on, a correctly signed message (not one of PX4's unsigned allow-list,
+        not a replay) moves the partner (``move``): the key is the authority, as it is for who
+        may fly (a key holder restarting on a new port gets the link back); PX4 never moves it.
+        """
+        if self.client is None or (move and addr != self.client):
+            self.client = self.remote = (addr[0], int(addr[1]))
+            log.info("%s link: partner %s:%d", self.name, *self.client)
+            return True
+        if addr == self.client:
+            return True
+        self.other_senders += 1
+        return False
 
     def default_interval(self, mid: int) -> float:
         spec = STREAMS[mid]
@@ -448,11 +480,15 @@ class Link:
                 self.drops["bad_data"] += 1
                 continue
             for m in msgs or ():
-                if m.get_type() != "BAD_DATA":
+                if m.get_type() == "BAD_DATA":
+                    self.drops["bad_data"] += 1
+                elif isinstance(m, mavlink.MAVLink_unknown):
+                    # an id pymavlink has no definition of: its CRC cannot be checked (no
+                    # CRC_EXTRA), so it is noise, not a message (PX4's parser drops it too)
+                    self.drops["unknown_id"] += 1
+                else:
                     self.received += 1
                     out.append((m, addr))
-                else:
-                    self.drops["bad_data"] += 1
             if p.buf_len() > 0:  # a frame cut short at the end of the datagram: discarded
                 self.drops["truncated"] += 1
             return out
@@ -639,6 +675,8 @@ class MockFCU:
                  datagrams_sent=sum(l.datagrams for l in self.links),
                  messages_received=sum(l.received for l in self.links),
                  rx_drops=self.rx_drop_counts(),
+                 partners={l.name: (f"{l.client[0]}:{l.client[1]}" if l.client else None) for l in self.links},
+                 other_senders=sum(l.other_senders for l in self.links),
                  signing=dict(self.signing.counts) if self.signing is not None else None)
         log.info("stats: %s", json.dumps(s))
         if self.cfg.stats_file:
@@ -1106,9 +1144,15 @@ class MockFCU:
                     # (dropped before it can move the reply address below)
                     drops["not_flying_client"] += 1
                     continue
-                # PX4 answers whoever talks to it: the reply address follows the last sender
-                # of an accepted message (with signing on: of a correctly signed one)
-                link.remote = link.client = addr
+                # the first accepted message latches the link's partner, as PX4 does
+                # (Link.latch); with signing on only a correctly signed one (not PX4's unsigned
+                # allow-list). Messages from other addresses are handled, never answered there.
+                if signing is None:
+                    link.latch(addr)
+                elif signing.last_signed:
+                    link.latch(addr, move=True)  # the key is the authority: its holder may take the link
+                elif link.client is not None and addr != link.client:
+                    link.other_senders += 1
                 h = self._handlers.get(msg.get_type())
                 if h is None:
                     continue

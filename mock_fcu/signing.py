@@ -47,6 +47,9 @@ class SigningPolicy:
     def __init__(self, key: bytes, timestamp: int | None = None):
         self.key = bytes(key)
         self.verifier = SignatureVerifier(self.key, timestamp)
+        #: the last message :meth:`accept` saw was correctly signed (only such a message may
+        #: latch a link's partner address: an allowed unsigned RADIO_STATUS may not)
+        self.last_signed = False
         self.counts = {"accepted": 0, "allowed_unsigned": 0, Verdict.UNSIGNED: 0,
                        Verdict.BAD_SIGNATURE: 0, Verdict.REPLAY: 0, Verdict.STALE_STREAM: 0}
 
@@ -58,6 +61,7 @@ class SigningPolicy:
     def accept(self, msg_id: int, frame: bytes) -> bool:
         """True if the message (id, whole raw frame) may be handled."""
         v = self.verifier.check(frame)
+        self.last_signed = v == Verdict.OK
         if v == Verdict.OK:
             self.counts["accepted"] += 1
             return True
