@@ -1,17 +1,31 @@
 """Read a run folder (also one cut off by a crash) and export its time series to CSV.
 
 :func:`read_timeseries` tolerates what a killed writer leaves: a last line without its newline
-(dropped), NUL padding after a power loss (stripped), a line with the wrong number of fields or
-an unparsable number (dropped and counted). :func:`read_run` adds ``flight.toml``,
-``meta.json``, ``summary.json`` (None when missing) and ``events.log``. :func:`export_csv` writes
-the DESIGN.md columns first, in their order (a column the log lacks is NaN), then the log's
-other columns in the log's order; values are copied as the log wrote them (no re-rounding).
+(dropped), NUL padding after a power loss (skipped), a line with the wrong number of fields, an
+unparsable number, bytes that are not UTF-8 or a line longer than :data:`MAX_LINE_BYTES`
+(dropped and counted). It refuses, with a :class:`RunError` naming the file and the reason, what
+is not a flight log's time series at all: not a regular file (a directory, a FIFO, a device),
+larger than :data:`MAX_TIMESERIES_BYTES`, or a first line that is not a header of column names
+with a ``t`` (a binary or UTF-16 file, random bytes, one huge line). The file is read line by
+line, each line at most :data:`MAX_LINE_BYTES`. :func:`read_run` adds ``flight.toml``,
+``meta.json``, ``summary.json`` (None when missing or unreadable) and ``events.log``.
+:func:`export_csv` writes the DESIGN.md columns first, in their order (a column the log lacks is
+NaN), then the log's other columns in the log's order; values are copied as the log wrote them
+(no re-rounding).
+
+Rows the writer could not write (a full disk: ``log_gaps`` in ``summary.json``, see
+:class:`~offboard.flight.log.FlightLog`) are not in the file: the export is the rows that are,
+each whole, with a hole in ``t``; :attr:`Run.gaps` says which time ranges are missing.
 """
 
 from __future__ import annotations
 
+import codecs
 import csv
 import json
+import os
+import re
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,11 +34,25 @@ import numpy as np
 
 from .log import DESIGN_COLUMNS, STRING_COLUMNS
 
-__all__ = ["Run", "RunError", "read_timeseries", "read_run", "export_csv", "experiment_time"]
+__all__ = ["Run", "RunError", "read_timeseries", "read_run", "export_csv", "experiment_time",
+           "MAX_TIMESERIES_BYTES", "MAX_LINE_BYTES"]
+
+#: Largest ``timeseries.csv`` read, bytes: about 22 minutes of rows at 250 Hz (~400 bytes a row).
+#: Read back, a row costs about ten times its size in memory.
+MAX_TIMESERIES_BYTES = 128 * 2**20
+
+#: Longest line of a time series, bytes (a row of the log is about 400, its header about 330).
+MAX_LINE_BYTES = 64 * 1024
+
+#: Largest ``meta.json`` / ``summary.json`` / ``events.log`` read, bytes.
+MAX_SIDE_FILE_BYTES = 16 * 2**20
+
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.]*\Z")
 
 
 class RunError(ValueError):
-    """A folder that is not a readable run (no ``timeseries.csv``, no header)."""
+    """A folder that is not a readable run (no ``timeseries.csv``, no header, not a time
+    series); ``str`` is one line naming the file and the reason."""
 
 
 @dataclass
@@ -51,6 +79,9 @@ class Run:
     config_error : str or None
     events : list of str
         Lines of ``events.log``.
+    gaps : list of (float, float, int)
+        Time ranges (``t`` from, to, s) and row counts the writer could not write (a full
+        disk), from ``summary.json``'s ``log_gaps``; empty without a summary.
     """
 
     path: Path
@@ -64,33 +95,130 @@ class Run:
     config: Any = None
     config_error: str | None = None
     events: list[str] = field(default_factory=list)
+    gaps: list[tuple[float, float, int]] = field(default_factory=list)
 
     @property
     def rows(self) -> int:
         return len(self.raw_rows)
 
 
-def _parse(path: Path) -> tuple[list[str], list[list[str]], int, bool]:
+def _oserr(exc: OSError) -> str:
+    return f"[Errno {exc.errno}] {exc.strerror}" if exc.errno is not None and exc.strerror else str(exc)
+
+
+def _kind(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def _open_regular(path: Path, limit: int):
+    """``path`` opened for binary reading if it is a regular file of at most ``limit`` bytes
+    (a FIFO is not waited on, a device not read); else :class:`RunError`."""
     try:
-        data = path.read_bytes()
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
         raise RunError(f"{path}: no such file") from None
-    text = data.replace(b"\x00", b"").decode("utf-8", errors="replace")
-    truncated = bool(text) and not text.endswith("\n")
-    lines = text.split("\n")
-    # split() leaves "" after the final newline; a truncated file leaves the partial line
-    lines = lines[:-1]
-    if not lines:
-        raise RunError(f"{path}: empty (no header)")
-    header = next(csv.reader([lines[0]]))
-    n = len(header)
-    rows: list[list[str]] = []
-    dropped = 1 if truncated else 0
-    for fields in csv.reader(lines[1:]):
-        if len(fields) != n:
-            dropped += 1
-            continue
-        rows.append(fields)
+    except OSError as exc:
+        raise RunError(f"{path}: cannot be read: {_oserr(exc)}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise RunError(f"{path}: is {_kind(st.st_mode)}, not a regular file")
+        if st.st_size > limit:
+            raise RunError(f"{path}: {st.st_size} bytes, more than the {limit} read at most")
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def _header(path: Path, line: bytes) -> list[str]:
+    """The column names of line 1, or :class:`RunError` saying why it is not a header."""
+    body = line.rstrip(b"\r\n")
+    if body.startswith(codecs.BOM_UTF8):
+        body = body[len(codecs.BOM_UTF8):]
+    if body.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)) or b"\x00" in body:
+        raise RunError(f"{path}: line 1 has NUL bytes (a binary or UTF-16 file?): not a time-series header")
+    try:
+        text = body.decode("utf-8")
+    except UnicodeDecodeError:
+        raise RunError(f"{path}: line 1 is not UTF-8 text: not a time-series header") from None
+    names = text.split(",")
+    for name in names:
+        if not _NAME.match(name):
+            shown = name if len(name) <= 40 else name[:40] + "..."
+            raise RunError(f"{path}: line 1 is not a time-series header (column name {shown!r})")
+    seen = set()
+    for name in names:
+        if name in seen:
+            raise RunError(f"{path}: line 1 names the column {name!r} twice")
+        seen.add(name)
+    if "t" not in seen:
+        raise RunError(f"{path}: line 1 has no 't' column: not a time-series header")
+    return names
+
+
+def _parse(path: Path) -> tuple[list[str], list[list[str]], int, bool]:
+    limit = MAX_LINE_BYTES + 1
+    with _open_regular(path, MAX_TIMESERIES_BYTES) as fh:
+        first = fh.readline(limit)
+        if not first.strip(b"\x00"):
+            raise RunError(f"{path}: empty (no header)")
+        if not first.endswith(b"\n"):
+            if len(first) >= limit:
+                raise RunError(f"{path}: line 1 is longer than {MAX_LINE_BYTES} bytes: not a time-series header")
+            raise RunError(f"{path}: the header line is incomplete (no newline): no rows")
+        header = _header(path, first)
+        n = len(header)
+        rows: list[list[str]] = []
+        dropped = 0
+        truncated = False
+        total = len(first)
+        for line in iter(lambda: fh.readline(limit), b""):
+            total += len(line)
+            if total > MAX_TIMESERIES_BYTES:  # a file that grows while it is read
+                raise RunError(f"{path}: more than the {MAX_TIMESERIES_BYTES} bytes read at most")
+            if not line.endswith(b"\n"):
+                if len(line) >= limit:  # too long: drop it, up to its end
+                    dropped += 1
+                    while line and not line.endswith(b"\n"):
+                        line = fh.readline(limit)
+                        total += len(line)
+                        if total > MAX_TIMESERIES_BYTES:
+                            raise RunError(f"{path}: more than the {MAX_TIMESERIES_BYTES} bytes read at most")
+                    continue
+                if line.strip(b"\x00"):  # the last line, cut off (NULs alone: power-loss padding)
+                    truncated = True
+                    dropped += 1
+                break
+            body = line[:-1]
+            if b"\x00" in body:
+                if body.strip(b"\x00"):
+                    dropped += 1
+                continue
+            try:
+                text = body.decode("utf-8")
+            except UnicodeDecodeError:
+                dropped += 1
+                continue
+            if text.endswith("\r"):
+                text = text[:-1]
+            if '"' in text:
+                try:
+                    fields = next(csv.reader([text]), [])
+                except csv.Error:
+                    dropped += 1
+                    continue
+            else:
+                fields = text.split(",")
+            if len(fields) != n:
+                dropped += 1
+                continue
+            rows.append(fields)
     return header, rows, dropped, truncated
 
 
@@ -146,10 +274,25 @@ def read_timeseries(path: str | Path) -> tuple[list[str], dict[str, np.ndarray],
 
 
 def _json(path: Path) -> dict | None:
+    """A JSON object file, or None (missing, not a regular file, too large, not JSON, not an
+    object)."""
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        with _open_regular(path, MAX_SIDE_FILE_BYTES) as fh:
+            data = json.loads(fh.read(MAX_SIDE_FILE_BYTES).decode("utf-8"))
+    except (OSError, ValueError, RecursionError, RunError):
         return None
+    return data if isinstance(data, dict) else None
+
+
+def _gaps(summary: dict | None) -> list[tuple[float, float, int]]:
+    out = []
+    for g in (summary or {}).get("log_gaps") or []:
+        try:
+            a, b, n = g
+            out.append((float("nan") if a is None else float(a), float("nan") if b is None else float(b), int(n)))
+        except (TypeError, ValueError):
+            continue
+    return out
 
 
 def read_run(run: str | Path, load_config: bool = True) -> Run:
@@ -168,28 +311,35 @@ def read_run(run: str | Path, load_config: bool = True) -> Run:
         Not a folder with a readable ``timeseries.csv``.
     """
     p = Path(run)
-    if p.is_file() and p.name == "timeseries.csv":
-        p = p.parent
-    if not p.is_dir():
-        raise RunError(f"{p}: not a run folder")
-    ts = p / "timeseries.csv"
-    if not ts.is_file():
-        raise RunError(f"{p}: no timeseries.csv (not a run folder)")
+    try:
+        if p.is_file() and p.name == "timeseries.csv":
+            p = p.parent
+        if not p.exists():
+            raise RunError(f"{p}: no such folder (not a run folder)")
+        if not p.is_dir():
+            raise RunError(f"{p}: not a folder (not a run folder)")
+        ts = p / "timeseries.csv"
+        if not ts.exists():
+            raise RunError(f"{p}: no timeseries.csv (not a run folder)")
+    except OSError as exc:  # e.g. a name too long, a loop of symlinks
+        raise RunError(f"{p}: cannot be read: {_oserr(exc)}") from None
     header, rows, dropped, truncated = _parse(ts)
     cols, rows, bad = _columns(header, rows)
     out = Run(path=p, header=header, columns=cols, raw_rows=rows, dropped=dropped + bad,
               truncated=truncated, meta=_json(p / "meta.json"), summary=_json(p / "summary.json"))
+    out.gaps = _gaps(out.summary)
     try:
-        out.events = (p / "events.log").read_text(encoding="utf-8", errors="replace").splitlines()
-    except OSError:
+        with _open_regular(p / "events.log", MAX_SIDE_FILE_BYTES) as fh:
+            out.events = fh.read(MAX_SIDE_FILE_BYTES).decode("utf-8", errors="replace").splitlines()
+    except (OSError, RunError):
         out.events = []
     if load_config and (p / "flight.toml").is_file():
-        from .config import FlightFileError, load_flight
+        from .config import load_flight
 
         try:
             out.config = load_flight(p / "flight.toml", load_airframe=False)
-        except FlightFileError as exc:
-            out.config_error = str(exc)
+        except Exception as exc:  # FlightFileError, or anything a damaged file provokes
+            out.config_error = " ".join(str(exc).split()) or type(exc).__name__
     return out
 
 
@@ -227,12 +377,26 @@ def export_csv(run: str | Path | Run, out: str | Path | None = None) -> Path:
     index = {c: i for i, c in enumerate(r.header)}
     fill = {c: ("" if c in STRING_COLUMNS else "nan") for c in order}
     picks = [index.get(c) for c in order]
+    src = r.path / "timeseries.csv"
+    try:
+        same = dest.exists() and os.path.samefile(dest, src)
+    except OSError:
+        same = False
+    if same:
+        raise RunError(f"{dest}: is the run's own timeseries.csv: not overwritten")
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = dest.with_name(dest.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8", newline="") as fh:
-        w = csv.writer(fh, lineterminator="\n")
-        w.writerow(order)
-        for row in r.raw_rows:
-            w.writerow([row[i] if i is not None else fill[c] for c, i in zip(order, picks)])
-    tmp.replace(dest)
+    try:
+        with open(tmp, "w", encoding="utf-8", newline="") as fh:
+            w = csv.writer(fh, lineterminator="\n")
+            w.writerow(order)
+            for row in r.raw_rows:
+                w.writerow([row[i] if i is not None else fill[c] for c, i in zip(order, picks)])
+        tmp.replace(dest)
+    except BaseException:  # a full disk: no half-written file left behind, the old one kept
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
     return dest
