@@ -21,6 +21,17 @@ hexadecimal characters, or any other text, a passphrase, whose SHA-256 digest is
 Leading / trailing white space (the final newline) is ignored. The same 32 bytes work with
 MAVProxy, QGroundControl (which also hashes a passphrase) and PX4's ``SETUP_SIGNING``.
 
+The file is read by :func:`offboard.userfile.read_text`: a regular file (not a directory, device
+or FIFO) of at most 4 KiB, UTF-8. What it holds must be a plausible key: ONE line (a multi-line
+file such as ``/etc/passwd`` or ``/etc/shadow`` is refused, not hashed into a key), printable
+characters only, a passphrase of at most :data:`PASSPHRASE_MAX` characters. Two things only warn
+(:func:`key_file_warnings`), because a key that works must keep working: a passphrase shorter than
+:data:`PASSPHRASE_MIN` characters (the signature of one captured frame lets anyone try every short
+passphrase offline), and a file that group or others may read or write (ssh refuses such a private
+key; the signing key is a secret shared with the vehicle and the ground station, often provisioned
+by hand on a single-user companion computer, so refusing it would stop a flight for a file mode:
+the warning says ``chmod 600``).
+
 Note the order of the checks: the signature is verified *before* the timestamp is recorded.
 pymavlink 2.4.x (``MAVLink.check_signature``) records the stream timestamp first, so a forged
 frame with a far-future timestamp (no key needed) makes it refuse every genuine frame of
@@ -32,10 +43,10 @@ from __future__ import annotations
 import hashlib
 import struct
 import time
-from pathlib import Path
 
 __all__ = ["KEY_LENGTH", "KEY_FILE_FORMAT", "SIGNATURE_LEN", "IFLAG_SIGNED", "EPOCH_2015",
-           "NEW_STREAM_WINDOW", "KeyFileError", "key_from_text", "key_from_passphrase", "load_key",
+           "NEW_STREAM_WINDOW", "PASSPHRASE_MIN", "PASSPHRASE_MAX", "KeyFileError", "key_from_text",
+           "key_from_passphrase", "load_key", "key_file_warnings",
            "signing_timestamp", "frame_signature_fields", "signature_of", "sign_frame",
            "SignatureVerifier", "Verdict"]
 
@@ -48,6 +59,10 @@ EPOCH_2015 = 1420070400
 NEW_STREAM_WINDOW = 6_000_000
 KEY_FILE_FORMAT = ("a text file with the 32-byte secret as 64 hex characters, or a passphrase "
                    "(its SHA-256 is the key, as MAVProxy's 'signing setup')")
+#: A passphrase shorter than this only warns (guessable offline from one signed frame).
+PASSPHRASE_MIN = 8
+#: Longest passphrase accepted, characters.
+PASSPHRASE_MAX = 1024
 
 
 class KeyFileError(ValueError):
@@ -65,11 +80,22 @@ def key_from_text(text: str) -> bytes:
     Raises
     ------
     KeyFileError
-        Empty text.
+        Empty text, more than one line, a non-printable character, a passphrase longer than
+        :data:`PASSPHRASE_MAX` characters.
     """
     s = text.strip()
     if not s:
         raise KeyFileError("empty signing key")
+    lines = s.splitlines()
+    if len(lines) > 1:
+        raise KeyFileError(f"{len(lines)} lines: a key file holds one line (64 hex characters or a "
+                           "passphrase)")
+    bad = next((i for i, ch in enumerate(s) if not ch.isprintable()), None)
+    if bad is not None:
+        raise KeyFileError(f"non-printable character U+{ord(s[bad]):04X} at position {bad}: not a key "
+                           "or a passphrase")
+    if len(s) > PASSPHRASE_MAX:
+        raise KeyFileError(f"{len(s)} characters, longer than a passphrase ({PASSPHRASE_MAX} at most)")
     if len(s) == 2 * KEY_LENGTH:
         try:
             return bytes.fromhex(s)
@@ -84,16 +110,53 @@ def load_key(path) -> bytes:
     Raises
     ------
     KeyFileError
-        Missing / unreadable / empty file (one-line message naming the file).
+        Missing / unreadable / not a regular file / larger than 4 KiB / not UTF-8 / empty /
+        not one printable line (one-line message naming the file).
     """
+    from offboard.userfile import UserFileError, read_text
+
     try:
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise KeyFileError(f"signing key file {path}: {getattr(exc, 'strerror', None) or exc}") from None
+        text = read_text(path, "signing")
+    except UserFileError as exc:
+        raise KeyFileError(f"signing key file {path}: {exc.reason}") from None
     try:
         return key_from_text(text)
-    except KeyFileError:
-        raise KeyFileError(f"signing key file {path} is empty") from None
+    except KeyFileError as exc:
+        if str(exc) == "empty signing key":
+            raise KeyFileError(f"signing key file {path} is empty") from None
+        raise KeyFileError(f"signing key file {path}: {exc}") from None
+
+
+def key_file_warnings(path) -> list[str]:
+    """Warnings about a key file :func:`load_key` accepts: group / other access, a short passphrase.
+
+    Returns
+    -------
+    list of str
+        One line each (empty when there is nothing to say or the file cannot be read).
+    """
+    import os
+    import stat
+
+    from offboard.userfile import UserFileError, read_text
+
+    out = []
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return out
+    if mode & 0o077:
+        out.append(f"signing key file {path} is accessible by group or others (mode "
+                   f"{stat.S_IMODE(mode):04o}); chmod 600 it")
+    try:
+        s = read_text(path, "signing").strip()
+    except UserFileError:
+        return out
+    is_hex = len(s) == 2 * KEY_LENGTH and all(c in "0123456789abcdefABCDEF" for c in s)
+    if s and not is_hex and len(s) < PASSPHRASE_MIN:
+        out.append(f"signing key file {path}: a passphrase of {len(s)} characters is guessed offline "
+                   f"from one signed frame; use at least {PASSPHRASE_MIN} (or 64 hex characters)")
+    return out
 
 
 def signing_timestamp(unix_time: float | None = None) -> int:

@@ -27,7 +27,6 @@ import difflib
 import json
 import math
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -103,6 +102,8 @@ class Key:
         Allowed values of a string key (empty: any).
     lo, hi : float or None
         Range of a number (each element of a vector); ``lo_open`` / ``hi_open`` exclude the bound.
+    max_len : int or None
+        Longest string accepted, characters (a string key).
     default_text : str
         How the default is shown when it is not a plain value (e.g. ``"= control.rate_hz"``).
     """
@@ -118,6 +119,7 @@ class Key:
     lo_open: bool = False
     hi_open: bool = False
     default_text: str = ""
+    max_len: int | None = None
 
     @property
     def required(self) -> bool:
@@ -137,6 +139,8 @@ class Key:
         """The allowed values, e.g. ``"(0, 1]"`` or ``"hierarchical | geodesic"``."""
         if self.choices:
             return " | ".join(f'"{c}"' for c in self.choices)
+        if self.max_len is not None:
+            return f"at most {self.max_len} characters"
         if self.lo is None and self.hi is None:
             return ""
         lo = "-inf" if self.lo is None else f"{self.lo:g}"
@@ -157,27 +161,56 @@ _TABLE_6_2 = {
 
 LAWS = ("hierarchical", "geodesic")
 
+# Limits on values that would be physically meaningless (each repeated, with its reason, in the
+# help of its key and so in docs/flight_schema.md; checked by flight_from_dict).
+#: Longest ``flight.name``: the run folder ``<name>-<yyyymmddTHHMMSSZ>[-k]`` (name + 17 + a few
+#: characters) must fit NAME_MAX (255 bytes on Linux and macOS file systems) with room to spare.
+NAME_MAX_LEN = 64
+#: Longest ``flight.description`` (a paragraph; it is copied to every run folder and printed).
+DESCRIPTION_MAX_LEN = 1000
+#: Longest path key (PATH_MAX of Linux, 4096 bytes).
+PATH_MAX_LEN = 4096
+#: Longest ``link.url``.
+URL_MAX_LEN = 1024
+#: Most ``[[trajectory.steps]]`` (each one a summary line; a flight of 1 h with a step every
+#: 3.6 s; the issue's 20,000 steps 1 us apart printed 20,006 summary lines).
+MAX_STEPS = 1000
+#: The gyro's measuring range, deg/s: PX4's IMU drivers set the gyros to +-2000 deg/s full
+#: scale (e.g. ICM-20602, ICM-42688-P, BMI088); a larger rate can be neither measured nor flown.
+GYRO_RANGE_DEG_S = 2000.0
+#: Largest omega h of a loop closed once per control step h = 1/control.rate_hz: the usual
+#: rule omega_c h = 0.15-0.5 for sampled control (Astrom & Wittenmark, Computer-Controlled
+#: Systems, ch. 8), the lenient end: a faster loop is not represented by its samples.
+MAX_OMEGA_H = 0.5
+
 #: Every key of a flight file, in file order.
 KEYS: tuple[Key, ...] = (
     # [flight]
     Key("flight.name", "string", REQUIRED, "",
-        "Name of the flight; prefix of the log folder logs/<name>-<UTC time>/ "
-        "(letters, digits, '-', '_', '.')."),
-    Key("flight.description", "string", "", "", "Free text, copied to the log."),
+        "Name of the flight; prefix of the log folder logs/<name>-<UTC time>/: letters, digits, "
+        "'-', '_', '.', starting with a letter or a digit (not a hidden folder, never taken for an "
+        f"option), at most {NAME_MAX_LEN} characters (the folder name, name + 17 characters, must "
+        "fit the file systems' 255-byte NAME_MAX with room).", max_len=NAME_MAX_LEN),
+    Key("flight.description", "string", "", "",
+        f"Free text, copied to the log and printed by `offboard check`; at most "
+        f"{DESCRIPTION_MAX_LEN} characters, no control characters but tab and newline.",
+        max_len=DESCRIPTION_MAX_LEN),
     Key("flight.airframe", "string", "antx", "",
         "Packaged airframe name (offboard/vehicles/airframes/<name>.toml) or path to an airframe "
         "TOML; relative paths are taken from the flight file's folder, then from the current "
-        "folder. Gives mass and T_max (thrust scaling) and the mock's plant."),
+        "folder. Gives mass and T_max (thrust scaling) and the mock's plant. Read as a regular "
+        "file of at most 1 MiB (not a directory, device or FIFO).", max_len=PATH_MAX_LEN),
     Key("flight.duration", "float", REQUIRED, "s",
         "Length of the experiment, counted from the moment the vehicle has settled at the start "
-        "point.", lo=0.0, lo_open=True, hi=3600.0),
+        "point; at least one control period 1/control.rate_hz (no control step otherwise) and at "
+        "most 1 h.", lo=0.0, lo_open=True, hi=3600.0),
     Key("flight.settle_time", "float", 2.0, "s",
         "Time spent hovering at the start point before the experiment begins.", lo=0.0, hi=600.0),
     # [link]
     Key("link.url", "string", "udpin://0.0.0.0:14540", "",
         "MAVLink connection: udpin://HOST:PORT (listen), udpout://HOST:PORT (send to), "
         "tcpin://HOST:PORT, tcpout://HOST:PORT or serial:///dev/DEVICE:BAUD. PX4 SITL's "
-        "offboard link is udpin://0.0.0.0:14540."),
+        "offboard link is udpin://0.0.0.0:14540.", max_len=URL_MAX_LEN),
     Key("link.transport", "string", "pymavlink", "", "MAVLink library used for the link.",
         choices=("pymavlink", "mavsdk")),
     Key("link.target_system", "integer", 1, "", "MAVLink system id of the vehicle.", lo=1, hi=255),
@@ -187,7 +220,11 @@ KEYS: tuple[Key, ...] = (
         "MAVLink 2 signing key file: 64 hex characters (the 32-byte secret) or a passphrase "
         "(its SHA-256 is the key, as MAVProxy). Signs what we send; unsigned or wrongly signed "
         "telemetry is dropped; with --mock the mock gets the same key. pymavlink transport only "
-        "(MAVSDK v4 cannot sign). Relative paths as flight.airframe. See docs/reliability.md."),
+        "(MAVSDK v4 cannot sign). Relative paths as flight.airframe. The file must be a regular "
+        "file of at most 4 KiB holding one line: 64 hex characters, or a passphrase of 8-1024 "
+        "printable characters (a shorter one is guessed offline from one signed frame); a file "
+        "readable by group or others is used with a warning. See docs/reliability.md.",
+        max_len=PATH_MAX_LEN),
     Key("link.telemetry_hz", "float", None, "Hz",
         "Rate asked for ATTITUDE_QUATERNION, ODOMETRY and LOCAL_POSITION_NED.",
         lo=0.0, lo_open=True, hi=1000.0, default_text="same as control.rate_hz"),
@@ -211,22 +248,36 @@ KEYS: tuple[Key, ...] = (
     Key("control.gains", "string", None, "",
         "Gains file written by `offboard tune` (tables [roll] [pitch] [yaw] with Kp Ki Kd N K_bar "
         "K_r). Its values replace control.inner.Kp/Ki/Kd/N and control.hierarchical.K_r. "
-        "Relative paths as flight.airframe. Overridden by --gains (relative to the current folder)."),
+        "Relative paths as flight.airframe. Overridden by --gains (relative to the current folder). "
+        "Read as a regular file of at most 1 MiB.", max_len=PATH_MAX_LEN),
     Key("control.command_filter.omega_n", "float", REQUIRED, "rad/s",
-        "Natural frequency of the geometric command filter (2.37).", lo=0.0, lo_open=True, hi=1000.0),
+        "Natural frequency of the geometric command filter (2.37). At least 1/(xi flight.duration): "
+        "the filter's time constant 1/(xi omega_n) must fit in the experiment (a slower filter "
+        "gives w_d ~ 0; 1e-300 divided by zero in flight); at most pi control.rate_hz, the "
+        "Nyquist frequency of the control rate the filter is stepped at.",
+        lo=0.0, lo_open=True, hi=1000.0),
     Key("control.command_filter.xi", "float", 1.0, "", "Damping ratio of the command filter (2.37).",
         lo=0.0, lo_open=True, hi=10.0),
     Key("control.hierarchical.K_r", "float[3] | float[3][3]", None, "1/s",
         "gamma_R = -vee(skew(K_r R_e)) (Prop. 2.2), diagonal or symmetric matrix; tr(K_r) I - K_r "
         "must be positive definite (equal eigenvalues only warn). Exactly one of K_r, K_bar, "
-        "unless a gains file is given. Table 6.4: [3, 3, 17].", default_text="(one of K_r, K_bar)"),
+        "unless a gains file is given. Table 6.4: [3, 3, 17]. Hierarchical law: the largest "
+        "eigenvalue of K_bar, which is the largest rate |gamma_R| the feedback ever commands "
+        f"(at a 90 deg error), at most {GYRO_RANGE_DEG_S:g} deg/s = "
+        f"{math.radians(GYRO_RANGE_DEG_S):.1f} rad/s (the gyro's range) and at most "
+        f"{MAX_OMEGA_H:g} control.rate_hz (omega h <= {MAX_OMEGA_H:g} for a loop closed once per "
+        "control step); the same for a gains file's K_r.", default_text="(one of K_r, K_bar)"),
     Key("control.hierarchical.K_bar", "float[3]", None, "1/s",
         "Linearized gain K_bar = (tr(K_r) I - K_r)/2 (3.28); converted with K_r = tr(K_bar) I - "
-        "2 K_bar. Table 6.3: [10, 10, 3].", lo=0.0, lo_open=True, default_text="(one of K_r, K_bar)"),
-    Key("control.geodesic.k2", "float", 5.0, "1/s", "Reduced-attitude gain of (4.20); (6.4): 5.",
+        "2 K_bar. Table 6.3: [10, 10, 3]. Bounded as K_r (its largest value is the largest rate "
+        "the feedback commands).", lo=0.0, lo_open=True, default_text="(one of K_r, K_bar)"),
+    Key("control.geodesic.k2", "float", 5.0, "1/s",
+        "Reduced-attitude gain of (4.20); (6.4): 5. Geodesic law: sqrt(k2^2 + 4 k_max^2), the "
+        "largest rate (4.20) commands (gamma = k2 a x c - 2 k (a . v) a, orthogonal parts), is "
+        "bounded as K_r's largest K_bar eigenvalue (gyro range, omega h).",
         lo=0.0, lo_open=True),
-    Key("control.geodesic.k_max", "float", 3.0, "1/s", "k(Psi) at Psi = 0 in (4.21); (6.4): 3.",
-        lo=0.0, lo_open=True),
+    Key("control.geodesic.k_max", "float", 3.0, "1/s",
+        "k(Psi) at Psi = 0 in (4.21); (6.4): 3. Bounded with k2 (see k2).", lo=0.0, lo_open=True),
     Key("control.geodesic.k_min", "float", 0.01, "1/s", "k(Psi) at Psi = 1 in (4.21); (6.4): 0.01; "
         "at most k_max.", lo=0.0),
     Key("control.geodesic.n", "integer", 4, "",
@@ -249,9 +300,16 @@ KEYS: tuple[Key, ...] = (
         "antx: integrator clamped at +-i_limit only (the thesis's inner loop); px4: PX4's "
         "(reduced at large errors, frozen when saturated).", choices=("antx", "px4")),
     Key("control.position.kp", "float[3]", (4.0, 4.0, 4.0), "1/s^2",
-        "Position gain of a = kp e + kd e' + ki int e (2.16).", lo=0.0),
-    Key("control.position.kd", "float[3]", (4.0, 4.0, 4.0), "1/s", "Velocity gain.", lo=0.0),
-    Key("control.position.ki", "float[3]", (0.8, 0.8, 0.8), "1/s^3", "Integral gain.", lo=0.0),
+        "Position gain of a = kp e + kd e' + ki int e (2.16); > 0 (0 has no restoring force: it "
+        "flew with a 239 cm mean error). Per axis the closed loop of the double integrator, "
+        "s^3 + kd s^2 + kp s + ki, must be stable (kd kp > ki, Routh-Hurwitz) and slower than the "
+        "attitude loop it commands: every root of magnitude below the attitude loop's tilt gain "
+        "(hierarchical: the smaller roll / pitch eigenvalue of K_bar, 10 in Table 6.3; geodesic: "
+        "k2). The defaults' roots: 0.27, 1.17, 2.56 rad/s.", lo=0.0, lo_open=True),
+    Key("control.position.kd", "float[3]", (4.0, 4.0, 4.0), "1/s",
+        "Velocity gain; > 0 (kd = 0 leaves the loop undamped). See kp.", lo=0.0, lo_open=True),
+    Key("control.position.ki", "float[3]", (0.8, 0.8, 0.8), "1/s^3",
+        "Integral gain; >= 0 and below kd kp (see kp).", lo=0.0),
     Key("control.position.i_limit", "float", 2.0, "m s", "Clamp of each position-error integral.",
         lo=0.0),
     Key("control.position.tilt_max_deg", "float", 45.0, "deg", "Largest tilt of the thrust vector.",
@@ -275,15 +333,21 @@ KEYS: tuple[Key, ...] = (
     Key("trajectory.start_yaw_deg", "float", 0.0, "deg", "Yaw setpoint at the start point.",
         lo=-360.0, hi=360.0),
     Key("trajectory.takeoff_speed", "float", 1.0, "m/s",
-        "Speed of the take-off ramp (vertical climb, then the horizontal leg).", lo=0.0, lo_open=True,
-        hi=5.0),
+        "Speed of the take-off ramp (vertical climb, then the horizontal leg); at least 0.05 m/s "
+        "(the 12 m diagonal of a 6 x 12 m hall in 4 min; a slower ramp never ends in practice).",
+        lo=0.05, hi=5.0),
     Key("trajectory.smoothing", "float", 0.0, "s",
         "steps: time constant tau of a critically damped 2nd-order prefilter 1/(tau s + 1)^2 on "
-        "the position steps (analytic v_d, a_d); 0 = ideal steps as (6.5).", lo=0.0, hi=10.0),
+        "the position steps (analytic v_d, a_d); 0 = ideal steps as (6.5); otherwise at least "
+        "one control period (a shorter prefilter is an ideal step at the control rate, and its "
+        "a_d ~ 1/tau^2 overflows).", lo=0.0, hi=10.0),
     Key("trajectory.yaw_smoothing", "float", 0.0, "s",
-        "steps: the same prefilter on the yaw steps; 0 = ideal steps as (6.5).", lo=0.0, hi=10.0),
+        "steps: the same prefilter on the yaw steps; 0 = ideal steps as (6.5); otherwise at least "
+        "one control period.", lo=0.0, hi=10.0),
     Key("trajectory.steps[].t", "float", REQUIRED, "s",
-        "Time of the step after the experiment start (strictly increasing, < flight.duration).",
+        "Time of the step after the experiment start (< flight.duration), at least one control "
+        "period 1/control.rate_hz after the previous step (closer steps are one step at the "
+        f"control rate); at most {MAX_STEPS} steps (one summary line each).",
         lo=0.0),
     Key("trajectory.steps[].position", "float[3]", None, "m",
         "NED setpoint from t on.", default_text="(previous setpoint)"),
@@ -304,12 +368,14 @@ KEYS: tuple[Key, ...] = (
         lo=-360.0, hi=360.0),
     Key("trajectory.circle.spinup", "float", 0.0, "s",
         "The angular rate ramps from 0 to omega over this time (quintic smoothstep); 0 starts "
-        "at full rate. Tracking metrics are taken after the spin-up.", lo=0.0, hi=60.0),
+        "at full rate; otherwise at least one control period. Tracking metrics are taken after the "
+        "spin-up.", lo=0.0, hi=60.0),
     # [safety]
     Key("safety.max_tilt_deg", "float", 70.0, "deg", "Abort when the tilt exceeds this.",
         lo=0.0, lo_open=True, hi=180.0),
-    Key("safety.max_rate_deg_s", "float", 900.0, "deg/s", "Abort when |w| exceeds this.",
-        lo=0.0, lo_open=True),
+    Key("safety.max_rate_deg_s", "float", 900.0, "deg/s",
+        f"Abort when |w| exceeds this; at most {GYRO_RANGE_DEG_S:g} deg/s, the gyro's range "
+        "(a larger rate is never measured).", lo=0.0, lo_open=True, hi=GYRO_RANGE_DEG_S),
     Key("safety.telemetry_timeout", "float", 0.25, "s",
         "Abort when the newest attitude or position sample is older than this.", lo=0.0,
         lo_open=True, hi=10.0),
@@ -983,6 +1049,12 @@ class _Reader:
         if t == "string":
             if not isinstance(raw, str):
                 raise self.err(shown, f"expected a string, got {_describe(raw)}")
+            if spec.max_len is not None and len(raw) > spec.max_len:
+                raise self.err(shown, f"{len(raw)} characters, more than the {spec.max_len} allowed")
+            bad = next((i for i, ch in enumerate(raw) if ch not in "\t\n"
+                        and (ord(ch) < 32 or 127 <= ord(ch) < 160)), None)
+            if bad is not None:
+                raise self.err(shown, f"control character U+{ord(raw[bad]):04X} at position {bad}")
             if spec.choices and raw not in spec.choices:
                 what = shown.rsplit(".", 1)[-1]
                 sugg = difflib.get_close_matches(raw, spec.choices, n=1)
@@ -1111,13 +1183,18 @@ def _set_dotted(data: dict, dotted: str, value: Any) -> None:
 
 
 def _resolve_file(value: str, base_dir: Path | None) -> Path | None:
-    """A relative path from the flight file's folder, then from the current folder."""
+    """A relative path from the flight file's folder, then from the current folder.
+
+    Anything that exists counts (a directory, a device, a FIFO too): the file's reader
+    (:mod:`offboard.userfile`) then says what is wrong with it rather than "not found"."""
+    from offboard.userfile import existing
+
     p = Path(value).expanduser()
     if p.is_absolute():
-        return p if p.is_file() else None
+        return p if existing(p) else None
     for base in ([base_dir] if base_dir is not None else []) + [Path.cwd()]:
         q = (base / p)
-        if q.is_file():
+        if existing(q):
             return q.resolve()
     return None
 
@@ -1209,18 +1286,14 @@ def load_flight(path: str | Path, overrides: Mapping[str, Any] | None = None, *,
     FlightFileError
         ``"FILE: KEY: REASON"`` for every refused file (see the module docstring).
     """
+    from offboard.userfile import UserFileError, read_toml
+
     src = str(path)
     try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise FlightFileError(src, "file", "flight file not found") from None
-    except IsADirectoryError:
-        raise FlightFileError(src, "file", "is a directory, not a flight file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise FlightFileError(src, "file", f"not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise FlightFileError(src, "file", f"cannot read: {exc}") from None
+        data = read_toml(path, "flight")
+    except UserFileError as exc:
+        reason = "flight file not found" if exc.reason == "not found" else exc.reason
+        raise FlightFileError(src, "file", reason) from None
     return flight_from_dict(data, source=src, base_dir=Path(path).resolve().parent,
                             overrides=overrides, load_airframe=load_airframe)
 
@@ -1255,8 +1328,9 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     # [flight]
     t = _table(data, "flight")
     name = r.value(t, "name", "flight.name")
-    if not re.fullmatch(r"[A-Za-z0-9_.\-]+", name):
-        raise r.err("flight.name", f"{name!r} is not a folder name (use letters, digits, '-', '_', '.')")
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.\-]*", name):
+        raise r.err("flight.name", f"{name!r} is not a folder name (use letters, digits, '-', '_', '.', "
+                                   "starting with a letter or a digit)")
     airframe_value = r.value(t, "airframe", "flight.airframe")
     flight = FlightSection(
         name=name,
@@ -1381,7 +1455,7 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     )
     key_value = r.value(t, "signing_key", "link.signing_key")
     if key_value is not None:
-        from offboard.signing import KeyFileError, load_key
+        from offboard.signing import KeyFileError, key_file_warnings, load_key
 
         key_path = _resolve_file(key_value, base)
         if key_path is None:
@@ -1390,6 +1464,7 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
             load_key(key_path)
         except KeyFileError as exc:
             raise r.err("link.signing_key", str(exc)) from None
+        warnings.extend(f"{source}: link.signing_key: warning: {w}" for w in key_file_warnings(key_path))
         if link.transport != "pymavlink":
             raise r.err("link.signing_key", "MAVSDK v4 cannot sign MAVLink 2 messages; use "
                                             'link.transport = "pymavlink"')
@@ -1416,7 +1491,8 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
                                                 f"telemetry periods at {link.telemetry_hz:g} Hz")
 
     # [trajectory]
-    trajectory = _trajectory(data, r, flight, safety)
+    trajectory = _trajectory(data, r, flight, safety, 1.0 / rate_hz)
+    _check_physical_limits(r, flight, control, trajectory)
 
     # [mock]
     t = _table(data, "mock")
@@ -1450,7 +1526,7 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
 
 
 def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
-                safety: SafetyConfig) -> TrajectoryConfig:
+                safety: SafetyConfig, dt: float) -> TrajectoryConfig:
     t = _table(data, "trajectory")
     kind = r.value(t, "kind", "trajectory.kind")
     start = r.value(t, "start", "trajectory.start")
@@ -1488,12 +1564,18 @@ def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
     if kind == "steps":
         if not steps_raw:
             raise r.err("trajectory.steps", "kind = \"steps\" needs at least one [[trajectory.steps]]")
+        if len(steps_raw) > MAX_STEPS:
+            raise r.err("trajectory.steps", f"{len(steps_raw)} steps, more than the {MAX_STEPS} allowed "
+                                            "(one summary line each)")
         pos, yaw, t_prev = start, start_yaw, -math.inf
         for i, st in enumerate(steps_raw):
             pre = f"trajectory.steps[{i}]"
             ts = r.value(st, "t", "trajectory.steps[].t", shown=f"{pre}.t")
             if ts <= t_prev:
                 raise r.err(f"{pre}.t", f"{ts:g} s is not after the previous step ({t_prev:g} s)")
+            if ts - t_prev < dt * (1.0 - 1e-9):
+                raise r.err(f"{pre}.t", f"{ts:g} s is {ts - t_prev:g} s after the previous step, less than "
+                                        f"one control period (1/control.rate_hz = {dt:g} s)")
             if ts >= flight.duration:
                 raise r.err(f"{pre}.t", f"{ts:g} s is not before the end of the experiment "
                                         f"(flight.duration = {flight.duration:g} s)")
@@ -1530,6 +1612,78 @@ def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
             raise r.err(key, f"z = {p[2]:g} m is not above the ground (NED: z < -0.1 m is at least "
                              "10 cm up)")
     return traj
+
+
+def _check_physical_limits(r: _Reader, flight: FlightSection, control: ControlConfig,
+                           trajectory: TrajectoryConfig) -> None:
+    """Refuse values that pass their key's range but mean nothing physically (see the keys' help).
+
+    Each bound is derived from the control period ``h = 1/control.rate_hz``, the gyro's range
+    (:data:`GYRO_RANGE_DEG_S`) or the cascade structure of the law (position loop slower than
+    the attitude loop it commands); only the law that flies is checked against its bounds.
+    """
+    h = control.dt
+    rate_hz = control.rate_hz
+    # durations: at least one control period
+    if flight.duration < h:
+        raise r.err("flight.duration", f"{flight.duration:g} s is shorter than one control period "
+                                       f"(1/control.rate_hz = {h:g} s)")
+    for key, v in (("trajectory.smoothing", trajectory.smoothing),
+                   ("trajectory.yaw_smoothing", trajectory.yaw_smoothing),
+                   ("trajectory.circle.spinup", trajectory.circle.spinup if trajectory.circle else 0.0)):
+        if 0.0 < v < h:
+            raise r.err(key, f"{v:g} s is neither 0 nor at least one control period "
+                             f"(1/control.rate_hz = {h:g} s)")
+    # command filter (2.37): time constant within the experiment, below the Nyquist frequency
+    cf = control.command_filter
+    key = "control.command_filter.omega_n"
+    tau_f = 1.0 / (cf.xi * cf.omega_n) if cf.xi * cf.omega_n > 0.0 else math.inf
+    if tau_f > flight.duration:
+        raise r.err(key, f"{cf.omega_n:g} rad/s gives the filter a time constant 1/(xi omega_n) = "
+                         f"{tau_f:.3g} s, longer than the experiment (flight.duration = "
+                         f"{flight.duration:g} s): its w_d would stay ~0")
+    nyquist = math.pi * rate_hz
+    if cf.omega_n > nyquist:
+        raise r.err(key, f"{cf.omega_n:g} rad/s is above the Nyquist frequency of the control rate "
+                         f"(pi control.rate_hz = {nyquist:.4g} rad/s)")
+    # attitude loop: the largest rate the feedback commands, and its tilt bandwidth
+    w_gyro = math.radians(GYRO_RANGE_DEG_S)
+    w_sampled = MAX_OMEGA_H * rate_hz
+    w_max = min(w_gyro, w_sampled)
+    why = (f"the gyro's range {GYRO_RANGE_DEG_S:g} deg/s = {w_gyro:.1f} rad/s" if w_gyro <= w_sampled
+           else f"{MAX_OMEGA_H:g} control.rate_hz = {w_sampled:g} 1/s (omega h <= {MAX_OMEGA_H:g})")
+    if control.law == "hierarchical" and control.hierarchical is not None:
+        K_bar = np.asarray(_kr_to_kbar(control.hierarchical.K_r_matrix), dtype=float)
+        K_bar = np.diag(K_bar) if K_bar.ndim == 1 else K_bar
+        lam = float(np.max(np.linalg.eigvalsh((K_bar + K_bar.T) / 2)))
+        key = {"K_bar": "control.hierarchical.K_bar", "gains file": "control.gains"}.get(
+            control.hierarchical.source, "control.hierarchical.K_r")
+        if lam > w_max:
+            raise r.err(key, f"largest K_bar eigenvalue {lam:.4g} 1/s: the feedback would command up to "
+                             f"{lam:.4g} rad/s (at a 90 deg error), above {why}")
+        w_att = float(np.min(np.linalg.eigvalsh((K_bar[:2, :2] + K_bar[:2, :2].T) / 2)))
+        att_txt = f"the tilt gain of K_bar (smaller roll / pitch eigenvalue) {w_att:.4g} 1/s"
+    else:
+        g = control.geodesic
+        w_geo = math.hypot(g.k2, 2.0 * g.k_max)
+        if w_geo > w_max:
+            raise r.err("control.geodesic.k2", f"sqrt(k2^2 + 4 k_max^2) = {w_geo:.4g} rad/s, the largest rate "
+                                               f"(4.20) commands, is above {why}")
+        w_att = g.k2
+        att_txt = f"the geodesic tilt gain k2 = {w_att:g} 1/s"
+    # position loop (2.16) per axis: s^3 + kd s^2 + kp s + ki stable and slower than the attitude
+    p = control.position
+    for i, axis in enumerate("xyz"):
+        kp, kd, ki = p.kp[i], p.kd[i], p.ki[i]
+        if not kd * kp > ki:
+            raise r.err(f"control.position.ki[{i}]", f"{axis}: ki = {ki:g} is not below kd kp = {kd * kp:g}: "
+                                                     "the position loop s^3 + kd s^2 + kp s + ki is unstable "
+                                                     "(Routh-Hurwitz)")
+        fastest = float(np.max(np.abs(np.roots([1.0, kd, kp, ki]))))
+        if fastest >= w_att:
+            raise r.err(f"control.position.kp[{i}]", f"{axis}: the position loop (kp {kp:g}, kd {kd:g}, ki {ki:g}) "
+                                                     f"has a root at {fastest:.4g} rad/s, not slower than the "
+                                                     f"attitude loop it commands ({att_txt})")
 
 
 def _deepcopy(v):

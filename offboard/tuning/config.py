@@ -35,7 +35,6 @@ reason, e.g. ``tuning/antx.toml: roll.W_S.hf: must be > mag (got 0.5 <= 1)``.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -353,17 +352,12 @@ def load_tuning(path: str | Path) -> TuningConfig:
         Naming the file, the key and the reason (missing file, TOML syntax, missing or unknown
         key, wrong type, out-of-range value, non-monotonic weight, ...).
     """
+    from offboard.userfile import UserFileError, read_toml
+
     p = Path(path)
     src = str(p)
     try:
-        with open(p, "rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise TuningError(src, "<file>", "file not found") from None
-    except IsADirectoryError:
-        raise TuningError(src, "<file>", "is a directory, not a tuning file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise TuningError(src, "<file>", f"not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise TuningError(src, "<file>", f"cannot read: {exc.strerror or exc}") from None
+        data = read_toml(p, "tuning")  # a regular file of at most 1 MiB, UTF-8, TOML
+    except UserFileError as exc:
+        raise TuningError(src, "<file>", "file not found" if exc.reason == "not found" else exc.reason) from None
     return tuning_from_dict(data, source=src, base_dir=p.parent)

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import math
 import time
-import tomllib
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -298,17 +297,14 @@ def read_gains(path: str | Path) -> dict:
     GainsError
         Missing file, bad TOML, a missing axis or key, or a non-finite / non-positive gain.
     """
+    from offboard.userfile import UserFileError, read_toml
+
     p = Path(path)
     src = str(p)
     try:
-        with open(p, "rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise GainsError(src, "<file>", "file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise GainsError(src, "<file>", f"not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise GainsError(src, "<file>", f"cannot read: {exc.strerror or exc}") from None
+        doc = read_toml(p, "gains")  # a regular file of at most 1 MiB, UTF-8, TOML
+    except UserFileError as exc:
+        raise GainsError(src, "<file>", "file not found" if exc.reason == "not found" else exc.reason) from None
     for axis in AXES:
         tbl = doc.get(axis)
         if not isinstance(tbl, dict):
@@ -409,9 +405,13 @@ def read_qgc_params(path: str | Path) -> dict:
     """Read a QGroundControl ``.params`` file: ``name -> (value, type, vehicle_id, component_id)``.
 
     Comment (``#``) and blank lines are skipped; a data line must have five tab-separated fields.
+    The file is read by :func:`offboard.userfile.read_text` (a regular UTF-8 file of at most
+    1 MiB); any refusal is a ``ValueError`` ``"PATH: REASON"``.
     """
+    from offboard.userfile import read_text
+
     out = {}
-    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+    for n, line in enumerate(read_text(path, "params").splitlines(), 1):
         if not line.strip() or line.startswith("#"):
             continue
         f = line.split("\t")

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
+import io
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -551,10 +551,15 @@ def _plant(r: _Reader, tbl: dict, key: str) -> control.StateSpace:
         path = Path(fname)
         if not path.is_absolute() and r.base_dir is not None:
             path = r.base_dir / path
-        if not path.is_file():
-            raise r.err(f"{key}.mat", f"file not found: {path}")
+        from offboard.userfile import UserFileError, read_bytes
+
         try:
-            content = scipy.io.loadmat(str(path))
+            raw = read_bytes(path, "mat")  # a regular file of at most 64 MiB, read once
+        except UserFileError as exc:
+            raise r.err(f"{key}.mat", f"file not found: {path}" if exc.reason == "not found"
+                        else f"{path}: {exc.reason}") from None
+        try:
+            content = scipy.io.loadmat(io.BytesIO(raw))
         except NotImplementedError:
             raise r.err(f"{key}.mat", f"{path}: MATLAB v7.3 (HDF5) files are not supported; save with -v7") from None
         except Exception as exc:  # scipy raises ValueError / TypeError / OSError on bad files
@@ -681,14 +686,11 @@ def load_airframe(path: str | Path | None = None) -> Airframe:
 
 
 def _load_file(path: Path) -> Airframe:
+    from offboard.userfile import UserFileError, read_toml
+
     src = str(path)
     try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise AirframeError(src, "<file>", "file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise AirframeError(src, "<file>", f"not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise AirframeError(src, "<file>", f"cannot read: {exc}") from None
+        data = read_toml(path, "airframe")  # a regular file of at most 1 MiB, UTF-8, TOML
+    except UserFileError as exc:
+        raise AirframeError(src, "<file>", "file not found" if exc.reason == "not found" else exc.reason) from None
     return airframe_from_dict(data, source=src, base_dir=path.parent)

@@ -1,0 +1,251 @@
+"""The one reader of files named by the user: regular files only, bounded, UTF-8, one-line errors.
+
+Every file the project reads because a user named it (a flight, a gains file, an airframe and
+its ``.mat`` plant, a tuning file, a signing key, a QGroundControl ``.params`` file, a chapter 5
+scenario) goes through :func:`read_bytes` / :func:`read_text` / :func:`read_toml`, so a hostile
+or mistaken path gives one line saying why, never a hang, an unbounded read or a traceback:
+
+* the path is resolved (symlinks followed) and ``os.stat``-ed: a directory, a character or
+  block device (``/dev/zero``, ``/dev/urandom``), a FIFO or a socket is refused by its kind;
+* the file is opened with ``O_NONBLOCK`` (opening a FIFO swapped in after the ``stat`` does not
+  wait for a writer; on a regular file the flag does nothing) and ``os.fstat``-ed again, so what
+  is read is what was checked (no time-of-check / time-of-use gap);
+* at most ``limit + 1`` bytes are read, whatever ``st_size`` says (``/proc`` files report 0,
+  a file may grow while it is read): a larger file is refused, not truncated;
+* text must be UTF-8; the error names the byte offset of the first bad byte (and says so when
+  the file is UTF-16: its byte-order mark). A UTF-8 byte-order mark (Windows Notepad) is skipped;
+* TOML must parse (:mod:`tomllib`), and nest at most :data:`MAX_TOML_DEPTH` levels: tomllib is
+  recursive and raises ``RecursionError`` on arrays nested a few thousand deep, and so would
+  every recursive walk of the parsed document.
+
+Size limits (:data:`LIMITS`), chosen per kind with a wide margin over what the project writes:
+
+========== ========= ===============================================================
+kind       limit     why
+========== ========= ===============================================================
+flight     1 MiB     the largest shipped flight is 4 KB; 1000 steps (the limit) ~ 80 KB
+gains      1 MiB     ``offboard tune`` writes ~5 KB (three axes, plants and weights)
+airframe   1 MiB     the ANT-X airframe is 5 KB; transfer functions / small matrices
+tuning     1 MiB     the shipped tuning file is 2 KB
+scenario   1 MiB     chapter 5 scenario, 2 KB
+params     1 MiB     a full PX4 parameter dump (~1500 parameters) is ~90 KB
+mat        64 MiB    a PBSID ``.mat`` plant: a few matrices, but identified models of
+                     high order with their data can reach megabytes
+signing    4 KiB     64 hex characters or a one-line passphrase (at most 1024 characters)
+========== ========= ===============================================================
+
+:class:`UserFileError` carries ``path`` and ``reason``; each loader turns it into its own
+``FILE: KEY: REASON`` error (``FlightFileError``, ``GainsError``, ``AirframeError``,
+``TuningError``, ``KeyFileError``).
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import stat
+import tomllib
+from typing import Any
+
+__all__ = ["UserFileError", "LIMITS", "MAX_TOML_DEPTH", "read_bytes", "read_text", "read_toml",
+           "parse_toml", "toml_depth", "describe_limit", "decode_utf8", "existing"]
+
+MiB = 1 << 20
+
+#: Largest file accepted, bytes, by kind (see the module docstring).
+LIMITS: dict[str, int] = {
+    "flight": MiB,
+    "gains": MiB,
+    "airframe": MiB,
+    "tuning": MiB,
+    "scenario": MiB,
+    "params": MiB,
+    "mat": 64 * MiB,
+    "signing": 4096,
+}
+
+#: Deepest nesting of tables / arrays accepted in a TOML file (a flight file needs 4:
+#: ``control.hierarchical.K_r`` as a 3x3 matrix; a gains file 4 with its weights).
+MAX_TOML_DEPTH = 32
+
+
+class UserFileError(ValueError):
+    """A user's file that cannot be used; ``str`` is ``"PATH: REASON"`` (one line)."""
+
+    def __init__(self, path: str | os.PathLike, reason: str):
+        self.path, self.reason = str(path), reason
+        super().__init__(f"{self.path}: {reason}")
+
+
+def describe_limit(n: int) -> str:
+    """``1048576 -> "1 MiB"``, ``4096 -> "4 KiB"``."""
+    if n % MiB == 0:
+        return f"{n // MiB} MiB"
+    if n % 1024 == 0:
+        return f"{n // 1024} KiB"
+    return f"{n} bytes"
+
+
+def _kind_of(mode: int) -> str | None:
+    """Why a file of this ``st_mode`` is refused, or None for a regular file."""
+    if stat.S_ISREG(mode):
+        return None
+    if stat.S_ISDIR(mode):
+        return "is a directory, not a file"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "is a device, not a regular file"
+    if stat.S_ISFIFO(mode):
+        return "is a FIFO (named pipe), not a regular file"
+    if stat.S_ISSOCK(mode):
+        return "is a socket, not a regular file"
+    return "is not a regular file"
+
+
+def _os_reason(exc: OSError) -> str:
+    if isinstance(exc, FileNotFoundError):
+        return "not found"
+    if isinstance(exc, PermissionError):
+        return "permission denied"
+    if isinstance(exc, NotADirectoryError):
+        return "not found (a folder in the path is a file)"
+    if exc.errno == errno.ENAMETOOLONG:
+        return "the file name is too long"
+    if exc.errno == errno.ELOOP:
+        return "too many levels of symbolic links"
+    return f"cannot read: {exc.strerror or exc}"
+
+
+def read_bytes(path: str | os.PathLike, kind: str, limit: int | None = None) -> bytes:
+    """The content of a regular file of at most ``limit`` bytes (default ``LIMITS[kind]``).
+
+    Raises
+    ------
+    UserFileError
+        ``"not found"``, ``"permission denied"``, ``"is a directory, not a file"``, ``"is a
+        device, not a regular file"``, ``"is a FIFO (named pipe), not a regular file"``,
+        ``"larger than 1 MiB (N bytes)"``, ...
+    """
+    limit = LIMITS[kind] if limit is None else int(limit)
+    p = os.fspath(path)
+    if isinstance(p, bytes):  # pragma: no cover - the CLI gives str
+        p = os.fsdecode(p)
+    if "\0" in p:
+        raise UserFileError(path, "the file name contains a NUL character")
+    if not p:
+        raise UserFileError(path, "empty file name")
+    try:
+        st = os.stat(p)  # follows symlinks: a link to /dev/zero is a device
+    except OSError as exc:
+        raise UserFileError(path, _os_reason(exc)) from None
+    why = _kind_of(st.st_mode)
+    if why:
+        raise UserFileError(path, why)
+    if st.st_size > limit:
+        raise UserFileError(path, f"larger than {describe_limit(limit)} ({st.st_size} bytes); "
+                                  f"not a {kind} file")
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0) \
+        | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(p, flags)
+    except OSError as exc:
+        raise UserFileError(path, _os_reason(exc)) from None
+    try:
+        st2 = os.fstat(fd)  # what was opened, which may not be what was stat-ed
+        why = _kind_of(st2.st_mode)
+        if why:
+            raise UserFileError(path, why)
+        chunks: list[bytes] = []
+        n = 0
+        while n <= limit:
+            try:
+                b = os.read(fd, min(1 << 16, limit + 1 - n))
+            except OSError as exc:
+                raise UserFileError(path, _os_reason(exc)) from None
+            if not b:
+                break
+            chunks.append(b)
+            n += len(b)
+        if n > limit:
+            raise UserFileError(path, f"larger than {describe_limit(limit)}; not a {kind} file")
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
+
+
+def decode_utf8(data: bytes, path: str | os.PathLike) -> str:
+    """``data`` as UTF-8 text (a leading UTF-8 byte-order mark dropped).
+
+    Raises
+    ------
+    UserFileError
+        ``"not UTF-8 text: byte 0xff at offset 5"`` (``"... (a UTF-16 byte-order mark: save the
+        file as UTF-8)"`` for UTF-16).
+    """
+    if data.startswith(b"\xef\xbb\xbf"):
+        data = data[3:]
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        reason = f"not UTF-8 text: byte 0x{data[exc.start]:02x} at offset {exc.start}"
+        if data[:2] in (b"\xff\xfe", b"\xfe\xff"):
+            reason += " (a UTF-16 byte-order mark: save the file as UTF-8)"
+        raise UserFileError(path, reason) from None
+
+
+def read_text(path: str | os.PathLike, kind: str, limit: int | None = None) -> str:
+    """:func:`read_bytes` decoded as UTF-8 (see :func:`decode_utf8`)."""
+    return decode_utf8(read_bytes(path, kind, limit), path)
+
+
+def toml_depth(doc: Any) -> int:
+    """Deepest nesting of tables and arrays in a parsed TOML document (iterative: no recursion)."""
+    deepest = 0
+    stack = [(doc, 0)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, dict):
+            items = v.values()
+        elif isinstance(v, list):
+            items = v
+        else:
+            continue
+        d += 1
+        deepest = max(deepest, d)
+        if d > MAX_TOML_DEPTH:
+            return d
+        stack.extend((x, d) for x in items)
+    return deepest
+
+
+def parse_toml(text: str, path: str | os.PathLike) -> dict:
+    """Parse TOML text; every failure (syntax, nesting too deep) is one :class:`UserFileError`."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UserFileError(path, f"not valid TOML: {' '.join(str(exc).split())}") from None
+    except RecursionError:
+        raise UserFileError(path, f"not valid TOML here: arrays or tables nested more than "
+                                  f"{MAX_TOML_DEPTH} deep") from None
+    except (ValueError, TypeError, MemoryError) as exc:  # pragma: no cover - tomllib's own bugs
+        raise UserFileError(path, f"not valid TOML: {type(exc).__name__}: {exc}") from None
+    if toml_depth(doc) > MAX_TOML_DEPTH:
+        raise UserFileError(path, f"not valid TOML here: arrays or tables nested more than "
+                                  f"{MAX_TOML_DEPTH} deep")
+    return doc
+
+
+def read_toml(path: str | os.PathLike, kind: str, limit: int | None = None) -> dict:
+    """Read a TOML file of the given kind: :func:`read_text` then :func:`parse_toml`."""
+    return parse_toml(read_text(path, kind, limit), path)
+
+
+def existing(path: str | os.PathLike) -> bool:
+    """True when something (of any kind) is at ``path``, following symlinks; for path lookup
+    that lets :func:`read_bytes` say what is wrong with a directory or a device instead of
+    ``"not found"``."""
+    try:
+        os.stat(path)
+        return True
+    except (OSError, ValueError):
+        return False
+
