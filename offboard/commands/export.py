@@ -9,6 +9,11 @@ Reads ``RUN/timeseries.csv`` (also one cut off by a crash: a truncated last line
 (``t, x, y, z, ..., motor4, mode``) and the extra columns after; the CSV's path is the last
 line printed. ``--metrics`` also prints the indices of chapter 6 (Eq. (6.2), (6.6), (6.7),
 rotor saturation) recomputed from the log, as JSON.
+
+Rows the log could not write (a full disk) are named on stderr by their time range; the CSV
+holds the rows that were written, each whole. A file that is not a flight log's time series
+(binary, UTF-16, one huge line, a FIFO or a device, too large) is one line and exit 2; nothing
+is overwritten.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import sys
 
 from offboard.cli import CommandError
 
-__all__ = ["register", "run"]
+__all__ = ["register", "run", "gaps_note"]
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -47,12 +52,18 @@ def run(args: argparse.Namespace) -> int:
         r = read_run(args.run, load_config=args.metrics)
     except RunError as exc:
         raise CommandError(str(exc)) from None
+    ts = r.path / "timeseries.csv"
+    if r.rows == 0 and r.dropped:
+        raise CommandError(f"{ts}: no readable row ({r.dropped} damaged line(s) dropped): not a flight log")
     if r.truncated or r.dropped:
         print(f"offboard export: note: {r.dropped} incomplete line(s) dropped"
               + (" (the log ends mid-line: the writer stopped while writing)" if r.truncated else ""),
               file=sys.stderr)
     if r.summary is None:
         print("offboard export: note: no summary.json (the flight did not end normally)", file=sys.stderr)
+    note = gaps_note(r)
+    if note:
+        print(f"offboard export: note: {note}", file=sys.stderr)
     if args.metrics:
         from offboard.flight.metrics import summarize
 
@@ -63,11 +74,29 @@ def run(args: argparse.Namespace) -> int:
         if r.config is not None and r.meta is not None and not r.meta.get("mock", True):
             af = r.meta.get("airframe")
             sat = af.get("rotors", {}).get("saturation") if isinstance(af, dict) else None
-        print(json.dumps(summarize(r.columns, r.config, saturation=sat), indent=2))
+            sat = sat if isinstance(sat, (int, float)) and not isinstance(sat, bool) else None
+        try:
+            metrics = summarize(r.columns, r.config, saturation=sat)
+        except Exception as exc:  # hostile values must not end in a traceback
+            raise CommandError(f"{ts}: the indices cannot be computed: {type(exc).__name__}: {exc}") from None
+        print(json.dumps(metrics, indent=2, default=str))
     try:
         path = export_csv(r, args.out)
+    except RunError as exc:
+        raise CommandError(str(exc)) from None
     except OSError as exc:
         raise CommandError(f"cannot write {args.out or 'the CSV'}: {exc}") from None
     print(f"{r.rows} rows, {len(r.header)} columns")
     print(path)
     return 0
+
+
+def gaps_note(r) -> str | None:
+    """One line on the rows the writer could not write (``Run.gaps``), or None."""
+    if not r.gaps:
+        return None
+    lost = sum(n for _, _, n in r.gaps)
+    spans = ", ".join(f"t = {a:.3f} .. {b:.3f} s ({n})" for a, b, n in r.gaps[:5])
+    more = f" and {len(r.gaps) - 5} more" if len(r.gaps) > 5 else ""
+    return (f"{lost} rows were not logged (the log disk refused them; the CSV has a hole there): "
+            f"{spans}{more}")

@@ -12,6 +12,7 @@ prints their paths, one a line. ``--all`` draws the whole flight, not only the e
 from __future__ import annotations
 
 import argparse
+import sys
 
 from offboard.cli import CommandError
 
@@ -42,12 +43,25 @@ def run(args: argparse.Namespace) -> int:
     from offboard.flight.export import RunError, read_run
     from offboard.flight.plot import plot_run
 
+    from offboard.commands.export import gaps_note
+
     try:
         r = read_run(args.run)
     except RunError as exc:
         raise CommandError(str(exc)) from None
+    ts = r.path / "timeseries.csv"
     if r.rows == 0:
-        raise CommandError(f"{r.path}: the log has no rows to plot")
-    for path in plot_run(r, args.out, all_phases=args.all, dpi=args.dpi):
+        why = f" ({r.dropped} damaged line(s) dropped)" if r.dropped else ""
+        raise CommandError(f"{ts}: the log has no rows to plot{why}")
+    note = gaps_note(r)
+    if note:
+        print(f"offboard plot: note: {note}", file=sys.stderr)
+    try:
+        paths = plot_run(r, args.out, all_phases=args.all, dpi=args.dpi)
+    except OSError as exc:
+        raise CommandError(f"cannot write the figures: {exc}") from None
+    except Exception as exc:  # hostile values (inf, NaN everywhere) must not end in a traceback
+        raise CommandError(f"{ts}: cannot be plotted: {type(exc).__name__}: {exc}") from None
+    for path in paths:
         print(path)
     return 0
