@@ -15,15 +15,34 @@ The flight writes ``logs/<flight>-<UTC time>/`` (flight.toml, meta.json, timeser
 events.log, summary.json) and the CSV export, then prints the summary (yaw overshoot, max |x|,
 mean / RMS position error, rotor saturation time) and, as its LAST line, the run folder.
 
-Exit codes: 0 flight completed; 1 aborted (the vehicle was commanded to Hold or Land, see the
-log); 2 an error before flying (one line on stderr: a refused flight file, no heartbeat, a
-preflight check that failed); 130 interrupted before the flight started.
+Exit codes:
+
+- 0 flight completed, log complete;
+- 1 aborted (the vehicle was commanded to Hold or Land, disarmed in flight, left OFFBOARD,
+  was lost; ``summary.json`` says why);
+- 2 an error before flying (one line on stderr: a refused flight file or option, a log folder
+  that cannot be written, no heartbeat, a preflight check that failed); nothing was flown;
+- 3 flight completed, but its log is incomplete (it could not be written, e.g. a full disk:
+  one WARNING line during the flight, ``log_lost_rows`` / ``log_lost_events`` in the summary
+  when it could be written). A lab scripting flights wants this apart from 0: the flight
+  itself is fine and need not be flown again for safety, but its data are not whole and a
+  script that collects results must not take them as such; apart from 1, because nothing
+  went wrong in the air;
+- 130 interrupted before the flight started.
+
+The mock's work folder (ready file, output, statistics) is
+``$TMPDIR/offboard-mock-<pid of offboard fly>-XXXX``, removed at the end of the flight; one
+left behind by a killed ``offboard fly`` (SIGKILL) is removed by the next ``offboard fly
+--mock`` once both its owner and its mock have exited. The mock's output and statistics are
+copied into the run folder, and its real-time figures (``missed_deadline_frac``,
+``speed_asked``, ``speed_achieved``, ``degraded``) go into ``summary.json`` (``mock_realtime``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import signal
@@ -36,7 +55,11 @@ from pathlib import Path
 
 from offboard.cli import CommandError
 
-__all__ = ["register", "run", "MockFCU", "free_udp_port", "format_summary"]
+__all__ = ["register", "run", "MockFCU", "free_udp_port", "format_summary", "clean_stale_mock_dirs",
+           "MOCK_DIR_PREFIX"]
+
+#: prefix of the mock's work folder in the temporary directory (``<prefix><owner pid>-XXXX``)
+MOCK_DIR_PREFIX = "offboard-mock-"
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -222,6 +245,130 @@ class MockFCU:
         return p.returncode
 
 
+def _pid_alive(pid) -> bool:
+    try:
+        pid = int(pid)
+    except (TypeError, ValueError):
+        return False
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's process
+    except OSError:
+        return False
+    return True
+
+
+def clean_stale_mock_dirs(tmpdir: str | Path | None = None, min_age: float = 60.0) -> list[Path]:
+    """Remove the mock work folders that a killed ``offboard fly`` left behind; returns them.
+
+    A folder ``offboard-mock-<pid>-XXXX`` is stale when the ``offboard fly`` of that pid has
+    exited and so has its mock (the pid in its ``mock_ready.json``; the mock outlives a
+    killed client by its orphan grace and still writes its statistics there). A folder of
+    the older form ``offboard-mock-XXXX`` (no owner pid) is stale when its mock has exited
+    and it is older than ``min_age`` s.
+    """
+    root = Path(tmpdir or tempfile.gettempdir())
+    removed = []
+    try:
+        candidates = list(root.glob(MOCK_DIR_PREFIX + "*"))
+    except OSError:
+        return removed
+    now = time.time()
+    for d in candidates:
+        try:
+            if not d.is_dir() or d.is_symlink() or d.stat().st_uid != os.getuid():
+                continue
+            owner = d.name[len(MOCK_DIR_PREFIX):].split("-", 1)[0]
+            mock_pid = None
+            try:
+                mock_pid = json.loads((d / "mock_ready.json").read_text(encoding="utf-8")).get("pid")
+            except (OSError, ValueError, AttributeError):
+                pass
+            if mock_pid is not None and _pid_alive(mock_pid):
+                continue
+            if owner.isdigit():
+                if _pid_alive(owner):
+                    continue
+            elif now - d.stat().st_mtime < min_age:
+                continue
+            shutil.rmtree(d, ignore_errors=True)
+            removed.append(d)
+        except OSError:
+            continue
+    return removed
+
+
+def _positive_seconds(name: str, value) -> float:
+    """A finite, positive number of seconds (at most a day), or a one-line CommandError."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise CommandError(f"{name}: expected a number of seconds, not {value!r}") from None
+    if not math.isfinite(v) or v <= 0.0 or v > 86400.0:
+        raise CommandError(f"{name}: expected a finite number of seconds in (0, 86400], not {value!r}")
+    return v
+
+
+def _prepare_logs(path, cfg=None) -> Path:
+    """The ``--logs`` folder, ready to write in (created if needed), or a one-line CommandError.
+
+    :func:`offboard.flight.log.prepare_log_root` decides where it exists (and warns when the
+    free space is less than the flight is expected to write); this is the same check for a
+    log module without it."""
+    from offboard.flight import log as flight_log
+
+    prepare = getattr(flight_log, "prepare_log_root", None)
+    if prepare is not None:
+        error = getattr(flight_log, "LogRootError", OSError)
+        kw = {}
+        estimate = getattr(flight_log, "estimate_log_bytes", None)
+        if estimate is not None and cfg is not None:
+            try:  # take-off, settle, experiment, landing: the experiment and settle time + 30 s
+                kw["need_bytes"] = estimate(cfg.control.rate_hz, cfg.flight.duration + cfg.flight.settle_time + 30.0)
+            except (ValueError, TypeError, AttributeError):
+                pass
+        try:
+            try:
+                return Path(prepare(path, **kw))
+            except TypeError:
+                return Path(prepare(path))
+        except error as exc:
+            raise CommandError(" ".join(str(exc).split())) from None
+    p = Path(path)
+    try:
+        if p.exists() and not p.is_dir():
+            raise CommandError(f"--logs {path}: not a folder")
+        p.mkdir(parents=True, exist_ok=True)
+        probe = p / f".offboard-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise CommandError(f"--logs {path}: cannot write there ({exc.strerror or exc})") from None
+    return p
+
+
+def _mock_realtime(stats_path: Path) -> dict | None:
+    """The mock's real-time figures from its statistics file (fields may be missing)."""
+    try:
+        stats = json.loads(Path(stats_path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(stats, dict):
+        return None
+    out = {}
+    for k in ("missed_deadline_frac", "speed_asked", "speed_achieved", "degraded", "realtime_factor",
+              "lockstep", "lockstep_timeouts"):
+        v = stats.get(k)
+        if isinstance(v, bool) or (isinstance(v, (int, float)) and math.isfinite(v)):
+            out[k] = v
+    return out
+
+
 # --------------------------------------------------------------------------------- summary
 def _num(v, fmt: str = "%.1f") -> str:
     return "n/a" if v is None else fmt % v
@@ -245,6 +392,24 @@ def format_summary(summary: dict, config, transport: str, status: str) -> list[s
     lines.append(f"  rotor saturation   {_num(sat_t, '%.2f')} s, up to {summary.get('max_rotors_saturated', 'n/a')} "
                  f"rotors at once (limit {summary.get('saturation', 'n/a')} T_max, "
                  f"peak {_num(summary.get('max_rotor_thrust_pct'))} %)")
+    asked, flown = summary.get("state_rate_hz_asked"), summary.get("state_rate_hz_flown")
+    if asked and flown and flown < 0.8 * asked:
+        lines.append(f"  state rate         {flown:g} Hz flown, {asked:g} Hz asked for (the link carried no more)")
+    rt = summary.get("realtime") or {}
+    mrt = summary.get("mock_realtime") or {}
+    if rt.get("degraded") or mrt.get("degraded"):
+        parts = []
+        if rt.get("speed_mean") is not None and rt.get("speed_expected"):
+            parts.append(f"vehicle clock at {rt['speed_mean']:.2f} x real time, {rt['speed_expected']:g} x expected")
+        if mrt.get("missed_deadline_frac") is not None:
+            parts.append(f"mock missed {100.0 * mrt['missed_deadline_frac']:.2f} % of its physics deadlines")
+        if mrt.get("speed_achieved") is not None and mrt.get("speed_asked") is not None:
+            parts.append(f"mock speed {mrt['speed_achieved']:.2f} x of {mrt['speed_asked']:g} x asked")
+        lines.append(f"  real time          DEGRADED: {'; '.join(parts) or 'see summary.json'}")
+    lost_r, lost_e = summary.get("log_lost_rows") or 0, summary.get("log_lost_events") or 0
+    if lost_r or lost_e or summary.get("log_write_error"):
+        lines.append(f"  log                INCOMPLETE: {lost_r} rows and {lost_e} events lost "
+                     f"({summary.get('log_write_error') or 'write error'})")
     return lines
 
 
@@ -253,9 +418,11 @@ def run(args: argparse.Namespace) -> int:
     """Fly ``args.flight``; returns the exit code (see the module docstring)."""
 
     from offboard.flight.config import FlightFileError, load_flight, overrides_from_args
-    from offboard.flight.runner import FlightRunner, run_event_loop
+    from offboard.flight.runner import FlightRunner, run_event_loop, update_summary
     from offboard.flight.transport import LinkError, make_transport
 
+    connect_timeout = _positive_seconds("--connect-timeout", args.connect_timeout)
+    mock_timeout = _positive_seconds("--mock-timeout", args.mock_timeout)
     overrides = overrides_from_args(args)
     try:
         cfg = load_flight(args.flight, overrides)
@@ -263,6 +430,7 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(" ".join(str(exc).split())) from None
     for w in cfg.warnings:
         print(f"offboard fly: {w}", file=sys.stderr)
+    logs = _prepare_logs(args.logs, cfg)  # before anything starts: a bad --logs is one line, exit 2
 
     mock = None
     tmp = None
@@ -276,11 +444,12 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_term)
     try:
         if args.mock:
+            clean_stale_mock_dirs()
             port = free_udp_port()
             url = f"udpin://127.0.0.1:{port}"
-            tmp = tempfile.mkdtemp(prefix="offboard-mock-")
+            tmp = tempfile.mkdtemp(prefix=f"{MOCK_DIR_PREFIX}{os.getpid()}-")
             mock = MockFCU(cfg, port, tmp)
-            ready = mock.start(args.mock_timeout)
+            ready = mock.start(mock_timeout)
             meta["mock_fcu"] = {"argv": mock.argv, "pid": mock.proc.pid, "ready": ready}
         else:
             url = cfg.link.url
@@ -293,8 +462,13 @@ def run(args: argparse.Namespace) -> int:
             from offboard.signing import load_key
 
             transport.setup_signing(load_key(cfg.link.signing_key))
-        runner = FlightRunner(cfg, transport, args.logs, mock=bool(args.mock), meta=meta,
-                              connect_timeout=args.connect_timeout, landing=args.landing)
+        # how fast the vehicle's clock must run: a vehicle 1 x, a mock its --speed, lockstep: any
+        if args.mock:
+            speed = None if cfg.mock.lockstep else float(cfg.mock.speed)
+        else:
+            speed = 1.0
+        runner = FlightRunner(cfg, transport, logs, mock=bool(args.mock), meta=meta,
+                              connect_timeout=connect_timeout, landing=args.landing, realtime_speed=speed)
         result = run_event_loop(runner.run())
         signal.signal(signal.SIGTERM, on_term)
     finally:
@@ -307,6 +481,15 @@ def run(args: argparse.Namespace) -> int:
                         shutil.copy(src, Path(run_dir) / src.name)
                     except OSError:
                         pass
+                mrt = _mock_realtime(mock.stats_path)
+                if mrt is not None:
+                    result.summary["mock_realtime"] = mrt
+                    update_summary(run_dir, {"mock_realtime": mrt})
+                    if mrt.get("degraded"):
+                        print("offboard fly: warning: the mock FCU did not keep real time "
+                              f"(missed_deadline_frac {mrt.get('missed_deadline_frac', 'n/a')}, speed "
+                              f"{mrt.get('speed_achieved', 'n/a')} x of {mrt.get('speed_asked', 'n/a')} x asked): "
+                              "the flight is not what a real-time one would be", file=sys.stderr)
             if code not in (None, 0, -signal.SIGTERM) and run_dir is not None:
                 print(f"offboard fly: the mock FCU exited with code {code}: {mock.tail()}", file=sys.stderr)
         if tmp is not None:
@@ -333,5 +516,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"  csv                {csv_path}")
     if result.exit_code == 2:
         print(f"offboard fly: error: {result.status.removeprefix('error: ')}", file=sys.stderr)
+    elif result.exit_code == 3:
+        sm = result.summary
+        print(f"offboard fly: warning: the flight completed but its log is incomplete "
+              f"({sm.get('log_lost_rows', 0)} rows, {sm.get('log_lost_events', 0)} events lost: "
+              f"{sm.get('log_write_error') or 'write error'}); exit code 3", file=sys.stderr)
     print(result.run_dir)
     return result.exit_code

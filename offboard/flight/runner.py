@@ -415,6 +415,19 @@ class FlightRunner:
             self._clear_status()
             print(f"[{self._t:8.3f}] {'WARNING':<11} {msg}", file=self.status_file, flush=True)
 
+    def _log_warning(self, message: str) -> None:
+        """:class:`FlightLog`'s warning (the disk refused a write): one WARNING line."""
+        if self._log_error is None:
+            self._log_error = str(message)
+        self.events.append((self._t, "WARNING", message))
+        if self.status_file is not None:
+            self._clear_status()
+            try:
+                print(f"[{self._t:8.3f}] {'WARNING':<11} log: {message} (the flight goes on)",
+                      file=self.status_file, flush=True)
+            except (OSError, ValueError):
+                pass
+
     def _control_failed(self, exc: BaseException | None, what: str) -> None:
         """The control step raised or gave a non-finite command: abort at once (lock held).
 
@@ -1066,12 +1079,14 @@ class FlightRunner:
     def _open_log(self) -> None:
         tr = self.transport
         meta = {"link_info": tr.describe(), **self.meta}
+        kw = {"warn": self._log_warning} if "warn" in _flightlog_params() else {}
         try:
             self.log = FlightLog(self.config, self.log_root, link=tr.url, transport=tr.name, mock=self.mock,
-                                 meta=meta)
-        except Exception as exc:  # a full disk, a read-only folder: one line, nothing flown
-            err = getattr(exc, "strerror", None) or str(exc)
-            raise _Fail(f"cannot write the flight log under {self.log_root}: {err}") from None
+                                 meta=meta, **kw)
+        except OSError as exc:  # a full disk, a read-only folder: one line, nothing flown
+            raise _Fail(f"cannot write the flight log under {self.log_root}: {exc.strerror or exc}") from None
+        except Exception as exc:  # FlightLog's own one-line error (LogRootError)
+            raise _Fail(" ".join(str(exc).split()) or type(exc).__name__) from None
         self._logging = True
         for t, state, msg in self.events:
             try:
@@ -1450,6 +1465,15 @@ class FlightRunner:
             raise _Abort("the vehicle refused to disarm on the ground", "land")
         await self._wait(lambda: not tr.status.armed, 2.0)
         self._set_phase(Phase.DISARMED, "flight complete")
+
+
+def _flightlog_params() -> frozenset:
+    import inspect
+
+    try:
+        return frozenset(inspect.signature(FlightLog).parameters)
+    except (TypeError, ValueError):
+        return frozenset()
 
 
 def _isatty(f) -> bool:
