@@ -278,11 +278,14 @@ def test_fly_on_a_full_log_disk_lands_with_one_warning_and_counts_the_loss(tmpfs
                        capture_output=True, text=True, timeout=180)
     err = p.stderr
     assert "Traceback" not in err and "OSError" not in err, err[-3000:]
-    # stderr has the status lines; the lines of offboard itself (not the flight file's warnings):
-    # the log failure and the CSV export that does not fit either
-    said = [ln for ln in err.splitlines() if ln.startswith("offboard") and str(flight) not in ln]
-    assert 1 <= len(said) <= 3, said
-    assert "log write failed" in err
+    # stderr has the status lines (the runner prints the log's warning as a WARNING event) and
+    # the lines of offboard itself (not the flight file's warnings): the free space below the
+    # estimate, the CSV export that does not fit either, the exit status, maybe a real-time one
+    lines = err.splitlines()
+    assert sum("log write failed at t=" in ln for ln in lines) == 1, err
+    said = [ln for ln in lines if ln.startswith("offboard") and str(flight) not in ln]
+    assert 2 <= len(said) <= 5, said
+    assert any(f"--logs {root}: 0.20 MiB free" in ln for ln in said), said
     run = Path(p.stdout.strip().splitlines()[-1])
     assert run.parent == root
     events = (run / "events.log").read_text()

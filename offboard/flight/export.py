@@ -37,9 +37,10 @@ from .log import DESIGN_COLUMNS, STRING_COLUMNS
 __all__ = ["Run", "RunError", "read_timeseries", "read_run", "export_csv", "experiment_time",
            "MAX_TIMESERIES_BYTES", "MAX_LINE_BYTES"]
 
-#: Largest ``timeseries.csv`` read, bytes: about 22 minutes of rows at 250 Hz (~400 bytes a row).
-#: Read back, a row costs about ten times its size in memory.
-MAX_TIMESERIES_BYTES = 128 * 2**20
+#: Largest ``timeseries.csv`` read, bytes: about 11 minutes of rows at 250 Hz (~400 bytes a row).
+#: Read back, a row costs about nine times its size in memory (a 128 MiB file of 296,000 rows
+#: took 1.19 GB peak RSS and 37 s on a loaded 2-core machine), hence the limit.
+MAX_TIMESERIES_BYTES = 64 * 2**20
 
 #: Longest line of a time series, bytes (a row of the log is about 400, its header about 330).
 MAX_LINE_BYTES = 64 * 1024

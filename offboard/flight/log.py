@@ -15,6 +15,24 @@ written and flushed to the operating system in one batch at least every ``flush_
 (0.1 s) of wall time, so a killed process (SIGKILL, power kept) loses at most the last
 0.1 s and, at worst, leaves a truncated last line; :meth:`close` also ``os.fsync``\\ s the files.
 :mod:`offboard.flight.export` reads such a folder (truncated last line, no ``summary.json``).
+
+A full or failing disk (issue 12) never ends the flight: no write of a row or an event and not
+:meth:`FlightLog.close` raises ``OSError``. The first failure is one warning line (stderr, or
+the ``warn`` callable) and a ``LOG`` event; the batch that failed is dropped and counted
+(:attr:`FlightLog.lost_rows`, its time range in ``log_gaps``), and so is every batch after it
+*without a system call* until ``retry_interval`` (1 s) has passed: then one write is tried,
+so a disk that frees up takes rows again within a second, and a disk that stays full costs one
+failed ``write`` a second, not 250. A short write (a full disk takes part of a batch) is cut
+back (``ftruncate``) to the last whole line, so the file never holds half a row. Events that
+the disk refuses wait in memory, in order, and go out with the next write that succeeds. The
+run folder holds a space reserve (``.space-reserve``, :data:`RESERVE_BYTES`) that
+:meth:`close` deletes before it writes the last events and ``summary.json``: a disk filled by
+the rows still gets the summary, which records what was lost (``log_lost_rows``,
+``log_lost_events``, ``log_write_error``, ``log_gaps``, ``summary_written``).
+
+Before a flight, :func:`prepare_log_root` checks the log root (``--logs``): a writable directory
+(not a file, a device, ``/proc`` or ``/sys``) with at least :data:`MIN_FREE_BYTES` free, and
+warns when the free space is below :func:`estimate_log_bytes` of the flight.
 """
 
 from __future__ import annotations
