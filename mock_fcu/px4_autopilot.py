@@ -625,6 +625,8 @@ class SimulatedPX4:
         self._yaw_hold = 0.0
         self._takeoff_target = None
         self.steps = 0
+        #: physics steps whose rate setpoint, torque or thrust was not finite (replaced as PX4 does)
+        self.nonfinite_guards = 0
         self._apply_env()
         params.subscribe(self._on_param)
         self._handle_events()
@@ -724,12 +726,25 @@ class SimulatedPX4:
             self._apply_offboard_now()
 
     def offboard_attitude(self, q, thrust: float | None, yaw_rate: float = math.nan) -> None:
-        """SET_ATTITUDE_TARGET in attitude mode: q (w, x, y, z), thrust 0..1, yaw rate ff rad/s."""
+        """SET_ATTITUDE_TARGET in attitude mode: q (w, x, y, z), thrust 0..1, yaw rate ff rad/s.
+
+        A quaternion that cannot be normalized (non-finite, or of norm below 1e-6: PX4's
+        ``Quatf::normalize`` makes NaN of it) is refused before anything changes: returns
+        False. (MulticopterRateControl would replace the resulting NaN rate setpoint by the
+        measured rate, i.e. fly with no attitude control; the mock keeps the last setpoint.)
+        """
+        qf = tuple(float(x) for x in q)
+        n2 = sum(x * x for x in qf)
+        if not (math.isfinite(n2) and n2 > 1e-12):
+            return False
+        if not math.isfinite(float(yaw_rate)):
+            yaw_rate = math.nan
         if self._offboard("attitude"):
-            self._ob_q = _qnormalize(tuple(float(x) for x in q))
+            self._ob_q = _qnormalize(qf)
             self._ob_yawrate = float(yaw_rate)
             if thrust is not None and math.isfinite(thrust):
                 self._ob_thrust = min(max(float(thrust), 0.0), 1.0)
+        return True
 
     def offboard_actuator(self, controls) -> None:
         """SET_ACTUATOR_CONTROL_TARGET group 0: controls[0..2] torque -1..1, controls[3] thrust 0..1."""
@@ -740,15 +755,32 @@ class SimulatedPX4:
             self._apply_offboard_now()
 
     def offboard_position(self, p=None, v=None, a=None, yaw=math.nan, yaw_rate=math.nan) -> None:
-        """SET_POSITION_TARGET_*: position / velocity / acceleration (NED, None: ignored), yaw."""
+        """SET_POSITION_TARGET_*: position / velocity / acceleration (NED, m, m/s, m/s^2; None:
+        ignored; a NaN component: that axis not controlled by it, as PX4's
+        ``trajectory_setpoint``), yaw (rad) and yaw rate (rad/s, NaN: ignored).
+
+        The caller checks the setpoint the way PX4's ``PositionControl::_inputValid`` does
+        (every axis has some finite setpoint, x and y in pairs); non-finite values become NaN.
+        """
+        def vec(x):
+            if x is None:
+                return None
+            out = [float(c) if math.isfinite(float(c)) else math.nan for c in x]
+            return None if all(math.isnan(c) for c in out) else out
+
+        p, v, a = vec(p), vec(v), vec(a)
+        if p is None and v is None and a is None:
+            return
+        yaw = float(yaw) if math.isfinite(float(yaw)) else math.nan
+        yaw_rate = float(yaw_rate) if math.isfinite(float(yaw_rate)) else math.nan
         kind = "position" if p is not None else ("velocity" if v is not None else "acceleration")
         if self._offboard(kind):
             st = self.mr.state
             if self._ob_pos is None:
                 self._ref.reset(st.p)
             if p is not None:
-                self._ref.p = [float(x) for x in p]
-            self._ob_pos = (p, v, a, float(yaw), float(yaw_rate))
+                self._ref.p = [p[i] if math.isfinite(p[i]) else self._ref.p[i] for i in range(3)]
+            self._ob_pos = (p, v, a, yaw, yaw_rate)
 
     def _apply_offboard_now(self) -> None:
         """Body-rate and actuator setpoints act at the next physics step (the rate loop rate)."""
@@ -888,24 +920,67 @@ class SimulatedPX4:
         else:
             p_sp, v_sp, a_sp, yaw, yaw_rate = self._ob_pos
             ref = self._ref
-            v_ff = [0.0, 0.0, 0.0] if v_sp is None else [float(x) for x in v_sp]
-            if p_sp is None:
-                ref.p = [ref.p[i] + v_ff[i] * self.dt_control for i in range(3)]
-            a_ff = [0.0, 0.0, 0.0] if a_sp is None else [float(x) for x in a_sp]
+            dtc = self.dt_control
+            nan3 = (math.nan, math.nan, math.nan)
+            ps, vs, as_ = p_sp or nan3, v_sp or nan3, a_sp or nan3
+            v_ff = [x if math.isfinite(x) else 0.0 for x in vs]
+            a_ff = [x if math.isfinite(x) else 0.0 for x in as_]
+            # per axis: the position if given, else the velocity integrated, else the
+            # acceleration alone (no position / velocity feedback on that axis)
+            for i in range(3):
+                if math.isfinite(ps[i]):
+                    ref.p[i] = ps[i]
+                elif math.isfinite(vs[i]):
+                    ref.p[i] = ref.p[i] + v_ff[i] * dtc
+                else:
+                    ref.p[i] = float(st.p[i])
+                    v_ff[i] = float(st.v[i])
+            self._limit_velocity(ref.p, v_ff, st)
             if math.isfinite(yaw):
-                self._yaw_hold = yaw
+                self._yaw_hold = math.remainder(yaw, 2.0 * math.pi)
             elif math.isfinite(yaw_rate):
-                self._yaw_hold += yaw_rate * self.dt_control
+                self._yaw_hold = math.remainder(self._yaw_hold + yaw_rate * dtc, 2.0 * math.pi)
             if p_sp is None and v_sp is None:
                 f = self.pos_ctl.mass * (np.array(a_ff) - np.array((0.0, 0.0, self.pos_ctl.g)))
             else:
-                f = self.pos_ctl.update(st.p, st.v, ref.p, v_ff, a_ff, self.dt_control)
+                f = self.pos_ctl.update(st.p, st.v, ref.p, v_ff, a_ff, dtc)
             R_d, T_c = desired_attitude_px4(f, self._yaw_hold)
-            q_d, thrust, yr = tuple(so3.rot_to_quat(R_d)), T_c / (4.0 * self._T_max), math.nan
+            q_d, yr = tuple(so3.rot_to_quat(R_d)), math.nan
+            thrust = min(max(T_c / (4.0 * self._T_max), 0.0), 1.0)
         self._q_sp = q_d
         self._rate_sp = self._attitude(q, q_d, yr)
         self._thrust_sp = thrust
         self._torque_direct = None
+
+    def _limit_velocity(self, p_ref: list, v_ff: list, st) -> None:
+        """PX4's velocity limits on an offboard position / velocity setpoint, in place.
+
+        PX4 (``PositionControl::_positionControl``): ``v_sp = MPC_XY_P (p_d - p) + v_ff``
+        (``MPC_Z_P`` vertically), then the horizontal part is limited to ``MPC_XY_VEL_MAX``
+        (by its norm) and the vertical to ``[-MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN]``. The mock's
+        controller folds the cascade into one PID (``kp e_p + kd (v_d - v) + a_i``, with
+        ``kd = P_vel``), so on an axis group whose limit acts the reference becomes the
+        vehicle's position with the limited ``v_sp`` as the velocity: the PID then gives
+        PX4's ``P_vel (v_sp - v)`` with the position integrator held (e_p = 0). A position
+        3e38 m away is flown at the speed limit, not with the thrust limit.
+        """
+        P = self.params
+        kxy, kz = max(float(P["MPC_XY_P"]), 1e-6), max(float(P["MPC_Z_P"]), 1e-6)
+        vxy_max = max(float(P["MPC_XY_VEL_MAX"]), 0.0)
+        vup, vdn = max(float(P["MPC_Z_VEL_MAX_UP"]), 0.0), max(float(P["MPC_Z_VEL_MAX_DN"]), 0.0)
+        px, py, pz = float(st.p[0]), float(st.p[1]), float(st.p[2])
+        vx = kxy * (p_ref[0] - px) + v_ff[0]
+        vy = kxy * (p_ref[1] - py) + v_ff[1]
+        vz = kz * (p_ref[2] - pz) + v_ff[2]
+        n = math.hypot(vx, vy)
+        if n > vxy_max:
+            s = vxy_max / n
+            p_ref[0], p_ref[1] = px, py
+            v_ff[0], v_ff[1] = vx * s, vy * s
+        lim = min(max(vz, -vup), vdn)
+        if lim != vz:
+            p_ref[2] = pz
+            v_ff[2] = lim
 
     def _attitude(self, q, q_d, yawspeed=math.nan):
         P = self.params
@@ -993,10 +1068,21 @@ class SimulatedPX4:
         if tau is None:
             sp = self._rate_sp
             w = self._rates()
-            tau = rate.pid.update_floats(float(sp[0]), float(sp[1]), float(sp[2]), w[0], w[1], w[2],
+            r0, r1, r2 = float(sp[0]), float(sp[1]), float(sp[2])
+            if not (math.isfinite(r0) and math.isfinite(r1) and math.isfinite(r2)):
+                # MulticopterRateControl: a NaN axis of the rate setpoint is the measured rate
+                self.nonfinite_guards += 1
+                r0, r1, r2 = (r if math.isfinite(r) else w[i] for i, r in enumerate((r0, r1, r2)))
+            tau = rate.pid.update_floats(r0, r1, r2, w[0], w[1], w[2],
                                          rate._sat_pos, rate._sat_neg, self._landed_any)
-        T, _, tau_real = self._alloc.allocate_normalized_floats(float(self._thrust_sp), float(tau[0]),
-                                                                float(tau[1]), float(tau[2]))
+        t0, t1, t2, thr = float(tau[0]), float(tau[1]), float(tau[2]), float(self._thrust_sp)
+        if not (math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2) and math.isfinite(thr)):
+            # PX4 (MulticopterRateControl, actuator_controls): a non-finite output is 0; the
+            # vehicle (physics) never gets a NaN
+            self.nonfinite_guards += 1
+            t0, t1, t2, thr = (x if math.isfinite(x) else 0.0 for x in (t0, t1, t2, thr))
+            tau = (t0, t1, t2)
+        T, _, tau_real = self._alloc.allocate_normalized_floats(thr, t0, t1, t2)
         if rate.pid.anti_windup == "px4":
             pos, neg = saturation_flags(tau, tau_real)
             rate.set_saturation(pos, neg)

@@ -63,6 +63,7 @@ import os
 import select
 import socket
 import struct
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,6 +89,10 @@ MAX_DATAGRAM = 1472
 #: Longest datagram read, bytes: PX4's MavlinkReceiver reads UDP into a 1600-byte buffer;
 #: longer ones (which no MAVLink sender produces: a frame has at most 280 bytes) are dropped.
 MAX_RX_DATAGRAM = 1600
+
+#: Wall seconds of lockstep timeouts in a row after which the mock leaves lockstep and runs in
+#: real time until the client answers again (its offboard-loss failsafe then flies).
+LOCKSTEP_GIVE_UP = 1.0
 
 #: PX4 version the mock reports: v1.14.0, official (major << 24 | minor << 16 | patch << 8 | 255).
 PX4_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | 255
@@ -361,6 +366,8 @@ class Link:
         """Stream ``mid`` every ``interval`` s (0: off), on the grid ``k * interval`` of the
         simulation clock from the first grid point at or after ``t``: the instants a message
         is sent do not depend on when the rate was set (lockstep runs are reproducible)."""
+        if not (interval > 0.0 and math.isfinite(interval) and t / interval < 2.0 ** 62):
+            interval = 0.0  # off: no schedule could be computed for it
         self.intervals[mid] = interval
         if interval > 0.0:
             k = math.ceil(t / interval - 1e-9)
@@ -560,7 +567,7 @@ class MockFCU:
                 link.fast_rx = False  # every frame goes through the verifier
         #: accepted-frame messages not acted on, by reason (the links count undecodable input)
         self.rx_drops = {"signing": 0, "wrong_target": 0, "handler_error": 0, "non_finite": 0,
-                         "not_flying_client": 0}
+                         "invalid": 0, "not_flying_client": 0}
         #: (sysid, compid) of the client whose command switched to OFFBOARD (None: nobody yet)
         self._offboard_owner: tuple[int, int] | None = None
         self._socks = [l.sock for l in self.links]
@@ -573,13 +580,21 @@ class MockFCU:
         # lockstep
         self._ls_active = False
         self._answering = False  # a setpoint came since the last barrier timeout outside OFFBOARD
+        #: lockstep suspended: the partner is gone (orphaned mock, for good) or has not answered
+        #: for LOCKSTEP_GIVE_UP wall seconds (until its next setpoint); see _lockstep_on
+        self._ls_fallback = False
+        self._orphaned = False
+        self._ls_silent_since: float | None = None  # wall time of the first timeout in a row
         self._barrier = False
         self._barrier_ms = -1
         self._barrier_wall = 0.0
         self._att_sent = False
         # statistics
         self.stats = {"steps": 0, "deadlines_missed": 0, "catchup_resets": 0,
-                      "lockstep_timeouts": 0, "lockstep_barriers": 0}
+                      "lockstep_timeouts": 0, "lockstep_barriers": 0, "lockstep_fallbacks": 0,
+                      "tx_errors": 0, "rt_steps": 0}
+        self._degraded_warned = False
+        self._rt = {"wall": 0.0, "sim": 0.0, "win": (0.0, 0.0, 0.0, 0, 0)}
         self._load = 0.0
         self._late_hist = [0] * 41
         self._bat_used = 0.0
@@ -662,6 +677,19 @@ class MockFCU:
             json.dump(self.ports, fh)
         os.replace(tmp, path)
 
+    def _realtime_summary(self) -> dict:
+        """The real-time health fields of the stats file (for the client's summary):
+        ``missed_deadline_frac`` (missed / real-time physics steps), ``speed_asked``
+        (``--speed``), ``speed_achieved`` (vehicle seconds per wall second over the real-time
+        stretches; null if they lasted < 0.2 s, e.g. a lockstep run), ``realtime_wall_s``,
+        ``degraded`` (missed fraction > 1 % or speed reached < 0.9 x asked over >= 1 s)."""
+        rt = self._rt
+        frac, speed, degraded = self._realtime_health(rt["wall"], rt["sim"], self.stats["rt_steps"],
+                                                      self.stats["deadlines_missed"])
+        return {"missed_deadline_frac": frac, "speed_asked": float(self.cfg.speed),
+                "speed_achieved": speed if rt["wall"] >= 0.2 and math.isfinite(speed) else None,
+                "realtime_wall_s": rt["wall"], "degraded": bool(degraded or self._degraded_warned)}
+
     def _write_stats(self, wall: float, cpu: float) -> None:
         s = dict(self.stats)
         h, n = self._late_hist, sum(self._late_hist)
@@ -675,6 +703,8 @@ class MockFCU:
                  datagrams_sent=sum(l.datagrams for l in self.links),
                  messages_received=sum(l.received for l in self.links),
                  rx_drops=self.rx_drop_counts(),
+                 **self._realtime_summary(),
+                 nonfinite_guards=self.sim.nonfinite_guards,
                  partners={l.name: (f"{l.client[0]}:{l.client[1]}" if l.client else None) for l in self.links},
                  other_senders=sum(l.other_senders for l in self.links),
                  signing=dict(self.signing.counts) if self.signing is not None else None)
@@ -702,12 +732,25 @@ class MockFCU:
             parent = cfg.parent_pid
             next_check = wall0
             orphaned = None
+            rt = self._rt = {"wall": 0.0, "sim": 0.0, "win": (wall0, 0.0, 0.0, 0, 0)}
+            prev = (wall0, self.sim.t)
+            next_health = wall0 + 1.0
             while not self._stop and not self._done():
                 t_iter = time.perf_counter()
+                if not self._ls_active:  # real-time (times --speed) stretches: the speed reached
+                    rt["wall"] += t_iter - prev[0]
+                    rt["sim"] += self.sim.t - prev[1]
+                prev = (t_iter, self.sim.t)
+                if t_iter >= next_health:
+                    next_health = t_iter + 1.0
+                    self._check_realtime(t_iter)
                 if parent is not None and t_iter >= next_check:
                     next_check = t_iter + 0.5
                     if orphaned is None and os.getppid() != parent:
                         orphaned = t_iter
+                        # no partner to wait for any more: real time from now on, so that the
+                        # failsafe lands the vehicle within the grace
+                        self._orphaned = self._ls_fallback = True
                         log.warning("parent process %d is gone: the vehicle flies its failsafe, the "
                                     "mock exits in %g s", parent, cfg.orphan_grace)
                     if orphaned is not None and t_iter - orphaned >= cfg.orphan_grace:
@@ -726,8 +769,51 @@ class MockFCU:
             wall = time.perf_counter() - wall0
             cpu = time.process_time() - cpu0
             gc.unfreeze()
+            rt = self._rt
+            frac, speed, degraded = self._realtime_health(rt["wall"], rt["sim"], self.stats["rt_steps"],
+                                                          self.stats["deadlines_missed"])
+            if degraded and not self._degraded_warned:  # a run too short for the live check
+                self._warn_degraded(frac, speed)
             self._write_stats(wall, cpu)
         return 0
+
+    #: real time counts as degraded above this fraction of missed physics deadlines ...
+    DEGRADED_MISSED = 0.01
+    #: ... or below this fraction of the --speed asked (vehicle time / wall time)
+    DEGRADED_SPEED = 0.9
+
+    def _realtime_health(self, wall: float, sim: float, steps: int, missed: int) -> tuple:
+        """(missed fraction, speed reached, degraded) of a real-time stretch."""
+        frac = missed / steps if steps else 0.0
+        speed = sim / wall if wall > 0 else math.nan
+        degraded = frac > self.DEGRADED_MISSED or (
+            wall >= 1.0 and math.isfinite(speed) and speed < self.DEGRADED_SPEED * float(self.cfg.speed))
+        return frac, speed, degraded
+
+    def _check_realtime(self, now: float) -> None:
+        """Once a second: warn (once, one line on stderr) when the last second of real time
+        missed more than 1 % of its physics deadlines or ran below 0.9 of ``--speed``."""
+        rt = self._rt
+        w0, rw0, rs0, st0, mi0 = rt["win"]
+        steps, missed = self.stats["rt_steps"], self.stats["deadlines_missed"]
+        rt["win"] = (now, rt["wall"], rt["sim"], steps, missed)
+        dwall = rt["wall"] - rw0
+        if dwall < 0.5 * (now - w0) or steps - st0 < 100 or self._degraded_warned:
+            return  # mostly lockstep (or nothing run): real time is not what decides the pace
+        frac, speed, degraded = self._realtime_health(dwall, rt["sim"] - rs0, steps - st0, missed - mi0)
+        if degraded:
+            self._warn_degraded(frac, speed)
+
+    def _warn_degraded(self, frac: float, speed: float) -> None:
+        """The one warning line (stderr, through the log, or printed if warnings are off)."""
+        self._degraded_warned = True
+        msg = (f"real time degraded: {100 * frac:.1f} % of the physics deadlines missed, "
+               f"{speed:.2f}x reached of {float(self.cfg.speed):g}x asked (machine too loaded or "
+               f"--speed too high; the stats file says degraded)")
+        if log.isEnabledFor(logging.WARNING):
+            log.warning("%s", msg)
+        else:
+            print(f"mock-fcu: WARNING {msg}", file=sys.stderr, flush=True)
 
     def _done(self) -> bool:
         d = self.cfg.duration
@@ -749,6 +835,16 @@ class MockFCU:
                 return self._wait(cfg.lockstep_timeout - waited, hold_api=True)
             self.stats["lockstep_timeouts"] += 1
             self._barrier = False
+            now = time.perf_counter()
+            if self._ls_silent_since is None:
+                self._ls_silent_since = now - waited
+            if not self._ls_fallback and now - self._ls_silent_since >= LOCKSTEP_GIVE_UP:
+                # PX4 SITL without its lockstep partner would stall for good; the mock runs on in
+                # real time, so that the offboard-loss failsafe (COM_OBL_RC_ACT) flies
+                self._ls_fallback = True
+                self.stats["lockstep_fallbacks"] += 1
+                log.warning("lockstep: no answer for %.1f s: running in real time until the client "
+                            "answers again (the offboard-loss failsafe flies)", now - self._ls_silent_since)
             log.info("lockstep: no answer to the state of t = %d ms within %g s (%s)", self._barrier_ms,
                      cfg.lockstep_timeout, self.sim.commander.nav_state.name)
             if not self.sim.in_offboard:
@@ -774,7 +870,7 @@ class MockFCU:
     def _lockstep_on(self) -> bool:
         """Lockstep applies now: ``--lockstep``, and in OFFBOARD or while the client answers
         the states with setpoints (from its first setpoint until a barrier times out)."""
-        return self.cfg.lockstep and (self._answering or self.sim.in_offboard)
+        return self.cfg.lockstep and not self._ls_fallback and (self._answering or self.sim.in_offboard)
 
     def _quiet_steps(self, limit: int) -> int:
         """Physics steps (<= ``limit``) that surely end before any stream is due and before
@@ -807,6 +903,7 @@ class MockFCU:
                 due = anchor_wall + (self.sim.t + dt - anchor_sim) / speed
                 self._step()
                 n += 1
+                self.stats["rt_steps"] += 1
                 late = time.perf_counter() - due
                 if late > dt / speed:
                     self.stats["deadlines_missed"] += 1
@@ -881,9 +978,17 @@ class MockFCU:
             if t < link.next_any:
                 continue
             for mid in [mid for mid, due in link.next_due.items() if due <= t]:
-                msg = builders[mid](None if mid in _NO_SNAPSHOT else self._snapshot())
+                try:
+                    msg = builders[mid](None if mid in _NO_SNAPSHOT else self._snapshot())
+                    if msg is not None:
+                        link.send(msg)
+                except (struct.error, ValueError, OverflowError, TypeError) as exc:
+                    # a value the message cannot carry (e.g. an int32 field): that message is
+                    # skipped and counted, the vehicle and the other streams go on
+                    self.stats["tx_errors"] += 1
+                    log.debug("%s: cannot send message %d: %s", link.name, mid, exc)
+                    msg = None
                 if msg is not None:
-                    link.send(msg)
                     if link is api:
                         if barrier_id is None:
                             barrier_id = self._barrier_id()
@@ -1171,6 +1276,9 @@ class MockFCU:
                 if mid in _SETPOINT_IDS and not self._stale_answer(msg):
                     self._barrier = False
                     self._answering = True
+                    self._ls_silent_since = None
+                    if self._ls_fallback and not self._orphaned:
+                        self._ls_fallback = False  # the client is back: lockstep again
                     if self._ls_active:
                         # the answer ends the client's turn: what it sent after the setpoint is
                         # handled at the next barrier, whenever it arrives (deterministic)
@@ -1245,7 +1353,9 @@ class MockFCU:
             if mid == _HEARTBEAT_ID or mid not in STREAMS or extra:
                 return MavResult.FAILED
             iv = p[1]
-            if iv < -1e-5:
+            # PX4 (set_message_interval): < -1e-5 us off, > 1e-5 us a rate of 1e6 / interval
+            # (so +inf is a rate of 0: off), else (0, NaN) the default rate
+            if iv < -1e-5 or iv == math.inf:
                 link.set_interval(mid, 0.0, t)
             elif iv > 1e-5:
                 link.set_interval(mid, iv * 1e-6, t)
@@ -1315,7 +1425,10 @@ class MockFCU:
             self.rx_drops["non_finite"] += 1  # a NaN / inf setpoint is dropped, not flown
             return
         if attitude:
-            self.sim.offboard_attitude(msg.q, thrust, math.nan if yaw_ignored else float(msg.body_yaw_rate))
+            # PX4 copies q into the attitude setpoint and mc_att_control normalizes it: a
+            # zero (or denormal) quaternion becomes NaN there. Refused here (SimulatedPX4)
+            if not self.sim.offboard_attitude(msg.q, thrust, math.nan if yaw_ignored else float(msg.body_yaw_rate)):
+                self.rx_drops["invalid"] += 1
         elif rates:
             self.sim.offboard_body_rate((msg.body_roll_rate, msg.body_pitch_rate,
                                          None if yaw_ignored else msg.body_yaw_rate), thrust)
@@ -1324,20 +1437,55 @@ class MockFCU:
         if not self._for_us(msg.target_system, msg.target_component) or msg.group_mlx != 0:
             return
         if not all(math.isfinite(c) for c in msg.controls):
+            self.rx_drops["non_finite"] += 1
             return
         self.sim.offboard_actuator(msg.controls)
 
     def _position_target(self, msg, p, v, a, frame) -> None:
+        """A SET_POSITION_TARGET_* setpoint, field by field as PX4 reads it.
+
+        PX4 (``MavlinkReceiver::handle_message_set_position_target_local_ned``): each field
+        whose ``type_mask`` bit is set becomes NaN ("not controlled"); in MAV_FRAME_BODY_NED
+        the velocity (ignored components 0) is rotated to NED and the position is NaN; with
+        nothing finite the message is "invalid" and ignored (no offboard signal either); with
+        ``FORCE_SET`` (512) and an acceleration it is refused ("force not supported"). The
+        position controller then takes NaN / inf as not set and checks the setpoint
+        (``PositionControl::_inputValid``): every axis needs a finite position, velocity or
+        acceleration, and x and y come in pairs; an invalid setpoint makes PX4 fly its
+        failsafe (``MulticopterPositionControl::failsafe``: zero velocity, i.e. brake and
+        hover). The mock does the same: an invalid setpoint is counted (``invalid``) and
+        flown as a zero-velocity setpoint. Finite setpoints of any size are flown, within
+        PX4's velocity limits (:meth:`SimulatedPX4._limit_velocity`).
+        """
         mask = int(msg.type_mask)
-        pos = None if mask & 0b111 == 0b111 else p
-        vel = None if mask & 0b111000 == 0b111000 else v
-        acc = None if mask & 0b111000000 == 0b111000000 else a
-        yaw = math.nan if mask & 1024 else float(msg.yaw)
-        yaw_rate = math.nan if mask & 2048 else float(msg.yaw_rate)
-        if frame == mavlink.MAV_FRAME_BODY_NED and vel is not None:
-            c, s = math.cos(self._snapshot().euler[2]), math.sin(self._snapshot().euler[2])
-            vel = (c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2])
-        if pos is None and vel is None and acc is None:
+
+        def field(bit, x):
+            x = float(x)
+            return math.nan if mask & bit or not math.isfinite(x) else x
+
+        pos = [field(1 << i, p[i]) for i in range(3)]
+        vel = [field(8 << i, v[i]) for i in range(3)]
+        acc = [field(64 << i, a[i]) for i in range(3)]
+        yaw = field(1024, msg.yaw)
+        yaw_rate = field(2048, msg.yaw_rate)
+        if frame == mavlink.MAV_FRAME_BODY_NED:
+            pos = [math.nan] * 3
+            if mask & 0b111000 != 0b111000:
+                bv = [0.0 if math.isnan(x) else x for x in vel]
+                c, s = math.cos(self._snapshot().euler[2]), math.sin(self._snapshot().euler[2])
+                vel = [c * bv[0] - s * bv[1], s * bv[0] + c * bv[1], bv[2]]
+        fin = math.isfinite
+        if not any(fin(x) for x in pos + vel + acc):
+            self.rx_drops["invalid"] += 1  # PX4: "SET_POSITION_TARGET_LOCAL_NED invalid"
+            return
+        if mask & 512 and any(fin(x) for x in acc):
+            self.rx_drops["invalid"] += 1  # PX4: "force not supported"
+            return
+        valid = all(fin(pos[i]) or fin(vel[i]) or fin(acc[i]) for i in range(3)) and \
+            fin(pos[0]) == fin(pos[1]) and fin(vel[0]) == fin(vel[1]) and fin(acc[0]) == fin(acc[1])
+        if not valid:
+            self.rx_drops["invalid"] += 1
+            self.sim.offboard_position(None, (0.0, 0.0, 0.0), None, math.nan, math.nan)
             return
         self.sim.offboard_position(pos, vel, acc, yaw, yaw_rate)
 

@@ -161,6 +161,9 @@ CMD_COMPONENT_ARM_DISARM = 400
 
 FORCE_MAGIC = 21196
 
+#: Largest |altitude| (m) of a home position: HOME_POSITION carries it in int32 millimetres.
+HOME_ALT_LIMIT = 2.0e6
+
 # Modes the mock flies; the others are refused as "cannot run".
 _NOT_FLOWN = {NavState.AUTO_MISSION, NavState.AUTO_RTL, NavState.AUTO_FOLLOW_TARGET,
               NavState.AUTO_PRECLAND}
@@ -513,8 +516,14 @@ class Commander:
             if p[0] > 0.5:
                 self._events.append(Event("home", t, None))
                 return MavResult.ACCEPTED
-            if all(math.isfinite(x) for x in (p[4], p[5], p[6])):
-                self._events.append(Event("home", t, (p[4], p[5], p[6])))
+            # PX4 (Commander, DO_SET_HOME): DENIED unless lat, lon and alt are finite. PX4 then
+            # takes any finite value; the mock also denies a home its HOME_POSITION cannot
+            # carry (|lat| > 90, |lon| > 180 deg, or an altitude outside the int32 millimetres
+            # of the message: +-2147 km), instead of streaming garbage
+            lat, lon, alt = p[4], p[5], p[6]
+            if all(math.isfinite(x) for x in (lat, lon, alt)) and abs(lat) <= 90.0 \
+                    and abs(lon) <= 180.0 and abs(alt) < HOME_ALT_LIMIT:
+                self._events.append(Event("home", t, (lat, lon, alt)))
                 return MavResult.ACCEPTED
             return MavResult.DENIED
         return MavResult.UNSUPPORTED

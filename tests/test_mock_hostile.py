@@ -100,8 +100,14 @@ class Flyer(Endpoint):
         self.acks: list = []
         self.nonfinite = 0
         self.landed_state = None
+        #: a function returning the setpoint to send per state instead of the hover's (None: hover)
+        self.override = None
+        self.max_climb = 0.0  # fastest climb seen, m/s (-vz)
+        self.min_z = 0.0
 
     def setpoint(self):
+        if self.override is not None:
+            return self.override(self)
         qw, qx, qy, qz = self.q
         s = 1.0 if qw >= 0 else -1.0
         rates = [-6.0 * s * qx - 0.1 * self.w[0], -6.0 * s * qy - 0.1 * self.w[1], -2.0 * s * qz]
@@ -133,6 +139,8 @@ class Flyer(Endpoint):
                     self.nonfinite += 1
                     continue
                 self.p, self.v = vals[:3], vals[3:]
+                self.max_climb = max(self.max_climb, -self.v[2])
+                self.min_z = min(self.min_z, self.p[2])
             elif t == "HEARTBEAT":
                 self.heartbeats += 1
                 self.mode = m.custom_mode
@@ -270,3 +278,188 @@ def test_with_signing_unsigned_radio_status_does_not_steal_the_telemetry(tmp_pat
         fl.close()
     assert st["signing"]["allowed_unsigned"] >= 10  # PX4's allow-list: handled ...
     assert st["partners"]["api"] == f"127.0.0.1:{fl.port}"  # ... but it does not take the link
+
+
+# ============================================================================ point 1: one frame mid-flight
+def _one_frame(make, seconds: float = 2.5, stream: bool = False, lockstep: bool = True):
+    """Hover in OFFBOARD, then send the frame ``make(flyer)`` from the client's own socket and
+    identity (245/191) once (or, with ``stream``, instead of every hover setpoint for
+    ``seconds``), fly on; returns (flyer, stats) after checking the mock lived through it and
+    its telemetry stayed finite."""
+    mock, fl, api = _mock_flight(lockstep=lockstep)
+    try:
+        fl.take_off(api)
+        fl.pump(0.3)
+        n_before = fl.states
+        if stream:
+            fl.override = make
+            fl.pump(seconds)
+            fl.override = None
+        else:
+            fl.send(make(fl), api)
+            fl.pump(seconds)
+        fl.command(410)  # MAV_CMD_GET_HOME_POSITION: a HOME_POSITION now
+        fl.pump(0.5)
+        alive = mock.proc.poll() is None
+        n_after = fl.states - n_before
+        code = mock.stop()
+        st = mock.stats()
+    finally:
+        mock.stop()
+        fl.close()
+    print(f"\nafter the frame: {n_after} states, mock alive {alive}, exit {code}, z {fl.p[2]:.2f} m, "
+          f"fastest climb {fl.max_climb:.2f} m/s, drops {st['rx_drops']}")
+    assert alive and code == 0, "the mock died"
+    assert n_after > 20 and fl.nonfinite == 0
+    assert _finite(*fl.p, *fl.v, *fl.q, *fl.w)
+    return fl, st
+
+
+def test_zero_quaternion_from_the_flying_client_is_refused():
+    fl, st = _one_frame(lambda f: f.mav.set_attitude_target_encode(f.t_ms, 1, 1, 0, [0.0, 0.0, 0.0, 0.0],
+                                                                   0.0, 0.0, 0.0, 0.5),
+                        seconds=0.3, stream=True)
+    assert st["rx_drops"]["invalid"] >= 5
+    assert fl.mode == OFFBOARD and abs(fl.p[2] - HOVER_Z) < 0.3  # it flew on, unharmed
+
+
+def test_position_setpoint_with_nan_x_never_reaches_the_vehicle():
+    # position only (type_mask: velocity, acceleration, yaw, yaw rate ignored), x = NaN: PX4 takes
+    # NaN as "x not controlled", and x without y is an invalid setpoint (PositionControl)
+    fl, st = _one_frame(lambda f: f.mav.set_position_target_local_ned_encode(
+        f.t_ms, 1, 1, mavlink2.MAV_FRAME_LOCAL_NED, 0b110111111000, math.nan, 0.0, HOVER_Z,
+        0, 0, 0, 0, 0, 0, 0, 0), seconds=1.5, stream=True)
+    assert st["rx_drops"]["invalid"] >= 10
+    assert abs(fl.p[2] - HOVER_Z) < 0.5
+
+
+def test_set_home_with_an_altitude_no_message_can_carry_is_denied():
+    fl, st = _one_frame(lambda f: f.mav.command_long_encode(1, 1, 179, 0, 0, 0, 0, 0, 47.3977, 8.5456, 1e30))
+    assert (179, 2) in fl.acks  # DENIED, not ACCEPTED
+
+
+def test_position_far_above_climbs_at_px4s_speed_limit():
+    # z = -3e38 (valid float32): PX4 flies it, with the velocity setpoint limited to
+    # MPC_Z_VEL_MAX_UP (3 m/s), and nothing overflows (lockstep: vehicle time runs faster
+    # than the wall clock, so the height reached is not bounded here, the climb rate is)
+    fl, st = _one_frame(lambda f: f.mav.set_position_target_local_ned_encode(
+        f.t_ms, 1, 1, mavlink2.MAV_FRAME_LOCAL_NED, 0b110111111000, 0.0, 0.0, -3e38,
+        0, 0, 0, 0, 0, 0, 0, 0), seconds=2.5, stream=True)
+    assert 2.5 < fl.max_climb < 3.0 * 1.1  # PX4's velocity limit (its loop overshoots a little)
+
+
+def test_huge_body_rates_are_flown_like_px4_and_stay_finite():
+    # PX4 passes offboard body rates to the rate controller unclamped (MulticopterRateControl:
+    # only NaN falls back to the measured rate); the torque saturates the allocation and the
+    # vehicle tumbles, but every number stays finite and the mock keeps running
+    fl, st = _one_frame(lambda f: f.mav.set_attitude_target_encode(f.t_ms, 1, 1, 128, [1.0, 0, 0, 0],
+                                                                   1e9, -1e9, 1e9, 0.5),
+                        seconds=0.3, stream=True)
+    assert st["rx_drops"]["non_finite"] == 0
+
+
+# ============================================================================ point 11: orphan, real time
+_PARENT = """
+import os, subprocess, sys, time
+subprocess.Popen([sys.executable, "-m", "mock_fcu", "--parent-pid", str(os.getpid()), *sys.argv[1:]],
+                 stderr=subprocess.DEVNULL)
+time.sleep(600)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie (not reaped yet) counts as gone
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(") ")[-1][:1] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.slow
+def test_orphaned_lockstep_mock_lands_disarms_and_exits_within_the_grace(tmp_path):
+    """The client (the mock's parent, as ``offboard fly --mock --lockstep``) is killed with
+    SIGKILL mid-hover: the mock leaves lockstep, its offboard-loss failsafe (Land, COM_OBL_RC_ACT
+    4) lands and disarms the vehicle, and it exits after --orphan-grace, all in wall time."""
+    api_port, gcs_port = free_udp_port(), free_udp_port()
+    ready = tmp_path / "ready.json"
+    grace = 20.0
+    fl = Flyer(api_port)
+    gcs = Endpoint(sysid=255, compid=190, port=gcs_port)
+    parent = subprocess.Popen([sys.executable, "-c", _PARENT, "--api-port", str(api_port), "--gcs-port",
+                               str(gcs_port), "--api-local-port", "0", "--gcs-local-port", "0",
+                               "--ready-file", str(ready), "--stats-file", str(tmp_path / "stats.json"),
+                               "--lockstep", "--lockstep-timeout", "0.25", "--param", "COM_OBL_RC_ACT=4",
+                               "--param", "COM_DISARM_PRFLT=0", "--orphan-grace", str(grace)],
+                              cwd=os.getcwd())
+    pid = None
+    try:
+        end = time.monotonic() + 20
+        while not ready.exists() and time.monotonic() < end:
+            time.sleep(0.05)
+        info = json.loads(ready.read_text())
+        pid = info["pid"]
+        fl.take_off(("127.0.0.1", info["api_local_port"]))
+        fl.pump(0.5)
+        gcs.drain(0.05)  # what the GCS link said before: not evidence
+        t_kill = time.monotonic()
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+        fl.close()  # the client is gone: nobody answers the states any more
+        hb = []
+        while time.monotonic() - t_kill < grace + 10 and _alive(pid):
+            for m in gcs.drain(0.2):
+                if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1:
+                    hb.append((time.monotonic() - t_kill, m.custom_mode, bool(m.base_mode & 128)))
+        t_exit = time.monotonic() - t_kill
+    finally:
+        parent.kill()
+        gcs.close()
+        if pid is not None and _alive(pid):
+            os.kill(pid, signal.SIGKILL)
+    land = [t for t, mode, armed in hb if mode == 0x06040000]
+    disarmed = [t for t, mode, armed in hb if not armed]
+    st = json.loads((tmp_path / "stats.json").read_text())
+    print(f"\nkilled the client: Land after {land[0] if land else None} s, disarmed after "
+          f"{disarmed[0] if disarmed else None} s, mock exited after {t_exit:.1f} s (grace {grace:g} s); "
+          f"lockstep fallbacks {st['lockstep_fallbacks']}, timeouts {st['lockstep_timeouts']}")
+    assert land and disarmed and disarmed[0] > land[0]
+    assert disarmed[0] < grace
+    assert not _alive(pid) and t_exit < grace + 5.0
+
+
+def test_speed_not_reached_is_warned_and_recorded():
+    """--speed 200 cannot be reached (a physics step costs tens of microseconds): one warning
+    line on stderr while it runs, and the stats say degraded, with the speed reached."""
+    import tempfile
+
+    with tempfile.TemporaryFile("w+") as err:
+        mock = start_mock("--speed", "200", "--duration", "8", log_level="WARNING", stderr=err)
+        try:
+            code = mock.wait(120)
+        finally:
+            mock.stop()
+        st = mock.stats()
+        err.seek(0)
+        lines = [ln for ln in err.read().splitlines() if "real time degraded" in ln]
+    print(f"\n--speed 200: reached {st['speed_achieved']:.1f}x, missed {100 * st['missed_deadline_frac']:.1f} %"
+          f" of the deadlines; warning: {lines[:1]}")
+    assert code == 0 and len(lines) == 1
+    assert st["degraded"] is True and st["speed_asked"] == 200.0
+    assert st["speed_achieved"] < 0.9 * 200 and st["missed_deadline_frac"] > 0.01
+
+
+def test_real_time_run_on_an_idle_path_is_not_degraded():
+    mock = start_mock("--duration", "2")
+    try:
+        code = mock.wait(60)
+    finally:
+        mock.stop()
+    st = mock.stats()
+    print(f"\nreal time: {st['speed_achieved']:.3f}x, missed {100 * st['missed_deadline_frac']:.2f} %")
+    assert code == 0 and st["speed_asked"] == 1.0 and 0.9 < st["speed_achieved"] < 1.1
+    # a loaded machine may miss deadlines: the verdict then rightly says so
+    assert st["degraded"] == (st["missed_deadline_frac"] > 0.01)
