@@ -317,3 +317,29 @@ def test_stale_mock_folders_are_removed_once_owner_and_mock_are_gone(tmp_path):
     removed = clean_stale_mock_dirs(tmp_path)
     assert sorted(removed) == sorted([d_dead, d_old])
     assert not d_dead.exists() and not d_old.exists() and d_live.exists() and d_mock.exists()
+
+
+# ------------------------------------------------------------------------ point 11: degraded real time
+@pytest.mark.slow
+def test_a_speed_the_mock_does_not_reach_is_warned_about_live_and_recorded(tmp_path):
+    """``--speed 50`` (real time x 50, not lockstep): the mock cannot run 50 x 1 kHz physics
+    steps per second, its clock falls behind; the client compares the states' vehicle time with
+    the wall clock and says so live (REALTIME event) and in summary.json (``realtime``); the
+    mock's own figures go to ``mock_realtime`` (before: no word of it, a normal "completed")."""
+    path = tmp_path / "fast.toml"
+    path.write_text(_HOVER.format(name="fast").replace("duration = 30.0", "duration = 100.0"), encoding="utf-8")
+    p = subprocess.run([*OFFBOARD, "fly", str(path), "--mock", "--speed", "50", "--logs", str(tmp_path / "logs")],
+                       cwd=REPO, capture_output=True, text=True, timeout=180)
+    assert "Traceback" not in p.stderr
+    run_dir = Path(p.stdout.strip().splitlines()[-1])
+    _, summary, events = read_run(run_dir)
+    rt = summary["realtime"]
+    print(f"--speed 50: exit {p.returncode}, {summary['status']}; vehicle clock {rt.get('speed_mean')} x "
+          f"(slowest 2 s window {rt['speed_min']}), {rt['slow_windows']}/{rt['windows']} windows slow; "
+          f"mock {summary.get('mock_realtime')}")
+    assert p.returncode in (0, 1), p.stderr[-2000:]
+    assert rt["speed_expected"] == 50.0 and rt["degraded"] is True
+    assert rt["windows"] >= 1 and rt["slow_windows"] >= 1 and rt["speed_min"] < 45.0
+    assert " REALTIME the vehicle's clock ran at " in events and " REALTIME " in p.stderr
+    assert "real time          DEGRADED" in p.stdout
+    assert isinstance(summary.get("mock_realtime"), dict)

@@ -70,3 +70,65 @@ async def test_stream_setup_over_a_lossy_uplink_matches_each_ack_to_its_request(
     assert sum(accepted.values()) >= len(accepted) - 1, accepted
     # ... and really in force: the state at the rate asked for (the mock's default is 50 Hz)
     assert rate > 0.9 * 250.0, rate
+
+
+_HOVER = """[flight]
+name = "{name}"
+duration = 3.0
+settle_time = 0.5
+[control]
+law = "hierarchical"
+[control.command_filter]
+omega_n = 30.0
+[control.hierarchical]
+K_r = [3.0, 3.1, 17.0]
+[trajectory]
+kind = "hover"
+start = [0.0, 0.0, -1.0]
+[safety]
+telemetry_timeout = 1.0  # a shared machine (see _shared.shipped_flight)
+"""
+
+
+def _mock_args() -> list[str]:
+    """What ``offboard fly --mock`` gives the mock (offboard/commands/fly.py), real time."""
+    from offboard.vehicles.airframe import default_airframe_path
+
+    return ["--speed", "1.0", "--saturation", "1.0", "--seed", "1", "--airframe", str(default_airframe_path()),
+            "--integrator", "antx", "--param", "COM_OBL_RC_ACT=4"]
+
+
+@pytest.mark.slow
+def test_a_link_that_carries_fewer_states_is_flown_at_its_rate(tmp_path):
+    """50 ms +- 30 ms of delay on each datagram down (datagrams 4 ms apart overtake each other:
+    an overtaken, older state is not a new one): about 90 of the 250 states per second are
+    fresh. Preflight refused this ("state telemetry at 88 Hz ... 250 Hz asked for"); it now
+    flies at the rate the link carries (above the 50 Hz floor), says so in events.log and
+    records both rates in summary.json."""
+    port = free_udp_port()
+    relay = Relay(client=("127.0.0.1", port), down=Faults(delay=0.05, jitter=0.03), up=Faults(), seed=3)
+    relay.start_thread()
+    mock = start_mock(*_mock_args(), api_port=relay.vehicle_side_port)
+    path = tmp_path / "slowlink.toml"
+    path.write_text(_HOVER.format(name="slowlink"), encoding="utf-8")
+    try:
+        p = subprocess.run([*OFFBOARD, "fly", str(path), "--logs", str(tmp_path / "logs"),
+                            "--url", f"udpin://127.0.0.1:{port}"], cwd=REPO, capture_output=True, text=True,
+                           timeout=180)
+    finally:
+        mock.stop()
+        relay.close()
+    run_dir = Path(p.stdout.strip().splitlines()[-1])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    events = (run_dir / "events.log").read_text()
+    print(f"\nexit {p.returncode}: {summary['status']}; states asked {summary['state_rate_hz_asked']} Hz, "
+          f"flown {summary['state_rate_hz_flown']} Hz")
+    assert not summary["status"].startswith("error: state telemetry"), summary["status"]
+    assert " ARMED " in events
+    assert summary["state_rate_hz_asked"] == 250.0
+    assert 50.0 <= summary["state_rate_hz_flown"] < 200.0
+    assert " WARNING the link carries states at " in events and "flying at" in events
+    if p.returncode == 0:
+        assert summary["status"] == "completed"
+    else:  # failed safe in the air by the flight's rules (the delay is large), never refused
+        assert p.returncode == 1 and summary["status"].startswith("aborted: ")
