@@ -11,6 +11,7 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -300,3 +301,39 @@ def test_fly_on_a_full_log_disk_lands_with_one_warning_and_counts_the_loss(tmpfs
     assert p.returncode == 3, (p.returncode, err)
     # the CSV export that did not fit left nothing half written
     assert not list(run.glob("*.tmp")) and not list(run.glob(".*"))
+
+
+def test_abort_on_a_full_log_disk_lands_and_its_events_reach_the_log(tmpfs, tmp_path):
+    """A SIGINT (``[safety] on_interrupt = "land"``) once the disk is full: the abort's events and
+    LAND commands must not raise (they did, and ended the LAND retry loop); they wait in memory
+    and are written at close, when the space reserve is released."""
+    root = tmpfs("200k")
+    flight = shipped_flight("yaw30", tmp_path / "f")
+    proc = subprocess.Popen([str(OFFBOARD), "fly", str(flight), "--mock", "--lockstep", "--logs", str(root)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    err_lines = []
+    try:
+        for line in proc.stderr:          # the status lines; the log's failure is one of them
+            err_lines.append(line)
+            if "log write failed at t=" in line:
+                proc.send_signal(signal.SIGINT)
+                break
+        out, rest = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    err = "".join(err_lines) + rest
+    assert "Traceback" not in err and "OSError" not in err, err[-3000:]
+    assert sum("log write failed at t=" in ln for ln in err.splitlines()) == 1, err
+    run = Path(out.strip().splitlines()[-1])
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"].startswith("aborted: "), summary["status"]
+    assert summary["log_lost_rows"] > 500
+    states = [ln.split()[2] for ln in (run / "events.log").read_text().splitlines()]
+    # the abort came after the failure, and its events are on disk, in order, up to CLOSED
+    assert "LOG" in states and "INTERRUPT" in states and states[-1] == "CLOSED", states
+    assert states.index("LOG") < states.index("INTERRUPT")
+    assert "ABORTED" in states and ("DISARMED" in states or "LANDED" in states), states
+    assert summary["log_lost_events"] == 0
+    assert proc.returncode == 1, (proc.returncode, err)   # aborted (engineer B's exit codes)
