@@ -296,6 +296,11 @@ def test_fly_on_a_full_log_disk_lands_with_one_warning_and_counts_the_loss(tmpfs
     assert summary["log_lost_rows"] > 1000 and "No space left" in summary["log_write_error"]
     r = read_run(run)
     assert r.rows + summary["log_lost_rows"] == summary["rows"]
+    # about one failed write a second of the flight (rows and events share the retry time), not
+    # one per row (~250/s before)
+    assert 1 <= summary["log_write_failures"] <= summary["wall_duration_s"] + 4, summary
+    print(f"lost {summary['log_lost_rows']} of {summary['rows']} rows, {summary['log_write_failures']} failed "
+          f"writes in {summary['wall_duration_s']:.1f} s")
     # exit 3: completed, but the log is incomplete (engineer B's rule, offboard/flight/runner.py;
     # update here if that rule changes)
     assert p.returncode == 3, (p.returncode, err)

@@ -701,9 +701,10 @@ class FlightLog:
         -------
         dict
             What was written to ``summary.json``, with ``log_lost_rows``, ``log_lost_events``,
-            ``log_write_error`` (None), ``log_gaps`` (``[t_from, t_to, rows]`` of each hole in
-            the time series, s) and ``summary_written`` (False if ``summary.json`` could not be
-            written: the caller should print the summary).
+            ``log_write_error`` (None), ``log_write_failures`` (failed write attempts),
+            ``log_gaps`` (``[t_from, t_to, rows]`` of each hole in the time series, s) and
+            ``summary_written`` (False if ``summary.json`` could not be written: the caller
+            should print the summary).
         """
         if self._closed:
             return {}
@@ -754,6 +755,7 @@ class FlightLog:
         out["log_lost_rows"] = self.lost_rows
         out["log_lost_events"] = self.lost_events
         out["log_write_error"] = self.write_error
+        out["log_write_failures"] = self.write_failures
         out["log_gaps"] = [list(g) for g in self._gaps]
         out["summary_written"] = True
         dest = self.path / "summary.json"
