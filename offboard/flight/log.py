@@ -47,6 +47,7 @@ import shutil
 import stat
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -445,6 +446,10 @@ class FlightLog:
         self._pending: list[bytes] = []  # events not yet on disk, in order
         self._warned = False
         self._t_row = math.nan  # t of the newest row flushed or lost
+        # rows may come from a transport's thread while events come from the event loop's: the
+        # shared failure state and the pending events are changed under this lock (taken once
+        # per batch or event, never per row)
+        self._io_lock = threading.RLock()
         root = Path(root)
         try:
             root.mkdir(parents=True, exist_ok=True)
@@ -547,6 +552,10 @@ class FlightLog:
         :attr:`lost_rows`, its time range in the summary's ``log_gaps``); while failing,
         batches are dropped without a system call until ``retry_interval`` has passed.
         """
+        with self._io_lock:
+            self._flush()
+
+    def _flush(self) -> None:
         buf, self._buf = self._buf, []
         now = self._clock()
         self._last_flush = now
@@ -672,6 +681,10 @@ class FlightLog:
         """
         if self._closed:
             return
+        with self._io_lock:
+            self._event(state, message, t)
+
+    def _event(self, state: str, message: str, t: float | None) -> None:
         line = self._event_line(state, message, t)
         if len(self._pending) >= MAX_PENDING_EVENTS:
             self.lost_events += 1
@@ -706,8 +719,12 @@ class FlightLog:
             ``summary_written`` (False if ``summary.json`` could not be written: the caller
             should print the summary).
         """
-        if self._closed:
-            return {}
+        with self._io_lock:
+            if self._closed:
+                return {}
+            return self._close(summary, status)
+
+    def _close(self, summary: Mapping[str, Any] | None, status: str) -> dict:
         self._retry_at = -math.inf  # one more try, whatever the retry interval
         error = None
         try:
