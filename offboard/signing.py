@@ -154,7 +154,7 @@ def key_file_warnings(path) -> list[str]:
         return out
     is_hex = len(s) == 2 * KEY_LENGTH and all(c in "0123456789abcdefABCDEF" for c in s)
     if s and not is_hex and len(s) < PASSPHRASE_MIN:
-        out.append(f"signing key file {path}: a passphrase of {len(s)} characters is guessed offline "
+        out.append(f"signing key file {path}: a passphrase of {len(s)} character(s) is guessed offline "
                    f"from one signed frame; use at least {PASSPHRASE_MIN} (or 64 hex characters)")
     return out
 

@@ -227,7 +227,7 @@ def test_distinct_eigenvalues_only_warn_and_full_matrix_accepted(tmp_path):
     ("K_r = [3.0, 3.0, 17.0]", "K_r = [3.0, 17.0]", "control.hierarchical.K_r", "expected a list of 3 numbers"),
     ("K_r = [3.0, 3.0, 17.0]", "K_r = [3.0, 3.0, 17.0]\nK_bar = [10.0, 10.0, 3.0]", "control.hierarchical", "not both"),
     ("K_r = [3.0, 3.0, 17.0]", "", "control.hierarchical", "missing K_r or K_bar"),
-    ("K_r = [3.0, 3.0, 17.0]", "K_bar = [10.0, 0.0, 3.0]", "control.hierarchical.K_bar", "out of range"),
+    ("K_r = [3.0, 3.0, 17.0]", "K_bar = [10.0, 0.0, 3.0]", "control.hierarchical.K_bar[1]", "out of range"),
     ('kind = "steps"', 'kind = "spiral"', "trajectory.kind", "unknown kind 'spiral'"),
     ("t = 1.0", "t = 6.0", "trajectory.steps[0].t", "not before the end of the experiment"),
     ("position = [0.0, 4.0, -3.0]", "position = [0.0, 9.0, -3.0]", "trajectory.steps[0].position", "geofence"),

@@ -1101,16 +1101,18 @@ class _Reader:
     def _check_range(self, spec: Key, v: Any, shown: str) -> None:
         if spec.lo is None and spec.hi is None:
             return
-        if isinstance(v, tuple):
-            flat = [x for row in v for x in (row if isinstance(row, tuple) else (row,))]
+        if isinstance(v, tuple):  # name the element: "control.position.kp[0]"
+            flat = [(f"{shown}[{i}]" + (f"[{j}]" if isinstance(row, tuple) else ""), x)
+                    for i, row in enumerate(v)
+                    for j, x in enumerate(row if isinstance(row, tuple) else (row,))]
         else:
-            flat = [v]
-        for x in flat:
+            flat = [(shown, v)]
+        for where, x in flat:
             bad = ((spec.lo is not None and (x < spec.lo or (spec.lo_open and x == spec.lo)))
                    or (spec.hi is not None and (x > spec.hi or (spec.hi_open and x == spec.hi))))
             if bad:
                 unit = f" {spec.unit}" if spec.unit else ""
-                raise self.err(shown, f"value {x:g}{unit} out of range {spec.range_str()}")
+                raise self.err(where, f"value {x:g}{unit} out of range {spec.range_str()}")
 
 
 def _generic(key: str) -> str:
@@ -1343,6 +1345,9 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     # [control]
     t = _table(data, "control")
     rate_hz = r.value(t, "rate_hz", "control.rate_hz")
+    if flight.duration < 1.0 / rate_hz:
+        raise r.err("flight.duration", f"{flight.duration:g} s is shorter than one control period "
+                                       f"(1/control.rate_hz = {1.0 / rate_hz:g} s)")
     law = r.value(t, "law", "control.law")
     gains_value = r.value(t, "gains", "control.gains")
     cf = _table(data, "control.command_filter")
@@ -1624,10 +1629,7 @@ def _check_physical_limits(r: _Reader, flight: FlightSection, control: ControlCo
     """
     h = control.dt
     rate_hz = control.rate_hz
-    # durations: at least one control period
-    if flight.duration < h:
-        raise r.err("flight.duration", f"{flight.duration:g} s is shorter than one control period "
-                                       f"(1/control.rate_hz = {h:g} s)")
+    # durations: 0 or at least one control period (flight.duration: checked with control.rate_hz)
     for key, v in (("trajectory.smoothing", trajectory.smoothing),
                    ("trajectory.yaw_smoothing", trajectory.yaw_smoothing),
                    ("trajectory.circle.spinup", trajectory.circle.spinup if trajectory.circle else 0.0)):
