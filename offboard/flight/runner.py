@@ -164,6 +164,8 @@ def update_summary(run_dir, extra: dict) -> bool:
         with open(tmp, "w", encoding="utf-8") as fh:
             json.dump(_finite_json(data), fh, indent=2, default=str, allow_nan=False)
             fh.write("\n")
+            fh.flush()
+            os.fsync(fh.fileno())
         os.replace(tmp, path)
         return True
     except (OSError, ValueError):
@@ -1315,7 +1317,7 @@ class FlightRunner:
         # of the two streams, i.e. on when the flight started)
         streams.update({"SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 10.0, "ACTUATOR_OUTPUT_STATUS": min(hz, 250.0)})
         try:
-            accepted = await tr.request_streams(streams)
+            accepted = await self._abortable(tr.request_streams(streams))
         except LinkError as exc:
             raise _Fail(f"stream setup: {exc}") from None
         refused = [n for n, ok in accepted.items() if not ok]
@@ -1332,7 +1334,7 @@ class FlightRunner:
             self._event("PREFLIGHT", f"state telemetry at {rate:.0f} Hz (vehicle time), {hz:g} Hz asked for: "
                                      "asking again")
             try:
-                await tr.request_streams({name: hz for name in tr.state_streams})
+                await self._abortable(tr.request_streams({name: hz for name in tr.state_streams}))
             except LinkError:
                 pass
             ok, rate = await self._measure_state_rate(hz)
@@ -1359,6 +1361,26 @@ class FlightRunner:
             raise _Fail(f"vehicle not healthy: SYS_STATUS sensors enabled but unhealthy 0x{tr.status.unhealthy_bits():x}")
         self._event("PREFLIGHT_OK", f"telemetry {rate:.0f} Hz, sensors healthy, mode {tr.status.mode}, "
                                     f"landed_state {tr.status.landed_state}")
+
+    async def _abortable(self, coro):
+        """Await ``coro``, but raise the pending abort (a signal, a breach) as soon as there is
+        one, cancelling it (stream set-up over a dead link takes many ack timeouts)."""
+        task = asyncio.ensure_future(coro)
+        wake = self._wake
+        try:
+            while not task.done():
+                self._check_abort()
+                wake.clear()
+                waiter = asyncio.ensure_future(wake.wait())
+                try:
+                    await asyncio.wait({task, waiter}, timeout=_POLL, return_when=asyncio.FIRST_COMPLETED)
+                finally:
+                    waiter.cancel()
+            self._check_abort()
+            return task.result()
+        finally:
+            if not task.done():
+                task.cancel()
 
     async def _measure_state_rate(self, hz: float) -> tuple[bool, float]:
         """(enough states came, their rate in vehicle time, Hz) over ``max(0.5, 20 / hz)`` s."""

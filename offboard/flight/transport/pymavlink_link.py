@@ -520,6 +520,9 @@ class PymavlinkLink(Transport):
         for n, hz in rates_hz.items():
             if n in group:
                 continue
+            if self.heartbeat_age > 3.0:
+                out[n] = False  # the vehicle is silent: no use waiting for each ack in turn
+                continue
             try:
                 out[n] = await self.set_message_interval(n, hz, retries=STREAM_RETRIES)
             except LinkError:
