@@ -155,12 +155,17 @@ class ParamDef:
         ``MAV_PARAM_TYPE_REAL32`` or ``MAV_PARAM_TYPE_INT32``.
     description : str
         Meaning and unit.
+    limit : float, optional
+        Largest magnitude a PARAM_SET may give (None: any finite value, as PX4, which does
+        not enforce its parameter ranges over MAVLink). Set for the mock's own ``SIM_*``
+        environment parameters only: a wind or force of 3e38 would make the physics diverge.
     """
 
     name: str
     default: float | int
     mav_type: int
     description: str
+    limit: float | None = None
 
     def __post_init__(self) -> None:
         if not (0 < len(self.name) <= 16):
@@ -169,8 +174,8 @@ class ParamDef:
             raise ValueError(f"{self.name}: unsupported type {self.mav_type}")
 
 
-def _F(name: str, default: float, description: str) -> ParamDef:
-    return ParamDef(name, _f32(default), MAV_PARAM_TYPE_REAL32, description)
+def _F(name: str, default: float, description: str, limit: float | None = None) -> ParamDef:
+    return ParamDef(name, _f32(default), MAV_PARAM_TYPE_REAL32, description, limit)
 
 
 def _I(name: str, default: int, description: str) -> ParamDef:
@@ -269,12 +274,12 @@ def default_param_defs(airframe=None, *, saturation: float | None = None,
         _I("SIM_RATE_INT", 1 if integ == "antx" else 0,
            "mock: rate integrator, 0 PX4 anti-windup, 1 ANT-X clamp only"),
         _I("SIM_NOISE", 1 if noise else 0, "mock: telemetry sensor noise off (0) / on (1)"),
-        _F("SIM_WIND_N", 0.0, "mock: wind velocity north, m/s"),
-        _F("SIM_WIND_E", 0.0, "mock: wind velocity east, m/s"),
-        _F("SIM_WIND_D", 0.0, "mock: wind velocity down, m/s"),
-        _F("SIM_FORCE_N", 0.0, "mock: external force north, N"),
-        _F("SIM_FORCE_E", 0.0, "mock: external force east, N"),
-        _F("SIM_FORCE_D", 0.0, "mock: external force down, N"),
+        _F("SIM_WIND_N", 0.0, "mock: (|v| <= 100) wind velocity north, m/s", limit=100.0),
+        _F("SIM_WIND_E", 0.0, "mock: (|v| <= 100) wind velocity east, m/s", limit=100.0),
+        _F("SIM_WIND_D", 0.0, "mock: (|v| <= 100) wind velocity down, m/s", limit=100.0),
+        _F("SIM_FORCE_N", 0.0, "mock: (|f| <= 100) external force north, N", limit=100.0),
+        _F("SIM_FORCE_E", 0.0, "mock: (|f| <= 100) external force east, N", limit=100.0),
+        _F("SIM_FORCE_D", 0.0, "mock: (|f| <= 100) external force down, N", limit=100.0),
         _I("SIM_FAIL_ARM", 0, "mock: injected preflight failure, 0 none, 1 gyro, 2 accel, "
                               "3 mag, 4 battery"),
         _I("SIM_GPS_FAIL", 0, "mock: 1 = GPS lost (global position invalid)"),
@@ -382,6 +387,8 @@ class ParamStore:
             v: float | int = _f32(value)
             if not math.isfinite(v):
                 raise ParamError(f"{name}: non-finite value {value!r}")
+            if d.limit is not None and abs(v) > d.limit:
+                raise ParamError(f"{name}: {value!r} outside +-{d.limit:g}")
         else:
             v = int(value)
             if not -(2 ** 31) <= v < 2 ** 31:

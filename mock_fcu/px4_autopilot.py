@@ -216,6 +216,11 @@ class RateController:
 
     def _build(self) -> RatePID:
         p = {n: float(self.params[n]) for n in RATE_PARAM_NAMES}
+        for n in p:
+            if n.endswith("_INT_LIM") and p[n] < 0.0:
+                # PX4 takes any value (its constrain(x, -lim, lim) then flips between +-|lim|);
+                # the mock reads a negative limit as 0: no integral
+                p[n] = 0.0
         mode = "antx" if int(self.params["SIM_RATE_INT"]) == 1 else "px4"
         return RatePID.from_px4_params(p, self.dt, anti_windup=mode, derivative="px4")
 
@@ -635,8 +640,11 @@ class SimulatedPX4:
     def _build_position(self) -> None:
         P, af = self.params, self.airframe
         kp, kd, ki = px4_position_gains(P)
-        tmax = min(float(P["MPC_THR_MAX"]), float(P["SIM_SAT"])) * 4.0 * self._T_max
-        tmin = float(P["MPC_THR_MIN"]) * 4.0 * self._T_max
+        # PX4's ranges (parameter metadata: MPC_THR_MAX 0..1, MPC_THR_MIN 0.05..1), which PX4
+        # does not enforce over MAVLink; the mock clamps so the controller can be built
+        sat = min(max(float(P["SIM_SAT"]), 1e-3), 1.0)  # as Multirotor.set_saturation gets it
+        tmax = min(max(float(P["MPC_THR_MAX"]), 0.01), sat) * 4.0 * self._T_max
+        tmin = min(max(float(P["MPC_THR_MIN"]), 0.0), 1.0) * 4.0 * self._T_max
         tilt = math.radians(min(max(float(P["MPC_TILTMAX_AIR"]), 1.0), 89.0))
         self.pos_ctl = PositionController(af.mass, kp=kp, kd=kd, ki=ki, tilt_max=tilt,
                                           thrust_max=tmax, g=af.g,

@@ -1364,8 +1364,10 @@ class MockFCU:
             return MavResult.ACCEPTED
         if command == CMD_GET_MESSAGE_INTERVAL:
             mid = int(p[0] + 0.5) if math.isfinite(p[0]) else -1
+            if not 0 <= mid <= 0xFFFF:
+                return MavResult.FAILED  # not a message id MESSAGE_INTERVAL can name
             iv = link.intervals.get(mid, 0.0)
-            link.send(link.mav.message_interval_encode(mid, int(round(iv * 1e6))))
+            link.send(link.mav.message_interval_encode(mid, min(int(round(iv * 1e6)), 2 ** 31 - 1)))
             return MavResult.ACCEPTED
         if command == CMD_REQUEST_MESSAGE:
             mid = int(round(p[0])) if math.isfinite(p[0]) else -1
@@ -1383,7 +1385,7 @@ class MockFCU:
         if command == CMD_INJECT_FAILURE:
             if int(self.params["SYS_FAILURE_EN"]) != 1:
                 return MavResult.DENIED
-            unit, ftype = int(p[0]), int(p[1])
+            unit, ftype = (int(x) if math.isfinite(x) else -1 for x in p[:2])
             if unit != mavlink.FAILURE_UNIT_SENSOR_GPS or ftype not in (mavlink.FAILURE_TYPE_OK,
                                                                         mavlink.FAILURE_TYPE_OFF):
                 return MavResult.UNSUPPORTED

@@ -83,12 +83,13 @@ def hostile_datagrams(rng: random.Random, n: int, *, sysid=None, compid=None, ov
     return out
 
 
-def reference_count(datagrams: list[bytes]) -> tuple[int, int, int]:
-    """(messages, datagrams with no message, oversized) as a fresh pymavlink parser per
-    datagram sees them (pymavlink is the reference decoder)."""
+def reference_count(datagrams: list[bytes]) -> tuple[int, int, int, int]:
+    """(messages, datagrams with no message, oversized, unknown ids) as a fresh pymavlink
+    parser per datagram sees them (pymavlink is the reference decoder; a frame of an id it
+    has no definition of comes out as MAVLink_unknown, unchecked: the mock drops it)."""
     mav = mavlink2.MAVLink(None)
     mav.robust_parsing = True
-    good = empty = big = 0
+    good = empty = big = unknown = 0
     for d in datagrams:
         if len(d) > 1600:
             big += 1
@@ -98,9 +99,11 @@ def reference_count(datagrams: list[bytes]) -> tuple[int, int, int]:
             msgs = [m for m in (mav.parse_buffer(d) or []) if m.get_type() != "BAD_DATA"]
         except Exception:
             msgs = []
-        good += len(msgs)
-        empty += not msgs
-    return good, empty, big
+        n_unknown = sum(isinstance(m, mavlink2.MAVLink_unknown) for m in msgs)
+        unknown += n_unknown
+        good += len(msgs) - n_unknown
+        empty += len(msgs) == n_unknown
+    return good, empty, big, unknown
 
 
 # ============================================================================ the mock FCU
@@ -135,7 +138,7 @@ def test_mock_survives_100k_hostile_frames_and_counts_them():
 
     rng = random.Random(20261213)
     grams = hostile_datagrams(rng, N_FRAMES)
-    good, empty, big = reference_count(grams)
+    good, empty, big, unknown = reference_count(grams)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     sock.bind(("127.0.0.1", 0))
@@ -179,12 +182,12 @@ def test_mock_survives_100k_hostile_frames_and_counts_them():
     assert code == 0
     drops = stats["rx_drops"]
     print(f"\n{N_FRAMES} datagrams in {t_fuzz:.2f} s: reference {good} messages, {empty} empty, {big} "
-          f"oversized; mock received {stats['messages_received']}, drops {drops}")
-    assert drops["oversized"] == big
+          f"oversized, {unknown} of unknown ids; mock received {stats['messages_received']}, drops {drops}")
+    assert drops["oversized"] == big and drops["unknown_id"] == unknown
     # every message pymavlink finds was received (nothing lost in the socket), nothing else
     assert stats["messages_received"] == good + pings
     # every datagram without a message was counted as dropped at least once
-    assert drops["bad_data"] + drops["truncated"] >= empty
+    assert drops["bad_data"] + drops["truncated"] + drops["unknown_id"] >= empty
     assert drops["wrong_target"] > 1000  # random target ids
     assert stats["deadlines_missed"] / stats["steps"] < 0.5
 
@@ -317,3 +320,140 @@ def _is_valid_vehicle_frame(d: bytes) -> bool:
             continue
         return True
     return False
+
+
+# ============================================================================ the mock FCU, flying
+#: every message the mock FCU handles (mock_fcu.server.MockFCU._handlers) and its share of
+#: the frames: PARAM_REQUEST_LIST answers with the whole list (~100 messages), so it is rare
+HANDLED = {"HEARTBEAT": 4, "COMMAND_LONG": 14, "COMMAND_INT": 8, "SET_MODE": 4, "SET_ATTITUDE_TARGET": 14,
+           "SET_ACTUATOR_CONTROL_TARGET": 6, "SET_POSITION_TARGET_LOCAL_NED": 12,
+           "SET_POSITION_TARGET_GLOBAL_INT": 8, "PARAM_REQUEST_LIST": 0.1, "PARAM_REQUEST_READ": 3,
+           "PARAM_SET": 8, "MISSION_REQUEST_LIST": 2, "MISSION_CLEAR_ALL": 2, "MISSION_COUNT": 2,
+           "MISSION_REQUEST_INT": 2, "MISSION_REQUEST": 2, "TIMESYNC": 3, "PING": 3}
+F32_MAX = 3.4028234663852886e38
+EXTREME_FLOATS = (math.nan, -math.nan, math.inf, -math.inf, 1e38, -1e38, F32_MAX, -F32_MAX, 0.0, -0.0,
+                  1e-45, -1e-45, 1.0, -1.0, 1e9, -1e9, 21196.0)
+#: the commands the mock acts on (server._dispatch, vehicle_fsm.Commander.command)
+COMMANDS = (400, 176, 22, 21, 192, 20, 300, 185, 179, 512, 511, 510, 520, 519, 410, 528, 525, 420, 246)
+INT_RANGE = {"uint8_t": (0, 255), "int8_t": (-128, 127), "uint16_t": (0, 65535), "int16_t": (-32768, 32767),
+             "uint32_t": (0, 2 ** 32 - 1), "int32_t": (-2 ** 31, 2 ** 31 - 1),
+             "uint64_t": (0, 2 ** 64 - 1), "int64_t": (-2 ** 63, 2 ** 63 - 1)}
+
+
+def _int(rng, ctype):
+    lo, hi = INT_RANGE[ctype]
+    return rng.choice((lo, hi, 0, 1, hi - 1, lo + 1, -1 if lo < 0 else 2, rng.randint(lo, hi)))
+
+
+def extreme_message(rng: random.Random, mav, name: str, param_names: list[str]):
+    """One well-formed message ``name`` whose fields are extreme: NaN, +-inf, +-1e38, the
+    float32 limits, 0, tiny, huge, the min / max of each integer type; addressed to the mock
+    (system 1 or broadcast, component 1 or 0) most of the time, real command numbers and
+    parameter names half of the time."""
+    cls = getattr(mavlink2, f"MAVLink_{name.lower()}_message")
+    args = []
+    for i, (fname, ctype) in enumerate(zip(cls.fieldnames, cls.fieldtypes)):
+        n = cls.array_lengths[cls.orders[i]]
+        if fname == "param_id":
+            args.append(rng.choice(param_names).encode() if rng.random() < 0.7
+                        else rng.choice((b"", b"\xff" * 16, b"_HASH_CHECK", rng.randbytes(16))))
+        elif fname == "target_system":
+            args.append(rng.choice((1, 1, 1, 0, 0, 255, 2)))
+        elif fname == "target_component":
+            args.append(rng.choice((1, 1, 0, 0, 255, 190)))
+        elif fname == "command":
+            args.append(rng.choice(COMMANDS) if rng.random() < 0.8 else _int(rng, ctype))
+        elif fname == "coordinate_frame":
+            args.append(rng.choice((1, 8, 5, 6, 0, 255)))
+        elif ctype == "float":
+            vals = [rng.choice(EXTREME_FLOATS) if rng.random() < 0.7 else rng.uniform(-10, 10)
+                    for _ in range(max(n, 1))]
+            args.append(vals if n else vals[0])
+        elif ctype == "char":
+            args.append(rng.randbytes(max(n, 1)))
+        else:
+            vals = [_int(rng, ctype) for _ in range(max(n, 1))]
+            args.append(vals if n else vals[0])
+    return cls(*args)
+
+
+@pytest.mark.slow
+def test_mock_flying_offboard_survives_100k_well_formed_extreme_frames():
+    """100,000 well-formed frames (right CRC, addressed to the mock) of every message the mock
+    handles, with extreme and non-finite field values, half from the flying client's own
+    socket and identity (245/191) and half from another address (the client's identity and
+    others), in bursts while the vehicle hovers in OFFBOARD. Afterwards the mock and the client
+    run, heartbeats and states keep coming, every state is finite, and the drops are counted."""
+    from test_mock_hostile import Endpoint, _mock_flight
+
+    from mock_fcu.params import default_param_defs
+    from offboard.vehicles.airframe import load_airframe
+
+    rng = random.Random(20261220)
+    names = [d.name for d in default_param_defs(load_airframe(None))]
+    kinds = list(HANDLED)
+    weights = [HANDLED[k] for k in kinds]
+    mock, fl, api = _mock_flight()
+    others = [Endpoint(245, 191), Endpoint(255, 190), Endpoint(1, 1), Endpoint(0, 0)]
+    pv_seen = []
+    sent = {k: 0 for k in kinds}
+    try:
+        fl.take_off(api)
+        fl.pump(0.3)
+        grams = []
+        for _ in range(N_FRAMES):
+            kind = rng.choices(kinds, weights)[0]
+            src = fl if rng.random() < 0.5 else rng.choice(others)
+            grams.append((src, src.pack(extreme_message(rng, src.mav, kind, names))))
+            sent[kind] += 1
+        t0 = time.perf_counter()
+        states0 = fl.states
+        handle = fl.handle
+        for k in range(0, len(grams), 200):
+            for src, d in grams[k:k + 200]:
+                src.sock.sendto(d, api)
+            # flow control: the answer to our PING (a sequence number no hostile frame has) comes
+            # after every frame before it was handled, so the socket buffers never overflow (the
+            # count below is exact); the client flies on meanwhile
+            tag = 0x5A5A0000 + k
+            fl.send(fl.mav.ping_encode(tag, tag, 0, 0), api)
+            end = time.monotonic() + 5.0
+            got = False
+            while not got and time.monotonic() < end:
+                select.select([fl.sock], [], [], 0.05)
+                msgs = fl.read()
+                handle(msgs)
+                got = any(m.get_type() == "PING" and m.seq == tag and m.time_usec == tag for m in msgs)
+            pv_seen.append(got)
+            for o in others:
+                o.read()  # the others get nothing (the link is latched); drain anyway
+            assert mock.proc.poll() is None, f"the mock died after {k + 200} frames"
+        t_fuzz = time.perf_counter() - t0
+        states_fuzz = fl.states - states0
+        # afterwards: alive, streaming, finite
+        hb0, n0, bad0 = fl.heartbeats, fl.states, fl.nonfinite
+        fl.pump(3.0)
+        hb, n, bad = fl.heartbeats - hb0, fl.states - n0, fl.nonfinite - bad0
+        alive = mock.proc.poll() is None
+        code = mock.stop()
+        st = mock.stats()
+    finally:
+        mock.stop()
+        fl.close()
+        for o in others:
+            o.close()
+    drops = st["rx_drops"]
+    print(f"\n{N_FRAMES} extreme well-formed frames in {t_fuzz:.1f} s ({sent}); {states_fuzz} states "
+          f"flown meanwhile; after: {hb} heartbeats, {n} states in 3 s ({bad} not finite); "
+          f"mock received {st['messages_received']}, drops {drops}, tx_errors {st['tx_errors']}, "
+          f"nonfinite_guards {st['nonfinite_guards']}, other senders {st['other_senders']}; "
+          f"PING answers {sum(pv_seen)}/{len(pv_seen)}; vehicle at {fl.p}")
+    assert alive and code == 0
+    assert hb >= 2 and n >= 50 and bad == 0 and fl.nonfinite == 0
+    assert all(math.isfinite(x) for x in (*fl.p, *fl.v, *fl.q, *fl.w))
+    assert sum(pv_seen) >= 0.9 * len(pv_seen)
+    assert drops["handler_error"] == 0
+    assert drops["non_finite"] > 1000 and drops["wrong_target"] > 1000
+    # nothing lost in the sockets, nothing refused as noise: every hostile frame and ping, and
+    # the client's own setpoints and commands
+    assert st["messages_received"] >= N_FRAMES + len(pv_seen)
