@@ -34,19 +34,19 @@ _STREAMS = {**{n: 0.0 for n in ("ATTITUDE", "HIGHRES_IMU", "GLOBAL_POSITION_INT"
             "SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 10.0, "ACTUATOR_OUTPUT_STATUS": 250.0}
 
 
-async def _setup_over_lossy_uplink(seed: int):
+async def _setup_over_lossy_uplink(seed: int, transport: str = "pymavlink"):
     port = free_udp_port()
     relay = Relay(client=("127.0.0.1", port), up=Faults(drop=0.3), down=Faults(), seed=seed)
     relay.start_thread()
     mock = start_mock(api_port=relay.vehicle_side_port)
-    link = make_transport("pymavlink", f"udpin://127.0.0.1:{port}")
+    link = make_transport(transport, f"udpin://127.0.0.1:{port}")
     try:
         await link.connect(10.0)
         accepted = await link.request_streams(dict(_STREAMS))
         # the rate the vehicle now sends, in vehicle time, over 1 s of it
         await asyncio.sleep(0.3)
         s0, n0 = link.latest_state(), link.stats.states
-        while link.latest_state().t - s0.t < 1.0:
+        while link.latest_state() is None or link.latest_state().t - s0.t < 1.0:
             await asyncio.sleep(0.05)
         s1, n1 = link.latest_state(), link.stats.states
         rate = (n1 - n0) / (s1.t - s0.t)
@@ -57,10 +57,13 @@ async def _setup_over_lossy_uplink(seed: int):
         relay.close()
 
 
-@pytest.mark.parametrize("seed", range(5))
-async def test_stream_setup_over_a_lossy_uplink_matches_each_ack_to_its_request(seed):
-    accepted, rate, up, retries = await _setup_over_lossy_uplink(seed)
-    print(f"seed {seed}: uplink {up.dropped}/{up.received} dropped, {retries} retries, "
+@pytest.mark.parametrize("transport,seed", [("pymavlink", k) for k in range(5)] + [("mavsdk", 0)])
+async def test_stream_setup_over_a_lossy_uplink_matches_each_ack_to_its_request(transport, seed):
+    """pymavlink: seeds 0 and 1 failed before (a lost request took another's ack). MAVSDK
+    matches acks by command id too; its link now also sends one request at a time (these
+    seeds did not happen to hit the swap with its former back-to-back pair)."""
+    accepted, rate, up, retries = await _setup_over_lossy_uplink(seed, transport)
+    print(f"{transport} seed {seed}: uplink {up.dropped}/{up.received} dropped, {retries} retries, "
           f"states at {rate:.1f} Hz, refused: {[n for n, ok in accepted.items() if not ok]}")
     assert up.dropped > 0
     # every request the flight needs answered as accepted (the mock accepts them all; each

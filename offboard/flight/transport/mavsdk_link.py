@@ -28,8 +28,8 @@ Facts of the binding this module is built around (read in ``site-packages/mavsdk
 State samples, as the pymavlink link: one per ATTITUDE_QUATERNION, with the position and
 velocity of the LOCAL_POSITION_NED of the same tick (both received whole through
 ``MavlinkDirect``, as JSON: the telemetry plugin splits the attitude into two callbacks and
-drops the position's time); ODOMETRY alone when no ATTITUDE_QUATERNION arrives. The stream intervals of the state messages
-are requested back to back (``MavlinkDirect.send_command_async``) so that they share a phase.
+drops the position's time); ODOMETRY alone when no ATTITUDE_QUATERNION arrives. The stream intervals
+are requested one at a time, each waiting for its own ack (see :meth:`MavsdkLink.request_streams`).
 
 Where the state callback runs (``callback_thread``): ``True`` (default) calls the client's
 ``on_state`` on MAVSDK's callback thread, the lowest latency; the client must then be thread
@@ -534,9 +534,22 @@ class MavsdkLink(Transport):
         return out
 
     async def request_streams(self, rates_hz: dict[str, float]) -> dict[str, bool]:
-        """The state streams together (one phase), then the others through ``Telemetry.set_rate_*``."""
+        """The state streams, then the others through ``Telemetry.set_rate_*``, one request at a time.
+
+        MAVSDK matches a COMMAND_ACK to the first command of the same id waiting for one
+        (``MavlinkCommandSender::receive_command_ack`` compares the command id and the
+        target only) and COMMAND_ACK names no parameter, so two SET_MESSAGE_INTERVAL in flight
+        at once can swap acks: a lost request then counts as accepted (issue 12). Each request
+        therefore waits for its own ack before the next goes out; the position stream may so
+        start up to one round trip after the attitude on a vehicle that starts a schedule when
+        the command arrives (PX4; the mock schedules on a fixed grid), which the state
+        assembly copes with (:meth:`Transport._state_attitude`). The flight runner confirms
+        the rate by what arrives.
+        """
         state = {n: hz for n, hz in rates_hz.items() if n in self.state_streams}
-        out = await self._set_intervals_together(state) if state else {}
+        out = {}
+        for n, hz in state.items():
+            out.update(await self._set_intervals_together({n: hz}))
         for name, hz in rates_hz.items():
             if name in state:
                 continue
