@@ -344,3 +344,42 @@ def test_signing_key_rules_and_warnings(tmp_path):
     key.write_text("line one\nline two\n")
     with pytest.raises(KeyFileError, match="2 lines"):
         load_key(key)
+
+
+# --------------------------------------------------------------------- the other commands' files
+#: command -> (argv before the file, argv after, prefix of the error line after the file)
+COMMANDS = {
+    "tune": (["tune"], [], "offboard tune: error: {f}: <file>: "),
+    "tune_robustness": (["tune", "--robustness"], [], "offboard tune: error: {f}: <file>: "),
+    "sim": (["sim"], ["--no-plots"], "offboard sim: error: {f}: "),
+    "params_push": (["params", "push"], ["--connect-timeout", "1"], "offboard params: error: {f}: "),
+}
+#: hostile file -> (make(dir) -> path, regex of the reason). Before the fix each hung (FIFO), read
+#: without bound (/dev/zero) or ended in a UnicodeDecodeError / RecursionError traceback.
+FILES = {
+    "fifo": (_fifo, r"is a FIFO"),
+    "link_dev_zero": (lambda t: _link(t, "/dev/zero"), r"is a device, not a regular file"),
+    "random_4k": (lambda t: _write(t, _bin(4096)), r"not UTF-8 text: byte 0xb1 at offset 0"),
+    "nested_5000": (lambda t: _write(t, "x = " + "[" * 5000 + "]" * 5000 + "\n"), r"nested more than 32 deep"),
+}
+
+
+def test_tune_sim_and_params_refuse_hostile_files_with_one_line(tmp_path):
+    procs = {}
+    for cmd, (pre, post, head) in COMMANDS.items():
+        for kind, (make, reason) in FILES.items():
+            d = tmp_path / f"{cmd}-{kind}"
+            d.mkdir()
+            f = make(d)
+            out = d / "out"
+            extra = ["--out", str(out)] if cmd == "sim" else []
+            procs[(cmd, kind)] = (_popen([str(OFFBOARD), *pre, str(f), *post, *extra], tmp_path, d), f, head, reason,
+                                  out)
+    deadline = time.monotonic() + 240.0
+    for (cmd, kind), (p, f, head, reason, out) in procs.items():
+        rc, so, se = _wait(p, deadline)
+        lines = se.strip().splitlines()
+        assert rc == 2 and len(lines) == 1 and "Traceback" not in se, (cmd, kind, rc, se[-1500:])
+        assert lines[0].startswith(head.format(f=f)), (cmd, kind, lines[0][:300])
+        assert re.search(reason, lines[0]), (cmd, kind, lines[0][:300])
+        assert not out.exists(), (cmd, kind)  # nothing written
