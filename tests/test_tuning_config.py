@@ -127,3 +127,23 @@ def test_rule_for_K_bar(tmp_path):
 def test_dict_source_in_messages():
     with pytest.raises(TuningError, match=r"^<dict>: roll: missing table"):
         tuning_from_dict({})
+
+
+def test_special_binary_and_deep_files_are_one_clear_line(tmp_path):
+    """Issue 12 points 7-8: a FIFO hung, /dev/zero was read without bound, binary bytes and arrays
+    nested 5000 deep were tracebacks (UnicodeDecodeError, RecursionError)."""
+    import os
+
+    os.mkfifo(tmp_path / "fifo.toml")
+    (tmp_path / "zero.toml").symlink_to("/dev/zero")
+    (tmp_path / "utf16.toml").write_bytes(GOOD.encode("utf-16"))
+    (tmp_path / "deep.toml").write_text("x = " + "[" * 5000 + "]" * 5000 + "\n")
+    (tmp_path / "big.toml").write_text(GOOD + "#" * (1 << 20))
+    for name, reason in (("fifo.toml", "is a FIFO"), ("zero.toml", "is a device"),
+                         ("utf16.toml", "not UTF-8 text: byte 0xff at offset 0 (a UTF-16 byte-order mark"),
+                         ("deep.toml", "not valid TOML here: arrays or tables nested more than 32 deep"),
+                         ("big.toml", "larger than 1 MiB"),
+                         (".", "is a directory")):
+        with pytest.raises(TuningError) as ei:
+            load_tuning(tmp_path / name)
+        assert ei.value.key == "<file>" and ei.value.reason.startswith(reason), (name, str(ei.value))

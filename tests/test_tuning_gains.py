@@ -128,3 +128,19 @@ def test_figures_are_pngs(run):
         assert data[:8] == b"\x89PNG\r\n\x1a\n"
         w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
         assert (w, h) == (770, 462)
+
+
+def test_special_and_binary_gains_and_params_files(tmp_path):
+    """Issue 12 points 7-8: a binary --gains file was a UnicodeDecodeError traceback; /dev/zero
+    or a directory said "not found"; a FIFO hung. The .params reader is the same reader."""
+    import os
+
+    os.mkfifo(tmp_path / "fifo")
+    (tmp_path / "bin.toml").write_bytes(bytes(range(128, 256)) * 8)
+    for path, reason in ((tmp_path / "fifo", "is a FIFO"), (Path("/dev/zero"), "is a device"),
+                         (tmp_path, "is a directory"), (tmp_path / "bin.toml", "not UTF-8 text: byte 0x80 at offset 0")):
+        with pytest.raises(GainsError) as ei:
+            read_gains(path)
+        assert ei.value.key == "<file>" and ei.value.reason.startswith(reason), str(ei.value)
+        with pytest.raises(ValueError, match=reason):
+            read_qgc_params(path)
