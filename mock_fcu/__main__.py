@@ -46,7 +46,12 @@ Time: every MAVLink time field and stream schedule is the simulation clock.
     which resends its last setpoint at 20 Hz wall time, works but runs at the timeout pace.
     Before the first setpoint it runs in real time (times --speed), so connecting and
     setting parameters work with any client. With a client answering every state, a run is
-    reproducible from its first setpoint on (arming and OFFBOARD included).
+    reproducible from its first setpoint on (arming and OFFBOARD included). A client that
+    stops answering for 1 s (or an orphaned mock, see --parent-pid) puts it back in real
+    time, so the offboard-loss failsafe lands the vehicle.
+  Degraded real time (> 1 % of the physics deadlines missed, or < 0.9 x --speed reached)
+    is warned about once on stderr and recorded in --stats-file ("degraded",
+    "missed_deadline_frac", "speed_asked", "speed_achieved").
 """
 
 

@@ -42,7 +42,18 @@ Clock: every time field (``time_boot_ms``, ``time_usec``) and every stream sched
   sends decides, not timing). The replies to a turn (COMMAND_ACK, PARAM_VALUE, STATUSTEXT)
   are held and go out with the next state, as PX4's mavlink module sends them in its next
   cycle in lockstep SITL: the client sees an ack together with the first state after it
-  took effect, never alone before it.
+  took effect, never alone before it. A partner that stops answering does not freeze the
+  vehicle: after ``LOCKSTEP_GIVE_UP`` (1 s) wall of barrier timeouts in a row, and at once
+  when the mock is orphaned (``--parent-pid`` gone), the mock leaves lockstep and runs in
+  real time (until the next setpoint; for good when orphaned), so that the offboard-loss
+  failsafe (``COM_OF_LOSS_T``, ``COM_OBL_RC_ACT``) lands the vehicle within
+  ``--orphan-grace`` (PX4 SITL without its lockstep simulator would stall instead).
+
+Real-time health: a stretch of real time that misses more than 1 % of its physics deadlines,
+or runs below 0.9 of ``--speed`` (vehicle seconds per wall second), is warned about once on
+stderr while it runs (or at exit, for a short run), and the stats file records
+``missed_deadline_frac``, ``speed_asked``, ``speed_achieved``, ``realtime_wall_s`` and
+``degraded`` for the client's summary.
 
 Datagrams: one MAVLink frame per datagram in real time; in lockstep the frames of one
 simulation batch go out as one datagram (PX4's UDP transport bundles frames too), which

@@ -12,11 +12,9 @@ from __future__ import annotations
 import json
 import math
 import os
-import random
 import select
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import time
@@ -24,7 +22,7 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mock_fcu.testing import free_udp_port, running_mock, start_mock
+from mock_fcu.testing import free_udp_port, start_mock
 
 OFFBOARD = 6 << 16
 HOVER_Z = -1.5
@@ -164,10 +162,13 @@ class Flyer(Endpoint):
         p = list(params) + [0.0] * (7 - len(params))
         self.send(self.mav.command_long_encode(1, 1, cmd, 0, *p), self.api)
 
-    def take_off(self, api, timeout: float = 30.0) -> None:
-        """Hover in OFFBOARD at HOVER_Z (within 0.3 m), or fail."""
+    def take_off(self, api, timeout: float = 30.0, aq_hz: float | None = None) -> None:
+        """Hover in OFFBOARD at HOVER_Z (within 0.3 m), or fail; ``aq_hz``: ask for the states
+        (ATTITUDE_QUATERNION) at that rate first, as ``offboard fly`` does (250 Hz)."""
         self.api = api
         end = time.monotonic() + timeout
+        if aq_hz:
+            self.command(511, 31.0, 1e6 / aq_hz)  # MAV_CMD_SET_MESSAGE_INTERVAL
         # the first setpoint (before any state) starts the stream; states come in reply
         self.send(self.setpoint(), api)
         armed_sent = mode_sent = False
@@ -402,7 +403,7 @@ def test_orphaned_lockstep_mock_lands_disarms_and_exits_within_the_grace(tmp_pat
             time.sleep(0.05)
         info = json.loads(ready.read_text())
         pid = info["pid"]
-        fl.take_off(("127.0.0.1", info["api_local_port"]))
+        fl.take_off(("127.0.0.1", info["api_local_port"]), aq_hz=250.0)
         fl.pump(0.5)
         gcs.drain(0.05)  # what the GCS link said before: not evidence
         t_kill = time.monotonic()
@@ -425,8 +426,11 @@ def test_orphaned_lockstep_mock_lands_disarms_and_exits_within_the_grace(tmp_pat
     st = json.loads((tmp_path / "stats.json").read_text())
     print(f"\nkilled the client: Land after {land[0] if land else None} s, disarmed after "
           f"{disarmed[0] if disarmed else None} s, mock exited after {t_exit:.1f} s (grace {grace:g} s); "
-          f"lockstep fallbacks {st['lockstep_fallbacks']}, timeouts {st['lockstep_timeouts']}")
+          f"lockstep fallbacks {st.get('lockstep_fallbacks')}, timeouts {st['lockstep_timeouts']}")
     assert land and disarmed and disarmed[0] > land[0]
+    # COM_OF_LOSS_T (1 s) after the mock left lockstep (1 s of timeouts): about 2 s; before the
+    # fix a lockstep mock advanced 4 ms per 0.25 s timeout and reached Land after ~60 s
+    assert land[0] < 6.0
     assert disarmed[0] < grace
     assert not _alive(pid) and t_exit < grace + 5.0
 
@@ -463,3 +467,37 @@ def test_real_time_run_on_an_idle_path_is_not_degraded():
     assert code == 0 and st["speed_asked"] == 1.0 and 0.9 < st["speed_achieved"] < 1.1
     # a loaded machine may miss deadlines: the verdict then rightly says so
     assert st["degraded"] == (st["missed_deadline_frac"] > 0.01)
+
+
+def test_lockstep_mock_whose_client_went_silent_flies_its_failsafe():
+    """No --parent-pid: the lockstep client just stops answering (a hung or killed pymavlink
+    client). After 1 s of barrier timeouts the mock runs in real time, so the offboard-loss
+    failsafe (Land) lands and disarms the vehicle in wall seconds, not in minutes."""
+    gcs_port = free_udp_port()
+    gcs = Endpoint(sysid=255, compid=190, port=gcs_port)
+    port = free_udp_port()
+    fl = Flyer(port)
+    mock = start_mock("--lockstep", "--lockstep-timeout", "0.25", "--param", "COM_DISARM_PRFLT=0",
+                      "--param", "COM_OBL_RC_ACT=4", api_port=port, gcs_port=gcs_port)
+    try:
+        fl.take_off(("127.0.0.1", mock.api_local_port), aq_hz=250.0)
+        fl.pump(0.3)
+        gcs.drain(0.05)
+        t0 = time.monotonic()
+        fl.close()  # silent from now on
+        hb = []
+        while time.monotonic() - t0 < 20.0 and not (hb and not hb[-1][2]):
+            for m in gcs.drain(0.2):
+                if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1:
+                    hb.append((time.monotonic() - t0, m.custom_mode, bool(m.base_mode & 128)))
+        mock.stop()
+        st = mock.stats()
+    finally:
+        mock.stop()
+        gcs.close()
+    land = [t for t, mode, armed in hb if mode == 0x06040000]
+    disarmed = [t for t, mode, armed in hb if not armed]
+    print(f"\nclient silent: Land after {land[0] if land else None} s, disarmed after "
+          f"{disarmed[0] if disarmed else None} s; lockstep fallbacks {st.get('lockstep_fallbacks')}")
+    assert land and land[0] < 6.0 and disarmed and disarmed[0] < 15.0
+    assert st["lockstep_fallbacks"] == 1
