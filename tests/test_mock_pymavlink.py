@@ -742,7 +742,7 @@ def test_orphaned_mock_exits_after_its_grace_time(tmp_path):
     except ProcessLookupError:
         alive_after_parent = False
     assert alive_after_parent  # it did not die with its parent
-    while time.monotonic() - t0 < 15.0:
+    while time.monotonic() - t0 < 25.0:
         try:
             os.kill(pid, 0)
         except ProcessLookupError:
@@ -750,7 +750,9 @@ def test_orphaned_mock_exits_after_its_grace_time(tmp_path):
         time.sleep(0.1)
     else:
         os.kill(pid, 9)
-        raise AssertionError("orphaned mock still running 15 s after its parent exited")
+        raise AssertionError("orphaned mock still running 25 s after its parent exited")
     gone = time.monotonic() - t0
     print(f"orphaned mock exited {gone:.2f} s after its parent (grace 1.0 s)")
-    assert 0.5 <= gone <= 10.0
+    # the grace counts from the mock's first check in its loop: on a loaded machine starting the
+    # mock (imports) took several seconds of the parent's 1.5 s, and 8-10 s were measured
+    assert 0.5 <= gone <= 20.0
