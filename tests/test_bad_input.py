@@ -65,7 +65,7 @@ def _steps(n: int, dt: float) -> str:
 
 # Each case: make(tmp) -> (flight file, extra command-line args, file named in the error line or
 # None for the flight file itself, key, regex of the reason). Paths made inside ``tmp``.
-# Before the fix (commit 0a403f5) 38 of these 43 cases failed both tests (a traceback, a hang, a
+# Before the fix (commit 0a403f5) 40 of these 45 cases failed both tests (a traceback, a hang, a
 # flight that started, or "not found" for a device / directory); five were already refused with
 # one line and are kept as regression guards: name_newline, directory, missing, kp_nan, K_r_inf.
 def _write(tmp: Path, data: str | bytes, name: str = "f.toml") -> Path:
@@ -178,6 +178,15 @@ CASES = {
                          "trajectory.smoothing", r"neither 0 nor at least one control period"),
     "takeoff_speed_1e-300": (lambda t: (_write(t, edit("takeoff_speed = 1.0 ", "takeoff_speed = 1e-300 ")), []),
                              None, "trajectory.takeoff_speed", r"out of range \[0.05, 5\]"),
+    "torque_Kp_1e3": (lambda t: (_write(t, edit('setpoint_mode = "body_rate"', 'setpoint_mode = "torque"',
+                                                edit("[control.position]", "[control.inner]\nKp = [0.046, 1000.0, 0.077]\n\n"
+                                                     "[control.position]"))), []), None,
+                      "control.inner.Kp[1]", r"pitch: the rate loop's crossover b Kp = 450.7 x 1000 .* above 0.5 "
+                                             r"control.rate_hz = 125"),
+    "torque_N_1e6": (lambda t: (_write(t, edit('setpoint_mode = "body_rate"', 'setpoint_mode = "torque"',
+                                               edit("[control.position]", "[control.inner]\nN = [1e6, 100.0, 100.0]\n\n"
+                                                    "[control.position]"))), []), None,
+                     "control.inner.N[0]", r"roll: derivative filter N = 1e\+06 rad/s is above the Nyquist"),
     "max_rate_above_gyro": (lambda t: (_write(t, edit("max_rate_deg_s = 900.0", "max_rate_deg_s = 1e9")), []),
                             None, "safety.max_rate_deg_s", r"out of range \(0, 2000\]"),
 }

@@ -287,13 +287,17 @@ KEYS: tuple[Key, ...] = (
         "keeps it on the first two axes only.", lo=0, hi=1),
     Key("control.inner.Kp", "float[3]", _TABLE_6_2["Kp"], "1/(rad/s)",
         "Rate PID proportional gain (2.36), normalized torque per rad/s (Table 6.2). Torque "
-        "mode; also what `offboard params push` sets (MC_*RATE_P).", lo=0.0),
+        "mode; also what `offboard params push` sets (MC_*RATE_P). Torque mode (the loop runs here, "
+        "once per control step): the rate loop's crossover b Kp (b = the airframe plant's C B, "
+        f"450.71 rad/s^2 for the ANT-X roll) at most {MAX_OMEGA_H:g} control.rate_hz "
+        f"(omega h <= {MAX_OMEGA_H:g}); Table 6.2 gives 20.7 rad/s.", lo=0.0),
     Key("control.inner.Ki", "float[3]", _TABLE_6_2["Ki"], "1/rad",
         "Rate PID integral gain (Table 6.2; MC_*RATE_I).", lo=0.0),
     Key("control.inner.Kd", "float[3]", _TABLE_6_2["Kd"], "s/rad",
         "Rate PID derivative gain on the measured rate (Table 6.2; MC_*RATE_D).", lo=0.0),
     Key("control.inner.N", "float[3]", _TABLE_6_2["N"], "rad/s",
-        "Derivative filter coefficient of Kd s/(s/N + 1) (Table 6.2's 'T_f').", lo=0.0, lo_open=True),
+        "Derivative filter coefficient of Kd s/(s/N + 1) (Table 6.2's 'T_f'). Torque mode: at most "
+        "pi control.rate_hz, the Nyquist frequency of the loop.", lo=0.0, lo_open=True),
     Key("control.inner.i_limit", "float", 0.3, "",
         "Clamp of the rate integrator, normalized torque (MC_*R_INT_LIM).", lo=0.0, lo_open=True, hi=1.0),
     Key("control.inner.anti_windup", "string", "antx", "",
@@ -1522,6 +1526,8 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
             airframe = _load_airframe(af_path)
         except AirframeError as exc:
             raise r.err("flight.airframe", f"airframe refused: {exc}") from None
+        if control.setpoint_mode == "torque":
+            _check_inner_loop(r, control, airframe)
 
     return FlightConfig(
         path=source, flight=flight, link=link, control=control, trajectory=trajectory,
@@ -1686,6 +1692,25 @@ def _check_physical_limits(r: _Reader, flight: FlightSection, control: ControlCo
             raise r.err(f"control.position.kp[{i}]", f"{axis}: the position loop (kp {kp:g}, kd {kd:g}, ki {ki:g}) "
                                                      f"has a root at {fastest:.4g} rad/s, not slower than the "
                                                      f"attitude loop it commands ({att_txt})")
+
+
+def _check_inner_loop(r: _Reader, control: ControlConfig, airframe) -> None:
+    """Torque mode runs the rate PID (2.36) here, once per control step: its crossover and its
+    derivative filter must be representable at the control rate (see the keys' help)."""
+    rate_hz = control.rate_hz
+    b = np.asarray(airframe.high_frequency_gain, dtype=float)
+    src = "control.gains" if control.gains else "control.inner"
+    for i, axis in enumerate(("roll", "pitch", "yaw")):
+        kp, n = control.inner.Kp[i], control.inner.N[i]
+        if math.isfinite(b[i]) and b[i] * kp > MAX_OMEGA_H * rate_hz:
+            raise r.err(f"{src}.Kp[{i}]" if src == "control.inner" else src,
+                        f"{axis}: the rate loop's crossover b Kp = {b[i]:.4g} x {kp:g} = {b[i] * kp:.4g} rad/s "
+                        f"(b = the plant's C B) is above {MAX_OMEGA_H:g} control.rate_hz = "
+                        f"{MAX_OMEGA_H * rate_hz:g} 1/s (torque mode: the loop runs once per control step)")
+        if n > math.pi * rate_hz:
+            raise r.err(f"{src}.N[{i}]" if src == "control.inner" else src,
+                        f"{axis}: derivative filter N = {n:g} rad/s is above the Nyquist frequency "
+                        f"pi control.rate_hz = {math.pi * rate_hz:.4g} rad/s (torque mode)")
 
 
 def _deepcopy(v):
