@@ -124,8 +124,8 @@ def test_a_link_that_carries_fewer_states_is_flown_at_its_rate(tmp_path):
     run_dir = Path(p.stdout.strip().splitlines()[-1])
     summary = json.loads((run_dir / "summary.json").read_text())
     events = (run_dir / "events.log").read_text()
-    print(f"\nexit {p.returncode}: {summary['status']}; states asked {summary['state_rate_hz_asked']} Hz, "
-          f"flown {summary['state_rate_hz_flown']} Hz")
+    print(f"\nexit {p.returncode}: {summary['status']}; states asked {summary.get('state_rate_hz_asked')} Hz, "
+          f"flown {summary.get('state_rate_hz_flown')} Hz")
     assert not summary["status"].startswith("error: state telemetry"), summary["status"]
     assert " ARMED " in events
     assert summary["state_rate_hz_asked"] == 250.0
