@@ -118,27 +118,30 @@ class Gcs:
         self.sock.close()
 
 
-def fly_with_mock(tmp_path: Path, flight: Path, *mock_extra: str, gcs: Gcs | None = None):
+def fly_with_mock(tmp_path: Path, flight: Path, *mock_extra: str, gcs: Gcs | None = None,
+                  transport: str = "pymavlink"):
     port = free_udp_port()
     mock = start_mock(*mock_args(*mock_extra), api_port=port, gcs_port=gcs.port if gcs else None)
     if gcs is not None:
         gcs.vehicle = ("127.0.0.1", mock.gcs_local_port)
     logs = tmp_path / "logs"
-    client = subprocess.Popen([*OFFBOARD, "fly", str(flight), "--logs", str(logs), "--url", f"udpin://127.0.0.1:{port}"],
-                              cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    client = subprocess.Popen([*OFFBOARD, "fly", str(flight), "--logs", str(logs), "--url", f"udpin://127.0.0.1:{port}",
+                               "--transport", transport], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True)
     return mock, client, logs
 
 
 # ------------------------------------------------------------------------ point 2: in-air disarm, mode
 @pytest.mark.slow
-@pytest.mark.parametrize("what", ["force_disarm", "hold"])
-def test_a_ground_station_ending_the_flight_is_noticed_with_the_true_reason(tmp_path, what):
+@pytest.mark.parametrize("what,transport", [("force_disarm", "pymavlink"), ("hold", "pymavlink"),
+                                            ("force_disarm", "mavsdk")])
+def test_a_ground_station_ending_the_flight_is_noticed_with_the_true_reason(tmp_path, what, transport):
     """A ground station force-disarms the hovering vehicle (MAV_CMD_COMPONENT_ARM_DISARM 0,
     21196) or switches it to HOLD: the client stops its setpoints within a heartbeat and ends
     with that reason and exit 1, instead of flying its 30 s experiment against a vehicle lying
     on the ground and calling it completed (exit 0, before)."""
     gcs = Gcs()
-    mock, client, logs = fly_with_mock(tmp_path, hover_file(tmp_path, what), gcs=gcs)
+    mock, client, logs = fly_with_mock(tmp_path, hover_file(tmp_path, what), gcs=gcs, transport=transport)
     try:
         wait_events(logs, " EXPERIMENT ", 60)
         if what == "force_disarm":
@@ -154,7 +157,7 @@ def test_a_ground_station_ending_the_flight_is_noticed_with_the_true_reason(tmp_
         gcs.close()
     run_dir = Path(out.strip().splitlines()[-1])
     run, summary, events = read_run(run_dir)
-    print(f"{what}: exit {client.returncode}, {summary['status']}")
+    print(f"{what} ({transport}): exit {client.returncode}, {summary['status']}")
     assert client.returncode == 1, err[-2000:]
     c = run.columns
     phase = np.asarray(c["phase"]).astype(str)
