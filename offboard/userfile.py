@@ -16,7 +16,8 @@ or mistaken path gives one line saying why, never a hang, an unbounded read or a
   the file is UTF-16: its byte-order mark). A UTF-8 byte-order mark (Windows Notepad) is skipped;
 * TOML must parse (:mod:`tomllib`), and nest at most :data:`MAX_TOML_DEPTH` levels: tomllib is
   recursive and raises ``RecursionError`` on arrays nested a few thousand deep, and so would
-  every recursive walk of the parsed document.
+  every recursive walk of the parsed document. Integers must fit 64 bits, as TOML 1.0 says
+  (tomllib takes any size, and ``float()`` of a 400-digit one raises ``OverflowError``).
 
 Size limits (:data:`LIMITS`), chosen per kind with a wide margin over what the project writes:
 
@@ -197,24 +198,40 @@ def read_text(path: str | os.PathLike, kind: str, limit: int | None = None) -> s
     return decode_utf8(read_bytes(path, kind, limit), path)
 
 
-def toml_depth(doc: Any) -> int:
-    """Deepest nesting of tables and arrays in a parsed TOML document (iterative: no recursion)."""
+#: TOML 1.0: integers are 64-bit signed, "if an integer cannot be represented losslessly, an
+#: error must be thrown" (tomllib accepts any size; float() of a 400-digit one overflows).
+INT64 = (-(1 << 63), (1 << 63) - 1)
+
+
+def _walk(doc: Any) -> tuple[int, str | None]:
+    """``(depth, key of the first integer outside INT64 or None)``; iterative (no recursion)."""
     deepest = 0
-    stack = [(doc, 0)]
+    stack: list[tuple[Any, int, str]] = [(doc, 0, "")]
     while stack:
-        v, d = stack.pop()
+        v, d, key = stack.pop()
+        if isinstance(v, bool):
+            continue
+        if isinstance(v, int):
+            if not INT64[0] <= v <= INT64[1]:
+                return deepest, key
+            continue
         if isinstance(v, dict):
-            items = v.values()
+            items = [(x, f"{key}.{k}" if key else str(k)) for k, x in v.items()]
         elif isinstance(v, list):
-            items = v
+            items = [(x, f"{key}[{i}]") for i, x in enumerate(v)]
         else:
             continue
         d += 1
         deepest = max(deepest, d)
         if d > MAX_TOML_DEPTH:
-            return d
-        stack.extend((x, d) for x in items)
-    return deepest
+            return d, None
+        stack.extend((x, d, k) for x, k in items)
+    return deepest, None
+
+
+def toml_depth(doc: Any) -> int:
+    """Deepest nesting of tables and arrays in a parsed TOML document (iterative: no recursion)."""
+    return _walk(doc)[0]
 
 
 def parse_toml(text: str, path: str | os.PathLike) -> dict:
@@ -228,9 +245,12 @@ def parse_toml(text: str, path: str | os.PathLike) -> dict:
                                   f"{MAX_TOML_DEPTH} deep") from None
     except (ValueError, TypeError, MemoryError) as exc:  # pragma: no cover - tomllib's own bugs
         raise UserFileError(path, f"not valid TOML: {type(exc).__name__}: {exc}") from None
-    if toml_depth(doc) > MAX_TOML_DEPTH:
+    depth, big = _walk(doc)
+    if depth > MAX_TOML_DEPTH:
         raise UserFileError(path, f"not valid TOML here: arrays or tables nested more than "
                                   f"{MAX_TOML_DEPTH} deep")
+    if big is not None:
+        raise UserFileError(path, f"not valid TOML: {big}: integer outside the 64-bit range TOML allows")
     return doc
 
 

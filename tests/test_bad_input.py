@@ -65,7 +65,7 @@ def _steps(n: int, dt: float) -> str:
 
 # Each case: make(tmp) -> (flight file, extra command-line args, file named in the error line or
 # None for the flight file itself, key, regex of the reason). Paths made inside ``tmp``.
-# Before the fix (commit 0a403f5) 40 of these 45 cases failed both tests (a traceback, a hang, a
+# Before the fix (commit 0a403f5) 41 of these 46 cases failed both tests (a traceback, a hang, a
 # flight that started, or "not found" for a device / directory); five were already refused with
 # one line and are kept as regression guards: name_newline, directory, missing, kp_nan, K_r_inf.
 def _write(tmp: Path, data: str | bytes, name: str = "f.toml") -> Path:
@@ -105,6 +105,8 @@ CASES = {
                     r"nested more than 32 deep"),
     "nested_table_5000": (lambda t: (_write(t, "x = " + "{a = " * 5000 + "1" + "}" * 5000 + "\n"), []), None,
                           "file", r"nested more than 32 deep"),
+    "int_400_digits": (lambda t: (_write(t, edit("kp = [4.0, 4.0, 4.0]", f"kp = [{'9' * 400}, 4.0, 4.0]")), []),
+                       None, "file", r"not valid TOML: control.position.kp\[0\]: integer outside the 64-bit range"),
     "binary_gains": (lambda t: (_write(t, BASE), ["--gains", str(_write(t, _bin(2000), "g.bin"))]),
                      "g.bin", "file", r"gains file refused: not UTF-8 text: byte 0xb1 at offset 0"),
     "name_300": (lambda t: (_write(t, edit('name = "yaw30"', f'name = "{"a" * 300}"')), []), None,
