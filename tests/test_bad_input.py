@@ -394,3 +394,21 @@ def test_tune_sim_and_params_refuse_hostile_files_with_one_line(tmp_path):
         assert lines[0].startswith(head.format(f=f)), (cmd, kind, lines[0][:300])
         assert re.search(reason, lines[0]), (cmd, kind, lines[0][:300])
         assert not out.exists(), (cmd, kind)  # nothing written
+
+
+def test_longest_flight_name_makes_a_run_folder(tmp_path):
+    """flight.name of 300 characters failed with OSError 36 (ENAMETOOLONG) after connecting; the
+    longest name accepted now (64) gives a run folder name far below NAME_MAX (255 bytes)."""
+    from offboard.flight.log import FlightLog
+
+    p = tmp_path / "long.toml"
+    p.write_text(edit('name = "yaw30"', f'name = "{"n" * 64}"'))
+    cfg = load_flight(p, load_airframe=False)
+    logs = [FlightLog(cfg, tmp_path / "logs") for _ in range(2)]  # the second gets a "-2" suffix
+    try:
+        names = sorted(lg.path.name for lg in logs)
+        assert all(lg.path.is_dir() for lg in logs) and len(set(names)) == 2
+        assert max(len(n.encode()) for n in names) <= 64 + 17 + 2 < os.pathconf(tmp_path, "PC_NAME_MAX")
+    finally:
+        for lg in logs:
+            lg.close()
