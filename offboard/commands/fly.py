@@ -397,7 +397,9 @@ def format_summary(summary: dict, config, transport: str, status: str) -> list[s
         lines.append(f"  state rate         {flown:g} Hz flown, {asked:g} Hz asked for (the link carried no more)")
     rt = summary.get("realtime") or {}
     mrt = summary.get("mock_realtime") or {}
-    if rt.get("degraded") or mrt.get("degraded"):
+    # a lockstep flight (no speed expected) has no real time to keep: the mock's figures are
+    # recorded, not warned about
+    if rt.get("degraded") or (mrt.get("degraded") and rt.get("speed_expected") is not None):
         parts = []
         if rt.get("speed_mean") is not None and rt.get("speed_expected"):
             parts.append(f"vehicle clock at {rt['speed_mean']:.2f} x real time, {rt['speed_expected']:g} x expected")
@@ -436,6 +438,7 @@ def run(args: argparse.Namespace) -> int:
     tmp = None
     result = None
     meta: dict = {}
+    speed = None  # how fast the vehicle's clock must run (set below)
     prev_term = signal.getsignal(signal.SIGTERM)
 
     def on_term(signum, frame):  # outside the flight: make sure the mock is stopped
@@ -485,7 +488,7 @@ def run(args: argparse.Namespace) -> int:
                 if mrt is not None:
                     result.summary["mock_realtime"] = mrt
                     update_summary(run_dir, {"mock_realtime": mrt})
-                    if mrt.get("degraded"):
+                    if mrt.get("degraded") and speed is not None:
                         print("offboard fly: warning: the mock FCU did not keep real time "
                               f"(missed_deadline_frac {mrt.get('missed_deadline_frac', 'n/a')}, speed "
                               f"{mrt.get('speed_achieved', 'n/a')} x of {mrt.get('speed_asked', 'n/a')} x asked): "

@@ -425,8 +425,7 @@ class FlightRunner:
         if self.status_file is not None:
             self._clear_status()
             try:
-                print(f"[{self._t:8.3f}] {'WARNING':<11} log: {message} (the flight goes on)",
-                      file=self.status_file, flush=True)
+                print(f"[{self._t:8.3f}] {'WARNING':<11} log: {message}", file=self.status_file, flush=True)
             except (OSError, ValueError):
                 pass
 
