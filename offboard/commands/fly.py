@@ -73,7 +73,9 @@ def register(subparsers) -> argparse.ArgumentParser:
         "point, fly the experiment with the thesis's hierarchical or geodesic law, land, disarm. Prints "
         "the summary and, as the last line, the run folder (logs/<flight>-<UTC time>/). Torque mode "
         "(control.setpoint_mode = \"torque\") sends SET_ACTUATOR_CONTROL_TARGET, which PX4 removed in "
-        "v1.14: only PX4 <= 1.13, the ANT-X firmware and the mock accept it.",
+        "v1.14: only PX4 <= 1.13, the ANT-X firmware and the mock accept it. Exit codes: 0 completed; 1 aborted "
+        "(Hold / Land commanded, disarmed in flight, vehicle lost: summary.json says why); 2 an error before "
+        "flying; 3 completed but the log is incomplete (e.g. a full disk); 130 interrupted before the flight.",
         epilog=keys_text(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
