@@ -239,6 +239,7 @@ def _check_one_line(command: str, name: str, rc: int, lines: list[str], err_file
     assert len(lines[0]) < 600, (name, len(lines[0]))  # one readable line, not a dump of the input
 
 
+@pytest.mark.slow  # dozens of subprocesses at once: 15-50 s on a loaded 2-core machine
 def test_check_refuses_every_hostile_or_meaningless_file_with_one_line(tmp_path):
     """``offboard check`` of each case: one line each. The cases with the same options are checked
     by one ``offboard check F1 F2 ...`` (each refused file one line, in order, exit 2); three are
@@ -264,6 +265,7 @@ def test_check_refuses_every_hostile_or_meaningless_file_with_one_line(tmp_path)
             _check_one_line("check", name, rc, [line], err_file, key, reason)
 
 
+@pytest.mark.slow  # dozens of subprocesses at once: 15-50 s on a loaded 2-core machine
 def test_fly_refuses_them_before_anything_starts(tmp_path):
     """``offboard fly FILE --mock --lockstep --logs DIR`` of each case: exit 2, one line, no run
     folder, no mock (its work folder would be in the private, still empty TMPDIR), nothing on stdout."""
@@ -375,6 +377,7 @@ FILES = {
 }
 
 
+@pytest.mark.slow  # dozens of subprocesses at once: 15-50 s on a loaded 2-core machine
 def test_tune_sim_and_params_refuse_hostile_files_with_one_line(tmp_path):
     procs = {}
     for cmd, (pre, post, head) in COMMANDS.items():
