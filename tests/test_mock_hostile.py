@@ -501,3 +501,30 @@ def test_lockstep_mock_whose_client_went_silent_flies_its_failsafe():
           f"{disarmed[0] if disarmed else None} s; lockstep fallbacks {st.get('lockstep_fallbacks')}")
     assert land and land[0] < 6.0 and disarmed and disarmed[0] < 15.0
     assert st["lockstep_fallbacks"] == 1
+
+
+def test_gcs_link_follows_valid_senders_only():
+    """The GCS link answers the last sender of an accepted message (ground tools one after
+    another): an 8-byte garbage datagram from elsewhere does not move it, a valid HEARTBEAT does."""
+    a, b = Endpoint(255, 190), Endpoint(254, 190)
+    mock = start_mock("--param", "COM_DISARM_PRFLT=0")
+    gcs = ("127.0.0.1", mock.gcs_local_port)
+    try:
+        a.send(a.mav.heartbeat_encode(6, 8, 0, 0, 4), gcs)
+        a.drain(0.3)
+        b.sock.sendto(GARBAGE, gcs)
+        hb_a = [m for m in a.drain(2.5) if m.get_type() == "HEARTBEAT"]
+        got_b = b.drain(0.1)
+        assert len(hb_a) >= 2 and got_b == []
+        b.send(b.mav.heartbeat_encode(6, 8, 0, 0, 4), gcs)
+        b.drain(0.2)
+        hb_b = [m for m in b.drain(2.5) if m.get_type() == "HEARTBEAT"]
+        assert len(hb_b) >= 2
+        mock.stop()
+        st = mock.stats()
+    finally:
+        mock.stop()
+        a.close()
+        b.close()
+    assert st["rx_drops"]["unknown_id"] + st["rx_drops"]["bad_data"] >= 1
+    assert st["partners"]["gcs"] == f"127.0.0.1:{b.port}"
