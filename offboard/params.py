@@ -676,17 +676,16 @@ def read_param_file(path: str | Path) -> tuple[dict[str, float | int], dict[str,
     ------
     ParamsError
     """
-    import tomllib
-
     from offboard.tuning.gains import GainsError, read_gains, read_qgc_params
+    from offboard.userfile import UserFileError, parse_toml, read_text
 
     p = Path(path)
     try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise ParamsError(f"{p}: file not found") from None
-    except OSError as exc:
-        raise ParamsError(f"{p}: cannot read: {exc.strerror or exc}") from None
+        # the one reader of user files: a regular UTF-8 file of at most 1 MiB (not a FIFO that
+        # hangs, not /dev/zero), with one-line errors
+        text = read_text(p, "params")
+    except UserFileError as exc:
+        raise ParamsError(str(exc)) from None
     first = next((ln for ln in text.splitlines() if ln.strip()), "")
     if p.suffix == ".params" or (first.startswith("#") and "\t" in text):
         try:
@@ -697,9 +696,9 @@ def read_param_file(path: str | Path) -> tuple[dict[str, float | int], dict[str,
             raise ParamsError(f"{p}: no parameters in the file")
         return {n: v[0] for n, v in q.items()}, {n: v[1] for n, v in q.items()}
     try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ParamsError(f"{p}: neither a QGC .params file nor valid TOML: {exc}") from None
+        doc = parse_toml(text, p)  # TOML nested at most 32 deep (tomllib would recurse out of stack)
+    except UserFileError as exc:
+        raise ParamsError(f"{p}: neither a QGC .params file nor {exc.reason}") from None
     if any(a in doc for a in ("roll", "pitch", "yaw")):
         try:
             doc = read_gains(p)

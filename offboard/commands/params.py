@@ -106,25 +106,6 @@ def _client(args):
 
 def _push(args) -> int:
     from offboard.params import ParamsError, UnknownParameter, VehicleArmed, read_param_file
-    from pathlib import Path
-
-    from offboard.userfile import UserFileError, parse_toml, read_text
-
-    try:
-        # the one reader of user files first (a regular UTF-8 file of at most 1 MiB: not a FIFO
-        # that hangs, not /dev/zero; TOML nested at most 32 deep, where tomllib would recurse
-        # out of stack): read_param_file reads the path again itself and tells the two formats
-        # apart the same way
-        text = read_text(args.file, "params")
-        first = next((ln for ln in text.splitlines() if ln.strip()), "")
-        if not (Path(args.file).suffix == ".params" or (first.startswith("#") and "\t" in text)):
-            try:
-                parse_toml(text, args.file)
-            except UserFileError as exc:
-                if "nested" in exc.reason:
-                    raise
-    except UserFileError as exc:
-        raise CommandError(str(exc)) from None
     try:
         values, types = read_param_file(args.file)
     except ParamsError as exc:

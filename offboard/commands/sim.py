@@ -85,14 +85,7 @@ def format_table(rows: dict[str, dict[str, float]]) -> str:
 def run(args: argparse.Namespace) -> int:
     """Run ``offboard sim``; returns the exit code (user errors raise :class:`CommandError`)."""
     from offboard.sim import rigidbody
-    from offboard.userfile import UserFileError, read_toml
 
-    try:
-        # the one reader of user files first (a regular UTF-8 TOML file of at most 1 MiB, nested
-        # at most 32 deep); load_scenario reads the path again itself
-        read_toml(args.scenario, "scenario")
-    except UserFileError as exc:
-        raise CommandError(str(exc)) from None
     try:
         scenario = rigidbody.load_scenario(args.scenario)
     except rigidbody.ScenarioError as exc:

@@ -34,7 +34,6 @@ from __future__ import annotations
 import math
 import os
 import time
-import tomllib
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -324,13 +323,15 @@ def load_scenario(path: str | Path) -> Scenario:
         With a one-line message ``"<file>: key '<section>.<key>': <reason>"`` for an unreadable
         file, a TOML syntax error, a missing, unknown or mistyped key, or inconsistent values.
     """
+    from offboard.userfile import UserFileError, read_toml
+
     p = Path(path)
     try:
-        raw = tomllib.loads(p.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ScenarioError(f"{p}: cannot read the scenario file: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
+        # the one reader of user files: a regular UTF-8 TOML file of at most 1 MiB, nested at
+        # most 32 deep, with one-line errors
+        raw = read_toml(p, "scenario")
+    except UserFileError as exc:
+        raise ScenarioError(str(exc)) from None
 
     def err(key: str, reason: str) -> ScenarioError:
         return ScenarioError(f"{p}: key '{key}': {reason}")
