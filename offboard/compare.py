@@ -791,7 +791,7 @@ def write_outputs(runs: Sequence[RunResult], out: str | Path, figures: Mapping[s
     """Write ``out/compare.md`` (table, figures) and ``out/compare.json`` (every run, its
     settings, command, run folder and summary). Paths inside are relative to ``out``."""
     out = Path(out)
-    md = [f"# offboard compare", "",
+    md = ["# offboard compare", "",
           f"{len(runs)} run(s) on the mock FCU (`offboard fly --mock --lockstep`), "
           f"{utc_stamp()}" + (f", {wall_s:.0f} s wall on {jobs} process(es)" if wall_s is not None else "") + ".",
           "Metrics over the EXPERIMENT phase (`summary.json` of each run): yaw overshoot (6.6), "

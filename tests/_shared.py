@@ -25,3 +25,42 @@ def shipped_flight(name: str, folder: Path, new_name: str | None = None) -> Path
     path = folder / f"{new_name or name}.toml"
     path.write_text(text, encoding="utf-8")
     return path
+
+
+#: A hover at 1 m for ``duration`` seconds with the thesis's hierarchical gains (Table 6.3 K_r);
+#: ``.format(name=..., duration=...)``. The stale-telemetry timeout is 1 s, as in
+#: :func:`shipped_flight`, for a shared machine.
+HOVER_FLIGHT = """[flight]
+name = "{name}"
+duration = {duration}
+settle_time = 0.5
+[control]
+law = "hierarchical"
+[control.command_filter]
+omega_n = 30.0
+[control.hierarchical]
+K_r = [3.0, 3.1, 17.0]
+[trajectory]
+kind = "hover"
+start = [0.0, 0.0, -1.0]
+[safety]
+telemetry_timeout = 1.0
+"""
+
+
+def hover_flight(folder: Path, name: str, duration: float = 30.0) -> Path:
+    """Write :data:`HOVER_FLIGHT` as ``folder/<name>.toml`` and return its path."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{name}.toml"
+    path.write_text(HOVER_FLIGHT.format(name=name, duration=float(duration)), encoding="utf-8")
+    return path
+
+
+def fly_mock_args(*extra: str) -> list[str]:
+    """What ``offboard fly --mock`` gives the mock (offboard/commands/fly.py: the default ANT-X
+    airframe, 100 % saturation, the ANT-X integrator, seed 1, Land on offboard loss), real time;
+    ``extra`` is appended (e.g. ``"--lockstep"``)."""
+    from offboard.vehicles.airframe import default_airframe_path
+
+    return ["--speed", "1.0", "--saturation", "1.0", "--seed", "1", "--airframe", str(default_airframe_path()),
+            "--integrator", "antx", "--param", "COM_OBL_RC_ACT=4", *extra]

@@ -65,7 +65,7 @@ def _steps(n: int, dt: float) -> str:
 
 # Each case: make(tmp) -> (flight file, extra command-line args, file named in the error line or
 # None for the flight file itself, key, regex of the reason). Paths made inside ``tmp``.
-# Before the fix (commit 0a403f5) 41 of these 46 cases failed both tests (a traceback, a hang, a
+# Before the fix (commit 0a403f5) 41 of these 46 cases (K_r_1e308, added later, is the 47th) failed both tests (a traceback, a hang, a
 # flight that started, or "not found" for a device / directory); five were already refused with
 # one line and are kept as regression guards: name_newline, directory, missing, kp_nan, K_r_inf.
 def _write(tmp: Path, data: str | bytes, name: str = "f.toml") -> Path:
@@ -154,8 +154,10 @@ CASES = {
              "control.position.kd[2]", r"out of range \(0, inf\)"),
     "ki_unstable": (lambda t: (_write(t, edit("ki = [0.8, 0.8, 0.8]", "ki = [0.8, 20.0, 0.8]")), []), None,
                     "control.position.ki[1]", r"not below kd kp = 16.*Routh-Hurwitz"),
-    "K_r_1e300": (lambda t: (_write(t, edit("K_r = [3.0, 3.0, 17.0]", "K_r = [1e300, 1e300, 1e300]")), []), None,
-                  "control.hierarchical.K_r", r"largest K_bar eigenvalue 1e\+300 1/s.*gyro's range 2000 deg/s"),
+    "K_r_1e299": (lambda t: (_write(t, edit("K_r = [3.0, 3.0, 17.0]", "K_r = [1e299, 1e299, 1e299]")), []), None,
+                  "control.hierarchical.K_r", r"largest K_bar eigenvalue 1e\+299 1/s.*gyro's range 2000 deg/s"),
+    "K_r_1e308": (lambda t: (_write(t, edit("K_r = [3.0, 3.0, 17.0]", "K_r = [1e308, 1e308, 1e308]")), []), None,
+                  "control.hierarchical.K_r", r"entries must be below 1e300"),  # eigvalsh diverged: traceback
     "K_r_inf": (lambda t: (_write(t, edit("K_r = [3.0, 3.0, 17.0]", "K_r = [3.0, inf, 17.0]")), []), None,
                 "control.hierarchical.K_r[1]", r"must be finite, got inf"),
     "k2_1e300": (lambda t: (_write(t, edit("k2 = 5.0", "k2 = 1e300")), ["--law", "geodesic"]), None,

@@ -25,44 +25,22 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from _shared import shipped_flight
+from _shared import fly_mock_args, hover_flight, shipped_flight
 from mock_fcu.testing import free_udp_port, start_mock
 from offboard.flight.runner import VEHICLE_LOST_S, FlightRunner
 
 REPO = Path(__file__).resolve().parents[1]
 OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
 
-_HOVER = """[flight]
-name = "{name}"
-duration = 30.0
-settle_time = 0.5
-[control]
-law = "hierarchical"
-[control.command_filter]
-omega_n = 30.0
-[control.hierarchical]
-K_r = [3.0, 3.1, 17.0]
-[trajectory]
-kind = "hover"
-start = [0.0, 0.0, -1.0]
-[safety]
-telemetry_timeout = 1.0  # a shared machine (see _shared.shipped_flight)
-"""
 
 
 def mock_args(*extra: str) -> list[str]:
-    """What ``offboard fly --mock`` gives the mock (offboard/commands/fly.py), in lockstep."""
-    from offboard.vehicles.airframe import default_airframe_path
-
-    return ["--speed", "1.0", "--saturation", "1.0", "--seed", "1", "--airframe", str(default_airframe_path()),
-            "--integrator", "antx", "--param", "COM_OBL_RC_ACT=4", "--lockstep", "--lockstep-timeout", "0.25",
-            *extra]
+    """What ``offboard fly --mock`` gives the mock, in lockstep."""
+    return fly_mock_args("--lockstep", "--lockstep-timeout", "0.25", *extra)
 
 
 def hover_file(tmp_path: Path, name: str) -> Path:
-    path = tmp_path / f"{name}.toml"
-    path.write_text(_HOVER.format(name=name), encoding="utf-8")
-    return path
+    return hover_flight(tmp_path, name, 30.0)
 
 
 def wait_events(logs: Path, needle: str, timeout: float) -> Path:
@@ -329,8 +307,7 @@ def test_a_speed_the_mock_does_not_reach_is_warned_about_live_and_recorded(tmp_p
     steps per second, its clock falls behind; the client compares the states' vehicle time with
     the wall clock and says so live (REALTIME event) and in summary.json (``realtime``); the
     mock's own figures go to ``mock_realtime`` (before: no word of it, a normal "completed")."""
-    path = tmp_path / "fast.toml"
-    path.write_text(_HOVER.format(name="fast").replace("duration = 30.0", "duration = 100.0"), encoding="utf-8")
+    path = hover_flight(tmp_path, "fast", 100.0)
     p = subprocess.run([*OFFBOARD, "fly", str(path), "--mock", "--speed", "50", "--logs", str(tmp_path / "logs")],
                        cwd=REPO, capture_output=True, text=True, timeout=180)
     assert "Traceback" not in p.stderr

@@ -23,7 +23,7 @@ import pytest
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from _shared import shipped_flight
+from _shared import fly_mock_args, shipped_flight
 from mock_fcu.testing import free_udp_port, start_mock
 from offboard.netem import Faults, Relay
 
@@ -39,11 +39,8 @@ BAD_LINKS = {
 
 
 def mock_args() -> list[str]:
-    """What ``offboard fly --mock`` gives the mock for yaw30 (offboard/commands/fly.py)."""
-    from offboard.vehicles.airframe import default_airframe_path
-
-    return ["--speed", "1.0", "--saturation", "1.0", "--seed", "1", "--airframe", str(default_airframe_path()),
-            "--integrator", "antx", "--param", "COM_OBL_RC_ACT=4"]
+    """What ``offboard fly --mock`` gives the mock for yaw30."""
+    return fly_mock_args()
 
 
 def events_of(run_dir: Path) -> list[str]:

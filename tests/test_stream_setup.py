@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from _shared import shipped_flight
+from _shared import fly_mock_args, hover_flight
 from mock_fcu.testing import free_udp_port, start_mock
 from offboard.flight.transport import make_transport
 from offboard.netem import Faults, Relay
@@ -75,30 +75,6 @@ async def test_stream_setup_over_a_lossy_uplink_matches_each_ack_to_its_request(
     assert rate > 0.9 * 250.0, rate
 
 
-_HOVER = """[flight]
-name = "{name}"
-duration = 3.0
-settle_time = 0.5
-[control]
-law = "hierarchical"
-[control.command_filter]
-omega_n = 30.0
-[control.hierarchical]
-K_r = [3.0, 3.1, 17.0]
-[trajectory]
-kind = "hover"
-start = [0.0, 0.0, -1.0]
-[safety]
-telemetry_timeout = 1.0  # a shared machine (see _shared.shipped_flight)
-"""
-
-
-def _mock_args() -> list[str]:
-    """What ``offboard fly --mock`` gives the mock (offboard/commands/fly.py), real time."""
-    from offboard.vehicles.airframe import default_airframe_path
-
-    return ["--speed", "1.0", "--saturation", "1.0", "--seed", "1", "--airframe", str(default_airframe_path()),
-            "--integrator", "antx", "--param", "COM_OBL_RC_ACT=4"]
 
 
 @pytest.mark.slow
@@ -111,9 +87,8 @@ def test_a_link_that_carries_fewer_states_is_flown_at_its_rate(tmp_path):
     port = free_udp_port()
     relay = Relay(client=("127.0.0.1", port), down=Faults(delay=0.05, jitter=0.03), up=Faults(), seed=3)
     relay.start_thread()
-    mock = start_mock(*_mock_args(), api_port=relay.vehicle_side_port)
-    path = tmp_path / "slowlink.toml"
-    path.write_text(_HOVER.format(name="slowlink"), encoding="utf-8")
+    mock = start_mock(*fly_mock_args(), api_port=relay.vehicle_side_port)
+    path = hover_flight(tmp_path, "slowlink", 3.0)
     try:
         p = subprocess.run([*OFFBOARD, "fly", str(path), "--logs", str(tmp_path / "logs"),
                             "--url", f"udpin://127.0.0.1:{port}"], cwd=REPO, capture_output=True, text=True,

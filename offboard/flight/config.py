@@ -391,6 +391,13 @@ KEYS: tuple[Key, ...] = (
         "(AUTO.LOITER).", choices=("land", "hold")),
     Key("safety.on_interrupt", "string", "land", "", "What to do on Ctrl-C / SIGTERM.",
         choices=("land", "hold")),
+    Key("safety.sensor_check", "string", "auto", "",
+        "Preflight health rule. auto: follow the vehicle's own arming verdict where it reports one "
+        "(PX4: the MAV_SYS_STATUS_PREARM_CHECK bit of SYS_STATUS health, waited for up to 10 s; "
+        "the arm's COMMAND_ACK and PX4's STATUSTEXT reasons then decide), else require every "
+        "enabled SYS_STATUS sensor healthy. all: both (our stricter rule: PX4 SITL without RC "
+        "fails it on the RC bit 0x10000 though PX4 arms). off: neither; only the arm's answer "
+        "decides.", choices=("auto", "all", "off")),
     # [mock]
     Key("mock.saturation", "float", 1.0, "",
         "Usable fraction of T_max per rotor in the mock (0.7 in section 6.3.3). Overridden by "
@@ -738,6 +745,7 @@ class SafetyConfig:
     geofence_max: Vec3
     on_breach: str
     on_interrupt: str
+    sensor_check: str = "auto"
 
     @property
     def max_tilt(self) -> float:
@@ -844,7 +852,8 @@ class FlightConfig:
             "safety": {"max_tilt_deg": s.max_tilt_deg, "max_rate_deg_s": s.max_rate_deg_s,
                        "telemetry_timeout": s.telemetry_timeout,
                        "geofence_min": list(s.geofence_min), "geofence_max": list(s.geofence_max),
-                       "on_breach": s.on_breach, "on_interrupt": s.on_interrupt},
+                       "on_breach": s.on_breach, "on_interrupt": s.on_interrupt,
+                       "sensor_check": s.sensor_check},
             "mock": {"saturation": m.saturation, "integrator": m.integrator, "seed": m.seed,
                      "noise": m.noise, "speed": m.speed, "lockstep": m.lockstep},
         }
@@ -1156,7 +1165,7 @@ def _check_unknown(data: Mapping[str, Any], path: str) -> None:
                     walk(item, f"{name}[].", f"{shown}[{i}].")
             elif name in _KEY_BY_NAME:
                 if isinstance(v, Mapping):
-                    raise FlightFileError(path, shown, f"expected a value, got a table")
+                    raise FlightFileError(path, shown, "expected a value, got a table")
             else:
                 options = [n[len(prefix):].split(".")[0] for n in list(_KEY_BY_NAME) + list(SECTIONS)
                            if n.startswith(prefix)]
@@ -1413,7 +1422,15 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     else:
         from offboard.control.outer_loop import check_prop22
 
-        chk = check_prop22(np.asarray(K_r, dtype=float))
+        K_r_arr = np.asarray(K_r, dtype=float)
+        if not np.all(np.abs(K_r_arr) < 1e300):  # eigvalsh does not converge on ~1e308 entries
+            raise r.err(key_kr, f"entries must be below 1e300 in magnitude (the commanded rate is "
+                                f"K_bar's eigenvalue times the attitude error; see the physical limits), "
+                                f"got {_fmt(K_r)}")
+        try:
+            chk = check_prop22(K_r_arr)
+        except np.linalg.LinAlgError as exc:  # pragma: no cover - guarded by the bound above
+            raise r.err(key_kr, f"cannot check Proposition 2.2: {exc}") from None
         if chk.errors:
             raise r.err(key_kr, f"violates Proposition 2.2: {'; '.join(chk.errors)}"
                         + (f" (K_r = {_fmt(K_r)})" if key_kr != "control.hierarchical.K_r" else ""))
@@ -1486,7 +1503,8 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     t = _table(data, "safety")
     safety = SafetyConfig(**{k: r.value(t, k, f"safety.{k}")
                              for k in ("max_tilt_deg", "max_rate_deg_s", "telemetry_timeout",
-                                       "geofence_min", "geofence_max", "on_breach", "on_interrupt")})
+                                       "geofence_min", "geofence_max", "on_breach", "on_interrupt",
+                                       "sensor_check")})
     for i, axis in enumerate("xyz"):
         if not safety.geofence_min[i] < safety.geofence_max[i]:
             raise r.err("safety.geofence_max", f"{axis}: max {safety.geofence_max[i]:g} m is not above "

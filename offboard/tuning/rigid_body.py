@@ -17,7 +17,6 @@ Pure numerics: no I/O.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
