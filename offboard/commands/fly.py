@@ -30,6 +30,16 @@ Exit codes:
   went wrong in the air;
 - 130 interrupted before the flight started.
 
+``--px4-sitl DIR`` starts genuine PX4 SITL with SIH from a PX4 build (``bin/px4``, ``etc/``)
+instead, as instance ``--px4-instance N`` (URL ``udpin://0.0.0.0:14540+N``, system N+1) at
+``--px4-speed K``, with the flight's airframe mapped to SIH's parameters, its rate gains,
+``COM_OBL_RC_ACT`` from ``safety.on_breach`` and each ``--px4-param NAME=VALUE``
+(:mod:`offboard.sitl.px4`, docs/px4_sitl.md); ``meta.json`` records it under ``vehicle``
+(version, git hash, build folder, instance, speed, the parameters set) and the run folder gets
+``px4_console.log``. PX4 dies with this process (PR_SET_PDEATHSIG). The environment variable
+PX4_SITL_DIR is *not* read here (a flight against a real vehicle must never start a
+simulator by accident); the test tier reads it.
+
 The mock's work folder (ready file, output, statistics) is
 ``$TMPDIR/offboard-mock-<pid of offboard fly>-XXXX``, removed at the end of the flight; one
 left behind by a killed ``offboard fly`` (SIGKILL) is removed by the next ``offboard fly
@@ -89,6 +99,22 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="end of the flight: descend in OFFBOARD with the flight's law (default) or "
                    "command AUTO.LAND")
     p.add_argument("--mock-timeout", type=float, default=20.0, metavar="S", help=argparse.SUPPRESS)
+    g = p.add_argument_group("genuine PX4 SITL (SIH), see docs/px4_sitl.md")
+    g.add_argument("--px4-sitl", metavar="DIR",
+                   help="start genuine PX4 SITL with SIH from DIR (a PX4 build, PX4-Autopilot/build/px4_sitl_default: "
+                   "bin/px4 and etc/), configured as the flight's airframe as far as SIH allows, fly against it "
+                   "(udpin://0.0.0.0:14540+N, system N+1), stop it; its console goes to the run folder "
+                   "(px4_console.log). Not with --mock or --url")
+    g.add_argument("--px4-instance", type=int, default=0, metavar="N",
+                   help="PX4's instance number -i N (default 0): ports 14540+N / 14550+N, MAV_SYS_ID N+1")
+    g.add_argument("--px4-speed", type=float, default=1.0, metavar="K",
+                   help="PX4_SIM_SPEED_FACTOR: PX4 runs K x real time (default 1)")
+    g.add_argument("--px4-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="a PX4 parameter set at start (PX4_PARAM_NAME=VALUE); repeatable; overrides the mapped ones")
+    g.add_argument("--px4-keep-ulog", action="store_true",
+                   help="let PX4 write its ULog (default: SDLOG_MODE=-1; the log is in PX4's work folder, removed "
+                   "at the end, unless --px4-param SDLOG_MODE=... and a copy is made)")
+    g.add_argument("--px4-timeout", type=float, default=30.0, metavar="S", help=argparse.SUPPRESS)
     add_override_arguments(p)
     p.set_defaults(func=run)
     return p
@@ -371,6 +397,68 @@ def _mock_realtime(stats_path: Path) -> dict | None:
     return out
 
 
+# --------------------------------------------------------------------------------- PX4 SITL
+def _make_px4(args, cfg):
+    """The :class:`offboard.sitl.px4.PX4SITL` of ``--px4-sitl`` for ``cfg`` (not started).
+
+    Its parameters, in this order (later ones win): the airframe mapped to SIH
+    (:func:`~offboard.sitl.px4.sih_params`), the flight's rate gains (the airframe's
+    ``[params]``, then ``--gains``' ``[px4]`` table), ``COM_OBL_RC_ACT`` from
+    ``safety.on_breach`` (4 Land, 5 Hold: what PX4 does when our setpoints stop, as with
+    ``--mock``), ``SDLOG_MODE = -1`` unless ``--px4-keep-ulog``, and each ``--px4-param``.
+    An unknown ``--px4-param`` name (per the build's parameters.json) is refused; a value
+    outside PX4's range is flown with a warning."""
+    from offboard.sitl.px4 import (PX4SITL, PX4SITLError, check_params, param_metadata, parse_param_arg,
+                                   rate_params, sih_params, validate_build_dir)
+
+    if args.mock:
+        raise CommandError("--px4-sitl and --mock exclude each other (one vehicle per flight)")
+    if getattr(args, "url", None):
+        raise CommandError("--px4-sitl and --url exclude each other (PX4 SITL instance N is "
+                           "udpin://0.0.0.0:14540+N)")
+    try:
+        build = validate_build_dir(args.px4_sitl)
+        user = dict(parse_param_arg(t) for t in args.px4_param)
+    except (PX4SITLError, ValueError) as exc:
+        raise CommandError(str(exc)) from None
+    meta = param_metadata(build)
+    bad = [w for w in check_params(user, meta) if "not a parameter" in w]
+    if bad:
+        raise CommandError(f"--px4-param {bad[0]} ({build})")
+    af = cfg.airframe
+    params, notes = sih_params(af)
+    gains = None
+    if getattr(cfg, "gains_path", None):
+        from offboard.tuning.gains import read_gains
+
+        gains = read_gains(cfg.gains_path).get("px4", {})
+    params.update(rate_params(af, gains))
+    params["COM_OBL_RC_ACT"] = 4 if cfg.safety.on_breach == "land" else 5
+    if not args.px4_keep_ulog:
+        params["SDLOG_MODE"] = -1
+    params.update(user)
+    try:
+        px4 = PX4SITL(build, instance=args.px4_instance, speed=args.px4_speed, params=params,
+                      keep_ulog=bool(args.px4_keep_ulog))
+    except PX4SITLError as exc:
+        raise CommandError(str(exc)) from None
+    px4.sih_notes = notes
+    px4.param_warnings = check_params(params, meta)
+    return px4
+
+
+def _px4_config(cfg, px4):
+    """``cfg`` with the link of PX4 SITL instance N (URL udpin://0.0.0.0:14540+N, system N+1),
+    so the flight file as flown says what was flown."""
+    import dataclasses
+
+    link = dataclasses.replace(cfg.link, url=px4.url, target_system=px4.target_system)
+    if link.source_system == link.target_system:
+        raise CommandError(f"--px4-instance {px4.instance}: PX4's system id {px4.target_system} equals "
+                           f"link.source_system; choose another instance")
+    return dataclasses.replace(cfg, link=link)
+
+
 # --------------------------------------------------------------------------------- summary
 def _num(v, fmt: str = "%.1f") -> str:
     return "n/a" if v is None else fmt % v
@@ -436,6 +524,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"offboard fly: {w}", file=sys.stderr)
     logs = _prepare_logs(args.logs, cfg)  # before anything starts: a bad --logs is one line, exit 2
 
+    px4 = None
+    if getattr(args, "px4_sitl", None):
+        px4 = _make_px4(args, cfg)  # validated before anything starts: one line, exit 2
+        cfg = _px4_config(cfg, px4)
     mock = None
     tmp = None
     result = None
@@ -456,6 +548,22 @@ def run(args: argparse.Namespace) -> int:
             mock = MockFCU(cfg, port, tmp)
             ready = mock.start(mock_timeout)
             meta["mock_fcu"] = {"argv": mock.argv, "pid": mock.proc.pid, "ready": ready}
+        elif px4 is not None:
+            from offboard.sitl.px4 import PX4SITLError
+
+            try:
+                vehicle = px4.start(_positive_seconds("--px4-timeout", args.px4_timeout))
+            except PX4SITLError as exc:
+                raise CommandError(str(exc)) from None
+            vehicle["sih_notes"] = getattr(px4, "sih_notes", [])
+            vehicle["param_warnings"] = getattr(px4, "param_warnings", [])
+            meta["vehicle"] = vehicle
+            for w in vehicle["param_warnings"]:
+                print(f"offboard fly: warning: PX4 parameter {w}", file=sys.stderr)
+            if vehicle.get("params_not_found"):
+                print("offboard fly: warning: PX4 did not know the parameters "
+                      f"{', '.join(vehicle['params_not_found'])}", file=sys.stderr)
+            url = cfg.link.url
         else:
             url = cfg.link.url
         try:
@@ -470,6 +578,8 @@ def run(args: argparse.Namespace) -> int:
         # how fast the vehicle's clock must run: a vehicle 1 x, a mock its --speed, lockstep: any
         if args.mock:
             speed = None if cfg.mock.lockstep else float(cfg.mock.speed)
+        elif px4 is not None:
+            speed = px4.speed
         else:
             speed = 1.0
         runner = FlightRunner(cfg, transport, logs, mock=bool(args.mock), meta=meta,
@@ -477,6 +587,13 @@ def run(args: argparse.Namespace) -> int:
         result = run_event_loop(runner.run())
         signal.signal(signal.SIGTERM, on_term)
     finally:
+        if px4 is not None:
+            run_dir = result.run_dir if result is not None else None
+            if run_dir is not None:
+                px4.console_path = Path(run_dir) / "px4_console.log"
+            code = px4.stop()
+            if code not in (None, 0, -signal.SIGTERM, -signal.SIGKILL) and run_dir is not None:
+                print(f"offboard fly: PX4 SITL exited with code {code}: {px4.tail()}", file=sys.stderr)
         if mock is not None:
             code = mock.stop()
             run_dir = result.run_dir if result is not None else None
