@@ -261,6 +261,8 @@ def default_param_defs(airframe=None, *, saturation: float | None = None,
         _F("COM_OF_LOSS_T", 1.0, "offboard setpoint timeout, s"),
         _I("COM_OBL_RC_ACT", 0, "offboard loss action: 0 Position, 1 Altitude, 2 Stabilized, "
                                 "3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm"),
+        _I("NAV_RCL_ACT", 2, "RC loss action, also taken by a manual COM_OBL_RC_ACT (0-2) without RC: "
+                             "0 Disabled, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm"),
         _F("COM_DISARM_LAND", 2.0, "auto-disarm delay after landing, s (<= 0: off)"),
         _F("COM_DISARM_PRFLT", 10.0, "auto-disarm delay after arming without takeoff, s (<= 0: off)"),
         _F("LNDMC_Z_VEL_MAX", 0.25, "land detector: largest vertical speed on the ground, m/s"),

@@ -126,10 +126,14 @@ MSG_PROTOCOL_VERSION = 300
 _PROTOCOL_VERSION_CRC = 217
 
 # Capabilities PX4 advertises (Mavlink::send_autopilot_capabilities), without FTP (not served).
+# Genuine PX4 SITL (main 02e73e3b) announced 0xe8ff: these, FTP (32) and no SET_ACTUATOR_TARGET
+# (1024, gone since v1.14; the mock keeps it: it takes torque setpoints as PX4 <= 1.13 did).
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | 16  # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE: INT32 bytes in param_value
+                | mavlink.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION  # MAV_CMD_DO_FLIGHTTERMINATION
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | 1024  # MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET (now RESERVED3)
@@ -1134,7 +1138,8 @@ class MockFCU:
             int(current * 100), int(math.ceil(remaining * 100)), 0, 0, 0, 0, 0, 0)
 
     def _msg_extended_sys_state(self, s):
-        return self.api.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_MC, s.landed_state)
+        # PX4 (streams/EXTENDED_SYS_STATE.hpp) sets vtol_state only on a VTOL: UNDEFINED (0) for a multicopter
+        return self.api.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, s.landed_state)
 
     def _msg_home_position(self, s):
         hx, hy, hz = self.sim.home
@@ -1180,11 +1185,23 @@ class MockFCU:
             p[0], p[1], p[2], q, v[0], v[1], v[2], w[0], w[1], w[2],
             pose, vel, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 0))
 
+    @staticmethod
+    def pwm_outputs(s) -> list[int]:
+        """The 16 main outputs as PX4 SITL reports them (SERVO_OUTPUT_RAW), microseconds.
+
+        Genuine PX4 SITL SIH (``PWMSim``, PWM_MAIN_MIN / MAX 1000 / 2000, disarmed 900)
+        reports all 16 channels: 900 on every channel while disarmed, and armed
+        ``1000 + 1000 u`` on the four motors (SIH's rotor thrust is ``T_MAX u``, so ``u`` is
+        the thrust fraction) and 900 on the unused twelve (seen: 900 x 16 disarmed, 1000 x 4
+        armed at zero thrust, 1702-1797 at a 0.75 collective).
+        """
+        if not s.armed:
+            return [900] * 16
+        return [int(round(1000 + 1000 * min(max(f, 0.0), 1.0))) for f in s.rotor_frac] + [900] * 12
+
     def _msg_servo_output_raw(self, s):
-        pwm = [int(round(1000 + 1000 * min(max(f, 0.0), 1.0))) if s.armed else 1000
-               for f in s.rotor_frac]
         return self.api.mav.servo_output_raw_encode(self.sim.time_usec & 0xFFFFFFFF, 0,
-                                                    *pwm, 0, 0, 0, 0)
+                                                    *self.pwm_outputs(s))
 
     def _msg_actuator_output_status(self, s):
         return self.api.mav.actuator_output_status_encode(

@@ -28,7 +28,12 @@ seconds), after PX4 ``src/modules/commander`` (v1.14 and later):
 * **Offboard loss**: in OFFBOARD, no setpoint for more than ``COM_OF_LOSS_T`` -> the action
   ``COM_OBL_RC_ACT`` (0 Position, 1 Altitude, 2 Stabilized, 3 Return, 4 Land, 5 Hold,
   6 Terminate, 7 Disarm), through the fall-through above (Return cannot run in the mock, so
-  it lands; Hold cannot run without GPS, so it lands). The mock has no RC: it flies the
+  it lands; Hold cannot run without GPS, so it lands). The three manual actions (0-2) need
+  RC, which the mock never has: as PX4 (``Failsafe::checkModeFallback``: with
+  ``manual_control_signal_lost`` the action of ``NAV_RCL_ACT`` is taken instead) they become
+  ``NAV_RCL_ACT``'s (default 2 Return, so Land on the mock; genuine PX4 SITL SIH without RC,
+  ``COM_OBL_RC_ACT`` 0, was seen to switch to Return about 1.2 s after the last setpoint and
+  land near home). The mock has no RC: otherwise it flies the
   manual modes as if sticks were connected and left alone, with the throttle stick where PX4
   lets one arm: centred in Position and Altitude (they hold position / altitude, idle on
   the ground), down in Manual, Stabilized and Acro (level / zero rates, zero thrust: in
@@ -175,6 +180,12 @@ _CHAIN = (NavState.POSCTL, NavState.ALTCTL, NavState.STAB, NavState.AUTO_LOITER,
 # COM_OBL_RC_ACT -> the mode its action selects (7 Disarm handled apart).
 _OBL_MODE = {0: NavState.POSCTL, 1: NavState.ALTCTL, 2: NavState.STAB, 3: NavState.AUTO_RTL,
              4: NavState.AUTO_LAND, 5: NavState.AUTO_LOITER, 6: NavState.TERMINATION}
+# COM_OBL_RC_ACT actions that need RC (Position, Altitude, Stabilized: FallbackPosCtrl / AltCtrl / Stab).
+_OBL_MANUAL = (0, 1, 2)
+# NAV_RCL_ACT -> the COM_OBL_RC_ACT value of the same action (Failsafe::fromNavDllOrRclActParam:
+# 0 Disabled = no action, then "last, check can_run for intended mode" gives Return; 1 Hold,
+# 2 Return, 3 Land, 5 Terminate, 6 Disarm).
+_RCL_TO_OBL = {0: 3, 1: 5, 2: 3, 3: 4, 5: 6, 6: 7}
 _FAIL_ARM_TEXT = {1: "Preflight Fail: Gyro Sensor 0 missing",
                   2: "Preflight Fail: Accel Sensor 0 missing",
                   3: "Preflight Fail: Compass Sensor 0 missing",
@@ -312,6 +323,11 @@ class Commander:
         if intended == NavState.OFFBOARD and not self.offboard_signal_ok(t):
             act = int(self.params["COM_OBL_RC_ACT"])
             cause = "No offboard signal"
+            if act in _OBL_MANUAL:
+                # PX4 Failsafe::checkModeFallback: a manual-mode action without RC
+                # (manual_control_signal_lost, always so on the mock) takes NAV_RCL_ACT's
+                # action instead; genuine PX4 SITL SIH (no RC) with the default 0 returns (RTL)
+                act = _RCL_TO_OBL.get(int(self.params["NAV_RCL_ACT"]), 3)
             if act == 7:
                 return intended, cause, True
             start = _OBL_MODE.get(act, NavState.POSCTL)

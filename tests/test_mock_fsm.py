@@ -223,7 +223,9 @@ def test_takeoff_then_hold_and_land_then_previous_mode_after_disarm(params):
 # ---------------------------------------------------------------- failsafes
 
 @pytest.mark.parametrize("act,nav", [
-    (0, NavState.POSCTL), (1, NavState.ALTCTL), (2, NavState.STAB),
+    # Position / Altitude / Stabilized need RC: without it (always, on the mock) PX4 takes
+    # NAV_RCL_ACT's action (default 2 Return, which the mock cannot fly -> Land)
+    (0, NavState.AUTO_LAND), (1, NavState.AUTO_LAND), (2, NavState.AUTO_LAND),
     (3, NavState.AUTO_LAND),  # Return cannot run in the mock -> falls through to Land
     (4, NavState.AUTO_LAND), (5, NavState.AUTO_LOITER), (6, NavState.TERMINATION),
 ])
@@ -238,6 +240,28 @@ def test_offboard_loss_action_com_obl_rc_act(params, act, nav):
     assert c.system_status() == (8 if nav == NavState.TERMINATION else 5)  # CRITICAL
     assert any(t.startswith("Failsafe activated: No offboard signal") for t in texts(c))
     assert c.user_intended == NavState.OFFBOARD  # PX4 keeps the intention
+
+
+@pytest.mark.parametrize("rcl,nav", [(0, NavState.AUTO_LAND), (1, NavState.AUTO_LOITER),
+                                     (2, NavState.AUTO_LAND), (3, NavState.AUTO_LAND),
+                                     (5, NavState.TERMINATION)])
+def test_offboard_loss_manual_action_without_rc_takes_nav_rcl_act(params, rcl, nav):
+    """PX4 Failsafe::checkModeFallback: COM_OBL_RC_ACT 0 (Position, PX4's default) with
+    manual_control_signal_lost is NAV_RCL_ACT's action; genuine PX4 SITL SIH (no RC) went to
+    Return. Before: the mock switched to Position and hovered for ever."""
+    params.set("COM_OBL_RC_ACT", 0)
+    params.set("NAV_RCL_ACT", rcl)
+    c = offboard_armed_in_air(params, t_sp=10.0)
+    c.update(11.01, False, False)
+    assert c.nav_state == nav and c.failsafe and c.armed
+
+
+def test_offboard_loss_manual_action_nav_rcl_act_disarm(params):
+    params.set("COM_OBL_RC_ACT", 1)
+    params.set("NAV_RCL_ACT", 6)
+    c = offboard_armed_in_air(params, t_sp=10.0)
+    c.update(11.01, False, False)
+    assert not c.armed
 
 
 def test_offboard_loss_disarm_action(params):
