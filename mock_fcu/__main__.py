@@ -16,7 +16,8 @@ controller, commander, land detector and Hold/Land/Takeoff controllers, speaking
 over UDP as PX4 SITL does. The offboard-API link binds --api-local-port (PX4: 14580) and
 sends to 127.0.0.1:--api-port (14540, where MAVSDK listens with udpin://0.0.0.0:14540); the
 GCS link binds --gcs-local-port (18570) and sends to --gcs-port (14550, QGroundControl,
-MAVProxy). The API link latches its partner (the first sender of an accepted message) as PX4 does; the GCS link answers the last sender of an accepted message.
+MAVProxy). Each link latches its partner (the first sender of an accepted message) for good, as
+PX4 does: a ground tool should listen on the port the GCS link sends to (udpin://0.0.0.0:14550).
 
 Offboard setpoints: SET_ATTITUDE_TARGET (body rates rad/s FRD + thrust 0..1, or attitude
 quaternion + thrust), SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT, and

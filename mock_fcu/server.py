@@ -3,13 +3,14 @@
 Links (PX4 SITL ``px4-rc.mavlink``): the *offboard API* link binds local port 14580 and
 sends to 127.0.0.1:14540 (MAVSDK's ``udpin://0.0.0.0:14540``) with PX4's "onboard" default
 stream rates; the *GCS* link binds 18570 and sends to 127.0.0.1:14550 with PX4's "normal"
-rates. The API link latches its partner as PX4 does: the sender of the first accepted message
+rates. Each link latches its partner as PX4 does: the sender of the first accepted message
 (decodable, a known id with its CRC right and, with ``--signing-key``, correctly signed)
 gets the replies and the streams for good; messages from other addresses are handled but
 never answered there, so garbage, unknown ids, other senders' valid frames and (with signing)
-unsigned frames cannot divert the flying client's telemetry (:meth:`Link.latch`). The GCS
-link answers the sender of the last accepted message (ground tools run one after another
-from ephemeral ports; :attr:`Link.strict_partner`); garbage cannot move it either. See
+unsigned frames cannot divert the flying client's telemetry (:meth:`Link.latch`). On the GCS
+link too (genuine PX4 SITL: a second ground tool from another port gets no answers): ground
+tools run one after another must listen on the port the link sends to (``udpin://`` on
+14550), as they must with PX4. See
 docs/reliability.md for the input hardening and the drop counters. One plain non-blocking UDP socket
 and one pymavlink encoder / decoder per link, in one ``select`` loop; no threads.
 
@@ -315,10 +316,8 @@ class Link:
         #: accepted messages from an address other than the latched partner (handled, not
         #: answered: the telemetry stays with the partner)
         self.other_senders = 0
-        #: True: the partner is latched for good, as PX4 does (the API link). False (the GCS
-        #: link): it follows the sender of the last accepted message, so that ground tools run
-        #: one after another from ephemeral ports (``offboard params push``, then a pymavlink
-        #: script) each get their answers; PX4 SITL would latch the first of them
+        #: True: the partner is latched for good, as PX4 does (both links). False: it follows
+        #: the sender of the last accepted message (not PX4; the GCS link did so until issue 13)
         self.strict_partner = True
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.parser = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
@@ -580,7 +579,6 @@ class MockFCU:
         bundle = config.bundle == "on" or (config.bundle == "auto" and config.lockstep)
         for link in self.links:
             link.bundle = bundle
-        self.links[1].strict_partner = False  # see Link.strict_partner
         self.api = self.links[0]
         #: MAVLink 2 signing (None: off): PX4's policy, and our encoders sign (mock_fcu.signing)
         self.signing = SigningPolicy.from_file(config.signing_key) if config.signing_key else None

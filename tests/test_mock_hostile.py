@@ -503,9 +503,11 @@ def test_lockstep_mock_whose_client_went_silent_flies_its_failsafe():
     assert st["lockstep_fallbacks"] == 1
 
 
-def test_gcs_link_follows_valid_senders_only():
-    """The GCS link answers the last sender of an accepted message (ground tools one after
-    another): an 8-byte garbage datagram from elsewhere does not move it, a valid HEARTBEAT does."""
+def test_gcs_link_latches_its_first_valid_sender_as_px4():
+    """The GCS link latches the first sender of an accepted message for good, as genuine PX4
+    SITL does (a second ground tool from another port gets nothing: seen on PX4): an 8-byte
+    garbage datagram from elsewhere does not move it, nor does another sender's valid
+    HEARTBEAT. Before (issue 12): the valid HEARTBEAT moved it."""
     a, b = Endpoint(255, 190), Endpoint(254, 190)
     mock = start_mock("--param", "COM_DISARM_PRFLT=0")
     gcs = ("127.0.0.1", mock.gcs_local_port)
@@ -517,9 +519,10 @@ def test_gcs_link_follows_valid_senders_only():
         got_b = b.drain(0.1)
         assert len(hb_a) >= 2 and got_b == []
         b.send(b.mav.heartbeat_encode(6, 8, 0, 0, 4), gcs)
-        b.drain(0.2)
-        hb_b = [m for m in b.drain(2.5) if m.get_type() == "HEARTBEAT"]
-        assert len(hb_b) >= 2
+        b.send(b.mav.param_request_read_encode(1, 1, b"MAV_SYS_ID", -1), gcs)
+        got_b = b.drain(2.5)
+        hb_a = [m for m in a.drain(0.5) if m.get_type() == "HEARTBEAT"]
+        assert got_b == [] and len(hb_a) >= 2
         mock.stop()
         st = mock.stats()
     finally:
@@ -527,4 +530,4 @@ def test_gcs_link_follows_valid_senders_only():
         a.close()
         b.close()
     assert st["rx_drops"]["unknown_id"] + st["rx_drops"]["bad_data"] >= 1
-    assert st["partners"]["gcs"] == f"127.0.0.1:{b.port}"
+    assert st["partners"]["gcs"] == f"127.0.0.1:{a.port}"

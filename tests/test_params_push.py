@@ -61,7 +61,18 @@ def cli(capsys, *argv) -> tuple[int, str, str]:
 
 
 def gcs_url(mock) -> str:
-    return f"udpout://127.0.0.1:{mock.gcs_local_port}"
+    """A ground tool listens on the port the GCS link sends to (as one must with PX4, which
+    latches the link's first sender for good: tools from other ports get no answers)."""
+    return f"udpin://127.0.0.1:{mock.gcs_port}"
+
+
+def bound_to_gcs_port(mock) -> socket.socket:
+    """A UDP socket on the port the mock's GCS link sends to (SO_REUSEADDR, as pymavlink's
+    udpin: the socket bound last gets the datagrams, the earlier one again once it closes)."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    s.bind(("127.0.0.1", mock.gcs_port))
+    return s
 
 
 def api_url(mock) -> str:
@@ -81,25 +92,39 @@ def push_table(out: str) -> dict[str, tuple[str, str, str, str]]:
 
 
 class RawGCS:
-    """A plain pymavlink client (no offboard code) on the mock's GCS link."""
+    """A plain pymavlink client (no offboard code) on the mock's GCS link.
+
+    It listens on the port the link sends to (:func:`gcs_url`), only while it sends and
+    waits: :meth:`wait` releases the port once it has its answer, so that ``offboard params
+    push`` can bind it in between (one ground tool on the port at a time, as with PX4).
+    """
 
     def __init__(self, mock):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        self.mock = mock
+        self.sock: socket.socket | None = None
         self.peer = ("127.0.0.1", mock.gcs_local_port)
         self.mav = mavlink2.MAVLink(None, srcSystem=254, srcComponent=190)
 
+    def _bound(self) -> socket.socket:
+        if self.sock is None:
+            self.sock = bound_to_gcs_port(self.mock)
+        return self.sock
+
     def send(self, msg) -> None:
-        self.sock.sendto(msg.pack(self.mav), self.peer)
+        self._bound().sendto(msg.pack(self.mav), self.peer)
 
     def wait(self, pred, timeout: float = 3.0):
+        sock = self._bound()
         end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if select.select([self.sock], [], [], 0.05)[0]:
-                for m in self.mav.parse_buffer(self.sock.recv(65535)) or []:
-                    if pred(m):
-                        return m
-        raise AssertionError("no matching message")
+        try:
+            while time.monotonic() < end:
+                if select.select([sock], [], [], 0.05)[0]:
+                    for m in self.mav.parse_buffer(sock.recv(65535)) or []:
+                        if pred(m):
+                            return m
+            raise AssertionError("no matching message")
+        finally:
+            self.close()
 
     def read(self, name: str):
         """PARAM_VALUE of ``name`` (one request; the mock answers on loopback)."""
@@ -107,7 +132,9 @@ class RawGCS:
         return self.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name)
 
     def close(self) -> None:
-        self.sock.close()
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
 
 
 @pytest.fixture(scope="module")
@@ -309,8 +336,7 @@ class LossyProxy:
     def __init__(self, mock, drop_after_set=(), drop_list_indices=()):
         self.down = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.down.bind(("127.0.0.1", 0))
-        self.up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.up.bind(("127.0.0.1", 0))
+        self.up = bound_to_gcs_port(mock)
         self.mock_addr = ("127.0.0.1", mock.gcs_local_port)
         self.client = None
         self.parse_up = mavlink2.MAVLink(None)
