@@ -4,8 +4,8 @@ Part 1 (normal tier, no PX4 needed): the airframe -> SIH mapping, the one-line r
 bad build folder / option, and the launcher's process handling against a *fake* ``bin/px4``
 (a shell script): an exit before the first HEARTBEAT reported with the console's last lines,
 no HEARTBEAT in time, a killed owner takes its PX4 with it (PR_SET_PDEATHSIG), stale work
-folders removed. The fakes use instance 99 (ports 14639 / 14649 / 14679 / 18669), which no
-real test instance uses.
+folders removed. The fakes use instance 99 (ports 14549, 14679, 18669, ...), which no real
+test instance uses.
 
 Part 2 (``px4`` tier, tests/_px4.py): genuine PX4 SITL SIH from ``PX4_SITL_DIR``, started
 one at a time on ``PX4_SITL_INSTANCE`` (+1, +2): launcher start / stop, ``offboard fly`` as a
@@ -190,10 +190,12 @@ def test_px4_environment_and_command_line(tmp_path):
     assert argv == ["-d", "-i", str(FAKE_INSTANCE), "-w", str(px4.workdir / "rootfs"), str(b / "etc")]
     env = Path(f"{out}.env").read_text().splitlines()
     assert {"PX4_SIMULATOR=sihsim", "PX4_SIM_MODEL=sihsim_quadx", "PX4_SIM_SPEED_FACTOR=2",
-            "PX4_PARAM_SIH_MASS=0.31", "PX4_PARAM_COM_OBL_RC_ACT=5", "PX4_PARAM_SDLOG_MODE=-1"} <= set(env)
+            "PX4_PARAM_SIH_MASS=0.31", "PX4_PARAM_COM_OBL_RC_ACT=5", "PX4_PARAM_SDLOG_BACKEND=0"} <= set(env)
     assert Path(f"{out}.pwd").read_text().strip() == str(px4.workdir)
-    assert (px4.url, px4.target_system, px4.gcs_port) == (f"udpin://0.0.0.0:{14540 + FAKE_INSTANCE}",
-                                                          FAKE_INSTANCE + 1, 14550 + FAKE_INSTANCE)
+    # instance > 9: PX4's onboard link sends to 14549 (px4-rc.mavlink); GCS to 14550 always
+    assert (px4.url, px4.target_system, px4.gcs_port, px4.gcs_url) == (
+        "udpin://0.0.0.0:14549", FAKE_INSTANCE + 1, 14550, f"udpout://127.0.0.1:{18570 + FAKE_INSTANCE}")
+    assert PX4SITL(b, instance=3).url == "udpin://0.0.0.0:14543"
 
 
 def test_no_heartbeat_in_time_stops_px4(tmp_path):
@@ -201,7 +203,7 @@ def test_no_heartbeat_in_time_stops_px4(tmp_path):
     b = fake_build(tmp_path, f'echo $$ > {pidfile}\necho "INFO  [px4] waiting"\nexec sleep 600\n')
     px4 = PX4SITL(b, instance=FAKE_INSTANCE)
     t0 = time.monotonic()
-    with pytest.raises(PX4SITLError, match=r"no HEARTBEAT from PX4 SITL instance 99 on UDP 14639 within 2 s"):
+    with pytest.raises(PX4SITLError, match=r"no HEARTBEAT from PX4 SITL instance 99 on UDP 14549 within 2 s"):
         px4.start(timeout=2.0)
     assert time.monotonic() - t0 < 15.0
     assert _wait_dead(int(pidfile.read_text()), 10.0)
@@ -211,8 +213,8 @@ def test_no_heartbeat_in_time_stops_px4(tmp_path):
 def test_ports_in_use_are_refused(tmp_path):
     b = fake_build(tmp_path, "exit 1\n")
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("0.0.0.0", 14540 + FAKE_INSTANCE))
-        with pytest.raises(PX4SITLError, match="UDP port 14639 .* is in use"):
+        s.bind(("0.0.0.0", 14549))
+        with pytest.raises(PX4SITLError, match="UDP port 14549 .* is in use"):
             PX4SITL(b, instance=FAKE_INSTANCE).start(timeout=5.0)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("0.0.0.0", 18570 + FAKE_INSTANCE))
@@ -275,7 +277,10 @@ def test_stale_work_folder_and_its_px4_are_removed(tmp_path):
 
 # ==================================================================================== part 2
 def _events(run_dir: Path) -> str:
-    return (run_dir / "events.log").read_text(encoding="utf-8")
+    try:
+        return (run_dir / "events.log").read_text(encoding="utf-8")
+    except FileNotFoundError:  # the run folder exists a moment before its events log
+        return ""
 
 
 def _run_dir(stdout: str) -> Path:
@@ -314,7 +319,7 @@ def test_launcher_starts_and_stops_genuine_px4(px4_dir, px4_instance, tmp_path):
         rep = px4.params_report()
         assert float(rep["set"]["SIH_MASS"]) == pytest.approx(0.31)
         assert float(rep["set"]["SIH_T_MAX"]) == pytest.approx(1.7)
-        assert rep["set"]["COM_OBL_RC_ACT"] == "5" and rep["set"]["SDLOG_MODE"] == "-1"
+        assert rep["set"]["COM_OBL_RC_ACT"] == "5" and rep["set"]["SDLOG_BACKEND"] == "0"
         assert rep["not_found"] == []
         pid, workdir = px4.proc.pid, px4.workdir
     finally:
@@ -345,9 +350,11 @@ def test_fly_yaw30_against_px4_sitl(px4_dir, px4_instance, tmp_path, transport):
     assert v["vehicle"] == "PX4 SITL (SIH)" and v["instance"] == px4_instance + 1 and v["speed"] == 1.0
     assert v["build_dir"] == str(px4_dir) and re.fullmatch(r"[0-9a-f]{40}", v["git_hash"])
     assert v["params"]["SIH_MASS"] == 0.31 and v["params"]["MC_ROLLRATE_P"] == 0.046
-    assert v["params"]["COM_OBL_RC_ACT"] == 4 and v["params"]["SDLOG_MODE"] == -1
+    assert v["params"]["COM_OBL_RC_ACT"] == 4 and v["params"]["SDLOG_BACKEND"] == 0
     console = (run_dir / "px4_console.log").read_text()
     assert "Ready for takeoff" in console and "Armed by external command" in console
+    # no logger, no ULog (SDLOG_MODE = -1 would still log from arming: seen)
+    assert "logger started" not in console and not list(run_dir.glob("*.ulg"))
     flown = (run_dir / "flight.toml").read_text()
     assert f'url = "udpin://0.0.0.0:{14541 + px4_instance}"' in flown
     assert f"target_system = {px4_instance + 2}" in flown
@@ -355,7 +362,13 @@ def test_fly_yaw30_against_px4_sitl(px4_dir, px4_instance, tmp_path, transport):
     # PX4 armed, took OFFBOARD and the experiment was flown
     for tag in ("PREFLIGHT_OK", "ARMED", "CONFIRMED the heartbeat says armed, OFFBOARD", "EXPERIMENT"):
         assert tag in ev, (tag, ev)
-    assert "DISARMED" in ev  # the vehicle ended on the ground, disarmed (landed or by the abort's LAND)
+    assert "CLOSED" in ev  # the flight ended by itself (not by the test's timeout)
+    if r.returncode == 0:
+        assert "DISARMED flight complete" in ev
+    else:
+        # seen (docs/px4_sitl.md, difference 8): the estimate sinks below the take-off height
+        # while landing, the geofence aborts the landing, PX4's LAND may not disarm in 60 s
+        assert "aborted" in ev.splitlines()[-1], ev.splitlines()[-3:]
     import csv
 
     with open(run_dir / "timeseries.csv", newline="") as f:
@@ -368,14 +381,16 @@ def test_fly_yaw30_against_px4_sitl(px4_dir, px4_instance, tmp_path, transport):
 @px4_tier
 def test_killed_client_gives_px4s_offboard_loss_failsafe(px4_dir, px4_instance, tmp_path):
     """SIGKILL of a flying client: PX4's own failsafe (COM_OBL_RC_ACT = 5, Hold) after
-    COM_OF_LOSS_T (1 s), seen in the HEARTBEAT PX4 sends to the GCS port 14550+N."""
+    COM_OF_LOSS_T (1 s), seen in the HEARTBEAT of PX4's GCS link (its port 18570+N)."""
     from pymavlink import mavutil
 
     n = px4_instance + 2
     with start_px4(px4_dir, n, tmp_path, params={"COM_OBL_RC_ACT": 5}) as px4:
         flight = hover_flight(tmp_path, "px4hover", duration=60.0)
         flight.write_text(flight.read_text() + f'\n[link]\nurl = "{px4.url}"\ntarget_system = {px4.target_system}\n')
-        gcs = mavutil.mavlink_connection(f"udpin:0.0.0.0:{px4.gcs_port}", source_system=250)
+        # PX4's GCS link sends to 14550 for every instance until a tool speaks to its port 18570+N
+        gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{px4.gcs_local_port}", source_system=250)
+        gcs.mav.heartbeat_send(6, 8, 0, 0, 0)  # MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID
         client = subprocess.Popen(OFFBOARD + ["fly", str(flight), "--logs", str(tmp_path / "logs")], cwd=str(REPO),
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
@@ -389,10 +404,14 @@ def test_killed_client_gives_px4s_offboard_loss_failsafe(px4_dir, px4_instance, 
                 time.sleep(0.2)
             assert run_dir is not None, f"the hover never started: {client.poll()}"
             # in OFFBOARD, armed, on the GCS link too
-            hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
-            while hb is not None and hb.get_srcSystem() != px4.target_system:
-                hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
-            assert hb is not None and hb.custom_mode == 0x00060000 and hb.base_mode & 128
+            end, seen = time.monotonic() + 10.0, None
+            while time.monotonic() < end:  # heartbeats queued since the start come first
+                hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+                if hb is not None and hb.get_srcSystem() == px4.target_system:
+                    seen = (hb.custom_mode, hb.base_mode & 128)
+                    if seen == (0x00060000, 128):
+                        break
+            assert seen == (0x00060000, 128), seen
             client.kill()
             t_kill = time.monotonic()
             client.wait(10)
@@ -406,6 +425,7 @@ def test_killed_client_gives_px4s_offboard_loss_failsafe(px4_dir, px4_instance, 
             assert mode == 0x03040000, f"mode after the client died: {mode!r}"  # AUTO_LOITER (Hold)
             assert armed  # Hold in the air: still armed, hovering
             # COM_OF_LOSS_T = 1 s + heartbeat period 1 s + a loaded machine: wide margin
+            print(f"PX4 left OFFBOARD for {mode:#010x} {t_mode:.2f} s after the client was killed")
             assert 0.5 < t_mode < 8.0
         finally:
             if client.poll() is None:
@@ -413,7 +433,9 @@ def test_killed_client_gives_px4s_offboard_loss_failsafe(px4_dir, px4_instance, 
                 client.wait(10)
             gcs.close()
     console = (tmp_path / "px4_console.log").read_text()
-    assert re.search(r"[Cc]onnection to mission computer lost|[Oo]ffboard.*lost|No offboard signal", console), console[-2000:]
+    # all PX4 prints of it (this version): no reason, no mode name
+    assert "Failsafe activated" in console.split("Armed by external command", 1)[1], console[-2000:]
+    assert "logger started" not in console  # SDLOG_BACKEND = 0: no ULog
 
 
 @px4_tier
@@ -448,8 +470,11 @@ def test_killed_offboard_fly_leaves_no_px4(px4_dir, px4_instance, tmp_path):
 
 @px4_tier
 def test_params_push_and_pull_read_back_equal(px4_dir, px4_instance, tmp_path):
-    """``offboard params push`` to PX4 SITL's GCS link, listening where PX4 sends
-    (udpin://0.0.0.0:14550+N: PX4 latches the first partner, so push and pull use that one port)."""
+    """``offboard params push`` / ``pull`` against PX4 SITL, on the link PX4 sends to for this
+    instance: the onboard link, udpin://0.0.0.0:14540+N (PX4's GCS link sends to 14550 for
+    every instance, and params push waits for a HEARTBEAT before speaking, so
+    udpout://127.0.0.1:18570+N gets none). PX4 latches the first partner: push and pull use
+    the same port, one after the other."""
     from offboard.params import float32
 
     new = {"MC_ROLLRATE_P": 0.0523, "MC_ROLLRATE_I": 0.105, "MC_ROLLRATE_D": 0.00057,
@@ -457,7 +482,7 @@ def test_params_push_and_pull_read_back_equal(px4_dir, px4_instance, tmp_path):
     f = tmp_path / "push.toml"
     f.write_text("[px4]\n" + "".join(f"{k} = {v!r}\n" for k, v in new.items()))
     with start_px4(px4_dir, px4_instance, tmp_path, params={"COM_OBL_RC_ACT": 5}) as px4:
-        url = f"udpin://0.0.0.0:{px4.gcs_port}"
+        url = px4.url
         r = run_cli("params", "push", f, "--url", url, timeout=120)
         assert r.returncode == 0, r.stdout + r.stderr
         rows = {ln.split()[0]: ln.split() for ln in r.stdout.splitlines()[1:] if ln.split() and ln.split()[0].isupper()}

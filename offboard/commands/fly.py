@@ -112,8 +112,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--px4-param", action="append", default=[], metavar="NAME=VALUE",
                    help="a PX4 parameter set at start (PX4_PARAM_NAME=VALUE); repeatable; overrides the mapped ones")
     g.add_argument("--px4-keep-ulog", action="store_true",
-                   help="let PX4 write its ULog (default: SDLOG_MODE=-1; the log is in PX4's work folder, removed "
-                   "at the end, unless --px4-param SDLOG_MODE=... and a copy is made)")
+                   help="let PX4 write its ULog (arming to disarm) and copy it into the run folder (default: "
+                   "SDLOG_BACKEND=0, no logger: SDLOG_MODE=-1 does not stop it)")
     g.add_argument("--px4-timeout", type=float, default=30.0, metavar="S", help=argparse.SUPPRESS)
     add_override_arguments(p)
     p.set_defaults(func=run)
@@ -405,7 +405,7 @@ def _make_px4(args, cfg):
     (:func:`~offboard.sitl.px4.sih_params`), the flight's rate gains (the airframe's
     ``[params]``, then ``--gains``' ``[px4]`` table), ``COM_OBL_RC_ACT`` from
     ``safety.on_breach`` (4 Land, 5 Hold: what PX4 does when our setpoints stop, as with
-    ``--mock``), ``SDLOG_MODE = -1`` unless ``--px4-keep-ulog``, and each ``--px4-param``.
+    ``--mock``), ``SDLOG_BACKEND = 0`` (no ULog) unless ``--px4-keep-ulog``, and each ``--px4-param``.
     An unknown ``--px4-param`` name (per the build's parameters.json) is refused; a value
     outside PX4's range is flown with a warning."""
     from offboard.sitl.px4 import (PX4SITL, PX4SITLError, check_params, param_metadata, parse_param_arg,
@@ -435,7 +435,7 @@ def _make_px4(args, cfg):
     params.update(rate_params(af, gains))
     params["COM_OBL_RC_ACT"] = 4 if cfg.safety.on_breach == "land" else 5
     if not args.px4_keep_ulog:
-        params["SDLOG_MODE"] = -1
+        params["SDLOG_BACKEND"] = 0
     params.update(user)
     try:
         px4 = PX4SITL(build, instance=args.px4_instance, speed=args.px4_speed, params=params,

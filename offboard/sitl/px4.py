@@ -12,8 +12,10 @@ and ``etc/``); it never builds, copies or ships PX4. One instance ``N`` is start
 ``PX4_PARAM_<NAME>`` of the environment is ``param set``, so these override the airframe's
 defaults; ``PX4_SIM_SPEED_FACTOR=K`` runs K x real time and scales COM_OF_LOSS_T, COM_DL_LOSS_T,
 COM_RC_LOSS_T and COM_OBC_LOSS_T by K). Instance N: the onboard (offboard API) link is PX4's
-UDP port 14580+N and sends to 127.0.0.1:14540+N, the GCS link is port 18570+N sending to
-14550+N, MAV_SYS_ID = N + 1 (``src/modules/mavlink/mavlink_main.cpp``, rcS). PX4 latches a
+UDP port 14580+N and sends to 127.0.0.1:14540+N (14549 for N > 9), the GCS link is port
+18570+N and sends to 127.0.0.1:**14550 for every instance** (``px4-rc.mavlink`` starts it
+without ``-o``: mavlink_main.cpp's default remote port), until a ground tool speaks to
+18570+N first (then it answers that tool); MAV_SYS_ID = N + 1 (rcS). PX4 latches a
 link's partner on the first datagram it hears, so the launcher waits for the first HEARTBEAT
 *on* 127.0.0.1:14540+N (listening on 0.0.0.0:14540+N, the port a flight client then uses) and
 asks for AUTOPILOT_VERSION from that same port.
@@ -87,7 +89,7 @@ __all__ = ["PX4SITL", "PX4SITLError", "validate_build_dir", "sih_params", "rate_
 PX4_DIR_PREFIX = "offboard-px4-"
 #: one SIH step at its default 250 Hz (``simulator_sih`` "Simulation loop with 250 Hz"), s
 SIH_MIN_T_TAU = 0.004
-#: PX4 SITL's onboard link sends to 14540 + N, the GCS link to 14550 + N (rcS / mavlink)
+#: PX4 SITL's onboard link sends to 14540 + N; the GCS link to 14550, whatever N (px4-rc.mavlink)
 API_PORT_BASE = 14540
 GCS_PORT_BASE = 14550
 #: PX4's own UDP ports of instance N (onboard link, GCS link)
@@ -404,8 +406,8 @@ class PX4SITL:
     build_dir : path
         A PX4 SITL build (``PX4-Autopilot/build/px4_sitl_default``).
     instance : int
-        PX4's ``-i N`` (0-99): ports 14540+N (onboard link, ours), 14550+N (GCS link),
-        MAV_SYS_ID N+1.
+        PX4's ``-i N`` (0-99): 14540+N is where its onboard link sends (ours; 14549 for
+        N > 9), 18570+N its GCS link's own port, MAV_SYS_ID N+1.
     speed : float
         ``PX4_SIM_SPEED_FACTOR`` (1 = real time).
     params : dict
@@ -418,8 +420,11 @@ class PX4SITL:
         Where :meth:`stop` copies PX4's console output (the run folder's ``px4_console.log``);
         it is written in the work folder while PX4 runs.
     keep_ulog : bool
-        False (default) sets ``SDLOG_MODE = -1`` unless ``params`` sets it (PX4 writes a 7-17 MB
-        ULog per flight otherwise, in the work folder, which :meth:`stop` removes).
+        False (default) sets ``SDLOG_BACKEND = 0`` unless ``params`` sets it: no logger, no
+        ULog. (``SDLOG_MODE = -1`` does *not* stop it in this PX4: rc.logging starts the logger
+        unless SDLOG_BACKEND is 0, and with SDLOG_MODE -1 it logs from arming to disarm, a
+        7-17 MB ULog per flight, seen.) True: the ULogs PX4 wrote are copied next to
+        ``console_path`` by :meth:`stop`.
 
     Raises
     ------
@@ -441,10 +446,15 @@ class PX4SITL:
         self.instance = int(instance)
         self.speed = speed
         self.params = dict(params or {})
+        self.keep_ulog = bool(keep_ulog)
         if not keep_ulog:
-            self.params.setdefault("SDLOG_MODE", -1)
-        self.api_port = API_PORT_BASE + self.instance
-        self.gcs_port = GCS_PORT_BASE + self.instance
+            self.params.setdefault("SDLOG_BACKEND", 0)
+        self.api_port = API_PORT_BASE + self.instance if self.instance <= 9 else 14549
+        #: where PX4's GCS link sends before a ground tool has spoken: 14550 for EVERY instance
+        self.gcs_port = GCS_PORT_BASE
+        #: PX4's own GCS-link port: a ground tool sends here first (udpout://127.0.0.1:18570+N)
+        self.gcs_local_port = PX4_GCS_LOCAL_BASE + self.instance
+        self.gcs_url = f"udpout://127.0.0.1:{self.gcs_local_port}"
         self.target_system = self.instance + 1
         self.url = f"udpin://0.0.0.0:{self.api_port}"
         self._own_workdir = workdir is None
@@ -492,7 +502,8 @@ class PX4SITL:
         if not _port_free(self.api_port):
             raise PX4SITLError(f"UDP port {self.api_port} (PX4 instance {n}'s onboard link) is in use: another "
                                "client or PX4 instance? (--px4-instance)")
-        for port in (PX4_ONBOARD_LOCAL_BASE + n, PX4_GCS_LOCAL_BASE + n):
+        # PX4's own ports of instance N (px4-rc.mavlink: onboard, GCS, payload, gimbal, SIH links)
+        for port in (PX4_ONBOARD_LOCAL_BASE + n, PX4_GCS_LOCAL_BASE + n, 14280 + n, 13030 + n, 19450 + n):
             if not _port_free(port):
                 raise PX4SITLError(f"UDP port {port} is in use: a PX4 instance {n} already runs? (--px4-instance)")
         if self.workdir is None:
@@ -655,6 +666,12 @@ class PX4SITL:
                 self._console_saved = True
             except OSError:
                 pass
+            if self.keep_ulog:
+                for ulg in sorted((self.workdir / "rootfs").glob("log/*/*.ulg")):
+                    try:
+                        shutil.copy(ulg, self.console_path.parent / ulg.name)
+                    except OSError:
+                        pass
         if self._own_workdir and self.workdir is not None and self.workdir.exists():
             if self.console_path is None or self._console_saved:
                 shutil.rmtree(self.workdir, ignore_errors=True)
