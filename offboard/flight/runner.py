@@ -90,7 +90,7 @@ import numpy as np
 from offboard.flight.controller import FlightController, quat_to_euler
 from offboard.flight.log import COLUMNS, FlightLog
 from offboard.flight.trajectory import Setpoint, make_takeoff
-from offboard.flight.transport.base import CommandRejected, LinkError, LinkTimeout, Mode, Transport
+from offboard.flight.transport.base import CommandRejected, LinkError, LinkTimeout, Mode, Transport, torque_support
 
 __all__ = ["Phase", "RunResult", "FlightRunner", "FLYING", "run_flight", "run_event_loop",
            "MAV_LANDED_STATE_ON_GROUND", "VEHICLE_LOST_S", "state_rate_floor", "update_summary"]
@@ -127,6 +127,13 @@ _REST_S = 8.0
 #: flight. Longer than a vehicle paused for a few seconds (a stopped simulator, a link cut of
 #: PX4's COM_OF_LOSS_T order), shorter than an operator's patience
 VEHICLE_LOST_S = 10.0
+#: s the vehicle must stay "pressed down" (see FlightRunner._touched_down) to count as landed
+_PRESSED_S = 1.0
+#: m below the take-off height the landing setpoint presses down to at most (see _land_setpoint)
+_PRESS_DEPTH = 1.0
+#: s of wall time the preflight waits for the vehicle's own arming verdict (PX4's SYS_STATUS
+#: prearm bit; PX4 SITL sets it about 5 s after launch)
+PREARM_WAIT_S = 10.0
 #: tries of an abort's mode command (each 3 x 0.5 s for the ack, then 0.5 s): about 20 s
 _MODE_TRIES = 10
 #: the lowest state rate a flight is flown at when the link carries less than asked, Hz
@@ -347,6 +354,8 @@ class FlightRunner:
         self._land_z_end = 0.0
         self._z_ground = 0.0
         self._landed_since: float | None = None
+        self._pressed_since: float | None = None
+        self._touchdown_why = ""
         self._pending_abort: _Abort | None = None
         self._interrupts = 0
         self._offboard_confirmed = False
@@ -641,7 +650,13 @@ class FlightRunner:
         lo, hi = self._fence_lo, self._fence_hi
         if lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]:
             return None
+        # in our descent the ground bounds the box from below, not the height estimate: PX4
+        # SITL's EKF2 put a landing vehicle 0.51 m "below" its take-off height (issue 13) and
+        # the geofence breach turned a normal landing into an abort
+        landing = self._phase is Phase.LAND
         for i, axis in enumerate("xyz"):
+            if landing and i == 2 and p[2] > hi[2]:
+                continue
             if not lo[i] <= p[i] <= hi[i]:
                 return (f"{axis} = {p[i]:.2f} m outside the geofence [{lo[i]:g}, {hi[i]:g}] m")
         return None
@@ -694,8 +709,9 @@ class FlightRunner:
             if self._land_from is None:
                 return None  # AUTO.LAND flies it
             sp = self._land_setpoint(tp)
-            if self._touched_down(s):
-                self._set_phase(Phase.LANDED, "on the ground: rotors to idle, disarming")
+            if self._touched_down(s, sp):
+                self._set_phase(Phase.LANDED, "on the ground: rotors to idle, disarming"
+                                + (f" ({self._touchdown_why})" if self._touchdown_why else ""))
                 return None
         else:
             return None
@@ -720,6 +736,7 @@ class FlightRunner:
         p_stop = tuple(p0[i] + v0[i] * t_b + 0.5 * a[i] * t_b * t_b for i in range(3))
         self._land_from = (p0, v0, a, t_b, p_stop, float(last.yaw_d), speed, z_end)
         self._landed_since = None
+        self._pressed_since = None
         self._set_phase(Phase.LAND, (f"braking from {v:.1f} m/s for {t_b:.1f} s, then " if t_b else "")
                         + f"descending in OFFBOARD at {speed:g} m/s")
 
@@ -734,12 +751,33 @@ class FlightRunner:
         z = z0 + speed * (tp - t_b)
         vz = speed
         if z >= z_end:
-            z, vz = z_end, 0.0
+            # past the end (30 cm below the ground): on down at a quarter of the speed to
+            # _PRESS_DEPTH below the ground, so that a vehicle whose height estimate is off
+            # (PX4 SITL's EKF2: up to 1 m, issue 13) is still pressed down to low thrust, which
+            # PX4's land detector and :meth:`_touched_down` recognise; a vehicle still in the
+            # air descends on at a quarter of the speed
+            t_end = (z_end - z0) / speed
+            z = z_end + 0.25 * speed * (tp - t_b - t_end)
+            vz = 0.25 * speed
+            z_floor = self._z_ground + _PRESS_DEPTH
+            if z >= z_floor:
+                z, vz = z_floor, 0.0
         return Setpoint((x, y, z), (0.0, 0.0, vz), (0.0, 0.0, 0.0), yaw, 0.0)
 
-    def _touched_down(self, s) -> bool:
+    def _touched_down(self, s, sp: Setpoint | None = None) -> bool:
+        """On the ground, by any of: the vehicle's land detector (EXTENDED_SYS_STATE ON_GROUND);
+        within 8 cm of the take-off height and slower than 0.15 m/s for 0.5 s; or pressed
+        down: the descent setpoint has reached its end (30 cm below the ground), the
+        commanded thrust is below 60 % of the hover thrust (``m g / (4 T_max)``) and the
+        vertical speed below 0.5 m/s, for :data:`_PRESSED_S` s. The last rule does not trust the position estimate's height:
+        PX4 SITL's EKF2 was seen to put a vehicle resting on the ground 0.3 m below and up to
+        1.8 m above its take-off height, while its own land detector stayed "in air" (our
+        descent's thrust hovered near its low-thrust threshold), so the landing never ended
+        (issue 13). A vehicle in the air cannot stay slower than 0.15 m/s at half its hover
+        thrust for a second (it falls: 0.4 g for 1 s is 4 m/s)."""
         st = self.transport.status
         now = time.monotonic()
+        self._touchdown_why = ""
         on_ground = st.landed_state == MAV_LANDED_STATE_ON_GROUND and now - st.extended_time < 1.0
         v2 = s.v[0] ** 2 + s.v[1] ** 2 + s.v[2] ** 2
         near = s.p[2] > self._z_ground - 0.08 and v2 < 0.15 ** 2
@@ -748,6 +786,20 @@ class FlightRunner:
                 self._landed_since = s.t
             return on_ground or s.t - self._landed_since >= 0.5
         self._landed_since = None
+        cmd = self._cmd
+        end = self._land_from[7] if self._land_from is not None else math.inf
+        pressed = (sp is not None and cmd is not None and sp.p_d[2] >= end and abs(s.v[2]) < 0.5
+                   and cmd.thrust_norm < 0.6 * self.controller.hover_command_thrust())
+        if not pressed:
+            self._pressed_since = None
+            return False
+        if self._pressed_since is None:
+            self._pressed_since = s.t
+        if s.t - self._pressed_since >= _PRESSED_S:
+            self._touchdown_why = (f"pressed down: thrust {cmd.thrust_norm:.2f} < 60 % of the hover thrust, "
+                                   f"|v_z| < 0.5 m/s for {_PRESSED_S:g} s; z estimate "
+                                   f"{s.p[2] - self._z_ground:+.2f} m from the take-off height")
+            return True
         return False
 
     # ----------------------------------------------------------------- aborts
@@ -976,7 +1028,7 @@ class FlightRunner:
                     self._event("CONFIRMED", "the heartbeat says armed, OFFBOARD")
                 elif now > self._confirm_deadline and self._t > self._confirm_deadline_t:
                     reason = (f"OFFBOARD and arming accepted, but the heartbeat says {tr.status.mode}, "
-                              f"{'armed' if tr.status.armed else 'disarmed'}")
+                              f"{'armed' if tr.status.armed else 'disarmed'}") + self._torque_hint()
             elif phase in FLYING and not (phase is Phase.LAND and self._land_from is None):
                 st = tr.status
                 if not st.armed and not self._touching_down():
@@ -989,7 +1041,8 @@ class FlightRunner:
                 if st.mode != "OFFBOARD":
                     with self._lock:
                         if self._phase in FLYING:
-                            self._pending_abort = _Abort(f"the vehicle left OFFBOARD (now {st.mode})", "none")
+                            self._pending_abort = _Abort(f"the vehicle left OFFBOARD (now {st.mode})"
+                                                         + self._torque_hint(), "none")
                             self._stop_setpoints()
                             self._set_phase(Phase.ABORT_HOLD if st.mode == "HOLD" else Phase.ABORT_LAND,
                                             f"the vehicle left OFFBOARD by itself (now {st.mode}): "
@@ -1004,6 +1057,16 @@ class FlightRunner:
         if self.status_file is not None and now >= self._next_status:
             self._status_line()
             self._next_status = now + (0.5 if _isatty(self.status_file) else 2.0)
+
+    def _torque_hint(self) -> str:
+        """Why a vehicle that leaves OFFBOARD in torque mode likely did, when its version was
+        unknown (PX4 >= 1.14 ignores SET_ACTUATOR_CONTROL_TARGET, so its offboard setpoints
+        time out and it falls to Hold)."""
+        why = getattr(self, "_torque_unknown", "")
+        if not why or self.config.control.setpoint_mode != "torque":
+            return ""
+        return (f": torque setpoints (SET_ACTUATOR_CONTROL_TARGET) not taken, most likely a PX4 >= 1.14, "
+                f"which removed them (the version was not known before arming: {why})")
 
     def _touching_down(self) -> bool:
         """In LAND (our descent), within 15 cm of the ground: a vehicle that disarms now has
@@ -1356,10 +1419,80 @@ class FlightRunner:
         if not ok:
             raise _Fail("no SYS_STATUS from the vehicle within 3 s" if math.isfinite(tr.status.heartbeat_time)
                         else "no fresh HEARTBEAT")
-        if not tr.status.health_ok:
-            raise _Fail(f"vehicle not healthy: SYS_STATUS sensors enabled but unhealthy 0x{tr.status.unhealthy_bits():x}")
-        self._event("PREFLIGHT_OK", f"telemetry {rate:.0f} Hz, sensors healthy, mode {tr.status.mode}, "
+        await self._check_torque_support()
+        health = self._check_health()
+        self._event("PREFLIGHT_OK", f"telemetry {rate:.0f} Hz, {health}, mode {tr.status.mode}, "
                                     f"landed_state {tr.status.landed_state}")
+
+    def _check_health(self) -> str:
+        """The preflight health rule of ``safety.sensor_check`` (see the key); returns what passed.
+
+        ``auto`` follows the vehicle's own verdict where it reports one: PX4 sets
+        MAV_SYS_STATUS_PREARM_CHECK in SYS_STATUS health when its arming checks pass for the
+        current mode (src/modules/mavlink/streams/SYS_STATUS.hpp, ``can_arm_mode_flags``). The
+        verdict depends on the mode (in OFFBOARD it is clear until setpoints flow) and a PX4
+        just started needs a few seconds ("Preflight Fail: heading estimate not stable"), so it
+        is waited for just before the arm (:meth:`_wait_prearm`), after the setpoints started;
+        the arm's COMMAND_ACK and PX4's STATUSTEXT reasons then decide (and are reported).
+        PX4's per-sensor bits are not required: PX4 SITL without RC reports the RC receiver
+        0x10000 unhealthy and arms. ``all`` also requires every enabled sensor healthy (our
+        stricter rule), ``off`` checks nothing.
+        """
+        st = self.transport.status
+        mode = self.config.safety.sensor_check
+        if mode == "off":
+            return "health not checked (safety.sensor_check = \"off\")"
+        verdict = st.prearm_reported
+        if mode == "all" or not verdict:
+            if not st.health_ok:
+                why = ("safety.sensor_check = \"all\"" if mode == "all"
+                       else "the vehicle reports no arming verdict of its own")
+                raise _Fail(f"vehicle not healthy: SYS_STATUS sensors enabled but unhealthy "
+                            f"0x{st.unhealthy_bits():x} (our check: {why}; safety.sensor_check = \"off\" skips it)")
+            return "sensors healthy"
+        bad = st.unhealthy_bits()
+        return ("the vehicle's prearm checks pass" if st.prearm_ok else "the vehicle's prearm checks not passed yet") + (
+            f" (sensors reported unhealthy 0x{bad:x}: not required, the vehicle decides)" if bad else "")
+
+    async def _wait_prearm(self) -> None:
+        """Before the arm: wait up to :data:`PREARM_WAIT_S` for the vehicle's own verdict (PX4's
+        SYS_STATUS prearm bit) where it reports one; if it stays clear, say so and arm anyway:
+        the vehicle's answer decides."""
+        tr = self.transport
+        st = tr.status
+        if self.config.safety.sensor_check == "off" or not st.prearm_reported or st.prearm_ok:
+            return
+        self._event("PREFLIGHT", "waiting for the vehicle's own arming checks (SYS_STATUS prearm bit)")
+        if await self._wait(lambda: tr.status.prearm_ok, PREARM_WAIT_S):
+            self._event("PREFLIGHT", "the vehicle's prearm checks pass")
+            return
+        texts = [t for _, sev, t in st.statustext[-3:] if sev <= 4]
+        self._event("WARNING", f"the vehicle's own arming checks fail (SYS_STATUS prearm bit clear for "
+                               f"{PREARM_WAIT_S:g} s)" + (f": {'; '.join(texts)}" if texts else "")
+                    + "; trying the arm: the vehicle decides")
+
+    async def _check_torque_support(self) -> None:
+        """Torque mode on an autopilot that cannot take torque setpoints is refused before arming
+        (:func:`~offboard.flight.transport.base.torque_support`); ``self._torque_unknown`` says
+        why when the answer is not known (PX4's reaction then tells)."""
+        self._torque_unknown = ""
+        if self.config.control.setpoint_mode != "torque":
+            return
+        tr = self.transport
+        try:
+            await self._abortable(tr.request_autopilot_version())
+        except LinkError:
+            pass
+        st = tr.status
+        ok, why = torque_support(st.autopilot, st.flight_sw_version, st.capabilities)
+        if ok is False:
+            raise _Fail(f"torque mode refused: {why}")
+        if ok is None:
+            self._torque_unknown = why
+            self._event("WARNING", f"torque mode: cannot tell whether the vehicle takes SET_ACTUATOR_CONTROL_TARGET "
+                                   f"({why}); flying it, PX4 >= 1.14 will leave OFFBOARD")
+        else:
+            self._event("PREFLIGHT", f"torque setpoints: {why}")
 
     async def _abortable(self, coro):
         """Await ``coro``, but raise the pending abort (a signal, a breach) as soon as there is
@@ -1408,11 +1541,16 @@ class FlightRunner:
         if tr.status.armed:
             self._set_phase(Phase.ARM, "already armed")
             return
+        await self._wait_prearm()
         self._set_phase(Phase.ARM, "arming")
+        t_arm = time.monotonic()
         try:
             await tr.arm()
         except (CommandRejected, LinkError) as exc:
-            texts = [t for _, sev, t in tr.status.statustext[-3:] if sev <= 4]
+            # PX4 says why in STATUSTEXT ("Arming denied: ..."), sent with or just after the
+            # COMMAND_ACK: wait a little for them, then report the warnings since the command
+            await asyncio.sleep(0.5)
+            texts = [t for ts, sev, t in tr.status.statustext if sev <= 4 and ts >= t_arm - 1.0][-4:]
             if isinstance(exc, LinkError):
                 # no ACK in 3 tries: the command may have gone through and only the ACKs been
                 # lost (a lossy link), so the vehicle may be armed; disarm it (PX4 acknowledges

@@ -45,7 +45,89 @@ __all__ = [
     "parse_url",
     "DEFAULT_STREAMS",
     "MAV_RESULT_NAMES",
+    "MAV_SYS_STATUS_PREARM_CHECK",
+    "MAV_AUTOPILOT_PX4",
+    "CAP_SET_ACTUATOR_TARGET",
+    "motor_fractions",
+    "torque_support",
 ]
+
+#: SYS_STATUS bit PX4 sets in ``onboard_control_sensors_health`` (only there: never in present /
+#: enabled) when its own arming checks pass for the current mode (PX4
+#: src/modules/mavlink/streams/SYS_STATUS.hpp: ``health_report.can_arm_mode_flags``).
+MAV_SYS_STATUS_PREARM_CHECK = 0x10000000
+#: HEARTBEAT.autopilot of PX4 (MAV_AUTOPILOT_PX4).
+MAV_AUTOPILOT_PX4 = 12
+#: AUTOPILOT_VERSION capability MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET (1024; RESERVED3 in
+#: today's common.xml). PX4 <= 1.13 announced it; PX4 >= 1.14 removed SET_ACTUATOR_CONTROL_TARGET
+#: and the bit with it (PX4 main's mavlink_main.cpp: capabilities 0xE8FF seen from SITL); the
+#: mock FCU announces it (it takes torque setpoints).
+CAP_SET_ACTUATOR_TARGET = 1024
+
+#: PWM range of a PX4 motor output, us: ACTUATOR_OUTPUT_STATUS / SERVO_OUTPUT_RAW carry PWM, not
+#: fractions (PX4 SITL: 900 disarmed, 1000-2000 armed, PWM_SIM_PWM_MIN/MAX_MAGIC of
+#: src/modules/simulation/pwm_out_sim/PWMSim.hpp; a real PX4: PWM_MAIN_MINn / PWM_MAIN_MAXn,
+#: default 1000 / 2000). SIH's rotor thrust is T_MAX (PWM - 1000) / 1000 (the simulator reads the
+#: outputs so scaled, PWMSim::updateOutputs; sih.cpp ``_T_B = -T_MAX sum u``), so the fraction is
+#: the fraction of T_max.
+PWM_MIN_US = 1000.0
+PWM_MAX_US = 2000.0
+
+
+def motor_fractions(values, pwm_min: float = PWM_MIN_US, pwm_max: float = PWM_MAX_US) -> tuple:
+    """Rotor outputs as fractions 0..1 of T_max, from what the autopilot reports.
+
+    Outputs already normalised (the mock, ``-1..1`` / ``0..1``) are kept as they are; a set of
+    outputs any of which exceeds 2 cannot be fractions and is read as PWM microseconds (PX4
+    SITL's ACTUATOR_OUTPUT_STATUS): ``(pwm - pwm_min) / (pwm_max - pwm_min)``, clamped to
+    0..1 (the disarmed 900 us is 0). Non-finite values are kept (the log says nan).
+    """
+    vals = tuple(float(x) for x in values)
+    if any(math.isfinite(x) and abs(x) > 2.0 for x in vals):
+        span = pwm_max - pwm_min
+        return tuple(min(1.0, max(0.0, (x - pwm_min) / span)) if math.isfinite(x) else x for x in vals)
+    return vals
+
+
+def torque_support(autopilot: int, flight_sw_version: int | None, capabilities: int | None) -> tuple[bool | None, str]:
+    """Can the vehicle take torque setpoints (SET_ACTUATOR_CONTROL_TARGET)? ``(answer, why)``.
+
+    The rule (documented in docs/flight_schema.md, ``control.setpoint_mode``):
+
+    - AUTOPILOT_VERSION announces MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET: yes (PX4 <= 1.13,
+      the mock FCU);
+    - a PX4 autopilot (HEARTBEAT ``autopilot`` 12) whose ``flight_sw_version`` is >= 1.14: no
+      (PX4 removed the message in v1.14);
+    - a PX4 whose version is 1.0 - 1.13: yes;
+    - a PX4 without the capability whose version is unknown (no AUTOPILOT_VERSION, or 0.0.0: a
+      build without a git tag, as PX4 SITL built from a snapshot): no, since every PX4 that
+      takes the message announces the capability;
+    - anything else without AUTOPILOT_VERSION: unknown (``None``): flown, and PX4's reaction
+      (leaving OFFBOARD) is reported with this as the likely reason.
+    """
+    if capabilities is not None and capabilities & CAP_SET_ACTUATOR_TARGET:
+        return True, "AUTOPILOT_VERSION announces SET_ACTUATOR_TARGET"
+    ver = None
+    if flight_sw_version:
+        major, minor, patch = (flight_sw_version >> 24) & 0xFF, (flight_sw_version >> 16) & 0xFF, (flight_sw_version >> 8) & 0xFF
+        if major or minor or patch:
+            ver = (major, minor, patch)
+    vtxt = f"{ver[0]}.{ver[1]}.{ver[2]}" if ver else "unknown"
+    if autopilot == MAV_AUTOPILOT_PX4:
+        if ver is not None and ver >= (1, 14, 0):
+            return False, (f"PX4 {vtxt} (AUTOPILOT_VERSION) has no SET_ACTUATOR_CONTROL_TARGET: PX4 removed "
+                           "torque setpoints over MAVLink in v1.14; fly setpoint_mode = \"body_rate\"")
+        if ver is not None and ver >= (1, 0, 0):
+            return True, f"PX4 {vtxt} (AUTOPILOT_VERSION) takes SET_ACTUATOR_CONTROL_TARGET"
+        if capabilities is not None:
+            return False, (f"PX4, version {vtxt} (AUTOPILOT_VERSION flight_sw_version "
+                           f"0x{flight_sw_version or 0:08x}), does not announce SET_ACTUATOR_TARGET among its "
+                           f"capabilities (0x{capabilities:x}): a PX4 >= 1.14, which has no "
+                           "SET_ACTUATOR_CONTROL_TARGET; fly setpoint_mode = \"body_rate\"")
+        return None, "PX4 of unknown version (no AUTOPILOT_VERSION)"
+    if capabilities is None:
+        return None, "no AUTOPILOT_VERSION"
+    return True, f"not PX4 (autopilot {autopilot}): assumed to take it"
 
 
 class Mode(enum.Enum):
@@ -164,6 +246,10 @@ class VehicleStatus:
     sensors_present: int = 0
     sensors_enabled: int = 0
     sensors_health: int = 0
+    autopilot: int = -1  # HEARTBEAT.autopilot (12 PX4); -1 before the first heartbeat
+    flight_sw_version: int | None = None  # AUTOPILOT_VERSION, None until it came
+    capabilities: int | None = None
+    version_time: float = -math.inf
     landed_state: int = 0  # MAV_LANDED_STATE: 0 undefined, 1 on ground, 2 in air, 3 takeoff, 4 landing
     extended_time: float = -math.inf
     motors: tuple | None = None  # rotor outputs as reported (ACTUATOR_OUTPUT_STATUS), 0..1
@@ -176,10 +262,21 @@ class VehicleStatus:
         """All enabled sensors healthy (SYS_STATUS ``onboard_control_sensors_*``)."""
         if not math.isfinite(self.sys_status_time):
             return False
-        return (self.sensors_enabled & ~self.sensors_health) == 0
+        return self.unhealthy_bits() == 0
 
     def unhealthy_bits(self) -> int:
-        return self.sensors_enabled & ~self.sensors_health
+        return self.sensors_enabled & ~self.sensors_health & ~MAV_SYS_STATUS_PREARM_CHECK
+
+    @property
+    def prearm_reported(self) -> bool:
+        """The vehicle reports its own arming verdict in SYS_STATUS (a PX4 autopilot, or the
+        prearm bit seen)."""
+        return self.autopilot == MAV_AUTOPILOT_PX4 or bool(self.sensors_health & MAV_SYS_STATUS_PREARM_CHECK)
+
+    @property
+    def prearm_ok(self) -> bool:
+        """PX4's own arming checks pass for the current mode (the SYS_STATUS prearm bit)."""
+        return math.isfinite(self.sys_status_time) and bool(self.sensors_health & MAV_SYS_STATUS_PREARM_CHECK)
 
 
 @dataclass(slots=True)
@@ -309,6 +406,12 @@ class Transport(abc.ABC):
     @abc.abstractmethod
     async def request_streams(self, rates_hz: dict[str, float]) -> dict[str, bool]:
         """Ask for each message (by MAVLink name) at its rate in Hz; returns name -> accepted."""
+
+    async def request_autopilot_version(self, timeout: float = 1.5) -> bool:
+        """Ask for AUTOPILOT_VERSION (MAV_CMD_REQUEST_MESSAGE 148) and wait up to ``timeout`` s for
+        it (``status.flight_sw_version`` / ``capabilities``); True if it came. A link that cannot
+        ask returns False (the version stays unknown)."""
+        return False
 
     def on_state(self, callback: Callable[[StateSample], None] | None) -> None:
         """Call ``callback(sample)`` once for each fresh state, newest only.

@@ -56,6 +56,7 @@ from .base import (
     Mode,
     StateSample,
     Transport,
+    motor_fractions,
     parse_url,
     px4_mode_name,
 )
@@ -231,6 +232,7 @@ class MavsdkLink(Transport):
         d.subscribe_message("HEARTBEAT", self._on_heartbeat)
         d.subscribe_message("SYS_STATUS", self._on_sys_status)
         d.subscribe_message("STATUSTEXT", self._on_statustext)
+        d.subscribe_message("AUTOPILOT_VERSION", self._on_autopilot_version)
 
     def _release(self) -> None:
         """Destroy plugins, system, then the Mavsdk instance, in that order (idempotent).
@@ -357,7 +359,7 @@ class MavsdkLink(Transport):
             self._aos_destroy(ctypes.byref(c))
             if len(a) == 4:
                 st = self.status
-                st.motors = a
+                st.motors = motor_fractions(a)
                 st.motors_time = time.monotonic()
                 st.motors_source = "ACTUATOR_OUTPUT_STATUS"
         except Exception as exc:
@@ -374,6 +376,7 @@ class MavsdkLink(Transport):
         st = self.status
         st.heartbeat_time = time.monotonic()
         st.heartbeats += 1
+        st.autopilot = int(f.get("autopilot", -1))
         st.armed = bool(int(f["base_mode"]) & 128)
         st.custom_mode = int(f["custom_mode"])
         st.mode = px4_mode_name(st.custom_mode)
@@ -388,6 +391,25 @@ class MavsdkLink(Transport):
         st.sensors_enabled = int(f["onboard_control_sensors_enabled"])
         st.sensors_health = int(f["onboard_control_sensors_health"])
         st.sys_status_time = time.monotonic()
+
+    def _on_autopilot_version(self, msg, _ud) -> None:
+        if msg.system_id != self.target_system:
+            return
+        f = json.loads(msg.fields_json)
+        st = self.status
+        st.flight_sw_version = int(f.get("flight_sw_version", 0))
+        st.capabilities = int(f.get("capabilities", 0))
+        st.version_time = time.monotonic()
+
+    async def request_autopilot_version(self, timeout: float = 1.5) -> bool:
+        t0 = time.monotonic()
+        try:
+            await self._command_long(512, (148.0,), "REQUEST_MESSAGE AUTOPILOT_VERSION")
+        except LinkError:
+            pass
+        while self.status.version_time < t0 and time.monotonic() - t0 < timeout:
+            await asyncio.sleep(0.02)
+        return self.status.version_time >= t0
 
     def _on_statustext(self, msg, _ud) -> None:
         if msg.system_id != self.target_system:

@@ -57,6 +57,7 @@ from .base import (
     Mode,
     StateSample,
     Transport,
+    motor_fractions,
     parse_url,
     px4_mode_name,
 )
@@ -79,6 +80,7 @@ _MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 _MAV_CMD_DO_SET_MODE = 176
 _MAV_CMD_COMPONENT_ARM_DISARM = 400
 _MAV_CMD_SET_MESSAGE_INTERVAL = 511
+_MAV_CMD_REQUEST_MESSAGE = 512
 _MAV_RESULT_ACCEPTED = 0
 _MAV_RESULT_IN_PROGRESS = 5
 _FORCE_MAGIC = 21196.0
@@ -197,6 +199,7 @@ class PymavlinkLink(Transport):
             mavlink2.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: self._on_actuator_output_status,
             mavlink2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self._on_servo_output_raw,
             mavlink2.MAVLINK_MSG_ID_STATUSTEXT: self._on_statustext,
+            mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._on_autopilot_version,
         }
         self._fresh: StateSample | None = None
         self.codec = FastCodec(self.mav)
@@ -785,7 +788,7 @@ class PymavlinkLink(Transport):
 
     def _fast_actuator_output_status(self, v, t_rx: float) -> None:
         st = self.status
-        st.motors = (v[2], v[3], v[4], v[5])
+        st.motors = motor_fractions((v[2], v[3], v[4], v[5]))
         st.motors_time = time.monotonic()
         st.motors_source = "ACTUATOR_OUTPUT_STATUS"
 
@@ -798,6 +801,7 @@ class PymavlinkLink(Transport):
         st = self.status
         st.heartbeat_time = time.monotonic()
         st.heartbeats += 1
+        st.autopilot = int(m.autopilot)
         st.armed = bool(m.base_mode & _MAV_MODE_FLAG_SAFETY_ARMED)
         st.custom_mode = int(m.custom_mode)
         st.mode = px4_mode_name(m.custom_mode)
@@ -825,6 +829,23 @@ class PymavlinkLink(Transport):
         st.sensors_enabled = int(m.onboard_control_sensors_enabled)
         st.sensors_health = int(m.onboard_control_sensors_health)
 
+    def _on_autopilot_version(self, m, t_rx: float) -> None:
+        st = self.status
+        st.flight_sw_version = int(m.flight_sw_version)
+        st.capabilities = int(m.capabilities)
+        st.version_time = time.monotonic()
+
+    async def request_autopilot_version(self, timeout: float = 1.5) -> bool:
+        t0 = time.monotonic()
+        try:
+            await self.command_long(_MAV_CMD_REQUEST_MESSAGE, (148.0,), "REQUEST_MESSAGE AUTOPILOT_VERSION",
+                                    retries=2)
+        except LinkError:
+            pass
+        while self.status.version_time < t0 and time.monotonic() - t0 < timeout:
+            await asyncio.sleep(0.02)
+        return self.status.version_time >= t0
+
     def _on_extended_sys_state(self, m, t_rx: float) -> None:
         self.status.landed_state = int(m.landed_state)
         self.status.extended_time = time.monotonic()
@@ -832,7 +853,7 @@ class PymavlinkLink(Transport):
     def _on_actuator_output_status(self, m, t_rx: float) -> None:
         a = m.actuator
         st = self.status
-        st.motors = (a[0], a[1], a[2], a[3])
+        st.motors = motor_fractions((a[0], a[1], a[2], a[3]))
         st.motors_time = time.monotonic()
         st.motors_source = "ACTUATOR_OUTPUT_STATUS"
 
