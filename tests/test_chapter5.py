@@ -129,7 +129,7 @@ def test_load_scenario_reports_toml_syntax_and_missing_file(tmp_path):
     p.write_text("[run\nduration = 30.0\n")
     with pytest.raises(rb.ScenarioError, match=r"broken\.toml: not valid TOML"):
         rb.load_scenario(p)
-    with pytest.raises(rb.ScenarioError, match=r"nope\.toml: cannot read"):
+    with pytest.raises(rb.ScenarioError, match=r"nope\.toml: not found"):
         rb.load_scenario(tmp_path / "nope.toml")
 
 
