@@ -209,3 +209,106 @@ def test_px4_refuses_torque_mode_before_arming(tmp_path, px4_dir, px4_instance):
     line = [ln for ln in err.splitlines() if ln.startswith("offboard fly: error:")][-1]
     assert "torque mode refused" in line and "SET_ACTUATOR" in line
     assert "ARMED" not in (_run_dir(out) / "events.log").read_text()
+
+
+# ------------------------------------------------------------------ landing with a wrong height
+class _HeightLiar:
+    """A relay that makes the mock look like PX4 SITL on the ground after a flight: once the
+    vehicle is armed and low (true z > -0.25 m) its LOCAL_POSITION_NED says ``bias`` m higher
+    than it is, and its land detector never says ON_GROUND (EXTENDED_SYS_STATE IN_AIR)."""
+
+    def __new__(cls, client_port: int, bias: float, from_start: bool = False, hide_ground: bool = True):
+        from pymavlink.dialects.v20 import common as mavlink2
+        from offboard.netem import Faults, Relay
+
+        class Liar(Relay):
+            def _on_datagram(self, side, data, addr):
+                if side == "vehicle":
+                    data = self._lie(data)
+                super()._on_datagram(side, data, addr)
+
+            def _lie(self, data: bytes) -> bytes:
+                parser = mavlink2.MAVLink(None)
+                parser.robust_parsing = True
+                try:
+                    msgs = parser.parse_buffer(data) or []
+                except Exception:
+                    return data
+                for m in msgs:
+                    if m.get_msgId() == 0 and m.get_srcComponent() == 1:
+                        self.armed_once |= bool(m.base_mode & 128)
+                if not msgs or not any(m.get_msgId() in (32, 245) for m in msgs):
+                    return data
+                out = b""
+                for m in msgs:
+                    mid = m.get_msgId()
+                    if mid == 32 and (self.armed_once or from_start) and m.z > -0.25:
+                        m.z -= bias
+                        self.lied += 1
+                    elif mid == 245 and hide_ground and self.armed_once and m.landed_state == 1:
+                        m.landed_state = 2
+                    else:
+                        out += m.get_msgbuf()
+                        continue
+                    enc = mavlink2.MAVLink(None, srcSystem=m.get_srcSystem(), srcComponent=m.get_srcComponent())
+                    enc.seq = m.get_seq()
+                    out += m.pack(enc)
+                return out
+
+        r = Liar(client=("127.0.0.1", client_port), down=Faults(), up=Faults(), seed=1)
+        r.armed_once = False
+        r.lied = 0
+        return r
+
+
+@pytest.mark.slow
+def test_landing_ends_when_the_height_estimate_is_off_and_no_land_detector(tmp_path):
+    """PX4 SITL seen: on the ground after a flight EKF2 said 0.3 m below to 1.8 m above the
+    take-off height and PX4's land detector said "in air": the landing never ended (aborted by
+    SIGTERM after 110 s) or breached the geofence. The pressed-down rule ends it: low thrust, no
+    vertical motion for 1 s (the flight hung in LAND before)."""
+    from mock_fcu.testing import free_udp_port
+
+    port = free_udp_port()
+    relay = _HeightLiar(port, 0.6)
+    relay.start_thread()
+    mock = start_mock(*fly_mock_args(), api_port=relay.vehicle_side_port)
+    flight = hover_flight(tmp_path, "liar", 2.0)
+    try:
+        rc, out, err = _fly(flight, tmp_path / "logs", "--url", f"udpin://127.0.0.1:{port}", timeout=150)
+    finally:
+        mock.stop()
+        relay.close()
+    assert rc == 0, err[-2000:]
+    assert relay.lied > 50
+    ev = (_run_dir(out) / "events.log").read_text()
+    assert "pressed down" in ev, ev[-1500:]
+    import csv
+    rows = list(csv.DictReader(open(_run_dir(out) / "timeseries.csv")))
+    t_land = next(float(r["t"]) for r in rows if r["phase"] == "LAND")
+    t_landed = next(float(r["t"]) for r in rows if r["phase"] == "LANDED")
+    assert t_landed - t_land < 8.0, (t_land, t_landed)  # 1 m at 1 m/s, 0.3 m more at 0.25, 1 s pressed
+
+
+@pytest.mark.slow
+def test_take_off_and_landing_with_a_height_estimate_below_the_ground(tmp_path):
+    """PX4 SITL seen just after start-up: EKF2 put the vehicle resting on the ground 0.55 m below
+    the local origin, outside the geofence's lower face (z <= 0.5): the take-off was aborted at
+    once ("z = 0.55 m outside the geofence"). In TAKEOFF and our descent the ground bounds the
+    box from below, so the flight completes."""
+    from mock_fcu.testing import free_udp_port
+
+    port = free_udp_port()
+    relay = _HeightLiar(port, -0.55, from_start=True, hide_ground=False)
+    relay.start_thread()
+    mock = start_mock(*fly_mock_args(), api_port=relay.vehicle_side_port)
+    flight = hover_flight(tmp_path, "below", 2.0)
+    try:
+        rc, out, err = _fly(flight, tmp_path / "logs", "--url", f"udpin://127.0.0.1:{port}", timeout=150)
+    finally:
+        mock.stop()
+        relay.close()
+    assert relay.lied > 50
+    assert rc == 0, err[-2000:]
+    ev = (_run_dir(out) / "events.log").read_text()
+    assert "geofence" not in ev and "ABORT" not in ev, ev[-1500:]

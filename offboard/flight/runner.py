@@ -10,8 +10,12 @@
 - PREFLIGHT: SET_MESSAGE_INTERVAL for the transport's state messages (ATTITUDE_QUATERNION and
   LOCAL_POSITION_NED) at ``link.telemetry_hz`` and for SYS_STATUS, EXTENDED_SYS_STATE,
   ACTUATOR_OUTPUT_STATUS; then
-  the vehicle must send a fresh HEARTBEAT, a SYS_STATUS with every enabled sensor healthy and
-  states at (at least 80 % of) the rate asked for, counted in vehicle time. A link that
+  the vehicle must send a fresh HEARTBEAT, a SYS_STATUS that passes ``safety.sensor_check``
+  (default: the vehicle's own arming verdict, PX4's SYS_STATUS prearm bit, waited for just
+  before the arm, where the vehicle reports one, else every enabled sensor healthy) and
+  states at (at least 80 % of) the rate asked for, counted in vehicle time. Torque mode is
+  refused here, before arming, on a vehicle whose AUTOPILOT_VERSION says it cannot take
+  torque setpoints (:func:`~offboard.flight.transport.base.torque_support`). A link that
   carries fewer states (loss, datagrams overtaken by later ones, a PX4 that does not deliver
   the rate: 193 Hz seen for 250 Hz asked) is asked once more, then flown at the rate it
   carries, down to :func:`state_rate_floor` (50 Hz, or a fifth of ``control.rate_hz`` if that
@@ -28,7 +32,8 @@
   and slower than 0.1 m/s (at most 10 s more); EXPERIMENT flies the trajectory for
   ``flight.duration``; LAND brakes a vehicle still in motion (2 m/s^2: a circle ends at speed),
   then descends in OFFBOARD at the take-off speed (or, with ``landing="command"``, commands
-  AUTO.LAND) until the vehicle is on the ground, then idles the rotors and disarms.
+  AUTO.LAND) until the vehicle is on the ground (its land detector, its height, or pressed
+  down at low thrust: :meth:`FlightRunner._touched_down`), then idles the rotors and disarms.
 
 The control loop is event driven: the transport calls :meth:`FlightRunner._on_state` once per
 fresh state sample (newest only), which runs one controller step, sends the setpoint and
@@ -650,10 +655,11 @@ class FlightRunner:
         lo, hi = self._fence_lo, self._fence_hi
         if lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]:
             return None
-        # in our descent the ground bounds the box from below, not the height estimate: PX4
-        # SITL's EKF2 put a landing vehicle 0.51 m "below" its take-off height (issue 13) and
-        # the geofence breach turned a normal landing into an abort
-        landing = self._phase is Phase.LAND
+        # in the take-off and our descent the ground bounds the box from below, not the height
+        # estimate: PX4 SITL's EKF2 put a vehicle resting on the ground 0.55 m "below" the
+        # local origin just after start-up, and a landing one 0.51 m below its take-off height
+        # (issue 13): the geofence breach turned a normal take-off or landing into an abort
+        landing = self._phase is Phase.LAND or self._phase is Phase.TAKEOFF
         for i, axis in enumerate("xyz"):
             if landing and i == 2 and p[2] > hi[2]:
                 continue
