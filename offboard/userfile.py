@@ -49,7 +49,7 @@ import tomllib
 from typing import Any
 
 __all__ = ["UserFileError", "LIMITS", "MAX_TOML_DEPTH", "read_bytes", "read_text", "read_toml",
-           "parse_toml", "toml_depth", "describe_limit", "decode_utf8", "existing"]
+           "parse_toml", "toml_depth", "describe_limit", "decode_utf8", "existing", "file_kind"]
 
 MiB = 1 << 20
 
@@ -87,19 +87,30 @@ def describe_limit(n: int) -> str:
     return f"{n} bytes"
 
 
+_KINDS = ((stat.S_ISREG, "a file"), (stat.S_ISDIR, "a directory"), (stat.S_ISCHR, "a character device"),
+          (stat.S_ISBLK, "a block device"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"))
+
+
+def file_kind(mode: int) -> str:
+    """What a file of this ``st_mode`` is, for an error message: ``"a file"``, ``"a directory"``,
+    ``"a character device"``, ``"a block device"``, ``"a FIFO (named pipe)"``, ``"a socket"``.
+
+    The one wording of the project's "is X, not Y" errors (this reader, the log folder check of
+    :func:`offboard.flight.log.prepare_log_root`, the run folder reader of
+    :mod:`offboard.flight.export`)."""
+    for test, name in _KINDS:
+        if test(mode):
+            return name
+    return "a special file"
+
+
 def _kind_of(mode: int) -> str | None:
     """Why a file of this ``st_mode`` is refused, or None for a regular file."""
     if stat.S_ISREG(mode):
         return None
     if stat.S_ISDIR(mode):
         return "is a directory, not a file"
-    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
-        return "is a device, not a regular file"
-    if stat.S_ISFIFO(mode):
-        return "is a FIFO (named pipe), not a regular file"
-    if stat.S_ISSOCK(mode):
-        return "is a socket, not a regular file"
-    return "is not a regular file"
+    return f"is {file_kind(mode)}, not a regular file"
 
 
 def _os_reason(exc: OSError) -> str:

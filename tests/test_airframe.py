@@ -313,14 +313,14 @@ def test_special_and_binary_files_are_refused_by_kind(default_dict, tmp_path):
     os.mkfifo(tmp_path / "fifo.toml")
     (tmp_path / "zero.toml").symlink_to("/dev/zero")
     (tmp_path / "bin.toml").write_bytes(b"[body]\nmass = 0.31\n\xff\n")
-    for name, reason in (("fifo.toml", "is a FIFO"), ("zero.toml", "is a device, not a regular file"),
+    for name, reason in (("fifo.toml", "is a FIFO"), ("zero.toml", "is a character device, not a regular file"),
                          ("bin.toml", "not UTF-8 text: byte 0xff at offset 19"), (".", "is a directory")):
         with pytest.raises(AirframeError, match=rf"<file>: {re.escape(reason)}"):
             load_airframe(tmp_path / name)
     # the .mat plant goes through the same reader (64 MiB limit), so a device is named as one
     data = copy.deepcopy(default_dict)
     data["plant"]["roll"] = {"mat": str(tmp_path / "zero.toml")}
-    with pytest.raises(AirframeError, match=r"plant\.roll\.mat: .*is a device, not a regular file"):
+    with pytest.raises(AirframeError, match=r"plant\.roll\.mat: .*is a character device, not a regular file"):
         load_airframe(write(tmp_path, data))
     data["plant"]["roll"] = {"mat": str(tmp_path)}
     with pytest.raises(AirframeError, match=r"plant\.roll\.mat: .*is a directory"):

@@ -116,23 +116,23 @@ CASES = {
     "name_newline": (lambda t: (_write(t, edit('name = "yaw30"', 'name = "a\\nb"')), []), None, "flight.name",
                      r"is not a folder name"),
     # ---- point 8: special files
-    "link_dev_zero": (lambda t: (_link(t, "/dev/zero"), []), None, "file", r"is a device, not a regular file"),
-    "link_dev_urandom": (lambda t: (_link(t, "/dev/urandom"), []), None, "file", r"is a device"),
+    "link_dev_zero": (lambda t: (_link(t, "/dev/zero"), []), None, "file", r"is a character device, not a regular file"),
+    "link_dev_urandom": (lambda t: (_link(t, "/dev/urandom"), []), None, "file", r"is a character device"),
     "fifo": (lambda t: (_fifo(t), []), None, "file", r"is a FIFO \(named pipe\), not a regular file"),
     "directory": (lambda t: ((t / "d.toml").mkdir() or t / "d.toml", []), None, "file", r"is a directory"),
     "missing": (lambda t: (t / "nope.toml", []), None, "file", r"flight file not found"),
     "over_1mib": (lambda t: (_write(t, BASE + ("#" * 99 + "\n") * (LIMITS["flight"] // 100 + 1)), []), None,
                   "file", r"larger than 1 MiB \(\d+ bytes\)"),
     "gains_dev_zero": (lambda t: (_write(t, BASE), ["--gains", "/dev/zero"]), "/dev/zero", "file",
-                       r"gains file refused: is a device"),
+                       r"gains file refused: is a character device"),
     "gains_directory": (lambda t: (_write(t, BASE), ["--gains", str(t)]), ".", "file",
                         r"gains file refused: is a directory"),
     "airframe_dev_zero": (lambda t: (_write(t, edit('airframe = "antx"', 'airframe = "/dev/zero"')), []), None,
-                          "flight.airframe", r"/dev/zero: <file>: is a device"),
+                          "flight.airframe", r"/dev/zero: <file>: is a character device"),
     "airframe_directory": (lambda t: (_write(t, edit('airframe = "antx"', f'airframe = "{t}"')), []), None,
                            "flight.airframe", r"is a directory"),
     "key_dev_zero": (lambda t: (_write(t, _signing(t, target="/dev/zero")), []), None, "link.signing_key",
-                     r"signing key file /dev/zero: is a device"),
+                     r"signing key file /dev/zero: is a character device"),
     "key_directory": (lambda t: (_write(t, _signing(t, target=str(t))), []), None, "link.signing_key",
                       r"is a directory"),
     "key_shadow_like": (lambda t: (_write(t, _signing(t, b"root:$6$abc:19000:0:99999:7:::\n"
@@ -330,7 +330,7 @@ def test_reader_reads_regular_files_and_says_why_not(tmp_path):
     with pytest.raises(UserFileError, match="FIFO"):
         read_text(tmp_path / "p", "flight")
     assert time.monotonic() - t0 < 5.0                           # refused, not waited on
-    with pytest.raises(UserFileError, match="is a device"):
+    with pytest.raises(UserFileError, match="is a character device"):
         read_bytes("/dev/zero", "flight")
     # /proc files say st_size 0: the read itself is bounded
     with pytest.raises(UserFileError, match="larger than 16 bytes"):
@@ -373,7 +373,7 @@ COMMANDS = {
 #: without bound (/dev/zero) or ended in a UnicodeDecodeError / RecursionError traceback.
 FILES = {
     "fifo": (_fifo, r"is a FIFO"),
-    "link_dev_zero": (lambda t: _link(t, "/dev/zero"), r"is a device, not a regular file"),
+    "link_dev_zero": (lambda t: _link(t, "/dev/zero"), r"is a character device, not a regular file"),
     "random_4k": (lambda t: _write(t, _bin(4096)), r"not UTF-8 text: byte 0xb1 at offset 0"),
     "nested_5000": (lambda t: _write(t, "x = " + "[" * 5000 + "]" * 5000 + "\n"), r"nested more than 32 deep"),
 }

@@ -139,7 +139,7 @@ def test_special_binary_and_deep_files_are_one_clear_line(tmp_path):
     (tmp_path / "utf16.toml").write_bytes(GOOD.encode("utf-16"))
     (tmp_path / "deep.toml").write_text("x = " + "[" * 5000 + "]" * 5000 + "\n")
     (tmp_path / "big.toml").write_text(GOOD + "#" * (1 << 20))
-    for name, reason in (("fifo.toml", "is a FIFO"), ("zero.toml", "is a device"),
+    for name, reason in (("fifo.toml", "is a FIFO"), ("zero.toml", "is a character device"),
                          ("utf16.toml", "not UTF-8 text: byte 0xff at offset 0 (a UTF-16 byte-order mark"),
                          ("deep.toml", "not valid TOML here: arrays or tables nested more than 32 deep"),
                          ("big.toml", "larger than 1 MiB"),

@@ -137,7 +137,7 @@ def test_special_and_binary_gains_and_params_files(tmp_path):
 
     os.mkfifo(tmp_path / "fifo")
     (tmp_path / "bin.toml").write_bytes(bytes(range(128, 256)) * 8)
-    for path, reason in ((tmp_path / "fifo", "is a FIFO"), (Path("/dev/zero"), "is a device"),
+    for path, reason in ((tmp_path / "fifo", "is a FIFO"), (Path("/dev/zero"), "is a character device"),
                          (tmp_path, "is a directory"), (tmp_path / "bin.toml", "not UTF-8 text: byte 0x80 at offset 0")):
         with pytest.raises(GainsError) as ei:
             read_gains(path)

@@ -107,14 +107,6 @@ def _oserr(exc: OSError) -> str:
     return f"[Errno {exc.errno}] {exc.strerror}" if exc.errno is not None and exc.strerror else str(exc)
 
 
-def _kind(mode: int) -> str:
-    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
-        if test(mode):
-            return name
-    return "not a regular file"
-
-
 def _open_regular(path: Path, limit: int):
     """``path`` opened for binary reading if it is a regular file of at most ``limit`` bytes
     (a FIFO is not waited on, a device not read); else :class:`RunError`."""
@@ -127,7 +119,9 @@ def _open_regular(path: Path, limit: int):
     try:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
-            raise RunError(f"{path}: is {_kind(st.st_mode)}, not a regular file")
+            from offboard.userfile import file_kind
+
+            raise RunError(f"{path}: is {file_kind(st.st_mode)}, not a regular file")
         if st.st_size > limit:
             raise RunError(f"{path}: {st.st_size} bytes, more than the {limit} read at most")
         os.set_blocking(fd, True)

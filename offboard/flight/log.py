@@ -183,17 +183,10 @@ def estimate_log_bytes(rate_hz: float, seconds: float, *, csv_export: bool = Tru
 
 
 def _kind(mode: int) -> str:
-    if stat.S_ISREG(mode):
-        return "is a file, not a directory"
-    if stat.S_ISCHR(mode):
-        return "is a character device, not a directory"
-    if stat.S_ISBLK(mode):
-        return "is a block device, not a directory"
-    if stat.S_ISFIFO(mode):
-        return "is a FIFO, not a directory"
-    if stat.S_ISSOCK(mode):
-        return "is a socket, not a directory"
-    return "is not a directory"
+    """``"is a file, not a directory"`` etc. (the wording of :func:`offboard.userfile.file_kind`)."""
+    from offboard.userfile import file_kind
+
+    return f"is {file_kind(mode)}, not a directory"
 
 
 def _warn_stderr(message: str) -> None:
