@@ -343,7 +343,10 @@ def test_fly_yaw30_against_px4_sitl(px4_dir, px4_instance, tmp_path, transport):
     assert _no_px4_from(px4_dir, px4_instance + 1), "PX4 left running"
     assert not list(Path(tempfile.gettempdir()).glob(f"offboard-px4-{os.getpid()}-*"))
     assert "Traceback" not in r.stderr, r.stderr
-    assert r.returncode in (0, 1), r.stderr  # 1: aborted in the air (see docs/px4_sitl.md)
+    # completes since the client follows PX4's arming verdict, flies the rate the link carries,
+    # and lands on an EKF2 height that is off by up to 1 m (runner.py 030336c, 064cc4b)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    print(f"\n[{transport}] exit {r.returncode}\n{r.stdout}")
     run_dir = _run_dir(r.stdout)
     meta = json.loads((run_dir / "meta.json").read_text())
     v = meta["vehicle"]
@@ -362,13 +365,21 @@ def test_fly_yaw30_against_px4_sitl(px4_dir, px4_instance, tmp_path, transport):
     # PX4 armed, took OFFBOARD and the experiment was flown
     for tag in ("PREFLIGHT_OK", "ARMED", "CONFIRMED the heartbeat says armed, OFFBOARD", "EXPERIMENT"):
         assert tag in ev, (tag, ev)
-    assert "CLOSED" in ev  # the flight ended by itself (not by the test's timeout)
-    if r.returncode == 0:
-        assert "DISARMED flight complete" in ev
-    else:
-        # seen (docs/px4_sitl.md, difference 8): the estimate sinks below the take-off height
-        # while landing, the geofence aborts the landing, PX4's LAND may not disarm in 60 s
-        assert "aborted" in ev.splitlines()[-1], ev.splitlines()[-3:]
+    assert "DISARMED flight complete" in ev and "CLOSED completed" in ev
+
+    def t_of(tag):
+        return float(next(ln for ln in ev.splitlines() if f" {tag} " in ln).split()[1])
+
+    # landing to disarm: 6.1 / 10.2 s seen (descent from 3 m at 1 m/s + touchdown + disarm);
+    # the mock takes about as long; 25 s is a wide margin for a loaded machine
+    assert 0.0 < t_of("DISARMED") - t_of("LAND") < 25.0
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "completed"
+    # PX4 delivers less than the 250 Hz asked (188-218 Hz seen): flown at what it carries
+    assert 50.0 <= summary["state_rate_hz_flown"] <= 250.0
+    over = summary["yaw_overshoot_pct"]
+    assert over is not None and math.isfinite(over) and -5.0 < over < 60.0  # 15-24 % seen
+    assert summary["max_abs_x_cm"] < 100.0  # 19-59 cm seen (EKF2 on SIH's simulated GPS wanders)
     import csv
 
     with open(run_dir / "timeseries.csv", newline="") as f:
