@@ -335,11 +335,11 @@ def test_launcher_starts_and_stops_genuine_px4(px4_dir, px4_instance, tmp_path):
 
 
 @px4_tier
-@pytest.mark.parametrize("transport", ["pymavlink", "mavsdk"])
-def test_fly_yaw30_against_px4_sitl(px4_dir, px4_instance, tmp_path, transport):
+@pytest.mark.parametrize("transport,speed", [("pymavlink", 1.0), ("mavsdk", 1.0), ("pymavlink", 2.0)])
+def test_fly_yaw30_against_px4_sitl(px4_dir, px4_instance, tmp_path, transport, speed):
     flight = shipped_flight("yaw30", tmp_path)
     r = run_cli("fly", flight, "--px4-sitl", px4_dir, "--px4-instance", px4_instance + 1,
-                "--transport", transport, "--logs", tmp_path / "logs", timeout=400)
+                "--transport", transport, "--px4-speed", speed, "--logs", tmp_path / "logs", timeout=400)
     assert _no_px4_from(px4_dir, px4_instance + 1), "PX4 left running"
     assert not list(Path(tempfile.gettempdir()).glob(f"offboard-px4-{os.getpid()}-*"))
     assert "Traceback" not in r.stderr, r.stderr
@@ -350,12 +350,15 @@ def test_fly_yaw30_against_px4_sitl(px4_dir, px4_instance, tmp_path, transport):
     run_dir = _run_dir(r.stdout)
     meta = json.loads((run_dir / "meta.json").read_text())
     v = meta["vehicle"]
-    assert v["vehicle"] == "PX4 SITL (SIH)" and v["instance"] == px4_instance + 1 and v["speed"] == 1.0
+    assert v["vehicle"] == "PX4 SITL (SIH)" and v["instance"] == px4_instance + 1 and v["speed"] == speed
     assert v["build_dir"] == str(px4_dir) and re.fullmatch(r"[0-9a-f]{40}", v["git_hash"])
     assert v["params"]["SIH_MASS"] == 0.31 and v["params"]["MC_ROLLRATE_P"] == 0.046
     assert v["params"]["COM_OBL_RC_ACT"] == 4 and v["params"]["SDLOG_BACKEND"] == 0
     console = (run_dir / "px4_console.log").read_text()
     assert "Ready for takeoff" in console and "Armed by external command" in console
+    assert f"Simulation with {speed:.1f}x speedup" in console
+    if speed != 1.0:  # rcS scales the offboard-loss timeout by the speed factor
+        assert f"COM_OF_LOSS_T: curr: 1.0000 -> new: {speed:.4f}" in console
     # no logger, no ULog (SDLOG_MODE = -1 would still log from arming: seen)
     assert "logger started" not in console and not list(run_dir.glob("*.ulg"))
     flown = (run_dir / "flight.toml").read_text()
@@ -375,6 +378,7 @@ def test_fly_yaw30_against_px4_sitl(px4_dir, px4_instance, tmp_path, transport):
     assert 0.0 < t_of("DISARMED") - t_of("LAND") < 25.0
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "completed"
+    assert not (summary.get("realtime") or {}).get("degraded"), summary.get("realtime")  # vehicle clock at K x
     # PX4 delivers less than the 250 Hz asked (188-218 Hz seen): flown at what it carries
     assert 50.0 <= summary["state_rate_hz_flown"] <= 250.0
     over = summary["yaw_overshoot_pct"]
