@@ -360,6 +360,7 @@ class FlightRunner:
         self._z_ground = 0.0
         self._landed_since: float | None = None
         self._pressed_since: float | None = None
+        self._press_t0: float | None = None
         self._touchdown_why = ""
         self._pending_abort: _Abort | None = None
         self._interrupts = 0
@@ -722,8 +723,30 @@ class FlightRunner:
         else:
             return None
         cmd = ctrl.step(s, 0.0, dt, setpoint=sp)
+        if phase is Phase.LAND:
+            self._press_down(s, sp, cmd)
         self._cmd, self._cmd_p = cmd, s.p
         return cmd
+
+    def _press_down(self, s, sp: Setpoint, cmd) -> None:
+        """Past the end of the descent (the setpoint 30 cm below the ground), lower the thrust
+        to half the hover thrust over 1 s, whatever the height estimate says, while the vehicle
+        does not descend faster than 0.5 m/s: on the ground this ends the landing in about 2 s
+        (PX4 SITL: EKF2's height drifted by 0.2 m/s on the ground and the position loop kept the
+        thrust near hover for 10 s); a vehicle still in the air that starts to fall gets its
+        thrust back at once (at most 0.5 m/s of descent)."""
+        end = self._land_from[7] if self._land_from is not None else math.inf
+        if sp.p_d[2] < end:
+            self._press_t0 = None
+            return
+        if self._press_t0 is None:
+            self._press_t0 = s.t
+        if s.v[2] >= 0.5:
+            return
+        hover = self.controller.hover_command_thrust()
+        cap = hover * max(0.5, 1.0 - 0.5 * (s.t - self._press_t0))
+        if cmd.thrust_norm > cap:
+            cmd.thrust_norm = cap
 
     # ----------------------------------------------------------------- landing
     def _start_landing(self, s, last: Setpoint) -> None:
@@ -743,6 +766,7 @@ class FlightRunner:
         self._land_from = (p0, v0, a, t_b, p_stop, float(last.yaw_d), speed, z_end)
         self._landed_since = None
         self._pressed_since = None
+        self._press_t0 = None
         self._set_phase(Phase.LAND, (f"braking from {v:.1f} m/s for {t_b:.1f} s, then " if t_b else "")
                         + f"descending in OFFBOARD at {speed:g} m/s")
 
@@ -774,13 +798,13 @@ class FlightRunner:
         """On the ground, by any of: the vehicle's land detector (EXTENDED_SYS_STATE ON_GROUND);
         within 8 cm of the take-off height and slower than 0.15 m/s for 0.5 s; or pressed
         down: the descent setpoint has reached its end (30 cm below the ground), the
-        commanded thrust is below 60 % of the hover thrust (``m g / (4 T_max)``) and the
+        commanded thrust is below 80 % of the hover thrust (``m g / (4 T_max)``) and the
         vertical speed below 0.5 m/s, for :data:`_PRESSED_S` s. The last rule does not trust the position estimate's height:
         PX4 SITL's EKF2 was seen to put a vehicle resting on the ground 0.3 m below and up to
         1.8 m above its take-off height, while its own land detector stayed "in air" (our
         descent's thrust hovered near its low-thrust threshold), so the landing never ended
-        (issue 13). A vehicle in the air cannot stay slower than 0.15 m/s at half its hover
-        thrust for a second (it falls: 0.4 g for 1 s is 4 m/s)."""
+        (issue 13). A vehicle in the air cannot stay slower than 0.5 m/s at 80 % of its hover
+        thrust for a second (it falls: 0.2 g for 1 s is 2 m/s)."""
         st = self.transport.status
         now = time.monotonic()
         self._touchdown_why = ""
@@ -795,14 +819,14 @@ class FlightRunner:
         cmd = self._cmd
         end = self._land_from[7] if self._land_from is not None else math.inf
         pressed = (sp is not None and cmd is not None and sp.p_d[2] >= end and abs(s.v[2]) < 0.5
-                   and cmd.thrust_norm < 0.6 * self.controller.hover_command_thrust())
+                   and cmd.thrust_norm < 0.8 * self.controller.hover_command_thrust())
         if not pressed:
             self._pressed_since = None
             return False
         if self._pressed_since is None:
             self._pressed_since = s.t
         if s.t - self._pressed_since >= _PRESSED_S:
-            self._touchdown_why = (f"pressed down: thrust {cmd.thrust_norm:.2f} < 60 % of the hover thrust, "
+            self._touchdown_why = (f"pressed down: thrust {cmd.thrust_norm:.2f} < 80 % of the hover thrust, "
                                    f"|v_z| < 0.5 m/s for {_PRESSED_S:g} s; z estimate "
                                    f"{s.p[2] - self._z_ground:+.2f} m from the take-off height")
             return True
