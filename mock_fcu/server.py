@@ -166,7 +166,11 @@ class StreamSpec:
 
 #: Streams by message id, with PX4's defaults (Mavlink::configure_streams_to_default);
 #: GPS_RAW_INT "unlimited" = every GPS sample (10 Hz). ACTUATOR_OUTPUT_STATUS at 10 Hz on the
-#: API link is the mock's addition (PX4 streams it only on request).
+#: API link is the mock's addition (PX4 streams it only on request: genuine PX4 SITL sent none
+#: until asked). Asked for 250 Hz on the onboard link, genuine PX4 SITL SIH delivered (vehicle
+#: time) HIGHRES_IMU and ACTUATOR_OUTPUT_STATUS 249 Hz, ATTITUDE / ATTITUDE_QUATERNION 241 Hz,
+#: LOCAL_POSITION_NED / ODOMETRY 125 Hz (EKF2's output rate); asked 100 Hz, all 100 Hz. The
+#: mock delivers every rate asked for (up to its physics rate): a documented difference.
 STREAMS: dict[int, StreamSpec] = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE: StreamSpec("ATTITUDE", 100.0, 15.0),
     mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: StreamSpec("ATTITUDE_QUATERNION", 50.0, 0.0),
@@ -1100,17 +1104,25 @@ class MockFCU:
             cog, 10, int(round(alt * 1000.0)), 500, 800, 300, 0, 0)
 
     def sys_status_bits(self) -> tuple[int, int, int]:
-        """(present, enabled, health) as PX4's SYS_STATUS stream builds them (healthy SITL)."""
-        present = (S_GYRO | S_ACCEL | S_MAG | S_BARO | S_GPS | S_ATT_STAB | S_AHRS | S_XY_POS
-                   | S_BATTERY | S_LOGGING)
+        """(present, enabled, health) as PX4's SYS_STATUS stream builds them (SITL, no RC).
+
+        Genuine PX4 SITL SIH (main 02e73e3b) without RC, ready to arm: present 0x200402f
+        (gyro, accel, mag, baro, GPS, xy position, battery), enabled 0x201402f (the same and
+        the RC receiver), health 0x1320c83f (every component but the RC receiver, and
+        MAV_SYS_STATUS_PREARM_CHECK): the RC receiver is enabled and unhealthy, as PX4 is
+        without RC (``COM_RC_IN_MODE`` does not clear it), and the prearm bit says whether
+        PX4 would arm. A client must follow the prearm bit, not "every enabled sensor
+        healthy".
+        """
+        present = S_GYRO | S_ACCEL | S_MAG | S_BARO | S_GPS | S_XY_POS | S_BATTERY
         bad = 0
         fail = int(self.params["SIM_FAIL_ARM"])
         if fail in _FAIL_ARM_COMPONENT:
             bad |= _COMPONENTS[_FAIL_ARM_COMPONENT[fail]]
         if not self._gps_ok():
             bad |= S_GPS
-        health = _ALL_COMPONENTS & ~bad
-        enabled = present | bad
+        health = _ALL_COMPONENTS & ~bad & ~S_RC
+        enabled = present | S_RC | bad
         cmd = self.sim.commander
         if not cmd.arming_failures(self.sim.t):
             health |= S_PREARM
@@ -1202,8 +1214,11 @@ class MockFCU:
                                                     *self.pwm_outputs(s))
 
     def _msg_actuator_output_status(self, s):
+        """What genuine PX4 SITL sends (streams/ACTUATOR_OUTPUT_STATUS.hpp of actuator_outputs):
+        ``active`` 16 and the PWM values of :meth:`pwm_outputs` (900 disarmed, 1000 + 1000 u
+        armed on the motors), then zeros; a client normalises them with PWM_MAIN_MIN / MAX."""
         return self.api.mav.actuator_output_status_encode(
-            self.sim.time_usec, 4, [float(f) for f in s.rotor_frac] + [0.0] * 28)
+            self.sim.time_usec, 16, [float(x) for x in self.pwm_outputs(s)] + [0.0] * 16)
 
     def _msg_attitude_target(self, s):
         rate_only = self.sim.in_offboard and self.sim.commander.offboard_kind in ("body_rate", "actuator")

@@ -318,6 +318,11 @@ class Commander:
     def _fallback(self, t: float) -> tuple[NavState, str, bool]:
         """``(nav_state, cause, disarm)`` for the current intention (checkModeFallback)."""
         intended = self.user_intended
+        if not self.armed:
+            # FailsafeBase::getSelectedAction: no action while disarmed, so the mode is the
+            # intention (genuine PX4 SITL, disarmed by landing after an offboard-loss Return,
+            # went back to OFFBOARD in its heartbeat)
+            return intended, "", False
         start: NavState | None = None
         cause = ""
         if intended == NavState.OFFBOARD and not self.offboard_signal_ok(t):

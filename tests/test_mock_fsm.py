@@ -154,9 +154,27 @@ def test_arming_refused_in_land_and_without_gps_in_hold(params):
     assert any("Land" in t for t in texts(c))
     params.set("SIM_GPS_FAIL", 1)
     c2 = Commander(params)
-    # Hold cannot run without global position: the boot Hold falls through to Land
-    assert c2.nav_state == NavState.AUTO_LAND
+    # Hold cannot run without global position: disarmed, PX4 takes no failsafe action (the
+    # mode stays the intention, Hold), and arming is refused since Hold cannot run
+    assert c2.nav_state == NavState.AUTO_LOITER
     assert c2.arm(0.0) == MavResult.TEMPORARILY_REJECTED
+    assert "Arming denied: Hold mode not available" in texts(c2)
+
+
+def test_disarmed_after_an_offboard_loss_the_mode_is_the_intention_again(params):
+    """Genuine PX4 SITL: offboard loss -> Return -> landed -> "Disarmed by landing", then its
+    heartbeat said OFFBOARD (disarmed); arming is refused until setpoints come. Before: the
+    mock stayed in Land."""
+    params.set("COM_OBL_RC_ACT", 4)
+    c = offboard_armed_in_air(params, t_sp=10.0)
+    c.update(11.01, False, False)
+    assert c.nav_state == NavState.AUTO_LAND and c.failsafe
+    assert c.command(11.5, ARM, (0, 21196)) == MavResult.ACCEPTED
+    c.update(11.6, True, True)
+    assert c.nav_state == NavState.OFFBOARD and not c.failsafe and not c.armed
+    assert c.arm(11.7) == MavResult.TEMPORARILY_REJECTED
+    c.offboard_setpoint(11.8)
+    assert c.arm(11.9) == MavResult.ACCEPTED and c.nav_state == NavState.OFFBOARD
 
 
 def test_disarm_in_air_needs_force(params):

@@ -242,4 +242,51 @@ def test_offboard_loss_with_default_params_returns_or_lands_and_disarms(vehicle)
     m = v.pump(90.0, lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1
                and not m.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED)
     assert m is not None, "not disarmed after landing"
-    print(v.kind, f"disarmed {v.hb[-1][0] - t_last:.1f} s after the last setpoint")
+    print(v.kind, f"disarmed {v.hb[-1][0] - t_last:.1f} s after the last setpoint, mode {m.custom_mode:#x}")
+    # disarmed, the failsafe is over: the mode is the user's intention again (PX4: OFFBOARD)
+    m = v.pump(2.5, lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1)
+    assert m.custom_mode == OFFBOARD and not m.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED, hex(m.custom_mode)
+
+
+def test_sys_status_rc_enabled_unhealthy_and_prearm_bit(vehicle):
+    """SYS_STATUS as PX4 SITL without RC: the RC receiver (0x10000) enabled, not present,
+    unhealthy; every other enabled component healthy; MAV_SYS_STATUS_PREARM_CHECK set while
+    PX4 would arm (and it arms). Before: the mock reported the RC receiver healthy and
+    attitude / AHRS / logging present (PX4 reports them only in health)."""
+    v = vehicle
+    v.wait_heartbeat()
+    m = v.pump(3.0, lambda m: m.get_type() == "SYS_STATUS")
+    assert m is not None
+    present, enabled, health = (m.onboard_control_sensors_present, m.onboard_control_sensors_enabled,
+                                m.onboard_control_sensors_health)
+    print(v.kind, f"SYS_STATUS present {present:#x} enabled {enabled:#x} health {health:#x}")
+    rc = MAV.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+    assert enabled & rc and not present & rc and not health & rc
+    assert enabled & ~health & ~MAV.MAV_SYS_STATUS_PREARM_CHECK == rc
+    assert present == 0x200402f and enabled == 0x201402f
+    assert health & MAV.MAV_SYS_STATUS_PREARM_CHECK
+    v.stream(0.0, 1.0)
+    assert v.command(MAV.MAV_CMD_DO_SET_MODE, 1, 6, 0) == MAV.MAV_RESULT_ACCEPTED
+    assert v.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == MAV.MAV_RESULT_ACCEPTED
+    v.stream(0.0, 0.3)
+    v.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)
+
+
+def test_actuator_output_status_pwm_as_px4(vehicle):
+    """ACTUATOR_OUTPUT_STATUS as genuine PX4 SITL sends it once asked for (SET_MESSAGE_INTERVAL):
+    active 16, PWM microseconds (900 disarmed; armed 1000 at zero thrust on the 4 motors,
+    900 on the rest). Before: the mock sent active 4 and thrust fractions."""
+    v = vehicle
+    v.wait_heartbeat()
+    assert v.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, 375,  # ACTUATOR_OUTPUT_STATUS
+                     20000) == MAV.MAV_RESULT_ACCEPTED
+    v.pump(1.0)
+    a = v.last["ACTUATOR_OUTPUT_STATUS"]
+    assert a.active == 16 and list(a.actuator[:16]) == [900.0] * 16, (a.active, a.actuator[:16])
+    v.stream(0.0, 1.0)
+    assert v.command(MAV.MAV_CMD_DO_SET_MODE, 1, 6, 0) == MAV.MAV_RESULT_ACCEPTED
+    assert v.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == MAV.MAV_RESULT_ACCEPTED
+    v.stream(0.0, 1.0)
+    a = v.last["ACTUATOR_OUTPUT_STATUS"]
+    assert a.active == 16 and list(a.actuator[:16]) == [1000.0] * 4 + [900.0] * 12, a.actuator[:16]
+    v.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)
