@@ -195,7 +195,9 @@ def test_px4_hover_completes_with_rotor_fractions_and_quick_landing(tmp_path, px
     t_land = next(float(r["t"]) for r in rows if r["phase"] == "LAND")
     t_end = float(rows[-1]["t"])
     assert t_end - t_land < 20.0, (t_land, t_end)
-    assert "peak" not in json.dumps(summary) or True
+    # the summary's rotor figures are fractions of T_max (the issue: "peak 200000.0 %")
+    assert 0.0 < summary["max_rotor_thrust_pct"] <= 100.0, summary
+    assert summary["rotor_saturation_time_s"] < 1.0, summary
 
 
 @px4_tier
