@@ -205,6 +205,10 @@ _ID_ATT, _ID_AQ = mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_ATTITU
 _ID_LPOS, _ID_GPI = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 _ID_HRIMU, _ID_ODOM = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_ODOMETRY
 _ZERO4 = (0.0, 0.0, 0.0, 0.0)
+# ACTUATOR_OUTPUT_STATUS's 32 values as PX4 SITL sends them (MockFCU.pwm_outputs): disarmed, and
+# the 28 after the four motors when armed
+_AOS_DISARMED = [900.0] * 16 + [0.0] * 16
+_AOS_ARMED_TAIL = [900.0] * 12 + [0.0] * 16
 # Messages built without the state snapshot.
 _NO_SNAPSHOT = frozenset((mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_HOME_POSITION,
                           mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mavlink.MAVLINK_MSG_ID_PING,
@@ -1207,7 +1211,7 @@ class MockFCU:
         """
         if not s.armed:
             return [900] * 16
-        return [int(round(1000 + 1000 * min(max(f, 0.0), 1.0))) for f in s.rotor_frac] + [900] * 12
+        return [int(1000.5 + 1000.0 * min(max(f, 0.0), 1.0)) for f in s.rotor_frac] + [900] * 12
 
     def _msg_servo_output_raw(self, s):
         return self.api.mav.servo_output_raw_encode(self.sim.time_usec & 0xFFFFFFFF, 0,
@@ -1217,8 +1221,13 @@ class MockFCU:
         """What genuine PX4 SITL sends (streams/ACTUATOR_OUTPUT_STATUS.hpp of actuator_outputs):
         ``active`` 16 and the PWM values of :meth:`pwm_outputs` (900 disarmed, 1000 + 1000 u
         armed on the motors), then zeros; a client normalises them with PWM_MAIN_MIN / MAX."""
+        if not s.armed:
+            return self.api.mav.actuator_output_status_encode(self.sim.time_usec, 16, _AOS_DISARMED)
+        # the same values as pwm_outputs, built for the 250 Hz stream a flying client asks for
         return self.api.mav.actuator_output_status_encode(
-            self.sim.time_usec, 16, [float(x) for x in self.pwm_outputs(s)] + [0.0] * 16)
+            self.sim.time_usec, 16,
+            [float(int(1000.5 + 1000.0 * (0.0 if f < 0.0 else 1.0 if f > 1.0 else f))) for f in s.rotor_frac]
+            + _AOS_ARMED_TAIL)
 
     def _msg_attitude_target(self, s):
         rate_only = self.sim.in_offboard and self.sim.commander.offboard_kind in ("body_rate", "actuator")
