@@ -662,8 +662,8 @@ telemetry_timeout = 1.0  # a shared machine (see _shared.shipped_flight)
 @pytest.mark.slow
 def test_killed_client_mock_fails_safe_and_log_is_readable(tmp_path):
     port = free_port()
-    # offboard loss -> Land (COM_OBL_RC_ACT = 4; PX4's default 0 is Position, which the mock flies
-    # as a pilot with centred sticks)
+    # offboard loss -> Land (COM_OBL_RC_ACT = 4; PX4's default 0 without RC takes NAV_RCL_ACT's
+    # Return, which the mock flies as Land)
     mock = start_mock(tmp_path, port, "--speed", "2", "--param", "COM_OBL_RC_ACT=4")
     client = None
     try:

@@ -544,7 +544,8 @@ class FlightRunner:
                             w = cmd.w_v_floats
                             x = cmd.thrust_norm + w[0] + w[1] + w[2]
                             if self.torque_mode and cmd.torque_norm is not None:
-                                x += float(np.sum(cmd.torque_norm))
+                                tq = cmd.torque_norm  # 3 items: cheaper than np.sum per step
+                                x += float(tq[0]) + float(tq[1]) + float(tq[2])
                             if x - x != 0.0:
                                 self._control_failed(None, f"non-finite command (thrust {cmd.thrust_norm!r}, "
                                                            f"rates {tuple(w)!r})")

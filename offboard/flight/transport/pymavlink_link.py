@@ -513,7 +513,7 @@ class PymavlinkLink(Transport):
         group, back to back, so that a vehicle that starts each schedule when the command
         arrives (PX4) sends the position in the same tick as the attitude; the group's acks
         are taken in order only when all of them came (PX4 answers each command, in order),
-        otherwise the whole group is sent again (up to ``COMMAND_RETRIES`` times). The other
+        otherwise the whole group is sent again (up to ``STREAM_RETRIES`` times). The other
         streams follow one at a time, each waiting for its own ack.
         """
         group = {n: hz for n, hz in rates_hz.items() if n in self.state_streams}
