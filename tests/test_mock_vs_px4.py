@@ -145,7 +145,7 @@ def _stop_px4(proc, log):
     log.close()
 
 
-@pytest.fixture(params=["mock", pytest.param("px4", marks=px4)])
+@pytest.fixture(params=["mock", pytest.param("px4", marks=[pytest.mark.px4, px4])])
 def vehicle(request, tmp_path):
     """A Vehicle against the mock (real time) or PX4 SITL SIH (instance 9)."""
     if request.param == "mock":
