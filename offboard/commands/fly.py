@@ -64,6 +64,7 @@ import time
 from pathlib import Path
 
 from offboard.cli import CommandError
+from offboard.sitl.process import pid_alive as _pid_alive
 
 __all__ = ["register", "run", "MockFCU", "free_udp_port", "format_summary", "clean_stale_mock_dirs",
            "MOCK_DIR_PREFIX"]
@@ -271,24 +272,6 @@ class MockFCU:
             except ProcessLookupError:
                 pass
         return p.returncode
-
-
-def _pid_alive(pid) -> bool:
-    try:
-        pid = int(pid)
-    except (TypeError, ValueError):
-        return False
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True  # someone else's process
-    except OSError:
-        return False
-    return True
 
 
 def clean_stale_mock_dirs(tmpdir: str | Path | None = None, min_age: float = 60.0) -> list[Path]:

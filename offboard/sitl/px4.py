@@ -81,6 +81,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from offboard.sitl.process import pid_alive as _pid_alive
+
 __all__ = ["PX4SITL", "PX4SITLError", "validate_build_dir", "sih_params", "rate_params", "parse_param_arg",
            "param_metadata", "check_params", "clean_stale_px4_dirs", "build_git_version", "decode_sw_version",
            "PX4_DIR_PREFIX", "SIH_MIN_T_TAU", "API_PORT_BASE", "GCS_PORT_BASE"]
@@ -308,24 +310,6 @@ def rate_params(airframe, gains: dict | None = None) -> dict:
 
 
 # ----------------------------------------------------------------------------- processes
-def _pid_alive(pid) -> bool:
-    try:
-        pid = int(pid)
-    except (TypeError, ValueError):
-        return False
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    except OSError:
-        return False
-    return True
-
-
 def _set_pdeathsig(parent: int):
     """preexec_fn: the child gets SIGKILL when its parent dies (Linux); exits if already orphaned."""
     def fn():
