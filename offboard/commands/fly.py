@@ -328,39 +328,18 @@ def _positive_seconds(name: str, value) -> float:
 def _prepare_logs(path, cfg=None) -> Path:
     """The ``--logs`` folder, ready to write in (created if needed), or a one-line CommandError.
 
-    :func:`offboard.flight.log.prepare_log_root` decides where it exists (and warns when the
-    free space is less than the flight is expected to write); this is the same check for a
-    log module without it."""
-    from offboard.flight import log as flight_log
+    :func:`offboard.flight.log.prepare_log_root` decides (and warns when the free space is less
+    than the flight is expected to write: its rate times the settle and experiment time + 30 s
+    for take-off and landing)."""
+    from offboard.flight.log import LogRootError, estimate_log_bytes, prepare_log_root
 
-    prepare = getattr(flight_log, "prepare_log_root", None)
-    if prepare is not None:
-        error = getattr(flight_log, "LogRootError", OSError)
-        kw = {}
-        estimate = getattr(flight_log, "estimate_log_bytes", None)
-        if estimate is not None and cfg is not None:
-            try:  # take-off, settle, experiment, landing: the experiment and settle time + 30 s
-                kw["need_bytes"] = estimate(cfg.control.rate_hz, cfg.flight.duration + cfg.flight.settle_time + 30.0)
-            except (ValueError, TypeError, AttributeError):
-                pass
-        try:
-            try:
-                return Path(prepare(path, **kw))
-            except TypeError:
-                return Path(prepare(path))
-        except error as exc:
-            raise CommandError(" ".join(str(exc).split())) from None
-    p = Path(path)
+    need = None
+    if cfg is not None:
+        need = estimate_log_bytes(cfg.control.rate_hz, cfg.flight.duration + cfg.flight.settle_time + 30.0)
     try:
-        if p.exists() and not p.is_dir():
-            raise CommandError(f"--logs {path}: not a folder")
-        p.mkdir(parents=True, exist_ok=True)
-        probe = p / f".offboard-write-test-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise CommandError(f"--logs {path}: cannot write there ({exc.strerror or exc})") from None
-    return p
+        return Path(prepare_log_root(path, need_bytes=need))
+    except LogRootError as exc:
+        raise CommandError(" ".join(str(exc).split())) from None
 
 
 def _mock_realtime(stats_path: Path) -> dict | None:
@@ -538,8 +517,8 @@ def run(args: argparse.Namespace) -> int:
                 vehicle = px4.start(_positive_seconds("--px4-timeout", args.px4_timeout))
             except PX4SITLError as exc:
                 raise CommandError(str(exc)) from None
-            vehicle["sih_notes"] = getattr(px4, "sih_notes", [])
-            vehicle["param_warnings"] = getattr(px4, "param_warnings", [])
+            vehicle["sih_notes"] = px4.sih_notes
+            vehicle["param_warnings"] = px4.param_warnings
             meta["vehicle"] = vehicle
             for w in vehicle["param_warnings"]:
                 print(f"offboard fly: warning: PX4 parameter {w}", file=sys.stderr)
