@@ -6,7 +6,7 @@ VENV    ?= .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: setup demo test bench report clean
+.PHONY: setup demo test bench report reliability-doc clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -30,6 +30,12 @@ bench: $(STAMP)
 # Regenerates docs/results.md and docs/figures/results/ (about 4 minutes on 2 cores).
 report: $(STAMP)
 	$(BIN)/offboard report
+
+# Reruns the tests that measure the figures of docs/reliability.md and rewrites them there (the
+# tests' own time: several minutes on 2 loaded cores); the document is left as it was if a test
+# fails or a figure is not measured.
+reliability-doc: $(STAMP)
+	$(BIN)/python tools/reliability_doc.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info
