@@ -263,24 +263,31 @@ class _HeightLiar:
         return r
 
 
+def _fly_behind_height_liar(tmp_path, name: str, offset: float, **liar):
+    """A 2 s hover flight ``name`` on the mock seen through :class:`_HeightLiar` (``offset`` m,
+    ``liar`` its options); returns ``(relay, rc, stdout, stderr)`` with the mock and relay stopped."""
+    from mock_fcu.testing import free_udp_port
+
+    port = free_udp_port()
+    relay = _HeightLiar(port, offset, **liar)
+    relay.start_thread()
+    mock = start_mock(*fly_mock_args(), api_port=relay.vehicle_side_port)
+    flight = hover_flight(tmp_path, name, 2.0)
+    try:
+        rc, out, err = _fly(flight, tmp_path / "logs", "--url", f"udpin://127.0.0.1:{port}", timeout=150)
+    finally:
+        mock.stop()
+        relay.close()
+    return relay, rc, out, err
+
+
 @pytest.mark.slow
 def test_landing_ends_when_the_height_estimate_is_off_and_no_land_detector(tmp_path):
     """PX4 SITL seen: on the ground after a flight EKF2 said 0.3 m below to 1.8 m above the
     take-off height and PX4's land detector said "in air": the landing never ended (aborted by
     SIGTERM after 110 s) or breached the geofence. The pressed-down rule ends it: low thrust, no
     vertical motion for 1 s (the flight hung in LAND before)."""
-    from mock_fcu.testing import free_udp_port
-
-    port = free_udp_port()
-    relay = _HeightLiar(port, 0.6)
-    relay.start_thread()
-    mock = start_mock(*fly_mock_args(), api_port=relay.vehicle_side_port)
-    flight = hover_flight(tmp_path, "liar", 2.0)
-    try:
-        rc, out, err = _fly(flight, tmp_path / "logs", "--url", f"udpin://127.0.0.1:{port}", timeout=150)
-    finally:
-        mock.stop()
-        relay.close()
+    relay, rc, out, err = _fly_behind_height_liar(tmp_path, "liar", 0.6)
     assert rc == 0, err[-2000:]
     assert relay.lied > 50
     ev = (_run_dir(out) / "events.log").read_text()
@@ -298,18 +305,7 @@ def test_take_off_and_landing_with_a_height_estimate_below_the_ground(tmp_path):
     the local origin, outside the geofence's lower face (z <= 0.5): the take-off was aborted at
     once ("z = 0.55 m outside the geofence"). In TAKEOFF and our descent the ground bounds the
     box from below, so the flight completes."""
-    from mock_fcu.testing import free_udp_port
-
-    port = free_udp_port()
-    relay = _HeightLiar(port, -0.55, from_start=True, hide_ground=False)
-    relay.start_thread()
-    mock = start_mock(*fly_mock_args(), api_port=relay.vehicle_side_port)
-    flight = hover_flight(tmp_path, "below", 2.0)
-    try:
-        rc, out, err = _fly(flight, tmp_path / "logs", "--url", f"udpin://127.0.0.1:{port}", timeout=150)
-    finally:
-        mock.stop()
-        relay.close()
+    relay, rc, out, err = _fly_behind_height_liar(tmp_path, "below", -0.55, from_start=True, hide_ground=False)
     assert relay.lied > 50
     assert rc == 0, err[-2000:]
     ev = (_run_dir(out) / "events.log").read_text()

@@ -222,6 +222,28 @@ def test_ports_in_use_are_refused(tmp_path):
             PX4SITL(b, instance=FAKE_INSTANCE).start(timeout=5.0)
 
 
+def test_signal_group_and_wait_terms_then_kills_a_group(tmp_path):
+    """PX4SITL.stop's one helper (offboard.sitl.process.signal_group_and_wait): SIGTERM to a group
+    whose leader ignores it leaves it running (None after the timeout), SIGKILL ends it (-9); a
+    group already gone is not an error and gives the exit code."""
+    from offboard.sitl.process import signal_group_and_wait
+
+    code = "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print('up', flush=True); time.sleep(60)"
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, start_new_session=True)
+    try:
+        assert p.stdout.readline().strip() == b"up"
+        t0 = time.monotonic()
+        assert signal_group_and_wait(p, signal.SIGTERM, 0.5) is None
+        assert time.monotonic() - t0 >= 0.4
+        assert signal_group_and_wait(p, signal.SIGKILL, 30.0) == -signal.SIGKILL
+        assert signal_group_and_wait(p, signal.SIGKILL, 0.1) == -signal.SIGKILL  # gone: no error
+    finally:
+        if p.poll() is None:
+            p.kill()
+        p.wait()
+        p.stdout.close()
+
+
 def test_killed_owner_takes_px4_with_it(tmp_path):
     """SIGKILL of the process that started PX4 (no handler runs): the kernel's PR_SET_PDEATHSIG
     kills PX4 at once. Failed before (no death signal): the fake PX4 ran on for its 600 s."""

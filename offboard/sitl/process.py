@@ -4,8 +4,23 @@
 from __future__ import annotations
 
 import os
+import subprocess
 
-__all__ = ["pid_alive"]
+__all__ = ["pid_alive", "signal_group_and_wait"]
+
+
+def signal_group_and_wait(proc: subprocess.Popen, sig: int, timeout: float) -> int | None:
+    """Send ``sig`` to the process group led by ``proc`` and wait at most ``timeout`` s for
+    ``proc`` to exit; returns its exit code, None if it still runs. A group that is gone
+    already (ESRCH) or not ours (EPERM) is not an error."""
+    try:
+        os.killpg(proc.pid, sig)
+    except OSError:
+        pass
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        return None
 
 
 def pid_alive(pid) -> bool:

@@ -82,6 +82,7 @@ import time
 from pathlib import Path
 
 from offboard.sitl.process import pid_alive as _pid_alive
+from offboard.sitl.process import signal_group_and_wait as _signal_group_and_wait
 
 __all__ = ["PX4SITL", "PX4SITLError", "validate_build_dir", "sih_params", "rate_params", "parse_param_arg",
            "param_metadata", "check_params", "clean_stale_px4_dirs", "build_git_version", "decode_sw_version",
@@ -625,23 +626,9 @@ class PX4SITL:
         code = None
         if p is not None:
             if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGTERM)
-                except OSError:
-                    pass
-                try:
-                    p.wait(timeout)
-                except subprocess.TimeoutExpired:
-                    pass
+                _signal_group_and_wait(p, signal.SIGTERM, timeout)
             # the group too: anything PX4 left (its rcS shell, px4-* clients)
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except OSError:
-                pass
-            try:
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                pass
+            _signal_group_and_wait(p, signal.SIGKILL, timeout)
             code = p.returncode
         if self.workdir is not None and self.console_path is not None and not self._console_saved:
             try:
