@@ -4,10 +4,12 @@ PX4 keeps every parameter as a 32-bit float (``MAV_PARAM_TYPE_REAL32`` = 9) or a
 integer (``MAV_PARAM_TYPE_INT32`` = 6). Over MAVLink both travel in the float field
 ``param_value`` of ``PARAM_VALUE`` / ``PARAM_SET``; PX4 copies an integer's four bytes into
 that field unchanged ("bytewise" encoding, ``MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE``),
-and on ``PARAM_SET`` it reinterprets the four bytes by the parameter's own type, whatever
-``param_type`` the client wrote (``src/modules/mavlink/mavlink_parameters.cpp``). A client
-that sends ``4.0`` for an INT32 parameter therefore sets 1082130432, as on PX4; use
-:func:`encode_value` to send integers.
+and on ``PARAM_SET`` it copies the four bytes into the parameter when the client's
+``param_type`` is the parameter's own; any other type is refused with PARAM_ERROR
+(``TYPE_MISMATCH``, or ``TYPE_UNSUPPORTED`` for a type other than INT32 / REAL32) and
+nothing is written (``src/modules/mavlink/mavlink_parameters.cpp``; the server checks the
+type, this store reads the bytes by the parameter's type). Use :func:`encode_value` to send
+integers.
 
 Parameter list (sorted by name, as PX4's ``param_for_used_index`` walks them):
 

@@ -87,7 +87,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from offboard.mavlink_codec import FrameCodec
 from offboard.vehicles.airframe import Airframe, load_airframe
 
-from .params import ParamError, ParamStore, default_param_defs, MAV_PARAM_TYPE_UINT32
+from .params import (MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, MAV_PARAM_TYPE_UINT32, ParamError,
+                     ParamStore, default_param_defs)
 from .px4_autopilot import GeoReference, SimulatedPX4
 from .signing import SigningPolicy
 from .vehicle_fsm import MavResult
@@ -122,6 +123,10 @@ CMD_REQUEST_FLIGHT_INFORMATION = 528
 CMD_REQUEST_STORAGE_INFORMATION = 525
 CMD_INJECT_FAILURE = 420
 CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
+
+# MAV_PARAM_ERROR (PARAM_ERROR.error; 6 and 7 are newer than pymavlink 2.4's common.xml)
+PARAM_ERROR_DOES_NOT_EXIST, PARAM_ERROR_READ_ONLY = 1, 5
+PARAM_ERROR_TYPE_UNSUPPORTED, PARAM_ERROR_TYPE_MISMATCH = 6, 7
 
 MSG_PROTOCOL_VERSION = 300
 _PROTOCOL_VERSION_CRC = 217
@@ -1594,6 +1599,7 @@ class MockFCU:
                 name = self.params.name_at(msg.param_index)
             except IndexError:
                 self.statustext(mavlink.MAV_SEVERITY_INFO, f"[pm] unknown param ID: {msg.param_index}")
+                self._param_error(link, msg, PARAM_ERROR_DOES_NOT_EXIST, "", msg.param_index)
                 return
         else:
             name = msg.param_id
@@ -1604,15 +1610,40 @@ class MockFCU:
                 return
             if name not in self.params:
                 self.statustext(mavlink.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")
+                self._param_error(link, msg, PARAM_ERROR_DOES_NOT_EXIST, name)
                 return
         link.send(self._param_value(link, name))
 
+    def _param_error(self, link: Link, msg, error: int, name: str = "", index: int = -1) -> None:
+        """PARAM_ERROR to the sender, as PX4's ``MavlinkParametersManager::send_error``
+        (``src/modules/mavlink/mavlink_parameters.cpp``; PX4 leaves ``param_index``
+        uninitialised when it names the parameter: the mock sends -1, as the spec asks)."""
+        link.send(link.mav.param_error_encode(msg.get_srcSystem(), msg.get_srcComponent(),
+                                              name.encode()[:16], index, error))
+
     def _on_param_set(self, link, msg) -> None:
+        """PARAM_SET as PX4's ``mavlink_parameters.cpp``: ``_HASH_CHECK`` is read-only, an
+        unknown name, a ``param_type`` other than INT32 / REAL32, or one that is not the
+        parameter's own, is answered with PARAM_ERROR (DOES_NOT_EXIST, TYPE_UNSUPPORTED,
+        TYPE_MISMATCH) and nothing is written (genuine PX4 SITL: no PARAM_VALUE, no STATUSTEXT).
+        Otherwise the 4 bytes are stored and echoed with PARAM_VALUE."""
         if not self._for_us(msg.target_system, msg.target_component):
             return
         name = msg.param_id
+        if name == "_HASH_CHECK":
+            self._param_error(link, msg, PARAM_ERROR_READ_ONLY, name)
+            return
         if name not in self.params:
+            # PX4 main sends only the PARAM_ERROR; the STATUSTEXT of older PX4 is kept for
+            # the project's params client (offboard/params.py), which ends its wait on it
             self.statustext(mavlink.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")
+            self._param_error(link, msg, PARAM_ERROR_DOES_NOT_EXIST, name)
+            return
+        if msg.param_type not in (MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32):
+            self._param_error(link, msg, PARAM_ERROR_TYPE_UNSUPPORTED, name)
+            return
+        if msg.param_type != self.params.mav_type(name):
+            self._param_error(link, msg, PARAM_ERROR_TYPE_MISMATCH, name)
             return
         try:
             self.params.set_bytes(name, _param_value_bytes(msg))

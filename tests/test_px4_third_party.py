@@ -1,0 +1,36 @@
+"""px4 tier: the third-party client scripts of test_third_party.py against genuine PX4 SITL.
+
+Each test starts PX4 SITL (SIH, the ANT-X mapped as ``offboard fly --px4-sitl`` does) as
+instance ``PX4_SITL_INSTANCE`` (engineer D's: 9; its onboard link sends to
+127.0.0.1:14549), runs the same ``script_*`` function as the normal tier runs against the
+mock, asserts the same ``check_*`` and stops PX4. Skipped without ``PX4_SITL_DIR``.
+
+    PX4_SITL_DIR=.../build/px4_sitl_default PX4_SITL_INSTANCE=9 \\
+        .venv/bin/python -m pytest -q -m px4 tests/test_px4_third_party.py
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from _px4 import px4_dir, px4_instance, px4_tier, start_px4  # noqa: F401  (fixtures)
+from test_third_party import Peer, check_param_types, script_param_types
+
+
+@pytest.fixture
+def px4_peer(px4_dir, px4_instance, tmp_path):  # noqa: F811
+    """A started PX4 SITL and a client on its onboard link (stopped afterwards)."""
+    with start_px4(px4_dir, px4_instance, tmp_path) as px4:
+        peer = Peer(px4.api_port, host="0.0.0.0")
+        try:
+            peer.connect()
+            assert peer.sysid == px4.target_system
+            yield px4, peer
+        finally:
+            peer.close()
+
+
+@px4_tier
+def test_px4_param_set_of_the_wrong_type(px4_peer):
+    _, peer = px4_peer
+    check_param_types(script_param_types(peer))

@@ -1,0 +1,159 @@
+"""Third-party client scripts against the mock (issue 14); their PX4 side is test_px4_third_party.
+
+Each ``script_*`` function talks to a vehicle as a third-party client does (pymavlink doing
+what QGroundControl or a user's script does), listening where the vehicle sends its onboard
+link, and returns what it saw. The normal tier runs it against the mock and asserts what
+genuine PX4 SITL SIH (upstream main 02e73e3b, 10040_sihsim_quadx, no RC) was seen to do;
+``tests/test_px4_third_party.py`` runs the same function against PX4 SITL and asserts the
+same (px4 tier).
+
+Seen on genuine PX4 SITL (instance 9, 2026-12-20):
+
+- PARAM_SET of the wrong type (REAL32 1.0 to INT32 COM_OBL_RC_ACT, INT32 to REAL32
+  MC_ROLLRATE_P): one PARAM_ERROR ``MAV_PARAM_ERROR_TYPE_MISMATCH`` (7) to the sender, no
+  PARAM_VALUE, no STATUSTEXT, the value unchanged (``mavlink_parameters.cpp``). A param_type
+  other than INT32 / REAL32: PARAM_ERROR ``TYPE_UNSUPPORTED`` (6). An unknown name:
+  PARAM_ERROR ``DOES_NOT_EXIST`` (1), also for PARAM_REQUEST_READ. PARAM_SET of
+  ``_HASH_CHECK``: PARAM_ERROR ``READ_ONLY`` (5). PX4 leaves ``param_index`` uninitialised in
+  these (-5889 seen); the mock sends -1, as the message definition asks.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+import time
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from mock_fcu.testing import free_udp_port, running_mock  # noqa: E402
+
+MAV = mavutil.mavlink
+ERR_DOES_NOT_EXIST, ERR_READ_ONLY, ERR_TYPE_UNSUPPORTED, ERR_TYPE_MISMATCH = 1, 5, 6, 7
+
+
+class Peer:
+    """A pymavlink client listening where the vehicle's onboard link sends (``port``)."""
+
+    def __init__(self, port: int, host: str = "127.0.0.1"):
+        self.conn = mavutil.mavlink_connection(f"udpin:{host}:{port}", source_system=255,
+                                               source_component=190, dialect="common")
+        self.sysid = 0
+
+    def connect(self, timeout: float = 30.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            m = self.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            if m is not None and m.get_srcComponent() == 1 and m.autopilot == MAV.MAV_AUTOPILOT_PX4:
+                self.sysid = m.get_srcSystem()
+                return m
+        raise TimeoutError("no autopilot HEARTBEAT")
+
+    def collect(self, seconds: float, types, cond=lambda m: True) -> list:
+        """Every message of ``types`` from the vehicle for ``seconds``."""
+        out, end = [], time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = self.conn.recv_match(type=types, blocking=True, timeout=0.05)
+            if m is not None and m.get_srcSystem() == self.sysid and cond(m):
+                out.append(m)
+        return out
+
+    def drain(self) -> None:
+        while self.conn.recv_match(blocking=False) is not None:
+            pass
+
+    def read_param(self, name: str, timeout: float = 3.0):
+        for _ in range(3):
+            self.conn.mav.param_request_read_send(self.sysid, 1, name.encode(), -1)
+            got = self.collect_until(timeout / 3, "PARAM_VALUE", lambda m: m.param_id == name)
+            if got is not None:
+                return got
+        return None
+
+    def collect_until(self, seconds: float, types, cond):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = self.conn.recv_match(type=types, blocking=True, timeout=0.05)
+            if m is not None and m.get_srcSystem() == self.sysid and cond(m):
+                return m
+        return None
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def as_int32(field: float) -> int:
+    """The INT32 a bytewise ``param_value`` carries."""
+    return struct.unpack("<i", struct.pack("<f", field))[0]
+
+
+# ------------------------------------------------------------------------------------- scripts
+def script_param_types(peer: Peer) -> dict:
+    """PARAM_SET with the wrong param_type (REAL32 1.0 to an INT32, INT32 3 to a REAL32, type
+    UINT8), an unknown name, and ``_HASH_CHECK``; what comes back and what is stored after."""
+    out: dict = {}
+    before_obl = as_int32(peer.read_param("COM_OBL_RC_ACT").param_value)
+    before_p = peer.read_param("MC_ROLLRATE_P").param_value
+    cases = {
+        "real_to_int": ("COM_OBL_RC_ACT", 1.0, MAV.MAV_PARAM_TYPE_REAL32),
+        "int_to_real": ("MC_ROLLRATE_P", struct.unpack("<f", struct.pack("<i", 3))[0], MAV.MAV_PARAM_TYPE_INT32),
+        "uint8": ("MC_ROLLRATE_P", 0.1, MAV.MAV_PARAM_TYPE_UINT8),
+        "unknown": ("XX_NOPE", 1.0, MAV.MAV_PARAM_TYPE_REAL32),
+        "hash": ("_HASH_CHECK", 0.0, MAV.MAV_PARAM_TYPE_INT32),
+    }
+    for key, (name, value, ptype) in cases.items():
+        peer.drain()
+        peer.conn.mav.param_set_send(peer.sysid, 1, name.encode(), value, ptype)
+        got = peer.collect(1.5, ["PARAM_VALUE", "PARAM_ERROR"], lambda m, n=name: m.param_id == n)
+        out[key] = [(m.get_type(), getattr(m, "error", None),
+                     (m.target_system, m.target_component) if m.get_type() == "PARAM_ERROR" else None)
+                    for m in got]
+    out["obl"] = (before_obl, as_int32(peer.read_param("COM_OBL_RC_ACT").param_value))
+    out["p"] = (before_p, peer.read_param("MC_ROLLRATE_P").param_value)
+    peer.drain()
+    peer.conn.mav.param_request_read_send(peer.sysid, 1, b"XX_NOPE", -1)
+    got = peer.collect(1.5, ["PARAM_VALUE", "PARAM_ERROR"], lambda m: m.param_id == "XX_NOPE")
+    out["read_unknown"] = [(m.get_type(), getattr(m, "error", None)) for m in got]
+    # a set of the right type still works and is echoed
+    peer.conn.mav.param_set_send(peer.sysid, 1, b"COM_OBL_RC_ACT", struct.unpack("<f", struct.pack("<i", 5))[0],
+                                 MAV.MAV_PARAM_TYPE_INT32)
+    m = peer.collect_until(2.0, "PARAM_VALUE", lambda m: m.param_id == "COM_OBL_RC_ACT")
+    out["right_type"] = None if m is None else (m.param_type, as_int32(m.param_value))
+    return out
+
+
+def check_param_types(out: dict) -> None:
+    """What genuine PX4 SITL answered (module docstring)."""
+    me = (255, 190)
+    assert out["real_to_int"] == [("PARAM_ERROR", ERR_TYPE_MISMATCH, me)]
+    assert out["int_to_real"] == [("PARAM_ERROR", ERR_TYPE_MISMATCH, me)]
+    assert out["uint8"] == [("PARAM_ERROR", ERR_TYPE_UNSUPPORTED, me)]
+    assert out["unknown"] == [("PARAM_ERROR", ERR_DOES_NOT_EXIST, me)]
+    assert out["hash"] == [("PARAM_ERROR", ERR_READ_ONLY, me)]
+    assert out["read_unknown"] == [("PARAM_ERROR", ERR_DOES_NOT_EXIST)]
+    assert out["obl"][0] == out["obl"][1] != 1065353216  # nothing written (1.0's bytes as int)
+    assert out["p"][0] == out["p"][1] and math.isfinite(out["p"][1])
+    assert out["right_type"] == (MAV.MAV_PARAM_TYPE_INT32, 5)
+
+
+# ------------------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def idle_mock():
+    """One mock that does not fly, and a client on its API link."""
+    port = free_udp_port()
+    peer = Peer(port)
+    with running_mock(api_port=port) as mock:
+        peer.connect()
+        yield mock, peer
+    peer.close()
+
+
+# ------------------------------------------------------------------------------------- tests
+def test_param_set_of_the_wrong_type_is_refused_as_px4(idle_mock):
+    """Issue 14 (3): REAL32 1.0 sent to INT32 COM_OBL_RC_ACT used to be stored as 1065353216."""
+    _, peer = idle_mock
+    check_param_types(script_param_types(peer))
