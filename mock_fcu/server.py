@@ -131,21 +131,21 @@ PARAM_ERROR_TYPE_UNSUPPORTED, PARAM_ERROR_TYPE_MISMATCH = 6, 7
 MSG_PROTOCOL_VERSION = 300
 _PROTOCOL_VERSION_CRC = 217
 
-# Capabilities PX4 advertises (Mavlink::send_autopilot_capabilities), without FTP (not served).
-# Genuine PX4 SITL (main 02e73e3b) announced 0xe8ff: these, FTP (32) and no SET_ACTUATOR_TARGET
-# (1024, gone since v1.14; the mock keeps it: it takes torque setpoints as PX4 <= 1.13 did).
-CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+# AUTOPILOT_VERSION capabilities: the bits of genuine PX4 SITL's 0xe8ff (main 02e73e3b,
+# Mavlink::send_autopilot_capabilities) that the mock really serves, one per line, plus
+# SET_ACTUATOR_TARGET. Left out: FTP (32, no MAVLink FTP server), MISSION_FENCE (16384) and
+# MISSION_RALLY (32768): the mock stores no fence or rally items (an upload of one is answered
+# MAV_MISSION_UNSUPPORTED), so a ground station must not offer them. = 0x2cdf.
+CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT  # mission protocol, empty plan only
+                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT  # PARAM_* messages
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT  # MISSION_*_INT: empty plan only
+                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT  # COMMAND_INT as COMMAND_LONG
                 | 16  # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE: INT32 bytes in param_value
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET  # body rates / attitude offboard
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED  # position / velocity offboard
+                | 1024  # SET_ACTUATOR_TARGET (now RESERVED3): torque offboard, as PX4 <= 1.13; not PX4 main
                 | mavlink.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION  # MAV_CMD_DO_FLIGHTTERMINATION
-                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | 1024  # MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET (now RESERVED3)
-                | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
-                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)  # MAVLink 2 framing (and signing)
 
 # MAV_SYS_STATUS_SENSOR bits (SYS_STATUS.hpp: fillOutComponent per health component)
 S_GYRO, S_ACCEL, S_MAG, S_BARO, S_GPS = 1, 2, 4, 8, 32

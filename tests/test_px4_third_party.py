@@ -14,13 +14,20 @@ from __future__ import annotations
 import pytest
 
 from _px4 import px4_dir, px4_instance, px4_tier, start_px4  # noqa: F401  (fixtures)
-from test_third_party import Peer, check_param_types, script_param_types
+from _px4 import SKIP_REASON, px4_build_dir
+from test_third_party import (PX4_CAPABILITIES, Peer, check_param_types, script_capabilities,
+                              script_fence_upload, script_param_types)
 
 
-@pytest.fixture
-def px4_peer(px4_dir, px4_instance, tmp_path):  # noqa: F811
-    """A started PX4 SITL and a client on its onboard link (stopped afterwards)."""
-    with start_px4(px4_dir, px4_instance, tmp_path) as px4:
+@pytest.fixture(scope="module")
+def px4_idle(tmp_path_factory):
+    """One PX4 SITL for the scripts that do not fly, and a client on its onboard link."""
+    d = px4_build_dir()
+    if d is None:
+        pytest.skip(SKIP_REASON)
+    import os
+    n = int(os.environ.get("PX4_SITL_INSTANCE", "0"))
+    with start_px4(d, n, tmp_path_factory.mktemp("px4")) as px4:
         peer = Peer(px4.api_port, host="0.0.0.0")
         try:
             peer.connect()
@@ -31,6 +38,13 @@ def px4_peer(px4_dir, px4_instance, tmp_path):  # noqa: F811
 
 
 @px4_tier
-def test_px4_param_set_of_the_wrong_type(px4_peer):
-    _, peer = px4_peer
+def test_px4_param_set_of_the_wrong_type(px4_idle):
+    _, peer = px4_idle
     check_param_types(script_param_types(peer))
+
+
+@px4_tier
+def test_px4_capabilities_and_fence_upload(px4_idle):
+    _, peer = px4_idle
+    assert script_capabilities(peer) == PX4_CAPABILITIES
+    assert script_fence_upload(peer) == -100  # PX4 stores fences: it asks for item 0

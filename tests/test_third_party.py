@@ -16,6 +16,11 @@ Seen on genuine PX4 SITL (instance 9, 2026-12-20):
   PARAM_ERROR ``DOES_NOT_EXIST`` (1), also for PARAM_REQUEST_READ. PARAM_SET of
   ``_HASH_CHECK``: PARAM_ERROR ``READ_ONLY`` (5). PX4 leaves ``param_index`` uninitialised in
   these (-5889 seen); the mock sends -1, as the message definition asks.
+- AUTOPILOT_VERSION capabilities 0xe8ff: MISSION_FLOAT, PARAM_FLOAT, MISSION_INT, COMMAND_INT,
+  PARAM_ENCODE_BYTEWISE, FTP, SET_ATTITUDE_TARGET, SET_POSITION_TARGET_LOCAL_NED,
+  FLIGHT_TERMINATION, MAVLINK2, MISSION_FENCE, MISSION_RALLY (not SET_POSITION_TARGET_GLOBAL_INT,
+  which PX4 takes all the same). The mock announces the subset it serves (no FTP, no fence,
+  no rally) plus SET_ACTUATOR_TARGET (1024: it takes torque setpoints, as PX4 <= 1.13): 0x2cdf.
 """
 
 from __future__ import annotations
@@ -140,6 +145,34 @@ def check_param_types(out: dict) -> None:
     assert out["right_type"] == (MAV.MAV_PARAM_TYPE_INT32, 5)
 
 
+PX4_CAPABILITIES = 0xE8FF  # genuine PX4 SITL main 02e73e3b
+CAP_SET_ACTUATOR_TARGET = 1024
+
+
+def script_capabilities(peer: Peer) -> int:
+    """REQUEST_MESSAGE AUTOPILOT_VERSION (as MAVSDK and QGC do on connect): the capabilities."""
+    for _ in range(3):
+        peer.conn.mav.command_long_send(peer.sysid, 1, MAV.MAV_CMD_REQUEST_MESSAGE, 0,
+                                        MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
+        m = peer.collect_until(2.0, "AUTOPILOT_VERSION", lambda m: True)
+        if m is not None:
+            return int(m.capabilities)
+    raise TimeoutError("no AUTOPILOT_VERSION")
+
+
+def script_fence_upload(peer: Peer) -> int:
+    """A one-item geofence upload (MISSION_COUNT, mission_type FENCE): the MISSION_ACK's type,
+    or the item the vehicle asks for (MISSION_REQUEST_INT seq) as -100 - seq."""
+    peer.drain()
+    peer.conn.mav.mission_count_send(peer.sysid, 1, 1, MAV.MAV_MISSION_TYPE_FENCE)
+    m = peer.collect_until(3.0, ["MISSION_ACK", "MISSION_REQUEST_INT", "MISSION_REQUEST"], lambda m: True)
+    assert m is not None, "no answer to MISSION_COUNT"
+    if m.get_type() == "MISSION_ACK":
+        return int(m.type)
+    peer.conn.mav.mission_clear_all_send(peer.sysid, 1, MAV.MAV_MISSION_TYPE_FENCE)
+    return -100 - int(m.seq)
+
+
 # ------------------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def idle_mock():
@@ -157,3 +190,17 @@ def test_param_set_of_the_wrong_type_is_refused_as_px4(idle_mock):
     """Issue 14 (3): REAL32 1.0 sent to INT32 COM_OBL_RC_ACT used to be stored as 1065353216."""
     _, peer = idle_mock
     check_param_types(script_param_types(peer))
+
+
+def test_capabilities_announce_only_what_the_mock_serves(idle_mock):
+    """Issue 14 (5): every bit is one PX4 announces too (but SET_ACTUATOR_TARGET, the mock's
+    torque mode) and is backed by a behaviour; fence and rally, which the mock cannot store,
+    are not announced (a geofence upload is refused)."""
+    _, peer = idle_mock
+    caps = script_capabilities(peer)
+    assert caps == 0x2CDF
+    assert caps & ~CAP_SET_ACTUATOR_TARGET & ~PX4_CAPABILITIES == 0
+    assert PX4_CAPABILITIES & ~caps == (MAV.MAV_PROTOCOL_CAPABILITY_FTP | MAV.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+                                        | MAV.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
+    assert caps & MAV.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    assert script_fence_upload(peer) == MAV.MAV_MISSION_UNSUPPORTED
