@@ -294,6 +294,9 @@ class LinkStats:
     tx_commands: int = 0
     command_retries: int = 0
     rx_acks: int = 0  # COMMAND_ACKs that answered a command waiting for one (pymavlink only: MAVSDK matches its own)
+    late_acks: int = 0  # COMMAND_ACKs owed to a request that had already ended (a late or second ack): not
+    #                     taken for the next request of the same command
+    stray_acks: int = 0  # COMMAND_ACKs no request waited for and none owed
 
 
 class LinkError(Exception):
@@ -383,6 +386,12 @@ class Transport(abc.ABC):
         self._att_rx = -math.inf  # perf_counter of the last attitude message
         self._att_t = None  # vehicle time of the last attitude, s
         self._att_tol = 0.002  # s: a position this close to an attitude is of its tick
+        #: what the stream set-up did for each message (:meth:`request_streams`): ``ACCEPTED``,
+        #: the refusal (``DENIED``, ``FAILED``, ...), or why nothing was confirmed
+        self.stream_report: dict[str, str] = {}
+        #: the last command answers, ``(time.monotonic(), text)``, newest last (late and second
+        #: acks named with the request they answer)
+        self.ack_log: list[tuple[float, str]] = []
 
     # ----------------------------------------------------------------- lifecycle
     @abc.abstractmethod
@@ -405,7 +414,16 @@ class Transport(abc.ABC):
     # ----------------------------------------------------------------- telemetry
     @abc.abstractmethod
     async def request_streams(self, rates_hz: dict[str, float]) -> dict[str, bool]:
-        """Ask for each message (by MAVLink name) at its rate in Hz; returns name -> accepted."""
+        """Ask for each message (by MAVLink name) at its rate in Hz; returns name -> accepted.
+
+        Each message's own answer decides (an ack is never taken from another request), and
+        :attr:`stream_report` says what it was (:meth:`stream_report_text`)."""
+
+    def stream_report_text(self, names=None) -> str:
+        """``"NAME: WHAT; ..."`` from :attr:`stream_report` for ``names`` (default: all)."""
+        rep = self.stream_report
+        names = list(rep) if names is None else list(names)
+        return "; ".join(f"{n}: {rep.get(n, 'not asked')}" for n in names)
 
     async def request_autopilot_version(self, timeout: float = 1.5) -> bool:
         """Ask for AUTOPILOT_VERSION (MAV_CMD_REQUEST_MESSAGE 148) and wait up to ``timeout`` s for

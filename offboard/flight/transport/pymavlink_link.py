@@ -54,6 +54,7 @@ from .base import (
     CommandRejected,
     LinkError,
     LinkTimeout,
+    MAV_RESULT_NAMES,
     Mode,
     StateSample,
     Transport,
@@ -131,14 +132,74 @@ def _expire(fut) -> None:
 
 
 def _renew(queue, fut, loop):
-    """A new future in place of an expired one in an ack queue (the same place: acks of one
-    command id are matched in order)."""
+    """A new future in place of an expired one in an ack queue (the same place: the acks of one
+    request's tries answer that request, whichever try they answer)."""
     new = loop.create_future()
     try:
         queue[queue.index(fut)] = new
     except ValueError:
         queue.appendleft(new)
     return new
+
+
+#: an ack may come this long after its try and still be told apart from the next request's
+#: (s): the floor of the window in which the acks still owed by a finished request of a command
+#: id are waited for before the next request of that id goes out; the window is twice the
+#: longest answer time seen on the link (a slow link), up to ``LATE_ACK_WINDOW_MAX``
+LATE_ACK_WINDOW = 1.0
+LATE_ACK_WINDOW_MAX = 5.0
+#: PX4 (main since 01abe35, April 2025: mavlink_receiver.cpp handle_message_command_both acks
+#: MAV_CMD_DO_SET_MODE ACCEPTED as it publishes the vehicle_command, then Commander.cpp
+#: answer_command acks it with its verdict) answers each DO_SET_MODE twice, 1-8 ms apart in
+#: SITL (docs/px4_sitl.md): the second ack of a request is expected for this long (s)
+DUPLICATE_ACK_WINDOW = 0.2
+#: commands a PX4 autopilot may answer twice (see DUPLICATE_ACK_WINDOW)
+_PX4_DOUBLE_ACKED = (176,)  # MAV_CMD_DO_SET_MODE
+_MAV_AUTOPILOT_PX4 = 12
+
+
+class _AckChannel:
+    """The COMMAND_ACK bookkeeping of one command id (see :meth:`PymavlinkLink.command_long`).
+
+    Attributes
+    ----------
+    lock : asyncio.Lock
+        One request of this command id at a time (as MAVSDK's MavlinkCommandSender).
+    waiters : deque of futures
+        The request's futures, answered in order.
+    owed : deque of (expiry, label, kind, stream)
+        Acks a finished request may still get (a try whose ack did not come in time: ``"try"``;
+        the second ack of a vehicle that answers twice: ``"dup"``), each until ``expiry``
+        (``time.monotonic()`` s). Such an ack is the finished request's, never the next one's.
+    duplicates : bool
+        The vehicle was seen to answer one request of this command twice.
+    last_final : float
+        ``time.monotonic()`` of the last final ack that answered a request.
+    drained : future or None
+        Set when ``owed`` empties (wakes a request waiting in :meth:`PymavlinkLink._settle`).
+    """
+
+    __slots__ = ("lock", "waiters", "owed", "duplicates", "last_final", "last_label", "last_result", "drained")
+
+    def __init__(self) -> None:
+        self.lock = asyncio.Lock()
+        self.waiters: collections.deque = collections.deque()
+        self.owed: collections.deque = collections.deque()
+        self.duplicates = False
+        self.last_final = -math.inf
+        self.last_label = ""
+        self.last_result = -1
+        self.drained = None
+
+    def expire(self, now: float) -> None:
+        owed = self.owed
+        if owed and owed[0][0] <= now:
+            kept = [e for e in owed if e[0] > now]
+            owed.clear()
+            owed.extend(kept)
+
+    def next_expiry(self) -> float:
+        return min(e[0] for e in self.owed)
 
 
 def _msg_id(name: str) -> int:
@@ -184,7 +245,9 @@ class PymavlinkLink(Transport):
         self._allow_unsigned = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._hb_handle: asyncio.TimerHandle | None = None
-        self._acks: dict[int, collections.deque] = {}  # command id -> FIFO of futures
+        self._acks: dict[int, _AckChannel] = {}  # command id -> its requests and owed acks
+        self._rtt_exact = 0.0  # longest answer time of a request answered in its first try, s
+        self._rtt_bound = 0.0  # longest time from a first try to its request's answer, s
         self._closed = False
         self._last_t = -math.inf
         self._seq = 0
@@ -291,10 +354,12 @@ class PymavlinkLink(Transport):
                 self._loop.remove_reader(self._fd)
             except (ValueError, OSError):
                 pass
-        for q in self._acks.values():
-            for fut in q:
+        for ch in self._acks.values():
+            for fut in ch.waiters:
                 if not fut.done():
                     fut.cancel()
+            if ch.drained is not None and not ch.drained.done():
+                ch.drained.set_result(None)  # a request settling: nothing more will come
         if self._sock is not None:
             self._sock.close()
         if self._serial is not None:
@@ -429,12 +494,105 @@ class PymavlinkLink(Transport):
         self.stats.tx_setpoints += 1
 
     # ================================================================= commands
+    def _channel(self, command: int) -> _AckChannel:
+        ch = self._acks.get(command)
+        if ch is None:
+            ch = self._acks[command] = _AckChannel()
+        return ch
+
+    @property
+    def late_ack_window(self) -> float:
+        """How long (s) after its last try a finished request's owed acks are waited for:
+        ``LATE_ACK_WINDOW``, or twice the longest answer time seen, up to ``LATE_ACK_WINDOW_MAX``.
+
+        The answer time is exact for a request answered in its first try; one answered after
+        several tries may have been answered to any of them, so its time from the first try
+        (an upper bound) counts only while no exact one was seen (a link slower than the
+        timeout: no first try is ever answered in time)."""
+        lat = self._rtt_exact if self._rtt_exact > 0.0 else self._rtt_bound
+        return min(LATE_ACK_WINDOW_MAX, max(LATE_ACK_WINDOW, 2.0 * lat))
+
+    def _note_latency(self, dt: float, exact: bool) -> None:
+        if exact:
+            self._rtt_exact = max(self._rtt_exact, dt)
+        else:
+            self._rtt_bound = max(self._rtt_bound, dt)
+
+    def _expects_duplicate(self, ch: _AckChannel, command: int) -> bool:
+        return ch.duplicates or (command in _PX4_DOUBLE_ACKED and self.status.autopilot == _MAV_AUTOPILOT_PX4)
+
+    def _note_ack(self, text: str) -> None:
+        log = self.ack_log
+        log.append((time.monotonic(), text))
+        del log[:-50]
+
+    async def _settle(self, ch: _AckChannel) -> None:
+        """Wait until no ack of an earlier request of this command id can still come: each owed
+        ack arrived (taken as the earlier request's, ``stats.late_acks``) or its window passed."""
+        loop = self._loop
+        while True:
+            now = time.monotonic()
+            ch.expire(now)
+            if not ch.owed or self._closed:
+                return
+            fut = ch.drained = loop.create_future()
+            try:
+                await asyncio.wait_for(fut, max(0.0, ch.next_expiry() - now) + 1e-3)
+            except asyncio.TimeoutError:
+                pass
+            finally:
+                ch.drained = None
+
+    def _owe(self, ch: _AckChannel, label: str, sent: list, answered: bool, dup_seen: bool,
+             stream: str | None, command: int) -> None:
+        """After a request: the acks its tries may still get become owed (see :class:`_AckChannel`)."""
+        now = time.monotonic()
+        if sent:
+            per_try = 2 if self._expects_duplicate(ch, command) else 1
+            n = (len(sent) - (1 if answered else 0)) * per_try
+            expiry = sent[-1] + self.late_ack_window
+            ch.owed.extend((expiry, label, "try", stream) for _ in range(n))
+        if answered and not dup_seen and self._expects_duplicate(ch, command):
+            ch.owed.append((now + DUPLICATE_ACK_WINDOW, label, "dup", stream))
+
     async def command_long(self, command: int, params: Sequence[float] = (), name: str = "",
-                           timeout: float = COMMAND_TIMEOUT, retries: int = COMMAND_RETRIES) -> int:
+                           timeout: float = COMMAND_TIMEOUT, retries: int = COMMAND_RETRIES,
+                           stream: str | None = None) -> int:
         """Send COMMAND_LONG and wait for its COMMAND_ACK; resend on silence.
 
         Returns the MAV_RESULT (ACCEPTED = 0). An IN_PROGRESS ack is not final: the wait goes on
         (without resending) for another ``timeout``.
+
+        How an ack is matched to its request. COMMAND_ACK names the command id and our ids
+        (``target_system`` / ``target_component``), but no parameter and, for COMMAND_LONG, no
+        sequence number: two requests of one command id cannot be told apart by their acks
+        (two SET_MESSAGE_INTERVAL for different messages, two DO_SET_MODE to different modes).
+        Matched first in, first out, an ack that came after its try had timed out (a slow link,
+        > ``timeout``) was taken by the next request of the same id, and PX4's second ack of a
+        DO_SET_MODE by the next mode change: a request "confirmed" by another's answer, a
+        refusal reported for the wrong message (issue 12). So, per command id:
+
+        - one request at a time (a lock; MAVSDK's MavlinkCommandSender does the same);
+        - the acks of a request's tries all answer that request (its tries are one request);
+        - when a request ends, the acks its tries may still get are *owed*: tries without an
+          answer (each try that timed out), and the second ack of a vehicle that answers twice
+          (PX4's DO_SET_MODE, ``DUPLICATE_ACK_WINDOW``; any command the vehicle was seen
+          answering twice). The next request of that id first waits until every owed ack came
+          (each is the earlier request's: ``stats.late_acks``, ``ack_log``) or its window
+          passed (:attr:`late_ack_window`, from the longest answer time seen), so that every
+          ack it then gets is its own. This costs time only after a timeout or a double ack;
+          the hot path (setpoints, state) is untouched. An ack no request waits for and none is
+          owed is counted in ``stats.stray_acks``;
+        - a vehicle seen answering this command twice gets its second ack waited for after an
+          ACCEPTED one (up to ``DUPLICATE_ACK_WINDOW``), and that second ack is the verdict:
+          PX4 acks DO_SET_MODE ACCEPTED when it receives it and then with the commander's
+          verdict (TEMPORARILY_REJECTED for a mode it refuses). The first mode change on a link
+          cannot know that yet; the runner confirms the mode in the HEARTBEAT.
+
+        Why not the other ways: PX4 answers in order, but a link with jitter reorders and a lost
+        datagram shifts a count; ``confirmation`` is not echoed; reading the state back
+        (MESSAGE_INTERVAL, the mode in the HEARTBEAT) costs a round trip or a second per request
+        and exists for some commands only. An ack later than the window stays beyond any rule.
 
         Raises
         ------
@@ -443,17 +601,32 @@ class PymavlinkLink(Transport):
         """
         p = [float(v) for v in params] + [0.0] * (7 - len(params))
         name = name or f"command {command}"
+        ch = self._channel(command)
+        async with ch.lock:
+            await self._settle(ch)
+            result, _ = await self._request(ch, command, name, timeout, retries, stream,
+                                            lambda attempt: [self.mav.command_long_encode(
+                                                self.target_system, self.target_component, command, attempt, *p)])
+            return result
+
+    async def _request(self, ch: _AckChannel, command: int, name: str, timeout: float, retries: int,
+                       stream: str | None, encode) -> tuple[int, float]:
+        """The tries of one request (the caller holds ``ch.lock`` and has settled); ``(result,
+        time of the answer)``. ``encode(attempt)`` gives the message(s) of a try."""
         loop = self._loop
-        queue = self._acks.setdefault(command, collections.deque())
+        queue = ch.waiters
         fut = loop.create_future()
-        queue.append(fut)  # acks of one command id are matched in order (the vehicle answers in order)
+        queue.append(fut)
+        sent: list[float] = []
+        answered = dup_seen = heard = False
         try:
             for attempt in range(retries):
                 if attempt:
                     self.stats.command_retries += 1
-                self.send_message(self.mav.command_long_encode(
-                    self.target_system, self.target_component, command, attempt, *p))
-                self.stats.tx_commands += 1
+                for msg in encode(attempt):
+                    self.send_message(msg)
+                    self.stats.tx_commands += 1
+                sent.append(time.monotonic())
                 while True:
                     # the ack wakes this task directly (one hop of the event loop; asyncio's
                     # wait_for + shield took three or four): what the caller sends in reaction
@@ -463,10 +636,14 @@ class PymavlinkLink(Transport):
                     try:
                         ack = await fut
                     except _AckTimeout:
-                        fut = _renew(queue, fut, loop)  # a late ack of this try answers the next
+                        fut = _renew(queue, fut, loop)  # a late ack of this try answers this request
                         break
                     finally:
                         expiry.cancel()
+                    now = time.monotonic()
+                    if not heard:
+                        heard = True
+                        self._note_latency(now - sent[0], exact=len(sent) == 1)
                     if ack.result == _MAV_RESULT_IN_PROGRESS:
                         # not final: wait on (without resending); the next ack is this command's
                         if fut in queue:
@@ -474,11 +651,37 @@ class PymavlinkLink(Transport):
                         fut = loop.create_future()
                         queue.appendleft(fut)
                         continue
-                    return int(ack.result)
+                    answered = True
+                    result = int(ack.result)
+                    if result == _MAV_RESULT_ACCEPTED and ch.duplicates:
+                        # this vehicle answers twice: the second ack is the verdict (PX4's commander)
+                        if fut in queue:
+                            queue.remove(fut)
+                        fut = loop.create_future()
+                        queue.appendleft(fut)
+                        expiry = loop.call_later(DUPLICATE_ACK_WINDOW, _expire, fut)
+                        try:
+                            second = await fut
+                            dup_seen = True
+                            if int(second.result) != _MAV_RESULT_IN_PROGRESS:
+                                result = int(second.result)
+                        except _AckTimeout:
+                            pass
+                        finally:
+                            expiry.cancel()
+                    ch.last_final = time.monotonic()
+                    ch.last_label = name
+                    ch.last_result = result
+                    self._note_ack(f"{name}: {MAV_RESULT_NAMES.get(result, result)}"
+                                   + (f" after {attempt + 1} tries" if attempt else "")
+                                   + (" (second ack)" if dup_seen else ""))
+                    return result, now
+            self._note_ack(f"{name}: no COMMAND_ACK after {retries} tries of {timeout:g} s")
             raise LinkTimeout(f"{name}: no COMMAND_ACK from {self.url} after {retries} tries of {timeout:g} s")
         finally:
             if fut in queue:
                 queue.remove(fut)
+            self._owe(ch, name, sent, answered, dup_seen, stream, command)
 
     async def _command_ok(self, command: int, params: Sequence[float], name: str) -> None:
         result = await self.command_long(command, params, name)
@@ -497,24 +700,36 @@ class PymavlinkLink(Transport):
 
     async def set_message_interval(self, name: str, rate_hz: float, retries: int = COMMAND_RETRIES) -> bool:
         """MAV_CMD_SET_MESSAGE_INTERVAL for one message: ``rate_hz`` > 0, or 0 to stop it (-1 us)."""
+        return await self._set_interval(name, rate_hz, retries) == _MAV_RESULT_ACCEPTED
+
+    async def _set_interval(self, name: str, rate_hz: float, retries: int) -> int:
+        """One SET_MESSAGE_INTERVAL request; its MAV_RESULT, recorded in ``stream_report``."""
         interval = -1.0 if rate_hz <= 0 else 1e6 / float(rate_hz)
-        result = await self.command_long(_MAV_CMD_SET_MESSAGE_INTERVAL, (_msg_id(name), interval),
-                                         f"SET_MESSAGE_INTERVAL {name}", retries=retries)
-        return result == _MAV_RESULT_ACCEPTED
+        try:
+            result = await self.command_long(_MAV_CMD_SET_MESSAGE_INTERVAL, (_msg_id(name), interval),
+                                             f"SET_MESSAGE_INTERVAL {name}", retries=retries, stream=name)
+        except LinkTimeout:
+            self.stream_report[name] = f"no COMMAND_ACK after {retries} tries of {COMMAND_TIMEOUT:g} s"
+            raise
+        self.stream_report[name] = MAV_RESULT_NAMES.get(result, str(result))
+        return result
 
     async def request_streams(self, rates_hz: dict[str, float]) -> dict[str, bool]:
         """SET_MESSAGE_INTERVAL for each stream, each ack matched to its own request.
 
-        MAVLink's COMMAND_ACK names the command but not its parameters, so the acks of several
-        SET_MESSAGE_INTERVAL in flight at once cannot be told apart: matched first in, first out,
-        a lost request took the ack of the next one as its own (30 % uplink loss: the state
-        stream stayed at its default rate, issue 12). So one request (or one group) of this
-        command is in flight at a time: the state streams (:attr:`state_streams`) go as one
-        group, back to back, so that a vehicle that starts each schedule when the command
-        arrives (PX4) sends the position in the same tick as the attitude; the group's acks
-        are taken in order only when all of them came (PX4 answers each command, in order),
-        otherwise the whole group is sent again (up to ``STREAM_RETRIES`` times). The other
-        streams follow one at a time, each waiting for its own ack.
+        The acks are matched as :meth:`command_long` says (one request of the command id at a
+        time, owed acks of timed-out tries waited for before the next request), so a late ack
+        never confirms another message and a refusal is reported for its own message. The state
+        streams (:attr:`state_streams`) go as one group, back to back, so that a vehicle that
+        starts each schedule when the command arrives (PX4) sends the position in the same tick
+        as the attitude: the group is taken when each of its requests got an ack in one try and
+        all acks say the same (then it does not matter which ack is whose; PX4 answers in
+        order, a link may reorder); otherwise its requests are sent again one at a time. The
+        other streams follow one at a time, each up to ``STREAM_RETRIES`` tries.
+
+        ``stream_report`` then names, for each message, what happened (``ACCEPTED``,
+        ``FAILED``, ``DENIED``, ``no COMMAND_ACK after N tries of T s``, and ``, late: R`` when
+        the vehicle's answer came after the request had given up).
         """
         group = {n: hz for n, hz in rates_hz.items() if n in self.state_streams}
         out: dict[str, bool] = {}
@@ -525,42 +740,72 @@ class PymavlinkLink(Transport):
                 continue
             if self.heartbeat_age > 3.0:
                 out[n] = False  # the vehicle is silent: no use waiting for each ack in turn
+                self.stream_report[n] = "not sent: no HEARTBEAT for 3 s"
                 continue
             try:
-                out[n] = await self.set_message_interval(n, hz, retries=STREAM_RETRIES)
+                out[n] = await self._set_interval(n, hz, STREAM_RETRIES) == _MAV_RESULT_ACCEPTED
             except LinkError:
                 out[n] = False
         return {n: out[n] for n in rates_hz}
 
     async def _set_intervals_group(self, rates_hz: dict[str, float], timeout: float = COMMAND_TIMEOUT,
                                    retries: int = STREAM_RETRIES) -> dict[str, bool]:
-        """SET_MESSAGE_INTERVAL for a few messages sent back to back (one phase); the group is
-        resent whole until an ack came for each request (see :meth:`request_streams`)."""
+        """SET_MESSAGE_INTERVAL for a few messages sent back to back (one phase); if not each
+        got its ack in one try, all saying the same, each is asked again on its own (see
+        :meth:`request_streams`)."""
         names = list(rates_hz)
         params = [(_msg_id(n), -1.0 if rates_hz[n] <= 0 else 1e6 / float(rates_hz[n])) for n in names]
         loop = self._loop
-        queue = self._acks.setdefault(_MAV_CMD_SET_MESSAGE_INTERVAL, collections.deque())
-        for attempt in range(retries):
-            if attempt:
-                self.stats.command_retries += 1
-            futs = [loop.create_future() for _ in names]
-            queue.extend(futs)
+        ch = self._channel(_MAV_CMD_SET_MESSAGE_INTERVAL)
+        results = None
+        async with ch.lock:
+            await self._settle(ch)
+            if not self._expects_duplicate(ch, _MAV_CMD_SET_MESSAGE_INTERVAL) and len(names) > 1:
+                futs = [loop.create_future() for _ in names]
+                ch.waiters.extend(futs)
+                t_sent = time.monotonic()
+                try:
+                    for mid, interval in params:
+                        self.send_message(self.mav.command_long_encode(
+                            self.target_system, self.target_component, _MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                            float(mid), float(interval), 0.0, 0.0, 0.0, 0.0, 0.0))
+                        self.stats.tx_commands += 1
+                    done, _ = await asyncio.wait(futs, timeout=timeout)
+                finally:
+                    for f in futs:
+                        if f in ch.waiters:
+                            ch.waiters.remove(f)
+                        if not f.done():
+                            f.cancel()
+                got = [int(f.result().result) for f in futs if f.done() and not f.cancelled()
+                       and f.exception() is None]
+                if got:
+                    self._note_latency(time.monotonic() - t_sent, exact=True)
+                missing = len(names) - len(got)
+                label = "SET_MESSAGE_INTERVAL " + " + ".join(names)
+                if missing:
+                    expiry = t_sent + self.late_ack_window
+                    ch.owed.extend((expiry, label, "try", None) for _ in range(missing))
+                else:
+                    ch.last_final = time.monotonic()
+                    ch.last_label, ch.last_result = label, got[-1]
+                if not missing and len(set(got)) == 1:
+                    results = {n: got[0] for n in names}
+                    self._note_ack(f"{label}: {MAV_RESULT_NAMES.get(got[0], got[0])} each")
+                else:
+                    self._note_ack(f"{label}: {len(got)} of {len(names)} acks "
+                                   f"({', '.join(MAV_RESULT_NAMES.get(r, str(r)) for r in got)}): asked one at a time")
+        if results is not None:
+            for n, r in results.items():
+                self.stream_report[n] = MAV_RESULT_NAMES.get(r, str(r))
+            return {n: r == _MAV_RESULT_ACCEPTED for n, r in results.items()}
+        out = {}
+        for n in names:
             try:
-                for mid, interval in params:
-                    self.send_message(self.mav.command_long_encode(
-                        self.target_system, self.target_component, _MAV_CMD_SET_MESSAGE_INTERVAL, attempt,
-                        float(mid), float(interval), 0.0, 0.0, 0.0, 0.0, 0.0))
-                    self.stats.tx_commands += 1
-                done, _ = await asyncio.wait(futs, timeout=timeout)
-            finally:
-                for f in futs:
-                    if f in queue:
-                        queue.remove(f)
-                    if not f.done():
-                        f.cancel()
-            if len(done) == len(futs):
-                return {n: int(f.result().result) == _MAV_RESULT_ACCEPTED for n, f in zip(names, futs)}
-        return {n: False for n in names}
+                out[n] = await self._set_interval(n, rates_hz[n], retries) == _MAV_RESULT_ACCEPTED
+            except LinkError:
+                out[n] = False
+        return out
 
     # ================================================================= input
     def _readable(self) -> None:
@@ -808,19 +1053,56 @@ class PymavlinkLink(Transport):
         st.system_status = int(m.system_status)
 
     def _on_command_ack(self, m, t_rx: float) -> None:
-        if m.target_system not in (0, self.source_system):
+        """A COMMAND_ACK: owed to a finished request, else the waiting request's, else stray
+        (see :meth:`command_long`)."""
+        if m.target_system not in (0, self.source_system) or m.target_component not in (0, self.source_component):
             return
-        q = self._acks.get(m.command)
+        ch = self._acks.get(m.command)
+        stats = self.stats
+        result = int(m.result)
+        rname = MAV_RESULT_NAMES.get(result, str(result))
+        if ch is None:
+            stats.stray_acks += 1
+            self._note_ack(f"COMMAND_ACK {m.command} {rname}: no request of this command")
+            return
+        now = time.monotonic()
+        ch.expire(now)
+        if ch.owed:
+            _, label, kind, stream = ch.owed.popleft()
+            stats.late_acks += 1
+            if kind == "dup":
+                ch.duplicates = True  # this vehicle answers this command twice
+            if kind == "dup":
+                self._note_ack(f"{label}: second ack {rname}" + (
+                    f" (the first said {MAV_RESULT_NAMES.get(ch.last_result, ch.last_result)})"
+                    if result != ch.last_result and label == ch.last_label else ""))
+            else:
+                self._note_ack(f"{label}: late ack {rname}, after the request had "
+                               f"{'been answered' if kind == 'dup' or label == ch.last_label else 'ended'}")
+            if stream is not None and kind == "try" and self.stream_report.get(stream, "").startswith("no COMMAND_ACK"):
+                self.stream_report[stream] += f", late: {rname}"
+            if not ch.owed and ch.drained is not None and not ch.drained.done():
+                ch.drained.set_result(None)
+                stats.rx_acks += 1  # a request waits for it: it goes out now (see the runner's defer)
+            return
+        q = ch.waiters
         while q:
             fut = q[0]
             if fut.done():
                 q.popleft()
                 continue
             fut.set_result(m)
-            self.stats.rx_acks += 1
+            stats.rx_acks += 1
             if m.result != _MAV_RESULT_IN_PROGRESS:
                 q.popleft()
-            break
+            return
+        stats.stray_acks += 1
+        if now - ch.last_final < DUPLICATE_ACK_WINDOW:
+            ch.duplicates = True
+            self._note_ack(f"{ch.last_label}: second ack {rname}"
+                           f" (the first said {MAV_RESULT_NAMES.get(ch.last_result, ch.last_result)})")
+        else:
+            self._note_ack(f"COMMAND_ACK {m.command} {rname}: no request waiting")
 
     def _on_sys_status(self, m, t_rx: float) -> None:
         st = self.status
