@@ -248,18 +248,20 @@ def test_push_tuned_gains_read_back_and_pull_equal(capsys, mock, gains, tmp_path
 def test_int32_parameters_are_sent_bytewise(capsys, mock, client, tmp_path):
     g = RawGCS(mock)
     try:
-        # what PX4 does with a float-valued PARAM_SET of an INT32: reinterprets the bytes
+        # a REAL32-typed PARAM_SET of an INT32: genuine PX4 refuses the type mismatch (PARAM_ERROR
+        # TYPE_MISMATCH, tests/test_third_party.py) and writes nothing
         g.send(g.mav.param_set_encode(1, 1, b"COM_OBL_RC_ACT", 4.0, MAV_PARAM_TYPE_REAL32))
-        g.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "COM_OBL_RC_ACT")
+        e = g.wait(lambda m: m.get_type() == "PARAM_ERROR" and m.param_id == "COM_OBL_RC_ACT")
+        assert e is not None and e.error == 7
         p = client.read("COM_OBL_RC_ACT")
-        assert (p.value, p.mav_type, p.type_name) == (1082130432, MAV_PARAM_TYPE_INT32, "INT32")
+        assert (p.value, p.mav_type, p.type_name) == (0, MAV_PARAM_TYPE_INT32, "INT32")
 
         f = tmp_path / "int.toml"
         f.write_text("[px4]\nCOM_OBL_RC_ACT = 4\nSIM_RATE_INT = 0\nMC_YAWRATE_K = 1.0\n")
         rc, out, err = cli(capsys, "params", "push", f, "--url", gcs_url(mock))
         assert rc == 0, err
         rows = push_table(out)
-        assert rows["COM_OBL_RC_ACT"] == ("1082130432", "4", "4", "ok")
+        assert rows["COM_OBL_RC_ACT"] == ("0", "4", "4", "ok")
         assert rows["SIM_RATE_INT"][1:] == ("0", "0", "ok")
         # the vehicle's own PARAM_VALUE: type INT32, bytes of the integer 4
         m = g.read("COM_OBL_RC_ACT")
