@@ -290,3 +290,40 @@ def test_actuator_output_status_pwm_as_px4(vehicle):
     a = v.last["ACTUATOR_OUTPUT_STATUS"]
     assert a.active == 16 and list(a.actuator[:16]) == [1000.0] * 4 + [900.0] * 12, a.actuator[:16]
     v.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)
+
+
+# ------------------------------------------------------------------ the same rigid body
+from _px4 import px4_dir, px4_instance, px4_tier  # noqa: E402,F401 (fixtures)
+
+
+@px4_tier
+def test_mock_set_to_sihs_rigid_body_flies_px4s_trajectory_within_tolerance(px4_dir, px4_instance, tmp_path):
+    """Issue 13: the mock set to SIH's rigid body (airframe sih_quadx, PX4's integrator, no
+    noise, lockstep) and PX4 SITL (the same physical rate loop: gains in PX4's torque unit, its
+    gyro and yaw-torque low-passes off) fly yaw30; time-aligned on the experiment's t = 0 the
+    two reported trajectories agree within the stated tolerance (offboard.sitl.side_by_side
+    TOLERANCE: 0.6 m position, 12 deg attitude, 150 deg/s rate, max over the experiment),
+    dominated by EKF2's estimate on SIH's simulated sensors."""
+    import json
+    import sys
+
+    from offboard.sitl import side_by_side as sbs
+
+    repo = Path(__file__).resolve().parents[1]
+    out = tmp_path / "doc.md"
+    out.write_text("# doc\n\nprose\n")
+    runs = tmp_path / "runs"
+    p = subprocess.run([sys.executable, "-m", "offboard.sitl.side_by_side", "--px4-sitl", str(px4_dir),
+                        "--no-tables", "--rigid-px4-runs", "1", "--px4-instance-base", str(px4_instance),
+                        "--out", str(out), "--runs-dir", str(runs)], cwd=repo, capture_output=True, text=True,
+                       timeout=900)
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = json.loads((runs / "rigid_body.json").read_text())
+    cmp = res["pairs"][0]
+    assert cmp is not None, p.stderr[-2000:]
+    assert cmp["t_end"] > 9.0 and cmp["samples"] > 900  # the whole 10 s experiment compared
+    assert sbs.within_tolerance(cmp) == [], json.dumps(cmp["channels"], indent=1)
+    figs = res["figures"]
+    assert figs["mock hierarchical"]["status"] == "completed" == figs["PX4 SITL #1 hierarchical"]["status"]
+    text = out.read_text()
+    assert text.startswith("# doc\n\nprose\n") and sbs.RIGID_BEGIN in text and "mock vs PX4 #1" in text

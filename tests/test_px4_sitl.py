@@ -111,6 +111,47 @@ def test_sih_mapping_of_the_antx_airframe():
     assert r["MC_ROLLRATE_P"] == 0.0523 and r["MC_YAWRATE_I"] == 0.32 and r["IMU_DGYRO_CUTOFF"] == 17.31
 
 
+def test_sih_quadx_airframe_is_sihs_rigid_body():
+    """offboard/vehicles/airframes/sih_quadx.toml, the mock set to SIH's rigid body: mapped back it
+    gives SIH exactly the parameters of the ANT-X mapping, with nothing lost (no damping, drag or
+    saturation note), and each plant is SIH's J w' = tau - KDW w in the mock's torque unit:
+    C B = torque_unit / SIH_I, pole = SIH_KDW / SIH_I (yaw 1.89 1/s: SIH's one damper)."""
+    from offboard.sitl.px4 import sih_params
+
+    sih = load_airframe(Path(__file__).resolve().parents[1] / "offboard" / "vehicles" / "airframes" / "sih_quadx.toml")
+    p_sih, notes = sih_params(sih)
+    p_antx, _ = sih_params(load_airframe())
+    assert p_sih == p_antx
+    assert len(notes) == 1 and notes[0].startswith("the identified per-axis plant is not flown")
+    for i, axis in enumerate(("roll", "pitch", "yaw")):
+        J = p_sih["SIH_I" + "XYZ"[i] * 2]
+        P = sih.plants[axis]
+        assert float((P.C @ P.B)[0, 0]) * J == pytest.approx(float(sih.torque_unit[i]), rel=1e-5)
+        assert -float(P.A[0, 0]) * J == pytest.approx(p_sih["SIH_KDW"], rel=1e-5)
+    assert -float(sih.plants["yaw"].A[0, 0]) == pytest.approx(1.890, abs=1e-3)
+    assert sih.integrator == "px4" and sih.c_a == 0.0 and sih.saturation == 1.0
+
+
+def test_px4_torque_unit_and_gains_in_px4_units():
+    """PX4's allocator normalises the torque (ControlAllocationPseudoInverse): one unit is
+    2 sqrt2 d T_max about x / y (each rotor +-1/sqrt2) and 4 k_yaw T_max about z (each +-1), for
+    the ANT-X 0.238 / 0.136 N m against the mock's 4 d T_h = 0.1505 / 4 k_yaw T_h = 0.0608 N m.
+    The converted gains give PX4 the mock's loop in N m per rad/s: x 0.632 roll / pitch, 0.447 yaw."""
+    from offboard.sitl.px4 import px4_torque_unit, px4_unit_rate_params, rate_params
+
+    af = load_airframe()
+    assert px4_torque_unit(af) == pytest.approx((0.238, 0.238, 0.136), rel=1e-9)
+    plain, conv = rate_params(af), px4_unit_rate_params(af)
+    assert conv["MC_ROLLRATE_P"] == pytest.approx(0.046 * 0.150475 / 0.238, rel=1e-5)
+    assert conv["MC_YAWRATE_I"] == pytest.approx(0.32 * 0.0608012 / 0.136, rel=1e-5)
+    assert conv["MC_YR_INT_LIM"] == pytest.approx(0.3 * 0.0608012 / 0.136, rel=1e-5)
+    for name in ("MC_ROLLRATE_K", "MC_YAWRATE_K", "IMU_DGYRO_CUTOFF", "MC_ROLLRATE_FF"):
+        assert conv[name] == plain[name]
+    for axis, unit in ((0, "ROLL"), (2, "YAW")):  # the same N m per rad/s as the mock
+        assert conv[f"MC_{unit}RATE_P"] * px4_torque_unit(af)[axis] == pytest.approx(
+            plain[f"MC_{unit}RATE_P"] * float(af.torque_unit[axis]), rel=1e-5)
+
+
 def test_sih_mapping_floors_and_notes(tmp_path):
     from offboard.vehicles.airframe import airframe_from_dict
     import tomllib

@@ -86,7 +86,8 @@ from offboard.sitl.process import signal_group_and_wait as _signal_group_and_wai
 
 __all__ = ["PX4SITL", "PX4SITLError", "validate_build_dir", "sih_params", "rate_params", "parse_param_arg",
            "param_metadata", "check_params", "clean_stale_px4_dirs", "build_git_version", "decode_sw_version",
-           "PX4_DIR_PREFIX", "SIH_MIN_T_TAU", "API_PORT_BASE", "GCS_PORT_BASE"]
+           "PX4_DIR_PREFIX", "SIH_MIN_T_TAU", "API_PORT_BASE", "GCS_PORT_BASE", "px4_torque_unit",
+           "px4_unit_rate_params"]
 
 #: prefix of a PX4 work folder in the temporary directory (``<prefix><owner pid>-XXXX``)
 PX4_DIR_PREFIX = "offboard-px4-"
@@ -307,6 +308,45 @@ def rate_params(airframe, gains: dict | None = None) -> dict:
     out = {k: v for k, v in sorted(airframe.params.items()) if _RATE_PARAM.match(k)}
     for k, v in sorted((gains or {}).items()):
         out[k] = v
+    return out
+
+
+def px4_torque_unit(airframe) -> tuple[float, float, float]:
+    """N m of one unit of PX4's normalised torque setpoint on SIH with :func:`sih_params`'s
+    geometry: roll / pitch ``2 sqrt2 d T_max``, yaw ``4 k_yaw T_max`` (``d = arm / sqrt 2``).
+
+    PX4's ControlAllocationPseudoInverse (``normalizeControlAllocationMatrix``) divides the
+    roll / pitch columns of the mix by ``sqrt(|col|^2 / (n / 2))`` (4 rotors: each rotor
+    +-1/sqrt2 per unit) and the yaw column by its largest entry (each rotor +-1); SIH turns
+    ``u`` into ``L_ROLL T_MAX u`` and ``Q_MAX u`` (``sih.cpp``). The mock's unit is the
+    airframe's ``torque_unit`` (``4 d T_h``, ``4 k_yaw T_h``, ``T_h = m g / 4``): for the ANT-X
+    (hover at 44.7 % of T_max) PX4's unit is 1.58 x (roll / pitch) and 2.24 x (yaw) the mock's,
+    so the same MC_*RATE_P is a 1.58 / 2.24 x stiffer rate loop on PX4 SITL."""
+    d = airframe.arm / math.sqrt(2.0)
+    rp = 4.0 * d * airframe.T_max / math.sqrt(2.0)
+    return (rp, rp, 4.0 * airframe.k_yaw * airframe.T_max)
+
+
+#: the rate-controller parameters that are torque per rate (scaled by px4_unit_rate_params)
+_TORQUE_PARAMS = {ax: (f"MC_{name}RATE_P", f"MC_{name}RATE_I", f"MC_{name}RATE_D", f"MC_{name}RATE_FF",
+                       f"MC_{lim}_INT_LIM")
+                  for ax, name, lim in ((0, "ROLL", "RR"), (1, "PITCH", "PR"), (2, "YAW", "YR"))}
+
+
+def px4_unit_rate_params(airframe, gains: dict | None = None) -> dict:
+    """:func:`rate_params` converted from the mock's normalised torque to PX4's, so that PX4's
+    rate controller on SIH gives the same torque in N m for the same rate error as the mock's:
+    P, I, D, FF and the integrator limit of each axis times ``torque_unit / px4_torque_unit``
+    (0.632 roll / pitch, 0.447 yaw for the ANT-X); K and the filter cutoffs unchanged (PX4's
+    ``rate_control.cpp``: torque = K (P e + I - D dw) + FF w_sp, I clamped at +-INT_LIM)."""
+    out = rate_params(airframe, gains)
+    unit_px4 = px4_torque_unit(airframe)
+    unit = [float(u) for u in airframe.torque_unit]
+    for ax, names in _TORQUE_PARAMS.items():
+        k = unit[ax] / unit_px4[ax]
+        for n in names:
+            if n in out:
+                out[n] = _r(float(out[n]) * k)
     return out
 
 
