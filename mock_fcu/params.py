@@ -32,8 +32,16 @@ Parameter list (sorted by name, as PX4's ``param_for_used_index`` walks them):
   ``offboard_loss_failsafe_mode``), ``COM_DISARM_LAND`` (s), ``COM_DISARM_PRFLT`` (s).
 * land detector (``land_detector``): ``LNDMC_Z_VEL_MAX``, ``LNDMC_XY_VEL_MAX``,
   ``LNDMC_ROT_MAX`` (deg/s), ``LNDMC_LOW_T_THR``.
-* system: ``MAV_SYS_ID``, ``MAV_TYPE``, ``SYS_FAILURE_EN`` (enables
+* system: ``MAV_SYS_ID``, ``MAV_COMP_ID``, ``MAV_TYPE``, ``SYS_FAILURE_EN`` (enables
   ``MAV_CMD_INJECT_FAILURE``, as PX4).
+* Return (navigator): ``RTL_RETURN_ALT``, ``RTL_DESCEND_ALT``, ``RTL_LAND_DELAY``,
+  ``RTL_MIN_DIST``, ``RTL_CONE_ANG``, ``RTL_TYPE`` (0 only), ``NAV_ACC_RAD``, ``NAV_MC_ALT_RAD``.
+* what ground stations read on connect, with PX4 SITL SIH's values, reported and not acted
+  on: ``SYS_AUTOSTART`` (10040), ``SYS_AUTOCONFIG``, ``SYS_HITL``, ``SYS_HAS_*``, ``BAT1_*``,
+  ``BAT_*_THR``, ``COM_LOW_BAT_ACT``, ``CAL_{ACC,GYRO,MAG,BARO}0_ID``, ``RC_MAP_*``,
+  ``COM_FLTMODE1..6``, ``COM_RC_IN_MODE``, ``COM_RC_LOSS_T``, ``COM_DL_LOSS_T``,
+  ``NAV_DLL_ACT``, ``GF_ACTION``, ``GF_MAX_HOR_DIST``, ``GF_MAX_VER_DIST``. ``_HASH_CHECK``
+  (not a parameter: the CRC of all values, sent first in a list, read-only).
 * the mock's own ``SIM_*``: ``SIM_SAT`` (usable fraction of T_max, the thesis's 0.7 / 1.0),
   ``SIM_RATE_INT`` (rate-controller integrator: 0 = PX4 anti-windup, 1 = ANT-X clamp),
   ``SIM_NOISE`` (telemetry noise on/off), ``SIM_WIND_N/E/D`` (m/s), ``SIM_FORCE_N/E/D``
@@ -272,6 +280,58 @@ def default_param_defs(airframe=None, *, saturation: float | None = None,
         _F("LNDMC_ROT_MAX", 20.0, "land detector: largest body rate on the ground, deg/s"),
         _F("LNDMC_LOW_T_THR", 0.3, "land detector: low-thrust threshold, fraction of hover above MPC_THR_MIN"),
         _I("MAV_SYS_ID", sysid, "MAVLink system id"),
+        _I("MAV_COMP_ID", 1, "MAVLink component id"),
+        # Return (navigator rtl_params.c; PX4 SITL's values: rc.mc_defaults sets 30 / 10)
+        _F("RTL_RETURN_ALT", 30.0, "Return: climb to at least this altitude above home before returning, m"),
+        _F("RTL_DESCEND_ALT", 10.0, "Return: descend to this altitude above home at the return position, m"),
+        _F("RTL_LAND_DELAY", 0.0, "Return: wait this long at RTL_DESCEND_ALT before landing, s "
+                                  "(< 0: stay there)"),
+        _F("RTL_MIN_DIST", 10.0, "Return: horizontal distance from home within which the return "
+                                 "altitude is lowered toward the current altitude (RTL_CONE_ANG), m"),
+        _I("RTL_TYPE", 0, "Return type: 0 home via the direct path (the only one the mock flies)"),
+        _I("RTL_CONE_ANG", 45, "Return: half angle of the cone above home that sets the return "
+                               "altitude near home, deg (0: always RTL_RETURN_ALT)"),
+        _F("NAV_ACC_RAD", 2.0, "navigator acceptance radius (horizontal), m"),
+        _F("NAV_MC_ALT_RAD", 0.8, "navigator acceptance altitude radius (multicopter), m"),
+        # read by ground stations (QGroundControl's setup pages), PX4 SITL SIH's values; the
+        # mock reports them and does not act on them
+        _I("SYS_AUTOSTART", 10040, "airframe id (10040: SIH quadrotor X, as PX4 SITL sihsim_quadx); "
+                                   "shown, not used by the mock"),
+        _I("SYS_AUTOCONFIG", 0, "reset parameters on boot (0 keep); not used by the mock"),
+        _I("SYS_HITL", 0, "hardware-in-the-loop (0 off)"),
+        _I("SYS_HAS_GPS", 1, "GPS expected (1)"),
+        _I("SYS_HAS_MAG", 1, "magnetometers expected (1)"),
+        _I("SYS_HAS_BARO", 1, "barometer expected (1)"),
+        _I("BAT1_N_CELLS", 4, "battery 1 cells in series (the mock's battery is a 4S LiPo)"),
+        _F("BAT1_V_CHARGED", 4.05, "battery 1 full cell voltage, V (shown; the mock's model spans 3.6-4.2)"),
+        _F("BAT1_V_EMPTY", 3.6, "battery 1 empty cell voltage, V"),
+        _F("BAT1_CAPACITY", -1.0, "battery 1 capacity, mAh (-1: unknown)"),
+        _I("BAT1_SOURCE", 0, "battery 1 monitoring source (0 power module)"),
+        _F("BAT1_R_INTERNAL", -1.0, "battery 1 internal resistance, Ohm (-1: estimated)"),
+        _F("BAT_LOW_THR", 0.15, "low battery threshold, fraction (shown; the mock never goes below 50 %)"),
+        _F("BAT_CRIT_THR", 0.07, "critical battery threshold, fraction"),
+        _F("BAT_EMERGEN_THR", 0.05, "emergency battery threshold, fraction"),
+        _I("COM_LOW_BAT_ACT", 3, "low battery action (3 Return at critical, Land at emergency); "
+                                 "never triggered on the mock"),
+        _I("CAL_ACC0_ID", 1310988, "accelerometer 0 device id (calibrated, as PX4 SITL's)"),
+        _I("CAL_GYRO0_ID", 1310988, "gyro 0 device id (calibrated, as PX4 SITL's)"),
+        _I("CAL_MAG0_ID", 197388, "magnetometer 0 device id (calibrated, as PX4 SITL's)"),
+        _I("CAL_BARO0_ID", 6620172, "barometer 0 device id (as PX4 SITL's)"),
+        _I("RC_MAP_ROLL", 0, "RC channel of roll (0: none; the mock has no RC)"),
+        _I("RC_MAP_PITCH", 0, "RC channel of pitch (0: none)"),
+        _I("RC_MAP_YAW", 0, "RC channel of yaw (0: none)"),
+        _I("RC_MAP_THROTTLE", 0, "RC channel of throttle (0: none)"),
+        _I("RC_MAP_FLTMODE", 0, "RC channel of the flight-mode switch (0: none)"),
+        _I("RC_MAP_KILL_SW", 0, "RC channel of the kill switch (0: none)"),
+        _I("RC_MAP_ARM_SW", 0, "RC channel of the arm switch (0: none)"),
+        *[_I(f"COM_FLTMODE{i}", -1, f"flight mode of switch position {i} (-1: unassigned)") for i in range(1, 7)],
+        _I("COM_RC_IN_MODE", 1, "manual control input: 1 MAVLink (joystick) only, as PX4 SITL"),
+        _F("COM_RC_LOSS_T", 0.5, "RC loss timeout, s (no RC on the mock)"),
+        _I("COM_DL_LOSS_T", 10, "data link loss timeout, s (NAV_DLL_ACT 0: no action)"),
+        _I("NAV_DLL_ACT", 0, "data link loss action (0 disabled: the only one the mock has)"),
+        _I("GF_ACTION", 2, "geofence breach action (the mock has no geofence: GF_MAX_* 0 = none)"),
+        _F("GF_MAX_HOR_DIST", 0.0, "geofence largest horizontal distance from home, m (0: none)"),
+        _F("GF_MAX_VER_DIST", 0.0, "geofence largest height above home, m (0: none)"),
         _I("MAV_TYPE", 2, "MAVLink vehicle type (2: quadrotor)"),
         _I("SYS_FAILURE_EN", 0, "enable MAV_CMD_INJECT_FAILURE (1)"),
         _F("SIM_SAT", sat, "mock: usable fraction of the rotor's largest thrust, (0, 1]"),

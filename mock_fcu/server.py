@@ -1585,9 +1585,17 @@ class MockFCU:
         for l in self.links:
             l.send(self._param_value(l, name))
 
+    def _hash_check_value(self):
+        """``_HASH_CHECK`` as PX4 sends it: UINT32, param_index -1 (65535 on the wire)."""
+        return _BytewiseParamValue(struct.pack("<I", self.params.hash()), b"_HASH_CHECK",
+                                   MAV_PARAM_TYPE_UINT32, len(self.params), 65535)
+
     def _on_param_request_list(self, link, msg) -> None:
+        """The hash first (QGroundControl compares it with its cache), then every parameter
+        in index order (PX4 ``MavlinkParametersManager::send_params``)."""
         if not self._for_us(msg.target_system, msg.target_component):
             return
+        link.send(self._hash_check_value())
         for name in self.params.names:
             link.send(self._param_value(link, name))
 
@@ -1604,9 +1612,7 @@ class MockFCU:
         else:
             name = msg.param_id
             if name == "_HASH_CHECK":
-                h = self.params.hash()
-                link.send(_BytewiseParamValue(struct.pack("<I", h), b"_HASH_CHECK", MAV_PARAM_TYPE_UINT32,
-                                              len(self.params), 65535))
+                link.send(self._hash_check_value())
                 return
             if name not in self.params:
                 self.statustext(mavlink.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")

@@ -258,6 +258,9 @@ def test_parameter_list_count_names_types(idle):
         m = c.recv(["PARAM_VALUE"], timeout=2)
         if m is None:
             break
+        if m.param_id == "_HASH_CHECK":  # first, as PX4 sends it (index 65535, not counted)
+            assert not got and m.param_index == 65535 and m.param_type == 5
+            continue
         got[m.param_index] = m
         if len(got) == m.param_count:
             break

@@ -15,8 +15,8 @@ import pytest
 
 from _px4 import px4_dir, px4_instance, px4_tier, start_px4  # noqa: F401  (fixtures)
 from _px4 import SKIP_REASON, px4_build_dir
-from test_third_party import (PX4_CAPABILITIES, Peer, check_param_types, script_capabilities,
-                              script_fence_upload, script_param_types)
+from test_third_party import (PX4_CAPABILITIES, Peer, check_param_list, check_param_types, script_capabilities,
+                              script_fence_upload, script_param_list, script_param_types)
 
 
 @pytest.fixture(scope="module")
@@ -48,3 +48,11 @@ def test_px4_capabilities_and_fence_upload(px4_idle):
     _, peer = px4_idle
     assert script_capabilities(peer) == PX4_CAPABILITIES
     assert script_fence_upload(peer) == -100  # PX4 stores fences: it asks for item 0
+
+
+@px4_tier
+def test_px4_parameters_clients_read_on_connect(px4_idle):
+    _, peer = px4_idle
+    out = script_param_list(peer)
+    check_param_list(out)
+    assert out["count"] > 800

@@ -21,6 +21,9 @@ Seen on genuine PX4 SITL (instance 9, 2026-12-20):
   FLIGHT_TERMINATION, MAVLINK2, MISSION_FENCE, MISSION_RALLY (not SET_POSITION_TARGET_GLOBAL_INT,
   which PX4 takes all the same). The mock announces the subset it serves (no FTP, no fence,
   no rally) plus SET_ACTUATOR_TARGET (1024: it takes torque setpoints, as PX4 <= 1.13): 0x2cdf.
+- PARAM_REQUEST_LIST: the first PARAM_VALUE is ``_HASH_CHECK`` (UINT32, param_index 65535),
+  then the parameters (884 in this build). The parameters MAVSDK's Action and QGroundControl's
+  setup pages read (:data:`CONNECT_PARAMS`) with PX4 SITL's types and values.
 """
 
 from __future__ import annotations
@@ -72,11 +75,12 @@ class Peer:
             pass
 
     def read_param(self, name: str, timeout: float = 3.0):
+        """PARAM_VALUE of ``name`` (3 tries), None on PARAM_ERROR or silence."""
         for _ in range(3):
             self.conn.mav.param_request_read_send(self.sysid, 1, name.encode(), -1)
-            got = self.collect_until(timeout / 3, "PARAM_VALUE", lambda m: m.param_id == name)
+            got = self.collect_until(timeout / 3, ["PARAM_VALUE", "PARAM_ERROR"], lambda m: m.param_id == name)
             if got is not None:
-                return got
+                return got if got.get_type() == "PARAM_VALUE" else None
         return None
 
     def collect_until(self, seconds: float, types, cond):
@@ -128,6 +132,10 @@ def script_param_types(peer: Peer) -> dict:
                                  MAV.MAV_PARAM_TYPE_INT32)
     m = peer.collect_until(2.0, "PARAM_VALUE", lambda m: m.param_id == "COM_OBL_RC_ACT")
     out["right_type"] = None if m is None else (m.param_type, as_int32(m.param_value))
+    peer.conn.mav.param_set_send(peer.sysid, 1, b"COM_OBL_RC_ACT", struct.unpack("<f", struct.pack("<i", before_obl))[0],
+                                 MAV.MAV_PARAM_TYPE_INT32)  # as it was
+    m = peer.collect_until(2.0, "PARAM_VALUE", lambda m: m.param_id == "COM_OBL_RC_ACT")
+    assert m is not None and as_int32(m.param_value) == before_obl
     return out
 
 
@@ -173,6 +181,71 @@ def script_fence_upload(peer: Peer) -> int:
     return -100 - int(m.seq)
 
 
+#: name -> (MAV_PARAM_TYPE, value) as genuine PX4 SITL SIH (10040_sihsim_quadx) lists them: what
+#: MAVSDK's Action (takeoff / RTL altitude, maximum speed) and QGroundControl's setup pages
+#: (airframe, sensors, radio, flight modes, power, safety) read on connect.
+CONNECT_PARAMS = {
+    "MIS_TAKEOFF_ALT": (9, 2.5), "RTL_RETURN_ALT": (9, 30.0), "RTL_DESCEND_ALT": (9, 10.0),
+    "RTL_LAND_DELAY": (9, 0.0), "RTL_MIN_DIST": (9, 10.0), "RTL_TYPE": (6, 0), "RTL_CONE_ANG": (6, 45),
+    "MPC_XY_CRUISE": (9, 5.0), "MPC_LAND_SPEED": (9, 0.7), "MPC_TKO_SPEED": (9, 1.5),
+    "SYS_AUTOSTART": (6, 10040), "SYS_AUTOCONFIG": (6, 0), "SYS_HITL": (6, 0),
+    "SYS_HAS_GPS": (6, 1), "SYS_HAS_MAG": (6, 1), "SYS_HAS_BARO": (6, 1), "MAV_TYPE": (6, 2),
+    "MAV_COMP_ID": (6, 1),
+    "BAT1_N_CELLS": (6, 4), "BAT1_V_CHARGED": (9, 4.05), "BAT1_V_EMPTY": (9, 3.6),
+    "BAT1_CAPACITY": (9, -1.0), "BAT1_SOURCE": (6, 0), "BAT1_R_INTERNAL": (9, -1.0),
+    "BAT_LOW_THR": (9, 0.15), "BAT_CRIT_THR": (9, 0.07), "BAT_EMERGEN_THR": (9, 0.05),
+    "CAL_ACC0_ID": (6, 1310988), "CAL_GYRO0_ID": (6, 1310988), "CAL_MAG0_ID": (6, 197388),
+    "CAL_BARO0_ID": (6, 6620172),
+    "RC_MAP_ROLL": (6, 0), "RC_MAP_PITCH": (6, 0), "RC_MAP_YAW": (6, 0), "RC_MAP_THROTTLE": (6, 0),
+    "RC_MAP_FLTMODE": (6, 0), "RC_MAP_KILL_SW": (6, 0), "RC_MAP_ARM_SW": (6, 0),
+    "COM_FLTMODE1": (6, -1), "COM_FLTMODE6": (6, -1), "COM_RC_IN_MODE": (6, 1),
+    "COM_RC_LOSS_T": (9, 0.5), "COM_DL_LOSS_T": (6, 10), "NAV_DLL_ACT": (6, 0), "NAV_RCL_ACT": (6, 2),
+    "COM_LOW_BAT_ACT": (6, 3), "COM_OBL_RC_ACT": (6, 0), "COM_OF_LOSS_T": (9, 1.0),
+    "COM_DISARM_LAND": (9, 2.0), "GF_ACTION": (6, 2), "GF_MAX_HOR_DIST": (9, 0.0),
+    "GF_MAX_VER_DIST": (9, 0.0), "NAV_ACC_RAD": (9, 2.0), "NAV_MC_ALT_RAD": (9, 0.8),
+}
+
+
+def script_param_list(peer: Peer, quiet: float = 3.0) -> dict:
+    """PARAM_REQUEST_LIST as QGroundControl does on connect, then a PARAM_REQUEST_READ of each
+    :data:`CONNECT_PARAMS` name the burst lost (UDP). Returns the first PARAM_VALUE's
+    (name, type, index), the count, and name -> (type, value) of the names asked for."""
+    peer.drain()
+    peer.conn.mav.param_request_list_send(peer.sysid, 1)
+    first, count, got = None, None, {}
+    last = time.monotonic()
+    while time.monotonic() - last < quiet:
+        m = peer.conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.2)
+        if m is None or m.get_srcSystem() != peer.sysid:
+            continue
+        last = time.monotonic()
+        if first is None:
+            first = (m.param_id, m.param_type, m.param_index)
+        if m.param_id != "_HASH_CHECK":
+            count = m.param_count
+        got[m.param_id] = m
+        if count is not None and len(got) >= count + 1:
+            break
+    for name in CONNECT_PARAMS:
+        if name not in got:
+            m = peer.read_param(name)
+            if m is not None:
+                got[name] = m
+    vals = {n: (m.param_type, as_int32(m.param_value) if m.param_type == 6 else m.param_value)
+            for n, m in got.items() if n in CONNECT_PARAMS}
+    return {"first": first, "count": count, "n": len(got), "params": vals}
+
+
+def check_param_list(out: dict) -> None:
+    assert out["first"] == ("_HASH_CHECK", MAV.MAV_PARAM_TYPE_UINT32, 65535)
+    missing = sorted(set(CONNECT_PARAMS) - set(out["params"]))
+    assert not missing, f"not listed: {missing}"
+    for name, (t, v) in CONNECT_PARAMS.items():
+        gt, gv = out["params"][name]
+        assert gt == t, (name, gt, t)
+        assert (gv == v) if t == 6 else (gv == pytest.approx(v, rel=1e-6, abs=1e-9)), (name, gv, v)
+
+
 # ------------------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def idle_mock():
@@ -204,3 +277,13 @@ def test_capabilities_announce_only_what_the_mock_serves(idle_mock):
                                         | MAV.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
     assert caps & MAV.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
     assert script_fence_upload(peer) == MAV.MAV_MISSION_UNSUPPORTED
+
+
+def test_parameters_clients_read_on_connect_as_px4(idle_mock):
+    """Issue 14 (1, 7): MAVSDK's takeoff_and_land failed with PARAMETER_ERROR (no RTL_RETURN_ALT);
+    QGroundControl's setup pages read SYS_AUTOSTART, BAT*, CAL_*, RC_MAP_*, COM_FLTMODE*; the
+    list starts with _HASH_CHECK as PX4's does."""
+    _, peer = idle_mock
+    out = script_param_list(peer, quiet=1.0)
+    check_param_list(out)
+    assert out["n"] == out["count"] + 1  # every parameter and the hash, nothing lost locally
