@@ -175,8 +175,8 @@ async def test_a_second_do_set_mode_ack_does_not_confirm_the_next_mode_change():
     assert "set mode HOLD" in str(exc.value)
     modes = [c for c in vehicle.commands if c[1] == mavlink2.MAV_CMD_DO_SET_MODE]
     assert len(modes) == 2  # one try each: nothing timed out
-    # the OFFBOARD request's second ack was taken as owed, not by HOLD
-    assert link.stats.late_acks == 1 and link.stats.stray_acks == 0
+    # the OFFBOARD request's second ack was taken as owed, not by HOLD; HOLD's is its verdict
+    assert link.stats.second_acks == 2 and link.stats.late_acks == 0 and link.stats.stray_acks == 0
     assert any("set mode HOLD: TEMPORARILY_REJECTED (second ack)" in t for _, t in link.ack_log)
 
 
@@ -198,7 +198,7 @@ async def test_a_refused_mode_change_on_a_double_acking_px4_is_reported_refused(
         vehicle.close()
     assert exc.value.result == _TEMPORARILY_REJECTED
     assert took < 0.2, took
-    assert link.stats.late_acks == 1  # OFFBOARD's second ack, before anything was known
+    assert link.stats.second_acks == 3 and link.stats.late_acks == link.stats.stray_acks == 0
 
 
 @pytest.mark.parametrize("transport", ["pymavlink"])
@@ -229,3 +229,66 @@ async def test_stream_setup_over_a_slow_link_reports_each_messages_own_answer(tr
     assert link.stream_report["VIBRATION"] == "FAILED"
     assert all(link.stream_report[n] == "ACCEPTED" for n in ("ATTITUDE", "HIGHRES_IMU", "GPS_RAW_INT"))
     assert took < 12.0
+
+
+# ------------------------------------------------------------------ genuine PX4 SITL
+from _px4 import px4_dir, px4_instance, px4_tier, start_px4  # noqa: E402,F401 (fixtures)
+
+#: what the flight runner asks for in preflight at 250 Hz (FlightRunner._preflight)
+_RUNNER_STREAMS = {**{n: 0.0 for n in ("ATTITUDE", "HIGHRES_IMU", "GLOBAL_POSITION_INT", "ODOMETRY", "VFR_HUD",
+                                       "ALTITUDE", "ATTITUDE_TARGET", "TIMESYNC", "GPS_RAW_INT")},
+                   "ATTITUDE_QUATERNION": 250.0, "LOCAL_POSITION_NED": 250.0,
+                   "SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 10.0, "ACTUATOR_OUTPUT_STATUS": 250.0}
+
+
+@px4_tier
+async def test_px4_sitl_answers_each_stream_request_once_and_each_mode_change_twice(px4_dir, px4_instance, tmp_path):
+    """Genuine PX4 SITL: every SET_MESSAGE_INTERVAL of the runner's set-up gets one ack, in
+    its own try (nothing late, nothing stray); each DO_SET_MODE gets two (mavlink_receiver's
+    ACCEPTED, then the commander's verdict): the first mode change's second ack is taken as
+    owed, and from then on a mode the commander refuses (main mode 99: "Unsupported main
+    mode") is reported TEMPORARILY_REJECTED although its first ack says ACCEPTED."""
+    with start_px4(px4_dir, px4_instance, tmp_path) as px4:
+        link = make_transport("pymavlink", px4.url, target_system=px4.target_system)
+        acks = []  # (monotonic time, command, result) of every COMMAND_ACK the link got
+        on_ack = link._handlers[mavlink2.MAVLINK_MSG_ID_COMMAND_ACK]
+
+        def record(m, t_rx):
+            acks.append((time.monotonic(), int(m.command), int(m.result)))
+            on_ack(m, t_rx)
+
+        link._handlers[mavlink2.MAVLINK_MSG_ID_COMMAND_ACK] = record
+        try:
+            await link.connect(30.0)
+            t0 = time.monotonic()
+            accepted = await link.request_streams(dict(_RUNNER_STREAMS))
+            t_streams = time.monotonic() - t0
+            n_set = sum(1 for a in acks if a[1] == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL)
+            modes = []
+            for mode in (Mode.HOLD, Mode.OFFBOARD, Mode.HOLD):
+                t1 = time.monotonic()
+                await link.set_mode(mode)
+                modes.append(time.monotonic() - t1)
+                await asyncio.sleep(0.1)
+            unsupported = await link.command_long(mavlink2.MAV_CMD_DO_SET_MODE, (1.0, 99.0, 0.0), "set mode 99")
+            await asyncio.sleep(0.3)
+        finally:
+            await link.close()
+    mode_acks = [a for a in acks if a[1] == mavlink2.MAV_CMD_DO_SET_MODE]
+    gaps = [round((b[0] - a[0]) * 1e3, 1) for a, b in zip(mode_acks[::2], mode_acks[1::2])]
+    print(f"\nstreams: {t_streams:.3f} s, {n_set} SET_MESSAGE_INTERVAL acks for {len(_RUNNER_STREAMS)} requests, "
+          f"{link.stats.command_retries} retries; {link.stream_report_text()}")
+    print(f"mode changes {[round(x * 1e3, 1) for x in modes]} ms; DO_SET_MODE acks "
+          f"{[(round((a[0] - t0), 3), a[2]) for a in mode_acks]}; pairs {gaps} ms apart; 99 -> {unsupported}")
+    print(f"late {link.stats.late_acks}, second {link.stats.second_acks}, stray {link.stats.stray_acks}")
+    for t, text in link.ack_log:
+        print(f"  {t - t0:7.3f} {text}")
+    assert n_set == len(_RUNNER_STREAMS) and link.stats.command_retries == 0
+    assert all(accepted[n] for n in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "SYS_STATUS",
+                                     "EXTENDED_SYS_STATE", "ACTUATOR_OUTPUT_STATUS")), accepted
+    assert len(mode_acks) == 8  # two per DO_SET_MODE
+    assert [a[2] for a in mode_acks[-2:]] == [_ACCEPTED, _TEMPORARILY_REJECTED]
+    assert unsupported == _TEMPORARILY_REJECTED
+    assert link.stats.second_acks == 4 and link.stats.late_acks == link.stats.stray_acks == 0
+    # once known, the verdict is waited for, and it came within a few ms (not the 0.2 s window)
+    assert max(modes[1:]) < 0.1, modes

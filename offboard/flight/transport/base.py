@@ -294,8 +294,9 @@ class LinkStats:
     tx_commands: int = 0
     command_retries: int = 0
     rx_acks: int = 0  # COMMAND_ACKs that answered a command waiting for one (pymavlink only: MAVSDK matches its own)
-    late_acks: int = 0  # COMMAND_ACKs owed to a request that had already ended (a late or second ack): not
-    #                     taken for the next request of the same command
+    late_acks: int = 0  # COMMAND_ACKs of a try that had timed out, come after its request ended: not taken
+    #                     for the next request of the same command
+    second_acks: int = 0  # second COMMAND_ACKs of one request (PX4 answers DO_SET_MODE twice)
     stray_acks: int = 0  # COMMAND_ACKs no request waited for and none owed
 
 

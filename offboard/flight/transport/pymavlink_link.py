@@ -173,22 +173,31 @@ class _AckChannel:
         (``time.monotonic()`` s). Such an ack is the finished request's, never the next one's.
     duplicates : bool
         The vehicle was seen to answer one request of this command twice.
-    last_final : float
-        ``time.monotonic()`` of the last final ack that answered a request.
+    label : str
+        The request in progress (or the last one).
+    last_final, last_label, last_result
+        ``time.monotonic()``, request and MAV_RESULT of the last final ack that answered a request.
+    second, second_fut
+        The second ack's result of the last request (None before it came), and the future a
+        request waiting for it (:meth:`PymavlinkLink._request`) is woken by.
     drained : future or None
         Set when ``owed`` empties (wakes a request waiting in :meth:`PymavlinkLink._settle`).
     """
 
-    __slots__ = ("lock", "waiters", "owed", "duplicates", "last_final", "last_label", "last_result", "drained")
+    __slots__ = ("lock", "waiters", "owed", "duplicates", "label", "last_final", "last_label", "last_result",
+                 "second", "second_fut", "drained")
 
     def __init__(self) -> None:
         self.lock = asyncio.Lock()
         self.waiters: collections.deque = collections.deque()
         self.owed: collections.deque = collections.deque()
         self.duplicates = False
+        self.label = ""
         self.last_final = -math.inf
         self.last_label = ""
         self.last_result = -1
+        self.second = None
+        self.second_fut = None
         self.drained = None
 
     def expire(self, now: float) -> None:
@@ -543,17 +552,16 @@ class PymavlinkLink(Transport):
             finally:
                 ch.drained = None
 
-    def _owe(self, ch: _AckChannel, label: str, sent: list, answered: bool, dup_seen: bool,
-             stream: str | None, command: int) -> None:
-        """After a request: the acks its tries may still get become owed (see :class:`_AckChannel`)."""
-        now = time.monotonic()
+    def _owe(self, ch: _AckChannel, label: str, sent: list, answered: bool, stream: str | None,
+             command: int) -> None:
+        """After a request: the acks its unanswered tries may still get become owed (see
+        :class:`_AckChannel`; the second ack of the answered try is owed by :meth:`_on_command_ack`
+        as the first comes, since both may come in one read)."""
         if sent:
             per_try = 2 if self._expects_duplicate(ch, command) else 1
             n = (len(sent) - (1 if answered else 0)) * per_try
             expiry = sent[-1] + self.late_ack_window
             ch.owed.extend((expiry, label, "try", stream) for _ in range(n))
-        if answered and not dup_seen and self._expects_duplicate(ch, command):
-            ch.owed.append((now + DUPLICATE_ACK_WINDOW, label, "dup", stream))
 
     async def command_long(self, command: int, params: Sequence[float] = (), name: str = "",
                            timeout: float = COMMAND_TIMEOUT, retries: int = COMMAND_RETRIES,
@@ -578,7 +586,7 @@ class PymavlinkLink(Transport):
           answer (each try that timed out), and the second ack of a vehicle that answers twice
           (PX4's DO_SET_MODE, ``DUPLICATE_ACK_WINDOW``; any command the vehicle was seen
           answering twice). The next request of that id first waits until every owed ack came
-          (each is the earlier request's: ``stats.late_acks``, ``ack_log``) or its window
+          (each is the earlier request's: ``stats.late_acks`` / ``second_acks``, ``ack_log``) or its window
           passed (:attr:`late_ack_window`, from the longest answer time seen), so that every
           ack it then gets is its own. This costs time only after a timeout or a double ack;
           the hot path (setpoints, state) is untouched. An ack no request waits for and none is
@@ -619,6 +627,8 @@ class PymavlinkLink(Transport):
         queue.append(fut)
         sent: list[float] = []
         answered = dup_seen = heard = False
+        ch.label = name
+        ch.second = None
         try:
             for attempt in range(retries):
                 if attempt:
@@ -655,23 +665,20 @@ class PymavlinkLink(Transport):
                     result = int(ack.result)
                     if result == _MAV_RESULT_ACCEPTED and ch.duplicates:
                         # this vehicle answers twice: the second ack is the verdict (PX4's commander)
-                        if fut in queue:
-                            queue.remove(fut)
-                        fut = loop.create_future()
-                        queue.appendleft(fut)
-                        expiry = loop.call_later(DUPLICATE_ACK_WINDOW, _expire, fut)
-                        try:
-                            second = await fut
+                        if ch.second is None:
+                            sf = ch.second_fut = loop.create_future()
+                            expiry = loop.call_later(DUPLICATE_ACK_WINDOW, _expire, sf)
+                            try:
+                                await sf
+                            except _AckTimeout:
+                                pass
+                            finally:
+                                expiry.cancel()
+                                ch.second_fut = None
+                        if ch.second is not None:
                             dup_seen = True
-                            if int(second.result) != _MAV_RESULT_IN_PROGRESS:
-                                result = int(second.result)
-                        except _AckTimeout:
-                            pass
-                        finally:
-                            expiry.cancel()
-                    ch.last_final = time.monotonic()
-                    ch.last_label = name
-                    ch.last_result = result
+                            if ch.second != _MAV_RESULT_IN_PROGRESS:
+                                result = ch.second
                     self._note_ack(f"{name}: {MAV_RESULT_NAMES.get(result, result)}"
                                    + (f" after {attempt + 1} tries" if attempt else "")
                                    + (" (second ack)" if dup_seen else ""))
@@ -681,7 +688,7 @@ class PymavlinkLink(Transport):
         finally:
             if fut in queue:
                 queue.remove(fut)
-            self._owe(ch, name, sent, answered, dup_seen, stream, command)
+            self._owe(ch, name, sent, answered, stream, command)
 
     async def _command_ok(self, command: int, params: Sequence[float], name: str) -> None:
         result = await self.command_long(command, params, name)
@@ -763,6 +770,8 @@ class PymavlinkLink(Transport):
             if not self._expects_duplicate(ch, _MAV_CMD_SET_MESSAGE_INTERVAL) and len(names) > 1:
                 futs = [loop.create_future() for _ in names]
                 ch.waiters.extend(futs)
+                label = "SET_MESSAGE_INTERVAL " + " + ".join(names)
+                ch.label = label
                 t_sent = time.monotonic()
                 try:
                     for mid, interval in params:
@@ -782,13 +791,9 @@ class PymavlinkLink(Transport):
                 if got:
                     self._note_latency(time.monotonic() - t_sent, exact=True)
                 missing = len(names) - len(got)
-                label = "SET_MESSAGE_INTERVAL " + " + ".join(names)
                 if missing:
                     expiry = t_sent + self.late_ack_window
                     ch.owed.extend((expiry, label, "try", None) for _ in range(missing))
-                else:
-                    ch.last_final = time.monotonic()
-                    ch.last_label, ch.last_result = label, got[-1]
                 if not missing and len(set(got)) == 1:
                     results = {n: got[0] for n in names}
                     self._note_ack(f"{label}: {MAV_RESULT_NAMES.get(got[0], got[0])} each")
@@ -1069,9 +1074,17 @@ class PymavlinkLink(Transport):
         ch.expire(now)
         if ch.owed:
             _, label, kind, stream = ch.owed.popleft()
-            stats.late_acks += 1
+            if kind == "dup":
+                stats.second_acks += 1
+            else:
+                stats.late_acks += 1
             if kind == "dup":
                 ch.duplicates = True  # this vehicle answers this command twice
+                if label == ch.last_label:
+                    ch.second = result
+                    sf = ch.second_fut
+                    if sf is not None and not sf.done():
+                        sf.set_result(None)
             if kind == "dup":
                 self._note_ack(f"{label}: second ack {rname}" + (
                     f" (the first said {MAV_RESULT_NAMES.get(ch.last_result, ch.last_result)})"
@@ -1093,15 +1106,20 @@ class PymavlinkLink(Transport):
                 continue
             fut.set_result(m)
             stats.rx_acks += 1
-            if m.result != _MAV_RESULT_IN_PROGRESS:
+            if result != _MAV_RESULT_IN_PROGRESS:
                 q.popleft()
+                ch.last_final, ch.last_label, ch.last_result = now, ch.label, result
+                if self._expects_duplicate(ch, m.command):
+                    # its second ack may come in this same read: owed from now on
+                    ch.owed.append((now + DUPLICATE_ACK_WINDOW, ch.label, "dup", None))
             return
-        stats.stray_acks += 1
         if now - ch.last_final < DUPLICATE_ACK_WINDOW:
+            stats.second_acks += 1
             ch.duplicates = True
             self._note_ack(f"{ch.last_label}: second ack {rname}"
                            f" (the first said {MAV_RESULT_NAMES.get(ch.last_result, ch.last_result)})")
         else:
+            stats.stray_acks += 1
             self._note_ack(f"COMMAND_ACK {m.command} {rname}: no request waiting")
 
     def _on_sys_status(self, m, t_rx: float) -> None:
