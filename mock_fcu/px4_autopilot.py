@@ -629,6 +629,7 @@ class SimulatedPX4:
         self._ob_pos = None
         self._yaw_hold = 0.0
         self._takeoff_target = None
+        self._takeoff_climb = True
         self.steps = 0
         #: physics steps whose rate setpoint, torque or thrust was not finite (replaced as PX4 does)
         self.nonfinite_guards = 0
@@ -822,15 +823,34 @@ class SimulatedPX4:
                 else:
                     self.home = self.geo.to_local(*ev.data)
             elif ev.kind == "takeoff":
-                alt = ev.data
-                if math.isfinite(alt):
-                    self._takeoff_target = self.geo.alt - alt  # NED z of the AMSL altitude
-                else:
-                    self._takeoff_target = self.home[2] - float(self.params["MIS_TAKEOFF_ALT"])
+                self._set_takeoff_target(ev.data)
                 if self.commander.nav_state == NavState.AUTO_TAKEOFF:
                     self._enter_mode(NavState.AUTO_TAKEOFF)
             elif ev.kind == "reposition":
                 self._reposition(*ev.data)
+
+    def _set_takeoff_target(self, alt_amsl: float, quiet: bool = False) -> None:
+        """The takeoff altitude of MAV_CMD_NAV_TAKEOFF, as PX4's ``Takeoff::set_takeoff_position``
+        (``src/modules/navigator/takeoff.cpp``): param7 is AMSL; NaN takes ``MIS_TAKEOFF_ALT``
+        above the current altitude ("Using default takeoff altitude"); an altitude below the
+        current one becomes the current one ("Already higher than takeoff altitude"): PX4 main
+        does not clamp it to MIS_TAKEOFF_ALT, so the vehicle stays on the ground in Takeoff
+        (``mission_block.cpp``: a takeoff is not reached while landed) until COM_DISARM_PRFLT
+        disarms it, as seen on PX4 SITL (there the texts are events, not STATUSTEXT)."""
+        z = float(self.mr.state.p[2])
+        if math.isfinite(alt_amsl):
+            target = self.geo.alt - alt_amsl  # NED z of the AMSL altitude
+        else:
+            mis = float(self.params["MIS_TAKEOFF_ALT"])
+            target = z - mis
+            if not quiet:
+                self.commander.notify(6, f"Using default takeoff altitude: {mis:.1f} m")
+        if target > z:
+            target = z
+            if not quiet:
+                self.commander.notify(2, "Already higher than takeoff altitude")
+        self._takeoff_target = target
+        self._takeoff_climb = target < z - 1e-3
 
     def _enter_mode(self, nav: NavState, old: NavState | None = None) -> None:
         """Set the controllers up for a new navigation state (PX4 flight-task activation).
@@ -856,7 +876,7 @@ class SimulatedPX4:
         self._ref.reset(st.p, st.v)
         if nav == NavState.AUTO_TAKEOFF:
             if self._takeoff_target is None:
-                self._takeoff_target = self.home[2] - float(self.params["MIS_TAKEOFF_ALT"])
+                self._set_takeoff_target(math.nan, quiet=True)  # the command's event follows
             self._ref.target = [float(st.p[0]), float(st.p[1]), min(self._takeoff_target, float(st.p[2]))]
 
     def _reposition(self, lat: float, lon: float, alt: float, yaw_deg: float, speed: float) -> None:
@@ -893,8 +913,8 @@ class SimulatedPX4:
                                              self._in_descend, self._climb_rate_control())
         cmd.update(t, landed, maybe)
         self._handle_events()
-        if cmd.nav_state == NavState.AUTO_TAKEOFF and cmd.armed and self._ref.reached() \
-                and abs(mr.position[2] - self._ref.target[2]) < 0.8:  # NAV_MC_ALT_RAD
+        if cmd.nav_state == NavState.AUTO_TAKEOFF and cmd.armed and not landed and self._ref.reached() \
+                and abs(mr.position[2] - self._ref.target[2]) < 0.8:  # NAV_MC_ALT_RAD; never while landed
             cmd.takeoff_complete(t)
             self._handle_events()
         self._landed_any = maybe or landed
@@ -1022,7 +1042,7 @@ class SimulatedPX4:
                 self._rate_sp = self._attitude(q, self._q_sp)
             return
         ref = self._ref
-        want_takeoff = nav == NavState.AUTO_TAKEOFF
+        want_takeoff = nav == NavState.AUTO_TAKEOFF and self._takeoff_climb
         if (landed or maybe) and not want_takeoff:
             # PX4 idles on the ground (and sets zero thrust when maybe_landed)
             ref.reset(st.p)

@@ -381,7 +381,9 @@ class Commander:
         if self.armed and not self.can_run(nav, t):
             return False
         self.user_intended = nav
-        if nav not in _PREVENTS_ARMING or nav == NavState.TERMINATION:
+        # UserModeIntention::change: neither a mode that prevents arming nor Takeoff
+        # (isTakeOffIntended) is the mode after a disarm; termination is
+        if (nav not in _PREVENTS_ARMING and nav != NavState.AUTO_TAKEOFF) or nav == NavState.TERMINATION:
             self._after_disarm = nav
         self._resolve(t)
         return True
@@ -613,6 +615,10 @@ class Commander:
     def heartbeat(self) -> tuple[int, int, int]:
         """``(base_mode, custom_mode, system_status)``."""
         return self.base_mode(), self.custom_mode(), self.system_status()
+
+    def notify(self, severity: int, text: str) -> None:
+        """Queue a STATUSTEXT from another part of the autopilot (the navigator's messages)."""
+        self._texts.append((int(severity), str(text)))
 
     def pop_events(self) -> list[Event]:
         ev, self._events = self._events, []

@@ -15,8 +15,9 @@ import pytest
 
 from _px4 import px4_dir, px4_instance, px4_tier, start_px4  # noqa: F401  (fixtures)
 from _px4 import SKIP_REASON, px4_build_dir
-from test_third_party import (PX4_CAPABILITIES, Peer, check_param_list, check_param_types, script_capabilities,
-                              script_fence_upload, script_param_list, script_param_types)
+from test_third_party import (PX4_CAPABILITIES, Peer, check_param_list, check_param_types,
+                              check_takeoff_below_current_altitude, script_capabilities, script_fence_upload,
+                              script_param_list, script_param_types, script_takeoff_below_current_altitude)
 
 
 @pytest.fixture(scope="module")
@@ -32,6 +33,18 @@ def px4_idle(tmp_path_factory):
         try:
             peer.connect()
             assert peer.sysid == px4.target_system
+            yield px4, peer
+        finally:
+            peer.close()
+
+
+@pytest.fixture
+def px4_peer(px4_dir, px4_instance, tmp_path):  # noqa: F811
+    """A fresh PX4 SITL for a script that flies, and a client on its onboard link."""
+    with start_px4(px4_dir, px4_instance, tmp_path) as px4:
+        peer = Peer(px4.api_port, host="0.0.0.0")
+        try:
+            peer.connect()
             yield px4, peer
         finally:
             peer.close()
@@ -56,3 +69,11 @@ def test_px4_parameters_clients_read_on_connect(px4_idle):
     out = script_param_list(peer)
     check_param_list(out)
     assert out["count"] > 800
+
+
+@px4_tier
+def test_px4_takeoff_below_the_current_altitude(px4_peer):
+    _, peer = px4_peer
+    out = script_takeoff_below_current_altitude(peer)
+    print("PX4 takeoff below:", out)
+    check_takeoff_below_current_altitude(out)

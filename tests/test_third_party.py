@@ -24,6 +24,14 @@ Seen on genuine PX4 SITL (instance 9, 2026-12-20):
 - PARAM_REQUEST_LIST: the first PARAM_VALUE is ``_HASH_CHECK`` (UINT32, param_index 65535),
   then the parameters (884 in this build). The parameters MAVSDK's Action and QGroundControl's
   setup pages read (:data:`CONNECT_PARAMS`) with PX4 SITL's types and values.
+- NAV_TAKEOFF with param7 below the current altitude (MAVProxy's ``takeoff 5``: param7 is AMSL,
+  home was 489.4 m): ACCEPTED, the heartbeat shows Takeoff (0x02040000) and stays so on the
+  ground (landed state ON_GROUND), no climb, disarmed by COM_DISARM_PRFLT (10 s: 12.1 s after
+  the arm in the 1 Hz heartbeat), then Hold. PX4 main does *not* clamp to MIS_TAKEOFF_ALT
+  (``takeoff.cpp``: the altitude becomes the current one, "Already higher than takeoff
+  altitude", an event only: no STATUSTEXT on the onboard link; ``mission_block.cpp``: a
+  takeoff is never reached while landed). Takeoff with NaN: MIS_TAKEOFF_ALT, done (Hold) at
+  1.7 m (2.5 - NAV_MC_ALT_RAD 0.8) after about 6 s.
 """
 
 from __future__ import annotations
@@ -246,6 +254,120 @@ def check_param_list(out: dict) -> None:
         assert (gv == v) if t == 6 else (gv == pytest.approx(v, rel=1e-6, abs=1e-9)), (name, gv, v)
 
 
+class Timeline:
+    """What a ground station sees over time, on the vehicle's clock (``time_boot_ms`` of
+    LOCAL_POSITION_NED): mode / armed changes, landed states, STATUSTEXTs, ACKs, positions."""
+
+    def __init__(self, peer: Peer):
+        self.peer = peer
+        self.t = 0.0
+        self.events: list[tuple] = []
+        self.track: list[tuple] = []  # (t, x, y, z, vx, vy, vz)
+        self.hb = None
+        self.landed = None
+        self.gpi = None
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.hb is not None and self.hb.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def mode(self):
+        return None if self.hb is None else self.hb.custom_mode
+
+    def pump(self, seconds: float, until=None) -> bool:
+        """Read for ``seconds`` of wall time, or until ``until(self)``; True if it did."""
+        end = time.monotonic() + seconds
+        conn = self.peer.conn
+        while time.monotonic() < end:
+            m = conn.recv_match(blocking=True, timeout=0.05)
+            if m is None or m.get_srcSystem() != self.peer.sysid or m.get_srcComponent() != 1:
+                continue
+            k = m.get_type()
+            if k == "LOCAL_POSITION_NED":
+                self.t = m.time_boot_ms / 1000.0
+                self.track.append((self.t, m.x, m.y, m.z, m.vx, m.vy, m.vz))
+            elif k == "HEARTBEAT":
+                if self.hb is None or (m.custom_mode, m.base_mode & 128) != (self.hb.custom_mode, self.hb.base_mode & 128):
+                    self.events.append((self.t, "mode", m.custom_mode, bool(m.base_mode & 128)))
+                self.hb = m
+            elif k == "EXTENDED_SYS_STATE":
+                if m.landed_state != self.landed:
+                    self.events.append((self.t, "landed", m.landed_state))
+                self.landed = m.landed_state
+            elif k == "STATUSTEXT":
+                self.events.append((self.t, "text", m.severity, m.text))
+            elif k == "COMMAND_ACK":
+                self.events.append((self.t, "ack", m.command, m.result))
+            elif k == "GLOBAL_POSITION_INT":
+                self.gpi = m
+            if until is not None and self.track and until(self):
+                return True
+        return False
+
+    def command(self, cmd: int, *p: float, timeout: float = 5.0):
+        """COMMAND_LONG, the result of its ACK (None: no answer)."""
+        p = list(p) + [0.0] * (7 - len(p))
+        n0 = len(self.events)
+        self.peer.conn.mav.command_long_send(self.peer.sysid, 1, cmd, 0, *p)
+        self.pump(timeout, lambda s: any(e[1] == "ack" and e[2] == cmd for e in s.events[n0:]))
+        acks = [e for e in self.events[n0:] if e[1] == "ack" and e[2] == cmd]
+        return acks[0][3] if acks else None
+
+    def first(self, kind: str, pred=lambda e: True, after: float = -1.0):
+        """The first event of ``kind`` at or after ``after`` (s) matching ``pred``, or None."""
+        return next((e for e in self.events if e[1] == kind and e[0] >= after and pred(e)), None)
+
+    def z_at(self, t: float) -> float:
+        return min(self.track, key=lambda r: abs(r[0] - t))[3]
+
+
+TAKEOFF_MODE, HOLD_MODE, RTL_MODE, LAND_MODE = 0x02040000, 0x03040000, 0x05040000, 0x06040000
+ON_GROUND, IN_AIR, TAKING_OFF, LANDING = 1, 2, 3, 4
+
+
+def wait_armable(tl: Timeline, timeout: float = 40.0) -> None:
+    """Until SYS_STATUS reports PX4's prearm checks passed (PX4 SITL: a few s after boot)."""
+    conn = tl.peer.conn
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        m = conn.recv_match(type="SYS_STATUS", blocking=True, timeout=0.5)
+        if m is not None and m.onboard_control_sensors_health & MAV.MAV_SYS_STATUS_PREARM_CHECK:
+            tl.pump(0.5)
+            return
+    raise TimeoutError("prearm checks never passed")
+
+
+def script_takeoff_below_current_altitude(peer: Peer) -> dict:
+    """Arm in Hold, MAV_CMD_NAV_TAKEOFF with param7 = 5 m (AMSL, below home: MAVProxy's
+    ``takeoff 5``), watch until disarmed (at most 25 s of wall time)."""
+    tl = Timeline(peer)
+    wait_armable(tl)
+    assert tl.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == MAV.MAV_RESULT_ACCEPTED
+    t_arm = tl.t
+    z0 = tl.track[-1][3]
+    res = tl.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 5.0)
+    tl.pump(25.0, lambda s: s.hb is not None and not s.armed and s.t > t_arm + 1.0)
+    tl.pump(2.5)
+    off = tl.first("mode", lambda e: not e[3], after=t_arm)
+    t_to = tl.first("mode", lambda e: e[2] == TAKEOFF_MODE, after=t_arm)
+    armed_modes = [e[2] for e in tl.events if e[1] == "mode" and e[3] and t_to is not None and e[0] >= t_to[0]]
+    return {"result": res, "armed_modes": armed_modes, "disarm_after": None if off is None else off[0] - t_arm,
+            "mode_after": tl.mode, "landed": {e[2] for e in tl.events if e[1] == "landed" and e[0] >= t_arm},
+            "climb": z0 - min(r[3] for r in tl.track if r[0] >= t_arm),
+            "texts": [e[3] for e in tl.events if e[1] == "text"]}
+
+
+def check_takeoff_below_current_altitude(out: dict) -> None:
+    assert out["result"] == MAV.MAV_RESULT_ACCEPTED
+    assert out["armed_modes"] == [TAKEOFF_MODE]  # and no Hold while armed after it
+    assert out["landed"] <= {ON_GROUND}  # never took off
+    assert out["climb"] < 0.5
+    # COM_DISARM_PRFLT 10 s after the arm, seen in a 1 Hz heartbeat (PX4 SITL: 12.1 s)
+    assert out["disarm_after"] is not None and 9.5 <= out["disarm_after"] <= 14.0
+    assert out["mode_after"] == HOLD_MODE
+
+
 # ------------------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def idle_mock():
@@ -287,3 +409,20 @@ def test_parameters_clients_read_on_connect_as_px4(idle_mock):
     out = script_param_list(peer, quiet=1.0)
     check_param_list(out)
     assert out["n"] == out["count"] + 1  # every parameter and the hash, nothing lost locally
+
+
+def test_takeoff_below_the_current_altitude_stays_in_takeoff_on_the_ground_as_px4():
+    """Issue 14 (4): the mock switched Takeoff -> Hold 7 ms after the command. PX4 stays in
+    Takeoff on the ground until COM_DISARM_PRFLT disarms it, then shows Hold."""
+    port = free_udp_port()
+    peer = Peer(port)
+    try:
+        with running_mock("--speed", "3", api_port=port):
+            peer.connect()
+            out = script_takeoff_below_current_altitude(peer)
+    finally:
+        peer.close()
+    check_takeoff_below_current_altitude(out)
+    # the mock also names the reason, as PX4's log does (an event only on PX4 main)
+    assert out["texts"].count("Already higher than takeoff altitude") == 1
+    assert not any("Using default takeoff altitude" in t for t in out["texts"])
