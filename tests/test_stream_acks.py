@@ -43,7 +43,8 @@ class _PX4Like(asyncio.DatagramProtocol):
     interval_results : dict
         SET_MESSAGE_INTERVAL result per message id (default ACCEPTED).
     mode_verdicts : dict
-        DO_SET_MODE: the commander's result per (main, sub) mode; each DO_SET_MODE is acked
+        DO_SET_MODE: the commander's result per (main, sub) mode (or a list: one per request,
+        the last one repeated); each DO_SET_MODE is acked
         ACCEPTED at once (mavlink_receiver.cpp) and then with this verdict ``dup_delay`` later
         (Commander.cpp answer_command), as PX4 main does.
     """
@@ -96,6 +97,8 @@ class _PX4Like(asyncio.DatagramProtocol):
             elif m.command == mavlink2.MAV_CMD_DO_SET_MODE:
                 self._ack(self.ack_delay, m.command, _ACCEPTED, *src)
                 verdict = self.mode_verdicts.get((int(m.param2), int(m.param3)), _ACCEPTED)
+                if isinstance(verdict, list):  # one per request, the last one repeats
+                    verdict = verdict.pop(0) if len(verdict) > 1 else verdict[0]
                 self._ack(self.ack_delay + self.dup_delay, m.command, verdict, *src)
             else:
                 self._ack(self.ack_delay, m.command, _ACCEPTED, *src)
@@ -107,22 +110,29 @@ class _PX4Like(asyncio.DatagramProtocol):
             self.transport.close()
 
 
-async def _with_px4_like(**kw):
+async def _with_px4_like(transport="pymavlink", **kw):
     port = free_udp_port()
     loop = asyncio.get_running_loop()
     _, vehicle = await loop.create_datagram_endpoint(lambda: _PX4Like(port, **kw), local_addr=("127.0.0.1", 0),
                                                      family=socket.AF_INET)
-    link = make_transport("pymavlink", f"udpin://127.0.0.1:{port}")
+    link = make_transport(transport, f"udpin://127.0.0.1:{port}")
     await link.connect(5.0)
+    link.send_rate_setpoint((0.0, 0.0, 0.0), 0.0, 0)  # MAVSDK's Offboard.start needs one
     return vehicle, link
 
 
-async def test_a_late_ack_does_not_confirm_the_next_request_nor_move_a_refusal():
+_TRANSPORTS = pytest.mark.parametrize("transport", ["pymavlink", "mavsdk"])
+
+
+@_TRANSPORTS
+async def test_a_late_ack_does_not_confirm_the_next_request_nor_move_a_refusal(transport):
     """Acks 0.6 s late (over the 0.5 s timeout): the first request is answered by its first
     try's ack while its second try is out; that second try's ack used to be taken by the next
     request (HIGHRES_IMU, which the vehicle DENIES) and reported it as set. Failed before:
-    ``{'ATTITUDE': True, 'HIGHRES_IMU': True, 'GPS_RAW_INT': False}`` (the refusal moved on)."""
-    vehicle, link = await _with_px4_like(ack_delay=0.6,
+    ``{'ATTITUDE': True, 'HIGHRES_IMU': True, 'GPS_RAW_INT': False}`` (the refusal moved on).
+    MAVSDK matches acks itself the same way; its link now starts a request only when the
+    previous one of the id (also MAVSDK's own, at start-up) can get no more acks."""
+    vehicle, link = await _with_px4_like(transport, ack_delay=0.6,
                                          interval_results={mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU: _DENIED})
     try:
         t0 = time.monotonic()
@@ -153,13 +163,14 @@ async def test_a_late_ack_does_not_confirm_the_next_request_nor_move_a_refusal()
     assert took < 8.0
 
 
-async def test_a_second_do_set_mode_ack_does_not_confirm_the_next_mode_change():
+@_TRANSPORTS
+async def test_a_second_do_set_mode_ack_does_not_confirm_the_next_mode_change(transport):
     """PX4 acks each DO_SET_MODE twice (ACCEPTED on receipt, then the commander's verdict 5 ms
     later here). A mode change right after another used to take the first one's second ack as
     its own: HOLD, which this vehicle's commander refuses, was reported accepted. Now the second
     ack is owed to the first request, and once the vehicle is known to answer twice the second
     ack is the verdict."""
-    vehicle, link = await _with_px4_like(mode_verdicts={(4, 3): _TEMPORARILY_REJECTED})
+    vehicle, link = await _with_px4_like(transport, mode_verdicts={(4, 3): _TEMPORARILY_REJECTED})
     try:
         await link.set_mode(Mode.OFFBOARD)
         with pytest.raises(CommandRejected) as exc:
@@ -176,32 +187,40 @@ async def test_a_second_do_set_mode_ack_does_not_confirm_the_next_mode_change():
     modes = [c for c in vehicle.commands if c[1] == mavlink2.MAV_CMD_DO_SET_MODE]
     assert len(modes) == 2  # one try each: nothing timed out
     # the OFFBOARD request's second ack was taken as owed, not by HOLD; HOLD's is its verdict
-    assert link.stats.second_acks == 2 and link.stats.late_acks == 0 and link.stats.stray_acks == 0
-    assert any("set mode HOLD: TEMPORARILY_REJECTED (second ack)" in t for _, t in link.ack_log)
+    assert link.stats.second_acks == 2
+    if transport == "pymavlink":  # (MAVSDK's own start-up commands add late acks on its link)
+        assert link.stats.late_acks == 0 and link.stats.stray_acks == 0
+    assert any("set mode HOLD: second ack TEMPORARILY_REJECTED (the first said ACCEPTED)" in t
+               for _, t in link.ack_log)
 
 
-async def test_a_refused_mode_change_on_a_double_acking_px4_is_reported_refused():
+@_TRANSPORTS
+async def test_a_refused_mode_change_on_a_double_acking_px4_is_reported_refused(transport):
     """Once the link has seen the vehicle answer DO_SET_MODE twice, a mode change whose first
     ack says ACCEPTED (mavlink_receiver) and whose second says TEMPORARILY_REJECTED (the
-    commander) is refused; an accepted one still returns after its second ack, within 0.2 s."""
-    vehicle, link = await _with_px4_like(mode_verdicts={(4, 6): _TEMPORARILY_REJECTED})
+    commander) is refused; an accepted one still returns after its second ack, within 0.2 s.
+    Failed before: the second HOLD was reported accepted."""
+    vehicle, link = await _with_px4_like(transport, mode_verdicts={(4, 3): [_ACCEPTED, _TEMPORARILY_REJECTED]})
     try:
-        await link.set_mode(Mode.OFFBOARD)
+        await link.set_mode(Mode.HOLD)
         await asyncio.sleep(0.1)  # its second ack came: learned
         t0 = time.monotonic()
-        await link.set_mode(Mode.HOLD)
+        await link.set_mode(Mode.OFFBOARD)
         took = time.monotonic() - t0
+        await asyncio.sleep(0.1)
         with pytest.raises(CommandRejected) as exc:
-            await link.set_mode(Mode.LAND)
+            await link.set_mode(Mode.HOLD)
     finally:
         await link.close()
         vehicle.close()
     assert exc.value.result == _TEMPORARILY_REJECTED
     assert took < 0.2, took
-    assert link.stats.second_acks == 3 and link.stats.late_acks == link.stats.stray_acks == 0
+    assert link.stats.second_acks == 3
+    if transport == "pymavlink":
+        assert link.stats.late_acks == link.stats.stray_acks == 0
 
 
-@pytest.mark.parametrize("transport", ["pymavlink"])
+@_TRANSPORTS
 async def test_stream_setup_over_a_slow_link_reports_each_messages_own_answer(transport):
     """The real mock FCU behind a relay that delays every datagram 0.28 s each way (a round
     trip of 0.56 s, over the 0.5 s timeout). The mock refuses VIBRATION (FAILED: no such

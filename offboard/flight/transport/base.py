@@ -50,6 +50,10 @@ __all__ = [
     "CAP_SET_ACTUATOR_TARGET",
     "motor_fractions",
     "torque_support",
+    "LATE_ACK_WINDOW",
+    "LATE_ACK_WINDOW_MAX",
+    "DUPLICATE_ACK_WINDOW",
+    "PX4_DOUBLE_ACKED",
 ]
 
 #: SYS_STATUS bit PX4 sets in ``onboard_control_sensors_health`` (only there: never in present /
@@ -63,6 +67,21 @@ MAV_AUTOPILOT_PX4 = 12
 #: and the bit with it (PX4 main's mavlink_main.cpp: capabilities 0xE8FF seen from SITL); the
 #: mock FCU announces it (it takes torque setpoints).
 CAP_SET_ACTUATOR_TARGET = 1024
+
+#: an ack may come this long after its try and still be told apart from the next request's
+#: (s): the floor of the window in which the acks still owed by a finished request of a command
+#: id are waited for before the next request of that id goes out; the window is twice the
+#: longest answer time seen on the link (a slow link), up to ``LATE_ACK_WINDOW_MAX``
+LATE_ACK_WINDOW = 1.0
+LATE_ACK_WINDOW_MAX = 5.0
+#: PX4 (main since 01abe35, April 2025: mavlink_receiver.cpp handle_message_command_both acks
+#: MAV_CMD_DO_SET_MODE ACCEPTED as it publishes the vehicle_command, then Commander.cpp
+#: answer_command acks it with its verdict) answers each DO_SET_MODE twice, 0.1-9 ms apart in
+#: SITL (tests/test_stream_acks.py, px4 tier; sometimes both in one read): the second ack of a
+#: request is expected for this long (s)
+DUPLICATE_ACK_WINDOW = 0.2
+#: commands a PX4 autopilot may answer twice (see DUPLICATE_ACK_WINDOW)
+PX4_DOUBLE_ACKED = (176,)  # MAV_CMD_DO_SET_MODE
 
 #: PWM range of a PX4 motor output, us: ACTUATOR_OUTPUT_STATUS / SERVO_OUTPUT_RAW carry PWM, not
 #: fractions (PX4 SITL: 900 disarmed, 1000-2000 armed, PWM_SIM_PWM_MIN/MAX_MAGIC of

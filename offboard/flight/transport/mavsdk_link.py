@@ -29,7 +29,9 @@ State samples, as the pymavlink link: one per ATTITUDE_QUATERNION, with the posi
 velocity of the LOCAL_POSITION_NED of the same tick (both received whole through
 ``MavlinkDirect``, as JSON: the telemetry plugin splits the attitude into two callbacks and
 drops the position's time); ODOMETRY alone when no ATTITUDE_QUATERNION arrives. The stream intervals
-are requested one at a time, each waiting for its own ack (see :meth:`MavsdkLink.request_streams`).
+are requested one at a time, each answered by its own ack (see :meth:`MavsdkLink.request_streams`);
+MAVSDK matches COMMAND_ACKs to commands itself, by command id only, so the link starts a command
+only when the previous one of its id can get no more acks (:meth:`MavsdkLink._request`).
 
 Where the state callback runs (``callback_thread``): ``True`` (default) calls the client's
 ``on_state`` on MAVSDK's callback thread, the lowest latency; the client must then be thread
@@ -50,6 +52,12 @@ import time
 from typing import Sequence
 
 from .base import (
+    DUPLICATE_ACK_WINDOW,
+    LATE_ACK_WINDOW,
+    LATE_ACK_WINDOW_MAX,
+    MAV_AUTOPILOT_PX4,
+    PX4_DOUBLE_ACKED,
+    MAV_RESULT_NAMES,
     CommandRejected,
     LinkError,
     LinkTimeout,
@@ -67,6 +75,40 @@ _RAD2DEG = 180.0 / math.pi
 _WORLD_VELOCITY_FRAMES = (1, 20)  # MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD
 _MAV_CMD_SET_MESSAGE_INTERVAL = 511
 _MAV_CMD_COMPONENT_ARM_DISARM = 400
+_MAV_CMD_DO_SET_MODE = 176
+_MAV_CMD_NAV_LAND = 21
+#: MAVSDK's MavlinkCommandSender: 0.5 s per try, 3 retries (Work.timeout_s, retries_to_do)
+MAVSDK_TIMEOUT = 0.5
+MAVSDK_TRIES = 4
+#: commands MAVSDK 4.1 sends by itself as the plugins start (seen: SET_MESSAGE_INTERVAL
+#: EXTENDED_SYS_STATE 1 Hz; REQUEST_MESSAGE AUTOPILOT_VERSION and HOME_POSITION), with how many
+#: requests of each: their acks (late ones too) must not answer this link's first requests
+_MAVSDK_STARTUP = {511: 1, 512: 2}
+
+
+class _AckWatch:
+    """What the MAVSDK link saw of one command id's COMMAND_ACKs (see :meth:`MavsdkLink._request`).
+
+    ``results``: ``(time.monotonic(), MAV_RESULT)`` of each ack since the last request of the id
+    started; ``tries`` / ``dups``: the acks that request may get (one per try MAVSDK sent, and
+    the second acks of a vehicle that answers twice); ``t_end``: when it returned.
+    """
+
+    __slots__ = ("lock", "results", "tries", "dups", "t_end", "active", "duplicates", "label", "stream",
+                 "foreign", "t_foreign")
+
+    def __init__(self) -> None:
+        self.lock = asyncio.Lock()
+        self.results: list = []
+        self.tries = 0
+        self.dups = 0
+        self.t_end = -math.inf
+        self.active = False
+        self.duplicates = False
+        self.label = ""
+        self.stream = None
+        self.foreign = 0  # requests MAVSDK itself sent (at start-up), not answered yet
+        self.t_foreign = -math.inf  # when they were sent (about)
 
 # Telemetry.set_rate_* for the messages MAVSDK knows by name; the others go through
 # MavlinkDirect as MAV_CMD_SET_MESSAGE_INTERVAL.
@@ -145,6 +187,8 @@ class MavsdkLink(Transport):
         self._ActuatorControl = None
         self._ActuatorControlGroup = None
         self._MavlinkMessage = None
+        self._watches: dict[int, _AckWatch] = {}  # command id -> its acks (see _request)
+        self._rtt = 0.0  # longest time of a command answered in its first try, s
 
     # ================================================================= lifecycle
     async def connect(self, timeout: float) -> None:
@@ -202,6 +246,10 @@ class MavsdkLink(Transport):
         self._ActuatorControl = ActuatorControl
         self._ActuatorControlGroup = ActuatorControlGroup
         self._subscribe()
+        t_sub = time.monotonic()
+        for command, n in _MAVSDK_STARTUP.items():  # what MAVSDK now sends by itself (see _settle)
+            w = self._watches[command] = _AckWatch()
+            w.label, w.foreign, w.t_foreign, w.active = f"MAVSDK's own command {command}", n, t_sub, True
         # the autopilot was found by its heartbeat: count it as the first one
         self.status.heartbeat_time = time.monotonic()
         await self.wait_heartbeat(max(timeout, 1.5))
@@ -233,6 +281,7 @@ class MavsdkLink(Transport):
         d.subscribe_message("SYS_STATUS", self._on_sys_status)
         d.subscribe_message("STATUSTEXT", self._on_statustext)
         d.subscribe_message("AUTOPILOT_VERSION", self._on_autopilot_version)
+        d.subscribe_message("COMMAND_ACK", self._on_command_ack)
 
     def _release(self) -> None:
         """Destroy plugins, system, then the Mavsdk instance, in that order (idempotent).
@@ -480,36 +529,172 @@ class MavsdkLink(Transport):
             result = getattr(exc, "result", None)
             rname = getattr(result, "name", str(result))
             if rname == "TIMEOUT":
-                raise LinkTimeout(f"{name}: no COMMAND_ACK from {self.url} (MAVSDK: 0.5 s x 3 tries)") from None
+                raise LinkTimeout(f"{name}: no COMMAND_ACK from {self.url} (MAVSDK: {MAVSDK_TRIES} tries "
+                                  f"{MAVSDK_TIMEOUT:g} s apart)") from None
             if rname in _MAV_RESULT_OF:
                 raise CommandRejected(name, _MAV_RESULT_OF[rname]) from None
             if result is not None:
                 raise LinkError(f"{name} failed: MAVSDK {rname}") from None
             raise
 
+    # ----------------------------------------------------------------- acks (see _request)
+    def _on_command_ack(self, msg, _ud) -> None:  # MAVSDK callback thread: hand over to the loop
+        try:
+            if msg.system_id != self.target_system:
+                return
+            f = json.loads(msg.fields_json)
+            if int(f.get("target_system", 0)) not in (0, self.source_system) or \
+                    int(f.get("target_component", 0)) not in (0, self.source_component):
+                return
+            loop = self._loop
+            if loop is not None and not self._closed:
+                loop.call_soon_threadsafe(self._ack_seen, int(f["command"]), int(f["result"]), time.monotonic())
+        except Exception as exc:
+            self._callback_error(exc)
+
+    def _ack_seen(self, command: int, result: int, t: float) -> None:
+        """A COMMAND_ACK as MAVSDK got it (it matches it itself): counted for the request of its
+        command id it belongs to (see :meth:`_request`)."""
+        w = self._watches.get(command)
+        rname = MAV_RESULT_NAMES.get(result, str(result))
+        stats = self.stats
+        if w is None:
+            stats.stray_acks += 1
+            self._note_ack(f"COMMAND_ACK {command} {rname}: no request of this command")
+            return
+        w.results.append((t, result))
+        n = len(w.results)
+        if n == 1:
+            stats.rx_acks += 1
+            return
+        second = n == 2 and not w.foreign and t - w.results[0][0] < DUPLICATE_ACK_WINDOW
+        if second:
+            stats.second_acks += 1
+            w.duplicates = True
+            self._note_ack(f"{w.label}: second ack {rname}" + (
+                f" (the first said {MAV_RESULT_NAMES.get(w.results[0][1], w.results[0][1])})"
+                if result != w.results[0][1] else ""))
+        elif w.active or n <= w.tries + w.dups:
+            stats.late_acks += 1
+            self._note_ack(f"{w.label}: late ack {rname}" + ("" if w.active else ", after the request had ended"))
+            if w.stream is not None and self.stream_report.get(w.stream, "").startswith("no COMMAND_ACK"):
+                self.stream_report[w.stream] += f", late: {rname}"
+        else:
+            stats.stray_acks += 1
+            self._note_ack(f"COMMAND_ACK {command} {rname}: no request waiting")
+
+    def _note_ack(self, text: str) -> None:
+        log = self.ack_log
+        log.append((time.monotonic(), text))
+        del log[:-50]
+
+    @property
+    def late_ack_window(self) -> float:
+        """As the pymavlink link's (``LATE_ACK_WINDOW``, twice the longest first-try answer time)."""
+        return min(LATE_ACK_WINDOW_MAX, max(LATE_ACK_WINDOW, 2.0 * self._rtt))
+
+    def _expects_duplicate(self, w, command: int) -> bool:
+        return w.duplicates or (command in PX4_DOUBLE_ACKED and self.status.autopilot == MAV_AUTOPILOT_PX4)
+
+    async def _settle(self, w) -> None:
+        """Wait until the acks the last request of this command id may still get came, or could
+        not come any more (see :meth:`_request`). The requests MAVSDK sent by itself at start-up
+        (``_MAVSDK_STARTUP``) count as one earlier request: answered, or given up by MAVSDK
+        (``MAVSDK_TRIES`` tries), with one try per 0.5 s until their last answer."""
+        if w.foreign:
+            t_giveup = w.t_foreign + MAVSDK_TRIES * MAVSDK_TIMEOUT + 0.1
+            while len(w.results) < w.foreign and time.monotonic() < t_giveup and not self._closed:
+                await asyncio.sleep(0.005)
+            t_last = w.results[-1][0] if w.results else time.monotonic()
+            w.tries = w.foreign * min(MAVSDK_TRIES, 1 + int((t_last - w.t_foreign) / MAVSDK_TIMEOUT))
+            w.dups, w.t_end, w.active, w.foreign = 0, t_last, False, 0
+        while not self._closed:
+            now = time.monotonic()
+            n = len(w.results)
+            if n >= w.tries + w.dups:
+                return
+            if n >= w.tries and now >= w.t_end + DUPLICATE_ACK_WINDOW:
+                return
+            if now >= w.t_end + self.late_ack_window:
+                return
+            await asyncio.sleep(0.005)
+
+    async def _request(self, command: int, fn, name: str, stream: str | None = None):
+        """One MAVSDK call that sends ``command`` (MAVSDK's command sender retries and matches
+        the ack itself), so that its ack is its own.
+
+        MAVSDK's MavlinkCommandSender (src/mavsdk/core/mavlink_command_sender.cpp) sends one
+        command of an id at a time, resends it every 0.5 s (``MAVSDK_TRIES`` sends in all) and
+        gives the first COMMAND_ACK of that id from the target to the oldest waiting command of
+        that id: a late ack of a try of a finished (answered or timed-out) command is taken by
+        the next command of the id, and PX4's second DO_SET_MODE ack by the next mode change,
+        as the pymavlink link did before (issue 12). MAVSDK cannot be told otherwise, so this
+        link keeps the condition under which its matching is right: it watches every
+        COMMAND_ACK (MavlinkDirect) and starts a command only when the previous one of the same
+        id can get no more acks: one per try it sent (estimated from the time it took: MAVSDK
+        resends every 0.5 s), two per try for a vehicle that answers twice (PX4's DO_SET_MODE,
+        or seen), or until the window of the pymavlink link passed. A vehicle seen answering
+        twice gets its second ack waited for (up to ``DUPLICATE_ACK_WINDOW``) after MAVSDK
+        reported success, and a refusal there is the verdict (PX4's commander).
+        """
+        w = self._watches.get(command)
+        if w is None:
+            w = self._watches[command] = _AckWatch()
+        async with w.lock:
+            await self._settle(w)
+            w.results = []
+            w.label, w.stream, w.active = name, stream, True
+            t0 = time.monotonic()
+            answered = False
+            try:
+                out = await self._blocking(fn, name)
+                answered = True
+            except CommandRejected:
+                answered = True
+                raise
+            finally:
+                t1 = time.monotonic()
+                tries = min(MAVSDK_TRIES, 1 + int((t1 - t0) / MAVSDK_TIMEOUT)) if answered else MAVSDK_TRIES
+                if answered and tries == 1:
+                    self._rtt = max(self._rtt, t1 - t0)
+                w.tries = tries
+                w.dups = tries if self._expects_duplicate(w, command) else 0
+                w.t_end = t1
+                w.active = False
+            if w.duplicates:
+                # the second ack is the verdict (PX4's commander after mavlink_receiver's ACCEPTED)
+                t_dup = time.monotonic() + DUPLICATE_ACK_WINDOW
+                while len(w.results) < 2 and time.monotonic() < t_dup and not self._closed:
+                    await asyncio.sleep(0.002)
+                if len(w.results) >= 2 and w.results[1][1] not in (0, 5):
+                    raise CommandRejected(name, w.results[1][1], "the vehicle's second answer")
+            return out
+
     async def arm(self, force: bool = False) -> None:
         if force:
             await self._command_long(_MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 21196.0), "arm (forced)")
         else:
-            await self._blocking(self._action.arm, "arm")
+            await self._request(_MAV_CMD_COMPONENT_ARM_DISARM, self._action.arm, "arm")
 
     async def disarm(self, force: bool = False) -> None:
         if force:
             await self._command_long(_MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 21196.0), "disarm (forced)")
         else:
-            await self._blocking(self._action.disarm, "disarm")
+            await self._request(_MAV_CMD_COMPONENT_ARM_DISARM, self._action.disarm, "disarm")
 
     async def set_mode(self, mode: Mode) -> None:
-        """OFFBOARD: ``Offboard.start`` (a setpoint must have been sent); HOLD: ``Action.hold``; LAND: ``Action.land``."""
+        """OFFBOARD: ``Offboard.start`` (a setpoint must have been sent); HOLD: ``Action.hold``
+        (both MAV_CMD_DO_SET_MODE); LAND: ``Action.land`` (MAV_CMD_NAV_LAND)."""
         fn = {Mode.OFFBOARD: self._offboard.start, Mode.HOLD: self._action.hold, Mode.LAND: self._action.land}[mode]
         done = self._stop_done
         if done is not None and not done.is_set():
             # Offboard.stop asks for Hold when it completes: let it finish first, or its Hold would
             # override the mode commanded here (seen: Ctrl-C -> LAND accepted, then HOLD)
             await asyncio.get_running_loop().run_in_executor(None, done.wait, 3.0)
-        await self._blocking(fn, f"set mode {mode.name}")
+        command = _MAV_CMD_NAV_LAND if mode is Mode.LAND else _MAV_CMD_DO_SET_MODE
+        await self._request(command, fn, f"set mode {mode.name}")
 
-    async def _command_long(self, command: int, params: Sequence[float], name: str) -> int:
+    async def _command_long(self, command: int, params: Sequence[float], name: str, stream: str | None = None) -> int:
         from mavsdk.plugins.mavlink_direct import MavlinkMessage
 
         p = [float(v) for v in params] + [0.0] * (7 - len(params))
@@ -517,80 +702,58 @@ class MavsdkLink(Transport):
                   "confirmation": 0, **{f"param{i + 1}": p[i] for i in range(7)}}
         msg = MavlinkMessage("COMMAND_LONG", self.source_system, self.source_component,
                              self.target_system, 1, json.dumps(fields))
-        ack = await self._blocking(lambda: self._direct.send_command(msg), name)
+        ack = await self._request(command, lambda: self._direct.send_command(msg), name, stream)
         result = int(json.loads(ack.fields_json).get("result", -1))
         if result != 0:
             raise CommandRejected(name, result)
         return result
 
-    async def _set_intervals_together(self, rates_hz: dict[str, float]) -> dict[str, bool]:
-        """SET_MESSAGE_INTERVAL for several messages sent back to back (one phase), acks awaited."""
-        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+    async def _set_interval(self, name: str, hz: float) -> bool:
+        """One stream's rate, through ``Telemetry.set_rate_*`` for the messages MAVSDK names, else
+        SET_MESSAGE_INTERVAL through MavlinkDirect; recorded in ``stream_report``."""
         from pymavlink.dialects.v20 import common as mavlink2
 
-        loop = asyncio.get_running_loop()
-        futs = {}
-        for name, hz in rates_hz.items():
-            fut = loop.create_future()
-            msg_id = int(getattr(mavlink2, f"MAVLINK_MSG_ID_{name}"))
-            fields = {"target_system": self.target_system, "target_component": 1,
-                      "command": _MAV_CMD_SET_MESSAGE_INTERVAL, "confirmation": 0,
-                      "param1": float(msg_id), "param2": -1.0 if hz <= 0 else 1e6 / float(hz),
-                      "param3": 0.0, "param4": 0.0, "param5": 0.0, "param6": 0.0, "param7": 0.0}
-            msg = MavlinkMessage("COMMAND_LONG", self.source_system, self.source_component,
-                                 self.target_system, 1, json.dumps(fields))
-
-            def done(result, ack, _ud, fut=fut):
-                ok = int(result) == 1 and int(json.loads(ack.fields_json or "{}").get("result", -1)) == 0
-                loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(ok))
-
-            self._direct.send_command_async(msg, done)
-            self.stats.tx_commands += 1
-            futs[name] = fut
-        out = {}
-        for name, fut in futs.items():
-            try:
-                out[name] = await asyncio.wait_for(fut, 3.0)
-            except asyncio.TimeoutError:
-                out[name] = False
-        return out
+        meth = _SET_RATE.get(name)
+        try:
+            if meth is not None and hz > 0:
+                await self._request(_MAV_CMD_SET_MESSAGE_INTERVAL,
+                                    lambda m=meth, r=hz: getattr(self._telemetry, m)(float(r)),
+                                    f"set rate {name}", stream=name)
+            else:
+                msg_id = int(getattr(mavlink2, f"MAVLINK_MSG_ID_{name}"))
+                await self._command_long(_MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, -1.0 if hz <= 0 else 1e6 / float(hz)),
+                                         f"SET_MESSAGE_INTERVAL {name}", stream=name)
+        except CommandRejected as exc:
+            self.stream_report[name] = MAV_RESULT_NAMES.get(exc.result, str(exc.result))
+            return False
+        except LinkTimeout:
+            self.stream_report[name] = f"no COMMAND_ACK (MAVSDK: {MAVSDK_TRIES} tries {MAVSDK_TIMEOUT:g} s apart)"
+            return False
+        except LinkError as exc:
+            self.stream_report[name] = str(exc)
+            return False
+        self.stream_report[name] = "ACCEPTED"
+        return True
 
     async def request_streams(self, rates_hz: dict[str, float]) -> dict[str, bool]:
-        """The state streams, then the others through ``Telemetry.set_rate_*``, one request at a time.
+        """The state streams, then the others, one request at a time, each answered by its own ack.
 
         MAVSDK matches a COMMAND_ACK to the first command of the same id waiting for one
         (``MavlinkCommandSender::receive_command_ack`` compares the command id and the
         target only) and COMMAND_ACK names no parameter, so two SET_MESSAGE_INTERVAL in flight
-        at once can swap acks: a lost request then counts as accepted (issue 12). Each request
-        therefore waits for its own ack before the next goes out; the position stream may so
-        start up to one round trip after the attitude on a vehicle that starts a schedule when
-        the command arrives (PX4; the mock schedules on a fixed grid), which the state
-        assembly copes with (:meth:`Transport._state_attitude`). The flight runner confirms
-        the rate by what arrives.
+        at once, or a late ack of a finished one, swap answers: a lost request then counts as
+        accepted, a refusal is reported for another message (issue 12). Each request therefore
+        goes out alone, once the previous one can get no more acks (:meth:`_request`); the
+        position stream may so start up to one round trip after the attitude on a vehicle that
+        starts a schedule when the command arrives (PX4; the mock schedules on a fixed grid),
+        which the state assembly copes with (:meth:`Transport._state_attitude`). The flight
+        runner confirms the rate by what arrives; ``stream_report`` says what each got.
         """
-        state = {n: hz for n, hz in rates_hz.items() if n in self.state_streams}
+        state = [n for n in rates_hz if n in self.state_streams]
         out = {}
-        for n, hz in state.items():
-            out.update(await self._set_intervals_together({n: hz}))
-        for name, hz in rates_hz.items():
-            if name in state:
-                continue
-            meth = _SET_RATE.get(name)
-            try:
-                if meth is not None and hz > 0:
-                    await self._blocking(lambda m=meth, r=hz: getattr(self._telemetry, m)(float(r)),
-                                         f"set rate {name}")
-                else:
-                    from pymavlink.dialects.v20 import common as mavlink2
-
-                    msg_id = int(getattr(mavlink2, f"MAVLINK_MSG_ID_{name}"))
-                    await self._command_long(_MAV_CMD_SET_MESSAGE_INTERVAL,
-                                             (msg_id, -1.0 if hz <= 0 else 1e6 / float(hz)),
-                                             f"SET_MESSAGE_INTERVAL {name}")
-                out[name] = True
-            except LinkError:
-                out[name] = False
-        return out
+        for name in state + [n for n in rates_hz if n not in state]:
+            out[name] = await self._set_interval(name, rates_hz[name])
+        return {n: out[n] for n in rates_hz}
 
     def describe(self) -> dict:
         d = super().describe()

@@ -51,6 +51,11 @@ from offboard.mavlink_codec import FrameCodec
 from offboard.signing import SignatureVerifier, Verdict
 
 from .base import (
+    DUPLICATE_ACK_WINDOW,
+    LATE_ACK_WINDOW,
+    LATE_ACK_WINDOW_MAX,
+    MAV_AUTOPILOT_PX4,
+    PX4_DOUBLE_ACKED,
     CommandRejected,
     LinkError,
     LinkTimeout,
@@ -142,20 +147,9 @@ def _renew(queue, fut, loop):
     return new
 
 
-#: an ack may come this long after its try and still be told apart from the next request's
-#: (s): the floor of the window in which the acks still owed by a finished request of a command
-#: id are waited for before the next request of that id goes out; the window is twice the
-#: longest answer time seen on the link (a slow link), up to ``LATE_ACK_WINDOW_MAX``
-LATE_ACK_WINDOW = 1.0
-LATE_ACK_WINDOW_MAX = 5.0
-#: PX4 (main since 01abe35, April 2025: mavlink_receiver.cpp handle_message_command_both acks
-#: MAV_CMD_DO_SET_MODE ACCEPTED as it publishes the vehicle_command, then Commander.cpp
-#: answer_command acks it with its verdict) answers each DO_SET_MODE twice, 1-8 ms apart in
-#: SITL (docs/px4_sitl.md): the second ack of a request is expected for this long (s)
-DUPLICATE_ACK_WINDOW = 0.2
-#: commands a PX4 autopilot may answer twice (see DUPLICATE_ACK_WINDOW)
-_PX4_DOUBLE_ACKED = (176,)  # MAV_CMD_DO_SET_MODE
-_MAV_AUTOPILOT_PX4 = 12
+# the late-ack window and PX4's double DO_SET_MODE ack (base.py: one rule for both links)
+_PX4_DOUBLE_ACKED = PX4_DOUBLE_ACKED
+_MAV_AUTOPILOT_PX4 = MAV_AUTOPILOT_PX4
 
 
 class _AckChannel:
