@@ -311,3 +311,39 @@ async def test_px4_sitl_answers_each_stream_request_once_and_each_mode_change_tw
     assert link.stats.second_acks == 4 and link.stats.late_acks == link.stats.stray_acks == 0
     # once known, the verdict is waited for, and it came within a few ms (not the 0.2 s window)
     assert max(modes[1:]) < 0.1, modes
+
+
+@px4_tier
+async def test_px4_sitl_mavsdk_link_takes_the_commanders_verdict(px4_dir, px4_instance, tmp_path):
+    """The MAVSDK link against PX4 SITL: the runner's stream set-up all ACCEPTED, nothing late
+    or stray; mode changes answered twice (MAVSDK takes the first ACCEPTED; the link then
+    waits for the second, the commander's); main mode 99 is refused by the commander although
+    MAVSDK reports success from the first ack."""
+    with start_px4(px4_dir, px4_instance, tmp_path) as px4:
+        link = make_transport("mavsdk", px4.url, target_system=px4.target_system)
+        try:
+            await link.connect(30.0)
+            t0 = time.monotonic()
+            accepted = await link.request_streams(dict(_RUNNER_STREAMS))
+            t_streams = time.monotonic() - t0
+            link.send_rate_setpoint((0.0, 0.0, 0.0), 0.0, 0)
+            modes = []
+            for mode in (Mode.HOLD, Mode.OFFBOARD, Mode.HOLD):
+                t1 = time.monotonic()
+                await link.set_mode(mode)
+                modes.append(time.monotonic() - t1)
+                await asyncio.sleep(0.1)
+            with pytest.raises(CommandRejected) as exc:
+                await link._command_long(mavlink2.MAV_CMD_DO_SET_MODE, (1.0, 99.0, 0.0), "set mode 99")
+            await asyncio.sleep(0.3)
+        finally:
+            await link.close()
+    print(f"\nstreams {t_streams:.3f} s: {link.stream_report_text()}")
+    print(f"modes {[round(x * 1e3, 1) for x in modes]} ms; 99: {exc.value}; late {link.stats.late_acks}, "
+          f"second {link.stats.second_acks}, stray {link.stats.stray_acks}")
+    for t, text in link.ack_log:
+        print(f"  {t - t0:7.3f} {text}")
+    assert all(accepted.values()), link.stream_report
+    assert exc.value.result == _TEMPORARILY_REJECTED
+    assert link.stats.second_acks == 4
+    assert max(modes[1:]) < 0.3, modes

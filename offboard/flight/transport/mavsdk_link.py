@@ -564,9 +564,8 @@ class MavsdkLink(Transport):
             return
         w.results.append((t, result))
         n = len(w.results)
-        if n == 1:
-            stats.rx_acks += 1
-            return
+        if n == 1 or n <= w.foreign:
+            return  # the answer MAVSDK took (stats.rx_acks stays the pymavlink link's count)
         second = n == 2 and not w.foreign and t - w.results[0][0] < DUPLICATE_ACK_WINDOW
         if second:
             stats.second_acks += 1
