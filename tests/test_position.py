@@ -195,3 +195,144 @@ def test_desired_attitude_from_a_list_force_and_a_zero_force():
         R_0, T_0 = build((0.0, 0.0, 0.0), 0.4)  # zero force: level, zero thrust
         assert T_0 == 0.0 and np.allclose(R_0 @ E3, E3, atol=0.0)
         assert R_0.shape == (3, 3) and is_rotation(R_0, tol=1e-15)
+
+
+# ------------------------------------------------------------ the "px4" integral (anti-windup)
+def simulate_lagged(pc, p0, p_d, T=10.0, dt=0.004, tau=0.05, F_ext=Z):
+    """Point mass m v' = m g e3 + f + F_ext whose force f follows f_d with a first-order lag
+    ``tau`` (s; the attitude loop); returns times, positions and the integral per step."""
+    p, v, f = np.array(p0, float), np.zeros(3), np.array((0.0, 0.0, -M * G))
+    ts, ps, ais = [], [], []
+    a = dt / (tau + dt)
+    for k in range(int(T / dt)):
+        fd_ = pc.update(p, v, p_d, Z, Z, dt)
+        f = f + a * (fd_ - f)
+        acc = G * E3 + (f + F_ext) / M
+        p = p + v * dt + 0.5 * acc * dt * dt
+        v = v + acc * dt
+        ts.append((k + 1) * dt)
+        ps.append(p.copy())
+        ais.append(pc.integral)
+    return np.array(ts), np.array(ps), np.array(ais)
+
+
+def step_metrics(ts, ps, p0, p_d):
+    p0, p_d = np.asarray(p0, float), np.asarray(p_d, float)
+    err = np.linalg.norm(ps - p_d, axis=1)
+    D = p_d - p0
+    over = [float(np.max((ps[:, i] - p0[i]) / D[i]) - 1.0) for i in range(3) if D[i] != 0.0]
+    return err, over
+
+
+STEP0, STEP1 = (0.0, -2.0, -0.5), (0.0, 2.0, -2.5)  # (6.10) -> (6.11), the 4 m / 2 m step
+
+
+def test_px4_integral_has_no_windup_on_the_4m_step_and_clamp_has():
+    """The thesis's step (6.10)-(6.11) on a lagged point mass, both limits active at the step
+    (tilt 45 deg, thrust 0.9 x 4 T_max): the "px4" form is within 5 cm 5 s after the step and
+    stays there, overshoot <= 5 % per axis; the e_p integral ("clamp") winds up (the tail the
+    mock flights showed: issue 15)."""
+    res = {}
+    for aw in ("px4", "clamp"):
+        pc = PositionController(M, kp=4.0, kd=4.0, ki=0.8, i_limit=1.6, anti_windup=aw)
+        ts, ps, ais = simulate_lagged(pc, STEP0, STEP1)
+        err, over = step_metrics(ts, ps, STEP0, STEP1)
+        res[aw] = (float(np.max(err[ts >= 5.0])), max(over), float(np.max(np.abs(ais))), ais[-1])
+    e5, over, ai_max, ai_end = res["px4"]
+    assert e5 < 0.05 and over <= 0.05
+    assert np.all(np.abs(ai_end) < 0.05)  # nothing left to unwind (m/s^2)
+    e5c, overc, ai_maxc, _ = res["clamp"]
+    assert e5c > 0.2 and overc > 0.05 and ai_maxc == pytest.approx(1.6)  # at its clamp
+    assert ai_max < 0.2 * ai_maxc
+
+
+def test_px4_integral_still_removes_a_constant_force():
+    """Steady state as the PID's: the integral carries the disturbance (a_i = -F/m), no offset."""
+    F = np.array((0.3, -0.2, 0.25))  # N, about 1 m/s^2 on 0.31 kg
+    pc = PositionController(M, anti_windup="px4")
+    p_d = np.array((1.0, -2.0, -1.5))
+    p, v = simulate_point_mass(pc, p_d, F)
+    assert np.linalg.norm(p - p_d) < 1e-4 and np.linalg.norm(v) < 1e-4
+    assert np.allclose(pc.integral, -F / M, atol=1e-4)
+
+
+def test_px4_linear_step_has_no_slow_mode():
+    """Below the limits: the integral's zero at -ki/kp cancels the closed-loop pole exactly, the
+    step response is kp / (s^2 + (kd - ki/kp) s + kp) (2 rad/s, damping 0.95): no overshoot
+    beyond that pair's 0.01 %, nothing left after 5 s. PX4's own mapping (a_i' = (ki kd/kp) e_s)
+    leaves a 1.5 % mode at -0.198 1/s: 0.3 % of the step still at 8 s."""
+    p0, p1 = (0.0, 0.0, -1.0), (0.2, 0.1, -1.1)
+    pc = PositionController(M, anti_windup="px4", i_speed=100.0)  # the weight w = 1 throughout
+    ts, ps, ais = simulate_lagged(pc, p0, p1, tau=1e-6)
+    err, over = step_metrics(ts, ps, p0, p1)
+    step = float(np.linalg.norm(np.subtract(p1, p0)))
+    assert max(over) < 1e-3
+    assert err[np.searchsorted(ts, 5.0)] < 1e-3 * step and err[np.searchsorted(ts, 8.0)] < 1e-5 * step
+    assert np.max(np.abs(ais[-1])) < 1e-5
+
+
+def test_px4_no_integration_while_limited_or_moving():
+    pc = PositionController(M, anti_windup="px4", i_speed=0.3)
+    # horizontal force cut by the tilt limit: x, y frozen; z integrates (nothing holds it)
+    pc.reset(integral=(0.1, -0.2, 0.05))
+    pc.update(Z, Z, (10.0, -10.0, -0.1), Z, Z, 0.01)
+    assert pc.tilt_limited
+    ai = pc.integral
+    assert ai[0] == 0.1 and ai[1] == -0.2 and ai[2] < 0.05
+    # thrust on its upper limit and the error asking for more: z frozen (PX4's vertical rule)
+    pc.reset(integral=(0.0, 0.0, 0.05))
+    pc.update(Z, Z, (0.0, 0.0, -10.0), Z, Z, 0.01)
+    assert pc.thrust_limited and pc.integral[2] == 0.05
+    # thrust on its lower limit and the error asking for less: frozen
+    pc.reset(integral=(0.0, 0.0, 0.05))
+    pc.update(Z, Z, (0.0, 0.0, 30.0), Z, Z, 0.01)
+    assert pc.integral[2] == 0.05
+    # moving 0.3 m/s or more relative to the reference: weight 0; half of it: weight 3/4
+    pc.reset()
+    pc.update(Z, (0.0, 0.31, 0.0), (0.0, 0.1, 0.0), Z, Z, 0.01)
+    assert np.all(pc.integral == 0.0)
+    pc.reset()
+    pc.update(Z, (0.0, 0.0, 0.0), (0.0, 0.1, 0.0), (0.0, 0.15, 0.0), Z, 0.01)
+    # e_s = v_d + (kp/kd) e - v = 0.15 + 0.1 = 0.25 m/s, e_v = 0.15 m/s, w = 1 - 0.5^2:
+    # (ki kd/kp) e_s - (ki/kp)^2 e_v = 0.8 x 0.25 - 0.04 x 0.15
+    assert pc.integral[1] == pytest.approx(0.75 * (0.8 * 0.25 - 0.04 * 0.15) * 0.01)
+
+
+def test_px4_speed_limits_as_mpc_vel_max():
+    """v_sp limited as PX4's MPC_XY_VEL_MAX (constrainXY: the position part first) and
+    MPC_Z_VEL_MAX_UP / DN: a long step cruises at the limit."""
+    pc = PositionController(M, anti_windup="px4", vel_max_xy=1.5, vel_max_up=0.8, vel_max_down=0.6)
+    p, v = np.zeros(3), np.zeros(3)
+    dt = 0.004
+    vmax_xy = vz_min = 0.0
+    for _ in range(int(6.0 / dt)):
+        f = pc.update(p, v, (8.0, 6.0, -6.0), Z, Z, dt)
+        acc = G * E3 + f / M
+        p, v = p + v * dt + 0.5 * acc * dt * dt, v + acc * dt
+        vmax_xy, vz_min = max(vmax_xy, math.hypot(v[0], v[1])), min(vz_min, v[2])
+    assert vmax_xy == pytest.approx(1.5, abs=0.05) and vz_min == pytest.approx(-0.8, abs=0.03)
+    assert math.atan2(v[1], v[0]) == pytest.approx(math.atan2(6.0, 8.0), abs=0.02)  # towards the target
+    # the feedforward fills what the position part leaves: |v_sp| = 1.5 with v_d along y
+    from offboard.control.position import _constrain_xy
+    x, y = _constrain_xy(1.0, 0.0, 0.0, 2.0, 1.5)
+    assert math.hypot(x, y) == pytest.approx(1.5) and x == pytest.approx(1.0)
+    x, y = _constrain_xy(3.0, 4.0, 1.0, 0.0, 1.5)  # the position part alone is over: it, scaled
+    assert (x, y) == pytest.approx((0.9, 1.2))
+    with pytest.raises(ValueError):
+        PositionController(M, anti_windup="px4", vel_max_xy=0.0)
+    with pytest.raises(ValueError):
+        PositionController(M, anti_windup="nope")
+    with pytest.raises(ValueError):
+        PositionController(M, anti_windup="px4", kp=0.0)
+
+
+def test_px4_form_float_core_equals_array_interface():
+    a = PositionController(M, anti_windup="px4", vel_max_xy=2.0)
+    b = PositionController(M, anti_windup="px4", vel_max_xy=2.0)
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        p, v, pd, vd, ad = (rng.normal(size=3) * s for s in (2.0, 1.0, 2.0, 1.0, 3.0))
+        fa = a.update(p, v, pd, vd, ad, 0.004)
+        fb = b.update_floats(p.tolist(), v.tolist(), pd.tolist(), vd.tolist(), ad.tolist(), 0.004)
+        assert fa.tolist() == list(fb)
+    assert a.integral.tolist() == b.integral.tolist()

@@ -156,35 +156,43 @@ def test_circle_flight_file_starts_on_its_first_point():
 def test_takeoff_ramp_climbs_then_flies_the_leg():
     p0, tgt, v = (0.3, 0.1, 0.0), (0.0, -2.0, -0.5), 0.8
     ramp = TakeoffRamp(p0, tgt, v, yaw0=math.radians(170), yaw_target=math.radians(-170))
-    t_climb = 0.5 / v
-    t_leg = math.hypot(0.3, 2.1) / v
+    t_climb = 1.875 * 0.5 / v  # a quintic smoothstep at most v fast: 15/8 x the constant-speed time
+    t_leg = 1.875 * math.hypot(0.3, 2.1) / v
     assert ramp.duration == pytest.approx(t_climb + t_leg)
     np.testing.assert_allclose(ramp(0.0).p_d, p0)
     np.testing.assert_allclose(ramp(t_climb).p_d, (0.3, 0.1, -0.5), atol=1e-12)   # straight up first
     np.testing.assert_allclose(ramp(ramp.duration).p_d, tgt)
     np.testing.assert_allclose(ramp(ramp.duration + 5).p_d, tgt)
-    for t in np.linspace(0.01, ramp.duration - 0.01, 25):
+    speeds = []
+    for t in np.linspace(0.01, ramp.duration - 0.01, 41):
         if abs(t - t_climb) < 1e-3:
             continue
         sp = ramp(t)
-        dp, _, dyaw = fd(ramp, t)
+        dp, dv, dyaw = fd(ramp, t)
         np.testing.assert_allclose(sp.v_d, dp, atol=1e-6)
-        assert np.linalg.norm(sp.v_d) == pytest.approx(v)
-        assert sp.yaw_rate_d == pytest.approx(dyaw)
+        np.testing.assert_allclose(sp.a_d, dv, atol=1e-5)
+        assert sp.yaw_rate_d == pytest.approx(dyaw, abs=1e-7)
+        speeds.append(np.linalg.norm(sp.v_d))
         if t < t_climb:
             np.testing.assert_allclose(sp.p_d[:2], p0[:2])
+    # at most v fast, reached in the middle of each segment; from rest, through the corner and
+    # to the start point at rest (v_d = a_d = 0)
+    assert max(speeds) <= v * (1 + 1e-12) and max(speeds) > 0.99 * v
+    assert ramp(0.5 * t_climb).v_d[2] == pytest.approx(-v)
+    for t in (0.0, t_climb, ramp.duration - 1e-9, ramp.duration):
+        assert np.linalg.norm(ramp(t).v_d) < 1e-6 and np.linalg.norm(ramp(t).a_d) < 1e-5
     # the yaw turns the short way (+20 deg across 180, not -340) and ends exactly on the target
     assert ramp.yaw_target == math.radians(-170)
     assert ramp(ramp.duration).yaw_d == math.radians(-170)
-    assert ramp(0.0).yaw_rate_d * ramp.duration == pytest.approx(math.radians(20))
+    assert ramp(0.5 * ramp.duration).yaw_rate_d * ramp.duration == pytest.approx(1.875 * math.radians(20))
     assert math.cos(ramp(0.0).yaw_d - math.radians(170)) == pytest.approx(1.0)
 
 
 def test_make_takeoff_from_config_and_hover():
     cfg = load_flight(FLIGHTS / "yaw30.toml", load_airframe=False)
     ramp = make_takeoff(cfg.trajectory, (0, 0, 0), 0.0)
-    assert ramp.duration == pytest.approx(1.0 / cfg.trajectory.takeoff_speed)
-    np.testing.assert_allclose(ramp(0.5).p_d, (0, 0, -0.5))
-    np.testing.assert_allclose(ramp(0.5).v_d, (0, 0, -1.0))
+    assert ramp.duration == pytest.approx(1.875 * 1.0 / cfg.trajectory.takeoff_speed)
+    np.testing.assert_allclose(ramp(0.5 * ramp.duration).p_d, (0, 0, -0.5))
+    np.testing.assert_allclose(ramp(0.5 * ramp.duration).v_d, (0, 0, -1.0))
     h = Hover((1, 2, -3), 0.5)
     assert h(0.0) is h(100.0) and h(7.0).yaw_d == 0.5

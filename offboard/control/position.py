@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-__all__ = ["PositionController", "desired_attitude_lee", "desired_attitude_px4", "attitude_lee_floats",
+__all__ = ["PositionController", "ANTI_WINDUP", "desired_attitude_lee", "desired_attitude_px4", "attitude_lee_floats",
            "attitude_px4_floats"]
 
 _G = 9.80665
@@ -50,18 +50,72 @@ def _vec3(x, name: str) -> list[float]:
     return a.tolist()
 
 
+#: the position controller's integrators (:class:`PositionController`, ``anti_windup``)
+ANTI_WINDUP = ("px4", "clamp")
+
+
 class PositionController:
     """PID position controller producing the desired force ``f_d`` (Eqs. (2.16)-(2.19)).
 
-    Per step (``e_p = p_d - p``, ``e_v = v_d - v``, world NED)::
+    The proportional and derivative action is the PID of DESIGN.md's reference simulation::
 
-        a   = a_d + kp e_p + kd e_v + a_i                 a_i = ki int(e_p) dt, clamped
+        a   = a_d + kp e_p + kd e_v + a_i                 e_p = p_d - p, e_v = v_d - v (world NED)
         f   = m (a - g e3)                                so that m v' = m g e3 + f  ->  v' = a
         f_d = f with tilt <= tilt_max and |f_d| <= thrust_max, vertical priority
 
-    The integral term is kept as the acceleration ``a_i`` (m/s^2) it contributes and is
-    clamped per axis to ``+-i_limit`` (anti-windup). Forward Euler: step ``k`` uses
-    ``a_i,k``, then ``a_i,k+1 = clamp(a_i,k + ki e_p,k dt)``.
+    The integral term is kept as the acceleration ``a_i`` (m/s^2) it contributes, clamped per
+    axis to ``+-i_limit``. Forward Euler: step ``k`` uses ``a_i,k``, then ``a_i,k+1`` from the
+    errors of step ``k``. What ``a_i`` integrates is ``anti_windup``:
+
+    ``"px4"`` (what the flights fly, ``control.position.anti_windup``): PX4's position ->
+    velocity cascade (``src/modules/mc_pos_control/PositionControl/PositionControl.cpp``,
+    ``_positionControl`` / ``_velocityControl``) with the same P and D action, an integrator
+    whose zero cancels the loop's slow pole, and conditional integration::
+
+        v_sp = v_d + (kp / kd) e_p            speed limits as PX4's MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/DN:
+                                              |v_sp,xy| <= vel_max_xy (the position part first,
+                                              ControlMath::constrainXY), -vel_max_up <= v_sp,z <= vel_max_down
+        e_s  = v_sp - v                       (= (kp e_p + kd e_v) / kd without speed limits)
+        a    = a_d + kd e_s + a_i
+        a_i' = w ((ki kd / kp) e_s - (ki / kp)^2 e_v)     (= w (ki e_p + (ki / kp)(kd - ki / kp) e_v))
+        w    = max(0, 1 - |v - v_d|^2 / i_speed^2)
+
+    and no integration on an axis while a limit holds it: horizontally while the tilt or
+    thrust limit cuts the horizontal force, vertically (as PX4) while the thrust sits on a
+    limit the integral would push further into.
+
+    Why this one (measured on the mock, lockstep, both laws, the four step flights;
+    tests/test_position_loop.py, docs/results.md). The flights step the position 4 m at once
+    ((6.5), (6.10)-(6.11)). The PID that integrates ``e_p`` (``"clamp"``) collects about
+    4 m x 1 s during the step, reaches its clamp (``ki i_limit`` = 1.6 m/s^2) and unwinds it
+    through the loop's slow root (0.27 rad/s for kp = kd = 4, ki = 0.8): the vehicle passed the
+    target by 35 cm in y and 28-34 cm in z (8.6-8.9 % / 14-17 % of the steps), was 38-44 cm
+    off 5 s after the step and 14-16 cm at the end. An integrand ``ki e_p + c e_v`` gives, in
+    the linear range, ``(kp s + ki) / (s^3 + kd s^2 + (kp + c) s + ki)``; with
+    ``c = (ki / kp)(kd - ki / kp)`` the zero at ``-ki / kp`` cancels a closed-loop pole exactly
+    and the step response is ``kp / (s^2 + (kd - ki / kp) s + kp)`` (2 rad/s, damping 0.95 for
+    the defaults), without a slow mode, while the integral still removes a constant force (at
+    rest the integrand is ``ki e_p``, as the PID's). PX4's own mapping (``c = ki kd / kp``,
+    ``MPC_*_VEL_I_ACC`` on ``e_s``) misses by ``(ki / kp)^3`` and leaves a 1.5 % mode at
+    -0.198 1/s (6 cm of a 4 m step, 2 cm 5 s later). Outside the linear range no fixed
+    integrand is windup-free: entering it at speed ``v_1`` (after the tilt / thrust limits, or
+    pushed by the yaw step) leaves ``a_i`` about ``(ki / kp) v_1``, 15 cm of position at
+    3 m/s. The weight ``w`` stops the integral while the vehicle moves relative to its
+    reference and keeps it at rest or on the reference, where a constant force shows (the
+    residual is then below about ``(ki / kp^2) i_speed / 2``, 1 cm with i_speed = 0.3 m/s; PX4
+    SITL's hover velocity noise of 0.1-0.2 m/s leaves ``w`` >= 0.55). Freezing under the limits
+    replaces PX4's horizontal tracking anti-windup (``e_s,xy -= (2 / kd)(a_xy -
+    a_xy,produced)``, Rundqwist 1990): where the vertical priority takes the whole thrust
+    (yaw90_sat70, 70 %) it drove ``a_i`` to the opposite sign (-1.8 % undershoot, 15 cm at 5 s).
+    Results ("clamp" -> "px4"): error 5 s after the step 38-44 -> 0.7-2.2 cm, within 5 cm from
+    3.2-3.8 s after the step, overshoot y / z 8.6-8.9 / 14-17 % -> below 0.8 %; the yaw steps'
+    overshoot, max |x| (6.7) and rotor saturation move by less than 0.3 points / 1.4 cm /
+    0.01 s, as the P and D action of the step is unchanged. A reference prefilter
+    (``trajectory.smoothing``) would change the step the thesis flies, and speed limits (off by
+    default) slow it down.
+
+    ``"clamp"``: ``a_i' = ki e_p``, clamp only (DESIGN.md's reference simulation; the class
+    default, which the mock FCU's PX4 stand-in uses with PX4's gains folded into a PID).
 
     Limits, in this order, both keeping the vertical component and cutting the horizontal:
     the upward component ``-f_z`` is clamped to ``[thrust_min, thrust_max]``; the horizontal
@@ -72,7 +126,8 @@ class PositionController:
     mass : float
         Vehicle mass, kg (ANT-X 0.31).
     kp, kd, ki : float or array_like, shape (3,)
-        Gains, 1/s^2, 1/s, 1/s^3 (DESIGN.md's reference simulation: 4, 4, 0.8).
+        Gains, 1/s^2, 1/s, 1/s^3 (DESIGN.md's reference simulation: 4, 4, 0.8); ``"px4"``
+        needs ``kp, kd > 0``.
     tilt_max : float
         Largest angle between the thrust and the vertical, rad (default 45 deg).
     thrust_max : float, optional
@@ -84,6 +139,13 @@ class PositionController:
         Clamp of the integral acceleration, m/s^2 (default 3, about 0.3 g).
     thrust_min : float, optional
         Smallest collective thrust, N (default ``0.1 m g``), so that ``f_d`` always points up.
+    anti_windup : {"clamp", "px4"}
+        What the integral integrates (above). Default ``"clamp"``.
+    vel_max_xy, vel_max_up, vel_max_down : float
+        ``"px4"``: limits of the velocity setpoint ``v_sp``, m/s (> 0; default ``inf``, none).
+    i_speed : float
+        ``"px4"``: speed error ``|v - v_d|`` (m/s, > 0) at which the integration weight ``w``
+        reaches 0 (default 0.3).
     """
 
     def __init__(
@@ -97,11 +159,18 @@ class PositionController:
         g: float = _G,
         i_limit=3.0,
         thrust_min: float | None = None,
+        anti_windup: str = "clamp",
+        vel_max_xy: float = math.inf,
+        vel_max_up: float = math.inf,
+        vel_max_down: float = math.inf,
+        i_speed: float = 0.3,
     ):
         if mass <= 0.0:
             raise ValueError("mass must be positive")
         if not 0.0 < tilt_max < math.pi / 2.0:
             raise ValueError("tilt_max must be in (0, pi/2)")
+        if anti_windup not in ANTI_WINDUP:
+            raise ValueError(f"anti_windup must be one of {ANTI_WINDUP}, got {anti_windup!r}")
         self.mass = float(mass)
         self.g = float(g)
         self.kp = _vec3(kp, "kp")
@@ -114,6 +183,23 @@ class PositionController:
         self.thrust_min = 0.1 * self.mass * self.g if thrust_min is None else float(thrust_min)
         if not 0.0 <= self.thrust_min < self.thrust_max:
             raise ValueError("need 0 <= thrust_min < thrust_max")
+        self.anti_windup = anti_windup
+        self._px4 = anti_windup == "px4"
+        self.vel_max_xy, self.vel_max_up, self.vel_max_down = (float(vel_max_xy), float(vel_max_up),
+                                                               float(vel_max_down))
+        if not (self.vel_max_xy > 0.0 and self.vel_max_up > 0.0 and self.vel_max_down > 0.0):
+            raise ValueError("vel_max_xy, vel_max_up and vel_max_down must be > 0")
+        if self._px4:
+            if not all(k > 0.0 for k in self.kp + self.kd):
+                raise ValueError('anti_windup "px4" needs kp > 0 and kd > 0')
+            # v_sp = v_d + (kp/kd) e_p; a_i' = (ki kd/kp) e_s - (ki/kp)^2 e_v
+            self._kpp = [kp_ / kd_ for kp_, kd_ in zip(self.kp, self.kd)]
+            self._kvi = [ki_ * kd_ / kp_ for kp_, kd_, ki_ in zip(self.kp, self.kd, self.ki)]
+            self._kz2 = [(ki_ / kp_) ** 2 for kp_, ki_ in zip(self.kp, self.ki)]
+        if not float(i_speed) > 0.0:
+            raise ValueError("i_speed must be > 0")
+        self.i_speed = float(i_speed)
+        self._inv_ispeed2 = 1.0 / (self.i_speed * self.i_speed)
         self.reset()
 
     @classmethod
@@ -183,28 +269,31 @@ class PositionController:
         pdx, pdy, pdz = p_d
         vdx, vdy, vdz = v_d
         adx, ady, adz = a_d
-        kpx, kpy, kpz = self.kp
         kdx, kdy, kdz = self.kd
-        kix, kiy, kiz = self.ki
-        lx, ly, lz = self.i_limit
         aix, aiy, aiz = self._ai
-        # e_p = p_d - p, e_v = v_d - v; a = a_d + kp e_p + kd e_v + a_i
         epx, epy, epz = pdx - px, pdy - py, pdz - pz
-        ax = adx + kpx * epx + kdx * (vdx - vx) + aix
-        ay = ady + kpy * epy + kdy * (vdy - vy) + aiy
-        az = adz + kpz * epz + kdz * (vdz - vz) + aiz
-        # a_i,k+1 = clamp(a_i,k + ki e_p dt, +-i_limit); "t = c if t < c else t" is max(t, c)
-        # and "t = c if t > c else t" is min(t, c), including NaN and signed zeros
-        t = aix + kix * epx * dt
-        t = -lx if t < -lx else t
-        aix = lx if t > lx else t
-        t = aiy + kiy * epy * dt
-        t = -ly if t < -ly else t
-        aiy = ly if t > ly else t
-        t = aiz + kiz * epz * dt
-        t = -lz if t < -lz else t
-        aiz = lz if t > lz else t
-        self._ai = [aix, aiy, aiz]
+        px4 = self._px4
+        if px4:
+            # v_sp = v_d + (kp/kd) e_p, speed limited (PX4 _positionControl); e_s = v_sp - v
+            rx, ry, rz = self._kpp
+            sx, sy, sz = rx * epx, ry * epy, rz * epz  # the position part of v_sp
+            lim = self.vel_max_xy
+            if (sx + vdx) * (sx + vdx) + (sy + vdy) * (sy + vdy) > lim * lim:
+                sx, sy = _constrain_xy(sx, sy, vdx, vdy, lim)
+            else:
+                sx, sy = sx + vdx, sy + vdy
+            sz += vdz
+            sz = -self.vel_max_up if sz < -self.vel_max_up else (self.vel_max_down if sz > self.vel_max_down else sz)
+            esx, esy, esz = sx - vx, sy - vy, sz - vz
+            ax = adx + kdx * esx + aix
+            ay = ady + kdy * esy + aiy
+            az = adz + kdz * esz + aiz
+        else:
+            # e_v = v_d - v; a = a_d + kp e_p + kd e_v + a_i
+            kpx, kpy, kpz = self.kp
+            ax = adx + kpx * epx + kdx * (vdx - vx) + aix
+            ay = ady + kpy * epy + kdy * (vdy - vy) + aiy
+            az = adz + kpz * epz + kdz * (vdz - vz) + aiz
         # f = m (a - g e3) (2.19); tilt and thrust limits with vertical priority
         m = self.mass
         fx, fy = m * ax, m * ay
@@ -219,10 +308,63 @@ class PositionController:
         h_max = h_thrust if h_thrust < h_tilt else h_tilt
         self.tilt_limited = h > h_tilt
         self.thrust_limited = up > tmax or (h_tilt if h_tilt < h else h) > h_thrust
-        if h > h_max:
+        cut = h > h_max
+        if cut:
             s = h_max / h
             fx, fy = fx * s, fy * s
+        # the integral: a_i,k+1 = clamp(a_i,k + (what it integrates) dt, +-i_limit); "t = c if
+        # t < c else t" is max(t, c) and "t = c if t > c else t" is min(t, c), including NaN
+        # and signed zeros
+        if px4:
+            # u = (ki kd / kp) e_s - (ki / kp)^2 e_v (= ki e_p + (ki / kp)(kd - ki / kp) e_v
+            # without speed limits), weighted by w = 1 - |v - v_d|^2 / i_speed^2 (0 beyond)
+            ex, ey, ez = vdx - vx, vdy - vy, vdz - vz
+            w = 1.0 - (ex * ex + ey * ey + ez * ez) * self._inv_ispeed2
+            w = (0.0 if w < 0.0 else w) * dt  # NaN kept
+            (kx, ky, kz), (bx, by, bz) = self._kvi, self._kz2
+            if cut:
+                # horizontally: no integration while the tilt / thrust limit cuts the force
+                ix = iy = 0.0
+            else:
+                ix, iy = (kx * esx - bx * ex) * w, (ky * esy - by * ey) * w
+            iz = (kz * esz - bz * ez) * w
+            # vertically: none while the thrust is on a limit the integral would push into
+            if (up < tmin and iz > 0.0) or (up > tmax and iz < 0.0):
+                iz = 0.0
+        else:
+            kix, kiy, kiz = self.ki
+            ix, iy, iz = kix * epx * dt, kiy * epy * dt, kiz * epz * dt
+        lx, ly, lz = self.i_limit
+        t = aix + ix
+        t = -lx if t < -lx else t
+        aix = lx if t > lx else t
+        t = aiy + iy
+        t = -ly if t < -ly else t
+        aiy = ly if t > ly else t
+        t = aiz + iz
+        t = -lz if t < -lz else t
+        aiz = lz if t > lz else t
+        self._ai = [aix, aiy, aiz]
         return (fx, fy, -up_c)
+
+
+def _constrain_xy(x0: float, y0: float, x1: float, y1: float, lim: float) -> tuple[float, float]:
+    """PX4's ``ControlMath::constrainXY(v0, v1, max)`` for ``|v0 + v1| > max``: the part ``v0``
+    (the position loop's) first, then as much of ``v1`` (the feedforward) as fits, m/s."""
+    n0 = math.hypot(x0, y0)
+    if n0 >= lim:
+        return x0 * lim / n0, y0 * lim / n0
+    if math.hypot(x1 - x0, y1 - y0) < 0.001:
+        return x0 * lim / n0, y0 * lim / n0
+    if n0 < 0.001:
+        n1 = math.hypot(x1, y1)
+        return x1 * lim / n1, y1 * lim / n1
+    # |v0 + s u1| = lim, u1 = v1 / |v1|: s = -u1.v0 + sqrt((u1.v0)^2 - |v0|^2 + lim^2)
+    n1 = math.hypot(x1, y1)
+    ux, uy = x1 / n1, y1 / n1
+    b = ux * x0 + uy * y0
+    s = -b + math.sqrt(b * b - n0 * n0 + lim * lim)
+    return x0 + s * ux, y0 + s * uy
 
 
 def desired_attitude_lee(f_d, yaw_d: float):

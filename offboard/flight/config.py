@@ -309,7 +309,9 @@ KEYS: tuple[Key, ...] = (
         "s^3 + kd s^2 + kp s + ki, must be stable (kd kp > ki, Routh-Hurwitz) and slower than the "
         "attitude loop it commands: every root of magnitude below the attitude loop's tilt gain "
         "(hierarchical: the smaller roll / pitch eigenvalue of K_bar, 10 in Table 6.3; geodesic: "
-        "k2). The defaults' roots: 0.27, 1.17, 2.56 rad/s.", lo=0.0, lo_open=True),
+        "k2). The defaults' roots: 0.27, 1.17, 2.56 rad/s; with anti_windup = px4 the loop is the "
+        "PID with kp + ki kd / kp (roots 0.20 and 2.01 rad/s, damping 0.95; kd kp > ki still "
+        "required).", lo=0.0, lo_open=True),
     Key("control.position.kd", "float[3]", (4.0, 4.0, 4.0), "1/s",
         "Velocity gain; > 0 (kd = 0 leaves the loop undamped). See kp.", lo=0.0, lo_open=True),
     Key("control.position.ki", "float[3]", (0.8, 0.8, 0.8), "1/s^3",
@@ -321,6 +323,23 @@ KEYS: tuple[Key, ...] = (
     Key("control.position.thrust_max", "float", 0.9, "",
         "Largest collective thrust, fraction of 4 T_max x saturation (vertical axis has priority).",
         lo=0.0, lo_open=True, hi=1.0),
+    Key("control.position.anti_windup", "string", "px4", "",
+        "px4: PX4's position -> velocity cascade (v_sp = v_d + (kp/kd) e, a = a_d + kd (v_sp - v) + "
+        "a_i, a_i integrating (ki kd/kp)(v_sp - v)) with conditional integration (weighted by the speed "
+        "error, off while a tilt / thrust limit holds the axis): the step responses of (6.5), "
+        "(6.10)-(6.11) without windup; clamp: a_i integrates ki e, clamped only (DESIGN.md's "
+        "reference simulation: after the 4 m steps 14-17 % overshoot and 38-44 cm off 5 s later).",
+        choices=("px4", "clamp")),
+    Key("control.position.i_speed", "float", 0.3, "m/s",
+        "px4: the integral is weighted by max(0, 1 - |v - v_d|^2 / i_speed^2): off while the vehicle "
+        "moves relative to its reference, full at rest or on it.", lo=0.0, lo_open=True, hi=10.0),
+    Key("control.position.vel_max_xy", "float", 0.0, "m/s",
+        "px4: largest horizontal speed setpoint (PX4's MPC_XY_VEL_MAX; the position part first); "
+        "0 = no limit.", lo=0.0, hi=20.0),
+    Key("control.position.vel_max_up", "float", 0.0, "m/s",
+        "px4: largest climb speed setpoint (MPC_Z_VEL_MAX_UP); 0 = no limit.", lo=0.0, hi=20.0),
+    Key("control.position.vel_max_down", "float", 0.0, "m/s",
+        "px4: largest descent speed setpoint (MPC_Z_VEL_MAX_DN); 0 = no limit.", lo=0.0, hi=20.0),
     Key("control.position.drag_compensation", "boolean", True, "",
         "Feed the airframe's drag (2.19) forward: f_d += R C_p R^T v + c_a |v| v, with the measured R, v."),
     Key("control.position.yaw_mode", "string", "step", "",
@@ -337,8 +356,9 @@ KEYS: tuple[Key, ...] = (
     Key("trajectory.start_yaw_deg", "float", 0.0, "deg", "Yaw setpoint at the start point.",
         lo=-360.0, hi=360.0),
     Key("trajectory.takeoff_speed", "float", 1.0, "m/s",
-        "Speed of the take-off ramp (vertical climb, then the horizontal leg); at least 0.05 m/s "
-        "(the 12 m diagonal of a 6 x 12 m hall in 4 min; a slower ramp never ends in practice).",
+        "Largest speed of the take-off ramp (vertical climb, then the horizontal leg, each a quintic "
+        "smoothstep from rest to rest, 1.875 x the constant-speed time); at least 0.05 m/s "
+        "(the 12 m diagonal of a 6 x 12 m hall in 7.5 min; a slower ramp never ends in practice).",
         lo=0.05, hi=5.0),
     Key("trajectory.smoothing", "float", 0.0, "s",
         "steps: time constant tau of a critically damped 2nd-order prefilter 1/(tau s + 1)^2 on "
@@ -663,6 +683,11 @@ class PositionConfig:
     thrust_max: float
     yaw_mode: str
     drag_compensation: bool = True
+    anti_windup: str = "px4"
+    i_speed: float = 0.3
+    vel_max_xy: float = 0.0
+    vel_max_up: float = 0.0
+    vel_max_down: float = 0.0
 
     @property
     def tilt_max(self) -> float:
@@ -828,7 +853,8 @@ class FlightConfig:
         control["position"] = {
             "kp": list(p.kp), "kd": list(p.kd), "ki": list(p.ki), "i_limit": p.i_limit,
             "tilt_max_deg": p.tilt_max_deg, "thrust_max": p.thrust_max, "yaw_mode": p.yaw_mode,
-            "drag_compensation": p.drag_compensation}
+            "drag_compensation": p.drag_compensation, "anti_windup": p.anti_windup, "i_speed": p.i_speed,
+            "vel_max_xy": p.vel_max_xy, "vel_max_up": p.vel_max_up, "vel_max_down": p.vel_max_down}
         traj: dict[str, Any] = {
             "kind": tr.kind, "start": list(tr.start), "start_yaw_deg": tr.start_yaw_deg,
             "takeoff_speed": tr.takeoff_speed, "smoothing": tr.smoothing,
@@ -902,7 +928,11 @@ class FlightConfig:
                      + (f", from {self.gains_path}" if self.gains_path else ""))
         p = c.position
         lines.append(f"position    kp {_fmt(p.kp)} kd {_fmt(p.kd)} ki {_fmt(p.ki)}, tilt <= "
-                     f"{p.tilt_max_deg:g} deg, thrust <= {p.thrust_max:g}")
+                     f"{p.tilt_max_deg:g} deg, thrust <= {p.thrust_max:g}, integral {p.anti_windup}"
+                     + (f" (i_speed {p.i_speed:g} m/s)" if p.anti_windup == "px4" else "")
+                     + ("".join(f", {n} {v:g} m/s" for n, v in (("vel_max_xy", p.vel_max_xy),
+                                                               ("vel_max_up", p.vel_max_up),
+                                                               ("vel_max_down", p.vel_max_down)) if v > 0.0)))
         lines.append(f"trajectory  {tr.kind} from {_fmt(tr.start)} m, yaw {tr.start_yaw_deg:g} deg; "
                      f"take-off at {tr.takeoff_speed:g} m/s, settle {self.flight.settle_time:g} s, "
                      f"experiment {self.flight.duration:g} s")
@@ -1449,7 +1479,8 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     pt = _table(data, "control.position")
     position = PositionConfig(**{k: r.value(pt, k, f"control.position.{k}")
                                  for k in ("kp", "kd", "ki", "i_limit", "tilt_max_deg", "thrust_max",
-                                           "yaw_mode", "drag_compensation")})
+                                           "yaw_mode", "drag_compensation", "anti_windup", "i_speed",
+                                           "vel_max_xy", "vel_max_up", "vel_max_down")})
     control = ControlConfig(
         rate_hz=rate_hz,
         setpoint_mode=r.value(t, "setpoint_mode", "control.setpoint_mode"),
@@ -1705,7 +1736,9 @@ def _check_physical_limits(r: _Reader, flight: FlightSection, control: ControlCo
             raise r.err(f"control.position.ki[{i}]", f"{axis}: ki = {ki:g} is not below kd kp = {kd * kp:g}: "
                                                      "the position loop s^3 + kd s^2 + kp s + ki is unstable "
                                                      "(Routh-Hurwitz)")
-        fastest = float(np.max(np.abs(np.roots([1.0, kd, kp, ki]))))
+        # the closed loop of the form flown: "px4" is the PID with kp + ki kd / kp (PositionController)
+        kp_eff = kp + ki * kd / kp if p.anti_windup == "px4" else kp
+        fastest = float(np.max(np.abs(np.roots([1.0, kd, kp_eff, ki]))))
         if fastest >= w_att:
             raise r.err(f"control.position.kp[{i}]", f"{axis}: the position loop (kp {kp:g}, kd {kd:g}, ki {ki:g}) "
                                                      f"has a root at {fastest:.4g} rad/s, not slower than the "

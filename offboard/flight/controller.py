@@ -68,6 +68,12 @@ def _floats3(x):
     return (float(x[0]), float(x[1]), float(x[2]))
 
 
+def _limit(v) -> float:
+    """A speed limit of the flight file (m/s; 0 = none) as :class:`PositionController` takes it."""
+    v = float(v)
+    return math.inf if v <= 0.0 else v
+
+
 class _Array:
     """A :class:`Command` field kept as Python floats and made an ``ndarray`` when first read."""
 
@@ -297,7 +303,8 @@ class FlightController:
         self.position = PositionController(
             af.mass, kp=pc.kp, kd=pc.kd, ki=pc.ki, tilt_max=pc.tilt_max,
             thrust_max=pc.thrust_max * 4.0 * self.T_max * self.saturation, g=af.g,
-            i_limit=ki * float(pc.i_limit),
+            i_limit=ki * float(pc.i_limit), anti_windup=pc.anti_windup, i_speed=pc.i_speed,
+            vel_max_xy=_limit(pc.vel_max_xy), vel_max_up=_limit(pc.vel_max_up), vel_max_down=_limit(pc.vel_max_down),
         )
         if drag_compensation is None:
             drag_compensation = bool(getattr(pc, "drag_compensation", True))

@@ -28,8 +28,9 @@
 - ARM, OFFBOARD: COMMAND_LONG with ack and retries; then the HEARTBEAT must confirm.
 - TAKEOFF: the same law (:class:`~offboard.flight.controller.FlightController`) tracks a ramp
   (``trajectory.takeoff_speed``) from where the vehicle stands to the start point; SETTLE
-  holds the start point for ``flight.settle_time`` and until the vehicle is within 5 cm of it
-  and slower than 0.1 m/s (at most 10 s more); EXPERIMENT flies the trajectory for
+  holds the start point for ``flight.settle_time`` and until the vehicle is within 3 cm of it
+  and slower than 0.05 m/s (at most 10 s more; how it started, settled or not, is
+  ``summary.json``'s ``start``); EXPERIMENT flies the trajectory for
   ``flight.duration``; LAND brakes a vehicle still in motion (2 m/s^2: a circle ends at speed),
   then descends in OFFBOARD at the take-off speed (or, with ``landing="command"``, commands
   AUTO.LAND) until the vehicle is on the ground (its land detector, its height, or pressed
@@ -106,8 +107,9 @@ _NAN4 = (_NAN, _NAN, _NAN, _NAN)
 _ndarray = np.ndarray
 MAV_LANDED_STATE_ON_GROUND = 1
 _BRAKE = 2.0  # m/s^2, deceleration of LAND when the experiment ends in motion
-_SETTLED_M = 0.05  # m: SETTLE ends (after flight.settle_time) within this of the start point ...
-_SETTLED_MS = 0.1  # m/s: ... and slower than this
+_SETTLED_M = 0.03  # m: SETTLE ends (after flight.settle_time) within this of the start point ...
+_SETTLED_MS = 0.05  # m/s: ... and slower than this (at rest: the experiment starts from rest)
+_SETTLE_MORE = 10.0  # s: SETTLE waits at most this long past flight.settle_time, then goes on and says so
 #: watchdog period, s: the watchdog runs at the latest _TICK after its previous run and, when a
 #: state arrives in the loop's thread, already in the callback of the first state after
 #: _TICK_EARLY (in that wake-up of the process, instead of waking it on a timer of its own: on a
@@ -371,6 +373,8 @@ class FlightRunner:
         self._cmd_p = None
         self._last_state = None
         self._takeoff_deadline = math.inf
+        #: how the experiment started (summary.json "start"): settled or not, distance, speed, wait
+        self.start_info: dict | None = None
         self._confirm_deadline = math.inf
         self._confirm_deadline_t = math.inf
         self._hb_seen = (0, None)  # (transport.status.heartbeats, vehicle time s of the state then)
@@ -687,17 +691,25 @@ class FlightRunner:
             sp = self._hold_sp
             settle = self.config.flight.settle_time
             if tp >= settle:
-                # settled: within 5 cm of the start point and slower than 0.1 m/s (the experiment
-                # starts from rest, as the thesis's); at most 10 s more, then go on and say so
+                # settled: within 3 cm of the start point and slower than 0.05 m/s (the experiment
+                # starts from rest, as the thesis's); at most _SETTLE_MORE s more, then go on and
+                # say so (events.log and summary.json "start")
                 d = math.dist(s.p, sp.p_d)
                 speed = math.sqrt(s.v[0] ** 2 + s.v[1] ** 2 + s.v[2] ** 2)
-                if not (d < _SETTLED_M and speed < _SETTLED_MS):
-                    if tp < settle + 10.0:
+                settled = d < _SETTLED_M and speed < _SETTLED_MS
+                if not settled:
+                    if tp < settle + _SETTLE_MORE:
                         sp = self._hold_sp
                         cmd = ctrl.step(s, 0.0, dt, setpoint=sp)
                         self._cmd, self._cmd_p = cmd, s.p
                         return cmd
-                    self._event("WARNING", f"not settled after {tp:.1f} s ({d * 100:.1f} cm, {speed:.2f} m/s)")
+                    self._event("WARNING", f"not settled after {tp:.1f} s ({d * 100:.1f} cm, {speed:.2f} m/s; "
+                                           f"the rule: within {_SETTLED_M * 100:g} cm and below "
+                                           f"{_SETTLED_MS:g} m/s)")
+                self.start_info = {"settled": settled, "distance_cm": round(d * 100.0, 2),
+                                   "speed_m_s": round(speed, 3), "settle_s": round(tp, 3),
+                                   "rule": {"distance_cm": _SETTLED_M * 100.0, "speed_m_s": _SETTLED_MS,
+                                            "wait_max_s": settle + _SETTLE_MORE}}
                 self._set_phase(Phase.EXPERIMENT, f"{self.config.trajectory.kind}, "
                                                   f"{self.config.flight.duration:g} s, starting "
                                                   f"{d * 100:.1f} cm from the start point")
@@ -1293,6 +1305,8 @@ class FlightRunner:
         extra["log_write_error"] = error
         if self._lost is not None:
             extra["vehicle_lost"] = self._lost
+        if self.start_info is not None:
+            extra["start"] = self.start_info
         incomplete = bool(extra["log_lost_rows"] or extra["log_lost_events"] or error)
         if incomplete:
             extra["log_complete"] = False

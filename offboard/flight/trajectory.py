@@ -16,7 +16,8 @@ rate ``yaw_rate_d`` (rad/s), all consistent: ``v_d = dp_d/dt``, ``a_d = dv_d/dt`
   analytic ``v_d = r phi' t_hat`` and ``a_d = r phi'' t_hat - r phi'^2 n_hat``; an optional
   spin-up ramps ``phi'`` from 0 to ``Omega`` with a quintic smoothstep.
 - :class:`TakeoffRamp`: from the vehicle's position on the ground to the start point, a
-  vertical climb then a horizontal leg, at constant speed (used by the runner's TAKEOFF state).
+  vertical climb then a horizontal leg, each a quintic smoothstep from rest to rest at most
+  ``speed`` fast (used by the runner's TAKEOFF state).
 
 The returned vectors are NumPy arrays; generators that return a constant point return the
 same read-only arrays at every call (no allocation in the control loop).
@@ -287,7 +288,14 @@ def _wrap_pi(a: float) -> float:
 
 class TakeoffRamp:
     """From ``p0`` (the vehicle on the ground) to ``target``: climb vertically to the target's
-    altitude, then fly the horizontal leg, each at constant ``speed``.
+    altitude, then fly the horizontal leg, each a quintic smoothstep (:func:`smoothstep5`) at
+    most ``speed`` fast, with its analytic ``v_d`` and ``a_d``.
+
+    Each segment of length ``D`` takes ``T = 1.875 D / speed`` (the smoothstep's largest slope
+    is 15/8) and starts and ends at rest (``v_d = a_d = 0``), so the vehicle reaches the start
+    point at rest: a constant-speed ramp that stops at once (``v_d`` from ``speed`` to 0) left
+    the PD loop an overshoot of ``speed / (e kd/2)``, 14 cm at 1 m/s with kd = 4, still 3 cm
+    and 0.05 m/s 2 s later on the mock, when the experiment started.
 
     Parameters
     ----------
@@ -296,18 +304,21 @@ class TakeoffRamp:
     target : (3,) float
         The start point of the experiment, NED m.
     speed : float
-        m/s, > 0.
+        Largest speed, m/s, > 0.
     yaw0 : float
         Vehicle yaw at ``p0``, rad.
     yaw_target : float, optional
-        Yaw at the start point, rad (default ``yaw0``); the yaw turns the short way at a
-        constant rate over the whole ramp.
+        Yaw at the start point, rad (default ``yaw0``); the yaw turns the short way, by a
+        smoothstep over the whole ramp.
 
     Attributes
     ----------
     duration : float
         Time to reach ``target``, s; the target is held afterwards.
     """
+
+    #: the quintic smoothstep's largest slope, sigma'(1/2) = 15/8
+    PEAK = 1.875
 
     def __init__(self, p0: Sequence[float], target: Sequence[float], speed: float,
                  yaw0: float = 0.0, yaw_target: float | None = None) -> None:
@@ -317,8 +328,8 @@ class TakeoffRamp:
         self.target = tuple(float(x) for x in target)
         self.speed = float(speed)
         self.corner = (self.p0[0], self.p0[1], self.target[2])
-        self.t_climb = abs(self.target[2] - self.p0[2]) / self.speed
-        self.t_leg = math.hypot(self.target[0] - self.p0[0], self.target[1] - self.p0[1]) / self.speed
+        self.t_climb = self.PEAK * abs(self.target[2] - self.p0[2]) / self.speed
+        self.t_leg = self.PEAK * math.hypot(self.target[0] - self.p0[0], self.target[1] - self.p0[1]) / self.speed
         self.duration = self.t_climb + self.t_leg
         self.yaw0 = float(yaw0)
         tgt = self.yaw0 if yaw_target is None else float(yaw_target)
@@ -327,26 +338,29 @@ class TakeoffRamp:
         self.yaw_target = tgt
         self._dyaw = _wrap_pi(tgt - self.yaw0)
         self._yaw_start = tgt - self._dyaw
-        self._yaw_rate = self._dyaw / self.duration if self.duration > 0.0 else 0.0
         self._end = _constant(self.target, tgt)
 
     def __call__(self, t: float) -> Setpoint:
         if t >= self.duration:
             return self._end
         t = max(t, 0.0)
-        yaw = self._yaw_start + self._yaw_rate * t
-        v = self.speed
+        T = self.duration
+        sig, dsig, _ = smoothstep5(t / T)
+        yaw = self._yaw_start + self._dyaw * sig
+        yaw_rate = self._dyaw * dsig / T
         if t < self.t_climb:
-            sgn = 1.0 if self.target[2] >= self.p0[2] else -1.0
-            p = (self.p0[0], self.p0[1], self.p0[2] + sgn * v * t)
-            vel = (0.0, 0.0, sgn * v)
+            T, a, b = self.t_climb, self.p0, self.corner
+            u = t / T
         else:
-            s = (t - self.t_climb) / self.t_leg
-            dx = self.target[0] - self.p0[0]
-            dy = self.target[1] - self.p0[1]
-            p = (self.p0[0] + s * dx, self.p0[1] + s * dy, self.target[2])
-            vel = (dx / self.t_leg, dy / self.t_leg, 0.0)
-        return Setpoint(np.array(p), np.array(vel), _ZERO, yaw, self._yaw_rate)
+            T, a, b = self.t_leg, self.corner, self.target
+            u = (t - self.t_climb) / T
+        h, dh, _ = smoothstep5(u)
+        ddh = 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u)  # sigma''(u) = 60 u - 180 u^2 + 120 u^3
+        d = (b[0] - a[0], b[1] - a[1], b[2] - a[2])
+        p = (a[0] + d[0] * h, a[1] + d[1] * h, a[2] + d[2] * h)
+        k1, k2 = dh / T, ddh / (T * T)
+        return Setpoint(np.array(p), np.array((d[0] * k1, d[1] * k1, d[2] * k1)),
+                        np.array((d[0] * k2, d[1] * k2, d[2] * k2)), yaw, yaw_rate)
 
 
 def make_trajectory(cfg) -> Hover | Steps | Circle:
@@ -370,6 +384,6 @@ def make_trajectory(cfg) -> Hover | Steps | Circle:
 
 def make_takeoff(cfg, p0: Sequence[float], yaw0: float) -> TakeoffRamp:
     """The take-off ramp from ``p0`` (NED m, yaw ``yaw0`` rad) to the trajectory's start point at
-    ``cfg.takeoff_speed``, turning to ``cfg.start_yaw_deg``."""
+    most ``cfg.takeoff_speed`` fast, turning to ``cfg.start_yaw_deg``."""
     return TakeoffRamp(p0, cfg.start, cfg.takeoff_speed, yaw0=yaw0,
                        yaw_target=math.radians(cfg.start_yaw_deg))
