@@ -19,7 +19,7 @@ the normalized torque bypasses the rate controller. Disarmed, the rotors get zer
 Every ``control_div`` physics steps (250 Hz by default) a control cycle runs PX4's outer
 layers: the commander (:class:`mock_fcu.vehicle_fsm.Commander`), the land detector
 (:class:`LandDetector`, after ``MulticopterLandDetector``), and, in the modes PX4 flies
-itself (Hold, Land, Takeoff, Position, Altitude, Descend, Stabilized, ...), a position
+itself (Hold, Land, Takeoff, Return, Position, Altitude, Descend, Stabilized, ...), a position
 controller (``offboard.control.position.PositionController`` with PX4's cascaded gains folded
 into one PID, :func:`px4_position_gains`), PX4's thrust-to-attitude rule
 (``desired_attitude_px4``) and PX4's attitude P law (:func:`px4_attitude_control`).
@@ -65,7 +65,46 @@ LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
 _ZERO4 = (0.0, 0.0, 0.0, 0.0)
 # Modes flown by the position controller (its integrator carries over between them).
 _POSITION_MODES = frozenset((NavState.AUTO_LOITER, NavState.AUTO_TAKEOFF, NavState.AUTO_LAND,
-                             NavState.POSCTL, NavState.ALTCTL, NavState.DESCEND))
+                             NavState.POSCTL, NavState.ALTCTL, NavState.DESCEND, NavState.AUTO_RTL))
+
+# Return's phases (PX4 RtlDirect::RTLState, multicopter)
+RTL_IDLE, RTL_CLIMB, RTL_MOVE, RTL_LOITER_DOWN, RTL_LOITER_HOLD, RTL_LAND = range(6)
+
+
+def rtl_return_altitude(alt: float, dist: float, return_alt: float, cone_deg: int, acc_rad: float,
+                        min_dist: float) -> float:
+    """Return altitude above home, m: PX4 ``RTL::computeReturnAltitude`` (``rtl.cpp``) for a
+    multicopter returning home.
+
+    Parameters
+    ----------
+    alt : float
+        Current altitude above home, m.
+    dist : float
+        Horizontal distance to home, m.
+    return_alt, cone_deg, acc_rad, min_dist
+        ``RTL_RETURN_ALT`` (m), ``RTL_CONE_ANG`` (deg, 0: no cone), ``NAV_ACC_RAD`` (m),
+        ``RTL_MIN_DIST`` (m).
+
+    Notes
+    -----
+    With the cone: within ``NAV_ACC_RAD`` of home ``2 dist``; else, within ``RTL_MIN_DIST``,
+    the cone's ``dist / tan(cone)`` (at most ``RTL_RETURN_ALT``), at least ``2 NAV_ACC_RAD``;
+    then constrained to ``[alt, RTL_RETURN_ALT]`` with PX4's ``constrain`` (the current
+    altitude wins when above). Without: ``max(alt, RTL_RETURN_ALT)``.
+    """
+    if cone_deg <= 0:
+        return max(alt, return_alt)
+    r = return_alt
+    if dist <= acc_rad:
+        r = 2.0 * dist
+    else:
+        if dist <= min_dist:
+            half = math.radians(min(max(float(cone_deg), 1.0), 89.0))
+            r = min(dist / math.tan(half), r)
+        r = max(r, 2.0 * acc_rad)
+    # math::constrain(val, min, max) = val < min ? min : (val > max ? max : val)
+    return alt if r < alt else (return_alt if r > return_alt else r)
 
 
 # ----------------------------------------------------------------------------------------
@@ -630,6 +669,11 @@ class SimulatedPX4:
         self._yaw_hold = 0.0
         self._takeoff_target = None
         self._takeoff_climb = True
+        # Return: phase, return altitude (NED z), home (x, y, z), cached parameters
+        self._rtl_phase = RTL_IDLE
+        self._rtl_z = 0.0
+        self._rtl_hold_t = 0.0
+        self._rtl_cfg = (0.0, 0.0, 0.8, 2.0, 3.0, 5.0)
         self.steps = 0
         #: physics steps whose rate setpoint, torque or thrust was not finite (replaced as PX4 does)
         self.nonfinite_guards = 0
@@ -874,10 +918,86 @@ class SimulatedPX4:
         if old == NavState.AUTO_TAKEOFF and nav == NavState.AUTO_LOITER:
             return  # continue to the takeoff target
         self._ref.reset(st.p, st.v)
+        if nav == NavState.AUTO_RTL:
+            self._rtl_start(st)
         if nav == NavState.AUTO_TAKEOFF:
             if self._takeoff_target is None:
                 self._set_takeoff_target(math.nan, quiet=True)  # the command's event follows
             self._ref.target = [float(st.p[0]), float(st.p[1]), min(self._takeoff_target, float(st.p[2]))]
+
+    def _rtl_start(self, st) -> None:
+        """Return activated (PX4 ``RtlDirect::on_activation``, RTL_TYPE 0: home by the direct
+        path): the return altitude by :func:`rtl_return_altitude`, then climb there (if
+        below), fly home at it (``MPC_XY_CRUISE``), and land (``RTL_LAND_DELAY`` 0) or first
+        descend to ``RTL_DESCEND_ALT`` and wait ``RTL_LAND_DELAY`` s (< 0: for ever). Landed:
+        nothing (PX4 "for safety reasons don't go into RTL if landed"). The parameters are
+        read here, once per activation."""
+        P = self.params
+        hx, hy, hz = self.home
+        x, y, z = float(st.p[0]), float(st.p[1]), float(st.p[2])
+        alt, dist = hz - z, math.hypot(x - hx, y - hy)
+        rtl_alt = rtl_return_altitude(alt, dist, float(P["RTL_RETURN_ALT"]), int(P["RTL_CONE_ANG"]),
+                                      float(P["NAV_ACC_RAD"]), float(P["RTL_MIN_DIST"]))
+        self._rtl_z = hz - rtl_alt
+        delay = float(P["RTL_LAND_DELAY"])
+        descend_z = hz - min(float(P["RTL_DESCEND_ALT"]), rtl_alt)
+        #: (land delay s, loiter-down z, altitude acceptance m, acceptance radius m, climb m/s, cruise m/s)
+        self._rtl_cfg = (delay, descend_z, float(P["NAV_MC_ALT_RAD"]), float(P["NAV_ACC_RAD"]),
+                         float(P["MPC_Z_V_AUTO_UP"]), float(P["MPC_XY_CRUISE"]))
+        if self.land.landed:
+            self._rtl_phase = RTL_IDLE
+            return
+        home_amsl = self.geo.alt - hz
+        self.commander.notify(6, f"RTL: start return at {math.ceil(home_amsl + rtl_alt)} m "
+                                 f"({math.ceil(rtl_alt)} m above destination)")
+        ref = self._ref
+        ref.v_up, ref.v_xy = self._rtl_cfg[4], self._rtl_cfg[5]
+        if alt < rtl_alt:
+            self._rtl_phase = RTL_CLIMB
+            ref.target = [ref.target[0], ref.target[1], self._rtl_z]
+        else:
+            self._rtl_phase = RTL_MOVE
+            ref.target = [hx, hy, self._rtl_z]
+
+    def _rtl_cycle(self, st) -> bool:
+        """One control cycle of Return: advance the phase (PX4 ``RtlDirect::_updateRtlState``,
+        a phase ends when the vehicle is within ``NAV_MC_ALT_RAD`` of its altitude and, moving,
+        within ``NAV_ACC_RAD`` of home). True in the landing phase."""
+        phase = self._rtl_phase
+        if phase == RTL_LAND:
+            return True
+        delay, descend_z, alt_rad, acc_rad, _, _ = self._rtl_cfg
+        hx, hy, hz = self.home
+        ref = self._ref
+        z = float(st.p[2])
+        if phase == RTL_CLIMB:
+            if abs(z - self._rtl_z) < alt_rad:
+                self._rtl_phase = RTL_MOVE
+                ref.target = [hx, hy, self._rtl_z]
+        elif phase == RTL_MOVE:
+            if abs(z - self._rtl_z) < alt_rad and math.hypot(float(st.p[0]) - hx, float(st.p[1]) - hy) < acc_rad:
+                if delay != 0.0:
+                    self._rtl_phase = RTL_LOITER_DOWN
+                    ref.target = [hx, hy, descend_z]
+                else:
+                    return self._rtl_land()
+        elif phase == RTL_LOITER_DOWN:
+            if abs(z - descend_z) < alt_rad:
+                self._rtl_phase = RTL_LOITER_HOLD
+                self._rtl_hold_t = self.t
+                if delay < 0.0:
+                    self.commander.notify(6, "RTL: completed, loitering")
+        elif phase == RTL_LOITER_HOLD:
+            if delay > 0.0 and self.t - self._rtl_hold_t >= delay:
+                return self._rtl_land()
+        return False
+
+    def _rtl_land(self) -> bool:
+        self._rtl_phase = RTL_LAND
+        hx, hy, _ = self.home
+        self._ref.target = [hx, hy, self._ref.target[2]]
+        self.commander.notify(6, "RTL: land at destination")
+        return True
 
     def _reposition(self, lat: float, lon: float, alt: float, yaw_deg: float, speed: float) -> None:
         """Hold at a new position (MAV_CMD_DO_REPOSITION): NaN coordinates keep the current ones."""
@@ -1050,7 +1170,10 @@ class SimulatedPX4:
             self._rate_sp, self._thrust_sp = (0.0, 0.0, 0.0), 0.0
             self._q_sp = tuple(q)
             return
-        if nav in (NavState.AUTO_LAND, NavState.DESCEND):
+        landing = nav in (NavState.AUTO_LAND, NavState.DESCEND)
+        if nav == NavState.AUTO_RTL:
+            landing = self._rtl_cycle(st)
+        if landing:
             ref.descend = self._land_speed(st.p[2])
             ref.target[2] = ref.p[2]
         else:
@@ -1147,7 +1270,7 @@ class SimulatedPX4:
         nav = self.commander.nav_state
         if nav == NavState.AUTO_TAKEOFF:
             return LANDED_TAKEOFF
-        if nav in (NavState.AUTO_LAND, NavState.DESCEND):
+        if nav in (NavState.AUTO_LAND, NavState.DESCEND) or (nav == NavState.AUTO_RTL and self._rtl_phase == RTL_LAND):
             return LANDED_LANDING
         return LANDED_IN_AIR
 

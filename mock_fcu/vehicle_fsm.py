@@ -17,8 +17,11 @@ seconds), after PX4 ``src/modules/commander`` (v1.14 and later):
   otherwise ``TEMPORARILY_REJECTED``. OFFBOARD is refused without a setpoint stream newer
   than ``COM_OF_LOSS_T`` even while disarmed (DESIGN.md; PX4 accepts it disarmed and then
   flies the fallback). Unknown custom main modes are ACCEPTED without effect, unknown AUTO
-  sub-modes are refused, as PX4 does. Modes the mock does not fly (Mission: no mission;
-  Return, Follow, Precision land) are refused like modes that cannot run.
+  sub-modes are refused, as PX4 does. Return (``DO_SET_MODE`` AUTO/RTL or
+  ``MAV_CMD_NAV_RETURN_TO_LAUNCH``) runs with a global position (not with ``SIM_GPS_FAIL``),
+  as PX4's; the navigator part is :meth:`mock_fcu.px4_autopilot.SimulatedPX4._rtl_start`.
+  Modes the mock does not fly (Mission: no mission; Follow, Precision land) are refused
+  like modes that cannot run.
 * **Arming** (``MAV_CMD_COMPONENT_ARM_DISARM``): the preflight checks always run for a
   command that came over MAVLink, even with the 21196 force code (PX4 ``arm(reason,
   cmd.from_external || !forced)``); a failure answers ``TEMPORARILY_REJECTED`` (PX4's result
@@ -27,13 +30,13 @@ seconds), after PX4 ``src/modules/commander`` (v1.14 and later):
   ``maybe_landed`` unless forced (21196): "Disarming denied: not landed".
 * **Offboard loss**: in OFFBOARD, no setpoint for more than ``COM_OF_LOSS_T`` -> the action
   ``COM_OBL_RC_ACT`` (0 Position, 1 Altitude, 2 Stabilized, 3 Return, 4 Land, 5 Hold,
-  6 Terminate, 7 Disarm), through the fall-through above (Return cannot run in the mock, so
-  it lands; Hold cannot run without GPS, so it lands). The three manual actions (0-2) need
+  6 Terminate, 7 Disarm), through the fall-through above (Hold and Return cannot run
+  without GPS, so they fall through to Land). The three manual actions (0-2) need
   RC, which the mock never has: as PX4 (``Failsafe::checkModeFallback``: with
   ``manual_control_signal_lost`` the action of ``NAV_RCL_ACT`` is taken instead) they become
-  ``NAV_RCL_ACT``'s (default 2 Return, so Land on the mock; genuine PX4 SITL SIH without RC,
-  ``COM_OBL_RC_ACT`` 0, was seen to switch to Return about 1.2 s after the last setpoint and
-  land near home). The mock has no RC: otherwise it flies the
+  ``NAV_RCL_ACT``'s (default 2 Return; genuine PX4 SITL SIH without RC, ``COM_OBL_RC_ACT``
+  0, was seen to switch to Return about 1.2-1.8 s after the last setpoint, climb to the
+  return altitude, fly home and land). The mock has no RC: otherwise it flies the
   manual modes as if sticks were connected and left alone, with the throttle stick where PX4
   lets one arm: centred in Position and Altitude (they hold position / altitude, idle on
   the ground), down in Manual, Stabilized and Acro (level / zero rates, zero thrust: in
@@ -170,8 +173,7 @@ FORCE_MAGIC = 21196
 HOME_ALT_LIMIT = 2.0e6
 
 # Modes the mock flies; the others are refused as "cannot run".
-_NOT_FLOWN = {NavState.AUTO_MISSION, NavState.AUTO_RTL, NavState.AUTO_FOLLOW_TARGET,
-              NavState.AUTO_PRECLAND}
+_NOT_FLOWN = {NavState.AUTO_MISSION, NavState.AUTO_FOLLOW_TARGET, NavState.AUTO_PRECLAND}
 _PREVENTS_ARMING = {NavState.AUTO_LAND, NavState.DESCEND, NavState.TERMINATION,
                     NavState.AUTO_RTL, NavState.AUTO_FOLLOW_TARGET, NavState.AUTO_PRECLAND}
 # Failsafe fall-through order (FailsafeBase::getSelectedAction).
@@ -311,8 +313,8 @@ class Commander:
             return False
         if nav == NavState.OFFBOARD:
             return self.offboard_signal_ok(t)
-        if nav == NavState.AUTO_LOITER:
-            return self._gps_ok()  # multicopter Hold needs global position
+        if nav in (NavState.AUTO_LOITER, NavState.AUTO_RTL):
+            return self._gps_ok()  # multicopter Hold and Return need global position (and home)
         return True
 
     def _fallback(self, t: float) -> tuple[NavState, str, bool]:
@@ -526,7 +528,8 @@ class Commander:
             self._events.append(Event("reposition", t, (p[4], p[5], p[6], p[3], p[0])))
             return MavResult.ACCEPTED
         if command == CMD_NAV_RETURN_TO_LAUNCH:
-            return self._reject(NavState.AUTO_RTL)
+            # Commander: VEHICLE_CMD_NAV_RETURN_TO_LAUNCH is a change of the user intention
+            return MavResult.ACCEPTED if self._change(t, NavState.AUTO_RTL) else self._reject(NavState.AUTO_RTL)
         if command == CMD_MISSION_START:
             self._texts.append((Severity.CRITICAL, "Mission start denied! No valid mission"))
             return MavResult.DENIED

@@ -200,7 +200,8 @@ def test_unknown_commands_are_unsupported_never_silent(params):
     for cmd in (31000, 183, 200, 3000):
         assert c.command(0.0, cmd, (0,) * 7) == MavResult.UNSUPPORTED
     assert c.command(0.0, MISSION_START, (0,) * 7) == MavResult.DENIED
-    assert c.command(0.0, RTL, (0,) * 7) == MavResult.TEMPORARILY_REJECTED
+    assert c.command(0.0, RTL, (0,) * 7) == MavResult.ACCEPTED  # Return is flown (PX4: accepted)
+    assert c.nav_state == NavState.AUTO_RTL
 
 
 # ---------------------------------------------------------------- mode commands
@@ -242,9 +243,9 @@ def test_takeoff_then_hold_and_land_then_previous_mode_after_disarm(params):
 
 @pytest.mark.parametrize("act,nav", [
     # Position / Altitude / Stabilized need RC: without it (always, on the mock) PX4 takes
-    # NAV_RCL_ACT's action (default 2 Return, which the mock cannot fly -> Land)
-    (0, NavState.AUTO_LAND), (1, NavState.AUTO_LAND), (2, NavState.AUTO_LAND),
-    (3, NavState.AUTO_LAND),  # Return cannot run in the mock -> falls through to Land
+    # NAV_RCL_ACT's action (default 2 Return, as genuine PX4 SITL flew it)
+    (0, NavState.AUTO_RTL), (1, NavState.AUTO_RTL), (2, NavState.AUTO_RTL),
+    (3, NavState.AUTO_RTL),
     (4, NavState.AUTO_LAND), (5, NavState.AUTO_LOITER), (6, NavState.TERMINATION),
 ])
 def test_offboard_loss_action_com_obl_rc_act(params, act, nav):
@@ -260,8 +261,8 @@ def test_offboard_loss_action_com_obl_rc_act(params, act, nav):
     assert c.user_intended == NavState.OFFBOARD  # PX4 keeps the intention
 
 
-@pytest.mark.parametrize("rcl,nav", [(0, NavState.AUTO_LAND), (1, NavState.AUTO_LOITER),
-                                     (2, NavState.AUTO_LAND), (3, NavState.AUTO_LAND),
+@pytest.mark.parametrize("rcl,nav", [(0, NavState.AUTO_RTL), (1, NavState.AUTO_LOITER),
+                                     (2, NavState.AUTO_RTL), (3, NavState.AUTO_LAND),
                                      (5, NavState.TERMINATION)])
 def test_offboard_loss_manual_action_without_rc_takes_nav_rcl_act(params, rcl, nav):
     """PX4 Failsafe::checkModeFallback: COM_OBL_RC_ACT 0 (Position, PX4's default) with

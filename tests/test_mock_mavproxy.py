@@ -114,9 +114,9 @@ def test_mavproxy_sees_modes_arming_acks_and_the_offboard_failsafe():
             mp.expect("Mode OFFBOARD")
             streamer.running.clear()  # stream lost: COM_OF_LOSS_T later PX4's default action
             mp.expect("Failsafe activated: No offboard signal", 5)
-            # COM_OBL_RC_ACT = 0 (Position) without RC: NAV_RCL_ACT's Return, which the mock
-            # flies as Land (genuine PX4 SITL: Return)
-            mp.expect("Mode LAND")
+            # COM_OBL_RC_ACT = 0 (Position) without RC: NAV_RCL_ACT's Return (genuine PX4
+            # SITL: Return); on the ground it does nothing (PX4: no RTL when landed)
+            mp.expect("Mode RTL")
             mp.send("disarm")
             mp.expect("COMPONENT_ARM_DISARM: ACCEPTED")
             mp.expect("DISARMED")

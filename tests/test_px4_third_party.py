@@ -16,8 +16,9 @@ import pytest
 from _px4 import px4_dir, px4_instance, px4_tier, start_px4  # noqa: F401  (fixtures)
 from _px4 import SKIP_REASON, px4_build_dir
 from test_third_party import (PX4_CAPABILITIES, Peer, check_param_list, check_param_types,
-                              check_takeoff_below_current_altitude, script_capabilities, script_fence_upload,
-                              script_param_list, script_param_types, script_takeoff_below_current_altitude)
+                              check_return, check_takeoff_below_current_altitude, script_capabilities, script_fence_upload,
+                              script_param_list, script_param_types, script_return,
+                              script_takeoff_below_current_altitude)
 
 
 @pytest.fixture(scope="module")
@@ -77,3 +78,12 @@ def test_px4_takeoff_below_the_current_altitude(px4_peer):
     out = script_takeoff_below_current_altitude(peer)
     print("PX4 takeoff below:", out)
     check_takeoff_below_current_altitude(out)
+
+
+@px4_tier
+@pytest.mark.parametrize("trigger", ["command", "mode", "offboard_loss"])
+def test_px4_return(px4_peer, trigger):
+    _, peer = px4_peer
+    out = script_return(peer, trigger)
+    print("PX4 return:", out)
+    check_return(out)

@@ -32,6 +32,17 @@ Seen on genuine PX4 SITL (instance 9, 2026-12-20):
   altitude", an event only: no STATUSTEXT on the onboard link; ``mission_block.cpp``: a
   takeoff is never reached while landed). Takeoff with NaN: MIS_TAKEOFF_ALT, done (Hold) at
   1.7 m (2.5 - NAV_MC_ALT_RAD 0.8) after about 6 s.
+- Return (RTL_RETURN_ALT 10 m, from 10 m N 5 m E of home at 6 m; MAV_CMD_NAV_RETURN_TO_LAUNCH):
+  ACCEPTED, heartbeat Return (0x05040000) until disarmed, then Hold; climbs first (to 9.9 m,
+  peak 1.7 m/s, 4.8 s), flies home at the return altitude (peak 4.1 m/s), landed state
+  LANDING (4) from 2.1 m off home, lands at home (0.4 m off: EKF2), ON_GROUND 26.5 s and
+  disarmed 29.3 s after the command (COM_DISARM_LAND 2 s, 1 Hz heartbeat). The mode
+  (DO_SET_MODE 1 4 5) and the offboard-loss failsafe (COM_OBL_RC_ACT 3: Return 1.8 s after
+  the last setpoint; after the disarm the heartbeat says OFFBOARD again) fly the same. Three
+  runs of script_return on PX4 SITL: LANDING 8.5-9.4 s, on the ground 25.5-26.2 s, disarmed
+  27.7-28.8 s after the trigger; peaks: climb 1.8-2.0 m/s, horizontal 4.1-4.3 m/s, sink
+  1.2-1.35 m/s. The mock (no jerk limit, MPC_JERK_AUTO): LANDING 4.6-5.6 s, ground 18.2-19.2 s,
+  disarmed 21.0-21.6 s; peaks 3.0 / 4.97 / 1.51 m/s.
 """
 
 from __future__ import annotations
@@ -266,6 +277,7 @@ class Timeline:
         self.hb = None
         self.landed = None
         self.gpi = None
+        self._chunks: dict[int, list[str]] = {}
 
     @property
     def armed(self) -> bool:
@@ -296,7 +308,13 @@ class Timeline:
                     self.events.append((self.t, "landed", m.landed_state))
                 self.landed = m.landed_state
             elif k == "STATUSTEXT":
-                self.events.append((self.t, "text", m.severity, m.text))
+                text = m.text
+                if getattr(m, "id", 0):  # MAVLink 2 chunks of a long text: joined
+                    self._chunks.setdefault(m.id, []).append(text)
+                    if len(text) == 50:
+                        continue
+                    text = "".join(self._chunks.pop(m.id))
+                self.events.append((self.t, "text", m.severity, text))
             elif k == "COMMAND_ACK":
                 self.events.append((self.t, "ack", m.command, m.result))
             elif k == "GLOBAL_POSITION_INT":
@@ -368,6 +386,103 @@ def check_takeoff_below_current_altitude(out: dict) -> None:
     assert out["mode_after"] == HOLD_MODE
 
 
+def _param_set(tl: Timeline, name: str, value, ptype: int) -> None:
+    raw = struct.unpack("<f", struct.pack("<i", int(value)))[0] if ptype == MAV.MAV_PARAM_TYPE_INT32 else value
+    tl.peer.conn.mav.param_set_send(tl.peer.sysid, 1, name.encode(), raw, ptype)
+    tl.pump(1.0)
+
+
+def _position_setpoint(tl: Timeline, x: float, y: float, z: float) -> None:
+    tl.peer.conn.mav.set_position_target_local_ned_send(0, tl.peer.sysid, 1, MAV.MAV_FRAME_LOCAL_NED,
+                                                        0b0000111111111000, x, y, z, 0, 0, 0, 0, 0, 0, 0, 0)
+
+
+def script_return(peer: Peer, trigger: str) -> dict:
+    """Take off, go 10 m N 5 m E of home at 6 m (DO_REPOSITION), then Return by ``trigger``:
+    ``"command"`` (MAV_CMD_NAV_RETURN_TO_LAUNCH), ``"mode"`` (DO_SET_MODE 1 4 5) or
+    ``"offboard_loss"`` (COM_OBL_RC_ACT 3, position setpoints in OFFBOARD, then none); watch
+    until disarmed. RTL_RETURN_ALT is set to 10 m first (PX4 SITL's 30 m takes long)."""
+    tl = Timeline(peer)
+    wait_armable(tl)
+    _param_set(tl, "RTL_RETURN_ALT", 10.0, MAV.MAV_PARAM_TYPE_REAL32)
+    if trigger == "offboard_loss":
+        _param_set(tl, "COM_OBL_RC_ACT", 3, MAV.MAV_PARAM_TYPE_INT32)
+    assert tl.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == MAV.MAV_RESULT_ACCEPTED
+    home = tl.track[-1][1:4]
+    g = tl.gpi
+    assert tl.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 0
+    assert tl.pump(30.0, lambda s: s.mode == HOLD_MODE and s.track[-1][3] < home[2] - 1.5), "takeoff"
+    lat, lon = g.lat / 1e7 + 10.0 / 111_195.0, g.lon / 1e7 + 5.0 / (111_195.0 * math.cos(math.radians(g.lat / 1e7)))
+    assert tl.command(MAV.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, lat, lon, g.alt / 1000.0 + 6.0) == 0
+    assert tl.pump(40.0, lambda s: math.hypot(s.track[-1][1] - home[0] - 10.0, s.track[-1][2] - home[1] - 5.0) < 0.6
+                   and abs(s.track[-1][3] - home[2] + 6.0) < 0.5 and math.hypot(*s.track[-1][4:6]) < 0.3), "reposition"
+    start = tl.track[-1][1:4]
+    result = None
+    if trigger == "command":
+        result = tl.command(MAV.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+    elif trigger == "mode":
+        result = tl.command(MAV.MAV_CMD_DO_SET_MODE, 1, 4, 5)
+    else:
+        x, y, z = start
+        for _ in range(20):
+            _position_setpoint(tl, x, y, z)
+            tl.pump(0.05)
+        result = tl.command(MAV.MAV_CMD_DO_SET_MODE, 1, 6, 0)
+        for _ in range(40):
+            _position_setpoint(tl, x, y, z)
+            tl.pump(0.05)
+        assert tl.mode == 0x00060000, "not in OFFBOARD"
+    t0 = tl.t
+    tl.pump(90.0, lambda s: s.hb is not None and not s.armed)
+    tl.pump(2.5)
+    after = [r for r in tl.track if r[0] >= t0]
+    alt = [home[2] - r[3] for r in after]
+    i_top = next((i for i, a in enumerate(alt) if a > 9.0), None)
+    landing = tl.first("landed", lambda e: e[2] == LANDING, after=t0)
+    ground = tl.first("landed", lambda e: e[2] == ON_GROUND, after=t0)
+    off = tl.first("mode", lambda e: not e[3], after=t0)
+    rtl = tl.first("mode", lambda e: e[2] == RTL_MODE, after=t0)
+    end = after[-1]
+
+    def dist(x, y):
+        return math.hypot(x - home[0], y - home[1])
+    return {
+        "result": result, "trigger": trigger,
+        "modes": [e[2] for e in tl.events if e[1] == "mode" and e[3] and e[0] >= t0],
+        "t_rtl": None if rtl is None else rtl[0] - t0,
+        "max_alt": max(alt), "start_dist": dist(*start[:2]),
+        "moved_before_top": None if i_top is None else math.hypot(after[i_top][1] - start[0], after[i_top][2] - start[1]),
+        "landing_dist": None if landing is None else dist(*min(after, key=lambda r: abs(r[0] - landing[0]))[1:3]),
+        "t_landing": None if landing is None else landing[0] - t0,
+        "t_ground": None if ground is None else ground[0] - t0,
+        "t_disarm": None if off is None else off[0] - t0,
+        "end_dist": dist(end[1], end[2]),
+        "max_hspeed": max(math.hypot(r[4], r[5]) for r in after),
+        "max_climb": -min(r[6] for r in after), "max_sink": max(r[6] for r in after),
+        "mode_after": tl.mode,
+        "texts": [e[3] for e in tl.events if e[1] == "text" and e[0] >= t0],
+    }
+
+
+def check_return(out: dict) -> None:
+    """What genuine PX4 SITL flew (module docstring), with the stated tolerances: heights
+    within NAV_MC_ALT_RAD (0.8 m), home within 1 m, speeds within the MPC_* limits, the time
+    to disarm 15-45 s (PX4 SITL: 29.3 s)."""
+    assert out["result"] == MAV.MAV_RESULT_ACCEPTED
+    assert out["modes"] == [RTL_MODE], [hex(m) for m in out["modes"]]  # Return until disarmed, no Land
+    assert out["t_rtl"] is not None and out["t_rtl"] <= 3.0  # offboard loss: COM_OF_LOSS_T 1 s + heartbeat
+    assert 9.2 <= out["max_alt"] <= 10.8  # RTL_RETURN_ALT 10 m (the start is 11.2 m away: no cone)
+    assert out["moved_before_top"] is not None and out["moved_before_top"] < 1.5  # climbs first
+    assert out["landing_dist"] is not None and out["landing_dist"] < 3.0  # LANDING once near home
+    assert out["end_dist"] < 1.0
+    assert 2.0 <= out["max_hspeed"] <= 5.5  # MPC_XY_CRUISE 5 m/s
+    assert out["max_climb"] <= 3.3 and out["max_sink"] <= 1.9  # MPC_Z_V_AUTO_UP 3, MPC_Z_V_AUTO_DN 1.5
+    assert out["t_ground"] is not None and out["t_disarm"] is not None
+    assert 15.0 <= out["t_disarm"] <= 45.0
+    assert out["t_ground"] + 1.5 <= out["t_disarm"] <= out["t_ground"] + 4.5  # COM_DISARM_LAND 2 s
+    assert out["mode_after"] == (0x00060000 if out["trigger"] == "offboard_loss" else HOLD_MODE)
+
+
 # ------------------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def idle_mock():
@@ -426,3 +541,22 @@ def test_takeoff_below_the_current_altitude_stays_in_takeoff_on_the_ground_as_px
     # the mock also names the reason, as PX4's log does (an event only on PX4 main)
     assert out["texts"].count("Already higher than takeoff altitude") == 1
     assert not any("Using default takeoff altitude" in t for t in out["texts"])
+
+
+@pytest.mark.parametrize("trigger", ["command", "mode", "offboard_loss"])
+def test_return_as_px4(trigger):
+    """Issue 14 (2): Return was refused ("Switching to Return is currently not possible") and
+    the offboard-loss Return flown as Land. Now as PX4 SITL: climb, home, land, disarm."""
+    port = free_udp_port()
+    peer = Peer(port)
+    try:
+        with running_mock("--speed", "3", api_port=port):
+            peer.connect()
+            out = script_return(peer, trigger)
+    finally:
+        peer.close()
+    print(out)
+    check_return(out)
+    # PX4's navigator texts (events only on PX4 main's onboard link; STATUSTEXT on the mock)
+    assert any(t.startswith("RTL: start return at ") and t.endswith(" m (10 m above destination)") for t in out["texts"])
+    assert "RTL: land at destination" in out["texts"]
