@@ -325,5 +325,9 @@ def test_mock_set_to_sihs_rigid_body_flies_px4s_trajectory_within_tolerance(px4_
     assert sbs.within_tolerance(cmp) == [], json.dumps(cmp["channels"], indent=1)
     figs = res["figures"]
     assert figs["mock hierarchical"]["status"] == "completed" == figs["PX4 SITL #1 hierarchical"]["status"]
+    # docs/px4_sitl.md item 28: with PX4's 2 Hz yaw torque low-pass off (MC_YAW_TQ_CUTOFF 0) the
+    # hierarchical yaw overshoot is the mock's (0.2-6.2 % measured, mock 0.0 %); with it 16.8-21.4 %
+    assert res["px4_params"]["MC_YAW_TQ_CUTOFF"] == 0
+    assert figs["PX4 SITL #1 hierarchical"]["yaw_overshoot_pct"] < 10.0
     text = out.read_text()
     assert text.startswith("# doc\n\nprose\n") and sbs.RIGID_BEGIN in text and "mock vs PX4 #1" in text

@@ -215,3 +215,37 @@ def test_refusals_are_one_line_and_fly_nothing(tmp_path, args, reason):
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and reason in lines[0], p.stderr
     assert out.read_text() == "unchanged\n" and not (tmp_path / "runs").exists()
+
+
+@pytest.mark.slow
+def test_a_subset_run_flies_the_mock_and_reports_a_px4_that_dies(tmp_path):
+    """The whole command on a subset (yaw30, hierarchical, no rigid-body comparison) with a
+    "PX4 build" whose bin/px4 exits at once: the mock flight is flown for real (lockstep, over
+    UDP), the PX4 flight's failure is one row of the table with the reason, the prose and the
+    other flights' sections of the document are kept, and tables.json has the figures."""
+    fake = tmp_path / "build"
+    (fake / "bin").mkdir(parents=True)
+    (fake / "etc" / "init.d-posix").mkdir(parents=True)
+    (fake / "bin" / "px4").write_text("#!/bin/sh\necho 'fake px4: no SIH here'\nexit 3\n")
+    (fake / "bin" / "px4").chmod(0o755)
+    (fake / "etc" / "init.d-posix" / "rcS").write_text("")
+    other = sbs.render_flight_table("yaw120", {("mock", "geodesic"): {"status": "completed"}}, "kept stamp")
+    out = tmp_path / "doc.md"
+    out.write_text("# doc\n\nhand-written prose\n\n" + sbs.TABLES_BEGIN + "\n" + other + sbs.TABLES_END
+                   + "\n\nmore prose\n")
+    runs = tmp_path / "runs"
+    p = subprocess.run([sys.executable, "-m", "offboard.sitl.side_by_side", "--px4-sitl", str(fake),
+                        "--flights", "yaw30", "--laws", "hierarchical", "--rigid-flight", "none",
+                        "--px4-instance-base", "5", "--out", str(out), "--runs-dir", str(runs)],
+                       cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    text = out.read_text()
+    assert text.startswith("# doc\n\nhand-written prose\n\n") and text.endswith("\n\nmore prose\n")
+    assert "kept stamp" in text and "#### yaw30" in text
+    row_mock = next(ln for ln in text.splitlines() if ln.startswith("| mock | hierarchical |"))
+    assert "| completed | 250 |" in row_mock
+    row_px4 = next(ln for ln in text.splitlines() if ln.startswith("| PX4 SITL | hierarchical |"))
+    assert "no run folder: exit 2" in row_px4 and "PX4 SITL exited with code 3" in row_px4
+    figs = json.loads((runs / "tables.json").read_text())["yaw30"]["mock hierarchical"]
+    assert figs["status"] == "completed" and 0.0 < figs["final_pos_err_cm"] < 10.0
+    assert figs["yaw_overshoot_pct"] > 0.0 and figs["max_tilt_deg"] > 5.0

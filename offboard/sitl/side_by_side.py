@@ -340,7 +340,7 @@ def render_flight_table(name: str, runs: dict, stamp: str) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (vehicle, law), f in runs.items():
         if f.get("error") and f.get("status") is None:
-            status = "no run folder: " + " ".join(str(f["error"]).split())[:120]
+            status = "no run folder: " + " ".join(str(f["error"]).split())[:200]
         else:
             status = f.get("status") or "?"
         settled = _f(f.get("settling_s"), ".2f", "not settled" if f.get("final_pos_err_cm") is not None else "-")
@@ -492,8 +492,15 @@ def _fly(argv: list[str], logs: Path, timeout: float) -> tuple[int, Path | None,
         run = Path(lines[-1])
         if not run.is_absolute():
             run = REPO / run
-    tail = " | ".join(ln.strip() for ln in (err or "").splitlines()[-3:] if ln.strip())
-    return p.returncode, run, tail
+    return p.returncode, run, _reason(err or "")
+
+
+def _reason(stderr: str) -> str:
+    """The lines of a flight's stderr that say why (``error`` lines first, warnings last), on one
+    line: what a table row shows for a flight that left no run folder."""
+    lines = [ln.strip() for ln in stderr.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if "error" in ln.lower() or "timed out" in ln]
+    return " | ".join((errors or lines)[-3:])
 
 
 class _Runner:
