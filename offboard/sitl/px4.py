@@ -52,7 +52,9 @@ reach T_MAX; a lower SIH_T_MAX would change the hover throttle too, not clip); b
 ``c_a`` (quadratic) and the anisotropic / vertical rotor drag (one linear KDV in the world
 frame); the transport delay; the mock's sensor-noise model (SIH has PX4's own simulated
 sensors and EKF2); the ANT-X rate integrator (PX4's rate controller has its own anti-windup:
-the flight file's ``integrator = "antx"`` is a mock setting). The parameters the flight sets
+the flight file's ``integrator = "antx"`` is a mock setting); the mock's normalised torque
+(PX4's allocator normalises its own: :func:`px4_torque_unit`, 1.58 x / 2.24 x the mock's for the
+ANT-X; :func:`px4_unit_rate_params` converts the gains). The parameters the flight sets
 are checked against the build's ``parameters.json`` (existence, min / max): an unknown
 ``--px4-param`` name is refused, a mapped value outside PX4's range is flown and warned about.
 
