@@ -12,6 +12,7 @@ machine, and under a timeout (a FIFO used to hang the reader forever).
 
 from __future__ import annotations
 
+import math
 import os
 import random
 import re
@@ -23,6 +24,7 @@ from pathlib import Path
 
 import pytest
 
+from _figures import record
 from offboard.flight.config import MAX_STEPS, load_flight
 from offboard.signing import KeyFileError, key_file_warnings, load_key
 from offboard.userfile import LIMITS, UserFileError, read_bytes, read_text, read_toml
@@ -265,6 +267,7 @@ def test_check_refuses_every_hostile_or_meaningless_file_with_one_line(tmp_path)
         for name, line in zip(names, lines):
             _flight, _extra, err_file, key, reason, *_ = cases[name]
             _check_one_line("check", name, rc, [line], err_file, key, reason)
+    record("badinput_check_cases", len(cases))  # docs/reliability.md, section 7
 
 
 @pytest.mark.slow  # dozens of subprocesses at once: 15-50 s on a loaded 2-core machine
@@ -285,6 +288,7 @@ def test_fly_refuses_them_before_anything_starts(tmp_path):
         assert not logs.exists() or not any(logs.iterdir()), (name, list(logs.iterdir()))  # no run folder
         assert not any(tmpdir.iterdir()), (name, list(tmpdir.iterdir()))  # no mock work folder: no mock
         assert so == "", (name, so[:500])
+    record("badinput_fly_cases", len(cases))  # docs/reliability.md, section 7
 
 
 # --------------------------------------------------------------------- what stays valid
@@ -339,6 +343,52 @@ def test_reader_reads_regular_files_and_says_why_not(tmp_path):
         f.chmod(0)
         with pytest.raises(UserFileError, match="permission denied"):
             read_bytes(f, "flight")
+
+
+def test_a_flight_file_linked_to_dev_zero_is_refused_at_once_in_little_memory(tmp_path):
+    """``offboard check`` of a flight file that is a symlink to /dev/zero: refused (exit 2, one
+    line) in about the interpreter's start-up time and memory (the issue: 7.3 GB in 12 s, read
+    without bound). The peak memory is the process's own ``VmHWM`` (/proc/self/status, read as
+    it exits): the rusage of a child forked from pytest counts pytest's pages too. Bounds wide
+    for a loaded machine; the figures go to docs/reliability.md."""
+    link = _link(tmp_path, "/dev/zero")
+    status = tmp_path / "status"
+    code = ("import sys\ntry:\n    from offboard.cli import main\n    rc = main(sys.argv[2:])\nfinally:\n"
+            "    open(sys.argv[1], 'w').write(open('/proc/self/status').read())\nsys.exit(rc)\n")
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-c", code, str(status), "check", str(link)], capture_output=True,
+                       text=True, timeout=60, preexec_fn=_limits)
+    took = time.monotonic() - t0
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and "is a character device, not a regular file" in lines[0], lines
+    peak_mb = int(re.search(r"^VmHWM:\s+(\d+) kB", status.read_text(), re.M).group(1)) / 1024.0
+    assert peak_mb < 400.0, peak_mb        # the interpreter and its imports, not the device
+    assert took < 30.0, took
+    record("badinput_dev_zero_check_s", took, unit="s")
+    record("badinput_dev_zero_check_peak_mb", peak_mb, unit="MB")
+
+
+def test_the_reader_refuses_special_files_in_microseconds(tmp_path):
+    """The reader's refusal of /dev/zero and of a FIFO: an ``lstat``/``open(O_NONBLOCK)``/
+    ``fstat``, never a read (best of 200 calls each; the bound is a thousand times the figure)."""
+    fifo = tmp_path / "p"
+    os.mkfifo(fifo)
+    best = {}
+    for what, path in (("dev_zero", "/dev/zero"), ("fifo", fifo)):
+        t_best = math.inf
+        for _ in range(200):
+            t0 = time.perf_counter()
+            try:
+                read_bytes(path, "flight")
+            except UserFileError:
+                pass
+            else:
+                raise AssertionError(f"{path} was read")
+            t_best = min(t_best, time.perf_counter() - t0)
+        best[what] = t_best
+    assert best["dev_zero"] < 0.05 and best["fifo"] < 0.05, best
+    record("reader_dev_zero_us", best["dev_zero"] * 1e6, unit="us")  # docs/reliability.md, section 7
+    record("reader_fifo_us", best["fifo"] * 1e6, unit="us")
 
 
 def test_signing_key_rules_and_warnings(tmp_path):
@@ -399,6 +449,7 @@ def test_tune_sim_and_params_refuse_hostile_files_with_one_line(tmp_path):
         assert lines[0].startswith(head.format(f=f)), (cmd, kind, lines[0][:300])
         assert re.search(reason, lines[0]), (cmd, kind, lines[0][:300])
         assert not out.exists(), (cmd, kind)  # nothing written
+    record("badinput_other_commands_cases", len(procs))  # docs/reliability.md, section 7
 
 
 def test_longest_flight_name_makes_a_run_folder(tmp_path):

@@ -14,6 +14,7 @@ import dataclasses
 import io
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -25,6 +26,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from _figures import record
 from _shared import fly_mock_args, hover_flight, shipped_flight
 from mock_fcu.testing import free_udp_port, start_mock
 from offboard.flight.runner import VEHICLE_LOST_S, FlightRunner
@@ -156,6 +158,11 @@ def test_a_ground_station_ending_the_flight_is_noticed_with_the_true_reason(tmp_
     after = np.arange(len(phase)) > np.flatnonzero(exp)[-1]
     assert not (phase[after] == "LAND").any() and np.all(np.isnan(np.asarray(c["p_d"], dtype=float)[after]))
     assert f" {ab_phase} " in events
+    if what == "force_disarm":  # docs/reliability.md, section 6: how much of the experiment was flown
+        record("envelope_disarm_experiment_s", t[exp][-1] - t[exp][0], unit="s")
+        record("envelope_disarm_exit", client.returncode)
+    else:
+        record("envelope_hold_exit", client.returncode)
 
 
 # ------------------------------------------------------------------------ point 4: a dead vehicle, signals
@@ -189,6 +196,11 @@ def test_a_dead_vehicle_ends_the_flight_after_a_bounded_wait(tmp_path):
     # the last heartbeat came at most 1 s before the kill; given up 10 s after it, plus one
     # LAND try (3 x 0.5 s): a wide margin for a loaded machine
     assert VEHICLE_LOST_S - 1.5 < took < VEHICLE_LOST_S + 15.0, took
+    # docs/reliability.md, section 6
+    record("envelope_dead_ended_s", took, unit="s")
+    record("envelope_dead_land_tries", tries)
+    record("envelope_dead_no_heartbeat_s",
+           float(re.search(r"no heartbeat for ([0-9.]+) s", summary["vehicle_lost"]).group(1)), unit="s")
 
 
 @pytest.mark.slow
@@ -219,6 +231,7 @@ def test_sigterm_while_the_client_retries_land_ends_the_flight_at_once(tmp_path)
     # client gives a lost vehicle up by itself
     assert took < 4.0, took
     assert out.strip().splitlines()[-1] == str(run_dir)
+    record("envelope_sigterm_ended_s", took, unit="s")  # docs/reliability.md, section 6
 
 
 # ------------------------------------------------------------------------ point 6: the control step raises
@@ -262,6 +275,8 @@ async def test_an_exception_in_the_control_step_aborts_at_once_with_the_true_rea
     phase = np.asarray(run.columns["phase"]).astype(str)
     assert (phase == "TAKEOFF").sum() <= 1  # aborted at the first step that failed
     assert np.all(np.isnan(np.asarray(run.columns["p_d"], dtype=float)[phase == "ABORT_LAND"]))
+    # docs/reliability.md, section 6: the flight time of the first failing step
+    record("envelope_step_fail_t_s", float(re.search(r" at t = ([0-9.]+) s", result.status).group(1)), unit="s")
 
 
 # ------------------------------------------------------------------------ point 11: options
@@ -323,3 +338,6 @@ def test_a_speed_the_mock_does_not_reach_is_warned_about_live_and_recorded(tmp_p
     assert " REALTIME the vehicle's clock ran at " in events and " REALTIME " in p.stderr
     assert "real time          DEGRADED" in p.stdout
     assert isinstance(summary.get("mock_realtime"), dict)
+    mrt = summary["mock_realtime"]  # docs/reliability.md, section 6
+    record("speed50_achieved_x", mrt["speed_achieved"])
+    record("speed50_missed_pct", 100.0 * mrt["missed_deadline_frac"], unit="%")

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _figures import record
 from _shared import REPO
 from test_log_full_disk import FakeClock, _fill, tmpfs  # noqa: F401  (tmpfs: the fixture)
 from offboard.cli import main
@@ -79,6 +80,7 @@ def test_export_and_plot_refuse_a_bad_timeseries_in_one_line(tmp_path, capsys, w
     assert out.read_text() == "kept\n" and default.read_text() == "kept too\n"
     assert (plots / "attitude.png").read_bytes() == b"old" and sorted(os.listdir(plots)) == ["attitude.png"]
     assert sorted(os.listdir(run)) == sorted(["timeseries.csv", default.name, "plots"])
+    record("export_refused_cases", 1)  # docs/reliability.md, section 7: one bad timeseries.csv
 
 
 def test_special_files_and_folders_are_refused_without_reading_them(tmp_path, capsys):
@@ -108,12 +110,13 @@ def test_special_files_and_folders_are_refused_without_reading_them(tmp_path, ca
     f.write_text("x")
     empty = tmp_path / "empty"
     empty.mkdir()
-    for path, reason in ((tmp_path / "missing", "no such folder"), (f, "not a folder"),
-                         (empty, "no timeseries.csv")):
+    not_runs = ((tmp_path / "missing", "no such folder"), (f, "not a folder"), (empty, "no timeseries.csv"))
+    for path, reason in not_runs:
         for cmd in ("export", "plot"):
             assert main([cmd, str(path)]) == 2
             line = _one_error_line(capsys, cmd, path)
             assert reason in line and "not a run folder" in line, line
+    record("export_refused_cases", len(cases) + len(not_runs))  # docs/reliability.md, section 7
 
 
 def test_export_of_random_bytes_from_the_command_line_has_no_traceback(tmp_path):

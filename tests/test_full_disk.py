@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from _shared import shipped_flight
+from test_log_full_disk import record_full_disk_flight
 
 REPO = Path(__file__).resolve().parents[1]
 OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
@@ -74,6 +75,7 @@ def test_a_log_disk_that_fills_up_mid_flight_costs_rows_not_the_flight(tmp_path,
     assert "exit code 3" in err
     events = (run_dir / "events.log").read_text()
     assert " CLOSED completed" in events
+    record_full_disk_flight(rc, err, summary)  # docs/reliability.md, section 4
 
 
 def test_a_full_log_disk_at_start_is_one_line_and_nothing_flies(tmp_path, small_disk):

@@ -20,6 +20,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.generator.mavcrc import x25crc
 
+from _figures import record
+
 N_FRAMES = 100_000
 _IDS = sorted(mavlink2.mavlink_map)
 
@@ -190,6 +192,21 @@ def test_mock_survives_100k_hostile_frames_and_counts_them():
     assert drops["bad_data"] + drops["truncated"] + drops["unknown_id"] >= empty
     assert drops["wrong_target"] > 1000  # random target ids
     assert stats["deadlines_missed"] / stats["steps"] < 0.5
+    # docs/reliability.md, section 2
+    record("fuzz_mock_datagrams", len(grams))
+    record("fuzz_mock_s", t_fuzz, unit="s")
+    record("fuzz_mock_requests", pings)
+    record("fuzz_mock_reference_messages", good)
+    record("fuzz_mock_received", stats["messages_received"])
+    record("fuzz_mock_oversized", drops["oversized"])
+    record("fuzz_mock_bad_data", drops["bad_data"])
+    record("fuzz_mock_truncated", drops["truncated"])
+    record("fuzz_mock_wrong_target", drops["wrong_target"])
+    record("fuzz_mock_non_finite", drops["non_finite"])
+    record("fuzz_mock_unknown_id", drops["unknown_id"])
+    record("fuzz_mock_handler_error", drops["handler_error"])
+    record("fuzz_mock_after_heartbeats", len(hb))
+    record("fuzz_mock_after_attitudes", len(att))
 
 
 # ============================================================================ the client
@@ -291,6 +308,12 @@ async def test_client_transport_survives_100k_hostile_frames_and_counts_them():
         assert link.status.heartbeats == base[4] + 1
         assert len(states) == 2 and states[-1].stamp_ms == 3000
         assert states[-1].p == pytest.approx((0.5, 0.6, -1.5)) and states[-1].w[0] == pytest.approx(0.1)
+        record("fuzz_client_hostile", len(from_hostile))  # docs/reliability.md, section 2
+        record("fuzz_client_noise", len(noise))
+        record("fuzz_client_s", t_fuzz, unit="s")
+        record("fuzz_client_rx_foreign", n_foreign)
+        record("fuzz_client_rx_bad", n_bad)
+        record("fuzz_client_rx_skipped", n_skipped)
     finally:
         task.cancel()
         await link.close()
@@ -457,3 +480,20 @@ def test_mock_flying_offboard_survives_100k_well_formed_extreme_frames():
     # nothing lost in the sockets, nothing refused as noise: every hostile frame and ping, and
     # the client's own setpoints and commands
     assert st["messages_received"] >= N_FRAMES + len(pv_seen)
+    # docs/reliability.md, section 2
+    record("fuzz_extreme_frames", len(grams))
+    record("fuzz_extreme_kinds", len(kinds))
+    record("fuzz_extreme_s", t_fuzz, unit="s")
+    record("fuzz_extreme_pings", len(pv_seen))
+    record("fuzz_extreme_pings_answered", sum(pv_seen))
+    record("fuzz_extreme_received", st["messages_received"])
+    record("fuzz_extreme_wrong_target", drops["wrong_target"])
+    record("fuzz_extreme_non_finite", drops["non_finite"])
+    record("fuzz_extreme_invalid", drops["invalid"])
+    record("fuzz_extreme_not_flying_client", drops["not_flying_client"])
+    record("fuzz_extreme_other_senders", st["other_senders"])
+    record("fuzz_extreme_handler_error", drops["handler_error"])
+    record("fuzz_extreme_tx_errors", st["tx_errors"])
+    record("fuzz_extreme_nonfinite_guards", st["nonfinite_guards"])
+    record("fuzz_extreme_after_heartbeats", hb)
+    record("fuzz_extreme_after_states", n)

@@ -11,6 +11,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -19,6 +20,7 @@ from pathlib import Path
 
 import pytest
 
+from _figures import record
 from _shared import REPO, shipped_flight
 from offboard.flight.config import load_flight
 from offboard.flight.export import read_run, read_timeseries
@@ -212,6 +214,8 @@ def test_row_cost_is_unchanged(tmp_path, cfg):
     log.close(summary={})
     print(f"append {best_app * 1e6:.3f} us/row, flush {best_fl * 1e6:.3f} us/row")
     assert best_app < 5e-6 and best_fl < 100e-6
+    record("log_append_us_per_row", best_app * 1e6, unit="us")  # docs/reliability.md, section 4
+    record("log_flush_us_per_row", best_fl * 1e6, unit="us")
 
 
 # ---------------------------------------------------------------------------------- the log root
@@ -305,6 +309,20 @@ def test_fly_on_a_full_log_disk_lands_with_one_warning_and_counts_the_loss(tmpfs
     assert p.returncode == 3, (p.returncode, err)
     # the CSV export that did not fit left nothing half written
     assert not list(run.glob("*.tmp")) and not list(run.glob(".*"))
+    record_full_disk_flight(p.returncode, err, summary)
+
+
+def record_full_disk_flight(rc: int, err: str, summary: dict) -> None:
+    """docs/reliability.md, section 4: what a yaw30 flight on a 200 KiB log disk lost (also
+    recorded by tests/test_full_disk.py: the document quotes the range)."""
+    m = re.search(r"log write failed at t=([0-9.]+) s", err)
+    record("fulldisk_first_failure_t_s", float(m.group(1)), unit="s")
+    record("fulldisk_lost_rows", summary["log_lost_rows"])
+    record("fulldisk_rows", summary["rows"])
+    record("fulldisk_write_failures", summary["log_write_failures"])
+    record("fulldisk_wall_s", summary["wall_duration_s"], unit="s")
+    record("fulldisk_warning_lines", sum("log write failed at t=" in ln for ln in err.splitlines()))
+    record("fulldisk_exit", rc)
 
 
 def test_abort_on_a_full_log_disk_lands_and_its_events_reach_the_log(tmpfs, tmp_path):

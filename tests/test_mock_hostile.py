@@ -22,6 +22,7 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from _figures import record
 from mock_fcu.testing import free_udp_port, start_mock
 
 OFFBOARD = 6 << 16
@@ -223,6 +224,8 @@ def _attack(mock, fl, api, send_attack, label: str):
         assert stolen == [], f"{label}: telemetry diverted to the attacker"
         assert fl.mode == OFFBOARD and abs(fl.p[2] - HOVER_Z) < 0.3
         assert mock.proc.poll() is None
+        record("latch_client_states", n1)  # docs/reliability.md: in 1.5 s after the attack
+        record("latch_attacker_messages", len(stolen))
     finally:
         h.close()
 
@@ -322,6 +325,7 @@ def test_zero_quaternion_from_the_flying_client_is_refused():
                         seconds=0.3, stream=True)
     assert st["rx_drops"]["invalid"] >= 5
     assert fl.mode == OFFBOARD and abs(fl.p[2] - HOVER_Z) < 0.3  # it flew on, unharmed
+    record("hostile_zero_quat_invalid", st["rx_drops"]["invalid"])  # in 0.3 s (docs/reliability.md)
 
 
 def test_position_setpoint_with_nan_x_never_reaches_the_vehicle():
@@ -332,6 +336,7 @@ def test_position_setpoint_with_nan_x_never_reaches_the_vehicle():
         0, 0, 0, 0, 0, 0, 0, 0), seconds=1.5, stream=True)
     assert st["rx_drops"]["invalid"] >= 10
     assert abs(fl.p[2] - HOVER_Z) < 0.5
+    record("hostile_nan_x_invalid", st["rx_drops"]["invalid"])  # in 1.5 s (docs/reliability.md)
 
 
 def test_set_home_with_an_altitude_no_message_can_carry_is_denied():
@@ -347,6 +352,7 @@ def test_position_far_above_climbs_at_px4s_speed_limit():
         f.t_ms, 1, 1, mavlink2.MAV_FRAME_LOCAL_NED, 0b110111111000, 0.0, 0.0, -3e38,
         0, 0, 0, 0, 0, 0, 0, 0), seconds=2.5, stream=True)
     assert 2.5 < fl.max_climb < 3.0 * 1.1  # PX4's velocity limit (its loop overshoots a little)
+    record("hostile_max_climb_m_s", fl.max_climb, unit="m/s")  # docs/reliability.md
 
 
 def test_huge_body_rates_are_flown_like_px4_and_stay_finite():
@@ -433,6 +439,10 @@ def test_orphaned_lockstep_mock_lands_disarms_and_exits_within_the_grace(tmp_pat
     assert land[0] < 6.0
     assert disarmed[0] < grace
     assert not _alive(pid) and t_exit < grace + 5.0
+    record("orphan_land_s", land[0], unit="s")  # docs/reliability.md, section 6
+    record("orphan_disarmed_s", disarmed[0], unit="s")
+    record("orphan_exit_s", t_exit, unit="s")
+    record("orphan_grace_s", grace, unit="s")
 
 
 def test_speed_not_reached_is_warned_and_recorded():
@@ -454,19 +464,35 @@ def test_speed_not_reached_is_warned_and_recorded():
     assert code == 0 and len(lines) == 1
     assert st["degraded"] is True and st["speed_asked"] == 200.0
     assert st["speed_achieved"] < 0.9 * 200 and st["missed_deadline_frac"] > 0.01
+    record("speed200_achieved_x", st["speed_achieved"])  # docs/reliability.md, section 6
+    record("speed200_missed_pct", 100.0 * st["missed_deadline_frac"], unit="%")
 
 
 def test_real_time_run_on_an_idle_path_is_not_degraded():
-    mock = start_mock("--duration", "2")
-    try:
-        code = mock.wait(60)
-    finally:
-        mock.stop()
-    st = mock.stats()
-    print(f"\nreal time: {st['speed_achieved']:.3f}x, missed {100 * st['missed_deadline_frac']:.2f} %")
+    """A plain real-time run reaches 1x. Its verdict follows the mock's rule: degraded when the
+    whole run missed more than 1 % of its deadlines or ran below 0.9x, or when one second of it
+    did (the live check, which says so in one warning line on stderr): on a loaded machine a
+    run can be degraded in one second and not over the whole (seen: 0.65 % missed overall)."""
+    import tempfile
+
+    with tempfile.TemporaryFile("w+") as err:
+        mock = start_mock("--duration", "2", log_level="WARNING", stderr=err)
+        try:
+            code = mock.wait(60)
+        finally:
+            mock.stop()
+        st = mock.stats()
+        err.seek(0)
+        warned = [ln for ln in err.read().splitlines() if "real time degraded" in ln]
+    print(f"\nreal time: {st['speed_achieved']:.3f}x, missed {100 * st['missed_deadline_frac']:.2f} %, "
+          f"degraded {st['degraded']}, warned {warned[:1]}")
     assert code == 0 and st["speed_asked"] == 1.0 and 0.9 < st["speed_achieved"] < 1.1
-    # a loaded machine may miss deadlines: the verdict then rightly says so
-    assert st["degraded"] == (st["missed_deadline_frac"] > 0.01)
+    # a loaded machine may miss deadlines: the verdict then rightly says so, and only then
+    whole = st["missed_deadline_frac"] > 0.01 or st["speed_achieved"] < 0.9
+    assert len(warned) <= 1
+    assert st["degraded"] == (whole or bool(warned))
+    record("realtime_achieved_x", st["speed_achieved"])  # docs/reliability.md, section 6
+    record("realtime_missed_pct", 100.0 * st["missed_deadline_frac"], unit="%")
 
 
 def test_lockstep_mock_whose_client_went_silent_flies_its_failsafe():
@@ -501,6 +527,8 @@ def test_lockstep_mock_whose_client_went_silent_flies_its_failsafe():
           f"{disarmed[0] if disarmed else None} s; lockstep fallbacks {st.get('lockstep_fallbacks')}")
     assert land and land[0] < 6.0 and disarmed and disarmed[0] < 15.0
     assert st["lockstep_fallbacks"] == 1
+    record("silent_land_s", land[0], unit="s")  # docs/reliability.md, section 6
+    record("silent_disarmed_s", disarmed[0], unit="s")
 
 
 def test_gcs_link_latches_its_first_valid_sender_as_px4():

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 
+from _figures import record
 from _shared import fly_mock_args, hover_flight
 from mock_fcu.testing import free_udp_port, start_mock
 from offboard.flight.transport import make_transport
@@ -73,6 +74,11 @@ async def test_stream_setup_over_a_lossy_uplink_matches_each_ack_to_its_request(
     assert sum(accepted.values()) >= len(accepted) - 1, accepted
     # ... and really in force: the state at the rate asked for (the mock's default is 50 Hz)
     assert rate > 0.9 * 250.0, rate
+    if transport == "pymavlink":  # docs/reliability.md, section 1
+        record("stream_setup_retries", retries)
+        record("stream_setup_up_dropped", up.dropped)
+        record("stream_setup_up_received", up.received)
+        record("stream_setup_state_hz", rate, unit="Hz")
 
 
 
@@ -110,3 +116,7 @@ def test_a_link_that_carries_fewer_states_is_flown_at_its_rate(tmp_path):
         assert summary["status"] == "completed"
     else:  # failed safe in the air by the flight's rules (the delay is large), never refused
         assert p.returncode == 1 and summary["status"].startswith("aborted: ")
+    record("slowlink_state_hz_flown", summary["state_rate_hz_flown"], unit="Hz")  # docs/reliability.md
+    record("slowlink_exit", p.returncode)
+    if p.returncode == 0:  # a failed-safe flight has no hover figure to quote
+        record("slowlink_pos_rms_cm", summary["pos_err_rms_cm"], unit="cm")

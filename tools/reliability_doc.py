@@ -19,8 +19,9 @@ unit and the test that measured it). A test measures figure NAME by calling
 The command
 
 1. reads the document's markers and finds, in ``tests/test_*.py``, the test functions that call
-   ``record`` with each name (directly or through a helper of the same module): a marker no
-   test records is an error, before anything runs;
+   ``record`` with each name (directly or through a helper), and the tests whose printed
+   figures ``tests/_figures.py`` reads (its ``PRINTED``): a marker no test records is an error,
+   before anything runs;
 2. runs exactly those tests (``python -m pytest``) with ``OFFBOARD_FIGURES`` naming a fresh
    JSON-lines file; if pytest fails, the document is left as it was;
 3. checks that every marker got at least one value: a figure that was not measured (a test
@@ -202,7 +203,7 @@ def render_value(marker: Marker, values: list[float]) -> str:
 
     def one(x: float) -> str:
         if fmt.endswith("d"):  # an integer presentation: round, do not refuse a float
-            x = int(round(x))
+            x = round(x)
         return format(x, fmt)
 
     if marker.agg == "min":
@@ -233,15 +234,17 @@ def _record_name(call: ast.Call) -> tuple[bool, str | None]:
 
 def find_recorders(tests_dir: Path) -> dict[str, list[str]]:
     """Figure name -> the pytest ids (``FILE::test_function``, paths as given) of the test
-    functions of ``tests_dir/test_*.py`` that record it, directly or through a module-level
-    helper they call. :class:`DocError` for a record call whose name is not a string literal
-    (the document's markers could not be checked against it) or that no test reaches."""
-    out: dict[str, list[str]] = {}
+    functions of ``tests_dir/test_*.py`` that record it: directly, through a module-level helper
+    they call, or through a recording helper imported from another test module (``from
+    test_x import helper``). :class:`DocError` for a record call whose name is not a string
+    literal (the document's markers could not be checked against it) or that no test reaches."""
     errors = []
     try:
         shown = tests_dir.resolve().relative_to(REPO).as_posix()
     except ValueError:
         shown = str(tests_dir)
+    mods = {}   # module name -> (path, {function: callees}, {function: names it records itself}, imports)
+    where = {}  # figure name -> "file:line" of its first record call
     for path in sorted(tests_dir.glob("test_*.py")):
         try:
             tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
@@ -251,7 +254,9 @@ def find_recorders(tests_dir: Path) -> dict[str, list[str]]:
         funcs = {n.name: n for n in tree.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
         calls = {name: {c.func.id for c in ast.walk(fn) if isinstance(c, ast.Call) and isinstance(c.func, ast.Name)}
                  for name, fn in funcs.items()}
-        recorded: dict[str, set[str]] = {}   # function -> names it records itself
+        imports = {a.asname or a.name: (n.module, a.name) for n in tree.body if isinstance(n, ast.ImportFrom)
+                   and n.module and n.module.startswith("test_") and n.level == 0 for a in n.names}
+        own: dict[str, set[str]] = {}
         for node in ast.walk(tree):
             if not isinstance(node, ast.Call):
                 continue
@@ -265,28 +270,52 @@ def find_recorders(tests_dir: Path) -> dict[str, list[str]]:
             elif owner is None:
                 errors.append(f"{path}:{node.lineno}: record({name!r}) outside a function")
             else:
-                recorded.setdefault(owner, set()).add(name)
-        for fn, names in recorded.items():
-            # the tests that reach fn (itself, or through helpers of this module)
-            reach, todo = {fn}, [fn]
-            while todo:
-                g = todo.pop()
-                for caller, callees in calls.items():
-                    if g in callees and caller not in reach:
-                        reach.add(caller)
-                        todo.append(caller)
-            tests = sorted(t for t in reach if t.startswith("test"))
-            if not tests:
-                errors.append(f"{path}: {fn} records {', '.join(sorted(names))} but no test function calls it")
-            for name in names:
-                ids = out.setdefault(name, [])
-                for t in tests:
-                    nid = f"{shown}/{path.name}::{t}"
-                    if nid not in ids:
-                        ids.append(nid)
+                own.setdefault(owner, set()).add(name)
+                where.setdefault(name, f"{path}:{node.lineno}")
+        mods[path.stem] = (path, calls, own, imports)
+    # what each function records, through its callees (same module or imported), to a fixpoint
+    names = {(m, fn): set(own.get(fn, ())) for m, (_, calls, own, _) in mods.items() for fn in calls}
+    changed = True
+    while changed:
+        changed = False
+        for m, (_, calls, _, imports) in mods.items():
+            for fn, callees in calls.items():
+                got = names[(m, fn)]
+                n0 = len(got)
+                for c in callees:
+                    key = (m, c) if c in calls else (imports[c] if c in imports else None)
+                    if key in names:
+                        got |= names[key]
+                if len(got) != n0:
+                    changed = True
+    out: dict[str, list[str]] = {}
+    for m, (path, calls, _, _) in mods.items():
+        for fn in sorted(calls):
+            if fn.startswith("test"):
+                for name in sorted(names[(m, fn)]):
+                    out.setdefault(name, []).append(f"{shown}/{path.name}::{fn}")
+    for name, at in sorted(where.items()):
+        if name not in out:
+            errors.append(f"{at}: record({name!r}) is reached by no test function")
+    # the figures read from what tests print (tests/_figures.py's PRINTED)
+    for p in printed_figures():
+        ids = out.setdefault(p.name, [])
+        if p.test not in ids:
+            ids.append(p.test)
     if errors:
         raise DocError(errors)
     return out
+
+
+def printed_figures() -> tuple:
+    """``PRINTED`` of tests/_figures.py: figures read from the captured stdout of tests that
+    print them but do not call ``record`` yet (their ids are relative to the repository)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_figures_for_the_renderer", TESTS / "_figures.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return tuple(mod.PRINTED)
 
 
 # ----------------------------------------------------------------------------------- the run
@@ -323,7 +352,8 @@ def run_tests(ids: list[str], out: Path, python: str, tests_dir: Path) -> tuple[
     # the recorder (tests/_figures.py) importable from any tests folder given with --tests
     paths = [str(TESTS), str(tests_dir)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])
     env["PYTHONPATH"] = os.pathsep.join(paths)
-    cmd = [python, "-m", "pytest", "-q", "-rfEs", "-p", "no:cacheprovider", *ids]
+    # -p _figures: its hook records the figures tests print (PRINTED)
+    cmd = [python, "-m", "pytest", "-q", "-rfEs", "-p", "no:cacheprovider", "-p", "_figures", *ids]
     print("running: " + " ".join(cmd[1:]), flush=True)
     t0 = time.monotonic()
     rc = subprocess.run(cmd, cwd=REPO, env=env).returncode
@@ -441,12 +471,21 @@ def main(argv: list[str] | None = None) -> int:
                 out.touch()
                 rc, took = run_tests(ids, out, args.python, args.tests)
                 if args.keep is not None:
-                    shutil.copyfile(out, args.keep)
+                    try:
+                        shutil.copyfile(out, args.keep)
+                    except OSError as exc:
+                        raise DocError(f"--keep {args.keep}: cannot write: {exc.strerror or exc}") from None
                 if rc != 0:
                     raise DocError(f"{shown}: not rewritten: pytest exited with {rc} (a test failed or did "
                                    "not run; its output is above)")
                 figs = load_figures(out)
             source = f"{len(ids)} tests run in {took:.0f} s"
+            # the document as it is now: edited during the run, its new markers must have been measured too
+            try:
+                text = doc.read_text(encoding="utf-8")
+            except (OSError, UnicodeDecodeError) as exc:
+                raise DocError(f"{shown}: cannot read: {getattr(exc, 'strerror', None) or exc}") from None
+            names = list(dict.fromkeys(mk.name for mk in parse_markers(text, shown)))
         new = render(text, figs, _stamp(source), shown)
         write_atomically(doc, new)
     except DocError as exc:
