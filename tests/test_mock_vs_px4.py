@@ -216,9 +216,10 @@ def test_outputs_vtol_state_and_capabilities_as_px4(vehicle):
 
 
 def test_offboard_loss_with_default_params_returns_or_lands_and_disarms(vehicle):
-    """PX4's defaults (COM_OBL_RC_ACT 0 Position) without RC: NAV_RCL_ACT's Return (PX4)
-    or, the mock flying no Return, Land; about 1-1.5 s after the last setpoint; then landed
-    and disarmed. Before: the mock switched to Position and hovered for ever."""
+    """PX4's defaults (COM_OBL_RC_ACT 0 Position) without RC: NAV_RCL_ACT's Return, on PX4 and
+    on the mock (which flies Return as PX4's RtlDirect since 0f55522; before, as Land), about
+    1-1.5 s after the last setpoint; then landed and disarmed. Before eb9b1f2: the mock switched
+    to Position and hovered for ever."""
     v = vehicle
     v.wait_heartbeat()
     v.stream(0.0, 1.0)
@@ -235,7 +236,7 @@ def test_offboard_loss_with_default_params_returns_or_lands_and_disarms(vehicle)
                and m.custom_mode != OFFBOARD)
     assert m is not None, "still OFFBOARD 4 s after the last setpoint"
     dt = v.hb[-1][0] - t_last
-    expect = RTL if v.kind == "px4" else LAND
+    expect = RTL
     print(v.kind, f"offboard loss -> {m.custom_mode:#x} in the heartbeat {dt:.2f} s after the last setpoint")
     assert m.custom_mode == expect and v.armed
     assert 0.9 <= dt <= 2.6  # COM_OF_LOSS_T 1 s + up to one 1 Hz heartbeat + a loaded machine
