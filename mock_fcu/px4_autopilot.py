@@ -666,6 +666,7 @@ class SimulatedPX4:
         self._ob_yawrate = math.nan
         self._ob_controls = None
         self._ob_pos = None
+        self._ob_vint = [0.0, 0.0, 0.0]  # int(v_sp - v) of velocity-only offboard axes, m
         self._yaw_hold = 0.0
         self._takeoff_target = None
         self._takeoff_climb = True
@@ -694,6 +695,10 @@ class SimulatedPX4:
         self.pos_ctl = PositionController(af.mass, kp=kp, kd=kd, ki=ki, tilt_max=tilt,
                                           thrust_max=tmax, g=af.g,
                                           thrust_min=min(tmin, 0.99 * tmax))
+        # velocity-only offboard axes: PX4's I_vel int(v_sp - v) through the folded PID's
+        # position term, kp e_p = I_vel E with E = int(v_sp - v) (cached per parameter change)
+        vi = (float(P["MPC_XY_VEL_I_ACC"]), float(P["MPC_XY_VEL_I_ACC"]), float(P["MPC_Z_VEL_I_ACC"]))
+        self._vel_i_gain = tuple(vi[i] / kp[i] if kp[i] > 1e-9 else 0.0 for i in range(3))
 
     def _set_speeds(self) -> None:
         P, ref = self.params, self._ref
@@ -911,6 +916,7 @@ class SimulatedPX4:
         if nav == NavState.OFFBOARD:
             self._ob_kind = None  # hold the previous outputs until the first setpoint in OFFBOARD
             self._ob_pos = None
+            self._ob_vint = [0.0, 0.0, 0.0]
             return
         self._torque_direct = None
         if old is None or old not in _POSITION_MODES:
@@ -1073,13 +1079,19 @@ class SimulatedPX4:
             ps, vs, as_ = p_sp or nan3, v_sp or nan3, a_sp or nan3
             v_ff = [x if math.isfinite(x) else 0.0 for x in vs]
             a_ff = [x if math.isfinite(x) else 0.0 for x in as_]
-            # per axis: the position if given, else the velocity integrated, else the
+            vint, vig = self._ob_vint, self._vel_i_gain
+            # per axis: the position if given; else the velocity alone, as PX4's
+            # PositionControl::_positionControl (a NaN position adds no position term:
+            # v_sp = v_ff), i.e. the reference is the vehicle's own position and the folded
+            # PID is PX4's P_vel (v_sp - v) + I_vel int(v_sp - v) (the integral in
+            # _ob_vint, reset when OFFBOARD starts, offsets the reference); else the
             # acceleration alone (no position / velocity feedback on that axis)
             for i in range(3):
                 if math.isfinite(ps[i]):
                     ref.p[i] = ps[i]
                 elif math.isfinite(vs[i]):
-                    ref.p[i] = ref.p[i] + v_ff[i] * dtc
+                    vint[i] += (v_ff[i] - float(st.v[i])) * dtc
+                    ref.p[i] = float(st.p[i]) + vig[i] * vint[i]
                 else:
                     ref.p[i] = float(st.p[i])
                     v_ff[i] = float(st.v[i])

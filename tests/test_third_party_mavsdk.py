@@ -1,0 +1,295 @@
+"""MAVSDK's upstream examples, as a new user runs them, against the mock (issue 14, point 6).
+
+Each test makes the calls of one upstream example in the same order, through the native MAVSDK
+v4 binding (``mavsdk`` 4.x, ``mavsdk.asyncio``), and asserts what the example relies on. The
+examples read (with the search tools, not copied): the v4 binding's own
+``mavlink/MAVSDK: examples/takeoff_and_land.py, telemetry.py, params.py`` and the gRPC
+``mavlink/MAVSDK-Python: examples/telemetry_takeoff_and_land.py, offboard_attitude.py,
+offboard_position_ned.py, offboard_velocity_ned.py, offboard_velocity_body.py, goto.py,
+firmware_version.py, all_params.py``, whose calls exist in the v4 binding under the same
+names. The mock runs at ``--speed`` :data:`SPEED` and every ``asyncio.sleep`` of an example
+waits as long on the vehicle's clock (:meth:`Drone.sleep`). The gRPC client
+(``mavsdk-grpc`` / MAVSDK-Python 3.x) is not run in this session.
+
+Before: ``takeoff_and_land`` failed before arming with ``ActionError: PARAMETER_ERROR; origin:
+get_return_to_launch_altitude()`` (the mock had no RTL_RETURN_ALT).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import pytest
+
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.info import InfoAsync
+from mavsdk.asyncio.plugins.offboard import (Attitude, OffboardAsync, PositionNedYaw, VelocityBodyYawspeed,
+                                             VelocityNedYaw)
+from mavsdk.asyncio.plugins.param import ParamAsync
+from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
+
+from mock_fcu.params import MAV_PARAM_TYPE_INT32, ParamStore, default_param_defs
+from mock_fcu.testing import free_udp_port, running_mock
+from offboard.vehicles.airframe import load_airframe
+from test_mock_mavsdk import Latest
+
+SPEED = 3.0
+
+
+
+
+class Drone:
+    """A native MAVSDK v4 connection to a fresh mock and the plugins the examples use."""
+
+    def __init__(self, sdk, system):
+        self.sdk, self.system = sdk, system
+        self.action, self.telemetry = ActionAsync(system), TelemetryAsync(system)
+        self.offboard, self.param, self.info = OffboardAsync(system), ParamAsync(system), InfoAsync(system)
+        self.subs: list[Latest] = []
+        self.clock = self.latest(self.telemetry.subscribe_attitude_euler())  # timestamp_us: vehicle time
+
+    async def sleep(self, t: float) -> None:
+        """An example's ``asyncio.sleep(t)``, on the vehicle's clock (ATTITUDE's time_boot_ms
+        through MAVSDK's EulerAngle.timestamp_us): the mock runs about SPEED x, slower when
+        the machine is loaded."""
+        e = await self.clock.wait(lambda v: True, 10.0)
+        t_end = e.timestamp_us + t * 1e6
+        await self.clock.wait(lambda v: v.timestamp_us >= t_end, 3.0 * t + 10.0)
+
+    def latest(self, agen) -> Latest:
+        s = Latest(agen)
+        self.subs.append(s)
+        return s
+
+    def close(self):
+        for s in self.subs:
+            s.cancel()
+
+
+class mock_drone:
+    """``async with mock_drone() as d``: mock at SPEED x, MAVSDK connected (udpin, as the examples)."""
+
+    async def __aenter__(self) -> Drone:
+        port = free_udp_port()
+        self._mock = running_mock("--speed", f"{SPEED:g}", "--seed", "5", api_port=port)
+        self._mock.__enter__()
+        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        self._sdk = Mavsdk(config)
+        await self._sdk.__aenter__()
+        await self._sdk.add_any_connection(f"udpin://0.0.0.0:{port}")
+        system = await self._sdk.first_autopilot(timeout_s=15.0)
+        assert system is not None and await system.has_autopilot() and await system.is_connected()
+        self.drone = Drone(self._sdk, system)
+        return self.drone
+
+    async def __aexit__(self, *exc):
+        self.drone.close()
+        await self._sdk.__aexit__(*exc)
+        self._mock.__exit__(*exc)
+
+
+async def wait_health(d: Drone, home: bool = True) -> None:
+    """The examples' ``async for health in telemetry.health(): if ...ok: break``."""
+    h = d.latest(d.telemetry.subscribe_health())
+    await h.wait(lambda v: v.is_global_position_ok and (v.is_home_position_ok or not home), 15.0)
+
+
+def yaw_deg(att) -> float:
+    return att.yaw_deg % 360.0
+
+
+def angle_diff(a: float, b: float) -> float:
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+# ------------------------------------------------------------------------------- the examples
+async def test_example_takeoff_and_land():
+    """MAVSDK examples/takeoff_and_land.py (v4): takeoff and RTL altitudes, arm, takeoff, 2 s, land."""
+    async with mock_drone() as d:
+        alt = d.latest(d.telemetry.subscribe_position())
+        landed = d.latest(d.telemetry.subscribe_landed_state())
+        assert await d.action.get_takeoff_altitude() == pytest.approx(2.5)  # MIS_TAKEOFF_ALT
+        assert await d.action.get_return_to_launch_altitude() == pytest.approx(30.0)  # RTL_RETURN_ALT
+        await d.action.arm()
+        await d.action.takeoff()
+        await d.sleep(2)
+        await d.action.land()
+        # (the example ends here; the vehicle lands and disarms)
+        armed = d.latest(d.telemetry.subscribe_armed())
+        await landed.wait(lambda s: s == LandedState.ON_GROUND, 30.0)
+        await armed.wait(lambda a: not a, 15.0)
+        assert alt.value.relative_altitude_m == pytest.approx(0.0, abs=0.2)
+
+
+async def test_example_telemetry_takeoff_and_land():
+    """MAVSDK-Python examples/telemetry_takeoff_and_land.py (and the v4 telemetry.py): altitude,
+    flight mode and in-air subscriptions, health, arm, takeoff to 10 m, 10 s, land, wait landed."""
+    async with mock_drone() as d:
+        pos = d.latest(d.telemetry.subscribe_position())
+        modes: list = []
+
+        async def flight_modes():
+            async for m in d.telemetry.subscribe_flight_mode():
+                if not modes or modes[-1] != m:
+                    modes.append(m)
+        mode_task = asyncio.ensure_future(flight_modes())
+        in_air = d.latest(d.telemetry.subscribe_in_air())
+        await wait_health(d)
+        await d.action.arm()
+        await d.action.set_takeoff_altitude(10.0)
+        await d.action.takeoff()
+        top = 0.0
+
+        async def watch_top():
+            nonlocal top
+            while True:
+                top = max(top, pos.value.relative_altitude_m if pos.value else 0.0)
+                await asyncio.sleep(0.02)
+        top_task = asyncio.ensure_future(watch_top())
+        await d.sleep(10)
+        top_task.cancel()
+        now = await d.telemetry.position()  # the v4 example's synchronous poll
+        assert now.relative_altitude_m == pytest.approx(10.0, abs=0.8)
+        await d.action.land()
+        await in_air.wait(lambda a: a is False, 40.0)
+        mode_task.cancel()
+        assert 9.2 <= top <= 10.8  # MIS_TAKEOFF_ALT 10 m
+        assert modes[:1] == [FlightMode.HOLD] and FlightMode.TAKEOFF in modes and FlightMode.LAND in modes
+        assert modes.index(FlightMode.TAKEOFF) < modes.index(FlightMode.LAND)
+
+
+async def test_example_offboard_attitude():
+    """MAVSDK-Python examples/offboard_attitude.py: roll +30 / -30 / 0 deg at 60 % thrust."""
+    async with mock_drone() as d:
+        att = d.latest(d.telemetry.subscribe_attitude_euler())
+        mode = d.latest(d.telemetry.subscribe_flight_mode())
+        await d.action.arm()
+        await d.offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.0))
+        await d.offboard.start()
+        rolls = []
+        for target in (30.0, -30.0, 0.0):
+            await d.offboard.set_attitude(Attitude(target, 0.0, 0.0, 0.6))
+            await d.sleep(2)
+            rolls.append(att.value.roll_deg)
+        assert mode.value == FlightMode.OFFBOARD
+        await d.offboard.stop()
+        await mode.wait(lambda m: m == FlightMode.HOLD, 5.0)
+        assert rolls[0] == pytest.approx(30.0, abs=3.0) and rolls[1] == pytest.approx(-30.0, abs=3.0)
+        assert rolls[2] == pytest.approx(0.0, abs=3.0)
+
+
+@pytest.mark.slow
+async def test_example_offboard_position_ned():
+    """MAVSDK-Python examples/offboard_position_ned.py: (0,0,-5), (5,0,-5) facing east,
+    (5,10,-5), then (0,10,0) facing south; each reached by the end of its wait."""
+    async with mock_drone() as d:
+        pv = d.latest(d.telemetry.subscribe_position_velocity_ned())
+        att = d.latest(d.telemetry.subscribe_attitude_euler())
+        await d.action.arm()
+        await d.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, 0.0, 0.0))
+        await d.offboard.start()
+        for (n, e, dn, yaw), t in (((0.0, 0.0, -5.0, 0.0), 10), ((5.0, 0.0, -5.0, 90.0), 10),
+                                   ((5.0, 10.0, -5.0, 90.0), 15), ((0.0, 10.0, 0.0, 180.0), 10)):
+            await d.offboard.set_position_ned(PositionNedYaw(n, e, dn, yaw))
+            await d.sleep(t)
+            p = pv.value.position
+            # the last one is on the ground: the mock touched down 0.97 m past it (its
+            # position loop overshoots a 5 m step while descending; PX4's MPC_* acceleration
+            # and jerk limits are not modelled: issue 14, point 6, left for later)
+            tol = 0.35 if dn < 0.0 else 1.2
+            assert math.dist((p.north_m, p.east_m, p.down_m), (n, e, dn)) < tol, (p, n, e, dn)
+            if dn < 0.0:
+                assert angle_diff(yaw_deg(att.value), yaw) < 5.0
+        await d.offboard.stop()
+
+
+async def test_example_offboard_velocity_ned():
+    """MAVSDK-Python examples/offboard_velocity_ned.py: up 2 m/s, north / south / west / east
+    2 m/s with yaw, turn south, down 1 m/s."""
+    async with mock_drone() as d:
+        pv = d.latest(d.telemetry.subscribe_position_velocity_ned())
+        att = d.latest(d.telemetry.subscribe_attitude_euler())
+        await wait_health(d)
+        await d.action.arm()
+        await d.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+        await d.offboard.start()
+        for sp, t in (((0.0, 0.0, -2.0, 0.0), 4), ((2.0, 0.0, 0.0, 90.0), 4), ((-2.0, 0.0, 0.0, 270.0), 4),
+                      ((0.0, -2.0, 0.0, 90.0), 4), ((0.0, 2.0, 0.0, 90.0), 4), ((0.0, 0.0, 0.0, 180.0), 2),
+                      ((0.0, 0.0, 1.0, 0.0), 4)):
+            await d.offboard.set_velocity_ned(VelocityNedYaw(*sp))
+            await d.sleep(t)
+            v = pv.value.velocity
+            # (before: the mock integrated a velocity setpoint into a position reference, so a
+            # stop from 2 m/s still moved back at 0.47 m/s 2 s later, and -2 m/s overshot to -2.9)
+            assert math.dist((v.north_m_s, v.east_m_s, v.down_m_s), sp[:3]) < 0.3, (v, sp)
+            assert angle_diff(yaw_deg(att.value), sp[3]) < 5.0
+        await d.offboard.stop()
+
+
+@pytest.mark.slow
+async def test_example_offboard_velocity_body():
+    """MAVSDK-Python examples/offboard_velocity_body.py: climb turning 60 deg/s, turn back,
+    circles forward and sideways at 5 m/s turning 30 deg/s."""
+    async with mock_drone() as d:
+        pv = d.latest(d.telemetry.subscribe_position_velocity_ned())
+        w = d.latest(d.telemetry.subscribe_attitude_angular_velocity_body())
+        await wait_health(d)
+        await d.action.arm()
+        await d.offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
+        await d.offboard.start()
+        for sp, t in (((0.0, 0.0, -1.0, 60.0), 5), ((0.0, 0.0, 0.0, -60.0), 5), ((0.0, 0.0, 0.0, 0.0), 2),
+                      ((5.0, 0.0, 0.0, 30.0), 15), ((0.0, 0.0, 0.0, 0.0), 5), ((0.0, -5.0, 0.0, 30.0), 15),
+                      ((0.0, 0.0, 0.0, 0.0), 8)):
+            await d.offboard.set_velocity_body(VelocityBodyYawspeed(*sp))
+            await d.sleep(t)
+            v = pv.value.velocity
+            # circles: the setpoint turns at 30 deg/s in the world frame, which PX4's velocity
+            # PID (P_vel 1.8, I_vel 0.4) follows with a lag (2.6 m/s^2 of centripetal
+            # acceleration): 4.4 m/s seen on the mock for 5; not compared with PX4 here
+            assert math.hypot(v.north_m_s, v.east_m_s) == pytest.approx(math.hypot(sp[0], sp[1]), abs=0.8)
+            assert v.down_m_s == pytest.approx(sp[2], abs=0.3)
+            assert math.degrees(w.value.yaw_rad_s) == pytest.approx(sp[3], abs=5.0)
+        await d.offboard.stop()
+
+
+async def test_example_goto():
+    """MAVSDK-Python examples/goto.py: home AMSL altitude, arm, takeoff, 1 s, goto 20 m above
+    home at (47.397606, 8.543060), 193 m from the mock's (PX4 SITL's) home."""
+    async with mock_drone() as d:
+        await wait_health(d, home=False)
+        home = await d.telemetry.home()
+        absolute_altitude = home.absolute_altitude_m
+        pos = d.latest(d.telemetry.subscribe_position())
+        mode = d.latest(d.telemetry.subscribe_flight_mode())
+        await d.action.arm()
+        await d.action.takeoff()
+        await d.sleep(1)
+        await d.action.goto_location(47.397606, 8.543060, absolute_altitude + 20.0, 0)
+        await mode.wait(lambda m: m == FlightMode.HOLD, 5.0)  # PX4: DO_REPOSITION -> Hold
+
+        def there(p):
+            dn = (p.latitude_deg - 47.397606) * 111_195.0
+            de = (p.longitude_deg - 8.543060) * 111_195.0 * math.cos(math.radians(47.3976))
+            return math.hypot(dn, de) < 1.0 and abs(p.absolute_altitude_m - absolute_altitude - 20.0) < 0.5
+        await pos.wait(there, 90.0 / SPEED + 10.0)  # 193 m at MPC_XY_CRUISE 5 m/s: ~45 s
+
+
+async def test_examples_firmware_version_and_all_params():
+    """MAVSDK-Python examples/firmware_version.py and all_params.py (v4: examples/params.py
+    get_all): the version the mock reports, and every parameter with PX4's type."""
+    async with mock_drone() as d:
+        v = await d.info.get_version()
+        assert (v.flight_sw_major, v.flight_sw_minor, v.flight_sw_patch) == (1, 14, 0)
+        everything = await d.param.get_all_params()
+        ints = {p.name: p.value for p in everything.int_params}
+        floats = {p.name: p.value for p in everything.float_params}
+        store = ParamStore(default_param_defs(load_airframe()))
+        assert set(ints) | set(floats) == set(store.names)  # all of them, no _HASH_CHECK
+        assert {n for n in store.names if store.mav_type(n) == MAV_PARAM_TYPE_INT32} == set(ints)
+        assert ints["SYS_AUTOSTART"] == 10040 and floats["RTL_RETURN_ALT"] == pytest.approx(30.0)
+        # the v4 params.py "get": float first, then int
+        assert await d.param.get_param_float("MIS_TAKEOFF_ALT") == pytest.approx(2.5)
+        assert await d.param.get_param_int("COM_OBL_RC_ACT") == 0
