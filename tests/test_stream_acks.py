@@ -23,6 +23,7 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from _px4 import px4_dir, px4_instance, px4_tier, start_px4  # noqa: F401 (fixtures)
 from mock_fcu.testing import free_udp_port, start_mock
 from offboard.flight.transport import make_transport
 from offboard.flight.transport.base import CommandRejected, Mode
@@ -251,7 +252,6 @@ async def test_stream_setup_over_a_slow_link_reports_each_messages_own_answer(tr
 
 
 # ------------------------------------------------------------------ genuine PX4 SITL
-from _px4 import px4_dir, px4_instance, px4_tier, start_px4  # noqa: E402,F401 (fixtures)
 
 #: what the flight runner asks for in preflight at 250 Hz (FlightRunner._preflight)
 _RUNNER_STREAMS = {**{n: 0.0 for n in ("ATTITUDE", "HIGHRES_IMU", "GLOBAL_POSITION_INT", "ODOMETRY", "VFR_HUD",

@@ -56,8 +56,8 @@ from .base import (
     LATE_ACK_WINDOW,
     LATE_ACK_WINDOW_MAX,
     MAV_AUTOPILOT_PX4,
-    PX4_DOUBLE_ACKED,
     MAV_RESULT_NAMES,
+    PX4_DOUBLE_ACKED,
     CommandRejected,
     LinkError,
     LinkTimeout,
@@ -529,8 +529,8 @@ class MavsdkLink(Transport):
             result = getattr(exc, "result", None)
             rname = getattr(result, "name", str(result))
             if rname == "TIMEOUT":
-                raise LinkTimeout(f"{name}: no COMMAND_ACK from {self.url} (MAVSDK: {MAVSDK_TRIES} tries "
-                                  f"{MAVSDK_TIMEOUT:g} s apart)") from None
+                raise LinkTimeout(f"{name}: no COMMAND_ACK from {self.url} (MAVSDK: the first try and "
+                                  f"{MAVSDK_TRIES - 1} tries again, {MAVSDK_TIMEOUT:g} s apart)") from None
             if rname in _MAV_RESULT_OF:
                 raise CommandRejected(name, _MAV_RESULT_OF[rname]) from None
             if result is not None:
@@ -726,7 +726,7 @@ class MavsdkLink(Transport):
             self.stream_report[name] = MAV_RESULT_NAMES.get(exc.result, str(exc.result))
             return False
         except LinkTimeout:
-            self.stream_report[name] = f"no COMMAND_ACK (MAVSDK: {MAVSDK_TRIES} tries {MAVSDK_TIMEOUT:g} s apart)"
+            self.stream_report[name] = f"no COMMAND_ACK (MAVSDK: the first try and {MAVSDK_TRIES - 1} tries again, {MAVSDK_TIMEOUT:g} s apart)"
             return False
         except LinkError as exc:
             self.stream_report[name] = str(exc)

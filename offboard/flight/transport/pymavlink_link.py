@@ -11,8 +11,9 @@ What the link does for the client (PX4 / MAVSDK conventions, DESIGN.md):
 
 - HEARTBEAT at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER (component 191 by default);
 - SET_MESSAGE_INTERVAL (MAV_CMD_SET_MESSAGE_INTERVAL, 511) for the streams it needs;
-- COMMAND_LONG with an ack wait and retries, 0.5 s x 3 tries as MAVSDK (``confirmation``
-  counts the retries; an IN_PROGRESS ack extends the wait without resending);
+- COMMAND_LONG with an ack wait and retries, 0.5 s x 3 tries (``confirmation`` counts the
+  retries; an IN_PROGRESS ack extends the wait without resending); each COMMAND_ACK is matched
+  to its own request, also when it comes late or twice (:meth:`PymavlinkLink.command_long`);
 - each SET_ATTITUDE_TARGET / SET_ACTUATOR_CONTROL_TARGET carries the ``time_boot_ms`` of the
   state it was computed from (that is how a lockstep simulator knows the client has answered);
 - optional MAVLink 2 signing (:meth:`PymavlinkLink.setup_signing`, as pymavlink's mavutil):
@@ -32,7 +33,8 @@ whole state. A sample whose vehicle time is not newer than the last one is not a
 (one control step per sample). :meth:`PymavlinkLink.request_streams` sends the
 SET_MESSAGE_INTERVAL commands of the two state streams back to back, so that a vehicle that
 starts each schedule when the command arrives (PX4) sends the position in the same tick as the
-attitude, and matches each ack to its own request (one request or group in flight at a time).
+attitude, and matches each ack to its own request (one request or group of a command id in
+flight at a time; the acks a finished request may still get are waited for before the next).
 """
 
 from __future__ import annotations
@@ -55,11 +57,11 @@ from .base import (
     LATE_ACK_WINDOW,
     LATE_ACK_WINDOW_MAX,
     MAV_AUTOPILOT_PX4,
+    MAV_RESULT_NAMES,
     PX4_DOUBLE_ACKED,
     CommandRejected,
     LinkError,
     LinkTimeout,
-    MAV_RESULT_NAMES,
     Mode,
     StateSample,
     Transport,
@@ -68,7 +70,8 @@ from .base import (
     px4_mode_name,
 )
 
-__all__ = ["PymavlinkLink", "COMMAND_TIMEOUT", "COMMAND_RETRIES", "STREAM_RETRIES", "FastCodec"]
+__all__ = ["PymavlinkLink", "COMMAND_TIMEOUT", "COMMAND_RETRIES", "STREAM_RETRIES", "FastCodec",
+           "LATE_ACK_WINDOW", "DUPLICATE_ACK_WINDOW"]
 
 #: ack wait per try (s) and number of tries, as MAVSDK's MavlinkCommandSender
 COMMAND_TIMEOUT = 0.5
@@ -145,11 +148,6 @@ def _renew(queue, fut, loop):
     except ValueError:
         queue.appendleft(new)
     return new
-
-
-# the late-ack window and PX4's double DO_SET_MODE ack (base.py: one rule for both links)
-_PX4_DOUBLE_ACKED = PX4_DOUBLE_ACKED
-_MAV_AUTOPILOT_PX4 = MAV_AUTOPILOT_PX4
 
 
 class _AckChannel:
@@ -522,7 +520,7 @@ class PymavlinkLink(Transport):
             self._rtt_bound = max(self._rtt_bound, dt)
 
     def _expects_duplicate(self, ch: _AckChannel, command: int) -> bool:
-        return ch.duplicates or (command in _PX4_DOUBLE_ACKED and self.status.autopilot == _MAV_AUTOPILOT_PX4)
+        return ch.duplicates or (command in PX4_DOUBLE_ACKED and self.status.autopilot == MAV_AUTOPILOT_PX4)
 
     def _note_ack(self, text: str) -> None:
         log = self.ack_log
