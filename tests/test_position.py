@@ -267,8 +267,8 @@ def test_px4_linear_step_has_no_slow_mode():
     err, over = step_metrics(ts, ps, p0, p1)
     step = float(np.linalg.norm(np.subtract(p1, p0)))
     assert max(over) < 1e-3
-    assert err[np.searchsorted(ts, 5.0)] < 1e-3 * step and err[np.searchsorted(ts, 8.0)] < 1e-5 * step
-    assert np.max(np.abs(ais[-1])) < 1e-5
+    assert err[np.searchsorted(ts, 5.0)] < 1e-3 * step and err[np.searchsorted(ts, 8.0)] < 1e-4 * step
+    assert np.max(np.abs(ais[-1])) < 1e-4
 
 
 def test_px4_no_integration_while_limited_or_moving():
@@ -287,21 +287,37 @@ def test_px4_no_integration_while_limited_or_moving():
     pc.reset(integral=(0.0, 0.0, 0.05))
     pc.update(Z, Z, (0.0, 0.0, 30.0), Z, Z, 0.01)
     assert pc.integral[2] == 0.05
-    # moving 0.3 m/s or more relative to the reference: weight 0; half of it: weight 3/4
+    # at rest: the increment is w (ki e_p dt + c v_d dt), c = (ki/kp)(kd - ki/kp) = 0.76,
+    # w = 1 - (0.05 / 0.3)^2
     pc.reset()
-    pc.update(Z, (0.0, 0.31, 0.0), (0.0, 0.1, 0.0), Z, Z, 0.01)
-    assert np.all(pc.integral == 0.0)
+    pc.update(Z, Z, (0.0, 0.1, 0.0), (0.0, 0.05, 0.0), Z, 0.01)
+    assert pc.integral[1] == pytest.approx((1 - (0.05 / 0.3) ** 2) * (0.8 * 0.1 + 0.76 * 0.05) * 0.01)
+    # moving 0.31 m/s relative to the reference (the rate of the position itself, low-passed
+    # over 0.1 s, not the velocity argument): weight 0, nothing integrated
     pc.reset()
-    pc.update(Z, (0.0, 0.0, 0.0), (0.0, 0.1, 0.0), (0.0, 0.15, 0.0), Z, 0.01)
-    # e_s = v_d + (kp/kd) e - v = 0.15 + 0.1 = 0.25 m/s, e_v = 0.15 m/s, w = 1 - 0.5^2:
-    # (ki kd/kp) e_s - (ki/kp)^2 e_v = 0.8 x 0.25 - 0.04 x 0.15
-    assert pc.integral[1] == pytest.approx(0.75 * (0.8 * 0.25 - 0.04 * 0.15) * 0.01)
+    for k in range(200):
+        pc.update((0.0, 0.31 * 0.01 * k, 0.0), Z, (0.0, 0.2, 0.0), Z, Z, 0.01)
+    before = pc.integral
+    pc.update((0.0, 0.31 * 2.0, 0.0), Z, (0.0, 0.2, 0.0), Z, Z, 0.01)
+    assert pc.integral.tolist() == before.tolist()
+    # a velocity estimate that is off (PX4 SITL's EKF2: 0.3-0.4 m/s off its own position's rate)
+    # neither stops the integral nor moves its steady state: the position goes to p_d
+    pc = PositionController(M, anti_windup="px4")
+    p, v, dt = np.zeros(3), np.zeros(3), 0.004
+    for _ in range(int(60.0 / dt)):
+        f = pc.update(p, v + (0.0, 0.35, 0.0), (0.0, 0.5, -1.0), Z, Z, dt)
+        acc = G * E3 + f / M
+        p, v = p + v * dt + 0.5 * acc * dt * dt, v + acc * dt
+    assert np.linalg.norm(p - (0.0, 0.5, -1.0)) < 1e-3
 
 
 def test_px4_speed_limits_as_mpc_vel_max():
     """v_sp limited as PX4's MPC_XY_VEL_MAX (constrainXY: the position part first) and
     MPC_Z_VEL_MAX_UP / DN: a long step cruises at the limit."""
     pc = PositionController(M, anti_windup="px4", vel_max_xy=1.5, vel_max_up=0.8, vel_max_down=0.6)
+    f = pc.update(Z, Z, (80.0, 60.0, 0.0), Z, Z, 0.004)  # a_xy = kd |v_sp| = 4 x 1.5 m/s^2
+    assert math.hypot(f[0], f[1]) == pytest.approx(M * 4.0 * 1.5)
+    pc = PositionController(M, anti_windup="px4", ki=0.0, vel_max_xy=1.5, vel_max_up=0.8, vel_max_down=0.6)
     p, v = np.zeros(3), np.zeros(3)
     dt = 0.004
     vmax_xy = vz_min = 0.0

@@ -82,7 +82,13 @@ class PositionController:
 
     and no integration on an axis while a limit holds it: horizontally while the tilt or
     thrust limit cuts the horizontal force, vertically (as PX4) while the thrust sits on a
-    limit the integral would push further into.
+    limit the integral would push further into. The integral is kept as increments
+    ``w (ki e_p dt + c (v_d dt - dp))`` with ``dp`` the step of the position itself, and the
+    velocity ``v`` in ``e_s``, ``e_v`` and ``w`` is the velocity argument made consistent with
+    the position, ``v + LPF_v_tau(p' - v)``: on PX4 SITL (SIH) EKF2's velocity was 0.3-0.5 m/s
+    off the rate of its own position for seconds, which through ``kd`` held the reported
+    position 20-40 cm off the setpoint in hover (the PX4-reported position is what the loop
+    must hold); where the velocity is the position's rate (the mock) nothing changes.
 
     Why this one (measured on the mock, lockstep, both laws, the four step flights;
     tests/test_position_loop.py, docs/results.md). The flights step the position 4 m at once
@@ -107,7 +113,7 @@ class PositionController:
     replaces PX4's horizontal tracking anti-windup (``e_s,xy -= (2 / kd)(a_xy -
     a_xy,produced)``, Rundqwist 1990): where the vertical priority takes the whole thrust
     (yaw90_sat70, 70 %) it drove ``a_i`` to the opposite sign (-1.8 % undershoot, 15 cm at 5 s).
-    Results ("clamp" -> "px4"): error 5 s after the step 38-44 -> 0.7-2.2 cm, within 5 cm from
+    Results ("clamp" -> "px4"): error 5 s after the step 38-44 -> 0.8-2.2 cm, within 5 cm from
     3.2-3.8 s after the step, overshoot y / z 8.6-8.9 / 14-17 % -> below 0.8 %; the yaw steps'
     overshoot, max |x| (6.7) and rotor saturation move by less than 0.3 points / 1.4 cm /
     0.01 s, as the P and D action of the step is unchanged. A reference prefilter
@@ -146,6 +152,9 @@ class PositionController:
     i_speed : float
         ``"px4"``: speed error ``|v - v_d|`` (m/s, > 0) at which the integration weight ``w``
         reaches 0 (default 0.3).
+    v_tau : float
+        ``"px4"``: time constant (s, > 0) of the low-pass that makes the velocity fed back
+        consistent with the position's own rate, ``v + LPF(p' - v)`` (default 0.5).
     """
 
     def __init__(
@@ -164,6 +173,7 @@ class PositionController:
         vel_max_up: float = math.inf,
         vel_max_down: float = math.inf,
         i_speed: float = 0.3,
+        v_tau: float = 0.5,
     ):
         if mass <= 0.0:
             raise ValueError("mass must be positive")
@@ -192,14 +202,23 @@ class PositionController:
         if self._px4:
             if not all(k > 0.0 for k in self.kp + self.kd):
                 raise ValueError('anti_windup "px4" needs kp > 0 and kd > 0')
-            # v_sp = v_d + (kp/kd) e_p; a_i' = (ki kd/kp) e_s - (ki/kp)^2 e_v
+            # v_sp = v_d + (kp/kd) e_p; a_i' = w (ki e_p + c (v_d - p')), c = (ki/kp)(kd - ki/kp)
             self._kpp = [kp_ / kd_ for kp_, kd_ in zip(self.kp, self.kd)]
-            self._kvi = [ki_ * kd_ / kp_ for kp_, kd_, ki_ in zip(self.kp, self.kd, self.ki)]
-            self._kz2 = [(ki_ / kp_) ** 2 for kp_, ki_ in zip(self.kp, self.ki)]
+            self._c = [ki_ / kp_ * (kd_ - ki_ / kp_) for kp_, kd_, ki_ in zip(self.kp, self.kd, self.ki)]
         if not float(i_speed) > 0.0:
             raise ValueError("i_speed must be > 0")
         self.i_speed = float(i_speed)
         self._inv_ispeed2 = 1.0 / (self.i_speed * self.i_speed)
+        if not float(v_tau) > 0.0:
+            raise ValueError("v_tau must be > 0")
+        self.v_tau = float(v_tau)
+        if self._px4:
+            # the "px4" constants in one tuple (hot path); a speed limit of inf is None (no test)
+            inf = math.inf
+            self._k4 = (*self._kpp, *self._c, self.v_tau, self._inv_ispeed2,
+                        None if self.vel_max_xy == inf else self.vel_max_xy,
+                        None if self.vel_max_up == inf and self.vel_max_down == inf else self.vel_max_up,
+                        self.vel_max_down)
         self.reset()
 
     @classmethod
@@ -215,6 +234,7 @@ class PositionController:
         force by the tilt limit, or by the thrust limit after the tilt limit.
         """
         self._ai = [0.0, 0.0, 0.0] if integral is None else _vec3(integral, "integral")
+        self._s4 = None  # "px4": the previous position (m) and the velocity correction b (m/s)
         self.tilt_limited = False
         self.thrust_limited = False
 
@@ -274,16 +294,32 @@ class PositionController:
         epx, epy, epz = pdx - px, pdy - py, pdz - pz
         px4 = self._px4
         if px4:
-            # v_sp = v_d + (kp/kd) e_p, speed limited (PX4 _positionControl); e_s = v_sp - v
-            rx, ry, rz = self._kpp
-            sx, sy, sz = rx * epx, ry * epy, rz * epz  # the position part of v_sp
-            lim = self.vel_max_xy
-            if (sx + vdx) * (sx + vdx) + (sy + vdy) * (sy + vdy) > lim * lim:
-                sx, sy = _constrain_xy(sx, sy, vdx, vdy, lim)
+            # the velocity fed back is the estimate made consistent with the position: v + b,
+            # b = the rate of the position minus v, low-passed over v_tau (PX4 SITL's EKF2 velocity
+            # was 0.3-0.5 m/s off the rate of its own position for seconds: through kd it held
+            # the position 20-40 cm off its setpoint); dp is this step of the position itself
+            rx, ry, rz, cx, cy, cz, tau, inv_is2, lim_xy, lim_up, lim_dn = self._k4
+            st = self._s4  # previous position (3), correction b (3), or None before the first step
+            if st is None:
+                dpx, dpy, dpz = vx * dt, vy * dt, vz * dt
+                bx = by = bz = 0.0
             else:
-                sx, sy = sx + vdx, sy + vdy
-            sz += vdz
-            sz = -self.vel_max_up if sz < -self.vel_max_up else (self.vel_max_down if sz > self.vel_max_down else sz)
+                qx, qy, qz, bx, by, bz = st
+                dpx, dpy, dpz = px - qx, py - qy, pz - qz
+            r = 1.0 / (tau + dt)
+            bx += (dpx - (vx + bx) * dt) * r
+            by += (dpy - (vy + by) * dt) * r
+            bz += (dpz - (vz + bz) * dt) * r
+            self._s4 = (px, py, pz, bx, by, bz)
+            vx += bx
+            vy += by
+            vz += bz
+            # v_sp = v_d + (kp/kd) e_p, speed limited (PX4 _positionControl); e_s = v_sp - v
+            sx, sy, sz = rx * epx + vdx, ry * epy + vdy, rz * epz + vdz
+            if lim_xy is not None and sx * sx + sy * sy > lim_xy * lim_xy:
+                sx, sy = _constrain_xy(sx - vdx, sy - vdy, vdx, vdy, lim_xy)
+            if lim_up is not None:
+                sz = -lim_up if sz < -lim_up else (lim_dn if sz > lim_dn else sz)
             esx, esy, esz = sx - vx, sy - vy, sz - vz
             ax = adx + kdx * esx + aix
             ay = ady + kdy * esy + aiy
@@ -316,18 +352,20 @@ class PositionController:
         # t < c else t" is max(t, c) and "t = c if t > c else t" is min(t, c), including NaN
         # and signed zeros
         if px4:
-            # u = (ki kd / kp) e_s - (ki / kp)^2 e_v (= ki e_p + (ki / kp)(kd - ki / kp) e_v
-            # without speed limits), weighted by w = 1 - |v - v_d|^2 / i_speed^2 (0 beyond)
+            # the increment ki e_p dt + c (v_d dt - dp), c = (ki/kp)(kd - ki/kp) (dp: the position's
+            # own step, so the steady state is e_p = 0 whatever the velocity estimate), weighted
+            # by w = 1 - |v - v_d|^2 / i_speed^2 (0 beyond), v the corrected velocity
             ex, ey, ez = vdx - vx, vdy - vy, vdz - vz
-            w = 1.0 - (ex * ex + ey * ey + ez * ez) * self._inv_ispeed2
-            w = (0.0 if w < 0.0 else w) * dt  # NaN kept
-            (kx, ky, kz), (bx, by, bz) = self._kvi, self._kz2
+            w = 1.0 - (ex * ex + ey * ey + ez * ez) * inv_is2
+            w = 0.0 if w < 0.0 else w  # NaN kept
+            kix, kiy, kiz = self.ki
             if cut:
                 # horizontally: no integration while the tilt / thrust limit cuts the force
                 ix = iy = 0.0
             else:
-                ix, iy = (kx * esx - bx * ex) * w, (ky * esy - by * ey) * w
-            iz = (kz * esz - bz * ez) * w
+                ix = (kix * epx * dt + cx * (vdx * dt - dpx)) * w
+                iy = (kiy * epy * dt + cy * (vdy * dt - dpy)) * w
+            iz = (kiz * epz * dt + cz * (vdz * dt - dpz)) * w
             # vertically: none while the thrust is on a limit the integral would push into
             if (up < tmin and iz > 0.0) or (up > tmax and iz < 0.0):
                 iz = 0.0
