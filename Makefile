@@ -6,7 +6,7 @@ VENV    ?= .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: setup demo test bench report reliability-doc clean
+.PHONY: setup demo test bench report reliability-doc px4-side-by-side clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -36,6 +36,13 @@ report: $(STAMP)
 # figure is not measured.
 reliability-doc: $(STAMP)
 	$(BIN)/python tools/reliability_doc.py
+
+# Flies every shipped flight with both laws on the mock and on genuine PX4 SITL (a user's build:
+# make px4-side-by-side PX4_SITL_DIR=.../build/px4_sitl_default) and rewrites docs/px4_sitl.md's
+# generated tables and rigid-body comparison (about 20 minutes on 2 cores).
+px4-side-by-side: $(STAMP)
+	@test -n "$(PX4_SITL_DIR)" || { echo "make px4-side-by-side: set PX4_SITL_DIR to a PX4 build (build/px4_sitl_default)"; exit 2; }
+	$(BIN)/python -m offboard.sitl.side_by_side --px4-sitl "$(PX4_SITL_DIR)" --jobs 2
 
 clean:
 	rm -rf $(VENV) build *.egg-info
