@@ -679,3 +679,53 @@ def test_int32_params_are_stored_and_encoded_bytewise(antx, value):
     assert P.set_bytes("SIM_SAT", struct.pack("<f", 0.7)) and P["SIM_SAT"] == pytest.approx(0.7)
     with pytest.raises(ParamError):
         P.set_bytes("SIM_SAT", raw)  # a NaN pattern is not a valid REAL32 value
+
+
+# ---------------------------------------------------------------- Return (navigator RtlDirect)
+
+def test_return_altitude_is_px4s_compute_return_altitude():
+    """RTL::computeReturnAltitude (rtl.cpp), cone 45 deg, NAV_ACC_RAD 2, RTL_MIN_DIST 10."""
+    from mock_fcu.px4_autopilot import rtl_return_altitude as f
+    assert f(3.0, 1.5, 30.0, 45, 2.0, 10.0) == 3.0  # within NAV_ACC_RAD: 2 d = 3 -> current 3
+    assert f(0.5, 1.5, 30.0, 45, 2.0, 10.0) == 3.0  # 2 d, above the current altitude
+    assert f(2.0, 6.0, 30.0, 45, 2.0, 10.0) == pytest.approx(6.0)  # the cone: d / tan 45
+    assert f(2.0, 3.0, 30.0, 45, 2.0, 10.0) == pytest.approx(4.0)  # at least 2 NAV_ACC_RAD
+    assert f(2.0, 11.0, 30.0, 45, 2.0, 10.0) == 30.0  # beyond RTL_MIN_DIST: RTL_RETURN_ALT
+    assert f(40.0, 11.0, 30.0, 45, 2.0, 10.0) == 40.0  # above it: not lower (constrain's min wins)
+    assert f(2.0, 1.0, 30.0, 0, 2.0, 10.0) == 30.0  # no cone: max(current, RTL_RETURN_ALT)
+
+
+def test_return_near_home_lands_in_place_and_with_a_land_delay_loiters_first(antx):
+    """Hovering at home (the offboard-loss case seen on PX4 SITL: Return, then LANDING ~1.2 s
+    later): no climb. RTL_LAND_DELAY < 0: descend to RTL_DESCEND_ALT and stay ("RTL:
+    completed, loitering")."""
+    sim, P = _sim(antx, MIS_TAKEOFF_ALT=4.0)
+    sim.command(ARM, (1,))
+    sim.command(TAKEOFF, NAN7)
+    _fly(sim, 8.0)
+    assert sim.command(RTL, NAN7) == MavResult.ACCEPTED and sim.nav_state == NavState.AUTO_RTL
+    rec = _fly(sim, 1.0)
+    assert sim.landed_state() == 4  # LANDING at once: within NAV_ACC_RAD of home
+    assert min(-r[1] for r in rec) < 4.0 and max(-r[1] for r in rec) < 4.05  # no climb
+    rec = _fly(sim, 14.0)
+    assert not sim.armed and sim.nav_state == NavState.AUTO_LOITER
+    assert np.allclose(rec[-1][5][:2], (0.0, 0.0), atol=0.05)
+    # with a land delay of -1: down to RTL_DESCEND_ALT (here 6 m, from 12 m) and stay there
+    sim, P = _sim(antx, MIS_TAKEOFF_ALT=12.0, RTL_LAND_DELAY=-1.0, RTL_DESCEND_ALT=6.0)
+    sim.command(ARM, (1,))
+    sim.command(TAKEOFF, NAN7)
+    _fly(sim, 14.0)
+    lat, lon, alt = sim.geo.to_global(15.0, 0.0, -12.0)
+    sim.command(192, (-1.0, 1, 0, math.nan, lat, lon, alt))
+    _fly(sim, 8.0)
+    sim.commander.pop_statustexts()
+    sim.command(RTL, NAN7)
+    rec = _fly(sim, 25.0)
+    said = [t for _, t in sim.commander.pop_statustexts()]
+    assert any(t.startswith("RTL: start return at") and t.endswith("(30 m above destination)") for t in said)
+    assert max(-r[1] for r in rec) == pytest.approx(30.0, abs=0.3)  # 15 m out: RTL_RETURN_ALT
+    rec = _fly(sim, 25.0)
+    said += [t for _, t in sim.commander.pop_statustexts()]
+    assert "RTL: completed, loitering" in said and "RTL: land at destination" not in said
+    assert sim.armed and sim.nav_state == NavState.AUTO_RTL and sim.landed_state() == 2
+    assert np.allclose(rec[-1][5], (0.0, 0.0, -6.0), atol=0.15)

@@ -2,8 +2,9 @@
 
 Each test starts PX4 SITL (SIH, the ANT-X mapped as ``offboard fly --px4-sitl`` does) as
 instance ``PX4_SITL_INSTANCE`` (engineer D's: 9; its onboard link sends to
-127.0.0.1:14549), runs the same ``script_*`` function as the normal tier runs against the
-mock, asserts the same ``check_*`` and stops PX4. Skipped without ``PX4_SITL_DIR``.
+127.0.0.1:14549, as every instance above 9 does: one PX4 at a time), runs the same
+``script_*`` function as the normal tier runs against the mock, asserts the same ``check_*``
+and stops PX4. Skipped without ``PX4_SITL_DIR``. The whole file: 7 PX4 boots, about 4 min.
 
     PX4_SITL_DIR=.../build/px4_sitl_default PX4_SITL_INSTANCE=9 \\
         .venv/bin/python -m pytest -q -m px4 tests/test_px4_third_party.py
@@ -14,29 +15,10 @@ from __future__ import annotations
 import pytest
 
 from _px4 import px4_dir, px4_instance, px4_tier, start_px4  # noqa: F401  (fixtures)
-from _px4 import SKIP_REASON, px4_build_dir
 from test_third_party import (PX4_CAPABILITIES, Peer, check_param_list, check_param_types,
                               check_return, check_takeoff_below_current_altitude, script_capabilities, script_fence_upload,
                               script_param_list, script_param_types, script_return,
                               script_takeoff_below_current_altitude)
-
-
-@pytest.fixture(scope="module")
-def px4_idle(tmp_path_factory):
-    """One PX4 SITL for the scripts that do not fly, and a client on its onboard link."""
-    d = px4_build_dir()
-    if d is None:
-        pytest.skip(SKIP_REASON)
-    import os
-    n = int(os.environ.get("PX4_SITL_INSTANCE", "0"))
-    with start_px4(d, n, tmp_path_factory.mktemp("px4")) as px4:
-        peer = Peer(px4.api_port, host="0.0.0.0")
-        try:
-            peer.connect()
-            assert peer.sysid == px4.target_system
-            yield px4, peer
-        finally:
-            peer.close()
 
 
 @pytest.fixture
@@ -52,21 +34,13 @@ def px4_peer(px4_dir, px4_instance, tmp_path):  # noqa: F811
 
 
 @px4_tier
-def test_px4_param_set_of_the_wrong_type(px4_idle):
-    _, peer = px4_idle
+def test_px4_params_types_capabilities_fence_and_connect_list(px4_peer):
+    """Three scripts on one PX4 boot (they do not fly): wrong-type PARAM_SET, capabilities and
+    a fence upload, the parameter list clients read on connect."""
+    _, peer = px4_peer
     check_param_types(script_param_types(peer))
-
-
-@px4_tier
-def test_px4_capabilities_and_fence_upload(px4_idle):
-    _, peer = px4_idle
     assert script_capabilities(peer) == PX4_CAPABILITIES
     assert script_fence_upload(peer) == -100  # PX4 stores fences: it asks for item 0
-
-
-@px4_tier
-def test_px4_parameters_clients_read_on_connect(px4_idle):
-    _, peer = px4_idle
     out = script_param_list(peer)
     check_param_list(out)
     assert out["count"] > 800
@@ -87,3 +61,27 @@ def test_px4_return(px4_peer, trigger):
     out = script_return(peer, trigger)
     print("PX4 return:", out)
     check_return(out)
+
+
+@px4_tier
+async def test_px4_mavsdk_examples_takeoff_and_land_version_params(px4_peer):
+    """The native MAVSDK v4 examples takeoff_and_land, firmware_version and all_params against
+    PX4 SITL (the calls of test_third_party_mavsdk.py): the altitudes the mock now answers
+    (2.5 / 30 m) are PX4 SITL's; PX4's parameter types match the mock's for the names both have."""
+    from test_third_party_mavsdk import drone_at, example_takeoff_and_land, example_version_and_params
+    from mock_fcu.params import MAV_PARAM_TYPE_INT32, ParamStore, default_param_defs
+    from offboard.vehicles.airframe import load_airframe
+
+    px4, peer = px4_peer
+    peer.close()  # MAVSDK listens on the same port
+    async with drone_at(px4.api_port) as d:
+        v, ints, floats = await example_version_and_params(d)
+        print("PX4 version", v.flight_sw_major, v.flight_sw_minor, v.flight_sw_patch, len(ints), len(floats))
+        assert len(ints) + len(floats) > 800
+        store = ParamStore(default_param_defs(load_airframe()))
+        common = [n for n in store.names if n in ints or n in floats]
+        wrong = [n for n in common if (n in ints) != (store.mav_type(n) == MAV_PARAM_TYPE_INT32)]
+        assert not wrong, wrong
+        missing = [n for n in store.names if n not in common and not n.startswith("SIM_")]
+        print("mock parameters PX4 SITL does not have:", missing)
+        await example_takeoff_and_land(d)

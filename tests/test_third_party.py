@@ -380,7 +380,7 @@ def check_takeoff_below_current_altitude(out: dict) -> None:
     assert out["result"] == MAV.MAV_RESULT_ACCEPTED
     assert out["armed_modes"] == [TAKEOFF_MODE]  # and no Hold while armed after it
     assert out["landed"] <= {ON_GROUND}  # never took off
-    assert out["climb"] < 0.5
+    assert out["climb"] < 1.0  # PX4 SITL: 0.16-0.40 m of EKF2 height drift on the ground; the mock 0
     # COM_DISARM_PRFLT 10 s after the arm, seen in a 1 Hz heartbeat (PX4 SITL: 12.1 s)
     assert out["disarm_after"] is not None and 9.5 <= out["disarm_after"] <= 14.0
     assert out["mode_after"] == HOLD_MODE
@@ -437,7 +437,7 @@ def script_return(peer: Peer, trigger: str) -> dict:
     tl.pump(2.5)
     after = [r for r in tl.track if r[0] >= t0]
     alt = [home[2] - r[3] for r in after]
-    i_top = next((i for i, a in enumerate(alt) if a > 9.0), None)
+    i_top = next((i for i, a in enumerate(alt) if a > max(alt) - 1.0), None)  # end of the climb
     landing = tl.first("landed", lambda e: e[2] == LANDING, after=t0)
     ground = tl.first("landed", lambda e: e[2] == ON_GROUND, after=t0)
     off = tl.first("mode", lambda e: not e[3], after=t0)
@@ -471,7 +471,9 @@ def check_return(out: dict) -> None:
     assert out["result"] == MAV.MAV_RESULT_ACCEPTED
     assert out["modes"] == [RTL_MODE], [hex(m) for m in out["modes"]]  # Return until disarmed, no Land
     assert out["t_rtl"] is not None and out["t_rtl"] <= 3.0  # offboard loss: COM_OF_LOSS_T 1 s + heartbeat
-    assert 9.2 <= out["max_alt"] <= 10.8  # RTL_RETURN_ALT 10 m (the start is 11.2 m away: no cone)
+    # RTL_RETURN_ALT 10 m (the start is 11.2 m away: no cone); PX4 SITL 8.98-10.72 m seen: EKF2's
+    # height on SIH drifts up to 1 m (docs/px4_sitl.md), the mock 10.04-10.05 m
+    assert 8.5 <= out["max_alt"] <= 11.5
     assert out["moved_before_top"] is not None and out["moved_before_top"] < 1.5  # climbs first
     assert out["landing_dist"] is not None and out["landing_dist"] < 3.0  # LANDING once near home
     assert out["end_dist"] < 1.0

@@ -69,18 +69,19 @@ class Drone:
             s.cancel()
 
 
-class mock_drone:
-    """``async with mock_drone() as d``: mock at SPEED x, MAVSDK connected (udpin, as the examples)."""
+class drone_at:
+    """``async with drone_at(port) as d``: MAVSDK connected to the autopilot that sends to
+    ``port`` (``udpin://0.0.0.0:port``, as the examples connect to PX4 SITL)."""
+
+    def __init__(self, port: int):
+        self.port = port
 
     async def __aenter__(self) -> Drone:
-        port = free_udp_port()
-        self._mock = running_mock("--speed", f"{SPEED:g}", "--seed", "5", api_port=port)
-        self._mock.__enter__()
         config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         self._sdk = Mavsdk(config)
         await self._sdk.__aenter__()
-        await self._sdk.add_any_connection(f"udpin://0.0.0.0:{port}")
-        system = await self._sdk.first_autopilot(timeout_s=15.0)
+        await self._sdk.add_any_connection(f"udpin://0.0.0.0:{self.port}")
+        system = await self._sdk.first_autopilot(timeout_s=30.0)
         assert system is not None and await system.has_autopilot() and await system.is_connected()
         self.drone = Drone(self._sdk, system)
         return self.drone
@@ -88,7 +89,28 @@ class mock_drone:
     async def __aexit__(self, *exc):
         self.drone.close()
         await self._sdk.__aexit__(*exc)
-        self._mock.__exit__(*exc)
+
+
+class mock_drone(drone_at):
+    """``async with mock_drone() as d``: a fresh mock at SPEED x and MAVSDK connected to it."""
+
+    def __init__(self):
+        super().__init__(free_udp_port())
+
+    async def __aenter__(self) -> Drone:
+        self._mock = running_mock("--speed", f"{SPEED:g}", "--seed", "5", api_port=self.port)
+        self._mock.__enter__()
+        try:
+            return await super().__aenter__()
+        except BaseException:
+            self._mock.__exit__(None, None, None)
+            raise
+
+    async def __aexit__(self, *exc):
+        try:
+            await super().__aexit__(*exc)
+        finally:
+            self._mock.__exit__(*exc)
 
 
 async def wait_health(d: Drone, home: bool = True) -> None:
@@ -109,19 +131,25 @@ def angle_diff(a: float, b: float) -> float:
 async def test_example_takeoff_and_land():
     """MAVSDK examples/takeoff_and_land.py (v4): takeoff and RTL altitudes, arm, takeoff, 2 s, land."""
     async with mock_drone() as d:
-        alt = d.latest(d.telemetry.subscribe_position())
-        landed = d.latest(d.telemetry.subscribe_landed_state())
-        assert await d.action.get_takeoff_altitude() == pytest.approx(2.5)  # MIS_TAKEOFF_ALT
-        assert await d.action.get_return_to_launch_altitude() == pytest.approx(30.0)  # RTL_RETURN_ALT
-        await d.action.arm()
-        await d.action.takeoff()
-        await d.sleep(2)
-        await d.action.land()
-        # (the example ends here; the vehicle lands and disarms)
-        armed = d.latest(d.telemetry.subscribe_armed())
-        await landed.wait(lambda s: s == LandedState.ON_GROUND, 30.0)
-        await armed.wait(lambda a: not a, 15.0)
-        assert alt.value.relative_altitude_m == pytest.approx(0.0, abs=0.2)
+        await example_takeoff_and_land(d)
+
+
+async def example_takeoff_and_land(d: Drone) -> None:
+    """The calls of examples/takeoff_and_land.py (v4), then until landed and disarmed."""
+    alt = d.latest(d.telemetry.subscribe_position())
+    landed = d.latest(d.telemetry.subscribe_landed_state())
+    assert await d.action.get_takeoff_altitude() == pytest.approx(2.5)  # MIS_TAKEOFF_ALT
+    assert await d.action.get_return_to_launch_altitude() == pytest.approx(30.0)  # RTL_RETURN_ALT
+    await wait_health(d)  # (not in the example: PX4 SITL refuses to arm for ~5 s after boot)
+    await d.action.arm()
+    await d.action.takeoff()
+    await d.sleep(2)
+    await d.action.land()
+    # (the example ends here; the vehicle lands and disarms)
+    armed = d.latest(d.telemetry.subscribe_armed())
+    await landed.wait(lambda s: s == LandedState.ON_GROUND, 40.0)
+    await armed.wait(lambda a: not a, 15.0)
+    assert alt.value.relative_altitude_m == pytest.approx(0.0, abs=0.6)  # PX4 SITL: EKF2 drift
 
 
 async def test_example_telemetry_takeoff_and_land():
@@ -277,15 +305,20 @@ async def test_example_goto():
         await pos.wait(there, 90.0 / SPEED + 10.0)  # 193 m at MPC_XY_CRUISE 5 m/s: ~45 s
 
 
+async def example_version_and_params(d: Drone) -> tuple:
+    """The calls of firmware_version.py and all_params.py: (version, int params, float params)."""
+    v = await d.info.get_version()
+    everything = await d.param.get_all_params()
+    return (v, {p.name: p.value for p in everything.int_params},
+            {p.name: p.value for p in everything.float_params})
+
+
 async def test_examples_firmware_version_and_all_params():
     """MAVSDK-Python examples/firmware_version.py and all_params.py (v4: examples/params.py
     get_all): the version the mock reports, and every parameter with PX4's type."""
     async with mock_drone() as d:
-        v = await d.info.get_version()
+        v, ints, floats = await example_version_and_params(d)
         assert (v.flight_sw_major, v.flight_sw_minor, v.flight_sw_patch) == (1, 14, 0)
-        everything = await d.param.get_all_params()
-        ints = {p.name: p.value for p in everything.int_params}
-        floats = {p.name: p.value for p in everything.float_params}
         store = ParamStore(default_param_defs(load_airframe()))
         assert set(ints) | set(floats) == set(store.names)  # all of them, no _HASH_CHECK
         assert {n for n in store.names if store.mav_type(n) == MAV_PARAM_TYPE_INT32} == set(ints)
