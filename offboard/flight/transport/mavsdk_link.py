@@ -644,18 +644,31 @@ class MavsdkLink(Transport):
             w.results = []
             w.label, w.stream, w.active = name, stream, True
             t0 = time.monotonic()
-            answered = False
+            answered = timed_out = cancelled = False
             try:
                 out = await self._blocking(fn, name)
                 answered = True
             except CommandRejected:
                 answered = True
                 raise
+            except LinkTimeout:
+                timed_out = True
+                raise
+            except asyncio.CancelledError:
+                cancelled = True  # the executor call goes on
+                raise
             finally:
                 t1 = time.monotonic()
-                tries = min(MAVSDK_TRIES, 1 + int((t1 - t0) / MAVSDK_TIMEOUT)) if answered else MAVSDK_TRIES
-                if answered and tries == 1:
-                    self._rtt = max(self._rtt, t1 - t0)
+                if answered:
+                    tries = min(MAVSDK_TRIES, 1 + int((t1 - t0) / MAVSDK_TIMEOUT))
+                    if tries == 1:
+                        self._rtt = max(self._rtt, t1 - t0)
+                elif timed_out:
+                    tries = MAVSDK_TRIES
+                elif cancelled:  # the tries sent so far (MAVSDK goes on until an answer: it then has one)
+                    tries = min(MAVSDK_TRIES, 1 + int((t1 - t0) / MAVSDK_TIMEOUT))
+                else:
+                    tries = 0  # nothing sent (MAVSDK refused the call itself)
                 w.tries = tries
                 w.dups = tries if self._expects_duplicate(w, command) else 0
                 w.t_end = t1
