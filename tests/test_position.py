@@ -309,6 +309,8 @@ def test_px4_no_integration_while_limited_or_moving():
         acc = G * E3 + f / M
         p, v = p + v * dt + 0.5 * acc * dt * dt, v + acc * dt
     assert np.linalg.norm(p - (0.0, 0.5, -1.0)) < 1e-3
+    assert pc.velocity_correction == pytest.approx((0.0, -0.35, 0.0), abs=1e-3)  # what the runner's settle uses
+    assert PositionController(M).velocity_correction == (0.0, 0.0, 0.0)
 
 
 def test_px4_speed_limits_as_mpc_vel_max():

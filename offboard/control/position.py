@@ -239,6 +239,13 @@ class PositionController:
         self.thrust_limited = False
 
     @property
+    def velocity_correction(self) -> tuple[float, float, float]:
+        """``"px4"``: the correction ``b = LPF(p' - v)`` (m/s, NED) the last :meth:`update` added to
+        the velocity argument (``v + b`` is the velocity fed back); zeros for ``"clamp"``."""
+        st = self._s4 if self._px4 else None
+        return (0.0, 0.0, 0.0) if st is None else (st[3], st[4], st[5])
+
+    @property
     def integral(self) -> np.ndarray:
         """Integral acceleration ``a_i`` (m/s^2, NED)."""
         return np.array(self._ai)

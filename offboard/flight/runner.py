@@ -695,7 +695,11 @@ class FlightRunner:
                 # starts from rest, as the thesis's); at most _SETTLE_MORE s more, then go on and
                 # say so (events.log and summary.json "start")
                 d = math.dist(s.p, sp.p_d)
-                speed = math.sqrt(s.v[0] ** 2 + s.v[1] ** 2 + s.v[2] ** 2)
+                # the speed of the velocity the position loop feeds back (the estimate made
+                # consistent with the position: PX4 SITL's EKF2 velocity was 0.3-0.7 m/s off the
+                # rate of its own position while that position stood still)
+                bx, by, bz = ctrl.position.velocity_correction
+                speed = math.sqrt((s.v[0] + bx) ** 2 + (s.v[1] + by) ** 2 + (s.v[2] + bz) ** 2)
                 settled = d < _SETTLED_M and speed < _SETTLED_MS
                 if not settled:
                     if tp < settle + _SETTLE_MORE:
