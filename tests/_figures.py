@@ -16,10 +16,8 @@ does nothing: it changes neither what a test does nor how long it takes. ``make 
 (``tools/reliability_doc.py``) runs the recording tests with the variable set and writes the
 values into the document between its ``<!-- fig:NAME -->...<!-- /fig -->`` markers.
 
-Tests in files this recorder's author does not own print their figures but do not call
-:func:`record` yet; :data:`PRINTED` reads those figures from the test's captured output
-(a pytest plugin hook, active only when the renderer loads this module with ``-p _figures``
-and the variable is set), until their owners replace each entry by a ``record`` call.
+Every figure the document quotes is recorded so, by the test that measures it: none is read
+back from what a test prints (the temporary bridge that did, ``PRINTED``, is gone).
 
 Several calls with one name (a parametrized test, several runs) are several values: the
 document shows their range. Each line is written with one ``write`` on an ``O_APPEND``
@@ -30,13 +28,12 @@ from __future__ import annotations
 
 import json
 import math
-from typing import NamedTuple
 import numbers
 import os
 import re
 import time
 
-__all__ = ["ENV", "NAME_RE", "PRINTED", "Printed", "record"]
+__all__ = ["ENV", "NAME_RE", "record"]
 
 #: the environment variable naming the JSON-lines file (unset or empty: record nothing)
 ENV = "OFFBOARD_FIGURES"
@@ -79,54 +76,3 @@ def _append(path: str, name: str, value: float, unit: str, test: str) -> None:
         os.write(fd, line.encode("utf-8"))
     finally:
         os.close(fd)
-
-
-# --------------------------------------------------------------------------- printed figures
-class Printed(NamedTuple):
-    """A figure a test prints: the first group of ``pattern`` in the test's captured stdout,
-    times ``scale``."""
-
-    name: str
-    unit: str
-    test: str
-    pattern: str
-    scale: float = 1.0
-
-
-_E2E = "tests/test_fly_e2e.py::test_killed_client_mock_fails_safe_and_log_is_readable"
-_NETEM = "tests/test_netem.py::test_mock_behind_the_relay_10_percent_loss_then_a_cut_triggers_the_offboard_failsafe"
-_SIGNED = "tests/test_signing.py::test_mock_with_a_key_refuses_unsigned_wrong_and_replayed_and_obeys_signed"
-_UNSIGNED = "tests/test_signing.py::test_without_signing_only_the_flying_client_flies_offboard"
-
-#: the figures of docs/reliability.md read from what their tests print (see the module's doc)
-PRINTED = (
-    Printed("sigkill_lost_log_ms", "ms", _E2E, r"SIGKILL: the CSV ends (-?\d+) ms"),
-    Printed("netem_loss_pct", "%", _NETEM, r"client-measured loss ([0-9.]+) over", 100.0),
-    Printed("netem_loss_messages", "", _NETEM, r"client-measured loss [0-9.]+ over (\d+) messages"),
-    Printed("netem_cut_down", "", _NETEM, r"relay cut down (\d+), up"),
-    Printed("netem_cut_up", "", _NETEM, r"relay cut down \d+, up (\d+)"),
-    Printed("netem_failsafe_s", "s", _NETEM, r"failsafe ([0-9.]+) s after the cut started"),
-    Printed("netem_back_s", "s", _NETEM, r"OFFBOARD again (-?[0-9.]+) s after it ended"),
-    Printed("netem_altitude_m", "m", _NETEM, r"altitude after the cut: ([0-9.]+) m"),
-    Printed("signing_replay", "", _SIGNED, r"'replay': (\d+)"),
-    Printed("signing_unsigned_setpoints", "", _SIGNED, r"second sender sent (\d+) unsigned setpoints"),
-    Printed("unsigned_others_sent", "", _UNSIGNED, r"second sender: (\d+) setpoints sent in OFFBOARD"),
-    Printed("unsigned_others_dropped", "", _UNSIGNED, r"setpoints sent in OFFBOARD, (\d+) dropped"),
-)
-
-
-def pytest_runtest_logreport(report) -> None:
-    """pytest plugin hook (``-p _figures``): record the :data:`PRINTED` figures of a test that
-    passed from its captured stdout, when ``OFFBOARD_FIGURES`` is set."""
-    path = os.environ.get(ENV)
-    if not path or report.when != "call" or not report.passed:
-        return
-    base = report.nodeid.split("[", 1)[0]
-    out = report.capstdout
-    for p in PRINTED:
-        if p.test == base:
-            m = re.search(p.pattern, out)
-            if m:
-                v = float(m.group(1)) * p.scale
-                _append(path, p.name, int(v) if p.scale == 1 and m.group(1).lstrip("-").isdigit() else v, p.unit,
-                        report.nodeid)

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _figures import record
 from offboard.control.so3 import euler_to_rot, expm_so3, rot_to_quat
 from offboard.flight.config import load_flight
 from offboard.flight.export import export_csv, read_run, read_timeseries
@@ -166,6 +167,7 @@ def test_log_survives_sigkill_of_a_250_hz_writer(tmp_path):
     out = export_csv(r, tmp_path / "crash.csv")
     _, cols, dropped = read_timeseries(out)
     assert dropped == 0 and cols["x"].size == x.size
+    record("log_sigkill_lost_ms", (t_kill - t[-1]) * 1e3, unit="ms")  # the rows the kill cost, in time
 
 
 def test_export_of_a_truncated_log_without_summary(tmp_path, cfg):

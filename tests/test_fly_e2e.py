@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from _figures import record
 from _shared import shipped_flight
 from offboard.flight.transport import LinkTimeout, Mode, make_transport
 from offboard.flight.transport.base import CommandRejected, px4_custom_mode, px4_mode_name
@@ -727,6 +728,7 @@ def test_killed_client_mock_fails_safe_and_log_is_readable(tmp_path):
         lost_wall = (vehicle_t_at_kill - float(clock.group(1)) - t_rows[-1]) / 2.0
         print(f"SIGKILL: the CSV ends {lost_wall * 1e3:.0f} ms (client wall time) before the kill")
         assert lost_wall <= 0.2, lost_wall
+        record("sigkill_lost_log_ms", lost_wall * 1e3, unit="ms")
     finally:
         if client is not None and client.poll() is None:
             client.kill()

@@ -16,6 +16,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ import pytest
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from _figures import record
 from _shared import fly_mock_args, shipped_flight
 from mock_fcu.testing import free_udp_port, start_mock
 from offboard.netem import Faults, Relay
@@ -46,6 +48,26 @@ def mock_args() -> list[str]:
 def events_of(run_dir: Path) -> list[str]:
     """The event kinds of a run's events.log, in order."""
     return [ln.split()[2] for ln in (run_dir / "events.log").read_text().splitlines() if len(ln.split()) > 2]
+
+
+def peak_tilt_deg(run_dir: Path) -> float | None:
+    """The largest tilt of a run's logged attitude, deg (the angle between the body z axis and
+    the vertical, cos = 1 - 2 (qx^2 + qy^2) / |q|^2, as the client's safety.max_tilt_deg check in
+    offboard/flight/runner.py); None for a run with no finite attitude row (or an empty log)."""
+    from offboard.flight.export import RunError, read_timeseries
+
+    try:
+        _, cols, _ = read_timeseries(run_dir / "timeseries.csv")
+    except RunError:
+        return None
+    q = np.column_stack([np.asarray(cols[k], dtype=float) for k in ("qw", "qx", "qy", "qz")])
+    q = q[np.all(np.isfinite(q), axis=1)]
+    n2 = np.sum(q * q, axis=1)
+    q, n2 = q[n2 > 0], n2[n2 > 0]
+    if not q.size:
+        return None
+    cos_tilt = np.clip(1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2) / n2, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos_tilt.min())))
 
 
 @pytest.mark.slow
@@ -82,6 +104,10 @@ def test_yaw_step_over_loss_delay_and_duplicates_within_twice_the_clean_error(tm
     clean = json.loads((dir_c / "summary.json").read_text())
     print(f"\nclean: position error RMS {clean['pos_err_rms_cm']:.2f} cm, yaw overshoot "
           f"{clean['yaw_overshoot_pct']:.1f} %")
+    tilt_clean = peak_tilt_deg(dir_c)
+    record("linkfault_clean_pos_rms_cm", clean["pos_err_rms_cm"], unit="cm")
+    record("linkfault_clean_yaw_overshoot_pct", clean["yaw_overshoot_pct"], unit="%")
+    record("linkfault_clean_peak_tilt_deg", tilt_clean, unit="deg")
     for name in BAD_LINKS:
         rc_b, dir_b, err_b, st = results[name]
         assert dir_b is not None, err_b
@@ -97,6 +123,26 @@ def test_yaw_step_over_loss_delay_and_duplicates_within_twice_the_clean_error(tm
             assert n > 30 and abs(k / n - 0.10) < 4 * np.sqrt(0.09 / n), (n, k)
         assert st.down.duplicated > 0
         ev = events_of(dir_b)
+        summary_b = json.loads((dir_b / "summary.json").read_text())
+        rate_b = summary_b.get("state_rate_hz_flown")  # None: refused before its preflight ended
+        tilt_b = peak_tilt_deg(dir_b) if "ARMED" in ev else None
+        print(f"  preflight state rate {rate_b} of {summary_b.get('state_rate_hz_asked')} Hz; peak tilt {tilt_b} deg")
+        if tilt_b is not None:  # both bad links: the document shows the range
+            record("linkfault_bad_peak_tilt_deg", tilt_b, unit="deg")
+        if name == "fifo":
+            record("linkfault_fifo_down_dropped", st.down.dropped)
+            record("linkfault_fifo_down_received", st.down.received)
+            record("linkfault_fifo_up_dropped", st.up.dropped)
+            record("linkfault_fifo_up_received", st.up.received)
+            record("linkfault_fifo_down_duplicated", st.down.duplicated)
+            record("linkfault_fifo_up_duplicated", st.up.duplicated)
+            record("linkfault_fifo_down_loss_pct", 100.0 * st.down.dropped / st.down.received, unit="%")
+            record("linkfault_fifo_up_loss_pct", 100.0 * st.up.dropped / st.up.received, unit="%")
+            if rate_b is not None:
+                record("linkfault_fifo_state_hz", rate_b, unit="Hz")
+        else:
+            if rate_b is not None:
+                record("linkfault_reorder_state_hz", rate_b, unit="Hz")
         if rc_b == 0:
             bad = json.loads((dir_b / "summary.json").read_text())
             print(f"  flown: position error RMS {bad['pos_err_rms_cm']:.2f} cm "
@@ -210,6 +256,8 @@ class ArmAckEater:
         self.up, self.down = mavlink2.MAVLink(None), mavlink2.MAVLink(None)
         self.arming = False
         self.eaten = 0
+        self.t_arm: float | None = None          # time.monotonic() of the first arm command, s
+        self.t_disarm_ack: float | None = None   # ... of the first disarm's COMMAND_ACK passed on, s
         self.armed: list[bool] = []  # the vehicle's HEARTBEAT armed flag, in order
         self.texts: list[str] = []   # its STATUSTEXTs
         self._stop = threading.Event()
@@ -226,6 +274,8 @@ class ArmAckEater:
                 for m in self.up.parse_buffer(data) or []:
                     if m.get_type() == "COMMAND_LONG" and m.command == 400:
                         self.arming = m.param1 == 1.0
+                        if self.arming and self.t_arm is None:
+                            self.t_arm = time.monotonic()
                 if self.vehicle is not None:
                     self.sock.sendto(data, self.vehicle)
                 continue
@@ -234,6 +284,9 @@ class ArmAckEater:
             for m in self.down.parse_buffer(data) or []:
                 if m.get_type() == "COMMAND_ACK" and m.command == 400 and self.arming:
                     drop = True
+                elif m.get_type() == "COMMAND_ACK" and m.command == 400 and self.t_disarm_ack is None \
+                        and self.t_arm is not None:
+                    self.t_disarm_ack = time.monotonic()
                 elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
                     self.armed.append(bool(m.base_mode & 128))
                 elif m.get_type() == "STATUSTEXT":
@@ -256,8 +309,6 @@ def test_arm_whose_acks_are_lost_is_undone(tmp_path, transport):
     cannot know whether the vehicle armed, so it disarms it before it gives up with a clear
     error; nothing is flown and the vehicle ends disarmed well before PX4's own preflight
     auto-disarm (COM_DISARM_PRFLT, 10 s)."""
-    import time
-
     port = free_udp_port()
     proxy = ArmAckEater(port)
     mock = start_mock(*mock_args(), api_port=proxy.port)
@@ -286,3 +337,6 @@ def test_arm_whose_acks_are_lost_is_undone(tmp_path, transport):
     assert True in proxy.armed, proxy.armed
     assert proxy.armed[n_exit:] and not any(proxy.armed[n_exit:]), proxy.armed
     assert any(t.startswith("Disarmed by external command") for t in proxy.texts), proxy.texts
+    assert proxy.t_arm is not None and proxy.t_disarm_ack is not None
+    print(f"disarm acknowledged {proxy.t_disarm_ack - proxy.t_arm:.3f} s after the first arm try")
+    record("lostarm_disarm_ack_s", proxy.t_disarm_ack - proxy.t_arm, unit="s")

@@ -27,6 +27,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 from scipy import stats as sps
 
+from _figures import record
 from offboard.netem import (DOWN, UP, DirectionStats, FaultModel, Faults, Relay, corrupt_datagram,
                             mavlink_regions, parse_address)
 
@@ -865,3 +866,10 @@ def test_mock_behind_the_relay_10_percent_loss_then_a_cut_triggers_the_offboard_
     z = [m.z for t, m in cl.msgs if m.get_type() == "LOCAL_POSITION_NED" and t > back[0] + 0.5]
     print(f"altitude after the cut: {-np.mean(z):.3f} m")
     assert z and max(abs(v + 1.5) for v in z) < 0.2
+    record("netem_loss_pct", 100.0 * loss, unit="%")
+    record("netem_loss_messages", seen + lost)
+    record("netem_cut_down", st.down.cut)
+    record("netem_cut_up", st.up.cut)
+    record("netem_failsafe_s", fs[0] - t_cut, unit="s")
+    record("netem_back_s", back[0] - t_end, unit="s")
+    record("netem_altitude_m", -float(np.mean(z)), unit="m")

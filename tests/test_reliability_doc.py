@@ -134,9 +134,7 @@ def test_every_marker_of_the_document_has_a_recorder_in_the_tests():
     names = sorted({m.name for m in markers})
     assert len(names) >= 40, names
     source = "\n".join(p.read_text(encoding="utf-8") for p in sorted((REPO / "tests").glob("test_*.py")))
-    printed = (REPO / "tests" / "_figures.py").read_text(encoding="utf-8")  # PRINTED: read from a test's output
-    missing = [n for n in names if not re.search(rf"\brecord\(\s*[\"']{n}[\"']", source)
-               and not re.search(rf"\bPrinted\(\s*[\"']{n}[\"']", printed)]
+    missing = [n for n in names if not re.search(rf"\brecord\(\s*[\"']{n}[\"']", source)]
     assert missing == []
     recorders = tool.find_recorders(REPO / "tests")
     assert all(recorders.get(n) for n in names), [n for n in names if not recorders.get(n)]
@@ -234,34 +232,43 @@ def test_a_marker_no_test_records_is_refused_before_running_anything(tmp_path):
     assert doc.read_text() == FAKE_DOC
 
 
-def test_printed_figures_are_read_from_the_output_of_a_test_that_passed(tmp_path, monkeypatch):
-    """The bridge for tests that print a figure but do not record it (files of other owners):
-    the plugin hook reads it from the captured stdout of the call phase of a passed test,
-    and each entry names a test function that exists and prints the text its pattern expects."""
-    from types import SimpleNamespace
+#: the tests whose figures the document quotes since the last hand-copied and printed ones were
+#: replaced by record calls (section 1's link faults, the SIGKILL of section 4, signing, netem)
+NEWLY_RECORDED = {
+    "tests/test_link_faults.py::test_yaw_step_over_loss_delay_and_duplicates_within_twice_the_clean_error":
+        {"linkfault_clean_pos_rms_cm", "linkfault_clean_yaw_overshoot_pct", "linkfault_clean_peak_tilt_deg",
+         "linkfault_fifo_down_dropped", "linkfault_fifo_down_received", "linkfault_fifo_up_dropped",
+         "linkfault_fifo_up_received", "linkfault_fifo_down_duplicated", "linkfault_fifo_up_duplicated",
+         "linkfault_fifo_down_loss_pct", "linkfault_fifo_up_loss_pct", "linkfault_fifo_state_hz",
+         "linkfault_reorder_state_hz", "linkfault_bad_peak_tilt_deg"},
+    "tests/test_link_faults.py::test_arm_whose_acks_are_lost_is_undone": {"lostarm_disarm_ack_s"},
+    "tests/test_flight_log.py::test_log_survives_sigkill_of_a_250_hz_writer": {"log_sigkill_lost_ms"},
+    "tests/test_fly_e2e.py::test_killed_client_mock_fails_safe_and_log_is_readable": {"sigkill_lost_log_ms"},
+    "tests/test_netem.py::test_mock_behind_the_relay_10_percent_loss_then_a_cut_triggers_the_offboard_failsafe":
+        {"netem_loss_pct", "netem_loss_messages", "netem_cut_down", "netem_cut_up", "netem_failsafe_s",
+         "netem_back_s", "netem_altitude_m"},
+    "tests/test_signing.py::test_mock_with_a_key_refuses_unsigned_wrong_and_replayed_and_obeys_signed":
+        {"signing_replay", "signing_unsigned_setpoints"},
+    "tests/test_signing.py::test_without_signing_only_the_flying_client_flies_offboard":
+        {"unsigned_others_sent", "unsigned_others_dropped"},
+}
 
-    out = tmp_path / "f.jsonl"
-    monkeypatch.setenv(recorder.ENV, str(out))
-    e2e, netem = recorder.PRINTED[0].test, recorder.PRINTED[1].test
 
-    def report(nodeid, text, when="call", passed=True):
-        return SimpleNamespace(nodeid=nodeid, capstdout=text, when=when, passed=passed)
-
-    recorder.pytest_runtest_logreport(report(e2e, "x\nSIGKILL: the CSV ends 62 ms (client wall time) before the kill\n"))
-    recorder.pytest_runtest_logreport(report(e2e, "SIGKILL: the CSV ends 99 ms", passed=False))   # failed: nothing
-    recorder.pytest_runtest_logreport(report(e2e, "SIGKILL: the CSV ends 98 ms", when="teardown"))
-    recorder.pytest_runtest_logreport(report(netem + "[x]", "client-measured loss 0.0903 over 989 messages; relay"))
-    got = [json.loads(ln) for ln in out.read_text().splitlines()]
-    assert [(d["name"], d["value"], d["test"]) for d in got] == [
-        ("sigkill_lost_log_ms", 62, e2e), ("netem_loss_pct", pytest.approx(9.03), netem + "[x]"),
-        ("netem_loss_messages", 989, netem + "[x]")]
-    monkeypatch.delenv(recorder.ENV)
-    recorder.pytest_runtest_logreport(report(e2e, "SIGKILL: the CSV ends 1 ms"))   # not recording
-    assert len(out.read_text().splitlines()) == 3
-    for p in recorder.PRINTED:
-        path, func = p.test.split("::")
-        src = (REPO / path).read_text(encoding="utf-8")
-        assert re.search(rf"^(async )?def {func}\(", src, re.M), p
-        # the literal text the pattern starts with is in the test file (its print)
-        lead = re.split(r"[\\(\[.*+?{|^$]", p.pattern, 1)[0].strip("'\": ")
-        assert len(lead) >= 5 and lead in src, (p, lead)
+def test_no_figure_is_read_from_printed_output_or_copied_by_hand():
+    """Every figure is recorded by a record call of the test that measures it: the bridge that
+    parsed printed output (``PRINTED`` and its pytest hook) is gone, the renderer no longer loads
+    it as a plugin, the document quotes the figures of section 1 and of the log writer's
+    SIGKILL through markers, and ``--list`` names exactly the tests that record them."""
+    assert not hasattr(recorder, "PRINTED") and not hasattr(recorder, "pytest_runtest_logreport")
+    assert "-p\", \"_figures" not in TOOL.read_text(encoding="utf-8")
+    text = DOC.read_text(encoding="utf-8")
+    quoted = {m.name for m in _tool().parse_markers(text)}
+    recorders = _tool().find_recorders(REPO / "tests")
+    for test, names in NEWLY_RECORDED.items():
+        assert names <= quoted, (test, sorted(names - quoted))
+        assert all(test in recorders[n] for n in names), test
+    listed = _run("--list")
+    assert listed.returncode == 0, listed.stderr
+    assert set(NEWLY_RECORDED) <= set(listed.stdout.split())
+    # the prose no longer says that some figures are copied by hand or read from printed output
+    assert "PRINTED" not in text and "copied by hand" not in text

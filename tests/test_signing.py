@@ -14,6 +14,7 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from _figures import record
 from offboard.signing import (NEW_STREAM_WINDOW, KeyFileError, SignatureVerifier, Verdict,
                               frame_signature_fields, key_from_passphrase, load_key, sign_frame,
                               signing_timestamp)
@@ -311,6 +312,8 @@ def test_mock_with_a_key_refuses_unsigned_wrong_and_replayed_and_obeys_signed(tm
     assert sig["bad_signature"] >= 3 and sig["replay"] >= 3
     assert stats["rx_drops"]["signing"] == sig["unsigned"] + sig["bad_signature"] + sig["replay"] + \
         sig["stale_stream"]
+    record("signing_replay", sig["replay"])
+    record("signing_unsigned_setpoints", sent_b)
 
 
 
@@ -355,6 +358,8 @@ def test_without_signing_only_the_flying_client_flies_offboard():
     dropped = stats["rx_drops"]["not_flying_client"]
     print(f"second sender: {sent_b} setpoints sent in OFFBOARD, {dropped} dropped")
     assert sent_b > 50 and dropped >= 0.8 * sent_b
+    record("unsigned_others_sent", sent_b)
+    record("unsigned_others_dropped", dropped)
 
 
 # ============================================================================ the client

@@ -19,9 +19,8 @@ unit and the test that measured it). A test measures figure NAME by calling
 The command
 
 1. reads the document's markers and finds, in ``tests/test_*.py``, the test functions that call
-   ``record`` with each name (directly or through a helper), and the tests whose printed
-   figures ``tests/_figures.py`` reads (its ``PRINTED``): a marker no test records is an error,
-   before anything runs;
+   ``record`` with each name (directly or through a helper): a marker no test records is an
+   error, before anything runs;
 2. runs exactly those tests (``python -m pytest``) with ``OFFBOARD_FIGURES`` naming a fresh
    JSON-lines file; if pytest fails, the document is left as it was;
 3. checks that every marker got at least one value: a figure that was not measured (a test
@@ -298,25 +297,9 @@ def find_recorders(tests_dir: Path) -> dict[str, list[str]]:
     for name, at in sorted(where.items()):
         if name not in out:
             errors.append(f"{at}: record({name!r}) is reached by no test function")
-    # the figures read from what tests print (tests/_figures.py's PRINTED)
-    for p in printed_figures():
-        ids = out.setdefault(p.name, [])
-        if p.test not in ids:
-            ids.append(p.test)
     if errors:
         raise DocError(errors)
     return out
-
-
-def printed_figures() -> tuple:
-    """``PRINTED`` of tests/_figures.py: figures read from the captured stdout of tests that
-    print them but do not call ``record`` yet (their ids are relative to the repository)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("_figures_for_the_renderer", TESTS / "_figures.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return tuple(mod.PRINTED)
 
 
 # ----------------------------------------------------------------------------------- the run
@@ -353,8 +336,7 @@ def run_tests(ids: list[str], out: Path, python: str, tests_dir: Path) -> tuple[
     # the recorder (tests/_figures.py) importable from any tests folder given with --tests
     paths = [str(TESTS), str(tests_dir)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])
     env["PYTHONPATH"] = os.pathsep.join(paths)
-    # -p _figures: its hook records the figures tests print (PRINTED)
-    cmd = [python, "-m", "pytest", "-q", "-rfEs", "-p", "no:cacheprovider", "-p", "_figures", *ids]
+    cmd = [python, "-m", "pytest", "-q", "-rfEs", "-p", "no:cacheprovider", *ids]
     print("running: " + " ".join(cmd[1:]), flush=True)
     t0 = time.monotonic()
     rc = subprocess.run(cmd, cwd=REPO, env=env).returncode
