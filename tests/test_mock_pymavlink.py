@@ -610,8 +610,7 @@ def test_offboard_loss_lands_and_disarms_landed_state_sequence(mock_and_client):
     assert not hb.base_mode & 128
 
 
-def _deterministic_flight():
-    port = free_udp_port()
+def _deterministic_flight(port: int):
     client = Client(port)
     try:
         # a barrier that never times out on a busy machine: every state is answered
@@ -635,8 +634,13 @@ def test_lockstep_runs_are_deterministic():
     older states do not release a barrier)."""
     from concurrent.futures import ThreadPoolExecutor
 
+    # two distinct ports picked here (two threads calling free_udp_port at once were handed the
+    # same just-released port by the kernel: "Address already in use", seen twice under load)
+    ports = set()
+    while len(ports) < 2:
+        ports.add(free_udp_port())
     with ThreadPoolExecutor(2) as pool:  # two independent mocks at once
-        a, b = (f.result() for f in [pool.submit(_deterministic_flight) for _ in range(2)])
+        a, b = (f.result() for f in [pool.submit(_deterministic_flight, p) for p in sorted(ports)])
     assert len(a) > 500
     assert a[0, 0] == b[0, 0]  # OFFBOARD entered at the same simulation time
     assert a.shape == b.shape
