@@ -281,6 +281,9 @@ class FlightController:
     The position controller's integral clamp: the flight file gives ``i_limit`` as a clamp of
     the position-error integral (m s); :class:`~offboard.control.position.PositionController`
     clamps the integral *acceleration* ``ki int e`` (m/s^2), so it receives ``ki * i_limit``.
+    ``control.position.anti_windup`` (default ``"px4"``: PX4's velocity-loop cascade with
+    conditional integration, see :class:`~offboard.control.position.PositionController`),
+    ``i_speed`` and the speed limits ``vel_max_*`` (0 in the file: none) are passed on.
     """
 
     def __init__(self, config, airframe=None, saturation: float | None = None, trajectory=None,
