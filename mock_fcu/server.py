@@ -1606,7 +1606,6 @@ class MockFCU:
             try:
                 name = self.params.name_at(msg.param_index)
             except IndexError:
-                self.statustext(mavlink.MAV_SEVERITY_INFO, f"[pm] unknown param ID: {msg.param_index}")
                 self._param_error(link, msg, PARAM_ERROR_DOES_NOT_EXIST, "", msg.param_index)
                 return
         else:
@@ -1615,7 +1614,6 @@ class MockFCU:
                 link.send(self._hash_check_value())
                 return
             if name not in self.params:
-                self.statustext(mavlink.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")
                 self._param_error(link, msg, PARAM_ERROR_DOES_NOT_EXIST, name)
                 return
         link.send(self._param_value(link, name))
@@ -1640,9 +1638,7 @@ class MockFCU:
             self._param_error(link, msg, PARAM_ERROR_READ_ONLY, name)
             return
         if name not in self.params:
-            # PX4 main sends only the PARAM_ERROR; the STATUSTEXT of older PX4 is kept for
-            # the project's params client (offboard/params.py), which ends its wait on it
-            self.statustext(mavlink.MAV_SEVERITY_INFO, f"[pm] unknown param: {name}")
+            # PX4 main sends only the PARAM_ERROR (older PX4: a "[pm] unknown param" STATUSTEXT)
             self._param_error(link, msg, PARAM_ERROR_DOES_NOT_EXIST, name)
             return
         if msg.param_type not in (MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32):

@@ -3,8 +3,11 @@
 Messages (https://mavlink.io/en/services/parameter.html): ``PARAM_REQUEST_LIST`` (all, streamed
 as ``PARAM_VALUE`` with ``param_index`` / ``param_count``), ``PARAM_REQUEST_READ`` (one, by name
 with ``param_index = -1``, or by index), ``PARAM_SET`` (answered by the new ``PARAM_VALUE``).
-PX4 (``src/modules/mavlink/mavlink_parameters.cpp``) sends nothing back for an unknown name,
-only a ``STATUSTEXT "[pm] unknown param: NAME"``; a client must retry on silence, as QGC does
+PX4 (``src/modules/mavlink/mavlink_parameters.cpp``) sends no PARAM_VALUE for an unknown name:
+PX4 main answers ``PARAM_ERROR`` (``MAV_PARAM_ERROR_DOES_NOT_EXIST``, also for a read), older PX4
+only a ``STATUSTEXT "[pm] unknown param: NAME"``; both are taken. A PARAM_SET the vehicle refuses
+(PX4 main: ``PARAM_ERROR`` ``TYPE_MISMATCH`` 7, ``TYPE_UNSUPPORTED`` 6, ``READ_ONLY`` 5, nothing
+written) ends the push with that reason at once. A client must still retry on silence, as QGC does
 (a few tries, about 1 s each; missing list indices are asked for one by one by index).
 
 Encoding: PX4 declares ``MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE``: every parameter
@@ -58,6 +61,11 @@ _TYPE_NAMES = {1: "UINT8", 2: "INT8", 3: "UINT16", 4: "INT16", 5: "UINT32", 6: "
 
 _MAV_TYPE_GCS = 6
 _MAV_AUTOPILOT_INVALID = 8
+#: MAV_PARAM_ERROR (PARAM_ERROR.error; 6 and 7 are newer than pymavlink 2.4's common.xml)
+_PARAM_ERROR_DOES_NOT_EXIST = 1
+_PARAM_ERROR_NAMES = {1: "DOES_NOT_EXIST", 2: "VALUE_OUT_OF_RANGE", 3: "PERMISSION_DENIED",
+                      4: "COMPONENT_NOT_FOUND", 5: "READ_ONLY", 6: "TYPE_UNSUPPORTED", 7: "TYPE_MISMATCH",
+                      8: "READ_FAIL"}
 _MAV_STATE_ACTIVE = 4
 _SAFETY_ARMED = 128
 _HASH_CHECK = "_HASH_CHECK"
@@ -297,6 +305,8 @@ class ParamClient:
         self.base_mode = 0
         self._hb_sent = -math.inf
         self._unknown: set[str] = set()
+        #: name -> MAV_PARAM_ERROR of the newest PARAM_ERROR the vehicle sent about it
+        self._param_errors: dict[str, int] = {}
         self.requests_sent = {"PARAM_REQUEST_LIST": 0, "PARAM_REQUEST_READ": 0, "PARAM_SET": 0}
 
     def __enter__(self) -> "ParamClient":
@@ -355,8 +365,17 @@ class ParamClient:
                 self.base_mode = int(m.base_mode)
         elif t == "STATUSTEXT":
             text = str(m.text)
-            if "unknown param:" in text:  # PX4: "[pm] unknown param: NAME"
+            if "unknown param:" in text:  # PX4 <= 1.16: "[pm] unknown param: NAME"
                 self._unknown.add(text.split("unknown param:", 1)[1].strip())
+        elif t == "PARAM_ERROR":  # PX4 main (mavlink_parameters.cpp send_error)
+            name = str(m.param_id)
+            try:
+                err = int(m.error)
+            except (TypeError, ValueError):
+                return True
+            self._param_errors[name] = err
+            if err == _PARAM_ERROR_DOES_NOT_EXIST:
+                self._unknown.add(name)
         return True
 
     def connect(self, timeout: float = 10.0) -> "ParamClient":
@@ -510,9 +529,14 @@ class ParamClient:
             seen.append(p)
             return values_equal(p.value, want, p.mav_type) if p.mav_type == mav_type else False
 
-        p = self._request(send, match)
+        self._param_errors.pop(name, None)
+        p = self._request(send, match, lambda: name in self._param_errors)
         if p is not None:
             return p
+        if name in self._param_errors:
+            err = self._param_errors[name]
+            raise ParamsError(f"{name}: the vehicle refused the PARAM_SET: PARAM_ERROR "
+                              f"{_PARAM_ERROR_NAMES.get(err, str(err))} ({err}); nothing was written")
         if seen:
             return seen[-1]
         raise ParamsError(f"{name}: no PARAM_VALUE after {self.retries} PARAM_SET of {self.timeout:g} s")

@@ -311,7 +311,8 @@ def test_unknown_parameter_names_it_and_changes_nothing(capsys, mock, client, tm
     rc, out, err = cli(capsys, "params", "push", f, "--url", gcs_url(mock))
     assert rc == 2 and out == ""
     assert err.count("\n") == 1 and "MC_PITCHRATE_Q, XX_NOPE" in err and "nothing was changed" in err
-    # PX4's "unknown param" STATUSTEXT ends the wait at once (silence would take 3 x 1 s)
+    # PX4 main's PARAM_ERROR DOES_NOT_EXIST (the mock sends only that, as PX4 main) ends the wait
+    # at once (silence would take 3 x 1 s)
     t0 = time.perf_counter()
     with pytest.raises(UnknownParameter, match="answered 'unknown param'"):
         client.read("XX_NOPE")
@@ -320,6 +321,17 @@ def test_unknown_parameter_names_it_and_changes_nothing(capsys, mock, client, tm
     with pytest.raises(UnknownParameter) as exc:
         client.read_many(["MC_PITCHRATE_P", "MC_PITCHRATE_Q"])
     assert exc.value.names == ["MC_PITCHRATE_Q"]
+
+
+def test_a_param_set_the_vehicle_refuses_ends_at_once_with_its_reason(client):
+    """PARAM_ERROR to a PARAM_SET (PX4 main: READ_ONLY for _HASH_CHECK, TYPE_MISMATCH, ...) ends
+    the set with the vehicle's reason instead of three silent 1 s tries."""
+    sent, t0 = client.requests_sent["PARAM_SET"], time.perf_counter()
+    with pytest.raises(ParamsError, match=r"_HASH_CHECK: the vehicle refused the PARAM_SET: PARAM_ERROR "
+                                          r"READ_ONLY \(5\); nothing was written"):
+        client.set("_HASH_CHECK", 1, MAV_PARAM_TYPE_INT32)
+    assert time.perf_counter() - t0 < 0.5
+    assert client.requests_sent["PARAM_SET"] == sent + 1
 
 
 def test_no_heartbeat_is_a_one_line_error(capsys, gains):
