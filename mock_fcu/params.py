@@ -15,7 +15,8 @@ Parameter list (sorted by name, as PX4's ``param_for_used_index`` walks them):
 
 * rate controller (``src/modules/mc_rate_control``, Eq. (2.36)): ``MC_ROLLRATE_P/I/D/FF/K``,
   ``MC_PITCHRATE_*``, ``MC_YAWRATE_*``, ``MC_RR_INT_LIM``, ``MC_PR_INT_LIM``, ``MC_YR_INT_LIM``,
-  ``IMU_DGYRO_CUTOFF`` (names of PX4 v1.14 and later). Defaults: the airframe file's
+  ``IMU_DGYRO_CUTOFF`` (names of PX4 v1.14 and later), ``MC_YAW_TQ_CUTOFF`` (the yaw torque
+  low-pass of ``MulticopterRateControl``, Hz, 0 = off). Defaults: the airframe file's
   ``[params]``, else PX4's defaults.
 * attitude controller (``mc_att_control``): ``MC_ROLL_P``, ``MC_PITCH_P``, ``MC_YAW_P``,
   ``MC_YAW_WEIGHT``, ``MC_ROLLRATE_MAX``, ``MC_PITCHRATE_MAX``, ``MC_YAWRATE_MAX`` (deg/s).
@@ -75,6 +76,7 @@ __all__ = [
     "decode_bytes",
     "default_param_defs",
     "RATE_PARAM_NAMES",
+    "PX4_YAW_TQ_CUTOFF",
     "OBL_ACTIONS",
     "FAIL_ARM_REASONS",
 ]
@@ -97,6 +99,9 @@ FAIL_ARM_REASONS = {
 
 #: The PX4 rate-controller parameter names (those :meth:`RatePID.from_px4_params` reads).
 RATE_PARAM_NAMES = tuple(PX4_RATE_DEFAULTS)
+
+#: PX4's default ``MC_YAW_TQ_CUTOFF``, Hz (``src/modules/mc_rate_control/mc_rate_control_params.c``)
+PX4_YAW_TQ_CUTOFF = 2.0
 
 
 class ParamError(KeyError):
@@ -209,7 +214,8 @@ def default_param_defs(airframe=None, *, saturation: float | None = None,
     Parameters
     ----------
     airframe : offboard.vehicles.Airframe, optional
-        Supplies the rate-controller gains (its ``params``, PX4 names), the saturation,
+        Supplies the rate-controller gains and ``MC_YAW_TQ_CUTOFF`` (its ``params``, PX4
+        names; PX4's defaults for those it leaves out), the saturation,
         the integrator mode and the hover thrust (``MPC_THR_HOVER``).
     saturation : float, optional
         ``SIM_SAT`` default (overrides the airframe's).
@@ -238,6 +244,10 @@ def default_param_defs(airframe=None, *, saturation: float | None = None,
     defs += [
         _F("IMU_DGYRO_CUTOFF", rate["IMU_DGYRO_CUTOFF"],
            "cutoff of the D-term (angular acceleration) low-pass filter, Hz (0: none)"),
+        # PX4 mc_rate_control_params.c: default 2 Hz, @min 0 @max 10 (not enforced over MAVLink)
+        _F("MC_YAW_TQ_CUTOFF", float(af_params.get("MC_YAW_TQ_CUTOFF", PX4_YAW_TQ_CUTOFF)),
+           "low-pass cutoff of the yaw torque setpoint (reduces vibrations by lowering high "
+           "frequency torque caused by rotor acceleration), Hz, 0..10 (0: no filter)"),
         _F("MC_ROLL_P", 6.5, "roll attitude P gain, rad/s per rad"),
         _F("MC_PITCH_P", 6.5, "pitch attitude P gain, rad/s per rad"),
         _F("MC_YAW_P", 2.8, "yaw attitude P gain, rad/s per rad"),

@@ -7,7 +7,8 @@ answers with plain numbers. Per physics step (default 1 kHz):
    ``offboard.control.inner_loop.RatePID``, Eq. (2.36), built from the ``MC_*RATE_*``
    parameters, integrator "px4" or "antx" by ``SIM_RATE_INT``) turns the rate setpoint into a
    normalized torque, with the saturation flags of the previous allocation fed back for the
-   "px4" anti-windup, as ``MulticopterRateControl`` does with ``control_allocator_status``;
+   "px4" anti-windup, as ``MulticopterRateControl`` does with ``control_allocator_status``,
+   and its yaw torque low-passed at ``MC_YAW_TQ_CUTOFF`` (PX4's ``_output_lpf_yaw``);
 2. ``XAllocation`` (the Multirotor's own) turns (thrust, torque) into four rotor thrusts
    clipped at ``SIM_SAT x T_max``; what the clipped rotors give is what the plant gets;
 3. ``offboard.vehicles.Multirotor.step`` integrates the vehicle.
@@ -49,6 +50,7 @@ __all__ = [
     "px4_attitude_control",
     "px4_position_gains",
     "RateController",
+    "alpha_filter_coefficient",
     "LandDetector",
     "GeoReference",
     "Snapshot",
@@ -63,6 +65,7 @@ __all__ = [
 LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
 
 _ZERO4 = (0.0, 0.0, 0.0, 0.0)
+_FLT_EPSILON = 1.1920929e-07  # C's FLT_EPSILON, as PX4's AlphaFilter compares with it
 # Modes flown by the position controller (its integrator carries over between them).
 _POSITION_MODES = frozenset((NavState.AUTO_LOITER, NavState.AUTO_TAKEOFF, NavState.AUTO_LAND,
                              NavState.POSCTL, NavState.ALTCTL, NavState.DESCEND, NavState.AUTO_RTL))
@@ -230,6 +233,31 @@ def px4_position_gains(params) -> tuple[list[float], list[float], list[float]]:
 # ----------------------------------------------------------------------------------------
 # rate controller
 # ----------------------------------------------------------------------------------------
+def alpha_filter_coefficient(dt: float, cutoff_hz: float) -> float:
+    """PX4's ``AlphaFilter`` weight of a new sample for a cutoff, as ``update(x, dt)`` uses it.
+
+    ``setCutoffFreq(fc)``: time constant ``tau = 1 / (2 pi fc)``, or 0 for ``fc <= FLT_EPSILON``
+    (no filter); ``update(x, dt)`` -> ``setParameters(dt, tau)``: ``alpha = dt / (tau + dt)``,
+    then ``y += alpha (x - y)`` (src/lib/mathlib/math/filter/AlphaFilter.hpp). 0 Hz gives
+    ``alpha = 1``: the output is the input.
+
+    Parameters
+    ----------
+    dt : float
+        Sample interval, s (> 0).
+    cutoff_hz : float
+        Cutoff frequency, Hz.
+
+    Returns
+    -------
+    float
+        alpha in (0, 1].
+    """
+    tau = 1.0 / (2.0 * math.pi * cutoff_hz) if cutoff_hz > _FLT_EPSILON else 0.0
+    den = tau + dt
+    return dt / den if den > _FLT_EPSILON else 1.0
+
+
 class RateController:
     """PX4's ``mc_rate_control`` around :class:`RatePID` (Eq. (2.36)).
 
@@ -239,11 +267,23 @@ class RateController:
     ``parameters_updated``). The allocator's saturation flags of the previous step feed the
     "px4" anti-windup; the integrator is held while landed and reset while disarmed.
 
+    The yaw torque is then low-passed as ``MulticopterRateControl::Run`` does
+    (src/modules/mc_rate_control/MulticopterRateControl.cpp: ``torque_setpoint(2) =
+    _output_lpf_yaw.update(torque_setpoint(2), dt)``, after the PID with its integrator and
+    anti-windup, before the allocation, which therefore sees, and reports saturation of, the
+    filtered torque): an ``AlphaFilter`` at ``MC_YAW_TQ_CUTOFF`` Hz (PX4's default 2 Hz, 0 =
+    off) with the rate controller's ``dt``. Its coefficient :attr:`yaw_alpha` is cached and
+    recomputed only when the parameter changes (:meth:`set_yaw_cutoff`); the state
+    :attr:`yaw_state` is kept across parameter changes (PX4 only sets the time constant) and
+    zeroed with the integrator at arming / disarming (where PX4's filter input, the PID output
+    of a vehicle at rest with its integrator reset, is zero).
+
     Parameters
     ----------
     params : ParamStore or mapping
     dt : float
-        Control period, s (the physics step).
+        Control period, s (the physics step). As PX4, the filter uses it constrained to
+        [0.125 ms, 20 ms].
     """
 
     def __init__(self, params, dt: float):
@@ -252,6 +292,27 @@ class RateController:
         self._sat_pos = (False, False, False)
         self._sat_neg = (False, False, False)
         self.pid = self._build()
+        #: weight of a new yaw torque sample (1.0: no filter), from MC_YAW_TQ_CUTOFF
+        self.yaw_alpha = 1.0
+        #: the yaw torque filter's output (normalized torque)
+        self.yaw_state = 0.0
+        self.set_yaw_cutoff()
+
+    def set_yaw_cutoff(self) -> None:
+        """Recompute :attr:`yaw_alpha` from ``MC_YAW_TQ_CUTOFF`` (PX4's ``parameters_updated``:
+        ``_output_lpf_yaw.setCutoffFreq``); the filter state is kept."""
+        dt = min(max(self.dt, 0.000125), 0.02)  # MulticopterRateControl::Run's dt guard
+        self.yaw_alpha = alpha_filter_coefficient(dt, float(self.params["MC_YAW_TQ_CUTOFF"]))
+
+    def filter_yaw(self, torque_z: float) -> float:
+        """One step of the yaw torque low-pass: the filtered normalized yaw torque.
+
+        A non-finite input leaves the filter at 0 and is returned as it is (the caller turns it
+        into 0, as PX4 publishes a non-finite torque; PX4's own filter would stay NaN)."""
+        a = self.yaw_alpha
+        y = torque_z if a == 1.0 else self.yaw_state + a * (torque_z - self.yaw_state)
+        self.yaw_state = y if math.isfinite(y) else 0.0
+        return y
 
     def _build(self) -> RatePID:
         p = {n: float(self.params[n]) for n in RATE_PARAM_NAMES}
@@ -276,14 +337,18 @@ class RateController:
     def reset(self) -> None:
         self.pid.reset()
         self._sat_pos = self._sat_neg = (False, False, False)
+        self.yaw_state = 0.0
 
     def set_saturation(self, pos, neg) -> None:
         """Allocator saturation per axis (``control_allocator_status``) for the next update."""
         self._sat_pos, self._sat_neg = pos, neg
 
     def update(self, w_sp, w, landed: bool):
-        """Normalized torque (3,) for the rate setpoint ``w_sp`` and measured rate ``w`` (rad/s)."""
-        return self.pid.update(w_sp, w, self._sat_pos, self._sat_neg, landed)
+        """Normalized torque (3,) for the rate setpoint ``w_sp`` and measured rate ``w`` (rad/s):
+        the PID's, its yaw low-passed (:meth:`filter_yaw`)."""
+        tau = np.array(self.pid.update(w_sp, w, self._sat_pos, self._sat_neg, landed), dtype=float)
+        tau[2] = self.filter_yaw(float(tau[2]))
+        return tau
 
 
 # ----------------------------------------------------------------------------------------
@@ -716,6 +781,8 @@ class SimulatedPX4:
     def _on_param(self, name: str, value) -> None:
         if name in RATE_PARAM_NAMES or name == "SIM_RATE_INT":
             self.rate.rebuild()
+        elif name == "MC_YAW_TQ_CUTOFF":
+            self.rate.set_yaw_cutoff()
         elif name == "SIM_SAT":
             self.mr.set_saturation(min(max(float(value), 1e-3), 1.0))
             self._alloc = self.mr.allocation
@@ -1238,6 +1305,16 @@ class SimulatedPX4:
                 r0, r1, r2 = (r if math.isfinite(r) else w[i] for i, r in enumerate((r0, r1, r2)))
             tau = rate.pid.update_floats(r0, r1, r2, w[0], w[1], w[2],
                                          rate._sat_pos, rate._sat_neg, self._landed_any)
+            # MulticopterRateControl.cpp: torque_setpoint(2) = _output_lpf_yaw.update(...),
+            # after the PID, before the allocation (RateController.filter_yaw, inlined)
+            a = rate.yaw_alpha
+            if a != 1.0:
+                ys = rate.yaw_state
+                y = ys + a * (tau[2] - ys)
+                rate.yaw_state = y if math.isfinite(y) else 0.0
+                tau = (tau[0], tau[1], y)
+            else:
+                rate.yaw_state = tau[2] if math.isfinite(tau[2]) else 0.0
         t0, t1, t2, thr = float(tau[0]), float(tau[1]), float(tau[2]), float(self._thrust_sp)
         if not (math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2) and math.isfinite(thr)):
             # PX4 (MulticopterRateControl, actuator_controls): a non-finite output is 0; the

@@ -301,7 +301,7 @@ def sih_params(airframe) -> tuple[dict, list[str]]:
 
 #: PX4 rate-controller parameters an airframe's [params] / a gains file's [px4] may hold
 _RATE_PARAM = re.compile(r"^(MC_(ROLL|PITCH|YAW)RATE_(P|I|D|K|FF)|MC_(RR|PR|YR)_INT_LIM|IMU_DGYRO_CUTOFF|"
-                         r"IMU_GYRO_CUTOFF)$")
+                         r"IMU_GYRO_CUTOFF|MC_YAW_TQ_CUTOFF)$")
 
 
 def rate_params(airframe, gains: dict | None = None) -> dict:
