@@ -50,6 +50,41 @@ def events_of(run_dir: Path) -> list[str]:
     return [ln.split()[2] for ln in (run_dir / "events.log").read_text().splitlines() if len(ln.split()) > 2]
 
 
+def fly_side_by_side(tmp_path: Path, links: dict[str, Faults], results: dict) -> None:
+    """Fly flights/yaw30.toml once per link of ``links``, side by side, each through its own
+    relay to its own mock (real time); ``results[name]`` = (exit code, run folder or None,
+    stderr, the relay's stats)."""
+    runs = {}
+    try:
+        for name, faults in links.items():
+            port = free_udp_port()
+            relay = Relay(client=("127.0.0.1", port), faults=faults, seed=11)
+            relay.start_thread()
+            runs[name] = (relay, None, None)
+            mock = start_mock(*mock_args(), api_port=relay.vehicle_side_port)
+            runs[name] = (relay, mock, None)
+            logs = tmp_path / f"logs_{name}"
+            # flights/yaw30.toml with a 1 s stale-telemetry timeout (10 % loss alone makes a
+            # 0.25 s gap at 250 Hz telemetry a (0.1)^62 event)
+            flight = shipped_flight("yaw30", tmp_path, f"yaw30_{name}")
+            cmd = [*OFFBOARD, "fly", str(flight), "--logs", str(logs),
+                   "--url", f"udpin://127.0.0.1:{port}"]
+            proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            runs[name] = (relay, mock, proc)
+        for name, (relay, mock, proc) in runs.items():
+            out, err = proc.communicate(timeout=120)
+            lines = out.strip().splitlines()
+            run_dir = Path(lines[-1]) if lines and Path(lines[-1]).is_dir() else None
+            results[name] = (proc.returncode, run_dir, err, relay.stats)
+    finally:
+        for name, (relay, mock, proc) in runs.items():
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+            if mock is not None:
+                mock.stop()
+            relay.close()
+
+
 def peak_tilt_deg(run_dir: Path) -> float | None:
     """The largest tilt of a run's logged attitude, deg (the angle between the body z axis and
     the vertical, cos = 1 - 2 (qx^2 + qy^2) / |q|^2, as the client's safety.max_tilt_deg check in
@@ -72,33 +107,12 @@ def peak_tilt_deg(run_dir: Path) -> float | None:
 
 @pytest.mark.slow
 def test_yaw_step_over_loss_delay_and_duplicates_within_twice_the_clean_error(tmp_path):
-    runs = {}
-    for name, faults in (("clean", Faults()), *BAD_LINKS.items()):
-        port = free_udp_port()
-        relay = Relay(client=("127.0.0.1", port), faults=faults, seed=11)
-        relay.start_thread()
-        mock = start_mock(*mock_args(), api_port=relay.vehicle_side_port)
-        logs = tmp_path / f"logs_{name}"
-        # flights/yaw30.toml with a 1 s stale-telemetry timeout: three flights side by side (10 %
-        # loss alone makes a 0.25 s gap at 250 Hz telemetry a (0.1)^62 event)
-        flight = shipped_flight("yaw30", tmp_path, f"yaw30_{name}")
-        cmd = [*OFFBOARD, "fly", str(flight), "--logs", str(logs),
-               "--url", f"udpin://127.0.0.1:{port}"]
-        proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        runs[name] = (relay, mock, proc, logs)
+    # the clean reference flies alone, then the two bad links side by side: with all three at once
+    # on 2 loaded cores the clean client ran its 250 Hz loop at ~150 Hz and its own step tilted
+    # the vehicle past 70 deg (71.7 deg, aborted; 58 deg when it keeps up)
     results = {}
-    try:
-        for name, (relay, mock, proc, logs) in runs.items():
-            out, err = proc.communicate(timeout=120)
-            lines = out.strip().splitlines()
-            run_dir = Path(lines[-1]) if lines and Path(lines[-1]).is_dir() else None
-            results[name] = (proc.returncode, run_dir, err, relay.stats)
-    finally:
-        for name, (relay, mock, proc, logs) in runs.items():
-            if proc.poll() is None:
-                proc.kill()
-            mock.stop()
-            relay.close()
+    fly_side_by_side(tmp_path, {"clean": Faults()}, results)
+    fly_side_by_side(tmp_path, BAD_LINKS, results)
     rc_c, dir_c, err_c, _ = results["clean"]
     assert rc_c == 0 and dir_c is not None, err_c
     clean = json.loads((dir_c / "summary.json").read_text())
