@@ -62,7 +62,7 @@ def _reference(t: float):
 
 def _make_law(kind: str):
     """Fresh controller objects for ``kind`` in {"geodesic", "hierarchical"}."""
-    pos = PositionController(_MASS, kp=4.0, kd=4.0, ki=0.8)
+    pos = PositionController(_MASS, kp=4.0, kd=4.0, ki=0.8, anti_windup="px4")  # what the flights fly
     filt = GeometricCommandFilter(omega_n=30.0, xi=1.0)
     if kind == "geodesic":
         outer = GeodesicOuterLoop(k2=5.0, k_max=3.0, k_min=0.01, n=4, feedforward_mask=(1.0, 1.0, 0.0))

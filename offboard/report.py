@@ -615,8 +615,10 @@ def _sec_intro(ctx: _Ctx, meta: dict) -> list[str]:
         "ANT-X model the thesis identified with PBSID (its coefficients are not printed).",
         "- **Inner loop.** The mock's rate controller is PX4's with the Table 6.2 gains and, unless a section "
         "says otherwise, the ANT-X integrator (clamped at +-0.3, nothing else).",
-        "- **Position loop.** A PID (a = 4 e + 4 e' + 0.8 int e, tilt <= 45 deg, DESIGN.md), not the "
-        "MRAC / L1 law of [13]; it sets most of the position errors.",
+        "- **Position loop.** DESIGN.md's P and D action (a = 4 e + 4 e', tilt <= 45 deg) in PX4's "
+        "velocity-loop form with a windup-free integral (its zero on the slow pole, conditional "
+        "integration, a velocity made consistent with the position: offboard/control/position.py, "
+        "anti_windup = \"px4\"), not the MRAC / L1 law of [13]; it sets most of the position errors.",
         "- **Circles.** The radius is not printed; the flights use 1 m (|v_d| = r Omega).",
         "- **Mechanism.** Per DESIGN.md, the geodesic law's advantage in yaw overshoot comes from the "
         "hierarchical law's yaw feedforward pulse winding up the yaw-rate integrator; it depends on the "
