@@ -1311,6 +1311,10 @@ class FlightRunner:
             extra["vehicle_lost"] = self._lost
         if self.start_info is not None:
             extra["start"] = self.start_info
+        # what each SET_MESSAGE_INTERVAL got, and the acks that came after their request ended
+        st = self.transport.stats
+        extra["stream_setup"] = dict(self.transport.stream_report)
+        extra["command_acks"] = {"late": st.late_acks, "second": st.second_acks, "stray": st.stray_acks}
         incomplete = bool(extra["log_lost_rows"] or extra["log_lost_events"] or error)
         if incomplete:
             extra["log_complete"] = False
@@ -1433,7 +1437,8 @@ class FlightRunner:
             raise _Fail(f"stream setup: {exc}") from None
         refused = [n for n, ok in accepted.items() if not ok]
         if refused:
-            self._event("WARNING", f"the vehicle refused SET_MESSAGE_INTERVAL for {', '.join(refused)}")
+            # each message's own answer (refused, no ack after N tries, ...), not one word for all
+            self._event("WARNING", f"stream set-up: not in force: {tr.stream_report_text(refused)}")
         # states at the rate asked for, counted in vehicle time
         n0 = tr.stats.states
         ok = await self._wait(lambda: tr.stats.states - n0 >= 2, 3.0)
