@@ -29,7 +29,7 @@ The command
 4. rewrites the document (atomically: a temporary file renamed over it) with each marker's
    value and the generated block, and says which figures were recorded but not quoted.
 
-The run takes as long as its tests: 34 of them (48 with their parameters), 12-15 minutes on
+The run takes as long as its tests: 37 of them (52 with their parameters), 12-15 minutes on
 2 loaded cores. ``--from FILE`` renders from a JSON-lines file recorded before instead of running the tests
 (how tests/test_reliability_doc.py checks the renderer); ``--list`` prints the test ids the
 document needs and exits; ``--keep FILE`` copies the recorded lines there.
