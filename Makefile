@@ -31,9 +31,9 @@ bench: $(STAMP)
 report: $(STAMP)
 	$(BIN)/offboard report
 
-# Reruns the tests that measure the figures of docs/reliability.md (34 tests: 12-15 minutes on 2
-# loaded cores) and rewrites them there; the document is left as it was if a test fails or a
-# figure is not measured.
+# Reruns the tests that measure the figures of docs/reliability.md (37 tests, 52 with their
+# parameters: 9-15 minutes on 2 loaded cores) and rewrites them there; the document is left as
+# it was if a test fails or a figure is not measured.
 reliability-doc: $(STAMP)
 	$(BIN)/python tools/reliability_doc.py
 
