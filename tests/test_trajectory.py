@@ -156,7 +156,10 @@ def test_circle_flight_file_starts_on_its_first_point():
 def test_takeoff_ramp_climbs_then_flies_the_leg():
     p0, tgt, v = (0.3, 0.1, 0.0), (0.0, -2.0, -0.5), 0.8
     ramp = TakeoffRamp(p0, tgt, v, yaw0=math.radians(170), yaw_target=math.radians(-170))
-    t_climb = 1.875 * 0.5 / v  # a quintic smoothstep at most v fast: 15/8 x the constant-speed time
+    # a quintic smoothstep at most v fast (15/8 x the constant-speed time) and at most 2 m/s^2
+    # (10/sqrt3 D / T^2): the 0.5 m climb is acceleration-bound, the 2.1 m leg speed-bound
+    t_climb = math.sqrt(10.0 / math.sqrt(3.0) * 0.5 / 2.0)
+    assert t_climb > 1.875 * 0.5 / v
     t_leg = 1.875 * math.hypot(0.3, 2.1) / v
     assert ramp.duration == pytest.approx(t_climb + t_leg)
     np.testing.assert_allclose(ramp(0.0).p_d, p0)
@@ -178,7 +181,7 @@ def test_takeoff_ramp_climbs_then_flies_the_leg():
     # at most v fast, reached in the middle of each segment; from rest, through the corner and
     # to the start point at rest (v_d = a_d = 0)
     assert max(speeds) <= v * (1 + 1e-12) and max(speeds) > 0.99 * v
-    assert ramp(0.5 * t_climb).v_d[2] == pytest.approx(-v)
+    assert ramp(0.5 * t_climb).v_d[2] == pytest.approx(-1.875 * 0.5 / t_climb)
     for t in (0.0, t_climb, ramp.duration - 1e-9, ramp.duration):
         assert np.linalg.norm(ramp(t).v_d) < 1e-6 and np.linalg.norm(ramp(t).a_d) < 1e-5
     # the yaw turns the short way (+20 deg across 180, not -340) and ends exactly on the target
@@ -186,6 +189,18 @@ def test_takeoff_ramp_climbs_then_flies_the_leg():
     assert ramp(ramp.duration).yaw_d == math.radians(-170)
     assert ramp(0.5 * ramp.duration).yaw_rate_d * ramp.duration == pytest.approx(1.875 * math.radians(20))
     assert math.cos(ramp(0.0).yaw_d - math.radians(170)) == pytest.approx(1.0)
+
+
+def test_takeoff_ramp_short_leg_is_acceleration_bound():
+    """A 15 cm leg (where PX4 SITL's estimate put the vehicle on the ground) at 1 m/s asked
+    11 m/s^2 with the speed bound alone; the ramp keeps |a_d| <= accel (2 m/s^2)."""
+    ramp = TakeoffRamp((0.107, -0.108, 0.14), (0.0, 0.0, -1.0), 1.0)
+    acc = [np.linalg.norm(ramp(t).a_d) for t in np.linspace(0.0, ramp.duration, 4001)]
+    assert max(acc) <= 2.0 * (1 + 1e-9) and max(acc) > 0.99 * 2.0
+    assert ramp.t_leg == pytest.approx(math.sqrt(10.0 / math.sqrt(3.0) * math.hypot(0.107, 0.108) / 2.0))
+    assert ramp.t_climb == pytest.approx(1.875 * 1.14)  # the 1.14 m climb stays speed-bound
+    with pytest.raises(ValueError, match="accel"):
+        TakeoffRamp((0, 0, 0), (0, 0, -1), 1.0, accel=0.0)
 
 
 def test_make_takeoff_from_config_and_hover():

@@ -291,11 +291,15 @@ class TakeoffRamp:
     altitude, then fly the horizontal leg, each a quintic smoothstep (:func:`smoothstep5`) at
     most ``speed`` fast, with its analytic ``v_d`` and ``a_d``.
 
-    Each segment of length ``D`` takes ``T = 1.875 D / speed`` (the smoothstep's largest slope
-    is 15/8) and starts and ends at rest (``v_d = a_d = 0``), so the vehicle reaches the start
-    point at rest: a constant-speed ramp that stops at once (``v_d`` from ``speed`` to 0) left
-    the PD loop an overshoot of ``speed / (e kd/2)``, 14 cm at 1 m/s with kd = 4, still 3 cm
-    and 0.05 m/s 2 s later on the mock, when the experiment started.
+    Each segment of length ``D`` takes ``T = max(1.875 D / speed, sqrt(5.774 D / accel))`` (the
+    smoothstep's largest slope is 15/8 and its largest curvature ``10 / sqrt 3``) and starts and
+    ends at rest (``v_d = a_d = 0``), so the vehicle reaches the start point at rest: a
+    constant-speed ramp that stops at once (``v_d`` from ``speed`` to 0) left the PD loop an
+    overshoot of ``speed / (e kd/2)``, 14 cm at 1 m/s with kd = 4, still 3 cm and 0.05 m/s 2 s
+    later on the mock, when the experiment started. The acceleration bound matters for short
+    segments, whose speed-bound time would ask ``a ~ 3 speed^2 / D``: the 15 cm leg from where
+    PX4 SITL's estimate put the vehicle on the ground to the hover point asked 11 m/s^2 (a 39 deg
+    tilt in 40 ms just after take-off; the rates then passed the 900 deg/s envelope on PX4).
 
     Parameters
     ----------
@@ -305,6 +309,9 @@ class TakeoffRamp:
         The start point of the experiment, NED m.
     speed : float
         Largest speed, m/s, > 0.
+    accel : float, optional
+        Largest acceleration of ``a_d``, m/s^2, > 0 (default :attr:`ACCEL`, 2 m/s^2: below
+        PX4's MPC_ACC_HOR 3 m/s^2, an 11 deg tilt).
     yaw0 : float
         Vehicle yaw at ``p0``, rad.
     yaw_target : float, optional
@@ -319,17 +326,24 @@ class TakeoffRamp:
 
     #: the quintic smoothstep's largest slope, sigma'(1/2) = 15/8
     PEAK = 1.875
+    #: its largest |sigma''|, 10 / sqrt 3 at u = (3 -+ sqrt 3) / 6
+    PEAK2 = 10.0 / math.sqrt(3.0)
+    #: default largest acceleration of the ramp, m/s^2
+    ACCEL = 2.0
 
     def __init__(self, p0: Sequence[float], target: Sequence[float], speed: float,
-                 yaw0: float = 0.0, yaw_target: float | None = None) -> None:
+                 yaw0: float = 0.0, yaw_target: float | None = None, accel: float = ACCEL) -> None:
         if not speed > 0.0:
             raise ValueError(f"speed must be > 0, got {speed}")
+        if not accel > 0.0:
+            raise ValueError(f"accel must be > 0, got {accel}")
         self.p0 = tuple(float(x) for x in p0)
         self.target = tuple(float(x) for x in target)
         self.speed = float(speed)
         self.corner = (self.p0[0], self.p0[1], self.target[2])
-        self.t_climb = self.PEAK * abs(self.target[2] - self.p0[2]) / self.speed
-        self.t_leg = self.PEAK * math.hypot(self.target[0] - self.p0[0], self.target[1] - self.p0[1]) / self.speed
+        self.accel = float(accel)
+        self.t_climb = self._segment_time(abs(self.target[2] - self.p0[2]))
+        self.t_leg = self._segment_time(math.hypot(self.target[0] - self.p0[0], self.target[1] - self.p0[1]))
         self.duration = self.t_climb + self.t_leg
         self.yaw0 = float(yaw0)
         tgt = self.yaw0 if yaw_target is None else float(yaw_target)
@@ -339,6 +353,11 @@ class TakeoffRamp:
         self._dyaw = _wrap_pi(tgt - self.yaw0)
         self._yaw_start = tgt - self._dyaw
         self._end = _constant(self.target, tgt)
+
+    def _segment_time(self, D: float) -> float:
+        """Time of a rest-to-rest smoothstep of length ``D`` (m) within the speed and the
+        acceleration bound, s."""
+        return max(self.PEAK * D / self.speed, math.sqrt(self.PEAK2 * D / self.accel))
 
     def __call__(self, t: float) -> Setpoint:
         if t >= self.duration:
