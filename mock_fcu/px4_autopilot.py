@@ -1306,15 +1306,8 @@ class SimulatedPX4:
             tau = rate.pid.update_floats(r0, r1, r2, w[0], w[1], w[2],
                                          rate._sat_pos, rate._sat_neg, self._landed_any)
             # MulticopterRateControl.cpp: torque_setpoint(2) = _output_lpf_yaw.update(...),
-            # after the PID, before the allocation (RateController.filter_yaw, inlined)
-            a = rate.yaw_alpha
-            if a != 1.0:
-                ys = rate.yaw_state
-                y = ys + a * (tau[2] - ys)
-                rate.yaw_state = y if math.isfinite(y) else 0.0
-                tau = (tau[0], tau[1], y)
-            else:
-                rate.yaw_state = tau[2] if math.isfinite(tau[2]) else 0.0
+            # after the PID, before the allocation
+            tau = (tau[0], tau[1], rate.filter_yaw(tau[2]))
         t0, t1, t2, thr = float(tau[0]), float(tau[1]), float(tau[2]), float(self._thrust_sp)
         if not (math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2) and math.isfinite(thr)):
             # PX4 (MulticopterRateControl, actuator_controls): a non-finite output is 0; the
