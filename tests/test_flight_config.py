@@ -3,6 +3,7 @@ overrides, gains files, the file as flown, and `offboard check` as a command."""
 
 from __future__ import annotations
 
+import math
 import re
 import subprocess
 import sys
@@ -146,8 +147,9 @@ def test_every_key_has_doc_and_a_default_file_of_every_key_loads(tmp_path):
     base = tomllib.loads(MINIMAL)
     full = tomllib.loads(MINIMAL)
     for k in KEYS:
-        if k.required or k.default is None or "[]" in k.name or k.name.startswith("trajectory.circle."):
-            continue  # (circle keys belong to kind = "circle")
+        if k.required or k.default is None or "[]" in k.name or k.name.startswith(
+                ("trajectory.circle.", "trajectory.lemniscate.", "trajectory.csv.")):
+            continue  # (circle / lemniscate / csv keys belong to their kind)
         parts = k.name.split(".")
         t = full
         for part in parts[:-1]:
@@ -381,3 +383,156 @@ def test_relative_paths_are_taken_from_the_flight_file_folder(tmp_path, monkeypa
     assert cfg.gains_path == str((tmp_path / "gains" / "g.toml").resolve())
     assert cfg.flight.airframe == str((tmp_path / "af.toml").resolve()) and cfg.airframe.mass == pytest.approx(0.31)
     assert cfg.control.inner.Kp == (0.05, 0.05, 0.08)
+
+
+# --------------------------------------------------------------------- waypoints, csv, lemniscate
+WAYPOINTS = MINIMAL.split("[[trajectory.steps]]")[0].replace('kind = "steps"', 'kind = "waypoints"') + """
+[[trajectory.waypoints]]
+t = 2.0
+position = [1.0, 0.0, -1.0]
+
+[[trajectory.waypoints]]
+position = [1.0, 1.0, -1.5]
+yaw_deg = 30.0
+"""
+LEMNISCATE = MINIMAL.split("[trajectory]")[0] + """[trajectory]
+kind = "lemniscate"
+
+[trajectory.lemniscate]
+center = [0.0, 0.0, -1.5]
+half_length = 1.0
+omega = 1.0
+yaw_deg = 10.0
+"""
+CSV_FLIGHT = MINIMAL.split("[trajectory]")[0] + """[trajectory]
+kind = "csv"
+
+[trajectory.csv]
+file = "path.csv"
+"""
+CSV_TEXT = "# a planner's export\nt,x,y,z,yaw_deg\n" + "".join(
+    f"{0.5 * i:g},{0.1 * i:g},0,-1.5,{2.0 * i:g}\n" for i in range(5)) + "2.5,0.4,0,-1.5,8\n"
+
+
+def test_waypoints_resolved_times_and_round_trip(tmp_path):
+    cfg = load_flight(write(tmp_path, WAYPOINTS), load_airframe=False)
+    w = cfg.trajectory.waypoints
+    assert [x.position for x in w] == [(1.0, 0.0, -1.0), (1.0, 1.0, -1.5)]
+    assert [x.yaw_deg for x in w] == [0.0, 30.0]
+    # the second is timed by trajectory.waypoint_speed (0.5 m/s): sqrt(1.25) m / 0.5 m/s after 2 s
+    assert w[1].t == pytest.approx(2.0 + math.sqrt(1.25) / 0.5)
+    again = load_flight(write(tmp_path, cfg.to_toml(), "flown.toml"), load_airframe=False)
+    assert again == cfg
+    assert "waypoint  t = 2 s -> [1, 0, -1] m" in cfg.summary()
+
+
+def test_lemniscate_defaults_and_start(tmp_path):
+    cfg = load_flight(write(tmp_path, LEMNISCATE), load_airframe=False)
+    le = cfg.trajectory.lemniscate
+    assert le.half_width == 0.5  # Gerono's own, half_length / 2
+    assert cfg.trajectory.start == (0.0, 0.0, -1.5)
+    assert cfg.trajectory.start_yaw_deg == 10.0
+    assert load_flight(write(tmp_path, cfg.to_toml(), "flown.toml"), load_airframe=False) == cfg
+
+
+def test_csv_read_relative_to_the_flight_file(tmp_path, monkeypatch):
+    (tmp_path / "path.csv").write_text(CSV_TEXT)
+    monkeypatch.chdir("/")
+    cfg = load_flight(write(tmp_path, CSV_FLIGHT), load_airframe=False)
+    d = cfg.trajectory.csv
+    assert d.file == str(tmp_path / "path.csv")
+    assert d.rows == 6 and d.columns == ("t", "x", "y", "z", "yaw_deg")
+    np.testing.assert_allclose(d.yaw, np.radians([0, 2, 4, 6, 8, 8]))
+    assert cfg.trajectory.start == (0.0, 0.0, -1.5)
+    assert load_flight(write(tmp_path, cfg.to_toml(), "flown.toml"), load_airframe=False) == cfg
+
+
+@pytest.mark.parametrize("text, key, reason", [
+    (WAYPOINTS.replace("t = 2.0\n", "t = 2.0\nspeed = 1.0\n"), "trajectory.waypoints[0].speed",
+     "give t or speed, not both"),
+    (WAYPOINTS.replace("t = 2.0", "t = 6.0"), "trajectory.waypoints[0].t",
+     "6 s is after the end of the experiment (flight.duration = 5 s)"),
+    (WAYPOINTS.replace("position = [1.0, 1.0, -1.5]\nyaw_deg = 30.0", "t = 2.001\nposition = [1.0, 1.0, -1.5]"),
+     "trajectory.waypoints[1].t", "is not at least one control period (0.004 s) after the previous point (2 s)"),
+    (WAYPOINTS.replace("position = [1.0, 1.0, -1.5]\nyaw_deg = 30.0", "position = [1.0, 0.0, -1.0]"),
+     "trajectory.waypoints[1]", "the same position and yaw as the previous point: give t to hold there"),
+    (WAYPOINTS.replace("t = 2.0\nposition = [1.0, 0.0, -1.0]", "t = 2.0"), "trajectory.waypoints[0]",
+     "a waypoint needs position and/or yaw_deg"),
+    # 2 m in 0.3 s: the spline asks a tilt far beyond 45 deg
+    (WAYPOINTS.replace("t = 2.0\nposition = [1.0, 0.0, -1.0]", "t = 0.3\nposition = [2.0, 0.0, -1.0]"),
+     "trajectory.waypoints[0]", "a tilt of"),
+    # a dive close to the ground: the spline overshoots below z = -0.1 between the waypoints
+    # (measured: z reaches +0.06 m between the two, 21 cm past the first waypoint)
+    (WAYPOINTS.replace("[1.0, 0.0, -1.0]", "[1.0, 0.0, -0.15]").replace("[1.0, 1.0, -1.5]", "[1.0, 1.0, -1.0]")
+     .replace("yaw_deg = 30.0", "t = 3.0"), "trajectory.waypoints[", "not above the ground"),
+    (MINIMAL.replace("[[trajectory.steps]]", "[[trajectory.waypoints]]"), "trajectory.waypoints",
+     "[[trajectory.waypoints]] is only used with kind = \"waypoints\" (kind = 'steps')"),
+    (MINIMAL.split("[[trajectory.steps]]")[0].replace('kind = "steps"', 'kind = "waypoints"'),
+     "trajectory.waypoints", "needs at least one [[trajectory.waypoints]]"),
+    (LEMNISCATE.replace("omega = 1.0", "omega = 0.0"), "trajectory.lemniscate.omega", "must not be 0"),
+    (LEMNISCATE.replace("omega = 1.0", "omega = 4.0"), "trajectory.lemniscate", "a tilt of"),
+    (LEMNISCATE.replace("omega = 1.0", "omega = 1.0\nspinup = 5.0"), "trajectory.lemniscate.spinup",
+     "5 s is not shorter than flight.duration = 5 s"),
+    (LEMNISCATE.replace('kind = "lemniscate"', 'kind = "lemniscate"\nstart = [0.0, 1.0, -1.5]'),
+     "trajectory.start", "is not the lemniscate's first point (its centre) [0, 0, -1.5]"),
+    (LEMNISCATE.replace("half_length = 1.0", "half_length = 6.5").replace("omega = 1.0", "omega = 0.3"),
+     "trajectory.lemniscate",
+     "outside the geofence"),
+    (LEMNISCATE.replace("[trajectory.lemniscate]\ncenter", "[trajectory.lemniscate]\ncentre"),
+     "trajectory.lemniscate.centre", "unknown key in [trajectory.lemniscate] (did you mean 'center'?)"),
+    (LEMNISCATE.split("[trajectory.lemniscate]")[0], "trajectory.lemniscate", "missing table"),
+])
+def test_new_kinds_refused_with_file_key_reason(tmp_path, text, key, reason):
+    err = refused(tmp_path, text, load_airframe=False)
+    assert err.key.startswith(key), str(err)
+    assert reason in err.reason, str(err)
+
+
+@pytest.mark.parametrize("csv_text, reason", [
+    (None, "not found"),
+    ("", "empty (expected a header line"),
+    ("t,x,y,z,yaw\n0,0,0,-1,0\n", "1 data row(s); at least 2 are needed"),
+    ("t,x,y,zz\n", "unknown column 'zz'"),
+    ("t,x,y,y\n", "column 'y' appears twice"),
+    ("t,x,y\n", "missing column 'z'"),
+    ("t,x,y,z,yaw,yaw_deg\n", "give yaw (rad) or yaw_deg, not both"),
+    ("t,x,y,z,vx,vy,vz\n", "columns vx, vy, vz without ax, ay, az"),
+    ("t,x,y,z\n0,0,0,-1\n1,0,0\n", "line 3: 3 values, the header has 4 columns"),
+    ("t,x,y,z\n0,0,0,-1\n1,0,abc,-1\n", "line 3: y: 'abc' is not a number"),
+    ("t,x,y,z\n0,0,0,-1\n1,0,nan,-1\n", "line 3: y: must be finite"),
+    ("t,x,y,z\n0,0,0,-1\n1,0,inf,-1\n", "line 3: y: must be finite"),
+    ("t,x,y,z\n0,0,0,-1\n1,0,0,-1\n1,0,0,-1\n", "t is not strictly increasing: row 3 (t = 1 s)"),
+    ("t,x,y,z,vx,vy,vz,ax,ay,az\n0,0,0,-1,0,0,0,0,0,0\n" + "".join(
+        f"{i},0,{0.5 * i},-1,0,0.5,0,0,0,0\n" for i in range(1, 4)), "moving at 0.5 m/s"),
+    ("t,x,y,z\n0,0,0,-1\n0.5,3,0,-1\n5,3,0,-1\n", "a tilt of"),
+    ("t,x,y,z\n0,0,0,-1\n7200,0,0,-1\n", "spans 7200 s, more than 1 h"),
+])
+def test_csv_refused_with_file_key_line_reason(tmp_path, csv_text, reason):
+    if csv_text is not None:
+        (tmp_path / "path.csv").write_text(csv_text)
+    err = refused(tmp_path, CSV_FLIGHT, load_airframe=False)
+    assert err.key == "trajectory.csv.file", str(err)
+    assert reason in err.reason, str(err)
+    if csv_text is not None:
+        assert str(tmp_path / "path.csv") in err.reason
+
+
+def test_csv_size_and_row_limits(tmp_path, monkeypatch):
+    import offboard.flight.config as config
+
+    (tmp_path / "path.csv").write_text("t,x,y,z\n" + "".join(f"{i * 0.01:.2f},0,0,-1\n" for i in range(50)))
+    monkeypatch.setattr(config, "CSV_MAX_ROWS", 20)
+    err = refused(tmp_path, CSV_FLIGHT, load_airframe=False)
+    assert "more than the 20 rows allowed" in err.reason
+    monkeypatch.setattr(config, "CSV_MAX_BYTES", 100)
+    err = refused(tmp_path, CSV_FLIGHT, load_airframe=False)
+    assert "larger than" in err.reason
+
+
+@pytest.mark.parametrize("name, kind", [("waypoints_box", "waypoints"), ("waypoints_speed", "waypoints"),
+                                        ("lemniscate", "lemniscate"), ("csv_helix", "csv")])
+def test_shipped_trajectory_flights_load_with_the_airframe(name, kind):
+    cfg = load_flight(FLIGHTS / f"{name}.toml")
+    assert cfg.trajectory.kind == kind
+    assert cfg.trajectory.has_feedforward
+    assert cfg.flight.name == name

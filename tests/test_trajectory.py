@@ -211,3 +211,187 @@ def test_make_takeoff_from_config_and_hover():
     np.testing.assert_allclose(ramp(0.5 * ramp.duration).v_d, (0, 0, -1.0))
     h = Hover((1, 2, -3), 0.5)
     assert h(0.0) is h(100.0) and h(7.0).yaw_d == 0.5
+
+
+# --------------------------------------------------------------------- waypoints, csv, lemniscate
+from offboard.flight.trajectory import (  # noqa: E402
+    CsvTrajectory,
+    Lemniscate,
+    Waypoints,
+    minimum_jerk_spline,
+    waypoint_times,
+)
+
+
+def _fd2(gen, t, h=1e-6):
+    """Central differences of p_d, v_d and yaw_d at t (a smaller h: the splines are exact)."""
+    a, b = gen(t - h), gen(t + h)
+    return (b.p_d - a.p_d) / (2 * h), (b.v_d - a.v_d) / (2 * h), (b.yaw_d - a.yaw_d) / (2 * h)
+
+
+def _consistent(gen, times, tol_v=1e-6, tol_a=1e-5):
+    """v_d = dp_d/dt, a_d = dv_d/dt, yaw_rate_d = d yaw_d/dt at every t (finite differences)."""
+    for t in times:
+        sp = gen(t)
+        dp, dv, dy = _fd2(gen, t)
+        np.testing.assert_allclose(sp.v_d, dp, atol=tol_v, err_msg=f"v_d at t = {t}")
+        np.testing.assert_allclose(sp.a_d, dv, atol=tol_a, err_msg=f"a_d at t = {t}")
+        assert sp.yaw_rate_d == pytest.approx(dy, abs=tol_v), f"yaw rate at t = {t}"
+
+
+BOX = ((0.0, 0.0, -1.5), 0.0, [3.0, 6.0, 9.0, 12.0],
+       [(1.5, 0.0, -1.5), (1.5, 1.5, -2.0), (0.0, 1.5, -2.0), (0.0, 0.0, -1.5)],
+       [0.0, math.pi / 2, math.pi / 2, 0.0])
+
+
+def test_waypoints_pass_each_point_at_its_time_and_rest_at_the_ends():
+    gen = Waypoints(*BOX)
+    np.testing.assert_allclose(gen(0.0).p_d, BOX[0], atol=1e-12)
+    for t, p, y in zip(BOX[2], BOX[3], BOX[4]):
+        np.testing.assert_allclose(gen(t).p_d, p, atol=1e-9)
+        assert gen(t).yaw_d == pytest.approx(y, abs=1e-9)
+    for t in (0.0, 12.0, 13.0):  # at rest at the start and on the last waypoint (held)
+        np.testing.assert_allclose(gen(t).v_d, 0.0, atol=1e-9)
+        np.testing.assert_allclose(gen(t).a_d, 0.0, atol=1e-9)
+        assert gen(t).yaw_rate_d == pytest.approx(0.0, abs=1e-9)
+    # it does not stop at the interior waypoints (the spline flies through them)
+    assert np.linalg.norm(gen(6.0).v_d) > 0.3
+    _consistent(gen, np.linspace(0.05, 11.95, 37))
+
+
+def test_waypoints_p_v_a_jerk_snap_continuous_at_the_joins():
+    gen = Waypoints(*BOX)
+    poly = gen.poly
+    h = 1e-7
+    for k, tk in enumerate(BOX[2][:-1]):
+        left, right = gen(tk - h), gen(tk + h)
+        np.testing.assert_allclose(left.p_d, right.p_d, atol=1e-6)
+        np.testing.assert_allclose(left.v_d, right.v_d, atol=1e-6)
+        np.testing.assert_allclose(left.a_d, right.a_d, atol=1e-5)
+        # jerk and snap from the coefficients: segment k at s = 1 equals segment k + 1 at s = 0
+        T0, T1 = poly.T[k], poly.T[k + 1]
+        c0, c1 = poly.coef[k], poly.coef[k + 1]
+        for m in (3, 4):
+            d_left = sum(math.perm(j, m) * c0[:, j] for j in range(m, 6)) / T0 ** m
+            d_right = math.factorial(m) * c1[:, m] / T1 ** m
+            np.testing.assert_allclose(d_left, d_right, atol=1e-8, err_msg=f"derivative {m} at t = {tk}")
+
+
+def test_single_waypoint_is_the_minimum_jerk_smoothstep():
+    """One segment rest to rest: Flash & Hogan's 10 s^3 - 15 s^4 + 6 s^5."""
+    gen = Waypoints((0.0, 0.0, -1.0), 0.0, [2.0], [(2.0, 0.0, -1.0)], [0.0])
+    for t in (0.3, 1.0, 1.7):
+        s = t / 2.0
+        assert gen(t).p_d[0] == pytest.approx(2.0 * (10 * s**3 - 15 * s**4 + 6 * s**5), abs=1e-12)
+    assert gen(1.0).v_d[0] == pytest.approx(2.0 * 1.875 / 2.0, abs=1e-12)  # peak 15/8 D / T
+
+
+def test_minimum_jerk_beats_other_c2_splines_through_the_same_points():
+    """The spline's integral of |jerk|^2 is below that of the quintic Hermite through the same
+    points with the Catmull-Rom velocities and zero accelerations (also C2 and rest to rest)."""
+    from offboard.flight.trajectory import PiecewisePoly, quintic_hermite
+
+    knots = [0.0, *BOX[2]]
+    pts = np.array([[*BOX[0], 0.0]] + [[*p, 0.0] for p in BOX[3]])
+    mj = PiecewisePoly(knots, minimum_jerk_spline(knots, pts))
+    v = np.zeros_like(pts)
+    v[1:-1] = (pts[2:] - pts[:-2]) / (np.array(knots[2:]) - np.array(knots[:-2]))[:, None]
+    other = PiecewisePoly(knots, quintic_hermite(knots, pts, v, np.zeros_like(pts)))
+
+    def jerk_cost(poly):
+        ts = np.linspace(0.0, knots[-1], 24001)[1:-1]
+        h = 1e-4
+        acc = lambda t: poly.evaluate(t)[2][:3]  # noqa: E731
+        j = np.array([(acc(t + h) - acc(t - h)) / (2 * h) for t in ts])
+        return float(np.sum(j * j) * (ts[1] - ts[0]))
+
+    assert jerk_cost(mj) < 0.9 * jerk_cost(other)
+
+
+def test_waypoint_times_from_speed():
+    times = waypoint_times((0.0, 0.0, -1.0), 0.0, [
+        (None, (3.0, 0.0, -1.0), 0.0, 0.6),      # 3 m at 0.6 m/s: 5 s
+        (None, (3.0, 0.0, -1.0), 90.0, 0.6),     # turn 90 deg at 45 deg/s: 2 s
+        (None, (3.0, 0.1, -1.0), 90.0, 1.0),     # 0.1 m: the shortest leg, 0.5 s
+        (20.0, (0.0, 0.0, -1.0), 0.0, 0.6),      # its own time
+    ])
+    assert times == pytest.approx([5.0, 7.0, 7.5, 20.0])
+
+
+def test_lemniscate_of_gerono_closed_form_and_feedforward():
+    a, w, om = 1.5, 0.75, 1.0
+    gen = Lemniscate((0.5, -0.5, -1.5), a, w, om)
+    for t in (0.0, 0.4, 1.3, 2.9, 5.0):
+        phi = om * t
+        np.testing.assert_allclose(gen(t).p_d, (0.5 + a * math.sin(phi), -0.5 + w * math.sin(2 * phi), -1.5),
+                                   atol=1e-12)
+        # Gerono's implicit form x^4 = a^2 (x^2 - y^2) for w = a/2
+        x, y = gen(t).p_d[0] - 0.5, gen(t).p_d[1] + 0.5
+        assert x ** 4 == pytest.approx(a * a * (x * x - y * y), abs=1e-12)
+    _consistent(gen, np.linspace(0.01, 7.0, 29))
+    # a full figure in 2 pi / omega, back on the centre
+    np.testing.assert_allclose(gen(2 * math.pi / om).p_d, (0.5, -0.5, -1.5), atol=1e-12)
+    # peak speed and acceleration (the envelope of flights/lemniscate.toml)
+    ts = np.linspace(0, 2 * math.pi, 2001)
+    assert max(np.linalg.norm(gen(t).v_d) for t in ts) == pytest.approx(om * math.hypot(a, 2 * w), rel=1e-3)
+
+
+def test_lemniscate_spinup_and_heading():
+    gen = Lemniscate((0.0, 0.0, -1.5), 1.5, 0.75, 1.0, heading=math.pi / 2, spinup=3.0)
+    np.testing.assert_allclose(gen(0.0).v_d, 0.0, atol=1e-12)  # from rest
+    np.testing.assert_allclose(gen(0.0).a_d, 0.0, atol=1e-12)
+    _consistent(gen, np.linspace(0.01, 6.0, 31))
+    # the long axis along east: a small phase moves y, not x
+    sp = Lemniscate((0.0, 0.0, -1.5), 1.5, 0.75, 1.0, heading=math.pi / 2)(0.01)
+    assert abs(sp.p_d[1]) > 10 * abs(sp.p_d[0] - (-0.75 * math.sin(0.02)))
+
+
+def test_csv_with_v_and_a_is_quintic_hermite_through_the_samples():
+    t = np.linspace(0.0, 4.0, 21)
+    p = np.column_stack([np.sin(t), np.cos(t), -1.0 - 0.1 * t])
+    v = np.column_stack([np.cos(t), -np.sin(t), -0.1 + 0 * t])
+    a = np.column_stack([-np.sin(t), -np.cos(t), 0 * t])
+    gen = CsvTrajectory(t, p, 0.2 * t, v=v, a=a, yaw_rate=0.2 + 0 * t)
+    for k in (0, 5, 13, 20):  # each sample as the file gives it, feedforward included
+        if k < 20:
+            sp = gen(float(t[k]))
+            np.testing.assert_allclose(sp.p_d, p[k], atol=1e-12)
+            np.testing.assert_allclose(sp.v_d, v[k], atol=1e-12)
+            np.testing.assert_allclose(sp.a_d, a[k], atol=1e-12)
+    # between samples the interpolant of a smooth path is close to it (0.2 s samples)
+    for tt in (0.1, 1.33, 3.91):
+        np.testing.assert_allclose(gen(tt).p_d, (math.sin(tt), math.cos(tt), -1.0 - 0.1 * tt), atol=1e-5)
+        assert gen(tt).yaw_d == pytest.approx(0.2 * tt, abs=1e-12)
+    _consistent(gen, np.linspace(0.03, 3.97, 23))
+    # continuity of p, v, a at the samples
+    for tk in t[1:-1]:
+        lo, hi = gen(tk - 1e-8), gen(tk + 1e-8)
+        np.testing.assert_allclose(lo.a_d, hi.a_d, atol=1e-5)
+    # after the last row: the last point held
+    np.testing.assert_allclose(gen(9.0).p_d, p[-1], atol=1e-12)
+
+
+def test_csv_positions_only_is_a_clamped_cubic_spline():
+    t = np.linspace(0.0, 4.0, 41)
+    s = (t / 4.0) ** 3 * (10 - 15 * t / 4.0 + 6 * (t / 4.0) ** 2)
+    p = np.column_stack([2.0 * s, 0 * t, -1.0 - 0.5 * s])
+    gen = CsvTrajectory(t, p, 0 * t)
+    for k in range(0, 41, 8):
+        np.testing.assert_allclose(gen(float(t[k])).p_d, p[k], atol=1e-12)
+    np.testing.assert_allclose(gen(0.0).v_d, 0.0, atol=1e-12)      # clamped: from rest
+    np.testing.assert_allclose(gen(3.99999999).v_d, 0.0, atol=1e-6)  # ... to rest
+    _consistent(gen, np.linspace(0.03, 3.97, 23))
+    for tk in t[1:-1:5]:
+        lo, hi = gen(tk - 1e-8), gen(tk + 1e-8)
+        np.testing.assert_allclose(lo.a_d, hi.a_d, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["waypoints_box", "waypoints_speed", "lemniscate", "csv_helix"])
+def test_shipped_trajectory_flights_start_on_their_start_point_at_rest(name):
+    cfg = load_flight(FLIGHTS / f"{name}.toml", load_airframe=False)
+    gen = make_trajectory(cfg.trajectory)
+    sp = gen(0.0)
+    np.testing.assert_allclose(sp.p_d, cfg.trajectory.start, atol=1e-9)
+    assert sp.yaw_d == pytest.approx(math.radians(cfg.trajectory.start_yaw_deg), abs=1e-9)
+    np.testing.assert_allclose(sp.v_d, 0.0, atol=1e-9)
+    _consistent(gen, np.linspace(0.05, cfg.flight.duration - 0.05, 41))

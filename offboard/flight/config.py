@@ -27,6 +27,7 @@ import difflib
 import json
 import math
 import re
+from bisect import bisect_left
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -53,6 +54,9 @@ __all__ = [
     "ControlConfig",
     "StepConfig",
     "CircleConfig",
+    "WaypointConfig",
+    "LemniscateConfig",
+    "CsvConfig",
     "TrajectoryConfig",
     "SafetyConfig",
     "MockConfig",
@@ -175,6 +179,19 @@ URL_MAX_LEN = 1024
 #: Most ``[[trajectory.steps]]`` (each one a summary line; a flight of 1 h with a step every
 #: 3.6 s; the issue's 20,000 steps 1 us apart printed 20,006 summary lines).
 MAX_STEPS = 1000
+#: Most ``[[trajectory.waypoints]]``: the minimum-jerk spline is one dense linear system of
+#: 6 x waypoints unknowns (200: 1200 unknowns, ~0.1 s to solve when the file is read).
+MAX_WAYPOINTS = 200
+#: Largest trajectory CSV file, bytes, and its most rows (a 1000 s export at 100 Hz).
+CSV_MAX_BYTES = 8 * 1024 * 1024
+CSV_MAX_ROWS = 100_000
+#: Columns a trajectory CSV may have (header line, any order): t (s), x y z (NED m), yaw (rad)
+#: or yaw_deg (deg), vx vy vz (m/s) with ax ay az (m/s^2), yaw_rate (rad/s).
+CSV_COLUMNS = ("t", "x", "y", "z", "yaw", "yaw_deg", "vx", "vy", "vz", "ax", "ay", "az", "yaw_rate")
+#: Finest time step of the envelope check of a trajectory (waypoints, csv, lemniscate), s, and
+#: the most samples it takes (a longer experiment is checked more coarsely).
+ENVELOPE_DT = 0.01
+ENVELOPE_MAX_SAMPLES = 100_000
 #: The gyro's measuring range, deg/s: PX4's IMU drivers set the gyros to +-2000 deg/s full
 #: scale (e.g. ICM-20602, ICM-42688-P, BMI088); a larger rate can be neither measured nor flown.
 GYRO_RANGE_DEG_S = 2000.0
@@ -347,13 +364,22 @@ KEYS: tuple[Key, ...] = (
         choices=("step",)),
     # [trajectory]
     Key("trajectory.kind", "string", REQUIRED, "",
-        "hover (hold the start point), steps (position / yaw steps, (6.5), (6.10)-(6.11)) or "
-        "circle (constant-rate circle, section 6.2.3).", choices=("hover", "steps", "circle")),
+        "hover (hold the start point), steps (position / yaw steps, (6.5), (6.10)-(6.11)), "
+        "circle (constant-rate circle, section 6.2.3), waypoints (positions and yaws joined by the "
+        "minimum-jerk spline), csv (a planner's export: t, x, y, z, yaw and optionally v, a) or "
+        "lemniscate (figure-eight of Gerono). Every kind but hover and steps gives the law the "
+        "analytic v_d, a_d (feedforward); waypoints, csv and lemniscate are sampled every "
+        f"{ENVELOPE_DT:g} s when the file is read: inside the geofence, above the ground, a tilt "
+        "a_d asks for within control.position.tilt_max_deg and a thrust within "
+        "control.position.thrust_max (airframe).",
+        choices=("hover", "steps", "circle", "waypoints", "csv", "lemniscate")),
     Key("trajectory.start", "float[3]", None, "m",
         "NED start point: take-off target and the experiment's initial setpoint. Required for "
-        "hover and steps; for a circle it defaults to (and must be) the circle's first point.",
-        default_text="(required; circle: its first point)"),
-    Key("trajectory.start_yaw_deg", "float", 0.0, "deg", "Yaw setpoint at the start point.",
+        "hover, steps and waypoints; for a circle, a lemniscate or a csv it defaults to (and must "
+        "be, within 1 cm) the trajectory's first point.",
+        default_text="(required; circle, lemniscate, csv: its first point)"),
+    Key("trajectory.start_yaw_deg", "float", 0.0, "deg", "Yaw setpoint at the start point "
+        "(circle, lemniscate: their yaw_deg; csv: its first yaw).",
         lo=-360.0, hi=360.0),
     Key("trajectory.takeoff_speed", "float", 1.0, "m/s",
         "Largest speed of the take-off ramp (vertical climb, then the horizontal leg, each a quintic "
@@ -378,6 +404,52 @@ KEYS: tuple[Key, ...] = (
     Key("trajectory.steps[].yaw_deg", "float", None, "deg",
         "Yaw setpoint from t on (absolute, not wrapped: 135 turns +135 deg).", lo=-720.0, hi=720.0,
         default_text="(previous yaw)"),
+    Key("trajectory.waypoint_speed", "float", 0.5, "m/s",
+        "waypoints: mean speed of a leg whose waypoint gives no t nor speed (the leg takes "
+        f"max(L / speed, |delta yaw| / {45:g} deg/s, 0.5 s), L its straight length).",
+        lo=0.0, lo_open=True, hi=5.0),
+    Key("trajectory.waypoints[].position", "float[3]", None, "m",
+        "NED position of the waypoint.", default_text="(previous position)"),
+    Key("trajectory.waypoints[].yaw_deg", "float", None, "deg",
+        "Yaw at the waypoint (absolute, not wrapped).", lo=-720.0, hi=720.0,
+        default_text="(previous yaw)"),
+    Key("trajectory.waypoints[].t", "float", None, "s",
+        "Time the spline passes the waypoint, after the experiment start: after the previous "
+        "waypoint by at least one control period, at most flight.duration (the last waypoint is "
+        f"held to the end); at most {MAX_WAYPOINTS} waypoints. The spline is minimum-jerk: "
+        "quintic segments, p, v, a, jerk and snap continuous, at rest at the start and at the "
+        "last waypoint.", lo=0.0, lo_open=True, default_text="(timed by speed)"),
+    Key("trajectory.waypoints[].speed", "float", None, "m/s",
+        "Mean speed of the leg to this waypoint when it gives no t.", lo=0.0, lo_open=True, hi=5.0,
+        default_text="= trajectory.waypoint_speed"),
+    Key("trajectory.csv.file", "string", REQUIRED, "",
+        "CSV of a planner's export; relative paths from the flight file's folder. A header line "
+        f"names the columns ({', '.join(CSV_COLUMNS)}; any order, '#' lines and blank lines "
+        "skipped): t (s, strictly increasing, taken from the first row), x, y, z (NED m) required; "
+        "yaw (rad) or yaw_deg optional (else start_yaw_deg); vx, vy, vz with ax, ay, az optional "
+        "(all six or none: with them the samples are joined by quintic Hermite segments through "
+        "p, v, a, without them by a clamped cubic spline; v_d, a_d are the interpolant's "
+        "derivatives); yaw_rate (rad/s) optional. Every value finite; at least 2 and at most "
+        f"{CSV_MAX_ROWS} rows, at most {CSV_MAX_BYTES // (1024 * 1024)} MiB. After its last row the "
+        "last point is held (the file must end at rest, below 0.1 m/s, if it ends before "
+        "flight.duration).", max_len=PATH_MAX_LEN),
+    Key("trajectory.lemniscate.center", "float[3]", REQUIRED, "m",
+        "NED crossing point of the figure-eight (the first point); its z is the altitude."),
+    Key("trajectory.lemniscate.half_length", "float", REQUIRED, "m",
+        "a of Gerono's lemniscate x = a sin phi, y = w sin 2 phi (the figure is 2 a long).",
+        lo=0.0, lo_open=True, hi=10.0),
+    Key("trajectory.lemniscate.half_width", "float", None, "m",
+        "w: each lobe's largest distance from the long axis.", lo=0.0, lo_open=True, hi=10.0,
+        default_text="half_length / 2 (Gerono's own)"),
+    Key("trajectory.lemniscate.omega", "float", REQUIRED, "rad/s",
+        "Rate of the phase phi (a full figure takes 2 pi / omega s); not 0.", lo=-20.0, hi=20.0),
+    Key("trajectory.lemniscate.yaw_deg", "float", 0.0, "deg", "Constant yaw setpoint.",
+        lo=-360.0, hi=360.0),
+    Key("trajectory.lemniscate.heading_deg", "float", 0.0, "deg",
+        "Direction of the long axis, from north (x) towards east (y).", lo=-360.0, hi=360.0),
+    Key("trajectory.lemniscate.spinup", "float", 0.0, "s",
+        "The phase rate ramps from 0 to omega over this time (quintic smoothstep), as the "
+        "circle's; tracking metrics are taken after it.", lo=0.0, hi=60.0),
     Key("trajectory.circle.center", "float[3]", REQUIRED, "m",
         "NED centre of the horizontal circle; its z is the altitude (-1.5 in section 6.2.3)."),
     Key("trajectory.circle.radius", "float", REQUIRED, "m", "Radius (not printed in the thesis).",
@@ -441,7 +513,8 @@ _KEY_BY_NAME: dict[str, Key] = {k.name: k for k in KEYS}
 SECTIONS: tuple[str, ...] = (
     "flight", "link", "control", "control.command_filter", "control.hierarchical",
     "control.geodesic", "control.inner", "control.position", "trajectory", "trajectory.steps[]",
-    "trajectory.circle", "safety", "mock",
+    "trajectory.circle", "trajectory.waypoints[]", "trajectory.csv", "trajectory.lemniscate",
+    "safety", "mock",
 )
 
 #: Command-line overrides: override name -> dotted key.
@@ -746,6 +819,49 @@ class CircleConfig:
 
 
 @dataclass(frozen=True)
+class WaypointConfig:
+    """One ``[[trajectory.waypoints]]``, resolved: the spline passes ``position`` (NED m) with
+    yaw ``yaw_deg`` at ``t`` (s after the experiment start; computed from the speed when the
+    file gave none)."""
+
+    t: float
+    position: Vec3
+    yaw_deg: float
+
+
+@dataclass(frozen=True)
+class LemniscateConfig:
+    """``[trajectory.lemniscate]`` (Gerono), resolved (``half_width`` always set)."""
+
+    center: Vec3
+    half_length: float
+    half_width: float
+    omega: float
+    yaw_deg: float = 0.0
+    heading_deg: float = 0.0
+    spinup: float = 0.0
+
+
+@dataclass(frozen=True)
+class CsvConfig:
+    """``[trajectory.csv]``: the resolved file and its samples (t from 0, s; p NED m; yaw rad;
+    v m/s, a m/s^2, yaw_rate rad/s or None). Only the file is compared."""
+
+    file: str
+    t: Any = field(default=None, compare=False, repr=False)
+    p: Any = field(default=None, compare=False, repr=False)
+    yaw: Any = field(default=None, compare=False, repr=False)
+    v: Any = field(default=None, compare=False, repr=False)
+    a: Any = field(default=None, compare=False, repr=False)
+    yaw_rate: Any = field(default=None, compare=False, repr=False)
+    columns: tuple[str, ...] = field(default=(), compare=False)
+
+    @property
+    def rows(self) -> int:
+        return 0 if self.t is None else len(self.t)
+
+
+@dataclass(frozen=True)
 class TrajectoryConfig:
     """``[trajectory]``."""
 
@@ -757,6 +873,26 @@ class TrajectoryConfig:
     yaw_smoothing: float
     steps: tuple[StepConfig, ...] = ()
     circle: CircleConfig | None = None
+    waypoints: tuple[WaypointConfig, ...] = ()
+    waypoint_speed: float = 0.5
+    lemniscate: LemniscateConfig | None = None
+    csv: CsvConfig | None = None
+
+    @property
+    def tracking_start(self) -> float:
+        """Start of the tracking window of the metrics (6.2), s after the experiment start: the
+        spin-up of a circle or a lemniscate, else 0."""
+        if self.circle is not None:
+            return self.circle.spinup
+        if self.lemniscate is not None:
+            return self.lemniscate.spinup
+        return 0.0
+
+    @property
+    def has_feedforward(self) -> bool:
+        """The trajectory gives a v_d / a_d (circle, waypoints, csv, lemniscate, smoothed steps)."""
+        return self.kind in ("circle", "waypoints", "csv", "lemniscate") or (
+            self.kind == "steps" and self.smoothing > 0.0)
 
 
 @dataclass(frozen=True)
@@ -867,6 +1003,17 @@ class FlightConfig:
             ci = tr.circle
             traj["circle"] = {"center": list(ci.center), "radius": ci.radius, "omega": ci.omega,
                               "yaw_deg": ci.yaw_deg, "phase_deg": ci.phase_deg, "spinup": ci.spinup}
+        if tr.kind == "waypoints":
+            traj["waypoint_speed"] = tr.waypoint_speed
+            traj["waypoints"] = [{"t": w.t, "position": list(w.position), "yaw_deg": w.yaw_deg}
+                                 for w in tr.waypoints]
+        if tr.lemniscate is not None:
+            le = tr.lemniscate
+            traj["lemniscate"] = {"center": list(le.center), "half_length": le.half_length,
+                                  "half_width": le.half_width, "omega": le.omega, "yaw_deg": le.yaw_deg,
+                                  "heading_deg": le.heading_deg, "spinup": le.spinup}
+        if tr.csv is not None:
+            traj["csv"] = {"file": tr.csv.file}
         return {
             "flight": {"name": f.name, "description": f.description, "airframe": f.airframe,
                        "duration": f.duration, "settle_time": f.settle_time},
@@ -940,6 +1087,17 @@ class FlightConfig:
             lines.append(f"  step      t = {st.t:g} s -> {_fmt(st.position)} m, yaw {st.yaw_deg:g} deg")
         if tr.kind == "steps" and (tr.smoothing or tr.yaw_smoothing):
             lines.append(f"  smoothing position tau {tr.smoothing:g} s, yaw tau {tr.yaw_smoothing:g} s")
+        for w in tr.waypoints:
+            lines.append(f"  waypoint  t = {w.t:g} s -> {_fmt(w.position)} m, yaw {w.yaw_deg:g} deg")
+        if tr.lemniscate is not None:
+            le = tr.lemniscate
+            lines.append(f"  lemniscate (Gerono) centre {_fmt(le.center)} m, {2 * le.half_length:g} x "
+                         f"{2 * le.half_width:g} m, heading {le.heading_deg:g} deg, omega {le.omega:g} rad/s, "
+                         f"yaw {le.yaw_deg:g} deg, spin-up {le.spinup:g} s")
+        if tr.csv is not None:
+            d = tr.csv
+            lines.append(f"  csv       {d.file}: {d.rows} rows over {float(d.t[-1]):g} s, columns "
+                         f"{', '.join(d.columns)}")
         if tr.circle is not None:
             ci = tr.circle
             lines.append(f"  circle    centre {_fmt(ci.center)} m, radius {ci.radius:g} m, omega "
@@ -1549,7 +1707,7 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
                                                 f"telemetry periods at {link.telemetry_hz:g} Hz")
 
     # [trajectory]
-    trajectory = _trajectory(data, r, flight, safety, 1.0 / rate_hz)
+    trajectory = _trajectory(data, r, flight, safety, 1.0 / rate_hz, base)
     _check_physical_limits(r, flight, control, trajectory)
 
     # [mock]
@@ -1578,6 +1736,9 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
         if control.setpoint_mode == "torque":
             _check_inner_loop(r, control, airframe)
 
+    if trajectory.kind in ("waypoints", "csv", "lemniscate"):
+        _check_envelope(r, flight, control, safety, trajectory, airframe)
+
     return FlightConfig(
         path=source, flight=flight, link=link, control=control, trajectory=trajectory,
         safety=safety, mock=mock, overrides=applied, warnings=tuple(warnings),
@@ -1586,7 +1747,7 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
 
 
 def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
-                safety: SafetyConfig, dt: float) -> TrajectoryConfig:
+                safety: SafetyConfig, dt: float, base: Path | None = None) -> TrajectoryConfig:
     t = _table(data, "trajectory")
     kind = r.value(t, "kind", "trajectory.kind")
     start = r.value(t, "start", "trajectory.start")
@@ -1618,8 +1779,96 @@ def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
         if "circle" in t:
             raise r.err("trajectory.circle", f"[trajectory.circle] is only used with kind = \"circle\" "
                                              f"(kind = {kind!r})")
+    for sub in ("lemniscate", "csv", "waypoints"):
+        if sub in t and kind != sub:
+            what = "[[trajectory.waypoints]]" if sub == "waypoints" else f"[trajectory.{sub}]"
+            raise r.err(f"trajectory.{sub}", f"{what} is only used with kind = \"{sub}\" (kind = {kind!r})")
+    lemniscate = None
+    csv = None
+    first = None
+    if kind == "lemniscate":
+        if "lemniscate" not in t:
+            raise r.err("trajectory.lemniscate", "missing table [trajectory.lemniscate] (kind = \"lemniscate\")")
+        lt = _table(data, "trajectory.lemniscate")
+        vals = {k: r.value(lt, k, f"trajectory.lemniscate.{k}")
+                for k in ("center", "half_length", "half_width", "omega", "yaw_deg", "heading_deg", "spinup")}
+        if vals["half_width"] is None:
+            vals["half_width"] = vals["half_length"] / 2.0
+        lemniscate = LemniscateConfig(**vals)
+        if lemniscate.omega == 0.0:
+            raise r.err("trajectory.lemniscate.omega", "must not be 0 (use kind = \"hover\")")
+        if lemniscate.spinup >= flight.duration:
+            raise r.err("trajectory.lemniscate.spinup", f"{lemniscate.spinup:g} s is not shorter than "
+                                                        f"flight.duration = {flight.duration:g} s")
+        first, first_key = lemniscate.center, "the lemniscate's first point (its centre)"
+        if "start_yaw_deg" not in t:
+            start_yaw = lemniscate.yaw_deg
+    elif kind == "csv":
+        if "csv" not in t:
+            raise r.err("trajectory.csv", "missing table [trajectory.csv] (kind = \"csv\")")
+        csv = _read_trajectory_csv(r, r.value(_table(data, "trajectory.csv"), "file", "trajectory.csv.file"),
+                                   base, start_yaw)
+        first, first_key = tuple(float(x) for x in csv.p[0]), "the CSV's first row"
+        if "start_yaw_deg" not in t:
+            start_yaw = math.degrees(float(csv.yaw[0]))
+        elif abs(math.degrees(float(csv.yaw[0])) - start_yaw) > 0.5 and ("yaw" in csv.columns
+                                                                          or "yaw_deg" in csv.columns):
+            raise r.err("trajectory.start_yaw_deg", f"{start_yaw:g} deg is not the CSV's first yaw "
+                                                    f"{math.degrees(float(csv.yaw[0])):.4g} deg")
+        t_end = float(csv.t[-1])
+        if t_end < flight.duration:
+            gen_end = _csv_end_speed(csv)
+            if gen_end > 0.1:
+                raise r.err("trajectory.csv.file", f"{csv.file}: ends at t = {t_end:g} s, before flight.duration "
+                                                   f"= {flight.duration:g} s, moving at {gen_end:.3g} m/s (the last "
+                                                   "point is held after it: end the file at rest, below 0.1 m/s, or "
+                                                   "shorten flight.duration)")
+    if first is not None:
         if start is None:
-            raise r.err("trajectory.start", "missing required key")
+            start = first
+        elif math.dist(start, first) > 0.01:
+            raise r.err("trajectory.start", f"{_fmt(start)} is not {first_key} {_fmt(first)}")
+    if start is None:
+        raise r.err("trajectory.start", "missing required key")
+    waypoints: list[WaypointConfig] = []
+    waypoint_speed = r.value(t, "waypoint_speed", "trajectory.waypoint_speed")
+    if kind == "waypoints":
+        raw = t.get("waypoints", [])
+        if not raw:
+            raise r.err("trajectory.waypoints", "kind = \"waypoints\" needs at least one [[trajectory.waypoints]]")
+        if len(raw) > MAX_WAYPOINTS:
+            raise r.err("trajectory.waypoints", f"{len(raw)} waypoints, more than the {MAX_WAYPOINTS} allowed "
+                                                "(one dense linear system of 6 unknowns per waypoint)")
+        pos, yaw, t_prev = tuple(start), start_yaw, 0.0
+        for i, wt in enumerate(raw):
+            pre = f"trajectory.waypoints[{i}]"
+            tw = r.value(wt, "t", "trajectory.waypoints[].t", shown=f"{pre}.t")
+            sp = r.value(wt, "speed", "trajectory.waypoints[].speed", shown=f"{pre}.speed")
+            pw = r.value(wt, "position", "trajectory.waypoints[].position", shown=f"{pre}.position")
+            yw = r.value(wt, "yaw_deg", "trajectory.waypoints[].yaw_deg", shown=f"{pre}.yaw_deg")
+            if pw is None and yw is None:
+                raise r.err(pre, "a waypoint needs position and/or yaw_deg")
+            if tw is not None and sp is not None:
+                raise r.err(f"{pre}.speed", "give t or speed, not both")
+            new_pos = pos if pw is None else tuple(pw)
+            new_yaw = yaw if yw is None else yw
+            if tw is None:
+                from offboard.flight.trajectory import waypoint_times
+
+                if math.dist(pos, new_pos) == 0.0 and new_yaw == yaw:
+                    raise r.err(pre, "the same position and yaw as the previous point: give t to hold there")
+                tw = waypoint_times(pos, yaw, [(None, new_pos, new_yaw, sp or waypoint_speed)])[0] + t_prev
+                shown_t = f"{tw:g} s (from the speed)"
+            else:
+                shown_t = f"{tw:g} s"
+            if tw - t_prev < dt * (1.0 - 1e-9):
+                raise r.err(f"{pre}.t", f"{shown_t} is not at least one control period ({dt:g} s) after the "
+                                        f"previous point ({t_prev:g} s)")
+            if tw > flight.duration + 1e-9:
+                raise r.err(f"{pre}.t", f"{shown_t} is after the end of the experiment (flight.duration = "
+                                        f"{flight.duration:g} s)")
+            waypoints.append(WaypointConfig(t=float(tw), position=new_pos, yaw_deg=float(new_yaw)))
+            pos, yaw, t_prev = new_pos, new_yaw, float(tw)
     steps: list[StepConfig] = []
     if kind == "steps":
         if not steps_raw:
@@ -1654,11 +1903,13 @@ def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
         takeoff_speed=r.value(t, "takeoff_speed", "trajectory.takeoff_speed"),
         smoothing=r.value(t, "smoothing", "trajectory.smoothing"),
         yaw_smoothing=r.value(t, "yaw_smoothing", "trajectory.yaw_smoothing"),
-        steps=tuple(steps), circle=circle,
+        steps=tuple(steps), circle=circle, waypoints=tuple(waypoints), waypoint_speed=waypoint_speed,
+        lemniscate=lemniscate, csv=csv,
     )
     # every setpoint inside the geofence and above the ground (NED: z < 0)
     points: list[tuple[str, Vec3]] = [("trajectory.start", traj.start)]
     points += [(f"trajectory.steps[{i}].position", st.position) for i, st in enumerate(steps)]
+    points += [(f"trajectory.waypoints[{i}].position", w.position) for i, w in enumerate(waypoints)]
     if circle is not None:
         c = circle.center
         for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
@@ -1672,6 +1923,166 @@ def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
             raise r.err(key, f"z = {p[2]:g} m is not above the ground (NED: z < -0.1 m is at least "
                              "10 cm up)")
     return traj
+
+
+def _read_trajectory_csv(r: _Reader, value: str, base: Path | None, start_yaw_deg: float) -> CsvConfig:
+    """Read and validate the CSV of ``trajectory.csv.file`` (see the key's help); every refusal is
+    ``FLIGHT: trajectory.csv.file: CSV: line N: reason``."""
+    from offboard.userfile import UserFileError, read_text
+
+    key = "trajectory.csv.file"
+    path = _resolve_file(value, base)
+    if path is None:
+        raise r.err(key, f"CSV {value!r} not found" + (f" (looked in {base} and {Path.cwd()})"
+                                                      if base is not None and not Path(value).is_absolute() else ""))
+    try:
+        text = read_text(path, "trajectory CSV", limit=CSV_MAX_BYTES)
+    except UserFileError as exc:
+        raise r.err(key, f"{path}: {exc.reason}") from None
+
+    def bad(line: int | None, why: str) -> FlightFileError:
+        return r.err(key, f"{path}: " + (f"line {line}: " if line else "") + why)
+
+    header = None
+    rows: list[list[float]] = []
+    for ln, line in enumerate(text.splitlines(), 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        cells = [c.strip() for c in s.split(",")]
+        if header is None:
+            header = cells
+            unknown = [c for c in header if c not in CSV_COLUMNS]
+            if unknown:
+                sugg = difflib.get_close_matches(unknown[0], CSV_COLUMNS, n=1)
+                raise bad(ln, f"unknown column {unknown[0]!r} (expected a header naming columns of: "
+                              f"{', '.join(CSV_COLUMNS)})" + (f"; did you mean {sugg[0]!r}?" if sugg else ""))
+            dup = next((c for c in header if header.count(c) > 1), None)
+            if dup:
+                raise bad(ln, f"column {dup!r} appears twice")
+            missing = [c for c in ("t", "x", "y", "z") if c not in header]
+            if missing:
+                raise bad(ln, f"missing column {missing[0]!r} (t, x, y, z are required)")
+            if "yaw" in header and "yaw_deg" in header:
+                raise bad(ln, "give yaw (rad) or yaw_deg, not both")
+            vel = [c for c in ("vx", "vy", "vz", "ax", "ay", "az") if c in header]
+            if vel and len(vel) != 6:
+                miss = [c for c in ("vx", "vy", "vz", "ax", "ay", "az") if c not in header]
+                raise bad(ln, f"columns {', '.join(vel)} without {', '.join(miss)} (the feedforward needs "
+                              "vx, vy, vz and ax, ay, az together, or none)")
+            continue
+        if len(cells) != len(header):
+            raise bad(ln, f"{len(cells)} values, the header has {len(header)} columns")
+        row = []
+        for name, c in zip(header, cells):
+            try:
+                v = float(c)
+            except ValueError:
+                raise bad(ln, f"{name}: {c[:40]!r} is not a number") from None
+            if not math.isfinite(v):
+                raise bad(ln, f"{name}: must be finite, got {c[:40]!r}")
+            row.append(v)
+        rows.append(row)
+        if len(rows) > CSV_MAX_ROWS:
+            raise bad(ln, f"more than the {CSV_MAX_ROWS} rows allowed")
+    if header is None:
+        raise bad(None, "empty (expected a header line naming the columns, then rows)")
+    if len(rows) < 2:
+        raise bad(None, f"{len(rows)} data row(s); at least 2 are needed")
+    a = np.array(rows, dtype=float)
+    col = {n: a[:, i] for i, n in enumerate(header)}
+    t = col["t"] - col["t"][0]
+    dts = np.diff(t)
+    if np.any(dts <= 0.0):
+        i = int(np.flatnonzero(dts <= 0.0)[0])
+        raise bad(None, f"t is not strictly increasing: row {i + 2} (t = {col['t'][i + 1]:g} s) is not after "
+                        f"row {i + 1} (t = {col['t'][i]:g} s)")
+    if np.any(dts < 1e-4):
+        i = int(np.flatnonzero(dts < 1e-4)[0])
+        raise bad(None, f"rows {i + 1} and {i + 2} are {dts[i]:.3g} s apart, less than 0.1 ms")
+    if t[-1] > 3600.0:
+        raise bad(None, f"spans {t[-1]:g} s, more than 1 h")
+    p = np.column_stack([col["x"], col["y"], col["z"]])
+    if "yaw" in col:
+        yaw = col["yaw"]
+    elif "yaw_deg" in col:
+        yaw = np.radians(col["yaw_deg"])
+    else:
+        yaw = np.full(t.size, math.radians(start_yaw_deg))
+    if np.any(np.abs(yaw) > 4.0 * math.pi):
+        raise bad(None, "a yaw beyond +-720 deg (the yaw is absolute, not wrapped)")
+    v = acc = None
+    if "vx" in col:
+        v = np.column_stack([col["vx"], col["vy"], col["vz"]])
+        acc = np.column_stack([col["ax"], col["ay"], col["az"]])
+    yr = col.get("yaw_rate")
+    for arr in (v, acc, yr):
+        if arr is not None:
+            arr.flags.writeable = False
+    for arr in (t, p, yaw):
+        arr.flags.writeable = False
+    return CsvConfig(file=str(path), t=t, p=p, yaw=yaw, v=v, a=acc, yaw_rate=yr, columns=tuple(header))
+
+
+def _csv_end_speed(csv: CsvConfig) -> float:
+    """Speed of the CSV's interpolant at its last row, m/s."""
+    from offboard.flight.trajectory import CsvTrajectory
+
+    gen = CsvTrajectory(csv.t, csv.p, csv.yaw, csv.v, csv.a, csv.yaw_rate)
+    return float(np.linalg.norm(gen.poly.evaluate(float(csv.t[-1]) - 1e-9)[1][:3]))
+
+
+def _check_envelope(r: _Reader, flight: FlightSection, control: ControlConfig, safety: SafetyConfig,
+                    trajectory: TrajectoryConfig, airframe) -> None:
+    """Sample the experiment's setpoints every :data:`ENVELOPE_DT` s (at most
+    :data:`ENVELOPE_MAX_SAMPLES`) and refuse the first that leaves the envelope: outside the
+    geofence, not 10 cm above the ground, a tilt of the feedforward thrust ``g e3 - a_d``
+    beyond ``control.position.tilt_max_deg``, or (airframe known) a thrust ``m |g e3 - a_d|``
+    beyond ``thrust_max 4 T_max`` (the position loop's own limits, (2.16)-(2.17): a setpoint
+    beyond them is not tracked, it saturates)."""
+    from offboard.flight.trajectory import make_trajectory
+
+    try:
+        gen = make_trajectory(trajectory)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise r.err(f"trajectory.{trajectory.kind}", f"cannot build the trajectory: {exc}") from None
+    key = {"csv": "trajectory.csv.file", "lemniscate": "trajectory.lemniscate"}.get(trajectory.kind)
+    times = [w.t for w in trajectory.waypoints]
+    n = int(min(ENVELOPE_MAX_SAMPLES, math.ceil(flight.duration / ENVELOPE_DT))) + 1
+    g = 9.80665
+    tilt_max = control.position.tilt_max_deg
+    f_max = None
+    if airframe is not None:
+        f_max = control.position.thrust_max * 4.0 * float(airframe.T_max) / float(airframe.mass)
+    pre = f"{trajectory.csv.file}: " if trajectory.csv is not None else ""
+    for ts in np.linspace(0.0, flight.duration, n):
+        ts = float(ts)
+        sp = gen(ts)
+        where = key
+        if where is None:  # waypoints: the leg being flown
+            k = min(bisect_left(times, ts), len(times) - 1)
+            where = f"trajectory.waypoints[{k}]"
+        p, a = sp.p_d, sp.a_d
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(a)) and np.all(np.isfinite(sp.v_d))):
+            raise r.err(where, pre + f"the setpoint at t = {ts:.2f} s is not finite")
+        for i, axis in enumerate("xyz"):
+            if not safety.geofence_min[i] <= p[i] <= safety.geofence_max[i]:
+                raise r.err(where, pre + f"at t = {ts:.2f} s the trajectory passes {axis} = {p[i]:.3g} m, outside the "
+                                   f"geofence [{safety.geofence_min[i]:g}, {safety.geofence_max[i]:g}] m")
+        if p[2] > -0.1:
+            raise r.err(where, pre + f"at t = {ts:.2f} s the trajectory passes z = {p[2]:.3g} m, not above the ground "
+                               "(NED: z < -0.1 m)")
+        fz = g - float(a[2])
+        fxy = math.hypot(float(a[0]), float(a[1]))
+        tilt = math.degrees(math.atan2(fxy, fz))
+        if tilt > tilt_max:
+            raise r.err(where, pre + f"at t = {ts:.2f} s the trajectory asks |a_xy| = {fxy:.3g} m/s^2 with a_z = "
+                               f"{float(a[2]):.3g} m/s^2, a tilt of {tilt:.3g} deg, above "
+                               f"control.position.tilt_max_deg = {tilt_max:g} deg (slow it down)")
+        if f_max is not None and math.hypot(fxy, fz) > f_max:
+            raise r.err(where, pre + f"at t = {ts:.2f} s the trajectory asks a thrust of {math.hypot(fxy, fz):.3g} "
+                               f"m/s^2 per kg, above control.position.thrust_max x 4 T_max / m = {f_max:.3g} "
+                               "m/s^2 (slow it down)")
 
 
 def _check_physical_limits(r: _Reader, flight: FlightSection, control: ControlConfig,

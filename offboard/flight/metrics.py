@@ -276,8 +276,8 @@ def summarize(columns: Mapping[str, Any], config=None, saturation: float | None 
     for axis in "xyz":
         out[f"max_abs_{axis}_cm"] = max_abs_error(c(axis), c(f"{axis}_d"))
     w0 = 0.0
-    if config is not None and config.trajectory.kind == "circle" and config.trajectory.circle is not None:
-        w0 = config.trajectory.circle.spinup
+    if config is not None:  # the spin-up of a circle or a lemniscate
+        w0 = float(config.trajectory.tracking_start)
     win = te >= w0 - 1e-9
     p = np.column_stack([c("x"), c("y"), c("z")])[win]
     p_d = np.column_stack([c("x_d"), c("y_d"), c("z_d")])[win]
