@@ -1,0 +1,105 @@
+"""The trajectory kinds beyond steps and circle, flown end to end on the mock in lockstep.
+
+Each shipped flight (``flights/waypoints_box.toml``, ``waypoints_speed.toml``,
+``lemniscate.toml``, ``csv_helix.toml`` with its ``csv_helix.csv``) is flown as a user flies it
+(``offboard fly FLIGHT --mock --lockstep --law LAW``: the real client, the real mock FCU over
+UDP, pymavlink), both laws side by side, and its run folder is read back:
+
+- the setpoint logged (``x_d y_d z_d``, ``yaw_sp``) is the file's trajectory at the experiment's
+  time (``make_trajectory`` of the flight as flown; 0.1 mm, 0.01 deg);
+- the tracking error ``|p - p_d|`` over the tracking window (after the lemniscate's spin-up)
+  is small: measured (hierarchical / geodesic) RMS 0.20 / 0.33 cm and max 0.46 / 0.76 cm on
+  waypoints_box, 0.27 / 0.45 and 0.62 / 1.06 cm on waypoints_speed, 0.16 / 0.26 and 0.25 / 0.38
+  cm on csv_helix, 1.95 / 3.52 and 2.77 / 4.97 cm on the lemniscate (its 3.4 m/s^2 turns);
+  asserted with a margin of 2-8x (the geodesic lemniscate's max: 2x). Without the trajectory's a_d the PD position loop (kp = kd = 4) would lag by
+  about |a_d| / kp: 85 cm on the lemniscate, so the bound shows that v_d and a_d reach the law;
+- ``summary.json`` agrees with the run (its RMS over the same window, its tracking window).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from _shared import REPO, shipped_flight
+
+OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+
+#: flight -> (RMS bound, max bound) of |p - p_d| over the tracking window, cm
+BOUNDS = {
+    "waypoints_box": (1.5, 3.0),
+    "waypoints_speed": (1.5, 3.0),
+    "csv_helix": (1.5, 3.0),
+    "lemniscate": (7.0, 10.0),
+}
+
+
+def _fly_both_laws(flight: Path, logs: Path) -> dict[str, Path]:
+    procs = {}
+    for law in ("hierarchical", "geodesic"):
+        cmd = [*OFFBOARD, "fly", str(flight), "--mock", "--lockstep", "--law", law, "--logs", str(logs / law)]
+        procs[law] = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    runs = {}
+    try:
+        for law, p in procs.items():
+            out, err = p.communicate(timeout=240)
+            assert p.returncode == 0, f"{law}: exit {p.returncode}\n{out[-2000:]}\n{err[-2000:]}"
+            runs[law] = Path(out.strip().splitlines()[-1])
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+    return runs
+
+
+def _experiment(run: Path):
+    with open(run / "timeseries.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["phase"] == "EXPERIMENT"]
+    t = np.array([float(r["t"]) for r in rows])
+    p = np.array([[float(r[k]) for k in "xyz"] for r in rows])
+    p_d = np.array([[float(r[f"{k}_d"]) for k in "xyz"] for r in rows])
+    yaw_sp = np.array([float(r["yaw_sp"]) for r in rows])
+    return t - t[0], p, p_d, yaw_sp
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(BOUNDS))
+def test_trajectory_flown_and_tracked(tmp_path, name):
+    from offboard.flight.config import load_flight
+    from offboard.flight.trajectory import make_trajectory
+
+    flight = shipped_flight(name, tmp_path)
+    if name.startswith("csv_"):
+        shutil.copy(REPO / "flights" / f"{name}.csv", tmp_path / f"{name}.csv")
+    cfg = load_flight(flight, load_airframe=False)
+    gen = make_trajectory(cfg.trajectory)
+    w0 = cfg.trajectory.tracking_start
+    rms_max, max_max = BOUNDS[name]
+    runs = _fly_both_laws(flight, tmp_path / "logs")
+    for law, run in runs.items():
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["status"] == "completed", (law, summary["status"])
+        te, p, p_d, yaw_sp = _experiment(run)
+        assert te[-1] == pytest.approx(cfg.flight.duration, abs=0.05)
+        # the setpoint flown is the file's trajectory
+        want = np.array([gen(float(t)).p_d for t in te])
+        np.testing.assert_allclose(p_d, want, atol=1e-4, err_msg=law)
+        yaw_want = np.array([gen(float(t)).yaw_d for t in te])
+        d_yaw = np.degrees(np.abs((yaw_sp - yaw_want + math.pi) % (2 * math.pi) - math.pi))
+        assert d_yaw.max() < 0.01, law
+        # tracking
+        win = te >= w0 - 1e-9
+        e = np.linalg.norm(p[win] - p_d[win], axis=1) * 100.0
+        rms, mx = float(np.sqrt(np.mean(e * e))), float(e.max())
+        assert rms < rms_max, f"{name} {law}: RMS {rms:.2f} cm"
+        assert mx < max_max, f"{name} {law}: max {mx:.2f} cm"
+        assert summary["tracking_window"][0] == pytest.approx(w0)
+        assert summary["pos_err_rms_cm"] == pytest.approx(rms, rel=0.02, abs=0.02)
