@@ -28,6 +28,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "relay": ("offboard.commands.relay", "fault-injecting UDP relay between a vehicle and a MAVLink client"),
     "compare": ("offboard.commands.compare", "fly flights with several laws / settings on the mock, side by side"),
     "report": ("offboard.commands.report", "regenerate docs/results.md (chapters 5 and 6 against the thesis)"),
+    "identify": ("offboard.commands.identify", "identify the per-axis torque -> rate plant from a flight log (PBSID)"),
 }
 
 

@@ -1,0 +1,531 @@
+"""``offboard identify``: per-axis plant identification from a flight log (thesis eq. (2.5)-(2.6)).
+
+::
+
+    offboard identify LOG [--axes roll,pitch,yaw] [--order N|auto] [--method pbsid|arx|n4sid]
+                      [--out AIRFRAME.toml] [--figures DIR] [--airframe BASE.toml]
+                      [--max-delay S] [--past P] [--validation F]
+
+LOG is a run folder of ``offboard fly`` (``logs/<run>/timeseries.csv``) or a PX4 ULog
+(``.ulg``, read with pyulog). Per axis the input is the COMMANDED normalized torque and the
+output the measured body rate:
+
+- run folder: ``tau_x, tau_y, tau_z`` (logged in torque mode); in body-rate mode, where the
+  onboard law does not compute a torque, the torque is recomputed from the rotor commands the
+  autopilot reports (``motor1..4``, ACTUATOR_OUTPUT_STATUS, fractions of ``T_max``) through the
+  X allocation of the run's airframe (``meta.json``): ``tau = mix(T_max motor) / torque_unit``
+  (PX4 SITL / the mock send these quantized to 1 us of PWM: 1e-3 of ``T_max``). The rate is
+  ``p, q, r``. The reference for the empirical frequency response is the logged excitation
+  ``exc_roll / exc_pitch / exc_yaw`` when the flight has one, else the rate setpoint
+  ``p_d, q_d, r_d``. Rows of the EXPERIMENT phase are used (all airborne phases if it is short).
+- ULog: ``vehicle_torque_setpoint`` (``xyz``; ``actuator_controls_0`` ``control[0..2]`` on
+  PX4 <= 1.13) and ``vehicle_angular_velocity`` (``xyz``), the reference
+  ``vehicle_rates_setpoint``; the span where ``vehicle_land_detected`` says airborne. Both
+  must be logged at >= 100 Hz (PX4's default logger profile logs them at 50 Hz: set
+  ``SDLOG_PROFILE`` bit 3, system identification, for full rate).
+
+Both are resampled onto a uniform grid at the torque's median sample period (torque held,
+rate interpolated linearly). The model (:func:`offboard.ident.identify_axis`) includes every
+lag between the commanded torque and the measured rate (rotor lag, ESC, delay), so the written
+airframe sets ``rotors.tau = 0`` (the lag is not counted twice; README, "If your identified
+model already includes the motor dynamics").
+
+Output: a table per axis on stdout; ``--out`` an airframe file (the run's airframe, or
+``--airframe``, or the default ANT-X, with ``[plant]`` replaced for the identified axes:
+continuous transfer functions, one ``plant.delay`` = the mean of the axes' delays, each axis's
+delay and the discrete state space in the comments) that ``mock-fcu --airframe``,
+``offboard tune`` and ``offboard fly`` load as they are, plus ``<out>.ident.json`` beside it
+(discrete innovation form A, B, C, D, K and dt, continuous A, B, C, D, validation, residual
+tests, singular values, the delay scan); ``--figures`` PNGs (Bode with the 99 % jackknife
+band beside the empirical response and coherence, residual autocorrelation, validation).
+Bad input is one line naming the file, the column / topic and the reason, exit 2; nothing is
+written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from offboard.cli import CommandError
+
+__all__ = ["register", "run", "load_run_folder", "load_ulog", "to_toml", "MIN_RATE_HZ"]
+
+AXES = ("roll", "pitch", "yaw")
+#: lowest sample rate of the torque and rate accepted, Hz
+MIN_RATE_HZ = 100.0
+_RATE_COLS = ("p", "q", "r")
+_TAU_COLS = ("tau_x", "tau_y", "tau_z")
+_SP_COLS = ("p_d", "q_d", "r_d")
+_EXC_COLS = ("exc_roll", "exc_pitch", "exc_yaw")
+_AIRBORNE = ("TAKEOFF", "SETTLE", "EXPERIMENT")
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add the ``identify`` subcommand to the ``offboard`` parser (see :mod:`offboard.cli`)."""
+    p = subparsers.add_parser(
+        "identify",
+        help="identify the per-axis torque -> rate plant from a flight log (PBSID)",
+        description="Identify G(s) from commanded normalized torque to body rate per axis (thesis eq. "
+        "2.5-2.6) from a run folder or a PX4 ULog: PBSID (closed-loop consistent), ARX or N4SID, the "
+        "input delay by best fit, validation on held-out data, residual whiteness, Bode with a 99 %% "
+        "jackknife band; writes an airframe file the mock, tune and fly take as they are.",
+    )
+    p.add_argument("log", help="run folder (logs/<run>) or PX4 ULog (.ulg)")
+    p.add_argument("--axes", default="roll,pitch,yaw", help="comma-separated axes (default roll,pitch,yaw)")
+    p.add_argument("--order", default="auto", help="model order N or 'auto' (singular values; default)")
+    p.add_argument("--method", default="pbsid", choices=("pbsid", "arx", "n4sid"), help="default pbsid")
+    p.add_argument("--out", metavar="AIRFRAME.toml", help="write the identified airframe here (and AIRFRAME.ident.json)")
+    p.add_argument("--figures", metavar="DIR", help="write Bode / residual / validation PNGs here")
+    p.add_argument("--airframe", metavar="BASE.toml",
+                   help="airframe whose non-plant sections --out copies (default: the run's, else the ANT-X)")
+    p.add_argument("--max-delay", type=float, default=0.05, metavar="S", help="largest input delay tried, s (default 0.05)")
+    p.add_argument("--past", type=int, default=20, metavar="P", help="PBSID past window, samples (default 20)")
+    p.add_argument("--validation", type=float, default=0.3, metavar="F",
+                   help="held-out fraction at the end of the record (default 0.3)")
+    p.set_defaults(func=run)
+    return p
+
+
+# ---- reading ---------------------------------------------------------------------------------
+def _uniform(t: np.ndarray, u: np.ndarray, y: np.ndarray, r: np.ndarray | None, src: str):
+    """Resample onto a uniform grid at the median period: u held (previous sample), y and r linear."""
+    order = np.argsort(t, kind="stable")
+    t, u, y = t[order], u[order], y[order]
+    r = None if r is None else r[order]
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    t, u, y = t[keep], u[keep], y[keep]
+    r = None if r is None else r[keep]
+    if t.size < 50:
+        raise CommandError(f"{src}: only {t.size} samples: too short to identify anything")
+    dt = float(np.median(np.diff(t)))
+    rate = 1.0 / dt
+    if rate < MIN_RATE_HZ:
+        raise CommandError(f"{src}: logging rate too low: {rate:.1f} Hz < {MIN_RATE_HZ:.0f} Hz "
+                           "(PX4: set SDLOG_PROFILE bit 3, system identification, for full-rate topics)")
+    grid = np.arange(t[0], t[-1], dt)
+    idx = np.clip(np.searchsorted(t, grid, side="right") - 1, 0, t.size - 1)
+    U = u[idx]
+    Y = np.column_stack([np.interp(grid, t, y[:, i]) for i in range(y.shape[1])])
+    R = None if r is None else np.column_stack([np.interp(grid, t, r[:, i]) for i in range(r.shape[1])])
+    return dt, U, Y, R
+
+
+def load_run_folder(path: Path) -> dict:
+    """Read a run folder: ``dt``, ``u`` (N, 3) commanded normalized torque, ``y`` (N, 3) rate,
+    ``r`` (N, 3) reference, ``source`` (what u is), ``airframe`` (the run's, a dict or None)."""
+    from offboard.flight.export import RunError, read_run
+
+    try:
+        run_ = read_run(path, load_config=False)
+    except RunError as exc:
+        raise CommandError(str(exc)) from None
+    ts = run_.path / "timeseries.csv"
+    cols = run_.columns
+    for c in ("t",) + _RATE_COLS:
+        if c not in cols:
+            raise CommandError(f"{ts}: column {c}: missing (not a flight log of offboard fly)")
+    phase = cols.get("phase")
+    n = cols["t"].size
+    sel = np.zeros(n, dtype=bool)
+    if phase is not None:
+        sel = phase == "EXPERIMENT"
+        if sel.sum() < 500:
+            sel = np.isin(phase, _AIRBORNE)
+    else:
+        sel[:] = True
+    af_dict = run_.meta.get("airframe") if isinstance(run_.meta, dict) else None
+    af_dict = af_dict if isinstance(af_dict, dict) else None
+    t = cols["t"][sel]
+    y = np.column_stack([cols[c][sel] for c in _RATE_COLS])
+    tau = [cols.get(c) for c in _TAU_COLS]
+    if all(x is not None for x in tau) and np.mean(np.isfinite(np.column_stack([x[sel] for x in tau]))) > 0.9:
+        u = np.column_stack([x[sel] for x in tau])
+        source = "tau_x..z (torque mode: the onboard law's commanded torque)"
+    else:
+        motors = [cols.get(f"motor{i}") for i in range(1, 5)]
+        if any(m is None for m in motors):
+            raise CommandError(f"{ts}: columns tau_x..z and motor1..4: no commanded torque logged")
+        M = np.column_stack([m[sel] for m in motors])
+        if np.mean(np.all(np.isfinite(M), axis=1)) < 0.9:
+            raise CommandError(f"{ts}: columns tau_x..z and motor1..4: no commanded torque logged "
+                               "(tau is NaN in body-rate mode and the rotor outputs are missing; "
+                               "ask the autopilot for ACTUATOR_OUTPUT_STATUS)")
+        if af_dict is None:
+            raise CommandError(f"{run_.path / 'meta.json'}: key airframe: missing, needed to turn motor1..4 into torque")
+        from offboard.control.allocation import XAllocation
+        from offboard.vehicles.airframe import AirframeError, airframe_from_dict
+
+        try:
+            af = airframe_from_dict(af_dict, source=str(run_.path / "meta.json"))
+        except AirframeError as exc:
+            raise CommandError(str(exc)) from None
+        alloc = XAllocation(af.arm, af.k_yaw, af.T_max, af.saturation, mass=af.mass, g=af.g)
+        unit = af.torque_unit
+        u = np.array([alloc.mix(row * af.T_max)[1] / unit if np.all(np.isfinite(row)) else [np.nan] * 3
+                      for row in M])
+        source = "motor1..4 through the run airframe's X allocation (body-rate mode: PX4's rotor commands)"
+    ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(y), axis=1) & np.isfinite(t)
+    exc = [cols.get(c) for c in _EXC_COLS]
+    if all(x is not None for x in exc) and np.any(np.isfinite(exc[0][sel])):
+        r = np.column_stack([np.nan_to_num(x[sel]) for x in exc])
+        rsrc = "exc_roll..yaw"
+    elif all(c in cols for c in _SP_COLS):
+        r = np.column_stack([cols[c][sel] for c in _SP_COLS])
+        ok &= np.all(np.isfinite(r), axis=1)
+        rsrc = "p_d, q_d, r_d (rate setpoint)"
+    else:
+        r, rsrc = None, None
+    if ok.sum() < 50:
+        raise CommandError(f"{ts}: only {int(ok.sum())} airborne rows with torque and rate: nothing to identify")
+    dt, U, Y, R = _uniform(t[ok], u[ok], y[ok], None if r is None else r[ok], str(ts))
+    return {"dt": dt, "u": U, "y": Y, "r": R, "source": source, "reference": rsrc, "airframe": af_dict,
+            "log": str(run_.path)}
+
+
+def load_ulog(path: Path) -> dict:
+    """Read a PX4 ULog (see the module doc); same keys as :func:`load_run_folder` (airframe None)."""
+    try:
+        from pyulog import ULog
+    except ImportError:  # pragma: no cover - a dependency
+        raise CommandError("reading a ULog needs pyulog (pip install 'pyulog>=1.0,<2')") from None
+    topics = ["vehicle_torque_setpoint", "actuator_controls_0", "vehicle_angular_velocity",
+              "vehicle_rates_setpoint", "vehicle_land_detected"]
+    try:
+        ulog = ULog(str(path), topics)
+    except Exception as exc:  # pyulog raises many kinds on a damaged file
+        raise CommandError(f"{path}: not a readable ULog: {' '.join(str(exc).split()) or type(exc).__name__}") from None
+    data = {}
+    for d in ulog.data_list:
+        if d.multi_id == 0 and d.name not in data:
+            data[d.name] = d.data
+    if "vehicle_torque_setpoint" in data:
+        tq = data["vehicle_torque_setpoint"]
+        tname, fields = "vehicle_torque_setpoint", ("xyz[0]", "xyz[1]", "xyz[2]")
+    elif "actuator_controls_0" in data:
+        tq = data["actuator_controls_0"]
+        tname, fields = "actuator_controls_0", ("control[0]", "control[1]", "control[2]")
+    else:
+        raise CommandError(f"{path}: topic vehicle_torque_setpoint: missing (nor actuator_controls_0): "
+                           "no commanded torque logged")
+    if "vehicle_angular_velocity" not in data:
+        raise CommandError(f"{path}: topic vehicle_angular_velocity: missing: no body rate logged")
+    av = data["vehicle_angular_velocity"]
+    for name, d, fl in ((tname, tq, fields), ("vehicle_angular_velocity", av, ("xyz[0]", "xyz[1]", "xyz[2]"))):
+        for f in ("timestamp",) + fl:
+            if f not in d:
+                raise CommandError(f"{path}: topic {name}: field {f} missing")
+        if len(d["timestamp"]) < 2:
+            raise CommandError(f"{path}: topic {name}: fewer than 2 samples")
+        rate = 1e6 / float(np.median(np.diff(d["timestamp"].astype(float))))
+        if not rate >= MIN_RATE_HZ:
+            raise CommandError(f"{path}: topic {name}: logging rate too low: {rate:.1f} Hz < {MIN_RATE_HZ:.0f} Hz "
+                               "(set SDLOG_PROFILE bit 3, system identification, for full-rate topics)")
+    tt = tq["timestamp"].astype(float) * 1e-6
+    u = np.column_stack([tq[f].astype(float) for f in fields])
+    ta = av["timestamp"].astype(float) * 1e-6
+    y_raw = np.column_stack([av[f].astype(float) for f in ("xyz[0]", "xyz[1]", "xyz[2]")])
+    lo, hi = max(tt[0], ta[0]), min(tt[-1], ta[-1])
+    if "vehicle_land_detected" in data and "landed" in data["vehicle_land_detected"]:
+        ld = data["vehicle_land_detected"]
+        air = ld["timestamp"][ld["landed"] == 0].astype(float) * 1e-6
+        if air.size:
+            lo, hi = max(lo, air[0] + 1.0), min(hi, air[-1])
+    m = (tt >= lo) & (tt <= hi)
+    if m.sum() < 50:
+        raise CommandError(f"{path}: topic vehicle_torque_setpoint: fewer than 50 samples while airborne")
+    tt, u = tt[m], u[m]
+    y = np.column_stack([np.interp(tt, ta, y_raw[:, i]) for i in range(3)])
+    r = None
+    rsrc = None
+    if "vehicle_rates_setpoint" in data:
+        rs = data["vehicle_rates_setpoint"]
+        if all(f in rs for f in ("roll", "pitch", "yaw")) and len(rs["timestamp"]) > 1:
+            ts_ = rs["timestamp"].astype(float) * 1e-6
+            r = np.column_stack([np.interp(tt, ts_, rs[f].astype(float)) for f in ("roll", "pitch", "yaw")])
+            rsrc = "vehicle_rates_setpoint"
+    ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(y), axis=1)
+    dt, U, Y, R = _uniform(tt[ok], u[ok], y[ok], None if r is None else r[ok], f"{path}: topic {tname}")
+    return {"dt": dt, "u": U, "y": Y, "r": R, "source": f"{tname} (PX4's commanded torque)", "reference": rsrc,
+            "airframe": None, "log": str(path)}
+
+
+def _is_ulog(path: Path) -> bool:
+    if not path.is_file():
+        return False
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(7) == b"\x55\x4c\x6f\x67\x01\x12\x35"
+    except OSError:
+        return False
+
+
+# ---- writing ---------------------------------------------------------------------------------
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        f = float(v)
+        if not math.isfinite(f):
+            raise ValueError(f"non-finite number {f!r}")
+        return repr(f)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_toml_value(x) for x in (v.tolist() if isinstance(v, np.ndarray) else v)) + "]"
+    raise ValueError(f"cannot write {type(v).__name__} to TOML")
+
+
+def to_toml(data: dict, comments: dict[str, list[str]] | None = None, header: list[str] | None = None) -> str:
+    """A small TOML writer for airframe tables (scalars, strings, arrays, nested tables).
+
+    ``comments`` maps a dotted table name to comment lines written under its header.
+    """
+    comments = comments or {}
+    out = [f"# {h}" if h else "#" for h in (header or [])]
+
+    def emit(tbl: dict, name: str):
+        scalars = [(k, v) for k, v in tbl.items() if not isinstance(v, dict)]
+        subs = [(k, v) for k, v in tbl.items() if isinstance(v, dict)]
+        if name:
+            out.append("")
+            out.append(f"[{name}]")
+        for c in comments.get(name, []):
+            out.append(f"# {c}")
+        for k, v in scalars:
+            out.append(f"{k} = {_toml_value(v)}")
+        for k, v in subs:
+            emit(v, f"{name}.{k}" if name else k)
+
+    emit(data, "")
+    return "\n".join(out) + "\n"
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=str(path.parent), prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def _fmt_poly(c) -> str:
+    return "[" + ", ".join(f"{x:.6g}" for x in c) + "]"
+
+
+def _airframe_text(base: dict, results: dict, data: dict, method: str) -> tuple[str, dict]:
+    import copy
+
+    out = copy.deepcopy(base)
+    out.pop("description", None)
+    plant = out.setdefault("plant", {})
+    delays = [res.delay for res in results.values()]
+    plant["delay"] = round(float(np.mean(delays)), 4)
+    comments = {"plant": [f"Identified by offboard identify ({method}) from {data['log']}",
+                          f"input: {data['source']}; dt = {data['dt'] * 1e3:.3f} ms",
+                          "delay = mean of the identified axes' delays: "
+                          + ", ".join(f"{a} {r.delay * 1e3:.1f} ms" for a, r in results.items())]}
+    for axis, res in results.items():
+        plant[axis] = {"num": [float(x) for x in res.num], "den": [float(x) for x in res.den]}
+        m = res.model
+        comments[f"plant.{axis}"] = [
+            f"order {m.order}, poles {', '.join(f'{p:.4g}' for p in res.poles)} rad/s, DC gain {res.dc_gain:.5g}",
+            f"held-out VAF {res.vaf:.2f} %, fit {res.fit:.2f} %, delay {res.delay * 1e3:.2f} ms; "
+            f"residual autocorrelation {res.whiteness['outside']} of {len(res.whiteness['rho'])} lags outside the 99 % band",
+            f"discrete (dt = {m.dt:g} s) A = {np.round(m.A, 8).tolist()}, B = {np.round(m.B, 8).tolist()}, "
+            f"C = {np.round(m.C, 8).tolist()} (full innovation form in the .ident.json)",
+        ]
+    rot = out.setdefault("rotors", {})
+    rot["tau"] = 0.0
+    comments["rotors"] = ["tau = 0: the identified plant is from the COMMANDED torque, so it includes the rotor lag"]
+    header = [f"Airframe with the plant identified by `offboard identify {data['log']}` ({method}).",
+              "Non-plant sections copied from the base airframe; rotors.tau set 0 (see [rotors])."]
+    return to_toml(out, comments, header), out
+
+
+# ---- the command -----------------------------------------------------------------------------
+def run(args: argparse.Namespace) -> int:
+    """Identify, print the table, write the outputs; return 0 (errors raise CommandError)."""
+    from offboard.ident import IdentError, identify_axis
+
+    path = Path(args.log)
+    axes = [a.strip() for a in str(args.axes).split(",") if a.strip()]
+    bad = [a for a in axes if a not in AXES]
+    if not axes or bad:
+        raise CommandError(f"--axes: {','.join(bad) or args.axes!r}: not an axis (roll, pitch, yaw)")
+    order: int | str = "auto"
+    if str(args.order) != "auto":
+        try:
+            order = int(args.order)
+        except ValueError:
+            raise CommandError(f"--order: {args.order!r}: must be a whole number 1..8 or 'auto'") from None
+        if not 1 <= order <= 8:
+            raise CommandError(f"--order: {order}: must be 1..8 or 'auto'")
+    if not (math.isfinite(args.max_delay) and 0.0 <= args.max_delay <= 0.5):
+        raise CommandError(f"--max-delay: {args.max_delay!r}: must be in [0, 0.5] s")
+    if not 2 <= args.past <= 200:
+        raise CommandError(f"--past: {args.past}: must be 2..200 samples")
+    if not (math.isfinite(args.validation) and 0.05 <= args.validation <= 0.6):
+        raise CommandError(f"--validation: {args.validation!r}: must be in [0.05, 0.6]")
+    base = None
+    if args.airframe:
+        from offboard.userfile import UserFileError, read_toml
+        from offboard.vehicles.airframe import AirframeError, load_airframe
+
+        try:
+            load_airframe(args.airframe)
+            base = read_toml(args.airframe, "airframe")
+        except (AirframeError, UserFileError) as exc:
+            raise CommandError(str(exc)) from None
+    data = load_ulog(path) if _is_ulog(path) else load_run_folder(path)
+    results = {}
+    for axis in axes:
+        i = AXES.index(axis)
+        u, y = data["u"][:, i], data["y"][:, i]
+        if float(np.std(u)) <= 0.0 or float(np.std(y)) <= 0.0:
+            raise CommandError(f"{data['log']}: axis {axis}: the torque or the rate is constant: the axis was not excited")
+        try:
+            results[axis] = identify_axis(u, y, data["dt"], r=None if data["r"] is None else data["r"][:, i],
+                                          method=args.method, order=order, max_delay=args.max_delay,
+                                          p=args.past, validation=args.validation)
+        except IdentError as exc:
+            raise CommandError(f"{data['log']}: axis {axis}: {exc}") from None
+    print(f"offboard identify: {data['log']}: {data['u'].shape[0]} samples at {1.0 / data['dt']:.1f} Hz "
+          f"({data['u'].shape[0] * data['dt']:.1f} s); torque from {data['source']}")
+    print(f"{'axis':6} {'method':6} {'n':>2} {'delay ms':>8} {'DC gain':>9} {'poles rad/s':30} {'VAF %':>7} "
+          f"{'fit %':>7} {'white':>6} {'s':>5}")
+    for axis, r in results.items():
+        poles = ", ".join(f"{p.real:.4g}" + (f"{p.imag:+.3g}j" if abs(p.imag) > 1e-9 else "") for p in r.poles)
+        print(f"{axis:6} {args.method:6} {r.model.order:2d} {r.delay * 1e3:8.2f} {r.dc_gain:9.4g} {poles:30} "
+              f"{r.vaf:7.2f} {r.fit:7.2f} {r.whiteness['outside']:3d}/{len(r.whiteness['rho']):<2d} {r.seconds:5.2f}")
+    if args.out:
+        out = Path(args.out)
+        if base is None:
+            base = data["airframe"]
+        if base is None:
+            from offboard.userfile import read_toml
+            from offboard.vehicles.airframe import default_airframe_path
+
+            base = read_toml(default_airframe_path(), "airframe")
+        try:
+            text, table = _airframe_text(base, results, data, args.method)
+        except ValueError as exc:
+            raise CommandError(f"{out}: cannot write the airframe: {exc}") from None
+        from offboard.vehicles.airframe import AirframeError, airframe_from_dict
+
+        try:
+            airframe_from_dict(table, source=str(out))
+        except AirframeError as exc:
+            raise CommandError(f"{out}: the identified airframe is refused, nothing written: {exc}") from None
+        side = out.with_name(out.stem + ".ident.json")
+        try:
+            _atomic_write(side, json.dumps(_sidecar(results, data, args), indent=1, allow_nan=True) + "\n")
+            _atomic_write(out, text)
+        except OSError as exc:
+            raise CommandError(f"{out}: cannot write: {exc.strerror or exc}") from None
+        print(f"wrote {side}")
+        print(f"wrote {out}")
+    if args.figures:
+        try:
+            files = _figures(results, Path(args.figures), args.method)
+        except OSError as exc:
+            raise CommandError(f"{args.figures}: cannot write figures: {exc.strerror or exc}") from None
+        for f in files:
+            print(f"wrote {f}")
+    return 0
+
+
+def _sidecar(results: dict, data: dict, args) -> dict:
+    out = {"log": data["log"], "input": data["source"], "reference": data["reference"], "dt": data["dt"],
+           "method": args.method, "axes": {}}
+    for axis, r in results.items():
+        m = r.model
+        try:
+            Ac, Bc, Cc, Dc = m.to_continuous()
+            cont = {"A": Ac.tolist(), "B": Bc.tolist(), "C": Cc.tolist(), "D": Dc.tolist()}
+        except Exception:  # noqa: BLE001 - recorded, not fatal
+            cont = None
+        sel = (r.w >= 1.0) & (r.w <= 30.0)
+        out["axes"][axis] = {
+            "order": m.order, "delay_s": r.delay, "num": r.num.tolist(), "den": r.den.tolist(),
+            "poles_rad_s": [[p.real, p.imag] for p in r.poles], "dc_gain": r.dc_gain,
+            "discrete": {"A": m.A.tolist(), "B": m.B.tolist(), "C": m.C.tolist(), "D": m.D.tolist(),
+                         "K": m.K.tolist(), "dt": m.dt},
+            "continuous": cont, "vaf_percent": r.vaf, "fit_percent": r.fit,
+            "whiteness": {k: v for k, v in r.whiteness.items()}, "xcorr_outside": r.xcorr["outside"],
+            "info": m.info, "delay_scan": r.delay_scan, "order_vaf": r.order_vaf, "seconds": r.seconds,
+            "band_99_max_1_30_rad_s": {"gain_db": float(np.nanmax(r.band["gain_db_se"][sel] * r.band["z"]))
+                                       if sel.any() else None,
+                                       "phase_deg": float(np.nanmax(r.band["phase_deg_se"][sel] * r.band["z"]))
+                                       if sel.any() else None},
+        }
+    return out
+
+
+def _figures(results: dict, folder: Path, method: str) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder.mkdir(parents=True, exist_ok=True)
+    files = []
+    for axis, r in results.items():
+        fig, ax = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
+        g = 20 * np.log10(np.abs(r.G))
+        ph = np.degrees(np.unwrap(np.angle(r.G)))
+        zg = r.band["gain_db_se"] * r.band["z"]
+        zp = r.band["phase_deg_se"] * r.band["z"]
+        ax[0].semilogx(r.w, g, "C0", label=f"{method} model (order {r.model.order})")
+        ax[0].fill_between(r.w, g - zg, g + zg, color="C0", alpha=0.25, label="99 % jackknife band")
+        ax[1].semilogx(r.w, ph, "C0")
+        ax[1].fill_between(r.w, ph - zp, ph + zp, color="C0", alpha=0.25)
+        if r.frf is not None:
+            w, G = r.frf["w"], r.frf["G"]
+            k = (w > 0) & (w <= r.w[-1])
+            ax[0].semilogx(w[k], 20 * np.log10(np.abs(G[k])), "k.", ms=3, label="empirical S_ry/S_ru")
+            ax[1].semilogx(w[k], np.degrees(np.unwrap(np.angle(G[k]))), "k.", ms=3)
+            ax[2].semilogx(w[k], r.frf["coherence"][k], "k")
+        ax[0].set_ylabel("gain, dB (rad/s per unit torque)")
+        ax[1].set_ylabel("phase, deg")
+        ax[2].set_ylabel("coherence r-y")
+        ax[2].set_xlabel("rad/s")
+        ax[0].legend(fontsize=8)
+        ax[0].set_title(f"{axis}: commanded torque -> rate")
+        for a in ax:
+            a.grid(True, which="both", alpha=0.3)
+        f = folder / f"ident_{axis}_bode.png"
+        fig.tight_layout()
+        fig.savefig(f, dpi=100)
+        plt.close(fig)
+        files.append(f)
+        fig, ax = plt.subplots(1, 1, figsize=(7, 3))
+        rho = np.asarray(r.whiteness["rho"])
+        ax.stem(np.arange(1, rho.size + 1), rho)
+        ax.axhline(r.whiteness["band"], color="r", ls="--")
+        ax.axhline(-r.whiteness["band"], color="r", ls="--", label="99 % band")
+        ax.set_xlabel("lag, samples")
+        ax.set_ylabel("residual autocorrelation")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        f = folder / f"ident_{axis}_residuals.png"
+        fig.savefig(f, dpi=100)
+        plt.close(fig)
+        files.append(f)
+    return files

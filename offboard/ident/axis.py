@@ -1,0 +1,219 @@
+"""One axis identified end to end: delay, order, model, validation, band (pure, no I/O).
+
+:func:`identify_axis` takes the commanded torque u, the measured rate y (and, when the log has
+it, the external excitation r) sampled at ``dt`` and:
+
+1. splits the record: the first ``1 - validation`` for estimation, the rest held out;
+2. estimates the input delay by best fit over delays: the model is fitted for each candidate
+   delay (whole samples 0..``max_delay``, then quarter samples around the best) and the delay
+   whose model simulates the held-out output best (VAF) wins;
+3. fits the model with that delay (order from the singular values, or given);
+4. validates on the held-out data: VAF and fit % of the simulated output (initial state fitted),
+   whiteness of the one-step prediction residuals and their cross-correlation with the input
+   (99 % bands);
+5. a delete-one-segment jackknife over ``segments`` pieces of the estimation data gives the
+   confidence band of the Bode (:func:`offboard.ident.validate.jackknife_band`);
+6. with r: the empirical frequency response ``S_ry / S_ru`` and the coherence.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from offboard.ident import pbsid as _sid
+from offboard.ident import validate as _val
+from offboard.ident.models import DiscreteModel, IdentError, delay_input
+
+__all__ = ["AxisResult", "identify_axis", "fit_model", "METHODS"]
+
+METHODS = ("pbsid", "arx", "n4sid")
+
+
+@dataclass
+class AxisResult:
+    """What :func:`identify_axis` found for one axis.
+
+    Attributes
+    ----------
+    model : DiscreteModel
+        Fitted on the estimation data.
+    num, den : ndarray
+        Continuous transfer function (descending powers of s) of the zero-order-hold equivalent.
+    delay : float
+        Input delay, s.
+    vaf, fit : float
+        Simulation VAF and fit on the held-out data, %.
+    whiteness, xcorr : dict
+        Residual tests (:func:`offboard.ident.validate.whiteness`, ``cross_correlation_test``).
+    delay_scan : list of (delay s, VAF %)
+    w : ndarray
+        Frequency grid of the Bode, rad/s.
+    G : ndarray
+        Model response on ``w``.
+    band : dict
+        Jackknife standard errors on ``w`` (``gain_db_se``, ``phase_deg_se``, ``z``).
+    frf : dict or None
+        Empirical response (``w``, ``G``, ``coherence``) when an excitation was given.
+    seconds : float
+        Wall time of the identification, s.
+    """
+
+    model: DiscreteModel
+    num: np.ndarray
+    den: np.ndarray
+    delay: float
+    vaf: float
+    fit: float
+    whiteness: dict
+    xcorr: dict
+    delay_scan: list
+    w: np.ndarray
+    G: np.ndarray
+    band: dict
+    frf: dict | None
+    seconds: float
+    order_vaf: dict = field(default_factory=dict)
+
+    @property
+    def poles(self) -> np.ndarray:
+        """Continuous poles, rad/s."""
+        return np.roots(self.den)
+
+    @property
+    def dc_gain(self) -> float:
+        return float(self.num[-1] / self.den[-1])
+
+
+def fit_model(method: str, segments, dt: float, *, order="auto", delay: float = 0.0, p: int = 20) -> DiscreteModel:
+    """Fit one model of ``method`` on ``segments`` (input NOT yet delayed) with input delay ``delay`` (s).
+
+    ``order`` is the state dimension (``"auto"``: singular values for the subspace methods,
+    1 for ARX); ARX uses ``na = nb = order``.
+    """
+    d = delay / dt
+    segs = [(delay_input(u, d), y) for u, y in segments]
+    if method == "pbsid":
+        return _sid.pbsid(segs, dt, p=p, order=order, delay=delay)
+    if method == "n4sid":
+        return _sid.n4sid(segs, dt, i=p, order=order, delay=delay)
+    if method == "arx":
+        n = 1 if order == "auto" else int(order)
+        return _sid.arx(segs, dt, na=n, nb=n, delay=delay)
+    raise IdentError(f"unknown method {method!r} (one of {', '.join(METHODS)})")
+
+
+def _sim_vaf(model: DiscreteModel, u: np.ndarray, y: np.ndarray) -> float:
+    if not model.is_stable():
+        return 0.0
+    try:
+        ys = model.simulate(u - u.mean(), y - y.mean())
+    except (np.linalg.LinAlgError, FloatingPointError, ValueError):
+        return 0.0
+    if not np.all(np.isfinite(ys)):
+        return 0.0
+    return _val.vaf(y - y.mean(), ys)
+
+
+def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto", delay: float | None = None,
+                  max_delay: float = 0.05, p: int = 20, validation: float = 0.3, segments: int = 8,
+                  w: np.ndarray | None = None) -> AxisResult:
+    """Identify ``G`` from u (commanded normalized torque) to y (rate, rad/s); see the module doc.
+
+    Parameters
+    ----------
+    u, y : array_like, shape (N,)
+        Samples at ``dt`` (s).
+    r : array_like, optional
+        The external excitation (for the empirical frequency response).
+    method : {"pbsid", "arx", "n4sid"}
+    order : int or "auto"
+    delay : float, optional
+        Input delay, s; None: estimated (best fit over delays up to ``max_delay``).
+    p : int
+        PBSID past window / N4SID block rows (samples).
+    validation : float
+        Held-out fraction at the end of the record.
+    segments : int
+        Jackknife pieces of the estimation data.
+    w : ndarray, optional
+        Bode grid, rad/s (default 0.3..Nyquist/2, 200 points).
+    """
+    t0 = time.perf_counter()
+    u = np.asarray(u, dtype=float).reshape(-1)
+    y = np.asarray(y, dtype=float).reshape(-1)
+    if u.size != y.size:
+        raise IdentError(f"torque and rate have different lengths ({u.size} vs {y.size})")
+    if not 0.05 <= validation <= 0.6:
+        raise IdentError(f"validation fraction must be in [0.05, 0.6], got {validation!r}")
+    N = u.size
+    n_est = int(round(N * (1.0 - validation)))
+    if n_est < 10 * p or N - n_est < 5 * p:
+        raise IdentError(f"too few samples: {N} at {1.0 / dt:.0f} Hz ({N * dt:.1f} s); "
+                         f"need at least {int(math.ceil(10 * p / (1 - validation)))}")
+    ue, ye, uv, yv = u[:n_est], y[:n_est], u[n_est:], y[n_est:]
+    est = [(ue, ye)]
+
+    def score(dl: float) -> tuple[float, DiscreteModel | None]:
+        try:
+            m = fit_model(method, est, dt, order=order, delay=dl, p=p)
+        except (IdentError, np.linalg.LinAlgError):
+            return 0.0, None
+        return _sim_vaf(m, uv, yv), m
+
+    scan: list = []
+    if delay is None:
+        kmax = max(0, int(round(max_delay / dt)))
+        for k in range(kmax + 1):
+            scan.append((k * dt, score(k * dt)[0]))
+        kb = max(scan, key=lambda s: s[1])[0] / dt
+        for q in (-0.75, -0.5, -0.25, 0.25, 0.5, 0.75):
+            dk = kb + q
+            if 0.0 <= dk <= kmax:
+                scan.append((dk * dt, score(dk * dt)[0]))
+        delay = max(scan, key=lambda s: s[1])[0]
+        scan.sort()
+    model = fit_model(method, est, dt, order=order, delay=delay, p=p)
+    order_vaf = {}
+    for n in range(1, 5):
+        try:
+            order_vaf[n] = _sim_vaf(fit_model(method, est, dt, order=n, delay=delay, p=p), uv, yv)
+        except (IdentError, np.linalg.LinAlgError):
+            order_vaf[n] = math.nan
+    uvc, yvc = uv - uv.mean(), yv - yv.mean()
+    if not model.is_stable():
+        raise IdentError(f"{method} gave an unstable model (poles {', '.join(f'{z:.4g}' for z in model.poles())}); "
+                         "try another order or more excitation")
+    ysim = model.simulate(uvc, yvc)
+    v, ft = _val.vaf(yvc, ysim), _val.fit_percent(yvc, ysim)
+    e = yvc - model.predict(uvc, yvc)
+    e = e[p:]
+    wh = _val.whiteness(e)
+    xc = _val.cross_correlation_test(e, uvc[p:])
+    num, den = model.continuous_tf()
+    if w is None:
+        w = np.logspace(math.log10(0.3), math.log10(0.5 * math.pi / dt), 200)
+    G = model.freqresp(w)
+    # jackknife over contiguous pieces of the estimation data
+    edges = np.linspace(0, n_est, segments + 1).astype(int)
+    pieces = [(ue[a:b], ye[a:b]) for a, b in zip(edges[:-1], edges[1:])]
+    gs = []
+    for i in range(segments):
+        try:
+            mi = fit_model(method, pieces[:i] + pieces[i + 1:], dt, order=model.order, delay=delay, p=p)
+            gs.append(mi.freqresp(w))
+        except (IdentError, np.linalg.LinAlgError):
+            continue
+    band = _val.jackknife_band(gs) if len(gs) >= 3 else {"gain_db_se": np.full(w.size, np.nan),
+                                                          "phase_deg_se": np.full(w.size, np.nan), "z": _val.Z99}
+    frf = None
+    if r is not None:
+        r = np.asarray(r, dtype=float).reshape(-1)
+        if r.size == N and np.all(np.isfinite(r)) and float(np.std(r)) > 0.0:
+            frf = _val.empirical_frf(r, u, y, dt, nperseg=min(1024, N // 4))
+    return AxisResult(model=model, num=num, den=den, delay=float(delay), vaf=v, fit=ft, whiteness=wh, xcorr=xc,
+                      delay_scan=scan, w=w, G=G, band=band, frf=frf, seconds=time.perf_counter() - t0,
+                      order_vaf=order_vaf)

@@ -1,0 +1,203 @@
+"""The identified model: a discrete innovation-form state space with an input delay.
+
+    x_k+1 = A x_k + B u~_k + K e_k,      y_k = C x_k + D u~_k + e_k,
+    u~_k  = u(t_k - delay)  (the held input delayed; fractional delays interpolated, see below)
+
+``dt`` is the sample period (s), ``delay`` the input delay (s). A fractional delay of
+``(d + alpha) dt`` is applied to the sampled input as ``(1 - alpha) u_k-d + alpha u_k-d-1``:
+exact for the held input integrated by a slow plant, an approximation to first order in
+``alpha dt`` times the plant's bandwidth (5e-3 at 250 Hz for the ANT-X's 40 rad/s rotor lag).
+Pure numpy; no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+import scipy.signal
+
+__all__ = ["DiscreteModel", "delay_input", "IdentError"]
+
+
+def _tf(A, B, C, D) -> tuple[np.ndarray, np.ndarray]:
+    """Discrete SISO ``(b, a)`` in powers of ``z^-1`` (for ``scipy.signal.lfilter``)."""
+    a = np.real(np.poly(np.linalg.eigvals(A)))
+    b = np.real(np.poly(np.linalg.eigvals(A - B @ C))) - a + float(D[0, 0]) * a
+    return b, a
+
+
+class IdentError(ValueError):
+    """Identification refused (too few samples, non-finite data, no real continuous equivalent, ...)."""
+
+
+def delay_input(u: np.ndarray, delay_samples: float) -> np.ndarray:
+    """``u`` delayed by ``delay_samples`` (>= 0, may be fractional); the first samples repeat ``u[0]``.
+
+    Parameters
+    ----------
+    u : ndarray, shape (N,) or (N, m)
+    delay_samples : float
+
+    Returns
+    -------
+    ndarray, same shape as ``u``
+    """
+    u = np.asarray(u, dtype=float)
+    if delay_samples < 0.0 or not math.isfinite(delay_samples):
+        raise IdentError(f"delay must be finite and >= 0 samples, got {delay_samples!r}")
+    d = int(math.floor(delay_samples + 1e-9))
+    a = float(delay_samples - d)
+    if a < 1e-9:
+        a = 0.0
+
+    def shift(x, k):
+        if k == 0:
+            return x
+        return np.concatenate([np.repeat(x[:1], k, axis=0), x[:-k]], axis=0) if k < len(x) \
+            else np.repeat(x[:1], len(x), axis=0)
+
+    out = shift(u, d)
+    if a:
+        out = (1.0 - a) * out + a * shift(u, d + 1)
+    return out
+
+
+@dataclass
+class DiscreteModel:
+    """Identified model (see the module doc); SISO or MIMO, matrices as 2-D arrays.
+
+    Attributes
+    ----------
+    A, B, C, D, K : ndarray
+        Innovation form, ``n x n``, ``n x m``, ``l x n``, ``l x m``, ``n x l``.
+    dt : float
+        Sample period, s.
+    delay : float
+        Input delay, s.
+    method : str
+        ``"pbsid"``, ``"arx"``, ``"n4sid"``.
+    info : dict
+        Method-specific diagnostics (singular values, window, ...).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    K: np.ndarray
+    dt: float
+    delay: float = 0.0
+    method: str = ""
+    info: dict = field(default_factory=dict)
+
+    @property
+    def order(self) -> int:
+        return int(self.A.shape[0])
+
+    @property
+    def delay_samples(self) -> float:
+        return self.delay / self.dt
+
+    def poles(self) -> np.ndarray:
+        """Discrete poles (eigenvalues of A)."""
+        return np.linalg.eigvals(self.A)
+
+    def continuous_poles(self) -> np.ndarray:
+        """``log(z) / dt``, rad/s (the poles of the zero-order-hold equivalent)."""
+        return np.log(self.poles().astype(complex)) / self.dt
+
+    def freqresp(self, w: np.ndarray) -> np.ndarray:
+        """``G(e^{j w dt}) e^{-j w delay}`` at angular frequencies ``w`` (rad/s), SISO: shape (len(w),)."""
+        w = np.atleast_1d(np.asarray(w, dtype=float))
+        n = self.order
+        out = np.empty(w.size, dtype=complex)
+        I = np.eye(n)
+        for i, wi in enumerate(w):
+            z = np.exp(1j * wi * self.dt)
+            out[i] = (self.C @ np.linalg.solve(z * I - self.A, self.B) + self.D)[0, 0] \
+                * np.exp(-1j * wi * self.delay)
+        return out
+
+    def dc_gain(self) -> float:
+        """``G(1)``, SISO (rate per unit input at steady state)."""
+        n = self.order
+        return float((self.C @ np.linalg.solve(np.eye(n) - self.A, self.B) + self.D)[0, 0])
+
+    def simulate(self, u: np.ndarray, y: np.ndarray | None = None) -> np.ndarray:
+        """Output simulated from the input alone (``e = 0``), SISO.
+
+        With ``y`` the initial state is fitted by least squares to ``y`` (the usual practice
+        of a validation fit with an unknown initial condition); else it is zero.
+        """
+        u = np.asarray(u, dtype=float).reshape(-1)
+        ud = delay_input(u, self.delay_samples)
+        N = u.size
+        b, a = _tf(self.A, self.B[:, :1], self.C[:1], self.D[:1, :1])
+        ys = scipy.signal.lfilter(b, a, ud)
+        if y is None:
+            return ys
+        # free response O x0, columns C A^k e_i: impulse responses of (A, e_i, C), one sample earlier
+        n = self.order
+        imp = np.zeros(N + 1)
+        imp[0] = 1.0
+        O = np.empty((N, n))
+        for i in range(n):
+            bi, ai = _tf(self.A, np.eye(n)[:, i:i + 1], self.C[:1], np.zeros((1, 1)))
+            O[:, i] = scipy.signal.lfilter(bi, ai, imp)[1:]
+        x0, *_ = np.linalg.lstsq(O, np.asarray(y, dtype=float).reshape(-1) - ys, rcond=None)
+        return ys + O @ x0
+
+    def is_stable(self) -> bool:
+        """All discrete poles strictly inside the unit circle."""
+        return bool(np.all(np.abs(self.poles()) < 1.0))
+
+    def predict(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """One-step-ahead prediction of the innovation form (the residuals are ``y - predict``), SISO."""
+        u = np.asarray(u, dtype=float).reshape(-1)
+        y = np.asarray(y, dtype=float).reshape(-1)
+        ud = delay_input(u, self.delay_samples)
+        At = self.A - self.K[:, :1] @ self.C[:1]
+        Bt = self.B[:, :1] - self.K[:, :1] @ self.D[:1, :1]
+        bu, a = _tf(At, Bt, self.C[:1], self.D[:1, :1])
+        by, _ = _tf(At, self.K[:, :1], self.C[:1], np.zeros((1, 1)))
+        return scipy.signal.lfilter(bu, a, ud) + scipy.signal.lfilter(by, a, y)
+
+    def to_continuous(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Continuous ``(Ac, Bc, C, D)`` whose zero-order-hold discretization at ``dt`` is ``(A, B)``.
+
+        The inverse of ``expm([[Ac, Bc], [0, 0]] dt) = [[A, B], [0, I]]`` by the matrix
+        logarithm (as ``offboard.vehicles.airframe`` reads a discrete plant).
+
+        Raises
+        ------
+        IdentError
+            A pole at 0 or on the negative real axis (no real continuous equivalent).
+        """
+        A, B = self.A, self.B
+        n, m = B.shape
+        ev = np.linalg.eigvals(A)
+        if np.any(np.abs(ev) < 1e-12) or np.any((np.abs(ev.imag) < 1e-12) & (ev.real <= 0.0)):
+            raise IdentError(f"{self.method} model has a discrete pole at 0 or on the negative real axis "
+                             f"({', '.join(f'{p:.4g}' for p in ev)}): no continuous zero-order-hold equivalent; "
+                             "try a lower order")
+        M = np.zeros((n + m, n + m))
+        M[:n, :n], M[:n, n:], M[n:, n:] = A, B, np.eye(m)
+        L = np.asarray(scipy.linalg.logm(M)) / self.dt
+        if np.iscomplexobj(L):
+            if np.max(np.abs(L.imag)) > 1e-8 * (1.0 + np.max(np.abs(L.real))):
+                raise IdentError(f"{self.method} model has no real continuous equivalent")
+            L = L.real
+        return L[:n, :n], L[:n, n:], self.C.copy(), self.D.copy()
+
+    def continuous_tf(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(num, den)`` of the continuous equivalent, descending powers of s, ``den[0] = 1`` (SISO)."""
+        Ac, Bc, C, D = self.to_continuous()
+        den = np.real(np.poly(np.linalg.eigvals(Ac)))
+        # numerator from the characteristic polynomials: num = det(sI - Ac + Bc C) - den + D den
+        num = np.real(np.poly(np.linalg.eigvals(Ac - Bc @ C))) - den + float(D[0, 0]) * den
+        num = num + 0.0  # (D = 0: leading coefficient 0)
+        num = np.trim_zeros(np.where(np.abs(num) < 1e-12 * np.max(np.abs(num)), 0.0, num), "f")
+        return num, den
