@@ -166,3 +166,99 @@ def test_circle_tracking_window_skips_the_spinup():
     assert s["max_abs_x_cm"] == pytest.approx(50.0)   # (6.7) is over the whole experiment
     assert s["yaw_steps"] == [] and s["yaw_overshoot_pct"] is None
     assert s["rotor_saturation_time_s"] is None       # no motor columns: unknown, not 0
+
+
+# --------------------------------------------------------------------- step response, cut short, text
+from offboard.flight.metrics import position_step_response, summary_lines  # noqa: E402
+
+
+def test_position_step_response_error_to_the_target_settling_and_overshoot():
+    t = np.arange(0.0, 10.0, DT)
+    start, target = np.array([0.0, -2.0, -0.5]), np.array([0.0, 2.0, -2.5])
+    # y: second-order response with 25.38 % overshoot; z: first-order lag tau 1 s (no overshoot)
+    y, _ = second_order_step(t, 1.0, 4.0)
+    z = -0.5 - 2.0 * np.where(t >= 1.0, 1.0 - np.exp(-(t - 1.0)), 0.0)
+    p = np.column_stack([0 * t, -2.0 + y, z])
+    r = position_step_response(t, p, 1.0, start, target)
+    assert r["overshoot_pct"]["y"] == pytest.approx(OS_04, abs=0.05)
+    assert r["overshoot_pct"]["z"] == 0.0 and "x" not in r["overshoot_pct"]
+    assert r["overshoot_max_pct"] == pytest.approx(OS_04, abs=0.05)
+    # 5 s after the step: z is 2 e^-5 = 1.35 cm off, y has settled
+    assert r["err_after_cm"] == pytest.approx(200.0 * math.exp(-5.0), abs=0.05)
+    assert r["err_end_cm"] == pytest.approx(200.0 * math.exp(-9.0 + DT), abs=0.01)
+    # within 5 cm once z's lag is below 5 cm: 2 e^-s < 0.05 -> s = ln 40 = 3.69 s
+    assert r["settled_after_s"] == pytest.approx(math.log(40.0), abs=0.01)
+    # a window cut before the 5 s mark has no "after" error
+    r2 = position_step_response(t[t < 3.0], p[t < 3.0], 1.0, start, target)
+    assert r2["err_after_cm"] is None and r2["settled_after_s"] is None
+
+
+def _cut(cols, t_cut):
+    """The columns of a flight whose experiment ended (Ctrl-C) at t_cut s after its start."""
+    ph = np.asarray(cols["phase"]).astype(str)
+    t = np.asarray(cols["t"], dtype=float)
+    t0 = t[ph == "EXPERIMENT"][0]
+    keep = (ph != "EXPERIMENT") | (t < t0 + t_cut)
+    return {k: np.asarray(v)[keep] for k, v in cols.items()}
+
+
+def test_summary_of_an_interrupted_flight_says_cut_short():
+    cfg = load_flight(FLIGHTS / "yaw135.toml", load_airframe=False)
+    cols, _ = synthetic_flight(cfg)
+    # Ctrl-C before the yaw step (t = 1 s): the step is cut short, not "no yaw step"
+    s = summarize(_cut(cols, 0.5), cfg)
+    assert s["yaw_steps"] == [{"t": 1.0, "overshoot_pct": None, "psi_hat_deg": None, "psi_max_deg": None,
+                               "t_peak": None, "yaw_before_deg": None, "cut_short": True}]
+    assert s["experiment"]["cut_short"] is True
+    text = "\n".join(summary_lines(s, cfg, "pymavlink", "aborted: interrupted (SIGINT)"))
+    assert "no yaw step" not in text
+    assert "yaw overshoot      cut short (step at t = 1 s; the experiment ended at t = 0.50 s)" in text
+    # Ctrl-C during the response: the overshoot so far, said to be cut short
+    s = summarize(_cut(cols, 2.0), cfg)
+    assert s["yaw_steps"][0]["cut_short"] is True
+    text = "\n".join(summary_lines(s, cfg, "pymavlink", "aborted"))
+    assert "% so far, cut short (step at t = 1 s; the experiment ended at t = 2.00 s)" in text
+    # Ctrl-C in the take-off: no experiment row at all
+    ph = np.asarray(cols["phase"]).astype(str)
+    s = summarize({k: np.asarray(v)[ph == "TAKEOFF"] for k, v in cols.items()}, cfg)
+    assert s["yaw_steps"] == [{"t": 1.0, "cut_short": True, "overshoot_pct": None}]
+    text = "\n".join(summary_lines(s, cfg, "pymavlink", "aborted"))
+    assert "yaw overshoot      cut short (step at t = 1 s; the experiment never started)" in text
+    assert "position step      t = 1 s to [0, 2, -2.5] m: cut short, the experiment never started" in text
+    # a complete flight: not cut short
+    s = summarize(cols, cfg)
+    assert s["yaw_steps"][0]["cut_short"] is False and s["experiment"]["cut_short"] is False
+
+
+def test_summary_text_labels_each_axis_and_the_error_to_the_target():
+    cfg = load_flight(FLIGHTS / "yaw135.toml", load_airframe=False)
+    cols, _ = synthetic_flight(cfg)
+    s = summarize(cols, cfg)
+    lines = summary_lines(s, cfg, "pymavlink", "completed")
+    assert lines[0] == "flight yaw135: hierarchical law, feedforward on, body_rate, over pymavlink: completed"
+    text = "\n".join(lines)
+    # (6.7) per axis, labelled as such and as including the ideal step
+    assert "max |x - x_d|" not in text
+    assert (f"  max |e| per axis   x 8.3, y 2.0, z 0.0 cm  (eq. 6.7, the ideal step itself included)") in text
+    # (6.2) over the ideal steps' experiment: said to be dominated by the step
+    assert "over the experiment (eq. 6.2), dominated by the ideal step" in text
+    # the error to the target after the step (synthetic: p = p_d + 8.3 sin(2t) cm in x, 2 cm in y)
+    (ps,) = s["position_steps"]
+    assert ps["target"] == [0.0, 2.0, -2.5]
+    e_after = 100 * math.hypot(0.083 * math.sin(2.0 * 6.0), 0.02)
+    assert ps["err_after_cm"] == pytest.approx(e_after, abs=0.05)
+    assert f"  position step      t = 1 s to [0, 2, -2.5] m: {e_after:.1f} cm off the target 5 s after it" in text
+
+
+def test_summary_text_of_a_tracking_flight():
+    cfg = load_flight(FLIGHTS / "circle_1p5.toml", load_airframe=False)
+    T = cfg.trajectory.circle.spinup
+    t = np.arange(0.0, cfg.flight.duration, DT)
+    err = np.where(t < T, 0.5, 0.03)
+    cols = {"t": t, "x": err, "y": 0.04 + 0 * t, "z": 0 * t, "x_d": 0 * t, "y_d": 0 * t, "z_d": 0 * t}
+    s = summarize(cols, cfg)
+    assert s["pos_err_max_cm"] == pytest.approx(5.0)
+    text = "\n".join(summary_lines(s, cfg, "mavsdk", "completed"))
+    assert f"  tracking |p - p_d| mean 5.0 cm, RMS 5.0 cm, max 5.0 cm after the {T:g} s spin-up  (eq. 6.2)" in text
+    assert "  yaw overshoot      n/a (no yaw step in this flight)" in text
+    assert "position step" not in text and "dominated" not in text
