@@ -39,7 +39,8 @@ delay and the discrete state space in the comments) that ``mock-fcu --airframe``
 tests, singular values, the delay scan); ``--figures`` PNGs (Bode with the 99 % jackknife
 band beside the empirical response and coherence, residual autocorrelation, validation).
 Bad input is one line naming the file, the column / topic and the reason, exit 2; nothing is
-written.
+written. So is a log that does not identify the plant: an axis whose held-out VAF is below
+``--min-vaf`` (50 %) refuses ``--out`` and ``--figures`` (the table is still printed).
 """
 
 from __future__ import annotations
@@ -90,6 +91,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--past", type=int, default=20, metavar="P", help="PBSID past window, samples (default 20)")
     p.add_argument("--validation", type=float, default=0.3, metavar="F",
                    help="held-out fraction at the end of the record (default 0.3)")
+    p.add_argument("--min-vaf", type=float, default=50.0, metavar="PCT",
+                   help="refuse to write --out when an axis's held-out VAF is below this (default 50)")
     p.set_defaults(func=run)
     return p
 
@@ -381,6 +384,8 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"--max-delay: {args.max_delay!r}: must be in [0, 0.5] s")
     if not 2 <= args.past <= 200:
         raise CommandError(f"--past: {args.past}: must be 2..200 samples")
+    if not (math.isfinite(args.min_vaf) and 0.0 <= args.min_vaf <= 100.0):
+        raise CommandError(f"--min-vaf: {args.min_vaf!r}: must be in [0, 100] %")
     if not (math.isfinite(args.validation) and 0.05 <= args.validation <= 0.6):
         raise CommandError(f"--validation: {args.validation!r}: must be in [0.05, 0.6]")
     base = None
@@ -414,6 +419,11 @@ def run(args: argparse.Namespace) -> int:
         poles = ", ".join(f"{p.real:.4g}" + (f"{p.imag:+.3g}j" if abs(p.imag) > 1e-9 else "") for p in r.poles)
         print(f"{axis:6} {args.method:6} {r.model.order:2d} {r.delay * 1e3:8.2f} {r.dc_gain:9.4g} {poles:30} "
               f"{r.vaf:7.2f} {r.fit:7.2f} {r.whiteness['outside']:3d}/{len(r.whiteness['rho']):<2d} {r.seconds:5.2f}")
+    low = [(a, r.vaf) for a, r in results.items() if not r.vaf >= args.min_vaf]
+    if low and (args.out or args.figures):
+        a, v = low[0]
+        raise CommandError(f"{data['log']}: axis {a}: held-out VAF {v:.1f} % < {args.min_vaf:g} %: the log does "
+                           "not identify the plant (was the axis excited? fly an excitation flight); nothing written")
     if args.out:
         out = Path(args.out)
         if base is None:
