@@ -102,8 +102,14 @@ def test_yaw_step_flights_are_the_thesis_experiments(name, yaw, start, final, sa
     assert cfg.mock.saturation == sat and cfg.mock.integrator == "antx"
     assert cfg.link.url == "udpin://0.0.0.0:14540"
     assert cfg.airframe is not None and cfg.airframe.mass == pytest.approx(0.31)
-    # Table 6.4 has two equal eigenvalues: a warning, not an error
-    assert any("distinct" in w for w in cfg.warnings)
+    # Table 6.4 has two equal eigenvalues: a warning, not an error; one short line (it opens
+    # every hierarchical flight), the long form for the flight log
+    (w,) = cfg.warnings
+    assert w.endswith("control.hierarchical.K_r: warning: equal eigenvalues [3, 3, 17] (Prop. 2.2 only warns; "
+                      "see the log)")
+    assert len(w) - len(cfg.path) < 110
+    (d,) = cfg.warning_details
+    assert "Proposition 2.2 assumes distinct eigenvalues" in d and "locally exponentially stable" in d
 
 
 @pytest.mark.parametrize("tag, omega, omega_n", [("1p5", 1.5, 20.0), ("2p0", 2.0, 20.0), ("2p5", 2.5, 30.0)])

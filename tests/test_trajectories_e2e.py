@@ -13,7 +13,9 @@ UDP, pymavlink), both laws side by side, and its run folder is read back:
   cm on csv_helix, 1.95 / 3.52 and 2.77 / 4.97 cm on the lemniscate (its 3.4 m/s^2 turns);
   asserted with a margin of 2-8x (the geodesic lemniscate's max: 2x). Without the trajectory's a_d the PD position loop (kp = kd = 4) would lag by
   about |a_d| / kp: 85 cm on the lemniscate, so the bound shows that v_d and a_d reach the law;
-- ``summary.json`` agrees with the run (its RMS over the same window, its tracking window).
+- ``summary.json`` agrees with the run (its RMS over the same window, its tracking window);
+- a csv flight's file is copied into the run folder (``trajectory.csv``, its SHA-256 in
+  ``events.log``): ``flight.toml`` names it by a path that may change after the flight.
 """
 
 from __future__ import annotations
@@ -102,4 +104,7 @@ def test_trajectory_flown_and_tracked(tmp_path, name):
         assert rms < rms_max, f"{name} {law}: RMS {rms:.2f} cm"
         assert mx < max_max, f"{name} {law}: max {mx:.2f} cm"
         assert summary["tracking_window"][0] == pytest.approx(w0)
+        if name.startswith("csv_"):  # the planner's file is kept with the run, byte for byte
+            assert (run / "trajectory.csv").read_bytes() == (REPO / "flights" / f"{name}.csv").read_bytes()
+            assert "copied as trajectory.csv, sha256 " in (run / "events.log").read_text()
         assert summary["pos_err_rms_cm"] == pytest.approx(rms, rel=0.02, abs=0.02)

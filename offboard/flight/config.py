@@ -942,7 +942,8 @@ class FlightConfig:
     overrides : dict
         The overrides applied, dotted key -> value (as given on the command line).
     warnings : tuple of str
-        One line each, ``"FILE: KEY: warning"`` (e.g. Prop. 2.2's distinct eigenvalues).
+        One short line each, ``"FILE: KEY: warning: ..."`` (e.g. Prop. 2.2's distinct
+        eigenvalues); the long form of a shortened one is in :attr:`warning_details`.
     gains_path : str or None
         Absolute path of the gains file applied, if any.
     airframe : Airframe
@@ -960,6 +961,8 @@ class FlightConfig:
     warnings: tuple[str, ...] = field(default=(), compare=False)
     gains_path: str | None = field(default=None, compare=False)
     airframe: Any = field(default=None, compare=False, repr=False)
+    #: the long form of each shortened warning (written to the flight log, not printed)
+    warning_details: tuple[str, ...] = field(default=(), compare=False)
 
     @property
     def name(self) -> str:
@@ -1527,6 +1530,7 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     _check_unknown(data, source)
     r = _Reader(source, origin)
     warnings: list[str] = []
+    warning_details: list[str] = []  # the long form of a shortened warning (for the flight log)
 
     # [flight]
     t = _table(data, "flight")
@@ -1624,7 +1628,10 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
                         + (f" (K_r = {_fmt(K_r)})" if key_kr != "control.hierarchical.K_r" else ""))
         if law == "hierarchical":  # (a geodesic flight does not use K_r: no noise)
             for w in chk.warnings:
-                warnings.append(f"{source}: {key_kr}: warning: {w}")
+                short, detail = _short_warning(w)
+                warnings.append(f"{source}: {key_kr}: warning: {short}")
+                if detail:
+                    warning_details.append(f"{source}: {key_kr}: warning: {w}")
         hierarchical = HierarchicalConfig(K_r=tuple(K_r), K_bar=_as_tuple(_kr_to_kbar(K_r)), source=src_kr)
 
     gt = _table(data, "control.geodesic")
@@ -1742,8 +1749,21 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     return FlightConfig(
         path=source, flight=flight, link=link, control=control, trajectory=trajectory,
         safety=safety, mock=mock, overrides=applied, warnings=tuple(warnings),
-        gains_path=gains_path, airframe=airframe,
+        gains_path=gains_path, airframe=airframe, warning_details=tuple(warning_details),
     )
+
+
+def _short_warning(w: str) -> tuple[str, bool]:
+    """A warning of :func:`offboard.control.outer_loop.check_prop22` as one short line, and
+    whether it was shortened (the long form then goes to the flight log).
+
+    Table 6.4's ``K_r = (3, 3, 17)`` opens every hierarchical flight with Proposition 2.2's
+    distinct-eigenvalue warning: 300 characters before anything flew (issue 15)."""
+    if w.startswith("K_r eigenvalues are not distinct"):
+        m = re.search(r"\(\[([^\]]*)\]\)", w)
+        eig = ", ".join(f"{float(x):g}" for x in m.group(1).split()) if m else "?"
+        return f"equal eigenvalues [{eig}] (Prop. 2.2 only warns; see the log)", True
+    return w, False
 
 
 def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,

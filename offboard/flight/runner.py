@@ -99,7 +99,7 @@ from offboard.flight.trajectory import Setpoint, make_takeoff
 from offboard.flight.transport.base import CommandRejected, LinkError, LinkTimeout, Mode, Transport, torque_support
 
 __all__ = ["Phase", "RunResult", "FlightRunner", "FLYING", "run_flight", "run_event_loop",
-           "MAV_LANDED_STATE_ON_GROUND", "VEHICLE_LOST_S", "state_rate_floor", "update_summary"]
+           "MAV_LANDED_STATE_ON_GROUND", "VEHICLE_LOST_S", "state_rate_floor", "status_text", "update_summary"]
 
 _NAN = math.nan
 _NAN3 = (_NAN, _NAN, _NAN)
@@ -152,6 +152,67 @@ _RT_WINDOW = 2.0
 _RT_SLOW = 0.9
 #: s the vehicle must report ON_GROUND in SETTLE / EXPERIMENT before it counts
 _GROUND_S = 1.0
+
+
+def status_text(phase: str, t: float, p, yaw: float, p_at_cmd=None, p_d=None, yaw_sp: float | None = None,
+                motors=None, saturation: float = 1.0, *, tilt_limited: bool = False, thrust_limited: bool = False,
+                rate_clamped: bool = False, mode: str = "", armed: bool = False) -> str:
+    """The live status line (~2 Hz): phase, time, the error to the setpoint, yaw, saturation.
+
+    Parameters
+    ----------
+    phase : str
+        The runner's state.
+    t : float
+        Vehicle time, s.
+    p : (3,) float
+        Position, NED m.
+    yaw : float
+        Measured yaw, rad.
+    p_at_cmd, p_d : (3,) float or None
+        The position the newest command was computed at and its setpoint ``p_d`` (the step's
+        target for ideal steps), NED m; None before the first command.
+    yaw_sp : float or None
+        The command's yaw setpoint, rad (not wrapped; shown wrapped).
+    motors : (4,) float or None
+        Rotor outputs, fraction of T_max (None: no motor telemetry).
+    saturation : float
+        Rotor limit, fraction of T_max (a rotor within
+        :data:`~offboard.flight.metrics.SATURATION_EPS` of it counts as saturated).
+    tilt_limited, thrust_limited, rate_clamped : bool
+        The position loop cut the tilt / the thrust, the rate setpoint was clamped to the envelope.
+
+    Returns
+    -------
+    str
+        E.g. ``"EXPERIMENT t   4.50 s  to p_d  44.4 cm  yaw +134.2 deg (sp +135.0)  sat 2 rotors, tilt
+        p (-0.04 +2.34 -2.79) m  OFFBOARD armed"``; ``-`` where a value is not known yet.
+    """
+    from offboard.flight.metrics import SATURATION_EPS
+
+    if p_at_cmd is None or p_d is None:
+        err_txt = "    -   "
+    else:
+        err_txt = f"{math.dist(tuple(float(x) for x in p_at_cmd), tuple(float(x) for x in p_d)) * 100:6.1f} cm"
+    yaw_txt = f"yaw {math.degrees(yaw):+7.1f} deg"
+    if yaw_sp is not None and math.isfinite(yaw_sp):
+        yaw_txt += f" (sp {math.degrees((yaw_sp + math.pi) % (2 * math.pi) - math.pi):+7.1f})"
+    sat = []
+    if motors is not None:
+        n = sum(1 for m in motors if m is not None and math.isfinite(m) and m >= saturation - SATURATION_EPS)
+        if n:
+            sat.append(f"{n} rotor{'s' if n > 1 else ''}")
+    if tilt_limited:
+        sat.append("tilt")
+    if thrust_limited:
+        sat.append("thrust")
+    if rate_clamped:
+        sat.append("rate")
+    sat_txt = "sat " + (", ".join(sat) if sat else "none")
+    if motors is None and not sat:
+        sat_txt = "sat ?"
+    return (f"{phase:<10} t {t:7.2f} s  to p_d {err_txt}  {yaw_txt}  {sat_txt:<22}"
+            f"  p ({p[0]:+6.2f} {p[1]:+6.2f} {p[2]:+6.2f}) m  {mode} {'armed' if armed else 'disarmed'}")
 
 
 def state_rate_floor(asked_hz: float, control_hz: float) -> float:
@@ -323,6 +384,9 @@ class FlightRunner:
         self.transport = transport
         self.log_root = Path(log_root)
         self.mock = bool(mock)
+        # the rotor limit the status line counts saturated rotors against, fraction of T_max
+        self._saturation_limit = float(config.mock.saturation if self.mock else
+                                       getattr(getattr(config, "airframe", None), "saturation", 1.0) or 1.0)
         self.meta = dict(meta or {})
         self.connect_timeout = float(connect_timeout)
         self.status_file = status_file
@@ -497,10 +561,15 @@ class FlightRunner:
         else:
             _, _, yaw = quat_to_euler(s.q)
             cmd = self._cmd
-            err = _NAN if cmd is None else math.dist(self._cmd_p, tuple(float(x) for x in cmd.p_d))
-            line = (f"{self._phase.value:<10} t {self._t:7.2f} s  p ({s.p[0]:+6.2f} {s.p[1]:+6.2f} {s.p[2]:+6.2f}) m"
-                    f"  err {err * 100:6.1f} cm  yaw {math.degrees(yaw):+7.1f} deg  {st.mode}"
-                    f" {'armed' if st.armed else 'disarmed'}  steps {self._steps}")
+            pos = getattr(self.controller, "position", None)
+            line = status_text(
+                self._phase.value, self._t, s.p, yaw,
+                None if cmd is None else self._cmd_p, None if cmd is None else cmd.p_d,
+                None if cmd is None else cmd.yaw_sp, st.motors, self._saturation_limit,
+                tilt_limited=bool(getattr(pos, "tilt_limited", False)) if cmd is not None else False,
+                thrust_limited=bool(getattr(pos, "thrust_limited", False)) if cmd is not None else False,
+                rate_clamped=bool(cmd.rate_clamped) if cmd is not None else False,
+                mode=st.mode, armed=st.armed)
         if _isatty(f):
             f.write("\r" + line.ljust(self._status_len))
             f.flush()
@@ -1204,6 +1273,30 @@ class FlightRunner:
                 self.log.event(state, msg, t=t)
             except OSError as exc:
                 self._log_failed(exc)
+        # the long form of each warning printed short (Prop. 2.2's equal eigenvalues): the log only
+        for detail in getattr(self.config, "warning_details", ()):
+            self._event("WARNING", detail, quiet=True)
+        self._copy_trajectory_file()
+
+    def _copy_trajectory_file(self) -> None:
+        """A csv trajectory's file goes into the run folder (``trajectory.csv``) with its SHA-256
+        in ``events.log``: the flight as flown (``flight.toml``) names the file by its path, which
+        may change after the flight."""
+        csv_cfg = getattr(self.config.trajectory, "csv", None)
+        path = getattr(self.log, "path", None)
+        if csv_cfg is None or path is None:
+            return
+        import hashlib
+        import shutil
+
+        try:
+            data = Path(csv_cfg.file).read_bytes()
+            shutil.copyfile(csv_cfg.file, Path(path) / "trajectory.csv")
+        except OSError as exc:
+            self._event("WARNING", f"trajectory CSV not copied to the run folder: {exc.strerror or exc}")
+            return
+        self._event("TRAJECTORY", f"{csv_cfg.file} copied as trajectory.csv, sha256 "
+                                  f"{hashlib.sha256(data).hexdigest()}", quiet=True)
 
     async def run(self) -> RunResult:
         """Fly the flight; never raises for a flight problem (see :class:`RunResult`)."""
