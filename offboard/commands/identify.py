@@ -371,7 +371,8 @@ def run(args: argparse.Namespace) -> int:
     axes = [a.strip() for a in str(args.axes).split(",") if a.strip()]
     bad = [a for a in axes if a not in AXES]
     if not axes or bad:
-        raise CommandError(f"--axes: {','.join(bad) or args.axes!r}: not an axis (roll, pitch, yaw)")
+        what = ",".join(bad) if bad else repr(args.axes)
+        raise CommandError(f"--axes: {what}: not an axis (roll, pitch, yaw)")
     order: int | str = "auto"
     if str(args.order) != "auto":
         try:
