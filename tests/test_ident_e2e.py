@@ -30,7 +30,8 @@ OFFBOARD = [sys.executable, "-m", "offboard.cli"]
 T_EXC = 24.0
 
 
-def _excitation_flight(folder: Path) -> Path:
+def _excitation_flight(folder: Path, T_EXC: float = T_EXC) -> Path:
+    """The CSV excitation flight (module doc) of ``T_EXC`` s written into ``folder``."""
     rng = np.random.default_rng(3)
     t = np.arange(0.0, T_EXC + 1e-9, 0.05)
 

@@ -22,7 +22,11 @@ output the measured body rate:
   PX4 <= 1.13) and ``vehicle_angular_velocity`` (``xyz``), the reference
   ``vehicle_rates_setpoint``; the span where ``vehicle_land_detected`` says airborne. Both
   must be logged at >= 100 Hz (PX4's default logger profile logs them at 50 Hz: set
-  ``SDLOG_PROFILE`` bit 3, system identification, for full rate).
+  ``SDLOG_PROFILE`` bit 3, system identification, for full rate). ``--ulog-input motors``
+  takes the torque from ``actuator_motors`` (what the rotors were told, after PX4's allocator
+  and its desaturation) through the X allocation of ``--airframe`` (default the ANT-X): on
+  genuine PX4 SITL this explains the rates far better than ``vehicle_torque_setpoint``
+  (docs/identification.md).
 
 Both are resampled onto a uniform grid at the torque's median sample period (torque held,
 rate interpolated linearly). The model (:func:`offboard.ident.identify_axis`) includes every
@@ -91,6 +95,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--past", type=int, default=20, metavar="P", help="PBSID past window, samples (default 20)")
     p.add_argument("--validation", type=float, default=0.3, metavar="F",
                    help="held-out fraction at the end of the record (default 0.3)")
+    p.add_argument("--ulog-input", choices=("torque", "motors"), default="torque",
+                   help="ULog input: vehicle_torque_setpoint (default) or actuator_motors through the X "
+                   "allocation of --airframe (default the ANT-X): what the rotors were told")
     p.add_argument("--min-vaf", type=float, default=50.0, metavar="PCT",
                    help="refuse to write --out when an axis's held-out VAF is below this (default 50)")
     p.set_defaults(func=run)
@@ -163,17 +170,7 @@ def load_run_folder(path: Path) -> dict:
                                "ask the autopilot for ACTUATOR_OUTPUT_STATUS)")
         if af_dict is None:
             raise CommandError(f"{run_.path / 'meta.json'}: key airframe: missing, needed to turn motor1..4 into torque")
-        from offboard.control.allocation import XAllocation
-        from offboard.vehicles.airframe import AirframeError, airframe_from_dict
-
-        try:
-            af = airframe_from_dict(af_dict, source=str(run_.path / "meta.json"))
-        except AirframeError as exc:
-            raise CommandError(str(exc)) from None
-        alloc = XAllocation(af.arm, af.k_yaw, af.T_max, af.saturation, mass=af.mass, g=af.g)
-        unit = af.torque_unit
-        u = np.array([alloc.mix(row * af.T_max)[1] / unit if np.all(np.isfinite(row)) else [np.nan] * 3
-                      for row in M])
+        u = _motor_torque(M, af_dict, str(run_.path / "meta.json"))
         source = "motor1..4 through the run airframe's X allocation (body-rate mode: PX4's rotor commands)"
     ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(y), axis=1) & np.isfinite(t)
     exc = [cols.get(c) for c in _EXC_COLS]
@@ -193,14 +190,33 @@ def load_run_folder(path: Path) -> dict:
             "log": str(run_.path)}
 
 
-def load_ulog(path: Path) -> dict:
-    """Read a PX4 ULog (see the module doc); same keys as :func:`load_run_folder` (airframe None)."""
+def _motor_torque(M: np.ndarray, af_dict: dict, src: str) -> np.ndarray:
+    """Normalized torque of rotor commands ``M`` (N x 4, fractions of T_max) by the airframe's X allocation."""
+    from offboard.control.allocation import XAllocation
+    from offboard.vehicles.airframe import AirframeError, airframe_from_dict
+
+    try:
+        af = airframe_from_dict(af_dict, source=src)
+    except AirframeError as exc:
+        raise CommandError(str(exc)) from None
+    alloc = XAllocation(af.arm, af.k_yaw, af.T_max, af.saturation, mass=af.mass, g=af.g)
+    unit = af.torque_unit
+    return np.array([alloc.mix(row * af.T_max)[1] / unit if np.all(np.isfinite(row)) else [np.nan] * 3
+                     for row in M])
+
+
+def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None) -> dict:
+    """Read a PX4 ULog (see the module doc); same keys as :func:`load_run_folder`.
+
+    ``input_ = "motors"``: the torque from ``actuator_motors`` (``control[0..3]``, fractions of
+    ``T_max``, PX4 rotor order) through the X allocation of ``airframe`` (a parsed airframe table).
+    """
     try:
         from pyulog import ULog
     except ImportError:  # pragma: no cover - a dependency
         raise CommandError("reading a ULog needs pyulog (pip install 'pyulog>=1.0,<2')") from None
     topics = ["vehicle_torque_setpoint", "actuator_controls_0", "vehicle_angular_velocity",
-              "vehicle_rates_setpoint", "vehicle_land_detected"]
+              "vehicle_rates_setpoint", "vehicle_land_detected", "actuator_motors"]
     try:
         ulog = ULog(str(path), topics)
     except Exception as exc:  # pyulog raises many kinds on a damaged file
@@ -209,7 +225,12 @@ def load_ulog(path: Path) -> dict:
     for d in ulog.data_list:
         if d.multi_id == 0 and d.name not in data:
             data[d.name] = d.data
-    if "vehicle_torque_setpoint" in data:
+    if input_ == "motors":
+        if "actuator_motors" not in data:
+            raise CommandError(f"{path}: topic actuator_motors: missing (--ulog-input motors)")
+        tq = data["actuator_motors"]
+        tname, fields = "actuator_motors", ("control[0]", "control[1]", "control[2]", "control[3]")
+    elif "vehicle_torque_setpoint" in data:
         tq = data["vehicle_torque_setpoint"]
         tname, fields = "vehicle_torque_setpoint", ("xyz[0]", "xyz[1]", "xyz[2]")
     elif "actuator_controls_0" in data:
@@ -233,6 +254,10 @@ def load_ulog(path: Path) -> dict:
                                "(set SDLOG_PROFILE bit 3, system identification, for full-rate topics)")
     tt = tq["timestamp"].astype(float) * 1e-6
     u = np.column_stack([tq[f].astype(float) for f in fields])
+    source = f"{tname} (PX4's commanded torque)"
+    if input_ == "motors":
+        u = _motor_torque(u, airframe, str(path))
+        source = "actuator_motors through the X allocation of the airframe (what the rotors were told)"
     ta = av["timestamp"].astype(float) * 1e-6
     y_raw = np.column_stack([av[f].astype(float) for f in ("xyz[0]", "xyz[1]", "xyz[2]")])
     lo, hi = max(tt[0], ta[0]), min(tt[-1], ta[-1])
@@ -256,8 +281,8 @@ def load_ulog(path: Path) -> dict:
             rsrc = "vehicle_rates_setpoint"
     ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(y), axis=1)
     dt, U, Y, R = _uniform(tt[ok], u[ok], y[ok], None if r is None else r[ok], f"{path}: topic {tname}")
-    return {"dt": dt, "u": U, "y": Y, "r": R, "source": f"{tname} (PX4's commanded torque)", "reference": rsrc,
-            "airframe": None, "log": str(path)}
+    return {"dt": dt, "u": U, "y": Y, "r": R, "source": source, "reference": rsrc,
+            "airframe": airframe if input_ == "motors" else None, "log": str(path)}
 
 
 def _is_ulog(path: Path) -> bool:
@@ -399,7 +424,16 @@ def run(args: argparse.Namespace) -> int:
             base = read_toml(args.airframe, "airframe")
         except (AirframeError, UserFileError) as exc:
             raise CommandError(str(exc)) from None
-    data = load_ulog(path) if _is_ulog(path) else load_run_folder(path)
+    if _is_ulog(path):
+        af_in = base
+        if args.ulog_input == "motors" and af_in is None:
+            from offboard.userfile import read_toml
+            from offboard.vehicles.airframe import default_airframe_path
+
+            af_in = read_toml(default_airframe_path(), "airframe")
+        data = load_ulog(path, args.ulog_input, af_in)
+    else:
+        data = load_run_folder(path)
     results = {}
     for axis in axes:
         i = AXES.index(axis)
