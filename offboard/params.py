@@ -67,6 +67,12 @@ _PARAM_ERROR_NAMES = {1: "DOES_NOT_EXIST", 2: "VALUE_OUT_OF_RANGE", 3: "PERMISSI
                       4: "COMPONENT_NOT_FOUND", 5: "READ_ONLY", 6: "TYPE_UNSUPPORTED", 7: "TYPE_MISMATCH",
                       8: "READ_FAIL"}
 _MAV_STATE_ACTIVE = 4
+#: MAV_CMD_REQUEST_MESSAGE (param1 = message id) and the older MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
+_MAV_CMD_REQUEST_MESSAGE = 512
+_MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+_MSG_ID_AUTOPILOT_VERSION = 148
+#: FIRMWARE_VERSION_TYPE, the low byte of AUTOPILOT_VERSION.flight_sw_version
+_FW_TYPES = {0: "dev", 64: "alpha", 128: "beta", 192: "rc", 255: "release"}
 _SAFETY_ARMED = 128
 _HASH_CHECK = "_HASH_CHECK"
 
@@ -225,6 +231,7 @@ class _Link:
             self.close()
             raise ParamsError(f"cannot open {url}: {exc.strerror or exc}") from None
         self._pending: list = []
+        self.latched = False
 
     def fileno(self) -> int:
         return self._sock.fileno() if self._sock is not None else self._serial.fileno()
@@ -251,7 +258,7 @@ class _Link:
             try:
                 if self._sock is not None:
                     data, addr = self._sock.recvfrom(65535)
-                    if self.scheme == "udpin":
+                    if self.scheme == "udpin" and not self.latched:
                         self.peer = addr
                 else:
                     data = self._serial.read(4096)
@@ -261,8 +268,18 @@ class _Link:
                 msgs = self.mav.parse_buffer(data) or []
             except Exception:  # pymavlink raises MAVError on garbage
                 continue
-            self._pending.extend(m for m in msgs if m.get_type() != "BAD_DATA")
+            for m in msgs:
+                if m.get_type() != "BAD_DATA":
+                    m._offboard_addr = addr if self._sock is not None else None
+                    self._pending.append(m)
         return self._pending.pop(0)
+
+    def latch(self, addr) -> None:
+        """udpin: send to ``addr`` from now on (the vehicle chosen), not to whoever spoke last:
+        with two vehicles sending to one port, requests otherwise alternate between them."""
+        if self.scheme == "udpin" and addr is not None:
+            self.peer = addr
+            self.latched = True
 
     def close(self) -> None:
         if self._sock is not None:
@@ -302,6 +319,13 @@ class ParamClient:
         self.link = _Link(url, source_system, source_component)
         self.target_system: int | None = None
         self.target_component: int | None = None
+        #: the answering vehicle's HEARTBEAT: MAV_AUTOPILOT and MAV_TYPE
+        self.autopilot: int | None = None
+        self.mav_type: int | None = None
+        #: its AUTOPILOT_VERSION (:meth:`identify`): dict or None (no answer)
+        self.version: dict | None = None
+        #: other autopilots heard on the link: (system, component) -> MAV_AUTOPILOT
+        self.others: dict[tuple[int, int], int] = {}
         self.base_mode = 0
         self._hb_sent = -math.inf
         self._unknown: set[str] = set()
@@ -358,6 +382,9 @@ class ParamClient:
         """Track the target's HEARTBEAT and "unknown param" STATUSTEXT; False: not the target."""
         if self.target_system is not None and (m.get_srcSystem() != self.target_system
                                                or m.get_srcComponent() != self.target_component):
+            if (m.get_type() == "HEARTBEAT" and m.autopilot != _MAV_AUTOPILOT_INVALID
+                    and m.type != _MAV_TYPE_GCS):
+                self.others[(m.get_srcSystem(), m.get_srcComponent())] = int(m.autopilot)
             return False
         t = m.get_type()
         if t == "HEARTBEAT":
@@ -391,12 +418,83 @@ class ParamClient:
                     and m.type != _MAV_TYPE_GCS):
                 self.target_system, self.target_component = m.get_srcSystem(), m.get_srcComponent()
                 self.base_mode = int(m.base_mode)
+                self.autopilot, self.mav_type = int(m.autopilot), int(m.type)
+                self.link.latch(getattr(m, "_offboard_addr", None))
                 return True
             return False
 
+        t0 = time.monotonic()
         if not self._pump(timeout, is_autopilot):
             raise ParamsError(f"no autopilot HEARTBEAT on {self.link.url} within {timeout:g} s")
+        # listen one heartbeat period more (PX4: 1 Hz): another autopilot on the link is named
+        self._pump(max(0.0, t0 + 1.05 - time.monotonic()), lambda m: False)
+        self.identify()
         return self
+
+    def identify(self, timeout: float | None = None) -> dict | None:
+        """Ask the vehicle for its AUTOPILOT_VERSION: MAV_CMD_REQUEST_MESSAGE (PX4 >= 1.10), then
+        the older MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES; ``timeout`` s each (default
+        ``min(self.timeout, 1)``). Sets and returns :attr:`version` (None: no answer, which is not
+        an error: the version is for the reports).
+
+        ``flight_sw_version`` is ``major << 24 | minor << 16 | patch << 8 | FIRMWARE_VERSION_TYPE``
+        and ``middleware_custom_version`` the first 5 bytes of PX4's git hash, little endian, in
+        the top bytes of a uint64 (PX4 src/modules/mavlink/mavlink_main.cpp,
+        ``Mavlink::send_autopilot_capabilities``).
+        """
+        self._require_connected()
+        wait = min(self.timeout, 1.0) if timeout is None else float(timeout)
+        tgt = (self.target_system, self.target_component)
+
+        def on(m) -> bool:
+            if m.get_type() != "AUTOPILOT_VERSION":
+                return False
+            v = int(m.flight_sw_version)
+            kind = v & 0xFF
+            custom = bytes(m.middleware_custom_version) or bytes(m.flight_custom_version)
+            text = custom.rstrip(b"\0")
+            if text and all(32 <= b < 127 for b in text):
+                git = text.decode("ascii")
+            elif any(custom):
+                git = format(int.from_bytes(custom[:8].ljust(8, bytes(1)), "little"), "016x")[:10]
+            else:
+                git = ""
+            self.version = {"flight_sw_version": v, "major": v >> 24, "minor": (v >> 16) & 0xFF,
+                            "patch": (v >> 8) & 0xFF, "type": _FW_TYPES.get(kind, str(kind)), "git": git,
+                            "uid": int(m.uid), "capabilities": int(m.capabilities)}
+            return True
+
+        for cmd, p1 in ((_MAV_CMD_REQUEST_MESSAGE, float(_MSG_ID_AUTOPILOT_VERSION)),
+                        (_MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1.0)):
+            self.link.send(self.link.mav.command_long_encode(tgt[0], tgt[1], cmd, 0, p1, 0, 0, 0, 0, 0, 0))
+            if self._pump(wait, on):
+                break
+        return self.version
+
+    @property
+    def vehicle_text(self) -> str:
+        """Who answered: ``"system 1, component 1 (PX4 autopilot, QUADROTOR, firmware 1.14.0 release, git
+        02e73e3b1a)"``; ``"firmware unknown (no AUTOPILOT_VERSION)"`` when it did not say."""
+        if self.target_system is None:
+            return "no vehicle"
+        def name(enum: str, v: int | None, prefix: str) -> str:
+            e = mavlink2.enums.get(enum, {}).get(v)
+            return e.name[len(prefix):] if e is not None and e.name.startswith(prefix) else str(v)
+
+        ap = name("MAV_AUTOPILOT", self.autopilot, "MAV_AUTOPILOT_")
+        parts = [f"{ap} autopilot", name("MAV_TYPE", self.mav_type, "MAV_TYPE_")]
+        v = self.version
+        if v is None:
+            parts.append("firmware unknown (no AUTOPILOT_VERSION)")
+        else:
+            parts.append(f"firmware {v['major']}.{v['minor']}.{v['patch']} {v['type']}"
+                         + (f", git {v['git']}" if v["git"] else ""))
+        text = f"system {self.target_system}, component {self.target_component} ({', '.join(parts)})"
+        if self.others:
+            text += "; also heard on this link: " + ", ".join(
+                f"system {s} component {c} ({name('MAV_AUTOPILOT', a, 'MAV_AUTOPILOT_')})"
+                for (s, c), a in sorted(self.others.items()))
+        return text
 
     def _require_connected(self) -> None:
         if self.target_system is None:

@@ -536,3 +536,62 @@ def test_yaw_step_flight_with_pushed_gains(tmp_path, gains):
     assert abs(ov["pushed"] - ov["default"]) > 1.0
     assert abs(mx["pushed"] - mx["default"]) > 1.5
     assert d_boot < 0.2 * d_def  # measured: 3e-6 against 1.2e-2 rad
+
+
+# ------------------------------------------------------------------ the vehicle that answered
+MOCK_VEHICLE = ("system 1, component 1 (PX4 autopilot, QUADROTOR, firmware 1.14.0 release, git mockfcu)")
+
+
+def test_reports_and_errors_name_the_vehicle_that_answered(capsys, mock, tmp_path):
+    """system id, component, autopilot and type (HEARTBEAT), firmware version and git hash
+    (AUTOPILOT_VERSION: the mock sends PX4 1.14.0 release and the custom version 'mockfcu')."""
+    with ParamClient(gcs_url(mock)) as c:
+        c.connect(5.0)
+        assert (c.target_system, c.target_component, c.autopilot, c.mav_type) == (1, 1, 12, 2)
+        assert c.version["major"] == 1 and c.version["minor"] == 14 and c.version["type"] == "release"
+        assert c.version["uid"] == 0x4D4F434B00000001
+        assert c.vehicle_text == MOCK_VEHICLE
+    f = tmp_path / "p.toml"
+    f.write_text("[px4]\nMC_ROLLRATE_P = 0.0577\n")
+    rc, out, err = cli(capsys, "params", "push", f, "--url", gcs_url(mock), "--dry-run")
+    assert rc == 0, err
+    assert out.splitlines()[-1] == f"dry run: 1 parameters read from {MOCK_VEHICLE}, none changed"
+    rc, out, err = cli(capsys, "params", "push", f, "--url", gcs_url(mock))
+    assert rc == 0, err
+    assert out.splitlines()[-1] == f"1 parameters set on {MOCK_VEHICLE}, each read back equal"
+    # an unknown name: the error says which vehicle does not know it
+    f.write_text("[px4]\nXX_NOPE = 1.0\n")
+    rc, out, err = cli(capsys, "params", "push", f, "--url", gcs_url(mock))
+    assert rc == 2 and err.count("\n") == 1
+    assert "XX_NOPE" in err and err.rstrip().endswith(f"nothing was changed; vehicle {MOCK_VEHICLE}")
+    # pull: the count line and the QGC file's header name it
+    out_file = tmp_path / "pulled.params"
+    rc, out, err = cli(capsys, "params", "pull", "--url", gcs_url(mock), "--names", "MC_ROLLRATE_P",
+                       "--out", out_file)
+    assert rc == 0, err
+    assert out.splitlines()[0] == f"1 parameters from {MOCK_VEHICLE}"
+    assert f"# Version: pulled by offboard params pull from {MOCK_VEHICLE}" in out_file.read_text()
+    rc, out, err = cli(capsys, "params", "pull", "--url", gcs_url(mock), "--names", "MC_ROLLRATE_P")
+    assert rc == 0 and err.strip() == f"1 parameters from {MOCK_VEHICLE}"
+
+
+def test_a_second_vehicle_on_the_link_is_named(capsys, tmp_path):
+    """Two vehicles whose GCS links send to the same port (the README's case: a URL that reached
+    another vehicle of the machine): the one that answered is named, and the other is listed."""
+    port = free_udp_port()
+    a = start_mock("--sysid", "7", gcs_port=port)
+    b = start_mock("--sysid", "8", gcs_port=port)
+    try:
+        f = tmp_path / "p.toml"
+        f.write_text("[px4]\nMC_ROLLRATE_P = 0.0577\n")
+        rc, out, err = cli(capsys, "params", "push", f, "--url", f"udpin://127.0.0.1:{port}", "--dry-run")
+        assert rc == 0, err
+        last = out.splitlines()[-1]
+        m = __import__("re").search(r"read from system (\d), component 1 \(PX4 autopilot, QUADROTOR, firmware "
+                                    r"1\.14\.0 release, git mockfcu\); also heard on this link: system (\d) "
+                                    r"component 1 \(PX4\), none changed$", last)
+        assert m, last
+        assert {m.group(1), m.group(2)} == {"7", "8"}
+    finally:
+        a.stop()
+        b.stop()

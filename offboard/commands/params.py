@@ -13,6 +13,13 @@ anything changes), then each value is set with the vehicle's own type and read b
 ``--force``. ``pull`` downloads the list (or the given names) and writes a QGC ``.params`` file
 (``--out``) or prints it as a table.
 
+Every report and every error after the connection names the vehicle that answered: its system
+and component id, its autopilot and type (HEARTBEAT), its firmware version and git hash
+(AUTOPILOT_VERSION, asked for with MAV_CMD_REQUEST_MESSAGE), and any other autopilot heard on
+the link (a ``udpout`` URL reaches whichever vehicle listens on that port: the README's
+``udpout://127.0.0.1:18570`` reached another vehicle of the machine, refused as armed, and the
+error did not say which).
+
 URLs: ``udpin://0.0.0.0:14540`` (listen: the PX4 SITL / mock offboard-API link),
 ``udpout://127.0.0.1:18570`` (send to the SITL / mock GCS link, as QGC), ``serial:///dev/ttyACM0:57600``.
 Exit codes: 0 done (and verified); 2 an error (one line on stderr).
@@ -111,22 +118,25 @@ def _push(args) -> int:
     except ParamsError as exc:
         raise CommandError(str(exc)) from None
     with _client(args) as c:
+        who = c.vehicle_text
         if c.armed and args.force and not args.dry_run:
-            print("offboard params: warning: the vehicle is armed; pushing anyway (--force)", file=sys.stderr)
+            print(f"offboard params: warning: the vehicle is armed; pushing anyway (--force); vehicle {who}",
+                  file=sys.stderr)
         try:
             rows = c.push(values, force=args.force, dry_run=args.dry_run, types=types)
         except (VehicleArmed, UnknownParameter) as exc:
-            raise CommandError(f"{exc}; nothing was changed") from None
+            raise CommandError(f"{exc}; nothing was changed; vehicle {c.vehicle_text}") from None
         except ParamsError as exc:
-            raise CommandError(str(exc)) from None
+            raise CommandError(f"{exc}; vehicle {c.vehicle_text}") from None
+        who = c.vehicle_text
     print(format_push_table(rows))
     if args.dry_run:
-        print(f"dry run: {len(rows)} parameters read, none changed")
+        print(f"dry run: {len(rows)} parameters read from {who}, none changed")
         return 0
     bad = [r.name for r in rows if not r.ok]
     if bad:
-        raise CommandError(f"read-back differs from the value sent for {', '.join(bad)}")
-    print(f"{len(rows)} parameters set on system {c.target_system}, each read back equal")
+        raise CommandError(f"read-back differs from the value sent for {', '.join(bad)}; vehicle {who}")
+    print(f"{len(rows)} parameters set on {who}, each read back equal")
     return 0
 
 
@@ -147,24 +157,27 @@ def _pull(args) -> int:
                 if args.prefix:
                     params = {n: p for n, p in params.items() if n.startswith(args.prefix)}
                     if not params:
-                        raise CommandError(f"no parameter starts with {args.prefix!r}")
+                        raise CommandError(f"no parameter starts with {args.prefix!r}; vehicle {c.vehicle_text}")
         except ParamsError as exc:
-            raise CommandError(str(exc)) from None
+            raise CommandError(f"{exc}; vehicle {c.vehicle_text}") from None
         sysid, compid = c.target_system, c.target_component
+        who = c.vehicle_text
     if args.out:
         out = Path(args.out)
         try:
             out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(format_qgc_params(params.values(), sysid, compid))
+            out.write_text(format_qgc_params(params.values(), sysid, compid,
+                                             header=f"pulled by offboard params pull from {who}"))
         except OSError as exc:
             raise CommandError(f"cannot write {out}: {exc.strerror or exc}") from None
-        print(f"{len(params)} parameters from system {sysid}")
+        print(f"{len(params)} parameters from {who}")
         print(f"wrote {out}")
         return 0
     w = max([4] + [len(n) for n in params])
     print(f"{'name':<{w}}  {'value':>15}  type")
     for p in params.values():
         print(f"{p.name:<{w}}  {_num(p.value, p.mav_type):>15}  {p.type_name}")
+    print(f"{len(params)} parameters from {who}", file=sys.stderr)
     return 0
 
 
