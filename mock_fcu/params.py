@@ -26,8 +26,10 @@ Parameter list (sorted by name, as PX4's ``param_for_used_index`` walks them):
   ``MPC_LAND_SPEED``, ``MPC_LAND_ALT1``, ``MPC_LAND_ALT2``, ``MPC_Z_V_AUTO_DN``,
   ``MPC_TKO_SPEED``, ``MPC_XY_CRUISE``, ``MPC_ACC_HOR``, ``MPC_ACC_UP_MAX``,
   ``MPC_ACC_DOWN_MAX``, ``MIS_TAKEOFF_ALT``; ``MPC_XY_VEL_MAX``, ``MPC_Z_VEL_MAX_UP``,
-  ``MPC_Z_VEL_MAX_DN`` (PX4's velocity setpoint limits, applied to OFFBOARD position and
-  velocity setpoints).
+  ``MPC_Z_VEL_MAX_DN`` (PX4's velocity setpoint limits); OFFBOARD position / velocity /
+  acceleration setpoints fly PX4's ``PositionControl`` itself with these and
+  ``MPC_XY_VEL_D_ACC``, ``MPC_Z_VEL_D_ACC``, ``MPC_THR_XY_MARG``, ``MPC_VELD_LP``
+  (``mock_fcu.px4_autopilot.PX4PositionControl``).
 * commander: ``COM_OF_LOSS_T`` (s), ``COM_OBL_RC_ACT`` (0 Position, 1 Altitude,
   2 Stabilized, 3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm, as PX4's
   ``offboard_loss_failsafe_mode``), ``COM_DISARM_LAND`` (s), ``COM_DISARM_PRFLT`` (s).
@@ -275,6 +277,12 @@ def default_param_defs(airframe=None, *, saturation: float | None = None,
         _F("MPC_XY_VEL_MAX", 12.0, "horizontal velocity setpoint limit (offboard position / velocity), m/s"),
         _F("MPC_Z_VEL_MAX_UP", 3.0, "climb velocity setpoint limit (offboard position / velocity), m/s"),
         _F("MPC_Z_VEL_MAX_DN", 1.5, "descent velocity setpoint limit (offboard position / velocity), m/s"),
+        # PX4 multicopter_position_control_gain_params.c / _params.c defaults (main 02e73e3b);
+        # the offboard position / velocity loop (mock_fcu.px4_autopilot.PX4PositionControl)
+        _F("MPC_XY_VEL_D_ACC", 0.2, "horizontal velocity D gain (on the filtered acceleration), m/s^2 per m/s^2"),
+        _F("MPC_Z_VEL_D_ACC", 0.0, "vertical velocity D gain (on the filtered acceleration), m/s^2 per m/s^2"),
+        _F("MPC_THR_XY_MARG", 0.3, "horizontal thrust kept when the vertical thrust saturates, 0..0.5"),
+        _F("MPC_VELD_LP", 5.0, "low-pass cutoff of the velocity derivative (D term), Hz"),
         _F("MPC_ACC_HOR", 3.0, "horizontal acceleration limit of the automatic modes, m/s^2"),
         _F("MPC_ACC_UP_MAX", 4.0, "upward acceleration limit, m/s^2"),
         _F("MPC_ACC_DOWN_MAX", 3.0, "downward acceleration limit, m/s^2"),

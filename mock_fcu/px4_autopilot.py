@@ -19,7 +19,10 @@ the normalized torque bypasses the rate controller. Disarmed, the rotors get zer
 
 Every ``control_div`` physics steps (250 Hz by default) a control cycle runs PX4's outer
 layers: the commander (:class:`mock_fcu.vehicle_fsm.Commander`), the land detector
-(:class:`LandDetector`, after ``MulticopterLandDetector``), and, in the modes PX4 flies
+(:class:`LandDetector`, after ``MulticopterLandDetector``), in OFFBOARD with position /
+velocity / acceleration setpoints PX4's ``PositionControl`` (:class:`PX4PositionControl`:
+velocity limits, velocity PID, tilt and thrust limits, anti-windup; no trajectory generator,
+as in PX4 main), and, in the modes PX4 flies
 itself (Hold, Land, Takeoff, Return, Position, Altitude, Descend, Stabilized, ...), a position
 controller (``offboard.control.position.PositionController`` with PX4's cascaded gains folded
 into one PID, :func:`px4_position_gains`), PX4's thrust-to-attitude rule
@@ -49,6 +52,7 @@ from .vehicle_fsm import Commander, MavResult, NavState
 __all__ = [
     "px4_attitude_control",
     "px4_position_gains",
+    "PX4PositionControl",
     "RateController",
     "alpha_filter_coefficient",
     "LandDetector",
@@ -220,7 +224,9 @@ def px4_position_gains(params) -> tuple[list[float], list[float], list[float]]:
     ``a = a_d + (P_vel P_pos + I_vel) e_p + P_vel e_v + I_vel P_pos int(e_p)`` exactly, i.e. the
     PID of ``PositionController`` with ``kp = P_vel P_pos + I_vel``, ``kd = P_vel``,
     ``ki = I_vel P_pos`` (``MPC_XY_P``, ``MPC_XY_VEL_P_ACC``, ``MPC_XY_VEL_I_ACC`` horizontally,
-    the ``MPC_Z_*`` vertically). PX4's velocity and acceleration limits are not modelled.
+    the ``MPC_Z_*`` vertically), for the automatic modes (whose reference, :class:`_Reference`,
+    carries the speed and acceleration limits). OFFBOARD position / velocity / acceleration
+    setpoints fly PX4's cascade itself, :class:`PX4PositionControl`.
     """
     xp, xv, xi = float(params["MPC_XY_P"]), float(params["MPC_XY_VEL_P_ACC"]), float(params["MPC_XY_VEL_I_ACC"])
     zp, zv, zi = float(params["MPC_Z_P"]), float(params["MPC_Z_VEL_P_ACC"]), float(params["MPC_Z_VEL_I_ACC"])
@@ -228,6 +234,188 @@ def px4_position_gains(params) -> tuple[list[float], list[float], list[float]]:
     kd = [xv, xv, zv]
     ki = [xi * xp, xi * xp, zi * zp]
     return kp, kd, ki
+
+
+def _add_if_not_nan(sp: float, add: float) -> float:
+    """PX4 ``ControlMath::addIfNotNan``: ``sp + add`` if both are finite, ``add`` if ``sp`` is
+    not, else ``sp``."""
+    if math.isfinite(sp):
+        return sp + add if math.isfinite(add) else sp
+    return add
+
+
+def _constrain_xy(v0x: float, v0y: float, v1x: float, v1y: float, vmax: float) -> tuple[float, float]:
+    """PX4 ``ControlMath::constrainXY``: ``v0 + v1`` limited to the norm ``vmax``, keeping as
+    much of ``v0`` (the position term) as fits and filling up along ``v1`` (the feedforward)."""
+    sx, sy = v0x + v1x, v0y + v1y
+    if math.hypot(sx, sy) <= vmax:
+        return sx, sy
+    n0 = math.hypot(v0x, v0y)
+    if n0 >= vmax:
+        return v0x / n0 * vmax, v0y / n0 * vmax
+    if math.hypot(v1x - v0x, v1y - v0y) < 0.001:
+        return (v0x / n0 * vmax, v0y / n0 * vmax) if n0 > 0.0 else (0.0, 0.0)
+    n1 = math.hypot(v1x, v1y)
+    if n0 < 0.001:
+        return (v1x / n1 * vmax, v1y / n1 * vmax) if n1 > 0.0 else (math.nan, math.nan)
+    ux, uy = v1x / n1, v1y / n1
+    m = ux * v0x + uy * v0y
+    c = v0x * v0x + v0y * v0y - vmax * vmax
+    k = -m + math.sqrt(m * m - c)
+    return v0x + ux * k, v0y + uy * k
+
+
+class PX4PositionControl:
+    """PX4's ``PositionControl`` (``src/modules/mc_pos_control/PositionControl/PositionControl.cpp``,
+    main 02e73e3b), as ``MulticopterPositionControl`` runs it in OFFBOARD: plain floats, NED.
+
+    In PX4 main an offboard ``SET_POSITION_TARGET_LOCAL_NED`` goes to ``trajectory_setpoint``
+    as it is (``mavlink_receiver.cpp``); no trajectory generator, no jerk or acceleration
+    limit comes between (``GotoControl`` smooths only ``goto_setpoint``). Per cycle:
+
+    1. position P: ``v_sp = K_p (p_sp - p) + v_ff`` (a NaN position or feedforward adds
+       nothing); horizontally limited to ``MPC_XY_VEL_MAX`` keeping the position term first
+       (``constrainXY``), vertically to ``[-MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN]``;
+    2. velocity PID: ``a_sp = a_ff + P_v (v_sp - v) + I - D_v v_dot`` (``v_dot`` the velocity
+       derivative low-passed at ``MPC_VELD_LP``), the vertical integral clamped to +-g;
+    3. acceleration to thrust (``MPC_ACC_DECOUPLE`` 1, PX4's default): ``body_z`` from
+       ``(-a_x, -a_y, g)``, tilt limited to ``MPC_TILTMAX_AIR``; vertical thrust
+       ``a_z Th / g - Th`` (``Th`` the hover thrust), projected on ``body_z``, at least
+       ``MPC_THR_MIN``;
+    4. saturation: vertical first, keeping ``MPC_THR_XY_MARG`` horizontally, the whole at most
+       ``MPC_THR_MAX``; vertical integrator frozen when the thrust saturates against the
+       error, horizontal tracking anti-windup ``e_v -= 2 / P_v (a_sp - a_produced)``;
+    5. ``I += I_v e_v dt``.
+
+    Thrust is normalized (1 = all rotors at T_max), NED: ``thr`` points up (negative z) in
+    hover. ``Th`` is the true hover thrust (PX4's hover thrust estimator, ``MPC_USE_HTE``,
+    converges to it; the mock's estimate is perfect).
+    """
+
+    G = 9.80665  # CONSTANTS_ONE_G, m/s^2
+
+    def __init__(self):
+        self.kp = (0.95, 0.95, 1.0)
+        self.vp = (1.8, 1.8, 4.0)
+        self.vi = (0.4, 0.4, 2.0)
+        self.vd = (0.2, 0.2, 0.0)
+        self.lim_xy, self.lim_up, self.lim_dn = 12.0, 3.0, 1.5
+        self.thr_min, self.thr_max, self.margin = 0.12, 1.0, 0.3
+        self.tilt = math.radians(45.0)
+        self.hover = 0.5
+        self.veld_alpha = 1.0
+        self.reset()
+
+    def configure(self, params, hover: float, dt: float) -> None:
+        """Gains and limits from the ``MPC_*`` parameters (as ``parameters_update``), the hover
+        thrust (normalized) and the control period ``dt`` (s) for the derivative filter."""
+        P = params
+        xy, z = float(P["MPC_XY_P"]), float(P["MPC_Z_P"])
+        self.kp = (xy, xy, z)
+        self.vp = (float(P["MPC_XY_VEL_P_ACC"]),) * 2 + (float(P["MPC_Z_VEL_P_ACC"]),)
+        self.vi = (float(P["MPC_XY_VEL_I_ACC"]),) * 2 + (float(P["MPC_Z_VEL_I_ACC"]),)
+        self.vd = (float(P["MPC_XY_VEL_D_ACC"]),) * 2 + (float(P["MPC_Z_VEL_D_ACC"]),)
+        self.lim_xy = max(float(P["MPC_XY_VEL_MAX"]), 0.0)
+        self.lim_up = max(float(P["MPC_Z_VEL_MAX_UP"]), 0.0)
+        self.lim_dn = max(float(P["MPC_Z_VEL_MAX_DN"]), 0.0)
+        self.thr_min = max(float(P["MPC_THR_MIN"]), 10e-4)  # setThrustLimits
+        self.thr_max = min(max(float(P["MPC_THR_MAX"]), self.thr_min), 1.0)
+        self.margin = min(max(float(P["MPC_THR_XY_MARG"]), 0.0), 0.5)
+        self.tilt = math.radians(min(max(float(P["MPC_TILTMAX_AIR"]), 0.0), 89.0))
+        self.hover = min(max(float(hover), 0.05), 0.95)
+        self.veld_alpha = 1.0 - alpha_filter_coefficient(dt, float(P["MPC_VELD_LP"])) \
+            if float(P["MPC_VELD_LP"]) > 0.0 else 0.0  # weight of the previous filter state
+
+    def reset(self) -> None:
+        """``resetIntegral`` and the derivative filter (OFFBOARD entered, on the ground)."""
+        self.vel_int = [0.0, 0.0, 0.0]
+        self._v_prev = None
+        self.vel_dot = [0.0, 0.0, 0.0]
+        self.vel_sp = [0.0, 0.0, 0.0]
+        self.acc_sp = [0.0, 0.0, 0.0]
+        self.thr = [0.0, 0.0, -self.hover]
+
+    def update(self, p, v, p_sp, v_sp, a_sp, dt: float) -> list[float]:
+        """One cycle; NaN entries of the setpoints are "not given" as in ``trajectory_setpoint``.
+
+        Parameters
+        ----------
+        p, v : sequence of 3 float
+            Position (m) and velocity (m/s), NED.
+        p_sp, v_sp, a_sp : sequence of 3 float
+            Position (m), velocity feedforward (m/s), acceleration feedforward (m/s^2), NED.
+        dt : float
+            Control period, s.
+
+        Returns
+        -------
+        list of 3 float
+            Normalized thrust vector, NED.
+        """
+        G = self.G
+        v = [float(v[0]), float(v[1]), float(v[2])]
+        # MulticopterPositionControl::set_vehicle_states: d/dt of the velocity, low-passed
+        vp = self._v_prev
+        vd = self.vel_dot
+        if vp is not None and dt > 0.0:
+            a = self.veld_alpha
+            for i in range(3):
+                vd[i] = a * vd[i] + (1.0 - a) * (v[i] - vp[i]) / dt
+        self._v_prev = v
+        # _positionControl
+        kp = self.kp
+        vpos = [(float(p_sp[i]) - float(p[i])) * kp[i] for i in range(3)]
+        vs = [_add_if_not_nan(float(v_sp[i]), vpos[i]) for i in range(3)]
+        vpos = [x if math.isfinite(x) else 0.0 for x in vpos]
+        vs[0], vs[1] = _constrain_xy(vpos[0], vpos[1], vs[0] - vpos[0], vs[1] - vpos[1], self.lim_xy)
+        z = vs[2]
+        vs[2] = -self.lim_up if z < -self.lim_up else (self.lim_dn if z > self.lim_dn else z)
+        # _velocityControl
+        vi = self.vel_int
+        vi[2] = min(max(vi[2], -G), G)
+        ve = [vs[i] - v[i] for i in range(3)]
+        gp, gi, gd = self.vp, self.vi, self.vd
+        acc = [_add_if_not_nan(float(a_sp[i]), ve[i] * gp[i] + vi[i] - vd[i] * gd[i]) for i in range(3)]
+        # _accelerationControl (decoupled: z specific force -g)
+        bx, by, bz = -acc[0], -acc[1], G
+        n = math.sqrt(bx * bx + by * by + bz * bz)
+        bx, by, bz = bx / n, by / n, bz / n
+        ang = min(math.acos(min(max(bz, -1.0), 1.0)), self.tilt)  # ControlMath::limitTilt
+        rx, ry = bx, by
+        rn = math.hypot(rx, ry)
+        if rn * rn < _FLT_EPSILON:
+            rx, ry, rn = 1.0, 0.0, 1.0
+        s = math.sin(ang)
+        bx, by, bz = s * rx / rn, s * ry / rn, math.cos(ang)
+        th = self.hover
+        thr_z_ned = acc[2] * (th / G) - th
+        coll = min(thr_z_ned / bz, -self.thr_min)
+        thr = [bx * coll, by * coll, bz * coll]
+        # vertical anti-windup
+        if (thr[2] >= -self.thr_min and ve[2] >= 0.0) or (thr[2] <= -self.thr_max and ve[2] <= 0.0):
+            ve[2] = 0.0
+        # saturation: vertical first, horizontal margin
+        nxy = math.hypot(thr[0], thr[1])
+        tmax2 = self.thr_max * self.thr_max
+        alloc = min(nxy, self.margin)
+        thr[2] = max(thr[2], -math.sqrt(max(tmax2 - alloc * alloc, 0.0)))
+        rem = tmax2 - thr[2] * thr[2]
+        txy = math.sqrt(rem) if rem > 0.0 else 0.0
+        if nxy > txy:
+            thr[0], thr[1] = thr[0] / nxy * txy, thr[1] / nxy * txy
+        # horizontal tracking anti-windup (Rundqwist 1990)
+        k = G / th
+        ax, ay = thr[0] * k, thr[1] * k
+        if acc[0] * acc[0] + acc[1] * acc[1] > ax * ax + ay * ay:
+            arw = 2.0 / gp[0]
+            ve[0] -= arw * (acc[0] - ax)
+            ve[1] -= arw * (acc[1] - ay)
+        for i in range(3):
+            e = ve[i]
+            if math.isfinite(e):
+                vi[i] += e * gi[i] * dt
+        self.vel_sp, self.acc_sp, self.thr = vs, acc, thr
+        return thr
 
 
 # ----------------------------------------------------------------------------------------
@@ -731,10 +919,12 @@ class SimulatedPX4:
         self._ob_yawrate = math.nan
         self._ob_controls = None
         self._ob_pos = None
-        self._ob_vint = [0.0, 0.0, 0.0]  # int(v_sp - v) of velocity-only offboard axes, m
         self._yaw_hold = 0.0
         self._takeoff_target = None
         self._takeoff_climb = True
+        self._pos_idle = True  # the position controller idles on the ground (PX4 not taken off)
+        #: time of the last arming, us on the boot clock (0: never armed), FLIGHT_INFORMATION
+        self.armed_time_us = 0
         # Return: phase, return altitude (NED z), home (x, y, z), cached parameters
         self._rtl_phase = RTL_IDLE
         self._rtl_z = 0.0
@@ -760,10 +950,11 @@ class SimulatedPX4:
         self.pos_ctl = PositionController(af.mass, kp=kp, kd=kd, ki=ki, tilt_max=tilt,
                                           thrust_max=tmax, g=af.g,
                                           thrust_min=min(tmin, 0.99 * tmax))
-        # velocity-only offboard axes: PX4's I_vel int(v_sp - v) through the folded PID's
-        # position term, kp e_p = I_vel E with E = int(v_sp - v) (cached per parameter change)
-        vi = (float(P["MPC_XY_VEL_I_ACC"]), float(P["MPC_XY_VEL_I_ACC"]), float(P["MPC_Z_VEL_I_ACC"]))
-        self._vel_i_gain = tuple(vi[i] / kp[i] if kp[i] > 1e-9 else 0.0 for i in range(3))
+        # OFFBOARD position / velocity / acceleration: PX4's PositionControl itself, with the
+        # true hover thrust (what PX4's hover thrust estimator converges to)
+        if not hasattr(self, "_pxc"):
+            self._pxc = PX4PositionControl()
+        self._pxc.configure(P, af.mass * af.g / (4.0 * self._T_max), self.dt_control)
 
     def _set_speeds(self) -> None:
         P, ref = self.params, self._ref
@@ -921,6 +1112,7 @@ class SimulatedPX4:
     def _handle_events(self) -> None:
         for ev in self.commander.pop_events():
             if ev.kind == "armed":
+                self.armed_time_us = self.time_usec  # PX4 vehicle_status.armed_time (boot clock)
                 st = self.mr.state
                 self.home = tuple(float(x) for x in st.p)
                 self.home_yaw = so3.rot_to_euler(st.R)[2]
@@ -983,7 +1175,7 @@ class SimulatedPX4:
         if nav == NavState.OFFBOARD:
             self._ob_kind = None  # hold the previous outputs until the first setpoint in OFFBOARD
             self._ob_pos = None
-            self._ob_vint = [0.0, 0.0, 0.0]
+            self._pxc.reset()
             return
         self._torque_direct = None
         if old is None or old not in _POSITION_MODES:
@@ -1139,75 +1331,23 @@ class SimulatedPX4:
         if kind == "attitude":
             q_d, thrust, yr = self._ob_q, self._ob_thrust, self._ob_yawrate
         else:
+            # PX4 main: the setpoint goes to PositionControl as it is (PX4PositionControl)
             p_sp, v_sp, a_sp, yaw, yaw_rate = self._ob_pos
-            ref = self._ref
             dtc = self.dt_control
             nan3 = (math.nan, math.nan, math.nan)
-            ps, vs, as_ = p_sp or nan3, v_sp or nan3, a_sp or nan3
-            v_ff = [x if math.isfinite(x) else 0.0 for x in vs]
-            a_ff = [x if math.isfinite(x) else 0.0 for x in as_]
-            vint, vig = self._ob_vint, self._vel_i_gain
-            # per axis: the position if given; else the velocity alone, as PX4's
-            # PositionControl::_positionControl (a NaN position adds no position term:
-            # v_sp = v_ff), i.e. the reference is the vehicle's own position and the folded
-            # PID is PX4's P_vel (v_sp - v) + I_vel int(v_sp - v) (the integral in
-            # _ob_vint, reset when OFFBOARD starts, offsets the reference); else the
-            # acceleration alone (no position / velocity feedback on that axis)
-            for i in range(3):
-                if math.isfinite(ps[i]):
-                    ref.p[i] = ps[i]
-                elif math.isfinite(vs[i]):
-                    vint[i] += (v_ff[i] - float(st.v[i])) * dtc
-                    ref.p[i] = float(st.p[i]) + vig[i] * vint[i]
-                else:
-                    ref.p[i] = float(st.p[i])
-                    v_ff[i] = float(st.v[i])
-            self._limit_velocity(ref.p, v_ff, st)
+            thr = self._pxc.update(st.p, st.v, p_sp or nan3, v_sp or nan3, a_sp or nan3, dtc)
             if math.isfinite(yaw):
                 self._yaw_hold = math.remainder(yaw, 2.0 * math.pi)
             elif math.isfinite(yaw_rate):
                 self._yaw_hold = math.remainder(self._yaw_hold + yaw_rate * dtc, 2.0 * math.pi)
-            if p_sp is None and v_sp is None:
-                f = self.pos_ctl.mass * (np.array(a_ff) - np.array((0.0, 0.0, self.pos_ctl.g)))
-            else:
-                f = self.pos_ctl.update(st.p, st.v, ref.p, v_ff, a_ff, dtc)
-            R_d, T_c = desired_attitude_px4(f, self._yaw_hold)
+            k = 4.0 * self._T_max
+            R_d, T_c = desired_attitude_px4((thr[0] * k, thr[1] * k, thr[2] * k), self._yaw_hold)
             q_d, yr = tuple(so3.rot_to_quat(R_d)), math.nan
-            thrust = min(max(T_c / (4.0 * self._T_max), 0.0), 1.0)
+            thrust = min(max(T_c / k, 0.0), 1.0)
         self._q_sp = q_d
         self._rate_sp = self._attitude(q, q_d, yr)
         self._thrust_sp = thrust
         self._torque_direct = None
-
-    def _limit_velocity(self, p_ref: list, v_ff: list, st) -> None:
-        """PX4's velocity limits on an offboard position / velocity setpoint, in place.
-
-        PX4 (``PositionControl::_positionControl``): ``v_sp = MPC_XY_P (p_d - p) + v_ff``
-        (``MPC_Z_P`` vertically), then the horizontal part is limited to ``MPC_XY_VEL_MAX``
-        (by its norm) and the vertical to ``[-MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN]``. The mock's
-        controller folds the cascade into one PID (``kp e_p + kd (v_d - v) + a_i``, with
-        ``kd = P_vel``), so on an axis group whose limit acts the reference becomes the
-        vehicle's position with the limited ``v_sp`` as the velocity: the PID then gives
-        PX4's ``P_vel (v_sp - v)`` with the position integrator held (e_p = 0). A position
-        3e38 m away is flown at the speed limit, not with the thrust limit.
-        """
-        P = self.params
-        kxy, kz = max(float(P["MPC_XY_P"]), 1e-6), max(float(P["MPC_Z_P"]), 1e-6)
-        vxy_max = max(float(P["MPC_XY_VEL_MAX"]), 0.0)
-        vup, vdn = max(float(P["MPC_Z_VEL_MAX_UP"]), 0.0), max(float(P["MPC_Z_VEL_MAX_DN"]), 0.0)
-        px, py, pz = float(st.p[0]), float(st.p[1]), float(st.p[2])
-        vx = kxy * (p_ref[0] - px) + v_ff[0]
-        vy = kxy * (p_ref[1] - py) + v_ff[1]
-        vz = kz * (p_ref[2] - pz) + v_ff[2]
-        n = math.hypot(vx, vy)
-        if n > vxy_max:
-            s = vxy_max / n
-            p_ref[0], p_ref[1] = px, py
-            v_ff[0], v_ff[1] = vx * s, vy * s
-        lim = min(max(vz, -vup), vdn)
-        if lim != vz:
-            p_ref[2] = pz
-            v_ff[2] = lim
 
     def _attitude(self, q, q_d, yawspeed=math.nan):
         P = self.params
@@ -1242,7 +1382,8 @@ class SimulatedPX4:
             return
         ref = self._ref
         want_takeoff = nav == NavState.AUTO_TAKEOFF and self._takeoff_climb
-        if (landed or maybe) and not want_takeoff:
+        self._pos_idle = bool((landed or maybe) and not want_takeoff)
+        if self._pos_idle:
             # PX4 idles on the ground (and sets zero thrust when maybe_landed)
             ref.reset(st.p)
             self.pos_ctl.reset()
@@ -1281,6 +1422,34 @@ class SimulatedPX4:
         self._q_sp = tuple(so3.rot_to_quat(R_d))
         self._rate_sp = self._attitude(q, self._q_sp)
         self._thrust_sp = T_c / (4.0 * self._T_max)
+
+    def position_target(self):
+        """What PX4 publishes as ``vehicle_local_position_setpoint`` (POSITION_TARGET_LOCAL_NED):
+        ``(p, v, a, yaw, yawspeed)`` NED (m, m/s, m/s^2, rad, rad/s; NaN = not set), or None
+        when no position controller runs (manual modes, OFFBOARD rates / attitude).
+
+        OFFBOARD position / velocity / acceleration: ``PositionControl::getLocalPositionSetpoint``
+        (the position given, the velocity after the position loop and its limits, the
+        acceleration after the velocity loop). The automatic modes: the reference the
+        controller follows. Disarmed or idle on the ground: PX4's "not taken off" setpoint,
+        no position and velocity, an acceleration of 100 m/s^2 down (seen on PX4 SITL:
+        type_mask 63, afz 100).
+        """
+        nav = self.commander.nav_state
+        yaw = self._yaw_hold
+        if nav == NavState.OFFBOARD:
+            if self._ob_kind not in ("position", "velocity", "acceleration") or self._ob_pos is None:
+                return None
+            pc = self._pxc
+            p = self._ob_pos[0] or (math.nan, math.nan, math.nan)
+            return tuple(p), tuple(pc.vel_sp), tuple(pc.acc_sp), yaw, 0.0
+        if nav not in _POSITION_MODES:
+            return None
+        if not self.commander.armed or self._pos_idle:
+            nan3 = (math.nan, math.nan, math.nan)
+            return nan3, nan3, (0.0, 0.0, 100.0), yaw, 0.0
+        ref = self._ref
+        return tuple(ref.p), tuple(ref.v), tuple(ref.acc), yaw, 0.0
 
     # ------------------------------------------------------------------ physics step
     def step(self) -> None:

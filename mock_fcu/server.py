@@ -89,6 +89,7 @@ from offboard.vehicles.airframe import Airframe, load_airframe
 
 from .params import (MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, MAV_PARAM_TYPE_UINT32, ParamError,
                      ParamStore, default_param_defs)
+from .ports import bind_error_text
 from .px4_autopilot import GeoReference, SimulatedPX4
 from .signing import SigningPolicy
 from .vehicle_fsm import MavResult
@@ -197,6 +198,22 @@ STREAMS: dict[int, StreamSpec] = {
     mavlink.MAVLINK_MSG_ID_PING: StreamSpec("PING", 1.0, 0.1),
     mavlink.MAVLINK_MSG_ID_TIMESYNC: StreamSpec("TIMESYNC", 10.0, 0.0),
     mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: StreamSpec("SYSTEM_TIME", 1.0, 0.0),
+    # Seen on genuine PX4 SITL SIH's onboard link, no RC (instance 3, 10 s, vehicle time):
+    # ESTIMATOR_STATUS 1.0, VIBRATION 0.5, POSITION_TARGET_LOCAL_NED 10, SCALED_PRESSURE 1.0,
+    # DISTANCE_SENSOR 10 (SIH's downward range finder), MISSION_CURRENT 1.0 (the mission
+    # manager's, every link), no RC_CHANNELS (PX4 streams it only with an RC: a
+    # SET_MESSAGE_INTERVAL is ACCEPTED and nothing comes), SCALED_IMU only when asked
+    # (ACCEPTED, then delivered), RAW_IMU not a PX4 stream (FAILED). FLIGHT_INFORMATION only
+    # on request. Normal-link rates from PX4's configure_streams_to_default "normal".
+    mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS: StreamSpec("ESTIMATOR_STATUS", 1.0, 0.5),
+    mavlink.MAVLINK_MSG_ID_VIBRATION: StreamSpec("VIBRATION", 0.5, 0.1),
+    mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: StreamSpec("POSITION_TARGET_LOCAL_NED", 10.0, 1.5),
+    mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE: StreamSpec("SCALED_PRESSURE", 1.0, 1.0),
+    mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR: StreamSpec("DISTANCE_SENSOR", 10.0, 0.5),
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: StreamSpec("MISSION_CURRENT", 1.0, 1.0),
+    mavlink.MAVLINK_MSG_ID_RC_CHANNELS: StreamSpec("RC_CHANNELS", 20.0, 5.0),
+    mavlink.MAVLINK_MSG_ID_SCALED_IMU: StreamSpec("SCALED_IMU", 0.0, 0.0),
+    mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION: StreamSpec("FLIGHT_INFORMATION", 0.0, 0.0),
 }
 _HEARTBEAT_ID = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 #: Streams whose builders return ``(msg_id, fields)`` for :class:`FrameCodec` (the frequent ones)
@@ -218,7 +235,10 @@ _AOS_ARMED_TAIL = [900.0] * 12 + [0.0] * 16
 _NO_SNAPSHOT = frozenset((mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_HOME_POSITION,
                           mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mavlink.MAVLINK_MSG_ID_PING,
                           mavlink.MAVLINK_MSG_ID_TIMESYNC, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
-                          mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
+                          mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS,
+                          mavlink.MAVLINK_MSG_ID_VIBRATION, mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
+                          mavlink.MAVLINK_MSG_ID_RC_CHANNELS, mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION,
+                          mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED))
 _SETPOINT_IDS = frozenset((mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
                            mavlink.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET,
                            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
@@ -252,6 +272,19 @@ def _param_value_bytes(msg) -> bytes:
     n = buf[1] if len(buf) > 1 else 0
     raw = buf[start:start + min(n, 4)]
     return raw + b"\0" * (4 - len(raw))  # MAVLink 2 strips trailing zero bytes of a payload
+
+
+#: the ``mock-fcu`` option that sets each link's local port (named in a bind error)
+_BIND_OPTION = {"api": "--api-local-port", "gcs": "--gcs-local-port"}
+
+
+class LinkBindError(OSError):
+    """A link's UDP port could not be bound; ``str()`` names the link, the address, the
+    option that sets it and, for a port in use, the processes holding it
+    (:func:`mock_fcu.ports.bind_error_text`)."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
 
 
 @dataclass
@@ -321,7 +354,12 @@ class Link:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        self.sock.bind((bind, local_port))
+        try:
+            self.sock.bind((bind, local_port))
+        except OSError as exc:
+            self.sock.close()
+            raise LinkBindError(exc.errno, bind_error_text(exc, name, bind, local_port,
+                                                           _BIND_OPTION.get(name, "the local port"))) from exc
         self.local_port = self.sock.getsockname()[1]
         self.remote = (remote[0], int(remote[1]))
         #: the latched partner address (None until the first accepted message): see :meth:`latch`
@@ -583,12 +621,15 @@ class MockFCU:
         self.sim = SimulatedPX4(self.airframe, self.params, seed=config.seed, dt=dt,
                                 control_div=div, geo=GeoReference(*config.home))
         self.dt = self.sim.dt
-        self.links = [
-            Link("api", "onboard", config.bind, config.api_local_port,
-                 (config.remote_host, config.api_port), self.sysid),
-            Link("gcs", "normal", config.bind, config.gcs_local_port,
-                 (config.remote_host, config.gcs_port), self.sysid),
-        ]
+        api = Link("api", "onboard", config.bind, config.api_local_port,
+                   (config.remote_host, config.api_port), self.sysid)
+        try:
+            gcs = Link("gcs", "normal", config.bind, config.gcs_local_port,
+                       (config.remote_host, config.gcs_port), self.sysid)
+        except OSError:
+            api.sock.close()  # the API port is free again for the next try
+            raise
+        self.links = [api, gcs]
         bundle = config.bundle == "on" or (config.bundle == "auto" and config.lockstep)
         for link in self.links:
             link.bundle = bundle
@@ -676,6 +717,15 @@ class MockFCU:
             mavlink.MAVLINK_MSG_ID_TIMESYNC: self._msg_timesync,
             mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: self._msg_system_time,
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._msg_autopilot_version,
+            mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS: self._msg_estimator_status,
+            mavlink.MAVLINK_MSG_ID_VIBRATION: self._msg_vibration,
+            mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self._msg_position_target_local_ned,
+            mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE: self._msg_scaled_pressure,
+            mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR: self._msg_distance_sensor,
+            mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: self._msg_mission_current,
+            mavlink.MAVLINK_MSG_ID_RC_CHANNELS: self._msg_rc_channels,
+            mavlink.MAVLINK_MSG_ID_SCALED_IMU: self._msg_scaled_imu,
+            mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION: self._msg_flight_information,
         }
 
     # ================================================================== lifecycle
@@ -1270,6 +1320,78 @@ class MockFCU:
     def _msg_system_time(self, s):
         return self.api.mav.system_time_encode(int(time.time() * 1e6), self.sim.time_boot_ms)
 
+    def _msg_estimator_status(self, s):
+        """EKF2's health (streams/ESTIMATOR_STATUS.hpp) as PX4 SITL sends it on the ground once
+        GPS is fused: flags 447 (ATTITUDE, VEL_HORIZ, VEL_VERT, POS_HORIZ_REL, POS_HORIZ_ABS,
+        POS_VERT_ABS, CONST_POS_MODE, PRED_POS_HORIZ_REL; 431, without POS_HORIZ_ABS, in the
+        first seconds after boot); the mock's estimate is the truth: innovation test ratios
+        0, accuracies the noise levels."""
+        ns = self.airframe.noise
+        acc = ns.position if self.sim.mr.noise else 0.0
+        return self.api.mav.estimator_status_encode(self.sim.time_usec, 447, 0.0, 0.0, 0.0, 0.0,
+                                                    math.nan, math.nan, acc, acc)
+
+    def _msg_vibration(self, s):
+        """streams/VIBRATION.hpp: accelerometer vibration metrics (m/s^2) and clip counts; the
+        mock's IMU has no vibration (0), no clipping."""
+        return self.api.mav.vibration_encode(self.sim.time_usec, 0.0, 0.0, 0.0, 0, 0, 0)
+
+    def _msg_position_target_local_ned(self, s):
+        """PX4's ``vehicle_local_position_setpoint`` (:meth:`SimulatedPX4.position_target`);
+        not sent while no position controller runs, as PX4 publishes none then."""
+        tgt = self.sim.position_target()
+        if tgt is None:
+            return None
+        (x, y, z), (vx, vy, vz), (ax, ay, az), yaw, yr = tgt
+        mask = 0
+        for bit, val in ((1, x), (2, y), (4, z), (8, vx), (16, vy), (32, vz), (64, ax), (128, ay), (256, az),
+                         (1024, yaw), (2048, yr)):
+            if not math.isfinite(val):
+                mask |= bit
+        return self.api.mav.position_target_local_ned_encode(
+            self.sim.time_boot_ms, mavlink.MAV_FRAME_LOCAL_NED, mask, x, y, z, vx, vy, vz, ax, ay, az, yaw, yr)
+
+    def _msg_scaled_pressure(self, s):
+        """The barometer as HIGHRES_IMU's (ISA), hPa and cdegC (PX4 SITL: 955.8 hPa, 1182 at
+        its 488 m home)."""
+        alt = self.sim.geo.alt - float(s.p[2])
+        press = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
+        return self.api.mav.scaled_pressure_encode(self.sim.time_boot_ms, press, 0.0,
+                                                   int(round(100.0 * (15.0 - 0.0065 * alt))), 0)
+
+    def _msg_distance_sensor(self, s):
+        """SIH's downward range finder as PX4 SITL streams it (laser, PITCH_270, 0-100 m, 0 cm
+        on the ground): the height above home, cm."""
+        h = min(max(self.sim.home[2] - float(s.p[2]), 0.0), 100.0)
+        return self.api.mav.distance_sensor_encode(self.sim.time_boot_ms, 0, 10000, int(round(h * 100.0)),
+                                                   mavlink.MAV_DISTANCE_SENSOR_LASER, 0,
+                                                   mavlink.MAV_SENSOR_ROTATION_PITCH_270, 0)
+
+    def _msg_mission_current(self, s):
+        """The mission manager's MISSION_CURRENT without a mission, as PX4 SITL sends it: seq 0,
+        total 65535 (none), state NO_MISSION (1), mode 2 (not in mission mode)."""
+        return self.api.mav.mission_current_encode(0, 65535, mavlink.MISSION_STATE_NO_MISSION, 2)
+
+    def _msg_rc_channels(self, s):
+        """No RC: PX4 streams RC_CHANNELS only from an ``input_rc`` (none in SITL without RC)."""
+        return None
+
+    def _msg_scaled_imu(self, s):
+        """streams/SCALED_IMU.hpp: accelerometer mG, gyro mrad/s, magnetometer mgauss, cdegC
+        (what HIGHRES_IMU carries, scaled)."""
+        a, w, R = s.accel, s.w, s.R
+        mag = [R[0][i] * _MAG_NED[0] + R[1][i] * _MAG_NED[1] + R[2][i] * _MAG_NED[2] for i in range(3)]
+        mg = 1000.0 / 9.80665
+        return self.api.mav.scaled_imu_encode(
+            self.sim.time_boot_ms, *(int(round(float(a[i]) * mg)) for i in range(3)),
+            *(int(round(float(w[i]) * 1000.0)) for i in range(3)), *(int(round(m * 1000.0)) for m in mag), 1500)
+
+    def _msg_flight_information(self, s):
+        """streams/FLIGHT_INFORMATION.hpp: ``arming_time_utc`` / ``takeoff_time_utc`` are PX4's
+        ``vehicle_status.armed_time`` / ``takeoff_time`` (boot-clock us, 0 before the first),
+        ``flight_uuid`` COM_FLIGHT_UUID (0 on a fresh SITL)."""
+        return self.api.mav.flight_information_encode(self.sim.time_boot_ms, self.sim.armed_time_us, 0, 0)
+
     def _msg_autopilot_version(self, s):
         custom = list(b"mockfcu\0")
         return self.api.mav.autopilot_version_encode(
@@ -1408,7 +1530,10 @@ class MockFCU:
         if command == CMD_GET_HOME_POSITION:
             link.send(self._msg_home_position(self._snapshot()))
             return MavResult.ACCEPTED
-        if command in (CMD_REQUEST_FLIGHT_INFORMATION, CMD_REQUEST_STORAGE_INFORMATION):
+        if command == CMD_REQUEST_FLIGHT_INFORMATION:
+            link.send(self._msg_flight_information(None))
+            return MavResult.ACCEPTED
+        if command == CMD_REQUEST_STORAGE_INFORMATION:
             return MavResult.DENIED
         if command == CMD_SET_MESSAGE_INTERVAL:
             mid = int(p[0] + 0.5) if math.isfinite(p[0]) else -1
@@ -1520,7 +1645,7 @@ class MockFCU:
         failsafe (``MulticopterPositionControl::failsafe``: zero velocity, i.e. brake and
         hover). The mock does the same: an invalid setpoint is counted (``invalid``) and
         flown as a zero-velocity setpoint. Finite setpoints of any size are flown, within
-        PX4's velocity limits (:meth:`SimulatedPX4._limit_velocity`).
+        PX4's PositionControl with its limits (:class:`mock_fcu.px4_autopilot.PX4PositionControl`).
         """
         mask = int(msg.type_mask)
 

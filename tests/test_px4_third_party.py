@@ -1,12 +1,13 @@
 """px4 tier: the third-party client scripts of test_third_party.py against genuine PX4 SITL.
 
 Each test starts PX4 SITL (SIH, the ANT-X mapped as ``offboard fly --px4-sitl`` does) as
-instance ``PX4_SITL_INSTANCE`` (engineer D's: 9; its onboard link sends to
-127.0.0.1:14549, as every instance above 9 does: one PX4 at a time), runs the same
-``script_*`` function as the normal tier runs against the mock, asserts the same ``check_*``
-and stops PX4. Skipped without ``PX4_SITL_DIR``. The whole file: 7 PX4 boots, about 4 min.
+instance ``PX4_SITL_INSTANCE`` (its onboard link sends to 127.0.0.1:14540+N, 14549 for every
+instance above 9: one PX4 at a time), runs the same ``script_*`` function as the normal tier
+runs against the mock (test_third_party.py, test_mock_streams.py), asserts the same
+``check_*`` and stops PX4. Skipped without ``PX4_SITL_DIR``. The whole file: 9 PX4 boots,
+about 6 min.
 
-    PX4_SITL_DIR=.../build/px4_sitl_default PX4_SITL_INSTANCE=9 \\
+    PX4_SITL_DIR=.../build/px4_sitl_default PX4_SITL_INSTANCE=3 \\
         .venv/bin/python -m pytest -q -m px4 tests/test_px4_third_party.py
 """
 
@@ -85,3 +86,42 @@ async def test_px4_mavsdk_examples_takeoff_and_land_version_params(px4_peer):
         missing = [n for n in store.names if n not in common and not n.startswith("SIM_")]
         print("mock parameters PX4 SITL does not have:", missing)
         await example_takeoff_and_land(d)
+
+
+@px4_tier
+def test_px4_offboard_position_step_and_descent(px4_peer):
+    """Issue 14 (6): the offboard 5 m step and the step to the ground of test_third_party.py
+    against PX4 SITL; the same check, the error after 10 s within EKF2's wander (0.5 m)."""
+    from test_third_party import check_position_step, script_position_step
+
+    _, peer = px4_peer
+    out = script_position_step(peer)
+    print("PX4 position step:", out)
+    check_position_step(out, err_10s=0.5)
+
+
+@px4_tier
+def test_px4_onboard_streams_and_replies(px4_peer):
+    """Issue 14 (7): the stream set and rates of PX4 SITL's onboard link and its answers to
+    FLIGHT_INFORMATION, set_rate of RC_CHANNELS / SCALED_IMU / RAW_IMU and LOG_REQUEST_LIST,
+    with the script and the check the mock passes (tests/test_mock_streams.py)."""
+    from test_mock_streams import check_streams, script_streams
+
+    _, peer = px4_peer
+    out = script_streams(peer)
+    print("PX4 streams:", {k: round(v, 2) for k, v in sorted(out["rates"].items())})
+    check_streams(out)
+
+
+@px4_tier
+async def test_px4_mavsdk_streams_flight_information_pressure_distance_and_set_rates(px4_peer):
+    """Issue 14 (7): the MAVSDK v4 calls of test_third_party_mavsdk.example_streams against
+    PX4 SITL, with the same check."""
+    from test_third_party_mavsdk import check_example_streams, drone_at, example_streams
+
+    px4, peer = px4_peer
+    peer.close()  # MAVSDK listens on the same port
+    async with drone_at(px4.api_port) as d:
+        out = await example_streams(d)
+    print("PX4 MAVSDK streams:", out)
+    check_example_streams(out)

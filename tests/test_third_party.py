@@ -43,6 +43,20 @@ Seen on genuine PX4 SITL (instance 9, 2026-12-20):
   27.7-28.8 s after the trigger; peaks: climb 1.8-2.0 m/s, horizontal 4.1-4.3 m/s, sink
   1.2-1.35 m/s. The mock (no jerk limit, MPC_JERK_AUTO): LANDING 4.6-5.6 s, ground 18.2-19.2 s,
   disarmed 21.0-21.6 s; peaks 3.0 / 4.97 / 1.51 m/s.
+- OFFBOARD position step (script_position_step: NAV_TAKEOFF to 5 m, Hold, OFFBOARD at the
+  current position, a 5 m north step for 10 s, then a step to home's z; instance 3, three
+  runs): peak 5.34 / 5.47 / 5.49 m, within 10 cm 2.23-2.30 s after the step, 0.03-0.28 m off
+  after 10 s (EKF2's estimate wanders), height held within 0.11-0.22 m, peak speed
+  3.41-3.59 m/s, peak tilt 31.0-31.4 deg; the descent sinks at 1.57-1.58 m/s
+  (MPC_Z_VEL_MAX_DN 1.5), is below 30 cm 3.6-5.0 s after the step, tilt near the ground
+  1.2-4.2 deg; a position setpoint on the ground is not a landing: no landed state, no
+  auto-disarm in 25 s. PX4 main passes offboard setpoints to PositionControl unsmoothed
+  (``mavlink_receiver.cpp`` -> ``trajectory_setpoint``; no jerk / acceleration limit:
+  GotoControl smooths only ``goto_setpoint``). The mock before (a folded PID, velocity limits
+  only): peak 6.09 m, 0.19 m off after 10 s, 45.1 deg, sink 1.76 m/s; now with
+  PX4PositionControl: 5.38 m, 2.37 s, 0.01 m, 3.17 m/s, 35.3 deg, 1.57 m/s, 3.7 s, 0.01 deg
+  (the mock's ANT-X is slower and tilts more than SIH's rigid body: its drag and
+  identified attitude loop).
 """
 
 from __future__ import annotations
@@ -274,6 +288,7 @@ class Timeline:
         self.t = 0.0
         self.events: list[tuple] = []
         self.track: list[tuple] = []  # (t, x, y, z, vx, vy, vz)
+        self.att: list[tuple] = []  # (t, roll, pitch), rad
         self.hb = None
         self.landed = None
         self.gpi = None
@@ -299,6 +314,8 @@ class Timeline:
             if k == "LOCAL_POSITION_NED":
                 self.t = m.time_boot_ms / 1000.0
                 self.track.append((self.t, m.x, m.y, m.z, m.vx, m.vy, m.vz))
+            elif k == "ATTITUDE":
+                self.att.append((m.time_boot_ms / 1000.0, m.roll, m.pitch))
             elif k == "HEARTBEAT":
                 if self.hb is None or (m.custom_mode, m.base_mode & 128) != (self.hb.custom_mode, self.hb.base_mode & 128):
                     self.events.append((self.t, "mode", m.custom_mode, bool(m.base_mode & 128)))
@@ -562,3 +579,114 @@ def test_return_as_px4(trigger):
     # PX4's navigator texts (events only on PX4 main's onboard link; STATUSTEXT on the mock)
     assert any(t.startswith("RTL: start return at ") and t.endswith(" m (10 m above destination)") for t in out["texts"])
     assert "RTL: land at destination" in out["texts"]
+
+
+# ------------------------------------------------------------------ offboard position step (point 6)
+def _stream_position(tl: Timeline, sp, seconds: float, until=None, wall: float = 120.0) -> bool:
+    """Stream the position setpoint ``sp`` (NED, m) every 50 ms of wall time for ``seconds`` of
+    vehicle time (LOCAL_POSITION_NED's clock), or until ``until(tl)``; True if ``until`` did."""
+    t_end, w_end = tl.t + seconds, time.monotonic() + wall
+    while tl.t < t_end and time.monotonic() < w_end:
+        _position_setpoint(tl, *sp)
+        if tl.pump(0.05, until):
+            return True
+    return False
+
+
+def _tilt(roll: float, pitch: float) -> float:
+    """Tilt of the body z axis from the vertical, deg."""
+    return math.degrees(math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch)))))
+
+
+def script_position_step(peer: Peer, height: float = 5.0, step: float = 5.0) -> dict:
+    """What a user's offboard script does (MAVSDK's offboard_position_ned, pymavlink):
+    take off to ``height`` (NAV_TAKEOFF, param7 AMSL), stream the current position, OFFBOARD,
+    then a ``step`` m north step held for 10 s, then a step to the ground (z of home) held
+    until disarmed (COM_DISARM_LAND) or 25 s. Returns the step's peak, the time to within
+    10 cm and to stay there, the error after 10 s, the descent's peak sink rate, the tilt
+    while the vehicle is within 0.3 m of the ground, the peak tilt of the step."""
+    tl = Timeline(peer)
+    wait_armable(tl)
+    assert tl.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == MAV.MAV_RESULT_ACCEPTED
+    home = tl.track[-1][1:4]
+    g = tl.gpi
+    assert tl.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, g.alt / 1000.0 + height) == 0
+    assert tl.pump(60.0, lambda s: s.mode == HOLD_MODE and s.track[-1][3] < home[2] - height + 1.0), "takeoff"
+    tl.pump(3.0)  # settle in Hold
+    x0, y0, z0 = tl.track[-1][1:4]
+    _stream_position(tl, (x0, y0, z0), 1.0)
+    assert tl.command(MAV.MAV_CMD_DO_SET_MODE, 1, 6, 0) == MAV.MAV_RESULT_ACCEPTED
+    _stream_position(tl, (x0, y0, z0), 2.0)
+    assert tl.mode == 0x00060000, "not in OFFBOARD"
+    t0 = tl.t
+    goal = x0 + step
+    _stream_position(tl, (goal, y0, z0), 10.0)
+    seg = [r for r in tl.track if r[0] >= t0]
+    err = [abs(r[1] - goal) for r in seg]
+    outside = [r[0] for r, e in zip(seg, err) if e > 0.10]
+    first_in = next((r[0] for r, e in zip(seg, err) if e <= 0.10), None)
+    att = [a for a in tl.att if a[0] >= t0]
+    out = {"peak": max(r[1] for r in seg) - x0, "t_within_10cm": None if first_in is None else first_in - t0,
+           "t_settled_10cm": (outside[-1] - t0) if outside else 0.0,
+           "err_10s": abs(seg[-1][1] - goal), "z_dev": max(abs(r[3] - z0) for r in seg),
+           "max_hspeed": max(math.hypot(r[4], r[5]) for r in seg),
+           "max_tilt_step": max(_tilt(a[1], a[2]) for a in att) if att else None}
+    # step to the ground
+    t1 = tl.t
+    _stream_position(tl, (goal, y0, home[2]), 25.0, lambda s: not s.armed)
+    t2 = tl.t
+    if tl.armed:  # still streaming: no offboard-loss failsafe before the disarm
+        for _ in range(3):
+            _position_setpoint(tl, goal, y0, home[2])
+            if tl.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196, timeout=1.0) == MAV.MAV_RESULT_ACCEPTED:
+                break
+    seg = [r for r in tl.track if t1 <= r[0] <= t2]
+    low = [r[0] for r in seg if home[2] - r[3] < 0.3]
+    t_low = low[0] if low else None
+    att = [a for a in tl.att if t_low is not None and t_low <= a[0] <= t_low + 1.0]
+    off = tl.first("mode", lambda e: not e[3], after=t1)
+    ground = tl.first("landed", lambda e: e[2] == ON_GROUND, after=t1)
+    out.update({"max_sink": max(r[6] for r in seg), "t_below_30cm": None if t_low is None else t_low - t1,
+                "touchdown_tilt": max(_tilt(a[1], a[2]) for a in att) if att else None,
+                "t_ground": None if ground is None or ground[0] > t2 else ground[0] - t1,
+                "t_disarm": None if off is None or off[0] > t2 else off[0] - t1,
+                "landed_states": sorted({e[2] for e in tl.events if e[1] == "landed" and t1 <= e[0] <= t2}),
+                "end_xy_off": math.hypot(seg[-1][1] - goal, seg[-1][2] - y0),
+                "end_height": home[2] - seg[-1][3]})
+    return out
+
+
+def check_position_step(out: dict, err_10s: float) -> None:
+    """What genuine PX4 SITL flew (module docstring, point 6), with the stated tolerances;
+    ``err_10s`` the bound of the error 10 s after the step (PX4 SITL: EKF2's estimate wanders,
+    0.15-0.28 m; the mock's estimate is the truth)."""
+    assert 0.15 <= out["peak"] - 5.0 <= 0.6, out["peak"]  # PX4 0.34-0.47 m (mock before: 1.09)
+    assert 1.5 <= out["t_within_10cm"] <= 3.2, out  # PX4 2.23-2.30 s
+    assert out["err_10s"] <= err_10s, out
+    assert out["z_dev"] <= 0.4, out  # PX4 0.21-0.22 m
+    assert 2.5 <= out["max_hspeed"] <= 4.5, out  # PX4 3.57-3.59 m/s: MPC_XY_P 0.95 x 5 m, P_vel 1.8
+    assert 25.0 <= out["max_tilt_step"] <= 42.0, out  # PX4 31.0-31.4 deg; MPC_TILTMAX_AIR 45 (mock before: 45.1)
+    assert 1.3 <= out["max_sink"] <= 1.7, out  # MPC_Z_VEL_MAX_DN 1.5 (PX4 1.58; mock before 1.76)
+    assert 3.0 <= out["t_below_30cm"] <= 6.0, out  # PX4 3.57-4.98 s
+    assert out["touchdown_tilt"] is not None and out["touchdown_tilt"] <= 10.0, out  # PX4 1.2-4.1 deg
+    assert out["end_xy_off"] <= 1.0 and out["end_height"] <= 0.3, out
+    # PX4: a position setpoint on the ground is not a landing: v_sp = MPC_Z_P e_z fades out, the
+    # thrust stays near hover, no landed state, no auto-disarm in 25 s
+    assert out["t_disarm"] is None and ON_GROUND not in out["landed_states"], out
+
+
+def test_offboard_position_step_and_descent_as_px4():
+    """Issue 14 (6): a 5 m offboard position step peaked at 6.09 m and was 0.19 m off after
+    10 s, tilting to 45 deg; the step to the ground sank at 1.76 m/s. PX4 main flies the
+    setpoint through PositionControl as it is (no trajectory generator): 5.34-5.47 m, 3.6 m/s,
+    31 deg, 1.58 m/s (module docstring). Same script as tests/test_px4_third_party.py."""
+    port = free_udp_port()
+    peer = Peer(port)
+    try:
+        with running_mock("--speed", "3", api_port=port):
+            peer.connect()
+            out = script_position_step(peer)
+    finally:
+        peer.close()
+    print(out)
+    check_position_step(out, err_10s=0.05)

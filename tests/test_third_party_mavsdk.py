@@ -326,3 +326,50 @@ async def test_examples_firmware_version_and_all_params():
         # the v4 params.py "get": float first, then int
         assert await d.param.get_param_float("MIS_TAKEOFF_ALT") == pytest.approx(2.5)
         assert await d.param.get_param_int("COM_OBL_RC_ACT") == 0
+
+
+async def example_streams(d: Drone) -> dict:
+    """What the telemetry and info examples subscribe to beyond position and attitude (issue
+    14, point 7): flight information, scaled pressure, distance sensor, and the set_rate calls
+    of rc_status / scaled_imu / raw_imu; returns what came and what each set_rate raised."""
+    from mavsdk.asyncio.plugins.telemetry import TelemetryError
+
+    out: dict = {}
+    fi = d.latest(d.info.subscribe_flight_information())
+    pr = d.latest(d.telemetry.subscribe_scaled_pressure())
+    ds = d.latest(d.telemetry.subscribe_distance_sensor())
+    out["flight_information"] = await fi.wait(lambda v: True, 15.0)
+    out["pressure"] = await pr.wait(lambda v: True, 15.0)
+    out["distance"] = await ds.wait(lambda v: True, 15.0)
+    for name in ("rc_status", "scaled_imu", "raw_imu"):
+        try:
+            await getattr(d.telemetry, f"set_rate_{name}")(10.0)
+            out[name] = "ok"
+        except TelemetryError as exc:
+            out[name] = str(exc)
+    imu = d.latest(d.telemetry.subscribe_scaled_imu())
+    out["scaled_imu"] = (out["scaled_imu"], await imu.wait(lambda v: True, 10.0))
+    return out
+
+
+async def test_example_streams_flight_information_pressure_distance_and_set_rates():
+    """Issue 14 (7): info.flight_information never delivered (REQUEST_MESSAGE 264 DENIED),
+    scaled_pressure / distance_sensor never came, set_rate_rc_status / scaled_imu were
+    answered FAILED. As PX4 SITL: delivered; set_rate accepted for rc_status (and nothing
+    comes, no RC) and scaled_imu (which then comes); raw_imu FAILED (not a PX4 stream)."""
+    async with mock_drone() as d:
+        out = await example_streams(d)
+    check_example_streams(out)
+
+
+def check_example_streams(out: dict) -> None:
+    """What genuine PX4 SITL gave the same calls (tests/test_px4_third_party.py)."""
+    assert out["flight_information"].time_boot_ms > 0 and out["flight_information"].flight_uid == 0
+    assert 940.0 < out["pressure"].absolute_pressure_hpa < 970.0
+    assert out["distance"].current_distance_m == pytest.approx(0.0, abs=0.05)
+    assert out["distance"].maximum_distance_m == pytest.approx(100.0)
+    assert out["rc_status"] == "ok"
+    assert out["scaled_imu"][0] == "ok"
+    assert out["scaled_imu"][1].acceleration_frd.down_m_s2 == pytest.approx(-9.81, abs=0.2)
+    # MAVSDK v4 reports PX4's (and the mock's) MAV_RESULT_FAILED for it as UNKNOWN
+    assert out["raw_imu"].startswith("UNKNOWN; origin: set_rate_raw_imu()"), out["raw_imu"]
