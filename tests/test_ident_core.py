@@ -249,3 +249,21 @@ def test_3211_shape():
     assert list(steps[[0, 29, 30, 49, 50, 59, 60, 69]]) == [0.5, 0.5, -0.5, -0.5, 0.5, 0.5, -0.5, -0.5]
     assert np.sum(steps > 0) == 40 and np.sum(steps < 0) == 30
     assert abs(steps.sum() - 0.5 * 0.04 / DT) < 1e-9  # 3 - 2 + 1 - 1 = 1 unit of area
+
+
+def test_auto_order_steps_down_from_a_pole_on_the_negative_real_axis():
+    """A plant part with a discrete pole at -0.8 (no continuous equivalent, e.g. the sample-to-sample
+    ripple of a log's timing) makes the singular values pick order 2; the airframe needs a
+    continuous model, so "auto" steps down to the highest order that has one (here 1: the
+    first-order plant). Before: identify_axis raised IdentError from continuous_tf."""
+    rng = np.random.default_rng(2)
+    u = np.repeat(rng.choice([-1.0, 1.0], 1500), 4) * 0.02
+    y1, a, b = _zoh_first_order(2.648, 450.71, u, DT)
+    y2 = np.zeros(u.size)
+    for k in range(1, u.size):
+        y2[k] = -0.8 * y2[k - 1] + 0.5 * u[k - 1]
+    y = y1 + y2 + 1e-4 * rng.standard_normal(u.size)
+    res = identify_axis(u, y, DT, delay=0.0)
+    assert res.model.info["order_auto"] >= 2 and res.model.order == 1  # (3 here: 2 and 3 both keep -0.8)
+    assert res.model.info["order_reduced_from"] == res.model.info["order_auto"]
+    assert abs(res.den[1] / 2.648 - 1.0) < 0.05

@@ -106,6 +106,17 @@ def fit_model(method: str, segments, dt: float, *, order="auto", delay: float = 
     raise IdentError(f"unknown method {method!r} (one of {', '.join(METHODS)})")
 
 
+def _usable(model: DiscreteModel) -> bool:
+    """Stable, and with a real continuous zero-order-hold equivalent."""
+    if not model.is_stable():
+        return False
+    try:
+        model.to_continuous()
+    except IdentError:
+        return False
+    return True
+
+
 def _sim_vaf(model: DiscreteModel, u: np.ndarray, y: np.ndarray) -> float:
     if not model.is_stable():
         return 0.0
@@ -177,6 +188,14 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
         delay = max(scan, key=lambda s: s[1])[0]
         scan.sort()
     model = fit_model(method, est, dt, order=order, delay=delay, p=p)
+    if order == "auto":
+        # the singular values' order may give a pole on the negative real axis (no continuous
+        # equivalent) or an unstable model: step down to the highest order that has neither
+        n = model.order
+        while n > 1 and not _usable(model):
+            n -= 1
+            model = fit_model(method, est, dt, order=n, delay=delay, p=p)
+            model.info["order_reduced_from"] = model.info.get("order_auto")
     order_vaf = {}
     for n in range(1, 5):
         try:
