@@ -60,5 +60,10 @@ def test_yaw135_ends_at_the_target_on_px4_sitl(px4_dir, px4_instance, tmp_path, 
     print(f"\n[{law}] end {end_err * 100:.1f} cm, {end_yaw:.2f} deg; from step + 5 s: max "
           f"{err[late].max() * 100:.1f} cm, {np.mean(err[late] < 0.05) * 100:.0f} % of the time below 5 cm; "
           f"start {summary.get('start')}; yaw overshoot {summary['yaw_overshoot_pct']:.1f} %")
+    mc = summary["mocap"]  # the default estimator: the motion capture, SIH's truth in truth.csv
+    print(f"[{law}] truth: end {mc['end_error_true_m'] * 100:.1f} cm from the target, PX4's estimate "
+          f"{mc['estimate_vs_truth_rms_m'] * 100:.1f} cm RMS from the truth; take-off {summary['start']}")
     assert end_yaw < 3.0
     assert end_err < 0.10
+    assert mc["end_error_true_m"] < 0.10 and mc["estimate_vs_truth_rms_m"] < 0.05
+    assert summary["start"]["settled"], summary["start"]  # 3 cm and 0.05 m/s within 12 s

@@ -237,6 +237,18 @@ def test_px4_environment_and_command_line(tmp_path):
     assert (px4.url, px4.target_system, px4.gcs_port, px4.gcs_url) == (
         "udpin://0.0.0.0:14549", FAKE_INSTANCE + 1, 14550, f"udpout://127.0.0.1:{18570 + FAKE_INSTANCE}")
     assert PX4SITL(b, instance=3).url == "udpin://0.0.0.0:14543"
+    # the default estimator is the motion capture: EKF2 set as a mocap lab sets it
+    from offboard.sitl.mocap import EKF2_MOCAP_PARAMS
+
+    assert {f"PX4_PARAM_EKF2_EV_CTRL=11", "PX4_PARAM_EKF2_GPS_CTRL=0", "PX4_PARAM_EKF2_HGT_REF=3",
+            "PX4_PARAM_EKF2_DELAY_MAX=20"} <= set(env)
+    assert px4.describe()["estimator"] == "mocap" and px4.sih_display_port == 19410 + FAKE_INSTANCE
+    gps = PX4SITL(b, instance=FAKE_INSTANCE, params={"EKF2_DELAY_MAX": 50.0}, estimator="gps")
+    assert not set(EKF2_MOCAP_PARAMS) - {"EKF2_DELAY_MAX"} & set(gps.params)
+    mc = PX4SITL(b, instance=FAKE_INSTANCE, params={"EKF2_DELAY_MAX": 50.0})
+    assert mc.params["EKF2_DELAY_MAX"] == 50.0  # the user's value wins over the mapping
+    with pytest.raises(PX4SITLError, match="--px4-estimator 'vio': expected mocap or gps"):
+        PX4SITL(b, instance=FAKE_INSTANCE, estimator="vio")
 
 
 def test_no_heartbeat_in_time_stops_px4(tmp_path):
@@ -260,6 +272,10 @@ def test_ports_in_use_are_refused(tmp_path):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("0.0.0.0", 18570 + FAKE_INSTANCE))
         with pytest.raises(PX4SITLError, match="a PX4 instance 99 already runs"):
+            PX4SITL(b, instance=FAKE_INSTANCE).start(timeout=5.0)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("0.0.0.0", 19410 + FAKE_INSTANCE))  # where the motion-capture relay listens
+        with pytest.raises(PX4SITLError, match="UDP port 19509 \\(the motion-capture relay's"):
             PX4SITL(b, instance=FAKE_INSTANCE).start(timeout=5.0)
 
 

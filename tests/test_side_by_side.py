@@ -175,7 +175,9 @@ def test_docs_px4_sitl_has_both_generated_blocks():
 def test_shipped_flights_leave_out_the_chapter5_scenario():
     flights, skipped = sbs.shipped_flights()
     names = [p.stem for p in flights]
-    assert "yaw135" in names and "circle_2p5_noff" in names and len(names) == 10
+    shipped = sorted(p.stem for p in (REPO / "flights").glob("*.toml"))
+    assert "yaw135" in names and "circle_2p5_noff" in names
+    assert sorted(names) == [n for n in shipped if n != "rigidbody_spinup"]  # every other shipped flight
     assert list(skipped) == ["rigidbody_spinup"] and "offboard sim" in skipped["rigidbody_spinup"]
 
 

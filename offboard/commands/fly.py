@@ -115,6 +115,10 @@ def register(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--px4-keep-ulog", action="store_true",
                    help="let PX4 write its ULog (arming to disarm) and copy it into the run folder (default: "
                    "SDLOG_BACKEND=0, no logger: SDLOG_MODE=-1 does not stop it)")
+    g.add_argument("--px4-estimator", choices=("mocap", "gps"), default="mocap",
+                   help="what PX4's EKF2 fuses: mocap (default) = a motion-capture system as in the thesis's arena "
+                   "(SIH's ground truth with mm noise relayed as external vision by its own process; the truth goes "
+                   "to the run folder's truth.csv); gps = SIH's simulated GPS, baro, magnetometer (PX4's default)")
     g.add_argument("--px4-timeout", type=float, default=30.0, metavar="S", help=argparse.SUPPRESS)
     add_override_arguments(p)
     p.set_defaults(func=run)
@@ -401,7 +405,7 @@ def _make_px4(args, cfg):
     params.update(user)
     try:
         px4 = PX4SITL(build, instance=args.px4_instance, speed=args.px4_speed, params=params,
-                      keep_ulog=bool(args.px4_keep_ulog))
+                      keep_ulog=bool(args.px4_keep_ulog), estimator=getattr(args, "px4_estimator", "mocap"))
     except PX4SITLError as exc:
         raise CommandError(str(exc)) from None
     px4.sih_notes = notes
@@ -554,6 +558,12 @@ def run(args: argparse.Namespace) -> int:
             if run_dir is not None:
                 px4.console_path = Path(run_dir) / "px4_console.log"
             code = px4.stop()
+            if run_dir is not None and px4.estimator == "mocap":
+                from offboard.sitl.truth import truth_summary
+
+                mocap = {"relay": px4.mocap_stats, **truth_summary(Path(run_dir))}
+                result.summary["mocap"] = mocap
+                update_summary(run_dir, {"mocap": mocap})
             if code not in (None, 0, -signal.SIGTERM, -signal.SIGKILL) and run_dir is not None:
                 print(f"offboard fly: PX4 SITL exited with code {code}: {px4.tail()}", file=sys.stderr)
         if mock is not None:
@@ -596,6 +606,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"offboard fly: CSV export failed: {exc}", file=sys.stderr)
     for line in format_summary(result.summary, cfg, cfg.link.transport, result.status):
         print(line)
+    mc = result.summary.get("mocap") or {}
+    if mc.get("estimate_vs_truth_rms_m") is not None:
+        end = ""
+        if mc.get("end_error_true_m") is not None:
+            end = (f"end {mc['end_error_true_m'] * 100:.1f} cm from the target (PX4's estimate says "
+                   f"{mc['end_error_estimated_m'] * 100:.1f}), ")
+        print(f"  ground truth       {end}PX4's estimate {mc['estimate_vs_truth_rms_m'] * 100:.1f} cm RMS "
+              f"from SIH's truth (truth.csv)")
     if csv_path is not None:
         print(f"  csv                {csv_path}")
     if result.exit_code == 2:

@@ -452,6 +452,14 @@ class PX4SITL:
         unless SDLOG_BACKEND is 0, and with SDLOG_MODE -1 it logs from arming to disarm, a
         7-17 MB ULog per flight, seen.) True: the ULogs PX4 wrote are copied next to
         ``console_path`` by :meth:`stop`.
+    estimator : {"mocap", "gps"}
+        ``"mocap"`` (default): EKF2 fuses a motion-capture system, as in the thesis's arena
+        (:mod:`offboard.sitl.mocap`: SIH's ground truth with mm noise relayed as external
+        vision by its own process, :data:`~offboard.sitl.mocap.EKF2_MOCAP_PARAMS` set unless
+        ``params`` sets them); the relay's ground truth goes to ``truth.csv`` and its figures to
+        ``mocap.json`` beside ``console_path``. ``"gps"``: PX4's SIH default, EKF2 on SIH's
+        simulated GPS, barometer, magnetometer and range finder (its position wanders 0.05-0.2
+        m/s with jumps of 12 cm: docs/px4_sitl.md).
 
     Raises
     ------
@@ -460,8 +468,11 @@ class PX4SITL:
     """
 
     def __init__(self, build_dir, instance: int = 0, speed: float = 1.0, params: dict | None = None,
-                 workdir=None, console_path=None, keep_ulog: bool = False):
+                 workdir=None, console_path=None, keep_ulog: bool = False, estimator: str = "mocap"):
         self.build_dir = validate_build_dir(build_dir)
+        if estimator not in ("mocap", "gps"):
+            raise PX4SITLError(f"--px4-estimator {estimator!r}: expected mocap or gps")
+        self.estimator = estimator
         if isinstance(instance, bool) or not isinstance(instance, int) or not 0 <= instance <= 99:
             raise PX4SITLError(f"--px4-instance {instance!r}: expected an integer 0-99")
         try:
@@ -476,12 +487,21 @@ class PX4SITL:
         self.keep_ulog = bool(keep_ulog)
         if not keep_ulog:
             self.params.setdefault("SDLOG_BACKEND", 0)
+        if estimator == "mocap":
+            from offboard.sitl.mocap import EKF2_MOCAP_PARAMS
+
+            for name, value in EKF2_MOCAP_PARAMS.items():
+                self.params.setdefault(name, value)
+        self.mocap_proc: subprocess.Popen | None = None
+        self.mocap_stats: dict | None = None
         self.api_port = API_PORT_BASE + self.instance if self.instance <= 9 else 14549
         #: where PX4's GCS link sends before a ground tool has spoken: 14550 for EVERY instance
         self.gcs_port = GCS_PORT_BASE
         #: PX4's own GCS-link port: a ground tool sends here first (udpout://127.0.0.1:18570+N)
         self.gcs_local_port = PX4_GCS_LOCAL_BASE + self.instance
         self.gcs_url = f"udpout://127.0.0.1:{self.gcs_local_port}"
+        #: where PX4's SIH-display link sends (px4-rc.mavlink, sihsim): the motion-capture relay's port
+        self.sih_display_port = 19410 + self.instance
         self.target_system = self.instance + 1
         self.url = f"udpin://0.0.0.0:{self.api_port}"
         self._own_workdir = workdir is None
@@ -533,6 +553,10 @@ class PX4SITL:
         for port in (PX4_ONBOARD_LOCAL_BASE + n, PX4_GCS_LOCAL_BASE + n, 14280 + n, 13030 + n, 19450 + n):
             if not _port_free(port):
                 raise PX4SITLError(f"UDP port {port} is in use: a PX4 instance {n} already runs? (--px4-instance)")
+        if self.estimator == "mocap" and not _port_free(self.sih_display_port):
+            raise PX4SITLError(f"UDP port {self.sih_display_port} (the motion-capture relay's, where PX4 instance {n}'s "
+                               "SIH link sends) is in use: a SIH display or another relay? (--px4-instance, "
+                               "--px4-estimator gps)")
         if self.workdir is None:
             self.workdir = Path(tempfile.mkdtemp(prefix=f"{PX4_DIR_PREFIX}{os.getpid()}-"))
         self.workdir.mkdir(parents=True, exist_ok=True)
@@ -550,11 +574,44 @@ class PX4SITL:
         (self.workdir / "px4.pid").write_text(str(self.proc.pid), encoding="ascii")
         try:
             self._wait_heartbeat(timeout, t0)
+            if self.estimator == "mocap":
+                self._start_mocap()
             self._wait_ready(ready_timeout, t0)
         except BaseException:
             self.stop()
             raise
         return self.describe()
+
+    def _start_mocap(self) -> None:
+        """Start the motion-capture relay (its own process, dies with us) on PX4's SIH-display
+        link (19450+N -> 19410+N), so that the GCS link stays free for a ground station."""
+        import sys
+
+        argv = [sys.executable, "-m", "offboard.sitl.mocap", "--url", f"udpin:0.0.0.0:{self.sih_display_port}",
+                "--system", str(self.target_system), "--stats", str(self.workdir / "mocap.json"),
+                "--truth", str(self.workdir / "truth.csv"), "--speed", f"{self.speed:g}",
+                "--parent-pid", str(os.getpid())]
+        err = open(self.workdir / "mocap.err", "wb")
+        try:
+            self.mocap_proc = subprocess.Popen(argv, cwd=str(Path(__file__).resolve().parents[2]),
+                                               stdin=subprocess.DEVNULL, stdout=err, stderr=subprocess.STDOUT,
+                                               start_new_session=True)
+        except OSError as exc:
+            raise PX4SITLError(f"cannot start the motion-capture relay: {exc.strerror or exc}") from None
+        finally:
+            err.close()
+
+    def _stop_mocap(self, timeout: float) -> None:
+        p = self.mocap_proc
+        if p is None:
+            return
+        if p.poll() is None:
+            _signal_group_and_wait(p, signal.SIGTERM, timeout)
+            _signal_group_and_wait(p, signal.SIGKILL, timeout)
+        try:
+            self.mocap_stats = json.loads((self.workdir / "mocap.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            self.mocap_stats = None
 
     def _wait_heartbeat(self, timeout: float, t0: float) -> None:
         from pymavlink import mavutil
@@ -649,7 +706,7 @@ class PX4SITL:
              "git_tag": build.get("git_tag"), "git_branch": build.get("git_branch"),
              "vehicle_git_hash_prefix": self.version.get("vehicle_git_hash_prefix"),
              "flight_sw_version": self.version.get("flight_sw_version"),
-             "params": dict(self.params), "argv": self.argv,
+             "params": dict(self.params), "argv": self.argv, "estimator": self.estimator,
              "pid": self.proc.pid if self.proc is not None else None,
              "heartbeat_after_s": None if self.t_heartbeat is None else round(self.t_heartbeat, 2),
              "ready_after_s": None if self.t_ready is None else round(self.t_ready, 2)}
@@ -664,6 +721,7 @@ class PX4SITL:
     def stop(self, timeout: float = 5.0) -> int | None:
         """SIGTERM to PX4's process group, SIGKILL after ``timeout`` s; copy the console to
         ``console_path``; remove the work folder (if ours). Returns PX4's exit code (idempotent)."""
+        self._stop_mocap(timeout)
         p = self.proc
         code = None
         if p is not None:
@@ -679,6 +737,12 @@ class PX4SITL:
                 self._console_saved = True
             except OSError:
                 pass
+            for name in ("truth.csv", "mocap.json"):
+                if (self.workdir / name).exists():
+                    try:
+                        shutil.copy(self.workdir / name, self.console_path.parent / name)
+                    except OSError:
+                        pass
             if self.keep_ulog:
                 for ulg in sorted((self.workdir / "rootfs").glob("log/*/*.ulg")):
                     try:
