@@ -512,6 +512,8 @@ def test_new_kinds_refused_with_file_key_reason(tmp_path, text, key, reason):
         f"{i},0,{0.5 * i},-1,0,0.5,0,0,0,0\n" for i in range(1, 4)), "moving at 0.5 m/s"),
     ("t,x,y,z\n0,0,0,-1\n0.5,3,0,-1\n5,3,0,-1\n", "a tilt of"),
     ("t,x,y,z\n0,0,0,-1\n7200,0,0,-1\n", "spans 7200 s, more than 1 h"),
+    # hostile values: an overflow in the spline crashed `offboard check` with a scipy traceback
+    ("t,x,y,z\n0,0,0,-1\n1,1e308,0,-1\n2,-1e308,0,-1\n", "line 3: x: 1e+308 is beyond +-10000"),
 ])
 def test_csv_refused_with_file_key_line_reason(tmp_path, csv_text, reason):
     if csv_text is not None:

@@ -185,6 +185,8 @@ MAX_WAYPOINTS = 200
 #: Largest trajectory CSV file, bytes, and its most rows (a 1000 s export at 100 Hz).
 CSV_MAX_BYTES = 8 * 1024 * 1024
 CSV_MAX_ROWS = 100_000
+#: Largest magnitude of a CSV value (m, m/s, m/s^2, rad, s): beyond it the splines overflow.
+CSV_MAX_ABS = 1e4
 #: Columns a trajectory CSV may have (header line, any order): t (s), x y z (NED m), yaw (rad)
 #: or yaw_deg (deg), vx vy vz (m/s) with ax ay az (m/s^2), yaw_rate (rad/s).
 CSV_COLUMNS = ("t", "x", "y", "z", "yaw", "yaw_deg", "vx", "vy", "vz", "ax", "ay", "az", "yaw_rate")
@@ -1837,7 +1839,10 @@ def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
                                                     f"{math.degrees(float(csv.yaw[0])):.4g} deg")
         t_end = float(csv.t[-1])
         if t_end < flight.duration:
-            gen_end = _csv_end_speed(csv)
+            try:
+                gen_end = _csv_end_speed(csv)
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+                raise r.err("trajectory.csv.file", f"{csv.file}: cannot interpolate the samples: {exc}") from None
             if gen_end > 0.1:
                 raise r.err("trajectory.csv.file", f"{csv.file}: ends at t = {t_end:g} s, before flight.duration "
                                                    f"= {flight.duration:g} s, moving at {gen_end:.3g} m/s (the last "
@@ -2001,6 +2006,8 @@ def _read_trajectory_csv(r: _Reader, value: str, base: Path | None, start_yaw_de
                 raise bad(ln, f"{name}: {c[:40]!r} is not a number") from None
             if not math.isfinite(v):
                 raise bad(ln, f"{name}: must be finite, got {c[:40]!r}")
+            if abs(v) > CSV_MAX_ABS:
+                raise bad(ln, f"{name}: {v:g} is beyond +-{CSV_MAX_ABS:g} (no hall is that large)")
             row.append(v)
         rows.append(row)
         if len(rows) > CSV_MAX_ROWS:
@@ -2048,8 +2055,9 @@ def _csv_end_speed(csv: CsvConfig) -> float:
     """Speed of the CSV's interpolant at its last row, m/s."""
     from offboard.flight.trajectory import CsvTrajectory
 
-    gen = CsvTrajectory(csv.t, csv.p, csv.yaw, csv.v, csv.a, csv.yaw_rate)
-    return float(np.linalg.norm(gen.poly.evaluate(float(csv.t[-1]) - 1e-9)[1][:3]))
+    with np.errstate(all="ignore"):
+        gen = CsvTrajectory(csv.t, csv.p, csv.yaw, csv.v, csv.a, csv.yaw_rate)
+        return float(np.linalg.norm(gen.poly.evaluate(float(csv.t[-1]) - 1e-9)[1][:3]))
 
 
 def _check_envelope(r: _Reader, flight: FlightSection, control: ControlConfig, safety: SafetyConfig,
@@ -2063,8 +2071,9 @@ def _check_envelope(r: _Reader, flight: FlightSection, control: ControlConfig, s
     from offboard.flight.trajectory import make_trajectory
 
     try:
-        gen = make_trajectory(trajectory)
-    except (ValueError, np.linalg.LinAlgError) as exc:
+        with np.errstate(all="ignore"):
+            gen = make_trajectory(trajectory)
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
         raise r.err(f"trajectory.{trajectory.kind}", f"cannot build the trajectory: {exc}") from None
     key = {"csv": "trajectory.csv.file", "lemniscate": "trajectory.lemniscate"}.get(trajectory.kind)
     times = [w.t for w in trajectory.waypoints]
@@ -2077,7 +2086,8 @@ def _check_envelope(r: _Reader, flight: FlightSection, control: ControlConfig, s
     pre = f"{trajectory.csv.file}: " if trajectory.csv is not None else ""
     for ts in np.linspace(0.0, flight.duration, n):
         ts = float(ts)
-        sp = gen(ts)
+        with np.errstate(all="ignore"):
+            sp = gen(ts)
         where = key
         if where is None:  # waypoints: the leg being flown
             k = min(bisect_left(times, ts), len(times) - 1)
