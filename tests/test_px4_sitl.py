@@ -251,6 +251,31 @@ def test_px4_environment_and_command_line(tmp_path):
         PX4SITL(b, instance=FAKE_INSTANCE, estimator="vio")
 
 
+def test_fly_pushes_the_gains_as_given_or_converted(tmp_path):
+    """``--px4-convert-gains`` scales P, I, D, FF and the integrator limit by the ANT-X / PX4 torque
+    units (0.632 roll / pitch, 0.447 yaw); without it the airframe's Table 6.2 values go as they are."""
+    from offboard.sitl.px4 import px4_torque_unit
+
+    seen = {}
+    for flag in ([], ["--px4-convert-gains"]):
+        out = tmp_path / ("conv" if flag else "raw")
+        b = fake_build(tmp_path / out.name, f"env | grep ^PX4_PARAM_ | sort > {out}.env\nexit 1\n")
+        r = run_cli("fly", "flights/yaw30.toml", "--px4-sitl", b, "--px4-instance", FAKE_INSTANCE,
+                    "--logs", tmp_path / "logs", *flag)
+        assert r.returncode == 2 and "Traceback" not in r.stderr
+        seen[bool(flag)] = dict(ln.removeprefix("PX4_PARAM_").split("=", 1)
+                                for ln in Path(f"{out}.env").read_text().splitlines())
+    af = load_airframe()
+    unit, unit_px4 = af.torque_unit, px4_torque_unit(af)
+    assert float(seen[False]["MC_ROLLRATE_P"]) == pytest.approx(af.params["MC_ROLLRATE_P"], rel=1e-6)
+    for name, ax in (("MC_ROLLRATE_P", 0), ("MC_PITCHRATE_I", 1), ("MC_YAWRATE_P", 2), ("MC_RR_INT_LIM", 0)):
+        if name in af.params:
+            k = float(seen[True][name]) / float(seen[False][name])
+            assert k == pytest.approx(unit[ax] / unit_px4[ax], rel=1e-4)
+    assert float(seen[True]["MC_ROLLRATE_P"]) / float(seen[False]["MC_ROLLRATE_P"]) == pytest.approx(0.632, abs=0.002)
+    assert float(seen[True]["MC_YAWRATE_P"]) / float(seen[False]["MC_YAWRATE_P"]) == pytest.approx(0.447, abs=0.002)
+
+
 def test_no_heartbeat_in_time_stops_px4(tmp_path):
     pidfile = tmp_path / "px4.pid"
     b = fake_build(tmp_path, f'echo $$ > {pidfile}\necho "INFO  [px4] waiting"\nexec sleep 600\n')

@@ -119,6 +119,10 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="what PX4's EKF2 fuses: mocap (default) = a motion-capture system as in the thesis's arena "
                    "(SIH's ground truth with mm noise relayed as external vision by its own process; the truth goes "
                    "to the run folder's truth.csv); gps = SIH's simulated GPS, baro, magnetometer (PX4's default)")
+    g.add_argument("--px4-convert-gains", action="store_true",
+                   help="convert the flight's rate gains from the ANT-X's normalised torque to PX4's allocator unit "
+                   "(x0.63 roll/pitch, x0.45 yaw on the ANT-X) so that the designed rate loop flies (default: pushed "
+                   "as they are, a 1.58/2.24x stiffer loop on PX4; see docs/px4_sitl.md)")
     g.add_argument("--px4-timeout", type=float, default=30.0, metavar="S", help=argparse.SUPPRESS)
     add_override_arguments(p)
     p.set_defaults(func=run)
@@ -369,13 +373,29 @@ def _make_px4(args, cfg):
 
     Its parameters, in this order (later ones win): the airframe mapped to SIH
     (:func:`~offboard.sitl.px4.sih_params`), the flight's rate gains (the airframe's
-    ``[params]``, then ``--gains``' ``[px4]`` table), ``COM_OBL_RC_ACT`` from
+    ``[params]``, then ``--gains``' ``[px4]`` table) as they are, or converted to PX4's torque
+    unit with ``--px4-convert-gains`` (:func:`~offboard.sitl.px4.px4_unit_rate_params`),
+    ``COM_OBL_RC_ACT`` from
     ``safety.on_breach`` (4 Land, 5 Hold: what PX4 does when our setpoints stop, as with
     ``--mock``), ``SDLOG_BACKEND = 0`` (no ULog) unless ``--px4-keep-ulog``, and each ``--px4-param``.
     An unknown ``--px4-param`` name (per the build's parameters.json) is refused; a value
-    outside PX4's range is flown with a warning."""
+    outside PX4's range is flown with a warning.
+
+    The gains' unit: the rate gains (Table 6.2, ``offboard tune``) are torque per rate error in
+    the normalised torque of DESIGN.md (the ANT-X's allocation: one unit = 4 d T_h roll / pitch,
+    T_h the hover thrust per rotor), the unit of the identified plant. PX4's allocator
+    normalises its own effectiveness matrix (T_max based): one unit of PX4's torque setpoint is
+    1.58 x (roll / pitch) and 2.24 x (yaw) the ANT-X's on this airframe, so the numbers as given
+    make a 1.58 / 2.24 x stiffer rate loop than the one designed; ``--px4-convert-gains`` flies
+    the designed loop (the same N m per rad/s as the mock). Why "as given" is the default
+    (measured on PX4 SITL, motion capture, yaw135, end error PX4's estimate / SIH's truth): as
+    given hierarchical 3.1 / 4.2 cm, geodesic 2.9 / 4.2 cm; converted 5.9 / 7.5 cm and 8.2 / 11.4
+    cm: SIH's simulated IMU (noise hard-coded in sih.cpp, 1.4 deg RMS of true attitude jitter in
+    hover) needs the stiffer loop to hold within 5 cm, and the px4 tier's figures were taken with
+    it; a PX4 user's MC_*RATE_* values are PX4's unit as typed. The chapter-6 comparisons on PX4
+    (docs/px4_sitl.md's rigid-body comparison) fly converted gains."""
     from offboard.sitl.px4 import (PX4SITL, PX4SITLError, check_params, param_metadata, parse_param_arg,
-                                   rate_params, sih_params, validate_build_dir)
+                                   px4_unit_rate_params, rate_params, sih_params, validate_build_dir)
 
     if args.mock:
         raise CommandError("--px4-sitl and --mock exclude each other (one vehicle per flight)")
@@ -398,7 +418,8 @@ def _make_px4(args, cfg):
         from offboard.tuning.gains import read_gains
 
         gains = read_gains(cfg.gains_path).get("px4", {})
-    params.update(rate_params(af, gains))
+    raw = not bool(getattr(args, "px4_convert_gains", False))
+    params.update(rate_params(af, gains) if raw else px4_unit_rate_params(af, gains))
     params["COM_OBL_RC_ACT"] = 4 if cfg.safety.on_breach == "land" else 5
     if not args.px4_keep_ulog:
         params["SDLOG_BACKEND"] = 0
@@ -409,6 +430,8 @@ def _make_px4(args, cfg):
     except PX4SITLError as exc:
         raise CommandError(str(exc)) from None
     px4.sih_notes = notes
+    px4.gains_unit = ("as given (the ANT-X's normalised torque per rad/s)" if raw else
+                      "converted to PX4's torque unit (--px4-convert-gains, px4_unit_rate_params)")
     px4.param_warnings = check_params(params, meta)
     return px4
 
@@ -522,6 +545,7 @@ def run(args: argparse.Namespace) -> int:
             except PX4SITLError as exc:
                 raise CommandError(str(exc)) from None
             vehicle["sih_notes"] = px4.sih_notes
+            vehicle["rate_gains"] = px4.gains_unit
             vehicle["param_warnings"] = px4.param_warnings
             meta["vehicle"] = vehicle
             for w in vehicle["param_warnings"]:
