@@ -267,3 +267,21 @@ def test_auto_order_steps_down_from_a_pole_on_the_negative_real_axis():
     assert res.model.info["order_auto"] >= 2 and res.model.order == 1  # (3 here: 2 and 3 both keep -0.8)
     assert res.model.info["order_reduced_from"] == res.model.info["order_auto"]
     assert abs(res.den[1] / 2.648 - 1.0) < 0.05
+
+
+def test_far_zeros_fold_into_the_delay():
+    """A zero beyond Nyquist of the ZOH equivalent (PX4 SITL yaw: num = -4.56 s + 6303, a zero
+    at +1382 rad/s) makes the first Markov parameter negative and the airframe loader refuses
+    the plant. (1 - s/z) = e^{-s/z} to first order, so it is folded into the delay, DC kept."""
+    from offboard.ident.models import fold_far_zeros
+
+    num, den, extra = fold_far_zeros(np.array([-4.56187247, 6302.88695]), np.array([1.0, 50.86, 95.93]),
+                                     w_max=math.pi / DT)
+    np.testing.assert_allclose(num, [6302.88695])
+    np.testing.assert_allclose(den, [1.0, 50.86, 95.93])
+    assert abs(extra - 4.56187247 / 6302.88695) < 1e-12  # 0.72 ms
+    # a zero inside the band is kept; a far left-half-plane zero is a lead: negative extra delay
+    num, _, extra = fold_far_zeros(np.polymul([1.0, 10.0], [1.0 / 2000.0, 1.0]) * 5.0, np.array([1.0, 2.0]),
+                                   w_max=785.0)
+    np.testing.assert_allclose(num, [5.0, 50.0])
+    assert abs(extra + 1.0 / 2000.0) < 1e-12

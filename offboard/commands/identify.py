@@ -363,12 +363,13 @@ def _airframe_text(base: dict, results: dict, data: dict, method: str) -> tuple[
     out = copy.deepcopy(base)
     out.pop("description", None)
     plant = out.setdefault("plant", {})
-    delays = [res.delay for res in results.values()]
+    delays = [res.tf_delay for res in results.values()]
     plant["delay"] = round(float(np.mean(delays)), 4)
     comments = {"plant": [f"Identified by offboard identify ({method}) from {data['log']}",
                           f"input: {data['source']}; dt = {data['dt'] * 1e3:.3f} ms",
                           "delay = mean of the identified axes' delays: "
-                          + ", ".join(f"{a} {r.delay * 1e3:.1f} ms" for a, r in results.items())]}
+                          + ", ".join(f"{a} {r.tf_delay * 1e3:.1f} ms" for a, r in results.items())
+                          + " (zeros beyond Nyquist folded in as delay)"]}
     for axis, res in results.items():
         plant[axis] = {"num": [float(x) for x in res.num], "den": [float(x) for x in res.den]}
         m = res.model
@@ -508,7 +509,7 @@ def _sidecar(results: dict, data: dict, args) -> dict:
             cont = None
         sel = (r.w >= 1.0) & (r.w <= 30.0)
         out["axes"][axis] = {
-            "order": m.order, "delay_s": r.delay, "num": r.num.tolist(), "den": r.den.tolist(),
+            "order": m.order, "delay_s": r.delay, "tf_delay_s": r.tf_delay, "num": r.num.tolist(), "den": r.den.tolist(),
             "poles_rad_s": [[p.real, p.imag] for p in r.poles], "dc_gain": r.dc_gain,
             "discrete": {"A": m.A.tolist(), "B": m.B.tolist(), "C": m.C.tolist(), "D": m.D.tolist(),
                          "K": m.K.tolist(), "dt": m.dt},

@@ -26,7 +26,7 @@ import numpy as np
 
 from offboard.ident import pbsid as _sid
 from offboard.ident import validate as _val
-from offboard.ident.models import DiscreteModel, IdentError, delay_input
+from offboard.ident.models import DiscreteModel, IdentError, delay_input, fold_far_zeros
 
 __all__ = ["AxisResult", "identify_axis", "fit_model", "METHODS"]
 
@@ -42,7 +42,8 @@ class AxisResult:
     model : DiscreteModel
         Fitted on the estimation data.
     num, den : ndarray
-        Continuous transfer function (descending powers of s) of the zero-order-hold equivalent.
+        Continuous transfer function (descending powers of s) of the zero-order-hold equivalent,
+        zeros beyond Nyquist folded into ``tf_delay`` (:func:`~offboard.ident.models.fold_far_zeros`).
     delay : float
         Input delay, s.
     vaf, fit : float
@@ -60,6 +61,10 @@ class AxisResult:
         Empirical response (``w``, ``G``, ``coherence``) when an excitation was given.
     seconds : float
         Wall time of the identification, s.
+    order_vaf : dict
+        Held-out VAF per order 1..4 (%).
+    tf_delay : float
+        Delay that goes with ``num, den`` (``delay`` plus the folded far zeros), s.
     """
 
     model: DiscreteModel
@@ -77,6 +82,7 @@ class AxisResult:
     frf: dict | None
     seconds: float
     order_vaf: dict = field(default_factory=dict)
+    tf_delay: float = 0.0
 
     @property
     def poles(self) -> np.ndarray:
@@ -213,6 +219,8 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
     wh = _val.whiteness(e)
     xc = _val.cross_correlation_test(e, uvc[p:])
     num, den = model.continuous_tf()
+    num, den, extra = fold_far_zeros(num, den, math.pi / dt)
+    tf_delay = max(0.0, float(delay) + extra)
     if w is None:
         w = np.logspace(math.log10(0.3), math.log10(0.5 * math.pi / dt), 200)
     G = model.freqresp(w)
@@ -235,4 +243,4 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
             frf = _val.empirical_frf(r, u, y, dt, nperseg=min(1024, N // 4))
     return AxisResult(model=model, num=num, den=den, delay=float(delay), vaf=v, fit=ft, whiteness=wh, xcorr=xc,
                       delay_scan=scan, w=w, G=G, band=band, frf=frf, seconds=time.perf_counter() - t0,
-                      order_vaf=order_vaf)
+                      order_vaf=order_vaf, tf_delay=tf_delay)

@@ -19,7 +19,7 @@ import numpy as np
 import scipy.linalg
 import scipy.signal
 
-__all__ = ["DiscreteModel", "delay_input", "IdentError"]
+__all__ = ["DiscreteModel", "delay_input", "fold_far_zeros", "IdentError"]
 
 
 def _tf(A, B, C, D) -> tuple[np.ndarray, np.ndarray]:
@@ -201,3 +201,34 @@ class DiscreteModel:
         num = num + 0.0  # (D = 0: leading coefficient 0)
         num = np.trim_zeros(np.where(np.abs(num) < 1e-12 * np.max(np.abs(num)), 0.0, num), "f")
         return num, den
+
+
+def fold_far_zeros(num: np.ndarray, den: np.ndarray, w_max: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Fold the zeros of ``num(s)/den(s)`` beyond ``w_max`` (rad/s) into a delay; DC gain kept.
+
+    The zero-order-hold equivalent of a discrete model with a fractional delay has a zero far
+    beyond the Nyquist frequency ``pi / dt``. A right-half-plane one makes the first Markov
+    parameter negative (the airframe loader refuses the plant). To first order in ``s / z``,
+    ``1 - s/z = e^{-s/z}``, so each far zero z becomes ``-Re(1/z)`` s of delay (negative for a
+    left-half-plane zero, a lead) and leaves the numerator.
+
+    Returns
+    -------
+    num, den : ndarray
+        Descending powers of s; ``num(0)`` unchanged.
+    extra_delay : float
+        s, to add to the input delay.
+    """
+    num = np.trim_zeros(np.asarray(num, dtype=float), "f")
+    den = np.asarray(den, dtype=float)
+    if num.size <= 1:
+        return num, den, 0.0
+    z = np.roots(num)
+    far = np.abs(z) > w_max
+    if not far.any():
+        return num, den, 0.0
+    extra = float(np.sum(np.real(1.0 / z[far])))
+    near = np.real(np.poly(z[~far])) if (~far).any() else np.array([1.0])
+    g0 = num[-1]
+    out = near * (g0 / near[-1])
+    return out, den, extra
