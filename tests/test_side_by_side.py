@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 import tomllib
@@ -126,8 +127,14 @@ def test_flight_figures_of_a_run(tmp_path):
         return v
     d = _run(tmp_path / "r", 250.0, 3.0, 10.0, fn,
              {"state_rate_hz_flown": 204.0, "yaw_overshoot_pct": 12.5, "max_abs_x_cm": 3.0,
-              "rotor_saturation_time_s": 0.24, "max_rotor_thrust_pct": 100.0})
+              "rotor_saturation_time_s": 0.24, "max_rotor_thrust_pct": 100.0,
+              "mocap": {"end_error_true_m": 0.0421, "estimate_vs_truth_rms_m": 0.025}})
     f = sbs.flight_figures(d)
+    assert f["truth_end_err_cm"] == pytest.approx(4.21)  # PX4 SITL's motion capture: SIH's truth
+    row = sbs.render_flight_table("yaw30", {("PX4 SITL (mavsdk)", "hierarchical"): f}, "stamp").splitlines()
+    head = [c.strip() for c in re.split(r"(?<!\\)\|", row[5])]
+    cells = [c.strip() for c in re.split(r"(?<!\\)\|", row[7])]
+    assert cells[head.index("truth: end err cm")] == "4.2" and cells[1] == "PX4 SITL (mavsdk)"
     assert f["status"] == "completed" and f["rate_hz"] == 204.0 and f["yaw_overshoot_pct"] == 12.5
     assert f["sat_s"] == 0.24 and f["peak_pct"] == 100.0 and f["error"] is None
     assert f["final_pos_err_cm"] == pytest.approx(200.0 * math.exp(-9.0), rel=1e-3)
@@ -198,6 +205,7 @@ def test_rigid_body_flight_sets_the_mock_to_sih(tmp_path):
     (["--px4-sitl", "{tmp}"], "no executable bin/px4"),
     (["--px4-sitl", "{px4}", "--laws", "lqr"], "--laws lqr"),
     (["--px4-sitl", "{px4}", "--jobs", "0"], "--jobs 0"),
+    (["--px4-sitl", "{px4}", "--transports", "pymavlink,grpc"], "--transports pymavlink,grpc"),
 ])
 def test_refusals_are_one_line_and_fly_nothing(tmp_path, args, reason):
     fake = tmp_path / "build"

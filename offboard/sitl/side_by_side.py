@@ -157,7 +157,8 @@ def flight_figures(run_dir) -> dict:
 
     From ``summary.json``: ``status``, ``rate_hz`` (states flown), ``yaw_overshoot_pct``,
     ``max_abs_x_cm``, ``pos_err_rms_cm``, ``sat_s`` (rotor saturation time), ``peak_pct``
-    (largest rotor thrust, % of T_max). From the experiment rows of ``timeseries.csv``:
+    (largest rotor thrust, % of T_max), ``truth_end_err_cm`` (PX4 SITL with the motion capture:
+    the end error by SIH's truth, ``mocap.end_error_true_m``). From the experiment rows of ``timeseries.csv``:
     ``final_pos_err_cm`` (``|p - p_d|`` at the last row), ``final_yaw_err_deg`` (``yaw -
     yaw_sp`` there, wrapped), ``settling_s`` (:func:`settling_time` of ``|p - p_d|`` in
     :data:`SETTLE_BAND_M`, s after the experiment's t = 0; None: not settled), ``max_tilt_deg``.
@@ -166,7 +167,7 @@ def flight_figures(run_dir) -> dict:
 
     out = {k: None for k in ("status", "rate_hz", "yaw_overshoot_pct", "max_abs_x_cm", "pos_err_rms_cm",
                              "sat_s", "peak_pct", "final_pos_err_cm", "final_yaw_err_deg", "settling_s",
-                             "max_tilt_deg", "duration_s", "error")}
+                             "max_tilt_deg", "duration_s", "truth_end_err_cm", "error")}
     try:
         run = read_run(run_dir, load_config=False)
     except RunError as exc:
@@ -185,6 +186,10 @@ def flight_figures(run_dir) -> dict:
     out["pos_err_rms_cm"] = num("pos_err_rms_cm")
     out["sat_s"] = num("rotor_saturation_time_s")
     out["peak_pct"] = num("max_rotor_thrust_pct")
+    mc = s.get("mocap") if isinstance(s.get("mocap"), dict) else {}
+    v = mc.get("end_error_true_m")
+    if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+        out["truth_end_err_cm"] = 100.0 * float(v)  # PX4 SITL with the motion capture: SIH's truth
     c = run.columns
     need = ("t", "x", "y", "z", "x_d", "y_d", "z_d")
     if not all(k in c for k in need):
@@ -334,10 +339,10 @@ def render_flight_table(name: str, runs: dict, stamp: str) -> str:
 
     ``runs``: ``(vehicle, law) -> figures`` (:func:`flight_figures`), vehicle "mock" / "PX4 SITL"."""
     lines = [f"<!-- flight {name} -->", f"#### {name}", "", stamp, "",
-             "| vehicle | law | status | states Hz | yaw overshoot % | final pos. err cm | final yaw err deg "
-             f"| settled (<= {100 * SETTLE_BAND_M:g} cm) s | max \\|x\\| cm | max tilt deg | rotor sat. s "
-             "| peak rotor % |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| vehicle | law | status | states Hz | yaw overshoot % | final pos. err cm | truth: end err cm "
+             f"| final yaw err deg | settled (<= {100 * SETTLE_BAND_M:g} cm) s | max \\|x\\| cm | max tilt deg "
+             "| rotor sat. s | peak rotor % |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (vehicle, law), f in runs.items():
         if f.get("error") and f.get("status") is None:
             status = "no run folder: " + " ".join(str(f["error"]).split())[:200]
@@ -346,7 +351,7 @@ def render_flight_table(name: str, runs: dict, stamp: str) -> str:
         settled = _f(f.get("settling_s"), ".2f", "not settled" if f.get("final_pos_err_cm") is not None else "-")
         lines.append(f"| {vehicle} | {law} | {status.replace('|', '/')} | {_f(f.get('rate_hz'), '.0f')} "
                      f"| {_f(f.get('yaw_overshoot_pct'), '.1f')} | {_f(f.get('final_pos_err_cm'), '.1f')} "
-                     f"| {_f(f.get('final_yaw_err_deg'), '.2f')} | {settled} | {_f(f.get('max_abs_x_cm'), '.1f')} "
+                     f"| {_f(f.get('truth_end_err_cm'), '.1f')} | {_f(f.get('final_yaw_err_deg'), '.2f')} | {settled} | {_f(f.get('max_abs_x_cm'), '.1f')} "
                      f"| {_f(f.get('max_tilt_deg'), '.1f')} | {_f(f.get('sat_s'), '.2f')} "
                      f"| {_f(f.get('peak_pct'), '.0f')} |")
     lines.append(f"<!-- /flight {name} -->")
@@ -576,6 +581,8 @@ def _parse_args(argv):
                     help="PX4 SITL build folder (build/px4_sitl_default); default $PX4_SITL_DIR")
     ap.add_argument("--flights", metavar="A,B", help="subset of the shipped flights by name (default: all)")
     ap.add_argument("--laws", metavar="L,L", default=",".join(LAWS), help="laws (default: hierarchical,geodesic)")
+    ap.add_argument("--transports", metavar="T,T", default="pymavlink",
+                    help="client transports flown (default pymavlink; pymavlink,mavsdk for both)")
     ap.add_argument("--jobs", type=int, default=1, metavar="N", help="PX4 instances flying at once (default 1)")
     ap.add_argument("--px4-instance-base", type=int, default=0, metavar="N",
                     help="first PX4 instance number (the jobs use N, N+1, ...)")
@@ -614,6 +621,9 @@ def _check_args(args) -> tuple[Path, list[Path], list[str], Path]:
     bad = [law for law in laws if law not in LAWS]
     if bad or not laws:
         raise SideBySideError(f"--laws {args.laws}: each must be one of {', '.join(LAWS)}")
+    args.transport_list = [t.strip() for t in args.transports.split(",") if t.strip()]
+    if not args.transport_list or any(t not in ("pymavlink", "mavsdk") for t in args.transport_list):
+        raise SideBySideError(f"--transports {args.transports}: each must be pymavlink or mavsdk")
     if not 1 <= args.jobs <= 8:
         raise SideBySideError(f"--jobs {args.jobs}: expected 1-8 PX4 instances at once")
     if not 0 <= args.px4_instance_base <= 99 - (args.jobs - 1):
@@ -690,22 +700,31 @@ def main(argv=None) -> int:
     all_px4_runs: list = []
     n_px4 = 0
     if not args.no_tables:
-        mock_res = {(f.stem, law): runner.mock(f, law, "mock") for f in flights for law in laws}
-        jobs = [(f, law, "px4", []) for f in flights for law in laws]
+        tps = args.transport_list
+
+        def tx(tp):  # the transport's argv and its label in the vehicle column
+            return (["--transport", tp] if tp != "pymavlink" or len(tps) > 1 else []), ("" if len(tps) == 1 else f" ({tp})")
+
+        mock_res = {(f.stem, law, tp): runner.mock(f, law, "mock", tx(tp)[0])
+                    for f in flights for law in laws for tp in tps}
+        jobs = [(f, law, "px4", tx(tp)[0]) for f in flights for law in laws for tp in tps]
+        keys = [(f.stem, law, tp) for f in flights for law in laws for tp in tps]
         px4_list = runner.px4_many(jobs)
         n_px4 += len(jobs)
-        px4_res = {(f.stem, law): r for (f, law, _, _), r in zip(jobs, px4_list)}
+        px4_res = dict(zip(keys, px4_list))
         for f in flights:
             runs = {}
-            for law in laws:
-                runs[("mock", law)] = _figures(mock_res[(f.stem, law)])
-            for law in laws:
-                runs[("PX4 SITL", law)] = _figures(px4_res[(f.stem, law)])
-            px4_dirs = [px4_res[(f.stem, law)].get("run") for law in laws]
+            for tp in tps:
+                for law in laws:
+                    runs[("mock" + tx(tp)[1], law)] = _figures(mock_res[(f.stem, law, tp)])
+            for tp in tps:
+                for law in laws:
+                    runs[("PX4 SITL" + tx(tp)[1], law)] = _figures(px4_res[(f.stem, law, tp)])
+            px4_dirs = [px4_res[(f.stem, law, tp)].get("run") for law in laws for tp in tps]
             all_px4_runs += [d for d in px4_dirs if d]
             stamp = (f"Flown {stamp_t:%Y-%m-%d %H:%M} UTC, commit {commit}, {_px4_stamp([d for d in px4_dirs if d])}; "
                      f"mock `offboard fly {f.relative_to(REPO)} --mock --lockstep --law L`, PX4 `--px4-sitl DIR "
-                     f"--px4-instance N --law L` (real time, ANT-X mapped). Run folders: "
+                     f"--px4-instance N --law L` (real time, ANT-X mapped, motion capture, gains as given). Run folders: "
                      f"`{_rel(runs_dir)}`.")
             sections[f.stem] = render_flight_table(f.stem, runs, stamp)
             tables_json[f.stem] = {f"{v} {law}": fig for (v, law), fig in runs.items()}
@@ -723,10 +742,12 @@ def main(argv=None) -> int:
         order = [p.stem for p in shipped_flights()[0]]
         inner = block_inner(text, TABLES_BEGIN, TABLES_END)
         old_sections = "\n".join(m.group(0) for m in _SECTION_RE.finditer(inner))
-        head = (f"_Last regeneration: {stamp_t:%Y-%m-%d %H:%M} UTC, {len(sections)} flight(s) x {len(laws)} law(s), "
+        head = (f"_Last regeneration: {stamp_t:%Y-%m-%d %H:%M} UTC, {len(sections)} flight(s) x {len(laws)} law(s) "
+                f"x {len(args.transport_list)} transport(s), "
                 f"{n_px4} PX4 flights at --jobs {args.jobs}, {elapsed / 60:.1f} min of wall time on this machine; "
                 f"command: `python -m offboard.sitl.side_by_side --px4-sitl DIR"
-                f"{' --flights ' + args.flights if args.flights else ''} --jobs {args.jobs}`._\n")
+                f"{' --flights ' + args.flights if args.flights else ''}"
+                f"{' --transports ' + args.transports if args.transports != 'pymavlink' else ''} --jobs {args.jobs}`._\n")
         text = replace_block(text, TABLES_BEGIN, TABLES_END,
                              head + "\n" + merge_flight_sections(old_sections, sections, order))
     if rigid is not None:
