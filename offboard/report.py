@@ -787,8 +787,9 @@ def _sec_gains_flown(ctx: _Ctx) -> list[str]:
                          ctx.run_cell(k, _SAT, "%.3f")])
     out = ["### The tuned gains flown", "",
            "yaw120 in torque mode (`control.setpoint_mode = \"torque\"`: the inner PID (2.36) runs in offboard with "
-           "the ANT-X integrator and the flight's or the gains file's values; in body-rate mode the mock's rate "
-           "controller keeps the airframe's MC_* parameters, so `--gains` changes only K_r there):", "",
+           "the ANT-X integrator and the flight's or the gains file's values; in body-rate mode `--gains` changes "
+           "K_r and starts the mock with the gains file's `[px4]` rate parameters, so PX4's rate controller flies "
+           "the tuned gains there too):", "",
            ctx.table("gains_flown", ["law", "inner gains", "yaw overshoot %", "max \\|x\\| cm", "sat. time s"], rows), ""]
     h62, ht = ctx.value("tq_yaw120_hier_t62", _OS), ctx.value("tq_yaw120_hier_tuned", _OS)
     g62, gt = ctx.value("tq_yaw120_geo_t62", _OS), ctx.value("tq_yaw120_geo_tuned", _OS)

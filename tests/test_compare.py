@@ -303,3 +303,60 @@ def test_compare_one_flight_two_laws(tmp_path):
         img = mpimg.imread(f)
         assert img.shape[0] >= 400 and img.shape[1] >= 700
         assert img[..., :3].std() > 0.05  # not blank
+
+
+GAINS = """[roll]
+Kp = 0.05
+Ki = 0.04
+Kd = 0.001
+N = 100.0
+K_bar = 12.0
+K_r = 4.0
+[pitch]
+Kp = 0.05
+Ki = 0.04
+Kd = 0.001
+N = 100.0
+K_bar = 12.0
+K_r = 4.0
+[yaw]
+Kp = 0.08
+Ki = 0.3
+Kd = 0.0015
+N = 100.0
+K_bar = 4.0
+K_r = 20.0
+[px4]
+MC_ROLLRATE_P = 0.0577
+MC_PITCHRATE_P = 0.0511
+MC_YAWRATE_I = 0.29
+"""
+
+
+def test_gains_in_body_rate_mode_reach_k_r_and_the_mocks_rate_controller(tmp_path):
+    """What `offboard compare --help` and docs/results.md say `--gains` does is what the code does:
+    the fly command gets --gains, the flight's K_r is the file's, and the mock is started with the
+    file's [px4] rate parameters (not only K_r, as both texts said)."""
+    from offboard.commands.fly import MockFCU
+
+    g = tmp_path / "g.toml"
+    g.write_text(GAINS)
+    task = cmp.prepare(cmp.RunSpec(key="k", flight=REPO / "flights/yaw30.toml", gains=str(g)), tmp_path)
+    assert task.argv[task.argv.index("--gains") + 1] == str(g.absolute())
+    cfg = load_flight(REPO / "flights/yaw30.toml", {"gains": str(g)})
+    assert cfg.control.setpoint_mode == "body_rate"
+    assert cfg.control.hierarchical.K_r == (4.0, 4.0, 20.0)
+    argv = MockFCU(cfg, 14540, tmp_path / "mock").command()
+    params = [argv[i + 1] for i, a in enumerate(argv) if a == "--param"]
+    assert {"MC_ROLLRATE_P=0.0577", "MC_PITCHRATE_P=0.0511", "MC_YAWRATE_I=0.29"} <= set(params)
+    # the texts
+    import os
+
+    help_text = subprocess.run([*OFFBOARD, "compare", "--help"], capture_output=True, text=True, cwd=REPO,
+                               env={**os.environ, "COLUMNS": "1000"}).stdout
+    flat = " ".join(help_text.split())
+    assert "only K_r reaches the flight" not in flat
+    assert "in body-rate mode the mock is started with the file's [px4] rate parameters" in flat
+    results = (REPO / "docs" / "results.md").read_text()
+    assert "changes only K_r" not in results
+    assert "starts the mock with the gains file's `[px4]` rate parameters" in results

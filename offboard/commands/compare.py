@@ -45,8 +45,10 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--integrator", metavar="I1,I2",
                    help="mock rate-controller integrator: antx (clamp only) and/or px4 (PX4 anti-windup)")
     p.add_argument("--gains", metavar="F1,F2",
-                   help="gains files from `offboard tune`; 'none' keeps the flight file's gains (in body-rate "
-                   "mode only K_r reaches the flight: the mock's rate controller keeps the airframe's MC_* gains)")
+                   help="gains files from `offboard tune`; 'none' keeps the flight file's gains. Each file's K_r "
+                   "replaces the flight's (hierarchical law) and its rate PID: in body-rate mode the mock is started "
+                   "with the file's [px4] rate parameters (MC_ROLLRATE_P ..., as `offboard params push` sets them on "
+                   "a vehicle), in torque mode its Kp Ki Kd N run in offboard's inner loop")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="edit a flight-file key for every run (repeatable), e.g. --set flight.duration=4 "
                    "--set trajectory.steps[0].yaw_deg=0")
