@@ -615,3 +615,31 @@ def test_params_push_and_pull_read_back_equal(px4_dir, px4_instance, tmp_path):
         for name, v in new.items():
             assert float32(float(got[name])) == float32(v), (name, got.get(name))
         assert got["COM_OBL_RC_ACT"] == "4"
+
+
+@px4_tier
+def test_tuned_gains_fly_on_px4_sitl(px4_dir, px4_instance, tmp_path):
+    """Issue 13: "the tuned gains of offboard tune fly on PX4 SITL": ``offboard tune`` writes a
+    gains file, ``offboard fly yaw30 --px4-sitl --gains`` pushes its [px4] table (meta.json
+    says so: the values PX4 was started with) and flies it to the end, yaw at the target."""
+    import tomllib
+
+    gains = tmp_path / "tuned.toml"
+    r = run_cli("tune", "tuning/antx.toml", "--out", gains, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    px4_table = tomllib.loads(gains.read_text())["px4"]
+    flight = shipped_flight("yaw30", tmp_path)
+    r = run_cli("fly", flight, "--px4-sitl", px4_dir, "--px4-instance", px4_instance + 1, "--gains", gains,
+                "--logs", tmp_path / "logs", timeout=400)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    run_dir = _run_dir(r.stdout)
+    v = json.loads((run_dir / "meta.json").read_text())["vehicle"]
+    for name, value in px4_table.items():
+        if name.startswith("MC_") and "RATE_" in name:
+            assert v["params"][name] == pytest.approx(value, rel=1e-6), name
+    assert v["params"]["MC_ROLLRATE_P"] != 0.046  # not Table 6.2's
+    s = json.loads((run_dir / "summary.json").read_text())
+    print(f"\ntuned gains on PX4 SITL: {s['status']}, yaw overshoot {s['yaw_overshoot_pct']:.1f} %, "
+          f"truth end {s['mocap']['end_error_true_m'] * 100:.1f} cm; {dict(sorted(px4_table.items()))}")
+    assert s["status"] == "completed" and abs(s["yaw_overshoot_pct"]) < 30.0
+    assert s["mocap"]["end_error_true_m"] < 0.15
