@@ -14,6 +14,10 @@ UDP, pymavlink), both laws side by side, and its run folder is read back:
   asserted with a margin of 2-8x (the geodesic lemniscate's max: 2x). Without the trajectory's a_d the PD position loop (kp = kd = 4) would lag by
   about |a_d| / kp: 85 cm on the lemniscate, so the bound shows that v_d and a_d reach the law;
 - ``summary.json`` agrees with the run (its RMS over the same window, its tracking window);
+- px4 tier (``-m px4``, PX4_SITL_DIR, PX4_SITL_INSTANCE=N: instance N + 2 is used): the same
+  flights on genuine PX4 SITL (SIH), hierarchical law, RMS of |p - p_d| below 15 cm (measured
+  5.7 cm lemniscate, 5.7 cm waypoints_box, 6.0 cm csv_helix; max per axis 12.1-12.9 cm: EKF2's
+  estimate wanders by 5-14 cm, docs/px4_sitl.md), its estimate within 5 cm RMS of SIH's truth;
 - a csv flight's file is copied into the run folder (``trajectory.csv``, its SHA-256 in
   ``events.log``): ``flight.toml`` names it by a path that may change after the flight.
 """
@@ -31,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _px4 import px4_dir, px4_instance, px4_tier  # noqa: F401 (fixtures)
 from _shared import REPO, shipped_flight
 
 OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
@@ -108,3 +113,28 @@ def test_trajectory_flown_and_tracked(tmp_path, name):
             assert (run / "trajectory.csv").read_bytes() == (REPO / "flights" / f"{name}.csv").read_bytes()
             assert "copied as trajectory.csv, sha256 " in (run / "events.log").read_text()
         assert summary["pos_err_rms_cm"] == pytest.approx(rms, rel=0.02, abs=0.02)
+
+
+@px4_tier
+@pytest.mark.parametrize("name", ["waypoints_box", "lemniscate", "csv_helix"])
+def test_trajectory_on_px4_sitl(px4_dir, px4_instance, tmp_path, name):
+    flight = shipped_flight(name, tmp_path)
+    if name.startswith("csv_"):
+        shutil.copy(REPO / "flights" / f"{name}.csv", tmp_path / f"{name}.csv")
+    cmd = [*OFFBOARD, "fly", str(flight), "--px4-sitl", str(px4_dir), "--px4-instance", str(px4_instance + 2),
+           "--logs", str(tmp_path / "logs")]
+    r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    run = Path(r.stdout.strip().splitlines()[-1])
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "completed"
+    cfg = __import__("offboard.flight.config", fromlist=["load_flight"]).load_flight(flight, load_airframe=False)
+    te, p, p_d, _ = _experiment(run)
+    win = te >= cfg.trajectory.tracking_start - 1e-9
+    e = np.linalg.norm(p[win] - p_d[win], axis=1) * 100.0
+    rms = float(np.sqrt(np.mean(e * e)))
+    mc = summary["mocap"]
+    print(f"\n[{name}] PX4 SITL: RMS {rms:.1f} cm, max {e.max():.1f} cm; estimate "
+          f"{mc['estimate_vs_truth_rms_m'] * 100:.1f} cm RMS from the truth")
+    assert rms < 15.0
+    assert mc["estimate_vs_truth_rms_m"] < 0.05
