@@ -285,3 +285,24 @@ def test_far_zeros_fold_into_the_delay():
                                    w_max=785.0)
     np.testing.assert_allclose(num, [5.0, 50.0])
     assert abs(extra + 1.0 / 2000.0) < 1e-12
+
+
+def test_a_delay_made_zero_is_folded_before_the_airframe_is_written():
+    """PX4 SITL yaw (5th flight): num = -15.18 s + 5705, den = s^2 + 45.71 s + 84.45 (poles
+    -1.94, -43.8; zero +376 rad/s, below Nyquist 785 but 8.6 x the fastest pole), which the
+    airframe loader refused (negative first Markov parameter). fold_limit = min(Nyquist,
+    5 x fastest pole) = 219 rad/s folds it: 2.66 ms of delay, accepted."""
+    from offboard.ident.axis import fold_limit
+    from offboard.ident.models import fold_far_zeros
+
+    num, den = np.array([-15.17841035, 5705.1133002]), np.array([1.0, 45.71161001, 84.44541311])
+    af = {"name": "t", **tomllib.load(open(default_airframe_path(), "rb"))}
+    af["plant"]["yaw"] = {"num": num.tolist(), "den": den.tolist()}
+    with pytest.raises(Exception, match="negative gain"):
+        airframe_from_dict(af)
+    w = fold_limit(den, DT)
+    assert 200.0 < w < 230.0
+    num2, den2, extra = fold_far_zeros(num, den, w)
+    assert abs(extra - 1.0 / 375.87) < 1e-5 and num2.size == 1 and num2[0] == pytest.approx(5705.1133002)
+    af["plant"]["yaw"] = {"num": num2.tolist(), "den": den2.tolist()}
+    airframe_from_dict(af)

@@ -28,7 +28,7 @@ from offboard.ident import pbsid as _sid
 from offboard.ident import validate as _val
 from offboard.ident.models import DiscreteModel, IdentError, delay_input, fold_far_zeros
 
-__all__ = ["AxisResult", "identify_axis", "fit_model", "METHODS"]
+__all__ = ["AxisResult", "identify_axis", "fit_model", "fold_limit", "METHODS"]
 
 METHODS = ("pbsid", "arx", "n4sid")
 
@@ -110,6 +110,18 @@ def fit_model(method: str, segments, dt: float, *, order="auto", delay: float = 
         n = 1 if order == "auto" else int(order)
         return _sid.arx(segs, dt, na=n, nb=n, delay=delay)
     raise IdentError(f"unknown method {method!r} (one of {', '.join(METHODS)})")
+
+
+def fold_limit(den: np.ndarray, dt: float) -> float:
+    """Zeros beyond this (rad/s) are folded into the delay: ``min(pi / dt, 5 max |pole|)``.
+
+    Past the Nyquist frequency, or well above every pole, a zero of a torque -> rate model is a
+    delay the model made into a zero (PX4 SITL yaw: +376 rad/s with poles 1.9 and 44 rad/s).
+    """
+    den = np.asarray(den, dtype=float)
+    if den.size < 2:
+        return math.pi / dt
+    return min(math.pi / dt, 5.0 * float(np.max(np.abs(np.roots(den)))))
 
 
 def _usable(model: DiscreteModel) -> bool:
@@ -219,7 +231,7 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
     wh = _val.whiteness(e)
     xc = _val.cross_correlation_test(e, uvc[p:])
     num, den = model.continuous_tf()
-    num, den, extra = fold_far_zeros(num, den, math.pi / dt)
+    num, den, extra = fold_far_zeros(num, den, fold_limit(den, dt))
     tf_delay = max(0.0, float(delay) + extra)
     if w is None:
         w = np.logspace(math.log10(0.3), math.log10(0.5 * math.pi / dt), 200)
