@@ -552,7 +552,10 @@ telemetry_timeout = 1.0  # lockstep on a shared machine (see _shared.shipped_fli
 
     assert header[: len(DESIGN_COLUMNS)] == list(DESIGN_COLUMNS)
     assert out[-1] == str(run_dir)
-    assert any("position error" in line for line in out)
+    # the summary (metrics.summary_lines): the step's target error, (6.7) per axis labelled, (6.2)
+    assert any(line.startswith("  position step") and "off the target 5 s after it" in line for line in out)
+    assert any(line.startswith("  max |e| per axis") and "the ideal step itself included" in line for line in out)
+    assert any(line.startswith("  |p - p_d|") for line in out)
 
 
 @pytest.mark.slow

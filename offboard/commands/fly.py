@@ -449,28 +449,11 @@ def _px4_config(cfg, px4):
 
 
 # --------------------------------------------------------------------------------- summary
-def _num(v, fmt: str = "%.1f") -> str:
-    return "n/a" if v is None else fmt % v
-
-
 def format_summary(summary: dict, config, transport: str, status: str) -> list[str]:
     """The summary lines printed at the end of a flight."""
-    c = config.control
-    lines = [f"flight {config.flight.name}: {c.law} law, feedforward {'on' if c.feedforward else 'off'}, "
-             f"{c.setpoint_mode}, over {transport}: {status}"]
-    steps = summary.get("yaw_steps") or []
-    for st in steps:
-        lines.append(f"  yaw overshoot      {_num(st.get('overshoot_pct'))} %  (step at t = {st.get('t', 0):g} s)")
-    if not steps:
-        lines.append("  yaw overshoot      n/a (no yaw step)")
-    lines.append(f"  max |x - x_d|      {_num(summary.get('max_abs_x_cm'))} cm  (y {_num(summary.get('max_abs_y_cm'))}, "
-                 f"z {_num(summary.get('max_abs_z_cm'))} cm)")
-    lines.append(f"  position error     mean {_num(summary.get('pos_err_mean_cm'))} cm, "
-                 f"RMS {_num(summary.get('pos_err_rms_cm'))} cm")
-    sat_t = summary.get("rotor_saturation_time_s")
-    lines.append(f"  rotor saturation   {_num(sat_t, '%.2f')} s, up to {summary.get('max_rotors_saturated', 'n/a')} "
-                 f"rotors at once (limit {summary.get('saturation', 'n/a')} T_max, "
-                 f"peak {_num(summary.get('max_rotor_thrust_pct'))} %)")
+    from offboard.flight.metrics import summary_lines
+
+    lines = summary_lines(summary, config, transport, status)
     asked, flown = summary.get("state_rate_hz_asked"), summary.get("state_rate_hz_flown")
     if asked and flown and flown < 0.8 * asked:
         lines.append(f"  state rate         {flown:g} Hz flown, {asked:g} Hz asked for (the link carried no more)")
