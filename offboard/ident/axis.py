@@ -5,8 +5,9 @@ it, the external excitation r) sampled at ``dt`` and:
 
 1. splits the record: the first ``1 - validation`` for estimation, the rest held out;
 2. estimates the input delay by best fit over delays: the model is fitted for each candidate
-   delay (whole samples 0..``max_delay``, then quarter samples around the best) and the delay
-   whose model simulates the held-out output best (VAF) wins;
+   delay (whole samples from 0 up to ``max_delay``, stopping 3 samples past the best, then
+   quarter samples around the best) and the delay whose model simulates the held-out output
+   best (VAF) wins;
 3. fits the model with that delay (order from the singular values, or given);
 4. validates on the held-out data: VAF and fit % of the simulated output (initial state fitted),
    whiteness of the one-step prediction residuals and their cross-correlation with the input
@@ -196,8 +197,19 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
     scan: list = []
     if delay is None:
         kmax = max(0, int(round(max_delay / dt)))
+        # whole samples upward; stop once the fit has fallen for 3 delays in a row past the best
+        # (the held-out VAF against the delay rises to one peak and falls: a 60 s log then costs
+        # about 10 fits instead of 19)
+        best_k, best_v, falls = 0, -1.0, 0
         for k in range(kmax + 1):
-            scan.append((k * dt, score(k * dt)[0]))
+            v_k = score(k * dt)[0]
+            scan.append((k * dt, v_k))
+            if v_k > best_v:
+                best_k, best_v, falls = k, v_k, 0
+            else:
+                falls += 1
+                if falls >= 3:
+                    break
         kb = max(scan, key=lambda s: s[1])[0] / dt
         for q in (-0.75, -0.5, -0.25, 0.25, 0.5, 0.75):
             dk = kb + q
