@@ -22,7 +22,8 @@ layers: the commander (:class:`mock_fcu.vehicle_fsm.Commander`), the land detect
 (:class:`LandDetector`, after ``MulticopterLandDetector``), in OFFBOARD with position /
 velocity / acceleration setpoints PX4's ``PositionControl`` (:class:`PX4PositionControl`:
 velocity limits, velocity PID, tilt and thrust limits, anti-windup; no trajectory generator,
-as in PX4 main), and, in the modes PX4 flies
+as in PX4 main) behind PX4's smooth takeoff (:meth:`SimulatedPX4._update_takeoff`:
+spool-up, climb-limit ramp, landing tilt limit), and, in the modes PX4 flies
 itself (Hold, Land, Takeoff, Return, Position, Altitude, Descend, Stabilized, ...), a position
 controller (``offboard.control.position.PositionController`` with PX4's cascaded gains folded
 into one PID, :func:`px4_position_gains`), PX4's thrust-to-attitude rule
@@ -73,6 +74,9 @@ _FLT_EPSILON = 1.1920929e-07  # C's FLT_EPSILON, as PX4's AlphaFilter compares w
 # Modes flown by the position controller (its integrator carries over between them).
 _POSITION_MODES = frozenset((NavState.AUTO_LOITER, NavState.AUTO_TAKEOFF, NavState.AUTO_LAND,
                              NavState.POSCTL, NavState.ALTCTL, NavState.DESCEND, NavState.AUTO_RTL))
+
+# PX4 TakeoffHandling's states (mc_pos_control/Takeoff/Takeoff.hpp, TakeoffState)
+TKO_DISARMED, TKO_SPOOLUP, TKO_READY, TKO_RAMPUP, TKO_FLIGHT = range(5)
 
 # Return's phases (PX4 RtlDirect::RTLState, multicopter)
 RTL_IDLE, RTL_CLIMB, RTL_MOVE, RTL_LOITER_DOWN, RTL_LOITER_HOLD, RTL_LAND = range(6)
@@ -925,6 +929,10 @@ class SimulatedPX4:
         self._pos_idle = True  # the position controller idles on the ground (PX4 not taken off)
         #: time of the last arming, us on the boot clock (0: never armed), FLIGHT_INFORMATION
         self.armed_time_us = 0
+        # PX4's smooth takeoff (TakeoffHandling) for OFFBOARD position / velocity / acceleration
+        self.takeoff_state = TKO_DISARMED
+        self._tko_progress = 0.0
+        self._tilt_lim = math.radians(float(params["MPC_TILTMAX_LND"]))  # PX4 _tilt_limit_slew_rate
         # Return: phase, return altitude (NED z), home (x, y, z), cached parameters
         self._rtl_phase = RTL_IDLE
         self._rtl_z = 0.0
@@ -1298,6 +1306,7 @@ class SimulatedPX4:
                                              self._in_descend, self._climb_rate_control())
         cmd.update(t, landed, maybe)
         self._handle_events()
+        self._update_takeoff(landed)
         if cmd.nav_state == NavState.AUTO_TAKEOFF and cmd.armed and not landed and self._ref.reached() \
                 and abs(mr.position[2] - self._ref.target[2]) < 0.8:  # NAV_MC_ALT_RAD; never while landed
             cmd.takeoff_complete(t)
@@ -1323,6 +1332,46 @@ class SimulatedPX4:
             return True
         return nav == NavState.OFFBOARD and self._ob_kind in ("position", "velocity", "acceleration")
 
+    def _update_takeoff(self, landed: bool) -> None:
+        """PX4 ``TakeoffHandling::updateTakeoffState`` (``mc_pos_control/Takeoff/Takeoff.cpp``).
+
+        disarmed -> spoolup (armed) -> ready for takeoff (armed for ``COM_SPOOLUP_TIME``) ->
+        rampup (an OFFBOARD setpoint asks to go up: a position above, a climb velocity or an
+        upward acceleration, as ``MulticopterPositionControl`` sets ``want_takeoff``) ->
+        flight (ramp done after ``MPC_TKO_RAMP_T``); landed in flight -> ready. In the modes
+        the mock's automatic controller flies (Takeoff, Hold, ...) a vehicle in the air is
+        in flight (their own climb handles the takeoff).
+        """
+        cmd = self.commander
+        st = self.takeoff_state
+        if not cmd.armed:
+            self.takeoff_state = TKO_DISARMED
+            return
+        P = self.params
+        if st == TKO_DISARMED:
+            st = TKO_SPOOLUP
+        if st == TKO_SPOOLUP and self.time_usec - self.armed_time_us >= 1e6 * float(P["COM_SPOOLUP_TIME"]):
+            st = TKO_READY
+        offboard = cmd.nav_state == NavState.OFFBOARD and self._ob_kind in ("position", "velocity", "acceleration")
+        if not offboard:
+            if st >= TKO_READY:
+                st = TKO_READY if landed else TKO_FLIGHT
+            self.takeoff_state = st
+            return
+        if st == TKO_READY and self._ob_pos is not None:
+            p, v, a = self._ob_pos[:3]
+            z = float(self.mr.state.p[2])
+            if (p is not None and math.isfinite(p[2]) and p[2] < z) or \
+                    (v is not None and math.isfinite(v[2]) and v[2] < 0.0) or \
+                    (a is not None and math.isfinite(a[2]) and a[2] < 0.0):
+                st = TKO_RAMPUP
+                self._tko_progress = 0.0
+        if st == TKO_RAMPUP and self._tko_progress >= 1.0:
+            st = TKO_FLIGHT
+        if st == TKO_FLIGHT and landed:
+            st = TKO_READY
+        self.takeoff_state = st
+
     def _offboard_cycle(self, st) -> None:
         kind = self._ob_kind
         if kind is None or kind in ("body_rate", "actuator"):
@@ -1335,7 +1384,34 @@ class SimulatedPX4:
             p_sp, v_sp, a_sp, yaw, yaw_rate = self._ob_pos
             dtc = self.dt_control
             nan3 = (math.nan, math.nan, math.nan)
-            thr = self._pxc.update(st.p, st.v, p_sp or nan3, v_sp or nan3, a_sp or nan3, dtc)
+            ps, vs, as_ = p_sp or nan3, v_sp or nan3, a_sp or nan3
+            # MulticopterPositionControl's smooth takeoff around PositionControl
+            P, pc, tko = self.params, self._pxc, self.takeoff_state
+            flying = tko >= TKO_FLIGHT
+            if tko == TKO_RAMPUP and math.isfinite(vs[2]):
+                as_ = (as_[0], as_[1], math.nan)  # the ramp is not amended by a feedforward
+            if tko < TKO_RAMPUP or (flying and self.land.ground_contact):
+                # not flying yet (or on the ground): no corrections, no thrust
+                ps, vs, as_ = nan3, nan3, (0.0, 0.0, 100.0)
+                pc.reset()
+            vmax_up = max(float(P["MPC_Z_VEL_MAX_UP"]), 0.0)
+            if tko < TKO_RAMPUP or tko == TKO_RAMPUP:
+                vz0 = -PX4PositionControl.G / max(float(P["MPC_Z_VEL_P_ACC"]), 0.01)
+                if tko == TKO_RAMPUP:
+                    ramp_t = float(P["MPC_TKO_RAMP_T"])
+                    self._tko_progress = self._tko_progress + dtc / ramp_t if ramp_t > dtc else 1.0
+                    up = vz0 + self._tko_progress * (vmax_up - vz0) if self._tko_progress < 1.0 else vmax_up
+                else:
+                    up = vz0
+            else:
+                up = vmax_up
+            tilt_t = math.radians(float(P["MPC_TILTMAX_AIR" if flying else "MPC_TILTMAX_LND"]))
+            d = 0.2 * dtc  # SlewRate 0.2 rad/s on the tilt limit
+            self._tilt_lim = min(max(tilt_t, self._tilt_lim - d), self._tilt_lim + d)
+            pc.tilt = min(self._tilt_lim, math.radians(89.0))
+            pc.lim_up = min(up, vmax_up)
+            pc.thr_min = max(float(P["MPC_THR_MIN"]), 10e-4) if flying else 10e-4
+            thr = pc.update(st.p, st.v, ps, vs, as_, dtc)
             if math.isfinite(yaw):
                 self._yaw_hold = math.remainder(yaw, 2.0 * math.pi)
             elif math.isfinite(yaw_rate):

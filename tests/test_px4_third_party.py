@@ -1,11 +1,12 @@
 """px4 tier: the third-party client scripts of test_third_party.py against genuine PX4 SITL.
 
-Each test starts PX4 SITL (SIH, the ANT-X mapped as ``offboard fly --px4-sitl`` does) as
+Each test starts PX4 SITL (SIH, the ANT-X mapped as ``offboard fly --px4-sitl`` does, with SIH's GPS
+estimator: :func:`start_px4_gps`) as
 instance ``PX4_SITL_INSTANCE`` (its onboard link sends to 127.0.0.1:14540+N, 14549 for every
 instance above 9: one PX4 at a time), runs the same ``script_*`` function as the normal tier
 runs against the mock (test_third_party.py, test_mock_streams.py), asserts the same
-``check_*`` and stops PX4. Skipped without ``PX4_SITL_DIR``. The whole file: 9 PX4 boots,
-about 6 min.
+``check_*`` and stops PX4. Skipped without ``PX4_SITL_DIR``. The whole file: 11 PX4 boots,
+about 8 min.
 
     PX4_SITL_DIR=.../build/px4_sitl_default PX4_SITL_INSTANCE=3 \\
         .venv/bin/python -m pytest -q -m px4 tests/test_px4_third_party.py
@@ -22,10 +23,30 @@ from test_third_party import (PX4_CAPABILITIES, Peer, check_param_list, check_pa
                               script_takeoff_below_current_altitude)
 
 
+def start_px4_gps(build_dir, instance: int, folder):
+    """:func:`_px4.start_px4` with PX4 SITL SIH's own estimator set-up (``estimator="gps"``:
+    EKF2 on SIH's GPS, baro and magnetometer), the PX4 a third-party client meets after
+    ``make px4_sitl sihsim_quadx``; ``offboard fly --px4-sitl`` defaults to the mocap set-up
+    since 4148edf, which changes the streams, the parameters and the AMSL altitude these
+    scripts compare."""
+    from pathlib import Path
+
+    from offboard.sitl.px4 import PX4SITL, rate_params, sih_params
+    from offboard.vehicles.airframe import load_airframe
+
+    af = load_airframe()
+    p, _ = sih_params(af)
+    p.update(rate_params(af))
+    px4 = PX4SITL(build_dir, instance=instance, params=p, console_path=Path(folder) / "px4_console.log",
+                  estimator="gps")
+    px4.start(timeout=60.0, ready_timeout=30.0)
+    return px4
+
+
 @pytest.fixture
 def px4_peer(px4_dir, px4_instance, tmp_path):  # noqa: F811
-    """A fresh PX4 SITL for a script that flies, and a client on its onboard link."""
-    with start_px4(px4_dir, px4_instance, tmp_path) as px4:
+    """A fresh PX4 SITL (SIH's GPS estimator) for a script, and a client on its onboard link."""
+    with start_px4_gps(px4_dir, px4_instance, tmp_path) as px4:
         peer = Peer(px4.api_port, host="0.0.0.0")
         try:
             peer.connect()
@@ -91,13 +112,14 @@ async def test_px4_mavsdk_examples_takeoff_and_land_version_params(px4_peer):
 @px4_tier
 def test_px4_offboard_position_step_and_descent(px4_peer):
     """Issue 14 (6): the offboard 5 m step and the step to the ground of test_third_party.py
-    against PX4 SITL; the same check, the error after 10 s within EKF2's wander (0.5 m)."""
+    against PX4 SITL; the same check, the error after 10 s and the final height within
+    EKF2's wander (0.5 m, 1.2 m: its baro height drifts up to 1 m, docs/px4_sitl.md)."""
     from test_third_party import check_position_step, script_position_step
 
     _, peer = px4_peer
     out = script_position_step(peer)
     print("PX4 position step:", out)
-    check_position_step(out, err_10s=0.5)
+    check_position_step(out, err_10s=0.5, end_height=1.2)
 
 
 @px4_tier
@@ -125,3 +147,14 @@ async def test_px4_mavsdk_streams_flight_information_pressure_distance_and_set_r
         out = await example_streams(d)
     print("PX4 MAVSDK streams:", out)
     check_example_streams(out)
+
+
+@px4_tier
+def test_px4_offboard_takeoff_from_the_ground(px4_peer):
+    """Issue 14 (6): test_third_party.script_offboard_takeoff against PX4 SITL, same check."""
+    from test_third_party import check_offboard_takeoff, script_offboard_takeoff
+
+    _, peer = px4_peer
+    out = script_offboard_takeoff(peer)
+    print("PX4 offboard takeoff:", out)
+    check_offboard_takeoff(out)

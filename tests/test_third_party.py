@@ -45,7 +45,8 @@ Seen on genuine PX4 SITL (instance 9, 2026-12-20):
   disarmed 21.0-21.6 s; peaks 3.0 / 4.97 / 1.51 m/s.
 - OFFBOARD position step (script_position_step: NAV_TAKEOFF to 5 m, Hold, OFFBOARD at the
   current position, a 5 m north step for 10 s, then a step to home's z; instance 3, three
-  runs): peak 5.34 / 5.47 / 5.49 m, within 10 cm 2.23-2.30 s after the step, 0.03-0.28 m off
+  runs, a fourth 5.25 m, 2.47 s, 0.10 m, 0.95 m final height): peak 5.34 / 5.47 / 5.49 m, within
+  10 cm 2.23-2.30 s after the step, 0.03-0.28 m off
   after 10 s (EKF2's estimate wanders), height held within 0.11-0.22 m, peak speed
   3.41-3.59 m/s, peak tilt 31.0-31.4 deg; the descent sinks at 1.57-1.58 m/s
   (MPC_Z_VEL_MAX_DN 1.5), is below 30 cm 3.6-5.0 s after the step, tilt near the ground
@@ -656,12 +657,13 @@ def script_position_step(peer: Peer, height: float = 5.0, step: float = 5.0) -> 
     return out
 
 
-def check_position_step(out: dict, err_10s: float) -> None:
+def check_position_step(out: dict, err_10s: float, end_height: float = 0.3) -> None:
     """What genuine PX4 SITL flew (module docstring, point 6), with the stated tolerances;
-    ``err_10s`` the bound of the error 10 s after the step (PX4 SITL: EKF2's estimate wanders,
-    0.15-0.28 m; the mock's estimate is the truth)."""
-    assert 0.15 <= out["peak"] - 5.0 <= 0.6, out["peak"]  # PX4 0.34-0.47 m (mock before: 1.09)
-    assert 1.5 <= out["t_within_10cm"] <= 3.2, out  # PX4 2.23-2.30 s
+    ``err_10s`` the bound of the error 10 s after the step and ``end_height`` that of the
+    estimated height at the end (PX4 SITL: EKF2's estimate wanders, 0.03-0.28 m and up to
+    0.95 m seen; the mock's estimate is the truth)."""
+    assert 0.15 <= out["peak"] - 5.0 <= 0.6, out["peak"]  # PX4 0.25-0.49 m (mock before: 1.09)
+    assert 1.5 <= out["t_within_10cm"] <= 3.2, out  # PX4 2.23-2.47 s
     assert out["err_10s"] <= err_10s, out
     assert out["z_dev"] <= 0.4, out  # PX4 0.21-0.22 m
     assert 2.5 <= out["max_hspeed"] <= 4.5, out  # PX4 3.57-3.59 m/s: MPC_XY_P 0.95 x 5 m, P_vel 1.8
@@ -669,7 +671,7 @@ def check_position_step(out: dict, err_10s: float) -> None:
     assert 1.3 <= out["max_sink"] <= 1.7, out  # MPC_Z_VEL_MAX_DN 1.5 (PX4 1.58; mock before 1.76)
     assert 3.0 <= out["t_below_30cm"] <= 6.0, out  # PX4 3.57-4.98 s
     assert out["touchdown_tilt"] is not None and out["touchdown_tilt"] <= 10.0, out  # PX4 1.2-4.1 deg
-    assert out["end_xy_off"] <= 1.0 and out["end_height"] <= 0.3, out
+    assert out["end_xy_off"] <= 1.0 and out["end_height"] <= end_height, out
     # PX4: a position setpoint on the ground is not a landing: v_sp = MPC_Z_P e_z fades out, the
     # thrust stays near hover, no landed state, no auto-disarm in 25 s
     assert out["t_disarm"] is None and ON_GROUND not in out["landed_states"], out
@@ -690,3 +692,62 @@ def test_offboard_position_step_and_descent_as_px4():
         peer.close()
     print(out)
     check_position_step(out, err_10s=0.05)
+
+
+def script_offboard_takeoff(peer: Peer, climb: float = 3.0) -> dict:
+    """MAVSDK's offboard examples from the ground: stream the current position, OFFBOARD, arm,
+    then a setpoint ``climb`` m up held for 12 s. Returns (from the arm's ACK, vehicle time)
+    the time the vehicle leaves the ground (10 cm) and reaches 1 m, the peak climb rate, the
+    peak and final height, the peak tilt."""
+    tl = Timeline(peer)
+    wait_armable(tl)
+    x0, y0, z0 = tl.track[-1][1:4]
+    _stream_position(tl, (x0, y0, z0), 1.0)
+    assert tl.command(MAV.MAV_CMD_DO_SET_MODE, 1, 6, 0) == MAV.MAV_RESULT_ACCEPTED
+    _stream_position(tl, (x0, y0, z0), 1.0)
+    _position_setpoint(tl, x0, y0, z0)
+    assert tl.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout=1.0) == MAV.MAV_RESULT_ACCEPTED
+    t0 = tl.t
+    _stream_position(tl, (x0, y0, z0 - climb), 12.0)
+    t2 = tl.t
+    seg = [r for r in tl.track if t0 <= r[0] <= t2]
+    h = [(r[0] - t0, z0 - r[3], -r[6]) for r in seg]
+    att = [a for a in tl.att if t0 <= a[0] <= t2]
+    out = {"t_leave": next((t for t, z, _ in h if z > 0.1), None), "t_1m": next((t for t, z, _ in h if z > 1.0), None),
+           "max_climb": max(c for _, _, c in h), "peak": max(z for _, z, _ in h), "final": h[-1][1],
+           "max_tilt": max(_tilt(a[1], a[2]) for a in att), "mode": tl.mode}
+    for _ in range(3):
+        _position_setpoint(tl, x0, y0, z0 - climb)
+        if tl.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196, timeout=1.0) == MAV.MAV_RESULT_ACCEPTED:
+            break
+    return out
+
+
+def check_offboard_takeoff(out: dict) -> None:
+    """PX4 SITL (instance 3, three runs): off the ground 2.06-3.37 s after the arm (EKF2's
+    baro height: the 10 cm may be noise), 1 m at 3.97-4.06 s, climb peak 1.70-1.76 m/s, peak
+    2.97-3.04 m for 3 m, no overshoot: PX4's smooth
+    takeoff (COM_SPOOLUP_TIME 1 s, then the climb limit ramps from -g / MPC_Z_VEL_P_ACC to
+    MPC_Z_VEL_MAX_UP over MPC_TKO_RAMP_T 3 s, tilt within MPC_TILTMAX_LND 12 deg)."""
+    assert out["mode"] == 0x00060000
+    assert 1.5 <= out["t_leave"] <= 4.0, out  # mock before: 0.20 s
+    assert 3.4 <= out["t_1m"] <= 4.6, out  # mock before: 0.53 s
+    assert 1.3 <= out["max_climb"] <= 2.2, out  # mock before: 3.44 m/s
+    assert 2.7 <= out["peak"] <= 3.15 and abs(out["final"] - 3.0) <= 0.25, out  # mock before: peak 3.47 m
+    assert out["max_tilt"] <= 12.0, out
+
+
+def test_offboard_takeoff_from_the_ground_as_px4():
+    """Issue 14 (6): an OFFBOARD position setpoint 3 m above a vehicle armed on the ground
+    left at once and climbed at 3.4 m/s to 3.47 m; PX4 spools up and ramps its climb limit
+    (MulticopterPositionControl's TakeoffHandling)."""
+    port = free_udp_port()
+    peer = Peer(port)
+    try:
+        with running_mock("--speed", "3", api_port=port):
+            peer.connect()
+            out = script_offboard_takeoff(peer)
+    finally:
+        peer.close()
+    print(out)
+    check_offboard_takeoff(out)

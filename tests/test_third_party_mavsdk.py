@@ -149,7 +149,8 @@ async def example_takeoff_and_land(d: Drone) -> None:
     armed = d.latest(d.telemetry.subscribe_armed())
     await landed.wait(lambda s: s == LandedState.ON_GROUND, 40.0)
     await armed.wait(lambda a: not a, 15.0)
-    assert alt.value.relative_altitude_m == pytest.approx(0.0, abs=0.6)  # PX4 SITL: EKF2 drift
+    # PX4 SITL: EKF2's baro height drifts (seen 0.2-1.02 m, docs/px4_sitl.md: up to 1 m)
+    assert alt.value.relative_altitude_m == pytest.approx(0.0, abs=1.2)
 
 
 async def test_example_telemetry_takeoff_and_land():
@@ -252,8 +253,18 @@ async def test_example_offboard_velocity_ned():
             v = pv.value.velocity
             # (before: the mock integrated a velocity setpoint into a position reference, so a
             # stop from 2 m/s still moved back at 0.47 m/s 2 s later, and -2 m/s overshot to -2.9)
-            assert math.dist((v.north_m_s, v.east_m_s, v.down_m_s), sp[:3]) < 0.3, (v, sp)
-            assert angle_diff(yaw_deg(att.value), sp[3]) < 5.0
+            # the first climb starts on the ground: PX4's smooth takeoff (COM_SPOOLUP_TIME 1 s
+            # after the arm, then the climb limit ramps from -g / MPC_Z_VEL_P_ACC to
+            # MPC_Z_VEL_MAX_UP over MPC_TKO_RAMP_T 3 s) still holds it below 2 m/s 4 s later
+            # (the mock: -1.61 m/s; test_third_party.check_offboard_takeoff compares the ramp
+            # with PX4 SITL's)
+            tol = 0.6 if sp == (0.0, 0.0, -2.0, 0.0) else 0.3
+            want = sp[:3]
+            if sp[2] > 0.0 and pv.value.position.down_m > -0.3:
+                want = (0.0, 0.0, 0.0)  # the slower first climb (3.4 m): 4 s down at 1 m/s reach the ground
+            assert math.dist((v.north_m_s, v.east_m_s, v.down_m_s), want) < tol, (v, sp, pv.value.position)
+            if want == sp[:3]:  # (landed, PX4 idles: no yaw control)
+                assert angle_diff(yaw_deg(att.value), sp[3]) < 5.0
         await d.offboard.stop()
 
 
