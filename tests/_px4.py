@@ -71,12 +71,14 @@ def px4_instance() -> int:
 
 
 def start_px4(build_dir, instance: int, folder: Path, params: dict | None = None, speed: float = 1.0,
-              airframe=None, timeout: float = 60.0):
+              airframe=None, timeout: float = 60.0, estimator: str = "mocap"):
     """A started :class:`offboard.sitl.px4.PX4SITL` (a context manager: stops it on exit), set
     up as ``offboard fly --px4-sitl`` sets it for ``airframe`` (default: the ANT-X), with
     ``params`` on top; its console is copied to ``folder/px4_console.log`` at stop.
 
-    ``timeout``: seconds for the first HEARTBEAT (wide: a loaded 2-core machine)."""
+    ``timeout``: seconds for the first HEARTBEAT (wide: a loaded 2-core machine). ``estimator``:
+    ``"mocap"`` (as ``offboard fly --px4-sitl``: the motion-capture relay, PX4's altitude 0 at the
+    floor) or ``"gps"`` (SIH's default sensors, home at SIH's 489.4 m AMSL)."""
     from offboard.sitl.px4 import PX4SITL, rate_params, sih_params
     from offboard.vehicles.airframe import load_airframe
 
@@ -85,6 +87,6 @@ def start_px4(build_dir, instance: int, folder: Path, params: dict | None = None
     p.update(rate_params(af))
     p.update(params or {})
     px4 = PX4SITL(build_dir, instance=instance, speed=speed, params=p,
-                  console_path=Path(folder) / "px4_console.log")
+                  console_path=Path(folder) / "px4_console.log", estimator=estimator)
     px4.start(timeout=timeout, ready_timeout=30.0)
     return px4

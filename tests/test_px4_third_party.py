@@ -29,18 +29,9 @@ def start_px4_gps(build_dir, instance: int, folder):
     ``make px4_sitl sihsim_quadx``; ``offboard fly --px4-sitl`` defaults to the mocap set-up
     since 4148edf, which changes the streams, the parameters and the AMSL altitude these
     scripts compare."""
-    from pathlib import Path
+    from _px4 import start_px4
 
-    from offboard.sitl.px4 import PX4SITL, rate_params, sih_params
-    from offboard.vehicles.airframe import load_airframe
-
-    af = load_airframe()
-    p, _ = sih_params(af)
-    p.update(rate_params(af))
-    px4 = PX4SITL(build_dir, instance=instance, params=p, console_path=Path(folder) / "px4_console.log",
-                  estimator="gps")
-    px4.start(timeout=60.0, ready_timeout=30.0)
-    return px4
+    return start_px4(build_dir, instance, folder, estimator="gps")
 
 
 @pytest.fixture
