@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -64,3 +66,27 @@ def fly_mock_args(*extra: str) -> list[str]:
 
     return ["--speed", "1.0", "--saturation", "1.0", "--seed", "1", "--airframe", str(default_airframe_path()),
             "--integrator", "antx", "--param", "COM_OBL_RC_ACT=4", *extra]
+
+
+#: ``offboard fly`` as a child process with this interpreter (no console script needed)
+OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+
+
+def fly_both_laws(flight: Path, logs: Path, timeout: float = 240.0) -> dict:
+    """``offboard fly FLIGHT --mock --lockstep`` with each law at once (each its own mock);
+    returns {law: run folder}; a flight that fails fails the test with its output."""
+    procs = {}
+    for law in ("hierarchical", "geodesic"):
+        cmd = [*OFFBOARD, "fly", str(flight), "--mock", "--lockstep", "--law", law, "--logs", str(logs / law)]
+        procs[law] = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    runs = {}
+    try:
+        for law, p in procs.items():
+            out, err = p.communicate(timeout=timeout)
+            assert p.returncode == 0, f"{law}: exit {p.returncode}\n{out[-2000:]}\n{err[-2000:]}"
+            runs[law] = Path(out.strip().splitlines()[-1])
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+    return runs

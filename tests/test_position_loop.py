@@ -22,38 +22,16 @@ from __future__ import annotations
 import csv
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from _shared import REPO, shipped_flight
+from _shared import fly_both_laws, shipped_flight
 
-OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
 STEP_FLIGHTS = ("yaw30", "yaw120", "yaw90_sat70", "yaw135")
 #: yaw overshoot (6.6) of the shipped flights, % (docs/results.md; hierarchical, geodesic)
 YAW_OVERSHOOT = {"yaw30": (21.5, 0.4), "yaw120": (27.9, 6.6), "yaw90_sat70": (20.6, 17.2), "yaw135": (22.9, 3.9)}
-
-
-def _fly_both_laws(flight: Path, logs: Path):
-    """Both laws side by side (each its own mock); returns {law: run dir}."""
-    procs = {}
-    for law in ("hierarchical", "geodesic"):
-        cmd = [*OFFBOARD, "fly", str(flight), "--mock", "--lockstep", "--law", law, "--logs", str(logs / law)]
-        procs[law] = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    runs = {}
-    try:
-        for law, p in procs.items():
-            out, err = p.communicate(timeout=180)
-            assert p.returncode == 0, f"{law}: exit {p.returncode}\n{out[-2000:]}\n{err[-2000:]}"
-            runs[law] = Path(out.strip().splitlines()[-1])
-    finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-    return runs
 
 
 def _experiment(run: Path):
@@ -74,7 +52,7 @@ def test_step_flight_converges_without_windup(tmp_path, name):
     assert cfg.control.position.anti_windup == "px4"
     (step,) = cfg.trajectory.steps
     p0, p1 = np.array(cfg.trajectory.start), np.array(step.position)
-    runs = _fly_both_laws(flight, tmp_path / "logs")
+    runs = fly_both_laws(flight, tmp_path / "logs")
     for law, run in runs.items():
         summary = json.loads((run / "summary.json").read_text())
         assert summary["status"] == "completed"

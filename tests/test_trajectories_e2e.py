@@ -36,9 +36,8 @@ import numpy as np
 import pytest
 
 from _px4 import px4_dir, px4_instance, px4_tier  # noqa: F401 (fixtures)
-from _shared import REPO, shipped_flight
+from _shared import OFFBOARD, REPO, fly_both_laws, shipped_flight
 
-OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
 
 #: flight -> (RMS bound, max bound) of |p - p_d| over the tracking window, cm
 BOUNDS = {
@@ -47,24 +46,6 @@ BOUNDS = {
     "csv_helix": (1.5, 3.0),
     "lemniscate": (7.0, 10.0),
 }
-
-
-def _fly_both_laws(flight: Path, logs: Path) -> dict[str, Path]:
-    procs = {}
-    for law in ("hierarchical", "geodesic"):
-        cmd = [*OFFBOARD, "fly", str(flight), "--mock", "--lockstep", "--law", law, "--logs", str(logs / law)]
-        procs[law] = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    runs = {}
-    try:
-        for law, p in procs.items():
-            out, err = p.communicate(timeout=240)
-            assert p.returncode == 0, f"{law}: exit {p.returncode}\n{out[-2000:]}\n{err[-2000:]}"
-            runs[law] = Path(out.strip().splitlines()[-1])
-    finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-    return runs
 
 
 def _experiment(run: Path):
@@ -90,7 +71,7 @@ def test_trajectory_flown_and_tracked(tmp_path, name):
     gen = make_trajectory(cfg.trajectory)
     w0 = cfg.trajectory.tracking_start
     rms_max, max_max = BOUNDS[name]
-    runs = _fly_both_laws(flight, tmp_path / "logs")
+    runs = fly_both_laws(flight, tmp_path / "logs")
     for law, run in runs.items():
         summary = json.loads((run / "summary.json").read_text())
         assert summary["status"] == "completed", (law, summary["status"])
