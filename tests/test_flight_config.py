@@ -154,8 +154,8 @@ def test_every_key_has_doc_and_a_default_file_of_every_key_loads(tmp_path):
     full = tomllib.loads(MINIMAL)
     for k in KEYS:
         if k.required or k.default is None or "[]" in k.name or k.name.startswith(
-                ("trajectory.circle.", "trajectory.lemniscate.", "trajectory.csv.")):
-            continue  # (circle / lemniscate / csv keys belong to their kind)
+                ("trajectory.circle.", "trajectory.lemniscate.", "trajectory.csv.", "excitation.")):
+            continue  # (circle / lemniscate / csv keys belong to their kind; [excitation] needs its axis)
         parts = k.name.split(".")
         t = full
         for part in parts[:-1]:
@@ -544,3 +544,102 @@ def test_shipped_trajectory_flights_load_with_the_airframe(name, kind):
     assert cfg.trajectory.kind == kind
     assert cfg.trajectory.has_feedforward
     assert cfg.flight.name == name
+
+
+# --------------------------------------------------------------------- [excitation] (issue 18)
+EXCITATION = MINIMAL.split("[[trajectory.steps]]")[0].replace('kind = "steps"', 'kind = "hover"') + """
+[excitation]
+axis = "yaw"
+amplitude = 0.5
+"""
+
+
+def test_excitation_signal_is_built_at_load_at_the_control_rate(tmp_path):
+    from offboard.ident import signals
+
+    cfg = load_flight(write(tmp_path, EXCITATION), load_airframe=False)
+    e = cfg.excitation
+    assert (e.axis, e.index, e.signal, e.clock_period, e.bits, e.seed) == ("yaw", 2, "prbs", 0.02, 10, 1)
+    assert (e.start, e.duration, e.dt) == (0.0, 5.0, 0.004)
+    assert e.values.shape == (1250,)
+    np.testing.assert_array_equal(e.values, signals.prbs(5.0, 0.004, 0.02, 0.5, bits=10, seed=1))
+    assert e.at(0.0) == e.values[0] and e.at(4.996) == e.values[-1] and e.at(5.0) == 0.0 and e.at(-0.004) == 0.0
+    assert "excitation  prbs on yaw, amplitude 0.5 rad/s" in cfg.summary()
+    # the file as flown reads back to the same flight and signal
+    again = load_flight(write(tmp_path, cfg.to_toml(), "flown.toml"), load_airframe=False)
+    assert again == cfg
+    np.testing.assert_array_equal(again.excitation.values, e.values)
+    # without the table: none
+    assert load_flight(write(tmp_path, MINIMAL, "m.toml"), load_airframe=False).excitation is None
+
+    ms = EXCITATION.replace("amplitude = 0.5", 'amplitude = 0.3\nsignal = "multisine"\nf_lo = 0.5\n'
+                            "f_hi = 3.0\nstart = 1.0\nduration = 4.0\nperiod = 2.0")
+    e = load_flight(write(tmp_path, ms, "ms.toml"), load_airframe=False).excitation
+    np.testing.assert_array_equal(e.values, signals.multisine(4.0, 0.004, 0.5, 3.0, 0.3, period=2.0))
+    assert abs(e.values).max() == pytest.approx(0.3) and e.at(0.996) == 0.0 and e.at(1.0) == e.values[0]
+    d = EXCITATION.replace("amplitude = 0.5", 'amplitude = 0.2\nsignal = "3211"\nunit = 0.2\naxis = "roll"')
+    d = d.replace('axis = "yaw"\n', "")
+    e = load_flight(write(tmp_path, d, "d.toml"), load_airframe=False).excitation
+    assert e.index == 0 and e.values.shape == (1250,)
+    np.testing.assert_array_equal(e.values[:350], signals.doublet_3211(0.004, 0.2, 0.2))
+    assert not e.values[350:].any()
+    # torque mode: the amplitude is a normalized torque, bounded by 0.25
+    tq = EXCITATION.replace('law = "hierarchical"', 'law = "hierarchical"\nsetpoint_mode = "torque"')
+    tq = tq.replace("amplitude = 0.5", "amplitude = 0.05")
+    cfg = load_flight(write(tmp_path, tq, "tq.toml"), load_airframe=False)
+    assert cfg.excitation.amplitude == 0.05 and "amplitude 0.05 normalized torque" in cfg.summary()
+
+
+@pytest.mark.parametrize("old, new, key, reason", [
+    ('axis = "yaw"', 'axis = "yawn"', "excitation.axis", "unknown axis 'yawn' (expected one of: roll, pitch, yaw)"),
+    ('axis = "yaw"\n', "", "excitation.axis", "missing required key"),
+    ("amplitude = 0.5", 'amplitude = 0.5\nsignal = "chirp"', "excitation.signal", "unknown signal 'chirp'"),
+    # safety.max_rate_deg_s = 900 deg/s: a quarter is 3.927 rad/s
+    ("amplitude = 0.5", "amplitude = 4.0", "excitation.amplitude",
+     "4 rad/s exceeds safety.max_rate_deg_s / 4 = 3.927 rad/s (body_rate mode)"),
+    ("amplitude = 0.5", "amplitude = -0.5", "excitation.amplitude", "out of range (0, inf)"),
+    ("amplitude = 0.5", "amplitude = 0.5\nduration = 4.5\nstart = 1.0", "excitation.duration",
+     "start + duration = 5.5 s runs past the experiment (flight.duration = 5 s)"),
+    ("amplitude = 0.5", "amplitude = 0.5\nstart = 5.0", "excitation.start", "is not before the end of the experiment"),
+    ("amplitude = 0.5", "amplitude = 0.5\nclock_period = 0.01", "excitation.clock_period",
+     "0.01 s is not a whole number (>= 1) of control periods (0.004 s)"),
+    ("amplitude = 0.5", "amplitude = 0.5\nclock_period = 0.002", "excitation.clock_period", "not a whole number"),
+    ("amplitude = 0.5", "amplitude = 0.5\nbits = 17", "excitation.bits", "out of range [3, 16]"),
+    # control.rate_hz = 250: Nyquist 125 Hz
+    ("amplitude = 0.5", 'amplitude = 0.5\nsignal = "multisine"\nf_hi = 130.0', "excitation.f_hi",
+     "130 Hz is not below the Nyquist frequency of the control rate (125 Hz)"),
+    ("amplitude = 0.5", 'amplitude = 0.5\nsignal = "multisine"\nf_lo = 3.0\nf_hi = 2.0', "excitation.f_lo",
+     "3 Hz exceeds excitation.f_hi = 2 Hz"),
+    ("amplitude = 0.5", 'amplitude = 0.5\nsignal = "multisine"\nf_lo = 0.1\nf_hi = 0.15\nperiod = 2.0',
+     "excitation.period", "no harmonic of 1/period = 0.5 Hz"),
+    ("amplitude = 0.5", 'amplitude = 0.5\nsignal = "multisine"\nperiod = 6.0', "excitation.period",
+     "longer than excitation.duration = 5 s"),
+    ("amplitude = 0.5", 'amplitude = 0.5\nsignal = "3211"\nunit = 1.0', "excitation.unit",
+     "the 3-2-1-1 lasts 7 units = 7 s, longer than excitation.duration = 5 s"),
+    ("amplitude = 0.5", "amplitude = 0.5\nclock_periods = 0.02", "excitation.clock_periods",
+     "unknown key in [excitation] (did you mean 'clock_period'?)"),
+    ('law = "hierarchical"', 'law = "hierarchical"\nsetpoint_mode = "torque"', "excitation.amplitude",
+     "0.5 (normalized torque, torque mode) exceeds 0.25"),
+])
+def test_bad_excitation_keys_refused(tmp_path, old, new, key, reason):
+    text = EXCITATION.replace("[excitation]", "[excitation]", 1)
+    if old.startswith("law"):
+        text = text.replace(old, new, 1)
+    else:
+        head, tail = text.split("[excitation]")
+        text = head + "[excitation]" + tail.replace(old, new, 1)
+    err = refused(tmp_path, text, load_airframe=False)
+    assert err.key == key, str(err)
+    assert reason in err.reason, str(err)
+
+
+@pytest.mark.parametrize("axis", ["roll", "pitch", "yaw"])
+def test_shipped_identification_flights(axis):
+    cfg = load_flight(FLIGHTS / f"ident_{axis}.toml")
+    e = cfg.excitation
+    assert cfg.flight.name == f"ident_{axis}" and cfg.trajectory.kind == "hover"
+    assert cfg.control.setpoint_mode == "body_rate" and cfg.mock.noise is True
+    assert (e.axis, e.signal, e.amplitude, e.clock_period, e.start, e.duration) == (axis, "prbs", 0.5, 0.2, 0.0, 40.0)
+    assert e.values.shape == (10000,) and set(np.unique(e.values)) == {-0.5, 0.5}
+    # within the envelope: a quarter of max_rate at most (3 % here)
+    assert e.amplitude <= cfg.safety.max_rate / 4.0 and e.amplitude / cfg.safety.max_rate < 0.035

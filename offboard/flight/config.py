@@ -60,6 +60,7 @@ __all__ = [
     "TrajectoryConfig",
     "SafetyConfig",
     "MockConfig",
+    "ExcitationConfig",
     "FlightConfig",
     "load_flight",
     "flight_from_dict",
@@ -201,6 +202,14 @@ GYRO_RANGE_DEG_S = 2000.0
 #: rule omega_c h = 0.15-0.5 for sampled control (Astrom & Wittenmark, Computer-Controlled
 #: Systems, ch. 8), the lenient end: a faster loop is not represented by its samples.
 MAX_OMEGA_H = 0.5
+
+#: ``excitation.axis`` choices (index 0, 1, 2 of the body rate / torque vector, FRD).
+EXCITATION_AXES = ("roll", "pitch", "yaw")
+#: ``excitation.signal`` choices (offboard.ident.signals).
+EXCITATION_SIGNALS = ("prbs", "multisine", "3211")
+#: Largest excitation amplitude in torque mode, normalized torque (a quarter of the range, as
+#: a quarter of safety.max_rate in body-rate mode).
+EXCITATION_MAX_TORQUE = 0.25
 
 #: Every key of a flight file, in file order.
 KEYS: tuple[Key, ...] = (
@@ -492,6 +501,45 @@ KEYS: tuple[Key, ...] = (
         "enabled SYS_STATUS sensor healthy. all: both (our stricter rule: PX4 SITL without RC "
         "fails it on the RC bit 0x10000 though PX4 arms). off: neither; only the arm's answer "
         "decides.", choices=("auto", "all", "off")),
+    # [excitation]
+    Key("excitation.axis", "string", REQUIRED, "",
+        "Body axis excited in the EXPERIMENT phase (identification flights, docs/identification.md): "
+        "the signal is added to that axis's body-rate setpoint (body_rate mode) or normalized "
+        "torque (torque mode) before the envelope clamp and the send; logged as exc_roll..yaw.",
+        choices=EXCITATION_AXES),
+    Key("excitation.signal", "string", "prbs", "",
+        "prbs (maximum-length sequence, Ljung 1999 section 13.3), multisine (Schroeder phases, "
+        "Schroeder 1970 eq. (11)) or 3211 (3-2-1-1 multistep, Jategaonkar 2006 section 2.5); built "
+        "once at load by offboard.ident.signals at control.rate_hz.", choices=EXCITATION_SIGNALS),
+    Key("excitation.amplitude", "float", REQUIRED, "rad/s | 1",
+        "Level (prbs, 3211) or peak (multisine): rad/s on the rate setpoint in body_rate mode, "
+        "normalized torque (-1..1) in torque mode. At most safety.max_rate_deg_s / 4 (in rad/s) in "
+        f"body_rate mode, at most {EXCITATION_MAX_TORQUE:g} in torque mode, so the law keeps the rest.",
+        lo=0.0, lo_open=True),
+    Key("excitation.clock_period", "float", 0.02, "s",
+        "PRBS: time between possible switches, a whole number of control periods (at least one); "
+        "the spectrum is flat to about 0.44 / clock_period Hz.", lo=0.0, lo_open=True, hi=10.0),
+    Key("excitation.bits", "integer", 10, "",
+        "PRBS: shift-register length n; the sequence repeats every (2^n - 1) clock periods.",
+        lo=3, hi=16),
+    Key("excitation.seed", "integer", 1, "", "PRBS: initial register state (any gives the same "
+        "sequence, shifted).", lo=1, hi=65535),
+    Key("excitation.f_lo", "float", 0.1, "Hz", "Multisine: lowest frequency of the band.",
+        lo=0.0, lo_open=True),
+    Key("excitation.f_hi", "float", 10.0, "Hz",
+        "Multisine: highest frequency of the band; at least f_lo and below the Nyquist frequency "
+        "control.rate_hz / 2.", lo=0.0, lo_open=True),
+    Key("excitation.period", "float", None, "s",
+        "Multisine: period (frequency resolution 1 / period); at most excitation.duration; the band "
+        "must hold a harmonic of 1 / period.", lo=0.0, lo_open=True, default_text="= excitation.duration"),
+    Key("excitation.unit", "float", 0.1, "s",
+        "3211: time unit (pulses of 3, 2, 1, 1 units, 7 units in all, then zero); a whole number of "
+        "control periods.", lo=0.0, lo_open=True, hi=60.0),
+    Key("excitation.start", "float", 0.0, "s",
+        "When the signal starts, s after the experiment's t = 0 (zero before).", lo=0.0, hi=3600.0),
+    Key("excitation.duration", "float", None, "s",
+        "Length of the signal (zero after); start + duration must fit in flight.duration.",
+        lo=0.0, lo_open=True, hi=3600.0, default_text="flight.duration - start"),
     # [mock]
     Key("mock.saturation", "float", 1.0, "",
         "Usable fraction of T_max per rotor in the mock (0.7 in section 6.3.3). Overridden by "
@@ -516,7 +564,7 @@ SECTIONS: tuple[str, ...] = (
     "flight", "link", "control", "control.command_filter", "control.hierarchical",
     "control.geodesic", "control.inner", "control.position", "trajectory", "trajectory.steps[]",
     "trajectory.circle", "trajectory.waypoints[]", "trajectory.csv", "trajectory.lemniscate",
-    "safety", "mock",
+    "safety", "excitation", "mock",
 )
 
 #: Command-line overrides: override name -> dotted key.
@@ -932,6 +980,58 @@ class MockConfig:
 
 
 @dataclass(frozen=True)
+class ExcitationConfig:
+    """``[excitation]``: the designed signal added in the EXPERIMENT phase (issue 18).
+
+    Attributes
+    ----------
+    axis, signal, amplitude, clock_period, bits, seed, f_lo, f_hi, period, unit, start, duration
+        The keys (see :data:`KEYS`); ``period`` and ``duration`` resolved (never None).
+    dt : float
+        The control period 1 / control.rate_hz, s: the signal's sample period.
+    values : ndarray
+        The signal, one sample per control step from ``start`` (zero-order hold), in the unit
+        of the excited channel (rad/s in body-rate mode, normalized torque in torque mode).
+    """
+
+    axis: str
+    signal: str
+    amplitude: float
+    clock_period: float
+    bits: int
+    seed: int
+    f_lo: float
+    f_hi: float
+    period: float
+    unit: float
+    start: float
+    duration: float
+    dt: float = field(compare=False, default=0.0)
+    values: Any = field(default=None, compare=False, repr=False)
+
+    @property
+    def index(self) -> int:
+        """0, 1, 2: the excited component of the body-rate / torque vector (FRD)."""
+        return EXCITATION_AXES.index(self.axis)
+
+    def at(self, te: float) -> float:
+        """The signal at experiment time ``te`` (s since the experiment's t = 0); 0 outside.
+
+        The sample is ``values[k]``, ``k = round((te - start) / dt)``: the experiment's clock,
+        not a count of steps, so a lost telemetry sample does not shift the signal.
+        """
+        k = round((te - self.start) / self.dt)
+        v = self.values
+        return float(v[k]) if 0 <= k < v.shape[0] else 0.0
+
+    def to_dict(self) -> dict:
+        return {"axis": self.axis, "signal": self.signal, "amplitude": self.amplitude,
+                "clock_period": self.clock_period, "bits": self.bits, "seed": self.seed,
+                "f_lo": self.f_lo, "f_hi": self.f_hi, "period": self.period, "unit": self.unit,
+                "start": self.start, "duration": self.duration}
+
+
+@dataclass(frozen=True)
 class FlightConfig:
     """A validated flight file.
 
@@ -965,6 +1065,8 @@ class FlightConfig:
     airframe: Any = field(default=None, compare=False, repr=False)
     #: the long form of each shortened warning (written to the flight log, not printed)
     warning_details: tuple[str, ...] = field(default=(), compare=False)
+    #: ``[excitation]``, None when the flight has none
+    excitation: ExcitationConfig | None = None
 
     @property
     def name(self) -> str:
@@ -1034,6 +1136,7 @@ class FlightConfig:
                        "sensor_check": s.sensor_check},
             "mock": {"saturation": m.saturation, "integrator": m.integrator, "seed": m.seed,
                      "noise": m.noise, "speed": m.speed, "lockstep": m.lockstep},
+            **({"excitation": self.excitation.to_dict()} if self.excitation is not None else {}),
         }
 
     def to_toml(self) -> str:
@@ -1111,6 +1214,14 @@ class FlightConfig:
         lines.append(f"mock        saturation {m.saturation:g}, integrator {m.integrator}, seed {m.seed}, "
                      f"noise {'on' if m.noise else 'off'}, speed {m.speed:g}, "
                      f"lockstep {'on' if m.lockstep else 'off'}")
+        e = self.excitation
+        if e is not None:
+            unit = "normalized torque" if c.setpoint_mode == "torque" else "rad/s"
+            what = {"prbs": f"clock {e.clock_period:g} s, {e.bits} bits, seed {e.seed}",
+                    "multisine": f"{e.f_lo:g}-{e.f_hi:g} Hz, period {e.period:g} s",
+                    "3211": f"unit {e.unit:g} s"}[e.signal]
+            lines.append(f"excitation  {e.signal} on {e.axis}, amplitude {e.amplitude:g} {unit}, {what}, "
+                         f"t = {e.start:g}..{e.start + e.duration:g} s ({e.values.shape[0]} samples)")
         if self.overrides:
             lines.append("overrides   " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in self.overrides.items()))
         return "\n".join(lines)
@@ -1748,11 +1859,88 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     if trajectory.kind in ("waypoints", "csv", "lemniscate"):
         _check_envelope(r, flight, control, safety, trajectory, airframe)
 
+    excitation = _excitation(data, r, flight, control, safety)
+
     return FlightConfig(
         path=source, flight=flight, link=link, control=control, trajectory=trajectory,
         safety=safety, mock=mock, overrides=applied, warnings=tuple(warnings),
         gains_path=gains_path, airframe=airframe, warning_details=tuple(warning_details),
+        excitation=excitation,
     )
+
+
+def _excitation(data: Mapping[str, Any], r: _Reader, flight: FlightSection, control: ControlConfig,
+                safety: SafetyConfig) -> ExcitationConfig | None:
+    """``[excitation]`` read, validated and its signal built (:mod:`offboard.ident.signals`)."""
+    if "excitation" not in data:
+        return None
+    t = _table(data, "excitation")
+    v = {k: r.value(t, k, f"excitation.{k}") for k in (
+        "axis", "signal", "amplitude", "clock_period", "bits", "seed", "f_lo", "f_hi", "period",
+        "unit", "start", "duration")}
+    dt = 1.0 / control.rate_hz
+    eps = 1e-9
+    T = flight.duration
+    if v["start"] >= T:
+        raise r.err("excitation.start", f"{v['start']:g} s is not before the end of the experiment "
+                                        f"(flight.duration = {T:g} s)")
+    if v["duration"] is None:
+        v["duration"] = T - v["start"]
+    elif v["start"] + v["duration"] > T + eps:
+        raise r.err("excitation.duration", f"start + duration = {v['start'] + v['duration']:g} s runs past "
+                                           f"the experiment (flight.duration = {T:g} s)")
+    if v["duration"] < dt - eps:
+        raise r.err("excitation.duration", f"{v['duration']:g} s is shorter than one control period "
+                                           f"({dt:g} s)")
+    A = v["amplitude"]
+    if control.setpoint_mode == "torque":
+        if A > EXCITATION_MAX_TORQUE:
+            raise r.err("excitation.amplitude", f"{A:g} (normalized torque, torque mode) exceeds "
+                                                f"{EXCITATION_MAX_TORQUE:g}")
+    elif A > safety.max_rate / 4.0:
+        raise r.err("excitation.amplitude", f"{A:g} rad/s exceeds safety.max_rate_deg_s / 4 = "
+                                            f"{safety.max_rate / 4.0:.4g} rad/s (body_rate mode)")
+    from offboard.ident import signals
+
+    sig = v["signal"]
+    if sig == "prbs":
+        m = v["clock_period"] / dt
+        if m < 1.0 - 1e-6 or abs(m - round(m)) > 1e-6:
+            raise r.err("excitation.clock_period", f"{v['clock_period']:g} s is not a whole number (>= 1) "
+                                                   f"of control periods ({dt:g} s)")
+        values = signals.prbs(v["duration"], dt, v["clock_period"], A, bits=v["bits"], seed=v["seed"])
+    elif sig == "multisine":
+        nyq = 0.5 * control.rate_hz
+        if v["f_hi"] >= nyq:
+            raise r.err("excitation.f_hi", f"{v['f_hi']:g} Hz is not below the Nyquist frequency of the "
+                                           f"control rate ({nyq:g} Hz)")
+        if v["f_lo"] > v["f_hi"]:
+            raise r.err("excitation.f_lo", f"{v['f_lo']:g} Hz exceeds excitation.f_hi = {v['f_hi']:g} Hz")
+        if v["period"] is None:
+            v["period"] = v["duration"]
+        elif v["period"] > v["duration"] + eps:
+            raise r.err("excitation.period", f"{v['period']:g} s is longer than excitation.duration = "
+                                             f"{v['duration']:g} s")
+        try:
+            values = signals.multisine(v["duration"], dt, v["f_lo"], v["f_hi"], A, period=v["period"])
+        except ValueError as exc:
+            raise r.err("excitation.period", str(exc)) from None
+    else:
+        m = v["unit"] / dt
+        if m < 1.0 - 1e-6 or abs(m - round(m)) > 1e-6:
+            raise r.err("excitation.unit", f"{v['unit']:g} s is not a whole number (>= 1) of control "
+                                           f"periods ({dt:g} s)")
+        if 7.0 * v["unit"] > v["duration"] + eps:
+            raise r.err("excitation.unit", f"the 3-2-1-1 lasts 7 units = {7.0 * v['unit']:g} s, longer "
+                                           f"than excitation.duration = {v['duration']:g} s")
+        n = int(round(v["duration"] / dt))
+        values = signals.doublet_3211(dt, v["unit"], A)
+        values = np.concatenate([values, np.zeros(max(0, n - values.shape[0]))])[:n]
+    if v["period"] is None:
+        v["period"] = v["duration"]
+    values = np.asarray(values, dtype=float)
+    values.setflags(write=False)
+    return ExcitationConfig(**v, dt=dt, values=values)
 
 
 def _short_warning(w: str) -> tuple[str, bool]:

@@ -365,7 +365,7 @@ class FlightController:
         return self.airframe.mass * self.airframe.g * self._inv_4tmax
 
     # ------------------------------------------------------------------ step
-    def step(self, state, t: float, dt: float, setpoint=None) -> Command:
+    def step(self, state, t: float, dt: float, setpoint=None, excitation=None) -> Command:
         """One control step.
 
         Parameters
@@ -381,6 +381,10 @@ class FlightController:
             destabilize the filter and the integrators.
         setpoint : Setpoint, optional
             Use this instead of the trajectory (take-off ramp, hold, landing).
+        excitation : tuple of 3 floats, optional
+            A designed signal added (identification flights, ``[excitation]``): to ``w_v``, rad/s,
+            before the envelope clamp in body-rate mode; to the inner PID's normalized torque
+            before its [-1, 1] clip in torque mode. The envelope is enforced on the sum.
 
         Returns
         -------
@@ -412,6 +416,11 @@ class FlightController:
             w_d = dw_d = _ZEROS
         O = self.outer.evaluate(R, w, R_d, w_d, dw_d)
         a, b, c = wv = O[0:3]
+        if excitation is not None and self.inner is None:
+            a += excitation[0]
+            b += excitation[1]
+            c += excitation[2]
+            wv = (a, b, c)
         m = self.max_rate
         clamped = False
         if a > m or a < -m or b > m or b < -m or c > m or c < -m:
@@ -430,6 +439,10 @@ class FlightController:
                 sat_pos, sat_neg = rep.saturation_pos, rep.saturation_neg
             u = self.inner.update(wv, w, sat_pos, sat_neg, landed=self.landed)
             x, y, z = u.tolist() if type(u) is _ndarray else (float(u[0]), float(u[1]), float(u[2]))
+            if excitation is not None:
+                x += excitation[0]
+                y += excitation[1]
+                z += excitation[2]
             # np.clip(u, -1, 1) in plain floats (NaN kept, as np.clip does)
             torque = _array((-1.0 if x < -1.0 else (1.0 if x > 1.0 else x),
                              -1.0 if y < -1.0 else (1.0 if y > 1.0 else y),

@@ -80,9 +80,14 @@ DESIGN_COLUMNS: tuple[str, ...] = (
 #: Extra columns after the DESIGN ones: ``phase`` (runner state), ``yaw_sp`` (the trajectory's
 #: yaw_d, rad, not wrapped), ``att_err`` (index (5.3)), ``thrust_N`` (T_c, N), ``tau_x..z``
 #: (normalized torque, torque mode), ``state_age_ms`` (age of the newest telemetry sample),
-#: ``step_us`` (compute time of the control step).
+#: ``step_us`` (compute time of the control step), ``exc_roll exc_pitch exc_yaw`` (the
+#: ``[excitation]`` signal added at the step: rad/s on ``p_d q_d r_d`` in body-rate mode,
+#: normalized torque on ``tau_x..z`` in torque mode; 0 on the other axes and outside the
+#: signal's window in the EXPERIMENT phase, NaN in other phases and in a flight without one;
+#: ``offboard identify``'s reference for the frequency response).
 EXTRA_COLUMNS: tuple[str, ...] = (
     "phase", "yaw_sp", "att_err", "thrust_N", "tau_x", "tau_y", "tau_z", "state_age_ms", "step_us",
+    "exc_roll", "exc_pitch", "exc_yaw",
 )
 
 COLUMNS: tuple[str, ...] = DESIGN_COLUMNS + EXTRA_COLUMNS

@@ -296,6 +296,7 @@ _ROW_COLUMNS = (
     "roll", "pitch", "yaw", "roll_d", "pitch_d", "yaw_d", "p", "q", "r", "p_d", "q_d", "r_d",
     "thrust", "motor1", "motor2", "motor3", "motor4", "mode",
     "phase", "yaw_sp", "att_err", "thrust_N", "tau_x", "tau_y", "tau_z", "state_age_ms", "step_us",
+    "exc_roll", "exc_pitch", "exc_yaw",
 )
 
 #: phases in which the controller flies the vehicle
@@ -433,6 +434,9 @@ class FlightRunner:
         self._offboard_confirmed = False
         self._last_rx = time.perf_counter()
         self._steps = 0
+        #: [excitation] of the flight (None: none) and the values added at the newest step
+        self._exc = getattr(config, "excitation", None)
+        self._exc_now = _NAN3
         self._cmd = None  # the newest command and the position it was computed at (status line)
         self._cmd_p = None
         self._last_state = None
@@ -704,7 +708,7 @@ class FlightRunner:
             return (t, p[0], p[1], p[2], v[0], v[1], v[2], _NAN, _NAN, _NAN, q[0], q[1], q[2], q[3],
                     roll, pitch, yaw, _NAN, _NAN, _NAN, w[0], w[1], w[2],
                     _NAN, _NAN, _NAN, 0.0 if phase in _IDLE else _NAN, m1, m2, m3, m4, st.mode, phase._value_,
-                    _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, age, us)
+                    _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, age, us, _NAN, _NAN, _NAN)
         pd, ed, tq = cmd.p_d, cmd.euler_d, cmd.torque_norm
         pdx, pdy, pdz = pd.tolist() if type(pd) is _ndarray else pd
         wx, wy, wz = cmd.w_v_floats
@@ -712,7 +716,7 @@ class FlightRunner:
         return (t, p[0], p[1], p[2], v[0], v[1], v[2], pdx, pdy, pdz, q[0], q[1], q[2], q[3],
                 roll, pitch, yaw, ed[0], ed[1], ed[2], w[0], w[1], w[2],
                 wx, wy, wz, cmd.thrust_norm, m1, m2, m3, m4, st.mode, phase._value_,
-                cmd.yaw_sp, cmd.att_err, cmd.T_c, tx, ty, tz, age, us)
+                cmd.yaw_sp, cmd.att_err, cmd.T_c, tx, ty, tz, age, us, *self._exc_now)
 
     def _envelope(self, s) -> str | None:
         """The first envelope violation of a state, or None (tilt, rate, geofence box)."""
@@ -808,7 +812,19 @@ class FlightRunner:
                 return None
         else:
             return None
-        cmd = ctrl.step(s, 0.0, dt, setpoint=sp)
+        ex = None
+        if self._exc is not None:
+            if self._phase is Phase.EXPERIMENT:
+                # [excitation] (issue 18): exc[k] added to the axis's rate setpoint (body-rate
+                # mode) or normalized torque (torque mode) inside the controller, before the
+                # envelope clamp; k from the experiment's clock (ExcitationConfig.at)
+                e = self._exc
+                ex = [0.0, 0.0, 0.0]
+                ex[e.index] = e.at(round(s.t - self._exp_t0, 9))
+                self._exc_now = ex = tuple(ex)
+            else:
+                self._exc_now = _NAN3
+        cmd = ctrl.step(s, 0.0, dt, setpoint=sp, excitation=ex)
         if phase is Phase.LAND:
             self._press_down(s, sp, cmd)
         self._cmd, self._cmd_p = cmd, s.p

@@ -1,0 +1,190 @@
+"""The excitation flights (issue 18, first bullet) end to end: the shipped flights/ident_yaw.toml
+and ident_roll.toml flown by `offboard fly --mock --lockstep` (pymavlink, the mock's gyro noise
+on), then `offboard identify RUN --axes AXIS --out A.toml` on the run folder.
+
+The mock's plant is known: 130/(s + 2.648) (yaw) and 450.71/(s + 2.648) (roll) from normalized
+torque to rate, times the rotor lag (tau 0.025 s); DC 49.09 and 170.2. The identified model is
+from the COMMANDED torque (PX4's rotor outputs), so it holds the rotor lag as a second pole near
+-40 rad/s; its slow pole and DC gain are compared. Measured (40 s, PRBS 0.5 rad/s, clock 0.2 s):
+
+- yaw, PBSID (the default, order auto -> 2): DC 44.8 (-8.7 %), pole -2.924 (+10.4 %), VAF 99.9 %;
+  N4SID order 2: DC 48.89 (-0.4 %), pole -2.675 (+1.0 %);
+- roll, PBSID: DC 109.9 (-35 %), pole -4.36 (+65 %), VAF 99.6 %: the PBSID core is biased on this
+  hover (an open point of the identification core, docs/identification.md); N4SID order 2 on the
+  same flight: DC -2.6 %, pole +5.3 %, so the data carry the plant.
+
+Also: the excitation columns are logged at the control rate and equal the designed signal, the
+rate setpoint carries it, and the envelope clamp applies to the sum (controller level).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from offboard.cli import main
+from offboard.flight.config import flight_from_dict, load_flight
+from offboard.flight.controller import FlightController
+from offboard.flight.log import DESIGN_COLUMNS
+from offboard.flight.trajectory import Setpoint
+from offboard.vehicles.airframe import load_airframe
+
+REPO = Path(__file__).resolve().parents[1]
+OFFBOARD = [sys.executable, "-m", "offboard.cli"]
+POLE = -2.648
+DC = {"roll": 450.71 / 2.648, "yaw": 130.0 / 2.648}
+
+
+def _fly(name: str, logs: Path) -> Path:
+    p = subprocess.run(OFFBOARD + ["fly", str(REPO / "flights" / f"{name}.toml"), "--mock", "--lockstep",
+                                   "--logs", str(logs)], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return Path(p.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def yaw_run(tmp_path_factory):
+    return _fly("ident_yaw", tmp_path_factory.mktemp("identyaw") / "logs")
+
+
+@pytest.fixture(scope="module")
+def roll_run(tmp_path_factory):
+    return _fly("ident_roll", tmp_path_factory.mktemp("identroll") / "logs")
+
+
+def _columns(run: Path) -> dict:
+    with open(run / "timeseries.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    head = rows[0]
+    out = {}
+    for j, h in enumerate(head):
+        vals = [r[j] for r in rows[1:]]
+        out[h] = np.array(vals) if h in ("mode", "phase") else np.array([float(v) if v else math.nan for v in vals])
+    return out
+
+
+def _dc_pole(P):
+    dc = float((P.D - P.C @ np.linalg.solve(P.A, P.B))[0, 0])
+    return dc, float(np.max(np.linalg.eigvals(P.A).real))
+
+
+def test_the_excitation_is_logged_at_the_control_rate_and_is_the_designed_signal(yaw_run):
+    c = _columns(yaw_run)
+    cfg = load_flight(REPO / "flights" / "ident_yaw.toml")
+    exp = c["phase"] == "EXPERIMENT"
+    t = c["t"][exp]
+    assert exp.sum() == 10000  # 40 s at 250 Hz, one row per control step
+    np.testing.assert_allclose(np.diff(t), 0.004, atol=1e-6)
+    np.testing.assert_array_equal(c["exc_yaw"][exp], cfg.excitation.values)
+    assert not c["exc_roll"][exp].any() and not c["exc_pitch"][exp].any()
+    assert np.isnan(c["exc_yaw"][~exp]).all() and np.isnan(c["exc_roll"][~exp]).all()
+    # the rate setpoint carries it in the same step: at each switch of the PRBS (a jump of
+    # +-1 rad/s) r_d jumps by the same, the law's own part moving by a few mrad/s per step
+    e, rd = c["exc_yaw"][exp], c["r_d"][exp]
+    k = np.flatnonzero(np.diff(e)) + 1
+    assert k.size > 50
+    np.testing.assert_allclose(np.diff(rd)[k - 1], np.diff(e)[k - 1], atol=0.05)
+    # the hover held: the PRBS on yaw does not move the vehicle off its start point by 5 cm
+    d = np.sqrt(c["x"][exp] ** 2 + c["y"][exp] ** 2 + (c["z"][exp] + 1.0) ** 2)
+    assert d.max() < 0.05
+    meta = json.loads((yaw_run / "meta.json").read_text())
+    # DESIGN.md's columns first and unchanged, the excitation after every other extra
+    assert meta["columns"][:len(DESIGN_COLUMNS)] == list(DESIGN_COLUMNS)
+    assert meta["columns"][-3:] == ["exc_roll", "exc_pitch", "exc_yaw"]
+
+
+def test_identify_the_yaw_excitation_flight(yaw_run, tmp_path, capsys):
+    out = tmp_path / "A.toml"
+    rc = main(["identify", str(yaw_run), "--axes", "yaw", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    side = json.loads((tmp_path / "A.ident.json").read_text())
+    assert side["reference"] == "exc_roll..yaw"
+    af = load_airframe(out)
+    dc, pole = _dc_pole(af.plants["yaw"])
+    # measured -8.7 % / +10.4 % (module doc): PBSID's bias, asserted with margin
+    assert abs(dc / DC["yaw"] - 1.0) < 0.20, dc
+    assert abs(pole / POLE - 1.0) < 0.20, pole
+    vaf = float(next(line for line in text.splitlines() if line.startswith("yaw")).split()[-4])
+    assert vaf >= 99.0, text
+    # N4SID on the same data meets the issue's 5 % (measured -0.4 % / +1.0 %)
+    out2 = tmp_path / "B.toml"
+    assert main(["identify", str(yaw_run), "--axes", "yaw", "--method", "n4sid", "--order", "2",
+                 "--out", str(out2)]) == 0
+    capsys.readouterr()
+    dc, pole = _dc_pole(load_airframe(out2).plants["yaw"])
+    assert abs(dc / DC["yaw"] - 1.0) < 0.05, dc
+    assert abs(pole / POLE - 1.0) < 0.05, pole
+
+
+def test_identify_the_roll_excitation_flight(roll_run, tmp_path, capsys):
+    c = _columns(roll_run)
+    exp = c["phase"] == "EXPERIMENT"
+    np.testing.assert_array_equal(c["exc_roll"][exp], load_flight(REPO / "flights" / "ident_roll.toml").excitation.values)
+    assert not c["exc_yaw"][exp].any()
+    out = tmp_path / "A.toml"
+    assert main(["identify", str(roll_run), "--axes", "roll", "--method", "n4sid", "--order", "2",
+                 "--out", str(out)]) == 0
+    capsys.readouterr()
+    dc, pole = _dc_pole(load_airframe(out).plants["roll"])
+    # measured -2.6 % / +5.3 %
+    assert abs(dc / DC["roll"] - 1.0) < 0.10, dc
+    assert abs(pole / POLE - 1.0) < 0.10, pole
+    # the default PBSID: a model is written (VAF >= 99 %), biased (module doc): DC within 50 %
+    out2 = tmp_path / "B.toml"
+    assert main(["identify", str(roll_run), "--axes", "roll", "--out", str(out2)]) == 0
+    capsys.readouterr()
+    dc, pole = _dc_pole(load_airframe(out2).plants["roll"])
+    assert 0.5 < dc / DC["roll"] < 1.05 and 0.95 < pole / POLE < 2.0, (dc, pole)
+
+
+# ----------------------------------------------------------------- the envelope still applies
+def _config(mode: str, max_rate_deg_s: float = 900.0, amplitude: float = 0.2):
+    return flight_from_dict({
+        "flight": {"name": "unit", "duration": 5.0, "settle_time": 1.0},
+        "control": {"law": "hierarchical", "setpoint_mode": mode, "command_filter": {"omega_n": 30.0},
+                    "hierarchical": {"K_r": [3.0, 3.0, 17.0]}},
+        "trajectory": {"kind": "hover", "start": [0.0, 0.0, -1.0]},
+        "safety": {"max_rate_deg_s": max_rate_deg_s},
+        "excitation": {"axis": "yaw", "amplitude": amplitude},
+    })
+
+
+def _state(w=(0.1, -0.05, 0.2)):
+    q = (math.cos(0.05), 0.0, 0.0, math.sin(0.05))  # yawed 0.1 rad: the law commands a rate
+    return SimpleNamespace(p=[0.0, 0.0, -1.0], v=[0.0, 0.0, 0.0], q=list(q), w=list(w))
+
+
+def _hover():
+    return Setpoint(np.array([0.0, 0.0, -1.0]), np.zeros(3), np.zeros(3), 0.0, 0.0)
+
+
+def test_body_rate_excitation_is_added_before_the_envelope_clamp():
+    cfg = _config("body_rate", max_rate_deg_s=30.0, amplitude=0.1)
+    lim = math.radians(30.0)
+    s, sp = _state(), _hover()
+    base = FlightController(cfg).step(s, 0.0, 0.004, setpoint=sp)
+    ex = FlightController(cfg).step(s, 0.0, 0.004, setpoint=sp, excitation=(0.0, 0.0, 0.1))
+    assert not base.rate_clamped and not ex.rate_clamped
+    np.testing.assert_allclose(np.subtract(ex.w_v_floats, base.w_v_floats), (0.0, 0.0, 0.1), atol=1e-15)
+    big = FlightController(cfg).step(s, 0.0, 0.004, setpoint=sp, excitation=(0.0, 0.0, 5.0))
+    assert big.rate_clamped and big.w_v_floats[2] == lim and big.w_v_floats[:2] == base.w_v_floats[:2]
+
+
+def test_torque_excitation_is_added_before_the_clip():
+    cfg = _config("torque", amplitude=0.05)
+    s, sp = _state(), _hover()
+    base = FlightController(cfg).step(s, 0.0, 0.004, setpoint=sp)
+    ex = FlightController(cfg).step(s, 0.0, 0.004, setpoint=sp, excitation=(0.0, 0.0, 0.05))
+    np.testing.assert_allclose(ex.torque_norm - base.torque_norm, (0.0, 0.0, 0.05), atol=1e-15)
+    np.testing.assert_array_equal(ex.w_v_floats, base.w_v_floats)  # the rate setpoint untouched
+    big = FlightController(cfg).step(s, 0.0, 0.004, setpoint=sp, excitation=(0.0, 0.0, 5.0))
+    assert big.torque_norm[2] == 1.0 and big.torque_norm[0] == base.torque_norm[0]
