@@ -146,6 +146,43 @@ def test_identify_the_roll_excitation_flight(roll_run, tmp_path, capsys):
     assert 0.5 < dc / DC["roll"] < 1.05 and 0.95 < pole / POLE < 2.0, (dc, pole)
 
 
+def test_torque_mode_excitation_flight(tmp_path, capsys):
+    """ident_roll in torque mode (the ANT-X firmware / PX4 <= 1.13 path): 0.03 normalized torque
+    added to tau_x, the torque computed here (no rotor telemetry in the input). Measured: PBSID DC
+    159.7 (-6.2 %), pole -2.829 (+6.8 %); N4SID order 2: 169.9 (-0.2 %), -2.649 (+0.04 %)."""
+    text = (REPO / "flights" / "ident_roll.toml").read_text()
+    text = text.replace('setpoint_mode = "body_rate"', 'setpoint_mode = "torque"', 1)
+    text = text.replace("amplitude = 0.5 ", "amplitude = 0.03 ", 1).replace('name = "ident_roll"', 'name = "tq"')
+    flight = tmp_path / "tq.toml"
+    flight.write_text(text)
+    cfg = load_flight(flight)
+    assert cfg.control.setpoint_mode == "torque" and cfg.excitation.amplitude == 0.03
+    p = subprocess.run(OFFBOARD + ["fly", str(flight), "--mock", "--lockstep", "--logs", str(tmp_path / "logs")],
+                       cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    run = Path(p.stdout.strip().splitlines()[-1])
+    c = _columns(run)
+    exp = c["phase"] == "EXPERIMENT"
+    e, tx = c["exc_roll"][exp], c["tau_x"][exp]
+    np.testing.assert_array_equal(e, cfg.excitation.values)
+    # tau_x jumps by the PRBS's 0.06 at each switch; the PID's own part moves by up to 0.011 in a
+    # step (the D term on the noisy gyro), 0.002 typically (measured)
+    k = np.flatnonzero(np.diff(e)) + 1
+    d = np.diff(tx)[k - 1] - np.diff(e)[k - 1]
+    assert np.abs(d).max() < 0.025 and np.median(np.abs(d)) < 0.005, d
+    assert np.abs(tx).max() < 0.2  # far inside the [-1, 1] clip
+    out = tmp_path / "A.toml"
+    assert main(["identify", str(run), "--axes", "roll", "--out", str(out)]) == 0
+    assert "tau_x..z" in capsys.readouterr().out
+    dc, pole = _dc_pole(load_airframe(out).plants["roll"])
+    assert abs(dc / DC["roll"] - 1.0) < 0.15 and abs(pole / POLE - 1.0) < 0.15, (dc, pole)
+    out2 = tmp_path / "B.toml"
+    assert main(["identify", str(run), "--axes", "roll", "--method", "n4sid", "--order", "2", "--out", str(out2)]) == 0
+    capsys.readouterr()
+    dc, pole = _dc_pole(load_airframe(out2).plants["roll"])
+    assert abs(dc / DC["roll"] - 1.0) < 0.05 and abs(pole / POLE - 1.0) < 0.05, (dc, pole)
+
+
 # ----------------------------------------------------------------- the envelope still applies
 def _config(mode: str, max_rate_deg_s: float = 900.0, amplitude: float = 0.2):
     return flight_from_dict({
