@@ -11,7 +11,7 @@ from the COMMANDED torque (PX4's rotor outputs), so it holds the rotor lag as a 
   N4SID order 2: DC 48.89 (-0.4 %), pole -2.675 (+1.0 %);
 - roll, PBSID: DC 109.9 (-35 %), pole -4.36 (+65 %), VAF 99.6 %: the PBSID core is biased on this
   hover (an open point of the identification core, docs/identification.md); N4SID order 2 on the
-  same flight: DC -2.6 %, pole +5.3 %, so the data carry the plant.
+  same flight: DC -2.2 %, pole +4.9 %, so the data carry the plant.
 
 Also: the excitation columns are logged at the control rate and equal the designed signal, the
 rate setpoint carries it, and the envelope clamp applies to the sum (controller level).
@@ -135,7 +135,7 @@ def test_identify_the_roll_excitation_flight(roll_run, tmp_path, capsys):
                  "--out", str(out)]) == 0
     capsys.readouterr()
     dc, pole = _dc_pole(load_airframe(out).plants["roll"])
-    # measured -2.6 % / +5.3 %
+    # measured -2.2 % / +4.9 %
     assert abs(dc / DC["roll"] - 1.0) < 0.10, dc
     assert abs(pole / POLE - 1.0) < 0.10, pole
     # the default PBSID: a model is written (VAF >= 99 %), biased (module doc): DC within 50 %
