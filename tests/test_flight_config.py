@@ -643,3 +643,15 @@ def test_shipped_identification_flights(axis):
     assert e.values.shape == (10000,) and set(np.unique(e.values)) == {-0.5, 0.5}
     # within the envelope: a quarter of max_rate at most (3 % here)
     assert e.amplitude <= cfg.safety.max_rate / 4.0 and e.amplitude / cfg.safety.max_rate < 0.035
+
+
+def test_a_huge_multisine_is_refused_not_built(tmp_path, monkeypatch):
+    """Lines x samples is bounded (a 0.001-499 Hz band over 1 h at 1 kHz would need 6.5e12
+    cosines: a MemoryError, not a one-line refusal); here the bound is lowered to reach it."""
+    import offboard.flight.config as config
+
+    monkeypatch.setattr(config, "EXCITATION_MAX_WORK", 1e5)
+    text = EXCITATION.replace("amplitude = 0.5", 'amplitude = 0.5\nsignal = "multisine"\nf_lo = 1.0\nf_hi = 100.0')
+    err = refused(tmp_path, text, load_airframe=False)
+    assert err.key == "excitation.f_hi"
+    assert "496 lines over 1250 samples (6.2e+05 cosines) exceed 1e+05" in err.reason

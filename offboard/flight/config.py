@@ -210,6 +210,9 @@ EXCITATION_SIGNALS = ("prbs", "multisine", "3211")
 #: Largest excitation amplitude in torque mode, normalized torque (a quarter of the range, as
 #: a quarter of safety.max_rate in body-rate mode).
 EXCITATION_MAX_TORQUE = 0.25
+#: Largest multisine built at load, lines x samples (the signal is a sum of cosines: memory
+#: and time grow with the product; 0.1-10 Hz over 40 s at 250 Hz is 3.96e6).
+EXCITATION_MAX_WORK = 2e7
 
 #: Every key of a flight file, in file order.
 KEYS: tuple[Key, ...] = (
@@ -1921,6 +1924,11 @@ def _excitation(data: Mapping[str, Any], r: _Reader, flight: FlightSection, cont
         elif v["period"] > v["duration"] + eps:
             raise r.err("excitation.period", f"{v['period']:g} s is longer than excitation.duration = "
                                              f"{v['duration']:g} s")
+        lines = math.floor(v["f_hi"] * v["period"] + 1e-9) - max(1, math.ceil(v["f_lo"] * v["period"] - 1e-9)) + 1
+        n = int(round(v["duration"] / dt))
+        if lines * n > EXCITATION_MAX_WORK:
+            raise r.err("excitation.f_hi", f"{lines} lines over {n} samples ({lines * n:.3g} cosines) exceed "
+                                           f"{EXCITATION_MAX_WORK:.0e}: narrow the band or shorten the period")
         try:
             values = signals.multisine(v["duration"], dt, v["f_lo"], v["f_hi"], A, period=v["period"])
         except ValueError as exc:
