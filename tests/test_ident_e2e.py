@@ -3,7 +3,8 @@ pymavlink, gyro noise on): body-rate mode, so the commanded torque is recomputed
 commands the mock reports (ACTUATOR_OUTPUT_STATUS -> motor1..4) through the run's X allocation.
 
 The excitation flight here is a CSV trajectory (a multisine in yaw, 0.3-3.1 Hz, 0.2 rad, and a
-slow one in x, y): the flight files' own excitation (issue 18) is not in the runner yet. The yaw
+slow one in x, y), no [excitation] table (the flight files' own excitation, flights/ident_*.toml,
+is tested in tests/test_excitation_e2e.py): the reference is the rate setpoint. The yaw
 axis is excited directly; roll and pitch only through the position loop and the noise. Measured
 (24 s): yaw DC gain within 0.5 %, pole within 1 % of 130/(s+2.648) times the rotor lag, roll/pitch
 DC within 3 %, pole within 7 %, held-out VAF >= 99.9 %. yaw30 (a step, no excitation): VAF a few
