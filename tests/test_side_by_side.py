@@ -183,9 +183,11 @@ def test_shipped_flights_leave_out_the_chapter5_scenario():
     flights, skipped = sbs.shipped_flights()
     names = [p.stem for p in flights]
     shipped = sorted(p.stem for p in (REPO / "flights").glob("*.toml"))
-    assert "yaw135" in names and "circle_2p5_noff" in names
-    assert sorted(names) == [n for n in shipped if n != "rigidbody_spinup"]  # every other shipped flight
-    assert list(skipped) == ["rigidbody_spinup"] and "offboard sim" in skipped["rigidbody_spinup"]
+    ident = [n for n in shipped if n.startswith("ident_")]
+    assert "yaw135" in names and "circle_2p5_noff" in names and len(ident) == 3
+    assert sorted(names) == [n for n in shipped if n != "rigidbody_spinup" and n not in ident]
+    assert sorted(skipped) == sorted(["rigidbody_spinup", *ident]) and "offboard sim" in skipped["rigidbody_spinup"]
+    assert all("identification flight" in skipped[n] for n in ident)
 
 
 def test_rigid_body_flight_sets_the_mock_to_sih(tmp_path):

@@ -89,7 +89,8 @@ def shipped_flights(folder=None) -> tuple[list[Path], dict[str, str]]:
     """The shipped flight files ``offboard fly`` flies, and those left out with the reason.
 
     A file whose top level has no ``[flight]`` table (the chapter 5 scenario of ``offboard
-    sim``: ``[run]``, ``[body]``, ...) is not a flight."""
+    sim``: ``[run]``, ``[body]``, ...) is not a flight; one with an ``[excitation]`` table is
+    an identification flight (``offboard identify``'s input), not a tracking experiment."""
     folder = Path(folder) if folder is not None else REPO / "flights"
     flights, skipped = [], {}
     for p in sorted(folder.glob("*.toml")):
@@ -101,6 +102,10 @@ def shipped_flights(folder=None) -> tuple[list[Path], dict[str, str]]:
         if not isinstance(data.get("flight"), dict):
             skipped[p.stem] = ("a chapter 5 scenario for `offboard sim` (an ideal rigid body in-process, no "
                                "autopilot), not a flight: `offboard fly` refuses it")
+            continue
+        if isinstance(data.get("excitation"), dict):
+            skipped[p.stem] = ("an identification flight (an [excitation] on the rate setpoint, for `offboard "
+                               "identify`), not a tracking experiment")
             continue
         flights.append(p)
     return flights, skipped
