@@ -832,7 +832,9 @@ def test_mock_behind_the_relay_10_percent_loss_then_a_cut_triggers_the_offboard_
             cl.pump(2.0)
             t_end = t_cut + 2.0
             cl.pump(2.5, until=lambda: cl.heartbeats(cl.msgs, t_end + 0.05))
-            cl.pump(1.5)
+            # PX4's smooth take-off (MPC_TKO_RAMP_T, the mock since de664fd) reaches 1 m about 4 s after
+            # OFFBOARD and Hold holds where it is: the climb to 1.5 m ends after the cut
+            cl.pump(6.0)
             st = relay.stats
     finally:
         cl.close()
@@ -863,7 +865,9 @@ def test_mock_behind_the_relay_10_percent_loss_then_a_cut_triggers_the_offboard_
     assert after[-1][1].custom_mode == OFFBOARD  # the client (through the relay) sees it too
     assert all(m.base_mode & 128 for t, m in gcs_hb if t > t_ob)  # armed throughout
     # the setpoints got through the lossy relay: the vehicle climbed to the 1.5 m setpoint and holds it
-    z = [m.z for t, m in cl.msgs if m.get_type() == "LOCAL_POSITION_NED" and t > back[0] + 0.5]
+    # (the last 2 s of the 6 s after the cut)
+    t_last = max(t for t, _ in cl.msgs)
+    z = [m.z for t, m in cl.msgs if m.get_type() == "LOCAL_POSITION_NED" and t > t_last - 2.0]
     print(f"altitude after the cut: {-np.mean(z):.3f} m")
     assert z and max(abs(v + 1.5) for v in z) < 0.2
     record("netem_loss_pct", 100.0 * loss, unit="%")

@@ -224,9 +224,9 @@ async def test_a_refused_mode_change_on_a_double_acking_px4_is_reported_refused(
 @_TRANSPORTS
 async def test_stream_setup_over_a_slow_link_reports_each_messages_own_answer(transport):
     """The real mock FCU behind a relay that delays every datagram 0.28 s each way (a round
-    trip of 0.56 s, over the 0.5 s timeout). The mock refuses VIBRATION (FAILED: no such
+    trip of 0.56 s, over the 0.5 s timeout). The mock refuses RAW_IMU (FAILED: no such
     stream) and accepts the others. Failed before: the FAILED was reported for the message
-    after VIBRATION, and VIBRATION was "set" by the previous request's late ACCEPTED."""
+    after RAW_IMU, and RAW_IMU was "set" by the previous request's late ACCEPTED."""
     port = free_udp_port()
     relay = Relay(client=("127.0.0.1", port), up=Faults(delay=0.28, keep_order=True),
                   down=Faults(delay=0.28, keep_order=True), seed=1)
@@ -236,7 +236,7 @@ async def test_stream_setup_over_a_slow_link_reports_each_messages_own_answer(tr
     try:
         await link.connect(10.0)
         t0 = time.monotonic()
-        asked = {"ATTITUDE": 0.0, "VIBRATION": 0.0, "HIGHRES_IMU": 0.0, "GPS_RAW_INT": 0.0}
+        asked = {"ATTITUDE": 0.0, "RAW_IMU": 0.0, "HIGHRES_IMU": 0.0, "GPS_RAW_INT": 0.0}
         accepted = await link.request_streams(asked)
         took = time.monotonic() - t0
     finally:
@@ -245,8 +245,8 @@ async def test_stream_setup_over_a_slow_link_reports_each_messages_own_answer(tr
         relay.close()
     print(f"\n{transport}: {accepted} in {took:.2f} s; {getattr(link, 'stream_report', None)}; "
           f"late {getattr(link.stats, 'late_acks', None)}")
-    assert accepted == {"ATTITUDE": True, "VIBRATION": False, "HIGHRES_IMU": True, "GPS_RAW_INT": True}
-    assert link.stream_report["VIBRATION"] == "FAILED"
+    assert accepted == {"ATTITUDE": True, "RAW_IMU": False, "HIGHRES_IMU": True, "GPS_RAW_INT": True}
+    assert link.stream_report["RAW_IMU"] == "FAILED"
     assert all(link.stream_report[n] == "ACCEPTED" for n in ("ATTITUDE", "HIGHRES_IMU", "GPS_RAW_INT"))
     assert took < 12.0
 

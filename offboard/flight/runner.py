@@ -454,7 +454,8 @@ class FlightRunner:
         self._tick_handle = None  # ... resolved by this timer
         self._tick_hold = max(_TICK, min(_TICK_HOLD, float(s.telemetry_timeout)))
         self._tick_due = math.inf  # perf_counter time from which a state runs the watchdog instead
-        self._next_status = 0.0  # monotonic time of the next status line
+        self._next_status = 0.0  # monotonic time of the next status line (a terminal)
+        self._next_status_t = 0.0  # flight time of the next status line (a file or a pipe)
         self._waiting: list = []  # (cond, t_end) of each _wait in progress
         self._acks_seen = 0  # transport.stats.rx_acks at the last state
         self._poll_due = math.inf  # perf_counter time from which the watchdog re-checks them
@@ -1186,9 +1187,16 @@ class FlightRunner:
                     self._begin_abort(reason, self.config.safety.on_breach)
         if phase not in _ABORT and self._last_state is not None:
             self._realtime_check(now, active)
-        if self.status_file is not None and now >= self._next_status:
-            self._status_line()
-            self._next_status = now + (0.5 if _isatty(self.status_file) else 2.0)
+        if self.status_file is not None:
+            # a terminal: every 0.5 s of wall time (what the user watches); a file or a pipe: every
+            # 2 s of flight time, so a lockstep or sped-up flight logs the same lines as a real-time one
+            if _isatty(self.status_file):
+                if now >= self._next_status:
+                    self._status_line()
+                    self._next_status = now + 0.5
+            elif self._t >= self._next_status_t:
+                self._status_line()
+                self._next_status_t = self._t + 2.0
 
     def _torque_hint(self) -> str:
         """Why a vehicle that leaves OFFBOARD in torque mode likely did, when its version was
