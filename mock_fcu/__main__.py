@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import signal
 import sys
@@ -80,6 +81,17 @@ def _home(text: str) -> tuple[float, float, float]:
     return tuple(float(p) for p in parts)  # type: ignore[return-value]
 
 
+def _pose(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        vals = ()
+    if len(vals) != 3 or not all(math.isfinite(v) for v in vals) or max(abs(vals[0]), abs(vals[1])) > 1e5:
+        raise argparse.ArgumentTypeError(f"expected N,E,YAW_DEG (finite numbers, |N|, |E| <= 1e5 m), got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mock-fcu", description=_DESCRIPTION, epilog=_EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -123,6 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
                                               "e.g. --param COM_OBL_RC_ACT=4 --param SIM_WIND_N=2")
     v.add_argument("--home", type=_home, default=(47.397742, 8.545594, 488.0), metavar="LAT,LON,ALT",
                    help="geodetic origin / boot home (default PX4 SITL's: 47.397742,8.545594,488.0)")
+    v.add_argument("--initial-pose", type=_pose, metavar="N,E,YAW_DEG",
+                   help="where the vehicle rests at boot: m north, m east of the local origin, heading in deg "
+                        "(on the ground, level; default 0,0,0)")
     t = p.add_argument_group("time")
     t.add_argument("--speed", type=float, default=1.0, metavar="K",
                    help="simulated seconds per wall second (default 1); see below")
@@ -186,7 +201,7 @@ def config_from_args(args: argparse.Namespace):
         physics_rate=args.physics_rate, control_rate=args.control_rate,
         ready_file=args.ready_file, stats_file=args.stats_file, params=dict(args.param),
         home=args.home, batch=max(args.batch, 1), slack=max(args.slack, 0), bundle=args.bundle,
-        signing_key=args.signing_key)
+        signing_key=args.signing_key, initial_pose=args.initial_pose)
 
 
 def main(argv=None) -> int:

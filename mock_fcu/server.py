@@ -84,6 +84,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from offboard.control.so3 import rot_z
 from offboard.mavlink_codec import FrameCodec
 from offboard.vehicles.airframe import Airframe, load_airframe
 
@@ -226,12 +227,14 @@ _HEARTBEAT_ID = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 #: and the setpoints read without pymavlink's parser (unsigned links only; see Link.receive).
 _FAST_OUT = (mavlink.MAVLink_attitude_message, mavlink.MAVLink_attitude_quaternion_message,
              mavlink.MAVLink_local_position_ned_message, mavlink.MAVLink_global_position_int_message,
-             mavlink.MAVLink_highres_imu_message, mavlink.MAVLink_odometry_message)
+             mavlink.MAVLink_highres_imu_message, mavlink.MAVLink_odometry_message,
+             mavlink.MAVLink_actuator_output_status_message)
 _FAST_IN = (mavlink.MAVLink_set_attitude_target_message, mavlink.MAVLink_set_actuator_control_target_message)
 _THRUST_BODY_SET = 32  # ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET (newer than pymavlink 2.4.x)
 _ID_ATT, _ID_AQ = mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
 _ID_LPOS, _ID_GPI = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 _ID_HRIMU, _ID_ODOM = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_ODOMETRY
+_ID_AOS = mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS
 _ZERO4 = (0.0, 0.0, 0.0, 0.0)
 # ACTUATOR_OUTPUT_STATUS's 32 values as PX4 SITL sends them (MockFCU.pwm_outputs): disarmed, and
 # the 28 after the four motors when armed
@@ -335,6 +338,19 @@ class Config:
     #: MAVLink 2 signing key file (offboard.signing.KEY_FILE_FORMAT): sign everything sent,
     #: refuse unsigned / wrongly signed / replayed messages as PX4 does (mock_fcu.signing)
     signing_key: str | None = None
+    #: where the vehicle rests at boot (``--initial-pose N,E,YAW_DEG``): m north, m east of the
+    #: local origin, heading in deg; on the ground, level. None: the origin, heading north
+    initial_pose: tuple | None = None
+
+
+def place_on_ground(sim: SimulatedPX4, pose) -> None:
+    """Put the vehicle of ``sim`` at rest on the ground at ``pose = (N, E, YAW_DEG)``: local
+    position ``(N, E, 0)`` m NED, level, heading ``YAW_DEG`` (deg from north, clockwise), rotors
+    still (:meth:`offboard.vehicles.multirotor.Multirotor.reset`). PX4 takes its home where the
+    vehicle is armed (``SimulatedPX4``), so nothing else moves. The inproc campaign engine places
+    its vehicle with this same function."""
+    n, e, yaw_deg = (float(x) for x in pose)
+    sim.mr.reset(p=(n, e, 0.0), R=rot_z(math.radians(yaw_deg)), t=sim.mr.t)
 
 
 class Link:
@@ -626,6 +642,8 @@ class MockFCU:
         div = max(1, int(round(config.physics_rate / config.control_rate)))
         self.sim = SimulatedPX4(self.airframe, self.params, seed=config.seed, dt=dt,
                                 control_div=div, geo=GeoReference(*config.home))
+        if config.initial_pose is not None:
+            place_on_ground(self.sim, config.initial_pose)
         self.dt = self.sim.dt
         api = Link("api", "onboard", config.bind, config.api_local_port,
                    (config.remote_host, config.api_port), self.sysid)
@@ -1283,12 +1301,12 @@ class MockFCU:
         ``active`` 16 and the PWM values of :meth:`pwm_outputs` (900 disarmed, 1000 + 1000 u
         armed on the motors), then zeros; a client normalises them with PWM_MAIN_MIN / MAX."""
         if not s.armed:
-            return self.api.mav.actuator_output_status_encode(self.sim.time_usec, 16, _AOS_DISARMED)
+            return (_ID_AOS, (self.sim.time_usec, 16, _AOS_DISARMED))
         # the same values as pwm_outputs, built for the 250 Hz stream a flying client asks for
-        return self.api.mav.actuator_output_status_encode(
-            self.sim.time_usec, 16,
-            [float(int(1000.5 + 1000.0 * (0.0 if f < 0.0 else 1.0 if f > 1.0 else f))) for f in s.rotor_frac]
-            + _AOS_ARMED_TAIL)
+        # (through FrameCodec: pymavlink's pack of the 32 floats cost ~45 us a frame, issue 16)
+        return (_ID_AOS, (self.sim.time_usec, 16,
+                          [float(int(1000.5 + 1000.0 * (0.0 if f < 0.0 else 1.0 if f > 1.0 else f)))
+                           for f in s.rotor_frac] + _AOS_ARMED_TAIL))
 
     def _msg_attitude_target(self, s):
         rate_only = self.sim.in_offboard and self.sim.commander.offboard_kind in ("body_rate", "actuator")

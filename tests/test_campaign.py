@@ -330,8 +330,9 @@ def test_replay_flies_the_trial_on_the_mavlink_engine_and_keeps_its_folder(seria
 
 
 def test_mavlink_trial_files_load_as_the_flight_with_the_dispersed_airframe(tmp_path):
-    """flight.toml names airframe.toml, keeps the flight, turns the mock's noise on; both load."""
-    from offboard.campaign.engines import write_trial_files
+    """flight.toml keeps the flight and its nominal airframe (the controller's), turns the mock's
+    noise on; airframe.toml is the dispersed vehicle (the mock's, --mock-airframe); both load."""
+    from offboard.campaign.engines import MavlinkEngine, write_trial_files
     from offboard.flight.config import load_flight
 
     p = _campaign(tmp_path, trials=1)
@@ -342,7 +343,9 @@ def test_mavlink_trial_files_load_as_the_flight_with_the_dispersed_airframe(tmp_
     assert job.noise
     af_path, fl_path = write_trial_files(job, tmp_path / "trial")
     cfg = load_flight(fl_path)
-    assert cfg.mock.noise and cfg.flight.airframe == str(af_path.resolve())
+    assert cfg.mock.noise and cfg.flight.airframe == load_flight(tmp_path / "short.toml").flight.airframe == "antx"
+    argv = MavlinkEngine().command(job, fl_path, tmp_path / "logs")
+    assert argv[argv.index("--mock-airframe") + 1] == str(af_path)
     af = load_airframe(af_path)
     assert af.noise.gyro == pytest.approx(2.0 * load_airframe().noise.gyro)
     np.testing.assert_allclose(af.high_frequency_gain / load_airframe().high_frequency_gain,

@@ -26,6 +26,8 @@ Layout (``campaigns/antx_robustness.toml`` is the shipped example)::
     low = 0.7                         # | loguniform(low, high) | choice(values[, weights]) | constant(value)
     high = 1.3
     per_axis = true                   # roll, pitch, yaw drawn independently (per-axis quantities only)
+                                      # a per-axis table's numbers may be lists of three, one per axis:
+                                      # [dispersions.initial_position] low = [-1, -1, 0], high = [1, 1, 0]
 
 A bad file is refused with :class:`CampaignError`, one line ``"FILE: KEY: REASON"`` like a flight
 file's (:class:`offboard.flight.config.FlightFileError`), and nothing is flown.
@@ -71,8 +73,8 @@ DISPERSIONS: dict[str, tuple[str, bool, tuple[float, float]]] = {
     "wind_speed": ("m/s, constant horizontal wind", False, (0.0, 50.0)),
     "wind_direction_deg": ("deg, where the wind blows to, from north, clockwise", False, (-720.0, 720.0)),
     "sensor_noise": ("factor on the airframe's noise levels (noise on when > 0)", False, (0.0, 100.0)),
-    "initial_yaw_deg": ("deg, initial heading", False, (-360.0, 360.0)),
-    "initial_position": ("m, initial position offset per axis (N, E, D)", True, (-100.0, 100.0)),
+    "initial_yaw_deg": ("deg, initial heading (at rest on the ground)", False, (-360.0, 360.0)),
+    "initial_position": ("m, initial position on the ground per axis (N, E, D: D must be 0)", True, (-100.0, 100.0)),
 }
 #: Spawn key of the trial's simulation seed (noise, turbulence), after every dispersion's.
 SIM_KEY = 1000
@@ -102,7 +104,7 @@ class Distribution:
         ``uniform``, ``loguniform``, ``normal`` (clipped to ``[low, high]`` when given),
         ``choice`` or ``constant``.
     args : dict
-        Its parameters.
+        Its parameters (with ``per_axis``, a number may be a list of three: one per axis).
     per_axis : bool
         Three independent draws (roll, pitch, yaw / N, E, D) instead of one.
     """
@@ -115,11 +117,14 @@ class Distribution:
     def draw(self, rng: np.random.Generator):
         """One value (a float, or a list of three with ``per_axis``) from ``rng``."""
         n = 3 if self.per_axis else 1
-        a, d = self.args, self.dist
+        d = self.dist
+        # lists of three (one number per axis) draw the same variates as one number would
+        a = {k: (np.asarray(v, dtype=float) if isinstance(v, list) and k != "values" and k != "weights" else v)
+             for k, v in self.args.items()}
         if d == "uniform":
             x = rng.uniform(a["low"], a["high"], n)
         elif d == "loguniform":
-            x = np.exp(rng.uniform(math.log(a["low"]), math.log(a["high"]), n))
+            x = np.exp(rng.uniform(np.log(a["low"]), np.log(a["high"]), n))
         elif d == "normal":
             x = rng.normal(a["mean"], a["std"], n)
             x = np.clip(x, a.get("low", -np.inf), a.get("high", np.inf))
@@ -128,13 +133,21 @@ class Distribution:
             p = None if w is None else np.asarray(w, dtype=float) / float(np.sum(w))
             x = np.asarray(a["values"], dtype=float)[rng.choice(len(a["values"]), n, p=p)]
         else:
-            x = np.full(n, float(a["value"]))
+            x = np.broadcast_to(np.asarray(a["value"], dtype=float), (n,))
         out = [float(v) for v in x]
         return out if self.per_axis else out[0]
 
-    def bounds(self) -> tuple[float, float]:
-        """The smallest and largest value it can give (normal without bounds: +-6 std)."""
-        a, d = self.args, self.dist
+    def bounds(self, axis: int | None = None) -> tuple[float, float]:
+        """The smallest and largest value it can give (normal without bounds: +-6 std), on one
+        axis (0, 1, 2) or, with None, over all."""
+        if axis is None:
+            if not any(isinstance(v, list) for k, v in self.args.items() if k not in ("values", "weights")):
+                return self.bounds(0)
+            b = [self.bounds(i) for i in range(3)]
+            return min(lo for lo, _ in b), max(hi for _, hi in b)
+        a = {k: (v[axis] if isinstance(v, list) and k not in ("values", "weights") else v)
+             for k, v in self.args.items()}
+        d = self.dist
         if d in ("uniform", "loguniform"):
             return float(a["low"]), float(a["high"])
         if d == "normal":
@@ -256,16 +269,34 @@ def _distribution(src: str, name: str, t: Any) -> Distribution:
                 raise CampaignError(src, f"{key}.weights", "must not all be 0")
     else:
         for k in sorted(need | (optional & set(t))):
-            args[k] = float(_num(src, f"{key}.{k}", t[k]))
-    if dist in ("uniform", "loguniform") and not args["low"] <= args["high"]:
-        raise CampaignError(src, f"{key}.high", f"must be >= low ({args['low']:g}), got {args['high']:g}")
-    if dist == "loguniform" and args["low"] <= 0.0:
-        raise CampaignError(src, f"{key}.low", f"must be > 0 for a loguniform distribution, got {args['low']:g}")
+            v = t[k]
+            if isinstance(v, list):
+                if not per_axis:
+                    raise CampaignError(src, f"{key}.{k}", "a list (one number per axis) needs per_axis = true")
+                if len(v) != 3:
+                    raise CampaignError(src, f"{key}.{k}", f"must be a number or 3 numbers (one per axis), "
+                                                          f"got {len(v)}")
+                args[k] = [float(_num(src, f"{key}.{k}[{i}]", x)) for i, x in enumerate(v)]
+            else:
+                args[k] = float(_num(src, f"{key}.{k}", v))
+
+    def ax(k, i):
+        v = args[k]
+        return v[i] if isinstance(v, list) else v
+
+    for i in range(3):
+        sfx = f" (axis {i})" if any(isinstance(v, list) for v in args.values()) else ""
+        if dist in ("uniform", "loguniform") and not ax("low", i) <= ax("high", i):
+            raise CampaignError(src, f"{key}.high", f"must be >= low ({ax('low', i):g}), got {ax('high', i):g}{sfx}")
+        if dist == "loguniform" and ax("low", i) <= 0.0:
+            raise CampaignError(src, f"{key}.low",
+                                f"must be > 0 for a loguniform distribution, got {ax('low', i):g}{sfx}")
+        if dist == "normal":
+            if ax("std", i) < 0.0:
+                raise CampaignError(src, f"{key}.std", f"must be >= 0, got {ax('std', i):g}{sfx}")
+            if "low" in args and "high" in args and ax("low", i) > ax("high", i):
+                raise CampaignError(src, f"{key}.high", f"must be >= low ({ax('low', i):g}){sfx}")
     if dist == "normal":
-        if args["std"] < 0.0:
-            raise CampaignError(src, f"{key}.std", f"must be >= 0, got {args['std']:g}")
-        if "low" in args and "high" in args and args["low"] > args["high"]:
-            raise CampaignError(src, f"{key}.high", f"must be >= low ({args['low']:g})")
         if not ("low" in args and "high" in args) and (vlo > -1e6 or vhi < 1e6):
             raise CampaignError(src, f"{key}.low", f"a normal {name} needs low and high (its values must stay in "
                                                    f"[{vlo:g}, {vhi:g}]: {unit})")
@@ -274,6 +305,9 @@ def _distribution(src: str, name: str, t: Any) -> Distribution:
     if lo < vlo or hi > vhi:
         raise CampaignError(src, key, f"values from {lo:g} to {hi:g} leave the valid range [{vlo:g}, {vhi:g}] "
                                       f"({unit})")
+    if name == "initial_position" and d.bounds(2) != (0.0, 0.0):
+        raise CampaignError(src, key, "the vehicle starts at rest on the ground: D (the third axis) must be 0, e.g. "
+                                      "low = [-1.0, -1.0, 0.0], high = [1.0, 1.0, 0.0]")
     return d
 
 

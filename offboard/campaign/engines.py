@@ -5,22 +5,22 @@ Both take a :class:`~offboard.campaign.trial.TrialJob` and return the metrics di
 numbers do not depend on the engine but through the engine's fidelity:
 
 * :class:`MavlinkEngine`: the dispersed airframe is written to the run's folder
-  (``airframe.toml``) with a flight file naming it (``flight.toml``: the campaign's flight with
-  ``flight.airframe`` replaced and its other relative paths made absolute), then
-  ``python -m offboard fly flight.toml --mock --lockstep --seed S [--gains G] --logs DIR`` runs as
-  a process (the mock FCU as its child, ``mock-fcu --airframe airframe.toml``, the wind and the
-  turbulence in that airframe's ``[wind]``, the noise by ``mock.noise``), and the run folder's
-  ``summary.json`` is read back. With ``keep`` (``offboard campaign --replay I``) the folder stays.
+  (``airframe.toml``) beside a flight file (``flight.toml``: the campaign's flight with its
+  relative paths made absolute, its airframe the NOMINAL one), then ``python -m offboard fly
+  flight.toml --mock --lockstep --seed S [--gains G] --mock-airframe airframe.toml
+  [--mock-initial-pose N,E,YAW] [--mock-param SIM_SAT=s] --logs DIR`` runs as a process (the mock
+  FCU as its child simulating the dispersed airframe, the wind and the turbulence in its
+  ``[wind]``, the noise by ``mock.noise``; the controller flies the nominal airframe), and the run
+  folder's ``summary.json`` is read back. With ``keep`` (``offboard campaign --replay I``) the
+  folder stays.
 * :class:`InprocEngine`: :func:`offboard.campaign.inproc.fly_inproc` (the same FlightController,
   PX4 autopilot model and Multirotor in one process, no sockets, no asyncio) with the dispersed
-  :class:`~offboard.vehicles.airframe.Airframe` object.
+  :class:`~offboard.vehicles.airframe.Airframe` object as the vehicle, the flight's airframe as
+  the controller's model, the same parameters and initial pose.
 
-One difference is known: ``offboard fly --mock`` gives the flight's airframe to both the mock and
-the controller (which uses its mass, ``T_max``, saturation and drag), so on the mavlink engine the
-controller knows a dispersed mass, ``T_max`` or saturation, while the inproc engine's controller
-flies the nominal airframe as a real controller would (the plant, delay, rotor lag, wind and noise
-dispersions reach only the vehicle on both). Closing it needs an ``offboard fly`` option giving
-the mock its own airframe file.
+So on both engines the controller knows only the nominal airframe (its mass, ``T_max``,
+saturation, drag and model), as a real controller flying a vehicle it was not tuned on; every
+dispersion reaches the vehicle only.
 
 An engine raises :class:`TrialTimeout` when a run exceeds its wall-clock limit and any other
 exception when it crashes; :func:`offboard.campaign.runner.run_job` records either as such.
@@ -44,7 +44,8 @@ __all__ = ["Engine", "MavlinkEngine", "InprocEngine", "TrialTimeout", "TrialCras
 
 #: Dispersions each engine can fly (the others are refused when the campaign is loaded).
 _AIRFRAME_DISPERSIONS = frozenset({"plant_gain", "plant_pole", "delay", "mass", "inertia", "rotor_tau", "T_max",
-                                   "saturation", "wind_speed", "wind_direction_deg", "sensor_noise"})
+                                   "saturation", "wind_speed", "wind_direction_deg", "sensor_noise",
+                                   "initial_yaw_deg", "initial_position"})
 ENGINE_SUPPORTS = {"mavlink": _AIRFRAME_DISPERSIONS, "inproc": _AIRFRAME_DISPERSIONS}
 
 
@@ -80,8 +81,9 @@ def _abs_paths(data: dict, base: Path) -> None:
 
 
 def write_trial_files(job: TrialJob, folder: Path) -> tuple[Path, Path]:
-    """Write ``airframe.toml`` and ``flight.toml`` of the job into ``folder``; their paths."""
-    from offboard.flight.config import to_toml
+    """Write ``airframe.toml`` (the vehicle) and ``flight.toml`` (the flight, its airframe the
+    nominal one, as a resolved path or packaged name) of the job into ``folder``; their paths."""
+    from offboard.flight.config import load_flight, to_toml
     from offboard.userfile import read_toml
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -90,12 +92,12 @@ def write_trial_files(job: TrialJob, folder: Path) -> tuple[Path, Path]:
                        + to_toml(job.airframe))
     data = read_toml(job.flight, "flight")
     _abs_paths(data, Path(job.flight).resolve().parent)
-    data.setdefault("flight", {})["airframe"] = str(af_path.resolve())
+    data.setdefault("flight", {})["airframe"] = load_flight(job.flight).flight.airframe  # resolved, or "antx"
     if job.noise:
         data.setdefault("mock", {})["noise"] = True
     fl_path = folder / "flight.toml"
-    fl_path.write_text(f"# {job.flight} with the trial's airframe (campaign trial {job.trial}, "
-                       f"gains {job.gains})\n" + to_toml(data))
+    fl_path.write_text(f"# {job.flight} for campaign trial {job.trial} (gains {job.gains}); the vehicle: "
+                       f"airframe.toml (--mock-airframe)\n" + to_toml(data))
     return af_path, fl_path
 
 
@@ -111,6 +113,12 @@ class MavlinkEngine:
                 str(job.sim_seed), "--logs", str(logs)]
         if job.gains_file:
             argv += ["--gains", job.gains_file]
+        argv += ["--mock-airframe", str(flight.parent / "airframe.toml")]
+        if job.initial_pose is not None:
+            # one token: a pose starting with "-" would read as an option
+            argv.append("--mock-initial-pose=" + ",".join(repr(float(x)) for x in job.initial_pose))
+        for name, value in sorted((job.vehicle_params or {}).items()):
+            argv += ["--mock-param", f"{name}={float(value)!r}"]
         return argv
 
     def run(self, job: TrialJob) -> dict:
@@ -206,8 +214,9 @@ class InprocEngine:
         if job.noise:
             overrides["mock.noise"] = True
         cfg = load_flight(job.flight, overrides)
+        opts = {"params": dict(job.vehicle_params)} if job.vehicle_params else None
         with _Alarm(job.timeout_s):
-            return fly_inproc(cfg, airframe=af, seed=job.sim_seed)
+            return fly_inproc(cfg, airframe=af, seed=job.sim_seed, mock_options=opts, initial_pose=job.initial_pose)
 
 
 _ENGINES = {"mavlink": MavlinkEngine, "inproc": InprocEngine}

@@ -120,7 +120,8 @@ def _g9(x: float) -> float:
 
 
 def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None = None, seed: int | None = None,
-               timeseries: bool = False, land: bool = False, max_time: float | None = None) -> dict:
+               timeseries: bool = False, land: bool = False, max_time: float | None = None,
+               initial_pose=None) -> dict:
     """Fly ``config`` in this process (see the module docstring); returns its metrics.
 
     Parameters
@@ -145,6 +146,10 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
     max_time : float, optional
         Vehicle seconds after which the flight is cut off as ``"timeout"`` (default: the
         take-off, settle and experiment times plus 60 s).
+    initial_pose : tuple, optional
+        ``(N, E, YAW_DEG)``: the vehicle rests there at boot (m, m, deg), as ``mock-fcu
+        --initial-pose`` puts it (:func:`mock_fcu.server.place_on_ground`); default the origin,
+        heading north.
 
     Returns
     -------
@@ -164,6 +169,10 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
     div = max(1, int(round(physics_hz / 250.0)))  # mock-fcu --control-rate 250 (its default)
     sim = SimulatedPX4(vehicle, params, seed=None if seed is None else int(seed), dt=1.0 / physics_hz,
                        control_div=div, geo=GeoReference(*opts.get("home", _HOME)))
+    if initial_pose is not None:
+        from mock_fcu.server import place_on_ground  # the mock's own placement
+
+        place_on_ground(sim, initial_pose)
     # the telemetry grid: one state per 1 / telemetry_hz s (mock_fcu.server.Link.set_interval)
     n_per = int(round(physics_hz / telemetry_hz))
     if n_per < 1 or abs(n_per / physics_hz - 1.0 / telemetry_hz) > 1e-12:

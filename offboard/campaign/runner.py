@@ -34,7 +34,7 @@ from typing import Callable, Iterable
 
 from offboard.campaign.config import Campaign, CampaignError, sample_trial
 from offboard.campaign.engines import ENGINE_SUPPORTS, TrialTimeout, get_engine
-from offboard.campaign.trial import TrialJob, disperse_airframe
+from offboard.campaign.trial import TrialJob, disperse_airframe, vehicle_setup
 
 __all__ = ["make_jobs", "run_job", "run_campaign", "read_records", "check_engine", "Progress"]
 
@@ -75,6 +75,7 @@ def make_jobs(campaign: Campaign, trials: Iterable[int], engine: str | None = No
             af_dict, err = af.as_dict(), None
         except (AirframeError, ValueError) as exc:
             af_dict, noise, err = None, False, str(exc)
+        vparams, pose = vehicle_setup(s["dispersions"])
         for g in campaign.gains:
             info = {"trial": i, "gains": g.name, "sim_seed": s["sim_seed"], "dispersions": s["dispersions"]}
             if err is not None:
@@ -83,7 +84,7 @@ def make_jobs(campaign: Campaign, trials: Iterable[int], engine: str | None = No
             wd = None if workdir is None else str(Path(workdir) / f"trial{i:05d}-{g.name}")
             out.append((TrialJob(trial=i, gains=g.name, gains_file=g.file, flight=campaign.flight, airframe=af_dict,
                                  noise=noise, sim_seed=s["sim_seed"], timeout_s=campaign.timeout_s, workdir=wd,
-                                 keep=keep), info))
+                                 keep=keep, vehicle_params=vparams or None, initial_pose=pose), info))
     return out
 
 

@@ -11,12 +11,19 @@ plant_pole f         each axis plant's poles times f (``A`` scaled; ``B``, ``C``
 delay d              ``airframe.delay + d`` (s; rounded to physics steps by Multirotor)
 mass f               mass times f (translation and hover thrust; the normalized plant is kept)
 rotor_tau f, T_max f rotor lag time constant, largest rotor thrust times f
-saturation s         usable fraction of T_max
+saturation s         usable fraction of T_max, the vehicle's only (the mock's ``SIM_SAT``; the
+                     controller keeps the flight's ``mock.saturation``)
 wind_speed, _dir     ``[wind] mean`` = speed (cos dir, sin dir, 0) m/s NED, plus, with the campaign's
                      ``turbulence = "mil-f-8785c"``, Dryden gusts of the low-altitude model with
                      ``W20`` = the wind speed (:func:`offboard.vehicles.wind.low_altitude`)
 sensor_noise f       the airframe's noise levels times f; noise on when f > 0
+initial_yaw_deg y,   the vehicle rests at boot at ``(N, E, 0)`` m NED, level, heading ``y`` deg
+initial_position     (:func:`mock_fcu.server.place_on_ground`, ``mock-fcu --initial-pose N,E,YAW``);
+(N, E, 0)            the flight takes off from there
 ==================== ===============================================================================
+
+Both engines fly the NOMINAL airframe's controller (the flight file's airframe: mass, ``T_max``,
+saturation, the law's model) against the dispersed vehicle (:func:`vehicle_setup`).
 
 A dispersed airframe that cannot exist (e.g. too heavy to hover) is refused by
 :class:`~offboard.vehicles.airframe.Airframe` itself: the trial is recorded as ``invalid``.
@@ -32,7 +39,7 @@ import numpy as np
 
 from offboard.vehicles.airframe import AXES, Airframe, LinearPlant, NoiseSpec, WindSpec
 
-__all__ = ["TrialJob", "disperse_airframe"]
+__all__ = ["TrialJob", "disperse_airframe", "vehicle_setup"]
 
 
 @dataclass(frozen=True)
@@ -60,6 +67,11 @@ class TrialJob:
         Folder of the run's files (mavlink engine); None: a temporary one.
     keep : bool
         Keep the run folder (``--replay``).
+    vehicle_params : dict or None
+        Mock FCU parameters of the dispersed vehicle (NAME -> value: ``SIM_SAT``), set after the
+        flight's (:func:`vehicle_setup`).
+    initial_pose : tuple or None
+        ``(N, E, YAW_DEG)`` where the vehicle rests at boot (None: the origin, heading north).
     """
 
     trial: int
@@ -72,6 +84,8 @@ class TrialJob:
     timeout_s: float
     workdir: str | None = None
     keep: bool = False
+    vehicle_params: dict | None = None
+    initial_pose: tuple | None = None
 
 
 def _scaled_plant(P: LinearPlant, gain: float, pole: float) -> LinearPlant:
@@ -131,3 +145,24 @@ def disperse_airframe(af: Airframe, dispersions: dict, turbulence: str = "none",
             wind = WindSpec(mean=mean, dryden_sigma=sigma, dryden_L=L, airspeed=max(s, 1.0), dt=af.wind.dt)
         changes["wind"] = wind
     return dataclasses.replace(af, **changes), noise_on
+
+
+def vehicle_setup(dispersions: dict) -> tuple[dict, tuple | None]:
+    """What a trial's dispersions set on the simulated vehicle beyond its airframe.
+
+    Returns
+    -------
+    params : dict
+        Mock FCU parameters: ``SIM_SAT`` = the dispersed ``saturation`` (the mock's saturation
+        parameter is what limits the rotors; the airframe's own value is its default only).
+    initial_pose : tuple or None
+        ``(N, E, YAW_DEG)`` from ``initial_position`` (N, E; D is 0) and ``initial_yaw_deg``;
+        None when neither is dispersed.
+    """
+    d = dispersions
+    params = {"SIM_SAT": float(d["saturation"])} if "saturation" in d else {}
+    pose = None
+    if "initial_position" in d or "initial_yaw_deg" in d:
+        pos = d.get("initial_position", (0.0, 0.0, 0.0))
+        pose = (float(pos[0]), float(pos[1]), float(d.get("initial_yaw_deg", 0.0)))
+    return params, pose

@@ -101,6 +101,14 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="end of the flight: descend in OFFBOARD with the flight's law (default) or "
                    "command AUTO.LAND")
     p.add_argument("--mock-timeout", type=float, default=20.0, metavar="S", help=argparse.SUPPRESS)
+    m = p.add_argument_group("the mock's vehicle (with --mock; a campaign's dispersed vehicle, docs/robustness.md)")
+    m.add_argument("--mock-airframe", metavar="FILE",
+                   help="the airframe the mock FCU simulates (default: the flight's); the controller keeps flying "
+                   "the flight's airframe, as it would a real vehicle it was designed for")
+    m.add_argument("--mock-initial-pose", metavar="N,E,YAW_DEG",
+                   help="where the mock's vehicle rests at boot: m north, m east, heading in deg (default 0,0,0)")
+    m.add_argument("--mock-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="a mock FCU parameter set at start (repeatable; after the flight's), e.g. SIM_SAT=0.8")
     g = p.add_argument_group("genuine PX4 SITL (SIH), see docs/px4_sitl.md")
     g.add_argument("--px4-sitl", metavar="DIR",
                    help="start genuine PX4 SITL with SIH from DIR (a PX4 build, PX4-Autopilot/build/px4_sitl_default: "
@@ -527,6 +535,43 @@ def _export(result) -> Path | None:
         return None
 
 
+def _mock_vehicle_args(args: argparse.Namespace) -> list[str]:
+    """The mock FCU options of ``--mock-airframe``, ``--mock-initial-pose``, ``--mock-param``,
+    checked before anything starts (one-line :class:`CommandError`); the mock itself refuses an
+    airframe file or parameter it cannot use (exit 2, its one line in the error)."""
+    af, pose, params = getattr(args, "mock_airframe", None), getattr(args, "mock_initial_pose", None), \
+        list(getattr(args, "mock_param", None) or [])
+    if not (af or pose or params):
+        return []
+    if not args.mock:
+        raise CommandError("--mock-airframe / --mock-initial-pose / --mock-param: only with --mock")
+    out: list[str] = []
+    if af:
+        if not Path(af).is_file():
+            raise CommandError(f"--mock-airframe: {af}: airframe file not found")
+        out += ["--airframe", str(Path(af).resolve())]  # after the flight's --airframe: the mock takes the last
+    if pose:
+        parts = str(pose).split(",")
+        try:
+            vals = [float(x) for x in parts]
+        except ValueError:
+            vals = []
+        if len(vals) != 3 or not all(math.isfinite(v) for v in vals) or max(abs(vals[0]), abs(vals[1])) > 1e5:
+            raise CommandError(f"--mock-initial-pose: expected N,E,YAW_DEG (finite numbers, |N|, |E| <= 1e5 m), "
+                               f"not {pose!r}")
+        out.append("--initial-pose=" + ",".join(repr(v) for v in vals))  # one token: "-1,..." is no option
+    for item in params:
+        name, sep, value = str(item).partition("=")
+        try:
+            v = float(value)
+        except ValueError:
+            v = math.nan
+        if not sep or not name.strip() or not math.isfinite(v):
+            raise CommandError(f"--mock-param: expected NAME=VALUE with a finite number, not {item!r}")
+        out += ["--param", f"{name.strip()}={v!r}"]
+    return out
+
+
 # --------------------------------------------------------------------------------- run
 def run(args: argparse.Namespace) -> int:
     """Fly ``args.flight``; returns the exit code (see the module docstring)."""
@@ -535,6 +580,7 @@ def run(args: argparse.Namespace) -> int:
 
     connect_timeout = _positive_seconds("--connect-timeout", args.connect_timeout)
     mock_timeout = _positive_seconds("--mock-timeout", args.mock_timeout)
+    mock_vehicle = _mock_vehicle_args(args)  # before anything starts: one line, exit 2
     overrides = overrides_from_args(args)
     try:
         cfg = load_flight(args.flight, overrides)
@@ -566,7 +612,7 @@ def run(args: argparse.Namespace) -> int:
             port = free_udp_port()
             url = f"udpin://127.0.0.1:{port}"
             tmp = tempfile.mkdtemp(prefix=f"{MOCK_DIR_PREFIX}{os.getpid()}-")
-            mock = MockFCU(cfg, port, tmp)
+            mock = MockFCU(cfg, port, tmp, extra_args=mock_vehicle)
             mock.launch()
         # the flight's own modules are imported while the mock starts (issue 16: the two
         # start-ups overlap instead of adding up)
