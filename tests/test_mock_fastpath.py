@@ -33,6 +33,10 @@ def _cases(r: random.Random, k: int):
                                       f(), f(), f(), [math.nan] * 21, [r.random()] * 21, 0, 1, 0)),
         # zero payload tail: MAVLink 2 truncation of trailing zeros
         (m2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, (k, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)),
+        # the mock's rotor stream, armed (PWM-like values, then 900s and zeros) and disarmed
+        (m2.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS, (k * 4000, 16, [float(r.randint(1000, 2000)) for _ in range(4)]
+                                                    + [900.0] * 12 + [0.0] * 16)),
+        (m2.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS, (k * 4000 + 2 ** 40, 16, [900.0] * 16 + [0.0] * 16)),
     ]
 
 
@@ -41,13 +45,13 @@ def test_stream_frames_equal_pymavlink_frames():
     codec = FrameCodec(m2.MAVLink(None, srcSystem=1, srcComponent=1), encode=_FAST_OUT)
     r = random.Random(1)
     n = 0
-    for k in range(300):  # 300 x 7 frames, the sequence number wraps
+    for k in range(300):  # 300 x 9 frames, the sequence number wraps
         for mid, fields in _cases(r, k):
             ref = m2.mavlink_map[mid](*fields).pack(ref_mav)
             ref_mav.seq = (ref_mav.seq + 1) % 256
             assert codec.encode_fields(mid, *fields) == ref
             n += 1
-    assert n == 2100
+    assert n == 2700
 
 
 def test_setpoint_datagrams_decode_as_pymavlink_messages():
