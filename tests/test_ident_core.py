@@ -110,7 +110,9 @@ def test_arx_is_biased_in_closed_loop_where_pbsid_is_not(flights, identified, ax
     with measurement noise in the regressors (errors in variables) and the loop feeding the noise back."""
     af, d = flights["antx"]
     i = {"roll": 0, "yaw": 2}[axis]
-    r_arx = identify_axis(d["u"][:, i], d["y"][:, i], DT, method="arx", order=2)
+    # causal delays only: the in-process log has no late input, and a negative delay (the scan's
+    # default reach, tests/test_ident_skew.py) lets ARX trade its bias for a non-causal shift
+    r_arx = identify_axis(d["u"][:, i], d["y"][:, i], DT, method="arx", order=2, min_delay=0.0)
     P = control.ss2tf(af.plants[axis])
     dc_true = float(control.dcgain(P))
     pole_true = float(np.max(np.real(control.poles(P))))

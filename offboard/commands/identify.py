@@ -4,7 +4,7 @@
 
     offboard identify LOG [--axes roll,pitch,yaw] [--order N|auto] [--method pbsid|arx|n4sid]
                       [--out AIRFRAME.toml] [--figures DIR] [--airframe BASE.toml]
-                      [--max-delay S] [--past P] [--validation F]
+                      [--max-delay S] [--min-delay S] [--past P] [--validation F]
 
 LOG is a run folder of ``offboard fly`` (``logs/<run>/timeseries.csv``) or a PX4 ULog
 (``.ulg``, read with pyulog). Per axis the input is the COMMANDED normalized torque and the
@@ -93,6 +93,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="airframe whose non-plant sections --out copies (default: the run's, else the ANT-X)")
     p.add_argument("--max-delay", type=float, default=0.05, metavar="S",
                    help="largest input delay tried, s (default 0.05)")
+    p.add_argument("--min-delay", type=float, default=-0.02, metavar="S",
+                   help="smallest input delay tried, s (default -0.02: a negative delay is a torque logged "
+                   "late, as ACTUATOR_OUTPUT_STATUS's rotor outputs are; docs/identification.md)")
     p.add_argument("--past", type=int, default=20, metavar="P", help="PBSID past window, samples (default 20)")
     p.add_argument("--validation", type=float, default=0.3, metavar="F",
                    help="held-out fraction at the end of the record (default 0.3)")
@@ -377,7 +380,8 @@ def _airframe_text(base: dict, results: dict, data: dict, method: str) -> tuple[
         m = res.model
         comments[f"plant.{axis}"] = [
             f"order {m.order}, poles {', '.join(f'{p:.4g}' for p in res.poles)} rad/s, DC gain {res.dc_gain:.5g}",
-            f"held-out VAF {res.vaf:.2f} %, fit {res.fit:.2f} %, delay {res.delay * 1e3:.2f} ms; "
+            f"held-out VAF {res.vaf:.2f} %, fit {res.fit:.2f} %, delay {res.delay * 1e3:.2f} ms"
+            + (" (negative: the torque was logged late, re-aligned)" if res.delay < 0 else "") + "; "
             f"residual autocorrelation {res.whiteness['outside']} of {len(res.whiteness['rho'])} lags "
             "outside the 99 % band",
             f"discrete (dt = {m.dt:g} s) A = {np.round(m.A, 8).tolist()}, B = {np.round(m.B, 8).tolist()}, "
@@ -412,6 +416,8 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"--order: {order}: must be 1..8 or 'auto'")
     if not (math.isfinite(args.max_delay) and 0.0 <= args.max_delay <= 0.5):
         raise CommandError(f"--max-delay: {args.max_delay!r}: must be in [0, 0.5] s")
+    if not (math.isfinite(args.min_delay) and -0.2 <= args.min_delay <= min(0.0, args.max_delay)):
+        raise CommandError(f"--min-delay: {args.min_delay!r}: must be in [-0.2, 0] s")
     if not 2 <= args.past <= 200:
         raise CommandError(f"--past: {args.past}: must be 2..200 samples")
     if not (math.isfinite(args.min_vaf) and 0.0 <= args.min_vaf <= 100.0):
@@ -448,6 +454,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             results[axis] = identify_axis(u, y, data["dt"], r=None if data["r"] is None else data["r"][:, i],
                                           method=args.method, order=order, max_delay=args.max_delay,
+                                          min_delay=args.min_delay,
                                           p=args.past, validation=args.validation)
         except IdentError as exc:
             raise CommandError(f"{data['log']}: axis {axis}: {exc}") from None

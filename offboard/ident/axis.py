@@ -5,9 +5,15 @@ it, the external excitation r) sampled at ``dt`` and:
 
 1. splits the record: the first ``1 - validation`` for estimation, the rest held out;
 2. estimates the input delay by best fit over delays: the model is fitted for each candidate
-   delay (whole samples from 0 up to ``max_delay``, stopping 3 samples past the best, then
-   quarter samples around the best) and the delay whose model simulates the held-out output
-   best (VAF) wins;
+   delay (whole samples from 0 up to ``max_delay`` and from -1 down to ``min_delay``, each way
+   stopping 3 samples past the best, then quarter samples around the best) and the delay whose
+   model simulates the held-out output best (VAF) wins. A NEGATIVE delay is an input logged
+   late: the rotor outputs the autopilot reports (ACTUATOR_OUTPUT_STATUS, body-rate mode) reach
+   the log about two control periods after the rate they act on (measured on the mock, 8 ms at
+   250 Hz). The record is then re-aligned (the input advanced by whole samples, the rest a
+   causal delay >= 0 in the model; :func:`_aligned`). Forcing a causal model on such a log
+   biased PBSID's DC gain by -9.5 % (delay 0) to -57 % (one sample) on the shipped ident_roll
+   flight; re-aligned, -0.4 % (tests/test_ident_skew.py);
 3. fits the model with that delay (order from the singular values, or given);
 4. validates on the held-out data: VAF and fit % of the simulated output (initial state fitted),
    whiteness of the one-step prediction residuals and their cross-correlation with the input
@@ -27,6 +33,7 @@ import numpy as np
 
 from offboard.ident import pbsid as _sid
 from offboard.ident import validate as _val
+from offboard.ident.blas import single_thread
 from offboard.ident.models import DiscreteModel, IdentError, delay_input, fold_far_zeros
 
 __all__ = ["AxisResult", "identify_axis", "fit_model", "fold_limit", "METHODS"]
@@ -46,7 +53,8 @@ class AxisResult:
         Continuous transfer function (descending powers of s) of the zero-order-hold equivalent,
         zeros beyond Nyquist folded into ``tf_delay`` (:func:`~offboard.ident.models.fold_far_zeros`).
     delay : float
-        Input delay, s.
+        Input delay, s; negative when the input was logged late (module doc, step 2: the model's
+        own ``model.delay`` is then the causal part, ``model.info["input_lead_s"]`` the rest).
     vaf, fit : float
         Simulation VAF and fit on the held-out data, %.
     whiteness, xcorr : dict
@@ -148,9 +156,24 @@ def _sim_vaf(model: DiscreteModel, u: np.ndarray, y: np.ndarray) -> float:
     return _val.vaf(y - y.mean(), ys)
 
 
+def _aligned(u: np.ndarray, y: np.ndarray, delay: float, dt: float) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """The record re-aligned for a candidate ``delay`` (s, may be negative): ``(u, y, model delay, lead)``.
+
+    A negative delay is an input logged LATE (the rotor outputs of a row were applied before the
+    row's rate; module doc, step 2): the input is advanced by ``lead = ceil(-delay / dt)`` whole
+    samples (``u[lead:]`` against ``y[:N - lead]``) and the model keeps the rest, ``delay + lead dt
+    >= 0``, as its causal input delay.
+    """
+    lead = int(math.ceil(-delay / dt - 1e-9)) if delay < 0.0 else 0
+    if lead:
+        u, y = u[lead:], y[:y.size - lead]
+    return u, y, max(0.0, delay + lead * dt), lead
+
+
+@single_thread()
 def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto", delay: float | None = None,
-                  max_delay: float = 0.05, p: int = 20, validation: float = 0.3, segments: int = 8,
-                  w: np.ndarray | None = None) -> AxisResult:
+                  max_delay: float = 0.05, min_delay: float = -0.02, p: int = 20, validation: float = 0.3,
+                  segments: int = 8, w: np.ndarray | None = None) -> AxisResult:
     """Identify ``G`` from u (commanded normalized torque) to y (rate, rad/s); see the module doc.
 
     Parameters
@@ -162,7 +185,13 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
     method : {"pbsid", "arx", "n4sid"}
     order : int or "auto"
     delay : float, optional
-        Input delay, s; None: estimated (best fit over delays up to ``max_delay``).
+        Input delay, s; None: estimated (best fit over delays from ``min_delay`` to ``max_delay``).
+        Negative: the input is logged late (re-aligned, :func:`_aligned`).
+    max_delay, min_delay : float
+        Range of the delay scan, s. ``min_delay < 0`` lets the scan find an input logged late: the
+        rotor outputs of ACTUATOR_OUTPUT_STATUS are logged two control periods (8 ms at 250 Hz)
+        after the rate they act on, on the mock (tests/test_ident_skew.py); forcing a causal model
+        on them biased PBSID's DC gain by -9 % to -57 %.
     p : int
         PBSID past window / N4SID block rows (samples).
     validation : float
@@ -171,65 +200,83 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
         Jackknife pieces of the estimation data.
     w : ndarray, optional
         Bode grid, rad/s (default 0.3..Nyquist/2, 200 points).
+
+    Runs with one BLAS thread (:func:`offboard.ident.blas.single_thread`: 15x faster on a loaded
+    2-core machine).
     """
     t0 = time.perf_counter()
-    u = np.asarray(u, dtype=float).reshape(-1)
-    y = np.asarray(y, dtype=float).reshape(-1)
-    if u.size != y.size:
-        raise IdentError(f"torque and rate have different lengths ({u.size} vs {y.size})")
+    u0 = np.asarray(u, dtype=float).reshape(-1)
+    y0 = np.asarray(y, dtype=float).reshape(-1)
+    if u0.size != y0.size:
+        raise IdentError(f"torque and rate have different lengths ({u0.size} vs {y0.size})")
     if not 0.05 <= validation <= 0.6:
         raise IdentError(f"validation fraction must be in [0.05, 0.6], got {validation!r}")
-    N = u.size
-    n_est = int(round(N * (1.0 - validation)))
-    if n_est < 10 * p or N - n_est < 5 * p:
-        raise IdentError(f"too few samples: {N} at {1.0 / dt:.0f} Hz ({N * dt:.1f} s); "
+    if not (math.isfinite(min_delay) and math.isfinite(max_delay) and min_delay <= max_delay):
+        raise IdentError(f"need a finite min_delay <= max_delay, got {min_delay!r}, {max_delay!r}")
+    N0 = u0.size
+    kmin = int(math.floor(min_delay / dt + 1e-9))
+    if N0 - max(0, -kmin) < int(math.ceil(10 * p / (1 - validation))):
+        raise IdentError(f"too few samples: {N0} at {1.0 / dt:.0f} Hz ({N0 * dt:.1f} s); "
                          f"need at least {int(math.ceil(10 * p / (1 - validation)))}")
-    ue, ye, uv, yv = u[:n_est], y[:n_est], u[n_est:], y[n_est:]
-    est = [(ue, ye)]
+
+    def split(dl: float):
+        ua, ya, dm, lead = _aligned(u0, y0, dl, dt)
+        n_est = int(round(ua.size * (1.0 - validation)))
+        return ua[:n_est], ya[:n_est], ua[n_est:], ya[n_est:], dm
 
     def score(dl: float) -> tuple[float, DiscreteModel | None]:
+        ue_, ye_, uv_, yv_, dm = split(dl)
         try:
-            m = fit_model(method, est, dt, order=order, delay=dl, p=p)
+            m = fit_model(method, [(ue_, ye_)], dt, order=order, delay=dm, p=p)
         except (IdentError, np.linalg.LinAlgError):
             return 0.0, None
-        return _sim_vaf(m, uv, yv), m
+        return _sim_vaf(m, uv_, yv_), m
 
     scan: list = []
     if delay is None:
         kmax = max(0, int(round(max_delay / dt)))
-        # whole samples upward; stop once the fit has fallen for 3 delays in a row past the best
-        # (the held-out VAF against the delay rises to one peak and falls: a 60 s log then costs
-        # about 10 fits instead of 19)
-        best_v, falls = -1.0, 0
-        for k in range(kmax + 1):
-            v_k = score(k * dt)[0]
-            scan.append((k * dt, v_k))
-            if v_k > best_v:
-                best_v, falls = v_k, 0
-            else:
-                falls += 1
-                if falls >= 3:
-                    break
+        kmin = min(kmin, kmax)
+        # the held-out VAF against the delay rises to one peak and falls: start at 0, walk up and
+        # down, each way stopping once the fit has fallen for 3 delays in a row past the best
+        def walk(ks):
+            best_v, falls = -1.0, 0
+            for k in ks:
+                v_k = score(k * dt)[0]
+                scan.append((k * dt, v_k))
+                if v_k > best_v:
+                    best_v, falls = v_k, 0
+                else:
+                    falls += 1
+                    if falls >= 3:
+                        break
+
+        walk(range(max(0, kmin), kmax + 1))
+        if kmin < 0:
+            walk(range(-1, kmin - 1, -1))
         kb = max(scan, key=lambda s: s[1])[0] / dt
         for q in (-0.75, -0.5, -0.25, 0.25, 0.5, 0.75):
             dk = kb + q
-            if 0.0 <= dk <= kmax:
+            if kmin <= dk <= kmax:
                 scan.append((dk * dt, score(dk * dt)[0]))
         delay = max(scan, key=lambda s: s[1])[0]
         scan.sort()
-    model = fit_model(method, est, dt, order=order, delay=delay, p=p)
+    ue, ye, uv, yv, d_model = split(float(delay))
+    n_est = ue.size
+    est = [(ue, ye)]
+    model = fit_model(method, est, dt, order=order, delay=d_model, p=p)
     if order == "auto":
         # the singular values' order may give a pole on the negative real axis (no continuous
         # equivalent) or an unstable model: step down to the highest order that has neither
         n = model.order
         while n > 1 and not _usable(model):
             n -= 1
-            model = fit_model(method, est, dt, order=n, delay=delay, p=p)
+            model = fit_model(method, est, dt, order=n, delay=d_model, p=p)
             model.info["order_reduced_from"] = model.info.get("order_auto")
+    model.info["input_lead_s"] = float(d_model - delay)
     order_vaf = {}
     for n in range(1, 5):
         try:
-            order_vaf[n] = _sim_vaf(fit_model(method, est, dt, order=n, delay=delay, p=p), uv, yv)
+            order_vaf[n] = _sim_vaf(fit_model(method, est, dt, order=n, delay=d_model, p=p), uv, yv)
         except (IdentError, np.linalg.LinAlgError):
             order_vaf[n] = math.nan
     uvc, yvc = uv - uv.mean(), yv - yv.mean()
@@ -244,7 +291,7 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
     xc = _val.cross_correlation_test(e, uvc[p:])
     num, den = model.continuous_tf()
     num, den, extra = fold_far_zeros(num, den, fold_limit(den, dt))
-    tf_delay = max(0.0, float(delay) + extra)
+    tf_delay = max(0.0, float(d_model) + extra)
     if w is None:
         w = np.logspace(math.log10(0.3), math.log10(0.5 * math.pi / dt), 200)
     G = model.freqresp(w)
@@ -254,7 +301,7 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
     gs = []
     for i in range(segments):
         try:
-            mi = fit_model(method, pieces[:i] + pieces[i + 1:], dt, order=model.order, delay=delay, p=p)
+            mi = fit_model(method, pieces[:i] + pieces[i + 1:], dt, order=model.order, delay=d_model, p=p)
             gs.append(mi.freqresp(w))
         except (IdentError, np.linalg.LinAlgError):
             continue
@@ -263,8 +310,8 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
     frf = None
     if r is not None:
         r = np.asarray(r, dtype=float).reshape(-1)
-        if r.size == N and np.all(np.isfinite(r)) and float(np.std(r)) > 0.0:
-            frf = _val.empirical_frf(r, u, y, dt, nperseg=min(1024, N // 4))
+        if r.size == N0 and np.all(np.isfinite(r)) and float(np.std(r)) > 0.0:
+            frf = _val.empirical_frf(r, u0, y0, dt, nperseg=min(1024, N0 // 4))
     return AxisResult(model=model, num=num, den=den, delay=float(delay), vaf=v, fit=ft, whiteness=wh, xcorr=xc,
                       delay_scan=scan, w=w, G=G, band=band, frf=frf, seconds=time.perf_counter() - t0,
                       order_vaf=order_vaf, tf_delay=tf_delay)
