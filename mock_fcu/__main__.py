@@ -92,6 +92,15 @@ def _pose(text: str) -> tuple[float, float, float]:
     return vals  # type: ignore[return-value]
 
 
+def _setpoint_link(text: str) -> tuple[float, float, float]:
+    from offboard.netem import parse_setpoint_link
+
+    try:
+        return parse_setpoint_link(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mock-fcu", description=_DESCRIPTION, epilog=_EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -138,6 +147,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--initial-pose", type=_pose, metavar="N,E,YAW_DEG",
                    help="where the vehicle rests at boot: m north, m east of the local origin, heading in deg "
                         "(on the ground, level; default 0,0,0)")
+    v.add_argument("--setpoint-link", type=_setpoint_link, metavar="LATENCY_S,JITTER_S,LOSS",
+                   help="delay the offboard setpoints by LATENCY +- JITTER s (uniform) of vehicle time and lose a "
+                        "fraction LOSS of them, seeded by --seed (offboard.netem.SetpointLink; default none)")
     t = p.add_argument_group("time")
     t.add_argument("--speed", type=float, default=1.0, metavar="K",
                    help="simulated seconds per wall second (default 1); see below")
@@ -201,7 +213,7 @@ def config_from_args(args: argparse.Namespace):
         physics_rate=args.physics_rate, control_rate=args.control_rate,
         ready_file=args.ready_file, stats_file=args.stats_file, params=dict(args.param),
         home=args.home, batch=max(args.batch, 1), slack=max(args.slack, 0), bundle=args.bundle,
-        signing_key=args.signing_key, initial_pose=args.initial_pose)
+        signing_key=args.signing_key, initial_pose=args.initial_pose, setpoint_link=args.setpoint_link)
 
 
 def main(argv=None) -> int:

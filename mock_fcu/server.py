@@ -341,6 +341,9 @@ class Config:
     #: where the vehicle rests at boot (``--initial-pose N,E,YAW_DEG``): m north, m east of the
     #: local origin, heading in deg; on the ground, level. None: the origin, heading north
     initial_pose: tuple | None = None
+    #: the setpoints' latency, jitter (s) and loss fraction in vehicle time (``--setpoint-link``,
+    #: :class:`offboard.netem.SetpointLink`, seeded by ``seed``); None: none
+    setpoint_link: tuple | None = None
 
 
 def place_on_ground(sim: SimulatedPX4, pose) -> None:
@@ -644,6 +647,12 @@ class MockFCU:
                                 control_div=div, geo=GeoReference(*config.home))
         if config.initial_pose is not None:
             place_on_ground(self.sim, config.initial_pose)
+        #: the setpoints' vehicle-time latency / jitter / loss (None: none)
+        self.setpoint_link = None
+        if config.setpoint_link is not None:
+            from offboard.netem import SetpointLink
+
+            self.setpoint_link = SetpointLink(self.sim, *config.setpoint_link, seed=int(config.seed or 0))
         self.dt = self.sim.dt
         api = Link("api", "onboard", config.bind, config.api_local_port,
                    (config.remote_host, config.api_port), self.sysid)

@@ -101,6 +101,8 @@ __all__ = [
     "parse_address",
     "corrupt_datagram",
     "mavlink_regions",
+    "SetpointLink",
+    "parse_setpoint_link",
 ]
 
 log = logging.getLogger("offboard.netem")
@@ -981,3 +983,174 @@ def _directions(direction: str) -> tuple[str, ...]:
     if direction in DIRECTIONS:
         return (direction,)
     raise ValueError(f"direction must be 'both', 'down' or 'up', got {direction!r}")
+
+
+
+# ------------------------------------------------------------------ the setpoint link in vehicle time
+_M64 = (1 << 64) - 1
+
+
+def _unit(seed: int, k: int, j: int) -> float:
+    """A uniform number in [0, 1) from ``(seed, k, j)`` alone (SplitMix64's finalizer on a
+    mixed key): the draws of one setpoint do not depend on how many came before it."""
+    x = (int(seed) * 0x9E3779B97F4A7C15 + int(k) * 0xBF58476D1CE4E5B9 + int(j) * 0x94D049BB133111EB
+         + 0x632BE59BD9B4E019) & _M64
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _M64
+    x ^= x >> 31
+    return (x >> 11) * (1.0 / 9007199254740992.0)
+
+
+def parse_setpoint_link(text: str) -> tuple[float, float, float]:
+    """``"LATENCY_S,JITTER_S,LOSS"`` -> three floats (latency, jitter in [0, 1] s, loss in [0, 1]);
+    ValueError with the reason otherwise."""
+    parts = str(text).split(",")
+    try:
+        vals = tuple(float(x) for x in parts)
+    except ValueError:
+        vals = ()
+    if len(vals) != 3 or not all(math.isfinite(v) for v in vals) or not all(0.0 <= v <= 1.0 for v in vals):
+        raise ValueError(f"expected LATENCY_S,JITTER_S,LOSS (each in [0, 1]), got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+def _idle(args) -> bool:
+    """A setpoint of zeros (rates or controls and thrust): the client's idle answer."""
+    for a in args:
+        if isinstance(a, (tuple, list)):
+            if any(x is not None and x != 0.0 for x in a):
+                return False
+        elif a is not None and a != 0.0:
+            return False
+    return True
+
+
+class SetpointLink:
+    """Latency, jitter and loss of the offboard setpoints, in vehicle time, in front of a
+    :class:`mock_fcu.px4_autopilot.SimulatedPX4` (the mock FCU's ``--setpoint-link`` and the
+    inproc campaign engine's ``link_latency`` / ``link_jitter`` / ``link_loss``).
+
+    The relay above degrades a link in wall-clock time, which a lockstep flight does not see
+    (the vehicle waits for each answer). This one acts on the vehicle's clock: a setpoint
+    (``offboard_body_rate``, ``offboard_attitude``, ``offboard_actuator``) that reaches the
+    vehicle when it has done ``k`` physics steps is
+
+    * lost with probability ``loss`` (the vehicle keeps flying the last setpoint it has, as PX4
+      does, and its offboard-loss timeout counts from the last one applied);
+    * otherwise applied before physics step ``k + m + 1`` instead of ``k + 1``, with
+      ``m = ceil(max(latency + jitter (2 u - 1), 0) / dt)`` physics steps (``u`` uniform in
+      [0, 1): the delay is uniform in ``[latency - jitter, latency + jitter]``, clipped at 0,
+      rounded up to the physics step); never before a setpoint received earlier (order kept).
+
+    The link acts from the first setpoint flown: in OFFBOARD and not idle (not all zero: the
+    take-off's first); before, setpoints pass at once. The draws of a setpoint come from
+    ``(seed, k - k0, n)`` alone (``k0``: the physics steps done at that first setpoint, ``n``:
+    its index among those of step ``k``), not from how many came before it,
+    so two engines whose pre-flights differ in length (the real stack's stream set-up) lose and
+    delay the same setpoints of the flight. With latency, jitter and loss 0 nothing changes
+    (the setpoint acts at once). Commands (arm, mode) and telemetry are not delayed.
+
+    Parameters
+    ----------
+    sim : SimulatedPX4
+        Its ``step``, ``step_many`` and ``offboard_*`` methods are wrapped (instance attributes).
+    latency, jitter : float
+        s.
+    loss : float
+        Probability in [0, 1].
+    seed : int
+    """
+
+    KINDS = ("offboard_body_rate", "offboard_attitude", "offboard_actuator")
+
+    def __init__(self, sim, latency: float = 0.0, jitter: float = 0.0, loss: float = 0.0, seed: int = 0):
+        for name, v in (("latency", latency), ("jitter", jitter), ("loss", loss)):
+            if not (math.isfinite(float(v)) and 0.0 <= float(v) <= 1.0):
+                raise ValueError(f"setpoint link {name} must be in [0, 1], got {v!r}")
+        self.sim = sim
+        self.latency, self.jitter, self.loss = float(latency), float(jitter), float(loss)
+        self.seed = int(seed) & _M64
+        self.dt = float(sim.dt)
+        self.received = self.lost = self.applied = 0
+        self._queue: list = []  # (due step, method, args), due steps non-decreasing
+        self._head = 0
+        self._last_k, self._n_at_k, self._last_due = -1, 0, -1
+        self._k_ob = None  # physics steps at the first flown setpoint: the draws' step origin
+        self._apply = {name: getattr(sim, name) for name in self.KINDS}
+        self._step, self._step_many = sim.step, sim.step_many
+        for name in self.KINDS:
+            setattr(sim, name, self._submitter(name))
+        sim.step, sim.step_many = self.step, self.step_many
+
+    def _submitter(self, name: str):
+        fn = self._apply[name]
+
+        sim = self.sim
+
+        def submit(*args):
+            if self._k_ob is None:
+                if not sim.in_offboard or _idle(args):
+                    # before the flight (PX4 flies no setpoint outside OFFBOARD; the idle ones
+                    # keep the vehicle on the ground): passed at once, not drawn, so that the
+                    # draws start with the flight whatever the pre-flight's length
+                    r = fn(*args)
+                    return True if r is None else r
+                self._k_ob = sim.steps
+            self.received += 1
+            k = sim.steps - self._k_ob
+            if k != self._last_k:
+                self._last_k, self._n_at_k = k, 0
+            n = self._n_at_k
+            self._n_at_k += 1
+            u_loss, u_jit = _unit(self.seed, k, 2 * n), _unit(self.seed, k, 2 * n + 1)
+            if u_loss < self.loss:
+                self.lost += 1
+                return True
+            d = max(self.latency + self.jitter * (2.0 * u_jit - 1.0), 0.0)
+            m = math.ceil(d / self.dt - 1e-9) if d > 0.0 else 0
+            due = max(sim.steps + m, self._last_due)
+            self._last_due = due
+            if due <= sim.steps and self._head == len(self._queue):
+                self.applied += 1
+                r = fn(*args)
+                return True if r is None else r
+            self._queue.append((due, fn, args))
+            return True
+        return submit
+
+    def _release(self) -> None:
+        q, k = self._queue, self.sim.steps
+        while self._head < len(q) and q[self._head][0] <= k:
+            _, fn, args = q[self._head]
+            self._head += 1
+            self.applied += 1
+            fn(*args)
+        if self._head > 256 and self._head == len(q):
+            q.clear()
+            self._head = 0
+
+    @property
+    def pending(self) -> int:
+        """Setpoints received, not lost, not applied yet."""
+        return len(self._queue) - self._head
+
+    def step(self) -> None:
+        """The setpoints due, then one physics step."""
+        if self._head < len(self._queue):
+            self._release()
+        self._step()
+
+    def step_many(self, n: int) -> int:
+        """``SimulatedPX4.step_many`` cut at the due times of the pending setpoints."""
+        done = 0
+        while done < n:
+            if self._head < len(self._queue):
+                self._release()
+            left = n - done
+            if self._head < len(self._queue):
+                left = min(left, max(self._queue[self._head][0] - self.sim.steps, 1))
+            r = self._step_many(left)
+            done += r
+            if r < left:
+                break  # the autopilot stopped early (a navigation change, a STATUSTEXT)
+        return done

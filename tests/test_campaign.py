@@ -112,8 +112,8 @@ def serial(folder):
     (lambda s: s.replace('name = "thesis"', 'name = "a b"'), "gains[0].name", "1-64 characters"),
     (lambda s: s.replace('name = "thesis"', 'name = "thesis"\nfile = "missing_gains.toml"'), "gains[0].file",
      "gains file refused"),
-    (lambda s: s + "\n[dispersions.link_loss]\ndist = \"uniform\"\nlow = 0.0\nhigh = 0.1\n", "dispersions.link_loss",
-     "not flown by the inproc engine"),
+    (lambda s: s + "\n[dispersions.link_loss]\ndist = \"uniform\"\nlow = 0.0\nhigh = 1.5\n", "dispersions.link_loss",
+     "leave the valid range [0, 1]"),
     (lambda s: s + "\n[extra]\n", "extra", "unknown key"),
     (lambda s: s.replace("[campaign]", "[campaign\n"), "file", "not valid TOML"),
 ])

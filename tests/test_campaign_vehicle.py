@@ -154,6 +154,93 @@ def test_initial_pose_on_both_engines_and_replayed_from_its_seed(tmp_path, capsy
     assert not _compare({k: summary[k] for k in mine if k in summary}, mine)
 
 
+def test_a_setpoint_link_delays_and_loses_setpoints_in_vehicle_time():
+    """offboard.netem.SetpointLink on the mock's own autopilot: whole physics steps of delay,
+    order kept, loss at its rate, the draws of a setpoint from (seed, step, index) alone."""
+    from mock_fcu.params import ParamStore, default_param_defs
+    from mock_fcu.px4_autopilot import SimulatedPX4
+    from mock_fcu.vehicle_fsm import CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, MavResult
+    from offboard.netem import SetpointLink
+
+    af = load_airframe()
+
+    def offboard(link):
+        """Idle setpoints for 1 s (passed at once: not in OFFBOARD), arm, OFFBOARD (the inproc engine's start)."""
+        s = link.sim
+        for _ in range(250):
+            s.offboard_body_rate((0.0, 0.0, 0.0), 0.0)
+            s.step_many(4)
+        assert s.command(CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0)) == MavResult.ACCEPTED
+        assert s.command(CMD_DO_SET_MODE, (1.0, 6.0, 0, 0, 0, 0, 0)) == MavResult.ACCEPTED and s.in_offboard
+        s.offboard_body_rate((0.0, 0.0, 0.0), 0.0)  # idle in OFFBOARD: passed too (the flight starts later)
+        s.step_many(4)
+        assert link.received == link.lost == link.applied == 0
+        return s
+
+    def sim():
+        return SimulatedPX4(af, ParamStore(default_param_defs(af, sysid=1), {}), seed=1)
+
+    link = SetpointLink(sim(), latency=0.0105, jitter=0.0, loss=0.0, seed=3)  # 10.5 ms -> 11 steps of 1 ms
+    s = offboard(link)
+    k0 = s.steps
+    s.offboard_body_rate((0.1, 0.0, 0.0), 0.5)
+    assert link.pending == 1
+    while s.steps < k0 + 11:  # (step_many also stops after a navigation change: the switch)
+        s.step_many(k0 + 11 - s.steps)
+    assert link.pending == 1 and s.steps == k0 + 11  # due before step 12
+    s.step()
+    assert link.pending == 0 and link.applied == 1
+    # jitter: delays uniform in [latency - jitter, latency + jitter], rounded up, order kept
+    link = SetpointLink(sim(), latency=0.010, jitter=0.004, loss=0.0, seed=3)
+    s = offboard(link)
+    due = []
+    for _ in range(400):
+        k = s.steps
+        s.offboard_body_rate((0.0, 0.0, 0.0), 0.3)
+        due.append(link._queue[-1][0] - k)
+        s.step_many(4)
+    assert min(due) >= 6 and max(due) <= 14 and np.all(np.diff([d + 4 * i for i, d in enumerate(due)]) >= 0)
+    # uniform 6..14 ms rounded up (mean 10.5 steps), raised where order is kept (4 ms apart)
+    assert max(due) - min(due) >= 6 and 10.0 < np.mean(due) < 12.5
+    # loss: 20000 setpoints at 10 %: binomial sigma 0.21 %, the bound 4 sigma
+    link = SetpointLink(sim(), loss=0.1, seed=9)
+    s = offboard(link)
+    for _ in range(20000):
+        s.offboard_body_rate((0.0, 0.0, 0.0), 0.3)
+    assert abs(link.lost / 20000 - 0.1) < 4 * math.sqrt(0.1 * 0.9 / 20000) and link.applied + link.lost == 20000
+    # the same (seed, step, index): the same setpoints lost, whatever came at other steps
+    # the same draws from the first setpoint in OFFBOARD on, however long the pre-flight
+    la, lb = SetpointLink(sim(), loss=0.5, seed=4), SetpointLink(sim(), loss=0.5, seed=4)
+    lb.sim.step_many(37)
+    a, b = offboard(la), offboard(lb)
+    assert b.steps == a.steps + 37
+    lost = []
+    for _ in range(50):
+        a.offboard_body_rate((0.0, 0.0, 0.0), 0.3)
+        b.offboard_body_rate((0.0, 0.0, 0.0), 0.3)
+        a.step_many(4)
+        b.step_many(4)
+        lost.append((la.lost, lb.lost))
+    assert all(x == y for x, y in lost) and 5 < la.lost < 45
+
+
+def test_setpoint_link_on_both_engines(tmp_path):
+    """link_latency / link_jitter / link_loss: the mock's --setpoint-link and the inproc engine's
+    SetpointLink lose and delay the same setpoints (seeded identically): the same metrics to 1e-6;
+    and the link changes the flight (a 12 ms delay adds yaw overshoot)."""
+    p = _campaign(tmp_path, '[dispersions.link_latency]\ndist = "constant"\nvalue = 0.012\n\n'
+                            '[dispersions.link_jitter]\ndist = "constant"\nvalue = 0.004\n\n'
+                            '[dispersions.link_loss]\ndist = "constant"\nvalue = 0.2\n')
+    (job, _), _ = make_jobs(load_campaign(p), [0, 1])
+    assert job.setpoint_link == (0.012, 0.004, 0.2)
+    mav, inp = _both_engines(job)
+    nominal = InprocEngine().run(make_jobs(load_campaign(_campaign(tmp_path, "", name="n.toml")), [0])[0][0])
+    assert inp["yaw_overshoot_pct"] > nominal["yaw_overshoot_pct"] + 0.2, (inp["yaw_overshoot_pct"],
+                                                                           nominal["yaw_overshoot_pct"])
+    print(f"setpoint link 12 +- 4 ms, 20 % loss: yaw overshoot {inp['yaw_overshoot_pct']:.4f} % on both engines "
+          f"(no link {nominal['yaw_overshoot_pct']:.4f} %)")
+
+
 @pytest.mark.parametrize("table, key, reason", [
     ('[dispersions.initial_position]\ndist = "uniform"\nlow = -1.0\nhigh = 1.0\nper_axis = true\n',
      "dispersions.initial_position", "D (the third axis) must be 0"),
@@ -206,6 +293,9 @@ def test_mock_fcu_and_offboard_fly_refuse_a_bad_pose_or_vehicle_option_in_one_li
           str(tmp_path / "l")], "airframe file not found"),
         ([*OFFBOARD, "fly", str(flight), "--mock", "--mock-param", "SIM_SAT=inf", "--logs", str(tmp_path / "l")],
          "--mock-param: expected NAME=VALUE"),
+        ([sys.executable, "-m", "mock_fcu", "--setpoint-link", "0.01,0,2"], "expected LATENCY_S,JITTER_S,LOSS"),
+        ([*OFFBOARD, "fly", str(flight), "--mock", "--mock-setpoint-link", "0.01,x,0", "--logs", str(tmp_path / "l")],
+         "--mock-setpoint-link: expected LATENCY_S,JITTER_S,LOSS"),
     ]
     for argv, reason in cases:
         r = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=60)

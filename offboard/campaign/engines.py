@@ -8,15 +8,16 @@ numbers do not depend on the engine but through the engine's fidelity:
   (``airframe.toml``) beside a flight file (``flight.toml``: the campaign's flight with its
   relative paths made absolute, its airframe the NOMINAL one), then ``python -m offboard fly
   flight.toml --mock --lockstep --seed S [--gains G] --mock-airframe airframe.toml
-  [--mock-initial-pose N,E,YAW] [--mock-param SIM_SAT=s] --logs DIR`` runs as a process (the mock
-  FCU as its child simulating the dispersed airframe, the wind and the turbulence in its
-  ``[wind]``, the noise by ``mock.noise``; the controller flies the nominal airframe), and the run
-  folder's ``summary.json`` is read back. With ``keep`` (``offboard campaign --replay I``) the
+  [--mock-initial-pose N,E,YAW] [--mock-setpoint-link L,J,P] [--mock-param SIM_SAT=s] --logs
+  DIR`` runs as a process (the mock FCU as its child simulating the dispersed airframe, the
+  wind and the turbulence in its ``[wind]``, the noise by ``mock.noise``, the setpoint link in
+  vehicle time; the controller flies the nominal airframe), and the run folder's
+  ``summary.json`` is read back. With ``keep`` (``offboard campaign --replay I``) the
   folder stays.
 * :class:`InprocEngine`: :func:`offboard.campaign.inproc.fly_inproc` (the same FlightController,
   PX4 autopilot model and Multirotor in one process, no sockets, no asyncio) with the dispersed
   :class:`~offboard.vehicles.airframe.Airframe` object as the vehicle, the flight's airframe as
-  the controller's model, the same parameters and initial pose.
+  the controller's model, the same parameters, initial pose and setpoint link.
 
 So on both engines the controller knows only the nominal airframe (its mass, ``T_max``,
 saturation, drag and model), as a real controller flying a vehicle it was not tuned on; every
@@ -45,7 +46,8 @@ __all__ = ["Engine", "MavlinkEngine", "InprocEngine", "TrialTimeout", "TrialCras
 #: Dispersions each engine can fly (the others are refused when the campaign is loaded).
 _AIRFRAME_DISPERSIONS = frozenset({"plant_gain", "plant_pole", "delay", "mass", "inertia", "rotor_tau", "T_max",
                                    "saturation", "wind_speed", "wind_direction_deg", "sensor_noise",
-                                   "initial_yaw_deg", "initial_position"})
+                                   "initial_yaw_deg", "initial_position", "link_latency", "link_jitter",
+                                   "link_loss"})
 ENGINE_SUPPORTS = {"mavlink": _AIRFRAME_DISPERSIONS, "inproc": _AIRFRAME_DISPERSIONS}
 
 
@@ -117,6 +119,8 @@ class MavlinkEngine:
         if job.initial_pose is not None:
             # one token: a pose starting with "-" would read as an option
             argv.append("--mock-initial-pose=" + ",".join(repr(float(x)) for x in job.initial_pose))
+        if job.setpoint_link is not None:
+            argv.append("--mock-setpoint-link=" + ",".join(repr(float(x)) for x in job.setpoint_link))
         for name, value in sorted((job.vehicle_params or {}).items()):
             argv += ["--mock-param", f"{name}={float(value)!r}"]
         return argv
@@ -216,7 +220,8 @@ class InprocEngine:
         cfg = load_flight(job.flight, overrides)
         opts = {"params": dict(job.vehicle_params)} if job.vehicle_params else None
         with _Alarm(job.timeout_s):
-            return fly_inproc(cfg, airframe=af, seed=job.sim_seed, mock_options=opts, initial_pose=job.initial_pose)
+            return fly_inproc(cfg, airframe=af, seed=job.sim_seed, mock_options=opts, initial_pose=job.initial_pose,
+                              setpoint_link=job.setpoint_link)
 
 
 _ENGINES = {"mavlink": MavlinkEngine, "inproc": InprocEngine}

@@ -121,7 +121,7 @@ def _g9(x: float) -> float:
 
 def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None = None, seed: int | None = None,
                timeseries: bool = False, land: bool = False, max_time: float | None = None,
-               initial_pose=None) -> dict:
+               initial_pose=None, setpoint_link=None) -> dict:
     """Fly ``config`` in this process (see the module docstring); returns its metrics.
 
     Parameters
@@ -150,6 +150,10 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
         ``(N, E, YAW_DEG)``: the vehicle rests there at boot (m, m, deg), as ``mock-fcu
         --initial-pose`` puts it (:func:`mock_fcu.server.place_on_ground`); default the origin,
         heading north.
+    setpoint_link : tuple, optional
+        ``(latency_s, jitter_s, loss)``: the setpoints reach the vehicle late or not at all, in
+        vehicle time, seeded by ``seed``, as ``mock-fcu --setpoint-link`` does
+        (:class:`offboard.netem.SetpointLink`).
 
     Returns
     -------
@@ -173,6 +177,10 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
         from mock_fcu.server import place_on_ground  # the mock's own placement
 
         place_on_ground(sim, initial_pose)
+    if setpoint_link is not None:
+        from offboard.netem import SetpointLink  # the mock's own (mock_fcu.server.MockFCU)
+
+        SetpointLink(sim, *setpoint_link, seed=int(seed or 0))
     # the telemetry grid: one state per 1 / telemetry_hz s (mock_fcu.server.Link.set_interval)
     n_per = int(round(physics_hz / telemetry_hz))
     if n_per < 1 or abs(n_per / physics_hz - 1.0 / telemetry_hz) > 1e-12:

@@ -75,7 +75,7 @@ def make_jobs(campaign: Campaign, trials: Iterable[int], engine: str | None = No
             af_dict, err = af.as_dict(), None
         except (AirframeError, ValueError) as exc:
             af_dict, noise, err = None, False, str(exc)
-        vparams, pose = vehicle_setup(s["dispersions"])
+        vparams, pose, link = vehicle_setup(s["dispersions"])
         for g in campaign.gains:
             info = {"trial": i, "gains": g.name, "sim_seed": s["sim_seed"], "dispersions": s["dispersions"]}
             if err is not None:
@@ -84,7 +84,8 @@ def make_jobs(campaign: Campaign, trials: Iterable[int], engine: str | None = No
             wd = None if workdir is None else str(Path(workdir) / f"trial{i:05d}-{g.name}")
             out.append((TrialJob(trial=i, gains=g.name, gains_file=g.file, flight=campaign.flight, airframe=af_dict,
                                  noise=noise, sim_seed=s["sim_seed"], timeout_s=campaign.timeout_s, workdir=wd,
-                                 keep=keep, vehicle_params=vparams or None, initial_pose=pose), info))
+                                 keep=keep, vehicle_params=vparams or None, initial_pose=pose,
+                                 setpoint_link=link), info))
     return out
 
 

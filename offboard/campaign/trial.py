@@ -20,6 +20,10 @@ sensor_noise f       the airframe's noise levels times f; noise on when f > 0
 initial_yaw_deg y,   the vehicle rests at boot at ``(N, E, 0)`` m NED, level, heading ``y`` deg
 initial_position     (:func:`mock_fcu.server.place_on_ground`, ``mock-fcu --initial-pose N,E,YAW``);
 (N, E, 0)            the flight takes off from there
+link_latency l,      the setpoints reach the vehicle ``l +- j`` s later (uniform, vehicle time, whole
+link_jitter j,       physics steps) and a fraction ``p`` is lost, the vehicle flying on with the last one
+link_loss p          (:class:`offboard.netem.SetpointLink`, seeded by the trial's sim seed;
+                     ``mock-fcu --setpoint-link``): the uplink only, telemetry is not delayed
 ==================== ===============================================================================
 
 Both engines fly the NOMINAL airframe's controller (the flight file's airframe: mass, ``T_max``,
@@ -72,6 +76,8 @@ class TrialJob:
         flight's (:func:`vehicle_setup`).
     initial_pose : tuple or None
         ``(N, E, YAW_DEG)`` where the vehicle rests at boot (None: the origin, heading north).
+    setpoint_link : tuple or None
+        ``(latency_s, jitter_s, loss)`` of the setpoints in vehicle time (None: none).
     """
 
     trial: int
@@ -86,6 +92,7 @@ class TrialJob:
     keep: bool = False
     vehicle_params: dict | None = None
     initial_pose: tuple | None = None
+    setpoint_link: tuple | None = None
 
 
 def _scaled_plant(P: LinearPlant, gain: float, pole: float) -> LinearPlant:
@@ -147,7 +154,7 @@ def disperse_airframe(af: Airframe, dispersions: dict, turbulence: str = "none",
     return dataclasses.replace(af, **changes), noise_on
 
 
-def vehicle_setup(dispersions: dict) -> tuple[dict, tuple | None]:
+def vehicle_setup(dispersions: dict) -> tuple[dict, tuple | None, tuple | None]:
     """What a trial's dispersions set on the simulated vehicle beyond its airframe.
 
     Returns
@@ -158,6 +165,8 @@ def vehicle_setup(dispersions: dict) -> tuple[dict, tuple | None]:
     initial_pose : tuple or None
         ``(N, E, YAW_DEG)`` from ``initial_position`` (N, E; D is 0) and ``initial_yaw_deg``;
         None when neither is dispersed.
+    setpoint_link : tuple or None
+        ``(link_latency, link_jitter, link_loss)`` (0 for those not dispersed); None when none is.
     """
     d = dispersions
     params = {"SIM_SAT": float(d["saturation"])} if "saturation" in d else {}
@@ -165,4 +174,7 @@ def vehicle_setup(dispersions: dict) -> tuple[dict, tuple | None]:
     if "initial_position" in d or "initial_yaw_deg" in d:
         pos = d.get("initial_position", (0.0, 0.0, 0.0))
         pose = (float(pos[0]), float(pos[1]), float(d.get("initial_yaw_deg", 0.0)))
-    return params, pose
+    link = None
+    if any(k in d for k in ("link_latency", "link_jitter", "link_loss")):
+        link = tuple(float(d.get(k, 0.0)) for k in ("link_latency", "link_jitter", "link_loss"))
+    return params, pose, link

@@ -107,6 +107,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                    "the flight's airframe, as it would a real vehicle it was designed for")
     m.add_argument("--mock-initial-pose", metavar="N,E,YAW_DEG",
                    help="where the mock's vehicle rests at boot: m north, m east, heading in deg (default 0,0,0)")
+    m.add_argument("--mock-setpoint-link", metavar="LATENCY_S,JITTER_S,LOSS",
+                   help="the mock delays our setpoints by LATENCY +- JITTER s of vehicle time and loses a fraction "
+                   "LOSS of them, seeded by the flight's seed (mock-fcu --setpoint-link)")
     m.add_argument("--mock-param", action="append", default=[], metavar="NAME=VALUE",
                    help="a mock FCU parameter set at start (repeatable; after the flight's), e.g. SIM_SAT=0.8")
     g = p.add_argument_group("genuine PX4 SITL (SIH), see docs/px4_sitl.md")
@@ -537,14 +540,27 @@ def _export(result) -> Path | None:
 
 def _mock_vehicle_args(args: argparse.Namespace) -> list[str]:
     """The mock FCU options of ``--mock-airframe``, ``--mock-initial-pose``, ``--mock-param``,
+    ``--mock-setpoint-link``,
     checked before anything starts (one-line :class:`CommandError`); the mock itself refuses an
     airframe file or parameter it cannot use (exit 2, its one line in the error)."""
     af, pose, params = getattr(args, "mock_airframe", None), getattr(args, "mock_initial_pose", None), \
         list(getattr(args, "mock_param", None) or [])
-    if not (af or pose or params):
+    link = getattr(args, "mock_setpoint_link", None)
+    if not (af or pose or params or link):
         return []
     if not args.mock:
-        raise CommandError("--mock-airframe / --mock-initial-pose / --mock-param: only with --mock")
+        raise CommandError("--mock-airframe / --mock-initial-pose / --mock-setpoint-link / --mock-param: only with "
+                           "--mock")
+    if link:
+        from offboard.netem import parse_setpoint_link
+
+        try:
+            vals = parse_setpoint_link(link)
+        except ValueError as exc:
+            raise CommandError(f"--mock-setpoint-link: {exc}") from None
+        link_args = ["--setpoint-link=" + ",".join(repr(v) for v in vals)]
+    else:
+        link_args = []
     out: list[str] = []
     if af:
         if not Path(af).is_file():
@@ -569,7 +585,7 @@ def _mock_vehicle_args(args: argparse.Namespace) -> list[str]:
         if not sep or not name.strip() or not math.isfinite(v):
             raise CommandError(f"--mock-param: expected NAME=VALUE with a finite number, not {item!r}")
         out += ["--param", f"{name.strip()}={v!r}"]
-    return out
+    return out + link_args
 
 
 # --------------------------------------------------------------------------------- run
