@@ -763,22 +763,15 @@ class ParamClient:
 
 # ---- files ----------------------------------------------------------------------------------
 
-def _fmt_value(value: float | int, mav_type: int) -> str:
-    if mav_type == MAV_PARAM_TYPE_REAL32:
-        return f"{float32(value):.18f}"  # as QGC writes REAL32
-    return str(int(value))
-
-
 def format_qgc_params(params: Iterable[Param], vehicle_id: int = 1, component_id: int = 1,
                       header: str = "pulled by offboard params pull") -> str:
-    """QGroundControl ``.params`` text (the layout of ``offboard.tuning.gains.write_qgc_params``),
-    each parameter with its own MAVLink type (REAL32 with 18 decimals, integers in decimal)."""
-    lines = [f"# Onboard parameters for Vehicle {vehicle_id}", "#", "# Stack: PX4 Pro",
-             f"# Version: {header}", "#", "# Vehicle-Id Component-Id Name Value Type"]
-    for p in params:
-        lines.append("\t".join((str(vehicle_id), str(component_id), p.name,
-                                _fmt_value(p.value, p.mav_type), str(p.mav_type))))
-    return "\n".join(lines) + "\n"
+    """QGroundControl ``.params`` text by the one writer :func:`offboard.qgcparams.format_qgc_params`,
+    each parameter with its own MAVLink type (REAL32 with 18 decimals, integers in decimal); the
+    header without QGC's ``# Vehicle:`` and ``# Git Revision:`` lines (not known from a pull)."""
+    from offboard.qgcparams import format_qgc_params as fmt
+
+    return fmt(((p.name, p.value, p.mav_type) for p in params), vehicle_id, component_id, version=header,
+               vehicle=None, git_revision=None)
 
 
 def read_param_file(path: str | Path) -> tuple[dict[str, float | int], dict[str, int] | None]:
@@ -786,7 +779,8 @@ def read_param_file(path: str | Path) -> tuple[dict[str, float | int], dict[str,
 
     A ``.params`` file (by suffix, or a first non-blank line starting with ``#``) gives values and
     their saved types. A TOML file gives its ``[px4]`` table: a gains file of ``offboard tune``
-    (validated by :func:`offboard.tuning.gains.read_gains`) or a hand-written file with only
+    (validated by :func:`offboard.gainsfile.check_gains`, the rules of
+    :func:`offboard.tuning.gains.read_gains`) or a hand-written file with only
     ``[px4]`` (names -> numbers).
 
     Returns
@@ -798,7 +792,8 @@ def read_param_file(path: str | Path) -> tuple[dict[str, float | int], dict[str,
     ------
     ParamsError
     """
-    from offboard.tuning.gains import GainsError, read_gains, read_qgc_params
+    from offboard.gainsfile import check_gains
+    from offboard.qgcparams import read_qgc_params
     from offboard.userfile import UserFileError, parse_toml, read_text
 
     p = Path(path)
@@ -822,10 +817,8 @@ def read_param_file(path: str | Path) -> tuple[dict[str, float | int], dict[str,
     except UserFileError as exc:
         raise ParamsError(f"{p}: neither a QGC .params file nor {exc.reason}") from None
     if any(a in doc for a in ("roll", "pitch", "yaw")):
-        try:
-            doc = read_gains(p)
-        except GainsError as exc:
-            raise ParamsError(str(exc)) from None
+        # a gains file: the rules of offboard.tuning.gains.read_gains, without the tuning stack
+        check_gains(doc, lambda key, reason: ParamsError(f"{p}: {key}: {reason}"))
     px4 = doc.get("px4")
     if not isinstance(px4, dict) or not px4:
         raise ParamsError(f"{p}: no [px4] table of PX4 parameters (write one with `offboard tune --out`)")

@@ -35,21 +35,32 @@ mat        64 MiB    a PBSID ``.mat`` plant: a few matrices, but identified mode
 signing    4 KiB     64 hex characters or a one-line passphrase (at most 1024 characters)
 ========== ========= ===============================================================
 
-:class:`UserFileError` carries ``path`` and ``reason``; each loader turns it into its own
-``FILE: KEY: REASON`` error (``FlightFileError``, ``GainsError``, ``AirframeError``,
-``TuningError``, ``KeyFileError``).
+:class:`UserFileError` carries ``path`` and ``reason``. The TOML loaders of the four kinds of
+user file (flight, gains, airframe, tuning) read through :func:`load_toml`, which turns it into
+the loader's own :class:`KeyedFileError` subclass (``FlightFileError``, ``GainsError``,
+``AirframeError``, ``TuningError``): one line ``FILE: KEY: REASON``, with the key
+``"<file>"`` (``"file"`` for a flight) for the file as a whole.
+
+The one TOML writer of the project is :func:`dump_toml` (the run folder's ``flight.toml``, gains
+files, identified airframes): tables, arrays of tables, scalars, arrays; a header, comment lines
+under a table's header and comments after a key; refuses what TOML cannot hold (``None``, a lone
+surrogate) and, on request, non-finite numbers. Its text reads back equal with :mod:`tomllib`.
 """
 
 from __future__ import annotations
 
 import errno
+import json
+import math
 import os
+import re
 import stat
 import tomllib
-from typing import Any
+from typing import Any, Callable, Mapping, Sequence
 
-__all__ = ["UserFileError", "LIMITS", "MAX_TOML_DEPTH", "read_bytes", "read_text", "read_toml",
-           "parse_toml", "toml_depth", "describe_limit", "decode_utf8", "existing", "file_kind"]
+__all__ = ["UserFileError", "KeyedFileError", "LIMITS", "MAX_TOML_DEPTH", "read_bytes", "read_text", "read_toml",
+           "load_toml", "parse_toml", "toml_depth", "describe_limit", "decode_utf8", "existing", "file_kind",
+           "TomlWriteError", "dump_toml", "toml_value", "toml_key"]
 
 MiB = 1 << 20
 
@@ -76,6 +87,26 @@ class UserFileError(ValueError):
     def __init__(self, path: str | os.PathLike, reason: str):
         self.path, self.reason = str(path), reason
         super().__init__(f"{self.path}: {reason}")
+
+
+class KeyedFileError(ValueError):
+    """A refused user file, naming the key: ``str`` is one line ``"FILE: KEY: REASON"``.
+
+    The one error shape of the flight, gains, airframe and tuning loaders (their errors
+    subclass it). ``key`` is dotted (``"roll.W_S.hf"``, ``"trajectory.steps[1].t"``), or
+    ``"<file>"`` / ``"file"`` for the file as a whole.
+
+    Attributes
+    ----------
+    file : str
+        The file (``"<dict>"`` for an in-memory description).
+    key : str
+    reason : str
+    """
+
+    def __init__(self, file: str | os.PathLike, key: str, reason: str):
+        self.file, self.key, self.reason = str(file), key, reason
+        super().__init__(f"{self.file}: {key}: {reason}")
 
 
 def describe_limit(n: int) -> str:
@@ -270,6 +301,20 @@ def read_toml(path: str | os.PathLike, kind: str, limit: int | None = None) -> d
     return parse_toml(read_text(path, kind, limit), path)
 
 
+def load_toml(path: str | os.PathLike, kind: str, error: Callable[[str, str, str], Exception],
+              key: str = "<file>", not_found: str = "file not found") -> dict:
+    """:func:`read_toml`, every refusal raised as ``error(str(path), key, reason)``.
+
+    The one TOML loader of the flight, gains, airframe and tuning files: the reason of a missing
+    file is ``not_found`` ("file not found", "flight file not found"), every other is the
+    :class:`UserFileError`'s ("is a directory, not a file", "not valid TOML: ...", ...).
+    """
+    try:
+        return read_toml(path, kind)
+    except UserFileError as exc:
+        raise error(str(path), key, not_found if exc.reason == "not found" else exc.reason) from None
+
+
 def existing(path: str | os.PathLike) -> bool:
     """True when something (of any kind) is at ``path``, following symlinks; for path lookup
     that lets :func:`read_bytes` say what is wrong with a directory or a device instead of
@@ -280,3 +325,138 @@ def existing(path: str | os.PathLike) -> bool:
     except (OSError, ValueError):
         return False
 
+
+
+# ---------------------------------------------------------------------------------- writing
+class TomlWriteError(TypeError, ValueError):
+    """A value TOML cannot hold (``None``, an object, a lone surrogate, a non-finite number when
+    refused). A ``TypeError`` and a ``ValueError``: the writers it replaces raised either."""
+
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def _toml_string(s: str) -> str:
+    """A TOML basic string: JSON's escapes (``\\"``, ``\\\\``, ``\\n``, ``\\uXXXX`` for
+    the other control characters), which TOML 1.0 shares, and DEL (U+007F), which TOML forbids
+    unescaped in a basic string and JSON leaves as it is."""
+    if any(0xD800 <= ord(c) <= 0xDFFF for c in s):
+        raise TomlWriteError(f"not valid Unicode (a lone surrogate) in {s!r}")
+    return json.dumps(s, ensure_ascii=False).replace("\x7f", "\\u007f")
+
+
+def toml_key(k: str) -> str:
+    """A TOML key: bare when it is ``A-Za-z0-9_-`` only, else a quoted basic string."""
+    if not isinstance(k, str):
+        raise TomlWriteError(f"a TOML key must be a string, got {type(k).__name__} {k!r}")
+    return k if _BARE_KEY.fullmatch(k) else _toml_string(k)
+
+
+def toml_value(v: Any, finite: bool = False) -> str:
+    """One TOML value: boolean, integer, float (``repr``: the shortest text that reads back the
+    same double; ``nan``, ``inf``, ``-inf``), string, array (lists, tuples, numpy arrays, also
+    nested). numpy scalars are written as the Python number they hold.
+
+    Raises
+    ------
+    TomlWriteError
+        ``None``, a table inside an array, any other type; a non-finite float when ``finite``.
+    """
+    if hasattr(v, "tolist") and not isinstance(v, (str, bytes)):  # numpy array or scalar
+        v = v.tolist()
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(int(v))
+    if isinstance(v, float):
+        f = float(v)
+        if math.isnan(f) or math.isinf(f):
+            if finite:
+                raise TomlWriteError(f"non-finite number {f!r}")
+            return "nan" if math.isnan(f) else ("inf" if f > 0 else "-inf")
+        return repr(f)
+    if isinstance(v, str):
+        return _toml_string(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x, finite) for x in v) + "]"
+    raise TomlWriteError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _comment_lines(text: str) -> list[str]:
+    """``# text`` lines (``#`` for an empty one); a line break in ``text`` starts a new comment
+    line and other control characters are shown escaped (TOML allows none but tab in a comment)."""
+    out = []
+    for line in str(text).splitlines() or [""]:
+        line = "".join(c if c == "\t" or not (ord(c) < 32 or ord(c) == 127) else f"\\x{ord(c):02x}" for c in line)
+        out.append(f"# {line}" if line else "#")
+    return out
+
+
+def _is_table_array(v: Any) -> bool:
+    return isinstance(v, (list, tuple)) and bool(v) and all(isinstance(x, Mapping) for x in v)
+
+
+def dump_toml(data: Mapping[str, Any], *, header: Sequence[str] = (),
+              comments: Mapping[str, Sequence[str]] | None = None,
+              key_comments: Mapping[str, str] | None = None, finite: bool = False) -> str:
+    """TOML text of a nested mapping: the one TOML writer (flight as flown, gains, airframes).
+
+    Layout: the ``header`` comment lines, then the top-level keys; in every table its keys
+    first, then its sub-tables ``[a.b]``, then its arrays of tables ``[[a.c]]`` (the order of
+    the mapping within each group); a blank line before every table header (not at the file's
+    start). ``tomllib.loads(dump_toml(d)) == d`` for data of TOML's types.
+
+    Parameters
+    ----------
+    data : mapping
+        Tables are mappings; arrays of tables non-empty lists of mappings.
+    header : sequence of str
+        Comment lines at the top (``""``: a bare ``#``).
+    comments : mapping, optional
+        Dotted table name (``""`` the top level) -> comment lines written under its header.
+    key_comments : mapping, optional
+        Key name -> a comment written after ``key = value`` in any table (``    # comment``).
+    finite : bool
+        Refuse ``nan`` and ``inf`` (an identified airframe must be finite); by default they are
+        written as TOML's ``nan`` / ``inf`` (a gains file's infinite margins).
+
+    Raises
+    ------
+    TomlWriteError
+        A value TOML cannot hold (see :func:`toml_value`); a non-string key.
+    """
+    comments = comments or {}
+    key_comments = key_comments or {}
+    out: list[str] = []
+    for h in header:
+        out.extend(_comment_lines(h))
+
+    def header_line(text: str) -> None:
+        if out:
+            out.append("")
+        out.append(text)
+
+    def emit(table: Mapping[str, Any], name: str) -> None:
+        for c in comments.get(name, ()):
+            out.extend(_comment_lines(c))
+        subtables, arrays = [], []
+        for k, v in table.items():
+            if isinstance(v, Mapping):
+                subtables.append((k, v))
+            elif _is_table_array(v):
+                arrays.append((k, v))
+            else:
+                c = key_comments.get(k)
+                out.append(f"{toml_key(k)} = {toml_value(v, finite)}"
+                           + (f"    # {_comment_lines(c)[0][2:]}" if c else ""))
+        prefix = f"{name}." if name else ""
+        for k, v in subtables:
+            header_line(f"[{prefix}{toml_key(k)}]")
+            emit(v, f"{prefix}{toml_key(k)}")
+        for k, v in arrays:
+            for item in v:
+                header_line(f"[[{prefix}{toml_key(k)}]]")
+                emit(item, f"{prefix}{toml_key(k)}")
+
+    emit(data, "")
+    return "\n".join(out) + "\n"

@@ -332,9 +332,12 @@ def test_parse_url():
     u = parse_url("serial:///dev/ttyS1:921600")
     assert (u.scheme, u.device, u.baud) == ("serial", "/dev/ttyS1", 921600)
     assert parse_url("tcpout://[::1]:5760").host == "::1"
-    for bad in ("udpin://:14540", "udpin://host", "udpin://h:0", "14540", "serial://ttyS1:57600", "http://x:1"):
+    for bad in ("udpin://:14540", "udpin://host", "udpout://h:0", "tcpout://h:0", "14540", "serial://ttyS1:57600",
+                "http://x:1", "udp://h:1", "serial:///dev/ttyS1"):
         with pytest.raises(ValueError):
             parse_url(bad)
+    # port 0 only for a listener (bind(2): the kernel picks); a flight file refuses it (test_one_of_each)
+    assert parse_url("udpin://h:0").port == 0
 
 
 # --------------------------------------------------------------------- `offboard check`

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import json
 import math
 import re
 from bisect import bisect_left
@@ -33,6 +32,10 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+
+from offboard.gainsfile import check_gains
+from offboard.linkurl import LinkUrl, parse_url
+from offboard.userfile import KeyedFileError, dump_toml, load_toml, toml_value
 
 __all__ = [
     "REQUIRED",
@@ -139,7 +142,7 @@ class Key:
             return "required"
         if self.default is None:
             return "(none)"
-        return _toml_value(self.default)
+        return toml_value(self.default)
 
     def range_str(self) -> str:
         """The allowed values, e.g. ``"(0, 1]"`` or ``"hierarchical | geodesic"``."""
@@ -620,8 +623,9 @@ def overrides_from_args(args) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- errors
-class FlightFileError(ValueError):
-    """A refused flight file; ``str`` is one line ``"FILE: KEY: REASON"``.
+class FlightFileError(KeyedFileError):
+    """A refused flight file; ``str`` is one line ``"FILE: KEY: REASON"``
+    (:class:`offboard.userfile.KeyedFileError`, the shape of every user file's error).
 
     Attributes
     ----------
@@ -634,80 +638,12 @@ class FlightFileError(ValueError):
     """
 
     def __init__(self, path: str | Path, key: str, reason: str):
-        self.path, self.key, self.reason = str(path), key, reason
-        super().__init__(f"{self.path}: {key}: {reason}")
+        super().__init__(path, key, reason)
+        self.path = self.file
 
 
 # ----------------------------------------------------------------------------- URL
-@dataclass(frozen=True)
-class LinkUrl:
-    """A parsed MAVLink URL (MAVSDK syntax).
-
-    Attributes
-    ----------
-    scheme : str
-        ``"udpin"``, ``"udpout"``, ``"tcpin"``, ``"tcpout"`` or ``"serial"``.
-    host : str
-        Address (network schemes), ``""`` for serial.
-    port : int
-        UDP/TCP port, 0 for serial.
-    device : str
-        Serial device path, ``""`` for network schemes.
-    baud : int
-        Serial baud rate, 0 for network schemes.
-    """
-
-    scheme: str
-    host: str = ""
-    port: int = 0
-    device: str = ""
-    baud: int = 0
-
-    def pymavlink(self) -> str:
-        """The same link in pymavlink's ``mavutil.mavlink_connection`` syntax."""
-        if self.scheme == "serial":
-            return self.device
-        return f"{self.scheme}:{self.host}:{self.port}"
-
-
-_NET_RE = re.compile(r"^(udpin|udpout|tcpin|tcpout)://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]+):([0-9]+)$")
-_SERIAL_RE = re.compile(r"^serial://(/[^:\s]+):([0-9]+)$")
-_BAUDS = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 921600,
-          1000000, 1500000, 2000000, 3000000)
-
-
-def parse_url(url: str) -> LinkUrl:
-    """Parse a MAVLink URL: ``udpin://HOST:PORT``, ``udpout://HOST:PORT``, ``tcpin://``,
-    ``tcpout://`` or ``serial:///dev/DEVICE:BAUD``.
-
-    Raises
-    ------
-    ValueError
-        With the reason (unknown scheme, missing host or port, port outside 1..65535, baud
-        rate not a standard one).
-    """
-    if not isinstance(url, str):
-        raise ValueError(f"expected a string, got {type(url).__name__}")
-    m = _NET_RE.match(url)
-    if m:
-        port = int(m.group(3))
-        if not 1 <= port <= 65535:
-            raise ValueError(f"port {port} outside 1..65535 in {url!r}")
-        return LinkUrl(m.group(1), host=m.group(2).strip("[]"), port=port)
-    m = _SERIAL_RE.match(url)
-    if m:
-        baud = int(m.group(2))
-        if baud not in _BAUDS:
-            raise ValueError(f"baud rate {baud} is not a standard one in {url!r}")
-        return LinkUrl("serial", device=m.group(1), baud=baud)
-    scheme = url.split("://", 1)[0] if "://" in url else ""
-    if scheme in ("udpin", "udpout", "tcpin", "tcpout"):
-        raise ValueError(f"bad URL {url!r}: expected {scheme}://HOST:PORT")
-    if scheme == "serial":
-        raise ValueError(f"bad URL {url!r}: expected serial:///dev/DEVICE:BAUD")
-    raise ValueError(
-        f"bad URL {url!r}: expected udpin://HOST:PORT, udpout://HOST:PORT, tcpin://HOST:PORT, "
-        "tcpout://HOST:PORT or serial:///dev/DEVICE:BAUD")
+# The one URL grammar, LinkUrl and parse_url, is offboard.linkurl's (MAVSDK's URL forms).
 
 
 # ----------------------------------------------------------------------------- dataclasses
@@ -1147,15 +1083,15 @@ class FlightConfig:
         """The file as flown: every key resolved, overrides and the gains file applied.
 
         :func:`load_flight` of the text gives an equal :class:`FlightConfig` (with an empty
-        ``overrides``).
+        ``overrides``). Written by the one TOML writer, :func:`offboard.userfile.dump_toml`.
         """
-        head = [f"# Flight file as flown, written by offboard from {self.path}."]
+        head = [f"Flight file as flown, written by offboard from {self.path}."]
         if self.overrides:
-            head.append("# Overrides applied: " + ", ".join(
-                f"{k} = {_toml_value(v)}" for k, v in self.overrides.items()))
+            head.append("Overrides applied: " + ", ".join(
+                f"{k} = {toml_value(v)}" for k, v in self.overrides.items()))
         if self.gains_path:
-            head.append(f"# Gains file applied (values inlined below): {self.gains_path}")
-        return "\n".join(head) + "\n\n" + to_toml(self.to_dict())
+            head.append(f"Gains file applied (values inlined below): {self.gains_path}")
+        return dump_toml(self.to_dict(), header=head)
 
     def summary(self) -> str:
         """A few lines: law, gains, rates, trajectory (what ``offboard check`` prints)."""
@@ -1227,7 +1163,7 @@ class FlightConfig:
             lines.append(f"excitation  {e.signal} on {e.axis}, amplitude {e.amplitude:g} {unit}, {what}, "
                          f"t = {e.start:g}..{e.start + e.duration:g} s ({e.values.shape[0]} samples)")
         if self.overrides:
-            lines.append("overrides   " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in self.overrides.items()))
+            lines.append("overrides   " + ", ".join(f"{k} = {toml_value(v)}" for k, v in self.overrides.items()))
         return "\n".join(lines)
 
 
@@ -1246,63 +1182,9 @@ def _plain(v):
 
 
 # ----------------------------------------------------------------------------- TOML writing
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, np.generic):
-        return _toml_value(v.item())
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-def _toml_key(k: str) -> str:
-    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
-
-
 def to_toml(data: Mapping[str, Any]) -> str:
-    """Serialize a nested dict (tables, arrays of tables, scalars, arrays) as TOML.
-
-    Enough for flight files and gains files; ``tomllib.loads(to_toml(d)) == d`` for such data.
-    """
-    out: list[str] = []
-
-    def emit(table: Mapping[str, Any], prefix: str) -> None:
-        scalars = [(k, v) for k, v in table.items()
-                   if not isinstance(v, Mapping) and not _is_table_array(v)]
-        subtables = [(k, v) for k, v in table.items() if isinstance(v, Mapping)]
-        arrays = [(k, v) for k, v in table.items() if _is_table_array(v)]
-        for k, v in scalars:
-            out.append(f"{_toml_key(k)} = {_toml_value(v)}")
-        for k, v in subtables:
-            name = f"{prefix}{_toml_key(k)}"
-            if out:
-                out.append("")
-            out.append(f"[{name}]")
-            emit(v, name + ".")
-        for k, v in arrays:
-            name = f"{prefix}{_toml_key(k)}"
-            for item in v:
-                out.append("")
-                out.append(f"[[{name}]]")
-                emit(item, name + ".")
-
-    emit(data, "")
-    return "\n".join(out) + "\n"
-
-
-def _is_table_array(v: Any) -> bool:
-    return isinstance(v, list) and bool(v) and all(isinstance(x, Mapping) for x in v)
+    """Serialize a nested dict as TOML: :func:`offboard.userfile.dump_toml` (the one writer)."""
+    return dump_toml(data)
 
 
 # ----------------------------------------------------------------------------- docs
@@ -1557,15 +1439,6 @@ def load_gains(path: str | Path) -> dict[str, Any]:
     return out
 
 
-#: gains-file key -> (test, what it must be) for each of [roll], [pitch], [yaw] (the rules of
-#: offboard.tuning.gains.read_gains: the PID gains and K_bar positive, Kd non-negative)
-_GAINS_RULES: dict[str, tuple[Any, str]] = {
-    **{k: ((lambda v: v > 0.0), "> 0") for k in ("Kp", "Ki", "N", "K_bar")},
-    "Kd": ((lambda v: v >= 0.0), ">= 0"),
-    "K_r": ((lambda v: True), "a number"),
-}
-
-
 def read_gains_file(path: str | Path) -> dict[str, Any]:
     """The TOML document of a gains file from ``offboard tune``, validated, without importing
     the tuning stack (python-control, scipy.signal: seconds and ~100 MB; issue 17).
@@ -1582,36 +1455,13 @@ def read_gains_file(path: str | Path) -> dict[str, Any]:
         TOML, a missing axis table, a gain that is missing, not a number, not finite or out of
         range, a ``[px4]`` value that is not a finite number.
     """
-    from offboard.userfile import UserFileError, read_toml
-
     src = str(path)
 
     def refuse(key: str, reason: str) -> FlightFileError:
         return FlightFileError(src, key, f"gains file refused: {reason}")
 
-    try:
-        doc = read_toml(Path(path), "gains")  # a regular file of at most 1 MiB, UTF-8, TOML
-    except UserFileError as exc:
-        raise refuse("file", "file not found" if exc.reason == "not found" else exc.reason) from None
-    for axis in ("roll", "pitch", "yaw"):
-        table = doc.get(axis)
-        if not isinstance(table, dict):
-            raise refuse(axis, "missing table (a gains file has [roll], [pitch], [yaw])")
-        for key, (ok, must) in _GAINS_RULES.items():
-            v = table.get(key)
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise refuse(f"{axis}.{key}", "missing or not a number")
-            if not math.isfinite(v):
-                raise refuse(f"{axis}.{key}", f"must be finite, got {v}")
-            if not ok(v):
-                raise refuse(f"{axis}.{key}", f"must be {must}, got {v:g}")
-    px4 = doc.get("px4", {})
-    if not isinstance(px4, dict):
-        raise refuse("px4", "must be a table")
-    for name, v in px4.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise refuse(f"px4.{name}", f"must be a finite number, got {v!r}")
-    return doc
+    doc = load_toml(src, "gains", lambda f, key, reason: refuse(key, reason), key="file")
+    return check_gains(doc, refuse)  # the rules of offboard.tuning.gains.read_gains (offboard.gainsfile)
 
 
 def _kbar_to_kr(K_bar):
@@ -1661,14 +1511,8 @@ def load_flight(path: str | Path, overrides: Mapping[str, Any] | None = None, *,
     FlightFileError
         ``"FILE: KEY: REASON"`` for every refused file (see the module docstring).
     """
-    from offboard.userfile import UserFileError, read_toml
-
     src = str(path)
-    try:
-        data = read_toml(path, "flight")
-    except UserFileError as exc:
-        reason = "flight file not found" if exc.reason == "not found" else exc.reason
-        raise FlightFileError(src, "file", reason) from None
+    data = load_toml(src, "flight", FlightFileError, key="file", not_found="flight file not found")
     return flight_from_dict(data, source=src, base_dir=Path(path).resolve().parent,
                             overrides=overrides, load_airframe=load_airframe)
 
@@ -1833,9 +1677,12 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     t = _table(data, "link")
     url = r.value(t, "url", "link.url")
     try:
-        parse_url(url)
+        parsed = parse_url(url)
     except ValueError as exc:
         raise r.err("link.url", str(exc)) from None
+    if parsed.scheme != "serial" and parsed.port == 0:  # the grammar lets a listener bind port 0
+        raise r.err("link.url", f"port 0 outside 1..65535 in {url!r} (the vehicle could not find a "
+                                "link on a port the kernel picks)")
     telemetry_hz = r.value(t, "telemetry_hz", "link.telemetry_hz")
     link = LinkConfig(
         url=url,

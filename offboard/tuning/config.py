@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from offboard.tuning.weights import flat_weight, makeweight
+from offboard.userfile import KeyedFileError, load_toml
 
 __all__ = ["AXES", "TuningError", "AxisSpec", "TuningConfig", "load_tuning", "tuning_from_dict",
            "weight_from_spec"]
@@ -52,12 +53,8 @@ _SYNTH = {"starts", "seed", "grid", "stability_margin", "maxiter", "objective", 
 _AXIS = {"W_S", "W_R", "K_bar", *GAINS}
 
 
-class TuningError(ValueError):
-    """A refused tuning file: ``"<file>: <key>: <reason>"`` (one line)."""
-
-    def __init__(self, file: str, key: str, reason: str):
-        self.file, self.key, self.reason = str(file), key, reason
-        super().__init__(f"{self.file}: {key}: {reason}")
+class TuningError(KeyedFileError):
+    """A refused tuning file: ``"<file>: <key>: <reason>"`` (one line; :class:`offboard.userfile.KeyedFileError`)."""
 
 
 @dataclass(frozen=True)
@@ -352,12 +349,7 @@ def load_tuning(path: str | Path) -> TuningConfig:
         Naming the file, the key and the reason (missing file, TOML syntax, missing or unknown
         key, wrong type, out-of-range value, non-monotonic weight, ...).
     """
-    from offboard.userfile import UserFileError, read_toml
-
     p = Path(path)
     src = str(p)
-    try:
-        data = read_toml(p, "tuning")  # a regular file of at most 1 MiB, UTF-8, TOML
-    except UserFileError as exc:
-        raise TuningError(src, "<file>", "file not found" if exc.reason == "not found" else exc.reason) from None
+    data = load_toml(src, "tuning", TuningError)  # a regular file of at most 1 MiB, UTF-8, TOML
     return tuning_from_dict(data, source=src, base_dir=p.parent)

@@ -32,8 +32,12 @@ from typing import Any
 
 import numpy as np
 
+from offboard.gainsfile import check_gains
+from offboard.qgcparams import PARAM_INT32, PARAM_REAL32, format_qgc_params
+from offboard.qgcparams import read_qgc_params as _read_qgc_params
 from offboard.tuning.config import AXES, TuningConfig
 from offboard.tuning.loops import PIDGains
+from offboard.userfile import KeyedFileError, dump_toml, load_toml
 
 __all__ = [
     "GainsError",
@@ -47,22 +51,15 @@ __all__ = [
     "write_qgc_params",
     "read_qgc_params",
     "write_figures",
+    "PARAM_REAL32",
+    "PARAM_INT32",
 ]
 
 _PX4_PREFIX = {"roll": "MC_ROLLRATE", "pitch": "MC_PITCHRATE", "yaw": "MC_YAWRATE"}
-_REQUIRED = ("Kp", "Ki", "Kd", "N", "K_bar", "K_r")
-#: MAVLink MAV_PARAM_TYPE_REAL32
-PARAM_REAL32 = 9
-#: MAVLink MAV_PARAM_TYPE_INT32
-PARAM_INT32 = 6
 
 
-class GainsError(ValueError):
-    """A refused gains file: ``"<file>: <key>: <reason>"``."""
-
-    def __init__(self, file: str, key: str, reason: str):
-        self.file, self.key, self.reason = str(file), key, reason
-        super().__init__(f"{self.file}: {key}: {reason}")
+class GainsError(KeyedFileError):
+    """A refused gains file: ``"<file>: <key>: <reason>"`` (:class:`offboard.userfile.KeyedFileError`)."""
 
 
 # ---- the run ---------------------------------------------------------------------------
@@ -213,25 +210,6 @@ def px4_params(params: dict) -> dict:
 
 # ---- TOML writer / reader ---------------------------------------------------------------
 
-def _fmt(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (float, np.floating)):
-        f = float(v)
-        if math.isnan(f):
-            return "nan"
-        if math.isinf(f):
-            return "inf" if f > 0 else "-inf"
-        return repr(f)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_fmt(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
 _COMMENTS = {
     "Kp": "normalized torque per rad/s (PX4 MC_*RATE_P)",
     "Ki": "normalized torque per rad (PX4 MC_*RATE_I)",
@@ -253,28 +231,16 @@ _COMMENTS = {
 
 
 def dumps_gains(doc: dict) -> str:
-    """TOML text of a gains document (scalars first, then sub-tables; comments on the units)."""
-    lines = ["# Gains of the hierarchical attitude controller, written by `offboard tune`",
-             "# (thesis chapter 3: structured mixed-sensitivity H-inf tuning). SI units.", ""]
+    """TOML text of a gains document (the tables ``[meta]``, the axes, ``[px4]``, then any other;
+    comments on the units), by the one TOML writer :func:`offboard.userfile.dump_toml`.
 
-    def table(name: str, tbl: dict) -> None:
-        lines.append(f"[{name}]")
-        subs = []
-        for k, v in tbl.items():
-            if isinstance(v, dict):
-                subs.append((k, v))
-                continue
-            c = _COMMENTS.get(k)
-            lines.append(f"{k} = {_fmt(v)}" + (f"    # {c}" if c else ""))
-        lines.append("")
-        for k, v in subs:
-            table(f"{name}.{k}", v)
-
+    ``nan`` and ``inf`` are written as TOML's (an unbounded gain margin is ``inf``).
+    """
     order = ["meta", *AXES, "px4"] + [k for k in doc if k not in ("meta", *AXES, "px4")]
-    for k in order:
-        if k in doc:
-            table(k, doc[k])
-    return "\n".join(lines)
+    return dump_toml({k: doc[k] for k in order if k in doc},
+                     header=["Gains of the hierarchical attitude controller, written by `offboard tune`",
+                             "(thesis chapter 3: structured mixed-sensitivity H-inf tuning). SI units."],
+                     key_comments=_COMMENTS)
 
 
 def write_gains(doc: dict, path: str | Path) -> Path:
@@ -298,35 +264,9 @@ def read_gains(path: str | Path) -> dict:
     GainsError
         Missing file, bad TOML, a missing axis or key, or a non-finite / non-positive gain.
     """
-    from offboard.userfile import UserFileError, read_toml
-
-    p = Path(path)
-    src = str(p)
-    try:
-        doc = read_toml(p, "gains")  # a regular file of at most 1 MiB, UTF-8, TOML
-    except UserFileError as exc:
-        raise GainsError(src, "<file>", "file not found" if exc.reason == "not found" else exc.reason) from None
-    for axis in AXES:
-        tbl = doc.get(axis)
-        if not isinstance(tbl, dict):
-            raise GainsError(src, axis, "missing table (a gains file has [roll], [pitch], [yaw])")
-        for k in _REQUIRED:
-            v = tbl.get(k)
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise GainsError(src, f"{axis}.{k}", "missing or not a number")
-            if not math.isfinite(v):
-                raise GainsError(src, f"{axis}.{k}", f"must be finite, got {v}")
-            if k in ("Kp", "Ki", "N", "K_bar") and v <= 0.0:
-                raise GainsError(src, f"{axis}.{k}", f"must be > 0, got {v:g}")
-            if k == "Kd" and v < 0.0:
-                raise GainsError(src, f"{axis}.{k}", f"must be >= 0, got {v:g}")
-    px4 = doc.get("px4", {})
-    if not isinstance(px4, dict):
-        raise GainsError(src, "px4", "must be a table")
-    for k, v in px4.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise GainsError(src, f"px4.{k}", f"must be a finite number, got {v!r}")
-    return doc
+    src = str(Path(path))
+    doc = load_toml(src, "gains", GainsError)  # a regular file of at most 1 MiB, UTF-8, TOML
+    return check_gains(doc, lambda key, reason: GainsError(src, key, reason))
 
 
 def gains_of(doc: dict, axis: str) -> PIDGains:
@@ -362,18 +302,11 @@ def problem_from_gains(doc: dict, axis: str, **overrides):
 
 # ---- QGroundControl .params ------------------------------------------------------------
 
-def _real32(v: float) -> str:
-    """A value as QGC writes a REAL32 parameter: the float32 value with 18 decimals."""
-    return f"{float(np.float32(v)):.18f}"
-
-
 def write_qgc_params(params: dict, path: str | Path, vehicle_id: int = 1, component_id: int = 1) -> Path:
     """Write PX4 parameters as a QGroundControl ``.params`` file (Parameters > Tools > Load).
 
-    The layout QGC writes and reads: ``#`` header lines ending with
-    ``# Vehicle-Id Component-Id Name Value Type``, then one tab-separated line per parameter
-    ``vehicle-id component-id name value type`` with the MAVLink ``MAV_PARAM_TYPE`` (9 REAL32;
-    every rate-controller gain and ``IMU_DGYRO_CUTOFF`` is a float in PX4).
+    The one ``.params`` writer, :func:`offboard.qgcparams.format_qgc_params`, every parameter a
+    REAL32 (every rate-controller gain and ``IMU_DGYRO_CUTOFF`` is a float in PX4).
 
     Parameters
     ----------
@@ -382,49 +315,26 @@ def write_qgc_params(params: dict, path: str | Path, vehicle_id: int = 1, compon
     path : path
     vehicle_id, component_id : int
         MAVLink system and component of the autopilot (PX4: 1, 1).
+
+    Raises
+    ------
+    ValueError
+        A name that is not a PX4 parameter name (1-16 characters); nothing is written.
     """
     from offboard import __version__
 
-    lines = [
-        f"# Onboard parameters for Vehicle {vehicle_id}",
-        "#",
-        "# Stack: PX4 Pro",
-        "# Vehicle: Multi-Rotor",
-        f"# Version: rate gains from offboard tune {__version__}",
-        "# Git Revision: ",
-        "#",
-        "# Vehicle-Id Component-Id Name Value Type",
-    ]
-    for name, value in params.items():
-        if not (isinstance(name, str) and 0 < len(name) <= 16):
-            raise ValueError(f"not a PX4 parameter name: {name!r}")
-        lines.append("\t".join((str(vehicle_id), str(component_id), name, _real32(value), str(PARAM_REAL32))))
+    text = format_qgc_params(((n, v, PARAM_REAL32) for n, v in params.items()), vehicle_id, component_id,
+                             version=f"rate gains from offboard tune {__version__}")
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text("\n".join(lines) + "\n")
+    p.write_text(text)
     return p
 
 
 def read_qgc_params(path: str | Path) -> dict:
-    """Read a QGroundControl ``.params`` file: ``name -> (value, type, vehicle_id, component_id)``.
-
-    Comment (``#``) and blank lines are skipped; a data line must have five tab-separated fields.
-    The file is read by :func:`offboard.userfile.read_text` (a regular UTF-8 file of at most
-    1 MiB); any refusal is a ``ValueError`` ``"PATH: REASON"``.
-    """
-    from offboard.userfile import read_text
-
-    out = {}
-    for n, line in enumerate(read_text(path, "params").splitlines(), 1):
-        if not line.strip() or line.startswith("#"):
-            continue
-        f = line.split("\t")
-        if len(f) != 5:
-            raise ValueError(f"{path}:{n}: expected 5 tab-separated fields, got {len(f)}")
-        typ = int(f[4])
-        val = float(f[3]) if typ in (9, 10) else int(f[3])
-        out[f[2]] = (val, typ, int(f[0]), int(f[1]))
-    return out
+    """Read a QGroundControl ``.params`` file: ``name -> (value, type, vehicle_id, component_id)``
+    (:func:`offboard.qgcparams.read_qgc_params`; any refusal is a one-line ``ValueError``)."""
+    return _read_qgc_params(path)
 
 
 # ---- figures -----------------------------------------------------------------------------

@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from offboard.control.lti import StateSpace
+from offboard.userfile import KeyedFileError, load_toml
 
 
 class LinearPlant(StateSpace):
@@ -147,8 +148,8 @@ _FIELD_KEY = {
 }
 
 
-class AirframeError(ValueError):
-    """A refused airframe file: ``"<file>: <key>: <reason>"``.
+class AirframeError(KeyedFileError):
+    """A refused airframe file: ``"<file>: <key>: <reason>"`` (:class:`offboard.userfile.KeyedFileError`).
 
     Attributes
     ----------
@@ -159,10 +160,6 @@ class AirframeError(ValueError):
     reason : str
         Why it was refused.
     """
-
-    def __init__(self, file: str, key: str, reason: str):
-        self.file, self.key, self.reason = str(file), key, reason
-        super().__init__(f"{self.file}: {key}: {reason}")
 
 
 @dataclass(frozen=True)
@@ -867,11 +864,6 @@ def load_airframe(path: str | Path | None = None) -> Airframe:
 
 
 def _load_file(path: Path) -> Airframe:
-    from offboard.userfile import UserFileError, read_toml
-
     src = str(path)
-    try:
-        data = read_toml(path, "airframe")  # a regular file of at most 1 MiB, UTF-8, TOML
-    except UserFileError as exc:
-        raise AirframeError(src, "<file>", "file not found" if exc.reason == "not found" else exc.reason) from None
+    data = load_toml(src, "airframe", AirframeError)  # a regular file of at most 1 MiB, UTF-8, TOML
     return airframe_from_dict(data, source=src, base_dir=path.parent)

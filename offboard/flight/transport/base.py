@@ -339,35 +339,21 @@ class CommandRejected(LinkError):
         self.result = int(result)
 
 
-def parse_url(url: str) -> tuple[str, str, int | None]:
+def parse_url(url: str) -> tuple[str, str, int]:
     """Split a link URL into ``(scheme, host_or_device, port_or_baud)``.
 
-    Accepted: ``udpin://HOST:PORT`` (listen), ``udpout://HOST:PORT`` (send to),
-    ``udp://HOST:PORT`` (MAVSDK's old spelling of udpin), ``tcpin://HOST:PORT`` (accept one
-    connection), ``tcpout://HOST:PORT`` (connect), ``serial:///dev/ttyS1:921600``.
+    The one URL grammar, :func:`offboard.linkurl.parse_url` (MAVSDK's forms: ``udpin://HOST:PORT``
+    listen, ``udpout://HOST:PORT`` send to, ``tcpin://`` / ``tcpout://HOST:PORT``,
+    ``serial:///dev/ttyS1:921600``; why the strict one, in its module docstring).
 
     Raises
     ------
     ValueError
         With a one-line reason, for anything else.
     """
-    if "://" not in url:
-        raise ValueError(f"bad link URL {url!r}: expected udpin://HOST:PORT, udpout://HOST:PORT or serial:///dev/DEV:BAUD")
-    scheme, rest = url.split("://", 1)
-    scheme = scheme.lower()
-    if scheme == "udp":
-        scheme = "udpin"
-    if scheme in ("udpin", "udpout", "tcpin", "tcpout"):
-        host, sep, port = rest.rpartition(":")
-        if not sep or not port.isdigit() or not (0 <= int(port) <= 65535):
-            raise ValueError(f"bad link URL {url!r}: expected {scheme}://HOST:PORT")
-        return scheme, host or "0.0.0.0", int(port)
-    if scheme == "serial":
-        dev, sep, baud = rest.rpartition(":")
-        if not sep or not baud.isdigit():
-            return scheme, rest, 57600
-        return scheme, dev, int(baud)
-    raise ValueError(f"bad link URL {url!r}: unknown scheme {scheme!r} (udpin, udpout, tcpin, tcpout, serial)")
+    from offboard.linkurl import parse_url as parse
+
+    return parse(url).split()
 
 
 class Transport(abc.ABC):
