@@ -1,0 +1,78 @@
+"""Suite-wide test configuration: how ``make test`` spreads the suite over pytest-xdist workers.
+
+``make test`` runs the suite in two passes (Makefile, target ``test``):
+
+1. ``pytest -n 3 --dist loadgroup -m "not serial"``: three worker processes on the 2 cores. Most
+   tests wait on flights that run in real time (the mock FCU and the client are separate
+   processes that sleep between steps), so three at once keep the cores busy;
+2. ``pytest -m serial``: the tests marked ``serial`` alone, one at a time, because they measure
+   wall time or CPU time against a bound (:data:`SERIAL`).
+
+With ``PX4_SITL_DIR`` set (the ``px4`` tier: one PX4 instance at a time, ``tests/_px4.py``) the
+Makefile runs everything in one process, as before.
+
+Two collection rules (:func:`pytest_collection_modifyitems`):
+
+- a test that uses a module-scoped fixture of its own module (a flight flown once and checked
+  by several tests, a synthesis, ...) is put in that module's ``xdist_group``: under
+  ``--dist loadgroup`` the module's tests then go to one worker and the fixture is built once,
+  not once per worker;
+- a test named in :data:`SERIAL` gets the ``serial`` marker (for modules whose own file cannot
+  carry it; a module may also mark its tests ``@pytest.mark.serial`` itself).
+
+Without xdist (``python -m pytest -q``, ``tools/reliability_doc.py``) both marks change nothing:
+every test runs, in one process, in file order.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+#: ``file::test`` (any parameters) that must run alone, with the reason: each bounds a wall-clock
+#: or CPU-time figure that three workers on two cores would inflate for reasons of their own.
+SERIAL: dict[str, str] = {
+    "test_allocation.py::test_allocate_is_fast": "20 us per allocation, measured over 20000 calls",
+    "test_compare.py::test_run_tasks_parallel_in_order_with_progress": "three tasks at once in < 3.5 s of wall time",
+    "test_tuning_synthesis.py::test_three_axes_ten_starts_timing": "< 30 s wall and < 6 s CPU for the synthesis",
+    "test_log_full_disk.py::test_row_cost_is_unchanged": "the best of several row appends < 5 us",
+    "test_ident_skew.py::test_three_axes_of_sixty_seconds_identify_in_under_five_seconds": "< 10 s of wall time",
+    "test_fly_e2e.py::test_killed_client_mock_fails_safe_and_log_is_readable":
+        "the log of a SIGKILLed client ends at most 0.2 s of its wall time before the kill",
+    "test_companion_quota.py": "cgroup CPU quotas: the rates a client holds at a fraction of a core",
+}
+
+
+def _serial_reason(nodeid: str) -> str | None:
+    """The :data:`SERIAL` reason of ``nodeid`` (``tests/test_x.py::test_y[param]``), or None."""
+    base = nodeid.split("[", 1)[0]
+    module = base.split("::", 1)[0]
+    for key, reason in SERIAL.items():
+        for name in (base, module):
+            if name == key or name.endswith("/" + key):
+                return reason
+    return None
+
+
+def _module_fixture_group(item: pytest.Item) -> str | None:
+    """The xdist group of ``item``: its module's node id when it uses a module-scoped fixture
+    defined in that module, else None."""
+    info = getattr(item, "_fixtureinfo", None)
+    module = item.nodeid.split("::", 1)[0]
+    if info is None:
+        return None
+    for defs in info.name2fixturedefs.values():
+        for fd in defs:
+            if fd.scope == "module" and fd.baseid == module:
+                return module
+    return None
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark :data:`SERIAL` tests ``serial`` and group module-fixture tests by module (module docstring)."""
+    for item in items:
+        if item.get_closest_marker("serial") is None and _serial_reason(item.nodeid) is not None:
+            item.add_marker(pytest.mark.serial)
+        if item.get_closest_marker("xdist_group") is None:
+            group = _module_fixture_group(item)
+            if group is not None:
+                item.add_marker(pytest.mark.xdist_group(group))

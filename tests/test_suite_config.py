@@ -1,0 +1,84 @@
+"""How ``make test`` spreads the suite over pytest-xdist workers (tests/conftest.py, issue 16).
+
+A module's tests that share a module-scoped fixture run on one worker, so the fixture is built
+once; the tests that bound wall or CPU time are marked ``serial`` and left out of the parallel
+pass (the Makefile runs them alone afterwards). Both are checked on a real pytest run.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import conftest
+
+from _shared import REPO
+
+_GROUPED = '''
+import os
+import pytest
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    out = os.environ["SUITE_CONFIG_OUT"]
+    with open(os.path.join(out, "built"), "a") as f:
+        f.write(os.environ.get("PYTEST_XDIST_WORKER", "-") + "\\n")
+    return 1
+
+@pytest.mark.parametrize("i", range(8))
+def test_uses_it(built, i):
+    with open(os.path.join(os.environ["SUITE_CONFIG_OUT"], f"grouped{i}"), "w") as f:
+        f.write(os.environ.get("PYTEST_XDIST_WORKER", "-"))
+'''
+
+_FREE = '''
+import os
+import pytest
+
+@pytest.mark.parametrize("i", range(8))
+def test_free(i):
+    with open(os.path.join(os.environ["SUITE_CONFIG_OUT"], f"free{i}"), "w") as f:
+        f.write(os.environ.get("PYTEST_XDIST_WORKER", "-"))
+'''
+
+
+def _run(args: list[str], cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=240, env={**os.environ, **(env or {})})
+
+
+def test_a_module_fixture_is_built_once_on_one_worker(tmp_path):
+    """Under ``-n 2 --dist loadgroup`` the 8 tests of a module with a module-scoped fixture all
+    run on one worker and the fixture is built once; the module fixture-less one is spread."""
+    suite = tmp_path / "suite"
+    suite.mkdir()
+    shutil.copy(REPO / "tests" / "conftest.py", suite / "conftest.py")
+    (suite / "test_grouped.py").write_text(_GROUPED, encoding="utf-8")
+    (suite / "test_free.py").write_text(_FREE, encoding="utf-8")
+    out = tmp_path / "out"
+    out.mkdir()
+    p = _run(["-n", "2", "--dist", "loadgroup", "-o", "addopts=", "."], suite, {"SUITE_CONFIG_OUT": str(out)})
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    assert "16 passed" in p.stdout, p.stdout[-500:]
+    built = (out / "built").read_text().split()
+    grouped = {(out / f"grouped{i}").read_text() for i in range(8)}
+    free = {(out / f"free{i}").read_text() for i in range(8)}
+    assert len(built) == 1 and grouped == set(built), (built, grouped)
+    assert grouped <= {"gw0", "gw1"} and free <= {"gw0", "gw1"}
+
+
+def test_serial_marks_exactly_the_listed_tests():
+    """``-m serial`` collects the tests of :data:`conftest.SERIAL` and nothing else; every entry
+    names tests that exist (a renamed test would silently run in the parallel pass)."""
+    files = sorted({"tests/" + key.split("::", 1)[0] for key in conftest.SERIAL})
+    p = _run(["--collect-only", "-m", "serial", *files], REPO)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    ids = [line for line in p.stdout.splitlines() if "::" in line]
+    for key in conftest.SERIAL:
+        assert any(conftest._serial_reason(i) == conftest.SERIAL[key] and key.split("::", 1)[0] in i
+                   for i in ids), key
+    p = _run(["--collect-only", "-m", "not serial", "tests/test_allocation.py"], REPO)
+    assert "test_allocate_is_fast" not in p.stdout and "test_saturated_allocation_stays_in_limits" in p.stdout
