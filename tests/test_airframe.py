@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import json
 import math
 import re
 import tomllib
@@ -15,6 +14,7 @@ import pytest
 import scipy.io
 import scipy.signal
 
+from offboard.userfile import dump_toml  # the project's one TOML writer
 from offboard.vehicles.airframe import (
     AirframeError,
     airframe_from_dict,
@@ -23,29 +23,6 @@ from offboard.vehicles.airframe import (
 )
 
 G0 = 9.80665
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(v)
-
-
-def dump_toml(d: dict, prefix: str = "") -> str:
-    """Minimal TOML writer for the airframe tables of these tests."""
-    out = [f"{k} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, dict)]
-    for k, v in d.items():
-        if isinstance(v, dict):
-            name = f"{prefix}{k}"
-            out.append(f"\n[{name}]")
-            out.append(dump_toml(v, name + "."))
-    return "\n".join(out)
 
 
 @pytest.fixture(scope="module")
