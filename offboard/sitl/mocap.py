@@ -38,7 +38,8 @@ import time
 
 import numpy as np
 
-__all__ = ["EKF2_MOCAP_PARAMS", "EARTH_RADIUS", "ned_from_geodetic", "MocapNoise", "MocapRelay", "main"]
+__all__ = ["EKF2_MOCAP_PARAMS", "EKF2_MOCAP_VELOCITY_PARAMS", "EARTH_RADIUS", "ned_from_geodetic", "MocapNoise",
+           "MocapRelay", "main"]
 
 #: PX4's ``CONSTANTS_RADIUS_OF_EARTH`` (m), the radius of its map projection (``geo.h``)
 EARTH_RADIUS = 6371000.0
@@ -54,6 +55,15 @@ EARTH_RADIUS = 6371000.0
 #: default 200 ms PX4's estimate was 4.9-5.1 cm RMS from the truth in yaw135, the motion
 #: capture's samples notwithstanding. EKF2_EV_DELAY 4 ms: the mean age of a sample when the
 #: relay sends it (HIL_STATE_QUATERNION comes every 8 ms) plus the loopback.
+#: EKF2_GYR_NOISE / EKF2_ACC_NOISE: the IMU's noise, as a lab sets them from its IMU's data sheet or
+#: a recorded hover. SIH's armed IMU (``sih.cpp``) has white gyro noise 0.14 / 0.07 / 0.03 rad/s and
+#: accelerometer noise 0.5 / 1.7 / 1.4 m/s^2 (x / y / z); PX4's defaults (0.015 rad/s, 0.35 m/s^2)
+#: are tuned for a real IMU 2-9 x quieter, so EKF2 trusted its IMU prediction over the motion
+#: capture and PX4's position and attitude ran centimetres / degrees off the truth. Set to the
+#: largest values PX4 accepts (``module.yaml``: 0.1 rad/s, 1.0 m/s^2). Measured on yaw135 (real
+#: time under load 12-28, by SIH's truth, from 5 s after the step, alternating with the defaults,
+#: docs/px4_sitl.md "Estimator"): PX4's position 2.0-3.3 cm RMS from the truth with the defaults
+#: (4 runs), 1.6-2.3 cm with these (6 runs); the true end error 3.4-9.3 -> 3.0-6.9 cm.
 EKF2_MOCAP_PARAMS = {
     "EKF2_EV_CTRL": 11,
     "EKF2_HGT_REF": 3,
@@ -70,7 +80,14 @@ EKF2_MOCAP_PARAMS = {
     "EKF2_RNG_CTRL": 0,
     "SYS_HAS_GPS": 0,
     "SYS_HAS_MAG": 0,
+    "EKF2_GYR_NOISE": 0.1,
+    "EKF2_ACC_NOISE": 1.0,
 }
+
+#: added when EKF2_EV_CTRL asks for the vision velocity (bit 2, e.g. 15; the relay then sends it:
+#: :class:`MocapRelay` ``velocity``): EKF2_EVV_NOISE 0.02 m/s (the relayed velocity's 1 cm/s noise
+#: plus HIL_STATE_QUATERNION's 1 cm/s quantisation, with margin; PX4's lower bound is 0.01)
+EKF2_MOCAP_VELOCITY_PARAMS = {"EKF2_EVV_NOISE": 0.02}
 
 
 def ned_from_geodetic(lat_deg: float, lon_deg: float, alt_m: float,
@@ -145,11 +162,15 @@ class MocapNoise:
         Attitude noise, 1-sigma per axis of a small rotation (deg). Default 0.1 deg.
     seed : int
         Seed of the generator (the same seed gives the same noise sequence).
+    vel_std : float
+        Velocity noise, 1-sigma per axis (m/s), of the relayed velocity (:class:`MocapRelay`
+        ``velocity``). Default 1 cm/s: a motion-capture pipeline's filtered derivative.
     """
 
-    def __init__(self, pos_std: float = 5e-4, att_std_deg: float = 0.1, seed: int = 0) -> None:
-        if not (math.isfinite(pos_std) and pos_std >= 0 and math.isfinite(att_std_deg) and att_std_deg >= 0):
+    def __init__(self, pos_std: float = 5e-4, att_std_deg: float = 0.1, seed: int = 0, vel_std: float = 0.01) -> None:
+        if not all(math.isfinite(v) and v >= 0 for v in (pos_std, att_std_deg, vel_std)):
             raise ValueError("mocap noise: expected finite standard deviations >= 0")
+        self.vel_std = float(vel_std)
         self.pos_std = float(pos_std)
         self.att_std = math.radians(att_std_deg)
         self.rng = np.random.default_rng(seed)
@@ -160,6 +181,13 @@ class MocapNoise:
             return p
         n = self.rng.normal(0.0, self.pos_std, 3)
         return p[0] + n[0], p[1] + n[1], p[2] + n[2]
+
+    def velocity(self, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        """``v`` plus the velocity noise (m/s)."""
+        if self.vel_std == 0.0:
+            return v
+        n = self.rng.normal(0.0, self.vel_std, 3)
+        return v[0] + n[0], v[1] + n[1], v[2] + n[2]
 
     def attitude(self, q: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
         """``q`` (w, x, y, z, body to NED) times a small random rotation of the attitude noise."""
@@ -196,6 +224,11 @@ class MocapRelay:
         Where the ground truth of every sample (without the noise) is written as CSV: ``t``
         (PX4's clock, s: :meth:`vehicle_time`), ``x, y, z`` (m, NED from the origin), ``qw, qx, qy, qz``, ``vx, vy, vz``
         (m/s, NED), ``p, q, r`` (rad/s, body).
+    velocity : bool
+        Also send the true velocity (HIL_STATE_QUATERNION's cm/s, NED, plus the noise's
+        ``vel_std``) in ODOMETRY's vx, vy, vz (``child_frame_id`` MAV_FRAME_LOCAL_NED: PX4 takes it
+        as a NED velocity), as a lab's motion-capture bridge forwards the twist; EKF2 fuses it with
+        EKF2_EV_CTRL bit 2. Default False: NaN (position and yaw only).
     """
 
     #: the ground-truth CSV's columns
@@ -210,7 +243,7 @@ class MocapRelay:
     MAV_ESTIMATOR_TYPE_VISION = 3
 
     def __init__(self, url: str, target_system: int, rate: float = 100.0, noise: MocapNoise | None = None,
-                 truth_path=None, speed: float = 1.0) -> None:
+                 truth_path=None, speed: float = 1.0, velocity: bool = False) -> None:
         if not (math.isfinite(rate) and 1.0 <= rate <= 500.0):
             raise ValueError(f"mocap rate {rate!r}: expected 1-500 Hz")
         self.url = url
@@ -224,6 +257,7 @@ class MocapRelay:
         self.t_last: float | None = None
         self.last_ned: tuple[float, float, float] | None = None
         self.truth_path = truth_path
+        self.velocity = bool(velocity)
         self.speed = float(speed)
         self.filter = QuantisedPositionFilter()
         self._clock: tuple[float, float] | None = None
@@ -312,6 +346,10 @@ class MocapRelay:
                     self.origin_sent += 1
                     t_origin = now
                 (x, y, z), q = self.noise.position(p_true), self.noise.attitude(q_true)
+                if self.velocity:
+                    vx, vy, vz = self.noise.velocity((msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01))
+                else:
+                    vx = vy = vz = nan
                 if not all(math.isfinite(v) for v in (x, y, z, *q)):
                     continue
                 if truth is not None:
@@ -320,7 +358,7 @@ class MocapRelay:
                                 f"{msg.vx * 0.01:.2f},{msg.vy * 0.01:.2f},{msg.vz * 0.01:.2f},"
                                 f"{msg.rollspeed:.5f},{msg.pitchspeed:.5f},{msg.yawspeed:.5f}\n")
                 conn.mav.odometry_send(int(t_v * 1e6), self.MAV_FRAME_LOCAL_NED, self.MAV_FRAME_LOCAL_NED,
-                                       x, y, z, list(q), nan, nan, nan, nan, nan, nan, cov_pose, cov_vel,
+                                       x, y, z, list(q), vx, vy, vz, nan, nan, nan, cov_pose, cov_vel,
                                        0, self.MAV_ESTIMATOR_TYPE_VISION, 100)
                 self.sent += 1
                 self.last_ned = (x, y, z)
@@ -339,12 +377,14 @@ class MocapRelay:
         return {"received": self.received, "sent": self.sent,
                 "rate_hz": round((self.sent - 1) / span, 1) if span > 0 and self.sent > 1 else None,
                 "origin_lat_lon_alt": self.origin, "origin_sent": self.origin_sent, "last_ned": self.last_ned,
-                "noise": {"pos_std_m": self.noise.pos_std, "att_std_deg": math.degrees(self.noise.att_std)}}
+                "noise": {"pos_std_m": self.noise.pos_std, "att_std_deg": math.degrees(self.noise.att_std),
+                          "vel_std_m_s": self.noise.vel_std}, "velocity": self.velocity}
 
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m offboard.sitl.mocap --url udpin:0.0.0.0:19411 --system 2 [--rate 100]
-    [--pos-std M] [--att-std DEG] [--seed N] [--stats FILE] [--truth CSV] [--speed K] [--parent-pid PID]``:
+    [--pos-std M] [--att-std DEG] [--vel-std M/S] [--velocity] [--seed N] [--stats FILE] [--truth CSV]
+    [--speed K] [--parent-pid PID]``:
     relay until SIGTERM / SIGINT (or the parent's death); the statistics go to FILE (JSON) at
     the end, the ground truth to CSV as it comes."""
     p = argparse.ArgumentParser(prog="python -m offboard.sitl.mocap", description=__doc__.splitlines()[0])
@@ -353,6 +393,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate", type=float, default=100.0)
     p.add_argument("--pos-std", type=float, default=5e-4)
     p.add_argument("--att-std", type=float, default=0.1)
+    p.add_argument("--vel-std", type=float, default=0.01)
+    p.add_argument("--velocity", action="store_true")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--stats", default=None)
     p.add_argument("--truth", default=None)
@@ -360,7 +402,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--parent-pid", type=int, default=None)
     a = p.parse_args(argv)
     try:
-        relay = MocapRelay(a.url, a.system, a.rate, MocapNoise(a.pos_std, a.att_std, a.seed), a.truth, a.speed)
+        relay = MocapRelay(a.url, a.system, a.rate, MocapNoise(a.pos_std, a.att_std, a.seed, a.vel_std), a.truth,
+                           a.speed, velocity=a.velocity)
     except ValueError as exc:
         print(f"mocap: {exc}", file=sys.stderr)
         return 2

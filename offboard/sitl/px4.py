@@ -487,11 +487,21 @@ class PX4SITL:
         self.keep_ulog = bool(keep_ulog)
         if not keep_ulog:
             self.params.setdefault("SDLOG_BACKEND", 0)
+        #: the relay also sends the velocity: when EKF2_EV_CTRL (e.g. ``--px4-param EKF2_EV_CTRL=15``)
+        #: asks EKF2 to fuse the vision velocity (bit 2)
+        self.mocap_velocity = False
         if estimator == "mocap":
-            from offboard.sitl.mocap import EKF2_MOCAP_PARAMS
+            from offboard.sitl.mocap import EKF2_MOCAP_PARAMS, EKF2_MOCAP_VELOCITY_PARAMS
 
             for name, value in EKF2_MOCAP_PARAMS.items():
                 self.params.setdefault(name, value)
+            try:
+                self.mocap_velocity = bool(int(self.params["EKF2_EV_CTRL"]) & 4)
+            except (TypeError, ValueError, OverflowError):
+                self.mocap_velocity = False
+            if self.mocap_velocity:
+                for name, value in EKF2_MOCAP_VELOCITY_PARAMS.items():
+                    self.params.setdefault(name, value)
         self.mocap_proc: subprocess.Popen | None = None
         self.mocap_stats: dict | None = None
         self.api_port = API_PORT_BASE + self.instance if self.instance <= 9 else 14549
@@ -592,6 +602,8 @@ class PX4SITL:
                 "--system", str(self.target_system), "--stats", str(self.workdir / "mocap.json"),
                 "--truth", str(self.workdir / "truth.csv"), "--speed", f"{self.speed:g}",
                 "--parent-pid", str(os.getpid())]
+        if self.mocap_velocity:
+            argv.append("--velocity")
         err = open(self.workdir / "mocap.err", "wb")
         try:
             self.mocap_proc = subprocess.Popen(argv, cwd=str(Path(__file__).resolve().parents[2]),

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["read_truth", "align_offset", "clock_offset", "truth_summary"]
+__all__ = ["read_truth", "align_offset", "clock_offset", "truth_summary", "true_errors"]
 
 _CLOCK_RE = re.compile(r"CLOCK flight time 0 = vehicle time ([-+0-9.eE]+) s")
 
@@ -121,3 +121,46 @@ def truth_summary(run_dir) -> dict:
             out["end_error_true_m"] = round(float(np.linalg.norm(q[last] - pd, axis=1).mean()), 4)
             out["end_error_estimated_m"] = round(float(np.linalg.norm(p_log[last] - pd, axis=1).mean()), 4)
     return out
+
+
+def true_errors(run_dir) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The experiment's error to the target, by SIH's truth and by PX4's estimate, sample by sample.
+
+    Returns ``(t, err_true, err_est)``: ``t`` the experiment time (s, 0 at its first row of
+    ``timeseries.csv``), ``err_true = |p_truth(t) - p_d(t)|`` with the truth interpolated on the
+    vehicle clock (the CLOCK event, else :func:`align_offset`), ``err_est = |p - p_d|`` (m, PX4's
+    estimate as the client flew it). Three empty arrays without ``truth.csv``, without experiment
+    rows or with unreadable files (rows that do not parse are skipped).
+    """
+    empty = (np.zeros(0), np.zeros(0), np.zeros(0))
+    run_dir = Path(run_dir)
+    tp, lp = run_dir / "truth.csv", run_dir / "timeseries.csv"
+    try:
+        tr = read_truth(tp)
+        with open(lp, newline="", encoding="utf-8", errors="replace") as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, ValueError, csv.Error):
+        return empty
+    if not tr or any(k not in tr for k in "txyz") or len(tr["t"]) < 2:
+        return empty
+    keys = ("t", "x", "y", "z", "x_d", "y_d", "z_d")
+    data = []
+    for r in rows:
+        if r.get("phase") != "EXPERIMENT":
+            continue
+        try:
+            v = [float(r[k]) for k in keys]
+        except (KeyError, TypeError, ValueError):
+            continue
+        if all(math.isfinite(x) for x in v):
+            data.append(v)
+    if len(data) < 2:
+        return empty
+    a = np.array(data)
+    t_log, p_log, p_d = a[:, 0], a[:, 1:4], a[:, 4:7]
+    p_truth = np.column_stack([tr[k] for k in "xyz"])
+    d = clock_offset(run_dir / "events.log")
+    if d is None:
+        d, _ = align_offset(t_log, p_log, tr["t"], p_truth)
+    q = np.column_stack([np.interp(t_log + d, tr["t"], p_truth[:, i]) for i in range(3)])
+    return (t_log - t_log[0], np.linalg.norm(q - p_d, axis=1), np.linalg.norm(p_log - p_d, axis=1))
