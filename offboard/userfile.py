@@ -58,9 +58,9 @@ import stat
 import tomllib
 from typing import Any, Callable, Mapping, Sequence
 
-__all__ = ["UserFileError", "KeyedFileError", "LIMITS", "MAX_TOML_DEPTH", "read_bytes", "read_text", "read_toml",
-           "load_toml", "parse_toml", "toml_depth", "describe_limit", "decode_utf8", "existing", "file_kind",
-           "TomlWriteError", "dump_toml", "toml_value", "toml_key"]
+__all__ = ["UserFileError", "KeyedFileError", "KeyedReader", "LIMITS", "MAX_TOML_DEPTH", "read_bytes", "read_text",
+           "read_toml", "load_toml", "parse_toml", "toml_depth", "describe_limit", "decode_utf8", "existing",
+           "file_kind", "TomlWriteError", "dump_toml", "toml_value", "toml_key"]
 
 MiB = 1 << 20
 
@@ -107,6 +107,44 @@ class KeyedFileError(ValueError):
     def __init__(self, file: str | os.PathLike, key: str, reason: str):
         self.file, self.key, self.reason = str(file), key, reason
         super().__init__(f"{self.file}: {key}: {reason}")
+
+
+class KeyedReader:
+    """Typed access to a parsed TOML document, every error a :class:`KeyedFileError` naming the
+    file and the key: the base of the tuning and airframe validators (``_Reader`` in
+    :mod:`offboard.tuning.config` and :mod:`offboard.vehicles.airframe`).
+
+    Subclasses set :attr:`error` (their error class) and :attr:`missing_table` (the reason for
+    a required table that is absent).
+    """
+
+    error: Callable[[str, str, str], KeyedFileError] = KeyedFileError
+    missing_table = "missing table"
+
+    def __init__(self, src: str):
+        self.src = src
+
+    def err(self, key: str, reason: str) -> KeyedFileError:
+        """The error for ``key`` (dotted) and ``reason``."""
+        return self.error(self.src, key, reason)
+
+    def unknown(self, table: Mapping[str, Any], allowed: set[str], prefix: str) -> None:
+        """Refuse the first key of ``table`` not in ``allowed``: ``"PREFIXKEY: unknown key (allowed: ...)"``."""
+        for k in table:
+            if k not in allowed:
+                raise self.err(f"{prefix}{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+    def table(self, data: Mapping[str, Any], name: str, key: str | None = None, required: bool = True) -> dict:
+        """``data[name]``, which must be a table; ``{}`` when absent and not ``required``."""
+        key = name if key is None else key
+        if name not in data:
+            if required:
+                raise self.err(key, self.missing_table)
+            return {}
+        v = data[name]
+        if not isinstance(v, dict):
+            raise self.err(key, f"must be a table, got {type(v).__name__}")
+        return v
 
 
 def describe_limit(n: int) -> str:

@@ -17,6 +17,12 @@ file, an airframe that cannot be loaded, a bad link URL.
 :meth:`FlightConfig.to_toml` writes the file as flown (every key resolved, overrides and gains
 file applied), which :func:`load_flight` reads back to the same configuration.
 
+What this module shares with the other user files (issue 17: one of each): the file is read by
+:func:`offboard.userfile.load_toml` and written by :func:`offboard.userfile.dump_toml`, its
+error is a :class:`offboard.userfile.KeyedFileError`, the URL grammar is
+:func:`offboard.linkurl.parse_url` and a gains file is checked by
+:func:`offboard.gainsfile.check_gains` (the rules of ``offboard tune``'s reader).
+
 Units are SI; angles are rad inside, degrees only in keys ending ``_deg`` (DESIGN.md).
 """
 

@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from offboard.tuning.weights import flat_weight, makeweight
-from offboard.userfile import KeyedFileError, load_toml
+from offboard.userfile import KeyedFileError, KeyedReader, load_toml
 
 __all__ = ["AXES", "TuningError", "AxisSpec", "TuningConfig", "load_tuning", "tuning_from_dict",
            "weight_from_spec"]
@@ -162,27 +162,11 @@ def weight_from_spec(spec: dict):
     return makeweight(spec["dc"], spec["freq"], spec["mag"], spec["hf"])
 
 
-class _Reader:
-    def __init__(self, src: str):
-        self.src = src
+class _Reader(KeyedReader):
+    """Typed access to a parsed tuning file (:class:`offboard.userfile.KeyedReader`)."""
 
-    def err(self, key: str, reason: str) -> TuningError:
-        return TuningError(self.src, key, reason)
-
-    def unknown(self, tbl: dict, allowed: set, prefix: str) -> None:
-        for k in tbl:
-            if k not in allowed:
-                raise self.err(f"{prefix}{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
-
-    def table(self, data: dict, name: str, key: str, required: bool = True) -> dict:
-        if name not in data:
-            if required:
-                raise self.err(key, "missing table")
-            return {}
-        v = data[name]
-        if not isinstance(v, dict):
-            raise self.err(key, f"must be a table, got {type(v).__name__}")
-        return v
+    error = TuningError
+    missing_table = "missing table"
 
     def number(self, value: Any, key: str, lo: float | None = None, lo_open: bool = True,
                hi: float | None = None) -> float:

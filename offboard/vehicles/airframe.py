@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from offboard.control.lti import StateSpace
-from offboard.userfile import KeyedFileError, load_toml
+from offboard.userfile import KeyedFileError, KeyedReader, load_toml
 
 
 class LinearPlant(StateSpace):
@@ -536,30 +536,16 @@ _SECTIONS = {
 }
 
 
-class _Reader:
-    """Typed access to a parsed airframe table, naming the file and the key on every error."""
+class _Reader(KeyedReader):
+    """Typed access to a parsed airframe table, naming the file and the key on every error
+    (:class:`offboard.userfile.KeyedReader`: ``err``, ``unknown``, ``table``)."""
+
+    error = AirframeError
+    missing_table = "missing key (a table)"
 
     def __init__(self, src: str, base_dir: Path | None):
-        self.src, self.base_dir = src, base_dir
-
-    def err(self, key: str, reason: str) -> AirframeError:
-        return AirframeError(self.src, key, reason)
-
-    def table(self, data: dict, name: str, required: bool = True, key: str | None = None) -> dict:
-        key = name if key is None else key
-        if name not in data:
-            if required:
-                raise self.err(key, "missing key (a table)")
-            return {}
-        value = data[name]
-        if not isinstance(value, dict):
-            raise self.err(key, f"must be a table, got {type(value).__name__}")
-        return value
-
-    def unknown(self, table: dict, allowed: set[str], prefix: str) -> None:
-        for k in table:
-            if k not in allowed:
-                raise self.err(f"{prefix}{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+        super().__init__(src)
+        self.base_dir = base_dir
 
     def number(self, table: dict, key: str, path: str, default: float | None = None) -> float:
         if key not in table:
