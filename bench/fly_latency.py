@@ -256,6 +256,152 @@ def _fly_once(variant: str, rate: float, duration: float) -> dict:
     return out
 
 
+def _thread_ticks() -> dict:
+    """CPU time (s) of each thread of this process, ``{tid: (user, system)}`` (/proc, Linux)."""
+    out = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                s = f.read()
+        except OSError:
+            continue
+        fields = s[s.rindex(")") + 2:].split()
+        out[tid] = (int(fields[11]) / tick, int(fields[12]) / tick)
+    return out
+
+
+def _vm_kb(key: str) -> float:
+    """A ``/proc/self/status`` figure (VmRSS, VmHWM), kB; NaN elsewhere."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return float(line.split()[1])
+    except OSError:
+        pass
+    return math.nan
+
+
+def stages(rate: float = 250.0, duration: float = 8.0, lockstep: bool = True) -> dict:
+    """Where the client's CPU goes in one step: the real runner, pymavlink transport and mock.
+
+    One flight of :func:`flight_dict` (whole law), in lockstep by default (deterministic: one
+    datagram per step, no wake-up without a state). Counted during the experiment phase with
+    ``time.thread_time`` (the main thread's CPU clock, user + system):
+
+    - ``wakeup_us``: per reader wake-up (``PymavlinkLink._readable``: recvfrom until EAGAIN,
+      decode, one control step, the setpoint's ``sendto``, the log row);
+    - ``send_us``: per setpoint, ``PymavlinkLink._write`` (the ``sendto`` syscall);
+    - ``step_us``: per control step, ``FlightRunner._on_state`` without the reading
+      (law, envelope, plan, send, log row);
+    - ``rest_us``: per step, the main thread's CPU outside the wake-ups (the event loop,
+      timers, the heartbeat, the watchdog, the flight sequence's task);
+    - ``process_us``: per step, the whole process's CPU (all threads);
+    - ``threads``: CPU seconds of each thread over the phase; ``gc_s``: time in the collector;
+    - ``rss_mb``: the process's resident set at the end and its peak (VmHWM; this process is
+      the bench, i.e. the client and the bench's own imports, numpy among them).
+
+    Each counter costs a ``thread_time`` call (~0.3-1 us), so these totals are slightly above a
+    bare run's; :func:`_fly_once` gives the bare figures.
+    """
+    import gc
+
+    from offboard.commands.fly import MockFCU, free_udp_port
+    from offboard.flight.runner import FlightRunner, Phase, run_event_loop
+    from offboard.flight.transport import make_transport
+
+    d = flight_dict(rate, duration)
+    d["mock"] = {"lockstep": True} if lockstep else {}
+    from offboard.flight.config import flight_from_dict
+
+    cfg = flight_from_dict(d)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-stages-"))
+    port = free_udp_port()
+    mock = MockFCU(cfg, port, tmp)
+    tt = time.thread_time
+    acc = {"wakeup": 0.0, "wakeups": 0, "send": 0.0, "sends": 0, "step": 0.0, "gc": 0.0}
+    on = [False]
+    marks: dict = {}
+    gc_t0 = [0.0]
+
+    def gc_cb(phase, info):
+        if not on[0]:
+            return
+        if phase == "start":
+            gc_t0[0] = time.perf_counter()
+        else:
+            acc["gc"] += time.perf_counter() - gc_t0[0]
+
+    class Runner(FlightRunner):
+        def _set_phase(self, phase, message=""):
+            if phase in (Phase.EXPERIMENT, Phase.LAND) and phase not in marks:
+                marks[phase] = (time.process_time(), tt(), time.perf_counter(), self._steps, dict(acc),
+                                _thread_ticks())
+                on[0] = phase is Phase.EXPERIMENT
+            super()._set_phase(phase, message)
+
+        def _on_state(self, s):
+            t = tt()
+            super()._on_state(s)
+            acc["step"] += tt() - t
+
+    gc.callbacks.append(gc_cb)
+    mock.start()
+    try:
+        tr = make_transport("pymavlink", f"udpin://127.0.0.1:{port}")
+        readable, write = tr._readable, tr._write
+
+        def counted_readable():
+            t = tt()
+            readable()
+            acc["wakeup"] += tt() - t
+            acc["wakeups"] += 1
+
+        def counted_write(buf):
+            t = tt()
+            write(buf)
+            acc["send"] += tt() - t
+            acc["sends"] += 1
+
+        tr._readable, tr._write = counted_readable, counted_write
+        runner = Runner(cfg, tr, tmp / "logs", mock=True, status_file=None, handle_signals=False)
+        res = run_event_loop(runner.run())
+    finally:
+        mock.stop()
+        gc.callbacks.remove(gc_cb)
+        rss, hwm = _vm_kb("VmRSS"), _vm_kb("VmHWM")
+        shutil.rmtree(tmp, ignore_errors=True)
+    out = {"rate_hz": rate, "lockstep": lockstep, "status": res.status, "loadavg_1min": os.getloadavg()[0],
+           "rss_mb": rss / 1024.0, "peak_rss_mb": hwm / 1024.0}
+    if Phase.EXPERIMENT not in marks or Phase.LAND not in marks:
+        return out
+    (c0, m0, w0, s0, a0, th0), (c1, m1, w1, s1, a1, th1) = marks[Phase.EXPERIMENT], marks[Phase.LAND]
+    n = max(1, s1 - s0)
+    wk = max(1, a1["wakeups"] - a0["wakeups"])
+    snd = max(1, a1["sends"] - a0["sends"])
+    wake = a1["wakeup"] - a0["wakeup"]
+    out.update({
+        "steps": s1 - s0,
+        "wall_s": w1 - w0,
+        "wakeups_per_step": wk / n,
+        "process_us": (c1 - c0) / n * 1e6,
+        "main_thread_us": (m1 - m0) / n * 1e6,
+        "wakeup_us": wake / wk * 1e6,
+        "step_us": (a1["step"] - a0["step"]) / n * 1e6,
+        "send_us": (a1["send"] - a0["send"]) / snd * 1e6,
+        "rest_us": ((m1 - m0) - wake) / n * 1e6,
+        "gc_s": a1["gc"] - a0["gc"],
+        "cpu_share": (c1 - c0) / (w1 - w0) if not lockstep else None,
+        "threads": {tid: round(sum(th1[tid]) - sum(th0.get(tid, (0.0, 0.0))), 3) for tid in th1},
+    })
+    return out
+
+
 def _stats(x) -> dict:
     x = np.asarray(x, dtype=float)
     x = x[np.isfinite(x)]
@@ -265,7 +411,7 @@ def _stats(x) -> dict:
             "p99": float(np.percentile(x, 99)), "max": float(x.max()), "mean": float(x.mean())}
 
 
-def run(rates=(250, 1000), variants=VARIANTS, repeats: int = 3) -> dict:
+def run(rates=(250, 1000), variants=VARIANTS, repeats: int = 3, with_stages: bool = True) -> dict:
     """Fly every (transport, rate) ``repeats`` times, the transports alternating (one round:
     each variant once), so that each round's runs share the machine's state; see the module
     docstring. JSON-serializable dict.
@@ -273,7 +419,9 @@ def run(rates=(250, 1000), variants=VARIANTS, repeats: int = 3) -> dict:
     ``runs[KEY]`` is the list of the repeats; ``rounds`` gives per round, at 250 Hz, the CPU
     share of the pymavlink client and its external p99 over the MAVSDK asyncio loop's
     (``mavsdk-loop``) of the same round: issue 16's targets are at most 3 % of a core and at
-    most 0.25x (``TARGET_CPU_16``, ``TARGET_P99_RATIO``). Each run records the load average.
+    most 0.25x (``TARGET_CPU_16``, ``TARGET_P99_RATIO``). Each run records the load average. ``stages``
+    (``with_stages``): where the CPU of a 250 Hz step goes, in one lockstep and one real-time
+    flight (:func:`stages`).
     """
     result: dict = {"description": DESCRIPTION, "target_p99_ms_at_250hz": TARGET_P99_MS,
                     "target_cpu_share_at_250hz": TARGET_CPU, "issue16_target_cpu_share": TARGET_CPU_16,
@@ -305,6 +453,9 @@ def run(rates=(250, 1000), variants=VARIANTS, repeats: int = 3) -> dict:
                              "p99_ratio_median": float(np.median(ratios)),
                              "p99_ratio_range": [min(ratios), max(ratios)],
                              "meets": bool(np.median(cpus) <= TARGET_CPU_16 and np.median(ratios) <= TARGET_P99_RATIO)}
+    if with_stages:
+        result["stages"] = {"lockstep": stages(250.0, DURATION[250], lockstep=True),
+                            "realtime": stages(250.0, DURATION[250], lockstep=False)}
     pm = [r for r in result["runs"].get("pymavlink@250Hz", []) if r["internal_ms"].get("n")]
     if pm:
         p99 = float(np.median([r["internal_ms"]["p99"] for r in pm]))
