@@ -67,6 +67,11 @@ def _module_fixture_group(item: pytest.Item) -> str | None:
     return None
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Register ``xdist_group`` also when pytest-xdist is not loaded (``-p no:xdist``, the px4 tier)."""
+    config.addinivalue_line("markers", "xdist_group(name): run these tests on one pytest-xdist worker")
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Mark :data:`SERIAL` tests ``serial`` and group module-fixture tests by module (module docstring)."""
     for item in items:

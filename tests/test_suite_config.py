@@ -82,3 +82,18 @@ def test_serial_marks_exactly_the_listed_tests():
                    for i in ids), key
     p = _run(["--collect-only", "-m", "not serial", "tests/test_allocation.py"], REPO)
     assert "test_allocate_is_fast" not in p.stdout and "test_saturated_allocation_stays_in_limits" in p.stdout
+
+
+def test_without_xdist_the_group_mark_is_known(tmp_path):
+    """``-p no:xdist`` (the px4 tier's serial run): the module group is still a registered mark,
+    so no PytestUnknownMarkWarning (an error here) and every test runs in the one process."""
+    suite = tmp_path / "suite"
+    suite.mkdir()
+    shutil.copy(REPO / "tests" / "conftest.py", suite / "conftest.py")
+    (suite / "test_grouped.py").write_text(_GROUPED, encoding="utf-8")
+    out = tmp_path / "out"
+    out.mkdir()
+    p = _run(["-p", "no:xdist", "-W", "error::pytest.PytestUnknownMarkWarning", "-o", "addopts=", "."], suite,
+             {"SUITE_CONFIG_OUT": str(out)})
+    assert p.returncode == 0 and "8 passed" in p.stdout, p.stdout[-2000:] + p.stderr[-2000:]
+    assert (out / "built").read_text().split() == ["-"]
