@@ -22,8 +22,23 @@ demo: $(STAMP)
 	$(BIN)/offboard fly flights/yaw135.toml --mock
 	$(BIN)/offboard fly flights/yaw135.toml --mock --law geodesic
 
+# `make test TEST_WORKERS=3`: the suite on 3 pytest-xdist workers (most tests wait on flights that
+# run in real time), then the tests marked `serial` (they bound wall or CPU time: tests/conftest.py)
+# alone; both passes run, and make fails if either failed (none selected, pytest's 5, is no failure).
+# TEST_WORKERS=0 (the default until two quiet full runs pass in parallel: issue 16) and PX4_SITL_DIR
+# set (the px4 tier: one PX4 instance at a time) run everything in one process, as before.
+TEST_WORKERS ?= 0
+ifneq ($(strip $(PX4_SITL_DIR)),)
+override TEST_WORKERS := 0
+endif
 test: $(STAMP)
+ifeq ($(strip $(TEST_WORKERS)),0)
 	$(BIN)/python -m pytest -q
+else
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m "not serial"; a=$$?; \
+	$(BIN)/python -m pytest -q -m serial; b=$$?; [ $$b -eq 5 ] && b=0; \
+	[ $$a -eq 0 ] && [ $$b -eq 0 ]
+endif
 
 # ruff (pycodestyle, pyflakes, import sorting; line length 120) over the tree and mypy over the
 # control law, the vehicles and the flight plan ([tool.ruff] / [tool.mypy] in pyproject.toml).

@@ -97,3 +97,43 @@ def test_without_xdist_the_group_mark_is_known(tmp_path):
              {"SUITE_CONFIG_OUT": str(out)})
     assert p.returncode == 0 and "8 passed" in p.stdout, p.stdout[-2000:] + p.stderr[-2000:]
     assert (out / "built").read_text().split() == ["-"]
+
+
+_FAKE_PYTHON = """#!/bin/sh
+echo "$*" >> "$FAKE_LOG"
+case "$*" in *" -n "*) exit "$FAKE_PAR_RC" ;; esac
+exit "$FAKE_SER_RC"
+"""
+
+
+def _make_test(tmp_path: Path, *args: str, par: int = 0, ser: int = 0) -> tuple[int, list[str]]:
+    """``make test ARGS`` with ``BIN`` a stand-in whose ``python`` logs its arguments and exits
+    with ``par`` (the parallel pass) or ``ser`` (any other run); returns (status, the runs)."""
+    fake = tmp_path / "bin"
+    fake.mkdir(exist_ok=True)
+    (fake / "python").write_text(_FAKE_PYTHON, encoding="utf-8")
+    (fake / "python").chmod(0o755)
+    stamp = tmp_path / "stamp"
+    stamp.touch()  # newer than pyproject.toml: no install
+    log = tmp_path / "runs.log"
+    log.unlink(missing_ok=True)
+    env = {k: v for k, v in os.environ.items() if k not in ("PX4_SITL_DIR", "TEST_WORKERS", "MAKEFLAGS")}
+    p = subprocess.run(["make", "-s", "test", f"BIN={fake}", f"STAMP={stamp}", *args], cwd=REPO, capture_output=True,
+                       text=True, timeout=60, env={**env, "FAKE_LOG": str(log), "FAKE_PAR_RC": str(par),
+                                                   "FAKE_SER_RC": str(ser)})
+    return p.returncode, log.read_text().splitlines() if log.exists() else []
+
+
+def test_make_test_runs_both_passes_and_fails_on_either(tmp_path):
+    """``make test TEST_WORKERS=3``: the parallel pass without the serial tests, then the serial
+    ones; both always run; make fails when either pass failed, where "no test selected" (pytest's
+    5) is no failure of the serial pass. The default and the px4 tier: one plain run."""
+    par = "-m pytest -q -n 3 --dist loadgroup -m not serial"
+    ser = "-m pytest -q -m serial"
+    for p_rc, s_rc, fails in ((0, 0, False), (1, 0, True), (0, 1, True), (0, 5, False), (5, 0, True),
+                              (2, 1, True)):
+        rc, runs = _make_test(tmp_path, "TEST_WORKERS=3", par=p_rc, ser=s_rc)
+        assert ((rc != 0), runs) == (fails, [par, ser]), (p_rc, s_rc, rc, runs)
+    rc, runs = _make_test(tmp_path, ser=1)
+    assert rc != 0 and runs == ["-m pytest -q"]
+    assert _make_test(tmp_path, "TEST_WORKERS=3", "PX4_SITL_DIR=/nowhere") == (0, ["-m pytest -q"])
