@@ -56,6 +56,8 @@ import os
 import re
 import stat
 import tomllib
+from collections.abc import Mapping as _AbcMapping
+from functools import lru_cache
 from typing import Any, Callable, Mapping, Sequence
 
 __all__ = ["UserFileError", "KeyedFileError", "KeyedReader", "LIMITS", "MAX_TOML_DEPTH", "read_bytes", "read_text",
@@ -378,11 +380,15 @@ def _toml_string(s: str) -> str:
     """A TOML basic string: JSON's escapes (``\\"``, ``\\\\``, ``\\n``, ``\\uXXXX`` for
     the other control characters), which TOML 1.0 shares, and DEL (U+007F), which TOML forbids
     unescaped in a basic string and JSON leaves as it is."""
-    if any(0xD800 <= ord(c) <= 0xDFFF for c in s):
-        raise TomlWriteError(f"not valid Unicode (a lone surrogate) in {s!r}")
+    if not s.isascii():
+        try:
+            s.encode("utf-8")
+        except UnicodeEncodeError:
+            raise TomlWriteError(f"not valid Unicode (a lone surrogate) in {s!r}") from None
     return json.dumps(s, ensure_ascii=False).replace("\x7f", "\\u007f")
 
 
+@lru_cache(maxsize=4096)
 def toml_key(k: str) -> str:
     """A TOML key: bare when it is ``A-Za-z0-9_-`` only, else a quoted basic string."""
     if not isinstance(k, str):
@@ -400,13 +406,11 @@ def toml_value(v: Any, finite: bool = False) -> str:
     TomlWriteError
         ``None``, a table inside an array, any other type; a non-finite float when ``finite``.
     """
-    if hasattr(v, "tolist") and not isinstance(v, (str, bytes)):  # numpy array or scalar
-        v = v.tolist()
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int):
         return str(int(v))
-    if isinstance(v, float):
+    if isinstance(v, float):  # also numpy's float64, a float subclass (its repr is "np.float64(...)")
         f = float(v)
         if math.isnan(f) or math.isinf(f):
             if finite:
@@ -416,22 +420,31 @@ def toml_value(v: Any, finite: bool = False) -> str:
     if isinstance(v, str):
         return _toml_string(v)
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(toml_value(x, finite) for x in v) + "]"
+        return "[" + ", ".join([toml_value(x, finite) for x in v]) + "]"
+    if hasattr(v, "tolist") and not isinstance(v, bytes):  # a numpy array or scalar: its Python value
+        return toml_value(v.tolist(), finite)
     raise TomlWriteError(f"cannot write {type(v).__name__} to TOML")
 
 
 def _comment_lines(text: str) -> list[str]:
     """``# text`` lines (``#`` for an empty one); a line break in ``text`` starts a new comment
     line and other control characters are shown escaped (TOML allows none but tab in a comment)."""
+    text = str(text)
+    if text.isprintable():  # no line break, no control character: the common case
+        return [f"# {text}" if text else "#"]
     out = []
-    for line in str(text).splitlines() or [""]:
+    for line in text.splitlines() or [""]:
         line = "".join(c if c == "\t" or not (ord(c) < 32 or ord(c) == 127) else f"\\x{ord(c):02x}" for c in line)
         out.append(f"# {line}" if line else "#")
     return out
 
 
+def _is_table(v: Any) -> bool:
+    return isinstance(v, dict) or isinstance(v, _AbcMapping)  # dict first: an ABC check is slow
+
+
 def _is_table_array(v: Any) -> bool:
-    return isinstance(v, (list, tuple)) and bool(v) and all(isinstance(x, Mapping) for x in v)
+    return isinstance(v, (list, tuple)) and bool(v) and all(_is_table(x) for x in v)
 
 
 def dump_toml(data: Mapping[str, Any], *, header: Sequence[str] = (),
@@ -479,7 +492,7 @@ def dump_toml(data: Mapping[str, Any], *, header: Sequence[str] = (),
             out.extend(_comment_lines(c))
         subtables, arrays = [], []
         for k, v in table.items():
-            if isinstance(v, Mapping):
+            if _is_table(v):
                 subtables.append((k, v))
             elif _is_table_array(v):
                 arrays.append((k, v))
