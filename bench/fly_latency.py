@@ -402,6 +402,69 @@ def stages(rate: float = 250.0, duration: float = 8.0, lockstep: bool = True) ->
     return out
 
 
+def calls_per_step(rate: float = 250.0, duration: float = 4.0) -> dict:
+    """Python-level calls per control step of the lockstep flight of :func:`stages`, by module.
+
+    Counted with ``cProfile`` during the experiment phase (its timings are not used): a
+    deterministic measure of the work on the hot path that does not depend on the machine's
+    load (the CPU times of :func:`stages` move by 2x between runs on the shared VM). ``by_file``
+    groups the calls by the file of the function (``builtins`` for C functions: syscalls,
+    ``struct``, the CRC); ``total`` is their sum per step; ``socket_calls`` the socket methods
+    (recvfrom, sendto) per step.
+    """
+    import cProfile
+    import pstats
+
+    from offboard.commands.fly import MockFCU, free_udp_port
+    from offboard.flight.config import flight_from_dict
+    from offboard.flight.runner import FlightRunner, Phase, run_event_loop
+    from offboard.flight.transport import make_transport
+
+    d = flight_dict(rate, duration)
+    d["mock"] = {"lockstep": True}
+    cfg = flight_from_dict(d)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-calls-"))
+    port = free_udp_port()
+    mock = MockFCU(cfg, port, tmp)
+    prof = cProfile.Profile()
+    marks: dict = {}
+
+    class Runner(FlightRunner):
+        def _set_phase(self, phase, message=""):
+            if phase in (Phase.EXPERIMENT, Phase.LAND) and phase not in marks:
+                marks[phase] = self._steps
+                if phase is Phase.EXPERIMENT:
+                    prof.enable()
+                else:
+                    prof.disable()
+            super()._set_phase(phase, message)
+
+    mock.start()
+    try:
+        tr = make_transport("pymavlink", f"udpin://127.0.0.1:{port}")
+        runner = Runner(cfg, tr, tmp / "logs", mock=True, status_file=None, handle_signals=False)
+        res = run_event_loop(runner.run())
+    finally:
+        prof.disable()
+        mock.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
+    out: dict = {"status": res.status, "rate_hz": rate}
+    if Phase.EXPERIMENT not in marks or Phase.LAND not in marks:
+        return out
+    n = max(1, marks[Phase.LAND] - marks[Phase.EXPERIMENT])
+    by: dict = {}
+    syscalls: dict = {}
+    for (file, _line, name), (_cc, nc, _tt, _ct, _callers) in pstats.Stats(prof).stats.items():
+        key = "builtins" if file == "~" else os.path.relpath(file, Path(__file__).resolve().parent.parent)
+        by[key] = by.get(key, 0) + nc
+        for sc in ("recvfrom", "sendto", "recv", "send"):
+            if name == f"<method '{sc}' of '_socket.socket' objects>":
+                syscalls[sc] = syscalls.get(sc, 0) + nc / max(1, marks[Phase.LAND] - marks[Phase.EXPERIMENT])
+    out.update({"steps": n, "total": sum(by.values()) / n, "socket_calls": syscalls,
+                "by_file": {k: v / n for k, v in sorted(by.items(), key=lambda kv: -kv[1])}})
+    return out
+
+
 def _stats(x) -> dict:
     x = np.asarray(x, dtype=float)
     x = x[np.isfinite(x)]
@@ -455,7 +518,8 @@ def run(rates=(250, 1000), variants=VARIANTS, repeats: int = 3, with_stages: boo
                              "meets": bool(np.median(cpus) <= TARGET_CPU_16 and np.median(ratios) <= TARGET_P99_RATIO)}
     if with_stages:
         result["stages"] = {"lockstep": stages(250.0, DURATION[250], lockstep=True),
-                            "realtime": stages(250.0, DURATION[250], lockstep=False)}
+                            "realtime": stages(250.0, DURATION[250], lockstep=False),
+                            "calls_per_step": calls_per_step(250.0, 4.0)}
     pm = [r for r in result["runs"].get("pymavlink@250Hz", []) if r["internal_ms"].get("n")]
     if pm:
         p99 = float(np.median([r["internal_ms"]["p99"] for r in pm]))

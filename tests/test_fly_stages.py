@@ -40,3 +40,30 @@ def test_stages_nest_and_sum(lockstep):
     assert r["rest_us"] >= -1.0, r
     assert r["peak_rss_mb"] >= r["rss_mb"] > 0.0, r
     assert r["cpu_share"] is None  # lockstep: no real time to share
+
+
+#: Python-level calls per lockstep step (bench.fly_latency.calls_per_step): 115.5 measured
+#: 2026-12-21 (69 of them C functions: the syscalls, struct, CRC, math); the bound lets the hot
+#: path grow by ~12 % (the watchdog's wall-clock ticks vary the count by ~1 call per step)
+#: before this test asks for a look
+CALL_BUDGET = 130.0
+
+
+@pytest.fixture(scope="module")
+def calls():
+    return fly_latency.calls_per_step(250.0, 2.0)
+
+
+def test_calls_per_step_on_the_hot_path(calls):
+    """A lockstep step (one datagram of three frames in, one setpoint out): two recvfrom (the
+    datagram, then EAGAIN), one sendto, one reader wake-up and one control step in the link and
+    the runner, and at most ``CALL_BUDGET`` Python-level calls in all: a load-independent
+    measure of the work per step (CPU times move 2x between runs on this shared VM)."""
+    r = calls
+    assert r["status"] == "completed", r
+    assert abs(r["steps"] - 500) <= 2, r
+    assert r["socket_calls"]["recvfrom"] == pytest.approx(2.0, abs=0.1), r
+    assert r["socket_calls"]["sendto"] == pytest.approx(1.0, abs=0.05), r
+    assert 0.0 < r["total"] <= CALL_BUDGET, r
+    assert r["by_file"]["offboard/flight/transport/pymavlink_link.py"] <= 10.0, r
+    assert r["by_file"]["offboard/flight/controller.py"] <= 12.0, r
