@@ -224,3 +224,25 @@ def test_free_ports_are_drawn_not_asked_of_the_kernel():
     assert any(p < lo_kernel for p in ports), (lo_kernel, sorted(ports)[:5])
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", ports[-1]))  # free right now
+
+
+def test_params_push_reads_a_gains_file_without_the_tuning_stack(tmp_path):
+    """``offboard params push GAINS.toml`` checks the file by the one gains validator
+    (:mod:`offboard.gainsfile`), not by importing :mod:`offboard.tuning` (scipy, the synthesis)."""
+    import subprocess
+    import sys
+
+    p = tmp_path / "g.toml"
+    gains = {"Kp": 0.1, "Ki": 0.1, "Kd": 0.0, "N": 100.0, "K_bar": 10.0, "K_r": 10.0}
+    doc: dict = {a: dict(gains) for a in ("roll", "pitch", "yaw")}
+    doc["px4"] = {"MC_ROLLRATE_P": 0.1, "IMU_DGYRO_CUTOFF": 15.9}
+    p.write_text(dump_toml(doc))
+    code = ("import sys; from offboard.params import read_param_file; v, t = read_param_file(sys.argv[1]); "
+            "print(sorted(v.items()), t, sorted(m for m in sys.modules if m.startswith('offboard.tuning')))")
+    r = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[('IMU_DGYRO_CUTOFF', 15.9), ('MC_ROLLRATE_P', 0.1)] None []"
+    doc["yaw"]["Kd"] = -1.0
+    p.write_text(dump_toml(doc))
+    r = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and r.stderr.strip().splitlines()[-1].endswith(f"{p}: yaw.Kd: must be >= 0, got -1")
