@@ -60,6 +60,16 @@ period). The CFS period (100 ms here) lets a throttled client stall for up to ``
 quota)``: a harder test of "nothing overwritten" than a slower CPU, which spreads the same
 work evenly.
 
+The CFS period is a parameter (``period_us`` of :func:`fly_under_quota`): 100 ms, the
+kernel's default, is the stress test above; ``SHORT_PERIOD_US`` (10 ms, 2.5 control periods)
+is closer to a slower CPU, which never stalls the client for longer than one of its own steps
+(a stall of at most ``10 ms x (1 - quota)`` = 8.75 ms at 1/8, two to three states). :func:`run`
+flies 250 Hz at the companion's quota with both. Measured 2026-12-21 at load 15-18 (not
+figures of record: without a quota the machine itself held only 174 Hz, 302 of 1000 states
+skipped, the mock missing 8 % of its deadlines): at 1/8 of a core, 100 ms periods 170.7 and
+185.4 Hz (317, 258 skipped), 10 ms periods 197.9 Hz (208 skipped) and one abort (stale
+telemetry 0.27 s): the quota cannot be judged on a machine this loaded.
+
 Every run records the machine's load average (the VM is shared); on a loaded machine the
 client gets less than its quota when the cores are busy.
 """
@@ -85,8 +95,10 @@ DESCRIPTION = ("offboard fly under a CPU quota sized as the ANT-X's Cortex-A7 co
 #: single-core speed of this machine over a Cortex-A7 at 1.2 GHz for CPython (module docstring)
 DEFAULT_RATIO = 8.0
 RATIO_RANGE = (5.0, 12.0)
-#: CFS period, us
+#: CFS period, us (the kernel's default)
 PERIOD_US = 100_000
+#: a short CFS period, us: closer to a slower CPU (module docstring)
+SHORT_PERIOD_US = 10_000
 #: experiment length, s
 DURATION = 6.0
 #: rates tried per quota, highest first (Hz)
@@ -246,9 +258,11 @@ def held(res: dict, rate: float) -> bool:
 
 
 def fly_under_quota(quota: float | None, rate: float = 250.0, duration: float = DURATION,
-                    timeout: float = 240.0, nice: int | None = NICE) -> dict:
+                    timeout: float = 240.0, nice: int | None = NICE, period_us: int = PERIOD_US) -> dict:
     """One ``offboard fly`` process at ``rate`` Hz against the mock (outside the quota), the
     client in a cgroup of ``quota`` of a core (None: no cgroup). A JSON-able dict.
+
+    ``period_us``: the cgroup's CFS period (the quota is ``quota x period_us`` per period).
 
     ``nice``: the client and the mock run at this nice value (``None``: inherited). On the
     vehicle neither shares its CPU with anything else (the companion runs the client, PX4
@@ -269,7 +283,8 @@ def fly_under_quota(quota: float | None, rate: float = 250.0, duration: float = 
     out: dict = {"quota": quota, "rate_hz": rate, "loadavg_1min": [os.getloadavg()[0]]}
     argv = [sys.executable, "-m", "offboard", "fly", str(flight), "--url", f"udpin://127.0.0.1:{port}",
             "--logs", str(tmp / "logs")]
-    cg = CpuQuota(quota) if quota is not None else contextlib.nullcontext()
+    cg = CpuQuota(quota, period_us=period_us) if quota is not None else contextlib.nullcontext()
+    out["period_us"] = period_us if quota is not None else None
     try:
         mock.start()
         if nice is not None:
@@ -359,6 +374,9 @@ def run(ratio: float = DEFAULT_RATIO, quotas=None, rates=RATES, duration: float 
     first = table[[abs(t["quota"] - 1.0 / ratio) for t in table].index(min(abs(t["quota"] - 1.0 / ratio)
                                                                             for t in table))]
     result["holds_250hz_at_companion_quota"] = first["rate_held_hz"] == 250.0
+    short = fly_under_quota(1.0 / ratio, 250.0, duration, period_us=SHORT_PERIOD_US)
+    result["companion_250hz_short_period"] = short
+    result["holds_250hz_at_companion_quota_short_period"] = short["held"]
     return result
 
 

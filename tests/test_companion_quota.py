@@ -116,6 +116,17 @@ def test_250hz_held_at_the_companion_quota(baseline):
     _check_held(r, 250.0, baseline)
 
 
+@needs_cgroup
+def test_short_cfs_period_is_in_force():
+    """``period_us`` reaches the cgroup: with 10 ms periods the client's cgroup counts more
+    periods than 100 ms periods could give in the same wall time (the flight may or may not
+    hold its rate on a loaded machine: not asserted here)."""
+    r = companion.fly_under_quota(1.0 / companion.DEFAULT_RATIO, 125.0, 2.0, period_us=companion.SHORT_PERIOD_US)
+    assert r["period_us"] == 10_000
+    assert r["cgroup_pids"] == [r["client_pid"]]
+    assert r["throttled"]["periods"] > 1.5 * r["wall_s"] / 0.1, r
+
+
 def test_companion_flies_the_fly_latency_flight():
     """The rehearsal's flight file is bench.fly_latency's flight (whole law, hover), as TOML,
     and a valid flight file (offboard check's loader)."""
