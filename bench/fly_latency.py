@@ -465,6 +465,27 @@ def calls_per_step(rate: float = 250.0, duration: float = 4.0) -> dict:
     return out
 
 
+def python_build() -> dict:
+    """The interpreter the client runs on: version and how it was built.
+
+    Its build moves every CPU figure here: measured 2026-12-21 at load 22 (3 runs each,
+    alternating), the control step of ``bench.control_step`` (hierarchical, hot loop) took a
+    median 47-49 us on this venv's pyenv CPython 3.11.7 (``./configure --enable-shared``, no
+    PGO, no LTO) against 38-40 us on Debian's CPython 3.11.2 (``/usr/bin/python3.11``, built
+    by Debian with profile-guided optimization) with the same site-packages: ~19 % less; the
+    whole lockstep client step (:func:`stages`) 494 / 509 / 335 us against 438 / 258 / 474 us
+    (within the load's noise). ``configure`` flags as ``sysconfig`` reports them (Debian's
+    PGO is applied by its packaging, not by ``--enable-optimizations``, so ``pgo`` False does
+    not prove its absence)."""
+    import sys
+    import sysconfig
+
+    args = sysconfig.get_config_var("CONFIG_ARGS") or ""
+    return {"executable": sys.executable, "version": sys.version.split()[0],
+            "implementation": sys.implementation.name, "pgo": "--enable-optimizations" in args,
+            "lto": "--with-lto" in args, "shared": bool(sysconfig.get_config_var("Py_ENABLE_SHARED"))}
+
+
 def _stats(x) -> dict:
     x = np.asarray(x, dtype=float)
     x = x[np.isfinite(x)]
@@ -489,7 +510,7 @@ def run(rates=(250, 1000), variants=VARIANTS, repeats: int = 3, with_stages: boo
     result: dict = {"description": DESCRIPTION, "target_p99_ms_at_250hz": TARGET_P99_MS,
                     "target_cpu_share_at_250hz": TARGET_CPU, "issue16_target_cpu_share": TARGET_CPU_16,
                     "issue16_target_p99_ratio_to_mavsdk_loop": TARGET_P99_RATIO, "repeats": repeats,
-                    "runs": {}, "rounds": []}
+                    "python": python_build(), "runs": {}, "rounds": []}
     for k in range(repeats):
         rnd: dict = {"round": k}
         for rate in rates:

@@ -67,3 +67,13 @@ def test_calls_per_step_on_the_hot_path(calls):
     assert 0.0 < r["total"] <= CALL_BUDGET, r
     assert r["by_file"]["offboard/flight/transport/pymavlink_link.py"] <= 10.0, r
     assert r["by_file"]["offboard/flight/controller.py"] <= 12.0, r
+
+
+def test_python_build_is_reported():
+    """The bench's JSON names the interpreter and its build flags (they move the CPU figures)."""
+    import sys
+
+    b = fly_latency.python_build()
+    assert b["executable"] == sys.executable
+    assert b["version"] == sys.version.split()[0]
+    assert isinstance(b["pgo"], bool) and isinstance(b["lto"], bool) and isinstance(b["shared"], bool)
