@@ -1,19 +1,27 @@
-"""px4 tier: yaw135 (section 6.3.3) on genuine PX4 SITL (SIH), both laws: issue 13's "ends
-within 0.1 m and 3 deg" and issue 15's position loop, judged by the position PX4 reports (the
-controller's own feedback).
+"""px4 tier: yaw135 (section 6.3.3) on genuine PX4 SITL (SIH), both laws, both transports: issue
+13's "ends within 0.1 m and 3 deg" and issue 15's position loop, judged by SIH's ground truth (the
+default motion-capture estimator writes it to the run folder's truth.csv;
+:func:`offboard.sitl.truth.true_errors`).
 
 Run with ``PX4_SITL_DIR=.../build/px4_sitl_default PX4_SITL_INSTANCE=N .venv/bin/python -m
 pytest -q -m px4 tests/test_px4_position.py`` (instance N + 1 is used); skipped without a build.
 
-What is asserted: the flight completes; over the last 2 s of the experiment the PX4-reported
-position is within 0.1 m of the target (mean) and the yaw within 3 deg (measured, mean of the
-last second: hierarchical 8.6 / 13.9 cm, geodesic 7.4 cm; yaw within 1.1 deg; the 13.9 cm was an
-estimate jump of 12 cm in the last second, the reported velocity meanwhile 0.4-0.5 m/s off). Issue 15's 5 cm rule
-(below 5 cm from 5 s after the step on) is measured and printed, not asserted: EKF2 on SIH's
-simulated sensors (gyro noise 0.14 rad/s, accelerometer 0.5-1.7 m/s^2 in flight, hard-coded in
-``sih.cpp``) moves its own position estimate by 0.05-0.2 m/s for seconds, faster than the 2 rad/s
-position loop follows within 5 cm; the ground truth (HIL_STATE_QUATERNION, SIH's) was 0.1-0.45 m
-from that estimate in the runs made (docs/px4_sitl.md).
+What is asserted, per law and transport (pymavlink, MAVSDK): the flight completes and the take-off
+settles; over the last 2 s of the experiment the TRUE position is within 0.1 m of the target (mean
+of |p_truth - p_d|: issue 13, by the truth), and so is PX4's estimate; the yaw within 3 deg (mean
+of the last 2 s); PX4's estimate within 5 cm RMS of the truth in flight; from 5 s after the step to
+the end, the true error's 1 s running mean stays below 0.2 m (a bound with margin on what was
+measured, against a slow tail such as item 13's old 57-64 cm; NOT issue 15's line). Issue 15's
+"below 5 cm from step + 5 s and stays there" is measured and printed, not asserted: it is not met
+on SIH. Measured (real time, load 12-30 on the 2 shared cores, docs/px4_sitl.md "Estimator"),
+pymavlink, 16 runs: true end 2.4-8.2 cm; from step + 5 s the true error peaks at 5.4-13.6 cm, is
+below 5 cm 22-92 % of the time, its 1 s running mean peaks at 4.1-12.4 cm; PX4's estimate 1.5-1.8
+cm RMS from the truth. MAVSDK, 3 runs: end 3.8-5.6 cm, peaks 9.8-13.0 cm (and 2 flights aborted
+by the 70 deg tilt limit in one run under load 21-22, both laws; passed when rerun). The wander is
+at 0.1-1 Hz: the loop (2 rad/s, fixed by chapter 6's yaw comparisons) follows PX4's estimate,
+which EKF2 on SIH's noisy IMU (gyro 0.14 rad/s, accelerometer 0.5-1.7 m/s^2, ``sih.cpp``) keeps
+1-1.3 cm and 3 cm/s off the truth in that band; PX4's own position hold wanders 10.7 cm RMS on the
+same vehicle.
 """
 
 from __future__ import annotations
@@ -28,6 +36,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from offboard.sitl.truth import true_errors
+
 from _px4 import px4_dir, px4_instance, px4_tier  # noqa: F401 (fixtures)
 from _shared import REPO, shipped_flight
 
@@ -35,11 +45,12 @@ OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sy
 
 
 @px4_tier
+@pytest.mark.parametrize("transport", ["pymavlink", "mavsdk"])
 @pytest.mark.parametrize("law", ["hierarchical", "geodesic"])
-def test_yaw135_ends_at_the_target_on_px4_sitl(px4_dir, px4_instance, tmp_path, law):
+def test_yaw135_ends_at_the_target_on_px4_sitl(px4_dir, px4_instance, tmp_path, law, transport):
     flight = shipped_flight("yaw135", tmp_path)
     cmd = [*OFFBOARD, "fly", str(flight), "--px4-sitl", str(px4_dir), "--px4-instance", str(px4_instance + 1),
-           "--law", law, "--logs", str(tmp_path / "logs")]
+           "--law", law, "--transport", transport, "--logs", str(tmp_path / "logs")]
     r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     run = Path(r.stdout.strip().splitlines()[-1])
@@ -57,16 +68,26 @@ def test_yaw135_ends_at_the_target_on_px4_sitl(px4_dir, px4_instance, tmp_path, 
     end_err = float(err[last].mean())
     end_yaw = float(np.degrees(np.abs(np.angle(np.exp(1j * (yaw[last] - psi))))).mean())
     late = t >= 1.0 + 5.0
+    law = f"{law}, {transport}"
     print(f"\n[{law}] end {end_err * 100:.1f} cm, {end_yaw:.2f} deg; from step + 5 s: max "
           f"{err[late].max() * 100:.1f} cm, {np.mean(err[late] < 0.05) * 100:.0f} % of the time below 5 cm; "
           f"start {summary.get('start')}; yaw overshoot {summary['yaw_overshoot_pct']:.1f} %")
     mc = summary["mocap"]  # the default estimator: the motion capture, SIH's truth in truth.csv
-    print(f"[{law}] truth: end {mc['end_error_true_m'] * 100:.1f} cm from the target, PX4's estimate "
+    te, err_true, err_est = true_errors(run)
+    assert len(te) > 500, "no truth for the experiment (truth.csv)"
+    tail = te >= te[-1] - 2.0
+    true_end = float(err_true[tail].mean())
+    after = te >= 1.0 + 5.0  # from 5 s after the step (t = 1 s) to the end
+    k = max(1, int(round(1.0 / float(np.median(np.diff(te))))))
+    run_mean = np.convolve(err_true, np.ones(k) / k, mode="valid")  # over [te[i], te[i + k - 1]]
+    run_mean_after = run_mean[te[: len(run_mean)] >= 1.0 + 5.0]
+    print(f"[{law}] truth: end {true_end * 100:.1f} cm (summary {mc['end_error_true_m'] * 100:.1f}); from step + 5 s: "
+          f"max {err_true[after].max() * 100:.1f} cm, 1 s mean max {run_mean_after.max() * 100:.1f} cm, "
+          f"{np.mean(err_true[after] < 0.05) * 100:.0f} % of the time below 5 cm; PX4's estimate "
           f"{mc['estimate_vs_truth_rms_m'] * 100:.1f} cm RMS from the truth; take-off {summary['start']}")
     assert end_yaw < 3.0
     assert end_err < 0.10
-    # by SIH's truth the end is 4.2-11.5 cm off in the runs made (8): SIH's simulated IMU jitters the
-    # true attitude by 1.4 deg RMS in hover and the vehicle wanders a few cm over seconds (PX4's own
-    # hold: 10.7 cm RMS); the issue's 0.1 m is asserted on PX4's estimate above, the truth with margin
-    assert mc["end_error_true_m"] < 0.15 and mc["estimate_vs_truth_rms_m"] < 0.05
+    assert true_end < 0.10, f"true end error {true_end * 100:.1f} cm (issue 13: within 0.1 m)"
+    assert mc["estimate_vs_truth_rms_m"] < 0.05
+    assert run_mean_after.max() < 0.20, f"true error's 1 s mean reached {run_mean_after.max() * 100:.1f} cm"
     assert summary["start"]["settled"], summary["start"]  # 3 cm and 0.05 m/s within 12 s
