@@ -7,11 +7,12 @@ torque to rate, times the rotor lag (tau 0.025 s); DC 49.09 and 170.2. The ident
 from the COMMANDED torque (PX4's rotor outputs), so it holds the rotor lag as a second pole near
 -40 rad/s; its slow pole and DC gain are compared. Measured (40 s, PRBS 0.5 rad/s, clock 0.2 s):
 
-- yaw, PBSID (the default, order auto -> 2): DC 44.8 (-8.7 %), pole -2.924 (+10.4 %), VAF 99.9 %;
-  N4SID order 2: DC 48.89 (-0.4 %), pole -2.675 (+1.0 %);
-- roll, PBSID: DC 109.9 (-35 %), pole -4.36 (+65 %), VAF 99.6 %: the PBSID core is biased on this
-  hover (an open point of the identification core, docs/identification.md); N4SID order 2 on the
-  same flight: DC -2.2 %, pole +4.9 %, so the data carry the plant.
+- yaw, PBSID (the default, order auto -> 2): DC 49.02 (-0.15 %), pole -2.676 (+1.1 %), VAF 99.97 %,
+  delay -5 ms (the rotor outputs logged late, re-aligned: tests/test_ident_skew.py); N4SID order 2:
+  DC 48.89 (-0.4 %), pole -2.675 (+1.0 %);
+- roll, PBSID: DC 169.6 (-0.4 %), pole -2.742 (+3.5 %), VAF 99.997 %, delay -8 ms. Before the delay
+  scan reached negative delays: yaw -8.7 %, roll DC -35 %, pole +65 % (a causal model forced on a
+  late input).
 
 Also: the excitation columns are logged at the control rate and equal the designed signal, the
 rate setpoint carries it, and the envelope clamp applies to the sum (controller level).
@@ -110,9 +111,11 @@ def test_identify_the_yaw_excitation_flight(yaw_run, tmp_path, capsys):
     assert side["reference"] == "exc_roll..yaw"
     af = load_airframe(out)
     dc, pole = _dc_pole(af.plants["yaw"])
-    # measured -8.7 % / +10.4 % (module doc): PBSID's bias, asserted with margin
-    assert abs(dc / DC["yaw"] - 1.0) < 0.20, dc
-    assert abs(pole / POLE - 1.0) < 0.20, pole
+    # the issue's 5 %: measured -0.15 % / +1.1 %, the torque found logged 5 ms late (re-aligned;
+    # before the scan reached negative delays -8.7 % / +10.4 %, tests/test_ident_skew.py)
+    assert abs(dc / DC["yaw"] - 1.0) < 0.05, dc
+    assert abs(pole / POLE - 1.0) < 0.05, pole
+    assert side["axes"]["yaw"]["delay_s"] < 0.0 and side["axes"]["yaw"]["tf_delay_s"] >= 0.0
     vaf = float(next(line for line in text.splitlines() if line.startswith("yaw")).split()[-4])
     assert vaf >= 99.0, text
     # N4SID on the same data meets the issue's 5 % (measured -0.4 % / +1.0 %)
@@ -139,12 +142,13 @@ def test_identify_the_roll_excitation_flight(roll_run, tmp_path, capsys):
     # measured -2.2 % / +4.9 %
     assert abs(dc / DC["roll"] - 1.0) < 0.10, dc
     assert abs(pole / POLE - 1.0) < 0.10, pole
-    # the default PBSID: a model is written (VAF >= 99 %), biased (module doc): DC within 50 %
+    # the default PBSID: the issue's 5 % (measured -0.4 % / +3.5 %, the torque found logged 8 ms
+    # late; before the scan reached negative delays -35 % / +65 %)
     out2 = tmp_path / "B.toml"
     assert main(["identify", str(roll_run), "--axes", "roll", "--out", str(out2)]) == 0
     capsys.readouterr()
     dc, pole = _dc_pole(load_airframe(out2).plants["roll"])
-    assert 0.5 < dc / DC["roll"] < 1.05 and 0.95 < pole / POLE < 2.0, (dc, pole)
+    assert abs(dc / DC["roll"] - 1.0) < 0.05 and abs(pole / POLE - 1.0) < 0.05, (dc, pole)
 
 
 def test_torque_mode_excitation_flight(tmp_path, capsys):

@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 import pytest
+from test_ident_pe import _loop
 
 from offboard.ident import identify_axis, prbs
 from offboard.ident.sim import closed_loop_experiment
@@ -59,36 +60,23 @@ def test_a_torque_logged_late_is_realigned_and_identifies_the_plant(experiment, 
 
 
 def _linear_closed_loop(T: float, dt: float, gain: float, pole: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """A fast stand-in log: ``gain / (s + pole)`` (zero-order hold) times a 25 ms rotor lag, under a
-    PI rate loop (Kp 0.05, Ki 0.1), PRBS 0.5 rad/s / 0.2 s on the setpoint, 0.002 rad/s gyro noise;
-    returns the commanded torque and the measured rate."""
-    rng = np.random.default_rng(seed)
-    r = prbs(T, dt, 0.2, 0.5, seed=seed + 1)
-    a, b = np.exp(-pole * dt), gain / pole * (1.0 - np.exp(-pole * dt))
-    ar = np.exp(-dt / 0.025)
-    n = r.size
-    u, y = np.zeros(n), np.zeros(n)
-    x = m = integ = 0.0
-    noise = 0.002 * rng.standard_normal(n)
-    for k in range(n):
-        y[k] = x + noise[k]
-        e = r[k] - y[k]
-        integ += 0.1 * e * dt
-        u[k] = 0.05 * e + integ
-        x = a * x + b * m
-        m = ar * m + (1.0 - ar) * u[k]
-    return u, y
+    """A fast stand-in log (tests/test_ident_pe.py's linear loop): ``gain / (s + pole)``, 25 ms rotor
+    lag, PI rate loop, PRBS 0.5 rad/s / 0.2 s on the setpoint, 0.002 rad/s gyro noise."""
+    assert dt == DT
+    return _loop(prbs(T, dt, 0.2, 0.5, seed=seed + 1), seed=seed, gain=gain, pole=pole)
 
 
 def test_three_axes_of_sixty_seconds_identify_in_under_five_seconds():
-    """Issue 18: 3 axes x 60 s at 250 Hz. Measured under load 27 (2 cores, 7 sessions): 2.1 s with one
-    BLAS thread against 40 s with OpenBLAS's default two (15.1 s under load 4-7 before); the bound
-    here is 10 s for the load, the issue's 5 s is the quiet figure (README)."""
+    """Issue 18: 3 axes x 60 s at 250 Hz in under 5 s. Asserted on this process's CPU time, which
+    the machine's load does not stretch as it does the wall time (with one BLAS thread the quiet
+    wall time is about the CPU time; README has the quiet figure). Measured under load 24-25 on
+    this 2-core machine: wall 6.5-17 s with one BLAS thread, 88 s with OpenBLAS's default
+    threads (before: 15.1 s under load 4-7)."""
     logs = [_linear_closed_loop(60.0, DT, g, 2.648, s) for g, s in ((450.71, 1), (450.71, 2), (130.0, 3))]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = [identify_axis(u, y, DT) for u, y in logs]
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     load = os.getloadavg()[0]
     for (g, _), r_ in zip(((450.71, 1), (450.71, 2), (130.0, 3)), res):
         assert abs(r_.dc_gain / (g / 2.648) - 1.0) < 0.05, r_.dc_gain
-    assert wall < 10.0, f"{wall:.1f} s for 3 axes x 60 s (load {load:.1f})"
+    assert cpu < 5.0, f"CPU {cpu:.1f} s, wall {wall:.1f} s for 3 axes x 60 s (load {load:.1f})"

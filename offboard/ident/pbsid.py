@@ -105,6 +105,31 @@ def _lstsq(X: np.ndarray, Y: np.ndarray, ridge: float = 1e-10) -> np.ndarray:
     return np.linalg.solve(G, X @ Y.T).T
 
 
+#: smallest s_min / s_max of the (scaled) VARX regressor accepted on noisy data
+PE_MIN_RATIO = 1e-6
+
+
+def _check_excitation(reg: np.ndarray, resid: np.ndarray, Y: np.ndarray, p: int) -> None:
+    """Refuse a VARX regression the data do not determine (tests/test_ident_pe.py).
+
+    In closed loop the past inputs are a noise-free linear function of the past outputs and the
+    reference: the regressor ``[z_k-p; ...; z_k-1]`` has full rank only if the reference is
+    persistently exciting over the window ``p dt``. A band-limited reference (a smooth multisine)
+    leaves it numerically singular (``s_min / s_max`` 2e-15 for 0.2-3 Hz at 250 Hz, p = 20,
+    against 9e-4 for a PRBS), and the noise then decides the predictor: wrong models (poles on
+    the negative real axis, unstable, DC -20 to -60 %). Exact (noise-free) data fit whatever the
+    rank, so only a singular regressor with a residual that is not exact is refused.
+    """
+    lam = np.linalg.eigvalsh(reg @ reg.T)
+    ratio = float(np.sqrt(max(lam[0], 0.0) / lam[-1])) if lam[-1] > 0 else 0.0
+    exact = float(np.sum(resid * resid)) <= 1e-12 * float(np.sum(Y * Y))
+    if ratio < PE_MIN_RATIO and not exact:
+        raise IdentError(f"the excitation is not persistently exciting for a VARX of past window p = {p}: "
+                         f"regressor s_min/s_max = {ratio:.1e} < {PE_MIN_RATIO:g} (in closed loop a smooth, "
+                         "band-limited excitation leaves the input a function of the past rates); fly a PRBS "
+                         "or a multisine reaching the Nyquist frequency")
+
+
 def pbsid(segments: Segments, dt: float, *, p: int = 20, f: int | None = None, order: int | str = "auto",
           feedthrough: bool = False, delay: float = 0.0, n_max: int = 8) -> DiscreteModel:
     """PBSID of a discrete innovation-form model (module doc, Chiuso 2007).
@@ -159,6 +184,7 @@ def pbsid(segments: Segments, dt: float, *, p: int = 20, f: int | None = None, o
     if reg.shape[1] < 2 * reg.shape[0]:
         raise IdentError(f"too few samples ({reg.shape[1]}) for a VARX with p = {p} ({reg.shape[0]} parameters)")
     Th = _lstsq(reg, Y)
+    _check_excitation(reg, Y - Th @ reg, Y, p)
     Xi = Th[:, :p * r]  # blocks j = 0..p-1 multiply z_{k-p+j}: coefficient M_q, q = p - j
     # 2. Gamma_f K_p Z, block row i = sum_{j=1..p-i} M_{i+j} z_{k-j}
     # M_q = Xi[:, (p - q) r : (p - q + 1) r]; z_{k-j} is block p - j of Zp
