@@ -371,6 +371,16 @@ def write_figures(doc: dict, folder: str | Path) -> list[Path]:
         def db(x):
             return 20.0 * np.log10(np.abs(x))
 
+        def save(fig, ax, name: str) -> None:
+            ax.set_xlabel("frequency (rad/s)")
+            ax.grid(True, which="both", alpha=0.3)
+            ax.legend(loc="lower right")
+            fig.tight_layout()
+            p = out_dir / f"{name}_{axis}.png"
+            fig.savefig(p, dpi=110)
+            plt.close(fig)
+            paths.append(p)
+
         fig, ax = plt.subplots(figsize=(7, 4.2))
         ax.semilogx(w, db(S), label="|S| (w_v -> w_e)")
         ax.semilogx(w, db(1.0 - S), label="|T| (w_v -> w)", alpha=0.7)
@@ -378,16 +388,9 @@ def write_figures(doc: dict, folder: str | Path) -> list[Path]:
         d = doc[axis]
         ax.set_title(f"{axis}: sensitivity vs weight, J = {d['J']:.3f}\n"
                      f"Kp {d['Kp']:.3g}, Ki {d['Ki']:.3g}, Kd {d['Kd']:.3g}, N {d['N']:.4g}", fontsize=10)
-        ax.set_xlabel("frequency (rad/s)")
         ax.set_ylabel("magnitude (dB)")
         ax.set_ylim(-90, 20)
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(loc="lower right")
-        fig.tight_layout()
-        p = out_dir / f"sensitivity_{axis}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
+        save(fig, ax, "sensitivity")
 
         fig, ax = plt.subplots(figsize=(7, 4.2))
         ax.semilogx(w, db(R), label="|R| (w_v -> torque)")
@@ -396,13 +399,6 @@ def write_figures(doc: dict, folder: str | Path) -> list[Path]:
             ax.semilogx(w, db(np.asarray(prob.W_R(s)).ravel()), "k--", label="|W_R| bound")
             title += f", J_R = {d['J_R']:.3f}"
         ax.set_title(title)
-        ax.set_xlabel("frequency (rad/s)")
         ax.set_ylabel("magnitude (dB, normalized torque per rad/s)")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(loc="lower right")
-        fig.tight_layout()
-        p = out_dir / f"control_sensitivity_{axis}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
+        save(fig, ax, "control_sensitivity")
     return paths
