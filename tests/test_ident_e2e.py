@@ -105,7 +105,10 @@ def test_a_flight_without_excitation_is_refused(tmp_path, capsys):
     cap = capsys.readouterr()
     assert rc == 2
     line = cap.err.strip()
-    assert len(line.splitlines()) == 1 and "held-out VAF" in line and "nothing written" in line
+    # refused for its low held-out VAF, or (since PBSID checks the regressor, tests/test_ident_pe.py)
+    # because a step is not persistently exciting: either way one line that names the cause
+    assert len(line.splitlines()) == 1 and "nothing written" in line
+    assert "held-out VAF" in line or "not persistently exciting" in line, line
     assert not out.exists()
 
 

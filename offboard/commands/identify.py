@@ -457,7 +457,7 @@ def run(args: argparse.Namespace) -> int:
                                           min_delay=args.min_delay,
                                           p=args.past, validation=args.validation)
         except IdentError as exc:
-            raise CommandError(f"{data['log']}: axis {axis}: {exc}") from None
+            raise CommandError(f"{data['log']}: axis {axis}: {exc}; nothing written") from None
     print(f"offboard identify: {data['log']}: {data['u'].shape[0]} samples at {1.0 / data['dt']:.1f} Hz "
           f"({data['u'].shape[0] * data['dt']:.1f} s); torque from {data['source']}")
     print(f"{'axis':6} {'method':6} {'n':>2} {'delay ms':>8} {'DC gain':>9} {'poles rad/s':30} {'VAF %':>7} "
