@@ -14,9 +14,9 @@ the end, the true error's 1 s running mean stays below 0.2 m (a bound with margi
 measured, against a slow tail such as item 13's old 57-64 cm; NOT issue 15's line). Issue 15's
 "below 5 cm from step + 5 s and stays there" is measured and printed, not asserted: it is not met
 on SIH. Measured (real time, load 12-30 on the 2 shared cores, docs/px4_sitl.md "Estimator"),
-pymavlink, 16 runs: true end 2.4-8.2 cm; from step + 5 s the true error peaks at 5.4-13.6 cm, is
+pymavlink, 18 runs: true end 2.4-8.2 cm; from step + 5 s the true error peaks at 5.4-13.6 cm, is
 below 5 cm 22-92 % of the time, its 1 s running mean peaks at 4.1-12.4 cm; PX4's estimate 1.5-1.8
-cm RMS from the truth. MAVSDK, 3 runs: end 3.8-5.6 cm, peaks 9.8-13.0 cm (and 2 flights aborted
+cm RMS from the truth. MAVSDK, 5 runs: end 3.8-7.6 cm, peaks 9.8-13.0 cm (and 2 flights aborted
 by the 70 deg tilt limit in one run under load 21-22, both laws; passed when rerun). The wander is
 at 0.1-1 Hz: the loop (2 rad/s, fixed by chapter 6's yaw comparisons) follows PX4's estimate,
 which EKF2 on SIH's noisy IMU (gyro 0.14 rad/s, accelerometer 0.5-1.7 m/s^2, ``sih.cpp``) keeps
