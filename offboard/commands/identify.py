@@ -59,6 +59,7 @@ from pathlib import Path
 import numpy as np
 
 from offboard.cli import CommandError
+from offboard.userfile import dump_toml
 
 __all__ = ["register", "run", "load_run_folder", "load_ulog", "to_toml", "MIN_RATE_HZ"]
 
@@ -301,46 +302,9 @@ def _is_ulog(path: Path) -> bool:
 
 
 # ---- writing ---------------------------------------------------------------------------------
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (float, np.floating)):
-        f = float(v)
-        if not math.isfinite(f):
-            raise ValueError(f"non-finite number {f!r}")
-        return repr(f)
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)
-    if isinstance(v, (list, tuple, np.ndarray)):
-        return "[" + ", ".join(_toml_value(x) for x in (v.tolist() if isinstance(v, np.ndarray) else v)) + "]"
-    raise ValueError(f"cannot write {type(v).__name__} to TOML")
-
-
 def to_toml(data: dict, comments: dict[str, list[str]] | None = None, header: list[str] | None = None) -> str:
-    """A small TOML writer for airframe tables (scalars, strings, arrays, nested tables).
-
-    ``comments`` maps a dotted table name to comment lines written under its header.
-    """
-    comments = comments or {}
-    out = [f"# {h}" if h else "#" for h in (header or [])]
-
-    def emit(tbl: dict, name: str):
-        scalars = [(k, v) for k, v in tbl.items() if not isinstance(v, dict)]
-        subs = [(k, v) for k, v in tbl.items() if isinstance(v, dict)]
-        if name:
-            out.append("")
-            out.append(f"[{name}]")
-        for c in comments.get(name, []):
-            out.append(f"# {c}")
-        for k, v in scalars:
-            out.append(f"{k} = {_toml_value(v)}")
-        for k, v in subs:
-            emit(v, f"{name}.{k}" if name else k)
-
-    emit(data, "")
-    return "\n".join(out) + "\n"
+    """An airframe table as TOML by the one writer, :func:`offboard.userfile.dump_toml` (non-finite refused)."""
+    return dump_toml(data, header=header or (), comments=comments, finite=True)
 
 
 def _atomic_write(path: Path, text: str) -> None:
