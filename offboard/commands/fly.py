@@ -56,7 +56,6 @@ import math
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -65,6 +64,7 @@ from importlib import resources
 from pathlib import Path
 
 from offboard.cli import CommandError
+from offboard.linkurl import free_udp_port  # the one free-port policy (re-exported)
 from offboard.sitl.process import pid_alive as _pid_alive
 
 __all__ = ["register", "run", "MockFCU", "free_udp_port", "format_summary", "clean_stale_mock_dirs",
@@ -142,28 +142,6 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 # --------------------------------------------------------------------------------- mock
-def free_udp_port(host: str = "127.0.0.1") -> int:
-    """A UDP port free on ``host`` right now (bound then released).
-
-    Drawn at random from 20000-59999 rather than asked of the kernel (port 0): two flights
-    started at the same moment would often be given the same just-released port (seen: the
-    second client's bind failed with "Address already in use")."""
-    import random
-
-    rng = random.SystemRandom()
-    for _ in range(200):
-        port = rng.randrange(20000, 60000)
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            try:
-                s.bind((host, port))
-            except OSError:
-                continue
-            return port
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
-
-
 class MockFCU:
     """The mock FCU as a child process, started on free ports through its ``--ready-file``.
 
