@@ -39,6 +39,9 @@ SERIAL: dict[str, str] = {
     "test_fly_e2e.py::test_killed_client_mock_fails_safe_and_log_is_readable":
         "the log of a SIGKILLed client ends at most 0.2 s of its wall time before the kill",
     "test_companion_quota.py": "cgroup CPU quotas: the rates a client holds at a fraction of a core",
+    "test_lean_flight.py::test_lockstep_flight_process_is_lean": "< 10 s of the flight's wall time outside the flight",
+    "test_netem.py::test_udp_delay_and_jitter_latency_in_the_tests_event_loop":
+        "p99 latency <= 40 ms in the test's own event loop",
 }
 
 
