@@ -86,6 +86,10 @@ def start_mock(*args: str, api_port: int | None = None, gcs_port: int | None = N
     cmd = [sys.executable, "-m", "mock_fcu", "--api-port", str(api_port), "--gcs-port", str(gcs_port),
            "--api-local-port", "0", "--gcs-local-port", "0", "--ready-file", str(ready),
            "--stats-file", str(stats), "--log-level", log_level, *args]
+    if "--parent-pid" not in args:
+        # a killed test run (SIGKILL, a CI timeout) leaves no mock behind: it flies its failsafe
+        # and exits --orphan-grace s later (a lockstep mock with no client spun on for hours)
+        cmd += ["--parent-pid", str(os.getpid())]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL,
                             stderr=stderr if stderr is not None else subprocess.DEVNULL,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
