@@ -49,6 +49,9 @@ from _shared import hover_flight, shipped_flight
 REPO = Path(__file__).resolve().parents[1]
 OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
 FAKE_INSTANCE = 99
+# the fakes all bind instance 99's fixed ports: under `make test TEST_WORKERS=N` they run on one
+# worker, one after another (on two workers at once they failed with "port 14549 in use")
+pytestmark = pytest.mark.xdist_group("px4_fake_instance_99")
 
 
 def _alive(pid: int) -> bool:

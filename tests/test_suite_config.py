@@ -45,9 +45,15 @@ def test_free(i):
 '''
 
 
+def _clean_env() -> dict:
+    """This process's environment without an xdist worker's variables (PYTEST_XDIST_WORKER would
+    make the inner, xdist-less run look as if it ran on a worker: failed under `make test TEST_WORKERS=3`)."""
+    return {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_XDIST")}
+
+
 def _run(args: list[str], cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=240, env={**os.environ, **(env or {})})
+                          capture_output=True, text=True, timeout=240, env={**_clean_env(), **(env or {})})
 
 
 def test_a_module_fixture_is_built_once_on_one_worker(tmp_path):
