@@ -13,20 +13,9 @@ import sys
 import textwrap
 import time
 
+from test_px4_sitl import _alive  # running and not a zombie
+
 from _shared import REPO
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # a zombie is gone for our purpose
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(") ", 1)[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 def test_a_killed_test_process_leaves_no_mock_running():
