@@ -1312,7 +1312,7 @@ class MockFCU:
         if not s.armed:
             return (_ID_AOS, (self.sim.time_usec, 16, _AOS_DISARMED))
         # the same values as pwm_outputs, built for the 250 Hz stream a flying client asks for
-        # (through FrameCodec: pymavlink's pack of the 32 floats cost ~45 us a frame, issue 16)
+        # (through FrameCodec: 6 us a frame against pymavlink's 26 us for its 32 floats, issue 16)
         return (_ID_AOS, (self.sim.time_usec, 16,
                           [float(int(1000.5 + 1000.0 * (0.0 if f < 0.0 else 1.0 if f > 1.0 else f)))
                            for f in s.rotor_frac] + _AOS_ARMED_TAIL))

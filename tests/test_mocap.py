@@ -142,19 +142,25 @@ class _FakeSihLink:
             time.sleep(0.01)
 
 
-def test_relay_sends_odometry_origin_and_stream_requests_over_udp(tmp_path):
+def _relay_against_fake(seconds: float, **kwargs) -> tuple[MocapRelay, _FakeSihLink]:
+    """Run a MocapRelay (``kwargs`` to its constructor, system 2, 100 Hz) against a fake SIH link
+    for ``seconds``; the stopped relay and the fake with what it got."""
     port = _free_udp_port()
-    truth_csv = tmp_path / "truth.csv"
-    relay = MocapRelay(f"udpin:127.0.0.1:{port}", 2, rate=100.0, noise=MocapNoise(5e-4, 0.1, seed=3),
-                       truth_path=truth_csv)
-    th = threading.Thread(target=relay.run, kwargs={"duration": 5.0}, daemon=True)
+    relay = MocapRelay(f"udpin:127.0.0.1:{port}", 2, rate=100.0, **kwargs)
+    th = threading.Thread(target=relay.run, kwargs={"duration": seconds + 1.0}, daemon=True)
     th.start()
     time.sleep(0.3)
     fake = _FakeSihLink(port)
-    fake.run(4.0)
+    fake.run(seconds)
     relay.stop()
     th.join(5.0)
     assert not th.is_alive()
+    return relay, fake
+
+
+def test_relay_sends_odometry_origin_and_stream_requests_over_udp(tmp_path):
+    truth_csv = tmp_path / "truth.csv"
+    relay, fake = _relay_against_fake(4.0, noise=MocapNoise(5e-4, 0.1, seed=3), truth_path=truth_csv)
     st = relay.stats()
     assert st["sent"] > 150 and st["origin_sent"] == 3
     # the stream requests: HIL_STATE_QUATERNION and ATTITUDE at 100 Hz, HIL_ACTUATOR_CONTROLS off

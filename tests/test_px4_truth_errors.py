@@ -72,26 +72,14 @@ def test_ekf2_is_told_sih_s_imu_noise():
 
 
 def test_relay_sends_the_velocity_only_when_asked(tmp_path):
-    import threading
-    import time
 
-    from test_mocap import _FakeSihLink, _free_udp_port
+    from test_mocap import _relay_against_fake
 
-    from offboard.sitl.mocap import MocapNoise, MocapRelay
+    from offboard.sitl.mocap import MocapNoise
 
     got = {}
     for velocity in (False, True):
-        port = _free_udp_port()
-        relay = MocapRelay(f"udpin:127.0.0.1:{port}", 2, rate=100.0, noise=MocapNoise(5e-4, 0.1, seed=3, vel_std=0.0),
-                           velocity=velocity)
-        th = threading.Thread(target=relay.run, kwargs={"duration": 3.0}, daemon=True)
-        th.start()
-        time.sleep(0.3)
-        fake = _FakeSihLink(port)
-        fake.run(2.0)
-        relay.stop()
-        th.join(5.0)
-        assert not th.is_alive()
+        relay, fake = _relay_against_fake(2.0, noise=MocapNoise(5e-4, 0.1, seed=3, vel_std=0.0), velocity=velocity)
         got[velocity] = fake.got["ODOMETRY"]
         assert relay.stats()["velocity"] is velocity
     assert len(got[False]) > 50 and all(math.isnan(o.vx) and math.isnan(o.vz) for o in got[False])
