@@ -18,15 +18,14 @@ from pymavlink.dialects.v20 import common as m2
 
 from offboard.flight.transport.base import px4_custom_mode
 from offboard.flight.transport.pymavlink_link import PymavlinkLink
+from offboard.linkurl import free_udp_port
 from offboard.signing import signing_timestamp
 
 KEY = bytes(range(32))
 
 
 def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_udp_port()
 
 
 class _Counting:

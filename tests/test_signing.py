@@ -376,10 +376,9 @@ async def test_client_drops_unsigned_forged_and_replayed_telemetry():
     import asyncio
 
     from offboard.flight.transport.pymavlink_link import PymavlinkLink
+    from offboard.linkurl import free_udp_port
 
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_udp_port()
     to = ("127.0.0.1", port)
     vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     vehicle.bind(("127.0.0.1", 0))
