@@ -247,8 +247,11 @@ def test_prepare_log_root_refuses_what_is_not_a_writable_directory(tmp_path, tmp
 
 def test_prepare_log_root_warns_below_the_flight_estimate(tmpfs):
     need = estimate_log_bytes(250.0, 20.0)
-    # a yaw30 flight (19 s of rows at 250 Hz) wrote 1.72 MB of timeseries.csv and as much CSV
-    assert 2 * 1.72e6 < need < 2 * 1.72e6 * 1.5
+    # a yaw30 flight (19 s of rows at 250 Hz) wrote 1.72 MB of timeseries.csv and as much CSV,
+    # and flight.ulg at 433 bytes a row (offboard.flight.ulog)
+    wrote = 2 * 1.72e6 + 4747 * 433
+    assert wrote < need < wrote * 1.5
+    assert estimate_log_bytes(250.0, 20.0, ulog=False) < need - 250 * 20 * 400
     root = tmpfs("1m")
     warnings: list[str] = []
     assert prepare_log_root(root, need_bytes=need, warn=warnings.append) == root

@@ -3,6 +3,13 @@
 ::
 
     offboard export RUN [--csv] [--out FILE] [--metrics]
+    offboard export FLIGHT.ulg [--csv] [--out FILE]
+
+A ULog (PX4's, or the ``flight.ulg`` of a run folder) becomes the same columns
+(:func:`offboard.flight.ulog.ulog_to_csv`: one row per ``vehicle_angular_velocity`` sample, the
+other topics sampled and held), by default into ``FLIGHT/timeseries.csv`` beside it, a folder
+``offboard plot`` draws; a missing state topic is one line naming it, exit 2; a missing optional
+topic is a note and NaN columns.
 
 Reads ``RUN/timeseries.csv`` (also one cut off by a crash: a truncated last line is dropped,
 ``summary.json`` may be missing) and writes a CSV with the DESIGN.md columns first
@@ -32,10 +39,11 @@ def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "export",
         help="export a flight log to CSV",
-        description="Export a run folder logs/<flight>-<UTC time>/ (also a crashed one) to CSV: the "
-        "DESIGN.md columns first, extras after. The CSV's path is printed as the last line.",
+        description="Export a run folder logs/<flight>-<UTC time>/ (also a crashed one) or a PX4 ULog to "
+        "CSV: the DESIGN.md columns first, extras after. The CSV's path is printed as the last line.",
     )
-    p.add_argument("run", help="run folder, e.g. logs/yaw135-20260101T120000Z")
+    p.add_argument("run", help="run folder, e.g. logs/yaw135-20260101T120000Z, or a ULog (PX4's or a run "
+                   "folder's flight.ulg): its CSV goes to ULOG_STEM/timeseries.csv, a folder offboard plot takes")
     p.add_argument("--csv", action="store_true", help="CSV output (the only format; the default)")
     p.add_argument("--out", metavar="FILE", help="output file (default RUN/<run name>.csv)")
     p.add_argument("--metrics", action="store_true",
@@ -44,9 +52,34 @@ def register(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def _run_ulog(args: argparse.Namespace) -> int:
+    """``offboard export FLIGHT.ulg --csv``: a ULog (PX4's or ours) to our CSV columns."""
+    from offboard.flight.ulog import ULogError, ulog_to_csv
+
+    if args.metrics:
+        raise CommandError(f"{args.run}: --metrics: only for a run folder (export the ULog, then "
+                           "offboard export the folder written)")
+    try:
+        path, rows, missing = ulog_to_csv(args.run, args.out)
+    except ULogError as exc:
+        raise CommandError(str(exc)) from None
+    except OSError as exc:
+        raise CommandError(f"cannot write {args.out or 'the CSV'}: {exc}") from None
+    if missing:
+        print(f"offboard export: note: {args.run}: topics {', '.join(missing)}: missing (their columns are NaN)",
+              file=sys.stderr)
+    print(f"{rows} rows (one per vehicle_angular_velocity sample), from {args.run}")
+    print(path)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Export ``args.run``; return 0 (errors raise CommandError)."""
     from offboard.flight.export import RunError, export_csv, read_run
+    from offboard.flight.ulog import is_ulog
+
+    if is_ulog(args.run):
+        return _run_ulog(args)
 
     try:
         r = read_run(args.run, load_config=args.metrics)

@@ -510,9 +510,24 @@ def _export(result) -> Path | None:
     from offboard.flight.export import export_csv
 
     try:
-        return export_csv(result.run_dir)
+        path = export_csv(result.run_dir)
     except Exception as exc:
         print(f"offboard fly: CSV export failed: {exc}", file=sys.stderr)
+        path = None
+    _ulog(result)
+    return path
+
+
+def _ulog(result) -> Path | None:
+    """``RUN/flight.ulg``, the flight as a PX4 ULog (:func:`offboard.flight.ulog.run_to_ulog`), written
+    from the run folder after the flight; None if it failed (one line on stderr, the run folder
+    is whole without it)."""
+    from offboard.flight.ulog import run_to_ulog
+
+    try:
+        return Path(run_to_ulog(result.run_dir)["path"])
+    except Exception as exc:
+        print(f"offboard fly: ULog export failed: {exc}", file=sys.stderr)
         return None
 
 

@@ -133,6 +133,12 @@ def _uniform(t: np.ndarray, u: np.ndarray, y: np.ndarray, r: np.ndarray | None, 
     return dt, U, Y, R
 
 
+def _phase_rows(phase: np.ndarray) -> np.ndarray:
+    """Rows identified from: the EXPERIMENT phase, or every airborne phase when it has fewer than 500."""
+    sel = phase == "EXPERIMENT"
+    return sel if sel.sum() >= 500 else np.isin(phase, _AIRBORNE)
+
+
 def load_run_folder(path: Path) -> dict:
     """Read a run folder: ``dt``, ``u`` (N, 3) commanded normalized torque, ``y`` (N, 3) rate,
     ``r`` (N, 3) reference, ``source`` (what u is), ``airframe`` (the run's, a dict or None)."""
@@ -149,13 +155,7 @@ def load_run_folder(path: Path) -> dict:
             raise CommandError(f"{ts}: column {c}: missing (not a flight log of offboard fly)")
     phase = cols.get("phase")
     n = cols["t"].size
-    sel = np.zeros(n, dtype=bool)
-    if phase is not None:
-        sel = phase == "EXPERIMENT"
-        if sel.sum() < 500:
-            sel = np.isin(phase, _AIRBORNE)
-    else:
-        sel[:] = True
+    sel = _phase_rows(phase) if phase is not None else np.ones(n, dtype=bool)
     af_dict = run_.meta.get("airframe") if isinstance(run_.meta, dict) else None
     af_dict = af_dict if isinstance(af_dict, dict) else None
     t = cols["t"][sel]
@@ -197,18 +197,15 @@ def load_run_folder(path: Path) -> dict:
 
 
 def _motor_torque(M: np.ndarray, af_dict: dict, src: str) -> np.ndarray:
-    """Normalized torque of rotor commands ``M`` (N x 4, fractions of T_max) by the airframe's X allocation."""
-    from offboard.control.allocation import XAllocation
-    from offboard.vehicles.airframe import AirframeError, airframe_from_dict
+    """Normalized torque of rotor commands ``M`` (N x 4, fractions of T_max) by the airframe's X
+    allocation (:func:`offboard.flight.ulog.motor_torque`; a bad airframe is a CommandError)."""
+    from offboard.flight.ulog import motor_torque
+    from offboard.vehicles.airframe import AirframeError
 
     try:
-        af = airframe_from_dict(af_dict, source=src)
+        return motor_torque(M, af_dict, src)
     except AirframeError as exc:
         raise CommandError(str(exc)) from None
-    alloc = XAllocation(af.arm, af.k_yaw, af.T_max, af.saturation, mass=af.mass, g=af.g)
-    unit = af.torque_unit
-    return np.array([alloc.mix(row * af.T_max)[1] / unit if np.all(np.isfinite(row)) else [np.nan] * 3
-                     for row in M])
 
 
 def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None) -> dict:
@@ -222,7 +219,7 @@ def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None) 
     except ImportError:  # pragma: no cover - a dependency
         raise CommandError("reading a ULog needs pyulog (pip install 'pyulog>=1.0,<2')") from None
     topics = ["vehicle_torque_setpoint", "actuator_controls_0", "vehicle_angular_velocity",
-              "vehicle_rates_setpoint", "vehicle_land_detected", "actuator_motors"]
+              "vehicle_rates_setpoint", "vehicle_land_detected", "actuator_motors", "offboard_log"]
     try:
         ulog = ULog(str(path), topics)
     except Exception as exc:  # pyulog raises many kinds on a damaged file
@@ -267,19 +264,33 @@ def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None) 
     ta = av["timestamp"].astype(float) * 1e-6
     y_raw = np.column_stack([av[f].astype(float) for f in ("xyz[0]", "xyz[1]", "xyz[2]")])
     lo, hi = max(tt[0], ta[0]), min(tt[-1], ta[-1])
-    if "vehicle_land_detected" in data and "landed" in data["vehicle_land_detected"]:
+    ol = data.get("offboard_log")
+    ours = ol is not None and "phase" in ol and len(ol["timestamp"]) > 1
+    if ours:  # our own ULog (offboard.flight.ulog): the run folder's rows, by its phase column
+        names = np.array(str(ulog.msg_info_dict.get("offboard_phases", "")).split(","))
+        k = np.clip(np.searchsorted(ol["timestamp"].astype(float) * 1e-6, tt, side="right") - 1, 0, None)
+        ph = names[np.clip(ol["phase"].astype(int)[k], 0, names.size - 1)]
+        m = _phase_rows(ph) & (tt >= lo) & (tt <= hi)
+    elif "vehicle_land_detected" in data and "landed" in data["vehicle_land_detected"]:
         ld = data["vehicle_land_detected"]
         air = ld["timestamp"][ld["landed"] == 0].astype(float) * 1e-6
         if air.size:
             lo, hi = max(lo, air[0] + 1.0), min(hi, air[-1])
-    m = (tt >= lo) & (tt <= hi)
+    if not ours:
+        m = (tt >= lo) & (tt <= hi)
+    else:
+        source = f"{tname} of offboard's flight.ulg (the run folder's commanded torque)"
     if m.sum() < 50:
         raise CommandError(f"{path}: topic vehicle_torque_setpoint: fewer than 50 samples while airborne")
     tt, u = tt[m], u[m]
     y = np.column_stack([np.interp(tt, ta, y_raw[:, i]) for i in range(3)])
     r = None
     rsrc = None
-    if "vehicle_rates_setpoint" in data:
+    if ours and all(f"exc_{a}" in ol for a in AXES) and np.any(np.isfinite(ol["exc_roll"])):
+        k = np.clip(np.searchsorted(ol["timestamp"].astype(float) * 1e-6, tt, side="right") - 1, 0, None)
+        r = np.column_stack([np.nan_to_num(ol[f"exc_{a}"].astype(float)[k]) for a in AXES])
+        rsrc = "offboard_log exc_roll..yaw"
+    elif "vehicle_rates_setpoint" in data:
         rs = data["vehicle_rates_setpoint"]
         if all(f in rs for f in ("roll", "pitch", "yaw")) and len(rs["timestamp"]) > 1:
             ts_ = rs["timestamp"].astype(float) * 1e-6
@@ -292,13 +303,9 @@ def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None) 
 
 
 def _is_ulog(path: Path) -> bool:
-    if not path.is_file():
-        return False
-    try:
-        with open(path, "rb") as fh:
-            return fh.read(7) == b"\x55\x4c\x6f\x67\x01\x12\x35"
-    except OSError:
-        return False
+    from offboard.flight.ulog import is_ulog
+
+    return is_ulog(path)
 
 
 # ---- writing ---------------------------------------------------------------------------------

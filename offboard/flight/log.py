@@ -60,6 +60,7 @@ __all__ = [
     "FlightLog",
     "LogRootError",
     "BYTES_PER_ROW",
+    "ULOG_BYTES_PER_ROW",
     "MIN_FREE_BYTES",
     "estimate_log_bytes",
     "prepare_log_root",
@@ -98,6 +99,10 @@ STRING_COLUMNS = frozenset({"mode", "phase"})
 
 #: Typical bytes of one time-series row: 363 in a yaw30 flight (4747 rows, 1.72 MB), rounded up.
 BYTES_PER_ROW = 400
+
+#: Bytes of one row in ``flight.ulg`` (:mod:`offboard.flight.ulog`: 433 in an ident_roll flight
+#: of 11,994 rows, the ULog's definitions included), rounded up.
+ULOG_BYTES_PER_ROW = 450
 
 #: Fixed bytes of a run folder besides the rows: flight.toml, meta.json, events.log, summary.json
 #: (about 9 KB in a yaw30 flight, each file at least one 4 KiB block) and the space reserve.
@@ -162,7 +167,7 @@ def _name_max(folder: Path) -> int:
         return 255
 
 
-def estimate_log_bytes(rate_hz: float, seconds: float, *, csv_export: bool = True) -> int:
+def estimate_log_bytes(rate_hz: float, seconds: float, *, csv_export: bool = True, ulog: bool = True) -> int:
     """Disk space a flight's run folder needs, bytes.
 
     Parameters
@@ -173,17 +178,19 @@ def estimate_log_bytes(rate_hz: float, seconds: float, *, csv_export: bool = Tru
         Logged time, s (settle, take-off, experiment and landing).
     csv_export : bool
         ``offboard fly`` also writes the CSV export into the run folder (as large as the rows).
+    ulog : bool
+        ``offboard fly`` also writes ``flight.ulg`` (:data:`ULOG_BYTES_PER_ROW` a row).
 
     Returns
     -------
     int
-        ``rate_hz * seconds * BYTES_PER_ROW`` (twice with the export) ``+ FIXED_BYTES +
-        RESERVE_BYTES``.
+        ``rate_hz * seconds * BYTES_PER_ROW`` (twice with the export) ``+ rate_hz * seconds *
+        ULOG_BYTES_PER_ROW`` (with the ULog) ``+ FIXED_BYTES + RESERVE_BYTES``.
     """
     rate_hz, seconds = float(rate_hz), float(seconds)
     if not (math.isfinite(rate_hz) and math.isfinite(seconds)) or rate_hz < 0 or seconds < 0:
         raise ValueError("rate_hz and seconds must be finite and >= 0")
-    rows = rate_hz * seconds * BYTES_PER_ROW * (2 if csv_export else 1)
+    rows = rate_hz * seconds * (BYTES_PER_ROW * (2 if csv_export else 1) + (ULOG_BYTES_PER_ROW if ulog else 0))
     return int(math.ceil(rows)) + FIXED_BYTES + RESERVE_BYTES
 
 
