@@ -223,3 +223,56 @@ def test_writer_hostile_columns_and_quaternion_helpers(tmp_path):
         qr = rot_to_quat(euler_to_rot(*e[i]))
         assert np.allclose(q[i] * np.sign(q[i][0]), qr, atol=1e-12)
     assert np.allclose(np.column_stack(euler_from_quat(q)), e, atol=1e-9)
+
+
+def test_tune_robustness_on_the_identified_models_jackknife_band(run, tmp_path):
+    """Issue 18: `offboard tune --robustness GAINS --band AIRFRAME.ident.json` evaluates the gains
+    on the band's plants: the nominal (J as the tune printed), the 8 jackknife refits and the 8
+    refits spread to the 99 % band (offboard.tuning.robustness.band_plants)."""
+    from offboard.tuning.gains import read_gains
+
+    ident = tmp_path / "id.toml"
+    assert _cli("identify", run, "--axes", "roll", "--out", ident).returncode == 0
+    side = json.loads(ident.with_suffix(".ident.json").read_text())["axes"]["roll"]
+    assert side["jackknife"]["members"] == len(side["jackknife"]["num"]) >= 6
+    text = (REPO / "tuning" / "antx.toml").read_text()
+    text, k = re.subn(r'(?m)^airframe = "default"', f'airframe = "{ident}"', text)
+    assert k == 1
+    (tmp_path / "t.toml").write_text(text)
+    gains = tmp_path / "gains.toml"
+    p = _cli("tune", tmp_path / "t.toml", "--out", gains, "--starts", "1")
+    assert p.returncode == 0, p.stderr
+    p = _cli("tune", "--robustness", gains, "--band", ident.with_suffix(".ident.json"))
+    print("\n" + p.stdout)
+    assert p.returncode == 0, p.stderr
+    row = next(ln.split() for ln in p.stdout.splitlines() if ln.split()[:1] == ["roll"])
+    plants, j_nom, j_worst, pm_min = int(row[1]), float(row[4]), float(row[5]), float(row[8])
+    assert plants == 1 + 2 * side["jackknife"]["members"]
+    assert abs(j_nom - read_gains(gains)["roll"]["J"]) < 2e-3
+    assert j_nom <= j_worst < 1.5 and pm_min > 30.0 and row[-1] == "all"
+    # a band of another model than the one the gains were tuned on is refused, naming both DC gains
+    doc = json.loads(ident.with_suffix(".ident.json").read_text())
+    doc["axes"]["roll"]["num"] = [2.0 * x for x in doc["axes"]["roll"]["num"]]
+    other = tmp_path / "other.ident.json"
+    other.write_text(json.dumps(doc))
+    p = _cli("tune", "--robustness", gains, "--band", other)
+    assert p.returncode == 2 and "is not the identified model" in p.stderr, p.stderr
+
+
+def test_band_plants_spread_the_members_to_the_jackknife_band():
+    from offboard.tuning.robustness import band_plants
+
+    rng = np.random.default_rng(4)
+    num, den = [450.0 * 40.0], [1.0, 42.648, 2.648 * 40.0]
+    m_num = [[num[0] * (1 + 0.01 * rng.normal())] for _ in range(8)]
+    m_den = [[1.0, den[1] * (1 + 0.01 * rng.normal()), den[2] * (1 + 0.01 * rng.normal())] for _ in range(8)]
+    pl = band_plants(num, den, m_num, m_den, 2.576)
+    labels = [p[0] for p in pl]
+    assert labels[0] == "nominal" and labels.count("band 1") == 1 and len(pl) == 17
+    c = np.array([m[0] for m in m_num])
+    se = np.sqrt(7 / 8 * np.sum((c - c.mean()) ** 2))  # jackknife standard error of num[0]
+    band = np.array([p[1][-1] for p in pl if p[0].startswith("band")])
+    # the band members' spread about the nominal: z standard errors (RMS over the members)
+    assert np.isclose(np.sqrt(np.mean((band - num[0]) ** 2)), 2.576 * se, rtol=1e-9)
+    member = np.array([p[1][-1] for p in pl if p[0].startswith("member")])
+    assert np.allclose(member, c)

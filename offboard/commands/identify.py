@@ -208,8 +208,37 @@ def _motor_torque(M: np.ndarray, af_dict: dict, src: str) -> np.ndarray:
         raise CommandError(str(exc)) from None
 
 
-def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None) -> dict:
+def run_span(folder: Path) -> tuple[float, float] | None:
+    """The vehicle-time span (s, the autopilot's boot clock, as its ULog's timestamps) of the rows a
+    run folder is identified from (EXPERIMENT, :func:`_phase_rows`), by the ``CLOCK`` event of its
+    ``events.log`` (log ``t`` = vehicle time - offset, :func:`offboard.sitl.truth.clock_offset`);
+    None when ``folder`` is not such a run."""
+    from offboard.flight.export import RunError, read_timeseries
+    from offboard.sitl.truth import clock_offset
+
+    try:
+        off = clock_offset(folder / "events.log")
+    except (OSError, ValueError):
+        return None
+    if off is None or not math.isfinite(off):
+        return None
+    try:
+        _, cols, _ = read_timeseries(folder / "timeseries.csv")
+    except RunError:
+        return None
+    if "phase" not in cols or "t" not in cols:
+        return None
+    t = cols["t"][_phase_rows(cols["phase"])]
+    return (float(t.min()) + off, float(t.max()) + off) if t.size >= 50 else None
+
+
+def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None,
+              span: tuple[float, float] | None = None) -> dict:
     """Read a PX4 ULog (see the module doc); same keys as :func:`load_run_folder`.
+
+    ``span``: the vehicle-time range (s) to identify from (:func:`run_span` of the run folder a
+    PX4 ULog was copied into: its EXPERIMENT phase) instead of the airborne span of
+    ``vehicle_land_detected``.
 
     ``input_ = "motors"``: the torque from ``actuator_motors`` (``control[0..3]``, fractions of
     ``T_max``, PX4 rotor order) through the X allocation of ``airframe`` (a parsed airframe table).
@@ -271,6 +300,8 @@ def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None) 
         k = np.clip(np.searchsorted(ol["timestamp"].astype(float) * 1e-6, tt, side="right") - 1, 0, None)
         ph = names[np.clip(ol["phase"].astype(int)[k], 0, names.size - 1)]
         m = _phase_rows(ph) & (tt >= lo) & (tt <= hi)
+    elif span is not None:
+        lo, hi = max(lo, span[0]), min(hi, span[1])
     elif "vehicle_land_detected" in data and "landed" in data["vehicle_land_detected"]:
         ld = data["vehicle_land_detected"]
         air = ld["timestamp"][ld["landed"] == 0].astype(float) * 1e-6
@@ -280,6 +311,9 @@ def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None) 
         m = (tt >= lo) & (tt <= hi)
     else:
         source = f"{tname} of offboard's flight.ulg (the run folder's commanded torque)"
+    if span is not None and not ours:
+        source += (f", over the run folder's EXPERIMENT phase (vehicle time {span[0]:.3f}-{span[1]:.3f} s "
+                   "by its clock offset)")
     if m.sum() < 50:
         raise CommandError(f"{path}: topic vehicle_torque_setpoint: fewer than 50 samples while airborne")
     tt, u = tt[m], u[m]
@@ -412,7 +446,8 @@ def run(args: argparse.Namespace) -> int:
             from offboard.vehicles.airframe import default_airframe_path
 
             af_in = read_toml(default_airframe_path(), "airframe")
-        data = load_ulog(path, args.ulog_input, af_in)
+        span = run_span(path.parent) if path.name != "flight.ulg" else None
+        data = load_ulog(path, args.ulog_input, af_in, span)
     else:
         data = load_run_folder(path)
     results = {}
@@ -499,6 +534,9 @@ def _sidecar(results: dict, data: dict, args) -> dict:
             "continuous": cont, "vaf_percent": r.vaf, "fit_percent": r.fit,
             "whiteness": {k: v for k, v in r.whiteness.items()}, "xcorr_outside": r.xcorr["outside"],
             "info": m.info, "delay_scan": r.delay_scan, "order_vaf": r.order_vaf, "seconds": r.seconds,
+            "jackknife": {"members": len(r.members), "z": float(r.band["z"]),
+                          "num": [list(map(float, n)) for n, _ in r.members],
+                          "den": [list(map(float, d)) for _, d in r.members]},
             "band_99_max_1_30_rad_s": {"gain_db": float(np.nanmax(r.band["gain_db_se"][sel] * r.band["z"]))
                                        if sel.any() else None,
                                        "phase_deg": float(np.nanmax(r.band["phase_deg_se"][sel] * r.band["z"]))

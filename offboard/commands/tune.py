@@ -5,6 +5,7 @@
     offboard tune TUNING.toml [--out GAINS.toml] [--figures DIR] [--qgc FILE.params]
                               [--seed N] [--starts N] [--tradeoff R1,R2,...] [--bound]
     offboard tune --robustness GAINS.toml [--gain-range 0.7,1.3] [--pole-range 0.5,2] [--points 5]
+    offboard tune --robustness GAINS.toml --band AIRFRAME.ident.json
 
 The first form tunes the three rate loops of the tuning file (``tuning/antx.toml``), prints a
 table of gains, costs, margins and the Proposition 3.3 separation, and writes the gains file,
@@ -12,7 +13,10 @@ the figures (|S| against |W_S|, |R| against |W_R|, like Figures 6.1-6.6) and a Q
 parameter file. ``--tradeoff`` re-tunes with the control-effort bound ``max|R|`` set to each
 value (``inf``: no bound) and prints J against the effort; ``--bound`` adds python-control's
 full-order ``hinfsyn`` optimum of the stacked problem beside the structured one.
-The second form evaluates a gains file over a grid of plant gain and pole factors.
+The second form evaluates a gains file over a grid of plant gain and pole factors; the third on
+the plants of the identified model's 99 % jackknife confidence band (``offboard identify``'s
+sidecar: the refits and their spread to the band, :func:`offboard.tuning.robustness.band_plants`),
+exit 1 if a band plant's loop is unstable.
 """
 
 from __future__ import annotations
@@ -52,6 +56,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--gain-range", default="0.7,1.3", metavar="LO,HI", help="plant gain factors (default 0.7,1.3)")
     p.add_argument("--pole-range", default="0.5,2", metavar="LO,HI", help="plant pole factors (default 0.5,2)")
     p.add_argument("--points", type=int, default=5, help="grid points per factor (default 5)")
+    p.add_argument("--band", metavar="AIRFRAME.ident.json",
+                   help="with --robustness: evaluate the gains on the plants of the identified model's "
+                   "99 %% jackknife confidence band (offboard identify's sidecar) instead of the grid")
     p.set_defaults(func=run)
     return p
 
@@ -92,6 +99,8 @@ def _run_robustness(args) -> int:
     from offboard.tuning.gains import GainsError, gains_of, problem_from_gains, read_gains
     from offboard.tuning.robustness import format_robustness, robustness_grid
 
+    if args.band:
+        return _run_band(args)
     gr = _range(args.gain_range, "--gain-range")
     pr = _range(args.pole_range, "--pole-range")
     if args.points < 2:
@@ -114,6 +123,73 @@ def _run_robustness(args) -> int:
                                         float(pl["delay"]), int(pl["pade_order"]), gr, pr, args.points)
     print(format_robustness(results, gr, pr))
     return 0
+
+
+def _read_band(path: str) -> dict:
+    """The ``axes`` of an ``AIRFRAME.ident.json`` with their nominal ``num, den`` and jackknife members."""
+    import json
+
+    from offboard.userfile import UserFileError, read_text
+
+    try:
+        doc = json.loads(read_text(path, "identification sidecar", limit=64 * 2**20))
+    except UserFileError as exc:
+        raise CommandError(str(exc)) from None
+    except ValueError as exc:
+        raise CommandError(f"{path}: not JSON: {exc}") from None
+    axes = doc.get("axes") if isinstance(doc, dict) else None
+    if not isinstance(axes, dict) or not axes:
+        raise CommandError(f"{path}: key axes: missing (not an offboard identify .ident.json)")
+    out = {}
+    for axis, a in axes.items():
+        jk = a.get("jackknife") if isinstance(a, dict) else None
+        if not isinstance(jk, dict) or not jk.get("num"):
+            raise CommandError(f"{path}: axes.{axis}.jackknife: missing (identified before the band's "
+                               "plants were recorded: identify again)")
+        try:
+            nums = [[float(x) for x in v] for v in jk["num"]]
+            dens = [[float(x) for x in v] for v in jk["den"]]
+            num, den, z = [float(x) for x in a["num"]], [float(x) for x in a["den"]], float(jk["z"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CommandError(f"{path}: axes.{axis}: malformed ({type(exc).__name__}: {exc})") from None
+        if not all(math.isfinite(x) for v in nums + dens + [num, den] for x in v) or not math.isfinite(z):
+            raise CommandError(f"{path}: axes.{axis}: a coefficient is not a finite number")
+        out[axis] = {"num": num, "den": den, "members_num": nums, "members_den": dens, "z": z}
+    return out
+
+
+def _run_band(args) -> int:
+    import numpy as np
+
+    from offboard.control import lti
+    from offboard.tuning.gains import GainsError, gains_of, problem_from_gains, read_gains
+    from offboard.tuning.robustness import band_plants, format_band, robustness_band
+
+    band = _read_band(args.band)
+    try:
+        doc = read_gains(args.robustness)
+    except GainsError as exc:
+        raise CommandError(str(exc)) from None
+    results = {}
+    for axis, b in band.items():
+        t = doc.get(axis)
+        if not isinstance(t, dict) or "plant" not in t or "W_S" not in t:
+            raise CommandError(f"{args.robustness}: {axis}: no [{axis}.plant] / [{axis}.W_S] table "
+                               "(write the gains file with `offboard tune --out`)")
+        pl = t["plant"]
+        G = lti.ss(np.array(pl["A"], float), np.array(pl["B"], float), np.array(pl["C"], float),
+                     np.array(pl["D"], float))
+        dc_g = float((G.D - G.C @ np.linalg.solve(G.A, G.B))[0, 0])
+        dc_b = b["num"][-1] / b["den"][-1]
+        if not abs(dc_g / dc_b - 1.0) < 0.01:
+            raise CommandError(f"{args.robustness}: {axis}: the plant the gains were tuned on (DC gain {dc_g:.5g}) "
+                               f"is not the identified model of {args.band} (DC gain {dc_b:.5g})")
+        plants = band_plants(b["num"], b["den"], b["members_num"], b["members_den"], b["z"])
+        prob = problem_from_gains(doc, axis)
+        results[axis] = robustness_band(plants, gains_of(doc, axis), prob.W_S, prob.W_R, float(pl["rotor_tau"]),
+                                        float(pl["delay"]), int(pl["pade_order"]))
+    print(format_band(results, args.band))
+    return 0 if all(r["all_stable"] for r in results.values()) else 1
 
 
 def _run_tradeoff(args, cfg) -> int:

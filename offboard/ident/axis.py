@@ -74,6 +74,10 @@ class AxisResult:
         Held-out VAF per order 1..4 (%).
     tf_delay : float
         Delay that goes with ``num, den`` (``delay`` plus the folded far zeros), s.
+    members : list of (ndarray, ndarray)
+        The jackknife's refitted models as continuous ``(num, den)`` (far zeros folded as for
+        ``num, den``), one per segment left out (a refit without a continuous equivalent is
+        skipped): the band's plants (:func:`offboard.tuning.robustness.band_plants`).
     """
 
     model: DiscreteModel
@@ -92,6 +96,7 @@ class AxisResult:
     seconds: float
     order_vaf: dict = field(default_factory=dict)
     tf_delay: float = 0.0
+    members: list = field(default_factory=list)
 
     @property
     def poles(self) -> np.ndarray:
@@ -131,6 +136,13 @@ def fold_limit(den: np.ndarray, dt: float) -> float:
     if den.size < 2:
         return math.pi / dt
     return min(math.pi / dt, 5.0 * float(np.max(np.abs(np.roots(den)))))
+
+
+#: ``order = "auto"``: the singular values' order is replaced when another order 1..4 explains
+#: the held-out data by more than this many VAF points better ...
+ORDER_VAF_GAP = 5.0
+#: ... by the lowest order within this many points of the best.
+ORDER_VAF_SLACK = 2.0
 
 
 def _usable(model: DiscreteModel) -> bool:
@@ -184,6 +196,9 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
         The external excitation (for the empirical frequency response).
     method : {"pbsid", "arx", "n4sid"}
     order : int or "auto"
+        ``"auto"``: the singular values' order (stepped down while unusable); if another order
+        1..4 has a held-out VAF more than :data:`ORDER_VAF_GAP` points higher, the lowest order
+        within :data:`ORDER_VAF_SLACK` of the best is identified instead (its own delay scan).
     delay : float, optional
         Input delay, s; None: estimated (best fit over delays from ``min_delay`` to ``max_delay``).
         Negative: the input is logged late (re-aligned, :func:`_aligned`).
@@ -279,6 +294,26 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
             order_vaf[n] = _sim_vaf(fit_model(method, est, dt, order=n, delay=d_model, p=p), uv, yv)
         except (IdentError, np.linalg.LinAlgError):
             order_vaf[n] = math.nan
+    if order == "auto":
+        best = max((v_ for v_ in order_vaf.values() if math.isfinite(v_)), default=math.nan)
+        mine = order_vaf.get(model.order, math.nan)
+        if math.isfinite(best) and not best - ORDER_VAF_GAP <= (mine if math.isfinite(mine) else -math.inf):
+            # the singular values' order explains the held-out data far worse than another
+            # (PX4's measured rate: the rotor lag and the gyro's low-pass need order 2-4, the
+            # singular values say 1; docs/identification.md): the lowest order within
+            # ORDER_VAF_SLACK of the best, delay scanned again with it
+            n_best = min(n for n, v_ in order_vaf.items() if math.isfinite(v_) and v_ >= best - ORDER_VAF_SLACK)
+            try:
+                res = identify_axis(u0, y0, dt, r=r, method=method, order=n_best, delay=None if scan else delay,
+                                    max_delay=max_delay, min_delay=min_delay, p=p, validation=validation,
+                                    segments=segments, w=w)
+            except (IdentError, np.linalg.LinAlgError):
+                res = None
+            if res is not None and res.vaf > mine:
+                res.model.info["order_auto"] = model.info.get("order_auto", model.order)
+                res.model.info["order_by_vaf"] = {"from": model.order, "to": n_best, "order_vaf": order_vaf}
+                res.seconds = time.perf_counter() - t0
+                return res
     uvc, yvc = uv - uv.mean(), yv - yv.mean()
     if not model.is_stable():
         raise IdentError(f"{method} gave an unstable model (poles {', '.join(f'{z:.4g}' for z in model.poles())}); "
@@ -299,12 +334,20 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
     edges = np.linspace(0, n_est, segments + 1).astype(int)
     pieces = [(ue[a:b], ye[a:b]) for a, b in zip(edges[:-1], edges[1:])]
     gs = []
+    members = []
     for i in range(segments):
         try:
             mi = fit_model(method, pieces[:i] + pieces[i + 1:], dt, order=model.order, delay=d_model, p=p)
             gs.append(mi.freqresp(w))
         except (IdentError, np.linalg.LinAlgError):
             continue
+        try:
+            n_i, d_i = mi.continuous_tf()
+            n_i, d_i, _ = fold_far_zeros(n_i, d_i, fold_limit(d_i, dt))
+        except (IdentError, np.linalg.LinAlgError, ValueError):
+            continue
+        if np.all(np.isfinite(n_i)) and np.all(np.isfinite(d_i)):
+            members.append((n_i, d_i))
     band = _val.jackknife_band(gs) if len(gs) >= 3 else {"gain_db_se": np.full(w.size, np.nan),
                                                           "phase_deg_se": np.full(w.size, np.nan), "z": _val.Z99}
     frf = None
@@ -314,4 +357,4 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
             frf = _val.empirical_frf(r, u0, y0, dt, nperseg=min(1024, N0 // 4))
     return AxisResult(model=model, num=num, den=den, delay=float(delay), vaf=v, fit=ft, whiteness=wh, xcorr=xc,
                       delay_scan=scan, w=w, G=G, band=band, frf=frf, seconds=time.perf_counter() - t0,
-                      order_vaf=order_vaf, tf_delay=tf_delay)
+                      order_vaf=order_vaf, tf_delay=tf_delay, members=members)

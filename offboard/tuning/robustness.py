@@ -10,6 +10,8 @@
 * :func:`robustness_grid`: worst ``J``, ``J_R`` and margins when the identified plant's gain and
   poles vary within bounds (``G(s) = k b / (s + p a)`` for the first-order default; in general
   ``A -> p A``, ``C -> k C``), the rotor lag and delay held nominal.
+* :func:`band_plants`, :func:`robustness_band`: the same figures on the plants of an identified
+  model's jackknife confidence band (``offboard identify``'s ``AIRFRAME.ident.json``).
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from offboard.control import lti
 from offboard.tuning.loops import PIDGains, design_plant, inner_loop
 from offboard.tuning.synthesis import AxisProblem, evaluate
 
-__all__ = ["loop_margins", "bandwidth", "perturbed_plant", "robustness_grid", "format_robustness"]
+__all__ = ["loop_margins", "bandwidth", "perturbed_plant", "robustness_grid", "format_robustness", "evaluate_plant",
+           "band_plants", "robustness_band", "format_band"]
 
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 
@@ -164,6 +167,125 @@ def perturbed_plant(plant, gain: float = 1.0, pole: float = 1.0) -> lti.StateSpa
     return lti.ss(pole * P.A, P.B, gain * P.C, P.D)
 
 
+def evaluate_plant(plant, gains: PIDGains, W_S, W_R, rotor_tau: float, delay: float, pade_order: int) -> dict:
+    """Closed-loop stability, ``J`` (= ``J_S``), ``J_R`` and margins of ``gains`` on one plant.
+
+    The design plant is ``plant`` with the rotor lag and delay (:func:`design_plant`), the loop
+    closed by :func:`inner_loop`; an unstable loop has ``J = J_R = inf``, margins ``-inf`` and a
+    zero delay margin.
+    """
+    Pd = design_plant(plant, rotor_tau, delay, pade_order)
+    loop = inner_loop(Pd, gains)
+    stable = loop.is_stable()
+    row: dict = {"stable": stable}
+    if stable:
+        prob = AxisProblem(name="grid", plant=Pd, W_S=W_S, W_R=W_R,
+                           bounds={g: (v, v) for g, v in zip(("Kp", "Ki", "Kd", "N"), gains.as_tuple())})
+        c = evaluate(prob, gains)
+        row.update(J=c["J_S"], J_R=c["J_R"])
+        row.update(loop_margins(loop.L))
+    else:
+        row.update(J=math.inf, J_R=math.inf, gain_margin_db=-math.inf, phase_margin_deg=-math.inf,
+                   delay_margin=0.0)
+    return row
+
+
+def band_plants(num, den, members_num, members_den, z: float) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The plants of an identified model's jackknife confidence band, as ``(label, num, den)``.
+
+    ``members`` are the delete-one-segment refits (:attr:`offboard.ident.axis.AxisResult.members`,
+    the ``jackknife`` table of ``AIRFRAME.ident.json``). The jackknife covariance of the
+    transfer-function coefficients ``c = (num padded to len(den), den[1:])`` (``den`` monic) is
+    ``(M - 1)/M sum (c_i - c_bar)(c_i - c_bar)^T`` (Efron 1982, ch. 3), so ``c_0 + lam (c_i -
+    c_bar)`` with ``lam = z sqrt(M - 1)`` spreads the members as far as ``z`` standard errors
+    along the directions they span (the band's ``+-z`` sigma, ``z = 2.576`` for 99 %). Returned:
+    ``nominal``, ``member i`` (the refits as fitted) and ``band i`` (spread to the band). Members
+    of another order are left out.
+
+    Parameters
+    ----------
+    num, den : sequence of float
+        Nominal continuous transfer function, descending powers of ``s``.
+    members_num, members_den : sequence of sequences
+    z : float
+        Band half-width in standard errors.
+    """
+    den0 = np.asarray(den, dtype=float)
+    n = den0.size
+
+    def coeffs(nu, de):
+        de = np.asarray(de, dtype=float)
+        nu = np.asarray(nu, dtype=float)
+        if de.size != n or nu.size > n or not de[0]:
+            return None
+        nu, de = nu / de[0], de / de[0]
+        return np.concatenate([np.pad(nu, (n - nu.size, 0)), de[1:]])
+
+    def split(c):
+        return np.trim_zeros(c[:n], "f") if np.any(c[:n]) else np.zeros(1), np.concatenate([[1.0], c[n:]])
+
+    c0 = coeffs(num, den)
+    if c0 is None:
+        raise ValueError("nominal num longer than den")
+    cs = [c for c in (coeffs(a, b) for a, b in zip(members_num, members_den)) if c is not None]
+    out = [("nominal", *split(c0))]
+    out += [(f"member {i + 1}", *split(c)) for i, c in enumerate(cs)]
+    if len(cs) >= 2:
+        cbar = np.mean(cs, axis=0)
+        lam = float(z) * math.sqrt(len(cs) - 1)
+        out += [(f"band {i + 1}", *split(c0 + lam * (c - cbar))) for i, c in enumerate(cs)]
+    return out
+
+
+def robustness_band(plants, gains: PIDGains, W_S, W_R, rotor_tau: float, delay: float, pade_order: int) -> dict:
+    """:func:`evaluate_plant` on each of :func:`band_plants`; the worst over the ``band`` ones.
+
+    Returns
+    -------
+    dict
+        ``rows`` (label, ``dc_gain``, ``slow_pole`` rad/s, stable, J, J_R, margins), ``J_nominal``,
+        ``J_worst`` (+ ``J_worst_label``) over every row, ``J_R_worst``, ``gm_db_min``,
+        ``pm_deg_min``, ``dm_min``, ``all_stable``, ``dc_range`` and ``pole_range`` (min, max
+        over the rows).
+    """
+    rows = []
+    for label, nu, de in plants:
+        P = lti.ss(lti.tf(nu, de))
+        poles = np.roots(de)
+        row = {"label": label, "dc_gain": float(nu[-1] / de[-1]) if de[-1] else math.inf,
+               "slow_pole": float(np.max(poles.real)) if poles.size else math.nan}
+        row.update(evaluate_plant(P, gains, W_S, W_R, rotor_tau, delay, pade_order))
+        rows.append(row)
+    worst = max(rows, key=lambda r: r["J"])
+    jr = [r["J_R"] for r in rows if not math.isnan(r["J_R"])]
+    return {
+        "rows": rows, "J_nominal": rows[0]["J"], "J_worst": worst["J"], "J_worst_label": worst["label"],
+        "J_R_worst": max(jr) if jr else math.nan,
+        "gm_db_min": min(r["gain_margin_db"] for r in rows),
+        "pm_deg_min": min(r["phase_margin_deg"] for r in rows),
+        "dm_min": min(r["delay_margin"] for r in rows),
+        "all_stable": all(r["stable"] for r in rows),
+        "dc_range": (min(r["dc_gain"] for r in rows), max(r["dc_gain"] for r in rows)),
+        "pole_range": (min(r["slow_pole"] for r in rows), max(r["slow_pole"] for r in rows)),
+    }
+
+
+def format_band(results: dict, source: str) -> str:
+    """A printable table of :func:`robustness_band` results, one row per axis."""
+    head = (f"gains over the identified model's 99 % jackknife band ({source}; the refits and their spread "
+            "to the band; rotor lag and delay nominal)")
+    cols = ("axis", "plants", "DC range", "pole range", "J nom", "J worst", "J_R worst", "GM min dB",
+            "PM min deg", "DM min ms", "stable")
+    lines = [head, "  ".join(f"{c:>12}" for c in cols)]
+    for axis, r in results.items():
+        lines.append("  ".join([
+            f"{axis:>12}", f"{len(r['rows']):>12}", f"{'%.4g-%.4g' % r['dc_range']:>12}",
+            f"{'%.3g..%.3g' % r['pole_range']:>12}", f"{r['J_nominal']:12.4f}", f"{r['J_worst']:12.4f}",
+            f"{r['J_R_worst']:12.4f}", f"{r['gm_db_min']:12.2f}", f"{r['pm_deg_min']:12.2f}",
+            f"{1e3 * r['dm_min']:12.2f}", f"{'all' if r['all_stable'] else 'NO':>12}"]))
+    return "\n".join(lines)
+
+
 def robustness_grid(plant, gains: PIDGains, W_S, W_R, rotor_tau: float, delay: float, pade_order: int,
                     gain_range=(0.7, 1.3), pole_range=(0.5, 2.0), points: int = 5) -> dict:
     """``J``, ``J_R`` and margins over a grid of plant gain and pole factors.
@@ -201,19 +323,8 @@ def robustness_grid(plant, gains: PIDGains, W_S, W_R, rotor_tau: float, delay: f
 
     rows = []
     for k, p in itertools.product(axis_grid(*gain_range), axis_grid(*pole_range)):
-        Pd = design_plant(perturbed_plant(plant, k, p), rotor_tau, delay, pade_order)
-        loop = inner_loop(Pd, gains)
-        stable = loop.is_stable()
-        row = {"gain": k, "pole": p, "stable": stable}
-        if stable:
-            prob = AxisProblem(name="grid", plant=Pd, W_S=W_S, W_R=W_R,
-                               bounds={g: (v, v) for g, v in zip(("Kp", "Ki", "Kd", "N"), gains.as_tuple())})
-            c = evaluate(prob, gains)
-            row.update(J=c["J_S"], J_R=c["J_R"])
-            row.update(loop_margins(loop.L))
-        else:
-            row.update(J=math.inf, J_R=math.inf, gain_margin_db=-math.inf, phase_margin_deg=-math.inf,
-                       delay_margin=0.0)
+        row = {"gain": k, "pole": p}
+        row.update(evaluate_plant(perturbed_plant(plant, k, p), gains, W_S, W_R, rotor_tau, delay, pade_order))
         rows.append(row)
     worst = max(rows, key=lambda r: r["J"])
     nominal = [r for r in rows if r["gain"] == 1.0 and r["pole"] == 1.0]
