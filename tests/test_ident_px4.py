@@ -7,9 +7,11 @@
   vehicle_torque_setpoint, vehicle_angular_velocity, actuator_motors, vehicle_land_detected.
   It is read at 250 Hz; actuator_motors is a linear image of vehicle_torque_setpoint there
   (the same poles and VAF from both), and the model from it explains the rates poorly
-  (held-out VAF 65 / 34 / 6 % roll / pitch / yaw; the same flight's run folder, whose torque
-  comes from ACTUATOR_OUTPUT_STATUS, gives 92 / 95 / 99.9 %; the two torques correlate 0.995):
-  so --out is refused. The cause is open (docs/identification.md).
+  (held-out VAF 65 / 34 / 6 % roll / pitch / yaw at order 1; the same flight's run folder, whose
+  torque comes from ACTUATOR_OUTPUT_STATUS, gives 92 / 95 / 99.9 %; the two torques correlate
+  0.995): so --out is refused at order 1. The cause (found: docs/identification.md, "PX4's
+  ULog"): PX4's measured rate is the gyro through its 40 Hz low-pass, a 4-state plant with the
+  rotor lag; the default order on a PX4 ULog is now 4, and the cut identifies roll within 5 %.
 - px4 tier: the excitation flight flown on PX4 SITL, identified from the run folder, against
   SIH's rigid body ``J w' = M - KDW w``: roll ``G = (4 d T_h / J_x) / (s + KDW / J_x)`` =
   450.8/(s + 2.648) (the ANT-X's, by sih_params); yaw (4 k_yaw T_h / J_z)/(s + KDW / J_z) =
@@ -58,9 +60,21 @@ def test_genuine_px4_ulog_is_read_and_its_poor_fit_refused(tmp_path, capsys):
     rm = identify_axis(m["u"][:, 0], m["y"][:, 0], m["dt"], order=1, delay=0.0)
     np.testing.assert_allclose(r.poles, rm.poles, rtol=1e-3)
     out = tmp_path / "px4.toml"
-    assert main(["identify", str(FIXTURE), "--out", str(out)]) == 2
+    # a first-order model (what the singular values chose before) explains the rates poorly: refused
+    assert main(["identify", str(FIXTURE), "--order", "1", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "held-out VAF" in err and not out.exists()
+    # the default on a PX4 ULog: order 4 (rigid body, rotor lag, PX4's 40 Hz gyro low-pass,
+    # docs/identification.md "PX4's ULog"); SIH's roll in PX4's torque unit: DC 269.2, pole 2.648.
+    # Measured on this 7 s cut: DC 282.8 (+5.0 %), pole -2.665 (+0.6 %), VAF 89.6 %
+    # (its model has a right-half-plane zero at 246 rad/s, the delay traded against zeros: the
+    # airframe loader refuses to write it, "negative gain": docs/identification.md)
+    assert main(["identify", str(FIXTURE), "--axes", "roll"]) == 0
+    o = capsys.readouterr().out
+    assert "order 4" in o and "IMU_GYRO_CUTOFF = 40 Hz" in o
+    r4 = identify_axis(d["u"][:, 0], d["y"][:, 0], d["dt"], order=4)
+    assert abs(r4.dc_gain / 269.2 - 1) < 0.10
+    assert abs(float(np.max(r4.poles.real)) / -2.648 - 1) < 0.05
 
 
 @px4_tier

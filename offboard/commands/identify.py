@@ -64,6 +64,9 @@ from offboard.userfile import dump_toml
 __all__ = ["register", "run", "load_run_folder", "load_ulog", "to_toml", "MIN_RATE_HZ"]
 
 AXES = ("roll", "pitch", "yaw")
+
+#: ``--order auto`` on a PX4 ULog whose gyro low-pass is on: rigid body, rotor lag, the filter's two poles
+PX4_ULOG_ORDER = 4
 #: lowest sample rate of the torque and rate accepted, Hz
 MIN_RATE_HZ = 100.0
 _RATE_COLS = ("p", "q", "r")
@@ -333,7 +336,18 @@ def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None,
     ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(y), axis=1)
     dt, U, Y, R = _uniform(tt[ok], u[ok], y[ok], None if r is None else r[ok], f"{path}: topic {tname}")
     return {"dt": dt, "u": U, "y": Y, "r": R, "source": source, "reference": rsrc,
-            "airframe": airframe if input_ == "motors" else None, "log": str(path)}
+            "airframe": airframe if input_ == "motors" else None, "log": str(path),
+            "gyro_cutoff_hz": None if ours else _gyro_cutoff(ulog)}
+
+
+def _gyro_cutoff(ulog) -> float | None:
+    """PX4's ``IMU_GYRO_CUTOFF`` (Hz) of a ULog, None when absent or off (<= 0)."""
+    v = ulog.initial_parameters.get("IMU_GYRO_CUTOFF")
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) and v > 0 else None
 
 
 def _is_ulog(path: Path) -> bool:
@@ -450,6 +464,15 @@ def run(args: argparse.Namespace) -> int:
         data = load_ulog(path, args.ulog_input, af_in, span)
     else:
         data = load_run_folder(path)
+    px4_order = order == "auto" and bool(data.get("gyro_cutoff_hz"))
+    if px4_order:
+        # PX4's measured rate is the gyro through its second-order IMU_GYRO_CUTOFF low-pass: rigid
+        # body + rotor lag + filter = 4 states; the singular values and the held-out VAF do not
+        # tell orders 2-4 apart there, the DC gain does (docs/identification.md, "PX4's ULog")
+        order = PX4_ULOG_ORDER
+        print(f"offboard identify: {path}: order {order} (rigid body, rotor lag and PX4's second-order gyro "
+              f"low-pass, IMU_GYRO_CUTOFF = {data['gyro_cutoff_hz']:g} Hz; an axis without a usable order-{order} "
+              "model as --order auto; --order N to choose)")
     results = {}
     for axis in axes:
         i = AXES.index(axis)
@@ -457,11 +480,16 @@ def run(args: argparse.Namespace) -> int:
         if float(np.std(u)) <= 0.0 or float(np.std(y)) <= 0.0:
             raise CommandError(f"{data['log']}: axis {axis}: the torque or the rate is constant: "
                                "the axis was not excited")
+        kw = dict(r=None if data["r"] is None else data["r"][:, i], method=args.method, max_delay=args.max_delay,
+                  min_delay=args.min_delay, p=args.past, validation=args.validation)
         try:
-            results[axis] = identify_axis(u, y, data["dt"], r=None if data["r"] is None else data["r"][:, i],
-                                          method=args.method, order=order, max_delay=args.max_delay,
-                                          min_delay=args.min_delay,
-                                          p=args.past, validation=args.validation)
+            try:
+                results[axis] = identify_axis(u, y, data["dt"], order=order, **kw)
+            except IdentError:
+                if not px4_order:
+                    raise
+                # the PX4 order has no usable model on this axis (e.g. not excited): as --order auto
+                results[axis] = identify_axis(u, y, data["dt"], order="auto", **kw)
         except IdentError as exc:
             raise CommandError(f"{data['log']}: axis {axis}: {exc}; nothing written") from None
     print(f"offboard identify: {data['log']}: {data['u'].shape[0]} samples at {1.0 / data['dt']:.1f} Hz "

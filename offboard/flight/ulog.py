@@ -40,11 +40,14 @@ Values are float32 as PX4 logs them (about 7 significant digits): the CSV from
 In (:func:`ulog_columns`): a ULog (PX4's or ours) to the DESIGN.md columns, one row per
 ``vehicle_angular_velocity`` sample, every other topic sampled and held (its last message at or
 before the row's time, NaN before its first). ``roll pitch yaw`` (and ``_d``) are computed from the
-quaternions (ZYX, :func:`offboard.control.so3.rot_to_euler`'s convention).
+quaternions (ZYX, :func:`offboard.control.so3.rot_to_euler`'s convention). ``t``: our own ULog's
+``t`` (the ``offboard_t_offset_us`` info message); a PX4 ULog's timestamps in s, PX4's boot clock
+(the vehicle time of a run folder's ``CLOCK`` event: log ``t`` + offset).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import struct
@@ -142,6 +145,23 @@ def euler_from_quat(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 # ---- writing -----------------------------------------------------------------------------------
 def _msg(kind: bytes, payload: bytes) -> bytes:
     return struct.pack("<HB", len(payload), kind[0]) + payload
+
+
+@contextlib.contextmanager
+def _replacing(dest: Path, mode: str):
+    """A file object on ``.<dest>.tmp`` that replaces ``dest`` when the block ends; on any error
+    (a full disk) the temporary file is removed and ``dest`` left as it was."""
+    tmp = dest.with_name(f".{dest.name}.tmp")
+    try:
+        with (open(tmp, "wb") if mode == "wb" else open(tmp, "w", encoding="utf-8", newline="")) as fh:
+            yield fh
+        os.replace(tmp, dest)
+    except BaseException:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
 
 
 def _info(key_type: str, key: str, value) -> bytes:
@@ -317,25 +337,16 @@ def write_ulog(path: str | Path, columns: Mapping[str, np.ndarray], *, torque: n
     for name in topics:
         head += _msg(b"A", struct.pack("<BH", 0, ids[name]) + name.encode("utf-8"))
     dest = Path(path)
-    tmp = dest.with_name(f".{dest.name}.tmp")
     raw = row.tobytes()
     size = row.dtype.itemsize
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(head)
-            start = 0
-            for ev, i in zip(events, ev_idx.tolist()):  # each event before its row's messages
-                fh.write(raw[start * size:i * size])
-                fh.write(ev)
-                start = i
-            fh.write(raw[start * size:])
-        os.replace(tmp, dest)
-    except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise
+    with _replacing(dest, "wb") as fh:
+        fh.write(head)
+        start = 0
+        for ev, i in zip(events, ev_idx.tolist()):  # each event before its row's messages
+            fh.write(raw[start * size:i * size])
+            fh.write(ev)
+            start = i
+        fh.write(raw[start * size:])
     return {"rows": n, "bytes": dest.stat().st_size, "topics": list(topics), "t_offset_us": offset}
 
 
@@ -464,7 +475,7 @@ def ulog_columns(path: str | Path) -> tuple[list[str], dict[str, np.ndarray], li
     n = t_rows.size
     info = ulog.msg_info_dict
     off = info.get("offboard_t_offset_us")
-    t0 = int(off) if isinstance(off, (int, np.integer)) else int(ulog.start_timestamp)
+    t0 = int(off) if isinstance(off, (int, np.integer)) else 0  # PX4's: t = its boot clock
     cols: dict[str, np.ndarray] = {"t": (t_rows - t0) * 1e-6}
     missing: list[str] = []
 
@@ -556,17 +567,9 @@ def ulog_to_csv(path: str | Path, out: str | Path | None = None) -> tuple[Path, 
             text.append([f"{x:.9g}" if np.isfinite(x) else ("nan" if np.isnan(x) else ("inf" if x > 0 else "-inf"))
                          for x in v.tolist()])
     dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(f".{dest.name}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8", newline="") as fh:
-            w = csv.writer(fh, lineterminator="\n")
-            w.writerow(header)
-            w.writerows(zip(*text)) if n else None
-        os.replace(tmp, dest)
-    except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise
+    with _replacing(dest, "w") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(header)
+        if n:
+            w.writerows(zip(*text))
     return dest, n, missing
