@@ -17,8 +17,8 @@ its ``flight.ulg`` (:func:`offboard.flight.ulog.run_to_ulog`). Then, alternating
 Per item the median wall and CPU (the child's user + system, ``resource.RUSAGE_CHILDREN``), the
 1-minute load before each round; ``write_ulog`` also as seconds per minute of flight.
 
-``python -m bench.identify_cmd [--n N] [--no-save]`` (default 3 rounds); the JSON goes to
-``bench/results/identify_cmd-<UTC>.json``.
+``python -m bench identify_cmd`` (``BENCH_IDENTIFY_N`` rounds, default 3) or ``python -m
+bench.identify_cmd [--n N] [--no-save]``; the result goes to ``bench/results/identify_cmd.json``.
 """
 
 from __future__ import annotations
@@ -100,43 +100,55 @@ def _write_ulog(run: Path) -> tuple[float, float]:
     return time.perf_counter() - t0, time.process_time() - c0
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=DESCRIPTION)
-    ap.add_argument("--n", type=int, default=int(os.environ.get("BENCH_IDENTIFY_N", "3")))
-    ap.add_argument("--no-save", action="store_true")
-    a = ap.parse_args(argv)
+def measure(n: int) -> dict:
+    """The figures of the module doc over ``n`` alternating rounds."""
     off = [sys.executable, "-m", "offboard.cli"]
     with tempfile.TemporaryDirectory() as tmp:
-        run = build_run(Path(tmp) / "ident3-60s")
-        rows = len((run / "timeseries.csv").read_text().splitlines()) - 1
+        run_dir = build_run(Path(tmp) / "ident3-60s")
+        rows = len((run_dir / "timeseries.csv").read_text().splitlines()) - 1
         items = {
             "python_pass": lambda: _child([sys.executable, "-c", "pass"]),
-            "identify_run": lambda: _child(off + ["identify", str(run)]),
-            "identify_ulog": lambda: _child(off + ["identify", str(run / "flight.ulg")]),
-            "inner": lambda: _inner(run),
-            "write_ulog": lambda: _write_ulog(run),
+            "identify_run": lambda: _child(off + ["identify", str(run_dir)]),
+            "identify_ulog": lambda: _child(off + ["identify", str(run_dir / "flight.ulg")]),
+            "inner": lambda: _inner(run_dir),
+            "write_ulog": lambda: _write_ulog(run_dir),
         }
-        _write_ulog(run)  # flight.ulg for identify_ulog
+        _write_ulog(run_dir)  # flight.ulg for identify_ulog
         res: dict = {k: {"wall_s": [], "cpu_s": []} for k in items}
         loads = []
-        for _ in range(max(1, a.n)):
+        for _ in range(max(1, n)):
             loads.append(os.getloadavg()[0])
             for k, f in items.items():
                 w, c = f()
                 res[k]["wall_s"].append(w)
                 res[k]["cpu_s"].append(c)
-        size = (run / "flight.ulg").stat().st_size
-    out = {"when": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), "rounds": a.n, "rows": rows,
+        size = (run_dir / "flight.ulg").stat().st_size
+    out = {"when": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), "rounds": n, "rows": rows,
            "flight_s": rows * 0.004, "load_1min": [min(loads), max(loads)], "ulog_bytes": size}
     for k, v in res.items():
         out[k] = {"wall_s_median": statistics.median(v["wall_s"]), "cpu_s_median": statistics.median(v["cpu_s"]),
                   "wall_s": v["wall_s"]}
     out["write_ulog"]["s_per_minute_of_flight"] = out["write_ulog"]["wall_s_median"] / (out["flight_s"] / 60.0)
+    out["write_ulog"]["cpu_s_per_minute_of_flight"] = out["write_ulog"]["cpu_s_median"] / (out["flight_s"] / 60.0)
+    return out
+
+
+def run() -> dict:
+    """``python -m bench identify_cmd``: ``BENCH_IDENTIFY_N`` rounds (default 3)."""
+    return measure(int(os.environ.get("BENCH_IDENTIFY_N", "3")))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=DESCRIPTION)
+    ap.add_argument("--n", type=int, default=int(os.environ.get("BENCH_IDENTIFY_N", "3")))
+    ap.add_argument("--no-save", action="store_true")
+    a = ap.parse_args(argv)
+    out = measure(a.n)
     print(json.dumps(out, indent=2))
     if not a.no_save:
-        dest = ROOT / "bench" / "results" / f"identify_cmd-{out['when'].replace(':', '')}.json"
-        dest.write_text(json.dumps(out, indent=2) + "\n")
-        print(dest)
+        from bench import save_result
+
+        print(f"saved {save_result('identify_cmd', out)}")
     return 0
 
 
