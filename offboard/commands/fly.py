@@ -525,7 +525,8 @@ def _ulog(result) -> Path | None:
     from offboard.flight.ulog import run_to_ulog
 
     try:
-        return Path(run_to_ulog(result.run_dir)["path"])
+        path = run_to_ulog(result.run_dir)["path"]
+        return None if path is None else Path(path)
     except Exception as exc:
         print(f"offboard fly: ULog export failed: {exc}", file=sys.stderr)
         return None

@@ -366,6 +366,9 @@ def run_to_ulog(run: str | Path, out: str | Path | None = None) -> dict:
     _, cols, _ = read_timeseries(ts_path)
     meta = _json(folder / "meta.json") or {}
     n = cols["t"].size
+    if not np.isfinite(cols["t"]).any():  # a flight that logged no row: no ULog, nothing said
+        return {"rows": 0, "bytes": 0, "topics": [], "t_offset_us": 0, "path": None,
+                "seconds": time.perf_counter() - t0}
     tau = np.column_stack([_col(cols, f"tau_{a}", n) for a in "xyz"])
     torque = None
     af = meta.get("airframe")
