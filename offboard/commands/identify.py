@@ -64,6 +64,9 @@ from offboard.userfile import dump_toml
 __all__ = ["register", "run", "load_run_folder", "load_ulog", "to_toml", "MIN_RATE_HZ"]
 
 AXES = ("roll", "pitch", "yaw")
+
+#: ``--order auto`` on a PX4 ULog whose gyro low-pass is on: rigid body, rotor lag, the filter's two poles
+PX4_ULOG_ORDER = 4
 #: lowest sample rate of the torque and rate accepted, Hz
 MIN_RATE_HZ = 100.0
 _RATE_COLS = ("p", "q", "r")
@@ -133,6 +136,12 @@ def _uniform(t: np.ndarray, u: np.ndarray, y: np.ndarray, r: np.ndarray | None, 
     return dt, U, Y, R
 
 
+def _phase_rows(phase: np.ndarray) -> np.ndarray:
+    """Rows identified from: the EXPERIMENT phase, or every airborne phase when it has fewer than 500."""
+    sel = phase == "EXPERIMENT"
+    return sel if sel.sum() >= 500 else np.isin(phase, _AIRBORNE)
+
+
 def load_run_folder(path: Path) -> dict:
     """Read a run folder: ``dt``, ``u`` (N, 3) commanded normalized torque, ``y`` (N, 3) rate,
     ``r`` (N, 3) reference, ``source`` (what u is), ``airframe`` (the run's, a dict or None)."""
@@ -149,13 +158,7 @@ def load_run_folder(path: Path) -> dict:
             raise CommandError(f"{ts}: column {c}: missing (not a flight log of offboard fly)")
     phase = cols.get("phase")
     n = cols["t"].size
-    sel = np.zeros(n, dtype=bool)
-    if phase is not None:
-        sel = phase == "EXPERIMENT"
-        if sel.sum() < 500:
-            sel = np.isin(phase, _AIRBORNE)
-    else:
-        sel[:] = True
+    sel = _phase_rows(phase) if phase is not None else np.ones(n, dtype=bool)
     af_dict = run_.meta.get("airframe") if isinstance(run_.meta, dict) else None
     af_dict = af_dict if isinstance(af_dict, dict) else None
     t = cols["t"][sel]
@@ -197,22 +200,48 @@ def load_run_folder(path: Path) -> dict:
 
 
 def _motor_torque(M: np.ndarray, af_dict: dict, src: str) -> np.ndarray:
-    """Normalized torque of rotor commands ``M`` (N x 4, fractions of T_max) by the airframe's X allocation."""
-    from offboard.control.allocation import XAllocation
-    from offboard.vehicles.airframe import AirframeError, airframe_from_dict
+    """Normalized torque of rotor commands ``M`` (N x 4, fractions of T_max) by the airframe's X
+    allocation (:func:`offboard.flight.ulog.motor_torque`; a bad airframe is a CommandError)."""
+    from offboard.flight.ulog import motor_torque
+    from offboard.vehicles.airframe import AirframeError
 
     try:
-        af = airframe_from_dict(af_dict, source=src)
+        return motor_torque(M, af_dict, src)
     except AirframeError as exc:
         raise CommandError(str(exc)) from None
-    alloc = XAllocation(af.arm, af.k_yaw, af.T_max, af.saturation, mass=af.mass, g=af.g)
-    unit = af.torque_unit
-    return np.array([alloc.mix(row * af.T_max)[1] / unit if np.all(np.isfinite(row)) else [np.nan] * 3
-                     for row in M])
 
 
-def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None) -> dict:
+def run_span(folder: Path) -> tuple[float, float] | None:
+    """The vehicle-time span (s, the autopilot's boot clock, as its ULog's timestamps) of the rows a
+    run folder is identified from (EXPERIMENT, :func:`_phase_rows`), by the ``CLOCK`` event of its
+    ``events.log`` (log ``t`` = vehicle time - offset, :func:`offboard.sitl.truth.clock_offset`);
+    None when ``folder`` is not such a run."""
+    from offboard.flight.export import RunError, read_timeseries
+    from offboard.sitl.truth import clock_offset
+
+    try:
+        off = clock_offset(folder / "events.log")
+    except (OSError, ValueError):
+        return None
+    if off is None or not math.isfinite(off):
+        return None
+    try:
+        _, cols, _ = read_timeseries(folder / "timeseries.csv")
+    except RunError:
+        return None
+    if "phase" not in cols or "t" not in cols:
+        return None
+    t = cols["t"][_phase_rows(cols["phase"])]
+    return (float(t.min()) + off, float(t.max()) + off) if t.size >= 50 else None
+
+
+def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None,
+              span: tuple[float, float] | None = None) -> dict:
     """Read a PX4 ULog (see the module doc); same keys as :func:`load_run_folder`.
+
+    ``span``: the vehicle-time range (s) to identify from (:func:`run_span` of the run folder a
+    PX4 ULog was copied into: its EXPERIMENT phase) instead of the airborne span of
+    ``vehicle_land_detected``.
 
     ``input_ = "motors"``: the torque from ``actuator_motors`` (``control[0..3]``, fractions of
     ``T_max``, PX4 rotor order) through the X allocation of ``airframe`` (a parsed airframe table).
@@ -222,7 +251,7 @@ def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None) 
     except ImportError:  # pragma: no cover - a dependency
         raise CommandError("reading a ULog needs pyulog (pip install 'pyulog>=1.0,<2')") from None
     topics = ["vehicle_torque_setpoint", "actuator_controls_0", "vehicle_angular_velocity",
-              "vehicle_rates_setpoint", "vehicle_land_detected", "actuator_motors"]
+              "vehicle_rates_setpoint", "vehicle_land_detected", "actuator_motors", "offboard_log"]
     try:
         ulog = ULog(str(path), topics)
     except Exception as exc:  # pyulog raises many kinds on a damaged file
@@ -267,19 +296,38 @@ def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None) 
     ta = av["timestamp"].astype(float) * 1e-6
     y_raw = np.column_stack([av[f].astype(float) for f in ("xyz[0]", "xyz[1]", "xyz[2]")])
     lo, hi = max(tt[0], ta[0]), min(tt[-1], ta[-1])
-    if "vehicle_land_detected" in data and "landed" in data["vehicle_land_detected"]:
+    ol = data.get("offboard_log")
+    ours = ol is not None and "phase" in ol and len(ol["timestamp"]) > 1
+    if ours:  # our own ULog (offboard.flight.ulog): the run folder's rows, by its phase column
+        names = np.array(str(ulog.msg_info_dict.get("offboard_phases", "")).split(","))
+        k = np.clip(np.searchsorted(ol["timestamp"].astype(float) * 1e-6, tt, side="right") - 1, 0, None)
+        ph = names[np.clip(ol["phase"].astype(int)[k], 0, names.size - 1)]
+        m = _phase_rows(ph) & (tt >= lo) & (tt <= hi)
+    elif span is not None:
+        lo, hi = max(lo, span[0]), min(hi, span[1])
+    elif "vehicle_land_detected" in data and "landed" in data["vehicle_land_detected"]:
         ld = data["vehicle_land_detected"]
         air = ld["timestamp"][ld["landed"] == 0].astype(float) * 1e-6
         if air.size:
             lo, hi = max(lo, air[0] + 1.0), min(hi, air[-1])
-    m = (tt >= lo) & (tt <= hi)
+    if not ours:
+        m = (tt >= lo) & (tt <= hi)
+    else:
+        source = f"{tname} of offboard's flight.ulg (the run folder's commanded torque)"
+    if span is not None and not ours:
+        source += (f", over the run folder's EXPERIMENT phase (vehicle time {span[0]:.3f}-{span[1]:.3f} s "
+                   "by its clock offset)")
     if m.sum() < 50:
         raise CommandError(f"{path}: topic vehicle_torque_setpoint: fewer than 50 samples while airborne")
     tt, u = tt[m], u[m]
     y = np.column_stack([np.interp(tt, ta, y_raw[:, i]) for i in range(3)])
     r = None
     rsrc = None
-    if "vehicle_rates_setpoint" in data:
+    if ours and all(f"exc_{a}" in ol for a in AXES) and np.any(np.isfinite(ol["exc_roll"])):
+        k = np.clip(np.searchsorted(ol["timestamp"].astype(float) * 1e-6, tt, side="right") - 1, 0, None)
+        r = np.column_stack([np.nan_to_num(ol[f"exc_{a}"].astype(float)[k]) for a in AXES])
+        rsrc = "offboard_log exc_roll..yaw"
+    elif "vehicle_rates_setpoint" in data:
         rs = data["vehicle_rates_setpoint"]
         if all(f in rs for f in ("roll", "pitch", "yaw")) and len(rs["timestamp"]) > 1:
             ts_ = rs["timestamp"].astype(float) * 1e-6
@@ -288,17 +336,24 @@ def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None) 
     ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(y), axis=1)
     dt, U, Y, R = _uniform(tt[ok], u[ok], y[ok], None if r is None else r[ok], f"{path}: topic {tname}")
     return {"dt": dt, "u": U, "y": Y, "r": R, "source": source, "reference": rsrc,
-            "airframe": airframe if input_ == "motors" else None, "log": str(path)}
+            "airframe": airframe if input_ == "motors" else None, "log": str(path),
+            "gyro_cutoff_hz": None if ours else _gyro_cutoff(ulog)}
+
+
+def _gyro_cutoff(ulog) -> float | None:
+    """PX4's ``IMU_GYRO_CUTOFF`` (Hz) of a ULog, None when absent or off (<= 0)."""
+    v = ulog.initial_parameters.get("IMU_GYRO_CUTOFF")
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) and v > 0 else None
 
 
 def _is_ulog(path: Path) -> bool:
-    if not path.is_file():
-        return False
-    try:
-        with open(path, "rb") as fh:
-            return fh.read(7) == b"\x55\x4c\x6f\x67\x01\x12\x35"
-    except OSError:
-        return False
+    from offboard.flight.ulog import is_ulog
+
+    return is_ulog(path)
 
 
 # ---- writing ---------------------------------------------------------------------------------
@@ -405,9 +460,19 @@ def run(args: argparse.Namespace) -> int:
             from offboard.vehicles.airframe import default_airframe_path
 
             af_in = read_toml(default_airframe_path(), "airframe")
-        data = load_ulog(path, args.ulog_input, af_in)
+        span = run_span(path.parent) if path.name != "flight.ulg" else None
+        data = load_ulog(path, args.ulog_input, af_in, span)
     else:
         data = load_run_folder(path)
+    px4_order = order == "auto" and bool(data.get("gyro_cutoff_hz"))
+    if px4_order:
+        # PX4's measured rate is the gyro through its second-order IMU_GYRO_CUTOFF low-pass: rigid
+        # body + rotor lag + filter = 4 states; the singular values and the held-out VAF do not
+        # tell orders 2-4 apart there, the DC gain does (docs/identification.md, "PX4's ULog")
+        order = PX4_ULOG_ORDER
+        print(f"offboard identify: {path}: order {order} (rigid body, rotor lag and PX4's second-order gyro "
+              f"low-pass, IMU_GYRO_CUTOFF = {data['gyro_cutoff_hz']:g} Hz; an axis without a usable order-{order} "
+              "model as --order auto; --order N to choose)")
     results = {}
     for axis in axes:
         i = AXES.index(axis)
@@ -415,11 +480,16 @@ def run(args: argparse.Namespace) -> int:
         if float(np.std(u)) <= 0.0 or float(np.std(y)) <= 0.0:
             raise CommandError(f"{data['log']}: axis {axis}: the torque or the rate is constant: "
                                "the axis was not excited")
+        kw = dict(r=None if data["r"] is None else data["r"][:, i], method=args.method, max_delay=args.max_delay,
+                  min_delay=args.min_delay, p=args.past, validation=args.validation)
         try:
-            results[axis] = identify_axis(u, y, data["dt"], r=None if data["r"] is None else data["r"][:, i],
-                                          method=args.method, order=order, max_delay=args.max_delay,
-                                          min_delay=args.min_delay,
-                                          p=args.past, validation=args.validation)
+            try:
+                results[axis] = identify_axis(u, y, data["dt"], order=order, **kw)
+            except IdentError:
+                if not px4_order:
+                    raise
+                # the PX4 order has no usable model on this axis (e.g. not excited): as --order auto
+                results[axis] = identify_axis(u, y, data["dt"], order="auto", **kw)
         except IdentError as exc:
             raise CommandError(f"{data['log']}: axis {axis}: {exc}; nothing written") from None
     print(f"offboard identify: {data['log']}: {data['u'].shape[0]} samples at {1.0 / data['dt']:.1f} Hz "
@@ -492,6 +562,9 @@ def _sidecar(results: dict, data: dict, args) -> dict:
             "continuous": cont, "vaf_percent": r.vaf, "fit_percent": r.fit,
             "whiteness": {k: v for k, v in r.whiteness.items()}, "xcorr_outside": r.xcorr["outside"],
             "info": m.info, "delay_scan": r.delay_scan, "order_vaf": r.order_vaf, "seconds": r.seconds,
+            "jackknife": {"members": len(r.members), "z": float(r.band["z"]),
+                          "num": [list(map(float, n)) for n, _ in r.members],
+                          "den": [list(map(float, d)) for _, d in r.members]},
             "band_99_max_1_30_rad_s": {"gain_db": float(np.nanmax(r.band["gain_db_se"][sel] * r.band["z"]))
                                        if sel.any() else None,
                                        "phase_deg": float(np.nanmax(r.band["phase_deg_se"][sel] * r.band["z"]))
