@@ -36,7 +36,7 @@ import socket
 from dataclasses import dataclass
 
 __all__ = ["LinkUrl", "parse_url", "BAUDS", "NET_SCHEMES", "LISTEN_SCHEMES", "free_udp_port",
-           "FREE_PORT_RANGE"]
+           "free_tcp_port", "FREE_PORT_RANGE"]
 
 #: network schemes; the listening ones may bind port 0
 NET_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout")
@@ -129,15 +129,24 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
     """A UDP port free on ``host`` right now (bound then released), drawn at random from
     :data:`FREE_PORT_RANGE` (the policy in the module docstring); the kernel's choice only after
     200 draws all failed."""
+    return _free_port(host, socket.SOCK_DGRAM)
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """:func:`free_udp_port` for a TCP port (a gRPC server's, e.g. ``mavsdk_server -p``)."""
+    return _free_port(host, socket.SOCK_STREAM)
+
+
+def _free_port(host: str, kind: int) -> int:
     rng = random.SystemRandom()
     for _ in range(200):
         port = rng.randrange(*FREE_PORT_RANGE)
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        with socket.socket(socket.AF_INET, kind) as s:
             try:
                 s.bind((host, port))
             except OSError:
                 continue
             return port
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # pragma: no cover - a full range
+    with socket.socket(socket.AF_INET, kind) as s:  # pragma: no cover - a full range
         s.bind((host, 0))
         return s.getsockname()[1]
