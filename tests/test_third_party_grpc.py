@@ -27,7 +27,23 @@ import time
 
 import pytest
 from test_mock_mavsdk import Latest
-from test_third_party_mavsdk import SPEED, Drone, angle_diff, yaw_deg
+from test_third_party_mavsdk import (
+    ATTITUDE_ROLLS,
+    GOTO_LAT,
+    GOTO_LON,
+    POSITION_NED,
+    SPEED,
+    VELOCITY_BODY,
+    VELOCITY_NED,
+    Drone,
+    check_goto,
+    check_offboard_position_ned,
+    check_offboard_velocity_body,
+    check_offboard_velocity_ned,
+    check_rolls,
+    goto_offset,
+    yaw_deg,
+)
 
 from mock_fcu.params import MAV_PARAM_TYPE_INT32, ParamStore, default_param_defs
 from mock_fcu.testing import running_mock
@@ -268,7 +284,7 @@ async def grpc_example_offboard_attitude(d: GrpcDrone) -> dict:
     await d.offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.0))
     await d.offboard.start()
     out: dict = {"roll": [], "alt": []}
-    for roll, thrust in ((0.0, 0.7), (30.0, 0.6), (-30.0, 0.6), (0.0, 0.6)):
+    for roll, thrust in ((0.0, 0.7), *((r, 0.6) for r in ATTITUDE_ROLLS)):
         await d.offboard.set_attitude(Attitude(roll, 0.0, 0.0, thrust))
         await d.sleep(2)
         out["roll"].append(att.value.roll_deg)
@@ -283,8 +299,7 @@ async def grpc_example_offboard_attitude(d: GrpcDrone) -> dict:
 
 def check_offboard_attitude(out: dict) -> None:
     assert out["offboard"]
-    for got, want in zip(out["roll"], (0.0, 30.0, -30.0, 0.0)):
-        assert got == pytest.approx(want, abs=3.0), out["roll"]
+    check_rolls(out["roll"], (0.0, *ATTITUDE_ROLLS))
     assert out["alt"][0] > 0.5  # 70 % thrust climbs
     m = out["modes"]
     assert m.index("OFFBOARD") < m.index("LAND"), m
@@ -295,11 +310,6 @@ async def test_grpc_example_offboard_attitude():
         out = await grpc_example_offboard_attitude(d)
     print("mock:", out)
     check_offboard_attitude(out)
-
-
-#: examples/offboard_position_ned.py's setpoints (north, east, down m; yaw deg) and waits (s)
-POSITION_NED = (((0.0, 0.0, -5.0, 0.0), 10), ((5.0, 0.0, -5.0, 90.0), 10), ((5.0, 10.0, -5.0, 90.0), 15),
-                ((0.0, 10.0, 0.0, 180.0), 10))
 
 
 async def grpc_example_offboard_position_ned(d: GrpcDrone) -> dict:
@@ -321,26 +331,12 @@ async def grpc_example_offboard_position_ned(d: GrpcDrone) -> dict:
     return {"got": got}
 
 
-def check_offboard_position_ned(out: dict, tol: float = 0.35, ground_tol: float = 1.2) -> None:
-    for (sp, _), g in zip(POSITION_NED, out["got"]):
-        # the last setpoint is on the ground (see test_third_party_mavsdk's position test)
-        assert math.dist(g[:3], sp[:3]) < (tol if sp[2] < 0.0 else ground_tol), (g, sp)
-        if sp[2] < 0.0:
-            assert angle_diff(g[3], sp[3]) < 5.0, (g, sp)
-
-
 @pytest.mark.slow
 async def test_grpc_example_offboard_position_ned():
     async with grpc_mock_drone() as d:
         out = await grpc_example_offboard_position_ned(d)
     print("mock:", out)
     check_offboard_position_ned(out)
-
-
-#: examples/offboard_velocity_ned.py's setpoints (north, east, down m/s; yaw deg) and waits (s)
-VELOCITY_NED = (((0.0, 0.0, -2.0, 0.0), 4), ((2.0, 0.0, 0.0, 90.0), 4), ((-2.0, 0.0, 0.0, 270.0), 4),
-                ((0.0, -2.0, 0.0, 90.0), 4), ((0.0, 2.0, 0.0, 90.0), 4), ((0.0, 0.0, 0.0, 180.0), 2),
-                ((0.0, 0.0, 1.0, 0.0), 4))
 
 
 async def grpc_example_offboard_velocity_ned(d: GrpcDrone) -> dict:
@@ -362,28 +358,11 @@ async def grpc_example_offboard_velocity_ned(d: GrpcDrone) -> dict:
     return {"got": got}
 
 
-def check_offboard_velocity_ned(out: dict, tol: float = 0.3) -> None:
-    for (sp, _), g in zip(VELOCITY_NED, out["got"]):
-        want = sp[:3]
-        if sp[2] > 0.0 and g[3] > -0.3:
-            want = (0.0, 0.0, 0.0)  # the first climb is slow (PX4's smooth takeoff): 4 s at 1 m/s land
-        # the first climb starts on the ground: PX4's smooth takeoff ramp (test_third_party_mavsdk)
-        assert math.dist(g[:3], want) < (0.6 if sp == VELOCITY_NED[0][0] else tol), (g, sp)
-        if want == sp[:3]:
-            assert angle_diff(g[4], sp[3]) < 5.0, (g, sp)
-
-
 async def test_grpc_example_offboard_velocity_ned():
     async with grpc_mock_drone() as d:
         out = await grpc_example_offboard_velocity_ned(d)
     print("mock:", out)
     check_offboard_velocity_ned(out)
-
-
-#: examples/offboard_velocity_body.py's setpoints (forward, right, down m/s; yaw rate deg/s), waits
-VELOCITY_BODY = (((0.0, 0.0, -1.0, 60.0), 5), ((0.0, 0.0, 0.0, -60.0), 5), ((0.0, 0.0, 0.0, 0.0), 2),
-                 ((5.0, 0.0, 0.0, 30.0), 15), ((0.0, 0.0, 0.0, 0.0), 5), ((0.0, -5.0, 0.0, 30.0), 15),
-                 ((0.0, 0.0, 0.0, 0.0), 8))
 
 
 async def grpc_example_offboard_velocity_body(d: GrpcDrone) -> dict:
@@ -405,23 +384,12 @@ async def grpc_example_offboard_velocity_body(d: GrpcDrone) -> dict:
     return {"got": got}
 
 
-def check_offboard_velocity_body(out: dict, speed_tol: float = 0.8, yaw_rate_tol: float = 5.0) -> None:
-    for (sp, _), g in zip(VELOCITY_BODY, out["got"]):
-        assert g[0] == pytest.approx(math.hypot(sp[0], sp[1]), abs=speed_tol), (g, sp)
-        assert g[1] == pytest.approx(sp[2], abs=0.3), (g, sp)
-        assert g[2] == pytest.approx(sp[3], abs=yaw_rate_tol), (g, sp)
-
-
 @pytest.mark.slow
 async def test_grpc_example_offboard_velocity_body():
     async with grpc_mock_drone() as d:
         out = await grpc_example_offboard_velocity_body(d)
     print("mock:", out)
     check_offboard_velocity_body(out)
-
-
-#: examples/goto.py's target (deg), 193 m from PX4 SITL's (and the mock's) home
-GOTO_LAT, GOTO_LON = 47.397606, 8.543060
 
 
 async def grpc_example_goto(d: GrpcDrone) -> dict:
@@ -438,18 +406,11 @@ async def grpc_example_goto(d: GrpcDrone) -> dict:
     await d.action.goto_location(GOTO_LAT, GOTO_LON, absolute_altitude + 20.0, 0)
 
     def off(p) -> tuple[float, float]:
-        dn = (p.latitude_deg - GOTO_LAT) * 111_195.0
-        de = (p.longitude_deg - GOTO_LON) * 111_195.0 * math.cos(math.radians(GOTO_LAT))
-        return math.hypot(dn, de), p.absolute_altitude_m - absolute_altitude - 20.0
+        return goto_offset(p, absolute_altitude)
     start = await pos.wait(lambda p: True, 5.0)
     p = await pos.wait(lambda p: off(p)[0] < 1.0 and abs(off(p)[1]) < 0.5, 120.0)
-    return {"dist0": off(start)[0], "off": off(p), "modes": [m.name for m in modes]}
-
-
-def check_goto(out: dict) -> None:
-    assert 185.0 < out["dist0"] < 200.0
-    assert out["off"][0] < 1.0 and abs(out["off"][1]) < 0.5
-    assert "TAKEOFF" in out["modes"] and out["modes"][-1] == "HOLD", out["modes"]  # DO_REPOSITION: Hold
+    return {"dist0": off(start)[0], "off": off(p), "modes": [m.name for m in modes],
+            "hold": modes[-1] == FlightMode.HOLD}
 
 
 async def test_grpc_example_goto():
@@ -457,6 +418,7 @@ async def test_grpc_example_goto():
         out = await grpc_example_goto(d)
     print("mock:", out)
     check_goto(out)
+    assert out["modes"][0] == "TAKEOFF"
 
 
 async def grpc_example_telemetry(d: GrpcDrone) -> dict:

@@ -196,21 +196,45 @@ async def test_example_telemetry_takeoff_and_land():
 async def test_example_offboard_attitude():
     """MAVSDK-Python examples/offboard_attitude.py: roll +30 / -30 / 0 deg at 60 % thrust."""
     async with mock_drone() as d:
-        att = d.latest(d.telemetry.subscribe_attitude_euler())
-        mode = d.latest(d.telemetry.subscribe_flight_mode())
-        await d.action.arm()
-        await d.offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.0))
-        await d.offboard.start()
-        rolls = []
-        for target in (30.0, -30.0, 0.0):
-            await d.offboard.set_attitude(Attitude(target, 0.0, 0.0, 0.6))
-            await d.sleep(2)
-            rolls.append(att.value.roll_deg)
-        assert mode.value == FlightMode.OFFBOARD
-        await d.offboard.stop()
-        await mode.wait(lambda m: m == FlightMode.HOLD, 5.0)
-        assert rolls[0] == pytest.approx(30.0, abs=3.0) and rolls[1] == pytest.approx(-30.0, abs=3.0)
-        assert rolls[2] == pytest.approx(0.0, abs=3.0)
+        out = await example_offboard_attitude(d)
+    assert out["offboard"] and out["hold_after_stop"]
+    check_rolls(out["roll"])
+
+
+async def example_offboard_attitude(d: Drone) -> dict:
+    """The calls of offboard_attitude.py (as it was when this test was written: the 70 % thrust
+    step of today's example is in test_third_party_grpc): the roll at the end of each 2 s."""
+    att = d.latest(d.telemetry.subscribe_attitude_euler())
+    mode = d.latest(d.telemetry.subscribe_flight_mode())
+    await wait_health(d)  # (PX4 SITL refuses to arm for ~5 s after boot)
+    await d.action.arm()
+    await d.offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.0))
+    await d.offboard.start()
+    rolls = []
+    for target in ATTITUDE_ROLLS:
+        await d.offboard.set_attitude(Attitude(target, 0.0, 0.0, 0.6))
+        await d.sleep(2)
+        rolls.append(att.value.roll_deg)
+    out = {"roll": rolls, "offboard": mode.value == FlightMode.OFFBOARD}
+    await d.offboard.stop()
+    await mode.wait(lambda m: m == FlightMode.HOLD, 5.0)
+    out["hold_after_stop"] = True
+    await d.action.land()  # (the example's last call)
+    return out
+
+
+#: offboard_attitude.py's roll setpoints (deg, 2 s each at 60 % thrust)
+ATTITUDE_ROLLS = (30.0, -30.0, 0.0)
+
+
+def check_rolls(rolls, want=ATTITUDE_ROLLS, tol: float = 3.0) -> None:
+    for got, w in zip(rolls, want, strict=True):
+        assert got == pytest.approx(w, abs=tol), rolls
+
+
+#: examples/offboard_position_ned.py's setpoints (north, east, down m; yaw deg) and waits (s)
+POSITION_NED = (((0.0, 0.0, -5.0, 0.0), 10), ((5.0, 0.0, -5.0, 90.0), 10), ((5.0, 10.0, -5.0, 90.0), 15),
+                ((0.0, 10.0, 0.0, 180.0), 10))
 
 
 @pytest.mark.slow
@@ -218,57 +242,95 @@ async def test_example_offboard_position_ned():
     """MAVSDK-Python examples/offboard_position_ned.py: (0,0,-5), (5,0,-5) facing east,
     (5,10,-5), then (0,10,0) facing south; each reached by the end of its wait."""
     async with mock_drone() as d:
-        pv = d.latest(d.telemetry.subscribe_position_velocity_ned())
-        att = d.latest(d.telemetry.subscribe_attitude_euler())
-        await d.action.arm()
-        await d.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, 0.0, 0.0))
-        await d.offboard.start()
-        for (n, e, dn, yaw), t in (((0.0, 0.0, -5.0, 0.0), 10), ((5.0, 0.0, -5.0, 90.0), 10),
-                                   ((5.0, 10.0, -5.0, 90.0), 15), ((0.0, 10.0, 0.0, 180.0), 10)):
-            await d.offboard.set_position_ned(PositionNedYaw(n, e, dn, yaw))
-            await d.sleep(t)
-            p = pv.value.position
-            # the last one is on the ground: the mock touched down 0.97 m past it (its
-            # position loop overshoots a 5 m step while descending; PX4's MPC_* acceleration
-            # and jerk limits are not modelled: issue 14, point 6, left for later)
-            tol = 0.35 if dn < 0.0 else 1.2
-            assert math.dist((p.north_m, p.east_m, p.down_m), (n, e, dn)) < tol, (p, n, e, dn)
-            if dn < 0.0:
-                assert angle_diff(yaw_deg(att.value), yaw) < 5.0
-        await d.offboard.stop()
+        out = await example_offboard_position_ned(d)
+    check_offboard_position_ned(out)
+
+
+async def example_offboard_position_ned(d: Drone) -> dict:
+    """The calls of offboard_position_ned.py: each position and yaw at the end of its wait."""
+    pv = d.latest(d.telemetry.subscribe_position_velocity_ned())
+    att = d.latest(d.telemetry.subscribe_attitude_euler())
+    await wait_health(d)
+    await d.action.arm()
+    await d.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, 0.0, 0.0))
+    await d.offboard.start()
+    got = []
+    for sp, t in POSITION_NED:
+        await d.offboard.set_position_ned(PositionNedYaw(*sp))
+        await d.sleep(t)
+        p = pv.value.position
+        got.append((p.north_m, p.east_m, p.down_m, yaw_deg(att.value)))
+    await d.offboard.stop()
+    return {"got": got}
+
+
+def check_offboard_position_ned(out: dict, tol: float = 0.35, ground_tol: float = 1.2) -> None:
+    """Each airborne setpoint within ``tol`` m and 5 deg of yaw; the last one is on the ground:
+    the mock touched down 0.97 m past it (its position loop overshoots a 5 m step while
+    descending; PX4's MPC_* acceleration and jerk limits are not modelled: issue 14, point 6)."""
+    for (sp, _), g in zip(POSITION_NED, out["got"], strict=True):
+        assert math.dist(g[:3], sp[:3]) < (tol if sp[2] < 0.0 else ground_tol), (g, sp)
+        if sp[2] < 0.0:
+            assert angle_diff(g[3], sp[3]) < 5.0, (g, sp)
+
+
+#: examples/offboard_velocity_ned.py's setpoints (north, east, down m/s; yaw deg) and waits (s)
+VELOCITY_NED = (((0.0, 0.0, -2.0, 0.0), 4), ((2.0, 0.0, 0.0, 90.0), 4), ((-2.0, 0.0, 0.0, 270.0), 4),
+                ((0.0, -2.0, 0.0, 90.0), 4), ((0.0, 2.0, 0.0, 90.0), 4), ((0.0, 0.0, 0.0, 180.0), 2),
+                ((0.0, 0.0, 1.0, 0.0), 4))
 
 
 async def test_example_offboard_velocity_ned():
     """MAVSDK-Python examples/offboard_velocity_ned.py: up 2 m/s, north / south / west / east
     2 m/s with yaw, turn south, down 1 m/s."""
     async with mock_drone() as d:
-        pv = d.latest(d.telemetry.subscribe_position_velocity_ned())
-        att = d.latest(d.telemetry.subscribe_attitude_euler())
-        await wait_health(d)
-        await d.action.arm()
-        await d.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
-        await d.offboard.start()
-        for sp, t in (((0.0, 0.0, -2.0, 0.0), 4), ((2.0, 0.0, 0.0, 90.0), 4), ((-2.0, 0.0, 0.0, 270.0), 4),
-                      ((0.0, -2.0, 0.0, 90.0), 4), ((0.0, 2.0, 0.0, 90.0), 4), ((0.0, 0.0, 0.0, 180.0), 2),
-                      ((0.0, 0.0, 1.0, 0.0), 4)):
-            await d.offboard.set_velocity_ned(VelocityNedYaw(*sp))
-            await d.sleep(t)
-            v = pv.value.velocity
-            # (before: the mock integrated a velocity setpoint into a position reference, so a
-            # stop from 2 m/s still moved back at 0.47 m/s 2 s later, and -2 m/s overshot to -2.9)
-            # the first climb starts on the ground: PX4's smooth takeoff (COM_SPOOLUP_TIME 1 s
-            # after the arm, then the climb limit ramps from -g / MPC_Z_VEL_P_ACC to
-            # MPC_Z_VEL_MAX_UP over MPC_TKO_RAMP_T 3 s) still holds it below 2 m/s 4 s later
-            # (the mock: -1.61 m/s; test_third_party.check_offboard_takeoff compares the ramp
-            # with PX4 SITL's)
-            tol = 0.6 if sp == (0.0, 0.0, -2.0, 0.0) else 0.3
-            want = sp[:3]
-            if sp[2] > 0.0 and pv.value.position.down_m > -0.3:
-                want = (0.0, 0.0, 0.0)  # the slower first climb (3.4 m): 4 s down at 1 m/s reach the ground
-            assert math.dist((v.north_m_s, v.east_m_s, v.down_m_s), want) < tol, (v, sp, pv.value.position)
-            if want == sp[:3]:  # (landed, PX4 idles: no yaw control)
-                assert angle_diff(yaw_deg(att.value), sp[3]) < 5.0
-        await d.offboard.stop()
+        out = await example_offboard_velocity_ned(d)
+    check_offboard_velocity_ned(out)
+
+
+async def example_offboard_velocity_ned(d: Drone) -> dict:
+    """The calls of offboard_velocity_ned.py: each velocity, down position and yaw at the end of
+    its wait."""
+    pv = d.latest(d.telemetry.subscribe_position_velocity_ned())
+    att = d.latest(d.telemetry.subscribe_attitude_euler())
+    await wait_health(d)
+    await d.action.arm()
+    await d.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+    await d.offboard.start()
+    got = []
+    for sp, t in VELOCITY_NED:
+        await d.offboard.set_velocity_ned(VelocityNedYaw(*sp))
+        await d.sleep(t)
+        v = pv.value.velocity
+        got.append((v.north_m_s, v.east_m_s, v.down_m_s, pv.value.position.down_m, yaw_deg(att.value)))
+    await d.offboard.stop()
+    return {"got": got}
+
+
+def check_offboard_velocity_ned(out: dict, tol: float = 0.3, climb_tol: float = 0.6, steps: int | None = None) -> None:
+    """Each velocity within ``tol`` m/s and the yaw within 5 deg at the end of its wait.
+
+    (Before: the mock integrated a velocity setpoint into a position reference, so a stop from
+    2 m/s still moved back at 0.47 m/s 2 s later, and -2 m/s overshot to -2.9.) The first climb
+    starts on the ground: PX4's smooth takeoff (COM_SPOOLUP_TIME 1 s after the arm, then the
+    climb limit ramps from -g / MPC_Z_VEL_P_ACC to MPC_Z_VEL_MAX_UP over MPC_TKO_RAMP_T 3 s)
+    still holds it below 2 m/s 4 s later (the mock: -1.61 m/s; test_third_party's
+    check_offboard_takeoff compares the ramp with PX4 SITL's): ``climb_tol``. The slower first
+    climb (3.4 m) makes the last 4 s down at 1 m/s reach the ground: landed, PX4 idles (no yaw
+    control). ``steps``: only the first ones (PX4 SITL: tests/test_px4_examples.py)."""
+    for (sp, _), g in list(zip(VELOCITY_NED, out["got"], strict=True))[:steps]:
+        want = sp[:3]
+        if sp[2] > 0.0 and g[3] > -0.3:
+            want = (0.0, 0.0, 0.0)
+        assert math.dist(g[:3], want) < (climb_tol if sp == VELOCITY_NED[0][0] else tol), (g, sp)
+        if want == sp[:3]:
+            assert angle_diff(g[4], sp[3]) < 5.0, (g, sp)
+
+
+#: examples/offboard_velocity_body.py's setpoints (forward, right, down m/s; yaw rate deg/s), waits
+VELOCITY_BODY = (((0.0, 0.0, -1.0, 60.0), 5), ((0.0, 0.0, 0.0, -60.0), 5), ((0.0, 0.0, 0.0, 0.0), 2),
+                 ((5.0, 0.0, 0.0, 30.0), 15), ((0.0, 0.0, 0.0, 0.0), 5), ((0.0, -5.0, 0.0, 30.0), 15),
+                 ((0.0, 0.0, 0.0, 0.0), 8))
 
 
 @pytest.mark.slow
@@ -276,47 +338,87 @@ async def test_example_offboard_velocity_body():
     """MAVSDK-Python examples/offboard_velocity_body.py: climb turning 60 deg/s, turn back,
     circles forward and sideways at 5 m/s turning 30 deg/s."""
     async with mock_drone() as d:
-        pv = d.latest(d.telemetry.subscribe_position_velocity_ned())
-        w = d.latest(d.telemetry.subscribe_attitude_angular_velocity_body())
-        await wait_health(d)
-        await d.action.arm()
-        await d.offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
-        await d.offboard.start()
-        for sp, t in (((0.0, 0.0, -1.0, 60.0), 5), ((0.0, 0.0, 0.0, -60.0), 5), ((0.0, 0.0, 0.0, 0.0), 2),
-                      ((5.0, 0.0, 0.0, 30.0), 15), ((0.0, 0.0, 0.0, 0.0), 5), ((0.0, -5.0, 0.0, 30.0), 15),
-                      ((0.0, 0.0, 0.0, 0.0), 8)):
-            await d.offboard.set_velocity_body(VelocityBodyYawspeed(*sp))
-            await d.sleep(t)
-            v = pv.value.velocity
-            # circles: the setpoint turns at 30 deg/s in the world frame, which PX4's velocity
-            # PID (P_vel 1.8, I_vel 0.4) follows with a lag (2.6 m/s^2 of centripetal
-            # acceleration): 4.4 m/s seen on the mock for 5; not compared with PX4 here
-            assert math.hypot(v.north_m_s, v.east_m_s) == pytest.approx(math.hypot(sp[0], sp[1]), abs=0.8)
-            assert v.down_m_s == pytest.approx(sp[2], abs=0.3)
-            assert math.degrees(w.value.yaw_rad_s) == pytest.approx(sp[3], abs=5.0)
-        await d.offboard.stop()
+        out = await example_offboard_velocity_body(d)
+    check_offboard_velocity_body(out)
+
+
+async def example_offboard_velocity_body(d: Drone) -> dict:
+    """The calls of offboard_velocity_body.py: horizontal speed, down velocity and yaw rate at
+    the end of each wait."""
+    pv = d.latest(d.telemetry.subscribe_position_velocity_ned())
+    w = d.latest(d.telemetry.subscribe_attitude_angular_velocity_body())
+    await wait_health(d)
+    await d.action.arm()
+    await d.offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
+    await d.offboard.start()
+    got = []
+    for sp, t in VELOCITY_BODY:
+        await d.offboard.set_velocity_body(VelocityBodyYawspeed(*sp))
+        await d.sleep(t)
+        v = pv.value.velocity
+        got.append((math.hypot(v.north_m_s, v.east_m_s), v.down_m_s, math.degrees(w.value.yaw_rad_s),
+                    pv.value.position.down_m))
+    await d.offboard.stop()
+    return {"got": got}
+
+
+def check_offboard_velocity_body(out: dict, speed_tol: float = 0.8, yaw_rate_tol: float = 5.0,
+                                 steps: int | None = None) -> None:
+    """Speed within ``speed_tol``, down velocity 0.3 m/s, yaw rate ``yaw_rate_tol`` deg/s. Circles:
+    the setpoint turns at 30 deg/s in the world frame, which PX4's velocity PID (P_vel 1.8,
+    I_vel 0.4) follows with a lag (2.6 m/s^2 of centripetal acceleration): 4.4 m/s seen on the
+    mock for 5. ``steps``: only the first ones."""
+    for (sp, _), g in list(zip(VELOCITY_BODY, out["got"], strict=True))[:steps]:
+        assert g[0] == pytest.approx(math.hypot(sp[0], sp[1]), abs=speed_tol), (g, sp)
+        assert g[1] == pytest.approx(sp[2], abs=0.3), (g, sp)
+        assert g[2] == pytest.approx(sp[3], abs=yaw_rate_tol), (g, sp)
+
+
+#: examples/goto.py's target (deg), 193 m from PX4 SITL's (and the mock's) home
+GOTO_LAT, GOTO_LON = 47.397606, 8.543060
+
+
+def goto_offset(p, absolute_altitude: float) -> tuple[float, float]:
+    """(horizontal distance m, height error m) of a position from goto.py's target, 20 m above
+    the home altitude ``absolute_altitude``."""
+    dn = (p.latitude_deg - GOTO_LAT) * 111_195.0
+    de = (p.longitude_deg - GOTO_LON) * 111_195.0 * math.cos(math.radians(GOTO_LAT))
+    return math.hypot(dn, de), p.absolute_altitude_m - absolute_altitude - 20.0
 
 
 async def test_example_goto():
     """MAVSDK-Python examples/goto.py: home AMSL altitude, arm, takeoff, 1 s, goto 20 m above
     home at (47.397606, 8.543060), 193 m from the mock's (PX4 SITL's) home."""
     async with mock_drone() as d:
-        await wait_health(d, home=False)
-        home = await d.telemetry.home()
-        absolute_altitude = home.absolute_altitude_m
-        pos = d.latest(d.telemetry.subscribe_position())
-        mode = d.latest(d.telemetry.subscribe_flight_mode())
-        await d.action.arm()
-        await d.action.takeoff()
-        await d.sleep(1)
-        await d.action.goto_location(47.397606, 8.543060, absolute_altitude + 20.0, 0)
-        await mode.wait(lambda m: m == FlightMode.HOLD, 5.0)  # PX4: DO_REPOSITION -> Hold
+        out = await example_goto(d)
+    check_goto(out)
 
-        def there(p):
-            dn = (p.latitude_deg - 47.397606) * 111_195.0
-            de = (p.longitude_deg - 8.543060) * 111_195.0 * math.cos(math.radians(47.3976))
-            return math.hypot(dn, de) < 1.0 and abs(p.absolute_altitude_m - absolute_altitude - 20.0) < 0.5
-        await pos.wait(there, 90.0 / SPEED + 10.0)  # 193 m at MPC_XY_CRUISE 5 m/s: ~45 s
+
+async def example_goto(d: Drone) -> dict:
+    """The calls of goto.py, then (the example loops forever) until there: the distance at the
+    goto, the offset reached, the modes seen."""
+    await wait_health(d)
+    home = await d.telemetry.home()
+    absolute_altitude = home.absolute_altitude_m
+    pos = d.latest(d.telemetry.subscribe_position())
+    mode = d.latest(d.telemetry.subscribe_flight_mode())
+    await d.action.arm()
+    await d.action.takeoff()
+    await d.sleep(1)
+    await d.action.goto_location(GOTO_LAT, GOTO_LON, absolute_altitude + 20.0, 0)
+    start = await pos.wait(lambda p: True, 5.0)
+    await mode.wait(lambda m: m == FlightMode.HOLD, 5.0)  # PX4: DO_REPOSITION -> Hold
+    # 193 m at MPC_XY_CRUISE 5 m/s: ~45 s of vehicle time
+    p = await pos.wait(lambda p: goto_offset(p, absolute_altitude)[0] < 1.0
+                       and abs(goto_offset(p, absolute_altitude)[1]) < 0.5, 120.0)
+    return {"dist0": goto_offset(start, absolute_altitude)[0], "off": goto_offset(p, absolute_altitude),
+            "hold": mode.value == FlightMode.HOLD}
+
+
+def check_goto(out: dict) -> None:
+    assert 185.0 < out["dist0"] < 200.0
+    assert out["off"][0] < 1.0 and abs(out["off"][1]) < 0.5
+    assert out["hold"]  # DO_REPOSITION: Hold
 
 
 async def example_version_and_params(d: Drone) -> tuple:

@@ -1,0 +1,111 @@
+"""px4 tier: MAVSDK's upstream offboard, goto and telemetry examples against genuine PX4 SITL
+(issue 14), through the native binding and the gRPC client.
+
+Each test boots PX4 SITL SIH with SIH's own estimator (the PX4 a new user meets after ``make
+px4_sitl sihsim_quadx``: :func:`test_px4_third_party.start_px4_gps`) as instance
+``PX4_SITL_INSTANCE``, runs the same ``example_*`` calls as the normal tier runs against the
+mock (tests/test_third_party_mavsdk.py, tests/test_third_party_grpc.py) and asserts the same
+``check_*``; where PX4 differs from the mock the tolerance is stated. What was seen is in
+docs/px4_sitl.md (the item on MAVSDK's examples). Skipped without ``PX4_SITL_DIR``; the gRPC
+test also without ``mavsdk-grpc``. The whole file: 6 PX4 boots, about 7 min.
+
+    PX4_SITL_DIR=.../build/px4_sitl_default PX4_SITL_INSTANCE=4 \\
+        .venv/bin/python -m pytest -q -s -m px4 tests/test_px4_examples.py
+"""
+
+from __future__ import annotations
+
+import pytest
+from test_px4_third_party import start_px4_gps
+from test_third_party_mavsdk import (
+    check_offboard_position_ned,
+    check_offboard_velocity_body,
+    check_offboard_velocity_ned,
+    check_rolls,
+    drone_at,
+    example_goto,
+    example_offboard_attitude,
+    example_offboard_position_ned,
+    example_offboard_velocity_body,
+    example_offboard_velocity_ned,
+)
+
+from _px4 import px4_dir, px4_instance, px4_tier  # noqa: F401  (fixtures)
+
+
+@pytest.fixture
+def px4(px4_dir, px4_instance, tmp_path):  # noqa: F811
+    """A fresh PX4 SITL (SIH's GPS estimator); MAVSDK listens on its onboard link's port."""
+    with start_px4_gps(px4_dir, px4_instance, tmp_path) as p:
+        yield p
+
+
+@px4_tier
+async def test_px4_native_example_offboard_attitude(px4):
+    async with drone_at(px4.api_port) as d:
+        out = await example_offboard_attitude(d)
+    print("PX4 native offboard_attitude:", out)
+    assert out["offboard"] and out["hold_after_stop"]
+    check_rolls(out["roll"])
+
+
+@px4_tier
+async def test_px4_native_example_offboard_position_ned(px4):
+    async with drone_at(px4.api_port) as d:
+        out = await example_offboard_position_ned(d)
+    print("PX4 native offboard_position_ned:", out)
+    # EKF2 on SIH's GPS: 0.45 m off at the end of the first 10 s (the mock: 0.06 m)
+    check_offboard_position_ned(out, tol=0.6)
+
+
+@px4_tier
+async def test_px4_native_example_offboard_velocity_ned(px4):
+    async with drone_at(px4.api_port) as d:
+        out = await example_offboard_velocity_ned(d)
+    print("PX4 native offboard_velocity_ned:", out)
+    # PX4 SITL followed the climb and the first 2 m/s step as the mock does, then (2 runs of 2,
+    # at the 3rd and the 5th step, about 1 m up) "Landing detected" and no longer followed the
+    # horizontal setpoints: docs/px4_sitl.md, the MAVSDK examples section; not in the mock
+    check_offboard_velocity_ned(out, steps=2)
+
+
+@px4_tier
+async def test_px4_native_example_offboard_velocity_body(px4):
+    async with drone_at(px4.api_port) as d:
+        out = await example_offboard_velocity_body(d)
+    print("PX4 native offboard_velocity_body:", out)
+    # the climb turning, the turn back and the stop as on the mock; then PX4 SITL did not fly
+    # the 5 m/s circle (0.24 m/s after 15 s, "Landing detected"): docs/px4_sitl.md
+    check_offboard_velocity_body(out, steps=3)
+
+
+@px4_tier
+async def test_px4_native_example_goto(px4):
+    """PX4 main (02e73e3b) refuses MAVSDK v4's goto_location: mavlink_receiver.cpp answers a
+    COMMAND_INT whose frame is not MAV_FRAME_GLOBAL_INT with UNSUPPORTED_MAV_FRAME ("frame
+    invalid for command 192", since PX4 8a8496d, #26408, Feb 2026), which MAVSDK 4.1 reports as
+    UNKNOWN. The mock accepts it, as PX4 releases up to v1.16 (it reports v1.14) do."""
+    from mavsdk.asyncio.plugins.action import ActionError
+
+    async with drone_at(px4.api_port) as d:
+        with pytest.raises(ActionError, match="UNKNOWN; origin: goto_location"):
+            await example_goto(d)
+
+
+@px4_tier
+async def test_px4_grpc_examples_telemetry_version_params_takeoff_and_land(px4):
+    """The gRPC client's telemetry, firmware_version and all_params calls, then
+    takeoff_and_land, on one PX4 boot (the first three do not fly)."""
+    grpc = pytest.importorskip("test_third_party_grpc")
+    if grpc.mavsdk_grpc is None:
+        pytest.skip(grpc.GRPC_SKIP)
+    async with grpc.grpc_drone_at(px4.api_port) as d:
+        tel = await grpc.grpc_example_telemetry(d)
+        v, ints, floats = await grpc.grpc_example_version_and_params(d)
+        out = await grpc.grpc_example_takeoff_and_land(d)
+    print("PX4 gRPC telemetry:", {k: getattr(x, "__dict__", x) for k, x in tel.items()})
+    print("PX4 gRPC version", v.flight_sw_major, v.flight_sw_minor, v.flight_sw_patch, len(ints), len(floats))
+    print("PX4 gRPC takeoff_and_land:", out)
+    grpc.check_telemetry(tel)
+    assert len(ints) + len(floats) > 800
+    grpc.check_takeoff_and_land(out, end_alt=1.2)  # EKF2's baro height drifts up to 1 m on the ground
