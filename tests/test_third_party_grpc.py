@@ -21,7 +21,6 @@ calls: tests/test_px4_examples.py.
 from __future__ import annotations
 
 import asyncio
-import math
 import os
 import time
 
@@ -32,7 +31,6 @@ from test_third_party_mavsdk import (
     GOTO_LAT,
     GOTO_LON,
     POSITION_NED,
-    SPEED,
     VELOCITY_BODY,
     VELOCITY_NED,
     Drone,
@@ -41,12 +39,15 @@ from test_third_party_mavsdk import (
     check_offboard_velocity_body,
     check_offboard_velocity_ned,
     check_rolls,
+    fly_offboard_table,
     goto_offset,
+    on_mock,
+    velocity_body_sample,
+    velocity_ned_sample,
     yaw_deg,
 )
 
 from mock_fcu.params import MAV_PARAM_TYPE_INT32, ParamStore, default_param_defs
-from mock_fcu.testing import running_mock
 from offboard.linkurl import free_tcp_port, free_udp_port
 from offboard.vehicles.airframe import load_airframe
 
@@ -119,26 +120,11 @@ class grpc_drone_at:
         self._system._stop_mavsdk_server()  # (the examples leave it to System.__del__)
 
 
-class grpc_mock_drone(grpc_drone_at):
+class grpc_mock_drone(on_mock, grpc_drone_at):
     """``async with grpc_mock_drone() as d``: a fresh mock at SPEED x and the gRPC client on it."""
 
     def __init__(self, wait_connected: bool = True):
-        super().__init__(free_udp_port(), wait_connected)
-
-    async def __aenter__(self) -> GrpcDrone:
-        self._mock = running_mock("--speed", f"{SPEED:g}", "--seed", "5", api_port=self.port)
-        self._mock.__enter__()
-        try:
-            return await super().__aenter__()
-        except BaseException:
-            self._mock.__exit__(None, None, None)
-            raise
-
-    async def __aexit__(self, *exc):
-        try:
-            await super().__aexit__(*exc)
-        finally:
-            self._mock.__exit__(*exc)
+        grpc_drone_at.__init__(self, free_udp_port(), wait_connected)
 
 
 async def grpc_health_ok(d: GrpcDrone, timeout: float = 30.0) -> None:
@@ -201,17 +187,12 @@ async def grpc_example_takeoff_and_land(d: GrpcDrone) -> dict:
     return out
 
 
-def check_takeoff_and_land(out: dict, end_alt: float = 0.3) -> None:
+def check_takeoff_and_land(out: dict, end_alt: float = 0.3, alt_tol: float = 0.4) -> None:
+    """The altitudes read, MIS_TAKEOFF_ALT (2.5 m) reached within ``alt_tol`` after the 10 s,
+    landed and disarmed within ``end_alt`` of 0 (relative altitudes: EKF2's on PX4 SITL)."""
     assert out["takeoff_alt"] == pytest.approx(2.5) and out["rtl_alt"] == pytest.approx(30.0)
-    assert out["alt_10s"] == pytest.approx(2.5, abs=0.4)  # MIS_TAKEOFF_ALT, reached in 10 s
+    assert out["alt_10s"] == pytest.approx(2.5, abs=alt_tol)
     assert out["alt_end"] == pytest.approx(0.0, abs=end_alt)
-
-
-async def test_grpc_example_takeoff_and_land():
-    async with grpc_mock_drone() as d:
-        out = await grpc_example_takeoff_and_land(d)
-    print("mock:", out)
-    check_takeoff_and_land(out)
 
 
 async def grpc_example_telemetry_takeoff_and_land(d: GrpcDrone) -> dict:
@@ -261,15 +242,7 @@ def check_telemetry_takeoff_and_land(out: dict) -> None:
     assert max(out["alts"]) == 10 and out["alts"][-1] == 0  # rounded relative altitude, as printed
     assert out["alt_10s"] == pytest.approx(10.0, abs=0.8)
     m = out["modes"]
-    assert "TAKEOFF" in m and "LAND" in m and m.index("TAKEOFF") < m.index("LAND"), m
-
-
-async def test_grpc_example_telemetry_takeoff_and_land():
-    async with grpc_mock_drone() as d:
-        out = await grpc_example_telemetry_takeoff_and_land(d)
-    print("mock:", out)
-    check_telemetry_takeoff_and_land(out)
-    assert out["modes"][0] == "HOLD"
+    assert m[0] == "HOLD" and "TAKEOFF" in m and "LAND" in m and m.index("TAKEOFF") < m.index("LAND"), m
 
 
 async def grpc_example_offboard_attitude(d: GrpcDrone) -> dict:
@@ -305,38 +278,17 @@ def check_offboard_attitude(out: dict) -> None:
     assert m.index("OFFBOARD") < m.index("LAND"), m
 
 
-async def test_grpc_example_offboard_attitude():
-    async with grpc_mock_drone() as d:
-        out = await grpc_example_offboard_attitude(d)
-    print("mock:", out)
-    check_offboard_attitude(out)
-
-
 async def grpc_example_offboard_position_ned(d: GrpcDrone) -> dict:
     """examples/offboard_position_ned.py: health, arm, (0,0,0) setpoint, start, then
     :data:`POSITION_NED`, stop; returns each position and yaw at the end of its wait."""
     pv = d.latest(d.telemetry.position_velocity_ned())
     att = d.latest(d.telemetry.attitude_euler())
-    await grpc_health_ok(d)
-    await d.action.arm()
-    await d.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, 0.0, 0.0))
-    await d.offboard.start()
-    got = []
-    for sp, t in POSITION_NED:
-        await d.offboard.set_position_ned(PositionNedYaw(*sp))
-        await d.sleep(t)
+
+    def sample():
         p = pv.value.position
-        got.append((p.north_m, p.east_m, p.down_m, yaw_deg(att.value)))
-    await d.offboard.stop()
-    return {"got": got}
-
-
-@pytest.mark.slow
-async def test_grpc_example_offboard_position_ned():
-    async with grpc_mock_drone() as d:
-        out = await grpc_example_offboard_position_ned(d)
-    print("mock:", out)
-    check_offboard_position_ned(out)
+        return p.north_m, p.east_m, p.down_m, yaw_deg(att.value)
+    return await fly_offboard_table(d, grpc_health_ok, d.offboard.set_position_ned, PositionNedYaw, POSITION_NED,
+                                    sample)
 
 
 async def grpc_example_offboard_velocity_ned(d: GrpcDrone) -> dict:
@@ -344,25 +296,8 @@ async def grpc_example_offboard_velocity_ned(d: GrpcDrone) -> dict:
     stop; returns each velocity, down position and yaw at the end of its wait."""
     pv = d.latest(d.telemetry.position_velocity_ned())
     att = d.latest(d.telemetry.attitude_euler())
-    await grpc_health_ok(d)
-    await d.action.arm()
-    await d.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
-    await d.offboard.start()
-    got = []
-    for sp, t in VELOCITY_NED:
-        await d.offboard.set_velocity_ned(VelocityNedYaw(*sp))
-        await d.sleep(t)
-        v = pv.value.velocity
-        got.append((v.north_m_s, v.east_m_s, v.down_m_s, pv.value.position.down_m, yaw_deg(att.value)))
-    await d.offboard.stop()
-    return {"got": got}
-
-
-async def test_grpc_example_offboard_velocity_ned():
-    async with grpc_mock_drone() as d:
-        out = await grpc_example_offboard_velocity_ned(d)
-    print("mock:", out)
-    check_offboard_velocity_ned(out)
+    return await fly_offboard_table(d, grpc_health_ok, d.offboard.set_velocity_ned, VelocityNedYaw, VELOCITY_NED,
+                                    lambda: velocity_ned_sample(pv.value, att.value))
 
 
 async def grpc_example_offboard_velocity_body(d: GrpcDrone) -> dict:
@@ -370,26 +305,8 @@ async def grpc_example_offboard_velocity_body(d: GrpcDrone) -> dict:
     :data:`VELOCITY_BODY`, stop; returns horizontal speed, down velocity and yaw rate."""
     pv = d.latest(d.telemetry.position_velocity_ned())
     w = d.latest(d.telemetry.attitude_angular_velocity_body())
-    await grpc_health_ok(d)
-    await d.action.arm()
-    await d.offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
-    await d.offboard.start()
-    got = []
-    for sp, t in VELOCITY_BODY:
-        await d.offboard.set_velocity_body(VelocityBodyYawspeed(*sp))
-        await d.sleep(t)
-        v = pv.value.velocity
-        got.append((math.hypot(v.north_m_s, v.east_m_s), v.down_m_s, math.degrees(w.value.yaw_rad_s)))
-    await d.offboard.stop()
-    return {"got": got}
-
-
-@pytest.mark.slow
-async def test_grpc_example_offboard_velocity_body():
-    async with grpc_mock_drone() as d:
-        out = await grpc_example_offboard_velocity_body(d)
-    print("mock:", out)
-    check_offboard_velocity_body(out)
+    return await fly_offboard_table(d, grpc_health_ok, d.offboard.set_velocity_body, VelocityBodyYawspeed,
+                                    VELOCITY_BODY, lambda: velocity_body_sample(pv.value, w.value))
 
 
 async def grpc_example_goto(d: GrpcDrone) -> dict:
@@ -413,14 +330,6 @@ async def grpc_example_goto(d: GrpcDrone) -> dict:
             "hold": modes[-1] == FlightMode.HOLD}
 
 
-async def test_grpc_example_goto():
-    async with grpc_mock_drone() as d:
-        out = await grpc_example_goto(d)
-    print("mock:", out)
-    check_goto(out)
-    assert out["modes"][0] == "TAKEOFF"
-
-
 async def grpc_example_telemetry(d: GrpcDrone) -> dict:
     """examples/telemetry.py: battery, gps_info, in_air and position subscriptions (the example
     prints them forever); the first item of each."""
@@ -439,11 +348,28 @@ def check_telemetry(out: dict) -> None:
     assert p.relative_altitude_m == pytest.approx(0.0, abs=1.0)
 
 
-async def test_grpc_example_telemetry():
+#: (upstream example, its calls, their check): each flown once on a fresh mock
+EXAMPLES = [
+    pytest.param(grpc_example_takeoff_and_land, check_takeoff_and_land, id="takeoff_and_land"),
+    pytest.param(grpc_example_telemetry_takeoff_and_land, check_telemetry_takeoff_and_land,
+                 id="telemetry_takeoff_and_land"),
+    pytest.param(grpc_example_offboard_attitude, check_offboard_attitude, id="offboard_attitude"),
+    pytest.param(grpc_example_offboard_position_ned, check_offboard_position_ned, id="offboard_position_ned",
+                 marks=pytest.mark.slow),
+    pytest.param(grpc_example_offboard_velocity_ned, check_offboard_velocity_ned, id="offboard_velocity_ned"),
+    pytest.param(grpc_example_offboard_velocity_body, check_offboard_velocity_body, id="offboard_velocity_body",
+                 marks=pytest.mark.slow),
+    pytest.param(grpc_example_goto, check_goto, id="goto"),
+    pytest.param(grpc_example_telemetry, check_telemetry, id="telemetry"),
+]
+
+
+@pytest.mark.parametrize("example, check", EXAMPLES)
+async def test_grpc_example(example, check):
     async with grpc_mock_drone() as d:
-        out = await grpc_example_telemetry(d)
+        out = await example(d)
     print("mock:", out)
-    check_telemetry(out)
+    check(out)
 
 
 async def grpc_example_version_and_params(d: GrpcDrone) -> tuple:

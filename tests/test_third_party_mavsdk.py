@@ -94,13 +94,13 @@ class drone_at:
         await self._sdk.__aexit__(*exc)
 
 
-class mock_drone(drone_at):
-    """``async with mock_drone() as d``: a fresh mock at SPEED x and MAVSDK connected to it."""
+class on_mock:
+    """Mixin before a client's ``async with`` class (``port`` attribute): a fresh mock at SPEED
+    x sending to that port, started before the client connects and stopped after it closed."""
 
-    def __init__(self):
-        super().__init__(free_udp_port())
+    port: int
 
-    async def __aenter__(self) -> Drone:
+    async def __aenter__(self):
         self._mock = running_mock("--speed", f"{SPEED:g}", "--seed", "5", api_port=self.port)
         self._mock.__enter__()
         try:
@@ -114,6 +114,13 @@ class mock_drone(drone_at):
             await super().__aexit__(*exc)
         finally:
             self._mock.__exit__(*exc)
+
+
+class mock_drone(on_mock, drone_at):
+    """``async with mock_drone() as d``: a fresh mock at SPEED x and MAVSDK connected to it."""
+
+    def __init__(self):
+        drone_at.__init__(self, free_udp_port())
 
 
 async def wait_health(d: Drone, home: bool = True) -> None:
@@ -232,6 +239,24 @@ def check_rolls(rolls, want=ATTITUDE_ROLLS, tol: float = 3.0) -> None:
         assert got == pytest.approx(w, abs=tol), rolls
 
 
+async def fly_offboard_table(d, health, setter, make, table, sample) -> dict:
+    """What offboard_position_ned / velocity_ned / velocity_body.py do: ``health(d)``, arm, a
+    zero setpoint ``setter(make(0, 0, 0, 0))``, start, then each setpoint of ``table`` ((values,
+    wait s), ...) for its wait, stop; ``{"got": [sample() at the end of each wait]}``. The same
+    for both clients (``setter``/``make``: the client's call and setpoint type)."""
+    await health(d)
+    await d.action.arm()
+    await setter(make(0.0, 0.0, 0.0, 0.0))
+    await d.offboard.start()
+    got = []
+    for sp, t in table:
+        await setter(make(*sp))
+        await d.sleep(t)
+        got.append(sample())
+    await d.offboard.stop()
+    return {"got": got}
+
+
 #: examples/offboard_position_ned.py's setpoints (north, east, down m; yaw deg) and waits (s)
 POSITION_NED = (((0.0, 0.0, -5.0, 0.0), 10), ((5.0, 0.0, -5.0, 90.0), 10), ((5.0, 10.0, -5.0, 90.0), 15),
                 ((0.0, 10.0, 0.0, 180.0), 10))
@@ -250,18 +275,11 @@ async def example_offboard_position_ned(d: Drone) -> dict:
     """The calls of offboard_position_ned.py: each position and yaw at the end of its wait."""
     pv = d.latest(d.telemetry.subscribe_position_velocity_ned())
     att = d.latest(d.telemetry.subscribe_attitude_euler())
-    await wait_health(d)
-    await d.action.arm()
-    await d.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, 0.0, 0.0))
-    await d.offboard.start()
-    got = []
-    for sp, t in POSITION_NED:
-        await d.offboard.set_position_ned(PositionNedYaw(*sp))
-        await d.sleep(t)
+
+    def sample():
         p = pv.value.position
-        got.append((p.north_m, p.east_m, p.down_m, yaw_deg(att.value)))
-    await d.offboard.stop()
-    return {"got": got}
+        return p.north_m, p.east_m, p.down_m, yaw_deg(att.value)
+    return await fly_offboard_table(d, wait_health, d.offboard.set_position_ned, PositionNedYaw, POSITION_NED, sample)
 
 
 def check_offboard_position_ned(out: dict, tol: float = 0.35, ground_tol: float = 1.2) -> None:
@@ -293,18 +311,14 @@ async def example_offboard_velocity_ned(d: Drone) -> dict:
     its wait."""
     pv = d.latest(d.telemetry.subscribe_position_velocity_ned())
     att = d.latest(d.telemetry.subscribe_attitude_euler())
-    await wait_health(d)
-    await d.action.arm()
-    await d.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
-    await d.offboard.start()
-    got = []
-    for sp, t in VELOCITY_NED:
-        await d.offboard.set_velocity_ned(VelocityNedYaw(*sp))
-        await d.sleep(t)
-        v = pv.value.velocity
-        got.append((v.north_m_s, v.east_m_s, v.down_m_s, pv.value.position.down_m, yaw_deg(att.value)))
-    await d.offboard.stop()
-    return {"got": got}
+    return await fly_offboard_table(d, wait_health, d.offboard.set_velocity_ned, VelocityNedYaw, VELOCITY_NED,
+                                    lambda: velocity_ned_sample(pv.value, att.value))
+
+
+def velocity_ned_sample(pv, att) -> tuple:
+    """(north, east, down m/s, down m, yaw deg) of a PositionVelocityNed and an EulerAngle."""
+    v = pv.velocity
+    return v.north_m_s, v.east_m_s, v.down_m_s, pv.position.down_m, yaw_deg(att)
 
 
 def check_offboard_velocity_ned(out: dict, tol: float = 0.3, climb_tol: float = 0.6, steps: int | None = None) -> None:
@@ -347,30 +361,27 @@ async def example_offboard_velocity_body(d: Drone) -> dict:
     the end of each wait."""
     pv = d.latest(d.telemetry.subscribe_position_velocity_ned())
     w = d.latest(d.telemetry.subscribe_attitude_angular_velocity_body())
-    await wait_health(d)
-    await d.action.arm()
-    await d.offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
-    await d.offboard.start()
-    got = []
-    for sp, t in VELOCITY_BODY:
-        await d.offboard.set_velocity_body(VelocityBodyYawspeed(*sp))
-        await d.sleep(t)
-        v = pv.value.velocity
-        got.append((math.hypot(v.north_m_s, v.east_m_s), v.down_m_s, math.degrees(w.value.yaw_rad_s),
-                    pv.value.position.down_m))
-    await d.offboard.stop()
-    return {"got": got}
+    return await fly_offboard_table(d, wait_health, d.offboard.set_velocity_body, VelocityBodyYawspeed, VELOCITY_BODY,
+                                    lambda: velocity_body_sample(pv.value, w.value))
+
+
+def velocity_body_sample(pv, w) -> tuple:
+    """(horizontal speed m/s, down m/s, yaw rate deg/s, down m) of a PositionVelocityNed and an
+    AngularVelocityBody."""
+    v = pv.velocity
+    return math.hypot(v.north_m_s, v.east_m_s), v.down_m_s, math.degrees(w.yaw_rad_s), pv.position.down_m
 
 
 def check_offboard_velocity_body(out: dict, speed_tol: float = 0.8, yaw_rate_tol: float = 5.0,
-                                 steps: int | None = None) -> None:
+                                 steps: int | None = None, climb_tol: float = 0.3) -> None:
     """Speed within ``speed_tol``, down velocity 0.3 m/s, yaw rate ``yaw_rate_tol`` deg/s. Circles:
     the setpoint turns at 30 deg/s in the world frame, which PX4's velocity PID (P_vel 1.8,
     I_vel 0.4) follows with a lag (2.6 m/s^2 of centripetal acceleration): 4.4 m/s seen on the
-    mock for 5. ``steps``: only the first ones."""
+    mock for 5. ``steps``: only the first ones; ``climb_tol``: the first climb's down velocity
+    (it starts on the ground: PX4's smooth takeoff, see :func:`check_offboard_velocity_ned`)."""
     for (sp, _), g in list(zip(VELOCITY_BODY, out["got"], strict=True))[:steps]:
         assert g[0] == pytest.approx(math.hypot(sp[0], sp[1]), abs=speed_tol), (g, sp)
-        assert g[1] == pytest.approx(sp[2], abs=0.3), (g, sp)
+        assert g[1] == pytest.approx(sp[2], abs=climb_tol if sp == VELOCITY_BODY[0][0] else 0.3), (g, sp)
         assert g[2] == pytest.approx(sp[3], abs=yaw_rate_tol), (g, sp)
 
 
