@@ -63,8 +63,8 @@ async def test_px4_native_example_offboard_velocity_ned(px4):
     async with drone_at(px4.api_port) as d:
         out = await example_offboard_velocity_ned(d)
     print("PX4 native offboard_velocity_ned:", out)
-    # PX4 SITL followed the climb and the first 2 m/s step as the mock does, then (2 runs of 2,
-    # at the 3rd and the 5th step, about 1 m up) "Landing detected" and no longer followed the
+    # PX4 SITL followed the climb and the first 2 m/s step as the mock does, then (4 runs of 4,
+    # from the 3rd or the 5th step on, 0.6-1.4 m up by EKF2 at the start) no longer followed the
     # horizontal setpoints: docs/px4_sitl.md, the MAVSDK examples section; not in the mock
     check_offboard_velocity_ned(out, steps=2)
 
@@ -109,6 +109,6 @@ async def test_px4_grpc_examples_telemetry_version_params_takeoff_and_land(px4):
     print("PX4 gRPC takeoff_and_land:", out)
     grpc.check_telemetry(tel)
     assert len(ints) + len(floats) > 800
-    # EKF2's baro height wanders: seen 2.42 / 0.52 m after the 10 s and 0.78 / -1.13 m landed (1.64 m
-    # apart both times): docs/px4_sitl.md
+    # EKF2's baro height wanders: seen 2.42 / 0.52 / 1.45 m after the 10 s and 0.78 / -1.13 / -1.21 m
+    # landed: docs/px4_sitl.md
     grpc.check_takeoff_and_land(out, end_alt=1.5, alt_tol=2.1)
