@@ -226,6 +226,20 @@ def test_free_ports_are_drawn_not_asked_of_the_kernel():
         s.bind(("127.0.0.1", ports[-1]))  # free right now
 
 
+def test_free_tcp_port_is_drawn_from_the_same_range_and_listenable():
+    """:func:`offboard.linkurl.free_tcp_port` (a gRPC server's port: tests/test_third_party_grpc.py)
+    follows the same policy, for TCP."""
+    from offboard.linkurl import free_tcp_port
+
+    lo_kernel = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    ports = [free_tcp_port() for _ in range(100)]
+    assert all(FREE_PORT_RANGE[0] <= p < FREE_PORT_RANGE[1] for p in ports)
+    assert any(p < lo_kernel for p in ports)
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", ports[-1]))
+        s.listen(1)
+
+
 def test_params_push_reads_a_gains_file_without_the_tuning_stack(tmp_path):
     """``offboard params push GAINS.toml`` checks the file by the one gains validator
     (:mod:`offboard.gainsfile`), not by importing :mod:`offboard.tuning` (scipy, the synthesis)."""

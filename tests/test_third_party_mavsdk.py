@@ -8,8 +8,9 @@ examples read (with the search tools, not copied): the v4 binding's own
 offboard_position_ned.py, offboard_velocity_ned.py, offboard_velocity_body.py, goto.py,
 firmware_version.py, all_params.py``, whose calls exist in the v4 binding under the same
 names. The mock runs at ``--speed`` :data:`SPEED` and every ``asyncio.sleep`` of an example
-waits as long on the vehicle's clock (:meth:`Drone.sleep`). The gRPC client
-(``mavsdk-grpc`` / MAVSDK-Python 3.x) is not run in this session.
+waits as long on the vehicle's clock (:meth:`Drone.sleep`). The same examples through the gRPC
+client (``mavsdk-grpc``): tests/test_third_party_grpc.py; against PX4 SITL:
+tests/test_px4_examples.py (the ``example_*`` and ``check_*`` here serve all three).
 
 Before: ``takeoff_and_land`` failed before arming with ``ActionError: PARAMETER_ERROR; origin:
 get_return_to_launch_altitude()`` (the mock had no RTL_RETURN_ALT).
