@@ -5,7 +5,7 @@ Each test boots PX4 SITL SIH with SIH's own estimator (the PX4 a new user meets 
 px4_sitl sihsim_quadx``: :func:`test_px4_third_party.start_px4_gps`) as instance
 ``PX4_SITL_INSTANCE``, runs the same ``example_*`` calls as the normal tier runs against the
 mock (tests/test_third_party_mavsdk.py, tests/test_third_party_grpc.py) and asserts the same
-``check_*``; where PX4 differs from the mock the tolerance is stated. What was seen is in
+``check_*`` (:data:`PX4_OFFBOARD`); where PX4 differs from the mock the tolerance is stated. What was seen is in
 docs/px4_sitl.md (the item on MAVSDK's examples). Skipped without ``PX4_SITL_DIR``; the gRPC
 test also without ``mavsdk-grpc``. The whole file: 6 PX4 boots, about 7 min.
 
@@ -14,6 +14,8 @@ test also without ``mavsdk-grpc``. The whole file: 6 PX4 boots, about 7 min.
 """
 
 from __future__ import annotations
+
+from functools import partial
 
 import pytest
 from test_px4_third_party import start_px4_gps
@@ -49,35 +51,29 @@ async def test_px4_native_example_offboard_attitude(px4):
     check_rolls(out["roll"])
 
 
-@px4_tier
-async def test_px4_native_example_offboard_position_ned(px4):
-    async with drone_at(px4.api_port) as d:
-        out = await example_offboard_position_ned(d)
-    print("PX4 native offboard_position_ned:", out)
-    # EKF2 on SIH's GPS: 0.45 / 0.61 m off at the end of the first 10 s (the mock: 0.06 m)
-    check_offboard_position_ned(out, tol=0.8)
-
-
-@px4_tier
-async def test_px4_native_example_offboard_velocity_ned(px4):
-    async with drone_at(px4.api_port) as d:
-        out = await example_offboard_velocity_ned(d)
-    print("PX4 native offboard_velocity_ned:", out)
+#: (example, its PX4 SITL check): the mock's check with PX4's tolerances as measured
+PX4_OFFBOARD = [
+    # EKF2 on SIH's GPS: 0.45-0.61 m off at the end of the first 10 s (the mock: 0.06 m)
+    pytest.param(example_offboard_position_ned, partial(check_offboard_position_ned, tol=0.8), id="position_ned"),
     # PX4 SITL followed the climb and the first 2 m/s step as the mock does, then (4 runs of 4,
     # from the 3rd or the 5th step on, 0.6-1.4 m up by EKF2 at the start) no longer followed the
     # horizontal setpoints: docs/px4_sitl.md, the MAVSDK examples section; not in the mock
-    check_offboard_velocity_ned(out, steps=2)
+    pytest.param(example_offboard_velocity_ned, partial(check_offboard_velocity_ned, steps=2), id="velocity_ned"),
+    # the climb turning (-0.70 m/s after 5 s, the mock -0.78: the smooth takeoff), the turn back
+    # and the stop as on the mock; then PX4 SITL did not fly the 5 m/s circle (0.05-0.34 m/s
+    # after 15 s, 0.3-0.5 m up): docs/px4_sitl.md
+    pytest.param(example_offboard_velocity_body, partial(check_offboard_velocity_body, steps=3, climb_tol=0.4),
+                 id="velocity_body"),
+]
 
 
 @px4_tier
-async def test_px4_native_example_offboard_velocity_body(px4):
+@pytest.mark.parametrize("example, check", PX4_OFFBOARD)
+async def test_px4_native_example_offboard(px4, example, check):
     async with drone_at(px4.api_port) as d:
-        out = await example_offboard_velocity_body(d)
-    print("PX4 native offboard_velocity_body:", out)
-    # the climb turning (-0.70 m/s after 5 s, the mock -0.78: the smooth takeoff), the turn back
-    # and the stop as on the mock; then PX4 SITL did not fly the 5 m/s circle (0.05-0.24 m/s
-    # after 15 s, 0.3-0.5 m up): docs/px4_sitl.md
-    check_offboard_velocity_body(out, steps=3, climb_tol=0.4)
+        out = await example(d)
+    print(f"PX4 native {example.__name__}:", out)
+    check(out)
 
 
 @px4_tier
