@@ -55,13 +55,14 @@ async def test_px4_native_example_offboard_attitude(px4):
 PX4_OFFBOARD = [
     # EKF2 on SIH's GPS: 0.45-0.61 m off at the end of the first 10 s (the mock: 0.06 m)
     pytest.param(example_offboard_position_ned, partial(check_offboard_position_ned, tol=0.8), id="position_ned"),
-    # PX4 SITL followed the climb and the first 2 m/s step as the mock does, then (5 runs of 5,
+    # PX4 SITL followed the climb and the first 2 m/s step as the mock does, then (5 runs of 6,
     # from the 3rd, 4th or 5th step on, 0.6-1.4 m up by EKF2 at the start) no longer followed the
-    # horizontal setpoints: docs/px4_sitl.md, the MAVSDK examples section; not in the mock
+    # horizontal setpoints (the sixth flew all as the mock): docs/px4_sitl.md, the MAVSDK
+    # examples section; not in the mock
     pytest.param(example_offboard_velocity_ned, partial(check_offboard_velocity_ned, steps=2), id="velocity_ned"),
     # the climb turning (-0.70 m/s after 5 s, the mock -0.78: the smooth takeoff), the turn back
     # and the stop as on the mock; then PX4 SITL did not fly the forward 5 m/s circle (0.05-0.34
-    # m/s after 15 s, 0.1-0.5 m up; 4 runs of 4), the sideways one in 1 of 4: docs/px4_sitl.md
+    # m/s after 15 s, 0.1-0.7 m up; 5 runs of 5), flew the sideways one in 2 of 5: docs/px4_sitl.md
     pytest.param(example_offboard_velocity_body, partial(check_offboard_velocity_body, steps=3, climb_tol=0.4),
                  id="velocity_body"),
 ]
