@@ -124,6 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "with SHA-256 as MAVProxy does): sign everything sent and, as PX4 with a "
                         "key, drop unsigned, wrongly signed and replayed messages (except "
                         "RADIO_STATUS, ADSB_VEHICLE, COLLISION); see docs/reliability.md")
+    g.add_argument("--ftp-root", metavar="DIR",
+                   help="directory MAVLink FTP serves as / (default: a private folder laid out as "
+                        "PX4 SITL's rootfs, removed at exit); no path reaches outside it")
     g.add_argument("--ready-file", metavar="PATH",
                    help="write the bound and remote ports as JSON to PATH once listening")
     v = p.add_argument_group("vehicle")
@@ -200,6 +203,8 @@ def config_from_args(args: argparse.Namespace):
         raise SystemExit("mock-fcu: --speed must be > 0")
     if args.saturation is not None and not 0.0 < args.saturation <= 1.0:
         raise SystemExit("mock-fcu: --saturation must be in (0, 1]")
+    if args.ftp_root is not None and not os.path.isdir(args.ftp_root):
+        raise SystemExit(f"mock-fcu: --ftp-root {args.ftp_root}: not a directory")
     if args.physics_rate <= 0 or args.control_rate <= 0 or args.control_rate > args.physics_rate:
         raise SystemExit("mock-fcu: need 0 < --control-rate <= --physics-rate")
     return Config(
@@ -213,7 +218,8 @@ def config_from_args(args: argparse.Namespace):
         physics_rate=args.physics_rate, control_rate=args.control_rate,
         ready_file=args.ready_file, stats_file=args.stats_file, params=dict(args.param),
         home=args.home, batch=max(args.batch, 1), slack=max(args.slack, 0), bundle=args.bundle,
-        signing_key=args.signing_key, initial_pose=args.initial_pose, setpoint_link=args.setpoint_link)
+        signing_key=args.signing_key, initial_pose=args.initial_pose, setpoint_link=args.setpoint_link,
+        ftp_root=args.ftp_root)
 
 
 def main(argv=None) -> int:

@@ -75,9 +75,11 @@ import logging
 import math
 import os
 import select
+import shutil
 import socket
 import struct
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,6 +90,7 @@ from offboard.control.so3 import rot_z
 from offboard.mavlink_codec import FrameCodec
 from offboard.vehicles.airframe import Airframe, load_airframe
 
+from .ftp import FtpServer, populate_px4_root
 from .params import (
     MAV_PARAM_TYPE_INT32,
     MAV_PARAM_TYPE_REAL32,
@@ -104,6 +107,10 @@ from .vehicle_fsm import MavResult
 __all__ = ["Config", "Link", "MockFCU", "STREAMS", "PX4_VERSION"]
 
 log = logging.getLogger("mock_fcu")
+
+#: MAVLink FTP burst packets sent per link and physics step (239 data bytes each: 0.96 MB/s
+#: of vehicle time at 1 kHz)
+FTP_BURST_PER_STEP = 4
 
 #: Largest datagram the links send, bytes: frames are bundled up to this (Ethernet MTU minus
 #: IP and UDP headers), as PX4 bundles them up to its network buffer.
@@ -141,13 +148,14 @@ _PROTOCOL_VERSION_CRC = 217
 
 # AUTOPILOT_VERSION capabilities: the bits of genuine PX4 SITL's 0xe8ff (main 02e73e3b,
 # Mavlink::send_autopilot_capabilities) that the mock really serves, one per line, plus
-# SET_ACTUATOR_TARGET. Left out: FTP (32, no MAVLink FTP server), MISSION_FENCE (16384) and
-# MISSION_RALLY (32768): the mock stores no fence or rally items (an upload of one is answered
-# MAV_MISSION_UNSUPPORTED), so a ground station must not offer them. = 0x2cdf.
+# SET_ACTUATOR_TARGET. Left out: MISSION_FENCE (16384) and MISSION_RALLY (32768): the mock
+# stores no fence or rally items (an upload of one is answered MAV_MISSION_UNSUPPORTED), so a
+# ground station must not offer them. = 0x2cff.
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT  # mission protocol, empty plan only
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT  # PARAM_* messages
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT  # MISSION_*_INT: empty plan only
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT  # COMMAND_INT as COMMAND_LONG
+                | mavlink.MAV_PROTOCOL_CAPABILITY_FTP  # MAVLink FTP on both links (mock_fcu.ftp)
                 | 16  # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE: INT32 bytes in param_value
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET  # body rates / attitude offboard
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED  # position / velocity offboard
@@ -344,6 +352,10 @@ class Config:
     #: the setpoints' latency, jitter (s) and loss fraction in vehicle time (``--setpoint-link``,
     #: :class:`offboard.netem.SetpointLink`, seeded by ``seed``); None: none
     setpoint_link: tuple | None = None
+    #: the directory MAVLink FTP serves as ``/`` (``--ftp-root``; nothing outside it is reached);
+    #: None: a private folder laid out as PX4 SITL's (mock_fcu.ftp.populate_px4_root), removed
+    #: at close
+    ftp_root: str | None = None
 
 
 def place_on_ground(sim: SimulatedPX4, pose) -> None:
@@ -707,6 +719,8 @@ class MockFCU:
         self._late_hist = [0] * 41
         self._bat_used = 0.0
         self._bat_t = 0.0
+        self._ftp_busy = False  # an FTP session is open on a link (FtpServer.busy)
+        self._ftp_target: dict[str, tuple[int, int]] = {}  # per link: who a burst goes to
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command_long,
@@ -726,7 +740,17 @@ class MockFCU:
             "MISSION_REQUEST": self._on_mission_request,
             "TIMESYNC": self._on_timesync,
             "PING": self._on_ping,
+            "FILE_TRANSFER_PROTOCOL": self._on_file_transfer_protocol,
         }
+        # MAVLink FTP: one server per link over one root, as PX4 has one MavlinkFTP per instance
+        self._ftp_tmp: str | None = None
+        if config.ftp_root is not None:
+            ftp_root, jail = Path(config.ftp_root), Path(config.ftp_root)
+        else:
+            self._ftp_tmp = tempfile.mkdtemp(prefix="mockfcu-ftp-")
+            jail = Path(self._ftp_tmp)
+            ftp_root = populate_px4_root(jail)
+        self._ftp = {l.name: FtpServer(ftp_root, self.sysid, 1, jail=jail) for l in self.links}
         self._builders = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._msg_heartbeat,
             mavlink.MAVLINK_MSG_ID_ATTITUDE: self._msg_attitude,
@@ -784,6 +808,11 @@ class MockFCU:
     def close(self) -> None:
         for l in self.links:
             l.close()
+        for f in self._ftp.values():
+            f.close()
+        if self._ftp_tmp is not None:
+            shutil.rmtree(self._ftp_tmp, ignore_errors=True)
+            self._ftp_tmp = None
 
     def _write_ready(self) -> None:
         path = self.cfg.ready_file
@@ -1075,6 +1104,8 @@ class MockFCU:
         self.sim.step()
         self.stats["steps"] += 1
         self._emit()
+        if self._ftp_busy:
+            self._ftp_service()
         if self.sim.commander.has_statustexts:
             self._flush_texts()
 
@@ -1837,6 +1868,34 @@ class MockFCU:
         link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
                                               mavlink.MAV_MISSION_INVALID_SEQUENCE,
                                               getattr(msg, "mission_type", 0)))
+
+    # --- MAVLink FTP ---
+    def _on_file_transfer_protocol(self, link, msg) -> None:
+        """A FILE_TRANSFER_PROTOCOL request: PX4's MavlinkFTP (mock_fcu.ftp) answers on the link
+        it came on, addressed to its sender."""
+        ftp = self._ftp[link.name]
+        if not ftp.accepts(msg.target_system, msg.target_component):
+            return
+        for payload in ftp.handle(msg.payload, self.sim.t):
+            link.send(link.mav.file_transfer_protocol_encode(0, msg.get_srcSystem(),
+                                                             msg.get_srcComponent(), payload))
+        if ftp.streaming:
+            self._ftp_target[link.name] = (msg.get_srcSystem(), msg.get_srcComponent())
+        self._ftp_busy = any(f.busy for f in self._ftp.values())
+
+    def _ftp_service(self) -> None:
+        """Each physics step while a session is open: burst packets (FTP_BURST_PER_STEP per
+        link, as PX4's MavlinkFTP::send fills its transmit buffer each cycle) and the session
+        timeout."""
+        t = self.sim.t
+        for link in self.links:
+            ftp = self._ftp[link.name]
+            if ftp.streaming:
+                ts, tc = self._ftp_target.get(link.name, (0, 0))
+                for payload in ftp.burst(FTP_BURST_PER_STEP):
+                    link.send(link.mav.file_transfer_protocol_encode(0, ts, tc, payload))
+            ftp.poll(t)
+        self._ftp_busy = any(f.busy for f in self._ftp.values())
 
     def _on_timesync(self, link, msg) -> None:
         if msg.tc1 == 0:
