@@ -91,6 +91,7 @@ from offboard.mavlink_codec import FrameCodec
 from offboard.vehicles.airframe import Airframe, load_airframe
 
 from .ftp import FtpServer, populate_px4_root
+from .odid import GpsFix, location_fields, system_fields
 from .params import (
     MAV_PARAM_TYPE_INT32,
     MAV_PARAM_TYPE_REAL32,
@@ -111,6 +112,10 @@ log = logging.getLogger("mock_fcu")
 #: MAVLink FTP burst packets sent per link and physics step (239 data bytes each: 0.96 MB/s
 #: of vehicle time at 1 kHz)
 FTP_BURST_PER_STEP = 4
+
+#: SensorGpsSim's accuracies with a fix (src/modules/simulation/sensor_gps_sim/SensorGpsSim.cpp):
+#: eph, epv (m) and s_variance (m/s), as the Remote ID messages report them
+ODID_GPS_EPH, ODID_GPS_EPV, ODID_GPS_S_VARIANCE = 0.9, 1.78, 0.4
 
 #: Largest datagram the links send, bytes: frames are bundled up to this (Ethernet MTU minus
 #: IP and UDP headers), as PX4 bundles them up to its network buffer.
@@ -229,6 +234,12 @@ STREAMS: dict[int, StreamSpec] = {
     mavlink.MAVLINK_MSG_ID_RC_CHANNELS: StreamSpec("RC_CHANNELS", 20.0, 5.0),
     mavlink.MAVLINK_MSG_ID_SCALED_IMU: StreamSpec("SCALED_IMU", 0.0, 0.0),
     mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION: StreamSpec("FLIGHT_INFORMATION", 0.0, 0.0),
+    # Remote ID (mock_fcu.odid): 1 Hz on both links, as measured on genuine PX4 SITL SIH
+    # (instance 3, 12 s: 12 of each on the onboard and the normal link with GPS; LOCATION
+    # alone with the motion-capture estimator, no GPS). No OPEN_DRONE_ID_ARM_STATUS (SITL has
+    # no transponder), no BASIC_ID (no default stream).
+    mavlink.MAVLINK_MSG_ID_OPEN_DRONE_ID_LOCATION: StreamSpec("OPEN_DRONE_ID_LOCATION", 1.0, 1.0),
+    mavlink.MAVLINK_MSG_ID_OPEN_DRONE_ID_SYSTEM: StreamSpec("OPEN_DRONE_ID_SYSTEM", 1.0, 1.0),
 }
 _HEARTBEAT_ID = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 #: Streams whose builders return ``(msg_id, fields)`` for :class:`FrameCodec` (the frequent ones)
@@ -783,6 +794,8 @@ class MockFCU:
             mavlink.MAVLINK_MSG_ID_RC_CHANNELS: self._msg_rc_channels,
             mavlink.MAVLINK_MSG_ID_SCALED_IMU: self._msg_scaled_imu,
             mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION: self._msg_flight_information,
+            mavlink.MAVLINK_MSG_ID_OPEN_DRONE_ID_LOCATION: self._msg_open_drone_id_location,
+            mavlink.MAVLINK_MSG_ID_OPEN_DRONE_ID_SYSTEM: self._msg_open_drone_id_system,
         }
 
     # ================================================================== lifecycle
@@ -1455,6 +1468,31 @@ class MockFCU:
         ``vehicle_status.armed_time`` / ``takeoff_time`` (boot-clock us, 0 before the first),
         ``flight_uuid`` COM_FLIGHT_UUID (0 on a fresh SITL)."""
         return self.api.mav.flight_information_encode(self.sim.time_boot_ms, self.sim.armed_time_us, 0, 0)
+
+    def _odid_gps(self, s) -> GpsFix | None:
+        """The GPS sample behind the Remote ID messages: the vehicle's position and velocity
+        with SensorGpsSim's accuracies (eph 0.9 m, epv 1.78 m, s_variance 0.4 m/s), no UTC;
+        None while SIM_GPS_FAIL."""
+        if not self._gps_ok():
+            return None
+        lat, lon, alt = self.sim.geo.to_global(float(s.p[0]), float(s.p[1]), float(s.p[2]))
+        return GpsFix(3, lat, lon, alt, alt, (float(s.v[0]), float(s.v[1]), float(s.v[2])),
+                      ODID_GPS_EPH, ODID_GPS_EPV, ODID_GPS_S_VARIANCE)
+
+    def _msg_open_drone_id_location(self, s):
+        """streams/OPEN_DRONE_ID_LOCATION.hpp (mock_fcu.odid.location_fields)."""
+        z = float(s.p[2])
+        emergency = bool(self.sim.commander.failsafe and s.armed)
+        f = location_fields(s.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND, emergency,
+                            self._odid_gps(s), self.sim.geo.alt - z, self.sim.home[2] - z)
+        return self.api.mav.open_drone_id_location_encode(0, 0, [0] * 20, **f)
+
+    def _msg_open_drone_id_system(self, s):
+        """streams/OPEN_DRONE_ID_SYSTEM.hpp: only with a 3D fix (mock_fcu.odid.system_fields)."""
+        hx, hy, hz = self.sim.home
+        lat, lon, alt = self.sim.geo.to_global(hx, hy, hz)
+        f = system_fields(self._odid_gps(s), lat, lon, alt)
+        return None if f is None else self.api.mav.open_drone_id_system_encode(0, 0, [0] * 20, **f)
 
     def _msg_autopilot_version(self, s):
         custom = list(b"mockfcu\0")

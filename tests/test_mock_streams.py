@@ -22,11 +22,12 @@ A second run (the px4-tier test, 8 s after PX4's first heartbeat) saw the same s
 rates plus GLOBAL_POSITION_INT 50.0 and HOME_POSITION 0.5 (EKF2's origin set by then) and
 GPS_RAW_INT 8.0.
 
-Differences kept: PX4 sends OPEN_DRONE_ID_LOCATION (the mock has no Remote ID); the mock
-sends GLOBAL_POSITION_INT, HOME_POSITION and GPS_GLOBAL_ORIGIN from the start (PX4 once EKF2
+Differences kept: the mock sends GLOBAL_POSITION_INT, HOME_POSITION and GPS_GLOBAL_ORIGIN from the start (PX4 once EKF2
 has its origin, a few s after boot) and ACTUATOR_OUTPUT_STATUS (server.STREAMS);
 MISSION_CURRENT is a stream of the mock (SET_MESSAGE_INTERVAL accepted), PX4's mission
-manager sends it at 1 Hz by itself.
+manager sends it at 1 Hz by itself. OPEN_DRONE_ID_LOCATION at 1 Hz on both (mock_fcu.odid,
+tests/test_mock_odid.py); the mock, whose GPS is on, also sends OPEN_DRONE_ID_SYSTEM, which
+PX4 SITL sends only with a GPS fix (estimator "gps", not this tier's motion capture).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ PX4_ONBOARD_RATES = {
     "POSITION_TARGET_LOCAL_NED": 10.0, "SERVO_OUTPUT_RAW": 10.0, "TIMESYNC": 10.0, "VFR_HUD": 10.0,
     "GPS_RAW_INT": 9.0, "EXTENDED_SYS_STATE": 5.0, "SYS_STATUS": 5.0, "ESTIMATOR_STATUS": 1.0,
     "HEARTBEAT": 1.0, "MISSION_CURRENT": 1.0, "PING": 1.0, "SCALED_PRESSURE": 1.0, "SYSTEM_TIME": 1.0,
-    "BATTERY_STATUS": 0.5, "VIBRATION": 0.5,
+    "BATTERY_STATUS": 0.5, "VIBRATION": 0.5, "OPEN_DRONE_ID_LOCATION": 1.0,
 }
 NEVER_BY_DEFAULT = ("RC_CHANNELS", "SCALED_IMU", "RAW_IMU", "WIND_COV")
 
