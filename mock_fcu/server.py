@@ -90,6 +90,7 @@ from offboard.control.so3 import rot_z
 from offboard.mavlink_codec import FrameCodec
 from offboard.vehicles.airframe import Airframe, load_airframe
 
+from .fence import FenceTransfer
 from .ftp import FtpServer, populate_px4_root
 from .odid import GpsFix, location_fields, system_fields
 from .params import (
@@ -153,14 +154,16 @@ _PROTOCOL_VERSION_CRC = 217
 
 # AUTOPILOT_VERSION capabilities: the bits of genuine PX4 SITL's 0xe8ff (main 02e73e3b,
 # Mavlink::send_autopilot_capabilities) that the mock really serves, one per line, plus
-# SET_ACTUATOR_TARGET. Left out: MISSION_FENCE (16384) and MISSION_RALLY (32768): the mock
-# stores no fence or rally items (an upload of one is answered MAV_MISSION_UNSUPPORTED), so a
-# ground station must not offer them. = 0x2cff.
+# SET_ACTUATOR_TARGET. Left out: MISSION_RALLY (32768): the mock stores no rally items (an
+# upload of one is answered MAV_MISSION_UNSUPPORTED), so a ground station must not offer them.
+# MISSION_FENCE: fence items are stored and returned as PX4 does (mock_fcu.fence), though a
+# breach is not acted on. = 0x6cff.
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT  # mission protocol, empty plan only
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT  # PARAM_* messages
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT  # MISSION_*_INT: empty plan only
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT  # COMMAND_INT as COMMAND_LONG
                 | mavlink.MAV_PROTOCOL_CAPABILITY_FTP  # MAVLink FTP on both links (mock_fcu.ftp)
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE  # geofence items (mock_fcu.fence)
                 | 16  # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE: INT32 bytes in param_value
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET  # body rates / attitude offboard
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED  # position / velocity offboard
@@ -273,6 +276,11 @@ _SETPOINT_IDS = frozenset((mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
                            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT))
 # Earth magnetic field at PX4 SITL's home (Zurich), gauss, NED (WMM, rounded).
 _MAG_NED = (0.216, 0.013, 0.424)
+
+
+def _src(msg) -> tuple[int, int]:
+    """A message's sender, (sysid, compid)."""
+    return msg.get_srcSystem(), msg.get_srcComponent()
 
 
 class _BytewiseParamValue(mavlink.MAVLink_param_value_message):
@@ -731,6 +739,10 @@ class MockFCU:
         self._bat_used = 0.0
         self._bat_t = 0.0
         self._ftp_busy = False  # an FTP session is open on a link (FtpServer.busy)
+        #: the geofence items and their transfers (PX4's mission manager for MISSION_TYPE_FENCE)
+        self.fence = FenceTransfer()
+        self._fence_busy = False
+        self._fence_link: Link | None = None
         self._ftp_target: dict[str, tuple[int, int]] = {}  # per link: who a burst goes to
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat,
@@ -749,6 +761,9 @@ class MockFCU:
             "MISSION_COUNT": self._on_mission_count,
             "MISSION_REQUEST_INT": self._on_mission_request,
             "MISSION_REQUEST": self._on_mission_request,
+            "MISSION_ITEM_INT": self._on_mission_item,
+            "MISSION_ITEM": self._on_mission_item,
+            "MISSION_ACK": self._on_mission_ack,
             "TIMESYNC": self._on_timesync,
             "PING": self._on_ping,
             "FILE_TRANSFER_PROTOCOL": self._on_file_transfer_protocol,
@@ -1119,6 +1134,8 @@ class MockFCU:
         self._emit()
         if self._ftp_busy:
             self._ftp_service()
+        if self._fence_busy:
+            self._fence_service()
         if self.sim.commander.has_statustexts:
             self._flush_texts()
 
@@ -1880,21 +1897,41 @@ class MockFCU:
             self.statustext(mavlink.MAV_SEVERITY_ERROR, f"[pm] {exc}")
         self._send_param_value_all(name)
 
-    # --- missions (none), time sync, ping ---
+    # --- missions (none; geofence items: mock_fcu.fence), time sync, ping ---
+    def _mission_reply(self, link: Link, replies: list) -> None:
+        self._fence_link = link
+        for name, fields in replies:
+            link.send(getattr(link.mav, name.lower() + "_encode")(**fields))
+        self._fence_busy = self.fence.busy
+
+    def _fence_service(self) -> None:
+        """While a geofence transfer runs: re-requests and the download timeout (FenceTransfer.poll)."""
+        link = self._fence_link or self.api
+        self._mission_reply(link, self.fence.poll(self.sim.t))
+
     def _on_mission_request_list(self, link, msg) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
             return
         mt = getattr(msg, "mission_type", 0)
+        if mt == mavlink.MAV_MISSION_TYPE_FENCE:
+            self._mission_reply(link, self.fence.on_request_list(_src(msg), self.sim.t))
+            return
         link.send(link.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0, mt))
 
     def _on_mission_clear_all(self, link, msg) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
+            return
+        if getattr(msg, "mission_type", 0) == mavlink.MAV_MISSION_TYPE_FENCE:
+            self._mission_reply(link, self.fence.on_clear_all(_src(msg)))
             return
         link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
                                               mavlink.MAV_MISSION_ACCEPTED, getattr(msg, "mission_type", 0)))
 
     def _on_mission_count(self, link, msg) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
+            return
+        if getattr(msg, "mission_type", 0) == mavlink.MAV_MISSION_TYPE_FENCE:
+            self._mission_reply(link, self.fence.on_count(_src(msg), int(msg.count), self.sim.t))
             return
         result = mavlink.MAV_MISSION_ACCEPTED if msg.count == 0 else mavlink.MAV_MISSION_UNSUPPORTED
         link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), result,
@@ -1903,9 +1940,33 @@ class MockFCU:
     def _on_mission_request(self, link, msg) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
             return
+        if getattr(msg, "mission_type", 0) == mavlink.MAV_MISSION_TYPE_FENCE:
+            is_int = msg.get_type() == "MISSION_REQUEST_INT"
+            self._mission_reply(link, self.fence.on_request(_src(msg), int(msg.seq), is_int, self.sim.t))
+            return
         link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
                                               mavlink.MAV_MISSION_INVALID_SEQUENCE,
                                               getattr(msg, "mission_type", 0)))
+
+    def _on_mission_item(self, link, msg) -> None:
+        """MISSION_ITEM(_INT): geofence uploads (mock_fcu.fence); other types are refused at
+        MISSION_COUNT, so an item of theirs belongs to no transfer (PX4: ERROR)."""
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        is_int = msg.get_type() == "MISSION_ITEM_INT"
+        fields = {k: getattr(msg, k) for k in ("seq", "frame", "command", "param1", "x", "y", "z")}
+        fields["mission_type"] = getattr(msg, "mission_type", 0)
+        if fields["mission_type"] == mavlink.MAV_MISSION_TYPE_FENCE or self.fence.busy:
+            self._mission_reply(link, self.fence.on_item(_src(msg), fields, is_int, self.sim.t))
+        else:
+            link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
+                                                  mavlink.MAV_MISSION_ERROR, fields["mission_type"]))
+
+    def _on_mission_ack(self, link, msg) -> None:
+        if self._for_us(msg.target_system, msg.target_component) \
+                and getattr(msg, "mission_type", 0) == mavlink.MAV_MISSION_TYPE_FENCE:
+            self.fence.on_ack(_src(msg))
+            self._fence_busy = self.fence.busy
 
     # --- MAVLink FTP ---
     def _on_file_transfer_protocol(self, link, msg) -> None:

@@ -20,8 +20,8 @@ Seen on genuine PX4 SITL (instance 9, 2026-12-20):
   PARAM_ENCODE_BYTEWISE, FTP, SET_ATTITUDE_TARGET, SET_POSITION_TARGET_LOCAL_NED,
   FLIGHT_TERMINATION, MAVLINK2, MISSION_FENCE, MISSION_RALLY (not SET_POSITION_TARGET_GLOBAL_INT,
   which PX4 takes all the same). The mock announces the subset it serves (FTP since
-  mock_fcu.ftp; no fence, no rally) plus SET_ACTUATOR_TARGET (1024: it takes torque setpoints,
-  as PX4 <= 1.13): 0x2cff.
+  mock_fcu.ftp, MISSION_FENCE since mock_fcu.fence; no rally) plus SET_ACTUATOR_TARGET (1024:
+  it takes torque setpoints, as PX4 <= 1.13): 0x6cff.
 - PARAM_REQUEST_LIST: the first PARAM_VALUE is ``_HASH_CHECK`` (UINT32, param_index 65535),
   then the parameters (884 in this build). The parameters MAVSDK's Action and QGroundControl's
   setup pages read (:data:`CONNECT_PARAMS`) with PX4 SITL's types and values.
@@ -532,12 +532,11 @@ def test_capabilities_announce_only_what_the_mock_serves(idle_mock):
     are not announced (a geofence upload is refused)."""
     _, peer = idle_mock
     caps = script_capabilities(peer)
-    assert caps == 0x2CFF  # FTP (32) since mock_fcu.ftp
+    assert caps == 0x6CFF  # FTP (32) since mock_fcu.ftp, MISSION_FENCE (16384) since mock_fcu.fence
     assert caps & ~CAP_SET_ACTUATOR_TARGET & ~PX4_CAPABILITIES == 0
-    assert PX4_CAPABILITIES & ~caps == (MAV.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
-                                        | MAV.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
+    assert PX4_CAPABILITIES & ~caps == MAV.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
     assert caps & MAV.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-    assert script_fence_upload(peer) == MAV.MAV_MISSION_UNSUPPORTED
+    assert script_fence_upload(peer) == -100  # it stores fences as PX4 does: it asks for item 0
 
 
 def test_parameters_clients_read_on_connect_as_px4(idle_mock):

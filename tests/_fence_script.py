@@ -1,0 +1,121 @@
+"""The geofence (MISSION_TYPE_FENCE) script run against the mock and PX4 SITL (tests/test_mock_fence.py)."""
+
+from __future__ import annotations
+
+import os
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+MAV = mavutil.mavlink
+FENCE = MAV.MAV_MISSION_TYPE_FENCE
+HOME = (47.397742, 8.545594)
+#: a 4-vertex inclusion polygon around the home (~+-50 m) and a 10 m exclusion circle 20 m north
+POLY = [(HOME[0] + dn * 4.5e-4, HOME[1] + de * 6.6e-4) for dn, de in ((1, 1), (1, -1), (-1, -1), (-1, 1))]
+CIRCLE = (HOME[0] + 1.8e-4, HOME[1], 10.0)
+
+
+def _items(poly=POLY, circle=CIRCLE, vertex_count=None, frame=MAV.MAV_FRAME_GLOBAL_INT, command=None) -> list:
+    out = []
+    for lat, lon in poly:
+        out.append(dict(frame=frame, command=command or MAV.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+                        param1=float(vertex_count if vertex_count is not None else len(poly)),
+                        x=int(round(lat * 1e7)), y=int(round(lon * 1e7)), z=0.0))
+    if circle is not None:
+        out.append(dict(frame=frame, command=MAV.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION, param1=circle[2],
+                        x=int(round(circle[0] * 1e7)), y=int(round(circle[1] * 1e7)), z=0.0))
+    return out
+
+
+class FencePeer:
+    def __init__(self, conn, sysid: int):
+        self.conn, self.sysid = conn, sysid
+
+    def drain(self):
+        while self.conn.recv_match(blocking=False) is not None:
+            pass
+
+    def next(self, types, timeout=2.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            m = self.conn.recv_match(type=types, blocking=True, timeout=0.05)
+            if m is not None and m.get_srcSystem() == self.sysid:
+                return m
+        return None
+
+    def upload(self, items: list, use_int: bool = True) -> list:
+        """MISSION_COUNT, answer every request; the vehicle's messages as
+        ("REQ_INT"/"REQ", seq) and ("ACK", type)."""
+        self.drain()
+        self.conn.mav.mission_count_send(self.sysid, 1, len(items), FENCE)
+        log = []
+        for _ in range(len(items) + 3):
+            m = self.next(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"])
+            if m is None:
+                log.append(("NONE",))
+                break
+            if m.get_type() == "MISSION_ACK":
+                log.append(("ACK", m.type, m.mission_type))
+                break
+            log.append(("REQ_INT" if m.get_type() == "MISSION_REQUEST_INT" else "REQ", m.seq, m.mission_type))
+            it = items[m.seq]
+            if use_int:
+                self.conn.mav.mission_item_int_send(self.sysid, 1, m.seq, it["frame"], it["command"], 0, 1,
+                                                    it["param1"], 0, 0, 0, it["x"], it["y"], it["z"], FENCE)
+            else:
+                self.conn.mav.mission_item_send(self.sysid, 1, m.seq, it["frame"], it["command"], 0, 1,
+                                                it["param1"], 0, 0, 0, it["x"] * 1e-7, it["y"] * 1e-7, it["z"], FENCE)
+        return log
+
+    def download(self, use_int: bool = True) -> tuple:
+        """MISSION_REQUEST_LIST (FENCE), each item; (count, [(frame, command, param1, x, y, z, type)])."""
+        self.drain()
+        self.conn.mav.mission_request_list_send(self.sysid, 1, FENCE)
+        c = self.next(["MISSION_COUNT"])
+        if c is None:
+            return None, []
+        items = []
+        for seq in range(c.count):
+            if use_int:
+                self.conn.mav.mission_request_int_send(self.sysid, 1, seq, FENCE)
+                m = self.next(["MISSION_ITEM_INT"])
+            else:
+                self.conn.mav.mission_request_send(self.sysid, 1, seq, FENCE)
+                m = self.next(["MISSION_ITEM"])
+            if m is None:
+                items.append(None)
+                continue
+            items.append((m.seq, m.frame, m.command, round(m.param1, 3), m.x if use_int else round(m.x, 7),
+                          m.y if use_int else round(m.y, 7), round(m.z, 3), m.mission_type, m.autocontinue))
+        self.conn.mav.mission_ack_send(self.sysid, 1, MAV.MAV_MISSION_ACCEPTED, FENCE)
+        return c.count, items
+
+    def clear(self) -> list:
+        self.drain()
+        self.conn.mav.mission_clear_all_send(self.sysid, 1, FENCE)
+        m = self.next(["MISSION_ACK"])
+        return None if m is None else (m.type, m.mission_type)
+
+
+def fence_script(peer: FencePeer) -> dict:
+    out: dict = {}
+    out["clear"] = peer.clear()
+    out["download empty"] = peer.download()
+    out["upload"] = peer.upload(_items())
+    out["download"] = peer.download()
+    out["download float"] = peer.download(use_int=False)
+    out["upload float items"] = peer.upload(_items(frame=MAV.MAV_FRAME_GLOBAL), use_int=False)
+    out["download after float"] = peer.download()
+    out["upload relative frame"] = peer.upload(_items(frame=MAV.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT))
+    out["download relative"] = peer.download()[1][:1]
+    out["too few vertices"] = peer.upload(_items(poly=POLY[:2], circle=None))
+    out["after a failed upload"] = peer.download()[0]
+    out["local frame"] = peer.upload(_items(frame=MAV.MAV_FRAME_LOCAL_NED, circle=None))
+    out["unknown command"] = peer.upload(_items(command=31999, circle=None))
+    out["65 items"] = peer.upload([_items()[0]] * 65)[:2]
+    out["64 items"] = peer.upload(_items(poly=[POLY[0]] * 64, circle=None))[-1]
+    out["count 0"] = peer.upload([])
+    out["after count 0"] = peer.download()[0]
+    out["clear again"] = peer.clear()
+    return out
