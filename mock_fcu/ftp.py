@@ -27,7 +27,8 @@ Behaviour follows PX4 ``src/modules/mavlink/mavlink_ftp.{h,cpp}`` (main 02e73e3b
 
 Difference (on purpose): PX4 SITL prefixes the path with its root ``.`` (its working directory,
 ``rootfs``) and, as its header says, ``..`` still reaches the whole file system. Here every
-path is resolved (``..``, symbolic links) and one that leaves the root is refused with
+path is resolved (``..``, symbolic links) and one that leaves the sandbox (``jail``: the root,
+or the instance folder around it, see :func:`populate_px4_root`) is refused with
 FileProtected (PX4's answer to writes outside its root on NuttX), whatever the operation.
 """
 
@@ -440,15 +441,19 @@ class FtpServer:
         req.size, req.data = 4, struct.pack("<i", n)
         return Err.NONE
 
-    def _work_remove_file(self, req: FtpPayload) -> int:
+    def _path_op(self, req: FtpPayload, op) -> int:
+        """``op(path)`` on the request's path; ACK with size 0, or FailErrno with its errno."""
         path = self._path(self._cstring(req))
         self._path1 = path
         try:
-            os.unlink(path)
+            op(path)
         except OSError as exc:
             return self._fail(exc)
         req.size = 0
         return Err.NONE
+
+    def _work_remove_file(self, req: FtpPayload) -> int:
+        return self._path_op(req, os.unlink)
 
     def _work_truncate(self, req: FtpPayload) -> int:
         path = self._path(self._cstring(req))
@@ -476,24 +481,10 @@ class FtpServer:
         return Err.NONE
 
     def _work_rmdir(self, req: FtpPayload) -> int:
-        path = self._path(self._cstring(req))
-        self._path1 = path
-        try:
-            os.rmdir(path)
-        except OSError as exc:
-            return self._fail(exc)
-        req.size = 0
-        return Err.NONE
+        return self._path_op(req, os.rmdir)
 
     def _work_mkdir(self, req: FtpPayload) -> int:
-        path = self._path(self._cstring(req))
-        self._path1 = path
-        try:
-            os.mkdir(path, 0o777)
-        except OSError as exc:
-            return self._fail(exc)
-        req.size = 0
-        return Err.NONE
+        return self._path_op(req, lambda p: os.mkdir(p, 0o777))
 
     def _work_crc32(self, req: FtpPayload) -> int:
         path = self._path(self._cstring(req), _BUF2)

@@ -768,15 +768,10 @@ class MockFCU:
             "PING": self._on_ping,
             "FILE_TRANSFER_PROTOCOL": self._on_file_transfer_protocol,
         }
-        # MAVLink FTP: one server per link over one root, as PX4 has one MavlinkFTP per instance
+        # MAVLink FTP: one server per link over one root, as PX4 has one MavlinkFTP per
+        # instance; made at the first request (_ftp_servers), so a mock nobody asks leaves no folder
         self._ftp_tmp: str | None = None
-        if config.ftp_root is not None:
-            ftp_root, jail = Path(config.ftp_root), Path(config.ftp_root)
-        else:
-            self._ftp_tmp = tempfile.mkdtemp(prefix="mockfcu-ftp-")
-            jail = Path(self._ftp_tmp)
-            ftp_root = populate_px4_root(jail)
-        self._ftp = {l.name: FtpServer(ftp_root, self.sysid, 1, jail=jail) for l in self.links}
+        self._ftp: dict[str, FtpServer] = {}
         self._builders = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._msg_heartbeat,
             mavlink.MAVLINK_MSG_ID_ATTITUDE: self._msg_attitude,
@@ -1972,7 +1967,7 @@ class MockFCU:
     def _on_file_transfer_protocol(self, link, msg) -> None:
         """A FILE_TRANSFER_PROTOCOL request: PX4's MavlinkFTP (mock_fcu.ftp) answers on the link
         it came on, addressed to its sender."""
-        ftp = self._ftp[link.name]
+        ftp = self._ftp_servers()[link.name]
         if not ftp.accepts(msg.target_system, msg.target_component):
             return
         for payload in ftp.handle(msg.payload, self.sim.t):
@@ -1981,6 +1976,19 @@ class MockFCU:
         if ftp.streaming:
             self._ftp_target[link.name] = (msg.get_srcSystem(), msg.get_srcComponent())
         self._ftp_busy = any(f.busy for f in self._ftp.values())
+
+    def _ftp_servers(self) -> dict:
+        """The links' FTP servers, made at the first request: over ``--ftp-root``, or over a
+        private folder laid out as PX4 SITL's (removed at :meth:`close`)."""
+        if not self._ftp:
+            if self.cfg.ftp_root is not None:
+                root = jail = Path(self.cfg.ftp_root)
+            else:
+                self._ftp_tmp = tempfile.mkdtemp(prefix="mockfcu-ftp-")
+                jail = Path(self._ftp_tmp)
+                root = populate_px4_root(jail)
+            self._ftp = {l.name: FtpServer(root, self.sysid, 1, jail=jail) for l in self.links}
+        return self._ftp
 
     def _ftp_service(self) -> None:
         """Each physics step while a session is open: burst packets (FTP_BURST_PER_STEP per

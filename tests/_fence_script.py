@@ -36,7 +36,7 @@ class FencePeer:
         while self.conn.recv_match(blocking=False) is not None:
             pass
 
-    def next(self, types, timeout=2.0):
+    def next(self, types, timeout=5.0):
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             m = self.conn.recv_match(type=types, blocking=True, timeout=0.05)

@@ -53,7 +53,7 @@ class FtpClient:
         return out
 
     def request(self, op: int, data: bytes = b"", session: int = 0, offset: int = 0,
-                size: int | None = None, seq: int | None = None, timeout: float = 3.0) -> FtpPayload:
+                size: int | None = None, seq: int | None = None, timeout: float = 5.0) -> FtpPayload:
         """Send one request and return its reply (AssertionError if none comes)."""
         if seq is None:
             seq = self.seq

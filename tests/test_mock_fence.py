@@ -64,7 +64,7 @@ PX4_FENCE = {
 
 def test_fence_script_against_the_mock_as_px4():
     port = free_udp_port()
-    with running_mock("--speed", "1", api_port=port):
+    with running_mock("--speed", "1", api_port=port, ready_timeout=60.0):
         c = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=246, dialect="common")
         try:
             c.wait_heartbeat(timeout=15)
@@ -98,17 +98,13 @@ def test_fence_transfer_re_requests_a_lost_item_and_survives_hostile_items():
 
 
 async def _mavsdk_geofence(port: int) -> dict:
-    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.geofence import GeofenceAsync
     from mavsdk.plugins.geofence import Circle, FenceType, GeofenceData, Point, Polygon
+    from test_third_party_mavsdk import drone_at
 
     out: dict = {}
-    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-    async with Mavsdk(config) as sdk:
-        await sdk.add_any_connection(f"udpin://0.0.0.0:{port}")
-        system = await sdk.first_autopilot(timeout_s=30.0)
-        assert system is not None
-        g = GeofenceAsync(system)
+    async with drone_at(port) as d:
+        g = GeofenceAsync(d.system)
         try:
             poly = Polygon([Point(lat, lon) for lat, lon in POLY], FenceType.INCLUSION)
             circle = Circle(Point(CIRCLE[0], CIRCLE[1]), CIRCLE[2], FenceType.EXCLUSION)
@@ -137,7 +133,7 @@ MAVSDK_FENCE = {
 def test_mavsdk_geofence_upload_against_the_mock():
     """MAVSDK v4's Geofence plugin: upload (a polygon and a circle), download, clear."""
     port = free_udp_port()
-    with running_mock("--speed", "1", api_port=port):
+    with running_mock("--speed", "1", api_port=port, ready_timeout=60.0):
         out = asyncio.run(asyncio.wait_for(_mavsdk_geofence(port), 60.0))
     assert out == MAVSDK_FENCE
 

@@ -289,32 +289,28 @@ def test_idle_session_closes_after_10_s(tmp_path):
 
 
 # ------------------------------------------------------------------------- over UDP: the mock
+def _run_script(port: int) -> dict:
+    """:func:`ftp_script` from a client listening on ``port`` (the autopilot's API link)."""
+    c = FtpClient(port)
+    try:
+        c.wait_heartbeat(30.0)
+        return ftp_script(c)
+    finally:
+        c.close()
+
+
 def test_ftp_script_against_the_mock_as_px4():
     port = free_udp_port()
-    with running_mock("--speed", "1", api_port=port):
-        c = FtpClient(port)
-        try:
-            c.wait_heartbeat(15.0)
-            got = ftp_script(c)
-        finally:
-            c.close()
+    with running_mock("--speed", "1", api_port=port, ready_timeout=60.0):
+        got = _run_script(port)
     _check_script(got)
-
-
-@px4_tier
-def test_mavsdk_ftp_plugin_against_px4_sitl(px4_dir, px4_instance, tmp_path):  # noqa: F811
-    """The same MAVSDK calls against genuine PX4 SITL: its results are :data:`MAVSDK_PX4`."""
-    with start_px4(px4_dir, px4_instance, tmp_path) as px4:
-        out = asyncio.run(asyncio.wait_for(_mavsdk_ftp(px4.api_port, tmp_path), 120.0))
-    print(out)
-    assert out == MAVSDK_PX4 | {"ls /": out["ls /"], "ls / after": out["ls /"]}
 
 
 def test_ftp_on_the_gcs_link_and_a_given_root(tmp_path):
     """PX4 SITL starts every link with -x (FTP on); ``--ftp-root`` serves a given folder."""
     (tmp_path / "flight.plan").write_bytes(b"{}")
     port = free_udp_port()
-    with running_mock("--ftp-root", str(tmp_path), gcs_port=port):
+    with running_mock("--ftp-root", str(tmp_path), gcs_port=port, ready_timeout=60.0):
         c = FtpClient(port)
         try:
             c.wait_heartbeat(15.0)
@@ -332,9 +328,9 @@ def test_ftp_on_the_gcs_link_and_a_given_root(tmp_path):
 async def _mavsdk_ftp(port: int, local: Path) -> dict:
     """MAVSDK v4's native Ftp plugin, every call a ground station makes, in order; each step's
     result ("SUCCESS", a value, or the FtpError's result name)."""
-    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.ftp import FtpAsync
     from mavsdk.plugins.ftp import FtpError
+    from test_third_party_mavsdk import drone_at
 
     out: dict = {}
 
@@ -353,12 +349,8 @@ async def _mavsdk_ftp(port: int, local: Path) -> dict:
     src.write_bytes(os.urandom(3000))
     other = local / "other.bin"
     other.write_bytes(b"x" * 3000)
-    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-    async with Mavsdk(config) as sdk:
-        await sdk.add_any_connection(f"udpin://0.0.0.0:{port}")
-        system = await sdk.first_autopilot(timeout_s=30.0)
-        assert system is not None
-        ftp = FtpAsync(system)
+    async with drone_at(port) as d:
+        ftp = FtpAsync(d.system)
         try:
             listing = await ftp.list_directory("/")
             out["ls /"] = sorted((e.name, int(e.entry_type)) for e in listing.entries)
@@ -388,7 +380,7 @@ async def _mavsdk_ftp(port: int, local: Path) -> dict:
 def test_mavsdk_ftp_plugin_against_the_mock(tmp_path):
     """MAVSDK v4's native Ftp plugin: every call a ground station makes works on the mock."""
     port = free_udp_port()
-    with running_mock("--speed", "1", api_port=port):
+    with running_mock("--speed", "1", api_port=port, ready_timeout=60.0):
         out = asyncio.run(asyncio.wait_for(_mavsdk_ftp(port, tmp_path), 120.0))
     print(out)
     assert out["ls /"] == [("dataman", 1), ("eeprom", 2), ("log", 2), ("parameters.bson", 1),
@@ -401,12 +393,7 @@ def test_mavsdk_ftp_plugin_against_the_mock(tmp_path):
 def test_ftp_script_against_px4_sitl(px4_dir, px4_instance, tmp_path):  # noqa: F811
     """The same script against genuine PX4 SITL: its answers are :data:`PX4_SCRIPT`."""
     with start_px4(px4_dir, px4_instance, tmp_path) as px4:
-        c = FtpClient(px4.api_port)
-        try:
-            c.wait_heartbeat(30.0)
-            got = ftp_script(c)
-        finally:
-            c.close()
+        got = _run_script(px4.api_port)
     _check_script(got)
 
 

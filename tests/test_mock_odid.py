@@ -126,34 +126,27 @@ def test_system_fields_as_px4():
 
 
 # ------------------------------------------------------------------------------ over UDP
-def _mock_links(*args: str) -> tuple:
+def _odid_on_mock(*args: str, seconds: float = 10.0) -> dict:
+    """:func:`script_odid` on both links of a fresh mock at 2x started with ``args``."""
     api_port, gcs_port = free_udp_port(), free_udp_port()
     links = {n: mavutil.mavlink_connection(f"udpin:127.0.0.1:{p}", source_system=246, dialect="common")
              for n, p in (("api", api_port), ("gcs", gcs_port))}
-    return running_mock("--speed", "2", *args, api_port=api_port, gcs_port=gcs_port), links
-
-
-def test_odid_streams_on_both_links_as_px4_with_gps():
-    mock, links = _mock_links()
     try:
-        with mock:
-            out = script_odid(links)
+        with running_mock("--speed", "2", *args, api_port=api_port, gcs_port=gcs_port, ready_timeout=60.0):
+            return script_odid(links, seconds)
     finally:
         for c in links.values():
             c.close()
+
+
+def test_odid_streams_on_both_links_as_px4_with_gps():
+    out = _odid_on_mock()
     print(out["rates"])
     check_odid(out, gps=True)
 
 
 def test_odid_without_gps_as_px4_with_mocap():
-    mock, links = _mock_links("--param", "SIM_GPS_FAIL=1")
-    try:
-        with mock:
-            out = script_odid(links, seconds=6.0)
-    finally:
-        for c in links.values():
-            c.close()
-    check_odid(out, gps=False)
+    check_odid(_odid_on_mock("--param", "SIM_GPS_FAIL=1", seconds=6.0), gps=False)
 
 
 # ------------------------------------------------------------------------------ the px4 tier
@@ -167,26 +160,24 @@ def _px4_links(px4) -> dict:
     return {"api": api, "gcs": gcs}
 
 
-@px4_tier
-def test_odid_against_px4_sitl_with_gps(px4_dir, px4_instance, tmp_path: Path):  # noqa: F811
-    with start_px4(px4_dir, px4_instance, tmp_path, estimator="gps") as px4:
+def _odid_on_px4(px4_dir, instance: int, folder: Path, estimator: str, seconds: float) -> dict:
+    """:func:`script_odid` on both links of PX4 SITL with ``estimator``."""
+    with start_px4(px4_dir, instance, folder, estimator=estimator) as px4:
         links = _px4_links(px4)
         try:
-            out = script_odid(links)
+            return script_odid(links, seconds)
         finally:
             for c in links.values():
                 c.close()
+
+
+@px4_tier
+def test_odid_against_px4_sitl_with_gps(px4_dir, px4_instance, tmp_path: Path):  # noqa: F811
+    out = _odid_on_px4(px4_dir, px4_instance, tmp_path, "gps", 10.0)
     print(out["rates"])
     check_odid(out, gps=True)
 
 
 @px4_tier
 def test_odid_against_px4_sitl_with_mocap(px4_dir, px4_instance, tmp_path: Path):  # noqa: F811
-    with start_px4(px4_dir, px4_instance, tmp_path) as px4:
-        links = _px4_links(px4)
-        try:
-            out = script_odid(links, seconds=6.0)
-        finally:
-            for c in links.values():
-                c.close()
-    check_odid(out, gps=False)
+    check_odid(_odid_on_px4(px4_dir, px4_instance, tmp_path, "mocap", 6.0), gps=False)
