@@ -325,6 +325,42 @@ def test_ftp_on_the_gcs_link_and_a_given_root(tmp_path):
             c.close()
 
 
+def test_hostile_ftp_and_fence_messages_over_udp_leave_the_mock_serving():
+    """Random FTP payloads and mission items with absurd fields over the API link: no handler
+    error (the stats file counts them), the vehicle stays disarmed on the ground, FTP answers."""
+    import json
+    import random
+
+    from pymavlink import mavutil
+
+    rng = random.Random(3)
+    port = free_udp_port()
+    with running_mock("--speed", "1", api_port=port, ready_timeout=60.0) as mock:
+        c = FtpClient(port)
+        try:
+            c.wait_heartbeat(30.0)
+            mav = c.conn.mav
+            for i in range(300):
+                payload = bytes(rng.randrange(256) for _ in range(rng.choice([0, 12, 100, 251])))
+                c.send_raw(payload.ljust(251, b"\0") if rng.random() < 0.5 else payload + bytes(251 - len(payload)))
+                if i % 10 == 0:
+                    mav.mission_count_send(1, 1, rng.choice([1, 3, 65, 65535]), 1)
+                    mav.mission_item_int_send(1, 1, 0, rng.choice([0, 5, 6, 255]), rng.choice([5001, 5003, 16, 0]),
+                                              0, 1, rng.choice([float("nan"), 1e38, -5.0, 4.0]), 0, 0, 0,
+                                              rng.randrange(-2**31, 2**31), rng.randrange(-2**31, 2**31),
+                                              rng.choice([float("inf"), 0.0]), 1)
+                    mav.mission_request_int_send(1, 1, rng.randrange(65536), 1)
+            c.seq = 40000
+            assert c.list_dir("/log") == ["S", "S"]
+            hb = c.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+            assert hb is not None and not hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        finally:
+            c.close()
+        assert mock.stop() == 0
+        stats = json.loads(mock.stats_file.read_text())
+    assert stats["rx_drops"]["handler_error"] == 0
+
+
 async def _mavsdk_ftp(port: int, local: Path) -> dict:
     """MAVSDK v4's native Ftp plugin, every call a ground station makes, in order; each step's
     result ("SUCCESS", a value, or the FtpError's result name)."""
