@@ -154,16 +154,16 @@ _PROTOCOL_VERSION_CRC = 217
 
 # AUTOPILOT_VERSION capabilities: the bits of genuine PX4 SITL's 0xe8ff (main 02e73e3b,
 # Mavlink::send_autopilot_capabilities) that the mock really serves, one per line, plus
-# SET_ACTUATOR_TARGET. Left out: MISSION_RALLY (32768): the mock stores no rally items (an
-# upload of one is answered MAV_MISSION_UNSUPPORTED), so a ground station must not offer them.
-# MISSION_FENCE: fence items are stored and returned as PX4 does (mock_fcu.fence), though a
-# breach is not acted on. = 0x6cff.
+# SET_ACTUATOR_TARGET: all of them. MISSION_FENCE / MISSION_RALLY: fence and rally items are
+# stored and returned as PX4 does (mock_fcu.fence), though a fence breach is not acted on and
+# Return does not use rally points. = 0xecff.
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT  # mission protocol, empty plan only
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT  # PARAM_* messages
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT  # MISSION_*_INT: empty plan only
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT  # COMMAND_INT as COMMAND_LONG
                 | mavlink.MAV_PROTOCOL_CAPABILITY_FTP  # MAVLink FTP on both links (mock_fcu.ftp)
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE  # geofence items (mock_fcu.fence)
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY  # rally points (mock_fcu.fence)
                 | 16  # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE: INT32 bytes in param_value
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET  # body rates / attitude offboard
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED  # position / velocity offboard
@@ -276,6 +276,10 @@ _SETPOINT_IDS = frozenset((mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
                            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT))
 # Earth magnetic field at PX4 SITL's home (Zurich), gauss, NED (WMM, rounded).
 _MAG_NED = (0.216, 0.013, 0.424)
+
+
+#: mission types whose items the mock stores (mock_fcu.fence)
+_GEO_TYPES = (mavlink.MAV_MISSION_TYPE_FENCE, mavlink.MAV_MISSION_TYPE_RALLY)
 
 
 def _src(msg) -> tuple[int, int]:
@@ -1908,16 +1912,17 @@ class MockFCU:
         if not self._for_us(msg.target_system, msg.target_component):
             return
         mt = getattr(msg, "mission_type", 0)
-        if mt == mavlink.MAV_MISSION_TYPE_FENCE:
-            self._mission_reply(link, self.fence.on_request_list(_src(msg), self.sim.t))
+        if mt in _GEO_TYPES:
+            self._mission_reply(link, self.fence.on_request_list(_src(msg), self.sim.t, mt))
             return
         link.send(link.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0, mt))
 
     def _on_mission_clear_all(self, link, msg) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
             return
-        if getattr(msg, "mission_type", 0) == mavlink.MAV_MISSION_TYPE_FENCE:
-            self._mission_reply(link, self.fence.on_clear_all(_src(msg)))
+        mt = getattr(msg, "mission_type", 0)
+        if mt in _GEO_TYPES:
+            self._mission_reply(link, self.fence.on_clear_all(_src(msg), mt))
             return
         link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
                                               mavlink.MAV_MISSION_ACCEPTED, getattr(msg, "mission_type", 0)))
@@ -1925,8 +1930,11 @@ class MockFCU:
     def _on_mission_count(self, link, msg) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
             return
-        if getattr(msg, "mission_type", 0) == mavlink.MAV_MISSION_TYPE_FENCE:
-            self._mission_reply(link, self.fence.on_count(_src(msg), int(msg.count), self.sim.t))
+        mt = getattr(msg, "mission_type", 0)
+        if mt in _GEO_TYPES or (mt == 0 and self.fence.busy):
+            # (a MISSION_COUNT while a fence / rally upload waits for its first item: PX4's one
+            # mission manager asks for that item again, whatever the type)
+            self._mission_reply(link, self.fence.on_count(_src(msg), int(msg.count), self.sim.t, mt))
             return
         result = mavlink.MAV_MISSION_ACCEPTED if msg.count == 0 else mavlink.MAV_MISSION_UNSUPPORTED
         link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), result,
@@ -1935,9 +1943,10 @@ class MockFCU:
     def _on_mission_request(self, link, msg) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
             return
-        if getattr(msg, "mission_type", 0) == mavlink.MAV_MISSION_TYPE_FENCE:
+        mt = getattr(msg, "mission_type", 0)
+        if mt in _GEO_TYPES:
             is_int = msg.get_type() == "MISSION_REQUEST_INT"
-            self._mission_reply(link, self.fence.on_request(_src(msg), int(msg.seq), is_int, self.sim.t))
+            self._mission_reply(link, self.fence.on_request(_src(msg), int(msg.seq), is_int, self.sim.t, mt))
             return
         link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
                                               mavlink.MAV_MISSION_INVALID_SEQUENCE,
@@ -1949,17 +1958,16 @@ class MockFCU:
         if not self._for_us(msg.target_system, msg.target_component):
             return
         is_int = msg.get_type() == "MISSION_ITEM_INT"
-        fields = {k: getattr(msg, k) for k in ("seq", "frame", "command", "param1", "x", "y", "z")}
+        fields = {k: getattr(msg, k) for k in ("seq", "frame", "command", "param1", "x", "y", "z", "autocontinue")}
         fields["mission_type"] = getattr(msg, "mission_type", 0)
-        if fields["mission_type"] == mavlink.MAV_MISSION_TYPE_FENCE or self.fence.busy:
+        if fields["mission_type"] in _GEO_TYPES or self.fence.busy:
             self._mission_reply(link, self.fence.on_item(_src(msg), fields, is_int, self.sim.t))
         else:
             link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
                                                   mavlink.MAV_MISSION_ERROR, fields["mission_type"]))
 
     def _on_mission_ack(self, link, msg) -> None:
-        if self._for_us(msg.target_system, msg.target_component) \
-                and getattr(msg, "mission_type", 0) == mavlink.MAV_MISSION_TYPE_FENCE:
+        if self._for_us(msg.target_system, msg.target_component) and getattr(msg, "mission_type", 0) in _GEO_TYPES:
             self.fence.on_ack(_src(msg))
             self._fence_busy = self.fence.busy
 

@@ -29,8 +29,10 @@ def _items(poly=POLY, circle=CIRCLE, vertex_count=None, frame=MAV.MAV_FRAME_GLOB
 
 
 class FencePeer:
-    def __init__(self, conn, sysid: int):
-        self.conn, self.sysid = conn, sysid
+    """The mission protocol for one mission type (default FENCE) towards ``sysid``."""
+
+    def __init__(self, conn, sysid: int, mission_type: int = FENCE):
+        self.conn, self.sysid, self.mt = conn, sysid, mission_type
 
     def drain(self):
         while self.conn.recv_match(blocking=False) is not None:
@@ -48,7 +50,7 @@ class FencePeer:
         """MISSION_COUNT, answer every request; the vehicle's messages as
         ("REQ_INT"/"REQ", seq) and ("ACK", type)."""
         self.drain()
-        self.conn.mav.mission_count_send(self.sysid, 1, len(items), FENCE)
+        self.conn.mav.mission_count_send(self.sysid, 1, len(items), self.mt)
         log = []
         for _ in range(len(items) + 3):
             m = self.next(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"])
@@ -62,38 +64,38 @@ class FencePeer:
             it = items[m.seq]
             if use_int:
                 self.conn.mav.mission_item_int_send(self.sysid, 1, m.seq, it["frame"], it["command"], 0, 1,
-                                                    it["param1"], 0, 0, 0, it["x"], it["y"], it["z"], FENCE)
+                                                    it["param1"], 0, 0, 0, it["x"], it["y"], it["z"], self.mt)
             else:
                 self.conn.mav.mission_item_send(self.sysid, 1, m.seq, it["frame"], it["command"], 0, 1,
-                                                it["param1"], 0, 0, 0, it["x"] * 1e-7, it["y"] * 1e-7, it["z"], FENCE)
+                                                it["param1"], 0, 0, 0, it["x"] * 1e-7, it["y"] * 1e-7, it["z"], self.mt)
         return log
 
     def download(self, use_int: bool = True) -> tuple:
         """MISSION_REQUEST_LIST (FENCE), each item; (count, [(frame, command, param1, x, y, z, type)])."""
         self.drain()
-        self.conn.mav.mission_request_list_send(self.sysid, 1, FENCE)
+        self.conn.mav.mission_request_list_send(self.sysid, 1, self.mt)
         c = self.next(["MISSION_COUNT"])
         if c is None:
             return None, []
         items = []
         for seq in range(c.count):
             if use_int:
-                self.conn.mav.mission_request_int_send(self.sysid, 1, seq, FENCE)
+                self.conn.mav.mission_request_int_send(self.sysid, 1, seq, self.mt)
                 m = self.next(["MISSION_ITEM_INT"])
             else:
-                self.conn.mav.mission_request_send(self.sysid, 1, seq, FENCE)
+                self.conn.mav.mission_request_send(self.sysid, 1, seq, self.mt)
                 m = self.next(["MISSION_ITEM"])
             if m is None:
                 items.append(None)
                 continue
             items.append((m.seq, m.frame, m.command, round(m.param1, 3), m.x if use_int else round(m.x, 7),
                           m.y if use_int else round(m.y, 7), round(m.z, 3), m.mission_type, m.autocontinue))
-        self.conn.mav.mission_ack_send(self.sysid, 1, MAV.MAV_MISSION_ACCEPTED, FENCE)
+        self.conn.mav.mission_ack_send(self.sysid, 1, MAV.MAV_MISSION_ACCEPTED, self.mt)
         return c.count, items
 
     def clear(self) -> list:
         self.drain()
-        self.conn.mav.mission_clear_all_send(self.sysid, 1, FENCE)
+        self.conn.mav.mission_clear_all_send(self.sysid, 1, self.mt)
         m = self.next(["MISSION_ACK"])
         return None if m is None else (m.type, m.mission_type)
 
@@ -118,4 +120,32 @@ def fence_script(peer: FencePeer) -> dict:
     out["count 0"] = peer.upload([])
     out["after count 0"] = peer.download()[0]
     out["clear again"] = peer.clear()
+    return out
+
+
+RALLY_POINTS = [(HOME[0] + 2e-4, HOME[1], 15.0), (HOME[0], HOME[1] + 3e-4, 20.0)]
+
+
+def rally_script(peer: FencePeer) -> dict:
+    """Rally points (MISSION_TYPE_RALLY): relative-altitude upload, download, limits, clear."""
+    rel = MAV.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    pts = [dict(frame=rel, command=MAV.MAV_CMD_NAV_RALLY_POINT, param1=0.0, x=int(round(a * 1e7)),
+                y=int(round(b * 1e7)), z=z) for a, b, z in RALLY_POINTS]
+    out: dict = {}
+    out["clear"] = peer.clear()
+    out["upload"] = peer.upload(pts)
+    out["download"] = peer.download()
+    out["download float"] = peer.download(use_int=False)
+    out["absolute frame"] = peer.upload([dict(pts[0], frame=MAV.MAV_FRAME_GLOBAL_INT)])
+    out["download absolute"] = peer.download()
+    out["a fence vertex as rally item"] = peer.upload(_items(poly=POLY[:2], circle=None))
+    out["33 items"] = peer.upload([pts[0]] * 33)[:2]
+    out["32 items"] = peer.upload([pts[0]] * 32)[-1]
+    out["local frame"] = peer.upload([dict(pts[0], frame=MAV.MAV_FRAME_LOCAL_NED)])
+    out["clear again"] = peer.clear()
+    out["after clear"] = peer.download()[0]
+    # a fence upload left waiting for its first item (one mission manager for every type)
+    peer.conn.mav.mission_count_send(peer.sysid, 1, 2, FENCE)
+    out["rally during a fence upload"] = peer.upload([pts[0]])
+    out["rally clear during a fence upload"] = peer.clear()
     return out

@@ -1,12 +1,13 @@
-"""Geofence upload (MISSION_TYPE_FENCE) on the mock as PX4 (issue 14, point 8: "Geofence upload
-returns a generic ERROR although the capabilities advertise MISSION_FENCE").
+"""Geofence and rally items (MISSION_TYPE_FENCE / RALLY) on the mock as PX4 (issue 14, point 8:
+"Geofence upload returns a generic ERROR although the capabilities advertise MISSION_FENCE").
 
-One script (:func:`_fence_script.fence_script`, raw pymavlink mission protocol) runs against the
-mock and, in the px4 tier, genuine PX4 SITL; :data:`PX4_FENCE` is what PX4 SITL (main 02e73e3b,
-SIH, instance 3) answered. MAVSDK v4's native Geofence plugin uploads and clears a fence.
+Two scripts (:mod:`_fence_script`, raw pymavlink mission protocol) run against the mock and, in
+the px4 tier, genuine PX4 SITL; :data:`PX4_FENCE` and :data:`PX4_RALLY` are what PX4 SITL (main
+02e73e3b, SIH, instance 3) answered. MAVSDK v4's native Geofence plugin uploads, downloads and
+clears a fence on both.
 
-Before: a fence upload was answered MAV_MISSION_UNSUPPORTED at MISSION_COUNT (no items were
-stored; the capabilities then left MISSION_FENCE out).
+Before: a fence or rally upload was answered MAV_MISSION_UNSUPPORTED at MISSION_COUNT (no items
+were stored; the capabilities then left MISSION_FENCE and MISSION_RALLY out).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from __future__ import annotations
 import asyncio
 import os
 
-from _fence_script import CIRCLE, POLY, FencePeer, fence_script
+from _fence_script import CIRCLE, POLY, FencePeer, fence_script, rally_script
 
 from _px4 import px4_dir, px4_instance, px4_tier, start_px4  # noqa: F401 (fixtures)
 
@@ -62,16 +63,47 @@ PX4_FENCE = {
 }
 
 
-def test_fence_script_against_the_mock_as_px4():
+#: genuine PX4 SITL's answers to :func:`_fence_script.rally_script` (rally points keep their
+#: relative-altitude frame and autocontinue; the float download left PX4 in float mode, so the
+#: next upload was requested with MISSION_REQUEST; no vertex check for rally items; 32 at most;
+#: a rally upload while a fence upload waits gets the fence's request again and its item ERROR
+#: in the fence's type; a clear meanwhile is ignored)
+PX4_RALLY = {
+    "clear": (0, 2),
+    "upload": [("REQ_INT", 0, 2), ("REQ_INT", 1, 2), ("ACK", 0, 2)],
+    "download": (2, [(0, 6, 5100, 0.0, 473979420, 85455940, 15.0, 2, 1),
+                     (1, 6, 5100, 0.0, 473977420, 85458940, 20.0, 2, 1)]),
+    "download float": (2, [(0, 3, 5100, 0.0, 47.3979416, 8.5455942, 15.0, 2, 1),
+                           (1, 3, 5100, 0.0, 47.3977432, 8.5458937, 20.0, 2, 1)]),
+    "absolute frame": [("REQ", 0, 2), ("ACK", 0, 2)],
+    "download absolute": (1, [(0, 5, 5100, 0.0, 473979420, 85455940, 15.0, 2, 1)]),
+    "a fence vertex as rally item": [("REQ_INT", 0, 2), ("REQ_INT", 1, 2), ("ACK", 0, 2)],
+    "33 items": [("ACK", 4, 2)],
+    "32 items": ("ACK", 0, 2),
+    "local frame": [("REQ_INT", 0, 2), ("ACK", 2, 2)],
+    "clear again": (0, 2),
+    "after clear": 0,
+    "rally during a fence upload": [("REQ_INT", 0, 1), ("ACK", 1, 1)],
+    "rally clear during a fence upload": None,
+}
+
+
+def _scripts(port: int, sysid: int) -> tuple:
+    """The fence script, then the rally script, from a client listening on ``port``."""
+    c = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=246, dialect="common")
+    try:
+        c.wait_heartbeat(timeout=30)
+        return fence_script(FencePeer(c, sysid)), rally_script(FencePeer(c, sysid, 2))
+    finally:
+        c.close()
+
+
+def test_fence_and_rally_scripts_against_the_mock_as_px4():
     port = free_udp_port()
     with running_mock("--speed", "1", api_port=port, ready_timeout=60.0):
-        c = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=246, dialect="common")
-        try:
-            c.wait_heartbeat(timeout=15)
-            got = fence_script(FencePeer(c, 1))
-        finally:
-            c.close()
-    assert got == PX4_FENCE
+        fence, rally = _scripts(port, 1)
+    assert fence == PX4_FENCE
+    assert rally == PX4_RALLY
 
 
 def test_fence_transfer_re_requests_a_lost_item_and_survives_hostile_items():
@@ -146,12 +178,8 @@ def test_mavsdk_geofence_upload_against_px4_sitl(px4_dir, px4_instance, tmp_path
 
 
 @px4_tier
-def test_fence_script_against_px4_sitl(px4_dir, px4_instance, tmp_path):  # noqa: F811
+def test_fence_and_rally_scripts_against_px4_sitl(px4_dir, px4_instance, tmp_path):  # noqa: F811
     with start_px4(px4_dir, px4_instance, tmp_path) as px4:
-        c = mavutil.mavlink_connection(f"udpin:127.0.0.1:{px4.api_port}", source_system=246, dialect="common")
-        try:
-            c.wait_heartbeat(timeout=30)
-            got = fence_script(FencePeer(c, px4.target_system))
-        finally:
-            c.close()
-    assert got == PX4_FENCE
+        fence, rally = _scripts(px4.api_port, px4.target_system)
+    assert fence == PX4_FENCE
+    assert rally == PX4_RALLY

@@ -19,9 +19,9 @@ Seen on genuine PX4 SITL (instance 9, 2026-12-20):
 - AUTOPILOT_VERSION capabilities 0xe8ff: MISSION_FLOAT, PARAM_FLOAT, MISSION_INT, COMMAND_INT,
   PARAM_ENCODE_BYTEWISE, FTP, SET_ATTITUDE_TARGET, SET_POSITION_TARGET_LOCAL_NED,
   FLIGHT_TERMINATION, MAVLINK2, MISSION_FENCE, MISSION_RALLY (not SET_POSITION_TARGET_GLOBAL_INT,
-  which PX4 takes all the same). The mock announces the subset it serves (FTP since
-  mock_fcu.ftp, MISSION_FENCE since mock_fcu.fence; no rally) plus SET_ACTUATOR_TARGET (1024:
-  it takes torque setpoints, as PX4 <= 1.13): 0x6cff.
+  which PX4 takes all the same). The mock announces them all (FTP since mock_fcu.ftp,
+  MISSION_FENCE / MISSION_RALLY since mock_fcu.fence) plus SET_ACTUATOR_TARGET (1024: it takes
+  torque setpoints, as PX4 <= 1.13): 0xecff.
 - PARAM_REQUEST_LIST: the first PARAM_VALUE is ``_HASH_CHECK`` (UINT32, param_index 65535),
   then the parameters (884 in this build). The parameters MAVSDK's Action and QGroundControl's
   setup pages read (:data:`CONNECT_PARAMS`) with PX4 SITL's types and values.
@@ -528,13 +528,12 @@ def test_param_set_of_the_wrong_type_is_refused_as_px4(idle_mock):
 
 def test_capabilities_announce_only_what_the_mock_serves(idle_mock):
     """Issue 14 (5): every bit is one PX4 announces too (but SET_ACTUATOR_TARGET, the mock's
-    torque mode) and is backed by a behaviour; fence and rally, which the mock cannot store,
-    are not announced (a geofence upload is refused)."""
+    torque mode) and is backed by a behaviour: FTP (mock_fcu.ftp), fence and rally items
+    (mock_fcu.fence, tests/test_mock_fence.py) too, so every bit of PX4's."""
     _, peer = idle_mock
     caps = script_capabilities(peer)
-    assert caps == 0x6CFF  # FTP (32) since mock_fcu.ftp, MISSION_FENCE (16384) since mock_fcu.fence
-    assert caps & ~CAP_SET_ACTUATOR_TARGET & ~PX4_CAPABILITIES == 0
-    assert PX4_CAPABILITIES & ~caps == MAV.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+    assert caps == 0xECFF  # FTP (32): mock_fcu.ftp; MISSION_FENCE / RALLY (16384 / 32768): mock_fcu.fence
+    assert caps & ~CAP_SET_ACTUATOR_TARGET == PX4_CAPABILITIES
     assert caps & MAV.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
     assert script_fence_upload(peer) == -100  # it stores fences as PX4 does: it asks for item 0
 
