@@ -20,8 +20,9 @@ Behaviour follows PX4 ``src/modules/mavlink/mavlink_ftp.{h,cpp}`` (main 02e73e3b
   ``F<name>\\t<size>``, directories as ``D<name>``, each NUL-terminated, as many as fit into
   239 bytes, from the entry index in ``offset``; EOF when none was added;
 - BurstReadFile: no ACK, then data packets (``seq_number`` counting on from the request's + 1)
-  until the end of the file, which is answered with NAK EOF (PX4 on UDP with room in its
-  transmit buffer); :meth:`FtpServer.burst` hands them out;
+  until the end of the file, which is answered with NAK EOF, ``burst_complete`` 0 (PX4 on UDP
+  with room in its transmit buffer: it marks 35000-byte chunks complete only when the buffer
+  runs short); :meth:`FtpServer.burst` hands them out;
 - CalcFileCRC32: PX4's ``crc32part`` (table CRC-32, initial value 0, no final inversion);
 - a session idle for :data:`SESSION_TIMEOUT` s is closed (``MavlinkFTP::send``).
 
@@ -56,8 +57,6 @@ MAX_DATA = PAYLOAD_LEN - _HEADER.size
 _BUF1, _BUF2 = MAX_DATA, 256
 #: seconds without a request after which an open session is closed (MavlinkFTP::send: 10 s)
 SESSION_TIMEOUT = 10.0
-#: bytes a burst sends before it marks ``burst_complete`` when PX4's buffer is short (35 K)
-BURST_CHUNK = 35000
 #: bytes of PX4 SITL's ``dataman`` file (dataman's default backend, main 02e73e3b)
 DATAMAN_SIZE = 1208528
 
@@ -192,11 +191,9 @@ class FtpServer:
         self._stream = False
         self._stream_offset = 0
         self._stream_seq = 0
-        self._stream_sent = 0
         self._last_reply: bytes | None = None
         self._errno = 0
         self._last_access = 0.0
-        self._path1 = b"."  # PX4's _work_buffer1 (stale between requests, as in PX4)
         #: requests handled, replies resent from the kept one, requests refused for leaving the root
         self.counts = {"requests": 0, "resent": 0, "escapes": 0}
 
@@ -247,7 +244,6 @@ class FtpServer:
                 else:
                     p.size, p.data = len(chunk), chunk
                     self._stream_offset += len(chunk)
-                    self._stream_sent += len(chunk)
             if err != Err.NONE:
                 p.opcode, p.size = Op.NAK, 1
                 p.data = bytes([err])
@@ -348,7 +344,6 @@ class FtpServer:
 
     def _work_list(self, req: FtpPayload) -> int:
         path = self._path(self._cstring(req))
-        self._path1 = path
         try:
             names = sorted(os.listdir(path))
         except OSError as exc:
@@ -384,7 +379,6 @@ class FtpServer:
         if self._fd >= 0:
             return Err.NO_SESSIONS_AVAILABLE
         path = self._path(self._cstring(req))
-        self._path1 = path
         try:
             size = os.stat(path).st_size
         except OSError:
@@ -424,7 +418,7 @@ class FtpServer:
             return Err.INVALID_SESSION
         # (session 0 without an open file streams from fd -1 as PX4 does: EOF or FailErrno)
         self._stream, self._stream_offset = True, req.offset
-        self._stream_sent, self._stream_seq = 0, (req.seq_number + 1) & 0xFFFF
+        self._stream_seq = (req.seq_number + 1) & 0xFFFF
         return Err.NONE
 
     def _work_write(self, req: FtpPayload) -> int:
@@ -444,7 +438,6 @@ class FtpServer:
     def _path_op(self, req: FtpPayload, op) -> int:
         """``op(path)`` on the request's path; ACK with size 0, or FailErrno with its errno."""
         path = self._path(self._cstring(req))
-        self._path1 = path
         try:
             op(path)
         except OSError as exc:
@@ -457,7 +450,6 @@ class FtpServer:
 
     def _work_truncate(self, req: FtpPayload) -> int:
         path = self._path(self._cstring(req))
-        self._path1 = path
         req.size = 0
         try:
             os.truncate(path, req.offset)
@@ -472,7 +464,6 @@ class FtpServer:
         rest = req.data[len(old) + 1:req.size if req.size < MAX_DATA else MAX_DATA - 1]
         new = rest.split(b"\0", 1)[0]
         src, dst = self._path(old), self._path(new, _BUF2)
-        self._path1 = src
         try:
             os.rename(src, dst)
         except OSError as exc:
