@@ -146,6 +146,8 @@ def rally_script(peer: FencePeer) -> dict:
     out["after clear"] = peer.download()[0]
     # a fence upload left waiting for its first item (one mission manager for every type)
     peer.conn.mav.mission_count_send(peer.sysid, 1, 2, FENCE)
-    out["rally during a fence upload"] = peer.upload([pts[0]])
+    # (the waiting upload is re-requested every 0.25 s: how many requests come first is timing)
+    log = peer.upload([pts[0]])
+    out["rally during a fence upload"] = [e for i, e in enumerate(log) if i == 0 or e != log[i - 1]]
     out["rally clear during a fence upload"] = peer.clear()
     return out
