@@ -52,7 +52,7 @@ class FencePeer:
         self.drain()
         self.conn.mav.mission_count_send(self.sysid, 1, len(items), self.mt)
         log = []
-        for _ in range(len(items) + 3):
+        for _ in range(2 * len(items) + 6):
             m = self.next(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"])
             if m is None:
                 log.append(("NONE",))
@@ -60,7 +60,9 @@ class FencePeer:
             if m.get_type() == "MISSION_ACK":
                 log.append(("ACK", m.type, m.mission_type))
                 break
-            log.append(("REQ_INT" if m.get_type() == "MISSION_REQUEST_INT" else "REQ", m.seq, m.mission_type))
+            entry = ("REQ_INT" if m.get_type() == "MISSION_REQUEST_INT" else "REQ", m.seq, m.mission_type)
+            if not log or log[-1] != entry:  # (not a re-request: 0.25 s without the item, under load)
+                log.append(entry)
             it = items[m.seq]
             if use_int:
                 self.conn.mav.mission_item_int_send(self.sysid, 1, m.seq, it["frame"], it["command"], 0, 1,
@@ -144,10 +146,20 @@ def rally_script(peer: FencePeer) -> dict:
     out["local frame"] = peer.upload([dict(pts[0], frame=MAV.MAV_FRAME_LOCAL_NED)])
     out["clear again"] = peer.clear()
     out["after clear"] = peer.download()[0]
-    # a fence upload left waiting for its first item (one mission manager for every type)
+    # a fence upload left waiting for its first item (one mission manager for every type):
+    # a rally MISSION_COUNT, one rally item; the replies, each kind once (the waiting upload is
+    # re-requested every 0.25 s: how many requests come is timing)
     peer.conn.mav.mission_count_send(peer.sysid, 1, 2, FENCE)
-    # (the waiting upload is re-requested every 0.25 s: how many requests come first is timing)
-    log = peer.upload([pts[0]])
-    out["rally during a fence upload"] = [e for i, e in enumerate(log) if i == 0 or e != log[i - 1]]
+    time.sleep(0.1)
+    peer.drain()
+    peer.conn.mav.mission_count_send(peer.sysid, 1, 1, peer.mt)
+    first = peer.next(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"])
+    it = pts[0]
+    peer.conn.mav.mission_item_int_send(peer.sysid, 1, 0, it["frame"], it["command"], 0, 1, it["param1"], 0, 0, 0,
+                                        it["x"], it["y"], it["z"], peer.mt)
+    ack = peer.next(["MISSION_ACK"])
+    out["rally during a fence upload"] = [(first.get_type(), first.seq, first.mission_type) if first else None,
+                                          (ack.type, ack.mission_type) if ack else None]
+    time.sleep(0.3)
     out["rally clear during a fence upload"] = peer.clear()
     return out

@@ -83,7 +83,7 @@ PX4_RALLY = {
     "local frame": [("REQ_INT", 0, 2), ("ACK", 2, 2)],
     "clear again": (0, 2),
     "after clear": 0,
-    "rally during a fence upload": [("REQ_INT", 0, 1), ("ACK", 1, 1)],
+    "rally during a fence upload": [("MISSION_REQUEST_INT", 0, 1), (1, 1)],
     "rally clear during a fence upload": None,
 }
 
