@@ -75,9 +75,11 @@ import logging
 import math
 import os
 import select
+import shutil
 import socket
 import struct
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,6 +90,9 @@ from offboard.control.so3 import rot_z
 from offboard.mavlink_codec import FrameCodec
 from offboard.vehicles.airframe import Airframe, load_airframe
 
+from .fence import FenceTransfer
+from .ftp import FtpServer, populate_px4_root
+from .odid import GpsFix, location_fields, system_fields
 from .params import (
     MAV_PARAM_TYPE_INT32,
     MAV_PARAM_TYPE_REAL32,
@@ -104,6 +109,14 @@ from .vehicle_fsm import MavResult
 __all__ = ["Config", "Link", "MockFCU", "STREAMS", "PX4_VERSION"]
 
 log = logging.getLogger("mock_fcu")
+
+#: MAVLink FTP burst packets sent per link and physics step (239 data bytes each: 0.96 MB/s
+#: of vehicle time at 1 kHz)
+FTP_BURST_PER_STEP = 4
+
+#: SensorGpsSim's accuracies with a fix (src/modules/simulation/sensor_gps_sim/SensorGpsSim.cpp):
+#: eph, epv (m) and s_variance (m/s), as the Remote ID messages report them
+ODID_GPS_EPH, ODID_GPS_EPV, ODID_GPS_S_VARIANCE = 0.9, 1.78, 0.4
 
 #: Largest datagram the links send, bytes: frames are bundled up to this (Ethernet MTU minus
 #: IP and UDP headers), as PX4 bundles them up to its network buffer.
@@ -141,13 +154,16 @@ _PROTOCOL_VERSION_CRC = 217
 
 # AUTOPILOT_VERSION capabilities: the bits of genuine PX4 SITL's 0xe8ff (main 02e73e3b,
 # Mavlink::send_autopilot_capabilities) that the mock really serves, one per line, plus
-# SET_ACTUATOR_TARGET. Left out: FTP (32, no MAVLink FTP server), MISSION_FENCE (16384) and
-# MISSION_RALLY (32768): the mock stores no fence or rally items (an upload of one is answered
-# MAV_MISSION_UNSUPPORTED), so a ground station must not offer them. = 0x2cdf.
+# SET_ACTUATOR_TARGET: all of them. MISSION_FENCE / MISSION_RALLY: fence and rally items are
+# stored and returned as PX4 does (mock_fcu.fence), though a fence breach is not acted on and
+# Return does not use rally points. = 0xecff.
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT  # mission protocol, empty plan only
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT  # PARAM_* messages
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT  # MISSION_*_INT: empty plan only
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT  # COMMAND_INT as COMMAND_LONG
+                | mavlink.MAV_PROTOCOL_CAPABILITY_FTP  # MAVLink FTP on both links (mock_fcu.ftp)
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE  # geofence items (mock_fcu.fence)
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY  # rally points (mock_fcu.fence)
                 | 16  # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE: INT32 bytes in param_value
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET  # body rates / attitude offboard
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED  # position / velocity offboard
@@ -221,6 +237,12 @@ STREAMS: dict[int, StreamSpec] = {
     mavlink.MAVLINK_MSG_ID_RC_CHANNELS: StreamSpec("RC_CHANNELS", 20.0, 5.0),
     mavlink.MAVLINK_MSG_ID_SCALED_IMU: StreamSpec("SCALED_IMU", 0.0, 0.0),
     mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION: StreamSpec("FLIGHT_INFORMATION", 0.0, 0.0),
+    # Remote ID (mock_fcu.odid): 1 Hz on both links, as measured on genuine PX4 SITL SIH
+    # (instance 3, 12 s: 12 of each on the onboard and the normal link with GPS; LOCATION
+    # alone with the motion-capture estimator, no GPS). No OPEN_DRONE_ID_ARM_STATUS (SITL has
+    # no transponder), no BASIC_ID (no default stream).
+    mavlink.MAVLINK_MSG_ID_OPEN_DRONE_ID_LOCATION: StreamSpec("OPEN_DRONE_ID_LOCATION", 1.0, 1.0),
+    mavlink.MAVLINK_MSG_ID_OPEN_DRONE_ID_SYSTEM: StreamSpec("OPEN_DRONE_ID_SYSTEM", 1.0, 1.0),
 }
 _HEARTBEAT_ID = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 #: Streams whose builders return ``(msg_id, fields)`` for :class:`FrameCodec` (the frequent ones)
@@ -254,6 +276,15 @@ _SETPOINT_IDS = frozenset((mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
                            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT))
 # Earth magnetic field at PX4 SITL's home (Zurich), gauss, NED (WMM, rounded).
 _MAG_NED = (0.216, 0.013, 0.424)
+
+
+#: mission types whose items the mock stores (mock_fcu.fence)
+_GEO_TYPES = (mavlink.MAV_MISSION_TYPE_FENCE, mavlink.MAV_MISSION_TYPE_RALLY)
+
+
+def _src(msg) -> tuple[int, int]:
+    """A message's sender, (sysid, compid)."""
+    return msg.get_srcSystem(), msg.get_srcComponent()
 
 
 class _BytewiseParamValue(mavlink.MAVLink_param_value_message):
@@ -344,6 +375,10 @@ class Config:
     #: the setpoints' latency, jitter (s) and loss fraction in vehicle time (``--setpoint-link``,
     #: :class:`offboard.netem.SetpointLink`, seeded by ``seed``); None: none
     setpoint_link: tuple | None = None
+    #: the directory MAVLink FTP serves as ``/`` (``--ftp-root``; nothing outside it is reached);
+    #: None: a private folder laid out as PX4 SITL's (mock_fcu.ftp.populate_px4_root), removed
+    #: at close
+    ftp_root: str | None = None
 
 
 def place_on_ground(sim: SimulatedPX4, pose) -> None:
@@ -707,6 +742,12 @@ class MockFCU:
         self._late_hist = [0] * 41
         self._bat_used = 0.0
         self._bat_t = 0.0
+        self._ftp_busy = False  # an FTP session is open on a link (FtpServer.busy)
+        #: the geofence items and their transfers (PX4's mission manager for MISSION_TYPE_FENCE)
+        self.fence = FenceTransfer()
+        self._fence_busy = False
+        self._fence_link: Link | None = None
+        self._ftp_target: dict[str, tuple[int, int]] = {}  # per link: who a burst goes to
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command_long,
@@ -724,9 +765,17 @@ class MockFCU:
             "MISSION_COUNT": self._on_mission_count,
             "MISSION_REQUEST_INT": self._on_mission_request,
             "MISSION_REQUEST": self._on_mission_request,
+            "MISSION_ITEM_INT": self._on_mission_item,
+            "MISSION_ITEM": self._on_mission_item,
+            "MISSION_ACK": self._on_mission_ack,
             "TIMESYNC": self._on_timesync,
             "PING": self._on_ping,
+            "FILE_TRANSFER_PROTOCOL": self._on_file_transfer_protocol,
         }
+        # MAVLink FTP: one server per link over one root, as PX4 has one MavlinkFTP per
+        # instance; made at the first request (_ftp_servers), so a mock nobody asks leaves no folder
+        self._ftp_tmp: str | None = None
+        self._ftp: dict[str, FtpServer] = {}
         self._builders = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._msg_heartbeat,
             mavlink.MAVLINK_MSG_ID_ATTITUDE: self._msg_attitude,
@@ -759,6 +808,8 @@ class MockFCU:
             mavlink.MAVLINK_MSG_ID_RC_CHANNELS: self._msg_rc_channels,
             mavlink.MAVLINK_MSG_ID_SCALED_IMU: self._msg_scaled_imu,
             mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION: self._msg_flight_information,
+            mavlink.MAVLINK_MSG_ID_OPEN_DRONE_ID_LOCATION: self._msg_open_drone_id_location,
+            mavlink.MAVLINK_MSG_ID_OPEN_DRONE_ID_SYSTEM: self._msg_open_drone_id_system,
         }
 
     # ================================================================== lifecycle
@@ -784,6 +835,11 @@ class MockFCU:
     def close(self) -> None:
         for l in self.links:
             l.close()
+        for f in self._ftp.values():
+            f.close()
+        if self._ftp_tmp is not None:
+            shutil.rmtree(self._ftp_tmp, ignore_errors=True)
+            self._ftp_tmp = None
 
     def _write_ready(self) -> None:
         path = self.cfg.ready_file
@@ -1075,6 +1131,10 @@ class MockFCU:
         self.sim.step()
         self.stats["steps"] += 1
         self._emit()
+        if self._ftp_busy:
+            self._ftp_service()
+        if self._fence_busy:
+            self._fence_service()
         if self.sim.commander.has_statustexts:
             self._flush_texts()
 
@@ -1424,6 +1484,31 @@ class MockFCU:
         ``vehicle_status.armed_time`` / ``takeoff_time`` (boot-clock us, 0 before the first),
         ``flight_uuid`` COM_FLIGHT_UUID (0 on a fresh SITL)."""
         return self.api.mav.flight_information_encode(self.sim.time_boot_ms, self.sim.armed_time_us, 0, 0)
+
+    def _odid_gps(self, s) -> GpsFix | None:
+        """The GPS sample behind the Remote ID messages: the vehicle's position and velocity
+        with SensorGpsSim's accuracies (eph 0.9 m, epv 1.78 m, s_variance 0.4 m/s), no UTC;
+        None while SIM_GPS_FAIL."""
+        if not self._gps_ok():
+            return None
+        lat, lon, alt = self.sim.geo.to_global(float(s.p[0]), float(s.p[1]), float(s.p[2]))
+        return GpsFix(3, lat, lon, alt, alt, (float(s.v[0]), float(s.v[1]), float(s.v[2])),
+                      ODID_GPS_EPH, ODID_GPS_EPV, ODID_GPS_S_VARIANCE)
+
+    def _msg_open_drone_id_location(self, s):
+        """streams/OPEN_DRONE_ID_LOCATION.hpp (mock_fcu.odid.location_fields)."""
+        z = float(s.p[2])
+        emergency = bool(self.sim.commander.failsafe and s.armed)
+        f = location_fields(s.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND, emergency,
+                            self._odid_gps(s), self.sim.geo.alt - z, self.sim.home[2] - z)
+        return self.api.mav.open_drone_id_location_encode(0, 0, [0] * 20, **f)
+
+    def _msg_open_drone_id_system(self, s):
+        """streams/OPEN_DRONE_ID_SYSTEM.hpp: only with a 3D fix (mock_fcu.odid.system_fields)."""
+        hx, hy, hz = self.sim.home
+        lat, lon, alt = self.sim.geo.to_global(hx, hy, hz)
+        f = system_fields(self._odid_gps(s), lat, lon, alt)
+        return None if f is None else self.api.mav.open_drone_id_system_encode(0, 0, [0] * 20, **f)
 
     def _msg_autopilot_version(self, s):
         custom = list(b"mockfcu\0")
@@ -1811,21 +1896,45 @@ class MockFCU:
             self.statustext(mavlink.MAV_SEVERITY_ERROR, f"[pm] {exc}")
         self._send_param_value_all(name)
 
-    # --- missions (none), time sync, ping ---
+    # --- missions (none; geofence items: mock_fcu.fence), time sync, ping ---
+    def _mission_reply(self, link: Link, replies: list) -> None:
+        self._fence_link = link
+        for name, fields in replies:
+            link.send(getattr(link.mav, name.lower() + "_encode")(**fields))
+        self._fence_busy = self.fence.busy
+
+    def _fence_service(self) -> None:
+        """While a geofence transfer runs: re-requests and the download timeout (FenceTransfer.poll)."""
+        link = self._fence_link or self.api
+        self._mission_reply(link, self.fence.poll(self.sim.t))
+
     def _on_mission_request_list(self, link, msg) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
             return
         mt = getattr(msg, "mission_type", 0)
+        if mt in _GEO_TYPES:
+            self._mission_reply(link, self.fence.on_request_list(_src(msg), self.sim.t, mt))
+            return
         link.send(link.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0, mt))
 
     def _on_mission_clear_all(self, link, msg) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
+            return
+        mt = getattr(msg, "mission_type", 0)
+        if mt in _GEO_TYPES:
+            self._mission_reply(link, self.fence.on_clear_all(_src(msg), mt))
             return
         link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
                                               mavlink.MAV_MISSION_ACCEPTED, getattr(msg, "mission_type", 0)))
 
     def _on_mission_count(self, link, msg) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
+            return
+        mt = getattr(msg, "mission_type", 0)
+        if mt in _GEO_TYPES or (mt == 0 and self.fence.busy):
+            # (a MISSION_COUNT while a fence / rally upload waits for its first item: PX4's one
+            # mission manager asks for that item again, whatever the type)
+            self._mission_reply(link, self.fence.on_count(_src(msg), int(msg.count), self.sim.t, mt))
             return
         result = mavlink.MAV_MISSION_ACCEPTED if msg.count == 0 else mavlink.MAV_MISSION_UNSUPPORTED
         link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), result,
@@ -1834,9 +1943,74 @@ class MockFCU:
     def _on_mission_request(self, link, msg) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
             return
+        mt = getattr(msg, "mission_type", 0)
+        if mt in _GEO_TYPES:
+            is_int = msg.get_type() == "MISSION_REQUEST_INT"
+            self._mission_reply(link, self.fence.on_request(_src(msg), int(msg.seq), is_int, self.sim.t, mt))
+            return
         link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
                                               mavlink.MAV_MISSION_INVALID_SEQUENCE,
                                               getattr(msg, "mission_type", 0)))
+
+    def _on_mission_item(self, link, msg) -> None:
+        """MISSION_ITEM(_INT): geofence uploads (mock_fcu.fence); other types are refused at
+        MISSION_COUNT, so an item of theirs belongs to no transfer (PX4: ERROR)."""
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        is_int = msg.get_type() == "MISSION_ITEM_INT"
+        fields = {k: getattr(msg, k) for k in ("seq", "frame", "command", "param1", "x", "y", "z", "autocontinue")}
+        fields["mission_type"] = getattr(msg, "mission_type", 0)
+        if fields["mission_type"] in _GEO_TYPES or self.fence.busy:
+            self._mission_reply(link, self.fence.on_item(_src(msg), fields, is_int, self.sim.t))
+        else:
+            link.send(link.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
+                                                  mavlink.MAV_MISSION_ERROR, fields["mission_type"]))
+
+    def _on_mission_ack(self, link, msg) -> None:
+        if self._for_us(msg.target_system, msg.target_component) and getattr(msg, "mission_type", 0) in _GEO_TYPES:
+            self.fence.on_ack(_src(msg))
+            self._fence_busy = self.fence.busy
+
+    # --- MAVLink FTP ---
+    def _on_file_transfer_protocol(self, link, msg) -> None:
+        """A FILE_TRANSFER_PROTOCOL request: PX4's MavlinkFTP (mock_fcu.ftp) answers on the link
+        it came on, addressed to its sender."""
+        ftp = self._ftp_servers()[link.name]
+        if not ftp.accepts(msg.target_system, msg.target_component):
+            return
+        for payload in ftp.handle(msg.payload, self.sim.t):
+            link.send(link.mav.file_transfer_protocol_encode(0, msg.get_srcSystem(),
+                                                             msg.get_srcComponent(), payload))
+        if ftp.streaming:
+            self._ftp_target[link.name] = (msg.get_srcSystem(), msg.get_srcComponent())
+        self._ftp_busy = any(f.busy for f in self._ftp.values())
+
+    def _ftp_servers(self) -> dict:
+        """The links' FTP servers, made at the first request: over ``--ftp-root``, or over a
+        private folder laid out as PX4 SITL's (removed at :meth:`close`)."""
+        if not self._ftp:
+            if self.cfg.ftp_root is not None:
+                root = jail = Path(self.cfg.ftp_root)
+            else:
+                self._ftp_tmp = tempfile.mkdtemp(prefix="mockfcu-ftp-")
+                jail = Path(self._ftp_tmp)
+                root = populate_px4_root(jail)
+            self._ftp = {l.name: FtpServer(root, self.sysid, 1, jail=jail) for l in self.links}
+        return self._ftp
+
+    def _ftp_service(self) -> None:
+        """Each physics step while a session is open: burst packets (FTP_BURST_PER_STEP per
+        link, as PX4's MavlinkFTP::send fills its transmit buffer each cycle) and the session
+        timeout."""
+        t = self.sim.t
+        for link in self.links:
+            ftp = self._ftp[link.name]
+            if ftp.streaming:
+                ts, tc = self._ftp_target.get(link.name, (0, 0))
+                for payload in ftp.burst(FTP_BURST_PER_STEP):
+                    link.send(link.mav.file_transfer_protocol_encode(0, ts, tc, payload))
+            ftp.poll(t)
+        self._ftp_busy = any(f.busy for f in self._ftp.values())
 
     def _on_timesync(self, link, msg) -> None:
         if msg.tc1 == 0:
