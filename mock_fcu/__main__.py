@@ -81,6 +81,17 @@ def _home(text: str) -> tuple[float, float, float]:
     return tuple(float(p) for p in parts)  # type: ignore[return-value]
 
 
+def _host_port(text: str) -> tuple[str, int]:
+    host, sep, port = str(text).rpartition(":")
+    try:
+        n = int(port)
+    except ValueError:
+        n = 0
+    if not sep or not host or not 1 <= n <= 65535:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT with a port in 1..65535, not {text!r}")
+    return host, n
+
+
 def _pose(text: str) -> tuple[float, float, float]:
     parts = text.split(",")
     try:
@@ -147,6 +158,12 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--initial-pose", type=_pose, metavar="N,E,YAW_DEG",
                    help="where the vehicle rests at boot: m north, m east of the local origin, heading in deg "
                         "(on the ground, level; default 0,0,0)")
+    v.add_argument("--mocap-out", type=_host_port, metavar="HOST:PORT",
+                   help="play a motion-capture system: send the TRUE position (no telemetry noise) as MAVLink "
+                        "ODOMETRY (estimator VISION, local NED) to HOST:PORT, for offboard's "
+                        "link.position_source = \"mocap\" (default: none)")
+    v.add_argument("--mocap-rate", type=float, default=100.0, metavar="HZ",
+                   help="poses per second of vehicle time with --mocap-out (1-1000, default 100)")
     v.add_argument("--setpoint-link", type=_setpoint_link, metavar="LATENCY_S,JITTER_S,LOSS",
                    help="delay the offboard setpoints by LATENCY +- JITTER s (uniform) of vehicle time and lose a "
                         "fraction LOSS of them, seeded by --seed (offboard.netem.SetpointLink; default none)")
@@ -200,6 +217,8 @@ def config_from_args(args: argparse.Namespace):
         raise SystemExit("mock-fcu: --speed must be > 0")
     if args.saturation is not None and not 0.0 < args.saturation <= 1.0:
         raise SystemExit("mock-fcu: --saturation must be in (0, 1]")
+    if not (math.isfinite(args.mocap_rate) and 1.0 <= args.mocap_rate <= 1000.0):
+        raise SystemExit("mock-fcu: --mocap-rate must be in 1..1000 Hz")
     if args.physics_rate <= 0 or args.control_rate <= 0 or args.control_rate > args.physics_rate:
         raise SystemExit("mock-fcu: need 0 < --control-rate <= --physics-rate")
     return Config(
@@ -213,7 +232,8 @@ def config_from_args(args: argparse.Namespace):
         physics_rate=args.physics_rate, control_rate=args.control_rate,
         ready_file=args.ready_file, stats_file=args.stats_file, params=dict(args.param),
         home=args.home, batch=max(args.batch, 1), slack=max(args.slack, 0), bundle=args.bundle,
-        signing_key=args.signing_key, initial_pose=args.initial_pose, setpoint_link=args.setpoint_link)
+        signing_key=args.signing_key, initial_pose=args.initial_pose, setpoint_link=args.setpoint_link,
+        mocap_out=args.mocap_out, mocap_rate=args.mocap_rate)
 
 
 def main(argv=None) -> int:

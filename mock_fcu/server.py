@@ -338,6 +338,10 @@ class Config:
     #: MAVLink 2 signing key file (offboard.signing.KEY_FILE_FORMAT): sign everything sent,
     #: refuse unsigned / wrongly signed / replayed messages as PX4 does (mock_fcu.signing)
     signing_key: str | None = None
+    #: (host, port) the true pose is sent to as ODOMETRY (MAV_ESTIMATOR_TYPE_VISION), a motion-capture
+    #: system for ``link.position_source = "mocap"`` (None: none); ``mocap_rate`` Hz of vehicle time
+    mocap_out: tuple | None = None
+    mocap_rate: float = 100.0
     #: where the vehicle rests at boot (``--initial-pose N,E,YAW_DEG``): m north, m east of the
     #: local origin, heading in deg; on the ground, level. None: the origin, heading north
     initial_pose: tuple | None = None
@@ -623,6 +627,52 @@ class Link:
         self.sock.close()
 
 
+class MocapOut:
+    """A motion-capture system watching the mock: the TRUE position (the simulator's state, no
+    telemetry noise) as MAVLink ODOMETRY (MAV_FRAME_LOCAL_NED, MAV_ESTIMATOR_TYPE_VISION, what a
+    lab's bridge sends PX4 and :class:`offboard.flight.mocap.MocapSource` reads) to one UDP
+    address, every ``1 / rate`` s of vehicle time (``mock-fcu --mocap-out HOST:PORT``).
+
+    Parameters
+    ----------
+    addr : (str, int)
+        Where to send.
+    rate : float
+        Poses per second of vehicle time (1-1000).
+    sysid : int
+        Source system id (the vehicle's: the motion capture tracks it), component 197
+        (MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY).
+    """
+
+    def __init__(self, addr: tuple, rate: float, sysid: int) -> None:
+        if not (math.isfinite(rate) and 1.0 <= rate <= 1000.0):
+            raise ValueError(f"mocap rate {rate!r}: expected 1-1000 Hz")
+        self.addr = (str(addr[0]), int(addr[1]))
+        self.period = 1.0 / rate
+        self.next_t = 0.0
+        self.sent = 0
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=197)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._nan21 = [math.nan] * 21
+
+    def send(self, time_usec: int, t: float, p, v) -> None:
+        """Send the pose ``p`` (m, NED) of vehicle time ``t`` (s) and schedule the next."""
+        self.next_t = max(self.next_t + self.period, t - self.period) if self.sent else t + self.period
+        nan = math.nan
+        msg = mavlink.MAVLink_odometry_message(
+            int(time_usec), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED, p[0], p[1], p[2],
+            [1.0, 0.0, 0.0, 0.0], nan, nan, nan, nan, nan, nan, self._nan21, self._nan21, 0,
+            mavlink.MAV_ESTIMATOR_TYPE_VISION, 100)
+        try:
+            self.sock.sendto(msg.pack(self.mav), self.addr)
+            self.sent += 1
+        except OSError:
+            pass  # nobody listening yet (ECONNREFUSED on the loopback): the next pose goes on
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 class MockFCU:
     """The mock flight controller: :class:`SimulatedPX4` behind two PX4-like MAVLink links.
 
@@ -663,6 +713,10 @@ class MockFCU:
             api.sock.close()  # the API port is free again for the next try
             raise
         self.links = [api, gcs]
+        #: the motion capture (Config.mocap_out): a plain UDP socket, the true pose as ODOMETRY
+        self._mocap = None
+        if config.mocap_out is not None:
+            self._mocap = MocapOut(tuple(config.mocap_out), float(config.mocap_rate), self.sysid)
         bundle = config.bundle == "on" or (config.bundle == "auto" and config.lockstep)
         for link in self.links:
             link.bundle = bundle
@@ -784,6 +838,8 @@ class MockFCU:
     def close(self) -> None:
         for l in self.links:
             l.close()
+        if self._mocap is not None:
+            self._mocap.close()
 
     def _write_ready(self) -> None:
         path = self.cfg.ready_file
@@ -1088,6 +1144,12 @@ class MockFCU:
 
     def _emit(self) -> None:
         t = self.sim.t + 1e-9
+        mc = self._mocap
+        if mc is not None and t >= mc.next_t:
+            # before the telemetry of this instant: in lockstep the client has the pose when the
+            # state that answers it arrives (one datagram ahead on the loopback)
+            mr = self.sim.mr
+            mc.send(self.sim.time_usec, t, mr.position, mr.velocity)
         api = self.api
         builders = self._builders
         barrier_id = None

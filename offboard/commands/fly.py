@@ -210,6 +210,11 @@ class MockFCU:
             argv.append("--noise")
         if c.link.signing_key:
             argv += ["--signing-key", c.link.signing_key]
+        if getattr(c.link, "position_source", "px4") == "mocap":
+            # the mock plays the motion capture too: its true pose to link.mocap_url
+            from offboard.linkurl import parse_url
+
+            argv += ["--mocap-out", f"127.0.0.1:{parse_url(c.link.mocap_url).port}"]
         # the mock exits (after flying its failsafe) if this process dies without stopping it
         argv += ["--parent-pid", str(os.getpid())]
         return argv + self.extra_args

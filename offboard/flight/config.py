@@ -269,6 +269,18 @@ KEYS: tuple[Key, ...] = (
     Key("link.telemetry_hz", "float", None, "Hz",
         "Rate asked for ATTITUDE_QUATERNION, ODOMETRY and LOCAL_POSITION_NED.",
         lo=0.0, lo_open=True, hi=1000.0, default_text="same as control.rate_hz"),
+    Key("link.position_source", "string", "px4", "",
+        "Where the position loop's position and velocity come from: px4 = the vehicle's estimate "
+        "(EKF2: ODOMETRY / LOCAL_POSITION_NED); mocap = a motion-capture system's pose received on "
+        "link.mocap_url (MAVLink ODOMETRY or ATT_POS_MOCAP, as a lab's bridge sends PX4), fused "
+        "with the vehicle's velocity estimate by a complementary filter (offboard/flight/mocap.py); "
+        "attitude and body rates still come from the vehicle. With mocap the flight waits for a "
+        "pose before arming and a pose older than safety.telemetry_timeout while flying is a "
+        "breach (safety.on_breach). offboard fly --px4-sitl forwards its motion-capture relay "
+        "there.", choices=("px4", "mocap")),
+    Key("link.mocap_url", "string", "udpin://0.0.0.0:14600", "",
+        "With link.position_source = mocap: udpin://HOST:PORT the motion-capture poses arrive on.",
+        max_len=URL_MAX_LEN),
     # [control]
     Key("control.rate_hz", "float", 250.0, "Hz", "Control-loop rate (one setpoint per step).",
         lo=1.0, hi=1000.0),
@@ -592,6 +604,8 @@ OVERRIDES: dict[str, str] = {
     "speed": "mock.speed",
     "lockstep": "mock.lockstep",
     "integrator": "mock.integrator",
+    "position_source": "link.position_source",
+    "mocap_url": "link.mocap_url",
 }
 
 _PACKAGED_AIRFRAMES = ("antx",)
@@ -621,6 +635,8 @@ def add_override_arguments(parser) -> None:
                    help="mock.lockstep")
     g.add_argument("--integrator", metavar="MODE",
                    help="mock.integrator: antx (the ANT-X clamp) | px4 (PX4's anti-windup)")
+    g.add_argument("--position-source", metavar="SRC", help="link.position_source: px4 | mocap")
+    g.add_argument("--mocap-url", metavar="URL", help="link.mocap_url, e.g. udpin://0.0.0.0:14600")
 
 
 def overrides_from_args(args) -> dict[str, Any]:
@@ -678,6 +694,9 @@ class LinkConfig:
     telemetry_hz: float
     #: resolved absolute path of the signing key file, or None (no signing)
     signing_key: str | None = None
+    #: "px4" (the vehicle's estimate) or "mocap" (link.mocap_url's poses, offboard.flight.mocap)
+    position_source: str = "px4"
+    mocap_url: str = "udpin://0.0.0.0:14600"
 
     @property
     def parsed(self) -> LinkUrl:
@@ -1072,7 +1091,9 @@ class FlightConfig:
                        "duration": f.duration, "settle_time": f.settle_time},
             "link": {"url": ln.url, "transport": ln.transport, "target_system": ln.target_system,
                      "source_system": ln.source_system, "telemetry_hz": ln.telemetry_hz,
-                     **({"signing_key": ln.signing_key} if ln.signing_key is not None else {})},
+                     **({"signing_key": ln.signing_key} if ln.signing_key is not None else {}),
+                     **({"position_source": ln.position_source, "mocap_url": ln.mocap_url}
+                        if ln.position_source != "px4" else {})},
             "control": control,
             "trajectory": traj,
             "safety": {"max_tilt_deg": s.max_tilt_deg, "max_rate_deg_s": s.max_rate_deg_s,
@@ -1110,6 +1131,8 @@ class FlightConfig:
         lines.append(f"airframe    {af_txt}")
         lines.append(f"link        {self.link.url} via {self.link.transport}, "
                      f"system {self.link.target_system}, ours {self.link.source_system}")
+        if self.link.position_source == "mocap":
+            lines.append(f"position    motion capture on {self.link.mocap_url} (fused with the vehicle's velocity)")
         lines.append(f"rates       control {c.rate_hz:g} Hz ({c.setpoint_mode}), telemetry "
                      f"{self.link.telemetry_hz:g} Hz")
         ff = "on" if c.feedforward else "off"
@@ -1696,7 +1719,18 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
         target_system=r.value(t, "target_system", "link.target_system"),
         source_system=r.value(t, "source_system", "link.source_system"),
         telemetry_hz=float(rate_hz if telemetry_hz is None else telemetry_hz),
+        position_source=r.value(t, "position_source", "link.position_source"),
+        mocap_url=r.value(t, "mocap_url", "link.mocap_url"),
     )
+    try:
+        mocap_url = parse_url(link.mocap_url)
+    except ValueError as exc:
+        raise r.err("link.mocap_url", str(exc)) from None
+    if mocap_url.scheme != "udpin" or mocap_url.port == 0:
+        raise r.err("link.mocap_url", f"{link.mocap_url!r}: expected udpin://HOST:PORT with a port in 1..65535 "
+                                      "(the motion-capture bridge sends there)")
+    if link.position_source == "mocap" and parsed.scheme in ("udpin", "udpout") and parsed.port == mocap_url.port:
+        raise r.err("link.mocap_url", f"port {mocap_url.port} is link.url's: the poses need a port of their own")
     key_value = r.value(t, "signing_key", "link.signing_key")
     if key_value is not None:
         from offboard.signing import KeyFileError, key_file_warnings, load_key

@@ -467,6 +467,8 @@ class FlightRunner:
         self._rt_windows = 0
         self._rt_slow = 0
         self._rt_warned = -math.inf  # monotonic time of the last REALTIME warning
+        #: the motion capture the position loop flies on (link.position_source = "mocap"), opened by run()
+        self._mocap = None
 
     # ============================================================ events / status
     def _event(self, state: str, message: str = "", quiet: bool = False) -> None:
@@ -594,6 +596,9 @@ class FlightRunner:
             dt = round(s.t - self._t_last, 9)
             self._t_last = s.t
             self._t = t = round(s.t - self._t0, 9)
+            mocap = self._mocap
+            if mocap is not None:
+                s = mocap.apply(s)  # position and velocity from the motion capture (offboard.flight.mocap)
             self._last_state = s
             self._last_rx = s.t_rx
             phase = self._phase
@@ -601,6 +606,9 @@ class FlightRunner:
             tr = self.transport
             if phase in FLYING:
                 breach = self._envelope(s)
+                if breach is None and mocap is not None and not mocap.fresh(t_start):
+                    breach = (f"motion capture lost: no pose on {mocap.url} for more than "
+                              f"{mocap.timeout:g} s")
                 if breach is not None:
                     self._begin_abort(breach, self.config.safety.on_breach)
                     phase = self._phase
@@ -1169,6 +1177,7 @@ class FlightRunner:
         code = 0
         try:
             try:
+                self._open_mocap()
                 await self._connect()
                 self._open_log()
                 watchdog = asyncio.ensure_future(self._watchdog())
@@ -1225,7 +1234,23 @@ class FlightRunner:
                 await self.transport.close()
             except Exception:
                 pass
+            if self._mocap is not None:
+                self._mocap.close()
         return RunResult(status, code, summary, run_dir, list(self.events))
+
+    def _open_mocap(self) -> None:
+        """Listen for the motion capture's poses (``link.position_source = "mocap"``)."""
+        link = self.config.link
+        if getattr(link, "position_source", "px4") != "mocap":
+            return
+        from offboard.flight.mocap import MocapSource
+
+        try:
+            self._mocap = MocapSource(link.mocap_url, time.perf_counter, timeout=self.config.safety.telemetry_timeout)
+        except (OSError, ValueError) as exc:
+            raise _Fail(str(exc)) from None
+        self._event("MOCAP", f"position and velocity from the motion capture on {link.mocap_url} "
+                             f"(complementary filter, {self._mocap.fusion.omega:g} rad/s)")
 
     async def _abort_on_error(self, reason: str) -> tuple[str, int]:
         """An error while flying ends as an abort (``safety.on_breach``); before, as an error."""
@@ -1255,6 +1280,8 @@ class FlightRunner:
             extra["vehicle_lost"] = self._lost
         if self.start_info is not None:
             extra["start"] = self.start_info
+        if self._mocap is not None:
+            extra["position_source"] = self._mocap.stats()
         # what each SET_MESSAGE_INTERVAL got, and the acks that came after their request ended
         st = self.transport.stats
         extra["stream_setup"] = dict(self.transport.stream_report)
@@ -1418,6 +1445,10 @@ class FlightRunner:
             raise _Fail("no SYS_STATUS from the vehicle within 3 s" if math.isfinite(tr.status.heartbeat_time)
                         else "no fresh HEARTBEAT")
         await self._check_torque_support()
+        mocap = self._mocap
+        if mocap is not None and not await self._wait(lambda: mocap.fresh(time.perf_counter()), 3.0):
+            raise _Fail(f"no motion-capture pose on {mocap.url} within 3 s (link.position_source = \"mocap\"; "
+                        f"{mocap.rejected} datagrams rejected)")
         health = self._check_health()
         self._event("PREFLIGHT_OK", f"telemetry {rate:.0f} Hz, {health}, mode {tr.status.mode}, "
                                     f"landed_state {tr.status.landed_state}")

@@ -1,0 +1,247 @@
+"""The motion-capture pose straight into our position loop (``link.position_source = "mocap"``).
+
+A motion-capture lab (the thesis's FlyART arena with OptiTrack, section 6.3.1) has the pose of
+the vehicle at millimetre level on the ground; the usual set-up passes it to PX4, whose EKF2 fuses
+it with the IMU, and flies on PX4's fused estimate (``link.position_source = "px4"``, the
+default). On PX4 SITL with SIH that estimate is 1-1.3 cm and 3 cm/s off the truth at 0.1-1 Hz
+(EKF2 on SIH's noisy IMU, docs/px4_sitl.md "Estimator"), and a position loop that follows it
+wanders with it. A lab whose companion also receives the motion capture can close its position
+loop on the measurement itself, as the thesis's MRAC / L1 outer loop did: the attitude and the
+body rates still come from PX4 (the inner loop needs them at IMU rate), the position and the
+velocity from :class:`MocapFusion`.
+
+Why a complementary filter and not the raw pose (measured on PX4 SITL, docs/px4_sitl.md):
+the position loop needs a velocity, and a motion-capture system gives none (OptiTrack's NatNet,
+VRPN and MAVROS's ``mocap`` plugin forward the pose). Differencing a 100 Hz pose with 0.5 mm
+noise gives 7 cm/s of white noise per sample; a tracking filter that smooths it lags the
+velocity by ``2 a / omega`` under an acceleration ``a``. :class:`MocapFusion` instead integrates
+PX4's velocity estimate (IMU-driven, no lag) between poses and corrects position and a velocity
+offset from each pose: the low frequencies (where EKF2 is centimetres off) come from the motion
+capture, the high ones from PX4's IMU integration.
+
+:class:`MocapFusion` is the pure filter; :class:`MocapSource` the thin I/O layer: a UDP socket
+the motion-capture bridge sends MAVLink ODOMETRY (#331) or ATT_POS_MOCAP (#138) to (the frames a
+lab's bridge sends PX4; :mod:`offboard.sitl.mocap` ``--forward`` and ``mock-fcu --mocap-out``
+send the same), drained without blocking at every control step.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+from dataclasses import replace
+
+__all__ = ["MocapFusion", "MocapSource", "MOCAP_MAX_ABS"]
+
+#: Largest |coordinate| (m) of a pose taken: beyond it a sample is hostile or broken (FlyART is
+#: 6 x 12 x 4 m; a geofence wider than 1 km is not a motion-capture volume)
+MOCAP_MAX_ABS = 1000.0
+
+
+class MocapFusion:
+    """Position and velocity from motion-capture poses and the vehicle's velocity estimate.
+
+    A second-order complementary filter (the position form of a Luenberger observer of
+    ``p' = v_est + b``, ``b' = 0``): between poses it predicts ``p += (v_est + b) dt`` with the
+    vehicle's own velocity estimate ``v_est`` (PX4's EKF2: IMU-driven, no lag, but centimetres
+    per second off at low frequency); at each pose ``p_m`` it corrects ``p += k1 e`` and
+    ``b += k2 e`` with ``e = p_m - p``, ``k1 = 1 - exp(-2 zeta omega dt)`` (about ``2 zeta omega dt``),
+    ``k2 = omega^2 dt``. The output position follows the motion capture below ``omega`` and
+    the velocity is ``v_est + b``: ``b`` cancels the estimate's error below ``omega``. The
+    closed-loop error dynamics are ``s^2 + 2 zeta omega s + omega^2``.
+
+    Why ``omega`` = 20 rad/s (3.2 Hz), ``zeta`` = 1: EKF2's velocity error on SIH sits at
+    0.1-1 Hz (docs/px4_sitl.md), well below; the position loop's own bandwidth is ~2 rad/s
+    (``kp = kd = 4``), 10 x below, so the filter adds no visible lag to chapter 6's
+    responses; a 100 Hz pose stream is 30 x faster (``omega dt`` = 0.2: a sampled
+    filter well inside its stable range).
+
+    Parameters
+    ----------
+    omega : float
+        Cross-over frequency, rad/s (> 0).
+    zeta : float
+        Damping of the error dynamics (> 0).
+    """
+
+    def __init__(self, omega: float = 20.0, zeta: float = 1.0) -> None:
+        if not (math.isfinite(omega) and omega > 0.0 and math.isfinite(zeta) and zeta > 0.0):
+            raise ValueError("mocap fusion: expected finite omega > 0 and zeta > 0")
+        self.omega = float(omega)
+        self.zeta = float(zeta)
+        self.p: list[float] | None = None  # fused position, m (NED)
+        self.b = [0.0, 0.0, 0.0]  # velocity offset of the estimate, m/s
+        self.t_pose: float | None = None  # time of the last pose, s (the source's clock)
+        self.poses = 0
+
+    def reset(self) -> None:
+        """Forget everything (the next pose starts the filter again)."""
+        self.p, self.b, self.t_pose, self.poses = None, [0.0, 0.0, 0.0], None, 0
+
+    def predict(self, dt: float, v_est) -> None:
+        """Advance by ``dt`` s with the vehicle's velocity estimate ``v_est`` (m/s, NED)."""
+        p = self.p
+        if p is None or not (0.0 < dt < 0.5):
+            return
+        b = self.b
+        p[0] += (v_est[0] + b[0]) * dt
+        p[1] += (v_est[1] + b[1]) * dt
+        p[2] += (v_est[2] + b[2]) * dt
+
+    def correct(self, t: float, p_m) -> None:
+        """Fuse a pose ``p_m`` (m, NED) taken at ``t`` (s, the source's clock: only the
+        intervals count). The first pose, or one after a gap of 0.5 s or a clock jump, restarts
+        the filter at ``p_m``."""
+        p = self.p
+        dt = None if self.t_pose is None else t - self.t_pose
+        self.t_pose = t
+        self.poses += 1
+        if p is None or dt is None or not (0.0 < dt < 0.5):
+            self.p = [float(p_m[0]), float(p_m[1]), float(p_m[2])]
+            self.b = [0.0, 0.0, 0.0]
+            return
+        k1 = 1.0 - math.exp(-2.0 * self.zeta * self.omega * dt)
+        k2 = self.omega * self.omega * dt
+        b = self.b
+        for i in range(3):
+            e = p_m[i] - p[i]
+            p[i] += k1 * e
+            b[i] += k2 * e
+
+    def state(self, v_est) -> tuple[tuple, tuple] | None:
+        """The fused position and velocity ``(p, v)`` (m, m/s) for the estimate ``v_est``, or None
+        before the first pose."""
+        p, b = self.p, self.b
+        if p is None:
+            return None
+        return (p[0], p[1], p[2]), (v_est[0] + b[0], v_est[1] + b[1], v_est[2] + b[2])
+
+
+class MocapSource:
+    """Motion-capture poses from a UDP socket into :class:`MocapFusion`, drained at each step.
+
+    Parameters
+    ----------
+    url : str
+        ``udpin://HOST:PORT`` to listen on (the bridge sends there).
+    clock : callable
+        Wall clock, s (``time.perf_counter``): a pose's arrival time, when its ``time_usec`` is 0.
+    timeout : float
+        A pose older than this (s of the source's clock as seen by the vehicle's) is stale:
+        :meth:`fresh` is False.
+    fusion : MocapFusion, optional
+
+    Notes
+    -----
+    Each datagram is parsed with pymavlink (MAVLink 1 or 2, any system id; a lab's bridge
+    sends 100-360 Hz: 30-100 us per pose here, measured, against the 4 ms control step). A
+    datagram that is not a valid ODOMETRY / ATT_POS_MOCAP, a non-finite or out-of-range
+    (:data:`MOCAP_MAX_ABS`) pose is counted in ``rejected`` and changes nothing. ODOMETRY must be
+    in MAV_FRAME_LOCAL_NED (1) or MAV_FRAME_LOCAL_FRD (20, PX4 takes it as NED when the frame is
+    aligned, EKF2_EV_CTRL's yaw fusion); others are rejected.
+    """
+
+    ODOMETRY = 331
+    ATT_POS_MOCAP = 138
+    FRAMES = (1, 20)
+
+    def __init__(self, url: str, clock, timeout: float = 0.25, fusion: MocapFusion | None = None) -> None:
+        from pymavlink.dialects.v20 import common as mavlink
+
+        from offboard.linkurl import parse_url
+
+        u = parse_url(url)
+        if u.scheme != "udpin":
+            raise ValueError(f"link.mocap_url {url!r}: expected udpin://HOST:PORT")
+        self.url = url
+        self.clock = clock
+        self.timeout = float(timeout)
+        self.fusion = fusion if fusion is not None else MocapFusion()
+        self._mav = mavlink.MAVLink(None)
+        self._mav.robust_parsing = True
+        self.sock = socket.socket(socket.AF_INET6 if ":" in u.host else socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((u.host, u.port))
+        except OSError as exc:
+            self.sock.close()
+            raise OSError(exc.errno, f"link.mocap_url {url!r}: cannot listen on UDP port {u.port}: "
+                                     f"{exc.strerror}") from None
+        self.sock.setblocking(False)
+        self.received = 0
+        self.rejected = 0
+        self.t_last: float | None = None  # wall time of the newest pose taken
+        self.t_state: float | None = None  # vehicle time of the last state fused
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def _pose(self, msg) -> tuple | None:
+        mid = msg.get_msgId()
+        if mid == self.ODOMETRY:
+            if msg.frame_id not in self.FRAMES:
+                return None
+            p = (msg.x, msg.y, msg.z)
+        elif mid == self.ATT_POS_MOCAP:
+            p = (msg.x, msg.y, msg.z)
+        else:
+            return None
+        for x in p:
+            if not (math.isfinite(x) and abs(x) <= MOCAP_MAX_ABS):
+                return None
+        return msg.time_usec, p
+
+    def poll(self) -> int:
+        """Read every datagram waiting and fuse its poses; the number of poses taken."""
+        taken = 0
+        recv = self.sock.recv
+        while True:
+            try:
+                data = recv(2048)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            now = self.clock()
+            try:
+                msgs = self._mav.parse_buffer(data) or []
+            except Exception:  # pymavlink raises its own errors for garbage: never the flight's
+                msgs = []
+            got = False
+            for msg in msgs:
+                pose = self._pose(msg)
+                if pose is None:
+                    continue
+                t_us, p = pose
+                self.fusion.correct(t_us * 1e-6 if t_us else now, p)
+                self.received += 1
+                self.t_last = now
+                taken += 1
+                got = True
+            if not got:
+                self.rejected += 1
+        return taken
+
+    def fresh(self, now: float) -> bool:
+        """A pose came within ``timeout`` s (wall) of ``now``."""
+        return self.t_last is not None and now - self.t_last <= self.timeout
+
+    def apply(self, s):
+        """The state sample ``s`` with its position and velocity from the motion capture (a new
+        :class:`~offboard.flight.transport.base.StateSample`), or ``s`` itself while no fresh pose
+        has come. Advances the filter to ``s.t`` with ``s.v`` (PX4's velocity) first."""
+        t_prev, self.t_state = self.t_state, s.t
+        f = self.fusion
+        if t_prev is not None:
+            f.predict(s.t - t_prev, s.v)
+        self.poll()
+        if not self.fresh(self.clock()):
+            return s
+        pv = f.state(s.v)
+        if pv is None:
+            return s
+        return replace(s, p=pv[0], v=pv[1])
+
+    def stats(self) -> dict:
+        """Poses taken and datagrams rejected, the filter's settings (the run's summary)."""
+        return {"url": self.url, "poses": self.received, "rejected": self.rejected,
+                "omega_rad_s": self.fusion.omega, "zeta": self.fusion.zeta}
