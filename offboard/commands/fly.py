@@ -459,6 +459,13 @@ def _make_px4(args, cfg):
                       keep_ulog=bool(args.px4_keep_ulog), estimator=getattr(args, "px4_estimator", "mocap"))
     except PX4SITLError as exc:
         raise CommandError(str(exc)) from None
+    if getattr(cfg.link, "position_source", "px4") == "mocap":
+        if px4.estimator != "mocap":
+            raise CommandError("link.position_source = \"mocap\" needs --px4-estimator mocap (the "
+                               "motion-capture relay)")
+        from offboard.linkurl import parse_url
+
+        px4.mocap_forward = parse_url(cfg.link.mocap_url).port  # the relay sends the client its poses too
     px4.sih_notes = notes
     px4.gains_unit = ("as given (the ANT-X's normalised torque per rad/s)" if raw else
                       "converted to PX4's torque unit (--px4-convert-gains, px4_unit_rate_params)")

@@ -202,8 +202,12 @@ class MocapSource:
             except OSError:
                 break
             now = self.clock()
+            # a datagram is whole: no bytes of the last one may prefix this one (pymavlink's
+            # parser state back to its initial values: expected_length HEADER_LEN_V1 + 2)
+            mav = self._mav
+            mav.buf, mav.buf_index, mav.expected_length, mav.have_prefix_error = bytearray(), 0, 8, False
             try:
-                msgs = self._mav.parse_buffer(data) or []
+                msgs = mav.parse_buffer(data) or []
             except Exception:  # pymavlink raises its own errors for garbage: never the flight's
                 msgs = []
             got = False

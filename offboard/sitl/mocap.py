@@ -224,6 +224,10 @@ class MocapRelay:
         Where the ground truth of every sample (without the noise) is written as CSV: ``t``
         (PX4's clock, s: :meth:`vehicle_time`), ``x, y, z`` (m, NED from the origin), ``qw, qx, qy, qz``, ``vx, vy, vz``
         (m/s, NED), ``p, q, r`` (rad/s, body).
+    forward : sequence of (str, int), optional
+        More UDP addresses each ODOMETRY frame is sent to, byte for byte the one PX4 gets: the
+        flight client with ``link.position_source = "mocap"`` (:mod:`offboard.flight.mocap`), as
+        a lab's motion-capture bridge serves both the autopilot and the companion.
     velocity : bool
         Also send the true velocity (HIL_STATE_QUATERNION's cm/s, NED, plus the noise's
         ``vel_std``) in ODOMETRY's vx, vy, vz (``child_frame_id`` MAV_FRAME_LOCAL_NED: PX4 takes it
@@ -243,7 +247,7 @@ class MocapRelay:
     MAV_ESTIMATOR_TYPE_VISION = 3
 
     def __init__(self, url: str, target_system: int, rate: float = 100.0, noise: MocapNoise | None = None,
-                 truth_path=None, speed: float = 1.0, velocity: bool = False) -> None:
+                 truth_path=None, speed: float = 1.0, velocity: bool = False, forward=()) -> None:
         if not (math.isfinite(rate) and 1.0 <= rate <= 500.0):
             raise ValueError(f"mocap rate {rate!r}: expected 1-500 Hz")
         self.url = url
@@ -258,6 +262,8 @@ class MocapRelay:
         self.last_ned: tuple[float, float, float] | None = None
         self.truth_path = truth_path
         self.velocity = bool(velocity)
+        self.forward = [(str(h), int(p)) for h, p in forward]
+        self.forwarded = 0
         self.speed = float(speed)
         self.filter = QuantisedPositionFilter()
         self._clock: tuple[float, float] | None = None
@@ -309,6 +315,11 @@ class MocapRelay:
         cov_vel = [nan] + [0.0] * 20
         t_end = None if duration is None else time.monotonic() + duration
         t_req = t_origin = 0.0
+        fwd = None
+        if self.forward:
+            import socket
+
+            fwd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         truth = open(self.truth_path, "w", encoding="ascii", buffering=1 << 16) if self.truth_path else None
         if truth is not None:
             truth.write(",".join(self.TRUTH_COLUMNS) + "\n")
@@ -357,9 +368,18 @@ class MocapRelay:
                                 f"{q_true[0]:.6f},{q_true[1]:.6f},{q_true[2]:.6f},{q_true[3]:.6f},"
                                 f"{msg.vx * 0.01:.2f},{msg.vy * 0.01:.2f},{msg.vz * 0.01:.2f},"
                                 f"{msg.rollspeed:.5f},{msg.pitchspeed:.5f},{msg.yawspeed:.5f}\n")
-                conn.mav.odometry_send(int(t_v * 1e6), self.MAV_FRAME_LOCAL_NED, self.MAV_FRAME_LOCAL_NED,
-                                       x, y, z, list(q), vx, vy, vz, nan, nan, nan, cov_pose, cov_vel,
-                                       0, self.MAV_ESTIMATOR_TYPE_VISION, 100)
+                odom = conn.mav.odometry_encode(int(t_v * 1e6), self.MAV_FRAME_LOCAL_NED, self.MAV_FRAME_LOCAL_NED,
+                                                x, y, z, list(q), vx, vy, vz, nan, nan, nan, cov_pose, cov_vel,
+                                                0, self.MAV_ESTIMATOR_TYPE_VISION, 100)
+                conn.mav.send(odom)  # what odometry_send does
+                if fwd is not None:
+                    frame = odom.get_msgbuf()  # the bytes PX4 got
+                    for addr in self.forward:
+                        try:
+                            fwd.sendto(frame, addr)
+                            self.forwarded += 1
+                        except OSError:
+                            pass  # the client not listening (yet): PX4's copy went out
                 self.sent += 1
                 self.last_ned = (x, y, z)
                 if self.t_first is None:
@@ -367,6 +387,8 @@ class MocapRelay:
                 self.t_last = now
         finally:
             conn.close()
+            if fwd is not None:
+                fwd.close()
             if truth is not None:
                 truth.close()
         return self.stats()
@@ -378,7 +400,8 @@ class MocapRelay:
                 "rate_hz": round((self.sent - 1) / span, 1) if span > 0 and self.sent > 1 else None,
                 "origin_lat_lon_alt": self.origin, "origin_sent": self.origin_sent, "last_ned": self.last_ned,
                 "noise": {"pos_std_m": self.noise.pos_std, "att_std_deg": math.degrees(self.noise.att_std),
-                          "vel_std_m_s": self.noise.vel_std}, "velocity": self.velocity}
+                          "vel_std_m_s": self.noise.vel_std}, "velocity": self.velocity,
+                "forwarded": self.forwarded}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -400,10 +423,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--truth", default=None)
     p.add_argument("--speed", type=float, default=1.0)
     p.add_argument("--parent-pid", type=int, default=None)
+    p.add_argument("--forward", action="append", default=[], metavar="HOST:PORT",
+                   help="also send every pose to HOST:PORT (repeatable): the flight client's link.mocap_url")
     a = p.parse_args(argv)
     try:
+        forward = []
+        for item in a.forward:
+            host, sep, port = item.rpartition(":")
+            if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+                raise ValueError(f"--forward {item!r}: expected HOST:PORT")
+            forward.append((host, int(port)))
         relay = MocapRelay(a.url, a.system, a.rate, MocapNoise(a.pos_std, a.att_std, a.seed, a.vel_std), a.truth,
-                           a.speed, velocity=a.velocity)
+                           a.speed, velocity=a.velocity, forward=forward)
     except ValueError as exc:
         print(f"mocap: {exc}", file=sys.stderr)
         return 2

@@ -504,6 +504,9 @@ class PX4SITL:
                     self.params.setdefault(name, value)
         self.mocap_proc: subprocess.Popen | None = None
         self.mocap_stats: dict | None = None
+        #: UDP port on 127.0.0.1 the relay also sends its poses to (the flight's link.mocap_url with
+        #: link.position_source = "mocap": the companion receives the motion capture too); None: none
+        self.mocap_forward: int | None = None
         self.api_port = API_PORT_BASE + self.instance if self.instance <= 9 else 14549
         #: where PX4's GCS link sends before a ground tool has spoken: 14550 for EVERY instance
         self.gcs_port = GCS_PORT_BASE
@@ -604,6 +607,8 @@ class PX4SITL:
                 "--parent-pid", str(os.getpid())]
         if self.mocap_velocity:
             argv.append("--velocity")
+        if self.mocap_forward is not None:
+            argv += ["--forward", f"127.0.0.1:{int(self.mocap_forward)}"]
         err = open(self.workdir / "mocap.err", "wb")
         try:
             self.mocap_proc = subprocess.Popen(argv, cwd=str(Path(__file__).resolve().parents[2]),

@@ -1,0 +1,237 @@
+"""``link.position_source = "mocap"``: the motion-capture pose into our position loop.
+
+The filter (:class:`offboard.flight.mocap.MocapFusion`) is checked on synthetic signals: it
+removes a slow velocity error of the vehicle's estimate (what EKF2 on SIH has at 0.1-1 Hz) and
+follows the motion capture. The I/O layer (:class:`~offboard.flight.mocap.MocapSource`) takes
+ODOMETRY and ATT_POS_MOCAP frames from a real UDP socket and refuses hostile ones. The flight
+option is validated like every key. End to end, in lockstep, the real client flies yaw135 on the
+real mock FCU over UDP with ``mock-fcu --mocap-out`` playing the motion capture (the true pose)
+and telemetry noise on: the loop flies on the poses (the logged position's sample-to-sample noise
+is that of the filter, not the telemetry's), issue 15's line holds, and the yaw step of chapter 6
+is the one flown with PX4's estimate (the option changes nothing of the thesis's comparison).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from offboard.flight.config import FlightFileError, load_flight
+from offboard.flight.mocap import MocapFusion, MocapSource
+from offboard.flight.transport.base import StateSample
+
+from _shared import OFFBOARD, REPO, fly_mock_args, shipped_flight
+
+
+# ------------------------------------------------------------------------------- the filter
+def test_fusion_removes_a_slow_velocity_error_and_follows_the_poses():
+    """True motion p = 0.3 sin(0.5 t) per axis; the estimate's velocity is off by 3 cm/s plus
+    3 cm/s at 0.3 Hz (EKF2 on SIH); poses at 100 Hz with 0.5 mm noise, states at 250 Hz. After
+    1 s the fused position is within 2 mm and the velocity within 1 cm/s of the truth, where the
+    estimate alone (integrated) drifts by centimetres."""
+    rng = np.random.default_rng(3)
+    f = MocapFusion()
+    dt, t, t_pose = 0.004, 0.0, 0.0
+    p_est = np.zeros(3)
+    ep, ev, ee = [], [], []
+    while t < 20.0:
+        t += dt
+        p_true = 0.3 * np.sin(0.5 * t) * np.ones(3)
+        v_true = 0.15 * np.cos(0.5 * t) * np.ones(3)
+        v_est = v_true + 0.03 + 0.03 * np.sin(2 * math.pi * 0.3 * t)
+        f.predict(dt, v_est)
+        p_est += v_est * dt
+        if t - t_pose >= 0.01 - 1e-9:
+            t_pose = t
+            f.correct(t, p_true + rng.normal(0.0, 5e-4, 3))
+        if t > 1.0:
+            p, v = f.state(v_est)
+            ep.append(np.array(p) - p_true)
+            ev.append(np.array(v) - v_true)
+            ee.append(v_est - v_true)
+    rms = lambda a: float(np.sqrt(np.mean(np.square(a))))  # noqa: E731
+    assert np.abs(ep).max() < 0.002, np.abs(ep).max()
+    assert rms(ev) < 0.2 * rms(ee), (rms(ev), rms(ee))  # measured 0.36 vs 3.7 cm/s
+    assert np.abs(p_est - 0.3 * np.sin(0.5 * t)).max() > 0.3  # the estimate alone: 0.6 m off after 20 s
+
+
+def test_fusion_restarts_after_a_gap_and_refuses_bad_settings():
+    f = MocapFusion()
+    assert f.state((0.0, 0.0, 0.0)) is None
+    f.correct(1.0, (1.0, 2.0, 3.0))
+    assert f.state((0.0, 0.0, 0.0)) == ((1.0, 2.0, 3.0), (0.0, 0.0, 0.0))
+    f.correct(2.0, (5.0, 5.0, 5.0))  # 1 s gap: a restart, not a 4 m correction through the gains
+    assert f.state((0.1, 0.0, 0.0)) == ((5.0, 5.0, 5.0), (0.1, 0.0, 0.0))
+    f.predict(10.0, (1.0, 1.0, 1.0))  # a clock jump: ignored
+    assert f.p == [5.0, 5.0, 5.0]
+    for bad in ((0.0, 1.0), (-1.0, 1.0), (math.nan, 1.0), (20.0, 0.0), (20.0, math.inf)):
+        with pytest.raises(ValueError):
+            MocapFusion(*bad)
+
+
+# ----------------------------------------------------------------------------- the I/O layer
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _odometry(x, y, z, t_us=0, frame=mavlink.MAV_FRAME_LOCAL_NED) -> bytes:
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=197)
+    nan = math.nan
+    return mavlink.MAVLink_odometry_message(t_us, frame, frame, x, y, z, [1.0, 0.0, 0.0, 0.0], nan, nan, nan,
+                                            nan, nan, nan, [nan] * 21, [nan] * 21, 0,
+                                            mavlink.MAV_ESTIMATOR_TYPE_VISION, 100).pack(mav)
+
+
+def _wait_poll(src: MocapSource, n: int) -> None:
+    t_end = time.monotonic() + 2.0
+    while src.received + src.rejected < n and time.monotonic() < t_end:
+        src.poll()
+        time.sleep(0.001)
+
+
+def test_source_takes_odometry_and_att_pos_mocap_and_refuses_hostile_datagrams():
+    port = _free_port()
+    now = [100.0]
+    src = MocapSource(f"udpin://127.0.0.1:{port}", lambda: now[0], timeout=0.25)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        state = StateSample(1, 5.0, (9.0, 9.0, 9.0), (0.5, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        assert src.apply(state) is state  # no pose yet: the vehicle's estimate, untouched
+        hostile = [b"", b"\xfd" * 300, _odometry(math.nan, 0.0, 0.0), _odometry(0.0, math.inf, 0.0),
+                   _odometry(0.0, 0.0, 1e6), _odometry(1.0, 1.0, 1.0, frame=mavlink.MAV_FRAME_BODY_FRD),
+                   _odometry(1.0, 2.0, 3.0)[:-5], bytes(range(256)) * 4]
+        for d in hostile:
+            tx.sendto(d, ("127.0.0.1", port))
+        _wait_poll(src, len(hostile))
+        assert src.received == 0 and src.rejected == len(hostile)
+        assert src.apply(state) is state
+        tx.sendto(_odometry(1.0, 2.0, -3.0, t_us=1_000_000), ("127.0.0.1", port))
+        _wait_poll(src, len(hostile) + 1)
+        s2 = src.apply(state)
+        assert s2.p == pytest.approx((1.0, 2.0, -3.0)) and s2.v == pytest.approx((0.5, 0.0, 0.0))
+        assert (s2.q, s2.w, s2.t) == (state.q, state.w, state.t)  # attitude and rates: the vehicle's
+        mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=197)
+        tx.sendto(mavlink.MAVLink_att_pos_mocap_message(1_010_000, [1.0, 0.0, 0.0, 0.0], 1.1, 2.0, -3.0,
+                                                        [math.nan] * 21).pack(mav), ("127.0.0.1", port))
+        _wait_poll(src, len(hostile) + 2)
+        assert src.received == 2
+        assert src.fresh(now[0])
+        now[0] += 0.3  # no pose for longer than the timeout: stale, the estimate again
+        assert not src.fresh(now[0])
+        assert src.apply(state) is state
+    finally:
+        tx.close()
+        src.close()
+
+
+def test_source_refuses_a_url_it_cannot_listen_on():
+    with pytest.raises(ValueError, match="udpin"):
+        MocapSource("udpout://127.0.0.1:14600", time.perf_counter)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        with pytest.raises(OSError, match=f"port {port}"):
+            MocapSource(f"udpin://127.0.0.1:{port}", time.perf_counter)
+
+
+# ------------------------------------------------------------------------------- the key
+@pytest.mark.parametrize("source, url, reason", [
+    ("optitrack", "udpin://0.0.0.0:14600", "position_source"),
+    ("mocap", "udpout://127.0.0.1:14600", "mocap_url"),
+    ("mocap", "udpin://0.0.0.0:0", "mocap_url"),
+    ("mocap", "udpin://0.0.0.0:14540", "link.url's"),
+    ("mocap", "tcp://nowhere", "mocap_url"),
+])
+def test_flight_key_is_validated(tmp_path, source, url, reason):
+    flight = shipped_flight("yaw135", tmp_path)
+    with pytest.raises(FlightFileError, match=reason):
+        load_flight(flight, {"position_source": source, "mocap_url": url}, load_airframe=False)
+
+
+def test_flight_key_default_and_round_trip(tmp_path):
+    flight = shipped_flight("yaw135", tmp_path)
+    cfg = load_flight(flight, load_airframe=False)
+    assert cfg.link.position_source == "px4" and "position_source" not in cfg.to_dict()["link"]
+    cfg = load_flight(flight, {"position_source": "mocap", "mocap_url": "udpin://127.0.0.1:24999"},
+                      load_airframe=False)
+    assert (cfg.link.position_source, cfg.link.mocap_url) == ("mocap", "udpin://127.0.0.1:24999")
+    assert cfg.to_dict()["link"]["position_source"] == "mocap"
+    assert "motion capture on udpin://127.0.0.1:24999" in cfg.summary()
+
+
+# ------------------------------------------------------------------------------- end to end
+def _fly(flight: Path, logs: Path, *extra: str) -> Path:
+    r = subprocess.run([*OFFBOARD, "fly", str(flight), "--mock", "--lockstep", "--logs", str(logs), *extra],
+                       cwd=REPO, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return Path(r.stdout.strip().splitlines()[-1])
+
+
+def _experiment(run: Path):
+    with open(run / "timeseries.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["phase"] == "EXPERIMENT"]
+    t = np.array([float(r["t"]) for r in rows])
+    return t - t[0], np.array([[float(r[k]) for k in "xyz"] for r in rows])
+
+
+@pytest.mark.slow
+def test_yaw135_flies_on_the_motion_capture_on_the_mock(tmp_path):
+    """yaw135 (hierarchical) with the mock's telemetry noise on, once on PX4's (the mock's)
+    estimate and once on the motion capture (the mock's true pose, 100 Hz)."""
+    flight = shipped_flight("yaw135", tmp_path)
+    text = flight.read_text().replace("noise = false", "noise = true")
+    flight.write_text(text)
+    port = _free_port()
+    runs = {"px4": _fly(flight, tmp_path / "px4"),
+            "mocap": _fly(flight, tmp_path / "mocap", "--position-source", "mocap",
+                          "--mocap-url", f"udpin://127.0.0.1:{port}")}
+    s = {k: json.loads((r / "summary.json").read_text()) for k, r in runs.items()}
+    assert s["mocap"]["status"] == "completed"
+    ps = s["mocap"]["position_source"]
+    assert ps["rejected"] == 0 and ps["url"] == f"udpin://127.0.0.1:{port}"
+    t, p = _experiment(runs["mocap"])
+    assert ps["poses"] > 0.9 * 100 * (t[-1] + 6.0)  # 100 Hz from before the take-off on
+    assert "px4" not in s["px4"].get("position_source", {})  # the default flies without it
+    # the loop flew on the poses: sample-to-sample the logged position moves by the filter's
+    # residual (measured 0.04 mm RMS), not by the telemetry's 2 mm white noise (2.8 mm RMS)
+    jitter = {k: float(np.std(np.diff(_experiment(r)[1][-1000:], axis=0))) for k, r in runs.items()}
+    assert jitter["px4"] > 1.5e-3 and jitter["mocap"] < 0.3e-3, jitter
+    # issue 15's line, by the true pose: below 5 cm from step + 5 s (1 s running mean), overshoot <= 5 %
+    target, start = np.array((0.0, 2.0, -2.5)), np.array((0.0, -2.0, -0.5))
+    err = np.linalg.norm(p - target, axis=1)
+    k = 250
+    run_mean = np.convolve(err, np.ones(k) / k, mode="valid")
+    assert run_mean[t[: len(run_mean)] >= 6.0].max() < 0.05
+    for i in (1, 2):
+        assert float(np.max((p[t >= 1.0, i] - start[i]) / (target[i] - start[i])) - 1.0) <= 0.05
+    # chapter 6's yaw step is the one flown on the estimate
+    assert s["mocap"]["yaw_overshoot_pct"] == pytest.approx(s["px4"]["yaw_overshoot_pct"], abs=0.3)
+
+
+def test_no_pose_no_flight(tmp_path):
+    """position_source mocap with no pose arriving (the mock's motion capture sends elsewhere):
+    the flight ends in preflight, never armed, with a one-line reason naming the URL."""
+    from mock_fcu.testing import running_mock
+
+    flight = shipped_flight("yaw135", tmp_path)
+    port, api, elsewhere = _free_port(), _free_port(), _free_port()
+    with running_mock(*fly_mock_args("--mocap-out", f"127.0.0.1:{elsewhere}"), api_port=api):
+        r = subprocess.run([*OFFBOARD, "fly", str(flight), "--url", f"udpin://127.0.0.1:{api}",
+                            "--logs", str(tmp_path / "logs"), "--position-source", "mocap",
+                            "--mocap-url", f"udpin://127.0.0.1:{port}"],
+                           cwd=REPO, capture_output=True, text=True, timeout=120)
+    out = r.stdout + r.stderr
+    assert r.returncode == 2, out[-2000:]
+    assert f"no motion-capture pose on udpin://127.0.0.1:{port} within 3 s" in out, out[-2000:]
+    assert "ARMED" not in out
