@@ -48,7 +48,7 @@ def test_fusion_removes_a_slow_velocity_error_and_follows_the_poses():
         p_true = 0.3 * np.sin(0.5 * t) * np.ones(3)
         v_true = 0.15 * np.cos(0.5 * t) * np.ones(3)
         v_est = v_true + 0.03 + 0.03 * np.sin(2 * math.pi * 0.3 * t)
-        f.predict(dt, v_est)
+        f.predict(t, v_est)
         p_est += v_est * dt
         if t - t_pose >= 0.01 - 1e-9:
             t_pose = t
@@ -64,6 +64,29 @@ def test_fusion_removes_a_slow_velocity_error_and_follows_the_poses():
     assert np.abs(p_est - 0.3 * np.sin(0.5 * t)).max() > 0.3  # the estimate alone: 0.6 m off after 20 s
 
 
+@pytest.mark.parametrize("stamped", [True, False])
+def test_fusion_takes_a_late_pose_at_its_own_time(stamped):
+    """Flying at 2 m/s, poses 60 ms late (the relay under load): stamped in vehicle time they are
+    compared with the fused position of their instant and the fused position stays within 1 mm
+    of the truth; unstamped (another clock), the filter is pulled back along the path (the
+    uncompensated case: centimetres)."""
+    f = MocapFusion()
+    v = (2.0, 0.0, 0.0)
+    worst = 0.0
+    for k in range(1, 1000):
+        t = k * 0.004
+        f.predict(t, v)
+        if k % 3 == 0:
+            t_pose = t - 0.06
+            f.correct(t_pose if stamped else 1000.0 + t, (2.0 * t_pose, 0.0, 0.0))
+        if t > 1.0:
+            worst = max(worst, abs(f.state(v)[0][0] - 2.0 * t))
+    if stamped:
+        assert worst < 0.001 and f.delayed > 200, (worst, f.delayed)
+    else:
+        assert worst > 0.05 and f.delayed == 0, worst
+
+
 def test_fusion_restarts_after_a_gap_and_refuses_bad_settings():
     f = MocapFusion()
     assert f.state((0.0, 0.0, 0.0)) is None
@@ -71,7 +94,8 @@ def test_fusion_restarts_after_a_gap_and_refuses_bad_settings():
     assert f.state((0.0, 0.0, 0.0)) == ((1.0, 2.0, 3.0), (0.0, 0.0, 0.0))
     f.correct(2.0, (5.0, 5.0, 5.0))  # 1 s gap: a restart, not a 4 m correction through the gains
     assert f.state((0.1, 0.0, 0.0)) == ((5.0, 5.0, 5.0), (0.1, 0.0, 0.0))
-    f.predict(10.0, (1.0, 1.0, 1.0))  # a clock jump: ignored
+    f.predict(2.0, (0.0, 0.0, 0.0))
+    f.predict(12.0, (1.0, 1.0, 1.0))  # a clock jump: not integrated
     assert f.p == [5.0, 5.0, 5.0]
     for bad in ((0.0, 1.0), (-1.0, 1.0), (math.nan, 1.0), (20.0, 0.0), (20.0, math.inf)):
         with pytest.raises(ValueError):
@@ -126,6 +150,12 @@ def test_source_takes_odometry_and_att_pos_mocap_and_refuses_hostile_datagrams()
                                                         [math.nan] * 21).pack(mav), ("127.0.0.1", port))
         _wait_poll(src, len(hostile) + 2)
         assert src.received == 2
+        # MAVLink 1 (pymavlink's parser, not the one-frame fast path): the same pose
+        tx.sendto(mavlink.MAVLink_att_pos_mocap_message(1_020_000, [1.0, 0.0, 0.0, 0.0], 1.2, 2.0, -3.0,
+                                                        [math.nan] * 21).pack(mav, force_mavlink1=True),
+                  ("127.0.0.1", port))
+        _wait_poll(src, len(hostile) + 3)
+        assert src.received == 3 and src.fusion.poses == 3
         assert src.fresh(now[0])
         now[0] += 0.3  # no pose for longer than the timeout: stale, the estimate again
         assert not src.fresh(now[0])

@@ -29,6 +29,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -36,21 +37,42 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offboard.sitl.truth import true_errors
+from offboard.sitl.truth import clock_offset, read_truth, true_errors
 
 from _px4 import px4_dir, px4_instance, px4_tier  # noqa: F401 (fixtures)
 from _shared import REPO, shipped_flight
 
 OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
 
+#: (flight, law, transport, position source) flown: every shipped step flight with both laws over
+#: pymavlink on the motion capture (issue 15's line asserted), yaw135 over MAVSDK too, and yaw135
+#: on PX4's estimate (the old way: figures printed, the loose bounds asserted). 12 PX4 flights,
+#: 35-45 s each.
+STEP_FLIGHTS = ("yaw30", "yaw120", "yaw90_sat70", "yaw135")
+MATRIX = ([(f, law, "pymavlink", "mocap") for f in STEP_FLIGHTS for law in ("hierarchical", "geodesic")]
+          + [("yaw135", law, "mavsdk", "mocap") for law in ("hierarchical", "geodesic")]
+          + [("yaw135", law, "pymavlink", "px4") for law in ("hierarchical", "geodesic")])
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
 
 @px4_tier
-@pytest.mark.parametrize("transport", ["pymavlink", "mavsdk"])
-@pytest.mark.parametrize("law", ["hierarchical", "geodesic"])
-def test_yaw135_ends_at_the_target_on_px4_sitl(px4_dir, px4_instance, tmp_path, law, transport):
-    flight = shipped_flight("yaw135", tmp_path)
+@pytest.mark.parametrize("name, law, transport, source", MATRIX, ids=["-".join(m) for m in MATRIX])
+def test_step_flight_on_px4_sitl(px4_dir, px4_instance, tmp_path, name, law, transport, source):
+    from offboard.flight.config import load_flight
+
+    flight = shipped_flight(name, tmp_path)
+    cfg = load_flight(flight, load_airframe=False)
+    (step,) = cfg.trajectory.steps
+    p0, target = np.array(cfg.trajectory.start), np.array(step.position)
+    psi = math.radians(step.yaw_deg)
     cmd = [*OFFBOARD, "fly", str(flight), "--px4-sitl", str(px4_dir), "--px4-instance", str(px4_instance + 1),
-           "--law", law, "--transport", transport, "--logs", str(tmp_path / "logs")]
+           "--law", law, "--transport", transport, "--logs", str(tmp_path / "logs"),
+           "--position-source", source, "--mocap-url", f"udpin://127.0.0.1:{_free_port()}"]
     r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     run = Path(r.stdout.strip().splitlines()[-1])
@@ -62,32 +84,47 @@ def test_yaw135_ends_at_the_target_on_px4_sitl(px4_dir, px4_instance, tmp_path, 
     t -= t[0]
     p = np.array([[float(x[k]) for k in "xyz"] for x in rows])
     yaw = np.array([float(x["yaw"]) for x in rows])
-    target, psi = np.array((0.0, 2.0, -2.5)), math.radians(135.0)
     err = np.linalg.norm(p - target, axis=1)
-    last = t >= t[-1] - 2.0  # the end: the last 2 s (EKF2's estimate jumps by up to 12 cm within 1 s)
+    last = t >= t[-1] - 2.0  # the end: the last 2 s
     end_err = float(err[last].mean())
     end_yaw = float(np.degrees(np.abs(np.angle(np.exp(1j * (yaw[last] - psi))))).mean())
-    late = t >= 1.0 + 5.0
-    law = f"{law}, {transport}"
-    print(f"\n[{law}] end {end_err * 100:.1f} cm, {end_yaw:.2f} deg; from step + 5 s: max "
-          f"{err[late].max() * 100:.1f} cm, {np.mean(err[late] < 0.05) * 100:.0f} % of the time below 5 cm; "
-          f"start {summary.get('start')}; yaw overshoot {summary['yaw_overshoot_pct']:.1f} %")
+    tag = f"{name}, {law}, {transport}, position from {source}"
     mc = summary["mocap"]  # the default estimator: the motion capture, SIH's truth in truth.csv
-    te, err_true, err_est = true_errors(run)
+    te, err_true, _ = true_errors(run)
     assert len(te) > 500, "no truth for the experiment (truth.csv)"
     tail = te >= te[-1] - 2.0
     true_end = float(err_true[tail].mean())
-    after = te >= 1.0 + 5.0  # from 5 s after the step (t = 1 s) to the end
+    after = te >= step.t + 5.0  # from 5 s after the step to the end
     k = max(1, int(round(1.0 / float(np.median(np.diff(te))))))
     run_mean = np.convolve(err_true, np.ones(k) / k, mode="valid")  # over [te[i], te[i + k - 1]]
-    run_mean_after = run_mean[te[: len(run_mean)] >= 1.0 + 5.0]
-    print(f"[{law}] truth: end {true_end * 100:.1f} cm (summary {mc['end_error_true_m'] * 100:.1f}); from step + 5 s: "
-          f"max {err_true[after].max() * 100:.1f} cm, 1 s mean max {run_mean_after.max() * 100:.1f} cm, "
-          f"{np.mean(err_true[after] < 0.05) * 100:.0f} % of the time below 5 cm; PX4's estimate "
-          f"{mc['estimate_vs_truth_rms_m'] * 100:.1f} cm RMS from the truth; take-off {summary['start']}")
+    run_mean_after = run_mean[te[: len(run_mean)] >= step.t + 5.0]
+    # the true overshoot per axis with a step (% of the step), from truth.csv on the log's clock
+    tr = read_truth(run / "truth.csv")
+    t_exp0 = float(next(float(x["t"]) for x in rows)) + float(clock_offset(run / "events.log"))
+    in_exp = (tr["t"] >= t_exp0 + step.t) & (tr["t"] <= t_exp0 + t[-1])
+    overshoot = {}
+    for i, axis in enumerate("xyz"):
+        d = target[i] - p0[i]
+        if d != 0.0:
+            overshoot[axis] = float(np.max((tr[axis][in_exp] - p0[i]) / d) - 1.0) * 100.0
+    ov = ", ".join(f"{a} {v:.1f} %" for a, v in overshoot.items())
+    print(f"\n[{tag}] truth: end {true_end * 100:.1f} cm; from step + 5 s: {np.mean(err_true[after] < 0.05) * 100:.0f} "
+          f"% of the time below 5 cm, max {err_true[after].max() * 100:.1f} cm, 1 s running mean max "
+          f"{run_mean_after.max() * 100:.1f} cm; overshoot {ov}; "
+          f"flown position {mc['estimate_vs_truth_rms_m'] * 100:.1f} cm RMS from the truth; yaw {end_yaw:.2f} deg "
+          f"at the end, overshoot {summary['yaw_overshoot_pct']:.1f} %; take-off {summary['start']}")
     assert end_yaw < 3.0
     assert end_err < 0.10
     assert true_end < 0.10, f"true end error {true_end * 100:.1f} cm (issue 13: within 0.1 m)"
     assert mc["estimate_vs_truth_rms_m"] < 0.05
-    assert run_mean_after.max() < 0.20, f"true error's 1 s mean reached {run_mean_after.max() * 100:.1f} cm"
     assert summary["start"]["settled"], summary["start"]  # 3 cm and 0.05 m/s within 12 s
+    if source == "px4":
+        # on PX4's estimate: the loose bound only (measured 5.4-13.6 cm; issue 15's line is not met)
+        assert run_mean_after.max() < 0.20, f"true error's 1 s mean reached {run_mean_after.max() * 100:.1f} cm"
+        return
+    assert summary["position_source"]["poses"] > 1000 and summary["position_source"]["rejected"] == 0
+    # issue 15's line, by SIH's truth: below 5 cm within 5 s of the step and stays there (1 s
+    # running mean), overshoot at most 5 % of the step per axis
+    assert run_mean_after.max() < 0.05, f"{tag}: true error's 1 s mean reached {run_mean_after.max() * 100:.1f} cm"
+    for axis, v in overshoot.items():
+        assert v <= 5.0, f"{tag}: true overshoot {axis} {v:.1f} % of the step"

@@ -729,10 +729,12 @@ def run(args: argparse.Namespace) -> int:
     mc = result.summary.get("mocap") or {}
     if mc.get("estimate_vs_truth_rms_m") is not None:
         end = ""
+        # the position the loop flew on: PX4's estimate, or the motion capture fused (link.position_source)
+        flown = "the fused motion capture" if cfg.link.position_source == "mocap" else "PX4's estimate"
         if mc.get("end_error_true_m") is not None:
-            end = (f"end {mc['end_error_true_m'] * 100:.1f} cm from the target (PX4's estimate says "
+            end = (f"end {mc['end_error_true_m'] * 100:.1f} cm from the target ({flown} says "
                    f"{mc['end_error_estimated_m'] * 100:.1f}), ")
-        print(f"  ground truth       {end}PX4's estimate {mc['estimate_vs_truth_rms_m'] * 100:.1f} cm RMS "
+        print(f"  ground truth       {end}{flown} {mc['estimate_vs_truth_rms_m'] * 100:.1f} cm RMS "
               f"from SIH's truth (truth.csv)")
     if csv_path is not None:
         print(f"  csv                {csv_path}")

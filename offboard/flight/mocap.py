@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import socket
+from collections import deque
 from dataclasses import replace
 
 __all__ = ["MocapFusion", "MocapSource", "MOCAP_MAX_ABS"]
@@ -64,48 +65,94 @@ class MocapFusion:
         Damping of the error dynamics (> 0).
     """
 
+    #: how far back (s) the fused positions are kept for delayed poses: an older pose on the
+    #: vehicle's clock (up to 1 s behind) is dropped (``too_old``). With the correction carried
+    #: to now, delays up to 0.3 s were stable in simulation (2 m/s, 20 rad/s: 0.6 mm at 20 ms,
+    #: 3 mm at 0.1 s, 2.4 cm at 0.3 s late), 0.45 s diverged: 0.2 s keeps a margin
+    HISTORY = 0.2
+
     def __init__(self, omega: float = 20.0, zeta: float = 1.0) -> None:
         if not (math.isfinite(omega) and omega > 0.0 and math.isfinite(zeta) and zeta > 0.0):
             raise ValueError("mocap fusion: expected finite omega > 0 and zeta > 0")
         self.omega = float(omega)
         self.zeta = float(zeta)
-        self.p: list[float] | None = None  # fused position, m (NED)
-        self.b = [0.0, 0.0, 0.0]  # velocity offset of the estimate, m/s
-        self.t_pose: float | None = None  # time of the last pose, s (the source's clock)
-        self.poses = 0
+        self.reset()
 
     def reset(self) -> None:
         """Forget everything (the next pose starts the filter again)."""
-        self.p, self.b, self.t_pose, self.poses = None, [0.0, 0.0, 0.0], None, 0
+        self.p: list[float] | None = None  # fused position, m (NED)
+        self.b = [0.0, 0.0, 0.0]  # velocity offset of the estimate, m/s
+        self.t: float | None = None  # time of the last prediction, s (the vehicle's clock)
+        self.t_pose: float | None = None  # time of the last pose, s (the source's clock)
+        self.poses = 0
+        self.delayed = 0  # poses compared with the fused position of their own instant
+        self.too_old = 0  # poses 0.2-1 s behind on the vehicle's clock: dropped
+        # (t, p - c) of the last HISTORY s, c the sum of the position corrections: the fused
+        # position at t as corrected since is then the entry + c (corrections shift it all)
+        self._hist: deque = deque()
+        self._c = [0.0, 0.0, 0.0]
 
-    def predict(self, dt: float, v_est) -> None:
-        """Advance by ``dt`` s with the vehicle's velocity estimate ``v_est`` (m/s, NED)."""
+    def predict(self, t: float, v_est) -> None:
+        """Advance to time ``t`` (s, the vehicle's clock) with the vehicle's velocity estimate
+        ``v_est`` (m/s, NED); a step back or of 0.5 s or more only moves the clock."""
+        t_prev, self.t = self.t, t
         p = self.p
-        if p is None or not (0.0 < dt < 0.5):
+        if p is None:
             return
-        b = self.b
-        p[0] += (v_est[0] + b[0]) * dt
-        p[1] += (v_est[1] + b[1]) * dt
-        p[2] += (v_est[2] + b[2]) * dt
+        dt = -1.0 if t_prev is None else t - t_prev
+        if 0.0 < dt < 0.5:
+            b = self.b
+            p[0] += (v_est[0] + b[0]) * dt
+            p[1] += (v_est[1] + b[1]) * dt
+            p[2] += (v_est[2] + b[2]) * dt
+        elif dt != 0.0:
+            self._hist.clear()
+        c, h = self._c, self._hist
+        h.append((t, p[0] - c[0], p[1] - c[1], p[2] - c[2]))
+        while h[0][0] < t - self.HISTORY:
+            h.popleft()
 
     def correct(self, t: float, p_m) -> None:
-        """Fuse a pose ``p_m`` (m, NED) taken at ``t`` (s, the source's clock: only the
-        intervals count). The first pose, or one after a gap of 0.5 s or a clock jump, restarts
-        the filter at ``p_m``."""
+        """Fuse a pose ``p_m`` (m, NED) taken at ``t`` (s). When ``t`` is on the vehicle's clock
+        and within :attr:`HISTORY` s behind the last prediction (a motion capture that stamps its
+        poses in vehicle time: the SITL relay, the mock), the pose is compared with the fused
+        position of that instant, as EKF2 fuses a delayed measurement at its own time horizon:
+        a late pose (the relay under load, a lab's network) then does not pull the position back
+        along the path flown since. Otherwise (another clock, no stamp) with the newest. Only the
+        intervals between poses set the gains. The first pose, or one after a gap of 0.5 s or a
+        clock jump, restarts the filter at ``p_m``."""
         p = self.p
+        h = self._hist
+        if p is not None and h and h[-1][0] - 1.0 <= t < h[0][0] and h[-1][0] - h[0][0] >= self.HISTORY - 0.02:
+            self.too_old += 1  # on the vehicle's clock but older than the history: stale
+            return
         dt = None if self.t_pose is None else t - self.t_pose
         self.t_pose = t
         self.poses += 1
         if p is None or dt is None or not (0.0 < dt < 0.5):
             self.p = [float(p_m[0]), float(p_m[1]), float(p_m[2])]
             self.b = [0.0, 0.0, 0.0]
+            self._c = [0.0, 0.0, 0.0]
+            self._hist.clear()
             return
+        ref = p
+        age = 0.0
+        c = self._c
+        if h and h[0][0] <= t <= h[-1][0] + 1e-6:
+            while len(h) > 1 and h[1][0] <= t + 1e-6:
+                h.popleft()  # the poses come in order: what precedes this one is not needed again
+            e0 = h[0]
+            ref = [e0[1] + c[0], e0[2] + c[1], e0[3] + c[2]]
+            age = max(0.0, h[-1][0] - e0[0])
+            self.delayed += 1
         k1 = 1.0 - math.exp(-2.0 * self.zeta * self.omega * dt)
         k2 = self.omega * self.omega * dt
+        kp = k1 + k2 * age  # the correction of the pose's instant carried to now: b acted for ``age`` s
         b = self.b
         for i in range(3):
-            e = p_m[i] - p[i]
-            p[i] += k1 * e
+            e = p_m[i] - ref[i]
+            p[i] += kp * e
+            c[i] += kp * e
             b[i] += k2 * e
 
     def state(self, v_est) -> tuple[tuple, tuple] | None:
@@ -133,8 +180,9 @@ class MocapSource:
 
     Notes
     -----
-    Each datagram is parsed with pymavlink (MAVLink 1 or 2, any system id; a lab's bridge
-    sends 100-360 Hz: 30-100 us per pose here, measured, against the 4 ms control step). A
+    A datagram of one unsigned MAVLink 2 frame is decoded with one ``struct`` call
+    (:class:`~offboard.mavlink_codec.FrameCodec`), anything else (MAVLink 1, several frames,
+    signed) by pymavlink, any system id. A
     datagram that is not a valid ODOMETRY / ATT_POS_MOCAP, a non-finite or out-of-range
     (:data:`MOCAP_MAX_ABS`) pose is counted in ``rejected`` and changes nothing. ODOMETRY must be
     in MAV_FRAME_LOCAL_NED (1) or MAV_FRAME_LOCAL_FRD (20, PX4 takes it as NED when the frame is
@@ -157,8 +205,14 @@ class MocapSource:
         self.clock = clock
         self.timeout = float(timeout)
         self.fusion = fusion if fusion is not None else MocapFusion()
+        from offboard.mavlink_codec import FrameCodec
+
         self._mav = mavlink.MAVLink(None)
         self._mav.robust_parsing = True
+        #: the fast path: a datagram of one unsigned MAVLink 2 frame (what the bridges send), one
+        #: struct call; anything else goes through pymavlink's parser
+        self._codec = FrameCodec(self._mav, decode=(mavlink.MAVLink_odometry_message,
+                                                    mavlink.MAVLink_att_pos_mocap_message))
         self.sock = socket.socket(socket.AF_INET6 if ":" in u.host else socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.bind((u.host, u.port))
@@ -170,10 +224,23 @@ class MocapSource:
         self.received = 0
         self.rejected = 0
         self.t_last: float | None = None  # wall time of the newest pose taken
-        self.t_state: float | None = None  # vehicle time of the last state fused
 
     def close(self) -> None:
         self.sock.close()
+
+    def _fast(self, data: bytes) -> tuple | None:
+        """``(time_usec, (x, y, z))`` of a datagram holding one unsigned MAVLink 2 ODOMETRY /
+        ATT_POS_MOCAP frame with a good CRC (:class:`~offboard.mavlink_codec.FrameCodec`; wire
+        order: ODOMETRY ``time_usec, x, y, z, q[4], ...``, ``frame_id`` at 56; ATT_POS_MOCAP
+        ``time_usec, q[4], x, y, z``), else None."""
+        vals = self._codec.decode(data) if self._codec.available else None
+        if vals is None:
+            return None
+        if len(vals) > 56:  # ODOMETRY
+            if vals[56] not in self.FRAMES:
+                return (0, None)
+            return vals[0], (vals[1], vals[2], vals[3])
+        return vals[0], (vals[5], vals[6], vals[7])
 
     def _pose(self, msg) -> tuple | None:
         mid = msg.get_msgId()
@@ -202,6 +269,17 @@ class MocapSource:
             except OSError:
                 break
             now = self.clock()
+            fast = self._fast(data)
+            if fast is not None:
+                t_us, p = fast
+                if p is not None and all(math.isfinite(x) and abs(x) <= MOCAP_MAX_ABS for x in p):
+                    self.fusion.correct(t_us * 1e-6 if t_us else now, p)
+                    self.received += 1
+                    self.t_last = now
+                    taken += 1
+                else:
+                    self.rejected += 1
+                continue
             # a datagram is whole: no bytes of the last one may prefix this one (pymavlink's
             # parser state back to its initial values: expected_length HEADER_LEN_V1 + 2)
             mav = self._mav
@@ -233,10 +311,8 @@ class MocapSource:
         """The state sample ``s`` with its position and velocity from the motion capture (a new
         :class:`~offboard.flight.transport.base.StateSample`), or ``s`` itself while no fresh pose
         has come. Advances the filter to ``s.t`` with ``s.v`` (PX4's velocity) first."""
-        t_prev, self.t_state = self.t_state, s.t
         f = self.fusion
-        if t_prev is not None:
-            f.predict(s.t - t_prev, s.v)
+        f.predict(s.t, s.v)
         self.poll()
         if not self.fresh(self.clock()):
             return s
@@ -248,4 +324,5 @@ class MocapSource:
     def stats(self) -> dict:
         """Poses taken and datagrams rejected, the filter's settings (the run's summary)."""
         return {"url": self.url, "poses": self.received, "rejected": self.rejected,
+                "poses_at_their_time": self.fusion.delayed, "poses_too_old": self.fusion.too_old,
                 "omega_rad_s": self.fusion.omega, "zeta": self.fusion.zeta}
