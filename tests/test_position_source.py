@@ -87,6 +87,25 @@ def test_fusion_takes_a_late_pose_at_its_own_time(stamped):
         assert worst > 0.05 and f.delayed == 0, worst
 
 
+def test_fusion_holds_a_pose_ahead_of_the_states():
+    """States that come 60 ms late (MAVSDK's queue) while the poses are on time: each pose waits
+    for the state of its instant, so the fused position at a state is the truth at THAT state's
+    time (within 1 mm), not pulled ahead (before this: up to 0.3 m off, a 70 deg tilt abort on
+    the mock)."""
+    f = MocapFusion()
+    v = (2.0, 0.0, 0.0)
+    worst = 0.0
+    for k in range(1, 1000):
+        t = k * 0.004  # the state's time
+        f.predict(t, v)
+        if k % 3 == 0:
+            t_pose = t + 0.06  # arrives with this (late) state, stamped 60 ms later
+            f.correct(t_pose, (2.0 * t_pose, 0.0, 0.0))
+        if t > 1.0:
+            worst = max(worst, abs(f.state(v)[0][0] - 2.0 * t))
+    assert worst < 0.001 and f.held > 300, (worst, f.held)
+
+
 def test_fusion_restarts_after_a_gap_and_refuses_bad_settings():
     f = MocapFusion()
     assert f.state((0.0, 0.0, 0.0)) is None

@@ -91,6 +91,10 @@ class MocapFusion:
         # position at t as corrected since is then the entry + c (corrections shift it all)
         self._hist: deque = deque()
         self._c = [0.0, 0.0, 0.0]
+        # poses stamped ahead of the newest state (a link whose states come late: MAVSDK's
+        # queue held them 30-80 ms behind the poses), fused when the states reach their time
+        self._ahead: deque = deque()
+        self.held = 0  # poses held until the states reached their time
 
     def predict(self, t: float, v_est) -> None:
         """Advance to time ``t`` (s, the vehicle's clock) with the vehicle's velocity estimate
@@ -111,6 +115,10 @@ class MocapFusion:
         h.append((t, p[0] - c[0], p[1] - c[1], p[2] - c[2]))
         while h[0][0] < t - self.HISTORY:
             h.popleft()
+        ahead = self._ahead
+        while ahead and ahead[0][0] <= t + 1e-6:
+            t_pose, p_m = ahead.popleft()
+            self._fuse(t_pose, p_m)
 
     def correct(self, t: float, p_m) -> None:
         """Fuse a pose ``p_m`` (m, NED) taken at ``t`` (s). When ``t`` is on the vehicle's clock
@@ -119,8 +127,22 @@ class MocapFusion:
         position of that instant, as EKF2 fuses a delayed measurement at its own time horizon:
         a late pose (the relay under load, a lab's network) then does not pull the position back
         along the path flown since. Otherwise (another clock, no stamp) with the newest. Only the
-        intervals between poses set the gains. The first pose, or one after a gap of 0.5 s or a
-        clock jump, restarts the filter at ``p_m``."""
+        intervals between poses set the gains. A pose stamped up to 1 s AHEAD of the newest
+        state (states that come late: MAVSDK's queue) is held and fused when :meth:`predict`
+        reaches its time, so that the loop never mixes a newer pose with an older state (which
+        pulled the fused position ahead and, through ``b``, tilted the vehicle past 70 deg on the
+        mock). The first pose, or one after a gap of 0.5 s or a clock jump, restarts the filter
+        at ``p_m``."""
+        h = self._hist
+        if self.p is not None and h and h[-1][0] + 1e-6 < t <= h[-1][0] + 1.0:
+            # ahead of the newest state on the vehicle's clock: held until the states get there
+            if len(self._ahead) < 200:
+                self._ahead.append((t, (float(p_m[0]), float(p_m[1]), float(p_m[2]))))
+                self.held += 1
+            return
+        self._fuse(t, p_m)
+
+    def _fuse(self, t: float, p_m) -> None:
         p = self.p
         h = self._hist
         if p is not None and h and h[-1][0] - 1.0 <= t < h[0][0] and h[-1][0] - h[0][0] >= self.HISTORY - 0.02:
@@ -134,6 +156,7 @@ class MocapFusion:
             self.b = [0.0, 0.0, 0.0]
             self._c = [0.0, 0.0, 0.0]
             self._hist.clear()
+            self._ahead.clear()
             return
         ref = p
         age = 0.0
@@ -325,4 +348,5 @@ class MocapSource:
         """Poses taken and datagrams rejected, the filter's settings (the run's summary)."""
         return {"url": self.url, "poses": self.received, "rejected": self.rejected,
                 "poses_at_their_time": self.fusion.delayed, "poses_too_old": self.fusion.too_old,
+                "poses_held": self.fusion.held,
                 "omega_rad_s": self.fusion.omega, "zeta": self.fusion.zeta}
