@@ -70,6 +70,8 @@ class MocapFusion:
     #: to now, delays up to 0.3 s were stable in simulation (2 m/s, 20 rad/s: 0.6 mm at 20 ms,
     #: 3 mm at 0.1 s, 2.4 cm at 0.3 s late), 0.45 s diverged: 0.2 s keeps a margin
     HISTORY = 0.2
+    #: longest pose interval (s) the gains are computed for (``omega dt`` = 0.5)
+    MAX_DT = 0.025
 
     def __init__(self, omega: float = 20.0, zeta: float = 1.0) -> None:
         if not (math.isfinite(omega) and omega > 0.0 and math.isfinite(zeta) and zeta > 0.0):
@@ -168,9 +170,15 @@ class MocapFusion:
             ref = [e0[1] + c[0], e0[2] + c[1], e0[3] + c[2]]
             age = max(0.0, h[-1][0] - e0[0])
             self.delayed += 1
+        # the gains of a pose interval of at most MAX_DT: after a stall the relay's poses come
+        # bunched with irregular stamps, and omega dt near 1 or above made the sampled filter
+        # overcorrect and diverge (PX4 SITL under load: a geofence abort at 9.8 m)
+        dt = min(dt, self.MAX_DT)
         k1 = 1.0 - math.exp(-2.0 * self.zeta * self.omega * dt)
         k2 = self.omega * self.omega * dt
-        kp = k1 + k2 * age  # the correction of the pose's instant carried to now: b acted for ``age`` s
+        # the correction of the pose's instant carried to now (b acted for ``age`` s), never more
+        # than the whole innovation
+        kp = min(1.0, k1 + k2 * age)
         b = self.b
         for i in range(3):
             e = p_m[i] - ref[i]
