@@ -244,3 +244,35 @@ def test_truth_alignment_without_the_clock_event_finds_the_offset(tmp_path):
     p = np.column_stack([np.sin(t), np.cos(t), t * 0])
     d, rms = align_offset(t, p, t + 3.0, p)
     assert d == pytest.approx(3.0, abs=0.003) and rms < 1e-3
+
+
+def test_relay_forwards_the_frames_px4_gets_to_the_client():
+    """``forward``: every ODOMETRY frame PX4 gets goes, byte for byte, to the client's
+    ``link.mocap_url`` too (the companion receives the same motion capture), and
+    :class:`offboard.flight.mocap.MocapSource` takes each one."""
+    from offboard.flight.mocap import MocapSource
+
+    port = _free_udp_port()
+    src = MocapSource(f"udpin://127.0.0.1:{port}", time.perf_counter)
+    done = threading.Event()
+
+    def drain():  # as the flight's control steps do (a socket buffer holds ~100 datagrams)
+        while not done.is_set():
+            src.poll()
+            time.sleep(0.005)
+
+    th = threading.Thread(target=drain, daemon=True)
+    th.start()
+    try:
+        relay, fake = _relay_against_fake(2.0, noise=MocapNoise(5e-4, 0.1, seed=3), forward=[("127.0.0.1", port)])
+        st = relay.stats()
+        time.sleep(0.05)
+    finally:
+        done.set()
+        th.join(2.0)
+        src.poll()
+        src.close()
+    assert st["sent"] > 100 and st["forwarded"] == st["sent"]
+    assert src.received == st["sent"] and src.rejected == 0
+    last = fake.got["ODOMETRY"][-1]
+    assert src.fusion.p == pytest.approx([last.x, last.y, last.z], abs=0.02)
