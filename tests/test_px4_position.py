@@ -1,27 +1,29 @@
-"""px4 tier: yaw135 (section 6.3.3) on genuine PX4 SITL (SIH), both laws, both transports: issue
-13's "ends within 0.1 m and 3 deg" and issue 15's position loop, judged by SIH's ground truth (the
-default motion-capture estimator writes it to the run folder's truth.csv;
-:func:`offboard.sitl.truth.true_errors`).
+"""px4 tier: the shipped step flights (yaw30, yaw120, yaw90_sat70, yaw135: sections 6.2.4, 6.3.3) on
+genuine PX4 SITL (SIH), judged by SIH's ground truth (the default motion-capture estimator writes it
+to the run folder's truth.csv; :func:`offboard.sitl.truth.true_errors`): issue 13's "ends within
+0.1 m and 3 deg" and issue 15's position loop.
 
 Run with ``PX4_SITL_DIR=.../build/px4_sitl_default PX4_SITL_INSTANCE=N .venv/bin/python -m
 pytest -q -m px4 tests/test_px4_position.py`` (instance N + 1 is used); skipped without a build.
+12 PX4 flights of 35-45 s (:data:`MATRIX`).
 
-What is asserted, per law and transport (pymavlink, MAVSDK): the flight completes and the take-off
-settles; over the last 2 s of the experiment the TRUE position is within 0.1 m of the target (mean
-of |p_truth - p_d|: issue 13, by the truth), and so is PX4's estimate; the yaw within 3 deg (mean
-of the last 2 s); PX4's estimate within 5 cm RMS of the truth in flight; from 5 s after the step to
-the end, the true error's 1 s running mean stays below 0.2 m (a bound with margin on what was
-measured, against a slow tail such as item 13's old 57-64 cm; NOT issue 15's line). Issue 15's
-"below 5 cm from step + 5 s and stays there" is measured and printed, not asserted: it is not met
-on SIH. Measured (real time, load 12-30 on the 2 shared cores, docs/px4_sitl.md "Estimator"),
-pymavlink, 18 runs: true end 2.4-8.2 cm; from step + 5 s the true error peaks at 5.4-13.6 cm, is
-below 5 cm 22-92 % of the time, its 1 s running mean peaks at 4.1-12.4 cm; PX4's estimate 1.5-1.8
-cm RMS from the truth. MAVSDK, 5 runs: end 3.8-7.6 cm, peaks 9.8-13.0 cm (and 2 flights aborted
-by the 70 deg tilt limit in one run under load 21-22, both laws; passed when rerun). The wander is
-at 0.1-1 Hz: the loop (2 rad/s, fixed by chapter 6's yaw comparisons) follows PX4's estimate,
-which EKF2 on SIH's noisy IMU (gyro 0.14 rad/s, accelerometer 0.5-1.7 m/s^2, ``sih.cpp``) keeps
-1-1.3 cm and 3 cm/s off the truth in that band; PX4's own position hold wanders 10.7 cm RMS on the
-same vehicle.
+Every flight: it completes and the take-off settles; over the last 2 s the TRUE position is within
+0.1 m of the target (mean of |p_truth - p_d|), and so is the flown position; the yaw within 3 deg;
+the flown position within 5 cm RMS of the truth in flight.
+
+On the motion capture (``link.position_source = "mocap"``: the relay's poses straight into our
+position loop, :mod:`offboard.flight.mocap`), issue 15's line: from 5 s after the step to the end
+the true error's 1 s running mean stays below 5 cm, and per axis with a step the true position
+passes the target by at most 5 % of the step. On PX4's estimate (yaw135 only, the old way) the
+figures are printed and only the loose bound holds (1 s mean below 0.2 m: against a slow tail
+such as item 13's old 57-64 cm), since the loop then follows EKF2's 1-1.3 cm / 3 cm/s wander.
+
+Measured (real time, load 5-11 on the 2 shared cores from other sessions: under load), two runs of
+this file, docs/px4_sitl.md "The position loop on the motion capture": over pymavlink on the motion
+capture 75-100 % of the time below 5 cm from step + 5 s, running-mean peaks 2.6-4.9 cm, true end
+1.6-4.2 cm, overshoot <= 1 % (y) / 2.1 % (z); on PX4's estimate 52-82 %, peaks 5.3-7.3 cm. Failures
+seen under load: one filter divergence before the gains were bounded (fixed), MAVSDK take-offs
+tilting past 70 deg (its states 35-170 ms late), PX4's own estimate 53 cm off once.
 """
 
 from __future__ import annotations
