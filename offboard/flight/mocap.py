@@ -19,6 +19,13 @@ PX4's velocity estimate (IMU-driven, no lag) between poses and corrects position
 offset from each pose: the low frequencies (where EKF2 is centimetres off) come from the motion
 capture, the high ones from PX4's IMU integration.
 
+Why this route for issue 15's "below 5 cm within 5 s of the step" on PX4 SITL (measured, by SIH's
+truth, docs/px4_sitl.md "The position loop on the motion capture"): on PX4's estimate yaw135 was
+below 5 cm 52-87 % of the time from step + 5 s (1 s running-mean peaks 4.5-7.3 cm); on the motion
+capture 75-100 % for all four step flights over pymavlink (peaks 2.6-4.9 cm). A faster position
+integrator (ki 2.0) did not help on the estimate (18-63 %) and would move chapter 6's flights; a
+stiffer loop breaks chapter 6's yaw comparisons (issue 15's stop notes).
+
 :class:`MocapFusion` is the pure filter; :class:`MocapSource` the thin I/O layer: a UDP socket
 the motion-capture bridge sends MAVLink ODOMETRY (#331) or ATT_POS_MOCAP (#138) to (the frames a
 lab's bridge sends PX4; :mod:`offboard.sitl.mocap` ``--forward`` and ``mock-fcu --mocap-out``
