@@ -18,12 +18,13 @@ passes the target by at most 5 % of the step. On PX4's estimate (yaw135 only, th
 figures are printed and only the loose bound holds (1 s mean below 0.2 m: against a slow tail
 such as item 13's old 57-64 cm), since the loop then follows EKF2's 1-1.3 cm / 3 cm/s wander.
 
-Measured (real time, load 5-11 on the 2 shared cores from other sessions: under load), two runs of
-this file, docs/px4_sitl.md "The position loop on the motion capture": over pymavlink on the motion
-capture 75-100 % of the time below 5 cm from step + 5 s, running-mean peaks 2.6-4.9 cm, true end
-1.6-4.2 cm, overshoot <= 1 % (y) / 2.1 % (z); on PX4's estimate 52-82 %, peaks 5.3-7.3 cm. Failures
-seen under load: one filter divergence before the gains were bounded (fixed), MAVSDK take-offs
-tilting past 70 deg (its states 35-170 ms late), PX4's own estimate 53 cm off once.
+Measured (real time, load 2-11 on the 2 shared cores from other sessions: under load), three runs
+of this file, docs/px4_sitl.md "The position loop on the motion capture": on the motion capture
+47-100 % of the time below 5 cm from step + 5 s, running-mean peaks 2.2-6.0 cm, true end 1.6-4.2
+cm, overshoot <= 1 % (y) / 2.1 % (z); on PX4's estimate 13-82 %, peaks 5.3-8.6 cm. The line held
+in 16 of 20 motion-capture flights with the final code: NOT reliably met under load (misses 5.5 and
+6.0 cm, geodesic; a MAVSDK take-off tilting past 70 deg, its states 35-170 ms late; once PX4's own
+estimate ran 53 cm off in the same minute).
 """
 
 from __future__ import annotations

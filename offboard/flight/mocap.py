@@ -21,8 +21,9 @@ capture, the high ones from PX4's IMU integration.
 
 Why this route for issue 15's "below 5 cm within 5 s of the step" on PX4 SITL (measured, by SIH's
 truth, docs/px4_sitl.md "The position loop on the motion capture"): on PX4's estimate yaw135 was
-below 5 cm 52-87 % of the time from step + 5 s (1 s running-mean peaks 4.5-7.3 cm); on the motion
-capture 75-100 % for all four step flights over pymavlink (peaks 2.6-4.9 cm). A faster position
+below 5 cm 13-87 % of the time from step + 5 s (1 s running-mean peaks 4.5-8.6 cm); on the motion
+capture 47-100 % for the four step flights, both laws (peaks 2.2-6.0 cm; the line held in 16 of 20
+flights, under load). A faster position
 integrator (ki 2.0) did not help on the estimate (18-63 %) and would move chapter 6's flights; a
 stiffer loop breaks chapter 6's yaw comparisons (issue 15's stop notes).
 
