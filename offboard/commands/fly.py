@@ -210,6 +210,11 @@ class MockFCU:
             argv.append("--noise")
         if c.link.signing_key:
             argv += ["--signing-key", c.link.signing_key]
+        if getattr(c.link, "position_source", "px4") == "mocap":
+            # the mock plays the motion capture too: its true pose to link.mocap_url
+            from offboard.linkurl import parse_url
+
+            argv += ["--mocap-out", f"127.0.0.1:{parse_url(c.link.mocap_url).port}"]
         # the mock exits (after flying its failsafe) if this process dies without stopping it
         argv += ["--parent-pid", str(os.getpid())]
         return argv + self.extra_args
@@ -454,6 +459,13 @@ def _make_px4(args, cfg):
                       keep_ulog=bool(args.px4_keep_ulog), estimator=getattr(args, "px4_estimator", "mocap"))
     except PX4SITLError as exc:
         raise CommandError(str(exc)) from None
+    if getattr(cfg.link, "position_source", "px4") == "mocap":
+        if px4.estimator != "mocap":
+            raise CommandError("link.position_source = \"mocap\" needs --px4-estimator mocap (the "
+                               "motion-capture relay)")
+        from offboard.linkurl import parse_url
+
+        px4.mocap_forward = parse_url(cfg.link.mocap_url).port  # the relay sends the client its poses too
     px4.sih_notes = notes
     px4.gains_unit = ("as given (the ANT-X's normalised torque per rad/s)" if raw else
                       "converted to PX4's torque unit (--px4-convert-gains, px4_unit_rate_params)")
@@ -733,10 +745,12 @@ def run(args: argparse.Namespace) -> int:
     mc = result.summary.get("mocap") or {}
     if mc.get("estimate_vs_truth_rms_m") is not None:
         end = ""
+        # the position the loop flew on: PX4's estimate, or the motion capture fused (link.position_source)
+        flown = "the fused motion capture" if cfg.link.position_source == "mocap" else "PX4's estimate"
         if mc.get("end_error_true_m") is not None:
-            end = (f"end {mc['end_error_true_m'] * 100:.1f} cm from the target (PX4's estimate says "
+            end = (f"end {mc['end_error_true_m'] * 100:.1f} cm from the target ({flown} says "
                    f"{mc['end_error_estimated_m'] * 100:.1f}), ")
-        print(f"  ground truth       {end}PX4's estimate {mc['estimate_vs_truth_rms_m'] * 100:.1f} cm RMS "
+        print(f"  ground truth       {end}{flown} {mc['estimate_vs_truth_rms_m'] * 100:.1f} cm RMS "
               f"from SIH's truth (truth.csv)")
     if csv_path is not None:
         print(f"  csv                {csv_path}")
