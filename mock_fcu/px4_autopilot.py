@@ -47,6 +47,7 @@ from offboard.control.position import PositionController, desired_attitude_px4
 from offboard.vehicles.airframe import AXES, Airframe
 from offboard.vehicles.multirotor import Multirotor
 
+from . import manual_input as mi
 from .params import RATE_PARAM_NAMES, ParamStore
 from .vehicle_fsm import Commander, MavResult, NavState
 
@@ -920,6 +921,15 @@ class SimulatedPX4:
         self._build_position()
         self._ref = _Reference()
         self._set_speeds()
+        # manual input (MANUAL_CONTROL / RC_CHANNELS_OVERRIDE): PX4's selector and stick tasks
+        self.manual = mi.ManualControlSelector(params)
+        self._man_traj = mi.ManualTrajectory()
+        self._man_yaw = mi.StickYaw()
+        self._man_filt = [0.0, 0.0]
+        self._man_thr_min = 0.0  # mc_att_control _manual_throttle_minimum (slewed)
+        self._man_sp = None  # the trajectory setpoint of Altitude / Position (p, v, a, yaw, yawspeed)
+        #: last RC_CHANNELS_OVERRIDE: (time s, channel values us, channel count), None: none
+        self.rc_input = None
         self.home = (0.0, 0.0, 0.0)
         self.home_yaw = 0.0
         self._k = 0
@@ -980,6 +990,9 @@ class SimulatedPX4:
         if not hasattr(self, "_pxc"):
             self._pxc = PX4PositionControl()
         self._pxc.configure(P, af.mass * af.g / (4.0 * self._T_max), self.dt_control)
+        if not hasattr(self, "_pxm"):
+            self._pxm = PX4PositionControl()  # Altitude / Position (the manual flight tasks)
+        self._pxm.configure(P, af.mass * af.g / (4.0 * self._T_max), self.dt_control)
 
     def _set_speeds(self) -> None:
         P, ref = self.params, self._ref
@@ -1123,6 +1136,23 @@ class SimulatedPX4:
                 self._ref.p = [p[i] if math.isfinite(p[i]) else self._ref.p[i] for i in range(3)]
             self._ob_pos = (p, v, a, yaw, yaw_rate)
 
+    def manual_control(self, x, y, z, r) -> None:
+        """MANUAL_CONTROL (QGroundControl's virtual joystick): x pitch, y roll, r yaw in
+        -1000..1000, z throttle 0..1000 (:func:`mock_fcu.manual_input.sticks_from_manual_control`;
+        the caller has checked the target system)."""
+        self.manual.update(self.t, mi.sticks_from_manual_control(x, y, z, r, self.t))
+
+    def rc_override(self, values) -> None:
+        """RC_CHANNELS_OVERRIDE channel values (us; 65535 / 0 ignored as PX4): an RC input,
+        through ``RC_MAP_*`` and ``RCn_*`` (:func:`mock_fcu.manual_input.sticks_from_rc_channels`)."""
+        vals = [int(v) for v in values]
+        n = mi.rc_channel_count(vals)
+        vals = [0 if v == 0xFFFF or (i > 7 and v == 0) else v for i, v in enumerate(vals)]
+        self.rc_input = (self.t, tuple(vals), n)
+        s = mi.sticks_from_rc_channels(vals, self.params, self.t)
+        if s is not None:
+            self.manual.update(self.t, s)
+
     def _apply_offboard_now(self) -> None:
         """Body-rate and actuator setpoints act at the next physics step (the rate loop rate)."""
         if self._ob_kind == "body_rate" and self.commander.armed:
@@ -1203,6 +1233,12 @@ class SimulatedPX4:
             self._pxc.reset()
             return
         self._torque_direct = None
+        if nav in (NavState.ALTCTL, NavState.POSCTL, NavState.MANUAL, NavState.STAB, NavState.ACRO):
+            self._man_traj.reset(st.p, st.v, self._yaw_hold)
+            self._man_yaw.reset()
+            self._man_filt = [0.0, 0.0]
+            self._man_sp = None
+            self._pxm.reset()
         if old is None or old not in _POSITION_MODES:
             self.pos_ctl.reset()
         if old == NavState.AUTO_TAKEOFF and nav == NavState.AUTO_LOITER:
@@ -1318,6 +1354,8 @@ class SimulatedPX4:
         t = self.t
         mr = self.mr
         cmd = self.commander
+        sticks = self.manual.update(t)
+        cmd.set_manual_control(t, sticks is not None, sticks.throttle if sticks is not None else 0.0)
         # land detector on the last commanded thrust, then the commander
         gc, maybe, landed = self.land.update(t, cmd.armed, mr.velocity, mr.body_rate, self._thrust_sp,
                                              self._in_descend, self._climb_rate_control())
@@ -1339,6 +1377,12 @@ class SimulatedPX4:
             if self._ob_kind is None or self._ob_kind in ("body_rate", "actuator"):
                 return  # held setpoint (or the previous mode's outputs until the first one)
             self._offboard_cycle(mr.state)
+            return
+        if nav in (NavState.ALTCTL, NavState.POSCTL) and sticks is not None:
+            self._manual_position_cycle(nav, mr.state, sticks, landed)
+            return
+        if nav in (NavState.MANUAL, NavState.STAB, NavState.ACRO) and sticks is not None:
+            self._manual_attitude_cycle(nav, mr.state, sticks, landed)
             return
         self._auto_cycle(nav, mr.state, landed, maybe, gc)
 
@@ -1370,6 +1414,17 @@ class SimulatedPX4:
         if st == TKO_SPOOLUP and self.time_usec - self.armed_time_us >= 1e6 * float(P["COM_SPOOLUP_TIME"]):
             st = TKO_READY
         offboard = cmd.nav_state == NavState.OFFBOARD and self._ob_kind in ("position", "velocity", "acceleration")
+        manual = cmd.nav_state in (NavState.ALTCTL, NavState.POSCTL) and self._man_sp is not None
+        if manual:
+            if st == TKO_READY and self._man_traj.want_takeoff():
+                st = TKO_RAMPUP
+                self._tko_progress = 0.0
+            if st == TKO_RAMPUP and self._tko_progress >= 1.0:
+                st = TKO_FLIGHT
+            if st == TKO_FLIGHT and landed:
+                st = TKO_READY
+            self.takeoff_state = st
+            return
         if not offboard:
             if st >= TKO_READY:
                 st = TKO_READY if landed else TKO_FLIGHT
@@ -1399,48 +1454,105 @@ class SimulatedPX4:
         else:
             # PX4 main: the setpoint goes to PositionControl as it is (PX4PositionControl)
             p_sp, v_sp, a_sp, yaw, yaw_rate = self._ob_pos
-            dtc = self.dt_control
             nan3 = (math.nan, math.nan, math.nan)
-            ps, vs, as_ = p_sp or nan3, v_sp or nan3, a_sp or nan3
-            # MulticopterPositionControl's smooth takeoff around PositionControl
-            P, pc, tko = self.params, self._pxc, self.takeoff_state
-            flying = tko >= TKO_FLIGHT
-            if tko == TKO_RAMPUP and math.isfinite(vs[2]):
-                as_ = (as_[0], as_[1], math.nan)  # the ramp is not amended by a feedforward
-            if tko < TKO_RAMPUP or (flying and self.land.ground_contact):
-                # not flying yet (or on the ground): no corrections, no thrust
-                ps, vs, as_ = nan3, nan3, (0.0, 0.0, 100.0)
-                pc.reset()
-            vmax_up = max(float(P["MPC_Z_VEL_MAX_UP"]), 0.0)
-            if tko < TKO_RAMPUP or tko == TKO_RAMPUP:
-                vz0 = -PX4PositionControl.G / max(float(P["MPC_Z_VEL_P_ACC"]), 0.01)
-                if tko == TKO_RAMPUP:
-                    ramp_t = float(P["MPC_TKO_RAMP_T"])
-                    self._tko_progress = self._tko_progress + dtc / ramp_t if ramp_t > dtc else 1.0
-                    up = vz0 + self._tko_progress * (vmax_up - vz0) if self._tko_progress < 1.0 else vmax_up
-                else:
-                    up = vz0
-            else:
-                up = vmax_up
-            tilt_t = math.radians(float(P["MPC_TILTMAX_AIR" if flying else "MPC_TILTMAX_LND"]))
-            d = 0.2 * dtc  # SlewRate 0.2 rad/s on the tilt limit
-            self._tilt_lim = min(max(tilt_t, self._tilt_lim - d), self._tilt_lim + d)
-            pc.tilt = min(self._tilt_lim, math.radians(89.0))
-            pc.lim_up = min(up, vmax_up)
-            pc.thr_min = max(float(P["MPC_THR_MIN"]), 10e-4) if flying else 10e-4
-            thr = pc.update(st.p, st.v, ps, vs, as_, dtc)
-            if math.isfinite(yaw):
-                self._yaw_hold = math.remainder(yaw, 2.0 * math.pi)
-            elif math.isfinite(yaw_rate):
-                self._yaw_hold = math.remainder(self._yaw_hold + yaw_rate * dtc, 2.0 * math.pi)
-            k = 4.0 * self._T_max
-            R_d, T_c = desired_attitude_px4((thr[0] * k, thr[1] * k, thr[2] * k), self._yaw_hold)
-            q_d, yr = tuple(so3.rot_to_quat(R_d)), math.nan
-            thrust = min(max(T_c / k, 0.0), 1.0)
+            q_d, thrust = self._trajectory_cycle(st, self._pxc, p_sp or nan3, v_sp or nan3, a_sp or nan3,
+                                                 yaw, yaw_rate)
+            yr = math.nan
         self._q_sp = q_d
         self._rate_sp = self._attitude(q, q_d, yr)
         self._thrust_sp = thrust
         self._torque_direct = None
+
+    def _trajectory_cycle(self, st, pc: PX4PositionControl, ps, vs, as_, yaw: float, yaw_rate: float):
+        """A trajectory setpoint through ``MulticopterPositionControl`` (smooth takeoff, tilt
+        limit slew) and ``PositionControl`` ``pc``: returns ``(q_d, thrust 0..1)``; the yaw
+        hold follows ``yaw`` (or integrates ``yaw_rate``)."""
+        dtc = self.dt_control
+        nan3 = (math.nan, math.nan, math.nan)
+        # MulticopterPositionControl's smooth takeoff around PositionControl
+        P, tko = self.params, self.takeoff_state
+        flying = tko >= TKO_FLIGHT
+        if tko == TKO_RAMPUP and math.isfinite(vs[2]):
+            as_ = (as_[0], as_[1], math.nan)  # the ramp is not amended by a feedforward
+        if tko < TKO_RAMPUP or (flying and self.land.ground_contact):
+            # not flying yet (or on the ground): no corrections, no thrust
+            ps, vs, as_ = nan3, nan3, (0.0, 0.0, 100.0)
+            pc.reset()
+        vmax_up = max(float(P["MPC_Z_VEL_MAX_UP"]), 0.0)
+        if tko < TKO_RAMPUP or tko == TKO_RAMPUP:
+            vz0 = -PX4PositionControl.G / max(float(P["MPC_Z_VEL_P_ACC"]), 0.01)
+            if tko == TKO_RAMPUP:
+                ramp_t = float(P["MPC_TKO_RAMP_T"])
+                self._tko_progress = self._tko_progress + dtc / ramp_t if ramp_t > dtc else 1.0
+                up = vz0 + self._tko_progress * (vmax_up - vz0) if self._tko_progress < 1.0 else vmax_up
+            else:
+                up = vz0
+        else:
+            up = vmax_up
+        tilt_t = math.radians(float(P["MPC_TILTMAX_AIR" if flying else "MPC_TILTMAX_LND"]))
+        d = 0.2 * dtc  # SlewRate 0.2 rad/s on the tilt limit
+        self._tilt_lim = min(max(tilt_t, self._tilt_lim - d), self._tilt_lim + d)
+        pc.tilt = min(self._tilt_lim, math.radians(89.0))
+        pc.lim_up = min(up, vmax_up)
+        pc.thr_min = max(float(P["MPC_THR_MIN"]), 10e-4) if flying else 10e-4
+        thr = pc.update(st.p, st.v, ps, vs, as_, dtc)
+        if math.isfinite(yaw):
+            self._yaw_hold = math.remainder(yaw, 2.0 * math.pi)
+        elif math.isfinite(yaw_rate):
+            self._yaw_hold = math.remainder(self._yaw_hold + yaw_rate * dtc, 2.0 * math.pi)
+        k = 4.0 * self._T_max
+        R_d, T_c = desired_attitude_px4((thr[0] * k, thr[1] * k, thr[2] * k), self._yaw_hold)
+        return tuple(so3.rot_to_quat(R_d)), min(max(T_c / k, 0.0), 1.0)
+
+    def _manual_position_cycle(self, nav: NavState, st, sticks, landed: bool) -> None:
+        """Altitude / Position from the sticks (PX4 ``FlightTaskManualAltitude`` /
+        ``FlightTaskManualAcceleration``, :class:`mock_fcu.manual_input.ManualTrajectory`)
+        through the same takeoff handling and ``PositionControl`` as OFFBOARD position."""
+        P = self.params
+        yaw = so3.rot_to_euler(st.R)[2]
+        pc = self._pxm
+        if self.takeoff_state < TKO_RAMPUP:
+            self._man_traj.xy.reset()  # on the ground: no horizontal stick integration
+        tilt = max(self._tilt_lim, math.radians(1.0))
+        p_sp, v_sp, a_sp, yaw_sp, yawspeed = self._man_traj.update(
+            sticks, nav == NavState.POSCTL, st.p, st.v, pc.vel_sp[:2], yaw, self.dt_control, P, tilt)
+        self._man_sp = (p_sp, v_sp, a_sp, yaw_sp, yawspeed)
+        self._in_descend = self.land.descent_commanded(v_sp[2])
+        if math.isfinite(yaw_sp):
+            self._yaw_hold = yaw_sp
+        q = so3.rot_to_quat(st.R)
+        q_d, thrust = self._trajectory_cycle(st, pc, p_sp, v_sp, a_sp, yaw_sp if math.isfinite(yaw_sp) else math.nan,
+                                             yawspeed if not math.isfinite(yaw_sp) else math.nan)
+        if not math.isfinite(yaw_sp):
+            self._yaw_hold = yaw  # rotating by stick: the setpoint's yaw is the vehicle's
+        self._q_sp = q_d
+        self._rate_sp = self._attitude(q, q_d, yawspeed)
+        self._thrust_sp = thrust
+        self._torque_direct = None
+
+    def _manual_attitude_cycle(self, nav: NavState, st, sticks, landed: bool) -> None:
+        """Manual / Stabilized (``generate_attitude_setpoint``, ``throttle_curve``) and Acro
+        (``MulticopterRateControl``: rates from the sticks, thrust ``(throttle + 1) / 2``)."""
+        P = self.params
+        dtc = self.dt_control
+        self._torque_direct = None
+        if nav == NavState.ACRO:
+            self._rate_sp = mi.acro_rates(sticks, P)
+            self._thrust_sp = min(max(0.5 * (sticks.throttle + 1.0), 0.0), 1.0)
+            return
+        # _manual_throttle_minimum: 0 while landed, else MPC_MANTHR_MIN, slewed at 5 %/s
+        target = 0.0 if landed else float(P["MPC_MANTHR_MIN"])
+        self._man_thr_min += min(max(target - self._man_thr_min, -0.05 * dtc), 0.05 * dtc)
+        q = so3.rot_to_quat(st.R)
+        yaw = so3.rot_to_euler(st.R)[2]
+        if sticks.throttle < -0.9:
+            self._man_yaw.yaw_sp = math.nan  # arming gesture: no yaw accumulated on the ground
+        yawspeed, yaw_sp = self._man_yaw.update(mi.expo(mi.deadzone(sticks.yaw, float(P["MAN_DEADZONE"])), 0.6),
+                                                yaw, dtc, P)
+        q_d, _ = mi.stabilized_attitude(sticks, yaw, yaw_sp, P, self._man_filt, dtc)
+        self._q_sp = q_d
+        self._rate_sp = self._attitude(q, q_d, yawspeed)
+        self._thrust_sp = mi.throttle_curve(sticks.throttle, P, self._man_thr_min)
 
     def _attitude(self, q, q_d, yawspeed=math.nan):
         P = self.params

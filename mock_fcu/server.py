@@ -707,6 +707,7 @@ class MockFCU:
         self._late_hist = [0] * 41
         self._bat_used = 0.0
         self._bat_t = 0.0
+        self._rc_sent_t = -math.inf
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command_long,
@@ -726,6 +727,8 @@ class MockFCU:
             "MISSION_REQUEST": self._on_mission_request,
             "TIMESYNC": self._on_timesync,
             "PING": self._on_ping,
+            "MANUAL_CONTROL": self._on_manual_control,
+            "RC_CHANNELS_OVERRIDE": self._on_rc_channels_override,
         }
         self._builders = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._msg_heartbeat,
@@ -1216,6 +1219,11 @@ class MockFCU:
         health = _ALL_COMPONENTS & ~bad & ~S_RC
         enabled = present | S_RC | bad
         cmd = self.sim.commander
+        if cmd.manual_control_ok:
+            # rcAndDataLinkCheck: a valid manual control (joystick or RC) makes the
+            # remote_control health component present (and healthy)
+            present |= S_RC
+            health |= S_RC
         if not cmd.arming_failures(self.sim.t):
             health |= S_PREARM
         return present, enabled, health
@@ -1406,8 +1414,16 @@ class MockFCU:
         return self.api.mav.mission_current_encode(0, 65535, mavlink.MISSION_STATE_NO_MISSION, 2)
 
     def _msg_rc_channels(self, s):
-        """No RC: PX4 streams RC_CHANNELS only from an ``input_rc`` (none in SITL without RC)."""
-        return None
+        """streams/RC_CHANNELS.hpp: one RC_CHANNELS per new ``input_rc`` sample (in SITL only
+        from RC_CHANNELS_OVERRIDE; a joystick's MANUAL_CONTROL is no ``input_rc``): the raw
+        values, 65535 beyond ``chancount``, rssi 255 (``RSSI_MAX``)."""
+        rc = self.sim.rc_input
+        if rc is None or rc[0] <= self._rc_sent_t:
+            return None
+        self._rc_sent_t = rc[0]
+        t, vals, n = rc
+        chans = [vals[i] if i < n and i < len(vals) else 0xFFFF for i in range(18)]
+        return self.api.mav.rc_channels_encode(int(t * 1000.0), n, *chans, 255 if n > 0 else 0)
 
     def _msg_scaled_imu(self, s):
         """streams/SCALED_IMU.hpp: accelerometer mG, gyro mrad/s, magnetometer mgauss, cdegC
@@ -1521,6 +1537,21 @@ class MockFCU:
 
     def _on_heartbeat(self, link, msg) -> None:
         pass
+
+    # --- manual input ---
+    def _on_manual_control(self, link, msg) -> None:
+        """MANUAL_CONTROL (``handle_message_manual_control``): target 0 or ours, else dropped."""
+        if msg.target not in (0, self.sysid):
+            return
+        self.sim.manual_control(msg.x, msg.y, msg.z, msg.r)
+
+    def _on_rc_channels_override(self, link, msg) -> None:
+        """RC_CHANNELS_OVERRIDE (``handle_message_rc_channels_override``): target system 0 or
+        ours (the component is not checked), 18 channels (MAVLink 1 frames carry 8)."""
+        if msg.target_system not in (0, self.sysid):
+            return
+        vals = [getattr(msg, f"chan{i}_raw", 0) for i in range(1, 19)]
+        self.sim.rc_override(vals)
 
     # --- commands ---
     def _ack(self, link: Link, msg, command: int, result: int) -> None:

@@ -32,15 +32,23 @@ seconds), after PX4 ``src/modules/commander`` (v1.14 and later):
   ``COM_OBL_RC_ACT`` (0 Position, 1 Altitude, 2 Stabilized, 3 Return, 4 Land, 5 Hold,
   6 Terminate, 7 Disarm), through the fall-through above (Hold and Return cannot run
   without GPS, so they fall through to Land). The three manual actions (0-2) need
-  RC, which the mock never has: as PX4 (``Failsafe::checkModeFallback``: with
-  ``manual_control_signal_lost`` the action of ``NAV_RCL_ACT`` is taken instead) they become
-  ``NAV_RCL_ACT``'s (default 2 Return; genuine PX4 SITL SIH without RC, ``COM_OBL_RC_ACT``
-  0, was seen to switch to Return about 1.2-1.8 s after the last setpoint, climb to the
-  return altitude, fly home and land). The mock has no RC: otherwise it flies the
-  manual modes as if sticks were connected and left alone, with the throttle stick where PX4
-  lets one arm: centred in Position and Altitude (they hold position / altitude, idle on
-  the ground), down in Manual, Stabilized and Acro (level / zero rates, zero thrust: in
-  the air the vehicle falls, so a Stabilized offboard-loss action is not a safe choice).
+  manual control (a joystick's MANUAL_CONTROL or an RC_CHANNELS_OVERRIDE, see
+  :meth:`Commander.set_manual_control`): as PX4 (``Failsafe::checkModeFallback``: with
+  ``manual_control_signal_lost`` the action of ``NAV_RCL_ACT`` is taken instead) without it
+  they become ``NAV_RCL_ACT``'s (default 2 Return; genuine PX4 SITL SIH without RC,
+  ``COM_OBL_RC_ACT`` 0, was seen to switch to Return about 1.2-1.8 s after the last
+  setpoint, climb to the return altitude, fly home and land).
+* **Manual control** (``HealthAndArmingChecks/checks/modeCheck.cpp``, ``rcAndDataLinkCheck``):
+  without it (``manual_control_signal_lost``) the modes that need it (Manual, Stabilized,
+  Acro, Altitude, Position: ``mode_requirements.cpp``) can neither run nor arm ("Arming
+  denied: Resolve system health failures first"); with it, arming in Altitude / Position
+  needs the throttle stick at most 0.2 above centre ("Arming denied: throttle above
+  center") and in Manual / Stabilized / Acro below -0.8 ("Arming denied: high throttle")
+  (``Commander::arm``). Manual control lost while armed, if it was there at arming
+  (``Failsafe::checkStateAndMode``: ``_manual_control_lost_at_arming``) and
+  ``COM_RC_IN_MODE`` is not 4: the action of ``NAV_RCL_ACT`` (1 Hold, 2 Return, 3 Land,
+  5 Terminate, 6 Disarm; 0 none), held until the user changes the mode or disarms
+  (``ClearCondition::OnModeChangeOrDisarm``).
 * **Auto-disarm**: ``COM_DISARM_LAND`` s after landing once the vehicle has taken off;
   ``COM_DISARM_PRFLT`` s after arming if it never took off (``Commander::checkForAutoDisarm``).
 * **HEARTBEAT fields**: ``base_mode`` = CUSTOM_MODE_ENABLED, SAFETY_ARMED when armed, and the
@@ -182,6 +190,8 @@ _CHAIN = (NavState.POSCTL, NavState.ALTCTL, NavState.STAB, NavState.AUTO_LOITER,
 # COM_OBL_RC_ACT -> the mode its action selects (7 Disarm handled apart).
 _OBL_MODE = {0: NavState.POSCTL, 1: NavState.ALTCTL, 2: NavState.STAB, 3: NavState.AUTO_RTL,
              4: NavState.AUTO_LAND, 5: NavState.AUTO_LOITER, 6: NavState.TERMINATION}
+# Modes that need manual control (mode_requirements.cpp: mode_req_manual_control).
+MANUAL_MODES = frozenset((NavState.MANUAL, NavState.STAB, NavState.ACRO, NavState.ALTCTL, NavState.POSCTL))
 # COM_OBL_RC_ACT actions that need RC (Position, Altitude, Stabilized: FallbackPosCtrl / AltCtrl / Stab).
 _OBL_MANUAL = (0, 1, 2)
 # NAV_RCL_ACT -> the COM_OBL_RC_ACT value of the same action (Failsafe::fromNavDllOrRclActParam:
@@ -275,6 +285,11 @@ class Commander:
         self._landed_since = t
         self._last_setpoint_t = -math.inf
         self.offboard_kind = "body_rate"
+        #: a valid manual control input (joystick / RC) now, and its throttle stick (-1..1)
+        self.manual_control_ok = False
+        self.manual_throttle = 0.0
+        self._manual_lost_at_arming = True
+        self._rc_loss_latched = False
         self._events: list[Event] = []
         self._texts: list[tuple[int, str]] = []
         self._resolve(t, announce=False)
@@ -291,6 +306,16 @@ class Commander:
         self.offboard_kind = kind
         if self.user_intended == NavState.OFFBOARD and self.nav_state != NavState.OFFBOARD:
             self._resolve(t)
+
+    def set_manual_control(self, t: float, ok: bool, throttle: float = 0.0) -> None:
+        """The manual control state this cycle (PX4 ``manual_control_setpoint.valid`` from
+        the ManualControlSelector) and its throttle stick, -1..1."""
+        self.manual_control_ok = bool(ok)
+        self.manual_throttle = float(throttle) if math.isfinite(throttle) else 0.0
+        if self.manual_control_ok or not self.armed:
+            # Failsafe::updateArmingState / checkStateAndMode: lost at arming -> optional
+            # until it is regained; while disarmed it follows the signal
+            self._manual_lost_at_arming = not self.manual_control_ok
 
     def offboard_signal_ok(self, t: float) -> bool:
         """True while the last offboard setpoint is at most ``COM_OF_LOSS_T`` old."""
@@ -315,7 +340,19 @@ class Commander:
             return self.offboard_signal_ok(t)
         if nav in (NavState.AUTO_LOITER, NavState.AUTO_RTL):
             return self._gps_ok()  # multicopter Hold and Return need global position (and home)
+        if nav in MANUAL_MODES:
+            return self.manual_control_ok  # modeCheck: clearCanRunBits(mode_req_manual_control)
         return True
+
+    def _rc_loss(self) -> bool:
+        """The manual-control-loss failsafe is active (latched until a mode change / disarm)."""
+        if not self.armed:
+            self._rc_loss_latched = False
+            return False
+        if not self.manual_control_ok and not self._manual_lost_at_arming \
+                and int(self.params["COM_RC_IN_MODE"]) != 4 and int(self.params["NAV_RCL_ACT"]) != 0:
+            self._rc_loss_latched = True
+        return self._rc_loss_latched
 
     def _fallback(self, t: float) -> tuple[NavState, str, bool]:
         """``(nav_state, cause, disarm)`` for the current intention (checkModeFallback)."""
@@ -338,6 +375,12 @@ class Commander:
             if act == 7:
                 return intended, cause, True
             start = _OBL_MODE.get(act, NavState.POSCTL)
+        elif self._rc_loss():
+            act = _RCL_TO_OBL.get(int(self.params["NAV_RCL_ACT"]), 3)
+            cause = "Manual control lost"
+            if act == 7:
+                return intended, cause, True
+            start = _OBL_MODE.get(act, NavState.AUTO_RTL)
         elif not self.can_run(intended, t):
             start = NavState.AUTO_RTL  # "last, check can_run for intended mode"
             cause = f"{MODE_NAMES[intended]} mode not available"
@@ -383,6 +426,7 @@ class Commander:
         if self.armed and not self.can_run(nav, t):
             return False
         self.user_intended = nav
+        self._rc_loss_latched = False  # ClearCondition::OnModeChangeOrDisarm
         # UserModeIntention::change: neither a mode that prevents arming nor Takeoff
         # (isTakeOffIntended) is the mode after a disarm; termination is
         if (nav not in _PREVENTS_ARMING and nav != NavState.AUTO_TAKEOFF) or nav == NavState.TERMINATION:
@@ -454,8 +498,14 @@ class Commander:
         nav = self.nav_state
         if nav in _PREVENTS_ARMING:
             out.append(f"Arming denied: not possible in {MODE_NAMES[nav]} mode")
+        elif nav in MANUAL_MODES and not self.manual_control_ok:
+            out.append("Arming denied: Resolve system health failures first")
         elif not self.can_run(nav, t):
             out.append(f"Arming denied: {MODE_NAMES[nav]} mode not available")
+        elif nav in (NavState.ALTCTL, NavState.POSCTL) and self.manual_throttle > 0.2:
+            out.append("Arming denied: throttle above center")
+        elif nav in (NavState.MANUAL, NavState.STAB, NavState.ACRO) and not self.manual_throttle < -0.8:
+            out.append("Arming denied: high throttle")
         return out
 
     def arm(self, t: float, forced: bool = False, external: bool = True) -> MavResult:
@@ -469,6 +519,7 @@ class Commander:
                     self._texts.append((Severity.CRITICAL, r))
                 return MavResult.TEMPORARILY_REJECTED
         self.armed = True
+        self._manual_lost_at_arming = not self.manual_control_ok
         self.armed_time = t
         self.have_taken_off = False
         self._texts.append((Severity.INFO, "Armed by external command" if external

@@ -95,6 +95,8 @@ def test_boot_heartbeat_is_px4_hold_standby(params):
 ])
 def test_base_mode_flags_per_mode_and_armed_bit(params, mode, flags):
     c = Commander(params)
+    # a joystick, throttle where PX4 lets one arm (down; centre is enough in Altitude / Position)
+    c.set_manual_control(0.0, True, -1.0)
     assert c.set_mode(0.0, *mode) == MavResult.ACCEPTED
     assert c.base_mode() == flags
     if mode[1] != 4 or mode[2] != 6:  # arming is impossible in LAND
@@ -314,6 +316,8 @@ def test_offboard_resumes_when_setpoints_return_and_user_can_take_over(params):
     assert "Failsafe cleared" in texts(c)
     c.update(13.5, False, False)
     assert c.nav_state == NavState.AUTO_LOITER
+    assert c.set_mode(13.6, 1, 3, 0) == MavResult.TEMPORARILY_REJECTED  # no sticks: Position cannot run
+    c.set_manual_control(13.6, True, 0.0)  # a joystick connects
     assert c.set_mode(13.6, 1, 3, 0) == MavResult.ACCEPTED  # pilot takes over: Position
     assert c.nav_state == NavState.POSCTL and not c.failsafe
 
