@@ -333,6 +333,15 @@ def acro_rates(s: Sticks, params: Mapping[str, float]) -> tuple[float, float, fl
             superexpo(s.yaw, ey, gy) * math.radians(float(params["MC_ACRO_Y_MAX"])))
 
 
+def _interp_lin(v: float, x0: float, x1: float, y0: float, y1: float) -> float:
+    """``math::interpolate``: ``y0`` below ``x0``, ``y1`` above ``x1``, linear between."""
+    if v <= x0:
+        return y0
+    if v >= x1 or x1 <= x0:
+        return y1
+    return y0 + (v - x0) * (y1 - y0) / (x1 - x0)
+
+
 def _slew(value: float, target: float, rate: float, dt: float) -> float:
     """``SlewRate::update``: move toward ``target`` by at most ``rate dt``."""
     d = rate * dt
@@ -452,11 +461,21 @@ class ManualAltitudeZ:
         self.az = 0.0
         self.target = 0.0
 
-    def update(self, throttle: float, z: float, vz_meas: float, dt: float, params: Mapping[str, float]) -> None:
+    def update(self, throttle: float, z: float, vz_meas: float, dt: float, params: Mapping[str, float],
+               dist_to_ground: float = math.nan) -> None:
+        """One step: ``throttle`` stick -1..1, vehicle ``z`` (m, NED) and ``vz_meas`` (m/s),
+        ``dist_to_ground`` (m, NaN: unknown) for ``_respectGroundSlowdown``."""
         dz = float(params["MAN_DEADZONE"])
         u = _expo_dz(throttle, dz)
         up, dn = max(float(params["MPC_Z_VEL_MAX_UP"]), 0.0), max(float(params["MPC_Z_VEL_MAX_DN"]), 0.0)
         self.target = -u * (up if u > 0.0 else dn)
+        if math.isfinite(dist_to_ground):
+            # _respectGroundSlowdown: between MPC_LAND_ALT2 and MPC_LAND_ALT1 the limits go from
+            # MPC_TKO_SPEED up / MPC_LAND_SPEED down to the full ones
+            a1, a2 = float(params["MPC_LAND_ALT1"]), float(params["MPC_LAND_ALT2"])
+            lim_dn = _interp_lin(dist_to_ground, a2, a1, float(params["MPC_LAND_SPEED"]), dn)
+            lim_up = _interp_lin(dist_to_ground, a2, a1, float(params["MPC_TKO_SPEED"]), up)
+            self.target = _clamp(self.target, -lim_up, lim_dn)
         a_up, a_dn = float(params["MPC_ACC_UP_MAX"]), float(params["MPC_ACC_DOWN_MAX"])
         jerk = max(float(params["MPC_JERK_MAX"]), 0.1)
         err = self.target - self.vz
@@ -507,12 +526,12 @@ class ManualTrajectory:
         self._tilt_filt = [0.0, 0.0]
 
     def update(self, s: Sticks, position_mode: bool, p, v, vel_sp_feedback, yaw: float, dt: float,
-               params: Mapping[str, float], tilt_limit: float):
+               params: Mapping[str, float], tilt_limit: float, dist_to_ground: float = math.nan):
         dz = float(params["MAN_DEADZONE"])
         fwd, right = _expo_dz(s.pitch, dz), _expo_dz(s.roll, dz)
         yawspeed, yaw_sp = self.yaw.update(_expo_dz(s.yaw, dz), yaw, dt, params)
         nan = math.nan
-        self.z.update(s.throttle, float(p[2]), float(v[2]), dt, params)
+        self.z.update(s.throttle, float(p[2]), float(v[2]), dt, params, dist_to_ground)
         zp = self.z.z if self.z.locked else nan
         if position_mode:
             self.xy.update(fwd, right, yaw_sp if math.isfinite(yaw_sp) else yaw, p, vel_sp_feedback,

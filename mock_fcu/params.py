@@ -352,6 +352,7 @@ def default_param_defs(airframe=None, *, saturation: float | None = None,
                                 "(MANUAL_CONTROL) only (PX4 SITL's rcS), 2 either with fallback, "
                                 "3 keep the first, 4 disabled"),
         _F("COM_RC_LOSS_T", 0.5, "manual control (joystick / RC) loss timeout, s"),
+        _F("COM_FAIL_ACT_T", 5.0, "delay of a manual-control-loss failsafe action, in Hold first, s"),
         _I("COM_RCL_EXCEPT", 0, "RC loss exceptions, bitmask (mock: ignored, no Mission)"),
         _I("RC_CHAN_CNT", 0, "number of calibrated RC channels (0: RC not calibrated, "
                              "RC_CHANNELS_OVERRIDE then gives no manual control)"),

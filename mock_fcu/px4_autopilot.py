@@ -1515,7 +1515,8 @@ class SimulatedPX4:
             self._man_traj.xy.reset()  # on the ground: no horizontal stick integration
         tilt = max(self._tilt_lim, math.radians(1.0))
         p_sp, v_sp, a_sp, yaw_sp, yawspeed = self._man_traj.update(
-            sticks, nav == NavState.POSCTL, st.p, st.v, pc.vel_sp[:2], yaw, self.dt_control, P, tilt)
+            sticks, nav == NavState.POSCTL, st.p, st.v, pc.vel_sp[:2], yaw, self.dt_control, P, tilt,
+            max(-float(st.p[2]), 0.0))  # the distance sensor: ground at z = 0
         self._man_sp = (p_sp, v_sp, a_sp, yaw_sp, yawspeed)
         self._in_descend = self.land.descent_commanded(v_sp[2])
         if math.isfinite(yaw_sp):

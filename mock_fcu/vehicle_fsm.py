@@ -48,7 +48,9 @@ seconds), after PX4 ``src/modules/commander`` (v1.14 and later):
   (``Failsafe::checkStateAndMode``: ``_manual_control_lost_at_arming``) and
   ``COM_RC_IN_MODE`` is not 4: the action of ``NAV_RCL_ACT`` (1 Hold, 2 Return, 3 Land,
   5 Terminate, 6 Disarm; 0 none), held until the user changes the mode or disarms
-  (``ClearCondition::OnModeChangeOrDisarm``).
+  (``ClearCondition::OnModeChangeOrDisarm``), after a "delayed Hold" of ``COM_FAIL_ACT_T``
+  s (default 5; not before Hold, Terminate, Disarm): genuine PX4 SITL said "Failsafe
+  activated: entering Hold for 5 seconds", then "Failsafe activated" and returned.
 * **Auto-disarm**: ``COM_DISARM_LAND`` s after landing once the vehicle has taken off;
   ``COM_DISARM_PRFLT`` s after arming if it never took off (``Commander::checkForAutoDisarm``).
 * **HEARTBEAT fields**: ``base_mode`` = CUSTOM_MODE_ENABLED, SAFETY_ARMED when armed, and the
@@ -192,6 +194,7 @@ _OBL_MODE = {0: NavState.POSCTL, 1: NavState.ALTCTL, 2: NavState.STAB, 3: NavSta
              4: NavState.AUTO_LAND, 5: NavState.AUTO_LOITER, 6: NavState.TERMINATION}
 # Modes that need manual control (mode_requirements.cpp: mode_req_manual_control).
 MANUAL_MODES = frozenset((NavState.MANUAL, NavState.STAB, NavState.ACRO, NavState.ALTCTL, NavState.POSCTL))
+_RCL_CAUSE, _RCL_DELAY_CAUSE = "Manual control lost", "Manual control lost (Hold first)"
 # COM_OBL_RC_ACT actions that need RC (Position, Altitude, Stabilized: FallbackPosCtrl / AltCtrl / Stab).
 _OBL_MANUAL = (0, 1, 2)
 # NAV_RCL_ACT -> the COM_OBL_RC_ACT value of the same action (Failsafe::fromNavDllOrRclActParam:
@@ -290,6 +293,9 @@ class Commander:
         self.manual_throttle = 0.0
         self._manual_lost_at_arming = True
         self._rc_loss_latched = False
+        self._rc_loss_since = -math.inf
+        self._rc_lost_prev = False
+        self._rc_text = ""
         self._events: list[Event] = []
         self._texts: list[tuple[int, str]] = []
         self._resolve(t, announce=False)
@@ -344,14 +350,20 @@ class Commander:
             return self.manual_control_ok  # modeCheck: clearCanRunBits(mode_req_manual_control)
         return True
 
-    def _rc_loss(self) -> bool:
-        """The manual-control-loss failsafe is active (latched until a mode change / disarm)."""
+    def _rc_loss(self, t: float) -> bool:
+        """The manual-control-loss failsafe is active: added when the condition becomes true
+        (``FailsafeBase::checkFailsafe`` acts on the transition), then held until a mode
+        change or disarm removes it (``OnModeChangeOrDisarm``), even if the signal returns."""
         if not self.armed:
             self._rc_loss_latched = False
+            self._rc_lost_prev = False
             return False
-        if not self.manual_control_ok and not self._manual_lost_at_arming \
-                and int(self.params["COM_RC_IN_MODE"]) != 4 and int(self.params["NAV_RCL_ACT"]) != 0:
+        lost = not self.manual_control_ok and not self._manual_lost_at_arming \
+            and int(self.params["COM_RC_IN_MODE"]) != 4 and int(self.params["NAV_RCL_ACT"]) != 0
+        if lost and not self._rc_lost_prev:
+            self._rc_loss_since = t
             self._rc_loss_latched = True
+        self._rc_lost_prev = lost
         return self._rc_loss_latched
 
     def _fallback(self, t: float) -> tuple[NavState, str, bool]:
@@ -375,12 +387,17 @@ class Commander:
             if act == 7:
                 return intended, cause, True
             start = _OBL_MODE.get(act, NavState.POSCTL)
-        elif self._rc_loss():
+        elif self._rc_loss(t):
             act = _RCL_TO_OBL.get(int(self.params["NAV_RCL_ACT"]), 3)
-            cause = "Manual control lost"
+            cause = _RCL_CAUSE
             if act == 7:
                 return intended, cause, True
             start = _OBL_MODE.get(act, NavState.AUTO_RTL)
+            delay = float(self.params["COM_FAIL_ACT_T"])
+            if delay > 0.1 and act not in (5, 6) and self.can_run(NavState.AUTO_LOITER, t) \
+                    and t - self._rc_loss_since < delay - 1e-9:
+                # FailsafeBase::getSelectedAction: "delayed Hold" first (COM_FAIL_ACT_T)
+                return NavState.AUTO_LOITER, _RCL_DELAY_CAUSE, False
         elif not self.can_run(intended, t):
             start = NavState.AUTO_RTL  # "last, check can_run for intended mode"
             cause = f"{MODE_NAMES[intended]} mode not available"
@@ -405,6 +422,17 @@ class Commander:
             self._do_disarm(t, "failsafe")
             return
         self.nav_state = nav
+        if cause in (_RCL_CAUSE, _RCL_DELAY_CAUSE):
+            # PX4's texts of this failsafe (FailsafeBase::notifyUser), no "Mode:" text
+            if announce and cause != self._rc_text:
+                delay = float(self.params["COM_FAIL_ACT_T"])
+                self._texts.append((Severity.CRITICAL, "Failsafe activated" if cause == _RCL_CAUSE
+                                    else f"Failsafe activated: entering Hold for {int(delay + 0.5)} seconds"))
+            self._rc_text = cause
+            if nav != old:
+                self._events.append(Event("mode", t, (old, nav)))
+            return
+        self._rc_text = ""
         if announce and self.failsafe and (not was_failsafe or nav != old):
             self._texts.append((Severity.CRITICAL,
                                 f"Failsafe activated: {cause}, switching to {MODE_NAMES[nav]}"))

@@ -9,6 +9,7 @@ RC_CHANNELS / HEARTBEAT / STATUSTEXT and returns what it measured (a dict of num
 from __future__ import annotations
 
 import math
+import struct
 import threading
 import time
 
@@ -204,13 +205,21 @@ def manual_flight(port: int, target: int = 1) -> dict:
         c.sticks = None
         t0 = time.monotonic()
         main0 = c.custom_main()
-        lost_t, lost_mode = math.nan, None
-        while time.monotonic() - t0 < 8.0:
+        lost_t, lost_mode, text_t = math.nan, None, math.nan
+        modes = []
+        while time.monotonic() - t0 < 9.0:
             c.pump(0.05)
             if c.custom_main() != main0 and lost_mode is None:
                 lost_t, lost_mode = time.monotonic() - t0, (c.hb.custom_mode >> 16 & 0xFF, c.hb.custom_mode >> 24)
-        out["loss_time"] = lost_t
+            if math.isnan(text_t) and any(x.startswith("Failsafe") for x in c.texts[n:]):
+                text_t = time.monotonic() - t0
+            m = (c.hb.custom_mode >> 16 & 0xFF, c.hb.custom_mode >> 24)
+            if not modes or modes[-1][1] != m:
+                modes.append((round(time.monotonic() - t0, 2), m))
+        out["loss_time"] = lost_t  # s, by the 1 Hz HEARTBEAT
+        out["loss_text_time"] = text_t  # s, the first "Failsafe" STATUSTEXT
         out["loss_mode"] = lost_mode
+        out["loss_modes"] = modes
         out["loss_texts"] = c.texts[n:]
         c.command(21)  # land
         t0 = time.monotonic()
@@ -218,5 +227,64 @@ def manual_flight(port: int, target: int = 1) -> dict:
             c.pump(0.5)
         out["disarmed_at_end"] = not (c.hb.base_mode & 128)
     finally:
+        c.close()
+    return out
+
+
+def rc_override_flight(port: int, target: int = 1) -> dict:
+    """RC_CHANNELS_OVERRIDE (a GCS-side RC): with PX4 SITL's COM_RC_IN_MODE 1 (MAVLink joystick
+    only) and then with COM_RC_IN_MODE 0, RC_CHAN_CNT 8, RC_MAP_ROLL/PITCH/THROTTLE/YAW 1-4:
+    RC_CHANNELS streamed?, the RC bit, arming in Position, the climb at full throttle."""
+    c = JoystickClient(port, target)
+    out: dict = {}
+    chans = [1500, 1500, 1000, 1500, 1500, 1500, 1500, 1500]
+    stop = False
+
+    def rc_loop():
+        while not stop:
+            with c._lock:
+                c.conn.mav.rc_channels_override_send(target, 1, *chans)
+            time.sleep(0.05)
+    try:
+        c.start()
+        th = threading.Thread(target=rc_loop, daemon=True)
+        th.start()
+        c.pump(1.0)
+        rc0 = c.rc_channels
+        c.pump(2.0)
+        out["rc_channels_per_s_mode1"] = (c.rc_channels - rc0) / 2.0
+        out["rc_present_mode1"] = bool(c.sys_status.onboard_control_sensors_present & RC_BIT)
+        out["posctl_mode1"] = c.set_mode(POSCTL)
+        out["arm_mode1"] = c.arm()
+        c.arm(False)
+        for name, value in (("COM_RC_IN_MODE", 0), ("RC_CHAN_CNT", 8), ("RC_MAP_ROLL", 1), ("RC_MAP_PITCH", 2),
+                            ("RC_MAP_THROTTLE", 3), ("RC_MAP_YAW", 4)):
+            with c._lock:
+                # INT32 bytewise in the float field, as PX4 (and the mock) read it
+                c.conn.mav.param_set_send(target, 1, name.encode(), struct.unpack("<f", struct.pack("<i", value))[0],
+                                          mavutil.mavlink.MAV_PARAM_TYPE_INT32)
+            c.pump(0.2)
+        chans[2] = 1500
+        c.pump(2.0)
+        out["rc_present_mode0"] = bool(c.sys_status.onboard_control_sensors_present & RC_BIT)
+        out["rc_health_mode0"] = bool(c.sys_status.onboard_control_sensors_health & RC_BIT)
+        out["posctl_mode0"] = c.set_mode(POSCTL)
+        out["arm_mode0"] = c.arm()
+        c.pump(1.5)
+        chans[2] = 2000
+        c.trace.clear()
+        c.pump(5.0)
+        out["rc_climb_rate"] = -min(tr[5] for tr in c.trace) if c.trace else math.nan
+        out["rc_alt"] = -c.lpos.z
+        out["rc_texts"] = list(c.texts)
+        chans[2] = 1500
+        c.pump(1.0)
+        c.command(21)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 30.0 and (c.hb.base_mode & 128):
+            c.pump(0.5)
+        out["disarmed_at_end"] = not (c.hb.base_mode & 128)
+    finally:
+        stop = True
         c.close()
     return out
