@@ -10,15 +10,17 @@ pymavlink (tests/_manual_script.py, real time, wide margins).
 
 from __future__ import annotations
 
+import asyncio
 import math
 
 import pytest
+from _manual_mavsdk import mavsdk_manual_flight
 from _manual_script import manual_flight, rc_override_flight
 
 from mock_fcu import manual_input as mi
 from mock_fcu.params import ParamStore, default_param_defs
 from mock_fcu.px4_autopilot import SimulatedPX4
-from mock_fcu.testing import running_mock
+from mock_fcu.testing import free_udp_port, running_mock
 from mock_fcu.vehicle_fsm import MavResult, NavState
 from offboard.control import so3
 from offboard.vehicles.airframe import load_airframe
@@ -326,3 +328,15 @@ def test_rc_override_over_udp_streams_rc_channels():
     assert r["rc_present_mode0"] and r["rc_health_mode0"] and r["arm_mode0"] == 0
     assert 1.1 < r["rc_climb_rate"] < 1.6  # PX4 SITL 1.30
     assert r["disarmed_at_end"]
+
+
+def test_mavsdk_manual_control_plugin_flies_position():
+    """MAVSDK v4's ManualControl plugin in its example's order (tests/_manual_mavsdk.py)."""
+    port = free_udp_port()
+    with running_mock(api_port=port):
+        r = asyncio.run(mavsdk_manual_flight(port))
+    assert r["rc_before"] == (False, False) or list(r["rc_before"]) == [False, False]  # no RC: none
+    assert tuple(r["rc_with"]) == (True, True)  # the joystick is an RC to MAVSDK, as with PX4 SITL
+    assert r["mode"] == "POSCTL"
+    assert 7.0 < r["max_north_speed_6s"] < 9.5  # PX4 SITL 8.98 m/s
+    assert abs(r["north_speed_after_release"]) < 0.8 and r["disarmed_at_end"]

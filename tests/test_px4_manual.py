@@ -12,11 +12,13 @@ repeated PX4 runs and the mock's documented differences (docs/px4_sitl.md).
 
 from __future__ import annotations
 
+import asyncio
 import json
 
+from _manual_mavsdk import mavsdk_manual_flight
 from _manual_script import manual_flight, rc_override_flight
 
-from mock_fcu.testing import running_mock
+from mock_fcu.testing import free_udp_port, running_mock
 
 from _px4 import px4_dir, px4_instance, px4_tier, start_px4  # noqa: F401 (fixtures)
 
@@ -72,3 +74,16 @@ def test_rc_override_on_px4_sitl_and_the_mock(px4_dir, px4_instance, tmp_path):
         assert px[k] == mk[k], k
     assert px["rc_channels_per_s_mode1"] > 12 and mk["rc_channels_per_s_mode1"] > 12  # one per override
     assert abs(px["rc_climb_rate"] - mk["rc_climb_rate"]) < 0.3  # seen: PX4 1.30 / mock 1.34 m/s
+
+
+@px4_tier
+def test_mavsdk_manual_control_on_px4_sitl_and_the_mock(px4_dir, px4_instance, tmp_path):
+    with start_px4(px4_dir, px4_instance, tmp_path, estimator="gps") as px4:
+        px = asyncio.run(mavsdk_manual_flight(px4.api_port))
+    port = free_udp_port()
+    with running_mock(api_port=port):
+        mk = asyncio.run(mavsdk_manual_flight(port))
+    print(json.dumps({"px4": px, "mock": mk}, default=str))
+    for k in ("rc_before", "rc_with", "mode", "disarmed_at_end"):
+        assert px[k] == mk[k], k
+    assert abs(px["max_north_speed_6s"] - mk["max_north_speed_6s"]) < 1.5  # seen: PX4 8.98 / mock 7.9-8.4
