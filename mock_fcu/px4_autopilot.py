@@ -1578,7 +1578,8 @@ class SimulatedPX4:
         q = so3.rot_to_quat(st.R)
         dtc = self.dt_control
         if nav in (NavState.MANUAL, NavState.STAB, NavState.ACRO):
-            # virtual sticks at rest with the throttle stick down (PX4 arms only so)
+            # no manual control input (the commander leaves these modes, which cannot run
+            # without one): sticks at rest, throttle down
             self._thrust_sp = 0.0
             if nav == NavState.ACRO:
                 self._rate_sp = (0.0, 0.0, 0.0)

@@ -379,10 +379,10 @@ class Commander:
         if intended == NavState.OFFBOARD and not self.offboard_signal_ok(t):
             act = int(self.params["COM_OBL_RC_ACT"])
             cause = "No offboard signal"
-            if act in _OBL_MANUAL:
+            if act in _OBL_MANUAL and not self.manual_control_ok:
                 # PX4 Failsafe::checkModeFallback: a manual-mode action without RC
-                # (manual_control_signal_lost, always so on the mock) takes NAV_RCL_ACT's
-                # action instead; genuine PX4 SITL SIH (no RC) with the default 0 returns (RTL)
+                # (manual_control_signal_lost) takes NAV_RCL_ACT's action instead; genuine
+                # PX4 SITL SIH (no RC) with the default 0 returns (RTL)
                 act = _RCL_TO_OBL.get(int(self.params["NAV_RCL_ACT"]), 3)
             if act == 7:
                 return intended, cause, True

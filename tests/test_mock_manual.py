@@ -340,3 +340,14 @@ def test_mavsdk_manual_control_plugin_flies_position():
     assert r["mode"] == "POSCTL"
     assert 7.0 < r["max_north_speed_6s"] < 9.5  # PX4 SITL 8.98 m/s
     assert abs(r["north_speed_after_release"]) < 0.8 and r["disarmed_at_end"]
+
+
+def test_offboard_loss_position_action_with_a_joystick_flies_position():
+    """COM_OBL_RC_ACT 0 (Position) with manual control present: Position, not NAV_RCL_ACT."""
+    p = Pilot()
+    p.airborne(10.0)
+    c = p.sim.commander
+    c.offboard_setpoint(p.sim.t)
+    assert p.sim.set_mode(1, 6, 0) == MavResult.ACCEPTED
+    p.fly(float(p.P["COM_OF_LOSS_T"]) + 0.3)  # no more setpoints
+    assert p.sim.nav_state == NavState.POSCTL and c.failsafe
