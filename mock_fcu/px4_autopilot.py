@@ -1415,34 +1415,30 @@ class SimulatedPX4:
             st = TKO_READY
         offboard = cmd.nav_state == NavState.OFFBOARD and self._ob_kind in ("position", "velocity", "acceleration")
         manual = cmd.nav_state in (NavState.ALTCTL, NavState.POSCTL) and self._man_sp is not None
-        if manual:
-            if st == TKO_READY and self._man_traj.want_takeoff():
-                st = TKO_RAMPUP
-                self._tko_progress = 0.0
-            if st == TKO_RAMPUP and self._tko_progress >= 1.0:
-                st = TKO_FLIGHT
-            if st == TKO_FLIGHT and landed:
-                st = TKO_READY
-            self.takeoff_state = st
-            return
-        if not offboard:
+        if not offboard and not manual:
             if st >= TKO_READY:
                 st = TKO_READY if landed else TKO_FLIGHT
             self.takeoff_state = st
             return
-        if st == TKO_READY and self._ob_pos is not None:
-            p, v, a = self._ob_pos[:3]
-            z = float(self.mr.state.p[2])
-            if (p is not None and math.isfinite(p[2]) and p[2] < z) or \
-                    (v is not None and math.isfinite(v[2]) and v[2] < 0.0) or \
-                    (a is not None and math.isfinite(a[2]) and a[2] < 0.0):
-                st = TKO_RAMPUP
-                self._tko_progress = 0.0
+        if st == TKO_READY and (self._man_traj.want_takeoff() if manual else self._offboard_wants_takeoff()):
+            st = TKO_RAMPUP
+            self._tko_progress = 0.0
         if st == TKO_RAMPUP and self._tko_progress >= 1.0:
             st = TKO_FLIGHT
         if st == TKO_FLIGHT and landed:
             st = TKO_READY
         self.takeoff_state = st
+
+    def _offboard_wants_takeoff(self) -> bool:
+        """An OFFBOARD setpoint asks to go up: a position above, a climb velocity or an upward
+        acceleration (``MulticopterPositionControl``'s ``want_takeoff``)."""
+        if self._ob_pos is None:
+            return False
+        p, v, a = self._ob_pos[:3]
+        z = float(self.mr.state.p[2])
+        return bool((p is not None and math.isfinite(p[2]) and p[2] < z)
+                    or (v is not None and math.isfinite(v[2]) and v[2] < 0.0)
+                    or (a is not None and math.isfinite(a[2]) and a[2] < 0.0))
 
     def _offboard_cycle(self, st) -> None:
         kind = self._ob_kind
