@@ -26,6 +26,7 @@ class JoystickClient:
         self.conn = mavutil.mavlink_connection(f"udpin:{host}:{port}", source_system=255,
                                                source_component=190, dialect="common")
         self.target = target
+        self.stick_target = target  # MANUAL_CONTROL.target
         self.sticks = None  # (x, y, z, r) or None: joystick off
         self.lpos = None
         self.att = None
@@ -65,7 +66,7 @@ class JoystickClient:
             s = self.sticks
             if s is not None:
                 with self._lock:
-                    self.conn.mav.manual_control_send(self.target, int(s[0]), int(s[1]), int(s[2]), int(s[3]), 0)
+                    self.conn.mav.manual_control_send(self.stick_target, int(s[0]), int(s[1]), int(s[2]), int(s[3]), 0)
             nxt += 0.05
             time.sleep(max(nxt - time.monotonic(), 0.0))
 

@@ -351,3 +351,29 @@ def test_offboard_loss_position_action_with_a_joystick_flies_position():
     assert p.sim.set_mode(1, 6, 0) == MavResult.ACCEPTED
     p.fly(float(p.P["COM_OF_LOSS_T"]) + 0.3)  # no more setpoints
     assert p.sim.nav_state == NavState.POSCTL and c.failsafe
+
+
+def test_manual_input_for_another_system_is_dropped_over_udp():
+    """handle_message_manual_control / _rc_channels_override: target 0 or ours, else dropped."""
+    from _manual_script import RC_BIT, JoystickClient
+
+    with running_mock() as mock:
+        c = JoystickClient(mock.api_port, 1)
+        try:
+            c.start()
+            c.stick_target = 7  # the joystick addresses system 7
+            c.sticks = (0, 0, 500, 0)
+            for _ in range(30):
+                c.conn.mav.rc_channels_override_send(7, 1, *([1500] * 8))
+                c.pump(0.05)
+            c.pump(0.5)
+            assert not c.sys_status.onboard_control_sensors_present & RC_BIT
+            assert c.rc_channels == 0
+            c.stick_target = 0
+            for _ in range(30):
+                c.conn.mav.rc_channels_override_send(0, 0, *([1500] * 8))  # broadcast
+                c.pump(0.05)
+            c.pump(0.5)
+            assert c.sys_status.onboard_control_sensors_present & RC_BIT and c.rc_channels > 10
+        finally:
+            c.close()
