@@ -23,9 +23,13 @@ Parameter list (sorted by name, as PX4's ``param_for_used_index`` walks them):
 * Hold / Land / Takeoff (``mc_pos_control``, navigator): ``MPC_XY_P``, ``MPC_Z_P``,
   ``MPC_XY_VEL_P_ACC``, ``MPC_XY_VEL_I_ACC``, ``MPC_Z_VEL_P_ACC``, ``MPC_Z_VEL_I_ACC``,
   ``MPC_TILTMAX_AIR`` (deg), ``MPC_THR_MIN``, ``MPC_THR_MAX``, ``MPC_THR_HOVER``,
-  ``MPC_LAND_SPEED``, ``MPC_LAND_ALT1``, ``MPC_LAND_ALT2``, ``MPC_Z_V_AUTO_DN``,
+  ``MPC_LAND_SPEED``, ``MPC_LAND_ALT1``, ``MPC_LAND_ALT2``, ``MPC_LAND_ALT3``,
+  ``MPC_LAND_CRWL``, ``MPC_Z_V_AUTO_DN``,
   ``MPC_TKO_SPEED``, ``MPC_XY_CRUISE``, ``MPC_ACC_HOR``, ``MPC_ACC_UP_MAX``,
-  ``MPC_ACC_DOWN_MAX``, ``MIS_TAKEOFF_ALT``; ``MPC_XY_VEL_MAX``, ``MPC_Z_VEL_MAX_UP``,
+  ``MPC_ACC_DOWN_MAX``, ``MPC_JERK_AUTO``, ``MPC_XY_TRAJ_P``, ``MPC_XY_ERR_MAX``,
+  ``MPC_Z_V_AUTO_UP``, ``MPC_TKO_RAMP_T`` (the jerk-limited trajectory of PX4's
+  ``FlightTaskAuto``, ``mock_fcu.trajectory_smoothing``), ``MIS_TAKEOFF_ALT``;
+  ``MPC_XY_VEL_MAX``, ``MPC_Z_VEL_MAX_UP``,
   ``MPC_Z_VEL_MAX_DN`` (PX4's velocity setpoint limits); OFFBOARD position / velocity /
   acceleration setpoints fly PX4's ``PositionControl`` itself with these and
   ``MPC_XY_VEL_D_ACC``, ``MPC_Z_VEL_D_ACC``, ``MPC_THR_XY_MARG``, ``MPC_VELD_LP``
@@ -270,6 +274,8 @@ def default_param_defs(airframe=None, *, saturation: float | None = None,
         _F("MPC_LAND_SPEED", 0.7, "descent speed below MPC_LAND_ALT2, m/s"),
         _F("MPC_LAND_ALT1", 10.0, "altitude above which Land descends at MPC_Z_V_AUTO_DN, m"),
         _F("MPC_LAND_ALT2", 5.0, "altitude below which Land descends at MPC_LAND_SPEED, m"),
+        _F("MPC_LAND_ALT3", 1.0, "height (range finder) below which Land descends at MPC_LAND_CRWL, m"),
+        _F("MPC_LAND_CRWL", 0.3, "descent speed below MPC_LAND_ALT3, m/s"),
         _F("MPC_Z_V_AUTO_DN", 1.5, "automatic descent speed, m/s"),
         _F("MPC_TKO_SPEED", 1.5, "takeoff climb speed, m/s"),
         _F("MPC_Z_V_AUTO_UP", 3.0, "automatic climb speed (Return's climb), m/s"),
@@ -290,6 +296,11 @@ def default_param_defs(airframe=None, *, saturation: float | None = None,
         _F("MPC_ACC_HOR", 3.0, "horizontal acceleration limit of the automatic modes, m/s^2"),
         _F("MPC_ACC_UP_MAX", 4.0, "upward acceleration limit, m/s^2"),
         _F("MPC_ACC_DOWN_MAX", 3.0, "downward acceleration limit, m/s^2"),
+        # PX4 multicopter_autonomous_params.c (main 02e73e3b): the automatic modes' trajectory
+        # (mock_fcu.trajectory_smoothing, FlightTaskAuto)
+        _F("MPC_JERK_AUTO", 4.0, "jerk limit of the automatic modes' trajectory, m/s^3"),
+        _F("MPC_XY_TRAJ_P", 0.5, "share of MPC_ACC_HOR used for the speed at a waypoint turn"),
+        _F("MPC_XY_ERR_MAX", 2.0, "horizontal lag behind the trajectory at which it stops, m"),
         _F("MIS_TAKEOFF_ALT", 2.5, "takeoff altitude above home, m"),
         _F("COM_OF_LOSS_T", 1.0, "offboard setpoint timeout, s"),
         _I("COM_OBL_RC_ACT", 0, "offboard loss action: 0 Position, 1 Altitude, 2 Stabilized, "

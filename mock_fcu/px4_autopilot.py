@@ -48,6 +48,7 @@ from offboard.vehicles.airframe import AXES, Airframe
 from offboard.vehicles.multirotor import Multirotor
 
 from .params import RATE_PARAM_NAMES, ParamStore
+from .trajectory_smoothing import PositionSmoothing, braking_distance
 from .vehicle_fsm import Commander, MavResult, NavState
 
 __all__ = [
@@ -76,6 +77,10 @@ _FLT_EPSILON = 1.1920929e-07  # C's FLT_EPSILON, as PX4's AlphaFilter compares w
 # Modes flown by the position controller (its integrator carries over between them).
 _POSITION_MODES = frozenset((NavState.AUTO_LOITER, NavState.AUTO_TAKEOFF, NavState.AUTO_LAND,
                              NavState.POSCTL, NavState.ALTCTL, NavState.DESCEND, NavState.AUTO_RTL))
+# Modes PX4 flies with one FlightTaskAuto (flight_mode_manager: FlightTaskIndex::Auto): switching
+# between them keeps the trajectory, only the navigator's triplet changes
+_AUTO_TASK_MODES = frozenset((NavState.AUTO_LOITER, NavState.AUTO_TAKEOFF, NavState.AUTO_LAND,
+                              NavState.AUTO_RTL))
 
 # PX4 TakeoffHandling's states (mc_pos_control/Takeoff/Takeoff.hpp, TakeoffState)
 TKO_DISARMED, TKO_SPOOLUP, TKO_READY, TKO_RAMPUP, TKO_FLIGHT = range(5)
@@ -774,71 +779,142 @@ class Snapshot:
 
 
 class _Reference:
-    """Position reference of the automatic modes (PX4's trajectory generator, simplified).
+    """Setpoints of the automatic modes: PX4's ``FlightTaskAuto`` (``flight_mode_manager/tasks/
+    Auto/FlightTaskAuto.cpp``) around :class:`mock_fcu.trajectory_smoothing.PositionSmoothing`.
 
-    The reference ``p`` approaches ``target`` with the velocity ``sqrt(2 a d)`` (the speed from
-    which it can still stop in the remaining distance ``d``), capped by the speed limits, and
-    its velocity ``v`` changes by at most ``a dt`` per step (acceleration limits, per axis
-    group: horizontal, vertical). ``v`` and the acceleration ``acc`` are fed forward to the
-    position controller. With ``descend`` finite (Land, Descend) the vertical reference moves
-    down at that speed instead.
+    ``target`` is the navigator's current triplet (NED, m), ``prev`` its previous one (where
+    the vehicle was when the target was set); the jerk-limited trajectory ``p``, ``v``, ``acc``
+    goes there at ``MPC_JERK_AUTO``, ``MPC_ACC_HOR``, ``MPC_ACC_UP_MAX`` / ``MPC_ACC_DOWN_MAX``,
+    the cruise speed ``v_xy`` (``MPC_XY_CRUISE`` or the commanded one, at most ``MPC_XY_VEL_MAX``)
+    and ``MPC_Z_V_AUTO_UP`` / ``_DN`` (``_updateTrajConstraints``: the up or down set by the
+    sign of the last unsmoothed vertical velocity), its time stretched when the vehicle lags
+    by up to ``MPC_XY_ERR_MAX``. With ``descend`` finite (Land, Return's landing, Descend)
+    the vertical axis has no target and follows that speed (``_prepareLandSetpoints``). With
+    ``takeoff`` (Takeoff below ``MPC_LAND_ALT1``) the climb is limited to ``MPC_TKO_SPEED``
+    at ``MPC_TKO_SPEED / MPC_TKO_RAMP_T`` and the vertical trajectory starts from the vehicle's
+    height every cycle. Emergency braking (``_checkEmergencyBraking``) when a mode starts
+    faster than 1.3 times ``MPC_XY_VEL_MAX`` / ``MPC_Z_VEL_MAX_*``: to rest at 1 g, 1 g/s.
     """
 
     def __init__(self):
+        self.ps = PositionSmoothing()
         self.p = [0.0, 0.0, 0.0]
         self.v = [0.0, 0.0, 0.0]
         self.acc = [0.0, 0.0, 0.0]
         self.target = [0.0, 0.0, 0.0]
-        self.v_xy = 1.0
-        self.v_up = 1.0
-        self.v_down = 1.0
+        self.prev = [0.0, 0.0, 0.0]
+        self.v_xy = 5.0
+        self.xy_vel_max = 12.0
+        self.v_up = 3.0
+        self.v_down = 1.5
+        self.z_vel_max_up = 3.0
+        self.z_vel_max_dn = 1.5
         self.a_xy = 3.0
-        self.a_z = 3.0
+        self.a_up = 4.0
+        self.a_down = 3.0
+        self.jerk = 4.0
+        self.tko_speed = 1.5
+        self.tko_acc = 0.5
+        self.land_alt1 = 10.0
+        self.ps.max_allowed_horizontal_error = 2.0
+        self.ps.vertical_acceptance_radius = 0.8
+        self.ps.horizontal_trajectory_gain = 0.5
+        self.ps.target_acceptance_radius = 2.0
         self.descend = math.nan
+        self.takeoff = False
+        self.braking = False
+        self._up = False
+        self._rest = False
 
-    def reset(self, p, v=None, target=None):
-        """Start at ``p`` with velocity ``v`` (default 0) toward ``target`` (default: stop)."""
+    def reset(self, p, v=None, target=None, a=None):
+        """Start at ``p`` with velocity ``v`` and acceleration ``a`` (default 0; PX4
+        ``FlightTaskAuto::activate``) toward ``target``; default: Hold's stop point (PX4
+        ``Navigator::preproject_stop_point``: the braking distance ahead on the course, at
+        ``MPC_JERK_AUTO``, ``MPC_ACC_HOR``; the current height)."""
         self.p = [float(p[0]), float(p[1]), float(p[2])]
         self.v = [0.0, 0.0, 0.0] if v is None else [float(v[0]), float(v[1]), float(v[2])]
-        self.acc = [0.0, 0.0, 0.0]
+        self.acc = [0.0, 0.0, 0.0] if a is None else [float(a[0]), float(a[1]), float(a[2])]
+        self.ps.reset(self.acc, self.v, self.p)
         if target is None:
-            # where it comes to rest braking at the acceleration limits
-            vx, vy, vz = self.v
-            sxy = math.hypot(vx, vy) / (2.0 * self.a_xy)
-            target = (self.p[0] + vx * sxy, self.p[1] + vy * sxy, self.p[2] + vz * abs(vz) / (2.0 * self.a_z))
-        self.target = [float(x) for x in target]
+            vx, vy = self.v[0], self.v[1]
+            vh = math.hypot(vx, vy)
+            s = braking_distance(vh, self.jerk, self.a_xy, 0.6 * self.jerk) / vh if vh > 1e-6 else 0.0
+            target = (self.p[0] + vx * s, self.p[1] + vy * s, self.p[2])
+        self.set_target(target)
         self.descend = math.nan
+        self.braking = False
 
-    def update(self, dt: float):
-        p, v, tgt = self.p, self.v, self.target
-        # horizontal: desired velocity toward the target, then acceleration-limited
-        dx, dy = tgt[0] - p[0], tgt[1] - p[1]
-        d = math.hypot(dx, dy)
-        if d > 1e-9:
-            s = min(self.v_xy, math.sqrt(2.0 * self.a_xy * d)) / d
-            wx, wy = dx * s, dy * s
+    def set_target(self, target) -> None:
+        """A new current triplet; the previous one is where the trajectory is now."""
+        self._rest = False
+        self.prev = list(self.p)
+        self.target = [float(x) for x in target]
+
+    def reactivate(self, p) -> None:
+        """``FlightTaskAuto::reActivate`` (on the ground before the takeoff ramp): at ``p``,
+        0.7 m/s down, the target kept."""
+        self._rest = False
+        self.p, self.v, self.acc = [float(c) for c in p], [0.0, 0.0, 0.7], [0.0, 0.0, 0.0]
+        self.ps.reset(self.acc, self.v, self.p)
+
+    def force_z(self, z: float) -> None:
+        """``forceSetPosition`` of the height (the vehicle rests on the ground)."""
+        self._rest = False
+        self.ps.traj[2].set_position(z)
+        self.p[2] = float(z)
+
+    def update(self, dt: float, position, alt: float = math.inf) -> None:
+        """One cycle (``FlightTaskAuto::update``); ``position`` the vehicle's (NED, m), ``alt``
+        its height above home (m, ``_dist_to_ground``)."""
+        ps = self.ps
+        tx, ty, tz = ps.traj
+        tgt = self.target
+        if self._rest and not self.takeoff and self.descend != self.descend:
+            if tx.x == tgt[0] and ty.x == tgt[1] and tz.x == tgt[2]:
+                return  # at rest on the target: PX4's trajectory stays there (the hot path's Hold)
+            self._rest = False
+        # _checkEmergencyBraking
+        if not self.braking:
+            vz = tz.v
+            if vz > 1.3 * self.z_vel_max_dn or vz < -1.3 * self.z_vel_max_up or \
+                    math.hypot(tx.v, ty.v) > 1.3 * self.xy_vel_max:
+                self.braking = True
+        elif abs(tz.v) < 0.01 and math.hypot(tx.v, ty.v) <= 0.01:
+            self.braking = False
+        # _updateTrajConstraints
+        ps.cruise_speed = min(self.v_xy, self.xy_vel_max)
+        ps.set_max_acceleration_xy(self.a_xy)
+        ps.set_max_velocity_xy(self.xy_vel_max)
+        ps.set_max_jerk(self.jerk)
+        if self.braking:
+            g = 9.80665
+            ps.set_max_acceleration_xy(g)
+            ps.set_max_acceleration_z(g)
+            ps.set_max_jerk(g)
+        elif self._up:
+            vmax, amax = self.v_up, self.a_up
+            if self.takeoff and alt < self.land_alt1:
+                vmax, amax = self.tko_speed, min(amax, self.tko_acc)
+                tz.set_position(float(position[2]))
+            ps.set_max_velocity_z(vmax)
+            ps.set_max_acceleration_z(amax)
         else:
-            wx = wy = 0.0
-        ex, ey = wx - v[0], wy - v[1]
-        e = math.hypot(ex, ey)
-        lim = self.a_xy * dt
-        if e > lim:
-            ex, ey = ex * lim / e, ey * lim / e
-        # vertical
+            ps.set_max_acceleration_z(self.a_down)
+            ps.set_max_velocity_z(self.v_down)
         if math.isfinite(self.descend):
-            wz = self.descend
+            wp = (tgt[0], tgt[1], math.nan)
+            ff = (math.nan, math.nan, self.descend)
         else:
-            dz = tgt[2] - p[2]
-            vmax = self.v_down if dz > 0.0 else self.v_up
-            wz = math.copysign(min(vmax, math.sqrt(2.0 * self.a_z * abs(dz))), dz)
-        ez = min(max(wz - v[2], -self.a_z * dt), self.a_z * dt)
-        self.acc = [ex / dt, ey / dt, ez / dt]
-        self.v = [v[0] + ex, v[1] + ey, v[2] + ez]
-        self.p = [p[0] + self.v[0] * dt, p[1] + self.v[1] * dt, p[2] + self.v[2] * dt]
-        if not math.isfinite(self.descend):
-            for i in range(3):  # settle exactly on the target (no limit cycle of the sqrt law)
-                if abs(self.target[i] - self.p[i]) < 1e-4 and abs(self.v[i]) < self.a_z * dt:
-                    self.p[i], self.v[i], self.acc[i] = self.target[i], 0.0, 0.0
+            wp, ff = tgt, (math.nan, math.nan, math.nan)
+        ps.generate(position, (self.prev, wp, tgt), ff, dt, self.braking)
+        self.p, self.v, self.acc = ps.position, ps.velocity, ps.acceleration
+        self._up = ps.unsmoothed_velocity[2] < 0.0
+        if wp is tgt and not self.braking and all(abs(tgt[i] - self.p[i]) < 1e-6 and abs(self.v[i]) < 1e-6
+                                                    and abs(self.acc[i]) < 1e-6 for i in range(3)):
+            # converged (within 1 um, 1 um/s): settle exactly, so Hold costs nothing per cycle
+            ps.reset((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), tgt)
+            self.p, self.v, self.acc = list(tgt), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+            self._rest = True
 
     def reached(self) -> bool:
         return all(abs(a - b) < 1e-3 for a, b in zip(self.p, self.target)) and \
@@ -982,12 +1058,31 @@ class SimulatedPX4:
         self._pxc.configure(P, af.mass * af.g / (4.0 * self._T_max), self.dt_control)
 
     def _set_speeds(self) -> None:
+        """The trajectory's constraints from PX4's parameters (FlightTaskAuto's), clamped to
+        what keeps it finite (PX4's metadata minima, not enforced over MAVLink)."""
         P, ref = self.params, self._ref
-        ref.v_xy = float(P["MPC_XY_CRUISE"])
-        ref.v_up = float(P["MPC_TKO_SPEED"])
-        ref.v_down = float(P["MPC_Z_V_AUTO_DN"])
-        ref.a_xy = max(float(P["MPC_ACC_HOR"]), 0.1)
-        ref.a_z = max(min(float(P["MPC_ACC_UP_MAX"]), float(P["MPC_ACC_DOWN_MAX"])), 0.1)
+
+        def pos(name: str, lo: float) -> float:
+            x = float(P[name])
+            return x if x >= lo else lo
+        ref.v_xy = pos("MPC_XY_CRUISE", 0.0)
+        ref.xy_vel_max = pos("MPC_XY_VEL_MAX", 0.0)
+        ref.v_up = pos("MPC_Z_V_AUTO_UP", 0.0)
+        ref.v_down = pos("MPC_Z_V_AUTO_DN", 0.0)
+        ref.z_vel_max_up = pos("MPC_Z_VEL_MAX_UP", 0.0)
+        ref.z_vel_max_dn = pos("MPC_Z_VEL_MAX_DN", 0.0)
+        ref.a_xy = pos("MPC_ACC_HOR", 0.1)
+        ref.a_up = pos("MPC_ACC_UP_MAX", 0.1)
+        ref.a_down = pos("MPC_ACC_DOWN_MAX", 0.1)
+        ref.jerk = pos("MPC_JERK_AUTO", 0.1)
+        ref.tko_speed = pos("MPC_TKO_SPEED", 0.0)
+        ref.tko_acc = ref.tko_speed / pos("MPC_TKO_RAMP_T", 0.01)
+        ref.land_alt1 = float(P["MPC_LAND_ALT1"])
+        ps = ref.ps
+        ps.max_allowed_horizontal_error = pos("MPC_XY_ERR_MAX", 0.0)
+        ps.vertical_acceptance_radius = pos("NAV_MC_ALT_RAD", 0.0)
+        ps.horizontal_trajectory_gain = pos("MPC_XY_TRAJ_P", 0.0)
+        ps.target_acceptance_radius = pos("NAV_ACC_RAD", 0.0)
 
     def _apply_env(self) -> None:
         P = self.params
@@ -1207,13 +1302,23 @@ class SimulatedPX4:
             self.pos_ctl.reset()
         if old == NavState.AUTO_TAKEOFF and nav == NavState.AUTO_LOITER:
             return  # continue to the takeoff target
-        self._ref.reset(st.p, st.v)
+        if old in _AUTO_TASK_MODES and nav in _AUTO_TASK_MODES:
+            # one FlightTaskAuto flies all of them: the trajectory goes on, a new triplet
+            # (Hold: the stop point ahead at the current height, as the navigator's loiter)
+            ref = self._ref
+            ref.descend = math.nan
+            vx, vy = ref.v[0], ref.v[1]
+            vh = math.hypot(vx, vy)
+            s = braking_distance(vh, ref.jerk, ref.a_xy, 0.6 * ref.jerk) / vh if vh > 1e-6 else 0.0
+            ref.set_target((float(st.p[0]) + vx * s, float(st.p[1]) + vy * s, float(st.p[2])))
+        else:
+            self._ref.reset(st.p, st.v)
         if nav == NavState.AUTO_RTL:
             self._rtl_start(st)
         if nav == NavState.AUTO_TAKEOFF:
             if self._takeoff_target is None:
                 self._set_takeoff_target(math.nan, quiet=True)  # the command's event follows
-            self._ref.target = [float(st.p[0]), float(st.p[1]), min(self._takeoff_target, float(st.p[2]))]
+            self._ref.set_target((float(st.p[0]), float(st.p[1]), min(self._takeoff_target, float(st.p[2]))))
 
     def _rtl_start(self, st) -> None:
         """Return activated (PX4 ``RtlDirect::on_activation``, RTL_TYPE 0: home by the direct
@@ -1241,13 +1346,12 @@ class SimulatedPX4:
         self.commander.notify(6, f"RTL: start return at {math.ceil(home_amsl + rtl_alt)} m "
                                  f"({math.ceil(rtl_alt)} m above destination)")
         ref = self._ref
-        ref.v_up, ref.v_xy = self._rtl_cfg[4], self._rtl_cfg[5]
         if alt < rtl_alt:
             self._rtl_phase = RTL_CLIMB
-            ref.target = [ref.target[0], ref.target[1], self._rtl_z]
+            ref.set_target((x, y, self._rtl_z))  # RtlDirect: climb at the current position
         else:
             self._rtl_phase = RTL_MOVE
-            ref.target = [hx, hy, self._rtl_z]
+            ref.set_target((hx, hy, self._rtl_z))
 
     def _rtl_cycle(self, st) -> bool:
         """One control cycle of Return: advance the phase (PX4 ``RtlDirect::_updateRtlState``,
@@ -1263,12 +1367,12 @@ class SimulatedPX4:
         if phase == RTL_CLIMB:
             if abs(z - self._rtl_z) < alt_rad:
                 self._rtl_phase = RTL_MOVE
-                ref.target = [hx, hy, self._rtl_z]
+                ref.set_target((hx, hy, self._rtl_z))
         elif phase == RTL_MOVE:
             if abs(z - self._rtl_z) < alt_rad and math.hypot(float(st.p[0]) - hx, float(st.p[1]) - hy) < acc_rad:
                 if delay != 0.0:
                     self._rtl_phase = RTL_LOITER_DOWN
-                    ref.target = [hx, hy, descend_z]
+                    ref.set_target((hx, hy, descend_z))
                 else:
                     return self._rtl_land()
         elif phase == RTL_LOITER_DOWN:
@@ -1285,7 +1389,7 @@ class SimulatedPX4:
     def _rtl_land(self) -> bool:
         self._rtl_phase = RTL_LAND
         hx, hy, _ = self.home
-        self._ref.target = [hx, hy, self._ref.target[2]]
+        self._ref.set_target((hx, hy, self._ref.target[2]))
         self.commander.notify(6, "RTL: land at destination")
         return True
 
@@ -1297,20 +1401,29 @@ class SimulatedPX4:
             x, y, _ = self.geo.to_local(lat, lon, self.geo.alt)
         if math.isfinite(alt):
             z = self.geo.alt - alt
-        ref.target = [x, y, z]
-        ref.v_xy = speed if math.isfinite(speed) and speed > 0.0 else float(self.params["MPC_XY_CRUISE"])
+        ref.set_target((x, y, z))
+        # the triplet's cruising speed (FlightTaskAuto: at most MPC_XY_VEL_MAX)
+        ref.v_xy = speed if math.isfinite(speed) and speed > 0.0 else max(float(self.params["MPC_XY_CRUISE"]), 0.0)
         if math.isfinite(yaw_deg):
             self._yaw_hold = math.radians(yaw_deg)
 
     # ------------------------------------------------------------------ control cycle
     def _land_speed(self, z: float) -> float:
+        """Descent speed of Land, m/s: PX4 ``FlightTaskAuto::_prepareLandSetpoints``,
+        ``interpolate(dist_to_ground, MPC_LAND_ALT2, MPC_LAND_ALT1, MPC_LAND_SPEED,
+        MPC_Z_VEL_MAX_DN)`` (``MPC_LAND_ALT1`` at least ``MPC_LAND_ALT2``, ``updateParams``), and
+        ``MPC_LAND_CRWL`` within ``MPC_LAND_ALT3`` of the ground by the range finder (SIH has
+        one, the mock's DISTANCE_SENSOR: the height above home)."""
         P = self.params
         alt = self.home[2] - z
-        a1, a2 = float(P["MPC_LAND_ALT1"]), float(P["MPC_LAND_ALT2"])
-        vl, vd = float(P["MPC_LAND_SPEED"]), float(P["MPC_Z_V_AUTO_DN"])
-        if alt <= a2 or a1 <= a2:
+        a2 = float(P["MPC_LAND_ALT2"])
+        a1 = max(float(P["MPC_LAND_ALT1"]), a2)
+        vl, vd = float(P["MPC_LAND_SPEED"]), float(P["MPC_Z_VEL_MAX_DN"])
+        if alt <= float(P["MPC_LAND_ALT3"]):
+            return float(P["MPC_LAND_CRWL"])
+        if alt <= a2:
             return vl
-        if alt >= a1:
+        if alt > a1:
             return vd
         return vl + (vd - vl) * (alt - a2) / (a1 - a2)
 
@@ -1324,8 +1437,7 @@ class SimulatedPX4:
         cmd.update(t, landed, maybe)
         self._handle_events()
         self._update_takeoff(landed)
-        if cmd.nav_state == NavState.AUTO_TAKEOFF and cmd.armed and not landed and self._ref.reached() \
-                and abs(mr.position[2] - self._ref.target[2]) < 0.8:  # NAV_MC_ALT_RAD; never while landed
+        if cmd.nav_state == NavState.AUTO_TAKEOFF and cmd.armed and not landed and self._takeoff_reached():
             cmd.takeoff_complete(t)
             self._handle_events()
         self._landed_any = maybe or landed
@@ -1341,6 +1453,17 @@ class SimulatedPX4:
             self._offboard_cycle(mr.state)
             return
         self._auto_cycle(nav, mr.state, landed, maybe, gc)
+
+    def _takeoff_reached(self) -> bool:
+        """PX4 ``MissionBlock::is_mission_item_reached`` for a multicopter takeoff: only the
+        altitude, above the target less ``NAV_MC_ALT_RAD`` (half the takeoff height when that
+        is below the radius); the vehicle goes on to the target in Hold."""
+        tgt = self._ref.target[2]
+        rad = float(self.params["NAV_MC_ALT_RAD"])
+        tko_alt = self.home[2] - tgt
+        if 0.0 < tko_alt < rad:
+            rad = 0.5 * tko_alt
+        return float(self.mr.position[2]) < tgt + rad
 
     def _climb_rate_control(self) -> bool:
         """PX4 ``vehicle_control_mode.flag_control_climb_rate_enabled`` of the current mode."""
@@ -1483,6 +1606,15 @@ class SimulatedPX4:
             self._rate_sp, self._thrust_sp = (0.0, 0.0, 0.0), 0.0
             self._q_sp = tuple(q)
             return
+        if want_takeoff and landed and self.takeoff_state < TKO_READY:
+            # PX4 TakeoffHandling spools the motors up for COM_SPOOLUP_TIME; meanwhile the flight
+            # task is re-activated every cycle (FlightModeManager, FlightTaskAuto::reActivate:
+            # at the vehicle, 0.7 m/s down) and the thrust is idle
+            ref.reactivate(st.p)
+            self.pos_ctl.reset()
+            self._rate_sp, self._thrust_sp = (0.0, 0.0, 0.0), 0.0
+            self._q_sp = tuple(q)
+            return
         landing = nav in (NavState.AUTO_LAND, NavState.DESCEND)
         if nav == NavState.AUTO_RTL:
             landing = self._rtl_cycle(st)
@@ -1491,10 +1623,11 @@ class SimulatedPX4:
             ref.target[2] = ref.p[2]
         else:
             ref.descend = math.nan
+        ref.takeoff = nav == NavState.AUTO_TAKEOFF
         if ground_contact and not want_takeoff:
             # PX4 flying_but_ground_contact: level at the current yaw, MPC_THR_MIN, no integrators;
             # the vertical reference stays at the vehicle (PX4's Land flies z by velocity only)
-            ref.p[2] = float(st.p[2])
+            ref.force_z(float(st.p[2]))
             self._in_descend = self.land.descent_commanded(ref.v[2])
             self.pos_ctl.reset()
             yaw = math.atan2(2.0 * (q[0] * q[3] + q[1] * q[2]), 1.0 - 2.0 * (q[2] * q[2] + q[3] * q[3]))
@@ -1502,7 +1635,7 @@ class SimulatedPX4:
             self._rate_sp = self._attitude(q, self._q_sp)
             self._thrust_sp = float(self.params["MPC_THR_MIN"])
             return
-        ref.update(dtc)
+        ref.update(dtc, st.p, self.home[2] - float(st.p[2]))
         self._in_descend = self.land.descent_commanded(ref.v[2])
         p_d, v_d, a_d = list(ref.p), list(ref.v), list(ref.acc)
         if nav in (NavState.ALTCTL, NavState.DESCEND):

@@ -564,11 +564,17 @@ def test_takeoff_climbs_at_mpc_tko_speed_to_mis_takeoff_alt_then_holds(antx):
     sim, P = _sim(antx)
     assert sim.command(ARM, (1,)) == MavResult.ACCEPTED
     assert sim.command(TAKEOFF, NAN7) == MavResult.ACCEPTED
-    rec = _fly(sim, 8.0)
+    rec = _fly(sim, 14.0)
     vz = [r[2] for r in rec if r[3] == NavState.AUTO_TAKEOFF]
-    assert -min(vz) == pytest.approx(P["MPC_TKO_SPEED"], rel=0.1)  # climb speed
+    # PX4's trajectory (FlightTaskAuto, takeoff below MPC_LAND_ALT1): MPC_TKO_SPEED at
+    # MPC_TKO_SPEED / MPC_TKO_RAMP_T = 0.5 m/s^2 and MPC_JERK_AUTO, stopping at 2.5 m, so the
+    # climb peaks near 1 m/s (PX4 SITL: 0.93-1.00 m/s; was 1.5 m/s on the mock before)
+    assert 0.85 <= -min(vz) <= 1.15
     hold = [r for r in rec if r[3] == NavState.AUTO_LOITER]
-    assert hold and hold[0][0] < 4.0  # takeoff done -> Hold
+    # takeoff done -> Hold once above the target less NAV_MC_ALT_RAD (PX4 SITL: at 1.73-2.03 m,
+    # 6.5-7.5 s after the command in a 1 Hz heartbeat); Hold goes on to the target
+    assert hold and 4.5 <= hold[0][0] - rec[0][0] <= 7.0
+    assert -hold[0][1] == pytest.approx(P["MIS_TAKEOFF_ALT"] - P["NAV_MC_ALT_RAD"], abs=0.05)
     assert rec[-1][1] == pytest.approx(-P["MIS_TAKEOFF_ALT"], abs=0.03)
     assert max(-r[1] for r in rec) < P["MIS_TAKEOFF_ALT"] + 0.1  # little overshoot
     assert sim.landed_state() == 2  # IN_AIR
@@ -585,8 +591,10 @@ def test_land_descends_at_mpc_land_speed_and_disarms_after_com_disarm_land(antx)
     assert np.mean(below_alt2) == pytest.approx(P["MPC_LAND_SPEED"], rel=0.05)
     touch = next(r[0] for r in rec if r[1] > -0.001)
     off = next(r[0] for r in rec if not r[4])
-    # detector: ground contact 0.35 s + maybe landed 0.25 s + landed 0.3 s, then COM_DISARM_LAND
-    assert P["COM_DISARM_LAND"] + 0.9 <= off - touch <= P["COM_DISARM_LAND"] + 1.6
+    # detector: ground contact 0.35 s + maybe landed 0.25 s + landed 0.3 s, then COM_DISARM_LAND;
+    # the thrust first falls to the low threshold: below MPC_LAND_ALT3 (SIH's range finder) PX4
+    # crawls at MPC_LAND_CRWL 0.3 m/s, so that takes 1.6 s more than at 0.7 m/s (1.4 -> 3.0 s)
+    assert P["COM_DISARM_LAND"] + 0.9 <= off - touch <= P["COM_DISARM_LAND"] + 3.0
     assert sim.nav_state == NavState.AUTO_LOITER  # Land prevents arming: back to Hold
 
 
@@ -647,7 +655,7 @@ def test_land_with_residual_motion_at_touchdown_disarms(antx, case):
         sim, P = _takeoff_low(antx, 1.0)
         lat, lon, alt = sim.geo.to_global(0.0, 20.0, -1.0)
         sim.command(192, (1.0, 1, 0, math.nan, lat, lon, alt))  # reposition at 1 m/s east
-        _fly(sim, 3.0)
+        _fly(sim, 4.0)  # at MPC_JERK_AUTO 4 m/s^3 the 1 m/s take 1 s, the controller follows
         assert math.hypot(*sim.mr.state.v[:2]) == pytest.approx(1.0, abs=0.05)
     else:
         sim, P = _takeoff_low(antx, 0.3)
@@ -662,8 +670,9 @@ def test_land_with_residual_motion_at_touchdown_disarms(antx, case):
     touch = next(r[0] for r in rec if r[1])
     off = next((r[0] for r in rec if not r[5]), math.inf)
     delay = P["COM_DISARM_LAND"]
-    # thrust has to fall to the low threshold, then 0.35 + 0.25 + 0.3 s of hysteresis
-    assert delay + 0.9 <= off - touch <= delay + 2.5
+    # thrust has to fall to the low threshold (at the MPC_LAND_CRWL 0.3 m/s crawl), then
+    # 0.35 + 0.25 + 0.3 s of hysteresis
+    assert delay + 0.9 <= off - touch <= delay + 3.5
     gc_only = [r[4] for r in rec if r[2] and not r[3]]
     assert gc_only and all(x == pytest.approx(P["MPC_THR_MIN"]) for x in gc_only)
     assert sim.landed_state() == 1  # ON_GROUND

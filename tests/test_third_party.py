@@ -430,12 +430,19 @@ def script_return(peer: Peer, trigger: str) -> dict:
     assert tl.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == MAV.MAV_RESULT_ACCEPTED
     home = tl.track[-1][1:4]
     g = tl.gpi
+    t_tko = tl.t
     assert tl.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 0
     assert tl.pump(30.0, lambda s: s.mode == HOLD_MODE and s.track[-1][3] < home[2] - 1.5), "takeoff"
+    hold = tl.first("mode", lambda e: e[2] == HOLD_MODE and e[3], after=t_tko)
+    tko = [r for r in tl.track if r[0] >= t_tko]
+    tl.pump(3.0)  # Hold goes on to MIS_TAKEOFF_ALT
+    tko_alt = home[2] - tl.track[-1][3]
     lat, lon = g.lat / 1e7 + 10.0 / 111_195.0, g.lon / 1e7 + 5.0 / (111_195.0 * math.cos(math.radians(g.lat / 1e7)))
+    t_rep = tl.t
     assert tl.command(MAV.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, lat, lon, g.alt / 1000.0 + 6.0) == 0
     assert tl.pump(40.0, lambda s: math.hypot(s.track[-1][1] - home[0] - 10.0, s.track[-1][2] - home[1] - 5.0) < 0.6
                    and abs(s.track[-1][3] - home[2] + 6.0) < 0.5 and math.hypot(*s.track[-1][4:6]) < 0.3), "reposition"
+    rep = [r for r in tl.track if r[0] >= t_rep]
     start = tl.track[-1][1:4]
     result = None
     if trigger == "command":
@@ -482,6 +489,11 @@ def script_return(peer: Peer, trigger: str) -> dict:
         "max_climb": -min(r[6] for r in after), "max_sink": max(r[6] for r in after),
         "mode_after": tl.mode,
         "texts": [e[3] for e in tl.events if e[1] == "text" and e[0] >= t0],
+        # the way there (issue 14, the auto modes' trajectory): Takeoff until Hold, DO_REPOSITION
+        "t_takeoff_hold": None if hold is None else hold[0] - t_tko,
+        "takeoff_hold_alt": None if hold is None else home[2] - min(tko, key=lambda r: abs(r[0] - hold[0]))[3],
+        "takeoff_alt": tko_alt, "takeoff_max_climb": -min(r[6] for r in tko),
+        "t_reposition": rep[-1][0] - t_rep, "reposition_max_hspeed": max(math.hypot(r[4], r[5]) for r in rep),
     }
 
 
