@@ -494,6 +494,8 @@ def script_return(peer: Peer, trigger: str) -> dict:
         "takeoff_hold_alt": None if hold is None else home[2] - min(tko, key=lambda r: abs(r[0] - hold[0]))[3],
         "takeoff_alt": tko_alt, "takeoff_max_climb": -min(r[6] for r in tko),
         "t_reposition": rep[-1][0] - t_rep, "reposition_max_hspeed": max(math.hypot(r[4], r[5]) for r in rep),
+        "t_reposition_1m": next((r[0] - t_rep for r in rep
+                                 if math.hypot(r[1] - home[0] - 10.0, r[2] - home[1] - 5.0) < 1.0), None),
     }
 
 
@@ -516,6 +518,30 @@ def check_return(out: dict) -> None:
     assert 15.0 <= out["t_disarm"] <= 45.0
     assert out["t_ground"] + 1.5 <= out["t_disarm"] <= out["t_ground"] + 4.5  # COM_DISARM_LAND 2 s
     assert out["mode_after"] == (0x00060000 if out["trigger"] == "offboard_loss" else HOLD_MODE)
+    check_auto_trajectory(out)
+
+
+def check_auto_trajectory(out: dict) -> None:
+    """Issue 14: the automatic modes' jerk-limited trajectory (PX4 FlightTaskAuto's
+    PositionSmoothing at MPC_JERK_AUTO 4 m/s^3, MPC_ACC_HOR 3, MPC_ACC_UP_MAX 4, the takeoff's
+    MPC_TKO_SPEED / MPC_TKO_RAMP_T 0.5 m/s^2), bounds about 10 % around what PX4 SITL flew
+    (docs/px4_sitl.md, the last item). Before, the mock had no jerk limit: Return disarmed
+    21.0-21.6 s after the trigger (PX4 25.0-30.3), LANDING 4.6-5.6 s (PX4 7.9-9.4), climbed at
+    3.0 m/s (PX4 1.8-2.0), flew home at 4.97 m/s (PX4 4.1-4.3), the takeoff climbed at 1.5 m/s
+    (PX4 0.93-1.0)."""
+    # Takeoff (MIS_TAKEOFF_ALT 2.5): Hold above 2.5 - NAV_MC_ALT_RAD, seen in a 1 Hz heartbeat
+    assert 0.8 <= out["takeoff_max_climb"] <= 1.2
+    assert out["t_takeoff_hold"] is not None and 4.5 <= out["t_takeoff_hold"] <= 8.5
+    assert 1.5 <= out["takeoff_hold_alt"] <= 2.3
+    # DO_REPOSITION 11.2 m away at MPC_XY_CRUISE: within 1 m, peak ground speed
+    assert out["t_reposition_1m"] is not None and 4.5 <= out["t_reposition_1m"] <= 7.5
+    assert 3.7 <= out["reposition_max_hspeed"] <= 4.7
+    # Return: climb 4 m, home 11 m, land
+    assert 1.5 <= out["max_climb"] <= 2.3
+    assert 3.7 <= out["max_hspeed"] <= 4.7
+    assert 7.0 <= out["t_landing"] <= 10.5
+    assert 21.0 <= out["t_ground"] <= 29.0
+    assert 23.0 <= out["t_disarm"] <= 33.0
 
 
 # ------------------------------------------------------------------------------------- fixtures
