@@ -804,6 +804,7 @@ class _Reference:
         self.target = [0.0, 0.0, 0.0]
         self.prev = [0.0, 0.0, 0.0]
         self.v_xy = 5.0
+        self.cruise = 5.0  # MPC_XY_CRUISE
         self.xy_vel_max = 12.0
         self.v_up = 3.0
         self.v_down = 1.5
@@ -907,7 +908,13 @@ class _Reference:
         else:
             wp, ff = tgt, (math.nan, math.nan, math.nan)
         ps.generate(position, (self.prev, wp, tgt), ff, dt, self.braking)
-        self.p, self.v, self.acc = ps.position, ps.velocity, ps.acceleration
+        self.p, self.v, self.acc = p, v, a = ps.position, ps.velocity, ps.acceleration
+        if not math.isfinite(p[0] + p[1] + p[2] + v[0] + v[1] + v[2] + a[0] + a[1] + a[2]):
+            # extreme (finite) MPC_* values can overflow the polynomial: hold where the vehicle is
+            hold = [float(c) for c in position]
+            ps.reset((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), hold)
+            self.p, self.v, self.acc = list(hold), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+            self.target = list(hold)
         self._up = ps.unsmoothed_velocity[2] < 0.0
         if wp is tgt and not self.braking and all(abs(tgt[i] - self.p[i]) < 1e-6 and abs(self.v[i]) < 1e-6
                                                     and abs(self.acc[i]) < 1e-6 for i in range(3)):
@@ -1058,31 +1065,33 @@ class SimulatedPX4:
         self._pxc.configure(P, af.mass * af.g / (4.0 * self._T_max), self.dt_control)
 
     def _set_speeds(self) -> None:
-        """The trajectory's constraints from PX4's parameters (FlightTaskAuto's), clamped to
-        what keeps it finite (PX4's metadata minima, not enforced over MAVLink)."""
+        """The trajectory's constraints from PX4's parameters (FlightTaskAuto's), each clamped
+        to its range in PX4's parameter metadata (``multicopter_*_params.c``; PX4 does not
+        enforce them over MAVLink, but outside them its polynomial overflows: a jerk of 3e38
+        gave an acceleration of 1e33 m/s^2)."""
         P, ref = self.params, self._ref
 
-        def pos(name: str, lo: float) -> float:
+        def rng(name: str, lo: float, hi: float) -> float:
             x = float(P[name])
-            return x if x >= lo else lo
-        ref.v_xy = pos("MPC_XY_CRUISE", 0.0)
-        ref.xy_vel_max = pos("MPC_XY_VEL_MAX", 0.0)
-        ref.v_up = pos("MPC_Z_V_AUTO_UP", 0.0)
-        ref.v_down = pos("MPC_Z_V_AUTO_DN", 0.0)
-        ref.z_vel_max_up = pos("MPC_Z_VEL_MAX_UP", 0.0)
-        ref.z_vel_max_dn = pos("MPC_Z_VEL_MAX_DN", 0.0)
-        ref.a_xy = pos("MPC_ACC_HOR", 0.1)
-        ref.a_up = pos("MPC_ACC_UP_MAX", 0.1)
-        ref.a_down = pos("MPC_ACC_DOWN_MAX", 0.1)
-        ref.jerk = pos("MPC_JERK_AUTO", 0.1)
-        ref.tko_speed = pos("MPC_TKO_SPEED", 0.0)
-        ref.tko_acc = ref.tko_speed / pos("MPC_TKO_RAMP_T", 0.01)
+            return lo if not x >= lo else (hi if x > hi else x)  # NaN -> lo
+        ref.v_xy = ref.cruise = rng("MPC_XY_CRUISE", 3.0, 20.0)
+        ref.xy_vel_max = rng("MPC_XY_VEL_MAX", 0.0, 20.0)
+        ref.v_up = rng("MPC_Z_V_AUTO_UP", 0.5, 8.0)
+        ref.v_down = rng("MPC_Z_V_AUTO_DN", 0.5, 4.0)
+        ref.z_vel_max_up = rng("MPC_Z_VEL_MAX_UP", 0.5, 8.0)
+        ref.z_vel_max_dn = rng("MPC_Z_VEL_MAX_DN", 0.5, 4.0)
+        ref.a_xy = rng("MPC_ACC_HOR", 2.0, 15.0)
+        ref.a_up = rng("MPC_ACC_UP_MAX", 2.0, 15.0)
+        ref.a_down = rng("MPC_ACC_DOWN_MAX", 2.0, 15.0)
+        ref.jerk = rng("MPC_JERK_AUTO", 1.0, 80.0)
+        ref.tko_speed = rng("MPC_TKO_SPEED", 1.0, 5.0)
+        ref.tko_acc = ref.tko_speed / rng("MPC_TKO_RAMP_T", 0.01, 5.0)
         ref.land_alt1 = float(P["MPC_LAND_ALT1"])
         ps = ref.ps
-        ps.max_allowed_horizontal_error = pos("MPC_XY_ERR_MAX", 0.0)
-        ps.vertical_acceptance_radius = pos("NAV_MC_ALT_RAD", 0.0)
-        ps.horizontal_trajectory_gain = pos("MPC_XY_TRAJ_P", 0.0)
-        ps.target_acceptance_radius = pos("NAV_ACC_RAD", 0.0)
+        ps.max_allowed_horizontal_error = rng("MPC_XY_ERR_MAX", 0.1, 10.0)
+        ps.vertical_acceptance_radius = rng("NAV_MC_ALT_RAD", 0.05, 200.0)
+        ps.horizontal_trajectory_gain = rng("MPC_XY_TRAJ_P", 0.1, 1.0)
+        ps.target_acceptance_radius = rng("NAV_ACC_RAD", 0.05, 200.0)
 
     def _apply_env(self) -> None:
         P = self.params
@@ -1403,7 +1412,8 @@ class SimulatedPX4:
             z = self.geo.alt - alt
         ref.set_target((x, y, z))
         # the triplet's cruising speed (FlightTaskAuto: at most MPC_XY_VEL_MAX)
-        ref.v_xy = speed if math.isfinite(speed) and speed > 0.0 else max(float(self.params["MPC_XY_CRUISE"]), 0.0)
+        # (none, -1: FlightTaskAuto falls back to MPC_XY_CRUISE)
+        ref.v_xy = speed if math.isfinite(speed) and speed > 0.0 else ref.cruise
         if math.isfinite(yaw_deg):
             self._yaw_hold = math.radians(yaw_deg)
 

@@ -104,7 +104,8 @@ def test_goto_as_px4(flight):
     assert 4.5 <= t1m <= 7.0
     along = max((r[2][0] * 10.0 + r[2][1] * 5.0) / math.hypot(10.0, 5.0) for r in rep)
     assert along <= math.hypot(10.0, 5.0) + 0.1  # no overshoot past the target
-    assert math.hypot(rep[-1][2][0] - 10.0, rep[-1][2][1] - 5.0) < 0.05 and rep[-1][2][2] == pytest.approx(-6.0, abs=0.05)
+    assert math.hypot(rep[-1][2][0] - 10.0, rep[-1][2][1] - 5.0) < 0.05
+    assert rep[-1][2][2] == pytest.approx(-6.0, abs=0.05)
 
 
 def test_return_as_px4(flight):
@@ -126,3 +127,27 @@ def test_return_as_px4(flight):
     # below MPC_LAND_ALT3 (1 m, SIH's range finder) the descent crawls at MPC_LAND_CRWL
     low = [r[3][2] for r in rtl if -0.4 < r[2][2] < -0.05 and r[7] == 4]
     assert low and max(low) == pytest.approx(P["MPC_LAND_CRWL"], abs=0.05)
+
+
+@pytest.mark.parametrize("name,value", [("MPC_ACC_HOR", 3e38), ("MPC_JERK_AUTO", 3e38), ("MPC_JERK_AUTO", -1.0),
+                                        ("MPC_XY_CRUISE", 3e38), ("MPC_XY_ERR_MAX", -5.0)])
+def test_extreme_trajectory_parameters_neither_crash_nor_throw_the_vehicle(name, value):
+    """Bad input: PX4's parameter minima/maxima are not enforced over MAVLink; a hostile value
+    of a trajectory parameter mid-flight must leave the mock's setpoints finite and the vehicle
+    near its goto path (the reference holds where the vehicle is if the polynomial overflows)."""
+    af = load_airframe(None)
+    P = ParamStore(default_param_defs(af), {"MIS_TAKEOFF_ALT": 3.0})
+    sim = SimulatedPX4(af, P, seed=1)
+    sim.run(0.2)
+    sim.command(ARM, (1,) + (0,) * 6)
+    sim.command(TAKEOFF, NAN7)
+    sim.run(sim.t + 10.0)
+    P.set(name, value)
+    lat, lon, alt = sim.geo.to_global(6.0, 0.0, -3.0)
+    assert sim.command(REPOSITION, (-1.0, 1, 0, math.nan, lat, lon, alt)) == 0
+    for _ in range(2000):  # 8 s
+        sim.run(sim.t + sim.dt_control)
+        st = sim.mr.state
+        assert all(math.isfinite(float(x)) for x in (*st.p, *st.v, *sim._ref.p, *sim._ref.v, *sim._ref.acc))
+        assert -1.0 <= float(st.p[0]) <= 7.0 and abs(float(st.p[1])) < 1.0 and -4.5 < float(st.p[2]) < -1.5
+    assert sim.nonfinite_guards == 0 and sim.armed

@@ -506,9 +506,9 @@ def check_return(out: dict) -> None:
     assert out["result"] == MAV.MAV_RESULT_ACCEPTED
     assert out["modes"] == [RTL_MODE], [hex(m) for m in out["modes"]]  # Return until disarmed, no Land
     assert out["t_rtl"] is not None and out["t_rtl"] <= 3.0  # offboard loss: COM_OF_LOSS_T 1 s + heartbeat
-    # RTL_RETURN_ALT 10 m (the start is 11.2 m away: no cone); PX4 SITL 8.98-10.72 m seen: EKF2's
-    # height on SIH drifts up to 1 m (docs/px4_sitl.md), the mock 10.04-10.05 m
-    assert 8.5 <= out["max_alt"] <= 11.5
+    # RTL_RETURN_ALT 10 m (the start is 11.2 m away: no cone); PX4 SITL 8.18-10.72 m seen: EKF2's
+    # height on SIH drifts up to 2 m (docs/px4_sitl.md), the mock 9.88-10.05 m
+    assert 7.8 <= out["max_alt"] <= 11.5
     assert out["moved_before_top"] is not None and out["moved_before_top"] < 1.5  # climbs first
     assert out["landing_dist"] is not None and out["landing_dist"] < 3.0  # LANDING once near home
     assert out["end_dist"] < 1.0
@@ -524,24 +524,25 @@ def check_return(out: dict) -> None:
 def check_auto_trajectory(out: dict) -> None:
     """Issue 14: the automatic modes' jerk-limited trajectory (PX4 FlightTaskAuto's
     PositionSmoothing at MPC_JERK_AUTO 4 m/s^3, MPC_ACC_HOR 3, MPC_ACC_UP_MAX 4, the takeoff's
-    MPC_TKO_SPEED / MPC_TKO_RAMP_T 0.5 m/s^2), bounds about 10 % around what PX4 SITL flew
-    (docs/px4_sitl.md, the last item). Before, the mock had no jerk limit: Return disarmed
-    21.0-21.6 s after the trigger (PX4 25.0-30.3), LANDING 4.6-5.6 s (PX4 7.9-9.4), climbed at
-    3.0 m/s (PX4 1.8-2.0), flew home at 4.97 m/s (PX4 4.1-4.3), the takeoff climbed at 1.5 m/s
-    (PX4 0.93-1.0)."""
+    MPC_TKO_SPEED / MPC_TKO_RAMP_T 0.5 m/s^2): the range PX4 SITL flew in 5 runs (docs/px4_sitl.md,
+    the last item), widened by about 10 %. Before, the mock had no jerk limit: Return disarmed
+    21.0-21.6 s after the trigger (PX4 24.1-28.9), LANDING 4.6-5.6 s (PX4 7.5-9.1), climbed at
+    3.0 m/s (PX4 1.1-1.9: EKF2's height on SIH drifts during the climb), flew home at 4.97 m/s
+    (PX4 4.03-4.34), the takeoff climbed at 1.5 m/s (PX4 0.93-1.08)."""
     # Takeoff (MIS_TAKEOFF_ALT 2.5): Hold above 2.5 - NAV_MC_ALT_RAD, seen in a 1 Hz heartbeat
     assert 0.8 <= out["takeoff_max_climb"] <= 1.2
     assert out["t_takeoff_hold"] is not None and 4.5 <= out["t_takeoff_hold"] <= 8.5
     assert 1.5 <= out["takeoff_hold_alt"] <= 2.3
-    # DO_REPOSITION 11.2 m away at MPC_XY_CRUISE: within 1 m, peak ground speed
-    assert out["t_reposition_1m"] is not None and 4.5 <= out["t_reposition_1m"] <= 7.5
-    assert 3.7 <= out["reposition_max_hspeed"] <= 4.7
+    # DO_REPOSITION 11.2 m away at MPC_XY_CRUISE 5: within 1 m (PX4 4.9-5.5 s), peak ground speed
+    # (PX4 4.20-4.38 m/s: capped so that it can stop at MPC_JERK_AUTO / MPC_ACC_HOR)
+    assert out["t_reposition_1m"] is not None and 4.3 <= out["t_reposition_1m"] <= 6.3
+    assert 3.7 <= out["reposition_max_hspeed"] <= 4.8
     # Return: climb 4 m, home 11 m, land
-    assert 1.5 <= out["max_climb"] <= 2.3
-    assert 3.7 <= out["max_hspeed"] <= 4.7
-    assert 7.0 <= out["t_landing"] <= 10.5
-    assert 21.0 <= out["t_ground"] <= 29.0
-    assert 23.0 <= out["t_disarm"] <= 33.0
+    assert 1.0 <= out["max_climb"] <= 2.3
+    assert 3.6 <= out["max_hspeed"] <= 4.8
+    assert 6.7 <= out["t_landing"] <= 10.0
+    assert 19.5 <= out["t_ground"] <= 29.5
+    assert 22.5 <= out["t_disarm"] <= 32.0
 
 
 # ------------------------------------------------------------------------------------- fixtures
