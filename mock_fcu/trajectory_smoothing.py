@@ -386,13 +386,14 @@ class PositionSmoothing:
         vel = [float(ff[0]), float(ff[1]), float(ff[2])]
         tx, ty, tz = self.traj
         if xy_valid and z_valid:
-            cp = target if single or not self._is_turning(target) else self._l1_point(waypoints)
+            turning = not single and self._is_turning(target)  # (the trajectory is not moved between)
+            cp = self._l1_point(waypoints) if turning else target
             d = (cp[0] - tx.x, cp[1] - ty.x, cp[2] - tz.x)
             n = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
             u = (d[0] / n, d[1] / n, d[2] / n) if n > 1e-12 else (0.0, 0.0, 0.0)
             xy_speed = self._max_xy_speed(waypoints)
             z_speed = self._max_z_speed(waypoints)
-            if not single and self._is_turning(target):
+            if turning:
                 xy_speed = min(self._max_speed_previous, xy_speed)
             else:
                 self._max_speed_previous = xy_speed
