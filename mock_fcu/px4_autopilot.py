@@ -24,7 +24,9 @@ velocity / acceleration setpoints PX4's ``PositionControl`` (:class:`PX4Position
 velocity limits, velocity PID, tilt and thrust limits, anti-windup; no trajectory generator,
 as in PX4 main) behind PX4's smooth takeoff (:meth:`SimulatedPX4._update_takeoff`:
 spool-up, climb-limit ramp, landing tilt limit), and, in the modes PX4 flies
-itself (Hold, Land, Takeoff, Return, Position, Altitude, Descend, Stabilized, ...), a position
+itself (Hold, Land, Takeoff, Return, Position, Altitude, Descend, Stabilized, ...), PX4's
+jerk-limited trajectory of ``FlightTaskAuto`` (:class:`_Reference` around
+:class:`mock_fcu.trajectory_smoothing.PositionSmoothing`) followed by a position
 controller (``offboard.control.position.PositionController`` with PX4's cascaded gains folded
 into one PID, :func:`px4_position_gains`), PX4's thrust-to-attitude rule
 (``desired_attitude_px4``) and PX4's attitude P law (:func:`px4_attitude_control`).

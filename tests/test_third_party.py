@@ -41,8 +41,16 @@ Seen on genuine PX4 SITL (instance 9, 2026-12-20):
   the last setpoint; after the disarm the heartbeat says OFFBOARD again) fly the same. Three
   runs of script_return on PX4 SITL: LANDING 8.5-9.4 s, on the ground 25.5-26.2 s, disarmed
   27.7-28.8 s after the trigger; peaks: climb 1.8-2.0 m/s, horizontal 4.1-4.3 m/s, sink
-  1.2-1.35 m/s. The mock (no jerk limit, MPC_JERK_AUTO): LANDING 4.6-5.6 s, ground 18.2-19.2 s,
-  disarmed 21.0-21.6 s; peaks 3.0 / 4.97 / 1.51 m/s.
+  1.2-1.35 m/s. The mock before (no jerk limit, MPC_JERK_AUTO): LANDING 4.6-5.6 s, ground
+  18.2-19.2 s, disarmed 21.0-21.6 s; peaks 3.0 / 4.97 / 1.51 m/s. Nine later runs of PX4 SITL
+  (with the way there measured too, :func:`check_auto_trajectory`): LANDING 7.5-9.1 s, ground
+  21.6-26.9 s, disarmed 24.1-28.9 s; climb 1.1-2.0 m/s (EKF2's height drifts up to 2 m during
+  the climb: return altitude 8.2-11.0 m), home 3.9-4.4 m/s; Takeoff climbs at 0.92-1.08 m/s, Hold
+  6.5-7.5 s after the command at 1.73-2.07 m; DO_REPOSITION peaks at 4.20-4.38 m/s, within 1 m
+  after 4.5-5.9 s. The mock now (PX4's FlightTaskAuto / PositionSmoothing ported,
+  mock_fcu/trajectory_smoothing.py), three runs: LANDING 8.1-8.8 s, ground 24.7-25.4 s,
+  disarmed 26.9-28.0 s; climb 1.76-1.78, home 3.95-3.98 m/s; Takeoff 1.05 m/s, Hold after 5.3 s
+  at 1.74-1.77 m; DO_REPOSITION 4.03 m/s, within 1 m after 5.53 s.
 - OFFBOARD position step (script_position_step: NAV_TAKEOFF to 5 m, Hold, OFFBOARD at the
   current position, a 5 m north step for 10 s, then a step to home's z; instance 3, three
   runs, a fourth 5.25 m, 2.47 s, 0.10 m, 0.95 m final height): peak 5.34 / 5.47 / 5.49 m, within
