@@ -50,7 +50,7 @@ from offboard.vehicles.airframe import AXES, Airframe
 from offboard.vehicles.multirotor import Multirotor
 
 from .params import RATE_PARAM_NAMES, ParamStore
-from .trajectory_smoothing import PositionSmoothing, braking_distance
+from .trajectory_smoothing import PositionSmoothing, braking_distance, max_speed_from_distance
 from .vehicle_fsm import Commander, MavResult, NavState
 
 __all__ = [
@@ -860,6 +860,18 @@ class _Reference:
         self.p, self.v, self.acc = [float(c) for c in p], [0.0, 0.0, 0.7], [0.0, 0.0, 0.0]
         self.ps.reset(self.acc, self.v, self.p)
 
+    def not_below(self, z: float) -> None:
+        """Keep the vertical trajectory at or above height ``z`` (NED), not moving down."""
+        tz = self.ps.traj[2]
+        if tz.x > z:
+            self._rest = False
+            tz.set_position(z)
+            self.p[2] = float(z)
+        if tz.v > 0.0:
+            self._rest = False
+            tz.set_velocity(0.0)
+            tz.set_acceleration(min(tz.a, 0.0))
+
     def force_z(self, z: float) -> None:
         """``forceSetPosition`` of the height (the vehicle rests on the ground)."""
         self._rest = False
@@ -1610,6 +1622,11 @@ class SimulatedPX4:
             return
         ref = self._ref
         want_takeoff = nav == NavState.AUTO_TAKEOFF and self._takeoff_climb
+        if nav == NavState.AUTO_LOITER and (landed or maybe or ground_contact):
+            # FlightTaskAuto: _want_takeoff = unsmoothed climb > 0.3 m/s; a DO_REPOSITION above an
+            # armed vehicle on the ground lifts it off (Loiter::reposition needs only armed)
+            dz = float(st.p[2]) - ref.target[2]
+            want_takeoff = dz > 0.0 and min(ref.v_up, max_speed_from_distance(ref.jerk, ref.a_up, dz, 0.0)) > 0.3
         self._pos_idle = bool((landed or maybe) and not want_takeoff)
         if self._pos_idle:
             # PX4 idles on the ground (and sets zero thrust when maybe_landed)
@@ -1627,6 +1644,11 @@ class SimulatedPX4:
             self._rate_sp, self._thrust_sp = (0.0, 0.0, 0.0), 0.0
             self._q_sp = tuple(q)
             return
+        if want_takeoff and (landed or maybe or ground_contact):
+            # lifting off: the trajectory does not dig into the ground (PX4's takeoff ramp holds
+            # the vehicle's climb back until the trajectory turns up; the mock's auto modes have
+            # no ramp)
+            ref.not_below(float(st.p[2]))
         landing = nav in (NavState.AUTO_LAND, NavState.DESCEND)
         if nav == NavState.AUTO_RTL:
             landing = self._rtl_cycle(st)

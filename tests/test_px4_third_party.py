@@ -21,12 +21,14 @@ from test_third_party import (
     check_param_list,
     check_param_types,
     check_return,
+    check_takeoff_10m,
     check_takeoff_below_current_altitude,
     script_capabilities,
     script_fence_upload,
     script_param_list,
     script_param_types,
     script_return,
+    script_takeoff_10m,
     script_takeoff_below_current_altitude,
 )
 
@@ -84,6 +86,14 @@ def test_px4_return(px4_peer, trigger):
     out = script_return(peer, trigger)
     print("PX4 return:", out)
     check_return(out)
+
+
+@px4_tier
+def test_px4_takeoff_to_10m(px4_peer):
+    _, peer = px4_peer
+    out = script_takeoff_10m(peer)
+    print("PX4 takeoff 10 m:", out)
+    check_takeoff_10m(out)
 
 
 @px4_tier

@@ -529,6 +529,31 @@ def check_return(out: dict) -> None:
     check_auto_trajectory(out)
 
 
+def script_takeoff_10m(peer: Peer) -> dict:
+    """MAVSDK's telemetry_takeoff_and_land example over pymavlink: MIS_TAKEOFF_ALT 10, arm,
+    NAV_TAKEOFF at once, watch 16 s: the height 10 s after the command, the peak climb, when
+    Hold came (1 Hz heartbeat) and the peak height."""
+    tl = Timeline(peer)
+    wait_armable(tl)
+    _param_set(tl, "MIS_TAKEOFF_ALT", 10.0, MAV.MAV_PARAM_TYPE_REAL32)
+    assert tl.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == MAV.MAV_RESULT_ACCEPTED
+    home = tl.track[-1][3]
+    t0 = tl.t
+    assert tl.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 0
+    tl.pump(16.0)
+    tko = [r for r in tl.track if r[0] >= t0]
+    hold = tl.first("mode", lambda e: e[2] == HOLD_MODE and e[3], after=t0)
+    return {"alt_10s": home - tl.z_at(t0 + 10.0), "max_alt": max(home - r[3] for r in tko),
+            "max_climb": -min(r[6] for r in tko), "t_hold": None if hold is None else hold[0] - t0}
+
+
+def check_takeoff_10m(out: dict) -> None:
+    """PX4 SITL (docs/px4_sitl.md item 37): below MPC_LAND_ALT1 (10 m) the takeoff climbs at
+    MPC_TKO_SPEED 1.5 m/s reached at 0.5 m/s^2."""
+    assert 1.3 <= out["max_climb"] <= 1.7
+    assert 9.5 <= out["max_alt"] <= 10.6
+
+
 def check_auto_trajectory(out: dict) -> None:
     """Issue 14: the automatic modes' jerk-limited trajectory (PX4 FlightTaskAuto's
     PositionSmoothing at MPC_JERK_AUTO 4 m/s^3, MPC_ACC_HOR 3, MPC_ACC_UP_MAX 4, the takeoff's
@@ -631,6 +656,20 @@ def test_return_as_px4(trigger):
     assert any(t.startswith("RTL: start return at ") and t.endswith(" m (10 m above destination)")
                for t in out["texts"])
     assert "RTL: land at destination" in out["texts"]
+
+
+def test_takeoff_to_10m_as_px4():
+    """MAVSDK's telemetry_takeoff_and_land takeoff (10 m) with PX4's takeoff trajectory."""
+    port = free_udp_port()
+    peer = Peer(port)
+    try:
+        with running_mock("--speed", "3", api_port=port):
+            peer.connect()
+            out = script_takeoff_10m(peer)
+    finally:
+        peer.close()
+    print(out)
+    check_takeoff_10m(out)
 
 
 # ------------------------------------------------------------------ offboard position step (point 6)

@@ -184,11 +184,13 @@ async def test_example_telemetry_takeoff_and_land():
         await d.sleep(10)
         top_task.cancel()
         now = await d.telemetry.position()  # the v4 example's synchronous poll
-        assert now.relative_altitude_m == pytest.approx(10.0, abs=0.8)
+        # PX4's takeoff trajectory (MPC_TKO_SPEED 1.5 m/s at 0.5 m/s^2 below MPC_LAND_ALT1): not
+        # at 10 m after 10 s (PX4 SITL 6.85 m, the mock 8.6-9.5 m: docs/px4_sitl.md item 37)
+        assert 6.0 <= now.relative_altitude_m <= 10.8
         await d.action.land()
         await in_air.wait(lambda a: a is False, 40.0)
         mode_task.cancel()
-        assert 9.2 <= top <= 10.8  # MIS_TAKEOFF_ALT 10 m
+        assert 6.0 <= top <= 10.8  # toward MIS_TAKEOFF_ALT 10 m, landing after 10 s
         assert modes[:1] == [FlightMode.HOLD] and FlightMode.TAKEOFF in modes and FlightMode.LAND in modes
         assert modes.index(FlightMode.TAKEOFF) < modes.index(FlightMode.LAND)
 
