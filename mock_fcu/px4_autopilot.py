@@ -1622,7 +1622,8 @@ class SimulatedPX4:
             return
         ref = self._ref
         want_takeoff = nav == NavState.AUTO_TAKEOFF and self._takeoff_climb
-        if nav == NavState.AUTO_LOITER and (landed or maybe or ground_contact):
+        on_ground = landed or maybe or ground_contact or self.mr.landed
+        if nav == NavState.AUTO_LOITER and on_ground:
             # FlightTaskAuto: _want_takeoff = unsmoothed climb > 0.3 m/s; a DO_REPOSITION above an
             # armed vehicle on the ground lifts it off (Loiter::reposition needs only armed)
             dz = float(st.p[2]) - ref.target[2]
@@ -1644,10 +1645,9 @@ class SimulatedPX4:
             self._rate_sp, self._thrust_sp = (0.0, 0.0, 0.0), 0.0
             self._q_sp = tuple(q)
             return
-        if want_takeoff and (landed or maybe or ground_contact):
-            # lifting off: the trajectory does not dig into the ground (PX4's takeoff ramp holds
-            # the vehicle's climb back until the trajectory turns up; the mock's auto modes have
-            # no ramp)
+        if want_takeoff and nav == NavState.AUTO_LOITER and on_ground:
+            # lifting off toward a reposition: the trajectory does not dig into the ground
+            # (Takeoff forces its vertical trajectory to the vehicle below MPC_LAND_ALT1 itself)
             ref.not_below(float(st.p[2]))
         landing = nav in (NavState.AUTO_LAND, NavState.DESCEND)
         if nav == NavState.AUTO_RTL:

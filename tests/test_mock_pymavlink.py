@@ -605,7 +605,9 @@ def test_offboard_loss_lands_and_disarms_landed_state_sequence(mock_and_client):
     # descent at MPC_LAND_SPEED (0.7 m/s): 2 m in about 2.9 s, then detection and COM_DISARM_LAND
     print(f"offboard loss -> Land after {fs - t_last:.3f} s; disarmed {t_disarm - fs:.2f} s later; "
           f"landed states {seq}")
-    assert 2.0 / 0.7 < t_disarm - fs < 2.0 / 0.7 + 2.0 + 2.0
+    # from 2 m: 1 m at MPC_LAND_SPEED 0.7 m/s, the last 1 m (MPC_LAND_ALT3, SIH's range finder)
+    # at MPC_LAND_CRWL 0.3 m/s, then the land detector (up to 3 s at the crawl) and COM_DISARM_LAND
+    assert 1.0 / 0.7 + 1.0 / 0.3 < t_disarm - fs < 1.0 / 0.7 + 1.0 / 0.3 + 3.0 + 2.0
     hb = c.heartbeat()
     assert not hb.base_mode & 128
 
