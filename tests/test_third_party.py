@@ -621,17 +621,22 @@ def test_parameters_clients_read_on_connect_as_px4(idle_mock):
     assert out["n"] == out["count"] + 1  # every parameter and the hash, nothing lost locally
 
 
-def test_takeoff_below_the_current_altitude_stays_in_takeoff_on_the_ground_as_px4():
-    """Issue 14 (4): the mock switched Takeoff -> Hold 7 ms after the command. PX4 stays in
-    Takeoff on the ground until COM_DISARM_PRFLT disarms it, then shows Hold."""
+def _on_a_fresh_mock(script, *args) -> dict:
+    """``script(peer, *args)`` against a fresh mock at 3x (a flight of its own)."""
     port = free_udp_port()
     peer = Peer(port)
     try:
         with running_mock("--speed", "3", api_port=port):
             peer.connect()
-            out = script_takeoff_below_current_altitude(peer)
+            return script(peer, *args)
     finally:
         peer.close()
+
+
+def test_takeoff_below_the_current_altitude_stays_in_takeoff_on_the_ground_as_px4():
+    """Issue 14 (4): the mock switched Takeoff -> Hold 7 ms after the command. PX4 stays in
+    Takeoff on the ground until COM_DISARM_PRFLT disarms it, then shows Hold."""
+    out = _on_a_fresh_mock(script_takeoff_below_current_altitude)
     check_takeoff_below_current_altitude(out)
     # the mock also names the reason, as PX4's log does (an event only on PX4 main)
     assert out["texts"].count("Already higher than takeoff altitude") == 1
@@ -642,14 +647,7 @@ def test_takeoff_below_the_current_altitude_stays_in_takeoff_on_the_ground_as_px
 def test_return_as_px4(trigger):
     """Issue 14 (2): Return was refused ("Switching to Return is currently not possible") and
     the offboard-loss Return flown as Land. Now as PX4 SITL: climb, home, land, disarm."""
-    port = free_udp_port()
-    peer = Peer(port)
-    try:
-        with running_mock("--speed", "3", api_port=port):
-            peer.connect()
-            out = script_return(peer, trigger)
-    finally:
-        peer.close()
+    out = _on_a_fresh_mock(script_return, trigger)
     print(out)
     check_return(out)
     # PX4's navigator texts (events only on PX4 main's onboard link; STATUSTEXT on the mock)
@@ -660,14 +658,7 @@ def test_return_as_px4(trigger):
 
 def test_takeoff_to_10m_as_px4():
     """MAVSDK's telemetry_takeoff_and_land takeoff (10 m) with PX4's takeoff trajectory."""
-    port = free_udp_port()
-    peer = Peer(port)
-    try:
-        with running_mock("--speed", "3", api_port=port):
-            peer.connect()
-            out = script_takeoff_10m(peer)
-    finally:
-        peer.close()
+    out = _on_a_fresh_mock(script_takeoff_10m)
     print(out)
     check_takeoff_10m(out)
 
