@@ -42,8 +42,16 @@ Seen on genuine PX4 SITL (instance 9, 2026-12-20):
   the last setpoint; after the disarm the heartbeat says OFFBOARD again) fly the same. Three
   runs of script_return on PX4 SITL: LANDING 8.5-9.4 s, on the ground 25.5-26.2 s, disarmed
   27.7-28.8 s after the trigger; peaks: climb 1.8-2.0 m/s, horizontal 4.1-4.3 m/s, sink
-  1.2-1.35 m/s. The mock (no jerk limit, MPC_JERK_AUTO): LANDING 4.6-5.6 s, ground 18.2-19.2 s,
-  disarmed 21.0-21.6 s; peaks 3.0 / 4.97 / 1.51 m/s.
+  1.2-1.35 m/s. The mock before (no jerk limit, MPC_JERK_AUTO): LANDING 4.6-5.6 s, ground
+  18.2-19.2 s, disarmed 21.0-21.6 s; peaks 3.0 / 4.97 / 1.51 m/s. Nine later runs of PX4 SITL
+  (with the way there measured too, :func:`check_auto_trajectory`): LANDING 7.5-9.1 s, ground
+  21.6-26.9 s, disarmed 24.1-28.9 s; climb 1.1-2.0 m/s (EKF2's height drifts up to 2 m during
+  the climb: return altitude 8.2-11.0 m), home 3.9-4.4 m/s; Takeoff climbs at 0.92-1.08 m/s, Hold
+  6.5-7.5 s after the command at 1.73-2.07 m; DO_REPOSITION peaks at 4.20-4.38 m/s, within 1 m
+  after 4.5-5.9 s. The mock now (PX4's FlightTaskAuto / PositionSmoothing ported,
+  mock_fcu/trajectory_smoothing.py), three runs: LANDING 8.1-8.8 s, ground 24.7-25.4 s,
+  disarmed 26.9-28.0 s; climb 1.76-1.78, home 3.95-3.98 m/s; Takeoff 1.05 m/s, Hold after 5.3 s
+  at 1.74-1.77 m; DO_REPOSITION 4.03 m/s, within 1 m after 5.53 s.
 - OFFBOARD position step (script_position_step: NAV_TAKEOFF to 5 m, Hold, OFFBOARD at the
   current position, a 5 m north step for 10 s, then a step to home's z; instance 3, three
   runs, a fourth 5.25 m, 2.47 s, 0.10 m, 0.95 m final height): peak 5.34 / 5.47 / 5.49 m, within
@@ -431,12 +439,19 @@ def script_return(peer: Peer, trigger: str) -> dict:
     assert tl.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == MAV.MAV_RESULT_ACCEPTED
     home = tl.track[-1][1:4]
     g = tl.gpi
+    t_tko = tl.t
     assert tl.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 0
     assert tl.pump(30.0, lambda s: s.mode == HOLD_MODE and s.track[-1][3] < home[2] - 1.5), "takeoff"
+    hold = tl.first("mode", lambda e: e[2] == HOLD_MODE and e[3], after=t_tko)
+    tko = [r for r in tl.track if r[0] >= t_tko]
+    tl.pump(3.0)  # Hold goes on to MIS_TAKEOFF_ALT
+    tko_alt = home[2] - tl.track[-1][3]
     lat, lon = g.lat / 1e7 + 10.0 / 111_195.0, g.lon / 1e7 + 5.0 / (111_195.0 * math.cos(math.radians(g.lat / 1e7)))
+    t_rep = tl.t
     assert tl.command(MAV.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, lat, lon, g.alt / 1000.0 + 6.0) == 0
     assert tl.pump(40.0, lambda s: math.hypot(s.track[-1][1] - home[0] - 10.0, s.track[-1][2] - home[1] - 5.0) < 0.6
                    and abs(s.track[-1][3] - home[2] + 6.0) < 0.5 and math.hypot(*s.track[-1][4:6]) < 0.3), "reposition"
+    rep = [r for r in tl.track if r[0] >= t_rep]
     start = tl.track[-1][1:4]
     result = None
     if trigger == "command":
@@ -483,6 +498,13 @@ def script_return(peer: Peer, trigger: str) -> dict:
         "max_climb": -min(r[6] for r in after), "max_sink": max(r[6] for r in after),
         "mode_after": tl.mode,
         "texts": [e[3] for e in tl.events if e[1] == "text" and e[0] >= t0],
+        # the way there (issue 14, the auto modes' trajectory): Takeoff until Hold, DO_REPOSITION
+        "t_takeoff_hold": None if hold is None else hold[0] - t_tko,
+        "takeoff_hold_alt": None if hold is None else home[2] - min(tko, key=lambda r: abs(r[0] - hold[0]))[3],
+        "takeoff_alt": tko_alt, "takeoff_max_climb": -min(r[6] for r in tko),
+        "t_reposition": rep[-1][0] - t_rep, "reposition_max_hspeed": max(math.hypot(r[4], r[5]) for r in rep),
+        "t_reposition_1m": next((r[0] - t_rep for r in rep
+                                 if math.hypot(r[1] - home[0] - 10.0, r[2] - home[1] - 5.0) < 1.0), None),
     }
 
 
@@ -493,9 +515,9 @@ def check_return(out: dict) -> None:
     assert out["result"] == MAV.MAV_RESULT_ACCEPTED
     assert out["modes"] == [RTL_MODE], [hex(m) for m in out["modes"]]  # Return until disarmed, no Land
     assert out["t_rtl"] is not None and out["t_rtl"] <= 3.0  # offboard loss: COM_OF_LOSS_T 1 s + heartbeat
-    # RTL_RETURN_ALT 10 m (the start is 11.2 m away: no cone); PX4 SITL 8.98-10.72 m seen: EKF2's
-    # height on SIH drifts up to 1 m (docs/px4_sitl.md), the mock 10.04-10.05 m
-    assert 8.5 <= out["max_alt"] <= 11.5
+    # RTL_RETURN_ALT 10 m (the start is 11.2 m away: no cone); PX4 SITL 8.18-10.72 m seen: EKF2's
+    # height on SIH drifts up to 2 m (docs/px4_sitl.md), the mock 9.88-10.05 m
+    assert 7.8 <= out["max_alt"] <= 11.5
     assert out["moved_before_top"] is not None and out["moved_before_top"] < 1.5  # climbs first
     assert out["landing_dist"] is not None and out["landing_dist"] < 3.0  # LANDING once near home
     assert out["end_dist"] < 1.0
@@ -505,6 +527,56 @@ def check_return(out: dict) -> None:
     assert 15.0 <= out["t_disarm"] <= 45.0
     assert out["t_ground"] + 1.5 <= out["t_disarm"] <= out["t_ground"] + 4.5  # COM_DISARM_LAND 2 s
     assert out["mode_after"] == (0x00060000 if out["trigger"] == "offboard_loss" else HOLD_MODE)
+    check_auto_trajectory(out)
+
+
+def script_takeoff_10m(peer: Peer) -> dict:
+    """MAVSDK's telemetry_takeoff_and_land example over pymavlink: MIS_TAKEOFF_ALT 10, arm,
+    NAV_TAKEOFF at once, watch 16 s: the height 10 s after the command, the peak climb, when
+    Hold came (1 Hz heartbeat) and the peak height."""
+    tl = Timeline(peer)
+    wait_armable(tl)
+    _param_set(tl, "MIS_TAKEOFF_ALT", 10.0, MAV.MAV_PARAM_TYPE_REAL32)
+    assert tl.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == MAV.MAV_RESULT_ACCEPTED
+    home = tl.track[-1][3]
+    t0 = tl.t
+    assert tl.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 0
+    tl.pump(16.0)
+    tko = [r for r in tl.track if r[0] >= t0]
+    hold = tl.first("mode", lambda e: e[2] == HOLD_MODE and e[3], after=t0)
+    return {"alt_10s": home - tl.z_at(t0 + 10.0), "max_alt": max(home - r[3] for r in tko),
+            "max_climb": -min(r[6] for r in tko), "t_hold": None if hold is None else hold[0] - t0}
+
+
+def check_takeoff_10m(out: dict) -> None:
+    """PX4 SITL (docs/px4_sitl.md item 37): below MPC_LAND_ALT1 (10 m) the takeoff climbs at
+    MPC_TKO_SPEED 1.5 m/s reached at 0.5 m/s^2."""
+    assert 1.3 <= out["max_climb"] <= 1.7
+    assert 9.5 <= out["max_alt"] <= 10.6
+
+
+def check_auto_trajectory(out: dict) -> None:
+    """Issue 14: the automatic modes' jerk-limited trajectory (PX4 FlightTaskAuto's
+    PositionSmoothing at MPC_JERK_AUTO 4 m/s^3, MPC_ACC_HOR 3, MPC_ACC_UP_MAX 4, the takeoff's
+    MPC_TKO_SPEED / MPC_TKO_RAMP_T 0.5 m/s^2): the range PX4 SITL flew in 5 runs (docs/px4_sitl.md,
+    the last item), widened by about 10 %. Before, the mock had no jerk limit: Return disarmed
+    21.0-21.6 s after the trigger (PX4 24.1-28.9), LANDING 4.6-5.6 s (PX4 7.5-9.1), climbed at
+    3.0 m/s (PX4 1.1-1.9: EKF2's height on SIH drifts during the climb), flew home at 4.97 m/s
+    (PX4 4.03-4.34), the takeoff climbed at 1.5 m/s (PX4 0.93-1.08)."""
+    # Takeoff (MIS_TAKEOFF_ALT 2.5): Hold above 2.5 - NAV_MC_ALT_RAD, seen in a 1 Hz heartbeat
+    assert 0.8 <= out["takeoff_max_climb"] <= 1.2
+    assert out["t_takeoff_hold"] is not None and 4.5 <= out["t_takeoff_hold"] <= 8.5
+    assert 1.5 <= out["takeoff_hold_alt"] <= 2.3
+    # DO_REPOSITION 11.2 m away at MPC_XY_CRUISE 5: within 1 m (PX4 4.9-5.5 s), peak ground speed
+    # (PX4 4.20-4.38 m/s: capped so that it can stop at MPC_JERK_AUTO / MPC_ACC_HOR)
+    assert out["t_reposition_1m"] is not None and 4.3 <= out["t_reposition_1m"] <= 6.3
+    assert 3.7 <= out["reposition_max_hspeed"] <= 4.8
+    # Return: climb 4 m, home 11 m, land
+    assert 1.0 <= out["max_climb"] <= 2.3
+    assert 3.6 <= out["max_hspeed"] <= 4.8
+    assert 6.7 <= out["t_landing"] <= 10.0
+    assert 19.5 <= out["t_ground"] <= 29.5
+    assert 22.5 <= out["t_disarm"] <= 32.0
 
 
 # ------------------------------------------------------------------------------------- fixtures
@@ -548,17 +620,22 @@ def test_parameters_clients_read_on_connect_as_px4(idle_mock):
     assert out["n"] == out["count"] + 1  # every parameter and the hash, nothing lost locally
 
 
-def test_takeoff_below_the_current_altitude_stays_in_takeoff_on_the_ground_as_px4():
-    """Issue 14 (4): the mock switched Takeoff -> Hold 7 ms after the command. PX4 stays in
-    Takeoff on the ground until COM_DISARM_PRFLT disarms it, then shows Hold."""
+def _on_a_fresh_mock(script, *args) -> dict:
+    """``script(peer, *args)`` against a fresh mock at 3x (a flight of its own)."""
     port = free_udp_port()
     peer = Peer(port)
     try:
         with running_mock("--speed", "3", api_port=port):
             peer.connect()
-            out = script_takeoff_below_current_altitude(peer)
+            return script(peer, *args)
     finally:
         peer.close()
+
+
+def test_takeoff_below_the_current_altitude_stays_in_takeoff_on_the_ground_as_px4():
+    """Issue 14 (4): the mock switched Takeoff -> Hold 7 ms after the command. PX4 stays in
+    Takeoff on the ground until COM_DISARM_PRFLT disarms it, then shows Hold."""
+    out = _on_a_fresh_mock(script_takeoff_below_current_altitude)
     check_takeoff_below_current_altitude(out)
     # the mock also names the reason, as PX4's log does (an event only on PX4 main)
     assert out["texts"].count("Already higher than takeoff altitude") == 1
@@ -569,20 +646,20 @@ def test_takeoff_below_the_current_altitude_stays_in_takeoff_on_the_ground_as_px
 def test_return_as_px4(trigger):
     """Issue 14 (2): Return was refused ("Switching to Return is currently not possible") and
     the offboard-loss Return flown as Land. Now as PX4 SITL: climb, home, land, disarm."""
-    port = free_udp_port()
-    peer = Peer(port)
-    try:
-        with running_mock("--speed", "3", api_port=port):
-            peer.connect()
-            out = script_return(peer, trigger)
-    finally:
-        peer.close()
+    out = _on_a_fresh_mock(script_return, trigger)
     print(out)
     check_return(out)
     # PX4's navigator texts (events only on PX4 main's onboard link; STATUSTEXT on the mock)
     assert any(t.startswith("RTL: start return at ") and t.endswith(" m (10 m above destination)")
                for t in out["texts"])
     assert "RTL: land at destination" in out["texts"]
+
+
+def test_takeoff_to_10m_as_px4():
+    """MAVSDK's telemetry_takeoff_and_land takeoff (10 m) with PX4's takeoff trajectory."""
+    out = _on_a_fresh_mock(script_takeoff_10m)
+    print(out)
+    check_takeoff_10m(out)
 
 
 # ------------------------------------------------------------------ offboard position step (point 6)
