@@ -549,7 +549,7 @@ def script_takeoff_10m(peer: Peer) -> dict:
 
 
 def check_takeoff_10m(out: dict) -> None:
-    """PX4 SITL (docs/px4_sitl.md item 37): below MPC_LAND_ALT1 (10 m) the takeoff climbs at
+    """PX4 SITL (docs/px4_sitl.md item 38): below MPC_LAND_ALT1 (10 m) the takeoff climbs at
     MPC_TKO_SPEED 1.5 m/s reached at 0.5 m/s^2."""
     assert 1.3 <= out["max_climb"] <= 1.7
     assert 9.5 <= out["max_alt"] <= 10.6

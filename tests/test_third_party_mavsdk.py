@@ -193,7 +193,7 @@ async def test_example_telemetry_takeoff_and_land():
         top_task.cancel()
         now = await d.telemetry.position()  # the v4 example's synchronous poll
         # PX4's takeoff trajectory (MPC_TKO_SPEED 1.5 m/s at 0.5 m/s^2 below MPC_LAND_ALT1): not
-        # at 10 m after 10 s (PX4 SITL 6.85-7.24 m, the mock 8.6-9.5 m: docs/px4_sitl.md item 37)
+        # at 10 m after 10 s (PX4 SITL 6.85-7.24 m, the mock 8.6-9.5 m: docs/px4_sitl.md item 38)
         assert 6.0 <= now.relative_altitude_m <= 10.8
         await d.action.land()
         await in_air.wait(lambda a: a is False, 40.0)
