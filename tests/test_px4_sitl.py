@@ -478,7 +478,8 @@ def test_fly_yaw30_against_px4_sitl(px4_dir, px4_instance, tmp_path, transport, 
     if speed != 1.0:  # rcS scales the offboard-loss timeout by the speed factor
         assert f"COM_OF_LOSS_T: curr: 1.0000 -> new: {speed:.4f}" in console
     # no logger, no ULog (SDLOG_MODE = -1 would still log from arming: seen)
-    assert "logger started" not in console and not list(run_dir.glob("*.ulg"))
+    assert "logger started" not in console  # (flight.ulg is ours: offboard.flight.ulog)
+    assert [p.name for p in run_dir.glob("*.ulg")] == ["flight.ulg"]
     flown = (run_dir / "flight.toml").read_text()
     assert f'url = "udpin://0.0.0.0:{14541 + px4_instance}"' in flown
     assert f"target_system = {px4_instance + 2}" in flown

@@ -118,7 +118,8 @@ async def test_px4_mavsdk_examples_takeoff_and_land_version_params(px4_peer):
         assert not wrong, wrong
         missing = [n for n in store.names if n not in common and not n.startswith("SIM_")]
         print("mock parameters PX4 SITL does not have:", missing)
-        await example_takeoff_and_land(d)
+        # EKF2's baro height drifts on SIH: 0.2-1.02 m seen at the end, 1.33 m with the machine at load 5
+        await example_takeoff_and_land(d, end_alt=1.5)
 
 
 @px4_tier
@@ -131,7 +132,8 @@ def test_px4_offboard_position_step_and_descent(px4_peer):
     _, peer = px4_peer
     out = script_position_step(peer)
     print("PX4 position step:", out)
-    check_position_step(out, err_10s=0.5, end_height=1.2)
+    # PX4's peak by EKF2's GPS estimate: 0.25-0.49 m past the step quiet, 0.65 m with the machine at load 5
+    check_position_step(out, err_10s=0.5, end_height=1.2, overshoot=0.75)
 
 
 @px4_tier

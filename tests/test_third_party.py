@@ -737,12 +737,12 @@ def script_position_step(peer: Peer, height: float = 5.0, step: float = 5.0) -> 
     return out
 
 
-def check_position_step(out: dict, err_10s: float, end_height: float = 0.3) -> None:
+def check_position_step(out: dict, err_10s: float, end_height: float = 0.3, overshoot: float = 0.6) -> None:
     """What genuine PX4 SITL flew (module docstring, point 6), with the stated tolerances;
-    ``err_10s`` the bound of the error 10 s after the step and ``end_height`` that of the
+    ``err_10s`` the bound of the error 10 s after the step, ``end_height`` that of the
     estimated height at the end (PX4 SITL: EKF2's estimate wanders, 0.03-0.28 m and up to
-    0.95 m seen; the mock's estimate is the truth)."""
-    assert 0.15 <= out["peak"] - 5.0 <= 0.6, out["peak"]  # PX4 0.25-0.49 m (mock before: 1.09)
+    0.95 m seen; the mock's estimate is the truth) and ``overshoot`` that of the peak past 5 m."""
+    assert 0.15 <= out["peak"] - 5.0 <= overshoot, out["peak"]  # PX4 0.25-0.49 m (mock before: 1.09)
     assert 1.5 <= out["t_within_10cm"] <= 3.2, out  # PX4 2.23-2.47 s
     assert out["err_10s"] <= err_10s, out
     assert out["z_dev"] <= 0.4, out  # PX4 0.21-0.22 m

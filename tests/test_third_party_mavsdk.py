@@ -145,8 +145,10 @@ async def test_example_takeoff_and_land():
         await example_takeoff_and_land(d)
 
 
-async def example_takeoff_and_land(d: Drone) -> None:
-    """The calls of examples/takeoff_and_land.py (v4), then until landed and disarmed."""
+async def example_takeoff_and_land(d: Drone, end_alt: float = 0.3) -> None:
+    """The calls of examples/takeoff_and_land.py (v4), then until landed and disarmed; the relative
+    altitude at the end within ``end_alt`` (m) of 0 (the mock's estimate is the truth; on PX4 SITL
+    EKF2's baro height drifts: the px4 tier passes its own bound)."""
     alt = d.latest(d.telemetry.subscribe_position())
     landed = d.latest(d.telemetry.subscribe_landed_state())
     assert await d.action.get_takeoff_altitude() == pytest.approx(2.5)  # MIS_TAKEOFF_ALT
@@ -160,8 +162,7 @@ async def example_takeoff_and_land(d: Drone) -> None:
     armed = d.latest(d.telemetry.subscribe_armed())
     await landed.wait(lambda s: s == LandedState.ON_GROUND, 40.0)
     await armed.wait(lambda a: not a, 15.0)
-    # PX4 SITL: EKF2's baro height drifts (seen 0.2-1.02 m, docs/px4_sitl.md: up to 1 m)
-    assert alt.value.relative_altitude_m == pytest.approx(0.0, abs=1.2)
+    assert alt.value.relative_altitude_m == pytest.approx(0.0, abs=end_alt)
 
 
 async def test_example_telemetry_takeoff_and_land():
