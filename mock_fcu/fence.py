@@ -31,7 +31,7 @@ follows PX4 ``src/modules/mavlink/mavlink_mission.cpp``
 Difference: an item with a non-finite latitude, longitude or altitude is refused with ERROR
 (PX4 stores it).
 
-The mock stores the fence; it does not act on a breach (PX4's navigator does, per GF_ACTION).
+The mock's navigator acts on a breach as PX4's (per GF_ACTION): :mod:`mock_fcu.geofence`.
 """
 
 from __future__ import annotations

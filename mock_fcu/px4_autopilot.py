@@ -50,6 +50,8 @@ from offboard.vehicles.airframe import AXES, Airframe
 from offboard.vehicles.multirotor import Multirotor
 
 from . import manual_input as mi
+from .geofence import CHECK_INTERVAL as GF_CHECK_INTERVAL
+from .geofence import GeofenceCheck
 from .params import RATE_PARAM_NAMES, ParamStore
 from .trajectory_smoothing import PositionSmoothing, braking_distance, max_speed_from_distance
 from .vehicle_fsm import Commander, MavResult, NavState
@@ -1062,6 +1064,11 @@ class SimulatedPX4:
         self._rtl_z = 0.0
         self._rtl_hold_t = 0.0
         self._rtl_cfg = (0.0, 0.0, 0.8, 2.0, 3.0, 5.0)
+        #: the stored fence items (the server's mission manager sets it: ``lambda: fence.items``)
+        self.fence_items = lambda: ()
+        self._geofence = GeofenceCheck(self.geo.to_local)
+        self._gf_next = 0.0  # time of the next geofence check, s
+        self._gf_breached = False
         self.steps = 0
         #: physics steps whose rate setpoint, torque or thrust was not finite (replaced as PX4 does)
         self.nonfinite_guards = 0
@@ -1497,6 +1504,8 @@ class SimulatedPX4:
         gc, maybe, landed = self.land.update(t, cmd.armed, mr.velocity, mr.body_rate, self._thrust_sp,
                                              self._in_descend, self._climb_rate_control())
         cmd.update(t, landed, maybe)
+        if t >= self._gf_next - 1e-9:
+            self._geofence_cycle(t)
         self._handle_events()
         self._update_takeoff(landed)
         if cmd.nav_state == NavState.AUTO_TAKEOFF and cmd.armed and not landed and self._takeoff_reached():
@@ -1521,6 +1530,33 @@ class SimulatedPX4:
             self._manual_attitude_cycle(nav, mr.state, sticks, landed)
             return
         self._auto_cycle(nav, mr.state, landed, maybe, gc)
+
+    def _geofence_cycle(self, t: float) -> None:
+        """PX4 ``Navigator::geofence_breach_check`` (every 0.2 s, ``GF_ACTION`` not 0, with a
+        global position): the result to the commander; on a new breach with ``GF_ACTION`` 2
+        (Hold) while armed, a reposition to the position of the check (``GF_PREDICT`` 0), which
+        the Hold flies to: it brakes beyond that point and comes back."""
+        self._gf_next = t + GF_CHECK_INTERVAL
+        P = self.params
+        act = int(P["GF_ACTION"])
+        items = self.fence_items()
+        if act == 0 or int(P["SIM_GPS_FAIL"]) != 0 or not (
+                items or float(P["GF_MAX_HOR_DIST"]) > 0.0 or float(P["GF_MAX_VER_DIST"]) > 0.0):
+            breached = False
+        else:
+            x, y, z = (float(c) for c in self.mr.state.p)
+            finite = math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+            lat, lon = self.geo.to_global(x, y, z)[:2] if items and finite else (math.nan, math.nan)
+            breached = self._geofence.check(items, P, x, y, z, lat, lon, self.home).any
+        cmd = self.commander
+        new = breached and not self._gf_breached
+        self._gf_breached = breached
+        cmd.set_geofence_breached(t, breached)
+        if new and act == 2 and cmd.armed:
+            self._handle_events()  # (the switch to Hold first: it starts the trajectory)
+            if cmd.nav_state == NavState.AUTO_LOITER:
+                st = self.mr.state
+                self._ref.set_target((float(st.p[0]), float(st.p[1]), float(st.p[2])))
 
     def _takeoff_reached(self) -> bool:
         """PX4 ``MissionBlock::is_mission_item_reached`` for a multicopter takeoff: only the

@@ -155,7 +155,7 @@ _PROTOCOL_VERSION_CRC = 217
 # AUTOPILOT_VERSION capabilities: the bits of genuine PX4 SITL's 0xe8ff (main 02e73e3b,
 # Mavlink::send_autopilot_capabilities) that the mock really serves, one per line, plus
 # SET_ACTUATOR_TARGET: all of them. MISSION_FENCE / MISSION_RALLY: fence and rally items are
-# stored and returned as PX4 does (mock_fcu.fence), though a fence breach is not acted on and
+# stored and returned as PX4 does (mock_fcu.fence), a breach acted on (mock_fcu.geofence), though
 # Return does not use rally points. = 0xecff.
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT  # mission protocol, empty plan only
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT  # PARAM_* messages
@@ -799,6 +799,7 @@ class MockFCU:
         self._ftp_busy = False  # an FTP session is open on a link (FtpServer.busy)
         #: the geofence items and their transfers (PX4's mission manager for MISSION_TYPE_FENCE)
         self.fence = FenceTransfer()
+        self.sim.fence_items = lambda: self.fence.items  # the navigator's geofence acts on them
         self._fence_busy = False
         self._fence_link: Link | None = None
         self._ftp_target: dict[str, tuple[int, int]] = {}  # per link: who a burst goes to

@@ -51,6 +51,10 @@ seconds), after PX4 ``src/modules/commander`` (v1.14 and later):
   (``ClearCondition::OnModeChangeOrDisarm``), after a "delayed Hold" of ``COM_FAIL_ACT_T``
   s (default 5; not before Hold, Terminate, Disarm): genuine PX4 SITL said "Failsafe
   activated: entering Hold for 5 seconds", then "Failsafe activated" and returned.
+* **Geofence breach** (:meth:`Commander.set_geofence_breached`, the navigator's check in
+  :mod:`mock_fcu.geofence`): ``GF_ACTION`` 2 Hold, 3 Return, 4 Terminate, 5 Land in every
+  mode, OFFBOARD included (``Failsafe::fromGfActParam``), held until a mode change or disarm;
+  genuine PX4 SITL flying OFFBOARD out of an inclusion circle switched to Hold.
 * **Auto-disarm**: ``COM_DISARM_LAND`` s after landing once the vehicle has taken off;
   ``COM_DISARM_PRFLT`` s after arming if it never took off (``Commander::checkForAutoDisarm``).
 * **HEARTBEAT fields**: ``base_mode`` = CUSTOM_MODE_ENABLED, SAFETY_ARMED when armed, and the
@@ -195,6 +199,13 @@ _OBL_MODE = {0: NavState.POSCTL, 1: NavState.ALTCTL, 2: NavState.STAB, 3: NavSta
 # Modes that need manual control (mode_requirements.cpp: mode_req_manual_control).
 MANUAL_MODES = frozenset((NavState.MANUAL, NavState.STAB, NavState.ACRO, NavState.ALTCTL, NavState.POSCTL))
 _RCL_CAUSE, _RCL_DELAY_CAUSE = "Manual control lost", "Manual control lost (Hold first)"
+_GF_CAUSE, _GF_DELAY_CAUSE = "Geofence breached", "Geofence breached (Hold first)"
+#: the failsafes PX4 announces as "Failsafe activated" (FailsafeBase::notifyUser), no "Mode:" text
+_NOTIFY_CAUSES = {_RCL_CAUSE: _RCL_DELAY_CAUSE, _GF_CAUSE: _GF_DELAY_CAUSE}
+_DELAY_CAUSES = frozenset(_NOTIFY_CAUSES.values())
+# GF_ACTION -> the mode of its action (Failsafe::fromGfActParam: 2 Hold, 3 Return, 4 Terminate,
+# 5 Land; 0 None and 1 Warning take none)
+_GF_MODE = {2: NavState.AUTO_LOITER, 3: NavState.AUTO_RTL, 4: NavState.TERMINATION, 5: NavState.AUTO_LAND}
 # COM_OBL_RC_ACT actions that need RC (Position, Altitude, Stabilized: FallbackPosCtrl / AltCtrl / Stab).
 _OBL_MANUAL = (0, 1, 2)
 # NAV_RCL_ACT -> the COM_OBL_RC_ACT value of the same action (Failsafe::fromNavDllOrRclActParam:
@@ -296,6 +307,9 @@ class Commander:
         self._rc_loss_since = -math.inf
         self._rc_lost_prev = False
         self._rc_text = ""
+        self._gf_prev = False
+        self._gf_latched = False
+        self._gf_since = -math.inf
         self._events: list[Event] = []
         self._texts: list[tuple[int, str]] = []
         self._resolve(t, announce=False)
@@ -322,6 +336,27 @@ class Commander:
             # Failsafe::updateArmingState / checkStateAndMode: lost at arming -> optional
             # until it is regained; while disarmed it follows the signal
             self._manual_lost_at_arming = not self.manual_control_ok
+
+    def set_geofence_breached(self, t: float, breached: bool) -> None:
+        """The navigator's geofence result (PX4 ``geofence_result``: any flag set), every check.
+
+        As PX4's commander (``geofenceCheck.cpp``: ``failsafe_flags.geofence_breached``, and
+        ``Failsafe::fromGfActParam``): a breach while armed with ``GF_ACTION`` 2-5 starts the
+        action (Hold, Return, Terminate, Land), taken on the transition and held until a mode
+        change or disarm (``ClearCondition::OnModeChangeOrDisarm``; Terminate: never), Return and
+        Land after a "delayed Hold" of ``COM_FAIL_ACT_T`` s; the critical text "Geofence:
+        approaching or outside geofence" (``GF_ACTION`` 1 Warning: the text alone).
+        """
+        act = int(self.params["GF_ACTION"])
+        breached = bool(breached) and self.armed and act != 0
+        if breached and not self._gf_prev:
+            self._texts.append((Severity.CRITICAL, "Geofence: approaching or outside geofence"))
+            if act in _GF_MODE:
+                self._gf_latched, self._gf_since = True, t
+        self._gf_prev = breached
+        if not self.armed:
+            self._gf_latched = False
+        self._resolve(t)
 
     def offboard_signal_ok(self, t: float) -> bool:
         """True while the last offboard setpoint is at most ``COM_OF_LOSS_T`` old."""
@@ -398,6 +433,15 @@ class Commander:
                     and t - self._rc_loss_since < delay - 1e-9:
                 # FailsafeBase::getSelectedAction: "delayed Hold" first (COM_FAIL_ACT_T)
                 return NavState.AUTO_LOITER, _RCL_DELAY_CAUSE, False
+        elif self._gf_latched:
+            act = int(self.params["GF_ACTION"])
+            start, cause = _GF_MODE.get(act), _GF_CAUSE
+            if start is None:  # GF_ACTION changed to 0 / 1 while breached: no action
+                return intended, "", False
+            delay = float(self.params["COM_FAIL_ACT_T"])
+            if delay > 0.1 and act in (3, 5) and self.can_run(NavState.AUTO_LOITER, t) \
+                    and t - self._gf_since < delay - 1e-9:
+                return NavState.AUTO_LOITER, _GF_DELAY_CAUSE, False
         elif not self.can_run(intended, t):
             start = NavState.AUTO_RTL  # "last, check can_run for intended mode"
             cause = f"{MODE_NAMES[intended]} mode not available"
@@ -422,11 +466,11 @@ class Commander:
             self._do_disarm(t, "failsafe")
             return
         self.nav_state = nav
-        if cause in (_RCL_CAUSE, _RCL_DELAY_CAUSE):
-            # PX4's texts of this failsafe (FailsafeBase::notifyUser), no "Mode:" text
+        if cause in _NOTIFY_CAUSES or cause in _DELAY_CAUSES:
+            # PX4's texts of these failsafes (FailsafeBase::notifyUser), no "Mode:" text
             if announce and cause != self._rc_text:
                 delay = float(self.params["COM_FAIL_ACT_T"])
-                self._texts.append((Severity.CRITICAL, "Failsafe activated" if cause == _RCL_CAUSE
+                self._texts.append((Severity.CRITICAL, "Failsafe activated" if cause in _NOTIFY_CAUSES
                                     else f"Failsafe activated: entering Hold for {int(delay + 0.5)} seconds"))
             self._rc_text = cause
             if nav != old:
@@ -455,6 +499,8 @@ class Commander:
             return False
         self.user_intended = nav
         self._rc_loss_latched = False  # ClearCondition::OnModeChangeOrDisarm
+        if int(self.params["GF_ACTION"]) != 4:
+            self._gf_latched = False  # (Terminate: ClearCondition::Never)
         # UserModeIntention::change: neither a mode that prevents arming nor Takeoff
         # (isTakeOffIntended) is the mode after a disarm; termination is
         if (nav not in _PREVENTS_ARMING and nav != NavState.AUTO_TAKEOFF) or nav == NavState.TERMINATION:
