@@ -53,7 +53,7 @@ from . import manual_input as mi
 from .geofence import CHECK_INTERVAL as GF_CHECK_INTERVAL
 from .geofence import GeofenceCheck
 from .params import RATE_PARAM_NAMES, ParamStore
-from .trajectory_smoothing import PositionSmoothing, braking_distance, max_speed_from_distance
+from .trajectory_smoothing import HeadingSmoothing, PositionSmoothing, braking_distance, max_speed_from_distance
 from .vehicle_fsm import Commander, MavResult, NavState
 
 __all__ = [
@@ -1050,6 +1050,11 @@ class SimulatedPX4:
         self._ob_controls = None
         self._ob_pos = None
         self._yaw_hold = 0.0
+        # the automatic modes' heading (FlightTaskAuto: _set_heading_from_mode, _smoothYaw)
+        self._heading = HeadingSmoothing()
+        self._yaw_sp = 0.0  # FlightTaskAuto's _yaw_setpoint before the smoothing (held: "locked")
+        self._triplet_yaw = math.nan  # the navigator's triplet yaw, rad (NaN: from MPC_YAW_MODE)
+        self._yawspeed_ff = 0.0
         self._takeoff_target = None
         self._takeoff_climb = True
         self._pos_idle = True  # the position controller idles on the ground (PX4 not taken off)
@@ -1366,6 +1371,14 @@ class SimulatedPX4:
             self._pxm.reset()
         if old is None or old not in _POSITION_MODES:
             self.pos_ctl.reset()
+        if nav in _AUTO_TASK_MODES:
+            # the navigator's new triplet: no yaw (Hold, Takeoff: "handled by FlightTaskAuto"),
+            # Land the heading now (FlightTaskAuto::_prepareLandSetpoints _land_heading); Return's
+            # phases set theirs (_rtl_start)
+            self._triplet_yaw = self._yaw_hold if nav == NavState.AUTO_LAND else math.nan
+            if old not in _AUTO_TASK_MODES:  # FlightTaskAuto::activate: _yaw_setpoint = _yaw
+                self._heading.reset(self._yaw_hold, 0.0)
+                self._yaw_sp = self._yaw_hold
         if old == NavState.AUTO_TAKEOFF and nav == NavState.AUTO_LOITER:
             return  # continue to the takeoff target
         if old in _AUTO_TASK_MODES and nav in _AUTO_TASK_MODES:
@@ -1415,9 +1428,18 @@ class SimulatedPX4:
         if alt < rtl_alt:
             self._rtl_phase = RTL_CLIMB
             ref.set_target((x, y, self._rtl_z))  # RtlDirect: climb at the current position
+            self._triplet_yaw = so3.rot_to_euler(st.R)[2]  # (RtlDirect CLIMBING: the heading now)
         else:
-            self._rtl_phase = RTL_MOVE
-            ref.set_target((hx, hy, self._rtl_z))
+            self._rtl_move(x, y)
+
+    def _rtl_move(self, x: float, y: float) -> None:
+        """Return's MOVE_TO_LOITER: home at the return altitude, the heading from MPC_YAW_MODE
+        (toward home), or home's if closer than RTL_MIN_DIST (``rtl_direct.cpp``)."""
+        self._rtl_phase = RTL_MOVE
+        hx, hy, _ = self.home
+        self._ref.set_target((hx, hy, self._rtl_z))
+        close = math.hypot(x - hx, y - hy) < float(self.params["RTL_MIN_DIST"])
+        self._triplet_yaw = self.home_yaw if close else math.nan
 
     def _rtl_cycle(self, st) -> bool:
         """One control cycle of Return: advance the phase (PX4 ``RtlDirect::_updateRtlState``,
@@ -1432,10 +1454,10 @@ class SimulatedPX4:
         z = float(st.p[2])
         if phase == RTL_CLIMB:
             if abs(z - self._rtl_z) < alt_rad:
-                self._rtl_phase = RTL_MOVE
-                ref.set_target((hx, hy, self._rtl_z))
+                self._rtl_move(float(st.p[0]), float(st.p[1]))
         elif phase == RTL_MOVE:
             if abs(z - self._rtl_z) < alt_rad and math.hypot(float(st.p[0]) - hx, float(st.p[1]) - hy) < acc_rad:
+                self._triplet_yaw = self.home_yaw  # (LOITER_DOWN, LAND: the destination's yaw)
                 if delay != 0.0:
                     self._rtl_phase = RTL_LOITER_DOWN
                     ref.set_target((hx, hy, descend_z))
@@ -1454,13 +1476,16 @@ class SimulatedPX4:
 
     def _rtl_land(self) -> bool:
         self._rtl_phase = RTL_LAND
+        self._triplet_yaw = self.home_yaw
         hx, hy, _ = self.home
         self._ref.set_target((hx, hy, self._ref.target[2]))
         self.commander.notify(6, "RTL: land at destination")
         return True
 
-    def _reposition(self, lat: float, lon: float, alt: float, yaw_deg: float, speed: float) -> None:
-        """Hold at a new position (MAV_CMD_DO_REPOSITION): NaN coordinates keep the current ones."""
+    def _reposition(self, lat: float, lon: float, alt: float, yaw: float, speed: float) -> None:
+        """Hold at a new position (MAV_CMD_DO_REPOSITION): NaN coordinates keep the current ones;
+        ``yaw`` (param4) in rad as PX4's navigator takes it (``navigator_main.cpp``:
+        ``rep->current.yaw = cmd.param4``), NaN: the heading from MPC_YAW_MODE."""
         ref = self._ref
         x, y, z = ref.target
         if math.isfinite(lat) and math.isfinite(lon):
@@ -1471,8 +1496,7 @@ class SimulatedPX4:
         # the triplet's cruising speed (FlightTaskAuto: at most MPC_XY_VEL_MAX)
         # (none, -1: FlightTaskAuto falls back to MPC_XY_CRUISE)
         ref.v_xy = speed if math.isfinite(speed) and speed > 0.0 else ref.cruise
-        if math.isfinite(yaw_deg):
-            self._yaw_hold = math.radians(yaw_deg)
+        self._triplet_yaw = float(yaw) if math.isfinite(yaw) else math.nan
 
     # ------------------------------------------------------------------ control cycle
     def _land_speed(self, z: float) -> float:
@@ -1781,6 +1805,7 @@ class SimulatedPX4:
             self.pos_ctl.reset()
             self._rate_sp, self._thrust_sp = (0.0, 0.0, 0.0), 0.0
             self._q_sp = tuple(q)
+            self._heading_at(so3.rot_to_euler(st.R)[2])
             return
         if want_takeoff and landed and self.takeoff_state < TKO_READY:
             # PX4 TakeoffHandling spools the motors up for COM_SPOOLUP_TIME; meanwhile the flight
@@ -1824,10 +1849,58 @@ class SimulatedPX4:
             v_d[0], v_d[1] = float(st.v[0]), float(st.v[1])
             a_d[0] = a_d[1] = 0.0
         f = self.pos_ctl.update(st.p, st.v, p_d, v_d, a_d, dtc)
+        yawspeed = math.nan
+        if nav in _AUTO_TASK_MODES:
+            self._auto_heading(st, dtc)
+            yawspeed = self._yawspeed_ff
         R_d, T_c = desired_attitude_px4(f, self._yaw_hold)
         self._q_sp = tuple(so3.rot_to_quat(R_d))
-        self._rate_sp = self._attitude(q, self._q_sp)
+        self._rate_sp = self._attitude(q, self._q_sp, yawspeed)
         self._thrust_sp = T_c / (4.0 * self._T_max)
+
+    def _heading_at(self, yaw: float) -> None:
+        """The heading setpoint at the vehicle's (on the ground: PX4's setpoint follows it)."""
+        self._heading.reset(yaw, 0.0)
+        self._yaw_sp = self._yaw_hold = yaw
+
+    def _auto_heading(self, st, dtc: float) -> None:
+        """The automatic modes' heading setpoint (FlightTaskAuto, main 02e73e3b): the triplet's
+        yaw if it has one, else ``_set_heading_from_mode`` by ``MPC_YAW_MODE`` (0 and 4 toward the
+        triplet's position, 1 toward home, 2 away from home, only while it is farther than the
+        acceptance radius ``NAV_ACC_RAD``, else the last one; 3 along the trajectory's velocity,
+        ``_generateHeadingAlongTraj``; 5 the last one), then ``_smoothYaw``
+        (``HeadingSmoothing`` at ``MPC_YAWRAUTO_MAX`` / ``MPC_YAWRAUTO_ACC``) into the attitude
+        setpoint's yaw and yaw-rate feed-forward. (Mode 4 does not wait for the alignment.)"""
+        P = self.params
+        yaw_sp = self._triplet_yaw
+        if not math.isfinite(yaw_sp):
+            mode = int(P["MPC_YAW_MODE"])
+            x, y = float(st.p[0]), float(st.p[1])
+            ref = self._ref
+            tx, ty = ref.target[0], ref.target[1]
+            vx = vy = 0.0
+            if mode in (0, 4):
+                vx, vy = tx - x, ty - y
+            elif mode in (1, 2):
+                s = 1.0 if mode == 1 else -1.0
+                vx, vy = s * (self.home[0] - x), s * (self.home[1] - y)
+            if mode in (0, 1, 2, 4):
+                if math.hypot(vx, vy) > float(P["NAV_ACC_RAD"]):
+                    self._yaw_sp = math.atan2(vy, vx)
+            elif mode == 3:
+                if math.hypot(ref.v[0], ref.v[1]) > 0.1 and math.hypot(tx - x, ty - y) > 2.0:
+                    self._yaw_sp = math.atan2(ref.v[1], ref.v[0])
+            yaw_sp = self._yaw_sp
+        else:
+            self._yaw_sp = yaw_sp
+        hs = self._heading
+        if not (math.isfinite(yaw_sp) and abs(math.remainder(yaw_sp - hs.heading, 2.0 * math.pi)) < 1e-6
+                and hs.rate == 0.0):
+            if not math.isfinite(yaw_sp):  # (a hostile triplet yaw: hold the heading)
+                yaw_sp = hs.heading
+            hs.set_limits(math.radians(float(P["MPC_YAWRAUTO_MAX"])), math.radians(float(P["MPC_YAWRAUTO_ACC"])))
+            hs.update(yaw_sp, dtc)
+        self._yaw_hold, self._yawspeed_ff = hs.heading, hs.rate
 
     def position_target(self):
         """What PX4 publishes as ``vehicle_local_position_setpoint`` (POSITION_TARGET_LOCAL_NED):

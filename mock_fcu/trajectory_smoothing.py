@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 
 __all__ = [
+    "HeadingSmoothing",
     "VelocitySmoothing",
     "PositionSmoothing",
     "max_speed_from_distance",
@@ -237,6 +238,47 @@ class VelocitySmoothing:
             j, a = 0.0, 0.0
             x = x + v * t
         self.j, self.a, self.v, self.x = j, a, v, x
+
+
+class HeadingSmoothing:
+    """PX4's ``src/lib/motion_planning/HeadingSmoothing.{hpp,cpp}``: a heading (rad) driven to a
+    heading setpoint by :class:`VelocitySmoothing` ("velocity" = heading, "acceleration" = the
+    heading rate, at most ``max_rate``, "jerk" = the heading acceleration, at most ``max_accel``),
+    the short way round; FlightTaskAuto's ``_smoothYaw`` with ``MPC_YAWRAUTO_MAX`` /
+    ``MPC_YAWRAUTO_ACC``."""
+
+    __slots__ = ("_vs",)
+
+    def __init__(self):
+        self._vs = VelocitySmoothing()
+        self._vs.max_vel = 2.0 * math.pi  # "2Pi limit is needed for correct angle wrapping"
+
+    def set_limits(self, max_rate: float, max_accel: float) -> None:
+        """Heading rate rad/s and heading acceleration rad/s^2 limits."""
+        self._vs.max_accel, self._vs.max_jerk = float(max_rate), float(max_accel)
+
+    def reset(self, heading: float, rate: float = 0.0) -> None:
+        """At ``heading`` (rad, wrapped) turning at ``rate`` (rad/s; NaN keeps the rate)."""
+        self._vs.set_velocity(math.remainder(heading, 2.0 * math.pi))
+        if math.isfinite(rate):
+            self._vs.set_acceleration(rate)
+
+    def update(self, heading_sp: float, dt: float) -> None:
+        """One cycle of ``dt`` s toward ``heading_sp`` (rad)."""
+        vs = self._vs
+        vs.update_durations(math.remainder(heading_sp - vs.v, 2.0 * math.pi) + vs.v)
+        vs.update_traj(dt)
+        vs.set_velocity(math.remainder(vs.v, 2.0 * math.pi))
+
+    @property
+    def heading(self) -> float:
+        """The smoothed heading, rad."""
+        return self._vs.v
+
+    @property
+    def rate(self) -> float:
+        """The smoothed heading rate, rad/s."""
+        return self._vs.a
 
 
 class PositionSmoothing:

@@ -247,7 +247,7 @@ class Event:
         ``"armed"``, ``"disarmed"``, ``"mode"`` (navigation state changed), ``"home"``
         (set home: ``data`` is None for the current position or ``(lat, lon, alt)``),
         ``"takeoff"`` (``data``: requested altitude AMSL in m, or NaN for MIS_TAKEOFF_ALT),
-        ``"reposition"`` (``data``: (lat deg, lon deg, alt AMSL m, yaw deg, speed m/s), NaN
+        ``"reposition"`` (``data``: (lat deg, lon deg, alt AMSL m, yaw rad (param4, as PX4 takes it), speed m/s), NaN
         where unchanged; MAV_CMD_DO_REPOSITION).
     t : float
         Simulation time, s.

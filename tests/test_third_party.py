@@ -299,7 +299,7 @@ class Timeline:
         self.t = 0.0
         self.events: list[tuple] = []
         self.track: list[tuple] = []  # (t, x, y, z, vx, vy, vz)
-        self.att: list[tuple] = []  # (t, roll, pitch), rad
+        self.att: list[tuple] = []  # (t, roll, pitch, yaw), rad
         self.hb = None
         self.landed = None
         self.gpi = None
@@ -326,7 +326,7 @@ class Timeline:
                 self.t = m.time_boot_ms / 1000.0
                 self.track.append((self.t, m.x, m.y, m.z, m.vx, m.vy, m.vz))
             elif k == "ATTITUDE":
-                self.att.append((m.time_boot_ms / 1000.0, m.roll, m.pitch))
+                self.att.append((m.time_boot_ms / 1000.0, m.roll, m.pitch, m.yaw))
             elif k == "HEARTBEAT":
                 if (self.hb is None
                         or (m.custom_mode, m.base_mode & 128) != (self.hb.custom_mode, self.hb.base_mode & 128)):
