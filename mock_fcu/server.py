@@ -194,7 +194,9 @@ class StreamSpec:
 
 
 #: Streams by message id, with PX4's defaults (Mavlink::configure_streams_to_default);
-#: GPS_RAW_INT "unlimited" = every GPS sample (10 Hz). ACTUATOR_OUTPUT_STATUS at 10 Hz on the
+#: GPS_RAW_INT "unlimited" = every GPS sample: SIH's SensorGpsSim runs at 8 Hz
+#: (``ScheduleOnInterval(125_ms)``), so 8 Hz, and at most 8 Hz whatever rate is asked for
+#: (:data:`_STREAM_MIN_INTERVAL`). ACTUATOR_OUTPUT_STATUS at 10 Hz on the
 #: API link is the mock's addition (PX4 streams it only on request: genuine PX4 SITL sent none
 #: until asked). Asked for 250 Hz on the onboard link, genuine PX4 SITL SIH delivered (vehicle
 #: time) HIGHRES_IMU and ACTUATOR_OUTPUT_STATUS 249 Hz, ATTITUDE / ATTITUDE_QUATERNION 241 Hz,
@@ -205,7 +207,7 @@ STREAMS: dict[int, StreamSpec] = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: StreamSpec("ATTITUDE_QUATERNION", 50.0, 0.0),
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: StreamSpec("LOCAL_POSITION_NED", 30.0, 1.0),
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: StreamSpec("GLOBAL_POSITION_INT", 50.0, 5.0),
-    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: StreamSpec("GPS_RAW_INT", 10.0, 1.0),
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: StreamSpec("GPS_RAW_INT", 8.0, 1.0),
     mavlink.MAVLINK_MSG_ID_SYS_STATUS: StreamSpec("SYS_STATUS", 5.0, 1.0),
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: StreamSpec("EXTENDED_SYS_STATE", 5.0, 1.0),
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: StreamSpec("HOME_POSITION", 0.5, 0.5),
@@ -224,7 +226,8 @@ STREAMS: dict[int, StreamSpec] = {
     # Seen on genuine PX4 SITL SIH's onboard link, no RC (instance 3, 10 s, vehicle time):
     # ESTIMATOR_STATUS 1.0, VIBRATION 0.5, POSITION_TARGET_LOCAL_NED 10, SCALED_PRESSURE 1.0,
     # DISTANCE_SENSOR 10 (SIH's downward range finder), MISSION_CURRENT 1.0 (the mission
-    # manager's, every link), no RC_CHANNELS (PX4 streams it only with an RC: a
+    # manager's, every link: not a stream, see _MISSION_CURRENT_ID), no RC_CHANNELS (PX4
+    # streams it only with an RC: a
     # SET_MESSAGE_INTERVAL is ACCEPTED and nothing comes), SCALED_IMU only when asked
     # (ACCEPTED, then delivered), RAW_IMU not a PX4 stream (FAILED). FLIGHT_INFORMATION only
     # on request. Normal-link rates from PX4's configure_streams_to_default "normal".
@@ -233,7 +236,6 @@ STREAMS: dict[int, StreamSpec] = {
     mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: StreamSpec("POSITION_TARGET_LOCAL_NED", 10.0, 1.5),
     mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE: StreamSpec("SCALED_PRESSURE", 1.0, 1.0),
     mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR: StreamSpec("DISTANCE_SENSOR", 10.0, 0.5),
-    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: StreamSpec("MISSION_CURRENT", 1.0, 1.0),
     mavlink.MAVLINK_MSG_ID_RC_CHANNELS: StreamSpec("RC_CHANNELS", 20.0, 5.0),
     mavlink.MAVLINK_MSG_ID_SCALED_IMU: StreamSpec("SCALED_IMU", 0.0, 0.0),
     mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION: StreamSpec("FLIGHT_INFORMATION", 0.0, 0.0),
@@ -245,6 +247,13 @@ STREAMS: dict[int, StreamSpec] = {
     mavlink.MAVLINK_MSG_ID_OPEN_DRONE_ID_SYSTEM: StreamSpec("OPEN_DRONE_ID_SYSTEM", 1.0, 1.0),
 }
 _HEARTBEAT_ID = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+#: MISSION_CURRENT is no stream on PX4: the mission manager sends it on every link at 1 Hz
+#: (``MavlinkMissionManager::send``, ``_slow_rate_limiter`` 1 s), so SET_MESSAGE_INTERVAL for it
+#: is FAILED and REQUEST_MESSAGE DENIED (``mavlink_receiver.cpp``: no stream of that id); the
+#: mock schedules it as it does HEARTBEAT.
+_MISSION_CURRENT_ID = mavlink.MAVLINK_MSG_ID_MISSION_CURRENT
+#: the shortest interval of a stream, s: GPS_RAW_INT sends each GPS sample once (SIH's 8 Hz)
+_STREAM_MIN_INTERVAL = {mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 0.125}
 #: Streams whose builders return ``(msg_id, fields)`` for :class:`FrameCodec` (the frequent ones)
 #: and the setpoints read without pymavlink's parser (unsigned links only; see Link.receive).
 _FAST_OUT = (mavlink.MAVLink_attitude_message, mavlink.MAVLink_attitude_quaternion_message,
@@ -453,6 +462,7 @@ class Link:
         for mid in STREAMS:
             self.set_default(mid, 0.0)
         self.set_interval(_HEARTBEAT_ID, 1.0, 0.0)
+        self.set_interval(_MISSION_CURRENT_ID, 1.0, 0.0)  # (the mission manager's, not a stream)
         self.sent = 0
         self.received = 0
         self.datagrams = 0
@@ -1758,7 +1768,7 @@ class MockFCU:
             if iv < -1e-5 or iv == math.inf:
                 link.set_interval(mid, 0.0, t)
             elif iv > 1e-5:
-                link.set_interval(mid, iv * 1e-6, t)
+                link.set_interval(mid, max(iv * 1e-6, _STREAM_MIN_INTERVAL.get(mid, 0.0)), t)
             else:
                 link.set_default(mid, t)
             return MavResult.ACCEPTED
@@ -1775,7 +1785,7 @@ class MockFCU:
                 link.send_bytes(self._protocol_version_bytes(link))
                 return MavResult.ACCEPTED
             b = self._builders.get(mid)
-            if b is None:
+            if b is None or mid == _MISSION_CURRENT_ID:  # (no stream of that id on PX4)
                 return MavResult.DENIED
             m = b(self._snapshot())
             if m is None:

@@ -7,7 +7,7 @@ ATTITUDE 100.1, ATTITUDE_QUATERNION 50.0, HIGHRES_IMU 50.1, LOCAL_POSITION_NED 3
 ODOMETRY 30.0, ALTITUDE 10.0, ATTITUDE_TARGET 10.0, DISTANCE_SENSOR 10.0,
 POSITION_TARGET_LOCAL_NED 10.0 (type_mask 63: no position, no velocity, afz 100 m/s^2, PX4's
 "not taken off" setpoint), SERVO_OUTPUT_RAW 10.0, TIMESYNC 10.0, VFR_HUD 10.0, GPS_RAW_INT 8.1 (every GPS sample: SIH's
-GPS; the mock's is 10 Hz, both within the check's 7.2-10.8),
+GPS, SensorGpsSim at 8 Hz; asked for 20 Hz it stays at 8; the mock sent 10 until docs/px4_sitl.md item 41),
 EXTENDED_SYS_STATE 5.0, SYS_STATUS 5.0, ESTIMATOR_STATUS 1.0 (flags 431 8 s after boot, 447 = with
 POS_HORIZ_ABS once GPS is fused), HEARTBEAT 1.0,
 MISSION_CURRENT 1.0 (seq 0, total 65535, NO_MISSION, mode 2), OPEN_DRONE_ID_LOCATION 1.0,
@@ -24,8 +24,9 @@ GPS_RAW_INT 8.0.
 
 Differences kept: the mock sends GLOBAL_POSITION_INT, HOME_POSITION and GPS_GLOBAL_ORIGIN from the start (PX4 once EKF2
 has its origin, a few s after boot) and ACTUATOR_OUTPUT_STATUS (server.STREAMS);
-MISSION_CURRENT is a stream of the mock (SET_MESSAGE_INTERVAL accepted), PX4's mission
-manager sends it at 1 Hz by itself. OPEN_DRONE_ID_LOCATION at 1 Hz on both (mock_fcu.odid,
+MISSION_CURRENT is no stream, as on PX4 (its mission manager sends it at 1 Hz by itself:
+SET_MESSAGE_INTERVAL for it FAILED, REQUEST_MESSAGE DENIED; the mock accepted both until item 41).
+OPEN_DRONE_ID_LOCATION at 1 Hz on both (mock_fcu.odid,
 tests/test_mock_odid.py); the mock, whose GPS is on, also sends OPEN_DRONE_ID_SYSTEM, which
 PX4 SITL sends only with a GPS fix (estimator "gps", not this tier's motion capture).
 """
@@ -45,7 +46,7 @@ PX4_ONBOARD_RATES = {
     "ATTITUDE": 100.0, "ATTITUDE_QUATERNION": 50.0, "HIGHRES_IMU": 50.0, "LOCAL_POSITION_NED": 30.0,
     "ODOMETRY": 30.0, "ALTITUDE": 10.0, "ATTITUDE_TARGET": 10.0, "DISTANCE_SENSOR": 10.0,
     "POSITION_TARGET_LOCAL_NED": 10.0, "SERVO_OUTPUT_RAW": 10.0, "TIMESYNC": 10.0, "VFR_HUD": 10.0,
-    "GPS_RAW_INT": 9.0, "EXTENDED_SYS_STATE": 5.0, "SYS_STATUS": 5.0, "ESTIMATOR_STATUS": 1.0,
+    "GPS_RAW_INT": 8.0, "EXTENDED_SYS_STATE": 5.0, "SYS_STATUS": 5.0, "ESTIMATOR_STATUS": 1.0,
     "HEARTBEAT": 1.0, "MISSION_CURRENT": 1.0, "PING": 1.0, "SCALED_PRESSURE": 1.0, "SYSTEM_TIME": 1.0,
     "BATTERY_STATUS": 0.5, "VIBRATION": 0.5, "OPEN_DRONE_ID_LOCATION": 1.0,
 }
@@ -68,6 +69,13 @@ def _command(peer: Peer, cmd: int, *p: float, want=(), wait: float = 2.0) -> lis
         elif m.get_type() in want:
             got.append((m.get_type(), m))
     return got
+
+
+def _rate(got: list, name: str) -> float:
+    """Messages ``name`` per second of vehicle time (ATTITUDE's clock) among ``got``."""
+    t = [m.time_boot_ms for k, m in got if k == "ATTITUDE"]
+    n = sum(1 for k, _ in got if k == name)
+    return n / ((t[-1] - t[0]) / 1000.0) if len(t) > 1 and t[-1] > t[0] else math.nan
 
 
 def script_streams(peer: Peer, seconds: float = 10.0, settle: float = 8.0) -> dict:
@@ -101,6 +109,14 @@ def script_streams(peer: Peer, seconds: float = 10.0, settle: float = 8.0) -> di
         r = _command(peer, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, mid, 100000, want=(name,))
         out[f"set_rate_{name}"] = ([v for k, v in r if k == "ACK"], sum(1 for k, _ in r if k == name))
         _command(peer, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, mid, 0, wait=0.5)  # back to the default
+    # MISSION_CURRENT: no stream on PX4 (the mission manager's, 1 Hz); GPS_RAW_INT: each GPS sample
+    r = _command(peer, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, 42, 100000, want=("MISSION_CURRENT", "ATTITUDE"))
+    out["set_rate_MISSION_CURRENT"] = ([v for k, v in r if k == "ACK"], _rate(r, "MISSION_CURRENT"))
+    r = _command(peer, MAV.MAV_CMD_REQUEST_MESSAGE, 42, want=("MISSION_CURRENT",), wait=1.0)
+    out["request_MISSION_CURRENT"] = [v for k, v in r if k == "ACK"]
+    r = _command(peer, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, 24, 50000, want=("GPS_RAW_INT", "ATTITUDE"), wait=3.0)
+    out["set_rate_GPS_RAW_INT_20Hz"] = ([v for k, v in r if k == "ACK"], _rate(r, "GPS_RAW_INT"))
+    _command(peer, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, 24, 0, wait=0.5)
     peer.drain()
     peer.conn.mav.log_request_list_send(peer.sysid, 1, 0, 0xFFFF)
     out["log_entries"] = len(peer.collect(3.0, "LOG_ENTRY"))
@@ -112,7 +128,8 @@ def check_streams(out: dict) -> None:
     rates = out["rates"]
     for name, hz in PX4_ONBOARD_RATES.items():
         got = rates.get(name, 0.0)
-        assert abs(got - hz) <= max(0.2 * hz, 0.25), (name, got, hz)
+        tol = 0.6 if name == "GPS_RAW_INT" else max(0.2 * hz, 0.25)  # (8 Hz, not 10: tighter)
+        assert abs(got - hz) <= tol, (name, got, hz)
     for name in NEVER_BY_DEFAULT:
         assert name not in rates, (name, rates.get(name))
     pt = out["first"]["POSITION_TARGET_LOCAL_NED"]
@@ -134,6 +151,12 @@ def check_streams(out: dict) -> None:
     assert acks == [MAV.MAV_RESULT_ACCEPTED] and n >= 5
     acks, n = out["set_rate_RAW_IMU"]
     assert acks == [MAV.MAV_RESULT_FAILED] and n == 0
+    # MISSION_CURRENT is no stream (FAILED, DENIED), its 1 Hz goes on; GPS_RAW_INT at most SIH's 8 Hz
+    acks, hz = out["set_rate_MISSION_CURRENT"]
+    assert acks == [MAV.MAV_RESULT_FAILED] and hz <= 2.0, (acks, hz)
+    assert out["request_MISSION_CURRENT"] == [MAV.MAV_RESULT_DENIED]
+    acks, hz = out["set_rate_GPS_RAW_INT_20Hz"]
+    assert acks == [MAV.MAV_RESULT_ACCEPTED] and 6.5 <= hz <= 8.7, (acks, hz)
     assert out["log_entries"] == 0  # PX4 main with no log answers LOG_REQUEST_LIST with nothing
 
 
