@@ -1019,6 +1019,8 @@ class SimulatedPX4:
         self.land = LandDetector(params)
         self._build_position()
         self._ref = _Reference()
+        self._heading = HeadingSmoothing()
+        self._yaw_mode = 0
         self._set_speeds()
         # manual input (MANUAL_CONTROL / RC_CHANNELS_OVERRIDE): PX4's selector and stick tasks
         self.manual = mi.ManualControlSelector(params)
@@ -1051,7 +1053,6 @@ class SimulatedPX4:
         self._ob_pos = None
         self._yaw_hold = 0.0
         # the automatic modes' heading (FlightTaskAuto: _set_heading_from_mode, _smoothYaw)
-        self._heading = HeadingSmoothing()
         self._yaw_sp = 0.0  # FlightTaskAuto's _yaw_setpoint before the smoothing (held: "locked")
         self._triplet_yaw = math.nan  # the navigator's triplet yaw, rad (NaN: from MPC_YAW_MODE)
         self._yawspeed_ff = 0.0
@@ -1131,6 +1132,11 @@ class SimulatedPX4:
         ps.vertical_acceptance_radius = rng("NAV_MC_ALT_RAD", 0.05, 200.0)
         ps.horizontal_trajectory_gain = rng("MPC_XY_TRAJ_P", 0.1, 1.0)
         ps.target_acceptance_radius = rng("NAV_ACC_RAD", 0.05, 200.0)
+        # the heading (FlightTaskAuto's MPC_YAW_MODE; HeadingSmoothing's limits, their metadata ranges)
+        mode = float(P["MPC_YAW_MODE"])
+        self._yaw_mode = int(mode) if math.isfinite(mode) else 0
+        self._heading.set_limits(math.radians(rng("MPC_YAWRAUTO_MAX", 5.0, 360.0)),
+                                 math.radians(rng("MPC_YAWRAUTO_ACC", 5.0, 360.0)))
 
     def _apply_env(self) -> None:
         P = self.params
@@ -1871,10 +1877,9 @@ class SimulatedPX4:
         ``_generateHeadingAlongTraj``; 5 the last one), then ``_smoothYaw``
         (``HeadingSmoothing`` at ``MPC_YAWRAUTO_MAX`` / ``MPC_YAWRAUTO_ACC``) into the attitude
         setpoint's yaw and yaw-rate feed-forward. (Mode 4 does not wait for the alignment.)"""
-        P = self.params
         yaw_sp = self._triplet_yaw
         if not math.isfinite(yaw_sp):
-            mode = int(P["MPC_YAW_MODE"])
+            mode = self._yaw_mode
             x, y = float(st.p[0]), float(st.p[1])
             ref = self._ref
             tx, ty = ref.target[0], ref.target[1]
@@ -1885,7 +1890,7 @@ class SimulatedPX4:
                 s = 1.0 if mode == 1 else -1.0
                 vx, vy = s * (self.home[0] - x), s * (self.home[1] - y)
             if mode in (0, 1, 2, 4):
-                if math.hypot(vx, vy) > float(P["NAV_ACC_RAD"]):
+                if math.hypot(vx, vy) > ref.ps.target_acceptance_radius:
                     self._yaw_sp = math.atan2(vy, vx)
             elif mode == 3:
                 if math.hypot(ref.v[0], ref.v[1]) > 0.1 and math.hypot(tx - x, ty - y) > 2.0:
@@ -1894,11 +1899,11 @@ class SimulatedPX4:
         else:
             self._yaw_sp = yaw_sp
         hs = self._heading
-        if not (math.isfinite(yaw_sp) and abs(math.remainder(yaw_sp - hs.heading, 2.0 * math.pi)) < 1e-6
-                and hs.rate == 0.0):
+        # (settled within 1e-4 rad at rest: no update, the per-cycle cost of a steady heading)
+        if not (math.isfinite(yaw_sp) and abs(math.remainder(yaw_sp - hs.heading, 2.0 * math.pi)) < 1e-4
+                and abs(hs.rate) < 1e-4):
             if not math.isfinite(yaw_sp):  # (a hostile triplet yaw: hold the heading)
                 yaw_sp = hs.heading
-            hs.set_limits(math.radians(float(P["MPC_YAWRAUTO_MAX"])), math.radians(float(P["MPC_YAWRAUTO_ACC"])))
             hs.update(yaw_sp, dtc)
         self._yaw_hold, self._yawspeed_ff = hs.heading, hs.rate
 
