@@ -19,7 +19,8 @@ import math
 
 import pytest
 from _auto_heading_script import script_heading
-from test_third_party import Peer, _on_a_fresh_mock
+from test_px4_third_party import px4_peer  # noqa: F401 (fixture: SIH's GPS estimator)
+from test_third_party import _on_a_fresh_mock
 
 from mock_fcu.trajectory_smoothing import HeadingSmoothing
 
@@ -51,16 +52,9 @@ def test_goto_and_return_turn_toward_the_waypoint_as_px4():
 
 
 @px4_tier
-def test_px4_goto_and_return_turn_toward_the_waypoint(px4_dir, px4_instance, tmp_path):  # noqa: F811
-    from test_px4_third_party import start_px4_gps
-
-    with start_px4_gps(px4_dir, px4_instance, tmp_path) as px4:
-        peer = Peer(px4.api_port, host="0.0.0.0")
-        try:
-            peer.connect()
-            out = script_heading(peer)
-        finally:
-            peer.close()
+def test_px4_goto_and_return_turn_toward_the_waypoint(px4_peer):  # noqa: F811
+    _, peer = px4_peer
+    out = script_heading(peer)
     out.pop("yaw_track")
     print(out)
     check_heading(out)

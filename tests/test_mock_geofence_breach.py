@@ -2,15 +2,16 @@
 item 39): an inclusion circle of 12 m around the home uploaded, take off, OFFBOARD at 2 m/s
 north (tests/_geofence_breach_script.py).
 
-Genuine PX4 SITL SIH (main 02e73e3b, GPS estimator, instance 7, four runs, under load): Hold
-(GF_ACTION 2) in the 1 Hz heartbeat 6.0-8.0 s after OFFBOARD's; the braking (north speed 0.3 m/s
-below 2) 0.80-0.90 s after the crossing of the circle (two runs that measured it), at most
-14.03-14.45 m north, back to 11.9-12.7 m 6 s later (the breach point, where the navigator's
-reposition put the Hold); the setpoints that go on do not bring OFFBOARD back; system_status
-CRITICAL; the texts "Geofence: approaching or outside geofence" and "Failsafe activated" are
-events on PX4 main (console), no STATUSTEXT. The mock: braking 0.47 s after the crossing, at
-most 13.54 m, back to 12.21 m, the two texts as STATUSTEXT. Before this the mock flew on out of
-the fence in OFFBOARD (the mock test failed on modes == [OFFBOARD]).
+Genuine PX4 SITL SIH (main 02e73e3b, GPS estimator, instance 7, five runs, under load): Hold
+(GF_ACTION 2) in the 1 Hz heartbeat 6.0-8.0 s after OFFBOARD's, 0.3-1.1 s after the crossing
+of the circle; the braking (north speed 0.3 m/s below 2) 0.80-0.90 s after the crossing (the
+three runs that measured it), at most 14.03-14.45 m north, back to 11.9-12.9 m 6 s later (the
+breach point, where the navigator's reposition put the Hold); the setpoints that go on do not
+bring OFFBOARD back; system_status CRITICAL; the texts "Geofence: approaching or outside
+geofence" and "Failsafe activated" are events on PX4 main (console), no STATUSTEXT. The mock:
+Hold seen 1.07 s and braking 0.47 s after the crossing, at most 13.54 m, back to 12.21 m, the
+two texts as STATUSTEXT. Before this the mock flew on out of the fence in OFFBOARD (the mock
+test failed on modes == [OFFBOARD]).
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ import math
 
 import pytest
 from _geofence_breach_script import OFFBOARD_MODE, RADIUS, script_breach
-from test_third_party import HOLD_MODE, Peer, _on_a_fresh_mock
+from test_px4_third_party import px4_peer  # noqa: F401 (fixture: SIH's GPS estimator)
+from test_third_party import HOLD_MODE, _on_a_fresh_mock
 
 from mock_fcu.fence import CIRCLE_INCLUSION, POLY_EXCLUSION, POLY_INCLUSION, FencePoint
 from mock_fcu.geofence import GeofenceCheck, inside_polygon
@@ -37,7 +39,9 @@ def check_breach(out: dict) -> None:
     # PX4 SITL: the braking (speed 0.3 m/s down) 0.80 s after the crossing
     assert out["t_cross"] is not None and out["t_brake"] is not None
     assert 0.2 <= out["t_brake"] - out["t_cross"] <= 1.5
-    assert out["t_hold"] is not None and out["t_brake"] - 0.2 <= out["t_hold"] <= out["t_brake"] + 1.5
+    # the Hold in the 1 Hz heartbeat (PX4 SITL 0.3-1.1 s after the crossing; it may come before
+    # the braking criterion is met)
+    assert out["t_hold"] is not None and 0.0 <= out["t_hold"] - out["t_cross"] <= 2.0
     assert RADIUS <= out["north_max"] <= RADIUS + 3.0
     assert RADIUS - 1.5 <= out["north_end"] <= RADIUS + 1.5
     assert out["system_status"] == 5  # MAV_STATE_CRITICAL: armed in a failsafe
@@ -53,16 +57,9 @@ def test_offboard_out_of_an_inclusion_circle_holds_as_px4():
 
 
 @px4_tier
-def test_px4_offboard_out_of_an_inclusion_circle_holds(px4_dir, px4_instance, tmp_path):  # noqa: F811
-    from test_px4_third_party import start_px4_gps
-
-    with start_px4_gps(px4_dir, px4_instance, tmp_path) as px4:
-        peer = Peer(px4.api_port, host="0.0.0.0")
-        try:
-            peer.connect()
-            out = script_breach(peer)
-        finally:
-            peer.close()
+def test_px4_offboard_out_of_an_inclusion_circle_holds(px4_peer):  # noqa: F811
+    _, peer = px4_peer
+    out = script_breach(peer)
     print(out)
     check_breach(out)
 
