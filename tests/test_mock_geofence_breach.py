@@ -2,10 +2,10 @@
 item 39): an inclusion circle of 12 m around the home uploaded, take off, OFFBOARD at 2 m/s
 north (tests/_geofence_breach_script.py).
 
-Genuine PX4 SITL SIH (main 02e73e3b, GPS estimator, instance 7, five runs, under load): Hold
+Genuine PX4 SITL SIH (main 02e73e3b, GPS estimator, instance 7, six runs, under load): Hold
 (GF_ACTION 2) in the 1 Hz heartbeat 6.0-8.0 s after OFFBOARD's, 0.3-1.1 s after the crossing
-of the circle; the braking (north speed 0.3 m/s below 2) 0.80-0.90 s after the crossing (the
-three runs that measured it), at most 14.03-14.45 m north, back to 11.9-12.9 m 6 s later (the
+of the circle; the braking (north speed 0.3 m/s below 2) 0.74-0.90 s after the crossing (the
+four runs that measured it), at most 14.02-14.45 m north, back to 11.9-12.9 m 6 s later (the
 breach point, where the navigator's reposition put the Hold); the setpoints that go on do not
 bring OFFBOARD back; system_status CRITICAL; the texts "Geofence: approaching or outside
 geofence" and "Failsafe activated" are events on PX4 main (console), no STATUSTEXT. The mock:
