@@ -50,8 +50,10 @@ from offboard.vehicles.airframe import AXES, Airframe
 from offboard.vehicles.multirotor import Multirotor
 
 from . import manual_input as mi
+from .geofence import CHECK_INTERVAL as GF_CHECK_INTERVAL
+from .geofence import GeofenceCheck
 from .params import RATE_PARAM_NAMES, ParamStore
-from .trajectory_smoothing import PositionSmoothing, braking_distance, max_speed_from_distance
+from .trajectory_smoothing import HeadingSmoothing, PositionSmoothing, braking_distance, max_speed_from_distance
 from .vehicle_fsm import Commander, MavResult, NavState
 
 __all__ = [
@@ -1017,6 +1019,8 @@ class SimulatedPX4:
         self.land = LandDetector(params)
         self._build_position()
         self._ref = _Reference()
+        self._heading = HeadingSmoothing()
+        self._yaw_mode = 0
         self._set_speeds()
         # manual input (MANUAL_CONTROL / RC_CHANNELS_OVERRIDE): PX4's selector and stick tasks
         self.manual = mi.ManualControlSelector(params)
@@ -1048,6 +1052,10 @@ class SimulatedPX4:
         self._ob_controls = None
         self._ob_pos = None
         self._yaw_hold = 0.0
+        # the automatic modes' heading (FlightTaskAuto: _set_heading_from_mode, _smoothYaw)
+        self._yaw_sp = 0.0  # FlightTaskAuto's _yaw_setpoint before the smoothing (held: "locked")
+        self._triplet_yaw = math.nan  # the navigator's triplet yaw, rad (NaN: from MPC_YAW_MODE)
+        self._yawspeed_ff = 0.0
         self._takeoff_target = None
         self._takeoff_climb = True
         self._pos_idle = True  # the position controller idles on the ground (PX4 not taken off)
@@ -1062,6 +1070,11 @@ class SimulatedPX4:
         self._rtl_z = 0.0
         self._rtl_hold_t = 0.0
         self._rtl_cfg = (0.0, 0.0, 0.8, 2.0, 3.0, 5.0)
+        #: the stored fence items (the server's mission manager sets it: ``lambda: fence.items``)
+        self.fence_items = lambda: ()
+        self._geofence = GeofenceCheck(self.geo.to_local)
+        self._gf_next = 0.0  # time of the next geofence check, s
+        self._gf_breached = False
         self.steps = 0
         #: physics steps whose rate setpoint, torque or thrust was not finite (replaced as PX4 does)
         self.nonfinite_guards = 0
@@ -1119,6 +1132,11 @@ class SimulatedPX4:
         ps.vertical_acceptance_radius = rng("NAV_MC_ALT_RAD", 0.05, 200.0)
         ps.horizontal_trajectory_gain = rng("MPC_XY_TRAJ_P", 0.1, 1.0)
         ps.target_acceptance_radius = rng("NAV_ACC_RAD", 0.05, 200.0)
+        # the heading (FlightTaskAuto's MPC_YAW_MODE; HeadingSmoothing's limits, their metadata ranges)
+        mode = float(P["MPC_YAW_MODE"])
+        self._yaw_mode = int(mode) if math.isfinite(mode) else 0
+        self._heading.set_limits(math.radians(rng("MPC_YAWRAUTO_MAX", 5.0, 360.0)),
+                                 math.radians(rng("MPC_YAWRAUTO_ACC", 5.0, 360.0)))
 
     def _apply_env(self) -> None:
         P = self.params
@@ -1359,6 +1377,14 @@ class SimulatedPX4:
             self._pxm.reset()
         if old is None or old not in _POSITION_MODES:
             self.pos_ctl.reset()
+        if nav in _AUTO_TASK_MODES:
+            # the navigator's new triplet: no yaw (Hold, Takeoff: "handled by FlightTaskAuto"),
+            # Land the heading now (FlightTaskAuto::_prepareLandSetpoints _land_heading); Return's
+            # phases set theirs (_rtl_start)
+            self._triplet_yaw = self._yaw_hold if nav == NavState.AUTO_LAND else math.nan
+            if old not in _AUTO_TASK_MODES:  # FlightTaskAuto::activate: _yaw_setpoint = _yaw
+                self._heading.reset(self._yaw_hold, 0.0)
+                self._yaw_sp = self._yaw_hold
         if old == NavState.AUTO_TAKEOFF and nav == NavState.AUTO_LOITER:
             return  # continue to the takeoff target
         if old in _AUTO_TASK_MODES and nav in _AUTO_TASK_MODES:
@@ -1408,9 +1434,18 @@ class SimulatedPX4:
         if alt < rtl_alt:
             self._rtl_phase = RTL_CLIMB
             ref.set_target((x, y, self._rtl_z))  # RtlDirect: climb at the current position
+            self._triplet_yaw = so3.rot_to_euler(st.R)[2]  # (RtlDirect CLIMBING: the heading now)
         else:
-            self._rtl_phase = RTL_MOVE
-            ref.set_target((hx, hy, self._rtl_z))
+            self._rtl_move(x, y)
+
+    def _rtl_move(self, x: float, y: float) -> None:
+        """Return's MOVE_TO_LOITER: home at the return altitude, the heading from MPC_YAW_MODE
+        (toward home), or home's if closer than RTL_MIN_DIST (``rtl_direct.cpp``)."""
+        self._rtl_phase = RTL_MOVE
+        hx, hy, _ = self.home
+        self._ref.set_target((hx, hy, self._rtl_z))
+        close = math.hypot(x - hx, y - hy) < float(self.params["RTL_MIN_DIST"])
+        self._triplet_yaw = self.home_yaw if close else math.nan
 
     def _rtl_cycle(self, st) -> bool:
         """One control cycle of Return: advance the phase (PX4 ``RtlDirect::_updateRtlState``,
@@ -1425,10 +1460,10 @@ class SimulatedPX4:
         z = float(st.p[2])
         if phase == RTL_CLIMB:
             if abs(z - self._rtl_z) < alt_rad:
-                self._rtl_phase = RTL_MOVE
-                ref.set_target((hx, hy, self._rtl_z))
+                self._rtl_move(float(st.p[0]), float(st.p[1]))
         elif phase == RTL_MOVE:
             if abs(z - self._rtl_z) < alt_rad and math.hypot(float(st.p[0]) - hx, float(st.p[1]) - hy) < acc_rad:
+                self._triplet_yaw = self.home_yaw  # (LOITER_DOWN, LAND: the destination's yaw)
                 if delay != 0.0:
                     self._rtl_phase = RTL_LOITER_DOWN
                     ref.set_target((hx, hy, descend_z))
@@ -1447,13 +1482,16 @@ class SimulatedPX4:
 
     def _rtl_land(self) -> bool:
         self._rtl_phase = RTL_LAND
+        self._triplet_yaw = self.home_yaw
         hx, hy, _ = self.home
         self._ref.set_target((hx, hy, self._ref.target[2]))
         self.commander.notify(6, "RTL: land at destination")
         return True
 
-    def _reposition(self, lat: float, lon: float, alt: float, yaw_deg: float, speed: float) -> None:
-        """Hold at a new position (MAV_CMD_DO_REPOSITION): NaN coordinates keep the current ones."""
+    def _reposition(self, lat: float, lon: float, alt: float, yaw: float, speed: float) -> None:
+        """Hold at a new position (MAV_CMD_DO_REPOSITION): NaN coordinates keep the current ones;
+        ``yaw`` (param4) in rad as PX4's navigator takes it (``navigator_main.cpp``:
+        ``rep->current.yaw = cmd.param4``), NaN: the heading from MPC_YAW_MODE."""
         ref = self._ref
         x, y, z = ref.target
         if math.isfinite(lat) and math.isfinite(lon):
@@ -1464,8 +1502,7 @@ class SimulatedPX4:
         # the triplet's cruising speed (FlightTaskAuto: at most MPC_XY_VEL_MAX)
         # (none, -1: FlightTaskAuto falls back to MPC_XY_CRUISE)
         ref.v_xy = speed if math.isfinite(speed) and speed > 0.0 else ref.cruise
-        if math.isfinite(yaw_deg):
-            self._yaw_hold = math.radians(yaw_deg)
+        self._triplet_yaw = float(yaw) if math.isfinite(yaw) else math.nan
 
     # ------------------------------------------------------------------ control cycle
     def _land_speed(self, z: float) -> float:
@@ -1497,6 +1534,8 @@ class SimulatedPX4:
         gc, maybe, landed = self.land.update(t, cmd.armed, mr.velocity, mr.body_rate, self._thrust_sp,
                                              self._in_descend, self._climb_rate_control())
         cmd.update(t, landed, maybe)
+        if t >= self._gf_next - 1e-9:
+            self._geofence_cycle(t)
         self._handle_events()
         self._update_takeoff(landed)
         if cmd.nav_state == NavState.AUTO_TAKEOFF and cmd.armed and not landed and self._takeoff_reached():
@@ -1521,6 +1560,33 @@ class SimulatedPX4:
             self._manual_attitude_cycle(nav, mr.state, sticks, landed)
             return
         self._auto_cycle(nav, mr.state, landed, maybe, gc)
+
+    def _geofence_cycle(self, t: float) -> None:
+        """PX4 ``Navigator::geofence_breach_check`` (every 0.2 s, ``GF_ACTION`` not 0, with a
+        global position): the result to the commander; on a new breach with ``GF_ACTION`` 2
+        (Hold) while armed, a reposition to the position of the check (``GF_PREDICT`` 0), which
+        the Hold flies to: it brakes beyond that point and comes back."""
+        self._gf_next = t + GF_CHECK_INTERVAL
+        P = self.params
+        act = int(P["GF_ACTION"])
+        items = self.fence_items()
+        if act == 0 or int(P["SIM_GPS_FAIL"]) != 0 or not (
+                items or float(P["GF_MAX_HOR_DIST"]) > 0.0 or float(P["GF_MAX_VER_DIST"]) > 0.0):
+            breached = False
+        else:
+            x, y, z = (float(c) for c in self.mr.state.p)
+            finite = math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+            lat, lon = self.geo.to_global(x, y, z)[:2] if items and finite else (math.nan, math.nan)
+            breached = self._geofence.check(items, P, x, y, z, lat, lon, self.home).any
+        cmd = self.commander
+        new = breached and not self._gf_breached
+        self._gf_breached = breached
+        cmd.set_geofence_breached(t, breached)
+        if new and act == 2 and cmd.armed:
+            self._handle_events()  # (the switch to Hold first: it starts the trajectory)
+            if cmd.nav_state == NavState.AUTO_LOITER:
+                st = self.mr.state
+                self._ref.set_target((float(st.p[0]), float(st.p[1]), float(st.p[2])))
 
     def _takeoff_reached(self) -> bool:
         """PX4 ``MissionBlock::is_mission_item_reached`` for a multicopter takeoff: only the
@@ -1745,6 +1811,7 @@ class SimulatedPX4:
             self.pos_ctl.reset()
             self._rate_sp, self._thrust_sp = (0.0, 0.0, 0.0), 0.0
             self._q_sp = tuple(q)
+            self._heading_at(so3.rot_to_euler(st.R)[2])
             return
         if want_takeoff and landed and self.takeoff_state < TKO_READY:
             # PX4 TakeoffHandling spools the motors up for COM_SPOOLUP_TIME; meanwhile the flight
@@ -1788,10 +1855,57 @@ class SimulatedPX4:
             v_d[0], v_d[1] = float(st.v[0]), float(st.v[1])
             a_d[0] = a_d[1] = 0.0
         f = self.pos_ctl.update(st.p, st.v, p_d, v_d, a_d, dtc)
+        yawspeed = math.nan
+        if nav in _AUTO_TASK_MODES:
+            self._auto_heading(st, dtc)
+            yawspeed = self._yawspeed_ff
         R_d, T_c = desired_attitude_px4(f, self._yaw_hold)
         self._q_sp = tuple(so3.rot_to_quat(R_d))
-        self._rate_sp = self._attitude(q, self._q_sp)
+        self._rate_sp = self._attitude(q, self._q_sp, yawspeed)
         self._thrust_sp = T_c / (4.0 * self._T_max)
+
+    def _heading_at(self, yaw: float) -> None:
+        """The heading setpoint at the vehicle's (on the ground: PX4's setpoint follows it)."""
+        self._heading.reset(yaw, 0.0)
+        self._yaw_sp = self._yaw_hold = yaw
+
+    def _auto_heading(self, st, dtc: float) -> None:
+        """The automatic modes' heading setpoint (FlightTaskAuto, main 02e73e3b): the triplet's
+        yaw if it has one, else ``_set_heading_from_mode`` by ``MPC_YAW_MODE`` (0 and 4 toward the
+        triplet's position, 1 toward home, 2 away from home, only while it is farther than the
+        acceptance radius ``NAV_ACC_RAD``, else the last one; 3 along the trajectory's velocity,
+        ``_generateHeadingAlongTraj``; 5 the last one), then ``_smoothYaw``
+        (``HeadingSmoothing`` at ``MPC_YAWRAUTO_MAX`` / ``MPC_YAWRAUTO_ACC``) into the attitude
+        setpoint's yaw and yaw-rate feed-forward. (Mode 4 does not wait for the alignment.)"""
+        yaw_sp = self._triplet_yaw
+        if not math.isfinite(yaw_sp):
+            mode = self._yaw_mode
+            x, y = float(st.p[0]), float(st.p[1])
+            ref = self._ref
+            tx, ty = ref.target[0], ref.target[1]
+            vx = vy = 0.0
+            if mode in (0, 4):
+                vx, vy = tx - x, ty - y
+            elif mode in (1, 2):
+                s = 1.0 if mode == 1 else -1.0
+                vx, vy = s * (self.home[0] - x), s * (self.home[1] - y)
+            if mode in (0, 1, 2, 4):
+                if math.hypot(vx, vy) > ref.ps.target_acceptance_radius:
+                    self._yaw_sp = math.atan2(vy, vx)
+            elif mode == 3:
+                if math.hypot(ref.v[0], ref.v[1]) > 0.1 and math.hypot(tx - x, ty - y) > 2.0:
+                    self._yaw_sp = math.atan2(ref.v[1], ref.v[0])
+            yaw_sp = self._yaw_sp
+        else:
+            self._yaw_sp = yaw_sp
+        hs = self._heading
+        # (settled within 1e-4 rad at rest: no update, the per-cycle cost of a steady heading)
+        if not (math.isfinite(yaw_sp) and abs(math.remainder(yaw_sp - hs.heading, 2.0 * math.pi)) < 1e-4
+                and abs(hs.rate) < 1e-4):
+            if not math.isfinite(yaw_sp):  # (a hostile triplet yaw: hold the heading)
+                yaw_sp = hs.heading
+            hs.update(yaw_sp, dtc)
+        self._yaw_hold, self._yawspeed_ff = hs.heading, hs.rate
 
     def position_target(self):
         """What PX4 publishes as ``vehicle_local_position_setpoint`` (POSITION_TARGET_LOCAL_NED):
