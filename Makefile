@@ -7,15 +7,20 @@ VENV    ?= .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: setup demo test lint bench report reliability-doc px4-side-by-side clean
+# The compiled kernels (offboard/native/*.c) are built by the install above; `make native` rebuilds
+# them in place after editing a .c file (setup.py says what falls back without a compiler).
+.PHONY: setup native demo test lint bench report reliability-doc px4-side-by-side clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py $(wildcard offboard/native/*.c)
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[test,grpc]'
 	touch $(STAMP)
 
 setup: $(STAMP)
+
+native: $(STAMP)
+	$(BIN)/python setup.py -q build_ext --inplace
 
 # The main job: the 135 deg yaw experiment of section 6.3.3 on the mock FCU, once with each law.
 demo: $(STAMP)
