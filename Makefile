@@ -13,7 +13,7 @@ STAMP   := $(VENV)/.installed
 
 $(STAMP): pyproject.toml setup.py $(wildcard offboard/native/*.c)
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q --upgrade pip "setuptools>=77"
 	$(BIN)/pip install -q -e '.[test,grpc]'
 	touch $(STAMP)
 
