@@ -94,16 +94,24 @@ class _Array:
             return value
 
 
+def _floats_array(x, n: int) -> np.ndarray:
+    """``n`` floats as a new (writable) array: a tuple of the Python step, or the compiled step's
+    ``bytes`` (the same doubles, packed)."""
+    if type(x) is bytes:
+        return np.frombuffer(x, float, n).copy()
+    return _fromiter(x, float, n)
+
+
 def _filter_rows(c):
     F = c._F  # R_f (9), w_f, dw_f, as the command filter's own outputs: views of one (5, 3) array
     if F is None:
         return None
-    A = _fromiter(F, float, 15).reshape(5, 3)
+    A = _floats_array(F, 15).reshape(5, 3)
     return A[0:3], A[3], A[4]
 
 
 def _outer_rows(c):
-    A = _fromiter(c._O, float, 21).reshape(7, 3)  # as OuterLoopOutput: w_v, dw_v, R_e, gamma, gamma_dot
+    A = _floats_array(c._O, 21).reshape(7, 3)  # as OuterLoopOutput: w_v, dw_v, R_e, gamma, gamma_dot
     return A[1], A[2:5], A[5]
 
 
@@ -168,6 +176,8 @@ class Command:
         self.v_d = v_d
         self.yaw_sp = yaw_sp
         self.rate_clamped = rate_clamped
+        # (the compiled step, offboard/native/law.c, makes a Command without __init__ and gives
+        # _rd, _F and _O as bytes of the same doubles)
         self._f = f_d  # 3 floats
         self._rd = R_d  # 9 floats, row by row
         self._F = filtered  # the filter's 15 floats, or None (no feedforward)
@@ -175,7 +185,7 @@ class Command:
 
     w_v = _Array(lambda c: _array(c.w_v_floats))
     f_d = _Array(lambda c: _array(c._f))
-    R_d = _Array(lambda c: _fromiter(c._rd, float, 9).reshape(3, 3))
+    R_d = _Array(lambda c: _floats_array(c._rd, 9).reshape(3, 3))
     _filt = _Array(_filter_rows)
     _outer = _Array(_outer_rows)
 
@@ -257,6 +267,14 @@ def _quat_flat(q) -> tuple:
             2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
 
 
+def _logm_floats(*m: float) -> tuple:
+    """``so3.logm_so3`` of a matrix given as 9 floats, row by row: the command filter's half-turn
+    branch, which the compiled law calls back (the same call as the Python filter's)."""
+    from offboard.control.so3 import logm_so3
+
+    return tuple(logm_so3(_array(((m[0], m[1], m[2]), (m[3], m[4], m[5]), (m[6], m[7], m[8])))).tolist())
+
+
 class FlightController:
     """The per-step law of a flight (see the module docstring).
 
@@ -287,7 +305,7 @@ class FlightController:
     """
 
     def __init__(self, config, airframe=None, saturation: float | None = None, trajectory=None,
-                 drag_compensation: bool | None = None):
+                 drag_compensation: bool | None = None, native: bool | None = None):
         af = config.airframe if airframe is None else airframe
         if af is None:
             from offboard.vehicles.airframe import load_airframe
@@ -303,7 +321,7 @@ class FlightController:
         self.saturation = float(af.saturation if saturation is None else saturation)
         pc = c.position
         ki = np.asarray(pc.ki, dtype=float)
-        self.position = PositionController(
+        self._position = PositionController(
             af.mass, kp=pc.kp, kd=pc.kd, ki=pc.ki, tilt_max=pc.tilt_max,
             thrust_max=pc.thrust_max * 4.0 * self.T_max * self.saturation, g=af.g,
             i_limit=ki * float(pc.i_limit), anti_windup=pc.anti_windup, i_speed=pc.i_speed,
@@ -317,7 +335,7 @@ class FlightController:
         self._ca = float(af.c_a)
         self.attitude_rule = c.attitude_rule
         self._desired = attitude_lee_floats if c.attitude_rule == "lee" else attitude_px4_floats
-        self.filter = GeometricCommandFilter(c.command_filter.omega_n, c.command_filter.xi)
+        self._filter = GeometricCommandFilter(c.command_filter.omega_n, c.command_filter.xi)
         self.feedforward = bool(c.feedforward)
         self.law = c.law
         if c.law == "hierarchical":
@@ -334,11 +352,11 @@ class FlightController:
         s = config.safety
         self.max_rate = float(s.max_rate)
         self.setpoint_mode = c.setpoint_mode
-        self.inner = None
+        self._inner: RatePID | None = None
         self._alloc = None
         if c.setpoint_mode == "torque":
             i = c.inner
-            self.inner = RatePID(i.Kp, i.Ki, i.Kd, i.N, self.dt_nominal, i_limit=i.i_limit,
+            self._inner = RatePID(i.Kp, i.Ki, i.Kd, i.N, self.dt_nominal, i_limit=i.i_limit,
                                  anti_windup=i.anti_windup)
             if i.anti_windup == "px4":
                 from offboard.control.allocation import XAllocation
@@ -351,14 +369,113 @@ class FlightController:
             trajectory = make_trajectory(config.trajectory)
         self.trajectory = trajectory
         self.landed = False  # torque mode: hold the rate integrator on the ground (PX4)
+        self._native = None
+        if native or native is None:
+            self._native = self._make_native()
+            if native and self._native is None:
+                raise RuntimeError("the compiled law (offboard.native._law) is not available for this flight")
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Forget the integrators and the filter (at take-off): position integral, filter, rate PID."""
-        self.position.reset()
-        self.filter = GeometricCommandFilter(self.filter.omega_n, self.filter.xi)
-        if self.inner is not None:
-            self.inner.reset()
+        self._position.reset()
+        self._filter = GeometricCommandFilter(self._filter.omega_n, self._filter.xi)
+        if self._inner is not None:
+            self._inner.reset()
+        if self._native is not None:
+            self._native.reset()
+
+    # The stages' objects. With the compiled law the state lives in the kernel: reading one of
+    # these copies the kernel's state into it first (a snapshot; writing into it does not
+    # reach the kernel: reset() does).
+    @property
+    def position(self) -> PositionController:
+        """The position controller (its integral, velocity correction and limit flags)."""
+        if self._native is not None:
+            st = self._native.get_state()
+            p = self._position
+            p._ai = list(st["ai"])
+            p._s4 = st["s4"]
+            p.tilt_limited = st["tilt_limited"]
+            p.thrust_limited = st["thrust_limited"]
+        return self._position
+
+    @property
+    def filter(self) -> GeometricCommandFilter:
+        """The geometric command filter (2.37)-(2.38)."""
+        if self._native is not None:
+            st = self._native.get_state()
+            f = self._filter
+            f._out = st["f_out"]
+            if f._out is not None:
+                f._Rd, f._eps, f._rc, f._w = st["f_Rd"], st["f_eps"], st["f_rc"], st["f_w"]
+        return self._filter
+
+    @property
+    def inner(self) -> RatePID | None:
+        """The inner rate PID (torque mode), or None."""
+        i = self._inner
+        if self._native is not None and i is not None:
+            st = self._native.get_state()
+            i._int, i._dwf, i._w_prev = list(st["i_int"]), list(st["i_dwf"]), st["i_wprev"]
+            last = st["last_torque"]
+            self._last_torque = None if last is None else _array(last)
+        return i
+
+    @property
+    def native(self) -> bool:
+        """True when :meth:`step` runs the compiled law (``offboard.native.load("law")``)."""
+        return self._native is not None
+
+    def _make_native(self):
+        """The compiled law for this configuration, or None (not built, disabled, or a
+        configuration the kernel does not cover: then the Python step flies all of it)."""
+        from offboard import native
+
+        mod = native.load("law")
+        if mod is None:
+            return None
+        pos, filt, outer = self._position, self._filter, self.outer
+        if type(pos) is not PositionController or type(filt) is not GeometricCommandFilter:
+            return None
+        cfg: dict = {
+            "dtn": self.dt_nominal, "drag": self.drag_compensation, "inv_m": self._inv_m, "Cp": self._Cp,
+            "ca": self._ca, "mass": pos.mass, "g": pos.g, "kp": pos.kp, "kd": pos.kd, "ki": pos.ki,
+            "i_limit": pos.i_limit, "tan_tilt": pos._tan_tilt, "thrust_min": pos.thrust_min,
+            "thrust_max": pos.thrust_max, "px4": pos._px4, "lee": self._desired is attitude_lee_floats,
+            "feedforward": self.feedforward, "omega_n": filt.omega_n, "wn2": filt._wn2, "c2xwn": filt._2xwn,
+            "sub2": filt._sub2, "max_substep_angle": filt.max_substep_angle,
+            "geodesic": type(outer) is GeodesicOuterLoop, "max_rate": self.max_rate,
+            "inv_4tmax": self._inv_4tmax, "torque": self._inner is not None,
+        }
+        if pos._px4:
+            k4 = pos._k4
+            nan = math.nan
+            cfg.update(kpp=pos._kpp, c=pos._c, v_tau=pos.v_tau, inv_is2=pos._inv_ispeed2,
+                       vel_lim=(nan if k4[8] is None else k4[8], nan if k4[9] is None else k4[9], k4[10]))
+        if type(outer) is GeodesicOuterLoop:
+            if not outer._e3:  # a multirotor's axis is e3; another axis stays in Python
+                return None
+            cfg.update(k2=outer.k2, k_max=outer.k_max, k_min=outer.k_min, n=float(outer._n_int),
+                       n1=float(outer._n1), mask=outer._m, variable_k=outer.variable_k)
+        elif type(outer) is HierarchicalOuterLoop:
+            kd = outer._K_diag
+            cfg.update(K=outer._K, K_is_diag=kd is not None, K_diag=kd if kd is not None else (0.0, 0.0, 0.0))
+        else:
+            return None
+        i = self._inner
+        if i is not None:
+            if type(i) is not RatePID:
+                return None
+            cfg.update(r_p=i._p, r_i=i._i, r_d=i._d, r_ff=i._ff, r_lim=i._lim, r_c1=i._c1, r_c2=i._c2,
+                       r_dt=i.dt, r_px4=i._px4, alloc=self._alloc is not None)
+            al = self._alloc
+            if al is not None:
+                if al.desaturation is not None:
+                    return None
+                cfg.update(Binv=[x for row in al._Binv for x in row], B=[x for row in al._B for x in row],
+                           T_upper=al.T_upper, unit=al._unit)
+        return mod.Law(cfg, _logm_floats, Command, _array)
 
     def hover_command_thrust(self) -> float:
         """Normalized thrust that holds the weight, ``m g / (4 T_max)``."""
@@ -366,7 +483,7 @@ class FlightController:
 
     # ------------------------------------------------------------------ step
     def step(self, state, t: float, dt: float, setpoint=None, excitation=None) -> Command:
-        """One control step.
+        """One control step (the compiled law when :attr:`native`, else :meth:`step_python`).
 
         Parameters
         ----------
@@ -390,6 +507,16 @@ class FlightController:
         -------
         Command
         """
+        k = self._native
+        if k is None:
+            return self.step_python(state, t, dt, setpoint, excitation)
+        return k.step(state, self.trajectory(t) if setpoint is None else setpoint, dt, excitation, self.landed)
+
+    def step_python(self, state, t: float, dt: float, setpoint=None, excitation=None) -> Command:
+        """:meth:`step` in Python: the readable reference of the compiled law (offboard/native/law.c),
+        which gives the same Command, bit for bit (tests/test_native_law.py)."""
+        if self._native is not None:
+            raise RuntimeError("step_python on a controller that runs the compiled law (its state is in the kernel)")
         dtn = self.dt_nominal
         if not dt >= 0.1 * dtn:
             dt = 0.1 * dtn
@@ -405,18 +532,18 @@ class FlightController:
         a_d = _floats3(sp.a_d)
         if self.drag_compensation:
             a_d = self._drag_feedforward(R, v, a_d)
-        f_d = self.position.update_floats(_floats3(state.p), v, _floats3(p_d), _floats3(v_d), a_d, dt)
+        f_d = self._position.update_floats(_floats3(state.p), v, _floats3(p_d), _floats3(v_d), a_d, dt)
         yaw_d = float(sp.yaw_d)
         R_d, T_c = self._desired(f_d[0], f_d[1], f_d[2], yaw_d)
         if self.feedforward:
-            F = self.filter.update_floats(R_d, dt)
+            F = self._filter.update_floats(R_d, dt)
             w_d, dw_d = F[9:12], F[12:15]
         else:
             F = None
             w_d = dw_d = _ZEROS
         O = self.outer.evaluate(R, w, R_d, w_d, dw_d)
         a, b, c = wv = O[0:3]
-        if excitation is not None and self.inner is None:
+        if excitation is not None and self._inner is None:
             a += excitation[0]
             b += excitation[1]
             c += excitation[2]
@@ -432,12 +559,12 @@ class FlightController:
         th = T_c * self._inv_4tmax
         th = 0.0 if th < 0.0 else (1.0 if th > 1.0 else th)
         torque = None
-        if self.inner is not None:
+        if self._inner is not None:
             sat_pos = sat_neg = None
             if self._alloc is not None and self._last_torque is not None:
                 rep = self._alloc.allocate_report(T_c, self._last_torque * self._alloc.torque_unit)
                 sat_pos, sat_neg = rep.saturation_pos, rep.saturation_neg
-            u = self.inner.update(wv, w, sat_pos, sat_neg, landed=self.landed)
+            u = self._inner.update(wv, w, sat_pos, sat_neg, landed=self.landed)
             x, y, z = u.tolist() if type(u) is _ndarray else (float(u[0]), float(u[1]), float(u[2]))
             if excitation is not None:
                 x += excitation[0]
