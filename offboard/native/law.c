@@ -938,16 +938,24 @@ static PyObject *s_cmd[14];
 static const char *cmd_names[14] = {"w_v_floats", "thrust_norm", "torque_norm", "att_err", "T_c", "euler_d",
                                     "p_d", "v_d", "yaw_sp", "rate_clamped", "_f", "_rd", "_F", "_O"};
 
-/* n floats of x: a tuple or list as it is (exactly n), an ndarray (float64, 1-D, n) through the
- * buffer protocol, any other sequence item by item with float(); the Python reference reads a
- * tuple with unpacking (ValueError for a wrong length) and an ndarray with tolist(). */
+/* n floats of x, read as the Python reference reads it, with the same exception types:
+ * - a 3-vector (strict): a tuple is unpacked (ValueError unless exactly 3 items, used as they are:
+ *   TypeError for a non-number), an ndarray is read with tolist() and unpacked (ValueError unless
+ *   3 items; here float64 through the buffer protocol, other dtypes item by item), any other
+ *   sequence item by item with float() (IndexError when short, ValueError for a bad string);
+ * - the quaternion (not strict): indexed q[0] .. q[3] and used as it is (IndexError when short). */
 static int read_vec(PyObject *x, double *out, Py_ssize_t n, const char *name, int strict)
 {
     Py_ssize_t i, len;
-    if (PyTuple_CheckExact(x) || PyList_CheckExact(x)) {
+    int tup = PyTuple_CheckExact(x), conv = strict && !tup;
+    if (tup || PyList_CheckExact(x)) {
         len = PySequence_Fast_GET_SIZE(x);
-        if (len < n || (strict && PyTuple_CheckExact(x) && len != n)) {
+        if (strict && tup && len != n) {
             PyErr_Format(PyExc_ValueError, "%s must have %zd components, got %zd", name, n, len);
+            return -1;
+        }
+        if (len < n) {
+            PyErr_Format(PyExc_IndexError, "%s: index out of range (%zd components)", name, len);
             return -1;
         }
         PyObject **items = PySequence_Fast_ITEMS(x);
@@ -955,7 +963,13 @@ static int read_vec(PyObject *x, double *out, Py_ssize_t n, const char *name, in
             PyObject *o = items[i];
             if (PyFloat_CheckExact(o))
                 out[i] = PyFloat_AS_DOUBLE(o);
-            else {
+            else if (conv) {
+                PyObject *f = PyNumber_Float(o);
+                if (f == NULL)
+                    return -1;
+                out[i] = PyFloat_AS_DOUBLE(f);
+                Py_DECREF(f);
+            } else {
                 out[i] = PyFloat_AsDouble(o);
                 if (out[i] == -1.0 && PyErr_Occurred())
                     return -1;
@@ -963,34 +977,37 @@ static int read_vec(PyObject *x, double *out, Py_ssize_t n, const char *name, in
         }
         return 0;
     }
+    conv = strict;
     if (PyObject_CheckBuffer(x)) {
         Py_buffer view;
         if (PyObject_GetBuffer(x, &view, PyBUF_RECORDS_RO) == 0) {
-            int ok = view.ndim == 1 && view.format != NULL && strcmp(view.format, "d") == 0 &&
-                     view.itemsize == (Py_ssize_t)sizeof(double);
-            if (ok) {
-                if (strict ? view.shape[0] != n : view.shape[0] < n) {
-                    PyErr_Format(PyExc_ValueError, "%s must have %zd components, got %zd", name, n,
-                                 view.shape[0]);
-                    PyBuffer_Release(&view);
-                    return -1;
-                }
-                for (i = 0; i < n; i++)
-                    memcpy(out + i, (const char *)view.buf + i * view.strides[0], sizeof(double));
-                PyBuffer_Release(&view);
-                return 0;
-            }
             if (view.ndim != 1) {
                 PyBuffer_Release(&view);
                 PyErr_Format(PyExc_TypeError, "%s must be a vector of %zd floats", name, n);
                 return -1;
+            }
+            if (strict ? view.shape[0] != n : view.shape[0] < n) {
+                PyErr_Format(strict ? PyExc_ValueError : PyExc_IndexError, "%s must have %zd components, got %zd",
+                             name, n, view.shape[0]);
+                PyBuffer_Release(&view);
+                return -1;
+            }
+            if (view.format != NULL && strcmp(view.format, "d") == 0 && view.itemsize == (Py_ssize_t)sizeof(double)) {
+                for (i = 0; i < n; i++)
+                    memcpy(out + i, (const char *)view.buf + i * view.strides[0], sizeof(double));
+                PyBuffer_Release(&view);
+                return 0;
             }
             PyBuffer_Release(&view);
         } else {
             PyErr_Clear();
         }
     }
-    if (!PySequence_Check(x)) {
+    if (!PySequence_Check(x) || PyUnicode_Check(x) || PyBytes_Check(x)) {
+        if (conv && PyUnicode_Check(x)) { /* float("a") of the reference's float(x[0]) */
+            PyErr_Format(PyExc_ValueError, "could not convert string to float: %R", x);
+            return -1;
+        }
         PyErr_Format(PyExc_TypeError, "%s must be a sequence of %zd floats, got %.100s", name, n,
                      Py_TYPE(x)->tp_name);
         return -1;
@@ -999,17 +1016,26 @@ static int read_vec(PyObject *x, double *out, Py_ssize_t n, const char *name, in
     if (len < 0)
         return -1;
     if (len < n) {
-        PyErr_Format(PyExc_ValueError, "%s must have %zd components, got %zd", name, n, len);
+        PyErr_Format(PyExc_IndexError, "%s: index out of range (%zd components)", name, len);
         return -1;
     }
     for (i = 0; i < n; i++) {
-        PyObject *o = PySequence_GetItem(x, i);
+        PyObject *o = PySequence_GetItem(x, i), *f;
         if (o == NULL)
             return -1;
-        out[i] = PyFloat_AsDouble(o);
-        Py_DECREF(o);
-        if (out[i] == -1.0 && PyErr_Occurred())
-            return -1;
+        if (conv) {
+            f = PyNumber_Float(o);
+            Py_DECREF(o);
+            if (f == NULL)
+                return -1;
+            out[i] = PyFloat_AS_DOUBLE(f);
+            Py_DECREF(f);
+        } else {
+            out[i] = PyFloat_AsDouble(o);
+            Py_DECREF(o);
+            if (out[i] == -1.0 && PyErr_Occurred())
+                return -1;
+        }
     }
     return 0;
 }
@@ -1049,13 +1075,13 @@ static PyObject *floats_tuple(const double *x, Py_ssize_t n)
 
 static int step_core(Law *L, const double *q, const double *v_in, const double *w, const double *ad_in,
                      const double *p, const double *pd, const double *vd, PyObject **yaw_obj, double dt,
-                     const double *exc, int landed, double *R_d, double *T_c, double *f, double *O, double *wv,
+                     PyObject *exc_obj, int landed, double *R_d, double *T_c, double *f, double *O, double *wv,
                      int *clamped, double *th, double *torque, double *att_err, double *euler)
 {
     double R[9], ad[3], nq, qw, qx, qy, qz, lo = 0.1 * L->dtn, hi = 10.0 * L->dtn, x, r20, mr = L->max_rate;
     const double *wd, *dwd;
     static const double zeros[3] = {0.0, 0.0, 0.0};
-    double a, b, c, yaw;
+    double a, b, c, yaw, exc[3];
     if (!(dt >= lo))
         dt = lo;
     else if (dt > hi)
@@ -1105,7 +1131,9 @@ static int step_core(Law *L, const double *q, const double *v_in, const double *
     else
         hierarchical(L, R, w, R_d, wd, dwd, O);
     a = O[0], b = O[1], c = O[2];
-    if (exc != NULL && !L->torque) {
+    if (exc_obj != Py_None && !L->torque) { /* excitation read where the Python reads it */
+        if (read_vec(exc_obj, exc, 3, "excitation", 0) < 0)
+            return -1;
         a += exc[0], b += exc[1], c += exc[2];
     }
     *clamped = 0;
@@ -1126,7 +1154,9 @@ static int step_core(Law *L, const double *q, const double *v_in, const double *
             have = 1;
         }
         rate_pid(L, wv, w, have ? sp : NULL, have ? sn : NULL, landed, u);
-        if (exc != NULL) {
+        if (exc_obj != Py_None) {
+            if (read_vec(exc_obj, exc, 3, "excitation", 0) < 0)
+                return -1;
             u[0] += exc[0], u[1] += exc[1], u[2] += exc[2];
         }
         for (i = 0; i < 3; i++) {
@@ -1148,7 +1178,7 @@ static int step_core(Law *L, const double *q, const double *v_in, const double *
 /* Law.step(state, sp, dt, excitation, landed) -> Command */
 static PyObject *Law_step(Law *L, PyObject *const *args, Py_ssize_t nargs)
 {
-    double q[4], v[3], w[3], ad[3], p[3], pd[3], vd[3], dt, exc[3], R_d[9], T_c, f[3], O[21], wv[3];
+    double q[4], v[3], w[3], ad[3], p[3], pd[3], vd[3], dt, R_d[9], T_c, f[3], O[21], wv[3];
     double th, torque[3], att, euler[3];
     int clamped, landed;
     PyObject *pd_obj = NULL, *vd_obj = NULL, *yaw_obj = NULL, *cmd = NULL, *val[14] = {NULL};
@@ -1170,14 +1200,10 @@ static PyObject *Law_step(Law *L, PyObject *const *args, Py_ssize_t nargs)
     yaw_obj = PyObject_GetAttrString(sp, "yaw_d");
     if (yaw_obj == NULL)
         goto fail;
-    if (args[3] != Py_None) {
-        if (read_vec(args[3], exc, 3, "excitation", 0) < 0)
-            goto fail;
-    }
     landed = PyObject_IsTrue(args[4]);
     if (landed < 0)
         goto fail;
-    if (step_core(L, q, v, w, ad, p, pd, vd, &yaw_obj, dt, args[3] != Py_None ? exc : NULL, landed, R_d, &T_c, f, O,
+    if (step_core(L, q, v, w, ad, p, pd, vd, &yaw_obj, dt, args[3], landed, R_d, &T_c, f, O,
                   wv, &clamped, &th, torque, &att, euler) < 0)
         goto fail;
     /* the Command */
