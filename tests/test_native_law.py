@@ -14,6 +14,7 @@ exception type, or the same result, and never crash the process.
 
 from __future__ import annotations
 
+import json
 import math
 import struct
 import zlib
@@ -320,3 +321,65 @@ def test_fallback_when_disabled(monkeypatch):
         FlightController(cfg, native=True)
     monkeypatch.delenv("OFFBOARD_NATIVE")
     assert FlightController(cfg).native
+
+
+# ============================================================================ end to end
+def _fly_yaw30_both(tmp_path, *extra):
+    """``offboard fly flights/yaw30.toml --mock --lockstep`` with OFFBOARD_NATIVE=0 and =1, side by side."""
+    import csv
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from _shared import shipped_flight
+
+    repo = Path(__file__).resolve().parents[1]
+    flight = shipped_flight("yaw30", tmp_path)
+    offboard = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+    procs = []
+    for flag in ("0", "1"):
+        env = dict(os.environ, OFFBOARD_NATIVE=flag)
+        cmd = [*offboard, "fly", str(flight), "--logs", str(tmp_path / f"logs{flag}"), "--mock", "--lockstep", *extra]
+        procs.append(subprocess.Popen(cmd, cwd=repo, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                      text=True))
+    runs = []
+    try:
+        for p in procs:
+            out, err = p.communicate(timeout=240)
+            assert p.returncode == 0, err[-2000:]
+            run_dir = Path(out.strip().splitlines()[-1])
+            rows = list(csv.reader(open(run_dir / "timeseries.csv", encoding="utf-8")))
+            runs.append((rows[0], rows[1:], json.loads((run_dir / "summary.json").read_text())))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    return runs
+
+
+def test_yaw30_lockstep_native_0_and_1_log_the_same_numbers(tmp_path):
+    """The lockstep flights repeat bit for bit (README "Known limits"; tests/test_fly_e2e.py
+    test_lockstep_flights_side_by_side_repeat): the Python law and the compiled one log the
+    same numbers, ARM through LAND, every column but the wall-clock ones and the 1 Hz mode."""
+    assert FlightController(load_flight(FLIGHT)).native  # what the OFFBOARD_NATIVE=1 client flies
+    (ha, ra, sa), (hb, rb, sb) = _fly_yaw30_both(tmp_path)
+    assert ha == hb
+    ip = ha.index("phase")
+    keep = [j for j, h in enumerate(ha) if h not in ("t", "mode", "state_age_ms", "step_us")]
+
+    def flown(rows):
+        first = next(k for k, r in enumerate(rows) if r[ip] == "ARM")
+        last = max(k for k, r in enumerate(rows) if r[ip] == "LAND")
+        return [[r[j] for j in keep] for r in rows[first:last + 1]]
+
+    a, b = flown(ra), flown(rb)
+    n_exp = sum(1 for r in ra if r[ip] == "EXPERIMENT")
+    assert n_exp == sum(1 for r in rb if r[ip] == "EXPERIMENT") > 2000  # 10 s at 250 Hz
+    assert abs(len(a) - len(b)) <= 25  # the touchdown's 10 Hz landed state (see the e2e test)
+    diff = [(k, x, y) for k, (x, y) in enumerate(zip(a, b)) if x != y]
+    assert not diff, f"{len(diff)} of {len(a)} rows differ, the first: {diff[0]}"
+    for k in ("yaw_overshoot_pct", "max_abs_x_cm", "pos_err_mean_cm", "pos_err_rms_cm"):
+        assert sa[k] == sb[k], k
+    print(f"yaw30 lockstep, OFFBOARD_NATIVE=0 vs 1: {len(a)} rows ARM..LAND identical; "
+          f"yaw overshoot {sa['yaw_overshoot_pct']:.6f} %")
