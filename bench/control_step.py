@@ -16,6 +16,14 @@ lag); the run is recorded first and then replayed into fresh controllers, so onl
 timed (the same inputs reproduce the same internal states). Each step is timed with
 ``time.perf_counter_ns``; the result gives median, p90, p99 and max, the share of each stage
 (timed in a separate pass) and the top functions of a ``cProfile`` pass.
+
+``flight_controller_step`` (per law, same run): the whole step the flights fly,
+:meth:`offboard.flight.controller.FlightController.step` of ``flights/yaw30.toml`` (with the law
+overridden; drag feedforward on, the clipped thrust, the envelope, the Command) on the same
+recorded inputs, once in Python (``native=False``, what ``OFFBOARD_NATIVE=0`` flies) and once
+compiled (``native=True``, ``offboard/native/law.c``), alternating three passes of each; the
+outputs of the two are checked bit for bit on every step (``bit_identical``). Target of the
+compiled step: median < 3 us (issue 16).
 """
 
 from __future__ import annotations
@@ -42,6 +50,8 @@ N_STEPS = 20000
 DT = 1.0 / 250.0
 #: Target per step, us.
 TARGET_US = 20.0
+#: Target of the compiled FlightController.step, us (issue 16).
+NATIVE_TARGET_US = 3.0
 
 _MASS = 0.31  # kg, ANT-X
 _G = 9.80665
@@ -217,6 +227,64 @@ def _measure(kind: str, inputs: list[tuple], profile_steps: int) -> dict:
     return stats
 
 
+class _State:
+    __slots__ = ("p", "v", "q", "w")
+
+    def __init__(self, p, v, q, w) -> None:
+        self.p, self.v, self.q, self.w = p, v, q, w
+
+
+def time_flight_controller(kind: str, inputs: list[tuple], dt: float = DT, passes: int = 3) -> dict:
+    """``FlightController.step`` in Python and compiled on ``inputs`` (see the module docstring).
+
+    Returns percentiles (us) of each, the ratio of the medians, and whether every output was the
+    same bit for bit (``None`` when the compiled law is not built).
+    """
+    from pathlib import Path
+
+    from offboard.control.so3 import rot_to_quat_rows
+    from offboard.flight.config import load_flight
+    from offboard.flight.controller import FlightController
+    from offboard.flight.trajectory import Setpoint
+
+    cfg = load_flight(Path(__file__).resolve().parents[1] / "flights" / "yaw30.toml", {"control.law": kind})
+    rows = [(_State(tuple(p.tolist()), tuple(v.tolist()), rot_to_quat_rows(R), tuple(w.tolist())),
+             Setpoint(p_d, v_d, a_d, float(yaw_d), 0.0)) for p, v, R, w, p_d, v_d, a_d, yaw_d in inputs]
+    probe = FlightController(cfg)
+    modes = [False, True] if probe.native else [False]
+    clock = time.perf_counter_ns
+    times: dict = {m: [] for m in modes}
+    outs: dict = {}
+    for _ in range(passes):
+        for m in modes:
+            ctrl = FlightController(cfg, native=m)
+            step = ctrl.step
+            d = np.empty(len(rows), dtype=np.int64)
+            res = []
+            gc.collect()
+            for k, (st, sp) in enumerate(rows):
+                t0 = clock()
+                c = step(st, 0.0, dt, sp)
+                d[k] = clock() - t0
+                res.append(c)
+            times[m].append(d)
+            outs[m] = res
+    out: dict = {"python": _percentiles(np.concatenate(times[False]))}
+    if True in times:
+        out["native"] = _percentiles(np.concatenate(times[True]))
+        out["speedup_median"] = out["python"]["median_us"] / out["native"]["median_us"]
+        out["native_meets_target"] = bool(out["native"]["median_us"] < NATIVE_TARGET_US)
+        fields = ("w_v_floats", "thrust_norm", "att_err", "T_c", "euler_d")
+        same = all(getattr(a, f) == getattr(b, f) for a, b in zip(outs[False], outs[True]) for f in fields)
+        same = same and all(np.array_equal(a.R_e, b.R_e) and np.array_equal(a.dw_v, b.dw_v)
+                            and np.array_equal(a.w_d, b.w_d) for a, b in zip(outs[False], outs[True]))
+        out["bit_identical"] = bool(same)
+    else:
+        out["native"] = None
+        out["bit_identical"] = None
+    return out
+
+
 def run(n_steps: int = N_STEPS, profile_steps: int = 5000) -> dict:
     """Benchmark both laws; see the module docstring. Returns a JSON-serializable dict."""
     result: dict = {
@@ -224,6 +292,7 @@ def run(n_steps: int = N_STEPS, profile_steps: int = 5000) -> dict:
         "steps": n_steps,
         "dt_s": DT,
         "target_us": TARGET_US,
+        "native_target_us": NATIVE_TARGET_US,
         "timer_overhead_ns": _timer_overhead_ns(),
     }
     for kind in ("geodesic", "hierarchical"):
@@ -232,6 +301,7 @@ def run(n_steps: int = N_STEPS, profile_steps: int = 5000) -> dict:
             warnings.simplefilter("ignore", Prop22Warning)
             inputs, flight = record_inputs(kind, n_steps)
             stats = _measure(kind, inputs, profile_steps)
+            stats["flight_controller_step"] = time_flight_controller(kind, inputs)
         stats["flight"] = flight
         result[kind] = stats
     return result

@@ -367,13 +367,17 @@ class FlightController:
             from offboard.flight.trajectory import make_trajectory
 
             trajectory = make_trajectory(config.trajectory)
-        self.trajectory = trajectory
-        self.landed = False  # torque mode: hold the rate integrator on the ground (PX4)
         self._native = None
         if native or native is None:
             self._native = self._make_native()
             if native and self._native is None:
                 raise RuntimeError("the compiled law (offboard.native._law) is not available for this flight")
+        if self._native is not None:
+            # the kernel's step is FlightController.step itself (same arguments), without a
+            # Python frame in between; the trajectory and `landed` are forwarded to it
+            self.step = self._native.step  # type: ignore[method-assign]
+        self.trajectory = trajectory
+        self.landed = False  # torque mode: hold the rate integrator on the ground (PX4)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -421,6 +425,28 @@ class FlightController:
             last = st["last_torque"]
             self._last_torque = None if last is None else _array(last)
         return i
+
+    @property
+    def trajectory(self):
+        """``gen(t) -> Setpoint`` of the experiment, what :meth:`step` flies without a setpoint."""
+        return self._trajectory
+
+    @trajectory.setter
+    def trajectory(self, gen) -> None:
+        self._trajectory = gen
+        if self._native is not None:
+            self._native.trajectory = gen
+
+    @property
+    def landed(self) -> bool:
+        """Torque mode: hold the rate integrator on the ground (PX4 ``update(..., landed)``)."""
+        return self._landed
+
+    @landed.setter
+    def landed(self, value) -> None:
+        self._landed = bool(value)
+        if self._native is not None:
+            self._native.landed = self._landed
 
     @property
     def native(self) -> bool:
@@ -510,7 +536,7 @@ class FlightController:
         k = self._native
         if k is None:
             return self.step_python(state, t, dt, setpoint, excitation)
-        return k.step(state, self.trajectory(t) if setpoint is None else setpoint, dt, excitation, self.landed)
+        return k.step(state, t, dt, setpoint, excitation)
 
     def step_python(self, state, t: float, dt: float, setpoint=None, excitation=None) -> Command:
         """:meth:`step` in Python: the readable reference of the compiled law (offboard/native/law.c),
@@ -522,7 +548,7 @@ class FlightController:
             dt = 0.1 * dtn
         elif dt > 10.0 * dtn:
             dt = 10.0 * dtn
-        sp = self.trajectory(t) if setpoint is None else setpoint
+        sp = self._trajectory(t) if setpoint is None else setpoint
         # Hot path, Python floats only: each stage's float core (the same law as its array
         # interface); the Command makes arrays only of what is read.
         p_d, v_d = sp.p_d, sp.v_d
@@ -564,7 +590,7 @@ class FlightController:
             if self._alloc is not None and self._last_torque is not None:
                 rep = self._alloc.allocate_report(T_c, self._last_torque * self._alloc.torque_unit)
                 sat_pos, sat_neg = rep.saturation_pos, rep.saturation_neg
-            u = self._inner.update(wv, w, sat_pos, sat_neg, landed=self.landed)
+            u = self._inner.update(wv, w, sat_pos, sat_neg, landed=self._landed)
             x, y, z = u.tolist() if type(u) is _ndarray else (float(u[0]), float(u[1]), float(u[2]))
             if excitation is not None:
                 x += excitation[0]

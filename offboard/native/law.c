@@ -55,7 +55,8 @@ typedef struct {
     int torque, ipx4, alloc;
     double rp[3], ri[3], rd[3], rff[3], rlim[3], c1[3], c2[3], rdt;
     double Binv[16], B[16], T_upper, unit[3];
-    PyObject *logm, *cmd_type, *np_array;
+    PyObject *logm, *cmd_type, *np_array, *trajectory;
+    int landed;
     /* ---- state */
     double ai[3];
     int has_s4, tilt_limited, thrust_limited;
@@ -1175,22 +1176,50 @@ static int step_core(Law *L, const double *q, const double *v_in, const double *
     return 0;
 }
 
-/* Law.step(state, sp, dt, excitation, landed) -> Command */
-static PyObject *Law_step(Law *L, PyObject *const *args, Py_ssize_t nargs)
+/* Law.step(state, t, dt, setpoint=None, excitation=None) -> Command: FlightController.step */
+static PyObject *Law_step(Law *L, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames)
 {
     double q[4], v[3], w[3], ad[3], p[3], pd[3], vd[3], dt, R_d[9], T_c, f[3], O[21], wv[3];
     double th, torque[3], att, euler[3];
     int clamped, landed;
-    PyObject *pd_obj = NULL, *vd_obj = NULL, *yaw_obj = NULL, *cmd = NULL, *val[14] = {NULL};
+    PyObject *pd_obj = NULL, *vd_obj = NULL, *yaw_obj = NULL, *cmd = NULL, *val[14] = {NULL}, *sp_own = NULL;
+    PyObject *a[5] = {NULL, NULL, NULL, Py_None, Py_None};
     int i;
-    if (nargs != 5) {
-        PyErr_SetString(PyExc_TypeError, "step(state, setpoint, dt, excitation, landed) takes 5 arguments");
+    Py_ssize_t nkw = kwnames == NULL ? 0 : PyTuple_GET_SIZE(kwnames);
+    if (nargs < 3 || nargs > 5) {
+        PyErr_SetString(PyExc_TypeError, "step(state, t, dt, setpoint=None, excitation=None)");
         return NULL;
     }
-    PyObject *st = args[0], *sp = args[1];
-    dt = PyFloat_AsDouble(args[2]);
+    for (i = 0; i < nargs; i++)
+        a[i] = args[i];
+    for (i = 0; i < nkw; i++) {
+        const char *k = PyUnicode_AsUTF8(PyTuple_GET_ITEM(kwnames, i));
+        int j = k == NULL ? -1 : strcmp(k, "setpoint") == 0 ? 3 : strcmp(k, "excitation") == 0 ? 4
+              : strcmp(k, "state") == 0 ? 0 : strcmp(k, "t") == 0 ? 1 : strcmp(k, "dt") == 0 ? 2 : -1;
+        if (j < 0 || j < nargs) {
+            if (!PyErr_Occurred())
+                PyErr_Format(PyExc_TypeError, "step() got an unexpected or repeated keyword argument %s", k);
+            return NULL;
+        }
+        a[j] = args[nargs + i];
+    }
+    if (a[0] == NULL || a[1] == NULL || a[2] == NULL) {
+        PyErr_SetString(PyExc_TypeError, "step(state, t, dt, setpoint=None, excitation=None)");
+        return NULL;
+    }
+    dt = PyFloat_AsDouble(a[2]);
     if (dt == -1.0 && PyErr_Occurred())
         return NULL;
+    PyObject *st = a[0], *sp = a[3];
+    if (sp == Py_None) { /* the flight's own trajectory (Python), as FlightController.step */
+        if (L->trajectory == NULL) {
+            PyErr_SetString(PyExc_TypeError, "no setpoint and no trajectory");
+            return NULL;
+        }
+        sp = sp_own = PyObject_CallOneArg(L->trajectory, a[1]);
+        if (sp == NULL)
+            return NULL;
+    }
     if (read_attr_vec(st, s_q, q, 4, NULL) < 0 || read_attr_vec(st, s_v, v, 3, NULL) < 0 ||
         read_attr_vec(st, s_w, w, 3, NULL) < 0 || read_attr_vec(sp, s_a_d, ad, 3, NULL) < 0 ||
         read_attr_vec(st, s_p, p, 3, NULL) < 0 || read_attr_vec(sp, s_p_d, pd, 3, &pd_obj) < 0)
@@ -1200,10 +1229,8 @@ static PyObject *Law_step(Law *L, PyObject *const *args, Py_ssize_t nargs)
     yaw_obj = PyObject_GetAttrString(sp, "yaw_d");
     if (yaw_obj == NULL)
         goto fail;
-    landed = PyObject_IsTrue(args[4]);
-    if (landed < 0)
-        goto fail;
-    if (step_core(L, q, v, w, ad, p, pd, vd, &yaw_obj, dt, args[3], landed, R_d, &T_c, f, O,
+    landed = L->landed;
+    if (step_core(L, q, v, w, ad, p, pd, vd, &yaw_obj, dt, a[4], landed, R_d, &T_c, f, O,
                   wv, &clamped, &th, torque, &att, euler) < 0)
         goto fail;
     /* the Command */
@@ -1247,6 +1274,7 @@ fail:
     Py_XDECREF(pd_obj);
     Py_XDECREF(vd_obj);
     Py_XDECREF(yaw_obj);
+    Py_XDECREF(sp_own);
     return cmd;
 }
 
@@ -1345,8 +1373,34 @@ static int cfg_v(PyObject *cfg, const char *key, double *out, Py_ssize_t n)
     return read_vec(o, out, n, key, 1);
 }
 
+static PyObject *Law_get_landed(Law *L, void *c) { return PyBool_FromLong(L->landed); }
+
+static int Law_set_landed(Law *L, PyObject *v, void *c)
+{
+    int b = v == NULL ? 0 : PyObject_IsTrue(v);
+    if (b < 0)
+        return -1;
+    L->landed = b;
+    return 0;
+}
+
+static PyObject *Law_get_trajectory(Law *L, void *c) { return Py_NewRef(L->trajectory ? L->trajectory : Py_None); }
+
+static int Law_set_trajectory(Law *L, PyObject *v, void *c)
+{
+    Py_XSETREF(L->trajectory, v == NULL || v == Py_None ? NULL : Py_NewRef(v));
+    return 0;
+}
+
+static PyGetSetDef Law_getset[] = {
+    {"landed", (getter)Law_get_landed, (setter)Law_set_landed, "Hold the rate integrator (torque mode).", NULL},
+    {"trajectory", (getter)Law_get_trajectory, (setter)Law_set_trajectory, "gen(t) -> Setpoint, or None.", NULL},
+    {NULL, NULL, NULL, NULL, NULL},
+};
+
 static void Law_dealloc(Law *L)
 {
+    Py_XDECREF(L->trajectory);
     Py_XDECREF(L->logm);
     Py_XDECREF(L->cmd_type);
     Py_XDECREF(L->np_array);
@@ -1428,8 +1482,8 @@ fail:
 }
 
 static PyMethodDef Law_methods[] = {
-    {"step", (PyCFunction)(void (*)(void))Law_step, METH_FASTCALL,
-     "step(state, setpoint, dt, excitation, landed) -> Command: FlightController.step after the setpoint."},
+    {"step", (PyCFunction)(void (*)(void))Law_step, METH_FASTCALL | METH_KEYWORDS,
+     "step(state, t, dt, setpoint=None, excitation=None) -> Command: FlightController.step."},
     {"reset", (PyCFunction)Law_reset, METH_NOARGS, "Forget the integrators and the filter (FlightController.reset)."},
     {"get_state", (PyCFunction)Law_get_state, METH_NOARGS, "The state as a dict of float tuples."},
     {NULL, NULL, 0, NULL},
@@ -1443,6 +1497,7 @@ static PyTypeObject LawType = {
     .tp_new = Law_new,
     .tp_dealloc = (destructor)Law_dealloc,
     .tp_methods = Law_methods,
+    .tp_getset = Law_getset,
 };
 
 /* hypot(x, y): math.hypot as the kernel computes it (for the tests) */
