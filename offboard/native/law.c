@@ -505,11 +505,38 @@ static int rem_coefs(double th2, double *s, double *cb, double *cj, double *th_o
     return 1;
 }
 
+/* The remainder of the eps' equation, J_r^-1(e) (c - expm(-S(e)) u) - (c - u), written out as in
+ * _advance (both of its evaluations): with s, cb, cj of |e| */
+static void filter_remainder(double ex, double ey, double ez, double cx, double cy, double cz, double ux, double uy,
+                      double uz, double s, double cb, double cj, double *Rx, double *Ry, double *Rz)
+{
+    double px, py, pz, qx, qy, qz, rx, ry, rz, vx, vy, vz;
+    px = ey * uz - ez * uy; /* e x u */
+    py = ez * ux - ex * uz;
+    pz = ex * uy - ey * ux;
+    qx = ey * pz - ez * py; /* e x (e x u) */
+    qy = ez * px - ex * pz;
+    qz = ex * py - ey * px;
+    rx = cx - ux, ry = cy - uy, rz = cz - uz;
+    vx = rx + s * px - cb * qx; /* v = c - expm(-S(e)) u */
+    vy = ry + s * py - cb * qy;
+    vz = rz + s * pz - cb * qz;
+    px = ey * vz - ez * vy;
+    py = ez * vx - ex * vz;
+    pz = ex * vy - ey * vx;
+    qx = ey * pz - ez * py;
+    qy = ez * px - ex * pz;
+    qz = ex * py - ey * px;
+    *Rx = vx + 0.5 * px + cj * qx - rx;
+    *Ry = vy + 0.5 * py + cj * qy - ry;
+    *Rz = vz + 0.5 * pz + cj * qz - rz;
+}
+
 /* GeometricCommandFilter._advance: one ETD2 step of (eps, w_f); a, b of the new eps */
 static int advance(Law *L, double ux, double uy, double uz, double h, double *a_out, double *b_out)
 {
     double *coef = NULL, p11, p12, p21, p22, g1, g2, n1, n2, l1, l2, m1_, m2_, wn2 = L->wn2;
-    double ex, ey, ez, wx, wy, wz, s, cb, cj, px, py, pz, qx, qy, qz, rx, ry, rz, vx, vy, vz;
+    double ex, ey, ez, wx, wy, wz, s, cb, cj;
     double Ex, Ey, Ez, f, Wx, Wy, Wz, ix, iy, iz, bx, by, bz, cx, cy, cz, th2, Fx, Fy, Fz, Vx, Vy, Vz;
     double x, y, z, k, a, b, th, sn, cs;
     int i, r;
@@ -533,25 +560,7 @@ static int advance(Law *L, double ux, double uy, double uz, double h, double *a_
     ex = L->f_eps[0], ey = L->f_eps[1], ez = L->f_eps[2];
     wx = L->f_w[0], wy = L->f_w[1], wz = L->f_w[2];
     s = L->f_rc[0], cb = L->f_rc[1], cj = L->f_rc[2];
-    px = ey * uz - ez * uy;
-    py = ez * ux - ex * uz;
-    pz = ex * uy - ey * ux;
-    qx = ey * pz - ez * py;
-    qy = ez * px - ex * pz;
-    qz = ex * py - ey * px;
-    rx = wx - ux, ry = wy - uy, rz = wz - uz;
-    vx = rx + s * px - cb * qx;
-    vy = ry + s * py - cb * qy;
-    vz = rz + s * pz - cb * qz;
-    px = ey * vz - ez * vy;
-    py = ez * vx - ex * vz;
-    pz = ex * vy - ey * vx;
-    qx = ey * pz - ez * py;
-    qy = ez * px - ex * pz;
-    qz = ex * py - ey * px;
-    Ex = vx + 0.5 * px + cj * qx - rx;
-    Ey = vy + 0.5 * py + cj * qy - ry;
-    Ez = vz + 0.5 * pz + cj * qz - rz;
+    filter_remainder(ex, ey, ez, wx, wy, wz, ux, uy, uz, s, cb, cj, &Ex, &Ey, &Ez);
     f = wn2 * (1.0 - s);
     Wx = f * ex, Wy = f * ey, Wz = f * ez;
     ix = ux - Ex, iy = uy - Ey, iz = uz - Ez;
@@ -564,26 +573,11 @@ static int advance(Law *L, double ux, double uy, double uz, double h, double *a_
     th2 = bx * bx + by * by + bz * bz;
     if (rem_coefs(th2, &s, &cb, &cj, NULL, NULL, NULL) < 0)
         return -1;
-    px = by * uz - bz * uy;
-    py = bz * ux - bx * uz;
-    pz = bx * uy - by * ux;
-    qx = by * pz - bz * py;
-    qy = bz * px - bx * pz;
-    qz = bx * py - by * px;
-    rx = cx - ux, ry = cy - uy, rz = cz - uz;
-    vx = rx + s * px - cb * qx;
-    vy = ry + s * py - cb * qy;
-    vz = rz + s * pz - cb * qz;
-    px = by * vz - bz * vy;
-    py = bz * vx - bx * vz;
-    pz = bx * vy - by * vx;
-    qx = by * pz - bz * py;
-    qy = bz * px - bx * pz;
-    qz = bx * py - by * px;
+    filter_remainder(bx, by, bz, cx, cy, cz, ux, uy, uz, s, cb, cj, &Fx, &Fy, &Fz);
     f = wn2 * (1.0 - s);
-    Fx = vx + 0.5 * px + cj * qx - rx - Ex;
-    Fy = vy + 0.5 * py + cj * qy - ry - Ey;
-    Fz = vz + 0.5 * pz + cj * qz - rz - Ez;
+    Fx = Fx - Ex;
+    Fy = Fy - Ey;
+    Fz = Fz - Ez;
     Vx = f * bx - Wx, Vy = f * by - Wy, Vz = f * bz - Wz;
     x = bx + l1 * Fx + m1_ * Vx;
     y = by + l1 * Fy + m1_ * Vy;
