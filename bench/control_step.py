@@ -254,6 +254,7 @@ def time_flight_controller(kind: str, inputs: list[tuple], dt: float = DT, passe
     modes = [False, True] if probe.native else [False]
     clock = time.perf_counter_ns
     times: dict = {m: [] for m in modes}
+    cpu: dict = {m: [] for m in modes}
     outs: dict = {}
     for _ in range(passes):
         for m in modes:
@@ -262,16 +263,22 @@ def time_flight_controller(kind: str, inputs: list[tuple], dt: float = DT, passe
             d = np.empty(len(rows), dtype=np.int64)
             res = []
             gc.collect()
+            c0 = time.process_time_ns()
             for k, (st, sp) in enumerate(rows):
                 t0 = clock()
                 c = step(st, 0.0, dt, sp)
                 d[k] = clock() - t0
                 res.append(c)
+            cpu[m].append((time.process_time_ns() - c0) / len(rows) / 1000.0)
             times[m].append(d)
             outs[m] = res
     out: dict = {"python": _percentiles(np.concatenate(times[False]))}
+    # CPU time of a whole pass per step (timer included): less inflated than the wall-clock
+    # percentiles when the machine is shared (another process holding the core is not counted)
+    out["python"]["cpu_us_per_step"] = float(np.median(cpu[False]))
     if True in times:
         out["native"] = _percentiles(np.concatenate(times[True]))
+        out["native"]["cpu_us_per_step"] = float(np.median(cpu[True]))
         out["speedup_median"] = out["python"]["median_us"] / out["native"]["median_us"]
         out["native_meets_target"] = bool(out["native"]["median_us"] < NATIVE_TARGET_US)
         fields = ("w_v_floats", "thrust_norm", "att_err", "T_c", "euler_d")

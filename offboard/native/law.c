@@ -341,19 +341,29 @@ static int position_update(Law *L, const double *p, const double *v, const doubl
 
 /* ------------------------------------------------------------------ desired attitude (2.17) */
 
+/* b3d = -f_d / |f_d| (2.17) and T_c = |f_d|; level and 0 for a zero force (both rules) */
+static int thrust_axis(double fx, double fy, double fz, double *b3, double *T_c)
+{
+    double n;
+    M1(n, sqrt, fx * fx + fy * fy + fz * fz, 0);
+    if (n < 1e-12) {
+        b3[0] = 0.0, b3[1] = 0.0, b3[2] = 1.0, *T_c = 0.0;
+        return 0;
+    }
+    DIV(b3[0], -fx, n);
+    DIV(b3[1], -fy, n);
+    DIV(b3[2], -fz, n);
+    *T_c = n;
+    return 0;
+}
+
 /* attitude_px4_floats */
 static int attitude_px4(double fx, double fy, double fz, double yaw, double *R, double *T_c)
 {
-    double n, b3x, b3y, b3z, yx, yy, yz = 0.0, b1x, b1y, b1z, sn, cs;
-    M1(n, sqrt, fx * fx + fy * fy + fz * fz, 0);
-    if (n < 1e-12) {
-        b3x = 0.0, b3y = 0.0, b3z = 1.0, *T_c = 0.0;
-    } else {
-        DIV(b3x, -fx, n);
-        DIV(b3y, -fy, n);
-        DIV(b3z, -fz, n);
-        *T_c = n;
-    }
+    double n, b3[3], b3x, b3y, b3z, yx, yy, yz = 0.0, b1x, b1y, b1z, sn, cs;
+    if (thrust_axis(fx, fy, fz, b3, T_c) < 0)
+        return -1;
+    b3x = b3[0], b3y = b3[1], b3z = b3[2];
     M1(sn, sin, yaw, 0);
     M1(cs, cos, yaw, 0);
     yx = -sn;
@@ -380,15 +390,10 @@ static int attitude_px4(double fx, double fy, double fz, double yaw, double *R, 
 /* attitude_lee_floats */
 static int attitude_lee(double fx, double fy, double fz, double yaw, double *R, double *T_c)
 {
-    double T, b3x, b3y, b3z, cx, cy, cz = 0.0, b2x, b2y, b2z, n2;
-    M1(T, sqrt, fx * fx + fy * fy + fz * fz, 0);
-    if (T < 1e-12) {
-        b3x = 0.0, b3y = 0.0, b3z = 1.0, T = 0.0;
-    } else {
-        DIV(b3x, -fx, T);
-        DIV(b3y, -fy, T);
-        DIV(b3z, -fz, T);
-    }
+    double T, b3[3], b3x, b3y, b3z, cx, cy, cz = 0.0, b2x, b2y, b2z, n2;
+    if (thrust_axis(fx, fy, fz, b3, &T) < 0)
+        return -1;
+    b3x = b3[0], b3y = b3[1], b3z = b3[2];
     M1(cx, cos, yaw, 0);
     M1(cy, sin, yaw, 0);
     b2x = b3y * cz - b3z * cy;
