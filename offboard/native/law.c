@@ -27,6 +27,7 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <structmember.h>
 #include <float.h>
 #include <math.h>
 #include <string.h>
@@ -56,6 +57,7 @@ typedef struct {
     double rp[3], ri[3], rd[3], rff[3], rlim[3], c1[3], c2[3], rdt;
     double Binv[16], B[16], T_upper, unit[3];
     PyObject *logm, *cmd_type, *np_array, *trajectory;
+    Py_ssize_t cmd_off[14]; /* offsets of the Command's slots (0: set by name) */
     int landed;
     /* ---- state */
     double ai[3];
@@ -1262,11 +1264,15 @@ static PyObject *Law_step(Law *L, PyObject *const *args, Py_ssize_t nargs, PyObj
     cmd = ((PyTypeObject *)L->cmd_type)->tp_alloc((PyTypeObject *)L->cmd_type, 0);
     if (cmd == NULL)
         goto fail;
-    for (i = 0; i < 14; i++)
-        if (PyObject_SetAttr(cmd, s_cmd[i], val[i]) < 0) {
+    for (i = 0; i < 14; i++) {
+        if (L->cmd_off[i] > 0) { /* the slot itself (a fresh object: the slot is empty) */
+            *(PyObject **)((char *)cmd + L->cmd_off[i]) = val[i];
+            val[i] = NULL;
+        } else if (PyObject_SetAttr(cmd, s_cmd[i], val[i]) < 0) {
             Py_CLEAR(cmd);
             goto fail;
         }
+    }
 fail:
     for (i = 0; i < 14; i++)
         Py_XDECREF(val[i]);
@@ -1471,6 +1477,18 @@ static PyObject *Law_new(PyTypeObject *type, PyObject *args, PyObject *kwds)
     if (!(L->wn2 > 0.0) || !(L->dtn > 0.0) || !(L->msa > 0.0)) {
         PyErr_SetString(PyExc_ValueError, "law config: omega_n, dtn and max_substep_angle must be positive");
         goto fail;
+    }
+    /* the Command's __slots__ are member descriptors of its type: write them by offset */
+    for (int i = 0; i < 14; i++) {
+        PyObject *d = PyDict_GetItemWithError(((PyTypeObject *)cmd_type)->tp_dict, s_cmd[i]);
+        L->cmd_off[i] = 0;
+        if (d == NULL && PyErr_Occurred())
+            goto fail;
+        if (d != NULL && Py_IS_TYPE(d, &PyMemberDescr_Type)) {
+            PyMemberDef *m = ((PyMemberDescrObject *)d)->d_member;
+            if (m->type == T_OBJECT_EX && !(m->flags & READONLY) && m->offset > 0)
+                L->cmd_off[i] = m->offset;
+        }
     }
     law_reset(L);
     L->has_last = 0;
