@@ -358,6 +358,7 @@ def _fly_yaw30_both(tmp_path, *extra):
     return runs
 
 
+@pytest.mark.slow
 def test_yaw30_lockstep_native_0_and_1_log_the_same_numbers(tmp_path):
     """The lockstep flights repeat bit for bit (README "Known limits"; tests/test_fly_e2e.py
     test_lockstep_flights_side_by_side_repeat): the Python law and the compiled one log the

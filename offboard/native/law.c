@@ -655,8 +655,11 @@ static int filter_update(Law *L, const double *D, double dt)
         filter_reset_on(L, D);
         return 0;
     }
-    if (!(dt > 0.0)) {
-        PyErr_Format(PyExc_ValueError, "dt must be positive, got %R", PyFloat_FromDouble(dt));
+    if (!(dt > 0.0)) { /* (the step's clamp keeps dt > 0: kept as the Python's check) */
+        PyObject *o = PyFloat_FromDouble(dt);
+        if (o != NULL)
+            PyErr_Format(PyExc_ValueError, "dt must be positive, got %R", o);
+        Py_XDECREF(o);
         return -1;
     }
     m00 = A[0] * D[0] + A[3] * D[3] + A[6] * D[6];
