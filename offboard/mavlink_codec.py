@@ -17,6 +17,14 @@ tile a datagram exactly or fails its CRC is left to pymavlink (``None`` is retur
 
 Values are in *wire order* (pymavlink's ``ordered_fieldnames``: fields sorted by type size,
 arrays flattened), the order of the class's ``unpacker``.
+
+The compiled form (``offboard/native/codec.c``, ``offboard.native._codec``) takes over
+:meth:`FrameCodec.decode`, :meth:`FrameCodec.decode_frames` and :meth:`FrameCodec.encode` when it
+is built (``native=None``, the default; ``OFFBOARD_NATIVE=0`` or ``native=False`` keep the
+Python methods here, the reference the tests hold it to, value for value and byte for byte).
+Measured in the 250 Hz client's lockstep step (``bench/fly_latency.py``, issue 16): the
+datagram of two state frames 23 -> 4 us to decode, a SET_ATTITUDE_TARGET 13 -> 3 us to encode
+(the slices, the concatenations and the CRC call of the Python form are most of its cost).
 """
 
 from __future__ import annotations
@@ -54,8 +62,9 @@ class FrameCodec:
         False without ``fastcrc``: then every method returns None and callers use pymavlink.
     """
 
-    def __init__(self, mav, decode: Iterable = (), encode: Iterable = ()) -> None:
+    def __init__(self, mav, decode: Iterable = (), encode: Iterable = (), native: bool | None = None) -> None:
         self.mav = mav
+        decode, encode = tuple(decode), tuple(encode)
         self.available = crc16 is not None
         #: msg id -> (struct, wire size, CRC_EXTRA byte)
         self.decoders = {c.id: (c.unpacker, c.unpacker.size, bytes((c.crc_extra,))) for c in decode}
@@ -66,6 +75,27 @@ class FrameCodec:
         self._plan = {c.id: tuple((c.orders.index(j), c.array_lengths[j]) for j in range(len(c.orders)))
                       for c in encode}
         self._flat = {mid for mid, plan in self._plan.items() if all(n == 0 for _, n in plan)}
+        #: the compiled codec in use (``offboard.native._codec.Codec``), or None
+        self.native = None
+        if native is not False:
+            from offboard import native as _native
+
+            mod = _native.load("codec")
+            if mod is None and native:
+                raise ImportError("offboard.native._codec is not built (python setup.py build_ext --inplace)")
+            if mod is not None:
+                try:
+                    self.native = mod.Codec(mav, [(c.id, c.unpacker.format, c.crc_extra) for c in decode],
+                                            [(c.id, c.unpacker.format, c.crc_extra) for c in encode])
+                except ValueError:  # a layout the compiled codec does not read (char arrays)
+                    if native:
+                        raise
+        if self.native is not None:
+            # the bound C methods replace the Python ones on this instance (no wrapper call)
+            self.decode = self.native.decode  # type: ignore[method-assign]
+            self.decode_frames = self.native.decode_frames  # type: ignore[method-assign]
+            self.encode = self.native.encode  # type: ignore[method-assign]
+            self.available = True
 
     def decode(self, data: bytes):
         """The field values (wire order) of a datagram holding exactly one unsigned MAVLink 2
