@@ -7,7 +7,10 @@ one log row per step), at 250 Hz and at 1 kHz, with each transport:
 
 - ``pymavlink``: direct MAVLink in the asyncio loop (``loop.add_reader``);
 - ``mavsdk``: MAVSDK v4, the step runs in MAVSDK's callback thread;
-- ``mavsdk-loop``: MAVSDK v4, the newest sample handed to the asyncio loop.
+- ``mavsdk-loop``: MAVSDK v4, the newest sample handed to the asyncio loop;
+- ``pymavlink-python``: the pymavlink transport with every compiled kernel off (``offboard.native``:
+  the codec, the reader, the log-row formatter, the control law when built), i.e. the pure-Python
+  reference path in the same round, for the before / after of the kernels.
 
 Two latencies per control step of the experiment phase:
 
@@ -63,7 +66,7 @@ DESCRIPTION = ("state -> setpoint latency (p50/p99) and client CPU share, mock o
 
 #: experiment length per rate, s
 DURATION = {250: 8.0, 1000: 5.0}
-VARIANTS = ("pymavlink", "mavsdk", "mavsdk-loop")
+VARIANTS = ("pymavlink", "mavsdk", "mavsdk-loop", "pymavlink-python")
 TARGET_P99_MS = 0.5
 TARGET_CPU = 0.05
 #: issue 16: client CPU at most 3 % of a core, external p99 at most 0.25x the MAVSDK asyncio loop's
@@ -177,6 +180,28 @@ def _external_latencies(down, up, stamped: bool) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------- one run
+def _python_only():
+    """Switch the client's compiled kernels off in this process (``OFFBOARD_NATIVE=0`` for the
+    objects built from now on, and the module-level readers / formatters cached at import);
+    returns the function that switches them back on."""
+    import offboard.flight.log as log_mod
+    import offboard.flight.transport.pymavlink_link as link_mod
+
+    saved_env = os.environ.get("OFFBOARD_NATIVE")
+    saved = (link_mod._recv_all, log_mod._logrow)
+    os.environ["OFFBOARD_NATIVE"] = "0"
+    link_mod._recv_all, log_mod._logrow = None, None
+
+    def undo() -> None:
+        link_mod._recv_all, log_mod._logrow = saved
+        if saved_env is None:
+            os.environ.pop("OFFBOARD_NATIVE", None)
+        else:
+            os.environ["OFFBOARD_NATIVE"] = saved_env
+
+    return undo
+
+
 def _fly_once(variant: str, rate: float, duration: float) -> dict:
     from offboard.commands.fly import MockFCU, free_udp_port
     from offboard.flight.export import read_run
@@ -203,14 +228,19 @@ def _fly_once(variant: str, rate: float, duration: float) -> dict:
                 marks[phase] = (time.process_time(), time.perf_counter())
             super()._set_phase(phase, message)
 
+    undo = None
     try:
         mock.start()
+        if variant == "pymavlink-python":  # after the mock's start: only the client goes without kernels
+            undo = _python_only()
         name = "mavsdk" if variant.startswith("mavsdk") else "pymavlink"
         opts = {"callback_thread": variant == "mavsdk"} if name == "mavsdk" else {}
         tr = make_transport(name, f"udpin://127.0.0.1:{client_port}", **opts)
         runner = Runner(cfg, tr, tmp / "logs", mock=True, status_file=None, handle_signals=False)
         res = run_event_loop(runner.run())  # what offboard fly runs it in
     finally:
+        if undo is not None:
+            undo()
         mock.stop()
         parent.send("stop")
         down, up = parent.recv()
@@ -410,7 +440,8 @@ def calls_per_step(rate: float = 250.0, duration: float = 4.0) -> dict:
     load (the CPU times of :func:`stages` move by 2x between runs on the shared VM). ``by_file``
     groups the calls by the file of the function (``builtins`` for C functions: syscalls,
     ``struct``, the CRC); ``total`` is their sum per step; ``socket_calls`` the socket methods
-    (recvfrom, sendto) per step.
+    (recvfrom, sendto) per step, and ``recv_all``, the compiled reader's calls (each reads every
+    waiting datagram, EAGAIN included), when it is built.
     """
     import cProfile
     import pstats
@@ -460,6 +491,8 @@ def calls_per_step(rate: float = 250.0, duration: float = 4.0) -> dict:
         for sc in ("recvfrom", "sendto", "recv", "send"):
             if name == f"<method '{sc}' of '_socket.socket' objects>":
                 syscalls[sc] = syscalls.get(sc, 0) + nc / max(1, marks[Phase.LAND] - marks[Phase.EXPERIMENT])
+        if name.endswith("_codec.recv_all>"):  # the compiled reader: recvfrom until EAGAIN in one call
+            syscalls["recv_all"] = syscalls.get("recv_all", 0) + nc / n
     out.update({"steps": n, "total": sum(by.values()) / n, "socket_calls": syscalls,
                 "by_file": {k: v / n for k, v in sorted(by.items(), key=lambda kv: -kv[1])}})
     return out
@@ -529,6 +562,10 @@ def run(rates=(250, 1000), variants=VARIANTS, repeats: int = 3, with_stages: boo
             summary["mavsdk_loop_external_p99_ms"] = b["external_ms"]["p99"]
             summary["mavsdk_loop_cpu_share"] = b["cpu_share"]
             summary["p99_ratio_to_mavsdk_loop"] = a["external_ms"]["p99"] / b["external_ms"]["p99"]
+        c = rnd.get("pymavlink-python@250Hz")
+        if c and c.get("cpu_share") is not None:
+            summary["pymavlink_python_cpu_share"] = c["cpu_share"]
+            summary["pymavlink_python_external_p99_ms"] = c["external_ms"].get("p99")
         result["rounds"].append(summary)
     ratios = [r["p99_ratio_to_mavsdk_loop"] for r in result["rounds"] if "p99_ratio_to_mavsdk_loop" in r]
     cpus = [r["pymavlink_cpu_share"] for r in result["rounds"] if "pymavlink_cpu_share" in r]

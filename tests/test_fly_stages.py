@@ -62,7 +62,11 @@ def test_calls_per_step_on_the_hot_path(calls):
     r = calls
     assert r["status"] == "completed", r
     assert abs(r["steps"] - 500) <= 2, r
-    assert r["socket_calls"]["recvfrom"] == pytest.approx(2.0, abs=0.1), r
+    if "recv_all" in r["socket_calls"]:  # the compiled reader: one call reads both
+        assert r["socket_calls"]["recv_all"] == pytest.approx(1.0, abs=0.05), r
+        assert r["socket_calls"].get("recvfrom", 0.0) == 0.0, r
+    else:
+        assert r["socket_calls"]["recvfrom"] == pytest.approx(2.0, abs=0.1), r
     assert r["socket_calls"]["sendto"] == pytest.approx(1.0, abs=0.05), r
     assert 0.0 < r["total"] <= CALL_BUDGET, r
     assert r["by_file"]["offboard/flight/transport/pymavlink_link.py"] <= 10.0, r

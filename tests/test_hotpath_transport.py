@@ -158,23 +158,37 @@ def test_setpoint_sanitised_on_fast_path():
         w.close()
 
 
-def test_drain_reads_every_waiting_datagram_in_one_wake_up():
+@pytest.mark.parametrize("native", [False, True])
+def test_drain_reads_every_waiting_datagram_in_one_wake_up(native, monkeypatch):
     """A wake-up reads until the socket is empty: three datagrams waiting are all read (a
     fourth recvfrom finds none) and give one state, the newest (the others counted
     overwritten); a zero-length datagram between two states does not end the drain (an
-    ioctl(FIONREAD) probe that stopped there lost datagrams under a flood: tests/test_fuzz.py)."""
+    ioctl(FIONREAD) probe that stopped there lost datagrams under a flood: tests/test_fuzz.py).
+    The same with the compiled reader (``offboard.native._codec.recv_all``): one call per
+    wake-up reads them all."""
+    from offboard.flight.transport import pymavlink_link
+
+    if native:
+        if pymavlink_link._recv_all is None:
+            pytest.skip("compiled kernels not built")
+        reads = "recv_all"
+        per = (1, 1, 1)
+    else:
+        monkeypatch.setattr(pymavlink_link, "_recv_all", None)
+        reads = "socket.recvfrom"
+        per = (2, 4, 4)
     w = _Wired()
     try:
         names = []
         w.vehicle.sendto(_frames(0, (0.5,) * 4), w.addr)
         _calls(w.link._readable, names)
         w.vehicle.recv(1000)
-        assert names.count("socket.recvfrom") == 2
+        assert names.count(reads) == per[0]
         names.clear()
         for k in (1, 2, 3):
             w.vehicle.sendto(_frames(k, (0.5,) * 4), w.addr)
         _calls(w.link._readable, names)
-        assert names.count("socket.recvfrom") == 4
+        assert names.count(reads) == per[1]
         assert [s.stamp_ms for s in w.states] == [1000, 1012]
         assert w.link.stats.overwritten == 2
         w.vehicle.recv(1000)
@@ -183,7 +197,7 @@ def test_drain_reads_every_waiting_datagram_in_one_wake_up():
         w.vehicle.sendto(_frames(5, (0.5,) * 4), w.addr)
         names.clear()
         _calls(w.link._readable, names)
-        assert names.count("socket.recvfrom") == 4
+        assert names.count(reads) == per[2]
         assert [s.stamp_ms for s in w.states][-1] == 1020
     finally:
         w.close()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import random
+import socket
 import struct
 
 import pytest
@@ -303,3 +304,65 @@ def test_crc16_is_mcrf4xx():
         for _ in range(200):
             d = bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 280)))
             assert _codec.crc16(d) == crc16(d)
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_reader_drains_more_than_a_batch_and_counts_alike(native, monkeypatch):
+    """300 datagrams waiting (more than the reader's batch of 64): state frames from the vehicle,
+    zero-length and garbage datagrams, a foreign sender's states. One wake-up reads every one
+    (the socket is empty after it), the counters are the same with the compiled reader and with
+    ``sock.recvfrom`` (bytes, skipped, bad, foreign), the newest state is the one published."""
+    from offboard.flight.transport import pymavlink_link
+    from offboard.flight.transport.pymavlink_link import PymavlinkLink
+
+    if not native:
+        monkeypatch.setattr(pymavlink_link, "_recv_all", None)
+    link = PymavlinkLink("udpin://127.0.0.1:0")
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    veh = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    veh.bind(("127.0.0.1", 0))
+    foe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    foe.bind(("127.0.0.1", 0))
+    link._sock, link._fd, link._peer = rx, rx.fileno(), veh.getsockname()
+    link._peer_rx = 1e300  # the vehicle's address is held: the foe's datagrams are foreign
+    states = []
+    link.on_state(states.append)
+    mav = m2.MAVLink(None, srcSystem=1, srcComponent=1)
+    rng = random.Random(4)
+    sent = 0
+    try:
+        for k in range(300):
+            r = k % 5
+            if r == 3:
+                d = b""
+            elif r == 4:
+                d = bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 40)))
+            else:
+                ms = 1000 + 4 * k
+                d = (mav.local_position_ned_encode(ms, 0.1, 0.2, -1.0, 0.0, 0.0, 0.0).pack(mav)
+                     + mav.attitude_quaternion_encode(ms, 1.0, 0.0, 0.0, 0.0, 0.01 * k, 0.0, 0.0).pack(mav))
+            (foe if r == 2 else veh).sendto(d, rx.getsockname())
+            sent += len(d)
+        link._readable()
+        with pytest.raises(BlockingIOError):
+            rx.recvfrom(65536)
+        st = link.stats
+        assert st.rx_bytes == sent
+        assert st.rx_foreign == 60
+        assert len(states) == 1 and states[0].stamp_ms == 1000 + 4 * 296
+        assert st.states == 120 and st.overwritten == 119
+        return_counts = (st.rx_bytes, st.rx_skipped, st.rx_bad, st.rx_foreign, st.rx_messages)
+        assert st.rx_bad > 0
+    finally:
+        rx.close()
+        veh.close()
+        foe.close()
+    _COUNTS[native] = return_counts
+    if len(_COUNTS) == 2:
+        assert _COUNTS[False] == _COUNTS[True]
+
+
+_COUNTS: dict = {}

@@ -52,6 +52,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from offboard import native as _native
+
 __all__ = [
     "DESIGN_COLUMNS",
     "EXTRA_COLUMNS",
@@ -67,6 +69,9 @@ __all__ = [
     "run_folder_name",
     "versions",
 ]
+
+#: the compiled row formatter (``offboard/native/logrow.c``), or None: then ``FlightLog._format_python``
+_logrow = _native.load("logrow")
 
 #: Columns every log and CSV export starts with, in this order (DESIGN.md "Logs"). SI units,
 #: NED/FRD; angles rad; ``roll_d pitch_d yaw_d`` = Euler angles of the unfiltered ``R_d``;
@@ -483,6 +488,9 @@ class FlightLog:
         self._defaults = tuple("" if c in STRING_COLUMNS else math.nan for c in columns)
         self._fmt = ",".join("%s" if c in STRING_COLUMNS else ("%.10g" if c == "t" else "%.9g")
                              for c in columns) + "\n"
+        #: the same per column for the compiled formatter: s = "%s", G = "%.10g", g = "%.9g"
+        self._codes = bytes(ord("s") if c in STRING_COLUMNS else (ord("G") if c == "t" else ord("g"))
+                            for c in columns)
 
         af = getattr(config, "airframe", None)
         info: dict[str, Any] = {
@@ -588,6 +596,26 @@ class FlightLog:
             self._resume(buf[0][0])
 
     def _format(self, buf: list[tuple]) -> bytes:
+        """The rows as CSV text (UTF-8): the compiled ``offboard.native._logrow.format_rows`` when
+        built, the same bytes as :meth:`_format_python` (the reference, tests compare them)."""
+        if not buf:
+            return b""
+        if _logrow is not None:
+            return _logrow.format_rows(self._codes, buf, self._format_row)
+        return self._format_python(buf)
+
+    def _format_row(self, vals: tuple) -> bytes:
+        """One row as :meth:`_format_python` writes it (the compiled formatter's slow path)."""
+        if len(vals) != len(self.columns):
+            raise ValueError(f"row has {len(vals)} values, expected {len(self.columns)}")
+        try:
+            text = self._fmt % vals
+        except TypeError:
+            text = self._format_slow(vals)
+        return text.encode("utf-8", "replace")
+
+    def _format_python(self, buf: list[tuple]) -> bytes:
+        """The reference formatter: ``fmt % row`` per row (``_format_slow`` for a row it refuses)."""
         if not buf:
             return b""
         fmt = self._fmt

@@ -19,11 +19,24 @@
  * constructor and the caller keeps the Python codec. Floats go through PyFloat_Pack4 / Unpack4 as
  * struct's do (the same rounding, the same OverflowError for a finite double beyond float range),
  * integers are range-checked as struct does (struct.error).
+ *
+ *   recv_all(fd, max_count) -> [(data, (host, port)), ...]
+ *
+ * The datagrams waiting on a non-blocking AF_INET UDP socket, until EAGAIN or max_count: what the
+ * link's Python loop of sock.recvfrom(65536) until BlockingIOError reads, without its costs there
+ * (measured under load 8: 12 us for the recvfrom that ends the loop, most of it the 64 KiB bytes
+ * object allocated per call and the exception, against ~1.5 us for the bare syscall). The
+ * address tuple of the previous datagram is reused when the sender is the same (the vehicle).
+ * Any error ends the read as the Python loop's `except OSError: break` does.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <errno.h>
 #include <stdint.h>
 #include <string.h>
+#include <arpa/inet.h>
+#include <netinet/in.h>
+#include <sys/socket.h>
 
 #define MAX_FIELDS 64
 #define MAX_PAYLOAD 255
@@ -431,6 +444,74 @@ static PyObject *Codec_encode(CodecObject *self, PyObject *const *args, Py_ssize
     return PyBytes_FromStringAndSize((const char *)frame, 12 + plen);
 }
 
+static unsigned char rx_buf[65536];
+static struct sockaddr_in last_sa;
+static PyObject *last_addr = NULL;
+
+static PyObject *codec_recv_all(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "recv_all(fd, max_count)");
+        return NULL;
+    }
+    int fd = (int)PyLong_AsLong(args[0]);
+    if (fd == -1 && PyErr_Occurred()) return NULL;
+    Py_ssize_t maxn = PyLong_AsSsize_t(args[1]);
+    if (maxn == -1 && PyErr_Occurred()) return NULL;
+    PyObject *out = PyList_New(0);
+    if (out == NULL) return NULL;
+    while (PyList_GET_SIZE(out) < maxn) {
+        struct sockaddr_storage ss;
+        socklen_t slen = sizeof(ss);
+        ssize_t n = recvfrom(fd, rx_buf, sizeof(rx_buf), MSG_DONTWAIT, (struct sockaddr *)&ss, &slen);
+        if (n < 0) {
+            if (errno == EINTR && PyErr_CheckSignals() < 0) {
+                Py_DECREF(out);
+                return NULL;
+            }
+            break; /* EAGAIN, EINTR, ECONNREFUSED, ...: nothing (more) to read now */
+        }
+        PyObject *addr;
+        if (ss.ss_family == AF_INET) {
+            struct sockaddr_in *sa = (struct sockaddr_in *)&ss;
+            if (last_addr != NULL && sa->sin_port == last_sa.sin_port && sa->sin_addr.s_addr == last_sa.sin_addr.s_addr) {
+                addr = last_addr;
+                Py_INCREF(addr);
+            } else {
+                char host[INET_ADDRSTRLEN];
+                if (inet_ntop(AF_INET, &sa->sin_addr, host, sizeof(host)) == NULL) host[0] = 0;
+                addr = Py_BuildValue("(si)", host, (int)ntohs(sa->sin_port));
+                if (addr == NULL) {
+                    Py_DECREF(out);
+                    return NULL;
+                }
+                Py_XSETREF(last_addr, addr);
+                Py_INCREF(addr);
+                last_sa = *sa;
+            }
+        } else {
+            addr = Py_None;
+            Py_INCREF(addr);
+        }
+        PyObject *data = PyBytes_FromStringAndSize((const char *)rx_buf, n);
+        if (data == NULL) {
+            Py_DECREF(addr);
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyObject *item = PyTuple_Pack(2, data, addr);
+        Py_DECREF(data);
+        Py_DECREF(addr);
+        if (item == NULL || PyList_Append(out, item) < 0) {
+            Py_XDECREF(item);
+            Py_DECREF(out);
+            return NULL;
+        }
+        Py_DECREF(item);
+    }
+    return out;
+}
+
 static PyObject *codec_crc16(PyObject *mod, PyObject *arg)
 {
     Py_buffer view;
@@ -481,6 +562,8 @@ static PyTypeObject CodecType = {
 
 static PyMethodDef module_methods[] = {
     {"crc16", codec_crc16, METH_O, "CRC-16/MCRF4XX (MAVLink's X.25) of a bytes-like object."},
+    {"recv_all", (PyCFunction)(void (*)(void))codec_recv_all, METH_FASTCALL,
+     "recv_all(fd, max_count): [(data, (host, port))] of the datagrams waiting on a non-blocking UDP socket."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef codec_module = {

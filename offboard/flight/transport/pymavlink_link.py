@@ -49,6 +49,7 @@ from typing import Sequence
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from offboard import native as _native
 from offboard.mavlink_codec import FrameCodec
 from offboard.signing import SignatureVerifier, Verdict
 
@@ -131,6 +132,11 @@ _PWM_MIN, _PWM_SPAN = PWM_MIN_US, PWM_MAX_US - PWM_MIN_US
 #: ``stats.rx_foreign``); the vehicle may move to a new address only after this many seconds
 #: of silence from the old one (a rebooted vehicle), s
 PEER_HOLD = 2.0
+#: datagrams read per batch before they are handled (the drain goes on until EAGAIN)
+_RX_BATCH = 64
+_native_codec = _native.load("codec")
+#: the compiled reader (``offboard.native._codec.recv_all``), or None: then ``sock.recvfrom``
+_recv_all = None if _native_codec is None else _native_codec.recv_all
 
 
 class _AckTimeout(Exception):
@@ -841,20 +847,41 @@ class PymavlinkLink(Transport):
         fast = self._fast_in if (self.codec.available and self.mav.signing.secret_key is None) else None
         decode = self.codec.decode
         udpin = self.scheme == "udpin"
+        drain = _recv_all if sock.family == socket.AF_INET else None
+        fd = sock.fileno()
         recvfrom = sock.recvfrom
         # Until recvfrom raises EAGAIN. An ioctl(FIONREAD) probe before each recvfrom was tried
         # (2.5-5.5 us against 10-12 us for the failing recvfrom, within noise for the whole step)
         # and removed: it reads 0 for a zero-length datagram as for none, the drain then stops
         # early, and under a flood the backlog overflowed the socket buffer (tests/test_fuzz.py:
-        # 673 of 50,000 hostile datagrams lost, deterministic).
+        # 673 of 50,000 hostile datagrams lost, deterministic). The compiled
+        # ``offboard.native._codec.recv_all`` reads them in batches of _RX_BATCH without the failing
+        # recvfrom's exception and 64 KiB allocation (12 -> 2 us, measured under load 8).
+        batch: list = []
+        k = 0
+        more = True
         while True:
-            try:
-                data, addr = recvfrom(65536)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                # e.g. ECONNREFUSED after an ICMP unreachable: nothing to read now.
-                break
+            if k == len(batch):
+                if not more:
+                    break  # the last batch ended at EAGAIN
+                k = 0
+                if drain is not None:
+                    batch = drain(fd, _RX_BATCH)
+                else:
+                    batch = []
+                    while len(batch) < _RX_BATCH:
+                        try:
+                            batch.append(recvfrom(65536))
+                        except (BlockingIOError, InterruptedError):
+                            break
+                        except OSError:
+                            # e.g. ECONNREFUSED after an ICMP unreachable: nothing to read now.
+                            break
+                if not batch:
+                    break
+                more = len(batch) == _RX_BATCH
+            data, addr = batch[k]
+            k += 1
             n = len(data)
             stats.rx_bytes += n
             peer = self._peer
