@@ -275,6 +275,8 @@ class PymavlinkLink(Transport):
             mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._on_autopilot_version,
         }
         self._fresh: StateSample | None = None
+        self._drain_fd: int | None = None  # the socket _drain was chosen for
+        self._drain = None  # offboard.native._codec.recv_all for an AF_INET socket, else None
         self.codec = FastCodec(self.mav)
         self._fast_in = {_ID_AQ: self._fast_attitude, _ID_LPOS: self._fast_local_position,
                          _ID_AOS: self._fast_actuator_output_status}
@@ -847,8 +849,11 @@ class PymavlinkLink(Transport):
         fast = self._fast_in if (self.codec.available and self.mav.signing.secret_key is None) else None
         decode = self.codec.decode
         udpin = self.scheme == "udpin"
-        drain = _recv_all if sock.family == socket.AF_INET else None
-        fd = sock.fileno()
+        fd = self._fd
+        if self._drain_fd != fd:  # sock.family costs an enum conversion: once per socket
+            self._drain_fd = fd
+            self._drain = _recv_all if sock.family == socket.AF_INET else None
+        drain = self._drain
         recvfrom = sock.recvfrom
         # Until recvfrom raises EAGAIN. An ioctl(FIONREAD) probe before each recvfrom was tried
         # (2.5-5.5 us against 10-12 us for the failing recvfrom, within noise for the whole step)
@@ -857,65 +862,57 @@ class PymavlinkLink(Transport):
         # 673 of 50,000 hostile datagrams lost, deterministic). The compiled
         # ``offboard.native._codec.recv_all`` reads them in batches of _RX_BATCH without the failing
         # recvfrom's exception and 64 KiB allocation (12 -> 2 us, measured under load 8).
-        batch: list = []
-        k = 0
-        more = True
         while True:
-            if k == len(batch):
-                if not more:
-                    break  # the last batch ended at EAGAIN
-                k = 0
-                if drain is not None:
-                    batch = drain(fd, _RX_BATCH)
-                else:
-                    batch = []
-                    while len(batch) < _RX_BATCH:
-                        try:
-                            batch.append(recvfrom(65536))
-                        except (BlockingIOError, InterruptedError):
-                            break
-                        except OSError:
-                            # e.g. ECONNREFUSED after an ICMP unreachable: nothing to read now.
-                            break
-                if not batch:
-                    break
-                more = len(batch) == _RX_BATCH
-            data, addr = batch[k]
-            k += 1
-            n = len(data)
-            stats.rx_bytes += n
-            peer = self._peer
-            if addr != peer and peer is not None and (not udpin or t_rx - self._peer_rx < PEER_HOLD):
-                stats.rx_foreign += 1  # not from the vehicle's address: cannot change the flight
-                continue
-            # A datagram holding exactly one message we do not use is not decoded at all (PX4
-            # and the mock send one message per datagram; decoding is most of the link's cost).
-            if n > 8:
-                b0 = data[0]
-                if b0 == 0xFD:
-                    if n == 12 + data[1] + (13 if data[2] & 1 else 0):
-                        mid = data[7] | data[8] << 8 | data[9] << 16
-                        if mid not in handlers or data[5] != tsys:
+            if drain is not None:
+                batch = drain(fd, _RX_BATCH)
+            else:  # every datagram waiting, then their handling (as the compiled reader's batch)
+                batch = []
+                append = batch.append
+                while True:
+                    try:
+                        append(recvfrom(65536))
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError:
+                        # e.g. ECONNREFUSED after an ICMP unreachable: nothing to read now.
+                        break
+            for data, addr in batch:
+                n = len(data)
+                stats.rx_bytes += n
+                peer = self._peer
+                if addr != peer and peer is not None and (not udpin or t_rx - self._peer_rx < PEER_HOLD):
+                    stats.rx_foreign += 1  # not from the vehicle's address: cannot change the flight
+                    continue
+                # A datagram holding exactly one message we do not use is not decoded at all (PX4
+                # and the mock send one message per datagram; decoding is most of the link's cost).
+                if n > 8:
+                    b0 = data[0]
+                    if b0 == 0xFD:
+                        if n == 12 + data[1] + (13 if data[2] & 1 else 0):
+                            mid = data[7] | data[8] << 8 | data[9] << 16
+                            if mid not in handlers or data[5] != tsys:
+                                stats.rx_skipped += 1
+                                continue
+                            if fast is not None and data[6] == 1:
+                                h = fast.get(mid)
+                                if h is not None:
+                                    vals = decode(data)
+                                    if vals is not None:
+                                        stats.rx_messages += 1
+                                        h(vals, t_rx)
+                                        if udpin:
+                                            self._peer = addr
+                                            self._peer_rx = t_rx
+                                        continue
+                        elif fast is not None and self._read_frames(data, addr, t_rx):
+                            continue
+                    elif b0 == 0xFE and n == 8 + data[1]:
+                        if data[5] not in handlers or data[3] != tsys:
                             stats.rx_skipped += 1
                             continue
-                        if fast is not None and data[6] == 1:
-                            h = fast.get(mid)
-                            if h is not None:
-                                vals = decode(data)
-                                if vals is not None:
-                                    stats.rx_messages += 1
-                                    h(vals, t_rx)
-                                    if udpin:
-                                        self._peer = addr
-                                        self._peer_rx = t_rx
-                                    continue
-                    elif fast is not None and self._read_frames(data, addr, t_rx):
-                        continue
-                elif b0 == 0xFE and n == 8 + data[1]:
-                    if data[5] not in handlers or data[3] != tsys:
-                        stats.rx_skipped += 1
-                        continue
-            self._parse(data, addr, t_rx)
+                self._parse(data, addr, t_rx)
+            if drain is None or len(batch) < _RX_BATCH:
+                break  # the read ended at EAGAIN
 
     def _read_frames(self, data: bytes, addr, t_rx: float) -> bool:
         """A datagram of several unsigned MAVLink 2 frames (see :meth:`_read_datagrams`);
