@@ -258,11 +258,15 @@ def held(res: dict, rate: float) -> bool:
 
 
 def fly_under_quota(quota: float | None, rate: float = 250.0, duration: float = DURATION,
-                    timeout: float = 240.0, nice: int | None = NICE, period_us: int = PERIOD_US) -> dict:
+                    timeout: float = 240.0, nice: int | None = NICE, period_us: int = PERIOD_US,
+                    native: bool = True) -> dict:
     """One ``offboard fly`` process at ``rate`` Hz against the mock (outside the quota), the
     client in a cgroup of ``quota`` of a core (None: no cgroup). A JSON-able dict.
 
     ``period_us``: the cgroup's CFS period (the quota is ``quota x period_us`` per period).
+
+    ``native``: False runs the client with ``OFFBOARD_NATIVE=0`` (the pure-Python reference path,
+    no compiled kernel: codec, reader, log rows, law), the mock as always.
 
     ``nice``: the client and the mock run at this nice value (``None``: inherited). On the
     vehicle neither shares its CPU with anything else (the companion runs the client, PX4
@@ -302,8 +306,10 @@ def fly_under_quota(quota: float | None, rate: float = 250.0, duration: float = 
 
             r0 = resource.getrusage(resource.RUSAGE_CHILDREN)  # the mock is still running: not in it
             t0 = time.perf_counter()
+            env = None if native else dict(os.environ, OFFBOARD_NATIVE="0")
             proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, preexec_fn=pre,
-                                    cwd=str(Path(__file__).resolve().parent.parent))
+                                    cwd=str(Path(__file__).resolve().parent.parent), env=env)
+            out["native"] = native
             out["client_pid"], out["mock_pid"] = proc.pid, mock.proc.pid
             if quota is not None:  # who is in the quota: the client alone (the mock stands for PX4)
                 with contextlib.suppress(OSError, ValueError):

@@ -22,9 +22,11 @@ The compiled form (``offboard/native/codec.c``, ``offboard.native._codec``) take
 :meth:`FrameCodec.decode`, :meth:`FrameCodec.decode_frames` and :meth:`FrameCodec.encode` when it
 is built (``native=None``, the default; ``OFFBOARD_NATIVE=0`` or ``native=False`` keep the
 Python methods here, the reference the tests hold it to, value for value and byte for byte).
-Measured in the 250 Hz client's lockstep step (``bench/fly_latency.py``, issue 16): the
-datagram of two state frames 23 -> 4 us to decode, a SET_ATTITUDE_TARGET 13 -> 3 us to encode
-(the slices, the concatenations and the CRC call of the Python form are most of its cost).
+Measured (timeit, one process, under load 9 on the 2-core VM, 2026-12-21): a datagram of
+ATTITUDE_QUATERNION + LOCAL_POSITION_NED 8.1 -> 3.6 us through ``decode_frames``, one
+ATTITUDE_QUATERNION 8.9 -> 1.4 us through ``decode``, a SET_ATTITUDE_TARGET 5.2 -> 1.6 us through
+``encode``; 100,000 hostile datagrams (tests/test_fuzz.py's) 0.68 -> 0.26 us each (CPU). The
+slices, the concatenations and the CRC call of the Python form are most of its cost.
 """
 
 from __future__ import annotations

@@ -110,7 +110,9 @@ class FastCodec(FrameCodec):
     are read, SET_ATTITUDE_TARGET and SET_ACTUATOR_CONTROL_TARGET written with one ``struct``
     call each, byte for byte as pymavlink would (tests compare both), also inside a datagram of
     several frames (:meth:`FrameCodec.decode_frames`, see :meth:`PymavlinkLink._read_datagrams`).
-    Signed frames, MAVLink 1 and a bad CRC go to pymavlink's parser.
+    Signed frames, MAVLink 1 and a bad CRC go to pymavlink's parser. With the compiled kernels
+    built (``offboard/native/codec.c``) the codec's methods are the C ones (the same values and
+    bytes; :mod:`offboard.mavlink_codec`); with signing on the link does not use the codec at all.
     """
 
     IN = (mavlink2.MAVLink_attitude_quaternion_message, mavlink2.MAVLink_local_position_ned_message,
