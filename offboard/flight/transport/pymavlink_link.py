@@ -49,6 +49,7 @@ from typing import Sequence
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from offboard import native as _native
 from offboard.mavlink_codec import FrameCodec
 from offboard.signing import SignatureVerifier, Verdict
 
@@ -109,7 +110,9 @@ class FastCodec(FrameCodec):
     are read, SET_ATTITUDE_TARGET and SET_ACTUATOR_CONTROL_TARGET written with one ``struct``
     call each, byte for byte as pymavlink would (tests compare both), also inside a datagram of
     several frames (:meth:`FrameCodec.decode_frames`, see :meth:`PymavlinkLink._read_datagrams`).
-    Signed frames, MAVLink 1 and a bad CRC go to pymavlink's parser.
+    Signed frames, MAVLink 1 and a bad CRC go to pymavlink's parser. With the compiled kernels
+    built (``offboard/native/codec.c``) the codec's methods are the C ones (the same values and
+    bytes; :mod:`offboard.mavlink_codec`); with signing on the link does not use the codec at all.
     """
 
     IN = (mavlink2.MAVLink_attitude_quaternion_message, mavlink2.MAVLink_local_position_ned_message,
@@ -131,6 +134,11 @@ _PWM_MIN, _PWM_SPAN = PWM_MIN_US, PWM_MAX_US - PWM_MIN_US
 #: ``stats.rx_foreign``); the vehicle may move to a new address only after this many seconds
 #: of silence from the old one (a rebooted vehicle), s
 PEER_HOLD = 2.0
+#: datagrams read per batch before they are handled (the drain goes on until EAGAIN)
+_RX_BATCH = 64
+_native_codec = _native.load("codec")
+#: the compiled reader (``offboard.native._codec.recv_all``), or None: then ``sock.recvfrom``
+_recv_all = None if _native_codec is None else _native_codec.recv_all
 
 
 class _AckTimeout(Exception):
@@ -269,6 +277,8 @@ class PymavlinkLink(Transport):
             mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._on_autopilot_version,
         }
         self._fresh: StateSample | None = None
+        self._drain_fd: int | None = None  # the socket _drain was chosen for
+        self._drain = None  # offboard.native._codec.recv_all for an AF_INET socket, else None
         self.codec = FastCodec(self.mav)
         self._fast_in = {_ID_AQ: self._fast_attitude, _ID_LPOS: self._fast_local_position,
                          _ID_AOS: self._fast_actuator_output_status}
@@ -841,54 +851,70 @@ class PymavlinkLink(Transport):
         fast = self._fast_in if (self.codec.available and self.mav.signing.secret_key is None) else None
         decode = self.codec.decode
         udpin = self.scheme == "udpin"
+        fd = self._fd
+        if self._drain_fd != fd:  # sock.family costs an enum conversion: once per socket
+            self._drain_fd = fd
+            self._drain = _recv_all if sock.family == socket.AF_INET else None
+        drain = self._drain
         recvfrom = sock.recvfrom
         # Until recvfrom raises EAGAIN. An ioctl(FIONREAD) probe before each recvfrom was tried
         # (2.5-5.5 us against 10-12 us for the failing recvfrom, within noise for the whole step)
         # and removed: it reads 0 for a zero-length datagram as for none, the drain then stops
         # early, and under a flood the backlog overflowed the socket buffer (tests/test_fuzz.py:
-        # 673 of 50,000 hostile datagrams lost, deterministic).
+        # 673 of 50,000 hostile datagrams lost, deterministic). The compiled
+        # ``offboard.native._codec.recv_all`` reads them in batches of _RX_BATCH without the failing
+        # recvfrom's exception and 64 KiB allocation (12 -> 2 us, measured under load 8).
         while True:
-            try:
-                data, addr = recvfrom(65536)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                # e.g. ECONNREFUSED after an ICMP unreachable: nothing to read now.
-                break
-            n = len(data)
-            stats.rx_bytes += n
-            peer = self._peer
-            if addr != peer and peer is not None and (not udpin or t_rx - self._peer_rx < PEER_HOLD):
-                stats.rx_foreign += 1  # not from the vehicle's address: cannot change the flight
-                continue
-            # A datagram holding exactly one message we do not use is not decoded at all (PX4
-            # and the mock send one message per datagram; decoding is most of the link's cost).
-            if n > 8:
-                b0 = data[0]
-                if b0 == 0xFD:
-                    if n == 12 + data[1] + (13 if data[2] & 1 else 0):
-                        mid = data[7] | data[8] << 8 | data[9] << 16
-                        if mid not in handlers or data[5] != tsys:
+            if drain is not None:
+                batch = drain(fd, _RX_BATCH)
+            else:  # every datagram waiting, then their handling (as the compiled reader's batch)
+                batch = []
+                append = batch.append
+                while True:
+                    try:
+                        append(recvfrom(65536))
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError:
+                        # e.g. ECONNREFUSED after an ICMP unreachable: nothing to read now.
+                        break
+            for data, addr in batch:
+                n = len(data)
+                stats.rx_bytes += n
+                peer = self._peer
+                if addr != peer and peer is not None and (not udpin or t_rx - self._peer_rx < PEER_HOLD):
+                    stats.rx_foreign += 1  # not from the vehicle's address: cannot change the flight
+                    continue
+                # A datagram holding exactly one message we do not use is not decoded at all (PX4
+                # and the mock send one message per datagram; decoding is most of the link's cost).
+                if n > 8:
+                    b0 = data[0]
+                    if b0 == 0xFD:
+                        if n == 12 + data[1] + (13 if data[2] & 1 else 0):
+                            mid = data[7] | data[8] << 8 | data[9] << 16
+                            if mid not in handlers or data[5] != tsys:
+                                stats.rx_skipped += 1
+                                continue
+                            if fast is not None and data[6] == 1:
+                                h = fast.get(mid)
+                                if h is not None:
+                                    vals = decode(data)
+                                    if vals is not None:
+                                        stats.rx_messages += 1
+                                        h(vals, t_rx)
+                                        if udpin:
+                                            self._peer = addr
+                                            self._peer_rx = t_rx
+                                        continue
+                        elif fast is not None and self._read_frames(data, addr, t_rx):
+                            continue
+                    elif b0 == 0xFE and n == 8 + data[1]:
+                        if data[5] not in handlers or data[3] != tsys:
                             stats.rx_skipped += 1
                             continue
-                        if fast is not None and data[6] == 1:
-                            h = fast.get(mid)
-                            if h is not None:
-                                vals = decode(data)
-                                if vals is not None:
-                                    stats.rx_messages += 1
-                                    h(vals, t_rx)
-                                    if udpin:
-                                        self._peer = addr
-                                        self._peer_rx = t_rx
-                                    continue
-                    elif fast is not None and self._read_frames(data, addr, t_rx):
-                        continue
-                elif b0 == 0xFE and n == 8 + data[1]:
-                    if data[5] not in handlers or data[3] != tsys:
-                        stats.rx_skipped += 1
-                        continue
-            self._parse(data, addr, t_rx)
+                self._parse(data, addr, t_rx)
+            if drain is None or len(batch) < _RX_BATCH:
+                break  # the read ended at EAGAIN
 
     def _read_frames(self, data: bytes, addr, t_rx: float) -> bool:
         """A datagram of several unsigned MAVLink 2 frames (see :meth:`_read_datagrams`);
