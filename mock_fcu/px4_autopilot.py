@@ -42,6 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from offboard import native
 from offboard.control import so3
 from offboard.control.allocation import saturation_flags
 from offboard.control.inner_loop import RatePID
@@ -78,6 +79,9 @@ __all__ = [
 LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
 
 _ZERO4 = (0.0, 0.0, 0.0, 0.0)
+#: the compiled physics step (offboard/native/physics.c: SimulatedPX4 physics steps between
+#: control cycles), or None; the Python of SimulatedPX4._physics_step is the reference
+_PHYSICS = native.load("physics")
 _FLT_EPSILON = 1.1920929e-07  # C's FLT_EPSILON, as PX4's AlphaFilter compares with it
 # Modes flown by the position controller (its integrator carries over between them).
 _POSITION_MODES = frozenset((NavState.AUTO_LOITER, NavState.AUTO_TAKEOFF, NavState.AUTO_LAND,
@@ -1076,6 +1080,8 @@ class SimulatedPX4:
         self._gf_next = 0.0  # time of the next geofence check, s
         self._gf_breached = False
         self.steps = 0
+        #: the compiled physics step (None: the Python reference, :meth:`_physics_step`)
+        self._kern = _PHYSICS
         #: physics steps whose rate setpoint, torque or thrust was not finite (replaced as PX4 does)
         self.nonfinite_guards = 0
         self._apply_env()
@@ -1940,6 +1946,16 @@ class SimulatedPX4:
         """One physics step: (control cycle every ``control_div``), rate PID, allocation, plant."""
         if self._k % self.control_div == 0:
             self._control_cycle()
+        kern = self._kern
+        if kern is None or kern.px4_steps(self, 1) < 0:
+            self._physics_step()
+
+    def _physics_step(self) -> None:
+        """The physics step after the control cycle: rate PID, yaw filter, allocation, plant.
+
+        The reference of the compiled ``offboard.native._physics.px4_steps``, which does the
+        same arithmetic in the same order (``tests/test_native_physics.py``: equal).
+        """
         self._k += 1
         self.steps += 1
         if self._motors_off:
@@ -1984,12 +2000,31 @@ class SimulatedPX4:
         """
         cmd = self.commander
         nav = cmd.nav_state
-        step = self.step
-        for i in range(n):
-            step()
-            if cmd.nav_state is not nav or cmd.has_statustexts:
-                return i + 1
-        return n
+        kern = self._kern
+        if kern is None or cmd.has_statustexts:
+            step = self.step
+            for i in range(n):
+                step()
+                if cmd.nav_state is not nav or cmd.has_statustexts:
+                    return i + 1
+            return n
+        # compiled: the physics steps between two control cycles in one call (only a control
+        # cycle changes the navigation state or queues a STATUSTEXT)
+        done = 0
+        div = self.control_div
+        while done < n:
+            if self._k % div == 0:
+                self._control_cycle()
+                if cmd.nav_state is not nav or cmd.has_statustexts:
+                    if kern.px4_steps(self, 1) < 0:
+                        self._physics_step()
+                    return done + 1
+            r = kern.px4_steps(self, n - done)
+            if r < 0:
+                self._physics_step()
+                r = 1
+            done += r
+        return done
 
     def run(self, t_end: float) -> None:
         """Step until the simulation time reaches ``t_end`` (s)."""

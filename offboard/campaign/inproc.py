@@ -218,11 +218,16 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
     ground_since = None
     cmd = None
     last_thrust = None  # the thrust of the newest command (the plan's pressed-down rule)
-    step = sim.step
+    step_many = sim.step_many  # (after SetpointLink, which wraps it)
+    commander = sim.commander
     while True:
-        # physics up to the next telemetry instant; the state at its end
-        for _ in range(n_per):
-            step()
+        # physics up to the next telemetry instant (step_many stops early after a navigation
+        # change: go on to the instant); the state at its end
+        done = 0
+        while done < n_per:
+            done += step_many(n_per - done)
+            if commander.has_statustexts:
+                commander.pop_statustexts()  # the mock sends them; nothing here reads them
         snap = sim.snapshot()
         ms = sim.time_boot_ms
         t_v = ms * 1e-3

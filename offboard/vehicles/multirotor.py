@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from offboard import native
 from offboard.control import so3
 from offboard.control.allocation import XAllocation
 from offboard.vehicles.airframe import AXES, Airframe, load_airframe
@@ -40,6 +41,8 @@ __all__ = ["VehicleState", "Measurement", "Multirotor"]
 
 #: Physics steps between projections of R back onto SO(3) (rounding only, see _substep).
 _REPROJECT_EVERY = 1000
+#: the compiled substep (offboard/native/physics.c), or None: the Python below is the reference
+_PHYSICS = native.load("physics")
 
 
 @dataclass
@@ -203,6 +206,9 @@ class Multirotor:
             self._Dq = np.diag([p[5] for p in parts])
             self._CB = np.diag([p[7] for p in parts])
         self._Cpinv = [np.linalg.pinv(np.asarray(af.plants.matrices(a).C, dtype=float)) for a in AXES]
+        #: the compiled substep when it applies (first-order plants), else None (set it to None
+        #: to fly the pure-Python reference, e.g. to compare the two)
+        self._native = _PHYSICS if self._scalar else None
         self.delay_steps = int(round(af.delay / h))
 
         self._wind_mean: tuple[float, ...] = (0.0, 0.0, 0.0)
@@ -259,6 +265,7 @@ class Multirotor:
             raise RuntimeError("XAllocation.mix is not linear in the rotor thrusts")
         self._mix_matrix = M
         self._mix = tuple(tuple(float(x) for x in row) for row in M)
+        self._kconf = object()  # the configuration changed (the compiled step's cache key)
 
     def set_wind(self, mean=(0.0, 0.0, 0.0), gust_std=0.0, gust_tau: float = 1.0) -> None:
         """Wind velocity ``v_W`` (m/s, NED) of Eq. (2.10): constant ``mean`` plus seeded gusts.
@@ -294,6 +301,7 @@ class Multirotor:
         if self._dryden is not None:
             self._dry = self._dryden_ned(self._dryden.value)
         self._wind = tuple(m + g + d for m, g, d in zip(self._wind_mean, self._gust, self._dry))
+        self._kconf = object()  # the configuration changed (the compiled step's cache key)
 
     def _dryden_ned(self, uvw) -> tuple[float, float, float]:
         """Dryden ``(u, v, w)`` (along, across to the right, down) -> NED, m/s."""
@@ -307,6 +315,7 @@ class Multirotor:
         if not np.all(np.isfinite(f)):
             raise ValueError("external force must be finite")
         self._fe_m = tuple((f * self._inv_m).tolist())
+        self._kconf = object()  # the configuration changed (the compiled step's cache key)
 
     @property
     def wind(self) -> np.ndarray:
@@ -398,7 +407,11 @@ class Multirotor:
                 raise ValueError(f"rotor thrust command is not finite: {u_rotor_cmd!r}")
             u.append(0.0 if x < 0.0 else (hi if x > hi else x))
         u0, u1, u2, u3 = u
-        for _ in range(self._nsteps(dt)):
+        n = self._nsteps(dt)
+        if self._native is not None:
+            self._native.multirotor_steps(self, u0, u1, u2, u3, n)
+            return
+        for _ in range(n):
             self._substep(u0, u1, u2, u3)
 
     def step_rotors(self, u0: float, u1: float, u2: float, u3: float) -> None:
@@ -410,7 +423,10 @@ class Multirotor:
         """
         hi = self._T_hi
         if 0.0 <= u0 <= hi and 0.0 <= u1 <= hi and 0.0 <= u2 <= hi and 0.0 <= u3 <= hi:
-            self._substep(u0, u1, u2, u3)
+            if self._native is not None:
+                self._native.multirotor_steps(self, u0, u1, u2, u3, 1)
+            else:
+                self._substep(u0, u1, u2, u3)
         else:
             self.step((u0, u1, u2, u3))
 
@@ -521,10 +537,7 @@ class Multirotor:
             R1 = _mul_expm(R0, rot[0], rot[1], rot[2])
             self._nrot += 1
             if self._nrot >= _REPROJECT_EVERY:
-                # Rounding of exp(S(.)) repeats coherently at a constant rate (~3e-17 per step
-                # with the 1 - cos form): one Newton step of the polar decomposition removes it.
-                R = np.array(R1)
-                R1 = (1.5 * R - 0.5 * (R @ R.T @ R)).tolist()
+                R1 = self._reproject(R1)
                 self._nrot = 0
             self._Rl = R1
             self._R = None  # the ndarray is built on demand (_R_array)
@@ -545,6 +558,17 @@ class Multirotor:
             return
         self._v = [wx, wy, wz]
         self._a = [ax, ay, az]
+
+    @staticmethod
+    def _reproject(R1: list) -> list:
+        """``R1`` (rows) projected back onto SO(3): one Newton step of the polar decomposition.
+
+        Rounding of exp(S(.)) repeats coherently at a constant rate (~3e-17 per step with the
+        1 - cos form); every :data:`_REPROJECT_EVERY` rotations this removes it (numpy; the
+        compiled substep calls this same function).
+        """
+        R = np.array(R1)
+        return (1.5 * R - 0.5 * (R @ R.T @ R)).tolist()
 
     def _touchdown(self) -> None:
         """Stop on the ground (no bounce): z = 0, v = 0, level attitude with the heading kept."""
