@@ -7,9 +7,11 @@ sockets) and with ``offboard fly --mock --lockstep`` (the client and the mock FC
 seconds flown per wall second (x real time) and per CPU second (x real time per core: the
 figure a loaded machine changes least), the trials per second of one core, the 1-minute load
 average at each run (the machine is shared: say "under load L"), and the cost of the inproc
-engine's parts (one physics step of :class:`mock_fcu.px4_autopilot.SimulatedPX4`, one
-:meth:`FlightController.step`), beside AdaptiveQuadBench's 1.33 simulations per second
-(5 s flights, rotorpy, a process pool).
+engine's parts (one control period of :class:`mock_fcu.px4_autopilot.SimulatedPX4`, compiled and
+pure Python, its control cycle, one physics step, one :meth:`FlightController.step`), beside
+AdaptiveQuadBench's 1.33 simulations per second (5 s flights, rotorpy, a process pool).
+The inproc flight also measures the law's own CPU time and gives the figure without it and with
+a compiled law of :data:`COMPILED_LAW_US` (an assumption until helper H1's law.c is merged).
 """
 
 from __future__ import annotations
@@ -30,6 +32,9 @@ FLIGHT = REPO / "flights" / "yaw30.toml"
 ROUNDS = 2
 #: AdaptiveQuadBench (rotorpy + multiprocessing), simulations per second of 5 s flights, as reported
 ADAPTIVEQUADBENCH_TRIALS_S = 1.33
+#: an assumed cost of one control step once the law is compiled (helper H1's offboard/native/law.c,
+#: not merged when this was written): the projection "with a compiled law" uses it
+COMPILED_LAW_US = 5.0
 
 
 def _load() -> float:
@@ -40,15 +45,39 @@ def _load() -> float:
 
 
 def _inproc(cfg) -> dict:
+    """One inproc flight; the law's own CPU time is measured beside the whole (a wrapper around
+    ``FlightController.step``, about 0.5 us of its own per call, counted in the law's)."""
     from offboard.campaign.inproc import fly_inproc
+    from offboard.flight.controller import FlightController
+
+    law = {"cpu_s": 0.0, "calls": 0}
+    orig = FlightController.step
+
+    def timed(self, *a, **k):
+        c = time.process_time()
+        try:
+            return orig(self, *a, **k)
+        finally:
+            law["cpu_s"] += time.process_time() - c
+            law["calls"] += 1
 
     load = _load()
-    w0, c0 = time.perf_counter(), time.process_time()
-    r = fly_inproc(cfg)
-    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    FlightController.step = timed  # type: ignore[method-assign]
+    try:
+        w0, c0 = time.perf_counter(), time.process_time()
+        r = fly_inproc(cfg)
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    finally:
+        FlightController.step = orig  # type: ignore[method-assign]
     sim = float(r["sim_time_s"])
+    rest = cpu - law["cpu_s"]
     return {"status": r["status"], "sim_s": sim, "wall_s": wall, "cpu_s": cpu, "x_realtime": sim / wall,
             "x_realtime_per_core": sim / cpu, "trials_s_per_core": 1.0 / cpu, "load": load,
+            "law_cpu_s": law["cpu_s"], "law_calls": law["calls"],
+            "law_cpu_us_per_step": 1e6 * law["cpu_s"] / max(law["calls"], 1),
+            # everything but the law (the physics, the mock's PX4, the engine's loop and log)
+            "x_realtime_per_core_without_law": sim / rest,
+            "x_realtime_per_core_with_compiled_law": sim / (rest + law["calls"] * COMPILED_LAW_US * 1e-6),
             "yaw_overshoot_pct": r["yaw_overshoot_pct"]}
 
 
@@ -79,20 +108,48 @@ def _mavlink() -> dict:
 
 
 def _parts(cfg) -> dict:
-    """CPU microseconds of one physics step and one control step (the engine's two loops)."""
+    """CPU microseconds of the engine's parts, in OFFBOARD flight (hovering, body rates): one
+    control period of :class:`SimulatedPX4` (its control cycle + 4 physics steps,
+    ``step_many(4)``), compiled and pure Python; the control cycle alone; one physics step (the
+    period less the cycle, / 4); one :meth:`FlightController.step`; one snapshot."""
     from mock_fcu.px4_autopilot import SimulatedPX4
+    from mock_fcu.vehicle_fsm import CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE
     from offboard.campaign.inproc import _mock_airframe, mock_params
     from offboard.flight.controller import FlightController
 
     af = _mock_airframe(cfg)
-    sim = SimulatedPX4(af, mock_params(cfg, af), seed=1)
-    sim.command(400, (1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
-    sim.offboard_body_rate((0.0, 0.0, 0.0), 0.0)
-    n = 4000
-    c0 = time.process_time()
-    for _ in range(n):
-        sim.step()
-    phys = (time.process_time() - c0) / n
+
+    def flying(native_on: bool) -> SimulatedPX4:
+        sim = SimulatedPX4(af, mock_params(cfg, af), seed=1)
+        if not native_on:
+            sim._kern = None
+            sim.mr._native = None
+        for _ in range(260):
+            sim.offboard_body_rate((0.0, 0.0, 0.0), 0.0)
+            sim.step_many(4)
+        sim.command(CMD_COMPONENT_ARM_DISARM, (1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        sim.command(CMD_DO_SET_MODE, (1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        sim.offboard_body_rate((0.0, 0.0, 0.0), 0.6)
+        while sim.mr.position[2] > -1.0:
+            sim.step_many(4)
+        sim.offboard_body_rate((0.0, 0.0, 0.0), af.mass * af.g / (4.0 * af.T_max))
+        return sim
+
+    n = 2500
+    out: dict = {}
+    for tag, native_on in (("", True), ("_python", False)):
+        sim = flying(native_on)
+        c0 = time.process_time()
+        for _ in range(n):
+            sim.step_many(4)
+        period = (time.process_time() - c0) / n
+        c0 = time.process_time()
+        for _ in range(n):
+            sim._control_cycle()
+        cycle = (time.process_time() - c0) / n
+        out["control_period_cpu_us" + tag] = period * 1e6
+        out["control_cycle_cpu_us" + tag] = cycle * 1e6
+        out["physics_step_cpu_us" + tag] = (period - cycle) / 4 * 1e6
     ctrl = FlightController(cfg)
 
     class S:
@@ -107,8 +164,10 @@ def _parts(cfg) -> dict:
     for _ in range(n):
         sim.snapshot()
     snap = (time.process_time() - c0) / n
-    return {"physics_step_cpu_us": phys * 1e6, "control_step_cpu_us": law * 1e6, "snapshot_cpu_us": snap * 1e6,
-            "per_vehicle_second_cpu_ms": (1000 * phys + 250 * (law + snap)) * 1e3, "load": _load()}
+    out.update({"control_step_cpu_us": law * 1e6, "snapshot_cpu_us": snap * 1e6,
+                "per_vehicle_second_cpu_ms": 250 * (out["control_period_cpu_us"] + 1e6 * (law + snap)) * 1e-3,
+                "load": _load()})
+    return out
 
 
 def run() -> dict:
@@ -129,6 +188,12 @@ def run() -> dict:
     a, b = out["inproc"]["best_x_realtime_per_core"], out["mavlink"]["best_x_realtime_per_core"]
     out["inproc_over_mavlink_per_core"] = a / b if a and b else None
     out["target_x_realtime_per_core"] = 50.0
+    ok = [r for r in runs["inproc"] if "x_realtime_per_core_without_law" in r]
+    out["inproc"]["best_x_realtime_per_core_without_law"] = max((r["x_realtime_per_core_without_law"] for r in ok),
+                                                                default=None)
+    out["inproc"]["best_x_realtime_per_core_with_compiled_law"] = max(
+        (r["x_realtime_per_core_with_compiled_law"] for r in ok), default=None)
+    out["compiled_law_us_assumed"] = COMPILED_LAW_US
     out["adaptivequadbench_trials_s"] = ADAPTIVEQUADBENCH_TRIALS_S
     out["parts"] = _parts(cfg)
     return out

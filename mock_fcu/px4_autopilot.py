@@ -1015,6 +1015,9 @@ class SimulatedPX4:
         self.mr = Multirotor(airframe, seed=seed, noise=bool(int(params["SIM_NOISE"])),
                              dt_physics=self.dt)
         self.mr.set_saturation(float(params["SIM_SAT"]))
+        # the airframe's turbulence runs from the first lift-off, not from boot (the flight
+        # meets the gusts of its seed whatever the pre-flight's length: Multirotor.hold_gusts)
+        self.mr.hold_gusts()
         self._alloc = self.mr.allocation
         self._T_max = float(airframe.T_max)
         self._rates = _body_rate_reader(self.mr, airframe)
@@ -2054,5 +2057,4 @@ class SimulatedPX4:
         return Snapshot(
             self.t, q, w_m, p_m, v_m, acc, T, (T[0] * inv, T[1] * inv, T[2] * inv, T[3] * inv),
             float(self._thrust_sp), (float(rs[0]), float(rs[1]), float(rs[2])), tuple(self._q_sp),
-            cmd.armed, cmd.nav_state, self.landed_state(),
-            tuple(self.mr.wind.tolist()))
+            cmd.armed, cmd.nav_state, self.landed_state(), self.mr.wind_floats)

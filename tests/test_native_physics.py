@@ -222,3 +222,38 @@ def test_inproc_flight_identical_with_and_without_kernel(monkeypatch):
     for k, v in r1["timeseries"].items():
         assert (v == r0["timeseries"][k]).all() or (k != "phase" and
                                                     ((v == r0["timeseries"][k]) | (v != v)).all()), k
+
+
+@pytest.mark.parametrize("native_on", [True, False])
+def test_gusts_run_from_the_lift_off_whatever_the_preflight(antx, native_on):
+    """The mock's turbulence is held at its stationary initial draw while the vehicle rests
+    before its first lift-off, and runs from there: two pre-flights of different lengths meet
+    the same gusts from the lift-off on (the campaign engines' pre-flights differ)."""
+    af = dataclasses.replace(antx, wind=WindSpec(mean=(2.0, 0.0, 0.0), dryden_sigma=(1.0, 1.0, 0.5)))
+
+    def fly(pre_periods: int):
+        s = _sim(af, native_on, seed=7)
+        s.mr.set_wind((0.0, 0.5, 0.0), 0.3, 0.5)  # Gauss-Markov gusts on top (SIM_WIND_*-like)
+        held = s.mr.wind_floats
+        for _ in range(pre_periods):
+            s.offboard_body_rate((0.0, 0.0, 0.0), 0.0)
+            s.step_many(4)
+            assert s.mr.wind_floats == held
+        assert s.command(CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0)) == MavResult.ACCEPTED
+        assert s.command(CMD_DO_SET_MODE, (1.0, 6.0, 0, 0, 0, 0, 0)) == MavResult.ACCEPTED
+        s.offboard_body_rate((0.0, 0.0, 0.0), 0.7)
+        n = 0
+        while s.mr.landed:
+            s.step()
+            n += 1
+            assert s.mr.wind_floats == held and n < 2000
+        winds = []
+        for _ in range(3000):
+            s.step()
+            winds.append(s.mr.wind_floats)
+        return held, n, winds
+
+    h1, n1, w1 = fly(260)
+    h2, n2, w2 = fly(900)
+    assert h1 == h2 and n1 == n2 and w1 == w2
+    assert len(set(w1)) > 1000  # they do run (Gauss-Markov every step, Dryden every 10 ms)

@@ -47,13 +47,13 @@ from typing import Any, Mapping
 import numpy as np
 
 from mock_fcu.params import ParamStore, default_param_defs
-from mock_fcu.px4_autopilot import LANDED_ON_GROUND, PWM_DISARMED_US, GeoReference, SimulatedPX4, pwm_output_us
+from mock_fcu.px4_autopilot import LANDED_ON_GROUND, GeoReference, SimulatedPX4, pwm_output_us
 from mock_fcu.vehicle_fsm import CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, MavResult
 from offboard.flight.controller import FlightController, quat_to_euler
 from offboard.flight.metrics import summarize
 from offboard.flight.plan import FlightPlan, Phase
 from offboard.flight.runner import envelope_breach
-from offboard.flight.transport.base import motor_fractions
+from offboard.flight.transport.base import PWM_MAX_US, PWM_MIN_US
 
 __all__ = ["fly_inproc", "mock_params", "LOG_COLUMNS"]
 
@@ -71,6 +71,7 @@ _BASE_CUSTOM = 1.0
 _HOME = (47.397742, 8.545594, 488.0)  # mock_fcu.server.Config.home
 _f32 = struct.Struct("<3f")
 _f32_4 = struct.Struct("<4f")
+_PWM_SPAN = PWM_MAX_US - PWM_MIN_US
 _FLYING = frozenset({Phase.TAKEOFF, Phase.SETTLE, Phase.EXPERIMENT, Phase.LAND})
 
 
@@ -363,14 +364,16 @@ def _send_idle(sim: SimulatedPX4, torque_mode: bool) -> None:
 
 def _motors(cm, snap, inv_tmax: float) -> None:
     """ACTUATOR_OUTPUT_STATUS's rotor outputs as the client reads them: the PWM of each motor
-    (:func:`mock_fcu.px4_autopilot.pwm_output_us`, :data:`PWM_DISARMED_US` disarmed) through
-    :func:`offboard.flight.transport.base.motor_fractions`."""
+    (:func:`mock_fcu.px4_autopilot.pwm_output_us`, ``PWM_DISARMED_US`` disarmed) through
+    :func:`offboard.flight.transport.base.motor_fractions` (PWM in [1000, 2000] us armed, so
+    ``(pwm - PWM_MIN_US) / span`` needs no clamp; disarmed 900 us -> 0; NaN kept): its
+    arithmetic written out, the same numbers without the generic checks."""
     if snap.armed:
-        us = [float(pwm_output_us(f)) if f - f == 0.0 else math.nan for f in snap.rotor_frac]  # NaN: the log's nan
+        for c, f in zip(cm, snap.rotor_frac):
+            c.append((float(pwm_output_us(f)) - PWM_MIN_US) / _PWM_SPAN if f - f == 0.0 else math.nan)
     else:
-        us = [float(PWM_DISARMED_US)] * 4
-    for c, m in zip(cm, motor_fractions(us)):
-        c.append(m)
+        for c in cm:
+            c.append(0.0)
 
 
 def _log_idle(cols, t, s, snap, inv_tmax, phase, cmd_phase) -> None:

@@ -252,8 +252,11 @@ def _execute_ray(engine: str, jobs, metrics, address: str, workers: int, on_reco
 
 def run_campaign(campaign: Campaign, out: str | Path, *, engine: str | None = None, workers: int | None = None,
                  ray: str | None = None, resume: bool = False, trials: int | None = None,
-                 progress_stream=None) -> list[dict]:
+                 progress_stream=None, record_hook: Callable[[dict], None] | None = None) -> list[dict]:
     """Fly a campaign into ``out``; returns every record (recorded before and now), sorted.
+
+    ``record_hook(record)``, when given, is called in this process as each run's record is
+    written (the benchmark times the completions with it).
 
     Raises
     ------
@@ -296,6 +299,8 @@ def run_campaign(campaign: Campaign, out: str | Path, *, engine: str | None = No
             os.fsync(fh.fileno())
             records.append(rec)
             prog.update(rec)
+            if record_hook is not None:
+                record_hook(rec)
 
         for job, i in todo:
             if job is None:

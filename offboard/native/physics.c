@@ -37,7 +37,7 @@ enum {
     A_gust, A_dry, A_dryden, A_dryden_k, A_dryden_every, A_dry_dir, A_delay_steps, A_delay_i,
     A_delay_buf, A_lag_c, A_lag_e, A_mix, A_tu, A_inv_m, A_g, A_Cp_m, A_ca_m, A_fe_m, A_wind_mean,
     A_pl, A_scalar, A_gusty, A_markov, A_gust_phi, A_gust_k, A_gust_rng, A_dt_physics, A_T_hi,
-    A_reproject, A_touchdown, A_gauss, A_step, A_kconf,
+    A_reproject, A_touchdown, A_gauss, A_step, A_kconf, A_gusts_pending, A_start_gusts,
     /* SimulatedPX4 */
     A_mr, A_control_div, A_steps, A_motors_off, A_torque_direct, A_rate_sp, A_thrust_sp,
     A_landed_any, A_nonfinite_guards, A_T_cmd, A_rate, A_alloc,
@@ -53,7 +53,7 @@ static const char *NAMES[A_N] = {
     "_gust", "_dry", "_dryden", "_dryden_k", "_dryden_every", "_dry_dir", "delay_steps", "_delay_i",
     "_delay_buf", "_lag_c", "_lag_e", "_mix", "_tu", "_inv_m", "_g", "_Cp_m", "_ca_m", "_fe_m", "_wind_mean",
     "_pl", "_scalar", "_gusty", "_markov", "_gust_phi", "_gust_k", "_gust_rng", "dt_physics", "_T_hi",
-    "_reproject", "_touchdown", "gauss", "step", "_kconf",
+    "_reproject", "_touchdown", "gauss", "step", "_kconf", "_gusts_pending", "_start_gusts",
     "mr", "control_div", "steps", "_motors_off", "_torque_direct", "_rate_sp", "_thrust_sp",
     "_landed_any", "nonfinite_guards", "_T_cmd", "rate", "_alloc",
     "_sat_pos", "_sat_neg", "yaw_alpha", "yaw_state", "pid", "_p", "_i", "_d", "_ff", "_c1", "_c2",
@@ -198,7 +198,7 @@ static inline double pymax(double a, double b) { return b > a ? b : a; }
 typedef struct {
     double h, lag_c, lag_e, mix[4][4], tu[3], inv_m, g, Cp_m[3], ca_m, fe_m[3], wind_mean[3];
     double pl[3][8], T_hi;
-    int gusty, markov, has_dryden;
+    int gusty, markov, has_dryden, gusts_pending;
     double gust_phi, gust_k[3], dry_dir[2];
     long long dryden_every;
     long long delay_steps;
@@ -264,10 +264,11 @@ static int mrconf_parse(MRConf *c, PyObject *o) {
         get_double(o, A_ca_m, &c->ca_m) < 0 || attr_doubles(o, A_fe_m, c->fe_m, 3) < 0 ||
         attr_doubles(o, A_wind_mean, c->wind_mean, 3) < 0 || attr_rows(o, A_pl, &c->pl[0][0], 3, 8) < 0 ||
         get_double(o, A_T_hi, &c->T_hi) < 0 || get_bool(o, A_gusty, &c->gusty) < 0 ||
-        get_bool(o, A_markov, &c->markov) < 0 || get_long(o, A_delay_steps, &c->delay_steps) < 0)
+        get_bool(o, A_markov, &c->markov) < 0 || get_long(o, A_delay_steps, &c->delay_steps) < 0 ||
+        get_bool(o, A_gusts_pending, &c->gusts_pending) < 0)
         return -1;
     if (c->delay_steps < 0) { PyErr_SetString(PyExc_ValueError, "delay_steps < 0"); return -1; }
-    if (c->gusty) {
+    if (c->gusty || c->gusts_pending) {
         if (c->markov) {
             if (get_double(o, A_gust_phi, &c->gust_phi) < 0 || attr_doubles(o, A_gust_k, c->gust_k, 3) < 0) return -1;
             PyObject *rng = get(o, A_gust_rng);
@@ -293,17 +294,16 @@ static int mrconf_parse(MRConf *c, PyObject *o) {
     return 0;
 }
 
-static int mr_load(MR *m, PyObject *mr) {
-    memset(m, 0, sizeof(*m));
-    m->obj = mr;
-    PyObject *tok = get(mr, A_kconf);
+/* the configuration of m->obj from the cache (parsed on a new token) into m->c */
+static int mr_conf(MR *m) {
+    PyObject *tok = get(m->obj, A_kconf);
     if (!tok) return -1;
     int slot = -1;
     for (int i = 0; i < NCACHE; i++)
         if (mr_keys[i].valid && mr_keys[i].key == tok) { slot = i; break; }
     if (slot < 0) {
         MRConf c;
-        if (mrconf_parse(&c, mr) < 0) { Py_DECREF(tok); return -1; }
+        if (mrconf_parse(&c, m->obj) < 0) { Py_DECREF(tok); return -1; }
         slot = mr_next;
         mr_next = (mr_next + 1) % NCACHE;
         if (mr_keys[slot].valid) {
@@ -317,9 +317,18 @@ static int mr_load(MR *m, PyObject *mr) {
     } else {
         Py_DECREF(tok);
     }
+    Py_CLEAR(m->c.gauss);
+    Py_CLEAR(m->c.dryden);
     m->c = mr_confs[slot];
     Py_XINCREF(m->c.gauss);
     Py_XINCREF(m->c.dryden);
+    return 0;
+}
+
+static int mr_load(MR *m, PyObject *mr) {
+    memset(m, 0, sizeof(*m));
+    m->obj = mr;
+    if (mr_conf(m) < 0) return -1;
     if (m->c.delay_steps > 0) {
         m->delay_buf = get(mr, A_delay_buf);
         if (!m->delay_buf) return -1;
@@ -506,6 +515,15 @@ static int mr_substep(MR *m, double u0, double u1, double u2, double u3) {
         mr_accel(m, 0.0, 0.0, 0.0, R0, Tc, acc);
         if (acc[2] >= 0.0) return 0;
         m->landed = 0;
+        if (m->c.gusts_pending) {
+            /* the first lift-off after hold_gusts: the reference's _start_gusts, then its
+             * configuration (it changes only that and the Dryden sample counter) */
+            PyObject *r = PyObject_CallMethodNoArgs(m->obj, S[A_start_gusts]);
+            if (!r) return -1;
+            Py_DECREF(r);
+            if (mr_conf(m) < 0) return -1;
+            if (m->c.has_dryden && get_long(m->obj, A_dryden_k, &m->dryden_k) < 0) return -1;
+        }
     }
     /* 3. plants */
     double nu[3] = {n0, n1, n2}, rot[3];

@@ -218,6 +218,8 @@ class Multirotor:
         self._gust = [0.0, 0.0, 0.0]
         self._wind: tuple[float, ...] = (0.0, 0.0, 0.0)
         self._fe_m = (0.0, 0.0, 0.0)
+        #: gusts held until the first lift-off (hold_gusts)
+        self._gusts_pending = False
         # the airframe's environment ([wind]): a constant mean and Dryden turbulence
         # (offboard.vehicles.wind), the same for the mock and the in-process engine
         wspec = af.wind
@@ -293,7 +295,7 @@ class Multirotor:
         self._gust_phi = math.exp(-self.dt_physics / gust_tau)
         self._gust_k = tuple(s * math.sqrt(1.0 - self._gust_phi ** 2) for s in self._gust_std)
         self._markov = any(s > 0.0 for s in self._gust_std)
-        self._gusty = self._markov or self._dryden is not None
+        self._gusty = (self._markov or self._dryden is not None) and not self._gusts_pending
         self._gust = [self._gust_rng.gauss(0.0, s) if s > 0.0 else 0.0 for s in self._gust_std]
         n, e = self._wind_mean[0], self._wind_mean[1]
         hn = math.hypot(n, e)
@@ -302,6 +304,31 @@ class Multirotor:
             self._dry = self._dryden_ned(self._dryden.value)
         self._wind = tuple(m + g + d for m, g, d in zip(self._wind_mean, self._gust, self._dry))
         self._kconf = object()  # the configuration changed (the compiled step's cache key)
+
+    def hold_gusts(self) -> None:
+        """Hold the gusts (Dryden, Gauss-Markov) at their stationary initial draw while the vehicle
+        rests on the ground before its first lift-off; they run from the step it lifts off.
+
+        So the gusts a flight meets are those of its seed from its lift-off on, whatever the
+        time spent on the ground before (the mock FCU's pre-flight is longer over MAVLink than
+        in the in-process engine): the same turbulence on both campaign engines. The process
+        starts stationary, so it is stationary from the lift-off too. The mock's vehicle holds
+        them (``SimulatedPX4``); a bare ``Multirotor`` runs them from ``t = 0``, landed or not.
+        A vehicle in the air (or put there by :meth:`reset`) runs them at once.
+        """
+        if self._landed:
+            self._gusts_pending = True
+            self._gusty = False
+            self._kconf = object()
+
+    def _start_gusts(self) -> None:
+        """The first lift-off after :meth:`hold_gusts`: the gusts run from the next step on
+        (the Dryden filter's 1 / dt sampling counted from here)."""
+        self._gusts_pending = False
+        self._gusty = self._markov or self._dryden is not None
+        if self._dryden is not None:
+            self._dryden_k = 0
+        self._kconf = object()
 
     def _dryden_ned(self, uvw) -> tuple[float, float, float]:
         """Dryden ``(u, v, w)`` (along, across to the right, down) -> NED, m/s."""
@@ -321,6 +348,12 @@ class Multirotor:
     def wind(self) -> np.ndarray:
         """Current wind velocity (mean + gust), m/s, NED."""
         return np.array(self._wind)
+
+    @property
+    def wind_floats(self) -> tuple[float, float, float]:
+        """:attr:`wind` as plain floats, m/s, NED (no ndarray: what telemetry reads every message)."""
+        w = self._wind
+        return (w[0], w[1], w[2])
 
     def reset(self, p=(0.0, 0.0, 0.0), v=(0.0, 0.0, 0.0), R=None, w=None, T_rotors=None, t: float = 0.0) -> None:
         """Place the vehicle.
@@ -377,6 +410,8 @@ class Multirotor:
         self._xs: list[float] = [float(x[0]) for x in self._X] if self._scalar else None  # type: ignore[assignment]
         self._delay_buf = [(0.0, 0.0, 0.0)] * self.delay_steps
         self._delay_i = 0
+        if self._gusts_pending and not self._landed:
+            self._start_gusts()  # placed in the air: the gusts run
 
     # ---- integration --------------------------------------------------------------------
     def _nsteps(self, dt: float | None) -> int:
@@ -509,6 +544,8 @@ class Multirotor:
             if self._accel(0.0, 0.0, 0.0, R0, Tc)[2] >= 0.0:
                 return
             self._landed = False
+            if self._gusts_pending:
+                self._start_gusts()
 
         # 3. identified plant per axis (zoh exact), rotation vector = exact integral of w.
         if self._scalar:
