@@ -110,8 +110,9 @@ def _mavlink() -> dict:
 def _parts(cfg) -> dict:
     """CPU microseconds of the engine's parts, in OFFBOARD flight (hovering, body rates): one
     control period of :class:`SimulatedPX4` (its control cycle + 4 physics steps,
-    ``step_many(4)``), compiled and pure Python; the control cycle alone; one physics step (the
-    period less the cycle, / 4); one :meth:`FlightController.step`; one snapshot."""
+    ``step_many(4)``), compiled and pure Python; one physics step (4 per call, no control cycle
+    between); the control cycle (the period less 4 physics steps); one
+    :meth:`FlightController.step`; one snapshot."""
     from mock_fcu.px4_autopilot import SimulatedPX4
     from mock_fcu.vehicle_fsm import CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE
     from offboard.campaign.inproc import _mock_airframe, mock_params
@@ -143,13 +144,22 @@ def _parts(cfg) -> dict:
         for _ in range(n):
             sim.step_many(4)
         period = (time.process_time() - c0) / n
+        # the physics steps alone: 4 per call, no control cycle in between
+        div, sim.control_div = sim.control_div, 1 << 62
+        sim._k = 1
+        kern = sim._kern
         c0 = time.process_time()
         for _ in range(n):
-            sim._control_cycle()
-        cycle = (time.process_time() - c0) / n
+            if kern is not None:
+                kern.px4_steps(sim, 4)
+            else:
+                for _ in range(4):
+                    sim._physics_step()
+        phys = (time.process_time() - c0) / (4 * n)
+        sim.control_div = div
         out["control_period_cpu_us" + tag] = period * 1e6
-        out["control_cycle_cpu_us" + tag] = cycle * 1e6
-        out["physics_step_cpu_us" + tag] = (period - cycle) / 4 * 1e6
+        out["physics_step_cpu_us" + tag] = phys * 1e6
+        out["control_cycle_cpu_us" + tag] = (period - 4 * phys) * 1e6
     ctrl = FlightController(cfg)
 
     class S:

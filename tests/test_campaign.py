@@ -323,13 +323,12 @@ def test_replay_flies_the_trial_on_the_mavlink_engine_and_keeps_its_folder(seria
     np.testing.assert_allclose(flown.high_frequency_gain / load_airframe().high_frequency_gain, d["plant_gain"],
                                rtol=1e-9)
     assert flown.wind.mean[0] == pytest.approx(d["wind_speed"] * math.cos(math.radians(d["wind_direction_deg"])))
-    # the same vehicle and the same (nominal) controller on both engines: the metrics agree
-    # closely, not exactly: the Dryden gusts run on the vehicle clock from boot and the real
-    # stack's pre-flight (stream set-up, prearm) is longer, so its take-off meets another stretch
-    # of the same seeded gusts (seen: yaw overshoot 45.369 vs 45.358 %); without turbulence the
-    # engines agree to 1e-6 (tests/test_campaign_vehicle.py, tests/test_campaign_inproc.py)
+    # the same vehicle and the same (nominal) controller on both engines: the same metrics to
+    # 1e-6, turbulence included: the mock holds the Dryden gusts until the first lift-off
+    # (Multirotor.hold_gusts), so the real stack's longer pre-flight (stream set-up, prearm)
+    # meets the same gusts (when they ran from boot: yaw overshoot 45.369 vs 45.358 %)
     for m in METRICS:
-        assert rec["metrics"][m] == pytest.approx(recs[1]["metrics"][m], rel=0.02, abs=0.5), m
+        assert rec["metrics"][m] == pytest.approx(recs[1]["metrics"][m], rel=0.0, abs=1e-6), m
 
 
 def test_mavlink_trial_files_load_as_the_flight_with_the_dispersed_airframe(tmp_path):

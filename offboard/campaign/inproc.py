@@ -115,9 +115,9 @@ def _mock_airframe(config):
     return load_airframe(str(default_airframe_path()) if af == "antx" else af)
 
 
-def _g9(x: float) -> float:
-    """A value as ``timeseries.csv`` holds it (``%.9g``) and the metrics read it back."""
-    return float("%.9g" % x)
+#: the columns logged as ``timeseries.csv`` holds them (``%.9g``) and the metrics read them back
+#: (converted once at the end of the flight: the values are logged raw meanwhile)
+_G9_COLUMNS = ("x", "y", "z", "x_d", "y_d", "z_d", "yaw", "yaw_sp")
 
 
 def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None = None, seed: int | None = None,
@@ -323,15 +323,15 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
                 sim.offboard_body_rate((r0, r1, r2), th)
             # the row (FlightRunner._row: the columns the metrics read), as timeseries.csv holds it
             ct.append(float("%.10g" % t))
-            cx.append(_g9(p[0]))
-            cy.append(_g9(p[1]))
-            cz.append(_g9(p[2]))
+            cx.append(p[0])
+            cy.append(p[1])
+            cz.append(p[2])
             pd = cmd.p_d
-            cxd.append(_g9(float(pd[0])))
-            cyd.append(_g9(float(pd[1])))
-            czd.append(_g9(float(pd[2])))
-            cyaw.append(_g9(quat_to_euler(q)[2]))
-            cysp.append(_g9(cmd.yaw_sp))
+            cxd.append(float(pd[0]))
+            cyd.append(float(pd[1]))
+            czd.append(float(pd[2]))
+            cyaw.append(quat_to_euler(q)[2])
+            cysp.append(float(cmd.yaw_sp))
             _motors(cm, snap, inv_tmax)
             cph.append(phase.value)
         else:
@@ -340,6 +340,8 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
         if t_v >= max_time:
             status = f"timeout: {max_time:.1f} s of vehicle time in {phase.value}"
             break
+    for k in _G9_COLUMNS:  # as timeseries.csv holds them (%.9g), in one pass at the end
+        cols[k] = [float("%.9g" % x) for x in cols[k]]
     out = summarize(cols, config, saturation=saturation)
     out["status"] = status
     out["rows"] = len(ct)
@@ -380,11 +382,11 @@ def _log_idle(cols, t, s, snap, inv_tmax, phase, cmd_phase) -> None:
     """A row without a command (idle phases, the step a flight ends in)."""
     nan = math.nan
     cols["t"].append(float("%.10g" % t))
-    cols["x"].append(_g9(s.p[0]))
-    cols["y"].append(_g9(s.p[1]))
-    cols["z"].append(_g9(s.p[2]))
+    cols["x"].append(s.p[0])
+    cols["y"].append(s.p[1])
+    cols["z"].append(s.p[2])
     for k in ("x_d", "y_d", "z_d", "yaw_sp"):
         cols[k].append(nan)
-    cols["yaw"].append(_g9(quat_to_euler(s.q)[2]))
+    cols["yaw"].append(quat_to_euler(s.q)[2])
     _motors((cols["motor1"], cols["motor2"], cols["motor3"], cols["motor4"]), snap, inv_tmax)
     cols["phase"].append(cmd_phase.value)

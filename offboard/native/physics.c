@@ -142,26 +142,31 @@ static int attr_rows(PyObject *o, int a, double *out, Py_ssize_t m, Py_ssize_t n
     return 0;
 }
 
-static PyObject *list_of(const double *x, Py_ssize_t n) {
-    PyObject *l = PyList_New(n);
-    if (!l) return NULL;
+/* n floats as a new list (tuple = 0) or tuple (tuple = 1) */
+static PyObject *floats_of(const double *x, Py_ssize_t n, int tuple) {
+    PyObject *s = tuple ? PyTuple_New(n) : PyList_New(n);
+    if (!s) return NULL;
     for (Py_ssize_t i = 0; i < n; i++) {
         PyObject *f = PyFloat_FromDouble(x[i]);
-        if (!f) { Py_DECREF(l); return NULL; }
-        PyList_SET_ITEM(l, i, f);
+        if (!f) { Py_DECREF(s); return NULL; }
+        if (tuple) PyTuple_SET_ITEM(s, i, f);
+        else PyList_SET_ITEM(s, i, f);
     }
-    return l;
+    return s;
 }
+#define list_of(x, n) floats_of((x), (n), 0)
+#define tuple_of(x, n) floats_of((x), (n), 1)
 
-static PyObject *tuple_of(const double *x, Py_ssize_t n) {
-    PyObject *t = PyTuple_New(n);
-    if (!t) return NULL;
-    for (Py_ssize_t i = 0; i < n; i++) {
-        PyObject *f = PyFloat_FromDouble(x[i]);
-        if (!f) { Py_DECREF(t); return NULL; }
-        PyTuple_SET_ITEM(t, i, f);
+/* a 3 x 3 matrix (row-major) as nested lists, as Multirotor._Rl */
+static PyObject *rows_of(const double *R) {
+    PyObject *rows = PyList_New(3);
+    if (!rows) return NULL;
+    for (int i = 0; i < 3; i++) {
+        PyObject *r = list_of(R + 3 * i, 3);
+        if (!r) { Py_DECREF(rows); return NULL; }
+        PyList_SET_ITEM(rows, i, r);
     }
-    return t;
+    return rows;
 }
 
 static PyObject *bools_of(const int *x, Py_ssize_t n) {
@@ -342,15 +347,8 @@ static int mr_load(MR *m, PyObject *mr) {
 
 static int mr_store(MR *m) {
     PyObject *o = m->obj;
-    double R[9];
-    memcpy(R, m->R, sizeof R);
-    PyObject *rows = PyList_New(3);
+    PyObject *rows = rows_of(m->R);
     if (!rows) return -1;
-    for (int i = 0; i < 3; i++) {
-        PyObject *r = list_of(R + 3 * i, 3);
-        if (!r) { Py_DECREF(rows); return -1; }
-        PyList_SET_ITEM(rows, i, r);
-    }
     if (set_steal(o, A_T, list_of(m->T, 4)) < 0 || set_steal(o, A_p, list_of(m->p, 3)) < 0 ||
         set_steal(o, A_v, list_of(m->v, 3)) < 0 || set_steal(o, A_Rl, rows) < 0 ||
         set_steal(o, A_w, list_of(m->w, 3)) < 0 || set_steal(o, A_dw, list_of(m->dw, 3)) < 0 ||
@@ -424,13 +422,8 @@ static inline void mul_expm(const double *R, double x, double y, double z, doubl
 
 /* Python callback: Multirotor._reproject(R rows) -> rows (numpy: the reference's own) */
 static int mr_reproject(MR *m, double *R) {
-    PyObject *rows = PyList_New(3);
+    PyObject *rows = rows_of(R);
     if (!rows) return -1;
-    for (int i = 0; i < 3; i++) {
-        PyObject *r = list_of(R + 3 * i, 3);
-        if (!r) { Py_DECREF(rows); return -1; }
-        PyList_SET_ITEM(rows, i, r);
-    }
     PyObject *res = PyObject_CallMethodOneArg(m->obj, S[A_reproject], rows);
     Py_DECREF(rows);
     if (!res) return -1;
