@@ -159,7 +159,8 @@ def _parts(cfg) -> dict:
         sim.control_div = div
         out["control_period_cpu_us" + tag] = period * 1e6
         out["physics_step_cpu_us" + tag] = phys * 1e6
-        out["control_cycle_cpu_us" + tag] = (period - 4 * phys) * 1e6
+        if native_on:  # the same Python control cycle in both (the difference of two noisy figures)
+            out["control_cycle_cpu_us"] = (period - 4 * phys) * 1e6
     ctrl = FlightController(cfg)
 
     class S:

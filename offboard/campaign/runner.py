@@ -196,7 +196,8 @@ def _execute(engine: str, jobs: list[TrialJob], metrics, workers: int, ray: str 
 
         pending = list(jobs)
         while pending:
-            with cf.ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context()) as pool:
+            with cf.ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context(),
+                                        initializer=_worker_init) as pool:
                 futs = {pool.submit(run_job, engine, job, metrics): job for job in pending}
                 pending = []
                 broken = False
@@ -214,6 +215,24 @@ def _execute(engine: str, jobs: list[TrialJob], metrics, workers: int, ray: str 
                                        "error": f"worker process died: {exc}", "wall_s": None})
                         else:
                             pending.append(job)
+
+
+def _worker_init() -> None:
+    """A pool worker leaves the parent's session (``setsid``), as Ray's workers run outside it.
+
+    Linux's autogroup scheduling (``kernel.sched_autogroup_enabled``, on by default on desktop
+    and many server kernels) shares the CPU between sessions, not processes: on a busy machine
+    the workers of one session together get one session's share, so a second worker adds
+    nothing (measured: 2 workers 0.90 x 1 under load 13, Ray's workers, in their own sessions,
+    1.8 x). In its own session each worker gets its own share; on an idle machine nothing
+    changes. The parent still ends them (the executor's shutdown, or the end of their call
+    queue when the parent dies); a terminal's Ctrl-C reaches the parent only, which stops the
+    pool.
+    """
+    try:
+        os.setsid()
+    except (AttributeError, OSError):  # not POSIX, or already a session leader
+        pass
 
 
 def _pool_context():
