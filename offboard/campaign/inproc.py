@@ -47,13 +47,13 @@ from typing import Any, Mapping
 import numpy as np
 
 from mock_fcu.params import ParamStore, default_param_defs
-from mock_fcu.px4_autopilot import LANDED_ON_GROUND, PWM_DISARMED_US, GeoReference, SimulatedPX4, pwm_output_us
+from mock_fcu.px4_autopilot import LANDED_ON_GROUND, GeoReference, SimulatedPX4, pwm_output_us
 from mock_fcu.vehicle_fsm import CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, MavResult
 from offboard.flight.controller import FlightController, quat_to_euler
 from offboard.flight.metrics import summarize
 from offboard.flight.plan import FlightPlan, Phase
 from offboard.flight.runner import envelope_breach
-from offboard.flight.transport.base import motor_fractions
+from offboard.flight.transport.base import PWM_MAX_US, PWM_MIN_US
 
 __all__ = ["fly_inproc", "mock_params", "LOG_COLUMNS"]
 
@@ -71,6 +71,7 @@ _BASE_CUSTOM = 1.0
 _HOME = (47.397742, 8.545594, 488.0)  # mock_fcu.server.Config.home
 _f32 = struct.Struct("<3f")
 _f32_4 = struct.Struct("<4f")
+_PWM_SPAN = PWM_MAX_US - PWM_MIN_US
 _FLYING = frozenset({Phase.TAKEOFF, Phase.SETTLE, Phase.EXPERIMENT, Phase.LAND})
 
 
@@ -114,9 +115,9 @@ def _mock_airframe(config):
     return load_airframe(str(default_airframe_path()) if af == "antx" else af)
 
 
-def _g9(x: float) -> float:
-    """A value as ``timeseries.csv`` holds it (``%.9g``) and the metrics read it back."""
-    return float("%.9g" % x)
+#: the columns logged as ``timeseries.csv`` holds them (``%.9g``) and the metrics read them back
+#: (converted once at the end of the flight: the values are logged raw meanwhile)
+_G9_COLUMNS = ("x", "y", "z", "x_d", "y_d", "z_d", "yaw", "yaw_sp")
 
 
 def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None = None, seed: int | None = None,
@@ -218,11 +219,16 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
     ground_since = None
     cmd = None
     last_thrust = None  # the thrust of the newest command (the plan's pressed-down rule)
-    step = sim.step
+    step_many = sim.step_many  # (after SetpointLink, which wraps it)
+    commander = sim.commander
     while True:
-        # physics up to the next telemetry instant; the state at its end
-        for _ in range(n_per):
-            step()
+        # physics up to the next telemetry instant (step_many stops early after a navigation
+        # change: go on to the instant); the state at its end
+        done = 0
+        while done < n_per:
+            done += step_many(n_per - done)
+            if commander.has_statustexts:
+                commander.pop_statustexts()  # the mock sends them; nothing here reads them
         snap = sim.snapshot()
         ms = sim.time_boot_ms
         t_v = ms * 1e-3
@@ -317,15 +323,15 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
                 sim.offboard_body_rate((r0, r1, r2), th)
             # the row (FlightRunner._row: the columns the metrics read), as timeseries.csv holds it
             ct.append(float("%.10g" % t))
-            cx.append(_g9(p[0]))
-            cy.append(_g9(p[1]))
-            cz.append(_g9(p[2]))
+            cx.append(p[0])
+            cy.append(p[1])
+            cz.append(p[2])
             pd = cmd.p_d
-            cxd.append(_g9(float(pd[0])))
-            cyd.append(_g9(float(pd[1])))
-            czd.append(_g9(float(pd[2])))
-            cyaw.append(_g9(quat_to_euler(q)[2]))
-            cysp.append(_g9(cmd.yaw_sp))
+            cxd.append(float(pd[0]))
+            cyd.append(float(pd[1]))
+            czd.append(float(pd[2]))
+            cyaw.append(quat_to_euler(q)[2])
+            cysp.append(float(cmd.yaw_sp))
             _motors(cm, snap, inv_tmax)
             cph.append(phase.value)
         else:
@@ -334,6 +340,8 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
         if t_v >= max_time:
             status = f"timeout: {max_time:.1f} s of vehicle time in {phase.value}"
             break
+    for k in _G9_COLUMNS:  # as timeseries.csv holds them (%.9g), in one pass at the end
+        cols[k] = [float("%.9g" % x) for x in cols[k]]
     out = summarize(cols, config, saturation=saturation)
     out["status"] = status
     out["rows"] = len(ct)
@@ -358,25 +366,27 @@ def _send_idle(sim: SimulatedPX4, torque_mode: bool) -> None:
 
 def _motors(cm, snap, inv_tmax: float) -> None:
     """ACTUATOR_OUTPUT_STATUS's rotor outputs as the client reads them: the PWM of each motor
-    (:func:`mock_fcu.px4_autopilot.pwm_output_us`, :data:`PWM_DISARMED_US` disarmed) through
-    :func:`offboard.flight.transport.base.motor_fractions`."""
+    (:func:`mock_fcu.px4_autopilot.pwm_output_us`, ``PWM_DISARMED_US`` disarmed) through
+    :func:`offboard.flight.transport.base.motor_fractions` (PWM in [1000, 2000] us armed, so
+    ``(pwm - PWM_MIN_US) / span`` needs no clamp; disarmed 900 us -> 0; NaN kept): its
+    arithmetic written out, the same numbers without the generic checks."""
     if snap.armed:
-        us = [float(pwm_output_us(f)) if f - f == 0.0 else math.nan for f in snap.rotor_frac]  # NaN: the log's nan
+        for c, f in zip(cm, snap.rotor_frac):
+            c.append((float(pwm_output_us(f)) - PWM_MIN_US) / _PWM_SPAN if f - f == 0.0 else math.nan)
     else:
-        us = [float(PWM_DISARMED_US)] * 4
-    for c, m in zip(cm, motor_fractions(us)):
-        c.append(m)
+        for c in cm:
+            c.append(0.0)
 
 
 def _log_idle(cols, t, s, snap, inv_tmax, phase, cmd_phase) -> None:
     """A row without a command (idle phases, the step a flight ends in)."""
     nan = math.nan
     cols["t"].append(float("%.10g" % t))
-    cols["x"].append(_g9(s.p[0]))
-    cols["y"].append(_g9(s.p[1]))
-    cols["z"].append(_g9(s.p[2]))
+    cols["x"].append(s.p[0])
+    cols["y"].append(s.p[1])
+    cols["z"].append(s.p[2])
     for k in ("x_d", "y_d", "z_d", "yaw_sp"):
         cols[k].append(nan)
-    cols["yaw"].append(_g9(quat_to_euler(s.q)[2]))
+    cols["yaw"].append(quat_to_euler(s.q)[2])
     _motors((cols["motor1"], cols["motor2"], cols["motor3"], cols["motor4"]), snap, inv_tmax)
     cols["phase"].append(cmd_phase.value)

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from offboard import native
 from offboard.control import so3
 from offboard.control.allocation import XAllocation
 from offboard.vehicles.airframe import AXES, Airframe, load_airframe
@@ -40,6 +41,8 @@ __all__ = ["VehicleState", "Measurement", "Multirotor"]
 
 #: Physics steps between projections of R back onto SO(3) (rounding only, see _substep).
 _REPROJECT_EVERY = 1000
+#: the compiled substep (offboard/native/physics.c), or None: the Python below is the reference
+_PHYSICS = native.load("physics")
 
 
 @dataclass
@@ -203,6 +206,9 @@ class Multirotor:
             self._Dq = np.diag([p[5] for p in parts])
             self._CB = np.diag([p[7] for p in parts])
         self._Cpinv = [np.linalg.pinv(np.asarray(af.plants.matrices(a).C, dtype=float)) for a in AXES]
+        #: the compiled substep when it applies (first-order plants), else None (set it to None
+        #: to fly the pure-Python reference, e.g. to compare the two)
+        self._native = _PHYSICS if self._scalar else None
         self.delay_steps = int(round(af.delay / h))
 
         self._wind_mean: tuple[float, ...] = (0.0, 0.0, 0.0)
@@ -212,6 +218,8 @@ class Multirotor:
         self._gust = [0.0, 0.0, 0.0]
         self._wind: tuple[float, ...] = (0.0, 0.0, 0.0)
         self._fe_m = (0.0, 0.0, 0.0)
+        #: gusts held until the first lift-off (hold_gusts)
+        self._gusts_pending = False
         # the airframe's environment ([wind]): a constant mean and Dryden turbulence
         # (offboard.vehicles.wind), the same for the mock and the in-process engine
         wspec = af.wind
@@ -259,6 +267,7 @@ class Multirotor:
             raise RuntimeError("XAllocation.mix is not linear in the rotor thrusts")
         self._mix_matrix = M
         self._mix = tuple(tuple(float(x) for x in row) for row in M)
+        self._kconf = object()  # the configuration changed (the compiled step's cache key)
 
     def set_wind(self, mean=(0.0, 0.0, 0.0), gust_std=0.0, gust_tau: float = 1.0) -> None:
         """Wind velocity ``v_W`` (m/s, NED) of Eq. (2.10): constant ``mean`` plus seeded gusts.
@@ -286,7 +295,7 @@ class Multirotor:
         self._gust_phi = math.exp(-self.dt_physics / gust_tau)
         self._gust_k = tuple(s * math.sqrt(1.0 - self._gust_phi ** 2) for s in self._gust_std)
         self._markov = any(s > 0.0 for s in self._gust_std)
-        self._gusty = self._markov or self._dryden is not None
+        self._gusty = (self._markov or self._dryden is not None) and not self._gusts_pending
         self._gust = [self._gust_rng.gauss(0.0, s) if s > 0.0 else 0.0 for s in self._gust_std]
         n, e = self._wind_mean[0], self._wind_mean[1]
         hn = math.hypot(n, e)
@@ -294,6 +303,32 @@ class Multirotor:
         if self._dryden is not None:
             self._dry = self._dryden_ned(self._dryden.value)
         self._wind = tuple(m + g + d for m, g, d in zip(self._wind_mean, self._gust, self._dry))
+        self._kconf = object()  # the configuration changed (the compiled step's cache key)
+
+    def hold_gusts(self) -> None:
+        """Hold the gusts (Dryden, Gauss-Markov) at their stationary initial draw while the vehicle
+        rests on the ground before its first lift-off; they run from the step it lifts off.
+
+        So the gusts a flight meets are those of its seed from its lift-off on, whatever the
+        time spent on the ground before (the mock FCU's pre-flight is longer over MAVLink than
+        in the in-process engine): the same turbulence on both campaign engines. The process
+        starts stationary, so it is stationary from the lift-off too. The mock's vehicle holds
+        them (``SimulatedPX4``); a bare ``Multirotor`` runs them from ``t = 0``, landed or not.
+        A vehicle in the air (or put there by :meth:`reset`) runs them at once.
+        """
+        if self._landed:
+            self._gusts_pending = True
+            self._gusty = False
+            self._kconf = object()
+
+    def _start_gusts(self) -> None:
+        """The first lift-off after :meth:`hold_gusts`: the gusts run from the next step on
+        (the Dryden filter's 1 / dt sampling counted from here)."""
+        self._gusts_pending = False
+        self._gusty = self._markov or self._dryden is not None
+        if self._dryden is not None:
+            self._dryden_k = 0
+        self._kconf = object()
 
     def _dryden_ned(self, uvw) -> tuple[float, float, float]:
         """Dryden ``(u, v, w)`` (along, across to the right, down) -> NED, m/s."""
@@ -307,11 +342,18 @@ class Multirotor:
         if not np.all(np.isfinite(f)):
             raise ValueError("external force must be finite")
         self._fe_m = tuple((f * self._inv_m).tolist())
+        self._kconf = object()  # the configuration changed (the compiled step's cache key)
 
     @property
     def wind(self) -> np.ndarray:
         """Current wind velocity (mean + gust), m/s, NED."""
         return np.array(self._wind)
+
+    @property
+    def wind_floats(self) -> tuple[float, float, float]:
+        """:attr:`wind` as plain floats, m/s, NED (no ndarray: what telemetry reads every message)."""
+        w = self._wind
+        return (w[0], w[1], w[2])
 
     def reset(self, p=(0.0, 0.0, 0.0), v=(0.0, 0.0, 0.0), R=None, w=None, T_rotors=None, t: float = 0.0) -> None:
         """Place the vehicle.
@@ -368,6 +410,8 @@ class Multirotor:
         self._xs: list[float] = [float(x[0]) for x in self._X] if self._scalar else None  # type: ignore[assignment]
         self._delay_buf = [(0.0, 0.0, 0.0)] * self.delay_steps
         self._delay_i = 0
+        if self._gusts_pending and not self._landed:
+            self._start_gusts()  # placed in the air: the gusts run
 
     # ---- integration --------------------------------------------------------------------
     def _nsteps(self, dt: float | None) -> int:
@@ -398,7 +442,11 @@ class Multirotor:
                 raise ValueError(f"rotor thrust command is not finite: {u_rotor_cmd!r}")
             u.append(0.0 if x < 0.0 else (hi if x > hi else x))
         u0, u1, u2, u3 = u
-        for _ in range(self._nsteps(dt)):
+        n = self._nsteps(dt)
+        if self._native is not None:
+            self._native.multirotor_steps(self, u0, u1, u2, u3, n)
+            return
+        for _ in range(n):
             self._substep(u0, u1, u2, u3)
 
     def step_rotors(self, u0: float, u1: float, u2: float, u3: float) -> None:
@@ -410,7 +458,10 @@ class Multirotor:
         """
         hi = self._T_hi
         if 0.0 <= u0 <= hi and 0.0 <= u1 <= hi and 0.0 <= u2 <= hi and 0.0 <= u3 <= hi:
-            self._substep(u0, u1, u2, u3)
+            if self._native is not None:
+                self._native.multirotor_steps(self, u0, u1, u2, u3, 1)
+            else:
+                self._substep(u0, u1, u2, u3)
         else:
             self.step((u0, u1, u2, u3))
 
@@ -493,6 +544,8 @@ class Multirotor:
             if self._accel(0.0, 0.0, 0.0, R0, Tc)[2] >= 0.0:
                 return
             self._landed = False
+            if self._gusts_pending:
+                self._start_gusts()
 
         # 3. identified plant per axis (zoh exact), rotation vector = exact integral of w.
         if self._scalar:
@@ -521,10 +574,7 @@ class Multirotor:
             R1 = _mul_expm(R0, rot[0], rot[1], rot[2])
             self._nrot += 1
             if self._nrot >= _REPROJECT_EVERY:
-                # Rounding of exp(S(.)) repeats coherently at a constant rate (~3e-17 per step
-                # with the 1 - cos form): one Newton step of the polar decomposition removes it.
-                R = np.array(R1)
-                R1 = (1.5 * R - 0.5 * (R @ R.T @ R)).tolist()
+                R1 = self._reproject(R1)
                 self._nrot = 0
             self._Rl = R1
             self._R = None  # the ndarray is built on demand (_R_array)
@@ -545,6 +595,17 @@ class Multirotor:
             return
         self._v = [wx, wy, wz]
         self._a = [ax, ay, az]
+
+    @staticmethod
+    def _reproject(R1: list) -> list:
+        """``R1`` (rows) projected back onto SO(3): one Newton step of the polar decomposition.
+
+        Rounding of exp(S(.)) repeats coherently at a constant rate (~3e-17 per step with the
+        1 - cos form); every :data:`_REPROJECT_EVERY` rotations this removes it (numpy; the
+        compiled substep calls this same function).
+        """
+        R = np.array(R1)
+        return (1.5 * R - 0.5 * (R @ R.T @ R)).tolist()
 
     def _touchdown(self) -> None:
         """Stop on the ground (no bounce): z = 0, v = 0, level attitude with the heading kept."""
