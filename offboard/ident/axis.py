@@ -36,7 +36,7 @@ from offboard.ident import validate as _val
 from offboard.ident.blas import single_thread
 from offboard.ident.models import DiscreteModel, IdentError, delay_input, fold_far_zeros
 
-__all__ = ["AxisResult", "identify_axis", "fit_model", "fold_limit", "METHODS"]
+__all__ = ["AxisResult", "identify_axis", "fit_model", "fit_models", "fold_limit", "METHODS"]
 
 METHODS = ("pbsid", "arx", "n4sid")
 
@@ -124,6 +124,27 @@ def fit_model(method: str, segments, dt: float, *, order="auto", delay: float = 
         n = 1 if order == "auto" else int(order)
         return _sid.arx(segs, dt, na=n, nb=n, delay=delay)
     raise IdentError(f"unknown method {method!r} (one of {', '.join(METHODS)})")
+
+
+def fit_models(method: str, segments, dt: float, orders, *, delay: float = 0.0, p: int = 20) -> dict:
+    """:func:`fit_model` at each of ``orders`` (``order -> model``; an order that fails maps to its
+    exception). PBSID shares one VARX and SVD between the orders (:func:`offboard.ident.pbsid.pbsid_orders`:
+    the same models, one regression instead of one per order)."""
+    orders = list(dict.fromkeys(orders))
+    if method == "pbsid":
+        d = delay / dt
+        segs = [(delay_input(u, d), y) for u, y in segments]
+        try:
+            return _sid.pbsid_orders(segs, dt, [o for o in orders], p=p, delay=delay)
+        except (IdentError, np.linalg.LinAlgError):
+            pass  # one order out of range (or the VARX refused): order by order below, as fit_model
+    out: dict = {}
+    for o in orders:
+        try:
+            out[o] = fit_model(method, segments, dt, order=o, delay=delay, p=p)
+        except (IdentError, np.linalg.LinAlgError) as exc:
+            out[o] = exc
+    return out
 
 
 def fold_limit(den: np.ndarray, dt: float) -> float:
@@ -278,7 +299,10 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
     ue, ye, uv, yv, d_model = split(float(delay))
     n_est = ue.size
     est = [(ue, ye)]
-    model = fit_model(method, est, dt, order=order, delay=d_model, p=p)
+    fits = fit_models(method, est, dt, [order, 1, 2, 3, 4], delay=d_model, p=p)
+    if isinstance(fits[order], Exception):
+        raise fits[order]
+    model = fits[order]
     if order == "auto":
         # the singular values' order may give a pole on the negative real axis (no continuous
         # equivalent) or an unstable model: step down to the highest order that has neither
@@ -290,10 +314,7 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
     model.info["input_lead_s"] = float(d_model - delay)
     order_vaf = {}
     for n in range(1, 5):
-        try:
-            order_vaf[n] = _sim_vaf(fit_model(method, est, dt, order=n, delay=d_model, p=p), uv, yv)
-        except (IdentError, np.linalg.LinAlgError):
-            order_vaf[n] = math.nan
+        order_vaf[n] = math.nan if isinstance(fits[n], Exception) else _sim_vaf(fits[n], uv, yv)
     if order == "auto":
         best = max((v_ for v_ in order_vaf.values() if math.isfinite(v_)), default=math.nan)
         mine = order_vaf.get(model.order, math.nan)

@@ -7,7 +7,12 @@
 ``(d + alpha) dt`` is applied to the sampled input as ``(1 - alpha) u_k-d + alpha u_k-d-1``:
 exact for the held input integrated by a slow plant, an approximation to first order in
 ``alpha dt`` times the plant's bandwidth (5e-3 at 250 Hz for the ANT-X's 40 rad/s rotor lag).
-Pure numpy; no I/O.
+The model's responses (:meth:`DiscreteModel.simulate`, :meth:`DiscreteModel.predict`) are
+computed from the state space directly, by :func:`ss_response` (Markov parameters by repeated
+squaring, one FFT convolution), in numpy: ``scipy.signal.lfilter`` of the transfer function gave
+the same numbers (tests/test_ident_fast.py compares them) but ``import scipy.signal`` alone cost
+1.6 s CPU of the whole ``offboard identify`` command's 4.8 s. Pure numpy; no I/O
+(``scipy.linalg.logm`` for the continuous equivalent, imported when it is asked for).
 """
 
 from __future__ import annotations
@@ -16,17 +21,71 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg
-import scipy.signal
 
-__all__ = ["DiscreteModel", "delay_input", "fold_far_zeros", "IdentError"]
+__all__ = ["DiscreteModel", "delay_input", "fold_far_zeros", "IdentError", "observability_rows", "ss_response"]
 
 
 def _tf(A, B, C, D) -> tuple[np.ndarray, np.ndarray]:
-    """Discrete SISO ``(b, a)`` in powers of ``z^-1`` (for ``scipy.signal.lfilter``)."""
+    """Discrete SISO ``(b, a)`` in powers of ``z^-1`` (``scipy.signal.lfilter``'s; the tests' reference)."""
     a = np.real(np.poly(np.linalg.eigvals(A)))
     b = np.real(np.poly(np.linalg.eigvals(A - B @ C))) - a + float(D[0, 0]) * a
     return b, a
+
+
+def observability_rows(A: np.ndarray, C: np.ndarray, N: int) -> np.ndarray:
+    """``C A^k`` for ``k = 0..N-1`` stacked, shape ``(N, n)`` (one output row ``C``, 1 x n).
+
+    By repeated squaring: the rows ``0..m-1`` times ``A^m`` are the rows ``m..2m-1``, so
+    ``log2 N`` products of an ``(m, n)`` block by an ``(n, n)`` power instead of N steps of a
+    recursion. An unstable ``A`` gives the growing rows it should (inf once they overflow).
+    """
+    A = np.asarray(A, dtype=float)
+    R = np.asarray(C, dtype=float).reshape(1, -1)
+    if N <= 0:
+        return np.zeros((0, R.shape[1]))
+    P = A
+    with np.errstate(over="ignore", invalid="ignore"):
+        while R.shape[0] < N:
+            R = np.vstack([R, R @ P])
+            if R.shape[0] < N:
+                P = P @ P
+    return R[:N]
+
+
+def ss_response(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, u: np.ndarray,
+                rows: np.ndarray | None = None) -> np.ndarray:
+    """Output of ``x_k+1 = A x_k + B u_k, y_k = C x_k + D u_k`` from ``x_0 = 0``, one output.
+
+    The convolution of the input with the Markov parameters ``h_0 = D``, ``h_k = C A^(k-1) B``
+    (:func:`observability_rows`), by FFT: the same numbers as ``scipy.signal.lfilter`` of the
+    transfer function to rounding (tests/test_ident_fast.py), without importing scipy.signal.
+
+    Parameters
+    ----------
+    A, B, C, D : ndarray
+        ``n x n``, ``n x m``, ``1 x n``, ``1 x m``.
+    u : ndarray, shape (N,) or (N, m)
+        Inputs (one column per input).
+    rows : ndarray, optional
+        ``observability_rows(A, C, N)`` when the caller has them already.
+
+    Returns
+    -------
+    ndarray, shape (N,)
+    """
+    U = np.asarray(u, dtype=float)
+    U = U.reshape(-1, 1) if U.ndim == 1 else U
+    N, m = U.shape
+    B = np.asarray(B, dtype=float).reshape(-1, m)
+    D = np.asarray(D, dtype=float).reshape(1, m)
+    if N == 0:
+        return np.zeros(0)
+    R = observability_rows(A, C, N) if rows is None else rows[:N]
+    with np.errstate(over="ignore", invalid="ignore"):
+        H = np.vstack([D, R[:N - 1] @ B])  # (N, m) Markov parameters per input
+    nfft = 1 << int(2 * N - 1).bit_length()
+    spec = np.sum(np.fft.rfft(H, nfft, axis=0) * np.fft.rfft(U, nfft, axis=0), axis=1)
+    return np.fft.irfft(spec, nfft)[:N]
 
 
 class IdentError(ValueError):
@@ -135,18 +194,11 @@ class DiscreteModel:
         u = np.asarray(u, dtype=float).reshape(-1)
         ud = delay_input(u, self.delay_samples)
         N = u.size
-        b, a = _tf(self.A, self.B[:, :1], self.C[:1], self.D[:1, :1])
-        ys = scipy.signal.lfilter(b, a, ud)
+        O = observability_rows(self.A, self.C[:1], N)
+        ys = ss_response(self.A, self.B[:, :1], self.C[:1], self.D[:1, :1], ud, rows=O)
         if y is None:
             return ys
-        # free response O x0, columns C A^k e_i: impulse responses of (A, e_i, C), one sample earlier
-        n = self.order
-        imp = np.zeros(N + 1)
-        imp[0] = 1.0
-        O = np.empty((N, n))
-        for i in range(n):
-            bi, ai = _tf(self.A, np.eye(n)[:, i:i + 1], self.C[:1], np.zeros((1, 1)))
-            O[:, i] = scipy.signal.lfilter(bi, ai, imp)[1:]
+        # free response O x0, rows C A^k (k = 0..N-1)
         x0, *_ = np.linalg.lstsq(O, np.asarray(y, dtype=float).reshape(-1) - ys, rcond=None)
         return ys + O @ x0
 
@@ -161,9 +213,9 @@ class DiscreteModel:
         ud = delay_input(u, self.delay_samples)
         At = self.A - self.K[:, :1] @ self.C[:1]
         Bt = self.B[:, :1] - self.K[:, :1] @ self.D[:1, :1]
-        bu, a = _tf(At, Bt, self.C[:1], self.D[:1, :1])
-        by, _ = _tf(At, self.K[:, :1], self.C[:1], np.zeros((1, 1)))
-        return scipy.signal.lfilter(bu, a, ud) + scipy.signal.lfilter(by, a, y)
+        # x+ = At x + Bt u~ + K y, y^ = C x + D u~: one system with the two inputs
+        return ss_response(At, np.hstack([Bt, self.K[:, :1]]), self.C[:1],
+                           np.array([[float(self.D[0, 0]), 0.0]]), np.column_stack([ud, y]))
 
     def to_continuous(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Continuous ``(Ac, Bc, C, D)`` whose zero-order-hold discretization at ``dt`` is ``(A, B)``.
@@ -176,6 +228,8 @@ class DiscreteModel:
         IdentError
             A pole at 0 or on the negative real axis (no real continuous equivalent).
         """
+        import scipy.linalg
+
         A, B = self.A, self.B
         n, m = B.shape
         ev = np.linalg.eigvals(A)

@@ -42,7 +42,7 @@ import numpy as np
 
 from offboard.ident.models import DiscreteModel, IdentError
 
-__all__ = ["pbsid", "arx", "n4sid", "choose_order", "Segments"]
+__all__ = ["pbsid", "pbsid_orders", "arx", "n4sid", "choose_order", "Segments"]
 
 Segments = list  # list of (u, y) pairs of 1-D (SISO) or 2-D (N x m, N x l) arrays
 
@@ -98,9 +98,9 @@ def choose_order(sv: np.ndarray, n_max: int = 8) -> int:
     return int(np.argmax(gaps)) + 1
 
 
-def _lstsq(X: np.ndarray, Y: np.ndarray, ridge: float = 1e-10) -> np.ndarray:
-    """``argmin_Th ||Y - Th X||`` (samples as columns), with a tiny relative ridge."""
-    G = X @ X.T
+def _lstsq(X: np.ndarray, Y: np.ndarray, ridge: float = 1e-10, gram: np.ndarray | None = None) -> np.ndarray:
+    """``argmin_Th ||Y - Th X||`` (samples as columns), with a tiny relative ridge (``gram``: ``X X^T``, kept)."""
+    G = X @ X.T if gram is None else gram.copy()
     G[np.diag_indices_from(G)] += ridge * (np.trace(G) / max(1, G.shape[0]))
     return np.linalg.solve(G, X @ Y.T).T
 
@@ -109,7 +109,8 @@ def _lstsq(X: np.ndarray, Y: np.ndarray, ridge: float = 1e-10) -> np.ndarray:
 PE_MIN_RATIO = 1e-6
 
 
-def _check_excitation(reg: np.ndarray, resid: np.ndarray, Y: np.ndarray, p: int) -> None:
+def _check_excitation(reg: np.ndarray, resid: np.ndarray, Y: np.ndarray, p: int,
+                      gram: np.ndarray | None = None) -> None:
     """Refuse a VARX regression the data do not determine (tests/test_ident_pe.py).
 
     In closed loop the past inputs are a noise-free linear function of the past outputs and the
@@ -120,7 +121,7 @@ def _check_excitation(reg: np.ndarray, resid: np.ndarray, Y: np.ndarray, p: int)
     the negative real axis, unstable, DC -20 to -60 %). Exact (noise-free) data fit whatever the
     rank, so only a singular regressor with a residual that is not exact is refused.
     """
-    lam = np.linalg.eigvalsh(reg @ reg.T)
+    lam = np.linalg.eigvalsh(reg @ reg.T if gram is None else gram)
     ratio = float(np.sqrt(max(lam[0], 0.0) / lam[-1])) if lam[-1] > 0 else 0.0
     exact = float(np.sum(resid * resid)) <= 1e-12 * float(np.sum(Y * Y))
     if ratio < PE_MIN_RATIO and not exact:
@@ -160,6 +161,22 @@ def pbsid(segments: Segments, dt: float, *, p: int = 20, f: int | None = None, o
     DiscreteModel
         ``info``: ``singular_values``, ``p``, ``f``, ``order_auto`` (what the singular values say).
     """
+    return pbsid_orders(segments, dt, [order], p=p, f=f, feedthrough=feedthrough, delay=delay, n_max=n_max)[order]
+
+
+def pbsid_orders(segments: Segments, dt: float, orders, *, p: int = 20, f: int | None = None,
+                 feedthrough: bool = False, delay: float = 0.0, n_max: int = 8) -> dict:
+    """:func:`pbsid` at several ``orders`` (ints or ``"auto"``) from ONE VARX and SVD.
+
+    Steps 1-2 of the module doc (the VARX, ``Gamma_f K_p Z`` and its SVD) do not depend on the
+    order; only steps 3-4 are repeated per order. The models are those :func:`pbsid` gives
+    one order at a time. An order out of range raises :class:`IdentError` as :func:`pbsid` does.
+
+    Returns
+    -------
+    dict
+        ``order -> DiscreteModel`` (keys as given).
+    """
     f = p if f is None else int(f)
     if p < 1 or f < 1 or f > p:
         raise IdentError(f"need 1 <= f <= p, got p = {p}, f = {f}")
@@ -171,20 +188,21 @@ def pbsid(segments: Segments, dt: float, *, p: int = 20, f: int | None = None, o
     for u, y in segs:
         N = u.shape[0]
         z = np.hstack([u, y])  # N x r
-        # Zp[:, k] = [z_{k-p}; ...; z_{k-1}]
-        Zp = np.vstack([z[j:N - p + j].T for j in range(p)])
+        # Zp[:, k] = [z_{k-p}; ...; z_{k-1}]: the windows of p rows of z, block j = row k-p+j
+        Zp = np.lib.stride_tricks.sliding_window_view(z[:N - 1], p, axis=0).transpose(2, 1, 0).reshape(p * r, N - p)
         Zs.append(Zp)
         Us.append(u[p:].T)
         Ys.append(y[p:].T)
         idx.append(N - p)
-    Z = np.hstack(Zs)
+    Z = np.hstack(Zs) if len(Zs) > 1 else np.ascontiguousarray(Zs[0])
     U = np.hstack(Us)
     Y = np.hstack(Ys)
     reg = np.vstack([Z, U]) if feedthrough else Z
     if reg.shape[1] < 2 * reg.shape[0]:
         raise IdentError(f"too few samples ({reg.shape[1]}) for a VARX with p = {p} ({reg.shape[0]} parameters)")
-    Th = _lstsq(reg, Y)
-    _check_excitation(reg, Y - Th @ reg, Y, p)
+    G = reg @ reg.T
+    Th = _lstsq(reg, Y, gram=G)
+    _check_excitation(reg, Y - Th @ reg, Y, p, gram=G)
     Xi = Th[:, :p * r]  # blocks j = 0..p-1 multiply z_{k-p+j}: coefficient M_q, q = p - j
     # 2. Gamma_f K_p Z, block row i = sum_{j=1..p-i} M_{i+j} z_{k-j}
     # M_q = Xi[:, (p - q) r : (p - q + 1) r]; z_{k-j} is block p - j of Zp
@@ -202,35 +220,38 @@ def pbsid(segments: Segments, dt: float, *, p: int = 20, f: int | None = None, o
     with np.errstate(divide="ignore", invalid="ignore"):
         Vt = (Uo.T @ O) / np.where(sv > 0, sv, 1.0)[:, None]
     n_auto = choose_order(sv, n_max)
-    n = n_auto if order == "auto" else int(order)
-    if not 1 <= n <= min(f * l, sv.size):
-        raise IdentError(f"order {n} out of range 1..{min(f * l, sv.size)}")
-    X = np.sqrt(sv[:n])[:, None] * Vt[:n]
-    # 3. C, D
-    if feedthrough:
-        CD = _lstsq(np.vstack([X, U]), Y)
-        C, D = CD[:, :n], CD[:, n:]
-    else:
-        C = _lstsq(X, Y)
-        D = np.zeros((l, m))
-    E = Y - C @ X - D @ U
-    # 4. A, B, K from x_k+1 within each segment
-    Xn, Xc, Uc, Ec = [], [], [], []
-    start = 0
-    for N_ in idx:
-        sl = slice(start, start + N_)
-        Xs, Ush, Es = X[:, sl], U[:, sl], E[:, sl]
-        Xn.append(Xs[:, 1:])
-        Xc.append(Xs[:, :-1])
-        Uc.append(Ush[:, :-1])
-        Ec.append(Es[:, :-1])
-        start += N_
-    ABK = _lstsq(np.vstack([np.hstack(Xc), np.hstack(Uc), np.hstack(Ec)]), np.hstack(Xn))
-    A, B, K = ABK[:, :n], ABK[:, n:n + m], ABK[:, n + m:]
-    A, B, C, D, K = _unscale(A, B, C, D, K, su, sy)
-    return DiscreteModel(A, B, C, D, K, float(dt), float(delay), "pbsid",
-                         {"singular_values": sv[:min(sv.size, 20)].tolist(), "p": p, "f": f,
-                          "order_auto": n_auto})
+    out = {}
+    for order in orders:
+        n = n_auto if order == "auto" else int(order)
+        if not 1 <= n <= min(f * l, sv.size):
+            raise IdentError(f"order {n} out of range 1..{min(f * l, sv.size)}")
+        X = np.sqrt(sv[:n])[:, None] * Vt[:n]
+        # 3. C, D
+        if feedthrough:
+            CD = _lstsq(np.vstack([X, U]), Y)
+            C, D = CD[:, :n], CD[:, n:]
+        else:
+            C = _lstsq(X, Y)
+            D = np.zeros((l, m))
+        E = Y - C @ X - D @ U
+        # 4. A, B, K from x_k+1 within each segment
+        Xn, Xc, Uc, Ec = [], [], [], []
+        start = 0
+        for N_ in idx:
+            sl = slice(start, start + N_)
+            Xs, Ush, Es = X[:, sl], U[:, sl], E[:, sl]
+            Xn.append(Xs[:, 1:])
+            Xc.append(Xs[:, :-1])
+            Uc.append(Ush[:, :-1])
+            Ec.append(Es[:, :-1])
+            start += N_
+        ABK = _lstsq(np.vstack([np.hstack(Xc), np.hstack(Uc), np.hstack(Ec)]), np.hstack(Xn))
+        A, B, K = ABK[:, :n], ABK[:, n:n + m], ABK[:, n + m:]
+        A, B, C, D, K = _unscale(A, B, C, D, K, su, sy)
+        out[order] = DiscreteModel(A, B, C, D, K, float(dt), float(delay), "pbsid",
+                                   {"singular_values": sv[:min(sv.size, 20)].tolist(), "p": p, "f": f,
+                                    "order_auto": n_auto})
+    return out
 
 
 def arx(segments: Segments, dt: float, *, na: int = 1, nb: int = 1, delay: float = 0.0) -> DiscreteModel:

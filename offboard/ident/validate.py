@@ -11,7 +11,8 @@ References
 - Empirical frequency response in closed loop: with the external excitation r (added to the
   setpoint) as the reference, ``G = S_ry / S_ru`` (the indirect / "joint input-output"
   estimate, Ljung 1999 section 13.5; Pintelon and Schoukens 2012, section 2.6): unbiased in
-  closed loop where ``S_uy / S_uu`` is not. Welch averages (scipy.signal.csd). The coherence
+  closed loop where ``S_uy / S_uu`` is not. Welch averages (:func:`welch_csd`: scipy.signal.csd's
+  defaults in numpy, compared with it in tests/test_ident_fast.py). The coherence
   of r and y says where the estimate is worth anything.
 - Confidence band of the model's Bode: delete-one-segment jackknife over M contiguous data
   segments (B. Efron, *The Jackknife, the Bootstrap and Other Resampling Plans*, SIAM 1982,
@@ -24,10 +25,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.signal
 
 __all__ = ["vaf", "fit_percent", "whiteness", "cross_correlation_test", "empirical_frf",
-           "jackknife_band", "Z99"]
+           "jackknife_band", "welch_csd", "Z99"]
 
 #: two-sided 99 % quantile of the standard normal
 Z99 = 2.5758293035489
@@ -94,6 +94,48 @@ def cross_correlation_test(e: np.ndarray, u: np.ndarray, lags: int = 25, z: floa
     return {"rho": rho.tolist(), "band": band, "outside": out, "fraction_outside": out / (lags + 1)}
 
 
+def welch_csd(x: np.ndarray, y: np.ndarray, fs: float, nperseg: int) -> tuple[np.ndarray, np.ndarray]:
+    """Welch cross spectral density ``S_xy`` (``conj(X) Y``), one-sided, density scaling.
+
+    scipy.signal.csd's defaults: periodic Hann window of ``nperseg`` samples, 50 % overlap
+    (``nperseg // 2``), each segment's mean removed, the segments' mean; segments that do not
+    fit at the end are dropped (no padding). numpy only (``import scipy.signal`` costs 1.6 s).
+
+    Parameters
+    ----------
+    x, y : ndarray, shape (N,)
+    fs : float
+        Sample rate, Hz.
+    nperseg : int
+        Segment length, samples (at most N).
+
+    Returns
+    -------
+    f : ndarray
+        Frequencies, Hz (``nperseg // 2 + 1``).
+    Sxy : ndarray, complex
+        Units of x times y per Hz.
+    """
+    x = np.asarray(x, dtype=float).reshape(-1)
+    y = np.asarray(y, dtype=float).reshape(-1)
+    nper = int(nperseg)
+    if not 1 <= nper <= min(x.size, y.size):
+        raise ValueError(f"nperseg {nper} must be in 1..{min(x.size, y.size)}")
+    step = nper - nper // 2
+    starts = np.arange(0, x.size - nper + 1, step)
+    idx = starts[:, None] + np.arange(nper)
+    win = 0.5 - 0.5 * np.cos(2.0 * math.pi * np.arange(nper) / nper)
+    xs, ys = x[idx], y[idx]
+    X = np.fft.rfft((xs - xs.mean(axis=1, keepdims=True)) * win, axis=1)
+    Y = np.fft.rfft((ys - ys.mean(axis=1, keepdims=True)) * win, axis=1)
+    S = (np.conj(X) * Y).mean(axis=0) / (fs * float(np.sum(win ** 2)))
+    if nper % 2:
+        S[1:] *= 2.0
+    else:
+        S[1:-1] *= 2.0
+    return np.fft.rfftfreq(nper, 1.0 / fs), S
+
+
 def empirical_frf(r: np.ndarray, u: np.ndarray, y: np.ndarray, dt: float, *, nperseg: int = 1024) -> dict:
     """Closed-loop empirical frequency response ``G = S_ry / S_ru`` and the coherence of r and y.
 
@@ -116,12 +158,15 @@ def empirical_frf(r: np.ndarray, u: np.ndarray, y: np.ndarray, dt: float, *, npe
     """
     fs = 1.0 / dt
     nper = int(min(nperseg, len(y)))
-    f, Sry = scipy.signal.csd(r, y, fs=fs, nperseg=nper)
-    _, Sru = scipy.signal.csd(r, u, fs=fs, nperseg=nper)
-    _, Cry = scipy.signal.coherence(r, y, fs=fs, nperseg=nper)
-    _, Cru = scipy.signal.coherence(r, u, fs=fs, nperseg=nper)
+    f, Sry = welch_csd(r, y, fs, nper)
+    _, Sru = welch_csd(r, u, fs, nper)
+    Srr = welch_csd(r, r, fs, nper)[1].real
+    Syy = welch_csd(y, y, fs, nper)[1].real
+    Suu = welch_csd(u, u, fs, nper)[1].real
     with np.errstate(divide="ignore", invalid="ignore"):
         G = Sry / Sru
+        Cry = np.abs(Sry) ** 2 / Srr / Syy
+        Cru = np.abs(Sru) ** 2 / Srr / Suu
     return {"w": 2.0 * math.pi * f, "G": G, "coherence": Cry, "coherence_u": Cru}
 
 
