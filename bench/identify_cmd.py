@@ -7,6 +7,8 @@ the ones the experiment does not give filled with noise so the files have a flig
 its ``flight.ulg`` (:func:`offboard.flight.ulog.run_to_ulog`). Then, alternating, ``N`` rounds of:
 
 - ``python_pass``: ``python -c pass`` (the interpreter's start);
+- ``offboard_check``: ``offboard check flights/ident_roll.toml`` (a light command of the same CLI:
+  the package's and numpy's imports, a flight file read and checked), the baseline a user feels;
 - ``identify_run``: ``offboard identify RUN`` (all 3 axes, the default PBSID) as a child process;
 - ``identify_ulog``: ``offboard identify RUN/flight.ulg``;
 - ``inner``: :func:`offboard.ident.identify_axis` on the 3 axes in this process (the README's
@@ -15,7 +17,8 @@ its ``flight.ulg`` (:func:`offboard.flight.ulog.run_to_ulog`). Then, alternating
   writes the ULog), in this process.
 
 Per item the median wall and CPU (the child's user + system, ``resource.RUSAGE_CHILDREN``), the
-1-minute load before each round; ``write_ulog`` also as seconds per minute of flight.
+1-minute load before each round (and the machine's core count: the load is shared by them);
+``write_ulog`` also as seconds per minute of flight.
 
 ``python -m bench identify_cmd`` (``BENCH_IDENTIFY_N`` rounds, default 3) or ``python -m
 bench.identify_cmd [--n N] [--no-save]``; the result goes to ``bench/results/identify_cmd.json``.
@@ -108,6 +111,7 @@ def measure(n: int) -> dict:
         rows = len((run_dir / "timeseries.csv").read_text().splitlines()) - 1
         items = {
             "python_pass": lambda: _child([sys.executable, "-c", "pass"]),
+            "offboard_check": lambda: _child(off + ["check", str(ROOT / "flights" / "ident_roll.toml")]),
             "identify_run": lambda: _child(off + ["identify", str(run_dir)]),
             "identify_ulog": lambda: _child(off + ["identify", str(run_dir / "flight.ulg")]),
             "inner": lambda: _inner(run_dir),
@@ -124,7 +128,8 @@ def measure(n: int) -> dict:
                 res[k]["cpu_s"].append(c)
         size = (run_dir / "flight.ulg").stat().st_size
     out = {"when": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), "rounds": n, "rows": rows,
-           "flight_s": rows * 0.004, "load_1min": [min(loads), max(loads)], "ulog_bytes": size}
+           "flight_s": rows * 0.004, "load_1min": [min(loads), max(loads)], "cores": os.cpu_count(),
+           "ulog_bytes": size}
     for k, v in res.items():
         out[k] = {"wall_s_median": statistics.median(v["wall_s"]), "cpu_s_median": statistics.median(v["cpu_s"]),
                   "wall_s": v["wall_s"]}

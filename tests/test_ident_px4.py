@@ -66,15 +66,23 @@ def test_genuine_px4_ulog_is_read_and_its_poor_fit_refused(tmp_path, capsys):
     assert "held-out VAF" in err and not out.exists()
     # the default on a PX4 ULog: order 4 (rigid body, rotor lag, PX4's 40 Hz gyro low-pass,
     # docs/identification.md "PX4's ULog"); SIH's roll in PX4's torque unit: DC 269.2, pole 2.648.
-    # Measured on this 7 s cut: DC 282.8 (+5.0 %), pole -2.665 (+0.6 %), VAF 89.6 %
-    # (its model has a right-half-plane zero at 246 rad/s, the delay traded against zeros: the
-    # airframe loader refuses to write it, "negative gain": docs/identification.md)
-    assert main(["identify", str(FIXTURE), "--axes", "roll"]) == 0
+    # Measured on this 7 s cut: DC 255.6 (-5.0 %), pole -2.358 (-11 %), VAF 86.5 %, delay 16 ms,
+    # minimum-phase (zeros -94.6 +- 173.7j). Before the minimum-phase rule (docs/identification.md,
+    # "Order and delay"): DC 282.8 (+5.0 %), pole -2.665 (+0.6 %), VAF 89.6 %, but a right-half-plane
+    # zero at 246 rad/s (the delay traded against zeros) that the airframe loader refused to write,
+    # "negative gain"; now --out writes it
+    out4 = tmp_path / "px4_4.toml"
+    assert main(["identify", str(FIXTURE), "--axes", "roll", "--out", str(out4), "--min-vaf", "80"]) == 0
     o = capsys.readouterr().out
-    assert "order 4" in o and "IMU_GYRO_CUTOFF = 40 Hz" in o
-    r4 = identify_axis(d["u"][:, 0], d["y"][:, 0], d["dt"], order=4)
-    assert abs(r4.dc_gain / 269.2 - 1) < 0.10
-    assert abs(float(np.max(r4.poles.real)) / -2.648 - 1) < 0.05
+    assert "order 4" in o and "IMU_GYRO_CUTOFF = 40 Hz" in o and out4.exists()
+    assert load_airframe(out4).plants["roll"].A.shape == (4, 4)
+    from offboard.ident.axis import rhp_zeros
+
+    for md in (-0.02, 0.0):  # the run folders' scan and the PX4 ULog's default: the same model
+        r4 = identify_axis(d["u"][:, 0], d["y"][:, 0], d["dt"], order=4, min_delay=md)
+        assert r4.model.order == 4 and rhp_zeros(r4.model).size == 0
+        assert abs(r4.dc_gain / 269.2 - 1) < 0.10
+        assert abs(float(np.max(r4.poles.real)) / -2.648 - 1) < 0.15
 
 
 @px4_tier

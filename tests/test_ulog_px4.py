@@ -13,10 +13,16 @@ vehicle_torque_setpoint / vehicle_angular_velocity). Then:
   Found this stop (docs/identification.md, "PX4's ULog"): the singular values chose order 1 (or
   3) on PX4's measured rate (vehicle_angular_velocity: the gyro with SIH's noise through PX4's
   40 Hz IMU_GYRO_CUTOFF low-pass), held-out VAF 29 %; the default on a PX4 ULog is now order 4
-  over the run's EXPERIMENT span: DC 247.3 / 249.2 (-8.2 / -7.4 %), pole 2.771 / 2.790 (+4.6 /
-  +5.4 %), VAF 99.15 / 99.27 % on two flights (a third, this test: 262.6 / -2.641, -2.5 /
-  -0.3 %). Tolerance 15 % on both, VAF > 90 %. Before: order 1, DC 78 (-71 %), VAF 29 %;
-  order 3 on another flight, DC +18.7 %, pole -21.8 %.
+  over the run's EXPERIMENT span. With the delay scan down to -20 ms those models had
+  right-half-plane zeros (62 +- 52j rad/s: the input advanced by the scan's edge, the controller's
+  reaction to the rate fitted with zeros; DC -8.2 / -7.4 / -2.5 %, pole +4.6 / +5.4 / -0.3 % on
+  three flights). Now (docs/identification.md, "Order and delay": PX4's ULog scanned from delay 0,
+  non-minimum-phase models never chosen) the same three ULogs: delay 5 / 7 / 5 ms, DC +7.3 / +5.3 /
+  +12.9 %, damping pole -9.0 / -7.4 / -13.0 %, and 1/J (the gain above the pole, ``DC x |pole|``
+  = ``unit / J``) -2.4 / -2.6 / -1.9 %, VAF 98.4-98.6 %, zeros in the left half-plane. The
+  tolerances: 15 % on DC and pole, 5 % on 1/J, VAF > 90 %, no right-half-plane zero. Before the
+  order-4 default: order 1, DC 78 (-71 %), VAF 29 %; order 3 on another flight, DC +18.7 %, pole
+  -21.8 %.
 - our own flight.ulg of the same run holds the run folder's rows and torque (the same model).
 - PX4's ULog is exported with ``t`` on PX4's boot clock (the run's CLOCK event maps it).
 """
@@ -125,9 +131,13 @@ def test_identify_px4_ulog_matches_sih_rigid_body(px4_run, tmp_path):
     slow = float(np.max(r.poles.real))
     print(f"\nPX4 ULog roll: order {r.model.order}, DC {r.dc_gain:.1f} (true {dc_true:.1f}), pole {slow:.3f} "
           f"(true {-pole_true:.3f}), VAF {r.vaf:.2f}, delay {r.delay * 1e3:.1f} ms")
-    assert r.vaf > 90.0
+    from offboard.ident.axis import rhp_zeros
+
+    print(f"1/J: {r.dc_gain * -slow:.1f} (true {dc_true * pole_true:.1f}), zeros {np.roots(r.num)}")
+    assert r.vaf > 90.0 and rhp_zeros(r.model).size == 0
     assert abs(r.dc_gain / dc_true - 1.0) < 0.15
     assert abs(-slow / pole_true - 1.0) < 0.15
+    assert abs(r.dc_gain * -slow / (dc_true * pole_true) - 1.0) < 0.05
 
 
 @px4_tier

@@ -67,6 +67,8 @@ AXES = ("roll", "pitch", "yaw")
 
 #: ``--order auto`` on a PX4 ULog whose gyro low-pass is on: rigid body, rotor lag, the filter's two poles
 PX4_ULOG_ORDER = 4
+#: ``--min-delay`` on a run folder (and our flight.ulg): its rotor outputs are logged up to 8 ms late, s
+MIN_DELAY_RUN = -0.02
 #: lowest sample rate of the torque and rate accepted, Hz
 MIN_RATE_HZ = 100.0
 _RATE_COLS = ("p", "q", "r")
@@ -97,9 +99,10 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="airframe whose non-plant sections --out copies (default: the run's, else the ANT-X)")
     p.add_argument("--max-delay", type=float, default=0.05, metavar="S",
                    help="largest input delay tried, s (default 0.05)")
-    p.add_argument("--min-delay", type=float, default=-0.02, metavar="S",
-                   help="smallest input delay tried, s (default -0.02: a negative delay is a torque logged "
-                   "late, as ACTUATOR_OUTPUT_STATUS's rotor outputs are; docs/identification.md)")
+    p.add_argument("--min-delay", type=float, default=None, metavar="S",
+                   help="smallest input delay tried, s (default -0.02 on a run folder or our flight.ulg: a negative "
+                   "delay is a torque logged late, as ACTUATOR_OUTPUT_STATUS's rotor outputs are; 0 on a PX4 ULog, "
+                   "whose torque setpoint and rate are logged on one clock; docs/identification.md)")
     p.add_argument("--past", type=int, default=20, metavar="P", help="PBSID past window, samples (default 20)")
     p.add_argument("--validation", type=float, default=0.3, metavar="F",
                    help="held-out fraction at the end of the record (default 0.3)")
@@ -337,7 +340,7 @@ def load_ulog(path: Path, input_: str = "torque", airframe: dict | None = None,
     dt, U, Y, R = _uniform(tt[ok], u[ok], y[ok], None if r is None else r[ok], f"{path}: topic {tname}")
     return {"dt": dt, "u": U, "y": Y, "r": R, "source": source, "reference": rsrc,
             "airframe": airframe if input_ == "motors" else None, "log": str(path),
-            "gyro_cutoff_hz": None if ours else _gyro_cutoff(ulog)}
+            "gyro_cutoff_hz": None if ours else _gyro_cutoff(ulog), "same_clock": not ours}
 
 
 def _gyro_cutoff(ulog) -> float | None:
@@ -418,6 +421,7 @@ def _airframe_text(base: dict, results: dict, data: dict, method: str) -> tuple[
 def run(args: argparse.Namespace) -> int:
     """Identify, print the table, write the outputs; return 0 (errors raise CommandError)."""
     from offboard.ident import IdentError, identify_axis
+    from offboard.ident.axis import rhp_zeros
 
     path = Path(args.log)
     axes = [a.strip() for a in str(args.axes).split(",") if a.strip()]
@@ -435,7 +439,8 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"--order: {order}: must be 1..8 or 'auto'")
     if not (math.isfinite(args.max_delay) and 0.0 <= args.max_delay <= 0.5):
         raise CommandError(f"--max-delay: {args.max_delay!r}: must be in [0, 0.5] s")
-    if not (math.isfinite(args.min_delay) and -0.2 <= args.min_delay <= min(0.0, args.max_delay)):
+    if args.min_delay is not None and not (math.isfinite(args.min_delay)
+                                           and -0.2 <= args.min_delay <= min(0.0, args.max_delay)):
         raise CommandError(f"--min-delay: {args.min_delay!r}: must be in [-0.2, 0] s")
     if not 2 <= args.past <= 200:
         raise CommandError(f"--past: {args.past}: must be 2..200 samples")
@@ -464,6 +469,14 @@ def run(args: argparse.Namespace) -> int:
         data = load_ulog(path, args.ulog_input, af_in, span)
     else:
         data = load_run_folder(path)
+    min_delay = args.min_delay
+    if min_delay is None:
+        # PX4's own ULog: vehicle_torque_setpoint and vehicle_angular_velocity carry one clock's
+        # timestamps (SIH: timestamp = timestamp_sample on both), the torque of a sample computed from
+        # that sample's rate: a negative delay there is no late log but the controller's reaction to
+        # the rate, which an order-4 model fitted with right-half-plane zeros (docs/identification.md,
+        # "Order and delay")
+        min_delay = 0.0 if data.get("same_clock") else MIN_DELAY_RUN
     px4_order = order == "auto" and bool(data.get("gyro_cutoff_hz"))
     if px4_order:
         # PX4's measured rate is the gyro through its second-order IMU_GYRO_CUTOFF low-pass: rigid
@@ -481,14 +494,17 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"{data['log']}: axis {axis}: the torque or the rate is constant: "
                                "the axis was not excited")
         kw = dict(r=None if data["r"] is None else data["r"][:, i], method=args.method, max_delay=args.max_delay,
-                  min_delay=args.min_delay, p=args.past, validation=args.validation)
+                  min_delay=min_delay, p=args.past, validation=args.validation)
         try:
             try:
                 results[axis] = identify_axis(u, y, data["dt"], order=order, **kw)
+                if px4_order and rhp_zeros(results[axis].model).size:
+                    raise IdentError("non-minimum-phase")
             except IdentError:
                 if not px4_order:
                     raise
-                # the PX4 order has no usable model on this axis (e.g. not excited): as --order auto
+                # the PX4 order has no usable model on this axis (not excited, or every delay's model
+                # with a right-half-plane zero, which the airframe loader refuses): as --order auto
                 results[axis] = identify_axis(u, y, data["dt"], order="auto", **kw)
         except IdentError as exc:
             raise CommandError(f"{data['log']}: axis {axis}: {exc}; nothing written") from None

@@ -166,18 +166,37 @@ ORDER_VAF_GAP = 5.0
 ORDER_VAF_SLACK = 2.0
 
 
+def rhp_zeros(model: DiscreteModel) -> np.ndarray:
+    """Right-half-plane zeros (rad/s) of the model's continuous transfer function, far zeros folded.
+
+    The zeros beyond :func:`fold_limit` are a delay written as zeros and are folded into it
+    (:func:`~offboard.ident.models.fold_far_zeros`); those left with ``Re > 0`` make the model
+    non-minimum-phase. A torque -> rate plant has none (rigid body, rotor lag, the gyro's
+    low-pass: docs/identification.md, "Order and delay"): such a zero is the fit explaining a delay,
+    or the controller's reaction to the rate (an input advanced past the feedback's own lag),
+    with a zero, and an odd number of real ones flips the first Markov parameter (the airframe
+    loader's "negative gain"). Raises :class:`IdentError` when there is no continuous equivalent.
+    """
+    num, den = model.continuous_tf()
+    num, den, _ = fold_far_zeros(num, den, fold_limit(den, model.dt))
+    if num.size <= 1:
+        return np.zeros(0, dtype=complex)
+    z = np.roots(num)
+    return z[z.real > 0.0]
+
+
 def _usable(model: DiscreteModel) -> bool:
-    """Stable, and with a real continuous zero-order-hold equivalent."""
+    """Stable, with a real continuous zero-order-hold equivalent, and minimum-phase (:func:`rhp_zeros`)."""
     if not model.is_stable():
         return False
     try:
-        model.to_continuous()
-    except IdentError:
+        return rhp_zeros(model).size == 0
+    except (IdentError, np.linalg.LinAlgError, ValueError):
         return False
-    return True
 
 
 def _sim_vaf(model: DiscreteModel, u: np.ndarray, y: np.ndarray) -> float:
+    """Held-out simulation VAF, %; 0 for an unstable model."""
     if not model.is_stable():
         return 0.0
     try:
@@ -269,6 +288,22 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
         return _sim_vaf(m, uv_, yv_), m
 
     scan: list = []
+    bad: list = []  # delays whose model is not a plant (_usable: unstable, no continuous equivalent, rhp_zeros)
+
+    def scored(dl: float) -> float:
+        v_, m_ = score(dl)
+        scan.append((dl, v_))
+        if m_ is None or not _usable(m_):
+            bad.append(dl)
+        return v_
+
+    def best():
+        # the best held-out VAF among the usable (stable, continuous, minimum-phase) models, if any
+        # explains the data at all; a right-half-plane zero is a delay or the feedback's reaction
+        # fitted as a zero (rhp_zeros)
+        mp = [s_ for s_ in scan if s_[0] not in bad and s_[1] > 0.0]
+        return max(mp or scan, key=lambda s_: s_[1])
+
     if delay is None:
         kmax = max(0, int(round(max_delay / dt)))
         kmin = min(kmin, kmax)
@@ -277,8 +312,7 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
         def walk(ks):
             best_v, falls = -1.0, 0
             for k in ks:
-                v_k = score(k * dt)[0]
-                scan.append((k * dt, v_k))
+                v_k = scored(k * dt)
                 if v_k > best_v:
                     best_v, falls = v_k, 0
                 else:
@@ -289,12 +323,12 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
         walk(range(max(0, kmin), kmax + 1))
         if kmin < 0:
             walk(range(-1, kmin - 1, -1))
-        kb = max(scan, key=lambda s: s[1])[0] / dt
+        kb = best()[0] / dt
         for q in (-0.75, -0.5, -0.25, 0.25, 0.5, 0.75):
             dk = kb + q
             if kmin <= dk <= kmax:
-                scan.append((dk * dt, score(dk * dt)[0]))
-        delay = max(scan, key=lambda s: s[1])[0]
+                scored(dk * dt)
+        delay = best()[0]
         scan.sort()
     ue, ye, uv, yv, d_model = split(float(delay))
     n_est = ue.size
@@ -312,6 +346,8 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
             model = fit_model(method, est, dt, order=n, delay=d_model, p=p)
             model.info["order_reduced_from"] = model.info.get("order_auto")
     model.info["input_lead_s"] = float(d_model - delay)
+    if bad:
+        model.info["unusable_delays_s"] = sorted(bad)
     order_vaf = {}
     for n in range(1, 5):
         order_vaf[n] = math.nan if isinstance(fits[n], Exception) else _sim_vaf(fits[n], uv, yv)
