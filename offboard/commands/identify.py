@@ -26,7 +26,10 @@ output the measured body rate:
   takes the torque from ``actuator_motors`` (what the rotors were told, after PX4's allocator
   and its desaturation) through the X allocation of ``--airframe`` (default the ANT-X): on
   genuine PX4 SITL this explains the rates far better than ``vehicle_torque_setpoint``
-  (docs/identification.md).
+  (docs/identification.md). The delay scan starts at 0 on a PX4 ULog (``--min-delay``'s default:
+  both topics on one clock; -0.02 s on a run folder, whose rotor outputs are logged late), and the
+  PX4 order 4 falls back to ``auto`` when its model is non-minimum-phase (docs/identification.md,
+  "Order and delay").
 
 Both are resampled onto a uniform grid at the torque's median sample period (torque held,
 rate interpolated linearly). The model (:func:`offboard.ident.identify_axis`) includes every

@@ -7,14 +7,18 @@ it, the external excitation r) sampled at ``dt`` and:
 2. estimates the input delay by best fit over delays: the model is fitted for each candidate
    delay (whole samples from 0 up to ``max_delay`` and from -1 down to ``min_delay``, each way
    stopping 3 samples past the best, then quarter samples around the best) and the delay whose
-   model simulates the held-out output best (VAF) wins. A NEGATIVE delay is an input logged
+   model simulates the held-out output best (VAF) wins, among the usable models (stable, with a
+   continuous equivalent, minimum-phase: :func:`rhp_zeros`; all candidates when none is): on PX4
+   SITL's ULog an input advanced past the feedback's lag was fitted with right-half-plane zeros
+   (docs/identification.md, "Order and delay"). A NEGATIVE delay is an input logged
    late: the rotor outputs the autopilot reports (ACTUATOR_OUTPUT_STATUS, body-rate mode) reach
    the log about two control periods after the rate they act on (measured on the mock, 8 ms at
    250 Hz). The record is then re-aligned (the input advanced by whole samples, the rest a
    causal delay >= 0 in the model; :func:`_aligned`). Forcing a causal model on such a log
    biased PBSID's DC gain by -9.5 % (delay 0) to -57 % (one sample) on the shipped ident_roll
    flight; re-aligned, -0.4 % (tests/test_ident_skew.py);
-3. fits the model with that delay (order from the singular values, or given);
+3. fits the model with that delay (order from the singular values, or given; ``auto`` steps down
+   past an unusable model, a non-minimum-phase one included);
 4. validates on the held-out data: VAF and fit % of the simulated output (initial state fitted),
    whiteness of the one-step prediction residuals and their cross-correlation with the input
    (99 % bands);
