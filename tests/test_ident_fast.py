@@ -113,7 +113,8 @@ _PROBE = r"""
 import sys, json
 from offboard.cli import main
 rc = main(sys.argv[1:])
-heavy = sorted(m for m in ("scipy.signal", "scipy.stats", "control", "matplotlib", "matplotlib.pyplot", "pyulog")
+heavy = sorted(m for m in ("scipy.signal", "scipy.stats", "scipy.linalg", "control", "matplotlib",
+               "matplotlib.pyplot", "pyulog")
                if m in sys.modules)
 print("MODULES " + json.dumps({"rc": rc, "heavy": heavy}))
 """
@@ -147,3 +148,33 @@ def test_identify_figures_import_matplotlib_only_when_asked(run60, tmp_path):
     assert out["rc"] == 0
     assert "matplotlib" in out["heavy"] and "scipy.signal" not in out["heavy"] and "control" not in out["heavy"]
     assert sorted(p.name for p in (tmp_path / "fig").iterdir()) == ["ident_roll_bode.png", "ident_roll_residuals.png"]
+
+
+@pytest.mark.parametrize("seed, n", [(1, 1), (2, 2), (3, 3), (4, 4), (5, 6)])
+def test_continuous_equivalent_by_eigenvectors_is_scipy_logm_s(seed, n):
+    import scipy.linalg
+
+    from offboard.ident.models import _zoh_continuous_eig
+
+    A, B, C, D = _random_stable(n, seed)
+    A = A.copy()
+    if n == 6:  # no pole on the negative real axis for the continuous equivalent: replace -0.4
+        A = A @ A  # squares: all poles in the right half of the unit disc
+    dt = 0.004
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n], M[:n, n:], M[n:, n:] = A, B, 1.0
+    L = np.real(scipy.linalg.logm(M)) / dt
+    Ac, Bc = _zoh_continuous_eig(A, B, dt)
+    np.testing.assert_allclose(Ac, L[:n, :n], rtol=1e-8, atol=1e-8 * np.max(np.abs(L)))
+    np.testing.assert_allclose(Bc, L[:n, n:], rtol=1e-8, atol=1e-8 * np.max(np.abs(L)))
+    # round trip: expm of the continuous pair is the discrete one
+    E = scipy.linalg.expm(np.block([[Ac, Bc], [np.zeros((1, n + 1))]]) * dt)
+    np.testing.assert_allclose(E[:n, :n], A, atol=1e-10)
+    np.testing.assert_allclose(E[:n, n:], B, atol=1e-10)
+    # an integrator (pole at z = 1) and a repeated pole (a Jordan block) fall back to scipy
+    assert _zoh_continuous_eig(np.array([[1.0]]), np.ones((1, 1)), dt) is None
+    assert _zoh_continuous_eig(np.array([[0.9, 1.0], [0.0, 0.9]]), np.ones((2, 1)), dt) is None
+    m = DiscreteModel(A=np.array([[0.9, 1.0], [0.0, 0.9]]), B=np.ones((2, 1)), C=np.ones((1, 2)),
+                      D=np.zeros((1, 1)), K=np.zeros((2, 1)), dt=dt)
+    Ac2, Bc2, _, _ = m.to_continuous()
+    np.testing.assert_allclose(scipy.linalg.expm(Ac2 * dt), m.A, atol=1e-10)

@@ -54,8 +54,8 @@ def _openblas_libs() -> list:
 @contextlib.contextmanager
 def single_thread():
     """Run the body with every loaded OpenBLAS on one thread; the previous counts restored after."""
-    import scipy.linalg  # noqa: F401 - load scipy's OpenBLAS too, so that it is found and set
-
+    # the OpenBLAS libraries loaded by now (numpy's; scipy's if scipy.linalg is: the identification
+    # itself no longer imports it, models._zoh_continuous_eig)
     libs = _openblas_libs()
     before = []
     for setter, getter in libs:

@@ -11,8 +11,8 @@ The model's responses (:meth:`DiscreteModel.simulate`, :meth:`DiscreteModel.pred
 computed from the state space directly, by :func:`ss_response` (Markov parameters by repeated
 squaring, one FFT convolution), in numpy: ``scipy.signal.lfilter`` of the transfer function gave
 the same numbers (tests/test_ident_fast.py compares them) but ``import scipy.signal`` alone cost
-1.6 s CPU of the whole ``offboard identify`` command's 4.8 s. Pure numpy; no I/O
-(``scipy.linalg.logm`` for the continuous equivalent, imported when it is asked for).
+1.6 s CPU of the whole ``offboard identify`` command's 4.8 s. Pure numpy; no I/O (the continuous
+equivalent by A's eigenvectors, ``scipy.linalg.logm`` imported only where they do not serve).
 """
 
 from __future__ import annotations
@@ -86,6 +86,28 @@ def ss_response(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, u: n
     nfft = 1 << int(2 * N - 1).bit_length()
     spec = np.sum(np.fft.rfft(H, nfft, axis=0) * np.fft.rfft(U, nfft, axis=0), axis=1)
     return np.fft.irfft(spec, nfft)[:N]
+
+
+def _zoh_continuous_eig(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(Ac, Bc)`` with ``expm(Ac dt) = A`` and ``Ac^-1 (A - I) Bc = B`` (zero-order hold), by A's eigenvectors.
+
+    ``Ac = V log(L) V^-1 / dt`` (principal logarithm of each eigenvalue) and, since ``Ac`` and ``A``
+    commute, ``Bc = (A - I)^-1 Ac B``: numpy only (``scipy.linalg`` is 0.3 s CPU of the command's
+    imports). None (the caller takes ``scipy.linalg.logm`` of the augmented matrix) when ``A`` is
+    far from diagonalizable (eigenvector condition number > 1e8: repeated poles), has a pole at
+    ``z = 1`` (an integrator: ``A - I`` singular) or the result is not real to 1e-8.
+    tests/test_ident_fast.py compares the two.
+    """
+    n = A.shape[0]
+    ev, V = np.linalg.eig(A)
+    if np.any(np.abs(ev - 1.0) < 1e-9) or np.linalg.cond(V) > 1e8:
+        return None
+    Ac = (V * np.log(ev.astype(complex))) @ np.linalg.inv(V) / dt
+    if np.max(np.abs(Ac.imag)) > 1e-8 * (1.0 + np.max(np.abs(Ac.real))):
+        return None
+    Ac = Ac.real
+    Bc = np.linalg.solve(A - np.eye(n), Ac @ B)
+    return Ac, Bc
 
 
 class IdentError(ValueError):
@@ -228,8 +250,6 @@ class DiscreteModel:
         IdentError
             A pole at 0 or on the negative real axis (no real continuous equivalent).
         """
-        import scipy.linalg
-
         A, B = self.A, self.B
         n, m = B.shape
         ev = np.linalg.eigvals(A)
@@ -237,14 +257,21 @@ class DiscreteModel:
             raise IdentError(f"{self.method} model has a discrete pole at 0 or on the negative real axis "
                              f"({', '.join(f'{p:.4g}' for p in ev)}): no continuous zero-order-hold equivalent; "
                              "try a lower order")
-        M = np.zeros((n + m, n + m))
-        M[:n, :n], M[:n, n:], M[n:, n:] = A, B, np.eye(m)
-        L = np.asarray(scipy.linalg.logm(M)) / self.dt
-        if np.iscomplexobj(L):
-            if np.max(np.abs(L.imag)) > 1e-8 * (1.0 + np.max(np.abs(L.real))):
-                raise IdentError(f"{self.method} model has no real continuous equivalent")
-            L = L.real
-        return L[:n, :n], L[:n, n:], self.C.copy(), self.D.copy()
+        fast = _zoh_continuous_eig(A, B, self.dt)
+        if fast is not None:
+            Ac, Bc = fast
+        else:
+            import scipy.linalg
+
+            M = np.zeros((n + m, n + m))
+            M[:n, :n], M[:n, n:], M[n:, n:] = A, B, np.eye(m)
+            L = np.asarray(scipy.linalg.logm(M)) / self.dt
+            if np.iscomplexobj(L):
+                if np.max(np.abs(L.imag)) > 1e-8 * (1.0 + np.max(np.abs(L.real))):
+                    raise IdentError(f"{self.method} model has no real continuous equivalent")
+                L = L.real
+            Ac, Bc = L[:n, :n], L[:n, n:]
+        return Ac, Bc, self.C.copy(), self.D.copy()
 
     def continuous_tf(self) -> tuple[np.ndarray, np.ndarray]:
         """``(num, den)`` of the continuous equivalent, descending powers of s, ``den[0] = 1`` (SISO)."""
