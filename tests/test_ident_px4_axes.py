@@ -11,7 +11,9 @@ torque unit (:func:`offboard.sitl.px4.px4_torque_unit`): DC ``unit / KDW``, pole
 
 Measured (2026-12-21, one flight each, under load): pitch DC 263.3 (-2.2 %), pole -2.694 (+1.8 %),
 1/J (``DC x |pole|`` = ``unit / J``, the gain above the pole) -0.5 %, VAF 99.5 %, delay 4 ms; yaw
-DC 155.4 (+1.0 %), pole -1.863 (-1.4 %), 1/J -0.5 %, VAF 99.8 %, delay 0. The same
+DC 155.4 (+1.0 %), pole -1.863 (-1.4 %), 1/J -0.5 %, VAF 99.8 %, delay 0. This test's run (11:40,
+load 11-14): pitch DC 274.5 (+2.0 %), pole -2.562 (-3.2 %), 1/J -1.3 %, VAF 99.45 %, delay 3 ms;
+yaw DC 150.9 (-1.9 %), pole -1.926 (+1.9 %), 1/J -0.1 %, VAF 99.81 %, delay 0. The same
 ULogs with the scan down to -20 ms and no minimum-phase rule (the code before): pitch -8.1 % / +8.0 %
 with zeros at +78.7 +- 60.5j rad/s; yaw -3.3 % / +3.3 % with a real zero at +174 rad/s, whose
 negative first Markov parameter the airframe loader refuses ("negative gain"). Tolerances: 15 % on
