@@ -19,7 +19,8 @@ vehicle_torque_setpoint / vehicle_angular_velocity). Then:
   three flights). Now (docs/identification.md, "Order and delay": PX4's ULog scanned from delay 0,
   non-minimum-phase models never chosen) the same three ULogs: delay 5 / 7 / 5 ms, DC +7.3 / +5.3 /
   +12.9 %, damping pole -9.0 / -7.4 / -13.0 %, and 1/J (the gain above the pole, ``DC x |pole|``
-  = ``unit / J``) -2.4 / -2.6 / -1.9 %, VAF 98.4-98.6 %, zeros in the left half-plane. The
+  = ``unit / J``) -2.4 / -2.6 / -1.9 %, VAF 98.4-98.6 %, zeros in the left half-plane (this
+  test's flight, 2026-12-21 11:44: DC +3.0 %, pole -4.1 %, 1/J -1.3 %, VAF 98.09 %). The
   tolerances: 15 % on DC and pole, 5 % on 1/J, VAF > 90 %, no right-half-plane zero. Before the
   order-4 default: order 1, DC 78 (-71 %), VAF 29 %; order 3 on another flight, DC +18.7 %, pole
   -21.8 %.
