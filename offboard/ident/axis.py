@@ -7,14 +7,18 @@ it, the external excitation r) sampled at ``dt`` and:
 2. estimates the input delay by best fit over delays: the model is fitted for each candidate
    delay (whole samples from 0 up to ``max_delay`` and from -1 down to ``min_delay``, each way
    stopping 3 samples past the best, then quarter samples around the best) and the delay whose
-   model simulates the held-out output best (VAF) wins. A NEGATIVE delay is an input logged
+   model simulates the held-out output best (VAF) wins, among the usable models (stable, with a
+   continuous equivalent, minimum-phase: :func:`rhp_zeros`; all candidates when none is): on PX4
+   SITL's ULog an input advanced past the feedback's lag was fitted with right-half-plane zeros
+   (docs/identification.md, "Order and delay"). A NEGATIVE delay is an input logged
    late: the rotor outputs the autopilot reports (ACTUATOR_OUTPUT_STATUS, body-rate mode) reach
    the log about two control periods after the rate they act on (measured on the mock, 8 ms at
    250 Hz). The record is then re-aligned (the input advanced by whole samples, the rest a
    causal delay >= 0 in the model; :func:`_aligned`). Forcing a causal model on such a log
    biased PBSID's DC gain by -9.5 % (delay 0) to -57 % (one sample) on the shipped ident_roll
    flight; re-aligned, -0.4 % (tests/test_ident_skew.py);
-3. fits the model with that delay (order from the singular values, or given);
+3. fits the model with that delay (order from the singular values, or given; ``auto`` steps down
+   past an unusable model, a non-minimum-phase one included);
 4. validates on the held-out data: VAF and fit % of the simulated output (initial state fitted),
    whiteness of the one-step prediction residuals and their cross-correlation with the input
    (99 % bands);
@@ -36,7 +40,7 @@ from offboard.ident import validate as _val
 from offboard.ident.blas import single_thread
 from offboard.ident.models import DiscreteModel, IdentError, delay_input, fold_far_zeros
 
-__all__ = ["AxisResult", "identify_axis", "fit_model", "fold_limit", "METHODS"]
+__all__ = ["AxisResult", "identify_axis", "fit_model", "fit_models", "fold_limit", "METHODS"]
 
 METHODS = ("pbsid", "arx", "n4sid")
 
@@ -126,6 +130,27 @@ def fit_model(method: str, segments, dt: float, *, order="auto", delay: float = 
     raise IdentError(f"unknown method {method!r} (one of {', '.join(METHODS)})")
 
 
+def fit_models(method: str, segments, dt: float, orders, *, delay: float = 0.0, p: int = 20) -> dict:
+    """:func:`fit_model` at each of ``orders`` (``order -> model``; an order that fails maps to its
+    exception). PBSID shares one VARX and SVD between the orders (:func:`offboard.ident.pbsid.pbsid_orders`:
+    the same models, one regression instead of one per order)."""
+    orders = list(dict.fromkeys(orders))
+    if method == "pbsid":
+        d = delay / dt
+        segs = [(delay_input(u, d), y) for u, y in segments]
+        try:
+            return _sid.pbsid_orders(segs, dt, [o for o in orders], p=p, delay=delay)
+        except (IdentError, np.linalg.LinAlgError):
+            pass  # one order out of range (or the VARX refused): order by order below, as fit_model
+    out: dict = {}
+    for o in orders:
+        try:
+            out[o] = fit_model(method, segments, dt, order=o, delay=delay, p=p)
+        except (IdentError, np.linalg.LinAlgError) as exc:
+            out[o] = exc
+    return out
+
+
 def fold_limit(den: np.ndarray, dt: float) -> float:
     """Zeros beyond this (rad/s) are folded into the delay: ``min(pi / dt, 5 max |pole|)``.
 
@@ -145,18 +170,37 @@ ORDER_VAF_GAP = 5.0
 ORDER_VAF_SLACK = 2.0
 
 
+def rhp_zeros(model: DiscreteModel) -> np.ndarray:
+    """Right-half-plane zeros (rad/s) of the model's continuous transfer function, far zeros folded.
+
+    The zeros beyond :func:`fold_limit` are a delay written as zeros and are folded into it
+    (:func:`~offboard.ident.models.fold_far_zeros`); those left with ``Re > 0`` make the model
+    non-minimum-phase. A torque -> rate plant has none (rigid body, rotor lag, the gyro's
+    low-pass: docs/identification.md, "Order and delay"): such a zero is the fit explaining a delay,
+    or the controller's reaction to the rate (an input advanced past the feedback's own lag),
+    with a zero, and an odd number of real ones flips the first Markov parameter (the airframe
+    loader's "negative gain"). Raises :class:`IdentError` when there is no continuous equivalent.
+    """
+    num, den = model.continuous_tf()
+    num, den, _ = fold_far_zeros(num, den, fold_limit(den, model.dt))
+    if num.size <= 1:
+        return np.zeros(0, dtype=complex)
+    z = np.roots(num)
+    return z[z.real > 0.0]
+
+
 def _usable(model: DiscreteModel) -> bool:
-    """Stable, and with a real continuous zero-order-hold equivalent."""
+    """Stable, with a real continuous zero-order-hold equivalent, and minimum-phase (:func:`rhp_zeros`)."""
     if not model.is_stable():
         return False
     try:
-        model.to_continuous()
-    except IdentError:
+        return rhp_zeros(model).size == 0
+    except (IdentError, np.linalg.LinAlgError, ValueError):
         return False
-    return True
 
 
 def _sim_vaf(model: DiscreteModel, u: np.ndarray, y: np.ndarray) -> float:
+    """Held-out simulation VAF, %; 0 for an unstable model."""
     if not model.is_stable():
         return 0.0
     try:
@@ -248,6 +292,22 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
         return _sim_vaf(m, uv_, yv_), m
 
     scan: list = []
+    bad: list = []  # delays whose model is not a plant (_usable: unstable, no continuous equivalent, rhp_zeros)
+
+    def scored(dl: float) -> float:
+        v_, m_ = score(dl)
+        scan.append((dl, v_))
+        if m_ is None or not _usable(m_):
+            bad.append(dl)
+        return v_
+
+    def best():
+        # the best held-out VAF among the usable (stable, continuous, minimum-phase) models, if any
+        # explains the data at all; a right-half-plane zero is a delay or the feedback's reaction
+        # fitted as a zero (rhp_zeros)
+        mp = [s_ for s_ in scan if s_[0] not in bad and s_[1] > 0.0]
+        return max(mp or scan, key=lambda s_: s_[1])
+
     if delay is None:
         kmax = max(0, int(round(max_delay / dt)))
         kmin = min(kmin, kmax)
@@ -256,8 +316,7 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
         def walk(ks):
             best_v, falls = -1.0, 0
             for k in ks:
-                v_k = score(k * dt)[0]
-                scan.append((k * dt, v_k))
+                v_k = scored(k * dt)
                 if v_k > best_v:
                     best_v, falls = v_k, 0
                 else:
@@ -268,17 +327,20 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
         walk(range(max(0, kmin), kmax + 1))
         if kmin < 0:
             walk(range(-1, kmin - 1, -1))
-        kb = max(scan, key=lambda s: s[1])[0] / dt
+        kb = best()[0] / dt
         for q in (-0.75, -0.5, -0.25, 0.25, 0.5, 0.75):
             dk = kb + q
             if kmin <= dk <= kmax:
-                scan.append((dk * dt, score(dk * dt)[0]))
-        delay = max(scan, key=lambda s: s[1])[0]
+                scored(dk * dt)
+        delay = best()[0]
         scan.sort()
     ue, ye, uv, yv, d_model = split(float(delay))
     n_est = ue.size
     est = [(ue, ye)]
-    model = fit_model(method, est, dt, order=order, delay=d_model, p=p)
+    fits = fit_models(method, est, dt, [order, 1, 2, 3, 4], delay=d_model, p=p)
+    if isinstance(fits[order], Exception):
+        raise fits[order]
+    model = fits[order]
     if order == "auto":
         # the singular values' order may give a pole on the negative real axis (no continuous
         # equivalent) or an unstable model: step down to the highest order that has neither
@@ -288,12 +350,11 @@ def identify_axis(u, y, dt: float, *, r=None, method: str = "pbsid", order="auto
             model = fit_model(method, est, dt, order=n, delay=d_model, p=p)
             model.info["order_reduced_from"] = model.info.get("order_auto")
     model.info["input_lead_s"] = float(d_model - delay)
+    if bad:
+        model.info["unusable_delays_s"] = sorted(bad)
     order_vaf = {}
     for n in range(1, 5):
-        try:
-            order_vaf[n] = _sim_vaf(fit_model(method, est, dt, order=n, delay=d_model, p=p), uv, yv)
-        except (IdentError, np.linalg.LinAlgError):
-            order_vaf[n] = math.nan
+        order_vaf[n] = math.nan if isinstance(fits[n], Exception) else _sim_vaf(fits[n], uv, yv)
     if order == "auto":
         best = max((v_ for v_ in order_vaf.values() if math.isfinite(v_)), default=math.nan)
         mine = order_vaf.get(model.order, math.nan)
