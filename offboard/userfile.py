@@ -29,17 +29,18 @@ gains      1 MiB     ``offboard tune`` writes ~5 KB (three axes, plants and weig
 airframe   1 MiB     the ANT-X airframe is 5 KB; transfer functions / small matrices
 tuning     1 MiB     the shipped tuning file is 2 KB
 scenario   1 MiB     chapter 5 scenario, 2 KB
+campaign   1 MiB     a Monte Carlo campaign file, 2 KB (a flight file's limit)
 params     1 MiB     a full PX4 parameter dump (~1500 parameters) is ~90 KB
 mat        64 MiB    a PBSID ``.mat`` plant: a few matrices, but identified models of
                      high order with their data can reach megabytes
 signing    4 KiB     64 hex characters or a one-line passphrase (at most 1024 characters)
 ========== ========= ===============================================================
 
-:class:`UserFileError` carries ``path`` and ``reason``. The TOML loaders of the four kinds of
-user file (flight, gains, airframe, tuning) read through :func:`load_toml`, which turns it into
-the loader's own :class:`KeyedFileError` subclass (``FlightFileError``, ``GainsError``,
-``AirframeError``, ``TuningError``): one line ``FILE: KEY: REASON``, with the key
-``"<file>"`` (``"file"`` for a flight) for the file as a whole.
+:class:`UserFileError` carries ``path`` and ``reason``. The TOML loaders of the five kinds of
+user file (flight, gains, airframe, tuning, campaign) read through :func:`load_toml`, which turns it
+into the loader's own :class:`KeyedFileError` subclass (``FlightFileError``, ``GainsError``,
+``AirframeError``, ``TuningError``, ``CampaignError``): one line ``FILE: KEY: REASON``, with the key
+``"<file>"`` (``"file"`` for a flight or a campaign) for the file as a whole.
 
 The one TOML writer of the project is :func:`dump_toml` (the run folder's ``flight.toml``, gains
 files, identified airframes): tables, arrays of tables, scalars, arrays; a header, comment lines
@@ -73,6 +74,7 @@ LIMITS: dict[str, int] = {
     "airframe": MiB,
     "tuning": MiB,
     "scenario": MiB,
+    "campaign": MiB,
     "params": MiB,
     "mat": 64 * MiB,
     "signing": 4096,
@@ -345,7 +347,7 @@ def load_toml(path: str | os.PathLike, kind: str, error: Callable[[str, str, str
               key: str = "<file>", not_found: str = "file not found") -> dict:
     """:func:`read_toml`, every refusal raised as ``error(str(path), key, reason)``.
 
-    The one TOML loader of the flight, gains, airframe and tuning files: the reason of a missing
+    The one TOML loader of the flight, gains, airframe, tuning and campaign files: the reason of a missing
     file is ``not_found`` ("file not found", "flight file not found"), every other is the
     :class:`UserFileError`'s ("is a directory, not a file", "not valid TOML: ...", ...).
     """

@@ -50,6 +50,8 @@ from typing import Any
 
 import numpy as np
 
+from offboard.userfile import KeyedFileError, load_toml
+
 __all__ = ["CampaignError", "Distribution", "Campaign", "GainSet", "DISPERSIONS", "ENGINES",
            "load_campaign", "campaign_from_dict", "sample_trial", "trial_seed", "SIM_KEY"]
 
@@ -84,12 +86,14 @@ _DISTS = {"uniform": ({"low", "high"}, set()), "loguniform": ({"low", "high"}, s
           "constant": ({"value"}, set())}
 
 
-class CampaignError(ValueError):
-    """A refused campaign file; ``str`` is one line ``"FILE: KEY: REASON"``."""
+class CampaignError(KeyedFileError):
+    """A refused campaign file; ``str`` is one line ``"FILE: KEY: REASON"``
+    (:class:`offboard.userfile.KeyedFileError`, the shape of every user file's error; ``path`` is
+    its ``file``)."""
 
     def __init__(self, path: str | Path, key: str, reason: str):
-        self.path, self.key, self.reason = str(path), key, reason
-        super().__init__(f"{self.path}: {key}: {reason}")
+        super().__init__(path, key, reason)
+        self.path = self.file
 
 
 @dataclass(frozen=True)
@@ -409,19 +413,13 @@ def _plain(v):
 
 
 def load_campaign(path: str | Path, overrides: dict | None = None) -> Campaign:
-    """Read and validate a campaign file (through :mod:`offboard.userfile`, kind ``flight``).
+    """Read and validate a campaign file (the one TOML loader, :func:`offboard.userfile.load_toml`).
 
     ``overrides`` (e.g. ``{"trials": 20, "engine": "mavlink"}``) replace ``[campaign]`` keys before
     validation, so they are checked like the file's own values.
     """
-    from offboard.userfile import UserFileError, read_toml
-
     src = str(path)
-    try:
-        data = read_toml(path, "flight")
-    except UserFileError as exc:
-        raise CampaignError(src, "file", "campaign file not found" if exc.reason == "not found" else exc.reason) \
-            from None
+    data = load_toml(src, "campaign", CampaignError, key="file", not_found="campaign file not found")
     if overrides and isinstance(data.get("campaign"), dict):
         data["campaign"].update({k: v for k, v in overrides.items() if v is not None})
     return campaign_from_dict(data, source=src, base_dir=Path(path).resolve().parent)
