@@ -76,9 +76,11 @@ __all__ = [
     "load_gains",
     "read_gains_file",
     "add_override_arguments",
+    "override_help",
     "overrides_from_args",
     "keys_text",
     "keys_markdown",
+    "section_classes",
     "to_toml",
 ]
 
@@ -121,6 +123,13 @@ class Key:
         Longest string accepted, characters (a string key).
     default_text : str
         How the default is shown when it is not a plain value (e.g. ``"= control.rate_hz"``).
+    written : bool
+        Written to the flight as flown (:meth:`FlightConfig.to_dict`); False for a key that is
+        only input, its value resolved into others (``K_bar`` into ``K_r``, a waypoint's
+        ``speed`` into its ``t``, the gains file into the gains).
+    written_when : tuple or None
+        ``(dotted key, value)``: written only when that key has that value (the motion-capture
+        keys only with ``link.position_source = "mocap"``).
     """
 
     name: str
@@ -135,6 +144,18 @@ class Key:
     hi_open: bool = False
     default_text: str = ""
     max_len: int | None = None
+    written: bool = True
+    written_when: tuple[str, Any] | None = None
+
+    @property
+    def leaf(self) -> str:
+        """The last part of the name (``"omega_n"``), the dataclass field it fills."""
+        return self.name.rsplit(".", 1)[1]
+
+    @property
+    def section(self) -> str:
+        """The table of the key (``"control.command_filter"``, ``"trajectory.steps[]"``)."""
+        return self.name.rsplit(".", 1)[0]
 
     @property
     def required(self) -> bool:
@@ -277,10 +298,10 @@ KEYS: tuple[Key, ...] = (
         "attitude and body rates still come from the vehicle. With mocap the flight waits for a "
         "pose before arming and a pose older than safety.telemetry_timeout while flying is a "
         "breach (safety.on_breach). offboard fly --px4-sitl forwards its motion-capture relay "
-        "there.", choices=("px4", "mocap")),
+        "there.", choices=("px4", "mocap"), written_when=("link.position_source", "mocap")),
     Key("link.mocap_url", "string", "udpin://0.0.0.0:14600", "",
         "With link.position_source = mocap: udpin://HOST:PORT the motion-capture poses arrive on.",
-        max_len=URL_MAX_LEN),
+        max_len=URL_MAX_LEN, written_when=("link.position_source", "mocap")),
     # [control]
     Key("control.rate_hz", "float", 250.0, "Hz", "Control-loop rate (one setpoint per step).",
         lo=1.0, hi=1000.0),
@@ -302,7 +323,7 @@ KEYS: tuple[Key, ...] = (
         "Gains file written by `offboard tune` (tables [roll] [pitch] [yaw] with Kp Ki Kd N K_bar "
         "K_r). Its values replace control.inner.Kp/Ki/Kd/N and control.hierarchical.K_r. "
         "Relative paths as flight.airframe. Overridden by --gains (relative to the current folder). "
-        "Read as a regular file of at most 1 MiB.", max_len=PATH_MAX_LEN),
+        "Read as a regular file of at most 1 MiB.", max_len=PATH_MAX_LEN, written=False),
     Key("control.command_filter.omega_n", "float", REQUIRED, "rad/s",
         "Natural frequency of the geometric command filter (2.37). At least 1/(xi flight.duration): "
         "the filter's time constant 1/(xi omega_n) must fit in the experiment (a slower filter "
@@ -323,7 +344,8 @@ KEYS: tuple[Key, ...] = (
     Key("control.hierarchical.K_bar", "float[3]", None, "1/s",
         "Linearized gain K_bar = (tr(K_r) I - K_r)/2 (3.28); converted with K_r = tr(K_bar) I - "
         "2 K_bar. Table 6.3: [10, 10, 3]. Bounded as K_r (its largest value is the largest rate "
-        "the feedback commands).", lo=0.0, lo_open=True, default_text="(one of K_r, K_bar)"),
+        "the feedback commands).", lo=0.0, lo_open=True, default_text="(one of K_r, K_bar)",
+        written=False),
     Key("control.geodesic.k2", "float", 5.0, "1/s",
         "Reduced-attitude gain of (4.20); (6.4): 5. Geodesic law: sqrt(k2^2 + 4 k_max^2), the "
         "largest rate (4.20) commands (gamma = k2 a x c - 2 k (a . v) a, orthogonal parts), is "
@@ -443,7 +465,7 @@ KEYS: tuple[Key, ...] = (
     Key("trajectory.waypoint_speed", "float", 0.5, "m/s",
         "waypoints: mean speed of a leg whose waypoint gives no t nor speed (the leg takes "
         f"max(L / speed, |delta yaw| / {45:g} deg/s, 0.5 s), L its straight length).",
-        lo=0.0, lo_open=True, hi=5.0),
+        lo=0.0, lo_open=True, hi=5.0, written_when=("trajectory.kind", "waypoints")),
     Key("trajectory.waypoints[].position", "float[3]", None, "m",
         "NED position of the waypoint.", default_text="(previous position)"),
     Key("trajectory.waypoints[].yaw_deg", "float", None, "deg",
@@ -457,7 +479,7 @@ KEYS: tuple[Key, ...] = (
         "last waypoint.", lo=0.0, lo_open=True, default_text="(timed by speed)"),
     Key("trajectory.waypoints[].speed", "float", None, "m/s",
         "Mean speed of the leg to this waypoint when it gives no t.", lo=0.0, lo_open=True, hi=5.0,
-        default_text="= trajectory.waypoint_speed"),
+        default_text="= trajectory.waypoint_speed", written=False),
     Key("trajectory.csv.file", "string", REQUIRED, "",
         "CSV of a planner's export; relative paths from the flight file's folder. A header line "
         f"names the columns ({', '.join(CSV_COLUMNS)}; any order, '#' lines and blank lines "
@@ -583,14 +605,13 @@ KEYS: tuple[Key, ...] = (
 )
 
 _KEY_BY_NAME: dict[str, Key] = {k.name: k for k in KEYS}
+#: table -> its keys, in file order
+_SECTION_KEYS: dict[str, tuple[Key, ...]] = {
+    sec: tuple(k for k in KEYS if k.section == sec) for sec in dict.fromkeys(k.section for k in KEYS)}
 
-#: Tables a flight file may contain (``trajectory.steps[]`` is an array of tables).
-SECTIONS: tuple[str, ...] = (
-    "flight", "link", "control", "control.command_filter", "control.hierarchical",
-    "control.geodesic", "control.inner", "control.position", "trajectory", "trajectory.steps[]",
-    "trajectory.circle", "trajectory.waypoints[]", "trajectory.csv", "trajectory.lemniscate",
-    "safety", "excitation", "mock",
-)
+#: Tables a flight file may contain (``trajectory.steps[]`` is an array of tables): the tables of
+#: the keys of :data:`KEYS`, in file order.
+SECTIONS: tuple[str, ...] = tuple(_SECTION_KEYS)
 
 #: Command-line overrides: override name -> dotted key.
 OVERRIDES: dict[str, str] = {
@@ -611,32 +632,39 @@ OVERRIDES: dict[str, str] = {
 _PACKAGED_AIRFRAMES = ("antx",)
 
 
+#: argparse ``type`` of an override by its key's type
+_ARG_TYPES: dict[str, type] = {"float": float, "integer": int, "string": str}
+
+
+def override_help(name: str) -> tuple[str, str]:
+    """``(metavar, help)`` of the override ``name`` (:data:`OVERRIDES`), from its :class:`Key`:
+    ``"control.law: \"hierarchical\" | \"geodesic\" (file default: required)"``, the key, its
+    allowed values and unit, its default; the key's whole help is in :func:`keys_text`."""
+    spec = _KEY_BY_NAME[OVERRIDES[name]]
+    metavar = {"float": "X", "integer": "N"}.get(spec.type, name.upper())
+    what = spec.range_str() if spec.choices or spec.lo is not None or spec.hi is not None else ""
+    what = " ".join(x for x in (what, spec.unit) if x)
+    return metavar, spec.name + (f": {what}" if what else "") + f" (file default: {spec.default_str()})"
+
+
 def add_override_arguments(parser) -> None:
     """Add the override options of :data:`OVERRIDES` to an ``argparse`` parser.
 
-    ``--law``, ``--feedforward/--no-feedforward``, ``--transport``, ``--saturation``,
-    ``--gains``, ``--url``, ``--seed``, ``--speed``, ``--lockstep/--no-lockstep``; every default
-    is None (keep the file's value). Choices are not enforced here: :func:`load_flight` refuses
-    a bad value with the usual one-line error.
+    One option per override, ``--NAME`` (``_`` written ``-``), derived from the key it sets
+    (:func:`override_help`): a boolean key is ``--NAME/--no-NAME``, a number is parsed as its
+    type; every default is None (keep the file's value). Choices and ranges are not enforced
+    here: :func:`load_flight` refuses a bad value with the usual one-line error.
     """
     import argparse
 
     g = parser.add_argument_group("overrides (applied to the flight file before validation)")
-    g.add_argument("--law", metavar="LAW", help="control.law: " + " | ".join(LAWS))
-    g.add_argument("--feedforward", action=argparse.BooleanOptionalAction, default=None,
-                   help="control.feedforward")
-    g.add_argument("--transport", metavar="NAME", help="link.transport: pymavlink | mavsdk")
-    g.add_argument("--saturation", type=float, metavar="FRAC", help="mock.saturation, in (0, 1]")
-    g.add_argument("--gains", metavar="FILE", help="control.gains: a gains file from `offboard tune`")
-    g.add_argument("--url", metavar="URL", help="link.url, e.g. udpin://0.0.0.0:14540")
-    g.add_argument("--seed", type=int, metavar="N", help="mock.seed")
-    g.add_argument("--speed", type=float, metavar="X", help="mock.speed (simulated s per wall s)")
-    g.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None,
-                   help="mock.lockstep")
-    g.add_argument("--integrator", metavar="MODE",
-                   help="mock.integrator: antx (the ANT-X clamp) | px4 (PX4's anti-windup)")
-    g.add_argument("--position-source", metavar="SRC", help="link.position_source: px4 | mocap")
-    g.add_argument("--mocap-url", metavar="URL", help="link.mocap_url, e.g. udpin://0.0.0.0:14600")
+    for name, dotted in OVERRIDES.items():
+        flag = "--" + name.replace("_", "-")
+        metavar, text = override_help(name)
+        if _KEY_BY_NAME[dotted].type == "boolean":
+            g.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=text)
+        else:
+            g.add_argument(flag, type=_ARG_TYPES[_KEY_BY_NAME[dotted].type], metavar=metavar, help=text)
 
 
 def overrides_from_args(args) -> dict[str, Any]:
@@ -990,10 +1018,8 @@ class ExcitationConfig:
         return float(v[k]) if 0 <= k < v.shape[0] else 0.0
 
     def to_dict(self) -> dict:
-        return {"axis": self.axis, "signal": self.signal, "amplitude": self.amplitude,
-                "clock_period": self.clock_period, "bits": self.bits, "seed": self.seed,
-                "f_lo": self.f_lo, "f_hi": self.f_hi, "period": self.period, "unit": self.unit,
-                "start": self.start, "duration": self.duration}
+        """The ``[excitation]`` keys with their resolved values (:data:`KEYS` order)."""
+        return _written(self, "excitation", self)
 
 
 @dataclass(frozen=True)
@@ -1040,71 +1066,13 @@ class FlightConfig:
     def to_dict(self) -> dict:
         """Every key with its resolved value, nested as the file (TOML-serializable).
 
-        ``control.gains`` is dropped once its values are inlined (``K_r`` and the inner
-        gains), so the result does not depend on the gains file still existing.
+        Derived from :data:`KEYS` (:func:`_written`): every field of the sections' dataclasses
+        that is a key, in the dataclasses' field order; a key declared ``written=False`` is left
+        out: ``control.gains`` once its values are inlined (``K_r`` and the inner gains, so the
+        result does not depend on the gains file still existing), ``K_bar`` (resolved into
+        ``K_r``), a waypoint's ``speed`` (resolved into its ``t``).
         """
-        f, ln, c, tr, s, m = self.flight, self.link, self.control, self.trajectory, self.safety, self.mock
-        control: dict[str, Any] = {
-            "rate_hz": c.rate_hz, "setpoint_mode": c.setpoint_mode, "law": c.law,
-            "feedforward": c.feedforward, "attitude_rule": c.attitude_rule,
-            "command_filter": {"omega_n": c.command_filter.omega_n, "xi": c.command_filter.xi},
-        }
-        if c.hierarchical is not None:
-            control["hierarchical"] = {"K_r": _plain(c.hierarchical.K_r)}
-        control["geodesic"] = {
-            "k2": c.geodesic.k2, "k_max": c.geodesic.k_max, "k_min": c.geodesic.k_min,
-            "n": c.geodesic.n, "feedforward_mask": list(c.geodesic.feedforward_mask)}
-        control["inner"] = {
-            "Kp": list(c.inner.Kp), "Ki": list(c.inner.Ki), "Kd": list(c.inner.Kd),
-            "N": list(c.inner.N), "i_limit": c.inner.i_limit, "anti_windup": c.inner.anti_windup}
-        p = c.position
-        control["position"] = {
-            "kp": list(p.kp), "kd": list(p.kd), "ki": list(p.ki), "i_limit": p.i_limit,
-            "tilt_max_deg": p.tilt_max_deg, "thrust_max": p.thrust_max, "yaw_mode": p.yaw_mode,
-            "drag_compensation": p.drag_compensation, "anti_windup": p.anti_windup, "i_speed": p.i_speed,
-            "vel_max_xy": p.vel_max_xy, "vel_max_up": p.vel_max_up, "vel_max_down": p.vel_max_down}
-        traj: dict[str, Any] = {
-            "kind": tr.kind, "start": list(tr.start), "start_yaw_deg": tr.start_yaw_deg,
-            "takeoff_speed": tr.takeoff_speed, "smoothing": tr.smoothing,
-            "yaw_smoothing": tr.yaw_smoothing,
-        }
-        if tr.steps:
-            traj["steps"] = [{"t": st.t, "position": list(st.position), "yaw_deg": st.yaw_deg}
-                             for st in tr.steps]
-        if tr.circle is not None:
-            ci = tr.circle
-            traj["circle"] = {"center": list(ci.center), "radius": ci.radius, "omega": ci.omega,
-                              "yaw_deg": ci.yaw_deg, "phase_deg": ci.phase_deg, "spinup": ci.spinup}
-        if tr.kind == "waypoints":
-            traj["waypoint_speed"] = tr.waypoint_speed
-            traj["waypoints"] = [{"t": w.t, "position": list(w.position), "yaw_deg": w.yaw_deg}
-                                 for w in tr.waypoints]
-        if tr.lemniscate is not None:
-            le = tr.lemniscate
-            traj["lemniscate"] = {"center": list(le.center), "half_length": le.half_length,
-                                  "half_width": le.half_width, "omega": le.omega, "yaw_deg": le.yaw_deg,
-                                  "heading_deg": le.heading_deg, "spinup": le.spinup}
-        if tr.csv is not None:
-            traj["csv"] = {"file": tr.csv.file}
-        return {
-            "flight": {"name": f.name, "description": f.description, "airframe": f.airframe,
-                       "duration": f.duration, "settle_time": f.settle_time},
-            "link": {"url": ln.url, "transport": ln.transport, "target_system": ln.target_system,
-                     "source_system": ln.source_system, "telemetry_hz": ln.telemetry_hz,
-                     **({"signing_key": ln.signing_key} if ln.signing_key is not None else {}),
-                     **({"position_source": ln.position_source, "mocap_url": ln.mocap_url}
-                        if ln.position_source != "px4" else {})},
-            "control": control,
-            "trajectory": traj,
-            "safety": {"max_tilt_deg": s.max_tilt_deg, "max_rate_deg_s": s.max_rate_deg_s,
-                       "telemetry_timeout": s.telemetry_timeout,
-                       "geofence_min": list(s.geofence_min), "geofence_max": list(s.geofence_max),
-                       "on_breach": s.on_breach, "on_interrupt": s.on_interrupt,
-                       "sensor_check": s.sensor_check},
-            "mock": {"saturation": m.saturation, "integrator": m.integrator, "seed": m.seed,
-                     "noise": m.noise, "speed": m.speed, "lockstep": m.lockstep},
-            **({"excitation": self.excitation.to_dict()} if self.excitation is not None else {}),
-        }
+        return _written(self, "", self)
 
     def to_toml(self) -> str:
         """The file as flown: every key resolved, overrides and the gains file applied.
@@ -1196,6 +1164,29 @@ class FlightConfig:
         return "\n".join(lines)
 
 
+def section_classes() -> dict[str, type]:
+    """Table of :data:`SECTIONS` -> the dataclass it is read into, walked from the annotations of
+    :class:`FlightConfig` (``"control.command_filter"`` -> :class:`CommandFilterConfig`,
+    ``"trajectory.steps[]"`` -> :class:`StepConfig`): the map by which the dataclasses, the
+    reading (:meth:`_Reader.section`) and the file as flown (:func:`_written`) meet the keys."""
+    import typing
+
+    out: dict[str, type] = {}
+
+    def walk(cls: type, prefix: str) -> None:
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+            name = f"{prefix}.{f.name}" if prefix else f.name
+            for arg in (hints[f.name], *typing.get_args(hints[f.name])):
+                sec = name if name in SECTIONS else f"{name}[]"
+                if isinstance(arg, type) and dataclasses.is_dataclass(arg) and sec in SECTIONS:
+                    out[sec] = arg
+                    walk(arg, sec)
+
+    walk(FlightConfig, "")
+    return out
+
+
 def _fmt(v) -> str:
     if v is None:
         return "-"
@@ -1203,11 +1194,49 @@ def _fmt(v) -> str:
     return np.array2string(a, separator=", ", formatter={"float_kind": lambda x: f"{x:g}"}).replace("\n", "")
 
 
-def _plain(v):
-    """Nested tuples -> nested lists of floats (for TOML)."""
+def _plain(v, kind: type = float):
+    """Nested tuples -> nested lists of ``kind`` (for TOML)."""
     if isinstance(v, (tuple, list)):
-        return [_plain(x) for x in v]
-    return float(v)
+        return [_plain(x, kind) for x in v]
+    return kind(v)
+
+
+def _dotted_get(root: Any, dotted: str) -> Any:
+    """``_dotted_get(cfg, "link.position_source") == cfg.link.position_source``."""
+    for part in dotted.split("."):
+        root = getattr(root, part)
+    return root
+
+
+def _written(obj: Any, prefix: str, root: Any) -> dict:
+    """The TOML table of a section's dataclass, derived from :data:`KEYS` and :data:`SECTIONS`.
+
+    Every field of ``obj`` (in field order) that is a key ``prefix.field`` is written unless
+    its :class:`Key` says ``written=False`` or its ``written_when`` condition (read from
+    ``root``, the :class:`FlightConfig`) does not hold, or its value is None; vectors and
+    matrices as lists of floats (integers for ``integer[3]``). A field that is a table of
+    :data:`SECTIONS` is written as a sub-table (None: left out), a tuple of dataclasses of an
+    array of tables as that array (empty: left out). Other fields (``source``, the CSV's
+    samples, the excitation's signal) are not keys and are not written.
+    """
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(obj):
+        name = f"{prefix}.{f.name}" if prefix else f.name
+        v = getattr(obj, f.name)
+        spec = _KEY_BY_NAME.get(name)
+        if spec is not None:
+            if not spec.written or v is None:
+                continue
+            if spec.written_when is not None and _dotted_get(root, spec.written_when[0]) != spec.written_when[1]:
+                continue
+            if isinstance(v, tuple):
+                v = _plain(v, int if spec.type == "integer[3]" else float)
+            out[f.name] = v
+        elif name in SECTIONS and dataclasses.is_dataclass(v):
+            out[f.name] = _written(v, name, root)
+        elif f"{name}[]" in SECTIONS and v:
+            out[f.name] = [_written(x, f"{name}[]", root) for x in v]
+    return out
 
 
 # ----------------------------------------------------------------------------- TOML writing
@@ -1263,9 +1292,11 @@ class _Reader:
         return FlightFileError(self.path, key, reason + self.origin.get(_generic(key), ""))
 
     # -- leaf conversion by the key's declared type
-    def value(self, table: Mapping[str, Any], leaf: str, key_name: str, shown: str | None = None):
-        """Read ``table[leaf]`` per ``KEYS[key_name]``: type, range, choices; default if absent."""
+    def value(self, table: Mapping[str, Any], key_name: str, shown: str | None = None):
+        """Read the key ``key_name`` (dotted) from its ``table`` per its :class:`Key`: type, range,
+        choices; the default if absent. ``shown`` names it in an error (``trajectory.steps[2].t``)."""
         spec = _KEY_BY_NAME[key_name]
+        leaf = spec.leaf
         shown = shown or key_name
         if leaf not in table:
             if spec.required:
@@ -1275,6 +1306,18 @@ class _Reader:
         v = self._convert(spec, raw, shown)
         self._check_range(spec, v, shown)
         return v
+
+    def section(self, data: Mapping[str, Any] | None, name: str, table: Mapping[str, Any] | None = None,
+                shown: str | None = None) -> dict[str, Any]:
+        """Every key of the table ``name`` (``"control.position"``, ``"trajectory.steps[]"``) read by
+        :meth:`value`, in :data:`KEYS` order, by leaf: the keyword arguments of its dataclass.
+
+        ``table`` is the table itself (an item of an array of tables), else it is looked up in
+        ``data``; ``shown`` is the table's name in errors (``"trajectory.steps[2]"``).
+        """
+        t = _table(data or {}, name) if table is None else table
+        pre = name if shown is None else shown
+        return {k.leaf: self.value(t, k.name, f"{pre}.{k.leaf}") for k in _SECTION_KEYS[name]}
 
     def _convert(self, spec: Key, raw: Any, shown: str):
         t = spec.type
@@ -1575,33 +1618,19 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     warning_details: list[str] = []  # the long form of a shortened warning (for the flight log)
 
     # [flight]
-    t = _table(data, "flight")
-    name = r.value(t, "name", "flight.name")
-    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.\-]*", name):
-        raise r.err("flight.name", f"{name!r} is not a folder name (use letters, digits, '-', '_', '.', "
+    flight = FlightSection(**r.section(data, "flight"))
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.\-]*", flight.name):
+        raise r.err("flight.name", f"{flight.name!r} is not a folder name (use letters, digits, '-', '_', '.', "
                                    "starting with a letter or a digit)")
-    airframe_value = r.value(t, "airframe", "flight.airframe")
-    flight = FlightSection(
-        name=name,
-        description=r.value(t, "description", "flight.description"),
-        airframe=airframe_value,
-        duration=r.value(t, "duration", "flight.duration"),
-        settle_time=r.value(t, "settle_time", "flight.settle_time"),
-    )
+    airframe_value = flight.airframe
 
     # [control]
-    t = _table(data, "control")
-    rate_hz = r.value(t, "rate_hz", "control.rate_hz")
+    cv = r.section(data, "control")
+    rate_hz, law, gains_value = cv["rate_hz"], cv["law"], cv["gains"]
     if flight.duration < 1.0 / rate_hz:
         raise r.err("flight.duration", f"{flight.duration:g} s is shorter than one control period "
                                        f"(1/control.rate_hz = {1.0 / rate_hz:g} s)")
-    law = r.value(t, "law", "control.law")
-    gains_value = r.value(t, "gains", "control.gains")
-    cf = _table(data, "control.command_filter")
-    command_filter = CommandFilterConfig(
-        omega_n=r.value(cf, "omega_n", "control.command_filter.omega_n"),
-        xi=r.value(cf, "xi", "control.command_filter.xi"),
-    )
+    command_filter = CommandFilterConfig(**r.section(data, "control.command_filter"))
     gains = None
     gains_path = None
     if gains_value is not None:
@@ -1613,24 +1642,19 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
         gains = load_gains(gp)
 
     # inner loop
-    it = _table(data, "control.inner")
-    inner_vals = {k: r.value(it, k, f"control.inner.{k}") for k in ("Kp", "Ki", "Kd", "N")}
+    inner_vals = r.section(data, "control.inner")
     if gains is not None:
+        it = _table(data, "control.inner")
         overridden = [k for k in ("Kp", "Ki", "Kd", "N") if k in it]
         if overridden:
             warnings.append(f"{source}: control.inner: {', '.join(overridden)} replaced by the gains "
                             f"file {gains_path}")
-        inner_vals = {k: gains[k] for k in ("Kp", "Ki", "Kd", "N")}
-    inner = InnerConfig(
-        **inner_vals,
-        i_limit=r.value(it, "i_limit", "control.inner.i_limit"),
-        anti_windup=r.value(it, "anti_windup", "control.inner.anti_windup"),
-    )
+        inner_vals.update({k: gains[k] for k in ("Kp", "Ki", "Kd", "N")})
+    inner = InnerConfig(**inner_vals)
 
     # hierarchical
-    ht = _table(data, "control.hierarchical")
-    K_r = r.value(ht, "K_r", "control.hierarchical.K_r")
-    K_bar = r.value(ht, "K_bar", "control.hierarchical.K_bar")
+    hv = r.section(data, "control.hierarchical")
+    K_r, K_bar = hv["K_r"], hv["K_bar"]
     hierarchical = None
     key_kr = "control.hierarchical.K_r"
     if K_r is not None and K_bar is not None:
@@ -1676,25 +1700,14 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
                     warning_details.append(f"{source}: {key_kr}: warning: {w}")
         hierarchical = HierarchicalConfig(K_r=tuple(K_r), K_bar=_as_tuple(_kr_to_kbar(K_r)), source=src_kr)
 
-    gt = _table(data, "control.geodesic")
-    geodesic = GeodesicConfig(**{k: r.value(gt, k, f"control.geodesic.{k}")
-                                 for k in ("k2", "k_max", "k_min", "n", "feedforward_mask")})
+    geodesic = GeodesicConfig(**r.section(data, "control.geodesic"))
     if geodesic.k_min > geodesic.k_max:
         raise r.err("control.geodesic.k_min", f"{geodesic.k_min:g} exceeds k_max = {geodesic.k_max:g} "
                                               "(k(Psi) of (4.21) must decrease with the angle)")
 
-    pt = _table(data, "control.position")
-    position = PositionConfig(**{k: r.value(pt, k, f"control.position.{k}")
-                                 for k in ("kp", "kd", "ki", "i_limit", "tilt_max_deg", "thrust_max",
-                                           "yaw_mode", "drag_compensation", "anti_windup", "i_speed",
-                                           "vel_max_xy", "vel_max_up", "vel_max_down")})
+    position = PositionConfig(**r.section(data, "control.position"))
     control = ControlConfig(
-        rate_hz=rate_hz,
-        setpoint_mode=r.value(t, "setpoint_mode", "control.setpoint_mode"),
-        law=law,
-        feedforward=r.value(t, "feedforward", "control.feedforward"),
-        attitude_rule=r.value(t, "attitude_rule", "control.attitude_rule"),
-        gains=gains_path,
+        **{**cv, "gains": gains_path},
         command_filter=command_filter,
         hierarchical=hierarchical,
         geodesic=geodesic,
@@ -1703,8 +1716,8 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     )
 
     # [link]
-    t = _table(data, "link")
-    url = r.value(t, "url", "link.url")
+    lv = r.section(data, "link")
+    url, telemetry_hz, key_value = lv["url"], lv["telemetry_hz"], lv["signing_key"]
     try:
         parsed = parse_url(url)
     except ValueError as exc:
@@ -1712,16 +1725,8 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     if parsed.scheme != "serial" and parsed.port == 0:  # the grammar lets a listener bind port 0
         raise r.err("link.url", f"port 0 outside 1..65535 in {url!r} (the vehicle could not find a "
                                 "link on a port the kernel picks)")
-    telemetry_hz = r.value(t, "telemetry_hz", "link.telemetry_hz")
-    link = LinkConfig(
-        url=url,
-        transport=r.value(t, "transport", "link.transport"),
-        target_system=r.value(t, "target_system", "link.target_system"),
-        source_system=r.value(t, "source_system", "link.source_system"),
-        telemetry_hz=float(rate_hz if telemetry_hz is None else telemetry_hz),
-        position_source=r.value(t, "position_source", "link.position_source"),
-        mocap_url=r.value(t, "mocap_url", "link.mocap_url"),
-    )
+    link = LinkConfig(**{**lv, "telemetry_hz": float(rate_hz if telemetry_hz is None else telemetry_hz),
+                         "signing_key": None})
     try:
         mocap_url = parse_url(link.mocap_url)
     except ValueError as exc:
@@ -1731,7 +1736,6 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
                                       "(the motion-capture bridge sends there)")
     if link.position_source == "mocap" and parsed.scheme in ("udpin", "udpout") and parsed.port == mocap_url.port:
         raise r.err("link.mocap_url", f"port {mocap_url.port} is link.url's: the poses need a port of their own")
-    key_value = r.value(t, "signing_key", "link.signing_key")
     if key_value is not None:
         from offboard.signing import KeyFileError, key_file_warnings, load_key
 
@@ -1752,11 +1756,7 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
                                           "system id must differ from the vehicle's")
 
     # [safety]
-    t = _table(data, "safety")
-    safety = SafetyConfig(**{k: r.value(t, k, f"safety.{k}")
-                             for k in ("max_tilt_deg", "max_rate_deg_s", "telemetry_timeout",
-                                       "geofence_min", "geofence_max", "on_breach", "on_interrupt",
-                                       "sensor_check")})
+    safety = SafetyConfig(**r.section(data, "safety"))
     for i, axis in enumerate("xyz"):
         if not safety.geofence_min[i] < safety.geofence_max[i]:
             raise r.err("safety.geofence_max", f"{axis}: max {safety.geofence_max[i]:g} m is not above "
@@ -1774,9 +1774,7 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     _check_physical_limits(r, flight, control, trajectory)
 
     # [mock]
-    t = _table(data, "mock")
-    mock = MockConfig(**{k: r.value(t, k, f"mock.{k}")
-                         for k in ("saturation", "integrator", "seed", "noise", "speed", "lockstep")})
+    mock = MockConfig(**r.section(data, "mock"))
 
     # airframe
     airframe = None
@@ -1817,10 +1815,7 @@ def _excitation(data: Mapping[str, Any], r: _Reader, flight: FlightSection, cont
     """``[excitation]`` read, validated and its signal built (:mod:`offboard.ident.signals`)."""
     if "excitation" not in data:
         return None
-    t = _table(data, "excitation")
-    v = {k: r.value(t, k, f"excitation.{k}") for k in (
-        "axis", "signal", "amplitude", "clock_period", "bits", "seed", "f_lo", "f_hi", "period",
-        "unit", "start", "duration")}
+    v = r.section(data, "excitation")
     dt = 1.0 / control.rate_hz
     eps = 1e-9
     T = flight.duration
@@ -1907,17 +1902,14 @@ def _short_warning(w: str) -> tuple[str, bool]:
 def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
                 safety: SafetyConfig, dt: float, base: Path | None = None) -> TrajectoryConfig:
     t = _table(data, "trajectory")
-    kind = r.value(t, "kind", "trajectory.kind")
-    start = r.value(t, "start", "trajectory.start")
-    start_yaw = r.value(t, "start_yaw_deg", "trajectory.start_yaw_deg")
+    tv = r.section(data, "trajectory")
+    kind, start, start_yaw = tv["kind"], tv["start"], tv["start_yaw_deg"]
     steps_raw = t.get("steps", [])
     circle = None
     if kind == "circle":
-        ct = _table(data, "trajectory.circle")
         if "circle" not in t:
             raise r.err("trajectory.circle", "missing table [trajectory.circle] (kind = \"circle\")")
-        circle = CircleConfig(**{k: r.value(ct, k, f"trajectory.circle.{k}")
-                                 for k in ("center", "radius", "omega", "yaw_deg", "phase_deg", "spinup")})
+        circle = CircleConfig(**r.section(data, "trajectory.circle"))
         if circle.omega == 0.0:
             raise r.err("trajectory.circle.omega", "must not be 0 (use kind = \"hover\")")
         first = circle.first_point()
@@ -1947,9 +1939,7 @@ def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
     if kind == "lemniscate":
         if "lemniscate" not in t:
             raise r.err("trajectory.lemniscate", "missing table [trajectory.lemniscate] (kind = \"lemniscate\")")
-        lt = _table(data, "trajectory.lemniscate")
-        vals = {k: r.value(lt, k, f"trajectory.lemniscate.{k}")
-                for k in ("center", "half_length", "half_width", "omega", "yaw_deg", "heading_deg", "spinup")}
+        vals = r.section(data, "trajectory.lemniscate")
         if vals["half_width"] is None:
             vals["half_width"] = vals["half_length"] / 2.0
         lemniscate = LemniscateConfig(**vals)
@@ -1964,8 +1954,7 @@ def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
     elif kind == "csv":
         if "csv" not in t:
             raise r.err("trajectory.csv", "missing table [trajectory.csv] (kind = \"csv\")")
-        csv = _read_trajectory_csv(r, r.value(_table(data, "trajectory.csv"), "file", "trajectory.csv.file"),
-                                   base, start_yaw)
+        csv = _read_trajectory_csv(r, r.section(data, "trajectory.csv")["file"], base, start_yaw)
         first, first_key = tuple(float(x) for x in csv.p[0]), "the CSV's first row"
         if "start_yaw_deg" not in t:
             start_yaw = math.degrees(float(csv.yaw[0]))
@@ -1992,7 +1981,7 @@ def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
     if start is None:
         raise r.err("trajectory.start", "missing required key")
     waypoints: list[WaypointConfig] = []
-    waypoint_speed = r.value(t, "waypoint_speed", "trajectory.waypoint_speed")
+    waypoint_speed = tv["waypoint_speed"]
     if kind == "waypoints":
         raw = t.get("waypoints", [])
         if not raw:
@@ -2003,10 +1992,8 @@ def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
         pos, yaw, t_prev = tuple(start), start_yaw, 0.0
         for i, wt in enumerate(raw):
             pre = f"trajectory.waypoints[{i}]"
-            tw = r.value(wt, "t", "trajectory.waypoints[].t", shown=f"{pre}.t")
-            sp = r.value(wt, "speed", "trajectory.waypoints[].speed", shown=f"{pre}.speed")
-            pw = r.value(wt, "position", "trajectory.waypoints[].position", shown=f"{pre}.position")
-            yw = r.value(wt, "yaw_deg", "trajectory.waypoints[].yaw_deg", shown=f"{pre}.yaw_deg")
+            wv = r.section(None, "trajectory.waypoints[]", wt, pre)
+            tw, sp, pw, yw = wv["t"], wv["speed"], wv["position"], wv["yaw_deg"]
             if pw is None and yw is None:
                 raise r.err(pre, "a waypoint needs position and/or yaw_deg")
             if tw is not None and sp is not None:
@@ -2040,7 +2027,8 @@ def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
         pos, yaw, t_prev = start, start_yaw, -math.inf
         for i, st in enumerate(steps_raw):
             pre = f"trajectory.steps[{i}]"
-            ts = r.value(st, "t", "trajectory.steps[].t", shown=f"{pre}.t")
+            sv = r.section(None, "trajectory.steps[]", st, pre)
+            ts, p, y = sv["t"], sv["position"], sv["yaw_deg"]
             if ts <= t_prev:
                 raise r.err(f"{pre}.t", f"{ts:g} s is not after the previous step ({t_prev:g} s)")
             if ts - t_prev < dt * (1.0 - 1e-9):
@@ -2049,8 +2037,6 @@ def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
             if ts >= flight.duration:
                 raise r.err(f"{pre}.t", f"{ts:g} s is not before the end of the experiment "
                                         f"(flight.duration = {flight.duration:g} s)")
-            p = r.value(st, "position", "trajectory.steps[].position", shown=f"{pre}.position")
-            y = r.value(st, "yaw_deg", "trajectory.steps[].yaw_deg", shown=f"{pre}.yaw_deg")
             if p is None and y is None:
                 raise r.err(pre, "a step needs position and/or yaw_deg")
             pos = pos if p is None else p
@@ -2061,9 +2047,7 @@ def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
         raise r.err("trajectory.steps", f"steps are only used with kind = \"steps\" (kind = {kind!r})")
     traj = TrajectoryConfig(
         kind=kind, start=tuple(start), start_yaw_deg=start_yaw,
-        takeoff_speed=r.value(t, "takeoff_speed", "trajectory.takeoff_speed"),
-        smoothing=r.value(t, "smoothing", "trajectory.smoothing"),
-        yaw_smoothing=r.value(t, "yaw_smoothing", "trajectory.yaw_smoothing"),
+        takeoff_speed=tv["takeoff_speed"], smoothing=tv["smoothing"], yaw_smoothing=tv["yaw_smoothing"],
         steps=tuple(steps), circle=circle, waypoints=tuple(waypoints), waypoint_speed=waypoint_speed,
         lemniscate=lemniscate, csv=csv,
     )
