@@ -62,8 +62,8 @@ from functools import lru_cache
 from typing import Any, Callable, Mapping, Sequence
 
 __all__ = ["UserFileError", "KeyedFileError", "KeyedReader", "LIMITS", "MAX_TOML_DEPTH", "read_bytes", "read_text",
-           "read_toml", "load_toml", "parse_toml", "toml_depth", "describe_limit", "decode_utf8", "existing",
-           "file_kind", "TomlWriteError", "dump_toml", "toml_value", "toml_key"]
+           "read_toml", "load_toml", "number_reason", "parse_toml", "toml_depth", "describe_limit", "decode_utf8",
+           "existing", "file_kind", "TomlWriteError", "dump_toml", "toml_value", "toml_key"]
 
 MiB = 1 << 20
 
@@ -113,6 +113,21 @@ class KeyedFileError(ValueError):
         super().__init__(f"{self.file}: {key}: {reason}")
 
 
+def number_reason(value: Any, integer: bool = False) -> str | None:
+    """Why ``value`` (a parsed TOML value) is not a finite number, or None when it is: the one
+    wording of the keyed loaders (tuning, airframe): ``"must be a number, got str 'x'"``
+    (a boolean is not a number), ``"must be an integer, got float 1.5"``, ``"must be finite, got
+    nan"``. numpy scalars count as numbers (an airframe's ``.mat`` plant)."""
+    import numbers
+
+    if isinstance(value, bool) or not isinstance(value, (numbers.Integral if integer else numbers.Real)):
+        return f"must be {'an integer' if integer else 'a number'}, got {type(value).__name__} {value!r}"
+    v = float(value)
+    if not math.isfinite(v):
+        return f"must be finite, got {v}"
+    return None
+
+
 class KeyedReader:
     """Typed access to a parsed TOML document, every error a :class:`KeyedFileError` naming the
     file and the key: the base of the tuning and airframe validators (``_Reader`` in
@@ -131,6 +146,13 @@ class KeyedReader:
     def err(self, key: str, reason: str) -> KeyedFileError:
         """The error for ``key`` (dotted) and ``reason``."""
         return self.error(self.src, key, reason)
+
+    def finite(self, value: Any, key: str) -> float:
+        """``value`` as a finite float, else the error of :func:`number_reason`."""
+        why = number_reason(value)
+        if why is not None:
+            raise self.err(key, why)
+        return float(value)
 
     def unknown(self, table: Mapping[str, Any], allowed: set[str], prefix: str) -> None:
         """Refuse the first key of ``table`` not in ``allowed``: ``"PREFIXKEY: unknown key (allowed: ...)"``."""

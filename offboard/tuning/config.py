@@ -34,7 +34,6 @@ reason, e.g. ``tuning/antx.toml: roll.W_S.hf: must be > mag (got 0.5 <= 1)``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -170,11 +169,7 @@ class _Reader(KeyedReader):
 
     def number(self, value: Any, key: str, lo: float | None = None, lo_open: bool = True,
                hi: float | None = None) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.err(key, f"must be a number, got {type(value).__name__} {value!r}")
-        v = float(value)
-        if not math.isfinite(v):
-            raise self.err(key, f"must be finite, got {v}")
+        v = self.finite(value, key)
         if lo is not None and (v <= lo if lo_open else v < lo):
             raise self.err(key, f"must be {'>' if lo_open else '>='} {lo:g}, got {v:g}")
         if hi is not None and v > hi:

@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from offboard.control.lti import StateSpace
-from offboard.userfile import KeyedFileError, KeyedReader, load_toml
+from offboard.userfile import KeyedFileError, KeyedReader, load_toml, number_reason
 
 
 class LinearPlant(StateSpace):
@@ -439,11 +439,10 @@ class Airframe:
 
 # ---- value checks ------------------------------------------------------------------------
 def _check_number(src: str, key: str, value: Any, positive: bool = False, nonnegative: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise AirframeError(src, key, f"must be a number, got {type(value).__name__} {value!r}")
+    why = number_reason(value)
+    if why is not None:
+        raise AirframeError(src, key, why)
     v = float(value)
-    if not math.isfinite(v):
-        raise AirframeError(src, key, f"must be finite, got {v}")
     if positive and v <= 0.0:
         raise AirframeError(src, key, f"must be > 0, got {v:g}" + (" (negative)" if v < 0 else ""))
     if nonnegative and v < 0.0:
