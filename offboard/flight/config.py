@@ -2,9 +2,13 @@
 
 A flight file describes one experiment of chapter 6: the airframe, the MAVLink link, the
 control law and its gains, the trajectory, the safety envelope and the mock FCU's settings.
-Every key is documented once, in :data:`KEYS` (type, default, unit, meaning); the same table
-drives the validation, ``offboard fly --help`` / ``offboard check`` (:func:`keys_text`) and
-``docs/flight_schema.md`` (:func:`keys_markdown`).
+Every key is declared once, in :data:`KEYS` (type, default, unit, range, meaning, whether it is
+written back); the same table drives the tables a file may hold (:data:`SECTIONS`), the reading
+and validation (:meth:`_Reader.section`: a table's keys by leaf, the keyword arguments of its
+dataclass, :func:`section_classes`), the file as flown (:meth:`FlightConfig.to_dict`, by
+:func:`_written`), the override options (:func:`add_override_arguments`), ``offboard fly
+--help`` / ``offboard check`` (:func:`keys_text`) and ``docs/flight_schema.md``
+(:func:`keys_markdown`). :meth:`FlightConfig.summary` is a hand-written digest.
 
 :func:`load_flight` reads a file, applies the command-line overrides
 (:data:`OVERRIDES`: ``--law``, ``--feedforward``, ``--transport``, ``--saturation``,
