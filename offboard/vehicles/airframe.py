@@ -546,27 +546,27 @@ class _Reader(KeyedReader):
         super().__init__(src)
         self.base_dir = base_dir
 
-    def number(self, table: dict, key: str, path: str, default: float | None = None) -> float:
+    def get(self, table: dict, key: str, path: str) -> Any:
+        """``table[key]``; an absent key is ``"PATH: missing key"``."""
         if key not in table:
-            if default is None:
-                raise self.err(path, "missing key")
+            raise self.err(path, "missing key")
+        return table[key]
+
+    def number(self, table: dict, key: str, path: str, default: float | None = None) -> float:
+        if key not in table and default is not None:
             return default
-        return _check_number(self.src, path, table[key])
+        return _check_number(self.src, path, self.get(table, key, path))
 
     def string(self, table: dict, key: str, path: str, default: str | None = None) -> str:
-        if key not in table:
-            if default is None:
-                raise self.err(path, "missing key")
+        if key not in table and default is not None:
             return default
-        value = table[key]
+        value = self.get(table, key, path)
         if not isinstance(value, str):
             raise self.err(path, f"must be a string, got {type(value).__name__} {value!r}")
         return value
 
     def vector(self, table: dict, key: str, path: str, length: int | None = None) -> np.ndarray:
-        if key not in table:
-            raise self.err(path, "missing key")
-        value = table[key]
+        value = self.get(table, key, path)
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             value = [value]
         if not isinstance(value, list) or not value:
