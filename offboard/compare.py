@@ -10,11 +10,10 @@ The orchestration behind ``offboard compare`` (and the runs of ``offboard report
    edits, and ``mock.integrator`` while :data:`offboard.flight.config.OVERRIDES` lacks
    ``integrator``) go into a copy of the flight file, ``OUT/flights/<id>.toml``, written by
    :meth:`FlightConfig.to_toml` (relative airframe / gains paths resolved);
-   Each run is ``python -m offboard.compare fly ...``: ``offboard fly`` itself, with the mock
-   started with ``--lockstep-timeout`` :data:`LOCKSTEP_TIMEOUT` (``fly`` has no option for it
-   and the mock's default, 0.02 s of wall time, is exceeded on a loaded machine: the mock then
-   runs ahead of the client, which aborts on stale telemetry). :func:`fly_main` adds the option
-   only when ``fly``'s own mock command line lacks it. With the pymavlink transport (the
+   Each run is ``python -m offboard fly ...``: ``offboard fly`` itself, whose ``--mock --lockstep``
+   starts the mock with ``--lockstep-timeout`` :data:`LOCKSTEP_TIMEOUT` (the mock's default, 0.02 s
+   of wall time, is exceeded on a loaded machine: the mock then runs ahead of the client, which
+   aborts on stale telemetry). With the pymavlink transport (the
    shipped flights') a lockstep run repeats bit for bit, whatever else the machine runs
    (README, Known limits); with ``link.transport = "mavsdk"`` it does not (MAVSDK calls back
    on its own thread and resends setpoints on its own timer);
@@ -80,7 +79,6 @@ __all__ = [
     "display_path",
     "utc_stamp",
     "LOCKSTEP_TIMEOUT",
-    "fly_main",
 ]
 
 #: (summary.json key, column title, printf format) of the comparison table.
@@ -101,7 +99,9 @@ INTEGRATORS = ("antx", "px4")
 
 #: Wall seconds a lockstep barrier of the mock waits for the client's answer before it steps
 #: anyway (``python -m mock_fcu --lockstep-timeout``); >= 0.25 s keeps runs deterministic on a
-#: loaded 2-core machine.
+#: loaded 2-core machine. The value ``offboard fly --mock --lockstep`` passes
+#: (``offboard.commands.fly.MockFCU.command``: this library does not import the command;
+#: tests/test_compare.py checks a run's mock command line against it).
 LOCKSTEP_TIMEOUT = 0.25
 
 _DIMENSIONS = ("law", "feedforward", "saturation", "integrator", "gains")
@@ -389,7 +389,7 @@ def prepare(spec: RunSpec, out: str | Path) -> FlyTask:
     else:
         flight_file = src
     logs = out / "runs" / spec.key
-    argv = [sys.executable, "-m", "offboard.compare", "fly", str(flight_file), "--mock", "--lockstep",
+    argv = [sys.executable, "-m", "offboard", "fly", str(flight_file), "--mock", "--lockstep",
             "--logs", str(logs)]
     if spec.law is not None:
         argv += ["--law", spec.law]
@@ -1014,35 +1014,3 @@ def plot_overlays(curves: Sequence[tuple[str, str | Path, float | None]], out_di
                 ax.set_ylabel("thrust [% of T_max]")
             save(fig, kind)
     return written
-
-
-# ----------------------------------------------------------------------------- entry point
-def fly_main(argv: Sequence[str]) -> int:
-    """``offboard fly ARGV`` with the mock's lockstep timeout raised to :data:`LOCKSTEP_TIMEOUT`.
-
-    A workaround until ``offboard fly --mock`` passes ``--lockstep-timeout`` itself: the mock's
-    command line (``MockFCU.command``, recorded in the run's ``meta.json``) gets
-    ``--lockstep-timeout`` appended when it has ``--lockstep`` and no timeout of its own.
-    Everything else is ``offboard fly`` unchanged.
-    """
-    from offboard.cli import main
-    from offboard.commands import fly
-
-    original = fly.MockFCU.command
-
-    def command(self) -> list[str]:
-        a = original(self)
-        if "--lockstep" in a and "--lockstep-timeout" not in a:
-            a = a + ["--lockstep-timeout", repr(float(LOCKSTEP_TIMEOUT))]
-        return a
-
-    fly.MockFCU.command = command
-    return main(["fly", *argv])
-
-
-if __name__ == "__main__":
-    if len(sys.argv) < 2 or sys.argv[1] != "fly":
-        print("usage: python -m offboard.compare fly FLIGHT [offboard fly options] "
-              "(offboard fly with the mock's lockstep timeout at %g s)" % LOCKSTEP_TIMEOUT, file=sys.stderr)
-        sys.exit(2)
-    sys.exit(fly_main(sys.argv[2:]))
