@@ -227,6 +227,29 @@ def test_no_cycles_between_modules_at_module_level(graph):
     assert cycles(g) == []
 
 
+#: module cycles through a lazy import that remain, in files other helpers edit now (strict xfail:
+#: the test fails once they are gone, so the marker is removed then)
+KNOWN_LAZY_CYCLES = [["offboard.flight.export", "offboard.flight.log"]]  # log.py's close() reads the CSV back
+
+
+@pytest.mark.xfail(strict=True, reason="offboard/flight/log.py close() imports flight.export.read_timeseries "
+                   "(export imports log's column lists): issue 17's log <-> export cycle")
+def test_no_cycles_between_modules_counting_lazy_imports(graph):
+    edges, _ = graph
+    g: dict[str, set[str]] = defaultdict(set)
+    for e in edges:
+        g[e.source].add(e.target)
+    assert cycles(g) == []
+
+
+def test_the_known_lazy_module_cycles_are_the_only_ones(graph):
+    edges, _ = graph
+    g: dict[str, set[str]] = defaultdict(set)
+    for e in edges:
+        g[e.source].add(e.target)
+    assert [c for c in cycles(g) if c not in KNOWN_LAZY_CYCLES] == []
+
+
 def test_libraries_do_not_import_the_commands(graph):
     edges, _ = graph
     bad = [f"{e.source}:{e.line} -> {e.target}{' (lazy)' if e.lazy else ''}" for e in edges
