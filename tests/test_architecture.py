@@ -5,13 +5,15 @@ The graph is read statically, with :mod:`ast`, from the sources (nothing is impo
 *module-level* edge; one inside a function or method is *lazy* (paid only when the function runs).
 The nodes are modules; a *unit* is what the architecture cuts by: a subpackage of ``offboard``
 (``offboard.flight``, ``offboard.control``, ...), a loose module at the package root
-(``offboard.compare``), the root package itself (``offboard``) or ``mock_fcu`` as a whole.
+(``offboard.cli``), the root package itself (``offboard``) or ``mock_fcu`` as a whole.
 
 1. No cycle between units at module level, nor counting the lazy imports too, nor between
    modules at module level.
 2. No library module imports ``offboard.cli`` or ``offboard.commands`` (commands import libraries,
    never the other way); ``offboard.__main__`` is the entry point.
-3. ``offboard fly``'s path up to the start of the flight (the ``run_event_loop(runner.run())`` of
+3. The package root holds subpackages by role, each with a docstring, and the entry point
+   (``cli``, ``__main__``) only (issue 17's layout; /tmp/h8/layout_move.py makes it so on main).
+4. ``offboard fly``'s path up to the start of the flight (the ``run_event_loop(runner.run())`` of
    :func:`offboard.commands.fly.run`) loads neither python-control, ``scipy.signal`` nor matplotlib:
    checked in a subprocess flying the real command line, stopped at that call.
 """
@@ -300,3 +302,16 @@ def test_fly_path_loads_no_heavy_library(tmp_path, transport, mock):
     assert f"offboard.flight.transport.{transport}_link" in loaded
     heavy = sorted(m for m in loaded if any(m == h or m.startswith(h + ".") for h in HEAVY))
     assert heavy == []
+
+
+#: the modules the package root may hold beside its subpackages: the entry point
+ROOT_MODULES = {"__init__", "__main__", "cli"}
+
+
+@pytest.mark.xfail(strict=True, reason="loose root modules until the layout move")  # removed by layout_move.py
+def test_package_root_holds_subpackages_by_role():
+    root = ROOT / "offboard"
+    loose = sorted(p.stem for p in root.glob("*.py") if p.stem not in ROOT_MODULES)
+    undocumented = sorted(p.name for p in root.iterdir() if (p / "__init__.py").is_file()
+                          and not ast.get_docstring(ast.parse((p / "__init__.py").read_text(encoding="utf-8"))))
+    assert (loose, undocumented) == ([], [])
