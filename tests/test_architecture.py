@@ -201,7 +201,7 @@ def test_graph_reader_on_known_imports(graph):
     # sanity: the reader sees the edges the architecture page names
     assert len(modules) > 100 and len(edges) > 300
     out = {(e.source, e.target, e.lazy) for e in edges}
-    assert ("mock_fcu.server", "offboard.netem", True) in out or ("mock_fcu.server", "offboard.netem", False) in out
+    assert any(e.source == "mock_fcu.server" and e.target == "offboard.netem" for e in edges)
     assert ("offboard.flight.controller", "offboard.control.outer_loop", False) in out
     assert ("offboard.commands.fly", "offboard.cli", False) in out
     # a relative import (``from .base import``) resolves

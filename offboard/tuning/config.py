@@ -53,7 +53,8 @@ _AXIS = {"W_S", "W_R", "K_bar", *GAINS}
 
 
 class TuningError(KeyedFileError):
-    """A refused tuning file: ``"<file>: <key>: <reason>"`` (one line; :class:`offboard.userfile.KeyedFileError`)."""
+    """A refused tuning file: ``"<file>: <key>: <reason>"``, one line
+    (:class:`offboard.userfile.KeyedFileError`)."""
 
 
 @dataclass(frozen=True)
