@@ -252,6 +252,45 @@ def test_the_known_lazy_module_cycles_are_the_only_ones(graph):
     assert [c for c in cycles(g) if c not in KNOWN_LAZY_CYCLES] == []
 
 
+#: docs/ARCHITECTURE.md "Layers", bottom first: a unit imports only units of earlier layers
+LAYERS = [
+    {"files"}, {"control", "native"}, {"vehicles", "link"}, {"ident", "sim"}, {"flight"}, {"tuning"},
+    {"mock_fcu"}, {"sitl", "campaign"}, {"analysis", "tools"}, {"commands", "cli", "__main__"},
+]
+#: the root modules before the layout move (/tmp/h8/layout_move.py): their layer package
+PRE_MOVE = {"userfile": "files", "gainsfile": "files", "qgcparams": "files", "mavlink_codec": "link",
+            "linkurl": "link", "signing": "link", "netem": "link", "compare": "analysis", "report": "analysis",
+            "params": "tools"}
+#: (importer, imported) units allowed within one layer
+SAME_LAYER = {("commands", "cli"), ("__main__", "cli")}
+
+
+def layer_unit(module: str) -> str | None:
+    """The layer unit of ``module`` (None: the root package ``offboard``, whose ``__version__`` all may read)."""
+    parts = module.split(".")
+    if parts[0] == "mock_fcu":
+        return "mock_fcu"
+    if len(parts) == 1:
+        return None
+    return PRE_MOVE.get(parts[1], parts[1])
+
+
+def test_layers_import_only_downward(graph):
+    edges, _ = graph
+    layer = {u: i for i, units in enumerate(LAYERS) for u in units}
+    unplaced = sorted({u for e in edges for u in (layer_unit(e.source), layer_unit(e.target))
+                       if u is not None and u not in layer})
+    assert unplaced == [], "a package without a layer: add it to LAYERS and to docs/ARCHITECTURE.md"
+    bad = []
+    for e in edges:
+        a, b = layer_unit(e.source), layer_unit(e.target)
+        if a is None or b is None or a == b or (a, b) in SAME_LAYER:
+            continue
+        if layer[b] >= layer[a]:
+            bad.append(f"{e.source}:{e.line} -> {e.target}{' (lazy)' if e.lazy else ''}")
+    assert bad == []
+
+
 def test_libraries_do_not_import_the_commands(graph):
     edges, _ = graph
     bad = [f"{e.source}:{e.line} -> {e.target}{' (lazy)' if e.lazy else ''}" for e in edges
