@@ -29,17 +29,18 @@ gains      1 MiB     ``offboard tune`` writes ~5 KB (three axes, plants and weig
 airframe   1 MiB     the ANT-X airframe is 5 KB; transfer functions / small matrices
 tuning     1 MiB     the shipped tuning file is 2 KB
 scenario   1 MiB     chapter 5 scenario, 2 KB
+campaign   1 MiB     a Monte Carlo campaign file, 2 KB (a flight file's limit)
 params     1 MiB     a full PX4 parameter dump (~1500 parameters) is ~90 KB
 mat        64 MiB    a PBSID ``.mat`` plant: a few matrices, but identified models of
                      high order with their data can reach megabytes
 signing    4 KiB     64 hex characters or a one-line passphrase (at most 1024 characters)
 ========== ========= ===============================================================
 
-:class:`UserFileError` carries ``path`` and ``reason``. The TOML loaders of the four kinds of
-user file (flight, gains, airframe, tuning) read through :func:`load_toml`, which turns it into
-the loader's own :class:`KeyedFileError` subclass (``FlightFileError``, ``GainsError``,
-``AirframeError``, ``TuningError``): one line ``FILE: KEY: REASON``, with the key
-``"<file>"`` (``"file"`` for a flight) for the file as a whole.
+:class:`UserFileError` carries ``path`` and ``reason``. The TOML loaders of the five kinds of
+user file (flight, gains, airframe, tuning, campaign) read through :func:`load_toml`, which turns it
+into the loader's own :class:`KeyedFileError` subclass (``FlightFileError``, ``GainsError``,
+``AirframeError``, ``TuningError``, ``CampaignError``): one line ``FILE: KEY: REASON``, with the key
+``"<file>"`` (``"file"`` for a flight or a campaign) for the file as a whole.
 
 The one TOML writer of the project is :func:`dump_toml` (the run folder's ``flight.toml``, gains
 files, identified airframes): tables, arrays of tables, scalars, arrays; a header, comment lines
@@ -61,8 +62,8 @@ from functools import lru_cache
 from typing import Any, Callable, Mapping, Sequence
 
 __all__ = ["UserFileError", "KeyedFileError", "KeyedReader", "LIMITS", "MAX_TOML_DEPTH", "read_bytes", "read_text",
-           "read_toml", "load_toml", "parse_toml", "toml_depth", "describe_limit", "decode_utf8", "existing",
-           "file_kind", "TomlWriteError", "dump_toml", "toml_value", "toml_key"]
+           "read_toml", "load_toml", "number_reason", "parse_toml", "toml_depth", "describe_limit", "decode_utf8",
+           "existing", "file_kind", "TomlWriteError", "dump_toml", "toml_value", "toml_key"]
 
 MiB = 1 << 20
 
@@ -73,6 +74,7 @@ LIMITS: dict[str, int] = {
     "airframe": MiB,
     "tuning": MiB,
     "scenario": MiB,
+    "campaign": MiB,
     "params": MiB,
     "mat": 64 * MiB,
     "signing": 4096,
@@ -111,6 +113,21 @@ class KeyedFileError(ValueError):
         super().__init__(f"{self.file}: {key}: {reason}")
 
 
+def number_reason(value: Any, integer: bool = False) -> str | None:
+    """Why ``value`` (a parsed TOML value) is not a finite number, or None when it is: the one
+    wording of the keyed loaders (tuning, airframe): ``"must be a number, got str 'x'"``
+    (a boolean is not a number), ``"must be an integer, got float 1.5"``, ``"must be finite, got
+    nan"``. numpy scalars count as numbers (an airframe's ``.mat`` plant)."""
+    import numbers
+
+    if isinstance(value, bool) or not isinstance(value, (numbers.Integral if integer else numbers.Real)):
+        return f"must be {'an integer' if integer else 'a number'}, got {type(value).__name__} {value!r}"
+    v = float(value)
+    if not math.isfinite(v):
+        return f"must be finite, got {v}"
+    return None
+
+
 class KeyedReader:
     """Typed access to a parsed TOML document, every error a :class:`KeyedFileError` naming the
     file and the key: the base of the tuning and airframe validators (``_Reader`` in
@@ -129,6 +146,13 @@ class KeyedReader:
     def err(self, key: str, reason: str) -> KeyedFileError:
         """The error for ``key`` (dotted) and ``reason``."""
         return self.error(self.src, key, reason)
+
+    def finite(self, value: Any, key: str) -> float:
+        """``value`` as a finite float, else the error of :func:`number_reason`."""
+        why = number_reason(value)
+        if why is not None:
+            raise self.err(key, why)
+        return float(value)
 
     def unknown(self, table: Mapping[str, Any], allowed: set[str], prefix: str) -> None:
         """Refuse the first key of ``table`` not in ``allowed``: ``"PREFIXKEY: unknown key (allowed: ...)"``."""
@@ -345,7 +369,7 @@ def load_toml(path: str | os.PathLike, kind: str, error: Callable[[str, str, str
               key: str = "<file>", not_found: str = "file not found") -> dict:
     """:func:`read_toml`, every refusal raised as ``error(str(path), key, reason)``.
 
-    The one TOML loader of the flight, gains, airframe and tuning files: the reason of a missing
+    The one TOML loader of the flight, gains, airframe, tuning and campaign files: the reason of a missing
     file is ``not_found`` ("file not found", "flight file not found"), every other is the
     :class:`UserFileError`'s ("is a directory, not a file", "not valid TOML: ...", ...).
     """

@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from offboard.control.lti import StateSpace
-from offboard.userfile import KeyedFileError, KeyedReader, load_toml
+from offboard.userfile import KeyedFileError, KeyedReader, load_toml, number_reason
 
 
 class LinearPlant(StateSpace):
@@ -439,11 +439,10 @@ class Airframe:
 
 # ---- value checks ------------------------------------------------------------------------
 def _check_number(src: str, key: str, value: Any, positive: bool = False, nonnegative: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise AirframeError(src, key, f"must be a number, got {type(value).__name__} {value!r}")
+    why = number_reason(value)
+    if why is not None:
+        raise AirframeError(src, key, why)
     v = float(value)
-    if not math.isfinite(v):
-        raise AirframeError(src, key, f"must be finite, got {v}")
     if positive and v <= 0.0:
         raise AirframeError(src, key, f"must be > 0, got {v:g}" + (" (negative)" if v < 0 else ""))
     if nonnegative and v < 0.0:
@@ -547,27 +546,27 @@ class _Reader(KeyedReader):
         super().__init__(src)
         self.base_dir = base_dir
 
-    def number(self, table: dict, key: str, path: str, default: float | None = None) -> float:
+    def get(self, table: dict, key: str, path: str) -> Any:
+        """``table[key]``; an absent key is ``"PATH: missing key"``."""
         if key not in table:
-            if default is None:
-                raise self.err(path, "missing key")
+            raise self.err(path, "missing key")
+        return table[key]
+
+    def number(self, table: dict, key: str, path: str, default: float | None = None) -> float:
+        if key not in table and default is not None:
             return default
-        return _check_number(self.src, path, table[key])
+        return _check_number(self.src, path, self.get(table, key, path))
 
     def string(self, table: dict, key: str, path: str, default: str | None = None) -> str:
-        if key not in table:
-            if default is None:
-                raise self.err(path, "missing key")
+        if key not in table and default is not None:
             return default
-        value = table[key]
+        value = self.get(table, key, path)
         if not isinstance(value, str):
             raise self.err(path, f"must be a string, got {type(value).__name__} {value!r}")
         return value
 
     def vector(self, table: dict, key: str, path: str, length: int | None = None) -> np.ndarray:
-        if key not in table:
-            raise self.err(path, "missing key")
-        value = table[key]
+        value = self.get(table, key, path)
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             value = [value]
         if not isinstance(value, list) or not value:
