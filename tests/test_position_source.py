@@ -121,6 +121,76 @@ def test_fusion_restarts_after_a_gap_and_refuses_bad_settings():
             MocapFusion(*bad)
 
 
+def _tilt_and_yaw(t):
+    """The true attitude (w, x, y, z) at t: yawing at 1 rad/s, rolling +-10 deg at 0.5 Hz."""
+    from offboard.flight.mocap import quat_exp, quat_mul
+
+    return quat_mul(quat_exp((0.0, 0.0, 1.0 * t)), quat_exp((math.radians(10.0) * math.sin(math.pi * t), 0.0, 0.0)))
+
+
+def _angle_deg(a, b) -> float:
+    from offboard.flight.mocap import quat_mul, rotvec
+
+    return math.degrees(float(np.linalg.norm(rotvec(quat_mul(a, (b[0], -b[1], -b[2], -b[3]))))))
+
+
+@pytest.mark.parametrize("late", [0.0, 0.06])
+def test_fusion_takes_the_attitude_from_the_motion_capture_below_omega_att(late):
+    """The vehicle's attitude estimate is off the truth by a world-frame tilt of 0.3 deg plus 0.4
+    deg at 0.2 Hz (EKF2 on SIH: 0.2-0.3 deg RMS at 0.1-1 Hz, 1 deg after a step); the poses carry
+    the true attitude with 0.1 deg of noise at 100 Hz, on time or 60 ms late, while the vehicle yaws
+    at 1 rad/s and rolls +-10 deg. From 1 s on the corrected attitude is within 0.2 deg of the
+    truth (the estimate: 0.76 deg); the late poses are compared with the estimate of their own
+    instant (compared with the newest, the 1 rad/s yaw would put 3.4 deg of error in)."""
+    from offboard.flight.mocap import quat_exp, quat_mul
+
+    rng = np.random.default_rng(5)
+    f = MocapFusion()
+    worst, worst_est = 0.0, 0.0
+
+    def est(t):
+        err = quat_exp((math.radians(0.3 + 0.4 * math.sin(2 * math.pi * 0.2 * t)), math.radians(0.3), 0.0))
+        return quat_mul(err, _tilt_and_yaw(t))
+
+    for k in range(1, 2500):
+        t = k * 0.004
+        q_est = est(t)
+        f.predict(t, (0.0, 0.0, 0.0), q_est)
+        if k % 3 == 0 and t > late:
+            t_pose = t - late
+            noise = quat_exp(tuple(rng.normal(0.0, math.radians(0.1), 3)))
+            f.correct(t_pose, (0.0, 0.0, 0.0), quat_mul(_tilt_and_yaw(t_pose), noise))
+        if t > 1.0:
+            worst = max(worst, _angle_deg(f.attitude(q_est), _tilt_and_yaw(t)))
+            worst_est = max(worst_est, _angle_deg(q_est, _tilt_and_yaw(t)))
+    assert worst < 0.2 and worst_est > 0.6, (worst, worst_est)  # measured 0.12 / 0.15 (late) vs 0.76
+    assert f.att_poses > 800 and f.att_rejected == 0
+
+
+def test_fusion_attitude_ignores_null_hostile_and_far_attitudes():
+    """A pose without an attitude (the null rotation, what a position-only bridge fills in), a
+    non-finite or non-unit quaternion, or one 30 deg from the estimate: its position is fused, its
+    attitude is not (the correction stays 0, counted); with omega_att = 0 none is used."""
+    from offboard.flight.mocap import pose_attitude, quat_exp
+
+    assert pose_attitude((1.0, 0.0, 0.0, 0.0)) is None
+    assert pose_attitude((math.nan, 0.0, 0.0, 0.0)) is None and pose_attitude((5.0, 0.0, 0.0, 0.0)) is None
+    assert pose_attitude("junk") is None and pose_attitude((0.0,)) is None
+    assert pose_attitude((0.0, 1.0, 0.0, 0.0)) == (0.0, 1.0, 0.0, 0.0)
+    q_est = quat_exp((0.0, 0.0, 1.0))
+    for omega_att, q_m, rejected in ((10.0, quat_exp((math.radians(30.0), 0.0, 0.0)), 19), (10.0, None, 0),
+                                     (0.0, quat_exp((0.01, 0.0, 0.0)), 0)):
+        f = MocapFusion(omega_att=omega_att)
+        for k in range(1, 100):
+            f.predict(k * 0.004, (0.0, 0.0, 0.0), q_est)
+            if k % 5 == 0:
+                f.correct(k * 0.004, (1.0, 2.0, 3.0), q_m)
+        assert f.eps == [0.0, 0.0, 0.0] and f.attitude(q_est) == pytest.approx(q_est)
+        assert f.att_rejected == rejected and f.state((0.0, 0.0, 0.0))[0] == pytest.approx((1.0, 2.0, 3.0))
+    with pytest.raises(ValueError):
+        MocapFusion(omega_att=-1.0)
+
+
 # ----------------------------------------------------------------------------- the I/O layer
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

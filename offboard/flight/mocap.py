@@ -40,11 +40,76 @@ import socket
 from collections import deque
 from dataclasses import replace
 
-__all__ = ["MocapFusion", "MocapSource", "MOCAP_MAX_ABS"]
+__all__ = ["MocapFusion", "MocapSource", "MOCAP_MAX_ABS", "quat_mul", "unit_quat", "pose_attitude", "rotvec",
+           "quat_exp"]
 
 #: Largest |coordinate| (m) of a pose taken: beyond it a sample is hostile or broken (FlyART is
 #: 6 x 12 x 4 m; a geofence wider than 1 km is not a motion-capture volume)
 MOCAP_MAX_ABS = 1000.0
+
+
+def quat_mul(a, b) -> tuple[float, float, float, float]:
+    """The Hamilton product ``a b`` of two quaternions ``(w, x, y, z)``."""
+    w0, x0, y0, z0 = a
+    w1, x1, y1, z1 = b
+    return (w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1, w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+            w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1, w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1)
+
+
+def unit_quat(q) -> tuple[float, float, float, float] | None:
+    """``q`` (w, x, y, z) normalised, or None when it is not finite or its norm is not within
+    10 % of 1 (a broken or hostile sample)."""
+    try:
+        w, x, y, z = (float(v) for v in q)
+    except (TypeError, ValueError):
+        return None
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not (math.isfinite(n) and 0.9 <= n <= 1.1):
+        return None
+    return w / n, x / n, y / n, z / n
+
+
+def pose_attitude(q) -> tuple[float, float, float, float] | None:
+    """The attitude of a pose: :func:`unit_quat`, or None for exactly the null rotation
+    ``(1, 0, 0, 0)``, what a position-only bridge (and ``mock-fcu --mocap-out``) fills in: a
+    measured attitude with noise is never exactly it."""
+    try:
+        if float(q[0]) == 1.0 and float(q[1]) == 0.0 and float(q[2]) == 0.0 and float(q[3]) == 0.0:
+            return None
+    except (TypeError, ValueError, IndexError):
+        return None
+    return unit_quat(q)
+
+
+def rotvec(q) -> tuple[float, float, float]:
+    """The rotation vector (rad) of the unit quaternion ``q``, angle in [0, pi]."""
+    w, x, y, z = q
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    n = math.sqrt(x * x + y * y + z * z)
+    if n < 1e-12:
+        return 2.0 * x, 2.0 * y, 2.0 * z
+    k = 2.0 * math.atan2(n, w) / n
+    return k * x, k * y, k * z
+
+
+def _nlerp(a, b, u: float) -> tuple[float, float, float, float]:
+    """The normalised linear interpolation of unit quaternions ``a`` -> ``b`` at ``u`` in [0, 1]."""
+    if a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3] < 0.0:
+        b = (-b[0], -b[1], -b[2], -b[3])
+    u = min(1.0, max(0.0, u))
+    q = [a[i] + u * (b[i] - a[i]) for i in range(4)]
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return q[0] / n, q[1] / n, q[2] / n, q[3] / n
+
+
+def quat_exp(r) -> tuple[float, float, float, float]:
+    """The unit quaternion of the rotation vector ``r`` (rad)."""
+    a = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+    if a < 1e-12:
+        return 1.0, 0.5 * r[0], 0.5 * r[1], 0.5 * r[2]
+    k = math.sin(0.5 * a) / a
+    return math.cos(0.5 * a), k * r[0], k * r[1], k * r[2]
 
 
 class MocapFusion:
@@ -81,11 +146,19 @@ class MocapFusion:
     #: longest pose interval (s) the gains are computed for (``omega dt`` = 0.5)
     MAX_DT = 0.025
 
-    def __init__(self, omega: float = 20.0, zeta: float = 1.0) -> None:
+    #: largest attitude innovation (rad) taken: a pose whose attitude is further than this from
+    #: the vehicle's estimate (EKF2 fusing the same motion capture: 0.1-1 deg) is a broken or
+    #: misaligned sample; its position is still fused
+    MAX_ATT_ERR = 0.2
+
+    def __init__(self, omega: float = 20.0, zeta: float = 1.0, omega_att: float = 10.0) -> None:
         if not (math.isfinite(omega) and omega > 0.0 and math.isfinite(zeta) and zeta > 0.0):
             raise ValueError("mocap fusion: expected finite omega > 0 and zeta > 0")
+        if not (math.isfinite(omega_att) and omega_att >= 0.0):
+            raise ValueError("mocap fusion: expected a finite omega_att >= 0 (0: no attitude correction)")
         self.omega = float(omega)
         self.zeta = float(zeta)
+        self.omega_att = float(omega_att)
         self.reset()
 
     def reset(self) -> None:
@@ -105,11 +178,21 @@ class MocapFusion:
         # queue held them 30-80 ms behind the poses), fused when the states reach their time
         self._ahead: deque = deque()
         self.held = 0  # poses held until the states reached their time
+        # the attitude: the world-frame rotation vector (rad) from the vehicle's estimate to the
+        # motion capture's attitude, low-passed at omega_att (see :meth:`attitude`)
+        self.eps = [0.0, 0.0, 0.0]
+        self.q_est: tuple | None = None  # the newest attitude estimate given to predict
+        self.att_poses = 0  # poses whose attitude was fused
+        self.att_rejected = 0  # poses whose attitude was further than MAX_ATT_ERR from the estimate
 
-    def predict(self, t: float, v_est) -> None:
+    def predict(self, t: float, v_est, q_est=None) -> None:
         """Advance to time ``t`` (s, the vehicle's clock) with the vehicle's velocity estimate
-        ``v_est`` (m/s, NED); a step back or of 0.5 s or more only moves the clock."""
+        ``v_est`` (m/s, NED) and, optionally, its attitude estimate ``q_est`` (w, x, y, z, body
+        FRD to NED: kept beside the position for the poses of this instant); a step back or of
+        0.5 s or more only moves the clock."""
         t_prev, self.t = self.t, t
+        if q_est is not None:
+            self.q_est = unit_quat(q_est)
         p = self.p
         if p is None:
             return
@@ -122,15 +205,15 @@ class MocapFusion:
         elif dt != 0.0:
             self._hist.clear()
         c, h = self._c, self._hist
-        h.append((t, p[0] - c[0], p[1] - c[1], p[2] - c[2]))
+        h.append((t, p[0] - c[0], p[1] - c[1], p[2] - c[2], self.q_est if q_est is not None else None))
         while h[0][0] < t - self.HISTORY:
             h.popleft()
         ahead = self._ahead
         while ahead and ahead[0][0] <= t + 1e-6:
-            t_pose, p_m = ahead.popleft()
-            self._fuse(t_pose, p_m)
+            t_pose, p_m, q_m = ahead.popleft()
+            self._fuse(t_pose, p_m, q_m)
 
-    def correct(self, t: float, p_m) -> None:
+    def correct(self, t: float, p_m, q_m=None) -> None:
         """Fuse a pose ``p_m`` (m, NED) taken at ``t`` (s). When ``t`` is on the vehicle's clock
         and within :attr:`HISTORY` s behind the last prediction (a motion capture that stamps its
         poses in vehicle time: the SITL relay, the mock), the pose is compared with the fused
@@ -142,17 +225,18 @@ class MocapFusion:
         reaches its time, so that the loop never mixes a newer pose with an older state (which
         pulled the fused position ahead and, through ``b``, tilted the vehicle past 70 deg on the
         mock). The first pose, or one after a gap of 0.5 s or a clock jump, restarts the filter
-        at ``p_m``."""
+        at ``p_m``. The pose's attitude ``q_m`` (w, x, y, z, body FRD to NED; optional) is compared
+        with the attitude estimate of the same instant (:meth:`attitude`)."""
         h = self._hist
         if self.p is not None and h and h[-1][0] + 1e-6 < t <= h[-1][0] + 1.0:
             # ahead of the newest state on the vehicle's clock: held until the states get there
             if len(self._ahead) < 200:
-                self._ahead.append((t, (float(p_m[0]), float(p_m[1]), float(p_m[2]))))
+                self._ahead.append((t, (float(p_m[0]), float(p_m[1]), float(p_m[2])), q_m))
                 self.held += 1
             return
-        self._fuse(t, p_m)
+        self._fuse(t, p_m, q_m)
 
-    def _fuse(self, t: float, p_m) -> None:
+    def _fuse(self, t: float, p_m, q_m=None) -> None:
         p = self.p
         h = self._hist
         if p is not None and h and h[-1][0] - 1.0 <= t < h[0][0] and h[-1][0] - h[0][0] >= self.HISTORY - 0.02:
@@ -167,10 +251,13 @@ class MocapFusion:
             self._c = [0.0, 0.0, 0.0]
             self._hist.clear()
             self._ahead.clear()
+            self.eps = [0.0, 0.0, 0.0]
+            self._fuse_attitude(q_m, self.q_est, 1.0)
             return
         ref = p
         age = 0.0
         c = self._c
+        q_ref = self.q_est
         if h and h[0][0] <= t <= h[-1][0] + 1e-6:
             while len(h) > 1 and h[1][0] <= t + 1e-6:
                 h.popleft()  # the poses come in order: what precedes this one is not needed again
@@ -178,6 +265,9 @@ class MocapFusion:
             ref = [e0[1] + c[0], e0[2] + c[1], e0[3] + c[2]]
             age = max(0.0, h[-1][0] - e0[0])
             self.delayed += 1
+            q_ref = e0[4]
+            if len(h) > 1 and q_ref is not None and h[1][4] is not None and h[1][0] > e0[0]:
+                q_ref = _nlerp(q_ref, h[1][4], (t - e0[0]) / (h[1][0] - e0[0]))
         # the gains of a pose interval of at most MAX_DT: after a stall the relay's poses come
         # bunched with irregular stamps, and omega dt near 1 or above made the sampled filter
         # overcorrect and diverge (PX4 SITL under load: a geofence abort at 9.8 m)
@@ -193,6 +283,43 @@ class MocapFusion:
             p[i] += kp * e
             c[i] += kp * e
             b[i] += k2 * e
+        self._fuse_attitude(q_m, q_ref, 1.0 - math.exp(-self.omega_att * dt))
+
+    def _fuse_attitude(self, q_m, q_ref, k: float) -> None:
+        """Move the attitude correction ``eps`` by ``k`` of the way to the rotation from the
+        estimate ``q_ref`` (of the pose's instant) to the pose's attitude ``q_m``."""
+        if q_m is None or q_ref is None or self.omega_att == 0.0:
+            return
+        q_m = unit_quat(q_m)
+        if q_m is None:
+            self.att_rejected += 1
+            return
+        w, x, y, z = q_ref
+        d = rotvec(quat_mul(q_m, (w, -x, -y, -z)))  # world frame: q_m = exp(d) q_ref
+        if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] > self.MAX_ATT_ERR * self.MAX_ATT_ERR:
+            self.att_rejected += 1
+            return
+        eps = self.eps
+        for i in range(3):
+            eps[i] += k * (d[i] - eps[i])
+        self.att_poses += 1
+
+    def attitude(self, q_est) -> tuple[float, float, float, float]:
+        """The attitude ``exp(eps) q_est`` (w, x, y, z, body FRD to NED): the vehicle's estimate
+        ``q_est`` (EKF2: IMU-driven, no lag) turned by the low-passed world-frame rotation from
+        the estimate to the motion capture. Below ``omega_att`` the attitude is the motion
+        capture's, above it the estimate's: EKF2's tilt error on SIH (0.2-0.3 deg RMS at
+        0.1-1 Hz, 1 deg after the steps, measured by SIH's truth, docs/px4_sitl.md "The attitude
+        from the motion capture") is a horizontal force of ``g`` times it (4-17 cm/s^2) that our
+        attitude loop (body-rate setpoints: the loop closes on this attitude) would otherwise
+        fly; ``q_est`` itself when the correction is off or before any pose with an attitude."""
+        q = unit_quat(q_est)
+        if q is None:
+            return tuple(q_est)
+        e = self.eps
+        if self.omega_att == 0.0 or (e[0] == 0.0 and e[1] == 0.0 and e[2] == 0.0):
+            return q
+        return quat_mul(quat_exp(e), q)
 
     def state(self, v_est) -> tuple[tuple, tuple] | None:
         """The fused position and velocity ``(p, v)`` (m, m/s) for the estimate ``v_est``, or None
@@ -268,18 +395,18 @@ class MocapSource:
         self.sock.close()
 
     def _fast(self, data: bytes) -> tuple | None:
-        """``(time_usec, (x, y, z))`` of a datagram holding one unsigned MAVLink 2 ODOMETRY /
+        """``(time_usec, (x, y, z), (qw, qx, qy, qz))`` of a datagram holding one unsigned MAVLink 2 ODOMETRY /
         ATT_POS_MOCAP frame with a good CRC (:class:`~offboard.mavlink_codec.FrameCodec`; wire
         order: ODOMETRY ``time_usec, x, y, z, q[4], ...``, ``frame_id`` at 56; ATT_POS_MOCAP
-        ``time_usec, q[4], x, y, z``), else None."""
+        ``time_usec, q[4], x, y, z``), else None; the attitude None when not a unit quaternion."""
         vals = self._codec.decode(data) if self._codec.available else None
         if vals is None:
             return None
         if len(vals) > 56:  # ODOMETRY
             if vals[56] not in self.FRAMES:
-                return (0, None)
-            return vals[0], (vals[1], vals[2], vals[3])
-        return vals[0], (vals[5], vals[6], vals[7])
+                return (0, None, None)
+            return vals[0], (vals[1], vals[2], vals[3]), pose_attitude(vals[4:8])
+        return vals[0], (vals[5], vals[6], vals[7]), pose_attitude(vals[1:5])
 
     def _pose(self, msg) -> tuple | None:
         mid = msg.get_msgId()
@@ -294,7 +421,7 @@ class MocapSource:
         for x in p:
             if not (math.isfinite(x) and abs(x) <= MOCAP_MAX_ABS):
                 return None
-        return msg.time_usec, p
+        return msg.time_usec, p, pose_attitude(msg.q)
 
     def poll(self) -> int:
         """Read every datagram waiting and fuse its poses; the number of poses taken."""
@@ -310,9 +437,9 @@ class MocapSource:
             now = self.clock()
             fast = self._fast(data)
             if fast is not None:
-                t_us, p = fast
+                t_us, p, q = fast
                 if p is not None and all(math.isfinite(x) and abs(x) <= MOCAP_MAX_ABS for x in p):
-                    self.fusion.correct(t_us * 1e-6 if t_us else now, p)
+                    self.fusion.correct(t_us * 1e-6 if t_us else now, p, q)
                     self.received += 1
                     self.t_last = now
                     taken += 1
@@ -332,8 +459,8 @@ class MocapSource:
                 pose = self._pose(msg)
                 if pose is None:
                     continue
-                t_us, p = pose
-                self.fusion.correct(t_us * 1e-6 if t_us else now, p)
+                t_us, p, q = pose
+                self.fusion.correct(t_us * 1e-6 if t_us else now, p, q)
                 self.received += 1
                 self.t_last = now
                 taken += 1
@@ -347,22 +474,26 @@ class MocapSource:
         return self.t_last is not None and now - self.t_last <= self.timeout
 
     def apply(self, s):
-        """The state sample ``s`` with its position and velocity from the motion capture (a new
-        :class:`~offboard.flight.transport.base.StateSample`), or ``s`` itself while no fresh pose
-        has come. Advances the filter to ``s.t`` with ``s.v`` (PX4's velocity) first."""
+        """The state sample ``s`` with its position, velocity and attitude from the motion capture
+        (a new :class:`~offboard.flight.transport.base.StateSample`; the attitude is PX4's turned
+        by the filter's low-passed correction, :meth:`MocapFusion.attitude`; the body rates stay
+        PX4's), or ``s`` itself while no fresh pose has come. Advances the filter to ``s.t`` with
+        ``s.v`` and ``s.q`` (PX4's velocity and attitude) first."""
         f = self.fusion
-        f.predict(s.t, s.v)
+        f.predict(s.t, s.v, s.q)
         self.poll()
         if not self.fresh(self.clock()):
             return s
         pv = f.state(s.v)
         if pv is None:
             return s
-        return replace(s, p=pv[0], v=pv[1])
+        return replace(s, p=pv[0], v=pv[1], q=f.attitude(s.q))
 
     def stats(self) -> dict:
         """Poses taken and datagrams rejected, the filter's settings (the run's summary)."""
         return {"url": self.url, "poses": self.received, "rejected": self.rejected,
                 "poses_at_their_time": self.fusion.delayed, "poses_too_old": self.fusion.too_old,
-                "poses_held": self.fusion.held,
-                "omega_rad_s": self.fusion.omega, "zeta": self.fusion.zeta}
+                "poses_held": self.fusion.held, "attitudes_fused": self.fusion.att_poses,
+                "attitudes_rejected": self.fusion.att_rejected,
+                "attitude_correction_deg": [round(math.degrees(e), 3) for e in self.fusion.eps],
+                "omega_rad_s": self.fusion.omega, "zeta": self.fusion.zeta, "omega_att_rad_s": self.fusion.omega_att}

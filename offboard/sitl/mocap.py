@@ -38,6 +38,8 @@ import time
 
 import numpy as np
 
+from offboard.flight.mocap import quat_mul
+
 __all__ = ["EKF2_MOCAP_PARAMS", "EKF2_MOCAP_VELOCITY_PARAMS", "EARTH_RADIUS", "ned_from_geodetic", "MocapNoise",
            "MocapRelay", "main"]
 
@@ -194,12 +196,7 @@ class MocapNoise:
         if self.att_std == 0.0:
             return q
         d = self.rng.normal(0.0, self.att_std, 3) * 0.5  # the small-angle quaternion (1, d/2)
-        w0, x0, y0, z0 = q
-        w1, x1, y1, z1 = 1.0, d[0], d[1], d[2]
-        w = w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1
-        x = w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1
-        y = w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1
-        z = w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1
+        w, x, y, z = quat_mul(q, (1.0, float(d[0]), float(d[1]), float(d[2])))
         s = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
         return w * s, x * s, y * s, z * s
 
