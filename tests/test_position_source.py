@@ -191,6 +191,52 @@ def test_fusion_attitude_ignores_null_hostile_and_far_attitudes():
         MocapFusion(omega_att=-1.0)
 
 
+def test_source_predicts_a_late_state_to_the_newest_pose():
+    """States 60 ms behind the poses (MAVSDK's queue under load: 30-170 ms), flying at 2 m/s and
+    yawing at 1 rad/s: what the loop gets is predicted to the newest pose's time with the state's
+    own velocity and body rate (position within 2 mm, yaw within 0.2 deg of the truth at that
+    time); the state's own time stays (the law's clock). Without the prediction the loop flew a
+    state 12 cm and 3.4 deg old."""
+    from offboard.flight.mocap import quat_exp, rotvec
+
+    now = [0.0]
+    src = MocapSource(f"udpin://127.0.0.1:{_free_port()}", lambda: now[0], timeout=0.25)
+    yaw = lambda t: quat_exp((0.0, 0.0, 1.0 * t))  # noqa: E731
+    try:
+        worst_p = worst_q = 0.0
+        for k in range(1, 500):
+            t = k * 0.004  # the state's time; the poses are 60 ms ahead of it
+            s = StateSample(k, t, (2.0 * t, 0.0, 0.0), (2.0, 0.0, 0.0), yaw(t), (0.0, 0.0, 1.0))
+            if k % 3 == 0:
+                t_pose = t + 0.06
+                src.fusion.correct(t_pose, (2.0 * t_pose, 0.0, 0.0), yaw(t_pose))
+                src.t_last = now[0]
+            out = src.apply(s)
+            assert out.t == t and out.w == s.w
+            if t > 1.0:
+                t_new = src.fusion.t_pose_newest
+                worst_p = max(worst_p, abs(out.p[0] - 2.0 * t_new))
+                worst_q = max(worst_q, abs(math.degrees(rotvec(out.q)[2]) - math.degrees(t_new)))
+        assert worst_p < 0.002 and worst_q < 0.2, (worst_p, worst_q)
+        st = src.stats()["state_lead_ms"]
+        assert 55.0 <= st["mean"] <= 65.0 and st["max"] <= 64.0, st
+    finally:
+        src.close()
+
+
+def test_fusion_lead_is_bounded_and_zero_without_poses_ahead():
+    f = MocapFusion()
+    assert f.lead() == 0.0
+    f.predict(1.0, (0.0, 0.0, 0.0))
+    f.correct(1.0, (0.0, 0.0, 0.0))
+    f.predict(1.004, (0.0, 0.0, 0.0))
+    assert f.lead() == 0.0  # the pose behind the state: nothing to predict
+    f.correct(1.5, (0.0, 0.0, 0.0))  # 0.5 s ahead: a stalled link, bounded
+    assert f.lead() == MocapFusion.MAX_LEAD
+    f.correct(50.0, (0.0, 0.0, 0.0))  # another clock: not a lead
+    assert f.t_pose_newest == 1.5
+
+
 # ----------------------------------------------------------------------------- the I/O layer
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

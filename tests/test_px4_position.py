@@ -4,7 +4,7 @@ to the run folder's truth.csv; :func:`offboard.sitl.truth.true_errors`): issue 1
 0.1 m and 3 deg" and issue 15's position loop.
 
 Run with ``PX4_SITL_DIR=.../build/px4_sitl_default PX4_SITL_INSTANCE=N .venv/bin/python -m
-pytest -q -m px4 tests/test_px4_position.py`` (instance N + 1 is used); skipped without a build.
+pytest -q -m px4 tests/test_px4_position.py`` (instance N is used); skipped without a build.
 12 PX4 flights of 35-45 s (:data:`MATRIX`).
 
 Every flight: it completes and the take-off settles; over the last 2 s the TRUE position is within
@@ -48,12 +48,11 @@ from _shared import REPO, shipped_flight
 OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
 
 #: (flight, law, transport, position source) flown: every shipped step flight with both laws over
-#: pymavlink on the motion capture (issue 15's line asserted), yaw135 over MAVSDK too, and yaw135
-#: on PX4's estimate (the old way: figures printed, the loose bounds asserted). 12 PX4 flights,
-#: 35-45 s each.
+#: both transports on the motion capture (issue 15's line asserted), and yaw135 on PX4's estimate
+#: (the old way: figures printed, the loose bounds asserted). 18 PX4 flights, 45-55 s each.
 STEP_FLIGHTS = ("yaw30", "yaw120", "yaw90_sat70", "yaw135")
-MATRIX = ([(f, law, "pymavlink", "mocap") for f in STEP_FLIGHTS for law in ("hierarchical", "geodesic")]
-          + [("yaw135", law, "mavsdk", "mocap") for law in ("hierarchical", "geodesic")]
+MATRIX = ([(f, law, tr, "mocap") for tr in ("pymavlink", "mavsdk") for f in STEP_FLIGHTS
+           for law in ("hierarchical", "geodesic")]
           + [("yaw135", law, "pymavlink", "px4") for law in ("hierarchical", "geodesic")])
 
 
@@ -73,7 +72,7 @@ def test_step_flight_on_px4_sitl(px4_dir, px4_instance, tmp_path, name, law, tra
     (step,) = cfg.trajectory.steps
     p0, target = np.array(cfg.trajectory.start), np.array(step.position)
     psi = math.radians(step.yaw_deg)
-    cmd = [*OFFBOARD, "fly", str(flight), "--px4-sitl", str(px4_dir), "--px4-instance", str(px4_instance + 1),
+    cmd = [*OFFBOARD, "fly", str(flight), "--px4-sitl", str(px4_dir), "--px4-instance", str(px4_instance),
            "--law", law, "--transport", transport, "--logs", str(tmp_path / "logs"),
            "--position-source", source, "--mocap-url", f"udpin://127.0.0.1:{_free_port()}"]
     r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=400)
@@ -111,9 +110,11 @@ def test_step_flight_on_px4_sitl(px4_dir, px4_instance, tmp_path, name, law, tra
         if d != 0.0:
             overshoot[axis] = float(np.max((tr[axis][in_exp] - p0[i]) / d) - 1.0) * 100.0
     ov = ", ".join(f"{a} {v:.1f} %" for a, v in overshoot.items())
+    late = (tr["t"] >= t_exp0 + step.t + 5.0) & (tr["t"] <= t_exp0 + t[-1])
+    z_off = float(np.mean(tr["z"][late] - target[2])) * 100.0  # the slow z residual, cm
     print(f"\n[{tag}] truth: end {true_end * 100:.1f} cm; from step + 5 s: {np.mean(err_true[after] < 0.05) * 100:.0f} "
           f"% of the time below 5 cm, max {err_true[after].max() * 100:.1f} cm, 1 s running mean max "
-          f"{run_mean_after.max() * 100:.1f} cm; overshoot {ov}; "
+          f"{run_mean_after.max() * 100:.1f} cm; z {z_off:+.1f} cm; overshoot {ov}; "
           f"flown position {mc['estimate_vs_truth_rms_m'] * 100:.1f} cm RMS from the truth; yaw {end_yaw:.2f} deg "
           f"at the end, overshoot {summary['yaw_overshoot_pct']:.1f} %; take-off {summary['start']}")
     assert end_yaw < 3.0

@@ -146,6 +146,9 @@ class MocapFusion:
     #: longest pose interval (s) the gains are computed for (``omega dt`` = 0.5)
     MAX_DT = 0.025
 
+    #: longest lead (s) a state is predicted forward by (:meth:`lead`): MAVSDK's states came 35-170
+    #: ms behind the poses under load; beyond this the link is stalled, not late
+    MAX_LEAD = 0.15
     #: largest attitude innovation (rad) taken: a pose whose attitude is further than this from
     #: the vehicle's estimate (EKF2 fusing the same motion capture: 0.1-1 deg) is a broken or
     #: misaligned sample; its position is still fused
@@ -184,6 +187,10 @@ class MocapFusion:
         self.q_est: tuple | None = None  # the newest attitude estimate given to predict
         self.att_poses = 0  # poses whose attitude was fused
         self.att_rejected = 0  # poses whose attitude was further than MAX_ATT_ERR from the estimate
+        self.t_pose_newest: float | None = None  # the newest pose's time on the vehicle's clock, s
+        self.leads = 0  # leads taken (:meth:`lead`), their sum and largest, s
+        self.lead_sum = 0.0
+        self.lead_max = 0.0
 
     def predict(self, t: float, v_est, q_est=None) -> None:
         """Advance to time ``t`` (s, the vehicle's clock) with the vehicle's velocity estimate
@@ -228,6 +235,10 @@ class MocapFusion:
         at ``p_m``. The pose's attitude ``q_m`` (w, x, y, z, body FRD to NED; optional) is compared
         with the attitude estimate of the same instant (:meth:`attitude`)."""
         h = self._hist
+        if self.p is not None and h and h[-1][0] - 1.0 <= t <= h[-1][0] + 1.0:
+            # on the vehicle's clock: the lead of the states (:meth:`lead`)
+            if self.t_pose_newest is None or t > self.t_pose_newest:
+                self.t_pose_newest = t
         if self.p is not None and h and h[-1][0] + 1e-6 < t <= h[-1][0] + 1.0:
             # ahead of the newest state on the vehicle's clock: held until the states get there
             if len(self._ahead) < 200:
@@ -303,6 +314,17 @@ class MocapFusion:
         for i in range(3):
             eps[i] += k * (d[i] - eps[i])
         self.att_poses += 1
+
+    def lead(self) -> float:
+        """How far (s) the newest pose is ahead of the newest state on the vehicle's clock, 0 to
+        :attr:`MAX_LEAD`: the age of the state the loop is about to fly on. Over pymavlink it is
+        the pose interval's jitter (0-10 ms), over MAVSDK under load 30-170 ms (its queue holds the
+        states), enough to destabilise the attitude loop (tilt past 70 deg in the take-off)."""
+        tp, t = self.t_pose_newest, self.t
+        if tp is None or t is None or tp <= t:
+            return 0.0
+        d = tp - t
+        return self.MAX_LEAD if d > self.MAX_LEAD else d
 
     def attitude(self, q_est) -> tuple[float, float, float, float]:
         """The attitude ``exp(eps) q_est`` (w, x, y, z, body FRD to NED): the vehicle's estimate
@@ -487,7 +509,20 @@ class MocapSource:
         pv = f.state(s.v)
         if pv is None:
             return s
-        return replace(s, p=pv[0], v=pv[1], q=f.attitude(s.q))
+        (px, py, pz), v = pv
+        q = f.attitude(s.q)
+        dt = f.lead()
+        if dt > 0.0:
+            # a state older than the newest pose: predicted to the pose's time with its own
+            # velocity and body rates (p += v dt, q = q exp(w dt) in the body frame)
+            px, py, pz = px + v[0] * dt, py + v[1] * dt, pz + v[2] * dt
+            w = s.w
+            q = quat_mul(q, quat_exp((w[0] * dt, w[1] * dt, w[2] * dt)))
+            f.leads += 1
+            f.lead_sum += dt
+            if dt > f.lead_max:
+                f.lead_max = dt
+        return replace(s, p=(px, py, pz), v=v, q=q)
 
     def stats(self) -> dict:
         """Poses taken and datagrams rejected, the filter's settings (the run's summary)."""
@@ -496,4 +531,6 @@ class MocapSource:
                 "poses_held": self.fusion.held, "attitudes_fused": self.fusion.att_poses,
                 "attitudes_rejected": self.fusion.att_rejected,
                 "attitude_correction_deg": [round(math.degrees(e), 3) for e in self.fusion.eps],
+                "state_lead_ms": {"mean": round(1e3 * self.fusion.lead_sum / max(1, self.fusion.leads), 2),
+                                  "max": round(1e3 * self.fusion.lead_max, 2), "leads": self.fusion.leads},
                 "omega_rad_s": self.fusion.omega, "zeta": self.fusion.zeta, "omega_att_rad_s": self.fusion.omega_att}
