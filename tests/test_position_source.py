@@ -193,10 +193,9 @@ def test_fusion_attitude_ignores_null_hostile_and_far_attitudes():
 
 def test_source_predicts_a_late_state_to_the_newest_pose():
     """States 60 ms behind the poses (MAVSDK's queue under load: 30-170 ms), flying at 2 m/s and
-    yawing at 1 rad/s: what the loop gets is predicted to the newest pose's time with the state's
-    own velocity and body rate (position within 2 mm, yaw within 0.2 deg of the truth at that
-    time); the state's own time stays (the law's clock). Without the prediction the loop flew a
-    state 12 cm and 3.4 deg old."""
+    yawing at 1 rad/s: the attitude the loop gets is predicted to the newest pose's time with the
+    state's own body rate (within 0.2 deg of the truth at that time; without: 3.4 deg old); the
+    position stays the fused one of the state's own time (within 2 mm), as its time does."""
     from offboard.flight.mocap import quat_exp, rotvec
 
     now = [0.0]
@@ -215,7 +214,7 @@ def test_source_predicts_a_late_state_to_the_newest_pose():
             assert out.t == t and out.w == s.w
             if t > 1.0:
                 t_new = src.fusion.t_pose_newest
-                worst_p = max(worst_p, abs(out.p[0] - 2.0 * t_new))
+                worst_p = max(worst_p, abs(out.p[0] - 2.0 * t))
                 worst_q = max(worst_q, abs(math.degrees(rotvec(out.q)[2]) - math.degrees(t_new)))
         assert worst_p < 0.002 and worst_q < 0.2, (worst_p, worst_q)
         st = src.stats()["state_lead_ms"]

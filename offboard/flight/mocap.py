@@ -509,20 +509,21 @@ class MocapSource:
         pv = f.state(s.v)
         if pv is None:
             return s
-        (px, py, pz), v = pv
         q = f.attitude(s.q)
         dt = f.lead()
         if dt > 0.0:
-            # a state older than the newest pose: predicted to the pose's time with its own
-            # velocity and body rates (p += v dt, q = q exp(w dt) in the body frame)
-            px, py, pz = px + v[0] * dt, py + v[1] * dt, pz + v[2] * dt
+            # a state older than the newest pose: its attitude predicted to the pose's time with
+            # its own body rates (q exp(w dt), body frame), where the delay costs the attitude loop
+            # its phase (30-170 ms at 1-2 Hz: 10-120 deg); the position and velocity stay at the
+            # state's time (the 2 rad/s position loop loses 5-20 deg, and the log compares them
+            # with the truth at that time)
             w = s.w
             q = quat_mul(q, quat_exp((w[0] * dt, w[1] * dt, w[2] * dt)))
             f.leads += 1
             f.lead_sum += dt
             if dt > f.lead_max:
                 f.lead_max = dt
-        return replace(s, p=(px, py, pz), v=v, q=q)
+        return replace(s, p=pv[0], v=pv[1], q=q)
 
     def stats(self) -> dict:
         """Poses taken and datagrams rejected, the filter's settings (the run's summary)."""
