@@ -5,7 +5,8 @@ to the run folder's truth.csv; :func:`offboard.sitl.truth.true_errors`): issue 1
 
 Run with ``PX4_SITL_DIR=.../build/px4_sitl_default PX4_SITL_INSTANCE=N .venv/bin/python -m
 pytest -q -m px4 tests/test_px4_position.py`` (instance N is used); skipped without a build.
-12 PX4 flights of 35-45 s (:data:`MATRIX`).
+18 PX4 flights of 45-55 s (:data:`MATRIX`): every step flight x both laws x both transports on the motion
+capture, yaw135 x both laws on PX4's estimate.
 
 Every flight: it completes and the take-off settles; over the last 2 s the TRUE position is within
 0.1 m of the target (mean of |p_truth - p_d|), and so is the flown position; the yaw within 3 deg;
@@ -18,13 +19,15 @@ passes the target by at most 5 % of the step. On PX4's estimate (yaw135 only, th
 figures are printed and only the loose bound holds (1 s mean below 0.2 m: against a slow tail
 such as item 13's old 57-64 cm), since the loop then follows EKF2's 1-1.3 cm / 3 cm/s wander.
 
-Measured (real time, load 2-11 on the 2 shared cores from other sessions: under load), three runs
-of this file, docs/px4_sitl.md "The position loop on the motion capture": on the motion capture
-47-100 % of the time below 5 cm from step + 5 s, running-mean peaks 2.2-6.0 cm, true end 1.6-4.2
-cm, overshoot <= 1 % (y) / 2.1 % (z); on PX4's estimate 13-82 %, peaks 5.3-8.6 cm. The line held
-in 16 of 20 motion-capture flights with the final code: NOT reliably met under load (misses 5.5 and
-6.0 cm, geodesic; a MAVSDK take-off tilting past 70 deg, its states 35-170 ms late; once PX4's own
-estimate ran 53 cm off in the same minute).
+Measured (real time, instance 7, load 8-30 on the 2 shared cores from other sessions: under load),
+docs/px4_sitl.md "The attitude from the motion capture, and the late state": with the motion
+capture's attitude correcting PX4's (offboard/flight/mocap.py) every pymavlink flight that had its
+states on time peaked at 1.4-2.5 cm (1 s running mean from step + 5 s; worst sample 1.8-3.1 cm;
+before: 2.2-6.0 cm), z -0.6 to -1.7 cm; the one pymavlink miss in 24 was a load event (states 0.17-0.32
+s apart, 9.5 cm). Over MAVSDK NOT reliably met under this load: its states come 22-39 ms (up to
+150 ms) behind the poses and the take-offs went unstable (tilt past 70 deg) in 2-7 of 8 flights per
+run; with the final code 6 of 8 passed (misses 10.5 cm, a 7.1 % z overshoot). On PX4's estimate
+the 1 s mean peaked 4.6-13.1 cm.
 """
 
 from __future__ import annotations

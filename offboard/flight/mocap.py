@@ -27,6 +27,16 @@ flights, under load). A faster position
 integrator (ki 2.0) did not help on the estimate (18-63 %) and would move chapter 6's flights; a
 stiffer loop breaks chapter 6's yaw comparisons (issue 15's stop notes).
 
+The attitude too (measured, docs/px4_sitl.md "The attitude from the motion capture, and the late
+state"): the flights fly body-rate setpoints, so our attitude loop closes on PX4's attitude, and
+EKF2's on SIH is 0.2-0.3 deg off the truth at 0.1-1 Hz (1 deg after a step): a horizontal force of
+``g`` times that, which was the 1-4 cm wander. :meth:`MocapFusion.attitude` turns EKF2's attitude
+by the low-passed rotation to the pose's (10 rad/s), and a state older than the newest pose
+(MAVSDK's queue: 22-39 ms, up to 150 ms under load) has its attitude predicted to the pose's time
+with its own body rate (:meth:`MocapFusion.lead`). yaw135 on PX4 SITL: the 0.1-0.3 Hz wander 0.94 /
+1.02 cm -> 0.13 / 0.23 cm (x / y); every pymavlink step flight with its states on time peaked at
+1.4-2.5 cm from step + 5 s.
+
 :class:`MocapFusion` is the pure filter; :class:`MocapSource` the thin I/O layer: a UDP socket
 the motion-capture bridge sends MAVLink ODOMETRY (#331) or ATT_POS_MOCAP (#138) to (the frames a
 lab's bridge sends PX4; :mod:`offboard.sitl.mocap` ``--forward`` and ``mock-fcu --mocap-out``
@@ -136,6 +146,10 @@ class MocapFusion:
         Cross-over frequency, rad/s (> 0).
     zeta : float
         Damping of the error dynamics (> 0).
+    omega_att : float
+        Cut-off (rad/s, >= 0; 0: off) of the attitude correction (:meth:`attitude`): below it
+        the attitude is the motion capture's, above it PX4's. 10 rad/s (1.6 Hz): EKF2's tilt
+        error on SIH sits at 0.1-1 Hz; 0.1 deg of pose noise at 100 Hz leaves 0.02 deg.
     """
 
     #: how far back (s) the fused positions are kept for delayed poses: an older pose on the
