@@ -4,8 +4,9 @@ to the run folder's truth.csv; :func:`offboard.sitl.truth.true_errors`): issue 1
 0.1 m and 3 deg" and issue 15's position loop.
 
 Run with ``PX4_SITL_DIR=.../build/px4_sitl_default PX4_SITL_INSTANCE=N .venv/bin/python -m
-pytest -q -m px4 tests/test_px4_position.py`` (instance N + 1 is used); skipped without a build.
-12 PX4 flights of 35-45 s (:data:`MATRIX`).
+pytest -q -m px4 tests/test_px4_position.py`` (instance N is used); skipped without a build.
+18 PX4 flights of 45-55 s (:data:`MATRIX`): every step flight x both laws x both transports on the motion
+capture, yaw135 x both laws on PX4's estimate.
 
 Every flight: it completes and the take-off settles; over the last 2 s the TRUE position is within
 0.1 m of the target (mean of |p_truth - p_d|), and so is the flown position; the yaw within 3 deg;
@@ -18,13 +19,15 @@ passes the target by at most 5 % of the step. On PX4's estimate (yaw135 only, th
 figures are printed and only the loose bound holds (1 s mean below 0.2 m: against a slow tail
 such as item 13's old 57-64 cm), since the loop then follows EKF2's 1-1.3 cm / 3 cm/s wander.
 
-Measured (real time, load 2-11 on the 2 shared cores from other sessions: under load), three runs
-of this file, docs/px4_sitl.md "The position loop on the motion capture": on the motion capture
-47-100 % of the time below 5 cm from step + 5 s, running-mean peaks 2.2-6.0 cm, true end 1.6-4.2
-cm, overshoot <= 1 % (y) / 2.1 % (z); on PX4's estimate 13-82 %, peaks 5.3-8.6 cm. The line held
-in 16 of 20 motion-capture flights with the final code: NOT reliably met under load (misses 5.5 and
-6.0 cm, geodesic; a MAVSDK take-off tilting past 70 deg, its states 35-170 ms late; once PX4's own
-estimate ran 53 cm off in the same minute).
+Measured (real time, instance 7, load 8-30 on the 2 shared cores from other sessions: under load),
+docs/px4_sitl.md "The attitude from the motion capture, and the late state": with the motion
+capture's attitude correcting PX4's (offboard/flight/mocap.py) every pymavlink flight that had its
+states on time peaked at 1.4-2.5 cm (1 s running mean from step + 5 s; worst sample 1.8-3.1 cm;
+before: 2.2-6.0 cm), z -0.6 to -1.7 cm; the one pymavlink miss in 24 was a load event (states 0.17-0.32
+s apart, 9.5 cm). Over MAVSDK NOT reliably met under this load: its states come 22-39 ms (up to
+150 ms) behind the poses and the take-offs went unstable (tilt past 70 deg) in 2-7 of 8 flights per
+run; with the final code 6 of 8 passed (misses 10.5 cm, a 7.1 % z overshoot). On PX4's estimate
+the 1 s mean peaked 4.6-13.1 cm.
 """
 
 from __future__ import annotations
@@ -48,12 +51,11 @@ from _shared import REPO, shipped_flight
 OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
 
 #: (flight, law, transport, position source) flown: every shipped step flight with both laws over
-#: pymavlink on the motion capture (issue 15's line asserted), yaw135 over MAVSDK too, and yaw135
-#: on PX4's estimate (the old way: figures printed, the loose bounds asserted). 12 PX4 flights,
-#: 35-45 s each.
+#: both transports on the motion capture (issue 15's line asserted), and yaw135 on PX4's estimate
+#: (the old way: figures printed, the loose bounds asserted). 18 PX4 flights, 45-55 s each.
 STEP_FLIGHTS = ("yaw30", "yaw120", "yaw90_sat70", "yaw135")
-MATRIX = ([(f, law, "pymavlink", "mocap") for f in STEP_FLIGHTS for law in ("hierarchical", "geodesic")]
-          + [("yaw135", law, "mavsdk", "mocap") for law in ("hierarchical", "geodesic")]
+MATRIX = ([(f, law, tr, "mocap") for tr in ("pymavlink", "mavsdk") for f in STEP_FLIGHTS
+           for law in ("hierarchical", "geodesic")]
           + [("yaw135", law, "pymavlink", "px4") for law in ("hierarchical", "geodesic")])
 
 
@@ -73,7 +75,7 @@ def test_step_flight_on_px4_sitl(px4_dir, px4_instance, tmp_path, name, law, tra
     (step,) = cfg.trajectory.steps
     p0, target = np.array(cfg.trajectory.start), np.array(step.position)
     psi = math.radians(step.yaw_deg)
-    cmd = [*OFFBOARD, "fly", str(flight), "--px4-sitl", str(px4_dir), "--px4-instance", str(px4_instance + 1),
+    cmd = [*OFFBOARD, "fly", str(flight), "--px4-sitl", str(px4_dir), "--px4-instance", str(px4_instance),
            "--law", law, "--transport", transport, "--logs", str(tmp_path / "logs"),
            "--position-source", source, "--mocap-url", f"udpin://127.0.0.1:{_free_port()}"]
     r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=400)
@@ -111,9 +113,11 @@ def test_step_flight_on_px4_sitl(px4_dir, px4_instance, tmp_path, name, law, tra
         if d != 0.0:
             overshoot[axis] = float(np.max((tr[axis][in_exp] - p0[i]) / d) - 1.0) * 100.0
     ov = ", ".join(f"{a} {v:.1f} %" for a, v in overshoot.items())
+    late = (tr["t"] >= t_exp0 + step.t + 5.0) & (tr["t"] <= t_exp0 + t[-1])
+    z_off = float(np.mean(tr["z"][late] - target[2])) * 100.0  # the slow z residual, cm
     print(f"\n[{tag}] truth: end {true_end * 100:.1f} cm; from step + 5 s: {np.mean(err_true[after] < 0.05) * 100:.0f} "
           f"% of the time below 5 cm, max {err_true[after].max() * 100:.1f} cm, 1 s running mean max "
-          f"{run_mean_after.max() * 100:.1f} cm; overshoot {ov}; "
+          f"{run_mean_after.max() * 100:.1f} cm; z {z_off:+.1f} cm; overshoot {ov}; "
           f"flown position {mc['estimate_vs_truth_rms_m'] * 100:.1f} cm RMS from the truth; yaw {end_yaw:.2f} deg "
           f"at the end, overshoot {summary['yaw_overshoot_pct']:.1f} %; take-off {summary['start']}")
     assert end_yaw < 3.0
