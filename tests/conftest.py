@@ -22,11 +22,29 @@ Two collection rules (:func:`pytest_collection_modifyitems`):
 
 Without xdist (``python -m pytest -q``, ``tools/reliability_doc.py``) both marks change nothing:
 every test runs, in one process, in file order.
+
+Byte code (:func:`compile_sources`): the suite starts several hundred Python processes (each mock
+FCU, each ``offboard fly``, each script of a third-party client), and each imports 30-60 of the
+project's modules. With ``PYTHONDONTWRITEBYTECODE`` set (as in some CI shells) or a source newer
+than its ``__pycache__`` entry, every one of those processes compiled every module it imported
+again: 0.15-0.2 s of CPU per mock start-up (of 0.9-1.0 s) on this machine (issue 16). The
+session's first process compiles the project's sources once (:mod:`compileall`, only what is stale),
+so every process reads fresh byte code, whatever the environment says about writing it.
 """
 
 from __future__ import annotations
 
+import compileall
+import os
+from pathlib import Path
+
 import pytest
+
+#: the repository root (tests/..)
+ROOT = Path(__file__).resolve().parents[1]
+#: the folders whose modules the suite's processes import (the mock, the client, the tests'
+#: helper scripts, the benches and tools some tests run)
+SOURCE_DIRS = ("offboard", "mock_fcu", "tests", "bench", "tools")
 
 #: ``file::test`` (any parameters) that must run alone, with the reason: each bounds a wall-clock
 #: or CPU-time figure that three workers on two cores would inflate for reasons of their own.
@@ -70,9 +88,29 @@ def _module_fixture_group(item: pytest.Item) -> str | None:
     return None
 
 
+def compile_sources(root: Path = ROOT) -> bool:
+    """Write the byte code of every stale or missing module under :data:`SOURCE_DIRS` of ``root``.
+
+    :func:`compileall.compile_dir` (through :mod:`py_compile`) writes ``__pycache__`` entries
+    also when ``PYTHONDONTWRITEBYTECODE`` is set, and only for the sources newer than their entry
+    (a stat per file when all are fresh: a few milliseconds). Returns whether all compiled (a
+    source with a syntax error is left to the import that will report it).
+    """
+    ok = True
+    for name in SOURCE_DIRS:
+        folder = root / name
+        if folder.is_dir():
+            ok = bool(compileall.compile_dir(str(folder), quiet=2, workers=1)) and ok
+    return ok
+
+
 def pytest_configure(config: pytest.Config) -> None:
-    """Register ``xdist_group`` also when pytest-xdist is not loaded (``-p no:xdist``, the px4 tier)."""
+    """Register ``xdist_group`` also when pytest-xdist is not loaded (``-p no:xdist``, the px4 tier),
+    and compile the sources once (:func:`compile_sources`: in the session's main process, not in
+    each pytest-xdist worker; ``OFFBOARD_TEST_COMPILE=0`` leaves the byte code alone)."""
     config.addinivalue_line("markers", "xdist_group(name): run these tests on one pytest-xdist worker")
+    if not hasattr(config, "workerinput") and os.environ.get("OFFBOARD_TEST_COMPILE", "1") != "0":
+        compile_sources()
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
