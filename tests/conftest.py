@@ -30,12 +30,19 @@ than its ``__pycache__`` entry, every one of those processes compiled every modu
 again: 0.15-0.2 s of CPU per mock start-up (of 0.9-1.0 s) on this machine (issue 16). The
 session's first process compiles the project's sources once (:mod:`compileall`, only what is stale),
 so every process reads fresh byte code, whatever the environment says about writing it.
+
+CPU per test (:func:`pytest_runtest_protocol`): with ``OFFBOARD_TEST_CPU=FILE`` set, each test
+appends one line to FILE: node id, wall s, CPU s of the pytest process, CPU s of the children it
+waited for in that test (the mock FCUs and clients it started and stopped), the 1-minute load
+average; tab-separated. The suite is CPU-bound on 2 cores (issue 16): rank tests by CPU, not wall.
 """
 
 from __future__ import annotations
 
 import compileall
 import os
+import resource
+import time
 from pathlib import Path
 
 import pytest
@@ -122,3 +129,23 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             group = _module_fixture_group(item)
             if group is not None:
                 item.add_marker(pytest.mark.xdist_group(group))
+
+
+def _cpu_s() -> tuple[float, float]:
+    """User + system CPU seconds of this process and of its waited-for children."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
+    """With ``OFFBOARD_TEST_CPU=FILE``: one line per test in FILE (module docstring, "CPU per test")."""
+    out = os.environ.get("OFFBOARD_TEST_CPU")
+    if not out:
+        yield
+        return
+    w0, (s0, c0) = time.monotonic(), _cpu_s()
+    yield
+    w1, (s1, c1) = time.monotonic(), _cpu_s()
+    with open(out, "a", encoding="utf-8") as fh:
+        fh.write(f"{item.nodeid}\t{w1 - w0:.3f}\t{s1 - s0:.3f}\t{c1 - c0:.3f}\t{os.getloadavg()[0]:.2f}\n")

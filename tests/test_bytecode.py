@@ -65,3 +65,27 @@ def test_compile_sources_writes_byte_code_even_when_told_not_to(tmp_path, monkey
 @pytest.mark.parametrize("name", SOURCE_DIRS)
 def test_source_dirs_exist(name):
     assert (ROOT / name).is_dir()
+
+
+def test_cpu_per_test_is_written_when_asked(tmp_path):
+    """OFFBOARD_TEST_CPU=FILE: a line per test with its wall and CPU figures (tests/conftest.py)."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "cpu.tsv"
+    test = tmp_path / "test_burn.py"
+    test.write_text("import subprocess, sys\n"
+                    "def test_child():\n"
+                    "    subprocess.run([sys.executable, '-c', 'sum(range(9_000_000))'], check=True)\n"
+                    "def test_nothing():\n"
+                    "    pass\n")
+    path = os.pathsep.join([str(ROOT / "tests"), str(ROOT), os.environ.get("PYTHONPATH", "")])
+    env = {**os.environ, "OFFBOARD_TEST_CPU": str(out), "OFFBOARD_TEST_COMPILE": "0", "PYTHONPATH": path}
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-p", "no:randomly",
+                        "-p", "no:cacheprovider", str(test)],
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stdout + p.stderr
+    rows = [ln.split("\t") for ln in out.read_text().splitlines()]
+    assert [r[0].rsplit("::", 1)[1] for r in rows] == ["test_child", "test_nothing"]
+    child, nothing = ([float(x) for x in r[1:]] for r in rows)
+    assert child[2] > 0.05 and nothing[2] == 0.0  # the child's CPU is counted in its test only
