@@ -284,4 +284,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from offboard.process_exit import leave
+
+    leave(main())  # the process ends here, without the interpreter's teardown (issue 16)

@@ -65,7 +65,26 @@ def build_parser(argv_command: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    """Run the ``offboard`` command; returns its exit code.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (without the program name): the command is run in this process and its
+        exit code returned, as a library call. None (the ``offboard`` console script,
+        ``python -m offboard``): the process's own command line, and the process ends here
+        once the command returned (:func:`offboard.process_exit.leave`: no interpreter
+        teardown, 0.1-0.15 s of CPU, issue 16).
+    """
+    code = _run(sys.argv[1:] if argv is None else argv)
+    if argv is None:
+        from offboard.process_exit import leave
+
+        leave(code)
+    return code
+
+
+def _run(argv: list[str]) -> int:
     command = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(command)
     args = parser.parse_args(argv)
