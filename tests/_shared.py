@@ -68,8 +68,10 @@ def fly_mock_args(*extra: str) -> list[str]:
             "--integrator", "antx", "--param", "COM_OBL_RC_ACT=4", *extra]
 
 
-#: ``offboard fly`` as a child process with this interpreter (no console script needed)
-OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+#: ``offboard fly`` as a child process with this interpreter (no console script needed): ``python -m
+#: offboard``, the command as a user runs it (its process ends without the interpreter's teardown:
+#: :func:`offboard.process_exit.leave`, issue 16)
+OFFBOARD = [sys.executable, "-m", "offboard"]
 
 
 def fly_both_laws(flight: Path, logs: Path, timeout: float = 240.0) -> dict:

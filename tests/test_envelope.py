@@ -33,7 +33,7 @@ from _figures import record
 from _shared import fly_mock_args, hover_flight, shipped_flight
 
 REPO = Path(__file__).resolve().parents[1]
-OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+OFFBOARD = [sys.executable, "-m", "offboard"]
 
 
 

@@ -39,7 +39,7 @@ REPO = Path(__file__).resolve().parents[1]
 TRANSPORTS = ["pymavlink", "mavsdk"]
 #: the ``offboard`` console script, wherever the project is installed (``python -m offboard.cli``
 #: would load the CLI module twice, as ``__main__`` and as ``offboard.cli``)
-OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+OFFBOARD = [sys.executable, "-m", "offboard"]
 
 
 # ==================================================================================== part 1

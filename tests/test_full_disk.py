@@ -18,7 +18,7 @@ from test_log_full_disk import record_full_disk_flight
 from _shared import shipped_flight
 
 REPO = Path(__file__).resolve().parents[1]
-OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+OFFBOARD = [sys.executable, "-m", "offboard"]
 
 
 @pytest.fixture

@@ -30,7 +30,7 @@ from _figures import record
 from _shared import fly_mock_args, shipped_flight
 
 REPO = Path(__file__).resolve().parents[1]
-OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+OFFBOARD = [sys.executable, "-m", "offboard"]
 #: the issue's faults (both directions). "fifo": the delay varies but the order is kept (a radio / serial link,
 #: netem with a rate limit); "reorder": each datagram delayed independently, so datagrams
 #: 4 ms apart (250 Hz) overtake each other

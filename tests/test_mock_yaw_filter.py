@@ -31,7 +31,7 @@ from mock_fcu.testing import free_udp_port, start_mock
 
 from _shared import REPO, fly_mock_args, shipped_flight
 
-OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+OFFBOARD = [sys.executable, "-m", "offboard"]
 
 
 def _px4_alpha(dt: float, cutoff_hz: float) -> float:

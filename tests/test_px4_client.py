@@ -41,7 +41,7 @@ from _px4 import px4_dir, px4_instance, px4_tier  # noqa: F401 (fixtures)
 from _shared import fly_mock_args, hover_flight
 
 REPO = Path(__file__).resolve().parents[1]
-OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+OFFBOARD = [sys.executable, "-m", "offboard"]
 
 # what PX4 SITL (main 02e73e3b, SIH quadx, no RC) sent, disarmed, ready to arm
 PX4_SITL_ENABLED = 33636399    # 0x0201402F

@@ -45,7 +45,7 @@ from offboard.sitl.truth import clock_offset, read_truth, true_errors
 from _px4 import px4_dir, px4_instance, px4_tier  # noqa: F401 (fixtures)
 from _shared import REPO, shipped_flight
 
-OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+OFFBOARD = [sys.executable, "-m", "offboard"]
 
 #: (flight, law, transport, position source) flown: every shipped step flight with both laws over
 #: pymavlink on the motion capture (issue 15's line asserted), yaw135 over MAVSDK too, and yaw135

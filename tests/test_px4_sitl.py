@@ -47,7 +47,7 @@ from _px4 import SKIP_REASON, px4_dir, px4_instance, px4_tier, start_px4  # noqa
 from _shared import hover_flight, shipped_flight
 
 REPO = Path(__file__).resolve().parents[1]
-OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+OFFBOARD = [sys.executable, "-m", "offboard"]
 FAKE_INSTANCE = 99
 # the fakes all bind instance 99's fixed ports: under `make test TEST_WORKERS=N` they run on one
 # worker, one after another (on two workers at once they failed with "port 14549 in use")

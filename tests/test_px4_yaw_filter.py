@@ -20,7 +20,7 @@ from pathlib import Path
 from _px4 import px4_dir, px4_instance, px4_tier  # noqa: F401 (fixtures)
 from _shared import REPO, shipped_flight
 
-OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+OFFBOARD = [sys.executable, "-m", "offboard"]
 
 
 @px4_tier

@@ -29,7 +29,7 @@ from offboard.flight.runner import status_text
 
 from _shared import REPO, shipped_flight
 
-OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+OFFBOARD = [sys.executable, "-m", "offboard"]
 
 
 def test_status_text_fields():

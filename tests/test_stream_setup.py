@@ -27,7 +27,7 @@ from _figures import record
 from _shared import fly_mock_args, hover_flight
 
 REPO = Path(__file__).resolve().parents[1]
-OFFBOARD = [sys.executable, "-c", "import sys; from offboard.cli import main; sys.exit(main(sys.argv[1:]))"]
+OFFBOARD = [sys.executable, "-m", "offboard"]
 
 #: what the flight runner asks for in preflight at 250 Hz (FlightRunner._preflight)
 _STREAMS = {**{n: 0.0 for n in ("ATTITUDE", "HIGHRES_IMU", "GLOBAL_POSITION_INT", "ODOMETRY", "VFR_HUD",
