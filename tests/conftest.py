@@ -31,6 +31,15 @@ again: 0.15-0.2 s of CPU per mock start-up (of 0.9-1.0 s) on this machine (issue
 session's first process compiles the project's sources once (:mod:`compileall`, only what is stale),
 so every process reads fresh byte code, whatever the environment says about writing it.
 
+Module fixtures end with their last test (:func:`pytest_runtest_teardown`): pytest keeps a
+module-scoped fixture until the module's last test, so a mock FCU started for a few quick tests
+at the top of a module (``idle_mock`` in test_third_party.py, ``idle`` in test_mock_pymavlink.py,
+``mock`` in test_params_push.py) kept running in real time, 3-6 % of a core, through every flight
+after them (several minutes). In one process (not in a pytest-xdist worker, which does not know
+which tests it will get), a module-scoped fixture is finished right after the teardown of the
+last selected test of its module that uses it; a later user, if any (another selection order),
+would just build it again.
+
 CPU per test (:func:`pytest_runtest_protocol`): with ``OFFBOARD_TEST_CPU=FILE`` set, each test
 appends one line to FILE: node id, wall s, CPU s of the pytest process, CPU s of the children it
 waited for in that test (the mock FCUs and clients it started and stopped), the 1-minute load
@@ -43,6 +52,7 @@ import compileall
 import os
 import resource
 import time
+import types
 from pathlib import Path
 
 import pytest
@@ -129,6 +139,45 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             group = _module_fixture_group(item)
             if group is not None:
                 item.add_marker(pytest.mark.xdist_group(group))
+
+
+#: (module node id, fixture name) -> index in the session's items of the last test using it
+_LAST_USER: dict[tuple[str, str], int] = {}
+#: id(item) -> its index in the session's items
+_INDEX: dict[int, int] = {}
+
+
+def _module_of(item: pytest.Item) -> str:
+    return item.nodeid.split("::", 1)[0]
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Note, per module and fixture, the last selected test that uses it (module docstring)."""
+    _LAST_USER.clear()
+    _INDEX.clear()
+    if hasattr(session.config, "workerinput"):
+        return  # a pytest-xdist worker: the module's tests it will run are not known here
+    for i, item in enumerate(session.items):
+        _INDEX[id(item)] = i
+        for name in getattr(item, "fixturenames", ()):
+            _LAST_USER[(_module_of(item), name)] = i
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None):
+    """After ``item``'s teardown: finish the module-scoped fixtures whose last user it was, when the
+    module goes on (at the module's end pytest finishes them itself). A fixture's teardown error is
+    reported as ``item``'s, as pytest would report it at the module's end."""
+    result = yield
+    i = _INDEX.get(id(item))
+    if i is None or nextitem is None or _module_of(nextitem) != _module_of(item):
+        return result
+    info = getattr(item, "_fixtureinfo", None)
+    for name, defs in (info.name2fixturedefs.items() if info is not None else ()):
+        fd = defs[-1]
+        if fd.scope == "module" and fd.cached_result is not None and _LAST_USER.get((_module_of(item), name)) == i:
+            fd.finish(types.SimpleNamespace(node=item))  # FixtureDef.finish reads request.node only
+    return result
 
 
 def _cpu_s() -> tuple[float, float]:

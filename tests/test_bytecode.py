@@ -89,3 +89,61 @@ def test_cpu_per_test_is_written_when_asked(tmp_path):
     assert [r[0].rsplit("::", 1)[1] for r in rows] == ["test_child", "test_nothing"]
     child, nothing = ([float(x) for x in r[1:]] for r in rows)
     assert child[2] > 0.05 and nothing[2] == 0.0  # the child's CPU is counted in its test only
+
+
+EARLY = '''
+import pytest
+from pathlib import Path
+LOG = Path(__file__).with_name("order.txt")
+
+def note(s):
+    with open(LOG, "a") as fh:
+        fh.write(s + "\\n")
+
+@pytest.fixture(scope="module")
+def fx():
+    note("setup fx")
+    yield 1
+    note("teardown fx")
+
+@pytest.fixture(scope="module")
+def dep(fx):
+    note("setup dep")
+    yield fx + 1
+    note("teardown dep")
+
+def test_1(fx):
+    note("t1")
+
+def test_2(dep):
+    note("t2")
+
+def test_3():
+    note("t3")
+
+def test_4(LATER):
+    note("t4")
+'''
+
+
+@pytest.mark.parametrize("later", [False, True])
+def test_module_fixtures_end_with_their_last_test(tmp_path, later):
+    """tests/conftest.py: a module-scoped fixture (and what depends on it) is finished after its last
+    user, not at the module's end; one used again later lives on until then."""
+    import subprocess
+    import sys
+
+    test = tmp_path / "test_early.py"
+    test.write_text(EARLY.replace("LATER", "fx" if later else "tmp_path"))
+    path = os.pathsep.join([str(ROOT / "tests"), str(ROOT), os.environ.get("PYTHONPATH", "")])
+    env = {**os.environ, "OFFBOARD_TEST_COMPILE": "0", "PYTHONPATH": path}
+    env.pop("OFFBOARD_TEST_CPU", None)
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-p", "no:randomly",
+                        "-p", "no:cacheprovider", "-p", "no:xdist", str(test)],
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stdout + p.stderr
+    order = (tmp_path / "order.txt").read_text().split("\n")[:-1]
+    if later:
+        assert order == ["setup fx", "t1", "setup dep", "t2", "teardown dep", "t3", "t4", "teardown fx"]
+    else:
+        assert order == ["setup fx", "t1", "setup dep", "t2", "teardown dep", "teardown fx", "t3", "t4"]
