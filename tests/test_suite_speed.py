@@ -1,7 +1,11 @@
-"""The suite's processes read fresh byte code (tests/conftest.py, :func:`conftest.compile_sources`):
-with ``PYTHONDONTWRITEBYTECODE`` set, each mock FCU and ``offboard fly`` started by a test would
-otherwise compile every module it imports again (issue 16: 0.15-0.2 s of CPU of a mock's 0.9-1.0 s
-start-up on this machine)."""
+"""The suite's own speed machinery (tests/conftest.py, docs/suite_speed.md, issue 16):
+
+- byte code: the session compiles the sources once (:func:`conftest.compile_sources`), so that with
+  ``PYTHONDONTWRITEBYTECODE`` set each mock FCU and ``offboard fly`` a test starts does not compile
+  every module it imports again (0.1-0.2 s of CPU of a mock's start-up on this machine);
+- ``OFFBOARD_TEST_CPU=FILE``: each test's wall and CPU time in FILE;
+- a module-scoped fixture ends after the last test of its module that uses it.
+"""
 
 from __future__ import annotations
 
