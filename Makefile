@@ -32,7 +32,7 @@ demo: $(STAMP)
 # alone; both passes run, and make fails if either failed (none selected, pytest's 5, is no failure).
 # TEST_WORKERS=0 (the default until two quiet full runs pass in parallel: issue 16) and PX4_SITL_DIR
 # set (the px4 tier: one PX4 instance at a time) run everything in one process, as before.
-# `make test OFFBOARD_TEST_CPU=FILE` also writes each test's wall and CPU time (its own and its
+# `make test OFFBOARD_TEST_CPU=FILE` also appends each test's wall and CPU time (its own and its
 # children's: the mocks and clients it ran) to FILE, to rank the CPU-bound suite by CPU
 # (tests/conftest.py, docs/suite_speed.md).
 TEST_WORKERS ?= 0
@@ -40,7 +40,6 @@ ifneq ($(strip $(PX4_SITL_DIR)),)
 override TEST_WORKERS := 0
 endif
 test: $(STAMP)
-	$(if $(OFFBOARD_TEST_CPU),@: > $(OFFBOARD_TEST_CPU))
 ifeq ($(strip $(TEST_WORKERS)),0)
 	$(BIN)/python -m pytest -q
 else
