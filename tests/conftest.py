@@ -22,11 +22,46 @@ Two collection rules (:func:`pytest_collection_modifyitems`):
 
 Without xdist (``python -m pytest -q``, ``tools/reliability_doc.py``) both marks change nothing:
 every test runs, in one process, in file order.
+
+Byte code (:func:`compile_sources`): the suite starts several hundred Python processes (each mock
+FCU, each ``offboard fly``, each script of a third-party client), and each imports 30-60 of the
+project's modules. With ``PYTHONDONTWRITEBYTECODE`` set (as in some CI shells) or a source newer
+than its ``__pycache__`` entry, every one of those processes compiled every module it imported
+again: 0.15-0.2 s of CPU per mock start-up (of 0.9-1.0 s) on this machine (issue 16). The
+session's first process compiles the project's sources once (:mod:`compileall`, only what is stale),
+so every process reads fresh byte code, whatever the environment says about writing it.
+
+Module fixtures end with their last test (:func:`pytest_runtest_teardown`): pytest keeps a
+module-scoped fixture until the module's last test, so a mock FCU started for a few quick tests
+at the top of a module (``idle_mock`` in test_third_party.py, ``idle`` in test_mock_pymavlink.py,
+``mock`` in test_params_push.py) kept running in real time, 3-6 % of a core, through every flight
+after them (several minutes). In one process (not in a pytest-xdist worker, which does not know
+which tests it will get), a module-scoped fixture is finished right after the teardown of the
+last selected test of its module that uses it; a later user, if any (another selection order),
+would just build it again.
+
+CPU per test (:func:`pytest_runtest_protocol`): with ``OFFBOARD_TEST_CPU=FILE`` set, each test
+appends one line to FILE: node id, wall s, CPU s of the pytest process, CPU s of the children it
+waited for in that test (the mock FCUs and clients it started and stopped), the 1-minute load
+average; tab-separated. The suite is CPU-bound on 2 cores (issue 16): rank tests by CPU, not wall.
 """
 
 from __future__ import annotations
 
+import compileall
+import os
+import resource
+import time
+import types
+from pathlib import Path
+
 import pytest
+
+#: the repository root (tests/..)
+ROOT = Path(__file__).resolve().parents[1]
+#: the folders whose modules the suite's processes import (the mock, the client, the tests'
+#: helper scripts, the benches and tools some tests run)
+SOURCE_DIRS = ("offboard", "mock_fcu", "tests", "bench", "tools")
 
 #: ``file::test`` (any parameters) that must run alone, with the reason: each bounds a wall-clock
 #: or CPU-time figure that three workers on two cores would inflate for reasons of their own.
@@ -70,9 +105,29 @@ def _module_fixture_group(item: pytest.Item) -> str | None:
     return None
 
 
+def compile_sources(root: Path = ROOT) -> bool:
+    """Write the byte code of every stale or missing module under :data:`SOURCE_DIRS` of ``root``.
+
+    :func:`compileall.compile_dir` (through :mod:`py_compile`) writes ``__pycache__`` entries
+    also when ``PYTHONDONTWRITEBYTECODE`` is set, and only for the sources newer than their entry
+    (a stat per file when all are fresh: a few milliseconds). Returns whether all compiled (a
+    source with a syntax error is left to the import that will report it).
+    """
+    ok = True
+    for name in SOURCE_DIRS:
+        folder = root / name
+        if folder.is_dir():
+            ok = bool(compileall.compile_dir(str(folder), quiet=2, workers=1)) and ok
+    return ok
+
+
 def pytest_configure(config: pytest.Config) -> None:
-    """Register ``xdist_group`` also when pytest-xdist is not loaded (``-p no:xdist``, the px4 tier)."""
+    """Register ``xdist_group`` also when pytest-xdist is not loaded (``-p no:xdist``, the px4 tier),
+    and compile the sources once (:func:`compile_sources`: in the session's main process, not in
+    each pytest-xdist worker; ``OFFBOARD_TEST_COMPILE=0`` leaves the byte code alone)."""
     config.addinivalue_line("markers", "xdist_group(name): run these tests on one pytest-xdist worker")
+    if not hasattr(config, "workerinput") and os.environ.get("OFFBOARD_TEST_COMPILE", "1") != "0":
+        compile_sources()
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -84,3 +139,62 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             group = _module_fixture_group(item)
             if group is not None:
                 item.add_marker(pytest.mark.xdist_group(group))
+
+
+#: (module node id, fixture name) -> index in the session's items of the last test using it
+_LAST_USER: dict[tuple[str, str], int] = {}
+#: id(item) -> its index in the session's items
+_INDEX: dict[int, int] = {}
+
+
+def _module_of(item: pytest.Item) -> str:
+    return item.nodeid.split("::", 1)[0]
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Note, per module and fixture, the last selected test that uses it (module docstring)."""
+    _LAST_USER.clear()
+    _INDEX.clear()
+    if hasattr(session.config, "workerinput"):
+        return  # a pytest-xdist worker: the module's tests it will run are not known here
+    for i, item in enumerate(session.items):
+        _INDEX[id(item)] = i
+        for name in getattr(item, "fixturenames", ()):
+            _LAST_USER[(_module_of(item), name)] = i
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None):
+    """After ``item``'s teardown: finish the module-scoped fixtures whose last user it was, when the
+    module goes on (at the module's end pytest finishes them itself). A fixture's teardown error is
+    reported as ``item``'s, as pytest would report it at the module's end."""
+    result = yield
+    i = _INDEX.get(id(item))
+    if i is None or nextitem is None or _module_of(nextitem) != _module_of(item):
+        return result
+    info = getattr(item, "_fixtureinfo", None)
+    for name, defs in (info.name2fixturedefs.items() if info is not None else ()):
+        fd = defs[-1]
+        if fd.scope == "module" and fd.cached_result is not None and _LAST_USER.get((_module_of(item), name)) == i:
+            fd.finish(types.SimpleNamespace(node=item))  # FixtureDef.finish reads request.node only
+    return result
+
+
+def _cpu_s() -> tuple[float, float]:
+    """User + system CPU seconds of this process and of its waited-for children."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
+    """With ``OFFBOARD_TEST_CPU=FILE``: one line per test in FILE (module docstring, "CPU per test")."""
+    out = os.environ.get("OFFBOARD_TEST_CPU")
+    if not out:
+        yield
+        return
+    w0, (s0, c0) = time.monotonic(), _cpu_s()
+    yield
+    w1, (s1, c1) = time.monotonic(), _cpu_s()
+    with open(out, "a", encoding="utf-8") as fh:
+        fh.write(f"{item.nodeid}\t{w1 - w0:.3f}\t{s1 - s0:.3f}\t{c1 - c0:.3f}\t{os.getloadavg()[0]:.2f}\n")
