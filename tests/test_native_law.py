@@ -92,7 +92,7 @@ FIELDS = ("w_v_floats", "thrust_norm", "torque_norm", "att_err", "T_c", "euler_d
 def _check_command(ca, cb, where) -> None:
     for f in FIELDS:
         assert _same(getattr(ca, f), getattr(cb, f)), (where, f, getattr(ca, f), getattr(cb, f))
-    assert _same(ca.p_d, cb.p_d) and _same(ca.v_d, cb.v_d)
+    assert (ca.p_d is cb.p_d or _same(ca.p_d, cb.p_d)) and (ca.v_d is cb.v_d or _same(ca.v_d, cb.v_d))
     assert type(ca.w_v_floats) is type(cb.w_v_floats) is tuple
     assert type(ca.thrust_norm) is type(cb.thrust_norm) is float
 
@@ -259,6 +259,7 @@ HOSTILE = [
     ("sp_yaw", NAN), ("sp_yaw", INF), ("sp_yaw", None), ("sp_yaw", "0.5"), ("sp_yaw", "x"), ("sp_yaw", 1e300),
     ("sp_p", (NAN, 0.0, 0.0)), ("sp_a", (0.0, 0.0, INF)), ("sp_v", np.zeros(2)),
     ("dt", NAN), ("dt", -INF), ("dt", "x"), ("dt", None),
+    ("w", (0.0, 0.1, 0.0, 0.0)), ("v", np.zeros(4)), ("sp_a", (0.0, 0.0)), ("w", np.zeros((3, 3))),
     ("ex", (NAN, 0.0, 0.0)), ("ex", (1.0,)), ("ex", "abc"), ("ex", (INF, -INF, 0.0)),
 ]
 
@@ -384,3 +385,48 @@ def test_yaw30_lockstep_native_0_and_1_log_the_same_numbers(tmp_path):
         assert sa[k] == sb[k], k
     print(f"yaw30 lockstep, OFFBOARD_NATIVE=0 vs 1: {len(a)} rows ARM..LAND identical; "
           f"yaw overshoot {sa['yaw_overshoot_pct']:.6f} %")
+
+
+#: (not float32 arrays: indexed as the quaternion or the excitation, their np.float32 items make the
+#: Python compute in float32, NumPy's promotion of a Python float with a float32 scalar; the kernel
+#: computes in double; read with tolist() as the other vectors, they are the same; nor numpy scalars
+#: in a tuple together with a 2-D array elsewhere, nor (3, 1) arrays: in the Python they broadcast
+#: as numbers)
+GARBAGE = [None, 1, 1.5, True, "abc", "1.5", b"abc", bytearray(b"\x01\x02\x03\x04"), (1.0, 2.0), (1.0, 2.0, 3.0, 4.0),
+           [1.0], [1.0, 2.0, 3.0, 4.0], np.zeros(3), np.zeros(4), np.zeros((3, 3)), np.zeros((2, 3)),
+           np.zeros(3, dtype=int), np.array(1.0), np.full(4, np.nan),
+           memoryview(np.zeros(3)), memoryview(np.ones(5)), {1: 2}, {0: 1.0, 1: 2.0, 2: 3.0, 3: 4.0}, object(),
+           range(3), range(5), ("a", "b", "c"), (None, None, None, None),
+           (math.nan,) * 4, (1e308,) * 4, np.zeros(3)[::2], np.arange(6.0)[::2], [[1.0], [2.0], [3.0]]]
+
+
+@pytest.mark.parametrize("config", ["hierarchical", "torque_px4_geodesic"])
+def test_fuzz_garbage_never_crashes_and_fails_alike(config):
+    """Every garbage value in every input slot: the same outcome (exception type or Command) as
+    the Python, never a crash of the process."""
+    rng = np.random.default_rng(5)
+    slots = ["p", "v", "q", "w", "sp_p", "sp_v", "sp_a", "sp_yaw", "dt", "ex"]
+    for k in range(600):
+        a, b = _pair(CONFIGS[config]) if k % 50 == 0 else (a, b)  # noqa: F821 - set at k = 0
+        fields = dict(GOOD)
+        sp, dt, ex = GOOD_SP, 0.004, None
+        for key in rng.choice(slots, size=int(rng.integers(1, 3)), replace=False):
+            bad = GARBAGE[int(rng.integers(len(GARBAGE)))]
+            if key in fields:
+                fields[key] = bad
+            elif key == "sp_yaw":
+                sp = sp._replace(yaw_d=bad)
+            elif key.startswith("sp_"):
+                sp = sp._replace(**{key[3:] + "_d": bad})
+            elif key == "dt":
+                dt = bad
+            else:
+                ex = bad
+        st = _State(**fields)
+        ra, ca = _outcome(a, st, sp, dt, ex)
+        rb, cb = _outcome(b, st, sp, dt, ex)
+        assert ra == rb, (k, fields, sp, dt, ex, ra, rb)
+        if ca is not None:
+            _check_command(ca, cb, k)
+        if ra != "ok":  # the Python may have kept part of a step (e.g. complex numbers): start afresh
+            a, b = _pair(CONFIGS[config])

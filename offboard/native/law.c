@@ -938,6 +938,7 @@ static void rate_pid(Law *L, const double *ws, const double *wm, const int *sp, 
 
 /* ------------------------------------------------------------------ argument reading */
 
+static PyObject *ndarray_type; /* numpy.ndarray, or NULL */
 static PyObject *s_p, *s_v, *s_q, *s_w, *s_p_d, *s_v_d, *s_a_d, *s_tolist;
 static PyObject *s_cmd[14];
 static const char *cmd_names[14] = {"w_v_floats", "thrust_norm", "torque_norm", "att_err", "T_c", "euler_d",
@@ -946,16 +947,22 @@ static const char *cmd_names[14] = {"w_v_floats", "thrust_norm", "torque_norm", 
 /* n floats of x, read as the Python reference reads it, with the same exception types:
  * - a 3-vector (strict): a tuple is unpacked (ValueError unless exactly 3 items, used as they are:
  *   TypeError for a non-number), an ndarray is read with tolist() and unpacked (ValueError unless
- *   3 items; here float64 through the buffer protocol, other dtypes item by item), any other
- *   sequence item by item with float() (IndexError when short, ValueError for a bad string);
- * - the quaternion (not strict): indexed q[0] .. q[3] and used as it is (IndexError when short). */
-static int read_vec(PyObject *x, double *out, Py_ssize_t n, const char *name, int strict)
+ *   3 items; here float64 through the buffer protocol, other dtypes item by item), anything else
+ *   as float(x[0]), float(x[1]), float(x[2]) (the object's own IndexError, KeyError, TypeError;
+ *   float()'s ValueError for a bad string);
+ * - the quaternion (not strict): indexed q[0] .. q[3] and used as it is. */
+static int read_vec(PyObject *x, double *out, Py_ssize_t n, const char *name, int strict, int *defer)
 {
     Py_ssize_t i, len;
     int tup = PyTuple_CheckExact(x), conv = strict && !tup;
     if (tup || PyList_CheckExact(x)) {
         len = PySequence_Fast_GET_SIZE(x);
         if (strict && tup && len != n) {
+            if (defer != NULL) { /* unpacked later by the Python: raised there (step_core) */
+                *defer = 1;
+                memset(out, 0, n * sizeof(double));
+                return 0;
+            }
             PyErr_Format(PyExc_ValueError, "%s must have %zd components, got %zd", name, n, len);
             return -1;
         }
@@ -976,22 +983,49 @@ static int read_vec(PyObject *x, double *out, Py_ssize_t n, const char *name, in
                 Py_DECREF(f);
             } else {
                 out[i] = PyFloat_AsDouble(o);
-                if (out[i] == -1.0 && PyErr_Occurred())
-                    return -1;
+                if (out[i] == -1.0 && PyErr_Occurred()) {
+                    if (defer == NULL || !tup)
+                        return -1;
+                    /* a tuple's items are used as they are: the TypeError comes with the arithmetic */
+                    PyErr_Clear();
+                    *defer = 2;
+                    out[i] = 0.0;
+                }
             }
         }
         return 0;
     }
     conv = strict;
-    if (PyObject_CheckBuffer(x)) {
+    if (ndarray_type != NULL && Py_TYPE(x) == (PyTypeObject *)ndarray_type) {
+        /* an ndarray (exactly): float64 through the buffer protocol; other dtypes item by item */
         Py_buffer view;
         if (PyObject_GetBuffer(x, &view, PyBUF_RECORDS_RO) == 0) {
             if (view.ndim != 1) {
+                /* 3-vector: tolist() then unpacking, ValueError for a wrong count of rows;
+                 * quaternion: q[3] of too few rows (or of a 0-d array) is an IndexError */
+                PyObject *exc = PyExc_TypeError;
+                if (strict && view.ndim >= 2 && view.shape[0] != n)
+                    exc = PyExc_ValueError;
+                if (!strict && (view.ndim == 0 || view.shape[0] < n))
+                    exc = PyExc_IndexError;
+                else if (!strict && n == 3) /* the excitation: w_v + rows, compared: "truth value ambiguous" */
+                    exc = PyExc_ValueError;
                 PyBuffer_Release(&view);
-                PyErr_Format(PyExc_TypeError, "%s must be a vector of %zd floats", name, n);
+                if (strict && defer != NULL) { /* tolist() now, the unpacking later */
+                    *defer = exc == PyExc_ValueError ? 1 : 2;
+                    memset(out, 0, n * sizeof(double));
+                    return 0;
+                }
+                PyErr_Format(exc, "%s must be a vector of %zd floats", name, n);
                 return -1;
             }
             if (strict ? view.shape[0] != n : view.shape[0] < n) {
+                if (strict && defer != NULL) {
+                    PyBuffer_Release(&view);
+                    *defer = 1;
+                    memset(out, 0, n * sizeof(double));
+                    return 0;
+                }
                 PyErr_Format(strict ? PyExc_ValueError : PyExc_IndexError, "%s must have %zd components, got %zd",
                              name, n, view.shape[0]);
                 PyBuffer_Release(&view);
@@ -1008,24 +1042,33 @@ static int read_vec(PyObject *x, double *out, Py_ssize_t n, const char *name, in
             PyErr_Clear();
         }
     }
-    if (!PySequence_Check(x) || PyUnicode_Check(x) || PyBytes_Check(x)) {
-        if (conv && PyUnicode_Check(x)) { /* float("a") of the reference's float(x[0]) */
-            PyErr_Format(PyExc_ValueError, "could not convert string to float: %R", x);
-            return -1;
+    /* anything else: x[i] for i < n, then float() (3-vectors) or used as it is (the quaternion),
+     * as the Python does: the object's own IndexError / KeyError / TypeError */
+    if (!conv) { /* q[0], q[1], q[2], q[3] first, then the arithmetic */
+        PyObject *items[4] = {NULL, NULL, NULL, NULL};
+        int r = 0;
+        for (i = 0; i < n && i < 4 && r == 0; i++) {
+            PyObject *k = PyLong_FromSsize_t(i);
+            items[i] = k == NULL ? NULL : PyObject_GetItem(x, k);
+            Py_XDECREF(k);
+            if (items[i] == NULL)
+                r = -1;
         }
-        PyErr_Format(PyExc_TypeError, "%s must be a sequence of %zd floats, got %.100s", name, n,
-                     Py_TYPE(x)->tp_name);
-        return -1;
-    }
-    len = PySequence_Size(x);
-    if (len < 0)
-        return -1;
-    if (len < n) {
-        PyErr_Format(PyExc_IndexError, "%s: index out of range (%zd components)", name, len);
-        return -1;
+        for (i = 0; i < n && i < 4 && r == 0; i++) {
+            out[i] = PyFloat_AsDouble(items[i]);
+            if (out[i] == -1.0 && PyErr_Occurred())
+                r = -1;
+        }
+        for (i = 0; i < 4; i++)
+            Py_XDECREF(items[i]);
+        return r;
     }
     for (i = 0; i < n; i++) {
-        PyObject *o = PySequence_GetItem(x, i), *f;
+        PyObject *k = PyLong_FromSsize_t(i), *o, *f;
+        if (k == NULL)
+            return -1;
+        o = PyObject_GetItem(x, k);
+        Py_DECREF(k);
         if (o == NULL)
             return -1;
         if (conv) {
@@ -1045,13 +1088,13 @@ static int read_vec(PyObject *x, double *out, Py_ssize_t n, const char *name, in
     return 0;
 }
 
-static int read_attr_vec(PyObject *obj, PyObject *name, double *out, Py_ssize_t n, PyObject **keep)
+static int read_attr_vec(PyObject *obj, PyObject *name, double *out, Py_ssize_t n, PyObject **keep, int *defer)
 {
     PyObject *x = PyObject_GetAttr(obj, name);
     int r;
     if (x == NULL)
         return -1;
-    r = read_vec(x, out, n, PyUnicode_AsUTF8(name), n == 3);
+    r = read_vec(x, out, n, PyUnicode_AsUTF8(name), n == 3, defer);
     if (keep != NULL && r == 0)
         *keep = x; /* a new reference */
     else
@@ -1078,12 +1121,32 @@ static PyObject *floats_tuple(const double *x, Py_ssize_t n)
 
 /* ------------------------------------------------------------------ the step */
 
+/* read_vec's deferred errors of a stage's inputs, where the Python meets them: first the
+ * unpacking `x, y, z = v` of each (ValueError, code 1), then the arithmetic on a non-number
+ * (TypeError, code 2) */
+static int unpacked(const int *dfr, const int *which, int n, const char *const *names)
+{
+    int pass, i;
+    for (pass = 1; pass <= 2; pass++)
+        for (i = 0; i < n; i++)
+            if (dfr[which[i]] == pass) {
+                PyErr_Format(pass == 1 ? PyExc_ValueError : PyExc_TypeError,
+                             pass == 1 ? "%s must have 3 components" : "%s: not a vector of 3 numbers", names[i]);
+                return -1;
+            }
+    return 0;
+}
+
+/* deferred unpacking errors of the inputs, in the Python's order of use */
+enum { D_V, D_W, D_AD, D_P, D_PD, D_VD, D_N };
+
 static int step_core(Law *L, const double *q, const double *v_in, const double *w, const double *ad_in,
-                     const double *p, const double *pd, const double *vd, PyObject **yaw_obj, double dt,
+                     PyObject *st, PyObject *pd_obj, PyObject *vd_obj, int *dfr, PyObject *sp,
+                     PyObject **yaw_obj, double dt,
                      PyObject *exc_obj, int landed, double *R_d, double *T_c, double *f, double *O, double *wv,
                      int *clamped, double *th, double *torque, double *att_err, double *euler)
 {
-    double R[9], ad[3], nq, qw, qx, qy, qz, lo = 0.1 * L->dtn, hi = 10.0 * L->dtn, x, r20, mr = L->max_rate;
+    double p[3], pd[3], vd[3], R[9], ad[3], nq, qw, qx, qy, qz, lo = 0.1 * L->dtn, hi = 10.0 * L->dtn, x, r20, mr = L->max_rate;
     const double *wd, *dwd;
     static const double zeros[3] = {0.0, 0.0, 0.0};
     double a, b, c, yaw, exc[3];
@@ -1102,6 +1165,10 @@ static int step_core(Law *L, const double *q, const double *v_in, const double *
     R[6] = 2 * (qx * qz - qw * qy), R[7] = 2 * (qy * qz + qw * qx), R[8] = 1 - 2 * (qx * qx + qy * qy);
     memcpy(ad, ad_in, sizeof ad);
     if (L->drag) { /* FlightController._drag_feedforward */
+        static const int which[2] = {D_V, D_AD};
+        static const char *const names[2] = {"v", "a_d"};
+        if (unpacked(dfr, which, 2, names) < 0)
+            return -1;
         double vx = v_in[0], vy = v_in[1], vz = v_in[2], bx, by, bz, k, sq, im = L->inv_m;
         bx = L->Cp[0] * (R[0] * vx + R[3] * vy + R[6] * vz);
         by = L->Cp[1] * (R[1] * vx + R[4] * vy + R[7] * vz);
@@ -1112,10 +1179,24 @@ static int step_core(Law *L, const double *q, const double *v_in, const double *
         ad[1] = ad_in[1] + im * (R[3] * bx + R[4] * by + R[5] * bz + k * vy);
         ad[2] = ad_in[2] + im * (R[6] * bx + R[7] * by + R[8] * bz + k * vz);
     }
+    /* _floats3(state.p), _floats3(p_d), _floats3(v_d): the arguments of update_floats */
+    if (read_attr_vec(st, s_p, p, 3, NULL, &dfr[D_P]) < 0 || read_vec(pd_obj, pd, 3, "p_d", 1, &dfr[D_PD]) < 0 ||
+        read_vec(vd_obj, vd, 3, "v_d", 1, &dfr[D_VD]) < 0)
+        return -1;
+    {
+        static const int which[5] = {D_P, D_V, D_PD, D_VD, D_AD};
+        static const char *const names[5] = {"p", "v", "p_d", "v_d", "a_d"};
+        if (unpacked(dfr, which, 5, names) < 0)
+            return -1;
+    }
     if (position_update(L, p, v_in, pd, vd, ad, dt, f) < 0)
         return -1;
     { /* yaw_d = float(sp.yaw_d), after the position step as in the Python */
-        PyObject *yf = PyNumber_Float(*yaw_obj);
+        PyObject *yf;
+        *yaw_obj = PyObject_GetAttrString(sp, "yaw_d");
+        if (*yaw_obj == NULL)
+            return -1;
+        yf = PyNumber_Float(*yaw_obj);
         if (yf == NULL)
             return -1;
         Py_SETREF(*yaw_obj, yf);
@@ -1131,13 +1212,19 @@ static int step_core(Law *L, const double *q, const double *v_in, const double *
     } else {
         wd = dwd = zeros;
     }
+    {
+        static const int which[1] = {D_W};
+        static const char *const names[1] = {"w"};
+        if (unpacked(dfr, which, 1, names) < 0) /* the outer loop unpacks w */
+            return -1;
+    }
     if (L->geodesic)
         geodesic(L, R, w, R_d, wd, dwd, O);
     else
         hierarchical(L, R, w, R_d, wd, dwd, O);
     a = O[0], b = O[1], c = O[2];
     if (exc_obj != Py_None && !L->torque) { /* excitation read where the Python reads it */
-        if (read_vec(exc_obj, exc, 3, "excitation", 0) < 0)
+        if (read_vec(exc_obj, exc, 3, "excitation", 0, NULL) < 0)
             return -1;
         a += exc[0], b += exc[1], c += exc[2];
     }
@@ -1160,7 +1247,7 @@ static int step_core(Law *L, const double *q, const double *v_in, const double *
         }
         rate_pid(L, wv, w, have ? sp : NULL, have ? sn : NULL, landed, u);
         if (exc_obj != Py_None) {
-            if (read_vec(exc_obj, exc, 3, "excitation", 0) < 0)
+            if (read_vec(exc_obj, exc, 3, "excitation", 0, NULL) < 0)
                 return -1;
             u[0] += exc[0], u[1] += exc[1], u[2] += exc[2];
         }
@@ -1183,9 +1270,9 @@ static int step_core(Law *L, const double *q, const double *v_in, const double *
 /* Law.step(state, t, dt, setpoint=None, excitation=None) -> Command: FlightController.step */
 static PyObject *Law_step(Law *L, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames)
 {
-    double q[4], v[3], w[3], ad[3], p[3], pd[3], vd[3], dt, R_d[9], T_c, f[3], O[21], wv[3];
+    double q[4], v[3], w[3], ad[3], dt, R_d[9], T_c, f[3], O[21], wv[3];
     double th, torque[3], att, euler[3];
-    int clamped, landed;
+    int clamped, landed = L->landed;
     PyObject *pd_obj = NULL, *vd_obj = NULL, *yaw_obj = NULL, *cmd = NULL, *val[14] = {NULL}, *sp_own = NULL;
     PyObject *a[5] = {NULL, NULL, NULL, Py_None, Py_None};
     int i;
@@ -1211,9 +1298,27 @@ static PyObject *Law_step(Law *L, PyObject *const *args, Py_ssize_t nargs, PyObj
         PyErr_SetString(PyExc_TypeError, "step(state, t, dt, setpoint=None, excitation=None)");
         return NULL;
     }
-    dt = PyFloat_AsDouble(a[2]);
-    if (dt == -1.0 && PyErr_Occurred())
-        return NULL;
+    if (PyFloat_CheckExact(a[2])) {
+        dt = PyFloat_AS_DOUBLE(a[2]);
+    } else { /* the Python's comparisons `not dt >= lo`, `dt > hi` on the object itself */
+        PyObject *lim = PyFloat_FromDouble(0.1 * L->dtn);
+        int r = lim == NULL ? -1 : PyObject_RichCompareBool(a[2], lim, Py_GE);
+        Py_XDECREF(lim);
+        if (r < 0)
+            return NULL;
+        if (r == 0) {
+            dt = 0.1 * L->dtn;
+        } else {
+            lim = PyFloat_FromDouble(10.0 * L->dtn);
+            r = lim == NULL ? -1 : PyObject_RichCompareBool(a[2], lim, Py_GT);
+            Py_XDECREF(lim);
+            if (r < 0)
+                return NULL;
+            dt = r ? 10.0 * L->dtn : PyFloat_AsDouble(a[2]);
+            if (dt == -1.0 && PyErr_Occurred())
+                return NULL;
+        }
+    }
     PyObject *st = a[0], *sp = a[3];
     if (sp == Py_None) { /* the flight's own trajectory (Python), as FlightController.step */
         if (L->trajectory == NULL) {
@@ -1224,17 +1329,18 @@ static PyObject *Law_step(Law *L, PyObject *const *args, Py_ssize_t nargs, PyObj
         if (sp == NULL)
             return NULL;
     }
-    if (read_attr_vec(st, s_q, q, 4, NULL) < 0 || read_attr_vec(st, s_v, v, 3, NULL) < 0 ||
-        read_attr_vec(st, s_w, w, 3, NULL) < 0 || read_attr_vec(sp, s_a_d, ad, 3, NULL) < 0 ||
-        read_attr_vec(st, s_p, p, 3, NULL) < 0 || read_attr_vec(sp, s_p_d, pd, 3, &pd_obj) < 0)
+    int dfr[D_N] = {0};
+    /* the Python's order: sp.p_d, sp.v_d; state.q, state.v, state.w, sp.a_d; state.p, then p_d, v_d */
+    pd_obj = PyObject_GetAttr(sp, s_p_d);
+    if (pd_obj == NULL)
         goto fail;
-    if (read_attr_vec(sp, s_v_d, vd, 3, &vd_obj) < 0)
+    vd_obj = PyObject_GetAttr(sp, s_v_d);
+    if (vd_obj == NULL)
         goto fail;
-    yaw_obj = PyObject_GetAttrString(sp, "yaw_d");
-    if (yaw_obj == NULL)
+    if (read_attr_vec(st, s_q, q, 4, NULL, NULL) < 0 || read_attr_vec(st, s_v, v, 3, NULL, &dfr[D_V]) < 0 ||
+        read_attr_vec(st, s_w, w, 3, NULL, &dfr[D_W]) < 0 || read_attr_vec(sp, s_a_d, ad, 3, NULL, &dfr[D_AD]) < 0)
         goto fail;
-    landed = L->landed;
-    if (step_core(L, q, v, w, ad, p, pd, vd, &yaw_obj, dt, a[4], landed, R_d, &T_c, f, O,
+    if (step_core(L, q, v, w, ad, st, pd_obj, vd_obj, dfr, sp, &yaw_obj, dt, a[4], landed, R_d, &T_c, f, O,
                   wv, &clamped, &th, torque, &att, euler) < 0)
         goto fail;
     /* the Command */
@@ -1378,7 +1484,7 @@ static int cfg_v(PyObject *cfg, const char *key, double *out, Py_ssize_t n)
         PyErr_Format(PyExc_KeyError, "law config: missing %s", key);
         return -1;
     }
-    return read_vec(o, out, n, key, 1);
+    return read_vec(o, out, n, key, 1, NULL);
 }
 
 static PyObject *Law_get_landed(Law *L, void *c) { return PyBool_FromLong(L->landed); }
@@ -1425,6 +1531,15 @@ static PyObject *Law_new(PyTypeObject *type, PyObject *args, PyObject *kwds)
     if (!PyCallable_Check(logm) || !PyCallable_Check(np_array)) {
         PyErr_SetString(PyExc_TypeError, "logm and np_array must be callable");
         return NULL;
+    }
+    if (ndarray_type == NULL) {
+        PyObject *np = PyImport_ImportModule("numpy");
+        if (np == NULL)
+            return NULL;
+        ndarray_type = PyObject_GetAttrString(np, "ndarray");
+        Py_DECREF(np);
+        if (ndarray_type == NULL)
+            return NULL;
     }
     L = (Law *)type->tp_alloc(type, 0);
     if (L == NULL)
