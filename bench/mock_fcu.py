@@ -3,7 +3,7 @@
 A lean MAVLink client in a separate process (its CPU is reported, not counted in the mock's)
 sets ATTITUDE_QUATERNION to the rate under test, arms in OFFBOARD and flies a hover, answering
 every ATTITUDE_QUATERNION with a SET_ATTITUDE_TARGET (body rates, thrust from an altitude loop):
-pymavlink for commands, the shared fast codec (:mod:`offboard.mavlink_codec`, what
+pymavlink for commands, the shared fast codec (:mod:`offboard.link.mavlink_codec`, what
 ``offboard fly``'s pymavlink transport uses) for the state and the setpoints.
 
 - real time (250 Hz telemetry): the mock's CPU time (user + system, from /proc) over wall
@@ -42,7 +42,7 @@ def _client(port: int, aq_hz: float, phase: float, lockstep: bool, q) -> None:
     """Fly a hover answering every ATTITUDE_QUATERNION; report phase start/end on ``q``.
 
     A lean MAVLink client: one UDP socket, pymavlink for the commands and the acks, and
-    :class:`offboard.mavlink_codec.FrameCodec` for the state and the setpoints (the fast
+    :class:`offboard.link.mavlink_codec.FrameCodec` for the state and the setpoints (the fast
     path of ``offboard fly``'s pymavlink transport), so that the lockstep figure measures
     the mock rather than the client's parser.
     """
@@ -52,7 +52,7 @@ def _client(port: int, aq_hz: float, phase: float, lockstep: bool, q) -> None:
 
     from pymavlink.dialects.v20 import common as m2
 
-    from offboard.mavlink_codec import FrameCodec
+    from offboard.link.mavlink_codec import FrameCodec
     from offboard.vehicles.airframe import load_airframe
 
     hover = load_airframe().hover_thrust_norm

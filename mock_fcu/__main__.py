@@ -104,7 +104,7 @@ def _pose(text: str) -> tuple[float, float, float]:
 
 
 def _setpoint_link(text: str) -> tuple[float, float, float]:
-    from offboard.netem import parse_setpoint_link
+    from offboard.link.netem import parse_setpoint_link
 
     try:
         return parse_setpoint_link(text)
@@ -169,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="poses per second of vehicle time with --mocap-out (1-1000, default 100)")
     v.add_argument("--setpoint-link", type=_setpoint_link, metavar="LATENCY_S,JITTER_S,LOSS",
                    help="delay the offboard setpoints by LATENCY +- JITTER s (uniform) of vehicle time and lose a "
-                        "fraction LOSS of them, seeded by --seed (offboard.netem.SetpointLink; default none)")
+                        "fraction LOSS of them, seeded by --seed (offboard.link.netem.SetpointLink; default none)")
     t = p.add_argument_group("time")
     t.add_argument("--speed", type=float, default=1.0, metavar="K",
                    help="simulated seconds per wall second (default 1); see below")
@@ -248,7 +248,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=getattr(logging, args.log_level),
                         format="%(asctime)s mock-fcu %(levelname)s %(message)s")
     cfg = config_from_args(args)
-    from offboard.signing import KeyFileError
+    from offboard.link.signing import KeyFileError
     from offboard.vehicles.airframe import AirframeError
 
     from .params import ParamError
@@ -284,6 +284,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from offboard.process_exit import leave
+    from offboard.runtime.process_exit import leave
 
     leave(main())  # the process ends here, without the interpreter's teardown (issue 16)

@@ -87,7 +87,7 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink
 
 from offboard.control.so3 import rot_z
-from offboard.mavlink_codec import FrameCodec
+from offboard.link.mavlink_codec import FrameCodec
 from offboard.vehicles.airframe import Airframe, load_airframe
 
 from .fence import FenceTransfer
@@ -375,7 +375,7 @@ class Config:
     #: too) and sends one frame per datagram otherwise (what relays and loss tests that count
     #: datagrams expect); "on" / "off" force it
     bundle: str = "auto"
-    #: MAVLink 2 signing key file (offboard.signing.KEY_FILE_FORMAT): sign everything sent,
+    #: MAVLink 2 signing key file (offboard.link.signing.KEY_FILE_FORMAT): sign everything sent,
     #: refuse unsigned / wrongly signed / replayed messages as PX4 does (mock_fcu.signing)
     signing_key: str | None = None
     #: (host, port) the true pose is sent to as ODOMETRY (MAV_ESTIMATOR_TYPE_VISION), a motion-capture
@@ -386,7 +386,7 @@ class Config:
     #: local origin, heading in deg; on the ground, level. None: the origin, heading north
     initial_pose: tuple | None = None
     #: the setpoints' latency, jitter (s) and loss fraction in vehicle time (``--setpoint-link``,
-    #: :class:`offboard.netem.SetpointLink`, seeded by ``seed``); None: none
+    #: :class:`offboard.link.netem.SetpointLink`, seeded by ``seed``); None: none
     setpoint_link: tuple | None = None
     #: the directory MAVLink FTP serves as ``/`` (``--ftp-root``; nothing outside it is reached);
     #: None: a private folder laid out as PX4 SITL's (mock_fcu.ftp.populate_px4_root), removed
@@ -745,7 +745,7 @@ class MockFCU:
         #: the setpoints' vehicle-time latency / jitter / loss (None: none)
         self.setpoint_link = None
         if config.setpoint_link is not None:
-            from offboard.netem import SetpointLink
+            from offboard.link.netem import SetpointLink
 
             self.setpoint_link = SetpointLink(self.sim, *config.setpoint_link, seed=int(config.seed or 0))
         self.dt = self.sim.dt

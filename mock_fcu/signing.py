@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from offboard.signing import SignatureVerifier, Verdict, load_key, signing_timestamp
+from offboard.link.signing import SignatureVerifier, Verdict, load_key, signing_timestamp
 
 __all__ = ["UNSIGNED_ALLOWED", "SigningPolicy", "load_key"]
 
@@ -38,7 +38,7 @@ class SigningPolicy:
 
     Attributes
     ----------
-    verifier : offboard.signing.SignatureVerifier
+    verifier : offboard.link.signing.SignatureVerifier
     counts : dict[str, int]
         ``accepted``, ``allowed_unsigned`` and one key per refusal reason
         (``unsigned``, ``bad_signature``, ``replay``, ``stale_stream``).
@@ -55,7 +55,7 @@ class SigningPolicy:
 
     @classmethod
     def from_file(cls, path) -> "SigningPolicy":
-        """A policy with the key of a key file (:func:`offboard.signing.load_key`)."""
+        """A policy with the key of a key file (:func:`offboard.link.signing.load_key`)."""
         return cls(load_key(path))
 
     def accept(self, msg_id: int, frame: bytes) -> bool:

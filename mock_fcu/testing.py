@@ -20,14 +20,14 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from offboard.linkurl import free_udp_port as _free_udp_port
+from offboard.link.linkurl import free_udp_port as _free_udp_port
 
 __all__ = ["free_udp_port", "MockProcess", "running_mock", "start_mock"]
 
 
 def free_udp_port() -> int:
     """A UDP port on 127.0.0.1 that nothing is bound to right now: the project's one free-port
-    policy, :func:`offboard.linkurl.free_udp_port` (a random draw, not the kernel's port 0, whose
+    policy, :func:`offboard.link.linkurl.free_udp_port` (a random draw, not the kernel's port 0, whose
     just-released port two mocks started together were often both given)."""
     return _free_udp_port("127.0.0.1")
 

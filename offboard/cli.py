@@ -73,12 +73,12 @@ def main(argv: list[str] | None = None) -> int:
         The arguments (without the program name): the command is run in this process and its
         exit code returned, as a library call. None (the ``offboard`` console script,
         ``python -m offboard``): the process's own command line, and the process ends here
-        once the command returned (:func:`offboard.process_exit.leave`: no interpreter
+        once the command returned (:func:`offboard.runtime.process_exit.leave`: no interpreter
         teardown, 0.1-0.15 s of CPU, issue 16).
     """
     code = _run(sys.argv[1:] if argv is None else argv)
     if argv is None:
-        from offboard.process_exit import leave
+        from offboard.runtime.process_exit import leave
 
         leave(code)
     return code

@@ -70,7 +70,7 @@ def fly_mock_args(*extra: str) -> list[str]:
 
 #: ``offboard fly`` as a child process with this interpreter (no console script needed): ``python -m
 #: offboard``, the command as a user runs it (its process ends without the interpreter's teardown:
-#: :func:`offboard.process_exit.leave`, issue 16)
+#: :func:`offboard.runtime.process_exit.leave`, issue 16)
 OFFBOARD = [sys.executable, "-m", "offboard"]
 
 

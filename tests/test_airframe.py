@@ -14,7 +14,7 @@ import pytest
 import scipy.io
 import scipy.signal
 
-from offboard.userfile import dump_toml  # the project's one TOML writer
+from offboard.files.userfile import dump_toml  # the project's one TOML writer
 from offboard.vehicles.airframe import (
     AirframeError,
     airframe_from_dict,

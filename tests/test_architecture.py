@@ -12,7 +12,7 @@ The nodes are modules; a *unit* is what the architecture cuts by: a subpackage o
 2. No library module imports ``offboard.cli`` or ``offboard.commands`` (commands import libraries,
    never the other way); ``offboard.__main__`` is the entry point.
 3. The package root holds subpackages by role, each with a docstring, and the entry point
-   (``cli``, ``__main__``) only (issue 17's layout; /tmp/h8/layout_move.py makes it so on main).
+   (``cli``, ``__main__``) only (issue 17's layout).
 4. ``offboard fly``'s path up to the start of the flight (the ``run_event_loop(runner.run())`` of
    :func:`offboard.commands.fly.run`) loads neither python-control, ``scipy.signal`` nor matplotlib:
    checked in a subprocess flying the real command line, stopped at that call.
@@ -201,7 +201,7 @@ def test_graph_reader_on_known_imports(graph):
     # sanity: the reader sees the edges the architecture page names
     assert len(modules) > 100 and len(edges) > 300
     out = {(e.source, e.target, e.lazy) for e in edges}
-    assert any(e.source == "mock_fcu.server" and e.target == "offboard.netem" for e in edges)
+    assert any(e.source == "mock_fcu.server" and e.target == "offboard.link.netem" for e in edges)
     assert ("offboard.flight.controller", "offboard.control.outer_loop", False) in out
     assert ("offboard.commands.fly", "offboard.cli", False) in out
     # a relative import (``from .base import``) resolves
@@ -254,13 +254,9 @@ def test_the_known_lazy_module_cycles_are_the_only_ones(graph):
 
 #: docs/ARCHITECTURE.md "Layers", bottom first: a unit imports only units of earlier layers
 LAYERS = [
-    {"files"}, {"control", "native"}, {"vehicles", "link"}, {"ident", "sim"}, {"flight"}, {"tuning"},
+    {"files", "runtime"}, {"control", "native"}, {"vehicles", "link"}, {"ident", "sim"}, {"flight"}, {"tuning"},
     {"mock_fcu"}, {"sitl", "campaign"}, {"analysis", "tools"}, {"commands", "cli", "__main__"},
 ]
-#: the root modules before the layout move (/tmp/h8/layout_move.py): their layer package
-PRE_MOVE = {"userfile": "files", "gainsfile": "files", "qgcparams": "files", "mavlink_codec": "link",
-            "linkurl": "link", "signing": "link", "netem": "link", "compare": "analysis", "report": "analysis",
-            "params": "tools"}
 #: (importer, imported) units allowed within one layer
 SAME_LAYER = {("commands", "cli"), ("__main__", "cli")}
 
@@ -272,7 +268,7 @@ def layer_unit(module: str) -> str | None:
         return "mock_fcu"
     if len(parts) == 1:
         return None
-    return PRE_MOVE.get(parts[1], parts[1])
+    return parts[1]
 
 
 def test_layers_import_only_downward(graph):
@@ -347,7 +343,6 @@ def test_fly_path_loads_no_heavy_library(tmp_path, transport, mock):
 ROOT_MODULES = {"__init__", "__main__", "cli"}
 
 
-@pytest.mark.xfail(strict=True, reason="loose root modules until the layout move")  # removed by layout_move.py
 def test_package_root_holds_subpackages_by_role():
     root = ROOT / "offboard"
     loose = sorted(p.stem for p in root.glob("*.py") if p.stem not in ROOT_MODULES)

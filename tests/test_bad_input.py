@@ -24,9 +24,9 @@ from pathlib import Path
 
 import pytest
 
+from offboard.files.userfile import LIMITS, UserFileError, read_bytes, read_text, read_toml
 from offboard.flight.config import MAX_STEPS, load_flight
-from offboard.signing import KeyFileError, key_file_warnings, load_key
-from offboard.userfile import LIMITS, UserFileError, read_bytes, read_text, read_toml
+from offboard.link.signing import KeyFileError, key_file_warnings, load_key
 
 from _figures import record
 

@@ -155,12 +155,12 @@ def test_initial_pose_on_both_engines_and_replayed_from_its_seed(tmp_path, capsy
 
 
 def test_a_setpoint_link_delays_and_loses_setpoints_in_vehicle_time():
-    """offboard.netem.SetpointLink on the mock's own autopilot: whole physics steps of delay,
+    """offboard.link.netem.SetpointLink on the mock's own autopilot: whole physics steps of delay,
     order kept, loss at its rate, the draws of a setpoint from (seed, step, index) alone."""
     from mock_fcu.params import ParamStore, default_param_defs
     from mock_fcu.px4_autopilot import SimulatedPX4
     from mock_fcu.vehicle_fsm import CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, MavResult
-    from offboard.netem import SetpointLink
+    from offboard.link.netem import SetpointLink
 
     af = load_airframe()
 

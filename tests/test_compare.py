@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pytest
 
-from offboard import compare as cmp
+from offboard.analysis import compare as cmp
 from offboard.flight.config import load_flight
 
 REPO = Path(__file__).resolve().parents[1]

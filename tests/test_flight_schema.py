@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 from offboard.campaign.config import CampaignError, load_campaign
+from offboard.files.userfile import KeyedFileError
 from offboard.flight import config as fc
-from offboard.userfile import KeyedFileError
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -30,7 +30,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from offboard.flight.transport import LinkTimeout, Mode, make_transport
 from offboard.flight.transport.base import CommandRejected, px4_custom_mode, px4_mode_name
-from offboard.linkurl import free_udp_port
+from offboard.link.linkurl import free_udp_port
 
 from _figures import record
 from _shared import shipped_flight
@@ -107,7 +107,7 @@ class Peer:
 
 
 def free_port() -> int:
-    """A free UDP port on 127.0.0.1, by the project's one policy (:func:`offboard.linkurl.free_udp_port`)."""
+    """A free UDP port on 127.0.0.1, by the project's one policy (:func:`offboard.link.linkurl.free_udp_port`)."""
     return free_udp_port()
 
 

@@ -1,4 +1,4 @@
-"""The yaw-step flight of section 6.2.4 over a bad link (offboard.netem.Relay between the
+"""The yaw-step flight of section 6.2.4 over a bad link (offboard.link.netem.Relay between the
 mock FCU and ``offboard fly``), against the same flight over a clean relay.
 
 Faults (both directions): 10 % loss, 20 ms +- 10 ms delay (uniform), 1 % duplicates. The
@@ -24,7 +24,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mock_fcu.testing import free_udp_port, start_mock
-from offboard.netem import Faults, Relay
+from offboard.link.netem import Faults, Relay
 
 from _figures import record
 from _shared import fly_mock_args, shipped_flight

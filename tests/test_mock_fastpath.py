@@ -1,7 +1,7 @@
 """The mock FCU's hot-path MAVLink: frames of the shared codec are pymavlink's, byte for byte.
 
 The mock builds its frequent streams as ``(msg_id, fields)`` and encodes them with
-:class:`offboard.mavlink_codec.FrameCodec`, and reads setpoint-only datagrams without
+:class:`offboard.link.mavlink_codec.FrameCodec`, and reads setpoint-only datagrams without
 pymavlink's parser; both must be indistinguishable from pymavlink (a client decodes them with
 pymavlink, and the handlers see the same message objects).
 """
@@ -15,7 +15,7 @@ import pytest
 from pymavlink.dialects.v20 import common as m2
 
 from mock_fcu.server import _FAST_OUT, Link
-from offboard.mavlink_codec import FrameCodec
+from offboard.link.mavlink_codec import FrameCodec
 
 pytestmark = pytest.mark.skipif(FrameCodec(None).available is False, reason="needs fastcrc")
 

@@ -258,7 +258,7 @@ def test_heartbeat_from_another_address_does_not_steal_the_telemetry():
 
 
 def test_with_signing_unsigned_radio_status_does_not_steal_the_telemetry(tmp_path):
-    from offboard.signing import signing_timestamp
+    from offboard.link.signing import signing_timestamp
 
     key = bytes(range(1, 33))
     keyfile = tmp_path / "key"

@@ -1,5 +1,5 @@
 """The compiled MAVLink 2 codec (offboard/native/codec.c) against its reference, the Python
-:class:`offboard.mavlink_codec.FrameCodec`, and against pymavlink: the same values out of the same
+:class:`offboard.link.mavlink_codec.FrameCodec`, and against pymavlink: the same values out of the same
 bytes (NaN payloads bit for bit), the same frames out of the same values (sequence numbers
 included), and the same refusals (None) for truncated, corrupt, signed and MAVLink 1 input; random
 hostile bytes never crash it."""
@@ -15,7 +15,7 @@ import pytest
 from pymavlink.dialects.v20 import common as m2
 
 from offboard.flight.transport.pymavlink_link import FastCodec
-from offboard.mavlink_codec import FrameCodec
+from offboard.link.mavlink_codec import FrameCodec
 
 _codec = pytest.importorskip("offboard.native._codec", reason="compiled kernels not built (make native)")
 
@@ -297,7 +297,7 @@ def test_bad_arguments_raise_as_struct():
 def test_crc16_is_mcrf4xx():
     """The module's CRC is MAVLink's X.25 (CRC-16/MCRF4XX): the standard check value."""
     assert _codec.crc16(b"123456789") == 0x6F91
-    from offboard.mavlink_codec import crc16
+    from offboard.link.mavlink_codec import crc16
 
     if crc16 is not None:
         rng = random.Random(1)

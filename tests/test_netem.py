@@ -1,4 +1,4 @@
-"""The fault-injection relay (:mod:`offboard.netem`, ``offboard relay``).
+"""The fault-injection relay (:mod:`offboard.link.netem`, ``offboard relay``).
 
 Part 1: the pure fault model on a fake clock (exact rates, distributions, orderings).
 Part 2: the relay on loopback UDP with pymavlink endpoints on both sides (a "vehicle" sending
@@ -27,7 +27,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 from scipy import stats as sps
 
-from offboard.netem import (
+from offboard.link.netem import (
     DOWN,
     UP,
     DirectionStats,

@@ -19,14 +19,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from offboard.files.qgcparams import read_qgc_params
+from offboard.files.userfile import KeyedFileError, TomlWriteError, dump_toml
 from offboard.flight.config import FlightFileError, load_flight, read_gains_file
 from offboard.flight.transport.base import parse_url as transport_parse_url
-from offboard.linkurl import FREE_PORT_RANGE, LinkUrl, free_udp_port, parse_url
-from offboard.params import Param, format_qgc_params
-from offboard.qgcparams import read_qgc_params
+from offboard.link.linkurl import FREE_PORT_RANGE, LinkUrl, free_udp_port, parse_url
+from offboard.tools.params import Param, format_qgc_params
 from offboard.tuning.config import TuningError, load_tuning
 from offboard.tuning.gains import GainsError, dumps_gains, read_gains, write_qgc_params
-from offboard.userfile import KeyedFileError, TomlWriteError, dump_toml
 from offboard.vehicles.airframe import AirframeError, load_airframe
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -227,9 +227,9 @@ def test_free_ports_are_drawn_not_asked_of_the_kernel():
 
 
 def test_free_tcp_port_is_drawn_from_the_same_range_and_listenable():
-    """:func:`offboard.linkurl.free_tcp_port` (a gRPC server's port: tests/test_third_party_grpc.py)
+    """:func:`offboard.link.linkurl.free_tcp_port` (a gRPC server's port: tests/test_third_party_grpc.py)
     follows the same policy, for TCP."""
-    from offboard.linkurl import free_tcp_port
+    from offboard.link.linkurl import free_tcp_port
 
     lo_kernel = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
     ports = [free_tcp_port() for _ in range(100)]
@@ -242,7 +242,7 @@ def test_free_tcp_port_is_drawn_from_the_same_range_and_listenable():
 
 def test_params_push_reads_a_gains_file_without_the_tuning_stack(tmp_path):
     """``offboard params push GAINS.toml`` checks the file by the one gains validator
-    (:mod:`offboard.gainsfile`), not by importing :mod:`offboard.tuning` (scipy, the synthesis)."""
+    (:mod:`offboard.files.gainsfile`), not by importing :mod:`offboard.tuning` (scipy, the synthesis)."""
     import subprocess
     import sys
 
@@ -251,7 +251,7 @@ def test_params_push_reads_a_gains_file_without_the_tuning_stack(tmp_path):
     doc: dict = {a: dict(gains) for a in ("roll", "pitch", "yaw")}
     doc["px4"] = {"MC_ROLLRATE_P": 0.1, "IMU_DGYRO_CUTOFF": 15.9}
     p.write_text(dump_toml(doc))
-    code = ("import sys; from offboard.params import read_param_file; v, t = read_param_file(sys.argv[1]); "
+    code = ("import sys; from offboard.tools.params import read_param_file; v, t = read_param_file(sys.argv[1]); "
             "print(sorted(v.items()), t, sorted(m for m in sys.modules if m.startswith('offboard.tuning')))")
     r = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr

@@ -32,7 +32,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mock_fcu.testing import free_udp_port, start_mock
 from offboard.cli import main as offboard_main
-from offboard.params import (
+from offboard.tools.params import (
     MAV_PARAM_TYPE_INT32,
     MAV_PARAM_TYPE_REAL32,
     ParamClient,

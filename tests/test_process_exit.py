@@ -1,4 +1,4 @@
-"""``offboard.process_exit.leave``: a command's process ends as a normal exit would (threads joined,
+"""``offboard.runtime.process_exit.leave``: a command's process ends as a normal exit would (threads joined,
 atexit hooks run, buffered output written, the exit status kept), minus the interpreter's teardown
 (issue 16). Used by ``python -m mock_fcu`` and the ``offboard`` command (``offboard.cli.main()``
 with no argv), never by a library call."""
@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 SCRIPT = textwrap.dedent("""
     import atexit, sys, threading, time
     from pathlib import Path
-    from offboard.process_exit import leave
+    from offboard.runtime.process_exit import leave
 
     out = Path(sys.argv[1])
     def late():

@@ -228,7 +228,7 @@ class _HeightLiar:
     def __new__(cls, client_port: int, bias: float, from_start: bool = False, hide_ground: bool = True):
         from pymavlink.dialects.v20 import common as mavlink2
 
-        from offboard.netem import Faults, Relay
+        from offboard.link.netem import Faults, Relay
 
         class Liar(Relay):
             def _on_datagram(self, side, data, addr):

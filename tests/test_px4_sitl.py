@@ -609,7 +609,7 @@ def test_params_push_and_pull_read_back_equal(px4_dir, px4_instance, tmp_path):
     every instance, and params push waits for a HEARTBEAT before speaking, so
     udpout://127.0.0.1:18570+N gets none). PX4 latches the first partner: push and pull use
     the same port, one after the other."""
-    from offboard.params import float32
+    from offboard.tools.params import float32
 
     new = {"MC_ROLLRATE_P": 0.0523, "MC_ROLLRATE_I": 0.105, "MC_ROLLRATE_D": 0.00057,
            "MC_YAWRATE_P": 0.0776, "MC_YAWRATE_I": 0.204, "IMU_DGYRO_CUTOFF": 17.31, "COM_OBL_RC_ACT": 4}

@@ -1,6 +1,6 @@
 """The pymavlink link's fast path for datagrams of several MAVLink 2 frames (PX4's UDP transport
 and the mock in lockstep bundle frames): the same states, status and counters as pymavlink's
-parser, with the state frames read by :class:`offboard.mavlink_codec.FrameCodec` and only the
+parser, with the state frames read by :class:`offboard.link.mavlink_codec.FrameCodec` and only the
 other needed frames (HEARTBEAT, SYS_STATUS, ...) given to pymavlink.
 
 Two links listen on loopback; one vehicle socket sends both the same datagrams. The reference
@@ -18,8 +18,8 @@ from pymavlink.dialects.v20 import common as m2
 
 from offboard.flight.transport.base import px4_custom_mode
 from offboard.flight.transport.pymavlink_link import PymavlinkLink
-from offboard.linkurl import free_udp_port
-from offboard.signing import signing_timestamp
+from offboard.link.linkurl import free_udp_port
+from offboard.link.signing import signing_timestamp
 
 KEY = bytes(range(32))
 

@@ -15,7 +15,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mock_fcu.signing import UNSIGNED_ALLOWED, SigningPolicy
-from offboard.signing import (
+from offboard.link.signing import (
     NEW_STREAM_WINDOW,
     KeyFileError,
     SignatureVerifier,
@@ -376,7 +376,7 @@ async def test_client_drops_unsigned_forged_and_replayed_telemetry():
     import asyncio
 
     from offboard.flight.transport.pymavlink_link import PymavlinkLink
-    from offboard.linkurl import free_udp_port
+    from offboard.link.linkurl import free_udp_port
 
     port = free_udp_port()
     to = ("127.0.0.1", port)

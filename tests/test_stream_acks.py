@@ -8,7 +8,7 @@ message. Genuine PX4 (main since 01abe35) acks DO_SET_MODE twice, ACCEPTED as ma
 receives it, then with the commander's verdict 1-8 ms later (docs/px4_sitl.md), so the second
 ack of one mode change could confirm the next one.
 
-The vehicles here: the real mock FCU behind a relay that delays each datagram (offboard.netem),
+The vehicles here: the real mock FCU behind a relay that delays each datagram (offboard.link.netem),
 and a small PX4-like responder (HEARTBEAT, COMMAND_ACKs as PX4 sends them, with a delay or
 twice) for what the mock does not do. The component under test, the client's transport, is
 the real one over UDP.
@@ -26,7 +26,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mock_fcu.testing import free_udp_port, start_mock
 from offboard.flight.transport import make_transport
 from offboard.flight.transport.base import CommandRejected, Mode
-from offboard.netem import Faults, Relay
+from offboard.link.netem import Faults, Relay
 
 from _px4 import px4_dir, px4_instance, px4_tier, start_px4  # noqa: F401 (fixtures)
 

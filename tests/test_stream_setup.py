@@ -21,7 +21,7 @@ import pytest
 
 from mock_fcu.testing import free_udp_port, start_mock
 from offboard.flight.transport import make_transport
-from offboard.netem import Faults, Relay
+from offboard.link.netem import Faults, Relay
 
 from _figures import record
 from _shared import fly_mock_args, hover_flight

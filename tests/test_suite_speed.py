@@ -20,7 +20,7 @@ from conftest import ROOT, SOURCE_DIRS, compile_sources
 #: modules every mock FCU and every ``offboard fly --mock`` imports
 STARTUP_MODULES = ("mock_fcu/server.py", "mock_fcu/px4_autopilot.py", "mock_fcu/__main__.py",
                    "offboard/flight/runner.py", "offboard/flight/config.py", "offboard/commands/fly.py",
-                   "offboard/vehicles/multirotor.py", "offboard/mavlink_codec.py")
+                   "offboard/vehicles/multirotor.py", "offboard/link/mavlink_codec.py")
 
 
 def fresh(source: Path) -> bool:

@@ -48,7 +48,7 @@ from test_third_party_mavsdk import (
 )
 
 from mock_fcu.params import MAV_PARAM_TYPE_INT32, ParamStore, default_param_defs
-from offboard.linkurl import free_tcp_port, free_udp_port
+from offboard.link.linkurl import free_tcp_port, free_udp_port
 from offboard.vehicles.airframe import load_airframe
 
 GRPC_SKIP = "mavsdk-grpc not installed (pip install -e '.[grpc]'; make setup installs it)"

@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from offboard.userfile import KeyedFileError, load_toml
+from offboard.files.userfile import KeyedFileError, load_toml
 
 __all__ = ["CampaignError", "Distribution", "Campaign", "GainSet", "DISPERSIONS", "ENGINES",
            "load_campaign", "campaign_from_dict", "sample_trial", "trial_seed", "SIM_KEY"]
@@ -88,7 +88,7 @@ _DISTS = {"uniform": ({"low", "high"}, set()), "loguniform": ({"low", "high"}, s
 
 class CampaignError(KeyedFileError):
     """A refused campaign file; ``str`` is one line ``"FILE: KEY: REASON"``
-    (:class:`offboard.userfile.KeyedFileError`, the shape of every user file's error; ``path`` is
+    (:class:`offboard.files.userfile.KeyedFileError`, the shape of every user file's error; ``path`` is
     its ``file``)."""
 
     def __init__(self, path: str | Path, key: str, reason: str):
@@ -413,7 +413,7 @@ def _plain(v):
 
 
 def load_campaign(path: str | Path, overrides: dict | None = None) -> Campaign:
-    """Read and validate a campaign file (the one TOML loader, :func:`offboard.userfile.load_toml`).
+    """Read and validate a campaign file (the one TOML loader, :func:`offboard.files.userfile.load_toml`).
 
     ``overrides`` (e.g. ``{"trials": 20, "engine": "mavlink"}``) replace ``[campaign]`` keys before
     validation, so they are checked like the file's own values.

@@ -85,8 +85,8 @@ def _abs_paths(data: dict, base: Path) -> None:
 def write_trial_files(job: TrialJob, folder: Path) -> tuple[Path, Path]:
     """Write ``airframe.toml`` (the vehicle) and ``flight.toml`` (the flight, its airframe the
     nominal one, as a resolved path or packaged name) of the job into ``folder``; their paths."""
+    from offboard.files.userfile import read_toml
     from offboard.flight.config import load_flight, to_toml
-    from offboard.userfile import read_toml
 
     folder.mkdir(parents=True, exist_ok=True)
     af_path = folder / "airframe.toml"

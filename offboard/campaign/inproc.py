@@ -154,7 +154,7 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
     setpoint_link : tuple, optional
         ``(latency_s, jitter_s, loss)``: the setpoints reach the vehicle late or not at all, in
         vehicle time, seeded by ``seed``, as ``mock-fcu --setpoint-link`` does
-        (:class:`offboard.netem.SetpointLink`).
+        (:class:`offboard.link.netem.SetpointLink`).
 
     Returns
     -------
@@ -179,7 +179,7 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
 
         place_on_ground(sim, initial_pose)
     if setpoint_link is not None:
-        from offboard.netem import SetpointLink  # the mock's own (mock_fcu.server.MockFCU)
+        from offboard.link.netem import SetpointLink  # the mock's own (mock_fcu.server.MockFCU)
 
         SetpointLink(sim, *setpoint_link, seed=int(seed or 0))
     # the telemetry grid: one state per 1 / telemetry_hz s (mock_fcu.server.Link.set_interval)

@@ -22,7 +22,7 @@ initial_position     (:func:`mock_fcu.server.place_on_ground`, ``mock-fcu --init
 (N, E, 0)            the flight takes off from there
 link_latency l,      the setpoints reach the vehicle ``l +- j`` s later (uniform, vehicle time, whole
 link_jitter j,       physics steps) and a fraction ``p`` is lost, the vehicle flying on with the last one
-link_loss p          (:class:`offboard.netem.SetpointLink`, seeded by the trial's sim seed;
+link_loss p          (:class:`offboard.link.netem.SetpointLink`, seeded by the trial's sim seed;
                      ``mock-fcu --setpoint-link``): the uplink only, telemetry is not delayed
 ==================== ===============================================================================
 

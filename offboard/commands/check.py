@@ -48,7 +48,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def _other_kind(path: str) -> str | None:
     """``"scenario"`` / ``"tuning"`` for a readable TOML file without ``[flight]`` that is one."""
-    from offboard.userfile import UserFileError, read_toml
+    from offboard.files.userfile import UserFileError, read_toml
 
     try:
         doc = read_toml(path, "flight")

@@ -63,7 +63,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``offboard compare``; returns the exit code (user errors raise :class:`CommandError`)."""
-    from offboard import compare as cmp
+    from offboard.analysis import compare as cmp
 
     try:
         laws = cmp.parse_list(args.law, "--law")

@@ -64,7 +64,7 @@ from importlib import resources
 from pathlib import Path
 
 from offboard.cli import CommandError
-from offboard.linkurl import free_udp_port  # the one free-port policy (re-exported)
+from offboard.link.linkurl import free_udp_port  # the one free-port policy (re-exported)
 from offboard.sitl.process import pid_alive as _pid_alive
 
 __all__ = ["register", "run", "MockFCU", "free_udp_port", "format_summary", "clean_stale_mock_dirs",
@@ -212,7 +212,7 @@ class MockFCU:
             argv += ["--signing-key", c.link.signing_key]
         if getattr(c.link, "position_source", "px4") == "mocap":
             # the mock plays the motion capture too: its true pose to link.mocap_url
-            from offboard.linkurl import parse_url
+            from offboard.link.linkurl import parse_url
 
             argv += ["--mocap-out", f"127.0.0.1:{parse_url(c.link.mocap_url).port}"]
         # the mock exits (after flying its failsafe) if this process dies without stopping it
@@ -463,7 +463,7 @@ def _make_px4(args, cfg):
         if px4.estimator != "mocap":
             raise CommandError("link.position_source = \"mocap\" needs --px4-estimator mocap (the "
                                "motion-capture relay)")
-        from offboard.linkurl import parse_url
+        from offboard.link.linkurl import parse_url
 
         px4.mocap_forward = parse_url(cfg.link.mocap_url).port  # the relay sends the client its poses too
     px4.sih_notes = notes
@@ -558,7 +558,7 @@ def _mock_vehicle_args(args: argparse.Namespace) -> list[str]:
         raise CommandError("--mock-airframe / --mock-initial-pose / --mock-setpoint-link / --mock-param: only with "
                            "--mock")
     if link:
-        from offboard.netem import parse_setpoint_link
+        from offboard.link.netem import parse_setpoint_link
 
         try:
             vals = parse_setpoint_link(link)
@@ -673,7 +673,7 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(str(exc)) from None
         if cfg.link.signing_key:
             # MAVLink 2 signing (pymavlink only: load_flight refuses a key with MAVSDK v4).
-            from offboard.signing import load_key
+            from offboard.link.signing import load_key
 
             transport.setup_signing(load_key(cfg.link.signing_key))
         # how fast the vehicle's clock must run: a vehicle 1 x, a mock its --speed, lockstep: any

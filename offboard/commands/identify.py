@@ -62,7 +62,7 @@ from pathlib import Path
 import numpy as np
 
 from offboard.cli import CommandError
-from offboard.userfile import dump_toml
+from offboard.files.userfile import dump_toml
 
 __all__ = ["register", "run", "load_run_folder", "load_ulog", "to_toml", "MIN_RATE_HZ"]
 
@@ -364,7 +364,7 @@ def _is_ulog(path: Path) -> bool:
 
 # ---- writing ---------------------------------------------------------------------------------
 def to_toml(data: dict, comments: dict[str, list[str]] | None = None, header: list[str] | None = None) -> str:
-    """An airframe table as TOML by the one writer, :func:`offboard.userfile.dump_toml` (non-finite refused)."""
+    """An airframe table as TOML by the one writer, :func:`offboard.files.userfile.dump_toml` (non-finite refused)."""
     return dump_toml(data, header=header or (), comments=comments, finite=True)
 
 
@@ -453,7 +453,7 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"--validation: {args.validation!r}: must be in [0.05, 0.6]")
     base = None
     if args.airframe:
-        from offboard.userfile import UserFileError, read_toml
+        from offboard.files.userfile import UserFileError, read_toml
         from offboard.vehicles.airframe import AirframeError, load_airframe
 
         try:
@@ -464,7 +464,7 @@ def run(args: argparse.Namespace) -> int:
     if _is_ulog(path):
         af_in = base
         if args.ulog_input == "motors" and af_in is None:
-            from offboard.userfile import read_toml
+            from offboard.files.userfile import read_toml
             from offboard.vehicles.airframe import default_airframe_path
 
             af_in = read_toml(default_airframe_path(), "airframe")
@@ -529,7 +529,7 @@ def run(args: argparse.Namespace) -> int:
         if base is None:
             base = data["airframe"]
         if base is None:
-            from offboard.userfile import read_toml
+            from offboard.files.userfile import read_toml
             from offboard.vehicles.airframe import default_airframe_path
 
             base = read_toml(default_airframe_path(), "airframe")

@@ -76,7 +76,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def _num(v, mav_type: int) -> str:
-    from offboard.params import MAV_PARAM_TYPE_REAL32
+    from offboard.tools.params import MAV_PARAM_TYPE_REAL32
 
     if v is None:
         return "-"
@@ -95,7 +95,7 @@ def format_push_table(rows) -> str:
 
 
 def _client(args):
-    from offboard.params import ParamClient, ParamsError
+    from offboard.tools.params import ParamClient, ParamsError
 
     if not args.timeout > 0.0 or not args.connect_timeout > 0.0:
         raise CommandError("--timeout and --connect-timeout must be > 0")
@@ -112,7 +112,7 @@ def _client(args):
 
 
 def _push(args) -> int:
-    from offboard.params import ParamsError, UnknownParameter, VehicleArmed, read_param_file
+    from offboard.tools.params import ParamsError, UnknownParameter, VehicleArmed, read_param_file
     try:
         values, types = read_param_file(args.file)
     except ParamsError as exc:
@@ -143,7 +143,7 @@ def _push(args) -> int:
 def _pull(args) -> int:
     from pathlib import Path
 
-    from offboard.params import ParamsError, format_qgc_params
+    from offboard.tools.params import ParamsError, format_qgc_params
 
     with _client(args) as c:
         try:

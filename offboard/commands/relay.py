@@ -21,7 +21,7 @@ and ``--up-X`` (client -> vehicle, commands and setpoints) override it for one d
 ``--delay 50 --up-drop 0.2``. The counters of each direction are printed when the relay stops
 (``--duration``, Ctrl-C or SIGTERM; exit code 0): the table on stdout (``--json``: JSON), the
 banner and the ``--stats-every`` lines on stderr. The semantics of each fault are those of
-:mod:`offboard.netem`.
+:mod:`offboard.link.netem`.
 """
 
 from __future__ import annotations
@@ -143,7 +143,7 @@ _DESCRIPTION = (
     "A fault-injecting UDP relay for MAVLink links (tests, rehearsals over a bad radio): the vehicle "
     "sends to --listen, the relay forwards to the client at --client and the client's answers back to "
     "the vehicle, dropping, delaying, duplicating, reordering, corrupting or cutting datagrams with a "
-    "seeded fault model per direction (see offboard/netem.py).")
+    "seeded fault model per direction (see offboard/link/netem.py).")
 _EPILOG = __doc__[__doc__.index("The vehicle sends to"):__doc__.index("The semantics")].rstrip()
 
 
@@ -172,7 +172,7 @@ def _cuts(at, dur, prefix: str) -> tuple | None:
 
 def faults_from_args(args: argparse.Namespace):
     """``{"down": Faults, "up": Faults}`` from the parsed options (per-direction options win)."""
-    from offboard.netem import DIRECTIONS, Faults
+    from offboard.link.netem import DIRECTIONS, Faults
 
     out = {}
     for d in DIRECTIONS:
@@ -199,8 +199,8 @@ def faults_from_args(args: argparse.Namespace):
 
 
 def relay_from_args(args: argparse.Namespace):
-    """The :class:`offboard.netem.Relay` of the parsed options (sockets bound)."""
-    from offboard.netem import DOWN, UP, Relay
+    """The :class:`offboard.link.netem.Relay` of the parsed options (sockets bound)."""
+    from offboard.link.netem import DOWN, UP, Relay
 
     f = faults_from_args(args)
     try:
@@ -213,7 +213,7 @@ def relay_from_args(args: argparse.Namespace):
 
 
 def _banner(relay) -> str:
-    from offboard.netem import DOWN, UP
+    from offboard.link.netem import DOWN, UP
 
     vs = relay.vehicle_side
     lines = [

@@ -7,7 +7,7 @@
 Runs the chapter 5 simulation, the tuning and the chapter 6 flights on the mock (in parallel),
 checks the direction of each comparison the thesis makes, and writes the Markdown report,
 ``results.json`` beside it (for every table cell: the file and key its number comes from) and
-the figures in ``<its folder>/figures/results/`` (:mod:`offboard.report`). Prints the
+the figures in ``<its folder>/figures/results/`` (:mod:`offboard.analysis.report`). Prints the
 comparisons with their pass / fail marks, the wall time and, as the last line, the report's
 path. Exit code 0 when every run completed, 1 otherwise (the report is written either way).
 """
@@ -45,7 +45,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``offboard report``; returns the exit code (user errors raise :class:`CommandError`)."""
-    from offboard import report
+    from offboard.analysis import report
 
     if args.jobs is not None and args.jobs < 1:
         raise CommandError(f"--jobs must be >= 1, got {args.jobs}")

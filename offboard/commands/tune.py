@@ -129,7 +129,7 @@ def _read_band(path: str) -> dict:
     """The ``axes`` of an ``AIRFRAME.ident.json`` with their nominal ``num, den`` and jackknife members."""
     import json
 
-    from offboard.userfile import UserFileError, read_text
+    from offboard.files.userfile import UserFileError, read_text
 
     try:
         doc = json.loads(read_text(path, "identification sidecar", limit=64 * 2**20))

@@ -22,10 +22,10 @@ file, an airframe that cannot be loaded, a bad link URL.
 file applied), which :func:`load_flight` reads back to the same configuration.
 
 What this module shares with the other user files (issue 17: one of each): the file is read by
-:func:`offboard.userfile.load_toml` and written by :func:`offboard.userfile.dump_toml`, its
-error is a :class:`offboard.userfile.KeyedFileError`, the URL grammar is
-:func:`offboard.linkurl.parse_url` and a gains file is checked by
-:func:`offboard.gainsfile.check_gains` (the rules of ``offboard tune``'s reader).
+:func:`offboard.files.userfile.load_toml` and written by :func:`offboard.files.userfile.dump_toml`, its
+error is a :class:`offboard.files.userfile.KeyedFileError`, the URL grammar is
+:func:`offboard.link.linkurl.parse_url` and a gains file is checked by
+:func:`offboard.files.gainsfile.check_gains` (the rules of ``offboard tune``'s reader).
 
 Units are SI; angles are rad inside, degrees only in keys ending ``_deg`` (DESIGN.md).
 """
@@ -43,9 +43,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from offboard.gainsfile import check_gains
-from offboard.linkurl import LinkUrl, parse_url
-from offboard.userfile import KeyedFileError, dump_toml, load_toml, toml_value
+from offboard.files.gainsfile import check_gains
+from offboard.files.userfile import KeyedFileError, dump_toml, load_toml, toml_value
+from offboard.link.linkurl import LinkUrl, parse_url
 
 __all__ = [
     "REQUIRED",
@@ -679,7 +679,7 @@ def overrides_from_args(args) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- errors
 class FlightFileError(KeyedFileError):
     """A refused flight file; ``str`` is one line ``"FILE: KEY: REASON"``
-    (:class:`offboard.userfile.KeyedFileError`, the shape of every user file's error).
+    (:class:`offboard.files.userfile.KeyedFileError`, the shape of every user file's error).
 
     Attributes
     ----------
@@ -697,7 +697,7 @@ class FlightFileError(KeyedFileError):
 
 
 # ----------------------------------------------------------------------------- URL
-# The one URL grammar, LinkUrl and parse_url, is offboard.linkurl's (MAVSDK's URL forms).
+# The one URL grammar, LinkUrl and parse_url, is offboard.link.linkurl's (MAVSDK's URL forms).
 
 
 # ----------------------------------------------------------------------------- dataclasses
@@ -1082,7 +1082,7 @@ class FlightConfig:
         """The file as flown: every key resolved, overrides and the gains file applied.
 
         :func:`load_flight` of the text gives an equal :class:`FlightConfig` (with an empty
-        ``overrides``). Written by the one TOML writer, :func:`offboard.userfile.dump_toml`.
+        ``overrides``). Written by the one TOML writer, :func:`offboard.files.userfile.dump_toml`.
         """
         head = [f"Flight file as flown, written by offboard from {self.path}."]
         if self.overrides:
@@ -1245,7 +1245,7 @@ def _written(obj: Any, prefix: str, root: Any) -> dict:
 
 # ----------------------------------------------------------------------------- TOML writing
 def to_toml(data: Mapping[str, Any]) -> str:
-    """Serialize a nested dict as TOML: :func:`offboard.userfile.dump_toml` (the one writer)."""
+    """Serialize a nested dict as TOML: :func:`offboard.files.userfile.dump_toml` (the one writer)."""
     return dump_toml(data)
 
 
@@ -1467,8 +1467,8 @@ def _resolve_file(value: str, base_dir: Path | None) -> Path | None:
     """A relative path from the flight file's folder, then from the current folder.
 
     Anything that exists counts (a directory, a device, a FIFO too): the file's reader
-    (:mod:`offboard.userfile`) then says what is wrong with it rather than "not found"."""
-    from offboard.userfile import existing
+    (:mod:`offboard.files.userfile`) then says what is wrong with it rather than "not found"."""
+    from offboard.files.userfile import existing
 
     p = Path(value).expanduser()
     if p.is_absolute():
@@ -1537,7 +1537,7 @@ def read_gains_file(path: str | Path) -> dict[str, Any]:
         return FlightFileError(src, key, f"gains file refused: {reason}")
 
     doc = load_toml(src, "gains", lambda f, key, reason: refuse(key, reason), key="file")
-    return check_gains(doc, refuse)  # the rules of offboard.tuning.gains.read_gains (offboard.gainsfile)
+    return check_gains(doc, refuse)  # the rules of offboard.tuning.gains.read_gains (offboard.files.gainsfile)
 
 
 def _kbar_to_kr(K_bar):
@@ -1741,7 +1741,7 @@ def flight_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     if link.position_source == "mocap" and parsed.scheme in ("udpin", "udpout") and parsed.port == mocap_url.port:
         raise r.err("link.mocap_url", f"port {mocap_url.port} is link.url's: the poses need a port of their own")
     if key_value is not None:
-        from offboard.signing import KeyFileError, key_file_warnings, load_key
+        from offboard.link.signing import KeyFileError, key_file_warnings, load_key
 
         key_path = _resolve_file(key_value, base)
         if key_path is None:
@@ -2077,7 +2077,7 @@ def _trajectory(data: Mapping[str, Any], r: _Reader, flight: FlightSection,
 def _read_trajectory_csv(r: _Reader, value: str, base: Path | None, start_yaw_deg: float) -> CsvConfig:
     """Read and validate the CSV of ``trajectory.csv.file`` (see the key's help); every refusal is
     ``FLIGHT: trajectory.csv.file: CSV: line N: reason``."""
-    from offboard.userfile import UserFileError, read_text
+    from offboard.files.userfile import UserFileError, read_text
 
     key = "trajectory.csv.file"
     path = _resolve_file(value, base)

@@ -501,7 +501,10 @@ class FlightController:
                     return None
                 cfg.update(Binv=[x for row in al._Binv for x in row], B=[x for row in al._B for x in row],
                            T_upper=al.T_upper, unit=al._unit)
-        return mod.Law(cfg, _logm_floats, Command, _array)
+        try:
+            return mod.Law(cfg, _logm_floats, Command, _array)
+        except ValueError:  # e.g. omega_n**2 == 0: the Python step flies it (and raises as it does)
+            return None
 
     def hover_command_thrust(self) -> float:
         """Normalized thrust that holds the weight, ``m g / (4 T_max)``."""

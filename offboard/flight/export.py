@@ -119,7 +119,7 @@ def _open_regular(path: Path, limit: int):
     try:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
-            from offboard.userfile import file_kind
+            from offboard.files.userfile import file_kind
 
             raise RunError(f"{path}: is {file_kind(st.st_mode)}, not a regular file")
         if st.st_size > limit:

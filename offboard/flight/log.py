@@ -200,8 +200,8 @@ def estimate_log_bytes(rate_hz: float, seconds: float, *, csv_export: bool = Tru
 
 
 def _kind(mode: int) -> str:
-    """``"is a file, not a directory"`` etc. (the wording of :func:`offboard.userfile.file_kind`)."""
-    from offboard.userfile import file_kind
+    """``"is a file, not a directory"`` etc. (the wording of :func:`offboard.files.userfile.file_kind`)."""
+    from offboard.files.userfile import file_kind
 
     return f"is {file_kind(mode)}, not a directory"
 

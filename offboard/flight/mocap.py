@@ -383,7 +383,7 @@ class MocapSource:
     Notes
     -----
     A datagram of one unsigned MAVLink 2 frame is decoded with one ``struct`` call
-    (:class:`~offboard.mavlink_codec.FrameCodec`), anything else (MAVLink 1, several frames,
+    (:class:`~offboard.link.mavlink_codec.FrameCodec`), anything else (MAVLink 1, several frames,
     signed) by pymavlink, any system id. A
     datagram that is not a valid ODOMETRY / ATT_POS_MOCAP, a non-finite or out-of-range
     (:data:`MOCAP_MAX_ABS`) pose is counted in ``rejected`` and changes nothing. ODOMETRY must be
@@ -398,7 +398,7 @@ class MocapSource:
     def __init__(self, url: str, clock, timeout: float = 0.25, fusion: MocapFusion | None = None) -> None:
         from pymavlink.dialects.v20 import common as mavlink
 
-        from offboard.linkurl import parse_url
+        from offboard.link.linkurl import parse_url
 
         u = parse_url(url)
         if u.scheme != "udpin":
@@ -407,7 +407,7 @@ class MocapSource:
         self.clock = clock
         self.timeout = float(timeout)
         self.fusion = fusion if fusion is not None else MocapFusion()
-        from offboard.mavlink_codec import FrameCodec
+        from offboard.link.mavlink_codec import FrameCodec
 
         self._mav = mavlink.MAVLink(None)
         self._mav.robust_parsing = True
@@ -432,7 +432,7 @@ class MocapSource:
 
     def _fast(self, data: bytes) -> tuple | None:
         """``(time_usec, (x, y, z), (qw, qx, qy, qz))`` of a datagram holding one unsigned MAVLink 2 ODOMETRY /
-        ATT_POS_MOCAP frame with a good CRC (:class:`~offboard.mavlink_codec.FrameCodec`; wire
+        ATT_POS_MOCAP frame with a good CRC (:class:`~offboard.link.mavlink_codec.FrameCodec`; wire
         order: ODOMETRY ``time_usec, x, y, z, q[4], ...``, ``frame_id`` at 56; ATT_POS_MOCAP
         ``time_usec, q[4], x, y, z``), else None; the attitude None when not a unit quaternion."""
         vals = self._codec.decode(data) if self._codec.available else None

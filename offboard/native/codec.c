@@ -1,6 +1,6 @@
-/* Compiled MAVLink 2 frame codec: offboard.native._codec, the fast form of offboard.mavlink_codec.
+/* Compiled MAVLink 2 frame codec: offboard.native._codec, the fast form of offboard.link.mavlink_codec.
  *
- * The reference is offboard/mavlink_codec.py (FrameCodec: one struct call per frame); this module
+ * The reference is offboard/link/mavlink_codec.py (FrameCodec: one struct call per frame); this module
  * does the same work with the same results, value for value and byte for byte:
  *
  *   Codec(mav, decode=[(msg_id, struct_format, crc_extra), ...], encode=[...])
@@ -553,7 +553,7 @@ static PyTypeObject CodecType = {
     .tp_name = "offboard.native._codec.Codec",
     .tp_basicsize = sizeof(CodecObject),
     .tp_flags = Py_TPFLAGS_DEFAULT,
-    .tp_doc = "Compiled MAVLink 2 codec of a fixed set of messages (see offboard.mavlink_codec.FrameCodec).",
+    .tp_doc = "Compiled MAVLink 2 codec of a fixed set of messages (see offboard.link.mavlink_codec.FrameCodec).",
     .tp_new = PyType_GenericNew,
     .tp_init = (initproc)Codec_init,
     .tp_dealloc = (destructor)Codec_dealloc,
@@ -568,7 +568,7 @@ static PyMethodDef module_methods[] = {
 
 static struct PyModuleDef codec_module = {
     PyModuleDef_HEAD_INIT, "_codec",
-    "Compiled MAVLink 2 frame codec (reference: offboard.mavlink_codec.FrameCodec).", -1, module_methods};
+    "Compiled MAVLink 2 frame codec (reference: offboard.link.mavlink_codec.FrameCodec).", -1, module_methods};
 
 PyMODINIT_FUNC PyInit__codec(void)
 {

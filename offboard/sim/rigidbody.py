@@ -323,7 +323,7 @@ def load_scenario(path: str | Path) -> Scenario:
         With a one-line message ``"<file>: key '<section>.<key>': <reason>"`` for an unreadable
         file, a TOML syntax error, a missing, unknown or mistyped key, or inconsistent values.
     """
-    from offboard.userfile import UserFileError, read_toml
+    from offboard.files.userfile import UserFileError, read_toml
 
     p = Path(path)
     try:

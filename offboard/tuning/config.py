@@ -38,8 +38,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from offboard.files.userfile import KeyedFileError, KeyedReader, load_toml
 from offboard.tuning.weights import flat_weight, makeweight
-from offboard.userfile import KeyedFileError, KeyedReader, load_toml
 
 __all__ = ["AXES", "TuningError", "AxisSpec", "TuningConfig", "load_tuning", "tuning_from_dict",
            "weight_from_spec"]
@@ -54,7 +54,7 @@ _AXIS = {"W_S", "W_R", "K_bar", *GAINS}
 
 class TuningError(KeyedFileError):
     """A refused tuning file: ``"<file>: <key>: <reason>"``, one line
-    (:class:`offboard.userfile.KeyedFileError`)."""
+    (:class:`offboard.files.userfile.KeyedFileError`)."""
 
 
 @dataclass(frozen=True)
@@ -163,7 +163,7 @@ def weight_from_spec(spec: dict):
 
 
 class _Reader(KeyedReader):
-    """Typed access to a parsed tuning file (:class:`offboard.userfile.KeyedReader`)."""
+    """Typed access to a parsed tuning file (:class:`offboard.files.userfile.KeyedReader`)."""
 
     error = TuningError
     missing_table = "missing table"

@@ -32,12 +32,12 @@ from typing import Any
 
 import numpy as np
 
-from offboard.gainsfile import check_gains
-from offboard.qgcparams import PARAM_INT32, PARAM_REAL32, format_qgc_params
-from offboard.qgcparams import read_qgc_params as _read_qgc_params
+from offboard.files.gainsfile import check_gains
+from offboard.files.qgcparams import PARAM_INT32, PARAM_REAL32, format_qgc_params
+from offboard.files.qgcparams import read_qgc_params as _read_qgc_params
+from offboard.files.userfile import KeyedFileError, dump_toml, load_toml
 from offboard.tuning.config import AXES, TuningConfig
 from offboard.tuning.loops import PIDGains
-from offboard.userfile import KeyedFileError, dump_toml, load_toml
 
 __all__ = [
     "GainsError",
@@ -59,7 +59,7 @@ _PX4_PREFIX = {"roll": "MC_ROLLRATE", "pitch": "MC_PITCHRATE", "yaw": "MC_YAWRAT
 
 
 class GainsError(KeyedFileError):
-    """A refused gains file: ``"<file>: <key>: <reason>"`` (:class:`offboard.userfile.KeyedFileError`)."""
+    """A refused gains file: ``"<file>: <key>: <reason>"`` (:class:`offboard.files.userfile.KeyedFileError`)."""
 
 
 # ---- the run ---------------------------------------------------------------------------
@@ -232,7 +232,7 @@ _COMMENTS = {
 
 def dumps_gains(doc: dict) -> str:
     """TOML text of a gains document (the tables ``[meta]``, the axes, ``[px4]``, then any other;
-    comments on the units), by the one TOML writer :func:`offboard.userfile.dump_toml`.
+    comments on the units), by the one TOML writer :func:`offboard.files.userfile.dump_toml`.
 
     ``nan`` and ``inf`` are written as TOML's (an unbounded gain margin is ``inf``).
     """
@@ -305,7 +305,7 @@ def problem_from_gains(doc: dict, axis: str, **overrides):
 def write_qgc_params(params: dict, path: str | Path, vehicle_id: int = 1, component_id: int = 1) -> Path:
     """Write PX4 parameters as a QGroundControl ``.params`` file (Parameters > Tools > Load).
 
-    The one ``.params`` writer, :func:`offboard.qgcparams.format_qgc_params`, every parameter a
+    The one ``.params`` writer, :func:`offboard.files.qgcparams.format_qgc_params`, every parameter a
     REAL32 (every rate-controller gain and ``IMU_DGYRO_CUTOFF`` is a float in PX4).
 
     Parameters
@@ -333,7 +333,7 @@ def write_qgc_params(params: dict, path: str | Path, vehicle_id: int = 1, compon
 
 def read_qgc_params(path: str | Path) -> dict:
     """Read a QGroundControl ``.params`` file: ``name -> (value, type, vehicle_id, component_id)``
-    (:func:`offboard.qgcparams.read_qgc_params`; any refusal is a one-line ``ValueError``)."""
+    (:func:`offboard.files.qgcparams.read_qgc_params`; any refusal is a one-line ``ValueError``)."""
     return _read_qgc_params(path)
 
 

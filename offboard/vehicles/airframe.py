@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from offboard.control.lti import StateSpace
-from offboard.userfile import KeyedFileError, KeyedReader, load_toml, number_reason
+from offboard.files.userfile import KeyedFileError, KeyedReader, load_toml, number_reason
 
 
 class LinearPlant(StateSpace):
@@ -149,7 +149,7 @@ _FIELD_KEY = {
 
 
 class AirframeError(KeyedFileError):
-    """A refused airframe file: ``"<file>: <key>: <reason>"`` (:class:`offboard.userfile.KeyedFileError`).
+    """A refused airframe file: ``"<file>: <key>: <reason>"`` (:class:`offboard.files.userfile.KeyedFileError`).
 
     Attributes
     ----------
@@ -537,7 +537,7 @@ _SECTIONS = {
 
 class _Reader(KeyedReader):
     """Typed access to a parsed airframe table, naming the file and the key on every error
-    (:class:`offboard.userfile.KeyedReader`: ``err``, ``unknown``, ``table``)."""
+    (:class:`offboard.files.userfile.KeyedReader`: ``err``, ``unknown``, ``table``)."""
 
     error = AirframeError
     missing_table = "missing key (a table)"
@@ -696,7 +696,7 @@ def _plant(r: _Reader, tbl: dict, key: str) -> LinearPlant:
         path = Path(fname)
         if not path.is_absolute() and r.base_dir is not None:
             path = r.base_dir / path
-        from offboard.userfile import UserFileError, read_bytes
+        from offboard.files.userfile import UserFileError, read_bytes
 
         try:
             raw = read_bytes(path, "mat")  # a regular file of at most 64 MiB, read once

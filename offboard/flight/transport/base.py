@@ -342,7 +342,7 @@ class CommandRejected(LinkError):
 def parse_url(url: str) -> tuple[str, str, int]:
     """Split a link URL into ``(scheme, host_or_device, port_or_baud)``.
 
-    The one URL grammar, :func:`offboard.linkurl.parse_url` (MAVSDK's forms: ``udpin://HOST:PORT``
+    The one URL grammar, :func:`offboard.link.linkurl.parse_url` (MAVSDK's forms: ``udpin://HOST:PORT``
     listen, ``udpout://HOST:PORT`` send to, ``tcpin://`` / ``tcpout://HOST:PORT``,
     ``serial:///dev/ttyS1:921600``; why the strict one, in its module docstring).
 
@@ -351,7 +351,7 @@ def parse_url(url: str) -> tuple[str, str, int]:
     ValueError
         With a one-line reason, for anything else.
     """
-    from offboard.linkurl import parse_url as parse
+    from offboard.link.linkurl import parse_url as parse
 
     return parse(url).split()
 

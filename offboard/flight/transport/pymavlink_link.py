@@ -18,7 +18,7 @@ What the link does for the client (PX4 / MAVSDK conventions, DESIGN.md):
   state it was computed from (that is how a lockstep simulator knows the client has answered);
 - optional MAVLink 2 signing (:meth:`PymavlinkLink.setup_signing`, as pymavlink's mavutil):
   everything sent is signed, and incoming frames that are unsigned, wrongly signed or replayed
-  are dropped (:class:`offboard.signing.SignatureVerifier`); PX4 gained signing in 2026, the
+  are dropped (:class:`offboard.link.signing.SignatureVerifier`); PX4 gained signing in 2026, the
   mock FCU signs and verifies with ``--signing-key`` (docs/reliability.md);
 - hostile input: a datagram from another address than the vehicle's, a message from another
   system or component, a frame that does not decode and a state with NaN / inf are dropped and
@@ -50,8 +50,8 @@ from typing import Sequence
 from pymavlink.dialects.v20 import common as mavlink2
 
 from offboard import native as _native
-from offboard.mavlink_codec import FrameCodec
-from offboard.signing import SignatureVerifier, Verdict
+from offboard.link.mavlink_codec import FrameCodec
+from offboard.link.signing import SignatureVerifier, Verdict
 
 from .base import (
     DUPLICATE_ACK_WINDOW,
@@ -103,7 +103,7 @@ _WORLD_VELOCITY_FRAMES = (1, 20)  # MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD
 
 
 class FastCodec(FrameCodec):
-    """:class:`offboard.mavlink_codec.FrameCodec` for the control loop's own messages.
+    """:class:`offboard.link.mavlink_codec.FrameCodec` for the control loop's own messages.
 
     pymavlink's byte-by-byte parser costs about 10 us per message and its packer 5 us, most of
     the link's CPU at 250 Hz. ATTITUDE_QUATERNION, LOCAL_POSITION_NED and ACTUATOR_OUTPUT_STATUS
@@ -112,7 +112,7 @@ class FastCodec(FrameCodec):
     several frames (:meth:`FrameCodec.decode_frames`, see :meth:`PymavlinkLink._read_datagrams`).
     Signed frames, MAVLink 1 and a bad CRC go to pymavlink's parser. With the compiled kernels
     built (``offboard/native/codec.c``) the codec's methods are the C ones (the same values and
-    bytes; :mod:`offboard.mavlink_codec`); with signing on the link does not use the codec at all.
+    bytes; :mod:`offboard.link.mavlink_codec`); with signing on the link does not use the codec at all.
     """
 
     IN = (mavlink2.MAVLink_attitude_quaternion_message, mavlink2.MAVLink_local_position_ned_message,
@@ -414,7 +414,7 @@ class PymavlinkLink(Transport):
             epoch_offset = 1420070400
             initial_timestamp = int((max(time.time(), epoch_offset) - epoch_offset) * 100 * 1000)
         sig.timestamp = int(initial_timestamp)
-        # Incoming frames are verified by offboard.signing (signature first, then the replay
+        # Incoming frames are verified by offboard.link.signing (signature first, then the replay
         # check), not by pymavlink's decoder, which records a stream's timestamp before checking
         # the signature (a forged frame could then block the vehicle's stream): the parser gets
         # no key, and the encoder (self.mav) keeps it for signing.

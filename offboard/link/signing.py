@@ -21,7 +21,7 @@ hexadecimal characters, or any other text, a passphrase, whose SHA-256 digest is
 Leading / trailing white space (the final newline) is ignored. The same 32 bytes work with
 MAVProxy, QGroundControl (which also hashes a passphrase) and PX4's ``SETUP_SIGNING``.
 
-The file is read by :func:`offboard.userfile.read_text`: a regular file (not a directory, device
+The file is read by :func:`offboard.files.userfile.read_text`: a regular file (not a directory, device
 or FIFO) of at most 4 KiB, UTF-8. What it holds must be a plausible key: ONE line (a multi-line
 file such as ``/etc/passwd`` or ``/etc/shadow`` is refused, not hashed into a key), printable
 characters only, a passphrase of at most :data:`PASSPHRASE_MAX` characters. Two things only warn
@@ -113,7 +113,7 @@ def load_key(path) -> bytes:
         Missing / unreadable / not a regular file / larger than 4 KiB / not UTF-8 / empty /
         not one printable line (one-line message naming the file).
     """
-    from offboard.userfile import UserFileError, read_text
+    from offboard.files.userfile import UserFileError, read_text
 
     try:
         text = read_text(path, "signing")
@@ -138,7 +138,7 @@ def key_file_warnings(path) -> list[str]:
     import os
     import stat
 
-    from offboard.userfile import UserFileError, read_text
+    from offboard.files.userfile import UserFileError, read_text
 
     out = []
     try:

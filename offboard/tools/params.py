@@ -765,10 +765,10 @@ class ParamClient:
 
 def format_qgc_params(params: Iterable[Param], vehicle_id: int = 1, component_id: int = 1,
                       header: str = "pulled by offboard params pull") -> str:
-    """QGroundControl ``.params`` text by the one writer :func:`offboard.qgcparams.format_qgc_params`,
+    """QGroundControl ``.params`` text by the one writer :func:`offboard.files.qgcparams.format_qgc_params`,
     each parameter with its own MAVLink type (REAL32 with 18 decimals, integers in decimal); the
     header without QGC's ``# Vehicle:`` and ``# Git Revision:`` lines (not known from a pull)."""
-    from offboard.qgcparams import format_qgc_params as fmt
+    from offboard.files.qgcparams import format_qgc_params as fmt
 
     return fmt(((p.name, p.value, p.mav_type) for p in params), vehicle_id, component_id, version=header,
                vehicle=None, git_revision=None)
@@ -779,7 +779,7 @@ def read_param_file(path: str | Path) -> tuple[dict[str, float | int], dict[str,
 
     A ``.params`` file (by suffix, or a first non-blank line starting with ``#``) gives values and
     their saved types. A TOML file gives its ``[px4]`` table: a gains file of ``offboard tune``
-    (validated by :func:`offboard.gainsfile.check_gains`, the rules of
+    (validated by :func:`offboard.files.gainsfile.check_gains`, the rules of
     :func:`offboard.tuning.gains.read_gains`) or a hand-written file with only
     ``[px4]`` (names -> numbers).
 
@@ -792,9 +792,9 @@ def read_param_file(path: str | Path) -> tuple[dict[str, float | int], dict[str,
     ------
     ParamsError
     """
-    from offboard.gainsfile import check_gains
-    from offboard.qgcparams import read_qgc_params
-    from offboard.userfile import UserFileError, parse_toml, read_text
+    from offboard.files.gainsfile import check_gains
+    from offboard.files.qgcparams import read_qgc_params
+    from offboard.files.userfile import UserFileError, parse_toml, read_text
 
     p = Path(path)
     try:

@@ -8,7 +8,7 @@ to file*) and reads back (*Load from file*): ``#`` header lines ending with
 integer in decimal.
 
 Written by ``offboard tune --qgc`` (:func:`offboard.tuning.gains.write_qgc_params`: every rate
-gain a REAL32) and ``offboard params pull --out`` (:func:`offboard.params.format_qgc_params`:
+gain a REAL32) and ``offboard params pull --out`` (:func:`offboard.tools.params.format_qgc_params`:
 each parameter with the vehicle's type); read by ``offboard params push``.
 """
 
@@ -89,7 +89,7 @@ def read_qgc_params(path: str | os.PathLike) -> dict:
     """Read a ``.params`` file: ``name -> (value, type, vehicle_id, component_id)``.
 
     Comment (``#``) and blank lines are skipped; a data line must have five tab-separated fields.
-    The file is read by :func:`offboard.userfile.read_text` (a regular UTF-8 file of at most
+    The file is read by :func:`offboard.files.userfile.read_text` (a regular UTF-8 file of at most
     1 MiB).
 
     Raises
@@ -98,7 +98,7 @@ def read_qgc_params(path: str | os.PathLike) -> dict:
         One line: ``"PATH: REASON"`` for the file, ``"PATH:LINE: REASON"`` for a bad line
         (field count, a type or id that is not an integer, a value that is not a number).
     """
-    from offboard.userfile import read_text
+    from offboard.files.userfile import read_text
 
     out = {}
     for n, line in enumerate(read_text(path, "params").splitlines(), 1):

@@ -1,6 +1,6 @@
 """``offboard report``: the thesis's chapters 5 and 6 against runs of the shipped code.
 
-:func:`generate` runs everything it reports (in parallel, through :mod:`offboard.compare`):
+:func:`generate` runs everything it reports (in parallel, through :mod:`offboard.analysis.compare`):
 
 - ``offboard sim flights/rigidbody_spinup.toml`` (chapter 5: indices and figures);
 - ``offboard tune tuning/antx.toml`` (Tables 6.2-6.4: gains of the default airframe);
@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import offboard
-from offboard import compare as cmp
+from offboard.analysis import compare as cmp
 
 __all__ = [
     "ROOT",
@@ -116,7 +116,7 @@ class ReportError(ValueError):
 # ----------------------------------------------------------------------------- the plan
 @dataclass(frozen=True)
 class Planned:
-    """A flight of the report: a :class:`offboard.compare.RunSpec` with a stable key."""
+    """A flight of the report: a :class:`offboard.analysis.compare.RunSpec` with a stable key."""
 
     key: str
     flight: str                      # path relative to ROOT

@@ -61,7 +61,7 @@ Python API
 
 Example (synchronous test with the mock FCU)::
 
-    from offboard.netem import Faults, Relay
+    from offboard.link.netem import Faults, Relay
     from mock_fcu.testing import running_mock
 
     with Relay(client=("127.0.0.1", client_port), faults=Faults(drop=0.1), seed=1) as relay, \\
@@ -105,7 +105,7 @@ __all__ = [
     "parse_setpoint_link",
 ]
 
-log = logging.getLogger("offboard.netem")
+log = logging.getLogger("offboard.link.netem")
 
 #: vehicle -> client (telemetry)
 DOWN = "down"
@@ -434,7 +434,7 @@ class FaultModel:
         self.name = name
         self.seed = int(seed)
         self.stats = DirectionStats()
-        self._rng = {k: random.Random(f"offboard.netem/{self.seed}/{name}/{k}") for k in self._STREAMS}
+        self._rng = {k: random.Random(f"offboard.link.netem/{self.seed}/{name}/{k}") for k in self._STREAMS}
         self._queue: list = []  # heap of (release time, sequence, datagram)
         self._seq = 0
         self._held: tuple[list, float] | None = None  # (copies, held since)
