@@ -90,10 +90,14 @@ def test_status_lines_and_the_kr_warning_on_a_mock_flight(tmp_path):
     assert len(exp) >= 1, "\n".join(err_lines)
     t, e = _rows(run)
     for m in st:
+        # the line's t is rounded to 10 ms and its sample may be a control step (4 ms) from the
+        # nearest row: during the step the error moves ~1 cm in 5 ms (it failed once at 1.04 cm
+        # off the nearest row), so the shown error must lie within the rows of t +- 9 ms (+ its 0.1 cm)
         ts, shown = float(m.group(2)), float(m.group(3))
-        k = int(np.argmin(np.abs(t - ts)))
-        if abs(t[k] - ts) < 0.02 and math.isfinite(e[k]):
-            assert shown == pytest.approx(e[k] * 100, abs=1.0), m.group(0)
+        near = (np.abs(t - ts) <= 0.009) & np.isfinite(e)
+        if near.any():
+            lo, hi = float(e[near].min() * 100), float(e[near].max() * 100)
+            assert lo - 0.15 <= shown <= hi + 0.15, (m.group(0), lo, hi)
     checked = 0
     for m in st:
         ts = float(m.group(2))
