@@ -15,13 +15,15 @@ It lives in :mod:`offboard.control` so that :mod:`offboard.vehicles` (the airfra
   of python-control's ``tf.num[0][0]``).
 * :func:`ss` (either, or any object with ``A, B, C, D``, e.g. a ``control.StateSpace``),
   :func:`series`, :func:`pade` (python-control's ``pade`` coefficients, Golub & Van Loan).
+* :func:`expm`, :func:`block_diag`: what the physics model's zero-order hold needs of
+  ``scipy.linalg`` (whose import is 0.3-0.6 s of the mock FCU's start-up), tested against it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["StateSpace", "TransferFunction", "ss", "tf", "series", "pade", "freqresp"]
+__all__ = ["StateSpace", "TransferFunction", "ss", "tf", "series", "pade", "freqresp", "expm", "block_diag"]
 
 
 def freqresp(sys, s) -> np.ndarray:
@@ -204,3 +206,67 @@ def pade(T: float, n: int = 1) -> tuple[list, list]:
         cd *= T * (n - k + 1) / (n + n - k + 1) / k
         den[n - k] = cd
     return [c / den[0] for c in num], [c / den[0] for c in den]
+
+
+#: Pade(13) coefficients of exp (Higham 2005, Table 10.4 of "Functions of Matrices")
+_PADE13 = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353796428800.0,
+           129060195264000.0, 10559470521600.0, 670442572800.0, 33522128640.0, 1323241920.0,
+           40840800.0, 960960.0, 16380.0, 182.0, 1.0)
+#: the 1-norm up to which Pade(13) is accurate to double precision without scaling (Higham 2005)
+_THETA13 = 5.371920351148152
+
+
+def expm(A) -> np.ndarray:
+    """Matrix exponential of a small square matrix: Pade(13) with scaling and squaring.
+
+    The algorithm of Higham (2005), "The scaling and squaring method for the matrix exponential
+    revisited" (SIAM J. Matrix Anal. Appl. 26(4)), at its highest degree only: ``A / 2^s`` with
+    ``||A / 2^s||_1 <= theta_13``, ``r_13 = (V - U)^-1 (V + U)``, squared ``s`` times. It is
+    what ``scipy.linalg.expm`` does for a matrix of that norm; here for the zero-order holds of
+    the physics model (Eq. (2.6)) without importing scipy (tests/test_lti_expm.py: against
+    ``scipy.linalg.expm`` to 1e-13 relative).
+
+    Parameters
+    ----------
+    A : array_like, shape (n, n)
+        Finite real matrix.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, n)
+        ``exp(A)``.
+    """
+    A = np.asarray(A, dtype=float)
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"expm needs a square matrix, got shape {A.shape}")
+    n = A.shape[0]
+    if n == 0:
+        return np.zeros((0, 0))
+    norm = float(np.abs(A).sum(axis=0).max())
+    if not np.isfinite(norm):
+        raise ValueError("expm needs a finite matrix")
+    s = max(0, int(np.ceil(np.log2(norm / _THETA13)))) if norm > _THETA13 else 0
+    if s:
+        A = A / 2.0 ** s
+    b = _PADE13
+    eye = np.eye(n)
+    A2 = A @ A
+    A4 = A2 @ A2
+    A6 = A4 @ A2
+    U = A @ (A6 @ (b[13] * A6 + b[11] * A4 + b[9] * A2) + b[7] * A6 + b[5] * A4 + b[3] * A2 + b[1] * eye)
+    V = A6 @ (b[12] * A6 + b[10] * A4 + b[8] * A2) + b[6] * A6 + b[4] * A4 + b[2] * A2 + b[0] * eye
+    R = np.linalg.solve(V - U, V + U)
+    for _ in range(s):
+        R = R @ R
+    return R
+
+
+def block_diag(*blocks) -> np.ndarray:
+    """The block-diagonal matrix of 2-D ``blocks`` (as ``scipy.linalg.block_diag`` of 2-D arrays)."""
+    mats = [np.atleast_2d(np.asarray(b, dtype=float)) for b in blocks]
+    out = np.zeros((sum(m.shape[0] for m in mats), sum(m.shape[1] for m in mats)))
+    r = c = 0
+    for m in mats:
+        out[r:r + m.shape[0], c:c + m.shape[1]] = m
+        r, c = r + m.shape[0], c + m.shape[1]
+    return out

@@ -30,11 +30,11 @@ import random
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from offboard import native
 from offboard.control import so3
 from offboard.control.allocation import XAllocation
+from offboard.control.lti import block_diag, expm
 from offboard.vehicles.airframe import AXES, Airframe, load_airframe
 
 __all__ = ["VehicleState", "Measurement", "Multirotor"]
@@ -130,7 +130,7 @@ def _discretize(P, h: float):
     n = A.shape[0]
     F = np.zeros((n + 2, n + 2))
     F[:n, :n], F[:n, n], F[n + 1, :n], F[n + 1, n] = A, B[:, 0], C[0], D[0, 0]
-    E = scipy.linalg.expm(F * h)
+    E = expm(F * h)
     return (E[:n, :n], E[:n, n], C[0].copy(), float(D[0, 0]), E[n + 1, :n], float(E[n + 1, n]),
             (C @ A)[0], float((C @ B)[0, 0]))
 
@@ -196,7 +196,7 @@ class Multirotor:
         if self._scalar:
             self._pl = tuple(tuple(float(np.ravel(x)[0]) for x in p) for p in parts)
         else:
-            bd = scipy.linalg.block_diag
+            bd = block_diag
             self._Ad = bd(*[p[0] for p in parts])
             self._Bd = bd(*[p[1][:, None] for p in parts])
             self._C = bd(*[p[2][None, :] for p in parts])

@@ -39,7 +39,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.linalg
 
 __all__ = ["DrydenTurbulence", "dryden_psd", "dryden_filters", "low_altitude", "FT"]
 
@@ -170,6 +169,8 @@ class DrydenTurbulence:
         self.sigma, self.L, self.airspeed, self.dt = tuple(s.tolist()), tuple(Ls.tolist()), V, dt
         self._rng = np.random.default_rng(seed)
         self._axes = []  # per axis: (Ad, S, C) as nested float lists
+        import scipy.linalg  # only with turbulence: not on the mock's start-up path (issue 16)
+
         for A, B, C in dryden_filters(s, Ls, V):
             n = A.shape[0]
             F = np.zeros((2 * n, 2 * n))
