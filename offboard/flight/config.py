@@ -388,9 +388,10 @@ KEYS: tuple[Key, ...] = (
         "s^3 + kd s^2 + kp s + ki, must be stable (kd kp > ki, Routh-Hurwitz) and slower than the "
         "attitude loop it commands: every root of magnitude below the attitude loop's tilt gain "
         "(hierarchical: the smaller roll / pitch eigenvalue of K_bar, 10 in Table 6.3; geodesic: "
-        "k2). The defaults' roots: 0.27, 1.17, 2.56 rad/s; with anti_windup = px4 the loop is the "
-        "PID with kp + ki kd / kp (roots 0.20 and 2.01 rad/s, damping 0.95; kd kp > ki still "
-        "required).", lo=0.0, lo_open=True),
+        "k2). The defaults' roots: 0.27, 1.17, 2.56 rad/s; with anti_windup = px4 the denominator "
+        "is s^3 + kd s^2 + (kp + c) s + ki with c = (ki/kp)(kd - ki/kp) (roots 0.20 and 2.00 "
+        "rad/s, damping 0.95), whose root at -ki/kp the zero of (kp s + ki) cancels: the step "
+        "response is kp / (s^2 + (kd - ki/kp) s + kp); kd kp > ki still required.", lo=0.0, lo_open=True),
     Key("control.position.kd", "float[3]", (4.0, 4.0, 4.0), "1/s",
         "Velocity gain; > 0 (kd = 0 leaves the loop undamped). See kp.", lo=0.0, lo_open=True),
     Key("control.position.ki", "float[3]", (0.8, 0.8, 0.8), "1/s^3",
@@ -404,7 +405,9 @@ KEYS: tuple[Key, ...] = (
         lo=0.0, lo_open=True, hi=1.0),
     Key("control.position.anti_windup", "string", "px4", "",
         "px4: PX4's position -> velocity cascade (v_sp = v_d + (kp/kd) e, a = a_d + kd (v_sp - v) + "
-        "a_i, a_i integrating (ki kd/kp)(v_sp - v)) with conditional integration (weighted by the speed "
+        "a_i, a_i integrating ki e + c (v_d - v), c = (ki/kp)(kd - ki/kp), so that the zero at -ki/kp "
+        "cancels the slow closed-loop pole (not PX4's own mapping (ki kd/kp)(v_sp - v), which "
+        "leaves a 1.5 % mode at 0.20 1/s)) with conditional integration (weighted by the speed "
         "error, off while a tilt / thrust limit holds the axis): the step responses of (6.5), "
         "(6.10)-(6.11) without windup; clamp: a_i integrates ki e, clamped only (DESIGN.md's "
         "reference simulation: after the 4 m steps 14-17 % overshoot and 38-44 cm off 5 s later).",
@@ -2301,8 +2304,9 @@ def _check_physical_limits(r: _Reader, flight: FlightSection, control: ControlCo
             raise r.err(f"control.position.ki[{i}]", f"{axis}: ki = {ki:g} is not below kd kp = {kd * kp:g}: "
                                                      "the position loop s^3 + kd s^2 + kp s + ki is unstable "
                                                      "(Routh-Hurwitz)")
-        # the closed loop of the form flown: "px4" is the PID with kp + ki kd / kp (PositionController)
-        kp_eff = kp + ki * kd / kp if p.anti_windup == "px4" else kp
+        # the closed loop of the form flown: "px4" is the PID with kp + c, c = (ki/kp)(kd - ki/kp)
+        # (PositionController; its root at ki/kp is cancelled by the zero of kp s + ki)
+        kp_eff = kp + ki / kp * (kd - ki / kp) if p.anti_windup == "px4" else kp
         fastest = float(np.max(np.abs(np.roots([1.0, kd, kp_eff, ki]))))
         if fastest >= w_att:
             raise r.err(f"control.position.kp[{i}]", f"{axis}: the position loop (kp {kp:g}, kd {kd:g}, ki {ki:g}) "
