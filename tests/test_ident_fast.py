@@ -178,3 +178,22 @@ def test_continuous_equivalent_by_eigenvectors_is_scipy_logm_s(seed, n):
                       D=np.zeros((1, 1)), K=np.zeros((2, 1)), dt=dt)
     Ac2, Bc2, _, _ = m.to_continuous()
     np.testing.assert_allclose(scipy.linalg.expm(Ac2 * dt), m.A, atol=1e-10)
+
+
+def test_no_command_help_prints_a_doubled_percent():
+    """argparse %-formats help strings (where "%%" is one "%") but not a description: ``offboard
+    identify --help`` printed "99 %%" from its description."""
+    import argparse
+
+    from offboard.cli import SUBCOMMANDS, build_parser
+
+    for name in SUBCOMMANDS:
+        parser = build_parser(name)
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        if name not in sub.choices:
+            continue  # (not installed here)
+        text = sub.choices[name].format_help()
+        assert "%%" not in text, (name, text[text.index("%%") - 60:text.index("%%") + 20])
+    text = next(a for a in build_parser("identify")._actions
+                if isinstance(a, argparse._SubParsersAction)).choices["identify"].format_help()
+    assert "99 % jackknife" in " ".join(text.split())

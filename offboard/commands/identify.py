@@ -88,7 +88,7 @@ def register(subparsers) -> argparse.ArgumentParser:
         help="identify the per-axis torque -> rate plant from a flight log (PBSID)",
         description="Identify G(s) from commanded normalized torque to body rate per axis (thesis eq. "
         "2.5-2.6) from a run folder or a PX4 ULog: PBSID (closed-loop consistent), ARX or N4SID, the "
-        "input delay by best fit, validation on held-out data, residual whiteness, Bode with a 99 %% "
+        "input delay by best fit, validation on held-out data, residual whiteness, Bode with a 99 % "
         "jackknife band; writes an airframe file the mock, tune and fly take as they are.",
     )
     p.add_argument("log", help="run folder (logs/<run>) or PX4 ULog (.ulg)")
