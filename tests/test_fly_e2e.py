@@ -618,7 +618,9 @@ def test_geodesic_yaw_overshoot_below_hierarchical(tmp_path, flight, transport):
 
 @pytest.mark.slow
 def test_feedforward_lowers_the_circle_tracking_error(tmp_path):
-    """Tables 6.5-6.6 at 2.5 rad/s: measured RMS 6.4 cm with, 21.5 cm without feedforward."""
+    """The shipped circle_2p5 files (2.5 rad/s, command filter omega_n = 30 rad/s, (6.9)):
+    docs/results.md row C17 measures RMS 6.44 cm with, 20.51 cm without feedforward (row C5,
+    Table 6.6's omega_n = 20 rad/s set by the report, 7.84 / 20.51 cm)."""
     rms = {}
     names = ("circle_2p5", "circle_2p5_noff")
     runs = fly_cli_together([(shipped_flight(n, tmp_path), tmp_path / "logs",
