@@ -5,6 +5,7 @@ engine (about 1 s each) and one on the mavlink engine (mock FCU + offboard fly, 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -287,6 +288,56 @@ def test_statistics_and_figures(serial, tmp_path):
     assert [p.name for p in paths] == ["hist_yaw_overshoot_pct.png", "hist_pos_err_rms_cm.png",
                                        "scatter_yaw_overshoot_pct.png"]
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in paths)
+
+
+def test_worst_trials_are_completed_runs_and_failed_runs_are_listed_apart(tmp_path):
+    """Synthetic records (no flights): aborted / crashed / timed-out / invalid runs never enter
+    the worst-trials ranking (an aborted step's overshoot of -50 % used to head it), and are
+    listed apart with their reason, sim seed and dispersions, in the summary and in
+    docs/robustness.md's text."""
+    from offboard.campaign.report import robustness_markdown
+
+    camp = load_campaign(_campaign(tmp_path, trials=8))  # worst = 2
+
+    def rec(trial, status, overshoot, error=None):
+        return {"trial": trial, "gains": "thesis", "sim_seed": 1000 + trial, "status": status,
+                "metrics": {"yaw_overshoot_pct": overshoot, "pos_err_rms_cm": 1.0}, "error": error,
+                "dispersions": {"plant_gain": [0.7 + 0.01 * trial, 1.0, 1.1], "delay": 0.001 * trial}}
+
+    recs = [rec(0, "completed", 20.0), rec(1, "aborted", -50.47, "aborted: geofence breach (x 3.2 m)"),
+            rec(2, "completed", 35.0), rec(3, "crash", None, "worker process died: boom"),
+            rec(4, "completed", 30.0), rec(5, "timeout", -41.1, "timeout: 12.0 s of vehicle time in experiment"),
+            rec(6, "completed", None), rec(7, "invalid", None, "plant gain refused")]
+    recs[7].pop("dispersions")  # an invalid trial's record has none
+    s = summarize(camp, recs)["gains"]["thesis"]
+    assert [w["trial"] for w in s["worst"]] == [2, 4]
+    assert all(w["status"] == "completed" for w in s["worst"])
+    assert [w["yaw_overshoot_pct"] for w in s["worst"]] == [35.0, 30.0]
+    assert [(f["trial"], f["status"]) for f in s["failed"]] == [(1, "aborted"), (3, "crash"), (5, "timeout"),
+                                                                (7, "invalid")]
+    assert s["failed"][0]["reason"] == "aborted: geofence breach (x 3.2 m)" and s["failed"][0]["sim_seed"] == 1001
+    assert s["failed"][0]["dispersions"] == recs[1]["dispersions"]
+    assert "yaw_overshoot_pct" not in s["failed"][0]  # no metric for a run that ended early
+    # the stats are the completed runs' (the failed runs' -50 % is not the best value)
+    assert s["metrics"]["yaw_overshoot_pct"]["n"] == 3 and s["metrics"]["yaw_overshoot_pct"]["worst"] == 35.0
+    # a campaign whose worst count exceeds the completed runs: the one without the number comes last
+    camp5 = dataclasses.replace(camp, worst=5)
+    assert [w["trial"] for w in summarize(camp5, recs)["gains"]["thesis"]["worst"]] == [2, 4, 0, 6]
+
+    stats = summarize(camp, recs)
+    md = robustness_markdown(camp, stats, {"trials": 8, "engine": "inproc", "backend": "a process pool of 1 workers",
+                                           "run_wall_s": 1.0, "load": 1.0}, "offboard campaign c.toml")
+    worst = md.split("## Worst trials")[1].split("## Failed trials")[0]
+    failed = md.split("## Failed trials")[1].split("## What this does")[0]
+    assert "-50" not in worst and "aborted" not in worst and "-41" not in worst
+    assert "- trial 2: yaw_overshoot_pct 35; sim seed 1002; plant_gain [0.72, 1, 1.1], delay 0.002" in worst
+    assert "`thesis`: 4 of 8 runs:" in failed
+    assert ("- trial 1 (breach): aborted: geofence breach (x 3.2 m); sim seed 1001; plant_gain [0.71, 1, 1.1], "
+            "delay 0.001") in failed
+    assert "- trial 3 (crash): worker process died: boom; sim seed 1003" in failed
+    assert "- trial 5 (timeout): timeout: 12.0 s of vehicle time in experiment; sim seed 1005" in failed
+    assert "- trial 7 (invalid): plant gain refused; sim seed 1007; " in failed
+    assert "-50" not in failed and "-41" not in failed
 
 
 def test_cli_writes_campaign_json(serial, folder, capsys):

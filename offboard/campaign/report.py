@@ -4,8 +4,11 @@ Per gain set and metric (over the runs that completed, i.e. the flight reached i
 mean, the 50th / 95th / 99th percentiles (linear interpolation, ``numpy.percentile``) and the
 worst (largest: every metric reported is an error, an overshoot or a saturation, smaller is
 better); per gain set the failure rates (``aborted`` = the flight's safety ended it, a breach;
-``crash``; ``timeout``; ``invalid``), as fractions of its runs. The worst trials are ranked by
-the campaign's first metric, a failed run counting as worse than any completed one.
+``crash``; ``timeout``; ``invalid``), as fractions of its runs. The worst trials are the
+completed runs ranked by the campaign's first metric (a completed run without that number
+last); the failed runs are listed apart (``failed``: status, reason, seed, dispersions), without
+a metric, since the number a flight ended early leaves (an aborted step's overshoot of -50 %)
+would rank it as the best run or as a fake worst.
 
 Figures (PNG, matplotlib with the Agg backend, imported only here): one histogram per metric
 (all gain sets overlaid) and one scatter of the first metric against each dispersion (the
@@ -52,15 +55,20 @@ def summarize(campaign, records: list[dict]) -> dict:
         fail["any"] = (sum(r["status"] != "completed" for r in recs) / n) if n else None
 
         def badness(r):
-            v = r["metrics"].get(first) if r["status"] == "completed" else None
-            return (r["status"] != "completed", -math.inf if v is None else v)
+            v = r["metrics"].get(first)
+            return -math.inf if v is None else v
 
-        worst = sorted(recs, key=badness, reverse=True)[:campaign.worst]
+        # completed runs only, the largest first (stable: equal values keep the trial order)
+        worst = sorted(ok, key=badness, reverse=True)[:campaign.worst]
+        failed = sorted((r for r in recs if r["status"] != "completed"), key=lambda r: r["trial"])
         out["gains"][g.name] = {
             "file": g.file, "runs": n, "completed": len(ok), "metrics": stats, "failure_rate": fail,
             "worst": [{"trial": r["trial"], "status": r["status"], first: r["metrics"].get(first),
-                       "sim_seed": r.get("sim_seed"), "dispersions": r.get("dispersions"), "error": r.get("error")}
-                      for r in worst]}
+                       "sim_seed": r.get("sim_seed"), "dispersions": r.get("dispersions")}
+                      for r in worst],
+            "failed": [{"trial": r["trial"], "status": r["status"], "reason": r.get("error"),
+                        "sim_seed": r.get("sim_seed"), "dispersions": r.get("dispersions")}
+                       for r in failed]}
     return out
 
 
@@ -162,6 +170,15 @@ def markdown_table(campaign, stats: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: failed trials listed per gain set in docs/robustness.md (campaign.json keeps them all)
+FAILED_LISTED = 20
+
+
+def _dispersions_text(w: dict) -> str:
+    return ", ".join(f"{k} " + ("[" + ", ".join(f"{x:.3g}" for x in v) + "]" if isinstance(v, list) else f"{v:.3g}")
+                     for k, v in (w.get("dispersions") or {}).items())
+
+
 def _ratio_text(a, b) -> str:
     if a is None or b is None or b == 0:
         return "-"
@@ -219,14 +236,29 @@ def robustness_markdown(campaign, stats: dict, run: dict, command: str) -> str:
                          f"({_f(g[by[-1]]['metrics'][m]['p95'])}).")
     lines += ["", "## Tables", "", markdown_table(campaign, stats), "## Worst trials", ""]
     for n in names:
-        lines.append(f"`{n}` (by `{first}`; replay with `--replay TRIAL`):")
+        lines.append(f"`{n}` (completed runs, by `{first}`; replay with `--replay TRIAL`):")
         lines.append("")
         for w in g[n]["worst"]:
-            disp = ", ".join(f"{k} " + ("[" + ", ".join(f"{x:.3g}" for x in v) + "]" if isinstance(v, list)
-                                        else f"{v:.3g}")
-                             for k, v in (w.get("dispersions") or {}).items())
-            lines.append(f"- trial {w['trial']} ({w['status']}): {first} {_f(w.get(first))}; "
-                         f"sim seed {w['sim_seed']}; {disp}")
+            lines.append(f"- trial {w['trial']}: {first} {_f(w.get(first))}; "
+                         f"sim seed {w['sim_seed']}; {_dispersions_text(w)}")
+        if not g[n]["worst"]:
+            lines.append("- (no completed run)")
+        lines.append("")
+    lines += ["## Failed trials", "",
+              "Runs that did not reach the end of the flight (breach = aborted by the flight's safety, crash, "
+              "timeout, invalid), apart from the ranking above: the numbers a flight ended early leaves are not "
+              "its performance.", ""]
+    for n in names:
+        fl = g[n].get("failed", [])
+        lines.append(f"`{n}`: {len(fl)} of {g[n]['runs']} runs" + (":" if fl else "."))
+        if fl:
+            lines.append("")
+        for w in fl[:FAILED_LISTED]:
+            kind = "breach" if w["status"] == "aborted" else w["status"]
+            reason = " ".join(str(w.get("reason") or "no reason recorded").split())
+            lines.append(f"- trial {w['trial']} ({kind}): {reason}; sim seed {w['sim_seed']}; {_dispersions_text(w)}")
+        if len(fl) > FAILED_LISTED:
+            lines.append(f"- ... and {len(fl) - FAILED_LISTED} more (campaign.json's summary lists them all)")
         lines.append("")
     lines += ["## What this does and does not say", "",
               "- The vehicles are the project's model (offboard/vehicles/multirotor.py: the identified "
