@@ -229,13 +229,10 @@ def test_no_cycles_between_modules_at_module_level(graph):
     assert cycles(g) == []
 
 
-#: module cycles through a lazy import that remain, in files other helpers edit now (strict xfail:
-#: the test fails once they are gone, so the marker is removed then)
-KNOWN_LAZY_CYCLES = [["offboard.flight.export", "offboard.flight.log"]]  # log.py's close() reads the CSV back
+#: module cycles through a lazy import that remain (none: log.py and export.py both import flight.columns)
+KNOWN_LAZY_CYCLES: list[list[str]] = []
 
 
-@pytest.mark.xfail(strict=True, reason="offboard/flight/log.py close() imports flight.export.read_timeseries "
-                   "(export imports log's column lists): issue 17's log <-> export cycle")
 def test_no_cycles_between_modules_counting_lazy_imports(graph):
     edges, _ = graph
     g: dict[str, set[str]] = defaultdict(set)

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from .log import DESIGN_COLUMNS, STRING_COLUMNS
+from .columns import DESIGN_COLUMNS, STRING_COLUMNS
 
 __all__ = ["Run", "RunError", "read_timeseries", "read_run", "export_csv", "experiment_time",
            "MAX_TIMESERIES_BYTES", "MAX_LINE_BYTES"]

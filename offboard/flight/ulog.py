@@ -237,7 +237,7 @@ def write_ulog(path: str | Path, columns: Mapping[str, np.ndarray], *, torque: n
     phase = np.asarray(cols.get("phase", np.full(n, "")), dtype=str)
     modes = sorted(set(mode.tolist()))
     phases = sorted(set(phase.tolist()))
-    from .log import DESIGN_COLUMNS, STRING_COLUMNS
+    from .columns import DESIGN_COLUMNS, STRING_COLUMNS
 
     extras = [c for c in cols if c not in DESIGN_COLUMNS and c not in STRING_COLUMNS]
     topics = dict(TOPICS)
@@ -444,7 +444,7 @@ def ulog_columns(path: str | Path) -> tuple[list[str], dict[str, np.ndarray], li
     ULogError
         Not a readable ULog, or one of :data:`REQUIRED_TOPICS` (or a field of it) missing.
     """
-    from .log import DESIGN_COLUMNS
+    from .columns import DESIGN_COLUMNS
 
     try:
         from pyulog import ULog
@@ -553,7 +553,7 @@ def ulog_to_csv(path: str | Path, out: str | Path | None = None) -> tuple[Path, 
     """
     import csv
 
-    from .log import STRING_COLUMNS
+    from .columns import STRING_COLUMNS
 
     p = Path(path)
     header, cols, missing = ulog_columns(p)
