@@ -106,13 +106,8 @@ class Peer:
         self.sock.close()
 
 
-def free_port() -> int:
-    """A free UDP port on 127.0.0.1, by the project's one policy (:func:`offboard.link.linkurl.free_udp_port`)."""
-    return free_udp_port()
-
-
 async def connected(transport_name: str, **peer_kw):
-    port = free_port()
+    port = free_udp_port()
     link = make_transport(transport_name, f"udpin://127.0.0.1:{port}")
     peer = Peer(port, **peer_kw)
 
@@ -291,7 +286,7 @@ async def test_pymavlink_stream_links(kind):
             except BlockingIOError:
                 return b""
     else:
-        port = free_port()
+        port = free_udp_port()
         url = f"tcpin://127.0.0.1:{port}"
     link = make_transport("pymavlink", url)
     connect = asyncio.ensure_future(link.connect(3.0))
@@ -433,7 +428,7 @@ async def test_mavsdk_units_newest_only_and_loop_handover():
 
 @pytest.mark.parametrize("name", TRANSPORTS)
 async def test_no_heartbeat_is_one_clear_error(name):
-    port = free_port()
+    port = free_udp_port()
     link = make_transport(name, f"udpin://127.0.0.1:{port}")
     t0 = time.perf_counter()
     with pytest.raises(LinkTimeout) as exc:
@@ -633,7 +628,8 @@ def test_feedforward_lowers_the_circle_tracking_error(tmp_path):
 def start_mock(tmp_path: Path, api_port: int, *extra: str) -> subprocess.Popen:
     ready = tmp_path / "ready.json"
     p = subprocess.Popen([sys.executable, "-m", "mock_fcu", "--api-port", str(api_port), "--api-local-port", "0",
-                          "--gcs-local-port", "0", "--gcs-port", str(free_port()), "--ready-file", str(ready), *extra],
+                          "--gcs-local-port", "0", "--gcs-port", str(free_udp_port()), "--ready-file", str(ready),
+                          *extra],
                          cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     t_end = time.monotonic() + 20
     while not ready.exists():
@@ -670,7 +666,7 @@ telemetry_timeout = 1.0  # a shared machine (see _shared.shipped_flight)
 
 @pytest.mark.slow
 def test_killed_client_mock_fails_safe_and_log_is_readable(tmp_path):
-    port = free_port()
+    port = free_udp_port()
     # offboard loss -> Land (COM_OBL_RC_ACT = 4; PX4's default 0 without RC takes NAV_RCL_ACT's
     # Return, which the mock flies as Land)
     mock = start_mock(tmp_path, port, "--speed", "2", "--param", "COM_OBL_RC_ACT=4")
@@ -845,7 +841,7 @@ def test_ctrl_c_commands_land(tmp_path, transport):
 @pytest.mark.parametrize("transport", TRANSPORTS)
 def test_unreachable_url_is_one_clear_error(tmp_path, transport):
     flight = flight_file(tmp_path, "nobody", _HOVER)
-    port = free_port()
+    port = free_udp_port()
     rc, out, err, run_dir = fly_cli(flight, tmp_path / "logs", "--url", f"udpin://127.0.0.1:{port}",
                                     "--connect-timeout", "1", "--transport", transport, timeout=30)
     assert rc == 2

@@ -20,6 +20,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.generator.mavcrc import x25crc
 
+from offboard.link.linkurl import free_udp_port
+
 from _figures import record
 
 N_FRAMES = 100_000
@@ -219,9 +221,7 @@ async def test_client_transport_survives_100k_hostile_frames_and_counts_them():
     vehicle.bind(("127.0.0.1", 0))
     hostile = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     hostile.bind(("127.0.0.1", 0))
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_udp_port()
     link = PymavlinkLink(f"udpin://127.0.0.1:{port}")
     vmav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     to = ("127.0.0.1", port)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import csv
 import math
 import os
-import socket
 import threading
 import time
 
@@ -19,6 +18,7 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
+from offboard.link.linkurl import free_udp_port  # noqa: E402
 from offboard.sitl.mocap import (  # noqa: E402
     EARTH_RADIUS,
     EKF2_MOCAP_PARAMS,
@@ -99,12 +99,6 @@ def test_ekf2_parameters_are_a_motion_capture_setup():
     assert p["EKF2_DELAY_MAX"] <= 30 and p["EKF2_GPS_DELAY"] == 0 and p["EKF2_ASP_DELAY"] == 0
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class _FakeSihLink:
     """PX4's SIH-display link as seen from the relay: sends HIL_STATE_QUATERNION and ATTITUDE
     of a known trajectory (vehicle time from 7 s on), records what comes back."""
@@ -145,7 +139,7 @@ class _FakeSihLink:
 def _relay_against_fake(seconds: float, **kwargs) -> tuple[MocapRelay, _FakeSihLink]:
     """Run a MocapRelay (``kwargs`` to its constructor, system 2, 100 Hz) against a fake SIH link
     for ``seconds``; the stopped relay and the fake with what it got."""
-    port = _free_udp_port()
+    port = free_udp_port()
     relay = MocapRelay(f"udpin:127.0.0.1:{port}", 2, rate=100.0, **kwargs)
     th = threading.Thread(target=relay.run, kwargs={"duration": seconds + 1.0}, daemon=True)
     th.start()
@@ -252,7 +246,7 @@ def test_relay_forwards_the_frames_px4_gets_to_the_client():
     :class:`offboard.flight.mocap.MocapSource` takes each one."""
     from offboard.flight.mocap import MocapSource
 
-    port = _free_udp_port()
+    port = free_udp_port()
     src = MocapSource(f"udpin://127.0.0.1:{port}", time.perf_counter)
     done = threading.Event()
 

@@ -226,6 +226,64 @@ def test_free_ports_are_drawn_not_asked_of_the_kernel():
         s.bind(("127.0.0.1", ports[-1]))  # free right now
 
 
+def _released_kernel_ports(source: str) -> list[int]:
+    """Lines where ``source`` asks the kernel for a port (``bind((host, 0))`` on a
+    ``with socket.socket(...) as s:``) and lets the number out of the ``with`` (returned, or a
+    name assigned from ``s.getsockname()`` read after the block): a port released before it is
+    used, which the one policy (:func:`offboard.link.linkurl.free_udp_port`) draws instead. A
+    socket the code binds to port 0 and keeps (a test's scripted vehicle, a relay) is not one:
+    nothing else can take its port while it is held."""
+    import ast
+
+    tree = ast.parse(source)
+    parents = {c: n for n in ast.walk(tree) for c in ast.iter_child_nodes(n)}
+    bad = []
+    for w in ast.walk(tree):
+        if not isinstance(w, ast.With):
+            continue
+        socks = {i.optional_vars.id for i in w.items if isinstance(i.optional_vars, ast.Name)
+                 and isinstance(i.context_expr, ast.Call) and ast.unparse(i.context_expr.func) == "socket.socket"}
+        body = [n for stmt in w.body for n in ast.walk(stmt)]
+        binds_0 = any(isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and n.func.attr == "bind"
+                      and ast.unparse(n.func.value) in socks and n.args and isinstance(n.args[0], ast.Tuple)
+                      and isinstance(n.args[0].elts[-1], ast.Constant) and n.args[0].elts[-1].value == 0
+                      for n in body)
+        if not binds_0:
+            continue
+        if any(isinstance(n, ast.Return) and n.value is not None and "getsockname" in ast.unparse(n.value)
+               for n in body):
+            bad.append(w.lineno)
+            continue
+        names = {t.id for n in body if isinstance(n, ast.Assign) and "getsockname" in ast.unparse(n.value)
+                 for t in n.targets if isinstance(t, ast.Name)}
+        scope = w
+        while scope in parents and not isinstance(scope, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Module)):
+            scope = parents[scope]
+        if any(isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load) and n.id in names
+               and n.lineno > (w.end_lineno or w.lineno) for n in ast.walk(scope)):
+            bad.append(w.lineno)
+    return bad
+
+
+def test_released_kernel_port_finder_sees_the_old_helpers():
+    held = 'with socket.socket() as s:\n    s.bind(("127.0.0.1", 0))\n    port = s.getsockname()[1]\n    use(port)\n'
+    returned = 'def f():\n    with socket.socket() as s:\n        s.bind(("127.0.0.1", 0))\n' \
+               '        return s.getsockname()[1]\n'
+    escaped = 'def f():\n    with socket.socket() as s:\n        s.bind(("127.0.0.1", 0))\n' \
+              '        port = s.getsockname()[1]\n    use(port)\n'
+    drawn = 'with socket.socket() as s:\n    s.bind(("127.0.0.1", 14549))\n    port = 1\nuse(port)\n'
+    assert [_released_kernel_ports(t) for t in (held, returned, escaped, drawn)] == [[], [2], [2], []]
+
+
+def test_no_code_hands_out_a_released_kernel_port():
+    """Every free port the tests and the code hand to another socket or process comes from the one
+    policy; linkurl's own last resort (a full range) is the exception."""
+    files = [p for d in ("offboard", "mock_fcu", "tests", "bench", "tools") for p in sorted((ROOT / d).rglob("*.py"))]
+    bad = [f"{p.relative_to(ROOT)}:{line}" for p in files if p != ROOT / "offboard" / "link" / "linkurl.py"
+           for line in _released_kernel_ports(p.read_text(encoding="utf-8"))]
+    assert len(files) > 200 and bad == []
+
+
 def test_free_tcp_port_is_drawn_from_the_same_range_and_listenable():
     """:func:`offboard.link.linkurl.free_tcp_port` (a gRPC server's port: tests/test_third_party_grpc.py)
     follows the same policy, for TCP."""

@@ -28,6 +28,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from offboard.flight.config import FlightFileError, load_flight
 from offboard.flight.mocap import MocapFusion, MocapSource
 from offboard.flight.transport.base import StateSample
+from offboard.link.linkurl import free_udp_port
 
 from _shared import OFFBOARD, REPO, fly_mock_args, shipped_flight
 
@@ -199,7 +200,7 @@ def test_source_predicts_a_late_state_to_the_newest_pose():
     from offboard.flight.mocap import quat_exp, rotvec
 
     now = [0.0]
-    src = MocapSource(f"udpin://127.0.0.1:{_free_port()}", lambda: now[0], timeout=0.25)
+    src = MocapSource(f"udpin://127.0.0.1:{free_udp_port()}", lambda: now[0], timeout=0.25)
     yaw = lambda t: quat_exp((0.0, 0.0, 1.0 * t))  # noqa: E731
     try:
         worst_p = worst_q = 0.0
@@ -237,12 +238,6 @@ def test_fusion_lead_is_bounded_and_zero_without_poses_ahead():
 
 
 # ----------------------------------------------------------------------------- the I/O layer
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _odometry(x, y, z, t_us=0, frame=mavlink.MAV_FRAME_LOCAL_NED) -> bytes:
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=197)
     nan = math.nan
@@ -259,7 +254,7 @@ def _wait_poll(src: MocapSource, n: int) -> None:
 
 
 def test_source_takes_odometry_and_att_pos_mocap_and_refuses_hostile_datagrams():
-    port = _free_port()
+    port = free_udp_port()
     now = [100.0]
     src = MocapSource(f"udpin://127.0.0.1:{port}", lambda: now[0], timeout=0.25)
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -356,7 +351,7 @@ def test_yaw135_flies_on_the_motion_capture_on_the_mock(tmp_path):
     flight = shipped_flight("yaw135", tmp_path)
     text = flight.read_text().replace("noise = false", "noise = true")
     flight.write_text(text)
-    port = _free_port()
+    port = free_udp_port()
     runs = {"px4": _fly(flight, tmp_path / "px4"),
             "mocap": _fly(flight, tmp_path / "mocap", "--position-source", "mocap",
                           "--mocap-url", f"udpin://127.0.0.1:{port}")}
@@ -389,7 +384,7 @@ def test_no_pose_no_flight(tmp_path):
     from mock_fcu.testing import running_mock
 
     flight = shipped_flight("yaw135", tmp_path)
-    port, api, elsewhere = _free_port(), _free_port(), _free_port()
+    port, api, elsewhere = free_udp_port(), free_udp_port(), free_udp_port()
     with running_mock(*fly_mock_args("--mocap-out", f"127.0.0.1:{elsewhere}"), api_port=api):
         r = subprocess.run([*OFFBOARD, "fly", str(flight), "--url", f"udpin://127.0.0.1:{api}",
                             "--logs", str(tmp_path / "logs"), "--position-source", "mocap",

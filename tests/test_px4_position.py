@@ -35,7 +35,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -43,6 +42,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from offboard.link.linkurl import free_udp_port
 from offboard.sitl.truth import clock_offset, read_truth, true_errors
 
 from _px4 import px4_dir, px4_instance, px4_tier  # noqa: F401 (fixtures)
@@ -59,12 +59,6 @@ MATRIX = ([(f, law, tr, "mocap") for tr in ("pymavlink", "mavsdk") for f in STEP
           + [("yaw135", law, "pymavlink", "px4") for law in ("hierarchical", "geodesic")])
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @px4_tier
 @pytest.mark.parametrize("name, law, transport, source", MATRIX, ids=["-".join(m) for m in MATRIX])
 def test_step_flight_on_px4_sitl(px4_dir, px4_instance, tmp_path, name, law, transport, source):
@@ -77,7 +71,7 @@ def test_step_flight_on_px4_sitl(px4_dir, px4_instance, tmp_path, name, law, tra
     psi = math.radians(step.yaw_deg)
     cmd = [*OFFBOARD, "fly", str(flight), "--px4-sitl", str(px4_dir), "--px4-instance", str(px4_instance),
            "--law", law, "--transport", transport, "--logs", str(tmp_path / "logs"),
-           "--position-source", source, "--mocap-url", f"udpin://127.0.0.1:{_free_port()}"]
+           "--position-source", source, "--mocap-url", f"udpin://127.0.0.1:{free_udp_port()}"]
     r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     run = Path(r.stdout.strip().splitlines()[-1])

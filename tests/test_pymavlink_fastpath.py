@@ -24,10 +24,6 @@ from offboard.link.signing import signing_timestamp
 KEY = bytes(range(32))
 
 
-def _free_port() -> int:
-    return free_udp_port()
-
-
 class _Counting:
     """Wraps a link's pymavlink parser: the bytes it was given."""
 
@@ -53,7 +49,7 @@ async def _links(*, signing: bool = False):
         mav.signing.timestamp = signing_timestamp()
     links = []
     for fast in (True, False):
-        port = _free_port()
+        port = free_udp_port()
         link = PymavlinkLink(f"udpin://127.0.0.1:{port}")
         if signing:
             link.setup_signing(KEY)

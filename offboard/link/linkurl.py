@@ -25,7 +25,10 @@ it as well (:func:`offboard.flight.config.flight_from_dict`: the vehicle could n
 Free-port policy (:func:`free_udp_port`): a port drawn at random from 20000-59999 and bound to
 check it is free, not the kernel's port 0: two flights or mocks started at the same moment were
 often given the same just-released port by the kernel (seen: the second client's bind failed
-with "Address already in use").
+with "Address already in use"). The policy is for a port number handed to another socket or
+process; a socket that binds port 0 itself and keeps it (a test's scripted vehicle, a relay, a
+``udpin`` link on port 0) holds its port, so nothing else can be given it meanwhile
+(tests/test_one_of_each.py::test_no_code_hands_out_a_released_kernel_port).
 """
 
 from __future__ import annotations
