@@ -1,6 +1,6 @@
 """Issue 17, "one schema" and "one loader": the flight file's keys are declared once, in
 :data:`offboard.flight.config.KEYS`, and the reading, the TOML written to the run folder, the
-dataclasses and the command-line overrides are checked here to derive from that one declaration;
+dataclasses, the command-line overrides and ``summary()`` are checked here to derive from that one declaration;
 the campaign file is refused in the one error shape of every user file (file, key, reason).
 """
 
@@ -148,3 +148,68 @@ def test_a_section_is_read_by_its_keys_declaration():
     with pytest.raises(fc.FlightFileError) as e:
         r.section(None, "trajectory.steps[]", {"t": "a"}, "trajectory.steps[3]")
     assert str(e.value) == "X: trajectory.steps[3].t: expected a number, got string 'a'"
+
+
+# ---- summary(): the digest derives from KEYS -------------------------------------------------------
+#: each shipped flight's summary() as the hand-written digest printed it before it was derived from
+#: KEYS (issue 17), the repository's folder written <repo>/
+DIGEST_GOLDEN = ROOT / "tests" / "fixtures" / "digest" / "shipped_flights.txt"
+
+
+def _golden_digests() -> dict[str, str]:
+    text = DIGEST_GOLDEN.read_text(encoding="utf-8")
+    return {head: body.rstrip("\n") for head, _, body in
+            (block.partition("\n") for block in text.split("===== ")[1:])}
+
+
+def test_the_shipped_flights_digest_is_what_the_hand_written_one_printed():
+    golden = _golden_digests()
+    shipped = sorted(p.relative_to(ROOT).as_posix() for p in FLIGHTS.glob("*.toml") if p.stem != "rigidbody_spinup")
+    assert sorted(golden) == shipped
+    for name, want in golden.items():
+        got = fc.load_flight(ROOT / name).summary().replace(f"{ROOT}/", "<repo>/")
+        assert got == want, name
+
+
+def test_the_digest_places_only_keys_and_every_shown_key():
+    """Every ``{key}`` of DIGEST is a key of KEYS and shown (``digest=True``); every key declared
+    ``digest=True`` is placed by a line (else it would fall to the generic lines after them)."""
+    names = {k.name for k in fc.KEYS}
+    placed = fc.digest_keys()
+    assert placed <= names
+    assert {k.name for k in fc.KEYS if k.digest} == placed
+    for line in fc.DIGEST:
+        for p in line.parts:
+            for derived, name, _ in fc._PLACEHOLDER.findall(p if isinstance(p, str) else p[0]):
+                assert (name in fc._DIGEST_DERIVED) if derived else (name in names), (line.label, name)
+
+
+def _with_keys(monkeypatch, keys):
+    monkeypatch.setattr(fc, "KEYS", tuple(keys))
+    monkeypatch.setattr(fc, "_KEY_BY_NAME", {k.name: k for k in keys})
+    monkeypatch.setattr(fc, "_SECTION_KEYS", {sec: tuple(k for k in keys if k.section == sec)
+                                              for sec in dict.fromkeys(k.section for k in keys)})
+
+
+def test_a_new_key_shows_in_the_digest_without_editing_it(monkeypatch):
+    """A key added to KEYS (here the hierarchical table's ``source``, a field that is no key yet)
+    and a key whose declaration turns ``digest=True`` show, on a line of their table after the
+    lines DIGEST places and before the overrides, with no edit to DIGEST or summary()."""
+    cfg = fc.load_flight(FLIGHTS / "yaw30.toml", {"seed": 7}, load_airframe=False)
+    before = cfg.summary().splitlines()
+    new = fc.Key("control.hierarchical.source", "string", "K_r", "", "Where K_r came from.")
+    keys = [dataclasses.replace(k, digest=True) if k.name == "safety.max_tilt_deg" else k for k in fc.KEYS]
+    _with_keys(monkeypatch, keys + [new])
+    after = cfg.summary().splitlines()
+    assert after == before[:-1] + ["control.hierarchical source = K_r", "safety      max_tilt_deg = 70 deg",
+                                   "overrides   mock.seed = 7"]
+
+
+def test_the_digest_takes_units_and_formats_from_the_keys(monkeypatch):
+    cfg = fc.load_flight(FLIGHTS / "yaw30.toml", {"feedforward": False, "seed": 7}, load_airframe=False)
+    text = cfg.summary()
+    assert "feedforward off" in text and "seed 7" in text and "experiment 10 s" in text
+    assert text.splitlines()[-1] == "overrides   control.feedforward = false, mock.seed = 7"
+    keys = [dataclasses.replace(k, unit="min") if k.name == "flight.duration" else k for k in fc.KEYS]
+    _with_keys(monkeypatch, keys)
+    assert "experiment 10 min" in cfg.summary()

@@ -7,8 +7,9 @@ written back); the same table drives the tables a file may hold (:data:`SECTIONS
 and validation (:meth:`_Reader.section`: a table's keys by leaf, the keyword arguments of its
 dataclass, :func:`section_classes`), the file as flown (:meth:`FlightConfig.to_dict`, by
 :func:`_written`), the override options (:func:`add_override_arguments`), ``offboard fly
---help`` / ``offboard check`` (:func:`keys_text`) and ``docs/flight_schema.md``
-(:func:`keys_markdown`). :meth:`FlightConfig.summary` is a hand-written digest.
+--help`` / ``offboard check`` (:func:`keys_text`), ``docs/flight_schema.md``
+(:func:`keys_markdown`) and the digest :meth:`FlightConfig.summary` (:data:`DIGEST` places the
+keys; one it does not place is shown after its lines).
 
 :func:`load_flight` reads a file, applies the command-line overrides
 (:data:`OVERRIDES`: ``--law``, ``--feedforward``, ``--transport``, ``--saturation``,
@@ -134,6 +135,10 @@ class Key:
     written_when : tuple or None
         ``(dotted key, value)``: written only when that key has that value (the motion-capture
         keys only with ``link.position_source = "mocap"``).
+    digest : bool
+        Shown by :meth:`FlightConfig.summary`: where :data:`DIGEST` places it, else on a line of
+        its table's keys after the placed ones (a new key shows without editing the digest);
+        False for a key the digest leaves out (the safety envelope, the integral clamps, ...).
     """
 
     name: str
@@ -150,6 +155,7 @@ class Key:
     max_len: int | None = None
     written: bool = True
     written_when: tuple[str, Any] | None = None
+    digest: bool = True
 
     @property
     def leaf(self) -> str:
@@ -290,7 +296,7 @@ KEYS: tuple[Key, ...] = (
         "file of at most 4 KiB holding one line: 64 hex characters, or a passphrase of 8-1024 "
         "printable characters (a shorter one is guessed offline from one signed frame); a file "
         "readable by group or others is used with a warning. See docs/reliability.md.",
-        max_len=PATH_MAX_LEN),
+        max_len=PATH_MAX_LEN, digest=False),
     Key("link.telemetry_hz", "float", None, "Hz",
         "Rate asked for ATTITUDE_QUATERNION, ODOMETRY and LOCAL_POSITION_NED.",
         lo=0.0, lo_open=True, hi=1000.0, default_text="same as control.rate_hz"),
@@ -396,7 +402,7 @@ KEYS: tuple[Key, ...] = (
     Key("control.position.ki", "float[3]", (0.8, 0.8, 0.8), "1/s^3",
         "Integral gain; >= 0 and below kd kp (see kp).", lo=0.0),
     Key("control.position.i_limit", "float", 2.0, "m s", "Clamp of each position-error integral.",
-        lo=0.0),
+        lo=0.0, digest=False),
     Key("control.position.tilt_max_deg", "float", 45.0, "deg", "Largest tilt of the thrust vector.",
         lo=0.0, lo_open=True, hi=90.0, hi_open=True),
     Key("control.position.thrust_max", "float", 0.9, "",
@@ -420,10 +426,11 @@ KEYS: tuple[Key, ...] = (
     Key("control.position.vel_max_down", "float", 0.0, "m/s",
         "px4: largest descent speed setpoint (MPC_Z_VEL_MAX_DN); 0 = no limit.", lo=0.0, hi=20.0),
     Key("control.position.drag_compensation", "boolean", True, "",
-        "Feed the airframe's drag (2.19) forward: f_d += R C_p R^T v + c_a |v| v, with the measured R, v."),
+        "Feed the airframe's drag (2.19) forward: f_d += R C_p R^T v + c_a |v| v, with the measured R, v.",
+        digest=False),
     Key("control.position.yaw_mode", "string", "step", "",
         "step: the trajectory's yaw_d goes to R_d as it is (ideal steps, as (6.5)).",
-        choices=("step",)),
+        choices=("step",), digest=False),
     # [trajectory]
     Key("trajectory.kind", "string", REQUIRED, "",
         "hover (hold the start point), steps (position / yaw steps, (6.5), (6.10)-(6.11)), "
@@ -469,7 +476,7 @@ KEYS: tuple[Key, ...] = (
     Key("trajectory.waypoint_speed", "float", 0.5, "m/s",
         "waypoints: mean speed of a leg whose waypoint gives no t nor speed (the leg takes "
         f"max(L / speed, |delta yaw| / {45:g} deg/s, 0.5 s), L its straight length).",
-        lo=0.0, lo_open=True, hi=5.0, written_when=("trajectory.kind", "waypoints")),
+        lo=0.0, lo_open=True, hi=5.0, written_when=("trajectory.kind", "waypoints"), digest=False),
     Key("trajectory.waypoints[].position", "float[3]", None, "m",
         "NED position of the waypoint.", default_text="(previous position)"),
     Key("trajectory.waypoints[].yaw_deg", "float", None, "deg",
@@ -483,7 +490,7 @@ KEYS: tuple[Key, ...] = (
         "last waypoint.", lo=0.0, lo_open=True, default_text="(timed by speed)"),
     Key("trajectory.waypoints[].speed", "float", None, "m/s",
         "Mean speed of the leg to this waypoint when it gives no t.", lo=0.0, lo_open=True, hi=5.0,
-        default_text="= trajectory.waypoint_speed", written=False),
+        default_text="= trajectory.waypoint_speed", written=False, digest=False),
     Key("trajectory.csv.file", "string", REQUIRED, "",
         "CSV of a planner's export; relative paths from the flight file's folder. A header line "
         f"names the columns ({', '.join(CSV_COLUMNS)}; any order, '#' lines and blank lines "
@@ -523,35 +530,36 @@ KEYS: tuple[Key, ...] = (
         lo=-360.0, hi=360.0),
     Key("trajectory.circle.phase_deg", "float", 0.0, "deg",
         "Angle of the first point from the centre, from north (x) towards east (y).",
-        lo=-360.0, hi=360.0),
+        lo=-360.0, hi=360.0, digest=False),
     Key("trajectory.circle.spinup", "float", 0.0, "s",
         "The angular rate ramps from 0 to omega over this time (quintic smoothstep); 0 starts "
         "at full rate; otherwise at least one control period. Tracking metrics are taken after the "
         "spin-up.", lo=0.0, hi=60.0),
     # [safety]
     Key("safety.max_tilt_deg", "float", 70.0, "deg", "Abort when the tilt exceeds this.",
-        lo=0.0, lo_open=True, hi=180.0),
+        lo=0.0, lo_open=True, hi=180.0, digest=False),
     Key("safety.max_rate_deg_s", "float", 900.0, "deg/s",
         f"Abort when |w| exceeds this; at most {GYRO_RANGE_DEG_S:g} deg/s, the gyro's range "
-        "(a larger rate is never measured).", lo=0.0, lo_open=True, hi=GYRO_RANGE_DEG_S),
+        "(a larger rate is never measured).", lo=0.0, lo_open=True, hi=GYRO_RANGE_DEG_S, digest=False),
     Key("safety.telemetry_timeout", "float", 0.25, "s",
         "Abort when the newest attitude or position sample is older than this.", lo=0.0,
-        lo_open=True, hi=10.0),
+        lo_open=True, hi=10.0, digest=False),
     Key("safety.geofence_min", "float[3]", (-6.0, -6.0, -4.0), "m",
-        "NED lower corner of the allowed box (every setpoint must be inside)."),
-    Key("safety.geofence_max", "float[3]", (6.0, 6.0, 0.5), "m", "NED upper corner of the allowed box."),
+        "NED lower corner of the allowed box (every setpoint must be inside).", digest=False),
+    Key("safety.geofence_max", "float[3]", (6.0, 6.0, 0.5), "m", "NED upper corner of the allowed box.",
+        digest=False),
     Key("safety.on_breach", "string", "land", "",
         "What to do on an envelope breach or stale telemetry: land (AUTO.LAND) or hold "
-        "(AUTO.LOITER).", choices=("land", "hold")),
+        "(AUTO.LOITER).", choices=("land", "hold"), digest=False),
     Key("safety.on_interrupt", "string", "land", "", "What to do on Ctrl-C / SIGTERM.",
-        choices=("land", "hold")),
+        choices=("land", "hold"), digest=False),
     Key("safety.sensor_check", "string", "auto", "",
         "Preflight health rule. auto: follow the vehicle's own arming verdict where it reports one "
         "(PX4: the MAV_SYS_STATUS_PREARM_CHECK bit of SYS_STATUS health, waited for up to 10 s; "
         "the arm's COMMAND_ACK and PX4's STATUSTEXT reasons then decide), else require every "
         "enabled SYS_STATUS sensor healthy. all: both (our stricter rule: PX4 SITL without RC "
         "fails it on the RC bit 0x10000 though PX4 arms). off: neither; only the arm's answer "
-        "decides.", choices=("auto", "all", "off")),
+        "decides.", choices=("auto", "all", "off"), digest=False),
     # [excitation]
     Key("excitation.axis", "string", REQUIRED, "",
         "Body axis excited in the EXPERIMENT phase (identification flights, docs/identification.md): "
@@ -632,6 +640,231 @@ OVERRIDES: dict[str, str] = {
     "position_source": "link.position_source",
     "mocap_url": "link.mocap_url",
 }
+
+# ----------------------------------------------------------------------------- the digest
+@dataclass(frozen=True)
+class DigestLine:
+    """One line of :meth:`FlightConfig.summary`, ``label`` then its parts.
+
+    A part is a template, or ``(template, condition)``: the part is shown only when
+    ``condition(config)`` holds. A template names keys of :data:`KEYS` by their dotted names,
+    ``{control.law}`` (the value), ``{flight.duration:u}`` (the value and the key's unit),
+    ``{control.hierarchical.K_bar:unit}`` (the unit), each value shown by its key's type
+    (:func:`_digest_value`), and what the digest adds that is no key, ``{=name}``
+    (:data:`_DIGEST_DERIVED`). The line is left out when a key it names sits in a table the
+    flight does not have (``[control.hierarchical]`` with the geodesic law, no ``[excitation]``)
+    or when ``when(config)`` is false; ``each``, an array of tables (``"trajectory.steps[]"``):
+    one line per element. ``also``: keys the line shows by being there (the motion-capture line,
+    ``link.position_source``).
+    """
+
+    label: str
+    parts: tuple[Any, ...]
+    when: Any = None
+    each: str | None = None
+    rstrip: str = ""
+    also: tuple[str, ...] = ()
+
+
+def _is(dotted: str, value: Any):
+    """A digest condition: key ``dotted`` has ``value``."""
+    return lambda cfg: _dotted_get(cfg, dotted) == value
+
+
+def _positive(dotted: str):
+    """A digest condition: key ``dotted`` is above 0."""
+    return lambda cfg: _dotted_get(cfg, dotted) > 0.0
+
+
+def _airframe_text(cfg) -> str:
+    af = cfg.airframe
+    return "" if af is None else f" ({af.name}, m = {af.mass:g} kg, T_max = {af.T_max:g} N)"
+
+
+def _smoothed(cfg) -> bool:
+    tr = cfg.trajectory
+    return tr.kind == "steps" and bool(tr.smoothing or tr.yaw_smoothing)
+
+
+#: what the digest shows that is not a key's value: ``{=name}`` -> (the keys it shows, how)
+_DIGEST_DERIVED: dict[str, tuple[tuple[str, ...], Any]] = {
+    "airframe": ((), _airframe_text),
+    "K_r_source": ((), lambda cfg: cfg.control.hierarchical.source),
+    "gains_from": (("control.gains",), lambda cfg: f", from {cfg.gains_path}" if cfg.gains_path else ""),
+    "lemniscate_size": (("trajectory.lemniscate.half_length", "trajectory.lemniscate.half_width"),
+                        lambda cfg: f"{2 * cfg.trajectory.lemniscate.half_length:g} x "
+                                    f"{2 * cfg.trajectory.lemniscate.half_width:g}"),
+    "csv_rows": ((), lambda cfg: f"{cfg.trajectory.csv.rows} rows over {float(cfg.trajectory.csv.t[-1]):g} s, "
+                                 f"columns {', '.join(cfg.trajectory.csv.columns)}"),
+    "excitation_unit": ((), lambda cfg: "normalized torque" if cfg.control.setpoint_mode == "torque" else "rad/s"),
+    "excitation_end": (("excitation.duration",),
+                       lambda cfg: f"{cfg.excitation.start + cfg.excitation.duration:g}"),
+    "excitation_samples": ((), lambda cfg: str(cfg.excitation.values.shape[0])),
+    "overrides": ((), lambda cfg: ", ".join(f"{k} = {toml_value(v)}" for k, v in cfg.overrides.items())),
+}
+
+#: :meth:`FlightConfig.summary`, line by line: where the digest places the keys of :data:`KEYS`
+#: (a key declared ``digest=True`` that no line places is shown after them, on a line of its table)
+DIGEST: tuple[DigestLine, ...] = (
+    DigestLine("flight", ("{flight.name}: {flight.description}",), rstrip=": "),
+    DigestLine("airframe", ("{flight.airframe}{=airframe}",)),
+    DigestLine("link", ("{link.url} via {link.transport}, system {link.target_system}, ours {link.source_system}",)),
+    DigestLine("position", ("motion capture on {link.mocap_url} (fused with the vehicle's velocity)",),
+               when=_is("link.position_source", "mocap"), also=("link.position_source",)),
+    DigestLine("rates", ("control {control.rate_hz:u} ({control.setpoint_mode}), telemetry {link.telemetry_hz:u}",)),
+    DigestLine("law", ("{control.law}, feedforward {control.feedforward}, R_d by {control.attitude_rule}, "
+                       "command filter omega_n = {control.command_filter.omega_n:u}, "
+                       "xi = {control.command_filter.xi}",)),
+    DigestLine("hierarchical", ("K_r = {control.hierarchical.K_r} (K_bar = {control.hierarchical.K_bar}) "
+                                "{control.hierarchical.K_bar:unit}, from {=K_r_source}",)),
+    DigestLine("geodesic", ("k2 = {control.geodesic.k2}, k_max = {control.geodesic.k_max}, "
+                            "k_min = {control.geodesic.k_min}, n = {control.geodesic.n}, "
+                            "feedforward mask {control.geodesic.feedforward_mask}",)),
+    DigestLine("inner PID", ("Kp {control.inner.Kp} Ki {control.inner.Ki} Kd {control.inner.Kd} N {control.inner.N}, "
+                             "i_limit {control.inner.i_limit} ({control.inner.anti_windup}){=gains_from}",)),
+    DigestLine("position", (
+        "kp {control.position.kp} kd {control.position.kd} ki {control.position.ki}, "
+        "tilt <= {control.position.tilt_max_deg:u}, thrust <= {control.position.thrust_max}, "
+        "integral {control.position.anti_windup}",
+        (" (i_speed {control.position.i_speed:u})", _is("control.position.anti_windup", "px4")),
+        (", vel_max_xy {control.position.vel_max_xy:u}", _positive("control.position.vel_max_xy")),
+        (", vel_max_up {control.position.vel_max_up:u}", _positive("control.position.vel_max_up")),
+        (", vel_max_down {control.position.vel_max_down:u}", _positive("control.position.vel_max_down")))),
+    DigestLine("trajectory", ("{trajectory.kind} from {trajectory.start:u}, yaw {trajectory.start_yaw_deg:u}; "
+                              "take-off at {trajectory.takeoff_speed:u}, settle {flight.settle_time:u}, "
+                              "experiment {flight.duration:u}",)),
+    DigestLine("  step", ("t = {trajectory.steps[].t:u} -> {trajectory.steps[].position:u}, "
+                          "yaw {trajectory.steps[].yaw_deg:u}",), each="trajectory.steps[]"),
+    DigestLine("  smoothing", ("position tau {trajectory.smoothing:u}, yaw tau {trajectory.yaw_smoothing:u}",),
+               when=_smoothed),
+    DigestLine("  waypoint", ("t = {trajectory.waypoints[].t:u} -> {trajectory.waypoints[].position:u}, "
+                              "yaw {trajectory.waypoints[].yaw_deg:u}",), each="trajectory.waypoints[]"),
+    DigestLine("  lemniscate", ("(Gerono) centre {trajectory.lemniscate.center:u}, {=lemniscate_size} "
+                                "{trajectory.lemniscate.half_length:unit}, heading "
+                                "{trajectory.lemniscate.heading_deg:u}, omega {trajectory.lemniscate.omega:u}, "
+                                "yaw {trajectory.lemniscate.yaw_deg:u}, spin-up {trajectory.lemniscate.spinup:u}",)),
+    DigestLine("  csv", ("{trajectory.csv.file}: {=csv_rows}",)),
+    DigestLine("  circle", ("centre {trajectory.circle.center:u}, radius {trajectory.circle.radius:u}, "
+                            "omega {trajectory.circle.omega:u}, yaw {trajectory.circle.yaw_deg:u}, "
+                            "spin-up {trajectory.circle.spinup:u}",)),
+    DigestLine("mock", ("saturation {mock.saturation}, integrator {mock.integrator}, seed {mock.seed}, "
+                        "noise {mock.noise}, speed {mock.speed}, lockstep {mock.lockstep}",)),
+    DigestLine("excitation", (
+        "{excitation.signal} on {excitation.axis}, amplitude {excitation.amplitude} {=excitation_unit}, ",
+        ("clock {excitation.clock_period:u}, {excitation.bits} bits, seed {excitation.seed}",
+         _is("excitation.signal", "prbs")),
+        ("{excitation.f_lo}-{excitation.f_hi:u}, period {excitation.period:u}", _is("excitation.signal", "multisine")),
+        ("unit {excitation.unit:u}", _is("excitation.signal", "3211")),
+        ", t = {excitation.start}..{=excitation_end} s ({=excitation_samples} samples)")),
+)
+
+#: the digest line that closes :meth:`FlightConfig.summary` (the command line's overrides)
+_DIGEST_OVERRIDES = DigestLine("overrides", ("{=overrides}",), when=lambda cfg: bool(cfg.overrides))
+
+_PLACEHOLDER = re.compile(r"\{(=?)([\w.\[\]]+)(?::(u|unit))?\}")
+
+
+class _NotInFlight(Exception):
+    """A digest placeholder's key sits in a table the flight does not have."""
+
+
+def _digest_value(spec: Key, v: Any) -> str:
+    """A key's value as the digest shows it: a number by ``:g`` (an integer as it is), a vector or
+    matrix by :func:`_fmt`, a boolean on / off, a string as it is."""
+    if spec.type == "boolean":
+        return "on" if v else "off"
+    if spec.type == "float":
+        return f"{v:g}"
+    if spec.type.startswith(("float[", "integer[")):
+        return _fmt(v)
+    return str(v)
+
+
+def _digest_get(root: Any, dotted: str) -> Any:
+    """:func:`_dotted_get`, raising :class:`_NotInFlight` for a table that is None."""
+    for part in dotted.split("."):
+        if root is None:
+            raise _NotInFlight(dotted)
+        root = getattr(root, part)
+    return root
+
+
+def _render(template: str, cfg: Any, element: Any = None, each: str | None = None) -> str:
+    def one(m: re.Match) -> str:
+        derived, name, fmt = m.groups()
+        if derived:
+            return _DIGEST_DERIVED[name][1](cfg)
+        spec = _KEY_BY_NAME[name]
+        if fmt == "unit":
+            return spec.unit
+        if each is not None and name.startswith(each + "."):
+            v = getattr(element, spec.leaf)
+        else:
+            v = _digest_get(cfg, name)
+        text = _digest_value(spec, v)
+        return f"{text} {spec.unit}" if fmt == "u" and spec.unit else text
+
+    return _PLACEHOLDER.sub(one, template)
+
+
+def _render_line(line: DigestLine, cfg: Any) -> list[str]:
+    elements = [None] if line.each is None else list(_digest_get(cfg, line.each[:-2]))
+    out = []
+    for el in elements:
+        try:
+            parts = [p for p in line.parts if isinstance(p, str)]
+            for p in parts:  # a table the flight lacks leaves the line out, before the conditions run
+                _render(p, cfg, el, line.each)
+            if line.when is not None and not line.when(cfg):
+                return []
+            text = "".join(p if isinstance(p, str) else (p[0] if p[1](cfg) else "") for p in line.parts)
+            text = _render(text, cfg, el, line.each)
+        except _NotInFlight:
+            return []
+        head = f"{line.label:<11} {text}"
+        out.append(head.rstrip(line.rstrip) if line.rstrip else head)
+    return out
+
+
+def digest_keys() -> set[str]:
+    """The keys :data:`DIGEST` places (its templates, its derived values, its lines' ``also``)."""
+    placed: set[str] = set()
+    for line in DIGEST:
+        placed.update(line.also)
+        for p in line.parts:
+            for derived, name, _ in _PLACEHOLDER.findall(p if isinstance(p, str) else p[0]):
+                placed.update(_DIGEST_DERIVED[name][0] if derived else (name,))
+    return placed
+
+
+def _digest_rest(cfg: Any) -> list[str]:
+    """The lines of the keys declared ``digest=True`` that :data:`DIGEST` does not place: one line
+    a table (an element of an array of tables), ``leaf = value unit``, in :data:`KEYS` order."""
+    placed = digest_keys()
+    lines = []
+    for sec, keys in _SECTION_KEYS.items():
+        rest = [k for k in keys if k.digest and k.name not in placed]
+        if not rest:
+            continue
+        try:
+            tables = (list(enumerate(_digest_get(cfg, sec[:-2]))) if sec.endswith("[]")
+                      else [(None, _digest_get(cfg, sec))])
+        except _NotInFlight:
+            continue
+        for i, table in tables:
+            if table is None:
+                continue
+            shown = []
+            for k in rest:
+                v = getattr(table, k.leaf, None)
+                if v is not None:
+                    text = _digest_value(k, v)
+                    shown.append(f"{k.leaf} = {text} {k.unit}" if k.unit else f"{k.leaf} = {text}")
+            if shown:
+                label = sec if i is None else f"{sec[:-2]}[{i}]"
+                lines.append(f"{label:<11} " + ", ".join(shown))
+    return lines
+
 
 _PACKAGED_AIRFRAMES = ("antx",)
 
@@ -1093,78 +1326,12 @@ class FlightConfig:
         return dump_toml(self.to_dict(), header=head)
 
     def summary(self) -> str:
-        """A few lines: law, gains, rates, trajectory (what ``offboard check`` prints)."""
-        c, tr = self.control, self.trajectory
-        lines = [f"flight      {self.flight.name}: {self.flight.description}".rstrip(": ")]
-        af = self.airframe
-        af_txt = self.flight.airframe
-        if af is not None:
-            af_txt += f" ({af.name}, m = {af.mass:g} kg, T_max = {af.T_max:g} N)"
-        lines.append(f"airframe    {af_txt}")
-        lines.append(f"link        {self.link.url} via {self.link.transport}, "
-                     f"system {self.link.target_system}, ours {self.link.source_system}")
-        if self.link.position_source == "mocap":
-            lines.append(f"position    motion capture on {self.link.mocap_url} (fused with the vehicle's velocity)")
-        lines.append(f"rates       control {c.rate_hz:g} Hz ({c.setpoint_mode}), telemetry "
-                     f"{self.link.telemetry_hz:g} Hz")
-        ff = "on" if c.feedforward else "off"
-        lines.append(f"law         {c.law}, feedforward {ff}, R_d by {c.attitude_rule}, "
-                     f"command filter omega_n = {c.command_filter.omega_n:g} rad/s, "
-                     f"xi = {c.command_filter.xi:g}")
-        if c.hierarchical is not None:
-            h = c.hierarchical
-            lines.append(f"hierarchical K_r = {_fmt(h.K_r)} (K_bar = {_fmt(h.K_bar)}) 1/s, "
-                         f"from {h.source}")
-        g = c.geodesic
-        lines.append(f"geodesic    k2 = {g.k2:g}, k_max = {g.k_max:g}, k_min = {g.k_min:g}, "
-                     f"n = {g.n}, feedforward mask {list(g.feedforward_mask)}")
-        i = c.inner
-        lines.append(f"inner PID   Kp {_fmt(i.Kp)} Ki {_fmt(i.Ki)} Kd {_fmt(i.Kd)} N {_fmt(i.N)}, "
-                     f"i_limit {i.i_limit:g} ({i.anti_windup})"
-                     + (f", from {self.gains_path}" if self.gains_path else ""))
-        p = c.position
-        lines.append(f"position    kp {_fmt(p.kp)} kd {_fmt(p.kd)} ki {_fmt(p.ki)}, tilt <= "
-                     f"{p.tilt_max_deg:g} deg, thrust <= {p.thrust_max:g}, integral {p.anti_windup}"
-                     + (f" (i_speed {p.i_speed:g} m/s)" if p.anti_windup == "px4" else "")
-                     + ("".join(f", {n} {v:g} m/s" for n, v in (("vel_max_xy", p.vel_max_xy),
-                                                               ("vel_max_up", p.vel_max_up),
-                                                               ("vel_max_down", p.vel_max_down)) if v > 0.0)))
-        lines.append(f"trajectory  {tr.kind} from {_fmt(tr.start)} m, yaw {tr.start_yaw_deg:g} deg; "
-                     f"take-off at {tr.takeoff_speed:g} m/s, settle {self.flight.settle_time:g} s, "
-                     f"experiment {self.flight.duration:g} s")
-        for st in tr.steps:
-            lines.append(f"  step      t = {st.t:g} s -> {_fmt(st.position)} m, yaw {st.yaw_deg:g} deg")
-        if tr.kind == "steps" and (tr.smoothing or tr.yaw_smoothing):
-            lines.append(f"  smoothing position tau {tr.smoothing:g} s, yaw tau {tr.yaw_smoothing:g} s")
-        for w in tr.waypoints:
-            lines.append(f"  waypoint  t = {w.t:g} s -> {_fmt(w.position)} m, yaw {w.yaw_deg:g} deg")
-        if tr.lemniscate is not None:
-            le = tr.lemniscate
-            lines.append(f"  lemniscate (Gerono) centre {_fmt(le.center)} m, {2 * le.half_length:g} x "
-                         f"{2 * le.half_width:g} m, heading {le.heading_deg:g} deg, omega {le.omega:g} rad/s, "
-                         f"yaw {le.yaw_deg:g} deg, spin-up {le.spinup:g} s")
-        if tr.csv is not None:
-            d = tr.csv
-            lines.append(f"  csv       {d.file}: {d.rows} rows over {float(d.t[-1]):g} s, columns "
-                         f"{', '.join(d.columns)}")
-        if tr.circle is not None:
-            ci = tr.circle
-            lines.append(f"  circle    centre {_fmt(ci.center)} m, radius {ci.radius:g} m, omega "
-                         f"{ci.omega:g} rad/s, yaw {ci.yaw_deg:g} deg, spin-up {ci.spinup:g} s")
-        m = self.mock
-        lines.append(f"mock        saturation {m.saturation:g}, integrator {m.integrator}, seed {m.seed}, "
-                     f"noise {'on' if m.noise else 'off'}, speed {m.speed:g}, "
-                     f"lockstep {'on' if m.lockstep else 'off'}")
-        e = self.excitation
-        if e is not None:
-            unit = "normalized torque" if c.setpoint_mode == "torque" else "rad/s"
-            what = {"prbs": f"clock {e.clock_period:g} s, {e.bits} bits, seed {e.seed}",
-                    "multisine": f"{e.f_lo:g}-{e.f_hi:g} Hz, period {e.period:g} s",
-                    "3211": f"unit {e.unit:g} s"}[e.signal]
-            lines.append(f"excitation  {e.signal} on {e.axis}, amplitude {e.amplitude:g} {unit}, {what}, "
-                         f"t = {e.start:g}..{e.start + e.duration:g} s ({e.values.shape[0]} samples)")
-        if self.overrides:
-            lines.append("overrides   " + ", ".join(f"{k} = {toml_value(v)}" for k, v in self.overrides.items()))
+        """A few lines: law, gains, rates, trajectory (what ``offboard check`` prints), derived
+        from :data:`KEYS`: the lines of :data:`DIGEST`, then every key declared ``digest=True``
+        that the digest does not place (by table), then the overrides."""
+        lines = [text for line in DIGEST for text in _render_line(line, self)]
+        lines += _digest_rest(self)
+        lines += _render_line(_DIGEST_OVERRIDES, self)
         return "\n".join(lines)
 
 
