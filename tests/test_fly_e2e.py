@@ -28,6 +28,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mock_fcu.testing import start_mock
 from offboard.flight.transport import LinkTimeout, Mode, make_transport
 from offboard.flight.transport.base import CommandRejected, px4_custom_mode, px4_mode_name
 from offboard.link.linkurl import free_udp_port
@@ -625,19 +626,6 @@ def test_feedforward_lowers_the_circle_tracking_error(tmp_path):
     assert rms["circle_2p5"] < 0.6 * rms["circle_2p5_noff"], rms
 
 
-def start_mock(tmp_path: Path, api_port: int, *extra: str) -> subprocess.Popen:
-    ready = tmp_path / "ready.json"
-    p = subprocess.Popen([sys.executable, "-m", "mock_fcu", "--api-port", str(api_port), "--api-local-port", "0",
-                          "--gcs-local-port", "0", "--gcs-port", str(free_udp_port()), "--ready-file", str(ready),
-                          *extra],
-                         cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    t_end = time.monotonic() + 20
-    while not ready.exists():
-        assert p.poll() is None and time.monotonic() < t_end, "mock did not start"
-        time.sleep(0.02)
-    return p
-
-
 def wait_for(pred, timeout: float, what: str):
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
@@ -669,7 +657,7 @@ def test_killed_client_mock_fails_safe_and_log_is_readable(tmp_path):
     port = free_udp_port()
     # offboard loss -> Land (COM_OBL_RC_ACT = 4; PX4's default 0 without RC takes NAV_RCL_ACT's
     # Return, which the mock flies as Land)
-    mock = start_mock(tmp_path, port, "--speed", "2", "--param", "COM_OBL_RC_ACT=4")
+    mock = start_mock("--speed", "2", "--param", "COM_OBL_RC_ACT=4", api_port=port)  # the one test launcher
     client = None
     try:
         flight = flight_file(tmp_path, "kill", _HOVER)
@@ -736,8 +724,7 @@ def test_killed_client_mock_fails_safe_and_log_is_readable(tmp_path):
     finally:
         if client is not None and client.poll() is None:
             client.kill()
-        mock.kill()
-        mock.wait(5)
+        mock.stop()
 
 
 @pytest.mark.slow
