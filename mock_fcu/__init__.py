@@ -9,8 +9,12 @@ Modules (pure simulation apart from ``server``):
 - :mod:`mock_fcu.server`         the two UDP links, streams, commands and the clock.
 - ``python -m mock_fcu`` / ``mock-fcu``: the command line.
 
-It depends on ``offboard.control`` and ``offboard.vehicles``; nothing in ``offboard`` imports
-it (``offboard fly --mock`` starts it as a subprocess with ``--ready-file``).
+- :mod:`mock_fcu.launch`         the one mock launcher (standard library only): ``offboard fly
+                                 --mock`` and :mod:`mock_fcu.testing` start the process by it.
+
+It depends on ``offboard.control``, ``offboard.vehicles`` and ``offboard.link``; in ``offboard``,
+``offboard.commands.fly`` imports :mod:`mock_fcu.launch` (it starts the mock as a subprocess with
+``--ready-file``) and ``offboard.campaign.inproc`` the pure classes it steps in process.
 """
 
 __all__ = ["__version__"]

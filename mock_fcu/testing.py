@@ -1,4 +1,5 @@
-"""Start the mock FCU as a separate process on free ports (tests, benchmarks, ``--mock``).
+"""Start the mock FCU as a separate process on free ports, for the tests and benchmarks, by the one
+mock launcher (:mod:`mock_fcu.launch`, which ``offboard fly --mock`` starts its mock by too).
 
     with running_mock("--speed", "2") as mock:
         conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{mock.api_port}")
@@ -12,14 +13,12 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import subprocess
-import sys
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from mock_fcu.launch import MockLauncher, MockStartError
 from offboard.link.linkurl import free_udp_port as _free_udp_port
 
 __all__ = ["free_udp_port", "MockProcess", "running_mock", "start_mock"]
@@ -43,6 +42,7 @@ class MockProcess:
     gcs_local_port: int
     stats_file: Path
     workdir: Path
+    launcher: MockLauncher | None = None
 
     def stats(self) -> dict:
         """The statistics the mock wrote at exit (after :meth:`stop`)."""
@@ -50,6 +50,8 @@ class MockProcess:
 
     def stop(self, timeout: float = 5.0) -> int:
         """SIGTERM, wait, SIGKILL if needed; returns the exit code."""
+        if self.launcher is not None:
+            return self.launcher.stop(timeout)
         if self.proc.poll() is None:
             self.proc.terminate()
             try:
@@ -67,7 +69,8 @@ class MockProcess:
 def start_mock(*args: str, api_port: int | None = None, gcs_port: int | None = None,
                ready_timeout: float = 20.0, log_level: str = "WARNING",
                stderr=None) -> MockProcess:
-    """Start ``python -m mock_fcu`` with free ports and wait until it listens.
+    """Start ``python -m mock_fcu`` with free ports and wait until it listens, by the one mock
+    launcher (:class:`mock_fcu.launch.MockLauncher`).
 
     Parameters
     ----------
@@ -77,34 +80,30 @@ def start_mock(*args: str, api_port: int | None = None, gcs_port: int | None = N
         Remote ports the links send to (default: free ports).
     ready_timeout : float
         Seconds to wait for the ready file.
+
+    Raises
+    ------
+    RuntimeError
+        The mock exited before listening.
+    TimeoutError
+        It did not get ready within ``ready_timeout`` s (it is stopped).
     """
     work = Path(tempfile.mkdtemp(prefix="mockfcu-"))
-    ready = work / "ready.json"
-    stats = work / "stats.json"
-    api_port = api_port or free_udp_port()
-    gcs_port = gcs_port or free_udp_port()
-    cmd = [sys.executable, "-m", "mock_fcu", "--api-port", str(api_port), "--gcs-port", str(gcs_port),
-           "--api-local-port", "0", "--gcs-local-port", "0", "--ready-file", str(ready),
-           "--stats-file", str(stats), "--log-level", log_level, *args]
-    if "--parent-pid" not in args:
-        # a killed test run (SIGKILL, a CI timeout) leaves no mock behind: it flies its failsafe
-        # and exits --orphan-grace s later (a lockstep mock with no client spun on for hours)
-        cmd += ["--parent-pid", str(os.getpid())]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL,
-                            stderr=stderr if stderr is not None else subprocess.DEVNULL,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    deadline = time.monotonic() + ready_timeout
-    while not ready.exists():
-        if proc.poll() is not None:
-            raise RuntimeError(f"mock-fcu exited with {proc.returncode} before listening: {' '.join(cmd)}")
-        if time.monotonic() > deadline:
-            proc.kill()
-            proc.wait()
-            raise TimeoutError("mock-fcu did not become ready")
-        time.sleep(0.02)
-    ports = json.loads(ready.read_text())
-    return MockProcess(proc, api_port, gcs_port, ports["api_local_port"], ports["gcs_local_port"],
-                       stats, work)
+    # a killed test run (SIGKILL, a CI timeout) leaves no mock behind: --parent-pid, unless args
+    # name their own; the mock flies its failsafe and exits --orphan-grace s later (a lockstep
+    # mock with no client spun on for hours)
+    launcher = MockLauncher(api_port or free_udp_port(), gcs_port or free_udp_port(), work,
+                            ["--log-level", log_level, *args], parent_pid="--parent-pid" not in args,
+                            stderr=stderr, env={"PYTHONUNBUFFERED": "1"})
+    try:
+        ports = launcher.start(ready_timeout)
+    except MockStartError as exc:
+        if exc.exited:
+            raise RuntimeError(f"{exc}: {' '.join(launcher.argv)}") from None
+        raise TimeoutError(str(exc)) from None
+    assert launcher.proc is not None
+    return MockProcess(launcher.proc, launcher.api_port, launcher.gcs_port, ports["api_local_port"],
+                       ports["gcs_local_port"], launcher.stats_path, work, launcher)
 
 
 @contextlib.contextmanager

@@ -56,13 +56,13 @@ import math
 import os
 import shutil
 import signal
-import subprocess
 import sys
 import tempfile
 import time
 from importlib import resources
 from pathlib import Path
 
+from mock_fcu.launch import MockLauncher, MockStartError
 from offboard.cli import CommandError
 from offboard.link.linkurl import free_udp_port  # the one free-port policy (re-exported)
 from offboard.sitl.process import pid_alive as _pid_alive
@@ -142,8 +142,9 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 # --------------------------------------------------------------------------------- mock
-class MockFCU:
-    """The mock FCU as a child process, started on free ports through its ``--ready-file``.
+class MockFCU(MockLauncher):
+    """The mock FCU of a flight as a child process, started on free ports through its
+    ``--ready-file`` by the one mock launcher (:class:`mock_fcu.launch.MockLauncher`).
 
     Parameters
     ----------
@@ -164,31 +165,20 @@ class MockFCU:
 
     def __init__(self, config, api_port: int, workdir: str | Path, extra_args=()):
         self.config = config
-        self.extra_args = list(extra_args)
-        self.api_port = int(api_port)
         #: where the mock's GCS link sends (a free port nobody listens on: the flight has no GCS;
         #: PX4 SITL's 14550 would mix two flights side by side on one QGroundControl)
-        self.gcs_port = free_udp_port()
-        self.workdir = Path(workdir)
-        self.ready_file = self.workdir / "mock_ready.json"
-        self.log_path = self.workdir / "mock.log"
-        self.stats_path = self.workdir / "mock_stats.json"
-        self.proc: subprocess.Popen | None = None
-        self.ready: dict = {}
-        self.argv: list[str] = []
+        super().__init__(api_port, free_udp_port(), workdir, extra_args=extra_args, ready_name="mock_ready.json",
+                         stats_name="mock_stats.json", log_name="mock.log", new_session=True)
 
-    def command(self) -> list[str]:
-        """The mock's command line."""
+    def options(self) -> list[str]:
+        """The flight's ``[mock]`` table, airframe, gains and link as the mock's options."""
         c = self.config
         m = c.mock
         af = c.flight.airframe
         # the packaged file (offboard.vehicles.airframe.default_airframe_path), found without
         # importing that module: it loads python-control (issue 16)
         af_path = str(resources.files("offboard.vehicles").joinpath("airframes", "antx.toml")) if af == "antx" else af
-        argv = [sys.executable, "-m", "mock_fcu", "--api-port", str(self.api_port), "--api-local-port", "0",
-                "--gcs-local-port", "0", "--gcs-port", str(self.gcs_port), "--ready-file", str(self.ready_file),
-                "--stats-file", str(self.stats_path), "--speed", repr(float(m.speed)),
-                "--saturation", repr(float(m.saturation)), "--seed", str(int(m.seed)),
+        argv = ["--speed", repr(float(m.speed)), "--saturation", repr(float(m.saturation)), "--seed", str(int(m.seed)),
                 "--airframe", af_path, "--integrator", m.integrator]
         # what the vehicle does by itself when our setpoints stop (a killed client): the same as
         # the flight's safety.on_breach (COM_OBL_RC_ACT 4 Land, 5 Hold; PX4's default is Position)
@@ -215,9 +205,9 @@ class MockFCU:
             from offboard.link.linkurl import parse_url
 
             argv += ["--mocap-out", f"127.0.0.1:{parse_url(c.link.mocap_url).port}"]
-        # the mock exits (after flying its failsafe) if this process dies without stopping it
-        argv += ["--parent-pid", str(os.getpid())]
-        return argv + self.extra_args
+        # then --parent-pid (MockLauncher): the mock exits (after flying its failsafe) if this
+        # process dies without stopping it
+        return argv
 
     def start(self, timeout: float = 20.0) -> dict:
         """Start the mock and wait for its ready file; returns its content (the bound ports).
@@ -233,74 +223,12 @@ class MockFCU:
         self.launch()
         return self.wait_ready(timeout)
 
-    def launch(self) -> None:
-        """Start the mock's process (no waiting: see :meth:`wait_ready`)."""
-        self.argv = self.command()
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        try:
-            self.ready_file.unlink()
-        except FileNotFoundError:
-            pass
-        out = open(self.log_path, "wb")
-        try:
-            self._t_launch = time.monotonic()
-            self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                                         start_new_session=True)
-        finally:
-            out.close()
-
     def wait_ready(self, timeout: float = 20.0) -> dict:
-        """Wait for the ready file of the launched mock, at most ``timeout`` s after its launch;
-        returns its content. Raises :class:`CommandError` as :meth:`start`."""
-        t_end = getattr(self, "_t_launch", time.monotonic()) + timeout
-        while time.monotonic() < t_end:
-            if self.proc.poll() is not None:
-                raise CommandError(f"the mock FCU exited with code {self.proc.returncode}: {self.tail()}")
-            try:
-                text = self.ready_file.read_text(encoding="utf-8")
-                self.ready = json.loads(text)
-                return self.ready
-            except (FileNotFoundError, json.JSONDecodeError):
-                time.sleep(0.01)
-        self.stop()
-        raise CommandError(f"the mock FCU did not get ready within {timeout:g} s: {self.tail()}")
-
-    def tail(self, n: int = 3) -> str:
-        """The last ``n`` lines of the mock's output, on one line."""
+        """:meth:`MockLauncher.wait_ready`, its refusal a :class:`CommandError`."""
         try:
-            lines = self.log_path.read_text(encoding="utf-8", errors="replace").strip().splitlines()
-        except OSError:
-            return "(no output)"
-        return " | ".join(lines[-n:]) if lines else "(no output)"
-
-    def terminate(self) -> None:
-        """SIGTERM without waiting (the mock writes its statistics and exits meanwhile; then
-        :meth:`stop`)."""
-        p = self.proc
-        if p is not None and p.poll() is None and not getattr(self, "_terminated", False):
-            try:
-                p.terminate()
-                self._terminated = True
-            except ProcessLookupError:
-                pass
-
-    def stop(self, timeout: float = 3.0) -> int | None:
-        """SIGTERM (unless :meth:`terminate` sent it), then SIGKILL after ``timeout`` s; returns
-        the exit code (idempotent)."""
-        p = self.proc
-        if p is None:
-            return None
-        if p.poll() is None:
-            try:
-                if not getattr(self, "_terminated", False):
-                    p.terminate()
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout)
-            except ProcessLookupError:
-                pass
-        return p.returncode
+            return super().wait_ready(timeout)
+        except MockStartError as exc:
+            raise CommandError(str(exc)) from None
 
 
 def clean_stale_mock_dirs(tmpdir: str | Path | None = None, min_age: float = 60.0) -> list[Path]:

@@ -28,7 +28,10 @@ often given the same just-released port by the kernel (seen: the second client's
 with "Address already in use"). The policy is for a port number handed to another socket or
 process; a socket that binds port 0 itself and keeps it (a test's scripted vehicle, a relay, a
 ``udpin`` link on port 0) holds its port, so nothing else can be given it meanwhile
-(tests/test_one_of_each.py::test_no_code_hands_out_a_released_kernel_port).
+(tests/test_one_of_each.py::test_no_code_hands_out_a_released_kernel_port). A drawn port is
+free when drawn only: until its user binds it, any bind may take it, a kernel port-0 pick
+included (seen once under load: ``offboard fly --mock``'s client port, drawn before the mock
+starts and bound after, taken meanwhile; the draw makes such a clash rare, not impossible).
 """
 
 from __future__ import annotations
