@@ -50,6 +50,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from offboard.files.userfile import load_toml
+
 __all__ = [
     "CompareError",
     "METRICS",
@@ -358,14 +360,9 @@ def prepare(spec: RunSpec, out: str | Path) -> FlyTask:
     if spec.integrator is not None and spec.integrator not in INTEGRATORS:
         raise CompareError(f"--integrator: unknown value {spec.integrator!r} "
                            f"(expected one of: {', '.join(INTEGRATORS)})")
-    try:
-        data = tomllib.loads(src.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CompareError(f"{src}: no such flight file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CompareError(f"{src}: cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CompareError(f"{src}: file: {' '.join(str(exc).split())}") from None
+    # the one loader of the flight files (a regular file of at most 1 MiB, UTF-8, TOML at most 32 deep)
+    data = load_toml(src, "flight", lambda f, key, reason: CompareError(f"{f}: {key}: {' '.join(reason.split())}"),
+                     key="file", not_found="no such flight file")
     edits = list(spec.sets)
     integrator_flag = spec.integrator is not None and fly_supports("integrator")
     if spec.integrator is not None and not integrator_flag:

@@ -26,13 +26,13 @@ import os
 import shutil
 import sys
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
 import offboard
 from offboard.analysis import compare as cmp
+from offboard.files.userfile import UserFileError, read_toml
 
 __all__ = [
     "ROOT",
@@ -344,7 +344,7 @@ def _k3_tasks(runs_dir: Path) -> list[cmp.Task]:
     """``offboard sim`` on copies of the chapter 5 scenario with the :data:`K3_SIMS` edits."""
     from offboard.flight.config import to_toml
 
-    base = tomllib.loads((ROOT / "flights/rigidbody_spinup.toml").read_text(encoding="utf-8"))
+    base = read_toml(ROOT / "flights/rigidbody_spinup.toml", "scenario")
     tasks = []
     for name, (edits, variants, _) in K3_SIMS.items():
         doc = json.loads(json.dumps(base))
@@ -450,8 +450,8 @@ class _Ctx:
         self.gains: dict | None = None
         if gains_file is not None:
             try:
-                self.gains = tomllib.loads(gains_file.read_text(encoding="utf-8"))
-            except (OSError, tomllib.TOMLDecodeError) as exc:
+                self.gains = read_toml(gains_file, "gains")
+            except UserFileError as exc:
                 self.gains_error = f"unreadable gains file: {exc}"
 
     # cells
@@ -701,9 +701,9 @@ def _sec_ch5(ctx: _Ctx, figs: dict[str, list[Path]], md_dir: Path) -> tuple[list
             tp = ctx.sims.get("w0", (None, {}))[1].get("indices", {}).get("proposed", {}).get("tau_peak")
             t = []
             try:
-                spinup = tomllib.loads((ROOT / "flights/rigidbody_spinup.toml").read_text())
+                spinup = read_toml(ROOT / "flights/rigidbody_spinup.toml", "scenario")
                 m_print = float(spinup["hierarchical"]["M"])
-            except (OSError, KeyError, ValueError, tomllib.TOMLDecodeError):
+            except (KeyError, ValueError):  # UserFileError is a ValueError
                 m_print = math.nan
             if None not in (wp, ws, tp):
                 t.append(f"Without the initial spin the proposed law's torque peaks at {tp:.2f} N m"
@@ -751,8 +751,8 @@ def _sec_gains(ctx: _Ctx) -> list[str]:
     ki = [_ratio(g.get(a, {}).get("Ki"), THESIS_GAINS[a]["Ki"]) for a in axes]
     if all(x is not None for x in kp + ki):
         try:
-            bounds = tomllib.loads((ROOT / "tuning/antx.toml").read_text(encoding="utf-8"))
-        except (OSError, tomllib.TOMLDecodeError):
+            bounds = read_toml(ROOT / "tuning/antx.toml", "tuning")
+        except UserFileError:
             bounds = {}
         at_bound = []
         for a in axes:

@@ -43,10 +43,11 @@ import subprocess
 import sys
 import threading
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
+
+from offboard.files.userfile import UserFileError, read_toml
 
 __all__ = ["LAWS", "TABLES_BEGIN", "TABLES_END", "RIGID_BEGIN", "RIGID_END", "SETTLE_BAND_M", "CHANNELS",
            "shipped_flights", "flight_figures", "settling_time", "max_tilt_deg", "aligned_series", "resample",
@@ -95,8 +96,8 @@ def shipped_flights(folder=None) -> tuple[list[Path], dict[str, str]]:
     flights, skipped = [], {}
     for p in sorted(folder.glob("*.toml")):
         try:
-            data = tomllib.loads(p.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+            data = read_toml(p, "flight")  # the one reader of the project's files
+        except UserFileError as exc:
             skipped[p.stem] = f"not readable as TOML ({exc})"
             continue
         if not isinstance(data.get("flight"), dict):
@@ -321,7 +322,7 @@ def rigid_body_flight(flight_path, out_path) -> Path:
     1, lockstep on (the mock side), name ``<name>_sih``. Returns ``out_path``."""
     from offboard.flight.config import to_toml
 
-    data = tomllib.loads(Path(flight_path).read_text(encoding="utf-8"))
+    data = read_toml(flight_path, "flight")
     data["flight"]["airframe"] = str(SIH_AIRFRAME)
     data["flight"]["name"] = (str(data["flight"].get("name", Path(flight_path).stem)) + "_sih")[:64]
     mock = dict(data.get("mock") or {})
