@@ -7,7 +7,8 @@ with the link's float32 fields, as the mock FCU and the pymavlink link carry the
 (the component under test: sequence, plan, law, log, summary) is the real one; only the wire
 is left out. What is asserted: the phase sequence, a completed flight and its log, and the
 experiment's metrics equal to :func:`offboard.campaign.inproc.fly_inproc`'s to 1e-6, so the
-runner, the in-process engine and (tests/test_campaign_inproc.py) the real stack fly one flight.
+runner, the in-process engine and (tests/test_campaign_inproc.py) the real stack fly one flight;
+an envelope breach ending in ``safety.on_breach`` (land, hold), and an arm the vehicle refuses.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import math
 import struct
 import time
 from pathlib import Path
+
+import pytest
 
 from mock_fcu.px4_autopilot import PWM_DISARMED_US, SimulatedPX4, pwm_output_us
 from mock_fcu.vehicle_fsm import CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, MavResult
@@ -47,6 +50,9 @@ class SimTransport(Transport):
     """An in-memory link to :class:`SimulatedPX4` (see the module docstring)."""
 
     name = "sim"
+    #: wall seconds a state waits for the runner's answer before the physics goes on (the
+    #: runner answers every state while it streams setpoints; after an abort it sends none)
+    answer_timeout = 0.05
 
     def __init__(self, config):
         super().__init__("sim://inproc")
@@ -109,7 +115,7 @@ class SimTransport(Transport):
                 cb(s)
             # lockstep: the next physics once the runner has answered (or 50 ms without an answer)
             try:
-                await asyncio.wait_for(self._answered.wait(), 0.05)
+                await asyncio.wait_for(self._answered.wait(), self.answer_timeout)
             except asyncio.TimeoutError:
                 pass
 
@@ -177,3 +183,48 @@ def test_runner_flies_a_flight_without_udp_and_matches_the_inproc_engine(tmp_pat
             assert (a[k] is None and b[k] is None) or abs(a[k] - b[k]) <= 1e-6, (k, a[k], b[k])
     assert got["yaw_overshoot_pct"] > 0.5
     assert (Path(res.run_dir) / "timeseries.csv").is_file()
+
+
+def _fly(cfg, tr, tmp_path):
+    runner = FlightRunner(cfg, tr, log_root=tmp_path / "logs", mock=True, status_file=None, handle_signals=False,
+                          connect_timeout=2.0)
+    return run_event_loop(runner.run())
+
+
+@pytest.mark.parametrize("action, mode", [("land", "LAND"), ("hold", "HOLD")])
+def test_a_breach_stops_the_setpoints_and_commands_the_flight_files_action(tmp_path, action, mode):
+    """safety.max_rate_deg_s = 20 is breached by the yaw step: the runner stops its setpoints in
+    the state that breached, commands safety.on_breach (AUTO.LAND or AUTO.LOITER) and ends
+    aborted (exit code 1); LAND is flown down to the vehicle's disarm."""
+    path = _short_yaw30(tmp_path)
+    text = path.read_text(encoding="utf-8").replace('on_breach = "land"', f'on_breach = "{action}"')
+    path.write_text(text.replace("max_rate_deg_s = 900.0", "max_rate_deg_s = 20.0"), encoding="utf-8")
+    cfg = load_flight(path, {"lockstep": True})
+    tr = SimTransport(cfg)
+    tr.answer_timeout = 0.001  # no setpoints after the abort: the vehicle lands at its own pace
+    res = _fly(cfg, tr, tmp_path)
+    assert res.status.startswith("aborted: body rate ") and "exceeds safety.max_rate_deg_s = 20" in res.status
+    assert res.exit_code == 1
+    states = [state for _, state, _ in res.events]
+    assert "EXPERIMENT" in states and f"ABORT_{mode}" in states and "LANDED" not in states
+    assert any(state == "COMMAND" and msg.startswith(f"{mode} accepted") for _, state, msg in res.events)
+    assert ("ABORTED", f"vehicle in {mode}") in [(state, msg) for _, state, msg in res.events]  # the heartbeat said so
+    # LAND ends disarmed on the ground (the runner waits for it), HOLD hovers
+    assert tr.sim.armed is (action == "hold") and (states[-1] == "DISARMED") is (action == "land")
+    assert res.summary["status"] == res.status
+
+
+class _ArmRefused(SimTransport):
+    async def arm(self, force: bool = False) -> None:
+        self.arm_tries = getattr(self, "arm_tries", 0) + 1
+        raise CommandRejected("arm", int(MavResult.FAILED))
+
+
+def test_a_refused_arm_is_an_error_before_flying(tmp_path):
+    cfg = load_flight(_short_yaw30(tmp_path), {"lockstep": True})
+    tr = _ArmRefused(cfg)
+    res = _fly(cfg, tr, tmp_path)
+    assert res.status == "error: arm rejected by the vehicle: FAILED" and res.exit_code == 2
+    states = [state for _, state, _ in res.events]
+    assert "ARM" in states and not {"OFFBOARD", "TAKEOFF", "EXPERIMENT"} & set(states)
+    assert not tr.sim.armed and tr.stats.tx_setpoints > 0  # idle setpoints streamed before the arm
