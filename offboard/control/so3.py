@@ -22,6 +22,7 @@ __all__ = [
     "vee",
     "skew",
     "expm_so3",
+    "rodrigues_coefficients",
     "logm_so3",
     "integrate_body",
     "integrate_world",
@@ -72,6 +73,21 @@ def vee_skew(A: np.ndarray) -> np.ndarray:
     return 0.5 * np.array((A[2, 1] - A[1, 2], A[0, 2] - A[2, 0], A[1, 0] - A[0, 1]))
 
 
+def rodrigues_coefficients(th2: float) -> tuple[float, float]:
+    """``(a, b) = (sin th / th, (1 - cos th) / th^2)`` of Rodrigues' formula
+    ``exp(S(w)) = I + a S + b S^2`` at ``th2 = |w|^2`` (plain floats): the one float kernel of the
+    exponential map, :func:`expm_so3`'s and the rigid body's step
+    (:func:`offboard.vehicles.multirotor._mul_expm`)."""
+    if th2 < 1e-12:
+        # Taylor series to second order keeps the error at O(th^3) ~ 1e-18.
+        return 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    th = math.sqrt(th2)
+    # (1 - cos th) / th^2 written without the cancellation of 1 - cos at small th:
+    # the rounding error would otherwise repeat every step at constant rate.
+    h = math.sin(0.5 * th) / (0.5 * th)
+    return math.sin(th) / th, 0.5 * h * h
+
+
 def expm_so3(w: np.ndarray) -> np.ndarray:
     """Exponential map ``exp(S(w))`` by Rodrigues' formula (Eq. (2.2), (3.2)).
 
@@ -85,18 +101,7 @@ def expm_so3(w: np.ndarray) -> np.ndarray:
     ndarray, shape (3, 3), orthonormal with determinant 1 to rounding.
     """
     x, y, z = float(w[0]), float(w[1]), float(w[2])
-    th2 = x * x + y * y + z * z
-    if th2 < 1e-12:
-        # Taylor series to second order keeps the error at O(th^3) ~ 1e-18.
-        a = 1.0 - th2 / 6.0
-        b = 0.5 - th2 / 24.0
-    else:
-        th = math.sqrt(th2)
-        a = math.sin(th) / th
-        # (1 - cos th) / th^2 written without the cancellation of 1 - cos at small th:
-        # the rounding error would otherwise repeat every step at constant rate.
-        h = math.sin(0.5 * th) / (0.5 * th)
-        b = 0.5 * h * h
+    a, b = rodrigues_coefficients(x * x + y * y + z * z)
     # R = I + a S + b S^2, written out (S^2 = w w^T - th2 I).
     return np.array(
         (

@@ -35,6 +35,7 @@ import scipy.linalg
 from offboard import native
 from offboard.control import so3
 from offboard.control.allocation import XAllocation
+from offboard.control.so3 import rodrigues_coefficients as _rodrigues
 from offboard.vehicles.airframe import AXES, Airframe, load_airframe
 
 __all__ = ["VehicleState", "Measurement", "Multirotor"]
@@ -720,20 +721,13 @@ def _tuple3(a) -> tuple[float, float, float]:
 def _mul_expm(R, x: float, y: float, z: float) -> list:
     """``R exp(S(phi))`` for the rotation vector ``phi = (x, y, z)`` (rad), in plain floats.
 
-    The exponential map by Rodrigues' formula (Eq. (2.2), Appendix A.1) with the same
-    coefficients as :func:`offboard.control.so3.expm_so3` (``(1 - cos th) / th^2`` written
-    as ``(sin(th/2) / (th/2))^2 / 2``, free of cancellation), times ``R`` (rows, nested
-    lists): the body-frame step ``R' = R S(w)`` of Eq. (2.5a) without ndarray overhead.
+    The exponential map by Rodrigues' formula (Eq. (2.2), Appendix A.1) with the coefficients
+    of :func:`offboard.control.so3.expm_so3`, the one float kernel
+    :func:`~offboard.control.so3.rodrigues_coefficients` (``(1 - cos th) / th^2`` written as
+    ``(sin(th/2) / (th/2))^2 / 2``, free of cancellation), times ``R`` (rows, nested lists): the
+    body-frame step ``R' = R S(w)`` of Eq. (2.5a) without ndarray overhead.
     """
-    th2 = x * x + y * y + z * z
-    if th2 < 1e-12:
-        a = 1.0 - th2 / 6.0
-        b = 0.5 - th2 / 24.0
-    else:
-        th = math.sqrt(th2)
-        a = math.sin(th) / th
-        hh = math.sin(0.5 * th) / (0.5 * th)
-        b = 0.5 * hh * hh
+    a, b = _rodrigues(x * x + y * y + z * z)
     e00, e01, e02 = 1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y
     e10, e11, e12 = b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x
     e20, e21, e22 = b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)
