@@ -28,6 +28,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mock_fcu.testing import start_mock
 from offboard.flight.transport import LinkTimeout, Mode, make_transport
 from offboard.flight.transport.base import CommandRejected, px4_custom_mode, px4_mode_name
 from offboard.link.linkurl import free_udp_port
@@ -106,13 +107,8 @@ class Peer:
         self.sock.close()
 
 
-def free_port() -> int:
-    """A free UDP port on 127.0.0.1, by the project's one policy (:func:`offboard.link.linkurl.free_udp_port`)."""
-    return free_udp_port()
-
-
 async def connected(transport_name: str, **peer_kw):
-    port = free_port()
+    port = free_udp_port()
     link = make_transport(transport_name, f"udpin://127.0.0.1:{port}")
     peer = Peer(port, **peer_kw)
 
@@ -291,7 +287,7 @@ async def test_pymavlink_stream_links(kind):
             except BlockingIOError:
                 return b""
     else:
-        port = free_port()
+        port = free_udp_port()
         url = f"tcpin://127.0.0.1:{port}"
     link = make_transport("pymavlink", url)
     connect = asyncio.ensure_future(link.connect(3.0))
@@ -433,7 +429,7 @@ async def test_mavsdk_units_newest_only_and_loop_handover():
 
 @pytest.mark.parametrize("name", TRANSPORTS)
 async def test_no_heartbeat_is_one_clear_error(name):
-    port = free_port()
+    port = free_udp_port()
     link = make_transport(name, f"udpin://127.0.0.1:{port}")
     t0 = time.perf_counter()
     with pytest.raises(LinkTimeout) as exc:
@@ -632,18 +628,6 @@ def test_feedforward_lowers_the_circle_tracking_error(tmp_path):
     assert rms["circle_2p5"] < 0.6 * rms["circle_2p5_noff"], rms
 
 
-def start_mock(tmp_path: Path, api_port: int, *extra: str) -> subprocess.Popen:
-    ready = tmp_path / "ready.json"
-    p = subprocess.Popen([sys.executable, "-m", "mock_fcu", "--api-port", str(api_port), "--api-local-port", "0",
-                          "--gcs-local-port", "0", "--gcs-port", str(free_port()), "--ready-file", str(ready), *extra],
-                         cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    t_end = time.monotonic() + 20
-    while not ready.exists():
-        assert p.poll() is None and time.monotonic() < t_end, "mock did not start"
-        time.sleep(0.02)
-    return p
-
-
 def wait_for(pred, timeout: float, what: str):
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
@@ -672,10 +656,10 @@ telemetry_timeout = 1.0  # a shared machine (see _shared.shipped_flight)
 
 @pytest.mark.slow
 def test_killed_client_mock_fails_safe_and_log_is_readable(tmp_path):
-    port = free_port()
+    port = free_udp_port()
     # offboard loss -> Land (COM_OBL_RC_ACT = 4; PX4's default 0 without RC takes NAV_RCL_ACT's
     # Return, which the mock flies as Land)
-    mock = start_mock(tmp_path, port, "--speed", "2", "--param", "COM_OBL_RC_ACT=4")
+    mock = start_mock("--speed", "2", "--param", "COM_OBL_RC_ACT=4", api_port=port)  # the one test launcher
     client = None
     try:
         flight = flight_file(tmp_path, "kill", _HOVER)
@@ -742,8 +726,7 @@ def test_killed_client_mock_fails_safe_and_log_is_readable(tmp_path):
     finally:
         if client is not None and client.poll() is None:
             client.kill()
-        mock.kill()
-        mock.wait(5)
+        mock.stop()
 
 
 @pytest.mark.slow
@@ -847,7 +830,7 @@ def test_ctrl_c_commands_land(tmp_path, transport):
 @pytest.mark.parametrize("transport", TRANSPORTS)
 def test_unreachable_url_is_one_clear_error(tmp_path, transport):
     flight = flight_file(tmp_path, "nobody", _HOVER)
-    port = free_port()
+    port = free_udp_port()
     rc, out, err, run_dir = fly_cli(flight, tmp_path / "logs", "--url", f"udpin://127.0.0.1:{port}",
                                     "--connect-timeout", "1", "--transport", transport, timeout=30)
     assert rc == 2
