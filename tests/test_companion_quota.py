@@ -98,8 +98,8 @@ def _check_held(r, rate, base):
 
 @needs_cgroup
 def test_125hz_held_at_the_companion_quota(baseline):
-    """The rate held at 1/DEFAULT_RATIO of a core (measured: 125 Hz held, 200 Hz not: 45 of
-    800 states skipped): < 1 % of steps late, no state skipped (beyond the machine's own
+    """The rate held at 1/DEFAULT_RATIO of a core (pure Python, before the compiled kernels:
+    125 Hz held, 200 Hz not): < 1 % of steps late, no state skipped (beyond the machine's own
     share), completed; the cgroup did throttle (the quota was in force) and held only the
     client."""
     r = companion.fly_under_quota(1.0 / companion.DEFAULT_RATIO, 125.0, 4.0)
@@ -107,11 +107,11 @@ def test_125hz_held_at_the_companion_quota(baseline):
 
 
 @needs_cgroup
-@pytest.mark.xfail(reason="issue 16 open: at 1/8 of a core 250 Hz is borderline (5 runs: 226.6-250 Hz, 0-93 of 1000 "
-                          "states skipped, held once: the client needs ~9 % of a core in real time here)", strict=False)
 def test_250hz_held_at_the_companion_quota(baseline):
     """Issue 16's requirement: 250 Hz, whole law, at 1/DEFAULT_RATIO of a core, < 1 % late,
-    nothing skipped."""
+    nothing skipped (with the compiled law, codec and log rows: bench companion 2026-12-21, quiet,
+    250 Hz held at 1/5, 1/8 and 1/12 of a core, 0 states skipped; it was 226.6-250 Hz at 1/8 in
+    pure Python)."""
     r = companion.fly_under_quota(1.0 / companion.DEFAULT_RATIO, 250.0, 4.0)
     _check_held(r, 250.0, baseline)
 
