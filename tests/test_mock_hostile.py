@@ -286,18 +286,37 @@ def test_with_signing_unsigned_radio_status_does_not_steal_the_telemetry(tmp_pat
 
 
 # ============================================================================ point 1: one frame mid-flight
-def _one_frame(make, seconds: float = 2.5, stream: bool = False, lockstep: bool = True):
+def _one_frame(make, seconds: float = 2.5, stream: bool = False, lockstep: bool = True,
+               vehicle_s: float | None = None):
     """Hover in OFFBOARD, then send the frame ``make(flyer)`` from the client's own socket and
     identity (245/191) once (or, with ``stream``, instead of every hover setpoint for
-    ``seconds``), fly on; returns (flyer, stats) after checking the mock lived through it and
-    its telemetry stayed finite."""
+    ``seconds``; with ``vehicle_s`` too, for at most that much of the vehicle's time), fly on;
+    returns (flyer, stats) after checking the mock lived through it and its telemetry stayed
+    finite.
+
+    ``vehicle_s`` bounds a stream of setpoints the vehicle refuses: they do not refresh PX4's
+    offboard timer, so a stream longer than ``COM_OF_LOSS_T`` (1 s) of vehicle time is PX4's
+    offboard-loss failsafe, not the hostile frame's doing. In lockstep the vehicle's time runs
+    faster than the wall clock (8-40 x), so a wall-clock stream of 0.3 s was 2-11 s of it once
+    the kernels were compiled (the vehicle rightly took its failsafe and descended)."""
     mock, fl, api = _mock_flight(lockstep=lockstep)
     try:
         fl.take_off(api)
         fl.pump(0.3)
         n_before = fl.states
         if stream:
-            fl.override = make
+            if vehicle_s is None:
+                fl.override = make
+            else:
+                t_end = fl.t_ms + 1000.0 * vehicle_s
+
+                def bounded(f):
+                    if f.t_ms >= t_end:
+                        f.override = None
+                        return f.setpoint()
+                    return make(f)
+
+                fl.override = bounded
             fl.pump(seconds)
             fl.override = None
         else:
@@ -323,7 +342,7 @@ def _one_frame(make, seconds: float = 2.5, stream: bool = False, lockstep: bool 
 def test_zero_quaternion_from_the_flying_client_is_refused():
     fl, st = _one_frame(lambda f: f.mav.set_attitude_target_encode(f.t_ms, 1, 1, 0, [0.0, 0.0, 0.0, 0.0],
                                                                    0.0, 0.0, 0.0, 0.5),
-                        seconds=0.3, stream=True)
+                        seconds=0.3, stream=True, vehicle_s=0.3)
     assert st["rx_drops"]["invalid"] >= 5
     assert fl.mode == OFFBOARD and abs(fl.p[2] - HOVER_Z) < 0.3  # it flew on, unharmed
     record("hostile_zero_quat_invalid", st["rx_drops"]["invalid"])  # in 0.3 s (docs/reliability.md)
@@ -334,7 +353,7 @@ def test_position_setpoint_with_nan_x_never_reaches_the_vehicle():
     # NaN as "x not controlled", and x without y is an invalid setpoint (PositionControl)
     fl, st = _one_frame(lambda f: f.mav.set_position_target_local_ned_encode(
         f.t_ms, 1, 1, mavlink2.MAV_FRAME_LOCAL_NED, 0b110111111000, math.nan, 0.0, HOVER_Z,
-        0, 0, 0, 0, 0, 0, 0, 0), seconds=1.5, stream=True)
+        0, 0, 0, 0, 0, 0, 0, 0), seconds=1.5, stream=True, vehicle_s=0.8)
     assert st["rx_drops"]["invalid"] >= 10
     assert abs(fl.p[2] - HOVER_Z) < 0.5
     record("hostile_nan_x_invalid", st["rx_drops"]["invalid"])  # in 1.5 s (docs/reliability.md)
