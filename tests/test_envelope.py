@@ -319,26 +319,26 @@ def test_stale_mock_folders_are_removed_once_owner_and_mock_are_gone(tmp_path):
 # ------------------------------------------------------------------------ point 11: degraded real time
 @pytest.mark.slow
 def test_a_speed_the_mock_does_not_reach_is_warned_about_live_and_recorded(tmp_path):
-    """``--speed 50`` (real time x 50, not lockstep): the mock cannot run 50 x 1 kHz physics
+    """``--speed 100`` (real time x 100, not lockstep; 50 x is nearly held now): the mock cannot run 100 x 1 kHz
     steps per second, its clock falls behind; the client compares the states' vehicle time with
     the wall clock and says so live (REALTIME event) and in summary.json (``realtime``); the
     mock's own figures go to ``mock_realtime`` (before: no word of it, a normal "completed")."""
-    path = hover_flight(tmp_path, "fast", 100.0)
-    p = subprocess.run([*OFFBOARD, "fly", str(path), "--mock", "--speed", "50", "--logs", str(tmp_path / "logs")],
+    path = hover_flight(tmp_path, "fast", 300.0)
+    p = subprocess.run([*OFFBOARD, "fly", str(path), "--mock", "--speed", "100", "--logs", str(tmp_path / "logs")],
                        cwd=REPO, capture_output=True, text=True, timeout=180)
     assert "Traceback" not in p.stderr
     run_dir = Path(p.stdout.strip().splitlines()[-1])
     _, summary, events = read_run(run_dir)
     rt = summary["realtime"]
-    print(f"--speed 50: exit {p.returncode}, {summary['status']}; vehicle clock {rt.get('speed_mean')} x "
+    print(f"--speed 100: exit {p.returncode}, {summary['status']}; vehicle clock {rt.get('speed_mean')} x "
           f"(slowest 2 s window {rt['speed_min']}), {rt['slow_windows']}/{rt['windows']} windows slow; "
           f"mock {summary.get('mock_realtime')}")
     assert p.returncode in (0, 1), p.stderr[-2000:]
-    assert rt["speed_expected"] == 50.0 and rt["degraded"] is True
-    assert rt["windows"] >= 1 and rt["slow_windows"] >= 1 and rt["speed_min"] < 45.0
+    assert rt["speed_expected"] == 100.0 and rt["degraded"] is True
+    assert rt["windows"] >= 1 and rt["slow_windows"] >= 1 and rt["speed_min"] < 90.0
     assert " REALTIME the vehicle's clock ran at " in events and " REALTIME " in p.stderr
     assert "real time          DEGRADED" in p.stdout
     assert isinstance(summary.get("mock_realtime"), dict)
     mrt = summary["mock_realtime"]  # docs/reliability.md, section 6
-    record("speed50_achieved_x", mrt["speed_achieved"])
-    record("speed50_missed_pct", 100.0 * mrt["missed_deadline_frac"], unit="%")
+    record("speed100_achieved_x", mrt["speed_achieved"])
+    record("speed100_missed_pct", 100.0 * mrt["missed_deadline_frac"], unit="%")

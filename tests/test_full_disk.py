@@ -65,7 +65,8 @@ def test_a_log_disk_that_fills_up_mid_flight_costs_rows_not_the_flight(tmp_path,
     print(f"status {summary['status']}; rows {summary['rows']}, lost {summary['log_lost_rows']} rows, "
           f"{summary['log_lost_events']} events; {summary['log_write_error']}")
     assert summary["status"] == "completed"
-    assert summary["log_lost_rows"] > 1000 and summary["log_lost_rows"] < summary["rows"]
+    # (all rows can be lost: the first buffered write may already not fit, as in 1 of 3 runs)
+    assert summary["log_lost_rows"] > 1000 and summary["log_lost_rows"] <= summary["rows"]
     assert "No space left on device" in str(summary["log_write_error"])
     assert summary["log_complete"] is False
     # the log warning is said once, not per row
