@@ -13,9 +13,15 @@ Every flight: it completes and the take-off settles; over the last 2 s the TRUE 
 the flown position within 5 cm RMS of the truth in flight.
 
 On the motion capture (``link.position_source = "mocap"``: the relay's poses straight into our
-position loop, :mod:`offboard.flight.mocap`), issue 15's line: from 5 s after the step to the end
-the true error's 1 s running mean stays below 5 cm, and per axis with a step the true position
-passes the target by at most 5 % of the step. On PX4's estimate (yaw135 only, the old way) the
+position loop, :mod:`offboard.flight.mocap`; the thesis's configuration, section 6.3.1: OptiTrack
+poses to the companion computer), issue 15's line: from 5 s after the step to the end every true
+error sample (SIH's truth, ~100 Hz) stays below 5 cm (and so does its 1 s running mean), and per
+axis with a step the true position passes the target by at most 5 % of the step.
+
+Measured 2026-12-21 15:15-15:23 (instance 0, quiet: load 0.2-3), the 16 motion-capture flights,
+16 passed: worst true sample from step + 5 s 2.0-2.8 cm over pymavlink and 2.0-4.0 cm over MAVSDK
+(1 s running mean 1.5-3.2 cm), end error 0.8-1.7 cm, overshoot at most 1.5 % of the step (z).
+On PX4's estimate (yaw135 only, the old way) the
 figures are printed and only the loose bound holds (1 s mean below 0.2 m: against a slow tail
 such as item 13's old 57-64 cm), since the loop then follows EKF2's 1-1.3 cm / 3 cm/s wander.
 
@@ -124,8 +130,9 @@ def test_step_flight_on_px4_sitl(px4_dir, px4_instance, tmp_path, name, law, tra
         assert run_mean_after.max() < 0.20, f"true error's 1 s mean reached {run_mean_after.max() * 100:.1f} cm"
         return
     assert summary["position_source"]["poses"] > 1000 and summary["position_source"]["rejected"] == 0
-    # issue 15's line, by SIH's truth: below 5 cm within 5 s of the step and stays there (1 s
-    # running mean), overshoot at most 5 % of the step per axis
+    # issue 15's line, by SIH's truth, sample by sample: below 5 cm within 5 s of the step and stays
+    # there (every truth sample from step + 5 s to the end), overshoot at most 5 % of the step per axis
+    assert err_true[after].max() < 0.05, f"{tag}: true error reached {err_true[after].max() * 100:.1f} cm"
     assert run_mean_after.max() < 0.05, f"{tag}: true error's 1 s mean reached {run_mean_after.max() * 100:.1f} cm"
     for axis, v in overshoot.items():
         assert v <= 5.0, f"{tag}: true overshoot {axis} {v:.1f} % of the step"

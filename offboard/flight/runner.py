@@ -73,9 +73,10 @@ reports: armed state, mode, landed state and the freshness of telemetry and hear
   completed with an incomplete log).
 
 Real time: the vehicle's clock (the states' ``time_boot_ms``) is compared with the wall clock
-over 2 s windows; a flight expected to run at ``speed`` x real time (1 for a vehicle, ``--speed``
-of the mock, not in lockstep) whose vehicle clock runs more than 10 % slower is warned about
-live (``REALTIME`` event) and recorded in ``summary.json`` (``realtime``).
+over 2 s windows (``2 / speed`` s, at least 0.5 s, for a mock run faster than real time: a lag
+at ``--speed 100`` is seen before it can end the flight); a flight expected to run at ``speed``
+x real time (1 for a vehicle, ``--speed`` of the mock, not in lockstep) whose vehicle clock runs
+more than 10 % slower is warned about live (``REALTIME`` event) and recorded in ``summary.json`` (``realtime``).
 """
 
 from __future__ import annotations
@@ -144,6 +145,7 @@ _RATE_FLOOR_HZ = 50.0
 #: real-time check: window (s of wall clock) and the fraction of the expected speed below
 #: which a window is slow
 _RT_WINDOW = 2.0
+_RT_WINDOW_MIN = 0.5  # s: the shortest window (a mock run at --speed > 4)
 _RT_SLOW = 0.9
 #: s the vehicle must report ON_GROUND in SETTLE / EXPERIMENT before it counts
 _GROUND_S = 1.0
@@ -1087,7 +1089,7 @@ class FlightRunner:
             self._rt_ref = self._rt_first = (s.t_rx, s.t)
             return
         dw = s.t_rx - ref[0]
-        if dw < _RT_WINDOW:
+        if dw < self._rt_window():
             return
         speed = (s.t - ref[1]) / dw
         self._rt_ref = (s.t_rx, s.t)
@@ -1104,9 +1106,18 @@ class FlightRunner:
                                         f"{dw:.1f} s, {exp:g} x expected: the vehicle (simulator) is not keeping "
                                         "up; the flight is not what a real-time one would be")
 
+    def _rt_window(self) -> float:
+        """Wall-clock s of one real-time window: ``_RT_WINDOW``, or ``_RT_WINDOW / speed`` (at least
+        ``_RT_WINDOW_MIN``) for a mock run faster than real time, so that a lag at ``--speed 100``
+        is seen (and said) before it can end the flight (a window is then still 50 s of vehicle time)."""
+        exp = self.realtime_speed
+        if exp is not None and exp > 1.0:
+            return max(_RT_WINDOW_MIN, _RT_WINDOW / exp)
+        return _RT_WINDOW
+
     def realtime_summary(self) -> dict:
         """What ``summary.json`` records about real time (see the module docstring)."""
-        out: dict = {"speed_expected": self.realtime_speed, "windows_s": _RT_WINDOW,
+        out: dict = {"speed_expected": self.realtime_speed, "windows_s": self._rt_window(),
                      "windows": self._rt_windows, "slow_windows": self._rt_slow,
                      "speed_min": self._rt_min if self._rt_windows else None}
         s, f = self._last_state, self._rt_first
