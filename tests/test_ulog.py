@@ -95,10 +95,29 @@ def test_every_run_folder_holds_a_ulog_that_pyulog_reads_with_px4s_topics(run):
     ld = data["vehicle_land_detected"]
     assert ld["landed"][0] == 1 and 0 in ld["landed"].tolist() and ld["landed"][-1] == 1
     assert u.msg_info_dict["sys_name"] == "offboard" and u.msg_info_dict["offboard_run"] == run.name
-    # size: about 430 bytes a row (offboard.flight.log.ULOG_BYTES_PER_ROW = 450 in the disk estimate)
+    # the setpoint Flight Review draws beside the position; velocity not logged: NaN (PX4's "not set")
+    lps = data["vehicle_local_position_setpoint"]
+    assert np.array_equal(lps["x"], cols["x_d"].astype(np.float32), equal_nan=True)
+    assert np.array_equal(lps["z"], cols["z_d"].astype(np.float32), equal_nan=True)
+    assert np.all(np.isnan(lps["vx"]))
+    # MAV_TYPE (INT32, quadrotor) names the vehicle; every events.log line is a logged message
+    assert u.initial_parameters["MAV_TYPE"] == 2 and isinstance(u.initial_parameters["MAV_TYPE"], int)
+    from pyulog.px4 import PX4ULog
+
+    assert PX4ULog(u).get_mav_type() == "Quadrotor"
+    events = (run / "events.log").read_text().splitlines()
+    msgs = u.logged_messages
+    assert len(msgs) == len(events) and len(msgs) >= 10
+    assert msgs[0].message == " ".join(events[0].split()[2:]) and msgs[0].log_level_str() == "INFO"
+    assert [m.message.split()[0] for m in msgs] == [e.split()[2] for e in events]
+    t_ev = [float(e.split()[1]) for e in events]
+    assert np.allclose([m.timestamp * 1e-6 for m in msgs], t_ev, atol=1e-6)
+    warn = [m for m in msgs if m.message.startswith("WARNING")]
+    assert all(m.log_level_str() == "WARNING" for m in warn)
+    # size: about 470 bytes a row (offboard.flight.log.ULOG_BYTES_PER_ROW = 500 in the disk estimate)
     per_row = ulg.stat().st_size / n
     print(f"\nflight.ulg {ulg.stat().st_size} bytes, {n} rows, {per_row:.0f} bytes a row")
-    assert 380 < per_row < 450
+    assert 380 < per_row < 500
 
 
 @pytest.mark.skipif(not PX4_MSG.is_dir(), reason="PX4 source (msg/*.msg) not here")

@@ -80,7 +80,7 @@ BYTES_PER_ROW = 400
 
 #: Bytes of one row in ``flight.ulg`` (:mod:`offboard.flight.ulog`: 433 in an ident_roll flight
 #: of 11,994 rows, the ULog's definitions included), rounded up.
-ULOG_BYTES_PER_ROW = 450
+ULOG_BYTES_PER_ROW = 500
 
 #: Fixed bytes of a run folder besides the rows: flight.toml, meta.json, events.log, summary.json
 #: (about 9 KB in a yaw30 flight, each file at least one 4 KiB block) and the space reserve.

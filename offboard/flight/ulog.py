@@ -26,6 +26,8 @@ fields listed here, in the ``.msg``'s order):
                             torque unit (not PX4's allocator unit: 0.632 of it on the ANT-X)
 ``actuator_motors``         ``control[0..3]`` = ``motor1..4`` (fraction of ``T_max``), the rest NaN
 ``trajectory_setpoint``     ``position`` = ``x_d y_d z_d``, ``yaw`` = ``yaw_sp``
+``vehicle_local_position_setpoint`` ``x y z`` = ``x_d y_d z_d``, ``yaw`` = ``yaw_sp``, ``vx vy vz`` NaN
+                            (Flight Review draws it beside the position)
 ``vehicle_status``          ``nav_state`` of ``mode`` (PX4's ``NAVIGATION_STATE_*``), ``arming_state``;
                             written at the first row and at every change of mode or phase
 ``vehicle_land_detected``   ``landed`` = phase not airborne; at the first row and at changes
@@ -33,6 +35,18 @@ fields listed here, in the ``.msg``'s order):
                             messages ``offboard_phases`` / ``offboard_modes``) and every other
                             numeric column of the log by its name (``exc_roll``, ``att_err``, ...)
 =========================== =====================================================================
+
+Besides the topics: the parameter ``MAV_TYPE`` = 2 (quadrotor, :data:`ULOG_PARAMETERS`) and every
+``events.log`` line as a logged message (ULog ``L``, :func:`event_messages`: Flight Review's
+"Logged Messages", PlotJuggler's log view), so a flight's events sit on its time line.
+
+Checked by hand on 2026-12-21 with the viewers' own code: PX4 Flight Review's page builder
+(PX4/flight_review 26c87079, ``app/plot_app``: ``load_ulog_file``, ``PX4ULog``,
+``generate_plots`` and the PID-analysis page, run headless with bokeh 3.8.2) draws the attitude,
+rate, position (with setpoint), velocity, actuator, motor, FFT and PSD plots and the step responses
+of a run's ``flight.ulg``; PlotJuggler's ULog parser (facontidavide/PlotJuggler ddcbd05b,
+``plotjuggler_plugins/DataLoadULog/ulog_parser.cpp``, compiled alone) reads every topic, the
+parameters and the logged messages. Neither is a dependency, and no test runs them.
 
 Values are float32 as PX4 logs them (about 7 significant digits): the CSV from
 :func:`ulog_columns` is the log's within float32 rounding (``t`` to the microsecond).
@@ -57,7 +71,8 @@ from typing import Mapping, Sequence
 import numpy as np
 
 __all__ = ["ULogError", "ULOG_MAGIC", "TOPICS", "NAV_STATE", "write_ulog", "run_to_ulog", "ulog_columns",
-           "REQUIRED_TOPICS", "motor_torque", "ulog_to_csv", "is_ulog", "quat_from_euler", "euler_from_quat"]
+           "REQUIRED_TOPICS", "motor_torque", "event_messages", "ULOG_PARAMETERS", "EVENT_LEVEL", "ulog_to_csv",
+           "is_ulog", "quat_from_euler", "euler_from_quat"]
 
 #: The file's first 7 bytes (then the version byte, 1).
 ULOG_MAGIC = b"ULog\x01\x12\x35"
@@ -70,7 +85,7 @@ _TS = [("uint64_t", 0, "timestamp"), ("uint64_t", 0, "timestamp_sample")]
 #: Topic -> fields ``(ULog type, array length or 0, name)``: PX4's names and types (msg/*.msg,
 #: upstream main 02e73e3b), the ones this writer fills, in the .msg's order (a field the log has
 #: nothing for, e.g. ``xyz_derivative``, is left out: a ULog names its fields, readers look
-#: them up by name; 430 bytes a row instead of 500).
+#: them up by name; about 470 bytes a row instead of 540).
 TOPICS: dict[str, list[tuple[str, int, str]]] = {
     "vehicle_attitude": _TS + [("float", 4, "q")],
     "vehicle_local_position": _TS + [
@@ -85,6 +100,9 @@ TOPICS: dict[str, list[tuple[str, int, str]]] = {
     "vehicle_torque_setpoint": _TS + [("float", 3, "xyz")],
     "actuator_motors": _TS + [("uint16_t", 0, "reversible_flags"), ("float", 12, "control")],
     "trajectory_setpoint": [("uint64_t", 0, "timestamp"), ("float", 3, "position"), ("float", 0, "yaw")],
+    "vehicle_local_position_setpoint": [("uint64_t", 0, "timestamp"), ("float", 0, "x"), ("float", 0, "y"),
+                                        ("float", 0, "z"), ("float", 0, "vx"), ("float", 0, "vy"),
+                                        ("float", 0, "vz"), ("float", 0, "yaw")],
     "vehicle_status": [("uint64_t", 0, "timestamp"), ("uint64_t", 0, "armed_time"), ("uint64_t", 0, "takeoff_time"),
                        ("uint8_t", 0, "arming_state"), ("uint8_t", 0, "nav_state"), ("uint8_t", 0, "vehicle_type")],
     "vehicle_land_detected": [("uint64_t", 0, "timestamp"), ("bool", 0, "ground_contact"),
@@ -106,7 +124,7 @@ _AIRBORNE = ("TAKEOFF", "SETTLE", "EXPERIMENT", "LAND", "ABORT_HOLD", "ABORT_LAN
 _DISARMED = ("CONNECT", "PREFLIGHT", "PRESTREAM", "ARM", "DISARMED", "")
 _ROW_TOPICS = ("vehicle_attitude", "vehicle_local_position", "vehicle_angular_velocity", "vehicle_rates_setpoint",
                "vehicle_attitude_setpoint", "vehicle_thrust_setpoint", "vehicle_torque_setpoint", "actuator_motors",
-               "trajectory_setpoint")
+               "trajectory_setpoint", "vehicle_local_position_setpoint")
 _EVENT_TOPICS = ("vehicle_status", "vehicle_land_detected")
 
 #: Topics :func:`ulog_columns` cannot do without (the rows and the state).
@@ -201,7 +219,8 @@ def _col(cols: Mapping[str, np.ndarray], name: str, n: int) -> np.ndarray:
 
 
 def write_ulog(path: str | Path, columns: Mapping[str, np.ndarray], *, torque: np.ndarray | None = None,
-               info: Mapping[str, str] | None = None, parameters: Mapping[str, float] | None = None) -> dict:
+               info: Mapping[str, str] | None = None, parameters: Mapping[str, float] | None = None,
+               messages: Sequence[tuple[float, int, str]] | None = None) -> dict:
     """Write the log's columns as a PX4 ULog (see the module doc).
 
     Parameters
@@ -216,7 +235,11 @@ def write_ulog(path: str | Path, columns: Mapping[str, np.ndarray], *, torque: n
     info : mapping, optional
         Extra ``char[]`` info messages (``sys_name`` ... are set).
     parameters : mapping, optional
-        Parameters (float) written as ULog parameter messages.
+        Parameters written as ULog parameter messages: an ``int`` as PX4's INT32 parameters
+        (``int32_t``, e.g. ``MAV_TYPE``), anything else as ``float``.
+    messages : sequence of (t, level, text), optional
+        Logged messages (ULog ``L``: what Flight Review lists under "Logged Messages"), ``t`` on
+        the columns' clock (s), ``level`` PX4's 0 (emergency) .. 7 (debug), 6 = info, 4 = warning.
 
     Returns
     -------
@@ -290,6 +313,10 @@ def write_ulog(path: str | Path, columns: Mapping[str, np.ndarray], *, torque: n
     tsp = row["trajectory_setpoint"]
     tsp["position"] = _f32(np.column_stack([c("x_d"), c("y_d"), c("z_d")]))
     tsp["yaw"] = _f32(c("yaw_sp"))
+    lps = row["vehicle_local_position_setpoint"]  # what Flight Review draws beside the position
+    lps["x"], lps["y"], lps["z"] = _f32(c("x_d")), _f32(c("y_d")), _f32(c("z_d"))
+    lps["vx"] = lps["vy"] = lps["vz"] = np.float32(np.nan)  # not logged: NaN, PX4's "not set"
+    lps["yaw"] = _f32(c("yaw_sp"))
     ol = row["offboard_log"]
     ol["phase"] = np.searchsorted(np.array(phases), phase) if phases else 0
     ol["mode"] = np.searchsorted(np.array(modes), mode) if modes else 0
@@ -331,20 +358,37 @@ def write_ulog(path: str | Path, columns: Mapping[str, np.ndarray], *, torque: n
         head += _info_str(k, str(v))
     head += _info("int32_t", "offboard_t_offset_us", offset) if offset < 2**31 else b""
     for pname, pval in (parameters or {}).items():
-        if isinstance(pval, (int, float)) and math.isfinite(float(pval)):
+        if isinstance(pval, bool) or not isinstance(pval, (int, float)) or not math.isfinite(float(pval)):
+            continue
+        if isinstance(pval, int) and -2**31 <= pval < 2**31:  # PX4's INT32 parameters (MAV_TYPE ...)
+            kb = f"int32_t {pname}".encode("utf-8")
+            head += _msg(b"P", struct.pack("<B", len(kb)) + kb + struct.pack("<i", pval))
+        else:
             kb = f"float {pname}".encode("utf-8")
             head += _msg(b"P", struct.pack("<B", len(kb)) + kb + struct.pack("<f", float(pval)))
     for name in topics:
         head += _msg(b"A", struct.pack("<BH", 0, ids[name]) + name.encode("utf-8"))
+    # logged messages ('L': PX4's log_level '0'..'7', timestamp, text) at their rows: each before the
+    # first row at or after its time
+    for t_msg, level, text in messages or ():
+        if not math.isfinite(t_msg):
+            continue
+        i = int(np.searchsorted(t, t_msg, side="left"))
+        us = int(round(t_msg * 1e6)) + offset
+        m = _msg(b"L", struct.pack("<BQ", 0x30 + max(0, min(7, int(level))), max(0, us)) + text.encode("utf-8")[:1000])
+        events.append(m)
+        ev_idx = np.append(ev_idx, min(i, n))
+    order = np.argsort(ev_idx, kind="stable")
     dest = Path(path)
     raw = row.tobytes()
     size = row.dtype.itemsize
     with _replacing(dest, "wb") as fh:
         fh.write(head)
         start = 0
-        for ev, i in zip(events, ev_idx.tolist()):  # each event before its row's messages
+        for k in order.tolist():  # each event before its row's messages
+            i = int(ev_idx[k])
             fh.write(raw[start * size:i * size])
-            fh.write(ev)
+            fh.write(events[k])
             start = i
         fh.write(raw[start * size:])
     return {"rows": n, "bytes": dest.stat().st_size, "topics": list(topics), "t_offset_us": offset}
@@ -380,10 +424,47 @@ def run_to_ulog(run: str | Path, out: str | Path | None = None) -> dict:
     for k in ("transport", "link", "mock"):
         if k in meta:
             info[f"offboard_{k}"] = str(meta[k])
-    res = write_ulog(Path(out) if out is not None else folder / "flight.ulg", cols, torque=torque, info=info)
+    from .export import MAX_SIDE_FILE_BYTES, _open_regular
+
+    try:
+        with _open_regular(folder / "events.log", MAX_SIDE_FILE_BYTES) as fh:
+            lines = fh.read(MAX_SIDE_FILE_BYTES).decode("utf-8", errors="replace").splitlines()
+    except (OSError, ValueError):  # no events.log (or not a regular file): the rows alone
+        lines = []
+    res = write_ulog(Path(out) if out is not None else folder / "flight.ulg", cols, torque=torque, info=info,
+                     parameters=ULOG_PARAMETERS, messages=event_messages(lines))
     res["path"] = str(Path(out) if out is not None else folder / "flight.ulg")
     res["seconds"] = time.perf_counter() - t0
     return res
+
+
+#: Parameters every ULog of ours carries: ``MAV_TYPE`` 2 (MAV_TYPE_QUADROTOR, INT32 as PX4's), from
+#: which Flight Review and pyulog's ``PX4ULog.get_mav_type`` name the vehicle.
+ULOG_PARAMETERS: dict[str, int] = {"MAV_TYPE": 2}
+
+#: events.log states -> PX4 log level (ULog ``L``: 3 error, 4 warning, 5 notice, 6 info, 7 debug).
+EVENT_LEVEL: dict[str, int] = {"FAILED": 3, "ABORTED": 3, "LOST": 3, "TRACEBACK": 3, "WARNING": 4,
+                               "REALTIME": 4, "INTERRUPT": 5, "CLOCK": 7}
+
+
+def event_messages(lines: Sequence[str]) -> list[tuple[float, int, str]]:
+    """``events.log`` lines (``ISO-time  t  STATE  text``, :mod:`offboard.flight.log`) as ULog
+    logged messages ``(t, level, "STATE text")`` (levels :data:`EVENT_LEVEL`, else 6 = info); a
+    line that does not parse is skipped (the events log is the record, this is a view of it)."""
+    out = []
+    for line in lines:
+        parts = line.split(None, 3)
+        if len(parts) < 3:
+            continue
+        try:
+            t = float(parts[1])
+        except ValueError:
+            continue
+        if not math.isfinite(t):
+            continue
+        state = parts[2]
+        out.append((t, EVENT_LEVEL.get(state, 6), " ".join(parts[2:])))
+    return out
 
 
 def motor_torque(M: np.ndarray, af_dict: dict, source: str = "airframe") -> np.ndarray:
