@@ -52,10 +52,12 @@ Properties (tests/test_command_filter.py):
 
 Hot path: :meth:`GeometricCommandFilter.update` runs every control step. It is written in
 plain float arithmetic (no small numpy calls): ``R_d`` is read with ``tolist()`` and the state
-is kept as Python floats; the logarithm of the sample-to-sample rotation and both remainder
-evaluations of the ETD2 step are written out inline, the step's ``sin``/``cos`` of ``|eps|``
-serve both ``expm(S(eps))`` and the next step's remainders, ``R_f`` and ``dw_f`` are formed
-once per sample (not per substep), and the three outputs are views of one (5, 3) array.
+is kept as Python floats; the logarithm of the sample-to-sample rotation is written out
+inline, both remainder evaluations of the ETD2 step share one plain-float function
+(``_remainder``, as law.c's ``filter_remainder``), the step's coefficients of ``|eps|``
+(:func:`offboard.control.so3.jacobian_coefficients`) serve both ``expm(S(eps))`` and the next
+step's remainders, ``R_f`` and ``dw_f`` are formed once per sample (not per substep), and the
+three outputs are views of one (5, 3) array.
 :meth:`GeometricCommandFilter.update_floats` is the same step on Python floats (no array in
 or out), for a caller that chains the stages itself.
 """
@@ -67,7 +69,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .so3 import logm_so3
+from .so3 import jacobian_coefficients, logm_floats, rt_mul_flat
 
 __all__ = ["GeometricCommandFilter"]
 
@@ -95,6 +97,31 @@ def _vec(w) -> list[float]:
         return w.tolist()
     except AttributeError:
         return [float(v) for v in w]
+
+
+def _remainder(ex: float, ey: float, ez: float, cx: float, cy: float, cz: float, ux: float, uy: float,
+               uz: float, s: float, cb: float, cj: float) -> tuple[float, float, float]:
+    """The remainder of the ``eps'`` equation at ``(eps, w) = (e, c)`` for the desired rate ``u``:
+    ``J_r^-1(e) (c - expm(-S(e)) u) - (c - u)``, with ``s, cb, cj`` of ``|e|``
+    (:func:`offboard.control.so3.jacobian_coefficients`), written out (both evaluations of
+    :meth:`GeometricCommandFilter._advance`; ``filter_remainder`` in offboard/native/law.c)."""
+    px = ey * uz - ez * uy  # e x u
+    py = ez * ux - ex * uz
+    pz = ex * uy - ey * ux
+    qx = ey * pz - ez * py  # e x (e x u)
+    qy = ez * px - ex * pz
+    qz = ex * py - ey * px
+    rx, ry, rz = cx - ux, cy - uy, cz - uz  # c - u
+    vx = rx + s * px - cb * qx  # v = c - expm(-S(e)) u
+    vy = ry + s * py - cb * qy
+    vz = rz + s * pz - cb * qz
+    px = ey * vz - ez * vy  # e x v
+    py = ez * vx - ex * vz
+    pz = ex * vy - ey * vx
+    qx = ey * pz - ez * py  # e x (e x v)
+    qy = ez * px - ex * pz
+    qz = ex * py - ey * px
+    return vx + 0.5 * px + cj * qx - rx, vy + 0.5 * py + cj * qy - ry, vz + 0.5 * pz + cj * qz - rz
 
 
 class GeometricCommandFilter:
@@ -312,19 +339,10 @@ class GeometricCommandFilter:
         # delta = log(M), M = R_d,k^T R_d,k+1: desired rotation over the step (first-order
         # hold). theta = atan2(sin, cos) (acos loses half the digits near 0); near a half
         # turn the skew part no longer gives the axis and so3.logm_so3 is used.
-        m00 = a00 * d00 + a10 * d10 + a20 * d20
-        m01 = a00 * d01 + a10 * d11 + a20 * d21
-        m02 = a00 * d02 + a10 * d12 + a20 * d22
-        m10 = a01 * d00 + a11 * d10 + a21 * d20
-        m11 = a01 * d01 + a11 * d11 + a21 * d21
-        m12 = a01 * d02 + a11 * d12 + a21 * d22
-        m20 = a02 * d00 + a12 * d10 + a22 * d20
-        m21 = a02 * d01 + a12 * d11 + a22 * d21
-        m22 = a02 * d02 + a12 * d12 + a22 * d22
+        m00, m01, m02, m10, m11, m12, m20, m21, m22 = M = rt_mul_flat(self._Rd, R_d)
         c = 0.5 * (m00 + m11 + m22 - 1.0)  # cos(theta)
         if c < -0.9:
-            M = np.array(((m00, m01, m02), (m10, m11, m12), (m20, m21, m22)))
-            dx, dy, dz = logm_so3(M).tolist()
+            dx, dy, dz = logm_floats(*M)
         else:
             vx, vy, vz = m21 - m12, m02 - m20, m10 - m01
             s = 0.5 * math.sqrt(vx * vx + vy * vy + vz * vz)  # sin(theta)
@@ -386,7 +404,7 @@ class GeometricCommandFilter:
         ``eps' = w - u, w' = -wn^2 eps - 2 xi wn w`` leaves out: the first is of order
         ``|eps| |w|``, ``|eps| |u|`` (zero when ``eps``, ``w`` and ``u`` are parallel), the
         second of order ``|eps|^3``. They are evaluated twice per step, at the start
-        (``E, W``) and at the predictor (``F, V``), written out inline (hot path) with::
+        (``E, W``) and at the predictor (``F, V``), by :func:`_remainder` (plain floats) with::
 
             expm(-S(eps)) u = u - s eps x u + cb eps x (eps x u)
             J_r^-1(eps) v   = v + 1/2 eps x v + cj eps x (eps x v)
@@ -414,25 +432,7 @@ class GeometricCommandFilter:
         wx, wy, wz = self._w
         # --- remainders at the start of the step: (E, W) = N(eps, w)
         s, cb, cj = self._rc
-        px = ey * uz - ez * uy  # eps x u
-        py = ez * ux - ex * uz
-        pz = ex * uy - ey * ux
-        qx = ey * pz - ez * py  # eps x (eps x u)
-        qy = ez * px - ex * pz
-        qz = ex * py - ey * px
-        rx, ry, rz = wx - ux, wy - uy, wz - uz  # w - u
-        vx = rx + s * px - cb * qx  # v = w - expm(-S(eps)) u
-        vy = ry + s * py - cb * qy
-        vz = rz + s * pz - cb * qz
-        px = ey * vz - ez * vy  # eps x v
-        py = ez * vx - ex * vz
-        pz = ex * vy - ey * vx
-        qx = ey * pz - ez * py  # eps x (eps x v)
-        qy = ez * px - ex * pz
-        qz = ex * py - ey * px
-        Ex = vx + 0.5 * px + cj * qx - rx  # J_r^-1(eps) v - (w - u)
-        Ey = vy + 0.5 * py + cj * qy - ry
-        Ez = vz + 0.5 * pz + cj * qz - rz
+        Ex, Ey, Ez = _remainder(ex, ey, ez, wx, wy, wz, ux, uy, uz, s, cb, cj)
         f = wn2 * (1.0 - s)
         Wx, Wy, Wz = f * ex, f * ey, f * ez
         # predictor: exact linear step with u and the remainders held (ETD1)
@@ -444,38 +444,11 @@ class GeometricCommandFilter:
         cy = p21 * ey + p22 * wy + g2 * iy + n2 * Wy
         cz = p21 * ez + p22 * wz + g2 * iz + n2 * Wz
         # --- remainders at the predictor: (F, V) = N(b, c), same formulas
-        th2 = bx * bx + by * by + bz * bz
-        if th2 < 1e-4:
-            s = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0)  # sin(th)/th
-            cb = 0.5 - th2 / 24.0  # (1 - cos th)/th^2
-            cj = (1.0 + th2 / 60.0) / 12.0  # 1/th^2 - (1 + cos th)/(2 th sin th)
-        else:
-            th = math.sqrt(th2)
-            sn, cs = math.sin(th), math.cos(th)
-            s = sn / th
-            cb = (1.0 - cs) / th2
-            cj = 1.0 / th2 - (1.0 + cs) / (2.0 * th * sn) if abs(sn) > 1e-12 else 1.0 / th2
-        px = by * uz - bz * uy
-        py = bz * ux - bx * uz
-        pz = bx * uy - by * ux
-        qx = by * pz - bz * py
-        qy = bz * px - bx * pz
-        qz = bx * py - by * px
-        rx, ry, rz = cx - ux, cy - uy, cz - uz
-        vx = rx + s * px - cb * qx
-        vy = ry + s * py - cb * qy
-        vz = rz + s * pz - cb * qz
-        px = by * vz - bz * vy
-        py = bz * vx - bx * vz
-        pz = bx * vy - by * vx
-        qx = by * pz - bz * py
-        qy = bz * px - bx * pz
-        qz = bx * py - by * px
+        s, cb, cj = jacobian_coefficients(bx * bx + by * by + bz * bz)
+        Fx, Fy, Fz = _remainder(bx, by, bz, cx, cy, cz, ux, uy, uz, s, cb, cj)
         f = wn2 * (1.0 - s)
         # corrector: remainders varying linearly over the step (ETD2), increments F - E, V - W
-        Fx = vx + 0.5 * px + cj * qx - rx - Ex
-        Fy = vy + 0.5 * py + cj * qy - ry - Ey
-        Fz = vz + 0.5 * pz + cj * qz - rz - Ez
+        Fx, Fy, Fz = Fx - Ex, Fy - Ey, Fz - Ez
         Vx, Vy, Vz = f * bx - Wx, f * by - Wy, f * bz - Wz
         x = bx + l1 * Fx + m1 * Vx
         y = by + l1 * Fy + m1 * Vy
@@ -491,23 +464,16 @@ class GeometricCommandFilter:
             th2 = x * x + y * y + z * z
         # th = |eps|: remainder coefficients of the next step and Rodrigues' a, b (a = s and
         # b = cb where both are the closed forms; Rodrigues' series is used below 1e-12)
-        if th2 < 1e-4:
-            s = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0)
-            cb = 0.5 - th2 / 24.0
-            cj = (1.0 + th2 / 60.0) / 12.0
-            if th2 < 1e-12:
-                a = 1.0 - th2 / 6.0
-                b = 0.5 - th2 / 24.0
-            else:
-                th = math.sqrt(th2)
-                a = math.sin(th) / th
-                b = (1.0 - math.cos(th)) / th2
-        else:
+        s, cb, cj = jacobian_coefficients(th2)
+        if th2 < 1e-12:
+            a = 1.0 - th2 / 6.0
+            b = 0.5 - th2 / 24.0
+        elif th2 < 1e-4:
             th = math.sqrt(th2)
-            sn, cs = math.sin(th), math.cos(th)
-            a = s = sn / th
-            b = cb = (1.0 - cs) / th2
-            cj = 1.0 / th2 - (1.0 + cs) / (2.0 * th * sn) if abs(sn) > 1e-12 else 1.0 / th2
+            a = math.sin(th) / th
+            b = (1.0 - math.cos(th)) / th2
+        else:
+            a, b = s, cb
         self._rc = (s, cb, cj)
         self._eps = (x, y, z)
         self._w = (wx, wy, wz)

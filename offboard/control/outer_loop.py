@@ -40,6 +40,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .so3 import rt_mul_flat
+
 __all__ = [
     "OuterLoopOutput",
     "HierarchicalOuterLoop",
@@ -110,20 +112,6 @@ def _flat(R) -> tuple:
 def _floats3(w) -> list:
     return w.tolist() if type(w) is _ndarray else _vec(w)
 
-
-def _attitude_error(R, R_d) -> tuple:
-    """The nine entries of ``R_e = R_d^T R`` (Eq. (2.21a)), row by row, as floats (hot path).
-
-    ``R`` and ``R_d`` are 9 Python floats each, row by row.
-    """
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
-    d00, d01, d02, d10, d11, d12, d20, d21, d22 = R_d
-    return (d00 * r00 + d10 * r10 + d20 * r20, d00 * r01 + d10 * r11 + d20 * r21,
-            d00 * r02 + d10 * r12 + d20 * r22,
-            d01 * r00 + d11 * r10 + d21 * r20, d01 * r01 + d11 * r11 + d21 * r21,
-            d01 * r02 + d11 * r12 + d21 * r22,
-            d02 * r00 + d12 * r10 + d22 * r20, d02 * r01 + d12 * r11 + d22 * r21,
-            d02 * r02 + d12 * r12 + d22 * r22)
 
 def _vec(w) -> list[float]:
     """A 3-vector that is not exactly an ``ndarray`` as Python floats (see :func:`_rows`)."""
@@ -285,6 +273,21 @@ class _OuterLoop:
     :meth:`evaluate` on Python floats, read back into an :class:`OuterLoopOutput`."""
 
     def evaluate(self, R, w, R_d, w_d, dw_d) -> tuple:  # pragma: no cover - abstract
+        """:meth:`__call__` on Python floats: the same law, the same numbers, no array.
+
+        Parameters
+        ----------
+        R, R_d : sequence of 9 floats
+            Attitude and desired attitude, row by row.
+        w, w_d, dw_d : sequence of 3 floats
+            Measured and desired body rate (rad/s), derivative of the desired rate (rad/s^2).
+
+        Returns
+        -------
+        tuple of 21 floats
+            ``w_v`` (3), ``dw_v`` (3), ``R_e`` row by row (9), ``gamma`` (3), ``gamma_dot`` (3):
+            the rows of :meth:`__call__`'s (7, 3) array.
+        """
         raise NotImplementedError
 
     def __call__(self, R, w, R_d, w_d, dw_d) -> OuterLoopOutput:
@@ -356,22 +359,8 @@ class HierarchicalOuterLoop(_OuterLoop):
         self._K_diag = tuple(float(v) for v in np.diag(K)) if diagonal else None
 
     def evaluate(self, R, w, R_d, w_d, dw_d) -> tuple:
-        """:meth:`__call__` on Python floats: the same law, the same numbers, no array.
-
-        Parameters
-        ----------
-        R, R_d : sequence of 9 floats
-            Attitude and desired attitude, row by row.
-        w, w_d, dw_d : sequence of 3 floats
-            Measured and desired body rate (rad/s), derivative of the desired rate (rad/s^2).
-
-        Returns
-        -------
-        tuple of 21 floats
-            ``w_v`` (3), ``dw_v`` (3), ``R_e`` row by row (9), ``gamma`` (3), ``gamma_dot`` (3):
-            the rows of :meth:`__call__`'s (7, 3) array.
-        """
-        e00, e01, e02, e10, e11, e12, e20, e21, e22 = _attitude_error(R, R_d)
+        """:meth:`_OuterLoop.evaluate`: the hierarchical law on Python floats."""
+        e00, e01, e02, e10, e11, e12, e20, e21, e22 = rt_mul_flat(R_d, R)  # R_e = R_d^T R (2.21a)
         wx, wy, wz = w
         ax, ay, az = w_d
         bx, by, bz = dw_d
@@ -552,22 +541,8 @@ class GeodesicOuterLoop(_OuterLoop):
         return self.k(geodesic_psi(theta))
 
     def evaluate(self, R, w, R_d, w_d, dw_d) -> tuple:
-        """:meth:`__call__` on Python floats: the same law, the same numbers, no array.
-
-        Parameters
-        ----------
-        R, R_d : sequence of 9 floats
-            Attitude and desired attitude, row by row.
-        w, w_d, dw_d : sequence of 3 floats
-            Measured and desired body rate (rad/s), derivative of the desired rate (rad/s^2).
-
-        Returns
-        -------
-        tuple of 21 floats
-            ``w_v``, ``dw_v``, ``R_e`` row by row, ``gamma``, ``gamma_dot`` (the rows of
-            :meth:`__call__`'s (7, 3) array).
-        """
-        e00, e01, e02, e10, e11, e12, e20, e21, e22 = _attitude_error(R, R_d)
+        """:meth:`_OuterLoop.evaluate`: the geodesic law on Python floats."""
+        e00, e01, e02, e10, e11, e12, e20, e21, e22 = rt_mul_flat(R_d, R)  # R_e = R_d^T R (2.21a)
         wx, wy, wz = w
         fx, fy, fz = w_d
         bx, by, bz = dw_d

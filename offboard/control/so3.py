@@ -34,9 +34,27 @@ __all__ = [
     "attitude_error_index",
     "rotation_angle",
     "is_rotation",
+    # plain-float fast paths (tuples / nested lists of Python floats, no ndarray)
+    "quat_mul",
+    "quat_conj",
+    "quat_normalize",
+    "quat_z_axis",
+    "quat_from_two_vectors",
+    "unit_quat_flat",
+    "quat_flat",
+    "quat_to_rows",
+    "quat_to_euler",
+    "rows_to_euler",
+    "rot_to_quat_rows",
+    "rt_mul_flat",
+    "logm_floats",
+    "jacobian_coefficients",
 ]
 
 _I3 = np.eye(3)
+_ndarray = np.ndarray
+_array = np.array
+_sqrt, _asin, _atan2 = math.sqrt, math.asin, math.atan2
 
 
 def hat(w: np.ndarray) -> np.ndarray:
@@ -260,3 +278,139 @@ def is_rotation(R: np.ndarray, tol: float = 1e-9) -> bool:
         and float(np.max(np.abs(R.T @ R - _I3))) <= tol
         and abs(float(np.linalg.det(R)) - 1.0) <= tol
     )
+
+
+# ------------------------------------------------------------------------------------------------
+# Plain-float fast paths. The per-step code (the flight's Python law, the command filter, the mock's
+# PX4 model) works on Python floats: a 3x3 matrix as 9 floats row by row ("flat") or as nested
+# rows, a quaternion as a 4-tuple (w, x, y, z). Each helper is written once here, beside the
+# ndarray reference above, and tests/test_so3.py checks it against that reference (bit for bit
+# where the operations are the same) and against closed forms.
+# ------------------------------------------------------------------------------------------------
+def quat_mul(a, b) -> tuple[float, float, float, float]:
+    """The Hamilton product ``a b`` of two quaternions ``(w, x, y, z)`` (the rotation ``a`` after ``b``)."""
+    w0, x0, y0, z0 = a
+    w1, x1, y1, z1 = b
+    return (w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1, w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+            w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1, w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1)
+
+
+def quat_conj(q) -> tuple[float, float, float, float]:
+    """The conjugate ``(w, -x, -y, -z)``: the inverse of a unit quaternion."""
+    return (q[0], -q[1], -q[2], -q[3])
+
+
+def quat_normalize(q) -> tuple[float, float, float, float]:
+    """``q / |q|`` (a zero quaternion raises ZeroDivisionError)."""
+    n = _sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+
+
+def quat_z_axis(q) -> tuple[float, float, float]:
+    """Third column of the rotation matrix of the unit quaternion ``q``: the body z axis in the
+    world frame, with PX4's ``Dcm(q)`` entry ``w^2 - x^2 - y^2 + z^2`` (not ``1 - 2 (x^2 + y^2)``)."""
+    w, x, y, z = q
+    return (2.0 * (x * z + w * y), 2.0 * (y * z - w * x), w * w - x * x - y * y + z * z)
+
+
+def quat_from_two_vectors(src, dst) -> tuple[float, float, float, float]:
+    """PX4 ``Quaternion(src, dst)``: the shortest rotation taking the direction ``src`` to ``dst``
+    (unit quaternion; for opposite vectors a half turn about an axis normal to ``src``)."""
+    cr = (src[1] * dst[2] - src[2] * dst[1], src[2] * dst[0] - src[0] * dst[2],
+          src[0] * dst[1] - src[1] * dst[0])
+    dt = src[0] * dst[0] + src[1] * dst[1] + src[2] * dst[2]
+    if math.sqrt(cr[0] ** 2 + cr[1] ** 2 + cr[2] ** 2) < 1e-5 and dt < 0.0:
+        a = (abs(src[0]), abs(src[1]), abs(src[2]))
+        if a[0] < a[1]:
+            axis = (1.0, 0.0, 0.0) if a[0] < a[2] else (0.0, 0.0, 1.0)
+        else:
+            axis = (0.0, 1.0, 0.0) if a[1] < a[2] else (0.0, 0.0, 1.0)
+        cr = (src[1] * axis[2] - src[2] * axis[1], src[2] * axis[0] - src[0] * axis[2],
+              src[0] * axis[1] - src[1] * axis[0])
+        w = 0.0
+    else:
+        w = dt + math.sqrt((src[0] ** 2 + src[1] ** 2 + src[2] ** 2)
+                           * (dst[0] ** 2 + dst[1] ** 2 + dst[2] ** 2))
+    return quat_normalize((w, cr[0], cr[1], cr[2]))
+
+
+def unit_quat_flat(q) -> tuple[float, ...]:
+    """The rotation matrix (Eq. (A.3)) of a quaternion ``(w, x, y, z)`` taken as unit (not
+    normalized), as 9 floats row by row: the operations of :func:`quat_to_rot` after its norm."""
+    w, x, y, z = q
+    return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+
+
+def quat_flat(q) -> tuple[float, ...]:
+    """:func:`quat_to_rot` as 9 floats row by row, normalized first (the same operations, hence the
+    same bits); a zero quaternion gives the identity instead of raising."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    n = _sqrt(w * w + x * x + y * y + z * z) or 1.0
+    return unit_quat_flat((w / n, x / n, y / n, z / n))
+
+
+def quat_to_rows(q) -> list[list[float]]:
+    """Rotation matrix (nested lists) of a quaternion ``(w, x, y, z)``, normalized first (Eq. (A.3)):
+    :func:`quat_flat` in rows."""
+    f = quat_flat(q)
+    return [[f[0], f[1], f[2]], [f[3], f[4], f[5]], [f[6], f[7], f[8]]]
+
+
+def rows_to_euler(R) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (rad) of ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (PX4's ZYX), nested rows or an
+    ndarray: :func:`rot_to_euler` on Python floats (a NaN entry gives NaN, not a clamped angle)."""
+    if type(R) is _ndarray:  # Python floats: indexing an array makes numpy scalars (slow)
+        R = R.tolist()
+    r20 = R[2][0]
+    pitch = _asin(-1.0 if r20 > 1.0 else (1.0 if r20 < -1.0 else -r20))
+    return _atan2(R[2][1], R[2][2]), pitch, _atan2(R[1][0], R[0][0])
+
+
+def quat_to_euler(q) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (rad, PX4's ZYX) of a quaternion ``(w, x, y, z)``: Eq. (A.3), then the angles.
+
+    The same floating-point operations as ``rows_to_euler(quat_to_rows(q))`` (hence the same
+    bits), computing only the five matrix entries the angles need.
+    """
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    n = _sqrt(w * w + x * x + y * y + z * z) or 1.0
+    w, x, y, z = w / n, x / n, y / n, z / n
+    r20 = 2 * (x * z - w * y)
+    pitch = _asin(-1.0 if r20 > 1.0 else (1.0 if r20 < -1.0 else -r20))
+    return (_atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), pitch,
+            _atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z)))
+
+
+def rt_mul_flat(A, B) -> tuple[float, ...]:
+    """``A^T B`` of two 3x3 matrices given as 9 floats row by row, row by row: the relative rotation
+    (``R_e = R_d^T R`` of Eq. (2.21a) is ``rt_mul_flat(R_d, R)``)."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = A
+    b00, b01, b02, b10, b11, b12, b20, b21, b22 = B
+    return (a00 * b00 + a10 * b10 + a20 * b20, a00 * b01 + a10 * b11 + a20 * b21,
+            a00 * b02 + a10 * b12 + a20 * b22,
+            a01 * b00 + a11 * b10 + a21 * b20, a01 * b01 + a11 * b11 + a21 * b21,
+            a01 * b02 + a11 * b12 + a21 * b22,
+            a02 * b00 + a12 * b10 + a22 * b20, a02 * b01 + a12 * b11 + a22 * b21,
+            a02 * b02 + a12 * b12 + a22 * b22)
+
+
+def logm_floats(*m: float) -> tuple[float, float, float]:
+    """:func:`logm_so3` of a matrix given as 9 floats, row by row, as a tuple (the same call: the
+    command filter's half-turn branch, which the compiled law calls back)."""
+    return tuple(logm_so3(_array(((m[0], m[1], m[2]), (m[3], m[4], m[5]), (m[6], m[7], m[8])))).tolist())
+
+
+def jacobian_coefficients(th2: float) -> tuple[float, float, float]:
+    """``(s, cb, cj) = (sin th / th, (1 - cos th) / th^2, 1/th^2 - (1 + cos th) / (2 th sin th))`` at
+    ``th2 = th^2`` (plain floats): with them ``expm(-S(e)) u = u - s e x u + cb e x (e x u)`` and
+    the inverse right Jacobian ``J_r^-1(e) v = v + e x v / 2 + cj e x (e x v)`` (``th = |e|``), the
+    command filter's remainders. Series below ``th2 = 1e-4``; at ``sin th = 0`` (a full turn)
+    ``cj = 1 / th^2``. ``cb`` is written with ``1 - cos`` (as the compiled law), unlike
+    :func:`rodrigues_coefficients`."""
+    if th2 < 1e-4:
+        return 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0), 0.5 - th2 / 24.0, (1.0 + th2 / 60.0) / 12.0
+    th = math.sqrt(th2)
+    sn, cs = math.sin(th), math.cos(th)
+    return sn / th, (1.0 - cs) / th2, (1.0 / th2 - (1.0 + cs) / (2.0 * th * sn) if abs(sn) > 1e-12 else 1.0 / th2)
