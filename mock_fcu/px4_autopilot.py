@@ -134,53 +134,6 @@ def rtl_return_altitude(alt: float, dist: float, return_alt: float, cone_deg: in
     return alt if r < alt else (return_alt if r > return_alt else r)
 
 
-# ----------------------------------------------------------------------------------------
-# quaternion helpers (plain floats, Hamilton convention, (w, x, y, z), body -> world)
-# ----------------------------------------------------------------------------------------
-def _qmul(a, b):
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw)
-
-
-def _qinv(q):
-    return (q[0], -q[1], -q[2], -q[3])
-
-
-def _qnormalize(q):
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
-
-
-def _dcm_z(q):
-    """Third column of the rotation matrix of ``q``: the body z axis in the world frame."""
-    w, x, y, z = q
-    return (2.0 * (x * z + w * y), 2.0 * (y * z - w * x), w * w - x * x - y * y + z * z)
-
-
-def _q_from_two_vectors(src, dst):
-    """PX4 ``Quaternion(src, dst)``: the shortest rotation taking ``src`` to ``dst``."""
-    cr = (src[1] * dst[2] - src[2] * dst[1], src[2] * dst[0] - src[0] * dst[2],
-          src[0] * dst[1] - src[1] * dst[0])
-    dt = src[0] * dst[0] + src[1] * dst[1] + src[2] * dst[2]
-    if math.sqrt(cr[0] ** 2 + cr[1] ** 2 + cr[2] ** 2) < 1e-5 and dt < 0.0:
-        a = (abs(src[0]), abs(src[1]), abs(src[2]))
-        if a[0] < a[1]:
-            axis = (1.0, 0.0, 0.0) if a[0] < a[2] else (0.0, 0.0, 1.0)
-        else:
-            axis = (0.0, 1.0, 0.0) if a[1] < a[2] else (0.0, 0.0, 1.0)
-        cr = (src[1] * axis[2] - src[2] * axis[1], src[2] * axis[0] - src[0] * axis[2],
-              src[0] * axis[1] - src[1] * axis[0])
-        w = 0.0
-    else:
-        w = dt + math.sqrt((src[0] ** 2 + src[1] ** 2 + src[2] ** 2)
-                           * (dst[0] ** 2 + dst[1] ** 2 + dst[2] ** 2))
-    return _qnormalize((w, cr[0], cr[1], cr[2]))
-
-
 def px4_attitude_control(q, q_d, yawspeed_ff: float, gains, yaw_weight: float, rate_max):
     """Body-rate setpoint of PX4's attitude P law (``src/modules/mc_att_control/AttitudeControl``).
 
@@ -211,27 +164,27 @@ def px4_attitude_control(q, q_d, yawspeed_ff: float, gains, yaw_weight: float, r
     """
     yw = min(max(float(yaw_weight), 0.0), 1.0)
     kp = (float(gains[0]), float(gains[1]), float(gains[2]) / yw if yw > 1e-4 else float(gains[2]))
-    q = _qnormalize(tuple(float(x) for x in q))
-    qd = _qnormalize(tuple(float(x) for x in q_d))
-    e_z = _dcm_z(q)
-    e_z_d = _dcm_z(qd)
-    q_red = _q_from_two_vectors(e_z, e_z_d)
+    q = so3.quat_normalize(tuple(float(x) for x in q))
+    qd = so3.quat_normalize(tuple(float(x) for x in q_d))
+    e_z = so3.quat_z_axis(q)
+    e_z_d = so3.quat_z_axis(qd)
+    q_red = so3.quat_from_two_vectors(e_z, e_z_d)
     if abs(q_red[1]) > 1.0 - 1e-5 or abs(q_red[2]) > 1.0 - 1e-5:
         q_red = qd  # vehicle and thrust point in opposite directions
     else:
-        q_red = _qmul(q_red, q)
-    q_mix = _qmul(_qinv(q_red), qd)
+        q_red = so3.quat_mul(q_red, q)
+    q_mix = so3.quat_mul(so3.quat_conj(q_red), qd)
     if q_mix[0] < 0.0:
         q_mix = (-q_mix[0], -q_mix[1], -q_mix[2], -q_mix[3])
     m0 = min(max(q_mix[0], -1.0), 1.0)
     m3 = min(max(q_mix[3], -1.0), 1.0)
-    qd = _qmul(q_red, (math.cos(yw * math.acos(m0)), 0.0, 0.0, math.sin(yw * math.asin(m3))))
-    qe = _qmul(_qinv(q), qd)
+    qd = so3.quat_mul(q_red, (math.cos(yw * math.acos(m0)), 0.0, 0.0, math.sin(yw * math.asin(m3))))
+    qe = so3.quat_mul(so3.quat_conj(q), qd)
     if qe[0] < 0.0:
         qe = (-qe[0], -qe[1], -qe[2], -qe[3])
     out = [2.0 * qe[1] * kp[0], 2.0 * qe[2] * kp[1], 2.0 * qe[3] * kp[2]]
     if math.isfinite(yawspeed_ff) and yawspeed_ff != 0.0:
-        zb = _dcm_z(_qinv(q))  # R^T e3: world z in body axes
+        zb = so3.quat_z_axis(so3.quat_conj(q))  # R^T e3: world z in body axes
         out = [out[i] + zb[i] * yawspeed_ff for i in range(3)]
     return tuple(min(max(out[i], -rate_max[i]), rate_max[i]) for i in range(3))
 
@@ -771,19 +724,15 @@ class Snapshot:
     def R(self) -> tuple:
         """Rotation body -> NED of ``q``, rows of plain floats (Eq. (2.1))."""
         if self._R is None:
-            w, x, y, z = self.q
-            self._R = ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
-                       (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
-                       (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+            f = so3.unit_quat_flat(self.q)  # q is unit: not normalized again
+            self._R = (f[0:3], f[3:6], f[6:9])
         return self._R
 
     @property
     def euler(self) -> tuple:
-        """Roll, pitch, yaw of ``R``, rad (PX4's ZYX convention, as ``so3.rot_to_euler``)."""
+        """Roll, pitch, yaw of ``R``, rad (PX4's ZYX convention, ``so3.rows_to_euler``)."""
         if self._euler is None:
-            R = self.R
-            self._euler = (math.atan2(R[2][1], R[2][2]), math.asin(max(-1.0, min(1.0, -R[2][0]))),
-                           math.atan2(R[1][0], R[0][0]))
+            self._euler = so3.rows_to_euler(self.R)
         return self._euler
 
 
@@ -1239,7 +1188,7 @@ class SimulatedPX4:
         if not math.isfinite(float(yaw_rate)):
             yaw_rate = math.nan
         if self._offboard("attitude"):
-            self._ob_q = _qnormalize(qf)
+            self._ob_q = so3.quat_normalize(qf)
             self._ob_yawrate = float(yaw_rate)
             if thrust is not None and math.isfinite(thrust):
                 self._ob_thrust = min(max(float(thrust), 0.0), 1.0)

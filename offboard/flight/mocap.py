@@ -50,20 +50,14 @@ import socket
 from collections import deque
 from dataclasses import replace
 
+from offboard.control.so3 import quat_mul
+
 __all__ = ["MocapFusion", "MocapSource", "MOCAP_MAX_ABS", "quat_mul", "unit_quat", "pose_attitude", "rotvec",
            "quat_exp"]
 
 #: Largest |coordinate| (m) of a pose taken: beyond it a sample is hostile or broken (FlyART is
 #: 6 x 12 x 4 m; a geofence wider than 1 km is not a motion-capture volume)
 MOCAP_MAX_ABS = 1000.0
-
-
-def quat_mul(a, b) -> tuple[float, float, float, float]:
-    """The Hamilton product ``a b`` of two quaternions ``(w, x, y, z)``."""
-    w0, x0, y0, z0 = a
-    w1, x1, y1, z1 = b
-    return (w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1, w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
-            w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1, w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1)
 
 
 def unit_quat(q) -> tuple[float, float, float, float] | None:
