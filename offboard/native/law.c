@@ -951,6 +951,27 @@ static const char *cmd_names[14] = {"w_v_floats", "thrust_norm", "torque_norm", 
  *   as float(x[0]), float(x[1]), float(x[2]) (the object's own IndexError, KeyError, TypeError;
  *   float()'s ValueError for a bad string);
  * - the quaternion (not strict): indexed q[0] .. q[3] and used as it is. */
+/* One item of a vector as a double: an exact float as it is; else float(o) (conv: PyNumber_Float, its
+ * TypeError / ValueError) or o used as a number (PyFloat_AsDouble, its TypeError). -1 with the
+ * exception set on failure. The one item reader of read_vec's three loops. */
+static int item_double(PyObject *o, int conv, double *out)
+{
+    if (PyFloat_CheckExact(o)) {
+        *out = PyFloat_AS_DOUBLE(o);
+        return 0;
+    }
+    if (conv) {
+        PyObject *f = PyNumber_Float(o);
+        if (f == NULL)
+            return -1;
+        *out = PyFloat_AS_DOUBLE(f);
+        Py_DECREF(f);
+        return 0;
+    }
+    *out = PyFloat_AsDouble(o);
+    return *out == -1.0 && PyErr_Occurred() ? -1 : 0;
+}
+
 static int read_vec(PyObject *x, double *out, Py_ssize_t n, const char *name, int strict, int *defer)
 {
     Py_ssize_t i, len;
@@ -972,25 +993,13 @@ static int read_vec(PyObject *x, double *out, Py_ssize_t n, const char *name, in
         }
         PyObject **items = PySequence_Fast_ITEMS(x);
         for (i = 0; i < n; i++) {
-            PyObject *o = items[i];
-            if (PyFloat_CheckExact(o))
-                out[i] = PyFloat_AS_DOUBLE(o);
-            else if (conv) {
-                PyObject *f = PyNumber_Float(o);
-                if (f == NULL)
+            if (item_double(items[i], conv, out + i) < 0) {
+                if (conv || defer == NULL || !tup)
                     return -1;
-                out[i] = PyFloat_AS_DOUBLE(f);
-                Py_DECREF(f);
-            } else {
-                out[i] = PyFloat_AsDouble(o);
-                if (out[i] == -1.0 && PyErr_Occurred()) {
-                    if (defer == NULL || !tup)
-                        return -1;
-                    /* a tuple's items are used as they are: the TypeError comes with the arithmetic */
-                    PyErr_Clear();
-                    *defer = 2;
-                    out[i] = 0.0;
-                }
+                /* a tuple's items are used as they are: the TypeError comes with the arithmetic */
+                PyErr_Clear();
+                *defer = 2;
+                out[i] = 0.0;
             }
         }
         return 0;
@@ -1054,36 +1063,25 @@ static int read_vec(PyObject *x, double *out, Py_ssize_t n, const char *name, in
             if (items[i] == NULL)
                 r = -1;
         }
-        for (i = 0; i < n && i < 4 && r == 0; i++) {
-            out[i] = PyFloat_AsDouble(items[i]);
-            if (out[i] == -1.0 && PyErr_Occurred())
-                r = -1;
-        }
+        for (i = 0; i < n && i < 4 && r == 0; i++)
+            r = item_double(items[i], 0, out + i);
         for (i = 0; i < 4; i++)
             Py_XDECREF(items[i]);
         return r;
     }
-    for (i = 0; i < n; i++) {
-        PyObject *k = PyLong_FromSsize_t(i), *o, *f;
+    for (i = 0; i < n; i++) { /* (conv here) x[i], then float() */
+        PyObject *k = PyLong_FromSsize_t(i), *o;
+        int r;
         if (k == NULL)
             return -1;
         o = PyObject_GetItem(x, k);
         Py_DECREF(k);
         if (o == NULL)
             return -1;
-        if (conv) {
-            f = PyNumber_Float(o);
-            Py_DECREF(o);
-            if (f == NULL)
-                return -1;
-            out[i] = PyFloat_AS_DOUBLE(f);
-            Py_DECREF(f);
-        } else {
-            out[i] = PyFloat_AsDouble(o);
-            Py_DECREF(o);
-            if (out[i] == -1.0 && PyErr_Occurred())
-                return -1;
-        }
+        r = item_double(o, 1, out + i);
+        Py_DECREF(o);
+        if (r < 0)
+            return -1;
     }
     return 0;
 }
