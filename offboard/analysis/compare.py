@@ -847,19 +847,6 @@ def _load_curve(label: str, run_dir: Path, saturation: float | None) -> _Curve |
     return _Curve(label, t[mask] - t[mask][0], sel, saturation)
 
 
-def _col(c: dict, name: str, n: int) -> np.ndarray:
-    v = c.get(name)
-    return np.full(n, np.nan) if v is None else np.asarray(v, dtype=float)
-
-
-def _unwrap(a: np.ndarray) -> np.ndarray:
-    out = a.copy()
-    ok = np.isfinite(a)
-    if ok.any():
-        out[ok] = np.unwrap(a[ok])
-    return out
-
-
 def plot_overlays(curves: Sequence[tuple[str, str | Path, float | None]], out_dir: str | Path, name: str,
                   kinds: Sequence[str] = FIGURE_KINDS, title: str | None = None, dpi: int = 100) -> list[Path]:
     """Overlaid figures of several runs of one flight, one curve (colour) per run.
@@ -888,7 +875,7 @@ def plot_overlays(curves: Sequence[tuple[str, str | Path, float | None]], out_di
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from offboard.flight.plot import attitude_errors
+    from offboard.flight.plot import attitude_errors, column, unwrap_finite
 
     unknown = [k for k in kinds if k not in FIGURE_KINDS]
     if unknown:
@@ -917,14 +904,14 @@ def plot_overlays(curves: Sequence[tuple[str, str | Path, float | None]], out_di
             for ax, ang in zip(axs, ("roll", "pitch", "yaw")):
                 if ang == "yaw":
                     d0 = data[0]
-                    sp = _col(d0.c, "yaw_sp", d0.t.size)
+                    sp = column(d0.c, "yaw_sp", d0.t.size)
                     if np.isfinite(sp).any():
                         ax.plot(d0.t, sp * deg, ":", color="0.3", lw=1.0, label="trajectory yaw_d")
                 for cv, col in zip(data, colors):
-                    a = _col(cv.c, ang, cv.t.size)
-                    d = _col(cv.c, f"{ang}_d", cv.t.size)
+                    a = column(cv.c, ang, cv.t.size)
+                    d = column(cv.c, f"{ang}_d", cv.t.size)
                     if ang == "yaw":
-                        a, d = _unwrap(a), _unwrap(d)
+                        a, d = unwrap_finite(a), unwrap_finite(d)
                     ax.plot(cv.t, d * deg, "--", color=col, lw=0.9, alpha=0.7)
                     ax.plot(cv.t, a * deg, color=col, lw=1.1, label=cv.label)
                 ax.set_ylabel(f"{ang} [deg]")
@@ -938,8 +925,8 @@ def plot_overlays(curves: Sequence[tuple[str, str | Path, float | None]], out_di
             axs = fig.subplots(4, 1, sharex=True)
             for cv, col in zip(data, colors):
                 n = cv.t.size
-                q = np.column_stack([_col(cv.c, k, n) for k in ("qw", "qx", "qy", "qz")])
-                e = np.column_stack([_col(cv.c, k, n) for k in ("roll_d", "pitch_d", "yaw_d")])
+                q = np.column_stack([column(cv.c, k, n) for k in ("qw", "qx", "qy", "qz")])
+                e = np.column_stack([column(cv.c, k, n) for k in ("roll_d", "pitch_d", "yaw_d")])
                 theta, index = attitude_errors(q, e)
                 for i in range(3):
                     axs[i].plot(cv.t, theta[:, i] * deg, color=col, lw=1.0, label=cv.label)
@@ -957,11 +944,11 @@ def plot_overlays(curves: Sequence[tuple[str, str | Path, float | None]], out_di
             a1, a2 = fig.subplots(1, 2)
             d0 = data[0]
             n0 = d0.t.size
-            xd, yd, zd = (_col(d0.c, f"{k}_d", n0) for k in "xyz")
+            xd, yd, zd = (column(d0.c, f"{k}_d", n0) for k in "xyz")
             a1.plot(yd, xd, "--", color="k", lw=1.0, label="desired")
             a2.plot(yd, -zd, "--", color="k", lw=1.0, label="desired")
             for cv, col in zip(data, colors):
-                x, y, z = (_col(cv.c, k, cv.t.size) for k in "xyz")
+                x, y, z = (column(cv.c, k, cv.t.size) for k in "xyz")
                 a1.plot(y, x, color=col, lw=1.0, label=cv.label)
                 a2.plot(y, -z, color=col, lw=1.0, label=cv.label)
             a1.set_xlabel("y (east) [m]")
@@ -983,7 +970,7 @@ def plot_overlays(curves: Sequence[tuple[str, str | Path, float | None]], out_di
             a1, a2 = fig.subplots(2, 1, sharex=True)
             for cv, col in zip(data, colors):
                 n = cv.t.size
-                err = [(_col(cv.c, k, n) - _col(cv.c, f"{k}_d", n)) * 100.0 for k in "xyz"]
+                err = [(column(cv.c, k, n) - column(cv.c, f"{k}_d", n)) * 100.0 for k in "xyz"]
                 a1.plot(cv.t, err[0], color=col, lw=1.0, label=cv.label)
                 a2.plot(cv.t, np.sqrt(sum(e * e for e in err)), color=col, lw=1.0, label=cv.label)
             a1.set_ylabel("x - x_d [cm]  (6.7)")
@@ -999,7 +986,7 @@ def plot_overlays(curves: Sequence[tuple[str, str | Path, float | None]], out_di
             sats = sorted({cv.saturation for cv in data if cv.saturation is not None})
             for i, ax in enumerate(axs, start=1):
                 for cv, col in zip(data, colors):
-                    ax.plot(cv.t, _col(cv.c, f"motor{i}", cv.t.size) * 100.0, color=col, lw=0.9, label=cv.label)
+                    ax.plot(cv.t, column(cv.c, f"motor{i}", cv.t.size) * 100.0, color=col, lw=0.9, label=cv.label)
                 for s in sats:
                     ax.axhline(s * 100.0, color="k", ls="--", lw=0.8)
                 ax.set_title(f"rotor {i}", fontsize=9)

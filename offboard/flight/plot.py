@@ -25,7 +25,7 @@ import numpy as np
 from .export import Run, read_run
 from .metrics import experiment_mask
 
-__all__ = ["attitude_errors", "plot_run", "FIGURES"]
+__all__ = ["attitude_errors", "plot_run", "FIGURES", "column", "unwrap_finite"]
 
 FIGURES = ("attitude", "attitude_error", "position_error", "trajectory", "rotors")
 
@@ -74,7 +74,8 @@ def _select(run: Run, all_phases: bool) -> tuple[np.ndarray, dict[str, np.ndarra
     return t[sel] - t0, out
 
 
-def _get(c: dict, name: str, n: int) -> np.ndarray:
+def column(c: dict, name: str, n: int) -> np.ndarray:
+    """Column ``name`` of a run's columns ``c`` as floats, or ``n`` NaN when the log lacks it."""
     v = c.get(name)
     return np.full(n, np.nan) if v is None else np.asarray(v, dtype=float)
 
@@ -125,12 +126,12 @@ def plot_run(run: str | Path | Run, out_dir: str | Path | None = None, all_phase
     fig = Figure(figsize=(8, 7), layout="constrained")
     axs = fig.subplots(3, 1, sharex=True)
     for ax, name in zip(axs, ("roll", "pitch", "yaw")):
-        a = _get(c, name, n)
-        d = _get(c, f"{name}_d", n)
+        a = column(c, name, n)
+        d = column(c, f"{name}_d", n)
         if name == "yaw":
-            a = _unwrap(a)
-            d = _unwrap(d)
-            sp = _get(c, "yaw_sp", n)
+            a = unwrap_finite(a)
+            d = unwrap_finite(d)
+            sp = column(c, "yaw_sp", n)
             if np.isfinite(sp).any():
                 ax.plot(t, sp * deg, ":", color="0.4", lw=1.0, label="trajectory yaw_d")
         ax.plot(t, d * deg, "--", lw=1.2, label=f"{name}_d (R_d)")
@@ -142,8 +143,8 @@ def plot_run(run: str | Path | Run, out_dir: str | Path | None = None, all_phase
     save(fig, "attitude")
 
     # attitude error
-    q = np.column_stack([_get(c, k, n) for k in ("qw", "qx", "qy", "qz")])
-    e = np.column_stack([_get(c, k, n) for k in ("roll_d", "pitch_d", "yaw_d")])
+    q = np.column_stack([column(c, k, n) for k in ("qw", "qx", "qy", "qz")])
+    e = np.column_stack([column(c, k, n) for k in ("roll_d", "pitch_d", "yaw_d")])
     theta, index = attitude_errors(q, e) if n else (np.empty((0, 3)), np.empty(0))
     fig = Figure(figsize=(8, 7), layout="constrained")
     axs = fig.subplots(4, 1, sharex=True)
@@ -162,7 +163,7 @@ def plot_run(run: str | Path | Run, out_dir: str | Path | None = None, all_phase
     axs = fig.subplots(4, 1, sharex=True)
     errs = []
     for ax, k in zip(axs, "xyz"):
-        err = (_get(c, k, n) - _get(c, f"{k}_d", n)) * 100.0
+        err = (column(c, k, n) - column(c, f"{k}_d", n)) * 100.0
         errs.append(err)
         ax.plot(t, err, lw=1.0)
         ax.set_ylabel(f"{k} - {k}_d [cm]")
@@ -176,8 +177,8 @@ def plot_run(run: str | Path | Run, out_dir: str | Path | None = None, all_phase
     # 2-D trajectory
     fig = Figure(figsize=(10, 5), layout="constrained")
     a1, a2 = fig.subplots(1, 2)
-    x, y, z = (_get(c, k, n) for k in "xyz")
-    xd, yd, zd = (_get(c, f"{k}_d", n) for k in "xyz")
+    x, y, z = (column(c, k, n) for k in "xyz")
+    xd, yd, zd = (column(c, f"{k}_d", n) for k in "xyz")
     a1.plot(yd, xd, "--", lw=1.2, label="desired")
     a1.plot(y, x, lw=1.0, label="flown")
     a1.set_xlabel("y (east) [m]")
@@ -200,7 +201,7 @@ def plot_run(run: str | Path | Run, out_dir: str | Path | None = None, all_phase
     ax = fig.subplots(1, 1)
     any_motor = False
     for i in range(1, 5):
-        m = _get(c, f"motor{i}", n)
+        m = column(c, f"motor{i}", n)
         if np.isfinite(m).any():
             any_motor = True
         ax.plot(t, m * 100.0, lw=1.0, label=f"rotor {i}")
@@ -222,7 +223,8 @@ def plot_run(run: str | Path | Run, out_dir: str | Path | None = None, all_phase
     return written
 
 
-def _unwrap(a: np.ndarray) -> np.ndarray:
+def unwrap_finite(a: np.ndarray) -> np.ndarray:
+    """``np.unwrap`` of the finite samples of an angle (rad); NaN samples stay NaN and are skipped."""
     out = a.copy()
     ok = np.isfinite(a)
     if ok.any():

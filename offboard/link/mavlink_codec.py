@@ -110,7 +110,11 @@ class FrameCodec:
             return None
         return self._payload(data, 0, data[1], dec)
 
-    def _payload(self, data: bytes, start: int, plen: int, dec):
+    @staticmethod
+    def _payload(data: bytes, start: int, plen: int, dec):
+        """The values of the frame at ``start`` (payload length ``plen``) of a decodable message,
+        ``dec = (struct, size, CRC_EXTRA)``, or None for a bad CRC; a payload cut of its trailing
+        zeros is padded, a longer one (newer extensions) truncated."""
         st, size, extra = dec
         end = start + 10 + plen
         # one CRC call over header + payload + CRC_EXTRA (the same CRC as accumulating the
@@ -135,7 +139,7 @@ class FrameCodec:
         """
         out = []
         i, n = 0, len(data)
-        decoders = self.decoders
+        decoders, payload = self.decoders, self._payload
         while i < n:
             if n - i < 12 or data[i] != 0xFD or data[i + 2] & 1:
                 return None
@@ -147,17 +151,11 @@ class FrameCodec:
             dec = decoders.get(mid)
             if dec is None:
                 out.append((mid, data[i + 5], data[i + 6], None))
-            else:  # _payload inlined (the hot path: one call per frame less)
-                st, size, extra = dec
-                pend = end - 2
-                if crc16(data[i + 1:pend] + extra) != (data[pend] | data[pend + 1] << 8):
+            else:
+                values = payload(data, i, plen, dec)
+                if values is None:  # a bad CRC
                     return None
-                payload = data[i + 10:pend]
-                if plen < size:
-                    payload += bytes(size - plen)
-                elif plen > size:
-                    payload = payload[:size]
-                out.append((mid, data[i + 5], data[i + 6], st.unpack(payload)))
+                out.append((mid, data[i + 5], data[i + 6], values))
             i = end
         return out
 
