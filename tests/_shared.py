@@ -9,6 +9,16 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
+class FakeClock:
+    """A clock for code that takes one (``FlightLog(clock=...)``): returns ``now``, set by the test."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now
+
+
 def shipped_flight(name: str, folder: Path, new_name: str | None = None) -> Path:
     """A copy of ``flights/<name>.toml`` in ``folder`` whose stale-telemetry timeout is 1 s
     instead of 0.25 s, optionally renamed (``flight.name`` and the file) to ``new_name``.

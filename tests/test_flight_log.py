@@ -22,18 +22,11 @@ from offboard.flight.log import COLUMNS, DESIGN_COLUMNS, EXTRA_COLUMNS, FlightLo
 from offboard.flight.plot import FIGURES, attitude_errors, plot_run
 
 from _figures import record
+from _shared import FakeClock
 
 ROOT = Path(__file__).resolve().parents[1]
 FLIGHTS = ROOT / "flights"
 OFFBOARD = Path(sys.executable).with_name("offboard")
-
-
-class FakeClock:
-    def __init__(self):
-        self.now = 0.0
-
-    def __call__(self):
-        return self.now
 
 
 def make_row(k: int, t: float, phase: str = "EXPERIMENT") -> dict:

@@ -25,17 +25,9 @@ from offboard.flight.export import read_run, read_timeseries
 from offboard.flight.log import COLUMNS, FlightLog, LogRootError, estimate_log_bytes, prepare_log_root, run_folder_name
 
 from _figures import record
-from _shared import REPO, shipped_flight
+from _shared import REPO, FakeClock, shipped_flight
 
 OFFBOARD = Path(sys.executable).with_name("offboard")
-
-
-class FakeClock:
-    def __init__(self):
-        self.now = 0.0
-
-    def __call__(self):
-        return self.now
 
 
 @pytest.fixture(scope="module")
