@@ -48,24 +48,24 @@ def _probability(text: str) -> float:
     return v
 
 
-def _milliseconds(text: str) -> float:
+def _time_arg(text: str, name: str, unit: str) -> float:
+    """A finite time >= 0 of an option, in ``unit`` (its ``name`` for the error)."""
     try:
         v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number of milliseconds: {text!r}") from None
+        raise argparse.ArgumentTypeError(f"not a number of {name}: {text!r}") from None
     if not v >= 0.0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"a time >= 0 ms is required: {text!r}")
-    return v * 1e-3
+        raise argparse.ArgumentTypeError(f"a time >= 0 {unit} is required: {text!r}")
+    return v
+
+
+def _milliseconds(text: str) -> float:
+    """An option in ms, as s."""
+    return _time_arg(text, "milliseconds", "ms") * 1e-3
 
 
 def _seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
-    if not v >= 0.0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"a time >= 0 s is required: {text!r}")
-    return v
+    return _time_arg(text, "seconds", "s")
 
 
 def _count(text: str) -> int:
