@@ -54,6 +54,7 @@ def test_rows_to_euler_is_rot_to_euler_bit_for_bit():
         assert _bits(so3.rows_to_euler(R.tolist())) == _bits(ref)
         assert _bits(so3.rows_to_euler(R)) == _bits(ref)  # an ndarray is read as floats
         assert all(type(v) is float for v in so3.rows_to_euler(R))
+        assert _bits(so3.flat_to_euler(R.ravel().tolist())) == _bits(ref)
     # out of range by rounding: clamped; NaN stays NaN
     assert so3.rows_to_euler([[1.0, 0, 0], [0, 1.0, 0], [-1.0 - 1e-15, 0, 1.0]])[1] == math.pi / 2
     assert math.isnan(so3.rows_to_euler([[1.0, 0, 0], [0, 1.0, 0], [math.nan, 0, 1.0]])[1])

@@ -45,6 +45,7 @@ __all__ = [
     "quat_to_rows",
     "quat_to_euler",
     "rows_to_euler",
+    "flat_to_euler",
     "rot_to_quat_rows",
     "rt_mul_flat",
     "logm_floats",
@@ -366,6 +367,13 @@ def rows_to_euler(R) -> tuple[float, float, float]:
     r20 = R[2][0]
     pitch = _asin(-1.0 if r20 > 1.0 else (1.0 if r20 < -1.0 else -r20))
     return _atan2(R[2][1], R[2][2]), pitch, _atan2(R[1][0], R[0][0])
+
+
+def flat_to_euler(R) -> tuple[float, float, float]:
+    """:func:`rows_to_euler` of a matrix given as 9 floats row by row (the same operations)."""
+    r20 = R[6]
+    return (_atan2(R[7], R[8]), _asin(-1.0 if r20 > 1.0 else (1.0 if r20 < -1.0 else -r20)),
+            _atan2(R[3], R[0]))
 
 
 def quat_to_euler(q) -> tuple[float, float, float]:
