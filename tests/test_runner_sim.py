@@ -130,6 +130,10 @@ class SimTransport(Transport):
         self.stats.tx_setpoints += 1
         self._answered.set()
 
+    @property
+    def command_answers(self) -> int:
+        return self.stats.rx_acks  # every command is answered at once (in _command)
+
     def _command(self, what: str, command: int, params: tuple) -> None:
         r = self.sim.command(command, params)
         self.stats.rx_acks += 1

@@ -451,7 +451,7 @@ class FlightRunner:
         self._next_status = 0.0  # monotonic time of the next status line (a terminal)
         self._next_status_t = 0.0  # flight time of the next status line (a file or a pipe)
         self._waiting: list = []  # (cond, t_end) of each _wait in progress
-        self._acks_seen = 0  # transport.stats.rx_acks at the last state
+        self._acks_seen = 0  # transport.command_answers at the last state
         self._poll_due = math.inf  # perf_counter time from which the watchdog re-checks them
         self._ending = False  # the flight is being ended (an abort handled): a signal ends it now
         self._end_now = False  # end at once: stop commanding and following
@@ -641,7 +641,7 @@ class FlightRunner:
             # of latency on the few states where the sequence moves on.
             defer = False
             if threading.get_ident() == self._loop_thread:
-                acks = tr.stats.rx_acks
+                acks = tr.command_answers
                 if acks != self._acks_seen:
                     self._acks_seen = acks
                     defer = True

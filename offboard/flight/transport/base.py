@@ -16,6 +16,9 @@ mock FCU) and offers exactly what an offboard attitude-rate client needs:
   uXRCE-DDS); PX4 <= 1.13, the ANT-X firmware and the mock FCU accept it.
 - ``arm`` / ``disarm`` / ``set_mode(OFFBOARD | HOLD | LAND)``: COMMAND_LONG with an ack wait and
   retries; a refusal or a missing ack is a :class:`CommandRejected` / :class:`LinkTimeout`.
+- ``command_answers``: how many COMMAND_ACKs so far answered a command request waiting for
+  one (a counter; the flight runner defers a setpoint past the command sequence's wake-up when
+  it moved, see :attr:`Transport.command_answers`).
 - ``status``: the newest HEARTBEAT / SYS_STATUS / EXTENDED_SYS_STATE / motor outputs.
 
 Units: SI (m, m/s, rad, rad/s), NED world, FRD body, quaternion ``(w, x, y, z)`` body->world.
@@ -314,7 +317,7 @@ class LinkStats:
     tx_setpoints: int = 0
     tx_commands: int = 0
     command_retries: int = 0
-    rx_acks: int = 0  # COMMAND_ACKs that answered a command waiting for one (pymavlink only: MAVSDK matches its own)
+    rx_acks: int = 0  # COMMAND_ACKs that answered a command waiting for one (Transport.command_answers)
     late_acks: int = 0  # COMMAND_ACKs of a try that had timed out, come after its request ended: not taken
     #                     for the next request of the same command
     second_acks: int = 0  # second COMMAND_ACKs of one request (PX4 answers DO_SET_MODE twice)
@@ -538,6 +541,20 @@ class Transport(abc.ABC):
         if pa is not None and t >= pa[0] - self._att_tol:
             self._pending_att = None
             self._publish(pa[0], pa[1], p, v, pa[2], pa[3], pa[4], "ATTITUDE_QUATERNION")
+
+    @property
+    @abc.abstractmethod
+    def command_answers(self) -> int:
+        """COMMAND_ACKs so far that answered a command request of this link waiting for one.
+
+        A counter that only grows (``stats.rx_acks``), read in the thread the link delivers its
+        acks to (the asyncio loop). The flight runner compares it at each state handled in the
+        loop: when it moved, an ack came with this state and the task waiting for it (arm,
+        OFFBOARD, disarm) is woken, so the runner sends the state's setpoint after that task's
+        step (``call_soon``); in a lockstep simulation the command then reaches the vehicle
+        ahead of the setpoint, in the same turn, and the flight repeats bit for bit. What counts
+        as an answer is the link's (see each link's ``command_answers``).
+        """
 
     # ----------------------------------------------------------------- helpers
     @property

@@ -516,6 +516,14 @@ class PymavlinkLink(Transport):
         return ch
 
     @property
+    def command_answers(self) -> int:
+        """COMMAND_ACKs so far that resolved a request of :meth:`command_long` (the waiting try's
+        answer, IN_PROGRESS included), or that were the last ack a finished request still owed
+        while the next request of its command waited for it (``stats.rx_acks``): the acks that
+        wake a waiting request in this same read of the socket."""
+        return self.stats.rx_acks
+
+    @property
     def late_ack_window(self) -> float:
         """How long (s) after its last try a finished request's owed acks are waited for:
         ``LATE_ACK_WINDOW``, or twice the longest answer time seen, up to ``LATE_ACK_WINDOW_MAX``.
