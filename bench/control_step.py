@@ -250,7 +250,7 @@ def time_flight_controller(kind: str, inputs: list[tuple], dt: float = DT, passe
     cfg = load_flight(Path(__file__).resolve().parents[1] / "flights" / "yaw30.toml", {"control.law": kind})
     rows = [(_State(tuple(p.tolist()), tuple(v.tolist()), rot_to_quat_rows(R), tuple(w.tolist())),
              Setpoint(p_d, v_d, a_d, float(yaw_d), 0.0)) for p, v, R, w, p_d, v_d, a_d, yaw_d in inputs]
-    probe = FlightController(cfg)
+    probe = FlightController.from_config(cfg)
     modes = [False, True] if probe.native else [False]
     clock = time.perf_counter_ns
     times: dict = {m: [] for m in modes}
@@ -258,7 +258,7 @@ def time_flight_controller(kind: str, inputs: list[tuple], dt: float = DT, passe
     outs: dict = {}
     for _ in range(passes):
         for m in modes:
-            ctrl = FlightController(cfg, native=m)
+            ctrl = FlightController.from_config(cfg, native=m)
             step = ctrl.step
             d = np.empty(len(rows), dtype=np.int64)
             res = []
@@ -266,7 +266,7 @@ def time_flight_controller(kind: str, inputs: list[tuple], dt: float = DT, passe
             c0 = time.process_time_ns()
             for k, (st, sp) in enumerate(rows):
                 t0 = clock()
-                c = step(st, 0.0, dt, sp)
+                c = step(st, sp, dt)
                 d[k] = clock() - t0
                 res.append(c)
             cpu[m].append((time.process_time_ns() - c0) / len(rows) / 1000.0)

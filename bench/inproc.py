@@ -117,6 +117,7 @@ def _parts(cfg) -> dict:
     from mock_fcu.vehicle_fsm import CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE
     from offboard.campaign.inproc import _mock_airframe, mock_params
     from offboard.flight.controller import FlightController
+    from offboard.flight.trajectory import make_trajectory
 
     af = _mock_airframe(cfg)
 
@@ -161,15 +162,15 @@ def _parts(cfg) -> dict:
         out["physics_step_cpu_us" + tag] = phys * 1e6
         if native_on:  # the same Python control cycle in both (the difference of two noisy figures)
             out["control_cycle_cpu_us"] = (period - 4 * phys) * 1e6
-    ctrl = FlightController(cfg)
+    ctrl = FlightController.from_config(cfg)
 
     class S:
         p, v, q, w = (0.0, 0.0, -1.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
 
-    sp = ctrl.trajectory(1.5)
+    sp = make_trajectory(cfg.trajectory)(1.5)
     c0 = time.process_time()
     for _ in range(n):
-        ctrl.step(S, 0.0, 0.004, setpoint=sp)
+        ctrl.step(S, sp, 0.004)
     law = (time.process_time() - c0) / n
     c0 = time.process_time()
     for _ in range(n):

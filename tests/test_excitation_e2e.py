@@ -213,20 +213,20 @@ def test_body_rate_excitation_is_added_before_the_envelope_clamp():
     cfg = _config("body_rate", max_rate_deg_s=30.0, amplitude=0.1)
     lim = math.radians(30.0)
     s, sp = _state(), _hover()
-    base = FlightController(cfg).step(s, 0.0, 0.004, setpoint=sp)
-    ex = FlightController(cfg).step(s, 0.0, 0.004, setpoint=sp, excitation=(0.0, 0.0, 0.1))
+    base = FlightController.from_config(cfg).step(s, sp, 0.004)
+    ex = FlightController.from_config(cfg).step(s, sp, 0.004, (0.0, 0.0, 0.1))
     assert not base.rate_clamped and not ex.rate_clamped
     np.testing.assert_allclose(np.subtract(ex.w_v_floats, base.w_v_floats), (0.0, 0.0, 0.1), atol=1e-15)
-    big = FlightController(cfg).step(s, 0.0, 0.004, setpoint=sp, excitation=(0.0, 0.0, 5.0))
+    big = FlightController.from_config(cfg).step(s, sp, 0.004, (0.0, 0.0, 5.0))
     assert big.rate_clamped and big.w_v_floats[2] == lim and big.w_v_floats[:2] == base.w_v_floats[:2]
 
 
 def test_torque_excitation_is_added_before_the_clip():
     cfg = _config("torque", amplitude=0.05)
     s, sp = _state(), _hover()
-    base = FlightController(cfg).step(s, 0.0, 0.004, setpoint=sp)
-    ex = FlightController(cfg).step(s, 0.0, 0.004, setpoint=sp, excitation=(0.0, 0.0, 0.05))
+    base = FlightController.from_config(cfg).step(s, sp, 0.004)
+    ex = FlightController.from_config(cfg).step(s, sp, 0.004, (0.0, 0.0, 0.05))
     np.testing.assert_allclose(ex.torque_norm - base.torque_norm, (0.0, 0.0, 0.05), atol=1e-15)
     np.testing.assert_array_equal(ex.w_v_floats, base.w_v_floats)  # the rate setpoint untouched
-    big = FlightController(cfg).step(s, 0.0, 0.004, setpoint=sp, excitation=(0.0, 0.0, 5.0))
+    big = FlightController.from_config(cfg).step(s, sp, 0.004, (0.0, 0.0, 5.0))
     assert big.torque_norm[2] == 1.0 and big.torque_norm[0] == base.torque_norm[0]

@@ -17,7 +17,7 @@ from offboard.control import so3
 from offboard.control.inner_loop import RatePID
 from offboard.flight.config import flight_from_dict
 from offboard.flight.controller import FlightController, quat_to_rows, rows_to_euler
-from offboard.flight.trajectory import Setpoint
+from offboard.flight.trajectory import Setpoint, make_trajectory
 from offboard.vehicles.multirotor import Multirotor
 
 DT = 1.0 / 250.0
@@ -56,13 +56,14 @@ def fly(cfg, T, saturation=1.0, controller=None, record=None):
     mr.reset(p=cfg.trajectory.start)
     g = af.rate_gains()
     pid = RatePID(g["Kp"], g["Ki"], g["Kd"], g["N"], DT, i_limit=g["i_limit"], anti_windup=g["anti_windup"])
-    fc = controller or FlightController(cfg, saturation=saturation)
+    fc = controller or FlightController.from_config(cfg, saturation=saturation)
+    gen = make_trajectory(cfg.trajectory)  # the setpoints (the flight plan's experiment phase)
     rows = []
     n = int(round(T / DT))
     for k in range(n):
         s = sample(mr)
         t = k * DT
-        cmd = fc.step(s, t, DT)
+        cmd = fc.step(s, gen(t), DT)
         if cfg.control.setpoint_mode == "torque":
             u = cmd.torque_norm
         else:
@@ -203,8 +204,8 @@ def test_drag_feedforward_is_the_model_drag():
     v = np.array([1.2, -0.4, 0.3])
     s = SimpleNamespace(p=[0.0, 0.0, -1.0], v=v.tolist(), q=so3.rot_to_quat(R).tolist(), w=[0.0, 0.0, 0.0])
     sp = Setpoint(np.array([0.0, 0.0, -1.0]), np.array(v), np.zeros(3), 0.7, 0.0)  # no velocity error
-    a = FlightController(cfg, drag_compensation=True).step(s, 0.0, DT, setpoint=sp)
-    b = FlightController(cfg, drag_compensation=False).step(s, 0.0, DT, setpoint=sp)
+    a = FlightController.from_config(cfg, drag_compensation=True).step(s, sp, DT)
+    b = FlightController.from_config(cfg, drag_compensation=False).step(s, sp, DT)
     drag = R @ (af.C_p * (R.T @ v)) + af.c_a * np.linalg.norm(v) * v
     np.testing.assert_allclose(a.f_d - b.f_d, drag, rtol=1e-9, atol=1e-12)
 
@@ -236,7 +237,53 @@ def test_euler_of_the_desired_attitude_and_attitude_error_index():
 def test_dt_is_clamped():
     cfg = make_config(kind="hover")
     s = SimpleNamespace(p=[0.0, 0.0, -1.0], v=[0.0, 0.0, 0.0], q=[1.0, 0.0, 0.0, 0.0], w=[0.0, 0.0, 0.0])
-    fc = FlightController(cfg)
+    fc = FlightController.from_config(cfg)
+    sp = make_trajectory(cfg.trajectory)(0.0)
     for dt in (0.0, -1.0, 5.0, float("nan")):
-        cmd = fc.step(s, 0.0, dt)
+        cmd = fc.step(s, sp, dt)
         assert np.all(np.isfinite(cmd.w_v)) and math.isfinite(cmd.thrust_norm)
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_the_controller_has_no_trajectory_and_needs_a_setpoint(native):
+    """Issue 17: the flight plan owns the setpoints; ``step(state, setpoint, dt)`` tracks the one it is given."""
+    from offboard import native as kernels
+
+    if native and kernels.load("law") is None:
+        pytest.skip("offboard.native._law not built (or OFFBOARD_NATIVE=0)")
+    cfg = make_config(kind="hover")
+    fc = FlightController.from_config(cfg, native=native)
+    assert fc.native is native
+    assert not hasattr(fc, "trajectory") and not hasattr(fc, "config")
+    s = SimpleNamespace(p=[0.0, 0.0, -1.0], v=[0.0, 0.0, 0.0], q=[1.0, 0.0, 0.0, 0.0], w=[0.0, 0.0, 0.0])
+    with pytest.raises(TypeError):
+        fc.step(s, DT)  # no setpoint: no trajectory to fall back on
+    with pytest.raises(TypeError, match="needs a setpoint"):
+        fc.step(s, None, DT)
+    sp = Setpoint(np.array([0.3, 0.0, -1.2]), np.zeros(3), np.zeros(3), 0.5, 0.0)
+    cmd = fc.step(s, sp, DT)
+    assert cmd.p_d is sp.p_d and cmd.yaw_sp == 0.5
+    assert fc.step(s, setpoint=sp, dt=DT).f_d.tolist() != cmd.f_d.tolist()  # keywords; the integral moved on
+
+
+def test_built_from_explicit_gains_is_from_config():
+    """The constructor takes the gain objects; from_config only picks them out of the flight."""
+    for law, mode in (("hierarchical", "body_rate"), ("geodesic", "torque")):
+        steps = [{"t": 0.1, "position": [0.5, 0.0, -1.2], "yaw_deg": 30.0}]
+        cfg = make_config(law=law, setpoint_mode=mode, steps=steps)
+        c = cfg.control
+        a = FlightController.from_config(cfg, saturation=0.9)
+        b = FlightController(c.position, c.command_filter, c.hierarchical if law == "hierarchical" else c.geodesic,
+                             cfg.airframe, rate_hz=c.rate_hz, max_rate=cfg.safety.max_rate,
+                             inner=c.inner if mode == "torque" else None, attitude_rule=c.attitude_rule,
+                             feedforward=c.feedforward, saturation=0.9)
+        assert (a.law, a.setpoint_mode, b.law, b.setpoint_mode) == (law, mode, law, mode)
+        gen = make_trajectory(cfg.trajectory)
+        s = SimpleNamespace(p=[0.1, 0.0, -1.0], v=[0.2, 0.0, 0.0], q=[1.0, 0.0, 0.0, 0.0], w=[0.0, 0.1, 0.0])
+        for k in range(50):
+            ca, cb = a.step(s, gen(k * DT), DT), b.step(s, gen(k * DT), DT)
+            assert (ca.w_v_floats, ca.thrust_norm, ca.T_c) == (cb.w_v_floats, cb.thrust_norm, cb.T_c)
+            if mode == "torque":
+                assert ca.torque_norm.tolist() == cb.torque_norm.tolist()
+    with pytest.raises(TypeError):
+        FlightController(c.position, c.command_filter, c.inner, cfg.airframe, rate_hz=250.0, max_rate=10.0)

@@ -17,7 +17,7 @@ import pytest
 from offboard.flight.config import load_flight
 from offboard.flight.controller import FlightController
 from offboard.flight.plan import BRAKE, PRESS_DEPTH, SETTLE_MORE, FlightPlan, Phase
-from offboard.flight.trajectory import make_takeoff
+from offboard.flight.trajectory import make_takeoff, make_trajectory
 
 FLIGHTS = Path(__file__).resolve().parents[1] / "flights"
 
@@ -28,8 +28,8 @@ def _state(t, p, v=(0.0, 0.0, 0.0)):
 
 def _plan(name="yaw30.toml", landing="offboard"):
     cfg = load_flight(FLIGHTS / name)
-    ctrl = FlightController(cfg)
-    return cfg, ctrl, FlightPlan(cfg, ctrl.trajectory, ctrl.hover_command_thrust(), landing=landing)
+    ctrl = FlightController.from_config(cfg)
+    return cfg, ctrl, FlightPlan(cfg, make_trajectory(cfg.trajectory), ctrl.hover_command_thrust(), landing=landing)
 
 
 def _to_experiment(cfg, plan, t0=100.0):
@@ -97,9 +97,9 @@ def test_settle_waits_for_3_cm_and_5_cm_per_s_at_most_10_s_more():
 
 def test_settle_judges_the_velocity_the_position_loop_feeds_back():
     cfg = load_flight(FLIGHTS / "yaw30.toml")
-    ctrl = FlightController(cfg)
+    ctrl = FlightController.from_config(cfg)
     corr = [(0.0, 0.0, 0.0)]
-    plan = FlightPlan(cfg, ctrl.trajectory, ctrl.hover_command_thrust(), velocity_correction=lambda: corr[0])
+    plan = FlightPlan(cfg, None, ctrl.hover_command_thrust(), velocity_correction=lambda: corr[0])  # None: the file's
     plan.begin_takeoff(0.0, (0.0, 0.0, 0.0), 0.0, on_ground=True)
     t = plan.ramp.duration
     plan.update(_state(t, (0.0, 0.0, -1.0)))
@@ -139,7 +139,7 @@ def test_experiment_runs_the_trajectory_on_its_own_clock_then_lands():
 def test_a_trajectory_ending_in_motion_is_braked_at_2_m_s2():
     cfg, ctrl, plan = _plan("circle_1p5.toml")
     t0 = _to_experiment(cfg, plan)
-    last = ctrl.trajectory(cfg.flight.duration)
+    last = plan.trajectory(cfg.flight.duration)
     v0 = np.asarray(last.v_d, dtype=float)
     speed = float(np.linalg.norm(v0))
     assert speed > 1.0  # r = 1 m at 1.5 rad/s
@@ -216,7 +216,7 @@ def test_landing_by_command_gives_no_setpoint():
     assert st.events == [(Phase.LAND, "setpoints stopped, commanding AUTO.LAND")]
     assert plan.update(_state(t0 + cfg.flight.duration + 1.0, (0.0, 4.0, -2.0))).setpoint is None
     with pytest.raises(ValueError):
-        FlightPlan(cfg, ctrl.trajectory, 0.5, landing="auto")
+        FlightPlan(cfg, None, 0.5, landing="auto")
 
 
 def test_excitation_is_added_on_the_experiment_clock_only():

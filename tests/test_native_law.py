@@ -25,7 +25,7 @@ import pytest
 from offboard import native
 from offboard.flight.config import load_flight
 from offboard.flight.controller import FlightController
-from offboard.flight.trajectory import Setpoint
+from offboard.flight.trajectory import Setpoint, make_trajectory
 
 law = native.load("law")
 pytestmark = pytest.mark.skipif(law is None, reason="offboard.native._law not built (or OFFBOARD_NATIVE=0)")
@@ -54,7 +54,7 @@ CONFIGS = {
 
 def _pair(overrides: dict) -> tuple[FlightController, FlightController]:
     cfg = load_flight(FLIGHT, overrides)
-    return FlightController(cfg, native=False), FlightController(cfg, native=True)
+    return FlightController.from_config(cfg, native=False), FlightController.from_config(cfg, native=True)
 
 
 class _State:
@@ -158,8 +158,8 @@ def _drive(a, b, rng, n: int, excitation: bool = False) -> dict:
             ex = tuple(rng.normal(scale=20.0 if rng.random() < 0.05 else 0.3, size=3).tolist())
         if rng.random() < 0.05:
             a.landed = b.landed = not a.landed
-        ca = a.step(st, 0.0, dt, setpoint=sp, excitation=ex)
-        cb = b.step(st, 0.0, dt, setpoint=sp, excitation=ex)
+        ca = a.step(st, sp, dt, ex)
+        cb = b.step(st, sp, dt, ex)
         _check_command(ca, cb, k)
         assert cb.p_d is sp.p_d and cb.v_d is sp.v_d  # passed through, as the Python does
         _check_state(a, b, k)
@@ -202,19 +202,21 @@ def test_integrator_clamps_and_yaw_wrap():
     st = _State((0.0, 0.0, -1.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
     sp = Setpoint(np.array((5.0, -5.0, -6.0)), np.zeros(3), np.zeros(3), 7.0 * math.pi + 0.1, 0.0)
     for k in range(15000):
-        _check_command(a.step(st, 0.0, 0.004, setpoint=sp), b.step(st, 0.0, 0.004, setpoint=sp), k)
+        _check_command(a.step(st, sp, 0.004), b.step(st, sp, 0.004), k)
     _check_state(a, b, "end")
     lim = a._position.i_limit
     assert [abs(x) for x in a._position._ai] == lim  # on the clamp, exactly
     assert b.position._ai == a._position._ai
 
 
-def test_trajectory_path_and_position_snapshot():
-    """setpoint=None: the flight's own trajectory (Python), then the kernel; the snapshot the runner reads."""
+def test_trajectory_setpoints_by_keyword_and_position_snapshot():
+    """The flight file's trajectory as the plan gives it, passed by keyword; the snapshot the runner reads."""
     a, b = _pair({})
+    gen = make_trajectory(load_flight(FLIGHT).trajectory)
     st = _State((0.1, 0.0, -1.0), (0.2, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
     for k in range(600):
-        _check_command(a.step(st, k * 0.004, 0.004), b.step(st, k * 0.004, 0.004), k)
+        sp = gen(k * 0.004)
+        _check_command(a.step(st, setpoint=sp, dt=0.004), b.step(dt=0.004, state=st, setpoint=sp, excitation=None), k)
     assert _same(a.position.velocity_correction, b.position.velocity_correction)
     assert b.position.velocity_correction != (0.0, 0.0, 0.0)
     assert _same(a.filter.state[0], b.filter.state[0]) and _same(a.filter.state[1], b.filter.state[1])
@@ -239,7 +241,7 @@ def test_hypot_is_cpythons():
 
 def _outcome(c, st, sp, dt=0.004, ex=None):
     try:
-        return "ok", c.step(st, 0.0, dt, setpoint=sp, excitation=ex)
+        return "ok", c.step(st, sp, dt, ex)
     except Exception as exc:  # noqa: BLE001 - the type is what is compared
         return type(exc), None
 
@@ -272,7 +274,7 @@ def test_hostile_inputs_same_outcome(config, case):
     # a few good steps first, so that the filter and the integrators have a state to lose
     st = _State(**GOOD)
     for _ in range(5):
-        _check_command(a.step(st, 0.0, 0.004, setpoint=GOOD_SP), b.step(st, 0.0, 0.004, setpoint=GOOD_SP), "warm")
+        _check_command(a.step(st, GOOD_SP, 0.004), b.step(st, GOOD_SP, 0.004), "warm")
     fields = dict(GOOD)
     sp, dt, ex = GOOD_SP, 0.004, None
     if key in fields:
@@ -308,6 +310,13 @@ def test_bad_kernel_arguments_raise():
     k = b._native
     with pytest.raises(TypeError):
         k.step(1, 2)
+    st = _State(**GOOD)
+    for bad in ((st, GOOD_SP), (st, GOOD_SP, 0.004, None, None), (st, None, 0.004)):  # the setpoint is required
+        with pytest.raises(TypeError):
+            k.step(*bad)
+    with pytest.raises(TypeError):
+        k.step(st, GOOD_SP, 0.004, t=0.0)  # no trajectory time any more
+    assert not hasattr(k, "trajectory")
     with pytest.raises(TypeError):
         law.Law({}, None, int, None)
     with pytest.raises(KeyError):
@@ -317,11 +326,11 @@ def test_bad_kernel_arguments_raise():
 def test_fallback_when_disabled(monkeypatch):
     monkeypatch.setenv("OFFBOARD_NATIVE", "0")
     cfg = load_flight(FLIGHT)
-    assert not FlightController(cfg).native
+    assert not FlightController.from_config(cfg).native
     with pytest.raises(RuntimeError):
-        FlightController(cfg, native=True)
+        FlightController.from_config(cfg, native=True)
     monkeypatch.delenv("OFFBOARD_NATIVE")
-    assert FlightController(cfg).native
+    assert FlightController.from_config(cfg).native
 
 
 # ============================================================================ end to end
@@ -364,7 +373,7 @@ def test_yaw30_lockstep_native_0_and_1_log_the_same_numbers(tmp_path):
     """The lockstep flights repeat bit for bit (README "Known limits"; tests/test_fly_e2e.py
     test_lockstep_flights_side_by_side_repeat): the Python law and the compiled one log the
     same numbers, ARM through LAND, every column but the wall-clock ones and the 1 Hz mode."""
-    assert FlightController(load_flight(FLIGHT)).native  # what the OFFBOARD_NATIVE=1 client flies
+    assert FlightController.from_config(load_flight(FLIGHT)).native  # what the OFFBOARD_NATIVE=1 client flies
     (ha, ra, sa), (hb, rb, sb) = _fly_yaw30_both(tmp_path)
     assert ha == hb
     ip = ha.index("phase")

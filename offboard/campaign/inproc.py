@@ -53,6 +53,7 @@ from offboard.flight.controller import FlightController, quat_to_euler
 from offboard.flight.metrics import summarize
 from offboard.flight.plan import FlightPlan, Phase
 from offboard.flight.runner import envelope_breach
+from offboard.flight.trajectory import make_trajectory
 from offboard.flight.transport.base import PWM_MAX_US, PWM_MIN_US
 
 __all__ = ["fly_inproc", "mock_params", "LOG_COLUMNS"]
@@ -188,8 +189,8 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
         raise ValueError(f"link.telemetry_hz = {telemetry_hz:g} is not a whole fraction of the physics rate "
                          f"{physics_hz:g} Hz (the inproc engine steps whole physics steps per state)")
     saturation = float(opts.get("saturation", config.mock.saturation))
-    ctrl = FlightController(config, saturation=saturation)
-    plan = FlightPlan(config, ctrl.trajectory, ctrl.hover_command_thrust(),
+    ctrl = FlightController.from_config(config, saturation=saturation)
+    plan = FlightPlan(config, make_trajectory(config.trajectory), ctrl.hover_command_thrust(),
                       velocity_correction=lambda: ctrl.position.velocity_correction)
     safety = config.safety
     tilt_cos, rate2 = math.cos(safety.max_tilt), safety.max_rate ** 2
@@ -290,7 +291,7 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
             sp = ps.setpoint
             if sp is not None:
                 try:
-                    cmd = ctrl.step(s, 0.0, dt, setpoint=sp, excitation=ps.excitation)
+                    cmd = ctrl.step(s, sp, dt, ps.excitation)
                 except Exception as e:  # the runner: the flight ends with it
                     status = f"aborted: control step failed: {type(e).__name__}: {e} at t = {t:.3f} s ({phase.value})"
                     break

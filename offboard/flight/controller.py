@@ -2,7 +2,7 @@
 
 One :meth:`FlightController.step` is DESIGN.md's "Data flow"::
 
-    setpoint (trajectory, take-off ramp, ...)           p_d, v_d, a_d, yaw_d
+    setpoint (the flight plan's: take-off ramp, ...)    p_d, v_d, a_d, yaw_d
     -> position controller, + the airframe's drag      f_d                        (2.16)-(2.19)
     -> desired attitude (Lee's rule | PX4's)           R_d, T_c = |f_d|            (2.17)
     -> geometric command filter on R_d                 (R_d^f, w_d^f, dw_d^f)      (2.37)-(2.38)
@@ -56,6 +56,8 @@ _ndarray = np.ndarray
 _array = np.array
 _fromiter = np.fromiter
 _sqrt, _asin, _atan2 = math.sqrt, math.asin, math.atan2
+#: the TypeError of a step without a setpoint (the same text as the compiled law's)
+_NO_SETPOINT = "step() needs a setpoint: the controller has no trajectory (the flight plan gives the setpoints)"
 
 
 def _floats3(x):
@@ -276,50 +278,74 @@ def _logm_floats(*m: float) -> tuple:
 
 
 class FlightController:
-    """The per-step law of a flight (see the module docstring).
+    """The per-step law of a flight (see the module docstring), built from explicit gains.
+
+    The constructor takes the gain and limit objects themselves (the flight file's sections, as
+    :func:`~offboard.flight.config.load_flight` validated them, or built by hand);
+    :meth:`from_config` picks them out of a whole flight. The controller has no trajectory and
+    no clock: :meth:`step` tracks the setpoint it is given (the flight plan's,
+    :class:`~offboard.flight.plan.FlightPlan`).
 
     Parameters
     ----------
-    config : offboard.flight.config.FlightConfig
-        The flight (its ``control``, ``trajectory`` and ``safety`` sections are used).
-    airframe : offboard.vehicles.airframe.Airframe, optional
-        Mass and ``T_max`` (thrust scaling); default ``config.airframe``.
+    position : offboard.flight.config.PositionConfig
+        The position controller's gains and limits ``[control.position]``: ``kp``, ``kd``,
+        ``ki``, ``i_limit``, ``tilt_max``, ``thrust_max``, ``anti_windup``, ``i_speed``,
+        ``vel_max_*`` (and ``drag_compensation``, see below).
+    command_filter : offboard.flight.config.CommandFilterConfig
+        ``omega_n``, ``xi`` of the geometric command filter (2.37).
+    outer : offboard.flight.config.HierarchicalConfig or offboard.flight.config.GeodesicConfig
+        The outer loop's gains; their type selects the law (hierarchical: ``K_r``; geodesic:
+        ``k2``, ``k_max``, ``k_min``, ``n``, ``feedforward_mask``).
+    airframe : offboard.vehicles.airframe.Airframe
+        Mass, ``g``, ``T_max`` (thrust scaling), the drag terms ``C_p``, ``c_a`` and, in torque
+        mode, the geometry of the allocation.
+    rate_hz : float
+        The control rate (``control.rate_hz``): the nominal step the dt clamp and the rate PID
+        refer to.
+    max_rate : float
+        The body-rate envelope, rad/s (``safety.max_rate``): ``w_v`` is clamped to it.
+    inner : offboard.flight.config.InnerConfig, optional
+        The rate PID (2.36) of torque mode (``control.setpoint_mode = "torque"``); None: body-rate
+        mode.
+    attitude_rule : {"lee", "px4"}
+        How ``R_d`` is built from ``f_d`` and the yaw (``control.attitude_rule``).
+    feedforward : bool
+        Feed the command filter's ``w_d``, ``dw_d`` forward (``control.feedforward``).
     saturation : float, optional
         Usable fraction of ``T_max`` the thrust limit of the position controller refers to
-        (``control.position.thrust_max`` is a fraction of ``4 T_max saturation``). Default: the
+        (``position.thrust_max`` is a fraction of ``4 T_max saturation``). Default: the
         airframe's; ``offboard fly --mock`` passes the mock's ``mock.saturation``.
-    trajectory : callable, optional
-        ``gen(t) -> Setpoint`` for the experiment; default ``make_trajectory(config.trajectory)``.
     drag_compensation : bool, optional
-        Feed the airframe's drag of (2.19) forward (module docstring). Default: the flight
-        file's ``control.position.drag_compensation`` if it has one, else True.
+        Feed the airframe's drag of (2.19) forward (module docstring). Default:
+        ``position.drag_compensation`` if it has one, else True.
+    native : bool, optional
+        None: the compiled law when it is built and covers the configuration; True: require it;
+        False: the Python step.
 
     Notes
     -----
     The position controller's integral clamp: the flight file gives ``i_limit`` as a clamp of
     the position-error integral (m s); :class:`~offboard.control.position.PositionController`
     clamps the integral *acceleration* ``ki int e`` (m/s^2), so it receives ``ki * i_limit``.
-    ``control.position.anti_windup`` (default ``"px4"``: PX4's velocity-loop cascade with
-    conditional integration, see :class:`~offboard.control.position.PositionController`),
-    ``i_speed`` and the speed limits ``vel_max_*`` (0 in the file: none) are passed on.
+    ``position.anti_windup`` (default ``"px4"``: PX4's velocity-loop cascade with conditional
+    integration, see :class:`~offboard.control.position.PositionController`), ``i_speed`` and
+    the speed limits ``vel_max_*`` (0 in the file: none) are passed on.
     """
 
-    def __init__(self, config, airframe=None, saturation: float | None = None, trajectory=None,
+    def __init__(self, position, command_filter, outer, airframe, *, rate_hz: float, max_rate: float,
+                 inner=None, attitude_rule: str = "lee", feedforward: bool = True, saturation: float | None = None,
                  drag_compensation: bool | None = None, native: bool | None = None):
-        af = config.airframe if airframe is None else airframe
-        if af is None:
-            from offboard.vehicles.airframe import load_airframe
+        from offboard.flight.config import GeodesicConfig, HierarchicalConfig
 
-            af = load_airframe(None)
-        self.config = config
+        af = airframe
         self.airframe = af
-        c = config.control
-        self.rate_hz = float(c.rate_hz)
+        self.rate_hz = float(rate_hz)
         self.dt_nominal = 1.0 / self.rate_hz
         self.T_max = float(af.T_max)
         self._inv_4tmax = 1.0 / (4.0 * self.T_max)
         self.saturation = float(af.saturation if saturation is None else saturation)
-        pc = c.position
+        pc = position
         ki = np.asarray(pc.ki, dtype=float)
         self._position = PositionController(
             af.mass, kp=pc.kp, kd=pc.kd, ki=pc.ki, tilt_max=pc.tilt_max,
@@ -333,40 +359,38 @@ class FlightController:
         self._inv_m = 1.0 / float(af.mass)
         self._Cp = tuple(float(x) for x in af.C_p)
         self._ca = float(af.c_a)
-        self.attitude_rule = c.attitude_rule
-        self._desired = attitude_lee_floats if c.attitude_rule == "lee" else attitude_px4_floats
-        self._filter = GeometricCommandFilter(c.command_filter.omega_n, c.command_filter.xi)
-        self.feedforward = bool(c.feedforward)
-        self.law = c.law
-        if c.law == "hierarchical":
+        if attitude_rule not in ("lee", "px4"):
+            raise ValueError(f"unknown attitude rule {attitude_rule!r}")
+        self.attitude_rule = attitude_rule
+        self._desired = attitude_lee_floats if attitude_rule == "lee" else attitude_px4_floats
+        self._filter = GeometricCommandFilter(command_filter.omega_n, command_filter.xi)
+        self.feedforward = bool(feedforward)
+        if isinstance(outer, HierarchicalConfig):
+            self.law = "hierarchical"
             with warnings.catch_warnings():
                 # Table 6.4's (3, 3, 17) has equal eigenvalues: load_flight reported it already.
                 warnings.simplefilter("ignore", Prop22Warning)
-                self.outer = HierarchicalOuterLoop(c.hierarchical.K_r_matrix)
-        elif c.law == "geodesic":
-            g = c.geodesic
+                self.outer = HierarchicalOuterLoop(outer.K_r_matrix)
+        elif isinstance(outer, GeodesicConfig):
+            g = outer
+            self.law = "geodesic"
             self.outer = GeodesicOuterLoop(g.k2, g.k_max, g.k_min, n=g.n, axis=(0.0, 0.0, 1.0),
                                            feedforward_mask=g.feedforward_mask)
         else:
-            raise ValueError(f"unknown law {c.law!r}")
-        s = config.safety
-        self.max_rate = float(s.max_rate)
-        self.setpoint_mode = c.setpoint_mode
+            raise TypeError(f"outer: HierarchicalConfig or GeodesicConfig gains, not {type(outer).__name__}")
+        self.max_rate = float(max_rate)
+        self.setpoint_mode = "body_rate" if inner is None else "torque"
         self._inner: RatePID | None = None
         self._alloc = None
-        if c.setpoint_mode == "torque":
-            i = c.inner
+        if inner is not None:
+            i = inner
             self._inner = RatePID(i.Kp, i.Ki, i.Kd, i.N, self.dt_nominal, i_limit=i.i_limit,
-                                 anti_windup=i.anti_windup)
+                                  anti_windup=i.anti_windup)
             if i.anti_windup == "px4":
                 from offboard.control.allocation import XAllocation
 
                 self._alloc = XAllocation(af.arm, af.k_yaw, af.T_max, saturation=self.saturation,
                                           mass=af.mass, g=af.g)
-        if trajectory is None:
-            from offboard.flight.trajectory import make_trajectory
-
-            trajectory = make_trajectory(config.trajectory)
         self._native = None
         if native or native is None:
             self._native = self._make_native()
@@ -374,10 +398,41 @@ class FlightController:
                 raise RuntimeError("the compiled law (offboard.native._law) is not available for this flight")
         if self._native is not None:
             # the kernel's step is FlightController.step itself (same arguments), without a
-            # Python frame in between; the trajectory and `landed` are forwarded to it
+            # Python frame in between; `landed` is forwarded to it
             self.step = self._native.step  # type: ignore[method-assign]
-        self.trajectory = trajectory
         self.landed = False  # torque mode: hold the rate integrator on the ground (PX4)
+
+    @classmethod
+    def from_config(cls, config, airframe=None, saturation: float | None = None,
+                    drag_compensation: bool | None = None, native: bool | None = None) -> FlightController:
+        """The controller of a flight: the gains of its ``control`` section, ``safety.max_rate``.
+
+        Parameters
+        ----------
+        config : offboard.flight.config.FlightConfig
+            The flight (its ``control`` and ``safety`` sections are used: not its trajectory,
+            which the flight plan flies).
+        airframe : offboard.vehicles.airframe.Airframe, optional
+            Default ``config.airframe`` (the default airframe file when the flight has none).
+        saturation, drag_compensation, native
+            As the constructor's.
+        """
+        af = config.airframe if airframe is None else airframe
+        if af is None:
+            from offboard.vehicles.airframe import load_airframe
+
+            af = load_airframe(None)
+        c = config.control
+        if c.law == "hierarchical":
+            outer = c.hierarchical
+        elif c.law == "geodesic":
+            outer = c.geodesic
+        else:
+            raise ValueError(f"unknown law {c.law!r}")
+        return cls(c.position, c.command_filter, outer, af, rate_hz=c.rate_hz, max_rate=config.safety.max_rate,
+                   inner=c.inner if c.setpoint_mode == "torque" else None, attitude_rule=c.attitude_rule,
+                   feedforward=c.feedforward, saturation=saturation, drag_compensation=drag_compensation,
+                   native=native)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -425,17 +480,6 @@ class FlightController:
             last = st["last_torque"]
             self._last_torque = None if last is None else _array(last)
         return i
-
-    @property
-    def trajectory(self):
-        """``gen(t) -> Setpoint`` of the experiment, what :meth:`step` flies without a setpoint."""
-        return self._trajectory
-
-    @trajectory.setter
-    def trajectory(self, gen) -> None:
-        self._trajectory = gen
-        if self._native is not None:
-            self._native.trajectory = gen
 
     @property
     def landed(self) -> bool:
@@ -511,7 +555,7 @@ class FlightController:
         return self.airframe.mass * self.airframe.g * self._inv_4tmax
 
     # ------------------------------------------------------------------ step
-    def step(self, state, t: float, dt: float, setpoint=None, excitation=None) -> Command:
+    def step(self, state, setpoint, dt: float, excitation=None) -> Command:
         """One control step (the compiled law when :attr:`native`, else :meth:`step_python`).
 
         Parameters
@@ -519,14 +563,14 @@ class FlightController:
         state
             Anything with ``p``, ``v`` (NED m, m/s), ``q`` (w, x, y, z) and ``w`` (rad/s FRD),
             e.g. :class:`~offboard.flight.transport.base.StateSample`.
-        t : float
-            Time of the trajectory (s since the experiment start) when ``setpoint`` is None.
+        setpoint : Setpoint
+            What to track now: ``p_d``, ``v_d``, ``a_d`` (NED), ``yaw_d`` (rad), e.g. the flight
+            plan's (take-off ramp, settle, experiment, landing). Required: the controller has no
+            trajectory of its own (None is a TypeError).
         dt : float
             Time since the previous step, s (vehicle clock); clamped to
             ``[0.1, 10] / rate_hz`` so that a lost sample or a repeated stamp cannot
             destabilize the filter and the integrators.
-        setpoint : Setpoint, optional
-            Use this instead of the trajectory (take-off ramp, hold, landing).
         excitation : tuple of 3 floats, optional
             A designed signal added (identification flights, ``[excitation]``): to ``w_v``, rad/s,
             before the envelope clamp in body-rate mode; to the inner PID's normalized torque
@@ -538,20 +582,22 @@ class FlightController:
         """
         k = self._native
         if k is None:
-            return self.step_python(state, t, dt, setpoint, excitation)
-        return k.step(state, t, dt, setpoint, excitation)
+            return self.step_python(state, setpoint, dt, excitation)
+        return k.step(state, setpoint, dt, excitation)
 
-    def step_python(self, state, t: float, dt: float, setpoint=None, excitation=None) -> Command:
+    def step_python(self, state, setpoint, dt: float, excitation=None) -> Command:
         """:meth:`step` in Python: the readable reference of the compiled law (offboard/native/law.c),
         which gives the same Command, bit for bit (tests/test_native_law.py)."""
         if self._native is not None:
             raise RuntimeError("step_python on a controller that runs the compiled law (its state is in the kernel)")
+        if setpoint is None:
+            raise TypeError(_NO_SETPOINT)
         dtn = self.dt_nominal
         if not dt >= 0.1 * dtn:
             dt = 0.1 * dtn
         elif dt > 10.0 * dtn:
             dt = 10.0 * dtn
-        sp = self._trajectory(t) if setpoint is None else setpoint
+        sp = setpoint
         # Hot path, Python floats only: each stage's float core (the same law as its array
         # interface); the Command makes arrays only of what is read.
         p_d, v_d = sp.p_d, sp.v_d

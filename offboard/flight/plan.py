@@ -40,7 +40,7 @@ import enum
 import math
 from typing import Callable
 
-from offboard.flight.trajectory import Setpoint, TakeoffRamp, make_takeoff
+from offboard.flight.trajectory import Setpoint, TakeoffRamp, make_takeoff, make_trajectory
 
 __all__ = ["Phase", "FlightPlan", "PlanStep", "BRAKE", "SETTLED_M", "SETTLED_MS", "SETTLE_MORE", "PRESSED_S",
            "PRESS_DEPTH"]
@@ -114,8 +114,10 @@ class FlightPlan:
     config : FlightConfig
         Its ``trajectory`` (start point, take-off speed, kind), ``flight`` (settle time,
         duration) and ``excitation`` sections are used.
-    trajectory : callable
-        ``gen(t) -> Setpoint`` of the experiment (the controller's ``trajectory``).
+    trajectory : callable or None
+        ``gen(t) -> Setpoint`` of the experiment; None: the flight file's,
+        ``make_trajectory(config.trajectory)``. The plan is its only user (the controller
+        has none: it tracks the setpoint each step is given).
     hover_thrust : float
         Normalized thrust that holds the weight, ``m g / (4 T_max)``
         (:meth:`FlightController.hover_command_thrust`).
@@ -132,6 +134,8 @@ class FlightPlan:
         if landing not in ("offboard", "command"):
             raise ValueError("landing must be 'offboard' or 'command'")
         self.config = config
+        if trajectory is None:
+            trajectory = make_trajectory(config.trajectory)
         self.trajectory = trajectory
         self.hover_thrust = float(hover_thrust)
         self._vcorr = velocity_correction or (lambda: (0.0, 0.0, 0.0))

@@ -98,6 +98,7 @@ import numpy as np
 from offboard.flight.controller import FlightController, quat_to_euler
 from offboard.flight.log import COLUMNS, FlightLog
 from offboard.flight.plan import FlightPlan, Phase
+from offboard.flight.trajectory import make_trajectory
 from offboard.flight.transport.base import CommandRejected, LinkError, LinkTimeout, Mode, Transport, torque_support
 
 __all__ = ["Phase", "RunResult", "FlightRunner", "FLYING", "run_flight", "run_event_loop",
@@ -398,7 +399,7 @@ class FlightRunner:
         self.latency_probe = latency_probe
         self.realtime_speed = None if realtime_speed is None else float(realtime_speed)
         sat = config.mock.saturation if mock else None
-        self.controller = FlightController(config, saturation=sat)
+        self.controller = FlightController.from_config(config, saturation=sat)
         self.rate_hz = float(config.control.rate_hz)
         self.telemetry_hz = float(config.link.telemetry_hz)
         self.torque_mode = config.control.setpoint_mode == "torque"
@@ -423,7 +424,7 @@ class FlightRunner:
         self._phase_t0 = 0.0  # vehicle time the current phase began
         #: the flight's setpoints, phase by phase (take-off, settle, experiment, landing): pure
         ctrl = self.controller
-        self.plan = FlightPlan(config, ctrl.trajectory, ctrl.hover_command_thrust(),
+        self.plan = FlightPlan(config, make_trajectory(config.trajectory), ctrl.hover_command_thrust(),
                                velocity_correction=lambda: self.controller.position.velocity_correction,
                                landing=landing)
         self._pending_abort: _Abort | None = None
@@ -764,7 +765,7 @@ class FlightRunner:
         ex = step.excitation
         if self._exc is not None:
             self._exc_now = _NAN3 if ex is None else ex
-        cmd = self.controller.step(s, 0.0, dt, setpoint=sp, excitation=ex)
+        cmd = self.controller.step(s, sp, dt, ex)
         if step.phase is Phase.LAND:
             plan.press_down(s, sp, cmd)
         self._cmd, self._cmd_p = cmd, s.p

@@ -56,7 +56,7 @@ typedef struct {
     int torque, ipx4, alloc;
     double rp[3], ri[3], rd[3], rff[3], rlim[3], c1[3], c2[3], rdt;
     double Binv[16], B[16], T_upper, unit[3];
-    PyObject *logm, *cmd_type, *np_array, *trajectory;
+    PyObject *logm, *cmd_type, *np_array;
     Py_ssize_t cmd_off[14]; /* offsets of the Command's slots (0: set by name) */
     int landed;
     /* ---- state */
@@ -1267,26 +1267,28 @@ static int step_core(Law *L, const double *q, const double *v_in, const double *
     return 0;
 }
 
-/* Law.step(state, t, dt, setpoint=None, excitation=None) -> Command: FlightController.step */
+/* Law.step(state, setpoint, dt, excitation=None) -> Command: FlightController.step (the setpoint is
+   required: the controller has no trajectory, the flight plan gives the setpoints) */
+#define STEP_SIG "step(state, setpoint, dt, excitation=None)"
 static PyObject *Law_step(Law *L, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames)
 {
     double q[4], v[3], w[3], ad[3], dt, R_d[9], T_c, f[3], O[21], wv[3];
     double th, torque[3], att, euler[3];
     int clamped, landed = L->landed;
-    PyObject *pd_obj = NULL, *vd_obj = NULL, *yaw_obj = NULL, *cmd = NULL, *val[14] = {NULL}, *sp_own = NULL;
-    PyObject *a[5] = {NULL, NULL, NULL, Py_None, Py_None};
+    PyObject *pd_obj = NULL, *vd_obj = NULL, *yaw_obj = NULL, *cmd = NULL, *val[14] = {NULL};
+    PyObject *a[4] = {NULL, NULL, NULL, Py_None};
     int i;
     Py_ssize_t nkw = kwnames == NULL ? 0 : PyTuple_GET_SIZE(kwnames);
-    if (nargs < 3 || nargs > 5) {
-        PyErr_SetString(PyExc_TypeError, "step(state, t, dt, setpoint=None, excitation=None)");
+    if (nargs > 4) { /* (fewer: the rest by keyword, checked below) */
+        PyErr_SetString(PyExc_TypeError, STEP_SIG);
         return NULL;
     }
     for (i = 0; i < nargs; i++)
         a[i] = args[i];
     for (i = 0; i < nkw; i++) {
         const char *k = PyUnicode_AsUTF8(PyTuple_GET_ITEM(kwnames, i));
-        int j = k == NULL ? -1 : strcmp(k, "setpoint") == 0 ? 3 : strcmp(k, "excitation") == 0 ? 4
-              : strcmp(k, "state") == 0 ? 0 : strcmp(k, "t") == 0 ? 1 : strcmp(k, "dt") == 0 ? 2 : -1;
+        int j = k == NULL ? -1 : strcmp(k, "setpoint") == 0 ? 1 : strcmp(k, "excitation") == 0 ? 3
+              : strcmp(k, "state") == 0 ? 0 : strcmp(k, "dt") == 0 ? 2 : -1;
         if (j < 0 || j < nargs) {
             if (!PyErr_Occurred())
                 PyErr_Format(PyExc_TypeError, "step() got an unexpected or repeated keyword argument %s", k);
@@ -1295,7 +1297,12 @@ static PyObject *Law_step(Law *L, PyObject *const *args, Py_ssize_t nargs, PyObj
         a[j] = args[nargs + i];
     }
     if (a[0] == NULL || a[1] == NULL || a[2] == NULL) {
-        PyErr_SetString(PyExc_TypeError, "step(state, t, dt, setpoint=None, excitation=None)");
+        PyErr_SetString(PyExc_TypeError, STEP_SIG);
+        return NULL;
+    }
+    if (a[1] == Py_None) { /* as FlightController.step_python (controller.py's _NO_SETPOINT) */
+        PyErr_SetString(PyExc_TypeError,
+                        "step() needs a setpoint: the controller has no trajectory (the flight plan gives the setpoints)");
         return NULL;
     }
     if (PyFloat_CheckExact(a[2])) {
@@ -1319,16 +1326,7 @@ static PyObject *Law_step(Law *L, PyObject *const *args, Py_ssize_t nargs, PyObj
                 return NULL;
         }
     }
-    PyObject *st = a[0], *sp = a[3];
-    if (sp == Py_None) { /* the flight's own trajectory (Python), as FlightController.step */
-        if (L->trajectory == NULL) {
-            PyErr_SetString(PyExc_TypeError, "no setpoint and no trajectory");
-            return NULL;
-        }
-        sp = sp_own = PyObject_CallOneArg(L->trajectory, a[1]);
-        if (sp == NULL)
-            return NULL;
-    }
+    PyObject *st = a[0], *sp = a[1];
     int dfr[D_N] = {0};
     /* the Python's order: sp.p_d, sp.v_d; state.q, state.v, state.w, sp.a_d; state.p, then p_d, v_d */
     pd_obj = PyObject_GetAttr(sp, s_p_d);
@@ -1340,7 +1338,7 @@ static PyObject *Law_step(Law *L, PyObject *const *args, Py_ssize_t nargs, PyObj
     if (read_attr_vec(st, s_q, q, 4, NULL, NULL) < 0 || read_attr_vec(st, s_v, v, 3, NULL, &dfr[D_V]) < 0 ||
         read_attr_vec(st, s_w, w, 3, NULL, &dfr[D_W]) < 0 || read_attr_vec(sp, s_a_d, ad, 3, NULL, &dfr[D_AD]) < 0)
         goto fail;
-    if (step_core(L, q, v, w, ad, st, pd_obj, vd_obj, dfr, sp, &yaw_obj, dt, a[4], landed, R_d, &T_c, f, O,
+    if (step_core(L, q, v, w, ad, st, pd_obj, vd_obj, dfr, sp, &yaw_obj, dt, a[3], landed, R_d, &T_c, f, O,
                   wv, &clamped, &th, torque, &att, euler) < 0)
         goto fail;
     /* the Command */
@@ -1388,7 +1386,6 @@ fail:
     Py_XDECREF(pd_obj);
     Py_XDECREF(vd_obj);
     Py_XDECREF(yaw_obj);
-    Py_XDECREF(sp_own);
     return cmd;
 }
 
@@ -1498,23 +1495,13 @@ static int Law_set_landed(Law *L, PyObject *v, void *c)
     return 0;
 }
 
-static PyObject *Law_get_trajectory(Law *L, void *c) { return Py_NewRef(L->trajectory ? L->trajectory : Py_None); }
-
-static int Law_set_trajectory(Law *L, PyObject *v, void *c)
-{
-    Py_XSETREF(L->trajectory, v == NULL || v == Py_None ? NULL : Py_NewRef(v));
-    return 0;
-}
-
 static PyGetSetDef Law_getset[] = {
     {"landed", (getter)Law_get_landed, (setter)Law_set_landed, "Hold the rate integrator (torque mode).", NULL},
-    {"trajectory", (getter)Law_get_trajectory, (setter)Law_set_trajectory, "gen(t) -> Setpoint, or None.", NULL},
     {NULL, NULL, NULL, NULL, NULL},
 };
 
 static void Law_dealloc(Law *L)
 {
-    Py_XDECREF(L->trajectory);
     Py_XDECREF(L->logm);
     Py_XDECREF(L->cmd_type);
     Py_XDECREF(L->np_array);
@@ -1618,7 +1605,7 @@ fail:
 
 static PyMethodDef Law_methods[] = {
     {"step", (PyCFunction)(void (*)(void))Law_step, METH_FASTCALL | METH_KEYWORDS,
-     "step(state, t, dt, setpoint=None, excitation=None) -> Command: FlightController.step."},
+     STEP_SIG " -> Command: FlightController.step."},
     {"reset", (PyCFunction)Law_reset, METH_NOARGS, "Forget the integrators and the filter (FlightController.reset)."},
     {"get_state", (PyCFunction)Law_get_state, METH_NOARGS, "The state as a dict of float tuples."},
     {NULL, NULL, 0, NULL},
