@@ -130,13 +130,9 @@ class SimTransport(Transport):
         self.stats.tx_setpoints += 1
         self._answered.set()
 
-    @property
-    def command_answers(self) -> int:
-        return self.stats.rx_acks  # every command is answered at once (in _command)
-
     def _command(self, what: str, command: int, params: tuple) -> None:
         r = self.sim.command(command, params)
-        self.stats.rx_acks += 1
+        self.command_answers += 1  # every command is answered at once
         self._status(time.monotonic())
         if r != MavResult.ACCEPTED:
             raise CommandRejected(what, int(r))

@@ -18,7 +18,7 @@ mock FCU) and offers exactly what an offboard attitude-rate client needs:
   retries; a refusal or a missing ack is a :class:`CommandRejected` / :class:`LinkTimeout`.
 - ``command_answers``: how many COMMAND_ACKs so far answered a command request waiting for
   one (a counter; the flight runner defers a setpoint past the command sequence's wake-up when
-  it moved, see :attr:`Transport.command_answers`).
+  it moved, see :class:`Transport`).
 - ``status``: the newest HEARTBEAT / SYS_STATUS / EXTENDED_SYS_STATE / motor outputs.
 
 Units: SI (m, m/s, rad, rad/s), NED world, FRD body, quaternion ``(w, x, y, z)`` body->world.
@@ -317,7 +317,6 @@ class LinkStats:
     tx_setpoints: int = 0
     tx_commands: int = 0
     command_retries: int = 0
-    rx_acks: int = 0  # COMMAND_ACKs that answered a command waiting for one (Transport.command_answers)
     late_acks: int = 0  # COMMAND_ACKs of a try that had timed out, come after its request ended: not taken
     #                     for the next request of the same command
     second_acks: int = 0  # second COMMAND_ACKs of one request (PX4 answers DO_SET_MODE twice)
@@ -370,6 +369,25 @@ class Transport(abc.ABC):
         MAVLink system id of the vehicle.
     source_system, source_component : int
         Our ids (onboard computer: component 191, MAV_COMP_ID_ONBOARD_COMPUTER).
+
+    Attributes
+    ----------
+    command_answers : int
+        COMMAND_ACKs so far that answered a command request of this link waiting for one: a
+        counter that only grows, counted by each link where its acks are delivered (the asyncio
+        loop). pymavlink: an ack that resolves the waiting try of a request (IN_PROGRESS
+        included), or the last ack owed to a finished request that the next request of the same
+        command waited for (``PymavlinkLink._on_command_ack``). MAVSDK, which matches acks to
+        its commands itself: the first ack of each request of the link (the one MAVSDK took as
+        its answer) as the link's own COMMAND_ACK watch hands it to the loop, not those of the
+        requests MAVSDK sends by itself at start-up (``MavsdkLink._ack_seen``, which says what
+        the runner's deferral can and cannot order there). The flight runner compares it at
+        each state it handles in the loop: when it moved, an ack came with this state and the
+        task waiting for it (arm, OFFBOARD, disarm) is woken, so the runner sends the state's
+        setpoint after that task's step (``call_soon``); in a lockstep simulation the command
+        then reaches the vehicle ahead of the setpoint, in the same turn, and the flight repeats
+        bit for bit. A plain attribute, not a property: the runner reads it at every state (a
+        property costs 40 ns more a read).
     """
 
     #: short name, as in the flight file's ``link.transport``
@@ -388,6 +406,7 @@ class Transport(abc.ABC):
         self.source_component = int(source_component)
         self.status = VehicleStatus()
         self.stats = LinkStats()
+        self.command_answers = 0  # see the class docstring; each link counts its own
         self._state: StateSample | None = None
         self._on_state: Callable[[StateSample], None] | None = None
         # assembling samples (see _state_attitude / _state_position)
@@ -541,20 +560,6 @@ class Transport(abc.ABC):
         if pa is not None and t >= pa[0] - self._att_tol:
             self._pending_att = None
             self._publish(pa[0], pa[1], p, v, pa[2], pa[3], pa[4], "ATTITUDE_QUATERNION")
-
-    @property
-    @abc.abstractmethod
-    def command_answers(self) -> int:
-        """COMMAND_ACKs so far that answered a command request of this link waiting for one.
-
-        A counter that only grows (``stats.rx_acks``), read in the thread the link delivers its
-        acks to (the asyncio loop). The flight runner compares it at each state handled in the
-        loop: when it moved, an ack came with this state and the task waiting for it (arm,
-        OFFBOARD, disarm) is woken, so the runner sends the state's setpoint after that task's
-        step (``call_soon``); in a lockstep simulation the command then reaches the vehicle
-        ahead of the setpoint, in the same turn, and the flight repeats bit for bit. What counts
-        as an answer is the link's (see each link's ``command_answers``).
-        """
 
     # ----------------------------------------------------------------- helpers
     @property

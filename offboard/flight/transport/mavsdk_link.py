@@ -567,7 +567,15 @@ class MavsdkLink(Transport):
         if n <= w.foreign:
             return  # an answer to MAVSDK's own start-up request of this id
         if n == 1:
-            stats.rx_acks += 1  # the answer MAVSDK took for the link's request (command_answers)
+            # The answer MAVSDK took for the link's request: counted in command_answers. MAVSDK
+            # matches acks to its commands itself; the request completes when MAVSDK's blocking
+            # call returns in an executor thread, which reaches the loop on its own path, in no
+            # fixed order with this count. So here the runner's deferral (states handled in the
+            # loop, callback_thread=False) orders the setpoint after a sequence step only when
+            # the call's return came first, and with callback_thread=True (the default) the
+            # runner steps on MAVSDK's thread and never defers; a MAVSDK flight is not bit-for-bit
+            # repeatable anyway (MAVSDK resends setpoints on its own clock).
+            self.command_answers += 1
             return
         second = n == 2 and not w.foreign and t - w.results[0][0] < DUPLICATE_ACK_WINDOW
         if second:
@@ -589,22 +597,6 @@ class MavsdkLink(Transport):
         log = self.ack_log
         log.append((time.monotonic(), text))
         del log[:-50]
-
-    @property
-    def command_answers(self) -> int:
-        """COMMAND_ACKs so far that answered a request of this link (``stats.rx_acks``).
-
-        MAVSDK matches acks to its commands itself; what is counted here is the first ack of
-        each request as the link's own COMMAND_ACK watch (MavlinkDirect) hands it to the asyncio
-        loop (:meth:`_ack_seen`): the ack MAVSDK took as the request's answer (the start-up
-        requests MAVSDK sends by itself are not counted). The request itself completes when
-        MAVSDK's blocking call returns in an executor thread, which reaches the loop on its own
-        path, in no fixed order with this count; so here the runner's deferral (states handled
-        in the loop, ``callback_thread=False``) orders the setpoint after a sequence step only
-        when the call's return came first, and with ``callback_thread=True`` (the default) the
-        runner steps on MAVSDK's thread and never defers. A MAVSDK flight is not bit-for-bit
-        repeatable anyway (MAVSDK resends setpoints on its own clock)."""
-        return self.stats.rx_acks
 
     @property
     def late_ack_window(self) -> float:

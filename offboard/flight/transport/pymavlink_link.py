@@ -516,14 +516,6 @@ class PymavlinkLink(Transport):
         return ch
 
     @property
-    def command_answers(self) -> int:
-        """COMMAND_ACKs so far that resolved a request of :meth:`command_long` (the waiting try's
-        answer, IN_PROGRESS included), or that were the last ack a finished request still owed
-        while the next request of its command waited for it (``stats.rx_acks``): the acks that
-        wake a waiting request in this same read of the socket."""
-        return self.stats.rx_acks
-
-    @property
     def late_ack_window(self) -> float:
         """How long (s) after its last try a finished request's owed acks are waited for:
         ``LATE_ACK_WINDOW``, or twice the longest answer time seen, up to ``LATE_ACK_WINDOW_MAX``.
@@ -1151,7 +1143,9 @@ class PymavlinkLink(Transport):
                 self.stream_report[stream] += f", late: {rname}"
             if not ch.owed and ch.drained is not None and not ch.drained.done():
                 ch.drained.set_result(None)
-                stats.rx_acks += 1  # a request waits for it: it goes out now (see the runner's defer)
+                # the next request of this command waited for it: it goes out now (command_answers,
+                # see the runner's defer)
+                self.command_answers += 1
             return
         q = ch.waiters
         while q:
@@ -1160,7 +1154,7 @@ class PymavlinkLink(Transport):
                 q.popleft()
                 continue
             fut.set_result(m)
-            stats.rx_acks += 1
+            self.command_answers += 1  # the waiting try's answer (IN_PROGRESS too)
             if result != _MAV_RESULT_IN_PROGRESS:
                 q.popleft()
                 ch.last_final, ch.last_label, ch.last_result = now, ch.label, result
