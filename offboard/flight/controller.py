@@ -286,6 +286,11 @@ class FlightController:
     no clock: :meth:`step` tracks the setpoint it is given (the flight plan's,
     :class:`~offboard.flight.plan.FlightPlan`).
 
+    Why the constructor takes the gains rather than the flight: the law depends on them only
+    (not on the trajectory, the link, the log or the mock), so what it reads is in its
+    signature, a caller that tunes or tests one gain builds it from the objects themselves,
+    and :meth:`from_config` is the one place that maps a flight file's sections onto them.
+
     Parameters
     ----------
     position : offboard.flight.config.PositionConfig
