@@ -132,7 +132,7 @@ class SimTransport(Transport):
 
     def _command(self, what: str, command: int, params: tuple) -> None:
         r = self.sim.command(command, params)
-        self.stats.rx_acks += 1
+        self.command_answers += 1  # every command is answered at once
         self._status(time.monotonic())
         if r != MavResult.ACCEPTED:
             raise CommandRejected(what, int(r))

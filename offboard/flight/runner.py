@@ -99,6 +99,7 @@ import numpy as np
 from offboard.flight.controller import FlightController, quat_to_euler
 from offboard.flight.log import COLUMNS, FlightLog
 from offboard.flight.plan import FlightPlan, Phase
+from offboard.flight.trajectory import make_trajectory
 from offboard.flight.transport.base import CommandRejected, LinkError, LinkTimeout, Mode, Transport, torque_support
 
 __all__ = ["Phase", "RunResult", "FlightRunner", "FLYING", "run_flight", "run_event_loop",
@@ -400,7 +401,7 @@ class FlightRunner:
         self.latency_probe = latency_probe
         self.realtime_speed = None if realtime_speed is None else float(realtime_speed)
         sat = config.mock.saturation if mock else None
-        self.controller = FlightController(config, saturation=sat)
+        self.controller = FlightController.from_config(config, saturation=sat)
         self.rate_hz = float(config.control.rate_hz)
         self.telemetry_hz = float(config.link.telemetry_hz)
         self.torque_mode = config.control.setpoint_mode == "torque"
@@ -425,7 +426,7 @@ class FlightRunner:
         self._phase_t0 = 0.0  # vehicle time the current phase began
         #: the flight's setpoints, phase by phase (take-off, settle, experiment, landing): pure
         ctrl = self.controller
-        self.plan = FlightPlan(config, ctrl.trajectory, ctrl.hover_command_thrust(),
+        self.plan = FlightPlan(config, make_trajectory(config.trajectory), ctrl.hover_command_thrust(),
                                velocity_correction=lambda: self.controller.position.velocity_correction,
                                landing=landing)
         self._pending_abort: _Abort | None = None
@@ -453,7 +454,7 @@ class FlightRunner:
         self._next_status = 0.0  # monotonic time of the next status line (a terminal)
         self._next_status_t = 0.0  # flight time of the next status line (a file or a pipe)
         self._waiting: list = []  # (cond, t_end) of each _wait in progress
-        self._acks_seen = 0  # transport.stats.rx_acks at the last state
+        self._acks_seen = 0  # transport.command_answers at the last state
         self._poll_due = math.inf  # perf_counter time from which the watchdog re-checks them
         self._ending = False  # the flight is being ended (an abort handled): a signal ends it now
         self._end_now = False  # end at once: stop commanding and following
@@ -643,7 +644,7 @@ class FlightRunner:
             # of latency on the few states where the sequence moves on.
             defer = False
             if threading.get_ident() == self._loop_thread:
-                acks = tr.stats.rx_acks
+                acks = tr.command_answers
                 if acks != self._acks_seen:
                     self._acks_seen = acks
                     defer = True
@@ -766,7 +767,7 @@ class FlightRunner:
         ex = step.excitation
         if self._exc is not None:
             self._exc_now = _NAN3 if ex is None else ex
-        cmd = self.controller.step(s, 0.0, dt, setpoint=sp, excitation=ex)
+        cmd = self.controller.step(s, sp, dt, ex)
         if step.phase is Phase.LAND:
             plan.press_down(s, sp, cmd)
         self._cmd, self._cmd_p = cmd, s.p

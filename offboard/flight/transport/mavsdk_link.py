@@ -564,8 +564,19 @@ class MavsdkLink(Transport):
             return
         w.results.append((t, result))
         n = len(w.results)
-        if n == 1 or n <= w.foreign:
-            return  # the answer MAVSDK took (stats.rx_acks stays the pymavlink link's count)
+        if n <= w.foreign:
+            return  # an answer to MAVSDK's own start-up request of this id
+        if n == 1:
+            # The answer MAVSDK took for the link's request: counted in command_answers. MAVSDK
+            # matches acks to its commands itself; the request completes when MAVSDK's blocking
+            # call returns in an executor thread, which reaches the loop on its own path, in no
+            # fixed order with this count. So here the runner's deferral (states handled in the
+            # loop, callback_thread=False) orders the setpoint after a sequence step only when
+            # the call's return came first, and with callback_thread=True (the default) the
+            # runner steps on MAVSDK's thread and never defers; a MAVSDK flight is not bit-for-bit
+            # repeatable anyway (MAVSDK resends setpoints on its own clock).
+            self.command_answers += 1
+            return
         second = n == 2 and not w.foreign and t - w.results[0][0] < DUPLICATE_ACK_WINDOW
         if second:
             stats.second_acks += 1

@@ -1143,7 +1143,9 @@ class PymavlinkLink(Transport):
                 self.stream_report[stream] += f", late: {rname}"
             if not ch.owed and ch.drained is not None and not ch.drained.done():
                 ch.drained.set_result(None)
-                stats.rx_acks += 1  # a request waits for it: it goes out now (see the runner's defer)
+                # the next request of this command waited for it: it goes out now (command_answers,
+                # see the runner's defer)
+                self.command_answers += 1
             return
         q = ch.waiters
         while q:
@@ -1152,7 +1154,7 @@ class PymavlinkLink(Transport):
                 q.popleft()
                 continue
             fut.set_result(m)
-            stats.rx_acks += 1
+            self.command_answers += 1  # the waiting try's answer (IN_PROGRESS too)
             if result != _MAV_RESULT_IN_PROGRESS:
                 q.popleft()
                 ch.last_final, ch.last_label, ch.last_result = now, ch.label, result
