@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Sequence
 
 import numpy as np
 
@@ -46,6 +45,9 @@ from offboard.control.command_filter import GeometricCommandFilter
 from offboard.control.inner_loop import RatePID
 from offboard.control.outer_loop import GeodesicOuterLoop, HierarchicalOuterLoop, Prop22Warning
 from offboard.control.position import PositionController, attitude_lee_floats, attitude_px4_floats
+from offboard.control.so3 import logm_floats as _logm_floats
+from offboard.control.so3 import quat_flat as _quat_flat
+from offboard.control.so3 import quat_to_euler, quat_to_rows, rows_to_euler
 
 __all__ = ["Command", "FlightController", "quat_to_rows", "rows_to_euler", "quat_to_euler"]
 
@@ -221,60 +223,6 @@ class Command:
     def __repr__(self) -> str:
         return (f"Command(w_v={self.w_v_floats}, thrust_norm={self.thrust_norm!r}, att_err={self.att_err!r}, "
                 f"T_c={self.T_c!r}, rate_clamped={self.rate_clamped})")
-
-
-def quat_to_rows(q: Sequence[float]) -> list[list[float]]:
-    """Rotation matrix (nested lists) of a quaternion ``(w, x, y, z)``, normalized first (Eq. (A.3))."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    n = math.sqrt(w * w + x * x + y * y + z * z) or 1.0
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-
-
-def rows_to_euler(R) -> tuple[float, float, float]:
-    """Roll, pitch, yaw (rad) of ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (PX4's ZYX), nested lists or array."""
-    if type(R) is _ndarray:  # Python floats: indexing an array makes numpy scalars (slow)
-        R = R.tolist()
-    r20 = R[2][0]
-    pitch = _asin(-1.0 if r20 > 1.0 else (1.0 if r20 < -1.0 else -r20))
-    return _atan2(R[2][1], R[2][2]), pitch, _atan2(R[1][0], R[0][0])
-
-
-def quat_to_euler(q: Sequence[float]) -> tuple[float, float, float]:
-    """Roll, pitch, yaw (rad, PX4's ZYX) of a quaternion ``(w, x, y, z)``: Eq. (A.3), then the angles.
-
-    The same floating-point operations as ``rows_to_euler(quat_to_rows(q))`` (hence the same
-    bits), computing only the five matrix entries the angles need.
-    """
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    n = _sqrt(w * w + x * x + y * y + z * z) or 1.0
-    w, x, y, z = w / n, x / n, y / n, z / n
-    r20 = 2 * (x * z - w * y)
-    pitch = _asin(-1.0 if r20 > 1.0 else (1.0 if r20 < -1.0 else -r20))
-    return (_atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), pitch,
-            _atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z)))
-
-
-def _quat_flat(q) -> tuple:
-    """:func:`quat_to_rows` as 9 floats, row by row (the same operations, hence the same bits)."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    n = _sqrt(w * w + x * x + y * y + z * z) or 1.0
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
-
-
-def _logm_floats(*m: float) -> tuple:
-    """``so3.logm_so3`` of a matrix given as 9 floats, row by row: the command filter's half-turn
-    branch, which the compiled law calls back (the same call as the Python filter's)."""
-    from offboard.control.so3 import logm_so3
-
-    return tuple(logm_so3(_array(((m[0], m[1], m[2]), (m[3], m[4], m[5]), (m[6], m[7], m[8])))).tolist())
 
 
 class FlightController:
