@@ -46,29 +46,36 @@ def _load() -> float:
 
 def _inproc(cfg) -> dict:
     """One inproc flight; the law's own CPU time is measured beside the whole (a wrapper around
-    ``FlightController.step``, about 0.5 us of its own per call, counted in the law's)."""
+    each controller's ``step``, set per instance after ``__init__`` since the compiled law replaces
+    ``step`` on the instance; about 0.5 us of its own per call, counted in the law's)."""
     from offboard.campaign.inproc import fly_inproc
     from offboard.flight.controller import FlightController
 
     law = {"cpu_s": 0.0, "calls": 0}
-    orig = FlightController.step
+    orig_init = FlightController.__init__
 
-    def timed(self, *a, **k):
-        c = time.process_time()
-        try:
-            return orig(self, *a, **k)
-        finally:
-            law["cpu_s"] += time.process_time() - c
-            law["calls"] += 1
+    def init(self, *a, **k):  # time each instance's own step (the compiled law replaces it per instance)
+        orig_init(self, *a, **k)
+        step = self.step
+
+        def timed(*a, **k):
+            c = time.process_time()
+            try:
+                return step(*a, **k)
+            finally:
+                law["cpu_s"] += time.process_time() - c
+                law["calls"] += 1
+
+        self.step = timed
 
     load = _load()
-    FlightController.step = timed  # type: ignore[method-assign]
+    FlightController.__init__ = init  # type: ignore[method-assign]
     try:
         w0, c0 = time.perf_counter(), time.process_time()
         r = fly_inproc(cfg)
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     finally:
-        FlightController.step = orig  # type: ignore[method-assign]
+        FlightController.__init__ = orig_init  # type: ignore[method-assign]
     sim = float(r["sim_time_s"])
     rest = cpu - law["cpu_s"]
     return {"status": r["status"], "sim_s": sim, "wall_s": wall, "cpu_s": cpu, "x_realtime": sim / wall,
