@@ -1449,12 +1449,20 @@ class MockFCU:
     def _msg_actuator_output_status(self, s):
         """What genuine PX4 SITL sends (streams/ACTUATOR_OUTPUT_STATUS.hpp of actuator_outputs):
         ``active`` 16 and the PWM values of :meth:`pwm_outputs` (900 disarmed, 1000 + 1000 u
-        armed on the motors), then zeros; a client normalises them with PWM_MAIN_MIN / MAX."""
+        armed on the motors), then zeros; a client normalises them with PWM_MAIN_MIN / MAX.
+
+        ``time_usec`` is, as PX4's ``act.timestamp``, the time the outputs were computed and
+        began to act: the start of the physics step that applied them (one ``dt`` before the
+        snapshot's instant), not the instant of the message. A client lines the outputs up with
+        the rate by it (``offboard identify``: the log's ``motors_t``), not by arrival: PX4
+        streams them after or before the attitude of the same instant, in no fixed order."""
+        sim = self.sim
+        t_us = max(0, sim.time_usec - int(round(sim.dt * 1e6)))
         if not s.armed:
-            return (_ID_AOS, (self.sim.time_usec, 16, _AOS_DISARMED))
+            return (_ID_AOS, (t_us, 16, _AOS_DISARMED))
         # the same values as pwm_outputs, built for the 250 Hz stream a flying client asks for
         # (through FrameCodec: 6 us a frame against pymavlink's 26 us for its 32 floats, issue 16)
-        return (_ID_AOS, (self.sim.time_usec, 16,
+        return (_ID_AOS, (t_us, 16,
                           [float(int(1000.5 + 1000.0 * (0.0 if f < 0.0 else 1.0 if f > 1.0 else f)))
                            for f in s.rotor_frac] + _AOS_ARMED_TAIL))
 

@@ -112,6 +112,10 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--ulog-input", choices=("torque", "motors"), default="torque",
                    help="ULog input: vehicle_torque_setpoint (default) or actuator_motors through the X "
                    "allocation of --airframe (default the ANT-X): what the rotors were told")
+    p.add_argument("--loop-rate", type=float, default=None, metavar="HZ",
+                   help="run folder in body-rate mode: the autopilot's rate-loop rate, for the correction of the "
+                   "one reported rotor output per log sample to the sample's mean torque (default: the mock's "
+                   "physics rate on a mock run, off otherwise; PX4: IMU_GYRO_RATEMAX; 0: off)")
     p.add_argument("--min-vaf", type=float, default=50.0, metavar="PCT",
                    help="refuse to write --out when an axis's held-out VAF is below this (default 50)")
     p.set_defaults(func=run)
@@ -148,9 +152,13 @@ def _phase_rows(phase: np.ndarray) -> np.ndarray:
     return sel if sel.sum() >= 500 else np.isin(phase, _AIRBORNE)
 
 
-def load_run_folder(path: Path) -> dict:
+def load_run_folder(path: Path, loop_rate_hz: float | None = None) -> dict:
     """Read a run folder: ``dt``, ``u`` (N, 3) commanded normalized torque, ``y`` (N, 3) rate,
-    ``r`` (N, 3) reference, ``source`` (what u is), ``airframe`` (the run's, a dict or None)."""
+    ``r`` (N, 3) reference, ``source`` (what u is), ``airframe`` (the run's, a dict or None).
+
+    In body-rate mode ``u`` is :func:`offboard.flight.ulog.body_rate_torque` (the rotor outputs
+    aligned by their own vehicle time, corrected to each interval's mean torque for a rate loop
+    faster than the log: ``loop_rate_hz``, default the mock's physics rate on a mock run)."""
     from offboard.flight.export import RunError, read_run
 
     try:
@@ -185,8 +193,9 @@ def load_run_folder(path: Path) -> dict:
         if af_dict is None:
             raise CommandError(f"{run_.path / 'meta.json'}: key airframe: missing, "
                                "needed to turn motor1..4 into torque")
-        u = _motor_torque(M, af_dict, str(run_.path / "meta.json"))
-        source = "motor1..4 through the run airframe's X allocation (body-rate mode: PX4's rotor commands)"
+        u, how = _body_rate_torque(cols, run_.meta, str(run_.path / "meta.json"), loop_rate_hz)
+        u = u[sel]
+        source = f"motor1..4 through the run airframe's X allocation (body-rate mode: PX4's rotor commands){how}"
     ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(y), axis=1) & np.isfinite(t)
     exc = [cols.get(c) for c in _EXC_COLS]
     if all(x is not None for x in exc) and np.any(np.isfinite(exc[0][sel])):
@@ -203,6 +212,16 @@ def load_run_folder(path: Path) -> dict:
     dt, U, Y, R = _uniform(t[ok], u[ok], y[ok], None if r is None else r[ok], str(ts))
     return {"dt": dt, "u": U, "y": Y, "r": R, "source": source, "reference": rsrc, "airframe": af_dict,
             "log": str(run_.path)}
+
+
+def _body_rate_torque(cols: dict, meta, src: str, loop_rate_hz: float | None):
+    from offboard.flight.ulog import body_rate_torque
+    from offboard.vehicles.airframe import AirframeError
+
+    try:
+        return body_rate_torque(cols, meta if isinstance(meta, dict) else {}, src, loop_rate_hz)
+    except AirframeError as exc:
+        raise CommandError(str(exc)) from None
 
 
 def _motor_torque(M: np.ndarray, af_dict: dict, src: str) -> np.ndarray:
@@ -471,7 +490,7 @@ def run(args: argparse.Namespace) -> int:
         span = run_span(path.parent) if path.name != "flight.ulg" else None
         data = load_ulog(path, args.ulog_input, af_in, span)
     else:
-        data = load_run_folder(path)
+        data = load_run_folder(path, args.loop_rate)
     min_delay = args.min_delay
     if min_delay is None:
         # PX4's own ULog: vehicle_torque_setpoint and vehicle_angular_velocity carry one clock's

@@ -298,7 +298,7 @@ _ROW_COLUMNS = (
     "roll", "pitch", "yaw", "roll_d", "pitch_d", "yaw_d", "p", "q", "r", "p_d", "q_d", "r_d",
     "thrust", "motor1", "motor2", "motor3", "motor4", "mode",
     "phase", "yaw_sp", "att_err", "thrust_N", "tau_x", "tau_y", "tau_z", "state_age_ms", "step_us",
-    "exc_roll", "exc_pitch", "exc_yaw",
+    "exc_roll", "exc_pitch", "exc_yaw", "motors_t",
 )
 
 #: phases in which the controller flies the vehicle
@@ -705,13 +705,14 @@ class FlightRunner:
         st = self.transport.status
         m = st.motors
         m1, m2, m3, m4 = (m if m is not None else _NAN4)
+        mt = round(st.motors_vehicle_t - self._t0, 9)  # the outputs' own vehicle time, flight clock
         age = (t_start - s.t_rx) * 1e3
         us = (t_sent - t_start) * 1e6
         if cmd is None:
             return (t, p[0], p[1], p[2], v[0], v[1], v[2], _NAN, _NAN, _NAN, q[0], q[1], q[2], q[3],
                     roll, pitch, yaw, _NAN, _NAN, _NAN, w[0], w[1], w[2],
                     _NAN, _NAN, _NAN, 0.0 if phase in _IDLE else _NAN, m1, m2, m3, m4, st.mode, phase._value_,
-                    _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, age, us, _NAN, _NAN, _NAN)
+                    _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, age, us, _NAN, _NAN, _NAN, mt)
         pd, ed, tq = cmd.p_d, cmd.euler_d, cmd.torque_norm
         pdx, pdy, pdz = pd.tolist() if type(pd) is _ndarray else pd
         wx, wy, wz = cmd.w_v_floats
@@ -719,7 +720,7 @@ class FlightRunner:
         return (t, p[0], p[1], p[2], v[0], v[1], v[2], pdx, pdy, pdz, q[0], q[1], q[2], q[3],
                 roll, pitch, yaw, ed[0], ed[1], ed[2], w[0], w[1], w[2],
                 wx, wy, wz, cmd.thrust_norm, m1, m2, m3, m4, st.mode, phase._value_,
-                cmd.yaw_sp, cmd.att_err, cmd.T_c, tx, ty, tz, age, us, *self._exc_now)
+                cmd.yaw_sp, cmd.att_err, cmd.T_c, tx, ty, tz, age, us, *self._exc_now, mt)
 
     def _envelope(self, s) -> str | None:
         """The first envelope violation of a state, or None (:func:`envelope_breach`)."""

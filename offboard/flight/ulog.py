@@ -374,8 +374,7 @@ def run_to_ulog(run: str | Path, out: str | Path | None = None) -> dict:
     af = meta.get("airframe")
     if n and np.mean(np.isfinite(tau).all(axis=1)) < 0.5 and isinstance(af, dict) and all(
             f"motor{i}" in cols for i in range(1, 5)):
-        torque = motor_torque(np.column_stack([cols[f"motor{i}"] for i in range(1, 5)]), af,
-                              str(folder / "meta.json"))
+        torque, _ = body_rate_torque(cols, meta, str(folder / "meta.json"))
     info = {"offboard_run": folder.name}
     for k in ("transport", "link", "mock"):
         if k in meta:
@@ -406,6 +405,72 @@ def motor_torque(M: np.ndarray, af_dict: dict, source: str = "airframe") -> np.n
     out = (M * af.T_max) @ alloc.B[1:].T / af.torque_unit
     out[~np.all(np.isfinite(M), axis=1)] = np.nan
     return out
+
+
+#: PX4's default ``MC_YAW_TQ_CUTOFF``, Hz (the yaw torque low-pass of mc_rate_control)
+_PX4_YAW_TQ_CUTOFF = 2.0
+
+
+def mock_loop_rate(meta: dict) -> float | None:
+    """The rate loop's rate (Hz) of the vehicle a run folder flew: the mock's ``--physics-rate``
+    (default 1000: its rate PID runs every physics step) when ``meta`` says mock, else None
+    (unknown: PX4 runs it at ``IMU_GYRO_RATEMAX``, which the run folder does not record)."""
+    if not meta.get("mock"):
+        return None
+    argv = (meta.get("mock_fcu") or {}).get("argv") if isinstance(meta.get("mock_fcu"), dict) else None
+    rate = 1000.0
+    if isinstance(argv, list):
+        for i, a in enumerate(argv[:-1]):
+            if a == "--physics-rate":
+                try:
+                    rate = float(argv[i + 1])
+                except ValueError:
+                    pass
+    return rate if rate > 0.0 and math.isfinite(rate) else None
+
+
+def body_rate_torque(cols: dict, meta: dict, source: str = "meta.json",
+                     loop_rate_hz: float | None = None) -> tuple[np.ndarray, str]:
+    """The commanded torque (N x 3) of a body-rate run folder's rows, and a note of how it was made.
+
+    ``motor1..4`` through the run airframe's X allocation (:func:`motor_torque`); with the log's
+    ``motors_t`` (the outputs' own vehicle time) the outputs are first lined up with the rows'
+    sample intervals (:func:`offboard.ident.intersample.align_outputs`), and for a rate loop faster
+    than the log (``loop_rate_hz``; default :func:`mock_loop_rate`, 0: off) corrected to each
+    interval's mean torque (:func:`offboard.ident.intersample.intersample_correction`) with the run
+    airframe's rate gains (those the mock flies unless its parameters were changed). Without
+    ``motors_t`` (older logs, MAVSDK) the outputs stay as they arrived, taken as the last of their
+    interval. ``offboard identify`` and ``flight.ulg``'s ``vehicle_torque_setpoint`` use this.
+    """
+    from offboard.ident.intersample import align_outputs, intersample_correction
+    from offboard.vehicles.airframe import airframe_from_dict
+
+    af_dict = meta.get("airframe")
+    n = cols["t"].size
+    M = np.column_stack([np.asarray(cols[f"motor{i}"], dtype=float) for i in range(1, 5)])
+    t = np.asarray(cols["t"], dtype=float)
+    mt = cols.get("motors_t")
+    off = None
+    notes = []
+    if mt is not None and n and np.mean(np.isfinite(mt)) > 0.5:
+        M, off = align_outputs(t, mt, M)
+        notes.append("aligned by their own vehicle time (motors_t)")
+    u = motor_torque(M, af_dict, source)
+    rate = mock_loop_rate(meta) if loop_rate_hz is None else float(loop_rate_hz)
+    if rate and rate > 0.0 and n > 2:
+        tf = t[np.isfinite(t)]
+        dt = float(np.median(np.diff(tf))) if tf.size > 2 else math.nan
+        if math.isfinite(dt) and dt > 0.0 and 1.0 / rate < dt - 1e-9:
+            af = airframe_from_dict(af_dict, source=source)
+            w = np.column_stack([np.asarray(cols[c], dtype=float) for c in ("p", "q", "r")])
+            good = np.all(np.isfinite(w), axis=1)
+            cutoff = float(af.params.get("MC_YAW_TQ_CUTOFF", _PX4_YAW_TQ_CUTOFF))
+            corr = intersample_correction(u, np.where(good[:, None], w, 0.0), dt, af.rate_gains(), 1.0 / rate,
+                                          stamp_offset=off, yaw_cutoff_hz=cutoff)
+            u = np.where(good[:, None] & np.isfinite(corr), corr, u)
+            notes.append(f"corrected to each {dt * 1e3:.3g} ms interval's mean torque "
+                         f"(rate loop {rate:g} Hz, the run airframe's gains)")
+    return u, ("; " + ", ".join(notes)) if notes else ""
 
 
 def is_ulog(path: str | Path) -> bool:

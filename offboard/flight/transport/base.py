@@ -275,6 +275,9 @@ class VehicleStatus:
     extended_time: float = -math.inf
     motors: tuple | None = None  # rotor outputs as reported (ACTUATOR_OUTPUT_STATUS), 0..1
     motors_time: float = -math.inf
+    # vehicle time (s) the outputs were computed at: the message's own ``time_usec`` (PX4:
+    # ``actuator_outputs.timestamp``); NaN when the link does not give it (MAVSDK)
+    motors_vehicle_t: float = math.nan
     motors_source: str = ""
     statustext: list = field(default_factory=list)  # (monotonic time, severity, text), newest last
 

@@ -1087,6 +1087,7 @@ class PymavlinkLink(Transport):
             st.motors = (a if a < 1.0 else 1.0, b if b < 1.0 else 1.0, c if c < 1.0 else 1.0,
                          d if d < 1.0 else 1.0)
         st.motors_time = time.monotonic()
+        st.motors_vehicle_t = v[0] * 1e-6
         st.motors_source = "ACTUATOR_OUTPUT_STATUS"
 
     def _on_local_position(self, m, t_rx: float) -> None:
@@ -1202,6 +1203,7 @@ class PymavlinkLink(Transport):
         st = self.status
         st.motors = motor_fractions((a[0], a[1], a[2], a[3]))
         st.motors_time = time.monotonic()
+        st.motors_vehicle_t = m.time_usec * 1e-6
         st.motors_source = "ACTUATOR_OUTPUT_STATUS"
 
     def _on_servo_output_raw(self, m, t_rx: float) -> None:
@@ -1211,6 +1213,7 @@ class PymavlinkLink(Transport):
         pwm = (m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw)
         st.motors = tuple(max(0.0, min(1.0, (x - 1000) / 1000.0)) for x in pwm)
         st.motors_time = time.monotonic()
+        st.motors_vehicle_t = math.nan  # its time_usec is 32 bits (wraps after 71 min): not used
         st.motors_source = "SERVO_OUTPUT_RAW"
 
     def _on_statustext(self, m, t_rx: float) -> None:
