@@ -235,6 +235,25 @@ BAD = [
     ("plant.roll", {"num": [1.0], "den": [1.0, 1.0], "A": [[-1.0]], "B": [[1.0]], "C": [[1.0]]},
      "plant.roll", "exactly one plant form"),
     ("plant.roll", {"mat": "nothere.mat"}, "plant.roll.mat", "file not found"),
+    # [plant.<axis>.discrete] (offboard identify's): the ZOH of the continuous plant beside it
+    ("plant.roll", {"num": [450.71], "den": [1.0, 2.648], "discrete": [1.0]}, "plant.roll.discrete",
+     "must be a table"),
+    ("plant.roll", {"num": [450.71], "den": [1.0, 2.648], "discrete": {"A": [[0.99]], "B": [[0.004]],
+                                                                     "C": [[450.71]], "D": [[0.0]]}},
+     "plant.roll.discrete.dt", "missing key"),
+    ("plant.roll", {"num": [450.71], "den": [1.0, 2.648], "discrete": {"A": [[0.99]], "B": [[0.004]],
+                                                                     "C": [[450.71]], "D": [[0.0]], "dt": 0.0}},
+     "plant.roll.discrete.dt", "must be > 0"),
+    ("plant.roll", {"num": [450.71], "den": [1.0, 2.648], "discrete": {"A": [[0.99, 0.0]], "B": [[0.004]],
+                                                                     "C": [[450.71]], "D": [[0.0]], "dt": 0.004}},
+     "plant.roll.discrete.A", "must be 1x1"),
+    ("plant.roll", {"num": [450.71], "den": [1.0, 2.648], "discrete": {"A": [[0.99]], "B": [[0.004]],
+                                                                     "C": [[450.71]], "D": [[0.0]], "dt": 0.004,
+                                                                     "K": [[0.0]]}},
+     "plant.roll.discrete.K", "unknown key"),
+    ("plant.roll", {"num": [450.71], "den": [1.0, 2.648], "discrete": {"A": [[0.99]], "B": [[0.004]],
+                                                                     "C": [[450.71]], "D": [[0.0]], "dt": 0.004}},
+     "plant.roll.discrete", "is not the zero-order-hold discretization"),
     ("rate_controller.integrator", "pid", "rate_controller.integrator", "must be one of"),
     ("params.mc_rollrate_p", 0.1, "params.mc_rollrate_p", "PX4 parameter name"),
     ("params.MC_ROLLRATE_P", "fast", "params.MC_ROLLRATE_P", "must be a number"),
@@ -302,3 +321,38 @@ def test_special_and_binary_files_are_refused_by_kind(default_dict, tmp_path):
     data["plant"]["roll"] = {"mat": str(tmp_path)}
     with pytest.raises(AirframeError, match=r"plant\.roll\.mat: .*is a directory"):
         load_airframe(write(tmp_path, data))
+
+
+# ---- [plant.<axis>.discrete] ------------------------------------------------------------
+
+@pytest.mark.parametrize("num,den", [([450.71], [1.0, 2.648]), ([23291.6], [1.0, 43.85, 159.45]),
+                                     ([15.178, 5705.11], [1.0, 45.71, 84.45])])
+def test_discrete_table_is_scipy_zoh_of_the_continuous_plant_and_round_trips(default_dict, tmp_path, num, den):
+    from offboard.vehicles.airframe import plant_from_tf, zoh_discretize
+
+    P = plant_from_tf(num, den)
+    dt = 0.004
+    Ad, Bd, Cd, Dd = zoh_discretize(P.A, P.B, P.C, P.D, dt)
+    ref = scipy.signal.cont2discrete((P.A, P.B, P.C, P.D), dt, method="zoh")
+    for got, want in zip((Ad, Bd, Cd, Dd), ref[:4]):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    data = copy.deepcopy(default_dict)
+    data["plant"]["roll"] = {"num": num, "den": den, "discrete": {"A": Ad.tolist(), "B": Bd.tolist(),
+                                                                  "C": Cd.tolist(), "D": Dd.tolist(), "dt": dt}}
+    path = write(tmp_path, data)
+    back = load_airframe(path).plants.matrices("roll")
+    A2, B2, C2, D2, dt2 = back.discrete
+    assert dt2 == dt
+    for got, want in zip((A2, B2, C2, D2), (Ad, Bd, Cd, Dd)):
+        assert np.array_equal(got, want)  # the file holds the numbers exactly (repr floats)
+    # the same discrete system in another state basis is accepted (Markov parameters compared)
+    T = np.array([[2.0, 1.0], [0.5, 3.0]])[: Ad.shape[0], : Ad.shape[0]] if Ad.shape[0] > 1 else np.array([[2.0]])
+    Ti = np.linalg.inv(T)
+    data["plant"]["roll"]["discrete"] = {"A": (Ti @ Ad @ T).tolist(), "B": (Ti @ Bd).tolist(),
+                                         "C": (Cd @ T).tolist(), "D": Dd.tolist(), "dt": dt}
+    load_airframe(write(tmp_path, data, "basis.toml"))
+    # and one at another sample time is not
+    data["plant"]["roll"]["discrete"]["dt"] = 0.005
+    with pytest.raises(AirframeError) as exc:
+        load_airframe(write(tmp_path, data, "dt.toml"))
+    assert exc.value.key == "plant.roll.discrete" and "zero-order-hold" in exc.value.reason

@@ -419,17 +419,30 @@ def _airframe_text(base: dict, results: dict, data: dict, method: str) -> tuple[
                           "delay = mean of the identified axes' delays: "
                           + ", ".join(f"{a} {r.tf_delay * 1e3:.1f} ms" for a, r in results.items())
                           + " (zeros beyond Nyquist folded in as delay)"]}
+    from offboard.vehicles.airframe import AirframeError, plant_from_tf, zoh_discretize
+
     for axis, res in results.items():
-        plant[axis] = {"num": [float(x) for x in res.num], "den": [float(x) for x in res.den]}
+        num, den = [float(x) for x in res.num], [float(x) for x in res.den]
         m = res.model
+        entry: dict = {"num": num, "den": den}
+        try:  # the loader's state space of num/den, held over the log's period: [plant.<axis>.discrete]
+            P = plant_from_tf(num, den, key=f"plant.{axis}")
+            dt = round(float(m.dt), 9)  # the log's period to the nanosecond (a median of time steps)
+            Ad, Bd, Cd, Dd = zoh_discretize(P.A, P.B, P.C, P.D, dt)
+            entry["discrete"] = {"A": Ad.tolist(), "B": Bd.tolist(), "C": Cd.tolist(), "D": Dd.tolist(),
+                                 "dt": dt}
+        except AirframeError:
+            pass  # the loader refuses the plant itself below, naming the key
+        plant[axis] = entry
         comments[f"plant.{axis}"] = [
             f"order {m.order}, poles {', '.join(f'{p:.4g}' for p in res.poles)} rad/s, DC gain {res.dc_gain:.5g}",
             f"held-out VAF {res.vaf:.2f} %, fit {res.fit:.2f} %, delay {res.delay * 1e3:.2f} ms"
-            + (" (negative: the torque was logged late, re-aligned)" if res.delay < 0 else "") + "; "
+            + (" (negative: the input advanced, re-aligned)" if res.delay < 0 else "") + "; "
             f"residual autocorrelation {res.whiteness['outside']} of {len(res.whiteness['rho'])} lags "
             "outside the 99 % band",
-            f"discrete (dt = {m.dt:g} s) A = {np.round(m.A, 8).tolist()}, B = {np.round(m.B, 8).tolist()}, "
-            f"C = {np.round(m.C, 8).tolist()} (full innovation form in the .ident.json)",
+            f"[plant.{axis}.discrete]: num/den's state space (controllable canonical form, as the loader "
+            f"builds it) held over dt = {round(float(m.dt), 9):g} s (zero-order hold, plant.delay not included); the "
+            "identified discrete innovation form (A, B, C, D, K) is in the .ident.json",
         ]
     rot = out.setdefault("rotors", {})
     rot["tau"] = 0.0

@@ -19,6 +19,10 @@ Layout of a file (all keys SI units)::
                 {mat = "file.mat", A = "A_roll", ... [, dt]} variables of a MATLAB .mat file
                 (dt: the matrices are discrete-time with that sample time, zoh; a number or,
                 with mat, the name of a variable such as "Ts")
+    [plant.roll.discrete] (optional, with any form above) A, B, C, D, dt: the same plant's
+                zero-order-hold discretization at dt (s), ``plant.delay`` not included, as
+                ``offboard identify`` writes it; checked against the continuous plant (its
+                Markov parameters within 1e-6), kept as ``LinearPlant.discrete``
     [noise]     gyro (rad/s), attitude (rad), position (m), velocity (m/s), accel (m/s^2)
     [rate_controller] integrator = "antx" | "px4", derivative_filter_N = [Nr, Np, Ny] (rad/s)
     [params]    NAME = value (PX4 parameters, e.g. MC_ROLLRATE_P)
@@ -65,6 +69,9 @@ class LinearPlant(StateSpace):
         #: (num, den) of a plant given as a transfer function: python-control realizes it itself
         #: (control.ss(control.tf(num, den)), as before), so its users see the same system
         self.tf = tf
+        #: (Ad, Bd, Cd, Dd, dt) of a ``[plant.<axis>.discrete]`` table (checked: the zero-order
+        #: hold of this plant at dt), None without one
+        self.discrete: tuple | None = None
 
 
 class PlantMap(dict):
@@ -118,6 +125,8 @@ def _is_siso_ss(P) -> bool:
 
 __all__ = [
     "AXES",
+    "plant_from_tf",
+    "zoh_discretize",
     "AirframeError",
     "Airframe",
     "NoiseSpec",
@@ -670,7 +679,83 @@ def _ss_plant(r: _Reader, key: str, mats: dict[str, np.ndarray], Ts: float | Non
     return LinearPlant(A, B, C, D)
 
 
+def plant_from_tf(num, den, source: str = "<tf>", key: str = "plant") -> LinearPlant:
+    """The :class:`LinearPlant` the loader makes of ``{num, den}`` (controllable canonical form);
+    :class:`AirframeError` for a transfer function it refuses."""
+    return _tf_plant(_Reader(source, None), {"num": list(map(float, num)), "den": list(map(float, den))}, key)
+
+
+def zoh_discretize(A, B, C, D, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Zero-order-hold discretization ``(Ad, Bd, C, D)`` of a continuous plant at ``dt``:
+    ``expm([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, I]]`` (:func:`offboard.control.lti.expm`)."""
+    from offboard.control.lti import expm
+
+    A, B = np.atleast_2d(np.asarray(A, dtype=float)), np.asarray(B, dtype=float).reshape(-1, 1)
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n], M[:n, n:] = A, B
+    E = expm(M * float(dt))
+    return E[:n, :n], E[:n, n:], np.atleast_2d(np.asarray(C, dtype=float)), np.atleast_2d(np.asarray(D, dtype=float))
+
+
+#: relative tolerance of a ``[plant.<axis>.discrete]`` table against the ZOH of the continuous plant
+DISCRETE_RTOL = 1e-6
+
+
+def _markov(A, B, C, D, k: int) -> np.ndarray:
+    out = [float(np.asarray(D).ravel()[0])]
+    v = B
+    for _ in range(k):
+        out.append(float((C @ v).ravel()[0]))
+        v = A @ v
+    return np.array(out)
+
+
+def _discrete(r: _Reader, tbl: Any, key: str, P: LinearPlant) -> tuple:
+    """A ``[plant.<axis>.discrete]`` table ``{A, B, C, D, dt}``: the plant's zero-order-hold
+    discretization at ``dt`` (excluding ``plant.delay``), written by ``offboard identify``; it must
+    be that of the continuous plant given beside it (any state basis: the Markov parameters
+    ``D, C B, C A B, ...`` of the first ``2 n`` steps agree within :data:`DISCRETE_RTOL` of the
+    largest)."""
+    if not isinstance(tbl, dict):
+        raise r.err(key, f"must be a table {{A, B, C, D, dt}}, got {type(tbl).__name__}")
+    r.unknown(tbl, {"A", "B", "C", "D", "dt"}, f"{key}.")
+    for m in ("A", "B", "C", "D", "dt"):
+        if m not in tbl:
+            raise r.err(f"{key}.{m}", "missing key")
+    dt = r.number(tbl, "dt", f"{key}.dt")
+    if dt <= 0.0:
+        raise r.err(f"{key}.dt", f"the sample time must be > 0, got {dt:g}")
+    mats = {m: r.matrix(tbl[m], f"{key}.{m}") for m in "ABCD"}
+    A, B, C, D = mats["A"], mats["B"], mats["C"], mats["D"]
+    n = P.A.shape[0]
+    if A.shape != (n, n):
+        raise r.err(f"{key}.A", f"must be {n}x{n} (the continuous plant's order is {n}), got shape {A.shape}")
+    if B.shape == (1, n) and n > 1:
+        B = B.T
+    if B.shape != (n, 1):
+        raise r.err(f"{key}.B", f"must be {n}x1, got shape {B.shape}")
+    if C.shape != (1, n):
+        raise r.err(f"{key}.C", f"must be 1x{n}, got shape {C.shape}")
+    if D.shape != (1, 1):
+        raise r.err(f"{key}.D", f"must be 1x1, got shape {D.shape}")
+    want = _markov(*zoh_discretize(P.A, P.B, P.C, P.D, dt), 2 * n)
+    got = _markov(A, B, C, D, 2 * n)
+    scale = float(np.max(np.abs(want))) or 1.0
+    k = int(np.argmax(np.abs(got - want)))
+    if abs(got[k] - want[k]) > DISCRETE_RTOL * scale:
+        raise r.err(key, f"is not the zero-order-hold discretization of the continuous plant at dt = {dt:g} s "
+                         f"(Markov parameter {k}: {got[k]:.9g}, the continuous plant gives {want[k]:.9g})")
+    return A, B, C, D, dt
+
+
 def _plant(r: _Reader, tbl: dict, key: str) -> LinearPlant:
+    disc = tbl.get("discrete")
+    if disc is not None:
+        tbl = {k: v for k, v in tbl.items() if k != "discrete"}
+        P = _plant(r, tbl, key)
+        P.discrete = _discrete(r, disc, f"{key}.discrete", P)
+        return P
     forms = [f for f, keys in (("tf", {"num", "den"}), ("ss", {"A", "B", "C"}), ("mat", {"mat"}))
              if keys & set(tbl)]
     if "mat" in forms:
