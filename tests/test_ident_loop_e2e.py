@@ -118,10 +118,12 @@ def test_the_identified_airframe_is_the_true_plant(loop):
         dc, pole = _dc_pole(af.plants[axis])
         print(f"{axis}: DC {dc:.2f} ({(dc / dc_t - 1) * 100:+.2f} %), slow pole {pole:.3f} "
               f"({(pole / pole_t - 1) * 100:+.2f} %); {loop['ident_out'][axis].splitlines()[2]}")
+        # 20 s flights: before the torque was aligned by the outputs' vehicle time and corrected for the
+        # mock's 1 kHz rate loop (offboard.ident.intersample) roll's slow pole measured +4-8 % over 5
+        # seeds (+5.9 % in one run of this test); now over 10 seeds of ident_roll on this plant DC -2.8 ..
+        # +0.5 %, pole -0.8 .. +3.0 %; pitch (4) and yaw (6) within 2 % (docs/identification.md)
         assert abs(dc / dc_t - 1.0) < 0.05, (axis, dc, loop["ident_out"][axis])
-        # 20 s flights (the shipped 40 s ones meet 5 %, tests/test_excitation_e2e.py): measured roll
-        # DC -1.4 %, slow pole +5.9 % in one run, within 5 % in another (the flights run side by side)
-        assert abs(pole / pole_t - 1.0) < 0.10, (axis, pole, loop["ident_out"][axis])
+        assert abs(pole / pole_t - 1.0) < 0.05, (axis, pole, loop["ident_out"][axis])
     assert af.rotor_tau == 0.0  # the rotor lag is in the identified model
 
 

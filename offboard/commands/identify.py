@@ -4,7 +4,7 @@
 
     offboard identify LOG [--axes roll,pitch,yaw] [--order N|auto] [--method pbsid|arx|n4sid]
                       [--out AIRFRAME.toml] [--figures DIR] [--airframe BASE.toml]
-                      [--max-delay S] [--min-delay S] [--past P] [--validation F]
+                      [--max-delay S] [--min-delay S] [--past P] [--validation F] [--loop-rate HZ]
 
 LOG is a run folder of ``offboard fly`` (``logs/<run>/timeseries.csv``) or a PX4 ULog
 (``.ulg``, read with pyulog). Per axis the input is the COMMANDED normalized torque and the
@@ -14,7 +14,10 @@ output the measured body rate:
   onboard law does not compute a torque, the torque is recomputed from the rotor commands the
   autopilot reports (``motor1..4``, ACTUATOR_OUTPUT_STATUS, fractions of ``T_max``) through the
   X allocation of the run's airframe (``meta.json``): ``tau = mix(T_max motor) / torque_unit``
-  (PX4 SITL / the mock send these quantized to 1 us of PWM: 1e-3 of ``T_max``). The rate is
+  (PX4 SITL / the mock send these quantized to 1 us of PWM: 1e-3 of ``T_max``), lined up with
+  the rate by their own vehicle time (the log's ``motors_t``) and corrected to each sample's
+  mean torque for a rate loop faster than the log (``--loop-rate``, default the mock's physics
+  rate on a mock run: :mod:`offboard.ident.intersample`). The rate is
   ``p, q, r``. The reference for the empirical frequency response is the logged excitation
   ``exc_roll / exc_pitch / exc_yaw`` when the flight has one, else the rate setpoint
   ``p_d, q_d, r_d``. Rows of the EXPERIMENT phase are used (all airborne phases if it is short).
@@ -39,8 +42,9 @@ model already includes the motor dynamics").
 
 Output: a table per axis on stdout; ``--out`` an airframe file (the run's airframe, or
 ``--airframe``, or the default ANT-X, with ``[plant]`` replaced for the identified axes:
-continuous transfer functions, one ``plant.delay`` = the mean of the axes' delays, each axis's
-delay and the discrete state space in the comments) that ``mock-fcu --airframe``,
+continuous transfer functions and, in ``[plant.<axis>.discrete]``, their zero-order hold at the
+log's period as A, B, C, D, dt; one ``plant.delay`` = the mean of the axes' delays, each axis's
+delay in the comments) that ``mock-fcu --airframe``,
 ``offboard tune`` and ``offboard fly`` load as they are, plus ``<out>.ident.json`` beside it
 (discrete innovation form A, B, C, D, K and dt, continuous A, B, C, D, validation, residual
 tests, singular values, the delay scan); ``--figures`` PNGs (Bode with the 99 % jackknife
