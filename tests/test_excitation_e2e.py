@@ -97,9 +97,10 @@ def test_the_excitation_is_logged_at_the_control_rate_and_is_the_designed_signal
     d = np.sqrt(c["x"][exp] ** 2 + c["y"][exp] ** 2 + (c["z"][exp] + 1.0) ** 2)
     assert d.max() < 0.05
     meta = json.loads((yaw_run / "meta.json").read_text())
-    # DESIGN.md's columns first and unchanged, the excitation after every other extra
+    # DESIGN.md's columns first and unchanged, the excitation after every other extra but motors_t
+    # (the rotor outputs' own vehicle time, added after it)
     assert meta["columns"][:len(DESIGN_COLUMNS)] == list(DESIGN_COLUMNS)
-    assert meta["columns"][-3:] == ["exc_roll", "exc_pitch", "exc_yaw"]
+    assert meta["columns"][-4:] == ["exc_roll", "exc_pitch", "exc_yaw", "motors_t"]
 
 
 def test_identify_the_yaw_excitation_flight(yaw_run, tmp_path, capsys):
@@ -115,7 +116,10 @@ def test_identify_the_yaw_excitation_flight(yaw_run, tmp_path, capsys):
     # before the scan reached negative delays -8.7 % / +10.4 %, tests/test_ident_skew.py)
     assert abs(dc / DC["yaw"] - 1.0) < 0.05, dc
     assert abs(pole / POLE - 1.0) < 0.05, pole
-    assert side["axes"]["yaw"]["delay_s"] < 0.0 and side["axes"]["yaw"]["tf_delay_s"] >= 0.0
+    # the rotor outputs lined up with the rate by their own vehicle time and corrected for the mock's
+    # 1 kHz rate loop (docs/identification.md, "The torque between two samples"); the written delay causal
+    assert "motors_t" in side["input"] and "mean torque" in side["input"], side["input"]
+    assert -0.02 <= side["axes"]["yaw"]["delay_s"] <= 0.01 and side["axes"]["yaw"]["tf_delay_s"] >= 0.0
     vaf = float(next(line for line in text.splitlines() if line.startswith("yaw")).split()[-4])
     assert vaf >= 99.0, text
     # N4SID on the same data meets the issue's 5 % (measured -0.4 % / +1.0 %)
