@@ -7,12 +7,17 @@ torque to rate, times the rotor lag (tau 0.025 s); DC 49.09 and 170.2. The ident
 from the COMMANDED torque (PX4's rotor outputs), so it holds the rotor lag as a second pole near
 -40 rad/s; its slow pole and DC gain are compared. Measured (40 s, PRBS 0.5 rad/s, clock 0.2 s):
 
-- yaw, PBSID (the default, order auto -> 2): DC 49.02 (-0.15 %), pole -2.676 (+1.1 %), VAF 99.97 %,
-  delay -5 ms (the rotor outputs logged late, re-aligned: tests/test_ident_skew.py); N4SID order 2:
-  DC 48.89 (-0.4 %), pole -2.675 (+1.0 %);
-- roll, PBSID: DC 169.6 (-0.4 %), pole -2.742 (+3.5 %), VAF 99.997 %, delay -8 ms. Before the delay
-  scan reached negative delays: yaw -8.7 %, roll DC -35 %, pole +65 % (a causal model forced on a
-  late input).
+- yaw, PBSID (the default, order auto -> 2): DC 48.77 (-0.65 %), pole -2.649 (+0.04 %), VAF 99.96 %,
+  delay 0 ms; seeds 2 and 3 of the flight within 0.3 % / 1.0 %;
+- roll, PBSID: DC 170.6 (+0.23 %), pole -2.637 (-0.43 %), delay -6 ms; seeds 2, 3 within 1 %;
+  N4SID order 2: DC -0.17 %, pole -0.01 %.
+
+With the torque lined up by the rotor outputs' own vehicle time (``motors_t``) and corrected for
+the mock's 1 kHz rate loop (docs/identification.md, "The torque between two samples"). Before
+that: yaw -0.15 % / +1.1 %, roll -0.4 % / +3.5 % (the +3.5 % was the one-report-in-four bias,
+``delta b Kp`` = 3.1 %), N4SID roll -2.2 % / +4.9 %; and before the delay scan reached negative
+delays: yaw -8.7 %, roll DC -35 %, pole +65 % (a causal model forced on a late input).
+Also a mock simulating 300/(s + 4) with a 10 ms delay (issue 18's example), ident_roll 40 s.
 
 Also: the excitation columns are logged at the control rate and equal the designed signal, the
 rate setpoint carries it, and the envelope clamp applies to the sum (controller level).
@@ -23,6 +28,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -112,8 +118,8 @@ def test_identify_the_yaw_excitation_flight(yaw_run, tmp_path, capsys):
     assert side["reference"] == "exc_roll..yaw"
     af = load_airframe(out)
     dc, pole = _dc_pole(af.plants["yaw"])
-    # the issue's 5 %: measured -0.15 % / +1.1 %, the torque found logged 5 ms late (re-aligned;
-    # before the scan reached negative delays -8.7 % / +10.4 %, tests/test_ident_skew.py)
+    # the issue's 5 %: measured -0.65 % / +0.04 % (before the alignment by motors_t -0.15 % / +1.1 %
+    # with the torque found 5 ms late; before the scan reached negative delays -8.7 % / +10.4 %)
     assert abs(dc / DC["yaw"] - 1.0) < 0.05, dc
     assert abs(pole / POLE - 1.0) < 0.05, pole
     # the rotor outputs lined up with the rate by their own vehicle time and corrected for the mock's
@@ -122,7 +128,7 @@ def test_identify_the_yaw_excitation_flight(yaw_run, tmp_path, capsys):
     assert -0.02 <= side["axes"]["yaw"]["delay_s"] <= 0.01 and side["axes"]["yaw"]["tf_delay_s"] >= 0.0
     vaf = float(next(line for line in text.splitlines() if line.startswith("yaw")).split()[-4])
     assert vaf >= 99.0, text
-    # N4SID on the same data meets the issue's 5 % (measured -0.4 % / +1.0 %)
+    # N4SID on the same data meets the issue's 5 % (measured before the alignment -0.4 % / +1.0 %)
     out2 = tmp_path / "B.toml"
     assert main(["identify", str(yaw_run), "--axes", "yaw", "--method", "n4sid", "--order", "2",
                  "--out", str(out2)]) == 0
@@ -143,16 +149,52 @@ def test_identify_the_roll_excitation_flight(roll_run, tmp_path, capsys):
                  "--out", str(out)]) == 0
     capsys.readouterr()
     dc, pole = _dc_pole(load_airframe(out).plants["roll"])
-    # measured -2.2 % / +4.9 %
-    assert abs(dc / DC["roll"] - 1.0) < 0.10, dc
-    assert abs(pole / POLE - 1.0) < 0.10, pole
-    # the default PBSID: the issue's 5 % (measured -0.4 % / +3.5 %, the torque found logged 8 ms
-    # late; before the scan reached negative delays -35 % / +65 %)
+    # measured -0.17 % / -0.01 % (before the alignment and the correction -2.2 % / +4.9 %: 10 % allowed)
+    assert abs(dc / DC["roll"] - 1.0) < 0.05, dc
+    assert abs(pole / POLE - 1.0) < 0.05, pole
+    # the default PBSID: the issue's 5 % (measured +0.23 % / -0.43 %; before -0.4 % / +3.5 %, and
+    # before the scan reached negative delays -35 % / +65 %)
     out2 = tmp_path / "B.toml"
     assert main(["identify", str(roll_run), "--axes", "roll", "--out", str(out2)]) == 0
     capsys.readouterr()
     dc, pole = _dc_pole(load_airframe(out2).plants["roll"])
     assert abs(dc / DC["roll"] - 1.0) < 0.05 and abs(pole / POLE - 1.0) < 0.05, (dc, pole)
+
+
+def _plant_300(tmp_path) -> Path:
+    """The ANT-X with roll and yaw 300/(s + 4) and a 10 ms input delay (issue 18's example plant)."""
+    text = (REPO / "offboard" / "vehicles" / "airframes" / "antx.toml").read_text()
+    text, n0 = re.subn(r"(?m)^delay = 0\.0\b", "delay = 0.01", text, count=1)
+    text, n1 = re.subn(r"(?ms)(^\[plant\.roll\]\n(?:#[^\n]*\n)*)num = \[450\.71\]\nden = \[1\.0, 2\.648\]",
+                       r"\1num = [300.0]\nden = [1.0, 4.0]", text, count=1)
+    text, n2 = re.subn(r"(?ms)(^\[plant\.yaw\]\n(?:#[^\n]*\n)*)num = \[130\.0\]\nden = \[1\.0, 2\.648\]",
+                       r"\1num = [300.0]\nden = [1.0, 4.0]", text, count=1)
+    assert (n0, n1, n2) == (1, 1, 1)
+    p = tmp_path / "antx_300.toml"
+    p.write_text(text)
+    af = load_airframe(p)
+    assert af.delay == 0.01 and af.plants.matrices("roll").A[0, 0] == -4.0
+    return p
+
+
+def test_identify_the_roll_excitation_flight_on_300_over_s_plus_4_with_a_10_ms_delay(tmp_path, capsys):
+    """The shipped ident_roll (40 s) on a mock simulating 300/(s + 4) with a 10 ms delay (the flight
+    keeps its ANT-X airframe): the default PBSID within the issue's 5 %, VAF >= 90 %. Measured over
+    5 seeds (docs/identification.md): DC -0.49 .. +0.11 %, pole -0.28 .. +0.37 %, delay 4-8 ms;
+    20 s flights spread to DC -6.5 %, pole +8.3 % (the record too short for this plant)."""
+    af = _plant_300(tmp_path)
+    p = subprocess.run(OFFBOARD + ["fly", str(REPO / "flights" / "ident_roll.toml"), "--mock", "--lockstep",
+                                   "--mock-airframe", str(af), "--logs", str(tmp_path / "logs")],
+                       cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    run = Path(p.stdout.strip().splitlines()[-1])
+    out = tmp_path / "A.toml"
+    assert main(["identify", str(run), "--axes", "roll", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    dc, pole = _dc_pole(load_airframe(out).plants["roll"])
+    assert abs(dc / 75.0 - 1.0) < 0.05 and abs(pole / -4.0 - 1.0) < 0.05, (dc, pole, text)
+    vaf = float(next(line for line in text.splitlines() if line.startswith("roll")).split()[-4])
+    assert vaf >= 90.0, text
 
 
 def test_torque_mode_excitation_flight(tmp_path, capsys):
