@@ -7,8 +7,11 @@ slow one in x, y), no [excitation] table (the flight files' own excitation, flig
 is tested in tests/test_excitation_e2e.py): the reference is the rate setpoint. The yaw
 axis is excited directly; roll and pitch only through the position loop and the noise. Measured
 (24 s): yaw DC gain within 0.5 %, pole within 1 % of 130/(s+2.648) times the rotor lag, roll/pitch
-DC within 3 %, pole within 7 %, held-out VAF >= 99.9 %. yaw30 (a step, no excitation): VAF a few
-per cent, refused (nothing written).
+DC within 3 %, pole within 7 %, held-out VAF >= 99.9 %; since the torque is lined up by the rotor
+outputs' vehicle time and corrected for the mock's 1 kHz rate loop (docs/identification.md, "The
+torque between two samples"), three runs: roll DC -0.8 / -1.8 / -1.3 %, pole +0.9 / +2.0 / +1.3 %,
+pitch and yaw within 1.2 %: roll and pitch now held to 5 % on the pole too (10 % before).
+yaw30 (a step, no excitation): VAF a few per cent, refused (nothing written).
 """
 
 from __future__ import annotations
@@ -83,9 +86,10 @@ def test_identify_a_mock_excitation_flight(exc_run, tmp_path, capsys):
     af = load_airframe(out)  # as mock-fcu --airframe, offboard tune and offboard fly load it
     Multirotor(af)  # the mock's physics takes it
     assert af.rotor_tau == 0.0 and af.mass == 0.31
-    for axis, num, tol_dc, tol_pole in (("roll", 450.71, 0.05, 0.10), ("pitch", 450.71, 0.05, 0.10),
+    for axis, num, tol_dc, tol_pole in (("roll", 450.71, 0.05, 0.05), ("pitch", 450.71, 0.05, 0.05),
                                         ("yaw", 130.0, 0.05, 0.05)):
         dc, pole = _dc_pole(af.plants[axis])
+        print(f"{axis}: DC {(dc / (num / 2.648) - 1) * 100:+.2f} %, pole {(pole / -2.648 - 1) * 100:+.2f} %")
         assert abs(dc / (num / 2.648) - 1.0) < tol_dc, (axis, dc)
         assert abs(pole / -2.648 - 1.0) < tol_pole, (axis, pole)
     assert sorted(f.name for f in figs.iterdir()) == sorted(
