@@ -1454,7 +1454,7 @@ class MockFCU:
         ``time_usec`` is, as PX4's ``act.timestamp``, the time the outputs were computed and
         began to act: the start of the physics step that applied them (one ``dt`` before the
         snapshot's instant), not the instant of the message. A client lines the outputs up with
-        the rate by it (``offboard identify``: the log's ``motors_t``), not by arrival: PX4
+        the rate by it (``offboard identify``: the log's ``motors_age_ms``), not by arrival: PX4
         streams them after or before the attitude of the same instant, in no fixed order."""
         sim = self.sim
         t_us = max(0, sim.time_usec - int(round(sim.dt * 1e6)))

@@ -12,7 +12,7 @@ from the COMMANDED torque (PX4's rotor outputs), so it holds the rotor lag as a 
 - roll, PBSID: DC 170.6 (+0.23 %), pole -2.637 (-0.43 %), delay -6 ms; seeds 2, 3 within 1 %;
   N4SID order 2: DC -0.17 %, pole -0.01 %.
 
-With the torque lined up by the rotor outputs' own vehicle time (``motors_t``) and corrected for
+With the torque lined up by the rotor outputs' own vehicle time (``motors_age_ms``) and corrected for
 the mock's 1 kHz rate loop (docs/identification.md, "The torque between two samples"). Before
 that: yaw -0.15 % / +1.1 %, roll -0.4 % / +3.5 % (the +3.5 % was the one-report-in-four bias,
 ``delta b Kp`` = 3.1 %), N4SID roll -2.2 % / +4.9 %; and before the delay scan reached negative
@@ -103,10 +103,10 @@ def test_the_excitation_is_logged_at_the_control_rate_and_is_the_designed_signal
     d = np.sqrt(c["x"][exp] ** 2 + c["y"][exp] ** 2 + (c["z"][exp] + 1.0) ** 2)
     assert d.max() < 0.05
     meta = json.loads((yaw_run / "meta.json").read_text())
-    # DESIGN.md's columns first and unchanged, the excitation after every other extra but motors_t
-    # (the rotor outputs' own vehicle time, added after it)
+    # DESIGN.md's columns first and unchanged, the excitation after every other extra but motors_age_ms
+    # (the rotor outputs' age at the state in vehicle time, added after it)
     assert meta["columns"][:len(DESIGN_COLUMNS)] == list(DESIGN_COLUMNS)
-    assert meta["columns"][-4:] == ["exc_roll", "exc_pitch", "exc_yaw", "motors_t"]
+    assert meta["columns"][-4:] == ["exc_roll", "exc_pitch", "exc_yaw", "motors_age_ms"]
 
 
 def test_identify_the_yaw_excitation_flight(yaw_run, tmp_path, capsys):
@@ -118,13 +118,13 @@ def test_identify_the_yaw_excitation_flight(yaw_run, tmp_path, capsys):
     assert side["reference"] == "exc_roll..yaw"
     af = load_airframe(out)
     dc, pole = _dc_pole(af.plants["yaw"])
-    # the issue's 5 %: measured -0.65 % / +0.04 % (before the alignment by motors_t -0.15 % / +1.1 %
+    # the issue's 5 %: measured -0.65 % / +0.04 % (before the alignment by motors_age_ms -0.15 % / +1.1 %
     # with the torque found 5 ms late; before the scan reached negative delays -8.7 % / +10.4 %)
     assert abs(dc / DC["yaw"] - 1.0) < 0.05, dc
     assert abs(pole / POLE - 1.0) < 0.05, pole
     # the rotor outputs lined up with the rate by their own vehicle time and corrected for the mock's
     # 1 kHz rate loop (docs/identification.md, "The torque between two samples"); the written delay causal
-    assert "motors_t" in side["input"] and "mean torque" in side["input"], side["input"]
+    assert "motors_age_ms" in side["input"] and "mean torque" in side["input"], side["input"]
     assert -0.02 <= side["axes"]["yaw"]["delay_s"] <= 0.01 and side["axes"]["yaw"]["tf_delay_s"] >= 0.0
     vaf = float(next(line for line in text.splitlines() if line.startswith("yaw")).split()[-4])
     assert vaf >= 99.0, text

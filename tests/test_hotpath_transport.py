@@ -137,7 +137,7 @@ def test_actuator_output_status_fast_path_as_reference(outputs):
             assert (math.isnan(g) and math.isnan(e)) or g == e
             assert type(g) is float
         assert w.link.status.motors_source == "ACTUATOR_OUTPUT_STATUS"
-        # the outputs' own vehicle time (the log's motors_t: offboard identify aligns by it)
+        # the outputs' own vehicle time (the log's motors_age_ms: offboard identify aligns by it)
         assert w.link.status.motors_vehicle_t == aos.time_usec * 1e-6
     finally:
         w.close()

@@ -15,7 +15,7 @@ output the measured body rate:
   autopilot reports (``motor1..4``, ACTUATOR_OUTPUT_STATUS, fractions of ``T_max``) through the
   X allocation of the run's airframe (``meta.json``): ``tau = mix(T_max motor) / torque_unit``
   (PX4 SITL / the mock send these quantized to 1 us of PWM: 1e-3 of ``T_max``), lined up with
-  the rate by their own vehicle time (the log's ``motors_t``) and corrected to each sample's
+  the rate by their own vehicle time (the log's ``motors_age_ms``) and corrected to each sample's
   mean torque for a rate loop faster than the log (``--loop-rate``, default the mock's physics
   rate on a mock run: :mod:`offboard.ident.intersample`). The rate is
   ``p, q, r``. The reference for the empirical frequency response is the logged excitation

@@ -26,14 +26,14 @@ DESIGN_COLUMNS: tuple[str, ...] = (
 #: ``[excitation]`` signal added at the step: rad/s on ``p_d q_d r_d`` in body-rate mode,
 #: normalized torque on ``tau_x..z`` in torque mode; 0 on the other axes and outside the
 #: signal's window in the EXPERIMENT phase, NaN in other phases and in a flight without one;
-#: ``offboard identify``'s reference for the frequency response), ``motors_t`` (the vehicle time
-#: of ``motor1..4`` on the log's clock, s: the rotor-output message's own ``time_usec``, PX4's
-#: ``actuator_outputs.timestamp``, minus the CLOCK offset; a row's outputs may be a sample older
-#: than its state, since they arrive after it: ``offboard identify`` aligns them by this time;
-#: NaN when the link does not give it).
+#: ``offboard identify``'s reference for the frequency response), ``motors_age_ms`` (how much
+#: older ``motor1..4`` are than the row's state, in VEHICLE time, ms: the state's time minus the
+#: rotor-output message's own ``time_usec``, PX4's ``actuator_outputs.timestamp``; a row's outputs
+#: may be a sample older than its state, since they arrive after it: ``offboard identify`` lines
+#: them up by it; NaN when the link does not give it).
 EXTRA_COLUMNS: tuple[str, ...] = (
     "phase", "yaw_sp", "att_err", "thrust_N", "tau_x", "tau_y", "tau_z", "state_age_ms", "step_us",
-    "exc_roll", "exc_pitch", "exc_yaw", "motors_t",
+    "exc_roll", "exc_pitch", "exc_yaw", "motors_age_ms",
 )
 
 COLUMNS: tuple[str, ...] = DESIGN_COLUMNS + EXTRA_COLUMNS

@@ -298,7 +298,7 @@ _ROW_COLUMNS = (
     "roll", "pitch", "yaw", "roll_d", "pitch_d", "yaw_d", "p", "q", "r", "p_d", "q_d", "r_d",
     "thrust", "motor1", "motor2", "motor3", "motor4", "mode",
     "phase", "yaw_sp", "att_err", "thrust_N", "tau_x", "tau_y", "tau_z", "state_age_ms", "step_us",
-    "exc_roll", "exc_pitch", "exc_yaw", "motors_t",
+    "exc_roll", "exc_pitch", "exc_yaw", "motors_age_ms",
 )
 
 #: phases in which the controller flies the vehicle
@@ -705,7 +705,7 @@ class FlightRunner:
         st = self.transport.status
         m = st.motors
         m1, m2, m3, m4 = (m if m is not None else _NAN4)
-        mt = round(st.motors_vehicle_t - self._t0, 9)  # the outputs' own vehicle time, flight clock
+        mt = round((s.t - st.motors_vehicle_t) * 1e3, 6)  # the outputs' age at the state, vehicle time, ms
         age = (t_start - s.t_rx) * 1e3
         us = (t_sent - t_start) * 1e6
         if cmd is None:

@@ -22,7 +22,9 @@ fields listed here, in the ``.msg``'s order):
 ``vehicle_thrust_setpoint`` ``xyz`` = (0, 0, -thrust)
 ``vehicle_torque_setpoint`` ``xyz`` = ``tau_x..z`` (torque mode), else the torque of
                             ``motor1..4`` through the run airframe's X allocation (body-rate
-                            mode: what PX4's rotors were told), in the AIRFRAME's normalized
+                            mode: what PX4's rotors were told; lined up with the rows by
+                            ``motors_age_ms`` and corrected for a rate loop faster than the log,
+                            :func:`body_rate_torque`), in the AIRFRAME's normalized
                             torque unit (not PX4's allocator unit: 0.632 of it on the ANT-X)
 ``actuator_motors``         ``control[0..3]`` = ``motor1..4`` (fraction of ``T_max``), the rest NaN
 ``trajectory_setpoint``     ``position`` = ``x_d y_d z_d``, ``yaw`` = ``yaw_sp``
@@ -434,12 +436,12 @@ def body_rate_torque(cols: dict, meta: dict, source: str = "meta.json",
     """The commanded torque (N x 3) of a body-rate run folder's rows, and a note of how it was made.
 
     ``motor1..4`` through the run airframe's X allocation (:func:`motor_torque`); with the log's
-    ``motors_t`` (the outputs' own vehicle time) the outputs are first lined up with the rows'
+    ``motors_age_ms`` (the outputs' age at the row's state, vehicle time) the outputs are first lined up with the rows'
     sample intervals (:func:`offboard.ident.intersample.align_outputs`), and for a rate loop faster
     than the log (``loop_rate_hz``; default :func:`mock_loop_rate`, 0: off) corrected to each
     interval's mean torque (:func:`offboard.ident.intersample.intersample_correction`) with the run
     airframe's rate gains (those the mock flies unless its parameters were changed). Without
-    ``motors_t`` (older logs, MAVSDK) the outputs stay as they arrived, taken as the last of their
+    ``motors_age_ms`` (older logs, MAVSDK) the outputs stay as they arrived, taken as the last of their
     interval. ``offboard identify`` and ``flight.ulg``'s ``vehicle_torque_setpoint`` use this.
     """
     from offboard.ident.intersample import align_outputs, intersample_correction
@@ -449,12 +451,12 @@ def body_rate_torque(cols: dict, meta: dict, source: str = "meta.json",
     n = cols["t"].size
     M = np.column_stack([np.asarray(cols[f"motor{i}"], dtype=float) for i in range(1, 5)])
     t = np.asarray(cols["t"], dtype=float)
-    mt = cols.get("motors_t")
+    age = cols.get("motors_age_ms")
     off = None
     notes = []
-    if mt is not None and n and np.mean(np.isfinite(mt)) > 0.5:
-        M, off = align_outputs(t, mt, M)
-        notes.append("aligned by their own vehicle time (motors_t)")
+    if age is not None and n and np.mean(np.isfinite(age)) > 0.5:
+        M, off = align_outputs(t, t - 1e-3 * np.asarray(age, dtype=float), M)
+        notes.append("aligned by their own vehicle time (motors_age_ms)")
     u = motor_torque(M, af_dict, source)
     rate = mock_loop_rate(meta) if loop_rate_hz is None else float(loop_rate_hz)
     if rate and rate > 0.0 and n > 2:

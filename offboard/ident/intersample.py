@@ -127,7 +127,8 @@ def align_outputs(t: np.ndarray, t_out: np.ndarray, out: np.ndarray, dt: float |
     in no fixed order, and, stamped as PX4 stamps them, the outputs of a row's instant acted
     before it (the mock: the last output of the interval that ENDS at the row). By arrival the
     torque is one or two samples late, and by how much may change during a flight. Each output
-    is stamped with the vehicle time it was computed at (``t_out``, the log's ``motors_t``:
+    is stamped with the vehicle time it was computed at (``t_out``: the row's ``t`` minus the log's
+    ``motors_age_ms``;
     ACTUATOR_OUTPUT_STATUS.time_usec, which genuine PX4 fills with ``actuator_outputs.timestamp``,
     published by the output module right after the allocator; the mock with the start of the
     physics step that applied them). The discrete model's input ``u_k`` is the torque held over
