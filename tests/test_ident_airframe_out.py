@@ -64,3 +64,9 @@ def test_a_hand_edited_discrete_table_is_refused_naming_file_and_key(written, tm
     with pytest.raises(AirframeError) as exc:
         load_airframe(bad)
     assert str(exc.value).startswith(f"{bad}: plant.roll.discrete: is not the zero-order-hold discretization")
+
+
+def test_a_bad_loop_rate_is_one_line(written, capsys):
+    assert main(["identify", str(written.parent / "run"), "--loop-rate", "-1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "offboard identify: error: --loop-rate: -1.0: must be 0 (off) or a rate-loop rate in Hz, up to 100000"

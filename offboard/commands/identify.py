@@ -483,6 +483,8 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"--min-delay: {args.min_delay!r}: must be in [-0.2, 0] s")
     if not 2 <= args.past <= 200:
         raise CommandError(f"--past: {args.past}: must be 2..200 samples")
+    if args.loop_rate is not None and not (math.isfinite(args.loop_rate) and 0.0 <= args.loop_rate <= 100_000.0):
+        raise CommandError(f"--loop-rate: {args.loop_rate!r}: must be 0 (off) or a rate-loop rate in Hz, up to 100000")
     if not (math.isfinite(args.min_vaf) and 0.0 <= args.min_vaf <= 100.0):
         raise CommandError(f"--min-vaf: {args.min_vaf!r}: must be in [0, 100] %")
     if not (math.isfinite(args.validation) and 0.05 <= args.validation <= 0.6):
