@@ -4,7 +4,7 @@
 
     offboard identify LOG [--axes roll,pitch,yaw] [--order N|auto] [--method pbsid|arx|n4sid]
                       [--out AIRFRAME.toml] [--figures DIR] [--airframe BASE.toml]
-                      [--max-delay S] [--min-delay S] [--past P] [--validation F]
+                      [--max-delay S] [--min-delay S] [--past P] [--validation F] [--loop-rate HZ]
 
 LOG is a run folder of ``offboard fly`` (``logs/<run>/timeseries.csv``) or a PX4 ULog
 (``.ulg``, read with pyulog). Per axis the input is the COMMANDED normalized torque and the
@@ -14,7 +14,10 @@ output the measured body rate:
   onboard law does not compute a torque, the torque is recomputed from the rotor commands the
   autopilot reports (``motor1..4``, ACTUATOR_OUTPUT_STATUS, fractions of ``T_max``) through the
   X allocation of the run's airframe (``meta.json``): ``tau = mix(T_max motor) / torque_unit``
-  (PX4 SITL / the mock send these quantized to 1 us of PWM: 1e-3 of ``T_max``). The rate is
+  (PX4 SITL / the mock send these quantized to 1 us of PWM: 1e-3 of ``T_max``), lined up with
+  the rate by their own vehicle time (the log's ``motors_age_ms``) and corrected to each sample's
+  mean torque for a rate loop faster than the log (``--loop-rate``, default the mock's physics
+  rate on a mock run: :mod:`offboard.ident.intersample`). The rate is
   ``p, q, r``. The reference for the empirical frequency response is the logged excitation
   ``exc_roll / exc_pitch / exc_yaw`` when the flight has one, else the rate setpoint
   ``p_d, q_d, r_d``. Rows of the EXPERIMENT phase are used (all airborne phases if it is short).
@@ -39,8 +42,9 @@ model already includes the motor dynamics").
 
 Output: a table per axis on stdout; ``--out`` an airframe file (the run's airframe, or
 ``--airframe``, or the default ANT-X, with ``[plant]`` replaced for the identified axes:
-continuous transfer functions, one ``plant.delay`` = the mean of the axes' delays, each axis's
-delay and the discrete state space in the comments) that ``mock-fcu --airframe``,
+continuous transfer functions and, in ``[plant.<axis>.discrete]``, their zero-order hold at the
+log's period as A, B, C, D, dt; one ``plant.delay`` = the mean of the axes' delays, each axis's
+delay in the comments) that ``mock-fcu --airframe``,
 ``offboard tune`` and ``offboard fly`` load as they are, plus ``<out>.ident.json`` beside it
 (discrete innovation form A, B, C, D, K and dt, continuous A, B, C, D, validation, residual
 tests, singular values, the delay scan); ``--figures`` PNGs (Bode with the 99 % jackknife
@@ -112,6 +116,10 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--ulog-input", choices=("torque", "motors"), default="torque",
                    help="ULog input: vehicle_torque_setpoint (default) or actuator_motors through the X "
                    "allocation of --airframe (default the ANT-X): what the rotors were told")
+    p.add_argument("--loop-rate", type=float, default=None, metavar="HZ",
+                   help="run folder in body-rate mode: the autopilot's rate-loop rate, for the correction of the "
+                   "one reported rotor output per log sample to the sample's mean torque (default: the mock's "
+                   "physics rate on a mock run, off otherwise; PX4: IMU_GYRO_RATEMAX; 0: off)")
     p.add_argument("--min-vaf", type=float, default=50.0, metavar="PCT",
                    help="refuse to write --out when an axis's held-out VAF is below this (default 50)")
     p.set_defaults(func=run)
@@ -148,9 +156,13 @@ def _phase_rows(phase: np.ndarray) -> np.ndarray:
     return sel if sel.sum() >= 500 else np.isin(phase, _AIRBORNE)
 
 
-def load_run_folder(path: Path) -> dict:
+def load_run_folder(path: Path, loop_rate_hz: float | None = None) -> dict:
     """Read a run folder: ``dt``, ``u`` (N, 3) commanded normalized torque, ``y`` (N, 3) rate,
-    ``r`` (N, 3) reference, ``source`` (what u is), ``airframe`` (the run's, a dict or None)."""
+    ``r`` (N, 3) reference, ``source`` (what u is), ``airframe`` (the run's, a dict or None).
+
+    In body-rate mode ``u`` is :func:`offboard.flight.ulog.body_rate_torque` (the rotor outputs
+    aligned by their own vehicle time, corrected to each interval's mean torque for a rate loop
+    faster than the log: ``loop_rate_hz``, default the mock's physics rate on a mock run)."""
     from offboard.flight.export import RunError, read_run
 
     try:
@@ -185,8 +197,9 @@ def load_run_folder(path: Path) -> dict:
         if af_dict is None:
             raise CommandError(f"{run_.path / 'meta.json'}: key airframe: missing, "
                                "needed to turn motor1..4 into torque")
-        u = _motor_torque(M, af_dict, str(run_.path / "meta.json"))
-        source = "motor1..4 through the run airframe's X allocation (body-rate mode: PX4's rotor commands)"
+        u, how = _body_rate_torque(cols, run_.meta, str(run_.path / "meta.json"), loop_rate_hz)
+        u = u[sel]
+        source = f"motor1..4 through the run airframe's X allocation (body-rate mode: PX4's rotor commands){how}"
     ok = np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(y), axis=1) & np.isfinite(t)
     exc = [cols.get(c) for c in _EXC_COLS]
     if all(x is not None for x in exc) and np.any(np.isfinite(exc[0][sel])):
@@ -203,6 +216,16 @@ def load_run_folder(path: Path) -> dict:
     dt, U, Y, R = _uniform(t[ok], u[ok], y[ok], None if r is None else r[ok], str(ts))
     return {"dt": dt, "u": U, "y": Y, "r": R, "source": source, "reference": rsrc, "airframe": af_dict,
             "log": str(run_.path)}
+
+
+def _body_rate_torque(cols: dict, meta, src: str, loop_rate_hz: float | None):
+    from offboard.flight.ulog import body_rate_torque
+    from offboard.vehicles.airframe import AirframeError
+
+    try:
+        return body_rate_torque(cols, meta if isinstance(meta, dict) else {}, src, loop_rate_hz)
+    except AirframeError as exc:
+        raise CommandError(str(exc)) from None
 
 
 def _motor_torque(M: np.ndarray, af_dict: dict, src: str) -> np.ndarray:
@@ -400,17 +423,30 @@ def _airframe_text(base: dict, results: dict, data: dict, method: str) -> tuple[
                           "delay = mean of the identified axes' delays: "
                           + ", ".join(f"{a} {r.tf_delay * 1e3:.1f} ms" for a, r in results.items())
                           + " (zeros beyond Nyquist folded in as delay)"]}
+    from offboard.vehicles.airframe import AirframeError, plant_from_tf, zoh_discretize
+
     for axis, res in results.items():
-        plant[axis] = {"num": [float(x) for x in res.num], "den": [float(x) for x in res.den]}
+        num, den = [float(x) for x in res.num], [float(x) for x in res.den]
         m = res.model
+        entry: dict = {"num": num, "den": den}
+        try:  # the loader's state space of num/den, held over the log's period: [plant.<axis>.discrete]
+            P = plant_from_tf(num, den, key=f"plant.{axis}")
+            dt = round(float(m.dt), 9)  # the log's period to the nanosecond (a median of time steps)
+            Ad, Bd, Cd, Dd = zoh_discretize(P.A, P.B, P.C, P.D, dt)
+            entry["discrete"] = {"A": Ad.tolist(), "B": Bd.tolist(), "C": Cd.tolist(), "D": Dd.tolist(),
+                                 "dt": dt}
+        except AirframeError:
+            pass  # the loader refuses the plant itself below, naming the key
+        plant[axis] = entry
         comments[f"plant.{axis}"] = [
             f"order {m.order}, poles {', '.join(f'{p:.4g}' for p in res.poles)} rad/s, DC gain {res.dc_gain:.5g}",
             f"held-out VAF {res.vaf:.2f} %, fit {res.fit:.2f} %, delay {res.delay * 1e3:.2f} ms"
-            + (" (negative: the torque was logged late, re-aligned)" if res.delay < 0 else "") + "; "
+            + (" (negative: the input advanced, re-aligned)" if res.delay < 0 else "") + "; "
             f"residual autocorrelation {res.whiteness['outside']} of {len(res.whiteness['rho'])} lags "
             "outside the 99 % band",
-            f"discrete (dt = {m.dt:g} s) A = {np.round(m.A, 8).tolist()}, B = {np.round(m.B, 8).tolist()}, "
-            f"C = {np.round(m.C, 8).tolist()} (full innovation form in the .ident.json)",
+            f"[plant.{axis}.discrete]: num/den's state space (controllable canonical form, as the loader "
+            f"builds it) held over dt = {round(float(m.dt), 9):g} s (zero-order hold, plant.delay not included); the "
+            "identified discrete innovation form (A, B, C, D, K) is in the .ident.json",
         ]
     rot = out.setdefault("rotors", {})
     rot["tau"] = 0.0
@@ -447,6 +483,8 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"--min-delay: {args.min_delay!r}: must be in [-0.2, 0] s")
     if not 2 <= args.past <= 200:
         raise CommandError(f"--past: {args.past}: must be 2..200 samples")
+    if args.loop_rate is not None and not (math.isfinite(args.loop_rate) and 0.0 <= args.loop_rate <= 100_000.0):
+        raise CommandError(f"--loop-rate: {args.loop_rate!r}: must be 0 (off) or a rate-loop rate in Hz, up to 100000")
     if not (math.isfinite(args.min_vaf) and 0.0 <= args.min_vaf <= 100.0):
         raise CommandError(f"--min-vaf: {args.min_vaf!r}: must be in [0, 100] %")
     if not (math.isfinite(args.validation) and 0.05 <= args.validation <= 0.6):
@@ -471,7 +509,7 @@ def run(args: argparse.Namespace) -> int:
         span = run_span(path.parent) if path.name != "flight.ulg" else None
         data = load_ulog(path, args.ulog_input, af_in, span)
     else:
-        data = load_run_folder(path)
+        data = load_run_folder(path, args.loop_rate)
     min_delay = args.min_delay
     if min_delay is None:
         # PX4's own ULog: vehicle_torque_setpoint and vehicle_angular_velocity carry one clock's
