@@ -201,23 +201,48 @@ def _in_main_thread() -> bool:
 
 
 class InprocEngine:
-    """:func:`offboard.campaign.inproc.fly_inproc` with the dispersed airframe (see the module doc)."""
+    """:func:`offboard.campaign.inproc.fly_inproc` with the dispersed airframe (see the module doc).
+
+    An engine reads each flight file (with its gains file and airframe) once: the runs of a
+    campaign differ in the seed only (``mock.seed``, set on the loaded flight:
+    :meth:`flight_config`), so one engine flies one campaign (the runner makes one per campaign
+    and process: the serial loop, each pool worker, each Ray worker per campaign), a file
+    changed meanwhile is read by the next campaign.
+    """
 
     name = "inproc"
     supports = ENGINE_SUPPORTS["inproc"]
 
+    def __init__(self) -> None:
+        self._flights: dict = {}
+
+    def flight_config(self, job: TrialJob):
+        """``load_flight(job.flight, {"seed": job.sim_seed, "lockstep": True, "gains": ..., "mock.noise": ...})``,
+        the file read and validated at the first run of a (flight, gains, noise) only (3 ms of a 250 ms
+        run); an equal :class:`~offboard.flight.config.FlightConfig` with the same ``overrides``."""
+        import dataclasses
+
+        from offboard.flight.config import load_flight
+
+        key = (job.flight, job.gains_file, bool(job.noise))
+        base = self._flights.get(key)
+        if base is None:
+            overrides: dict = {"seed": 1, "lockstep": True}  # the seed is the run's: set below
+            if job.gains_file:
+                overrides["gains"] = job.gains_file
+            if job.noise:
+                overrides["mock.noise"] = True
+            base = self._flights[key] = load_flight(job.flight, overrides)
+        applied = dict(base.overrides)
+        applied["mock.seed"] = job.sim_seed
+        return dataclasses.replace(base, mock=dataclasses.replace(base.mock, seed=job.sim_seed), overrides=applied)
+
     def run(self, job: TrialJob) -> dict:
         from offboard.campaign.inproc import fly_inproc
-        from offboard.flight.config import load_flight
         from offboard.vehicles.airframe import airframe_from_dict
 
         af = airframe_from_dict(job.airframe, source=f"campaign trial {job.trial}")
-        overrides = {"seed": job.sim_seed, "lockstep": True}
-        if job.gains_file:
-            overrides["gains"] = job.gains_file
-        if job.noise:
-            overrides["mock.noise"] = True
-        cfg = load_flight(job.flight, overrides)
+        cfg = self.flight_config(job)
         opts = {"params": dict(job.vehicle_params)} if job.vehicle_params else None
         with _Alarm(job.timeout_s):
             return fly_inproc(cfg, airframe=af, seed=job.sim_seed, mock_options=opts, initial_pose=job.initial_pose,

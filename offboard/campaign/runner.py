@@ -3,8 +3,10 @@
 A campaign of ``N`` trials and ``G`` gain sets is ``N x G`` runs; trial ``i`` is one vehicle (its
 dispersions from ``(seed, i)`` alone, :func:`offboard.campaign.config.sample_trial`) flown with
 every gain set (common random numbers: the gain sets meet the same vehicles). Each finished run
-is one JSON line appended to ``OUT/trials.jsonl`` (flushed and fsynced), so a killed campaign
-resumes from its folder (:func:`run_campaign` with ``resume=True``: runs already recorded are
+is one JSON line appended to ``OUT/trials.jsonl`` (flushed to the OS at once, so a killed
+campaign loses none; fsynced at most :data:`FSYNC_EVERY_S` apart and at the end, so a machine
+that crashes may lose the records of that last second), so a killed campaign resumes from its
+folder (:func:`run_campaign` with ``resume=True``: runs already recorded are
 not flown again; the campaign file's digest must match ``OUT/meta.json``'s).
 
 A run's record: ``trial``, ``gains``, ``status`` (``completed`` / ``aborted`` (the flight's own
@@ -16,8 +18,10 @@ Backends: ``workers = 1`` runs in this process; ``workers > 1`` a
 :class:`concurrent.futures.ProcessPoolExecutor` (``forkserver`` start method with the engines
 preloaded, ``spawn`` where there is none: no inherited sockets, threads or signal handlers);
 ``ray = "auto"`` (a local Ray started with ``workers`` CPUs) or an address (``ray.init(address=...)``,
-a cluster) runs each run as a Ray task of one CPU. The
-record of a run does not depend on the backend (the same job, the same seeds).
+a cluster) runs the runs as Ray tasks of one CPU, a few runs per task (:func:`ray_chunk_size`),
+the metrics put in the object store once. Every process that flies runs does so with one BLAS
+thread (:func:`worker_setup`). The record of a run does not depend on the backend (the same
+job, the same seeds).
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import re
 import sys
 import time
 import traceback
+import uuid
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -36,7 +41,11 @@ from offboard.campaign.config import Campaign, CampaignError, sample_trial
 from offboard.campaign.engines import ENGINE_SUPPORTS, TrialTimeout, get_engine
 from offboard.campaign.trial import TrialJob, disperse_airframe, vehicle_setup
 
-__all__ = ["make_jobs", "run_job", "run_campaign", "read_records", "check_engine", "Progress"]
+__all__ = ["make_jobs", "run_job", "run_campaign", "read_records", "check_engine", "Progress", "worker_setup",
+           "engine_for", "run_scoped", "run_chunk", "ray_chunk_size", "FSYNC_EVERY_S"]
+
+#: s between two fsyncs of ``trials.jsonl`` (each record is flushed to the OS as it comes)
+FSYNC_EVERY_S = 1.0
 
 
 def check_engine(campaign: Campaign, engine: str) -> None:
@@ -111,12 +120,13 @@ def metric_value(summary: dict, name: str):
     return _number(v)
 
 
-def run_job(engine: str, job: TrialJob, metrics: tuple[str, ...]) -> dict:
-    """Fly one job on the named engine and make its record (never raises)."""
+def run_job(engine, job: TrialJob, metrics: tuple[str, ...]) -> dict:
+    """Fly one job on ``engine`` (a name: a fresh engine; or an engine, reused by a campaign's
+    runs: :func:`engine_for`) and make its record (never raises)."""
     t0 = time.perf_counter()
     rec = {"trial": job.trial, "gains": job.gains, "sim_seed": job.sim_seed}
     try:
-        summary = get_engine(engine).run(job)
+        summary = (get_engine(engine) if isinstance(engine, str) else engine).run(job)
         fs = str(summary.get("status"))
         rec["status"] = ("completed" if fs == "completed" else "timeout" if fs.startswith("timeout")
                          else "aborted")
@@ -189,16 +199,22 @@ def _execute(engine: str, jobs: list[TrialJob], metrics, workers: int, ray: str 
     if ray:
         _execute_ray(engine, jobs, metrics, ray, workers, on_record)
     elif workers <= 1:
-        for job in jobs:
-            on_record(run_job(engine, job, metrics))
+        from offboard.ident.blas import single_thread
+
+        _load_blas()
+        eng = get_engine(engine)  # one engine for the campaign (it reads the flight files once)
+        with single_thread():  # as a worker flies (worker_setup), the caller's setting restored after
+            for job in jobs:
+                on_record(run_job(eng, job, metrics))
     else:
         import concurrent.futures as cf
 
         pending = list(jobs)
+        scope = uuid.uuid4().hex
         while pending:
             with cf.ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context(),
                                         initializer=_worker_init) as pool:
-                futs = {pool.submit(run_job, engine, job, metrics): job for job in pending}
+                futs = {pool.submit(run_scoped, engine, job, metrics, scope): job for job in pending}
                 pending = []
                 broken = False
                 for fut in cf.as_completed(futs):
@@ -217,6 +233,55 @@ def _execute(engine: str, jobs: list[TrialJob], metrics, workers: int, ray: str 
                             pending.append(job)
 
 
+def _load_blas() -> None:
+    """Load scipy.linalg (the inproc engine's airframe and wind use it: its own OpenBLAS) now, so
+    that :func:`offboard.ident.blas.set_single_thread` finds it."""
+    try:
+        import scipy.linalg  # noqa: F401
+    except ImportError:  # pragma: no cover - a dependency of the project
+        pass
+
+
+_SET_UP = False
+_ENGINES: dict = {}  # name -> (scope, engine): this process's engine for the campaign ``scope``
+
+
+def engine_for(name: str, scope: str):
+    """This process's engine ``name`` for the campaign ``scope`` (a token per campaign: a worker
+    process that flies another campaign, a Ray worker, gets a fresh engine)."""
+    hit = _ENGINES.get(name)
+    if hit is None or hit[0] != scope:
+        hit = _ENGINES[name] = (scope, get_engine(name))
+    return hit[1]
+
+
+def run_scoped(engine: str, job: TrialJob, metrics: tuple[str, ...], scope: str) -> dict:
+    """A pool task: :func:`run_job` on this worker's engine of the campaign ``scope``."""
+    return run_job(engine_for(engine, scope), job, metrics)
+
+
+def worker_setup() -> None:
+    """What a process that flies runs sets once (a pool worker, a Ray worker; the serial loop the
+    same for its duration): every OpenBLAS on one thread.
+
+    A run calls BLAS a few times while it builds its vehicle (``scipy.linalg.expm`` of the plants,
+    the Dryden filters' Lyapunov solve); OpenBLAS then keeps its helper threads spinning (about
+    0.1 s) waiting for the next call, which never comes: measured, 80 ms of CPU per 250 ms run
+    (process CPU 330 ms against 248 ms with one thread, the same metrics). One worker does not
+    notice on an idle core; two workers on two cores share them with two spinning threads
+    (the pool's 1.6 x instead of 2 x; Ray's workers, started with ``OMP_NUM_THREADS=1``, did not
+    spin). The runs' numbers are those of any thread count (3 x 3 products: nothing is split).
+    """
+    global _SET_UP
+    if _SET_UP:
+        return
+    from offboard.ident.blas import set_single_thread
+
+    _load_blas()
+    set_single_thread()
+    _SET_UP = True
+
+
 def _worker_init() -> None:
     """A pool worker leaves the parent's session (``setsid``), as Ray's workers run outside it.
 
@@ -228,11 +293,14 @@ def _worker_init() -> None:
     changes. The parent still ends them (the executor's shutdown, or the end of their call
     queue when the parent dies); a terminal's Ctrl-C reaches the parent only, which stops the
     pool.
+
+    Then :func:`worker_setup` (one BLAS thread).
     """
     try:
         os.setsid()
     except (AttributeError, OSError):  # not POSIX, or already a session leader
         pass
+    worker_setup()
 
 
 def _pool_context():
@@ -247,9 +315,24 @@ def _pool_context():
     if "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload(["offboard.campaign.runner", "offboard.campaign.inproc",
-                                    "offboard.flight.config"])
+                                    "offboard.flight.config", "scipy.linalg"])
         return ctx
     return mp.get_context("spawn")
+
+
+def run_chunk(engine: str, jobs: list[TrialJob], metrics: tuple[str, ...], scope: str) -> list[dict]:
+    """A Ray task: :func:`worker_setup` (once per worker process), then :func:`run_job` of each
+    job in turn on this worker's engine of the campaign ``scope``; their records."""
+    worker_setup()
+    eng = engine_for(engine, scope)
+    return [run_job(eng, job, metrics) for job in jobs]
+
+
+def ray_chunk_size(runs: int, cpus: int) -> int:
+    """Runs per Ray task: up to 8 (a task's overhead, about a millisecond of the driver's, Ray's
+    and the worker's CPU, shared by 8 runs of 0.25 s), so few that every CPU still gets at least 4
+    tasks (the last wave, which leaves CPUs idle, is then a quarter of a CPU's share or less)."""
+    return max(1, min(8, runs // (4 * max(1, cpus))))
 
 
 def _execute_ray(engine: str, jobs, metrics, address: str, workers: int, on_record) -> None:
@@ -261,12 +344,26 @@ def _execute_ray(engine: str, jobs, metrics, address: str, workers: int, on_reco
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
         else:
             ray.init(address=address, log_to_driver=False)
-    remote = ray.remote(num_cpus=1)(run_job)
-    refs = [remote.remote(engine, job, metrics) for job in jobs]
+    cpus = int(ray.cluster_resources().get("CPU", workers) or workers)
+    size = ray_chunk_size(len(jobs), cpus)
+    remote = ray.remote(num_cpus=1)(run_chunk)
+    metrics_ref = ray.put(tuple(metrics))  # once, not with every task
+    scope = uuid.uuid4().hex
+    chunks = {remote.remote(engine, jobs[k:k + size], metrics_ref, scope): jobs[k:k + size]
+              for k in range(0, len(jobs), size)}
+    refs = list(chunks)
     while refs:
         done, refs = ray.wait(refs, num_returns=1)
         for r in done:
-            on_record(ray.get(r))
+            try:
+                recs = ray.get(r)
+            except Exception as exc:  # its worker died, past Ray's retries (run_job itself never raises)
+                recs = [{"trial": job.trial, "gains": job.gains, "sim_seed": job.sim_seed, "status": "crash",
+                         "metrics": {m: None for m in metrics},
+                         "error": f"Ray task failed: {type(exc).__name__}: {' '.join(str(exc).split())[:300]}",
+                         "wall_s": None} for job in chunks[r]]
+            for rec in recs:
+                on_record(rec)
 
 
 def run_campaign(campaign: Campaign, out: str | Path, *, engine: str | None = None, workers: int | None = None,
@@ -310,12 +407,17 @@ def run_campaign(campaign: Campaign, out: str | Path, *, engine: str | None = No
     with open(rec_path, "a") as fh:
         if torn:  # a line cut by a kill: end it, or the next record would be glued to it and lost
             fh.write("\n")
+        synced = [time.perf_counter()]
+
         def on_record(rec: dict) -> None:
             rec = dict(rec)
             rec.setdefault("dispersions", info[(rec["trial"], rec["gains"])]["dispersions"])
             fh.write(json.dumps(rec, sort_keys=True) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
+            fh.flush()  # in the OS: a killed campaign loses none
+            now = time.perf_counter()
+            if now - synced[0] >= FSYNC_EVERY_S:  # on the disk: a machine crash loses this last second
+                os.fsync(fh.fileno())
+                synced[0] = now
             records.append(rec)
             prog.update(rec)
             if record_hook is not None:
@@ -326,8 +428,12 @@ def run_campaign(campaign: Campaign, out: str | Path, *, engine: str | None = No
                 on_record({"trial": i["trial"], "gains": i["gains"], "sim_seed": i["sim_seed"], "status": "invalid",
                            "metrics": {m: None for m in campaign.metrics}, "error": i["error"], "wall_s": 0.0})
         jobs = [job for job, _ in todo if job is not None]
-        _execute(engine, jobs, campaign.metrics, (os.cpu_count() or 1) if workers is None else workers, ray,
-                 on_record)
+        try:
+            _execute(engine, jobs, campaign.metrics, (os.cpu_count() or 1) if workers is None else workers, ray,
+                     on_record)
+        finally:
+            fh.flush()
+            os.fsync(fh.fileno())
     # wall time spent flying this campaign, over every invocation (resumed ones add theirs)
     meta["elapsed_s"] += time.perf_counter() - t_start
     meta_path.write_text(json.dumps(meta, indent=2) + "\n")

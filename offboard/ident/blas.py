@@ -19,7 +19,7 @@ import ctypes
 import re
 import sys
 
-__all__ = ["single_thread"]
+__all__ = ["single_thread", "set_single_thread"]
 
 _SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
             "openblas_set_num_threads")
@@ -51,19 +51,26 @@ def _openblas_libs() -> list:
     return out
 
 
+def set_single_thread() -> list:
+    """Every OpenBLAS this process has loaded by now on one thread, from now on (a worker
+    process's setting: :func:`offboard.campaign.runner.worker_setup`); the ``(setter, previous
+    count)`` of each, for :func:`single_thread` to restore."""
+    before = []
+    for setter, getter in _openblas_libs():
+        try:
+            before.append((setter, int(getter())))
+            setter(1)
+        except Exception:  # noqa: BLE001 - a foreign library: never fail the caller for it
+            continue
+    return before
+
+
 @contextlib.contextmanager
 def single_thread():
     """Run the body with every loaded OpenBLAS on one thread; the previous counts restored after."""
     # the OpenBLAS libraries loaded by now (numpy's; scipy's if scipy.linalg is: the identification
     # itself no longer imports it, models._zoh_continuous_eig)
-    libs = _openblas_libs()
-    before = []
-    for setter, getter in libs:
-        try:
-            before.append((setter, int(getter())))
-            setter(1)
-        except Exception:  # noqa: BLE001 - a foreign library: never fail the identification for it
-            continue
+    before = set_single_thread()
     try:
         yield
     finally:
