@@ -92,15 +92,21 @@ def _host_port(text: str) -> tuple[str, int]:
     return host, n
 
 
-def _pose(text: str) -> tuple[float, float, float]:
+#: deg, the largest roll or pitch a vehicle rests at (``--initial-pose``: a sloped pad)
+MAX_REST_TILT_DEG = 30.0
+
+
+def _pose(text: str) -> tuple[float, ...]:
     parts = text.split(",")
     try:
         vals = tuple(float(p) for p in parts)
     except ValueError:
         vals = ()
-    if len(vals) != 3 or not all(math.isfinite(v) for v in vals) or max(abs(vals[0]), abs(vals[1])) > 1e5:
-        raise argparse.ArgumentTypeError(f"expected N,E,YAW_DEG (finite numbers, |N|, |E| <= 1e5 m), got {text!r}")
-    return vals  # type: ignore[return-value]
+    if (len(vals) not in (3, 5) or not all(math.isfinite(v) for v in vals) or max(abs(vals[0]), abs(vals[1])) > 1e5
+            or max((abs(v) for v in vals[3:]), default=0.0) > MAX_REST_TILT_DEG):
+        raise argparse.ArgumentTypeError(f"expected N,E,YAW_DEG[,ROLL_DEG,PITCH_DEG] (finite numbers, |N|, |E| <= "
+                                         f"1e5 m, |ROLL|, |PITCH| <= {MAX_REST_TILT_DEG:g} deg), got {text!r}")
+    return vals
 
 
 def _setpoint_link(text: str) -> tuple[float, float, float]:
@@ -158,9 +164,10 @@ def build_parser() -> argparse.ArgumentParser:
                                               "e.g. --param COM_OBL_RC_ACT=4 --param SIM_WIND_N=2")
     v.add_argument("--home", type=_home, default=(47.397742, 8.545594, 488.0), metavar="LAT,LON,ALT",
                    help="geodetic origin / boot home (default PX4 SITL's: 47.397742,8.545594,488.0)")
-    v.add_argument("--initial-pose", type=_pose, metavar="N,E,YAW_DEG",
+    v.add_argument("--initial-pose", type=_pose, metavar="N,E,YAW_DEG[,ROLL_DEG,PITCH_DEG]",
                    help="where the vehicle rests at boot: m north, m east of the local origin, heading in deg "
-                        "(on the ground, level; default 0,0,0)")
+                        "(on the ground, level; default 0,0,0); with ROLL_DEG,PITCH_DEG (at most 30) it rests "
+                        "tilted (a sloped pad) until it lifts off")
     v.add_argument("--mocap-out", type=_host_port, metavar="HOST:PORT",
                    help="play a motion-capture system: send the TRUE position (no telemetry noise) as MAVLink "
                         "ODOMETRY (estimator VISION, local NED) to HOST:PORT, for offboard's "

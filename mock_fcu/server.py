@@ -86,7 +86,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from offboard.control.so3 import rot_z
+from offboard.control.so3 import euler_to_rot, rot_z
 from offboard.link.mavlink_codec import FrameCodec
 from offboard.vehicles.airframe import Airframe, load_airframe
 
@@ -382,8 +382,9 @@ class Config:
     #: system for ``link.position_source = "mocap"`` (None: none); ``mocap_rate`` Hz of vehicle time
     mocap_out: tuple | None = None
     mocap_rate: float = 100.0
-    #: where the vehicle rests at boot (``--initial-pose N,E,YAW_DEG``): m north, m east of the
-    #: local origin, heading in deg; on the ground, level. None: the origin, heading north
+    #: where the vehicle rests at boot (``--initial-pose N,E,YAW_DEG[,ROLL_DEG,PITCH_DEG]``): m north,
+    #: m east of the local origin, heading in deg; on the ground, level or tilted by roll and pitch
+    #: (:func:`place_on_ground`). None: the origin, heading north, level
     initial_pose: tuple | None = None
     #: the setpoints' latency, jitter (s) and loss fraction in vehicle time (``--setpoint-link``,
     #: :class:`offboard.link.netem.SetpointLink`, seeded by ``seed``); None: none
@@ -397,11 +398,17 @@ class Config:
 def place_on_ground(sim: SimulatedPX4, pose) -> None:
     """Put the vehicle of ``sim`` at rest on the ground at ``pose = (N, E, YAW_DEG)``: local
     position ``(N, E, 0)`` m NED, level, heading ``YAW_DEG`` (deg from north, clockwise), rotors
-    still (:meth:`offboard.vehicles.multirotor.Multirotor.reset`). PX4 takes its home where the
-    vehicle is armed (``SimulatedPX4``), so nothing else moves. The inproc campaign engine places
-    its vehicle with this same function."""
-    n, e, yaw_deg = (float(x) for x in pose)
-    sim.mr.reset(p=(n, e, 0.0), R=rot_z(math.radians(yaw_deg)), t=sim.mr.t)
+    still (:meth:`offboard.vehicles.multirotor.Multirotor.reset`). With ``(N, E, YAW_DEG,
+    ROLL_DEG, PITCH_DEG)`` it rests tilted, at ``Rz(yaw) Ry(pitch) Rx(roll)`` (PX4's ZYX Euler
+    angles: a sloped or uneven pad), until it lifts off. PX4 takes its home where the vehicle is
+    armed (``SimulatedPX4``), so nothing else moves. The inproc campaign engine places its vehicle
+    with this same function."""
+    n, e, yaw_deg, *tilt = (float(x) for x in pose)
+    if len(tilt) == 2 and (tilt[0] or tilt[1]):
+        R = euler_to_rot(math.radians(tilt[0]), math.radians(tilt[1]), math.radians(yaw_deg))
+        sim.mr.reset(p=(n, e, 0.0), R=R, t=sim.mr.t, level=False)
+    else:
+        sim.mr.reset(p=(n, e, 0.0), R=rot_z(math.radians(yaw_deg)), t=sim.mr.t)
 
 
 class Link:

@@ -9,6 +9,7 @@ and asks for the same metrics to 1e-6 (the inproc engine's equivalence, tests/te
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -154,6 +155,40 @@ def test_initial_pose_on_both_engines_and_replayed_from_its_seed(tmp_path, capsy
     assert not _compare({k: summary[k] for k in mine if k in summary}, mine)
 
 
+def test_initial_tilt_on_both_engines_held_by_the_ground_until_lift_off(tmp_path):
+    """initial_roll_deg and initial_pitch_deg (the initial attitude beside initial_yaw_deg): the
+    vehicle rests tilted (a sloped pad) until it lifts off; both engines fly it to 1e-6, and the
+    tilt changes the flight (not the level one's numbers)."""
+    from mock_fcu.params import ParamStore, default_param_defs
+    from mock_fcu.px4_autopilot import SimulatedPX4
+    from mock_fcu.server import place_on_ground
+    from offboard.control.so3 import rot_to_euler
+
+    p = _campaign(tmp_path, '[dispersions.initial_roll_deg]\ndist = "uniform"\nlow = -8.0\nhigh = 8.0\n\n'
+                            '[dispersions.initial_pitch_deg]\ndist = "uniform"\nlow = -8.0\nhigh = 8.0\n\n'
+                            '[dispersions.initial_yaw_deg]\ndist = "constant"\nvalue = 10.0\n')
+    camp = load_campaign(p)
+    d = sample_trial(camp, 1)["dispersions"]
+    (job, _), = make_jobs(camp, [1])
+    assert job.initial_pose == (0.0, 0.0, 10.0, d["initial_roll_deg"], d["initial_pitch_deg"])
+    assert min(abs(d["initial_roll_deg"]), abs(d["initial_pitch_deg"])) > 1.0
+    # the mock's vehicle at rest: the tilt held (disarmed, 2 s), the position on the ground
+    af = load_airframe()
+    sim = SimulatedPX4(af, ParamStore(default_param_defs(af, sysid=1), {}), seed=1)
+    place_on_ground(sim, job.initial_pose)
+    sim.step_many(2000)
+    st = sim.mr.state
+    roll, pitch, yaw = (math.degrees(a) for a in rot_to_euler(st.R))
+    assert (roll, pitch, yaw) == pytest.approx(job.initial_pose[3:] + (10.0,), abs=1e-9)
+    assert st.landed and tuple(st.p) == (0.0, 0.0, 0.0)
+    # the same flight on both engines (mock-fcu --initial-pose N,E,YAW,ROLL,PITCH on the real stack)
+    assert "--mock-initial-pose=0.0,0.0,10.0," in " ".join(MavlinkEngine().command(job, tmp_path / "f.toml",
+                                                                                    tmp_path / "l"))
+    mav, inp = _both_engines(job)
+    level = InprocEngine().run(dataclasses.replace(job, initial_pose=job.initial_pose[:3]))
+    assert level["status"] == "completed" and level["max_abs_x_cm"] != inp["max_abs_x_cm"]
+
+
 def test_a_setpoint_link_delays_and_loses_setpoints_in_vehicle_time():
     """offboard.link.netem.SetpointLink on the mock's own autopilot: whole physics steps of delay,
     order kept, loss at its rate, the draws of a setpoint from (seed, step, index) alone."""
@@ -254,6 +289,12 @@ def test_setpoint_link_on_both_engines(tmp_path):
      "dispersions.plant_gain.low[1]", "must be a number"),
     ('[dispersions.initial_yaw_deg]\ndist = "uniform"\nlow = 0.0\nhigh = 400.0\n',
      "dispersions.initial_yaw_deg", "leave the valid range"),
+    ('[dispersions.initial_roll_deg]\ndist = "normal"\nmean = 0.0\nstd = 5.0\nlow = -40.0\nhigh = 40.0\n',
+     "dispersions.initial_roll_deg", "leave the valid range [-30, 30]"),
+    ('[dispersions.initial_pitch_deg]\ndist = "normal"\nmean = 0.0\nstd = 5.0\n',
+     "dispersions.initial_pitch_deg.low", "needs low and high"),
+    ('[dispersions.initial_pitch_deg]\ndist = "uniform"\nlow = -5.0\nhigh = 5.0\nper_axis = true\n',
+     "dispersions.initial_pitch_deg.per_axis", "is one number, not per axis"),
 ])
 def test_bad_vehicle_dispersions_are_one_line(tmp_path, capsys, table, key, reason):
     p = _campaign(tmp_path, table)
@@ -285,6 +326,9 @@ def test_mock_fcu_and_offboard_fly_refuse_a_bad_pose_or_vehicle_option_in_one_li
     flight = _short_flight(tmp_path)
     cases = [
         ([sys.executable, "-m", "mock_fcu", "--initial-pose", "1,nan,0"], "expected N,E,YAW_DEG"),
+        ([sys.executable, "-m", "mock_fcu", "--initial-pose", "0,0,0,31,0"], "|ROLL|, |PITCH| <= 30 deg"),
+        ([*OFFBOARD, "fly", str(flight), "--mock", "--mock-initial-pose", "0,0,0,5", "--logs", str(tmp_path / "l")],
+         "--mock-initial-pose: expected N,E,YAW_DEG[,ROLL_DEG,PITCH_DEG]"),
         ([*OFFBOARD, "fly", str(flight), "--mock", "--mock-initial-pose", "1,2", "--logs", str(tmp_path / "l")],
          "--mock-initial-pose: expected N,E,YAW_DEG"),
         ([*OFFBOARD, "fly", str(flight), "--mock-airframe", str(flight), "--logs", str(tmp_path / "l")],

@@ -28,6 +28,8 @@ Layout (``campaigns/antx_robustness.toml`` is the shipped example)::
     per_axis = true                   # roll, pitch, yaw drawn independently (per-axis quantities only)
                                       # a per-axis table's numbers may be lists of three, one per axis:
                                       # [dispersions.initial_position] low = [-1, -1, 0], high = [1, 1, 0]
+                                      # the initial attitude: initial_yaw_deg (heading), initial_roll_deg and
+                                      # initial_pitch_deg (the vehicle rests tilted, up to 30 deg, on a slope)
 
 A bad file is refused with :class:`CampaignError`, one line ``"FILE: KEY: REASON"`` like a flight
 file's (:class:`offboard.flight.config.FlightFileError`), and nothing is flown.
@@ -77,6 +79,9 @@ DISPERSIONS: dict[str, tuple[str, bool, tuple[float, float]]] = {
     "sensor_noise": ("factor on the airframe's noise levels (noise on when > 0)", False, (0.0, 100.0)),
     "initial_yaw_deg": ("deg, initial heading (at rest on the ground)", False, (-360.0, 360.0)),
     "initial_position": ("m, initial position on the ground per axis (N, E, D: D must be 0)", True, (-100.0, 100.0)),
+    "initial_roll_deg": ("deg, initial roll at rest (a sloped or uneven pad; ZYX Euler angles)", False, (-30.0, 30.0)),
+    "initial_pitch_deg": ("deg, initial pitch at rest (a sloped or uneven pad; ZYX Euler angles)", False,
+                          (-30.0, 30.0)),
 }
 #: Spawn key of the trial's simulation seed (noise, turbulence), after every dispersion's.
 SIM_KEY = 1000

@@ -8,7 +8,7 @@ numbers do not depend on the engine but through the engine's fidelity:
   (``airframe.toml``) beside a flight file (``flight.toml``: the campaign's flight with its
   relative paths made absolute, its airframe the NOMINAL one), then ``python -m offboard fly
   flight.toml --mock --lockstep --seed S [--gains G] --mock-airframe airframe.toml
-  [--mock-initial-pose N,E,YAW] [--mock-setpoint-link L,J,P] [--mock-param SIM_SAT=s] --logs
+  [--mock-initial-pose N,E,YAW[,ROLL,PITCH]] [--mock-setpoint-link L,J,P] [--mock-param SIM_SAT=s] --logs
   DIR`` runs as a process (the mock FCU as its child simulating the dispersed airframe, the
   wind and the turbulence in its ``[wind]``, the noise by ``mock.noise``, the setpoint link in
   vehicle time; the controller flies the nominal airframe), and the run folder's
@@ -47,7 +47,7 @@ __all__ = ["Engine", "MavlinkEngine", "InprocEngine", "TrialTimeout", "TrialCras
 _AIRFRAME_DISPERSIONS = frozenset({"plant_gain", "plant_pole", "delay", "mass", "inertia", "rotor_tau", "T_max",
                                    "saturation", "wind_speed", "wind_direction_deg", "sensor_noise",
                                    "initial_yaw_deg", "initial_position", "link_latency", "link_jitter",
-                                   "link_loss"})
+                                   "link_loss", "initial_roll_deg", "initial_pitch_deg"})
 ENGINE_SUPPORTS = {"mavlink": _AIRFRAME_DISPERSIONS, "inproc": _AIRFRAME_DISPERSIONS}
 
 

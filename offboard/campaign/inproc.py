@@ -150,7 +150,7 @@ def fly_inproc(config, *, airframe=None, mock_options: Mapping[str, Any] | None 
     initial_pose : tuple, optional
         ``(N, E, YAW_DEG)``: the vehicle rests there at boot (m, m, deg), as ``mock-fcu
         --initial-pose`` puts it (:func:`mock_fcu.server.place_on_ground`); default the origin,
-        heading north.
+        heading north; ``(N, E, YAW_DEG, ROLL_DEG, PITCH_DEG)``: tilted.
     setpoint_link : tuple, optional
         ``(latency_s, jitter_s, loss)``: the setpoints reach the vehicle late or not at all, in
         vehicle time, seeded by ``seed``, as ``mock-fcu --setpoint-link`` does

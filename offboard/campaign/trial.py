@@ -20,6 +20,8 @@ sensor_noise f       the airframe's noise levels times f; noise on when f > 0
 initial_yaw_deg y,   the vehicle rests at boot at ``(N, E, 0)`` m NED, level, heading ``y`` deg
 initial_position     (:func:`mock_fcu.server.place_on_ground`, ``mock-fcu --initial-pose N,E,YAW``);
 (N, E, 0)            the flight takes off from there
+initial_roll_deg r,  and tilted: ``Rz(y) Ry(p) Rx(r)`` (PX4's ZYX Euler angles; a sloped or uneven
+initial_pitch_deg p  pad), held by the ground until it lifts off (``--initial-pose N,E,YAW,ROLL,PITCH``)
 link_latency l,      the setpoints reach the vehicle ``l +- j`` s later (uniform, vehicle time, whole
 link_jitter j,       physics steps) and a fraction ``p`` is lost, the vehicle flying on with the last one
 link_loss p          (:class:`offboard.link.netem.SetpointLink`, seeded by the trial's sim seed;
@@ -75,7 +77,8 @@ class TrialJob:
         Mock FCU parameters of the dispersed vehicle (NAME -> value: ``SIM_SAT``), set after the
         flight's (:func:`vehicle_setup`).
     initial_pose : tuple or None
-        ``(N, E, YAW_DEG)`` where the vehicle rests at boot (None: the origin, heading north).
+        ``(N, E, YAW_DEG)`` where the vehicle rests at boot, or ``(N, E, YAW_DEG, ROLL_DEG,
+        PITCH_DEG)`` tilted (None: the origin, heading north, level).
     setpoint_link : tuple or None
         ``(latency_s, jitter_s, loss)`` of the setpoints in vehicle time (None: none).
     """
@@ -163,17 +166,20 @@ def vehicle_setup(dispersions: dict) -> tuple[dict, tuple | None, tuple | None]:
         Mock FCU parameters: ``SIM_SAT`` = the dispersed ``saturation`` (the mock's saturation
         parameter is what limits the rotors; the airframe's own value is its default only).
     initial_pose : tuple or None
-        ``(N, E, YAW_DEG)`` from ``initial_position`` (N, E; D is 0) and ``initial_yaw_deg``;
-        None when neither is dispersed.
+        ``(N, E, YAW_DEG)`` from ``initial_position`` (N, E; D is 0) and ``initial_yaw_deg``,
+        ``(N, E, YAW_DEG, ROLL_DEG, PITCH_DEG)`` when ``initial_roll_deg`` or ``initial_pitch_deg``
+        is dispersed too (0 for what is not); None when none is.
     setpoint_link : tuple or None
         ``(link_latency, link_jitter, link_loss)`` (0 for those not dispersed); None when none is.
     """
     d = dispersions
     params = {"SIM_SAT": float(d["saturation"])} if "saturation" in d else {}
     pose = None
-    if "initial_position" in d or "initial_yaw_deg" in d:
+    if any(k in d for k in ("initial_position", "initial_yaw_deg", "initial_roll_deg", "initial_pitch_deg")):
         pos = d.get("initial_position", (0.0, 0.0, 0.0))
         pose = (float(pos[0]), float(pos[1]), float(d.get("initial_yaw_deg", 0.0)))
+        if "initial_roll_deg" in d or "initial_pitch_deg" in d:
+            pose += (float(d.get("initial_roll_deg", 0.0)), float(d.get("initial_pitch_deg", 0.0)))
     link = None
     if any(k in d for k in ("link_latency", "link_jitter", "link_loss")):
         link = tuple(float(d.get(k, 0.0)) for k in ("link_latency", "link_jitter", "link_loss"))

@@ -105,8 +105,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     m.add_argument("--mock-airframe", metavar="FILE",
                    help="the airframe the mock FCU simulates (default: the flight's); the controller keeps flying "
                    "the flight's airframe, as it would a real vehicle it was designed for")
-    m.add_argument("--mock-initial-pose", metavar="N,E,YAW_DEG",
-                   help="where the mock's vehicle rests at boot: m north, m east, heading in deg (default 0,0,0)")
+    m.add_argument("--mock-initial-pose", metavar="N,E,YAW_DEG[,ROLL_DEG,PITCH_DEG]",
+                   help="where the mock's vehicle rests at boot: m north, m east, heading in deg (default 0,0,0); "
+                   "with roll and pitch (at most 30 deg) it rests tilted until it lifts off")
     m.add_argument("--mock-setpoint-link", metavar="LATENCY_S,JITTER_S,LOSS",
                    help="the mock delays our setpoints by LATENCY +- JITTER s of vehicle time and loses a fraction "
                    "LOSS of them, seeded by the flight's seed (mock-fcu --setpoint-link)")
@@ -506,9 +507,10 @@ def _mock_vehicle_args(args: argparse.Namespace) -> list[str]:
             vals = [float(x) for x in parts]
         except ValueError:
             vals = []
-        if len(vals) != 3 or not all(math.isfinite(v) for v in vals) or max(abs(vals[0]), abs(vals[1])) > 1e5:
-            raise CommandError(f"--mock-initial-pose: expected N,E,YAW_DEG (finite numbers, |N|, |E| <= 1e5 m), "
-                               f"not {pose!r}")
+        if (len(vals) not in (3, 5) or not all(math.isfinite(v) for v in vals)
+                or max(abs(vals[0]), abs(vals[1])) > 1e5 or max((abs(v) for v in vals[3:]), default=0.0) > 30.0):
+            raise CommandError(f"--mock-initial-pose: expected N,E,YAW_DEG[,ROLL_DEG,PITCH_DEG] (finite numbers, "
+                               f"|N|, |E| <= 1e5 m, |ROLL|, |PITCH| <= 30 deg: mock-fcu --initial-pose), not {pose!r}")
         out.append("--initial-pose=" + ",".join(repr(v) for v in vals))  # one token: "-1,..." is no option
     for item in params:
         name, sep, value = str(item).partition("=")

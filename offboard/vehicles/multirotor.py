@@ -356,7 +356,8 @@ class Multirotor:
         w = self._wind
         return (w[0], w[1], w[2])
 
-    def reset(self, p=(0.0, 0.0, 0.0), v=(0.0, 0.0, 0.0), R=None, w=None, T_rotors=None, t: float = 0.0) -> None:
+    def reset(self, p=(0.0, 0.0, 0.0), v=(0.0, 0.0, 0.0), R=None, w=None, T_rotors=None, t: float = 0.0,
+              level: bool = True) -> None:
         """Place the vehicle.
 
         Parameters
@@ -373,6 +374,10 @@ class Multirotor:
             Initial rotor thrusts, N; default hover thrust in the air, 0 on the ground.
         t : float
             Initial time, s.
+        level : bool
+            On the ground, level the attitude (its heading kept: flat ground, the default);
+            False keeps ``R`` as given: a vehicle resting on a slope or an uneven pad keeps that
+            tilt until it lifts off (the ground holds it still; a later touchdown levels it).
         """
         af = self.airframe
         p = [float(x) for x in np.asarray(p, dtype=float).reshape(3)]
@@ -390,7 +395,8 @@ class Multirotor:
         if self._landed:
             p[2] = 0.0
             v = [0.0, 0.0, 0.0]
-            R = _level(R)
+            if level:
+                R = _level(R)
             T0 = [0.0] * 4
         else:
             T0 = [min(af.hover_thrust, self._T_hi)] * 4
