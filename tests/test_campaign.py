@@ -215,6 +215,72 @@ def test_ray_local_gives_the_pool_results(serial, folder):
     assert [(r["trial"], r["metrics"]) for r in got] == [(r["trial"], r["metrics"]) for r in recs]
 
 
+def _blas_threads() -> list[int]:
+    from offboard.ident.blas import thread_counts
+
+    return thread_counts()
+
+
+def test_runs_fly_on_one_blas_thread_and_the_caller_keeps_its_own(serial, tmp_path):
+    """OpenBLAS's helper threads spun ~80 ms per 250 ms run after the vehicle's few BLAS calls
+    (the pool's 1.6 x on 2 cores): a pool worker flies on one thread; the serial loop too, the
+    caller's count restored after it."""
+    import concurrent.futures as cf
+
+    from offboard.campaign.runner import _pool_context, _worker_init
+
+    camp, _ = serial
+    before = _blas_threads()
+    run_campaign(camp, tmp_path / "out", workers=1, trials=1,
+                 progress_stream=open(os.devnull, "w"))
+    assert _blas_threads() == before
+    with cf.ProcessPoolExecutor(1, mp_context=_pool_context(), initializer=_worker_init) as pool:
+        counts = pool.submit(_blas_threads).result(timeout=120)
+    assert counts and set(counts) == {1}, counts
+
+
+def test_the_engine_reads_the_flight_once_and_gives_the_runs_flight(serial):
+    """InprocEngine.flight_config: the flight file read once per engine (a campaign), the run's
+    seed set on it: equal to load_flight with the run's overrides, overrides in the same order."""
+    from offboard.campaign.engines import InprocEngine
+    from offboard.flight.config import load_flight
+
+    camp, _ = serial
+    eng = InprocEngine()
+    for job, _ in make_jobs(camp, range(3)):
+        ov = {"seed": job.sim_seed, "lockstep": True}
+        if job.gains_file:
+            ov["gains"] = job.gains_file
+        if job.noise:
+            ov["mock.noise"] = True
+        got, want = eng.flight_config(job), load_flight(job.flight, ov)
+        assert got == want and list(got.overrides.items()) == list(want.overrides.items())
+        assert got.to_toml() == want.to_toml() and got.mock.seed == job.sim_seed
+    assert len(eng._flights) == 1  # one flight, one gain set
+
+
+def test_ray_tasks_carry_a_few_runs_each():
+    from offboard.campaign.runner import ray_chunk_size
+
+    assert ray_chunk_size(1500, 2) == 8  # the shipped campaign on 2 CPUs: 188 tasks
+    assert ray_chunk_size(40, 2) == 5 and ray_chunk_size(7, 2) == 1 and ray_chunk_size(0, 2) == 1
+    assert ray_chunk_size(1500, 64) == 5  # a cluster: every CPU still gets at least 4 tasks
+
+
+def test_each_record_is_in_the_file_as_it_is_made(serial, tmp_path):
+    """Flushed to the OS per record (a killed campaign loses none; the fsync is at most 1 s apart)."""
+    camp, _ = serial
+    out = tmp_path / "flushed"
+    seen = []
+
+    def hook(rec):
+        last = (out / "trials.jsonl").read_text().splitlines()[-1]
+        seen.append(json.loads(last)["trial"] == rec["trial"])
+
+    run_campaign(camp, out, workers=1, trials=2, progress_stream=open(os.devnull, "w"), record_hook=hook)
+    assert seen == [True, True]
+
+
 def test_resume_flies_only_what_is_missing(serial, folder, tmp_path):
     camp, recs = serial
     out = tmp_path / "resume"

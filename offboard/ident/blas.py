@@ -19,7 +19,7 @@ import ctypes
 import re
 import sys
 
-__all__ = ["single_thread", "set_single_thread"]
+__all__ = ["single_thread", "set_single_thread", "thread_counts"]
 
 _SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
             "openblas_set_num_threads")
@@ -48,6 +48,17 @@ def _openblas_libs() -> list:
                 getter.argtypes, getter.restype = [], ctypes.c_int
                 out.append((setter, getter))
                 break
+    return out
+
+
+def thread_counts() -> list[int]:
+    """The thread count of every OpenBLAS this process has loaded (Linux; elsewhere [])."""
+    out = []
+    for _, getter in _openblas_libs():
+        try:
+            out.append(int(getter()))
+        except Exception:  # noqa: BLE001 - a foreign library
+            continue
     return out
 
 
