@@ -281,6 +281,61 @@ def test_each_record_is_in_the_file_as_it_is_made(serial, tmp_path):
     assert seen == [True, True]
 
 
+def _processes_with(token: str) -> list[int]:
+    """Pids of the processes whose environment holds ``token`` (a campaign's and its children's)."""
+    out = []
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                with open(f"/proc/{name}/environ", "rb") as f:
+                    if token.encode() in f.read():
+                        out.append(int(name))
+            except OSError:
+                pass
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="needs /proc")
+def test_a_killed_campaign_leaves_no_pool_workers(serial, folder, tmp_path):
+    """SIGTERM of the campaign process: its fork server and pool workers (their own sessions, the
+    fork server's children) leave within a few seconds, not waiting on their call queue for ever."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    import uuid
+
+    token = f"CAMPAIGN_TEST_TOKEN={uuid.uuid4().hex}"
+    out = tmp_path / "killed"
+    code = ("import os, sys; from offboard.campaign.config import load_campaign; "
+            "from offboard.campaign.runner import run_campaign\n"
+            "if __name__ == '__main__':\n"
+            f"    run_campaign(load_campaign({str(folder / 'c.toml')!r}, {{'trials': 40}}), {str(out)!r}, workers=2, "
+            "progress_stream=open(os.devnull, 'w'))\n")
+    script = tmp_path / "killed.py"
+    script.write_text(code)
+    env = dict(os.environ, CAMPAIGN_TEST_TOKEN=token.split("=", 1)[1])
+    proc = subprocess.Popen([sys.executable, str(script)], env=env, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "trials.jsonl").is_file() or not (out / "trials.jsonl").read_text().strip():
+            assert proc.poll() is None and time.monotonic() < deadline, "the campaign did not start"
+            time.sleep(0.1)
+        assert len(_processes_with(token)) >= 3  # the campaign, the fork server, the workers
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 10
+        while _processes_with(token) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert _processes_with(token) == []
+    finally:
+        for pid in [proc.pid] + _processes_with(token):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+
+
 def test_resume_flies_only_what_is_missing(serial, folder, tmp_path):
     camp, recs = serial
     out = tmp_path / "resume"

@@ -213,7 +213,7 @@ def _execute(engine: str, jobs: list[TrialJob], metrics, workers: int, ray: str 
         scope = uuid.uuid4().hex
         while pending:
             with cf.ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context(),
-                                        initializer=_worker_init) as pool:
+                                        initializer=_worker_init, initargs=(os.getpid(),)) as pool:
                 futs = {pool.submit(run_scoped, engine, job, metrics, scope): job for job in pending}
                 pending = []
                 broken = False
@@ -282,7 +282,7 @@ def worker_setup() -> None:
     _SET_UP = True
 
 
-def _worker_init() -> None:
+def _worker_init(campaign_pid: int | None = None) -> None:
     """A pool worker leaves the parent's session (``setsid``), as Ray's workers run outside it.
 
     Linux's autogroup scheduling (``kernel.sched_autogroup_enabled``, on by default on desktop
@@ -290,9 +290,11 @@ def _worker_init() -> None:
     the workers of one session together get one session's share, so a second worker adds
     nothing (measured: 2 workers 0.90 x 1 under load 13, Ray's workers, in their own sessions,
     1.8 x). In its own session each worker gets its own share; on an idle machine nothing
-    changes. The parent still ends them (the executor's shutdown, or the end of their call
-    queue when the parent dies); a terminal's Ctrl-C reaches the parent only, which stops the
-    pool.
+    changes. The parent ends them (the executor's shutdown); a terminal's Ctrl-C reaches the
+    parent only, which stops the pool. A parent killed outright (SIGTERM, SIGKILL) cannot: its
+    workers (children of the fork server, which stays while they live) would wait on their call
+    queue for ever (seen: an idle fork server and two workers left after a SIGTERM), so each
+    worker watches ``campaign_pid`` (:func:`_exit_with`) and leaves within a second of it.
 
     Then :func:`worker_setup` (one BLAS thread).
     """
@@ -300,7 +302,26 @@ def _worker_init() -> None:
         os.setsid()
     except (AttributeError, OSError):  # not POSIX, or already a session leader
         pass
+    if campaign_pid is not None:
+        _exit_with(campaign_pid)
     worker_setup()
+
+
+def _exit_with(pid: int, every_s: float = 1.0) -> None:
+    """A daemon thread of this worker that ends the process (``os._exit``) once ``pid`` is gone."""
+    import threading
+
+    def watch() -> None:
+        while True:
+            time.sleep(every_s)
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                os._exit(1)
+            except OSError:  # alive, not ours to signal
+                pass
+
+    threading.Thread(target=watch, name="campaign-parent-watch", daemon=True).start()
 
 
 def _pool_context():
