@@ -8,7 +8,7 @@ numbers do not depend on the engine but through the engine's fidelity:
   (``airframe.toml``) beside a flight file (``flight.toml``: the campaign's flight with its
   relative paths made absolute, its airframe the NOMINAL one), then ``python -m offboard fly
   flight.toml --mock --lockstep --seed S [--gains G] --mock-airframe airframe.toml
-  [--mock-initial-pose N,E,YAW] [--mock-setpoint-link L,J,P] [--mock-param SIM_SAT=s] --logs
+  [--mock-initial-pose N,E,YAW[,ROLL,PITCH]] [--mock-setpoint-link L,J,P] [--mock-param SIM_SAT=s] --logs
   DIR`` runs as a process (the mock FCU as its child simulating the dispersed airframe, the
   wind and the turbulence in its ``[wind]``, the noise by ``mock.noise``, the setpoint link in
   vehicle time; the controller flies the nominal airframe), and the run folder's
@@ -47,7 +47,7 @@ __all__ = ["Engine", "MavlinkEngine", "InprocEngine", "TrialTimeout", "TrialCras
 _AIRFRAME_DISPERSIONS = frozenset({"plant_gain", "plant_pole", "delay", "mass", "inertia", "rotor_tau", "T_max",
                                    "saturation", "wind_speed", "wind_direction_deg", "sensor_noise",
                                    "initial_yaw_deg", "initial_position", "link_latency", "link_jitter",
-                                   "link_loss"})
+                                   "link_loss", "initial_roll_deg", "initial_pitch_deg"})
 ENGINE_SUPPORTS = {"mavlink": _AIRFRAME_DISPERSIONS, "inproc": _AIRFRAME_DISPERSIONS}
 
 
@@ -201,23 +201,48 @@ def _in_main_thread() -> bool:
 
 
 class InprocEngine:
-    """:func:`offboard.campaign.inproc.fly_inproc` with the dispersed airframe (see the module doc)."""
+    """:func:`offboard.campaign.inproc.fly_inproc` with the dispersed airframe (see the module doc).
+
+    An engine reads each flight file (with its gains file and airframe) once: the runs of a
+    campaign differ in the seed only (``mock.seed``, set on the loaded flight:
+    :meth:`flight_config`), so one engine flies one campaign (the runner makes one per campaign
+    and process: the serial loop, each pool worker, each Ray worker per campaign), a file
+    changed meanwhile is read by the next campaign.
+    """
 
     name = "inproc"
     supports = ENGINE_SUPPORTS["inproc"]
 
+    def __init__(self) -> None:
+        self._flights: dict = {}
+
+    def flight_config(self, job: TrialJob):
+        """``load_flight(job.flight, {"seed": job.sim_seed, "lockstep": True, "gains": ..., "mock.noise": ...})``,
+        the file read and validated at the first run of a (flight, gains, noise) only (3 ms of a 250 ms
+        run); an equal :class:`~offboard.flight.config.FlightConfig` with the same ``overrides``."""
+        import dataclasses
+
+        from offboard.flight.config import load_flight
+
+        key = (job.flight, job.gains_file, bool(job.noise))
+        base = self._flights.get(key)
+        if base is None:
+            overrides: dict = {"seed": 1, "lockstep": True}  # the seed is the run's: set below
+            if job.gains_file:
+                overrides["gains"] = job.gains_file
+            if job.noise:
+                overrides["mock.noise"] = True
+            base = self._flights[key] = load_flight(job.flight, overrides)
+        applied = dict(base.overrides)
+        applied["mock.seed"] = job.sim_seed
+        return dataclasses.replace(base, mock=dataclasses.replace(base.mock, seed=job.sim_seed), overrides=applied)
+
     def run(self, job: TrialJob) -> dict:
         from offboard.campaign.inproc import fly_inproc
-        from offboard.flight.config import load_flight
         from offboard.vehicles.airframe import airframe_from_dict
 
         af = airframe_from_dict(job.airframe, source=f"campaign trial {job.trial}")
-        overrides = {"seed": job.sim_seed, "lockstep": True}
-        if job.gains_file:
-            overrides["gains"] = job.gains_file
-        if job.noise:
-            overrides["mock.noise"] = True
-        cfg = load_flight(job.flight, overrides)
+        cfg = self.flight_config(job)
         opts = {"params": dict(job.vehicle_params)} if job.vehicle_params else None
         with _Alarm(job.timeout_s):
             return fly_inproc(cfg, airframe=af, seed=job.sim_seed, mock_options=opts, initial_pose=job.initial_pose,
