@@ -70,7 +70,9 @@ def test_calls_per_step_on_the_hot_path(calls):
     assert r["socket_calls"]["sendto"] == pytest.approx(1.0, abs=0.05), r
     assert 0.0 < r["total"] <= CALL_BUDGET, r
     assert r["by_file"]["offboard/flight/transport/pymavlink_link.py"] <= 10.0, r
-    assert r["by_file"]["offboard/flight/controller.py"] <= 12.0, r
+    # the compiled law is the instance's step itself: no Python-level call in controller.py at all
+    # (absent from by_file); the pure-Python law makes about 12
+    assert r["by_file"].get("offboard/flight/controller.py", 0.0) <= 12.0, r
 
 
 def test_python_build_is_reported():

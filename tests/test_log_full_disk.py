@@ -114,7 +114,9 @@ def test_full_disk_drops_rows_warns_once_and_still_writes_the_summary(tmpfs, cfg
 
 
 def test_disk_freed_mid_flight_resumes_within_a_second_and_retries_are_rare(tmpfs, cfg):
-    root = tmpfs("400k")
+    # room after the freeing for the 500 rows that follow (2 s at about 460 bytes a row, the
+    # motors_age_ms column included: 400k left the last 17 rows without room, a second hole)
+    root = tmpfs("512k")
     warnings: list[str] = []
     clock = FakeClock()
     log = FlightLog(cfg, root, clock=clock, warn=warnings.append)
