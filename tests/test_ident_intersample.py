@@ -34,8 +34,7 @@ def _fast_loop(af, T: float, seed: int, sub: int = 4):
     veh = Multirotor(af, seed=seed, noise=True)
     veh.reset(p=(0.0, 0.0, -1e4))
     g = af.rate_gains()
-    pid = RatePID(g["Kp"], g["Ki"], g["Kd"], g["N"], h, i_limit=g["i_limit"], k=g["k"], ff=g["ff"],
-                  anti_windup=g["anti_windup"])
+    pid = RatePID.from_gains(g, h)
     n = int(round(T * 250))
     e = prbs(T, 0.004, 0.2, 0.5, bits=10, seed=seed)[:n]
     last, mean, y = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))

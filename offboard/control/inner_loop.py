@@ -536,6 +536,13 @@ class RatePID:
         self._w_prev = wm
         return (out[0], out[1], out[2])
 
+    @classmethod
+    def from_gains(cls, gains: dict, dt: float) -> "RatePID":
+        """The controller of a gains dict as :meth:`offboard.vehicles.airframe.Airframe.rate_gains`
+        gives it (``Kp Ki Kd N k ff i_limit`` over roll, pitch, yaw, ``anti_windup``), at step ``dt`` (s)."""
+        return cls(gains["Kp"], gains["Ki"], gains["Kd"], gains["N"], dt, i_limit=gains["i_limit"], k=gains["k"],
+                   ff=gains["ff"], anti_windup=gains["anti_windup"])
+
     # -- PX4 parameters ------------------------------------------------------------------
 
     @classmethod

@@ -147,6 +147,15 @@ _RATE_FLOOR_HZ = 50.0
 #: which a window is slow
 _RT_WINDOW = 2.0
 _RT_WINDOW_MIN = 0.5  # s: the shortest window (a mock run at --speed > 4)
+
+
+def _rt_window(speed: float | None) -> float:
+    """Wall-clock s of one real-time window: ``_RT_WINDOW``, or ``_RT_WINDOW / speed`` (at least
+    ``_RT_WINDOW_MIN``) for a mock run faster than real time, so that a lag at ``--speed 100``
+    is seen (and said) before it can end the flight (a window is then still 50 s of vehicle time)."""
+    if speed is not None and speed > 1.0:
+        return max(_RT_WINDOW_MIN, _RT_WINDOW / speed)
+    return _RT_WINDOW
 _RT_SLOW = 0.9
 #: s the vehicle must report ON_GROUND in SETTLE / EXPERIMENT before it counts
 _GROUND_S = 1.0
@@ -400,6 +409,7 @@ class FlightRunner:
         self.handle_signals = bool(handle_signals)
         self.latency_probe = latency_probe
         self.realtime_speed = None if realtime_speed is None else float(realtime_speed)
+        self._rt_window_s = _rt_window(self.realtime_speed)  # s of wall clock per real-time window
         sat = config.mock.saturation if mock else None
         self.controller = FlightController.from_config(config, saturation=sat)
         self.rate_hz = float(config.control.rate_hz)
@@ -1091,7 +1101,7 @@ class FlightRunner:
             self._rt_ref = self._rt_first = (s.t_rx, s.t)
             return
         dw = s.t_rx - ref[0]
-        if dw < self._rt_window():
+        if dw < self._rt_window_s:
             return
         speed = (s.t - ref[1]) / dw
         self._rt_ref = (s.t_rx, s.t)
@@ -1108,18 +1118,9 @@ class FlightRunner:
                                         f"{dw:.1f} s, {exp:g} x expected: the vehicle (simulator) is not keeping "
                                         "up; the flight is not what a real-time one would be")
 
-    def _rt_window(self) -> float:
-        """Wall-clock s of one real-time window: ``_RT_WINDOW``, or ``_RT_WINDOW / speed`` (at least
-        ``_RT_WINDOW_MIN``) for a mock run faster than real time, so that a lag at ``--speed 100``
-        is seen (and said) before it can end the flight (a window is then still 50 s of vehicle time)."""
-        exp = self.realtime_speed
-        if exp is not None and exp > 1.0:
-            return max(_RT_WINDOW_MIN, _RT_WINDOW / exp)
-        return _RT_WINDOW
-
     def realtime_summary(self) -> dict:
         """What ``summary.json`` records about real time (see the module docstring)."""
-        out: dict = {"speed_expected": self.realtime_speed, "windows_s": self._rt_window(),
+        out: dict = {"speed_expected": self.realtime_speed, "windows_s": self._rt_window_s,
                      "windows": self._rt_windows, "slow_windows": self._rt_slow,
                      "speed_min": self._rt_min if self._rt_windows else None}
         s, f = self._last_state, self._rt_first

@@ -55,9 +55,7 @@ def closed_loop_experiment(airframe: Airframe, excitation: np.ndarray, rate_hz: 
     dt = 1.0 / rate_hz
     veh = Multirotor(airframe, seed=seed, noise=noise)
     veh.reset(p=(0.0, 0.0, -1.0e4))
-    g = airframe.rate_gains()
-    pid = RatePID(g["Kp"], g["Ki"], g["Kd"], g["N"], dt, i_limit=g["i_limit"], k=g["k"], ff=g["ff"],
-                  anti_windup=g["anti_windup"])
+    pid = RatePID.from_gains(airframe.rate_gains(), dt)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
     phi = math.exp(-dt / disturbance_tau)
     dist = np.zeros(3)
