@@ -38,7 +38,9 @@ __all__ = ["align_outputs", "feedback_torque", "intersample_correction", "report
 
 
 def feedback_torque(w: np.ndarray, dt: float, gains: dict, yaw_cutoff_hz: float = 0.0) -> np.ndarray:
-    """The rate law's feedback part ``v = -K (P w + D dw_f)`` per axis, at the log's period.
+    """The rate law's feedback part ``v = -K (P w + D dw_f)`` per axis, at the log's period: the P
+    and D terms of the rate PID on the measured rate, Eq. (2.36) (PX4's form, as
+    :class:`offboard.control.inner_loop.RatePID`; body rate in FRD, rad/s; torque normalized).
 
     Parameters
     ----------
