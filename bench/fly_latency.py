@@ -440,8 +440,8 @@ def calls_per_step(rate: float = 250.0, duration: float = 4.0) -> dict:
     load (the CPU times of :func:`stages` move by 2x between runs on the shared VM). ``by_file``
     groups the calls by the file of the function (``builtins`` for C functions: syscalls,
     ``struct``, the CRC); ``total`` is their sum per step; ``socket_calls`` the socket methods
-    (recvfrom, sendto) per step, and ``recv_all``, the compiled reader's calls (each reads every
-    waiting datagram, EAGAIN included), when it is built.
+    (recvfrom, sendto) per step, and ``recv_all`` / ``Reader.read``, the compiled reader's calls
+    (each reads every waiting datagram, EAGAIN included), when it is built.
     """
     import cProfile
     import pstats
@@ -493,6 +493,8 @@ def calls_per_step(rate: float = 250.0, duration: float = 4.0) -> dict:
                 syscalls[sc] = syscalls.get(sc, 0) + nc / max(1, marks[Phase.LAND] - marks[Phase.EXPERIMENT])
         if name.endswith("_codec.recv_all>"):  # the compiled reader: recvfrom until EAGAIN in one call
             syscalls["recv_all"] = syscalls.get("recv_all", 0) + nc / n
+        if name == "<method 'read' of 'offboard.native._codec.Reader' objects>":  # the compiled read path
+            syscalls["Reader.read"] = syscalls.get("Reader.read", 0) + nc / n
     out.update({"steps": n, "total": sum(by.values()) / n, "socket_calls": syscalls,
                 "by_file": {k: v / n for k, v in sorted(by.items(), key=lambda kv: -kv[1])}})
     return out

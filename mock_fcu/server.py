@@ -481,6 +481,9 @@ class Link:
         self.drops = {"oversized": 0, "bad_data": 0, "truncated": 0, "unknown_id": 0}
         #: several frames per datagram (PX4's UDP transport does so); see Config.bundle
         self.bundle = False
+        #: frames packed by one telemetry instant, sent together by :meth:`release` (None: send each
+        #: at once); see :meth:`hold`
+        self._held: list | None = None
 
     def latch(self, addr, move: bool = False) -> bool:
         """Take ``addr`` as the link's partner if it has none yet (or ``move``); True if
@@ -565,17 +568,42 @@ class Link:
         :attr:`bundle` is on, queued until :meth:`flush` or until the datagram would exceed
         the MTU."""
         if not self.bundle:
-            try:
-                self.sock.sendto(frame, self.remote)
-                self.datagrams += 1
-            except OSError as exc:  # EAGAIN (buffer full), unreachable network: drop, as UDP does
-                log.debug("%s: send failed: %s", self.name, exc)
+            held = self._held
+            if held is not None:
+                held.append(frame)
+            else:
+                self._sendto(frame)
             self.sent += 1
             return
         if len(self._out) + len(frame) > MAX_DATAGRAM:
             self.flush()
         self._out += frame
         self.sent += 1
+
+    def _sendto(self, frame: bytes) -> None:
+        try:
+            self.sock.sendto(frame, self.remote)
+            self.datagrams += 1
+        except OSError as exc:  # EAGAIN (buffer full), unreachable network: drop, as UDP does
+            log.debug("%s: send failed: %s", self.name, exc)
+
+    def hold(self) -> None:
+        """Pack the frames of one telemetry instant first and send them together (:meth:`release`),
+        each in its own datagram (unbundled, as PX4's ``Mavlink::send_finish`` per message).
+
+        PX4's mavlink thread builds a message in a microsecond or two, so the datagrams of one
+        instant (ATTITUDE_QUATERNION, LOCAL_POSITION_NED, ACTUATOR_OUTPUT_STATUS) leave it a few
+        microseconds apart; this process takes tens of microseconds to pack each, and the client
+        took the gaps for separate arrivals (a wake-up per datagram)."""
+        if self._held is None:
+            self._held = []
+
+    def release(self) -> None:
+        """Send the frames held since :meth:`hold`, in order, back to back."""
+        held, self._held = self._held, None
+        if held:
+            for frame in held:
+                self._sendto(frame)
 
     def flush(self) -> None:
         """Send the queued frames as one UDP datagram, as PX4's UDP transport does
@@ -1233,34 +1261,42 @@ class MockFCU:
             mc.send(self.sim.time_usec, t, mr.position, mr.velocity)
         api = self.api
         builders = self._builders
-        barrier_id = None
         for link in self.links:
             if t < link.next_any:
                 continue
-            for mid in [mid for mid, due in link.next_due.items() if due <= t]:
-                try:
-                    msg = builders[mid](None if mid in _NO_SNAPSHOT else self._snapshot())
-                    if msg is not None:
-                        link.send(msg)
-                except (struct.error, ValueError, OverflowError, TypeError) as exc:
-                    # a value the message cannot carry (e.g. an int32 field): that message is
-                    # skipped and counted, the vehicle and the other streams go on
-                    self.stats["tx_errors"] += 1
-                    log.debug("%s: cannot send message %d: %s", link.name, mid, exc)
-                    msg = None
-                if msg is not None:
-                    if link is api:
-                        if barrier_id is None:
-                            barrier_id = self._barrier_id()
-                        if mid == barrier_id:
-                            self._att_sent = True
-                            if self._ls_active:
-                                self._barrier = True
-                                self._barrier_ms = self.sim.time_boot_ms
-                                self._barrier_wall = time.perf_counter()
-                                self.stats["lockstep_barriers"] += 1
-                link.advance(mid, t)
+            link.hold()
+            try:
+                self._emit_link(link, t, api, builders)
+            finally:
+                link.release()
             link.refresh_next()
+
+    def _emit_link(self, link, t: float, api, builders) -> None:
+        """The messages of ``link`` due at ``t`` (held: :meth:`Link.hold`)."""
+        barrier_id = None
+        for mid in [mid for mid, due in link.next_due.items() if due <= t]:
+            try:
+                msg = builders[mid](None if mid in _NO_SNAPSHOT else self._snapshot())
+                if msg is not None:
+                    link.send(msg)
+            except (struct.error, ValueError, OverflowError, TypeError) as exc:
+                # a value the message cannot carry (e.g. an int32 field): that message is
+                # skipped and counted, the vehicle and the other streams go on
+                self.stats["tx_errors"] += 1
+                log.debug("%s: cannot send message %d: %s", link.name, mid, exc)
+                msg = None
+            if msg is not None:
+                if link is api:
+                    if barrier_id is None:
+                        barrier_id = self._barrier_id()
+                    if mid == barrier_id:
+                        self._att_sent = True
+                        if self._ls_active:
+                            self._barrier = True
+                            self._barrier_ms = self.sim.time_boot_ms
+                            self._barrier_wall = time.perf_counter()
+                            self.stats["lockstep_barriers"] += 1
+            link.advance(mid, t)
 
     def _barrier_id(self) -> int:
         iv = self.api.intervals

@@ -166,20 +166,21 @@ def test_drain_reads_every_waiting_datagram_in_one_wake_up(native, monkeypatch):
     fourth recvfrom finds none) and give one state, the newest (the others counted
     overwritten); a zero-length datagram between two states does not end the drain (an
     ioctl(FIONREAD) probe that stopped there lost datagrams under a flood: tests/test_fuzz.py).
-    The same with the compiled reader (``offboard.native._codec.recv_all``): one call per
-    wake-up reads them all."""
+    The same with the compiled read path (``offboard.native._codec.Reader``, or its
+    ``recv_all`` alone): one call per wake-up reads them all."""
     from offboard.flight.transport import pymavlink_link
 
     if native:
         if pymavlink_link._recv_all is None:
             pytest.skip("compiled kernels not built")
-        reads = "recv_all"
         per = (1, 1, 1)
     else:
         monkeypatch.setattr(pymavlink_link, "_recv_all", None)
         reads = "socket.recvfrom"
         per = (2, 4, 4)
     w = _Wired()
+    if native:
+        reads = "Reader.read" if w.link._creader is not None else "recv_all"
     try:
         names = []
         w.vehicle.sendto(_frames(0, (0.5,) * 4), w.addr)

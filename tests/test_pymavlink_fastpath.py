@@ -121,12 +121,13 @@ async def test_bundled_datagram_same_state_and_status_as_pymavlink(order):
         for k in range(1, 6):
             lpos, aq, aos, hb, ext, sys_status = _tick_messages(1000 + 4 * k)
             state = [lpos, aq] if order == "position_first" else [aq, lpos]
-            msgs = state + [aos] + ([hb, ext, sys_status] if k == 3 else [])
+            text = m2.MAVLink_statustext_message(6, b"tick three")
+            msgs = state + [aos] + ([hb, ext, sys_status, text] if k == 3 else [])
             frames = [m.pack(mav) for m in msgs]
             send(b"".join(frames))
             await asyncio.sleep(0.03)
             if k == 3:
-                slow = frames[3:]
+                slow = frames[6:]
         assert len(got[fast]) == len(got[ref]) == 5
         assert [_sample(s) for s in got[fast]] == [_sample(s) for s in got[ref]]
         s = got[fast][-1]
@@ -137,8 +138,10 @@ async def test_bundled_datagram_same_state_and_status_as_pymavlink(order):
         assert fast.status.motors == pytest.approx((0.5, 0.52, 0.48, 0.51))
         d_fast = [a - b for a, b in zip(_counters(fast), c0[fast])]
         d_ref = [a - b for a, b in zip(_counters(ref), c0[ref])]
-        assert d_fast == d_ref == [5 * 3 + 3, 0, 0, 0, 5, 0]
-        # pymavlink saw only the three frames the codec does not read, each on its own
+        assert d_fast == d_ref == [5 * 3 + 4, 0, 0, 0, 5, 0]
+        assert fast.status.statustext[-1][1:] == ref.status.statustext[-1][1:] == (6, "tick three")
+        # pymavlink saw only the frame the codec does not read (the STATUSTEXT; the codec reads the
+        # state, HEARTBEAT, EXTENDED_SYS_STATE, SYS_STATUS and the outputs), on its own
         assert counting.bytes == slow
     finally:
         await _close(vehicle, fast, ref)

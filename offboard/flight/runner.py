@@ -96,6 +96,7 @@ from typing import TextIO
 
 import numpy as np
 
+from offboard import native as _native
 from offboard.flight.controller import FlightController, quat_to_euler
 from offboard.flight.log import COLUMNS, FlightLog
 from offboard.flight.plan import FlightPlan, Phase
@@ -110,6 +111,9 @@ _NAN = math.nan
 _NAN3 = (_NAN, _NAN, _NAN)
 _NAN4 = (_NAN, _NAN, _NAN, _NAN)
 _ndarray = np.ndarray
+#: the compiled per-step glue (``offboard/native/step.c``: the log row and the envelope's fast
+#: check, the same values as :meth:`FlightRunner._row` / :func:`envelope_breach`), or None
+_native_step = _native.load("step")
 MAV_LANDED_STATE_ON_GROUND = 1
 #: watchdog period, s: the watchdog runs at the latest _TICK after its previous run and, when a
 #: state arrives in the loop's thread, already in the callback of the first state after
@@ -455,6 +459,12 @@ class FlightRunner:
         self._hb_seen = (0, None)  # (transport.status.heartbeats, vehicle time s of the state then)
         if tuple(COLUMNS) != _ROW_COLUMNS:
             raise RuntimeError("offboard.flight.log.COLUMNS changed: update FlightRunner._row")
+        # The compiled row and envelope check (``_native_step``) unless a subclass has its own
+        # ``_row`` / ``_envelope`` (then theirs runs, in Python).
+        cls = type(self)
+        self._nrow = _native_step.row if _native_step is not None and cls._row is FlightRunner._row else None
+        self._ninside = (_native_step.inside if _native_step is not None and cls._envelope is FlightRunner._envelope
+                         else None)
         self._idle_torque = (0.0, 0.0, 0.0)
         self._idle_rates = (0.0, 0.0, 0.0)
         self._tick_fut = None  # the watchdog task waits on this future (see _TICK) ...
@@ -618,7 +628,12 @@ class FlightRunner:
             cmd = None
             tr = self.transport
             if phase in FLYING:
-                breach = self._envelope(s)
+                inside = self._ninside
+                if inside is not None and inside(s.p, s.q, s.w, self._max_tilt_cos, self._max_rate2, self._fence_lo,
+                                                 self._fence_hi):
+                    breach = None  # envelope_breach would return None (offboard/native/step.c)
+                else:
+                    breach = self._envelope(s)
                 if breach is None and mocap is not None and not mocap.fresh(t_start):
                     breach = (f"motion capture lost: no pose on {mocap.url} for more than "
                               f"{mocap.timeout:g} s")
@@ -684,7 +699,12 @@ class FlightRunner:
                 self.latency_probe.append(t_sent - s.t_rx)
             if self._logging:
                 try:
-                    self.log.append_values(self._row(s, t, cmd, phase, t_start, t_sent))
+                    nrow = self._nrow
+                    if nrow is not None:
+                        self.log.append_values(nrow(t, s, cmd, phase._value_, phase in _IDLE, tr.status, t_start,
+                                                    t_sent, self._exc_now))
+                    else:
+                        self.log.append_values(self._row(s, t, cmd, phase, t_start, t_sent))
                 except OSError as exc:  # a full disk: the setpoint is out, the flight goes on
                     self._log_failed(exc)
         if t_start >= self._tick_due:

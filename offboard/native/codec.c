@@ -34,6 +34,8 @@
 #include <errno.h>
 #include <stdint.h>
 #include <string.h>
+#include <math.h>
+#include <time.h>
 #include <arpa/inet.h>
 #include <netinet/in.h>
 #include <sys/socket.h>
@@ -444,9 +446,99 @@ static PyObject *Codec_encode(CodecObject *self, PyObject *const *args, Py_ssize
     return PyBytes_FromStringAndSize((const char *)frame, 12 + plen);
 }
 
+
+/* Codec.rate_setpoint(stamp_ms, w_v, thrust, target_system, target_component): the SET_ATTITUDE_TARGET
+ * frame of PymavlinkLink.send_rate_setpoint (body rates, ATTITUDE_IGNORE), its conversions included:
+ * float() of each value, non-finite rates sent as zero rates, thrust clamped to 0..1 (non-finite: 0),
+ * int(stamp_ms) & 0xFFFFFFFF; then encode() (MAVLINK_MSG_ID_SET_ATTITUDE_TARGET must be in the table). */
+static PyObject *Codec_rate_setpoint(CodecObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "rate_setpoint(stamp_ms, w_v, thrust, target_system, target_component)");
+        return NULL;
+    }
+    double w[3], th;
+    for (int i = 0; i < 3; i++) {
+        PyObject *x = PySequence_GetItem(args[1], i);
+        PyObject *f = x ? PyNumber_Float(x) : NULL;
+        Py_XDECREF(x);
+        if (f == NULL) return NULL;
+        w[i] = PyFloat_AS_DOUBLE(f);
+        Py_DECREF(f);
+    }
+    PyObject *f = PyNumber_Float(args[2]);
+    if (f == NULL) return NULL;
+    th = PyFloat_AS_DOUBLE(f);
+    Py_DECREF(f);
+    if ((w[0] - w[0]) + (w[1] - w[1]) + (w[2] - w[2]) != 0.0) w[0] = w[1] = w[2] = 0.0;
+    th = th - th != 0.0 ? 0.0 : (th < 0.0 ? 0.0 : (th > 1.0 ? 1.0 : th));
+    PyObject *st = PyNumber_Long(args[0]);
+    if (st == NULL) return NULL;
+    unsigned long stamp = PyLong_AsUnsignedLongMask(st) & 0xFFFFFFFFUL;
+    Py_DECREF(st);
+    if (PyErr_Occurred()) return NULL;
+    PyObject *v[13] = {NULL};
+    PyObject *res = NULL;
+    v[0] = PyLong_FromLong(82); /* MAVLINK_MSG_ID_SET_ATTITUDE_TARGET */
+    v[1] = PyLong_FromUnsignedLong(stamp);
+    v[2] = PyFloat_FromDouble(1.0);
+    v[3] = PyFloat_FromDouble(0.0);
+    v[4] = PyFloat_FromDouble(0.0);
+    v[5] = PyFloat_FromDouble(0.0);
+    v[6] = PyFloat_FromDouble(w[0]);
+    v[7] = PyFloat_FromDouble(w[1]);
+    v[8] = PyFloat_FromDouble(w[2]);
+    v[9] = PyFloat_FromDouble(th);
+    v[10] = args[3];
+    Py_INCREF(v[10]);
+    v[11] = args[4];
+    Py_INCREF(v[11]);
+    v[12] = PyLong_FromLong(128); /* ATTITUDE_IGNORE */
+    for (int i = 0; i < 13; i++)
+        if (v[i] == NULL) goto done;
+    res = Codec_encode(self, v, 13);
+done:
+    for (int i = 0; i < 13; i++) Py_XDECREF(v[i]);
+    return res;
+}
+
 static unsigned char rx_buf[65536];
 static struct sockaddr_in last_sa;
 static PyObject *last_addr = NULL;
+
+/* One datagram from a non-blocking socket into rx_buf: its length, with *addr a new reference to
+ * its (host, port) (the previous one's tuple when the sender is the same; None for a non-IPv4
+ * sender); 0 and *addr NULL when nothing (more) is waiting (EAGAIN, ECONNREFUSED, ...: the
+ * Python loop's `except OSError: break`); -1 with an exception (a signal handler's, or memory). */
+static Py_ssize_t recv_one(int fd, PyObject **addr)
+{
+    struct sockaddr_storage ss;
+    socklen_t slen = sizeof(ss);
+    *addr = NULL;
+    ssize_t n = recvfrom(fd, rx_buf, sizeof(rx_buf), MSG_DONTWAIT, (struct sockaddr *)&ss, &slen);
+    if (n < 0) {
+        if (errno == EINTR && PyErr_CheckSignals() < 0) return -1;
+        return 0;
+    }
+    if (ss.ss_family == AF_INET) {
+        struct sockaddr_in *sa = (struct sockaddr_in *)&ss;
+        if (last_addr != NULL && sa->sin_port == last_sa.sin_port && sa->sin_addr.s_addr == last_sa.sin_addr.s_addr) {
+            *addr = last_addr;
+        } else {
+            char host[INET_ADDRSTRLEN];
+            if (inet_ntop(AF_INET, &sa->sin_addr, host, sizeof(host)) == NULL) host[0] = 0;
+            PyObject *a = Py_BuildValue("(si)", host, (int)ntohs(sa->sin_port));
+            if (a == NULL) return -1;
+            Py_XSETREF(last_addr, a);
+            last_sa = *sa;
+            *addr = a;
+        }
+    } else {
+        *addr = Py_None;
+    }
+    Py_INCREF(*addr);
+    return n; /* a zero-length datagram: 0 with *addr set */
+}
 
 static PyObject *codec_recv_all(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -461,38 +553,13 @@ static PyObject *codec_recv_all(PyObject *mod, PyObject *const *args, Py_ssize_t
     PyObject *out = PyList_New(0);
     if (out == NULL) return NULL;
     while (PyList_GET_SIZE(out) < maxn) {
-        struct sockaddr_storage ss;
-        socklen_t slen = sizeof(ss);
-        ssize_t n = recvfrom(fd, rx_buf, sizeof(rx_buf), MSG_DONTWAIT, (struct sockaddr *)&ss, &slen);
-        if (n < 0) {
-            if (errno == EINTR && PyErr_CheckSignals() < 0) {
-                Py_DECREF(out);
-                return NULL;
-            }
-            break; /* EAGAIN, EINTR, ECONNREFUSED, ...: nothing (more) to read now */
-        }
         PyObject *addr;
-        if (ss.ss_family == AF_INET) {
-            struct sockaddr_in *sa = (struct sockaddr_in *)&ss;
-            if (last_addr != NULL && sa->sin_port == last_sa.sin_port && sa->sin_addr.s_addr == last_sa.sin_addr.s_addr) {
-                addr = last_addr;
-                Py_INCREF(addr);
-            } else {
-                char host[INET_ADDRSTRLEN];
-                if (inet_ntop(AF_INET, &sa->sin_addr, host, sizeof(host)) == NULL) host[0] = 0;
-                addr = Py_BuildValue("(si)", host, (int)ntohs(sa->sin_port));
-                if (addr == NULL) {
-                    Py_DECREF(out);
-                    return NULL;
-                }
-                Py_XSETREF(last_addr, addr);
-                Py_INCREF(addr);
-                last_sa = *sa;
-            }
-        } else {
-            addr = Py_None;
-            Py_INCREF(addr);
+        Py_ssize_t n = recv_one(fd, &addr);
+        if (n < 0) {
+            Py_DECREF(out);
+            return NULL;
         }
+        if (addr == NULL) break; /* nothing (more) to read now */
         PyObject *data = PyBytes_FromStringAndSize((const char *)rx_buf, n);
         if (data == NULL) {
             Py_DECREF(addr);
@@ -510,6 +577,762 @@ static PyObject *codec_recv_all(PyObject *mod, PyObject *const *args, Py_ssize_t
         Py_DECREF(item);
     }
     return out;
+}
+
+/* ------------------------------------------------------------------------------------------------
+ * Reader: the pymavlink link's whole UDP read path for the state messages, compiled.
+ *
+ *   Reader(link, codec)          link: the PymavlinkLink; codec: its FastCodec's compiled Codec
+ *   .read(fd, t_rx) -> bool      every datagram waiting on the socket, handled as
+ *                                PymavlinkLink._read_datagrams does; False (nothing read) when
+ *                                that path does not apply (no AF_INET socket, codec off, signing
+ *                                on): then the Python reads
+ *
+ * The reference is offboard/flight/transport/pymavlink_link.py: _read_datagrams, _read_frames, the
+ * three _fast_* handlers, and Transport._state_attitude / _state_position / PymavlinkLink._publish
+ * (offboard/flight/transport/base.py). This code does the same steps in the same order on the
+ * same state, which stays where the Python keeps it: the link's own attributes (_pv, _pending_att,
+ * _att_t, _att_rx, _att_tol, _pv_prev_t, _last_t, _seq, _fresh, _state, _peer, _peer_rx), its
+ * LinkStats counters and VehicleStatus motors. So the Python path (a signed or MAVLink 1 frame,
+ * ODOMETRY, every message pymavlink parses) and this one can follow each other datagram by
+ * datagram. Any datagram the Python would give to pymavlink (link._parse) is given to it here, at
+ * the same point in the order. Floats are the wire's float32 widened to double, and every sum and
+ * comparison is the Python's, operand for operand (-ffp-contract=off): the samples are bit for bit
+ * the reference's (tests/test_native_reader.py).
+ *
+ * One difference, on purpose: the datagrams are read and handled one at a time until EAGAIN, where
+ * the Python reads a batch of up to 64 and then handles it, so a datagram that arrives while this
+ * call handles the earlier ones is read in this call (in the Python, by the next wake-up). On a
+ * socket whose datagrams are all waiting (lockstep, the tests) both read the same.
+ * ------------------------------------------------------------------------------------------------ */
+
+static PyTypeObject CodecType;
+
+typedef struct {
+    PyObject_HEAD
+    PyObject *link;     /* the PymavlinkLink */
+    PyObject *dict;     /* its __dict__ (the assembly's state) */
+    PyObject *codec;    /* CodecObject */
+    PyObject *sample_type, *motor_fractions;
+    int udpin;
+    double peer_hold, pwm_min, pwm_span;
+    const Layout *L_aq, *L_lpos, *L_aos;
+    /* counters not yet added to link.stats (flushed before any call into Python and at the end) */
+    long d_rx_messages, d_rx_bytes, d_rx_bad, d_rx_skipped, d_rx_foreign, d_states, d_overwritten;
+    int fam_fd, fam_ok; /* the socket whose family was looked at, and whether it is AF_INET */
+} ReaderObject;
+
+static PyObject *k_att_rx, *k_att_t, *k_pending_att, *k_pv, *k_pv_prev_t, *k_att_tol, *k_last_t, *k_seq,
+    *k_fresh, *k_state, *k_peer, *k_peer_rx, *k_target_system, *k_stats, *k_status, *k_handlers, *k_parse,
+    *k_rx_messages, *k_rx_bytes, *k_rx_bad, *k_rx_skipped, *k_rx_foreign, *k_states, *k_overwritten,
+    *k_motors, *k_motors_time, *k_motors_vehicle_t, *k_motors_source, *s_AQ, *s_AOS, *k_sock, *k_codec_attr,
+    *k_available, *k_mav, *k_signing, *k_secret_key, *k_fast_in;
+
+#define ID_AQ 31u
+#define ID_LPOS 32u
+#define ID_AOS 375u
+
+/* link.__dict__[key] (borrowed), or NULL with an AttributeError */
+static PyObject *dget(ReaderObject *r, PyObject *key)
+{
+    PyObject *v = PyDict_GetItemWithError(r->dict, key);
+    if (v == NULL && !PyErr_Occurred()) PyErr_SetObject(PyExc_AttributeError, key);
+    return v;
+}
+
+static int dset(ReaderObject *r, PyObject *key, PyObject *v) { return PyDict_SetItem(r->dict, key, v); }
+
+static int dset_double(ReaderObject *r, PyObject *key, double x)
+{
+    PyObject *v = PyFloat_FromDouble(x);
+    if (v == NULL) return -1;
+    int rc = PyDict_SetItem(r->dict, key, v);
+    Py_DECREF(v);
+    return rc;
+}
+
+static int add_stat(PyObject *stats, PyObject *name, long d)
+{
+    if (d == 0) return 0;
+    PyObject *old = PyObject_GetAttr(stats, name);
+    if (old == NULL) return -1;
+    PyObject *dv = PyLong_FromLong(d);
+    if (dv == NULL) {
+        Py_DECREF(old);
+        return -1;
+    }
+    PyObject *nv = PyNumber_Add(old, dv);
+    Py_DECREF(old);
+    Py_DECREF(dv);
+    if (nv == NULL) return -1;
+    int rc = PyObject_SetAttr(stats, name, nv);
+    Py_DECREF(nv);
+    return rc;
+}
+
+static int flush_stats(ReaderObject *r)
+{
+    if (!(r->d_rx_messages | r->d_rx_bytes | r->d_rx_bad | r->d_rx_skipped | r->d_rx_foreign | r->d_states |
+          r->d_overwritten))
+        return 0;
+    PyObject *stats = PyObject_GetAttr(r->link, k_stats);
+    if (stats == NULL) return -1;
+    int rc = add_stat(stats, k_rx_messages, r->d_rx_messages) | add_stat(stats, k_rx_bytes, r->d_rx_bytes) |
+             add_stat(stats, k_rx_bad, r->d_rx_bad) | add_stat(stats, k_rx_skipped, r->d_rx_skipped) |
+             add_stat(stats, k_rx_foreign, r->d_rx_foreign) | add_stat(stats, k_states, r->d_states) |
+             add_stat(stats, k_overwritten, r->d_overwritten);
+    Py_DECREF(stats);
+    r->d_rx_messages = r->d_rx_bytes = r->d_rx_bad = r->d_rx_skipped = r->d_rx_foreign = r->d_states =
+        r->d_overwritten = 0;
+    return rc ? -1 : 0;
+}
+
+/* PymavlinkLink._publish(t, stamp_ms, p, v, q, w, t_rx, source); t given as object and double */
+static int publish(ReaderObject *r, PyObject *t_obj, double t, PyObject *stamp_ms, PyObject *p, PyObject *v,
+                   PyObject *q, PyObject *w, PyObject *t_rx, PyObject *source)
+{
+    double total = t;
+    PyObject *vecs[4] = {p, v, q, w};
+    Py_ssize_t lens[4] = {3, 3, 4, 3};
+    for (int k = 0; k < 4; k++) {
+        for (Py_ssize_t i = 0; i < lens[k]; i++) {
+            PyObject *x = PySequence_GetItem(vecs[k], i);
+            if (x == NULL) return -1;
+            double d = PyFloat_AsDouble(x);
+            Py_DECREF(x);
+            if (d == -1.0 && PyErr_Occurred()) return -1;
+            total = total + d;
+        }
+    }
+    if (total - total != 0.0) {
+        r->d_rx_bad++;
+        return 0;
+    }
+    PyObject *lt = dget(r, k_last_t);
+    if (lt == NULL) return -1;
+    double last_t = PyFloat_AsDouble(lt);
+    if (last_t == -1.0 && PyErr_Occurred()) return -1;
+    if (t <= last_t) return 0;
+    if (dset(r, k_last_t, t_obj) < 0) return -1;
+    PyObject *seq = dget(r, k_seq);
+    if (seq == NULL) return -1;
+    PyObject *one = PyLong_FromLong(1);
+    PyObject *nseq = one ? PyNumber_Add(seq, one) : NULL;
+    Py_XDECREF(one);
+    if (nseq == NULL) return -1;
+    if (dset(r, k_seq, nseq) < 0) {
+        Py_DECREF(nseq);
+        return -1;
+    }
+    PyObject *args[9] = {stamp_ms, t_obj, p, v, q, w, t_rx, nseq, source};
+    PyObject *s = PyObject_Vectorcall(r->sample_type, args, 9, NULL);
+    Py_DECREF(nseq);
+    if (s == NULL) return -1;
+    PyObject *fresh = dget(r, k_fresh);
+    if (fresh == NULL) {
+        Py_DECREF(s);
+        return -1;
+    }
+    if (fresh != Py_None) r->d_overwritten++;
+    int rc = dset(r, k_fresh, s) | dset(r, k_state, s);
+    Py_DECREF(s);
+    r->d_states++;
+    return rc ? -1 : 0;
+}
+
+static int obj_double(PyObject *o, double *out)
+{
+    *out = PyFloat_AsDouble(o);
+    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
+}
+
+/* Transport._state_attitude(t, stamp_ms, q, w, t_rx) */
+static int state_attitude(ReaderObject *r, double t, PyObject *stamp_ms, PyObject *q, PyObject *w, PyObject *t_rx)
+{
+    int rc = -1;
+    PyObject *t_obj = PyFloat_FromDouble(t);
+    if (t_obj == NULL) return -1;
+    if (dset(r, k_att_rx, t_rx) < 0) goto done;
+    PyObject *t_prev_o = dget(r, k_att_t);
+    if (t_prev_o == NULL) goto done;
+    Py_INCREF(t_prev_o);
+    if (dset(r, k_att_t, t_obj) < 0) {
+        Py_DECREF(t_prev_o);
+        goto done;
+    }
+    int have_prev = t_prev_o != Py_None;
+    double t_prev = 0.0;
+    if (have_prev && obj_double(t_prev_o, &t_prev) < 0) {
+        Py_DECREF(t_prev_o);
+        goto done;
+    }
+    Py_DECREF(t_prev_o);
+    PyObject *pa = dget(r, k_pending_att);
+    if (pa == NULL) goto done;
+    if (pa != Py_None) { /* overtaken: the position of its tick did not come */
+        Py_INCREF(pa);
+        if (dset(r, k_pending_att, Py_None) < 0) {
+            Py_DECREF(pa);
+            goto done;
+        }
+        PyObject *pv = dget(r, k_pv);
+        double pat;
+        if (pv == NULL || obj_double(PyTuple_GET_ITEM(pa, 0), &pat) < 0) {
+            Py_DECREF(pa);
+            goto done;
+        }
+        if (!PyTuple_Check(pv)) { /* as the Python's pv[1] on None */
+            Py_DECREF(pa);
+            PyErr_SetString(PyExc_TypeError, "a pending attitude without a position");
+            goto done;
+        }
+        Py_INCREF(pv);
+        int e = publish(r, PyTuple_GET_ITEM(pa, 0), pat, PyTuple_GET_ITEM(pa, 1), PyTuple_GET_ITEM(pv, 1),
+                        PyTuple_GET_ITEM(pv, 2), PyTuple_GET_ITEM(pa, 2), PyTuple_GET_ITEM(pa, 3),
+                        PyTuple_GET_ITEM(pa, 4), s_AQ);
+        Py_DECREF(pv);
+        Py_DECREF(pa);
+        if (e < 0) goto done;
+    }
+    PyObject *pv = dget(r, k_pv);
+    if (pv == NULL) goto done;
+    if (pv == Py_None) {
+        rc = 0;
+        goto done;
+    }
+    Py_INCREF(pv);
+    double d = t - t_prev;
+    double period = (have_prev && 0.0 < d && d < 0.1) ? d : 0.004;
+    double tol = (0.5 * period > 5e-4) ? 0.5 * period : 5e-4;
+    double tp;
+    if (dset_double(r, k_att_tol, tol) < 0 || obj_double(PyTuple_GET_ITEM(pv, 0), &tp) < 0) {
+        Py_DECREF(pv);
+        goto done;
+    }
+    if (tp >= t - tol) {
+        rc = publish(r, t_obj, t, stamp_ms, PyTuple_GET_ITEM(pv, 1), PyTuple_GET_ITEM(pv, 2), q, w, t_rx, s_AQ);
+        Py_DECREF(pv);
+        goto done;
+    }
+    PyObject *tpp_o = dget(r, k_pv_prev_t);
+    if (tpp_o == NULL) {
+        Py_DECREF(pv);
+        goto done;
+    }
+    int in_step;
+    if (!have_prev || tpp_o == Py_None) {
+        in_step = 1;
+    } else {
+        double tpp;
+        if (obj_double(tpp_o, &tpp) < 0) {
+            Py_DECREF(pv);
+            goto done;
+        }
+        in_step = fabs(tp - t_prev) <= tol && fabs((tp - tpp) - period) <= tol;
+    }
+    if (in_step) {
+        PyObject *npa = PyTuple_Pack(5, t_obj, stamp_ms, q, w, t_rx);
+        rc = npa ? dset(r, k_pending_att, npa) : -1;
+        Py_XDECREF(npa);
+    } else {
+        rc = publish(r, t_obj, t, stamp_ms, PyTuple_GET_ITEM(pv, 1), PyTuple_GET_ITEM(pv, 2), q, w, t_rx, s_AQ);
+    }
+    Py_DECREF(pv);
+done:
+    Py_DECREF(t_obj);
+    return rc;
+}
+
+/* Transport._state_position(t, p, v) */
+static int state_position(ReaderObject *r, double t, PyObject *p, PyObject *v)
+{
+    PyObject *pv = dget(r, k_pv);
+    if (pv == NULL) return -1;
+    if (pv != Py_None) {
+        double t0;
+        if (obj_double(PyTuple_GET_ITEM(pv, 0), &t0) < 0) return -1;
+        if (t < t0 - 5e-4) return 0; /* older than what we have */
+        if (t > t0 + 5e-4 && dset(r, k_pv_prev_t, PyTuple_GET_ITEM(pv, 0)) < 0) return -1;
+    }
+    PyObject *t_obj = PyFloat_FromDouble(t);
+    if (t_obj == NULL) return -1;
+    PyObject *npv = PyTuple_Pack(3, t_obj, p, v);
+    if (npv == NULL || dset(r, k_pv, npv) < 0) {
+        Py_XDECREF(npv);
+        Py_DECREF(t_obj);
+        return -1;
+    }
+    Py_DECREF(npv);
+    int rc = 0;
+    PyObject *pa = dget(r, k_pending_att);
+    if (pa == NULL) {
+        rc = -1;
+    } else if (pa != Py_None) {
+        double pat, tol;
+        PyObject *tol_o = dget(r, k_att_tol);
+        if (tol_o == NULL || obj_double(PyTuple_GET_ITEM(pa, 0), &pat) < 0 || obj_double(tol_o, &tol) < 0) {
+            rc = -1;
+        } else if (t >= pat - tol) {
+            Py_INCREF(pa);
+            rc = dset(r, k_pending_att, Py_None);
+            if (rc == 0)
+                rc = publish(r, PyTuple_GET_ITEM(pa, 0), pat, PyTuple_GET_ITEM(pa, 1), p, v, PyTuple_GET_ITEM(pa, 2),
+                             PyTuple_GET_ITEM(pa, 3), PyTuple_GET_ITEM(pa, 4), s_AQ);
+            Py_DECREF(pa);
+        }
+    }
+    Py_DECREF(t_obj);
+    return rc;
+}
+
+/* the payload of a frame, zero-extended to the layout's size */
+static void payload(const Layout *L, const uint8_t *p, int plen, uint8_t *buf)
+{
+    if (plen >= L->size) {
+        memcpy(buf, p, L->size);
+    } else {
+        memcpy(buf, p, plen);
+        memset(buf + plen, 0, L->size - plen);
+    }
+}
+
+static uint32_t u32le(const uint8_t *q) { return (uint32_t)q[0] | (uint32_t)q[1] << 8 | (uint32_t)q[2] << 16 | (uint32_t)q[3] << 24; }
+static double f32le(const uint8_t *q) { return PyFloat_Unpack4((const char *)q, 1); }
+
+static PyObject *tuple_of(const double *x, int n)
+{
+    PyObject *t = PyTuple_New(n);
+    if (t == NULL) return NULL;
+    for (int i = 0; i < n; i++) {
+        PyObject *v = PyFloat_FromDouble(x[i]);
+        if (v == NULL) {
+            Py_DECREF(t);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(t, i, v);
+    }
+    return t;
+}
+
+static double monotonic_s(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)((long long)ts.tv_sec * 1000000000LL + ts.tv_nsec) / 1e9;
+}
+
+/* the fast handler of a decodable state frame (payload p of plen bytes): _fast_attitude,
+ * _fast_local_position or _fast_actuator_output_status */
+static int fast_frame(ReaderObject *r, uint32_t mid, const uint8_t *pl, int plen, PyObject *t_rx)
+{
+    uint8_t b[MAX_PAYLOAD + 1];
+    if (mid == ID_AQ) {
+        payload(r->L_aq, pl, plen, b);
+        uint32_t ms = u32le(b);
+        double q[4] = {f32le(b + 4), f32le(b + 8), f32le(b + 12), f32le(b + 16)};
+        double w[3] = {f32le(b + 20), f32le(b + 24), f32le(b + 28)};
+        PyObject *ms_o = PyLong_FromUnsignedLong(ms), *qo = tuple_of(q, 4), *wo = tuple_of(w, 3);
+        int rc = (ms_o && qo && wo) ? state_attitude(r, (double)ms * 1e-3, ms_o, qo, wo, t_rx) : -1;
+        Py_XDECREF(ms_o);
+        Py_XDECREF(qo);
+        Py_XDECREF(wo);
+        return rc;
+    }
+    if (mid == ID_LPOS) {
+        payload(r->L_lpos, pl, plen, b);
+        uint32_t ms = u32le(b);
+        double p[3] = {f32le(b + 4), f32le(b + 8), f32le(b + 12)};
+        double v[3] = {f32le(b + 16), f32le(b + 20), f32le(b + 24)};
+        PyObject *po = tuple_of(p, 3), *vo = tuple_of(v, 3);
+        int rc = (po && vo) ? state_position(r, (double)ms * 1e-3, po, vo) : -1;
+        Py_XDECREF(po);
+        Py_XDECREF(vo);
+        return rc;
+    }
+    /* ACTUATOR_OUTPUT_STATUS: time_usec (Q), active (I), actuator[32] (f) */
+    payload(r->L_aos, pl, plen, b);
+    uint64_t us = 0;
+    for (int k = 7; k >= 0; k--) us = us << 8 | b[k];
+    double a = f32le(b + 12), bb = f32le(b + 16), c = f32le(b + 20), d = f32le(b + 24);
+    PyObject *st = PyObject_GetAttr(r->link, k_status);
+    if (st == NULL) return -1;
+    PyObject *motors;
+    if ((a - a) + (bb - bb) + (c - c) + (d - d) != 0.0) { /* NaN / inf among them */
+        double x[4] = {a, bb, c, d};
+        PyObject *vals = tuple_of(x, 4);
+        motors = vals ? PyObject_CallOneArg(r->motor_fractions, vals) : NULL;
+        Py_XDECREF(vals);
+    } else if (-2.0 <= a && a <= 2.0 && -2.0 <= bb && bb <= 2.0 && -2.0 <= c && c <= 2.0 && -2.0 <= d && d <= 2.0) {
+        double x[4] = {a, bb, c, d};
+        motors = tuple_of(x, 4);
+    } else { /* PWM microseconds */
+        double lo = r->pwm_min, span = r->pwm_span;
+        double x[4] = {(a - lo) / span, (bb - lo) / span, (c - lo) / span, (d - lo) / span};
+        for (int i = 0; i < 4; i++) {
+            x[i] = x[i] > 0.0 ? x[i] : 0.0;
+            x[i] = x[i] < 1.0 ? x[i] : 1.0;
+        }
+        motors = tuple_of(x, 4);
+    }
+    int rc = -1;
+    if (motors != NULL) {
+        PyObject *mt = PyFloat_FromDouble(monotonic_s());
+        PyObject *vt = PyFloat_FromDouble((double)us * 1e-6);
+        if (mt && vt && PyObject_SetAttr(st, k_motors, motors) == 0 && PyObject_SetAttr(st, k_motors_time, mt) == 0 &&
+            PyObject_SetAttr(st, k_motors_vehicle_t, vt) == 0 && PyObject_SetAttr(st, k_motors_source, s_AOS) == 0)
+            rc = 0;
+        Py_XDECREF(mt);
+        Py_XDECREF(vt);
+        Py_DECREF(motors);
+    }
+    Py_DECREF(st);
+    return rc;
+}
+
+/* a decodable frame of another message (HEARTBEAT, SYS_STATUS, ...): link._fast_in[mid](values, t_rx),
+ * the Python fast handler, with the values FrameCodec.decode gives */
+static int py_fast(ReaderObject *r, uint32_t mid, const Layout *L, const uint8_t *pl, int plen, PyObject *t_rx)
+{
+    if (mid == ID_AQ || mid == ID_LPOS || mid == ID_AOS) return fast_frame(r, mid, pl, plen, t_rx);
+    if (flush_stats(r) < 0) return -1;
+    PyObject *fast = dget(r, k_fast_in);
+    if (fast == NULL) return -1;
+    PyObject *key = PyLong_FromUnsignedLong(mid);
+    if (key == NULL) return -1;
+    PyObject *h = PyObject_GetItem(fast, key); /* KeyError, as the Python's fast[mid] */
+    Py_DECREF(key);
+    if (h == NULL) return -1;
+    PyObject *vals = unpack(L, pl, plen);
+    PyObject *res = vals ? PyObject_CallFunctionObjArgs(h, vals, t_rx, NULL) : NULL;
+    Py_XDECREF(vals);
+    Py_DECREF(h);
+    if (res == NULL) return -1;
+    Py_DECREF(res);
+    return 0;
+}
+
+static int handled(PyObject *handlers, uint32_t mid)
+{
+    PyObject *k = PyLong_FromUnsignedLong(mid);
+    if (k == NULL) return -1;
+    int rc = PyDict_Contains(handlers, k);
+    Py_DECREF(k);
+    return rc;
+}
+
+/* link._parse(data, addr, t_rx), the counters flushed first */
+static int py_parse(ReaderObject *r, const uint8_t *d, Py_ssize_t n, PyObject *addr, PyObject *t_rx)
+{
+    if (flush_stats(r) < 0) return -1;
+    PyObject *data = PyBytes_FromStringAndSize((const char *)d, n);
+    if (data == NULL) return -1;
+    PyObject *res = PyObject_CallMethodObjArgs(r->link, k_parse, data, addr, t_rx, NULL);
+    Py_DECREF(data);
+    if (res == NULL) return -1;
+    Py_DECREF(res);
+    return 0;
+}
+
+static int set_peer(ReaderObject *r, PyObject *addr, PyObject *t_rx)
+{
+    return (dset(r, k_peer, addr) < 0 || dset(r, k_peer_rx, t_rx) < 0) ? -1 : 0;
+}
+
+/* PymavlinkLink._read_frames: 1 handled, 0 not a datagram decode_frames reads, -1 error */
+static int read_frames(ReaderObject *r, const uint8_t *d, Py_ssize_t n, PyObject *addr, PyObject *t_rx,
+                       PyObject *handlers, long tsys)
+{
+    CodecObject *cd = (CodecObject *)r->codec;
+    Py_ssize_t i = 0;
+    while (i < n) { /* FrameCodec.decode_frames: frames that tile the datagram, decodable ones with a good CRC */
+        if (n - i < 12 || d[i] != 0xFD || (d[i + 2] & 1)) return 0;
+        Py_ssize_t end = i + 12 + d[i + 1];
+        if (end > n) return 0;
+        uint32_t mid = (uint32_t)d[i + 7] | (uint32_t)d[i + 8] << 8 | (uint32_t)d[i + 9] << 16;
+        const Layout *L = find(cd->dec_id, cd->dec, cd->ndec, mid);
+        if (L != NULL && !crc_ok(d, i, end - 2, L->crc_extra)) return 0;
+        i = end;
+    }
+    int accepted = 0;
+    i = 0;
+    while (i < n) {
+        Py_ssize_t start = i;
+        int plen = d[i + 1];
+        i += 12 + plen;
+        uint32_t mid = (uint32_t)d[start + 7] | (uint32_t)d[start + 8] << 8 | (uint32_t)d[start + 9] << 16;
+        int h = handled(handlers, mid);
+        if (h < 0) return -1;
+        const Layout *L = find(cd->dec_id, cd->dec, cd->ndec, mid);
+        if (!h || d[start + 5] != tsys) {
+            r->d_rx_skipped++;
+        } else if (L != NULL && d[start + 6] == 1) {
+            r->d_rx_messages++;
+            if (py_fast(r, mid, L, d + start + 10, plen, t_rx) < 0) return -1;
+            accepted = 1;
+        } else {
+            if (py_parse(r, d + start, i - start, addr, t_rx) < 0) return -1;
+        }
+    }
+    if (accepted && r->udpin && set_peer(r, addr, t_rx) < 0) return -1;
+    return 1;
+}
+
+/* one datagram (d, n) from addr: PymavlinkLink._read_datagrams's loop body */
+static int read_one(ReaderObject *r, const uint8_t *d, Py_ssize_t n, PyObject *addr, PyObject *t_rx,
+                    double t_rx_d, PyObject *handlers, long tsys)
+{
+    r->d_rx_bytes += (long)n;
+    PyObject *peer = dget(r, k_peer);
+    if (peer == NULL) return -1;
+    if (peer != Py_None && addr != peer) {
+        int ne = PyObject_RichCompareBool(addr, peer, Py_NE);
+        if (ne < 0) return -1;
+        if (ne) {
+            int drop = !r->udpin;
+            if (!drop) {
+                PyObject *prx = dget(r, k_peer_rx);
+                double peer_rx;
+                if (prx == NULL || obj_double(prx, &peer_rx) < 0) return -1;
+                drop = t_rx_d - peer_rx < r->peer_hold;
+            }
+            if (drop) {
+                r->d_rx_foreign++; /* not from the vehicle's address: cannot change the flight */
+                return 0;
+            }
+        }
+    }
+    if (n > 8) {
+        if (d[0] == 0xFD) {
+            if (n == 12 + d[1] + ((d[2] & 1) ? 13 : 0)) {
+                uint32_t mid = (uint32_t)d[7] | (uint32_t)d[8] << 8 | (uint32_t)d[9] << 16;
+                int h = handled(handlers, mid);
+                if (h < 0) return -1;
+                if (!h || d[5] != tsys) {
+                    r->d_rx_skipped++;
+                    return 0;
+                }
+                if (d[6] == 1 && !(d[2] & 1)) {
+                    CodecObject *cd = (CodecObject *)r->codec;
+                    const Layout *L = find(cd->dec_id, cd->dec, cd->ndec, mid);
+                    if (L != NULL && crc_ok(d, 0, 10 + d[1], L->crc_extra)) {
+                        r->d_rx_messages++;
+                        if (py_fast(r, mid, L, d + 10, d[1], t_rx) < 0) return -1;
+                        if (r->udpin && set_peer(r, addr, t_rx) < 0) return -1;
+                        return 0;
+                    }
+                }
+            } else {
+                int f = read_frames(r, d, n, addr, t_rx, handlers, tsys);
+                if (f != 0) return f < 0 ? -1 : 0;
+            }
+        } else if (d[0] == 0xFE && n == 8 + d[1]) {
+            int h = handled(handlers, d[5]);
+            if (h < 0) return -1;
+            if (!h || d[3] != tsys) {
+                r->d_rx_skipped++;
+                return 0;
+            }
+        }
+    }
+    return py_parse(r, d, n, addr, t_rx);
+}
+
+static PyObject *Reader_read(ReaderObject *r, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "read(fd, t_rx)");
+        return NULL;
+    }
+    if (!PyLong_Check(args[0])) Py_RETURN_FALSE; /* no socket yet */
+    int fd = (int)PyLong_AsLong(args[0]);
+    if (fd == -1 && PyErr_Occurred()) return NULL;
+    PyObject *t_rx = args[1];
+    double t_rx_d;
+    if (obj_double(t_rx, &t_rx_d) < 0) return NULL;
+    /* the Python path's conditions (PymavlinkLink._readable / _read_datagrams): a UDP socket
+     * (AF_INET), the codec on, signing off; otherwise False and the Python reads */
+    PyObject *sock = dget(r, k_sock);
+    if (sock == NULL) return NULL;
+    if (sock == Py_None) Py_RETURN_FALSE;
+    if (fd != r->fam_fd) {
+        struct sockaddr_storage ss;
+        socklen_t sl = sizeof(ss);
+        r->fam_ok = getsockname(fd, (struct sockaddr *)&ss, &sl) == 0 && ss.ss_family == AF_INET;
+        r->fam_fd = fd;
+    }
+    if (!r->fam_ok) Py_RETURN_FALSE;
+    PyObject *codec = dget(r, k_codec_attr);
+    if (codec == NULL) return NULL;
+    PyObject *avail = PyObject_GetAttr(codec, k_available);
+    if (avail == NULL) return NULL;
+    int on = PyObject_IsTrue(avail);
+    Py_DECREF(avail);
+    if (on < 0) return NULL;
+    if (!on) Py_RETURN_FALSE;
+    PyObject *mav = dget(r, k_mav);
+    if (mav == NULL) return NULL;
+    PyObject *signing = PyObject_GetAttr(mav, k_signing);
+    PyObject *key = signing ? PyObject_GetAttr(signing, k_secret_key) : NULL;
+    Py_XDECREF(signing);
+    if (key == NULL) return NULL;
+    Py_DECREF(key);
+    if (key != Py_None) Py_RETURN_FALSE;
+    PyObject *handlers = dget(r, k_handlers);
+    PyObject *ts = handlers ? dget(r, k_target_system) : NULL;
+    if (ts == NULL) return NULL;
+    Py_INCREF(handlers);
+    long tsys = PyLong_AsLong(ts);
+    if (tsys == -1 && PyErr_Occurred()) {
+        Py_DECREF(handlers);
+        return NULL;
+    }
+    int err = 0;
+    for (;;) {
+        PyObject *addr;
+        Py_ssize_t n = recv_one(fd, &addr);
+        if (n < 0) {
+            err = 1;
+            break;
+        }
+        if (addr == NULL) break; /* nothing (more) to read now */
+        int rc = read_one(r, rx_buf, n, addr, t_rx, t_rx_d, handlers, tsys);
+        Py_DECREF(addr);
+        if (rc < 0) {
+            err = 1;
+            break;
+        }
+    }
+    Py_DECREF(handlers);
+    if (err) {
+        PyObject *et, *ev, *tb;
+        PyErr_Fetch(&et, &ev, &tb);
+        flush_stats(r);
+        PyErr_Restore(et, ev, tb);
+        return NULL;
+    }
+    if (flush_stats(r) < 0) return NULL;
+    Py_RETURN_TRUE;
+}
+
+static const Layout *layout_of(CodecObject *cd, uint32_t mid, const char *codes, int nvals)
+{
+    const Layout *L = find(cd->dec_id, cd->dec, cd->ndec, mid);
+    if (L == NULL || L->nvals != nvals || memcmp(L->codes, codes, nvals) != 0) return NULL;
+    return L;
+}
+
+static int Reader_init(ReaderObject *r, PyObject *args, PyObject *kwds)
+{
+    static char *kwlist[] = {"link", "codec", "sample_type", "motor_fractions", "udpin", "peer_hold", "pwm_min",
+                             "pwm_span", NULL};
+    PyObject *link, *codec, *st, *mf;
+    int udpin;
+    double hold, lo, span;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "OO!OOpddd", kwlist, &link, &CodecType, &codec, &st, &mf, &udpin,
+                                     &hold, &lo, &span))
+        return -1;
+    CodecObject *cd = (CodecObject *)codec;
+    static const char aq[] = "Ifffffffffff", lpos[] = "Iffffff";
+    char aos[34];
+    aos[0] = 'Q';
+    aos[1] = 'I';
+    memset(aos + 2, 'f', 32);
+    r->L_aq = layout_of(cd, ID_AQ, aq, 12);
+    r->L_lpos = layout_of(cd, ID_LPOS, lpos, 7);
+    r->L_aos = layout_of(cd, ID_AOS, aos, 34);
+    if (r->L_aq == NULL || r->L_lpos == NULL || r->L_aos == NULL) {
+        PyErr_SetString(PyExc_ValueError, "the codec does not decode ATTITUDE_QUATERNION, LOCAL_POSITION_NED and "
+                                          "ACTUATOR_OUTPUT_STATUS with their MAVLink 2 layouts");
+        return -1;
+    }
+    PyObject *dict = PyObject_GetAttrString(link, "__dict__");
+    if (dict == NULL) return -1;
+    if (!PyDict_CheckExact(dict)) {
+        Py_DECREF(dict);
+        PyErr_SetString(PyExc_TypeError, "link.__dict__ must be a dict");
+        return -1;
+    }
+    Py_XSETREF(r->dict, dict);
+    Py_INCREF(link);
+    Py_XSETREF(r->link, link);
+    Py_INCREF(codec);
+    Py_XSETREF(r->codec, codec);
+    Py_INCREF(st);
+    Py_XSETREF(r->sample_type, st);
+    Py_INCREF(mf);
+    Py_XSETREF(r->motor_fractions, mf);
+    r->udpin = udpin;
+    r->fam_fd = -1;
+    r->fam_ok = 0;
+    r->peer_hold = hold;
+    r->pwm_min = lo;
+    r->pwm_span = span;
+    return 0;
+}
+
+static int Reader_traverse(ReaderObject *r, visitproc visit, void *arg)
+{
+    Py_VISIT(r->link);
+    Py_VISIT(r->dict);
+    Py_VISIT(r->codec);
+    Py_VISIT(r->sample_type);
+    Py_VISIT(r->motor_fractions);
+    return 0;
+}
+
+static int Reader_clear(ReaderObject *r)
+{
+    Py_CLEAR(r->link);
+    Py_CLEAR(r->dict);
+    Py_CLEAR(r->codec);
+    Py_CLEAR(r->sample_type);
+    Py_CLEAR(r->motor_fractions);
+    return 0;
+}
+
+static void Reader_dealloc(ReaderObject *r)
+{
+    PyObject_GC_UnTrack(r);
+    Reader_clear(r);
+    Py_TYPE(r)->tp_free((PyObject *)r);
+}
+
+static PyMethodDef Reader_methods[] = {
+    {"read", (PyCFunction)(void (*)(void))Reader_read, METH_FASTCALL,
+     "read(fd, t_rx): every datagram waiting on the link's UDP socket, handled as PymavlinkLink._read_datagrams; "
+     "False (nothing read) when the Python path must read: no UDP socket, the codec off, or signing on."},
+    {NULL, NULL, 0, NULL}};
+
+static PyTypeObject ReaderType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "offboard.native._codec.Reader",
+    .tp_basicsize = sizeof(ReaderObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_GC,
+    .tp_doc = "The pymavlink link's UDP read path, compiled (reference: PymavlinkLink._read_datagrams).",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Reader_init,
+    .tp_dealloc = (destructor)Reader_dealloc,
+    .tp_traverse = (traverseproc)Reader_traverse,
+    .tp_clear = (inquiry)Reader_clear,
+    .tp_methods = Reader_methods,
+};
+
+static int reader_names(void)
+{
+#define I(var, s) if ((var = PyUnicode_InternFromString(s)) == NULL) return -1
+    I(k_att_rx, "_att_rx"); I(k_att_t, "_att_t"); I(k_pending_att, "_pending_att"); I(k_pv, "_pv");
+    I(k_pv_prev_t, "_pv_prev_t"); I(k_att_tol, "_att_tol"); I(k_last_t, "_last_t"); I(k_seq, "_seq");
+    I(k_fresh, "_fresh"); I(k_state, "_state"); I(k_peer, "_peer"); I(k_peer_rx, "_peer_rx");
+    I(k_target_system, "target_system"); I(k_stats, "stats"); I(k_status, "status"); I(k_handlers, "_handlers");
+    I(k_parse, "_parse"); I(k_rx_messages, "rx_messages"); I(k_rx_bytes, "rx_bytes"); I(k_rx_bad, "rx_bad");
+    I(k_rx_skipped, "rx_skipped"); I(k_rx_foreign, "rx_foreign"); I(k_states, "states");
+    I(k_overwritten, "overwritten"); I(k_motors, "motors"); I(k_motors_time, "motors_time");
+    I(k_motors_vehicle_t, "motors_vehicle_t"); I(k_motors_source, "motors_source");
+    I(s_AQ, "ATTITUDE_QUATERNION"); I(s_AOS, "ACTUATOR_OUTPUT_STATUS"); I(k_sock, "_sock"); I(k_codec_attr, "codec");
+    I(k_available, "available"); I(k_mav, "mav"); I(k_signing, "signing"); I(k_secret_key, "secret_key");
+    I(k_fast_in, "_fast_in");
+#undef I
+    return 0;
 }
 
 static PyObject *codec_crc16(PyObject *mod, PyObject *arg)
@@ -546,6 +1369,8 @@ static PyMethodDef Codec_methods[] = {
      "[(msg_id, sysid, compid, values or None)] of a datagram of unsigned MAVLink 2 frames that tile it, or None."},
     {"encode", (PyCFunction)(void (*)(void))Codec_encode, METH_FASTCALL,
      "encode(msg_id, *values): one unsigned MAVLink 2 frame (wire-order values), mav.seq advanced."},
+    {"rate_setpoint", (PyCFunction)(void (*)(void))Codec_rate_setpoint, METH_FASTCALL,
+     "rate_setpoint(stamp_ms, w_v, thrust, target_system, target_component): PymavlinkLink.send_rate_setpoint's frame."},
     {NULL, NULL, 0, NULL}};
 
 static PyTypeObject CodecType = {
@@ -572,7 +1397,7 @@ static struct PyModuleDef codec_module = {
 
 PyMODINIT_FUNC PyInit__codec(void)
 {
-    if (PyType_Ready(&CodecType) < 0) return NULL;
+    if (PyType_Ready(&CodecType) < 0 || PyType_Ready(&ReaderType) < 0 || reader_names() < 0) return NULL;
     PyObject *st = PyImport_ImportModule("struct");
     if (st == NULL) return NULL;
     StructError = PyObject_GetAttrString(st, "error");
@@ -587,6 +1412,12 @@ PyMODINIT_FUNC PyInit__codec(void)
     Py_INCREF(&CodecType);
     if (PyModule_AddObject(m, "Codec", (PyObject *)&CodecType) < 0) {
         Py_DECREF(&CodecType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    Py_INCREF(&ReaderType);
+    if (PyModule_AddObject(m, "Reader", (PyObject *)&ReaderType) < 0) {
+        Py_DECREF(&ReaderType);
         Py_DECREF(m);
         return NULL;
     }

@@ -116,7 +116,12 @@ class FastCodec(FrameCodec):
     """
 
     IN = (mavlink2.MAVLink_attitude_quaternion_message, mavlink2.MAVLink_local_position_ned_message,
-          mavlink2.MAVLink_actuator_output_status_message)
+          mavlink2.MAVLink_actuator_output_status_message,
+          # the status the vehicle streams beside the state (1-10 Hz): through pymavlink's parser
+          # each cost 0.2-0.4 ms before the state of the same instant could be handled (the
+          # 10 Hz tail of the state's latency, issue 16)
+          mavlink2.MAVLink_heartbeat_message, mavlink2.MAVLink_sys_status_message,
+          mavlink2.MAVLink_extended_sys_state_message, mavlink2.MAVLink_servo_output_raw_message)
     OUT = (mavlink2.MAVLink_set_attitude_target_message, mavlink2.MAVLink_set_actuator_control_target_message)
 
     def __init__(self, mav) -> None:
@@ -281,7 +286,47 @@ class PymavlinkLink(Transport):
         self._drain = None  # offboard.native._codec.recv_all for an AF_INET socket, else None
         self.codec = FastCodec(self.mav)
         self._fast_in = {_ID_AQ: self._fast_attitude, _ID_LPOS: self._fast_local_position,
-                         _ID_AOS: self._fast_actuator_output_status}
+                         _ID_AOS: self._fast_actuator_output_status,
+                         mavlink2.MAVLINK_MSG_ID_HEARTBEAT: self._fast_heartbeat,
+                         mavlink2.MAVLINK_MSG_ID_SYS_STATUS: self._fast_sys_status,
+                         mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._fast_extended_sys_state,
+                         mavlink2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self._fast_servo_output_raw}
+        #: the compiled read path (``offboard.native._codec.Reader``), or None: see :meth:`_make_reader`
+        self._creader = self._make_reader()
+        #: ``offboard.native._codec.Codec.rate_setpoint`` (:meth:`send_rate_setpoint` compiled), or None
+        self._rate_frame = getattr(self.codec.native, "rate_setpoint", None)
+
+    #: the Python steps of the UDP read path that ``offboard.native._codec.Reader`` does in C
+    _READ_PATH = ("_read_datagrams", "_read_frames", "_fast_attitude", "_fast_local_position",
+                  "_fast_actuator_output_status", "_state_attitude", "_state_position", "_publish")
+
+    def _make_reader(self):
+        """The compiled read path, or None (kernels not built or off, or a subclass that overrides a
+        step of it).
+
+        ``Reader.read(fd, t_rx)`` does what :meth:`_read_datagrams` does for an AF_INET socket with
+        the codec on and signing off: the peer check, the skip of unused messages, the decode of
+        ATTITUDE_QUATERNION / LOCAL_POSITION_NED / ACTUATOR_OUTPUT_STATUS (one frame a datagram, or
+        several back to back), :meth:`_state_attitude` / :meth:`_state_position` /
+        :meth:`_publish`, the motor outputs, the counters; every other datagram or frame goes to
+        :meth:`_parse` at its place in the order. It keeps no state of its own: it reads and writes
+        this link's attributes, so the Python path and it can alternate. Measured: the reading was
+        about 900 of the 2100 Python byte codes of a 250 Hz step (bench ``fly_latency``); the
+        samples are the Python's bit for bit (tests/test_native_reader.py). It reads until EAGAIN
+        one datagram at a time, where the Python reads batches of 64 before handling them.
+        """
+        native = self.codec.native
+        make = getattr(_native_codec, "Reader", None)
+        if native is None or make is None or _recv_all is None:
+            return None
+        cls = type(self)
+        if any(getattr(cls, name) is not getattr(PymavlinkLink, name) for name in self._READ_PATH):
+            return None
+        try:
+            return make(self, native, StateSample, motor_fractions, self.scheme == "udpin", PEER_HOLD,
+                        float(_PWM_MIN), float(_PWM_SPAN))
+        except (TypeError, ValueError):  # a pymavlink whose layouts differ: the Python path
+            return None
 
     # ================================================================= lifecycle
     async def connect(self, timeout: float) -> None:
@@ -470,6 +515,12 @@ class PymavlinkLink(Transport):
         ``stamp_ms`` is the ``time_boot_ms`` of the state the setpoint answers. Non-finite
         values are sent as zero rates / zero thrust (never NaN to the vehicle).
         """
+        rf = self._rate_frame
+        if rf is not None and self.codec.available and self.mav.signing.secret_key is None:
+            # the conversions and the encode below in one compiled call (``Codec.rate_setpoint``)
+            self._write(rf(stamp_ms, w_v, thrust, self.target_system, self.target_component))
+            self.stats.tx_setpoints += 1
+            return
         p, q, r = float(w_v[0]), float(w_v[1]), float(w_v[2])
         th = float(thrust)
         # x - x is 0.0 for a finite x, NaN for NaN / inf: isfinite without its 4 calls
@@ -822,10 +873,12 @@ class PymavlinkLink(Transport):
     def _readable(self) -> None:
         """Reader callback: drain the socket, decode, then one state callback for the newest sample."""
         t_rx = time.perf_counter()
-        if self._sock is not None:
-            self._read_datagrams(self._sock, t_rx)
-        else:
-            self._read_stream(t_rx)
+        cr = self._creader
+        if cr is None or not cr.read(self._fd, t_rx):  # the compiled path, if it applies (_make_reader)
+            if self._sock is not None:
+                self._read_datagrams(self._sock, t_rx)
+            else:
+                self._read_stream(t_rx)
         s = self._fresh
         if s is not None:
             self._fresh = None
@@ -1096,14 +1149,22 @@ class PymavlinkLink(Transport):
     def _on_heartbeat(self, m, t_rx: float) -> None:
         if m.get_srcComponent() != self.target_component:
             return
+        self._heartbeat(int(m.custom_mode), int(m.autopilot), int(m.base_mode), int(m.system_status))
+
+    def _fast_heartbeat(self, v, t_rx: float) -> None:
+        """HEARTBEAT from :meth:`FastCodec.decode` (custom_mode, type, autopilot, base_mode,
+        system_status, mavlink_version; the vehicle's component, as :meth:`_on_heartbeat` needs)."""
+        self._heartbeat(v[0], v[2], v[3], v[4])
+
+    def _heartbeat(self, custom_mode: int, autopilot: int, base_mode: int, system_status: int) -> None:
         st = self.status
         st.heartbeat_time = time.monotonic()
         st.heartbeats += 1
-        st.autopilot = int(m.autopilot)
-        st.armed = bool(m.base_mode & _MAV_MODE_FLAG_SAFETY_ARMED)
-        st.custom_mode = int(m.custom_mode)
-        st.mode = px4_mode_name(m.custom_mode)
-        st.system_status = int(m.system_status)
+        st.autopilot = autopilot
+        st.armed = bool(base_mode & _MAV_MODE_FLAG_SAFETY_ARMED)
+        st.custom_mode = custom_mode
+        st.mode = px4_mode_name(custom_mode)
+        st.system_status = system_status
 
     def _on_command_ack(self, m, t_rx: float) -> None:
         """A COMMAND_ACK: owed to a finished request, else the waiting request's, else stray
@@ -1173,11 +1234,19 @@ class PymavlinkLink(Transport):
             self._note_ack(f"COMMAND_ACK {m.command} {rname}: no request waiting")
 
     def _on_sys_status(self, m, t_rx: float) -> None:
+        self._sys_status(int(m.onboard_control_sensors_present), int(m.onboard_control_sensors_enabled),
+                         int(m.onboard_control_sensors_health))
+
+    def _fast_sys_status(self, v, t_rx: float) -> None:
+        """SYS_STATUS from :meth:`FastCodec.decode` (wire order: present, enabled, health, ...)."""
+        self._sys_status(v[0], v[1], v[2])
+
+    def _sys_status(self, present: int, enabled: int, health: int) -> None:
         st = self.status
         st.sys_status_time = time.monotonic()
-        st.sensors_present = int(m.onboard_control_sensors_present)
-        st.sensors_enabled = int(m.onboard_control_sensors_enabled)
-        st.sensors_health = int(m.onboard_control_sensors_health)
+        st.sensors_present = present
+        st.sensors_enabled = enabled
+        st.sensors_health = health
 
     def _on_autopilot_version(self, m, t_rx: float) -> None:
         st = self.status
@@ -1200,6 +1269,11 @@ class PymavlinkLink(Transport):
         self.status.landed_state = int(m.landed_state)
         self.status.extended_time = time.monotonic()
 
+    def _fast_extended_sys_state(self, v, t_rx: float) -> None:
+        """EXTENDED_SYS_STATE from :meth:`FastCodec.decode` (vtol_state, landed_state)."""
+        self.status.landed_state = v[1]
+        self.status.extended_time = time.monotonic()
+
     def _on_actuator_output_status(self, m, t_rx: float) -> None:
         a = m.actuator
         st = self.status
@@ -1209,10 +1283,16 @@ class PymavlinkLink(Transport):
         st.motors_source = "ACTUATOR_OUTPUT_STATUS"
 
     def _on_servo_output_raw(self, m, t_rx: float) -> None:
+        self._servo_outputs((m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw))
+
+    def _fast_servo_output_raw(self, v, t_rx: float) -> None:
+        """SERVO_OUTPUT_RAW from :meth:`FastCodec.decode` (time_usec, servo1_raw .. servo8_raw, ...)."""
+        self._servo_outputs((v[1], v[2], v[3], v[4]))
+
+    def _servo_outputs(self, pwm) -> None:
         st = self.status
         if st.motors_source == "ACTUATOR_OUTPUT_STATUS":
             return  # the normalized outputs win over PWM
-        pwm = (m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw)
         st.motors = tuple(max(0.0, min(1.0, (x - 1000) / 1000.0)) for x in pwm)
         st.motors_time = time.monotonic()
         st.motors_vehicle_t = math.nan  # its time_usec is 32 bits (wraps after 71 min): not used
