@@ -506,9 +506,32 @@ static unsigned char rx_buf[65536];
 static struct sockaddr_in last_sa;
 static PyObject *last_addr = NULL;
 
-/* One datagram from a non-blocking socket into rx_buf: its length, with *addr a new reference to
- * its (host, port) (the previous one's tuple when the sender is the same; None for a non-IPv4
- * sender); 0 and *addr NULL when nothing (more) is waiting (EAGAIN, ECONNREFUSED, ...: the
+/* The (host, port) of a sender, a new reference: the previous sender's tuple when it is the same
+ * (the vehicle), None for a non-IPv4 sender; NULL with an exception. */
+static PyObject *addr_of(const struct sockaddr_storage *ss)
+{
+    PyObject *a;
+    if (ss->ss_family == AF_INET) {
+        const struct sockaddr_in *sa = (const struct sockaddr_in *)ss;
+        if (last_addr != NULL && sa->sin_port == last_sa.sin_port && sa->sin_addr.s_addr == last_sa.sin_addr.s_addr) {
+            a = last_addr;
+        } else {
+            char host[INET_ADDRSTRLEN];
+            if (inet_ntop(AF_INET, &sa->sin_addr, host, sizeof(host)) == NULL) host[0] = 0;
+            a = Py_BuildValue("(si)", host, (int)ntohs(sa->sin_port));
+            if (a == NULL) return NULL;
+            Py_XSETREF(last_addr, a);
+            last_sa = *sa;
+        }
+    } else {
+        a = Py_None;
+    }
+    Py_INCREF(a);
+    return a;
+}
+
+/* One datagram from a non-blocking socket into rx_buf: its length, with *addr its sender
+ * (addr_of); 0 and *addr NULL when nothing (more) is waiting (EAGAIN, ECONNREFUSED, ...: the
  * Python loop's `except OSError: break`); -1 with an exception (a signal handler's, or memory). */
 static Py_ssize_t recv_one(int fd, PyObject **addr)
 {
@@ -520,24 +543,8 @@ static Py_ssize_t recv_one(int fd, PyObject **addr)
         if (errno == EINTR && PyErr_CheckSignals() < 0) return -1;
         return 0;
     }
-    if (ss.ss_family == AF_INET) {
-        struct sockaddr_in *sa = (struct sockaddr_in *)&ss;
-        if (last_addr != NULL && sa->sin_port == last_sa.sin_port && sa->sin_addr.s_addr == last_sa.sin_addr.s_addr) {
-            *addr = last_addr;
-        } else {
-            char host[INET_ADDRSTRLEN];
-            if (inet_ntop(AF_INET, &sa->sin_addr, host, sizeof(host)) == NULL) host[0] = 0;
-            PyObject *a = Py_BuildValue("(si)", host, (int)ntohs(sa->sin_port));
-            if (a == NULL) return -1;
-            Py_XSETREF(last_addr, a);
-            last_sa = *sa;
-            *addr = a;
-        }
-    } else {
-        *addr = Py_None;
-    }
-    Py_INCREF(*addr);
-    return n; /* a zero-length datagram: 0 with *addr set */
+    *addr = addr_of(&ss);
+    return *addr == NULL ? -1 : n; /* a zero-length datagram: 0 with *addr set */
 }
 
 static PyObject *codec_recv_all(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
@@ -600,13 +607,20 @@ static PyObject *codec_recv_all(PyObject *mod, PyObject *const *args, Py_ssize_t
  * comparison is the Python's, operand for operand (-ffp-contract=off): the samples are bit for bit
  * the reference's (tests/test_native_reader.py).
  *
- * One difference, on purpose: the datagrams are read and handled one at a time until EAGAIN, where
- * the Python reads a batch of up to 64 and then handles it, so a datagram that arrives while this
- * call handles the earlier ones is read in this call (in the Python, by the next wake-up). On a
- * socket whose datagrams are all waiting (lockstep, the tests) both read the same.
+ * The datagrams are read as the Python reads them: in batches of up to 64 (one recvmmsg each), each
+ * batch handled before the next is read, the read over after a batch that is not full.
  * ------------------------------------------------------------------------------------------------ */
 
 static PyTypeObject CodecType;
+
+/* the Reader's receive buffers: one recvmmsg fills up to RX_BATCH datagrams (the Python's batch,
+ * pymavlink_link._RX_BATCH); 64 KiB each, the largest UDP datagram (pages not touched are not
+ * resident) */
+#define RX_BATCH 64
+static uint8_t mm_buf[RX_BATCH][65536];
+static struct iovec mm_iov[RX_BATCH];
+static struct mmsghdr mm_hdr[RX_BATCH];
+static struct sockaddr_storage mm_name[RX_BATCH];
 
 typedef struct {
     PyObject_HEAD
@@ -1187,20 +1201,32 @@ static PyObject *Reader_read(ReaderObject *r, PyObject *const *args, Py_ssize_t 
         return NULL;
     }
     int err = 0;
+    /* Batches of up to RX_BATCH datagrams, one recvmmsg each, handled in order; a batch that is not
+     * full means the socket was empty (the Python's `len(batch) < _RX_BATCH: break`, without the
+     * failing recvfrom that ends its drain). */
     for (;;) {
-        PyObject *addr;
-        Py_ssize_t n = recv_one(fd, &addr);
-        if (n < 0) {
-            err = 1;
-            break;
+        for (int i = 0; i < RX_BATCH; i++) {
+            mm_iov[i].iov_base = mm_buf[i];
+            mm_iov[i].iov_len = sizeof(mm_buf[i]);
+            memset(&mm_hdr[i], 0, sizeof(mm_hdr[i]));
+            mm_hdr[i].msg_hdr.msg_iov = &mm_iov[i];
+            mm_hdr[i].msg_hdr.msg_iovlen = 1;
+            mm_hdr[i].msg_hdr.msg_name = &mm_name[i];
+            mm_hdr[i].msg_hdr.msg_namelen = sizeof(mm_name[i]);
         }
-        if (addr == NULL) break; /* nothing (more) to read now */
-        int rc = read_one(r, rx_buf, n, addr, t_rx, t_rx_d, handlers, tsys);
-        Py_DECREF(addr);
-        if (rc < 0) {
-            err = 1;
-            break;
+        int got = recvmmsg(fd, mm_hdr, RX_BATCH, MSG_DONTWAIT, NULL);
+        if (got < 0) {
+            if (errno == EINTR && PyErr_CheckSignals() < 0) err = 1;
+            break; /* EAGAIN, EINTR, ECONNREFUSED, ...: nothing (more) to read now */
         }
+        for (int i = 0; i < got && !err; i++) {
+            PyObject *addr = addr_of(&mm_name[i]);
+            if (addr == NULL || read_one(r, mm_buf[i], (Py_ssize_t)mm_hdr[i].msg_len, addr, t_rx, t_rx_d, handlers,
+                                         tsys) < 0)
+                err = 1;
+            Py_XDECREF(addr);
+        }
+        if (err || got < RX_BATCH) break;
     }
     Py_DECREF(handlers);
     if (err) {

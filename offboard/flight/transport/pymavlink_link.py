@@ -312,8 +312,9 @@ class PymavlinkLink(Transport):
         :meth:`_parse` at its place in the order. It keeps no state of its own: it reads and writes
         this link's attributes, so the Python path and it can alternate. Measured: the reading was
         about 900 of the 2100 Python byte codes of a 250 Hz step (bench ``fly_latency``); the
-        samples are the Python's bit for bit (tests/test_native_reader.py). It reads until EAGAIN
-        one datagram at a time, where the Python reads batches of 64 before handling them.
+        samples are the Python's bit for bit (tests/test_native_reader.py). It reads the Python's
+        batches of up to 64 datagrams with one ``recvmmsg`` each (no failing ``recvfrom`` to end
+        the drain).
         """
         native = self.codec.native
         make = getattr(_native_codec, "Reader", None)
