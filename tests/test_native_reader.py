@@ -325,3 +325,72 @@ def test_compiled_rate_setpoint_frame_is_the_python_frame():
         rx.close()
         for link in links:
             link._sock.close()
+
+
+class _StreamTrio:
+    """Three links reading one byte stream (a serial port, TCP) through socket pairs: the compiled
+    framer (``Reader.frames``), the Python framer (``_read_frames_stream``) and pymavlink's parser
+    alone (the codec off)."""
+
+    def __init__(self):
+        self.links, self.tx = [], []
+        self.samples: list[list] = [[], [], []]
+        for k in range(3):
+            link = PymavlinkLink("tcpout://127.0.0.1:5760")
+            a, b = socket.socketpair()
+            a.setblocking(False)
+            link._stream, link._fd = a, a.fileno()
+            if k >= 1:
+                link._creader = None
+            if k == 2:
+                link.codec.available = False
+            link.on_state(self.samples[k].append)
+            self.links.append(link)
+            self.tx.append(b)
+
+    def feed(self, chunk: bytes, t_rx: float) -> None:
+        for link, b in zip(self.links, self.tx):
+            b.sendall(chunk)
+            _read_at(link, t_rx)
+
+    def close(self):
+        for link, b in zip(self.links, self.tx):
+            link._stream.close()
+            b.close()
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_stream_framer_compiled_python_and_pymavlink_give_the_same_states(seed):
+    """A serial or TCP stream cut at random places (a frame split over reads, several frames in one
+    read), with garbage, bad CRCs, MAVLink 1, signed frames and other systems between the frames:
+    the compiled and the Python framer agree on everything (samples bit for bit, status, counters,
+    the carried partial frame); pymavlink's parser alone gives the same samples and status."""
+    trio = _StreamTrio()
+    if trio.links[0]._creader is None:
+        trio.close()
+        pytest.skip("compiled kernels not built")
+    rng = random.Random(seed)
+    v = _Vehicle(rng)
+    stream = bytearray()
+    for _ in range(1500):
+        for data, stranger in _datagrams(v, rng):
+            if not stranger:
+                stream += data
+    t_rx = 10.0
+    i = 0
+    try:
+        while i < len(stream):
+            k = rng.choice([1, 5, 40, 100, 300, 1000])
+            trio.feed(bytes(stream[i:i + k]), t_rx)
+            i += k
+            t_rx += 0.004
+            a, b, c = trio.links
+            assert [_sample(s) for s in trio.samples[0]] == [_sample(s) for s in trio.samples[1]]
+            assert _state(a) == _state(b) and a._sbuf == b._sbuf
+        ref = [_sample(s) for s in trio.samples[2]]
+        assert [_sample(s) for s in trio.samples[0]] == ref and len(ref) > 200
+        st = [(lk.status.motors, lk.status.mode, lk.status.landed_state, lk.status.heartbeats, lk.status.sensors_health)
+              for lk in trio.links]
+        assert st[0] == st[1] == st[2]
+    finally:
+        trio.close()

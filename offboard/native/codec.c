@@ -590,6 +590,8 @@ static PyObject *codec_recv_all(PyObject *mod, PyObject *const *args, Py_ssize_t
  * Reader: the pymavlink link's whole UDP read path for the state messages, compiled.
  *
  *   Reader(link, codec)          link: the PymavlinkLink; codec: its FastCodec's compiled Codec
+ *   .frames(data, t_rx) -> bool  a stream's bytes (serial, TCP) cut into frames, each handled as a
+ *                                one-frame datagram (PymavlinkLink._read_frames_stream)
  *   .read(fd, t_rx) -> bool      every datagram waiting on the socket, handled as
  *                                PymavlinkLink._read_datagrams does; False (nothing read) when
  *                                that path does not apply (no AF_INET socket, codec off, signing
@@ -640,7 +642,7 @@ static PyObject *k_att_rx, *k_att_t, *k_pending_att, *k_pv, *k_pv_prev_t, *k_att
     *k_fresh, *k_state, *k_peer, *k_peer_rx, *k_target_system, *k_stats, *k_status, *k_handlers, *k_parse,
     *k_rx_messages, *k_rx_bytes, *k_rx_bad, *k_rx_skipped, *k_rx_foreign, *k_states, *k_overwritten,
     *k_motors, *k_motors_time, *k_motors_vehicle_t, *k_motors_source, *s_AQ, *s_AOS, *k_sock, *k_codec_attr,
-    *k_available, *k_mav, *k_signing, *k_secret_key, *k_fast_in;
+    *k_available, *k_mav, *k_signing, *k_secret_key, *k_fast_in, *k_sbuf;
 
 #define ID_AQ 31u
 #define ID_LPOS 32u
@@ -1091,6 +1093,9 @@ static int read_frames(ReaderObject *r, const uint8_t *d, Py_ssize_t n, PyObject
     return 1;
 }
 
+static int one_frame(ReaderObject *r, const uint8_t *d, Py_ssize_t n, PyObject *addr, PyObject *t_rx,
+                     PyObject *handlers, long tsys);
+
 /* one datagram (d, n) from addr: PymavlinkLink._read_datagrams's loop body */
 static int read_one(ReaderObject *r, const uint8_t *d, Py_ssize_t n, PyObject *addr, PyObject *t_rx,
                     double t_rx_d, PyObject *handlers, long tsys)
@@ -1115,6 +1120,14 @@ static int read_one(ReaderObject *r, const uint8_t *d, Py_ssize_t n, PyObject *a
             }
         }
     }
+    return one_frame(r, d, n, addr, t_rx, handlers, tsys);
+}
+
+/* a datagram after its peer check, or one frame cut from a stream (addr None): skipped, decoded by
+ * the codec, or given to pymavlink (link._parse) */
+static int one_frame(ReaderObject *r, const uint8_t *d, Py_ssize_t n, PyObject *addr, PyObject *t_rx,
+                     PyObject *handlers, long tsys)
+{
     if (n > 8) {
         if (d[0] == 0xFD) {
             if (n == 12 + d[1] + ((d[2] & 1) ? 13 : 0)) {
@@ -1151,6 +1164,106 @@ static int read_one(ReaderObject *r, const uint8_t *d, Py_ssize_t n, PyObject *a
     return py_parse(r, d, n, addr, t_rx);
 }
 
+/* the codec on and signing off (the Python's `self.codec.available and
+ * self.mav.signing.secret_key is None`): 1, 0, or -1 with an exception */
+static int codec_path(ReaderObject *r)
+{
+    PyObject *codec = dget(r, k_codec_attr);
+    if (codec == NULL) return -1;
+    PyObject *avail = PyObject_GetAttr(codec, k_available);
+    if (avail == NULL) return -1;
+    int on = PyObject_IsTrue(avail);
+    Py_DECREF(avail);
+    if (on <= 0) return on;
+    PyObject *mav = dget(r, k_mav);
+    if (mav == NULL) return -1;
+    PyObject *signing = PyObject_GetAttr(mav, k_signing);
+    PyObject *key = signing ? PyObject_GetAttr(signing, k_secret_key) : NULL;
+    Py_XDECREF(signing);
+    if (key == NULL) return -1;
+    Py_DECREF(key);
+    return key == Py_None;
+}
+
+/* the link's handlers (new reference) and target system */
+static PyObject *handlers_tsys(ReaderObject *r, long *tsys)
+{
+    PyObject *handlers = dget(r, k_handlers);
+    PyObject *ts = handlers ? dget(r, k_target_system) : NULL;
+    if (ts == NULL) return NULL;
+    *tsys = PyLong_AsLong(ts);
+    if (*tsys == -1 && PyErr_Occurred()) return NULL;
+    Py_INCREF(handlers);
+    return handlers;
+}
+
+static PyObject *fail_flushed(ReaderObject *r)
+{
+    PyObject *et, *ev, *tb;
+    PyErr_Fetch(&et, &ev, &tb);
+    flush_stats(r);
+    PyErr_Restore(et, ev, tb);
+    return NULL;
+}
+
+/* Reader.frames(data, t_rx): PymavlinkLink._read_frames_stream, the carry in link._sbuf */
+static PyObject *Reader_frames(ReaderObject *r, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "frames(data, t_rx)");
+        return NULL;
+    }
+    PyObject *t_rx = args[1];
+    int on = codec_path(r);
+    if (on < 0) return NULL;
+    if (!on) Py_RETURN_FALSE;
+    long tsys;
+    PyObject *handlers = handlers_tsys(r, &tsys);
+    if (handlers == NULL) return NULL;
+    PyObject *carry = dget(r, k_sbuf);
+    if (carry == NULL) {
+        Py_DECREF(handlers);
+        return NULL;
+    }
+    PyObject *buf_obj;
+    if (PyBytes_Check(carry) && PyBytes_GET_SIZE(carry) > 0) {
+        buf_obj = PyNumber_Add(carry, args[0]);
+    } else {
+        buf_obj = PyBytes_FromObject(args[0]);
+    }
+    if (buf_obj == NULL) {
+        Py_DECREF(handlers);
+        return NULL;
+    }
+    const uint8_t *b = (const uint8_t *)PyBytes_AS_STRING(buf_obj);
+    Py_ssize_t n = PyBytes_GET_SIZE(buf_obj), i = 0;
+    int err = 0;
+    while (i < n && !err) {
+        uint8_t b0 = b[i];
+        if (b0 != 0xFD && b0 != 0xFE) { /* a run of bytes before the next start marker */
+            Py_ssize_t j = i + 1;
+            while (j < n && b[j] != 0xFD && b[j] != 0xFE) j++;
+            if (py_parse(r, b + i, j - i, Py_None, t_rx) < 0) err = 1;
+            i = j;
+            continue;
+        }
+        if (n - i < 3) break;
+        Py_ssize_t end = i + (b0 == 0xFD ? 12 + b[i + 1] + ((b[i + 2] & 1) ? 13 : 0) : 8 + b[i + 1]);
+        if (end > n) break;
+        if (one_frame(r, b + i, end - i, Py_None, t_rx, handlers, tsys) < 0) err = 1;
+        i = end;
+    }
+    Py_DECREF(handlers);
+    PyObject *rest = err ? NULL : PyBytes_FromStringAndSize((const char *)b + i, n - i);
+    Py_DECREF(buf_obj);
+    if (rest == NULL) return fail_flushed(r);
+    int rc = dset(r, k_sbuf, rest);
+    Py_DECREF(rest);
+    if (rc < 0) return fail_flushed(r);
+    if (flush_stats(r) < 0) return NULL;
+    Py_RETURN_TRUE;
+}
+
 static PyObject *Reader_read(ReaderObject *r, PyObject *const *args, Py_ssize_t nargs)
 {
     if (nargs != 2) {
@@ -1175,31 +1288,12 @@ static PyObject *Reader_read(ReaderObject *r, PyObject *const *args, Py_ssize_t 
         r->fam_fd = fd;
     }
     if (!r->fam_ok) Py_RETURN_FALSE;
-    PyObject *codec = dget(r, k_codec_attr);
-    if (codec == NULL) return NULL;
-    PyObject *avail = PyObject_GetAttr(codec, k_available);
-    if (avail == NULL) return NULL;
-    int on = PyObject_IsTrue(avail);
-    Py_DECREF(avail);
+    int on = codec_path(r);
     if (on < 0) return NULL;
     if (!on) Py_RETURN_FALSE;
-    PyObject *mav = dget(r, k_mav);
-    if (mav == NULL) return NULL;
-    PyObject *signing = PyObject_GetAttr(mav, k_signing);
-    PyObject *key = signing ? PyObject_GetAttr(signing, k_secret_key) : NULL;
-    Py_XDECREF(signing);
-    if (key == NULL) return NULL;
-    Py_DECREF(key);
-    if (key != Py_None) Py_RETURN_FALSE;
-    PyObject *handlers = dget(r, k_handlers);
-    PyObject *ts = handlers ? dget(r, k_target_system) : NULL;
-    if (ts == NULL) return NULL;
-    Py_INCREF(handlers);
-    long tsys = PyLong_AsLong(ts);
-    if (tsys == -1 && PyErr_Occurred()) {
-        Py_DECREF(handlers);
-        return NULL;
-    }
+    long tsys;
+    PyObject *handlers = handlers_tsys(r, &tsys);
+    if (handlers == NULL) return NULL;
     int err = 0;
     /* Batches of up to RX_BATCH datagrams, one recvmmsg each, handled in order; a batch that is not
      * full means the socket was empty (the Python's `len(batch) < _RX_BATCH: break`, without the
@@ -1229,13 +1323,7 @@ static PyObject *Reader_read(ReaderObject *r, PyObject *const *args, Py_ssize_t 
         if (err || got < RX_BATCH) break;
     }
     Py_DECREF(handlers);
-    if (err) {
-        PyObject *et, *ev, *tb;
-        PyErr_Fetch(&et, &ev, &tb);
-        flush_stats(r);
-        PyErr_Restore(et, ev, tb);
-        return NULL;
-    }
+    if (err) return fail_flushed(r);
     if (flush_stats(r) < 0) return NULL;
     Py_RETURN_TRUE;
 }
@@ -1324,6 +1412,9 @@ static void Reader_dealloc(ReaderObject *r)
 }
 
 static PyMethodDef Reader_methods[] = {
+    {"frames", (PyCFunction)(void (*)(void))Reader_frames, METH_FASTCALL,
+     "frames(data, t_rx): bytes of a stream (serial, TCP) cut into frames and handled as "
+     "PymavlinkLink._read_frames_stream does; False (nothing done) with the codec off or signing on."},
     {"read", (PyCFunction)(void (*)(void))Reader_read, METH_FASTCALL,
      "read(fd, t_rx): every datagram waiting on the link's UDP socket, handled as PymavlinkLink._read_datagrams; "
      "False (nothing read) when the Python path must read: no UDP socket, the codec off, or signing on."},
@@ -1356,7 +1447,7 @@ static int reader_names(void)
     I(k_motors_vehicle_t, "motors_vehicle_t"); I(k_motors_source, "motors_source");
     I(s_AQ, "ATTITUDE_QUATERNION"); I(s_AOS, "ACTUATOR_OUTPUT_STATUS"); I(k_sock, "_sock"); I(k_codec_attr, "codec");
     I(k_available, "available"); I(k_mav, "mav"); I(k_signing, "signing"); I(k_secret_key, "secret_key");
-    I(k_fast_in, "_fast_in");
+    I(k_fast_in, "_fast_in"); I(k_sbuf, "_sbuf");
 #undef I
     return 0;
 }

@@ -291,14 +291,16 @@ class PymavlinkLink(Transport):
                          mavlink2.MAVLINK_MSG_ID_SYS_STATUS: self._fast_sys_status,
                          mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._fast_extended_sys_state,
                          mavlink2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self._fast_servo_output_raw}
+        self._sbuf = b""  # a stream's bytes of a frame not complete yet (_read_frames_stream)
         #: the compiled read path (``offboard.native._codec.Reader``), or None: see :meth:`_make_reader`
         self._creader = self._make_reader()
         #: ``offboard.native._codec.Codec.rate_setpoint`` (:meth:`send_rate_setpoint` compiled), or None
         self._rate_frame = getattr(self.codec.native, "rate_setpoint", None)
 
     #: the Python steps of the UDP read path that ``offboard.native._codec.Reader`` does in C
-    _READ_PATH = ("_read_datagrams", "_read_frames", "_fast_attitude", "_fast_local_position",
-                  "_fast_actuator_output_status", "_state_attitude", "_state_position", "_publish")
+    _READ_PATH = ("_read_datagrams", "_read_frames", "_read_frames_stream", "_fast_attitude",
+                  "_fast_local_position", "_fast_actuator_output_status", "_state_attitude", "_state_position",
+                  "_publish")
 
     def _make_reader(self):
         """The compiled read path, or None (kernels not built or off, or a subclass that overrides a
@@ -1017,7 +1019,72 @@ class PymavlinkLink(Transport):
             except OSError:
                 break
             self.stats.rx_bytes += len(data)
-            self._parse(data, None, t_rx)
+            cr = self._creader
+            if cr is not None and cr.frames(data, t_rx):
+                continue  # the compiled framer (offboard.native._codec.Reader.frames)
+            if self.codec.available and self.mav.signing.secret_key is None:
+                self._read_frames_stream(data, t_rx)
+            else:
+                if self._sbuf:  # a partial frame cut before signing went on: pymavlink has the rest
+                    data, self._sbuf = self._sbuf + data, b""
+                self._parse(data, None, t_rx)
+
+    def _read_frames_stream(self, data: bytes, t_rx: float) -> None:
+        """Bytes of a stream (serial, TCP) cut into frames, each handled as a one-frame datagram.
+
+        pymavlink's parser reads a stream byte by byte (about 10 us a message here, several times
+        that on a Cortex-A7), so its frames are cut here as pymavlink cuts them: a run of bytes
+        before a start marker (0xFD, 0xFE) is one piece, a frame is its header's length (a
+        signature's 13 bytes included), and a frame not complete yet waits in ``_sbuf`` for the
+        next read. Each frame then goes the way of a datagram of one frame
+        (:meth:`_read_datagrams`): a message the link does not use, or of another system, is
+        skipped; a state or status frame of the vehicle is decoded by the codec; everything else
+        (a garbage run, a bad CRC, MAVLink 1, a signed frame, other messages) goes to pymavlink's
+        parser, whole and in order, which then never holds a partial frame. The compiled
+        ``Reader.frames`` does the same.
+        """
+        buf = self._sbuf + data if self._sbuf else data
+        handlers = self._handlers
+        tsys = self.target_system
+        fast = self._fast_in
+        decode = self.codec.decode
+        stats = self.stats
+        n = len(buf)
+        i = 0
+        while i < n:
+            b0 = buf[i]
+            if b0 != 0xFD and b0 != 0xFE:  # a run of bytes before the next start marker
+                j = i + 1
+                while j < n and buf[j] != 0xFD and buf[j] != 0xFE:
+                    j += 1
+                self._parse(buf[i:j], None, t_rx)
+                i = j
+                continue
+            if n - i < 3:
+                break
+            end = i + (12 + buf[i + 1] + (13 if buf[i + 2] & 1 else 0) if b0 == 0xFD else 8 + buf[i + 1])
+            if end > n:
+                break
+            frame = buf[i:end]
+            i = end
+            if b0 == 0xFD:
+                mid = frame[7] | frame[8] << 8 | frame[9] << 16
+                if mid not in handlers or frame[5] != tsys:
+                    stats.rx_skipped += 1
+                    continue
+                if frame[6] == 1:
+                    h = fast.get(mid)
+                    if h is not None:
+                        vals = decode(frame)
+                        if vals is not None:
+                            stats.rx_messages += 1
+                            h(vals, t_rx)
+                            continue
+            elif len(frame) > 8 and (frame[5] not in handlers or frame[3] != tsys):  # MAVLink 1
+                stats.rx_skipped += 1
+                continue
+            self._parse(frame, None, t_rx)
+        self._sbuf = bytes(buf[i:])
 
     def _parse(self, data: bytes, addr, t_rx: float) -> None:
         """pymavlink's parser over ``data`` (a whole datagram, a frame of one, or a piece of a
