@@ -55,14 +55,21 @@ def calls():
 
 
 def test_calls_per_step_on_the_hot_path(calls):
-    """A lockstep step (one datagram of three frames in, one setpoint out): two recvfrom (the
-    datagram, then EAGAIN), one sendto, one reader wake-up and one control step in the link and
+    """A lockstep step (one datagram of three frames in, one setpoint out): one compiled read
+    (``Reader.read``; with only the compiled drain one ``recv_all``; in pure Python two recvfrom:
+    the datagram, then EAGAIN), one sendto, one reader wake-up and one control step in the link and
     the runner, and at most ``CALL_BUDGET`` Python-level calls in all: a load-independent
     measure of the work per step (CPU times move 2x between runs on this shared VM)."""
     r = calls
     assert r["status"] == "completed", r
     assert abs(r["steps"] - 500) <= 2, r
-    if "recv_all" in r["socket_calls"]:  # the compiled reader: one call reads both
+    if "Reader.read" in r["socket_calls"]:  # the compiled read path: one call (one recvmmsg) a step
+        assert r["socket_calls"]["Reader.read"] == pytest.approx(1.0, abs=0.05), r
+        assert r["socket_calls"].get("recvfrom", 0.0) == 0.0 and "recv_all" not in r["socket_calls"], r
+        # the read path, the row and the envelope check compiled: 36 calls a step (59 without
+        # them, 118 with no kernel)
+        assert r["total"] <= 45.0, r
+    elif "recv_all" in r["socket_calls"]:  # the compiled reader: one call reads both
         assert r["socket_calls"]["recv_all"] == pytest.approx(1.0, abs=0.05), r
         assert r["socket_calls"].get("recvfrom", 0.0) == 0.0, r
     else:
