@@ -250,8 +250,11 @@ def write_ulog(path: str | Path, columns: Mapping[str, np.ndarray], *, torque: n
     """
     t = np.asarray(columns["t"], dtype=float)
     keep = np.isfinite(t)
-    cols = {k: np.asarray(v)[keep] for k, v in columns.items()}
-    t = t[keep]
+    if keep.all():  # every row (a flight's log): the columns as they are, no copy (peak memory, issue 16)
+        cols = {k: np.asarray(v) for k, v in columns.items()}
+    else:
+        cols = {k: np.asarray(v)[keep] for k, v in columns.items()}
+        t = t[keep]
     n = int(t.size)
     if n == 0:
         raise ULogError(f"{path}: no row with a finite t: nothing to write")
@@ -382,7 +385,7 @@ def write_ulog(path: str | Path, columns: Mapping[str, np.ndarray], *, torque: n
         ev_idx = np.append(ev_idx, min(i, n))
     order = np.argsort(ev_idx, kind="stable")
     dest = Path(path)
-    raw = row.tobytes()
+    raw = row.view(np.uint8)  # the records' bytes, without a copy (row.tobytes() doubled the peak)
     size = row.dtype.itemsize
     with _replacing(dest, "wb") as fh:
         fh.write(head)
