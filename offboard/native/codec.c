@@ -615,14 +615,17 @@ static PyObject *codec_recv_all(PyObject *mod, PyObject *const *args, Py_ssize_t
 
 static PyTypeObject CodecType;
 
-/* the Reader's receive buffers: one recvmmsg fills up to RX_BATCH datagrams (the Python's batch,
- * pymavlink_link._RX_BATCH); 64 KiB each, the largest UDP datagram (pages not touched are not
- * resident) */
+/* a Reader's receive buffers: one recvmmsg fills up to RX_BATCH datagrams (the Python's batch,
+ * pymavlink_link._RX_BATCH); 64 KiB each, the largest UDP datagram. Each Reader has its own (a
+ * handler that lets another thread read another link cannot overwrite them), allocated zeroed on
+ * the first read: pages never written are not resident. */
 #define RX_BATCH 64
-static uint8_t mm_buf[RX_BATCH][65536];
-static struct iovec mm_iov[RX_BATCH];
-static struct mmsghdr mm_hdr[RX_BATCH];
-static struct sockaddr_storage mm_name[RX_BATCH];
+typedef struct {
+    uint8_t buf[RX_BATCH][65536];
+    struct iovec iov[RX_BATCH];
+    struct mmsghdr hdr[RX_BATCH];
+    struct sockaddr_storage name[RX_BATCH];
+} MMBufs;
 
 typedef struct {
     PyObject_HEAD
@@ -636,6 +639,7 @@ typedef struct {
     /* counters not yet added to link.stats (flushed before any call into Python and at the end) */
     long d_rx_messages, d_rx_bytes, d_rx_bad, d_rx_skipped, d_rx_foreign, d_states, d_overwritten;
     int fam_fd, fam_ok; /* the socket whose family was looked at, and whether it is AF_INET */
+    MMBufs *mm;         /* NULL until the first read */
 } ReaderObject;
 
 static PyObject *k_att_rx, *k_att_t, *k_pending_att, *k_pv, *k_pv_prev_t, *k_att_tol, *k_last_t, *k_seq,
@@ -1298,24 +1302,29 @@ static PyObject *Reader_read(ReaderObject *r, PyObject *const *args, Py_ssize_t 
     /* Batches of up to RX_BATCH datagrams, one recvmmsg each, handled in order; a batch that is not
      * full means the socket was empty (the Python's `len(batch) < _RX_BATCH: break`, without the
      * failing recvfrom that ends its drain). */
+    if (r->mm == NULL && (r->mm = PyMem_Calloc(1, sizeof(MMBufs))) == NULL) {
+        Py_DECREF(handlers);
+        return PyErr_NoMemory();
+    }
+    MMBufs *mm = r->mm;
     for (;;) {
         for (int i = 0; i < RX_BATCH; i++) {
-            mm_iov[i].iov_base = mm_buf[i];
-            mm_iov[i].iov_len = sizeof(mm_buf[i]);
-            memset(&mm_hdr[i], 0, sizeof(mm_hdr[i]));
-            mm_hdr[i].msg_hdr.msg_iov = &mm_iov[i];
-            mm_hdr[i].msg_hdr.msg_iovlen = 1;
-            mm_hdr[i].msg_hdr.msg_name = &mm_name[i];
-            mm_hdr[i].msg_hdr.msg_namelen = sizeof(mm_name[i]);
+            mm->iov[i].iov_base = mm->buf[i];
+            mm->iov[i].iov_len = sizeof(mm->buf[i]);
+            memset(&mm->hdr[i], 0, sizeof(mm->hdr[i]));
+            mm->hdr[i].msg_hdr.msg_iov = &mm->iov[i];
+            mm->hdr[i].msg_hdr.msg_iovlen = 1;
+            mm->hdr[i].msg_hdr.msg_name = &mm->name[i];
+            mm->hdr[i].msg_hdr.msg_namelen = sizeof(mm->name[i]);
         }
-        int got = recvmmsg(fd, mm_hdr, RX_BATCH, MSG_DONTWAIT, NULL);
+        int got = recvmmsg(fd, mm->hdr, RX_BATCH, MSG_DONTWAIT, NULL);
         if (got < 0) {
             if (errno == EINTR && PyErr_CheckSignals() < 0) err = 1;
             break; /* EAGAIN, EINTR, ECONNREFUSED, ...: nothing (more) to read now */
         }
         for (int i = 0; i < got && !err; i++) {
-            PyObject *addr = addr_of(&mm_name[i]);
-            if (addr == NULL || read_one(r, mm_buf[i], (Py_ssize_t)mm_hdr[i].msg_len, addr, t_rx, t_rx_d, handlers,
+            PyObject *addr = addr_of(&mm->name[i]);
+            if (addr == NULL || read_one(r, mm->buf[i], (Py_ssize_t)mm->hdr[i].msg_len, addr, t_rx, t_rx_d, handlers,
                                          tsys) < 0)
                 err = 1;
             Py_XDECREF(addr);
@@ -1408,6 +1417,8 @@ static void Reader_dealloc(ReaderObject *r)
 {
     PyObject_GC_UnTrack(r);
     Reader_clear(r);
+    PyMem_Free(r->mm);
+    r->mm = NULL;
     Py_TYPE(r)->tp_free((PyObject *)r);
 }
 
