@@ -43,7 +43,9 @@ would just build it again.
 CPU per test (:func:`pytest_runtest_protocol`): with ``OFFBOARD_TEST_CPU=FILE`` set, each test
 appends one line to FILE: node id, wall s, CPU s of the pytest process, CPU s of the children it
 waited for in that test (the mock FCUs and clients it started and stopped), the 1-minute load
-average; tab-separated. The suite is CPU-bound on 2 cores (issue 16): rank tests by CPU, not wall.
+average, the pytest-xdist worker (``gw0``, ..., ``-`` without xdist) and the Unix time at the test's
+end (each worker's timeline); tab-separated. Rank the tests by CPU and by wall: under ``make test``'s
+workers the CPU is what the 2 cores share, the wall what each worker waits (issue 16).
 """
 
 from __future__ import annotations
@@ -77,6 +79,9 @@ SERIAL: dict[str, str] = {
     "test_lean_flight.py::test_lockstep_flight_process_is_lean": "< 10 s of the flight's wall time outside the flight",
     "test_netem.py::test_udp_delay_and_jitter_latency_in_the_tests_event_loop":
         "p99 latency <= 40 ms in the test's own event loop",
+    "test_envelope.py::test_a_speed_the_mock_does_not_reach_is_warned_about_live_and_recorded":
+        "the mock at --speed 100 in real time: the speed it reaches and the deadlines it misses go to "
+        "docs/reliability.md, and under three workers' load the client aborted the flight",
 }
 
 
@@ -197,4 +202,5 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
     yield
     w1, (s1, c1) = time.monotonic(), _cpu_s()
     with open(out, "a", encoding="utf-8") as fh:
-        fh.write(f"{item.nodeid}\t{w1 - w0:.3f}\t{s1 - s0:.3f}\t{c1 - c0:.3f}\t{os.getloadavg()[0]:.2f}\n")
+        fh.write(f"{item.nodeid}\t{w1 - w0:.3f}\t{s1 - s0:.3f}\t{c1 - c0:.3f}\t{os.getloadavg()[0]:.2f}"
+                 f"\t{getattr(item.config, 'workerinput', {}).get('workerid', '-')}\t{time.time():.1f}\n")

@@ -350,6 +350,11 @@ def test_hostile_ftp_and_fence_messages_over_udp_leave_the_mock_serving():
                                               rng.randrange(-2**31, 2**31), rng.randrange(-2**31, 2**31),
                                               rng.choice([float("inf"), 0.0]), 1)
                     mav.mission_request_int_send(1, 1, rng.randrange(65536), 1)
+            # let the mock answer the burst and read its NAKs first: a request sent into a full socket
+            # buffer (the mock's or ours, behind 390 datagrams, on a loaded machine) is lost on the way,
+            # which says nothing of whether the mock still serves
+            while c.replies(1.0, count=10**6):
+                pass
             c.seq = 40000
             assert c.list_dir("/log") == ["S", "S"]
             hb = c.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=5)

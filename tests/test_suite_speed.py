@@ -91,8 +91,10 @@ def test_cpu_per_test_is_written_when_asked(tmp_path):
     assert p.returncode == 0, p.stdout + p.stderr
     rows = [ln.split("\t") for ln in out.read_text().splitlines()]
     assert [r[0].rsplit("::", 1)[1] for r in rows] == ["test_child", "test_nothing"]
-    child, nothing = ([float(x) for x in r[1:]] for r in rows)
+    child, nothing = ([float(x) for x in r[1:5]] for r in rows)
     assert child[2] > 0.05 and nothing[2] == 0.0  # the child's CPU is counted in its test only
+    assert [r[5] for r in rows] == ["-", "-"]  # no pytest-xdist worker
+    assert 0.0 <= float(rows[1][6]) - float(rows[0][6]) < 60.0  # the end times, in order
 
 
 EARLY = '''
