@@ -593,10 +593,18 @@ telemetry_timeout = 1.0  # lockstep on a shared machine (see _shared.shipped_fli
 @pytest.mark.slow
 @pytest.mark.parametrize("flight,transport", [("yaw120", "pymavlink"), ("yaw135", "mavsdk")])
 def test_geodesic_yaw_overshoot_below_hierarchical(tmp_path, flight, transport):
-    """Table 6.7 (120 deg) and section 6.3.3 (135 deg): the geodesic law overshoots less."""
+    """Table 6.7 (120 deg) and section 6.3.3 (135 deg): the geodesic law overshoots less.
+
+    The shipped flight with 3 s after the step instead of 9 (duration 10 -> 4 s): the yaw peaks
+    0.5-0.8 s after the step with either law (yaw120 / yaw135, lockstep, seed 1), so the
+    overshoot (6.6) is the same number; the rest of the hover only cost CPU (issue 16)."""
     laws = ("hierarchical", "geodesic")
+    path = shipped_flight(flight, tmp_path)
+    text = path.read_text(encoding="utf-8")
+    assert text.count("duration = 10.0") == 1
+    path.write_text(text.replace("duration = 10.0", "duration = 4.0"), encoding="utf-8")
     # both laws side by side: two mocks, two clients, two run folders
-    runs = fly_cli_together([(shipped_flight(flight, tmp_path), tmp_path / "logs",
+    runs = fly_cli_together([(path, tmp_path / "logs",
                               ("--mock", "--lockstep", "--speed", "3", "--law", law, "--transport", transport))
                              for law in laws])
     res = {}
@@ -616,11 +624,19 @@ def test_geodesic_yaw_overshoot_below_hierarchical(tmp_path, flight, transport):
 def test_feedforward_lowers_the_circle_tracking_error(tmp_path):
     """The shipped circle_2p5 files (2.5 rad/s, command filter omega_n = 30 rad/s, (6.9)):
     docs/results.md row C17 measures RMS 6.44 cm with, 20.51 cm without feedforward (row C5,
-    Table 6.6's omega_n = 20 rad/s set by the report, 7.84 / 20.51 cm)."""
+    Table 6.6's omega_n = 20 rad/s set by the report, 7.84 / 20.51 cm). Flown here with 6 s on
+    the circle after the 3 s spin-up instead of 12 s (2.4 laps at 2.5 rad/s, the error periodic
+    by then; issue 16)."""
     rms = {}
     names = ("circle_2p5", "circle_2p5_noff")
-    runs = fly_cli_together([(shipped_flight(n, tmp_path), tmp_path / "logs",
-                              ("--mock", "--lockstep", "--speed", "3")) for n in names])
+    paths = []
+    for n in names:
+        path = shipped_flight(n, tmp_path)
+        text = path.read_text(encoding="utf-8")
+        assert text.count("duration = 15.0") == 1
+        path.write_text(text.replace("duration = 15.0", "duration = 9.0"), encoding="utf-8")
+        paths.append(path)
+    runs = fly_cli_together([(p, tmp_path / "logs", ("--mock", "--lockstep", "--speed", "3")) for p in paths])
     for name, (rc, out, err, run_dir) in zip(names, runs):
         assert rc == 0, err
         _, summary, _ = load_run(run_dir)

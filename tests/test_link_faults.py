@@ -191,11 +191,17 @@ def test_slow_lockstep_flight_is_not_taken_for_a_lost_heartbeat(tmp_path):
     """A lockstep mock behind a relay that delays each datagram by 8 ms runs at about a fifth
     of real time: its 1 Hz HEARTBEAT comes every 3-5 s of wall clock while its states flow.
     The flight must go through (the heartbeat checks count vehicle time too) and repeat the
-    clean lockstep flight bit for bit, the relay's delay making no difference to what is flown."""
+    clean lockstep flight bit for bit, the relay's delay making no difference to what is flown.
+
+    The flight: yaw30 with 2 s of experiment (the 4 m / 30 deg step at t = 1 s), flown level at
+    1 m (the step's 2 m climb left out) after a 2 m/s take-off: 7-8 s of vehicle time, of which the
+    delayed run flies each second in 4-5 s of wall clock, with the mock at most of a core (issue 16:
+    44 s of CPU with the climb, a 1 m/s take-off and the 3 m to land from)."""
     path = tmp_path / "slow.toml"
     text = (REPO / "flights" / "yaw30.toml").read_text(encoding="utf-8")
     for a, b in (("duration = 10.0", "duration = 2.0"), ("settle_time = 2.0", "settle_time = 0.5"),
-                 ('name = "yaw30"', 'name = "slow"')):
+                 ("position = [0.0, 4.0, -3.0]", "position = [0.0, 4.0, -1.0]"),
+                 ("takeoff_speed = 1.0", "takeoff_speed = 2.0"), ('name = "yaw30"', 'name = "slow"')):
         assert a in text
         text = text.replace(a, b)
     path.write_text(text, encoding="utf-8")

@@ -13,6 +13,7 @@ is the one flown with PX4's estimate (the option changes nothing of the thesis's
 
 from __future__ import annotations
 
+import concurrent.futures
 import csv
 import json
 import math
@@ -352,9 +353,12 @@ def test_yaw135_flies_on_the_motion_capture_on_the_mock(tmp_path):
     text = flight.read_text().replace("noise = false", "noise = true")
     flight.write_text(text)
     port = free_udp_port()
-    runs = {"px4": _fly(flight, tmp_path / "px4"),
-            "mocap": _fly(flight, tmp_path / "mocap", "--position-source", "mocap",
-                          "--mocap-url", f"udpin://127.0.0.1:{port}")}
+    # side by side (lockstep: each flight is what it would be alone)
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        px4 = pool.submit(_fly, flight, tmp_path / "px4")
+        mocap = pool.submit(_fly, flight, tmp_path / "mocap", "--position-source", "mocap",
+                            "--mocap-url", f"udpin://127.0.0.1:{port}")
+        runs = {"px4": px4.result(), "mocap": mocap.result()}
     s = {k: json.loads((r / "summary.json").read_text()) for k, r in runs.items()}
     assert s["mocap"]["status"] == "completed"
     ps = s["mocap"]["position_source"]
