@@ -27,15 +27,16 @@ demo: $(STAMP)
 	$(BIN)/offboard fly flights/yaw135.toml --mock
 	$(BIN)/offboard fly flights/yaw135.toml --mock --law geodesic
 
-# `make test TEST_WORKERS=3`: the suite on 3 pytest-xdist workers (most tests wait on flights that
-# run in real time), then the tests marked `serial` (they bound wall or CPU time: tests/conftest.py)
-# alone; both passes run, and make fails if either failed (none selected, pytest's 5, is no failure).
-# TEST_WORKERS=0 (the default until two quiet full runs pass in parallel: issue 16) and PX4_SITL_DIR
-# set (the px4 tier: one PX4 instance at a time) run everything in one process, as before.
+# `make test`: the suite on TEST_WORKERS pytest-xdist workers (4 on this 2-core machine: most tests
+# wait on flights that run in real time), then the tests marked `serial` (they bound wall or CPU
+# time: tests/conftest.py SERIAL) alone, collected from their own files only; both passes run, and
+# make fails if either failed (none selected, pytest's 5, is no failure). Measured (docs/suite_speed.md):
+# both passes 9-10 min, against 25 min in one process. TEST_WORKERS=0 and PX4_SITL_DIR set (the px4
+# tier: one PX4 instance at a time) run everything in one process, as before.
 # `make test OFFBOARD_TEST_CPU=FILE` also appends each test's wall and CPU time (its own and its
-# children's: the mocks and clients it ran) to FILE, to rank the CPU-bound suite by CPU
-# (tests/conftest.py, docs/suite_speed.md).
-TEST_WORKERS ?= 0
+# children's: the mocks and clients it ran), the worker and the end time to FILE, to rank the suite
+# by CPU and by wall (tests/conftest.py, docs/suite_speed.md).
+TEST_WORKERS ?= 4
 ifneq ($(strip $(PX4_SITL_DIR)),)
 override TEST_WORKERS := 0
 endif
@@ -44,7 +45,8 @@ ifeq ($(strip $(TEST_WORKERS)),0)
 	$(BIN)/python -m pytest -q
 else
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m "not serial"; a=$$?; \
-	$(BIN)/python -m pytest -q -m serial; b=$$?; [ $$b -eq 5 ] && b=0; \
+	$(BIN)/python -m pytest -q -m serial $$($(BIN)/python tests/conftest.py serial-files); b=$$?; \
+	[ $$b -eq 5 ] && b=0; \
 	[ $$a -eq 0 ] && [ $$b -eq 0 ]
 endif
 

@@ -85,6 +85,14 @@ SERIAL: dict[str, str] = {
 }
 
 
+def serial_files() -> list[str]:
+    """The test files that hold a :data:`SERIAL` test, as ``tests/test_x.py`` (sorted): what the
+    Makefile's ``serial`` pass collects, instead of the whole suite (5-6 s of collection that
+    nothing else overlaps). A module that marks its own tests ``@pytest.mark.serial`` must be named
+    in :data:`SERIAL` too (tests/test_suite_speed.py checks it)."""
+    return sorted({f"tests/{key.split('::', 1)[0]}" for key in SERIAL})
+
+
 def _serial_reason(nodeid: str) -> str | None:
     """The :data:`SERIAL` reason of ``nodeid`` (``tests/test_x.py::test_y[param]``), or None."""
     base = nodeid.split("[", 1)[0]
@@ -204,3 +212,12 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
     with open(out, "a", encoding="utf-8") as fh:
         fh.write(f"{item.nodeid}\t{w1 - w0:.3f}\t{s1 - s0:.3f}\t{c1 - c0:.3f}\t{os.getloadavg()[0]:.2f}"
                  f"\t{getattr(item.config, 'workerinput', {}).get('workerid', '-')}\t{time.time():.1f}\n")
+
+
+if __name__ == "__main__":  # the Makefile's serial pass: ``python tests/conftest.py serial-files``
+    import sys
+
+    if sys.argv[1:] == ["serial-files"]:
+        print(" ".join(serial_files()))
+    else:
+        sys.exit("usage: python tests/conftest.py serial-files")

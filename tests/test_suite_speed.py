@@ -71,6 +71,17 @@ def test_source_dirs_exist(name):
     assert (ROOT / name).is_dir()
 
 
+def test_serial_files_hold_every_serial_test():
+    """The Makefile's serial pass collects only :func:`conftest.serial_files`: every file named there
+    exists, and no other test module marks a test ``serial`` itself (it would never run in ``make test``)."""
+    from conftest import serial_files
+
+    files = serial_files()
+    assert files and all((ROOT / f).is_file() for f in files), files
+    marked = [p.name for p in (ROOT / "tests").glob("test_*.py") if "mark.serial" in p.read_text(encoding="utf-8")]
+    assert not [m for m in marked if f"tests/{m}" not in files], marked
+
+
 def test_cpu_per_test_is_written_when_asked(tmp_path):
     """OFFBOARD_TEST_CPU=FILE: a line per test with its wall and CPU figures (tests/conftest.py)."""
     import subprocess
