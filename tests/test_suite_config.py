@@ -107,6 +107,7 @@ def test_without_xdist_the_group_mark_is_known(tmp_path):
 
 _FAKE_PYTHON = """#!/bin/sh
 echo "$*" >> "$FAKE_LOG"
+case "$*" in *"conftest.py serial-files") echo "tests/test_a.py tests/test_b.py"; exit 0 ;; esac
 case "$*" in *" -n "*) exit "$FAKE_PAR_RC" ;; esac
 exit "$FAKE_SER_RC"
 """
@@ -114,7 +115,8 @@ exit "$FAKE_SER_RC"
 
 def _make_test(tmp_path: Path, *args: str, par: int = 0, ser: int = 0) -> tuple[int, list[str]]:
     """``make test ARGS`` with ``BIN`` a stand-in whose ``python`` logs its arguments and exits
-    with ``par`` (the parallel pass) or ``ser`` (any other run); returns (status, the runs)."""
+    with ``par`` (the parallel pass) or ``ser`` (any other run; ``tests/conftest.py serial-files``
+    names two files); returns (status, the runs)."""
     fake = tmp_path / "bin"
     fake.mkdir(exist_ok=True)
     (fake / "python").write_text(_FAKE_PYTHON, encoding="utf-8")
@@ -131,15 +133,19 @@ def _make_test(tmp_path: Path, *args: str, par: int = 0, ser: int = 0) -> tuple[
 
 
 def test_make_test_runs_both_passes_and_fails_on_either(tmp_path):
-    """``make test TEST_WORKERS=3``: the parallel pass without the serial tests, then the serial
-    ones; both always run; make fails when either pass failed, where "no test selected" (pytest's
-    5) is no failure of the serial pass. The default and the px4 tier: one plain run."""
-    par = "-m pytest -q -n 3 --dist loadgroup -m not serial"
-    ser = "-m pytest -q -m serial"
-    for p_rc, s_rc, fails in ((0, 0, False), (1, 0, True), (0, 1, True), (0, 5, False), (5, 0, True),
-                              (2, 1, True)):
-        rc, runs = _make_test(tmp_path, "TEST_WORKERS=3", par=p_rc, ser=s_rc)
-        assert ((rc != 0), runs) == (fails, [par, ser]), (p_rc, s_rc, rc, runs)
-    rc, runs = _make_test(tmp_path, ser=1)
+    """``make test`` (4 workers by default) and ``make test TEST_WORKERS=3``: the parallel pass
+    without the serial tests, then the serial ones, collected from the files conftest names; both
+    always run; make fails when either pass failed, where "no test selected" (pytest's 5) is no
+    failure of the serial pass. ``TEST_WORKERS=0`` and the px4 tier: one plain run."""
+    files = "tests/conftest.py serial-files"
+    ser = "-m pytest -q -m serial tests/test_a.py tests/test_b.py"
+    for workers in ((), ("TEST_WORKERS=3",)):
+        par = f"-m pytest -q -n {workers[0][-1] if workers else 4} --dist loadgroup -m not serial"
+        for p_rc, s_rc, fails in ((0, 0, False), (1, 0, True), (0, 1, True), (0, 5, False), (5, 0, True),
+                                  (2, 1, True)):
+            rc, runs = _make_test(tmp_path, *workers, par=p_rc, ser=s_rc)
+            assert ((rc != 0), runs) == (fails, [par, files, ser]), (workers, p_rc, s_rc, rc, runs)
+    rc, runs = _make_test(tmp_path, "TEST_WORKERS=0", ser=1)
     assert rc != 0 and runs == ["-m pytest -q"]
+    assert _make_test(tmp_path, "PX4_SITL_DIR=/nowhere") == (0, ["-m pytest -q"])
     assert _make_test(tmp_path, "TEST_WORKERS=3", "PX4_SITL_DIR=/nowhere") == (0, ["-m pytest -q"])

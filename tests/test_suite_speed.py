@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import struct
 from pathlib import Path
 
@@ -78,7 +79,8 @@ def test_serial_files_hold_every_serial_test():
 
     files = serial_files()
     assert files and all((ROOT / f).is_file() for f in files), files
-    marked = [p.name for p in (ROOT / "tests").glob("test_*.py") if "mark.serial" in p.read_text(encoding="utf-8")]
+    uses = re.compile(r"^\s*(@pytest\.mark\.serial\b|pytestmark\b.*\bmark\.serial\b)", re.M)
+    marked = [p.name for p in (ROOT / "tests").glob("test_*.py") if uses.search(p.read_text(encoding="utf-8"))]
     assert not [m for m in marked if f"tests/{m}" not in files], marked
 
 
