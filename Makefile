@@ -32,8 +32,8 @@ demo: $(STAMP)
 # time: tests/conftest.py SERIAL) alone, collected from their own files only; both passes run, and
 # make fails if either failed (none selected, pytest's 5, is no failure). Measured (docs/suite_speed.md,
 # 2026-12-21, two runs in a row, load <= 7.3): 9 min 33 s and 9 min 38 s (8.2 min parallel + 1.3 min
-# serial), 0 failed, against about 25 min in one process; 3 workers left CPU idle (11.5 min) and 5
-# only added load. TEST_WORKERS=0 and PX4_SITL_DIR set (the px4 tier: one PX4 instance at a time)
+# serial), 0 failed, against about 25 min in one process; 3 workers left CPU idle (11.5 min, before
+# the tests' shorter flights) and 5 only added load. TEST_WORKERS=0 and PX4_SITL_DIR set (the px4 tier: one PX4 instance at a time)
 # run everything in one process, as before.
 # `make test OFFBOARD_TEST_CPU=FILE` also appends each test's wall and CPU time (its own and its
 # children's: the mocks and clients it ran), the worker and the end time to FILE, to rank the suite

@@ -2,11 +2,12 @@
 
 ``make test`` runs the suite in two passes (Makefile, target ``test``):
 
-1. ``pytest -n 3 --dist loadgroup -m "not serial"``: three worker processes on the 2 cores. Most
+1. ``pytest -n 4 --dist loadgroup -m "not serial"``: four worker processes on the 2 cores. Most
    tests wait on flights that run in real time (the mock FCU and the client are separate
-   processes that sleep between steps), so three at once keep the cores busy;
-2. ``pytest -m serial``: the tests marked ``serial`` alone, one at a time, because they measure
-   wall time or CPU time against a bound (:data:`SERIAL`).
+   processes that sleep between steps), so four at once keep the cores 1.5-1.7 busy (three left
+   them idle, five only added load: docs/suite_speed.md);
+2. ``pytest -m serial FILES``: the tests marked ``serial`` alone, one at a time, because they measure
+   wall time or CPU time against a bound (:data:`SERIAL`); FILES is :func:`serial_files`.
 
 With ``PX4_SITL_DIR`` set (the ``px4`` tier: one PX4 instance at a time, ``tests/_px4.py``) the
 Makefile runs everything in one process, as before.
