@@ -625,8 +625,8 @@ def test_feedforward_lowers_the_circle_tracking_error(tmp_path):
     """The shipped circle_2p5 files (2.5 rad/s, command filter omega_n = 30 rad/s, (6.9)):
     docs/results.md row C17 measures RMS 6.44 cm with, 20.51 cm without feedforward (row C5,
     Table 6.6's omega_n = 20 rad/s set by the report, 7.84 / 20.51 cm). Flown here with 6 s on
-    the circle after the 3 s spin-up instead of 12 s (2.4 laps at 2.5 rad/s, the error periodic
-    by then; issue 16)."""
+    the circle after the 3 s spin-up instead of 12 s (2.4 laps at 2.5 rad/s; the ratio asserted is
+    the same; issue 16)."""
     rms = {}
     names = ("circle_2p5", "circle_2p5_noff")
     paths = []

@@ -195,8 +195,8 @@ def test_slow_lockstep_flight_is_not_taken_for_a_lost_heartbeat(tmp_path):
 
     The flight: yaw30 with 2 s of experiment (the 4 m / 30 deg step at t = 1 s), flown level at
     1 m (the step's 2 m climb left out) after a 2 m/s take-off: 7-8 s of vehicle time, of which the
-    delayed run flies each second in 4-5 s of wall clock, with the mock at most of a core (issue 16:
-    44 s of CPU with the climb, a 1 m/s take-off and the 3 m to land from)."""
+    delayed run flies each second in 4-5 s of wall clock, the mock busy most of a core at its barrier
+    (docs/suite_speed.md; issue 16: 44 s of CPU with the climb, a 1 m/s take-off and 3 m to land from)."""
     path = tmp_path / "slow.toml"
     text = (REPO / "flights" / "yaw30.toml").read_text(encoding="utf-8")
     for a, b in (("duration = 10.0", "duration = 2.0"), ("settle_time = 2.0", "settle_time = 0.5"),
