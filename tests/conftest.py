@@ -2,11 +2,12 @@
 
 ``make test`` runs the suite in two passes (Makefile, target ``test``):
 
-1. ``pytest -n 3 --dist loadgroup -m "not serial"``: three worker processes on the 2 cores. Most
+1. ``pytest -n 4 --dist loadgroup -m "not serial"``: four worker processes on the 2 cores. Most
    tests wait on flights that run in real time (the mock FCU and the client are separate
-   processes that sleep between steps), so three at once keep the cores busy;
-2. ``pytest -m serial``: the tests marked ``serial`` alone, one at a time, because they measure
-   wall time or CPU time against a bound (:data:`SERIAL`).
+   processes that sleep between steps), so four at once keep the cores 1.5-1.7 busy (three left
+   them idle, five only added load: docs/suite_speed.md);
+2. ``pytest -m serial FILES``: the tests marked ``serial`` alone, one at a time, because they measure
+   wall time or CPU time against a bound (:data:`SERIAL`); FILES is :func:`serial_files`.
 
 With ``PX4_SITL_DIR`` set (the ``px4`` tier: one PX4 instance at a time, ``tests/_px4.py``) the
 Makefile runs everything in one process, as before.
@@ -43,7 +44,9 @@ would just build it again.
 CPU per test (:func:`pytest_runtest_protocol`): with ``OFFBOARD_TEST_CPU=FILE`` set, each test
 appends one line to FILE: node id, wall s, CPU s of the pytest process, CPU s of the children it
 waited for in that test (the mock FCUs and clients it started and stopped), the 1-minute load
-average; tab-separated. The suite is CPU-bound on 2 cores (issue 16): rank tests by CPU, not wall.
+average, the pytest-xdist worker (``gw0``, ..., ``-`` without xdist) and the Unix time at the test's
+end (each worker's timeline); tab-separated. Rank the tests by CPU and by wall: under ``make test``'s
+workers the CPU is what the 2 cores share, the wall what each worker waits (issue 16).
 """
 
 from __future__ import annotations
@@ -77,7 +80,18 @@ SERIAL: dict[str, str] = {
     "test_lean_flight.py::test_lockstep_flight_process_is_lean": "< 10 s of the flight's wall time outside the flight",
     "test_netem.py::test_udp_delay_and_jitter_latency_in_the_tests_event_loop":
         "p99 latency <= 40 ms in the test's own event loop",
+    "test_envelope.py::test_a_speed_the_mock_does_not_reach_is_warned_about_live_and_recorded":
+        "the mock at --speed 100 in real time: the speed it reaches and the deadlines it misses go to "
+        "docs/reliability.md, and under three workers' load the client aborted the flight",
 }
+
+
+def serial_files() -> list[str]:
+    """The test files that hold a :data:`SERIAL` test, as ``tests/test_x.py`` (sorted): what the
+    Makefile's ``serial`` pass collects, instead of the whole suite (5-6 s of collection that
+    nothing else overlaps). A module that marks its own tests ``@pytest.mark.serial`` must be named
+    in :data:`SERIAL` too (tests/test_suite_speed.py checks it)."""
+    return sorted({f"tests/{key.split('::', 1)[0]}" for key in SERIAL})
 
 
 def _serial_reason(nodeid: str) -> str | None:
@@ -197,4 +211,14 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
     yield
     w1, (s1, c1) = time.monotonic(), _cpu_s()
     with open(out, "a", encoding="utf-8") as fh:
-        fh.write(f"{item.nodeid}\t{w1 - w0:.3f}\t{s1 - s0:.3f}\t{c1 - c0:.3f}\t{os.getloadavg()[0]:.2f}\n")
+        fh.write(f"{item.nodeid}\t{w1 - w0:.3f}\t{s1 - s0:.3f}\t{c1 - c0:.3f}\t{os.getloadavg()[0]:.2f}"
+                 f"\t{getattr(item.config, 'workerinput', {}).get('workerid', '-')}\t{time.time():.1f}\n")
+
+
+if __name__ == "__main__":  # the Makefile's serial pass: ``python tests/conftest.py serial-files``
+    import sys
+
+    if sys.argv[1:] == ["serial-files"]:
+        print(" ".join(serial_files()))
+    else:
+        sys.exit("usage: python tests/conftest.py serial-files")

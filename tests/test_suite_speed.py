@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import struct
 from pathlib import Path
 
@@ -71,6 +72,18 @@ def test_source_dirs_exist(name):
     assert (ROOT / name).is_dir()
 
 
+def test_serial_files_hold_every_serial_test():
+    """The Makefile's serial pass collects only :func:`conftest.serial_files`: every file named there
+    exists, and no other test module marks a test ``serial`` itself (it would never run in ``make test``)."""
+    from conftest import serial_files
+
+    files = serial_files()
+    assert files and all((ROOT / f).is_file() for f in files), files
+    uses = re.compile(r"^\s*(@pytest\.mark\.serial\b|pytestmark\b.*\bmark\.serial\b)", re.M)
+    marked = [p.name for p in (ROOT / "tests").glob("test_*.py") if uses.search(p.read_text(encoding="utf-8"))]
+    assert not [m for m in marked if f"tests/{m}" not in files], marked
+
+
 def test_cpu_per_test_is_written_when_asked(tmp_path):
     """OFFBOARD_TEST_CPU=FILE: a line per test with its wall and CPU figures (tests/conftest.py)."""
     import subprocess
@@ -91,8 +104,10 @@ def test_cpu_per_test_is_written_when_asked(tmp_path):
     assert p.returncode == 0, p.stdout + p.stderr
     rows = [ln.split("\t") for ln in out.read_text().splitlines()]
     assert [r[0].rsplit("::", 1)[1] for r in rows] == ["test_child", "test_nothing"]
-    child, nothing = ([float(x) for x in r[1:]] for r in rows)
+    child, nothing = ([float(x) for x in r[1:5]] for r in rows)
     assert child[2] > 0.05 and nothing[2] == 0.0  # the child's CPU is counted in its test only
+    assert [r[5] for r in rows] == ["-", "-"]  # no pytest-xdist worker
+    assert 0.0 <= float(rows[1][6]) - float(rows[0][6]) < 60.0  # the end times, in order
 
 
 EARLY = '''
