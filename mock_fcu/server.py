@@ -1220,14 +1220,22 @@ class MockFCU:
         spin = self.cfg.lockstep_spin
         if self._barrier and spin > 0.0 and timeout > 0.0:
             # poll for the answer before sleeping: saves the wake-up of a sleeping process
-            # (tens of us on a VM) per step; each poll yields the core to anyone waiting for it
-            end = time.perf_counter() + min(spin, timeout)
+            # (tens of us on a VM) per step; each poll yields the core to anyone waiting for it.
+            # When the spin runs out, sleep in select for the rest of the timeout: returning
+            # empty-handed made the caller spin again, a busy wait for as long as the client
+            # took (83-94 % of a core behind an 8 ms relay, docs/suite_speed.md)
+            t0 = time.perf_counter()
+            end = t0 + min(spin, timeout)
             socks = self._socks
             while True:
                 r = select.select(socks, [], [], 0.0)[0]
-                if r or time.perf_counter() > end:
+                if r:
                     return r
+                now = time.perf_counter()
+                if now > end:
+                    break
                 os.sched_yield()
+            timeout -= now - t0
         return select.select(self._socks, [], [], timeout if timeout > 0.0 else 0.0)[0]
 
     def _step(self) -> None:
