@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+import socket
 import struct
 import time
 
@@ -39,6 +40,10 @@ class Client:
     def __init__(self, port: int):
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255,
                                                source_component=190, dialect="common")
+        # The mock answers PARAM_REQUEST_LIST with all its parameters in one burst (PX4 paces
+        # them); 233 small datagrams cost more than the default 208 KiB of receive buffer, so a
+        # client not scheduled during the burst (4 test workers on 2 cores) lost some: hold it.
+        self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
         self.texts: list[str] = []
         self._chunks: dict[int, dict[int, str]] = {}
 

@@ -64,7 +64,7 @@ from pathlib import Path
 
 from mock_fcu.launch import MockLauncher, MockStartError
 from offboard.cli import CommandError
-from offboard.link.linkurl import free_udp_port  # the one free-port policy (re-exported)
+from offboard.link.linkurl import free_udp_port, reserve_udp_port  # the one free-port policy (re-exported)
 from offboard.sitl.process import pid_alive as _pid_alive
 
 __all__ = ["register", "run", "MockFCU", "free_udp_port", "format_summary", "clean_stale_mock_dirs",
@@ -549,6 +549,7 @@ def run(args: argparse.Namespace) -> int:
     mock = None
     tmp = None
     result = None
+    reservation = None  # the udpin port of a --mock flight until its link binds it
     csv_path = None
     meta: dict = {}
     speed = None  # how fast the vehicle's clock must run (set below)
@@ -561,7 +562,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.mock:
             clean_stale_mock_dirs()
-            port = free_udp_port()
+            # the port stays taken until the link binds it (several flights at once: the suite)
+            port, reservation = reserve_udp_port()
             url = f"udpin://127.0.0.1:{port}"
             tmp = tempfile.mkdtemp(prefix=f"{MOCK_DIR_PREFIX}{os.getpid()}-")
             mock = MockFCU(cfg, port, tmp, extra_args=mock_vehicle)
@@ -601,6 +603,12 @@ def run(args: argparse.Namespace) -> int:
             transport = make_transport(cfg.link.transport, url, cfg.link.target_system, cfg.link.source_system)
         except LinkError as exc:
             raise CommandError(str(exc)) from None
+        if reservation is not None:
+            if hasattr(transport, "port_reservation"):  # it binds the port beside the reservation
+                transport.port_reservation, reservation = reservation, None
+            else:  # MAVSDK binds on its own: release the port right before it does
+                reservation.close()
+                reservation = None
         if cfg.link.signing_key:
             # MAVLink 2 signing (pymavlink only: load_flight refuses a key with MAVSDK v4).
             from offboard.link.signing import load_key
@@ -618,6 +626,8 @@ def run(args: argparse.Namespace) -> int:
         result = run_event_loop(runner.run())
         signal.signal(signal.SIGTERM, on_term)
     finally:
+        if reservation is not None:
+            reservation.close()
         if px4 is not None:
             run_dir = result.run_dir if result is not None else None
             if run_dir is not None:

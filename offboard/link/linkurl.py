@@ -138,6 +138,33 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
     return _free_port(host, socket.SOCK_DGRAM)
 
 
+def reserve_udp_port(host: str = "127.0.0.1") -> tuple[int, socket.socket]:
+    """A free UDP port of :data:`FREE_PORT_RANGE` and a socket that keeps it taken: bound with
+    ``SO_REUSEADDR``, so that a link socket that also sets it (``PymavlinkLink``) can bind the port
+    while the reservation holds it, and nothing else can (another process's
+    :func:`free_udp_port` draw binds without it and moves on; the kernel's ephemeral choice skips
+    a port in use). :func:`free_udp_port` releases its port at once: with several flights starting
+    at once (the parallel test suite) a port drawn for a link could be taken by another process
+    in the half second before the link bound it ("Address already in use"). The caller closes the
+    socket once its link is bound (or right before a link that cannot share the port binds)."""
+    rng = random.SystemRandom()
+    for _ in range(200):
+        port = rng.randrange(*FREE_PORT_RANGE)
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            s.close()
+            continue
+        return port, s
+    port = free_udp_port(host)  # pragma: no cover - a full range
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    s.bind((host, port))
+    return port, s
+
+
 def free_tcp_port(host: str = "127.0.0.1") -> int:
     """:func:`free_udp_port` for a TCP port (a gRPC server's, e.g. ``mavsdk_server -p``)."""
     return _free_port(host, socket.SOCK_STREAM)

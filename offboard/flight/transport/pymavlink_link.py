@@ -292,6 +292,9 @@ class PymavlinkLink(Transport):
                          mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._fast_extended_sys_state,
                          mavlink2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self._fast_servo_output_raw}
         self._sbuf = b""  # a stream's bytes of a frame not complete yet (_read_frames_stream)
+        #: a socket holding the udpin port until the link binds it (closed then), or None:
+        #: :func:`offboard.link.linkurl.reserve_udp_port`
+        self.port_reservation: socket.socket | None = None
         #: the compiled read path (``offboard.native._codec.Reader``), or None: see :meth:`_make_reader`
         self._creader = self._make_reader()
         #: ``offboard.native._codec.Codec.rate_setpoint`` (:meth:`send_rate_setpoint` compiled), or None
@@ -348,6 +351,9 @@ class PymavlinkLink(Transport):
                 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
                 s.bind((self.host, self.port))
+                res, self.port_reservation = self.port_reservation, None
+                if res is not None:  # the port is ours now (offboard.link.linkurl.reserve_udp_port)
+                    res.close()
                 self._peer = None
             elif self.scheme == "udpout":
                 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
