@@ -1,6 +1,6 @@
 """The compiled per-step glue of the flight runner (``offboard.native._step``) against the Python
-it stands in for: ``FlightRunner._row`` (the log row, bit for bit) and ``envelope_breach`` (the
-fast ``inside`` check: True exactly when every count is within the envelope, and then
+it stands in for: ``FlightRunner._row`` (the log row, bit for bit) and ``envelope_breach``'s fast
+exit (``inside``: True exactly when every count is within the envelope, and then the Python
 ``envelope_breach`` says None).
 
 Seeded random states and commands: finite, huge, NaN and infinite values, zero and unnormalised
@@ -96,7 +96,16 @@ def test_row_is_the_python_row_bit_for_bit(seed):
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_inside_is_true_exactly_when_every_count_is_within_the_envelope(seed):
+def test_inside_is_true_exactly_when_every_count_is_within_the_envelope(seed, monkeypatch):
+    """``inside`` against the pure-Python ``envelope_breach`` (its compiled fast exit off), and
+    ``envelope_breach`` with the fast exit gives the same verdicts and messages."""
+    import offboard.flight.runner as runner
+
+    def python_breach(*args):
+        with monkeypatch.context() as m:
+            m.setattr(runner, "_inside", None)
+            return envelope_breach(*args)
+
     rng = random.Random(100 + seed)
     safety = SimpleNamespace(max_tilt_deg=35.0, max_rate_deg_s=400.0)
     tilt_cos, rate2 = math.cos(math.radians(35.0)), math.radians(400.0) ** 2
@@ -109,7 +118,8 @@ def test_inside_is_true_exactly_when_every_count_is_within_the_envelope(seed):
         w = tuple(_f(rng, scale) for _ in range(3))
         ok = step.inside(p, q, w, tilt_cos, rate2, lo, hi)
         for landing in (False, True):
-            breach = envelope_breach(p, q, w, safety, tilt_cos, rate2, lo, hi, landing)
+            breach = python_breach(p, q, w, safety, tilt_cos, rate2, lo, hi, landing)
+            assert envelope_breach(p, q, w, safety, tilt_cos, rate2, lo, hi, landing) == breach
             if ok:
                 assert breach is None
         # False exactly when the reference's fast exit (all three counts inside) is not taken

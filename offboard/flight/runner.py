@@ -114,6 +114,7 @@ _ndarray = np.ndarray
 #: the compiled per-step glue (``offboard/native/step.c``: the log row and the envelope's fast
 #: check, the same values as :meth:`FlightRunner._row` / :func:`envelope_breach`), or None
 _native_step = _native.load("step")
+_inside = None if _native_step is None else _native_step.inside
 MAV_LANDED_STATE_ON_GROUND = 1
 #: watchdog period, s: the watchdog runs at the latest _TICK after its previous run and, when a
 #: state arrives in the loop's thread, already in the callback of the first state after
@@ -248,6 +249,8 @@ def envelope_breach(p, q, w, safety, max_tilt_cos: float, max_rate2: float, lo, 
     landing one 0.51 m below its take-off height (issue 13): the geofence breach turned a normal
     take-off or landing into an abort.
     """
+    if _inside is not None and _inside(p, q, w, max_tilt_cos, max_rate2, lo, hi):
+        return None  # within on every count (offboard/native/step.c: the checks below, in C)
     qw, qx, qy, qz = q
     n2 = qw * qw + qx * qx + qy * qy + qz * qz
     r22 = 1.0 - 2.0 * (qx * qx + qy * qy) / (n2 or 1.0)  # b3 . e3 = cos(tilt)
@@ -459,12 +462,10 @@ class FlightRunner:
         self._hb_seen = (0, None)  # (transport.status.heartbeats, vehicle time s of the state then)
         if tuple(COLUMNS) != _ROW_COLUMNS:
             raise RuntimeError("offboard.flight.log.COLUMNS changed: update FlightRunner._row")
-        # The compiled row and envelope check (``_native_step``) unless a subclass has its own
-        # ``_row`` / ``_envelope`` (then theirs runs, in Python).
+        # The compiled row (``_native_step.row``) unless a subclass has its own ``_row`` (then
+        # theirs runs, in Python).
         cls = type(self)
         self._nrow = _native_step.row if _native_step is not None and cls._row is FlightRunner._row else None
-        self._ninside = (_native_step.inside if _native_step is not None and cls._envelope is FlightRunner._envelope
-                         else None)
         self._idle_torque = (0.0, 0.0, 0.0)
         self._idle_rates = (0.0, 0.0, 0.0)
         self._tick_fut = None  # the watchdog task waits on this future (see _TICK) ...
@@ -628,12 +629,7 @@ class FlightRunner:
             cmd = None
             tr = self.transport
             if phase in FLYING:
-                inside = self._ninside
-                if inside is not None and inside(s.p, s.q, s.w, self._max_tilt_cos, self._max_rate2, self._fence_lo,
-                                                 self._fence_hi):
-                    breach = None  # envelope_breach would return None (offboard/native/step.c)
-                else:
-                    breach = self._envelope(s)
+                breach = self._envelope(s)
                 if breach is None and mocap is not None and not mocap.fresh(t_start):
                     breach = (f"motion capture lost: no pose on {mocap.url} for more than "
                               f"{mocap.timeout:g} s")

@@ -147,21 +147,8 @@ def reserve_udp_port(host: str = "127.0.0.1") -> tuple[int, socket.socket]:
     at once (the parallel test suite) a port drawn for a link could be taken by another process
     in the half second before the link bound it ("Address already in use"). The caller closes the
     socket once its link is bound (or right before a link that cannot share the port binds)."""
-    rng = random.SystemRandom()
-    for _ in range(200):
-        port = rng.randrange(*FREE_PORT_RANGE)
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host, port))
-        except OSError:
-            s.close()
-            continue
-        return port, s
-    port = free_udp_port(host)  # pragma: no cover - a full range
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    s.bind((host, port))
+    port, s = _draw_port(host, socket.SOCK_DGRAM, keep=True)
+    assert s is not None  # keep=True
     return port, s
 
 
@@ -171,15 +158,27 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
 
 
 def _free_port(host: str, kind: int) -> int:
+    return _draw_port(host, kind, keep=False)[0]
+
+
+def _draw_port(host: str, kind: int, keep: bool) -> tuple[int, socket.socket | None]:
+    """A port of :data:`FREE_PORT_RANGE` that binds now, drawn at random (the kernel's choice after
+    200 failed draws), and, with ``keep``, the socket still bound to it (``SO_REUSEADDR`` set:
+    :func:`reserve_udp_port`); without, the socket is closed and None."""
     rng = random.SystemRandom()
-    for _ in range(200):
-        port = rng.randrange(*FREE_PORT_RANGE)
-        with socket.socket(socket.AF_INET, kind) as s:
-            try:
-                s.bind((host, port))
-            except OSError:
-                continue
-            return port
-    with socket.socket(socket.AF_INET, kind) as s:  # pragma: no cover - a full range
-        s.bind((host, 0))
-        return s.getsockname()[1]
+    ports = [rng.randrange(*FREE_PORT_RANGE) for _ in range(200)] + [0]  # 0: a full range
+    for port in ports:
+        s = socket.socket(socket.AF_INET, kind)
+        try:
+            if keep:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind((host, port))
+        except OSError:
+            s.close()
+            continue
+        port = s.getsockname()[1]
+        if keep:
+            return port, s
+        s.close()
+        return port, None
+    raise OSError(f"no free port on {host}")  # pragma: no cover - not even the kernel's choice

@@ -447,7 +447,8 @@ static PyObject *Codec_encode(CodecObject *self, PyObject *const *args, Py_ssize
 }
 
 
-/* Codec.rate_setpoint(stamp_ms, w_v, thrust, target_system, target_component): the SET_ATTITUDE_TARGET
+/* Codec.rate_setpoint(stamp_ms, w_v, thrust, target_system, target_component): w_v body rates rad/s
+ * FRD, thrust normalized 0..1, stamp_ms the answered state's time_boot_ms. The SET_ATTITUDE_TARGET
  * frame of PymavlinkLink.send_rate_setpoint (body rates, ATTITUDE_IGNORE), its conversions included:
  * float() of each value, non-finite rates sent as zero rates, thrust clamped to 0..1 (non-finite: 0),
  * int(stamp_ms) & 0xFFFFFFFF; then encode() (MAVLINK_MSG_ID_SET_ATTITUDE_TARGET must be in the table). */
@@ -596,6 +597,11 @@ static PyObject *codec_recv_all(PyObject *mod, PyObject *const *args, Py_ssize_t
  *                                PymavlinkLink._read_datagrams does; False (nothing read) when
  *                                that path does not apply (no AF_INET socket, codec off, signing
  *                                on): then the Python reads
+ *
+ * Units are the link's (offboard/flight/transport/base.py): positions m and velocities m/s NED,
+ * quaternion (w, x, y, z) body FRD -> world NED, body rates rad/s FRD, vehicle time s (time_boot_ms
+ * * 1e-3; ACTUATOR_OUTPUT_STATUS time_usec * 1e-6), t_rx perf_counter s, motor outputs 0..1 (PWM
+ * microseconds scaled as base.motor_fractions does).
  *
  * The reference is offboard/flight/transport/pymavlink_link.py: _read_datagrams, _read_frames, the
  * three _fast_* handlers, and Transport._state_attitude / _state_position / PymavlinkLink._publish

@@ -6,14 +6,18 @@
  * True when the state is within the envelope on every count envelope_breach() checks: tilt
  * (cos of the tilt >= max_tilt_cos), body rate (|w|^2 <= max_rate2) and the geofence box
  * lo <= p <= hi on all three axes; the same operations in the same order as envelope_breach().
+ * Units as there: p NED m, q (w, x, y, z) body FRD -> world NED (not necessarily unit: the tilt's
+ * cosine is R[2][2] = 1 - 2 (x^2 + y^2) / |q|^2, Eq. (A.3)), w rad/s FRD, max_rate2 (rad/s)^2,
+ * lo / hi the geofence box's corners, NED m.
  * True means envelope_breach() returns None; False means the runner asks envelope_breach() itself
  * (which writes the message, and during take-off and landing lets z be below the box).
  *
  *   row(t, s, cmd, phase_value, idle, status, t_start, t_sent, exc_now) -> tuple
  *
- * FlightRunner._row: the log row of a step in COLUMNS order, with so3.quat_to_euler's operations
- * for roll / pitch / yaw (math.atan2's special cases as CPython's m_atan2) and float.__round__ for
- * the outputs' age, so the row is the reference's value for value and bit for bit
+ * FlightRunner._row: the log row of a step in COLUMNS order (DESIGN.md's units: m, m/s NED, rad,
+ * rad/s FRD; state_age ms, step us, motors_age ms), with so3.quat_to_euler's operations for roll /
+ * pitch / yaw (Eq. (A.3), then PX4's ZYX angles, rad; math.atan2's special cases as CPython's
+ * m_atan2) and float.__round__ for the outputs' age, so the row is the reference's value for value and bit for bit
  * (tests/test_native_step.py). ``idle``: the phase is one of runner._IDLE (thrust 0.0 without a
  * command, else NaN).
  *
@@ -87,7 +91,7 @@ static PyObject *step_inside(PyObject *mod, PyObject *const *args, Py_ssize_t na
     Py_RETURN_TRUE;
 }
 
-/* so3.quat_to_euler(q) */
+/* so3.quat_to_euler(q): roll, pitch, yaw (rad, ZYX) of q (w, x, y, z), Eq. (A.3) then the angles */
 static int quat_to_euler(PyObject *qo, double *roll, double *pitch, double *yaw)
 {
     double q[4];
