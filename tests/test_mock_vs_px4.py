@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import tempfile
 import time
@@ -57,6 +58,10 @@ class Vehicle:
     def __init__(self, listen_port: int, sysid: int):
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{listen_port}", source_system=245,
                                                source_component=190)
+        # the vehicle streams at full rate and this script reads in Python: with 4 test workers on
+        # 2 cores it can be descheduled for longer than the default 208 KiB of receive buffer holds,
+        # and a COMMAND_ACK was lost with the telemetry (.ci/run, 2026-12-21)
+        self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
         self.sysid = sysid
         self.hb: list[tuple[float, object]] = []
         self.last: dict[str, object] = {}
