@@ -324,11 +324,14 @@ def stages(rate: float = 250.0, duration: float = 8.0, lockstep: bool = True) ->
     datagram per step, no wake-up without a state). Counted during the experiment phase with
     ``time.thread_time`` (the main thread's CPU clock, user + system):
 
-    - ``wakeup_us``: per reader wake-up (``PymavlinkLink._readable``: recvfrom until EAGAIN,
-      decode, one control step, the setpoint's ``sendto``, the log row);
-    - ``send_us``: per setpoint, ``PymavlinkLink._write`` (the ``sendto`` syscall);
-    - ``step_us``: per control step, ``FlightRunner._on_state`` without the reading
-      (law, envelope, plan, send, log row);
+    - ``wakeup_us``: per reader wake-up (the link's reader callback, ``Reader.readable`` when
+      compiled, else ``PymavlinkLink._readable``: read until EAGAIN, decode, one control step,
+      the setpoint's ``sendto``, the log row);
+    - ``send_us``: per setpoint, ``PymavlinkLink._write`` (the ``sendto`` syscall); None with the
+      compiled step (it sends from C, inside the step);
+    - ``step_us``: per control step, the runner's state callback (``Stepper.step`` when
+      compiled, else ``FlightRunner._on_state``) without the reading (law, envelope, plan, send,
+      log row);
     - ``rest_us``: per step, the main thread's CPU outside the wake-ups (the event loop,
       timers, the heartbeat, the watchdog, the flight sequence's task);
     - ``process_us``: per step, the whole process's CPU (all threads);
@@ -375,22 +378,30 @@ def stages(rate: float = 250.0, duration: float = 8.0, lockstep: bool = True) ->
                 on[0] = phase is Phase.EXPERIMENT
             super()._set_phase(phase, message)
 
-        def _on_state(self, s):
-            t = tt()
-            super()._on_state(s)
-            acc["step"] += tt() - t
+        def _state_callback(self):
+            cb = super()._state_callback()  # the compiled step where it applies
+
+            def timed(s):
+                t = tt()
+                cb(s)
+                acc["step"] += tt() - t
+            return timed
 
     gc.callbacks.append(gc_cb)
     mock.start()
     try:
         tr = make_transport("pymavlink", f"udpin://127.0.0.1:{port}")
-        readable, write = tr._readable, tr._write
+        reader_callback, write = tr._reader_callback, tr._write
 
-        def counted_readable():
-            t = tt()
-            readable()
-            acc["wakeup"] += tt() - t
-            acc["wakeups"] += 1
+        def counted_reader_callback():
+            readable = reader_callback()  # the compiled wake-up where it applies
+
+            def counted_readable():
+                t = tt()
+                readable()
+                acc["wakeup"] += tt() - t
+                acc["wakeups"] += 1
+            return counted_readable
 
         def counted_write(buf):
             t = tt()
@@ -398,7 +409,13 @@ def stages(rate: float = 250.0, duration: float = 8.0, lockstep: bool = True) ->
             acc["send"] += tt() - t
             acc["sends"] += 1
 
-        tr._readable, tr._write = counted_readable, counted_write
+        tr._reader_callback = counted_reader_callback
+        from offboard import native
+
+        if not native.enabled():
+            # the Python path: its sends timed on their own (the compiled step sends from C,
+            # inside the step: no separate figure, send_us None)
+            tr._write = counted_write
         runner = Runner(cfg, tr, tmp / "logs", mock=True, status_file=None, handle_signals=False)
         res = run_event_loop(runner.run())
     finally:
@@ -423,7 +440,7 @@ def stages(rate: float = 250.0, duration: float = 8.0, lockstep: bool = True) ->
         "main_thread_us": (m1 - m0) / n * 1e6,
         "wakeup_us": wake / wk * 1e6,
         "step_us": (a1["step"] - a0["step"]) / n * 1e6,
-        "send_us": (a1["send"] - a0["send"]) / snd * 1e6,
+        "send_us": (a1["send"] - a0["send"]) / snd * 1e6 if a1["sends"] > a0["sends"] else None,
         "rest_us": ((m1 - m0) - wake) / n * 1e6,
         "gc_s": a1["gc"] - a0["gc"],
         "cpu_share": (c1 - c0) / (w1 - w0) if not lockstep else None,
@@ -441,7 +458,11 @@ def calls_per_step(rate: float = 250.0, duration: float = 4.0) -> dict:
     groups the calls by the file of the function (``builtins`` for C functions: syscalls,
     ``struct``, the CRC); ``total`` is their sum per step; ``socket_calls`` the socket methods
     (recvfrom, sendto) per step, and ``recv_all`` / ``Reader.read``, the compiled reader's calls
-    (each reads every waiting datagram, EAGAIN included), when it is built.
+    (each reads every waiting datagram, EAGAIN included), when it is built. With the compiled
+    wake-up (``compiled_readable``: the loop calls ``Reader.readable``) and step
+    (``compiled_steps``: the experiment's states ``offboard.native._step.Stepper`` took) the
+    profiler sees only the Python the step still calls (the trajectory); ``setpoints_per_step``
+    counts what was sent (``stats.tx_setpoints``).
     """
     import cProfile
     import pstats
@@ -459,11 +480,14 @@ def calls_per_step(rate: float = 250.0, duration: float = 4.0) -> dict:
     mock = MockFCU(cfg, port, tmp)
     prof = cProfile.Profile()
     marks: dict = {}
+    tx: dict = {}
 
     class Runner(FlightRunner):
         def _set_phase(self, phase, message=""):
             if phase in (Phase.EXPERIMENT, Phase.LAND) and phase not in marks:
                 marks[phase] = self._steps
+                st = self._stepper
+                tx[phase] = (self.transport.stats.tx_setpoints, st.counts()[0] if st is not None else 0)
                 if phase is Phase.EXPERIMENT:
                     prof.enable()
                 else:
@@ -495,6 +519,13 @@ def calls_per_step(rate: float = 250.0, duration: float = 4.0) -> dict:
             syscalls["recv_all"] = syscalls.get("recv_all", 0) + nc / n
         if name == "<method 'read' of 'offboard.native._codec.Reader' objects>":  # the compiled read path
             syscalls["Reader.read"] = syscalls.get("Reader.read", 0) + nc / n
+    (tx0, f0), (tx1, f1) = tx[Phase.EXPERIMENT], tx[Phase.LAND]
+    out.update({"setpoints_per_step": (tx1 - tx0) / n,
+                # the steps the compiled step (offboard.native._step.Stepper) took: its socket
+                # calls and its wake-up (Reader.readable, called by the loop) are C calling C,
+                # which the profiler does not see
+                "compiled_steps": f1 - f0, "compiled_readable": runner.transport._reader_callback() !=
+                runner.transport._readable})
     out.update({"steps": n, "total": sum(by.values()) / n, "socket_calls": syscalls,
                 "by_file": {k: v / n for k, v in sorted(by.items(), key=lambda kv: -kv[1])}})
     return out

@@ -30,11 +30,13 @@ def test_stages_lockstep_counts(lockstep):
 
 
 def test_stages_nest_and_sum(lockstep):
-    """The stages nest: send < control step < wake-up <= main thread <= process (+ clock
+    """The stages nest: (send <) control step < wake-up <= main thread <= process (+ clock
     granularity); the wake-ups plus the rest are the main thread's CPU; the peak resident set
     is known (Linux) and at least the current one."""
     r = lockstep
-    assert 0.0 < r["send_us"] < r["step_us"] < r["wakeup_us"], r
+    # the send is timed on its own on the Python path only (the compiled step sends from C)
+    assert r["send_us"] is None or 0.0 < r["send_us"] < r["step_us"], r
+    assert 0.0 < r["step_us"] < r["wakeup_us"], r
     assert r["wakeup_us"] * r["wakeups_per_step"] + r["rest_us"] == pytest.approx(r["main_thread_us"], rel=1e-6)
     assert r["main_thread_us"] <= r["process_us"] * 1.05 + 50.0, r
     assert r["rest_us"] >= -1.0, r
@@ -63,6 +65,16 @@ def test_calls_per_step_on_the_hot_path(calls):
     r = calls
     assert r["status"] == "completed", r
     assert abs(r["steps"] - 500) <= 2, r
+    assert r["setpoints_per_step"] == pytest.approx(1.0, abs=0.01), r
+    if r["compiled_readable"] and r["compiled_steps"]:
+        # the loop calls the compiled wake-up (Reader.readable) and it the compiled step
+        # (Stepper.step): every experiment step is taken in C, and the one Python call left per
+        # step is the trajectory's (1.5 calls a step measured 2026-12-21; 36 before, 118 with no kernel)
+        assert r["compiled_steps"] >= r["steps"] - 1, r
+        assert r["total"] <= 4.0, r
+        # the watchdog's wall-clock ticks (20 ms; more often per step under load): 0.08-0.8 calls a step
+        assert r["by_file"].get("offboard/flight/runner.py", 0.0) <= 2.0, r
+        return
     if "Reader.read" in r["socket_calls"]:  # the compiled read path: one call (one recvmmsg) a step
         assert r["socket_calls"]["Reader.read"] == pytest.approx(1.0, abs=0.05), r
         assert r["socket_calls"].get("recvfrom", 0.0) == 0.0 and "recv_all" not in r["socket_calls"], r

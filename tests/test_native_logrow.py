@@ -86,3 +86,56 @@ def test_format_rows_direct():
                                        (0.1, 1e-300, "ü")], slow)
     assert out == b"1,nan,a\n2,-inf,b\nSLOW\nSLOW\n"
     assert len(calls) == 2
+
+
+def _double(rng: random.Random) -> float:
+    r = rng.random()
+    if r < 0.25:  # any bit pattern: every exponent, NaN payloads, denormals
+        return struct.unpack("<d", struct.pack("<Q", rng.getrandbits(64)))[0]
+    if r < 0.55:
+        return rng.uniform(-1.0, 1.0) * 10.0 ** rng.uniform(-16.0, 32.0)
+    if r < 0.8:  # what the log holds most: float32 telemetry
+        return struct.unpack("<f", struct.pack("<f", rng.uniform(-10.0, 10.0)))[0]
+    return round(rng.uniform(-1e4, 1e4), rng.randint(1, 12))  # short decimals: trailing zeros
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_dtoa_free_g_is_cpython_g(seed):
+    """The formatter's own "%.9g" / "%.10g" (logrow.c fmt_g: no dtoa) is CPython's, character
+    for character, over random doubles of every range; where it hands a value to dtoa (near a
+    tie, beyond its exponent range) the result is still CPython's, and that is rare for the
+    values a log holds."""
+    rng = random.Random(seed)
+    handed = 0
+    n = 0
+    for _ in range(60_000):
+        x = _double(rng)
+        for p in (9, 10):
+            want = ("%%.%dg" % p) % x
+            assert _logrow.format_g(x, p) == want, (x, p)
+            fast = _logrow.fast_g(x, p)
+            if fast is None:
+                handed += 1
+            else:
+                assert fast == want, (x, p)
+            n += 1
+    assert handed < 0.3 * n  # the bit patterns of extreme exponents, about a quarter of the draws
+
+
+def test_dtoa_free_g_edges():
+    """Ties, powers of ten, carries into the next decade, the %g switch to the exponent form
+    (below 1e-4, from 10^precision), signed zeros, NaN and the infinities."""
+    xs = [0.0, -0.0, math.nan, math.inf, -math.inf, 1e-4, 9.9999999995e-5, 0.00012345, 99999.99995,
+          999999999.5, 999999999.4, 9999999999.5, 1e9, 1e10, 2.5, 0.5, 5e-324, 1.7976931348623157e308]
+    for k in range(-20, 35):
+        for m in (1.0, 9.999999999, 9.9999999995, 9.99999999949, 5.0, 1.5, 1.0000000005, 123456789.5, 12345678.25):
+            xs += [m * 10.0 ** k, -m * 10.0 ** k]
+    for x in xs:
+        for p in (9, 10):
+            assert _logrow.format_g(x, p) == ("%%.%dg" % p) % x, (x, p)
+    # float32 telemetry and vehicle-time differences: formatted without dtoa
+    rng = random.Random(5)
+    vals = [struct.unpack("<f", struct.pack("<f", rng.uniform(-10, 10)))[0] for _ in range(10_000)]
+    assert sum(_logrow.fast_g(v, 9) is None for v in vals) <= 5
+    with pytest.raises(ValueError):
+        _logrow.format_g(1.0, 8)

@@ -394,3 +394,72 @@ def test_stream_framer_compiled_python_and_pymavlink_give_the_same_states(seed):
         assert st[0] == st[1] == st[2]
     finally:
         trio.close()
+
+
+def test_compiled_wake_up_is_readable_bit_for_bit():
+    """``Reader.readable`` (what the loop calls when the link is compiled: ``_reader_callback``)
+    is ``PymavlinkLink._readable``: the same samples (all but their ``t_rx``: each takes its own
+    clock reading) and link state, the samples :class:`StateSample` instances made without its
+    ``__init__`` (``fast_new``) yet equal to the ones it makes."""
+    import time
+
+    from offboard.flight.transport.base import StateSample
+
+    pair = _Pair("udpin")
+    if pair.compiled._creader is None:
+        pair.close()
+        pytest.skip("compiled kernels not built")
+    link = pair.compiled
+    assert link._reader_callback() == link._creader.readable
+    assert link._creader.fast_new
+    rng = random.Random(11)
+    v = _Vehicle(rng)
+    start = time.perf_counter()
+    try:
+        for _ in range(300):
+            for data, stranger in _datagrams(v, rng):
+                pair.send(data, stranger)
+            t0 = time.perf_counter()
+            link._creader.readable()
+            t1 = time.perf_counter()
+            _read_at(pair.links[1][0], t1)
+        a, b = pair.samples
+        assert len(a) > 150
+        assert [_sample(s)[:6] + _sample(s)[7:] for s in a] == [_sample(s)[:6] + _sample(s)[7:] for s in b]
+        assert all(type(s) is StateSample for s in a)
+        assert all(x == StateSample(x.stamp_ms, x.t, x.p, x.v, x.q, x.w, x.t_rx, x.seq, x.source) for x in a)
+        assert all(start <= s.t_rx <= t1 for s in a) and t0 >= start  # time.perf_counter's clock
+        sa, sb = _state(pair.links[0][0]), _state(pair.links[1][0])
+        # all but _att_rx and _peer_rx (clock readings, as t_rx)
+        assert sa[:7] + sa[8:9] + sa[10:] == sb[:7] + sb[8:9] + sb[10:]
+    finally:
+        pair.close()
+
+
+def test_samples_of_another_type_are_made_by_calling_it():
+    """A sample type the Reader cannot fill slot by slot (a subclass with a ``__post_init__``, or
+    one without ``__slots__``) is called as the Python path calls it."""
+    from offboard.flight.transport import pymavlink_link as mod
+    from offboard.flight.transport.base import StateSample
+
+    made = []
+
+    class Checked(StateSample):
+        __slots__ = ()
+
+        def __post_init__(self):
+            made.append(self.seq)
+
+    class Plain:
+        def __init__(self, *a):
+            (self.stamp_ms, self.t, self.p, self.v, self.q, self.w, self.t_rx, self.seq, self.source) = a
+
+    link = PymavlinkLink("udpin://127.0.0.1:14550")
+    if link._creader is None:
+        pytest.skip("compiled kernels not built")
+    for cls in (Checked, Plain):
+        r = mod._native_codec.Reader(link, link.codec.native, cls, mod.motor_fractions, True, mod.PEER_HOLD,
+                                     float(mod._PWM_MIN), float(mod._PWM_SPAN))
+        assert not r.fast_new
+    assert mod._native_codec.Reader(link, link.codec.native, StateSample, mod.motor_fractions, True, mod.PEER_HOLD,
+                                    float(mod._PWM_MIN), float(mod._PWM_SPAN)).fast_new

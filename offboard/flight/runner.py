@@ -120,6 +120,9 @@ MAV_LANDED_STATE_ON_GROUND = 1
 #: state arrives in the loop's thread, already in the callback of the first state after
 #: _TICK_EARLY (in that wake-up of the process, instead of waking it on a timer of its own: on a
 #: VM a wake-up costs more CPU than the check)
+#: the methods the compiled step (:meth:`FlightRunner._state_callback`) does in C: a subclass that
+#: overrides one of them flies the Python (the ones it calls, e.g. ``_waits_hold``, it calls)
+_STEPPER_METHODS = ("_on_state", "_fly", "_envelope", "_row")
 _TICK = 0.02
 _TICK_EARLY = 0.014
 #: while states run the watchdog, its timer stays up to this far ahead (re-armed when it comes
@@ -474,7 +477,8 @@ class FlightRunner:
         self._tick_due = math.inf  # perf_counter time from which a state runs the watchdog instead
         self._next_status = 0.0  # monotonic time of the next status line (a terminal)
         self._next_status_t = 0.0  # flight time of the next status line (a file or a pipe)
-        self._waiting: list = []  # (cond, t_end) of each _wait in progress
+        self._waiting: list = []  # (cond, t_end, phase_only) of each _wait in progress
+        self._waits_live = False  # a state must check them (_waits_hold)
         self._acks_seen = 0  # transport.command_answers at the last state
         self._poll_due = math.inf  # perf_counter time from which the watchdog re-checks them
         self._ending = False  # the flight is being ended (an abort handled): a signal ends it now
@@ -493,6 +497,7 @@ class FlightRunner:
         self._rt_warned = -math.inf  # monotonic time of the last REALTIME warning
         #: the motion capture the position loop flies on (link.position_source = "mocap"), opened by run()
         self._mocap = None
+        self._stepper = None  # the compiled step, once the link is up (_state_callback)
 
     # ============================================================ events / status
     def _event(self, state: str, message: str = "", quiet: bool = False) -> None:
@@ -555,6 +560,7 @@ class FlightRunner:
         with self._lock:
             self._phase = phase
             self._phase_t0 = self._t_last if self._t_last is not None else 0.0
+            self._waits_live = True  # a phase_only wait may hold now
         self._event(phase.value, message)
         self._notify()
 
@@ -641,7 +647,7 @@ class FlightRunner:
                         cmd = self._fly(s, phase, dt)
                     except Exception as exc:  # never swallowed: the flight ends with it (issue 12)
                         cmd = None
-                        self._control_failed(exc, f"{type(exc).__name__}: {exc}")
+                        self._fly_failed(exc)
                     else:
                         if cmd is not None:
                             # one sum catches NaN and inf anywhere in the command (x - x is NaN)
@@ -651,8 +657,7 @@ class FlightRunner:
                                 tq = cmd.torque_norm  # 3 items: cheaper than np.sum per step
                                 x += float(tq[0]) + float(tq[1]) + float(tq[2])
                             if x - x != 0.0:
-                                self._control_failed(None, f"non-finite command (thrust {cmd.thrust_norm!r}, "
-                                                           f"rates {tuple(w)!r})")
+                                self._nonfinite(cmd)
                                 cmd = None
                     phase = self._phase
             # The flight sequence (the asyncio task: arm, OFFBOARD, disarm) reacts to this state
@@ -669,7 +674,7 @@ class FlightRunner:
                 if acks != self._acks_seen:
                     self._acks_seen = acks
                     defer = True
-                if self._waiting and self._waits_hold():
+                if self._waits_live and self._waits_hold():
                     self._wake.set()
                     defer = True
             if cmd is not None:
@@ -705,6 +710,51 @@ class FlightRunner:
                     self._log_failed(exc)
         if t_start >= self._tick_due:
             self._early_tick()
+
+    def _fly_failed(self, exc: BaseException) -> None:
+        """The control step (the plan's setpoint or the law) raised ``exc``: abort (lock held)."""
+        self._control_failed(exc, f"{type(exc).__name__}: {exc}")
+
+    def _nonfinite(self, cmd) -> None:
+        """The control step gave a non-finite command: abort (lock held); nothing of it is sent."""
+        self._control_failed(None, f"non-finite command (thrust {cmd.thrust_norm!r}, rates {tuple(cmd.w_v_floats)!r})")
+
+    def _state_callback(self):
+        """What the transport calls with each fresh state: :meth:`_on_state`, or the same step with
+        the experiment's steady state compiled (``offboard.native._step.Stepper``, offboard/native/step.c).
+
+        The compiled step takes a state of the experiment phase that is inside the envelope,
+        before the experiment's end, without motion capture, and does what :meth:`_on_state`
+        does with it, in the same order (tests/test_native_stepper.py flies both and compares
+        the logs bit for bit); every other state goes to :meth:`_on_state` itself. It is used
+        when it is built and enabled (``OFFBOARD_NATIVE``), the law is the compiled one, and
+        this class, the plan, the controller and the log are the ones it stands in for: a
+        subclass that overrides a step it replaces (:data:`_STEPPER_METHODS`) keeps the Python.
+        """
+        st = _native_step
+        if st is None or not hasattr(st, "Stepper") or not _native.enabled() or self._nrow is None:
+            return self._on_state
+        cls = type(self)
+        if any(getattr(cls, name) is not getattr(FlightRunner, name) or name in self.__dict__
+               for name in _STEPPER_METHODS):
+            return self._on_state
+        ctrl, plan = self.controller, self.plan
+        if ctrl._native is None or type(plan) is not FlightPlan or plan._exc is not None or self._exc is not None:
+            return self._on_state
+        tr = self.transport
+        # the setpoint built and sent in C as PymavlinkLink.send_rate_setpoint and _write do, when
+        # the link is one whose methods those are (else the link's own send_rate_setpoint)
+        rate_frame = None
+        pl = sys.modules.get("offboard.flight.transport.pymavlink_link")
+        if pl is not None and isinstance(tr, pl.PymavlinkLink) and \
+                type(tr).send_rate_setpoint is pl.PymavlinkLink.send_rate_setpoint and \
+                type(tr)._write is pl.PymavlinkLink._write:
+            rate_frame = getattr(tr, "_rate_frame", None)
+        stepper = st.Stepper(self, plan, tr, ctrl.step, plan.trajectory, Phase.EXPERIMENT, _IDLE,
+                             float(self.config.flight.duration), self._max_tilt_cos, self._max_rate2,
+                             self._fence_lo, self._fence_hi, self.torque_mode, rate_frame, FlightLog.append_values)
+        self._stepper = stepper
+        return stepper.step
 
     def _early_tick(self) -> None:
         """Run the watchdog now, in this wake-up of the loop, and restart its period (see
@@ -904,7 +954,7 @@ class FlightRunner:
                 return False
 
     # ============================================================ asyncio side
-    async def _wait(self, cond, timeout: float | None = None, what: str = "") -> bool:
+    async def _wait(self, cond, timeout: float | None = None, what: str = "", phase_only: bool = False) -> bool:
         """Wait until ``cond()`` (re-checked at every state, every phase change and every 30-50 ms).
 
         The state callback checks it at every state (in the loop's thread) and, when it holds,
@@ -913,6 +963,10 @@ class FlightRunner:
         the watchdog's (:meth:`_watch`, every ``_POLL_EARLY`` s: the wall-clock conditions and
         timeouts), which wakes this task only when ``cond()`` holds, the timeout has passed or
         an abort is pending; a timer of its own (``_POLL``) re-checks should neither run.
+
+        ``phase_only``: ``cond`` reads nothing but the phase (and the plan's state, which changes
+        with it), so the states check it again only after a phase change (:meth:`_waits_hold`);
+        the same wake-ups, without a Python call per state for the length of a flight.
         """
         t_end = None if timeout is None else time.monotonic() + timeout
         loop, wake = self._loop, self._wake
@@ -921,8 +975,9 @@ class FlightRunner:
             if t_end is not None and time.monotonic() >= t_end:
                 return False
             wake.clear()
-            entry = (cond, t_end)
+            entry = (cond, t_end, phase_only)
             self._waiting.append(entry)
+            self._waits_live = True
             self._poll_due = min(self._poll_due, time.perf_counter() + _POLL_EARLY)
             h = loop.call_later(_POLL, wake.set)
             try:
@@ -947,20 +1002,27 @@ class FlightRunner:
         return s.t - seen_t
 
     def _waits_hold(self) -> bool:
-        """Whether the condition of a :meth:`_wait` in progress holds (at a state)."""
-        for cond, _ in self._waiting:
+        """Whether the condition of a :meth:`_wait` in progress holds (at a state).
+
+        When none holds and each is ``phase_only``, the states stop asking (``_waits_live``)
+        until the phase changes or a new wait begins."""
+        live = False
+        for cond, _, phase_only in self._waiting:
             try:
                 if cond():
                     return True
             except Exception:
                 return True  # the waiting task evaluates it again and raises there
+            if not phase_only:
+                live = True
+        self._waits_live = live
         return False
 
     def _poll_waits(self) -> None:
         """The watchdog's re-check of the conditions :meth:`_wait` waits on."""
         ready = self._pending_abort is not None
         now = time.monotonic()
-        for cond, t_end in self._waiting:
+        for cond, t_end, _ in self._waiting:
             if ready:
                 break
             try:
@@ -1419,7 +1481,7 @@ class FlightRunner:
         st = tr.status
         self._event("CONNECTED", f"system {tr.target_system}, mode {st.mode}, "
                                  f"{'armed' if st.armed else 'disarmed'}")
-        tr.on_state(self._on_state)
+        tr.on_state(self._state_callback())
 
     async def _preflight(self) -> None:
         self._set_phase(Phase.PREFLIGHT, f"asking for telemetry at {self.telemetry_hz:g} Hz")
@@ -1649,7 +1711,8 @@ class FlightRunner:
 
     async def _flight(self) -> None:
         tr = self.transport
-        await self._wait(lambda: self._phase is Phase.LANDED or (self._phase is Phase.LAND and self._land_from is None))
+        await self._wait(lambda: self._phase is Phase.LANDED or (self._phase is Phase.LAND and self._land_from is None),
+                         phase_only=True)
         if self._phase is Phase.LAND:  # landing = "command"
             await self._command_mode(Mode.LAND, "end of the experiment")
             if not await self._wait(lambda: not tr.status.armed, 120.0):

@@ -31,6 +31,7 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <structmember.h>
 #include <errno.h>
 #include <stdint.h>
 #include <string.h>
@@ -646,6 +647,10 @@ typedef struct {
     long d_rx_messages, d_rx_bytes, d_rx_bad, d_rx_skipped, d_rx_foreign, d_states, d_overwritten;
     int fam_fd, fam_ok; /* the socket whose family was looked at, and whether it is AF_INET */
     MMBufs *mm;         /* NULL until the first read */
+    /* the sample type's 9 slots (stamp_ms, t, p, v, q, w, t_rx, seq, source): a sample is made
+     * by filling them, as its dataclass __init__ does, without the Python call; -1: call it */
+    Py_ssize_t slot_off[9];
+    int fast_new;
 } ReaderObject;
 
 static PyObject *k_att_rx, *k_att_t, *k_pending_att, *k_pv, *k_pv_prev_t, *k_att_tol, *k_last_t, *k_seq,
@@ -751,7 +756,18 @@ static int publish(ReaderObject *r, PyObject *t_obj, double t, PyObject *stamp_m
         return -1;
     }
     PyObject *args[9] = {stamp_ms, t_obj, p, v, q, w, t_rx, nseq, source};
-    PyObject *s = PyObject_Vectorcall(r->sample_type, args, 9, NULL);
+    PyObject *s;
+    if (r->fast_new) {
+        PyTypeObject *tp = (PyTypeObject *)r->sample_type;
+        s = tp->tp_alloc(tp, 0);
+        if (s != NULL)
+            for (int i = 0; i < 9; i++) {
+                Py_INCREF(args[i]);
+                *(PyObject **)((char *)s + r->slot_off[i]) = args[i];
+            }
+    } else {
+        s = PyObject_Vectorcall(r->sample_type, args, 9, NULL);
+    }
     Py_DECREF(nseq);
     if (s == NULL) return -1;
     PyObject *fresh = dget(r, k_fresh);
@@ -1350,6 +1366,41 @@ static const Layout *layout_of(CodecObject *cd, uint32_t mid, const char *codes,
     return L;
 }
 
+/* The slot offsets of a sample type that may be made without its __init__: a dataclass with
+ * __slots__ exactly (stamp_ms, t, p, v, q, w, t_rx, seq, source) in that order, those fields in
+ * that order, no __post_init__, object.__new__, each slot an object member. 1 if so (offsets
+ * written), 0 if not (the type is called), -1 on error. */
+static int sample_slots(PyObject *st, Py_ssize_t *off)
+{
+    static const char *names[9] = {"stamp_ms", "t", "p", "v", "q", "w", "t_rx", "seq", "source"};
+    if (!PyType_Check(st)) return 0;
+    PyTypeObject *tp = (PyTypeObject *)st;
+    if (tp->tp_new != PyBaseObject_Type.tp_new || tp->tp_alloc != PyType_GenericAlloc || tp->tp_dictoffset != 0)
+        return 0;
+    PyObject *d = tp->tp_dict;
+    PyObject *slots = PyDict_GetItemString(d, "__slots__");
+    PyObject *fields = PyDict_GetItemString(d, "__dataclass_fields__");
+    if (slots == NULL || fields == NULL || !PyTuple_Check(slots) || PyTuple_GET_SIZE(slots) != 9 ||
+        !PyDict_Check(fields) || PyDict_GET_SIZE(fields) != 9 || PyObject_HasAttrString(st, "__post_init__"))
+        return 0;
+    Py_ssize_t pos = 0, i = 0;
+    PyObject *key, *val;
+    while (PyDict_Next(fields, &pos, &key, &val)) {
+        if (!PyUnicode_Check(key) || PyUnicode_CompareWithASCIIString(key, names[i]) != 0) return 0;
+        i++;
+    }
+    for (i = 0; i < 9; i++) {
+        PyObject *nm = PyTuple_GET_ITEM(slots, i);
+        if (!PyUnicode_Check(nm) || PyUnicode_CompareWithASCIIString(nm, names[i]) != 0) return 0;
+        PyObject *descr = PyDict_GetItem(d, nm);
+        if (descr == NULL || Py_TYPE(descr) != &PyMemberDescr_Type) return 0;
+        PyMemberDef *m = ((PyMemberDescrObject *)descr)->d_member;
+        if (m->type != T_OBJECT_EX || (m->flags & READONLY)) return 0;
+        off[i] = m->offset;
+    }
+    return 1;
+}
+
 static int Reader_init(ReaderObject *r, PyObject *args, PyObject *kwds)
 {
     static char *kwlist[] = {"link", "codec", "sample_type", "motor_fractions", "udpin", "peer_hold", "pwm_min",
@@ -1393,6 +1444,8 @@ static int Reader_init(ReaderObject *r, PyObject *args, PyObject *kwds)
     r->udpin = udpin;
     r->fam_fd = -1;
     r->fam_ok = 0;
+    r->fast_new = sample_slots(st, r->slot_off);
+    if (r->fast_new < 0) return -1;
     r->peer_hold = hold;
     r->pwm_min = lo;
     r->pwm_span = span;
@@ -1428,7 +1481,70 @@ static void Reader_dealloc(ReaderObject *r)
     Py_TYPE(r)->tp_free((PyObject *)r);
 }
 
+/* time.perf_counter() as CPython computes it on Linux (CLOCK_MONOTONIC), a new float */
+static PyObject *perf_now(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    int64_t ns = (int64_t)ts.tv_sec * 1000000000 + ts.tv_nsec;
+    return PyFloat_FromDouble(ns % 1000000000 == 0 ? (double)(ns / 1000000000) : (double)ns / 1e9);
+}
+
+/* readable(): PymavlinkLink._readable, the loop's reader callback: t_rx = time.perf_counter(), read()
+ * (or, where it does not apply, the link's _read_python(t_rx)), then the newest sample, if any, to
+ * the link's state callback.
+ *
+ * (A wait in ppoll, up to 100 us, for the position of an attitude left pending, so that both are
+ * read in one wake-up, was measured and dropped: the loop woke half as often, yet the process took
+ * 10-60 % more CPU per step, 3 alternating rounds: a sleep and its wake-up cost more than the
+ * loop's turn that finds the datagram already there.) */
+static PyObject *k_read_python, *k_on_state, *k_fd;
+static PyObject *Reader_readable(ReaderObject *r, PyObject *unused)
+{
+    PyObject *t_rx = perf_now();
+    if (t_rx == NULL) return NULL;
+    PyObject *fd = dget(r, k_fd);
+    PyObject *ok = NULL;
+    if (fd != NULL) {
+        PyObject *a[2] = {fd, t_rx};
+        ok = Reader_read(r, a, 2);
+    }
+    if (ok == Py_False) {
+        Py_DECREF(ok);
+        PyObject *a[2] = {r->link, t_rx};
+        ok = PyObject_VectorcallMethod(k_read_python, a, 2 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+    }
+    Py_DECREF(t_rx);
+    if (ok == NULL) return NULL;
+    Py_DECREF(ok);
+    PyObject *s = dget(r, k_fresh);
+    if (s == NULL) return NULL;
+    if (s != Py_None) {
+        Py_INCREF(s);
+        if (dset(r, k_fresh, Py_None) < 0) {
+            Py_DECREF(s);
+            return NULL;
+        }
+        PyObject *cb = dget(r, k_on_state);
+        PyObject *res = NULL;
+        if (cb != NULL) res = cb == Py_None ? Py_NewRef(Py_None) : PyObject_CallOneArg(cb, s);
+        Py_DECREF(s);
+        if (res == NULL) return NULL;
+        Py_DECREF(res);
+    }
+    Py_RETURN_NONE;
+}
+
+static PyObject *Reader_fast_new(ReaderObject *r, void *unused) { return PyBool_FromLong(r->fast_new); }
+
+static PyGetSetDef Reader_getset[] = {
+    {"fast_new", (getter)Reader_fast_new, NULL, "True if samples are made without the sample type's __init__.", NULL},
+
+    {NULL, NULL, NULL, NULL, NULL}};
+
 static PyMethodDef Reader_methods[] = {
+    {"readable", (PyCFunction)Reader_readable, METH_NOARGS,
+     "readable(): PymavlinkLink._readable (read, then the newest sample to the state callback)."},
     {"frames", (PyCFunction)(void (*)(void))Reader_frames, METH_FASTCALL,
      "frames(data, t_rx): bytes of a stream (serial, TCP) cut into frames and handled as "
      "PymavlinkLink._read_frames_stream does; False (nothing done) with the codec off or signing on."},
@@ -1449,11 +1565,13 @@ static PyTypeObject ReaderType = {
     .tp_traverse = (traverseproc)Reader_traverse,
     .tp_clear = (inquiry)Reader_clear,
     .tp_methods = Reader_methods,
+    .tp_getset = Reader_getset,
 };
 
 static int reader_names(void)
 {
 #define I(var, s) if ((var = PyUnicode_InternFromString(s)) == NULL) return -1
+    I(k_read_python, "_read_python"); I(k_on_state, "_on_state"); I(k_fd, "_fd");
     I(k_att_rx, "_att_rx"); I(k_att_t, "_att_t"); I(k_pending_att, "_pending_att"); I(k_pv, "_pv");
     I(k_pv_prev_t, "_pv_prev_t"); I(k_att_tol, "_att_tol"); I(k_last_t, "_last_t"); I(k_seq, "_seq");
     I(k_fresh, "_fresh"); I(k_state, "_state"); I(k_peer, "_peer"); I(k_peer_rx, "_peer_rx");

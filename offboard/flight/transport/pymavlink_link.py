@@ -377,7 +377,7 @@ class PymavlinkLink(Transport):
             s.setblocking(False)
             self._sock = s
             self._fd = s.fileno()
-        self._loop.add_reader(self._fd, self._readable)
+        self._loop.add_reader(self._fd, self._reader_callback())
         self._heartbeat_tick()
         await self.wait_heartbeat(timeout)
 
@@ -879,21 +879,34 @@ class PymavlinkLink(Transport):
         return out
 
     # ================================================================= input
+    def _reader_callback(self):
+        """What the loop calls when the socket or port is readable: :meth:`_readable`, or the
+        compiled reader's ``readable`` (the same steps in C, offboard/native/codec.c) when there is
+        one and neither this class nor this object has a ``_readable`` of its own."""
+        cr = self._creader
+        if cr is None or type(self)._readable is not PymavlinkLink._readable or "_readable" in self.__dict__:
+            return self._readable
+        return cr.readable
+
     def _readable(self) -> None:
         """Reader callback: drain the socket, decode, then one state callback for the newest sample."""
         t_rx = time.perf_counter()
         cr = self._creader
         if cr is None or not cr.read(self._fd, t_rx):  # the compiled path, if it applies (_make_reader)
-            if self._sock is not None:
-                self._read_datagrams(self._sock, t_rx)
-            else:
-                self._read_stream(t_rx)
+            self._read_python(t_rx)
         s = self._fresh
         if s is not None:
             self._fresh = None
             cb = self._on_state
             if cb is not None:
                 cb(s)
+
+    def _read_python(self, t_rx: float) -> None:
+        """Read what is waiting in Python (where the compiled ``Reader.read`` does not apply)."""
+        if self._sock is not None:
+            self._read_datagrams(self._sock, t_rx)
+        else:
+            self._read_stream(t_rx)
 
     def _read_datagrams(self, sock: socket.socket, t_rx: float) -> None:
         """Every datagram waiting on the UDP socket, each parsed on its own.
