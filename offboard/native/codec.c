@@ -32,6 +32,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <structmember.h>
+#include "slots.h"
 #include <errno.h>
 #include <stdint.h>
 #include <string.h>
@@ -370,6 +371,44 @@ static long get_small_int(PyObject *obj, PyObject *name)
     return x;
 }
 
+/* the frame around a packed payload (frame + 10): MAVLink 2 truncation, the link's sequence number
+ * (mav.seq, advanced), its system and component, the id, the CRC; a new bytes object */
+static PyObject *finish_frame(CodecObject *self, const Layout *L, uint32_t mid, uint8_t *frame)
+{
+    int plen = L->size;
+    while (plen > 1 && frame[10 + plen - 1] == 0) plen--;  /* MAVLink 2 truncation, at least 1 byte */
+    long seq = get_small_int(self->mav, s_seq);
+    if (seq == -1 && PyErr_Occurred()) return NULL;
+    long sysid = get_small_int(self->mav, s_src_system);
+    if (sysid == -1 && PyErr_Occurred()) return NULL;
+    long compid = get_small_int(self->mav, s_src_component);
+    if (compid == -1 && PyErr_Occurred()) return NULL;
+    if (seq < 0 || seq > 255 || sysid < 0 || sysid > 255 || compid < 0 || compid > 255) {
+        PyErr_SetString(StructError, "ubyte format requires 0 <= number <= 255");
+        return NULL;
+    }
+    PyObject *nseq = PyLong_FromLong((seq + 1) & 0xFF);
+    if (nseq == NULL) return NULL;
+    int r = PyObject_SetAttr(self->mav, s_seq, nseq);
+    Py_DECREF(nseq);
+    if (r < 0) return NULL;
+    frame[0] = 0xFD;
+    frame[1] = (uint8_t)plen;
+    frame[2] = 0;
+    frame[3] = 0;
+    frame[4] = (uint8_t)seq;
+    frame[5] = (uint8_t)sysid;
+    frame[6] = (uint8_t)compid;
+    frame[7] = (uint8_t)(mid & 0xFF);
+    frame[8] = (uint8_t)((mid >> 8) & 0xFF);
+    frame[9] = (uint8_t)((mid >> 16) & 0xFF);
+    uint16_t crc = crc_bytes(0xFFFF, frame + 1, 9 + plen);
+    crc = crc_bytes(crc, &L->crc_extra, 1);
+    frame[10 + plen] = (uint8_t)(crc & 0xFF);
+    frame[11 + plen] = (uint8_t)(crc >> 8);
+    return PyBytes_FromStringAndSize((const char *)frame, 12 + plen);
+}
+
 static PyObject *Codec_encode(CodecObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     if (nargs < 1) {
@@ -413,38 +452,7 @@ static PyObject *Codec_encode(CodecObject *self, PyObject *const *args, Py_ssize
             q += code_size(c);
         }
     }
-    int plen = L->size;
-    while (plen > 1 && frame[10 + plen - 1] == 0) plen--;  /* MAVLink 2 truncation, at least 1 byte */
-    long seq = get_small_int(self->mav, s_seq);
-    if (seq == -1 && PyErr_Occurred()) return NULL;
-    long sysid = get_small_int(self->mav, s_src_system);
-    if (sysid == -1 && PyErr_Occurred()) return NULL;
-    long compid = get_small_int(self->mav, s_src_component);
-    if (compid == -1 && PyErr_Occurred()) return NULL;
-    if (seq < 0 || seq > 255 || sysid < 0 || sysid > 255 || compid < 0 || compid > 255) {
-        PyErr_SetString(StructError, "ubyte format requires 0 <= number <= 255");
-        return NULL;
-    }
-    PyObject *nseq = PyLong_FromLong((seq + 1) & 0xFF);
-    if (nseq == NULL) return NULL;
-    int r = PyObject_SetAttr(self->mav, s_seq, nseq);
-    Py_DECREF(nseq);
-    if (r < 0) return NULL;
-    frame[0] = 0xFD;
-    frame[1] = (uint8_t)plen;
-    frame[2] = 0;
-    frame[3] = 0;
-    frame[4] = (uint8_t)seq;
-    frame[5] = (uint8_t)sysid;
-    frame[6] = (uint8_t)compid;
-    frame[7] = (uint8_t)(mid & 0xFF);
-    frame[8] = (uint8_t)((mid >> 8) & 0xFF);
-    frame[9] = (uint8_t)((mid >> 16) & 0xFF);
-    uint16_t crc = crc_bytes(0xFFFF, frame + 1, 9 + plen);
-    crc = crc_bytes(crc, &L->crc_extra, 1);
-    frame[10 + plen] = (uint8_t)(crc & 0xFF);
-    frame[11 + plen] = (uint8_t)(crc >> 8);
-    return PyBytes_FromStringAndSize((const char *)frame, 12 + plen);
+    return finish_frame(self, L, (uint32_t)mid, frame);
 }
 
 
@@ -479,6 +487,28 @@ static PyObject *Codec_rate_setpoint(CodecObject *self, PyObject *const *args, P
     unsigned long stamp = PyLong_AsUnsignedLongMask(st) & 0xFFFFFFFFUL;
     Py_DECREF(st);
     if (PyErr_Occurred()) return NULL;
+    /* the payload packed here (the table's layout of SET_ATTITUDE_TARGET: time_boot_ms, q[4], the
+     * three rates, thrust, target system and component, type_mask), as encode() packs it */
+    const Layout *L = find(self->enc_id, self->enc, self->nenc, 82u);
+    static const char sat[] = "IffffffffBBB";
+    if (L != NULL && L->nvals == 12 && memcmp(L->codes, sat, 12) == 0) {
+        long ts = PyLong_AsLong(args[3]), tc = ts == -1 && PyErr_Occurred() ? -1 : PyLong_AsLong(args[4]);
+        if ((ts == -1 || tc == -1) && PyErr_Occurred()) {
+            PyErr_Clear();
+        } else if (ts >= 0 && ts <= 255 && tc >= 0 && tc <= 255) {
+            uint8_t frame[12 + MAX_PAYLOAD];
+            uint8_t *q = frame + 10;
+            memset(q, 0, MAX_PAYLOAD);
+            for (int b = 0; b < 4; b++) q[b] = (uint8_t)(stamp >> (8 * b));
+            const double f[8] = {1.0, 0.0, 0.0, 0.0, w[0], w[1], w[2], th};
+            for (int k = 0; k < 8; k++)
+                if (PyFloat_Pack4(f[k], (char *)q + 4 + 4 * k, 1) < 0) return NULL;
+            q[36] = (uint8_t)ts;
+            q[37] = (uint8_t)tc;
+            q[38] = 128; /* ATTITUDE_IGNORE */
+            return finish_frame(self, L, 82u, frame);
+        }
+    }
     PyObject *v[13] = {NULL};
     PyObject *res = NULL;
     v[0] = PyLong_FromLong(82); /* MAVLINK_MSG_ID_SET_ATTITUDE_TARGET */
@@ -632,6 +662,7 @@ typedef struct {
     struct iovec iov[RX_BATCH];
     struct mmsghdr hdr[RX_BATCH];
     struct sockaddr_storage name[RX_BATCH];
+    int used; /* headers the last recvmmsg filled */
 } MMBufs;
 
 typedef struct {
@@ -682,10 +713,10 @@ static int dset_double(ReaderObject *r, PyObject *key, double x)
     return rc;
 }
 
-static int add_stat(PyObject *stats, PyObject *name, long d)
+static int add_stat(PyObject *stats, PyObject *name, long d, AttrCache *c)
 {
     if (d == 0) return 0;
-    PyObject *old = PyObject_GetAttr(stats, name);
+    PyObject *old = fast_attr(stats, name, c);
     if (old == NULL) return -1;
     PyObject *dv = PyLong_FromLong(d);
     if (dv == NULL) {
@@ -696,7 +727,7 @@ static int add_stat(PyObject *stats, PyObject *name, long d)
     Py_DECREF(old);
     Py_DECREF(dv);
     if (nv == NULL) return -1;
-    int rc = PyObject_SetAttr(stats, name, nv);
+    int rc = fast_setattr(stats, name, nv, c);
     Py_DECREF(nv);
     return rc;
 }
@@ -706,12 +737,14 @@ static int flush_stats(ReaderObject *r)
     if (!(r->d_rx_messages | r->d_rx_bytes | r->d_rx_bad | r->d_rx_skipped | r->d_rx_foreign | r->d_states |
           r->d_overwritten))
         return 0;
+    static AttrCache c[7];
     PyObject *stats = PyObject_GetAttr(r->link, k_stats);
     if (stats == NULL) return -1;
-    int rc = add_stat(stats, k_rx_messages, r->d_rx_messages) | add_stat(stats, k_rx_bytes, r->d_rx_bytes) |
-             add_stat(stats, k_rx_bad, r->d_rx_bad) | add_stat(stats, k_rx_skipped, r->d_rx_skipped) |
-             add_stat(stats, k_rx_foreign, r->d_rx_foreign) | add_stat(stats, k_states, r->d_states) |
-             add_stat(stats, k_overwritten, r->d_overwritten);
+    int rc = add_stat(stats, k_rx_messages, r->d_rx_messages, &c[0]) |
+             add_stat(stats, k_rx_bytes, r->d_rx_bytes, &c[1]) | add_stat(stats, k_rx_bad, r->d_rx_bad, &c[2]) |
+             add_stat(stats, k_rx_skipped, r->d_rx_skipped, &c[3]) |
+             add_stat(stats, k_rx_foreign, r->d_rx_foreign, &c[4]) | add_stat(stats, k_states, r->d_states, &c[5]) |
+             add_stat(stats, k_overwritten, r->d_overwritten, &c[6]);
     Py_DECREF(stats);
     r->d_rx_messages = r->d_rx_bytes = r->d_rx_bad = r->d_rx_skipped = r->d_rx_foreign = r->d_states =
         r->d_overwritten = 0;
@@ -1020,8 +1053,9 @@ static int fast_frame(ReaderObject *r, uint32_t mid, const uint8_t *pl, int plen
     if (motors != NULL) {
         PyObject *mt = PyFloat_FromDouble(monotonic_s());
         PyObject *vt = PyFloat_FromDouble((double)us * 1e-6);
-        if (mt && vt && PyObject_SetAttr(st, k_motors, motors) == 0 && PyObject_SetAttr(st, k_motors_time, mt) == 0 &&
-            PyObject_SetAttr(st, k_motors_vehicle_t, vt) == 0 && PyObject_SetAttr(st, k_motors_source, s_AOS) == 0)
+        static AttrCache c[4];
+        if (mt && vt && fast_setattr(st, k_motors, motors, &c[0]) == 0 && fast_setattr(st, k_motors_time, mt, &c[1]) == 0 &&
+            fast_setattr(st, k_motors_vehicle_t, vt, &c[2]) == 0 && fast_setattr(st, k_motors_source, s_AOS, &c[3]) == 0)
             rc = 0;
         Py_XDECREF(mt);
         Py_XDECREF(vt);
@@ -1324,22 +1358,31 @@ static PyObject *Reader_read(ReaderObject *r, PyObject *const *args, Py_ssize_t 
     /* Batches of up to RX_BATCH datagrams, one recvmmsg each, handled in order; a batch that is not
      * full means the socket was empty (the Python's `len(batch) < _RX_BATCH: break`, without the
      * failing recvfrom that ends its drain). */
-    if (r->mm == NULL && (r->mm = PyMem_Calloc(1, sizeof(MMBufs))) == NULL) {
-        Py_DECREF(handlers);
-        return PyErr_NoMemory();
+    if (r->mm == NULL) {
+        if ((r->mm = PyMem_Calloc(1, sizeof(MMBufs))) == NULL) {
+            Py_DECREF(handlers);
+            return PyErr_NoMemory();
+        }
+        for (int i = 0; i < RX_BATCH; i++) { /* the headers once; a read changes only what is reset below */
+            MMBufs *m = r->mm;
+            m->iov[i].iov_base = m->buf[i];
+            m->iov[i].iov_len = sizeof(m->buf[i]);
+            m->hdr[i].msg_hdr.msg_iov = &m->iov[i];
+            m->hdr[i].msg_hdr.msg_iovlen = 1;
+            m->hdr[i].msg_hdr.msg_name = &m->name[i];
+            m->hdr[i].msg_hdr.msg_namelen = sizeof(m->name[i]);
+        }
     }
     MMBufs *mm = r->mm;
     for (;;) {
-        for (int i = 0; i < RX_BATCH; i++) {
-            mm->iov[i].iov_base = mm->buf[i];
-            mm->iov[i].iov_len = sizeof(mm->buf[i]);
-            memset(&mm->hdr[i], 0, sizeof(mm->hdr[i]));
-            mm->hdr[i].msg_hdr.msg_iov = &mm->iov[i];
-            mm->hdr[i].msg_hdr.msg_iovlen = 1;
-            mm->hdr[i].msg_hdr.msg_name = &mm->name[i];
+        for (int i = 0; i < mm->used; i++) { /* what recvmmsg wrote into the headers it filled */
             mm->hdr[i].msg_hdr.msg_namelen = sizeof(mm->name[i]);
+            mm->hdr[i].msg_hdr.msg_flags = 0;
+            mm->hdr[i].msg_len = 0;
         }
+        mm->used = 0;
         int got = recvmmsg(fd, mm->hdr, RX_BATCH, MSG_DONTWAIT, NULL);
+        if (got > 0) mm->used = got;
         if (got < 0) {
             if (errno == EINTR && PyErr_CheckSignals() < 0) err = 1;
             break; /* EAGAIN, EINTR, ECONNREFUSED, ...: nothing (more) to read now */

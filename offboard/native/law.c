@@ -27,6 +27,7 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include "slots.h"
 #include <structmember.h>
 #include <float.h>
 #include <math.h>
@@ -1086,9 +1087,10 @@ static int read_vec(PyObject *x, double *out, Py_ssize_t n, const char *name, in
     return 0;
 }
 
-static int read_attr_vec(PyObject *obj, PyObject *name, double *out, Py_ssize_t n, PyObject **keep, int *defer)
+static int read_attr_vec(PyObject *obj, PyObject *name, AttrCache *c, double *out, Py_ssize_t n, PyObject **keep,
+                         int *defer)
 {
-    PyObject *x = PyObject_GetAttr(obj, name);
+    PyObject *x = fast_attr(obj, name, c);
     int r;
     if (x == NULL)
         return -1;
@@ -1099,6 +1101,8 @@ static int read_attr_vec(PyObject *obj, PyObject *name, double *out, Py_ssize_t 
         Py_DECREF(x);
     return r;
 }
+
+static AttrCache ac_1 = {NULL, -1, 0, 0}, ac_2 = {NULL, -1, 0, 0}, ac_3 = {NULL, -1, 0, 0}, ac_4 = {NULL, -1, 0, 0}, ac_5 = {NULL, -1, 0, 0};
 
 static PyObject *floats_tuple(const double *x, Py_ssize_t n)
 {
@@ -1178,7 +1182,7 @@ static int step_core(Law *L, const double *q, const double *v_in, const double *
         ad[2] = ad_in[2] + im * (R[6] * bx + R[7] * by + R[8] * bz + k * vz);
     }
     /* _floats3(state.p), _floats3(p_d), _floats3(v_d): the arguments of update_floats */
-    if (read_attr_vec(st, s_p, p, 3, NULL, &dfr[D_P]) < 0 || read_vec(pd_obj, pd, 3, "p_d", 1, &dfr[D_PD]) < 0 ||
+    if (read_attr_vec(st, s_p, &ac_1, p, 3, NULL, &dfr[D_P]) < 0 || read_vec(pd_obj, pd, 3, "p_d", 1, &dfr[D_PD]) < 0 ||
         read_vec(vd_obj, vd, 3, "v_d", 1, &dfr[D_VD]) < 0)
         return -1;
     {
@@ -1191,7 +1195,11 @@ static int step_core(Law *L, const double *q, const double *v_in, const double *
         return -1;
     { /* yaw_d = float(sp.yaw_d), after the position step as in the Python */
         PyObject *yf;
-        *yaw_obj = PyObject_GetAttrString(sp, "yaw_d");
+        static AttrCache c_yaw = {NULL, -1, 0, 0};
+        static PyObject *s_yaw_d = NULL;
+        if (s_yaw_d == NULL && (s_yaw_d = PyUnicode_InternFromString("yaw_d")) == NULL)
+            return -1;
+        *yaw_obj = fast_attr(sp, s_yaw_d, &c_yaw);
         if (*yaw_obj == NULL)
             return -1;
         yf = PyNumber_Float(*yaw_obj);
@@ -1327,14 +1335,15 @@ static PyObject *Law_step(Law *L, PyObject *const *args, Py_ssize_t nargs, PyObj
     PyObject *st = a[0], *sp = a[1];
     int dfr[D_N] = {0};
     /* the Python's order: sp.p_d, sp.v_d; state.q, state.v, state.w, sp.a_d; state.p, then p_d, v_d */
-    pd_obj = PyObject_GetAttr(sp, s_p_d);
+    static AttrCache c_pd = {NULL, -1, 0, 0}, c_vd = {NULL, -1, 0, 0};
+    pd_obj = fast_attr(sp, s_p_d, &c_pd);
     if (pd_obj == NULL)
         goto fail;
-    vd_obj = PyObject_GetAttr(sp, s_v_d);
+    vd_obj = fast_attr(sp, s_v_d, &c_vd);
     if (vd_obj == NULL)
         goto fail;
-    if (read_attr_vec(st, s_q, q, 4, NULL, NULL) < 0 || read_attr_vec(st, s_v, v, 3, NULL, &dfr[D_V]) < 0 ||
-        read_attr_vec(st, s_w, w, 3, NULL, &dfr[D_W]) < 0 || read_attr_vec(sp, s_a_d, ad, 3, NULL, &dfr[D_AD]) < 0)
+    if (read_attr_vec(st, s_q, &ac_2, q, 4, NULL, NULL) < 0 || read_attr_vec(st, s_v, &ac_3, v, 3, NULL, &dfr[D_V]) < 0 ||
+        read_attr_vec(st, s_w, &ac_4, w, 3, NULL, &dfr[D_W]) < 0 || read_attr_vec(sp, s_a_d, &ac_5, ad, 3, NULL, &dfr[D_AD]) < 0)
         goto fail;
     if (step_core(L, q, v, w, ad, st, pd_obj, vd_obj, dfr, sp, &yaw_obj, dt, a[3], landed, R_d, &T_c, f, O,
                   wv, &clamped, &th, torque, &att, euler) < 0)

@@ -27,19 +27,25 @@ typedef struct {
     Py_ssize_t len, cap;
 } Buf;
 
+/* room for n more bytes */
+static int buf_reserve(Buf *b, Py_ssize_t n)
+{
+    if (b->len + n <= b->cap) return 0;
+    Py_ssize_t cap = b->cap ? b->cap : 4096;
+    while (cap < b->len + n) cap *= 2;
+    char *q = PyMem_Realloc(b->p, cap);
+    if (q == NULL) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    b->p = q;
+    b->cap = cap;
+    return 0;
+}
+
 static int buf_put(Buf *b, const char *s, Py_ssize_t n)
 {
-    if (b->len + n > b->cap) {
-        Py_ssize_t cap = b->cap ? b->cap : 4096;
-        while (cap < b->len + n) cap *= 2;
-        char *q = PyMem_Realloc(b->p, cap);
-        if (q == NULL) {
-            PyErr_NoMemory();
-            return -1;
-        }
-        b->p = q;
-        b->cap = cap;
-    }
+    if (buf_reserve(b, n) < 0) return -1;
     memcpy(b->p + b->len, s, n);
     b->len += n;
     return 0;
@@ -182,15 +188,21 @@ static int put_g(Buf *b, double x, int P)
 }
 
 /* One row into b; 1 if written, 0 if it needs the slow path (b unchanged), -1 on error. */
+/* room for a float column: fmt_g writes at most 17 characters ("-1.234567891e+100"), asks for 32 */
+#define G_MAX 32
+
 static int put_row(Buf *b, const char *codes, Py_ssize_t ncol, PyObject *row)
 {
     Py_ssize_t start = b->len;
     for (Py_ssize_t j = 0; j < ncol; j++) {
         PyObject *v = PyTuple_GET_ITEM(row, j);
-        if (j > 0 && buf_put(b, ",", 1) < 0) return -1;
         if (codes[j] == 's') {
             if (!PyUnicode_CheckExact(v) || !PyUnicode_IS_ASCII(v)) goto slow;
-            if (buf_put(b, (const char *)PyUnicode_DATA(v), PyUnicode_GET_LENGTH(v)) < 0) return -1;
+            Py_ssize_t n = PyUnicode_GET_LENGTH(v);
+            if (buf_reserve(b, n + 2) < 0) return -1;
+            if (j > 0) b->p[b->len++] = ',';
+            memcpy(b->p + b->len, PyUnicode_DATA(v), (size_t)n);
+            b->len += n;
         } else {
             double x;
             if (PyFloat_CheckExact(v)) {
@@ -204,7 +216,16 @@ static int put_row(Buf *b, const char *codes, Py_ssize_t ncol, PyObject *row)
             } else {
                 goto slow; /* numpy scalars, bool, None, ...: the reference's own handling */
             }
-            if (put_g(b, x, codes[j] == 'G' ? 10 : 9) < 0) return -1;
+            int P = codes[j] == 'G' ? 10 : 9;
+            if (buf_reserve(b, G_MAX + 2) < 0) return -1;
+            int n = fmt_g(x, P, b->p + b->len + (j > 0));
+            if (n >= 0) {
+                if (j > 0) b->p[b->len] = ',';
+                b->len += n + (j > 0);
+            } else {
+                if (j > 0 && buf_put(b, ",", 1) < 0) return -1;
+                if (put_g(b, x, P) < 0) return -1;
+            }
         }
     }
     if (buf_put(b, "\n", 1) < 0) return -1;

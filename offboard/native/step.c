@@ -27,6 +27,10 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include "slots.h"
+
+/* getattr(obj, key) through a cache of its own (slots.h) */
+#define FA(obj, key) ({ static AttrCache c_ = {NULL, -1, 0, 0}; fast_attr((obj), (key), &c_); })
 
 static PyObject *k_p, *k_v, *k_q, *k_w, *k_t, *k_t_rx, *k_motors, *k_motors_vehicle_t, *k_mode, *k_p_d, *k_euler_d,
     *k_torque_norm, *k_w_v_floats, *k_thrust_norm, *k_yaw_sp, *k_att_err, *k_T_c, *k_tolist, *k_round, *NAN_OBJ,
@@ -170,23 +174,23 @@ static PyObject *step_row(PyObject *mod, PyObject *const *args, Py_ssize_t nargs
     PyObject *row = NULL;
     PyObject *p = NULL, *v = NULL, *q = NULL, *w = NULL, *m = NULL, *tmp = NULL;
     PyObject *pd = NULL, *ed = NULL, *tq = NULL, *wv = NULL;
-    p = PyObject_GetAttr(s, k_p);
-    v = p ? PyObject_GetAttr(s, k_v) : NULL;
-    q = v ? PyObject_GetAttr(s, k_q) : NULL;
-    w = q ? PyObject_GetAttr(s, k_w) : NULL;
+    p = FA(s, k_p);
+    v = p ? FA(s, k_v) : NULL;
+    q = v ? FA(s, k_q) : NULL;
+    w = q ? FA(s, k_w) : NULL;
     if (w == NULL) goto fail;
     double roll, pitch, yaw;
     if (quat_to_euler(q, &roll, &pitch, &yaw) < 0) goto fail;
-    m = PyObject_GetAttr(st, k_motors);
+    m = FA(st, k_motors);
     if (m == NULL) goto fail;
     /* mt = round((s.t - st.motors_vehicle_t) * 1e3, 6) */
     double st_t, mvt;
-    tmp = PyObject_GetAttr(s, k_t);
+    tmp = FA(s, k_t);
     if (tmp == NULL) goto fail;
     st_t = PyFloat_AsDouble(tmp);
     Py_CLEAR(tmp);
     if (st_t == -1.0 && PyErr_Occurred()) goto fail;
-    tmp = PyObject_GetAttr(st, k_motors_vehicle_t);
+    tmp = FA(st, k_motors_vehicle_t);
     if (tmp == NULL) goto fail;
     mvt = PyFloat_AsDouble(tmp);
     Py_CLEAR(tmp);
@@ -194,7 +198,7 @@ static PyObject *step_row(PyObject *mod, PyObject *const *args, Py_ssize_t nargs
     PyObject *mt = roundn((st_t - mvt) * 1e3, 6);
     if (mt == NULL) goto fail;
     items[NCOL - 1] = mt;
-    tmp = PyObject_GetAttr(s, k_t_rx);
+    tmp = FA(s, k_t_rx);
     if (tmp == NULL) goto fail;
     double t_rx = PyFloat_AsDouble(tmp);
     Py_CLEAR(tmp);
@@ -210,7 +214,7 @@ static PyObject *step_row(PyObject *mod, PyObject *const *args, Py_ssize_t nargs
     if (cmd == Py_None) {
         PUTREF(NAN_OBJ); PUTREF(NAN_OBJ); PUTREF(NAN_OBJ);
     } else {
-        tmp = PyObject_GetAttr(cmd, k_p_d);
+        tmp = FA(cmd, k_p_d);
         if (tmp == NULL) goto fail;
         pd = as_list(tmp);
         Py_CLEAR(tmp);
@@ -226,7 +230,7 @@ static PyObject *step_row(PyObject *mod, PyObject *const *args, Py_ssize_t nargs
     if (cmd == Py_None) {
         PUTREF(NAN_OBJ); PUTREF(NAN_OBJ); PUTREF(NAN_OBJ);
     } else {
-        ed = PyObject_GetAttr(cmd, k_euler_d);
+        ed = FA(cmd, k_euler_d);
         if (ed == NULL) goto fail;
         PUTITEM(ed, 0); PUTITEM(ed, 1); PUTITEM(ed, 2);
     }
@@ -235,14 +239,14 @@ static PyObject *step_row(PyObject *mod, PyObject *const *args, Py_ssize_t nargs
         PUTREF(NAN_OBJ); PUTREF(NAN_OBJ); PUTREF(NAN_OBJ);
         PUTREF(idle ? ZERO_OBJ : NAN_OBJ);
     } else {
-        wv = PyObject_GetAttr(cmd, k_w_v_floats);
+        wv = FA(cmd, k_w_v_floats);
         if (wv == NULL) goto fail;
         if (PySequence_Size(wv) != 3) {
             PyErr_SetString(PyExc_ValueError, "w_v_floats must have 3 items");
             goto fail;
         }
         PUTITEM(wv, 0); PUTITEM(wv, 1); PUTITEM(wv, 2);
-        PUT(PyObject_GetAttr(cmd, k_thrust_norm));
+        PUT(FA(cmd, k_thrust_norm));
     }
     if (m == Py_None) {
         PUTREF(NAN_OBJ); PUTREF(NAN_OBJ); PUTREF(NAN_OBJ); PUTREF(NAN_OBJ);
@@ -253,15 +257,15 @@ static PyObject *step_row(PyObject *mod, PyObject *const *args, Py_ssize_t nargs
         }
         PUTITEM(m, 0); PUTITEM(m, 1); PUTITEM(m, 2); PUTITEM(m, 3);
     }
-    PUT(PyObject_GetAttr(st, k_mode));
+    PUT(FA(st, k_mode));
     PUTREF(phase_value);
     if (cmd == Py_None) {
         for (int i = 0; i < 6; i++) PUTREF(NAN_OBJ);
     } else {
-        PUT(PyObject_GetAttr(cmd, k_yaw_sp));
-        PUT(PyObject_GetAttr(cmd, k_att_err));
-        PUT(PyObject_GetAttr(cmd, k_T_c));
-        tmp = PyObject_GetAttr(cmd, k_torque_norm);
+        PUT(FA(cmd, k_yaw_sp));
+        PUT(FA(cmd, k_att_err));
+        PUT(FA(cmd, k_T_c));
+        tmp = FA(cmd, k_torque_norm);
         if (tmp == NULL) goto fail;
         if (tmp == Py_None) {
             Py_CLEAR(tmp);
@@ -626,10 +630,10 @@ static PyObject *Stepper_step(StepperObject *self, PyObject *s)
     }
     if (t0 == Py_None || mocap != Py_None || ph != self->experiment || pph != self->experiment || nrow == Py_None)
         goto reference;
-    s_t = PyObject_GetAttr(s, k_t);
-    s_p = s_t ? PyObject_GetAttr(s, k_p) : NULL;
-    s_q = s_p ? PyObject_GetAttr(s, k_q) : NULL;
-    s_w = s_q ? PyObject_GetAttr(s, k_w) : NULL;
+    s_t = FA(s, k_t);
+    s_p = s_t ? FA(s, k_p) : NULL;
+    s_q = s_p ? FA(s, k_q) : NULL;
+    s_w = s_q ? FA(s, k_w) : NULL;
     if (s_w == NULL) goto error;
     double st, t0d, tld, exp_t0;
     if (as_double(s_t, &st) < 0 || as_double(t0, &t0d) < 0 || as_double(tl, &tld) < 0) goto error;
@@ -658,8 +662,8 @@ static PyObject *Stepper_step(StepperObject *self, PyObject *s)
     dt_o = round9(st - tld);
     t_o = dt_o ? round9(st - t0d) : NULL;
     if (t_o == NULL) goto error;
-    s_trx = PyObject_GetAttr(s, k_t_rx);
-    s_stamp = s_trx ? PyObject_GetAttr(s, k_stamp_ms) : NULL;
+    s_trx = FA(s, k_t_rx);
+    s_stamp = s_trx ? FA(s, k_stamp_ms) : NULL;
     if (s_stamp == NULL) goto error;
     if (PyDict_SetItem(rd, k_t_last, s_t) < 0 || PyDict_SetItem(rd, k__t, t_o) < 0 ||
         PyDict_SetItem(rd, k_last_state, s) < 0 || PyDict_SetItem(rd, k_last_rx, s_trx) < 0)
@@ -686,14 +690,14 @@ static PyObject *Stepper_step(StepperObject *self, PyObject *s)
     } else {
         if (PyDict_SetItem(rd, k_cmd, cmd) < 0 || PyDict_SetItem(rd, k_cmd_p, s_p) < 0) goto error;
         /* one sum catches NaN and inf anywhere in the command */
-        wv = PyObject_GetAttr(cmd, k_w_v_floats);
-        thr = wv ? PyObject_GetAttr(cmd, k_thrust_norm) : NULL;
+        wv = FA(cmd, k_w_v_floats);
+        thr = wv ? FA(cmd, k_thrust_norm) : NULL;
         if (thr == NULL) goto error;
         double w3[3], x;
         if (as_double(thr, &x) < 0 || vec_d(wv, 3, w3) < 0) goto error;
         x = x + w3[0] + w3[1] + w3[2];
         if (self->torque_mode) {
-            tq = PyObject_GetAttr(cmd, k_torque_norm);
+            tq = FA(cmd, k_torque_norm);
             if (tq == NULL) goto error;
             if (tq != Py_None) {
                 double t3[3];
@@ -752,7 +756,7 @@ static PyObject *Stepper_step(StepperObject *self, PyObject *s)
         if (idle < 0) goto error_phase;
         if (cmd != Py_None) {
             if (self->torque_mode) {
-                if (tq == NULL && (tq = PyObject_GetAttr(cmd, k_torque_norm)) == NULL) goto error_phase;
+                if (tq == NULL && (tq = FA(cmd, k_torque_norm)) == NULL) goto error_phase;
                 fn_name = k_send_torque_setpoint;
                 a1 = tq;
             } else {
