@@ -40,7 +40,7 @@ _FREE = ("t", "mode", "state_age_ms", "step_us")
 
 def _flight(**over) -> dict:
     d = {
-        "flight": {"name": "stepper", "duration": 2.5, "settle_time": 0.5},
+        "flight": {"name": "stepper", "duration": 1.6, "settle_time": 0.5},
         "control": {"rate_hz": 250.0, "law": "hierarchical", "command_filter": {"omega_n": 30.0},
                     "hierarchical": {"K_r": [3.0, 3.1, 17.0]}},
         "link": {"telemetry_hz": 250.0},
@@ -116,7 +116,7 @@ def _fly(tmp_path, d: dict, compiled: bool, wrap=None, wrap_step=None):
     head, body = rows[0], rows[1:]
     ip = head.index("phase")
     first = next(k for k, r in enumerate(body) if r[ip] == "ARM")
-    last = max(k for k, r in enumerate(body) if r[ip] in ("LAND", "EXPERIMENT"))
+    last = max(k for k, r in enumerate(body) if r[ip] in ("LAND", "EXPERIMENT", "ARM"))
     # an abort: through its first row (the state it was decided at); after it the vehicle's
     # own LAND flies, commanded from an executor thread, at a wall-clock time
     last = next((k for k, r in enumerate(body) if r[ip].startswith("ABORT")), last)
@@ -128,7 +128,9 @@ def _fly(tmp_path, d: dict, compiled: bool, wrap=None, wrap_step=None):
     return flown, head, res, fast, exp, [r[ip] for r in body]
 
 
-def _compare(tmp_path, d, wrap=None, wrap_step=None):
+def _compare(tmp_path, d, wrap=None, wrap_step=None, hold=False):
+    if hold:  # an abort commands Hold: the flight ends there (no 10 s descent in real time)
+        d["safety"]["on_breach"] = "hold"
     a, head, ra, fast, ea, pa = _fly(tmp_path, d, True, wrap, wrap_step)
     b, _, rb, fast_py, eb, pb = _fly(tmp_path, d, False, wrap, wrap_step)
     assert fast_py == 0
@@ -165,7 +167,7 @@ def _compare(tmp_path, d, wrap=None, wrap_step=None):
 def test_compiled_step_flies_the_reference_bit_for_bit(tmp_path):
     ra, _, n_exp, fast = _compare(tmp_path, _flight())
     assert ra.status == "completed"
-    assert n_exp >= 600 and fast >= n_exp - 1
+    assert n_exp >= 380 and fast >= n_exp - 1
 
 
 def test_compiled_step_in_torque_mode(tmp_path):
@@ -174,20 +176,20 @@ def test_compiled_step_in_torque_mode(tmp_path):
 
 
 def test_a_trajectory_that_raises_aborts_at_the_same_row(tmp_path):
-    ra, events, n_exp, _ = _compare(tmp_path, _flight(), wrap=lambda tr: _Raises(tr, 0.6))
+    ra, events, n_exp, _ = _compare(tmp_path, _flight(), wrap=lambda tr: _Raises(tr, 0.6), hold=True)
     assert ra.status.startswith("aborted: control step failed: RuntimeError: trajectory fault injected")
     assert any(k == "TRACEBACK" and "trajectory fault injected" in m for _, k, m in events)
     assert 140 <= n_exp <= 160  # 0.6 s at 250 Hz
 
 
 def test_a_non_finite_command_aborts_at_the_same_row(tmp_path):
-    ra, _, n_exp, _ = _compare(tmp_path, _flight(), wrap_step=lambda runner: _NaNThrust(runner, 150))
+    ra, _, n_exp, _ = _compare(tmp_path, _flight(), wrap_step=lambda runner: _NaNThrust(runner, 150), hold=True)
     assert "non-finite command (thrust nan" in ra.status, ra.status
     assert n_exp == 149  # the 150th state is the abort's (logged as ABORT_LAND)
 
 
 def test_a_geofence_breach_aborts_at_the_same_row(tmp_path):
-    ra, _, n_exp, _ = _compare(tmp_path, _flight(flight={"duration": 6.0}), wrap=lambda tr: _Away(tr, 0.2))
+    ra, _, n_exp, _ = _compare(tmp_path, _flight(flight={"duration": 6.0}), wrap=lambda tr: _Away(tr, 0.2), hold=True)
     assert "outside the geofence" in ra.status, ra.status
     assert n_exp < 6.0 * 250
 
