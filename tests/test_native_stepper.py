@@ -123,6 +123,8 @@ def _fly(tmp_path, d: dict, compiled: bool, wrap=None, wrap_step=None):
     keep = [j for j, h in enumerate(head) if h not in _FREE]
     flown = [[r[j] for j in keep] for r in body[first:last + 1]]
     fast = runner._stepper.counts()[0] if runner._stepper is not None else 0
+    cs = res.summary.get("compiled_step")
+    assert (cs is None) if runner._stepper is None else (cs["compiled"] == fast and cs["reference"] > 0), cs
     exp = [(round(t, 3), kind, msg) for t, kind, msg in res.events
            if kind in ("EXPERIMENT", "LAND", "ABORT_LAND", "TRACEBACK", "COMMAND")]
     return flown, head, res, fast, exp, [r[ip] for r in body]

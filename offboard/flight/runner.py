@@ -1358,8 +1358,12 @@ class FlightRunner:
         """Add the runner's own facts to the summary (and ``summary.json``): the state rate,
         real time, what of the log was lost; a completed flight with an incomplete log exits 3."""
         log = self.log
+        st = self._stepper
         extra: dict = {"state_rate_hz_asked": self.telemetry_hz, "state_rate_hz_flown": self.state_hz_flown,
-                       "realtime": self.realtime_summary()}
+                       "realtime": self.realtime_summary(),
+                       # the states the compiled step took and those it handed to _on_state
+                       # (None: the Python reference took them all; _state_callback)
+                       "compiled_step": None if st is None else dict(zip(("compiled", "reference"), st.counts()))}
         lost_rows = summary.get("log_lost_rows", getattr(log, "lost_rows", None))
         lost_events = summary.get("log_lost_events", getattr(log, "lost_events", None))
         error = summary.get("log_write_error", getattr(log, "write_error", None)) or self._log_error
