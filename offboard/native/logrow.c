@@ -279,16 +279,23 @@ fail:
     return NULL;
 }
 
+/* (x, precision) of format_g / fast_g: a double and 9 or 10 */
+static int parse_g(PyObject *args, double *x, int *P)
+{
+    if (!PyArg_ParseTuple(args, "di", x, P)) return -1;
+    if (*P != 9 && *P != 10) {
+        PyErr_SetString(PyExc_ValueError, "precision must be 9 or 10");
+        return -1;
+    }
+    return 0;
+}
+
 /* format_g(x, precision): "%.<precision>g" % x as put_g writes it (precision 9 or 10; tests) */
 static PyObject *format_g(PyObject *mod, PyObject *args)
 {
     double x;
     int P;
-    if (!PyArg_ParseTuple(args, "di", &x, &P)) return NULL;
-    if (P != 9 && P != 10) {
-        PyErr_SetString(PyExc_ValueError, "precision must be 9 or 10");
-        return NULL;
-    }
+    if (parse_g(args, &x, &P) < 0) return NULL;
     Buf b = {NULL, 0, 0};
     if (put_g(&b, x, P) < 0) {
         PyMem_Free(b.p);
@@ -304,11 +311,7 @@ static PyObject *fast_g(PyObject *mod, PyObject *args)
 {
     double x;
     int P;
-    if (!PyArg_ParseTuple(args, "di", &x, &P)) return NULL;
-    if (P != 9 && P != 10) {
-        PyErr_SetString(PyExc_ValueError, "precision must be 9 or 10");
-        return NULL;
-    }
+    if (parse_g(args, &x, &P) < 0) return NULL;
     char tmp[40];
     int n = fmt_g(x, P, tmp);
     if (n < 0) Py_RETURN_NONE;

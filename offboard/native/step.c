@@ -70,6 +70,22 @@ static int vec_d(PyObject *seq, int n, double *out)
     return 0;
 }
 
+/* inside()'s test on doubles (p NED m, q (w, x, y, z), w rad/s FRD; the tilt's cosine
+ * R[2][2] = 1 - 2 (x^2 + y^2) / |q|^2, Eq. (A.3)): 1 within tilt, rate and the box */
+static int within(const double *p, const double *q, const double *w, double tilt_cos, double rate2,
+                  const double *lo, const double *hi)
+{
+    double qw = q[0], qx = q[1], qy = q[2], qz = q[3];
+    double n2 = qw * qw + qx * qx + qy * qy + qz * qz;
+    double r22 = 1.0 - 2.0 * (qx * qx + qy * qy) / (n2 != 0.0 ? n2 : 1.0);
+    if (r22 < tilt_cos) return 0;
+    double w2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
+    if (w2 > rate2) return 0;
+    for (int i = 0; i < 3; i++)
+        if (!(lo[i] <= p[i] && p[i] <= hi[i])) return 0;
+    return 1;
+}
+
 static PyObject *step_inside(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
 {
     if (nargs != 7) {
@@ -84,15 +100,7 @@ static PyObject *step_inside(PyObject *mod, PyObject *const *args, Py_ssize_t na
     if (vec_d(args[0], 3, p) < 0 || vec_d(args[1], 4, q) < 0 || vec_d(args[2], 3, w) < 0 || vec_d(args[5], 3, lo) < 0 ||
         vec_d(args[6], 3, hi) < 0)
         return NULL;
-    double qw = q[0], qx = q[1], qy = q[2], qz = q[3];
-    double n2 = qw * qw + qx * qx + qy * qy + qz * qz;
-    double r22 = 1.0 - 2.0 * (qx * qx + qy * qy) / (n2 != 0.0 ? n2 : 1.0);
-    if (r22 < tilt_cos) Py_RETURN_FALSE;
-    double w2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
-    if (w2 > rate2) Py_RETURN_FALSE;
-    for (int i = 0; i < 3; i++)
-        if (!(lo[i] <= p[i] && p[i] <= hi[i])) Py_RETURN_FALSE;
-    Py_RETURN_TRUE;
+    return PyBool_FromLong(within(p, q, w, tilt_cos, rate2, lo, hi));
 }
 
 /* so3.quat_to_euler(q): roll, pitch, yaw (rad, ZYX) of q (w, x, y, z), Eq. (A.3) then the angles */
@@ -643,14 +651,7 @@ static PyObject *Stepper_step(StepperObject *self, PyObject *s)
         double p[3], q[4], w[3];
         if (vec_d(s_p, 3, p) < 0 || vec_d(s_q, 4, q) < 0 || vec_d(s_w, 3, w) < 0) goto error;
         /* envelope_breach's fast exit (inside() above) */
-        double qw = q[0], qx = q[1], qy = q[2], qz = q[3];
-        double n2 = qw * qw + qx * qx + qy * qy + qz * qz;
-        double r22 = 1.0 - 2.0 * (qx * qx + qy * qy) / (n2 != 0.0 ? n2 : 1.0);
-        double w2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
-        int in = !(r22 < self->tilt_cos) && !(w2 > self->rate2);
-        for (int i = 0; in && i < 3; i++)
-            if (!(self->lo[i] <= p[i] && p[i] <= self->hi[i])) in = 0;
-        if (!in) goto reference;
+        if (!within(p, q, w, self->tilt_cos, self->rate2, self->lo, self->hi)) goto reference;
     }
     /* FlightPlan.update, EXPERIMENT: te = round(t - exp_t0, 9); the end goes to the reference */
     te_o = round9(st - exp_t0);
