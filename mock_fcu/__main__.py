@@ -250,7 +250,13 @@ def config_from_args(args: argparse.Namespace):
 
 
 def main(argv=None) -> int:
-    """Entry point of ``mock-fcu``; returns the process exit code."""
+    """Entry point of ``mock-fcu``; returns the process exit code. Without ``argv`` (the
+    process's own command line), one OpenBLAS thread unless the user set
+    ``OPENBLAS_NUM_THREADS`` (:mod:`offboard.runtime.blas_threads`)."""
+    if argv is None:
+        from offboard.runtime.blas_threads import default_one_thread
+
+        default_one_thread()
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=getattr(logging, args.log_level),
                         format="%(asctime)s mock-fcu %(levelname)s %(message)s")

@@ -76,6 +76,10 @@ def main(argv: list[str] | None = None) -> int:
         once the command returned (:func:`offboard.runtime.process_exit.leave`: no interpreter
         teardown, 0.1-0.15 s of CPU, issue 16).
     """
+    if argv is None:  # the process's own entry point: one BLAS thread unless the user set it
+        from offboard.runtime.blas_threads import default_one_thread
+
+        default_one_thread()
     code = _run(sys.argv[1:] if argv is None else argv)
     if argv is None:
         from offboard.runtime.process_exit import leave

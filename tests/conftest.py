@@ -60,6 +60,11 @@ from pathlib import Path
 
 import pytest
 
+# The suite's processes (the pytest workers, the mocks and clients they start) as the commands
+# run: one OpenBLAS thread unless the caller set it (offboard/runtime/blas_threads.py; set before
+# any test module imports numpy, and inherited by every child).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 #: the repository root (tests/..)
 ROOT = Path(__file__).resolve().parents[1]
 #: the folders whose modules the suite's processes import (the mock, the client, the tests'

@@ -228,12 +228,20 @@ def test_runs_fly_on_one_blas_thread_and_the_caller_keeps_its_own(serial, tmp_pa
     import concurrent.futures as cf
 
     from offboard.campaign.runner import _pool_context, _worker_init
+    from offboard.ident.blas import _openblas_libs
 
     camp, _ = serial
+    libs = _openblas_libs()
     before = _blas_threads()
-    run_campaign(camp, tmp_path / "out", workers=1, trials=1,
-                 progress_stream=open(os.devnull, "w"))
-    assert _blas_threads() == before
+    try:
+        for setter, _ in libs:  # a caller of two threads (the suite's processes run on one)
+            setter(2)
+        run_campaign(camp, tmp_path / "out", workers=1, trials=1,
+                     progress_stream=open(os.devnull, "w"))
+        assert libs and _blas_threads() == [2] * len(libs)
+    finally:
+        for (setter, _), n in zip(libs, before):
+            setter(n)
     with cf.ProcessPoolExecutor(1, mp_context=_pool_context(), initializer=_worker_init) as pool:
         counts = pool.submit(_blas_threads).result(timeout=120)
     assert counts and set(counts) == {1}, counts
