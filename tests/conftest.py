@@ -32,6 +32,13 @@ again: 0.15-0.2 s of CPU per mock start-up (of 0.9-1.0 s) on this machine (issue
 session's first process compiles the project's sources once (:mod:`compileall`, only what is stale),
 so every process reads fresh byte code, whatever the environment says about writing it.
 
+Rewritten test modules (:func:`rewrite_test_modules`): pytest rewrites the asserts of every test
+module it imports and keeps the result in ``tests/__pycache__/*-pytest-*.pyc``, unless
+``PYTHONDONTWRITEBYTECODE`` is set; then each process rewrote all 130 test modules again. That was
+8 of the 12 s of CPU each pytest-xdist worker spent collecting before its first test (cProfile,
+2026-12-22), for six workers and the serial pass. The session's first process writes the stale
+ones once (pytest's own rewrite and cache format); the workers read them.
+
 Module fixtures end with their last test (:func:`pytest_runtest_teardown`): pytest keeps a
 module-scoped fixture until the module's last test, so a mock FCU started for a few quick tests
 at the top of a module (``idle_mock`` in test_third_party.py, ``idle`` in test_mock_pymavlink.py,
@@ -140,13 +147,43 @@ def compile_sources(root: Path = ROOT) -> bool:
     return ok
 
 
+def rewrite_test_modules(config: pytest.Config, folder: Path = ROOT / "tests") -> int:
+    """Write pytest's assert-rewritten byte code of every test module (and conftest) of ``folder``
+    whose cached copy is stale or missing, as pytest's import hook would with byte code writes on;
+    returns how many were written. Uses pytest's own (private) rewrite functions: if they are not
+    there (another pytest), nothing is written and each process rewrites as before."""
+    try:
+        from _pytest.assertion import rewrite as rw
+
+        state = config.stash[rw.assertstate_key]
+    except (ImportError, AttributeError, KeyError):
+        return 0
+    written = 0
+    for fn in sorted(folder.glob("test_*.py")) + [folder / "conftest.py"]:
+        try:
+            pyc = rw.get_cache_dir(fn) / (fn.name[:-3] + rw.PYC_TAIL)
+            if rw._read_pyc(fn, pyc, state.trace) is not None:
+                continue
+            if not rw.try_makedirs(pyc.parent):
+                return written
+            source_hash, co = rw._rewrite_test(fn, config)
+            rw._write_pyc(state, co, source_hash, pyc)
+            written += 1
+        except (SyntaxError, OSError, AttributeError, TypeError):
+            continue  # the import reports a syntax error; anything else: pytest rewrites it itself
+    return written
+
+
 def pytest_configure(config: pytest.Config) -> None:
     """Register ``xdist_group`` also when pytest-xdist is not loaded (``-p no:xdist``, the px4 tier),
-    and compile the sources once (:func:`compile_sources`: in the session's main process, not in
-    each pytest-xdist worker; ``OFFBOARD_TEST_COMPILE=0`` leaves the byte code alone)."""
+    and compile the sources and the rewritten test modules once (:func:`compile_sources`,
+    :func:`rewrite_test_modules`: in the session's main process, not in each pytest-xdist worker;
+    ``OFFBOARD_TEST_COMPILE=0`` leaves the byte code alone)."""
     config.addinivalue_line("markers", "xdist_group(name): run these tests on one pytest-xdist worker")
     if not hasattr(config, "workerinput") and os.environ.get("OFFBOARD_TEST_COMPILE", "1") != "0":
         compile_sources()
+        if config.getoption("assertmode", "rewrite") == "rewrite":
+            rewrite_test_modules(config)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

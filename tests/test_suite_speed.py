@@ -3,6 +3,9 @@
 - byte code: the session compiles the sources once (:func:`conftest.compile_sources`), so that with
   ``PYTHONDONTWRITEBYTECODE`` set each mock FCU and ``offboard fly`` a test starts does not compile
   every module it imports again (0.1-0.2 s of CPU of a mock's start-up on this machine);
+- rewritten test modules: the session writes pytest's assert-rewritten byte code of the test
+  modules once (:func:`conftest.rewrite_test_modules`), so the workers do not each rewrite 130
+  modules (8 of their 12 s of collection CPU);
 - ``OFFBOARD_TEST_CPU=FILE``: each test's wall and CPU time in FILE;
 - a module-scoped fixture ends after the last test of its module that uses it.
 """
@@ -16,7 +19,7 @@ import struct
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, SOURCE_DIRS, compile_sources
+from conftest import ROOT, SOURCE_DIRS, compile_sources, rewrite_test_modules
 
 #: modules every mock FCU and every ``offboard fly --mock`` imports
 STARTUP_MODULES = ("mock_fcu/server.py", "mock_fcu/px4_autopilot.py", "mock_fcu/__main__.py",
@@ -65,6 +68,40 @@ def test_compile_sources_writes_byte_code_even_when_told_not_to(tmp_path, monkey
     assert not fresh(src)
     assert compile_sources(tmp_path)
     assert fresh(src)
+
+
+def test_rewritten_test_modules_are_written_once_and_used(tmp_path, pytestconfig, monkeypatch):
+    """With byte code writes off, the session writes a test module's rewritten code; it is the code
+    pytest's import hook reads (its asserts explain themselves), fresh after that, written again
+    when the source changes."""
+    from _pytest.assertion import rewrite as rw
+
+    monkeypatch.setattr("sys.dont_write_bytecode", True)
+    src = tmp_path / "test_probe.py"
+    src.write_text("def test_x():\n    x = 1\n    assert x == 2\n")
+    (tmp_path / "conftest.py").write_text("")
+    assert rewrite_test_modules(pytestconfig, tmp_path) == 2
+    pyc = rw.get_cache_dir(src) / ("test_probe" + rw.PYC_TAIL)
+    co = rw._read_pyc(src, pyc, lambda *a: None)
+    assert co is not None
+    ns: dict = {}
+    exec(co, ns)
+    with pytest.raises(AssertionError, match=r"assert 1 == 2"):
+        ns["test_x"]()
+    assert rewrite_test_modules(pytestconfig, tmp_path) == 0  # fresh: nothing written
+    src.write_text("def test_x():\n    assert 3 == 3\n")
+    assert rewrite_test_modules(pytestconfig, tmp_path) == 1
+
+
+@pytest.mark.skipif(os.environ.get("OFFBOARD_TEST_COMPILE", "1") == "0", reason="OFFBOARD_TEST_COMPILE=0: left alone")
+def test_the_session_rewrote_this_suites_test_modules(pytestconfig):
+    """Every test module of the suite had its rewritten byte code when the session started (this
+    test's own module was imported from it)."""
+    from _pytest.assertion import rewrite as rw
+
+    stale = [fn.name for fn in sorted((ROOT / "tests").glob("test_*.py"))
+             if rw._read_pyc(fn, rw.get_cache_dir(fn) / (fn.name[:-3] + rw.PYC_TAIL), lambda *a: None) is None]
+    assert not stale, stale
 
 
 @pytest.mark.parametrize("name", SOURCE_DIRS)
