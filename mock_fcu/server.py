@@ -1150,12 +1150,16 @@ class MockFCU:
         the states with setpoints (from its first setpoint until a barrier times out)."""
         return self.cfg.lockstep and not self._ls_fallback and (self._answering or self.sim.in_offboard)
 
-    def _quiet_steps(self, limit: int) -> int:
+    def _quiet_steps(self, limit: int, mocap: bool = False) -> int:
         """Physics steps (<= ``limit``) that surely end before any stream is due and before
-        ``duration``: the step ending just before a due time is left to :meth:`_step`."""
+        ``duration``: the step ending just before a due time is left to :meth:`_step`.
+        ``mocap``: also before the motion-capture output is due (real time; in lockstep it goes
+        out with the telemetry instants, as it always has)."""
         sim = self.sim
         t = sim.t
         nxt = min(link.next_any for link in self.links)
+        if mocap and self._mocap is not None:
+            nxt = min(nxt, self._mocap.next_t)
         if self.cfg.duration is not None:
             nxt = min(nxt, self.cfg.duration)
         if nxt == math.inf:
@@ -1177,7 +1181,31 @@ class MockFCU:
         if self.sim.t - target <= slack_t + 1e-12:
             hist = self._late_hist
             n = 0
-            while self.sim.t < target + lead_hi - 0.5 * dt and n < cfg.max_burst:
+            sim = self.sim
+            # the steps of the batch that emit nothing go in one call, as in lockstep (3 of 4 at
+            # 250 Hz telemetry): the same steps in the same order, the setpoints read between
+            # batches as before; not while FTP / the fence protocol are served per step
+            quiet_ok = not (self._ftp_busy or self._fence_busy or self._lockstep_on())
+            while sim.t < target + lead_hi - 0.5 * dt and n < cfg.max_burst:
+                if quiet_ok:
+                    left = int(math.ceil((target + lead_hi - 0.5 * dt - sim.t) / dt - 1e-9))
+                    quiet = self._quiet_steps(min(left, cfg.max_burst - n), mocap=True)
+                    if quiet > 0:
+                        t_first = sim.t
+                        done = sim.step_many(quiet)
+                        n += done
+                        self.stats["steps"] += done
+                        self.stats["rt_steps"] += done
+                        now = time.perf_counter()
+                        for j in range(1, done + 1):
+                            late = now - (anchor_wall + (t_first + j * dt - anchor_sim) / speed)
+                            if late > dt / speed:
+                                self.stats["deadlines_missed"] += 1
+                            b = int(late * 4000.0)
+                            hist[b if 0 <= b < 40 else (0 if b < 0 else 40)] += 1
+                        if sim.commander.has_statustexts:
+                            self._flush_texts()
+                        continue
                 due = anchor_wall + (self.sim.t + dt - anchor_sim) / speed
                 self._step()
                 n += 1

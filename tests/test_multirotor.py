@@ -356,9 +356,9 @@ def test_body_rate_is_state_w_for_first_and_higher_order_plants(antx):
             assert isinstance(br, tuple) and all(type(x) is float for x in br)
             assert br == tuple(mr.state.w.tolist())
         assert abs(br[0]) > 0.1 and abs(br[2]) > 0.1  # really rotating
-    n = 2000
-    t_br = timeit.timeit(lambda: mr.body_rate, number=n) / n
-    t_st = timeit.timeit(lambda: mr.state.w, number=n) / n
+    n = 2000  # the best of 7 repeats each: a preempted repeat (a loaded machine) does not count
+    t_br = min(timeit.repeat(lambda: mr.body_rate, number=n, repeat=7)) / n
+    t_st = min(timeit.repeat(lambda: mr.state.w, number=n, repeat=7)) / n
     assert t_br < 0.1 * t_st
 
 

@@ -699,6 +699,7 @@ class MavClient:
         self.gcs_msgs: list = []  # (t, msg) on the GCS link (not relayed)
         self.setpoint = None
         self.next_sp = 0.0
+        self.sent_t: list[float] = []  # when each setpoint left (time.monotonic)
 
     def close(self):
         self.sock.close()
@@ -717,6 +718,7 @@ class MavClient:
                 return
             if self.setpoint is not None and now >= self.next_sp:
                 self.send(self.setpoint)
+                self.sent_t.append(now)
                 self.next_sp = now + 0.02
             timeout = max(0.0, min(end, self.next_sp if self.setpoint is not None else end) - now)
             ready = select.select([self.sock, self.gcs], [], [], timeout)[0]
@@ -867,19 +869,33 @@ def test_mock_behind_the_relay_10_percent_loss_then_a_cut_triggers_the_offboard_
     # real-time mock that a loaded machine slows
     assert t_cut + 0.4 <= fs[0] <= t_cut + 1.0  # (Hold must last for one 1 Hz heartbeat before t_end)
     assert t_end - 0.01 <= back[0] <= t_end + 0.6
+    # This process streams the setpoints and runs the relay: starved by a loaded machine for longer
+    # than COM_OF_LOSS_T after the cut, it loses OFFBOARD again, as it would on PX4 (CI, 2026-12-22,
+    # six workers at load 8: a Hold heartbeat after OFFBOARD came back). A second failsafe must follow
+    # such a gap in the stream (>= 0.4 s: with the relay's 10 % losses it reaches 0.5 s); the checks
+    # of the link after the cut then end there.
+    sent = [t for t in cl.sent_t if t > back[0]]
+    gap = max(np.diff(sent)) if len(sent) > 1 else 0.0
+    again = [t for t, s in texts if t > back[0] + 0.01 and "Hold" in s]
+    t_stop = again[0] if again else math.inf
+    if again:
+        print(f"failsafe again {again[0] - back[0]:.3f} s after OFFBOARD came back: the stream stalled "
+              f"{gap:.3f} s")
+        assert gap >= 0.4, (again, gap)
     gcs_hb = cl.heartbeats(cl.gcs_msgs)
     in_hold = [m.custom_mode for t, m in gcs_hb if fs[0] < t < t_end]
     assert len(in_hold) >= 1 and set(in_hold) == {HOLD}
     assert all(m.custom_mode == OFFBOARD for t, m in gcs_hb if t_ob < t < fs[0] - 0.01)
-    assert all(m.custom_mode == OFFBOARD for t, m in gcs_hb if t > back[0] + 0.01)
-    assert after[-1][1].custom_mode == OFFBOARD  # the client (through the relay) sees it too
+    assert all(m.custom_mode == OFFBOARD for t, m in gcs_hb if back[0] + 0.01 < t < t_stop)
+    if not again:
+        assert after[-1][1].custom_mode == OFFBOARD  # the client (through the relay) sees it too
     assert all(m.base_mode & 128 for t, m in gcs_hb if t > t_ob)  # armed throughout
     # the setpoints got through the lossy relay: the vehicle climbed to the 1.5 m setpoint and holds it
-    # (the last 2 s of the 6 s after the cut)
+    # (the last 2 s of the 6 s after the cut; a second Hold holds wherever the climb was)
     t_last = max(t for t, _ in cl.msgs)
     z = [m.z for t, m in cl.msgs if m.get_type() == "LOCAL_POSITION_NED" and t > t_last - 2.0]
     print(f"altitude after the cut: {-np.mean(z):.3f} m")
-    assert z and max(abs(v + 1.5) for v in z) < 0.2
+    assert z and (again or max(abs(v + 1.5) for v in z) < 0.2)
     record("netem_loss_pct", 100.0 * loss, unit="%")
     record("netem_loss_messages", seen + lost)
     record("netem_cut_down", st.down.cut)
