@@ -27,18 +27,20 @@ demo: $(STAMP)
 	$(BIN)/offboard fly flights/yaw135.toml --mock
 	$(BIN)/offboard fly flights/yaw135.toml --mock --law geodesic
 
-# `make test`: the suite on TEST_WORKERS pytest-xdist workers (4 on this 2-core machine: most tests
+# `make test`: the suite on TEST_WORKERS pytest-xdist workers (6 on this 2-core machine: most tests
 # wait on flights that run in real time), then the tests marked `serial` (they bound wall or CPU
 # time: tests/conftest.py SERIAL) alone, collected from their own files only; both passes run, and
 # make fails if either failed (none selected, pytest's 5, is no failure). Measured (docs/suite_speed.md,
-# 2026-12-21, two runs in a row, load <= 7.3): 9 min 33 s and 9 min 38 s (8.2 min parallel + 1.3 min
-# serial), 0 failed, against about 25 min in one process; 3 workers left CPU idle (11.5 min, before
-# the tests' shorter flights) and 5 only added load. TEST_WORKERS=0 and PX4_SITL_DIR set (the px4 tier: one PX4 instance at a time)
+# 2026-12-22, quiet inside the VM): the parallel pass 709 s on 4 workers (00:44), then 549 s on 6
+# (01:02, one OpenBLAS thread per process), 486 s (01:19, the test modules' rewritten byte code
+# written once) and 369 s (01:37); the serial pass 84-96 s. On 2026-12-21 3 workers left CPU idle and
+# 5 beside two other sessions' suites only added load; with the suite's CPU cut, 6 keep the cores busy.
+# TEST_WORKERS=0 and PX4_SITL_DIR set (the px4 tier: one PX4 instance at a time)
 # run everything in one process, as before.
 # `make test OFFBOARD_TEST_CPU=FILE` also appends each test's wall and CPU time (its own and its
 # children's: the mocks and clients it ran), the worker and the end time to FILE, to rank the suite
 # by CPU and by wall (tests/conftest.py, docs/suite_speed.md).
-TEST_WORKERS ?= 4
+TEST_WORKERS ?= 6
 ifneq ($(strip $(PX4_SITL_DIR)),)
 override TEST_WORKERS := 0
 endif

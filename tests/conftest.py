@@ -92,6 +92,9 @@ SERIAL: dict[str, str] = {
     "test_lean_flight.py::test_lockstep_flight_process_is_lean": "< 10 s of the flight's wall time outside the flight",
     "test_netem.py::test_udp_delay_and_jitter_latency_in_the_tests_event_loop":
         "p99 latency <= 40 ms in the test's own event loop",
+    "test_netem.py::test_mock_behind_the_relay_10_percent_loss_then_a_cut_triggers_the_offboard_failsafe":
+        "the failsafe 0.4-1.0 s into a 2 s cut, OFFBOARD back within 0.6 s, nothing read during the cut: "
+        "the test's own client and relay stream in real time (six workers' load stalled them, 2026-12-22)",
     "test_envelope.py::test_a_speed_the_mock_does_not_reach_is_warned_about_live_and_recorded":
         "the mock at --speed 100 in real time: the speed it reaches and the deadlines it misses go to "
         "docs/reliability.md, and under three workers' load the client aborted the flight",

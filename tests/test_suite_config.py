@@ -133,14 +133,14 @@ def _make_test(tmp_path: Path, *args: str, par: int = 0, ser: int = 0) -> tuple[
 
 
 def test_make_test_runs_both_passes_and_fails_on_either(tmp_path):
-    """``make test`` (4 workers by default) and ``make test TEST_WORKERS=3``: the parallel pass
+    """``make test`` (6 workers by default) and ``make test TEST_WORKERS=3``: the parallel pass
     without the serial tests, then the serial ones, collected from the files conftest names; both
     always run; make fails when either pass failed, where "no test selected" (pytest's 5) is no
     failure of the serial pass. ``TEST_WORKERS=0`` and the px4 tier: one plain run."""
     files = "tests/conftest.py serial-files"
     ser = "-m pytest -q -m serial tests/test_a.py tests/test_b.py"
     for workers in ((), ("TEST_WORKERS=3",)):
-        par = f"-m pytest -q -n {workers[0][-1] if workers else 4} --dist loadgroup -m not serial"
+        par = f"-m pytest -q -n {workers[0][-1] if workers else 6} --dist loadgroup -m not serial"
         for p_rc, s_rc, fails in ((0, 0, False), (1, 0, True), (0, 1, True), (0, 5, False), (5, 0, True),
                                   (2, 1, True)):
             rc, runs = _make_test(tmp_path, *workers, par=p_rc, ser=s_rc)
