@@ -67,6 +67,8 @@ DESCRIPTION = ("state -> setpoint latency (p50/p99) and client CPU share, mock o
 #: experiment length per rate, s
 DURATION = {250: 8.0, 1000: 5.0}
 VARIANTS = ("pymavlink", "mavsdk", "mavsdk-loop", "pymavlink-python")
+#: flown at 250 Hz in every round too, on the mock's port without the relay: the CPU share alone
+DIRECT_VARIANTS = ("pymavlink-direct", "mavsdk-loop-direct")
 TARGET_P99_MS = 0.5
 TARGET_CPU = 0.05
 #: issue 16: client CPU at most 3 % of a core, external p99 at most 0.25x the MAVSDK asyncio loop's
@@ -203,22 +205,29 @@ def _python_only():
 
 
 def _fly_once(variant: str, rate: float, duration: float) -> dict:
+    """One flight of ``variant`` (:data:`VARIANTS`); a ``-direct`` suffix flies the client on the
+    mock's port itself, without the relay (no external latency: the CPU share as ``offboard fly``
+    flies, without the relay's wake-ups between every datagram on the same two cores)."""
     from offboard.commands.fly import MockFCU, free_udp_port
     from offboard.flight.export import read_run
     from offboard.flight.runner import FlightRunner, Phase, run_event_loop
     from offboard.flight.transport import make_transport
 
+    direct = variant.endswith("-direct")
+    variant = variant.removesuffix("-direct")
     cfg = _config(rate, duration)
     tmp = Path(tempfile.mkdtemp(prefix="bench-fly-"))
     relay_port = free_udp_port()
-    client_port = free_udp_port()
+    client_port = relay_port if direct else free_udp_port()
     stats_file = tmp / "mock_stats.json"
     mock = MockFCU(cfg, relay_port, tmp, extra_args=["--stats-file", str(stats_file)])
     ctx = mp.get_context("fork")
     parent, child = ctx.Pipe()
-    relay = ctx.Process(target=_relay, args=(relay_port, client_port, child), daemon=True)
-    relay.start()
-    parent.recv()
+    relay = None
+    if not direct:
+        relay = ctx.Process(target=_relay, args=(relay_port, client_port, child), daemon=True)
+        relay.start()
+        parent.recv()
     marks: dict = {}
     load0 = os.getloadavg()[0]
 
@@ -242,9 +251,11 @@ def _fly_once(variant: str, rate: float, duration: float) -> dict:
         if undo is not None:
             undo()
         mock.stop()
-        parent.send("stop")
-        down, up = parent.recv()
-        relay.join(5)
+        down, up = [], []
+        if relay is not None:
+            parent.send("stop")
+            down, up = parent.recv()
+            relay.join(5)
     run = read_run(res.run_dir, load_config=False)
     c = run.columns
     exp = np.asarray(c["phase"]).astype(str) == "EXPERIMENT"
@@ -257,7 +268,8 @@ def _fly_once(variant: str, rate: float, duration: float) -> dict:
     t0, t1 = marks[Phase.EXPERIMENT][1], marks[Phase.LAND][1]
     down = [(t, d) for t, d in down if t0 <= t <= t1]
     up = [(t, d) for t, d in up if t0 <= t <= t1 + 0.05]
-    external = _external_latencies(down, up, stamped=(name == "pymavlink")) * 1e3  # ms
+    external = (_external_latencies(down, up, stamped=(name == "pymavlink")) * 1e3 if not direct
+                else np.zeros(0))  # ms
     cpu = (marks[Phase.LAND][0] - marks[Phase.EXPERIMENT][0]) / (t1 - t0)
     vt = c["t"][exp]
     try:
@@ -561,10 +573,15 @@ def _stats(x) -> dict:
             "p99": float(np.percentile(x, 99)), "max": float(x.max()), "mean": float(x.mean())}
 
 
-def run(rates=(250, 1000), variants=VARIANTS, repeats: int = 3, with_stages: bool = True) -> dict:
+def run(rates=(250, 1000), variants=VARIANTS, repeats: int = 3, with_stages: bool = True,
+        direct=DIRECT_VARIANTS) -> dict:
     """Fly every (transport, rate) ``repeats`` times, the transports alternating (one round:
     each variant once), so that each round's runs share the machine's state; see the module
     docstring. JSON-serializable dict.
+
+    ``direct``: variants also flown at 250 Hz in every round without the relay (the CPU share of
+    the client as ``offboard fly`` flies it: the relay's process wakes up between every datagram
+    on the same two cores); ``issue16["direct_cpu_share_median"]``, ``"meets_direct"``.
 
     ``runs[KEY]`` is the list of the repeats; ``rounds`` gives per round, at 250 Hz, the CPU
     share of the pymavlink client and its external p99 over the MAVSDK asyncio loop's
@@ -580,7 +597,7 @@ def run(rates=(250, 1000), variants=VARIANTS, repeats: int = 3, with_stages: boo
     for k in range(repeats):
         rnd: dict = {"round": k}
         for rate in rates:
-            for v in variants:
+            for v in variants + (direct if int(rate) == 250 else ()):
                 key = f"{v}@{int(rate)}Hz"
                 r = _fly_once(v, float(rate), DURATION.get(int(rate), 5.0))
                 result["runs"].setdefault(key, []).append(r)
@@ -595,6 +612,10 @@ def run(rates=(250, 1000), variants=VARIANTS, repeats: int = 3, with_stages: boo
             summary["mavsdk_loop_external_p99_ms"] = b["external_ms"]["p99"]
             summary["mavsdk_loop_cpu_share"] = b["cpu_share"]
             summary["p99_ratio_to_mavsdk_loop"] = a["external_ms"]["p99"] / b["external_ms"]["p99"]
+        for v in direct:
+            d = rnd.get(f"{v}@250Hz")
+            if d and d.get("cpu_share") is not None:
+                summary[f"{v.replace('-', '_')}_cpu_share"] = d["cpu_share"]
         c = rnd.get("pymavlink-python@250Hz")
         if c and c.get("cpu_share") is not None:
             summary["pymavlink_python_cpu_share"] = c["cpu_share"]
@@ -607,6 +628,11 @@ def run(rates=(250, 1000), variants=VARIANTS, repeats: int = 3, with_stages: boo
                              "p99_ratio_median": float(np.median(ratios)),
                              "p99_ratio_range": [min(ratios), max(ratios)],
                              "meets": bool(np.median(cpus) <= TARGET_CPU_16 and np.median(ratios) <= TARGET_P99_RATIO)}
+        dcpus = [r["pymavlink_direct_cpu_share"] for r in result["rounds"] if "pymavlink_direct_cpu_share" in r]
+        if dcpus:  # the CPU share as offboard fly flies (no relay), the p99 ratio through the relay
+            result["issue16"].update({
+                "direct_cpu_share_median": float(np.median(dcpus)), "direct_cpu_share_range": [min(dcpus), max(dcpus)],
+                "meets_direct": bool(np.median(dcpus) <= TARGET_CPU_16 and np.median(ratios) <= TARGET_P99_RATIO)})
     if with_stages:
         result["stages"] = {"lockstep": stages(250.0, DURATION[250], lockstep=True),
                             "realtime": stages(250.0, DURATION[250], lockstep=False),

@@ -102,3 +102,15 @@ def test_python_build_is_reported():
     assert b["executable"] == sys.executable
     assert b["version"] == sys.version.split()[0]
     assert isinstance(b["pgo"], bool) and isinstance(b["lto"], bool) and isinstance(b["shared"], bool)
+
+
+@pytest.mark.slow
+def test_direct_variant_flies_without_the_relay():
+    """``pymavlink-direct``: the bench flight on the mock's own port (no relay process): every
+    experiment step flown and logged, a CPU share measured, no external latency (nothing between
+    the two to measure it)."""
+    r = fly_latency._fly_once("pymavlink-direct", 250.0, 1.0)
+    assert r["status"] == "completed"
+    assert r["steps"] >= 240 and r["achieved_rate_hz"] == pytest.approx(250.0, rel=0.02)
+    assert 0.0 < r["cpu_share"] < 1.0
+    assert r["external_ms"] == {"n": 0} and r["internal_ms"]["n"] == r["steps"]
