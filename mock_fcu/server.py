@@ -1179,7 +1179,6 @@ class MockFCU:
         now = time.perf_counter()
         target = anchor_sim + (now - anchor_wall) * speed  # the wall clock, in sim time
         if self.sim.t - target <= slack_t + 1e-12:
-            hist = self._late_hist
             n = 0
             sim = self.sim
             # the steps of the batch that emit nothing go in one call, as in lockstep (3 of 4 at
@@ -1198,11 +1197,7 @@ class MockFCU:
                         self.stats["rt_steps"] += done
                         now = time.perf_counter()
                         for j in range(1, done + 1):
-                            late = now - (anchor_wall + (t_first + j * dt - anchor_sim) / speed)
-                            if late > dt / speed:
-                                self.stats["deadlines_missed"] += 1
-                            b = int(late * 4000.0)
-                            hist[b if 0 <= b < 40 else (0 if b < 0 else 40)] += 1
+                            self._count_late(now - (anchor_wall + (t_first + j * dt - anchor_sim) / speed), dt / speed)
                         if sim.commander.has_statustexts:
                             self._flush_texts()
                         continue
@@ -1210,11 +1205,7 @@ class MockFCU:
                 self._step()
                 n += 1
                 self.stats["rt_steps"] += 1
-                late = time.perf_counter() - due
-                if late > dt / speed:
-                    self.stats["deadlines_missed"] += 1
-                b = int(late * 4000.0)  # 0.25 ms bins
-                hist[b if 0 <= b < 40 else (0 if b < 0 else 40)] += 1
+                self._count_late(time.perf_counter() - due, dt / speed)
                 if self._lockstep_on():
                     break
                 if self._att_sent and self.sim.t >= target + slack_t + dt - 1e-12:
@@ -1230,6 +1221,15 @@ class MockFCU:
             self._load = (self._busy - busy0) / (now - t0)
             self._load_mark = (now, self._busy)
         return self._wait(anchor_wall + (self.sim.t - slack_t - anchor_sim) / speed - now)
+
+    def _count_late(self, late: float, period: float) -> None:
+        """Count one physics step computed ``late`` s after its wall-clock deadline (negative:
+        ahead of it): a missed deadline beyond one ``period`` (s of wall time a step), and its
+        0.25 ms bin of the lateness histogram (the last bin: 10 ms and more)."""
+        if late > period:
+            self.stats["deadlines_missed"] += 1
+        b = int(late * 4000.0)  # 0.25 ms bins
+        self._late_hist[b if 0 <= b < 40 else (0 if b < 0 else 40)] += 1
 
     def _pending(self) -> bool:
         """Messages read but not handled yet (the client's next turn, see :meth:`_receive`)."""
