@@ -67,10 +67,12 @@ from pathlib import Path
 
 import pytest
 
+from offboard.runtime.blas_threads import default_one_thread
+
 # The suite's processes (the pytest workers, the mocks and clients they start) as the commands
-# run: one OpenBLAS thread unless the caller set it (offboard/runtime/blas_threads.py; set before
-# any test module imports numpy, and inherited by every child).
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# run: one OpenBLAS thread unless the caller set it (set before any test module imports numpy,
+# and inherited by every child).
+default_one_thread()
 
 #: the repository root (tests/..)
 ROOT = Path(__file__).resolve().parents[1]
@@ -150,6 +152,13 @@ def compile_sources(root: Path = ROOT) -> bool:
     return ok
 
 
+def rewritten_pyc(fn: Path) -> Path:
+    """Where pytest's import hook keeps the assert-rewritten byte code of test module ``fn``."""
+    from _pytest.assertion import rewrite as rw
+
+    return rw.get_cache_dir(fn) / (fn.name[:-3] + rw.PYC_TAIL)
+
+
 def rewrite_test_modules(config: pytest.Config, folder: Path = ROOT / "tests") -> int:
     """Write pytest's assert-rewritten byte code of every test module (and conftest) of ``folder``
     whose cached copy is stale or missing, as pytest's import hook would with byte code writes on;
@@ -164,7 +173,7 @@ def rewrite_test_modules(config: pytest.Config, folder: Path = ROOT / "tests") -
     written = 0
     for fn in sorted(folder.glob("test_*.py")) + [folder / "conftest.py"]:
         try:
-            pyc = rw.get_cache_dir(fn) / (fn.name[:-3] + rw.PYC_TAIL)
+            pyc = rewritten_pyc(fn)
             if rw._read_pyc(fn, pyc, state.trace) is not None:
                 continue
             if not rw.try_makedirs(pyc.parent):

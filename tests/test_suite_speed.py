@@ -19,7 +19,7 @@ import struct
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, SOURCE_DIRS, compile_sources, rewrite_test_modules
+from conftest import ROOT, SOURCE_DIRS, compile_sources, rewrite_test_modules, rewritten_pyc
 
 #: modules every mock FCU and every ``offboard fly --mock`` imports
 STARTUP_MODULES = ("mock_fcu/server.py", "mock_fcu/px4_autopilot.py", "mock_fcu/__main__.py",
@@ -81,8 +81,7 @@ def test_rewritten_test_modules_are_written_once_and_used(tmp_path, pytestconfig
     src.write_text("def test_x():\n    x = 1\n    assert x == 2\n")
     (tmp_path / "conftest.py").write_text("")
     assert rewrite_test_modules(pytestconfig, tmp_path) == 2
-    pyc = rw.get_cache_dir(src) / ("test_probe" + rw.PYC_TAIL)
-    co = rw._read_pyc(src, pyc, lambda *a: None)
+    co = rw._read_pyc(src, rewritten_pyc(src), lambda *a: None)
     assert co is not None
     ns: dict = {}
     exec(co, ns)
@@ -100,7 +99,7 @@ def test_the_session_rewrote_this_suites_test_modules(pytestconfig):
     from _pytest.assertion import rewrite as rw
 
     stale = [fn.name for fn in sorted((ROOT / "tests").glob("test_*.py"))
-             if rw._read_pyc(fn, rw.get_cache_dir(fn) / (fn.name[:-3] + rw.PYC_TAIL), lambda *a: None) is None]
+             if rw._read_pyc(fn, rewritten_pyc(fn), lambda *a: None) is None]
     assert not stale, stale
 
 
